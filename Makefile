@@ -1,0 +1,58 @@
+# Endo3R: `make help` lists every target. Targets that need the environment create `.venv` on first use.
+MIX ?= synthetic
+EXP ?= $(MIX)
+ARGS ?=
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.DEFAULT_GOAL := help
+.PHONY: help install test test-all lint format prepare-data status train eval reconstruct demo bench clean-cache
+
+help: ## list every target with one line each
+	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
+	@echo "  variables: MIX=$(MIX) EXP=$(EXP) ARGS='key=value ...'"
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+	@touch $(STAMP)
+
+install: $(STAMP) ## create .venv and install the project with its dev extras (torch 2.14.1 + torchvision 0.29.1)
+
+test: $(STAMP) ## run the fast test suite (what CI runs)
+	$(PY) -m pytest -m "not slow and not gpu" -q $(ARGS)
+
+test-all: $(STAMP) ## run every test, slow ones included
+	$(PY) -m pytest -q $(ARGS)
+
+lint: $(STAMP) ## ruff check
+	$(PY) -m ruff check .
+
+format: $(STAMP) ## ruff format + import sort
+	$(PY) -m ruff format . && $(PY) -m ruff check --fix --select I .
+
+prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resumable): MIX=synthetic ARGS='--only optical_flow'
+	$(PY) -m pipeline prepare mix=$(MIX) $(ARGS)
+
+status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale / missing
+	$(PY) -m pipeline status mix=$(MIX) $(ARGS)
+
+train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes
+	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
+
+eval: $(STAMP) ## depth and pose evaluation protocols on a checkpoint
+	$(PY) -m endo3r.evaluation.evaluate $(ARGS)
+
+reconstruct: $(STAMP) ## online reconstruction of a video or image folder: ARGS='input=clip.mp4 ckpt=...'
+	$(PY) -m endo3r.reconstruct $(ARGS)
+
+demo: $(STAMP) ## reconstruct a synthetic endoscopic clip with the tiny model (CPU, no downloads)
+	$(PY) -m endo3r.demo $(ARGS)
+
+bench: $(STAMP) ## run every benchmark in bench/ (JSON lines, also under bench/results/)
+	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean-cache: ## delete cache/ (asks first)
+	@read -p "Delete everything under cache/ ? [y/N] " ans; [ "$$ans" = y ] && rm -rf cache && echo "deleted cache/" || echo "kept cache/"
