@@ -1,0 +1,7 @@
+name: c3vd
+source:
+  adapter: c3vd
+  root: ${oc.env:ENDO3R_RAW,data/raw}/c3vd
+  options: {}            # endo3r.data.c3vd.Options: sequence_glob, color_pattern, depth_pattern, pose_file, depth_scale_mm, calibration_file, K, sequences
+stages: [optical_flow, video_depth, pack]
+params: {}

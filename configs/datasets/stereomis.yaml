@@ -1,0 +1,7 @@
+name: stereomis
+source:
+  adapter: stereomis
+  root: ${oc.env:ENDO3R_RAW,data/raw}/stereomis
+  options: {}            # endo3r.data.stereomis.Options: sequences_file, video_glob, calibration, groundtruth, translation_scale_mm, sequences
+stages: [rectify, stereo_depth, optical_flow, video_depth, pack]
+params: {}

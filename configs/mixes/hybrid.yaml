@@ -1,0 +1,16 @@
+# The paper's training mix (§4, "Training Datasets"): four datasets with GT/stereo depth and pose,
+# four without any GT (self-supervised through the flow and pseudo-depth losses).
+# Weights are sampling probabilities (normalised); raw data goes under $ENDO3R_RAW (default data/raw).
+datasets:
+  - {name: scared, weight: 0.2}
+  - {name: stereomis, weight: 0.15}
+  - {name: c3vd, weight: 0.1}
+  - {name: endomapper, weight: 0.1}
+  - {name: cholec80, weight: 0.15}
+  - {name: autolaparo, weight: 0.1}
+  - {name: endovis17, weight: 0.1}
+  - {name: endovis18, weight: 0.1}
+params:
+  pack:
+    clip_len: 8             # frames per training sample (the paper's probable clip length, 8)
+    stride: 1               # frame step inside a clip

@@ -1,0 +1,345 @@
+"""Helpers shared by the raw-dataset adapters: typed options, file checks, image reading, rigid-pose maths.
+
+Everything that touches raw files raises `DataError` naming the file (and frame) and what was expected;
+configuration mistakes (unknown option keys, wrong option types) raise `ValueError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import re
+import tarfile
+import types
+import typing
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import cv2
+import numpy as np
+import tifffile
+
+from endo3r.data.schema import DataError
+
+OptionsT = TypeVar("OptionsT")
+
+_ID_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+
+
+def parse_options(cls: type[OptionsT], options: Mapping[str, Any] | OptionsT | None, adapter: str) -> OptionsT:
+    """Build an adapter's Options dataclass from a plain mapping, checking keys and value types.
+
+    Args:
+        cls: the adapter's Options dataclass.
+        options: a mapping of field name -> value (e.g. `source.options` of a dataset yaml), an
+            instance of `cls`, or None for the defaults.
+        adapter: adapter name, used in error messages.
+
+    Returns:
+        An instance of `cls`.
+
+    Raises:
+        ValueError: on an unknown key (the message lists the valid ones) or a value of the wrong type.
+    """
+    if options is None:
+        return cls()
+    if isinstance(options, cls):
+        return options
+    if not isinstance(options, Mapping):
+        raise ValueError(f"{adapter}: options must be a mapping, got {type(options).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(options) - set(fields))
+    if unknown:
+        raise ValueError(f"{adapter}: unknown option(s) {unknown}; valid options are {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for key, value in options.items():
+        values[key] = _coerce(value, hints[key], f"{adapter}.options.{key}")
+    return cls(**values)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Check `value` against a simple type hint (str/int/float/bool, list/tuple of those, `X | None`)."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except ValueError as err:
+                errors.append(str(err))
+        raise ValueError(errors[0] if errors else f"{where}: unexpected value {value!r}")
+    if origin in (list, tuple):
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        args = [a for a in typing.get_args(hint) if a is not Ellipsis]
+        item = args[0] if args else Any
+        items = [_coerce(v, item, where) for v in value]
+        return origin(items)
+    if hint is Any:
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def safe_id(*parts: str) -> str:
+    """Join name parts into a sequence id usable as a file name (letters, digits, '_' and '-' only)."""
+    joined = "_".join(p for p in parts if p)
+    out = _ID_UNSAFE.sub("_", joined).strip("_")
+    if not out:
+        raise ValueError(f"cannot build a sequence id from {parts!r}")
+    return out
+
+
+def require_file(path: Path, what: str) -> Path:
+    """Return `path` if it is a file, else raise DataError saying what was expected there."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: missing {what}")
+    return path
+
+
+def require_dir(path: Path, what: str) -> Path:
+    """Return `path` if it is a directory, else raise DataError saying what was expected there."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DataError(f"{path}: missing {what} (expected a folder)")
+    return path
+
+
+def read_image_rgb(path: Path, frame: int | None = None) -> np.ndarray:
+    """Read a colour image file as RGB uint8 (H, W, 3); DataError if missing or undecodable."""
+    where = f"{path}" if frame is None else f"{path} (frame {frame})"
+    if not Path(path).is_file():
+        raise DataError(f"{where}: missing image file")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(f"{where}: cannot decode image (expected a PNG/JPEG colour image)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def write_image_rgb(path: Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Write an RGB uint8 (H, W, 3) image; the format follows the suffix (.png lossless, .jpg lossy)."""
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if Path(path).suffix.lower() in (".jpg", ".jpeg") else []
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR), params):
+        raise OSError(f"{path}: cv2.imwrite failed")
+
+
+def read_tiff(data: bytes | Path, where: str) -> np.ndarray:
+    """Decode a TIFF from a path or from bytes (an archive member); DataError naming `where` on failure."""
+    try:
+        if isinstance(data, bytes | bytearray):
+            arr = tifffile.imread(io.BytesIO(data))
+        else:
+            arr = tifffile.imread(str(data))
+    except FileNotFoundError as err:
+        raise DataError(f"{where}: missing TIFF file") from err
+    except Exception as err:  # tifffile raises many types for corrupt files
+        raise DataError(f"{where}: cannot decode TIFF ({err})") from err
+    if arr.size == 0:  # tifffile returns an empty array for a header without pages
+        raise DataError(f"{where}: cannot decode TIFF (no image data)")
+    return arr
+
+
+def as_matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """Convert nested lists / arrays to float64 of `shape` (reshaping a flat list); DataError otherwise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise DataError(f"{where}: expected numbers of shape {shape}, got {value!r}") from err
+    if arr.size != int(np.prod(shape)):
+        raise DataError(f"{where}: expected {int(np.prod(shape))} numbers (shape {shape}), got shape {arr.shape}")
+    arr = arr.reshape(shape)
+    if not np.all(np.isfinite(arr)):
+        raise DataError(f"{where}: non-finite values in {arr.tolist()}")
+    return arr
+
+
+def check_rigid(T: np.ndarray, where: str, tol: float = 1e-4) -> np.ndarray:
+    """Check a 4x4 rigid transform (orthonormal rotation, det +1, last row 0 0 0 1); DataError otherwise."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise DataError(f"{where}: expected a 4x4 rigid transform, got shape {T.shape}")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
+        raise DataError(f"{where}: last row of the 4x4 transform is {T[3].tolist()}, expected [0, 0, 0, 1]")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
+        raise DataError(f"{where}: rotation part is not a proper rotation matrix: {R.tolist()}")
+    return T
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of a 4x4 rigid transform, exact for orthonormal rotations (no general matrix inverse)."""
+    R = T[:3, :3]
+    out = np.eye(4, dtype=np.float64)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def quat_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) -> (3, 3) rotation matrix; the quaternion is normalised first."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"quaternion {q.tolist()} has zero or non-finite norm")
+    x, y, z, w = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_to_quat(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix -> unit quaternion (x, y, z, w) with w >= 0 (Shepperd's branch choice)."""
+    R = np.asarray(R, dtype=np.float64)
+    tr = np.trace(R)
+    # Pick the largest of (w, x, y, z) to divide by, so the result stays accurate near 180 degrees.
+    diag = np.array([tr, R[0, 0], R[1, 1], R[2, 2]])
+    k = int(np.argmax(diag))
+    if k == 0:
+        s = np.sqrt(1.0 + tr) * 2
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
+    elif k == 1:
+        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
+        q = [s / 4, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif k == 2:
+        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
+        q = [(R[0, 1] + R[1, 0]) / s, s / 4, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, s / 4, (R[1, 0] - R[0, 1]) / s]
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0 else -q
+
+
+def sorted_by_number(paths: list[Path]) -> list[Path]:
+    """Sort files by the last integer in their stem (`frame12.png` before `frame100.png`); others last by name."""
+
+    def key(p: Path) -> tuple[int, int, str]:
+        nums = re.findall(r"\d+", p.stem)
+        return (0, int(nums[-1]), p.name) if nums else (1, 0, p.name)
+
+    return sorted(paths, key=key)
+
+
+class MemberStore:
+    """Per-frame files that live either in a folder or in a `.tar.gz` archive of that folder (SCARED ships both).
+
+    Members are matched by base name, so archives with or without a leading folder both work.
+    """
+
+    def __init__(self, folder: Path, what: str) -> None:
+        """Args: folder: the untarred folder; `<folder>.tar.gz` is used when the folder does not exist.
+        what: what the files are, for error messages."""
+        self.folder = Path(folder)
+        self.archive = self.folder.with_name(self.folder.name + ".tar.gz")
+        self.what = what
+
+    @property
+    def exists(self) -> bool:
+        return self.folder.is_dir() or self.archive.is_file()
+
+    @property
+    def path(self) -> Path:
+        """The folder when present, else the archive."""
+        return self.folder if self.folder.is_dir() else self.archive
+
+    def read_all(self, names: list[str]) -> dict[str, bytes]:
+        """Read every named member (small files only, e.g. JSON); DataError naming the first missing one."""
+        if self.folder.is_dir():
+            out = {}
+            for name in names:
+                p = self.folder / name
+                if not p.is_file():
+                    raise DataError(f"{p}: missing {self.what}")
+                out[name] = p.read_bytes()
+            return out
+        wanted = set(names)
+        out = {}
+        try:
+            with tarfile.open(self.archive, "r:gz") as tar:
+                for member in tar:
+                    base = Path(member.name).name
+                    if member.isfile() and base in wanted:
+                        out[base] = tar.extractfile(member).read()
+        except (tarfile.TarError, OSError, EOFError) as err:
+            raise DataError(f"{self.archive}: cannot read archive of {self.what} ({err})") from err
+        for name in names:
+            if name not in out:
+                raise DataError(f"{self.archive}: member {name} ({self.what}) missing from the archive")
+        return out
+
+    def list_names(self, pattern: re.Pattern[str]) -> list[str]:
+        """Base names matching `pattern` (full match), unsorted; scans the archive once when there is no folder."""
+        if self.folder.is_dir():
+            return [p.name for p in self.folder.iterdir() if p.is_file() and pattern.fullmatch(p.name)]
+        try:
+            with tarfile.open(self.archive, "r:gz") as tar:
+                return [Path(m.name).name for m in tar if m.isfile() and pattern.fullmatch(Path(m.name).name)]
+        except (tarfile.TarError, OSError, EOFError) as err:
+            raise DataError(f"{self.archive}: cannot read archive of {self.what} ({err})") from err
+
+    def iter_ordered(self, names: list[str]) -> Iterator[tuple[str, bytes]]:
+        """Yield (name, bytes) for `names` in order, streaming the archive (large members: point maps).
+
+        A streamed `.tar.gz` cannot seek back, so its members must be stored in the order of `names`
+        (true for archives made from a sorted folder); otherwise untar it.
+        """
+        if self.folder.is_dir():
+            for name in names:
+                p = self.folder / name
+                if not p.is_file():
+                    raise DataError(f"{p}: missing {self.what}")
+                yield name, p.read_bytes()
+            return
+        order = {name: i for i, name in enumerate(names)}
+        nxt = 0
+        try:
+            with tarfile.open(self.archive, "r|gz") as tar:
+                for member in tar:
+                    base = Path(member.name).name
+                    if not member.isfile() or base not in order:
+                        continue
+                    pos = order[base]
+                    if pos < nxt:
+                        continue
+                    if pos > nxt:
+                        raise DataError(
+                            f"{self.archive}: member {names[nxt]} ({self.what}) missing or stored after {base}; "
+                            "expected members in frame order (untar the archive if its order differs)"
+                        )
+                    yield base, tar.extractfile(member).read()
+                    nxt += 1
+                    if nxt == len(names):
+                        return
+        except (tarfile.TarError, OSError, EOFError) as err:
+            raise DataError(f"{self.archive}: archive of {self.what} is truncated or corrupt ({err})") from err
+        if nxt < len(names):
+            raise DataError(f"{self.archive}: member {names[nxt]} ({self.what}) missing from the archive")

@@ -1,0 +1,222 @@
+"""Per-frame rendering of the synthetic stereo endoscope and its ground truth (flow, occlusion, dynamic mask)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from endo3r.data._render_camera import pixel_rays, project_points
+from endo3r.data._render_raycast import (
+    METAL,
+    METAL_ALBEDO,
+    TISSUE,
+    _rotate,
+    cast_instrument,
+    cast_tissue,
+    shade,
+    tone_map,
+)
+from endo3r.data._render_scene import Instrument, TissueShape, TissueState, Trajectory, tissue_state
+from endo3r.data._render_texture import CubeTexture
+from endo3r.data.schema import StereoCalibration
+
+if TYPE_CHECKING:
+    from endo3r.data.synthetic import SyntheticConfig
+
+# Visibility tolerance of the depth-buffer test: a point counts as visible in t+1 when its depth there is within
+# this of the rendered depth (relative + absolute, mm); bilinear depth of a smooth wall is far closer than this.
+_OCC_REL = 0.01
+_OCC_ABS = 0.2
+
+
+def _rng(seed: int, component: int) -> np.random.Generator:
+    # One stream per scene component, so switching e.g. the instrument off leaves texture and trajectory unchanged.
+    return np.random.default_rng([seed, component])
+
+
+def make_stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
+    """Calibration of the synthetic rig (X_r = R X_l + T, mm), deterministic for `cfg.seed`.
+
+    "raw": distorted lenses, slightly different right intrinsics, a small relative rotation and off-axis baseline.
+    "rectified": the ideal pair (no distortion, R = I, identical K, T = (-baseline, 0, 0)).
+    """
+    rng = _rng(cfg.seed, 0)
+    w, h = cfg.width, cfg.height
+    f = 0.5 * w / np.tan(np.deg2rad(cfg.hfov_deg) / 2.0)
+    K_l = np.array([[f, 0.0, 0.5 * (w - 1) + rng.uniform(-2, 2)], [0.0, f, 0.5 * (h - 1) + rng.uniform(-2, 2)], [0, 0, 1]])
+    if cfg.rig == "rectified":
+        zero = np.zeros(5)
+        T = np.array([-cfg.baseline_mm, 0.0, 0.0])
+        return StereoCalibration(K_l, zero, K_l.copy(), zero.copy(), np.eye(3), T, (w, h))
+    K_r = K_l.copy()
+    K_r[0, 0] *= 1.0 + rng.uniform(0.004, 0.012)
+    K_r[1, 1] = K_r[0, 0] * (1.0 + rng.uniform(-0.002, 0.002))
+    K_r[0, 2] += rng.uniform(-4, 4)
+    K_r[1, 2] += rng.uniform(-3, 3)
+    if cfg.distortion:
+        # Lens scale: the coefficients act on normalised radius, so keep them tied to the field of view.
+        dist_l = np.array([-0.12, 0.03, 8e-4, -5e-4, 0.0]) * rng.uniform(0.85, 1.15, size=5)
+        dist_r = np.array([-0.10, 0.025, -6e-4, 7e-4, 0.0]) * rng.uniform(0.85, 1.15, size=5)
+    else:
+        dist_l = np.zeros(5)
+        dist_r = np.zeros(5)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    R, _ = cv2.Rodrigues(axis * np.deg2rad(cfg.stereo_rotation_deg))
+    centre_r = np.array([1.0, rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03)])
+    centre_r *= cfg.baseline_mm / np.linalg.norm(centre_r)
+    T = -R @ centre_r
+    return StereoCalibration(K_l, dist_l, K_r, dist_r, R, T, (w, h))
+
+
+@dataclass
+class LeftView:
+    """Everything about one rendered instant that the flow to the next instant needs."""
+
+    t: float
+    """Time (s)."""
+    T_wc: np.ndarray
+    """(4, 4) left camera-to-world."""
+    left: np.ndarray
+    """(H, W, 3) uint8."""
+    right: np.ndarray
+    """(H, W, 3) uint8."""
+    depth: np.ndarray
+    """(H, W) float32 z-depth of the left view, mm."""
+    dynamic: np.ndarray
+    """(H, W) bool instrument pixels."""
+    X: np.ndarray
+    """(3, N) world point of every left pixel (columns, N = H * W)."""
+    u: np.ndarray
+    """(3, N) tissue material direction (meaningless on instrument pixels)."""
+    h: np.ndarray
+    """(N,) relief at u."""
+    local: np.ndarray
+    """(3, N) instrument-frame point (meaningless on tissue pixels)."""
+    state: TissueState
+    """Tissue deformation at t."""
+
+
+class SceneRenderer:
+    """The scene of one clip (fixed per seed) and the renderer of its instants."""
+
+    def __init__(self, cfg: SyntheticConfig) -> None:
+        self.cfg = cfg
+        self.stereo = make_stereo_calibration(cfg)
+        self.K = self.stereo.K_left
+        w, h = cfg.width, cfg.height
+        # Rays as (3, N) columns (the renderer's layout, see _render_raycast).
+        self.rays_l = np.ascontiguousarray(pixel_rays(self.stereo.K_left, self.stereo.dist_left, w, h).reshape(-1, 3).T)
+        self.rays_r = np.ascontiguousarray(pixel_rays(self.stereo.K_right, self.stereo.dist_right, w, h).reshape(-1, 3).T)
+        self.T_lr = np.eye(4)  # right camera -> left camera
+        self.T_lr[:3, :3] = self.stereo.R.T
+        self.T_lr[:3, 3] = -self.stereo.R.T @ self.stereo.T
+        # The light sits on the tip between the two lenses.
+        self.light_in_left = 0.5 * self.T_lr[:3, 3]
+        self.tissue = TissueShape(
+            _rng(cfg.seed, 1),
+            center=np.array([0.0, 0.0, cfg.cavity_offset_mm]),
+            axes=np.array(cfg.cavity_axes_mm, dtype=np.float64),
+            relief=cfg.relief,
+            breathing_mm=cfg.deformation_mm,
+            breathing_hz=cfg.breathing_hz,
+            push_width=np.deg2rad(cfg.push_width_deg),
+        )
+        self.instrument = (
+            Instrument(_rng(cfg.seed, 2), self.tissue, cfg.instrument_period_s, cfg.instrument_phase, cfg.press_mm)
+            if cfg.instrument
+            else None
+        )
+        self.trajectory = Trajectory(_rng(cfg.seed, 3), cfg.speed_mm_s, cfg.travel_mm, cfg.rotation_deg)
+        self.texture = CubeTexture(_rng(cfg.seed, 4), face_size=cfg.texture_face_px, n_vessel_trees=cfg.vessel_trees)
+        self.grid = np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=-1).astype(np.float64)  # (H, W, 2) u, v
+
+    def _state(self, t: float) -> TissueState:
+        if self.cfg.deformation_mm == 0.0 and self.instrument is None:
+            return TissueState(beta=0.0, push=0.0, push_dir=np.array([0.0, 0.0, 1.0]), push_width=1.0)
+        state = tissue_state(self.tissue, self.instrument, t)
+        if self.cfg.deformation_mm == 0.0:
+            state.beta = 0.0
+        return state
+
+    def _view(self, T_wc: np.ndarray, rays_c: np.ndarray, state: TissueState, pose, light: np.ndarray):
+        o = T_wc[:3, 3]
+        d = _rotate(T_wc[:3, :3], rays_c).astype(np.float32)
+        th = cast_tissue(o, d, self.tissue, state, self.cfg.newton_iters)
+        s = th.s
+        normal = th.normal
+        albedo = self.texture.sample(th.u)
+        specular = np.full(s.shape, TISSUE.specular, np.float32)
+        shininess = np.full(s.shape, TISSUE.shininess, np.float32)
+        local = np.zeros_like(d)
+        dyn = np.zeros(s.shape, bool)
+        if pose is not None:
+            ih = cast_instrument(o, d, pose, self.instrument)
+            dyn = ih.s < s
+            s = np.where(dyn, ih.s, s)
+            normal = np.where(dyn, ih.normal, normal)
+            albedo[:, dyn] = METAL_ALBEDO[:, None]
+            specular[dyn] = METAL.specular
+            shininess[dyn] = METAL.shininess
+            local = ih.local
+        X = o.astype(np.float32)[:, None] + s * d
+        rad = shade(albedo, normal, X, o, light, specular, shininess, self.cfg.light_power)
+        h, w = self.cfg.height, self.cfg.width
+        return tone_map(rad.T).reshape(h, w, 3), s, dyn, X, th, local
+
+    def render(self, index: int) -> LeftView:
+        """Render the stereo pair and left ground truth of frame `index`."""
+        t = index / self.cfg.fps
+        T_wc = self.trajectory.T_wc(t)
+        state = self._state(t)
+        pose = self.instrument.pose(t) if self.instrument is not None else None
+        light = T_wc[:3, :3] @ self.light_in_left + T_wc[:3, 3]
+        left, s, dyn, X, th, local = self._view(T_wc, self.rays_l, state, pose, light)
+        right, *_ = self._view(T_wc @ self.T_lr, self.rays_r, state, pose, light)
+        h, w = self.cfg.height, self.cfg.width
+        return LeftView(
+            t=t,
+            T_wc=T_wc,
+            left=left,
+            right=right,
+            depth=s.reshape(h, w).astype(np.float32),
+            dynamic=dyn.reshape(h, w),
+            X=X,
+            u=th.u,
+            h=th.h,
+            local=local,
+            state=state,
+        )
+
+    def moved_points(self, cur: LeftView, nxt: LeftView) -> np.ndarray:
+        """(3, N) world position at `nxt.t` of the surface point seen by each left pixel at `cur.t`."""
+        rho_now, _ = self.tissue.rho(cur.u, cur.h, cur.state)
+        rho_next, _ = self.tissue.rho(cur.u, cur.h, nxt.state)
+        # Deformation is radial in normalised coordinates: move the actual hit by the change of wall radius.
+        X_next = cur.X.astype(np.float64) + self.tissue.axes[:, None] * cur.u * (rho_next - rho_now)
+        if self.instrument is not None:
+            dyn = cur.dynamic.ravel()
+            pose = self.instrument.pose(nxt.t)
+            X_next[:, dyn] = _rotate(pose.R, cur.local[:, dyn].astype(np.float64)) + pose.tip[:, None]
+        return X_next
+
+    def flow_and_occlusion(self, cur: LeftView, nxt: LeftView) -> tuple[np.ndarray, np.ndarray]:
+        """Forward flow (H, W, 2) float32 px and occlusion (H, W) bool from `cur` to `nxt`."""
+        h, w = self.cfg.height, self.cfg.width
+        X_next = self.moved_points(cur, nxt)
+        R, tvec = nxt.T_wc[:3, :3], nxt.T_wc[:3, 3]
+        X_cam = _rotate(R.T, X_next - tvec[:, None])
+        uv, z = project_points(X_cam.T, self.stereo.K_left, self.stereo.dist_left)
+        uv = uv.reshape(h, w, 2)
+        z = z.reshape(h, w)
+        flow = uv - self.grid
+        finite = np.isfinite(uv).all(axis=-1)
+        inside = finite & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+        maps = np.where(finite[..., None], uv, -10.0).astype(np.float32)
+        d_next = cv2.remap(nxt.depth, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        visible = inside & (z <= d_next * (1.0 + _OCC_REL) + _OCC_ABS)
+        flow = np.where(finite[..., None], flow, 0.0).astype(np.float32)
+        return flow, ~visible

@@ -1,0 +1,215 @@
+"""Lazy video reading and writing with OpenCV, plus the monocular-video adapter shared by Cholec80 and AutoLaparo.
+
+A video is decoded frame by frame as it is iterated (never loaded whole). A video that cannot be opened, or
+that stops decoding before the frame count its sequence needs, raises `DataError` naming the file and frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endo3r.data._common import parse_options, safe_id
+from endo3r.data.schema import DataError, Frame, Sequence
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What the container says about a video."""
+
+    n_frames: int
+    """Frame count from the container (-1 when it does not say)."""
+    fps: float | None
+    """Frames per second, None when unknown."""
+    width: int
+    """Frame width in pixels."""
+    height: int
+    """Frame height in pixels."""
+
+
+def _open(path: Path) -> cv2.VideoCapture:
+    if not Path(path).is_file():
+        raise DataError(f"{path}: missing video file")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        cap.release()
+        raise DataError(f"{path}: cannot open video (truncated, corrupt or unsupported codec)")
+    return cap
+
+
+def video_info(path: Path) -> VideoInfo:
+    """Read the frame count, fps and frame size of a video without decoding it."""
+    cap = _open(path)
+    try:
+        n = int(round(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+        w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    finally:
+        cap.release()
+    return VideoInfo(n_frames=n if n > 0 else -1, fps=fps if fps > 0 else None, width=w, height=h)
+
+
+def check_frame_count(path: Path, info: VideoInfo, expected: int, what: str) -> None:
+    """DataError when the container's frame count is known and differs from `expected` (`what` counts them)."""
+    if info.n_frames >= 0 and info.n_frames != expected:
+        raise DataError(f"{path}: video has {info.n_frames} frames but {what} has {expected}; expected them to match")
+
+
+def iter_video(path: Path, n_frames: int | None = None, stride: int = 1) -> Iterator[np.ndarray]:
+    """Decode a video lazily, yielding RGB uint8 frames (H, W, 3).
+
+    Args:
+        path: video file.
+        n_frames: how many frames (counting every source frame, before striding) the video must have;
+            decoding stops there. None: read until the video ends.
+        stride: yield every `stride`-th frame (skipped frames are grabbed, not converted).
+
+    Raises:
+        DataError: the video cannot be opened, or stops decoding before `n_frames` (names the frame).
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    cap = _open(path)
+    try:
+        index = 0
+        while n_frames is None or index < n_frames:
+            if index % stride:
+                ok = cap.grab()
+                frame = None
+            else:
+                ok, frame = cap.read()
+            if not ok or (index % stride == 0 and frame is None):
+                if n_frames is None:
+                    return
+                raise DataError(
+                    f"{path}: frame {index}: cannot decode (video truncated or corrupt; expected {n_frames} frames)"
+                )
+            if frame is not None:
+                if frame.ndim != 3 or frame.shape[2] != 3:
+                    raise DataError(f"{path}: frame {index}: expected a 3-channel colour frame, got {frame.shape}")
+                yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+            index += 1
+    finally:
+        cap.release()
+
+
+def split_stacked(frame: np.ndarray, path: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split a stereo frame stacked top (left) over bottom (right) into its two views."""
+    h = frame.shape[0]
+    if h % 2:
+        raise DataError(f"{path}: frame {index}: stacked stereo frame has odd height {h}; expected top/bottom halves")
+    return frame[: h // 2], frame[h // 2 :]
+
+
+def write_video(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
+    """Write RGB uint8 frames (all the same even size) to an mp4 file with the mp4v codec (lossy).
+
+    Returns:
+        `path`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = None
+    try:
+        for i, frame in enumerate(frames):
+            h, w = frame.shape[:2]
+            if writer is None:
+                if h % 2 or w % 2:
+                    raise ValueError(f"{path}: mp4 needs even frame sizes, got {w}x{h}")
+                writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                if not writer.isOpened():
+                    raise OSError(f"{path}: cv2.VideoWriter (mp4v) could not be opened")
+                size = (h, w)
+            elif (h, w) != size:
+                raise ValueError(f"{path}: frame {i} is {w}x{h}, expected {size[1]}x{size[0]}")
+            writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
+    finally:
+        if writer is not None:
+            writer.release()
+    if writer is None:
+        raise ValueError(f"{path}: no frames to write")
+    return path
+
+
+# --- monocular video datasets (Cholec80, AutoLaparo): one mp4 per sequence, no calibration, no GT -----------
+
+
+@dataclass
+class MonoVideoOptions:
+    """Layout settings of a folder of monocular surgical videos."""
+
+    video_glob: str = "videos/*.mp4"
+    """Glob (relative to the dataset root) matching one video file per sequence."""
+    stride: int = 1
+    """Keep every `stride`-th frame (e.g. 25 for 1 fps from 25 fps video)."""
+
+
+@dataclass
+class MonoVideoSequence(Sequence):
+    """One monocular video, decoded lazily; no K, depth or poses."""
+
+    video: Path = Path()
+    """The video file."""
+    n_source_frames: int = 0
+    """Frames in the video before striding."""
+    stride: int = 1
+    """Every `stride`-th source frame is a frame of this sequence."""
+
+    def __len__(self) -> int:
+        return (self.n_source_frames + self.stride - 1) // self.stride
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        for i, image in enumerate(iter_video(self.video, self.n_source_frames, self.stride)):
+            ts = i * self.stride / self.fps if self.fps else None
+            yield Frame(index=i, image=image, timestamp=ts)
+
+    def files(self) -> list[Path]:
+        return [self.video]
+
+
+class MonoVideoDataset:
+    """Adapter base for datasets that are a folder of plain monocular videos; subclasses set the defaults."""
+
+    name = "mono"
+    Options = MonoVideoOptions
+
+    def __init__(self, root: Path, options: dict | None = None) -> None:
+        """Args: root: dataset root folder. options: `Options` fields (see the dataset's yaml)."""
+        self.root = Path(root)
+        self.options = parse_options(self.Options, options, self.name)
+        if self.options.stride < 1:
+            raise ValueError(f"{self.name}.options.stride: expected >= 1, got {self.options.stride}")
+
+    def sequences(self) -> list[MonoVideoSequence]:
+        """One sequence per video matching `video_glob`, sorted by file name."""
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: missing {self.name} dataset root folder")
+        videos = sorted(p for p in self.root.glob(self.options.video_glob) if p.is_file())
+        if not videos:
+            raise DataError(f"{self.root}: no videos match {self.options.video_glob!r} ({self.name})")
+        out = []
+        for video in videos:
+            info = video_info(video)
+            if info.n_frames < 0:
+                raise DataError(f"{video}: the container does not state a frame count; expected an mp4 that does")
+            out.append(
+                MonoVideoSequence(
+                    dataset=self.name,
+                    id=safe_id(video.stem),
+                    root=video.parent,
+                    fps=info.fps,
+                    video=video,
+                    n_source_frames=info.n_frames,
+                    stride=self.options.stride,
+                    meta={"video": video.name, "source_fps": info.fps},
+                )
+            )
+        return out

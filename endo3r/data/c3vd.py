@@ -1,0 +1,219 @@
+"""C3VD (Colonoscopy 3D Video Dataset) adapter, notes/data.md §1.3.
+
+Layout read (one sequence per folder holding a `pose.txt`)::
+
+    <root>/<sequence>/
+        {i}_color.png          RGB frames, 0-based
+        {i:04d}_depth.tiff     uint16 z-depth, depth_mm = value * 100 / 65535, 0 = unknown   (optional)
+        pose.txt               one line per frame: 16 comma-separated floats of a 4x4 camera-to-world (mm),
+                               column-major (np.reshape(4, 4).T)
+        calibration.ini        camera model (looked up in the sequence folder, then in the root)
+
+Calibration: the real release uses Scaramuzza's omnidirectional model (fields width, height, cx, cy,
+a0..a4, c, d, e in its config file; its name and location in the release are unconfirmed). This adapter reads an
+INI file (a section header is optional) with either
+- ``model = pinhole`` and ``fx fy cx cy`` (+ optional ``dist`` = OpenCV coefficients): what the synthetic
+  writer stores, exact; or
+- ``model = omnidirectional`` (or no model but an ``a0`` field): K is a pinhole approximation valid near the
+  image centre, fx = fy = |a0|, (cx, cy) as given; the full polynomial is kept in `Sequence.meta["omni"]`.
+The option `K` (fx, fy, cx, cy) overrides the file. Distortion, if any, is in `Sequence.meta["dist"]`.
+
+Unconfirmed (third-party code, not the dataset page): camera-to-world mm column-major poses, the 0..100 mm
+uint16 depth encoding, the `{i}` vs `{i:04d}` colour-file naming (set `color_pattern`).
+"""
+
+from __future__ import annotations
+
+import configparser
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from endo3r.data._common import check_rigid, parse_options, read_image_rgb, read_tiff, require_file, safe_id
+from endo3r.data.schema import DataError, Frame, Sequence
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Options:
+    """C3VD layout settings."""
+
+    sequence_glob: str = "*"
+    """Glob of sequence folders under the root (folders without the pose file are ignored)."""
+    color_pattern: str = "{i}_color.png"
+    """Colour-image file name for frame index `i` (str.format)."""
+    depth_pattern: str = "{i:04d}_depth.tiff"
+    """Depth TIFF file name for frame index `i`."""
+    pose_file: str = "pose.txt"
+    """Pose file inside a sequence folder."""
+    depth_scale_mm: float = 100.0 / 65535.0
+    """Millimetres per depth-TIFF unit."""
+    calibration_file: str = "calibration.ini"
+    """Camera calibration file, looked up in the sequence folder then the root."""
+    K: list[float] | None = None
+    """(fx, fy, cx, cy) in pixels at the image resolution; overrides the calibration file."""
+    sequences: list[str] = field(default_factory=list)
+    """Only these sequence ids (folder names); empty = all."""
+
+
+def read_pose_file(path: Path) -> np.ndarray:
+    """Read a C3VD `pose.txt` into (N, 4, 4) camera-to-world (mm); DataError naming the bad line."""
+    poses = []
+    for lineno, line in enumerate(require_file(path, "pose file").read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            vals = [float(v) for v in line.replace(",", " ").split()]
+        except ValueError as err:
+            raise DataError(f"{path}: line {lineno}: not numbers ({err}); expected 16 comma-separated floats") from err
+        if len(vals) != 16:
+            raise DataError(f"{path}: line {lineno}: {len(vals)} values, expected 16 (a column-major 4x4)")
+        T = np.asarray(vals, dtype=np.float64).reshape(4, 4).T
+        poses.append(check_rigid(T, f"{path}: line {lineno}"))
+    if not poses:
+        raise DataError(f"{path}: no poses (expected one line of 16 floats per frame)")
+    return np.stack(poses)
+
+
+def read_calibration(path: Path) -> tuple[np.ndarray, dict]:
+    """Read a C3VD camera file (see module docstring) -> (K (3, 3), meta with `dist` / `omni` / `camera_model`)."""
+    text = require_file(path, "camera calibration (INI with model, fx fy cx cy or a0 .. e)").read_text()
+    if not text.lstrip().startswith("["):
+        text = "[intrinsics]\n" + text
+    cfg = configparser.ConfigParser()
+    try:
+        cfg.read_string(text)
+    except configparser.Error as err:
+        raise DataError(f"{path}: malformed calibration INI ({err})") from err
+    sec = cfg[cfg.sections()[0]] if cfg.sections() else {}
+
+    def num(key: str) -> float:
+        if key not in sec:
+            raise DataError(f"{path}: missing key {key!r}")
+        try:
+            return float(sec[key])
+        except ValueError as err:
+            raise DataError(f"{path}: key {key!r} = {sec[key]!r} is not a number") from err
+
+    model = sec.get("model", "omnidirectional" if "a0" in sec else "pinhole").strip().lower()
+    meta: dict = {"camera_model": model}
+    if model == "pinhole":
+        fx, fy, cx, cy = num("fx"), num("fy"), num("cx"), num("cy")
+        dist = sec.get("dist", "").split()
+        try:
+            meta["dist"] = np.asarray([float(d) for d in dist], dtype=np.float64)
+        except ValueError as err:
+            raise DataError(f"{path}: 'dist' must be space-separated numbers, got {sec['dist']!r}") from err
+    elif model == "omnidirectional":
+        cx, cy = num("cx"), num("cy")
+        omni = {k: num(k) for k in ("a0", "a1", "a2", "a3", "a4", "c", "d", "e") if k in sec}
+        if "a0" not in omni:
+            raise DataError(f"{path}: omnidirectional model needs 'a0'")
+        meta["omni"] = omni
+        fx = fy = abs(omni["a0"])
+    else:
+        raise DataError(f"{path}: unknown camera model {model!r}; expected 'pinhole' or 'omnidirectional'")
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), meta
+
+
+@dataclass
+class C3vdSequence(Sequence):
+    """One C3VD sequence: colour PNGs, optional uint16 depth TIFFs, camera-to-world poses."""
+
+    color: list[Path] = field(default_factory=list)
+    """Colour image per frame."""
+    depth: list[Path] | None = None
+    """Depth TIFF per frame, or None."""
+    T_wc: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    """(N, 4, 4) camera-to-world, mm."""
+    K: np.ndarray = field(default_factory=lambda: np.eye(3))
+    """(3, 3) pinhole intrinsics (approximate for the omnidirectional model)."""
+    depth_scale_mm: float = 100.0 / 65535.0
+    """Millimetres per depth unit."""
+
+    def __len__(self) -> int:
+        return len(self.color)
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        for i, path in enumerate(self.color):
+            image = read_image_rgb(path, i)
+            depth = None
+            if self.depth is not None:
+                raw = read_tiff(self.depth[i], f"{self.depth[i]} (frame {i})")
+                if raw.ndim == 3:  # some exports repeat the value over 3 channels
+                    raw = raw[..., 0]
+                if raw.dtype != np.uint16 or raw.shape != image.shape[:2]:
+                    raise DataError(
+                        f"{self.depth[i]} (frame {i}): depth is {raw.dtype} {raw.shape}, "
+                        f"expected uint16 {image.shape[:2]}"
+                    )
+                depth = (raw.astype(np.float64) * self.depth_scale_mm).astype(np.float32)
+            yield Frame(index=i, image=image, K=self.K.copy(), depth_gt=depth, T_wc=self.T_wc[i].copy())
+
+
+class C3vdDataset:
+    """Lists C3VD sequences under a root folder."""
+
+    name = "c3vd"
+    Options = Options
+
+    def __init__(self, root: Path, options: dict | None = None) -> None:
+        """Args: root: folder of sequence folders. options: `Options` fields."""
+        self.root = Path(root)
+        self.options = parse_options(Options, options, self.name)
+        if self.options.K is not None and len(self.options.K) != 4:
+            raise ValueError(f"c3vd.options.K: expected [fx, fy, cx, cy], got {self.options.K}")
+
+    def sequences(self) -> list[C3vdSequence]:
+        """Every folder with a pose file, sorted by name."""
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: missing C3VD root folder")
+        o = self.options
+        folders = sorted(p for p in self.root.glob(o.sequence_glob) if (p / o.pose_file).is_file())
+        if o.sequences:
+            folders = [p for p in folders if p.name in o.sequences]
+        if not folders:
+            raise DataError(f"{self.root}: no sequence folders with a {o.pose_file}")
+        return [self._sequence(p) for p in folders]
+
+    def _sequence(self, seq: Path) -> C3vdSequence:
+        o = self.options
+        T_wc = read_pose_file(seq / o.pose_file)
+        n = len(T_wc)
+        color = [require_file(seq / o.color_pattern.format(i=i), f"colour image of frame {i}") for i in range(n)]
+        extra = seq / o.color_pattern.format(i=n)
+        if extra.is_file():
+            raise DataError(f"{extra}: more colour images than the {n} poses in {seq / o.pose_file}")
+        depth = None
+        if (seq / o.depth_pattern.format(i=0)).is_file():
+            depth = [require_file(seq / o.depth_pattern.format(i=i), f"depth TIFF of frame {i}") for i in range(n)]
+        meta: dict = {}
+        if o.K is not None:
+            fx, fy, cx, cy = o.K
+            K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        else:
+            calib = seq / o.calibration_file
+            if not calib.is_file():
+                calib = self.root / o.calibration_file
+            if not calib.is_file():
+                raise DataError(
+                    f"{seq / o.calibration_file}: missing camera calibration (also not in {self.root}); "
+                    "set source.options.K or provide the file"
+                )
+            K, meta = read_calibration(calib)
+        meta["has_depth"] = depth is not None
+        return C3vdSequence(
+            dataset=self.name,
+            id=safe_id(seq.name),
+            root=seq,
+            meta=meta,
+            color=color,
+            depth=depth,
+            T_wc=T_wc,
+            K=K,
+            depth_scale_mm=o.depth_scale_mm,
+        )

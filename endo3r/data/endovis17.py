@@ -1,0 +1,194 @@
+"""EndoVis17 (Robotic Instrument Segmentation) adapter, and the stereo-frame-folder reader EndoVis18 shares.
+
+Layout read, notes/data.md §1.6 (folder and file names are unconfirmed; they are options)::
+
+    <root>/instrument_dataset_K/
+        left_frames/frameXXX.png     left images (frames sampled at 2 Hz)
+        right_frames/frameXXX.png    right images, same names
+        camera_calibration.txt       stereo calibration, text lines `key: values // comment`
+
+Calibration keys (the format seen in a third-party EndoVis18 loader; assumed the same for EndoVis17):
+`width`, `height`, `Camera-0-F` (fx fy), `Camera-0-C` (cx cy), `Camera-0-K` (OpenCV distortion),
+`Camera-1-F`, `Camera-1-C`, `Camera-1-K`, `Extrinsic-Omega` (Rodrigues vector, left -> right), `Extrinsic-T`
+(left -> right translation, taken as mm). Camera 0 = left.
+
+EndoVis17 frames come from 1920x1080 video with the 1280x1024 camera image at pixel (320, 28); if a release
+ships uncropped frames, set `crop: [320, 28, 1280, 1024]` (x, y, w, h): images are cropped and K's principal
+point is shifted when the calibration's size is the uncropped one. No depth, no poses.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endo3r.data._common import parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
+from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration
+
+log = logging.getLogger(__name__)
+
+_CALIB_KEYS = ("Camera-0-F", "Camera-0-C", "Camera-0-K", "Camera-1-F", "Camera-1-C", "Camera-1-K")
+
+
+@dataclass
+class Options:
+    """Stereo frame-folder layout settings (defaults: EndoVis17)."""
+
+    sequence_glob: str = "instrument_dataset_*"
+    """Glob of sequence folders under the root."""
+    left_dir: str = "left_frames"
+    """Folder of left frames inside a sequence."""
+    right_dir: str = "right_frames"
+    """Folder of right frames (same file names as the left)."""
+    image_glob: str = "*.png"
+    """Glob of frame files inside the frame folders."""
+    calibration: str = "camera_calibration.txt"
+    """Stereo calibration text file inside a sequence folder."""
+    crop: list[int] | None = None
+    """(x, y, w, h) crop applied to both views, or None."""
+    sequences: list[str] = field(default_factory=list)
+    """Only these sequence ids (folder names); empty = all."""
+
+
+def read_calibration(path: Path) -> tuple[StereoCalibration, tuple[int, int]]:
+    """Parse an EndoVis `key: values // comment` calibration -> (StereoCalibration, (W, H) it belongs to)."""
+    values: dict[str, list[float]] = {}
+    for lineno, line in enumerate(require_file(path, "stereo calibration text").read_text().splitlines(), 1):
+        line = line.split("//")[0].strip()
+        if not line:
+            continue
+        if ":" not in line:
+            raise DataError(f"{path}: line {lineno}: {line!r} is not 'key: values'")
+        key, rest = line.split(":", 1)
+        try:
+            values[key.strip()] = [float(v) for v in re.split(r"[\s,;]+", rest.strip()) if v]
+        except ValueError as err:
+            raise DataError(f"{path}: line {lineno}: values of {key.strip()!r} are not numbers ({err})") from err
+
+    def get(key: str, n: int | None = None) -> list[float]:
+        if key not in values:
+            raise DataError(
+                f"{path}: missing key {key!r} (expected width, height, {', '.join(_CALIB_KEYS)}, "
+                "Extrinsic-Omega, Extrinsic-T)"
+            )
+        if n is not None and len(values[key]) != n:
+            raise DataError(f"{path}: {key!r} has {len(values[key])} values, expected {n}")
+        return values[key]
+
+    def K(cam: int) -> np.ndarray:
+        (fx, fy), (cx, cy) = get(f"Camera-{cam}-F", 2), get(f"Camera-{cam}-C", 2)
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    size = (int(get("width", 1)[0]), int(get("height", 1)[0]))
+    R, _ = cv2.Rodrigues(np.asarray(get("Extrinsic-Omega", 3), dtype=np.float64))
+    calib = StereoCalibration(
+        K_left=K(0),
+        dist_left=np.asarray(get("Camera-0-K"), dtype=np.float64),
+        K_right=K(1),
+        dist_right=np.asarray(get("Camera-1-K"), dtype=np.float64),
+        R=R,
+        T=np.asarray(get("Extrinsic-T", 3), dtype=np.float64),
+        image_size=size,
+    )
+    return calib, size
+
+
+@dataclass
+class StereoFolderSequence(Sequence):
+    """A stereo sequence stored as left/right frame folders."""
+
+    left: list[Path] = field(default_factory=list)
+    """Left frame files."""
+    right: list[Path] = field(default_factory=list)
+    """Right frame files."""
+    crop: tuple[int, int, int, int] | None = None
+    """(x, y, w, h) crop of both views, or None."""
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+    def _view(self, path: Path, i: int) -> np.ndarray:
+        image = read_image_rgb(path, i)
+        if self.crop is not None:
+            x, y, w, h = self.crop
+            if image.shape[0] < y + h or image.shape[1] < x + w:
+                raise DataError(
+                    f"{path} (frame {i}): image {image.shape[1]}x{image.shape[0]} too small for crop {self.crop}"
+                )
+            image = image[y : y + h, x : x + w]
+        size = self.stereo.image_size
+        if (image.shape[1], image.shape[0]) != size:
+            raise DataError(
+                f"{path} (frame {i}): image is {image.shape[1]}x{image.shape[0]}, calibration is {size[0]}x{size[1]}"
+            )
+        return np.ascontiguousarray(image)
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        for i, (lp, rp) in enumerate(zip(self.left, self.right)):
+            yield Frame(index=i, image=self._view(lp, i), image_right=self._view(rp, i), K=self.stereo.K_left.copy())
+
+
+class EndoVis17Dataset:
+    """Lists EndoVis17-style stereo frame-folder sequences; EndoVis18 subclasses it with other defaults."""
+
+    name = "endovis17"
+    Options = Options
+
+    def __init__(self, root: Path, options: dict | None = None) -> None:
+        """Args: root: dataset root. options: `Options` fields."""
+        self.root = Path(root)
+        self.options = parse_options(self.Options, options, self.name)
+        if self.options.crop is not None and len(self.options.crop) != 4:
+            raise ValueError(f"{self.name}.options.crop: expected [x, y, w, h], got {self.options.crop}")
+
+    def sequences(self) -> list[StereoFolderSequence]:
+        """Every sequence folder, sorted by the number in its name."""
+        o = self.options
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: missing {self.name} root folder")
+        folders = sorted_by_number([p for p in self.root.glob(o.sequence_glob) if p.is_dir()])
+        if o.sequences:
+            folders = [p for p in folders if p.name in o.sequences]
+        if not folders:
+            raise DataError(f"{self.root}: no sequence folders match {o.sequence_glob!r}")
+        return [self._sequence(p) for p in folders]
+
+    def _sequence(self, seq: Path) -> StereoFolderSequence:
+        o = self.options
+        left_dir = seq / o.left_dir
+        if not left_dir.is_dir():
+            raise DataError(f"{left_dir}: missing left frame folder")
+        left = sorted_by_number(list(left_dir.glob(o.image_glob)))
+        if not left:
+            raise DataError(f"{left_dir}: no frames match {o.image_glob!r}")
+        right = [require_file(seq / o.right_dir / p.name, f"right frame for {p.name}") for p in left]
+        stereo, size = read_calibration(seq / o.calibration)
+        crop = tuple(o.crop) if o.crop is not None else None
+        if crop is not None and size != (crop[2], crop[3]):
+            # The calibration belongs to the uncropped frame: move the principal points into the crop.
+            shift = np.array([[0, 0, -crop[0]], [0, 0, -crop[1]], [0, 0, 0]], dtype=np.float64)
+            stereo = StereoCalibration(
+                K_left=stereo.K_left + shift,
+                dist_left=stereo.dist_left,
+                K_right=stereo.K_right + shift,
+                dist_right=stereo.dist_right,
+                R=stereo.R,
+                T=stereo.T,
+                image_size=(crop[2], crop[3]),
+            )
+        return StereoFolderSequence(
+            dataset=self.name,
+            id=safe_id(seq.name),
+            root=seq,
+            stereo=stereo,
+            meta={"crop": list(crop) if crop else None},
+            left=left,
+            right=right,
+            crop=crop,
+        )

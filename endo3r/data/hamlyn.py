@@ -1,0 +1,170 @@
+"""Hamlyn adapter: the rectified release by Recasens et al. (Endo-Depth-and-Motion), notes/data.md §1.2.
+
+Layout read (one sequence per `rectifiedNN` folder)::
+
+    <root>/rectifiedNN/
+        image01/<stem>.jpg     left, rectified, RGB uint8 (stem = an integer frame number)
+        image02/<stem>.jpg     right, rectified
+        depth01/<stem>.png     uint16 depth of the left view in mm, 0 = unknown   (optional folder)
+        intrinsics.txt         whitespace matrix, the top-left 3x3 is K (np.loadtxt, as EDaM reads it)
+        extrinsics.txt         optional 3x4 [R|T] left -> right in mm; only |T| (the baseline) is used
+
+The pair is already rectified, so `Sequence.stereo` is None, `rectified` is True and `baseline_mm` comes from
+`extrinsics.txt` or, without it, the `baseline_mm` option (None: unknown). No poses (T_wc is None).
+
+Unconfirmed: file-name zero-padding (frames are ordered by the integer in the stem, whatever the padding);
+whether the release's `extrinsics.txt` exists per sequence and what it holds; native image sizes. The
+tracking layout (`color/`, `depth/`) is the same data: set `left_dir: color`, `depth_dir: depth`, `right_dir: ''`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endo3r.data._common import parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
+from endo3r.data.schema import DataError, Frame, Sequence
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Options:
+    """Hamlyn layout settings (defaults: the depth-evaluation layout of the rectified release)."""
+
+    sequence_glob: str = "rectified*"
+    """Glob of sequence folders under the root."""
+    left_dir: str = "image01"
+    """Folder of left images inside a sequence."""
+    right_dir: str = "image02"
+    """Folder of right images; empty string = monocular use (no right image)."""
+    depth_dir: str = "depth01"
+    """Folder of uint16 mm depth PNGs of the left view; skipped when absent."""
+    image_ext: str = ".jpg"
+    """Suffix of image files."""
+    depth_ext: str = ".png"
+    """Suffix of depth files."""
+    intrinsics: str = "intrinsics.txt"
+    """Intrinsics file inside the sequence folder."""
+    extrinsics: str = "extrinsics.txt"
+    """Optional [R|T] file inside the sequence folder (for the baseline)."""
+    baseline_mm: float | None = None
+    """Baseline to report when the sequence has no extrinsics file (None = unknown)."""
+    sequences: list[str] = field(default_factory=list)
+    """Only these sequence ids (folder names); empty = all."""
+
+
+@dataclass
+class HamlynSequence(Sequence):
+    """One rectified Hamlyn sequence read from image folders."""
+
+    left: list[Path] = field(default_factory=list)
+    """Left image per frame."""
+    right: list[Path] | None = None
+    """Right image per frame, or None."""
+    depth: list[Path] | None = None
+    """Depth PNG per frame, or None."""
+    K: np.ndarray = field(default_factory=lambda: np.eye(3))
+    """(3, 3) rectified intrinsics."""
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        for i, path in enumerate(self.left):
+            image = read_image_rgb(path, i)
+            right = read_image_rgb(self.right[i], i) if self.right is not None else None
+            if right is not None and right.shape != image.shape:
+                raise DataError(
+                    f"{self.right[i]} (frame {i}): right image {right.shape} differs from left {image.shape}"
+                )
+            depth = None
+            if self.depth is not None:
+                raw = cv2.imread(str(self.depth[i]), cv2.IMREAD_UNCHANGED)
+                if raw is None:
+                    raise DataError(f"{self.depth[i]} (frame {i}): cannot read depth PNG (expected uint16 mm)")
+                if raw.dtype != np.uint16 or raw.ndim != 2:
+                    raise DataError(
+                        f"{self.depth[i]} (frame {i}): depth is {raw.dtype} {raw.shape}, "
+                        "expected single-channel uint16 mm"
+                    )
+                if raw.shape != image.shape[:2]:
+                    raise DataError(
+                        f"{self.depth[i]} (frame {i}): depth {raw.shape} differs from image {image.shape[:2]}"
+                    )
+                depth = raw.astype(np.float32)
+            yield Frame(index=i, image=image, image_right=right, K=self.K.copy(), depth_gt=depth)
+
+
+def _load_matrix(path: Path, min_shape: tuple[int, int]) -> np.ndarray:
+    try:
+        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise DataError(f"{path}: malformed matrix file ({err}); expected whitespace-separated numbers") from err
+    if m.shape[0] < min_shape[0] or m.shape[1] < min_shape[1] or not np.all(np.isfinite(m)):
+        raise DataError(
+            f"{path}: matrix of shape {m.shape}, expected at least {min_shape[0]}x{min_shape[1]} finite numbers"
+        )
+    return m
+
+
+class HamlynDataset:
+    """Lists rectified Hamlyn sequences under a root folder."""
+
+    name = "hamlyn"
+    Options = Options
+
+    def __init__(self, root: Path, options: dict | None = None) -> None:
+        """Args: root: folder holding `rectifiedNN/`. options: `Options` fields."""
+        self.root = Path(root)
+        self.options = parse_options(Options, options, self.name)
+
+    def sequences(self) -> list[HamlynSequence]:
+        """Every sequence folder, sorted by name."""
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: missing Hamlyn root folder")
+        folders = sorted(p for p in self.root.glob(self.options.sequence_glob) if p.is_dir())
+        if self.options.sequences:
+            folders = [p for p in folders if p.name in self.options.sequences]
+        if not folders:
+            raise DataError(f"{self.root}: no sequence folders match {self.options.sequence_glob!r}")
+        return [self._sequence(p) for p in folders]
+
+    def _sequence(self, seq: Path) -> HamlynSequence:
+        o = self.options
+        left_dir = seq / o.left_dir
+        if not left_dir.is_dir():
+            raise DataError(f"{left_dir}: missing left image folder")
+        left = sorted_by_number([p for p in left_dir.iterdir() if p.suffix.lower() == o.image_ext])
+        if not left:
+            raise DataError(f"{left_dir}: no *{o.image_ext} images")
+        right = None
+        if o.right_dir:
+            right = [require_file(seq / o.right_dir / p.name, f"right image for {p.name}") for p in left]
+        depth = None
+        if (seq / o.depth_dir).is_dir():
+            depth = [require_file(seq / o.depth_dir / (p.stem + o.depth_ext), f"depth for {p.name}") for p in left]
+        K = _load_matrix(require_file(seq / o.intrinsics, "intrinsics file (3x3 K)"), (3, 3))[:3, :3]
+        if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise DataError(f"{seq / o.intrinsics}: not an intrinsics matrix: {K.tolist()}")
+        baseline = o.baseline_mm
+        if (seq / o.extrinsics).is_file():
+            ext = _load_matrix(seq / o.extrinsics, (3, 4))
+            baseline = float(np.linalg.norm(ext[:3, 3]))
+        return HamlynSequence(
+            dataset=self.name,
+            id=safe_id(seq.name),
+            root=seq,
+            rectified=True,
+            baseline_mm=baseline,
+            meta={"has_depth": depth is not None},
+            left=left,
+            right=right,
+            depth=depth,
+            K=K,
+        )

@@ -1,0 +1,212 @@
+"""StereoMIS (Hayoz et al. 2023, da Vinci Xi, in-vivo porcine) adapter, notes/data.md §1.4.
+
+Layout read::
+
+    <root>/sequences.txt              optional csv, header line, first column = sequence folder
+    <root>/<seq>/                     (without sequences.txt: every folder holding the calibration file)
+        *.mp4                         one stereo video, left stacked over right
+        StereoCalibration.ini         [StereoLeft] / [StereoRight]: res_x res_y fc_x fc_y cc_x cc_y kc_0..kc_7;
+                                      [StereoRight] also R_0..R_8 (row-major, left -> right) and T_0..T_2 (mm)
+        groundtruth.txt               TUM/Freiburg "timestamp tx ty tz qx qy qz qw", '#' comments, metres,
+                                      camera-to-world of the left camera; one line per video frame
+
+Output: raw (unrectified) stereo frames with `Sequence.stereo`, `T_wc` in mm, timestamps relative to the first
+ground-truth line, no depth.
+
+Unconfirmed: native resolution; that the ground truth has exactly one line per video frame (checked, error if
+not); the timestamp JSON (not read); the calibration's translation unit (taken as mm). Masks are not read.
+"""
+
+from __future__ import annotations
+
+import configparser
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from endo3r.data._common import parse_options, quat_to_rotation, require_file, safe_id
+from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
+from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Options:
+    """StereoMIS layout settings."""
+
+    sequences_file: str = "sequences.txt"
+    """Csv listing sequence folders (header line, first column); when absent every folder with a calibration."""
+    video_glob: str = "*.mp4"
+    """Glob inside a sequence folder matching exactly one stereo video."""
+    calibration: str = "StereoCalibration.ini"
+    """Calibration file inside a sequence folder."""
+    groundtruth: str = "groundtruth.txt"
+    """TUM trajectory inside a sequence folder."""
+    translation_scale_mm: float = 1000.0
+    """Millimetres per ground-truth translation unit (metres)."""
+    sequences: list[str] = field(default_factory=list)
+    """Only these sequence ids (folder names); empty = all."""
+
+
+def read_calibration(path: Path) -> StereoCalibration:
+    """Read `StereoCalibration.ini` into a StereoCalibration (X_r = R X_l + T, mm)."""
+    cfg = configparser.ConfigParser()
+    try:
+        if not cfg.read(require_file(path, "stereo calibration INI")):
+            raise DataError(f"{path}: cannot read stereo calibration")
+    except configparser.Error as err:
+        raise DataError(f"{path}: malformed INI ({err})") from err
+
+    def num(section: str, key: str) -> float:
+        if section not in cfg or key not in cfg[section]:
+            raise DataError(f"{path}: missing [{section}] {key}")
+        try:
+            return float(cfg[section][key])
+        except ValueError as err:
+            raise DataError(f"{path}: [{section}] {key} = {cfg[section][key]!r} is not a number") from err
+
+    def camera(section: str) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        K = np.array(
+            [
+                [num(section, "fc_x"), 0.0, num(section, "cc_x")],
+                [0.0, num(section, "fc_y"), num(section, "cc_y")],
+                [0, 0, 1.0],
+            ]
+        )
+        dist = [num(section, f"kc_{i}") for i in range(8) if f"kc_{i}" in cfg[section]]
+        return K, np.asarray(dist), (int(num(section, "res_x")), int(num(section, "res_y")))
+
+    K_l, d_l, size_l = camera("StereoLeft")
+    K_r, d_r, size_r = camera("StereoRight")
+    if size_l != size_r:
+        raise DataError(f"{path}: left resolution {size_l} differs from right {size_r}")
+    R = np.array([num("StereoRight", f"R_{i}") for i in range(9)]).reshape(3, 3)
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
+        raise DataError(f"{path}: [StereoRight] R_0..R_8 is not a rotation matrix")
+    T = np.array([num("StereoRight", f"T_{i}") for i in range(3)])
+    return StereoCalibration(K_left=K_l, dist_left=d_l, K_right=K_r, dist_right=d_r, R=R, T=T, image_size=size_l)
+
+
+def read_tum(path: Path, scale_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory -> (timestamps (N,), T_wc (N, 4, 4) with translation * `scale_mm`)."""
+    ts, poses = [], []
+    for lineno, line in enumerate(require_file(path, "TUM ground-truth trajectory").read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise DataError(f"{path}: line {lineno}: {len(parts)} fields, expected 8 (timestamp tx ty tz qx qy qz qw)")
+        try:
+            vals = np.asarray([float(p) for p in parts])
+        except ValueError as err:
+            raise DataError(f"{path}: line {lineno}: not numbers ({err})") from err
+        try:
+            R = quat_to_rotation(vals[4:8])
+        except ValueError as err:
+            raise DataError(f"{path}: line {lineno}: {err}") from err
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = vals[1:4] * scale_mm
+        ts.append(vals[0])
+        poses.append(T)
+    if not poses:
+        raise DataError(f"{path}: no poses")
+    return np.asarray(ts), np.stack(poses)
+
+
+@dataclass
+class StereoMisSequence(Sequence):
+    """One StereoMIS recording: stacked stereo video and its TUM trajectory."""
+
+    video: Path = Path()
+    """The stacked stereo video."""
+    T_wc: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    """(N, 4, 4) camera-to-world, mm."""
+    timestamps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(N,) seconds from the first ground-truth line."""
+
+    def __len__(self) -> int:
+        return int(self.T_wc.shape[0])
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        w, h = self.stereo.image_size
+        for i, stacked in enumerate(iter_video(self.video, len(self))):
+            left, right = split_stacked(stacked, self.video, i)
+            if left.shape[:2] != (h, w):
+                raise DataError(
+                    f"{self.video}: frame {i} views are {left.shape[1]}x{left.shape[0]}, calibration says {w}x{h}"
+                )
+            yield Frame(
+                index=i,
+                image=left,
+                image_right=right,
+                K=self.stereo.K_left.copy(),
+                T_wc=self.T_wc[i].copy(),
+                timestamp=float(self.timestamps[i]),
+            )
+
+
+class StereoMisDataset:
+    """Lists StereoMIS sequences."""
+
+    name = "stereomis"
+    Options = Options
+
+    def __init__(self, root: Path, options: dict | None = None) -> None:
+        """Args: root: the `StereoMIS` folder. options: `Options` fields."""
+        self.root = Path(root)
+        self.options = parse_options(Options, options, self.name)
+
+    def sequences(self) -> list[StereoMisSequence]:
+        """Sequences from `sequences.txt` (in its order), or every folder with a calibration file (sorted)."""
+        o = self.options
+        if not self.root.is_dir():
+            raise DataError(f"{self.root}: missing StereoMIS root folder")
+        listing = self.root / o.sequences_file
+        if listing.is_file():
+            lines = [ln for ln in listing.read_text().splitlines()[1:] if ln.strip()]
+            folders = [self.root / ln.split(",")[0].strip() for ln in lines]
+        else:
+            folders = sorted(p for p in self.root.iterdir() if (p / o.calibration).is_file())
+        if o.sequences:
+            folders = [p for p in folders if p.name in o.sequences]
+        if not folders:
+            raise DataError(
+                f"{self.root}: no StereoMIS sequences (no {o.sequences_file}, no folders with {o.calibration})"
+            )
+        return [self._sequence(p) for p in folders]
+
+    def _sequence(self, seq: Path) -> StereoMisSequence:
+        o = self.options
+        if not seq.is_dir():
+            raise DataError(f"{seq}: sequence folder listed in {self.root / o.sequences_file} is missing")
+        videos = sorted(seq.glob(o.video_glob))
+        if len(videos) != 1:
+            raise DataError(
+                f"{seq}: expected exactly one video matching {o.video_glob!r}, found {[v.name for v in videos]}"
+            )
+        stereo = read_calibration(seq / o.calibration)
+        ts, T_wc = read_tum(seq / o.groundtruth, o.translation_scale_mm)
+        info = video_info(videos[0])
+        check_frame_count(videos[0], info, len(T_wc), f"{seq / o.groundtruth} (poses)")
+        if (info.width, info.height // 2) != stereo.image_size:
+            raise DataError(
+                f"{videos[0]}: {info.width}x{info.height} stacked frames, expected "
+                f"{stereo.image_size[0]}x{2 * stereo.image_size[1]} from {seq / o.calibration}"
+            )
+        return StereoMisSequence(
+            dataset=self.name,
+            id=safe_id(seq.name),
+            root=seq,
+            stereo=stereo,
+            fps=info.fps,
+            meta={"video": videos[0].name},
+            video=videos[0],
+            T_wc=T_wc,
+            timestamps=ts - ts[0],
+        )

@@ -1,0 +1,332 @@
+"""Synthetic endoscopic stereo video with exact ground truth (the project's test data and demo input).
+
+CONTRACT (shared by the generator, the layout writers in `endo3r.data.layouts` and the tests): `SyntheticClip`.
+
+The scene (see `_render_scene`): an elongated, breathing tissue cavity with a procedural vessel texture fixed to the
+tissue material, a grasper that pivots about a trocar, slides into view, presses the wall (which bulges under it)
+and leaves, and a stereo endoscope on a smooth trajectory with a light at its tip. Every pixel is ray cast on the
+raw (distorted) grid, so all ground truth belongs to that grid.
+
+CLI: `python -m endo3r.data.synthetic --out DIR --layout {scared,hamlyn,c3vd,stereomis,mono,npz} [--frames N ...]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from endo3r.data.schema import DataError, StereoCalibration
+
+logger = logging.getLogger(__name__)
+
+LAYOUTS = ("scared", "hamlyn", "c3vd", "stereomis", "mono", "npz")
+RIGS = ("raw", "rectified")
+
+
+@dataclass
+class SyntheticClip:
+    """One rendered clip and its ground truth. T frames, H x W pixels, lengths in mm.
+
+    All per-pixel ground truth belongs to the raw left image grid (the grid `left` is rendered on),
+    including its lens distortion `stereo.dist_left`; `K` is `stereo.K_left`.
+    """
+
+    left: np.ndarray  # (T, H, W, 3) uint8 RGB, raw left view (distorted unless the rig is ideal)
+    right: np.ndarray  # (T, H, W, 3) uint8 RGB, raw right view
+    depth: np.ndarray  # (T, H, W) float32 z-depth of the left view, mm (> 0 where the surface is hit)
+    T_wc: np.ndarray  # (T, 4, 4) float64 left camera -> world; world = left camera at frame 0
+    K: np.ndarray  # (3, 3) float64 left intrinsics
+    stereo: StereoCalibration  # raw stereo calibration (X_r = R X_l + T, mm)
+    flow_fwd: np.ndarray  # (T-1, H, W, 2) float32 px: pixel p of frame t moves to p + flow in frame t+1
+    occlusion: np.ndarray  # (T-1, H, W) bool: frame-t pixel not visible in frame t+1 (occluded or out of view)
+    dynamic: np.ndarray  # (T, H, W) bool: pixels of moving objects (the instrument)
+    timestamps: np.ndarray  # (T,) float64 seconds
+    fps: float
+    rectified: bool = False  # True for the ideal rig (no distortion, R = I, same K): the pair is already rectified
+
+    def __len__(self) -> int:
+        return int(self.left.shape[0])
+
+
+@dataclass
+class SyntheticConfig:
+    """Parameters of a synthetic clip; every default gives a plausible laparoscopic/colonoscopic scene."""
+
+    num_frames: int = 48
+    """Number of frames T."""
+    width: int = 320
+    """Image width W (px)."""
+    height: int = 256
+    """Image height H (px)."""
+    fps: float = 25.0
+    """Frame rate (frames per second); frame i is rendered at t = i / fps."""
+    seed: int = 0
+    """Seed of everything random (cavity relief, texture, trajectory, instrument path, rig)."""
+    speed_mm_s: float = 6.0
+    """Peak camera speed along the cavity axis (mm/s)."""
+    travel_mm: float = 25.0
+    """Length of the back-and-forth camera travel along the cavity axis (mm)."""
+    rotation_deg: float = 6.0
+    """Amplitude of the camera's gentle rotation about each axis (degrees)."""
+    deformation_mm: float = 1.5
+    """Breathing amplitude: radial displacement of the wall (mm); 0 disables all tissue motion but the press."""
+    breathing_hz: float = 0.25
+    """Breathing frequency (Hz)."""
+    instrument: bool = True
+    """Whether the grasper is in the scene (it also causes the local tissue press)."""
+    instrument_period_s: float = 4.0
+    """Duration of one enter-press-leave cycle of the instrument (s)."""
+    instrument_phase: float = 0.15
+    """Phase of that cycle at t = 0, in cycles (0 = fully retracted, 0.5 = deepest press)."""
+    press_mm: float = 3.0
+    """How far the tip pushes past the resting wall at the deepest point of its stroke (mm)."""
+    push_width_deg: float = 7.0
+    """Angular width of the tissue bulge under the tip (degrees of material direction)."""
+    baseline_mm: float = 4.5
+    """Stereo baseline (mm)."""
+    stereo_rotation_deg: float = 1.0
+    """Relative rotation of the right camera (degrees, raw rig only)."""
+    distortion: bool = True
+    """Lens distortion (k1, k2, p1, p2, k3) on both views (raw rig only)."""
+    rig: str = "raw"
+    """'raw' (distortion, relative rotation, different right K) or 'rectified' (ideal pair, e.g. Hamlyn)."""
+    hfov_deg: float = 80.0
+    """Horizontal field of view of the undistorted pinhole (degrees)."""
+    cavity_axes_mm: tuple[float, float, float] = (32.0, 28.0, 60.0)
+    """Semi-axes of the cavity's mean ellipsoid (x, y, z) (mm)."""
+    cavity_offset_mm: float = 35.0
+    """Depth of the cavity centre in front of the first camera (mm)."""
+    relief: float = 0.06
+    """Standard deviation of the wall relief, as a fraction of the wall radius."""
+    texture_face_px: int = 384
+    """Side of each cube-map face of the tissue texture (texels)."""
+    vessel_trees: int = 40
+    """Number of branching vessel trees on the wall."""
+    light_power: float = 700.0
+    """Light intensity: a frontal white wall sqrt(light_power) mm away saturates."""
+    newton_iters: int = 2
+    """Newton steps of the ray / wall intersection."""
+
+    def __post_init__(self) -> None:
+        if self.rig not in RIGS:
+            raise ValueError(f"SyntheticConfig.rig: expected one of {RIGS}, got {self.rig!r}")
+        for key in ("num_frames", "width", "height", "texture_face_px", "newton_iters"):
+            if int(getattr(self, key)) < 1:
+                raise ValueError(f"SyntheticConfig.{key}: expected a positive integer, got {getattr(self, key)!r}")
+        for key in ("fps", "instrument_period_s", "hfov_deg", "light_power"):
+            if not float(getattr(self, key)) > 0:
+                raise ValueError(f"SyntheticConfig.{key}: expected a positive number, got {getattr(self, key)!r}")
+        if not 10.0 <= self.hfov_deg <= 140.0:
+            raise ValueError(f"SyntheticConfig.hfov_deg: expected 10..140 degrees, got {self.hfov_deg}")
+        if len(self.cavity_axes_mm) != 3 or min(self.cavity_axes_mm) <= 0:
+            raise ValueError(f"SyntheticConfig.cavity_axes_mm: expected 3 positive lengths, got {self.cavity_axes_mm}")
+        for key in ("deformation_mm", "travel_mm", "speed_mm_s", "press_mm", "baseline_mm"):
+            if float(getattr(self, key)) < 0:
+                raise ValueError(f"SyntheticConfig.{key}: expected >= 0, got {getattr(self, key)!r}")
+
+
+@dataclass
+class SyntheticFrame:
+    """One frame of a clip with its ground truth, as `iter_frames` yields it."""
+
+    index: int
+    """Frame index."""
+    timestamp: float
+    """Seconds since the first frame."""
+    left: np.ndarray
+    """(H, W, 3) uint8 raw left image."""
+    right: np.ndarray
+    """(H, W, 3) uint8 raw right image."""
+    depth: np.ndarray
+    """(H, W) float32 left z-depth (mm)."""
+    T_wc: np.ndarray
+    """(4, 4) float64 left camera -> world."""
+    dynamic: np.ndarray
+    """(H, W) bool instrument pixels."""
+    flow_fwd: np.ndarray | None
+    """(H, W, 2) float32 flow to the next frame (None for the last frame)."""
+    occlusion: np.ndarray | None
+    """(H, W) bool: pixel not visible in the next frame (None for the last frame)."""
+
+
+def stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
+    """The rig calibration a clip of `cfg` is rendered with (cheap; no rendering)."""
+    from endo3r.data._render_frame import make_stereo_calibration
+
+    return make_stereo_calibration(cfg)
+
+
+def iter_frames(cfg: SyntheticConfig) -> Iterator[SyntheticFrame]:
+    """Render a clip frame by frame (one frame of look-ahead for the flow), never holding the whole clip.
+
+    Args:
+        cfg: the clip parameters.
+
+    Yields:
+        `SyntheticFrame` for t = 0 .. num_frames - 1.
+    """
+    from endo3r.data._render_frame import SceneRenderer
+
+    renderer = SceneRenderer(cfg)
+    cur = renderer.render(0)
+    for i in range(cfg.num_frames):
+        flow = occ = None
+        nxt = None
+        if i + 1 < cfg.num_frames:
+            nxt = renderer.render(i + 1)
+            flow, occ = renderer.flow_and_occlusion(cur, nxt)
+        yield SyntheticFrame(
+            index=i,
+            timestamp=cur.t,
+            left=cur.left,
+            right=cur.right,
+            depth=cur.depth,
+            T_wc=cur.T_wc,
+            dynamic=cur.dynamic,
+            flow_fwd=flow,
+            occlusion=occ,
+        )
+        cur = nxt
+
+
+def generate(cfg: SyntheticConfig, progress: bool = False) -> SyntheticClip:
+    """Render a whole clip into memory.
+
+    Args:
+        cfg: the clip parameters.
+        progress: show a tqdm bar over frames.
+
+    Returns:
+        The clip with all its ground truth.
+    """
+    T, H, W = cfg.num_frames, cfg.height, cfg.width
+    left = np.empty((T, H, W, 3), np.uint8)
+    right = np.empty((T, H, W, 3), np.uint8)
+    depth = np.empty((T, H, W), np.float32)
+    T_wc = np.empty((T, 4, 4), np.float64)
+    dynamic = np.empty((T, H, W), bool)
+    flow = np.empty((max(T - 1, 0), H, W, 2), np.float32)
+    occlusion = np.empty((max(T - 1, 0), H, W), bool)
+    timestamps = np.empty(T, np.float64)
+    frames = iter_frames(cfg)
+    for fr in tqdm(frames, total=T, desc="synthetic frames", disable=not progress, unit="frame"):
+        i = fr.index
+        left[i], right[i], depth[i], T_wc[i], dynamic[i] = fr.left, fr.right, fr.depth, fr.T_wc, fr.dynamic
+        timestamps[i] = fr.timestamp
+        if fr.flow_fwd is not None:
+            flow[i], occlusion[i] = fr.flow_fwd, fr.occlusion
+    stereo = stereo_calibration(cfg)
+    return SyntheticClip(
+        left=left,
+        right=right,
+        depth=depth,
+        T_wc=T_wc,
+        K=stereo.K_left.copy(),
+        stereo=stereo,
+        flow_fwd=flow,
+        occlusion=occlusion,
+        dynamic=dynamic,
+        timestamps=timestamps,
+        fps=float(cfg.fps),
+        rectified=cfg.rig == "rectified",
+    )
+
+
+_CLIP_ARRAYS = ("left", "right", "depth", "T_wc", "K", "flow_fwd", "occlusion", "dynamic", "timestamps")
+_CALIB_ARRAYS = ("K_left", "dist_left", "K_right", "dist_right", "R", "T")
+
+
+def save_npz(clip: SyntheticClip, path: Path) -> Path:
+    """Write a clip as the raw "synthetic" dataset format: one compressed `.npz` of plain arrays.
+
+    Keys: every array field of `SyntheticClip`, `fps`, `rectified`, the calibration as `K_left`, `dist_left`,
+    `K_right`, `dist_right`, `R`, `T` and `image_size` (W, H). Readable with `allow_pickle=False`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {k: getattr(clip, k) for k in _CLIP_ARRAYS}
+    arrays.update({k: np.asarray(getattr(clip.stereo, k), np.float64) for k in _CALIB_ARRAYS})
+    arrays["image_size"] = np.asarray(clip.stereo.image_size, np.int64)
+    arrays["fps"] = np.float64(clip.fps)
+    arrays["rectified"] = np.bool_(clip.rectified)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def load_npz(path: Path) -> SyntheticClip:
+    """Read a clip written by `save_npz`; DataError naming the file and the missing key on bad input."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: missing synthetic clip (.npz written by endo3r.data.synthetic)")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise DataError(f"{path}: cannot read as .npz ({err})") from err
+    with data:
+        missing = [k for k in (*_CLIP_ARRAYS, *_CALIB_ARRAYS, "image_size", "fps") if k not in data.files]
+        if missing:
+            raise DataError(f"{path}: synthetic clip lacks key(s) {missing}")
+        fields = {k: data[k] for k in _CLIP_ARRAYS}
+        w, h = (int(v) for v in data["image_size"])
+        stereo = StereoCalibration(*(data[k] for k in _CALIB_ARRAYS), image_size=(w, h))
+        rectified = bool(data["rectified"]) if "rectified" in data.files else False
+        return SyntheticClip(stereo=stereo, fps=float(data["fps"]), rectified=rectified, **fields)
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m endo3r.data.synthetic", description=__doc__.split("\n")[0])
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--layout", choices=LAYOUTS, default="npz", help="on-disk layout to write")
+    p.add_argument("--frames", type=int, default=SyntheticConfig.num_frames, help="number of frames")
+    p.add_argument("--seed", type=int, default=SyntheticConfig.seed, help="random seed")
+    p.add_argument("--width", type=int, default=SyntheticConfig.width)
+    p.add_argument("--height", type=int, default=SyntheticConfig.height)
+    p.add_argument("--fps", type=float, default=SyntheticConfig.fps)
+    p.add_argument("--speed", type=float, default=SyntheticConfig.speed_mm_s, help="peak camera speed, mm/s")
+    p.add_argument("--deformation", type=float, default=SyntheticConfig.deformation_mm, help="breathing, mm")
+    p.add_argument("--no-instrument", action="store_true", help="leave the instrument out")
+    p.add_argument("--rig", choices=RIGS, default=None, help="stereo rig (default: raw; hamlyn forces rectified)")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> Path:
+    """CLI entry point: render a clip and write it in the chosen layout; returns the written path."""
+    args = _parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    rig = args.rig or ("rectified" if args.layout == "hamlyn" else "raw")
+    if args.layout == "hamlyn" and rig != "rectified":
+        raise ValueError("--layout hamlyn holds a rectified pair: use --rig rectified (or leave --rig out)")
+    cfg = SyntheticConfig(
+        num_frames=args.frames,
+        seed=args.seed,
+        width=args.width,
+        height=args.height,
+        fps=args.fps,
+        speed_mm_s=args.speed,
+        deformation_mm=args.deformation,
+        instrument=not args.no_instrument,
+        rig=rig,
+    )
+    logger.info("rendering %d frames at %dx%d: %s", cfg.num_frames, cfg.width, cfg.height, dataclasses.asdict(cfg))
+    clip = generate(cfg, progress=True)
+    if args.layout == "npz":
+        out = save_npz(clip, Path(args.out) / f"sequence_{cfg.seed:04d}.npz")
+    else:
+        from endo3r.data.layouts import write_layout
+
+        out = write_layout(clip, args.layout, Path(args.out))
+    print(f"wrote {args.layout} layout of {len(clip)} frames to {out}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""Minimal binary little-endian PLY writer for coloured point clouds."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> Path:
+    """Write points (and colours) as a binary PLY, atomically (temporary name, fsync, rename).
+
+    Args:
+        path: output file.
+        xyz: (N, 3) float positions (written as float32).
+        rgb: optional (N, 3) uint8 colours.
+
+    Returns:
+        The path written.
+    """
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"write_ply: xyz must be (N, 3), got {xyz.shape}")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != xyz.shape or rgb.dtype != np.uint8:
+            raise ValueError(f"write_ply: rgb must be uint8 {xyz.shape}, got {rgb.dtype} {rgb.shape}")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    data = np.empty(len(xyz), dtype=fields)
+    data["x"], data["y"], data["z"] = (xyz[:, i].astype(np.float32) for i in range(3))
+    if rgb is not None:
+        data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    ply_type = {"<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(xyz)}"]
+    header += [f"property {ply_type[t]} {n}" for n, t in fields] + ["end_header"]
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(data.tobytes())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a PLY written by `write_ply` -> xyz (N, 3) float32, rgb (N, 3) uint8 or None."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    lines = raw[:end].decode("ascii").splitlines()
+    if lines[1] != "format binary_little_endian 1.0":
+        raise ValueError(f"{path}: only binary little-endian PLY is supported, got {lines[1]!r}")
+    n = int(next(ln for ln in lines if ln.startswith("element vertex")).split()[-1])
+    names = [ln.split()[-1] for ln in lines if ln.startswith("property")]
+    types = {"float": "<f4", "uchar": "u1"}
+    dtype = [(ln.split()[-1], types[ln.split()[1]]) for ln in lines if ln.startswith("property")]
+    data = np.frombuffer(raw[end:], dtype=dtype, count=n)
+    xyz = np.stack([data["x"], data["y"], data["z"]], -1)
+    rgb = np.stack([data["red"], data["green"], data["blue"]], -1) if "red" in names else None
+    return xyz, rgb

@@ -1,0 +1,92 @@
+"""Focal length of a camera-frame pointmap by Weiszfeld (robust L1) fitting, principal point known.
+
+The model of DUSt3R's `estimate_focal_knowing_depth` (notes/method.md §3): with centred pixel coordinates
+c = (u - cx, v - cy) and the normalised rays r = (x/z, y/z) of the pointmap, find the single focal f (fx = fy)
+minimising sum_i w_i ||c_i - f r_i||. The L2 solution initialises; iteratively reweighted least squares with
+weights 1 / ||c_i - f r_i|| (Weiszfeld's algorithm for this 1-D problem) makes it robust to outlier pixels.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import torch
+
+from endo3r.geometry.camera import pixel_grid
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["estimate_focal", "focal_base"]
+
+
+def focal_base(H: int, W: int) -> float:
+    """Focal of a 60-degree field of view over the larger image side (DUSt3R's reference scale), pixels."""
+    return max(H, W) / (2.0 * math.tan(math.radians(30.0)))
+
+
+def estimate_focal(
+    pts3d_cam: torch.Tensor,
+    pp: torch.Tensor | tuple[float, float] | None = None,
+    conf: torch.Tensor | None = None,
+    n_iters: int = 10,
+    min_focal: float = 0.0,
+    max_focal: float = math.inf,
+    eps: float = 1e-8,
+) -> torch.Tensor:
+    """Estimate one focal per pointmap (fx = fy) by Weiszfeld's algorithm.
+
+    Args:
+        pts3d_cam: (B, H, W, 3) points in each image's own camera frame (mm). Pixels with z <= 0 or non-finite
+            values are ignored.
+        pp: principal point (cx, cy) in pixels, a pair or a (B, 2) tensor; default the image centre (W/2, H/2).
+        conf: optional (B, H, W) non-negative per-pixel weights (e.g. head confidence); 0 drops a pixel.
+        n_iters: IRLS iterations after the L2 initialisation.
+        min_focal: lower clip, as a multiple of `focal_base(H, W)`.
+        max_focal: upper clip, as a multiple of `focal_base(H, W)`.
+        eps: floor on residual norms (Weiszfeld weights) and on denominators.
+
+    Returns:
+        (B,) focal lengths in pixels; NaN for a pointmap without a single valid pixel (z > 0, finite, conf > 0).
+    """
+    if pts3d_cam.ndim != 4 or pts3d_cam.shape[-1] != 3:
+        raise ValueError(f"pts3d_cam must have shape (B, H, W, 3), got {tuple(pts3d_cam.shape)}")
+    B, H, W, _ = pts3d_cam.shape
+    dtype, device = pts3d_cam.dtype, pts3d_cam.device
+    if pp is None:
+        pp_t = torch.tensor([W / 2.0, H / 2.0], dtype=dtype, device=device).expand(B, 2)
+    else:
+        pp_t = torch.as_tensor(pp, dtype=dtype, device=device)
+        pp_t = pp_t.expand(B, 2) if pp_t.ndim == 1 else pp_t
+        if pp_t.shape != (B, 2):
+            raise ValueError(f"pp must be (cx, cy) or (B, 2), got shape {tuple(pp_t.shape)}")
+    if conf is not None and conf.shape != (B, H, W):
+        raise ValueError(f"conf must have shape {(B, H, W)}, got {tuple(conf.shape)}")
+
+    centred = pixel_grid(H, W, device=device, dtype=dtype).reshape(1, -1, 2) - pp_t[:, None, :]  # (B, N, 2)
+    pts = pts3d_cam.reshape(B, -1, 3)
+    z = pts[..., 2]
+    valid = torch.isfinite(pts).all(-1) & (z > eps)
+    w0 = valid.to(dtype)
+    if conf is not None:
+        w0 = w0 * conf.reshape(B, -1).clamp_min(0).to(dtype)
+    safe_z = torch.where(valid, z, torch.ones_like(z))
+    rays = torch.where(valid[..., None], pts[..., :2] / safe_z[..., None], torch.zeros_like(pts[..., :2]))
+
+    def weighted_ls(w: torch.Tensor) -> torch.Tensor:
+        num = (w * (rays * centred).sum(-1)).sum(-1)
+        den = (w * (rays * rays).sum(-1)).sum(-1)
+        return num / den.clamp_min(eps)
+
+    focal = weighted_ls(w0)
+    for _ in range(n_iters):
+        residual = (centred - focal[:, None, None] * rays).norm(dim=-1)
+        focal = weighted_ls(w0 / residual.clamp_min(eps))
+    base = focal_base(H, W)
+    focal = focal.clamp(min=min_focal * base, max=max_focal * base)
+    empty = w0.sum(-1) <= 0
+    if empty.any():
+        # a model output, not bad input (e.g. an untrained network's pointmap behind the camera): the caller decides
+        logger.warning("estimate_focal: %d of %d pointmaps have no valid pixel; focal is NaN", int(empty.sum()), B)
+        focal = torch.where(empty, torch.full_like(focal, float("nan")), focal)
+    return focal

@@ -1,0 +1,169 @@
+"""One loader for DUSt3R, MonST3R, Spann3R and Endo3R checkpoint files (and plain / safetensors state dicts)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+SOURCES = (
+    "DUSt3R: DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth from the naver/dust3r README (download links); "
+    "MonST3R: MonST3R_PO-TA-S-W_ViTLarge_BaseDecoder_512_dpt.pth from the Junyi42/monst3r README; "
+    "Spann3R: spann3r.pth from the HengyiWang/spann3r README; "
+    "Endo3R: endo3r.pth from the wrld/Endo3R README (Google Drive id 11hbBHEqBWes4oK2e8OeNi2RM-QtzhKE0)"
+)
+BACKBONE_PREFIX = "dust3r."
+
+
+@dataclass
+class LoadReport:
+    """What `load_checkpoint` did."""
+
+    path: str
+    """The file read."""
+    layout: str
+    """'dust3r' (backbone-only keys), 'spann3r' (dust3r.-prefixed + memory modules) or 'other'."""
+    loaded: list[str] = field(default_factory=list)
+    """Model keys set from the file."""
+    missing: list[str] = field(default_factory=list)
+    """Model keys the file does not provide (left as they were)."""
+    unexpected: list[str] = field(default_factory=list)
+    """File keys with no counterpart in the model (ignored)."""
+    mismatched: list[tuple[str, tuple, tuple]] = field(default_factory=list)
+    """(key, file shape, model shape) of keys present in both with different shapes (not loaded)."""
+    initialised: dict[str, str] = field(default_factory=dict)
+    """Model key -> file key it was copied from (pos_patch_embed <- patch_embed, dec_blocks2 <- dec_blocks)."""
+    args: str | None = None
+    """The constructor string of a DUSt3R-style file (`ckpt['args'].model`), for information only."""
+
+    def summary(self) -> str:
+        return (
+            f"{self.path} ({self.layout}): loaded {len(self.loaded)}, missing {len(self.missing)}, "
+            f"unexpected {len(self.unexpected)}, shape-mismatched {len(self.mismatched)}, "
+            f"initialised {len(self.initialised)}"
+        )
+
+
+def _torch_load(path: Path, trust: bool):
+    try:
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if not trust:
+            raise ValueError(
+                f"{path}: holds objects outside the weights-only allow-list ({err}); pass trust=True "
+                "(CLI: ckpt_trust=true) only if you trust the file's origin"
+            ) from err
+        logger.warning("%s: loading with weights_only=False (trust=True)", path)
+        return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, torch.Tensor], str | None]:
+    """Read a checkpoint file into a flat state dict.
+
+    Accepts `{'model': sd, ...}` (DUSt3R/MonST3R/Spann3R/Endo3R, Lightning-free training files), `{'state_dict': sd}`
+    (Lightning; a leading 'model.'/'net.' is kept as is), a plain state dict, and `.safetensors`.
+
+    Returns:
+        (state dict, the DUSt3R constructor string from `ckpt['args'].model` or None).
+
+    Raises:
+        FileNotFoundError: the file does not exist (the message says where the public files come from).
+        ValueError: unreadable content.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file {path} not found. Public weights: {SOURCES}")
+    args = None
+    if path.suffix == ".safetensors":
+        try:
+            from safetensors.torch import load_file
+        except ImportError as err:
+            raise ValueError(f"{path}: reading .safetensors needs the 'safetensors' package") from err
+        return load_file(str(path)), None
+    ckpt = _torch_load(path, trust)
+    if isinstance(ckpt, dict) and "model" in ckpt and isinstance(ckpt["model"], dict):
+        if isinstance(ckpt.get("args"), argparse.Namespace):
+            args = getattr(ckpt["args"], "model", None)
+        ckpt = ckpt["model"]
+    elif isinstance(ckpt, dict) and isinstance(ckpt.get("state_dict"), dict):
+        ckpt = ckpt["state_dict"]
+    if not isinstance(ckpt, dict) or not all(isinstance(v, torch.Tensor) for v in ckpt.values()):
+        raise ValueError(f"{path}: expected a state dict (or a dict with 'model'/'state_dict'), got {type(ckpt)}")
+    return dict(ckpt), args
+
+
+def _adapt_prefix(sd: dict[str, torch.Tensor], model_keys: set[str]) -> tuple[dict[str, torch.Tensor], str]:
+    """Rename file keys to the model's naming: add or strip `dust3r.` as needed."""
+    file_prefixed = any(k.startswith(BACKBONE_PREFIX) for k in sd)
+    model_prefixed = any(k.startswith(BACKBONE_PREFIX) for k in model_keys)
+    layout = "spann3r" if file_prefixed else ("dust3r" if "patch_embed.proj.weight" in sd else "other")
+    if layout == "dust3r" and model_prefixed:
+        return {BACKBONE_PREFIX + k: v for k, v in sd.items()}, layout
+    if layout == "spann3r" and not model_prefixed:  # loading the backbone part into a bare DUSt3R module
+        return {k[len(BACKBONE_PREFIX) :]: v for k, v in sd.items() if k.startswith(BACKBONE_PREFIX)}, layout
+    return sd, layout
+
+
+def load_checkpoint(model: nn.Module, path: str | Path, trust: bool = False) -> LoadReport:
+    """Load whatever matches from a checkpoint file into `model` (an `Endo3R` or a bare `DUSt3R`).
+
+    A DUSt3R/MonST3R file goes under `dust3r.`; it also initialises `pos_patch_embed` from `patch_embed` (as
+    Spann3R builds its value encoder's patch embedding) and, for CroCo-style files without `dec_blocks2`, the
+    second decoder from the first. Keys with a different shape are skipped and reported.
+
+    Args:
+        model: the module to fill (in place).
+        path: checkpoint file.
+        trust: allow a full (non weights-only) unpickle if the file needs it.
+
+    Returns:
+        The `LoadReport`.
+    """
+    sd, args = read_state_dict(path, trust)
+    own = model.state_dict()
+    sd, layout = _adapt_prefix(sd, set(own))
+    report = LoadReport(path=str(path), layout=layout, args=args)
+    pre = BACKBONE_PREFIX if any(k.startswith(BACKBONE_PREFIX) for k in own) else ""
+    if layout == "dust3r":
+        for k in list(sd):
+            if k.startswith(pre + "patch_embed.") and "pos_patch_embed." + k[len(pre + "patch_embed.") :] in own:
+                tgt = "pos_patch_embed." + k[len(pre + "patch_embed.") :]
+                if tgt not in sd:
+                    sd[tgt] = sd[k]
+                    report.initialised[tgt] = k
+        if not any(k.startswith(pre + "dec_blocks2.") for k in sd):
+            for k in list(sd):
+                if k.startswith(pre + "dec_blocks."):
+                    tgt = pre + "dec_blocks2." + k[len(pre + "dec_blocks.") :]
+                    sd[tgt] = sd[k]
+                    report.initialised[tgt] = k
+    to_load = {}
+    for k, v in sd.items():
+        if k not in own:
+            report.unexpected.append(k)
+        elif tuple(v.shape) != tuple(own[k].shape):
+            report.mismatched.append((k, tuple(v.shape), tuple(own[k].shape)))
+        else:
+            to_load[k] = v
+    model.load_state_dict(to_load, strict=False)
+    # Aliased tensors (DPT layer{i}_rn / layer_rn.{i}) are set by loading either name.
+    groups: dict[int, list[str]] = {}
+    for k, v in model.state_dict(keep_vars=True).items():
+        groups.setdefault(id(v), []).append(k)
+    set_ids = {id_ for id_, names in groups.items() if any(n in to_load for n in names)}
+    report.loaded = sorted(k for id_ in set_ids for k in groups[id_])
+    report.missing = [k for id_, names in groups.items() if id_ not in set_ids for k in names]
+    logger.info(report.summary())
+    if report.mismatched:
+        logger.warning(
+            "%s: %d shape-mismatched keys skipped, e.g. %s", path, len(report.mismatched), report.mismatched[0]
+        )
+    return report

@@ -1,0 +1,183 @@
+"""Endo3R / Spann3R network: the DUSt3R backbone plus the memory modules, and its online (streaming) loop.
+
+State-dict layout = Spann3R / released Endo3R (1101 entries at the full config): `dust3r.*`, `value_encoder`,
+`value_norm`, `value_out`, `pos_patch_embed`, `norm_q/k/v`, `attn_head_1/2`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+
+import torch
+from torch import nn
+
+from endo3r.model.blocks import LN_EPS, Block, PatchEmbed
+from endo3r.model.config import ModelConfig
+from endo3r.model.dust3r import DUSt3R
+from endo3r.model.memory import AppendAllMemory, FrameState, MemoryPolicy, memory_attention
+
+
+def _key_head(ce: int, cd: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(ce + cd, ce + cd), nn.GELU(), nn.Linear(ce + cd, ce))
+
+
+@dataclass
+class StreamState:
+    """Everything the online loop carries from one frame to the next (one stream, one policy)."""
+
+    policy: MemoryPolicy
+    """Memory policy holding the key/value tokens."""
+    next_index: int = 0
+    """Index the next incoming frame will get."""
+    feat: torch.Tensor | None = None
+    """(B, N, enc_dim) encoder tokens of the last frame (reused as the next step's reference: encode once)."""
+    pos: torch.Tensor | None = None
+    """(B, N, 2) its token positions."""
+    image: torch.Tensor | None = None
+    """(B, H, W, 3) uint8 last frame (for the policy's FrameState), or None."""
+    query: torch.Tensor | None = None
+    """(B, N, enc_dim) memory query for the next reference frame (attn_head_2 of the last step), or None."""
+    last_target: dict | None = None
+    """Target-branch prediction of the last frame ({'pts3d', 'conf'}), its only prediction until the next step."""
+    extras: dict = field(default_factory=dict)
+    """Free slot for callers."""
+
+
+@dataclass
+class StepOutput:
+    """One step of the online loop: the final prediction of reference frame `index`, provisional one of index+1."""
+
+    index: int
+    """Reference frame index i."""
+    pts3d: torch.Tensor
+    """(B, H, W, 3) pointmap of frame i in frame-0 coordinates (reference branch, memory-fused)."""
+    conf: torch.Tensor
+    """(B, H, W) its confidence."""
+    pts3d_next: torch.Tensor
+    """(B, H, W, 3) pointmap of frame i+1 in frame-0 coordinates (target branch)."""
+    conf_next: torch.Tensor
+    """(B, H, W) its confidence."""
+
+
+class Endo3R(nn.Module):
+    """Spann3R-structured online reconstructor: DUSt3R backbone + spatial key/value memory.
+
+    Images enter as (B, 3, H, W) floats normalised to [-1, 1] (`normalize_image`).
+    """
+
+    def __init__(self, cfg: ModelConfig | None = None):
+        super().__init__()
+        cfg = cfg or ModelConfig.full()
+        self.cfg = cfg
+        ce, cd = cfg.enc_embed_dim, cfg.dec_embed_dim
+        self.dust3r = DUSt3R(cfg)
+        # No RoPE in the value encoder (Spann3R mem_pos_enc=False).
+        self.value_encoder = nn.ModuleList(
+            [Block(ce, cfg.value_num_heads, cfg.mlp_ratio, rope_base=None) for _ in range(cfg.value_depth)]
+        )
+        self.value_norm = nn.LayerNorm(ce, eps=LN_EPS)
+        self.value_out = nn.Linear(ce, ce)
+        self.pos_patch_embed = PatchEmbed(cfg.patch_size, ce)
+        # Spann3R's memory norms use the torch default eps (1e-5), unlike the CroCo blocks.
+        self.norm_q = nn.LayerNorm(ce)
+        self.norm_k = nn.LayerNorm(ce)
+        self.norm_v = nn.LayerNorm(ce)
+        self.attn_head_1 = _key_head(ce, cd)
+        self.attn_head_2 = _key_head(ce, cd)
+        self.mem_dropout = nn.Dropout(cfg.mem_dropout)
+
+    # ---- memory modules ------------------------------------------------------------------------------------
+    def encode_value(self, pts3d: torch.Tensor) -> torch.Tensor:
+        """Value encoder: pts3d (B, H, W, 3) -> (B, N, enc_dim)."""
+        x = self.pos_patch_embed(pts3d.permute(0, 3, 1, 2))
+        for blk in self.value_encoder:
+            x = blk(x)
+        return self.value_out(self.value_norm(x))
+
+    def reader(self):
+        """The `MemoryReader` handed to policies: the network's norms, dropout only in training."""
+        return partial(
+            memory_attention,
+            norm_q=self.norm_q,
+            norm_k=self.norm_k,
+            norm_v=self.norm_v,
+            dropout=self.mem_dropout if self.training else None,
+        )
+
+    # ---- online loop ---------------------------------------------------------------------------------------
+    def init_stream(self, policy: MemoryPolicy | None = None) -> StreamState:
+        """Start a stream: resets `policy` (default: `append_all`)."""
+        policy = policy if policy is not None else AppendAllMemory()
+        policy.reset()
+        return StreamState(policy=policy)
+
+    def stream_step(self, state: StreamState, img: torch.Tensor, image_uint8: torch.Tensor | None = None):
+        """Feed one frame; returns the `StepOutput` of the previous frame, or None for the first frame.
+
+        Frame t is encoded once here; the pair (t-1, t) is decoded with the reference tokens of t-1 replaced by the
+        memory read-out (frame 0 goes in raw), and frame t-1's key/value are written to `state.policy`.
+
+        Args:
+            state: from `init_stream`, updated in place.
+            img: (B, 3, H, W) normalised image of frame t.
+            image_uint8: optional (B, H, W, 3) uint8 of the same frame, passed on to the policy in `FrameState`.
+        """
+        if img.ndim != 4 or img.shape[1] != 3:
+            raise ValueError(f"stream_step expects an image batch (B, 3, H, W), got {tuple(img.shape)}")
+        feat2, pos2 = self.dust3r.encode(img)
+        index = state.next_index
+        state.next_index += 1
+        if state.feat is None:
+            state.feat, state.pos, state.image = feat2, pos2, image_uint8
+            return None
+        feat1, pos1 = state.feat, state.pos
+        if feat1.shape != feat2.shape:
+            raise ValueError(f"frame {index}: size {tuple(img.shape[-2:])} differs from the stream's earlier frames")
+        fused = feat1 if state.query is None else state.policy.read(state.query, self.reader())
+        dec1, dec2 = self.dust3r.decode(fused, pos1, feat2, pos2)
+        key = self.attn_head_1(torch.cat([feat1, dec1[-1]], dim=-1))
+        query = self.attn_head_2(torch.cat([feat2, dec2[-1]], dim=-1))
+        size = tuple(img.shape[-2:])
+        pts1, conf1 = self.dust3r.head(1, dec1, size)
+        pts2, conf2 = self.dust3r.head(2, dec2, size)
+        value = self.encode_value(pts1) + key
+        frame = FrameState(
+            index=index - 1,
+            image=state.image,
+            pts3d_world=pts1,
+            conf=conf1,
+            grid=self.dust3r.grid(size),
+        )
+        state.policy.write(key, value, frame)
+        state.feat, state.pos, state.image, state.query = feat2, pos2, image_uint8, query
+        state.last_target = {"index": index, "pts3d": pts2, "conf": conf2}
+        state.extras["last_frame_state"] = frame
+        return StepOutput(index=index - 1, pts3d=pts1, conf=conf1, pts3d_next=pts2, conf_next=conf2)
+
+    def forward(self, imgs: torch.Tensor, policy: MemoryPolicy | None = None) -> dict:
+        """Run the online loop over a clip (training and offline use).
+
+        Args:
+            imgs: (B, T, 3, H, W) normalised frames, T >= 2.
+            policy: memory policy (default `append_all`, the training memory).
+
+        Returns:
+            dict with 'pts3d_world' (B, T, H, W, 3) and 'conf' (B, T, H, W) (frame t < T-1 from the reference
+            branch of step t, the last frame from the target branch of the last step), and 'steps': the T-1
+            `StepOutput`s (both branches, for losses).
+        """
+        if imgs.ndim != 5 or imgs.shape[2] != 3 or imgs.shape[1] < 2:
+            raise ValueError(f"Endo3R.forward expects (B, T>=2, 3, H, W), got {tuple(imgs.shape)}")
+        state = self.init_stream(policy)
+        steps = [out for t in range(imgs.shape[1]) if (out := self.stream_step(state, imgs[:, t])) is not None]
+        pts = [s.pts3d for s in steps] + [steps[-1].pts3d_next]
+        conf = [s.conf for s in steps] + [steps[-1].conf_next]
+        return {"pts3d_world": torch.stack(pts, 1), "conf": torch.stack(conf, 1), "steps": steps}
+
+
+def normalize_image(image_uint8: torch.Tensor) -> torch.Tensor:
+    """(B, H, W, 3) uint8 RGB -> (B, 3, H, W) float in [-1, 1] ((x/255 - 0.5) / 0.5)."""
+    if image_uint8.dtype != torch.uint8 or image_uint8.ndim != 4 or image_uint8.shape[-1] != 3:
+        raise ValueError(f"expected uint8 (B, H, W, 3) RGB, got {image_uint8.dtype} {tuple(image_uint8.shape)}")
+    return image_uint8.permute(0, 3, 1, 2).float() / 127.5 - 1.0

@@ -1,0 +1,306 @@
+"""Online reconstruction of a video / image folder / live source with a trained Endo3R model.
+
+API: `Reconstructor(model, policy).step(image)` frame by frame, `run(source)` over a video or folder, `save(...)`.
+CLI: ``python -m endo3r.reconstruct input=clip.mp4 ckpt=endo3r.pth out=outputs/clip [model=full policy=spann3r]``
+writes depth maps (npy + png16), a TUM trajectory, K, a fused PLY point cloud and meta.json.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from endo3r.export.ply import write_ply
+from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
+from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
+from endo3r.model.memory import MemoryPolicy, build_policy
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+@dataclass
+class FrameResult:
+    """Everything recovered for one frame, at the model resolution (H, W)."""
+
+    index: int
+    """0-based frame index in the stream."""
+    pts3d_world: np.ndarray
+    """(H, W, 3) float32 pointmap in frame-0 camera coordinates (model units; mm for a metric model)."""
+    conf: np.ndarray
+    """(H, W) float32 confidence (> 1)."""
+    depth: np.ndarray
+    """(H, W) float32 z-depth in the frame's camera."""
+    K: np.ndarray
+    """(3, 3) float64 intrinsics (focal from frame 0, principal point at the centre)."""
+    T_wc: np.ndarray
+    """(4, 4) float64 camera-to-world."""
+    image: np.ndarray
+    """(H, W, 3) uint8 RGB input as the model saw it."""
+    pose_ok: bool = True
+    """False when PnP failed and `T_wc` was carried over from the previous frame (identity for frame 0)."""
+
+
+def fit_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """Centre-crop to the target aspect ratio, then resize (INTER_AREA) to (H, W); uint8 RGB in and out."""
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
+    th, tw = size_hw
+    h, w = image.shape[:2]
+    if h * tw > w * th:  # too tall
+        ch = round(w * th / tw)
+        image = image[(h - ch) // 2 : (h - ch) // 2 + ch]
+    elif h * tw < w * th:
+        cw = round(h * tw / th)
+        image = image[:, (w - cw) // 2 : (w - cw) // 2 + cw]
+    if image.shape[:2] != (th, tw):
+        image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(image)
+
+
+def iter_frames(source: str | Path) -> Iterator[np.ndarray]:
+    """RGB uint8 frames of a video file or an image folder (sorted by name)."""
+    source = Path(source)
+    if source.is_dir():
+        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise ValueError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+        for p in files:
+            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise ValueError(f"{p}: not a readable image")
+            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    elif source.is_file():
+        cap = cv2.VideoCapture(str(source))
+        if not cap.isOpened():
+            raise ValueError(f"{source}: OpenCV cannot open it as a video")
+        try:
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        finally:
+            cap.release()
+    else:
+        raise FileNotFoundError(f"input {source} does not exist (expected a video file or a folder of images)")
+
+
+class Reconstructor:
+    """Streaming reconstruction: feed frames one at a time.
+
+    The loop needs frame t to finalise frame t-1 (Spann3R/Endo3R predict the reference frame of each pair), so
+    `step(frame t)` returns the result of frame t-1 (None for the first frame) and `flush()` returns the last
+    frame's result (its target-branch prediction). `run` does both.
+    """
+
+    def __init__(
+        self,
+        model: Endo3R,
+        policy: MemoryPolicy | str = "spann3r",
+        policy_params: dict | None = None,
+        device: str | torch.device = "cpu",
+        pnp: dict | None = None,
+    ):
+        """
+        Args:
+            model: the network (put in eval mode here).
+            policy: a `MemoryPolicy` or a registered name.
+            policy_params: parameters when `policy` is a name.
+            device: where the network runs.
+            pnp: keyword arguments for `endo3r.geometry.solve_pnp` (e.g. max_error_px, backend).
+        """
+        self.model = model.eval().to(device)
+        self.device = torch.device(device)
+        self.policy = build_policy(policy, policy_params) if isinstance(policy, str) else policy
+        self.pnp = dict(pnp or {})
+        self.size_hw = tuple(model.cfg.img_size)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new stream (empties the memory)."""
+        self.state = self.model.init_stream(self.policy)
+        self.K: torch.Tensor | None = None
+        self._last_T_wc = torch.eye(4, dtype=torch.float64)[None]
+        self._images: dict[int, np.ndarray] = {}
+
+    def _finish(self, index: int, pts3d: torch.Tensor, conf: torch.Tensor) -> FrameResult:
+        if self.K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
+            self.K = intrinsics_from_pointmap(pts3d.float())
+        pose_ok = True
+        try:
+            T_wc = pose_from_pointmap(pts3d.float(), self.K, **self.pnp)
+        except ValueError as err:
+            # A live stream must not stop on one bad frame; the flag lets evaluation count these.
+            logger.warning("frame %d: %s; keeping the previous camera", index, err)
+            T_wc, pose_ok = self._last_T_wc.clone(), False
+        self._last_T_wc = T_wc
+        depth = depth_from_global(pts3d, T_wc)
+        frame = self.state.extras.get("last_frame_state")
+        if frame is not None and frame.index == index:
+            frame.T_wc, frame.K = T_wc.to(pts3d.dtype), self.K.to(pts3d.dtype)
+            self.policy.observe(frame)
+        return FrameResult(
+            index=index,
+            pts3d_world=pts3d[0].float().cpu().numpy(),
+            conf=conf[0].float().cpu().numpy(),
+            depth=depth[0].float().cpu().numpy(),
+            K=self.K[0].cpu().numpy(),
+            T_wc=T_wc[0].cpu().numpy(),
+            image=self._images.pop(index),
+            pose_ok=pose_ok,
+        )
+
+    @torch.no_grad()
+    def step(self, image: np.ndarray) -> FrameResult | None:
+        """Feed one RGB uint8 (H, W, 3) frame; returns the previous frame's result (None on the first call)."""
+        image = fit_image(image, self.size_hw)
+        self._images[self.state.next_index] = image
+        img_u8 = torch.from_numpy(image)[None].to(self.device)
+        out: StepOutput | None = self.model.stream_step(self.state, normalize_image(img_u8), img_u8)
+        return None if out is None else self._finish(out.index, out.pts3d, out.conf)
+
+    @torch.no_grad()
+    def flush(self) -> FrameResult | None:
+        """Result of the last fed frame (from the last pair's target branch); None if fewer than 2 frames."""
+        last = self.state.last_target
+        if last is None or last["index"] not in self._images:
+            return None
+        return self._finish(last["index"], last["pts3d"], last["conf"])
+
+    def run(self, source: str | Path | Iterable[np.ndarray], max_frames: int | None = None) -> list[FrameResult]:
+        """Reconstruct a whole video / image folder / iterable of frames from scratch."""
+        self.reset()
+        frames = iter_frames(source) if isinstance(source, str | Path) else iter(source)
+        results = []
+        for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame")):
+            if max_frames is not None and i >= max_frames:
+                break
+            if (res := self.step(image)) is not None:
+                results.append(res)
+        if (res := self.flush()) is not None:
+            results.append(res)
+        if not results:
+            raise ValueError(f"{source}: needs at least 2 frames to reconstruct")
+        return results
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> unit quaternion (qx, qy, qz, qw), qw >= 0."""
+    m = np.asarray(R, dtype=np.float64)
+    t = np.trace(m)
+    if t > 0:
+        s = 2.0 * np.sqrt(1.0 + t)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        q[i], q[j], q[k] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s
+    q = np.asarray(q)
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0 else -q
+
+
+def save_results(
+    results: list[FrameResult], out: str | Path, conf_thresh: float = 1.5, ply_stride: int = 2, fps: float = 1.0
+) -> dict:
+    """Write depth/{i:06d}.npy + .png (uint16, see meta.json depth_png_scale), trajectory.txt (TUM:
+    t tx ty tz qx qy qz qw, camera-to-world), K.txt, points.ply (confident points, every `ply_stride` pixel) and
+    meta.json. Returns the meta dict."""
+    out = Path(out)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    depth_max = max(float(np.percentile(r.depth[np.isfinite(r.depth)], 99.9)) for r in results)
+    scale = 65535.0 / max(depth_max, 1e-6) / 1.01  # leave headroom above the 99.9th percentile
+    for r in results:
+        np.save(out / "depth" / f"{r.index:06d}.npy", r.depth.astype(np.float32))
+        png = np.clip(np.nan_to_num(r.depth, nan=0.0) * scale, 0, 65535).round().astype(np.uint16)
+        cv2.imwrite(str(out / "depth" / f"{r.index:06d}.png"), png)
+    with open(out / "trajectory.txt", "w") as f:
+        for r in results:
+            q = rotation_to_quaternion(r.T_wc[:3, :3])
+            t = r.T_wc[:3, 3]
+            f.write(f"{r.index / fps:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)) + "\n")
+    np.savetxt(out / "K.txt", results[0].K)
+    pts, cols = [], []
+    for r in results:
+        keep = r.conf[::ply_stride, ::ply_stride] > conf_thresh
+        pts.append(r.pts3d_world[::ply_stride, ::ply_stride][keep])
+        cols.append(r.image[::ply_stride, ::ply_stride][keep])
+    write_ply(out / "points.ply", np.concatenate(pts), np.concatenate(cols))
+    meta = {
+        "frames": len(results),
+        "image_size_hw": list(results[0].depth.shape),
+        "depth_png_scale": scale,
+        "depth_png_note": "depth = png / depth_png_scale (model units)",
+        "conf_thresh_ply": conf_thresh,
+    }
+    (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    return meta
+
+
+@dataclass
+class ReconstructConfig:
+    """Command-line options of `python -m endo3r.reconstruct`."""
+
+    input: str = "???"
+    """Video file or folder of images."""
+    out: str = "outputs/reconstruct"
+    """Output folder."""
+    ckpt: str | None = None
+    """Checkpoint (DUSt3R / MonST3R / Spann3R / Endo3R); required unless random_init=true."""
+    ckpt_trust: bool = False
+    """Allow a full unpickle of the checkpoint (only for files you trust)."""
+    random_init: bool = False
+    """Run with random weights (demo / smoke test only)."""
+    model: str = "full"
+    """Model config name under configs/model/ or a YAML path."""
+    policy: str = "spann3r"
+    """Memory policy name."""
+    policy_params: dict = field(default_factory=dict)
+    """Parameters of the memory policy."""
+    device: str = "cpu"
+    """torch device."""
+    max_frames: int | None = None
+    """Stop after this many frames."""
+    conf_thresh: float = 1.5
+    """Confidence threshold of the fused point cloud."""
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI entry: key=value options (see `ReconstructConfig`)."""
+    from endo3r.model.checkpoint import load_checkpoint
+    from endo3r.model.config import load_model_config
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(ReconstructConfig), OmegaConf.from_dotlist(list(argv or [])))
+        cfg = ReconstructConfig(**OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True))
+    except Exception as err:
+        raise ValueError(f"endo3r.reconstruct: {err}") from err
+    model = Endo3R(load_model_config(cfg.model))
+    if cfg.ckpt is not None:
+        logger.info(load_checkpoint(model, cfg.ckpt, trust=cfg.ckpt_trust).summary())
+    elif not cfg.random_init:
+        raise ValueError("endo3r.reconstruct: ckpt=<file> is required (or random_init=true for a smoke test)")
+    rec = Reconstructor(model, cfg.policy, cfg.policy_params, device=cfg.device)
+    results = rec.run(cfg.input, max_frames=cfg.max_frames)
+    meta = save_results(results, cfg.out, conf_thresh=cfg.conf_thresh)
+    logger.info("wrote %d frames to %s", len(results), cfg.out)
+    return meta
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

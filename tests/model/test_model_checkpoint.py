@@ -1,0 +1,108 @@
+"""The checkpoint loader on random-weight tiny models saved in each public layout."""
+
+import argparse
+
+import pytest
+import torch
+
+from endo3r.model import DUSt3R, Endo3R, ModelConfig, load_checkpoint
+
+MEMORY_MODULES = ("value_encoder.", "value_norm.", "value_out.", "pos_patch_embed.", "norm_", "attn_head_")
+
+
+class Opaque:
+    """An object outside torch's weights-only allow-list."""
+
+
+def _model(seed: int) -> Endo3R:
+    torch.manual_seed(seed)
+    return Endo3R(ModelConfig.tiny())
+
+
+def _assert_same(a: dict, b: dict, keys) -> None:
+    for k in keys:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
+def test_spann3r_layout_loads_everything(tmp_path):
+    src, dst = _model(0), _model(1)
+    path = tmp_path / "spann3r.pth"
+    torch.save({"model": src.state_dict(), "epoch": 3}, path)
+    rep = load_checkpoint(dst, path)
+    assert rep.layout == "spann3r"
+    assert rep.missing == [] and rep.unexpected == [] and rep.mismatched == []
+    _assert_same(dst.state_dict(), src.state_dict(), src.state_dict())
+
+
+def test_dust3r_layout_with_namespace_initialises_backbone_and_value_patch_embed(tmp_path):
+    src, dst = _model(0), _model(1)
+    path = tmp_path / "DUSt3R_tiny_dpt.pth"
+    args = argparse.Namespace(model="AsymmetricCroCo3DStereo(pos_embed='RoPE100', head_type='dpt')")
+    torch.save({"model": src.dust3r.state_dict(), "args": args}, path)
+    rep = load_checkpoint(dst, path)  # weights_only with the Namespace allow-listed, no trust needed
+    assert rep.layout == "dust3r" and rep.args == args.model
+    assert not [k for k in rep.missing if k.startswith("dust3r.")]
+    assert rep.unexpected == [] and rep.mismatched == []
+    assert all(k.startswith(MEMORY_MODULES) for k in rep.missing)
+    got = dst.state_dict()
+    _assert_same(
+        {k[7:]: v for k, v in got.items() if k.startswith("dust3r.")}, src.dust3r.state_dict(), src.dust3r.state_dict()
+    )
+    torch.testing.assert_close(got["pos_patch_embed.proj.weight"], src.dust3r.patch_embed.proj.weight)
+    assert rep.initialised["pos_patch_embed.proj.bias"] == "dust3r.patch_embed.proj.bias"
+    assert "pos_patch_embed.proj.weight" not in rep.missing
+
+
+def test_croco_file_without_second_decoder_copies_the_first(tmp_path):
+    src, dst = _model(0), _model(1)
+    sd = {k: v for k, v in src.dust3r.state_dict().items() if not k.startswith("dec_blocks2.")}
+    torch.save({"model": sd}, tmp_path / "croco.pth")
+    load_checkpoint(dst, tmp_path / "croco.pth")
+    torch.testing.assert_close(dst.dust3r.dec_blocks2[1].mlp.fc1.weight, src.dust3r.dec_blocks[1].mlp.fc1.weight)
+
+
+def test_plain_state_dict_safetensors_and_bare_backbone(tmp_path):
+    pytest.importorskip("safetensors")
+    from safetensors.torch import save_file
+
+    src = _model(0)
+    sd = {k: v.clone().contiguous() for k, v in src.state_dict().items()}
+    # safetensors refuses shared storage: drop the layer{i}_rn aliases, loading layer_rn.{i} sets both names.
+    sd = {k: v for k, v in sd.items() if not k.split(".")[-2].startswith("layer") or "layer_rn" in k}
+    save_file(sd, tmp_path / "m.safetensors")
+    dst = _model(1)
+    rep = load_checkpoint(dst, tmp_path / "m.safetensors")
+    assert rep.missing == [] and rep.unexpected == []
+    torch.testing.assert_close(
+        dst.dust3r.downstream_head2.dpt.scratch.layer3_rn.weight,
+        src.dust3r.downstream_head2.dpt.scratch.layer3_rn.weight,
+    )
+    # a Spann3R file into a bare DUSt3R: the prefix is stripped, memory modules reported as unexpected
+    torch.save(src.state_dict(), tmp_path / "plain.pth")
+    bare = DUSt3R(ModelConfig.tiny())
+    rep = load_checkpoint(bare, tmp_path / "plain.pth")
+    assert rep.missing == [] and rep.unexpected == []
+
+
+def test_shape_mismatch_is_reported_not_loaded(tmp_path):
+    src = _model(0)
+    sd = src.state_dict()
+    sd["value_out.weight"] = torch.zeros(3, 3)
+    torch.save({"model": sd}, tmp_path / "bad.pth")
+    dst = _model(1)
+    before = dst.value_out.weight.clone()
+    rep = load_checkpoint(dst, tmp_path / "bad.pth")
+    assert rep.mismatched == [("value_out.weight", (3, 3), tuple(before.shape))]
+    assert rep.missing == ["value_out.weight"]
+    torch.testing.assert_close(dst.value_out.weight, before)
+
+
+def test_missing_file_and_untrusted_pickle(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pth.*naver/dust3r"):
+        load_checkpoint(_model(0), tmp_path / "nope.pth")
+
+    torch.save({"model": _model(0).state_dict(), "extra": Opaque()}, tmp_path / "odd.pth")
+    with pytest.raises(ValueError, match="trust=True"):
+        load_checkpoint(_model(1), tmp_path / "odd.pth")
+    rep = load_checkpoint(_model(1), tmp_path / "odd.pth", trust=True)
+    assert rep.missing == []

@@ -1,0 +1,122 @@
+"""The online loop on the tiny config, camera recovery from a ground-truth pointmap, the streaming API, exports."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from endo3r.export.ply import read_ply, write_ply
+from endo3r.model import Endo3R, ModelConfig, build_policy
+from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
+from endo3r.reconstruct import Reconstructor, fit_image, rotation_to_quaternion, save_results
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return Endo3R(ModelConfig.tiny()).eval()
+
+
+def test_forward_clip_shapes_finite_and_encodes_each_frame_once(tiny, monkeypatch):
+    calls = []
+    encode = tiny.dust3r.encode
+    monkeypatch.setattr(tiny.dust3r, "encode", lambda img: calls.append(1) or encode(img))
+    imgs = torch.rand(2, 4, 3, 64, 80) * 2 - 1
+    with torch.no_grad():
+        out = tiny(imgs)
+    assert len(calls) == 4
+    assert out["pts3d_world"].shape == (2, 4, 64, 80, 3) and out["conf"].shape == (2, 4, 64, 80)
+    assert torch.isfinite(out["pts3d_world"]).all() and (out["conf"] > 1).all()
+    assert len(out["steps"]) == 3 and out["steps"][1].index == 1
+
+
+def test_memory_changes_the_reference_prediction(tiny):
+    # Frame 1's reference tokens come from the memory read-out, so its prediction differs from plain DUSt3R.
+    imgs = torch.rand(1, 3, 3, 64, 80) * 2 - 1
+    with torch.no_grad():
+        out = tiny(imgs, build_policy("append_all"))
+        pair, _ = tiny.dust3r(imgs[:, 1], imgs[:, 2])
+        first, _ = tiny.dust3r(imgs[:, 0], imgs[:, 1])
+    torch.testing.assert_close(out["pts3d_world"][:, 0], first["pts3d"])  # frame 0 goes in raw
+    assert not torch.allclose(out["pts3d_world"][:, 1], pair["pts3d"])
+
+
+def test_training_forward_backpropagates(tiny):
+    tiny.train()
+    try:
+        out = tiny(torch.rand(1, 3, 3, 32, 48) * 2 - 1)
+        out["pts3d_world"].square().mean().backward()
+        assert tiny.attn_head_1[0].weight.grad is not None and tiny.value_out.weight.grad is not None
+    finally:
+        tiny.zero_grad(set_to_none=True)
+        tiny.eval()
+
+
+def _gt_scene(h=64, w=80, f=70.0):
+    """A curved surface seen by frame 0 (world) and a second camera moved by a known T_wc."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = 50.0 + 5.0 * np.sin(u / 9.0) + 4.0 * np.cos(v / 7.0)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
+    pts_cam = np.stack([(u - w / 2) / f * z, (v - h / 2) / f * z, z], -1)
+    a = math.radians(4.0)
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]
+    T_wc[:3, 3] = [2.0, -1.0, 0.5]
+    pts_world = pts_cam @ T_wc[:3, :3].T + T_wc[:3, 3]
+    return K, T_wc, pts_cam, pts_world, z
+
+
+def test_cameras_recovered_from_ground_truth_pointmap():
+    K, T_wc, pts_cam, pts_world, z = _gt_scene()
+    K_est = intrinsics_from_pointmap(torch.from_numpy(pts_cam)[None])
+    assert abs(K_est[0, 0, 0].item() / K[0, 0] - 1) < 5e-3
+    torch.testing.assert_close(K_est[0, :2, 2], torch.tensor([40.0, 32.0], dtype=torch.float64))
+    T_est = pose_from_pointmap(torch.from_numpy(pts_world)[None], torch.from_numpy(K)[None])
+    np.testing.assert_allclose(T_est[0].numpy(), T_wc, atol=1e-3)
+    depth = depth_from_global(torch.from_numpy(pts_world)[None], T_est)
+    np.testing.assert_allclose(depth[0].numpy(), z, atol=1e-2)
+
+
+def test_reconstructor_streams_and_writes_outputs(tiny, tmp_path):
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (96, 140, 3), dtype=np.uint8) for _ in range(3)]
+    rec = Reconstructor(tiny, "spann3r", pnp={"max_points": 200, "backend": "opencv", "ransac_iters": 20})
+    assert rec.step(frames[0]) is None  # frame 0 is finalised once frame 1 arrives
+    res = rec.run(frames)
+    assert [r.index for r in res] == [0, 1, 2]
+    for r in res:
+        assert r.pts3d_world.shape == (64, 80, 3) and r.conf.shape == r.depth.shape == (64, 80)
+        assert r.K.shape == (3, 3) and r.T_wc.shape == (4, 4) and r.image.shape == (64, 80, 3)
+        assert np.isfinite(r.pts3d_world).all() and np.isfinite(r.depth).all() and np.isfinite(r.T_wc).all()
+    meta = save_results(res, tmp_path, conf_thresh=0.0)
+    assert meta["frames"] == 3
+    assert len(list((tmp_path / "depth").glob("*.npy"))) == 3 and len(list((tmp_path / "depth").glob("*.png"))) == 3
+    traj = np.loadtxt(tmp_path / "trajectory.txt")
+    assert traj.shape == (3, 8)
+    xyz, rgb = read_ply(tmp_path / "points.ply")
+    assert len(xyz) == 3 * 32 * 40 and rgb.dtype == np.uint8
+
+
+def test_fit_image_crops_to_aspect_then_resizes():
+    img = np.zeros((100, 300, 3), np.uint8)
+    img[:, 100:200] = 255  # the centre square survives the crop to 5:4 ... then shrinks to 80x64
+    out = fit_image(img, (64, 80))
+    assert out.shape == (64, 80, 3)
+    with pytest.raises(ValueError, match="uint8"):
+        fit_image(img.astype(np.float32), (64, 80))
+
+
+def test_ply_roundtrip_and_quaternion(tmp_path):
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(size=(50, 3)).astype(np.float32)
+    rgb = rng.integers(0, 255, (50, 3), dtype=np.uint8)
+    write_ply(tmp_path / "p.ply", xyz, rgb)
+    x2, c2 = read_ply(tmp_path / "p.ply")
+    np.testing.assert_array_equal(x2, xyz)
+    np.testing.assert_array_equal(c2, rgb)
+    a = 0.7  # rotation about z by a: q = (0, 0, sin(a/2), cos(a/2))
+    R = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    np.testing.assert_allclose(rotation_to_quaternion(R), [0, 0, math.sin(a / 2), math.cos(a / 2)], atol=1e-12)
+    R180 = np.diag([1.0, -1.0, -1.0])  # trace -1 branch: half-turn about x
+    np.testing.assert_allclose(np.abs(rotation_to_quaternion(R180)), [1, 0, 0, 0], atol=1e-12)
