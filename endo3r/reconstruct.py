@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,17 +56,25 @@ def fit_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     """Centre-crop to the target aspect ratio, then resize (INTER_AREA) to (H, W); uint8 RGB in and out."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
+    return crop_resize(image, size_hw, cv2.INTER_AREA)
+
+
+def crop_resize(array: np.ndarray, size_hw: tuple[int, int], interpolation: int) -> np.ndarray:
+    """Centre-crop an (H, W[, C]) array to the aspect ratio of `size_hw`, then resize to it.
+
+    The same crop for images (INTER_AREA) and their ground-truth depth (INTER_NEAREST: depth must not be blended).
+    """
     th, tw = size_hw
-    h, w = image.shape[:2]
+    h, w = array.shape[:2]
     if h * tw > w * th:  # too tall
         ch = round(w * th / tw)
-        image = image[(h - ch) // 2 : (h - ch) // 2 + ch]
+        array = array[(h - ch) // 2 : (h - ch) // 2 + ch]
     elif h * tw < w * th:
         cw = round(h * tw / th)
-        image = image[:, (w - cw) // 2 : (w - cw) // 2 + cw]
-    if image.shape[:2] != (th, tw):
-        image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(image)
+        array = array[:, (w - cw) // 2 : (w - cw) // 2 + cw]
+    if array.shape[:2] != (th, tw):
+        array = cv2.resize(array, (tw, th), interpolation=interpolation)
+    return np.ascontiguousarray(array)
 
 
 def iter_frames(source: str | Path) -> Iterator[np.ndarray]:
@@ -108,10 +116,12 @@ class Reconstructor:
     def __init__(
         self,
         model: Endo3R,
-        policy: MemoryPolicy | str = "spann3r",
+        policy: MemoryPolicy | str = "endo3r",
         policy_params: dict | None = None,
         device: str | torch.device = "cpu",
         pnp: dict | None = None,
+        flow: str | Callable | None = "dis",
+        flow_params: dict | None = None,
     ):
         """
         Args:
@@ -120,10 +130,20 @@ class Reconstructor:
             policy_params: parameters when `policy` is a name.
             device: where the network runs.
             pnp: keyword arguments for `endo3r.geometry.solve_pnp` (e.g. max_error_px, backend).
+            flow: optical flow for a policy's uncertainty check: a backend name of `endo3r.backends.optical_flow`
+                ('dis', 'raft'), a callable `(img0, img1) -> (H, W, 2)`, or None. Only used by policies that
+                take a flow function (`endo3r`, `endo3r_released`); the same backends as the `optical_flow` stage.
+            flow_params: keyword arguments of the flow backend (e.g. `weights` for RAFT).
         """
         self.model = model.eval().to(device)
         self.device = torch.device(device)
         self.policy = build_policy(policy, policy_params) if isinstance(policy, str) else policy
+        if hasattr(self.policy, "set_flow_fn") and getattr(self.policy, "flow_fn", None) is None and flow is not None:
+            if isinstance(flow, str):
+                from endo3r.backends.optical_flow import make_flow_backend
+
+                flow = make_flow_backend(flow, **dict(flow_params or {}))
+            self.policy.set_flow_fn(flow)
         self.pnp = dict(pnp or {})
         self.size_hw = tuple(model.cfg.img_size)
         self.reset()
@@ -267,10 +287,14 @@ class ReconstructConfig:
     """Run with random weights (demo / smoke test only)."""
     model: str = "full"
     """Model config name under configs/model/ or a YAML path."""
-    policy: str = "spann3r"
-    """Memory policy name."""
+    policy: str = "endo3r"
+    """Memory policy name: endo3r (the paper), endo3r_released, spann3r."""
     policy_params: dict = field(default_factory=dict)
     """Parameters of the memory policy."""
+    flow: str | None = "dis"
+    """Flow backend of the memory's uncertainty check: dis, raft, or null."""
+    flow_params: dict = field(default_factory=dict)
+    """Parameters of the flow backend (e.g. weights=raft_large.pth for raft)."""
     device: str = "cpu"
     """torch device."""
     max_frames: int | None = None
@@ -295,7 +319,9 @@ def main(argv: list[str] | None = None) -> dict:
         logger.info(load_checkpoint(model, cfg.ckpt, trust=cfg.ckpt_trust).summary())
     elif not cfg.random_init:
         raise ValueError("endo3r.reconstruct: ckpt=<file> is required (or random_init=true for a smoke test)")
-    rec = Reconstructor(model, cfg.policy, cfg.policy_params, device=cfg.device)
+    rec = Reconstructor(
+        model, cfg.policy, cfg.policy_params, device=cfg.device, flow=cfg.flow, flow_params=cfg.flow_params
+    )
     results = rec.run(cfg.input, max_frames=cfg.max_frames)
     meta = save_results(results, cfg.out, conf_thresh=cfg.conf_thresh)
     logger.info("wrote %d frames to %s", len(results), cfg.out)

@@ -1,0 +1,162 @@
+"""Per-sequence HDF5 caches: one file per sequence and stage, one frame per chunk, compressed (DESIGN §5).
+
+Writing is atomic: the file is written under a temporary name in the same folder, fsynced, renamed over the final
+name with `os.replace`, and the folder is fsynced, so a reader never sees a half-written file.
+
+Dtype policy: floating arrays are stored as float16 (depth in mm and flow in px fit its range with ~0.05 %
+relative precision), optionally rounded to a quantum first (`quantum={name: q}`: values become multiples of q,
+which zeroes float16's noisy low mantissa bits and roughly halves the compressed size; q = 1/64 px for flow is
+far below any flow network's error). Bool and integer arrays keep their dtype.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["write_frames_h5", "FramesH5"]
+
+_F16_MAX = float(np.finfo(np.float16).max)
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float_dtype: str = "float16",
+                    dtypes: Mapping[str, str] | None = None, quantum: Mapping[str, float] | None = None,
+                    compression: str = "gzip", level: int = 4, attrs: Mapping | None = None) -> Path:
+    """Write frame-indexed arrays to one HDF5 file atomically.
+
+    Args:
+        path: final file path.
+        arrays: name -> (T, ...) array; the first axis is the frame index (lengths may differ, e.g. flow has T-1).
+        float_dtype: storage dtype of floating arrays ("float16" or "float32").
+        dtypes: per-name dtype overrides.
+        quantum: per-name rounding step applied to floating arrays before the cast (see module docstring).
+        compression: "gzip" (portable) or "lzf" (faster, h5py only).
+        level: gzip level 0..9 (ignored for lzf).
+        attrs: file attributes (JSON-able scalars / strings).
+
+    Returns:
+        The final path.
+    """
+    path = Path(path)
+    if compression not in ("gzip", "lzf"):
+        raise ValueError(f"write_frames_h5: compression must be 'gzip' or 'lzf', got {compression!r}")
+    dtypes = dict(dtypes or {})
+    quantum = dict(quantum or {})
+    prepared = {}
+    for name, arr in arrays.items():
+        arr = np.asarray(arr)
+        if arr.ndim < 1 or "/" in name:
+            raise ValueError(f"write_frames_h5: '{name}' must be a (T, ...) array with a name without '/'")
+        dt = np.dtype(dtypes.get(name, float_dtype if arr.dtype.kind == "f" else arr.dtype))
+        if arr.dtype.kind == "f":
+            if name in quantum:
+                q = float(quantum[name])
+                arr = np.round(arr / q) * q
+            if dt == np.float16:
+                finite = arr[np.isfinite(arr)]
+                if finite.size and np.abs(finite).max() > _F16_MAX:
+                    raise ValueError(f"write_frames_h5: '{name}' has |values| up to {np.abs(finite).max():.3g}, "
+                                     f"beyond float16's {_F16_MAX}; store it as float32 via dtypes")
+        prepared[name] = arr.astype(dt, copy=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    opts = {"compression": compression, "shuffle": True}
+    if compression == "gzip":
+        opts["compression_opts"] = int(level)
+    try:
+        with h5py.File(tmp, "w") as f:
+            for name, arr in prepared.items():
+                chunks = (1, *arr.shape[1:]) if arr.shape[0] > 0 and arr.size > 0 else None
+                if chunks is None:
+                    f.create_dataset(name, data=arr)
+                else:
+                    f.create_dataset(name, data=arr, chunks=chunks, **opts)
+            for k, v in (attrs or {}).items():
+                f.attrs[k] = v
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+class FramesH5:
+    """Lazy reader of a `write_frames_h5` file; safe in DataLoader workers (opens per process, on first use).
+
+    Example:
+        r = FramesH5(path); depth = r.read("depth", 3)  # (H, W) float32
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"FramesH5: '{self.path}' does not exist")
+        self._file: h5py.File | None = None
+        self._pid: int | None = None
+
+    def _f(self) -> h5py.File:
+        # A handle opened before a fork must not be used by the child (h5py/HDF5 are not fork-safe).
+        if self._file is None or self._pid != os.getpid():
+            self._file = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._file
+
+    def keys(self) -> list[str]:
+        """Names of the stored arrays."""
+        return list(self._f().keys())
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._f()
+
+    def length(self, name: str) -> int:
+        """Number of frames of array `name`."""
+        return int(self._f()[name].shape[0])
+
+    @property
+    def attrs(self) -> dict:
+        """File attributes."""
+        return dict(self._f().attrs)
+
+    def read(self, name: str, index: int | slice | None = None) -> np.ndarray:
+        """Frames of `name` (all when index is None); float16 comes back as float32."""
+        if name not in self._f():
+            raise KeyError(f"FramesH5: '{self.path}' has no array '{name}' (has {self.keys()})")
+        ds = self._f()[name]
+        arr = ds[()] if index is None else ds[index]
+        return arr.astype(np.float32) if arr.dtype == np.float16 else arr
+
+    def close(self) -> None:
+        """Close the handle (reopened on the next read)."""
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = None
+
+    def __getstate__(self):
+        return {"path": self.path, "_file": None, "_pid": None}
+
+    def __enter__(self) -> FramesH5:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

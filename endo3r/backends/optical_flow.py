@@ -1,0 +1,271 @@
+"""Optical flow backends (OpenCV DIS, torchvision RAFT) with forward-backward consistency masks.
+
+Stable interface (used by the `optical_flow` stage AND by the model's memory uncertainty check):
+
+    backend = make_flow_backend("dis")              # or "raft", weights="raft_small.pth"
+    flow = backend(img0, img1)                      # (H, W, 2) float32 px: pixel p of img0 moves to p + flow[p]
+    fwd, bwd, valid_fwd, valid_bwd = backend.pair(img0, img1)
+
+Images are RGB uint8 (H, W, 3) of equal size. `valid_fwd[p]` is True where p + fwd[p] lands inside img1 and the
+forward-backward test passes (Sundaram et al. 2010, as used by UnFlow):
+
+    |f(p) + b(p + f(p))|^2 < alpha * (|f(p)|^2 + |b(p + f(p))|^2) + beta
+
+with b sampled bilinearly; `valid_bwd` is the same test with the roles swapped. Failing pixels are mostly
+occluded in the other frame or mismatched.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from endo3r.backends import require_weights_file
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FlowPair", "FlowBackend", "DISFlow", "RAFTFlow", "make_flow_backend", "fb_consistency", "warp_flow"]
+
+
+class FlowPair(NamedTuple):
+    """Forward and backward flow of an image pair with their validity masks."""
+
+    fwd: np.ndarray
+    """(H, W, 2) float32 img0 -> img1, px."""
+    bwd: np.ndarray
+    """(H, W, 2) float32 img1 -> img0, px."""
+    valid_fwd: np.ndarray
+    """(H, W) bool on img0's grid."""
+    valid_bwd: np.ndarray
+    """(H, W) bool on img1's grid."""
+
+
+@functools.lru_cache(maxsize=8)
+def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    gx.setflags(write=False)
+    gy.setflags(write=False)
+    return gx, gy
+
+
+def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Sample `field` at p + flow(p) bilinearly (border replicated).
+
+    Args:
+        field: (H, W, C) float32 on the target grid.
+        flow: (H, W, 2) float32 displacement from the source grid.
+
+    Returns:
+        (H, W, C) float32 on the source grid.
+    """
+    gx, gy = _grid(*flow.shape[:2])
+    return cv2.remap(field.astype(np.float32), gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def fb_consistency(fwd: np.ndarray, bwd: np.ndarray, alpha: float = 0.01, beta: float = 0.5) -> np.ndarray:
+    """Validity of the forward flow by the forward-backward test and the in-image check.
+
+    Args:
+        fwd: (H, W, 2) flow img0 -> img1.
+        bwd: (H, W, 2) flow img1 -> img0.
+        alpha: relative tolerance on the squared magnitudes.
+        beta: absolute tolerance, px^2.
+
+    Returns:
+        (H, W) bool on img0's grid.
+    """
+    if fwd.shape != bwd.shape or fwd.ndim != 3 or fwd.shape[2] != 2:
+        raise ValueError(f"fb_consistency: flows must both be (H, W, 2), got {fwd.shape} and {bwd.shape}")
+    h, w = fwd.shape[:2]
+    b = warp_flow(bwd, fwd)
+    err = np.sum((fwd + b) ** 2, axis=-1)
+    tol = alpha * (np.sum(fwd**2, axis=-1) + np.sum(b**2, axis=-1)) + beta
+    gx, gy = _grid(h, w)
+    x1, y1 = gx + fwd[..., 0], gy + fwd[..., 1]
+    inside = (x1 >= 0) & (x1 <= w - 1) & (y1 >= 0) & (y1 <= h - 1)
+    return inside & (err < tol) & np.isfinite(err)
+
+
+def _check_pair(img0: np.ndarray, img1: np.ndarray) -> None:
+    for name, im in (("img0", img0), ("img1", img1)):
+        if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 3:
+            raise ValueError(f"optical_flow: {name} must be RGB uint8 (H, W, 3), got {im.dtype} {im.shape}")
+    if img0.shape != img1.shape:
+        raise ValueError(f"optical_flow: img0 {img0.shape} and img1 {img1.shape} differ in size")
+
+
+class FlowBackend:
+    """Base class: subclasses implement `_flow_batch`; `__call__` and `pair` are the public interface."""
+
+    name = "base"
+
+    def __init__(self, fb_alpha: float = 0.01, fb_beta: float = 0.5):
+        self.fb_alpha = fb_alpha
+        self.fb_beta = fb_beta
+
+    def _flow_batch(self, src: list[np.ndarray], dst: list[np.ndarray]) -> list[np.ndarray]:
+        raise NotImplementedError
+
+    def __call__(self, img0: np.ndarray, img1: np.ndarray) -> np.ndarray:
+        """Flow img0 -> img1, (H, W, 2) float32 px."""
+        _check_pair(img0, img1)
+        return self._flow_batch([img0], [img1])[0]
+
+    def pair(self, img0: np.ndarray, img1: np.ndarray) -> FlowPair:
+        """Forward and backward flow with forward-backward validity (see the module docstring)."""
+        _check_pair(img0, img1)
+        fwd, bwd = self._flow_batch([img0, img1], [img1, img0])
+        return FlowPair(fwd, bwd, fb_consistency(fwd, bwd, self.fb_alpha, self.fb_beta),
+                        fb_consistency(bwd, fwd, self.fb_alpha, self.fb_beta))
+
+
+_DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+
+
+@dataclass
+class DISParams:
+    """Parameters of OpenCV's Dense Inverse Search flow."""
+
+    preset: str = "fast"
+    """ultrafast | fast | medium (OpenCV presets; medium is ~5x slower for a small accuracy gain)."""
+    finest_scale: int | None = 0
+    """Finest pyramid level (0 = full resolution; None keeps the preset's 2). Full resolution sharpens motion
+    boundaries, which is what lets the forward-backward test find occlusions."""
+    variational_iterations: int | None = None
+    """Override of the variational refinement iterations; None keeps the preset's."""
+    fb_alpha: float = 0.01
+    """Forward-backward test relative tolerance."""
+    fb_beta: float = 0.5
+    """Forward-backward test absolute tolerance, px^2."""
+
+
+class DISFlow(FlowBackend):
+    """cv2.DISOpticalFlow on grey images; the default backend (no weights)."""
+
+    name = "dis"
+
+    def __init__(self, params: DISParams | None = None):
+        p = params or DISParams()
+        super().__init__(p.fb_alpha, p.fb_beta)
+        if p.preset not in _DIS_PRESETS:
+            raise ValueError(f"optical_flow.dis.preset must be one of {sorted(_DIS_PRESETS)}, got {p.preset!r}")
+        self.params = p
+        self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[p.preset])
+        if p.finest_scale is not None:
+            self._dis.setFinestScale(int(p.finest_scale))
+        if p.variational_iterations is not None:
+            self._dis.setVariationalRefinementIterations(int(p.variational_iterations))
+
+    def _flow_batch(self, src, dst):
+        grey = {}
+
+        def g(im):
+            k = id(im)
+            if k not in grey:
+                grey[k] = cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)
+            return grey[k]
+
+        return [self._dis.calc(g(a), g(b), None) for a, b in zip(src, dst)]
+
+
+@dataclass
+class RAFTParams:
+    """Parameters of the torchvision RAFT backend."""
+
+    model: str = "raft_large"
+    """raft_large | raft_small (torchvision.models.optical_flow)."""
+    weights: str = ""
+    """Local state_dict file (.pth/.pt) or, when online, a torchvision weights name such as
+    'Raft_Large_Weights.C_T_SKHT_V2' or 'DEFAULT'."""
+    num_flow_updates: int = 12
+    """Recurrent refinement iterations (12..20 typical; the last iteration's flow is returned)."""
+    device: str = "cpu"
+    """Torch device (runtime knob, not part of the cache key)."""
+    batch_size: int = 4
+    """Image pairs per forward pass (runtime knob)."""
+    fb_alpha: float = 0.01
+    """Forward-backward test relative tolerance."""
+    fb_beta: float = 0.5
+    """Forward-backward test absolute tolerance, px^2."""
+
+
+class RAFTFlow(FlowBackend):
+    """torchvision RAFT; inputs normalised to [-1, 1], padded (replicate) to multiples of 8 (>= 128) and unpadded."""
+
+    name = "raft"
+    SOURCE = ("torchvision RAFT weights, e.g. https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth "
+              "or raft_small_C_T_V2-01064c6d.pth (download on a machine with internet, set optical_flow.raft.weights)")
+
+    def __init__(self, params: RAFTParams):
+        import torch
+        from torchvision.models import optical_flow as tvflow
+
+        super().__init__(params.fb_alpha, params.fb_beta)
+        if params.model not in ("raft_large", "raft_small"):
+            raise ValueError(f"optical_flow.raft.model must be raft_large or raft_small, got {params.model!r}")
+        if not 1 <= params.num_flow_updates <= 64:
+            raise ValueError(f"optical_flow.raft.num_flow_updates must be in 1..64, got {params.num_flow_updates}")
+        self.params = params
+        self.device = torch.device(params.device)
+        builder = getattr(tvflow, params.model)
+        enum_cls = tvflow.Raft_Large_Weights if params.model == "raft_large" else tvflow.Raft_Small_Weights
+        w = params.weights
+        enum_name = w.split(".", 1)[1] if w.startswith(enum_cls.__name__ + ".") else w
+        if not w:
+            raise ValueError(f"optical_flow.raft.weights is empty: set a local .pth path ({self.SOURCE})")
+        if enum_name in enum_cls.__members__ or enum_name == "DEFAULT":
+            # Online path: torchvision downloads and verifies the file itself.
+            model = builder(weights=enum_cls[enum_name] if enum_name != "DEFAULT" else enum_cls.DEFAULT)
+            self.weights_path = None
+        else:
+            path = require_weights_file(w, f"RAFT ({params.model}) state_dict", self.SOURCE)
+            model = builder(weights=None)
+            state = torch.load(str(path), map_location="cpu", weights_only=True)
+            if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+                state = state["state_dict"]
+            try:
+                model.load_state_dict(state, strict=True)
+            except RuntimeError as e:
+                raise ValueError(f"optical_flow.raft.weights: '{path}' is not a {params.model} state_dict: {e}") from e
+            self.weights_path = path
+        self.model = model.to(self.device).eval()
+
+    def _flow_batch(self, src, dst):
+        import torch
+        import torch.nn.functional as F
+
+        h, w = src[0].shape[:2]
+        # Multiples of 8, and at least 128 px: the correlation pyramid needs 16 px feature maps at 1/8 scale.
+        ph, pw = max(128 - h, (-h) % 8), max(128 - w, (-w) % 8)
+        pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
+
+        def to_t(ims):
+            t = torch.from_numpy(np.stack(ims)).to(self.device).permute(0, 3, 1, 2).float()
+            t = t / 127.5 - 1.0  # [0, 255] -> [-1, 1], what torchvision's OpticalFlow preset does
+            return F.pad(t, pad, mode="replicate") if (ph or pw) else t
+
+        out = []
+        bs = max(1, self.params.batch_size)
+        with torch.inference_mode():
+            for i in range(0, len(src), bs):
+                a, b = to_t(src[i:i + bs]), to_t(dst[i:i + bs])
+                flow = self.model(a, b, num_flow_updates=self.params.num_flow_updates)[-1]
+                flow = flow[:, :, pad[2]:pad[2] + h, pad[0]:pad[0] + w]
+                out.extend(f.permute(1, 2, 0).float().cpu().numpy() for f in flow)
+        return out
+
+
+def make_flow_backend(name: str, **kw) -> FlowBackend:
+    """Build a flow backend: 'dis' (DISParams fields) or 'raft' (RAFTParams fields)."""
+    if name == "dis":
+        return DISFlow(DISParams(**kw))
+    if name == "raft":
+        return RAFTFlow(RAFTParams(**kw))
+    raise ValueError(f"optical_flow.backend must be 'dis' or 'raft', got {name!r}")

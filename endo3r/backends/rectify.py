@@ -1,0 +1,249 @@
+"""Stereo rectification at the working resolution (OpenCV `stereoRectify` + `initUndistortRectifyMap` + `remap`).
+
+Accuracy choice: the rectification maps are computed directly at the working resolution from the calibration's
+intrinsics scaled to that resolution (lens distortion lives in normalised coordinates, so scaling `K` is exact).
+Raw images of another size are first resized to the working size with area averaging (anti-aliased) and then
+remapped once. Rectifying at native resolution and resizing afterwards gives the same geometry at a few times the
+cost; remapping a large image straight into a small grid aliases.
+
+Pixel-centre convention (OpenCV `resize`): a pixel coordinate x at one resolution maps to (x + 0.5) * s - 0.5
+at a resolution s times larger, so the principal point scales as cx' = (cx + 0.5) * s - 0.5.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from endo3r.data.schema import StereoCalibration
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RectifyParams", "Rectifier", "scale_intrinsics"]
+
+
+@dataclass
+class RectifyParams:
+    """Parameters of the rectification stage."""
+
+    width: int = 320
+    """Working width in pixels of the rectified output."""
+    height: int = 256
+    """Working height in pixels of the rectified output."""
+    alpha: float = 0.0
+    """`cv2.stereoRectify` free scaling: 0 keeps only valid pixels, 1 keeps every source pixel, -1 OpenCV default."""
+    zero_disparity: bool = True
+    """Use CALIB_ZERO_DISPARITY so both rectified views share the principal point (disparity = x_l - x_r)."""
+
+
+def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
+    """Rescale a pinhole intrinsics matrix from one image size to another.
+
+    Args:
+        K: (3, 3) intrinsics at `src_size`.
+        src_size: (W, H) the intrinsics belong to.
+        dst_size: (W, H) of the resized image.
+
+    Returns:
+        (3, 3) float64 intrinsics at `dst_size` (pixel-centre convention of `cv2.resize`).
+    """
+    sx = dst_size[0] / src_size[0]
+    sy = dst_size[1] / src_size[1]
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be (3, 3), got {K.shape}")
+    out = K.copy()
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def _resize(img: np.ndarray, size: tuple[int, int], interpolation: int = cv2.INTER_AREA) -> np.ndarray:
+    if (img.shape[1], img.shape[0]) == tuple(size):
+        return img
+    return cv2.resize(img, size, interpolation=interpolation)
+
+
+class Rectifier:
+    """Rectifies the stereo pairs of one sequence; built once per sequence (the maps are precomputed).
+
+    Attributes:
+        size: (W, H) working size of the rectified output.
+        K_rect: (3, 3) intrinsics of the rectified left (and right) view at `size`.
+        baseline_mm: distance between the rectified camera centres, mm (disparity d gives depth f * B / d).
+        R1: (3, 3) rotation carrying raw-left-camera points into the rectified left frame (X_rect = R1 @ X_raw).
+        valid_left: (H, W) bool, rectified left pixels that sample inside the raw image.
+        valid_right: (H, W) bool, same for the right view.
+    """
+
+    def __init__(self, calib: StereoCalibration, params: RectifyParams | None = None):
+        """Compute the rectification of a raw stereo calibration at the working resolution.
+
+        Args:
+            calib: raw stereo calibration (X_r = R X_l + T, mm) at `calib.image_size`.
+            params: working size, alpha and flags.
+        """
+        p = params or RectifyParams()
+        self.params = p
+        self.size = (int(p.width), int(p.height))
+        self.native_size = (int(calib.image_size[0]), int(calib.image_size[1]))
+        self.identity = False
+        K1 = scale_intrinsics(calib.K_left, self.native_size, self.size)
+        K2 = scale_intrinsics(calib.K_right, self.native_size, self.size)
+        D1 = np.asarray(calib.dist_left, dtype=np.float64).ravel()
+        D2 = np.asarray(calib.dist_right, dtype=np.float64).ravel()
+        R = np.asarray(calib.R, dtype=np.float64).reshape(3, 3)
+        T = np.asarray(calib.T, dtype=np.float64).reshape(3, 1)
+        flags = cv2.CALIB_ZERO_DISPARITY if p.zero_disparity else 0
+        R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
+            K1, D1, K2, D2, self.size, R, T, flags=flags, alpha=p.alpha
+        )
+        if abs(P2[1, 3]) > abs(P2[0, 3]):
+            raise ValueError(
+                "Rectifier: the stereo rig is vertical (the baseline is mostly along y); only horizontal rigs are "
+                f"supported (T = {T.ravel().tolist()} mm)"
+            )
+        self.R1 = R1
+        self.R2 = R2
+        self.P1 = P1
+        self.P2 = P2
+        self.K_rect = P1[:3, :3].copy()
+        # P2[0, 3] = -f * B for the rectified pair (the right camera sits at +B along the rectified x axis).
+        self.baseline_mm = float(abs(P2[0, 3]) / P2[0, 0])
+        self._K_left_raw = K1
+        self._dist_left = D1
+        self._map_l = cv2.initUndistortRectifyMap(K1, D1, R1, P1, self.size, cv2.CV_32FC1)
+        self._map_r = cv2.initUndistortRectifyMap(K2, D2, R2, P2, self.size, cv2.CV_32FC1)
+        self.valid_left = self._inside(self._map_l)
+        self.valid_right = self._inside(self._map_r)
+        # Fixed-point maps remap about twice as fast as float maps with identical bilinear weights (1/32 px).
+        self._fmap_l = cv2.convertMaps(*self._map_l, cv2.CV_16SC2)
+        self._fmap_r = cv2.convertMaps(*self._map_r, cv2.CV_16SC2)
+        log.debug("Rectifier: size %s, baseline %.3f mm, K_rect %s", self.size, self.baseline_mm, self.K_rect.tolist())
+
+    @classmethod
+    def already_rectified(
+        cls, K: np.ndarray, baseline_mm: float, native_size: tuple[int, int], params: RectifyParams | None = None
+    ) -> Rectifier:
+        """Rectifier for data that is already rectified: only resizes to the working size.
+
+        Args:
+            K: (3, 3) intrinsics of the rectified left view at `native_size`.
+            baseline_mm: baseline of the rectified pair, mm.
+            native_size: (W, H) of the input images.
+            params: working size (alpha and flags are ignored).
+        """
+        if not baseline_mm or baseline_mm <= 0:
+            raise ValueError(f"Rectifier.already_rectified: baseline_mm must be > 0, got {baseline_mm}")
+        self = cls.__new__(cls)
+        p = params or RectifyParams()
+        self.params = p
+        self.size = (int(p.width), int(p.height))
+        self.native_size = (int(native_size[0]), int(native_size[1]))
+        self.identity = True
+        self.K_rect = scale_intrinsics(K, self.native_size, self.size)
+        self._K_left_raw = self.K_rect
+        self._dist_left = np.zeros(5)
+        self.baseline_mm = float(baseline_mm)
+        self.R1 = np.eye(3)
+        self.R2 = np.eye(3)
+        self.P1 = np.hstack([self.K_rect, np.zeros((3, 1))])
+        self.P2 = self.P1.copy()
+        self.P2[0, 3] = -self.K_rect[0, 0] * self.baseline_mm
+        self.valid_left = np.ones(self.size[::-1], dtype=bool)
+        self.valid_right = self.valid_left
+        return self
+
+    def _inside(self, maps: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        mx, my = maps
+        w, h = self.size
+        return (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+
+    def _check_image(self, img: np.ndarray, name: str) -> None:
+        if img.ndim not in (2, 3) or img.dtype != np.uint8:
+            raise ValueError(f"Rectifier: {name} must be uint8 (H, W[, 3]), got {img.dtype} {img.shape}")
+        got = (img.shape[1], img.shape[0])
+        if got != self.native_size:
+            raise ValueError(
+                f"Rectifier: {name} is {got[0]}x{got[1]}, the calibration is for "
+                f"{self.native_size[0]}x{self.native_size[1]}"
+            )
+
+    def rectify_image(self, img: np.ndarray, side: str = "left") -> np.ndarray:
+        """Rectify one raw view.
+
+        Args:
+            img: (H, W, 3) or (H, W) uint8 raw image at the calibration's native size.
+            side: "left" or "right".
+
+        Returns:
+            (h, w[, 3]) uint8 rectified image at the working size; pixels outside the raw image are 0.
+        """
+        if side not in ("left", "right"):
+            raise ValueError(f"Rectifier.rectify_image: side must be 'left' or 'right', got {side!r}")
+        self._check_image(img, side)
+        small = _resize(img, self.size)
+        if self.identity:
+            return np.ascontiguousarray(small)
+        m = self._fmap_l if side == "left" else self._fmap_r
+        return cv2.remap(small, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def rectify_pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rectify a raw stereo pair.
+
+        Args:
+            left: (H, W, 3) uint8 RGB raw left image at the native size.
+            right: (H, W, 3) uint8 RGB raw right image at the native size.
+
+        Returns:
+            (left_r, right_r), each (h, w, 3) uint8 at the working size.
+        """
+        return self.rectify_image(left, "left"), self.rectify_image(right, "right")
+
+    def rectify_depth(
+        self, depth_raw: np.ndarray, K_raw: np.ndarray | None = None, dist_raw: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Move a z-depth map of the raw left view into the rectified left frame (for ground-truth comparison).
+
+        For each rectified pixel u the raw pixel it samples is found through the rectification map (nearest
+        neighbour, so depth never blends across edges); the raw depth there places the 3D point on the rectified
+        ray of u, and its z in the rectified frame is returned. Invalid raw depth (<= 0 or non-finite) stays 0.
+
+        Args:
+            depth_raw: (H, W) z-depth in mm on the raw left grid (any resolution; `K_raw` belongs to it).
+            K_raw: (3, 3) intrinsics of `depth_raw`'s grid; default: the calibration's left K scaled to it.
+            dist_raw: distortion of the raw left view; default: the calibration's.
+
+        Returns:
+            (h, w) float32 z-depth in the rectified left frame at the working size, 0 where unknown.
+        """
+        depth_raw = np.asarray(depth_raw, dtype=np.float32)
+        if depth_raw.ndim != 2:
+            raise ValueError(f"Rectifier.rectify_depth: depth must be (H, W), got {depth_raw.shape}")
+        grid = (depth_raw.shape[1], depth_raw.shape[0])
+        if K_raw is None:
+            K_raw = scale_intrinsics(self._K_left_raw, self.size, grid)
+        D = self._dist_left if dist_raw is None else np.asarray(dist_raw, dtype=np.float64).ravel()
+        mx, my = cv2.initUndistortRectifyMap(np.asarray(K_raw, np.float64), D, self.R1, self.P1, self.size,
+                                             cv2.CV_32FC1)
+        xi = np.rint(mx).astype(np.int64)
+        yi = np.rint(my).astype(np.int64)
+        inside = (xi >= 0) & (xi < grid[0]) & (yi >= 0) & (yi < grid[1])
+        z_raw = np.zeros(self.size[::-1], dtype=np.float64)
+        z_raw[inside] = depth_raw[yi[inside], xi[inside]]
+        z_raw[~np.isfinite(z_raw) | (z_raw <= 0)] = 0.0
+        # Rectified ray of each pixel (z = 1 in the rectified frame) seen from the raw camera: r = R1^T K^-1 u.
+        w, h = self.size
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        Kinv = np.linalg.inv(self.K_rect)
+        rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T
+        r_z = rays @ self.R1[:, 2]  # z component of R1^T r: the raw-frame z of the ray with rectified z = 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z_rect = np.where((z_raw > 0) & (r_z > 1e-9), z_raw / r_z, 0.0)
+        return z_rect.astype(np.float32)

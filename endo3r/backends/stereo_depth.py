@@ -1,0 +1,308 @@
+"""Stereo depth from a rectified pair: OpenCV SGBM (default, no weights) or a TorchScript stereo network.
+
+Both backends take rectified RGB uint8 views (left, right) and the rectified focal length and baseline, and
+return a `StereoResult` with disparity (px), metric depth = f * B / disparity (mm) and a validity mask.
+
+TorchScript contract (for exported StereoAnything, RAFT-Stereo, ...): the scripted module's `forward(left, right)`
+takes two float32 tensors (1, 3, H, W), RGB in [0, 1], with H and W multiples of `pad_multiple` (the backend pads
+with edge replication and crops the result), and returns the left-view disparity in pixels, positive, as
+(1, 1, H, W), (1, H, W) or (H, W). A tuple/list output uses its last element (the finest iteration).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from endo3r.backends import require_weights_file
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SGBMParams", "StereoResult", "SGBMStereo", "TorchScriptStereo", "make_stereo_backend",
+           "textbook_sgbm", "disparity_to_depth"]
+
+_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
+          "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+
+
+@dataclass
+class StereoResult:
+    """Output of a stereo backend for one rectified pair, all (H, W) on the rectified left grid."""
+
+    disparity: np.ndarray
+    """float32 left-view disparity in px (x_left - x_right), 0 where invalid."""
+    depth_mm: np.ndarray
+    """float32 z-depth in mm, 0 where invalid."""
+    valid: np.ndarray
+    """bool, pixels with a trusted depth."""
+
+
+@dataclass
+class SGBMParams:
+    """Parameters of the OpenCV semi-global block matcher and its filtering."""
+
+    num_disparities: int = 64
+    """Disparity search range in px (multiple of 16); must exceed f * B / z_min at the working resolution."""
+    min_disparity: int = 0
+    """Smallest disparity searched, px."""
+    block_size: int = 5
+    """Matching block side (odd, 3..11)."""
+    p1_per_pixel: float = 8.0
+    """Smoothness penalty P1 = p1_per_pixel * channels * block_size^2 (small disparity changes)."""
+    p2_per_pixel: float = 48.0
+    """Smoothness penalty P2 = p2_per_pixel * channels * block_size^2 (jumps); tissue is smooth, so above textbook."""
+    uniqueness_ratio: int = 10
+    """Best cost must beat the second best by this many percent."""
+    pre_filter_cap: int = 31
+    """Clip of the x-derivative prefilter."""
+    speckle_window: int = 100
+    """Largest connected region (px) of similar disparity treated as a speckle and removed; 0 disables."""
+    speckle_range: int = 2
+    """Disparity variation (px) inside one connected component of the speckle filter."""
+    mode: str = "sgbm_3way"
+    """OpenCV mode: sgbm (5 paths), sgbm_3way (fast), hh (8 paths), hh4."""
+    lr_check: str = "flip"
+    """Left-right consistency: 'flip' (match mirrored images for the right disparity), 'internal'
+    (OpenCV disp12MaxDiff from the same cost volume) or 'none'."""
+    lr_max_diff: float = 1.0
+    """Largest |d_left(x) - d_right(x - d_left(x))| in px for a consistent pixel."""
+    median_ksize: int = 3
+    """Median filter of the valid disparity (odd, 0/1 disables); removes isolated outliers."""
+    min_depth_mm: float = 1.0
+    """Depths below this are invalid."""
+    max_depth_mm: float = 300.0
+    """Depths above this are invalid (far pixels have too little disparity to be trusted)."""
+    grayscale: bool = True
+    """Match on the grey image instead of RGB (a third faster; same accuracy on the synthetic tissue)."""
+    clahe_clip: float = 2.0
+    """CLAHE contrast limit applied to both views before matching (lifts faint tissue texture); 0 disables."""
+    clahe_tile: int = 8
+    """CLAHE tiles per image side."""
+    pad_border: bool = True
+    """Pad the left border by the disparity range so the image's first columns get disparities too."""
+
+
+def disparity_to_depth(disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray,
+                       min_depth_mm: float, max_depth_mm: float) -> StereoResult:
+    """Convert a disparity map to depth with range checks.
+
+    Args:
+        disparity: (H, W) float disparity, px.
+        focal_px: rectified focal length at the disparity's resolution.
+        baseline_mm: rectified baseline.
+        valid: (H, W) bool pre-validity (e.g. consistency checks).
+        min_depth_mm: smallest valid depth.
+        max_depth_mm: largest valid depth.
+
+    Returns:
+        StereoResult with invalid pixels zeroed.
+    """
+    if focal_px <= 0 or baseline_mm <= 0:
+        raise ValueError(f"stereo: focal_px and baseline_mm must be > 0, got {focal_px}, {baseline_mm}")
+    disparity = np.asarray(disparity, np.float32)
+    valid = valid & np.isfinite(disparity) & (disparity > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(valid, focal_px * baseline_mm / np.where(valid, disparity, 1.0), 0.0)
+    valid &= (depth >= min_depth_mm) & (depth <= max_depth_mm)
+    return StereoResult(np.where(valid, disparity, 0).astype(np.float32), np.where(valid, depth, 0).astype(np.float32),
+                        valid)
+
+
+class SGBMStereo:
+    """OpenCV StereoSGBM with a mirrored-image left-right check, speckle filtering and a validity mask."""
+
+    name = "sgbm"
+
+    def __init__(self, params: SGBMParams | None = None):
+        p = params or SGBMParams()
+        if p.num_disparities <= 0 or p.num_disparities % 16:
+            raise ValueError(f"stereo_depth.sgbm.num_disparities must be a positive multiple of 16, got "
+                             f"{p.num_disparities}")
+        if p.block_size % 2 == 0 or not 1 <= p.block_size <= 11:
+            raise ValueError(f"stereo_depth.sgbm.block_size must be odd in 1..11, got {p.block_size}")
+        if p.mode not in _MODES:
+            raise ValueError(f"stereo_depth.sgbm.mode must be one of {sorted(_MODES)}, got {p.mode!r}")
+        if p.lr_check not in ("flip", "internal", "none"):
+            raise ValueError(f"stereo_depth.sgbm.lr_check must be 'flip', 'internal' or 'none', got {p.lr_check!r}")
+        self.params = p
+        t = int(p.clahe_tile)
+        self._clahe = cv2.createCLAHE(float(p.clahe_clip), (t, t)) if p.clahe_clip > 0 else None
+        ch = 1 if p.grayscale else 3
+        area = ch * p.block_size**2
+        self._matcher = cv2.StereoSGBM_create(
+            minDisparity=p.min_disparity, numDisparities=p.num_disparities, blockSize=p.block_size,
+            P1=int(p.p1_per_pixel * area), P2=int(p.p2_per_pixel * area),
+            disp12MaxDiff=int(np.ceil(p.lr_max_diff)) if p.lr_check == "internal" else -1,
+            preFilterCap=p.pre_filter_cap, uniquenessRatio=p.uniqueness_ratio,
+            speckleWindowSize=p.speckle_window, speckleRange=p.speckle_range, mode=_MODES[p.mode])
+
+    def _prep(self, img: np.ndarray) -> np.ndarray:
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"stereo_depth: images must be RGB uint8 (H, W, 3), got {img.dtype} {img.shape}")
+        if self.params.grayscale:
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        if self._clahe is None:
+            return img
+        if img.ndim == 2:
+            return self._clahe.apply(img)
+        return np.dstack([self._clahe.apply(np.ascontiguousarray(img[..., c])) for c in range(3)])
+
+    def _compute(self, ref: np.ndarray, other: np.ndarray) -> np.ndarray:
+        # OpenCV leaves the first min+num disparities columns of the reference empty; padding both views on the
+        # left lets those columns be matched wherever their partner is inside the other image.
+        pad = self.params.num_disparities + max(self.params.min_disparity, 0) if self.params.pad_border else 0
+        if pad:
+            ref = cv2.copyMakeBorder(ref, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            other = cv2.copyMakeBorder(other, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        return self._matcher.compute(ref, other)[:, pad:]
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Left disparity (px, float32) and its validity before depth range checks, both (H, W)."""
+        p = self.params
+        L, R = self._prep(left), self._prep(right)
+        if L.shape != R.shape:
+            raise ValueError(f"stereo_depth: left {L.shape} and right {R.shape} differ in size")
+        raw = self._compute(L, R)
+        disp = raw.astype(np.float32) / 16.0
+        valid = raw >= p.min_disparity * 16  # SGBM marks unmatched / speckle pixels below minDisparity
+        if p.lr_check == "flip":
+            # Right-view disparity: matching the mirrored pair makes the right image the reference view.
+            raw_r = self._compute(np.ascontiguousarray(R[:, ::-1]), np.ascontiguousarray(L[:, ::-1]))[:, ::-1]
+            disp_r = raw_r.astype(np.float32) / 16.0
+            valid_r = raw_r >= p.min_disparity * 16
+            h, w = disp.shape
+            xs = np.arange(w, dtype=np.float32)[None, :] - disp
+            xr = np.rint(xs).astype(np.int64)
+            inside = valid & (xr >= 0) & (xr < w)
+            rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+            xr_c = np.clip(xr, 0, w - 1)
+            d_r = disp_r[rows, xr_c]
+            ok_r = valid_r[rows, xr_c]
+            valid = inside & ok_r & (np.abs(disp - d_r) <= p.lr_max_diff)
+        if p.median_ksize and p.median_ksize > 1:
+            # Median over valid pixels only would need a masked filter; filtering the zeroed map and re-masking
+            # keeps edges of the valid region from shrinking while removing isolated spikes.
+            filt = cv2.medianBlur(np.where(valid, disp, 0).astype(np.float32), p.median_ksize)
+            spike = np.abs(filt - disp) > 1.0
+            valid &= ~spike | (filt == 0)
+        return np.where(valid, disp, 0).astype(np.float32), valid
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float,
+                 mask: np.ndarray | None = None) -> StereoResult:
+        """Depth of the rectified left view.
+
+        Args:
+            left: (H, W, 3) uint8 RGB rectified left image.
+            right: (H, W, 3) uint8 RGB rectified right image.
+            focal_px: rectified focal length (px) at this resolution.
+            baseline_mm: rectified baseline (mm).
+            mask: optional (H, W) bool of pixels allowed to be valid (e.g. the rectified image's valid area).
+
+        Returns:
+            StereoResult on the left grid.
+        """
+        disp, valid = self.disparity(left, right)
+        if mask is not None:
+            valid &= mask
+        p = self.params
+        return disparity_to_depth(disp, focal_px, baseline_mm, valid, p.min_depth_mm, p.max_depth_mm)
+
+
+def textbook_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int = 64, block_size: int = 5) -> np.ndarray:
+    """Plain OpenCV SGBM with the documented textbook parameters (the comparison baseline of the tests).
+
+    P1 = 8 * 3 * bs^2, P2 = 32 * 3 * bs^2, disp12MaxDiff 1, uniquenessRatio 10, speckle 100 / 32 (the OpenCV
+    stereo_match sample), on RGB input.
+
+    Returns:
+        (H, W) float32 disparity in px, <= 0 where OpenCV found none.
+    """
+    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block_size,
+                              P1=8 * 3 * block_size**2, P2=32 * 3 * block_size**2, disp12MaxDiff=1,
+                              uniquenessRatio=10, speckleWindowSize=100, speckleRange=32)
+    return m.compute(left, right).astype(np.float32) / 16.0
+
+
+@dataclass
+class TorchScriptStereoParams:
+    """Parameters of the TorchScript stereo backend."""
+
+    weights: str = ""
+    """Path of the scripted/traced model file (torch.jit.save output)."""
+    device: str = "cpu"
+    """Torch device the model runs on (runtime knob, not part of the cache key)."""
+    pad_multiple: int = 32
+    """Input H and W are padded up to a multiple of this (8 for RAFT-Stereo, 32 for most others)."""
+    min_depth_mm: float = 1.0
+    """Depths below this are invalid."""
+    max_depth_mm: float = 300.0
+    """Depths above this are invalid."""
+
+
+class TorchScriptStereo:
+    """A learned stereo network loaded from a TorchScript file (see the module docstring for the contract)."""
+
+    name = "torchscript"
+    SOURCE = ("export a stereo network with torch.jit.script/trace + torch.jit.save (e.g. StereoAnything from "
+              "XiandaGuo/OpenStereo, RAFT-Stereo) and set stereo_depth.torchscript.weights to the file")
+
+    def __init__(self, params: TorchScriptStereoParams):
+        import torch
+
+        path = require_weights_file(params.weights or "<unset>", "TorchScript stereo model", self.SOURCE)
+        self.params = params
+        self.device = torch.device(params.device)
+        try:
+            self.model = torch.jit.load(str(path), map_location=self.device).eval()
+        except RuntimeError as e:
+            raise ValueError(f"stereo_depth.torchscript: '{path}' is not a TorchScript file ({e})") from e
+        self.weights_path = Path(path)
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(H, W) float32 left disparity in px from the network."""
+        import torch
+        import torch.nn.functional as F
+
+        if left.shape != right.shape or left.ndim != 3 or left.dtype != np.uint8:
+            raise ValueError(f"stereo_depth: need two RGB uint8 images of equal size, got {left.shape} {right.shape}")
+        h, w = left.shape[:2]
+        m = self.params.pad_multiple
+        ph, pw = (-h) % m, (-w) % m
+
+        def to_t(img):
+            t = torch.from_numpy(np.ascontiguousarray(img)).to(self.device).permute(2, 0, 1)[None].float() / 255.0
+            return F.pad(t, (0, pw, 0, ph), mode="replicate") if (ph or pw) else t
+
+        with torch.inference_mode():
+            out = self.model(to_t(left), to_t(right))
+        if isinstance(out, (list, tuple)):
+            out = out[-1]
+        if out.dim() == 4:
+            out = out[:, 0]
+        if out.dim() == 3:
+            out = out[0]
+        if out.shape != (h + ph, w + pw):
+            raise ValueError(f"stereo_depth.torchscript: model returned shape {tuple(out.shape)}, expected disparity "
+                             f"of the padded input {(h + ph, w + pw)} as (1,1,H,W), (1,H,W) or (H,W)")
+        return out[:h, :w].float().cpu().numpy()
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float,
+                 mask: np.ndarray | None = None) -> StereoResult:
+        """Same interface as `SGBMStereo.__call__`."""
+        disp = self.disparity(left, right)
+        valid = np.ones(disp.shape, bool) if mask is None else mask.copy()
+        p = self.params
+        return disparity_to_depth(disp, focal_px, baseline_mm, valid, p.min_depth_mm, p.max_depth_mm)
+
+
+def make_stereo_backend(name: str, **kw) -> SGBMStereo | TorchScriptStereo:
+    """Build a stereo backend by name ('sgbm' or 'torchscript'); keyword arguments are its params' fields."""
+    if name == "sgbm":
+        return SGBMStereo(SGBMParams(**kw))
+    if name == "torchscript":
+        return TorchScriptStereo(TorchScriptStereoParams(**kw))
+    raise ValueError(f"stereo_depth.backend must be 'sgbm' or 'torchscript', got {name!r}")

@@ -1,0 +1,68 @@
+"""Depth and trajectory metrics (DESIGN §8): the standard monocular-depth set and Sim(3)-aligned ATE."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from endo3r.geometry.align import umeyama_sim3
+
+
+def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
+    """AbsRel, SqRel, RMSE, RMSE log and delta < 1.25^k (k = 1, 2, 3) over valid pixels.
+
+    Args:
+        pred: (...) predicted depth, already aligned to the ground truth's scale.
+        gt: (...) ground-truth depth, same shape; pixels <= 0 are unknown.
+        valid: optional (...) bool mask ANDed with gt > 0 and finite pred > 0.
+
+    Returns:
+        The metrics; NaN for every metric when no pixel is valid.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if pred.shape != gt.shape:
+        raise ValueError(f"pred {pred.shape} and gt {gt.shape} must have the same shape")
+    mask = (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if valid is not None:
+        mask &= np.asarray(valid, dtype=bool)
+    names = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+    if not mask.any():
+        return dict.fromkeys(names, float("nan"))
+    p, g = pred[mask], gt[mask]
+    ratio = np.maximum(p / g, g / p)
+    values = (
+        np.mean(np.abs(p - g) / g),
+        np.mean((p - g) ** 2 / g),
+        np.sqrt(np.mean((p - g) ** 2)),
+        np.sqrt(np.mean((np.log(p) - np.log(g)) ** 2)),
+        *(np.mean(ratio < 1.25**k) for k in (1, 2, 3)),
+    )
+    return {n: float(v) for n, v in zip(names, values)}
+
+
+def median_scale(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Scale s = median(gt) / median(pred) over pixels valid in both (the released Endo3R protocol, per sequence)."""
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    mask = (gt > 0) & np.isfinite(pred) & (pred > 0)
+    if not mask.any():
+        raise ValueError("median_scale: no pixel is valid in both the prediction and the ground truth")
+    return float(np.median(gt[mask]) / np.median(pred[mask]))
+
+
+def ate_rmse(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, with_scale: bool = True) -> float:
+    """Absolute trajectory error (RMSE of camera centres, GT units) after Sim(3) (or SE(3)) Umeyama alignment.
+
+    Args:
+        T_wc_pred: (N, 4, 4) estimated camera-to-world.
+        T_wc_gt: (N, 4, 4) ground truth camera-to-world.
+        with_scale: align with a scale (monocular predictions have an arbitrary one).
+    """
+    src = torch.as_tensor(np.asarray(T_wc_pred)[:, :3, 3], dtype=torch.float64)
+    dst = torch.as_tensor(np.asarray(T_wc_gt)[:, :3, 3], dtype=torch.float64)
+    if src.shape != dst.shape:
+        raise ValueError(f"trajectories differ in length: {src.shape[0]} vs {dst.shape[0]}")
+    s, R, t = umeyama_sim3(src, dst, with_scale=with_scale)
+    aligned = s * src @ R.T + t
+    return float(torch.sqrt(torch.mean(torch.sum((aligned - dst) ** 2, dim=-1))))
