@@ -1,0 +1,136 @@
+"""Command line: `python -m pipeline prepare|status [key=value ...] [flags]`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shlex
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from pipeline.config import compose
+from pipeline.runner import RunOptions, prepare, summary
+from pipeline.status import collect_status, format_table
+
+log = logging.getLogger(__name__)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """`I/N` -> (I, N), with 0 <= I < N."""
+    try:
+        i_s, n_s = text.split("/")
+        i, n = int(i_s), int(n_s)
+    except ValueError:
+        raise ValueError(f"--shard {text!r}: expected I/N, e.g. 0/4") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"--shard {text!r}: expected 0 <= I < N")
+    return i, n
+
+
+def shard_from_env(env: Mapping[str, str]) -> tuple[int, int] | None:
+    """The shard of a SLURM array task (SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN of SLURM_ARRAY_TASK_COUNT).
+
+    Assumes a contiguous array (`--array=0-N` or `1-N`, no step). None outside an array.
+    """
+    if "SLURM_ARRAY_TASK_ID" not in env:
+        return None
+    try:
+        tid = int(env["SLURM_ARRAY_TASK_ID"])
+        count = int(env["SLURM_ARRAY_TASK_COUNT"])
+        first = int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"SLURM array variables are incomplete or not integers ({e!r})") from e
+    return parse_shard(f"{tid - first}/{count}")
+
+
+def resume_command(argv: list[str]) -> str:
+    """The command that resumes: the original one without --force / --from, which would discard finished units
+    (the forced stages' old outputs are already gone, so a plain rerun recomputes them)."""
+    kept, skip_next = [], False
+    for a in argv:
+        if skip_next:
+            skip_next = False
+            continue
+        if a == "--force" or a.startswith("--from="):
+            continue
+        if a == "--from":
+            skip_next = True
+            continue
+        kept.append(a)
+    exe = sys.executable
+    try:
+        rel = os.path.relpath(exe)
+        if not rel.startswith(".."):
+            exe = rel
+    except ValueError:
+        pass
+    return shlex.join([exe, "-m", "pipeline", *kept])
+
+
+def _parser(command: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command])
+    p.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. mix=synthetic workers=2")
+    p.add_argument("--config-dir", default="configs", help="folder holding prepare.yaml (default: configs)")
+    if command == "prepare":
+        p.add_argument("--only", help="comma-separated stages to run (others are only read)")
+        p.add_argument("--from", dest="from_", help="run this stage and everything downstream of it, recomputing them")
+        p.add_argument("--force", action="store_true", help="recompute the selected stages even if cached")
+        p.add_argument("--dry-run", action="store_true", help="print what would run; write nothing")
+        p.add_argument("--verify", action="store_true", help="rehash recorded files instead of checking sizes only")
+        p.add_argument("--workers", type=int, help="processes per stage (overrides workers=)")
+        p.add_argument("--shard", help="I/N: run units whose index %% N == I (default: SLURM array variables)")
+    return p
+
+
+COMMANDS = {
+    "prepare": "Run every data-preparation stage the mix needs (cached, resumable).",
+    "status": "Dataset x stage table: cached / partial k/n / stale / missing.",
+}
+USAGE = "usage: python -m pipeline {prepare,status} [key=value ...] [flags]   (-h after a command for its flags)"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 1 something failed, 2 bad config or arguments)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        print(USAGE, file=sys.stderr)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    args = _parser(argv[0]).parse_intermixed_args(argv[1:])
+    args.command = argv[0]
+    root = logging.getLogger()
+    if not root.handlers:  # leave handlers a host (pytest, a notebook) installed alone
+        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
+    elif root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
+    try:
+        cfg = compose(Path(args.config_dir), args.overrides)
+        if args.command == "status":
+            print(format_table(collect_status(cfg)))
+            print(f"cache: {cfg.cache_root}")
+            return 0
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        shard = parse_shard(args.shard) if args.shard else shard_from_env(os.environ)
+        opts = RunOptions(
+            only=args.only.split(",") if args.only else None,
+            from_=args.from_,
+            force=args.force,
+            dry_run=args.dry_run,
+            verify=args.verify,
+            shard=shard,
+            workers=args.workers,
+            resume_cmd=resume_command(argv),
+        )
+        if shard is not None:
+            log.info("shard %d/%d", *shard)
+        result = prepare(cfg, opts)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for line in summary(result, opts.resume_cmd):
+        print(line)
+    if args.dry_run:
+        print("dry run: nothing was written")
+    return 0 if result.ok else 1

@@ -1,0 +1,312 @@
+"""Config composition for `python -m pipeline`: prepare.yaml + mix + datasets + stages + `key=value` overrides.
+
+Files (all optional except prepare.yaml, the mix and each dataset of the mix)::
+
+    configs/prepare.yaml          registry, cache_root, mix, workers, progress
+    configs/mixes/<mix>.yaml      datasets: [{name, weight}], params: {stage: {...}} (other keys: training's)
+    configs/datasets/<id>.yaml    name, source (opaque, for make_source), stages, params: {stage: {...}}
+    configs/stages/<stage>.yaml   params: (validated by the spec's Params), runtime: (by its Runtime)
+
+Param precedence, lowest first: Params defaults < stage yaml < dataset yaml < mix < command line
+(`stages.<stage>.params.<field>=v`). Runtime: Runtime defaults < stage yaml < command line. Every layer is
+checked against its dataclass, so a misspelt key fails at once with the list of valid keys and the file it is in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from pipeline.graph import stage_order
+from pipeline.stage import Registry, StageSpec, load_registry
+
+
+@dataclass
+class PrepareFile:
+    """Schema of configs/prepare.yaml (all runtime settings; none enters a cache key)."""
+
+    registry: str = "stages"
+    """Python module exposing STAGES and make_source."""
+    cache_root: str = "cache"
+    """Where outputs go (relative paths are relative to the working directory)."""
+    mix: str = "synthetic"
+    """configs/mixes/<mix>.yaml picks the datasets to prepare."""
+    workers: int = 1
+    """Processes per stage; 1 runs units in this process."""
+    progress: bool = True
+    """Show a tqdm bar per stage."""
+
+
+@dataclass
+class DatasetFile:
+    """Schema of configs/datasets/<id>.yaml."""
+
+    name: str = ""
+    """Dataset id; must equal the file name."""
+    source: dict[str, Any] = field(default_factory=dict)
+    """Opaque to the engine; handed to make_source."""
+    stages: list[str] = field(default_factory=list)
+    """Stages this dataset needs; order comes from their inputs."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Per-dataset stage-param overrides: {stage: {field: value}}."""
+
+
+@dataclass
+class StageFile:
+    """Schema of configs/stages/<stage>.yaml."""
+
+    params: dict[str, Any] = field(default_factory=dict)
+    """Defaults of the stage's keyed Params."""
+    runtime: dict[str, Any] = field(default_factory=dict)
+    """Defaults of the stage's Runtime knobs."""
+
+
+@dataclass
+class DatasetConfig:
+    """One dataset, fully resolved."""
+
+    name: str
+    """Dataset id."""
+    weight: float
+    """Its weight in the mix (unused by the engine)."""
+    source: dict[str, Any]
+    """Resolved `source:` mapping for make_source."""
+    stages: list[str]
+    """Its stages in topological order."""
+    params: dict[str, Any]
+    """Stage name -> resolved Params instance."""
+
+
+@dataclass
+class PrepareConfig:
+    """Everything `prepare` and `status` need."""
+
+    registry: Registry
+    """Stages and the source factory."""
+    cache_root: Path
+    """Absolute cache root."""
+    mix: str
+    """Mix name."""
+    workers: int
+    """Processes per stage."""
+    progress: bool
+    """Show progress bars."""
+    datasets: dict[str, DatasetConfig]
+    """Dataset name -> config, in mix order."""
+    runtime: dict[str, Any]
+    """Stage name -> resolved Runtime instance."""
+    config_dir: Path
+    """The configs folder composed from."""
+
+
+def _dataclass_fields(schema: type) -> dict[str, Any]:
+    try:
+        hints = typing.get_type_hints(schema)
+    except Exception:  # noqa: BLE001 - annotations naming TYPE_CHECKING-only types: no nested checks then
+        hints = {}
+    return {f.name: hints.get(f.name) for f in dataclasses.fields(schema)}
+
+
+def check_keys(data: Mapping[str, Any], schema: type, where: str) -> None:
+    """Refuse keys `schema` (a dataclass, nested ones included) does not have, listing the valid ones.
+
+    Raises:
+        ValueError: naming `where`, the bad key and the valid keys.
+    """
+    valid = _dataclass_fields(schema)
+    for k, v in data.items():
+        if k not in valid:
+            raise ValueError(f"{where}: unknown key {k!r}; valid keys: {sorted(valid)}")
+        sub = valid[k]
+        if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
+            check_keys(v, sub, f"{where}.{k}")
+
+
+def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> Any:
+    """Merge layers (lowest precedence first) onto `schema`'s defaults; return a validated instance.
+
+    Args:
+        schema: a dataclass type.
+        layers: (where, mapping) pairs; `where` names the file or flag in error messages.
+
+    Raises:
+        ValueError: unknown key, wrong type or a missing mandatory value, naming the layer.
+    """
+    cfg = OmegaConf.structured(schema)
+    for where, layer in layers:
+        if not layer:
+            continue
+        check_keys(layer, schema, where)
+        try:
+            cfg = OmegaConf.merge(cfg, layer)
+        except OmegaConfBaseException as e:
+            raise ValueError(f"{where}: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+    try:
+        return OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:
+        raise ValueError(f"{schema.__name__}: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+
+
+def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[str, Any]:
+    if not path.is_file():
+        hint = ""
+        if options_dir is not None and options_dir.is_dir():
+            hint = f"; available: {sorted(p.stem for p in options_dir.glob('*.yaml'))}"
+        raise ValueError(f"{what}: {path} does not exist{hint}")
+    try:
+        data = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except OmegaConfBaseException as e:
+        raise ValueError(f"{path}: {getattr(e, 'msg', e)}") from e
+    except Exception as e:  # yaml.YAMLError and friends
+        raise ValueError(f"{path}: not valid YAML ({e})") from e
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def _parse_overrides(overrides: list[str]) -> dict[str, Any]:
+    for o in overrides:
+        if "=" not in o or o.startswith("="):
+            raise ValueError(f"command line: override {o!r} must look like key=value (e.g. mix=synthetic)")
+    try:
+        return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)), resolve=True) or {}
+    except OmegaConfBaseException as e:
+        raise ValueError(f"command line: cannot parse overrides {overrides}: {getattr(e, 'msg', e)}") from e
+
+
+def _as_mapping(value: Any, where: str) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ValueError(f"{where}: expected a mapping, got {type(value).__name__} ({value!r})")
+    return dict(value)
+
+
+def _read_mix(config_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict[str, Any]]:
+    path = config_dir / "mixes" / f"{mix}.yaml"
+    data = _load_yaml(path, f"config key 'mix={mix}'", config_dir / "mixes")
+    entries = data.get("datasets")
+    if not isinstance(entries, list) or not entries:
+        raise ValueError(f"{path}: 'datasets' must be a non-empty list of {{name, weight}}")
+    out = []
+    for i, e in enumerate(entries):
+        if not isinstance(e, Mapping) or not isinstance(e.get("name"), str):
+            raise ValueError(f"{path}: datasets[{i}] must be a mapping with a string 'name', got {e!r}")
+        out.append((e["name"], float(e.get("weight", 1.0))))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{path}: a dataset is listed twice in {names}")
+    return out, _as_mapping(data.get("params"), f"{path}: params")
+
+
+def compose(config_dir: Path | str, overrides: list[str] | None = None, registry: Any = None) -> PrepareConfig:
+    """Compose the prepare configuration.
+
+    Args:
+        config_dir: the configs folder (holding prepare.yaml).
+        overrides: `key=value` strings: `mix=synthetic`, `workers=2`, `stages.<s>.params.<f>=v`,
+            `stages.<s>.runtime.<f>=v`, `datasets.<d>.source.root=/x`.
+        registry: a Registry / module / module name; default: the `registry` config key, imported.
+
+    Raises:
+        ValueError: any config problem, naming the file or override and, for keys, the valid ones.
+    """
+    config_dir = Path(config_dir)
+    cli = _parse_overrides(list(overrides or []))
+    cli_stages = _as_mapping(cli.pop("stages", None), "command line: stages")
+    cli_datasets = _as_mapping(cli.pop("datasets", None), "command line: datasets")
+    top_valid = sorted([f.name for f in dataclasses.fields(PrepareFile)] + ["stages", "datasets"])
+    for k in cli:
+        if k not in top_valid:
+            raise ValueError(f"command line: unknown key {k!r}; valid keys: {top_valid}")
+    prepare_path = config_dir / "prepare.yaml"
+    prep: PrepareFile = build_typed(
+        PrepareFile, [(str(prepare_path), _load_yaml(prepare_path, "configs")), ("command line", cli)]
+    )
+    reg = load_registry(registry if registry is not None else prep.registry)
+    if prep.workers < 1:
+        raise ValueError(f"config key 'workers' must be >= 1, got {prep.workers}")
+
+    mix_entries, mix_params = _read_mix(config_dir, prep.mix)
+    mix_path = config_dir / "mixes" / f"{prep.mix}.yaml"
+    for s in mix_params:
+        if s not in reg.STAGES:
+            raise ValueError(f"{mix_path}: params: unknown stage {s!r}; valid stages: {sorted(reg.STAGES)}")
+    for s, v in cli_stages.items():
+        if s not in reg.STAGES:
+            raise ValueError(f"command line: stages.{s}: unknown stage; valid stages: {sorted(reg.STAGES)}")
+        check_keys(_as_mapping(v, f"command line: stages.{s}"), StageFile, f"command line: stages.{s}")
+    mix_names = [n for n, _ in mix_entries]
+    for d in cli_datasets:
+        if d not in mix_names:
+            raise ValueError(f"command line: datasets.{d}: not in mix {prep.mix!r}; its datasets: {mix_names}")
+
+    stage_files: dict[str, StageFile] = {}
+
+    def stage_file(name: str) -> StageFile:
+        if name not in stage_files:
+            path = config_dir / "stages" / f"{name}.yaml"
+            data = _load_yaml(path, "stage config") if path.is_file() else {}
+            stage_files[name] = build_typed(StageFile, [(str(path), data)])
+        return stage_files[name]
+
+    datasets: dict[str, DatasetConfig] = {}
+    used: set[str] = set()
+    for name, weight in mix_entries:
+        path = config_dir / "datasets" / f"{name}.yaml"
+        data = _load_yaml(path, f"mix {prep.mix!r} dataset {name!r}", config_dir / "datasets")
+        ds: DatasetFile = build_typed(
+            DatasetFile,
+            [(str(path), data), (f"command line: datasets.{name}", _as_mapping(cli_datasets.get(name), ""))],
+        )
+        if ds.name != name:
+            raise ValueError(f"{path}: name is {ds.name!r}, expected {name!r} (the file name)")
+        order = stage_order(name, ds.stages, reg.STAGES)
+        for s in ds.params:
+            if s not in order:
+                raise ValueError(f"{path}: params: unknown stage {s!r}; this dataset's stages: {order}")
+        params = {}
+        for s in order:
+            spec: StageSpec = reg.STAGES[s]
+            cli_s = _as_mapping(cli_stages.get(s), "")
+            params[s] = build_typed(
+                spec.Params,
+                [
+                    (f"configs/stages/{s}.yaml: params", stage_file(s).params),
+                    (f"{path}: params.{s}", _as_mapping(ds.params.get(s), f"{path}: params.{s}")),
+                    (f"{mix_path}: params.{s}", _as_mapping(mix_params.get(s), f"{mix_path}: params.{s}")),
+                    (f"command line: stages.{s}.params", _as_mapping(cli_s.get("params"), "")),
+                ],
+            )
+            used.add(s)
+        datasets[name] = DatasetConfig(name=name, weight=weight, source=ds.source, stages=order, params=params)
+
+    runtime = {}
+    for s in sorted(used | set(cli_stages)):
+        cli_s = _as_mapping(cli_stages.get(s), "")
+        runtime[s] = build_typed(
+            reg.STAGES[s].Runtime,
+            [
+                (f"configs/stages/{s}.yaml: runtime", stage_file(s).runtime),
+                (f"command line: stages.{s}.runtime", _as_mapping(cli_s.get("runtime"), "")),
+            ],
+        )
+    return PrepareConfig(
+        registry=reg,
+        cache_root=Path(prep.cache_root).expanduser().resolve(),
+        mix=prep.mix,
+        workers=prep.workers,
+        progress=prep.progress,
+        datasets=datasets,
+        runtime=runtime,
+        config_dir=config_dir,
+    )

@@ -1,0 +1,244 @@
+"""Content-addressed cache keys: canonical JSON, raw-input fingerprints and hashes of weight files.
+
+A (dataset, stage) key is the sha256 of the canonical JSON of
+``{stage, version, dataset, params, inputs, hashed_files}``; ``inputs`` maps each input to the upstream stage's key
+(Merkle style, so large upstream outputs are never rehashed) or, for ``raw``, to a fingerprint of the raw files by
+(relative path, size, mtime_ns). Runtime knobs never enter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path, PurePath
+from typing import Any
+
+from pipeline.store import read_json, sha256_file, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+HASH_CACHE_NAME = ".file_hashes.json"
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Turn a resolved params object into plain JSON types (dataclass -> dict, tuple -> list, Path -> str).
+
+    Raises:
+        ValueError: for a value with no JSON form (the message names its type).
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise ValueError(f"params must have string keys for hashing, got key {k!r} ({type(k).__name__})")
+            out[k] = to_jsonable(v)
+        return out
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, enum.Enum):
+        return obj.name
+    if isinstance(obj, PurePath):
+        return str(obj)
+    if obj is None or isinstance(obj, bool | int | float | str):
+        return obj
+    raise ValueError(f"cannot put a {type(obj).__name__} ({obj!r}) into a cache key; use JSON types, Enum or Path")
+
+
+def canonical_json(obj: Any) -> str:
+    """Canonical JSON text: sorted keys, compact separators, ASCII, NaN/inf refused."""
+    return json.dumps(to_jsonable(obj), sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=True)
+
+
+def sha256_text(text: str) -> str:
+    """Hex sha256 of a string's UTF-8 bytes."""
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def cache_key(
+    stage: str,
+    version: int,
+    dataset: str,
+    params: Any,
+    inputs: dict[str, str],
+    hashed_files: dict[str, str],
+) -> str:
+    """The cache key of one (dataset, stage).
+
+    Args:
+        stage: stage name.
+        version: stage version (bumped when the meaning of the output changes).
+        dataset: dataset name.
+        params: resolved Params dataclass instance (or a dict).
+        inputs: input name -> upstream key, or raw fingerprint for "raw".
+        hashed_files: param name -> sha256 of the file it names (learned weights).
+
+    Returns:
+        64 hex digits.
+    """
+    payload = {
+        "stage": stage,
+        "version": version,
+        "dataset": dataset,
+        "params": params,
+        "inputs": inputs,
+        "hashed_files": hashed_files,
+    }
+    return sha256_text(canonical_json(payload))
+
+
+def scan_files(root: Path | str) -> list[Path]:
+    """Every regular file under `root`, recursively, with os.scandir (fast on 10^4+ files); hidden names skipped.
+
+    Sources can use this to implement `files(unit)`.
+
+    Raises:
+        FileNotFoundError: when `root` is not a folder.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"raw folder {root} does not exist or is not a folder")
+    out: list[str] = []
+    stack = [str(root)]
+    while stack:
+        with os.scandir(stack.pop()) as it:
+            for e in it:
+                if e.name.startswith("."):
+                    continue
+                if e.is_dir(follow_symlinks=True):
+                    stack.append(e.path)
+                elif e.is_file(follow_symlinks=True):
+                    out.append(e.path)
+    out.sort()  # sorting str is ~10x faster than sorting Path
+    return [Path(p) for p in out]
+
+
+def fingerprint_entries(files: Iterable[Path | str], base: Path | str) -> list[list[Any]]:
+    """(relative path, size, mtime_ns) of each file, sorted by path.
+
+    Raises:
+        FileNotFoundError: naming the missing file.
+    """
+    base = os.path.abspath(base)
+    prefix = base.rstrip(os.sep) + os.sep
+    rows = []
+    for p in files:
+        sp = os.path.abspath(p)
+        try:
+            st = os.stat(sp)
+        except FileNotFoundError as e:
+            raise FileNotFoundError(f"raw file {sp} listed by the source does not exist") from e
+        # plain prefix slicing: os.path.relpath costs as much as the stat itself
+        rel = sp[len(prefix) :] if sp.startswith(prefix) else os.path.relpath(sp, base)
+        rows.append([rel, st.st_size, st.st_mtime_ns])
+    rows.sort()
+    return rows
+
+
+def fingerprint_source(source: Any, units: Sequence[str]) -> str:
+    """Fingerprint of a raw dataset: every unit's files by (relpath, size, mtime_ns), hashed.
+
+    Paths are relative to the common folder of all files, so moving the raw data elsewhere (keeping mtimes,
+    e.g. `mv` or `cp -p`) keeps the key. A source may also expose `fingerprint_info() -> dict` (for instance
+    a procedural generator's seed and sizes); it enters the fingerprint too.
+
+    Args:
+        source: object with `files(unit) -> list[Path]`.
+        units: the unit ids, in any order.
+
+    Returns:
+        64 hex digits.
+    """
+    per_unit = {u: [os.path.abspath(p) for p in source.files(u)] for u in units}
+    all_dirs = {os.path.dirname(p) for ps in per_unit.values() for p in ps}
+    base = os.path.commonpath(sorted(all_dirs)) if all_dirs else "."
+    payload: dict[str, Any] = {"units": {u: fingerprint_entries(ps, base) for u, ps in per_unit.items()}}
+    extra = getattr(source, "fingerprint_info", None)
+    if callable(extra):
+        payload["info"] = extra()
+    return sha256_text(canonical_json(payload))
+
+
+class FileHashCache:
+    """sha256 of large files (weights) remembered by (absolute path, size, mtime_ns) in a small JSON file.
+
+    Args:
+        path: the JSON file (normally `<cache_root>/.file_hashes.json`).
+        readonly: never write it (dry runs, status).
+    """
+
+    def __init__(self, path: Path, readonly: bool = False):
+        self.path = Path(path)
+        self.readonly = readonly
+        self._entries: dict[str, dict[str, Any]] = {}
+        self._dirty = False
+        if self.path.is_file():
+            try:
+                data = read_json(self.path)
+                self._entries = data if isinstance(data, dict) else {}
+            except ValueError:
+                log.warning("ignoring corrupt hash cache %s", self.path)
+
+    def sha256(self, file: Path | str) -> str:
+        """Hex sha256 of `file`, hashed only when its size or mtime changed since last time."""
+        abspath = os.path.abspath(file)
+        st = os.stat(abspath)
+        hit = self._entries.get(abspath)
+        if hit and hit.get("size") == st.st_size and hit.get("mtime_ns") == st.st_mtime_ns:
+            return hit["sha256"]
+        digest = sha256_file(abspath)
+        self._entries[abspath] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
+        self._dirty = True
+        return digest
+
+    def save(self) -> None:
+        """Write the cache back if anything was hashed (atomically; a race between processes loses nothing)."""
+        if self._dirty and not self.readonly:
+            write_json_atomic(self.path, self._entries)
+            self._dirty = False
+
+
+def _find_param_name(params: Any, target: str, prefix: str = "") -> str | None:
+    """Dotted name of the params field whose value is the path `target` (searching nested dataclasses)."""
+    if not (dataclasses.is_dataclass(params) and not isinstance(params, type)):
+        return None
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        name = f"{prefix}{f.name}"
+        if isinstance(value, str | PurePath) and str(value) == target:
+            return name
+        if isinstance(value, list | tuple):
+            for i, v in enumerate(value):
+                if isinstance(v, str | PurePath) and str(v) == target:
+                    return f"{name}.{i}"
+        found = _find_param_name(value, target, prefix=f"{name}.")
+        if found:
+            return found
+    return None
+
+
+def hash_param_files(stage: str, params: Any, files: Iterable[Path | str], cache: FileHashCache) -> dict[str, str]:
+    """sha256 of each file a stage declares as keyed (learned weights), by the name of the param that holds it.
+
+    Keyed by the dotted name of the param holding the path (the path itself is already in the params).
+
+    Raises:
+        FileNotFoundError: naming the missing file, the param and the stage.
+    """
+    out: dict[str, str] = {}
+    for p in files:
+        target = str(p)
+        name = _find_param_name(params, target) or f"file:{target}"
+        if not os.path.isfile(target):
+            raise FileNotFoundError(
+                f"stage {stage!r}: file {target} (param {name!r}) does not exist; it enters the cache key, so it "
+                f"must be present (set stages.{stage}.params.{name.split('.')[0]}=<path> or choose another backend)"
+            )
+        out[name] = cache.sha256(target)
+    return out

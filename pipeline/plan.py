@@ -1,0 +1,134 @@
+"""Resolve one dataset into per-stage cache keys and folders (shared by `prepare` and `status`)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import DatasetConfig, PrepareConfig
+from pipeline.keys import FileHashCache, cache_key, fingerprint_source, hash_param_files, to_jsonable
+from pipeline.manifest import UnitRecord, check_unit_files, manifest_records
+from pipeline.stage import RAW, StageSpec
+from pipeline.store import MANIFEST_NAME, StageDirs, check_unit_id, read_json, stage_dirs
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StagePlan:
+    """One (dataset, stage) with its key and folders."""
+
+    dataset: str
+    """Dataset name."""
+    spec: StageSpec
+    """The stage."""
+    params: Any
+    """Resolved Params instance."""
+    params_json: dict
+    """Params as plain JSON (what the key and manifest hold)."""
+    inputs: dict[str, str]
+    """Input name -> upstream key or raw fingerprint."""
+    hashed_files: dict[str, str]
+    """Param name -> sha256 of the file it names."""
+    key: str
+    """Full cache key."""
+    dirs: StageDirs
+    """Its cache folders."""
+
+    @property
+    def upstream(self) -> list[str]:
+        """The stages this plan reads (required and present optional ones)."""
+        return [i for i in self.inputs if i != RAW]
+
+    @property
+    def label(self) -> str:
+        """`stage[dataset]`, as messages name it."""
+        return f"{self.spec.name}[{self.dataset}]"
+
+    def key_info(self) -> dict[str, Any]:
+        """What went into the key (stored as key.json in the stage folder)."""
+        return {
+            "stage": self.spec.name,
+            "version": self.spec.version,
+            "dataset": self.dataset,
+            "key": self.key,
+            "params": self.params_json,
+            "inputs": self.inputs,
+            "hashed_files": self.hashed_files,
+        }
+
+
+@dataclass
+class DatasetPlan:
+    """A dataset's source, units and stage plans."""
+
+    config: DatasetConfig
+    """Its resolved config."""
+    source: Any
+    """The Source from make_source."""
+    units: list[str]
+    """Sorted unit ids (every stage of a dataset processes the same units)."""
+    stages: dict[str, StagePlan]
+    """Stage name -> plan, in topological order."""
+
+
+def plan_dataset(cfg: PrepareConfig, ds: DatasetConfig, hashes: FileHashCache) -> DatasetPlan:
+    """Make the dataset's source, list its units and compute every stage's key (nothing is written).
+
+    Raises:
+        ValueError: bad unit ids (naming the dataset), and whatever the source raises for bad raw data.
+    """
+    source = cfg.registry.make_source(ds.name, ds.source)
+    units = sorted(source.units())
+    if not units:
+        raise ValueError(f"dataset {ds.name!r}: the source lists no units (check configs/datasets/{ds.name}.yaml)")
+    for u in units:
+        check_unit_id(u, f"dataset {ds.name!r}")
+    if len(set(units)) != len(units):
+        raise ValueError(f"dataset {ds.name!r}: the source lists a unit twice")
+    needs_raw = any(RAW in cfg.registry.STAGES[s].inputs for s in ds.stages)
+    raw_fp = fingerprint_source(source, units) if needs_raw else ""
+    plans: dict[str, StagePlan] = {}
+    for s in ds.stages:
+        spec = cfg.registry.STAGES[s]
+        params = ds.params[s]
+        inputs = {i: (raw_fp if i == RAW else plans[i].key) for i in spec.inputs_in(ds.stages)}
+        files = spec.hashed_files(params) if spec.hashed_files is not None else []
+        hashed = hash_param_files(s, params, files, hashes)
+        params_json = to_jsonable(params)
+        key = cache_key(s, spec.version, ds.name, params_json, inputs, hashed)
+        plans[s] = StagePlan(
+            dataset=ds.name,
+            spec=spec,
+            params=params,
+            params_json=params_json,
+            inputs=inputs,
+            hashed_files=hashed,
+            key=key,
+            dirs=stage_dirs(cfg.cache_root, ds.name, s, key),
+        )
+    return DatasetPlan(config=ds, source=source, units=units, stages=plans)
+
+
+def load_final(plan: StagePlan) -> dict[str, UnitRecord] | None:
+    """The unit records of the stage's finished folder, or None if it has no manifest of this key."""
+    path = plan.dirs.final / MANIFEST_NAME
+    if not path.is_file():
+        return None
+    manifest = read_json(path)
+    if manifest.get("key") != plan.key:
+        log.warning("%s: %s holds key %s, expected %s; ignoring it", plan.label, path, manifest.get("key"), plan.key)
+        return None
+    return manifest_records(manifest, where=str(path))
+
+
+def damaged_units(records: dict[str, UnitRecord], base: Path, rehash: bool) -> dict[str, str]:
+    """Unit id -> reason, for units whose files no longer match their records (size check; sha256 if rehash)."""
+    bad = {}
+    for uid, rec in records.items():
+        reason = check_unit_files(rec, base / uid, rehash=rehash)
+        if reason:
+            bad[uid] = reason
+    return bad

@@ -1,0 +1,481 @@
+"""`prepare`: run every selected (dataset, stage), skipping what is cached and resuming what is partial.
+
+Per stage: a finished folder whose manifest has the current key (and whose files still have their recorded
+sizes) is up to date. Otherwise the `.partial` folder is (re)used: units with an intact record are kept, the others
+run (in a process pool with workers > 1). When every unit has a record the manifest is written and the folder is
+renamed to its final name. A failing unit writes `failed/<unit>.json` and the other units still run; the stage
+then stays partial and the stages downstream of it are skipped for that dataset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing
+import os
+import platform
+import socket
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+from tqdm import tqdm
+
+from pipeline.config import PrepareConfig
+from pipeline.graph import parse_stage_list, select
+from pipeline.keys import HASH_CACHE_NAME, FileHashCache
+from pipeline.manifest import UnitRecord, build_manifest, check_unit_files, load_record
+from pipeline.plan import DatasetPlan, StagePlan, damaged_units, load_final, plan_dataset
+from pipeline.stage import RAW, UpstreamUnit
+from pipeline.store import (
+    FAILED_DIR,
+    KEY_NAME,
+    MANIFEST_NAME,
+    RUN_INFO_NAME,
+    TMP_PREFIX,
+    UNITS_DIR,
+    dump_json,
+    fsync_dir,
+    remove_tree,
+    write_json_atomic,
+)
+from pipeline.units import UnitResult, UnitTask, execute_unit, record_path, write_failure
+
+log = logging.getLogger(__name__)
+
+# Outcome states of one (dataset, stage).
+CACHED, DONE, FAILED, PENDING, SKIPPED, WOULD_RUN = "cached", "done", "failed", "pending", "skipped", "would run"
+
+
+@dataclass
+class RunOptions:
+    """What `prepare` was asked to do (flags, not config)."""
+
+    only: list[str] | None = None
+    """Restrict to these stages."""
+    from_: str | None = None
+    """Run this stage and everything downstream of it, recomputing them."""
+    force: bool = False
+    """Recompute the selected stages even if cached."""
+    dry_run: bool = False
+    """Print what would run; write nothing."""
+    verify: bool = False
+    """Rehash every recorded file (not only sizes) before trusting it."""
+    shard: tuple[int, int] | None = None
+    """(index, count): run only units whose sorted position % count == index."""
+    workers: int | None = None
+    """Processes per stage (overrides the config's `workers`)."""
+    resume_cmd: str | None = None
+    """The command line that resumes this run (printed on failure)."""
+
+
+@dataclass
+class StageOutcome:
+    """How one (dataset, stage) ended."""
+
+    dataset: str
+    """Dataset name."""
+    stage: str
+    """Stage name."""
+    state: str
+    """cached / done / failed / pending / skipped / would run."""
+    done: int = 0
+    """Units with a record."""
+    total: int = 0
+    """Units of the dataset."""
+    failed: dict[str, str] = field(default_factory=dict)
+    """Unit -> error, for units that failed in this run."""
+    path: Path | None = None
+    """The folder holding the outputs (final or partial)."""
+    message: str = ""
+    """Why it was skipped, etc."""
+    ran: list[str] = field(default_factory=list)
+    """Units run_unit was called for in this run."""
+
+
+@dataclass
+class PrepareResult:
+    """All outcomes of one `prepare`."""
+
+    outcomes: list[StageOutcome]
+    """In the order they were processed."""
+    cache_root: Path
+    """Where outputs went."""
+
+    @property
+    def ok(self) -> bool:
+        """False when a unit failed or a stage was skipped because its input is unfinished."""
+        return all(o.state not in (FAILED, SKIPPED) for o in self.outcomes)
+
+    def get(self, dataset: str, stage: str) -> StageOutcome:
+        """The outcome of one (dataset, stage)."""
+        for o in self.outcomes:
+            if o.dataset == dataset and o.stage == stage:
+                return o
+        raise KeyError(f"no outcome for {stage}[{dataset}]")
+
+
+def shard_units(units: list[str], shard: tuple[int, int] | None) -> list[str]:
+    """This shard's units: positions in the sorted list with index % count == shard index."""
+    if shard is None:
+        return list(units)
+    i, n = shard
+    return [u for k, u in enumerate(sorted(units)) if k % n == i]
+
+
+def _cleanup_tmp(folder: Path) -> None:
+    """Delete temporaries a killed writer left behind (top level, units/ and failed/ only; unit folders are
+    wiped before a unit reruns and are complete once it has a record)."""
+    for sub in (folder, folder / UNITS_DIR, folder / FAILED_DIR):
+        if sub.is_dir():
+            for e in os.scandir(sub):
+                if e.name.startswith(TMP_PREFIX) and e.is_file():
+                    os.unlink(e.path)
+
+
+def _ensure_partial(plan: StagePlan) -> None:
+    plan.dirs.partial.mkdir(parents=True, exist_ok=True)
+    key_file = plan.dirs.partial / KEY_NAME
+    text = dump_json(plan.key_info())
+    if not key_file.is_file() or key_file.read_text(encoding="utf-8") != text:
+        write_json_atomic(key_file, plan.key_info())
+
+
+def _demote_final(plan: StagePlan, bad: dict[str, str]) -> None:
+    """Turn a damaged finished folder back into a partial one without the damaged units' records."""
+    dirs = plan.dirs
+    remove_tree(dirs.partial)
+    os.replace(dirs.final, dirs.partial)
+    for name in (MANIFEST_NAME, RUN_INFO_NAME):
+        (dirs.partial / name).unlink(missing_ok=True)
+    for uid in bad:
+        record_path(dirs.partial, uid).unlink(missing_ok=True)
+    fsync_dir(dirs.root)
+
+
+def _scan_partial(
+    plan: StagePlan, units: list[str], mine: set[str], verify: bool, dry_run: bool
+) -> dict[str, UnitRecord]:
+    """Intact unit records in the partial folder. Records of this shard's units are checked (sizes; sha256 with
+    verify) and a bad one is dropped so the unit reruns; other shards' records are only read."""
+    records: dict[str, UnitRecord] = {}
+    part = plan.dirs.partial
+    if not (part / UNITS_DIR).is_dir():
+        return records
+    present = {e.name[: -len(".json")] for e in os.scandir(part / UNITS_DIR) if e.name.endswith(".json")}
+    for u in units:
+        if u not in present:
+            continue
+        path = record_path(part, u)
+        try:
+            rec = load_record(path)
+            reason = None if rec.id == u else f"record names unit {rec.id!r}"
+        except (ValueError, OSError) as e:
+            rec, reason = None, str(e)
+        if reason is None and u in mine:
+            reason = check_unit_files(rec, part / u, rehash=verify)
+        if reason is None:
+            records[u] = rec
+        elif u in mine:
+            log.warning("%s: unit %s: %s; redoing it", plan.label, u, reason)
+            if not dry_run:
+                path.unlink(missing_ok=True)
+    return records
+
+
+def _run_units(tasks: list[UnitTask], workers: int, bar: tqdm, registry_module: str | None) -> list[UnitResult]:
+    results: list[UnitResult] = []
+    if workers <= 1 or len(tasks) <= 1:
+        for t in tasks:
+            results.append(execute_unit(t))
+            bar.update(1)
+        return results
+    if registry_module is not None:
+        # Workers import the registry and look the spec up by name: specs need not be picklable.
+        tasks = [dataclasses.replace(t, spec=None, spec_ref=(registry_module, t.spec.name)) for t in tasks]
+    # spawn: workers start clean (no forked torch / CUDA / thread state); they get this process's sys.path.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
+        futures = {pool.submit(execute_unit, t): t for t in tasks}
+        for fut in as_completed(futures):
+            t = futures[fut]
+            try:
+                res = fut.result()
+            except BrokenProcessPool as e:
+                res = UnitResult(unit=t.unit, record=None, error=f"worker process died ({e})")
+                write_failure(t.partial, t.unit, res.error, "")
+            except Exception as e:  # noqa: BLE001 - e.g. the task could not be pickled
+                res = UnitResult(unit=t.unit, record=None, error=f"{type(e).__name__}: {e}")
+                write_failure(t.partial, t.unit, res.error, "")
+            results.append(res)
+            bar.update(1)
+    return results
+
+
+def _importable_registry(cfg: PrepareConfig) -> str | None:
+    """The registry's module name if worker processes can import it (else specs are pickled by value)."""
+    name = cfg.registry.name
+    mod = sys.modules.get(name)
+    return name if mod is not None and getattr(mod, "STAGES", None) is cfg.registry.STAGES else None
+
+
+def _finalise(plan: StagePlan, records: dict[str, UnitRecord], seconds: float, opts: RunOptions) -> bool:
+    """Write the manifest (last) and rename partial -> final. False if another shard got there first."""
+    dirs = plan.dirs
+    if not dirs.partial.is_dir():
+        return load_final(plan) is not None
+    _cleanup_tmp(dirs.partial)
+    remove_tree(dirs.partial / FAILED_DIR)  # every unit has a record now, so these reports are stale
+    manifest = build_manifest(
+        plan.spec.name,
+        plan.spec.version,
+        plan.key,
+        plan.dataset,
+        plan.params_json,
+        plan.inputs,
+        plan.hashed_files,
+        list(records.values()),
+    )
+    run_info = {
+        "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        "host": socket.gethostname(),
+        "python": platform.python_version(),
+        "seconds_last_run": round(seconds, 3),
+        "shard": list(opts.shard) if opts.shard else None,
+        "command": opts.resume_cmd,
+    }
+    write_json_atomic(dirs.partial / RUN_INFO_NAME, run_info)
+    write_json_atomic(dirs.partial / MANIFEST_NAME, manifest)
+    try:
+        os.replace(dirs.partial, dirs.final)
+    except OSError:
+        if load_final(plan) is None:
+            raise
+        remove_tree(dirs.partial)  # a concurrent shard finalised the same key
+    fsync_dir(dirs.root)
+    return True
+
+
+def _upstream_units(dplan: DatasetPlan, plan: StagePlan, finals: dict[str, dict[str, UnitRecord]], unit: str):
+    out = {}
+    for name in plan.upstream:
+        rec = finals[name].get(unit)
+        if rec is None:
+            raise ValueError(f"{plan.label}: upstream {name!r} has no unit {unit!r}")
+        base = dplan.stages[name].dirs.final / unit
+        out[name] = UpstreamUnit(dir=base, files={f.path: base / f.path for f in rec.files}, info=rec.info)
+    return out
+
+
+def run_stage(
+    cfg: PrepareConfig,
+    dplan: DatasetPlan,
+    plan: StagePlan,
+    opts: RunOptions,
+    finals: dict[str, dict[str, UnitRecord]],
+) -> StageOutcome:
+    """Bring one (dataset, stage) up to date (or, with dry_run, say what that would take).
+
+    Args:
+        cfg: composed config.
+        dplan: the dataset's plan.
+        plan: this stage's plan.
+        opts: flags.
+        finals: upstream stage name -> unit records of its finished folder (for every finished upstream).
+    """
+    units = dplan.units
+    n = len(units)
+    dirs = plan.dirs
+    out = StageOutcome(dataset=plan.dataset, stage=plan.spec.name, state=CACHED, total=n)
+    records = load_final(plan)
+    if records is not None:
+        bad = damaged_units(records, dirs.final, rehash=opts.verify)
+        missing = [u for u in units if u not in records]
+        bad.update({u: "no record in the manifest" for u in missing})
+        if not bad:
+            out.done, out.path = n, dirs.final
+            log.info("%s up to date (key %s), skipping", plan.label, dirs.key16)
+            return out
+        for uid, reason in sorted(bad.items()):
+            log.warning("%s: finished output of unit %s is damaged: %s; redoing it", plan.label, uid, reason)
+        if opts.dry_run:
+            out.state, out.done, out.path = WOULD_RUN, n - len(bad), dirs.final
+            log.info("%s would redo %d damaged unit(s) (key %s)", plan.label, len(bad), dirs.key16)
+            return out
+        _demote_final(plan, bad)
+
+    mine = shard_units(units, opts.shard)
+    records = _scan_partial(plan, units, set(mine), opts.verify, opts.dry_run) if dirs.partial.is_dir() else {}
+    todo = [u for u in mine if u not in records]
+    out.path = dirs.partial
+    if opts.dry_run:
+        out.state, out.done = WOULD_RUN, len(records)
+        log.info("%s would run %d unit(s) (%d/%d done) -> %s", plan.label, len(todo), len(records), n, dirs.final)
+        return out
+
+    _ensure_partial(plan)
+    workers = opts.workers or cfg.workers
+    log.info("%s: running %d unit(s), %d/%d already done (key %s)", plan.label, len(todo), len(records), n, dirs.key16)
+    runtime = cfg.runtime[plan.spec.name]
+    source = dplan.source if RAW in plan.spec.inputs else None
+    t0 = time.monotonic()
+    tasks, failed = [], {}
+    for u in todo:
+        try:
+            upstream = _upstream_units(dplan, plan, finals, u)
+        except ValueError as e:
+            failed[u] = str(e)
+            write_failure(dirs.partial, u, str(e), "")
+            continue
+        tasks.append(UnitTask(plan.spec, plan.dataset, u, plan.params, runtime, dirs.partial, source, upstream))
+    bar = tqdm(
+        total=len(mine),
+        initial=len(mine) - len(todo),
+        desc=plan.label,
+        unit="unit",
+        disable=not cfg.progress,
+        file=sys.stderr,
+    )
+    try:
+        results = _run_units(tasks, workers, bar, _importable_registry(cfg))
+    finally:
+        bar.close()
+    out.ran = [t.unit for t in tasks]
+    for r in results:
+        if r.record is not None:
+            records[r.unit] = r.record
+        else:
+            failed[r.unit] = r.error or "unknown error"
+            log.error("%s: unit %s failed: %s", plan.label, r.unit, r.error)
+    out.failed = dict(sorted(failed.items()))
+    seconds = time.monotonic() - t0
+
+    # Other shards may have finished units meanwhile: count every record before deciding.
+    records.update(_scan_partial(plan, [u for u in units if u not in records], set(), False, True))
+    out.done = len(records)
+    if out.done == n:
+        _finalise(plan, records, seconds, opts)
+        out.state, out.path = DONE, dirs.final
+        log.info("%s done: %d units -> %s", plan.label, n, dirs.final)
+    elif failed:
+        out.state = FAILED
+        log.error("%s: %d unit(s) failed; %d/%d units done", plan.label, len(failed), out.done, n)
+    else:
+        out.state = PENDING
+        log.info("%s: %d/%d done; other shards pending", plan.label, out.done, n)
+    return out
+
+
+def _force_clear(plan: StagePlan, mine: list[str] | None) -> None:
+    """Drop a stage's cached and partial outputs so it is recomputed (and a plain rerun resumes it).
+
+    A shard (mine = its units) only drops its own units' records from the partial folder: the other shards
+    share that folder and may be running already.
+    """
+    if plan.dirs.final.exists():
+        log.info("%s: --force/--from: removing %s", plan.label, plan.dirs.final)
+        remove_tree(plan.dirs.final)
+    if mine is None:
+        remove_tree(plan.dirs.partial)
+    else:
+        for u in mine:
+            record_path(plan.dirs.partial, u).unlink(missing_ok=True)
+
+
+def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult:
+    """Run the selected stages of every dataset of the mix.
+
+    Raises:
+        ValueError: bad --only / --from names or shard.
+    """
+    opts = opts or RunOptions()
+    specs = cfg.registry.STAGES
+    only = parse_stage_list(",".join(opts.only), specs, "--only") if opts.only else None
+    from_ = parse_stage_list(opts.from_, specs, "--from")[0] if opts.from_ else None
+    if opts.shard is not None:
+        i, k = opts.shard
+        if not (k >= 1 and 0 <= i < k):
+            raise ValueError(f"--shard {i}/{k}: expected I/N with 0 <= I < N")
+    hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=opts.dry_run)
+    outcomes: list[StageOutcome] = []
+    for name, ds in cfg.datasets.items():
+        try:
+            dplan = plan_dataset(cfg, ds, hashes)
+        except Exception as e:  # noqa: BLE001 - one dataset's bad raw data does not stop the others
+            log.error("dataset %s: %s: %s", name, type(e).__name__, e)
+            for s in ds.stages:
+                outcomes.append(StageOutcome(dataset=name, stage=s, state=FAILED, message=f"{type(e).__name__}: {e}"))
+            continue
+        selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
+        if not opts.dry_run:
+            for s in ds.stages:
+                if s in forced:
+                    _force_clear(dplan.stages[s], shard_units(dplan.units, opts.shard) if opts.shard else None)
+        finals: dict[str, dict[str, UnitRecord]] = {}
+        will_finish: set[str] = set()  # dry run: stages that would be finished by the time downstream runs
+        states: dict[str, str] = {}
+        for s in ds.stages:
+            plan = dplan.stages[s]
+            if s not in selected:
+                recs = load_final(plan)
+                if recs is not None:
+                    finals[s] = recs
+                    will_finish.add(s)
+                continue
+            blocked = [u for u in plan.upstream if u not in finals and u not in will_finish]
+            if blocked:
+                # Waiting on other shards is the normal course of a sharded run, not a failure.
+                waiting = all(states.get(u) == PENDING for u in blocked)
+                state = PENDING if waiting else SKIPPED
+                msg = f"input {', '.join(blocked)} " + ("pending on other shards" if waiting else "not finished")
+                log.warning("%s skipped: %s", plan.label, msg)
+                states[s] = state
+                outcomes.append(StageOutcome(dataset=name, stage=s, state=state, total=len(dplan.units), message=msg))
+                continue
+            if opts.dry_run and s in forced:
+                log.info(
+                    "%s would be recomputed (%d units, forced) -> %s", plan.label, len(dplan.units), plan.dirs.final
+                )
+                outcomes.append(StageOutcome(dataset=name, stage=s, state=WOULD_RUN, total=len(dplan.units)))
+                will_finish.add(s)
+                continue
+            if opts.dry_run and any(u not in finals for u in plan.upstream):
+                log.info(
+                    "%s would run after its inputs (%d units) -> %s", plan.label, len(dplan.units), plan.dirs.final
+                )
+                outcomes.append(StageOutcome(dataset=name, stage=s, state=WOULD_RUN, total=len(dplan.units)))
+                will_finish.add(s)
+                continue
+            o = run_stage(cfg, dplan, plan, opts, finals)
+            outcomes.append(o)
+            states[s] = o.state
+            if o.state in (CACHED, DONE):
+                finals[s] = load_final(plan) or {}
+            if o.state in (CACHED, DONE, WOULD_RUN):
+                will_finish.add(s)
+    hashes.save()
+    return PrepareResult(outcomes=outcomes, cache_root=cfg.cache_root)
+
+
+def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
+    """Closing lines: what failed (k of n units done), what was skipped, where outputs went, how to resume."""
+    lines = []
+    for o in result.outcomes:
+        label = f"{o.stage}[{o.dataset}]"
+        if o.state == FAILED:
+            lines.append(f"FAILED {label}: {o.done}/{o.total} units done" + (f" ({o.message})" if o.message else ""))
+            lines.extend(f"  unit {u}: {err}" for u, err in o.failed.items())
+            if o.path is not None:
+                lines.append(f"  details: {o.path / FAILED_DIR}/<unit>.json")
+        elif o.state == SKIPPED:
+            lines.append(f"SKIPPED {label}: {o.message}")
+        elif o.state == PENDING:
+            lines.append(f"{label}: " + (o.message if o.message else f"{o.done}/{o.total} done; other shards pending"))
+    lines.append(f"outputs: {result.cache_root}")
+    if not result.ok and resume_cmd:
+        lines.append(f"to resume (finished units are kept): {resume_cmd}")
+    return lines

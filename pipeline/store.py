@@ -1,0 +1,190 @@
+"""Atomic file writes and the cache folder layout.
+
+Everything the engine writes goes through `atomic_write`, so a reader (or a resumed run) never sees a
+half-written file under its final name. Stages use the same helpers for their own outputs.
+
+Layout of one (dataset, stage) under the cache root::
+
+    <cache_root>/<dataset>/<stage>/<key16>/            finished: manifest.json is inside
+    <cache_root>/<dataset>/<stage>/<key16>.partial/    in progress (deterministic name, so a rerun finds it)
+        key.json                                       full key and what went into it
+        <unit>/...                                     files one unit wrote
+        units/<unit>.json                              record of a finished unit
+        failed/<unit>.json                             error and traceback of a failed unit
+        manifest.json                                  written last, then the folder is renamed
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import secrets
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+TMP_PREFIX = ".tmp-"
+PARTIAL_SUFFIX = ".partial"
+TRASH_PREFIX = ".trash-"
+UNITS_DIR = "units"
+FAILED_DIR = "failed"
+MANIFEST_NAME = "manifest.json"
+RUN_INFO_NAME = "run_info.json"
+KEY_NAME = "key.json"
+RESERVED_NAMES = frozenset({UNITS_DIR, FAILED_DIR, MANIFEST_NAME, RUN_INFO_NAME, KEY_NAME})
+_HASH_CHUNK = 1 << 20
+
+
+def fsync_dir(path: Path) -> None:
+    """Flush a directory entry table so a rename inside it survives a power cut (no-op where unsupported)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_write(path: Path | str) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; on success fsync it and rename it onto `path`.
+
+    The temporary name ends with the final name, so writers that pick a format from the suffix (h5py,
+    webdataset's TarWriter) behave as for the final file. On an exception the temporary file is deleted and
+    the exception propagates; `path` is untouched.
+
+    Args:
+        path: final file name; its folder is created if missing.
+
+    Yields:
+        The temporary path to write to (the caller creates the file).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{TMP_PREFIX}{secrets.token_hex(4)}-{path.name}")
+    try:
+        yield tmp
+        if not tmp.exists():
+            raise FileNotFoundError(f"atomic_write({path}): the writer did not create the temporary file {tmp}")
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+    fsync_dir(path.parent)
+
+
+def write_bytes_atomic(path: Path | str, data: bytes) -> None:
+    """Write `data` to `path` atomically."""
+    with atomic_write(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def dump_json(obj: Any) -> str:
+    """Stable, human-readable JSON text (sorted keys, 1-space indent, trailing newline); NaN is refused."""
+    return json.dumps(obj, sort_keys=True, indent=1, allow_nan=False, ensure_ascii=True) + "\n"
+
+
+def write_json_atomic(path: Path | str, obj: Any) -> None:
+    """Write `obj` as stable JSON (see `dump_json`) to `path` atomically."""
+    write_bytes_atomic(path, dump_json(obj).encode("utf-8"))
+
+
+def read_json(path: Path | str) -> Any:
+    """Read a JSON file; a corrupt file raises ValueError naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
+def sha256_file(path: Path | str, fsync: bool = False) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB chunks.
+
+    Args:
+        path: file to hash.
+        fsync: also fsync it, so a record that vouches for the bytes is never on disk before them.
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_HASH_CHUNK):
+            h.update(chunk)
+        if fsync:
+            os.fsync(f.fileno())
+    return h.hexdigest()
+
+
+def remove_tree(path: Path) -> None:
+    """Delete a folder by first renaming it to a hidden trash name, so it vanishes from its final name at once."""
+    if not path.exists():
+        return
+    trash = path.with_name(f"{TRASH_PREFIX}{secrets.token_hex(4)}-{path.name}")
+    os.replace(path, trash)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def check_unit_id(unit: str, where: str) -> None:
+    """Unit ids become folder and file names; refuse those that cannot be one, naming where they came from."""
+    bad = (
+        not isinstance(unit, str)
+        or not unit
+        or unit.startswith(".")
+        or unit in RESERVED_NAMES
+        or any(c in unit for c in "/\\\0")
+        or unit.strip() != unit
+    )
+    if bad:
+        raise ValueError(
+            f"{where}: unit id {unit!r} cannot be a folder name (no '/', '\\', leading '.', surrounding blanks, "
+            f"or the reserved names {sorted(RESERVED_NAMES)}); use e.g. 'dataset_1-keyframe_1'"
+        )
+
+
+@dataclass(frozen=True)
+class StageDirs:
+    """The folders of one (dataset, stage, key) in the cache."""
+
+    root: Path
+    """`<cache_root>/<dataset>/<stage>`: holds one folder per key ever computed."""
+    key: str
+    """Full hex cache key."""
+
+    @property
+    def key16(self) -> str:
+        """The first 16 hex digits of the key, the folder name."""
+        return self.key[:16]
+
+    @property
+    def final(self) -> Path:
+        """Finished outputs (exists only once the manifest is in it)."""
+        return self.root / self.key16
+
+    @property
+    def partial(self) -> Path:
+        """Work in progress."""
+        return self.root / f"{self.key16}{PARTIAL_SUFFIX}"
+
+    def other_keys(self) -> list[str]:
+        """Names of finished or partial folders of other keys (the stage is `stale` if there are any)."""
+        if not self.root.is_dir():
+            return []
+        mine = {self.key16, self.partial.name}
+        return sorted(
+            e.name for e in os.scandir(self.root) if e.is_dir() and not e.name.startswith(".") and e.name not in mine
+        )
+
+
+def stage_dirs(cache_root: Path, dataset: str, stage: str, key: str) -> StageDirs:
+    """The folders of `stage` for `dataset` under `cache_root` at cache key `key`."""
+    return StageDirs(root=Path(cache_root) / dataset / stage, key=key)
