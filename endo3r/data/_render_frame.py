@@ -46,7 +46,8 @@ def make_stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
     rng = _rng(cfg.seed, 0)
     w, h = cfg.width, cfg.height
     f = 0.5 * w / np.tan(np.deg2rad(cfg.hfov_deg) / 2.0)
-    K_l = np.array([[f, 0.0, 0.5 * (w - 1) + rng.uniform(-2, 2)], [0.0, f, 0.5 * (h - 1) + rng.uniform(-2, 2)], [0, 0, 1]])
+    cx, cy = 0.5 * (w - 1) + rng.uniform(-2, 2), 0.5 * (h - 1) + rng.uniform(-2, 2)
+    K_l = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
     if cfg.rig == "rectified":
         zero = np.zeros(5)
         T = np.array([-cfg.baseline_mm, 0.0, 0.0])
@@ -55,7 +56,7 @@ def make_stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
     K_r[0, 0] *= 1.0 + rng.uniform(0.004, 0.012)
     K_r[1, 1] = K_r[0, 0] * (1.0 + rng.uniform(-0.002, 0.002))
     K_r[0, 2] += rng.uniform(-4, 4)
-    K_r[1, 2] += rng.uniform(-3, 3)
+    K_r[1, 2] += rng.uniform(-1.5, 1.5)
     if cfg.distortion:
         # Lens scale: the coefficients act on normalised radius, so keep them tied to the field of view.
         dist_l = np.array([-0.12, 0.03, 8e-4, -5e-4, 0.0]) * rng.uniform(0.85, 1.15, size=5)
@@ -63,7 +64,8 @@ def make_stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
     else:
         dist_l = np.zeros(5)
         dist_r = np.zeros(5)
-    axis = rng.normal(size=3)
+    # Mostly about x (a vertical tilt between the lenses), so the raw rows are visibly misaligned.
+    axis = np.array([rng.choice([-1.0, 1.0]), 0.5 * rng.normal(), 0.5 * rng.normal()])
     axis /= np.linalg.norm(axis)
     R, _ = cv2.Rodrigues(axis * np.deg2rad(cfg.stereo_rotation_deg))
     centre_r = np.array([1.0, rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03)])
@@ -109,8 +111,9 @@ class SceneRenderer:
         self.K = self.stereo.K_left
         w, h = cfg.width, cfg.height
         # Rays as (3, N) columns (the renderer's layout, see _render_raycast).
-        self.rays_l = np.ascontiguousarray(pixel_rays(self.stereo.K_left, self.stereo.dist_left, w, h).reshape(-1, 3).T)
-        self.rays_r = np.ascontiguousarray(pixel_rays(self.stereo.K_right, self.stereo.dist_right, w, h).reshape(-1, 3).T)
+        st = self.stereo
+        self.rays_l = np.ascontiguousarray(pixel_rays(st.K_left, st.dist_left, w, h).reshape(-1, 3).T)
+        self.rays_r = np.ascontiguousarray(pixel_rays(st.K_right, st.dist_right, w, h).reshape(-1, 3).T)
         self.T_lr = np.eye(4)  # right camera -> left camera
         self.T_lr[:3, :3] = self.stereo.R.T
         self.T_lr[:3, 3] = -self.stereo.R.T @ self.stereo.T

@@ -177,7 +177,8 @@ class Instrument:
 
     def pose(self, t: float) -> InstrumentPose:
         """Pose at time t (s): pivot about the trocar, slide along the axis with a raised-cosine stroke."""
-        sway = 0.10 * (self.e1 * np.sin(2 * np.pi * self.sway_hz[0] * t) + self.e2 * np.sin(2 * np.pi * self.sway_hz[1] * t))
+        phase = 2 * np.pi * self.sway_hz * t
+        sway = 0.10 * (self.e1 * np.sin(phase[0]) + self.e2 * np.sin(phase[1]))
         z = _unit(self.axis0 + sway)
         x = _unit(np.cross(np.array([0.0, 1.0, 0.0]), z))
         y = np.cross(z, x)

@@ -109,7 +109,7 @@ class SyntheticConfig:
     """Side of each cube-map face of the tissue texture (texels)."""
     vessel_trees: int = 40
     """Number of branching vessel trees on the wall."""
-    light_power: float = 700.0
+    light_power: float = 1000.0
     """Light intensity: a frontal white wall sqrt(light_power) mm away saturates."""
     newton_iters: int = 2
     """Newton steps of the ray / wall intersection."""
