@@ -55,12 +55,13 @@ def main(argv: list[str] | None = None) -> dict:
     """Run the demo; returns the summary it writes to `<out>/summary.json`."""
     import torch
 
+    from endo3r.backends.rectify import crop_resize
     from endo3r.data.synthetic import SyntheticConfig, generate
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
     from endo3r.model.checkpoint import load_checkpoint
     from endo3r.model.config import load_model_config
     from endo3r.model.endo3r import Endo3R
-    from endo3r.reconstruct import Reconstructor, crop_resize, save_results
+    from endo3r.reconstruct import Reconstructor, save_results
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = _parse(list(argv or []))
@@ -76,7 +77,9 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.ckpt:
         log.info(load_checkpoint(model, cfg.ckpt).summary())
     else:
-        log.warning("no ckpt= given: the %s model has random weights, so the numbers below test the plumbing only", cfg.model)
+        log.warning(
+            "no ckpt= given: the %s model has random weights, so the numbers below test the plumbing only", cfg.model
+        )
     rec = Reconstructor(model, cfg.policy, flow=cfg.flow)
     results = rec.run(list(clip.left))
     save_results(results, out, fps=clip.fps)

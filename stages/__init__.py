@@ -1,0 +1,129 @@
+"""The project's data-prep registry for the generic engine (`configs/prepare.yaml: registry: stages`).
+
+`STAGES` lists every stage (module name == stage name == config name == cache folder); `make_source` turns a
+dataset yaml's `source:` block into the engine's raw Source over the dataset adapters of `endo3r.data`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from pipeline import StageSpec
+from stages import optical_flow, pack, rectify, stereo_depth, video_depth
+
+log = logging.getLogger(__name__)
+
+STAGES: dict[str, StageSpec] = {m.SPEC.name: m.SPEC for m in (rectify, stereo_depth, optical_flow, video_depth, pack)}
+
+
+@dataclass
+class GenerateConfig:
+    """`source.generate` of the synthetic dataset: clips rendered on first use when the root has none."""
+
+    sequences: int = 2
+    """Number of clips (seeds 0 .. sequences-1)."""
+    frames: int = 48
+    """Frames per clip."""
+    width: int = 320
+    """Raw image width."""
+    height: int = 256
+    """Raw image height."""
+
+
+@dataclass
+class SourceConfig:
+    """Schema of a dataset yaml's `source:` block."""
+
+    adapter: str = "???"
+    """Adapter id (a key of endo3r.data.ADAPTERS)."""
+    root: str = "???"
+    """Raw dataset folder."""
+    options: dict = field(default_factory=dict)
+    """The adapter's Options fields (file patterns that vary between releases)."""
+    generate: GenerateConfig | None = None
+    """Synthetic only: render clips into `root` on first use."""
+
+
+def _source_config(dataset: str, cfg: dict) -> SourceConfig:
+    valid = [f.name for f in fields(SourceConfig)]
+    unknown = sorted(set(cfg) - set(valid))
+    if unknown:
+        raise ValueError(f"configs/datasets/{dataset}.yaml: source has unknown key(s) {unknown}; valid keys: {valid}")
+    gen = cfg.get("generate")
+    if gen is not None:
+        gvalid = [f.name for f in fields(GenerateConfig)]
+        if set(gen) - set(gvalid):
+            raise ValueError(
+                f"configs/datasets/{dataset}.yaml: source.generate has unknown key(s) {sorted(set(gen) - set(gvalid))};"
+                f" valid keys: {gvalid}"
+            )
+        gen = GenerateConfig(**gen)
+    for key in ("adapter", "root"):
+        if not cfg.get(key):
+            raise ValueError(f"configs/datasets/{dataset}.yaml: source.{key} is required")
+    return SourceConfig(
+        adapter=cfg["adapter"], root=str(cfg["root"]), options=dict(cfg.get("options") or {}), generate=gen
+    )
+
+
+def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:
+    """Render the synthetic dataset (one .npz per seed) into `root`; each file is written atomically."""
+    from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
+
+    paths = []
+    for seed in range(gen.sequences):
+        path = root / f"sequence_{seed:04d}.npz"
+        if not path.exists():
+            log.info("rendering synthetic sequence %d of %d into %s", seed + 1, gen.sequences, path)
+            clip = generate(
+                SyntheticConfig(num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height), progress=True
+            )
+            save_npz(clip, path)
+        paths.append(path)
+    print(f"synthetic dataset: {len(paths)} sequences in {root}")
+    return paths
+
+
+class DatasetSource:
+    """The engine's view of a raw dataset: units are the adapter's sequence ids (sequences opened lazily)."""
+
+    def __init__(self, dataset: str, cfg: SourceConfig):
+        self.dataset = dataset
+        self.cfg = cfg
+        self._seqs: dict[str, Any] | None = None
+
+    def _sequences(self) -> dict[str, Any]:
+        if self._seqs is None:
+            from endo3r.data import open_dataset
+
+            root = Path(self.cfg.root)
+            if self.cfg.generate is not None:
+                generate_synthetic(root, self.cfg.generate)
+            if not root.is_dir():
+                raise FileNotFoundError(
+                    f"dataset {self.dataset!r}: raw folder {root} does not exist (set ENDO3R_RAW or "
+                    f"datasets.{self.dataset}.source.root=<folder>; layout: see endo3r/data/{self.cfg.adapter}.py)"
+                )
+            seqs = open_dataset(self.cfg.adapter, root, self.cfg.options)
+            self._seqs = {s.id: s for s in seqs}
+        return self._seqs
+
+    def units(self) -> list[str]:
+        return sorted(self._sequences())
+
+    def files(self, unit: str) -> list[Path]:
+        return self._sequences()[unit].files()
+
+    def open(self, unit: str):
+        return self._sequences()[unit]
+
+    def __getstate__(self):  # worker processes reopen the dataset themselves
+        return {"dataset": self.dataset, "cfg": self.cfg, "_seqs": None}
+
+
+def make_source(dataset: str, source_cfg: dict) -> DatasetSource:
+    """The Source of a dataset from its yaml `source:` block (validated here: the engine treats it as opaque)."""
+    return DatasetSource(dataset, _source_config(dataset, dict(source_cfg)))

@@ -3,5 +3,8 @@ source:
   adapter: c3vd
   root: ${oc.env:ENDO3R_RAW,data/raw}/c3vd
   options: {}            # endo3r.data.c3vd.Options: sequence_glob, color_pattern, depth_pattern, pose_file, depth_scale_mm, calibration_file, K, sequences
-stages: [optical_flow, video_depth, pack]
-params: {}
+stages: [rectify, optical_flow, video_depth, pack]   # monocular: rectify = centre-crop + resize
+params:                # per-dataset stage params (override configs/stages/*.yaml)
+  video_depth: {backend: none}        # GT depth and pose (rendered from the registered model)
+  pack:
+    supervision: {metric: true}

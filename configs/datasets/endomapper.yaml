@@ -3,5 +3,7 @@ source:
   adapter: endomapper
   root: ${oc.env:ENDO3R_RAW,data/raw}/endomapper
   options: {}            # endo3r.data.endomapper.Options: sequence_glob, model_dir, image_dir, scale_to_mm, sequences
-stages: [optical_flow, video_depth, pack]
-params: {}
+stages: [rectify, optical_flow, video_depth, pack]   # monocular: rectify = centre-crop + resize
+params:                # per-dataset stage params (override configs/stages/*.yaml)
+  pack:
+    supervision: {metric: false}     # COLMAP poses have an arbitrary scale and no depth

@@ -4,4 +4,4 @@ source:
   root: ${oc.env:ENDO3R_RAW,data/raw}/endovis17
   options: {}            # endo3r.data.endovis17.Options: sequence_glob, left_dir, right_dir, image_glob, calibration, crop, sequences
 stages: [rectify, stereo_depth, optical_flow, video_depth, pack]
-params: {}
+params: {}               # stage defaults: pseudo-depth from Depth Anything V2 (weights needed)

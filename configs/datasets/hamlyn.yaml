@@ -3,5 +3,8 @@ source:
   adapter: hamlyn
   root: ${oc.env:ENDO3R_RAW,data/raw}/hamlyn
   options: {}            # endo3r.data.hamlyn.Options: sequence_glob, left_dir, right_dir, depth_dir, image_ext, depth_ext, intrinsics, extrinsics, baseline_mm, sequences
-stages: [stereo_depth, optical_flow, video_depth, pack]
-params: {}
+stages: [rectify, stereo_depth, optical_flow, video_depth, pack]
+params:                # per-dataset stage params (override configs/stages/*.yaml)
+  video_depth: {backend: none}        # evaluation set: rectify only resizes (already rectified)
+  pack:
+    supervision: {metric: true}

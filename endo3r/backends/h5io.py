@@ -21,9 +21,14 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["write_frames_h5", "FramesH5"]
+__all__ = ["write_frames_h5", "FramesH5", "FLOW_QUANTUM_PX"]
 
 _F16_MAX = float(np.finfo(np.float16).max)
+
+FLOW_QUANTUM_PX = 1 / 32
+"""Recommended `quantum` of stored flow, px. Rounding to 1/32 px adds at most 0.016 px (RMS 0.009) to DIS's
+0.4-0.7 px EPE and RAFT's ~0.5 px; measured at 320x256 (bench/prepare.py, gzip 4): fwd + bwd flow with masks take
+~120 KB per frame against ~156 KB at 1/64 px, which brings depth + flow + masks under the 200 KB target."""
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -70,10 +75,11 @@ def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float
             if name in quantum:
                 q = float(quantum[name])
                 arr = np.round(arr / q) * q
-            if dt == np.float16:
-                finite = arr[np.isfinite(arr)]
-                if finite.size and np.abs(finite).max() > _F16_MAX:
-                    raise ValueError(f"write_frames_h5: '{name}' has |values| up to {np.abs(finite).max():.3g}, "
+            if dt == np.float16 and arr.size:
+                # A masked reduction avoids copying the finite values out (a large share of the write time).
+                peak = float(np.max(np.abs(arr), initial=0.0, where=np.isfinite(arr)))
+                if peak > _F16_MAX:
+                    raise ValueError(f"write_frames_h5: '{name}' has |values| up to {peak:.3g}, "
                                      f"beyond float16's {_F16_MAX}; store it as float32 via dtypes")
         prepared[name] = arr.astype(dt, copy=False)
     path.parent.mkdir(parents=True, exist_ok=True)

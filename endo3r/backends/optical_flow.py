@@ -12,7 +12,8 @@ forward-backward test passes (Sundaram et al. 2010, as used by UnFlow):
     |f(p) + b(p + f(p))|^2 < alpha * (|f(p)|^2 + |b(p + f(p))|^2) + beta
 
 with b sampled bilinearly; `valid_bwd` is the same test with the roles swapped. Failing pixels are mostly
-occluded in the other frame or mismatched.
+occluded in the other frame or mismatched. A backend may then grow the invalid region by `mask_erode_px` (DIS: 1 px,
+because its half-resolution flow blurs motion boundaries).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
         (H, W, C) float32 on the source grid.
     """
     gx, gy = _grid(*flow.shape[:2])
-    return cv2.remap(field.astype(np.float32), gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
+    return cv2.remap(np.asarray(field, np.float32), gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -83,13 +84,17 @@ def fb_consistency(fwd: np.ndarray, bwd: np.ndarray, alpha: float = 0.01, beta: 
     if fwd.shape != bwd.shape or fwd.ndim != 3 or fwd.shape[2] != 2:
         raise ValueError(f"fb_consistency: flows must both be (H, W, 2), got {fwd.shape} and {bwd.shape}")
     h, w = fwd.shape[:2]
-    b = warp_flow(bwd, fwd)
-    err = np.sum((fwd + b) ** 2, axis=-1)
-    tol = alpha * (np.sum(fwd**2, axis=-1) + np.sum(b**2, axis=-1)) + beta
     gx, gy = _grid(h, w)
-    x1, y1 = gx + fwd[..., 0], gy + fwd[..., 1]
+    fx, fy = fwd[..., 0], fwd[..., 1]
+    x1, y1 = gx + fx, gy + fy
+    b = cv2.remap(np.asarray(bwd, np.float32), x1, y1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    bx, by = b[..., 0], b[..., 1]
+    # Per-channel arithmetic: numpy reductions over a length-2 last axis cost ~10x more than these (measured).
+    sx, sy = fx + bx, fy + by
+    err = sx * sx + sy * sy
+    tol = alpha * (fx * fx + fy * fy + bx * bx + by * by) + beta
     inside = (x1 >= 0) & (x1 <= w - 1) & (y1 >= 0) & (y1 <= h - 1)
-    return inside & (err < tol) & np.isfinite(err)
+    return inside & (err < tol)  # NaN compares False, so non-finite flow is invalid
 
 
 def _check_pair(img0: np.ndarray, img1: np.ndarray) -> None:
@@ -105,9 +110,14 @@ class FlowBackend:
 
     name = "base"
 
-    def __init__(self, fb_alpha: float = 0.01, fb_beta: float = 0.5):
+    def __init__(self, fb_alpha: float = 0.01, fb_beta: float = 0.5, mask_erode_px: int = 0):
+        if mask_erode_px < 0:
+            raise ValueError(f"optical_flow.mask_erode_px must be >= 0, got {mask_erode_px}")
         self.fb_alpha = fb_alpha
         self.fb_beta = fb_beta
+        self.mask_erode_px = int(mask_erode_px)
+        r = self.mask_erode_px
+        self._erode_kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8) if r else None
 
     def _flow_batch(self, src: list[np.ndarray], dst: list[np.ndarray]) -> list[np.ndarray]:
         raise NotImplementedError
@@ -121,8 +131,15 @@ class FlowBackend:
         """Forward and backward flow with forward-backward validity (see the module docstring)."""
         _check_pair(img0, img1)
         fwd, bwd = self._flow_batch([img0, img1], [img1, img0])
-        return FlowPair(fwd, bwd, fb_consistency(fwd, bwd, self.fb_alpha, self.fb_beta),
-                        fb_consistency(bwd, fwd, self.fb_alpha, self.fb_beta))
+        return FlowPair(fwd, bwd, self._valid(fwd, bwd), self._valid(bwd, fwd))
+
+    def _valid(self, fwd: np.ndarray, bwd: np.ndarray) -> np.ndarray:
+        valid = fb_consistency(fwd, bwd, self.fb_alpha, self.fb_beta)
+        if self._erode_kernel is None:
+            return valid
+        # A flow estimated at a coarser pyramid level smears motion boundaries over a pixel or two, so the
+        # failing band is narrower than the true occlusion; growing the invalid region by that much closes it.
+        return cv2.erode(valid.view(np.uint8), self._erode_kernel, borderType=cv2.BORDER_REPLICATE).view(bool)
 
 
 _DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -135,15 +152,20 @@ class DISParams:
 
     preset: str = "fast"
     """ultrafast | fast | medium (OpenCV presets; medium is ~5x slower for a small accuracy gain)."""
-    finest_scale: int | None = 0
-    """Finest pyramid level (0 = full resolution; None keeps the preset's 2). Full resolution sharpens motion
-    boundaries, which is what lets the forward-backward test find occlusions."""
+    finest_scale: int | None = 1
+    """Finest pyramid level (0 = full resolution, 1 = half; None keeps the preset's 2). Measured at 320x256 (fast
+    preset, one thread, bench/prepare.py): level 1 costs 12 ms per flow against 53 ms at level 0, with the same
+    unoccluded EPE (0.37-0.55 px) and 79-85 % of occlusions caught by the forward-backward test (level 0: 78-89 %;
+    level 2: 66-68 %, too coarse for motion boundaries)."""
     variational_iterations: int | None = None
     """Override of the variational refinement iterations; None keeps the preset's."""
     fb_alpha: float = 0.01
     """Forward-backward test relative tolerance."""
     fb_beta: float = 0.5
     """Forward-backward test absolute tolerance, px^2."""
+    mask_erode_px: int = 1
+    """Grow the invalid (occluded) region by this many px. At finest_scale 1 the test alone caught 62-85 % of the
+    occluded pixels over a 7-pair synthetic clip, with 1 px 79-94 %, keeping 91-99 % of unoccluded pixels valid."""
 
 
 class DISFlow(FlowBackend):
@@ -153,7 +175,7 @@ class DISFlow(FlowBackend):
 
     def __init__(self, params: DISParams | None = None):
         p = params or DISParams()
-        super().__init__(p.fb_alpha, p.fb_beta)
+        super().__init__(p.fb_alpha, p.fb_beta, p.mask_erode_px)
         if p.preset not in _DIS_PRESETS:
             raise ValueError(f"optical_flow.dis.preset must be one of {sorted(_DIS_PRESETS)}, got {p.preset!r}")
         self.params = p

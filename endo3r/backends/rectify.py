@@ -247,3 +247,36 @@ class Rectifier:
         with np.errstate(divide="ignore", invalid="ignore"):
             z_rect = np.where((z_raw > 0) & (r_z > 1e-9), z_raw / r_z, 0.0)
         return z_rect.astype(np.float32)
+
+
+def crop_resize(array: np.ndarray, size_hw: tuple[int, int], interpolation: int) -> np.ndarray:
+    """Centre-crop an (H, W[, C]) array to the aspect ratio of `size_hw`, then resize to it.
+
+    The same crop for images (INTER_AREA) and their ground-truth depth (INTER_NEAREST: depth must not be blended).
+    """
+    th, tw = size_hw
+    h, w = array.shape[:2]
+    if h * tw > w * th:  # too tall
+        ch = round(w * th / tw)
+        array = array[(h - ch) // 2 : (h - ch) // 2 + ch]
+    elif h * tw < w * th:
+        cw = round(h * tw / th)
+        array = array[:, (w - cw) // 2 : (w - cw) // 2 + cw]
+    if array.shape[:2] != (th, tw):
+        array = cv2.resize(array, (tw, th), interpolation=interpolation)
+    return np.ascontiguousarray(array)
+
+
+def crop_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
+    """K after `crop_resize` (centre crop to the aspect of dst, then resize), pixel centres at integers."""
+    (w, h), (tw, th) = src_wh, dst_wh
+    cw, ch = (round(h * tw / th), h) if h * tw < w * th else (w, round(w * th / tw))
+    K = np.asarray(K, np.float64).copy()
+    K[0, 2] -= (w - cw) // 2
+    K[1, 2] -= (h - ch) // 2
+    sx, sy = tw / cw, th / ch
+    K[0, 0] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return K

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from endo3r.data._common import check_rigid, parse_options, read_image_rgb, read_tiff, require_file, safe_id
-from endo3r.data.schema import DataError, Frame, Sequence
+from endo3r.data.schema import DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +178,7 @@ class C3vdDataset:
             folders = [p for p in folders if p.name in o.sequences]
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a {o.pose_file}")
-        return [self._sequence(p) for p in folders]
+        return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
     def _sequence(self, seq: Path) -> C3vdSequence:
         o = self.options

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from endo3r.data._common import invert_rigid, parse_options, read_image_rgb, safe_id
-from endo3r.data.schema import DataError, Frame, Sequence
+from endo3r.data.schema import DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ class EndomapperDataset:
             folders = [p for p in folders if p.name in o.sequences]
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a COLMAP model in {o.model_dir!r}")
-        return [self._sequence(p) for p in folders]
+        return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
     def _sequence(self, seq: Path) -> EndomapperSequence:
         import pycolmap  # heavy import, only when Endomapper is used

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from endo3r.data._common import parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
-from endo3r.data.schema import DataError, Frame, Sequence
+from endo3r.data.schema import DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +133,7 @@ class HamlynDataset:
             folders = [p for p in folders if p.name in self.options.sequences]
         if not folders:
             raise DataError(f"{self.root}: no sequence folders match {self.options.sequence_glob!r}")
-        return [self._sequence(p) for p in folders]
+        return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
     def _sequence(self, seq: Path) -> HamlynSequence:
         o = self.options

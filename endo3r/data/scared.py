@@ -35,7 +35,7 @@ import numpy as np
 
 from endo3r.data._common import MemberStore, as_matrix, check_rigid, invert_rigid, parse_options, read_tiff, safe_id
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
-from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration
+from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
 log = logging.getLogger(__name__)
 
@@ -188,7 +188,7 @@ class ScaredDataset:
                 if not (kf / o.video).is_file():
                     log.info("skipping %s: no %s (single-frame keyframe)", kf, o.video)
                     continue
-                out.append(self._sequence(kf, seq_id))
+                out.append(isolate(lambda kf=kf, seq_id=seq_id: self._sequence(kf, seq_id), self.name, seq_id, kf))
         if not out:
             raise DataError(
                 f"{self.root}: no SCARED keyframe folders with {o.video} under {o.dataset_glob}/{o.keyframe_glob}"

@@ -7,11 +7,14 @@ of the image it belongs to, images RGB uint8 (H, W, 3).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 class DataError(RuntimeError):
@@ -97,3 +100,28 @@ class Sequence:
     def files(self) -> list[Path]:
         """Every raw file this sequence reads (for fingerprinting); default: all files under `root`."""
         return sorted(p for p in Path(self.root).rglob("*") if p.is_file())
+
+
+@dataclass
+class BrokenSequence(Sequence):
+    """A sequence whose raw files could not even be listed: it still appears (so one bad sequence never hides or
+    stops the others), and reading it raises the original error, naming the file."""
+
+    error: DataError | None = None
+    """What went wrong while the adapter listed the sequence."""
+
+    def __len__(self) -> int:
+        return 0
+
+    def _iter_frames(self) -> Iterator[Frame]:
+        raise self.error if self.error is not None else DataError(f"{self.root}: unreadable sequence {self.id!r}")
+        yield  # pragma: no cover - makes this a generator
+
+
+def isolate(build, dataset: str, seq_id: str, root: Path) -> Sequence:
+    """`build()` (an adapter's per-sequence constructor), or a `BrokenSequence` carrying its DataError."""
+    try:
+        return build()
+    except DataError as err:
+        log.warning("%s: sequence %r is unreadable and will fail when processed: %s", dataset, seq_id, err)
+        return BrokenSequence(dataset=dataset, id=seq_id, root=Path(root), error=err)

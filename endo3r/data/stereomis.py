@@ -29,7 +29,7 @@ import numpy as np
 
 from endo3r.data._common import parse_options, quat_to_rotation, require_file, safe_id
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
-from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration
+from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
 log = logging.getLogger(__name__)
 
@@ -179,7 +179,7 @@ class StereoMisDataset:
             raise DataError(
                 f"{self.root}: no StereoMIS sequences (no {o.sequences_file}, no folders with {o.calibration})"
             )
-        return [self._sequence(p) for p in folders]
+        return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
     def _sequence(self, seq: Path) -> StereoMisSequence:
         o = self.options

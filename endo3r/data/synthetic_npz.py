@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from endo3r.data._common import check_rigid, parse_options, safe_id
-from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration
+from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
 REQUIRED = (
     "left",
@@ -57,6 +57,24 @@ def _load(path: Path) -> np.lib.npyio.NpzFile:
         return np.load(path, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile) as err:
         raise DataError(f"{path}: cannot read npz ({err})") from err
+
+
+def _member_shapes(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """(shape, dtype) of every .npy member of an npz, read from the headers without decompressing the data."""
+    out = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with zf.open(info) as fh:
+                    major, _ = np.lib.format.read_magic(fh)
+                    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read(fh)
+                out[info.filename[:-4]] = (tuple(shape), np.dtype(dtype))
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        raise DataError(f"{path}: cannot read npz ({err})") from err
+    return out
 
 
 @dataclass
@@ -118,26 +136,30 @@ class SyntheticNpzDataset:
             paths = [p for p in paths if p.stem in self.options.sequences]
         if not paths:
             raise DataError(f"{self.root}: no clips match {self.options.glob!r}")
-        return [self._sequence(p) for p in paths]
+        return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.stem), p.parent) for p in paths]
 
     def _sequence(self, path: Path) -> SyntheticNpzSequence:
+        # Listing must stay cheap (every cached `prepare` lists the units): big members are checked from their
+        # .npy headers here and only decompressed when the sequence is read.
+        shapes = _member_shapes(path)
         with _load(path) as z:
             missing = [k for k in REQUIRED if k not in z.files]
             if missing:
                 raise DataError(f"{path}: missing member(s) {missing}; expected {list(REQUIRED)}")
-            left, right, depth, T_wc = z["left"], z["right"], z["depth"], z["T_wc"]
-            n = left.shape[0]
-            if left.ndim != 4 or left.shape[3] != 3 or left.dtype != np.uint8:
-                raise DataError(f"{path}: 'left' is {left.dtype} {left.shape}, expected uint8 (T, H, W, 3)")
-            h, w = left.shape[1:3]
-            for name, arr, shape in (
-                ("right", right, (n, h, w, 3)),
-                ("depth", depth, (n, h, w)),
-                ("T_wc", T_wc, (n, 4, 4)),
-                ("timestamps", z["timestamps"], (n,)),
+            (left_shape, left_dtype) = shapes["left"]
+            T_wc = z["T_wc"]
+            n = left_shape[0] if left_shape else 0
+            if len(left_shape) != 4 or left_shape[3] != 3 or left_dtype != np.uint8:
+                raise DataError(f"{path}: 'left' is {left_dtype} {left_shape}, expected uint8 (T, H, W, 3)")
+            h, w = left_shape[1:3]
+            for name, shape in (
+                ("right", (n, h, w, 3)),
+                ("depth", (n, h, w)),
+                ("T_wc", (n, 4, 4)),
+                ("timestamps", (n,)),
             ):
-                if arr.shape != shape:
-                    raise DataError(f"{path}: '{name}' has shape {arr.shape}, expected {shape}")
+                if shapes[name][0] != shape:
+                    raise DataError(f"{path}: '{name}' has shape {shapes[name][0]}, expected {shape}")
             for i in range(n):
                 check_rigid(T_wc[i], f"{path}: T_wc[{i}]")
             stereo = StereoCalibration(

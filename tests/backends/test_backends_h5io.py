@@ -43,5 +43,9 @@ def test_overflow_and_failed_write_leave_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
     path = write_frames_h5(tmp_path / "a.h5", {"depth": np.full((1, 2, 2), 1e6)}, dtypes={"depth": "float32"})
     assert FramesH5(path).read("depth", 0)[0, 0] == 1e6
+    # Non-finite values do not count towards the float16 range check and survive the round trip.
+    arr = np.array([[[np.nan, np.inf], [1.5, -2.0]]], np.float32)
+    back = FramesH5(write_frames_h5(tmp_path / "b.h5", {"x": arr})).read("x", 0)
+    assert np.isnan(back[0, 0]) and back[0, 1] == np.inf and back[1, 0] == 1.5
     with pytest.raises(FileNotFoundError, match="missing.h5"):
         FramesH5(tmp_path / "missing.h5")

@@ -60,3 +60,17 @@ def test_dis_epe_and_occlusions(clip):
     print(f"synthetic: DIS EPE unoccluded {epe[~occ].mean():.3f} px, occlusions caught {caught:.3f} of {occ.sum()}")
     assert epe[~occ].mean() < 1.5
     assert caught > 0.7
+
+
+def test_dis_occlusions_caught_on_every_pair_of_a_longer_clip():
+    # Frame 0 alone is an easy pair; later pairs (instrument entering) are where a coarse flow misses occlusions.
+    clip = generate(SyntheticConfig(num_frames=7, width=320, height=256, seed=0))
+    dis = make_flow_backend("dis")
+    for i in range(len(clip) - 1):
+        occ = clip.occlusion[i]
+        pr = dis.pair(clip.left[i], clip.left[i + 1])
+        epe = np.linalg.norm(pr.fwd - clip.flow_fwd[i], axis=-1)[~occ].mean()
+        caught = (~pr.valid_fwd[occ]).mean()
+        kept = pr.valid_fwd[~occ].mean()
+        print(f"pair {i}: EPE {epe:.3f} px, occlusions caught {caught:.3f}, unoccluded kept {kept:.3f}")
+        assert epe < 1.5 and caught > 0.7 and kept > 0.85

@@ -24,6 +24,11 @@ H, W, T = 96, 128, 5
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "datasets"
 
 
+def read_all(seqs) -> int:
+    """Read every frame of every sequence (a bad sequence is listed, and fails when it is read)."""
+    return sum(1 for s in seqs for _ in s.frames())
+
+
 @pytest.fixture(scope="module")
 def clip():
     return generate(SyntheticConfig(num_frames=T, width=W, height=H, texture_face_px=64, vessel_trees=8, seed=1))
@@ -269,7 +274,7 @@ def test_dataset_yamls_match_adapters():
         parse_options(adapter.Options, OmegaConf.to_container(cfg.source.options), name)
         assert str(cfg.source.root).endswith(name)
         raw_stereo = name in ("scared", "stereomis", "endovis17", "endovis18", "synthetic")
-        assert ("rectify" in cfg.stages) == raw_stereo  # Hamlyn is already rectified
+        assert cfg.stages[0] == "rectify"  # every dataset: stereo rectification, or crop + resize
         assert ("stereo_depth" in cfg.stages) == (raw_stereo or name == "hamlyn")
         assert list(cfg.stages)[-3:] == ["optical_flow", "video_depth", "pack"]
 
@@ -297,32 +302,32 @@ def test_scared_malformed_pose(scared_dir):
     doc["camera-pose"] = doc["camera-pose"][:3]
     p.write_text(json.dumps(doc))
     with pytest.raises(DataError, match=r"frame_data000002\.json \(frame 2\).*camera-pose.*16 numbers"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
     p.write_text("{not json")
     with pytest.raises(DataError, match=r"frame_data000002\.json \(frame 2\): malformed JSON"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
 
 
 def test_scared_missing_frame_data_and_count_mismatch(scared_dir):
     (scared_dir / "data" / "frame_data" / f"frame_data{T - 1:06d}.json").unlink()
     with pytest.raises(DataError, match=rf"rgb\.mp4: video has {T} frames but .* has {T - 1}"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
     (scared_dir / "data" / "frame_data" / "frame_data000001.json").unlink()
     with pytest.raises(DataError, match="frame data for frame 1 missing"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
     shutil.rmtree(scared_dir / "data" / "frame_data")
     with pytest.raises(DataError, match=r"frame_data: missing frame data.*frame_data\.tar\.gz"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
 
 
 def test_scared_calibration_errors(scared_dir):
     calib = scared_dir / "endoscope_calibration.yaml"
     calib.write_text("%YAML:1.0\n---\nK1: [1, 2\n")
     with pytest.raises(DataError, match=r"endoscope_calibration\.yaml"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
     calib.write_text("%YAML:1.0\n---\nfoo: 1\n")
     with pytest.raises(DataError, match=r"endoscope_calibration\.yaml: missing key K1 / M1"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
 
 
 def test_scared_calibration_from_frame_json(clip, scared_dir):
@@ -334,7 +339,7 @@ def test_scared_calibration_from_frame_json(clip, scared_dir):
     del doc["camera-calibration"]["KR"]
     p.write_text(json.dumps(doc))
     with pytest.raises(DataError, match=r"frame_data000000\.json: 'camera-calibration' lacks \['KR'\]"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
 
 
 def test_scared_missing_scene_points_frame(scared_dir):
@@ -369,7 +374,7 @@ def test_scared_truncated_video_file(scared_dir):
     data = video.read_bytes()
     video.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError, match=r"rgb\.mp4: cannot open video"):
-        open_dataset("scared", scared_dir.parents[1], {})
+        read_all(open_dataset("scared", scared_dir.parents[1], {}))
 
 
 def _mp4_boxes(data: bytes, start: int, end: int):
@@ -443,7 +448,7 @@ def test_hamlyn_bad_input(clip_rect, tmp_path):
     seq_dir = write_layout(clip_rect, "hamlyn", tmp_path)
     (seq_dir / "image02" / "0000000003.jpg").unlink()
     with pytest.raises(DataError, match=r"image02/0000000003\.jpg: missing right image"):
-        open_dataset("hamlyn", tmp_path, {})
+        read_all(open_dataset("hamlyn", tmp_path, {}))
     shutil.copy(seq_dir / "image02" / "0000000002.jpg", seq_dir / "image02" / "0000000003.jpg")
     (seq_dir / "image01" / "0000000001.jpg").write_bytes(b"not a jpeg")
     (seq,) = open_dataset("hamlyn", tmp_path, {})
@@ -451,10 +456,10 @@ def test_hamlyn_bad_input(clip_rect, tmp_path):
         list(seq.frames())
     (seq_dir / "intrinsics.txt").write_text("1 2 x\n")
     with pytest.raises(DataError, match=r"intrinsics\.txt: malformed matrix"):
-        open_dataset("hamlyn", tmp_path, {})
+        read_all(open_dataset("hamlyn", tmp_path, {}))
     (seq_dir / "intrinsics.txt").unlink()
     with pytest.raises(DataError, match=r"intrinsics\.txt: missing intrinsics"):
-        open_dataset("hamlyn", tmp_path, {})
+        read_all(open_dataset("hamlyn", tmp_path, {}))
 
 
 def test_c3vd_bad_input(clip, tmp_path):
@@ -464,10 +469,10 @@ def test_c3vd_bad_input(clip, tmp_path):
     bad[2] = ",".join(bad[2].split(",")[:15])
     (seq_dir / "pose.txt").write_text("\n".join(bad) + "\n")
     with pytest.raises(DataError, match=r"pose\.txt: line 3: 15 values, expected 16"):
-        open_dataset("c3vd", tmp_path, {})
+        read_all(open_dataset("c3vd", tmp_path, {}))
     (seq_dir / "pose.txt").write_text("\n".join(lines + lines[:1]) + "\n")
     with pytest.raises(DataError, match=rf"{T}_color\.png: missing colour image of frame {T}"):
-        open_dataset("c3vd", tmp_path, {})
+        read_all(open_dataset("c3vd", tmp_path, {}))
     (seq_dir / "pose.txt").write_text("\n".join(lines) + "\n")
     (seq_dir / "0003_depth.tiff").write_bytes(b"II*\x00garbage")
     (seq,) = open_dataset("c3vd", tmp_path, {})
@@ -475,7 +480,7 @@ def test_c3vd_bad_input(clip, tmp_path):
         list(seq.frames())
     (seq_dir / "calibration.ini").unlink()
     with pytest.raises(DataError, match=r"calibration\.ini: missing camera calibration"):
-        open_dataset("c3vd", tmp_path, {})
+        read_all(open_dataset("c3vd", tmp_path, {}))
 
 
 def test_stereomis_bad_input(clip, tmp_path):
@@ -484,18 +489,18 @@ def test_stereomis_bad_input(clip, tmp_path):
     lines = gt.read_text().splitlines()
     gt.write_text("\n".join(lines[:-1]) + "\n")
     with pytest.raises(DataError, match=rf"video\.mp4: video has {T} frames but .*groundtruth\.txt.* has {T - 1}"):
-        open_dataset("stereomis", tmp_path, {})
+        read_all(open_dataset("stereomis", tmp_path, {}))
     gt.write_text("\n".join([*lines[:2], "0.1 1 2 3 0 0 0"]) + "\n")
     with pytest.raises(DataError, match=r"groundtruth\.txt: line 3: 7 fields, expected 8"):
-        open_dataset("stereomis", tmp_path, {})
+        read_all(open_dataset("stereomis", tmp_path, {}))
     gt.write_text("\n".join(lines) + "\n")
     ini = seq_dir / "StereoCalibration.ini"
     ini.write_text("\n".join(ln for ln in ini.read_text().splitlines() if not ln.startswith("r_4")) + "\n")
     with pytest.raises(DataError, match=r"StereoCalibration\.ini: missing \[StereoRight\] R_4"):
-        open_dataset("stereomis", tmp_path, {})
+        read_all(open_dataset("stereomis", tmp_path, {}))
     (tmp_path / "sequences.txt").write_text("sequence\nP9\n")
     with pytest.raises(DataError, match="P9: sequence folder listed in"):
-        open_dataset("stereomis", tmp_path, {})
+        read_all(open_dataset("stereomis", tmp_path, {}))
 
 
 def test_endovis_bad_calibration(clip, tmp_path):
@@ -503,23 +508,23 @@ def test_endovis_bad_calibration(clip, tmp_path):
     calib = tmp_path / "seq_1" / "camera_calibration.txt"
     calib.write_text("\n".join(ln for ln in calib.read_text().splitlines() if not ln.startswith("Extrinsic-T")))
     with pytest.raises(DataError, match=r"camera_calibration\.txt: missing key 'Extrinsic-T'"):
-        open_dataset("endovis18", tmp_path, {})
+        read_all(open_dataset("endovis18", tmp_path, {}))
     (tmp_path / "seq_1" / "right_frames" / "frame002.png").unlink()
     with pytest.raises(DataError, match=r"frame002\.png: missing right frame"):
-        open_dataset("endovis18", tmp_path, {})
+        read_all(open_dataset("endovis18", tmp_path, {}))
 
 
 def test_endomapper_missing_image(clip, tmp_path):
     write_colmap(clip, tmp_path / "seq_b")
     (tmp_path / "seq_b" / "images" / "frame_0002.png").unlink()
     with pytest.raises(DataError, match=r"frame_0002\.png: missing image named by"):
-        open_dataset("endomapper", tmp_path, {})
+        read_all(open_dataset("endomapper", tmp_path, {}))
 
 
 def test_synthetic_npz_missing_member(clip, tmp_path):
     np.savez(tmp_path / "broken.npz", left=clip.left, right=clip.right)
     with pytest.raises(DataError, match=r"broken\.npz: missing member\(s\) \['depth'"):
-        open_dataset("synthetic_npz", tmp_path, {})
+        read_all(open_dataset("synthetic_npz", tmp_path, {}))
 
 
 def test_quaternion_round_trip():

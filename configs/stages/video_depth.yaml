@@ -1,0 +1,12 @@
+# Stage `video_depth` (stages/video_depth.py): affine-invariant inverse-depth pseudo-labels for L_dep.
+params:
+  backend: depth_anything_v2   # none | stereo | depth_anything_v2 | video_depth_anything
+  depth_anything_v2:
+    model: ${oc.env:ENDO3R_WEIGHTS,weights}/Depth-Anything-V2-Small-hf   # a save_pretrained folder
+    input_size: 518
+    align_window: 4            # least-squares scale/shift alignment across overlapping windows
+  video_depth_anything:
+    weights: ""                # video_depth_anything_vits.pth (needs its package on PYTHONPATH)
+runtime:
+  device: cpu
+  batch_size: 4

@@ -1,0 +1,55 @@
+"""Helpers shared by the stage modules: the per-unit HDF5 file of an upstream stage, and its arrays."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from endo3r.backends.h5io import FramesH5
+from pipeline import UpstreamUnit
+
+
+def upstream_h5(up: UpstreamUnit, stage: str) -> FramesH5:
+    """The `<stage>.h5` file an upstream unit wrote (every stage writes exactly one, named after itself)."""
+    path = up.files.get(f"{stage}.h5")
+    if path is None:
+        raise ValueError(f"upstream unit {up.dir} has no {stage}.h5 (files: {sorted(up.files)})")
+    return FramesH5(Path(path))
+
+
+def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:
+    """A matrix stored as a file attribute (K, R1), or None when the dataset does not have it."""
+    value = h5.attrs.get(name)
+    return None if value is None else np.asarray(value, dtype=np.float64)
+
+
+def dataclass_kwargs(obj) -> dict:
+    """The fields of a (non-nested) params dataclass as keyword arguments of a backend constructor."""
+    return {k: getattr(obj, k) for k in obj.__dataclass_fields__}
+
+
+def map_frames(fn, items, threads: int, make_state, desc: str):
+    """`[fn(state, item) for item in items]` over a thread pool, one `make_state()` (a backend) per thread.
+
+    OpenCV's matchers release the GIL but keep per-call state, so each thread gets its own instance; results
+    come back in input order. `threads <= 1` runs in the calling thread.
+    """
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    items = list(items)
+    if threads <= 1:
+        state = make_state()
+        return [fn(state, it) for it in tqdm(items, desc=desc, unit="frame", leave=False)]
+    local = threading.local()
+
+    def call(it):
+        if not hasattr(local, "state"):
+            local.state = make_state()
+        return fn(local.state, it)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        return list(tqdm(pool.map(call, items), total=len(items), desc=desc, unit="frame", leave=False))

@@ -1,0 +1,135 @@
+"""Stage `optical_flow`: forward and backward flow of the rectified left view, with validity (DESIGN §5, §9).
+
+For each stride s in `strides`, the flow between frames t and t+s in both directions, and a validity mask from
+forward-backward consistency and the image border (occluded or leaving pixels are invalid). Backends: `dis`
+(OpenCV DIS; needs nothing downloaded) and `raft` (torchvision RAFT from a local weights file, whose sha256 enters
+the cache key). The memory's uncertainty check uses the same backends (`endo3r.backends.optical_flow`).
+
+Output per unit: `optical_flow.h5` with, for stride 1, `flow_fwd` / `flow_bwd` (T-1,H,W,2) float16 px and
+`valid_fwd` / `valid_bwd` (T-1,H,W) bool; other strides add the suffix `_s<stride>` (T-s frames).
+`flow_fwd[t]` maps frame t to t+s, `flow_bwd[t]` maps frame t+s back to t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from endo3r.backends.h5io import FLOW_QUANTUM_PX, write_frames_h5
+from endo3r.backends.optical_flow import DISParams, make_flow_backend
+from pipeline import StageSpec, UnitContext
+from stages._io import dataclass_kwargs, map_frames, upstream_h5
+
+NAME = "optical_flow"
+
+
+@dataclass
+class RaftParams:
+    """Keyed parameters of the RAFT backend (device and batch size are runtime knobs)."""
+
+    model: str = "raft_large"
+    """raft_large | raft_small."""
+    weights: str = ""
+    """Local state_dict file of the chosen model (torchvision's raft_large_C_T_SKHT_V2 weights, e.g.)."""
+    num_flow_updates: int = 12
+    """Recurrent refinement iterations (12..20)."""
+    fb_alpha: float = 0.01
+    """Forward-backward test relative tolerance."""
+    fb_beta: float = 0.5
+    """Forward-backward test absolute tolerance, px^2."""
+
+
+@dataclass
+class Params:
+    """Keyed parameters of `optical_flow`."""
+
+    backend: str = "dis"
+    """dis | raft."""
+    strides: list[int] = field(default_factory=lambda: [1])
+    """Frame gaps to compute flow for; must include every `pack.stride` a mix uses."""
+    dis: DISParams = field(default_factory=DISParams)
+    """OpenCV DIS settings."""
+    raft: RaftParams = field(default_factory=RaftParams)
+    """torchvision RAFT settings."""
+
+
+@dataclass
+class Runtime:
+    """Runtime knobs of `optical_flow` (never keyed)."""
+
+    device: str = "cpu"
+    """Torch device of the raft backend."""
+    batch_size: int = 4
+    """Image pairs per RAFT forward pass."""
+    threads: int = 2
+    """DIS pairs computed in parallel (OpenCV releases the GIL; one DIS instance per thread)."""
+
+
+def build_backend(params: Params, runtime: Runtime):
+    """The configured flow backend."""
+    if params.backend == "dis":
+        return make_flow_backend("dis", **dataclass_kwargs(params.dis))
+    if params.backend == "raft":
+        return make_flow_backend(
+            "raft", **dataclass_kwargs(params.raft), device=runtime.device, batch_size=runtime.batch_size
+        )
+    raise ValueError(f"stages.optical_flow.params.backend must be 'dis' or 'raft', got {params.backend!r}")
+
+
+def hashed_files(params: Params) -> list[Path]:
+    return [Path(params.raft.weights)] if params.backend == "raft" else []
+
+
+def suffix(stride: int) -> str:
+    """Array-name suffix of a stride ('' for 1)."""
+    return "" if stride == 1 else f"_s{stride}"
+
+
+def run_unit(ctx: UnitContext) -> dict:
+    p = ctx.params
+    if not p.strides or any(s < 1 for s in p.strides):
+        raise ValueError(f"stages.optical_flow.params.strides must be positive integers, got {list(p.strides)}")
+    rect = upstream_h5(ctx.inputs["rectify"], "rectify")
+    frames = rect.read("left")  # (T, H, W, 3) uint8: a few MB per hundred frames at the working size
+    threads = ctx.runtime.threads if p.backend == "dis" else 1  # RAFT batches on its device instead
+    arrays: dict[str, np.ndarray] = {}
+    for s in sorted(set(p.strides)):
+        pairs = map_frames(
+            lambda backend, t, s=s: backend.pair(frames[t], frames[t + s]),
+            range(len(frames) - s),
+            threads,
+            lambda: build_backend(p, ctx.runtime),
+            f"optical_flow {ctx.unit} s={s}",
+        )
+        for name, field_name in (
+            ("flow_fwd", "fwd"),
+            ("flow_bwd", "bwd"),
+            ("valid_fwd", "valid_fwd"),
+            ("valid_bwd", "valid_bwd"),
+        ):
+            shape = frames.shape[1:3] + ((2,) if name.startswith("flow") else ())
+            dtype = np.float32 if name.startswith("flow") else bool
+            values = [getattr(fp, field_name) for fp in pairs]
+            arrays[name + suffix(s)] = np.stack(values) if values else np.zeros((0, *shape), dtype)
+    write_frames_h5(
+        ctx.out_dir / f"{NAME}.h5", arrays, quantum={k: FLOW_QUANTUM_PX for k in arrays if k.startswith("flow")}
+    )
+    valid = [arrays[k].mean() for k in arrays if k.startswith("valid") and arrays[k].size]
+    return {
+        "n_frames": int(len(frames)),
+        "strides": sorted(set(p.strides)),
+        "valid_fraction": round(float(np.mean(valid)), 4) if valid else 0.0,
+    }
+
+
+SPEC = StageSpec(
+    name=NAME,
+    version=1,
+    inputs=("rectify",),
+    Params=Params,
+    Runtime=Runtime,
+    run_unit=run_unit,
+    hashed_files=hashed_files,
+)

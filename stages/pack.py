@@ -1,0 +1,171 @@
+"""Stage `pack`: webdataset shards of training clips with per-sample supervision flags (DESIGN §5, §7).
+
+One sample = one clip of `clip_len` frames `stride` apart, from the rectified frames and whichever labels the
+dataset has. Fields (keys contain no dots; arrays are .npy; webdataset lowercases field names, so `K` and
+`T_wc` are stored as `k` and `t_wc`):
+
+    rgb.npy            (T, H, W, 3) uint8
+    k.npy              (3, 3) float64 intrinsics K at the working size (when known)
+    t_wc.npy           (T, 4, 4) float64 camera-to-world T_wc, world = the sequence's frame 0 (GT pose datasets)
+    depth.npy          (T, H, W) float16 mm, 0 = invalid: GT depth if the dataset has it, else stereo depth
+    flow_fwd.npy       (T-1, H, W, 2) float16 px between consecutive clip frames; flow_bwd.npy the reverse
+    flow_valid.npy     (T-1, H, W) bool forward validity (not occluded, inside the image); flow_valid_bwd.npy
+    depth_pseudo.npy   (T, H, W) float16 affine-invariant inverse depth; depth_pseudo_valid.npy (T, H, W) bool
+    meta.json          dataset, sequence, frames, depth_source, supervision {conf, flow, depth, metric}
+
+A flag is true only when the dataset yaml enables it and the labels exist: `conf` needs depth and `T_wc`, `flow`
+needs flow, `depth` needs pseudo-depth, `metric` means lengths are in mm. Shards are `<unit>-NNNNNN.tar`, each
+written under a temporary name and renamed when closed (tar member times fixed, so reruns are byte-identical);
+the unit record lists each shard with its sample count and sha256.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline import StageSpec, UnitContext, atomic_write
+from stages._io import upstream_h5
+from stages.optical_flow import suffix
+
+NAME = "pack"
+
+
+@dataclass
+class Supervision:
+    """Which loss terms a dataset may supervise (each also needs its labels to exist)."""
+
+    conf: bool = True
+    """Confidence-weighted pointmap regression (GT/stereo depth + GT pose)."""
+    flow: bool = True
+    """Dynamics-aware flow loss (optical flow)."""
+    depth: bool = True
+    """Scale-and-shift-invariant depth loss (pseudo-depth)."""
+    metric: bool = False
+    """Depth and poses are metric (mm), so scale may be supervised."""
+
+
+@dataclass
+class Params:
+    """Keyed parameters of `pack`."""
+
+    clip_len: int = 8
+    """Frames per sample."""
+    stride: int = 1
+    """Frame step inside a clip (optical_flow.strides must contain it)."""
+    clip_step: int = 0
+    """Frames between the first frames of consecutive clips; 0 = clip_len * stride (no frame shared)."""
+    samples_per_shard: int = 64
+    """Clips per tar shard."""
+    supervision: Supervision = field(default_factory=Supervision)
+    """Supervision the dataset may provide."""
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def clip_starts(n_frames: int, p: Params) -> list[int]:
+    """First frame of every clip that fits in a sequence of `n_frames` frames."""
+    if p.clip_len < 2 or p.stride < 1 or p.clip_step < 0 or p.samples_per_shard < 1:
+        raise ValueError(
+            "stages.pack.params: clip_len must be >= 2, stride >= 1, clip_step >= 0, samples_per_shard >= 1 "
+            f"(got {p.clip_len}, {p.stride}, {p.clip_step}, {p.samples_per_shard})"
+        )
+    span = (p.clip_len - 1) * p.stride + 1
+    step = p.clip_step or p.clip_len * p.stride
+    return list(range(0, n_frames - span + 1, step))
+
+
+def run_unit(ctx: UnitContext) -> dict:
+    import webdataset as wds  # imports torch (~3 s): only when packing, not on every cached rerun
+
+    p: Params = ctx.params
+    rect = upstream_h5(ctx.inputs["rectify"], "rectify")
+    attrs = rect.attrs
+    flow = upstream_h5(ctx.inputs["optical_flow"], "optical_flow")
+    sfx = suffix(p.stride)
+    if f"flow_fwd{sfx}" not in flow:
+        raise ValueError(
+            f"{ctx.dataset}: pack.stride={p.stride} needs optical_flow.strides to contain {p.stride} "
+            f"(optical_flow has {sorted(k for k in flow.keys() if k.startswith('flow_fwd'))})"
+        )
+    pseudo = None
+    if ctx.inputs["video_depth"].info.get("backend") != "none":
+        pseudo = upstream_h5(ctx.inputs["video_depth"], "video_depth")
+    if "depth_gt" in rect:
+        depth_h5, depth_name, depth_source = rect, "depth_gt", "gt"
+    elif "stereo_depth" in ctx.inputs:
+        depth_h5, depth_name = upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth"), "depth_stereo"
+        depth_source = "stereo"
+    else:
+        depth_h5, depth_name, depth_source = None, None, "none"
+    has_pose = "T_wc" in rect
+    sup = {
+        "conf": bool(p.supervision.conf and depth_h5 is not None and has_pose),
+        "flow": bool(p.supervision.flow),
+        "depth": bool(p.supervision.depth and pseudo is not None),
+        "metric": bool(p.supervision.metric and depth_source != "none"),
+    }
+    n = rect.length("left")
+    starts = clip_starts(n, p)
+    K = attrs.get("K")
+    shards: list[dict] = []
+    for first in range(0, len(starts), p.samples_per_shard):
+        name = f"{ctx.unit}-{first // p.samples_per_shard:06d}.tar"
+        batch = starts[first : first + p.samples_per_shard]
+        with atomic_write(ctx.out_dir / name) as tmp, open(tmp, "wb") as fh:
+            # mtime fixed: shard bytes depend only on their content, so an interrupted rerun is byte-identical.
+            with wds.TarWriter(fh, encoder=False, mtime=0.0) as sink:
+                for s in batch:
+                    idx = list(range(s, s + p.clip_len * p.stride, p.stride))
+                    pair_idx = idx[:-1]
+                    sample = {
+                        "__key__": f"{ctx.dataset}/{ctx.unit}/{s:06d}",
+                        "rgb.npy": _npy(rect.read("left", slice(idx[0], idx[-1] + 1, p.stride))),
+                        "flow_fwd.npy": _npy(_f16(flow.read(f"flow_fwd{sfx}", pair_idx))),
+                        "flow_bwd.npy": _npy(_f16(flow.read(f"flow_bwd{sfx}", pair_idx))),
+                        "flow_valid.npy": _npy(flow.read(f"valid_fwd{sfx}", pair_idx)),
+                        "flow_valid_bwd.npy": _npy(flow.read(f"valid_bwd{sfx}", pair_idx)),
+                        "meta.json": json.dumps(
+                            {
+                                "dataset": ctx.dataset,
+                                "sequence": ctx.unit,
+                                "frames": idx,
+                                "depth_source": depth_source,
+                                "supervision": sup,
+                            },
+                            sort_keys=True,
+                        ).encode(),
+                    }
+                    if K is not None:
+                        sample["k.npy"] = _npy(np.asarray(K, np.float64))
+                    if has_pose:
+                        sample["t_wc.npy"] = _npy(rect.read("T_wc", idx))
+                    if depth_h5 is not None:
+                        sample["depth.npy"] = _npy(_f16(depth_h5.read(depth_name, idx)))
+                    if pseudo is not None:
+                        sample["depth_pseudo.npy"] = _npy(_f16(pseudo.read("depth_pseudo", idx)))
+                        sample["depth_pseudo_valid.npy"] = _npy(pseudo.read("valid", idx))
+                    sink.write(sample)
+        shards.append({"shard": name, "samples": len(batch)})
+    return {"n_frames": n, "samples": len(starts), "shards": shards, "supervision": sup, "depth_source": depth_source}
+
+
+def _f16(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a, np.float32).astype(np.float16)
+
+
+SPEC = StageSpec(
+    name=NAME,
+    version=1,
+    inputs=("rectify", "optical_flow", "video_depth"),
+    optional_inputs=("stereo_depth",),
+    Params=Params,
+    run_unit=run_unit,
+)
