@@ -39,11 +39,13 @@ prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resum
 status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale / missing
 	$(PY) -m pipeline status mix=$(MIX) $(ARGS)
 
-train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes
-	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
+train: ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (not built yet)
+	@echo "make train: the Lightning training (losses, DataModule over the pack shards) is not built yet;"; \
+	 echo "prepare its data now with: make prepare-data MIX=$(MIX)"; exit 2
 
-eval: $(STAMP) ## depth and pose evaluation protocols on a checkpoint
-	$(PY) -m endo3r.evaluation.evaluate $(ARGS)
+eval: ## depth and pose evaluation protocols on a checkpoint (not built yet)
+	@echo "make eval: the SCARED / Hamlyn evaluation protocols are not built yet;"; \
+	 echo "endo3r/evaluation/metrics.py has the depth metrics and Sim(3) ATE used by make demo"; exit 2
 
 reconstruct: $(STAMP) ## online reconstruction of a video or image folder: ARGS='input=clip.mp4 ckpt=...'
 	$(PY) -m endo3r.reconstruct $(ARGS)

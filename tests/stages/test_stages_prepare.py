@@ -219,3 +219,29 @@ def test_a_dataset_without_stereo_depth_packs_what_it_has(raw, tmp_path):
     sample = next(iter(wds.WebDataset(urls, shardshuffle=False).decode()))
     assert sample["meta.json"]["supervision"] == {"conf": True, "flow": True, "depth": False, "metric": True}
     assert "depth_pseudo.npy" not in sample and "depth.npy" in sample
+
+
+def test_learned_weights_enter_the_key_and_device_does_not(raw, tmp_path):
+    """The RAFT weights file's content is keyed (a retrained file reruns the stage); the device is not."""
+    import torch
+    from torchvision.models.optical_flow import raft_small
+
+    from pipeline.keys import FileHashCache
+    from pipeline.plan import plan_dataset
+
+    weights = tmp_path / "raft_small.pth"
+    torch.save(raft_small(weights=None).state_dict(), weights)
+
+    def flow_key(*extra: str) -> str:
+        cfg = compose(REPO / "configs", overrides(raw, tmp_path / "cache", "stages.optical_flow.params.backend=raft",
+                                                  "stages.optical_flow.params.raft.model=raft_small",
+                                                  f"stages.optical_flow.params.raft.weights={weights}", *extra))
+        plan = plan_dataset(cfg, cfg.datasets["synthetic"], FileHashCache(tmp_path / "hashes.json"))
+        return plan.stages["optical_flow"].key
+
+    key = flow_key()
+    assert flow_key("stages.optical_flow.runtime.device=cuda", "stages.optical_flow.runtime.batch_size=16") == key
+    state = torch.load(weights)
+    next(iter(state.values())).add_(1.0)
+    torch.save(state, weights)
+    assert flow_key() != key
