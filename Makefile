@@ -43,9 +43,8 @@ train: ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (not 
 	@echo "make train: the Lightning training (losses, DataModule over the pack shards) is not built yet;"; \
 	 echo "prepare its data now with: make prepare-data MIX=$(MIX)"; exit 2
 
-eval: ## depth and pose evaluation protocols on a checkpoint (not built yet)
-	@echo "make eval: the SCARED / Hamlyn evaluation protocols are not built yet;"; \
-	 echo "endo3r/evaluation/metrics.py has the depth metrics and Sim(3) ATE used by make demo"; exit 2
+eval: $(STAMP) ## depth + pose protocols on a dataset: ARGS='dataset=scared ckpt=endo3r.pth protocol=all'
+	$(PY) -m endo3r.evaluation.evaluate $(ARGS)
 
 reconstruct: $(STAMP) ## online reconstruction of a video or image folder: ARGS='input=clip.mp4 ckpt=...'
 	$(PY) -m endo3r.reconstruct $(ARGS)

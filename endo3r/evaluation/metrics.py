@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from endo3r.geometry.align import umeyama_sim3
+DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+"""Names of the depth metrics, in table order."""
 
 
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
@@ -26,7 +26,7 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = N
     mask = (gt > 0) & np.isfinite(pred) & (pred > 0)
     if valid is not None:
         mask &= np.asarray(valid, dtype=bool)
-    names = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+    names = DEPTH_METRICS
     if not mask.any():
         return dict.fromkeys(names, float("nan"))
     p, g = pred[mask], gt[mask]
@@ -59,10 +59,6 @@ def ate_rmse(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, with_scale: bool = True
         T_wc_gt: (N, 4, 4) ground truth camera-to-world.
         with_scale: align with a scale (monocular predictions have an arbitrary one).
     """
-    src = torch.as_tensor(np.asarray(T_wc_pred)[:, :3, 3], dtype=torch.float64)
-    dst = torch.as_tensor(np.asarray(T_wc_gt)[:, :3, 3], dtype=torch.float64)
-    if src.shape != dst.shape:
-        raise ValueError(f"trajectories differ in length: {src.shape[0]} vs {dst.shape[0]}")
-    s, R, t = umeyama_sim3(src, dst, with_scale=with_scale)
-    aligned = s * src @ R.T + t
-    return float(torch.sqrt(torch.mean(torch.sum((aligned - dst) ** 2, dim=-1))))
+    from endo3r.evaluation.pose import ate
+
+    return ate(T_wc_pred, T_wc_gt, with_scale=with_scale)

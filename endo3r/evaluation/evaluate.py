@@ -1,0 +1,468 @@
+"""`make eval`: run a model online over a dataset's sequences and score depth and trajectory (DESIGN §8).
+
+    python -m endo3r.evaluation.evaluate dataset=<id> ckpt=<file> [model=full protocol=released policy=endo3r
+        max_frames=... out=outputs/eval/<id> root=... device=cuda fps_frames=50]
+
+The dataset is opened with its adapter from `configs/datasets/<id>.yaml`; every sequence's left frames go through
+`endo3r.reconstruct.Reconstructor` (resized to the model input), the GT depth is cropped and resized (nearest) the
+same way to the prediction's size, and the predicted `T_wc` is compared with the GT `T_wc`. Writes
+`<out>/summary.json` (config, overall, per sequence), `<out>/sequences/<id>.json` and `<out>/results.md`.
+
+The function-level API takes any `Predictor`, so an oracle or another method is scored by the same code.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from endo3r.backends.rectify import crop_resize
+from endo3r.data.schema import DataError, Sequence
+from endo3r.evaluation.metrics import DEPTH_METRICS
+from endo3r.evaluation.pose import pose_metrics
+from endo3r.evaluation.protocols import (
+    PROTOCOLS,
+    SequenceDepthResult,
+    combine_sequences,
+    evaluate_sequence,
+    get_protocol,
+)
+
+logger = logging.getLogger(__name__)
+
+CONFIG_ROOT = Path(__file__).resolve().parents[2] / "configs" / "datasets"
+POSE_KEYS = ("ate", "rpe_trans", "rpe_rot_deg", "snippet_ate", "snippet_re_deg")
+
+
+@dataclass
+class SequencePrediction:
+    """What a method predicts for one sequence, at its own resolution (H, W)."""
+
+    depth: np.ndarray
+    """(T, H, W) z-depth per frame (any scale)."""
+    T_wc: np.ndarray
+    """(T, 4, 4) camera-to-world per frame (any world frame and scale)."""
+    pose_ok: np.ndarray | None = None
+    """(T,) bool, False where the method could not estimate the camera; None = all fine."""
+
+
+class Predictor(Protocol):
+    """A method under evaluation: fixed output size, one call per sequence (its state starts fresh)."""
+
+    size_hw: tuple[int, int]
+    """(H, W) of the predicted depth maps."""
+
+    def __call__(self, images: Iterable[np.ndarray]) -> SequencePrediction:
+        """Predict a whole sequence from its RGB uint8 (H0, W0, 3) frames, consumed lazily in order."""
+        ...
+
+
+class ReconstructorPredictor:
+    """`Predictor` over `endo3r.reconstruct.Reconstructor` (the online Endo3R loop)."""
+
+    def __init__(self, reconstructor):
+        self.rec = reconstructor
+        self.size_hw = tuple(reconstructor.size_hw)
+
+    def __call__(self, images: Iterable[np.ndarray]) -> SequencePrediction:
+        results = self.rec.run(images)
+        return SequencePrediction(
+            depth=np.stack([r.depth for r in results]),
+            T_wc=np.stack([r.T_wc for r in results]),
+            pose_ok=np.array([r.pose_ok for r in results]),
+        )
+
+
+@dataclass
+class SequenceEval:
+    """Everything measured on one sequence."""
+
+    id: str
+    """Sequence id."""
+    frames: int
+    """Frames fed to the predictor."""
+    depth: dict[str, dict] = field(default_factory=dict)
+    """Protocol name -> {'frames', 'metrics', 'scales'}; empty when the sequence has no GT depth."""
+    pose: dict[str, float] | None = None
+    """Pose metrics (GT units, degrees), None without GT `T_wc` on every frame or with < 3 frames."""
+    pose_ok_frames: int | None = None
+    """Frames whose camera the predictor estimated (None when it does not say)."""
+
+
+def _stream(seq: Sequence, size_hw: tuple[int, int], max_frames: int | None, sink: dict) -> Iterator[np.ndarray]:
+    """Yield the left images while keeping only the GT the evaluation needs (depth at the output size, T_wc)."""
+    for k, frame in enumerate(seq.frames()):
+        if max_frames is not None and k >= max_frames:
+            break
+        if frame.image is None:
+            raise DataError(f"{seq.root}: sequence {seq.id!r} frame {frame.index} has no image")
+        sink["depth"].append(
+            None
+            if frame.depth_gt is None
+            else crop_resize(frame.depth_gt.astype(np.float32), size_hw, cv2.INTER_NEAREST)
+        )
+        sink["T_wc"].append(frame.T_wc)
+        yield frame.image
+
+
+def evaluate_sequence_prediction(
+    seq: Sequence,
+    predictor: Predictor,
+    protocols: list[str],
+    max_frames: int | None = None,
+    dataset: str | None = None,
+    protocol_params: Mapping | None = None,
+    snippet_length: int = 5,
+) -> tuple[SequenceEval, dict[str, SequenceDepthResult]]:
+    """Run `predictor` over one sequence and score it.
+
+    Returns:
+        (the sequence's summary, protocol -> its full depth result for frame-weighted combination).
+    """
+    sink: dict[str, list] = {"depth": [], "T_wc": []}
+    pred = predictor(_stream(seq, tuple(predictor.size_hw), max_frames, sink))
+    n = len(sink["depth"])
+    if pred.depth.shape[0] != n or pred.T_wc.shape[0] != n:
+        raise ValueError(
+            f"sequence {seq.id!r}: the predictor returned {pred.depth.shape[0]} depth maps and {pred.T_wc.shape[0]} "
+            f"poses for {n} frames"
+        )
+    out = SequenceEval(id=seq.id, frames=n)
+    if pred.pose_ok is not None:
+        out.pose_ok_frames = int(np.sum(pred.pose_ok))
+    depth_results: dict[str, SequenceDepthResult] = {}
+    has_depth = [k for k, d in enumerate(sink["depth"]) if d is not None]
+    if has_depth:
+        preds = [pred.depth[k] for k in has_depth]
+        gts = [sink["depth"][k] for k in has_depth]
+        for name in protocols:
+            res = evaluate_sequence(preds, gts, get_protocol(name, dataset, protocol_params))
+            depth_results[name] = res
+            out.depth[name] = {"frames": res.frames, "metrics": res.metrics, "scales": res.scales}
+    else:
+        logger.warning("sequence %s: no ground-truth depth; depth metrics skipped", seq.id)
+    if n >= 3 and all(T is not None for T in sink["T_wc"]):
+        out.pose = asdict(pose_metrics(pred.T_wc, np.stack(sink["T_wc"]), track_length=snippet_length))
+    else:
+        logger.warning("sequence %s: no ground-truth T_wc on every frame (or < 3 frames); pose metrics skipped", seq.id)
+    return out, depth_results
+
+
+def evaluate_sequences(
+    sequences: list[Sequence],
+    predictor: Predictor,
+    protocols: list[str] | str = "released",
+    max_frames: int | None = None,
+    dataset: str | None = None,
+    protocol_params: Mapping | None = None,
+    snippet_length: int = 5,
+) -> dict:
+    """Score a predictor on a list of sequences.
+
+    Args:
+        sequences: adapter sequences (`endo3r.data.open_dataset`).
+        predictor: the method (see `Predictor`).
+        protocols: depth protocol name(s) of `endo3r.evaluation.protocols.PROTOCOLS`, or 'all'.
+        max_frames: frames per sequence (from the start); None = all.
+        dataset: dataset id (selects its depth caps).
+        protocol_params: DepthProtocol field overrides applied to every protocol.
+        snippet_length: frames per snippet of the snippet ATE.
+
+    Returns:
+        {'overall': {'depth': {protocol: metrics + frames}, 'pose': frame-weighted mean pose metrics},
+         'sequences': {id: SequenceEval as a dict}}.
+    """
+    names = sorted(PROTOCOLS) if protocols == "all" else [protocols] if isinstance(protocols, str) else list(protocols)
+    for name in names:
+        get_protocol(name)  # fail before any work on a misspelt protocol
+    per_seq: dict[str, SequenceEval] = {}
+    depth_by_proto: dict[str, list[SequenceDepthResult]] = {n: [] for n in names}
+    for seq in tqdm(sequences, desc="evaluate", unit="seq"):
+        res, depth = evaluate_sequence_prediction(
+            seq, predictor, names, max_frames, dataset, protocol_params, snippet_length
+        )
+        per_seq[seq.id] = res
+        for name, d in depth.items():
+            depth_by_proto[name].append(d)
+    overall_pose = None
+    posed = [s for s in per_seq.values() if s.pose is not None]
+    if posed:
+        total = sum(s.pose["frames"] for s in posed)
+        overall_pose = {k: sum(s.pose["frames"] * s.pose[k] for s in posed) / total for k in POSE_KEYS}
+        overall_pose.update(frames=total, sequences=len(posed))
+    return {
+        "overall": {"depth": {n: combine_sequences(r) for n, r in depth_by_proto.items()}, "pose": overall_pose},
+        "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
+    }
+
+
+def measure_fps(reconstructor, images: list[np.ndarray], warmup: int = 2) -> dict[str, float]:
+    """Frames per second of `Reconstructor.step` (network, cameras and memory check) on a stream of frames.
+
+    The first `warmup` frames start the stream but are not timed (allocation, autotuning); the memory is reset
+    before and after.
+
+    Returns:
+        {'fps', 'ms_per_frame', 'network_ms', 'cameras_ms', 'memory_observe_ms', 'frames'}; means over timed frames.
+    """
+    if len(images) <= warmup:
+        raise ValueError(f"measure_fps: need more than warmup={warmup} frames, got {len(images)}")
+    reconstructor.reset()
+    parts = {"network": 0.0, "cameras": 0.0, "memory_observe": 0.0}
+    elapsed = 0.0
+    for k, image in enumerate(tqdm(images, desc="fps", unit="frame")):
+        t0 = reconstructor._clock()
+        reconstructor.step(image)
+        dt = reconstructor._clock() - t0
+        if k >= warmup:
+            elapsed += dt
+            for key in parts:
+                parts[key] += reconstructor.timings.get(key, 0.0)
+    reconstructor.reset()
+    timed = len(images) - warmup
+    out = {"fps": timed / elapsed if elapsed > 0 else float("inf"), "ms_per_frame": 1e3 * elapsed / timed}
+    out.update({f"{key}_ms": 1e3 * v / timed for key, v in parts.items()})
+    out["frames"] = timed
+    return out
+
+
+def fps_with_without_flow(make_reconstructor: Callable[[str | None], object], images: list[np.ndarray], flow: str):
+    """FPS of the online loop with the flow network of the memory check and without it.
+
+    Args:
+        make_reconstructor: flow backend name (or None) -> a fresh `Reconstructor`.
+        images: frames to stream.
+        flow: the flow backend of the 'with' run ('dis', 'raft', ...).
+
+    Returns:
+        {'with_flow': measure_fps(...), 'without_flow': measure_fps(...), 'flow': flow}.
+    """
+    return {
+        "flow": flow,
+        "with_flow": measure_fps(make_reconstructor(flow), images),
+        "without_flow": measure_fps(make_reconstructor(None), images),
+    }
+
+
+@dataclass
+class EvalConfig:
+    """Command-line options of `python -m endo3r.evaluation.evaluate` (key=value)."""
+
+    dataset: str = "???"
+    """Dataset id: configs/datasets/<id>.yaml."""
+    ckpt: str | None = None
+    """Checkpoint (DUSt3R / MonST3R / Spann3R / Endo3R); required unless random_init=true."""
+    ckpt_trust: bool = False
+    """Allow a full unpickle of the checkpoint (only for files you trust)."""
+    random_init: bool = False
+    """Random weights (smoke test only)."""
+    model: str = "full"
+    """Model config name under configs/model/ or a YAML path."""
+    protocol: str = "released"
+    """Depth protocol: released, per_frame_median, scale_shift_disparity, or all."""
+    protocol_params: dict = field(default_factory=dict)
+    """DepthProtocol field overrides (e.g. {cap_unit_mm: 1.0}, {max_depth: 100})."""
+    policy: str = "endo3r"
+    """Memory policy: endo3r, endo3r_released, spann3r."""
+    policy_params: dict = field(default_factory=dict)
+    """Parameters of the memory policy."""
+    flow: str | None = "dis"
+    """Flow backend of the memory's uncertainty check: dis, raft, or null."""
+    flow_params: dict = field(default_factory=dict)
+    """Parameters of the flow backend (e.g. weights=... for raft)."""
+    device: str = "cpu"
+    """torch device."""
+    max_frames: int | None = None
+    """Frames per sequence (from the start); null = all."""
+    sequences: list[str] = field(default_factory=list)
+    """Only these sequence ids; empty = all."""
+    root: str | None = None
+    """Raw dataset root; null = source.root of the dataset yaml."""
+    snippet_length: int = 5
+    """Frames per snippet of the snippet ATE."""
+    fps_frames: int = 0
+    """Measure FPS with and without flow on this many frames of the first sequence; 0 = skip."""
+    out: str | None = None
+    """Output folder; null = outputs/eval/<dataset>."""
+
+
+def _parse(argv: list[str]) -> EvalConfig:
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist(argv))
+        return EvalConfig(**OmegaConf.to_container(merged, resolve=True, throw_on_missing=True))
+    except Exception as err:  # omegaconf names the bad key and lists the valid ones
+        raise ValueError(f"endo3r.evaluation.evaluate: {err}") from err
+
+
+def open_eval_dataset(dataset: str, root: str | None = None, only: list[str] | None = None) -> list[Sequence]:
+    """The sequences of `configs/datasets/<dataset>.yaml`, opened with its adapter.
+
+    Raises:
+        ValueError: unknown dataset id or a yaml without source.adapter / source.root; an unknown sequence id.
+    """
+    from endo3r.data import open_dataset
+
+    path = CONFIG_ROOT / f"{dataset}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in CONFIG_ROOT.glob("*.yaml"))
+        raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
+    cfg = OmegaConf.load(path)
+    try:
+        adapter = cfg.source.adapter
+        root = root if root is not None else cfg.source.root
+        options = cfg.source.get("options", None)
+    except Exception as err:
+        raise ValueError(f"{path}: expected source.adapter and source.root ({err})") from err
+    seqs = open_dataset(adapter, Path(root), options)
+    if only:
+        by_id = {s.id: s for s in seqs}
+        missing = sorted(set(only) - set(by_id))
+        if missing:
+            raise ValueError(f"sequences={missing} not in dataset {dataset!r}; available: {sorted(by_id)}")
+        seqs = [by_id[s] for s in only]
+    if not seqs:
+        raise DataError(f"{root}: dataset {dataset!r} has no sequences")
+    return seqs
+
+
+def _clean(obj):
+    """JSON-safe copy: NaN / inf become null (strict JSON has neither), numpy scalars become Python numbers."""
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _fmt(v) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f}"
+
+
+def markdown_table(report: dict) -> str:
+    """Depth and pose tables (per sequence and overall) of an `evaluate_sequences` report."""
+    lines = []
+    for proto, overall in report["overall"]["depth"].items():
+        lines += [
+            f"### Depth, protocol `{proto}`",
+            "",
+            "| sequence | frames | " + " | ".join(DEPTH_METRICS) + " |",
+            "|---|---|" + "---|" * len(DEPTH_METRICS),
+        ]
+        for sid, s in report["sequences"].items():
+            d = s["depth"].get(proto)
+            if d is not None:
+                lines.append(
+                    f"| {sid} | {d['frames']} | " + " | ".join(_fmt(d["metrics"][m]) for m in DEPTH_METRICS) + " |"
+                )
+        lines.append(
+            f"| **all (frame-weighted)** | {overall['frames']} | "
+            + " | ".join(_fmt(overall[m]) for m in DEPTH_METRICS)
+            + " |"
+        )
+        lines.append("")
+    lines += [
+        "### Pose (Sim(3)-aligned; GT length units, degrees)",
+        "",
+        "| sequence | frames | " + " | ".join(POSE_KEYS) + " |",
+        "|---|---|" + "---|" * len(POSE_KEYS),
+    ]
+    for sid, s in report["sequences"].items():
+        if s["pose"] is not None:
+            lines.append(
+                f"| {sid} | {s['pose']['frames']} | " + " | ".join(_fmt(s["pose"][k]) for k in POSE_KEYS) + " |"
+            )
+    if report["overall"]["pose"] is not None:
+        p = report["overall"]["pose"]
+        lines.append(
+            f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt(p[k]) for k in POSE_KEYS) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: dict, out: Path) -> Path:
+    """Write summary.json, sequences/<id>.json and results.md under `out`; returns the summary path."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sequences").mkdir(exist_ok=True)
+    clean = _clean(report)
+    for sid, s in clean["sequences"].items():
+        (out / "sequences" / f"{sid}.json").write_text(json.dumps(s, indent=2))
+    (out / "summary.json").write_text(json.dumps(clean, indent=2))
+    (out / "results.md").write_text(markdown_table(report))
+    return out / "summary.json"
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`."""
+    import torch
+
+    from endo3r.model.checkpoint import load_checkpoint
+    from endo3r.model.config import load_model_config
+    from endo3r.model.endo3r import Endo3R
+    from endo3r.reconstruct import Reconstructor
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    cfg = _parse(list(argv or []))
+    if cfg.protocol != "all":
+        get_protocol(cfg.protocol)
+    seqs = open_eval_dataset(cfg.dataset, cfg.root, cfg.sequences)
+    model = Endo3R(load_model_config(cfg.model))
+    if cfg.ckpt is not None:
+        logger.info(load_checkpoint(model, cfg.ckpt, trust=cfg.ckpt_trust).summary())
+    elif not cfg.random_init:
+        raise ValueError("endo3r.evaluation.evaluate: ckpt=<file> is required (or random_init=true model=tiny)")
+    else:
+        logger.warning(
+            "random_init=true: the %s model has random weights; the numbers test the plumbing only", cfg.model
+        )
+
+    def make(flow: str | None) -> Reconstructor:
+        return Reconstructor(
+            model, cfg.policy, cfg.policy_params, device=cfg.device, flow=flow, flow_params=cfg.flow_params
+        )
+
+    t0 = time.perf_counter()
+    report = evaluate_sequences(
+        seqs,
+        ReconstructorPredictor(make(cfg.flow)),
+        cfg.protocol,
+        cfg.max_frames,
+        cfg.dataset,
+        cfg.protocol_params,
+        cfg.snippet_length,
+    )
+    report["wall_s"] = time.perf_counter() - t0
+    if cfg.fps_frames > 0:
+        images = [f.image for _, f in zip(range(cfg.fps_frames), seqs[0].frames())]
+        report["fps"] = (
+            fps_with_without_flow(make, images, cfg.flow)
+            if cfg.flow
+            else {"without_flow": measure_fps(make(None), images)}
+        )
+    report["config"] = asdict(cfg)
+    report["weights"] = cfg.ckpt or "random"
+    report["device"] = str(torch.device(cfg.device))
+    out = Path(cfg.out or f"outputs/eval/{cfg.dataset}")
+    path = write_report(report, out)
+    print(markdown_table(report))
+    print(f"evaluation of {len(seqs)} sequence(s) written to {path} (+ {out / 'results.md'}, {out / 'sequences'}/)")
+    return report
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

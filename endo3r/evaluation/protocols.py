@@ -1,0 +1,255 @@
+"""Depth evaluation protocols (DESIGN §8, notes/method.md §1.6, notes/data.md §3.1-3.2).
+
+A protocol is a pure function of one sequence's (pred, gt) depth maps: it aligns the prediction's scale (per
+sequence or per frame), applies the depth caps, and computes the standard metrics per frame. Sequences are then
+combined frame-weighted (every evaluated frame counts once), as the released Endo3R evaluation does.
+
+- `released`: Endo3R's released `eval/depth_evaluation.py`. Both maps resized (nearest) to 320x256, valid pixels
+  min < gt < max, ONE median ratio over all valid pixels of the sequence, prediction clamped to [min, max].
+  The released code divides the SCARED uint16 PNGs by 1000, i.e. it works in metres if the PNGs hold mm, so its
+  caps [1e-4, 100] are metres here by default (`cap_unit_mm=1000`: 0.1 mm .. 100 m, the upper cap is inactive).
+  Whether the PNGs really hold mm is an open question (notes/method.md §7); `cap_unit_mm=1` reads the caps as mm.
+- `per_frame_median`: EndoDAC / AF-SfMLearner / Monodepth2: a median ratio per frame, caps 1e-3 .. 150 mm
+  (100 mm on C3VD), prediction clamped to the caps.
+- `scale_shift_disparity`: video-depth papers (DepthCrafter / Video Depth Anything benchmark): one least-squares
+  scale and shift of the predicted disparity to the GT disparity over the whole sequence, back to depth, clamped.
+
+Depth maps are millimetres; RMSE and SqRel come out in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from endo3r.evaluation.metrics import DEPTH_METRICS, depth_metrics
+from endo3r.geometry.align import fit_scale_shift
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "DepthProtocol",
+    "SequenceDepthResult",
+    "PROTOCOLS",
+    "DATASET_MAX_DEPTH_MM",
+    "get_protocol",
+    "evaluate_sequence",
+    "evaluate_depth",
+    "combine_sequences",
+]
+
+ALIGNMENTS = ("sequence_median", "frame_median", "sequence_scale_shift_disparity", "none")
+
+
+@dataclass(frozen=True)
+class DepthProtocol:
+    """How predictions are aligned, capped and resized before the depth metrics."""
+
+    name: str
+    """Protocol id (a key of `PROTOCOLS` for the built-in ones)."""
+    alignment: str
+    """One of: sequence_median, frame_median, sequence_scale_shift_disparity, none."""
+    min_depth: float
+    """Lower cap in units of `cap_unit_mm`: valid GT is strictly above it; predictions are clamped up to it."""
+    max_depth: float
+    """Upper cap in units of `cap_unit_mm`: valid GT is strictly below it; predictions are clamped down to it."""
+    cap_unit_mm: float = 1.0
+    """Millimetres per cap unit (1000: the caps are metres)."""
+    size_hw: tuple[int, int] | None = None
+    """Resize both maps (nearest, no crop) to this (H, W) before anything else; None keeps the given size."""
+    disp_floor: float = 1e-3
+    """scale_shift_disparity only: floor of the aligned disparity (1/mm), as the benchmark clips it."""
+
+    def __post_init__(self) -> None:
+        if self.alignment not in ALIGNMENTS:
+            raise ValueError(f"DepthProtocol.alignment: expected one of {ALIGNMENTS}, got {self.alignment!r}")
+        if not 0 <= self.min_depth < self.max_depth:
+            raise ValueError(
+                f"DepthProtocol {self.name}: need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
+        if not self.cap_unit_mm > 0:
+            raise ValueError(f"DepthProtocol.cap_unit_mm: expected > 0, got {self.cap_unit_mm}")
+
+    @property
+    def caps_mm(self) -> tuple[float, float]:
+        """(min, max) caps in millimetres."""
+        return self.min_depth * self.cap_unit_mm, self.max_depth * self.cap_unit_mm
+
+
+PROTOCOLS: dict[str, DepthProtocol] = {
+    "released": DepthProtocol("released", "sequence_median", 1e-4, 100.0, cap_unit_mm=1000.0, size_hw=(256, 320)),
+    "per_frame_median": DepthProtocol("per_frame_median", "frame_median", 1e-3, 150.0),
+    "scale_shift_disparity": DepthProtocol("scale_shift_disparity", "sequence_scale_shift_disparity", 1e-3, 150.0),
+}
+"""Built-in protocols by name."""
+
+DATASET_MAX_DEPTH_MM: dict[str, float] = {"c3vd": 100.0}
+"""Upper depth cap (mm) of the mm-capped protocols where a dataset differs from 150 mm (EndoDAC: C3VD 100)."""
+
+
+def get_protocol(name: str, dataset: str | None = None, overrides: Mapping | None = None) -> DepthProtocol:
+    """A built-in protocol, with the dataset's cap and any field overrides applied.
+
+    Args:
+        name: a key of `PROTOCOLS`.
+        dataset: dataset id; sets `max_depth` from `DATASET_MAX_DEPTH_MM` for the mm-capped protocols.
+        overrides: DepthProtocol fields to replace (e.g. {'cap_unit_mm': 1.0}).
+
+    Raises:
+        ValueError: unknown protocol name or field.
+    """
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown depth protocol {name!r}; expected one of {sorted(PROTOCOLS)}")
+    proto = PROTOCOLS[name]
+    if dataset in DATASET_MAX_DEPTH_MM and proto.cap_unit_mm == 1.0:
+        proto = dataclasses.replace(proto, max_depth=DATASET_MAX_DEPTH_MM[dataset])
+    overrides = dict(overrides or {})
+    valid = {f.name for f in dataclasses.fields(DepthProtocol)} - {"name", "alignment"}
+    unknown = sorted(set(overrides) - valid)
+    if unknown:
+        raise ValueError(f"depth protocol {name!r}: unknown field(s) {unknown}; valid: {sorted(valid)}")
+    if "size_hw" in overrides and overrides["size_hw"] is not None:
+        overrides["size_hw"] = tuple(int(v) for v in overrides["size_hw"])
+    return dataclasses.replace(proto, **overrides)
+
+
+@dataclass
+class SequenceDepthResult:
+    """Depth metrics of one sequence under one protocol."""
+
+    frames: int
+    """Frames with at least one valid GT pixel (the sequence's weight when sequences are combined)."""
+    metrics: dict[str, float]
+    """Per-frame metrics averaged over those frames (NaN when there are none)."""
+    per_frame: list[dict[str, float]] = field(default_factory=list)
+    """Metrics of every evaluated frame, in order."""
+    scales: list[float] = field(default_factory=list)
+    """The alignment scale(s): one for per-sequence alignments, one per frame otherwise."""
+    shift: float | None = None
+    """Disparity shift of the scale+shift alignment (1/mm)."""
+
+
+def _prepare(
+    preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], proto: DepthProtocol
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """float64 maps at the protocol size, with the GT validity masks."""
+    if len(preds) != len(gts):
+        raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
+    lo, hi = proto.caps_mm
+    out_p, out_g, masks = [], [], []
+    for k, (p, g) in enumerate(zip(preds, gts)):
+        p = np.asarray(p, dtype=np.float64)
+        g = np.asarray(g, dtype=np.float64)
+        if proto.size_hw is not None:
+            h, w = proto.size_hw
+            p = cv2.resize(p, (w, h), interpolation=cv2.INTER_NEAREST) if p.shape != (h, w) else p
+            g = cv2.resize(g, (w, h), interpolation=cv2.INTER_NEAREST) if g.shape != (h, w) else g
+        if p.shape != g.shape or p.ndim != 2:
+            raise ValueError(f"frame {k}: prediction {p.shape} and ground truth {g.shape} must be equal (H, W) maps")
+        out_p.append(p)
+        out_g.append(g)
+        masks.append((g > lo) & (g < hi) & np.isfinite(g) & np.isfinite(p))
+    return out_p, out_g, masks
+
+
+def _median_ratio(pred: np.ndarray, gt: np.ndarray) -> float:
+    """median(gt) / median(pred) over pixels where pred > 0 (a non-positive prediction cannot carry a ratio)."""
+    ok = pred > 0
+    if not ok.any():
+        return float("nan")
+    return float(np.median(gt[ok]) / np.median(pred[ok]))
+
+
+def _frame_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, lo: float, hi: float) -> dict[str, float]:
+    return depth_metrics(np.clip(pred, lo, hi), gt, mask)
+
+
+def evaluate_sequence(
+    preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], protocol: DepthProtocol | str
+) -> SequenceDepthResult:
+    """Depth metrics of one sequence.
+
+    Args:
+        preds: T predicted depth maps (H, W), mm (any scale for the aligned protocols).
+        gts: T ground-truth depth maps (H, W), mm, <= 0 where unknown; same size as the predictions unless the
+            protocol resizes both.
+        protocol: a `DepthProtocol` or a built-in name.
+
+    Returns:
+        The sequence's result; frames with no valid GT pixel are left out (and do not count in `frames`).
+    """
+    proto = get_protocol(protocol) if isinstance(protocol, str) else protocol
+    lo, hi = proto.caps_mm
+    preds, gts, masks = _prepare(preds, gts, proto)
+    keep = [k for k, m in enumerate(masks) if m.any()]
+    if not keep:
+        logger.warning("depth protocol %s: no frame has a valid ground-truth pixel", proto.name)
+        return SequenceDepthResult(frames=0, metrics=dict.fromkeys(DEPTH_METRICS, float("nan")))
+    result = SequenceDepthResult(frames=len(keep), metrics={})
+    aligned: list[np.ndarray]
+    if proto.alignment == "sequence_median":
+        s = _median_ratio(
+            np.concatenate([preds[k][masks[k]] for k in keep]), np.concatenate([gts[k][masks[k]] for k in keep])
+        )
+        result.scales = [s]
+        aligned = [p * s for p in preds]
+    elif proto.alignment == "frame_median":
+        result.scales = [_median_ratio(preds[k][masks[k]], gts[k][masks[k]]) for k in keep]
+        aligned = list(preds)
+        for k, s in zip(keep, result.scales):
+            aligned[k] = preds[k] * s
+    elif proto.alignment == "sequence_scale_shift_disparity":
+        # the benchmark floors the prediction before inverting, then fits gt_disp ~ s * pred_disp + t
+        disp_p = [1.0 / np.maximum(p, lo if lo > 0 else 1e-12) for p in preds]
+        x = torch.from_numpy(np.concatenate([disp_p[k][masks[k]] for k in keep]))
+        y = torch.from_numpy(np.concatenate([1.0 / gts[k][masks[k]] for k in keep]))
+        s, t = fit_scale_shift(x, y)
+        result.scales, result.shift = [float(s)], float(t)
+        aligned = [1.0 / np.maximum(float(s) * d + float(t), proto.disp_floor) for d in disp_p]
+    else:
+        aligned = list(preds)
+    if not all(np.isfinite(result.scales)):
+        logger.warning(
+            "depth protocol %s: alignment undefined (prediction <= 0 everywhere); frames score NaN", proto.name
+        )
+    result.per_frame = [_frame_metrics(aligned[k], gts[k], masks[k], lo, hi) for k in keep]
+    result.metrics = {n: float(np.mean([m[n] for m in result.per_frame])) for n in DEPTH_METRICS}
+    return result
+
+
+def combine_sequences(results: Sequence[SequenceDepthResult]) -> dict[str, float]:
+    """Frame-weighted mean over sequences (each evaluated frame counts once); adds 'frames' and 'sequences'."""
+    used = [r for r in results if r.frames > 0]
+    total = sum(r.frames for r in used)
+    out: dict[str, float] = {}
+    for n in DEPTH_METRICS:
+        out[n] = float(sum(r.frames * r.metrics[n] for r in used) / total) if total else float("nan")
+    out["frames"] = total
+    out["sequences"] = len(used)
+    return out
+
+
+def evaluate_depth(
+    sequences: Mapping[str, tuple[Sequence[np.ndarray], Sequence[np.ndarray]]],
+    protocol: DepthProtocol | str,
+    progress: Callable | None = None,
+) -> tuple[dict[str, SequenceDepthResult], dict[str, float]]:
+    """Evaluate several sequences under one protocol.
+
+    Args:
+        sequences: sequence id -> (preds, gts), each a list of (H, W) maps.
+        protocol: a `DepthProtocol` or a built-in name.
+        progress: optional wrapper of the iteration (e.g. tqdm).
+
+    Returns:
+        (per-sequence results, frame-weighted overall metrics).
+    """
+    items = sequences.items() if progress is None else progress(sequences.items())
+    per_seq = {sid: evaluate_sequence(p, g, protocol) for sid, (p, g) in items}
+    return per_seq, combine_sequences(list(per_seq.values()))

@@ -1,0 +1,97 @@
+"""`python -m endo3r.evaluation.evaluate` end to end on a tiny synthetic dataset, and an oracle through the API."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from endo3r.backends.rectify import crop_resize
+from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
+from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences, main, open_eval_dataset
+
+
+@pytest.fixture(scope="module")
+def raw_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic_raw")
+    cfg = SyntheticConfig(num_frames=4, width=96, height=64, texture_face_px=32, vessel_trees=4, seed=3)
+    save_npz(generate(cfg), root / "sequence_0003.npz")
+    return root
+
+
+def _finite(tree):
+    if isinstance(tree, dict):
+        return all(_finite(v) for v in tree.values())
+    if isinstance(tree, list):
+        return all(_finite(v) for v in tree)
+    return not isinstance(tree, float) or math.isfinite(tree)
+
+
+def test_cli_tiny_random_model_writes_finite_json(raw_root, tmp_path):
+    out = tmp_path / "eval"
+    main(
+        [
+            f"root={raw_root}",
+            "dataset=synthetic",
+            "random_init=true",
+            "model=tiny",
+            f"out={out}",
+            "protocol=all",
+            "max_frames=4",
+            "fps_frames=3",
+        ]
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    seq = summary["sequences"]["sequence_0003"]
+    assert seq["frames"] == 4
+    for proto in ("released", "per_frame_median", "scale_shift_disparity"):
+        overall = summary["overall"]["depth"][proto]
+        assert overall["frames"] == 4 and all(overall[m] is not None for m in ("abs_rel", "rmse", "delta1"))
+    assert summary["overall"]["pose"]["ate"] is not None
+    assert _finite(summary["overall"]) and _finite(seq["depth"]) and _finite(seq["pose"])
+    assert summary["fps"]["with_flow"]["fps"] > 0 and summary["fps"]["without_flow"]["fps"] > 0
+    assert json.loads((out / "sequences" / "sequence_0003.json").read_text())["id"] == "sequence_0003"
+    assert "released" in (out / "results.md").read_text()
+
+
+def test_cli_bad_options(raw_root):
+    with pytest.raises(ValueError, match="no .*datasets"):
+        main(["dataset=nope", "random_init=true", "model=tiny"])
+    with pytest.raises(ValueError, match="ckpt"):
+        main([f"root={raw_root}", "dataset=synthetic", "model=tiny"])
+    with pytest.raises(ValueError, match="protocl"):
+        main(["dataset=synthetic", "protocl=released"])
+
+
+class _Oracle:
+    """Predicts GT depth x 3 (cropped like the model input) and a Sim(3)-moved GT trajectory."""
+
+    size_hw = (48, 64)
+
+    def __init__(self, clip_path):
+        data = np.load(clip_path)
+        self.depth, self.T_wc = data["depth"], data["T_wc"]
+
+    def __call__(self, images):
+        n = sum(1 for _ in images)  # the evaluation records GT while the images are consumed
+        depth = np.stack([crop_resize(d, self.size_hw, cv2.INTER_NEAREST) * 3.0 for d in self.depth[:n]])
+        T = self.T_wc[:n].copy()
+        R = Rotation.from_rotvec([0.1, 0.4, -0.2]).as_matrix()
+        T[:, :3, :3] = R @ T[:, :3, :3]
+        T[:, :3, 3] = 0.5 * T[:, :3, 3] @ R.T + 7.0
+        return SequencePrediction(depth=depth, T_wc=T)
+
+
+def test_oracle_predictor_scores_zero(raw_root):
+    seqs = open_eval_dataset("synthetic", str(raw_root))
+    report = evaluate_sequences(seqs, _Oracle(raw_root / "sequence_0003.npz"), "all", dataset="synthetic")
+    for proto, overall in report["overall"]["depth"].items():
+        assert overall["frames"] == 4, proto
+        assert overall["abs_rel"] == pytest.approx(0.0, abs=1e-6), proto
+        assert overall["delta1"] == 1.0
+    pose = report["overall"]["pose"]
+    assert pose["ate"] < 1e-6 and pose["rpe_trans"] < 1e-6 and pose["snippet_ate"] < 1e-6
+    with pytest.raises(ValueError, match="unknown depth protocol"):
+        evaluate_sequences(seqs, _Oracle(raw_root / "sequence_0003.npz"), "median")

@@ -1,0 +1,139 @@
+"""Depth protocols against hand-computed values (endo3r.evaluation.protocols / metrics)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from endo3r.evaluation.metrics import depth_metrics, median_scale
+from endo3r.evaluation.protocols import (
+    DepthProtocol,
+    combine_sequences,
+    evaluate_depth,
+    evaluate_sequence,
+    get_protocol,
+)
+
+RNG = np.random.default_rng(0)
+
+
+def _gt(n=3, shape=(8, 10)):
+    return [RNG.uniform(20.0, 120.0, shape) for _ in range(n)]
+
+
+def _quarter_pattern(shape=(8, 10), depth=50.0, factor=1.5):
+    """GT constant `depth`; prediction = GT except a quarter of the pixels, which are `factor` times too far."""
+    gt = np.full(shape, depth)
+    pred = gt.copy()
+    pred.flat[: gt.size // 4] *= factor
+    return pred, gt
+
+
+@pytest.mark.parametrize("name", ["released", "per_frame_median", "scale_shift_disparity"])
+def test_constant_scale_gives_zero_error(name):
+    gt = _gt()
+    res = evaluate_sequence([g * 3.7 for g in gt], gt, name)
+    assert res.frames == 3
+    assert res.metrics["abs_rel"] < 1e-12 and res.metrics["rmse"] < 1e-9
+    assert res.metrics["delta1"] == 1.0
+
+
+@pytest.mark.parametrize("name", ["released", "per_frame_median"])
+def test_known_multiplicative_pattern(name):
+    # median(pred) = 50 = median(gt): the median scale is exactly 1 after any global rescale of the prediction
+    pred, gt = _quarter_pattern()
+    res = evaluate_sequence([pred * 0.01], [gt], name)
+    m = res.metrics
+    assert math.isclose(res.scales[0] * 0.01, 1.0, rel_tol=1e-12)
+    assert math.isclose(m["abs_rel"], 0.25 * 0.5, rel_tol=1e-9)
+    assert math.isclose(m["sq_rel"], 0.25 * 25.0**2 / 50.0, rel_tol=1e-9)
+    assert math.isclose(m["rmse"], math.sqrt(0.25 * 25.0**2), rel_tol=1e-9)
+    assert math.isclose(m["rmse_log"], math.sqrt(0.25) * math.log(1.5), rel_tol=1e-9)
+    assert m["delta1"] == pytest.approx(0.75) and m["delta2"] == 1.0 and m["delta3"] == 1.0
+
+
+def test_released_uses_one_scale_per_sequence():
+    gt = [np.full((4, 4), 50.0)] * 2
+    preds = [gt[0] * 2.0, gt[1] * 4.0]
+    # concatenated prediction median = (100 + 200) / 2 = 150 -> scale 1/3 -> frames 33.3 and 66.7 -> AbsRel 1/3 each
+    released = evaluate_sequence(preds, gt, "released")
+    assert released.scales == [pytest.approx(1 / 3)]
+    assert released.metrics["abs_rel"] == pytest.approx(1 / 3)
+    per_frame = evaluate_sequence(preds, gt, "per_frame_median")
+    assert per_frame.scales == [pytest.approx(0.5), pytest.approx(0.25)]
+    assert per_frame.metrics["abs_rel"] < 1e-12
+
+
+def test_caps_mask_gt_and_clamp_prediction():
+    proto = get_protocol("per_frame_median")
+    assert proto.caps_mm == (1e-3, 150.0)
+    assert get_protocol("per_frame_median", dataset="c3vd").max_depth == 100.0
+    gt = np.full((4, 5), 100.0)
+    pred = gt.copy()
+    pred[0, 0] = 1000.0  # clamped to 150 -> relative error 0.5 on 1 of 20 pixels
+    gt_out = gt.copy()
+    gt_out[1, 1] = 200.0  # beyond the cap: ignored even though the prediction is far off there
+    pred[1, 1] = 5.0
+    res = evaluate_sequence([pred], [gt_out], proto)
+    assert res.metrics["abs_rel"] == pytest.approx(0.5 / 19)
+    # released: caps are metres by default (inactive for mm-range depth); cap_unit_mm=1 makes them mm
+    released = evaluate_sequence([pred], [gt_out], "released")
+    assert get_protocol("released").caps_mm == pytest.approx((0.1, 1e5))
+    mm_caps = evaluate_sequence([pred], [gt_out], get_protocol("released", overrides={"cap_unit_mm": 1.0}))
+    assert mm_caps.frames == 0 and math.isnan(mm_caps.metrics["abs_rel"])  # all GT (>= 100 mm) is outside (1e-4, 100)
+    # metres caps: nothing masked or clamped; median scale 1; errors 900/100 and 195/200 on 2 of 20 pixels
+    assert released.frames == 1 and released.metrics["abs_rel"] == pytest.approx((9.0 + 0.975) / 20)
+
+
+def test_frame_weighting_across_unequal_sequences():
+    pred, gt = _quarter_pattern()
+    seq_a = ([pred], [gt])  # 1 frame, AbsRel 0.125
+    exact = _gt(3)
+    seq_b = ([g * 2 for g in exact], exact)  # 3 frames, AbsRel 0
+    per_seq, overall = evaluate_depth({"a": seq_a, "b": seq_b}, "released")
+    assert per_seq["a"].frames == 1 and per_seq["b"].frames == 3
+    assert overall["abs_rel"] == pytest.approx(0.125 / 4)  # not the mean of sequences (0.0625)
+    assert overall["frames"] == 4 and overall["sequences"] == 2
+    assert combine_sequences([per_seq["b"], per_seq["a"]])["abs_rel"] == pytest.approx(0.125 / 4)
+
+
+def test_frames_without_valid_gt_are_dropped():
+    gt = _gt(2)
+    empty = np.zeros_like(gt[0])
+    res = evaluate_sequence([gt[0], gt[1], gt[0]], [gt[0], gt[1], empty], "per_frame_median")
+    assert res.frames == 2 and len(res.per_frame) == 2
+
+
+def test_scale_shift_disparity_recovers_affine_disparity():
+    gt = _gt(4)
+    s, t = 0.37, 0.004  # pred disparity = (gt disparity - t) / s
+    preds = [1.0 / ((1.0 / g - t) / s) for g in gt]
+    res = evaluate_sequence(preds, gt, "scale_shift_disparity")
+    assert res.scales[0] == pytest.approx(s, rel=1e-9) and res.shift == pytest.approx(t, rel=1e-9)
+    assert res.metrics["abs_rel"] < 1e-10
+    # median scaling cannot undo a shift in disparity
+    assert evaluate_sequence(preds, gt, "released").metrics["abs_rel"] > 1e-3
+
+
+def test_released_resizes_both_maps_to_320x256_nearest():
+    pred, gt = _quarter_pattern(shape=(64, 80))  # an integer factor: nearest upsampling repeats pixels exactly
+    res = evaluate_sequence([pred], [gt], "released")
+    assert res.metrics["abs_rel"] == pytest.approx(0.125)
+    with pytest.raises(ValueError, match="must be equal"):
+        evaluate_sequence([pred], [gt[:10]], "per_frame_median")
+
+
+def test_bad_protocol_names_and_fields():
+    with pytest.raises(ValueError, match="unknown depth protocol"):
+        get_protocol("median")
+    with pytest.raises(ValueError, match="unknown field"):
+        get_protocol("released", overrides={"max_dpeth": 3})
+    with pytest.raises(ValueError, match="alignment"):
+        DepthProtocol("x", "mean", 0.0, 1.0)
+
+
+def test_metrics_helpers():
+    pred, gt = _quarter_pattern()
+    assert depth_metrics(pred, gt)["abs_rel"] == pytest.approx(0.125)
+    assert median_scale(pred * 4, gt) == pytest.approx(0.25)
+    assert all(math.isnan(v) for v in depth_metrics(pred, np.zeros_like(gt)).values())

@@ -1,0 +1,119 @@
+"""Pose metrics against analytic values and against evo (endo3r.evaluation.pose)."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from endo3r.evaluation.metrics import ate_rmse
+from endo3r.evaluation.pose import ate, evo_ate, evo_rpe, pose_metrics, rpe, snippet_ate
+
+
+def _trajectory(n, seed):
+    rng = np.random.default_rng(seed)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(rng.normal(size=(n, 3)) * 0.3).as_matrix()
+    T[:, :3, 3] = np.cumsum(rng.normal(size=(n, 3)) * 2.0, axis=0)
+    return T
+
+
+def _sim3(T, s, R, t):
+    out = T.copy()
+    out[:, :3, :3] = R @ T[:, :3, :3]
+    out[:, :3, 3] = s * T[:, :3, 3] @ R.T + t
+    return out
+
+
+def _noisy(gt, seed, rot_sigma=0.05, trans_sigma=0.5):
+    rng = np.random.default_rng(seed)
+    pred = gt.copy()
+    pred[:, :3, 3] += rng.normal(size=(len(gt), 3)) * trans_sigma
+    pred[:, :3, :3] = pred[:, :3, :3] @ Rotation.from_rotvec(rng.normal(size=(len(gt), 3)) * rot_sigma).as_matrix()
+    return pred
+
+
+def test_sim3_transformed_gt_has_zero_error():
+    gt = _trajectory(12, 0)
+    R = Rotation.from_rotvec([0.3, -1.1, 0.7]).as_matrix()
+    pred = _sim3(gt, 0.013, R, np.array([5.0, -2.0, 40.0]))
+    assert ate(pred, gt) < 1e-9 and ate_rmse(pred, gt) < 1e-9
+    r = rpe(pred, gt)
+    assert r["rpe_trans_rmse"] < 1e-9 and r["rpe_rot_deg_rmse"] < 1e-6
+    m = pose_metrics(pred, gt)
+    assert m.snippet_ate < 1e-9 and m.snippet_re_deg < 1e-6 and m.frames == 12
+    assert ate(pred, gt, with_scale=False) > 1.0  # without the scale the 0.013 shrink is an error
+
+
+def test_known_translation_noise():
+    rng = np.random.default_rng(1)
+    n = 30
+    gt = _trajectory(n, 1)
+    X = gt[:, :3, 3] - gt[:, :3, 3].mean(0)
+    # noise orthogonal to the constant and to every GT coordinate: the best rotation stays I and the centroid fixed
+    basis = np.linalg.qr(np.column_stack([np.ones(n), X]))[0]
+    E = rng.normal(size=(n, 3))
+    E -= basis @ (basis.T @ E)
+    E *= 0.8 / math.sqrt(np.mean(np.sum(E**2, 1)))  # RMS 0.8 mm
+    pred = gt.copy()
+    pred[:, :3, 3] += E
+    assert ate(pred, gt, with_scale=False) == pytest.approx(0.8, rel=1e-9)
+    # Sim(3): s = |X|^2 / (|X|^2 + |E|^2) and the residual (s-1) X + s E has orthogonal parts
+    x2, e2 = np.sum(X**2), np.sum(E**2)
+    s = x2 / (x2 + e2)
+    expected = math.sqrt(((s - 1) ** 2 * x2 + s**2 * e2) / n)
+    assert ate(pred, gt) == pytest.approx(expected, rel=1e-9)
+
+
+@pytest.mark.parametrize("seed", [2, 3, 4])
+def test_matches_evo_on_random_trajectories(seed):
+    gt = _trajectory(25, seed)
+    R = Rotation.from_rotvec([0.2 * seed, 0.5, -0.4]).as_matrix()
+    pred = _sim3(_noisy(gt, seed + 10), 2.5, R, np.array([1.0, 2.0, 3.0]))
+    assert ate(pred, gt) == pytest.approx(evo_ate(pred, gt), abs=1e-6)
+    assert ate(pred, gt, with_scale=False) == pytest.approx(evo_ate(pred, gt, with_scale=False), abs=1e-6)
+    for delta in (1, 3):
+        ours, theirs = rpe(pred, gt, delta=delta), evo_rpe(pred, gt, delta=delta)
+        assert ours["rpe_trans_rmse"] == pytest.approx(theirs["rpe_trans_rmse"], abs=1e-6)
+        assert ours["rpe_rot_deg_rmse"] == pytest.approx(theirs["rpe_rot_deg_rmse"], abs=1e-6)
+
+
+def _positions(xyz, rotations=None):
+    T = np.tile(np.eye(4), (len(xyz), 1, 1))
+    T[:, :3, 3] = xyz
+    if rotations is not None:
+        T[:, :3, :3] = rotations
+    return T
+
+
+def test_snippet_ate_hand_made():
+    gt = _positions([[0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    pred = _positions([[0, 0, 0], [1, 0, 0], [1, 1, 0]])
+    # snippet 0 (frames 0-2): scale 3/3 = 1, residual (1, -1, 0) -> sqrt(2)/3
+    # snippet 1 (frames 1-2, in frame 1): pred (0, 1, 0) vs gt (1, 0, 0) -> scale 0 -> sqrt(1)/2
+    out = snippet_ate(pred, gt)
+    assert out["snippets"] == 2
+    assert out["snippet_ate_mean"] == pytest.approx((math.sqrt(2) / 3 + 0.5) / 2)
+    assert out["snippet_re_deg_mean"] == pytest.approx(0.0)
+    # a doubled trajectory is only a scale: zero error
+    assert snippet_ate(_positions([[0, 0, 0], [2, 0, 0], [4, 0, 0]]), gt)["snippet_ate_mean"] == pytest.approx(0.0)
+
+
+def test_snippet_rotation_error():
+    Rz = Rotation.from_euler("z", 10, degrees=True).as_matrix()
+    zero = np.zeros((3, 3))
+    gt = _positions(zero)
+    pred = _positions(zero, np.stack([np.eye(3), Rz, Rz]))
+    # snippet 0: steps 0->1 (10 deg) and 1->2 (0 deg) -> 5; snippet 1: one step of 0 deg
+    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(2.5)
+
+
+def test_bad_trajectories_raise():
+    gt = _trajectory(5, 0)
+    with pytest.raises(ValueError, match="differ in length"):
+        ate(gt[:4], gt)
+    with pytest.raises(ValueError, match="delta"):
+        rpe(gt, gt, delta=5)
+    stuck = np.tile(np.eye(4), (5, 1, 1))  # a camera that never moves: ATE = spread of the GT about its centroid
+    spread = math.sqrt(np.mean(np.sum((gt[:, :3, 3] - gt[:, :3, 3].mean(0)) ** 2, 1)))
+    assert ate(stuck, gt) == pytest.approx(spread)
