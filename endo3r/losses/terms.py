@@ -1,0 +1,399 @@
+"""The three Endo3R loss terms (paper § Self-supervised Losses, DESIGN §7), each returning (loss, details).
+
+Every term takes the predicted global pointmaps `pts` (B, T, H, W, 3) in frame-0 coordinates, its labels, and a
+(B,) per-sample supervision mask; samples outside the mask are removed before any computation, so they get an
+exactly zero gradient, and a term with nothing to supervise returns an exact 0 attached to the graph. Losses are
+means over all valid pixels of the supervised samples of the batch (each pixel weighs the same).
+
+`conf_loss` (L_conf): DUSt3R/Spann3R confidence-weighted regression conf * l - alpha * log(conf), with l the
+Euclidean distance between prediction and GT pointmap after each is divided by its mean distance to the origin
+over the valid pixels of the whole clip (Spann3R's 'avg_dis', `fix_first=False`).
+
+`flow_loss` (L_Dflow), the paper's Eqs. for frames i -> j = i + 1:
+    S(u)   = X_j(u + O(u)) - X_i(u)                      (pointmap-derived scene flow, bilinear sampling)
+    f(u')  = pi(K T_{j,1} (X_i(u') + S(u'))) - u'        (pose-induced motion plus scene flow)
+    L      = || f(u') - O(u') ||_1 on u' = {u : u + O(u) inside the image, flow valid}
+  K comes from frame 0's pointmap (Weiszfeld, principal point at the centre). The paper does not say how the
+  camera T_{j,1} is estimated, and the choice decides whether the loss supervises anything: X_i + S equals
+  X_j(u + O) exactly, so with a camera fitted to frame j's own pointmap on its own pixel grid (the inference
+  PnP) f(u') - O(u') is only the reprojection residual of that same fit, and the pseudo-GT flow drops out.
+  We therefore take the *pose-induced* motion literally: T_{j,1} is the rigid camera that best explains the
+  flow given frame i's geometry, i.e. a robust (Geman-McClure-weighted) Gauss-Newton PnP of the correspondences
+  X_i(u) <-> u + O(u) (`camera_fit.fit_T_cw`), differentiable in X_i and K. The loss then asks frame j's
+  pointmap to lie on the rays of that camera at the flow targets: pixels that move rigidly and pixels that move
+  on their own (instruments, deforming tissue: S carries the motion, the robust fit ignores them for the camera)
+  both cost nothing, which is the point of the dynamics-aware decomposition; inconsistent geometry between
+  frames, or a flow the geometry cannot explain, costs pixels. Residuals are in pixels at the training
+  resolution, L1 = |du| + |dv|. The chain of cameras starts at T_{0,1} = identity (the world is frame 0), and
+  each fit starts from the previous one.
+
+`depth_loss` (L_dep): the prediction's depth of frame t is z of its pointmap in its own camera (frame 0: z of
+X_0; t > 0: the camera from a robust Gauss-Newton PnP of X_t on its pixel grid with the estimated K, like the
+inference path but differentiable). The pseudo-label is affine-invariant *inverse* depth, so the prediction's
+inverse depth gets a per-image least-squares scale and shift onto the label (the paper writes "align D to D̂";
+aligning the prediction to the label instead keeps the loss in the label's units and independent of the
+prediction's scale, which otherwise could shrink the loss by shrinking the scene), then MSE plus the MiDaS
+gradient-matching term over 4 scales (|d/dx R| + |d/dy R| of the residual R on pairs of valid pixels,
+sub-sampled by 2^k, each scale divided by its number of valid pixels).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+import torch.nn.functional as F
+
+from endo3r.geometry import depth_from_pointmap, depth_to_pts3d_cam, fit_scale_shift, invert_T, pixel_grid, project
+from endo3r.geometry import transform_points as _transform
+from endo3r.losses.camera_fit import estimate_K, fit_T_cw
+from endo3r.losses.masking import graph_zero, masked_mean
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["conf_loss", "depth_loss", "flow_loss", "gradient_matching", "gt_pointmaps"]
+
+
+def _check_pts(pts: torch.Tensor) -> tuple[int, int, int, int]:
+    if pts.ndim != 5 or pts.shape[-1] != 3:
+        raise ValueError(f"pred['pts3d_world'] must have shape (B, T, H, W, 3), got {tuple(pts.shape)}")
+    return tuple(pts.shape[:4])
+
+
+def _check_shape(name: str, x: torch.Tensor, shape: tuple[int, ...]) -> None:
+    if tuple(x.shape) != tuple(shape):
+        raise ValueError(f"batch['{name}'] must have shape {tuple(shape)}, got {tuple(x.shape)}")
+
+
+def _details(name: str, value: torch.Tensor, n: torch.Tensor, **extra: torch.Tensor) -> dict[str, float]:
+    out = {name: float(value.detach()), f"{name}/n": int(n)}
+    out.update({f"{name}/{k}": float(v.detach()) for k, v in extra.items()})
+    return out
+
+
+def _z_floor(pts: torch.Tensor) -> torch.Tensor:
+    """Per-sample depth floor (B, 1, ...) relative to the scene size: a point this close to the camera plane is
+    treated as behind it (its projection or inverse depth would explode)."""
+    scale = pts.detach().norm(dim=-1).flatten(1).nan_to_num(0.0).mean(1).clamp_min(1e-12)
+    return (1e-4 * scale).reshape((-1,) + (1,) * (pts.ndim - 2))
+
+
+# --------------------------------------------------------------------------------------------- L_conf
+
+
+def gt_pointmaps(
+    depth: torch.Tensor, depth_valid: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GT pointmaps of every frame in frame-0 camera coordinates.
+
+    Args:
+        depth: (B, T, H, W) z-depth, mm (0 = invalid).
+        depth_valid: (B, T, H, W) bool.
+        K: (B, 3, 3) intrinsics at (H, W).
+        T_wc: (B, T, 4, 4) camera-to-world.
+
+    Returns:
+        pts (B, T, H, W, 3) with invalid pixels set to 0, and valid (B, T, H, W) bool
+        (depth_valid & depth > 0 & finite).
+    """
+    B, T, H, W = depth.shape
+    _check_shape("K", K, (B, 3, 3))
+    _check_shape("T_wc", T_wc, (B, T, 4, 4))
+    _check_shape("depth_valid", depth_valid, (B, T, H, W))
+    valid = depth_valid.bool() & torch.isfinite(depth) & (depth > 0)
+    d = torch.where(valid, depth, torch.zeros_like(depth)).to(torch.float64)
+    pts_cam = depth_to_pts3d_cam(d.reshape(B * T, H, W), K.to(torch.float64).repeat_interleave(T, 0))
+    # frame-0 coordinates even when a dataset's world is not frame 0: T_{0<-t} = inv(T_wc[0]) T_wc[t]
+    T_0t = invert_T(T_wc[:, :1].to(torch.float64)) @ T_wc.to(torch.float64)
+    pts = _transform(T_0t.reshape(B * T, 4, 4), pts_cam).reshape(B, T, H, W, 3)
+    pts = torch.where(valid[..., None], pts, torch.zeros_like(pts))
+    return pts.to(depth.dtype), valid
+
+
+def _avg_dist(pts: torch.Tensor, valid: torch.Tensor, eps: float) -> torch.Tensor:
+    """Mean distance to the origin over the valid pixels of each sample's clip: (B, T, H, W, 3) -> (B,)."""
+    dist = torch.where(valid, pts.norm(dim=-1), torch.zeros_like(valid, dtype=pts.dtype))
+    n = valid.flatten(1).sum(1).clamp_min(1)
+    return (dist.flatten(1).sum(1) / n).clamp_min(eps)
+
+
+def conf_loss(
+    pts: torch.Tensor,
+    conf: torch.Tensor,
+    gt_pts: torch.Tensor,
+    valid: torch.Tensor,
+    sup: torch.Tensor,
+    alpha: float = 0.2,
+    metric: torch.Tensor | None = None,
+    metric_scale: bool = False,
+    eps: float = 1e-8,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_conf: mean over valid pixels of conf * ||X/z_pred - X_gt/z_gt|| - alpha * log(conf).
+
+    Args:
+        pts: (B, T, H, W, 3) predicted pointmaps, frame-0 coordinates.
+        conf: (B, T, H, W) predicted confidence (> 0; the model's is > 1).
+        gt_pts: (B, T, H, W, 3) GT pointmaps in frame-0 coordinates (`gt_pointmaps`).
+        valid: (B, T, H, W) bool GT validity.
+        sup: (B,) bool, samples with this supervision.
+        alpha: weight of the -log(conf) regulariser (DUSt3R/Spann3R final value 0.2).
+        metric: (B,) bool, samples whose GT is metric (batch['sup']['metric']); used only with `metric_scale`.
+        metric_scale: when true, a metric sample's prediction is divided by the *GT* factor instead of its own,
+            so its scale is supervised (the loss stays unit-free); default false = scale-invariant (Spann3R).
+        eps: floor of the normalisation factors.
+
+    Returns:
+        loss () and details {"conf", "conf/n", "conf/regr" (mean distance l)}.
+    """
+    B, T, H, W = _check_pts(pts)
+    _check_shape("conf (pred)", conf, (B, T, H, W))
+    _check_shape("gt pointmaps", gt_pts, (B, T, H, W, 3))
+    _check_shape("depth_valid", valid, (B, T, H, W))
+    if not sup.any():
+        z = graph_zero(pts, conf)
+        return z, _details("conf", z, torch.zeros((), dtype=torch.long), regr=z)
+    idx = sup.nonzero().squeeze(1)
+    p, c, g, v = pts[idx], conf[idx], gt_pts[idx].to(pts.dtype), valid[idx].bool()
+    v = v & torch.isfinite(p).all(-1) & torch.isfinite(c) & (c > 0)
+    # safe values at invalid pixels keep norm / log derivatives finite there
+    p = torch.where(v[..., None], p, torch.zeros_like(p))
+    c = torch.where(v, c, torch.ones_like(c))
+    z_gt = _avg_dist(g, v, eps)
+    z_pr = _avg_dist(p, v, eps)
+    if metric_scale and metric is not None:
+        z_pr = torch.where(metric[idx].bool(), z_gt, z_pr)
+    diff = p / z_pr[:, None, None, None, None] - g / z_gt[:, None, None, None, None]
+    # sqrt of a shifted square: the plain norm has an undefined derivative where prediction == GT
+    sq = (diff * diff).sum(-1)
+    dist = torch.where(sq > 0, sq, torch.ones_like(sq)).sqrt() * (sq > 0)
+    per_px = c * dist - alpha * torch.log(c)
+    loss, n = masked_mean(per_px, v)
+    regr, _ = masked_mean(dist, v)
+    return loss, _details("conf", loss, n, regr=regr)
+
+
+# --------------------------------------------------------------------------------------------- L_Dflow
+
+
+def _sample_bilinear(pts: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup of (b, H, W, 3) pointmaps at pixel positions uv (b, H, W, 2) (pixel centres at integers)."""
+    _, H, W, _ = pts.shape
+    grid = torch.stack([2.0 * uv[..., 0] / max(W - 1, 1) - 1.0, 2.0 * uv[..., 1] / max(H - 1, 1) - 1.0], -1)
+    out = F.grid_sample(pts.permute(0, 3, 1, 2), grid.to(pts.dtype), mode="bilinear", align_corners=True)
+    return out.permute(0, 2, 3, 1)
+
+
+def flow_loss(
+    pts: torch.Tensor,
+    flow: torch.Tensor,
+    flow_valid: torch.Tensor,
+    sup: torch.Tensor,
+    pose_iters: int = 12,
+    pose_plain_iters: int = 3,
+    robust_px: float = 0.5,
+    pose_stride: int = 2,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_Dflow: L1 between the induced flow (pose-induced motion + scene flow) and the pseudo-GT flow.
+
+    Args:
+        pts: (B, T, H, W, 3) predicted pointmaps, frame-0 coordinates.
+        flow: (B, T-1, 2, H, W) forward optical flow i -> i+1 in pixels (batch['flow_fwd']).
+        flow_valid: (B, T-1, H, W) bool.
+        sup: (B,) bool, samples with flow supervision.
+        pose_iters: Gauss-Newton steps of each frame's camera fit.
+        pose_plain_iters: leading unweighted steps of that fit.
+        robust_px: smallest Geman-McClure scale (pixels) of the camera fit.
+        pose_stride: the camera is fitted on every pose_stride-th pixel in each direction (6 unknowns need few
+            points; the unrolled fit's memory grows with the point count), the loss uses all pixels.
+
+    Returns:
+        loss () in pixels and details {"flow", "flow/n", "flow/rigid" (L1 of the pose-induced flow alone, a
+        measure of how much non-rigid motion the scene flow explains), "flow/scene_flow" (mean ||S||)}.
+    """
+    B, T, H, W = _check_pts(pts)
+    _check_shape("flow_fwd", flow, (B, T - 1, 2, H, W))
+    _check_shape("flow_valid", flow_valid, (B, T - 1, H, W))
+    if T < 2 or not sup.any():
+        z = graph_zero(pts)
+        return z, _details("flow", z, torch.zeros((), dtype=torch.long), rigid=z, scene_flow=z)
+    idx = sup.nonzero().squeeze(1)
+    p_all = pts[idx]
+    b = p_all.shape[0]
+    finite = torch.isfinite(p_all).all(-1)
+    p_all = torch.where(finite[..., None], p_all, torch.zeros_like(p_all))
+    K = estimate_K(p_all[:, 0])
+    u = pixel_grid(H, W, device=pts.device, dtype=pts.dtype).expand(b, H, W, 2)
+    z_floor = _z_floor(p_all[:, 0])
+    T_prev = None
+    terms, rigid_terms, sf_terms, masks = [], [], [], []
+    for i in range(T - 1):
+        O = flow[idx, i].permute(0, 2, 3, 1).to(pts.dtype)  # (b, H, W, 2)
+        m = flow_valid[idx, i].bool() & torch.isfinite(O).all(-1) & finite[:, i] & finite[:, i + 1]
+        O = torch.where(m[..., None], O, torch.zeros_like(O))
+        target = u + O
+        # u' of the paper: the correspondence must land inside frame j
+        m = m & (target[..., 0] >= 0) & (target[..., 0] <= W - 1) & (target[..., 1] >= 0) & (target[..., 1] <= H - 1)
+        X_i, X_j = p_all[:, i], p_all[:, i + 1]
+        S = _sample_bilinear(X_j, target) - X_i
+        k = pose_stride
+        T_j = fit_T_cw(
+            X_i[:, ::k, ::k].reshape(b, -1, 3),
+            target[:, ::k, ::k].reshape(b, -1, 2),
+            m[:, ::k, ::k].reshape(b, -1).to(pts.dtype),
+            K,
+            T_init=T_prev,
+            n_iters=pose_iters,
+            n_plain=pose_plain_iters,
+            robust_px=robust_px,
+        )
+        T_prev = T_j
+        moved = _transform(T_j, X_i + S)
+        rigid = _transform(T_j, X_i)
+        ok = m & (moved[..., 2] > z_floor) & (rigid[..., 2] > z_floor)
+        one = torch.ones_like(moved[..., 2:])
+        moved = torch.where(ok[..., None], moved, torch.cat([torch.zeros_like(moved[..., :2]), one], -1))
+        rigid = torch.where(ok[..., None], rigid, torch.cat([torch.zeros_like(rigid[..., :2]), one], -1))
+        f_hat = project(moved, K, n_point_dims=2) - u
+        f_rigid = project(rigid, K, n_point_dims=2) - u
+        terms.append((f_hat - O).abs().sum(-1))
+        rigid_terms.append((f_rigid - O).abs().sum(-1).detach())
+        sf_terms.append(S.detach().norm(dim=-1))
+        masks.append(ok)
+    mask = torch.stack(masks, 1)
+    loss, n = masked_mean(torch.stack(terms, 1), mask)
+    if int(n) == 0:
+        loss = loss + graph_zero(pts)
+    rigid_l, _ = masked_mean(torch.stack(rigid_terms, 1), mask)
+    sf, _ = masked_mean(torch.stack(sf_terms, 1), mask)
+    return loss, _details("flow", loss, n, rigid=rigid_l, scene_flow=sf)
+
+
+# --------------------------------------------------------------------------------------------- L_dep
+
+
+def gradient_matching(residual: torch.Tensor, mask: torch.Tensor, scales: int = 4) -> torch.Tensor:
+    """MiDaS multi-scale gradient-matching term of a residual map.
+
+    At scale k (k = 0..scales-1) the residual and mask are sub-sampled by 2^k (every 2^k-th pixel); the term is
+    sum over pairs of horizontally / vertically adjacent valid pixels of |dR|, divided by that scale's number of
+    valid pixels, summed over the scales.
+
+    Args:
+        residual: (N, H, W) aligned prediction minus target.
+        mask: (N, H, W) bool validity.
+        scales: number of scales (MiDaS and the paper: 4).
+
+    Returns:
+        () tensor; exactly 0 when nothing is valid.
+    """
+    if residual.shape != mask.shape or residual.ndim != 3:
+        raise ValueError(f"residual and mask must both be (N, H, W), got {tuple(residual.shape)}, {tuple(mask.shape)}")
+    r = torch.where(mask, residual, torch.zeros_like(residual))
+    total = residual.new_zeros(())
+    for k in range(scales):
+        step = 2**k
+        rk, mk = r[:, ::step, ::step], mask[:, ::step, ::step]
+        mx = mk[:, :, 1:] & mk[:, :, :-1]
+        my = mk[:, 1:, :] & mk[:, :-1, :]
+        gx = torch.where(mx, (rk[:, :, 1:] - rk[:, :, :-1]).abs(), torch.zeros_like(rk[:, :, 1:]))
+        gy = torch.where(my, (rk[:, 1:, :] - rk[:, :-1, :]).abs(), torch.zeros_like(rk[:, 1:, :]))
+        total = total + (gx.sum() + gy.sum()) / mk.sum().clamp_min(1).to(r.dtype)
+    return total
+
+
+def predicted_depth(
+    pts: torch.Tensor, pose_iters: int = 12, pose_plain_iters: int = 3, robust_px: float = 0.5, pose_stride: int = 2
+) -> torch.Tensor:
+    """z-depth of each frame's pointmap in its own estimated camera, differentiable.
+
+    Args:
+        pts: (B, T, H, W, 3) predicted pointmaps in frame-0 coordinates (finite).
+        pose_iters: Gauss-Newton steps of each frame's camera fit (frames t > 0).
+        pose_plain_iters: leading unweighted steps of that fit.
+        robust_px: smallest Geman-McClure scale (pixels) of the fit.
+        pose_stride: the camera is fitted on every pose_stride-th pixel in each direction.
+
+    Returns:
+        (B, T, H, W) depth; frame 0 is z of its pointmap.
+    """
+    B, T, H, W = _check_pts(pts)
+    K = estimate_K(pts[:, 0])
+    k = pose_stride
+    uv = pixel_grid(H, W, device=pts.device, dtype=pts.dtype)[::k, ::k].reshape(1, -1, 2)
+    uv = uv.expand(B, uv.shape[1], 2)
+    ones = pts.new_ones(B, uv.shape[1])
+    depths = [pts[:, 0, ..., 2]]
+    T_prev = None
+    for t in range(1, T):
+        T_cw = fit_T_cw(
+            pts[:, t, ::k, ::k].reshape(B, -1, 3),
+            uv,
+            ones,
+            K,
+            T_init=T_prev,
+            n_iters=pose_iters,
+            n_plain=pose_plain_iters,
+            robust_px=robust_px,
+        )
+        T_prev = T_cw
+        depths.append(depth_from_pointmap(pts[:, t], T_cw))
+    return torch.stack(depths, 1)
+
+
+def depth_loss(
+    pts: torch.Tensor,
+    label: torch.Tensor,
+    label_valid: torch.Tensor,
+    sup: torch.Tensor,
+    grad_weight: float = 1.0,
+    scales: int = 4,
+    pose_iters: int = 12,
+    pose_plain_iters: int = 3,
+    robust_px: float = 0.5,
+    pose_stride: int = 2,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_dep: scale-and-shift-aligned inverse-depth MSE plus multi-scale gradient matching.
+
+    Args:
+        pts: (B, T, H, W, 3) predicted pointmaps, frame-0 coordinates.
+        label: (B, T, H, W) affine-invariant inverse-depth pseudo-label (batch['depth_pseudo']).
+        label_valid: (B, T, H, W) bool.
+        sup: (B,) bool, samples with depth supervision.
+        grad_weight: weight of the gradient-matching term (the paper adds it with weight 1).
+        scales: gradient-matching scales.
+        pose_iters: Gauss-Newton steps of the per-frame camera fit.
+        pose_plain_iters: leading unweighted steps of that fit.
+        robust_px: smallest Geman-McClure scale (pixels) of the fit.
+        pose_stride: the camera is fitted on every pose_stride-th pixel in each direction.
+
+    Returns:
+        loss () and details {"depth", "depth/n", "depth/mse", "depth/grad"}.
+    """
+    B, T, H, W = _check_pts(pts)
+    _check_shape("depth_pseudo", label, (B, T, H, W))
+    _check_shape("depth_pseudo_valid", label_valid, (B, T, H, W))
+    if not sup.any():
+        z = graph_zero(pts)
+        return z, _details("depth", z, torch.zeros((), dtype=torch.long), mse=z, grad=z)
+    idx = sup.nonzero().squeeze(1)
+    p, lab = pts[idx], label[idx].to(pts.dtype)
+    finite = torch.isfinite(p).all(-1)
+    p = torch.where(finite[..., None], p, torch.zeros_like(p))
+    z = predicted_depth(p, pose_iters, pose_plain_iters, robust_px, pose_stride)
+    v = label_valid[idx].bool() & torch.isfinite(lab) & finite & (z > _z_floor(p))
+    inv = 1.0 / torch.where(v, z, torch.ones_like(z))
+    lab = torch.where(v, lab, torch.zeros_like(lab))
+    b = p.shape[0]
+    # float64: the normal equations of the scale-shift fit cancel catastrophically in float32 (inverse depths
+    # with a small spread around a large mean)
+    inv_f, lab_f, v_f = inv.reshape(b * T, -1).double(), lab.reshape(b * T, -1).double(), v.reshape(b * T, -1)
+    s, sh = fit_scale_shift(inv_f, lab_f, weights=v_f.double())
+    aligned = s[:, None] * inv_f + sh[:, None]
+    res = (aligned - lab_f).reshape(b * T, H, W)
+    vm = v.reshape(b * T, H, W)
+    mse, n = masked_mean(res * res, vm)
+    grad = gradient_matching(res, vm, scales)
+    loss = (mse + grad_weight * grad).to(pts.dtype)
+    if int(n) == 0:
+        loss = loss + graph_zero(pts)
+    return loss, _details("depth", loss, n, mse=mse, grad=grad)

@@ -1,0 +1,140 @@
+"""Criterion: weights, per-sample supervision, all-masked batches, details, end to end on the tiny model."""
+
+import numpy as np
+import pytest
+import torch
+from _loss_scene import H, W, default_cameras, make_scene
+
+from endo3r.losses import DEFAULT_WEIGHTS, Criterion, conf_loss, depth_loss, flow_loss, gt_pointmaps
+
+
+def _batch(scene: dict, B: int, sup: dict) -> dict:
+    """A contract-shaped batch of B copies of one scene (float32), labels from the scene."""
+    T = scene["pts"].shape[1]
+    rep = lambda x: torch.cat([x] * B).float()  # noqa: E731
+    return {
+        "rgb": torch.zeros(B, T, 3, H, W),
+        "K": rep(scene["K"]),
+        "T_wc": rep(scene["T_wc"]),
+        "depth": rep(scene["depth"]),
+        "depth_valid": torch.ones(B, T, H, W, dtype=torch.bool),
+        "flow_fwd": rep(scene["flow"]),
+        "flow_valid": torch.cat([scene["flow_valid"]] * B),
+        "depth_pseudo": rep(1.0 / scene["depth"]) ** 1.5 * 1e3,
+        "depth_pseudo_valid": torch.ones(B, T, H, W, dtype=torch.bool),
+        "sup": {k: torch.tensor(v) for k, v in sup.items()},
+        "meta": [{} for _ in range(B)],
+    }
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene(default_cameras(3), np.array([[0, 0, 0], [6.0, 3.0, 0], [12.0, 4.5, -3.0]]))
+
+
+def _pred(scene, B, noise=0.5, seed=0):
+    torch.manual_seed(seed)
+    pts = torch.cat([scene["pts"]] * B).float()
+    pts = (pts + noise * torch.randn_like(pts)).requires_grad_(True)
+    conf = (1.0 + torch.rand(pts.shape[:-1])).requires_grad_(True)
+    return {"pts3d_world": pts, "conf": conf}
+
+
+def test_all_masked_batch_is_exact_zero_with_finite_grads(scene):
+    pred = _pred(scene, 2)
+    off = {"conf": [False, False], "flow": [False, False], "depth": [False, False], "metric": [False, False]}
+    loss, d = Criterion()(pred, _batch(scene, 2, off))
+    assert loss.item() == 0.0 and d["loss"] == 0.0
+    assert all(d[f"{t}/n"] == 0 and d[t] == 0.0 for t in ("conf", "flow", "depth"))
+    loss.backward()
+    for x in pred.values():
+        assert x.grad is not None and torch.isfinite(x.grad).all() and (x.grad == 0).all()
+
+
+def test_total_is_the_weighted_sum_of_masked_terms(scene):
+    pred = _pred(scene, 3)
+    sup = {
+        "conf": [True, False, True],
+        "flow": [False, True, True],
+        "depth": [True, True, False],
+        "metric": [False] * 3,
+    }
+    batch = _batch(scene, 3, sup)
+    w = {"flow": 0.3, "depth": 2.0, "conf": 0.5}
+    loss, d = Criterion(w)(pred, batch)
+    pts, conf = pred["pts3d_world"], pred["conf"]
+    gt, valid = gt_pointmaps(batch["depth"], batch["depth_valid"], batch["K"], batch["T_wc"])
+    lc, _ = conf_loss(pts, conf, gt, valid, torch.tensor(sup["conf"]))
+    lf, _ = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], torch.tensor(sup["flow"]))
+    ld, _ = depth_loss(pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], torch.tensor(sup["depth"]))
+    assert loss.item() == pytest.approx(0.3 * lf.item() + 2.0 * ld.item() + 0.5 * lc.item(), rel=1e-5)
+    assert d["conf"] == pytest.approx(lc.item(), rel=1e-6) and d["conf/n"] == 2 * valid[0].sum()
+    assert d["depth/n"] == 2 * 3 * H * W and d["flow/n"] > 0
+    assert set(d) >= {"loss", "conf", "conf/n", "flow", "flow/n", "depth", "depth/n"}
+    loss.backward()
+    assert torch.isfinite(pts.grad).all() and torch.isfinite(conf.grad).all()
+    # sample 1 has no conf supervision, so its confidence gets no gradient
+    assert (conf.grad[1] == 0).all() and conf.grad[0].abs().sum() > 0
+
+
+def test_zero_or_none_weight_skips_the_term(scene):
+    pred = _pred(scene, 1)
+    batch = _batch(scene, 1, {"conf": [True], "flow": [True], "depth": [True], "metric": [False]})
+    # labels of a skipped term are never read
+    del batch["flow_fwd"], batch["depth_pseudo"]
+    loss, d = Criterion({"flow": 0, "depth": None})(pred, batch)
+    assert "flow" not in d and "flow/n" not in d and "depth" not in d
+    assert d["conf/n"] > 0 and loss.item() == pytest.approx(DEFAULT_WEIGHTS["conf"] * d["conf"], rel=1e-6)
+
+
+def test_bad_configuration_and_batch_are_clear_errors(scene):
+    with pytest.raises(ValueError, match="unknown loss weight"):
+        Criterion({"flw": 1.0})
+    with pytest.raises(ValueError, match="valid options"):
+        Criterion(alfa=0.2)
+    with pytest.raises(ValueError, match="non-negative"):
+        Criterion({"conf": -1.0})
+    batch = _batch(scene, 1, {"conf": [True], "flow": [True], "depth": [True], "metric": [False]})
+    del batch["flow_valid"]
+    with pytest.raises(ValueError, match="flow_valid"):
+        Criterion()(_pred(scene, 1), batch)
+
+
+def test_alpha_is_settable():
+    c = Criterion(alpha=0.4)
+    assert c.alpha == 0.4
+    c.alpha = 0.2
+    assert c.options.alpha == 0.2
+
+
+def test_tiny_model_end_to_end_backward():
+    """The real model's output through the criterion: finite loss and gradients reaching the heads."""
+    from endo3r.model import Endo3R, ModelConfig
+
+    torch.manual_seed(0)
+    model = Endo3R(ModelConfig.tiny()).train()
+    B, T, h, w = 1, 3, 32, 48
+    K = torch.tensor([[[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]]])
+    batch = {
+        "K": K,
+        "T_wc": torch.as_tensor(default_cameras(T), dtype=torch.float32)[None],
+        "depth": torch.full((B, T, h, w), 80.0),
+        "depth_valid": torch.ones(B, T, h, w, dtype=torch.bool),
+        "flow_fwd": torch.zeros(B, T - 1, 2, h, w),
+        "flow_valid": torch.ones(B, T - 1, h, w, dtype=torch.bool),
+        "depth_pseudo": torch.rand(B, T, h, w),
+        "depth_pseudo_valid": torch.ones(B, T, h, w, dtype=torch.bool),
+        "sup": {
+            "conf": torch.tensor([True]),
+            "flow": torch.tensor([True]),
+            "depth": torch.tensor([True]),
+            "metric": torch.tensor([True]),
+        },
+    }
+    out = model(torch.rand(B, T, 3, h, w) * 2 - 1)
+    loss, d = Criterion()(out, batch)
+    assert torch.isfinite(loss) and all(np.isfinite(v) for v in d.values())
+    loss.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
