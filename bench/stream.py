@@ -1,9 +1,20 @@
-"""Streaming benchmark: per-frame latency and memory over a long stream (JSON line + bench/results/stream.json).
+"""Streaming benchmark of the online loop: per-frame latency and memory over a long stream (JSON).
 
-Default: tiny config, CPU, 500 frames, spann3r policy; checks that the mean latency of the last 100 frames is at
-most 1.15x the mean of frames 20-120 and that memory stops growing once the buffers are full.
-`--full` adds the full config at 320x256 over `--full-frames` frames (slow on CPU). `--device cuda --bf16` is the GPU
-mode used by bench/gpu.sh; `--flow` adds a RAFT (torchvision raft_large, random weights) pass per frame.
+Each run streams synthetic frames through `endo3r.reconstruct.Reconstructor.step` (network, cameras by PnP, the
+memory policy's check with its optical flow): the per-frame cost a live user sees. Checks, per run, that the mean
+latency over the late window (default the last 100 frames) is at most `--max-ratio` (1.15) x the mean over the
+early window (default frames 20-120), and that memory (RSS, peak RSS, and GPU memory on CUDA) stops growing once
+the memory buffers are full.
+
+    python bench/stream.py                                   # tiny config, CPU, 500 frames, endo3r+DIS and spann3r
+    python bench/stream.py --config full --frames 60 --runs endo3r:dis --threads 2 --out bench/results/x.json
+    python bench/stream.py --config full --device cuda --bf16 --runs endo3r:none,endo3r:raft   # what gpu.sh runs
+
+A run is `policy:flow[:key=value;...]` with flow in none | dis | raft (`--raft-weights FILE`, or `random` for a
+timing-only raft_large with random weights saved and loaded through the real loading path) and optional policy
+parameter overrides. With the tiny config the memory sizes are scaled so the buffers hold as many frames as at
+the full config.
+Weights are random (the costs do not depend on them; the pointmaps do, so PnP meets its worst case: few inliers).
 """
 
 from __future__ import annotations
@@ -13,16 +24,21 @@ import json
 import os
 import resource
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from endo3r.model import Endo3R, ModelConfig, build_policy  # noqa: E402
+from endo3r.model import Endo3R, ModelConfig  # noqa: E402
+from endo3r.reconstruct import Reconstructor  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
+FULL_TOKENS = (256 // 16) * (320 // 16)  # tokens per frame of the full config at 320x256
+FLOWS = ("none", "dis", "raft")
 
 
 def _rss_mib() -> float:
@@ -30,109 +46,229 @@ def _rss_mib() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def run_stream(cfg: ModelConfig, n_frames: int, device: str, bf16: bool, flow: bool, policy: str, seed: int = 0):
-    torch.manual_seed(seed)
-    model = Endo3R(cfg).eval().to(device)
-    params = {}
-    if policy == "spann3r" and cfg.enc_embed_dim != ModelConfig.full().enc_embed_dim:
-        # Keep as many frames in memory as the full model at 320x256 (4000 tokens / 320 per frame = 12.5 frames),
-        # so the buffers fill before frame 20 as they would at full size.
-        n_tok = (cfg.img_size[0] // cfg.patch_size) * (cfg.img_size[1] // cfg.patch_size)
-        params["long_mem_size"] = round(4000 / 320 * n_tok)
-    pol = build_policy(policy, params)
-    state = model.init_stream(pol)
-    h, w = cfg.img_size
-    raft = None
-    if flow:
-        from torchvision.models.optical_flow import raft_large
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
-        raft = raft_large(weights=None).eval().to(device)
-    # A smooth moving pattern, so consecutive frames are similar like video (exercises the similarity check).
-    v, u = torch.meshgrid(torch.arange(h, device=device), torch.arange(w, device=device), indexing="ij")
-    lat, rss, tokens, gpu_peak = [], [], [], 0.0
-    prev = None
-    cuda = device.startswith("cuda")
-    with torch.no_grad(), torch.autocast(device_type="cuda" if cuda else "cpu", dtype=torch.bfloat16, enabled=bf16):
-        for t in tqdm(range(n_frames), desc=f"stream {cfg.enc_embed_dim}d", unit="frame", leave=False, disable=None):
-            img = torch.stack([torch.sin((u + 3 * t) / 7.0 + c) * torch.cos((v - 2 * t) / 9.0) for c in range(3)])[None]
-            if cuda:
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            model.stream_step(state, img)
-            if raft is not None and prev is not None:
-                raft(prev, img, num_flow_updates=20)
-            if cuda:
-                torch.cuda.synchronize()
-            lat.append(time.perf_counter() - t0)
-            prev = img
-            rss.append(_rss_mib())
-            tokens.append(pol.num_tokens)
+
+def scaled_policy_params(policy: str, cfg: ModelConfig) -> dict:
+    """Memory sizes that hold as many frames at `cfg` as the defaults do at the full config (empty at full)."""
+    n_tok = (cfg.img_size[0] // cfg.patch_size) * (cfg.img_size[1] // cfg.patch_size)
+    if n_tok == FULL_TOKENS:
+        return {}
+    if policy == "spann3r":
+        return {"long_mem_size": round(4000 / FULL_TOKENS * n_tok)}
+    if policy == "endo3r":
+        return {"spatial_capacity": round(20000 / FULL_TOKENS * n_tok)}
+    if policy == "endo3r_released":
+        return {"long_term_size": round(4000 / FULL_TOKENS * n_tok)}
+    return {}
+
+
+def synthetic_frames(n: int, h: int, w: int, seed: int = 0):
+    """RGB uint8 (h, w, 3) frames of a smooth pattern drifting a few pixels per frame (video-like motion)."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    phase = np.random.default_rng(seed).uniform(0, 2 * np.pi, 3)
+    for t in range(n):
+        chans = [np.sin((u + 1.5 * t) / 7.0 + phase[c]) * np.cos((v - 1.0 * t) / 9.0 + c) for c in range(3)]
+        yield np.clip(127.5 + 120.0 * np.stack(chans, -1), 0, 255).astype(np.uint8)
+
+
+def _raft_weights_file(arg: str, tmpdir: str) -> str:
+    if arg != "random":
+        return arg
+    from torchvision.models.optical_flow import raft_large
+
+    path = os.path.join(tmpdir, "raft_large_random.pth")
+    torch.save(raft_large(weights=None).state_dict(), path)
+    return path
+
+
+def run_stream(cfg: ModelConfig, policy: str, flow: str, overrides: dict, n_frames: int, args, tmpdir: str) -> dict:
+    """Stream `n_frames` through a fresh model and Reconstructor; per-frame measurements."""
+    torch.manual_seed(args.seed)
+    model = Endo3R(cfg)
+    flow_params = {}
+    if flow == "raft":
+        flow_params = {"weights": _raft_weights_file(args.raft_weights, tmpdir), "device": args.device}
+        flow_params["num_flow_updates"] = args.raft_updates
+    params = {**scaled_policy_params(policy, cfg), **overrides}
+    rec = Reconstructor(
+        model,
+        policy,
+        params,
+        device=args.device,
+        flow=None if flow == "none" else flow,
+        flow_params=flow_params,
+        amp_dtype=torch.bfloat16 if args.bf16 else None,
+    )
+    cuda = torch.device(args.device).type == "cuda"
     if cuda:
-        gpu_peak = torch.cuda.max_memory_allocated() / 2**20
-    return lat, rss, tokens, gpu_peak, pol.capacity
+        torch.cuda.reset_peak_memory_stats()
+    rec.reset()
+    keys = ("lat", "cpu", "network", "cameras", "memory_observe", "rss", "peak_rss", "tokens", "gpu_peak")
+    m = {k: [] for k in keys}
+    h, w = cfg.img_size
+    frames = synthetic_frames(n_frames, h, w, args.seed)
+    for img in tqdm(frames, total=n_frames, desc=f"{policy}:{flow}", unit="frame", leave=False, disable=None):
+        t0, c0 = time.perf_counter(), time.process_time()
+        rec.step(img)
+        if cuda:
+            torch.cuda.synchronize()
+        m["lat"].append(time.perf_counter() - t0)
+        m["cpu"].append(time.process_time() - c0)
+        for k in ("network", "cameras", "memory_observe"):
+            m[k].append(rec.timings.get(k, 0.0))
+        m["rss"].append(_rss_mib())
+        m["peak_rss"].append(_peak_rss_mib())
+        m["tokens"].append(rec.policy.num_tokens)
+        m["gpu_peak"].append(torch.cuda.max_memory_allocated() / 2**20 if cuda else 0.0)
+    m["capacity"] = rec.policy.capacity
+    m["stats"] = dict(getattr(rec.policy, "stats", {}))
+    m["policy_params"] = params
+    return m
 
 
-def summarise(name, lat, rss, tokens, gpu_peak, capacity, n_frames) -> dict:
+def _mean(x) -> float:
+    return float(np.mean(x)) if len(x) else float("nan")
+
+
+def summarise(name: str, m: dict, args) -> dict:
+    """Means, windows and flatness checks of one run (only measured numbers and what follows from them)."""
+    n = len(m["lat"])
+    lat = np.asarray(m["lat"])
+    if args.early is not None:
+        e0, e1 = args.early
+    elif n >= 220:
+        e0, e1 = 20, 120
+    else:
+        e0, e1 = n // 6, n // 2
+    late_n = args.late if args.late is not None else (100 if n >= 220 else max(n // 3, 1))
+    steady = lat[max(1, e0) :]  # frame 0 only encodes
     out = {
         "name": name,
-        "frames": n_frames,
-        "mean_s": sum(lat[1:]) / max(len(lat) - 1, 1),
-        "fps": (len(lat) - 1) / max(sum(lat[1:]), 1e-9),
-        "max_tokens": max(tokens),
-        "capacity": capacity,
+        "frames": n,
+        "policy_params": m["policy_params"],
+        "mean_s": _mean(steady),
+        "fps": 1.0 / max(_mean(steady), 1e-12),
+        "network_mean_s": _mean(m["network"][max(1, e0) :]),
+        "network_fps": 1.0 / max(_mean(m["network"][max(1, e0) :]), 1e-12),
+        "cameras_mean_s": _mean(m["cameras"][max(1, e0) :]),
+        "memory_observe_mean_s": _mean(m["memory_observe"][max(1, e0) :]),
+        "max_tokens": int(max(m["tokens"])),
+        "capacity": m["capacity"],
+        "within_capacity": m["capacity"] is None or max(m["tokens"]) <= m["capacity"],
+        "policy_stats": m["stats"],
+        "peak_rss_mib": m["peak_rss"][-1],
     }
-    if n_frames >= 220:
-        early = sum(lat[20:120]) / 100
-        late = sum(lat[-100:]) / 100
+    if n >= 4 and e1 <= n - late_n:
+        early, late = _mean(lat[e0:e1]), _mean(lat[-late_n:])
         out.update(
-            mean_20_120_s=early,
-            mean_last100_s=late,
+            early_window=[e0, e1],
+            late_window=[n - late_n, n],
+            mean_early_s=early,
+            mean_late_s=late,
             latency_ratio=late / early,
-            latency_ok=late <= 1.15 * early,
-            rss_mib_at_120=rss[119],
-            rss_mib_end=rss[-1],
-            rss_growth_mib=rss[-1] - rss[119],
-            memory_flat=rss[-1] - rss[119] < 50,
+            latency_ok=bool(late <= args.max_ratio * early),
         )
-    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    if gpu_peak:
-        out["peak_gpu_mib"] = gpu_peak
+        # The same windows for the parts and for this process's CPU time (all threads), which other processes
+        # on a shared machine disturb far less than the wall clock: they tell load noise from real growth.
+        for k in ("cpu", "network", "cameras", "memory_observe"):
+            ek, lk = _mean(m[k][e0:e1]), _mean(m[k][-late_n:])
+            out[f"{k}_early_late_s"] = [ek, lk]
+            out[f"{k}_ratio"] = lk / ek if ek > 0 else None
+    # "Full": the first frame at which the token count reaches the maximum it ever has.
+    full_at = int(np.argmax(np.asarray(m["tokens"]) >= max(m["tokens"])))
+    ref = max(full_at, e1 - 1)
+    if ref < n - 1:
+        rss_growth = m["rss"][-1] - m["rss"][ref]
+        peak_growth = m["peak_rss"][-1] - m["peak_rss"][ref]
+        out.update(
+            buffers_full_at_frame=full_at,
+            memory_from_frame=ref,
+            rss_mib_from=m["rss"][ref],
+            rss_mib_end=m["rss"][-1],
+            rss_growth_mib=rss_growth,
+            peak_rss_growth_mib=peak_growth,
+            memory_flat=bool(rss_growth <= args.mem_tol_mib and peak_growth <= args.mem_tol_mib),
+        )
+        if m["gpu_peak"][-1] > 0:
+            gpu_growth = m["gpu_peak"][-1] - m["gpu_peak"][ref]
+            out.update(peak_gpu_mib=m["gpu_peak"][-1], peak_gpu_growth_mib=gpu_growth)
+            out["memory_flat"] = bool(out["memory_flat"] and gpu_growth <= args.mem_tol_mib)
+    elif m["gpu_peak"][-1] > 0:
+        out["peak_gpu_mib"] = m["gpu_peak"][-1]
     return out
 
 
-def main(argv=None) -> list[dict]:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--frames", type=int, default=500, help="tiny-config stream length")
-    p.add_argument("--full", action="store_true", help="also the full config at 320x256 (slow on CPU)")
-    p.add_argument("--full-only", action="store_true", help="only the full config")
-    p.add_argument("--full-frames", type=int, default=5, help="frames of the full-config stream")
+def parse_runs(spec: str) -> list[tuple[str, str, dict]]:
+    """'policy:flow[:key=value;key=value],...' -> [(policy, flow, policy parameter overrides)]."""
+    runs = []
+    for item in spec.split(","):
+        policy, flow, params = (item.strip().split(":", 2) + ["", ""])[:3]
+        flow = flow or "none"
+        if flow not in FLOWS:
+            raise ValueError(f"--runs {item!r}: flow must be one of {FLOWS}")
+        overrides = {}
+        for kv in filter(None, params.split(";")):
+            key, sep, value = kv.partition("=")
+            if not sep:
+                raise ValueError(f"--runs {item!r}: policy parameters must be key=value, got {kv!r}")
+            overrides[key] = json.loads(value)
+        runs.append((policy, flow, overrides))
+    return runs
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="tiny", choices=["tiny", "full"], help="model configuration")
+    p.add_argument("--frames", type=int, default=500, help="stream length")
+    p.add_argument(
+        "--runs",
+        default="endo3r:dis,spann3r:none",
+        help="comma-separated policy:flow[:key=value;...] runs (policy parameter overrides as JSON values)",
+    )
     p.add_argument("--device", default="cpu")
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast (heads stay fp32)")
-    p.add_argument("--flow", action="store_true", help="add one RAFT pass per frame")
-    p.add_argument("--policy", default="spann3r")
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--bf16", action="store_true", help="bf16 autocast of the network (heads stay fp32)")
+    p.add_argument("--raft-weights", default="random", help="RAFT state_dict file, or 'random' (timing only)")
+    p.add_argument("--raft-updates", type=int, default=12, help="RAFT refinement iterations")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--early", type=int, nargs=2, default=None, help="early window [a, b) (default 20 120)")
+    p.add_argument("--late", type=int, default=None, help="late window: the last N frames (default 100)")
+    p.add_argument("--max-ratio", type=float, default=1.15, help="allowed late / early mean latency")
+    p.add_argument("--mem-tol-mib", type=float, default=16.0, help="allowed memory growth after the buffers fill")
     p.add_argument("--out", default=str(RESULTS / "stream.json"))
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    cfg = ModelConfig.full() if a.config == "full" else ModelConfig.tiny()
     results = []
-    if not a.full_only:
-        r = run_stream(ModelConfig.tiny(), a.frames, a.device, a.bf16, a.flow, a.policy)
-        results.append(summarise("tiny_64x80", *r, a.frames))
-    if a.full or a.full_only:
-        r = run_stream(ModelConfig.full(), a.full_frames, a.device, a.bf16, a.flow, a.policy)
-        results.append(
-            summarise(f"full_320x256{'_bf16' if a.bf16 else ''}{'_flow' if a.flow else ''}", *r, a.full_frames)
-        )
-    meta = {"device": a.device, "torch": torch.__version__, "threads": a.threads, "policy": a.policy}
-    if a.device.startswith("cuda"):
-        meta["gpu"] = torch.cuda.get_device_name()
-    record = {"bench": "stream", **meta, "results": results}
+    with tempfile.TemporaryDirectory() as tmpdir:
+        for policy, flow, overrides in parse_runs(a.runs):
+            m = run_stream(cfg, policy, flow, overrides, a.frames, a, tmpdir)
+            h, w = cfg.img_size
+            name = f"{a.config}_{w}x{h}{'_bf16' if a.bf16 else ''}_{policy}_flow-{flow}"
+            name += "".join(f"_{k}-{v}" for k, v in overrides.items())
+            if flow == "raft":
+                name += "_random-weights" if a.raft_weights == "random" else ""
+            results.append(summarise(name, m, a))
+    record = {
+        "bench": "stream",
+        "config": a.config,
+        "device": a.device,
+        "gpu": torch.cuda.get_device_name() if torch.device(a.device).type == "cuda" else None,
+        "torch": torch.__version__,
+        "threads": a.threads,
+        "bf16": a.bf16,
+        "batch": 1,
+        "results": results,
+    }
     print(json.dumps(record))
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(a.out + ".tmp")
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, a.out)
-    return results
+    os.replace(tmp, out)
+    return record
 
 
 if __name__ == "__main__":

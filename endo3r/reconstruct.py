@@ -7,9 +7,11 @@ writes depth maps (npy + png16), a TUM trajectory, K, a fused PLY point cloud an
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import sys
+import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +22,7 @@ import torch
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from endo3r.backends.rectify import crop_resize
 from endo3r.export.ply import write_ply
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
@@ -57,24 +60,6 @@ def fit_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
     return crop_resize(image, size_hw, cv2.INTER_AREA)
-
-
-def crop_resize(array: np.ndarray, size_hw: tuple[int, int], interpolation: int) -> np.ndarray:
-    """Centre-crop an (H, W[, C]) array to the aspect ratio of `size_hw`, then resize to it.
-
-    The same crop for images (INTER_AREA) and their ground-truth depth (INTER_NEAREST: depth must not be blended).
-    """
-    th, tw = size_hw
-    h, w = array.shape[:2]
-    if h * tw > w * th:  # too tall
-        ch = round(w * th / tw)
-        array = array[(h - ch) // 2 : (h - ch) // 2 + ch]
-    elif h * tw < w * th:
-        cw = round(h * tw / th)
-        array = array[:, (w - cw) // 2 : (w - cw) // 2 + cw]
-    if array.shape[:2] != (th, tw):
-        array = cv2.resize(array, (tw, th), interpolation=interpolation)
-    return np.ascontiguousarray(array)
 
 
 def iter_frames(source: str | Path) -> Iterator[np.ndarray]:
@@ -122,6 +107,7 @@ class Reconstructor:
         pnp: dict | None = None,
         flow: str | Callable | None = "dis",
         flow_params: dict | None = None,
+        amp_dtype: torch.dtype | None = None,
     ):
         """
         Args:
@@ -134,6 +120,13 @@ class Reconstructor:
                 ('dis', 'raft'), a callable `(img0, img1) -> (H, W, 2)`, or None. Only used by policies that
                 take a flow function (`endo3r`, `endo3r_released`); the same backends as the `optical_flow` stage.
             flow_params: keyword arguments of the flow backend (e.g. `weights` for RAFT).
+            amp_dtype: autocast dtype of the network (e.g. torch.bfloat16 on a GPU); None runs it in fp32. The DPT
+                heads, cameras and memory checks stay in fp32 either way.
+
+        Attributes:
+            timings: seconds spent in the last `step` / `flush`: 'network' (encode, memory read, decode, heads,
+                memory write), 'cameras' (focal, PnP, depth) and 'memory_observe' (the policy's check, including
+                its optical flow). On CUDA each phase ends with a synchronize, so the split is exact.
         """
         self.model = model.eval().to(device)
         self.device = torch.device(device)
@@ -146,7 +139,14 @@ class Reconstructor:
             self.policy.set_flow_fn(flow)
         self.pnp = dict(pnp or {})
         self.size_hw = tuple(model.cfg.img_size)
+        self.amp_dtype = amp_dtype
+        self.timings: dict[str, float] = {}
         self.reset()
+
+    def _clock(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
 
     def reset(self) -> None:
         """Start a new stream (empties the memory)."""
@@ -156,6 +156,7 @@ class Reconstructor:
         self._images: dict[int, np.ndarray] = {}
 
     def _finish(self, index: int, pts3d: torch.Tensor, conf: torch.Tensor) -> FrameResult:
+        t0 = self._clock()
         if self.K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
             self.K = intrinsics_from_pointmap(pts3d.float())
         pose_ok = True
@@ -164,13 +165,16 @@ class Reconstructor:
         except ValueError as err:
             # A live stream must not stop on one bad frame; the flag lets evaluation count these.
             logger.warning("frame %d: %s; keeping the previous camera", index, err)
-            T_wc, pose_ok = self._last_T_wc.clone(), False
+            T_wc, pose_ok = self._last_T_wc.to(pts3d.device, copy=True), False
         self._last_T_wc = T_wc
         depth = depth_from_global(pts3d, T_wc)
+        t1 = self._clock()
         frame = self.state.extras.get("last_frame_state")
         if frame is not None and frame.index == index:
-            frame.T_wc, frame.K = T_wc.to(pts3d.dtype), self.K.to(pts3d.dtype)
+            # `frame` holds the tensors on the model's device; the cameras come back to it from the CPU
+            frame.T_wc, frame.K = T_wc.to(pts3d.device, pts3d.dtype), self.K.to(pts3d.device, pts3d.dtype)
             self.policy.observe(frame)
+        self.timings["cameras"], self.timings["memory_observe"] = t1 - t0, self._clock() - t1
         return FrameResult(
             index=index,
             pts3d_world=pts3d[0].float().cpu().numpy(),
@@ -187,8 +191,17 @@ class Reconstructor:
         """Feed one RGB uint8 (H, W, 3) frame; returns the previous frame's result (None on the first call)."""
         image = fit_image(image, self.size_hw)
         self._images[self.state.next_index] = image
+        self.timings = {}
+        t0 = self._clock()
         img_u8 = torch.from_numpy(image)[None].to(self.device)
-        out: StepOutput | None = self.model.stream_step(self.state, normalize_image(img_u8), img_u8)
+        amp = (
+            torch.autocast(device_type=self.device.type, dtype=self.amp_dtype)
+            if self.amp_dtype is not None
+            else contextlib.nullcontext()
+        )
+        with amp:
+            out: StepOutput | None = self.model.stream_step(self.state, normalize_image(img_u8), img_u8)
+        self.timings["network"] = self._clock() - t0
         return None if out is None else self._finish(out.index, out.pts3d, out.conf)
 
     @torch.no_grad()
@@ -197,6 +210,7 @@ class Reconstructor:
         last = self.state.last_target
         if last is None or last["index"] not in self._images:
             return None
+        self.timings = {"network": 0.0}
         return self._finish(last["index"], last["pts3d"], last["conf"])
 
     def run(self, source: str | Path | Iterable[np.ndarray], max_frames: int | None = None) -> list[FrameResult]:
