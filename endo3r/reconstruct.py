@@ -23,6 +23,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from endo3r.backends.rectify import crop_resize
+from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import write_ply
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
@@ -228,24 +229,6 @@ class Reconstructor:
         if not results:
             raise ValueError(f"{source}: needs at least 2 frames to reconstruct")
         return results
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> unit quaternion (qx, qy, qz, qw), qw >= 0."""
-    m = np.asarray(R, dtype=np.float64)
-    t = np.trace(m)
-    if t > 0:
-        s = 2.0 * np.sqrt(1.0 + t)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
-        q[i], q[j], q[k] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[3] >= 0 else -q
 
 
 def save_results(
