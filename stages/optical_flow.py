@@ -92,13 +92,14 @@ def run_unit(ctx: UnitContext) -> dict:
     if not p.strides or any(s < 1 for s in p.strides):
         raise ValueError(f"stages.optical_flow.params.strides must be positive integers, got {list(p.strides)}")
     rect = upstream_h5(ctx.inputs["rectify"], "rectify")
-    frames = rect.read("left")  # (T, H, W, 3) uint8: a few MB per hundred frames at the working size
+    n = rect.length("left")
+    frame = lambda t: rect.read("left", t)  # noqa: E731 - read lazily: a long video never sits in memory
     threads = ctx.runtime.threads if p.backend == "dis" else 1  # RAFT batches on its device instead
     arrays: dict[str, np.ndarray] = {}
     for s in sorted(set(p.strides)):
         pairs = map_frames(
-            lambda backend, t, s=s: backend.pair(frames[t], frames[t + s]),
-            range(len(frames) - s),
+            lambda backend, t, s=s: backend.pair(frame(t), frame(t + s)),
+            range(max(n - s, 0)),
             threads,
             lambda: build_backend(p, ctx.runtime),
             f"optical_flow {ctx.unit} s={s}",
@@ -109,7 +110,7 @@ def run_unit(ctx: UnitContext) -> dict:
             ("valid_fwd", "valid_fwd"),
             ("valid_bwd", "valid_bwd"),
         ):
-            shape = frames.shape[1:3] + ((2,) if name.startswith("flow") else ())
+            shape = frame(0).shape[:2] + ((2,) if name.startswith("flow") else ())
             dtype = np.float32 if name.startswith("flow") else bool
             values = [getattr(fp, field_name) for fp in pairs]
             arrays[name + suffix(s)] = np.stack(values) if values else np.zeros((0, *shape), dtype)
@@ -118,7 +119,7 @@ def run_unit(ctx: UnitContext) -> dict:
     )
     valid = [arrays[k].mean() for k in arrays if k.startswith("valid") and arrays[k].size]
     return {
-        "n_frames": int(len(frames)),
+        "n_frames": int(n),
         "strides": sorted(set(p.strides)),
         "valid_fraction": round(float(np.mean(valid)), 4) if valid else 0.0,
     }

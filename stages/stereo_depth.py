@@ -78,19 +78,18 @@ def run_unit(ctx: UnitContext) -> dict:
     attrs = rect.attrs
     focal, baseline = float(attrs["K"][0][0]), float(attrs["baseline_mm"])
     area = rect.read("valid_area", 0) if "valid_area" in rect else None
-    left, right = rect.read("left"), rect.read("right")
+    n = rect.length("left")
     threads = ctx.runtime.threads if ctx.params.backend == "sgbm" else 1  # one GPU model, not one per thread
 
     def match(backend, t):
-        res = backend(left[t], right[t], focal, baseline, area)
+        res = backend(rect.read("left", t), rect.read("right", t), focal, baseline, area)
         return res.depth_mm, res.valid
 
     results = map_frames(
-        match, range(len(left)), threads, lambda: build_backend(ctx.params, ctx.runtime), f"stereo_depth {ctx.unit}"
+        match, range(n), threads, lambda: build_backend(ctx.params, ctx.runtime), f"stereo_depth {ctx.unit}"
     )
     depth_arr = np.stack([r[0] for r in results])
     valid_arr = np.stack([r[1] for r in results])
-    n = len(left)
     write_frames_h5(ctx.out_dir / f"{NAME}.h5", {"depth_stereo": depth_arr, "valid": valid_arr})
     return {"n_frames": n, "valid_fraction": round(float(valid_arr.mean()), 4)}
 

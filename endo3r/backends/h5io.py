@@ -21,7 +21,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["write_frames_h5", "FramesH5", "FLOW_QUANTUM_PX"]
+__all__ = ["write_frames_h5", "FramesH5", "FramesH5Writer", "FLOW_QUANTUM_PX"]
 
 _F16_MAX = float(np.finfo(np.float16).max)
 
@@ -42,38 +42,58 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float_dtype: str = "float16",
-                    dtypes: Mapping[str, str] | None = None, quantum: Mapping[str, float] | None = None,
-                    compression: str = "gzip", level: int = 4, attrs: Mapping | None = None) -> Path:
-    """Write frame-indexed arrays to one HDF5 file atomically.
+class FramesH5Writer:
+    """Frame-by-frame writer of one HDF5 file, so a long video never has to sit in memory (DESIGN §5).
 
-    Args:
-        path: final file path.
-        arrays: name -> (T, ...) array; the first axis is the frame index (lengths may differ, e.g. flow has T-1).
-        float_dtype: storage dtype of floating arrays ("float16" or "float32").
-        dtypes: per-name dtype overrides.
-        quantum: per-name rounding step applied to floating arrays before the cast (see module docstring).
-        compression: "gzip" (portable) or "lzf" (faster, h5py only).
-        level: gzip level 0..9 (ignored for lzf).
-        attrs: file attributes (JSON-able scalars / strings).
+    Arrays grow along their first (frame) axis, one frame per chunk. Everything goes to a temporary file beside
+    `path`, which is fsynced and renamed onto `path` only when the `with` block exits without an error; on an error
+    the temporary file is deleted, so `path` is either absent or complete.
 
-    Returns:
-        The final path.
+    Example:
+        with FramesH5Writer(out / "rectify.h5", dtypes={"T_wc": "float64"}) as w:
+            for frame in frames:
+                w.append("left", frame.image[None])
+            w.attrs["K"] = K
     """
-    path = Path(path)
-    if compression not in ("gzip", "lzf"):
-        raise ValueError(f"write_frames_h5: compression must be 'gzip' or 'lzf', got {compression!r}")
-    dtypes = dict(dtypes or {})
-    quantum = dict(quantum or {})
-    prepared = {}
-    for name, arr in arrays.items():
+
+    def __init__(self, path: str | Path, *, float_dtype: str = "float16", dtypes: Mapping[str, str] | None = None,
+                 quantum: Mapping[str, float] | None = None, compression: str = "gzip", level: int = 4):
+        """
+        Args:
+            path: final file path.
+            float_dtype: storage dtype of floating arrays ("float16" or "float32").
+            dtypes: per-name dtype overrides.
+            quantum: per-name rounding step applied to floating arrays before the cast (see module docstring).
+            compression: "gzip" (portable) or "lzf" (faster, h5py only).
+            level: gzip level 0..9 (ignored for lzf).
+        """
+        if compression not in ("gzip", "lzf"):
+            raise ValueError(f"write_frames_h5: compression must be 'gzip' or 'lzf', got {compression!r}")
+        self.path = Path(path)
+        self.float_dtype = float_dtype
+        self.dtypes = dict(dtypes or {})
+        self.quantum = dict(quantum or {})
+        self.opts = {"compression": compression, "shuffle": True}
+        if compression == "gzip":
+            self.opts["compression_opts"] = int(level)
+        self.attrs: dict = {}
+        """File attributes written on close (JSON-able scalars, strings, small arrays)."""
+        self._tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self._file: h5py.File | None = None
+
+    def __enter__(self) -> FramesH5Writer:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = h5py.File(self._tmp, "w")
+        return self
+
+    def _prepare(self, name: str, arr: np.ndarray) -> np.ndarray:
         arr = np.asarray(arr)
         if arr.ndim < 1 or "/" in name:
             raise ValueError(f"write_frames_h5: '{name}' must be a (T, ...) array with a name without '/'")
-        dt = np.dtype(dtypes.get(name, float_dtype if arr.dtype.kind == "f" else arr.dtype))
+        dt = np.dtype(self.dtypes.get(name, self.float_dtype if arr.dtype.kind == "f" else arr.dtype))
         if arr.dtype.kind == "f":
-            if name in quantum:
-                q = float(quantum[name])
+            if name in self.quantum:
+                q = float(self.quantum[name])
                 arr = np.round(arr / q) * q
             if dt == np.float16 and arr.size:
                 # A masked reduction avoids copying the finite values out (a large share of the write time).
@@ -81,30 +101,65 @@ def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float
                 if peak > _F16_MAX:
                     raise ValueError(f"write_frames_h5: '{name}' has |values| up to {peak:.3g}, "
                                      f"beyond float16's {_F16_MAX}; store it as float32 via dtypes")
-        prepared[name] = arr.astype(dt, copy=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    opts = {"compression": compression, "shuffle": True}
-    if compression == "gzip":
-        opts["compression_opts"] = int(level)
-    try:
-        with h5py.File(tmp, "w") as f:
-            for name, arr in prepared.items():
-                chunks = (1, *arr.shape[1:]) if arr.shape[0] > 0 and arr.size > 0 else None
-                if chunks is None:
-                    f.create_dataset(name, data=arr)
-                else:
-                    f.create_dataset(name, data=arr, chunks=chunks, **opts)
-            for k, v in (attrs or {}).items():
-                f.attrs[k] = v
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+        return arr.astype(dt, copy=False)
+
+    def append(self, name: str, frames: np.ndarray) -> None:
+        """Append (n, ...) frames to array `name` (created on first use with that frame shape)."""
+        if self._file is None:
+            raise RuntimeError("FramesH5Writer: use it as a context manager")
+        arr = self._prepare(name, frames)
+        if name not in self._file:
+            frame_shape = arr.shape[1:]
+            if 0 in frame_shape:
+                self._file.create_dataset(name, data=arr)
+                return
+            self._file.create_dataset(name, shape=(0, *frame_shape), maxshape=(None, *frame_shape), dtype=arr.dtype,
+                                      chunks=(1, *frame_shape), **self.opts)
+        ds = self._file[name]
+        if arr.shape[1:] != ds.shape[1:] or arr.dtype != ds.dtype:
+            raise ValueError(f"write_frames_h5: '{name}' frames are {arr.dtype} {arr.shape[1:]}, the array holds "
+                             f"{ds.dtype} {ds.shape[1:]}")
+        n = ds.shape[0]
+        ds.resize(n + arr.shape[0], axis=0)
+        ds[n:] = arr
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                for k, v in self.attrs.items():
+                    self._file.attrs[k] = v
+            self._file.close()
+            if exc_type is None:
+                with open(self._tmp, "rb+") as fh:
+                    os.fsync(fh.fileno())
+                os.replace(self._tmp, self.path)
+                _fsync_dir(self.path.parent)
+        finally:
+            self._file = None
+            if self._tmp.exists():
+                self._tmp.unlink()
+
+
+def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float_dtype: str = "float16",
+                    dtypes: Mapping[str, str] | None = None, quantum: Mapping[str, float] | None = None,
+                    compression: str = "gzip", level: int = 4, attrs: Mapping | None = None) -> Path:
+    """Write whole frame-indexed arrays to one HDF5 file atomically (`FramesH5Writer` in one call).
+
+    Args:
+        path: final file path.
+        arrays: name -> (T, ...) array; the first axis is the frame index (lengths may differ, e.g. flow has T-1).
+        float_dtype, dtypes, quantum, compression, level: as `FramesH5Writer`.
+        attrs: file attributes (JSON-able scalars / strings).
+
+    Returns:
+        The final path.
+    """
+    with FramesH5Writer(path, float_dtype=float_dtype, dtypes=dtypes, quantum=quantum, compression=compression,
+                        level=level) as w:
+        for name, arr in arrays.items():
+            w.append(name, arr)
+        w.attrs.update(attrs or {})
+    return Path(path)
 
 
 class FramesH5:

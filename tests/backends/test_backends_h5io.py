@@ -49,3 +49,26 @@ def test_overflow_and_failed_write_leave_nothing(tmp_path):
     assert np.isnan(back[0, 0]) and back[0, 1] == np.inf and back[1, 0] == 1.5
     with pytest.raises(FileNotFoundError, match="missing.h5"):
         FramesH5(tmp_path / "missing.h5")
+
+
+def test_frame_by_frame_writer_matches_whole_write_and_is_atomic(tmp_path):
+    from endo3r.backends.h5io import FramesH5Writer
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1, 200, (5, 6, 7)).astype(np.float32)
+    left = rng.integers(0, 255, (5, 6, 7, 3), dtype=np.uint8)
+    write_frames_h5(tmp_path / "whole.h5", {"depth": depth, "left": left}, attrs={"kind": "stereo"})
+    with FramesH5Writer(tmp_path / "stream.h5") as w:
+        for t in range(5):
+            w.append("depth", depth[t : t + 1])
+            w.append("left", left[t : t + 1])
+        w.attrs["kind"] = "stereo"
+    a, b = FramesH5(tmp_path / "whole.h5"), FramesH5(tmp_path / "stream.h5")
+    for name in ("depth", "left"):
+        np.testing.assert_array_equal(a.read(name), b.read(name))
+    assert b.attrs["kind"] == "stereo" and b.length("left") == 5
+    with pytest.raises(ValueError, match="frames are"):
+        with FramesH5Writer(tmp_path / "bad.h5") as w:
+            w.append("left", left[:1])
+            w.append("left", left[:1, :3])  # a frame of another size
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stream.h5", "whole.h5"]  # no final name, no temp file
