@@ -39,9 +39,8 @@ prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resum
 status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale / missing
 	$(PY) -m pipeline status mix=$(MIX) $(ARGS)
 
-train: ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (not built yet)
-	@echo "make train: the Lightning training (losses, DataModule over the pack shards) is not built yet;"; \
-	 echo "prepare its data now with: make prepare-data MIX=$(MIX)"; exit 2
+train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (EXP=debug: tiny CPU run)
+	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
 
 eval: $(STAMP) ## depth + pose protocols on a dataset: ARGS='dataset=scared ckpt=endo3r.pth protocol=all'
 	$(PY) -m endo3r.evaluation.evaluate $(ARGS)

@@ -116,7 +116,9 @@ class Reconstructor:
             policy: a `MemoryPolicy` or a registered name.
             policy_params: parameters when `policy` is a name.
             device: where the network runs.
-            pnp: keyword arguments for `endo3r.geometry.solve_pnp` (e.g. max_error_px, backend).
+            pnp: keyword arguments of `endo3r.model.cameras.pose_from_pointmap`: `backend` "pycolmap" (default,
+                RANSAC on the CPU), "opencv", or "gauss_newton" (robust Gauss-Newton on the model's device,
+                warm-started from the previous frame: no CPU round trip), plus that backend's options.
             flow: optical flow for a policy's uncertainty check: a backend name of `endo3r.backends.optical_flow`
                 ('dis', 'raft'), a callable `(img0, img1) -> (H, W, 2)`, or None. Only used by policies that
                 take a flow function (`endo3r`, `endo3r_released`); the same backends as the `optical_flow` stage.
@@ -162,7 +164,9 @@ class Reconstructor:
             self.K = intrinsics_from_pointmap(pts3d.float())
         pose_ok = True
         try:
-            T_wc = pose_from_pointmap(pts3d.float(), self.K, **self.pnp)
+            # Streams move smoothly: the previous camera is the Gauss-Newton backend's start (RANSAC ignores it).
+            warm = {"T_wc_init": self._last_T_wc} if self.pnp.get("backend") == "gauss_newton" else {}
+            T_wc = pose_from_pointmap(pts3d.float(), self.K, **self.pnp, **warm)
         except ValueError as err:
             # A live stream must not stop on one bad frame; the flag lets evaluation count these.
             logger.warning("frame %d: %s; keeping the previous camera", index, err)

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from endo3r.geometry import depth_from_pointmap, estimate_focal, focal_base, solve_pnp_pointmap
+from endo3r.geometry.pose_gn import fit_T_cw
 
 logger = logging.getLogger(__name__)
 
@@ -35,24 +36,67 @@ def intrinsics_from_pointmap(pts3d_cam: torch.Tensor, conf: torch.Tensor | None 
 
 
 def pose_from_pointmap(
-    pts3d_world: torch.Tensor, K: torch.Tensor, conf: torch.Tensor | None = None, **pnp_kwargs
+    pts3d_world: torch.Tensor,
+    K: torch.Tensor,
+    conf: torch.Tensor | None = None,
+    backend: str = "pycolmap",
+    T_wc_init: torch.Tensor | None = None,
+    stride: int = 4,
+    n_iters: int = 6,
+    **pnp_kwargs,
 ) -> torch.Tensor:
     """Camera-to-world of each frame by robust PnP of its global pointmap against its pixel grid.
 
     Args:
         pts3d_world: (B, H, W, 3) pointmaps in frame-0 coordinates.
         K: (B, 3, 3) intrinsics.
-        conf: optional (B, H, W) confidence (forwarded to `solve_pnp`, e.g. with `conf_thresh`).
+        conf: optional (B, H, W) confidence (forwarded to `solve_pnp`, e.g. with `conf_thresh`; weights the
+            Gauss-Newton fit).
+        backend: "pycolmap" / "opencv" (RANSAC + refinement on the CPU, `endo3r.geometry.solve_pnp`) or
+            "gauss_newton" (`endo3r.geometry.pose_gn.fit_T_cw` on the pointmap's device, warm-started from
+            `T_wc_init`: for a video stream, where consecutive cameras are close). Measured on one CPU core at
+            320x256 (a clean pointmap): pycolmap 24 ms, gauss_newton (stride 4, 6 steps) 24 ms; the point of
+            gauss_newton is that it stays on the GPU with the network (not yet measured on a GPU).
+        T_wc_init: (B, 4, 4) starting camera-to-world of the Gauss-Newton fit (default identity).
+        stride: Gauss-Newton uses every `stride`-th pixel each way.
+        n_iters: Gauss-Newton steps.
         **pnp_kwargs: forwarded to `endo3r.geometry.solve_pnp`.
 
     Returns:
         (B, 4, 4) float64 `T_wc`.
     """
+    if backend == "gauss_newton":
+        return _pose_gauss_newton(pts3d_world, K, conf, T_wc_init, stride, n_iters)
     out = []
     for i in range(pts3d_world.shape[0]):
-        T_cw, _ = solve_pnp_pointmap(pts3d_world[i], K[i], None if conf is None else conf[i], **pnp_kwargs)
+        T_cw, _ = solve_pnp_pointmap(
+            pts3d_world[i], K[i], None if conf is None else conf[i], backend=backend, **pnp_kwargs
+        )
         out.append(np.linalg.inv(T_cw))
     return torch.as_tensor(np.stack(out), dtype=torch.float64, device=pts3d_world.device)
+
+
+def _pose_gauss_newton(pts3d_world, K, conf, T_wc_init, stride: int, n_iters: int) -> torch.Tensor:
+    b, h, w, _ = pts3d_world.shape
+    pts = pts3d_world.detach()[:, ::stride, ::stride].double()
+    hs, ws = pts.shape[1:3]
+    v, u = torch.meshgrid(
+        torch.arange(0, h, stride, dtype=torch.float64, device=pts.device),
+        torch.arange(0, w, stride, dtype=torch.float64, device=pts.device),
+        indexing="ij",
+    )
+    uv = torch.stack([u, v], -1).reshape(1, hs * ws, 2).expand(b, -1, -1)
+    finite = torch.isfinite(pts).all(-1).reshape(b, -1)
+    weights = finite.double()
+    if conf is not None:
+        weights = weights * conf.detach()[:, ::stride, ::stride].reshape(b, -1).double().clamp_min(0)
+    pts = torch.where(finite[..., None], pts.reshape(b, -1, 3), torch.zeros_like(pts.reshape(b, -1, 3)))
+    T_init = None if T_wc_init is None else torch.linalg.inv(T_wc_init.to(pts.device, torch.float64))
+    with torch.no_grad():
+        T_cw = fit_T_cw(pts, uv, weights, K.to(pts.device).double(), T_init=T_init, n_iters=n_iters, n_plain=2)
+    if not torch.isfinite(T_cw).all():
+        raise ValueError("gauss_newton pose: the fit diverged (non-finite pose)")
+    return torch.linalg.inv(T_cw)
 
 
 def depth_from_global(pts3d_world: torch.Tensor, T_wc: torch.Tensor) -> torch.Tensor:

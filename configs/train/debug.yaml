@@ -1,0 +1,31 @@
+# `make train EXP=debug`: the tiny model on a tiny synthetic mix, a few CPU steps. Prepare its shards first with
+#   make prepare-data MIX=synthetic ARGS='datasets.synthetic.source.root=data/raw/synthetic_debug
+#     datasets.synthetic.source.generate.frames=12 datasets.synthetic.source.generate.width=80
+#     datasets.synthetic.source.generate.height=64 stages.rectify.params.width=80 stages.rectify.params.height=64
+#     stages.pack.params.clip_len=4 stages.stereo_depth.params.sgbm.num_disparities=16'
+# (the error message of a run without them prints this command).
+model: tiny
+trainer:
+  max_steps: 20
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 5
+  val_check_interval: 10
+  checkpoint_every_n_steps: 10
+optim:
+  warmup_steps: 5
+data:
+  batch_size: 2
+  num_workers: 0
+  samples_per_epoch: 20
+  shuffle_buffer: 8
+  val_batches: 2
+  prepare_overrides:
+    - datasets.synthetic.source.root=${oc.env:ENDO3R_RAW,data/raw}/synthetic_debug
+    - datasets.synthetic.source.generate.frames=12
+    - datasets.synthetic.source.generate.width=80
+    - datasets.synthetic.source.generate.height=64
+    - stages.rectify.params.width=80
+    - stages.rectify.params.height=64
+    - stages.pack.params.clip_len=4
+    - stages.stereo_depth.params.sgbm.num_disparities=16

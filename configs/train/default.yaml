@@ -1,0 +1,47 @@
+# Training: `python -m endo3r.training.train mix=<mix> exp=<exp> [key=value ...]` (or `make train MIX=... EXP=...`).
+# Layers: this file < configs/train/<exp>.yaml (when it exists) < the command line. Schema: endo3r/training/train.py.
+mix: synthetic                    # configs/mixes/<mix>.yaml (datasets, weights, clip length); shards from its pack stage
+model: full                       # configs/model/<model>.yaml
+exp: default                      # run name (and the optional overlay configs/train/<exp>.yaml)
+run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from run_dir/checkpoints/last.ckpt
+init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper starts from Spann3R)
+cache_root: ${oc.env:ENDO3R_CACHE,cache}   # same default as configs/prepare.yaml
+configs_dir: ""                   # "" = this repository's configs/ (used to recompute the pack cache keys)
+seed: 0
+model_overrides: []               # e.g. [mem_dropout=0.1]
+
+trainer:
+  max_steps: 100000
+  precision: 32-true              # bf16-mixed on GPUs that have it (Spann3R trains without AMP)
+  accelerator: auto
+  devices: auto
+  num_nodes: 1
+  strategy: auto                  # ddp on several GPUs / nodes (webdataset is split by node and worker)
+  accumulate_grad_batches: 1
+  gradient_clip_val: 1.0          # Spann3R
+  log_every_n_steps: 50
+  val_check_interval: 2000        # training batches between validations
+  num_sanity_val_steps: 0
+  checkpoint_every_n_steps: 1000
+  enable_progress_bar: true
+
+optim:                            # Spann3R: AdamW (0.9, 0.95), wd 0.05 (none on biases / norms), lr 5e-5 -> 1e-6
+  lr: 5.0e-5
+  min_lr: 1.0e-6
+  weight_decay: 0.05
+  betas: [0.9, 0.95]
+  warmup_steps: 1000
+
+loss:                             # L = l1 L_Dflow + l2 L_dep + l3 L_conf (weights not published; see endo3r/losses/criterion.py)
+  weights: {flow: 0.1, depth: 1.0, conf: 1.0}
+  options: {}                     # endo3r.losses.LossOptions fields (alpha, metric_scale, ...)
+
+data:
+  batch_size: 2                   # clips per device
+  num_workers: 4
+  samples_per_epoch: 10000        # per device; an epoch only bounds the data pipeline (training stops at max_steps)
+  shuffle_buffer: 64
+  seed: 0
+  val_units: 1                    # last sequence of each dataset held out for validation (0 = none)
+  val_batches: 4
+  prepare_overrides: []           # the same key=value overrides `make prepare-data` was given (so the keys match)

@@ -1,0 +1,287 @@
+"""`python -m endo3r.training.train mix=<mix> exp=<exp> [key=value ...]` (or `make train MIX=... EXP=...`).
+
+Config layers, lowest first: `configs/train/default.yaml`, then `configs/train/<exp>.yaml` when that file exists
+(an experiment overlay, e.g. `exp=debug`), then the command line. Every key is checked against `TrainConfig`, so
+a misspelt one fails at once with the valid keys. The model structure comes from `configs/model/<model>.yaml`.
+
+The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from
+`run_dir/checkpoints/last.ckpt`. With webdataset's resampled shards a resumed run is statistically, not
+bit-for-bit, the same as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from endo3r.training.data import DataConfig
+from endo3r.training.module import LossConfig, OptimConfig
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[2]
+TRAIN_CONFIGS = REPO / "configs" / "train"
+
+
+@dataclass
+class TrainerConfig:
+    """`trainer:` section: Lightning Trainer settings (DDP across GPUs/nodes goes through these)."""
+
+    max_steps: int = 100000
+    """Optimiser steps to train for (the cosine schedule spans them)."""
+    precision: str = "32-true"
+    """Lightning precision ("32-true", "bf16-mixed", "16-mixed")."""
+    accelerator: str = "auto"
+    """"cpu", "gpu", "auto"."""
+    devices: Any = "auto"
+    """Devices per node: an int, a list of ids or "auto"."""
+    num_nodes: int = 1
+    """Machines (DDP)."""
+    strategy: str = "auto"
+    """Lightning strategy ("auto", "ddp", "ddp_find_unused_parameters_true")."""
+    accumulate_grad_batches: int = 1
+    """Batches per optimiser step."""
+    gradient_clip_val: float = 1.0
+    """Gradient norm clip (Spann3R: 1.0); 0 = off."""
+    log_every_n_steps: int = 50
+    """Logging interval in training batches."""
+    val_check_interval: Any = 2000
+    """Training batches between validations (an int; epochs here are only a data-pipeline notion)."""
+    num_sanity_val_steps: int = 0
+    """Validation batches run before training starts."""
+    checkpoint_every_n_steps: int = 1000
+    """Optimiser steps between checkpoints (last.ckpt is also written when training ends)."""
+    enable_progress_bar: bool = True
+    """Show Lightning's progress bar."""
+
+
+@dataclass
+class TrainConfig:
+    """Schema of configs/train/*.yaml."""
+
+    mix: str = "synthetic"
+    """configs/mixes/<mix>.yaml: datasets, weights, clip length."""
+    model: str = "full"
+    """configs/model/<model>.yaml: the network structure."""
+    exp: str = "default"
+    """Run name; configs/train/<exp>.yaml, when it exists, is merged over default.yaml."""
+    run_dir: str = "runs/${mix}/${exp}"
+    """Fixed output folder (checkpoints, logs, config.yaml); rerunning resumes from it."""
+    init_ckpt: str | None = None
+    """DUSt3R / MonST3R / Spann3R / Endo3R checkpoint to start a fresh run from (null = random init)."""
+    cache_root: str = "cache"
+    """Cache folder of `make prepare-data` (same default as configs/prepare.yaml)."""
+    configs_dir: str = ""
+    """Configs folder used to recompute the pack cache keys ("" = this repository's configs/)."""
+    seed: int = 0
+    """Global seed (torch, numpy, random; the data pipeline derives its own from data.seed)."""
+    model_overrides: list[str] = field(default_factory=list)
+    """`key=value` overrides of the model config (e.g. mem_dropout=0.1)."""
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    """Lightning Trainer settings."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Optimiser and schedule."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Criterion weights and options."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """DataModule settings."""
+
+
+def _load(path: Path) -> dict:
+    try:
+        data = OmegaConf.to_container(OmegaConf.load(path), resolve=False)
+    except Exception as e:  # yaml errors come in several types
+        raise ValueError(f"{path}: not valid YAML ({e})") from e
+    if data is not None and not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data or {}
+
+
+def compose(overrides: list[str] | None = None, config_dir: Path | str = TRAIN_CONFIGS) -> TrainConfig:
+    """Compose the training config: default.yaml < <exp>.yaml (if present) < `key=value` overrides.
+
+    Raises:
+        ValueError: a malformed override, an unknown key (listing the valid ones, naming the layer), a bad type.
+    """
+    from pipeline.config import check_keys
+
+    config_dir = Path(config_dir)
+    for o in overrides or []:
+        if "=" not in o or o.startswith("="):
+            raise ValueError(f"command line: override {o!r} must look like key=value (e.g. mix=synthetic)")
+    try:
+        cli = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides or [])), resolve=False) or {}
+    except OmegaConfBaseException as e:
+        raise ValueError(f"command line: cannot parse overrides {overrides}: {getattr(e, 'msg', e)}") from e
+    default_path = config_dir / "default.yaml"
+    if not default_path.is_file():
+        raise ValueError(f"training config {default_path} does not exist")
+    layers = [(str(default_path), _load(default_path))]
+    exp = cli.get("exp", layers[0][1].get("exp", TrainConfig.exp))
+    exp_path = config_dir / f"{exp}.yaml"
+    if exp != "default" and exp_path.is_file():
+        layers.append((str(exp_path), _load(exp_path)))
+    layers.append(("command line", cli))
+    cfg = OmegaConf.structured(TrainConfig)
+    for where, layer in layers:
+        check_keys(layer, TrainConfig, where)
+        try:
+            cfg = OmegaConf.merge(cfg, layer)
+        except OmegaConfBaseException as e:
+            raise ValueError(f"{where}: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+    try:
+        out: TrainConfig = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:
+        raise ValueError(f"training config: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+    return out
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def config_diff(old: dict, new: dict) -> list[str]:
+    """Lines `key: old -> new` for every leaf that differs between two nested config dicts."""
+    a, b = _flatten(old), _flatten(new)
+    missing = "<absent>"
+    keys = sorted(set(a) | set(b))
+    return [
+        f"{k}: {a.get(k, missing)!r} -> {b.get(k, missing)!r}" for k in keys if a.get(k, missing) != b.get(k, missing)
+    ]
+
+
+def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
+    """Write `run_dir/config.yaml`; when resuming, report (log) how it differs from the previous one.
+
+    Returns:
+        The difference lines (empty for a fresh run or an identical config).
+    """
+    from pipeline import atomic_write
+
+    path = run_dir / "config.yaml"
+    diff: list[str] = []
+    if resuming and path.is_file():
+        previous = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+        diff = config_diff(previous, resolved)
+        if diff:
+            log.warning("resuming %s with a config that differs from the saved one:\n  %s", run_dir, "\n  ".join(diff))
+            print(f"resume: config differs from {path}:\n  " + "\n  ".join(diff))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        Path(tmp).write_text(OmegaConf.to_yaml(OmegaConf.create(resolved)))
+    return diff
+
+
+def _loggers(run_dir: Path) -> list:
+    from lightning.pytorch.loggers import CSVLogger
+
+    loggers = [CSVLogger(save_dir=str(run_dir), name="logs")]
+    try:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="tensorboard"))
+    except ModuleNotFoundError:  # tensorboard not installed: CSV only
+        pass
+    return loggers
+
+
+def run(cfg: TrainConfig, criterion: Callable | None = None):
+    """Train (or resume) according to `cfg`; returns the finished `lightning.Trainer`.
+
+    Args:
+        cfg: the composed config.
+        criterion: optional stand-in for `endo3r.losses.Criterion` (tests).
+    """
+    import lightning as L
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+
+    from endo3r.model.config import load_model_config
+    from endo3r.training.callbacks import EpochSeed
+    from endo3r.training.data import Endo3RDataModule
+    from endo3r.training.module import Endo3RLitModule
+
+    model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
+    run_dir = Path(cfg.run_dir)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    resuming = last.is_file()
+    resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
+    save_config(run_dir, resolved, resuming)
+
+    L.seed_everything(cfg.seed, workers=True)
+    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or REPO / "configs")
+    dm.setup("fit")  # fail fast (missing shards) before building the model
+    module = Endo3RLitModule(
+        model_cfg=model_cfg,
+        loss_cfg=dataclasses.asdict(cfg.loss),
+        optim_cfg=dataclasses.asdict(cfg.optim),
+        init_ckpt=cfg.init_ckpt,
+        criterion=criterion,
+        val_names=dm.val_names,
+    )
+    t = cfg.trainer
+    ckpt = ModelCheckpoint(
+        dirpath=str(run_dir / "checkpoints"),
+        save_last=True,
+        every_n_train_steps=t.checkpoint_every_n_steps,
+        save_on_exception=True,
+    )
+    validate = bool(dm.val_names)
+    trainer = L.Trainer(
+        default_root_dir=str(run_dir),
+        max_steps=t.max_steps,
+        max_epochs=-1,
+        precision=t.precision,
+        accelerator=t.accelerator,
+        devices=t.devices,
+        num_nodes=t.num_nodes,
+        strategy=t.strategy,
+        accumulate_grad_batches=t.accumulate_grad_batches,
+        gradient_clip_val=t.gradient_clip_val or None,
+        log_every_n_steps=t.log_every_n_steps,
+        val_check_interval=t.val_check_interval if validate else None,
+        check_val_every_n_epoch=None,
+        limit_val_batches=None if validate else 0,
+        num_sanity_val_steps=t.num_sanity_val_steps,
+        enable_progress_bar=t.enable_progress_bar,
+        logger=_loggers(run_dir),
+        callbacks=[ckpt, EpochSeed(), LearningRateMonitor(logging_interval="step")],
+    )
+    log.info("%s from %s", "resuming" if resuming else "starting", last if resuming else "scratch")
+    trainer.fit(module, datamodule=dm, ckpt_path="last" if resuming else None)
+    if trainer.is_global_zero:
+        print(f"run folder: {run_dir}")
+        print(f"  config: {run_dir / 'config.yaml'}")
+        print(f"  checkpoints: {run_dir / 'checkpoints'} (last: {ckpt.last_model_path or 'none'})")
+        print(f"  logs: {trainer.loggers[0].log_dir if trainer.loggers else 'none'}")
+        print(f"  global step: {trainer.global_step}")
+    return trainer
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        cfg = compose(argv)
+        run(cfg)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""Tiny synthetic pack shards of two datasets for the training tests (the session fixture is in conftest.py).
+
+A copy of the real configs in a temporary folder gets the raw root and the tiny sizes baked into the dataset
+yamls, plus a second dataset `synthetic_b` (the same raw clips under another name) and a mix `two` that weights
+them 0.75 / 0.25; `mix=synthetic` keeps the real single-dataset mix.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+W, H, FRAMES, CLIP = 80, 64, 10, 4
+STAGE_OVERRIDES = [
+    f"stages.rectify.params.width={W}",
+    f"stages.rectify.params.height={H}",
+    f"stages.pack.params.clip_len={CLIP}",
+    "stages.pack.params.clip_step=3",
+    "stages.stereo_depth.params.sgbm.num_disparities=16",
+]
+MIX_WEIGHTS = {"synthetic": 0.75, "synthetic_b": 0.25}
+
+
+@dataclass
+class Shards:
+    """Where the session's shards and configs are."""
+
+    configs: Path
+    """The temporary configs folder."""
+    cache: Path
+    """The cache root holding both datasets' pack outputs."""
+    overrides: list[str]
+    """Prepare overrides the shards were made with (data.prepare_overrides)."""
+
+
+def _dataset_yaml(name: str, raw: Path) -> dict:
+    data = yaml.safe_load((REPO / "configs" / "datasets" / "synthetic.yaml").read_text())
+    data["name"] = name
+    data["source"]["root"] = str(raw)
+    data["source"]["generate"] = {"sequences": 2, "frames": FRAMES, "width": W, "height": H}
+    return data
+
+
+def make_shards(base: Path) -> Shards:
+    """Prepare both datasets' shards under `base` (about 15 s on 2 cores)."""
+    from pipeline import RunOptions, compose, prepare
+
+    configs = base / "configs"
+    shutil.copytree(REPO / "configs", configs)
+    raw = base / "raw" / "synthetic"
+    for name in MIX_WEIGHTS:
+        (configs / "datasets" / f"{name}.yaml").write_text(yaml.safe_dump(_dataset_yaml(name, raw)))
+    mix = {"datasets": [{"name": n, "weight": w} for n, w in MIX_WEIGHTS.items()]}
+    (configs / "mixes" / "two.yaml").write_text(yaml.safe_dump(mix))
+    cache = base / "cache"
+    result = prepare(compose(configs, ["mix=two", f"cache_root={cache}", *STAGE_OVERRIDES]), RunOptions())
+    assert result.ok, [(o.stage, o.state, o.failed) for o in result.outcomes]
+    return Shards(configs=configs, cache=cache, overrides=list(STAGE_OVERRIDES))

@@ -1,0 +1,169 @@
+"""Training config, schedule, a 2-step fit on the tiny shards and resume from last.ckpt through the entry point."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from endo3r.training.module import lr_factor, param_groups
+from endo3r.training.train import TRAIN_CONFIGS, compose, config_diff, run
+
+
+def tiny_overrides(shards, run_dir, *extra: str) -> list[str]:
+    """The real default.yaml, shrunk: tiny model, CPU, the session's shards, no progress bar."""
+    return [
+        "mix=synthetic",
+        "exp=tiny",
+        "model=tiny",
+        f"run_dir={run_dir}",
+        f"cache_root={shards.cache}",
+        f"configs_dir={shards.configs}",
+        "trainer.accelerator=cpu",
+        "trainer.devices=1",
+        "trainer.log_every_n_steps=1",
+        "trainer.val_check_interval=2",
+        "trainer.checkpoint_every_n_steps=1",
+        "trainer.enable_progress_bar=false",
+        "optim.warmup_steps=1",
+        "optim.lr=1e-3",
+        "data.batch_size=1",
+        "data.num_workers=0",
+        "data.samples_per_epoch=4",
+        "data.val_batches=1",
+        f"data.prepare_overrides=[{','.join(shards.overrides)}]",
+        *extra,
+    ]
+
+
+def test_compose_layers_and_interpolation():
+    cfg = compose(["mix=hybrid", "exp=debug", "optim.lr=2e-4"])
+    assert cfg.run_dir == "runs/hybrid/debug"
+    assert cfg.model == "tiny" and cfg.trainer.max_steps == 20  # from configs/train/debug.yaml
+    assert cfg.optim.lr == 2e-4 and cfg.optim.weight_decay == 0.05 and cfg.optim.betas == [0.9, 0.95]
+    assert compose(["exp=other"]).model == "full"  # no overlay file: default.yaml only
+
+
+def test_compose_refuses_a_misspelt_key_listing_the_valid_ones():
+    with pytest.raises(ValueError, match=r"command line.*unknown key 'lrr'.*'lr'.*'weight_decay'"):
+        compose(["optim.lrr=1"])
+    with pytest.raises(ValueError, match="must look like key=value"):
+        compose(["optim.lr"])
+    with pytest.raises(ValueError, match="trainer.max_steps"):
+        compose(["trainer.max_steps=many"])
+
+
+def test_every_shipped_train_config_composes():
+    for path in sorted(TRAIN_CONFIGS.glob("*.yaml")):
+        compose([f"exp={path.stem}"])
+
+
+def test_lr_schedule_warmup_then_half_cosine():
+    lr, min_lr, warm, total = 1e-3, 1e-5, 10, 110
+    values = [lr * lr_factor(s, warm, total, lr, min_lr) for s in range(total + 1)]
+    assert values[0] == pytest.approx(lr / warm) and values[warm - 1] == pytest.approx(lr)
+    assert values[warm] == pytest.approx(lr)
+    assert values[warm + 50] == pytest.approx((lr + min_lr) / 2)
+    assert values[total] == pytest.approx(min_lr)
+    assert all(a >= b for a, b in zip(values[warm:], values[warm + 1 :]))
+    assert lr * lr_factor(3, 0, 4, lr, min_lr) == pytest.approx(
+        min_lr + (lr - min_lr) * 0.5 * (1 + math.cos(0.75 * math.pi))
+    )
+
+
+def test_no_weight_decay_on_biases_and_norms():
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4))
+    decay, no_decay = param_groups(net, 0.05)
+    assert decay["weight_decay"] == 0.05 and no_decay["weight_decay"] == 0.0
+    assert [p.shape for p in decay["params"]] == [torch.Size([4, 3])]
+    assert len(no_decay["params"]) == 3
+
+
+def test_config_diff_lists_changed_leaves():
+    old = {"trainer": {"max_steps": 2, "precision": "32-true"}, "mix": "a"}
+    new = {"trainer": {"max_steps": 4, "precision": "32-true"}, "mix": "a", "seed": 1}
+    assert config_diff(old, new) == ["seed: '<absent>' -> 1", "trainer.max_steps: 2 -> 4"]
+
+
+def test_two_steps_train_with_finite_loss_and_change_the_weights(shards, tmp_path):
+    import lightning as L
+
+    from endo3r.model.config import load_model_config
+    from endo3r.training.data import DataConfig, Endo3RDataModule
+    from endo3r.training.module import Endo3RLitModule
+
+    L.seed_everything(0)
+    cfg = compose(tiny_overrides(shards, tmp_path))
+    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir)
+    assert isinstance(dm.cfg, DataConfig)
+    module = Endo3RLitModule(
+        load_model_config("tiny").to_dict(), {"weights": {"flow": 0.1, "depth": 1.0, "conf": 1.0}}, {"lr": 1e-3}
+    )
+    before = {k: v.detach().clone() for k, v in module.net.named_parameters()}
+    trainer = L.Trainer(
+        max_steps=2,
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        limit_val_batches=0,
+        log_every_n_steps=1,
+    )
+    trainer.fit(module, datamodule=dm)
+    assert trainer.global_step == 2
+    metrics = trainer.callback_metrics
+    assert torch.isfinite(metrics["train/loss"]) and metrics["train/loss"] > 0
+    assert {"train/conf", "train/flow", "train/depth"} <= set(metrics)
+    changed = [k for k, v in module.net.named_parameters() if not torch.equal(v.detach(), before[k])]
+    assert len(changed) > 0.5 * len(before), f"only {len(changed)} of {len(before)} parameters moved"
+
+
+def _save_init(path) -> dict:
+    """A Spann3R/Endo3R-style checkpoint file ({'model': state_dict}) of a freshly initialised tiny network."""
+    from endo3r.model.config import load_model_config
+    from endo3r.model.endo3r import Endo3R
+
+    torch.manual_seed(123)
+    sd = Endo3R(load_model_config("tiny")).state_dict()
+    torch.save({"model": sd}, path)
+    return sd
+
+
+def test_init_checkpoint_is_loaded_for_a_fresh_fit(tmp_path):
+    from endo3r.model.config import load_model_config
+    from endo3r.training.module import Endo3RLitModule
+
+    sd = _save_init(tmp_path / "init.pth")
+    torch.manual_seed(0)
+    module = Endo3RLitModule(load_model_config("tiny").to_dict(), {}, {}, init_ckpt=str(tmp_path / "init.pth"))
+    key = "dust3r.patch_embed.proj.weight"
+    assert not torch.equal(module.net.state_dict()[key], sd[key])
+    module.load_init()
+    assert all(torch.equal(v, sd[k]) for k, v in module.net.state_dict().items())
+
+
+def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
+    run_dir, init = tmp_path / "run", tmp_path / "init.pth"
+    _save_init(init)
+    first = run(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=2", f"init_ckpt={init}")))
+    assert first.global_step == 2
+    last = run_dir / "checkpoints" / "last.ckpt"
+    assert last.is_file() and (run_dir / "config.yaml").is_file()
+    ckpt = torch.load(last, map_location="cpu", weights_only=True)  # plain hparams: no pickled objects
+    assert ckpt["global_step"] == 2
+    assert ckpt["hyper_parameters"]["model_cfg"]["enc_embed_dim"] == 64
+    assert set(ckpt["hyper_parameters"]) == {"model_cfg", "loss_cfg", "optim_cfg", "init_ckpt"}
+    capsys.readouterr()
+    init.unlink()  # a resumed run restores last.ckpt and never reads the init file again
+
+    second = run(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=4", f"init_ckpt={init}")))
+    out = capsys.readouterr().out
+    assert second.ckpt_path is not None and second.ckpt_path.endswith("last.ckpt")
+    assert second.global_step == 4
+    assert "trainer.max_steps: 2 -> 4" in out and f"run folder: {run_dir}" in out
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 4
+    # Validation ran on the held-out sequence (val_check_interval=2), logged per dataset.
+    assert "val/synthetic/loss" in second.callback_metrics
+    assert "val/synthetic/depth0_abs_rel" in second.callback_metrics
