@@ -38,8 +38,11 @@ from endo3r.data.synthetic import SyntheticConfig, generate
 log = logging.getLogger(__name__)
 
 PROFILES = {
-    "before": {"sgbm": {"lr_right_scale": 1, "lr_max_diff": 1.0}, "dis": {"finest_scale": 0, "mask_erode_px": 0},
-               "flow_quantum": 1 / 64},
+    "before": {
+        "sgbm": {"lr_right_scale": 1, "lr_max_diff": 1.0},
+        "dis": {"finest_scale": 0, "mask_erode_px": 0},
+        "flow_quantum": 1 / 64,
+    },
     "after": {"sgbm": {}, "dis": {}, "flow_quantum": FLOW_QUANTUM_PX},
 }
 
@@ -73,9 +76,12 @@ def pool_wall(make_fn, items, workers: int, repeats: int) -> tuple[float, float]
 def cache_bytes(depth: np.ndarray, pairs_flow: list, quantum: float, folder: Path) -> dict:
     """Bytes per frame of the depth and flow caches written as the stages write them (float16, gzip 4, shuffle)."""
     q = {"flow_fwd": quantum, "flow_bwd": quantum}
-    flow = {"flow_fwd": np.stack([p.fwd for p in pairs_flow]), "flow_bwd": np.stack([p.bwd for p in pairs_flow]),
-            "valid_fwd": np.stack([p.valid_fwd for p in pairs_flow]),
-            "valid_bwd": np.stack([p.valid_bwd for p in pairs_flow])}
+    flow = {
+        "flow_fwd": np.stack([p.fwd for p in pairs_flow]),
+        "flow_bwd": np.stack([p.bwd for p in pairs_flow]),
+        "valid_fwd": np.stack([p.valid_fwd for p in pairs_flow]),
+        "valid_bwd": np.stack([p.valid_bwd for p in pairs_flow]),
+    }
     out = {}
     for name, arrays, quantum_map in [("depth", {"depth": depth, "valid": depth > 0}, None), ("flow", flow, q)]:
         c0 = time.process_time()
@@ -130,8 +136,9 @@ def run_profile(name: str, clip, rect: Rectifier, pairs: list, workers: int, rep
     res["flow_quantum_px"] = prof["flow_quantum"]
     # Accuracy of the flow on the raw left frames against the generator's flow (same as the tests).
     raw = [flow.pair(clip.left[i], clip.left[i + 1]) for i in idx[:-1]]
-    epe = [float(np.linalg.norm(p.fwd - clip.flow_fwd[i], axis=-1)[~clip.occlusion[i]].mean()) for i, p in
-           enumerate(raw)]
+    epe = [
+        float(np.linalg.norm(p.fwd - clip.flow_fwd[i], axis=-1)[~clip.occlusion[i]].mean()) for i, p in enumerate(raw)
+    ]
     caught = [float((~p.valid_fwd[clip.occlusion[i]]).mean()) for i, p in enumerate(raw) if clip.occlusion[i].any()]
     res["dis_epe_unoccluded_px"] = float(np.mean(epe))
     res["dis_occlusions_caught_min"] = float(np.min(caught)) if caught else None
@@ -160,9 +167,17 @@ def main(argv=None) -> dict:
     clip = generate(SyntheticConfig(num_frames=a.frames, width=320, height=256), progress=True)
     rect = Rectifier(clip.stereo)
     pairs = [rect.rectify_pair(clip.left[i], clip.right[i]) for i in range(len(clip))]
-    res: dict = {"bench": "prepare", "width": 320, "height": 256, "frames": len(clip), "workers": a.workers,
-                 "opencv_threads": 1, "timing": "cpu = time.process_time per frame (primary), wall = perf_counter",
-                 "loadavg": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count()}
+    res: dict = {
+        "bench": "prepare",
+        "width": 320,
+        "height": 256,
+        "frames": len(clip),
+        "workers": a.workers,
+        "opencv_threads": 1,
+        "timing": "cpu = time.process_time per frame (primary), wall = perf_counter",
+        "loadavg": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
+    }
     with tempfile.TemporaryDirectory() as d:
         for name in PROFILES:
             res[name] = run_profile(name, clip, rect, pairs, a.workers, a.repeats, Path(d))
@@ -186,8 +201,10 @@ def main(argv=None) -> dict:
                 be = make_flow_backend("raft", model=name, weights=str(pth), num_flow_updates=12)
                 cpu, _ = best_time(lambda i, be=be: be.pair(pairs[i][0], pairs[i + 1][0]), [0], 1)
                 res[f"{name}_pair_cpu_fps"] = 1 / cpu
-    res["targets"] = {"rectify_sgbm_dis_fps>=25 (cpu, 2 cores)": res["rectify_sgbm_dis_fps"] >= 25,
-                      "cache_bytes_depth_flow_mask<=200KB": res["cache_bytes_depth_flow_mask"] <= 200_000}
+    res["targets"] = {
+        "rectify_sgbm_dis_fps>=25 (cpu, 2 cores)": res["rectify_sgbm_dis_fps"] >= 25,
+        "cache_bytes_depth_flow_mask<=200KB": res["cache_bytes_depth_flow_mask"] <= 200_000,
+    }
     res = _round(res)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)

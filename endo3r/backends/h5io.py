@@ -56,8 +56,16 @@ class FramesH5Writer:
             w.attrs["K"] = K
     """
 
-    def __init__(self, path: str | Path, *, float_dtype: str = "float16", dtypes: Mapping[str, str] | None = None,
-                 quantum: Mapping[str, float] | None = None, compression: str = "gzip", level: int = 4):
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        float_dtype: str = "float16",
+        dtypes: Mapping[str, str] | None = None,
+        quantum: Mapping[str, float] | None = None,
+        compression: str = "gzip",
+        level: int = 4,
+    ):
         """
         Args:
             path: final file path.
@@ -99,8 +107,10 @@ class FramesH5Writer:
                 # A masked reduction avoids copying the finite values out (a large share of the write time).
                 peak = float(np.max(np.abs(arr), initial=0.0, where=np.isfinite(arr)))
                 if peak > _F16_MAX:
-                    raise ValueError(f"write_frames_h5: '{name}' has |values| up to {peak:.3g}, "
-                                     f"beyond float16's {_F16_MAX}; store it as float32 via dtypes")
+                    raise ValueError(
+                        f"write_frames_h5: '{name}' has |values| up to {peak:.3g}, "
+                        f"beyond float16's {_F16_MAX}; store it as float32 via dtypes"
+                    )
         return arr.astype(dt, copy=False)
 
     def append(self, name: str, frames: np.ndarray) -> None:
@@ -113,12 +123,20 @@ class FramesH5Writer:
             if 0 in frame_shape:
                 self._file.create_dataset(name, data=arr)
                 return
-            self._file.create_dataset(name, shape=(0, *frame_shape), maxshape=(None, *frame_shape), dtype=arr.dtype,
-                                      chunks=(1, *frame_shape), **self.opts)
+            self._file.create_dataset(
+                name,
+                shape=(0, *frame_shape),
+                maxshape=(None, *frame_shape),
+                dtype=arr.dtype,
+                chunks=(1, *frame_shape),
+                **self.opts,
+            )
         ds = self._file[name]
         if arr.shape[1:] != ds.shape[1:] or arr.dtype != ds.dtype:
-            raise ValueError(f"write_frames_h5: '{name}' frames are {arr.dtype} {arr.shape[1:]}, the array holds "
-                             f"{ds.dtype} {ds.shape[1:]}")
+            raise ValueError(
+                f"write_frames_h5: '{name}' frames are {arr.dtype} {arr.shape[1:]}, the array holds "
+                f"{ds.dtype} {ds.shape[1:]}"
+            )
         n = ds.shape[0]
         ds.resize(n + arr.shape[0], axis=0)
         ds[n:] = arr
@@ -140,9 +158,17 @@ class FramesH5Writer:
                 self._tmp.unlink()
 
 
-def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float_dtype: str = "float16",
-                    dtypes: Mapping[str, str] | None = None, quantum: Mapping[str, float] | None = None,
-                    compression: str = "gzip", level: int = 4, attrs: Mapping | None = None) -> Path:
+def write_frames_h5(
+    path: str | Path,
+    arrays: Mapping[str, np.ndarray],
+    *,
+    float_dtype: str = "float16",
+    dtypes: Mapping[str, str] | None = None,
+    quantum: Mapping[str, float] | None = None,
+    compression: str = "gzip",
+    level: int = 4,
+    attrs: Mapping | None = None,
+) -> Path:
     """Write whole frame-indexed arrays to one HDF5 file atomically (`FramesH5Writer` in one call).
 
     Args:
@@ -154,8 +180,9 @@ def write_frames_h5(path: str | Path, arrays: Mapping[str, np.ndarray], *, float
     Returns:
         The final path.
     """
-    with FramesH5Writer(path, float_dtype=float_dtype, dtypes=dtypes, quantum=quantum, compression=compression,
-                        level=level) as w:
+    with FramesH5Writer(
+        path, float_dtype=float_dtype, dtypes=dtypes, quantum=quantum, compression=compression, level=level
+    ) as w:
         for name, arr in arrays.items():
             w.append(name, arr)
         w.attrs.update(attrs or {})

@@ -65,8 +65,13 @@ def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
         (H, W, C) float32 on the source grid.
     """
     gx, gy = _grid(*flow.shape[:2])
-    return cv2.remap(np.asarray(field, np.float32), gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(
+        np.asarray(field, np.float32),
+        gx + flow[..., 0],
+        gy + flow[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
 
 
 def fb_consistency(fwd: np.ndarray, bwd: np.ndarray, alpha: float = 0.01, beta: float = 0.5) -> np.ndarray:
@@ -142,8 +147,11 @@ class FlowBackend:
         return cv2.erode(valid.view(np.uint8), self._erode_kernel, borderType=cv2.BORDER_REPLICATE).view(bool)
 
 
-_DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+_DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
 
 
 @dataclass
@@ -222,8 +230,10 @@ class RAFTFlow(FlowBackend):
     """torchvision RAFT; inputs normalised to [-1, 1], padded (replicate) to multiples of 8 (>= 128) and unpadded."""
 
     name = "raft"
-    SOURCE = ("torchvision RAFT weights, e.g. https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth "
-              "or raft_small_C_T_V2-01064c6d.pth (download on a machine with internet, set optical_flow.raft.weights)")
+    SOURCE = (
+        "torchvision RAFT weights, e.g. https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth "
+        "or raft_small_C_T_V2-01064c6d.pth (download on a machine with internet, set optical_flow.raft.weights)"
+    )
 
     def __init__(self, params: RAFTParams):
         import torch
@@ -277,9 +287,9 @@ class RAFTFlow(FlowBackend):
         bs = max(1, self.params.batch_size)
         with torch.inference_mode():
             for i in range(0, len(src), bs):
-                a, b = to_t(src[i:i + bs]), to_t(dst[i:i + bs])
+                a, b = to_t(src[i : i + bs]), to_t(dst[i : i + bs])
                 flow = self.model(a, b, num_flow_updates=self.params.num_flow_updates)[-1]
-                flow = flow[:, :, pad[2]:pad[2] + h, pad[0]:pad[0] + w]
+                flow = flow[:, :, pad[2] : pad[2] + h, pad[0] : pad[0] + w]
                 out.extend(f.permute(1, 2, 0).float().cpu().numpy() for f in flow)
         return out
 

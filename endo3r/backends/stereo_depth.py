@@ -22,11 +22,22 @@ from endo3r.backends import require_weights_file
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SGBMParams", "StereoResult", "SGBMStereo", "TorchScriptStereo", "make_stereo_backend",
-           "textbook_sgbm", "disparity_to_depth"]
+__all__ = [
+    "SGBMParams",
+    "StereoResult",
+    "SGBMStereo",
+    "TorchScriptStereo",
+    "make_stereo_backend",
+    "textbook_sgbm",
+    "disparity_to_depth",
+]
 
-_MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
-          "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+_MODES = {
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+    "sgbm_3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh4": cv2.STEREO_SGBM_MODE_HH4,
+}
 
 
 @dataclass
@@ -91,8 +102,14 @@ class SGBMParams:
     """Pad the left border by the disparity range so the image's first columns get disparities too."""
 
 
-def disparity_to_depth(disparity: np.ndarray, focal_px: float, baseline_mm: float, valid: np.ndarray,
-                       min_depth_mm: float, max_depth_mm: float) -> StereoResult:
+def disparity_to_depth(
+    disparity: np.ndarray,
+    focal_px: float,
+    baseline_mm: float,
+    valid: np.ndarray,
+    min_depth_mm: float,
+    max_depth_mm: float,
+) -> StereoResult:
     """Convert a disparity map to depth with range checks.
 
     Args:
@@ -113,8 +130,9 @@ def disparity_to_depth(disparity: np.ndarray, focal_px: float, baseline_mm: floa
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(valid, focal_px * baseline_mm / np.where(valid, disparity, 1.0), 0.0)
     valid &= (depth >= min_depth_mm) & (depth <= max_depth_mm)
-    return StereoResult(np.where(valid, disparity, 0).astype(np.float32), np.where(valid, depth, 0).astype(np.float32),
-                        valid)
+    return StereoResult(
+        np.where(valid, disparity, 0).astype(np.float32), np.where(valid, depth, 0).astype(np.float32), valid
+    )
 
 
 class SGBMStereo:
@@ -125,8 +143,9 @@ class SGBMStereo:
     def __init__(self, params: SGBMParams | None = None):
         p = params or SGBMParams()
         if p.num_disparities <= 0 or p.num_disparities % 16:
-            raise ValueError(f"stereo_depth.sgbm.num_disparities must be a positive multiple of 16, got "
-                             f"{p.num_disparities}")
+            raise ValueError(
+                f"stereo_depth.sgbm.num_disparities must be a positive multiple of 16, got {p.num_disparities}"
+            )
         if p.block_size % 2 == 0 or not 1 <= p.block_size <= 11:
             raise ValueError(f"stereo_depth.sgbm.block_size must be odd in 1..11, got {p.block_size}")
         if p.mode not in _MODES:
@@ -141,20 +160,39 @@ class SGBMStereo:
         ch = 1 if p.grayscale else 3
         area = ch * p.block_size**2
         self._matcher = cv2.StereoSGBM_create(
-            minDisparity=p.min_disparity, numDisparities=p.num_disparities, blockSize=p.block_size,
-            P1=int(p.p1_per_pixel * area), P2=int(p.p2_per_pixel * area),
+            minDisparity=p.min_disparity,
+            numDisparities=p.num_disparities,
+            blockSize=p.block_size,
+            P1=int(p.p1_per_pixel * area),
+            P2=int(p.p2_per_pixel * area),
             disp12MaxDiff=int(np.ceil(p.lr_max_diff)) if p.lr_check == "internal" else -1,
-            preFilterCap=p.pre_filter_cap, uniquenessRatio=p.uniqueness_ratio,
-            speckleWindowSize=p.speckle_window, speckleRange=p.speckle_range, mode=_MODES[p.mode])
+            preFilterCap=p.pre_filter_cap,
+            uniquenessRatio=p.uniqueness_ratio,
+            speckleWindowSize=p.speckle_window,
+            speckleRange=p.speckle_range,
+            mode=_MODES[p.mode],
+        )
         sc = int(p.lr_right_scale)
         self._right_num_disp = max(16, -(-p.num_disparities // (16 * sc)) * 16)
         self._right_min_disp = p.min_disparity // sc
         # Same penalties per pixel and the same speckle area in scene terms (the window shrinks with the image).
-        self._right_matcher = self._matcher if sc == 1 else cv2.StereoSGBM_create(
-            minDisparity=self._right_min_disp, numDisparities=self._right_num_disp, blockSize=p.block_size,
-            P1=int(p.p1_per_pixel * area), P2=int(p.p2_per_pixel * area), disp12MaxDiff=-1,
-            preFilterCap=p.pre_filter_cap, uniquenessRatio=p.uniqueness_ratio,
-            speckleWindowSize=p.speckle_window // (sc * sc), speckleRange=p.speckle_range, mode=_MODES[p.mode])
+        self._right_matcher = (
+            self._matcher
+            if sc == 1
+            else cv2.StereoSGBM_create(
+                minDisparity=self._right_min_disp,
+                numDisparities=self._right_num_disp,
+                blockSize=p.block_size,
+                P1=int(p.p1_per_pixel * area),
+                P2=int(p.p2_per_pixel * area),
+                disp12MaxDiff=-1,
+                preFilterCap=p.pre_filter_cap,
+                uniquenessRatio=p.uniqueness_ratio,
+                speckleWindowSize=p.speckle_window // (sc * sc),
+                speckleRange=p.speckle_range,
+                mode=_MODES[p.mode],
+            )
+        )
 
     def _prep(self, img: np.ndarray) -> np.ndarray:
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
@@ -171,8 +209,11 @@ class SGBMStereo:
         # OpenCV leaves the first min+num disparities columns of the reference empty; padding both views on the
         # left lets those columns be matched wherever their partner is inside the other image.
         matcher = self._right_matcher if right else self._matcher
-        nd, md = (self._right_num_disp, self._right_min_disp) if right else (self.params.num_disparities,
-                                                                            self.params.min_disparity)
+        nd, md = (
+            (self._right_num_disp, self._right_min_disp)
+            if right
+            else (self.params.num_disparities, self.params.min_disparity)
+        )
         pad = nd + max(md, 0) if self.params.pad_border else 0
         if pad:
             ref = cv2.copyMakeBorder(ref, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
@@ -220,8 +261,9 @@ class SGBMStereo:
             valid &= ~spike | (filt == 0)
         return np.where(valid, disp, 0).astype(np.float32), valid
 
-    def __call__(self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float,
-                 mask: np.ndarray | None = None) -> StereoResult:
+    def __call__(
+        self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float, mask: np.ndarray | None = None
+    ) -> StereoResult:
         """Depth of the rectified left view.
 
         Args:
@@ -250,9 +292,17 @@ def textbook_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int = 64
     Returns:
         (H, W) float32 disparity in px, <= 0 where OpenCV found none.
     """
-    m = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block_size,
-                              P1=8 * 3 * block_size**2, P2=32 * 3 * block_size**2, disp12MaxDiff=1,
-                              uniquenessRatio=10, speckleWindowSize=100, speckleRange=32)
+    m = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num_disparities,
+        blockSize=block_size,
+        P1=8 * 3 * block_size**2,
+        P2=32 * 3 * block_size**2,
+        disp12MaxDiff=1,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=32,
+    )
     return m.compute(left, right).astype(np.float32) / 16.0
 
 
@@ -276,8 +326,10 @@ class TorchScriptStereo:
     """A learned stereo network loaded from a TorchScript file (see the module docstring for the contract)."""
 
     name = "torchscript"
-    SOURCE = ("export a stereo network with torch.jit.script/trace + torch.jit.save (e.g. StereoAnything from "
-              "XiandaGuo/OpenStereo, RAFT-Stereo) and set stereo_depth.torchscript.weights to the file")
+    SOURCE = (
+        "export a stereo network with torch.jit.script/trace + torch.jit.save (e.g. StereoAnything from "
+        "XiandaGuo/OpenStereo, RAFT-Stereo) and set stereo_depth.torchscript.weights to the file"
+    )
 
     def __init__(self, params: TorchScriptStereoParams):
         import torch
@@ -315,12 +367,15 @@ class TorchScriptStereo:
         if out.dim() == 3:
             out = out[0]
         if out.shape != (h + ph, w + pw):
-            raise ValueError(f"stereo_depth.torchscript: model returned shape {tuple(out.shape)}, expected disparity "
-                             f"of the padded input {(h + ph, w + pw)} as (1,1,H,W), (1,H,W) or (H,W)")
+            raise ValueError(
+                f"stereo_depth.torchscript: model returned shape {tuple(out.shape)}, expected disparity "
+                f"of the padded input {(h + ph, w + pw)} as (1,1,H,W), (1,H,W) or (H,W)"
+            )
         return out[:h, :w].float().cpu().numpy()
 
-    def __call__(self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float,
-                 mask: np.ndarray | None = None) -> StereoResult:
+    def __call__(
+        self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float, mask: np.ndarray | None = None
+    ) -> StereoResult:
         """Same interface as `SGBMStereo.__call__`."""
         disp = self.disparity(left, right)
         valid = np.ones(disp.shape, bool) if mask is None else mask.copy()

@@ -29,8 +29,15 @@ from endo3r.backends import WeightsNotFoundError, require_weights_file
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PseudoDepth", "fit_scale_shift", "align_windows", "DepthAnythingV2", "VideoDepthAnything",
-           "StereoPseudoDepth", "make_video_depth_backend"]
+__all__ = [
+    "PseudoDepth",
+    "fit_scale_shift",
+    "align_windows",
+    "DepthAnythingV2",
+    "VideoDepthAnything",
+    "StereoPseudoDepth",
+    "make_video_depth_backend",
+]
 
 
 @dataclass
@@ -104,13 +111,22 @@ class DepthAnythingV2:
     """Depth Anything V2 (transformers) per-frame relative inverse depth, then `align_windows`."""
 
     name = "depth_anything_v2"
-    SOURCE = ("a transformers model directory such as depth-anything/Depth-Anything-V2-Small-hf "
-              "(huggingface-cli download ... --local-dir DIR on a machine with internet)")
+    SOURCE = (
+        "a transformers model directory such as depth-anything/Depth-Anything-V2-Small-hf "
+        "(huggingface-cli download ... --local-dir DIR on a machine with internet)"
+    )
     MEAN = np.array([0.485, 0.456, 0.406], np.float32)
     STD = np.array([0.229, 0.224, 0.225], np.float32)
 
-    def __init__(self, model: str, input_size: int = 518, device: str = "cpu", batch_size: int = 4,
-                 align_window: int = 4, online: bool = False):
+    def __init__(
+        self,
+        model: str,
+        input_size: int = 518,
+        device: str = "cpu",
+        batch_size: int = 4,
+        align_window: int = 4,
+        online: bool = False,
+    ):
         """Load the model.
 
         Args:
@@ -128,8 +144,10 @@ class DepthAnythingV2:
         if looks_local:
             path = require_weights_file(model, "Depth Anything V2 model directory", self.SOURCE, directory=True)
             if not (path / "config.json").is_file():
-                raise WeightsNotFoundError(f"Depth Anything V2 model directory '{path}' has no config.json; "
-                                           f"it must be a save_pretrained folder ({self.SOURCE})")
+                raise WeightsNotFoundError(
+                    f"Depth Anything V2 model directory '{path}' has no config.json; "
+                    f"it must be a save_pretrained folder ({self.SOURCE})"
+                )
             src = str(path)
         else:
             src = model
@@ -159,12 +177,14 @@ class DepthAnythingV2:
         out = np.empty((T, h, w), np.float32)
         with torch.inference_mode():
             for i in tqdm(range(0, T, self.batch_size), desc="depth_anything_v2", leave=False, disable=T < 8):
-                batch = [cv2.resize(f, (nw, nh), interpolation=cv2.INTER_CUBIC) for f in frames[i:i + self.batch_size]]
+                batch = [
+                    cv2.resize(f, (nw, nh), interpolation=cv2.INTER_CUBIC) for f in frames[i : i + self.batch_size]
+                ]
                 x = (np.stack(batch).astype(np.float32) / 255.0 - self.MEAN) / self.STD
                 x = torch.from_numpy(x).permute(0, 3, 1, 2).to(self.device)
                 d = self.model(pixel_values=x).predicted_depth  # (B, nh, nw) relative inverse depth
                 d = F.interpolate(d[:, None].float(), size=(h, w), mode="bilinear", align_corners=False)[:, 0]
-                out[i:i + len(batch)] = d.cpu().numpy()
+                out[i : i + len(batch)] = d.cpu().numpy()
         return out
 
     def __call__(self, frames: np.ndarray) -> PseudoDepth:
@@ -180,13 +200,25 @@ class VideoDepthAnything:
     """Video Depth Anything (relative) from its own package, checkpoint by path."""
 
     name = "video_depth_anything"
-    SOURCE = ("video_depth_anything_{vits,vitb,vitl}.pth from huggingface depth-anything/Video-Depth-Anything-"
-              "{Small,Base,Large}")
-    CONFIGS = {"vits": (64, [48, 96, 192, 384]), "vitb": (128, [96, 192, 384, 768]),
-               "vitl": (256, [256, 512, 1024, 1024])}
+    SOURCE = (
+        "video_depth_anything_{vits,vitb,vitl}.pth from huggingface depth-anything/Video-Depth-Anything-"
+        "{Small,Base,Large}"
+    )
+    CONFIGS = {
+        "vits": (64, [48, 96, 192, 384]),
+        "vitb": (128, [96, 192, 384, 768]),
+        "vitl": (256, [256, 512, 1024, 1024]),
+    }
 
-    def __init__(self, weights: str, encoder: str = "", input_size: int = 518, device: str = "cpu",
-                 target_fps: float = -1.0, fp32: bool = True):
+    def __init__(
+        self,
+        weights: str,
+        encoder: str = "",
+        input_size: int = 518,
+        device: str = "cpu",
+        target_fps: float = -1.0,
+        fp32: bool = True,
+    ):
         """Load the checkpoint (encoder inferred from the file name when not given)."""
         import torch
 
@@ -197,11 +229,13 @@ class VideoDepthAnything:
             raise ImportError(
                 "video_depth.backend=video_depth_anything needs the Video Depth Anything package: clone "
                 "https://github.com/DepthAnything/Video-Depth-Anything and put it on PYTHONPATH (pip install its "
-                f"requirements), or use backend=depth_anything_v2 ({e})") from e
+                f"requirements), or use backend=depth_anything_v2 ({e})"
+            ) from e
         enc = encoder or next((k for k in self.CONFIGS if k in path.name), "")
         if enc not in self.CONFIGS:
-            raise ValueError(f"video_depth.encoder must be one of {sorted(self.CONFIGS)} (could not infer it from "
-                             f"'{path.name}')")
+            raise ValueError(
+                f"video_depth.encoder must be one of {sorted(self.CONFIGS)} (could not infer it from '{path.name}')"
+            )
         features, out_channels = self.CONFIGS[enc]
         self.model = VDA(encoder=enc, features=features, out_channels=out_channels)
         self.model.load_state_dict(torch.load(str(path), map_location="cpu", weights_only=True), strict=True)
@@ -211,8 +245,9 @@ class VideoDepthAnything:
 
     def __call__(self, frames: np.ndarray, fps: float = 30.0) -> PseudoDepth:
         """Relative inverse depth of (T, H, W, 3) uint8 frames, aligned by the package's own windows."""
-        depths, _ = self.model.infer_video_depth(np.asarray(frames), fps, input_size=self.input_size,
-                                                 device=self.device, fp32=self.fp32)
+        depths, _ = self.model.infer_video_depth(
+            np.asarray(frames), fps, input_size=self.input_size, device=self.device, fp32=self.fp32
+        )
         inv = np.asarray(depths, np.float32)
         valid = np.isfinite(inv) & (inv > 0)
         return PseudoDepth(np.where(valid, inv, 0).astype(np.float32), valid)
@@ -244,5 +279,6 @@ def make_video_depth_backend(name: str, **kw):
         return VideoDepthAnything(**kw)
     if name == "stereo":
         return StereoPseudoDepth()
-    raise ValueError(f"video_depth.backend must be one of depth_anything_v2, video_depth_anything, stereo, none; "
-                     f"got {name!r}")
+    raise ValueError(
+        f"video_depth.backend must be one of depth_anything_v2, video_depth_anything, stereo, none; got {name!r}"
+    )

@@ -57,8 +57,9 @@ def _rays(K: np.ndarray, dist: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.concatenate([n, np.ones((h, w, 1))], -1)
 
 
-def render_view(surface: Surface, texture: np.ndarray, K, dist, R_cw, t_cw, size) -> tuple[np.ndarray, np.ndarray,
-                                                                                        np.ndarray]:
+def render_view(
+    surface: Surface, texture: np.ndarray, K, dist, R_cw, t_cw, size
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast the surface from a camera X_c = R_cw X_w + t_cw.
 
     Returns:
@@ -104,8 +105,9 @@ def rodrigues(rx: float, ry: float, rz: float) -> np.ndarray:
     return cv2.Rodrigues(np.array([rx, ry, rz], np.float64))[0]
 
 
-def make_stereo_scene(size=(320, 256), ideal: bool = False, baseline_mm: float = 5.0, seed: int = 0,
-                      surface: Surface | None = None) -> StereoScene:
+def make_stereo_scene(
+    size=(320, 256), ideal: bool = False, baseline_mm: float = 5.0, seed: int = 0, surface: Surface | None = None
+) -> StereoScene:
     """Raw stereo rig: slightly rotated right camera, different intrinsics, mild lens distortion (unless ideal)."""
     w, h = size
     f = 0.82 * w
@@ -150,8 +152,8 @@ def make_flow_scene(size=(320, 256), seed: int = 1) -> FlowScene:
     """Background under a small similarity motion plus a textured disc moving differently over it."""
     w, h = size
     tex = make_texture(max(w, h) * 2, seed)
-    bg_tex = tex[:h + 40, :w + 40]
-    fg_tex = np.clip(tex[-h - 40:, -w - 40:][..., ::-1] * 0.8 + 40, 0, 255)
+    bg_tex = tex[: h + 40, : w + 40]
+    fg_tex = np.clip(tex[-h - 40 :, -w - 40 :][..., ::-1] * 0.8 + 40, 0, 255)
     # Background: frame0 = texture window, frame1 = texture under A1 (2x3 maps frame pixel -> texture pixel).
     A0 = np.array([[1.0, 0, 20], [0, 1.0, 20]])
     ang, sc = np.deg2rad(1.0), 1.01

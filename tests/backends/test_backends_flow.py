@@ -30,7 +30,7 @@ def test_fb_consistency_analytic():
     bwd = -fwd
     v = fb_consistency(fwd, bwd)
     # Consistent everywhere except where x + 3 leaves the image.
-    assert v[:, : w - 3].all() and not v[:, w - 3:].any()
+    assert v[:, : w - 3].all() and not v[:, w - 3 :].any()
     bad = bwd.copy()
     bad[10:20, 20:30] = (3.0, 0.0)  # inconsistent patch in frame 1, seen from frame-0 x in 17..26
     v2 = fb_consistency(fwd, bad)

@@ -14,8 +14,12 @@ def test_round_trip_dtypes_and_chunks(tmp_path):
     depth = rng.uniform(10, 200, (3, 16, 20)).astype(np.float32)
     flow = rng.normal(0, 5, (2, 16, 20, 2)).astype(np.float32)
     valid = rng.random((2, 16, 20)) > 0.5
-    path = write_frames_h5(tmp_path / "seq.h5", {"depth": depth, "flow_fwd": flow, "valid_fwd": valid},
-                           quantum={"flow_fwd": 1 / 64}, attrs={"stage": "x"})
+    path = write_frames_h5(
+        tmp_path / "seq.h5",
+        {"depth": depth, "flow_fwd": flow, "valid_fwd": valid},
+        quantum={"flow_fwd": 1 / 64},
+        attrs={"stage": "x"},
+    )
     assert [p.name for p in tmp_path.iterdir()] == ["seq.h5"]  # no temporary left behind
     with h5py.File(path) as f:
         assert f["depth"].dtype == np.float16 and f["depth"].chunks == (1, 16, 20)

@@ -29,8 +29,9 @@ def test_rectified_rows_align_and_depth_moves_into_rectified_frame(native):
     left_r, right_r = rect.rectify_pair(scene.left, scene.right)
     assert left_r.shape == (256, 320, 3) and left_r.dtype == np.uint8
     # Raw views are misaligned by the rig rotation/distortion; after rectification rows agree.
-    dy_raw = vertical_disparity(cv2.resize(scene.left, (320, 256)), cv2.resize(scene.right, (320, 256)),
-                                np.ones((256, 320), bool))
+    dy_raw = vertical_disparity(
+        cv2.resize(scene.left, (320, 256)), cv2.resize(scene.right, (320, 256)), np.ones((256, 320), bool)
+    )
     dy = vertical_disparity(left_r, right_r, rect.valid_left)
     print(f"vertical disparity raw {dy_raw.mean():.3f} px, rectified mean {dy.mean():.3f} px")
     assert dy_raw.mean() > 1.0
@@ -84,8 +85,9 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="640x512"):
         rect.rectify_pair(cv2.resize(scene.left, (640, 512)), scene.right)
     c = scene.calib
-    vertical = StereoCalibration(c.K_left, c.dist_left, c.K_right, c.dist_right, np.eye(3),
-                                 np.array([0.0, -5.0, 0.0]), c.image_size)
+    vertical = StereoCalibration(
+        c.K_left, c.dist_left, c.K_right, c.dist_right, np.eye(3), np.array([0.0, -5.0, 0.0]), c.image_size
+    )
     with pytest.raises(ValueError, match="vertical"):
         Rectifier(vertical)
     with pytest.raises(ValueError, match="baseline"):

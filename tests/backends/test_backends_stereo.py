@@ -33,8 +33,9 @@ def test_sgbm_accuracy_matches_textbook_on_analytic_scene():
     assert ours < 0.06 and cov > 0.6
     assert ours <= tb + 1e-4
     # The half-resolution right view of the left-right check keeps the accuracy of a full-resolution one.
-    full = make_stereo_backend("sgbm", clahe_clip=0.0, lr_right_scale=1, lr_max_diff=1.0)(left, right, f, B,
-                                                                                          mask=rect.valid_left)
+    full = make_stereo_backend("sgbm", clahe_clip=0.0, lr_right_scale=1, lr_max_diff=1.0)(
+        left, right, f, B, mask=rect.valid_left
+    )
     full_rel, full_cov = abs_rel(full.depth_mm, full.valid, gt, tissue)
     print(f"SGBM full-resolution right view AbsRel {full_rel:.4f} cov {full_cov:.3f}")
     assert ours <= full_rel + 1e-3 and cov > full_cov - 0.05

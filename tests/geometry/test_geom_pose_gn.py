@@ -29,8 +29,9 @@ def test_gauss_newton_recovers_the_pose_from_the_previous_frame():
     T_prev = rigid(0.05, [0.2, 1, 0.1], [1.0, -0.5, 2.0])
     T_true = T_prev @ rigid(0.02, [1, 0.3, 0], [0.4, 0.2, 0.8])  # one frame of endoscope motion later
     pts = torch.as_tensor(world_pointmap(T_true, rng))[None]
-    T = pose_from_pointmap(pts, torch.as_tensor(K)[None], backend="gauss_newton",
-                           T_wc_init=torch.as_tensor(T_prev)[None], n_iters=8)[0].numpy()
+    T = pose_from_pointmap(
+        pts, torch.as_tensor(K)[None], backend="gauss_newton", T_wc_init=torch.as_tensor(T_prev)[None], n_iters=8
+    )[0].numpy()
     dt, dr = errors(T, T_true)
     assert dt < 1e-3 and dr < 1e-4
 
@@ -40,8 +41,9 @@ def test_gauss_newton_ignores_a_moving_region():
     T_true = rigid(0.03, [0, 1, 0], [0.5, 0.0, 1.0])
     pts = world_pointmap(T_true, rng)
     pts[10:26, 30:50] += np.array([4.0, -3.0, 2.0])  # an instrument moved independently (10% of the pixels)
-    T = pose_from_pointmap(torch.as_tensor(pts)[None], torch.as_tensor(K)[None], backend="gauss_newton",
-                           n_iters=10)[0].numpy()
+    T = pose_from_pointmap(torch.as_tensor(pts)[None], torch.as_tensor(K)[None], backend="gauss_newton", n_iters=10)[
+        0
+    ].numpy()
     dt, dr = errors(T, T_true)
     assert dt < 0.05 and dr < 1e-3
 

@@ -233,9 +233,17 @@ def test_learned_weights_enter_the_key_and_device_does_not(raw, tmp_path):
     torch.save(raft_small(weights=None).state_dict(), weights)
 
     def flow_key(*extra: str) -> str:
-        cfg = compose(REPO / "configs", overrides(raw, tmp_path / "cache", "stages.optical_flow.params.backend=raft",
-                                                  "stages.optical_flow.params.raft.model=raft_small",
-                                                  f"stages.optical_flow.params.raft.weights={weights}", *extra))
+        cfg = compose(
+            REPO / "configs",
+            overrides(
+                raw,
+                tmp_path / "cache",
+                "stages.optical_flow.params.backend=raft",
+                "stages.optical_flow.params.raft.model=raft_small",
+                f"stages.optical_flow.params.raft.weights={weights}",
+                *extra,
+            ),
+        )
         plan = plan_dataset(cfg, cfg.datasets["synthetic"], FileHashCache(tmp_path / "hashes.json"))
         return plan.stages["optical_flow"].key
 
