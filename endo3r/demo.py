@@ -18,14 +18,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from omegaconf import OmegaConf
+
+from endo3r.reconstruct import ReconstructorOptions, build_reconstructor, load_model, parse_options, save_results
 
 log = logging.getLogger("endo3r.demo")
 
 
 @dataclass
-class DemoConfig:
-    """Options of `python -m endo3r.demo` (key=value)."""
+class DemoConfig(ReconstructorOptions):
+    """Options of `python -m endo3r.demo` (key=value); the model options are `ReconstructorOptions`."""
 
     frames: int = 24
     """Length of the synthetic clip."""
@@ -35,20 +36,8 @@ class DemoConfig:
     """Output folder (frames, depth maps, trajectory, point cloud, summary.json)."""
     model: str = "tiny"
     """Model config (configs/model/<name>.yaml)."""
-    ckpt: str | None = None
-    """Checkpoint to load; random weights when absent."""
-    policy: str = "endo3r"
-    """Memory policy."""
-    flow: str = "dis"
-    """Flow backend of the uncertainty check."""
-
-
-def _parse(argv: list[str]) -> DemoConfig:
-    try:
-        merged = OmegaConf.merge(OmegaConf.structured(DemoConfig), OmegaConf.from_dotlist(argv))
-    except Exception as err:  # omegaconf names the bad key and the valid ones
-        raise SystemExit(f"endo3r.demo: {err}") from err
-    return DemoConfig(**OmegaConf.to_container(merged, resolve=True))
+    random_init: bool = True
+    """Random weights unless `ckpt` is given."""
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -58,13 +47,9 @@ def main(argv: list[str] | None = None) -> dict:
     from endo3r.backends.rectify import crop_resize
     from endo3r.data.synthetic import SyntheticConfig, generate
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
-    from endo3r.model.checkpoint import load_checkpoint
-    from endo3r.model.config import load_model_config
-    from endo3r.model.endo3r import Endo3R
-    from endo3r.reconstruct import Reconstructor, save_results
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = _parse(list(argv or []))
+    cfg = parse_options(DemoConfig, list(argv or []), "endo3r.demo")
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
 
@@ -73,14 +58,7 @@ def main(argv: list[str] | None = None) -> dict:
     for i, img in enumerate(clip.left):
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
-    model = Endo3R(load_model_config(cfg.model))
-    if cfg.ckpt:
-        log.info(load_checkpoint(model, cfg.ckpt).summary())
-    else:
-        log.warning(
-            "no ckpt= given: the %s model has random weights, so the numbers below test the plumbing only", cfg.model
-        )
-    rec = Reconstructor(model, cfg.policy, flow=cfg.flow)
+    rec = build_reconstructor(load_model(cfg, "endo3r.demo"), cfg)
     results = rec.run(list(clip.left))
     save_results(results, out, fps=clip.fps)
 

@@ -273,13 +273,9 @@ def save_results(
 
 
 @dataclass
-class ReconstructConfig:
-    """Command-line options of `python -m endo3r.reconstruct`."""
+class ReconstructorOptions:
+    """How to build a `Reconstructor` from the command line (shared by reconstruct, evaluate)."""
 
-    input: str = "???"
-    """Video file or folder of images."""
-    out: str = "outputs/reconstruct"
-    """Output folder."""
     ckpt: str | None = None
     """Checkpoint (DUSt3R / MonST3R / Spann3R / Endo3R); required unless random_init=true."""
     ckpt_trust: bool = False
@@ -296,8 +292,57 @@ class ReconstructConfig:
     """Flow backend of the memory's uncertainty check: dis, raft, or null."""
     flow_params: dict = field(default_factory=dict)
     """Parameters of the flow backend (e.g. weights=raft_large.pth for raft)."""
+    pnp: dict = field(default_factory=dict)
+    """Camera recovery options (backend: pycolmap | opencv | gauss_newton, ...)."""
     device: str = "cpu"
     """torch device."""
+
+
+def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
+    """The network of `opts`: its config, and its checkpoint unless random weights were asked for."""
+    from endo3r.model.checkpoint import load_checkpoint
+    from endo3r.model.config import load_model_config
+
+    model = Endo3R(load_model_config(opts.model))
+    if opts.ckpt is not None:
+        logger.info(load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust).summary())
+    elif not opts.random_init:
+        raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
+    else:
+        logger.warning("random_init=true: the %s model has random weights; outputs test the plumbing only", opts.model)
+    return model
+
+
+def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | None | bool = True) -> Reconstructor:
+    """A fresh `Reconstructor` over `model` with the policy, flow and cameras of `opts` (`flow` overrides it)."""
+    return Reconstructor(
+        model,
+        opts.policy,
+        opts.policy_params,
+        device=opts.device,
+        pnp=opts.pnp,
+        flow=opts.flow if flow is True else flow,
+        flow_params=opts.flow_params,
+    )
+
+
+def parse_options(schema: type, argv: list[str], prog: str):
+    """`key=value` arguments into the dataclass `schema` (a misspelt key fails listing the valid ones)."""
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(list(argv)))
+        return schema(**OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True))
+    except Exception as err:
+        raise ValueError(f"{prog}: {err}") from err
+
+
+@dataclass
+class ReconstructConfig(ReconstructorOptions):
+    """Command-line options of `python -m endo3r.reconstruct`."""
+
+    input: str = "???"
+    """Video file or folder of images."""
+    out: str = "outputs/reconstruct"
+    """Output folder."""
     max_frames: int | None = None
     """Stop after this many frames."""
     conf_thresh: float = 1.5
@@ -306,26 +351,13 @@ class ReconstructConfig:
 
 def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `ReconstructConfig`)."""
-    from endo3r.model.checkpoint import load_checkpoint
-    from endo3r.model.config import load_model_config
-
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(ReconstructConfig), OmegaConf.from_dotlist(list(argv or [])))
-        cfg = ReconstructConfig(**OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True))
-    except Exception as err:
-        raise ValueError(f"endo3r.reconstruct: {err}") from err
-    model = Endo3R(load_model_config(cfg.model))
-    if cfg.ckpt is not None:
-        logger.info(load_checkpoint(model, cfg.ckpt, trust=cfg.ckpt_trust).summary())
-    elif not cfg.random_init:
-        raise ValueError("endo3r.reconstruct: ckpt=<file> is required (or random_init=true for a smoke test)")
-    rec = Reconstructor(
-        model, cfg.policy, cfg.policy_params, device=cfg.device, flow=cfg.flow, flow_params=cfg.flow_params
-    )
+    cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
+    rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
     results = rec.run(cfg.input, max_frames=cfg.max_frames)
     meta = save_results(results, cfg.out, conf_thresh=cfg.conf_thresh)
     logger.info("wrote %d frames to %s", len(results), cfg.out)
+    print(f"reconstruction of {len(results)} frames in {cfg.out}/")
     return meta
 
 

@@ -39,6 +39,7 @@ from endo3r.evaluation.protocols import (
     evaluate_sequence,
     get_protocol,
 )
+from endo3r.reconstruct import ReconstructorOptions, parse_options
 
 logger = logging.getLogger(__name__)
 
@@ -257,33 +258,15 @@ def fps_with_without_flow(make_reconstructor: Callable[[str | None], object], im
 
 
 @dataclass
-class EvalConfig:
+class EvalConfig(ReconstructorOptions):
     """Command-line options of `python -m endo3r.evaluation.evaluate` (key=value)."""
 
     dataset: str = "???"
     """Dataset id: configs/datasets/<id>.yaml."""
-    ckpt: str | None = None
-    """Checkpoint (DUSt3R / MonST3R / Spann3R / Endo3R); required unless random_init=true."""
-    ckpt_trust: bool = False
-    """Allow a full unpickle of the checkpoint (only for files you trust)."""
-    random_init: bool = False
-    """Random weights (smoke test only)."""
-    model: str = "full"
-    """Model config name under configs/model/ or a YAML path."""
     protocol: str = "released"
     """Depth protocol: released, per_frame_median, scale_shift_disparity, or all."""
     protocol_params: dict = field(default_factory=dict)
     """DepthProtocol field overrides (e.g. {cap_unit_mm: 1.0}, {max_depth: 100})."""
-    policy: str = "endo3r"
-    """Memory policy: endo3r, endo3r_released, spann3r."""
-    policy_params: dict = field(default_factory=dict)
-    """Parameters of the memory policy."""
-    flow: str | None = "dis"
-    """Flow backend of the memory's uncertainty check: dis, raft, or null."""
-    flow_params: dict = field(default_factory=dict)
-    """Parameters of the flow backend (e.g. weights=... for raft)."""
-    device: str = "cpu"
-    """torch device."""
     max_frames: int | None = None
     """Frames per sequence (from the start); null = all."""
     sequences: list[str] = field(default_factory=list)
@@ -296,14 +279,6 @@ class EvalConfig:
     """Measure FPS with and without flow on this many frames of the first sequence; 0 = skip."""
     out: str | None = None
     """Output folder; null = outputs/eval/<dataset>."""
-
-
-def _parse(argv: list[str]) -> EvalConfig:
-    try:
-        merged = OmegaConf.merge(OmegaConf.structured(EvalConfig), OmegaConf.from_dotlist(argv))
-        return EvalConfig(**OmegaConf.to_container(merged, resolve=True, throw_on_missing=True))
-    except Exception as err:  # omegaconf names the bad key and lists the valid ones
-        raise ValueError(f"endo3r.evaluation.evaluate: {err}") from err
 
 
 def open_eval_dataset(dataset: str, root: str | None = None, only: list[str] | None = None) -> list[Sequence]:
@@ -411,30 +386,17 @@ def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`."""
     import torch
 
-    from endo3r.model.checkpoint import load_checkpoint
-    from endo3r.model.config import load_model_config
-    from endo3r.model.endo3r import Endo3R
-    from endo3r.reconstruct import Reconstructor
+    from endo3r.reconstruct import Reconstructor, build_reconstructor, load_model
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = _parse(list(argv or []))
+    cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
     if cfg.protocol != "all":
         get_protocol(cfg.protocol)
     seqs = open_eval_dataset(cfg.dataset, cfg.root, cfg.sequences)
-    model = Endo3R(load_model_config(cfg.model))
-    if cfg.ckpt is not None:
-        logger.info(load_checkpoint(model, cfg.ckpt, trust=cfg.ckpt_trust).summary())
-    elif not cfg.random_init:
-        raise ValueError("endo3r.evaluation.evaluate: ckpt=<file> is required (or random_init=true model=tiny)")
-    else:
-        logger.warning(
-            "random_init=true: the %s model has random weights; the numbers test the plumbing only", cfg.model
-        )
+    model = load_model(cfg, "endo3r.evaluation.evaluate")
 
     def make(flow: str | None) -> Reconstructor:
-        return Reconstructor(
-            model, cfg.policy, cfg.policy_params, device=cfg.device, flow=flow, flow_params=cfg.flow_params
-        )
+        return build_reconstructor(model, cfg, flow=flow)
 
     t0 = time.perf_counter()
     report = evaluate_sequences(
