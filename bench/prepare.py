@@ -9,7 +9,7 @@ frame of this process (`time.process_time`, OpenCV on one thread), best of `--re
 `*_cpu_fps` = 1 / CPU seconds per frame on one core, and `rectify_sgbm_dis_cpu_fps_2cores` = twice that, what two
 free cores give with frame-level parallelism (OpenCV releases the GIL, so threads scale). `*_wall_fps` are the
 measured wall-clock rates (one thread; and `rectify_sgbm_dis_wall_fps_pool` with `--workers` threads, each with its
-own backend instances); `loadavg` is the 1-minute load when timing started. "before" = the settings of the first
+own backend instances and single-threaded BLAS / OpenCV kernels, as the stages run them); `loadavg` is the 1-minute load when timing started. "before" = the settings of the first
 version of the backends (SGBM right view at full resolution, DIS at pyramid level 0, flow quantised to 1/64 px),
 "after" = the current defaults, both timed in the same run with the same code otherwise.
 """
@@ -28,6 +28,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from endo3r.backends.h5io import FLOW_QUANTUM_PX, write_frames_h5
 from endo3r.backends.optical_flow import make_flow_backend
@@ -68,7 +69,8 @@ def pool_wall(make_fn, items, workers: int, repeats: int) -> tuple[float, float]
             local.fn = make_fn()  # OpenCV matchers keep state: one set per thread
         local.fn(it)
 
-    with ThreadPoolExecutor(workers) as ex:
+    # As stages._io.map_frames runs them: single-threaded BLAS / OpenCV kernels inside the pool.
+    with threadpool_limits(limits=1), ThreadPoolExecutor(workers) as ex:
         list(ex.map(run, items[:workers]))  # build per-thread backends outside the timed passes
         return best_time(lambda _: list(ex.map(run, items)), [None], repeats) if items else (0.0, 0.0)
 
@@ -203,6 +205,7 @@ def main(argv=None) -> dict:
                 res[f"{name}_pair_cpu_fps"] = 1 / cpu
     res["targets"] = {
         "rectify_sgbm_dis_fps>=25 (cpu, 2 cores)": res["rectify_sgbm_dis_fps"] >= 25,
+        "rectify_sgbm_dis_wall_fps_pool>=25": res["rectify_sgbm_dis_wall_fps_pool"] >= 25,
         "cache_bytes_depth_flow_mask<=200KB": res["cache_bytes_depth_flow_mask"] <= 200_000,
     }
     res = _round(res)

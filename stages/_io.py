@@ -38,6 +38,8 @@ def map_frames(fn, items, threads: int, make_state, desc: str):
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
+    import cv2
+    from threadpoolctl import threadpool_limits
     from tqdm import tqdm
 
     items = list(items)
@@ -45,11 +47,18 @@ def map_frames(fn, items, threads: int, make_state, desc: str):
         state = make_state()
         return [fn(state, it) for it in tqdm(items, desc=desc, unit="frame", leave=False)]
     local = threading.local()
+    # The pool is the parallelism: BLAS / OpenCV threads inside each call would oversubscribe the cores
+    # (bench/prepare.py, quiet 2-core machine: rectify+SGBM+DIS at 25.9 frames/s this way, 18-24 without).
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(1)
 
     def call(it):
         if not hasattr(local, "state"):
             local.state = make_state()
         return fn(local.state, it)
 
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        return list(tqdm(pool.map(call, items), total=len(items), desc=desc, unit="frame", leave=False))
+    try:
+        with threadpool_limits(limits=1), ThreadPoolExecutor(max_workers=threads) as pool:
+            return list(tqdm(pool.map(call, items), total=len(items), desc=desc, unit="frame", leave=False))
+    finally:
+        cv2.setNumThreads(previous)
