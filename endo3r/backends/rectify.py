@@ -230,9 +230,13 @@ class Rectifier:
         if K_raw is None:
             K_raw = scale_intrinsics(self._K_left_raw, self.size, grid)
         D = self._dist_left if dist_raw is None else np.asarray(dist_raw, dtype=np.float64).ravel()
-        mx, my = cv2.initUndistortRectifyMap(
-            np.asarray(K_raw, np.float64), D, self.R1, self.P1, self.size, cv2.CV_32FC1
-        )
+        K_raw = np.asarray(K_raw, np.float64)
+        key = (grid, K_raw.tobytes(), D.tobytes())
+        cache = self.__dict__.setdefault("_depth_maps", {})
+        if key not in cache:  # one map per depth grid: every frame of a sequence shares it
+            cache.clear()
+            cache[key] = cv2.initUndistortRectifyMap(K_raw, D, self.R1, self.P1, self.size, cv2.CV_32FC1)
+        mx, my = cache[key]
         xi = np.rint(mx).astype(np.int64)
         yi = np.rint(my).astype(np.int64)
         inside = (xi >= 0) & (xi < grid[0]) & (yi >= 0) & (yi < grid[1])
