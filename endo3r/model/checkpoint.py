@@ -69,7 +69,8 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
     """Read a checkpoint file into a flat state dict.
 
     Accepts `{'model': sd, ...}` (DUSt3R/MonST3R/Spann3R/Endo3R, Lightning-free training files), `{'state_dict': sd}`
-    (Lightning; a leading 'model.'/'net.' is kept as is), a plain state dict, and `.safetensors`.
+    (Lightning: the LightningModule's attribute prefix such as 'net.' is removed), a plain state dict, and
+    `.safetensors`.
 
     Returns:
         (state dict, the DUSt3R constructor string from `ckpt['args'].model` or None).
@@ -94,10 +95,19 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
             args = getattr(ckpt["args"], "model", None)
         ckpt = ckpt["model"]
     elif isinstance(ckpt, dict) and isinstance(ckpt.get("state_dict"), dict):
-        ckpt = ckpt["state_dict"]
+        ckpt = _strip_module_prefix(ckpt["state_dict"])
     if not isinstance(ckpt, dict) or not all(isinstance(v, torch.Tensor) for v in ckpt.values()):
         raise ValueError(f"{path}: expected a state dict (or a dict with 'model'/'state_dict'), got {type(ckpt)}")
     return dict(ckpt), args
+
+
+def _strip_module_prefix(sd: dict) -> dict:
+    """Drop the attribute name a wrapper module stored the network under (Lightning: `net.`), when every key has it."""
+    heads = {k.split(".", 1)[0] for k in sd}
+    if len(heads) == 1 and all("." in k for k in sd) and not heads & {"dust3r", "patch_embed"}:
+        (head,) = heads
+        return {k[len(head) + 1 :]: v for k, v in sd.items()}
+    return sd
 
 
 def _adapt_prefix(sd: dict[str, torch.Tensor], model_keys: set[str]) -> tuple[dict[str, torch.Tensor], str]:

@@ -167,3 +167,13 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
     # Validation ran on the held-out sequence (val_check_interval=2), logged per dataset.
     assert "val/synthetic/loss" in second.callback_metrics
     assert "val/synthetic/depth0_abs_rel" in second.callback_metrics
+    # The trained weights feed reconstruct / eval / demo: the one checkpoint loader reads Lightning's last.ckpt.
+    from endo3r.model.checkpoint import load_checkpoint
+    from endo3r.model.config import load_model_config
+    from endo3r.model.endo3r import Endo3R
+
+    net = Endo3R(load_model_config("tiny"))
+    report = load_checkpoint(net, last)
+    assert not report.missing and not report.unexpected and len(report.loaded) == len(net.state_dict())
+    state = torch.load(last, map_location="cpu", weights_only=True)["state_dict"]
+    assert all(torch.equal(v, state["net." + k]) for k, v in net.state_dict().items())
