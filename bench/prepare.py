@@ -9,7 +9,8 @@ frame of this process (`time.process_time`, OpenCV on one thread), best of `--re
 `*_cpu_fps` = 1 / CPU seconds per frame on one core, and `rectify_sgbm_dis_cpu_fps_2cores` = twice that, what two
 free cores give with frame-level parallelism (OpenCV releases the GIL, so threads scale). `*_wall_fps` are the
 measured wall-clock rates (one thread; and `rectify_sgbm_dis_wall_fps_pool` with `--workers` threads, each with its
-own backend instances and single-threaded BLAS / OpenCV kernels, as the stages run them); `loadavg` is the 1-minute load when timing started. "before" = the settings of the first
+own backend instances and single-threaded BLAS / OpenCV kernels, as the stages run them); `loadavg` is the
+1-minute load when timing started. "before" = the settings of the first
 version of the backends (SGBM right view at full resolution, DIS at pyramid level 0, flow quantised to 1/64 px),
 "after" = the current defaults, both timed in the same run with the same code otherwise.
 """
