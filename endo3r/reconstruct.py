@@ -282,8 +282,9 @@ class ReconstructorOptions:
     """Allow a full unpickle of the checkpoint (only for files you trust)."""
     random_init: bool = False
     """Run with random weights (demo / smoke test only)."""
-    model: str = "full"
-    """Model config name under configs/model/ or a YAML path."""
+    model: str | None = None
+    """Model config name under configs/model/ or a YAML path; null = the one a training checkpoint (last.ckpt)
+    records, else full."""
     policy: str = "endo3r"
     """Memory policy name: endo3r (the paper), endo3r_released, spann3r."""
     policy_params: dict = field(default_factory=dict)
@@ -299,11 +300,17 @@ class ReconstructorOptions:
 
 
 def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
-    """The network of `opts`: its config, and its checkpoint unless random weights were asked for."""
-    from endo3r.model.checkpoint import load_checkpoint
-    from endo3r.model.config import load_model_config
+    """The network of `opts`: its config, and its checkpoint unless random weights were asked for.
 
-    model = Endo3R(load_model_config(opts.model))
+    With `model` unset, a checkpoint written by `make train` brings its own config (its `hyper_parameters`), so
+    `ckpt=runs/<mix>/<exp>/checkpoints/last.ckpt` is all a trained run needs; otherwise the full model.
+    """
+    from endo3r.model.checkpoint import load_checkpoint, read_model_config
+    from endo3r.model.config import ModelConfig, load_model_config
+
+    recorded = read_model_config(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt and opts.model is None else None
+    cfg = ModelConfig(**recorded) if recorded is not None else load_model_config(opts.model or "full")
+    model = Endo3R(cfg)
     if opts.ckpt is not None:
         logger.info(load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust).summary())
     elif not opts.random_init:

@@ -101,6 +101,18 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
     return dict(ckpt), args
 
 
+def read_model_config(path: str | Path, trust: bool = False) -> dict | None:
+    """The model config a training checkpoint records (`hyper_parameters.model_cfg` of a `make train` last.ckpt),
+    or None for files that carry none (DUSt3R / Spann3R / Endo3R releases)."""
+    path = Path(path)
+    if path.suffix == ".safetensors" or not path.is_file():
+        return None
+    ckpt = _torch_load(path, trust)
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
+    return dict(cfg) if isinstance(cfg, dict) else None
+
+
 def _strip_module_prefix(sd: dict) -> dict:
     """Drop the attribute name a wrapper module stored the network under (Lightning: `net.`), when every key has it."""
     heads = {k.split(".", 1)[0] for k in sd}
