@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all lint format prepare-data status train eval reconstruct demo bench clean-cache
+.PHONY: help install test test-all lint format prepare-data status gc train eval reconstruct demo bench clean-cache
 
 help: ## list every target with one line each
 	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -38,6 +38,9 @@ prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resum
 
 status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale / missing
 	$(PY) -m pipeline status mix=$(MIX) $(ARGS)
+
+gc: $(STAMP) ## list cache folders of old keys no mix reaches; ARGS=--yes deletes them
+	$(PY) -m pipeline gc $(ARGS)
 
 train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (EXP=debug: tiny CPU run)
 	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)

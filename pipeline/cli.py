@@ -1,4 +1,4 @@
-"""Command line: `python -m pipeline prepare|status [key=value ...] [flags]`."""
+"""Command line: `python -m pipeline prepare|status|gc [key=value ...] [flags]`."""
 
 from __future__ import annotations
 
@@ -69,10 +69,29 @@ def resume_command(argv: list[str]) -> str:
     return shlex.join([exe, "-m", "pipeline", *kept])
 
 
+def _gc(config_dir: Path, overrides: list[str], yes: bool) -> int:
+    from pipeline.gc import delete, find_garbage
+
+    garbage = find_garbage(config_dir, overrides)
+    for reason in garbage.skipped:
+        print(f"kept (keys unknown): {reason}")
+    for folder in garbage.folders:
+        print(("deleting " if yes else "unreachable ") + str(folder))
+    size = garbage.bytes() / 1e9
+    if yes:
+        delete(garbage)
+        print(f"deleted {len(garbage.folders)} folder(s), {size:.2f} GB")
+    else:
+        print(f"{len(garbage.folders)} folder(s), {size:.2f} GB unreachable; rerun with --yes to delete them")
+    return 0
+
+
 def _parser(command: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command])
     p.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. mix=synthetic workers=2")
     p.add_argument("--config-dir", default="configs", help="folder holding prepare.yaml (default: configs)")
+    if command == "gc":
+        p.add_argument("--yes", action="store_true", help="delete what was found (without it: only list)")
     if command == "prepare":
         p.add_argument("--only", help="comma-separated stages to run (others are only read)")
         p.add_argument("--from", dest="from_", help="run this stage and everything downstream of it, recomputing them")
@@ -87,8 +106,9 @@ def _parser(command: str) -> argparse.ArgumentParser:
 COMMANDS = {
     "prepare": "Run every data-preparation stage the mix needs (cached, resumable).",
     "status": "Dataset x stage table: cached / partial k/n / stale / missing.",
+    "gc": "List (and with --yes delete) cache folders of old keys that no mix in configs/mixes reaches.",
 }
-USAGE = "usage: python -m pipeline {prepare,status} [key=value ...] [flags]   (-h after a command for its flags)"
+USAGE = "usage: python -m pipeline {prepare,status,gc} [key=value ...] [flags]   (-h after a command for its flags)"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         root.setLevel(logging.INFO)
     try:
         cfg = compose(Path(args.config_dir), args.overrides)
+        if args.command == "gc":
+            return _gc(Path(args.config_dir), args.overrides, args.yes)
         if args.command == "status":
             print(format_table(collect_status(cfg)))
             print(f"cache: {cfg.cache_root}")
