@@ -24,11 +24,6 @@ def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:
     return None if value is None else np.asarray(value, dtype=np.float64)
 
 
-def dataclass_kwargs(obj) -> dict:
-    """The fields of a (non-nested) params dataclass as keyword arguments of a backend constructor."""
-    return {k: getattr(obj, k) for k in obj.__dataclass_fields__}
-
-
 def map_frames(fn, items, threads: int, make_state, desc: str):
     """`[fn(state, item) for item in items]` over a thread pool, one `make_state()` (a backend) per thread.
 

@@ -12,7 +12,7 @@ Output per unit: `optical_flow.h5` with, for stride 1, `flow_fwd` / `flow_bwd` (
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,7 @@ import numpy as np
 from endo3r.backends.h5io import FLOW_QUANTUM_PX, write_frames_h5
 from endo3r.backends.optical_flow import DISParams, make_flow_backend
 from pipeline import StageSpec, UnitContext
-from stages._io import dataclass_kwargs, map_frames, upstream_h5
+from stages._io import map_frames, upstream_h5
 
 NAME = "optical_flow"
 
@@ -70,11 +70,9 @@ class Runtime:
 def build_backend(params: Params, runtime: Runtime):
     """The configured flow backend."""
     if params.backend == "dis":
-        return make_flow_backend("dis", **dataclass_kwargs(params.dis))
+        return make_flow_backend("dis", **asdict(params.dis))
     if params.backend == "raft":
-        return make_flow_backend(
-            "raft", **dataclass_kwargs(params.raft), device=runtime.device, batch_size=runtime.batch_size
-        )
+        return make_flow_backend("raft", **asdict(params.raft), device=runtime.device, batch_size=runtime.batch_size)
     raise ValueError(f"stages.optical_flow.params.backend must be 'dis' or 'raft', got {params.backend!r}")
 
 

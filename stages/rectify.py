@@ -12,6 +12,7 @@ attributes `K` (3x3 at the working size, when known), `baseline_mm`, `R1`, `kind
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import cv2
@@ -68,7 +69,8 @@ def run_unit(ctx: UnitContext) -> dict:
     dtypes = {"depth_gt": "float32", "T_wc": "float64", "timestamps": "float64"}
     # Frames stream into the file: a long video never has to fit in memory.
     with FramesH5Writer(ctx.out_dir / f"{NAME}.h5", dtypes=dtypes) as out:
-        for frame in tqdm(_chain(first, frames), total=len(seq), desc=f"rectify {seq.id}", unit="frame", leave=False):
+        frames = itertools.chain([first], frames)
+        for frame in tqdm(frames, total=len(seq), desc=f"rectify {seq.id}", unit="frame", leave=False):
             where = f"{seq.root} frame {frame.index}"
             if rect is not None:
                 if frame.image_right is None:
@@ -118,11 +120,6 @@ def rectified_T_wc(T_wc: np.ndarray, R1: np.ndarray) -> np.ndarray:
     M = np.eye(4)
     M[:3, :3] = np.asarray(R1).T
     return np.asarray(T_wc, np.float64) @ M
-
-
-def _chain(first, rest):
-    yield first
-    yield from rest
 
 
 SPEC = StageSpec(name=NAME, version=1, inputs=("raw",), Params=Params, run_unit=run_unit)

@@ -9,7 +9,7 @@ Output per unit: `stereo_depth.h5` with `depth_stereo` (T,H,W) float16 mm (0 = i
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +17,7 @@ import numpy as np
 from endo3r.backends.h5io import write_frames_h5
 from endo3r.backends.stereo_depth import SGBMParams, make_stereo_backend
 from pipeline import StageSpec, UnitContext
-from stages._io import dataclass_kwargs, map_frames, upstream_h5
+from stages._io import map_frames, upstream_h5
 
 NAME = "stereo_depth"
 
@@ -61,9 +61,9 @@ class Runtime:
 def build_backend(params: Params, runtime: Runtime):
     """The configured stereo backend."""
     if params.backend == "sgbm":
-        return make_stereo_backend("sgbm", **dataclass_kwargs(params.sgbm))
+        return make_stereo_backend("sgbm", **asdict(params.sgbm))
     if params.backend == "torchscript":
-        return make_stereo_backend("torchscript", **dataclass_kwargs(params.torchscript), device=runtime.device)
+        return make_stereo_backend("torchscript", **asdict(params.torchscript), device=runtime.device)
     raise ValueError(f"stages.stereo_depth.params.backend must be 'sgbm' or 'torchscript', got {params.backend!r}")
 
 

@@ -19,6 +19,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from pipeline.store import fsync_dir
+
 log = logging.getLogger(__name__)
 
 __all__ = ["write_frames_h5", "FramesH5", "FramesH5Writer", "FLOW_QUANTUM_PX"]
@@ -29,17 +31,6 @@ FLOW_QUANTUM_PX = 1 / 32
 """Recommended `quantum` of stored flow, px. Rounding to 1/32 px adds at most 0.016 px (RMS 0.009) to DIS's
 0.4-0.7 px EPE and RAFT's ~0.5 px; measured at 320x256 (bench/prepare.py, gzip 4): fwd + bwd flow with masks take
 ~120 KB per frame against ~156 KB at 1/64 px, which brings depth + flow + masks under the 200 KB target."""
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class FramesH5Writer:
@@ -151,7 +142,7 @@ class FramesH5Writer:
                 with open(self._tmp, "rb+") as fh:
                     os.fsync(fh.fileno())
                 os.replace(self._tmp, self.path)
-                _fsync_dir(self.path.parent)
+                fsync_dir(self.path.parent)
         finally:
             self._file = None
             if self._tmp.exists():

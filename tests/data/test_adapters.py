@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from _clips import H, T, W, psnr
 from omegaconf import OmegaConf
 
 from endo3r.data import ADAPTERS, open_dataset
@@ -18,31 +19,14 @@ from endo3r.data._common import parse_options, quat_to_rotation, rotation_to_qua
 from endo3r.data._video import iter_video
 from endo3r.data.layouts import C3VD_DEPTH_SCALE_MM, write_layout
 from endo3r.data.schema import DataError
-from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
+from endo3r.data.synthetic import save_npz
 
-H, W, T = 96, 128, 5
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "datasets"
 
 
 def read_all(seqs) -> int:
     """Read every frame of every sequence (a bad sequence is listed, and fails when it is read)."""
     return sum(1 for s in seqs for _ in s.frames())
-
-
-@pytest.fixture(scope="module")
-def clip():
-    return generate(SyntheticConfig(num_frames=T, width=W, height=H, texture_face_px=64, vessel_trees=8, seed=1))
-
-
-@pytest.fixture(scope="module")
-def clip_rect():
-    cfg = SyntheticConfig(num_frames=T, width=W, height=H, texture_face_px=64, vessel_trees=8, seed=2, rig="rectified")
-    return generate(cfg)
-
-
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
-    return float(10 * np.log10(255.0**2 / max(mse, 1e-12)))
 
 
 def assert_pose_close(T_est: np.ndarray, T_gt: np.ndarray) -> None:
