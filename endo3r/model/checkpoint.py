@@ -52,9 +52,12 @@ class LoadReport:
 
 
 def _torch_load(path: Path, trust: bool):
+    # Memory-mapped: the tensors stay in the file's pages until copied into a model, so the full 2 GB checkpoint
+    # is never duplicated in RAM, and the second and third look at one file (config, shapes, weights) cost only
+    # the unpickling. Files from before torch's zip format cannot be mapped and are read whole.
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
-            return torch.load(path, map_location="cpu", weights_only=True)
+            return _load_mapped(path, weights_only=True)
     except pickle.UnpicklingError as err:
         if not trust:
             raise ValueError(
@@ -62,7 +65,16 @@ def _torch_load(path: Path, trust: bool):
                 "(CLI: ckpt_trust=true) only if you trust the file's origin"
             ) from err
         logger.warning("%s: loading with weights_only=False (trust=True)", path)
-        return torch.load(path, map_location="cpu", weights_only=False)
+        return _load_mapped(path, weights_only=False)
+
+
+def _load_mapped(path: Path, weights_only: bool):
+    try:
+        return torch.load(path, map_location="cpu", weights_only=weights_only, mmap=True)
+    except RuntimeError as err:
+        if "mmap" not in str(err) and "zipfile" not in str(err):
+            raise
+        return torch.load(path, map_location="cpu", weights_only=weights_only)
 
 
 def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, torch.Tensor], str | None]:

@@ -35,6 +35,21 @@ def test_spann3r_layout_loads_everything(tmp_path):
     _assert_same(dst.state_dict(), src.state_dict(), src.state_dict())
 
 
+def test_legacy_pickle_format_is_read_whole_and_loaded_weights_do_not_stay_mapped(tmp_path):
+    # Zip-format files are memory-mapped; files from before torch 1.6's zip format cannot be and are read whole.
+    src, dst = _model(0), _model(1)
+    path = tmp_path / "legacy.pth"
+    torch.save({"model": src.state_dict()}, path, _use_new_zipfile_serialization=False)
+    assert load_checkpoint(dst, path).missing == []
+    _assert_same(dst.state_dict(), src.state_dict(), src.state_dict())
+    mapped = tmp_path / "zip.pth"
+    torch.save({"model": src.state_dict()}, mapped)
+    fresh = _model(2)
+    load_checkpoint(fresh, mapped)
+    mapped.unlink()  # the model owns copies: deleting the file must not touch its weights
+    _assert_same(fresh.state_dict(), src.state_dict(), src.state_dict())
+
+
 def test_dust3r_layout_with_namespace_initialises_backbone_and_value_patch_embed(tmp_path):
     src, dst = _model(0), _model(1)
     path = tmp_path / "DUSt3R_tiny_dpt.pth"
