@@ -14,9 +14,7 @@ Reports the median time per frame and the error of the recovered camera centre /
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -25,6 +23,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
+
 from endo3r.geometry.camera import depth_to_pts3d_cam, transform_points  # noqa: E402
 from endo3r.model.cameras import pose_from_pointmap  # noqa: E402
 
@@ -112,18 +112,9 @@ def main(argv=None) -> dict:
         "noise_mm": a.noise_mm,
         "outliers": a.outliers,
         "threads": a.threads,
-        "loadavg_1min": os.getloadavg()[0],  # CPU times are only comparable on a quiet machine
-        "gpu": torch.cuda.get_device_name() if torch.device(a.device).type == "cuda" else None,
-        "torch": torch.__version__,
         "results": results,
     }
-    print(json.dumps(record))
-    out = Path(a.out or RESULTS / f"cameras_{a.device.replace(':', '')}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, out)
-    print(f"wrote {out}", file=sys.stderr)
+    write_result(record, a.out or f"cameras_{a.device.replace(':', '')}.json", device=a.device)
     return record
 
 

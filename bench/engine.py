@@ -5,7 +5,6 @@ Prints one JSON line and writes it to bench/results/engine.json. Targets: cached
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import sys
@@ -15,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 from pipeline import Registry, RunOptions, StageSpec, UnitContext, compose, prepare  # noqa: E402
 from pipeline.keys import fingerprint_source, scan_files  # noqa: E402
@@ -118,10 +119,7 @@ def main() -> dict:
         "fingerprint_warm_s": round(fp_warm_s, 3),
         "targets_met": (t2 - t0) < 1.0 and fp_s < 1.0,
     }
-    out = Path(__file__).resolve().parent / "results" / "engine.json"
-    out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps(result) + "\n")
-    print(json.dumps(result))
+    write_result(result, "engine.json", compact=True)
     return result
 
 

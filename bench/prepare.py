@@ -18,7 +18,6 @@ version of the backends (SGBM right view at full resolution, DIS at pyramid leve
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import tempfile
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 from threadpoolctl import threadpool_limits
 
 from endo3r.backends.h5io import FLOW_QUANTUM_PX, write_frames_h5
@@ -210,10 +210,7 @@ def main(argv=None) -> dict:
         "cache_bytes_depth_flow_mask<=200KB": res["cache_bytes_depth_flow_mask"] <= 200_000,
     }
     res = _round(res)
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2) + "\n")
-    print(json.dumps(res))
+    write_result(res, a.out)
     return res
 
 

@@ -7,12 +7,13 @@ costs under 5% of the first run). Also written to bench/results/prepare_cache.js
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -57,10 +58,7 @@ def main() -> dict:
         "cached_rerun_s": round(second, 3),
         "ratio": round(second / first, 4),
     }
-    out = REPO / "bench" / "results" / "prepare_cache.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result) + "\n")
-    print(json.dumps(result))
+    write_result(result, "prepare_cache.json", compact=True)
     return result
 
 

@@ -12,16 +12,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
-from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 from tqdm import tqdm  # noqa: E402
 
 from endo3r.backends.optical_flow import make_flow_backend  # noqa: E402
@@ -139,10 +138,7 @@ def main() -> dict:
         "settings": rows,
         "sgbm_candidates": candidates,
     }
-    out = Path(__file__).resolve().parent / "results" / "realism.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result))
+    write_result(result, "realism.json")
     return result
 
 

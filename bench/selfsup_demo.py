@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import torch
+from _results import environment  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -264,8 +265,12 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _write(out: str, results: dict) -> None:
+    # Rewritten after every run (a long experiment keeps what it measured if stopped), so not `write_result`.
+    results.setdefault("environment", environment())
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    Path(out).write_text(json.dumps(results, indent=2))
+    tmp = Path(out).with_name(Path(out).name + ".tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(out)
 
 
 if __name__ == "__main__":

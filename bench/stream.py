@@ -39,6 +39,8 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
+
 from endo3r.model import Endo3R, ModelConfig  # noqa: E402
 from endo3r.reconstruct import Reconstructor  # noqa: E402
 
@@ -319,19 +321,12 @@ def main(argv=None) -> dict:
         "bench": "stream",
         "config": a.config,
         "device": a.device,
-        "gpu": torch.cuda.get_device_name() if torch.device(a.device).type == "cuda" else None,
-        "torch": torch.__version__,
         "threads": a.threads,
         "bf16": a.bf16,
         "batch": 1,
         "results": results,
     }
-    print(json.dumps(record))
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, out)
+    write_result(record, a.out, device=a.device)
     return record
 
 

@@ -6,10 +6,8 @@ Prints one JSON line and writes bench/results/synthetic.json. Run: `python bench
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
-from pathlib import Path
 
 # One core, as the target says: BLAS pools must be sized before numpy loads.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -17,6 +15,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import cv2  # noqa: E402
 import torch  # noqa: E402
+from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 from endo3r.data.synthetic import SyntheticConfig, iter_frames  # noqa: E402
 
@@ -49,10 +48,7 @@ def main() -> dict:
         "fps_wall_incl_setup": round(n / (wall2 - wall0), 2),
         "target_fps": 8.0,
     }
-    out = Path(__file__).resolve().parent / "results" / "synthetic.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result))
+    write_result(result, "synthetic.json")
     return result
 
 
