@@ -12,6 +12,7 @@ cameras that are functions of the predicted pointmaps, so here:
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import torch
 
@@ -20,7 +21,34 @@ from endo3r.geometry.pose_gn import fit_T_cw
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["estimate_K", "fit_T_cw"]
+__all__ = ["CameraFit", "estimate_K", "fit_T_cw"]
+
+
+@dataclass
+class CameraFit:
+    """How a loss term fits each frame's camera to the predicted pointmap (unrolled Gauss-Newton, `fit_T_cw`)."""
+
+    iters: int = 12
+    """Gauss-Newton steps of each frame's fit."""
+    plain_iters: int = 3
+    """Leading unweighted steps before the robust (Geman-McClure) reweighting."""
+    robust_px: float = 0.5
+    """Smallest Geman-McClure scale, pixels (it grows to the residuals' MAD scale)."""
+    stride: int = 2
+    """Fit on every n-th pixel in each direction: 6 unknowns need few points, and the unrolled fit's memory grows
+    with the point count (the loss itself uses every pixel)."""
+
+    def __post_init__(self) -> None:
+        if self.iters < 1 or not 0 <= self.plain_iters <= self.iters or self.stride < 1 or not self.robust_px > 0:
+            raise ValueError(
+                f"CameraFit: expected iters >= 1, 0 <= plain_iters <= iters, stride >= 1, robust_px > 0; got {self}"
+            )
+
+    def __call__(self, X: torch.Tensor, uv: torch.Tensor, w: torch.Tensor, K: torch.Tensor, T_init=None):
+        """`fit_T_cw(X, uv, w, K, T_init)` with this fit's settings: (b, P, 3), (b, P, 2), (b, P), (b, 3, 3)."""
+        return fit_T_cw(
+            X, uv, w, K, T_init=T_init, n_iters=self.iters, n_plain=self.plain_iters, robust_px=self.robust_px
+        )
 
 
 def estimate_K(pts3d_frame0: torch.Tensor, min_focal: float = 0.1, max_focal: float = 10.0) -> torch.Tensor:

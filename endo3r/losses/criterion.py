@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import torch
 
+from endo3r.losses.camera_fit import CameraFit
 from endo3r.losses.masking import graph_zero, sample_mask
 from endo3r.losses.terms import conf_loss, depth_loss, flow_loss, gt_pointmaps
 
@@ -39,26 +41,27 @@ class LossOptions:
     then), since the estimate's fixed principal point (W/2, H/2) makes even the exact pointmaps of an off-centre
     camera cost (0.64 px of L_Dflow at GT against 0.045 px with the calibration, tests/losses/test_losses_learn.py),
     so L_Dflow would pull against L_conf's GT geometry."""
-    flow_pose_iters: int = 12
-    """L_Dflow: Gauss-Newton steps of each frame's camera fit."""
-    flow_pose_plain_iters: int = 3
-    """L_Dflow: leading unweighted Gauss-Newton steps before robust reweighting."""
-    flow_robust_px: float = 0.5
-    """L_Dflow: smallest Geman-McClure scale of the camera fit, pixels (grows to the MAD scale)."""
-    flow_pose_stride: int = 2
-    """L_Dflow: fit each camera on every n-th pixel per direction (memory of the unrolled fit)."""
+    flow_camera: CameraFit = field(default_factory=CameraFit)
+    """L_Dflow: how each frame's camera is fitted (`loss.options.flow_camera.iters=...`)."""
     depth_grad_weight: float = 1.0
     """L_dep: weight of the gradient-matching term."""
     depth_scales: int = 4
     """L_dep: number of gradient-matching scales."""
-    depth_pose_iters: int = 12
-    """L_dep: Gauss-Newton steps of each frame's camera fit (frames t > 0)."""
-    depth_pose_plain_iters: int = 3
-    """L_dep: leading unweighted Gauss-Newton steps."""
-    depth_robust_px: float = 0.5
-    """L_dep: smallest Geman-McClure scale of the camera fit, pixels (grows to the MAD scale)."""
-    depth_pose_stride: int = 2
-    """L_dep: fit each camera on every n-th pixel per direction."""
+    depth_camera: CameraFit = field(default_factory=CameraFit)
+    """L_dep: how each frame's camera (t > 0) is fitted."""
+
+
+def _camera_fit(name: str, value) -> CameraFit:
+    """A `CameraFit` from a config mapping (`loss.options.flow_camera.iters=6`), checking its keys."""
+    if value is None or isinstance(value, CameraFit):
+        return value if value is not None else CameraFit()
+    if not isinstance(value, Mapping):
+        raise ValueError(f"loss option {name!r}: expected a mapping of CameraFit fields, got {value!r}")
+    valid = [f.name for f in dataclasses.fields(CameraFit)]
+    bad = sorted(set(value) - set(valid))
+    if bad:
+        raise ValueError(f"unknown key(s) {bad} in loss option {name!r}; valid keys: {valid}")
+    return CameraFit(**value)
 
 
 def _need(batch: dict, key: str) -> torch.Tensor:
@@ -89,6 +92,8 @@ class Criterion:
         bad = sorted(set(options) - set(valid))
         if bad:
             raise ValueError(f"unknown loss option(s) {bad}; valid options: {valid}")
+        for name in ("flow_camera", "depth_camera"):
+            options[name] = _camera_fit(name, options.get(name))
         self.options = LossOptions(**options)
 
     @property
@@ -147,10 +152,7 @@ class Criterion:
                     _need(batch, "flow_fwd").to(pts.device),
                     _need(batch, "flow_valid").to(pts.device),
                     m,
-                    pose_iters=o.flow_pose_iters,
-                    pose_plain_iters=o.flow_pose_plain_iters,
-                    robust_px=o.flow_robust_px,
-                    pose_stride=o.flow_pose_stride,
+                    camera=o.flow_camera,
                     K=K,
                 )
             else:
@@ -161,10 +163,7 @@ class Criterion:
                     m,
                     grad_weight=o.depth_grad_weight,
                     scales=o.depth_scales,
-                    pose_iters=o.depth_pose_iters,
-                    pose_plain_iters=o.depth_pose_plain_iters,
-                    robust_px=o.depth_robust_px,
-                    pose_stride=o.depth_pose_stride,
+                    camera=o.depth_camera,
                     K=K,
                 )
             total = total + float(self.weights[term]) * value

@@ -50,7 +50,7 @@ import torch.nn.functional as F
 
 from endo3r.geometry import depth_from_pointmap, depth_to_pts3d_cam, fit_scale_shift, invert_T, pixel_grid, project
 from endo3r.geometry import transform_points as _transform
-from endo3r.losses.camera_fit import estimate_K, fit_T_cw
+from endo3r.losses.camera_fit import CameraFit, estimate_K
 from endo3r.losses.masking import graph_zero, masked_mean
 
 logger = logging.getLogger(__name__)
@@ -205,10 +205,7 @@ def flow_loss(
     flow: torch.Tensor,
     flow_valid: torch.Tensor,
     sup: torch.Tensor,
-    pose_iters: int = 12,
-    pose_plain_iters: int = 3,
-    robust_px: float = 0.5,
-    pose_stride: int = 2,
+    camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_Dflow: L1 between the induced flow (pose-induced motion + scene flow) and the pseudo-GT flow.
@@ -218,11 +215,7 @@ def flow_loss(
         flow: (B, T-1, 2, H, W) forward optical flow i -> i+1 in pixels (batch['flow_fwd']).
         flow_valid: (B, T-1, H, W) bool.
         sup: (B,) bool, samples with flow supervision.
-        pose_iters: Gauss-Newton steps of each frame's camera fit.
-        pose_plain_iters: leading unweighted steps of that fit.
-        robust_px: smallest Geman-McClure scale (pixels) of the camera fit.
-        pose_stride: the camera is fitted on every pose_stride-th pixel in each direction (6 unknowns need few
-            points; the unrolled fit's memory grows with the point count), the loss uses all pixels.
+        camera: how each frame's camera is fitted to the pointmap (default `CameraFit()`).
         K: optional (B, 3, 3) calibration at (H, W) (batch['K']); samples without a valid one (e.g. all zeros)
             use the pointmap estimate.
 
@@ -230,6 +223,7 @@ def flow_loss(
         loss () in pixels and details {"flow", "flow/n", "flow/rigid" (L1 of the pose-induced flow alone, a
         measure of how much non-rigid motion the scene flow explains), "flow/scene_flow" (mean ||S||)}.
     """
+    camera = camera if camera is not None else CameraFit()
     B, T, H, W = _check_pts(pts)
     _check_shape("flow_fwd", flow, (B, T - 1, 2, H, W))
     _check_shape("flow_valid", flow_valid, (B, T - 1, H, W))
@@ -257,16 +251,13 @@ def flow_loss(
         m = m & (target[..., 0] >= 0) & (target[..., 0] <= W - 1) & (target[..., 1] >= 0) & (target[..., 1] <= H - 1)
         X_i, X_j = p_all[:, i], p_all[:, i + 1]
         S = _sample_bilinear(X_j, target) - X_i
-        k = pose_stride
-        T_j = fit_T_cw(
+        k = camera.stride
+        T_j = camera(
             X_i[:, ::k, ::k].reshape(b, -1, 3),
             target[:, ::k, ::k].reshape(b, -1, 2),
             m[:, ::k, ::k].reshape(b, -1).to(pts.dtype),
             K,
             T_init=T_prev,
-            n_iters=pose_iters,
-            n_plain=pose_plain_iters,
-            robust_px=robust_px,
         )
         T_prev = T_j
         moved = _transform(T_j, X_i + S)
@@ -323,46 +314,28 @@ def gradient_matching(residual: torch.Tensor, mask: torch.Tensor, scales: int = 
     return total
 
 
-def predicted_depth(
-    pts: torch.Tensor,
-    pose_iters: int = 12,
-    pose_plain_iters: int = 3,
-    robust_px: float = 0.5,
-    pose_stride: int = 2,
-    K: torch.Tensor | None = None,
-) -> torch.Tensor:
+def predicted_depth(pts: torch.Tensor, camera: CameraFit | None = None, K: torch.Tensor | None = None) -> torch.Tensor:
     """z-depth of each frame's pointmap in its own estimated camera, differentiable.
 
     Args:
         pts: (B, T, H, W, 3) predicted pointmaps in frame-0 coordinates (finite).
-        pose_iters: Gauss-Newton steps of each frame's camera fit (frames t > 0).
-        pose_plain_iters: leading unweighted steps of that fit.
-        robust_px: smallest Geman-McClure scale (pixels) of the fit.
-        pose_stride: the camera is fitted on every pose_stride-th pixel in each direction.
+        camera: how each frame's camera (t > 0) is fitted (default `CameraFit()`).
         K: optional (B, 3, 3) calibration at (H, W); samples without a valid one use the pointmap estimate.
 
     Returns:
         (B, T, H, W) depth; frame 0 is z of its pointmap.
     """
+    camera = camera if camera is not None else CameraFit()
     B, T, H, W = _check_pts(pts)
     K = _intrinsics(pts[:, 0], K)
-    k = pose_stride
+    k = camera.stride
     uv = pixel_grid(H, W, device=pts.device, dtype=pts.dtype)[::k, ::k].reshape(1, -1, 2)
     uv = uv.expand(B, uv.shape[1], 2)
     ones = pts.new_ones(B, uv.shape[1])
     depths = [pts[:, 0, ..., 2]]
     T_prev = None
     for t in range(1, T):
-        T_cw = fit_T_cw(
-            pts[:, t, ::k, ::k].reshape(B, -1, 3),
-            uv,
-            ones,
-            K,
-            T_init=T_prev,
-            n_iters=pose_iters,
-            n_plain=pose_plain_iters,
-            robust_px=robust_px,
-        )
+        T_cw = camera(pts[:, t, ::k, ::k].reshape(B, -1, 3), uv, ones, K, T_init=T_prev)
         T_prev = T_cw
         depths.append(depth_from_pointmap(pts[:, t], T_cw))
     return torch.stack(depths, 1)
@@ -375,10 +348,7 @@ def depth_loss(
     sup: torch.Tensor,
     grad_weight: float = 1.0,
     scales: int = 4,
-    pose_iters: int = 12,
-    pose_plain_iters: int = 3,
-    robust_px: float = 0.5,
-    pose_stride: int = 2,
+    camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_dep: scale-and-shift-aligned inverse-depth MSE plus multi-scale gradient matching.
@@ -390,10 +360,7 @@ def depth_loss(
         sup: (B,) bool, samples with depth supervision.
         grad_weight: weight of the gradient-matching term (the paper adds it with weight 1).
         scales: gradient-matching scales.
-        pose_iters: Gauss-Newton steps of the per-frame camera fit.
-        pose_plain_iters: leading unweighted steps of that fit.
-        robust_px: smallest Geman-McClure scale (pixels) of the fit.
-        pose_stride: the camera is fitted on every pose_stride-th pixel in each direction.
+        camera: how each frame's camera (t > 0) is fitted (default `CameraFit()`).
         K: optional (B, 3, 3) calibration at (H, W) (batch['K']); samples without a valid one use the estimate.
 
     Returns:
@@ -411,7 +378,7 @@ def depth_loss(
     p, lab = pts[idx], label[idx].to(pts.dtype)
     finite = torch.isfinite(p).all(-1)
     p = torch.where(finite[..., None], p, torch.zeros_like(p))
-    z = predicted_depth(p, pose_iters, pose_plain_iters, robust_px, pose_stride, None if K is None else K[idx])
+    z = predicted_depth(p, camera, None if K is None else K[idx])
     v = label_valid[idx].bool() & torch.isfinite(lab) & finite & (z > _z_floor(p))
     inv = 1.0 / torch.where(v, z, torch.ones_like(z))
     lab = torch.where(v, lab, torch.zeros_like(lab))

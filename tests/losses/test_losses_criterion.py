@@ -5,7 +5,7 @@ import pytest
 import torch
 from _loss_scene import H, W, default_cameras, make_scene
 
-from endo3r.losses import DEFAULT_WEIGHTS, Criterion, conf_loss, depth_loss, flow_loss, gt_pointmaps
+from endo3r.losses import DEFAULT_WEIGHTS, CameraFit, Criterion, conf_loss, depth_loss, flow_loss, gt_pointmaps
 
 
 def _batch(scene: dict, B: int, sup: dict) -> dict:
@@ -101,6 +101,28 @@ def test_bad_configuration_and_batch_are_clear_errors(scene):
     del batch["flow_valid"]
     with pytest.raises(ValueError, match="flow_valid"):
         Criterion()(_pred(scene, 1), batch)
+
+
+def test_camera_fit_options_reach_each_term_from_a_config_mapping(scene):
+    pred = _pred(scene, 1)
+    batch = _batch(scene, 1, {"conf": [False], "flow": [True], "depth": [True], "metric": [False]})
+    few = {"iters": 1, "plain_iters": 1}
+    crit = Criterion(flow_camera=few, depth_camera={"stride": 4})
+    assert crit.options.flow_camera == CameraFit(iters=1, plain_iters=1) and crit.options.depth_camera.stride == 4
+    _, d = crit(pred, batch)
+    pts, sup = pred["pts3d_world"], torch.tensor([True])
+    lf, _ = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, camera=CameraFit(**few), K=batch["K"])
+    ld, _ = depth_loss(
+        pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], sup, camera=CameraFit(stride=4), K=batch["K"]
+    )
+    assert d["flow"] == pytest.approx(lf.item(), rel=1e-6) and d["depth"] == pytest.approx(ld.item(), rel=1e-6)
+    # one Gauss-Newton step from the identity is not the converged camera: the option really changed the fit
+    default, _ = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, K=batch["K"])
+    assert lf.item() != pytest.approx(default.item(), rel=1e-4)
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['iter'\] in loss option 'flow_camera'; valid keys"):
+        Criterion(flow_camera={"iter": 3})
+    with pytest.raises(ValueError, match="plain_iters <= iters"):
+        Criterion(depth_camera={"iters": 2, "plain_iters": 3})
 
 
 def test_alpha_is_settable():

@@ -5,7 +5,7 @@ import pytest
 import torch
 from _loss_scene import default_cameras, make_scene
 
-from endo3r.losses import estimate_K, fit_T_cw, flow_loss
+from endo3r.losses import CameraFit, estimate_K, fit_T_cw, flow_loss
 
 SUP = torch.ones(1, dtype=torch.bool)
 
@@ -74,7 +74,7 @@ def test_gradients_finite_and_match_finite_differences():
     pts = (s["pts"] + 0.3 * torch.randn_like(s["pts"])).requires_grad_(True)
 
     def f(p):
-        return flow_loss(p, s["flow"], s["flow_valid"], SUP, pose_iters=6, pose_plain_iters=6)[0]
+        return flow_loss(p, s["flow"], s["flow_valid"], SUP, camera=CameraFit(iters=6, plain_iters=6))[0]
 
     loss = f(pts)
     (grad,) = torch.autograd.grad(loss, pts)
