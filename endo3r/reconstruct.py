@@ -3,7 +3,8 @@
 API: `Reconstructor(model, policy).step(image)` frame by frame, `run(source)` over a video or folder, `save(...)`.
 CLI: ``python -m endo3r.reconstruct input=clip.mp4 ckpt=endo3r.pth out=outputs/clip [model=full policy=spann3r]``
 writes depth maps (npy + png16), a TUM trajectory, K, a fused PLY point cloud and meta.json, frame by frame (a
-live source, `input=0` or `input=rtsp://...`, runs until it ends or max_frames, in bounded memory).
+live source, `input=0` or `input=rtsp://...`, runs until it ends or max_frames, in bounded memory), plus the input
+frames (images/); `export=[colmap,nerfstudio]` then writes a COLMAP model / transforms.json (`endo3r.export.scene`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import torch
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_resize
 from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import write_ply
@@ -47,9 +49,9 @@ class FrameResult:
     pts3d_world: np.ndarray
     """(H, W, 3) float32 pointmap in frame-0 camera coordinates (model units; mm for a metric model)."""
     conf: np.ndarray
-    """(H, W) float32 confidence (> 1)."""
+    """(H, W) float32 confidence (> 1; 0 outside the field of view `fov`)."""
     depth: np.ndarray
-    """(H, W) float32 z-depth in the frame's camera."""
+    """(H, W) float32 z-depth in the frame's camera (NaN outside the field of view `fov`)."""
     K: np.ndarray
     """(3, 3) float64 intrinsics (focal from frame 0, principal point at the centre)."""
     T_wc: np.ndarray
@@ -58,6 +60,25 @@ class FrameResult:
     """(H, W, 3) uint8 RGB input as the model saw it."""
     pose_ok: bool = True
     """False when PnP failed and `T_wc` was carried over from the previous frame (identity for frame 0)."""
+    fov: np.ndarray | None = None
+    """(H, W) bool field-of-view mask as it stood when this frame arrived (True = the scope sees the scene there);
+    None when the Reconstructor runs with fov=False."""
+
+
+def _mask_outside(fov: np.ndarray | None, conf: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """conf 0 and depth NaN outside the field of view (new arrays; the inputs may be shared with the memory)."""
+    if fov is None or fov.all():
+        return conf, depth
+    return np.where(fov, conf, np.float32(0.0)), np.where(fov, depth, np.float32(np.nan))
+
+
+def _fov_params(params: dict | None) -> FovParams:
+    """`FovParams` from a plain dict (the `fov_params` option), naming a misspelt key and the valid ones."""
+    valid = [f.name for f in dataclasses.fields(FovParams)]
+    unknown = sorted(set(params or {}) - set(valid))
+    if unknown:
+        raise ValueError(f"fov_params: unknown key(s) {unknown}; valid keys are {valid}")
+    return FovParams(**dict(params or {}))
 
 
 def fit_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
@@ -139,6 +160,7 @@ class _Finished:
     observe: object  # the policy's check result for `apply_observe` (None without a job)
     cameras_s: float  # worker seconds in the cameras
     observe_s: float  # worker seconds in the policy's check
+    fov: np.ndarray | None = None  # (H, W) bool field of view captured with the frame (None with fov=False)
 
 
 class Reconstructor:
@@ -179,6 +201,8 @@ class Reconstructor:
         amp_dtype: torch.dtype | None = None,
         compile: str | None = None,
         pipeline: bool = False,
+        fov: bool = True,
+        fov_params: dict | None = None,
     ):
         """
         Args:
@@ -200,13 +224,19 @@ class Reconstructor:
                 compilation.
             pipeline: run the cameras and the policy's check on a worker thread, overlapping the next network step
                 (see the class docstring: results two frames behind, the memory check one frame later).
+            fov: track the endoscope's field of view (`endo3r.backends.fov.FovEstimator`, fed every fitted frame)
+                and keep the pixels outside it (the black surround of the scope's image circle) out of the focal
+                estimate, the PnP / Gauss-Newton camera fit, the depth (NaN) and the confidence (0, so no point
+                cloud); each frame uses the mask as it stood when that frame arrived. False: every pixel counts.
+            fov_params: `endo3r.backends.fov.FovParams` fields (dark_dn, blur_px, margin_px, ...).
 
         Attributes:
             timings: seconds spent in the last `step` / `flush`: 'network' (encode, memory read, decode, heads,
                 memory write), 'cameras' (focal, PnP, depth) and 'memory_observe' (the policy's check, including
                 its optical flow). On CUDA each phase ends with a synchronize, so the split is exact. Pipelined,
                 'cameras' and 'memory_observe' are the worker's seconds for the returned frame (they overlapped the
-                network step), and 'pipeline_wait' is how long the calling thread waited for the worker.
+                network step), and 'pipeline_wait' is how long the calling thread waited for the worker. With
+                fov=True, 'fov' is the field-of-view update of the fed frame.
         """
         self.model = model.eval().to(device)
         if compile is not None:
@@ -223,6 +253,8 @@ class Reconstructor:
         self.size_hw = tuple(model.cfg.img_size)
         self.amp_dtype = amp_dtype
         self.timings: dict[str, float] = {}
+        self.fov = bool(fov)
+        self.fov_params = _fov_params(fov_params)
         self.pipeline = bool(pipeline)
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="endo3r-cameras") if self.pipeline else None
         self._pending: Future | None = None
@@ -252,6 +284,8 @@ class Reconstructor:
         self.K: torch.Tensor | None = None
         self._last_T_wc = torch.eye(4, dtype=torch.float64)[None]
         self._images: dict[int, np.ndarray] = {}
+        self._fov_est = FovEstimator(self.fov_params) if self.fov else None
+        self._fov_masks: dict[int, np.ndarray] = {}  # per stream index, captured when the frame arrived
 
     def close(self) -> None:
         """Stop the pipeline's worker thread, discarding its in-flight frame (the memory is kept, for inspection);
@@ -263,15 +297,25 @@ class Reconstructor:
         if self._worker is not None:
             self._worker.shutdown(wait=True)
 
-    def _cameras(self, index: int, pts3d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
-        """Focal (frame 0), `T_wc` by PnP and depth of one frame: T_wc (1, 4, 4), depth (1, H, W), pose_ok."""
+    def _cameras(
+        self, index: int, pts3d: torch.Tensor, fov: np.ndarray | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """Focal (frame 0), `T_wc` by PnP and depth of one frame: T_wc (1, 4, 4), depth (1, H, W), pose_ok.
+
+        Only pixels inside `fov` ((H, W) bool, None = all) constrain K and T_wc; the depth covers every pixel.
+        """
+        fit = pts3d
+        if fov is not None and not fov.all():
+            # NaN is what the Weiszfeld focal, both RANSAC PnP backends and Gauss-Newton already skip
+            inside = torch.from_numpy(fov).to(pts3d.device)[None, :, :, None]
+            fit = torch.where(inside, pts3d, torch.full_like(pts3d, float("nan")))
         if self.K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
-            self.K = intrinsics_from_pointmap(pts3d.float())
+            self.K = intrinsics_from_pointmap(fit.float())
         pose_ok = True
         try:
             # Streams move smoothly: the previous camera is the Gauss-Newton backend's start (RANSAC ignores it).
             warm = {"T_wc_init": self._last_T_wc} if self.pnp.get("backend") == "gauss_newton" else {}
-            T_wc = pose_from_pointmap(pts3d.float(), self.K, **self.pnp, **warm)
+            T_wc = pose_from_pointmap(fit.float(), self.K, **self.pnp, **warm)
         except ValueError as err:
             # A live stream must not stop on one bad frame; the flag lets evaluation count these.
             logger.warning("frame %d: %s; keeping the previous camera", index, err)
@@ -281,7 +325,8 @@ class Reconstructor:
 
     def _finish(self, index: int, pts3d: torch.Tensor, conf: torch.Tensor) -> FrameResult:
         t0 = self._clock()
-        T_wc, depth, pose_ok = self._cameras(index, pts3d)
+        fov = self._fov_masks.pop(index, None)
+        T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
         t1 = self._clock()
         frame = self.state.extras.get("last_frame_state")
         if frame is not None and frame.index == index:
@@ -289,15 +334,17 @@ class Reconstructor:
             frame.T_wc, frame.K = T_wc.to(pts3d.device, pts3d.dtype), self.K.to(pts3d.device, pts3d.dtype)
             self.policy.observe(frame)
         self.timings["cameras"], self.timings["memory_observe"] = t1 - t0, self._clock() - t1
+        conf_out, depth_out = _mask_outside(fov, conf[0].float().cpu().numpy(), depth[0].float().cpu().numpy())
         return FrameResult(
             index=index,
             pts3d_world=pts3d[0].float().cpu().numpy(),
-            conf=conf[0].float().cpu().numpy(),
-            depth=depth[0].float().cpu().numpy(),
+            conf=conf_out,
+            depth=depth_out,
             K=self.K[0].cpu().numpy(),
             T_wc=T_wc[0].cpu().numpy(),
             image=self._images.pop(index),
             pose_ok=pose_ok,
+            fov=fov,
         )
 
     # ---- the pipeline --------------------------------------------------------------------------------------
@@ -315,7 +362,8 @@ class Reconstructor:
                     frame, image=torch.from_numpy(image)[None], pts3d_world=pts_cpu, conf=conf_cpu
                 )
         self._pending_frame = frame
-        self._pending = self._worker.submit(self._work, index, pts_cpu, conf_cpu, job, frame_cpu, pts3d.dtype)
+        fov = self._fov_masks.pop(index, None)  # this frame's own mask: later frames only add to their own copies
+        self._pending = self._worker.submit(self._work, index, pts_cpu, conf_cpu, job, frame_cpu, pts3d.dtype, fov)
 
     @torch.no_grad()  # grad mode is per thread
     def _work(
@@ -326,16 +374,17 @@ class Reconstructor:
         job: ObserveJob | None,
         frame: FrameState | None,
         dtype: torch.dtype,
+        fov: np.ndarray | None = None,
     ) -> _Finished:
         # Worker thread: CPU tensors only; no device synchronise (it would wait for the main thread's kernels).
         t0 = time.perf_counter()
-        T_wc, depth, pose_ok = self._cameras(index, pts3d)
+        T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
         t1 = time.perf_counter()
         result = None
         if job is not None:
             frame.T_wc, frame.K = T_wc.to(dtype), self.K.to(dtype)
             result = job(frame)
-        return _Finished(index, pts3d, conf, T_wc, depth, pose_ok, result, t1 - t0, time.perf_counter() - t1)
+        return _Finished(index, pts3d, conf, T_wc, depth, pose_ok, result, t1 - t0, time.perf_counter() - t1, fov)
 
     def _collect(self) -> FrameResult:
         """Wait for the worker's frame, apply its check to the memory (on this thread) and build its result."""
@@ -353,15 +402,17 @@ class Reconstructor:
             device, dtype = frame.pts3d_world.device, frame.pts3d_world.dtype
             frame.T_wc, frame.K = done.T_wc.to(device, dtype), self.K.to(device, dtype)
             self.policy.apply_observe(frame, done.observe)
+        conf_out, depth_out = _mask_outside(done.fov, done.conf[0].numpy(), done.depth[0].float().numpy())
         return FrameResult(
             index=done.index,
             pts3d_world=done.pts3d[0].numpy(),
-            conf=done.conf[0].numpy(),
-            depth=done.depth[0].float().numpy(),
+            conf=conf_out,
+            depth=depth_out,
             K=self.K[0].cpu().numpy(),
             T_wc=done.T_wc[0].numpy(),
             image=self._images.pop(done.index),
             pose_ok=done.pose_ok,
+            fov=done.fov,
         )
 
     def _check_usable(self) -> None:
@@ -382,6 +433,13 @@ class Reconstructor:
         image = fit_image(image, self.size_hw)
         self._images[self.state.next_index] = image
         self.timings = {}
+        valid = None  # what the memory is told of this frame's field of view (None: every pixel)
+        if self._fov_est is not None:  # the mask as it stands with this frame, before any later frame grows it
+            t_fov = time.perf_counter()
+            mask = self._fov_masks[self.state.next_index] = self._fov_est.update(image).copy()
+            if not mask.all():
+                valid = torch.from_numpy(mask)[None].to(self.device)
+            self.timings["fov"] = time.perf_counter() - t_fov
         t0 = self._clock()
         img_u8 = torch.from_numpy(image)[None].to(self.device)
         amp = (
@@ -390,7 +448,7 @@ class Reconstructor:
             else contextlib.nullcontext()
         )
         with amp:
-            out: StepOutput | None = self.model.stream_step(self.state, normalize_image(img_u8), img_u8)
+            out: StepOutput | None = self.model.stream_step(self.state, normalize_image(img_u8), img_u8, valid)
         self.timings["network"] = self._clock() - t0
         if not self.pipeline:
             return None if out is None else self._finish(out.index, out.pts3d, out.conf)
@@ -450,7 +508,9 @@ class ResultWriter:
     meta.json. The PNG scale is fixed by the first frame (its 99.9th depth percentile maps to 1/`png_headroom` of
     the range), since later frames are not known yet; deeper values saturate in the PNG only. With `preview`,
     preview.mp4 shows each input beside its depth (turbo colour map over the first frame's 1st-99th percentile
-    range, so colours mean the same depth in every frame).
+    range, so colours mean the same depth in every frame). With `images`, images/{i:06d}.png holds each input frame
+    as the model saw it (RGB at the model resolution, the one K belongs to), so `endo3r.export.scene` can hand the
+    folder to COLMAP / nerfstudio / Gaussian-splatting tools.
     """
 
     def __init__(
@@ -463,9 +523,14 @@ class ResultWriter:
         png_headroom: float = 4.0,
         seed: int = 0,
         preview: bool = True,
+        images: bool = True,
     ):
         self.out = Path(out)
         (self.out / "depth").mkdir(parents=True, exist_ok=True)
+        self.images = bool(images)
+        self._fov_inside: float | None = None
+        if self.images:
+            (self.out / "images").mkdir(exist_ok=True)
         self.conf_thresh, self.ply_stride, self.fps = conf_thresh, ply_stride, fps
         self.max_points, self.png_headroom = int(max_points), float(png_headroom)
         self._rng = np.random.default_rng(seed)
@@ -492,6 +557,10 @@ class ResultWriter:
         np.save(self.out / "depth" / f"{r.index:06d}.npy", r.depth.astype(np.float32))
         png = np.clip(np.nan_to_num(r.depth, nan=0.0) * self.scale, 0, 65535).round().astype(np.uint16)
         cv2.imwrite(str(self.out / "depth" / f"{r.index:06d}.png"), png)
+        if self.images:
+            path = self.out / "images" / f"{r.index:06d}.png"
+            if not cv2.imwrite(str(path), cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR)):
+                raise OSError(f"{path}: OpenCV could not write the frame image")
         q, t = rotation_to_quaternion(r.T_wc[:3, :3]), r.T_wc[:3, 3]
         self._traj.write(f"{r.index / self.fps:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)) + "\n")
         self._traj.flush()
@@ -501,6 +570,7 @@ class ResultWriter:
         keep = r.conf[::s, ::s] > self.conf_thresh
         self._offer(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep])
         self.frames += 1
+        self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
 
     def _offer(self, pts: np.ndarray, cols: np.ndarray) -> None:
         # Every confident point ever offered is held with the same probability `_keep_p`: new points are thinned to
@@ -551,19 +621,29 @@ class ResultWriter:
             "depth_png_note": "depth = png / depth_png_scale (model units); the npy files hold exact values",
             "conf_thresh_ply": self.conf_thresh,
             "ply_points": self._n_pts,
+            "fov_inside_fraction": self._fov_inside,
             "preview": "preview.mp4 (input | depth, turbo: near red, far blue)" if self.preview else None,
             "preview_depth_range": list(self._range) if self._range else None,
+            "fps": self.fps,
+            "trajectory_note": "trajectory.txt timestamp = frame index / fps",
+            "images": "images/{index:06d}.png (RGB input at image_size_hw, K's resolution)" if self.images else None,
         }
         (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
         return meta
 
 
 def save_results(
-    results: Iterable[FrameResult], out: str | Path, conf_thresh: float = 1.5, ply_stride: int = 2, fps: float = 1.0
+    results: Iterable[FrameResult],
+    out: str | Path,
+    conf_thresh: float = 1.5,
+    ply_stride: int = 2,
+    fps: float = 1.0,
+    images: bool = True,
 ) -> dict:
     """Write results (a list, or `Reconstructor.stream(...)` for bounded memory) with a `ResultWriter`: depth maps,
-    trajectory.txt (TUM, camera-to-world), K.txt, points.ply and meta.json under `out`. Returns the meta dict."""
-    writer = ResultWriter(out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps)
+    trajectory.txt (TUM, camera-to-world), K.txt, points.ply, meta.json and (with `images`) the input frames under
+    `out`. Returns the meta dict."""
+    writer = ResultWriter(out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images)
     for r in results:
         writer.add(r)
     return writer.close()
@@ -600,6 +680,10 @@ class ReconstructorOptions:
     """torch.compile mode of the network's fixed-shape parts (reduce-overhead = CUDA graphs on a GPU); null = eager."""
     pipeline: bool = False
     """Run the cameras and the memory check on a worker thread, overlapping the next network step (Reconstructor)."""
+    fov: bool = True
+    """Detect the scope's field of view (black surround) and keep pixels outside it out of K, T_wc, depth and PLY."""
+    fov_params: dict = field(default_factory=dict)
+    """Field-of-view detection (endo3r.backends.fov.FovParams: dark_dn, blur_px, margin_px, min_outside_fraction)."""
 
 
 AMP_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -661,6 +745,8 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
         amp_dtype=AMP_DTYPES[opts.precision],
         compile=opts.compile,
         pipeline=opts.pipeline,
+        fov=opts.fov,
+        fov_params=opts.fov_params,
     )
 
 
@@ -689,19 +775,31 @@ class ReconstructConfig(ReconstructorOptions):
     """Frame rate of the trajectory timestamps and preview.mp4; null = the video's own (1 for an image folder)."""
     preview: bool = True
     """Write preview.mp4 (input | colour-mapped depth)."""
+    images: bool = True
+    """Write each input frame as images/{index:06d}.png at the model resolution (needed by `export`)."""
+    export: list[str] = field(default_factory=list)
+    """Formats to export the finished folder to (endo3r.export.scene): colmap, nerfstudio; [] = none."""
 
 
 def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `ReconstructConfig`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
+    if cfg.export:
+        from endo3r.export.scene import check_formats
+
+        # fail on a misspelt format or images=false now, not after the whole video has run
+        check_formats(cfg.export, "endo3r.reconstruct: export")
+        if not cfg.images:
+            raise ValueError(f"endo3r.reconstruct: export={cfg.export} needs the frames: set images=true")
     rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
     fps = cfg.fps if cfg.fps is not None else (source_fps(cfg.input) or 1.0)
-    writer = ResultWriter(cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview)
+    writer = ResultWriter(cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images)
     for r in rec.stream(cfg.input, max_frames=cfg.max_frames):
         writer.add(r)
     meta = writer.close()
     outputs = "depth/, trajectory.txt, K.txt, points.ply" + (", preview.mp4" if meta["preview"] else "")
+    outputs += ", images/" if meta["images"] else ""
     try:
         from endo3r.data.stereomis import read_tum
         from endo3r.export.plot import plot_trajectory
@@ -711,6 +809,13 @@ def main(argv: list[str] | None = None) -> dict:
     except ImportError as err:  # the figure is optional (matplotlib: the viz extra)
         logger.info("%s; no trajectory.png", err)
     print(f"reconstruction of {meta['frames']} frames in {cfg.out}/: {outputs}")
+    if cfg.export:
+        from endo3r.export.scene import export_scene
+
+        written = export_scene(cfg.out, cfg.export)
+        for fmt, path in written.items():
+            print(f"exported {fmt}: {path}")
+        meta = {**meta, "exported": {fmt: str(path) for fmt, path in written.items()}}
     return meta
 
 

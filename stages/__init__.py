@@ -6,7 +6,9 @@ dataset yaml's `source:` block into the engine's raw Source over the dataset ada
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,9 @@ class GenerateConfig:
     """Raw image width."""
     height: int = 256
     """Raw image height."""
+    realism: dict = field(default_factory=dict)
+    """Camera realism of the clips: `SyntheticConfig` fields of `endo3r.data.synthetic.REALISM_FIELDS` (e.g.
+    {fov_radius: 0.9, noise_photons: 400, jpeg_quality: 80}); empty = the clean default rendering."""
 
 
 @dataclass
@@ -61,6 +66,14 @@ def _source_config(dataset: str, cfg: dict) -> SourceConfig:
                 f" valid keys: {gvalid}"
             )
         gen = GenerateConfig(**gen)
+        from endo3r.data.synthetic import REALISM_FIELDS
+
+        bad = sorted(set(gen.realism) - set(REALISM_FIELDS))
+        if bad:
+            raise ValueError(
+                f"configs/datasets/{dataset}.yaml: source.generate.realism has unknown key(s) {bad}; valid keys: "
+                f"{list(REALISM_FIELDS)}"
+            )
     for key in ("adapter", "root"):
         if not cfg.get(key):
             raise ValueError(f"configs/datasets/{dataset}.yaml: source.{key} is required")
@@ -69,17 +82,48 @@ def _source_config(dataset: str, cfg: dict) -> SourceConfig:
     )
 
 
+GENERATED_WITH = "generate.json"
+"""File in a generated root recording the `GenerateConfig` its clips were rendered with."""
+
+
+def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
+    """Refuse to mix clips of different generator settings in one root (only missing clips are ever rendered)."""
+    record = root / GENERATED_WITH
+    want = {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
+    if record.exists():
+        have = json.loads(record.read_text())
+        if have != want:
+            changed = sorted(k for k in want.keys() | have.keys() if have.get(k) != want.get(k))
+            raise ValueError(
+                f"{root}: its clips were rendered with {have}, source.generate now asks for {want} (changed: "
+                f"{changed}); delete {root} to render them again, or point source.root at another folder"
+            )
+        return
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = record.with_name(record.name + ".tmp")
+    tmp.write_text(json.dumps(want, indent=2, sort_keys=True))
+    os.replace(tmp, record)
+
+
 def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:
-    """Render the synthetic dataset (one .npz per seed) into `root`; each file is written atomically."""
+    """Render the synthetic dataset (one .npz per seed) into `root`; each file is written atomically.
+
+    Raises:
+        ValueError: `root` holds clips rendered with other settings (its generate.json says which).
+    """
     from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 
+    _check_generated_with(root, gen)
     paths = []
     for seed in range(gen.sequences):
         path = root / f"sequence_{seed:04d}.npz"
         if not path.exists():
             log.info("rendering synthetic sequence %d of %d into %s", seed + 1, gen.sequences, path)
             clip = generate(
-                SyntheticConfig(num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height), progress=True
+                SyntheticConfig(
+                    num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height, **dict(gen.realism)
+                ),
+                progress=True,
             )
             save_npz(clip, path)
         paths.append(path)

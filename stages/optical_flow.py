@@ -1,9 +1,12 @@
 """Stage `optical_flow`: forward and backward flow of the rectified left view, with validity (DESIGN §5, §9).
 
 For each stride s in `strides`, the flow between frames t and t+s in both directions, and a validity mask from
-forward-backward consistency and the image border (occluded or leaving pixels are invalid). Backends: `dis`
-(OpenCV DIS; needs nothing downloaded) and `raft` (torchvision RAFT from a local weights file, whose sha256 enters
-the cache key). The memory's uncertainty check uses the same backends (`endo3r.backends.optical_flow`).
+forward-backward consistency, the image border (occluded or leaving pixels are invalid) and rectify's
+`valid_area` (the field of view): a correspondence is valid only when its source pixel and its target p + flow
+(bilinear coverage >= 0.5) both see the scene, so the black surround of a scope's image circle never supervises.
+Backends: `dis` (OpenCV DIS; needs nothing downloaded) and `raft` (torchvision RAFT from a local weights file,
+whose sha256 enters the cache key). The memory's uncertainty check uses the same backends
+(`endo3r.backends.optical_flow`).
 
 Output per unit: `optical_flow.h5` with, for stride 1, `flow_fwd` / `flow_bwd` (T-1,H,W,2) float16 px and
 `valid_fwd` / `valid_bwd` (T-1,H,W) bool; other strides add the suffix `_s<stride>` (T-s frames).
@@ -16,6 +19,7 @@ import functools
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from endo3r.backends.h5io import FLOW_QUANTUM_PX, FramesH5Writer
@@ -86,6 +90,27 @@ def suffix(stride: int) -> str:
     return "" if stride == 1 else f"_s{stride}"
 
 
+def within_area(valid: np.ndarray, flow: np.ndarray, area: np.ndarray) -> np.ndarray:
+    """Validity restricted to correspondences that start and end inside `area`.
+
+    Args:
+        valid: (H, W) bool validity of `flow` on its source grid.
+        flow: (H, W, 2) float px, source pixel p maps to p + flow.
+        area: (H, W) bool pixels that see the scene (the same for both frames: the scope does not move on the
+            sensor).
+
+    Returns:
+        (H, W) bool: `valid` and p inside `area` and p + flow inside it (bilinear coverage >= 0.5; beyond the
+        image counts as outside).
+    """
+    h, w = area.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    mx = u + np.asarray(flow[..., 0], np.float32)
+    my = v + np.asarray(flow[..., 1], np.float32)
+    cover = cv2.remap(area.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return valid & area & (cover >= 0.5)
+
+
 def run_unit(ctx: UnitContext) -> dict:
     p = ctx.params
     if not p.strides or any(s < 1 for s in p.strides):
@@ -100,6 +125,11 @@ def run_unit(ctx: UnitContext) -> dict:
     fields = {"flow_fwd": "fwd", "flow_bwd": "bwd", "valid_fwd": "valid_fwd", "valid_bwd": "valid_bwd"}
     quantum = {f"{name}{suffix(s)}": FLOW_QUANTUM_PX for s in strides for name in fields if name.startswith("flow")}
     h, w = frame(0).shape[:2]
+    # Read once: the field of view is one mask per sequence. Old rectify outputs without it mean "all inside".
+    area = np.asarray(rect.read("valid_area", 0), bool) if "valid_area" in rect else None
+    if area is not None and area.shape != (h, w):
+        raise ValueError(f"{ctx.dataset}/{ctx.unit}: rectify valid_area is {area.shape}, frames are {(h, w)}")
+    area = None if area is None or area.all() else area  # all inside: nothing to mask (and nothing to compute)
     valid_fractions = []
     with FramesH5Writer(ctx.out_dir / f"{NAME}.h5", quantum=quantum) as out:  # frame by frame, bounded memory
         for s in strides:
@@ -112,6 +142,11 @@ def run_unit(ctx: UnitContext) -> dict:
                 f"optical_flow {ctx.unit} s={s}",
             )
             for fp in pairs:
+                if area is not None:
+                    fp = fp._replace(
+                        valid_fwd=within_area(fp.valid_fwd, fp.fwd, area),
+                        valid_bwd=within_area(fp.valid_bwd, fp.bwd, area),
+                    )
                 for name, attr in fields.items():
                     arr = getattr(fp, attr)
                     out.append(name + suffix(s), arr[None])
@@ -132,7 +167,9 @@ def run_unit(ctx: UnitContext) -> dict:
 
 SPEC = StageSpec(
     name=NAME,
-    version=1,
+    # 2: validity also requires source and target inside rectify's valid_area (the field of view), so flow in the
+    # black surround of a scope's image circle or in rectification corners no longer counts as a label.
+    version=2,
     inputs=("rectify",),
     Params=Params,
     Runtime=Runtime,

@@ -7,7 +7,8 @@ dataset has. Fields (keys contain no dots; arrays are .npy; webdataset lowercase
     rgb.npy            (T, H, W, 3) uint8
     k.npy              (3, 3) float64 intrinsics K at the working size (when known)
     t_wc.npy           (T, 4, 4) float64 camera-to-world T_wc, world = the sequence's frame 0 (GT pose datasets)
-    depth.npy          (T, H, W) float16 mm, 0 = invalid: GT depth if the dataset has it, else stereo depth
+    depth.npy          (T, H, W) float16 mm, 0 = invalid: GT depth if the dataset has it, else stereo depth;
+                       0 outside rectify's valid_area too (the field of view: the network cannot see there)
     flow_fwd.npy       (T-1, H, W, 2) float16 px between consecutive clip frames; flow_bwd.npy the reverse
     flow_valid.npy     (T-1, H, W) bool forward validity (not occluded, inside the image); flow_valid_bwd.npy
     depth_pseudo.npy   (T, H, W) float16 affine-invariant inverse depth; depth_pseudo_valid.npy (T, H, W) bool
@@ -113,6 +114,9 @@ def run_unit(ctx: UnitContext) -> dict:
         "metric": bool(p.supervision.metric and depth_source != "none"),
     }
     n = rect.length("left")
+    # Read once per unit; an old rectify file without it means every pixel is inside.
+    area = np.asarray(rect.read("valid_area", 0), bool) if "valid_area" in rect else None
+    area = None if area is None or area.all() else area
     starts = clip_starts(n, p)
     K = attrs.get("K")
     shards: list[dict] = []
@@ -148,7 +152,10 @@ def run_unit(ctx: UnitContext) -> dict:
                     if has_pose:
                         sample["t_wc.npy"] = _npy(rect.read("T_wc", idx))
                     if depth_h5 is not None:
-                        sample["depth.npy"] = _npy(_f16(depth_h5.read(depth_name, idx)))
+                        depth = _f16(depth_h5.read(depth_name, idx))
+                        if area is not None:
+                            depth = np.where(area, depth, np.float16(0))
+                        sample["depth.npy"] = _npy(depth)
                     if pseudo is not None:
                         sample["depth_pseudo.npy"] = _npy(_f16(pseudo.read("depth_pseudo", idx)))
                         sample["depth_pseudo_valid.npy"] = _npy(pseudo.read("valid", idx))
@@ -163,7 +170,8 @@ def _f16(a: np.ndarray) -> np.ndarray:
 
 SPEC = StageSpec(
     name=NAME,
-    version=1,
+    # 2: depth.npy is 0 (invalid) outside rectify's valid_area (the field of view), GT depth included.
+    version=2,
     inputs=("rectify", "optical_flow", "video_depth"),
     optional_inputs=("stereo_depth",),
     Params=Params,

@@ -8,9 +8,15 @@ nearest; same camera centre and axes, so z-depth and `T_wc` carry over unchanged
 images: `depth_gt` is moved into the rectified left frame, `T_wc` is turned by the rectifying rotation R1 and
 re-based so frame 0's rectified camera is the world.
 
+Field of view: many endoscopes image a circle on a wider sensor (Cholec80, AutoLaparo, Endomapper, Hamlyn), and
+rectification or undistortion leaves black corners. `valid_area` is every pixel that sees the scene: inside the raw
+image (rectifier / omni coverage, where there is one) AND inside the field of view detected on the rectified left
+frames (`endo3r.backends.fov`: dark in every frame and connected to the border = outside), fed frame by frame in
+the same pass. Downstream stages mask their labels with it (stereo_depth, optical_flow, video_depth, pack).
+
 Output per unit: `rectify.h5` with `left` (T,H,W,3) uint8, `right` (stereo), `depth_gt` (T,H,W) float32 mm,
-`T_wc` (T,4,4) float64, `timestamps` (T,), `valid_area` (1,H,W) bool (stereo and omni: pixels inside the raw image);
-attributes `K` (3x3 at the working size, when known), `baseline_mm`, `R1`, `kind` (stereo / rectified / mono),
+`T_wc` (T,4,4) float64, `timestamps` (T,), `valid_area` (1,H,W) bool (always; see above); attributes `K` (3x3 at
+the working size, when known), `baseline_mm`, `R1`, `kind` (stereo / rectified / mono),
 `omni` (True when an omnidirectional image was undistorted).
 """
 
@@ -23,6 +29,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.h5io import FramesH5Writer
 from endo3r.backends.omni import undistort_maps
 from endo3r.backends.rectify import Rectifier, RectifyParams, crop_intrinsics, crop_resize
@@ -42,6 +49,27 @@ class Params:
     """Working height (px)."""
     alpha: float = 0.0
     """`cv2.stereoRectify` free scaling: 0 keeps only valid pixels, 1 keeps every source pixel."""
+    fov: bool = True
+    """Detect the field of view (dark surround connected to the border) and leave it out of `valid_area`."""
+    dark_dn: float = FovParams.dark_dn
+    """FovParams.dark_dn: grey level (0-255) below which a pixel counts as unlit."""
+    blur_px: int = FovParams.blur_px
+    """FovParams.blur_px: box-blur size (px, odd) before thresholding."""
+    margin_px: int = FovParams.margin_px
+    """FovParams.margin_px: pixels the inside is eroded by (the soft rim counts as outside)."""
+    min_outside_fraction: float = FovParams.min_outside_fraction
+    """FovParams.min_outside_fraction: below this outside fraction the whole frame is inside."""
+
+
+def fov_params(p: Params) -> FovParams | None:
+    """The field-of-view detector settings of `p` (None when `fov` is off); ValueError naming the config key."""
+    if not p.fov:
+        return None
+    names = ("dark_dn", "blur_px", "margin_px", "min_outside_fraction")
+    try:
+        return FovParams(**{k: getattr(p, k) for k in names})
+    except ValueError as err:
+        raise ValueError(f"stages.rectify.params: {err}") from err
 
 
 def _rectifier(seq: Sequence, first, p: RectifyParams) -> Rectifier | None:
@@ -94,6 +122,8 @@ def run_unit(ctx: UnitContext) -> dict:
     attrs: dict = {"kind": "mono" if rect is None else ("rectified" if rect.identity else "stereo")}
     if rect is not None:
         attrs.update(K=rect.K_rect, baseline_mm=rect.baseline_mm, R1=R1)
+    fov = fov_params(p)
+    fov_est = FovEstimator(fov) if fov is not None else None
     omni = _OmniUndistorter(seq, first) if rect is None and seq.omni is not None else None
     if omni is not None:
         attrs["omni"] = True
@@ -121,6 +151,8 @@ def run_unit(ctx: UnitContext) -> dict:
                     depth = crop_resize(depth, (p.height, p.width), cv2.INTER_NEAREST)
             out.append("left", left[None])
             counts["left"] += 1
+            if fov_est is not None:
+                fov_est.update(left)
             if depth is not None:
                 out.append("depth_gt", depth[None])
                 counts["depth_gt"] += 1
@@ -137,13 +169,16 @@ def run_unit(ctx: UnitContext) -> dict:
             if counts[name] and counts[name] != n:
                 raise DataError(f"{seq.root}: {name} is given for {counts[name]} of {n} frames of {seq.id!r}")
         if rect is not None:
-            out.append("valid_area", rect.valid_left[None])
+            covered = np.asarray(rect.valid_left, bool)
         elif omni is not None:
-            valid = crop_resize(omni.valid.astype(np.uint8), (p.height, p.width), cv2.INTER_NEAREST) > 0
-            out.append("valid_area", valid[None])
+            covered = crop_resize(omni.valid.astype(np.uint8), (p.height, p.width), cv2.INTER_NEAREST) > 0
+        else:
+            covered = np.ones((p.height, p.width), bool)
+        inside = fov_est.mask if fov_est is not None else np.ones_like(covered)
+        out.append("valid_area", (covered & inside)[None])
         out.attrs.update(attrs)
     has = {"has_depth_gt": counts["depth_gt"] > 0, "has_T_wc": counts["T_wc"] > 0}
-    return {"n_frames": n, "kind": attrs["kind"], **has}
+    return {"n_frames": n, "kind": attrs["kind"], **has, "fov_fraction": round(float(inside.mean()), 4)}
 
 
 def rectified_T_wc(T_wc: np.ndarray, R1: np.ndarray) -> np.ndarray:
@@ -162,9 +197,17 @@ SPEC = StageSpec(
     name=NAME,
     # 2: monocular sequences with an omnidirectional model (C3VD) are undistorted to a pinhole view first, so their
     # images, depth_gt and K change meaning (version 1 read the omni image as a pinhole with fx = fy = |a0|).
-    version=2,
+    # 3: `valid_area` is always written and also leaves out the detected field of view (the dark surround of a
+    # scope's image circle, black corners): downstream labels are masked with it, so their meaning changes too.
+    version=3,
     inputs=("raw",),
     Params=Params,
     run_unit=run_unit,
-    code=("endo3r.backends.rectify", "endo3r.backends.omni", "endo3r.backends.h5io", "endo3r.data.schema"),
+    code=(
+        "endo3r.backends.rectify",
+        "endo3r.backends.omni",
+        "endo3r.backends.fov",
+        "endo3r.backends.h5io",
+        "endo3r.data.schema",
+    ),
 )

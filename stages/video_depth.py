@@ -6,6 +6,9 @@ predictions aligned across overlapping windows by least-squares scale and shift 
 sequence as the label); `none` (no pseudo-label: the dataset gets no depth-loss supervision).
 
 Every backend gives affine-invariant *inverse* depth (larger = nearer); the loss aligns it by scale and shift.
+Every backend's `valid` is also restricted to rectify's `valid_area` (the field of view: a network predicts
+something in the black surround of a scope's image circle too, and it must not be a label), and the median below
+is over those masked values.
 Output per unit: `video_depth.h5` with `depth_pseudo` (T,H,W) float16 and `valid` (T,H,W) bool; nothing for `none`.
 `depth_pseudo` is divided by the exact median of its valid values over the whole sequence (so float16 never
 saturates): the median of the stored labels is 1 up to float16 rounding.
@@ -100,13 +103,32 @@ def _chunks(n: int, size: int) -> list[slice]:
     return [slice(i, min(i + size, n)) for i in range(0, n, size)]
 
 
-def _stereo_labels(sd: FramesH5, size: int) -> Callable[[], Iterator[PseudoDepth]]:
+def valid_area(ctx: UnitContext) -> np.ndarray | None:
+    """rectify's (H, W) field-of-view mask, or None when every pixel is inside (or an old file lacks it)."""
+    rect = upstream_h5(ctx.inputs["rectify"], "rectify")
+    if "valid_area" not in rect:
+        return None
+    area = np.asarray(rect.read("valid_area", 0), bool)
+    return None if area.all() else area
+
+
+def _masked(lab: PseudoDepth, area: np.ndarray | None) -> PseudoDepth:
+    """A label chunk with pixels outside `area` invalid (their value 0, as the PseudoDepth contract says)."""
+    if area is None:
+        return lab
+    if lab.valid.shape[1:] != area.shape:
+        raise ValueError(f"video_depth: labels are {lab.valid.shape[1:]}, rectify valid_area is {area.shape}")
+    valid = lab.valid & area
+    return PseudoDepth(np.where(valid, lab.inv_depth, np.float32(0)), valid)
+
+
+def _stereo_labels(sd: FramesH5, size: int, area: np.ndarray | None) -> Callable[[], Iterator[PseudoDepth]]:
     """Replayable stereo labels: 1 / depth is cheap enough to recompute from the upstream file on every pass."""
     label = make_video_depth_backend("stereo")
 
     def replay() -> Iterator[PseudoDepth]:
         for sl in _chunks(sd.length("depth_stereo"), size):
-            yield label(sd.read("depth_stereo", sl), sd.read("valid", sl))
+            yield _masked(label(sd.read("depth_stereo", sl), sd.read("valid", sl)), area)
 
     return replay
 
@@ -130,7 +152,7 @@ def _network(ctx: UnitContext):
 
 
 def _network_labels(
-    ctx: UnitContext, tmp: Path, size: int, median: StreamingMedian
+    ctx: UnitContext, tmp: Path, size: int, median: StreamingMedian, area: np.ndarray | None
 ) -> tuple[Callable[[], Iterator[PseudoDepth]], FramesH5]:
     """Run the network once over the video (the median's first pass on the way) into a float32 temporary file
     (NaN = invalid, so one array holds label and mask); returns a replay of it and the open file."""
@@ -142,6 +164,7 @@ def _network_labels(
     # lzf: fast enough not to slow the network down; float32 so the final division sees the network's own values.
     with FramesH5Writer(tmp, float_dtype="float32", compression="lzf") as w:
         for lab in tqdm(labels, desc=f"video_depth {ctx.unit}", unit="chunk", leave=False):
+            lab = _masked(lab, area)  # before the temporary: its NaNs then already are the masked invalid pixels
             w.append("inv", np.where(lab.valid, lab.inv_depth, np.nan).astype(np.float32))
             median.add(lab.inv_depth[lab.valid])
     store = FramesH5(tmp)
@@ -167,20 +190,21 @@ def run_unit(ctx: UnitContext) -> dict:
     median = StreamingMedian()
     tmp = ctx.out_dir / f".{NAME}.float32.h5"
     store = None
+    area = valid_area(ctx)
     try:
         if p.backend == "stereo":
             if "stereo_depth" not in ctx.inputs:
                 raise ValueError(
                     f"{ctx.dataset}: video_depth backend 'stereo' needs the stereo_depth stage in its list"
                 )
-            replay = _stereo_labels(upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth"), size)
+            replay = _stereo_labels(upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth"), size, area)
             for lab in tqdm(replay(), desc=f"video_depth {ctx.unit} median", unit="chunk", leave=False):
                 median.add(lab.inv_depth[lab.valid])
         else:
-            replay, store = _network_labels(ctx, tmp, size, median)
+            replay, store = _network_labels(ctx, tmp, size, median, area)
         # Why this way: an exact median (radix selection, StreamingMedian) keeps the stored labels bit-identical to
-        # normalising the whole sequence at once, so the stage version stays 1; a pixel subsample or a histogram
-        # would be approximate and change them. It needs a second look at the values: the stereo label is
+        # normalising the whole sequence at once (so streaming did not need a version bump); a pixel subsample or a
+        # histogram would be approximate and change them. It needs a second look at the values: the stereo label is
         # recomputed, a network's output is replayed from the float32 temporary (4 B/px on disk, deleted below)
         # because running the network twice would double the stage's cost.
         median.end_first_pass()
@@ -206,7 +230,9 @@ def run_unit(ctx: UnitContext) -> dict:
 
 SPEC = StageSpec(
     name=NAME,
-    version=1,
+    # 2: `valid` (and so the median the labels are divided by) leaves out pixels outside rectify's valid_area (the
+    # field of view), for every backend.
+    version=2,
     inputs=("rectify",),
     optional_inputs=("stereo_depth",),
     Params=Params,

@@ -3,3 +3,8 @@ params:
   width: 320        # working size (W x H): multiples of 16 for the model, of 8 for RAFT
   height: 256
   alpha: 0.0        # cv2.stereoRectify free scaling: 0 = only valid pixels (no black borders)
+  fov: true         # leave the detected field of view (dark surround connected to the border) out of valid_area
+  dark_dn: 28.0     # endo3r.backends.fov.FovParams: grey level below which a pixel is unlit in every frame
+  blur_px: 5        #   box blur (odd px) before the threshold
+  margin_px: 2      #   the inside is eroded by this much (blur_px // 2 undoes the blur's spread)
+  min_outside_fraction: 0.002   # less outside than this = no surround (all inside)

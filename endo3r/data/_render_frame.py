@@ -20,7 +20,7 @@ from endo3r.data._render_raycast import (
     tone_map,
 )
 from endo3r.data._render_scene import Instrument, TissueShape, TissueState, Trajectory, tissue_state
-from endo3r.data._render_sensor import jpeg_roundtrip, sensor_noise, vignetting_gain
+from endo3r.data._render_sensor import fov_gain, jpeg_roundtrip, sensor_noise, vignetting_gain
 from endo3r.data._render_texture import CubeTexture, FilmRelief
 from endo3r.data.schema import StereoCalibration
 
@@ -144,6 +144,8 @@ class SceneRenderer:
             if cfg.vignetting > 0
             else None
         )
+        # Both lenses sit behind the same kind of scope optics: one image circle, centred on each sensor.
+        self.fov = fov_gain(w, h, cfg.fov_radius, cfg.fov_rim_px) if cfg.fov_radius > 0 else None
 
     def _sub_times(self, t: float) -> list[float]:
         """Instants whose renders average into the exposure centred on t (just [t] without motion blur)."""
@@ -165,8 +167,9 @@ class SceneRenderer:
     def _image(self, rad: np.ndarray, t: float, index: int, which: int) -> np.ndarray:
         """(H, W, 3) uint8 image of view `which` of frame `index` from its (3, N) radiance at the frame instant t.
 
-        Light integrates over the exposure (motion blur), the lens vignettes it, the sensor adds shot and read noise,
-        the tone curve maps it to 8 bits and the codec compresses it, in that physical order.
+        Light integrates over the exposure (motion blur), the lens vignettes it, the scope's image circle blacks out
+        the surround, the sensor adds shot and read noise (so the surround is noisy dark, not flat 0), the tone curve
+        maps it to 8 bits and the codec compresses it, in that physical order.
         """
         cfg = self.cfg
         h, w = cfg.height, cfg.width
@@ -178,6 +181,8 @@ class SceneRenderer:
             rad = total / np.float32(len(times))
         if self.vignette is not None:
             rad = rad * self.vignette[which][None]
+        if self.fov is not None:
+            rad = rad * self.fov[None]
         if cfg.noise_photons > 0 or cfg.read_noise_dn > 0:
             # One stream per (frame, view), apart from the scene's streams: noise never perturbs the geometry.
             rng = np.random.default_rng([cfg.seed, 5, index, which])

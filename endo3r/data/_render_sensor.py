@@ -73,3 +73,44 @@ def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     if not ok:
         raise RuntimeError("cv2.imencode failed to write a JPEG")
     return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+def fov_gain(width: int, height: int, radius: float, rim_px: float) -> np.ndarray:
+    """Transmission of the scope's image circle: 1 inside, 0 outside, a linear soft rim `rim_px` wide.
+
+    The circle is centred on the image centre ((W - 1) / 2, (H - 1) / 2) with radius `radius` times the
+    half-diagonal; the rim is centred on the circle, so the gain is 0.5 exactly on it (the ground-truth boundary:
+    `fov_gain(...) >= 0.5` is the inside, see `fov_mask`).
+
+    Args:
+        width: image width W (px).
+        height: image height H (px).
+        radius: circle radius as a fraction of the half-diagonal, in (0, 1].
+        rim_px: width of the soft rim (px); 0 = a hard edge.
+
+    Returns:
+        (H * W,) float32 gain, row-major like the renderer's pixel columns.
+    """
+    if not 0.0 < radius <= 1.0:
+        raise ValueError(f"SyntheticConfig.fov_radius: expected a fraction in (0, 1] (or 0 for off), got {radius!r}")
+    if not rim_px >= 0.0:
+        raise ValueError(f"SyntheticConfig.fov_rim_px: expected >= 0 px, got {rim_px!r}")
+    d = _centre_distance(width, height)
+    r = radius * 0.5 * np.hypot(width, height)
+    if rim_px > 0:
+        gain = np.clip(0.5 + (r - d) / rim_px, 0.0, 1.0)
+    else:
+        gain = (d <= r).astype(np.float64)
+    return gain.astype(np.float32).ravel()
+
+
+def fov_mask(width: int, height: int, radius: float) -> np.ndarray:
+    """(H, W) bool ground-truth field of view: pixel centres within the image circle (all True when radius = 0)."""
+    if radius == 0:
+        return np.ones((height, width), bool)
+    return _centre_distance(width, height) <= radius * 0.5 * np.hypot(width, height)
+
+
+def _centre_distance(width: int, height: int) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.hypot(u - 0.5 * (width - 1), v - 0.5 * (height - 1))

@@ -11,10 +11,13 @@ Camera realism (all off by default, so a default clip is bit-identical to one fr
 sensor noise (Poisson shot noise + Gaussian read noise), motion blur (the average of sub-frame renders over the
 shutter time, exact for camera, breathing and instrument motion and at occlusion edges, at the cost of one render
 per sample), wet-film highlights (a sharp Blinn-Phong lobe on a rippled film: view-dependent glints), vignetting and
-JPEG compression. They change the images only: depth, flow, occlusion and masks stay the geometric truth of the
+JPEG compression, and the scope's image circle (`fov_radius`: black outside a centred circle, before the noise,
+like the surround of real laparoscopic video; the clip's `fov_mask` is its ground truth). They change the images
+only: depth, flow, occlusion and masks stay the geometric truth of the
 frame instant (with blur, the centre of the shutter interval).
 
-CLI: `python -m endo3r.data.synthetic --out DIR --layout {scared,hamlyn,c3vd,stereomis,mono,npz} [--frames N ...]`.
+CLI: `python -m endo3r.data.synthetic --out DIR --layout {scared,hamlyn,c3vd,stereomis,mono,npz} [--frames N ...]`;
+every camera-realism field has a flag named after it (`--noise-photons`, `--fov-radius`, ...; see `--help`).
 """
 
 from __future__ import annotations
@@ -35,6 +38,20 @@ logger = logging.getLogger(__name__)
 
 LAYOUTS = ("scared", "hamlyn", "c3vd", "stereomis", "mono", "npz")
 RIGS = ("raw", "rectified")
+# The camera-realism fields of SyntheticConfig (images only, all off by default); each is a CLI flag of its name.
+REALISM_FIELDS = (
+    "noise_photons",
+    "read_noise_dn",
+    "motion_blur_exposure_s",
+    "motion_blur_samples",
+    "specular_wet",
+    "specular_wet_shininess",
+    "specular_wet_slope",
+    "vignetting",
+    "jpeg_quality",
+    "fov_radius",
+    "fov_rim_px",
+)
 
 
 @dataclass
@@ -57,6 +74,7 @@ class SyntheticClip:
     timestamps: np.ndarray  # (T,) float64 seconds
     fps: float
     rectified: bool = False  # True for the ideal rig (no distortion, R = I, same K): the pair is already rectified
+    fov_mask: np.ndarray | None = None  # (H, W) bool: inside the scope's image circle (both views); None = all inside
 
     def __len__(self) -> int:
         return int(self.left.shape[0])
@@ -139,6 +157,10 @@ class SyntheticConfig:
     """Fraction of light lost at the farthest image corner (quadratic radial fall-off); 0 = none, < 1."""
     jpeg_quality: int = 0
     """JPEG quality (1..100) each image is encoded and decoded at, like a compressed video feed; 0 = no compression."""
+    fov_radius: float = 0.0
+    """Radius of the scope's image circle (centred, fraction of the half-diagonal, (0, 1]); black outside; 0 = off."""
+    fov_rim_px: float = 2.0
+    """Width of the image circle's soft rim (px; the gain falls linearly from 1 to 0 across it); 0 = a hard edge."""
 
     def __post_init__(self) -> None:
         if self.rig not in RIGS:
@@ -170,6 +192,13 @@ class SyntheticConfig:
             raise ValueError(f"SyntheticConfig.vignetting: expected a fraction in [0, 1), got {self.vignetting!r}")
         if not (self.jpeg_quality == 0 or 1 <= self.jpeg_quality <= 100):
             raise ValueError(f"SyntheticConfig.jpeg_quality: expected 0 (off) or 1..100, got {self.jpeg_quality!r}")
+        if not (self.fov_radius == 0 or 0.0 < self.fov_radius <= 1.0):
+            raise ValueError(
+                f"SyntheticConfig.fov_radius: expected 0 (off) or a fraction of the half-diagonal in (0, 1], "
+                f"got {self.fov_radius!r}"
+            )
+        if not float(self.fov_rim_px) >= 0:
+            raise ValueError(f"SyntheticConfig.fov_rim_px: expected >= 0 px, got {self.fov_rim_px!r}")
 
 
 @dataclass
@@ -194,6 +223,8 @@ class SyntheticFrame:
     """(H, W, 2) float32 flow to the next frame (None for the last frame)."""
     occlusion: np.ndarray | None
     """(H, W) bool: pixel not visible in the next frame (None for the last frame)."""
+    fov_mask: np.ndarray | None = None
+    """(H, W) bool inside the scope's image circle (the same for every frame and both views); None = all inside."""
 
 
 def stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
@@ -201,6 +232,14 @@ def stereo_calibration(cfg: SyntheticConfig) -> StereoCalibration:
     from endo3r.data._render_frame import make_stereo_calibration
 
     return make_stereo_calibration(cfg)
+
+
+def fov_mask(cfg: SyntheticConfig) -> np.ndarray | None:
+    """(H, W) bool ground-truth field of view of a clip of `cfg` (cheap; no rendering), or None when
+    `fov_radius` is 0 (every pixel sees the scene)."""
+    from endo3r.data._render_sensor import fov_mask as circle
+
+    return circle(cfg.width, cfg.height, cfg.fov_radius) if cfg.fov_radius > 0 else None
 
 
 def iter_frames(cfg: SyntheticConfig) -> Iterator[SyntheticFrame]:
@@ -215,6 +254,7 @@ def iter_frames(cfg: SyntheticConfig) -> Iterator[SyntheticFrame]:
     from endo3r.data._render_frame import SceneRenderer
 
     renderer = SceneRenderer(cfg)
+    mask = fov_mask(cfg)
     cur = renderer.render(0)
     for i in range(cfg.num_frames):
         flow = occ = None
@@ -232,6 +272,7 @@ def iter_frames(cfg: SyntheticConfig) -> Iterator[SyntheticFrame]:
             dynamic=cur.dynamic,
             flow_fwd=flow,
             occlusion=occ,
+            fov_mask=mask,
         )
         cur = nxt
 
@@ -276,6 +317,7 @@ def generate(cfg: SyntheticConfig, progress: bool = False) -> SyntheticClip:
         timestamps=timestamps,
         fps=float(cfg.fps),
         rectified=cfg.rig == "rectified",
+        fov_mask=fov_mask(cfg),
     )
 
 
@@ -287,7 +329,8 @@ def save_npz(clip: SyntheticClip, path: Path) -> Path:
     """Write a clip as the raw "synthetic" dataset format: one compressed `.npz` of plain arrays.
 
     Keys: every array field of `SyntheticClip`, `fps`, `rectified`, the calibration as `K_left`, `dist_left`,
-    `K_right`, `dist_right`, `R`, `T` and `image_size` (W, H). Readable with `allow_pickle=False`.
+    `K_right`, `dist_right`, `R`, `T` and `image_size` (W, H); `fov_mask` (H, W) bool only when the clip has one.
+    Readable with `allow_pickle=False`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -296,6 +339,8 @@ def save_npz(clip: SyntheticClip, path: Path) -> Path:
     arrays["image_size"] = np.asarray(clip.stereo.image_size, np.int64)
     arrays["fps"] = np.float64(clip.fps)
     arrays["rectified"] = np.bool_(clip.rectified)
+    if clip.fov_mask is not None:
+        arrays["fov_mask"] = np.asarray(clip.fov_mask, bool)
     tmp = path.with_name(path.name + ".partial.npz")
     np.savez_compressed(tmp, **arrays)
     tmp.replace(path)
@@ -319,7 +364,10 @@ def load_npz(path: Path) -> SyntheticClip:
         w, h = (int(v) for v in data["image_size"])
         stereo = StereoCalibration(*(data[k] for k in _CALIB_ARRAYS), image_size=(w, h))
         rectified = bool(data["rectified"]) if "rectified" in data.files else False
-        return SyntheticClip(stereo=stereo, fps=float(data["fps"]), rectified=rectified, **fields)
+        mask = data["fov_mask"].astype(bool) if "fov_mask" in data.files else None
+        if mask is not None and mask.shape != (h, w):
+            raise DataError(f"{path}: 'fov_mask' has shape {mask.shape}, expected {(h, w)}")
+        return SyntheticClip(stereo=stereo, fps=float(data["fps"]), rectified=rectified, fov_mask=mask, **fields)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -335,7 +383,28 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--deformation", type=float, default=SyntheticConfig.deformation_mm, help="breathing, mm")
     p.add_argument("--no-instrument", action="store_true", help="leave the instrument out")
     p.add_argument("--rig", choices=RIGS, default=None, help="stereo rig (default: raw; hamlyn forces rectified)")
+    docs = _field_docs(SyntheticConfig)
+    realism = p.add_argument_group("camera realism (all off by default)")
+    for f in dataclasses.fields(SyntheticConfig):
+        if f.name in REALISM_FIELDS:
+            flag = "--" + f.name.replace("_", "-")
+            realism.add_argument(flag, dest=f.name, type=type(f.default), default=f.default, help=docs.get(f.name))
     return p.parse_args(argv)
+
+
+def _field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (the string literal under each field), for --help."""
+    import ast
+    import inspect
+
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    docs = {}
+    for stmt, nxt in zip(body, body[1:]):
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                # argparse formats help with %: literal percent signs must be doubled.
+                docs[stmt.target.id] = " ".join(nxt.value.value.split()).replace("%", "%%")
+    return docs
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -355,6 +424,7 @@ def main(argv: list[str] | None = None) -> Path:
         deformation_mm=args.deformation,
         instrument=not args.no_instrument,
         rig=rig,
+        **{name: getattr(args, name) for name in REALISM_FIELDS},
     )
     logger.info("rendering %d frames at %dx%d: %s", cfg.num_frames, cfg.width, cfg.height, dataclasses.asdict(cfg))
     clip = generate(cfg, progress=True)

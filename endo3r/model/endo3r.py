@@ -36,6 +36,8 @@ class StreamState:
     """(B, N, 2) its token positions."""
     image: torch.Tensor | None = None
     """(B, H, W, 3) uint8 last frame (for the policy's FrameState), or None."""
+    valid: torch.Tensor | None = None
+    """(B, H, W) bool pixels of the last frame that see the scene (its field of view), or None for all."""
     query: torch.Tensor | None = None
     """(B, N, enc_dim) memory query for the next reference frame (attn_head_2 of the last step), or None."""
     last_target: dict | None = None
@@ -154,7 +156,13 @@ class Endo3R(nn.Module):
         policy.reset()
         return StreamState(policy=policy)
 
-    def stream_step(self, state: StreamState, img: torch.Tensor, image_uint8: torch.Tensor | None = None):
+    def stream_step(
+        self,
+        state: StreamState,
+        img: torch.Tensor,
+        image_uint8: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+    ):
         """Feed one frame; returns the `StepOutput` of the previous frame, or None for the first frame.
 
         Frame t is encoded once here; the pair (t-1, t) is decoded with the reference tokens of t-1 replaced by the
@@ -164,14 +172,21 @@ class Endo3R(nn.Module):
             state: from `init_stream`, updated in place.
             img: (B, 3, H, W) normalised image of frame t.
             image_uint8: optional (B, H, W, 3) uint8 of the same frame, passed on to the policy in `FrameState`.
+            valid: optional (B, H, W) bool, the pixels of this frame that see the scene (the endoscope's field of
+                view); the memory gets confidence 0 elsewhere, so a policy ranking tokens by confidence drops the
+                black surround's first. The returned prediction's `conf` is not changed.
         """
         if img.ndim != 4 or img.shape[1] != 3:
             raise ValueError(f"stream_step expects an image batch (B, 3, H, W), got {tuple(img.shape)}")
         feat2, pos2 = self.dust3r.encode(img)
         index = state.next_index
         state.next_index += 1
+        if valid is not None and (valid.dtype != torch.bool or valid.shape != (img.shape[0], *img.shape[-2:])):
+            raise ValueError(
+                f"stream_step: valid must be (B, H, W) bool like the image, got {valid.dtype} {tuple(valid.shape)}"
+            )
         if state.feat is None:
-            state.feat, state.pos, state.image = feat2, pos2, image_uint8
+            state.feat, state.pos, state.image, state.valid = feat2, pos2, image_uint8, valid
             return None
         feat1, pos1 = state.feat, state.pos
         if feat1.shape != feat2.shape:
@@ -188,11 +203,12 @@ class Endo3R(nn.Module):
             index=index - 1,
             image=state.image,
             pts3d_world=pts1,
-            conf=conf1,
+            conf=conf1 if state.valid is None else torch.where(state.valid, conf1, torch.zeros_like(conf1)),
             grid=self.dust3r.grid(size),
         )
         state.policy.write(key, value, frame)
         state.feat, state.pos, state.image, state.query = feat2, pos2, image_uint8, query
+        state.valid = valid
         state.last_target = {"index": index, "pts3d": pts2, "conf": conf2}
         state.extras["last_frame_state"] = frame
         return StepOutput(index=index - 1, pts3d=pts1, conf=conf1, pts3d_next=pts2, conf_next=conf2)

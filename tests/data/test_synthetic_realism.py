@@ -31,6 +31,8 @@ REALISM_FIELDS = {
     "specular_wet_slope": 0.45,
     "vignetting": 0.0,
     "jpeg_quality": 0,
+    "fov_radius": 0.0,
+    "fov_rim_px": 2.0,
 }
 
 
@@ -57,6 +59,7 @@ def test_defaults_match_the_generator_before_the_effects(tiny_clean):
         REALISM_FIELDS
     )
     explicit = generate(dataclasses.replace(TINY, **REALISM_FIELDS))
+    assert explicit.fov_mask is None and tiny_clean.fov_mask is None  # no image circle: every pixel sees
     for key in ("left", "right", "depth", "flow_fwd", "occlusion", "dynamic", "T_wc"):
         np.testing.assert_array_equal(getattr(explicit, key), getattr(tiny_clean, key), err_msg=key)
     assert _stats_drift(tiny_clean) <= SUM_TOL
@@ -71,6 +74,7 @@ def test_defaults_match_the_generator_before_the_effects(tiny_clean):
         {"specular_wet": 3.0},
         {"vignetting": 0.05},
         {"jpeg_quality": 95},
+        {"fov_radius": 0.9},
     ],
 )
 def test_each_effect_changes_images_only(tiny_clean, effect):
@@ -258,9 +262,42 @@ def test_jpeg_quality_orders_the_error(tiny_clean):
         {"motion_blur_samples": 0},
         {"specular_wet": -1.0},
         {"specular_wet_shininess": 0.0},
+        {"fov_radius": 1.5},
+        {"fov_radius": -0.2},
+        {"fov_rim_px": -1.0},
     ],
 )
 def test_bad_realism_settings_name_the_key(bad):
     key = next(iter(bad))
     with pytest.raises(ValueError, match=f"SyntheticConfig.{key}"):
         SyntheticConfig(**bad)
+
+
+def test_fov_circle_is_black_before_the_noise_and_its_mask_is_the_ground_truth(tiny_clean, tmp_path):
+    from endo3r.data.synthetic import load_npz, main, save_npz
+
+    clip = generate(dataclasses.replace(TINY, fov_radius=0.7, noise_photons=1000.0, read_noise_dn=2.0))
+    clean = generate(dataclasses.replace(TINY, num_frames=1, fov_radius=0.7))
+    H, W = TINY.height, TINY.width
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    d = np.hypot(u - (W - 1) / 2, v - (H - 1) / 2)
+    r = 0.7 * 0.5 * np.hypot(W, H)
+    np.testing.assert_array_equal(clip.fov_mask, d <= r)
+    far, near = d > r + TINY.fov_rim_px, d < r - TINY.fov_rim_px
+    assert far.sum() > 0.1 * H * W
+    # Outside: radiance 0 plus read noise through the gamma curve, so dark but not flat (noisy like real video).
+    out = clip.left[:, far].astype(np.float64)
+    assert out.mean() < 25 and out.std() > 2 and clip.right[:, far].mean() < 25
+    # Inside, beyond the rim: exactly the clip without the circle (noise-free: Poisson draws depend on the values).
+    np.testing.assert_array_equal(clean.left[0][near], tiny_clean.left[0][near])
+    assert clean.left[0][far].max() == 0
+    for key in ("depth", "flow_fwd", "occlusion", "dynamic", "T_wc", "K"):
+        np.testing.assert_array_equal(getattr(clip, key), getattr(tiny_clean, key), err_msg=key)
+    np.testing.assert_array_equal(load_npz(save_npz(clip, tmp_path / "c.npz")).fov_mask, clip.fov_mask)
+    # Every realism field is a CLI flag.
+    out = main(["--out", str(tmp_path / "cli"), "--frames", "1", "--width", "40", "--height", "32",
+                "--fov-radius", "0.6", "--read-noise-dn", "1.5", "--jpeg-quality", "90"])  # fmt: skip
+    got = load_npz(out)
+    np.testing.assert_array_equal(got.fov_mask, generate(
+        SyntheticConfig(num_frames=1, width=40, height=32, fov_radius=0.6)).fov_mask)  # fmt: skip
+    assert got.left[0][~got.fov_mask].mean() < 25

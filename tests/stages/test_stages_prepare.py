@@ -269,4 +269,5 @@ def test_only_prepare_renders_the_generated_dataset(tmp_path):
     assert not raw.exists() and not (tmp_path / "cache").exists()
     assert not result.ok  # nothing to list without raw data, and the dry run says so
     dplan = plan_dataset(cfg, cfg.datasets["synthetic"], FileHashCache(tmp_path / "hashes.json"), materialize=True)
-    assert dplan.units == ["sequence_0000"] and [p.name for p in raw.iterdir()] == ["sequence_0000.npz"]
+    assert dplan.units == ["sequence_0000"]
+    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]

@@ -101,7 +101,7 @@ def test_stereo_labels_stream_and_equal_the_whole_sequence(tmp_path, read_spy, T
     v = sd.read("valid") & (depth > 0)
     inv = np.where(v, 1.0 / np.where(v, depth, 1), 0).astype(np.float32)
     np.testing.assert_array_equal(stored_valid, v)
-    np.testing.assert_array_equal(stored, normalised(inv, v))  # bit-identical: stage version 1 kept
+    np.testing.assert_array_equal(stored, normalised(inv, v))  # bit-identical to the whole-sequence labels
     assert abs(float(np.median(stored[v].astype(np.float32))) - 1) < 1e-3
     assert info == {"backend": "stereo", "n_frames": T, "valid_fraction": round(float(v.mean()), 4)}
 

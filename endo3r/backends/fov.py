@@ -1,0 +1,145 @@
+"""The endoscope's field of view: which pixels of a video ever see the scene.
+
+Endoscopic video is often black outside a circle or rounded rectangle (the scope's image circle on a wider
+sensor, the letterbox of a capture card, the empty corners of a rectified or undistorted frame). Those pixels
+carry no scene: labels there (flow, pseudo-depth) teach the network nothing true, and pointmap predictions
+there must not reach the focal estimate, the PnP or the point cloud.
+
+Rule: a pixel is outside the field of view when its (lightly blurred) grey level stayed below `dark_dn` in every
+frame seen so far *and* it is connected to the image border through such pixels. The border condition is what
+separates the black surround from dark tissue: a cavity in the middle of the view can be dark in every frame, but
+it is enclosed by lit tissue, while the surround always reaches the frame's edge. The inside is then shrunk by
+`margin_px` so the soft rim of the image circle counts as outside. Evidence only accumulates (the running maximum
+never decreases), so the mask only grows as a moving camera lights more of the frame; online use
+(`FovEstimator.update` per frame) and offline use (`detect_fov` over a sequence) give the same mask.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["FovParams", "FovEstimator", "detect_fov"]
+
+
+@dataclass
+class FovParams:
+    """How the field of view is told from the dark surround."""
+
+    dark_dn: float = 28.0
+    """Grey level (0-255) below which a pixel counts as unlit. Clean black surrounds sit at 0-8, but read noise lifted
+    by the gamma curve puts a noisy one at 15-25 after the blur and the running maximum (synthetic read noise 2-4 DN
+    + JPEG: 12 and 20 failed there, 28 held over 24 frames); lit tissue stays far above (1st percentile ~60)."""
+    blur_px: int = 5
+    """Box-blur size (px, odd) before thresholding, so sensor noise and JPEG ringing do not light single pixels."""
+    margin_px: int = 2
+    """Pixels the inside is eroded by: blur_px // 2 undoes the blur's spread of a sharp rim (3 lost a 1 px ring of
+    the inside, IoU 0.95 on a 44 px circle); larger counts more of a soft rim as outside."""
+    min_outside_fraction: float = 0.002
+    """If less than this fraction of the frame is outside, the whole frame is taken as inside (no surround)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.dark_dn < 255.0:
+            raise ValueError(f"FovParams.dark_dn: expected a grey level in [0, 255), got {self.dark_dn!r}")
+        if self.blur_px < 1 or self.blur_px % 2 == 0:
+            raise ValueError(f"FovParams.blur_px: expected an odd size >= 1, got {self.blur_px!r}")
+        if self.margin_px < 0:
+            raise ValueError(f"FovParams.margin_px: expected >= 0, got {self.margin_px!r}")
+        if not 0.0 <= self.min_outside_fraction < 1.0:
+            raise ValueError(f"FovParams.min_outside_fraction: expected [0, 1), got {self.min_outside_fraction!r}")
+
+
+class FovEstimator:
+    """Running field-of-view mask of one video, updated frame by frame.
+
+    Attributes:
+        params: the detection parameters.
+        frames: how many frames have been seen.
+    """
+
+    def __init__(self, params: FovParams | None = None):
+        self.params = params if params is not None else FovParams()
+        self.frames = 0
+        self._peak: np.ndarray | None = None  # (H, W) float32 running maximum of the blurred grey level
+        self._mask: np.ndarray | None = None
+
+    def update(self, image: np.ndarray) -> np.ndarray:
+        """Take one frame into account and return the current mask.
+
+        Args:
+            image: (H, W, 3) uint8 RGB or (H, W) uint8 grey; every frame of a video has the same size.
+
+        Returns:
+            (H, W) bool, True inside the field of view.
+        """
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+            raise ValueError(
+                f"FovEstimator.update: expected (H, W, 3) or (H, W) uint8, got {image.dtype} {image.shape}"
+            )
+        grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        k = self.params.blur_px
+        level = cv2.blur(grey.astype(np.float32), (k, k)) if k > 1 else grey.astype(np.float32)
+        if self._peak is None:
+            self._peak = level
+        elif self._peak.shape != level.shape:
+            raise ValueError(
+                f"FovEstimator.update: frame {self.frames} is {level.shape}, earlier frames were {self._peak.shape}"
+            )
+        else:
+            np.maximum(self._peak, level, out=self._peak)
+        self.frames += 1
+        self._mask = None
+        return self.mask
+
+    @property
+    def mask(self) -> np.ndarray:
+        """(H, W) bool, True inside the field of view (ValueError before the first frame)."""
+        if self._peak is None:
+            raise ValueError("FovEstimator.mask: no frame seen yet")
+        if self._mask is None:
+            self._mask = _inside(self._peak, self.params)
+        return self._mask
+
+
+def _inside(peak: np.ndarray, p: FovParams) -> np.ndarray:
+    dark = (peak < p.dark_dn).astype(np.uint8)
+    h, w = dark.shape
+    # Label the dark regions; those touching the frame's edge are the surround.
+    _, labels = cv2.connectedComponents(dark, connectivity=4)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    edge = edge[edge > 0]
+    outside = np.isin(labels, edge) & (dark > 0)
+    if outside.mean() < p.min_outside_fraction:
+        return np.ones((h, w), bool)
+    inside = (~outside).astype(np.uint8)
+    if p.margin_px > 0:
+        size = 2 * p.margin_px + 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+        # Erosion treats beyond-the-frame as inside, so a view that fills the frame is not eaten at the edges.
+        inside = cv2.erode(inside, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=1)
+    return inside > 0
+
+
+def detect_fov(frames: Iterable[np.ndarray], params: FovParams | None = None) -> np.ndarray:
+    """Field-of-view mask of a whole sequence (the online estimate after its last frame).
+
+    Args:
+        frames: (H, W, 3) uint8 RGB frames (or (H, W) grey), all the same size.
+        params: detection parameters.
+
+    Returns:
+        (H, W) bool, True inside the field of view.
+
+    Raises:
+        ValueError: no frames, or frames of different sizes.
+    """
+    est = FovEstimator(params)
+    for frame in frames:
+        est.update(frame)
+    if est.frames == 0:
+        raise ValueError("detect_fov: no frames")
+    return est.mask
