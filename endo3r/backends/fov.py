@@ -8,7 +8,8 @@ there must not reach the focal estimate, the PnP or the point cloud.
 Rule: a pixel is outside the field of view when its (lightly blurred) grey level stayed below `dark_dn` in every
 frame seen so far *and* it is connected to the image border through such pixels. The border condition is what
 separates the black surround from dark tissue: a cavity in the middle of the view can be dark in every frame, but
-it is enclosed by lit tissue, while the surround always reaches the frame's edge. The inside is then shrunk by
+it is enclosed by lit tissue, while the surround always reaches the frame's edge. Of what remains, only the largest
+connected region is the view (lit islands in the surround, such as on-screen text, are not). It is then shrunk by
 `margin_px` so the soft rim of the image circle counts as outside. Evidence only accumulates (the running maximum
 never decreases), so the mask only grows as a moving camera lights more of the frame; online use
 (`FovEstimator.update` per frame) and offline use (`detect_fov` over a sequence) give the same mask.
@@ -116,6 +117,10 @@ def _inside(peak: np.ndarray, p: FovParams) -> np.ndarray:
     if outside.mean() < p.min_outside_fraction:
         return np.ones((h, w), bool)
     inside = (~outside).astype(np.uint8)
+    # The view is one region: lit islands in the surround (on-screen text, a timestamp, a logo) are not scene.
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(inside, connectivity=8)
+    if n > 2:
+        inside = (labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
     if p.margin_px > 0:
         size = 2 * p.margin_px + 1
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))

@@ -47,6 +47,17 @@ def test_circle_found_with_dark_cavity_inside():
     assert mask[cavity].all()
 
 
+def test_lit_text_in_the_surround_is_not_the_view():
+    # capture cards burn a timestamp / patient line into the black border: lit, but not scene
+    frames = [scope_frame(t) for t in range(3)]
+    for f in frames:
+        cv2.putText(f, "12:34:56", (2, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+        cv2.rectangle(f, (W - 20, H - 20), (W - 6, H - 6), (200, 200, 200), -1)  # a logo
+    mask = detect_fov(frames)
+    assert (_dist()[mask] <= R + 1.0).all()
+    assert (mask & (_dist() <= R)).sum() / (_dist() <= R).sum() > 0.98
+
+
 def test_no_surround_is_all_inside():
     rng = np.random.default_rng(1)
     u, v = np.meshgrid(np.arange(W), np.arange(H))
