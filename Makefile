@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all lint format prepare-data status gc train eval reconstruct demo demo-weights bench clean-cache
+.PHONY: help install test test-all lint format prepare-data status gc train eval reconstruct export demo demo-weights bench clean-cache
 
 help: ## list every target with one line each
 	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -50,6 +50,9 @@ eval: $(STAMP) ## depth + pose protocols on a dataset: ARGS='dataset=scared_test
 
 reconstruct: $(STAMP) ## online reconstruction of a video or image folder: ARGS='input=clip.mp4 ckpt=...'
 	$(PY) -m endo3r.reconstruct $(ARGS)
+
+export: $(STAMP) ## a reconstruct out= folder to COLMAP / nerfstudio: ARGS='outputs/clip --to colmap,nerfstudio'
+	$(PY) -m endo3r.export.scene $(ARGS)
 
 demo: $(STAMP) ## reconstruct a held-out synthetic clip with the trained tiny model (CPU, no downloads)
 	$(PY) -m endo3r.demo $(ARGS)
