@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all lint format prepare-data status gc train eval reconstruct export demo demo-weights bench clean-cache
+.PHONY: help install test test-all lint format prepare-data status gc train eval report reconstruct export demo demo-weights bench clean-cache
 
 help: ## list every target with one line each
 	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -47,6 +47,9 @@ train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resu
 
 eval: $(STAMP) ## depth + pose protocols on a dataset: ARGS='dataset=scared_test ckpt=endo3r.pth protocol=all'
 	$(PY) -m endo3r.evaluation.evaluate $(ARGS)
+
+report: $(STAMP) ## the paper's depth / pose / FPS tables from eval runs: ARGS='outputs/eval/* --out table.md'
+	$(PY) -m endo3r.evaluation.report $(ARGS)
 
 reconstruct: $(STAMP) ## online reconstruction of a video or image folder: ARGS='input=clip.mp4 ckpt=...'
 	$(PY) -m endo3r.reconstruct $(ARGS)

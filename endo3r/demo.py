@@ -28,7 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.reconstruct import ReconstructorOptions, build_reconstructor, load_model, parse_options, save_results
+from endo3r.export.writer import save_results
+from endo3r.options import ReconstructorOptions, build_reconstructor, load_model, parse_options
 
 log = logging.getLogger("endo3r.demo")
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import sys
 import time
@@ -20,24 +19,41 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
-from endo3r.backends.rectify import crop_resize
-from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
-from endo3r.export.ply import write_ply
+from endo3r.export.writer import ResultWriter, save_results
+from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, fit_image, iter_frames, source_fps
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
 from endo3r.model.memory import FrameState, MemoryPolicy, ObserveJob, build_policy
 from endo3r.model.memory_endo3r import Endo3RMemory
+from endo3r.options import AMP_DTYPES, ReconstructorOptions, build_reconstructor, load_model, parse_options
 
 logger = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# The frame sources, the writer and the options live in their own modules; they stay importable from here, where
+# user code and the README have always found them.
+__all__ = [
+    "AMP_DTYPES",
+    "IMAGE_SUFFIXES",
+    "STREAM_PREFIXES",
+    "FrameResult",
+    "ReconstructConfig",
+    "Reconstructor",
+    "ReconstructorOptions",
+    "ResultWriter",
+    "build_reconstructor",
+    "fit_image",
+    "iter_frames",
+    "load_model",
+    "main",
+    "parse_options",
+    "save_results",
+    "source_fps",
+]
 
 
 @dataclass
@@ -79,72 +95,6 @@ def _fov_params(params: dict | None) -> FovParams:
     if unknown:
         raise ValueError(f"fov_params: unknown key(s) {unknown}; valid keys are {valid}")
     return FovParams(**dict(params or {}))
-
-
-def fit_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
-    """Centre-crop to the target aspect ratio, then resize (INTER_AREA) to (H, W); uint8 RGB in and out."""
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
-    return crop_resize(image, size_hw, cv2.INTER_AREA)
-
-
-STREAM_PREFIXES = ("rtsp://", "rtmp://", "http://", "https://", "udp://", "tcp://")
-
-
-def _iter_capture(cap, name: str) -> Iterator[np.ndarray]:
-    if not cap.isOpened():
-        raise ValueError(f"{name}: OpenCV cannot open it as a video")
-    try:
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    finally:
-        cap.release()
-
-
-def iter_frames(source: str | Path) -> Iterator[np.ndarray]:
-    """RGB uint8 frames of a video file, an image folder (sorted by name), a capture device index (`0` for
-    /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...)."""
-    text = str(source)
-    if text.isdigit():
-        return _iter_capture(cv2.VideoCapture(int(text)), f"capture device {text}")
-    if text.startswith(STREAM_PREFIXES):
-        return _iter_capture(cv2.VideoCapture(text), text)
-    return _iter_path(Path(source))
-
-
-def source_fps(source: str | Path) -> float | None:
-    """Frame rate a video file or stream declares (None for an image folder or when it declares none)."""
-    text = str(source)
-    if not (text.isdigit() or text.startswith(STREAM_PREFIXES) or Path(source).is_file()):
-        return None
-    cap = cv2.VideoCapture(int(text) if text.isdigit() else text)
-    try:
-        fps = float(cap.get(cv2.CAP_PROP_FPS)) if cap.isOpened() else 0.0
-    finally:
-        cap.release()
-    return fps if np.isfinite(fps) and fps > 0 else None
-
-
-def _iter_path(source: Path) -> Iterator[np.ndarray]:
-    if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-        if not files:
-            raise ValueError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
-        for p in files:
-            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise ValueError(f"{p}: not a readable image")
-            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    elif source.is_file():
-        yield from _iter_capture(cv2.VideoCapture(str(source)), str(source))
-    else:
-        raise FileNotFoundError(
-            f"input {source} does not exist (expected a video file, a folder of images, a capture device index or "
-            "a stream URL)"
-        )
 
 
 @dataclass
@@ -497,266 +447,6 @@ class Reconstructor:
     def run(self, source: str | Path | Iterable[np.ndarray], max_frames: int | None = None) -> list[FrameResult]:
         """Every frame's result of `stream(source)` as a list (holds them all in memory)."""
         return list(self.stream(source, max_frames))
-
-
-class ResultWriter:
-    """Writes a reconstruction frame by frame, so memory does not grow with the video.
-
-    Per frame: depth/{i:06d}.npy (float32, exact) and .png (uint16, `depth = png / depth_png_scale`), a line of
-    trajectory.txt (TUM: t tx ty tz qx qy qz qw, camera-to-world). On `close()`: K.txt, points.ply (confident
-    points of every `ply_stride`-th pixel, at most `max_points`, a uniform sample of them beyond that) and
-    meta.json. The PNG scale is fixed by the first frame (its 99.9th depth percentile maps to 1/`png_headroom` of
-    the range), since later frames are not known yet; deeper values saturate in the PNG only. With `preview`,
-    preview.mp4 shows each input beside its depth (turbo colour map over the first frame's 1st-99th percentile
-    range, so colours mean the same depth in every frame). With `images`, images/{i:06d}.png holds each input frame
-    as the model saw it (RGB at the model resolution, the one K belongs to), so `endo3r.export.scene` can hand the
-    folder to COLMAP / nerfstudio / Gaussian-splatting tools.
-    """
-
-    def __init__(
-        self,
-        out: str | Path,
-        conf_thresh: float = 1.5,
-        ply_stride: int = 2,
-        fps: float = 1.0,
-        max_points: int = 2_000_000,
-        png_headroom: float = 4.0,
-        seed: int = 0,
-        preview: bool = True,
-        images: bool = True,
-    ):
-        self.out = Path(out)
-        (self.out / "depth").mkdir(parents=True, exist_ok=True)
-        self.images = bool(images)
-        self._fov_inside: float | None = None
-        if self.images:
-            (self.out / "images").mkdir(exist_ok=True)
-        self.conf_thresh, self.ply_stride, self.fps = conf_thresh, ply_stride, fps
-        self.max_points, self.png_headroom = int(max_points), float(png_headroom)
-        self._rng = np.random.default_rng(seed)
-        self._traj = open(self.out / "trajectory.txt", "w")
-        self._pts: list[np.ndarray] = []
-        self._cols: list[np.ndarray] = []
-        self._n_pts = 0  # points currently held
-        self._keep_p = 1.0  # probability with which every offered point is held
-        self.scale: float | None = None
-        self.K: np.ndarray | None = None
-        self.frames = 0
-        self.image_size_hw: tuple[int, int] | None = None
-        self.preview = preview
-        self._video = None
-        self._range: tuple[float, float] | None = None
-
-    def add(self, r: FrameResult) -> None:
-        """Write one frame's depth and camera, and offer its confident points to the point cloud."""
-        finite = r.depth[np.isfinite(r.depth)]
-        if self.scale is None:
-            top = float(np.percentile(finite, 99.9)) if finite.size else 1.0
-            self.scale = 65535.0 / max(top * self.png_headroom, 1e-6)
-            self.K, self.image_size_hw = r.K, tuple(r.depth.shape)
-        np.save(self.out / "depth" / f"{r.index:06d}.npy", r.depth.astype(np.float32))
-        png = np.clip(np.nan_to_num(r.depth, nan=0.0) * self.scale, 0, 65535).round().astype(np.uint16)
-        cv2.imwrite(str(self.out / "depth" / f"{r.index:06d}.png"), png)
-        if self.images:
-            path = self.out / "images" / f"{r.index:06d}.png"
-            if not cv2.imwrite(str(path), cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR)):
-                raise OSError(f"{path}: OpenCV could not write the frame image")
-        q, t = rotation_to_quaternion(r.T_wc[:3, :3]), r.T_wc[:3, 3]
-        self._traj.write(f"{r.index / self.fps:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)) + "\n")
-        self._traj.flush()
-        if self.preview:
-            self._write_preview(r, finite)
-        s = self.ply_stride
-        keep = r.conf[::s, ::s] > self.conf_thresh
-        self._offer(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep])
-        self.frames += 1
-        self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
-
-    def _offer(self, pts: np.ndarray, cols: np.ndarray) -> None:
-        # Every confident point ever offered is held with the same probability `_keep_p`: new points are thinned to
-        # it, and when the cloud outgrows `max_points` all held points are thinned further (and `_keep_p` with them).
-        if self._keep_p < 1.0:
-            take = self._rng.random(len(pts)) < self._keep_p
-            pts, cols = pts[take], cols[take]
-        self._pts.append(pts.astype(np.float32))
-        self._cols.append(cols)
-        self._n_pts += len(pts)
-        if self._n_pts > self.max_points:
-            P, C = np.concatenate(self._pts), np.concatenate(self._cols)
-            take = np.sort(self._rng.choice(len(P), size=self.max_points, replace=False))  # a uniform subset
-            self._keep_p *= self.max_points / len(P)
-            self._pts, self._cols, self._n_pts = [P[take]], [C[take]], self.max_points
-
-    def _write_preview(self, r: FrameResult, finite: np.ndarray) -> None:
-        if self._range is None:
-            lo, hi = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
-            self._range = (float(lo), float(max(hi, lo + 1e-6)))
-        if self._video is None:
-            h, w = r.depth.shape
-            path = str(self.out / "preview.mp4")
-            self._video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), max(self.fps, 1.0), (2 * w, h))
-            if not self._video.isOpened():
-                logger.warning("%s: OpenCV cannot write mp4v video here; no preview", path)
-                self.preview, self._video = False, None
-                return
-        lo, hi = self._range
-        d = np.nan_to_num(r.depth, nan=hi)
-        grey = np.clip(255.0 * (d - lo) / (hi - lo), 0, 255).astype(np.uint8)
-        colour = cv2.applyColorMap(255 - grey, cv2.COLORMAP_TURBO)  # near = red, far = blue
-        self._video.write(np.hstack([cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR), colour]))
-
-    def close(self) -> dict:
-        """Finish the files; returns the meta dict (also written as meta.json)."""
-        self._traj.close()
-        if self._video is not None:
-            self._video.release()
-        if self.frames == 0:
-            raise ValueError(f"{self.out}: no frame was written")
-        np.savetxt(self.out / "K.txt", self.K)
-        write_ply(self.out / "points.ply", np.concatenate(self._pts), np.concatenate(self._cols))
-        meta = {
-            "frames": self.frames,
-            "image_size_hw": list(self.image_size_hw),
-            "depth_png_scale": self.scale,
-            "depth_png_note": "depth = png / depth_png_scale (model units); the npy files hold exact values",
-            "conf_thresh_ply": self.conf_thresh,
-            "ply_points": self._n_pts,
-            "fov_inside_fraction": self._fov_inside,
-            "preview": "preview.mp4 (input | depth, turbo: near red, far blue)" if self.preview else None,
-            "preview_depth_range": list(self._range) if self._range else None,
-            "fps": self.fps,
-            "trajectory_note": "trajectory.txt timestamp = frame index / fps",
-            "images": "images/{index:06d}.png (RGB input at image_size_hw, K's resolution)" if self.images else None,
-        }
-        (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
-        return meta
-
-
-def save_results(
-    results: Iterable[FrameResult],
-    out: str | Path,
-    conf_thresh: float = 1.5,
-    ply_stride: int = 2,
-    fps: float = 1.0,
-    images: bool = True,
-) -> dict:
-    """Write results (a list, or `Reconstructor.stream(...)` for bounded memory) with a `ResultWriter`: depth maps,
-    trajectory.txt (TUM, camera-to-world), K.txt, points.ply, meta.json and (with `images`) the input frames under
-    `out`. Returns the meta dict."""
-    writer = ResultWriter(out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images)
-    for r in results:
-        writer.add(r)
-    return writer.close()
-
-
-@dataclass
-class ReconstructorOptions:
-    """How to build a `Reconstructor` from the command line (shared by reconstruct, evaluate)."""
-
-    ckpt: str | None = None
-    """Checkpoint (DUSt3R / MonST3R / Spann3R / Endo3R); required unless random_init=true."""
-    ckpt_trust: bool = False
-    """Allow a full unpickle of the checkpoint (only for files you trust)."""
-    random_init: bool = False
-    """Run with random weights (demo / smoke test only)."""
-    model: str | None = None
-    """Model config name under configs/model/ or a YAML path; null = the one a training checkpoint (last.ckpt)
-    records, else full."""
-    policy: str = "endo3r"
-    """Memory policy name: endo3r (the paper), endo3r_released, spann3r."""
-    policy_params: dict = field(default_factory=dict)
-    """Parameters of the memory policy."""
-    flow: str | None = "dis"
-    """Flow backend of the memory's uncertainty check: dis, raft, or null."""
-    flow_params: dict = field(default_factory=dict)
-    """Parameters of the flow backend (e.g. weights=raft_large.pth for raft)."""
-    pnp: dict = field(default_factory=dict)
-    """Camera recovery options (backend: pycolmap | opencv | gauss_newton, ...)."""
-    device: str = "cpu"
-    """torch device."""
-    precision: str = "fp32"
-    """Network arithmetic: fp32, or bf16 / fp16 autocast (heads, cameras and memory checks stay fp32)."""
-    compile: str | None = None
-    """torch.compile mode of the network's fixed-shape parts (reduce-overhead = CUDA graphs on a GPU); null = eager."""
-    pipeline: bool = False
-    """Run the cameras and the memory check on a worker thread, overlapping the next network step (Reconstructor)."""
-    fov: bool = True
-    """Detect the scope's field of view (black surround) and keep pixels outside it out of K, T_wc, depth and PLY."""
-    fov_params: dict = field(default_factory=dict)
-    """Field-of-view detection (endo3r.backends.fov.FovParams: dark_dn, blur_px, margin_px, min_outside_fraction)."""
-
-
-AMP_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-
-
-def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
-    """The network of `opts`: its config, and its checkpoint unless random weights were asked for.
-
-    With `model` unset, a checkpoint written by `make train` brings its own config (its `hyper_parameters`), so
-    `ckpt=runs/<mix>/<exp>/checkpoints/last.ckpt` is all a trained run needs; any other file gets the config in
-    configs/model/ whose shapes fit its weights (full for the public checkpoints).
-
-    Raises:
-        ValueError: no ckpt without random_init; weights whose shapes do not fit the model (naming the config
-            that would fit), which would otherwise leave those layers random.
-    """
-    from endo3r.model.checkpoint import load_checkpoint, match_model_configs, read_model_config
-    from endo3r.model.config import ModelConfig, load_model_config
-
-    recorded = read_model_config(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt and opts.model is None else None
-    name = opts.model
-    if recorded is None and name is None and opts.ckpt is not None:
-        fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
-        name = fits[0] if fits else "full"
-        if fits:
-            logger.info("%s: its weights fit model=%s", opts.ckpt, name)
-    cfg = ModelConfig(**recorded) if recorded is not None else load_model_config(name or "full")
-    model = Endo3R(cfg)
-    if opts.ckpt is not None:
-        report = load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust)
-        logger.info(report.summary())
-        if report.mismatched:
-            key, got, want = report.mismatched[0]
-            fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
-            hint = f"pass model={fits[0]}" if fits else "no config in configs/model/ fits it"
-            raise ValueError(
-                f"{prog}: {opts.ckpt} does not fit model={name or 'full'}: {len(report.mismatched)} tensors differ in "
-                f"shape (e.g. {key}: file {tuple(got)}, model {tuple(want)}), so they would stay random; {hint}"
-            )
-    elif not opts.random_init:
-        raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
-    else:
-        logger.warning("random_init=true: the %s model has random weights; outputs test the plumbing only", opts.model)
-    return model
-
-
-def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | None | bool = True) -> Reconstructor:
-    """A fresh `Reconstructor` over `model` with the policy, flow and cameras of `opts` (`flow` overrides it)."""
-    if opts.precision not in AMP_DTYPES:
-        raise ValueError(f"precision={opts.precision!r}: expected one of {sorted(AMP_DTYPES)}")
-    return Reconstructor(
-        model,
-        opts.policy,
-        opts.policy_params,
-        device=opts.device,
-        pnp=opts.pnp,
-        flow=opts.flow if flow is True else flow,
-        flow_params=opts.flow_params,
-        amp_dtype=AMP_DTYPES[opts.precision],
-        compile=opts.compile,
-        pipeline=opts.pipeline,
-        fov=opts.fov,
-        fov_params=opts.fov_params,
-    )
-
-
-def parse_options(schema: type, argv: list[str], prog: str):
-    """`key=value` arguments into the dataclass `schema` (a misspelt key fails listing the valid ones)."""
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(list(argv)))
-        return schema(**OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True))
-    except Exception as err:
-        raise ValueError(f"{prog}: {err}") from err
 
 
 @dataclass

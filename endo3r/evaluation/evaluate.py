@@ -2,7 +2,8 @@
 
     python -m endo3r.evaluation.evaluate dataset=<id> ckpt=<file> [model=full protocol=released policy=endo3r
         frames=rectified|raw mix=... cache_root=... prepare_overrides=[k=v,...]
-        max_frames=... out=outputs/eval/<id> root=... device=cuda fps_frames=50]
+        max_frames=... out=outputs/eval/<id> root=... device=cuda fps_frames=50
+        label=<method name for endo3r.evaluation.report>]
 
 Which frames are scored (`frames`):
 
@@ -52,7 +53,7 @@ from endo3r.evaluation.protocols import (
     get_protocol,
 )
 from endo3r.evaluation.rectified import FRAME_SOURCES, locate_rectified, mixes_listing, open_rectified
-from endo3r.reconstruct import ReconstructorOptions, parse_options
+from endo3r.options import ReconstructorOptions, parse_options
 
 logger = logging.getLogger(__name__)
 
@@ -309,6 +310,8 @@ class EvalConfig(ReconstructorOptions):
     """Measure FPS with and without flow on this many frames of the first sequence; 0 = skip."""
     out: str | None = None
     """Output folder; null = outputs/eval/<dataset>."""
+    label: str | None = None
+    """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
 
 def resolve_frames(dataset: str, frames: str | None, configs_dir: Path = CONFIGS_DIR) -> str:
@@ -466,7 +469,8 @@ def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`."""
     import torch
 
-    from endo3r.reconstruct import Reconstructor, build_reconstructor, load_model
+    from endo3r.options import build_reconstructor, load_model
+    from endo3r.reconstruct import Reconstructor
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
@@ -501,7 +505,10 @@ def main(argv: list[str] | None = None) -> dict:
     report["evaluated_frames"] = evaluated
     report["config"] = asdict(cfg)
     report["weights"] = cfg.ckpt or "random"
-    report["device"] = str(torch.device(cfg.device))
+    device = torch.device(cfg.device)
+    report["device"] = str(device)
+    # FPS only compares across runs on the same card, so the table needs the card's name, not just "cuda"
+    report["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     out = Path(cfg.out or f"outputs/eval/{cfg.dataset}")
     path = write_report(report, out)
     print(markdown_table(report))

@@ -14,7 +14,8 @@ from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.export.ply import read_ply
 from endo3r.export.scene import export_scene
 from endo3r.export.scene import main as export_main
-from endo3r.reconstruct import FrameResult, ResultWriter
+from endo3r.export.writer import ResultWriter
+from endo3r.reconstruct import FrameResult
 
 H, W = 48, 64
 

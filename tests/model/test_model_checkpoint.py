@@ -128,7 +128,7 @@ def test_a_config_less_checkpoint_gets_the_config_its_shapes_fit(tmp_path):
     from endo3r.demo import demo_weights_path
     from endo3r.model.checkpoint import match_model_configs
     from endo3r.model.config import load_model_config
-    from endo3r.reconstruct import ReconstructorOptions, load_model
+    from endo3r.options import ReconstructorOptions, load_model
 
     shipped = str(demo_weights_path())  # {'model': ...} of the tiny config, no config recorded
     assert match_model_configs(shipped) == ["tiny"]

@@ -7,10 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import read_ply, write_ply
+from endo3r.export.writer import save_results
+from endo3r.frames import fit_image
 from endo3r.model import Endo3R, ModelConfig, build_policy
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
-from endo3r.reconstruct import Reconstructor, fit_image, rotation_to_quaternion, save_results
+from endo3r.reconstruct import Reconstructor
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +127,7 @@ def test_ply_roundtrip_and_quaternion(tmp_path):
 
 
 def test_bf16_autocast_from_the_options_stays_close_to_fp32(tiny):
-    from endo3r.reconstruct import ReconstructorOptions, build_reconstructor
+    from endo3r.options import ReconstructorOptions, build_reconstructor
 
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 255, (64, 80, 3), dtype=np.uint8) for _ in range(3)]
@@ -144,7 +147,7 @@ def test_bf16_autocast_from_the_options_stays_close_to_fp32(tiny):
 
 
 def test_result_writer_streams_and_bounds_the_point_cloud(tiny, tmp_path):
-    from endo3r.reconstruct import ResultWriter
+    from endo3r.export.writer import ResultWriter
 
     rng = np.random.default_rng(2)
     frames = [rng.integers(0, 255, (64, 80, 3), dtype=np.uint8) for _ in range(6)]
@@ -190,7 +193,7 @@ def test_reconstruct_cli_takes_the_videos_frame_rate(tmp_path):
 
 
 def test_iter_frames_opens_devices_urls_videos_and_folders(tmp_path, monkeypatch):
-    import endo3r.reconstruct as recon
+    import endo3r.frames as frames
 
     frame = np.zeros((8, 10, 3), np.uint8)
     frame[..., 2] = 200  # BGR red
@@ -212,9 +215,9 @@ def test_iter_frames_opens_devices_urls_videos_and_folders(tmp_path, monkeypatch
         def release(self):
             pass
 
-    monkeypatch.setattr(recon.cv2, "VideoCapture", FakeCapture)
+    monkeypatch.setattr(frames.cv2, "VideoCapture", FakeCapture)
     for source, expected in (("0", 0), ("rtsp://tower.local/stream", "rtsp://tower.local/stream")):
-        got = list(recon.iter_frames(source))
+        got = list(frames.iter_frames(source))
         assert FakeCapture.opened[-1] == expected and len(got) == 2
         assert got[0][0, 0].tolist() == [200, 0, 0]  # converted to RGB
     monkeypatch.undo()
@@ -222,9 +225,9 @@ def test_iter_frames_opens_devices_urls_videos_and_folders(tmp_path, monkeypatch
     folder.mkdir()
     for i in range(3):
         cv2.imwrite(str(folder / f"{i:03d}.png"), frame)
-    assert len(list(recon.iter_frames(folder))) == 3
+    assert len(list(frames.iter_frames(folder))) == 3
     with pytest.raises(FileNotFoundError, match="capture device index or a stream URL"):
-        list(recon.iter_frames(tmp_path / "missing.mp4"))
+        list(frames.iter_frames(tmp_path / "missing.mp4"))
 
 
 @pytest.mark.slow  # inductor compiles for about a minute per graph on 2 CPU cores

@@ -9,10 +9,12 @@ import torch
 
 from endo3r.backends.optical_flow import make_flow_backend
 from endo3r.data.synthetic import SyntheticConfig, generate
+from endo3r.frames import fit_image
 from endo3r.model import Endo3R, ModelConfig, build_policy
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import normalize_image
-from endo3r.reconstruct import Reconstructor, ReconstructorOptions, build_reconstructor, fit_image
+from endo3r.options import ReconstructorOptions, build_reconstructor
+from endo3r.reconstruct import Reconstructor
 
 # Memory sized so that the spatial buffer fills and prunes within the clip (20 tokens per tiny frame).
 ENDO3R = {"spatial_capacity": 60, "sim_thresh": 1.1}

@@ -12,11 +12,13 @@ import torch
 
 from endo3r.backends.fov import detect_fov
 from endo3r.data.synthetic import SyntheticConfig, generate
+from endo3r.export.writer import save_results
 from endo3r.model import Endo3R, ModelConfig
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import StepOutput, StreamState
 from endo3r.model.memory import AppendAllMemory
-from endo3r.reconstruct import Reconstructor, ReconstructorOptions, build_reconstructor, main, save_results
+from endo3r.options import ReconstructorOptions, build_reconstructor
+from endo3r.reconstruct import Reconstructor, main
 
 H, W = 64, 80
 CONF_INSIDE = 3.0

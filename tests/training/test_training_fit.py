@@ -178,7 +178,7 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
     state = torch.load(last, map_location="cpu", weights_only=True)["state_dict"]
     assert all(torch.equal(v, state["net." + k]) for k, v in net.state_dict().items())
     # ... and brings its own model config, so `make reconstruct ARGS="ckpt=.../last.ckpt"` needs nothing else.
-    from endo3r.reconstruct import ReconstructorOptions, load_model
+    from endo3r.options import ReconstructorOptions, load_model
 
     auto = load_model(ReconstructorOptions(ckpt=str(last)), "test")
     assert auto.cfg.enc_embed_dim == 64 and all(torch.equal(v, state["net." + k]) for k, v in auto.state_dict().items())

@@ -1,0 +1,464 @@
+"""The paper's results tables from evaluation runs: `python -m endo3r.evaluation.report RUN_DIR [RUN_DIR ...]`.
+
+    python -m endo3r.evaluation.report outputs/eval/* [--label NAME ...] [--protocol released]
+        [--ate full|snippet] [--fps auto|with_flow|without_flow] [--out table.md] [--csv table.csv]
+
+Each RUN_DIR is an `endo3r.evaluation.evaluate` output folder (`out=`), or any folder searched recursively for
+their `summary.json`. One row per (method, dataset), grouped by dataset in the order the runs were given:
+
+- depth table (paper Table 1): AbsRel, SqRel (mm), RMSE (mm), RMSE log, delta < 1.25, FPS;
+- pose table (paper Table 2, only for datasets where some run has GT poses): ATE (mm), RPE_r (degrees), RPE_t (mm).
+
+Lengths are in the ground truth's units, millimetres for every adapter of this project. Numbers are printed with 3
+decimals (FPS with 2, as the paper does); the best value of each column within a dataset is bold (lower is better,
+higher for delta and FPS). Missing metrics print as "-" (Markdown) or an empty cell (CSV, which keeps full
+precision so it reads back to the summaries' own numbers).
+
+Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequences); pose = `overall.pose`
+(frame-weighted; `--ate full` the Sim(3)-aligned whole-trajectory ATE RMSE, `--ate snippet` the 5-frame snippet ATE
+of the SfMLearner line; RPE is always Sim(3)-aligned, delta = 1 frame, RMSE); FPS = `fps.with_flow.fps` or
+`fps.without_flow.fps` (`--fps auto`: the loop as the run configured it, i.e. with its flow network when it had one).
+Method names: `--label` (one per RUN_DIR, for every summary under it), else the run's recorded `config.label`, else
+its checkpoint's file name (plus the memory policy when it is not the paper's), else the folder name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import logging
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "Column",
+    "DEPTH_COLUMNS",
+    "POSE_COLUMNS",
+    "ReportRow",
+    "find_summaries",
+    "load_summary",
+    "summary_row",
+    "collect_rows",
+    "markdown_report",
+    "csv_report",
+    "main",
+]
+
+ATE_KINDS = {"full": "ate", "snippet": "snippet_ate"}
+"""--ate choice -> the key of `overall.pose` it reads."""
+FPS_KINDS = ("auto", "with_flow", "without_flow")
+"""--fps choices."""
+
+
+@dataclass(frozen=True)
+class Column:
+    """One numeric column of a results table."""
+
+    key: str
+    """Key of `ReportRow.values`."""
+    header: str
+    """Markdown header (with its unit)."""
+    csv_name: str
+    """CSV header (with its unit)."""
+    higher_is_better: bool
+    """Direction of "best" for the bold value."""
+    decimals: int = 3
+    """Digits after the point in Markdown."""
+
+
+DEPTH_COLUMNS = (
+    Column("abs_rel", "AbsRel ↓", "abs_rel", False),
+    Column("sq_rel", "SqRel (mm) ↓", "sq_rel_mm", False),
+    Column("rmse", "RMSE (mm) ↓", "rmse_mm", False),
+    Column("rmse_log", "RMSE log ↓", "rmse_log", False),
+    Column("delta1", "δ<1.25 ↑", "delta1", True),
+    Column("fps", "FPS ↑", "fps", True, decimals=2),
+)
+"""Paper Table 1 columns, in its order."""
+
+POSE_COLUMNS = (
+    Column("ate", "ATE (mm) ↓", "ate_mm", False),
+    Column("rpe_rot_deg", "RPE_r (deg) ↓", "rpe_rot_deg", False),
+    Column("rpe_trans", "RPE_t (mm) ↓", "rpe_trans_mm", False),
+)
+"""Paper Table 2 columns, in its order."""
+
+
+@dataclass
+class ReportRow:
+    """The table numbers of one evaluation run (one method on one dataset)."""
+
+    label: str
+    """Method name."""
+    dataset: str
+    """Dataset id."""
+    summary: Path
+    """The summary.json the numbers come from."""
+    values: dict[str, float | None] = field(default_factory=dict)
+    """Column key -> value (None = not measured)."""
+    depth_frames: int | None = None
+    """Frames the depth metrics average over (None without depth under the protocol)."""
+    pose_frames: int | None = None
+    """Poses the pose metrics average over (None without pose)."""
+    fps_kind: str | None = None
+    """Which FPS was read: with_flow / without_flow (None without FPS)."""
+    flow: str | None = None
+    """Flow backend of the FPS run's memory check (None: without flow)."""
+    device: str | None = None
+    """Device the run used (its GPU's name when recorded)."""
+
+
+def find_summaries(run_dir: str | Path) -> list[Path]:
+    """The summary.json of an evaluation folder, or every one below a folder (sorted).
+
+    Raises:
+        FileNotFoundError: the path does not exist or holds no summary.json.
+    """
+    run_dir = Path(run_dir)
+    if run_dir.is_file() and run_dir.name == "summary.json":
+        return [run_dir]
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"{run_dir}: no such folder (expected an evaluation output folder with summary.json)")
+    if (run_dir / "summary.json").is_file():
+        return [run_dir / "summary.json"]
+    found = sorted(p for p in run_dir.rglob("summary.json") if p.is_file())
+    if not found:
+        raise FileNotFoundError(
+            f"{run_dir}: no summary.json in this folder or below it (expected the out= folder of "
+            "`python -m endo3r.evaluation.evaluate`)"
+        )
+    return found
+
+
+def _is_number(v) -> bool:
+    return v is None or (isinstance(v, int | float) and not isinstance(v, bool))
+
+
+def _require(cond: bool, path: Path, what: str) -> None:
+    if not cond:
+        raise ValueError(f"{path}: not an evaluation summary: expected {what}")
+
+
+def load_summary(path: str | Path) -> dict:
+    """Read and check a summary.json written by `endo3r.evaluation.evaluate` (old ones included).
+
+    Raises:
+        ValueError: invalid JSON, or a shape other than {'overall': {'depth': {protocol: metrics}, 'pose': ...},
+            'sequences': {...}, ...}; the message names the file and the part that is wrong.
+    """
+    from endo3r.evaluation.metrics import DEPTH_METRICS
+
+    path = Path(path)
+    try:
+        summary = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    _require(isinstance(summary, dict), path, "a JSON object at the top")
+    overall = summary.get("overall")
+    _require(isinstance(overall, dict), path, "an object 'overall'")
+    _require(isinstance(summary.get("sequences"), dict), path, "an object 'sequences'")
+    depth = overall.get("depth")
+    _require(isinstance(depth, dict), path, "an object 'overall.depth' (protocol -> metrics)")
+    for proto, metrics in depth.items():
+        _require(isinstance(metrics, dict), path, f"'overall.depth.{proto}' to be an object")
+        for m in DEPTH_METRICS:
+            _require(m in metrics and _is_number(metrics[m]), path, f"a number or null 'overall.depth.{proto}.{m}'")
+    pose = overall.get("pose")
+    _require(pose is None or isinstance(pose, dict), path, "'overall.pose' to be an object or null")
+    if pose is not None:
+        for k in ("ate", "rpe_trans", "rpe_rot_deg"):
+            _require(k in pose and _is_number(pose[k]), path, f"a number or null 'overall.pose.{k}'")
+    fps = summary.get("fps")
+    _require(fps is None or isinstance(fps, dict), path, "'fps' to be an object or absent")
+    for kind in ("with_flow", "without_flow"):
+        if fps is not None and kind in fps:
+            entry = fps[kind]
+            _require(isinstance(entry, dict) and _is_number(entry.get("fps")), path, f"a number 'fps.{kind}.fps'")
+    for key in ("config", "evaluated_frames"):
+        _require(summary.get(key) is None or isinstance(summary[key], dict), path, f"'{key}' to be an object")
+    return summary
+
+
+def _auto_label(summary: dict, path: Path) -> str:
+    """config.label, else the checkpoint's name (+ a non-default memory policy), else the run folder's name."""
+    config = summary.get("config") or {}
+    if config.get("label"):
+        return str(config["label"])
+    ckpt = config.get("ckpt") or (summary.get("weights") if summary.get("weights") != "random" else None)
+    if ckpt:
+        name = Path(str(ckpt)).stem
+    elif config.get("random_init") or summary.get("weights") == "random":
+        name = f"random-init {config.get('model') or 'full'}"
+    else:
+        return path.parent.name
+    policy = config.get("policy")
+    return name if policy in (None, "endo3r") else f"{name} ({policy})"
+
+
+def _dataset(summary: dict, path: Path) -> str:
+    for where in (summary.get("config") or {}, summary.get("evaluated_frames") or {}):
+        if where.get("dataset"):
+            return str(where["dataset"])
+    logger.warning("%s records no dataset id; listing it as 'unknown'", path)
+    return "unknown"
+
+
+def summary_row(
+    summary: dict,
+    path: Path,
+    protocol: str = "released",
+    label: str | None = None,
+    ate: str = "full",
+    fps: str = "auto",
+) -> ReportRow:
+    """The table row of one (checked) summary.
+
+    Args:
+        summary: a `load_summary` result.
+        path: its file (for names and messages).
+        protocol: depth protocol whose overall metrics fill the depth columns.
+        label: method name; None = `_auto_label`.
+        ate: 'full' (Sim(3) whole-trajectory ATE) or 'snippet' (5-frame snippet ATE).
+        fps: 'auto', 'with_flow' or 'without_flow'.
+    """
+    if ate not in ATE_KINDS:
+        raise ValueError(f"ate={ate!r}: expected one of {sorted(ATE_KINDS)}")
+    if fps not in FPS_KINDS:
+        raise ValueError(f"fps={fps!r}: expected one of {list(FPS_KINDS)}")
+    row = ReportRow(label=label or _auto_label(summary, path), dataset=_dataset(summary, path), summary=path)
+    depth = summary["overall"]["depth"].get(protocol)
+    if depth is None:
+        logger.warning(
+            "%s: no depth protocol %r (it has %s); depth columns left empty",
+            path,
+            protocol,
+            sorted(summary["overall"]["depth"]),
+        )
+    elif depth.get("frames"):
+        row.depth_frames = int(depth["frames"])
+    for col in DEPTH_COLUMNS[:-1]:
+        row.values[col.key] = None if depth is None else depth[col.key]
+    pose = summary["overall"]["pose"]
+    if pose is not None and ATE_KINDS[ate] not in pose:
+        raise ValueError(f"{path}: not an evaluation summary: expected 'overall.pose.{ATE_KINDS[ate]}' for --ate {ate}")
+    row.values["ate"] = None if pose is None else pose[ATE_KINDS[ate]]
+    row.values["rpe_rot_deg"] = None if pose is None else pose["rpe_rot_deg"]
+    row.values["rpe_trans"] = None if pose is None else pose["rpe_trans"]
+    row.pose_frames = None if pose is None else pose.get("frames")
+    measured = summary.get("fps") or {}
+    kind = fps if fps != "auto" else "with_flow" if "with_flow" in measured else "without_flow"
+    row.values["fps"] = measured[kind]["fps"] if kind in measured else None
+    if kind in measured:
+        row.fps_kind = kind
+        row.flow = measured.get("flow") if kind == "with_flow" else None
+    row.device = summary.get("device_name") or summary.get("device")
+    return row
+
+
+def collect_rows(
+    run_dirs: Sequence[str | Path],
+    labels: Sequence[str] | None = None,
+    protocol: str = "released",
+    ate: str = "full",
+    fps: str = "auto",
+) -> list[ReportRow]:
+    """Rows of every summary under `run_dirs`, in the order given (see `summary_row` for the options).
+
+    Args:
+        labels: one method name per run dir (for every summary under it), or None for the recorded names.
+
+    Raises:
+        FileNotFoundError, ValueError: see `find_summaries`, `load_summary`; a label count that does not match.
+    """
+    if labels and len(labels) != len(run_dirs):
+        raise ValueError(f"--label given {len(labels)} times for {len(run_dirs)} run folder(s): give one per folder")
+    rows = []
+    for k, run_dir in enumerate(run_dirs):
+        for path in find_summaries(run_dir):
+            rows.append(summary_row(load_summary(path), path, protocol, labels[k] if labels else None, ate, fps))
+    _unique_labels(rows, explicit=bool(labels))
+    return rows
+
+
+def _unique_labels(rows: list[ReportRow], explicit: bool) -> None:
+    """Two runs of one dataset under one recorded name (e.g. two random-init seeds) get their folder names."""
+    seen: dict[tuple[str, str], list[ReportRow]] = {}
+    for r in rows:
+        seen.setdefault((r.dataset, r.label), []).append(r)
+    for (dataset, label), group in seen.items():
+        if len(group) < 2:
+            continue
+        if explicit:
+            raise ValueError(
+                f"{len(group)} runs on dataset {dataset!r} are all labelled {label!r}: "
+                + ", ".join(str(r.summary) for r in group)
+            )
+        logger.warning("%d runs on %s are named %r; telling them apart by folder", len(group), dataset, label)
+        for r in group:
+            r.label = f"{label} [{r.summary.parent.name}]"
+
+
+def _rounded(v: float | None, decimals: int) -> float | None:
+    return None if v is None or not math.isfinite(v) else round(v, decimals)
+
+
+def _cell(v: float | None, decimals: int, bold: bool) -> str:
+    if v is None or not math.isfinite(v):
+        return "-"
+    text = f"{v:.{decimals}f}"
+    return f"**{text}**" if bold else text
+
+
+def _escape(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _table(rows: list[ReportRow], columns: Sequence[Column]) -> list[str]:
+    """Markdown lines: one group of rows per dataset, the best printed value per column and dataset in bold."""
+    lines = [
+        "| Dataset | Method | " + " | ".join(c.header for c in columns) + " |",
+        "|---|---|" + "---:|" * len(columns),
+    ]
+    datasets = list(dict.fromkeys(r.dataset for r in rows))
+    for dataset in datasets:
+        group = [r for r in rows if r.dataset == dataset]
+        best = {}
+        for c in columns:
+            printed = [x for x in (_rounded(r.values.get(c.key), c.decimals) for r in group) if x is not None]
+            # ties are judged on the printed digits: what a reader sees equal is bold alike
+            if len(printed) >= 2:
+                best[c.key] = max(printed) if c.higher_is_better else min(printed)
+        for r in group:
+            cells = []
+            for c in columns:
+                v = r.values.get(c.key)
+                cells.append(_cell(v, c.decimals, c.key in best and _rounded(v, c.decimals) == best[c.key]))
+            lines.append(f"| {_escape(dataset)} | {_escape(r.label)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str = "full") -> str:
+    """The depth table, the pose table (datasets with poses only) and the notes that say what the numbers are."""
+    if not rows:
+        raise ValueError("markdown_report: no rows")
+    lines = [f"### Depth (protocol `{protocol}`) and FPS", "", *_table(rows, DEPTH_COLUMNS), ""]
+    posed = {r.dataset for r in rows if any(r.values.get(c.key) is not None for c in POSE_COLUMNS)}
+    if posed:
+        ate_name = "Sim(3)-aligned trajectory ATE RMSE" if ate == "full" else "5-frame snippet ATE (mean)"
+        lines += [
+            f"### Pose ({ate_name}; RPE Sim(3)-aligned, 1-frame pairs, RMSE)",
+            "",
+            *_table([r for r in rows if r.dataset in posed], POSE_COLUMNS),
+            "",
+        ]
+    lines += ["Lengths in mm (the ground truth's units), rotations in degrees. Best per dataset in bold.", ""]
+    lines += [
+        "| Dataset | Method | depth frames | poses | FPS measured | device | summary |",
+        "|---|---|---:|---:|---|---|---|",
+    ]
+    for r in rows:
+        fps_note = "-" if r.fps_kind is None else f"with flow ({r.flow})" if r.flow else r.fps_kind.replace("_", " ")
+        lines.append(
+            f"| {_escape(r.dataset)} | {_escape(r.label)} | {r.depth_frames or '-'} | {r.pose_frames or '-'} | "
+            f"{fps_note} | {r.device or '-'} | {_escape(str(r.summary))} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+CSV_FIELDS = (
+    "dataset",
+    "method",
+    *(c.csv_name for c in DEPTH_COLUMNS),
+    *(c.csv_name for c in POSE_COLUMNS),
+    "depth_frames",
+    "pose_frames",
+    "fps_kind",
+    "flow",
+    "device",
+    "summary",
+)
+"""CSV header, in column order."""
+
+
+def csv_report(rows: list[ReportRow]) -> str:
+    """CSV text, one line per row; numbers at full precision (repr), missing values empty."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(CSV_FIELDS)
+    for r in rows:
+        nums = [r.values.get(c.key) for c in (*DEPTH_COLUMNS, *POSE_COLUMNS)]
+        writer.writerow(
+            [
+                r.dataset,
+                r.label,
+                *("" if v is None else repr(float(v)) for v in nums),
+                r.depth_frames or "",
+                r.pose_frames or "",
+                r.fps_kind or "",
+                r.flow or "",
+                r.device or "",
+                str(r.summary),
+            ]
+        )
+    return buf.getvalue()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m endo3r.evaluation.report",
+        description="Paper-style depth / pose / FPS tables from `endo3r.evaluation.evaluate` output folders.",
+    )
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="evaluation out= folder(s), searched recursively")
+    p.add_argument(
+        "--label",
+        action="append",
+        default=None,
+        help="method name of the matching RUN_DIR (give once per RUN_DIR, in order)",
+    )
+    p.add_argument("--protocol", default="released", help="depth protocol of the depth columns (default: released)")
+    p.add_argument(
+        "--ate",
+        choices=sorted(ATE_KINDS),
+        default="full",
+        help="full: Sim(3) trajectory ATE RMSE; snippet: 5-frame snippet ATE (default: full)",
+    )
+    p.add_argument(
+        "--fps",
+        choices=FPS_KINDS,
+        default="auto",
+        help="which FPS: auto = the loop as run (with its flow network when it had one)",
+    )
+    p.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
+    p.add_argument("--csv", type=Path, default=None, help="also write the table as CSV here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> str:
+    """CLI entry; returns the Markdown it printed."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    parser = _parser()
+    args = parser.parse_args(argv)
+    rows = collect_rows(args.run_dirs, args.label, args.protocol, args.ate, args.fps)
+    text = markdown_report(rows, args.protocol, args.ate)
+    print(text, end="")
+    for path, body in ((args.out, text), (args.csv, csv_report(rows) if args.csv else None)):
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(body)
+            logger.info("wrote %s", path)
+    return text
+
+
+if __name__ == "__main__":
+    try:
+        main(sys.argv[1:])
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
