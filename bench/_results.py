@@ -1,52 +1,27 @@
 """How every benchmark reports: one JSON line on stdout, the same record (indented) under bench/results/.
 
-Each record gets an `environment` entry (code revision, interpreter, torch, cores, load, GPU), because a number
-only means something next to what produced it: CPU times are comparable only on a quiet machine of the same kind,
-and a result from a dirty tree is not the commit's result.
+Each record gets an `environment` entry (`endo3r.provenance`: code revision, interpreter, torch, cores, load, GPU),
+because a number only means something next to what produced it: CPU times are comparable only on a quiet machine
+of the same kind, and a result from a dirty tree is not the commit's result.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import platform
-import subprocess
 import sys
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
 """Where results land unless a benchmark is told otherwise."""
 
-
-def _git(*args: str) -> str | None:
-    try:
-        out = subprocess.run(["git", *args], cwd=RESULTS.parent, capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    return out.stdout.strip() if out.returncode == 0 else None
+sys.path.insert(0, str(RESULTS.parents[1]))
+from endo3r.provenance import provenance  # noqa: E402
 
 
 def environment(device: str = "cpu") -> dict:
-    """What produced a measurement: commit (with `+dirty` for uncommitted changes), Python, torch, cores, GPU."""
-    commit = _git("rev-parse", "--short", "HEAD")
-    if commit is not None and _git("status", "--porcelain", "--untracked-files=no"):
-        commit += "+dirty"
-    env = {
-        "commit": commit,
-        "python": platform.python_version(),
-        "machine": platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "loadavg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
-    }
-    try:
-        import torch
-    except ImportError:
-        return env
-    env["torch"] = torch.__version__
-    env["torch_threads"] = torch.get_num_threads()
-    if str(device).startswith("cuda") and torch.cuda.is_available():
-        env["gpu"] = torch.cuda.get_device_name()
-    return env
+    """What produced a measurement (`endo3r.provenance.provenance`)."""
+    return provenance(device)
 
 
 def write_result(record: dict, out: str | Path, device: str = "cpu", compact: bool = False) -> Path:

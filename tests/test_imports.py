@@ -16,6 +16,7 @@ ENTRIES = [
     "endo3r.reconstruct",
     "endo3r.frames",
     "endo3r.options",
+    "endo3r.provenance",
     "endo3r.export.writer",
     "endo3r.demo",
     "endo3r.demo_train",

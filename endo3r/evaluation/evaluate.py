@@ -54,6 +54,7 @@ from endo3r.evaluation.protocols import (
 )
 from endo3r.evaluation.rectified import FRAME_SOURCES, locate_rectified, mixes_listing, open_rectified
 from endo3r.options import ReconstructorOptions, parse_options
+from endo3r.provenance import provenance
 
 logger = logging.getLogger(__name__)
 
@@ -509,6 +510,7 @@ def main(argv: list[str] | None = None) -> dict:
     report["device"] = str(device)
     # FPS only compares across runs on the same card, so the table needs the card's name, not just "cuda"
     report["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    report["provenance"] = provenance(cfg.device)
     out = Path(cfg.out or f"outputs/eval/{cfg.dataset}")
     path = write_report(report, out)
     print(markdown_table(report))

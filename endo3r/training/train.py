@@ -198,6 +198,17 @@ def _loggers(run_dir: Path) -> list:
     return loggers
 
 
+def _record_launch(run_dir: Path, resuming: bool) -> None:
+    """One line per launch in run_dir/provenance.jsonl (global rank 0 only): a run resumed by another revision
+    or software stack says so."""
+    from lightning.pytorch.utilities import rank_zero_only
+
+    from endo3r.provenance import append_provenance
+
+    if rank_zero_only.rank == 0:
+        append_provenance(run_dir / "provenance.jsonl", launch="resume" if resuming else "start")
+
+
 def run(cfg: TrainConfig, criterion: Callable | None = None):
     """Train (or resume) according to `cfg`; returns the finished `lightning.Trainer`.
 
@@ -260,10 +271,11 @@ def run(cfg: TrainConfig, criterion: Callable | None = None):
         callbacks=[ckpt, EpochSeed(), ProgressLog(t.log_every_n_steps), LearningRateMonitor(logging_interval="step")],
     )
     log.info("%s from %s", "resuming" if resuming else "starting", last if resuming else "scratch")
+    _record_launch(run_dir, resuming)
     trainer.fit(module, datamodule=dm, ckpt_path="last" if resuming else None)
     if trainer.is_global_zero:
         print(f"run folder: {run_dir}")
-        print(f"  config: {run_dir / 'config.yaml'}")
+        print(f"  config: {run_dir / 'config.yaml'} (code and software of every launch: provenance.jsonl)")
         print(f"  checkpoints: {run_dir / 'checkpoints'} (last: {ckpt.last_model_path or 'none'})")
         print(f"  logs: {trainer.loggers[0].log_dir if trainer.loggers else 'none'}")
         print(f"  global step: {trainer.global_step}")

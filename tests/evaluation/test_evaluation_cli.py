@@ -53,6 +53,7 @@ def test_cli_tiny_random_model_writes_finite_json(raw_root, tmp_path):
     assert summary["overall"]["pose"]["ate"] is not None
     assert _finite(summary["overall"]) and _finite(seq["depth"]) and _finite(seq["pose"])
     assert summary["fps"]["with_flow"]["fps"] > 0 and summary["fps"]["without_flow"]["fps"] > 0
+    assert summary["provenance"]["torch"] and "commit" in summary["provenance"] and summary["device_name"] == "cpu"
     assert json.loads((out / "sequences" / "sequence_0003.json").read_text())["id"] == "sequence_0003"
     assert "released" in (out / "results.md").read_text()
     assert summary["evaluated_frames"] == {

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -164,6 +165,10 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
     assert second.global_step == 4
     assert "trainer.max_steps: 2 -> 4" in out and f"run folder: {run_dir}" in out
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 4
+    # Each launch recorded the code and software that trained it.
+    launches = [json.loads(line) for line in (run_dir / "provenance.jsonl").read_text().splitlines()]
+    assert [e["launch"] for e in launches] == ["start", "resume"]
+    assert all(e["torch"] == torch.__version__ and e["lightning"] and "commit" in e for e in launches)
     # Validation ran on the held-out sequence (val_check_interval=2), logged per dataset.
     assert "val/synthetic/loss" in second.callback_metrics
     assert "val/synthetic/depth0_abs_rel" in second.callback_metrics
