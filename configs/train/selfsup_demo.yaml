@@ -10,6 +10,8 @@
 # 0..11, the demo scores seeds >= 100) into their own raw root with `generate` off, so the files are exactly the
 # rendered ones. lr 1e-4 (10x below the from-scratch demo recipe) because this starts from trained weights; a short
 # warmup keeps the first steps, whose Adam moments are empty, from jolting them. Same 80x64 rectify as the demo.
+# Stereo is matched at 4x (the raw 320x256 pair, rectified onto the 80x64 rays) and reduced to 80x64: on these clips
+# SGBM AbsRel 0.14 -> 0.03 against matching the 80x64 pair (bench/results/stereo_scale.json).
 model: tiny
 init_ckpt: endo3r/assets/demo_tiny.pth
 seed: 0
@@ -44,3 +46,4 @@ data:
     - stages.pack.params.clip_len=8
     - stages.pack.params.clip_step=2
     - stages.stereo_depth.params.sgbm.num_disparities=16
+    - stages.stereo_depth.params.scale=4

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from endo3r.data.schema import StereoCalibration
+from endo3r.data.schema import DataError, Sequence, StereoCalibration
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RectifyParams", "Rectifier", "scale_intrinsics"]
+__all__ = ["FinePairs", "RectifyParams", "Rectifier", "scale_intrinsics"]
 
 
 @dataclass
@@ -285,3 +285,74 @@ def crop_intrinsics(K: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, i
     K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
     K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     return K
+
+
+class FinePairs:
+    """Rectifies raw stereo frames at `scale` x the working size onto exactly the working grid's rays.
+
+    Rotations come from the calibration (`Rectifier` at the fine size; they depend on neither size nor alpha), the
+    intrinsics are rectify's working `K` scaled by the pixel-centre convention, so fine pixels x*s .. x*s+s-1 look
+    around working pixel x (`cv2.stereoRectify` at the fine size alone would place the principal point a few
+    hundredths of a pixel differently). Thread-safe: the maps are read-only.
+
+    Attributes:
+        size: (s*W, s*H) fine size.
+        K: (3, 3) rectified intrinsics at `size`.
+        valid: (s*H, s*W) bool, fine left pixels that sample inside the raw image.
+    """
+
+    def __init__(self, seq: Sequence, first, K_work: np.ndarray, R1: np.ndarray | None, work_size, scale: int):
+        w, h = work_size
+        self.size = (w * scale, h * scale)
+        self.K = scale_intrinsics(K_work, (w, h), self.size)
+        self.where = f"{seq.root} ({seq.id})"
+        fine = RectifyParams(width=self.size[0], height=self.size[1])
+        if seq.stereo is not None and not seq.rectified:
+            cal = seq.stereo
+            rig = Rectifier(cal, fine)
+            if R1 is not None and not np.allclose(rig.R1, R1, atol=1e-6):
+                raise ValueError(f"{self.where}: rectify's R1 differs from the calibration's; rerun rectify")
+            native = (int(cal.image_size[0]), int(cal.image_size[1]))
+            self.native = native
+            maps = []
+            for K_raw, dist, R in ((cal.K_left, cal.dist_left, rig.R1), (cal.K_right, cal.dist_right, rig.R2)):
+                K_fine_raw = scale_intrinsics(K_raw, native, self.size)
+                D = np.asarray(dist, np.float64).ravel()
+                mx, my = cv2.initUndistortRectifyMap(K_fine_raw, D, R, self.K, self.size, cv2.CV_32FC1)
+                maps.append((mx, my))
+            mx, my = maps[0]
+            self.valid = (mx >= 0) & (mx <= self.size[0] - 1) & (my >= 0) & (my <= self.size[1] - 1)
+            self._maps = [cv2.convertMaps(mx, my, cv2.CV_16SC2) for mx, my in maps]
+        elif seq.rectified and first.image_right is not None:
+            if first.K is None or not seq.baseline_mm:
+                raise DataError(f"{seq.root}: rectified stereo sequence {seq.id!r} needs K and baseline_mm")
+            ih, iw = first.image.shape[:2]
+            self.native = (iw, ih)
+            self._maps = None  # already rectified: a resize, like rectify's
+            self.K = scale_intrinsics(first.K, self.native, self.size)
+            self.valid = np.ones(self.size[::-1], bool)
+        else:
+            raise ValueError(f"{self.where}: stereo_depth scale > 1 needs a stereo sequence, this one is monocular")
+        if self.size[0] > self.native[0] or self.size[1] > self.native[1]:
+            log.warning(
+                "%s: stereo_depth scale %d matches at %dx%d, above the raw %dx%d (upsampled: little gain)",
+                self.where, scale, *self.size, *self.native,
+            )  # fmt: skip
+
+    def pair(self, frame) -> tuple[np.ndarray, np.ndarray]:
+        """(left, right) (s*H, s*W, 3) uint8 rectified fine views of one raw frame."""
+        out = []
+        for side, img in (("left", frame.image), ("right", frame.image_right)):
+            if img is None:
+                raise DataError(f"{self.where} frame {frame.index}: stereo frame has no {side} image")
+            got = (img.shape[1], img.shape[0])
+            if got != self.native:
+                raise DataError(f"{self.where} frame {frame.index}: {side} image is {got}, expected {self.native}")
+            # Area-resize first, then one remap at the target size: the order rectify uses (no aliasing).
+            if got != self.size:
+                img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
+            if self._maps is not None:
+                m = self._maps[len(out)]
+                img = cv2.remap(img, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            out.append(np.ascontiguousarray(img))
+        return out[0], out[1]

@@ -31,6 +31,8 @@ __all__ = [
     "textbook_sgbm",
     "disparity_to_depth",
     "estimate_noise_dn",
+    "ReduceParams",
+    "reduce_depth",
 ]
 
 _MODES = {
@@ -435,6 +437,75 @@ class TorchScriptStereo:
         valid = np.ones(disp.shape, bool) if mask is None else mask.copy()
         p = self.params
         return disparity_to_depth(disp, focal_px, baseline_mm, valid, p.min_depth_mm, p.max_depth_mm)
+
+
+@dataclass
+class ReduceParams:
+    """How a depth map matched at `scale` x the working resolution is reduced to the working grid."""
+
+    min_valid_fraction: float = 0.5
+    """A working pixel is valid when at least this fraction of its s x s fine pixels agree with the block's median."""
+    max_rel_spread: float = 0.05
+    """Fine pixels whose inverse depth is within this fraction of the block's median sample are averaged; the rest
+    (the other side of a depth edge, outliers) are left out, so fore- and background are never blended."""
+
+
+def reduce_depth(
+    depth: np.ndarray, valid: np.ndarray, scale: int, params: ReduceParams | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce a depth map of a grid `scale` times finer to the working grid (one s x s block per working pixel).
+
+    With the pixel-centre convention of `cv2.resize` (endo3r.backends.rectify), working pixel (x, y) is the centre
+    of fine pixels x*s .. x*s+s-1, y*s .. y*s+s-1, so the block mean of their rays is the working pixel's ray.
+    Inverse depth (proportional to disparity, whose matching error is roughly symmetric) is averaged over the valid
+    fine pixels close to the block's median sample (an actual sample: the lower median for an even count), so a
+    block straddling a depth edge keeps the side holding that sample and never an in-between depth.
+
+    Args:
+        depth: (s*H, s*W) float depth (any unit), <= 0 or non-finite where invalid.
+        valid: (s*H, s*W) bool validity of `depth`.
+        scale: s >= 1; 1 returns copies of the inputs (as float32 / bool).
+        params: agreement and validity thresholds.
+
+    Returns:
+        depth (H, W) float32, 0 where invalid, and valid (H, W) bool.
+    """
+    p = params or ReduceParams()
+    if not isinstance(scale, int | np.integer) or scale < 1:
+        raise ValueError(f"reduce_depth: scale must be an integer >= 1, got {scale!r}")
+    if not 0.0 < p.min_valid_fraction <= 1.0 or p.max_rel_spread < 0:
+        raise ValueError(
+            "reduce_depth: min_valid_fraction must be in (0, 1] and max_rel_spread >= 0, got "
+            f"{p.min_valid_fraction}, {p.max_rel_spread}"
+        )
+    depth = np.asarray(depth, np.float32)
+    valid = np.asarray(valid, bool)
+    if depth.ndim != 2 or depth.shape != valid.shape:
+        raise ValueError(f"reduce_depth: depth and valid must be the same (H, W), got {depth.shape}, {valid.shape}")
+    fh, fw = depth.shape
+    if fh % scale or fw % scale:
+        raise ValueError(f"reduce_depth: the fine grid {fw}x{fh} is not a multiple of scale {scale}")
+    ok = valid & np.isfinite(depth) & (depth > 0)
+    if scale == 1:
+        return np.where(ok, depth, 0).astype(np.float32), ok
+    h, w, n = fh // scale, fw // scale, scale * scale
+    # (H, W, s*s): the fine pixels of each working pixel's footprint.
+    blocks = lambda a: a.reshape(h, scale, w, scale).transpose(0, 2, 1, 3).reshape(h, w, n)  # noqa: E731
+    inv = blocks(np.where(ok, 1.0 / np.where(ok, depth, 1.0), np.inf).astype(np.float64))
+    ok = blocks(ok)
+    count = ok.sum(axis=2)
+    ranked = np.sort(inv, axis=2)  # invalid (inf) last
+    mid = np.clip((count - 1) // 2, 0, n - 1)
+    ref = np.take_along_axis(ranked, mid[..., None], axis=2)
+    with np.errstate(invalid="ignore"):  # empty blocks: inf - inf
+        member = ok & (np.abs(inv - ref) <= p.max_rel_spread * ref)
+    k = member.sum(axis=2)
+    need = int(np.ceil(p.min_valid_fraction * n - 1e-9))
+    out_valid = (k >= max(need, 1)) & (count > 0)
+    mean_inv = np.where(member, inv, 0.0).sum(axis=2) / np.maximum(k, 1)
+    with np.errstate(divide="ignore"):
+        out = np.where(out_valid, 1.0 / np.where(out_valid, mean_inv, 1.0), 0.0)
+    return out.astype(np.float32), out_valid
 
 
 def make_stereo_backend(name: str, **kw) -> SGBMStereo | TorchScriptStereo:
