@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -58,6 +58,9 @@ class DemoConfig(ReconstructorOptions):
     """Random weights instead of `ckpt`."""
     ckpt: str | None = None
     """Tiny-config checkpoint; null = the shipped endo3r/assets/demo_tiny.pth."""
+    realism: dict = field(default_factory=dict)
+    """Camera realism of the clip (`endo3r.data.synthetic.REALISM_FIELDS`), e.g. realism.fov_radius=0.9 for a
+    scope's image circle (the summary then scores the detected field of view against the true one)."""
 
 
 def resolve_weights(cfg: DemoConfig) -> DemoConfig:
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from endo3r.backends.rectify import crop_resize
-    from endo3r.data.synthetic import SyntheticConfig, generate
+    from endo3r.data.synthetic import REALISM_FIELDS, SyntheticConfig, generate
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -92,7 +95,11 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed)
 
-    clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified"), progress=True)
+    bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
+    if bad:
+        raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
+    realism = dict(cfg.realism)
+    clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **realism), progress=True)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(clip.left):
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
@@ -121,6 +128,10 @@ def main(argv: list[str] | None = None) -> dict:
         "memory_tokens": int(rec.policy.num_tokens),
         "config": asdict(cfg),
     }
+    if clip.fov_mask is not None and results[-1].fov is not None:
+        truth = crop_resize(clip.fov_mask.astype(np.uint8), (h, w), cv2.INTER_NEAREST) > 0
+        found = results[-1].fov
+        summary["fov_iou"] = float((found & truth).sum() / max((found | truth).sum(), 1))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     outputs = "frames/, depth/, trajectory.txt, K.txt, points.ply, preview.mp4, summary.json"
     try:
@@ -132,8 +143,8 @@ def main(argv: list[str] | None = None) -> dict:
         outputs += ", trajectory.png"
     except ImportError as err:  # the figure is optional (matplotlib: the viz extra)
         log.info("%s; no trajectory.png", err)
-    keys = ("frames", "weights", "depth_median_scaled", "ate_rmse_mm", "ate_static_mm")
-    print(json.dumps({k: summary[k] for k in keys}))
+    keys = ("frames", "weights", "depth_median_scaled", "ate_rmse_mm", "ate_static_mm", "fov_iou")
+    print(json.dumps({k: summary[k] for k in keys if k in summary}))
     print(f"demo outputs in {out}/: {outputs}")
     return summary
 

@@ -76,3 +76,11 @@ def test_trajectory_figure_with_aligned_ground_truth(tmp_path):
     lines = [f"{i} {x:.6f} {y:.6f} {z:.6f} 0 0 0 1" for i, (x, y, z) in enumerate(est[:, :3, 3])]
     (tmp_path / "run" / "trajectory.txt").write_text("\n".join(lines) + "\n")
     assert plot_main([str(tmp_path / "run")]) == 0 and (tmp_path / "run" / "trajectory.png").is_file()
+
+
+def test_demo_with_a_scope_circle_finds_the_true_field_of_view(tmp_path):
+    summary = main(["frames=4", f"out={tmp_path}", "realism.fov_radius=0.85"])
+    assert summary["fov_iou"] > 0.95  # the detected view against the generator's ground-truth circle
+    assert summary["depth_median_scaled"]["abs_rel"] < 0.1  # the shipped weights still see the scene inside it
+    with pytest.raises(ValueError, match=r"unknown realism key\(s\) \['fov_radus'\]"):
+        main(["frames=2", f"out={tmp_path / 'bad'}", "realism.fov_radus=0.8"])
