@@ -461,6 +461,11 @@ class ReconstructConfig(ReconstructorOptions):
     """Stop after this many frames."""
     conf_thresh: float = 1.5
     """Confidence threshold of the fused point cloud."""
+    ply_voxel: float | None = None
+    """Voxel size (model units, e.g. mm) of points.ply: one confidence-weighted mean point per voxel; null = every
+    confident point (thinned uniformly beyond 2M). Choose several times the depth noise (see endo3r.export.writer)."""
+    ply_min_views: int = 1
+    """With ply_voxel: drop voxels seen in fewer frames (3 removes most one-frame outliers on long videos)."""
     fps: float | None = None
     """Frame rate of the trajectory timestamps and preview.mp4; null = the video's own (1 for an image folder)."""
     preview: bool = True
@@ -484,7 +489,10 @@ def main(argv: list[str] | None = None) -> dict:
             raise ValueError(f"endo3r.reconstruct: export={cfg.export} needs the frames: set images=true")
     rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
     fps = cfg.fps if cfg.fps is not None else (source_fps(cfg.input) or 1.0)
-    writer = ResultWriter(cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images)
+    writer = ResultWriter(
+        cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
+        voxel=cfg.ply_voxel, min_views=cfg.ply_min_views,
+    )  # fmt: skip
     for r in rec.stream(cfg.input, max_frames=cfg.max_frames):
         writer.add(r)
     meta = writer.close()

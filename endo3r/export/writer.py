@@ -2,9 +2,9 @@
 
 `ResultWriter` takes each `endo3r.reconstruct.FrameResult` as the stream produces it and writes its depth map
 (npy + 16-bit png), its trajectory line (TUM, camera-to-world), optionally its input frame (images/) and a frame of
-preview.mp4, and keeps a uniformly thinned sample of its confident points; `close()` writes K.txt, the fused PLY and
-meta.json. `save_results` does all of it for an iterable of results. This is the folder layout that
-`endo3r.export.scene` reads. OpenCV and numpy only (no torch).
+preview.mp4, and keeps either a uniformly thinned sample of its confident points or (with `voxel`) a `VoxelFusion` of
+them; `close()` writes K.txt, the PLY and meta.json. `save_results` does all of it for an iterable of results. This is
+the folder layout that `endo3r.export.scene` reads. OpenCV and numpy only (no torch).
 """
 
 from __future__ import annotations
@@ -26,7 +26,208 @@ if TYPE_CHECKING:  # the results' type only; endo3r.reconstruct imports this mod
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ResultWriter", "save_results"]
+__all__ = ["ResultWriter", "VoxelFusion", "save_results"]
+
+# A voxel's integer coordinates are packed into one int64 key, 21 bits per axis (offset to be non-negative), so that
+# merging a frame into the grid is a sort and a binary search over plain integers instead of a row-wise np.unique.
+_BITS = 21
+_HALF = 1 << (_BITS - 1)  # coordinates must lie in [-_HALF, _HALF)
+_MASK = (1 << _BITS) - 1
+
+
+def _pack(coords: np.ndarray) -> np.ndarray:
+    """(N, 3) int64 voxel coordinates in [-_HALF, _HALF) -> (N,) int64 keys (ordered as the rows lexicographically)."""
+    o = coords + _HALF
+    return (o[:, 0] << (2 * _BITS)) | (o[:, 1] << _BITS) | o[:, 2]
+
+
+def _unpack(keys: np.ndarray) -> np.ndarray:
+    """(N,) int64 keys -> (N, 3) int64 voxel coordinates (inverse of `_pack`)."""
+    return np.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK], axis=1) - _HALF
+
+
+def _reduce(
+    keys: np.ndarray, sums: np.ndarray, views: np.ndarray, views_op: np.ufunc
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Merge rows with equal keys.
+
+    Args:
+        keys: (N,) int64.
+        sums: (N, C) float64, added over equal keys.
+        views: (N,) int64 frame counts, combined over equal keys by `views_op`: np.add for rows of different frames,
+            np.maximum for coarsened children (whose frames may be the same ones).
+
+    Returns:
+        Sorted unique keys (M,), their sums (M, C) and views (M,).
+    """
+    if not len(keys):
+        return keys, sums, views
+    order = np.argsort(keys)  # the order within equal keys only changes float rounding of the sums
+    k = keys[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    return k[starts], np.add.reduceat(sums[order], starts, axis=0), views_op.reduceat(views[order], starts)
+
+
+def _frame_voxels(keys: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's points reduced to its voxels: sorted unique keys (M,) and sums (M, 7) of w*xyz, w*rgb, w.
+
+    The hot path of `VoxelFusion.add`: one sort of the keys, then a bincount per sum (cheaper than permuting an
+    (N, 7) array for `np.add.reduceat`).
+    """
+    order = np.argsort(keys)
+    k = keys[order]
+    step = np.r_[True, k[1:] != k[:-1]]
+    inv = np.empty(len(keys), np.intp)
+    inv[order] = np.cumsum(step) - 1
+    m = int(inv.max()) + 1
+    sums = np.empty((m, 7), np.float64)
+    for j in range(3):
+        sums[:, j] = np.bincount(inv, xyz[:, j] * w, minlength=m)
+        sums[:, 3 + j] = np.bincount(inv, rgb[:, j] * w, minlength=m)
+    sums[:, 6] = np.bincount(inv, w, minlength=m)
+    return k[step], sums
+
+
+class VoxelFusion:
+    """One point per occupied voxel: the weighted mean of the points (and colours) that fell into it.
+
+    Each voxel keeps running sums of w*xyz, w*rgb and w (float64) and the number of frames that hit it, in a table
+    sorted by voxel key; memory grows with the number of occupied voxels (72 bytes each), not with frames.
+    A frame is reduced to its voxels first, then added in place to the voxels the table already has; voxels new to
+    the table wait in a pending list that is merged in once it holds a quarter of the table (amortised O(1) per new
+    voxel). When the occupied voxels would exceed `max_voxels`, the grid is coarsened: the voxel size doubles, the
+    sums of each 2x2x2 block are merged (exactly what a grid started at the coarser size would hold, since
+    floor(floor(p/v)/2) = floor(p/2v)), and a warning names the new size; it repeats until the grid fits.
+
+    Args:
+        voxel: edge length of a voxel, in the points' units (mm for a metric model).
+        max_voxels: the most voxels ever held after an `add`.
+        min_views: voxels hit by fewer frames are left out of `result()` (1 = keep all). After coarsening, a voxel's
+            count is the largest of its children's (a lower bound: a frame seen in two children is one view).
+        min_merge: pending voxels are merged into the table once they number more than max(table / 4, min_merge);
+            only speed depends on it.
+    """
+
+    def __init__(self, voxel: float, max_voxels: int = 2_000_000, min_views: int = 1, min_merge: int = 1 << 16):
+        if not (np.isfinite(voxel) and voxel > 0):
+            raise ValueError(f"VoxelFusion: voxel must be a positive size, got {voxel!r}")
+        if int(max_voxels) < 1:
+            raise ValueError(f"VoxelFusion: max_voxels must be >= 1, got {max_voxels!r}")
+        if int(min_views) < 1:
+            raise ValueError(f"VoxelFusion: min_views must be >= 1, got {min_views!r}")
+        self.voxel = float(voxel)
+        self.requested_voxel = float(voxel)
+        self.max_voxels, self.min_views, self.min_merge = int(max_voxels), int(min_views), int(min_merge)
+        self.coarsened: list[dict] = []  # one entry per doubling: frame, voxel, voxels_before, voxels_after
+        self.frames = 0
+        self._keys = np.empty(0, np.int64)  # sorted, unique
+        self._sums = np.empty((0, 7), np.float64)  # w*x, w*y, w*z, w*r, w*g, w*b, w
+        self._views = np.empty(0, np.int64)
+        self._pending: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # keys absent from self._keys
+        self._n_pending = 0
+
+    @property
+    def occupied(self) -> int:
+        """Voxels held (an upper bound while pending voxels of different frames may coincide; exact after a merge)."""
+        return len(self._keys) + self._n_pending
+
+    def add(self, xyz: np.ndarray, rgb: np.ndarray, weight: np.ndarray, frame: int | None = None) -> None:
+        """Fuse one frame's points.
+
+        Args:
+            xyz: (N, 3) float positions.
+            rgb: (N, 3) uint8 colours.
+            weight: (N,) float weights (the confidence); points with a non-positive or non-finite weight or position
+                carry no information and are skipped.
+            frame: the frame's index, for messages and the coarsening record.
+        """
+        xyz, weight, rgb = np.asarray(xyz), np.asarray(weight, np.float64), np.asarray(rgb)
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or weight.shape != xyz.shape[:1]:
+            raise ValueError(
+                f"VoxelFusion.add (frame {frame}): expected xyz (N, 3), rgb (N, 3), weight (N,); "
+                f"got {xyz.shape}, {rgb.shape}, {weight.shape}"
+            )
+        self.frames += 1
+        if not (np.isfinite(xyz).all() and np.isfinite(weight).all() and (weight > 0).all()):  # else skip the masks
+            ok = np.isfinite(xyz).all(1) & np.isfinite(weight) & (weight > 0)
+            xyz, rgb, weight = xyz[ok], rgb[ok], weight[ok]
+        if not len(xyz):
+            return
+        xyz = xyz.astype(np.float64)
+        # x * (1/v) rather than x / v: the same floor for the doubled size as floor(.)/2, halving being exact
+        coords = np.floor(xyz * (1.0 / self.voxel))
+        if np.abs(coords).max() >= _HALF:
+            far = xyz[np.abs(coords).max(1).argmax()]
+            raise ValueError(
+                f"VoxelFusion (frame {frame}): point {far.tolist()} is more than {_HALF} voxels of {self.voxel} "
+                "from the origin, beyond the voxel grid's range; use a larger voxel size"
+            )
+        keys, sums = _frame_voxels(_pack(coords.astype(np.int64)), xyz, rgb, weight)
+        views = np.ones(len(keys), np.int64)
+        pos = np.searchsorted(self._keys, keys)
+        hit = self._keys[np.minimum(pos, len(self._keys) - 1)] == keys if len(self._keys) else np.zeros(len(keys), bool)
+        self._sums[pos[hit]] += sums[hit]  # keys are unique within the frame, so no index repeats
+        self._views[pos[hit]] += 1
+        new = ~hit
+        if new.any():
+            self._pending.append((keys[new], sums[new], views[new]))
+            self._n_pending += int(new.sum())
+        if self.occupied > self.max_voxels:
+            self._dedupe_pending()  # pending voxels of different frames may coincide: count them exactly first
+            if self.occupied > self.max_voxels:
+                self._merge()
+                self._coarsen(frame)
+        elif self._n_pending > max(len(self._keys) // 4, self.min_merge):
+            self._merge()
+
+    def _dedupe_pending(self) -> None:
+        if len(self._pending) > 1:  # pending rows come from different frames: a voxel's views add up
+            merged = _reduce(*(np.concatenate(a) for a in zip(*self._pending, strict=True)), np.add)
+            self._pending, self._n_pending = [merged], len(merged[0])
+
+    def _merge(self) -> None:
+        """Move the pending voxels into the sorted table (they are disjoint from it by construction)."""
+        if not self._pending:
+            return
+        self._dedupe_pending()
+        keys, sums, views = self._pending[0]
+        at = np.searchsorted(self._keys, keys)
+        self._keys = np.insert(self._keys, at, keys)
+        self._sums = np.insert(self._sums, at, sums, axis=0)
+        self._views = np.insert(self._views, at, views)
+        self._pending, self._n_pending = [], 0
+
+    def _coarsen(self, frame: int | None) -> None:
+        while len(self._keys) > self.max_voxels:
+            before = len(self._keys)
+            self._keys, self._sums, self._views = _reduce(
+                _pack(_unpack(self._keys) // 2), self._sums, self._views, np.maximum
+            )
+            if len(self._keys) >= before:  # every coordinate is already 0 or -1: doubling cannot merge anything
+                raise ValueError(f"VoxelFusion: cannot fit {before} voxels into max_voxels={self.max_voxels}")
+            self.voxel *= 2.0
+            self.coarsened.append(
+                {"frame": frame, "voxel": self.voxel, "voxels_before": before, "voxels_after": len(self._keys)}
+            )
+            logger.warning(
+                "voxel grid: %d voxels > max %d at frame %s; coarsened to voxel size %g (%d voxels)",
+                before, self.max_voxels, frame, self.voxel, len(self._keys),
+            )  # fmt: skip
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """The fused cloud.
+
+        Returns:
+            xyz (M, 3) float32 weighted means, rgb (M, 3) uint8 weighted mean colours, and the number of voxels left
+            out for being seen by fewer than `min_views` frames. Voxels are in key order (x, then y, then z index).
+        """
+        self._merge()
+        keep = self._views >= self.min_views
+        sums = self._sums[keep]
+        w = sums[:, 6:7]
+        xyz = (sums[:, :3] / w).astype(np.float32)
+        rgb = np.clip(np.rint(sums[:, 3:6] / w), 0, 255).astype(np.uint8)
+        return xyz, rgb, int((~keep).sum())
 
 
 class ResultWriter:
@@ -41,6 +242,13 @@ class ResultWriter:
     range, so colours mean the same depth in every frame). With `images`, images/{i:06d}.png holds each input frame
     as the model saw it (RGB at the model resolution, the one K belongs to), so `endo3r.export.scene` can hand the
     folder to COLMAP / nerfstudio / Gaussian-splatting tools.
+
+    With `voxel` (a size in model units, e.g. mm) points.ply holds instead one point per occupied voxel, the
+    confidence-weighted mean of the confident points (and colours) that fell into it (`VoxelFusion`, `fusion`): a
+    long video's repeated views of the same tissue average out its depth noise instead of piling up. At most
+    `max_points` voxels are held; beyond that the grid is coarsened by 2 (logged, and listed in meta.json).
+    `min_views` (voxel mode only) leaves out voxels seen by fewer frames. Without `voxel` the output is what it
+    always was.
     """
 
     def __init__(
@@ -54,7 +262,12 @@ class ResultWriter:
         seed: int = 0,
         preview: bool = True,
         images: bool = True,
+        voxel: float | None = None,
+        min_views: int = 1,
     ):
+        if voxel is None and min_views != 1:
+            raise ValueError(f"ResultWriter: min_views={min_views} needs a voxel size (voxel=None keeps every point)")
+        self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views)
         self.out = Path(out)
         (self.out / "depth").mkdir(parents=True, exist_ok=True)
         self.images = bool(images)
@@ -98,24 +311,34 @@ class ResultWriter:
             self._write_preview(r, finite)
         s = self.ply_stride
         keep = r.conf[::s, ::s] > self.conf_thresh
-        self._offer(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep])
+        if self.fusion is None:
+            self._offer(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep])
+        else:
+            conf = r.conf[::s, ::s]
+            self.fusion.add(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep], conf[keep], frame=r.index)
         self.frames += 1
         self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
 
     def _offer(self, pts: np.ndarray, cols: np.ndarray) -> None:
         # Every confident point ever offered is held with the same probability `_keep_p`: new points are thinned to
-        # it, and when the cloud outgrows `max_points` all held points are thinned further (and `_keep_p` with them).
+        # it, and when the cloud outgrows twice `max_points` all held points are thinned to `max_points` (and
+        # `_keep_p` with them). The slack makes the thinning amortised O(1) per point: thinning back to the cap on
+        # every frame once it is reached re-samples the whole cloud per frame (0.17 s at 2M points).
         if self._keep_p < 1.0:
             take = self._rng.random(len(pts)) < self._keep_p
             pts, cols = pts[take], cols[take]
         self._pts.append(pts.astype(np.float32))
         self._cols.append(cols)
         self._n_pts += len(pts)
-        if self._n_pts > self.max_points:
-            P, C = np.concatenate(self._pts), np.concatenate(self._cols)
-            take = np.sort(self._rng.choice(len(P), size=self.max_points, replace=False))  # a uniform subset
-            self._keep_p *= self.max_points / len(P)
-            self._pts, self._cols, self._n_pts = [P[take]], [C[take]], self.max_points
+        if self._n_pts > 2 * self.max_points:
+            self._thin()
+
+    def _thin(self) -> None:
+        """Keep a uniform random subset of exactly `max_points` of the held points."""
+        P, C = np.concatenate(self._pts), np.concatenate(self._cols)
+        take = np.sort(self._rng.choice(len(P), size=self.max_points, replace=False))
+        self._keep_p *= self.max_points / len(P)
+        self._pts, self._cols, self._n_pts = [P[take]], [C[take]], self.max_points
 
     def _write_preview(self, r: FrameResult, finite: np.ndarray) -> None:
         if self._range is None:
@@ -143,7 +366,14 @@ class ResultWriter:
         if self.frames == 0:
             raise ValueError(f"{self.out}: no frame was written")
         np.savetxt(self.out / "K.txt", self.K)
-        write_ply(self.out / "points.ply", np.concatenate(self._pts), np.concatenate(self._cols))
+        if self.fusion is None:
+            if self._n_pts > self.max_points:
+                self._thin()
+            write_ply(self.out / "points.ply", np.concatenate(self._pts), np.concatenate(self._cols))
+        else:
+            xyz, rgb, dropped = self.fusion.result()
+            write_ply(self.out / "points.ply", xyz, rgb)
+            self._n_pts = len(xyz)
         meta = {
             "frames": self.frames,
             "image_size_hw": list(self.image_size_hw),
@@ -158,6 +388,13 @@ class ResultWriter:
             "trajectory_note": "trajectory.txt timestamp = frame index / fps",
             "images": "images/{index:06d}.png (RGB input at image_size_hw, K's resolution)" if self.images else None,
         }
+        if self.fusion is not None:  # only here, so that a plain run's meta.json stays what it was
+            meta["ply_note"] = "one point per occupied voxel: confidence-weighted mean of its points and colours"
+            meta["ply_voxel"] = self.fusion.voxel
+            meta["ply_voxel_requested"] = self.fusion.requested_voxel
+            meta["ply_voxel_coarsened"] = self.fusion.coarsened
+            meta["ply_min_views"] = self.fusion.min_views
+            meta["ply_voxels_below_min_views"] = dropped
         (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
         return meta
 
@@ -169,11 +406,12 @@ def save_results(
     ply_stride: int = 2,
     fps: float = 1.0,
     images: bool = True,
+    voxel: float | None = None,
 ) -> dict:
     """Write results (a list, or `Reconstructor.stream(...)` for bounded memory) with a `ResultWriter`: depth maps,
     trajectory.txt (TUM, camera-to-world), K.txt, points.ply, meta.json and (with `images`) the input frames under
-    `out`. Returns the meta dict."""
-    writer = ResultWriter(out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images)
+    `out`; with `voxel`, points.ply is voxel-fused (see `ResultWriter`). Returns the meta dict."""
+    writer = ResultWriter(out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images, voxel=voxel)
     for r in results:
         writer.add(r)
     return writer.close()
