@@ -1,0 +1,71 @@
+"""`endo3r <command> [key=value ...]`: one entry point for every command of the project (installed by pip).
+
+Each command is the module a `python -m ...` / `make` target runs, with the same arguments:
+
+    endo3r demo [frames=24 seed=100 ...]                 python -m endo3r.demo
+    endo3r prepare mix=hybrid [--datasets a,b ...]       python -m pipeline prepare
+    endo3r status mix=hybrid | endo3r gc [--yes]         python -m pipeline status | gc
+    endo3r train mix=hybrid exp=base [key=value ...]     python -m endo3r.training.train
+    endo3r eval dataset=scared_test ckpt=...             python -m endo3r.evaluation.evaluate
+    endo3r report outputs/eval/* [--out table.md]        python -m endo3r.evaluation.report
+    endo3r reconstruct input=clip.mp4 ckpt=... out=...   python -m endo3r.reconstruct
+    endo3r export OUT --to colmap,nerfstudio             python -m endo3r.export.scene
+    endo3r synthetic --out DIR --layout scared           python -m endo3r.data.synthetic
+    endo3r checkpoint last.ckpt mine.pth                 python -m endo3r.export.checkpoint
+
+Commands are imported only when run, so `endo3r --help` costs no torch import.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
+    "demo": ("endo3r.demo", (), "reconstruct a synthetic clip with the shipped tiny model (CPU, no downloads)"),
+    "prepare": ("pipeline.cli", ("prepare",), "run the data-prep stages of a mix (cached, resumable)"),
+    "status": ("pipeline.cli", ("status",), "dataset x stage: cached / partial / stale / missing"),
+    "gc": ("pipeline.cli", ("gc",), "list (--yes: delete) cache folders no mix reaches"),
+    "train": ("endo3r.training.train", (), "train on a prepared mix into runs/<mix>/<exp> (reruns resume)"),
+    "eval": ("endo3r.evaluation.evaluate", (), "depth and pose protocols of a checkpoint on a dataset"),
+    "report": ("endo3r.evaluation.report", (), "the paper's tables from evaluation runs"),
+    "reconstruct": ("endo3r.reconstruct", (), "online reconstruction of a video, folder or live source"),
+    "export": ("endo3r.export.scene", (), "a reconstruction folder to COLMAP / nerfstudio"),
+    "synthetic": ("endo3r.data.synthetic", (), "render a synthetic sequence in a real dataset's layout"),
+    "checkpoint": ("endo3r.export.checkpoint", (), "a training last.ckpt to the released {'model': ...} file"),
+}
+"""Command -> (module with `main(argv)`, leading arguments, one-line help)."""
+
+
+def usage() -> str:
+    """The help text: every command with its line."""
+    width = max(map(len, COMMANDS))
+    lines = ["usage: endo3r <command> [arguments]  (the command's own help: endo3r <command> --help)", ""]
+    lines += [f"  {name:<{width}}  {line}" for name, (_, _, line) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch to the command's `main`; returns the exit status (2 for a usage or input error)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"endo3r: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module, lead, _ = COMMANDS[name]
+    entry = importlib.import_module(module).main
+    from endo3r.data.schema import DataError
+
+    try:
+        result = entry([*lead, *rest])
+    except (ValueError, FileNotFoundError, DataError) as err:
+        print(f"endo3r {name}: error: {err}", file=sys.stderr)
+        return 2
+    return result if isinstance(result, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""`endo3r <command>`: the one entry point dispatches to every module's main with the same arguments."""
+
+import importlib
+import subprocess
+import sys
+
+import pytest
+
+from endo3r.cli import COMMANDS, main
+
+
+def test_every_command_names_a_module_with_a_main():
+    for name, (module, _, line) in COMMANDS.items():
+        assert callable(importlib.import_module(module).main), name
+        assert line
+
+
+def test_help_lists_every_command_and_unknown_ones_fail(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in COMMANDS)
+    assert main(["reconstrukt"]) == 2 and "unknown command 'reconstrukt'" in capsys.readouterr().err
+    assert main([]) == 2
+
+
+def test_a_commands_input_error_is_one_line_and_status_2(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("endo3r report: error:") and "missing" in err and "\n" not in err.strip()
+    with pytest.raises(SystemExit) as exit_:  # argparse commands keep their own --help
+        main(["export", "--help"])
+    assert exit_.value.code == 0
+
+
+def test_pipeline_commands_get_their_subcommand(tmp_path, capsys):
+    # `endo3r status` is `python -m pipeline status`: an unknown mix fails naming it
+    assert main(["status", "mix=no_such_mix"]) == 2
+    captured = capsys.readouterr()
+    assert "configs/mixes/no_such_mix.yaml does not exist" in captured.out + captured.err
+
+
+def test_runs_as_a_module_without_importing_torch():
+    code = "import sys, endo3r.cli as c; c.main(['--help']); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().endswith("False")
