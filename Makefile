@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all lint format prepare-data status gc train eval report reconstruct export demo demo-weights bench clean-cache
+.PHONY: help install test test-all lint format prepare-data status gc train eval report reconstruct export view demo demo-weights bench clean-cache
 
 help: ## list every target with one line each
 	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -56,6 +56,9 @@ reconstruct: $(STAMP) ## online reconstruction of a video or image folder: ARGS=
 
 export: $(STAMP) ## a reconstruct out= folder to COLMAP / nerfstudio: ARGS='outputs/clip --to colmap,nerfstudio'
 	$(PY) -m endo3r.export.scene $(ARGS)
+
+view: $(STAMP) ## browse a reconstruct out= folder in 3D in the browser (viser): ARGS=outputs/demo
+	$(PY) -m endo3r.export.view $(ARGS)
 
 demo: $(STAMP) ## reconstruct a held-out synthetic clip with the trained tiny model (CPU, no downloads)
 	$(PY) -m endo3r.demo $(ARGS)

@@ -10,6 +10,7 @@ Each command is the module a `python -m ...` / `make` target runs, with the same
     endo3r report outputs/eval/* [--out table.md]        python -m endo3r.evaluation.report
     endo3r reconstruct input=clip.mp4 ckpt=... out=...   python -m endo3r.reconstruct
     endo3r export OUT --to colmap,nerfstudio             python -m endo3r.export.scene
+    endo3r view OUT [--port 8080]                        python -m endo3r.export.view
     endo3r synthetic --out DIR --layout scared           python -m endo3r.data.synthetic
     endo3r checkpoint last.ckpt mine.pth                 python -m endo3r.export.checkpoint
 
@@ -31,6 +32,7 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "report": ("endo3r.evaluation.report", (), "the paper's tables from evaluation runs"),
     "reconstruct": ("endo3r.reconstruct", (), "online reconstruction of a video, folder or live source"),
     "export": ("endo3r.export.scene", (), "a reconstruction folder to COLMAP / nerfstudio"),
+    "view": ("endo3r.export.view", (), "browse a reconstruction folder in 3D in the browser (viser)"),
     "synthetic": ("endo3r.data.synthetic", (), "render a synthetic sequence in a real dataset's layout"),
     "checkpoint": ("endo3r.export.checkpoint", (), "a training last.ckpt to the released {'model': ...} file"),
 }

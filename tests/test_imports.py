@@ -18,6 +18,7 @@ ENTRIES = [
     "endo3r.options",
     "endo3r.provenance",
     "endo3r.cli",
+    "endo3r.export.view",
     "endo3r.export.writer",
     "endo3r.demo",
     "endo3r.demo_train",
