@@ -8,61 +8,23 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from _gt_folder import H, W, gt_results, write_folder
 
 from endo3r.data._common import quat_to_rotation
-from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.export.ply import read_ply
 from endo3r.export.scene import export_scene
 from endo3r.export.scene import main as export_main
-from endo3r.export.writer import ResultWriter
-from endo3r.reconstruct import FrameResult
-
-H, W = 48, 64
-
-
-def _pointmap(depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
-    """(H, W, 3) world points of a z-depth map (pixel centres at integer coordinates)."""
-    v, u = np.mgrid[: depth.shape[0], : depth.shape[1]].astype(np.float64)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    cam = rays * depth[..., None]
-    return cam @ T_wc[:3, :3].T + T_wc[:3, 3]
 
 
 @pytest.fixture(scope="module")
 def clip_results():
-    cfg = SyntheticConfig(
-        num_frames=3, width=W, height=H, distortion=False, rig="rectified", instrument=False,
-        texture_face_px=32, vessel_trees=2, rotation_deg=15.0, speed_mm_s=60.0, fps=2.0,
-    )  # fmt: skip
-    clip = generate(cfg)
-    results = []
-    for i in range(len(clip)):
-        depth = clip.depth[i].astype(np.float64)
-        results.append(
-            FrameResult(
-                index=i,
-                pts3d_world=_pointmap(depth, clip.K, clip.T_wc[i]).astype(np.float32),
-                conf=np.full((H, W), 3.0, np.float32),
-                depth=clip.depth[i],
-                K=clip.K,
-                T_wc=clip.T_wc[i],
-                image=clip.left[i],
-            )
-        )
-    return results
-
-
-def _write(results, out, **kw):
-    writer = ResultWriter(out, conf_thresh=1.5, ply_stride=2, preview=False, fps=25.0, **kw)
-    for r in results:
-        writer.add(r)
-    return writer.close()
+    return gt_results(fov_circle=False)
 
 
 @pytest.fixture(scope="module")
 def exported(clip_results, tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
-    meta = _write(clip_results, out)
+    meta = write_folder(clip_results, out)
     written = export_scene(out, ["colmap", "nerfstudio"])
     return out, meta, written
 
@@ -149,7 +111,7 @@ def test_nerfstudio_transforms_use_opengl_axes_and_pixel_centres(clip_results, e
 
 
 def test_cli_on_a_folder_without_images_says_to_rerun(clip_results, tmp_path, capsys):
-    _write(clip_results, tmp_path, images=False)
+    write_folder(clip_results, tmp_path, images=False)
     with pytest.raises(SystemExit) as err:
         export_main([str(tmp_path), "--to", "colmap,nerfstudio"])
     assert err.value.code == 2

@@ -6,64 +6,23 @@ import sys
 
 import numpy as np
 import pytest
+from _gt_folder import H, W, gt_results, pointmap, write_folder
 
 from endo3r.data._common import quat_to_rotation
-from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.export.ply import read_ply
 from endo3r.export.view import free_port, scene_for_viewer, subsample_uniform
 from endo3r.export.view import main as view_main
-from endo3r.export.writer import ResultWriter
-from endo3r.reconstruct import FrameResult
-
-H, W = 48, 64
-
-
-def _pointmap(depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray) -> np.ndarray:
-    """(H, W, 3) world points of a z-depth map, pixel centres at integers (NaN depth -> NaN points)."""
-    v, u = np.mgrid[: depth.shape[0], : depth.shape[1]].astype(np.float64)
-    cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) * depth[..., None]
-    return cam @ T_wc[:3, :3].T + T_wc[:3, 3]
 
 
 @pytest.fixture(scope="module")
 def clip_results():
-    cfg = SyntheticConfig(
-        num_frames=3, width=W, height=H, distortion=False, rig="rectified", instrument=False,
-        texture_face_px=32, vessel_trees=2, rotation_deg=15.0, speed_mm_s=60.0, fps=2.0,
-    )  # fmt: skip
-    clip = generate(cfg)
-    v, u = np.mgrid[:H, :W]
-    # a scope's image circle: outside it the reconstruction's depth is NaN and its confidence 0
-    fov = (u - W / 2) ** 2 + (v - H / 2) ** 2 < (0.45 * W) ** 2
-    results = []
-    for i in range(len(clip)):
-        depth = np.where(fov, clip.depth[i], np.nan).astype(np.float32)
-        results.append(
-            FrameResult(
-                index=i,
-                pts3d_world=_pointmap(depth.astype(np.float64), clip.K, clip.T_wc[i]).astype(np.float32),
-                conf=np.where(fov, 3.0, 0.0).astype(np.float32),
-                depth=depth,
-                K=clip.K,
-                T_wc=clip.T_wc[i],
-                image=clip.left[i],
-                fov=fov,
-            )
-        )
-    return results
-
-
-def _write(results, out, **kw):
-    writer = ResultWriter(out, conf_thresh=1.5, ply_stride=2, preview=False, fps=25.0, **kw)
-    for r in results:
-        writer.add(r)
-    return writer.close()
+    return gt_results(fov_circle=True)
 
 
 @pytest.fixture(scope="module")
 def folder(clip_results, tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
-    _write(clip_results, out)
+    write_folder(clip_results, out)
     return out
 
 
@@ -73,7 +32,7 @@ def test_frame_clouds_are_the_gt_pointmaps_at_the_strided_finite_pixels(clip_res
     assert len(scene) == len(clip_results) and scene.fps == 25.0
     for k, r in enumerate(clip_results):
         xyz, rgb = scene.frame_cloud(k)
-        gt = _pointmap(r.depth.astype(np.float64), r.K, r.T_wc)[::stride, ::stride]
+        gt = pointmap(r.depth.astype(np.float64), r.K, r.T_wc)[::stride, ::stride]
         ok = np.isfinite(r.depth[::stride, ::stride])
         assert 0 < ok.sum() < ok.size  # the image circle leaves NaN corners that must be skipped
         assert xyz.shape == (ok.sum(), 3) and xyz.dtype == np.float32
@@ -131,7 +90,7 @@ def test_fused_cloud_is_a_uniform_subset_within_max_points(folder):
 
 def test_folder_without_images_fails_with_the_loaders_message(clip_results, tmp_path, capsys):
     out = tmp_path / "noimg"
-    _write(clip_results, out, images=False)
+    write_folder(clip_results, out, images=False)
     with pytest.raises(FileNotFoundError, match=r"missing the input frames .*images=true"):
         scene_for_viewer(out)
     with pytest.raises(SystemExit) as exc:
@@ -141,7 +100,7 @@ def test_folder_without_images_fails_with_the_loaders_message(clip_results, tmp_
 
 def test_missing_depth_map_is_named(clip_results, tmp_path):
     out = tmp_path / "nodepth"
-    _write(clip_results, out)
+    write_folder(clip_results, out)
     (out / "depth" / "000001.npy").unlink()
     with pytest.raises(FileNotFoundError, match=r"000001\.npy"):
         scene_for_viewer(out)
