@@ -187,8 +187,14 @@ def evaluate_sequences(
     dataset: str | None = None,
     protocol_params: Mapping | None = None,
     snippet_length: int = 5,
+    strict: bool = False,
 ) -> dict:
     """Score a predictor on a list of sequences.
+
+    A sequence whose raw data is broken (`DataError`: a missing or unreadable frame, a malformed file) is recorded
+    under 'failed' with its error and the others are still scored, so one bad file among 22 does not cost the
+    other 21; the overall numbers then cover fewer sequences, which the summary and `endo3r.evaluation.report`
+    say. `strict` re-raises instead.
 
     Args:
         sequences: adapter sequences (`endo3r.data.open_dataset`).
@@ -198,23 +204,37 @@ def evaluate_sequences(
         dataset: dataset id (selects its depth caps).
         protocol_params: DepthProtocol field overrides applied to every protocol.
         snippet_length: frames per snippet of the snippet ATE.
+        strict: stop at the first broken sequence.
 
     Returns:
         {'overall': {'depth': {protocol: metrics + frames}, 'pose': frame-weighted mean pose metrics},
-         'sequences': {id: SequenceEval as a dict}}.
+         'sequences': {id: SequenceEval as a dict}, 'failed': {id: error message}}.
+
+    Raises:
+        DataError: every sequence failed (or the first that failed, with `strict`).
     """
     names = sorted(PROTOCOLS) if protocols == "all" else [protocols] if isinstance(protocols, str) else list(protocols)
     for name in names:
         get_protocol(name)  # fail before any work on a misspelt protocol
     per_seq: dict[str, SequenceEval] = {}
     depth_by_proto: dict[str, list[SequenceDepthResult]] = {n: [] for n in names}
+    failed: dict[str, str] = {}
     for seq in tqdm(sequences, desc="evaluate", unit="seq"):
-        res, depth = evaluate_sequence_prediction(
-            seq, predictor, names, max_frames, dataset, protocol_params, snippet_length
-        )
+        try:
+            res, depth = evaluate_sequence_prediction(
+                seq, predictor, names, max_frames, dataset, protocol_params, snippet_length
+            )
+        except DataError as err:
+            if strict:
+                raise
+            logger.error("sequence %s: %s; skipped (strict=true stops here instead)", seq.id, err)
+            failed[seq.id] = str(err)
+            continue
         per_seq[seq.id] = res
         for name, d in depth.items():
             depth_by_proto[name].append(d)
+    if not per_seq:
+        raise DataError(f"every sequence failed: {failed}")
     overall_pose = None
     posed = [s for s in per_seq.values() if s.pose is not None]
     if posed:
@@ -224,6 +244,7 @@ def evaluate_sequences(
     return {
         "overall": {"depth": {n: combine_sequences(r) for n, r in depth_by_proto.items()}, "pose": overall_pose},
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
+        "failed": failed,
     }
 
 
@@ -307,6 +328,8 @@ class EvalConfig(ReconstructorOptions):
     `{left_dir: cropped01, depth_dir: depth_cropped01}` for Hamlyn; the adapter's Options list the keys)."""
     snippet_length: int = 5
     """Frames per snippet of the snippet ATE."""
+    strict: bool = False
+    """Stop at the first sequence whose raw data is broken (default: record it under `failed` and go on)."""
     fps_frames: int = 0
     """Measure FPS with and without flow on this many frames of the first sequence; 0 = skip."""
     out: str | None = None
@@ -493,6 +516,7 @@ def main(argv: list[str] | None = None) -> dict:
         cfg.dataset,
         cfg.protocol_params,
         cfg.snippet_length,
+        cfg.strict,
     )
     report["wall_s"] = time.perf_counter() - t0
     if cfg.fps_frames > 0:
@@ -518,6 +542,11 @@ def main(argv: list[str] | None = None) -> dict:
         f"evaluation of {len(seqs)} sequence(s), {evaluated['source']} frames, written to {path} "
         f"(+ {out / 'results.md'}, {out / 'sequences'}/)"
     )
+    if report["failed"]:
+        print(
+            f"WARNING: {len(report['failed'])} of {len(seqs)} sequence(s) failed and are not in the overall numbers: "
+            + "; ".join(f"{k}: {v}" for k, v in report["failed"].items())
+        )
     return report
 
 

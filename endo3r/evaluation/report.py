@@ -113,6 +113,8 @@ class ReportRow:
     """Flow backend of the FPS run's memory check (None: without flow)."""
     device: str | None = None
     """Device the run used (its GPU's name when recorded)."""
+    failed: list[str] = field(default_factory=list)
+    """Sequences the run could not score (broken raw data): its numbers cover the others only."""
 
 
 def find_summaries(run_dir: str | Path) -> list[Path]:
@@ -259,6 +261,9 @@ def summary_row(
         row.fps_kind = kind
         row.flow = measured.get("flow") if kind == "with_flow" else None
     row.device = summary.get("device_name") or summary.get("device")
+    row.failed = sorted(summary.get("failed") or {})
+    if row.failed:
+        logger.warning("%s: %d sequence(s) failed and are not in its numbers: %s", path, len(row.failed), row.failed)
     return row
 
 
@@ -340,7 +345,8 @@ def _table(rows: list[ReportRow], columns: Sequence[Column]) -> list[str]:
             for c in columns:
                 v = r.values.get(c.key)
                 cells.append(_cell(v, c.decimals, c.key in best and _rounded(v, c.decimals) == best[c.key]))
-            lines.append(f"| {_escape(dataset)} | {_escape(r.label)} | " + " | ".join(cells) + " |")
+            mark = " †" if r.failed else ""  # numbers over fewer sequences than the others: not comparable as is
+            lines.append(f"| {_escape(dataset)} | {_escape(r.label)}{mark} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -359,15 +365,17 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
             "",
         ]
     lines += ["Lengths in mm (the ground truth's units), rotations in degrees. Best per dataset in bold.", ""]
+    if any(r.failed for r in rows):
+        lines += ["† some sequences of that run failed (broken raw data); its numbers cover the others only.", ""]
     lines += [
-        "| Dataset | Method | depth frames | poses | FPS measured | device | summary |",
-        "|---|---|---:|---:|---|---|---|",
+        "| Dataset | Method | depth frames | poses | failed sequences | FPS measured | device | summary |",
+        "|---|---|---:|---:|---|---|---|---|",
     ]
     for r in rows:
         fps_note = "-" if r.fps_kind is None else f"with flow ({r.flow})" if r.flow else r.fps_kind.replace("_", " ")
         lines.append(
             f"| {_escape(r.dataset)} | {_escape(r.label)} | {r.depth_frames or '-'} | {r.pose_frames or '-'} | "
-            f"{fps_note} | {r.device or '-'} | {_escape(str(r.summary))} |"
+            f"{_escape(', '.join(r.failed)) or '-'} | {fps_note} | {r.device or '-'} | {_escape(str(r.summary))} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -379,6 +387,7 @@ CSV_FIELDS = (
     *(c.csv_name for c in POSE_COLUMNS),
     "depth_frames",
     "pose_frames",
+    "failed_sequences",
     "fps_kind",
     "flow",
     "device",
@@ -401,6 +410,7 @@ def csv_report(rows: list[ReportRow]) -> str:
                 *("" if v is None else repr(float(v)) for v in nums),
                 r.depth_frames or "",
                 r.pose_frames or "",
+                " ".join(r.failed),
                 r.fps_kind or "",
                 r.flow or "",
                 r.device or "",

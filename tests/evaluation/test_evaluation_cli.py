@@ -104,3 +104,28 @@ def test_oracle_predictor_scores_zero(raw_root):
     assert pose["ate"] < 1e-6 and pose["rpe_trans"] < 1e-6 and pose["snippet_ate"] < 1e-6
     with pytest.raises(ValueError, match="unknown depth protocol"):
         evaluate_sequences(seqs, _Oracle(raw_root / "sequence_0003.npz"), "median")
+
+
+def test_a_broken_sequence_is_recorded_and_the_others_still_scored(raw_root, tmp_path):
+    from endo3r.data.schema import BrokenSequence, DataError
+    from endo3r.evaluation.report import collect_rows, markdown_report
+
+    good = open_eval_dataset("synthetic", str(raw_root))
+    bad = BrokenSequence(
+        dataset="synthetic", id="sequence_0009", root=raw_root, error=DataError(f"{raw_root}/x.npz: truncated file")
+    )
+    oracle = _Oracle(raw_root / "sequence_0003.npz")
+    report = evaluate_sequences([bad, *good], oracle, "released", dataset="synthetic")
+    assert report["failed"] == {"sequence_0009": f"{raw_root}/x.npz: truncated file"}
+    assert list(report["sequences"]) == ["sequence_0003"] and report["overall"]["depth"]["released"]["frames"] == 4
+    with pytest.raises(DataError, match="truncated"):
+        evaluate_sequences([bad, *good], oracle, "released", dataset="synthetic", strict=True)
+    with pytest.raises(DataError, match="every sequence failed"):
+        evaluate_sequences([bad], oracle, "released", dataset="synthetic")
+    # the results table marks the run whose numbers cover fewer sequences
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text(json.dumps({**report, "config": {"dataset": "synthetic"}}))
+    (row,) = collect_rows([tmp_path / "run"])
+    assert row.failed == ["sequence_0009"]
+    table = markdown_report([row])
+    assert "†" in table and "sequence_0009" in table
