@@ -21,8 +21,8 @@ HOMES = {
 
 def test_every_public_name_is_the_object_of_its_home_module():
     for home, names in HOMES.items():
-        if home is not reconstruct:
-            assert sorted(home.__all__) == sorted(names), home.__name__
+        if home is not reconstruct:  # the names it always had live on in their new home (which may add more)
+            assert set(names) <= set(home.__all__), home.__name__
         for name in names:
             assert getattr(reconstruct, name) is getattr(home, name), f"endo3r.reconstruct.{name}"
     assert sorted(reconstruct.__all__) == sorted(n for names in HOMES.values() for n in names)
