@@ -22,6 +22,11 @@ Memory bookkeeping read from each policy's state (nothing in a policy is changed
   removals are recorded by wrapping the policy instance's `apply_observe` (it calls through unchanged), giving how
   many instrument / static tokens it removed. `spann3r` stores only a write counter per token and
   `endo3r_released` an addition counter, without grid cells: not attributable without changing them, so skipped.
+  `removed_instrument_share` (instrument tokens among the removed ones) against `checked_instrument_share` (among
+  every token the check judged) says whether a rule removes the instrument or just anything.
+- `endo3r_mean3sigma*`, `endo3r_median`: the released code's adaptive Sampson rules (`RULE_VARIANTS`); only the
+  tokens of frames that reach the spatial buffer are affected by any removal, so depth and ATE can move only as
+  far as those few frames do.
 - Sampson diagnostic (per clip, on the default `endo3r` run): the per-token mean Sampson distance (px) that the
   check computes (`token_sampson`, DIS flow, estimated `T_wc` and `K`), for instrument vs static tokens, against
   the threshold `sampson_thresh_px`; and the same with GT flow and/or GT cameras (`T_wc`, `K`), to tell whether
@@ -72,6 +77,18 @@ INSTRUMENT_TOKEN = 0.5
 """A token counts as an instrument token when more than this share of its patch's pixels is GT instrument."""
 
 
+RULE_VARIANTS: dict[str, tuple[str, dict]] = {
+    "endo3r_mean3sigma": ("endo3r", {"sampson_rule": "mean_3sigma"}),
+    "endo3r_mean3sigma_px": ("endo3r", {"sampson_rule": "mean_3sigma", "sampson_squared": False}),
+    "endo3r_mean3sigma_floor": ("endo3r", {"sampson_rule": "mean_3sigma", "sampson_floor_px": 0.25}),
+    "endo3r_median": ("endo3r", {"sampson_rule": "median"}),
+}
+"""The released code's adaptive Sampson rules (`Endo3RMemory.Params.sampson_rule`) at the default capacity:
+mean + 3 std of the per-pixel squared distance (the released kornia call), the same on the distance in px, the
+squared one with a 0.25 px floor (about the DIS noise on static tokens here: their p90 is 0.17-0.33 px in
+`sampson_diagnostic`), and the median (removes about half of everything by construction; for comparison)."""
+
+
 def variant_specs(small: int = SMALL_CAPACITY) -> dict[str, tuple[str, dict]]:
     """Variant name -> (policy name, policy params). `_small`: the long-term capacity field of each policy at
     `small` tokens; Spann3R also gets `work_mem_frames=1`, because its long-term part is only the tokens older
@@ -91,6 +108,7 @@ def variant_specs(small: int = SMALL_CAPACITY) -> dict[str, tuple[str, dict]]:
     out = dict(base)
     for name, (policy, params) in base.items():
         out[f"{name}_small"] = (policy, {**params, **caps[name]})
+    out.update(RULE_VARIANTS)
     return out
 
 
@@ -185,6 +203,7 @@ def _endo3r_attribution(policy: Endo3RMemory, share: np.ndarray, removed: dict[i
     rem_dyn = sum(int((m & (np.nan_to_num(share[i]) > INSTRUMENT_TOKEN)).sum()) for i, m in removed.items())
     rem_all = sum(int(m.sum()) for m in removed.values())
     checked_dyn = sum(int((np.nan_to_num(share[i]) > INSTRUMENT_TOKEN).sum()) for i in removed)
+    checked_all = sum(m.size for m in removed.values())
     return {
         "instrument_token_frac": float((mem > INSTRUMENT_TOKEN).mean()),
         "instrument_pixel_frac": float(mem.mean()),
@@ -195,6 +214,10 @@ def _endo3r_attribution(policy: Endo3RMemory, share: np.ndarray, removed: dict[i
         "removed_tokens": rem_all,
         "removed_instrument_tokens": rem_dyn,
         "checked_instrument_tokens": checked_dyn,
+        "checked_tokens": checked_all,
+        # the instrument share of what the check removed, against its share of what it judged (the base rate)
+        "removed_instrument_share": rem_dyn / rem_all if rem_all else float("nan"),
+        "checked_instrument_share": checked_dyn / checked_all if checked_all else float("nan"),
         "admitted_frames": int(policy.stats["admitted_frames"]),
         "skipped_similar_frames": int(policy.stats["skipped_similar"]),
     }
@@ -345,7 +368,7 @@ def run_ablation(seeds: list[int], frames: int, variants: list[str] | None = Non
     Args:
         seeds: held-out scene seeds (not 0..11 nor 200..207).
         frames: clip length T.
-        variants: names from `variant_specs` (None: all eight).
+        variants: names from `variant_specs` (None: all of them).
         small: long-term capacity of the `_small` variants (tokens).
     """
     from endo3r.demo import DemoConfig, resolve_weights

@@ -24,12 +24,12 @@ def bench():
 
 @pytest.fixture(scope="module")
 def record(bench):
-    return bench.run_ablation([101], 10, ["endo3r", "spann3r_small"])
+    return bench.run_ablation([101], 10, ["endo3r", "spann3r_small", "endo3r_median"])
 
 
 def test_record_structure_and_ranges(record):
     assert record["seeds"] == [101] and record["frames"] == 10
-    assert set(record["variants"]) == {"endo3r", "spann3r_small"}
+    assert set(record["variants"]) == {"endo3r", "spann3r_small", "endo3r_median"}
     clip = record["clips"][101]
     # the grasper is in view of the default scene: some, not all, pixels are instrument
     assert 0.0 < clip["dynamic_pixel_frac_mean"] < 0.5 and clip["frames_instrument_in_view"] >= 1
@@ -93,3 +93,28 @@ def test_token_dynamic_share_pools_patches(bench):
     dyn[0, :16, :8] = True  # half of the top-left token
     share = bench.token_dynamic_share(dyn, 16)
     np.testing.assert_allclose(share, [[0.5, 0.0, 0.0, 0.0]])
+
+
+def test_variant_list_keeps_the_eight_and_adds_the_rules(bench):
+    from endo3r.model.memory import build_policy
+
+    specs = bench.variant_specs()
+    old = ["endo3r", "endo3r_nocheck", "endo3r_released", "spann3r"]
+    assert list(specs)[:8] == old + [f"{n}_small" for n in old]
+    assert specs["endo3r"] == ("endo3r", {})  # the default run (and its Sampson diagnostic) is the fixed rule
+    rules = {name: params.get("sampson_rule") for name, (_, params) in specs.items() if name in bench.RULE_VARIANTS}
+    assert set(rules.values()) == {"mean_3sigma", "median"}
+    for name, (policy, params) in specs.items():
+        assert build_policy(policy, params).params is not None, name  # every variant's params are valid
+
+
+def test_median_rule_removes_about_half_and_its_attribution_adds_up(record):
+    a = record["variants"]["endo3r_median"]["per_seed"][101]["attribution"]
+    # the median flags half of each frame's pixels: a token goes when most of its pixels are flagged
+    assert a["checked_tokens"] == a["checked_frames"] * (64 // 16) * (80 // 16)
+    assert 0.2 < a["removed_tokens"] / a["checked_tokens"] < 0.8
+    assert a["removed_instrument_share"] == pytest.approx(a["removed_instrument_tokens"] / a["removed_tokens"])
+    assert a["checked_instrument_share"] == pytest.approx(a["checked_instrument_tokens"] / a["checked_tokens"])
+    endo = record["variants"]["endo3r"]["per_seed"][101]["attribution"]
+    # the same clip and weights: both runs judge the same tokens
+    assert endo["checked_tokens"] == a["checked_tokens"] and endo["removed_tokens"] <= a["removed_tokens"]

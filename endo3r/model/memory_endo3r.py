@@ -12,7 +12,8 @@
   estimated `T_wc` of both frames and `K` is averaged per `patch_size` token over the pixels whose match lands in
   the image; tokens over `sampson_thresh_px` (the paper's beta, not published; 2 px default, the PnP inlier
   threshold) are removed from the keys and values before the frame enters the spatial buffer. Tokens with too
-  few matched pixels to judge are kept.
+  few matched pixels to judge are kept. `sampson_rule` switches to the released code's adaptive per-frame
+  thresholds (mean + k std, or the median, of the per-pixel map; see `Endo3RMemory`).
 * Over capacity, the spatial buffer keeps its top-`spatial_capacity` tokens by pooled head confidence.
 
 `endo3r_released` reproduces the released inference code (notes §1.4): the frame is written to both buffers at
@@ -49,6 +50,9 @@ __all__ = [
     "Endo3RMemory",
     "Endo3RReleasedMemory",
     "FlowFn",
+    "SAMPSON_RULES",
+    "adaptive_sampson_threshold",
+    "pixel_sampson",
     "pool_tokens",
     "token_sampson",
     "sampson_token_mask",
@@ -83,16 +87,15 @@ def pool_tokens(x: torch.Tensor, patch: int, weight: torch.Tensor | None = None)
     return mean.reshape(B, -1), den.reshape(B, -1)
 
 
-def token_sampson(
+def pixel_sampson(
     flow: torch.Tensor,
     T_wc0: torch.Tensor,
     T_wc1: torch.Tensor,
     K0: torch.Tensor,
     K1: torch.Tensor | None = None,
-    patch: int = 16,
     valid: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-token mean Sampson distance of the flow correspondences (p, p + flow(p)) of frame 0 against frame 1.
+    """Per-pixel Sampson distance of the flow correspondences (p, p + flow(p)) of frame 0 against frame 1.
 
     Args:
         flow: (B, H, W, 2) forward flow frame 0 -> frame 1, px.
@@ -100,12 +103,11 @@ def token_sampson(
         T_wc1: (B, 4, 4) camera-to-world of frame 1.
         K0: (B, 3, 3) or (3, 3) intrinsics of frame 0 (and frame 1 unless K1 is given).
         K1: optional intrinsics of frame 1.
-        patch: token size in pixels.
         valid: optional (B, H, W) bool, pixels whose flow is trusted (e.g. forward-backward consistent).
 
     Returns:
-        dist (B, h*w) mean Sampson distance in px over matched pixels (NaN where none), and the matched-pixel
-        fraction per token (B, h*w). A pixel is matched when its target lands inside the image.
+        dist (B, H, W) float64 Sampson distance in px (meaningless where not matched) and matched (B, H, W) bool:
+        the pixel's target lands inside the image (and it is `valid`).
     """
     if flow.ndim != 4 or flow.shape[-1] != 2:
         raise ValueError(f"flow must have shape (B, H, W, 2), got {tuple(flow.shape)}")
@@ -126,7 +128,83 @@ def token_sampson(
         K0.to(torch.float64),
         None if K1 is None else K1.to(torch.float64),
     )
+    return d, inside
+
+
+def token_sampson(
+    flow: torch.Tensor,
+    T_wc0: torch.Tensor,
+    T_wc1: torch.Tensor,
+    K0: torch.Tensor,
+    K1: torch.Tensor | None = None,
+    patch: int = 16,
+    valid: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-token mean Sampson distance of the flow correspondences (p, p + flow(p)) of frame 0 against frame 1.
+
+    Args:
+        flow, T_wc0, T_wc1, K0, K1, valid: as in `pixel_sampson`.
+        patch: token size in pixels.
+
+    Returns:
+        dist (B, h*w) mean Sampson distance in px over matched pixels (NaN where none), and the matched-pixel
+        fraction per token (B, h*w). A pixel is matched when its target lands inside the image.
+    """
+    d, inside = pixel_sampson(flow, T_wc0, T_wc1, K0, K1, valid)
     return pool_tokens(d, patch, inside)
+
+
+SAMPSON_RULES = ("fixed", "mean_3sigma", "median")
+"""Valid values of `Endo3RMemory.Params.sampson_rule`."""
+
+
+def adaptive_sampson_threshold(
+    dist: torch.Tensor,
+    matched: torch.Tensor,
+    rule: str,
+    k: float = 3.0,
+    floor_px: float = 0.0,
+    squared: bool = True,
+) -> torch.Tensor:
+    """Per-frame pixel threshold of the released code's adaptive rules (notes/method.md §1.4), px.
+
+    `mean_3sigma`: mean + k std of the frame's per-pixel distances, taken as the released `compute_epipolar_mask`
+    takes them on kornia's default *squared* Sampson map (`squared=True`: threshold sqrt(mean(d^2) + k std(d^2)))
+    or on d in px (`squared=False`). Neither wins everywhere: with exact flow at 160x128 the px statistic finds
+    more of the instrument (the squared one is inflated by the instrument's own large distances), with DIS flow
+    at 80x64 the squared one does (bench/memory_ablation.py). `median`: the released
+    `mask_utils` variant, the median of d (the same pixels as the median of d^2). Statistics run over the matched
+    pixels of each batch item (population std); the threshold is then max(adaptive, floor_px).
+
+    Args:
+        dist: (B, H, W) per-pixel Sampson distance, px.
+        matched: (B, H, W) bool, pixels the statistics run over.
+        rule: "mean_3sigma" or "median".
+        k: sigma multiple of `mean_3sigma`.
+        floor_px: lower bound on the threshold, px.
+        squared: `mean_3sigma` statistics on d^2 (the released call) rather than on d.
+
+    Returns:
+        (B,) threshold in px (+inf for an item with no matched pixel: nothing is flagged).
+    """
+    B = dist.shape[0]
+    d = dist.reshape(B, -1).to(torch.float64)
+    m = matched.reshape(B, -1)
+    out = torch.full((B,), float("inf"), dtype=torch.float64, device=dist.device)
+    for b in range(B):
+        v = d[b][m[b]]
+        if v.numel() == 0:
+            continue
+        if rule == "mean_3sigma":
+            x = v.square() if squared else v
+            thr = x.mean() + k * x.std(correction=0)
+            thr = thr.sqrt() if squared else thr
+        elif rule == "median":
+            thr = v.median()
+        else:
+            raise ValueError(f"sampson_rule must be one of {list(SAMPSON_RULES[1:])} here, got {rule!r}")
+        out[b] = thr.clamp_min(floor_px)
+    return out
 
 
 def sampson_token_mask(
@@ -139,19 +217,40 @@ def sampson_token_mask(
     thresh_px: float = 2.0,
     min_matched: float = 0.25,
     valid: torch.Tensor | None = None,
+    rule: str = "fixed",
+    k: float = 3.0,
+    floor_px: float = 0.0,
+    token_frac: float = 0.5,
+    squared: bool = True,
 ) -> torch.Tensor:
     """The paper's uncertainty check: which tokens of frame 0 violate the epipolar constraint.
 
+    `fixed`: a token is removed when its mean Sampson distance over matched pixels exceeds `thresh_px`.
+    `mean_3sigma` / `median`: each matched pixel is flagged non-rigid when its distance exceeds the frame's
+    `adaptive_sampson_threshold`, and a token is removed when more than `token_frac` of its matched pixels are
+    flagged (see `Endo3RMemory.Params.sampson_rule` for why).
+
     Args:
         flow, T_wc0, T_wc1, K0, K1, patch, valid: as in `token_sampson`.
-        thresh_px: beta, the removal threshold on the pooled Sampson distance (px).
+        thresh_px: beta of the `fixed` rule, the removal threshold on the pooled Sampson distance (px).
         min_matched: tokens with a smaller matched-pixel fraction are not judged (kept).
+        rule: one of `SAMPSON_RULES`.
+        k, floor_px, squared: of the adaptive rules (`adaptive_sampson_threshold`).
+        token_frac: of the adaptive rules, the share of a token's matched pixels that must be flagged.
 
     Returns:
         (B, h*w) bool, True for tokens to remove.
     """
-    dist, matched = token_sampson(flow, T_wc0, T_wc1, K0, K1, patch, valid)
-    return (matched >= min_matched) & torch.nan_to_num(dist, nan=0.0).gt(thresh_px)
+    if rule == "fixed":
+        dist, matched = token_sampson(flow, T_wc0, T_wc1, K0, K1, patch, valid)
+        return (matched >= min_matched) & torch.nan_to_num(dist, nan=0.0).gt(thresh_px)
+    if rule not in SAMPSON_RULES:
+        raise ValueError(f"sampson_rule must be one of {list(SAMPSON_RULES)}, got {rule!r}")
+    d, inside = pixel_sampson(flow, T_wc0, T_wc1, K0, K1, valid)
+    thr = adaptive_sampson_threshold(d, inside, rule, k, floor_px, squared)
+    flagged = inside & (d > thr[:, None, None])
+    share, matched = pool_tokens(flagged.to(torch.float64), patch, inside)
+    return (matched >= min_matched) & torch.nan_to_num(share, nan=0.0).gt(token_frac)
 
 
 def uncertainty_3d_distance(flow: torch.Tensor, pts_cur: torch.Tensor, pts_ref: torch.Tensor) -> torch.Tensor:
@@ -241,6 +340,22 @@ class Endo3RMemory(MemoryPolicy):
 
     `num_tokens <= spatial_capacity + (temporal_frames + 1) * N`: a frame waits in the temporal buffer until
     its successor's poses are known (one extra frame at most between `write` and `observe`).
+
+    `sampson_rule` picks how the check judges a token. `fixed` (default): its mean Sampson distance over matched
+    pixels exceeds `sampson_thresh_px`. The adaptive rules follow the released code's unused Sampson utilities
+    (notes §1.4), which threshold the *per-pixel* map per frame: `mean_3sigma` at mean + `sampson_k` std (of the
+    squared distance, as released, unless `sampson_squared` is False), `median` at the median. The pixel threshold
+    is max(adaptive, `sampson_floor_px`), a pixel over it is flagged non-rigid, and a token is removed when more
+    than `sampson_token_frac` of its matched pixels are flagged. Pixels rather than pooled token distances carry the
+    statistics because a frame has few tokens (20 at 80x64): two equally bad tokens of 20 already sit exactly at
+    mean + 3 std of the token distances and hide each other, whereas a group of pixels with a common distance stays
+    above mean + 3 std of the map while it covers less than 10 % of it (an instrument covers ~6 %). The share rule
+    turns the pixel mask into token removals without a second threshold in px, and isolated pixels over the
+    threshold (the tail of any noise distribution) remove nothing. The floor defaults to 0 (as released; on exact
+    flow a static scene then loses no token, its flagged pixels being scattered); set it to the flow's noise level,
+    in px, to keep a static scene with spatially coherent flow errors from losing its worst tokens every frame.
+    `median` flags half of every frame's pixels by construction, so it removes about half of the tokens
+    whatever the scene: it is there for comparison with the release, not for use.
     """
 
     @dataclass
@@ -260,7 +375,17 @@ class Endo3RMemory(MemoryPolicy):
         uncertainty_check: bool = True
         """Remove tokens whose pooled Sampson distance exceeds `sampson_thresh_px` (False: plain dual memory)."""
         sampson_thresh_px: float = 2.0
-        """beta: removal threshold on the per-token mean Sampson distance, pixels (same unit as the geometry)."""
+        """beta of the `fixed` rule: threshold on the per-token mean Sampson distance, px (unused by the others)."""
+        sampson_rule: str = "fixed"
+        """How tokens are judged: "fixed" (`sampson_thresh_px`), "mean_3sigma" or "median" (see the class doc)."""
+        sampson_k: float = 3.0
+        """`mean_3sigma`: sigma multiple k of the per-frame pixel threshold mean + k std."""
+        sampson_squared: bool = True
+        """`mean_3sigma`: mean and std of the squared distance, as the released kornia call (False: of d in px)."""
+        sampson_floor_px: float = 0.0
+        """Adaptive rules: the pixel threshold is max(adaptive, this), px; 0 = purely adaptive, as released."""
+        sampson_token_frac: float = 0.5
+        """Adaptive rules: a token is removed when more than this share of its matched pixels is flagged."""
         min_matched: float = 0.25
         """Tokens with a smaller fraction of pixels matched inside the next image are kept unjudged."""
         patch_size: int = 16
@@ -274,6 +399,16 @@ class Endo3RMemory(MemoryPolicy):
             raise ValueError(
                 "memory policy 'endo3r': temporal_frames, sim_window and patch_size must be >= 1 and "
                 f"spatial_capacity >= 0, got {p}"
+            )
+        if p.sampson_rule not in SAMPSON_RULES:
+            raise ValueError(
+                f"memory policy 'endo3r': sampson_rule must be one of {list(SAMPSON_RULES)}, got {p.sampson_rule!r}"
+            )
+        if not (p.sampson_k >= 0 and p.sampson_floor_px >= 0 and 0 <= p.sampson_token_frac < 1):
+            raise ValueError(
+                "memory policy 'endo3r': sampson_k and sampson_floor_px must be >= 0 and sampson_token_frac in "
+                f"[0, 1), got sampson_k={p.sampson_k}, sampson_floor_px={p.sampson_floor_px}, "
+                f"sampson_token_frac={p.sampson_token_frac}"
             )
 
     def set_flow_fn(self, flow_fn: FlowFn | None) -> None:
@@ -369,6 +504,11 @@ class Endo3RMemory(MemoryPolicy):
             self.params.patch_size,
             self.params.sampson_thresh_px,
             self.params.min_matched,
+            rule=self.params.sampson_rule,
+            k=self.params.sampson_k,
+            floor_px=self.params.sampson_floor_px,
+            token_frac=self.params.sampson_token_frac,
+            squared=self.params.sampson_squared,
         )
         return _Check(f0.index, remove)
 

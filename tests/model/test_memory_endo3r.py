@@ -10,6 +10,8 @@ from endo3r.model.memory import FrameState, build_policy, memory_attention
 from endo3r.model.memory_endo3r import (
     Endo3RMemory,
     Endo3RReleasedMemory,
+    adaptive_sampson_threshold,
+    pixel_sampson,
     sampson_token_mask,
     token_sampson,
     uncertainty_3d_distance,
@@ -51,22 +53,7 @@ def _perturb(T_wc: np.ndarray, rot_deg: float, trans_mm: float, seed: int) -> np
 
 def _removal_rates(clip, T_wc: np.ndarray, thresh_px: float = 2.0) -> tuple[float, float]:
     """(instrument-token removal rate, static-token removal rate) of the check over every consecutive pair."""
-    T, K = torch.as_tensor(T_wc), torch.as_tensor(clip.K)
-    dyn_removed, static_removed = [], []
-    for t in range(len(clip) - 1):
-        remove = sampson_token_mask(
-            torch.as_tensor(clip.flow_fwd[t])[None],
-            T[t : t + 1],
-            T[t + 1 : t + 2],
-            K,
-            patch=PATCH,
-            thresh_px=thresh_px,
-            valid=torch.as_tensor(~clip.occlusion[t])[None],
-        )[0]
-        frac = _token_dynamic_fraction(clip.dynamic[t])
-        dyn_removed.append(remove[frac >= 0.5])
-        static_removed.append(remove[frac == 0])
-    dyn, static = torch.cat(dyn_removed).float(), torch.cat(static_removed).float()
+    dyn, static = _rule_removal(clip, T_wc, thresh_px=thresh_px)
     assert dyn.numel() >= 20 and static.numel() >= 200  # the clip really has both kinds of tokens
     return float(dyn.mean()), float(static.mean())
 
@@ -282,3 +269,147 @@ def test_build_policy_and_bad_input():
     g = torch.Generator().manual_seed(5)
     with pytest.raises(ValueError, match="patch_size"):
         p.write(torch.randn(1, 4, 8), torch.randn(1, 4, 8), _tiny_frame(0, g, H=32, W=40))
+
+
+# ---- adaptive Sampson rules (`sampson_rule`) -------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def static_clip():
+    """The same rigid scene with no instrument: every pixel satisfies the epipolar constraint under GT inputs."""
+    cfg = SyntheticConfig(
+        num_frames=6,
+        width=160,
+        height=128,
+        rig="rectified",
+        deformation_mm=0.0,
+        instrument=False,
+        texture_face_px=64,
+        vessel_trees=2,
+    )
+    return generate(cfg)
+
+
+def _rule_removal(clip, T_wc: np.ndarray | None = None, **rule) -> tuple[torch.Tensor, torch.Tensor]:
+    """Removal flags of instrument tokens (>= half instrument) and static tokens over every consecutive pair, under
+    the poses `T_wc` (default: the clip's ground truth)."""
+    T, K = torch.as_tensor(clip.T_wc if T_wc is None else T_wc), torch.as_tensor(clip.K)
+    dyn, static = [], []
+    for t in range(len(clip) - 1):
+        remove = sampson_token_mask(
+            torch.as_tensor(clip.flow_fwd[t])[None],
+            T[t : t + 1],
+            T[t + 1 : t + 2],
+            K,
+            patch=PATCH,
+            valid=torch.as_tensor(~clip.occlusion[t])[None],
+            **rule,
+        )[0]
+        frac = _token_dynamic_fraction(clip.dynamic[t])
+        dyn.append(remove[frac >= 0.5])
+        static.append(remove[frac == 0])
+    return torch.cat(dyn).float(), torch.cat(static).float()
+
+
+def test_adaptive_threshold_analytic():
+    # 96 pixels at 0 px and 4 at 10 px: mean 0.4, population std sqrt(100 * 0.04 - 0.4^2) = sqrt(3.84)
+    d = torch.zeros(2, 10, 10, dtype=torch.float64)
+    d[:, 0, :4] = 10.0
+    matched = torch.ones(2, 10, 10, dtype=torch.bool)
+    matched[1] = False  # nothing to take statistics over: nothing may be flagged
+    thr = adaptive_sampson_threshold(d, matched, "mean_3sigma", k=3.0, squared=False)
+    assert float(thr[0]) == pytest.approx(0.4 + 3 * 3.84**0.5) and thr[1] == float("inf")
+    # on d^2 (the released call): mean 4, std sqrt(0.04 * 1e4 - 16) = sqrt(384)
+    thr_sq = adaptive_sampson_threshold(d, matched, "mean_3sigma", k=3.0)
+    assert float(thr_sq[0]) == pytest.approx((4 + 3 * 384**0.5) ** 0.5)
+    assert float(adaptive_sampson_threshold(d, matched, "median")[0]) == 0.0
+    # the floor bounds the threshold from below only
+    assert float(adaptive_sampson_threshold(d, matched, "median", floor_px=0.3)[0]) == 0.3
+    assert float(adaptive_sampson_threshold(d, matched, "mean_3sigma", floor_px=0.3)[0]) == pytest.approx(
+        float(thr_sq[0])
+    )
+    # unmatched pixels do not enter the statistics: the 10 px pixels alone have std 0
+    only = torch.zeros_like(matched)
+    only[0, 0, :4] = True
+    assert float(adaptive_sampson_threshold(d, only, "mean_3sigma", squared=False)[0]) == pytest.approx(10.0)
+    assert float(adaptive_sampson_threshold(d, only, "mean_3sigma")[0]) == pytest.approx(10.0)
+
+
+def test_mean_3sigma_removes_instrument_tokens_far_more_often(clip):
+    dyn, static = _rule_removal(clip, rule="mean_3sigma", squared=False)
+    assert dyn.numel() >= 20 and static.numel() >= 200
+    assert float(dyn.mean()) > 0.6 and float(static.mean()) < 0.02
+    assert float(dyn.mean()) > 30 * max(float(static.mean()), 1e-3)
+    # the released statistic on d^2 (the default) is dragged up by the instrument's own large distances (6 % of
+    # the pixels carry the variance): it still separates, but keeps more of the instrument than the one in px
+    dyn_sq, static_sq = _rule_removal(clip, rule="mean_3sigma")
+    assert float(static_sq.mean()) < 0.02 and 0.2 < float(dyn_sq.mean()) < float(dyn.mean())
+
+
+def test_adaptive_rules_on_a_static_clip_with_exact_flow(static_clip):
+    for squared in (True, False):
+        _, s_floor0 = _rule_removal(static_clip, rule="mean_3sigma", squared=squared)
+        assert s_floor0.numel() >= 300 and float(s_floor0.mean()) <= 0.01  # flagged pixels are scattered
+    for rule in ("mean_3sigma", "median"):
+        _, s = _rule_removal(static_clip, rule=rule, floor_px=0.05)
+        assert float(s.sum()) == 0, rule  # a floor above the float32 flow rounding: nothing is removed
+    # the median flags half of every frame's pixels whatever the scene, so about half of the tokens go
+    _, s_median = _rule_removal(static_clip, rule="median")
+    assert 0.25 < float(s_median.mean()) < 0.75
+
+
+def test_fixed_rule_is_the_default_and_matches_the_pooled_threshold(clip):
+    assert Endo3RMemory.Params().sampson_rule == "fixed"
+    T, K = torch.as_tensor(clip.T_wc), torch.as_tensor(clip.K)
+    flow = torch.as_tensor(clip.flow_fwd[0])[None]
+    default = sampson_token_mask(flow, T[:1], T[1:2], K, patch=PATCH, thresh_px=1.0)
+    explicit = sampson_token_mask(flow, T[:1], T[1:2], K, patch=PATCH, thresh_px=1.0, rule="fixed", floor_px=9.0)
+    # independent of the adaptive path: the pooled distance from the per-pixel map over matched pixels
+    d, inside = pixel_sampson(flow, T[:1], T[1:2], K)
+    num = torch.nn.functional.avg_pool2d((d * inside)[:, None], PATCH).reshape(1, -1)
+    den = torch.nn.functional.avg_pool2d(inside[:, None].double(), PATCH).reshape(1, -1)
+    expected = (den >= 0.25) & (num / den.clamp_min(1e-12) > 1.0)
+    assert torch.equal(default, explicit) and torch.equal(default, expected) and int(default.sum()) > 0
+
+
+@pytest.mark.parametrize("squared, max_kept", [(True, 0.7), (False, 0.4)])
+def test_policy_with_mean_3sigma_drops_instrument_tokens(clip, squared, max_kept):
+    frames, K = _frame_states(clip)
+    lookup = {clip.left[t].tobytes(): clip.flow_fwd[t] for t in range(len(clip) - 1)}
+    params = {"temporal_frames": 2, "sim_thresh": 1.1, "sampson_rule": "mean_3sigma", "sampson_squared": squared}
+    policy = build_policy("endo3r", params)
+    policy.set_flow_fn(lambda a, b: lookup[a.tobytes()])
+    for fs, key, value in frames:
+        policy.write(key, value, fs)
+        fs.T_wc, fs.K = torch.as_tensor(clip.T_wc[fs.index])[None], K[None]
+        policy.observe(fs)
+    n_dyn = n_dyn_kept = n_static = n_static_kept = 0
+    for t in sorted(set(policy.frame_of.tolist())):
+        frac = _token_dynamic_fraction(clip.dynamic[t])
+        kept = torch.zeros_like(frac, dtype=torch.bool)
+        kept[policy.token_of[policy.frame_of == t]] = True
+        n_dyn, n_dyn_kept = n_dyn + int((frac >= 0.5).sum()), n_dyn_kept + int(kept[frac >= 0.5].sum())
+        n_static, n_static_kept = n_static + int((frac == 0).sum()), n_static_kept + int(kept[frac == 0].sum())
+    assert n_dyn > 0 and n_dyn_kept / n_dyn < max_kept
+    assert n_static_kept / n_static > 0.98
+
+
+@pytest.mark.parametrize(
+    "params, match",
+    [
+        ({"sampson_rule": "mean+3sigma"}, r"sampson_rule must be one of \['fixed', 'mean_3sigma', 'median'\]"),
+        ({"sampson_k": -1.0}, "sampson_k"),
+        ({"sampson_floor_px": -0.1}, "sampson_floor_px"),
+        ({"sampson_token_frac": 1.0}, "sampson_token_frac"),
+    ],
+)
+def test_bad_sampson_rule_parameters(params, match):
+    with pytest.raises(ValueError, match=match):
+        build_policy("endo3r", params)
+    if "sampson_rule" in params:
+        with pytest.raises(ValueError, match="sampson_rule must be one of"):
+            sampson_token_mask(
+                torch.zeros(1, 16, 16, 2),
+                torch.eye(4)[None],
+                torch.eye(4)[None],
+                torch.eye(3),
+                **{"rule": params["sampson_rule"]},
+            )
