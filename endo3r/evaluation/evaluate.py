@@ -520,7 +520,9 @@ def main(argv: list[str] | None = None) -> dict:
     )
     report["wall_s"] = time.perf_counter() - t0
     if cfg.fps_frames > 0:
-        images = [f.image for _, f in zip(range(cfg.fps_frames), seqs[0].frames())]
+        # a broken first sequence would raise here, after the scoring, and lose the whole summary
+        timed_seq = next(s for s in seqs if s.id not in report["failed"])
+        images = [f.image for _, f in zip(range(cfg.fps_frames), timed_seq.frames())]
         report["fps"] = (
             fps_with_without_flow(make, images, cfg.flow)
             if cfg.flow

@@ -118,6 +118,7 @@ class VoxelFusion:
         self.voxel = float(voxel)
         self.requested_voxel = float(voxel)
         self.max_voxels, self.min_views, self.min_merge = int(max_voxels), int(min_views), int(min_merge)
+        self.dropped_far = 0  # points beyond the grid's range, dropped (see `add`)
         self.coarsened: list[dict] = []  # one entry per doubling: frame, voxel, voxels_before, voxels_after
         self.frames = 0
         self._keys = np.empty(0, np.int64)  # sorted, unique
@@ -156,12 +157,19 @@ class VoxelFusion:
         xyz = xyz.astype(np.float64)
         # x * (1/v) rather than x / v: the same floor for the doubled size as floor(.)/2, halving being exact
         coords = np.floor(xyz * (1.0 / self.voxel))
-        if np.abs(coords).max() >= _HALF:
-            far = xyz[np.abs(coords).max(1).argmax()]
-            raise ValueError(
-                f"VoxelFusion (frame {frame}): point {far.tolist()} is more than {_HALF} voxels of {self.voxel} "
-                "from the origin, beyond the voxel grid's range; use a larger voxel size"
-            )
+        far = np.abs(coords).max(1) >= _HALF
+        if far.any():
+            # A point that far from the scene is a wild prediction: it must not stop a long video (it is dropped and
+            # counted), but a grid too fine for the whole scene says so.
+            logger.warning(
+                "VoxelFusion (frame %d): %d point(s) more than %d voxels of %g from the origin (e.g. %s), beyond the "
+                "voxel grid's range, dropped; use a larger voxel size if the scene really is that large",
+                frame, int(far.sum()), _HALF, self.voxel, xyz[far][0].tolist(),
+            )  # fmt: skip
+            self.dropped_far += int(far.sum())
+            xyz, rgb, weight, coords = xyz[~far], rgb[~far], weight[~far], coords[~far]
+            if not len(xyz):
+                return
         keys, sums = _frame_voxels(_pack(coords.astype(np.int64)), xyz, rgb, weight)
         views = np.ones(len(keys), np.int64)
         pos = np.searchsorted(self._keys, keys)
@@ -200,11 +208,12 @@ class VoxelFusion:
     def _coarsen(self, frame: int | None) -> None:
         while len(self._keys) > self.max_voxels:
             before = len(self._keys)
-            self._keys, self._sums, self._views = _reduce(
-                _pack(_unpack(self._keys) // 2), self._sums, self._views, np.maximum
-            )
-            if len(self._keys) >= before:  # every coordinate is already 0 or -1: doubling cannot merge anything
+            coords = _unpack(self._keys)
+            # Only a grid whose coordinates are all 0 or -1 can never merge; sparse voxels (each alone in its 2x2x2
+            # block) merge nothing in one doubling but do in a later one.
+            if coords.min() >= -1 and coords.max() <= 0:
                 raise ValueError(f"VoxelFusion: cannot fit {before} voxels into max_voxels={self.max_voxels}")
+            self._keys, self._sums, self._views = _reduce(_pack(coords // 2), self._sums, self._views, np.maximum)
             self.voxel *= 2.0
             self.coarsened.append(
                 {"frame": frame, "voxel": self.voxel, "voxels_before": before, "voxels_after": len(self._keys)}
@@ -395,6 +404,7 @@ class ResultWriter:
             meta["ply_voxel_coarsened"] = self.fusion.coarsened
             meta["ply_min_views"] = self.fusion.min_views
             meta["ply_voxels_below_min_views"] = dropped
+            meta["ply_points_beyond_grid"] = self.fusion.dropped_far
         (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
         return meta
 

@@ -178,13 +178,13 @@ class Endo3R(nn.Module):
         """
         if img.ndim != 4 or img.shape[1] != 3:
             raise ValueError(f"stream_step expects an image batch (B, 3, H, W), got {tuple(img.shape)}")
+        if valid is not None and (valid.dtype != torch.bool or valid.shape != (img.shape[0], *img.shape[-2:])):
+            raise ValueError(  # before anything changes: a refused frame leaves the stream as it was
+                f"stream_step: valid must be (B, H, W) bool like the image, got {valid.dtype} {tuple(valid.shape)}"
+            )
         feat2, pos2 = self.dust3r.encode(img)
         index = state.next_index
         state.next_index += 1
-        if valid is not None and (valid.dtype != torch.bool or valid.shape != (img.shape[0], *img.shape[-2:])):
-            raise ValueError(
-                f"stream_step: valid must be (B, H, W) bool like the image, got {valid.dtype} {tuple(valid.shape)}"
-            )
         if state.feat is None:
             state.feat, state.pos, state.image, state.valid = feat2, pos2, image_uint8, valid
             return None

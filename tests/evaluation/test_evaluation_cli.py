@@ -129,3 +129,17 @@ def test_a_broken_sequence_is_recorded_and_the_others_still_scored(raw_root, tmp
     assert row.failed == ["sequence_0009"]
     table = markdown_report([row])
     assert "†" in table and "sequence_0009" in table
+
+
+def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path):
+    # sequence_0001 sorts first and is broken: the FPS run must not read it and lose the finished evaluation
+    root = tmp_path / "raw"
+    root.mkdir()
+    (root / "sequence_0003.npz").write_bytes((raw_root / "sequence_0003.npz").read_bytes())
+    (root / "sequence_0001.npz").write_bytes(b"not a zip file")
+    out = tmp_path / "eval"
+    argv = [f"root={root}", "dataset=synthetic", "frames=raw", "random_init=true", "model=tiny", f"out={out}"]
+    main([*argv, "max_frames=3", "fps_frames=3", "flow=null"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["failed"]) == ["sequence_0001"] and list(summary["sequences"]) == ["sequence_0003"]
+    assert summary["fps"]["without_flow"]["fps"] > 0 and summary["fps"]["without_flow"]["frames"] == 1

@@ -185,10 +185,13 @@ def test_grid_coarsens_instead_of_exceeding_max_points(tmp_path):
     assert np.abs(rgb.astype(int) - rgb_ref.astype(int)).max() <= 1
 
 
-def test_voxel_grid_rejects_points_beyond_its_range_and_bad_sizes():
+def test_voxel_grid_drops_points_beyond_its_range_and_rejects_bad_sizes(caplog):
     fusion = VoxelFusion(1e-3)
-    with pytest.raises(ValueError, match="frame 7.*larger voxel"):
-        fusion.add(np.array([[5000.0, 0, 0]]), np.zeros((1, 3), np.uint8), np.ones(1), frame=7)
+    xyz = np.array([[5000.0, 0, 0], [0.01, 0.02, 0.03]])  # a wild prediction 5 m away, beyond 2^20 voxels of 1 um
+    fusion.add(xyz, np.zeros((2, 3), np.uint8), np.ones(2), frame=7)
+    assert fusion.dropped_far == 1 and fusion.occupied == 1 and "frame 7" in caplog.text
+    kept, _, _ = fusion.result()
+    np.testing.assert_allclose(kept, xyz[1:], atol=1e-6)
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="voxel must be a positive size"):
             VoxelFusion(bad)
@@ -249,3 +252,22 @@ def test_min_views_counts_frames_not_points(min_merge):
         xyz, _, dropped = fusion.result()
         np.testing.assert_allclose(xyz, np.array(expect).reshape(-1, 3))  # key order: x index, then y
         assert dropped == 3 - len(expect)
+
+
+def test_sparse_voxels_coarsen_over_several_doublings_until_they_fit():
+    # 64 points 8 voxels apart: one doubling merges none of them, four doublings (voxel 16) leave a 4x4 grid
+    i, j = np.mgrid[0:8, 0:8]
+    xyz = np.stack([8.0 * i.ravel() + 0.5, 8.0 * j.ravel() + 0.5, np.full(64, 0.5)], axis=1)
+    fusion = VoxelFusion(1.0, max_voxels=16, min_merge=1)
+    fusion.add(xyz, np.zeros((64, 3), np.uint8), np.ones(64), frame=0)
+    assert fusion.voxel == 16.0 and [e["voxel"] for e in fusion.coarsened] == [2.0, 4.0, 8.0, 16.0]
+    got, _, _ = fusion.result()
+    ref = VoxelFusion(16.0)
+    ref.add(xyz, np.zeros((64, 3), np.uint8), np.ones(64))
+    want, _, _ = ref.result()
+    assert len(got) == 16
+    np.testing.assert_allclose(got, want, atol=1e-5)  # the 2x2 means, as a grid started at 16 holds them
+    with pytest.raises(ValueError, match="cannot fit 2 voxels into max_voxels=1"):
+        VoxelFusion(1.0, max_voxels=1).add(
+            np.array([[0.5, 0.5, 0.5], [-0.5, 0.5, 0.5]]), np.zeros((2, 3), np.uint8), np.ones(2)
+        )

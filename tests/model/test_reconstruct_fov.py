@@ -205,5 +205,25 @@ def test_the_memory_sees_zero_confidence_outside_the_field_of_view():
         assert (conf[~circle] == 0).all()
         assert torch.equal(conf[circle], out.conf[circle])
         assert (out.conf > 1).all()  # what the caller gets is the network's confidence, unchanged
+    before = state.next_index
     with pytest.raises(ValueError, match=r"valid must be \(B, H, W\) bool"):
         model.stream_step(state, imgs[0], valid=circle.float())
+    assert state.next_index == before  # a refused frame leaves the stream as it was
+
+
+def test_the_memory_gets_each_frames_own_mask_written_one_step_later():
+    # frame t's tokens are written at step t+1: its own mask must go with them, not the mask of frame t+1
+    torch.manual_seed(0)
+    model = Endo3R(ModelConfig.tiny()).eval()
+    h, w = model.cfg.img_size
+    v, u = np.mgrid[0:h, 0:w]
+    r2 = (u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2
+    masks = [torch.from_numpy(r2 <= (f * w) ** 2)[None] for f in (0.25, 0.35, 0.45, 0.55)]  # each frame differs
+    spy = _Spy()
+    state = model.init_stream(spy)
+    with torch.no_grad():
+        for mask in masks:
+            model.stream_step(state, torch.rand(1, 3, h, w) * 2 - 1, valid=mask)
+    assert [c.shape for c in spy.confs] == [(1, h, w)] * 3
+    for t, conf in enumerate(spy.confs):
+        assert torch.equal(conf == 0, ~masks[t]), f"frame {t} went into the memory with another frame's mask"
