@@ -66,6 +66,13 @@ def _source_config(dataset: str, cfg: dict) -> SourceConfig:
                 f" valid keys: {gvalid}"
             )
         gen = GenerateConfig(**gen)
+        if gen.realism is None:  # `realism:` with every entry commented out
+            gen.realism = {}
+        if not isinstance(gen.realism, dict):
+            raise ValueError(
+                f"configs/datasets/{dataset}.yaml: source.generate.realism must be a mapping of SyntheticConfig "
+                f"fields to values, got {gen.realism!r}"
+            )
         from endo3r.data.synthetic import REALISM_FIELDS
 
         bad = sorted(set(gen.realism) - set(REALISM_FIELDS))
@@ -99,10 +106,37 @@ def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
                 f"{changed}); delete {root} to render them again, or point source.root at another folder"
             )
         return
+    have = _unrecorded_clips(root)
+    if have is not None and have != want:
+        # Clips from before the record existed: writing `want` over them would hide that they differ.
+        changed = sorted(k for k in want if have.get(k) != want[k])
+        raise ValueError(
+            f"{root}: holds clips without a {GENERATED_WITH} (rendered with {have}), source.generate asks for "
+            f"{want} (changed: {changed}); delete {root} to render them again, or point source.root at another folder"
+        )
     root.mkdir(parents=True, exist_ok=True)
-    tmp = record.with_name(record.name + ".tmp")
+    # Per-process name: shards of a batch job may materialise the same shared root at once.
+    tmp = record.with_name(f"{record.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(want, indent=2, sort_keys=True))
     os.replace(tmp, record)
+
+
+def _unrecorded_clips(root: Path) -> dict | None:
+    """Settings of clips already in `root` when it has no record (None when it has none): frames and size from
+    the first clip; realism {} (the renderer before the record existed had none) unless the clip carries a
+    field-of-view mask, which only a realism setting gives."""
+    import numpy as np
+
+    clips = sorted(root.glob("sequence_*.npz")) if root.is_dir() else []
+    if not clips:
+        return None
+    with np.load(clips[0], allow_pickle=False) as data:
+        if "image_size" in data.files and "timestamps" in data.files:  # small members: no image decompressed
+            (w, h), frames = (int(v) for v in data["image_size"]), int(data["timestamps"].shape[0])
+        else:
+            frames, h, w = data["left"].shape[:3]
+        realism = {"unknown": f"{clips[0].name} has a fov_mask"} if "fov_mask" in data.files else {}
+    return {"frames": frames, "width": w, "height": h, "realism": realism}
 
 
 def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:

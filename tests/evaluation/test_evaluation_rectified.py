@@ -32,8 +32,7 @@ def prep_overrides(raw) -> list[str]:
     """What `make prepare-data` is given here (beyond mix= and cache_root=): the synthetic set, shrunk."""
     return [
         f"datasets.synthetic.source.root={raw}",
-        "datasets.synthetic.source.generate.sequences=1",
-        f"datasets.synthetic.source.generate.frames={FRAMES}",
+        "datasets.synthetic.source.generate=null",  # the root holds this test's own clip: nothing to render
         f"stages.rectify.params.width={W}",
         f"stages.rectify.params.height={H}",
     ]

@@ -184,3 +184,35 @@ def test_a_generated_dataset_renders_the_configured_realism_and_refuses_mixed_se
     source = {"adapter": "synthetic_npz", "root": str(root), "generate": {"realism": {"fov_radus": 0.5}}}
     with pytest.raises(ValueError, match=r"source.generate.realism has unknown key\(s\) \['fov_radus'\]"):
         make_source("synthetic", source)
+
+
+def test_a_root_rendered_before_generate_json_is_checked_against_its_clips(tmp_path):
+    """A root whose clean clips predate the record must not be recorded as rendered with a new realism."""
+    from stages import GENERATED_WITH, GenerateConfig, generate_synthetic
+
+    root = tmp_path / "synthetic"
+    clean = GenerateConfig(sequences=1, frames=2, width=64, height=48)
+    (path,) = generate_synthetic(root, clean)
+    (root / GENERATED_WITH).unlink()  # as the renderer of yesterday left it: clips, no record
+    before = path.stat().st_mtime_ns
+    with pytest.raises(ValueError, match=r"without a generate.json .*changed: \['realism'\].*delete"):
+        generate_synthetic(
+            root, GenerateConfig(sequences=1, frames=2, width=64, height=48, realism={"fov_radius": 0.6})
+        )
+    with pytest.raises(ValueError, match=r"changed: \['frames'\]"):
+        generate_synthetic(root, GenerateConfig(sequences=1, frames=3, width=64, height=48))
+    assert not (root / GENERATED_WITH).exists() and path.stat().st_mtime_ns == before
+    generate_synthetic(root, clean)  # the settings the clips really have: recorded, nothing re-rendered
+    assert (root / GENERATED_WITH).exists() and path.stat().st_mtime_ns == before
+    assert [p.name for p in root.iterdir() if ".tmp" in p.name] == []
+
+
+def test_an_empty_or_malformed_realism_block_is_handled(tmp_path):
+    from stages import make_source
+
+    base = {"adapter": "synthetic_npz", "root": str(tmp_path / "synthetic")}
+    # `realism:` whose entries are all commented out reads as null: the clean rendering, not a TypeError.
+    src = make_source("synthetic", {**base, "generate": {"frames": 2, "realism": None}})
+    assert src.cfg.generate.realism == {}
+    with pytest.raises(ValueError, match=r"source.generate.realism must be a mapping"):
+        make_source("synthetic", {**base, "generate": {"realism": 0.9}})
