@@ -59,13 +59,15 @@ class Params:
     """FovParams.margin_px: pixels the inside is eroded by (the soft rim counts as outside)."""
     min_outside_fraction: float = FovParams.min_outside_fraction
     """FovParams.min_outside_fraction: below this outside fraction the whole frame is inside."""
+    min_inside_fraction: float = FovParams.min_inside_fraction
+    """FovParams.min_inside_fraction: below this inside fraction (a video too dark to tell) the whole frame is inside."""
 
 
 def fov_params(p: Params) -> FovParams | None:
     """The field-of-view detector settings of `p` (None when `fov` is off); ValueError naming the config key."""
     if not p.fov:
         return None
-    names = ("dark_dn", "blur_px", "margin_px", "min_outside_fraction")
+    names = ("dark_dn", "blur_px", "margin_px", "min_outside_fraction", "min_inside_fraction")
     try:
         return FovParams(**{k: getattr(p, k) for k in names})
     except ValueError as err:

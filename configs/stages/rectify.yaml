@@ -8,3 +8,4 @@ params:
   blur_px: 5        #   box blur (odd px) before the threshold
   margin_px: 2      #   the inside is eroded by this much (blur_px // 2 undoes the blur's spread)
   min_outside_fraction: 0.002   # less outside than this = no surround (all inside)
+  min_inside_fraction: 0.05     # less inside than this = too dark to tell (all inside, with a warning)

@@ -11,17 +11,21 @@ separates the black surround from dark tissue: a cavity in the middle of the vie
 it is enclosed by lit tissue, while the surround always reaches the frame's edge. Of what remains, only the largest
 connected region is the view (lit islands in the surround, such as on-screen text, are not). It is then shrunk by
 `margin_px` so the soft rim of the image circle counts as outside. Evidence only accumulates (the running maximum
-never decreases), so the mask only grows as a moving camera lights more of the frame; online use
+never decreases), so the mask only grows as a moving camera lights more of the frame (once the view is bright
+enough to be told at all: until then, below `min_inside_fraction`, the whole frame counts as inside); online use
 (`FovEstimator.update` per frame) and offline use (`detect_fov` over a sequence) give the same mask.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["FovParams", "FovEstimator", "detect_fov"]
 
@@ -41,6 +45,9 @@ class FovParams:
     the inside, IoU 0.95 on a 44 px circle); larger counts more of a soft rim as outside."""
     min_outside_fraction: float = 0.002
     """If less than this fraction of the frame is outside, the whole frame is taken as inside (no surround)."""
+    min_inside_fraction: float = 0.05
+    """If less than this fraction is inside (a video too dark everywhere to tell view from surround), the whole frame
+    is taken as inside, with a warning, rather than silently dropping every label and every point of it."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.dark_dn < 255.0:
@@ -51,6 +58,8 @@ class FovParams:
             raise ValueError(f"FovParams.margin_px: expected >= 0, got {self.margin_px!r}")
         if not 0.0 <= self.min_outside_fraction < 1.0:
             raise ValueError(f"FovParams.min_outside_fraction: expected [0, 1), got {self.min_outside_fraction!r}")
+        if not 0.0 <= self.min_inside_fraction < 1.0:
+            raise ValueError(f"FovParams.min_inside_fraction: expected [0, 1), got {self.min_inside_fraction!r}")
 
 
 class FovEstimator:
@@ -66,6 +75,7 @@ class FovEstimator:
         self.frames = 0
         self._peak: np.ndarray | None = None  # (H, W) float32 running maximum of the blurred grey level
         self._mask: np.ndarray | None = None
+        self._warned_dark = False
 
     def update(self, image: np.ndarray) -> np.ndarray:
         """Take one frame into account and return the current mask.
@@ -102,7 +112,17 @@ class FovEstimator:
         if self._peak is None:
             raise ValueError("FovEstimator.mask: no frame seen yet")
         if self._mask is None:
-            self._mask = _inside(self._peak, self.params)
+            mask = _inside(self._peak, self.params)
+            if mask.mean() < self.params.min_inside_fraction:
+                if not self._warned_dark:  # once per video: the online loop asks every frame
+                    logger.warning(
+                        "field of view: only %.1f%% of the frame is brighter than dark_dn=%g after %d frame(s); "
+                        "taking the whole frame as inside (lower dark_dn for a dim video)",
+                        100 * mask.mean(), self.params.dark_dn, self.frames,
+                    )  # fmt: skip
+                    self._warned_dark = True
+                mask = np.ones_like(mask)
+            self._mask = mask
         return self._mask
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -341,7 +342,8 @@ def save_npz(clip: SyntheticClip, path: Path) -> Path:
     arrays["rectified"] = np.bool_(clip.rectified)
     if clip.fov_mask is not None:
         arrays["fov_mask"] = np.asarray(clip.fov_mask, bool)
-    tmp = path.with_name(path.name + ".partial.npz")
+    # per process: shards of a batch job may render the same missing clip into one shared root at once
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial.npz")
     np.savez_compressed(tmp, **arrays)
     tmp.replace(path)
     return path

@@ -102,3 +102,14 @@ def test_bad_input_is_a_clear_error():
     for bad in ({"blur_px": 4}, {"dark_dn": 300.0}, {"margin_px": -1}, {"min_outside_fraction": 1.0}):
         with pytest.raises(ValueError, match=f"FovParams.{next(iter(bad))}"):
             FovParams(**bad)
+
+
+def test_a_video_too_dark_to_tell_is_all_inside_with_one_warning(caplog):
+    dim = np.full((H, W, 3), 9, np.uint8)  # under dark_dn everywhere: no view can be told from a surround
+    est = FovEstimator()
+    for _ in range(3):
+        mask = est.update(dim)
+    assert mask.all()
+    assert caplog.text.count("taking the whole frame as inside") == 1
+    with pytest.raises(ValueError, match="min_inside_fraction"):
+        FovParams(min_inside_fraction=1.0)
