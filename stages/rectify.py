@@ -60,7 +60,7 @@ class Params:
     min_outside_fraction: float = FovParams.min_outside_fraction
     """FovParams.min_outside_fraction: below this outside fraction the whole frame is inside."""
     min_inside_fraction: float = FovParams.min_inside_fraction
-    """FovParams.min_inside_fraction: below this inside fraction (a video too dark to tell) the whole frame is inside."""
+    """FovParams.min_inside_fraction: below this inside fraction (too dark to tell) the whole frame is inside."""
 
 
 def fov_params(p: Params) -> FovParams | None:
