@@ -160,7 +160,9 @@ def _network_labels(
     n = rect.length("left")
     net = _network(ctx)
     frames = (rect.read("left", sl) for sl in _chunks(n, size))
-    labels = net.stream(frames) if ctx.params.backend == "depth_anything_v2" else net.stream(frames, fps=30.0)
+    # Depth Anything V2's window alignment is ours and leaves the surround out of its fit; Video Depth Anything's is
+    # the package's own computation, kept as published (its labels are masked afterwards, as every backend's).
+    labels = net.stream(frames, area) if ctx.params.backend == "depth_anything_v2" else net.stream(frames, fps=30.0)
     # lzf: fast enough not to slow the network down; float32 so the final division sees the network's own values.
     with FramesH5Writer(tmp, float_dtype="float32", compression="lzf") as w:
         for lab in tqdm(labels, desc=f"video_depth {ctx.unit}", unit="chunk", leave=False):
@@ -231,7 +233,7 @@ def run_unit(ctx: UnitContext) -> dict:
 SPEC = StageSpec(
     name=NAME,
     # 2: `valid` (and so the median the labels are divided by) leaves out pixels outside rectify's valid_area (the
-    # field of view), for every backend.
+    # field of view), for every backend; depth_anything_v2's frame-to-frame alignment leaves them out too.
     version=2,
     inputs=("rectify",),
     optional_inputs=("stereo_depth",),

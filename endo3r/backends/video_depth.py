@@ -340,16 +340,20 @@ class DepthAnythingV2:
                 out[i : i + len(batch)] = d.cpu().numpy()
         return out
 
-    def stream(self, chunks: Iterable[np.ndarray]) -> Iterator[PseudoDepth]:
+    def stream(self, chunks: Iterable[np.ndarray], area: np.ndarray | None = None) -> Iterator[PseudoDepth]:
         """Aligned labels of a video given as consecutive (n, H, W, 3) uint8 chunks, one `PseudoDepth` per chunk.
 
         Holds one chunk and the last `align_window - 1` aligned frames, so memory does not grow with the video.
-        Chunks of `batch_size` frames make the network see exactly the batches `__call__` gives it.
+        Chunks of `batch_size` frames make the network see exactly the batches `__call__` gives it. `area` (H, W)
+        bool, the field of view: pixels outside it are invalid and, above all, never enter the frame-to-frame
+        scale-and-shift fit (the network's guess for a black surround would pull every frame's alignment).
         """
         aligner = WindowAligner(self.align_window) if self.align_window >= 2 else None
         for frames in chunks:
             raw = self.predict_frames(frames)
             valid = np.isfinite(raw) & (raw > 0)
+            if area is not None:
+                valid &= np.asarray(area, bool)[None]
             inv = raw if aligner is None else np.stack([aligner.push(r, v) for r, v in zip(raw, valid)])
             valid &= inv > 0
             yield PseudoDepth(np.where(valid, inv, 0).astype(np.float32), valid)

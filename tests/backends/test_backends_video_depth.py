@@ -289,3 +289,30 @@ def test_vda_windows_stream_matches_the_whole_video_inference(T, chunk):
     assert max(ahead) <= INFER + chunk
     ref = reference_vda(frames, 28)
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
+
+
+def test_depth_anything_alignment_leaves_the_field_of_view_surround_out(tiny_depth_anything):
+    path, _ = tiny_depth_anything
+    be = make_video_depth_backend("depth_anything_v2", model=str(path), input_size=28, batch_size=2, align_window=3)
+    forward = be.model.forward
+
+    def scaled(pixel_values, **kw):
+        out = forward(pixel_values)
+        out.predicted_depth = out.predicted_depth * 1e7  # random weights give ~1e-8: O(1) for a well-posed fit
+        return out
+
+    be.model.forward = scaled
+    frames = np.random.default_rng(1).integers(0, 255, (5, 24, 32, 3), dtype=np.uint8)
+    area = np.zeros((24, 32), bool)
+    area[4:20, 6:26] = True
+    raw = be.predict_frames(frames)
+    chunks = list(be.stream((frames[i : i + 2] for i in range(0, 5, 2)), area))
+    valid = np.concatenate([c.valid for c in chunks])
+    inv = np.concatenate([c.inv_depth for c in chunks])
+    assert not valid[:, ~area].any()
+    # the fit saw the inside only: the same as aligning with the surround marked invalid from the start
+    v0 = np.isfinite(raw) & (raw > 0) & area[None]
+    ref = reference_align(raw, v0, 3)
+    ref_valid = v0 & (ref > 0)
+    np.testing.assert_array_equal(valid, ref_valid)
+    np.testing.assert_allclose(inv, np.where(ref_valid, ref, 0), rtol=1e-4, atol=1e-6 * np.abs(ref).max())
