@@ -1,7 +1,8 @@
 """Memory-policy ablation of the whole online loop: the shipped demo weights on held-out dynamic synthetic clips.
 
     nice .venv/bin/python bench/memory_ablation.py [--seeds 100,101,102,103] [--frames 64] [--small 10]
-                                                  [--variants endo3r,spann3r,...]
+                                                  [--variants endo3r,spann3r,...] [--out memory_ablation.json]
+                                                  [--model tiny] [--ckpt PATH]
 
 Each clip is rendered as the demo renders it (`endo3r.demo`: SyntheticConfig defaults, moving grasper on,
 rectified rig, 320x256, fitted to the tiny model's 80x64 by the Reconstructor) from seeds the shipped weights never
@@ -32,7 +33,11 @@ Memory bookkeeping read from each policy's state (nothing in a policy is changed
   the threshold `sampson_thresh_px`; and the same with GT flow and/or GT cameras (`T_wc`, `K`), to tell whether
   the check could separate the instrument at all at this resolution and which input loses it.
 
-Prints one JSON line and writes bench/results/memory_ablation.json.
+`--model` / `--ckpt` swap the network (defaults: `tiny` and the shipped weights, the committed record): e.g.
+`--model tiny160 --ckpt runs/synthetic/demo160/weights.pth --out memory_ablation_160.json` runs everything at
+160x128 with the weights of configs/train/demo160.yaml (clips and ground truth follow the model's img_size).
+
+Prints one JSON line and writes bench/results/memory_ablation.json (or `--out`).
 """
 
 from __future__ import annotations
@@ -299,9 +304,11 @@ def sampson_diagnostic(clip: EvalClip, results: list, thresh_px: float, patch: i
     return out
 
 
-def run_variant(model: Endo3R, ckpt: str, clip: EvalClip, policy: str, params: dict) -> tuple[dict, list]:
+def run_variant(
+    model: Endo3R, ckpt: str, clip: EvalClip, policy: str, params: dict, model_name: str = "tiny"
+) -> tuple[dict, list]:
     """One clip through a fresh `Reconstructor` with `policy`; returns its metrics and the frame results."""
-    opts = ReconstructorOptions(ckpt=ckpt, model="tiny", policy=policy, policy_params=dict(params))
+    opts = ReconstructorOptions(ckpt=ckpt, model=model_name, policy=policy, policy_params=dict(params))
     rec = build_reconstructor(model, opts)
     removed = _record_removals(rec.policy) if isinstance(rec.policy, Endo3RMemory) else None
     pruning = _count_pruning(rec.policy)
@@ -362,7 +369,14 @@ def _paired(per_seed: dict[int, dict], base: dict[int, dict]) -> dict[str, dict[
     return out
 
 
-def run_ablation(seeds: list[int], frames: int, variants: list[str] | None = None, small: int = SMALL_CAPACITY) -> dict:
+def run_ablation(
+    seeds: list[int],
+    frames: int,
+    variants: list[str] | None = None,
+    small: int = SMALL_CAPACITY,
+    model_name: str = "tiny",
+    ckpt: str | None = None,
+) -> dict:
     """The bench's core: every variant on every clip; returns the record (without the environment).
 
     Args:
@@ -370,6 +384,8 @@ def run_ablation(seeds: list[int], frames: int, variants: list[str] | None = Non
         frames: clip length T.
         variants: names from `variant_specs` (None: all of them).
         small: long-term capacity of the `_small` variants (tokens).
+        model_name: model config (configs/model/<name>.yaml); its img_size sets the clips' resolution.
+        ckpt: weights for `model_name` (None: the shipped demo weights, which fit `tiny`).
     """
     from endo3r.demo import DemoConfig, resolve_weights
 
@@ -378,7 +394,7 @@ def run_ablation(seeds: list[int], frames: int, variants: list[str] | None = Non
     unknown = sorted(set(names) - set(specs))
     if unknown:
         raise ValueError(f"--variants: unknown {unknown}; valid: {sorted(specs)}")
-    cfg = resolve_weights(DemoConfig(model="tiny"))
+    cfg = resolve_weights(DemoConfig(model=model_name, ckpt=ckpt))
     model = load_model(cfg, "bench.memory_ablation")
     size_hw = tuple(model.cfg.img_size)
     per: dict[str, dict[int, dict]] = {n: {} for n in names}
@@ -399,7 +415,7 @@ def run_ablation(seeds: list[int], frames: int, variants: list[str] | None = Non
         for name in tqdm(names, desc=f"seed {seed}", unit="variant"):
             policy, params = specs[name]
             torch.manual_seed(seed)
-            metrics, results = run_variant(model, cfg.ckpt, clip, policy, params)
+            metrics, results = run_variant(model, cfg.ckpt, clip, policy, params, model_name)
             per[name][seed] = metrics
             if policy == "endo3r" and not params and seed not in diagnostic:
                 thresh = Endo3RMemory.Params().sampson_thresh_px
@@ -414,6 +430,7 @@ def run_ablation(seeds: list[int], frames: int, variants: list[str] | None = Non
     return {
         "bench": "memory_ablation",
         "weights": cfg.ckpt,
+        "model": model_name,
         "seeds": list(seeds),
         "frames": frames,
         "size_hw": list(size_hw),
@@ -435,13 +452,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--small", type=int, default=SMALL_CAPACITY, help="long-term capacity of the _small variants")
     p.add_argument("--variants", default="", help="comma-separated subset of the variants (default: all)")
     p.add_argument("--out", default="memory_ablation.json", help="result file (name under bench/results/ or path)")
+    p.add_argument("--model", default="tiny", help="model config (configs/model/<name>.yaml); sets the resolution")
+    p.add_argument("--ckpt", default=None, help="weights for --model (default: the shipped demo weights)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     seeds = [int(s) for s in args.seeds.split(",") if s]
     variants = [v for v in args.variants.split(",") if v] or None
-    record = run_ablation(seeds, args.frames, variants, args.small)
+    record = run_ablation(seeds, args.frames, variants, args.small, args.model, args.ckpt)
     record["command"] = "nice .venv/bin/python bench/memory_ablation.py " + " ".join(argv or sys.argv[1:])
     write_result(record, args.out)
     return record

@@ -85,7 +85,12 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
     if recorded is None and name is None and opts.ckpt is not None:
         fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
         name = fits[0] if fits else "full"
-        if fits:
+        if len(fits) > 1:  # same shapes, other settings (e.g. tiny and tiny160 differ in img_size only)
+            logger.warning(
+                "%s: its weights fit model=%s and also %s; using %s (pass model=<name> to choose)",
+                opts.ckpt, name, ", ".join(fits[1:]), name,
+            )  # fmt: skip
+        elif fits:
             logger.info("%s: its weights fit model=%s", opts.ckpt, name)
     cfg = ModelConfig(**recorded) if recorded is not None else load_model_config(name or "full")
     model = Endo3R(cfg)

@@ -131,7 +131,8 @@ def test_a_config_less_checkpoint_gets_the_config_its_shapes_fit(tmp_path):
     from endo3r.options import ReconstructorOptions, load_model
 
     shipped = str(demo_weights_path())  # {'model': ...} of the tiny config, no config recorded
-    assert match_model_configs(shipped) == ["tiny"]
+    # tiny160 is tiny at another image size: the same shapes fit both, and the first (tiny) is the one taken
+    assert match_model_configs(shipped) == ["tiny", "tiny160"]
     model = load_model(ReconstructorOptions(ckpt=shipped), "test")
     assert model.cfg.enc_embed_dim == load_model_config("tiny").enc_embed_dim
     # an explicit config the weights do not fit is an error naming the one that fits, not silently random layers
