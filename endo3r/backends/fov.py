@@ -75,6 +75,7 @@ class FovEstimator:
         self.frames = 0
         self._peak: np.ndarray | None = None  # (H, W) float32 running maximum of the blurred grey level
         self._mask: np.ndarray | None = None
+        self._dark: np.ndarray | None = None  # (H, W) bool, peak < dark_dn: all the mask depends on
         self._warned_dark = False
 
     def update(self, image: np.ndarray) -> np.ndarray:
@@ -103,7 +104,11 @@ class FovEstimator:
         else:
             np.maximum(self._peak, level, out=self._peak)
         self.frames += 1
-        self._mask = None
+        # The mask depends on the peak only through its dark set, which stops changing once the view is lit: the
+        # connected-component work then runs only when a pixel crosses dark_dn, not on every frame of a stream.
+        dark = self._peak < self.params.dark_dn
+        if self._dark is None or not np.array_equal(dark, self._dark):
+            self._dark, self._mask = dark, None
         return self.mask
 
     @property
@@ -112,7 +117,7 @@ class FovEstimator:
         if self._peak is None:
             raise ValueError("FovEstimator.mask: no frame seen yet")
         if self._mask is None:
-            mask = _inside(self._peak, self.params)
+            mask = _inside(self._dark, self.params)
             if mask.mean() < self.params.min_inside_fraction:
                 if not self._warned_dark:  # once per video: the online loop asks every frame
                     logger.warning(
@@ -126,8 +131,8 @@ class FovEstimator:
         return self._mask
 
 
-def _inside(peak: np.ndarray, p: FovParams) -> np.ndarray:
-    dark = (peak < p.dark_dn).astype(np.uint8)
+def _inside(dark: np.ndarray, p: FovParams) -> np.ndarray:
+    dark = dark.astype(np.uint8)
     h, w = dark.shape
     # Label the dark regions; those touching the frame's edge are the surround.
     _, labels = cv2.connectedComponents(dark, connectivity=4)

@@ -113,3 +113,17 @@ def test_a_video_too_dark_to_tell_is_all_inside_with_one_warning(caplog):
     assert caplog.text.count("taking the whole frame as inside") == 1
     with pytest.raises(ValueError, match="min_inside_fraction"):
         FovParams(min_inside_fraction=1.0)
+
+
+def test_the_mask_is_recomputed_only_when_a_pixel_crosses_dark_dn(monkeypatch):
+    import endo3r.backends.fov as fov
+
+    calls = []
+    real = fov._inside
+    monkeypatch.setattr(fov, "_inside", lambda dark, p: calls.append(1) or real(dark, p))
+    est = FovEstimator()
+    frame = scope_frame(0)
+    masks = [est.update(frame) for _ in range(5)]  # the same frame again: the dark set never changes
+    assert len(calls) == 1 and all(np.array_equal(m, masks[0]) for m in masks)
+    est.update(scope_frame(1, radius=R + 10))  # a wider view lights pixels: recomputed
+    assert len(calls) == 2
