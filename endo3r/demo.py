@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
         found = results[-1].fov
         summary["fov_iou"] = float((found & truth).sum() / max((found | truth).sum(), 1))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    outputs = "frames/, depth/, trajectory.txt, K.txt, points.ply, preview.mp4, summary.json"
+    outputs = "frames/, images/, depth/, trajectory.txt, K.txt, points.ply, preview.mp4, summary.json"
     try:
         from endo3r.export.plot import plot_trajectory
 
