@@ -466,6 +466,8 @@ class ReconstructConfig(ReconstructorOptions):
     confident point (thinned uniformly beyond 2M). Choose several times the depth noise (see endo3r.export.writer)."""
     ply_min_views: int = 1
     """With ply_voxel: drop voxels seen in fewer frames (3 removes most one-frame outliers on long videos)."""
+    ply_min_neighbors: int = 0
+    """With ply_voxel: drop voxels with fewer occupied voxels among their 26 neighbours (isolated outliers); 0 = off."""
     fps: float | None = None
     """Frame rate of the trajectory timestamps and preview.mp4; null = the video's own (1 for an image folder)."""
     preview: bool = True
@@ -491,7 +493,7 @@ def main(argv: list[str] | None = None) -> dict:
     fps = cfg.fps if cfg.fps is not None else (source_fps(cfg.input) or 1.0)
     writer = ResultWriter(
         cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
-        voxel=cfg.ply_voxel, min_views=cfg.ply_min_views,
+        voxel=cfg.ply_voxel, min_views=cfg.ply_min_views, min_neighbors=cfg.ply_min_neighbors,
     )  # fmt: skip
     for r in rec.stream(cfg.input, max_frames=cfg.max_frames):
         writer.add(r)

@@ -9,7 +9,10 @@ COLMAP conventions this module converts to:
 - Image names are relative to the image folder that tools are pointed at (`<out>/images`).
 
 The points carry their colours and no tracks (the reconstruction has no 2D feature observations); Gaussian
-splatting initialisers read only positions and colours.
+splatting initialisers read only positions and colours. pycolmap writes the cameras, rigs, frames and images;
+points3D.bin / points3D.txt are written here with numpy in COLMAP's documented layout, because pycolmap 4.2.1 adds
+points only one at a time (`Reconstruction.add_point3D`, ~170k points/s: 12 s for a 2M-point cloud). The files are
+the ones pycolmap writes for the same points (ids 1..P in the given order, error -1, empty tracks).
 """
 
 from __future__ import annotations
@@ -28,6 +31,16 @@ logger = logging.getLogger(__name__)
 
 COLMAP_PIXEL_OFFSET = 0.5
 """COLMAP pixel coordinate of the top-left pixel's centre (ours is 0)."""
+
+POINT_ERROR_UNKNOWN = -1.0
+"""The reprojection error COLMAP stores for a point without observations (what `add_point3D` leaves)."""
+
+# One points3D.bin record with an empty track, packed: the documented little-endian layout
+# (point3D_id uint64, xyz 3 x float64, rgb 3 x uint8, error float64, track_length uint64), 51 bytes.
+_POINT3D_BIN = np.dtype(
+    [("id", "<u8"), ("xyz", "<f8", (3,)), ("rgb", "u1", (3,)), ("error", "<f8"), ("track_length", "<u8")]
+)
+_TEXT_CHUNK = 1 << 16  # rows formatted per string operation: bounded memory, few Python-level calls
 
 
 def colmap_camera(K: np.ndarray, size_hw: tuple[int, int], camera_id: int = 1) -> pycolmap.Camera:
@@ -48,6 +61,21 @@ def colmap_camera(K: np.ndarray, size_hw: tuple[int, int], camera_id: int = 1) -
     return pycolmap.Camera(camera_id=camera_id, model="PINHOLE", width=w, height=h, params=params)
 
 
+def _points(xyz: np.ndarray, rgb: np.ndarray | None, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Validated (P, 3) float64 positions and (P, 3) uint8 colours (grey when `rgb` is None)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"{where}: xyz must be (P, 3), got {xyz.shape}")
+    cols = np.full(xyz.shape, 128, np.uint8) if rgb is None else np.asarray(rgb)
+    if cols.shape != xyz.shape:
+        raise ValueError(f"{where}: rgb must be (P, 3) like xyz {xyz.shape}, got {cols.shape}")
+    if cols.dtype != np.uint8:
+        if cols.size and (cols.min() < 0 or cols.max() > 255):
+            raise ValueError(f"{where}: rgb must hold 0..255 colours, got values in [{cols.min()}, {cols.max()}]")
+        cols = cols.astype(np.uint8)
+    return xyz, cols
+
+
 def build_reconstruction(
     K: np.ndarray,
     size_hw: tuple[int, int],
@@ -56,7 +84,11 @@ def build_reconstruction(
     xyz: np.ndarray | None = None,
     rgb: np.ndarray | None = None,
 ) -> pycolmap.Reconstruction:
-    """A `pycolmap.Reconstruction` with one camera, one registered image per pose and the points.
+    """A `pycolmap.Reconstruction` with one camera, one registered image per pose and (optionally) the points.
+
+    Adding points here goes through `add_point3D` one point at a time (~170k points/s); `write_colmap` leaves them
+    out and writes points3D itself. Pass `xyz` only when the points are needed in memory (or as the reference the
+    fast writer is checked against).
 
     Args:
         K: (3, 3) intrinsics (pixel centres at integers) at the image size.
@@ -67,7 +99,7 @@ def build_reconstruction(
         rgb: optional (P, 3) uint8 colours of the points (grey when None).
 
     Returns:
-        The reconstruction; image ids are 1..N in the order given.
+        The reconstruction; image ids are 1..N and point ids 1..P in the order given.
     """
     T_wc = np.asarray(T_wc, dtype=np.float64)
     if T_wc.ndim != 3 or T_wc.shape[1:] != (4, 4) or len(T_wc) != len(names):
@@ -82,16 +114,73 @@ def build_reconstruction(
         image = pycolmap.Image(name=str(name), camera_id=camera.camera_id, image_id=image_id)
         rec.add_image_with_trivial_frame(image, cam_from_world)
     if xyz is not None:
-        xyz = np.asarray(xyz, dtype=np.float64)
-        if xyz.ndim != 2 or xyz.shape[1] != 3:
-            raise ValueError(f"build_reconstruction: xyz must be (P, 3), got {xyz.shape}")
-        cols = np.full(xyz.shape, 128, np.uint8) if rgb is None else np.asarray(rgb, dtype=np.uint8)
-        if cols.shape != xyz.shape:
-            raise ValueError(f"build_reconstruction: rgb must be (P, 3) like xyz {xyz.shape}, got {cols.shape}")
+        xyz, cols = _points(xyz, rgb, "build_reconstruction")
         track = pycolmap.Track()
         for p, c in zip(tqdm(xyz, desc="colmap points", unit="pt", leave=False), cols, strict=True):
             rec.add_point3D(p, track, c)
     return rec
+
+
+def write_points3D_binary(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> Path:
+    """Write points3D.bin: points with ids 1..P, error -1 and empty tracks, in COLMAP's binary layout.
+
+    Layout (little-endian): uint64 count, then per point uint64 point3D_id, 3 x float64 xyz, 3 x uint8 rgb, float64
+    error, uint64 track_length (0, so no (uint32 image_id, uint32 point2D_idx) pairs follow).
+
+    Args:
+        path: the file to write.
+        xyz: (P, 3) world points.
+        rgb: (P, 3) uint8 colours (grey when None).
+
+    Returns:
+        `path`.
+    """
+    xyz, cols = _points(xyz, rgb, f"write_points3D_binary({path})")
+    rec = np.empty(len(xyz), _POINT3D_BIN)
+    rec["id"] = np.arange(1, len(xyz) + 1, dtype=np.uint64)
+    rec["xyz"], rec["rgb"] = xyz, cols
+    rec["error"], rec["track_length"] = POINT_ERROR_UNKNOWN, 0
+    path = Path(path)
+    with open(path, "wb") as f:
+        f.write(np.uint64(len(xyz)).astype("<u8").tobytes())
+        rec.tofile(f)
+    return path
+
+
+def write_points3D_text(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> Path:
+    """Write points3D.txt as COLMAP does: the header, then `ID X Y Z R G B ERROR` and an empty track per line.
+
+    Coordinates carry 17 significant digits (`%.17g`, COLMAP's precision), so they read back to the same float64.
+
+    Args:
+        path: the file to write.
+        xyz: (P, 3) world points.
+        rgb: (P, 3) uint8 colours (grey when None).
+
+    Returns:
+        `path`.
+    """
+    xyz, cols = _points(xyz, rgb, f"write_points3D_text({path})")
+    n = len(xyz)
+    path = Path(path)
+    with open(path, "w") as f:
+        f.write(
+            "# 3D point list with one line of data per point:\n"
+            "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+            f"# Number of points: {n}, mean track length: 0\n"
+        )
+        # One %-format of a repeated row template over a flat tuple per chunk: a Python call per chunk, not per row.
+        row = "%d %.17g %.17g %.17g %d %d %d %.17g \n"
+        ids = np.arange(1, n + 1, dtype=np.int64)
+        for a in tqdm(range(0, n, _TEXT_CHUNK), desc="points3D.txt", unit="chunk", leave=False):
+            b = min(a + _TEXT_CHUNK, n)
+            table = np.empty((b - a, 8), dtype=object)
+            table[:, 0] = ids[a:b].tolist()
+            table[:, 1:4] = xyz[a:b].tolist()
+            table[:, 4:7] = cols[a:b].tolist()
+            table[:, 7] = POINT_ERROR_UNKNOWN
+            f.write(row * (b - a) % tuple(table.ravel().tolist()))
+    return path
 
 
 def write_colmap(
@@ -107,6 +196,10 @@ def write_colmap(
 ) -> Path:
     """Write a COLMAP sparse model (e.g. `<out>/colmap/sparse/0`); see `build_reconstruction` for the arguments.
 
+    pycolmap writes cameras, rigs, frames and images; the points (with `xyz`) are written by
+    `write_points3D_binary` / `write_points3D_text`, the same bytes pycolmap writes for them. bench/export.py (2 CPU
+    cores): binary 2M points 8.7 s -> 0.16 s; text ~1.4x faster (bound by formatting floats to 17 digits).
+
     Args:
         sparse_dir: the model folder (created).
         binary: write cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin.
@@ -118,17 +211,24 @@ def write_colmap(
     if not (binary or text):
         raise ValueError("write_colmap: binary and text are both off; nothing to write")
     sparse_dir = Path(sparse_dir)
-    rec = build_reconstruction(K, size_hw, T_wc, names, xyz, rgb)
+    if xyz is not None:
+        xyz, rgb = _points(xyz, rgb, "write_colmap")
+    n_points = 0 if xyz is None else len(xyz)
+    rec = build_reconstruction(K, size_hw, T_wc, names)
     # Written beside the final folder and renamed, so an interrupted export never leaves a half model under it.
     partial = sparse_dir.with_name(sparse_dir.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     if binary:
-        rec.write_binary(str(partial))
+        rec.write_binary(str(partial))  # its points3D.bin (no points) is replaced below
+        if xyz is not None:
+            write_points3D_binary(partial / "points3D.bin", xyz, rgb)
     if text:
         rec.write_text(str(partial))
+        if xyz is not None:
+            write_points3D_text(partial / "points3D.txt", xyz, rgb)
     if sparse_dir.exists():
         shutil.rmtree(sparse_dir)
     os.replace(partial, sparse_dir)
-    logger.info("COLMAP model with %d images and %d points in %s", rec.num_images(), rec.num_points3D(), sparse_dir)
+    logger.info("COLMAP model with %d images and %d points in %s", rec.num_images(), n_points, sparse_dir)
     return sparse_dir

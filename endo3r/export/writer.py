@@ -88,6 +88,41 @@ def _frame_voxels(keys: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, w: np.ndar
     return k[step], sums
 
 
+# Half of the 26 neighbour offsets (one of each +-d pair), as key differences: a neighbour found through +d is also
+# the voxel's own neighbour through -d, so each pair is searched once and counted for both.
+_NEIGHBOR_OFFSETS = np.array(
+    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
+    np.int64,
+)
+
+
+def neighbor_counts(keys: np.ndarray) -> np.ndarray:
+    """How many of each voxel's 26 neighbours are among `keys`.
+
+    Adding a packed offset to a key is adding it to the coordinates as long as no field leaves 0..2^21-1: the
+    occupied coordinates lie in (-_HALF, _HALF) (`VoxelFusion.add` drops the rest), so a field can only step to
+    2^21 (carrying into the next field, or into the sign bit for x) or to 0 from 1, and both carried results are keys
+    of coordinate -_HALF, which no voxel has.
+
+    Args:
+        keys: (M,) sorted unique int64 voxel keys (`_pack`) of coordinates in (-_HALF, _HALF).
+
+    Returns:
+        (M,) int64 counts in 0..26.
+    """
+    counts = np.zeros(len(keys), np.int64)
+    if len(keys) < 2:
+        return counts
+    last = len(keys) - 1
+    for dx, dy, dz in _NEIGHBOR_OFFSETS:
+        q = keys + ((dx << (2 * _BITS)) + (dy << _BITS) + dz)  # sorted as the keys are: the search walks forward
+        pos = np.minimum(np.searchsorted(keys, q), last)
+        found = keys[pos] == q
+        counts += found
+        counts[pos[found]] += 1  # keys are unique, so a neighbour is hit once per offset
+    return counts
+
+
 class VoxelFusion:
     """One point per occupied voxel: the weighted mean of the points (and colours) that fell into it.
 
@@ -104,17 +139,32 @@ class VoxelFusion:
         max_voxels: the most voxels ever held after an `add`.
         min_views: voxels hit by fewer frames are left out of `result()` (1 = keep all). After coarsening, a voxel's
             count is the largest of its children's (a lower bound: a frame seen in two children is one view).
+        min_neighbors: a radius outlier filter at `result()` time: voxels with fewer occupied voxels among their 26
+            neighbours are left out (0 = off). Neighbours are counted among the voxels that pass `min_views`, in one
+            pass (a voxel dropped here still counted for its neighbours). An isolated flying pixel keeps a voxel of
+            its own, while tissue occupies connected voxels: inside a surface patch a voxel has 8 or more neighbours.
         min_merge: pending voxels are merged into the table once they number more than max(table / 4, min_merge);
             only speed depends on it.
     """
 
-    def __init__(self, voxel: float, max_voxels: int = 2_000_000, min_views: int = 1, min_merge: int = 1 << 16):
+    def __init__(
+        self,
+        voxel: float,
+        max_voxels: int = 2_000_000,
+        min_views: int = 1,
+        min_merge: int = 1 << 16,
+        min_neighbors: int = 0,
+    ):
         if not (np.isfinite(voxel) and voxel > 0):
             raise ValueError(f"VoxelFusion: voxel must be a positive size, got {voxel!r}")
         if int(max_voxels) < 1:
             raise ValueError(f"VoxelFusion: max_voxels must be >= 1, got {max_voxels!r}")
         if int(min_views) < 1:
             raise ValueError(f"VoxelFusion: min_views must be >= 1, got {min_views!r}")
+        if not 0 <= int(min_neighbors) <= 26:
+            raise ValueError(f"VoxelFusion: min_neighbors must be in 0..26 (of 26 neighbours), got {min_neighbors!r}")
+        self.min_neighbors = int(min_neighbors)
+        self.dropped_isolated = 0  # voxels the last `result()` left out for too few neighbours
         self.voxel = float(voxel)
         self.requested_voxel = float(voxel)
         self.max_voxels, self.min_views, self.min_merge = int(max_voxels), int(min_views), int(min_merge)
@@ -229,14 +279,21 @@ class VoxelFusion:
         Returns:
             xyz (M, 3) float32 weighted means, rgb (M, 3) uint8 weighted mean colours, and the number of voxels left
             out for being seen by fewer than `min_views` frames. Voxels are in key order (x, then y, then z index).
+            Those left out for fewer than `min_neighbors` neighbours are counted in `dropped_isolated`.
         """
         self._merge()
         keep = self._views >= self.min_views
+        self.dropped_isolated = 0
+        if self.min_neighbors > 0:
+            seen = np.flatnonzero(keep)
+            isolated = neighbor_counts(self._keys[seen]) < self.min_neighbors
+            keep[seen[isolated]] = False
+            self.dropped_isolated = int(isolated.sum())
         sums = self._sums[keep]
         w = sums[:, 6:7]
         xyz = (sums[:, :3] / w).astype(np.float32)
         rgb = np.clip(np.rint(sums[:, 3:6] / w), 0, 255).astype(np.uint8)
-        return xyz, rgb, int((~keep).sum())
+        return xyz, rgb, int((~keep).sum()) - self.dropped_isolated
 
 
 class ResultWriter:
@@ -256,8 +313,9 @@ class ResultWriter:
     confidence-weighted mean of the confident points (and colours) that fell into it (`VoxelFusion`, `fusion`): a
     long video's repeated views of the same tissue average out its depth noise instead of piling up. At most
     `max_points` voxels are held; beyond that the grid is coarsened by 2 (logged, and listed in meta.json).
-    `min_views` (voxel mode only) leaves out voxels seen by fewer frames. Without `voxel` the output is what it
-    always was.
+    `min_views` (voxel mode only) leaves out voxels seen by fewer frames, and `min_neighbors` (voxel mode only, 0 =
+    off) those with fewer occupied voxels among their 26 neighbours: isolated outliers (flying pixels). meta.json
+    counts the voxels each left out. Without `voxel` the output is what it always was.
     """
 
     def __init__(
@@ -273,10 +331,15 @@ class ResultWriter:
         images: bool = True,
         voxel: float | None = None,
         min_views: int = 1,
+        min_neighbors: int = 0,
     ):
         if voxel is None and min_views != 1:
             raise ValueError(f"ResultWriter: min_views={min_views} needs a voxel size (voxel=None keeps every point)")
-        self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views)
+        if voxel is None and min_neighbors != 0:
+            raise ValueError(
+                f"ResultWriter: min_neighbors={min_neighbors} needs a voxel size (voxel=None keeps every point)"
+            )
+        self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views, min_neighbors=min_neighbors)
         self.out = Path(out)
         (self.out / "depth").mkdir(parents=True, exist_ok=True)
         self.images = bool(images)
@@ -383,6 +446,11 @@ class ResultWriter:
             xyz, rgb, dropped = self.fusion.result()
             write_ply(self.out / "points.ply", xyz, rgb)
             self._n_pts = len(xyz)
+            logger.info(
+                "%s: %d fused voxels of %g; left out %d seen in < %d frames, %d with < %d occupied neighbours",
+                self.out / "points.ply", len(xyz), self.fusion.voxel, dropped, self.fusion.min_views,
+                self.fusion.dropped_isolated, self.fusion.min_neighbors,
+            )  # fmt: skip
         meta = {
             "frames": self.frames,
             "image_size_hw": list(self.image_size_hw),
@@ -404,6 +472,8 @@ class ResultWriter:
             meta["ply_voxel_coarsened"] = self.fusion.coarsened
             meta["ply_min_views"] = self.fusion.min_views
             meta["ply_voxels_below_min_views"] = dropped
+            meta["ply_min_neighbors"] = self.fusion.min_neighbors
+            meta["ply_voxels_isolated"] = self.fusion.dropped_isolated
             meta["ply_points_beyond_grid"] = self.fusion.dropped_far
         (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
         return meta

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from endo3r.export.ply import read_ply, write_ply
-from endo3r.export.writer import ResultWriter, VoxelFusion
+from endo3r.export.writer import _HALF, ResultWriter, VoxelFusion, _pack, neighbor_counts
 from endo3r.reconstruct import FrameResult
 
 REPO = Path(__file__).resolve().parents[2]
@@ -239,6 +239,8 @@ def test_reconstruct_cli_takes_ply_voxel():
 
     assert parse_options(ReconstructConfig, ["input=x.mp4"], "t").ply_voxel is None
     assert parse_options(ReconstructConfig, ["input=x.mp4", "ply_voxel=0.5"], "t").ply_voxel == 0.5
+    opts = parse_options(ReconstructConfig, ["input=x.mp4", "ply_voxel=0.5", "ply_min_neighbors=4"], "t")
+    assert opts.ply_min_neighbors == 4
 
 
 @pytest.mark.parametrize("min_merge", [1, 10**9])  # frames merged in place / all pending until the end
@@ -271,3 +273,96 @@ def test_sparse_voxels_coarsen_over_several_doublings_until_they_fit():
         VoxelFusion(1.0, max_voxels=1).add(
             np.array([[0.5, 0.5, 0.5], [-0.5, 0.5, 0.5]]), np.zeros((2, 3), np.uint8), np.ones(2)
         )
+
+
+def _brute_neighbors(coords: np.ndarray) -> np.ndarray:
+    """Occupied neighbours of each voxel among `coords` (M, 3), by set look-ups over the 26 offsets."""
+    occupied = {tuple(c) for c in coords.tolist()}
+    offsets = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)]
+    return np.array([sum((x + a, y + b, z + c) in occupied for a, b, c in offsets) for x, y, z in coords.tolist()])
+
+
+def test_neighbor_counts_match_a_set_count_and_a_flat_plate_analytically():
+    rng = np.random.default_rng(5)
+    coords = np.unique(rng.integers(-3, 4, (150, 3)), axis=0)  # ~150 of 343 voxels: every count 0..26 is likely
+    # voxels at the grid's range edges, where adding a packed offset would carry into the next field: a voxel at
+    # z = _HALF - 1 must not see (x, y + 1, -_HALF + 1), nor x = _HALF - 1 wrap into the sign bit
+    edge = np.array([[0, 0, _HALF - 1], [0, 1, -_HALF + 1], [_HALF - 1, 5, 5], [-_HALF + 1, 5, 5], [0, -_HALF + 1, 9]])
+    coords = np.concatenate([coords, edge])
+    keys = _pack(coords)
+    order = np.argsort(keys)
+    np.testing.assert_array_equal(neighbor_counts(keys[order]), _brute_neighbors(coords[order]))
+    assert neighbor_counts(_pack(edge[np.argsort(_pack(edge))])).tolist() == [0] * len(edge)
+    # a one-voxel-thick 10 x 10 plate: 8 neighbours inside, 5 on an edge, 3 at a corner
+    i, j = np.mgrid[0:10, 0:10]
+    plate = np.stack([i.ravel(), j.ravel(), np.zeros(100, np.int64)], 1)
+    counts = neighbor_counts(_pack(plate)).reshape(10, 10)  # _pack keeps the rows' order (already sorted)
+    border = (i == 0) | (i == 9) | (j == 0) | (j == 9)
+    corner = (i % 9 == 0) & (j % 9 == 0)
+    assert (counts[~border] == 8).all() and (counts[border & ~corner] == 5).all() and (counts[corner] == 3).all()
+
+
+def _surface_with_outliers(n_frames: int = 4, per_frame: int = 20_000, n_out: int = 400, seed: int = 6):
+    """Frames (1, N) of a wavy 60 x 40 mm surface (1 mm voxels) plus scattered outliers at least 4 mm off it.
+
+    Returns:
+        The frames, and the voxel coordinates (sets of tuples) that hold surface points and only outliers.
+    """
+    rng = np.random.default_rng(seed)
+
+    def height(x, y):
+        return 50.0 + 3.0 * np.sin(x / 7.0) * np.cos(y / 5.0)
+
+    frames, surf, outl = [], set(), set()
+    for i in range(n_frames):
+        x, y = rng.uniform(0, 60, per_frame), rng.uniform(0, 40, per_frame)
+        s = np.stack([x, y, height(x, y)], 1) + rng.normal(0, 0.05, (per_frame, 3))
+        o = np.stack([rng.uniform(0, 60, 4 * n_out), rng.uniform(0, 40, 4 * n_out), rng.uniform(30, 70, 4 * n_out)], 1)
+        o = o[np.abs(o[:, 2] - height(o[:, 0], o[:, 1])) > 4.0][: n_out // n_frames]
+        pts = np.concatenate([s, o])
+        surf |= {tuple(c) for c in np.floor(s).astype(np.int64).tolist()}
+        outl |= {tuple(c) for c in np.floor(o).astype(np.int64).tolist()}
+        rgb = rng.integers(0, 256, (len(pts), 3)).astype(np.uint8)
+        frames.append(_frame(i, pts[None], rng.uniform(1.6, 8.0, (1, len(pts))), rgb[None]))
+    return frames, surf, outl - surf
+
+
+def test_radius_filter_drops_scattered_outliers_and_keeps_the_surface(tmp_path):
+    frames, surf, outl = _surface_with_outliers()
+    assert len(outl) > 350 and len(surf) > 3000
+    meta_all = _write(tmp_path / "all", frames, voxel=1.0)
+    meta = _write(tmp_path / "clean", frames, voxel=1.0, min_neighbors=3)
+    xyz, _ = read_ply(tmp_path / "clean" / "points.ply")
+    kept = {tuple(c) for c in np.floor(xyz.astype(np.float64)).astype(np.int64).tolist()}  # a mean stays in its voxel
+    assert len(kept) == len(xyz) == meta["ply_points"]
+    assert len(kept & surf) >= 0.995 * len(surf)  # surface voxels have >= 3 neighbours, even at the border
+    assert len(kept & outl) <= 0.02 * len(outl)  # ~0.4% of the volume is occupied: 3 neighbours by chance are rare
+    assert meta_all["ply_points"] == len(surf | outl) and meta_all["ply_voxels_isolated"] == 0
+    assert meta["ply_min_neighbors"] == 3 and meta["ply_voxels_isolated"] == meta_all["ply_points"] - len(xyz)
+    assert meta["ply_voxels_below_min_views"] == 0
+
+
+def test_radius_filter_is_off_by_default_and_composes_with_min_views(tmp_path):
+    frames, _, _ = _surface_with_outliers(n_frames=2, per_frame=3000, n_out=100, seed=7)
+    plain, off, both = VoxelFusion(1.0), VoxelFusion(1.0, min_neighbors=0), VoxelFusion(1.0, 10**6, 2, min_neighbors=2)
+    views = VoxelFusion(1.0, min_views=2)
+    for r in frames:
+        for f in (plain, off, both, views):
+            f.add(r.pts3d_world[0], r.image[0], r.conf[0], frame=r.index)
+    xyz0, rgb0, d0 = plain.result()
+    xyz1, rgb1, d1 = off.result()
+    np.testing.assert_array_equal(xyz0, xyz1), np.testing.assert_array_equal(rgb0, rgb1)
+    assert d0 == d1 == 0 and off.dropped_isolated == 0
+    # neighbours are counted among the voxels seen in >= 2 frames, and the two drops are reported apart
+    xyz_v, _, dv = views.result()
+    xyz_b, _, db = both.result()
+    survivors = np.floor(xyz_v.astype(np.float64)).astype(np.int64)
+    expect = xyz_v[_brute_neighbors(survivors) >= 2]
+    np.testing.assert_array_equal(xyz_b, expect)
+    assert db == dv > 0 and both.dropped_isolated == len(xyz_v) - len(expect) > 0
+    assert both.result()[0].shape == xyz_b.shape  # result() can be asked again: the filter changes no state
+    for bad in (-1, 27):
+        with pytest.raises(ValueError, match="min_neighbors must be in 0..26"):
+            VoxelFusion(1.0, min_neighbors=bad)
+    with pytest.raises(ValueError, match="min_neighbors=3 needs a voxel"):
+        ResultWriter(tmp_path, min_neighbors=3)
