@@ -110,13 +110,15 @@ class SequenceEval:
     frames: int
     """Frames fed to the predictor."""
     depth: dict[str, dict] = field(default_factory=dict)
-    """Protocol name -> {'frames', 'metrics', 'scales'}; empty when the sequence has no GT depth."""
+    """Protocol name -> {'frames', 'gt_frames', 'coverage', 'metrics', 'scales'}; empty without GT depth."""
     pose: dict[str, float] | None = None
     """Pose metrics (GT units, degrees), None without GT `T_wc` on every frame or with < 3 frames."""
     pose_ok_frames: int | None = None
     """Frames whose camera the predictor estimated (None when it does not say)."""
     input_hw: list[int] | None = None
     """(H, W) of the frames fed to the predictor (before its own resize)."""
+    pose_error: str | None = None
+    """Why pose metrics are missing although GT T_wc exists: the predictor gave a non-finite T_wc (None: scored)."""
 
 
 def _stream(seq: Sequence, size_hw: tuple[int, int], max_frames: int | None, sink: dict) -> Iterator[np.ndarray]:
@@ -169,10 +171,22 @@ def evaluate_sequence_prediction(
         for name in protocols:
             res = evaluate_sequence(preds, gts, get_protocol(name, dataset, protocol_params))
             depth_results[name] = res
-            out.depth[name] = {"frames": res.frames, "metrics": res.metrics, "scales": res.scales}
+            out.depth[name] = {
+                "frames": res.frames,
+                "gt_frames": res.gt_frames,
+                "coverage": res.coverage,
+                "metrics": res.metrics,
+                "scales": res.scales,
+            }
     else:
         logger.warning("sequence %s: no ground-truth depth; depth metrics skipped", seq.id)
-    if n >= 3 and all(T is not None for T in sink["T_wc"]):
+    bad_pose = np.flatnonzero(~np.isfinite(np.asarray(pred.T_wc, dtype=np.float64)).reshape(n, -1).all(axis=1))
+    if n >= 3 and all(T is not None for T in sink["T_wc"]) and len(bad_pose):
+        # A method that lost its camera failed on this sequence: recorded (and daggered in the report) rather than
+        # stopping the run or silently leaving the sequence out of the pose numbers.
+        out.pose_error = f"non-finite predicted T_wc at {len(bad_pose)} frame(s): {bad_pose[:20].tolist()}"
+        logger.error("sequence %s: %s; pose metrics skipped", seq.id, out.pose_error)
+    elif n >= 3 and all(T is not None for T in sink["T_wc"]):
         out.pose = asdict(pose_metrics(pred.T_wc, np.stack(sink["T_wc"]), track_length=snippet_length))
     else:
         logger.warning("sequence %s: no ground-truth T_wc on every frame (or < 3 frames); pose metrics skipped", seq.id)
@@ -208,7 +222,8 @@ def evaluate_sequences(
 
     Returns:
         {'overall': {'depth': {protocol: metrics + frames}, 'pose': frame-weighted mean pose metrics},
-         'sequences': {id: SequenceEval as a dict}, 'failed': {id: error message}}.
+         'sequences': {id: SequenceEval as a dict}, 'failed': {id: error message},
+         'pose_failed': {id: why its poses could not be scored (non-finite predicted T_wc)}}.
 
     Raises:
         DataError: every sequence failed (or the first that failed, with `strict`).
@@ -245,6 +260,7 @@ def evaluate_sequences(
         "overall": {"depth": {n: combine_sequences(r) for n, r in depth_by_proto.items()}, "pose": overall_pose},
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
         "failed": failed,
+        "pose_failed": {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error},
     }
 
 
@@ -548,6 +564,11 @@ def main(argv: list[str] | None = None) -> dict:
         print(
             f"WARNING: {len(report['failed'])} of {len(seqs)} sequence(s) failed and are not in the overall numbers: "
             + "; ".join(f"{k}: {v}" for k, v in report["failed"].items())
+        )
+    if report["pose_failed"]:
+        print(
+            f"WARNING: {len(report['pose_failed'])} sequence(s) have no pose metrics (the method lost its camera): "
+            + "; ".join(f"{k}: {v}" for k, v in report["pose_failed"].items())
         )
     return report
 

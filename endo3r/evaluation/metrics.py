@@ -42,7 +42,11 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = N
 
 
 def median_scale(pred: np.ndarray, gt: np.ndarray) -> float:
-    """Scale s = median(gt) / median(pred) over pixels valid in both (the released Endo3R protocol, per sequence)."""
+    """Scale s = median(gt) / median(pred) over pixels with gt > 0 and a finite pred > 0 (demo / bench checks).
+
+    The evaluation protocols (`endo3r.evaluation.protocols`) take the medians over every valid-GT pixel instead,
+    predictions <= 0 included, as the published code does; here such pixels are left out of both medians.
+    """
     pred = np.asarray(pred, dtype=np.float64)
     gt = np.asarray(gt, dtype=np.float64)
     mask = (gt > 0) & np.isfinite(pred) & (pred > 0)

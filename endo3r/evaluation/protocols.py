@@ -14,6 +14,11 @@ combined frame-weighted (every evaluated frame counts once), as the released End
 - `scale_shift_disparity`: video-depth papers (DepthCrafter / Video Depth Anything benchmark): one least-squares
   scale and shift of the predicted disparity to the GT disparity over the whole sequence, back to depth, clamped.
 
+Which pixels count: the GT alone defines them (min < gt < max, finite), as in every reference protocol, so a
+prediction cannot choose where it is scored. A non-finite predicted pixel (NaN outside the Reconstructor's field of
+view, or a failed frame) has no depth to align or score: it is left out of both, and counted, so each result says
+how many GT frames and pixels went unscored (`gt_frames`, `coverage`) instead of hiding them.
+
 Depth maps are millimetres; RMSE and SqRel come out in mm.
 """
 
@@ -56,7 +61,7 @@ class DepthProtocol:
     alignment: str
     """One of: sequence_median, frame_median, sequence_scale_shift_disparity, none."""
     min_depth: float
-    """Lower cap in units of `cap_unit_mm`: valid GT is strictly above it; predictions are clamped up to it."""
+    """Lower cap (> 0) in units of `cap_unit_mm`: valid GT is strictly above it; predictions are clamped up to it."""
     max_depth: float
     """Upper cap in units of `cap_unit_mm`: valid GT is strictly below it; predictions are clamped down to it."""
     cap_unit_mm: float = 1.0
@@ -69,9 +74,10 @@ class DepthProtocol:
     def __post_init__(self) -> None:
         if self.alignment not in ALIGNMENTS:
             raise ValueError(f"DepthProtocol.alignment: expected one of {ALIGNMENTS}, got {self.alignment!r}")
-        if not 0 <= self.min_depth < self.max_depth:
+        # min_depth > 0: a prediction <= 0 is clamped up to it and scored; a zero cap would drop it from the metrics
+        if not 0 < self.min_depth < self.max_depth:
             raise ValueError(
-                f"DepthProtocol {self.name}: need 0 <= min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+                f"DepthProtocol {self.name}: need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
             )
         if not self.cap_unit_mm > 0:
             raise ValueError(f"DepthProtocol.cap_unit_mm: expected > 0, got {self.cap_unit_mm}")
@@ -124,9 +130,15 @@ class SequenceDepthResult:
     """Depth metrics of one sequence under one protocol."""
 
     frames: int
-    """Frames with at least one valid GT pixel (the sequence's weight when sequences are combined)."""
+    """Frames with at least one scored pixel (valid GT and a finite prediction): the weight when combining."""
     metrics: dict[str, float]
     """Per-frame metrics averaged over those frames (NaN when there are none)."""
+    gt_frames: int = 0
+    """Frames with at least one valid GT pixel; more than `frames` when a prediction gave no depth on some."""
+    gt_pixels: int = 0
+    """Valid GT pixels over the sequence."""
+    scored_pixels: int = 0
+    """Valid GT pixels that also have a finite prediction (the ones aligned and scored)."""
     per_frame: list[dict[str, float]] = field(default_factory=list)
     """Metrics of every evaluated frame, in order."""
     scales: list[float] = field(default_factory=list)
@@ -134,11 +146,16 @@ class SequenceDepthResult:
     shift: float | None = None
     """Disparity shift of the scale+shift alignment (1/mm)."""
 
+    @property
+    def coverage(self) -> float:
+        """scored_pixels / gt_pixels (NaN without valid GT)."""
+        return self.scored_pixels / self.gt_pixels if self.gt_pixels else float("nan")
+
 
 def _prepare(
     preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], proto: DepthProtocol
 ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """float64 maps at the protocol size, with the GT validity masks."""
+    """float64 maps at the protocol size, with the GT validity masks (GT only: see the module docstring)."""
     if len(preds) != len(gts):
         raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
     lo, hi = proto.caps_mm
@@ -154,16 +171,17 @@ def _prepare(
             raise ValueError(f"frame {k}: prediction {p.shape} and ground truth {g.shape} must be equal (H, W) maps")
         out_p.append(p)
         out_g.append(g)
-        masks.append((g > lo) & (g < hi) & np.isfinite(g) & np.isfinite(p))
+        masks.append((g > lo) & (g < hi) & np.isfinite(g))
     return out_p, out_g, masks
 
 
 def _median_ratio(pred: np.ndarray, gt: np.ndarray) -> float:
-    """median(gt) / median(pred) over pixels where pred > 0 (a non-positive prediction cannot carry a ratio)."""
-    ok = pred > 0
-    if not ok.any():
+    """median(gt) / median(pred) over the same pixels, all of them as the reference protocols do (a prediction
+    <= 0 still counts: the clamp later sends it to the lower cap); NaN when median(pred) <= 0 or no pixel."""
+    if pred.size == 0:
         return float("nan")
-    return float(np.median(gt[ok]) / np.median(pred[ok]))
+    med = float(np.median(pred))
+    return float(np.median(gt)) / med if med > 0 else float("nan")
 
 
 def _frame_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, lo: float, hi: float) -> dict[str, float]:
@@ -186,12 +204,33 @@ def evaluate_sequence(
     """
     proto = get_protocol(protocol) if isinstance(protocol, str) else protocol
     lo, hi = proto.caps_mm
-    preds, gts, masks = _prepare(preds, gts, proto)
+    preds, gts, gt_masks = _prepare(preds, gts, proto)
+    masks = [m & np.isfinite(p) for m, p in zip(gt_masks, preds)]
     keep = [k for k, m in enumerate(masks) if m.any()]
+    counts = {
+        "gt_frames": sum(bool(m.any()) for m in gt_masks),
+        "gt_pixels": int(sum(m.sum() for m in gt_masks)),
+        "scored_pixels": int(sum(m.sum() for m in masks)),
+    }
+    unscored = [k for k, (g, m) in enumerate(zip(gt_masks, masks)) if g.any() and not m.any()]
+    if unscored:
+        logger.warning(
+            "depth protocol %s: %d frame(s) with ground truth have no finite predicted depth and are not scored: %s",
+            proto.name,
+            len(unscored),
+            unscored[:20],
+        )
+    if counts["scored_pixels"] < counts["gt_pixels"]:
+        logger.info(
+            "depth protocol %s: %d of %d valid GT pixels have a finite prediction",
+            proto.name,
+            counts["scored_pixels"],
+            counts["gt_pixels"],
+        )
     if not keep:
-        logger.warning("depth protocol %s: no frame has a valid ground-truth pixel", proto.name)
-        return SequenceDepthResult(frames=0, metrics=dict.fromkeys(DEPTH_METRICS, float("nan")))
-    result = SequenceDepthResult(frames=len(keep), metrics={})
+        logger.warning("depth protocol %s: no frame has a valid ground-truth pixel with a prediction", proto.name)
+        return SequenceDepthResult(frames=0, metrics=dict.fromkeys(DEPTH_METRICS, float("nan")), **counts)
+    result = SequenceDepthResult(frames=len(keep), metrics={}, **counts)
     aligned: list[np.ndarray]
     if proto.alignment == "sequence_median":
         s = _median_ratio(
@@ -206,7 +245,7 @@ def evaluate_sequence(
             aligned[k] = preds[k] * s
     elif proto.alignment == "sequence_scale_shift_disparity":
         # the benchmark floors the prediction before inverting, then fits gt_disp ~ s * pred_disp + t
-        disp_p = [1.0 / np.maximum(p, lo if lo > 0 else 1e-12) for p in preds]
+        disp_p = [1.0 / np.maximum(p, lo) for p in preds]
         x = torch.from_numpy(np.concatenate([disp_p[k][masks[k]] for k in keep]))
         y = torch.from_numpy(np.concatenate([1.0 / gts[k][masks[k]] for k in keep]))
         s, t = fit_scale_shift(x, y)
@@ -215,16 +254,15 @@ def evaluate_sequence(
     else:
         aligned = list(preds)
     if not all(np.isfinite(result.scales)):
-        logger.warning(
-            "depth protocol %s: alignment undefined (prediction <= 0 everywhere); frames score NaN", proto.name
-        )
+        logger.warning("depth protocol %s: alignment undefined (median prediction <= 0); frames score NaN", proto.name)
     result.per_frame = [_frame_metrics(aligned[k], gts[k], masks[k], lo, hi) for k in keep]
     result.metrics = {n: float(np.mean([m[n] for m in result.per_frame])) for n in DEPTH_METRICS}
     return result
 
 
 def combine_sequences(results: Sequence[SequenceDepthResult]) -> dict[str, float]:
-    """Frame-weighted mean over sequences (each evaluated frame counts once); adds 'frames' and 'sequences'."""
+    """Frame-weighted mean over sequences (each evaluated frame counts once); adds 'frames', 'sequences',
+    'gt_frames' and 'coverage' (scored / valid GT pixels over all sequences)."""
     used = [r for r in results if r.frames > 0]
     total = sum(r.frames for r in used)
     out: dict[str, float] = {}
@@ -232,6 +270,9 @@ def combine_sequences(results: Sequence[SequenceDepthResult]) -> dict[str, float
         out[n] = float(sum(r.frames * r.metrics[n] for r in used) / total) if total else float("nan")
     out["frames"] = total
     out["sequences"] = len(used)
+    out["gt_frames"] = sum(r.gt_frames for r in results)
+    gt_pixels = sum(r.gt_pixels for r in results)
+    out["coverage"] = sum(r.scored_pixels for r in results) / gt_pixels if gt_pixels else float("nan")
     return out
 
 

@@ -105,6 +105,8 @@ class ReportRow:
     """Column key -> value (None = not measured)."""
     depth_frames: int | None = None
     """Frames the depth metrics average over (None without depth under the protocol)."""
+    depth_coverage: float | None = None
+    """Fraction of valid GT pixels the prediction gave a depth for (None when the summary does not record it)."""
     pose_frames: int | None = None
     """Poses the pose metrics average over (None without pose)."""
     fps_kind: str | None = None
@@ -114,7 +116,7 @@ class ReportRow:
     device: str | None = None
     """Device the run used (its GPU's name when recorded)."""
     failed: list[str] = field(default_factory=list)
-    """Sequences the run could not score (broken raw data): its numbers cover the others only."""
+    """Sequences the run could not score (broken raw data, or non-finite predicted poses): numbers cover the rest."""
 
 
 def find_summaries(run_dir: str | Path) -> list[Path]:
@@ -245,6 +247,14 @@ def summary_row(
         )
     elif depth.get("frames"):
         row.depth_frames = int(depth["frames"])
+    if depth is not None and isinstance(depth.get("coverage"), int | float):
+        row.depth_coverage = float(depth["coverage"])
+        if row.depth_coverage < 1.0:
+            logger.warning(
+                "%s: the prediction covers %.1f%% of the valid GT pixels; the depth metrics score only those",
+                path,
+                100 * row.depth_coverage,
+            )
     for col in DEPTH_COLUMNS[:-1]:
         row.values[col.key] = None if depth is None else depth[col.key]
     pose = summary["overall"]["pose"]
@@ -261,7 +271,7 @@ def summary_row(
         row.fps_kind = kind
         row.flow = measured.get("flow") if kind == "with_flow" else None
     row.device = summary.get("device_name") or summary.get("device")
-    row.failed = sorted(summary.get("failed") or {})
+    row.failed = sorted({*(summary.get("failed") or {}), *(summary.get("pose_failed") or {})})
     if row.failed:
         logger.warning("%s: %d sequence(s) failed and are not in its numbers: %s", path, len(row.failed), row.failed)
     return row
@@ -366,16 +376,23 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
         ]
     lines += ["Lengths in mm (the ground truth's units), rotations in degrees. Best per dataset in bold.", ""]
     if any(r.failed for r in rows):
-        lines += ["† some sequences of that run failed (broken raw data); its numbers cover the others only.", ""]
+        lines += [
+            "† some sequences of that run failed (broken raw data, or no finite camera estimate); its numbers cover"
+            " the others only.",
+            "",
+        ]
     lines += [
-        "| Dataset | Method | depth frames | poses | failed sequences | FPS measured | device | summary |",
-        "|---|---|---:|---:|---|---|---|---|",
+        "| Dataset | Method | depth frames | depth coverage | poses | failed sequences | FPS measured | device "
+        "| summary |",
+        "|---|---|---:|---:|---:|---|---|---|---|",
     ]
     for r in rows:
         fps_note = "-" if r.fps_kind is None else f"with flow ({r.flow})" if r.flow else r.fps_kind.replace("_", " ")
+        coverage = "-" if r.depth_coverage is None else f"{100 * r.depth_coverage:.1f}%"
         lines.append(
-            f"| {_escape(r.dataset)} | {_escape(r.label)} | {r.depth_frames or '-'} | {r.pose_frames or '-'} | "
-            f"{_escape(', '.join(r.failed)) or '-'} | {fps_note} | {r.device or '-'} | {_escape(str(r.summary))} |"
+            f"| {_escape(r.dataset)} | {_escape(r.label)} | {r.depth_frames or '-'} | {coverage} | "
+            f"{r.pose_frames or '-'} | {_escape(', '.join(r.failed)) or '-'} | {fps_note} | {r.device or '-'} | "
+            f"{_escape(str(r.summary))} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -386,6 +403,7 @@ CSV_FIELDS = (
     *(c.csv_name for c in DEPTH_COLUMNS),
     *(c.csv_name for c in POSE_COLUMNS),
     "depth_frames",
+    "depth_coverage",
     "pose_frames",
     "failed_sequences",
     "fps_kind",
@@ -409,6 +427,7 @@ def csv_report(rows: list[ReportRow]) -> str:
                 r.label,
                 *("" if v is None else repr(float(v)) for v in nums),
                 r.depth_frames or "",
+                "" if r.depth_coverage is None else repr(r.depth_coverage),
                 r.pose_frames or "",
                 " ".join(r.failed),
                 r.fps_kind or "",

@@ -100,6 +100,8 @@ def test_oracle_predictor_scores_zero(raw_root):
         assert overall["frames"] == 4, proto
         assert overall["abs_rel"] == pytest.approx(0.0, abs=1e-6), proto
         assert overall["delta1"] == 1.0
+        assert overall["coverage"] == 1.0 and overall["gt_frames"] == 4  # a dense prediction scores every GT pixel
+        assert report["sequences"]["sequence_0003"]["depth"][proto]["coverage"] == 1.0
     pose = report["overall"]["pose"]
     assert pose["ate"] < 1e-6 and pose["rpe_trans"] < 1e-6 and pose["snippet_ate"] < 1e-6
     with pytest.raises(ValueError, match="unknown depth protocol"):
@@ -129,6 +131,27 @@ def test_a_broken_sequence_is_recorded_and_the_others_still_scored(raw_root, tmp
     assert row.failed == ["sequence_0009"]
     table = markdown_report([row])
     assert "†" in table and "sequence_0009" in table
+
+
+def test_a_lost_camera_is_recorded_not_fatal(raw_root, tmp_path):
+    """A predictor returning a non-finite T_wc fails that sequence's pose (recorded, daggered), not the whole run."""
+    from endo3r.evaluation.report import collect_rows
+
+    class _LostCamera(_Oracle):
+        def __call__(self, images):
+            pred = super().__call__(images)
+            pred.T_wc[2, 0, 3] = np.nan
+            return pred
+
+    seqs = open_eval_dataset("synthetic", str(raw_root))
+    report = evaluate_sequences(seqs, _LostCamera(raw_root / "sequence_0003.npz"), "released", dataset="synthetic")
+    assert report["pose_failed"] == {"sequence_0003": "non-finite predicted T_wc at 1 frame(s): [2]"}
+    assert report["overall"]["pose"] is None and report["sequences"]["sequence_0003"]["pose"] is None
+    assert report["overall"]["depth"]["released"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)  # depth still scored
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text(json.dumps({**report, "config": {"dataset": "synthetic"}}))
+    (row,) = collect_rows([tmp_path / "run"])
+    assert row.failed == ["sequence_0003"]
 
 
 def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path):

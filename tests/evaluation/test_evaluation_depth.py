@@ -137,3 +137,38 @@ def test_metrics_helpers():
     assert depth_metrics(pred, gt)["abs_rel"] == pytest.approx(0.125)
     assert median_scale(pred * 4, gt) == pytest.approx(0.25)
     assert all(math.isnan(v) for v in depth_metrics(pred, np.zeros_like(gt)).values())
+
+
+def test_median_ratio_uses_every_valid_pixel_even_non_positive_predictions():
+    # reference protocols take median(gt[mask]) / median(pred[mask]) over the GT-defined mask; a prediction <= 0
+    # still counts (then the clamp sends it to the lower cap); dropping it would move the GT median (40 vs 20)
+    gt = np.array([[10.0, 20.0, 60.0]])
+    pred = np.array([[-5.0, 20.0, 30.0]])
+    res = evaluate_sequence([pred], [gt], "per_frame_median")
+    assert res.scales == [pytest.approx(1.0)]
+    lo = get_protocol("per_frame_median").min_depth
+    assert res.metrics["abs_rel"] == pytest.approx(((10.0 - lo) / 10.0 + 0.0 + 30.0 / 60.0) / 3)
+    released = evaluate_sequence([pred], [gt], get_protocol("released", overrides={"size_hw": None}))
+    assert released.scales == [pytest.approx(1.0)]
+
+
+def test_predictions_without_depth_are_counted_not_hidden():
+    gt = [np.full((4, 5), 50.0), np.full((4, 5), 80.0), np.zeros((4, 5))]
+    partial = gt[0] * 2.0
+    partial[0, :] = np.nan  # 5 of 20 pixels have no prediction (e.g. outside the estimated field of view)
+    preds = [partial, np.full((4, 5), np.nan), gt[0]]  # frame 1: no depth at all; frame 2: no GT
+    res = evaluate_sequence(preds, gt, "per_frame_median")
+    # frame 1 has GT but nothing to score: it must not vanish silently
+    assert res.gt_frames == 2 and res.frames == 1
+    assert res.gt_pixels == 40 and res.scored_pixels == 15
+    assert res.coverage == pytest.approx(15 / 40)
+    assert res.metrics["abs_rel"] < 1e-12  # what was predicted is exact after the median scale
+    overall = combine_sequences([res, evaluate_sequence([gt[0]], [gt[0]], "per_frame_median")])
+    assert overall["frames"] == 2 and overall["gt_frames"] == 3
+    assert overall["coverage"] == pytest.approx((15 + 20) / (40 + 20))
+
+
+def test_a_zero_lower_cap_is_refused():
+    # the lower cap is where a prediction <= 0 is clamped to be scored; at 0 it would drop out of the metrics instead
+    with pytest.raises(ValueError, match="min_depth"):
+        get_protocol("per_frame_median", overrides={"min_depth": 0.0})

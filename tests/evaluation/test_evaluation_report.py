@@ -208,3 +208,18 @@ def test_summary_numbers_are_finite(runs):
     s = load_summary(runs[0] / "summary.json")
     assert all(math.isfinite(s["overall"]["depth"]["released"][k]) for k, _, _ in DEPTH)
     assert all(math.isfinite(s["overall"]["pose"][k]) for k, _, _ in POSE)
+
+
+def test_depth_coverage_is_carried_into_the_tables(runs, tmp_path):
+    s = json.loads((runs[0] / "summary.json").read_text())
+    assert 0.0 < s["overall"]["depth"]["released"]["coverage"] <= 1.0
+    s["overall"]["depth"]["released"]["coverage"] = 0.375  # e.g. predictions NaN outside the estimated field of view
+    path = tmp_path / "partial" / "summary.json"
+    path.parent.mkdir()
+    path.write_text(json.dumps(s))
+    rows = collect_rows([path.parent], protocol="released")
+    assert rows[0].depth_coverage == 0.375
+    text = main([str(path.parent)])
+    assert "| 37.5% |" in text
+    record = next(csv.DictReader(io.StringIO(csv_report(rows))))
+    assert float(record["depth_coverage"]) == 0.375
