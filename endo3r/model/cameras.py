@@ -94,8 +94,17 @@ def _pose_gauss_newton(pts3d_world, K, conf, T_wc_init, stride: int, n_iters: in
     T_init = None if T_wc_init is None else torch.linalg.inv(T_wc_init.to(pts.device, torch.float64))
     with torch.no_grad():
         T_cw = fit_T_cw(pts, uv, weights, K.to(pts.device).double(), T_init=T_init, n_iters=n_iters, n_plain=2)
-    if not torch.isfinite(T_cw).all():
-        raise ValueError("gauss_newton pose: the fit diverged (non-finite pose)")
+    # Points with no weight or behind the camera never move the fit, so without enough of them it returns its start
+    # unchanged, which would pass for a pose. Fail as the RANSAC backends do (the caller keeps the last camera and
+    # flags the frame); one host sync covers this and the divergence check.
+    z = torch.einsum("bj,bnj->bn", T_cw[:, 2, :3], pts) + T_cw[:, 2, 3:]
+    usable = ((weights > 0) & (z > 0)).sum(-1)
+    bad = ~torch.isfinite(T_cw).flatten(1).all(-1) | (usable < 4)
+    if bad.any():
+        raise ValueError(
+            f"gauss_newton pose: no pose for batch items {torch.nonzero(bad)[:, 0].tolist()} (non-finite fit, or "
+            f"fewer than 4 weighted points in front of the camera: {usable.tolist()} of {pts.shape[1]} sampled)"
+        )
     return torch.linalg.inv(T_cw)
 
 

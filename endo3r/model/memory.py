@@ -309,8 +309,10 @@ class Spann3RMemory(MemoryPolicy):
 
     A frame is written only if the mean per-token cosine similarity of its keys with every working frame's keys is
     at most `sim_thresh`. The last `work_mem_frames` written frames are working memory; older tokens are long-term.
-    When the long-term part exceeds `long_mem_size`, the whole memory is cut to `long_mem_size` tokens: working
-    tokens are kept and the long-term tokens with the highest mean attention received since written are kept.
+    When the long-term part exceeds `long_mem_size`, the whole memory is cut to `long_mem_size` tokens (or to the
+    working tokens, if more): the tokens of the last `protect_frames` written frames are kept first (newest first;
+    Spann3R protects the last work_mem_frames + 5 writes, so tokens that just left the working memory are not
+    judged on the few reads they have had), then those with the highest mean attention received since written.
     Hence `num_tokens <= long_mem_size + work_mem_frames * N` at all times.
     """
 
@@ -326,6 +328,8 @@ class Spann3RMemory(MemoryPolicy):
         """Attention weights below this are zeroed at read and the rest renormalised."""
         sim_thresh: float = 0.95
         """A frame whose keys are more similar than this to a working frame is not written (>1 disables)."""
+        protect_frames: int | None = None
+        """Tokens of the last this-many written frames survive pruning first (None: work_mem_frames + 5, Spann3R)."""
 
     def reset(self) -> None:
         self.keys: torch.Tensor | None = None  # (B, M, C)
@@ -340,13 +344,13 @@ class Spann3RMemory(MemoryPolicy):
         if self.keys is None:
             return False
         n = key.shape[1]
-        kn = torch.nn.functional.normalize(key, dim=-1)
+        kn = torch.nn.functional.normalize(key.float(), dim=-1)  # fp32 for bf16 keys: see memory_endo3r
         # Only working frames are compared (they are whole); a loop over every stored frame would grow with time.
         for f in range(max(self.n_written - self.params.work_mem_frames, 0), self.n_written):
             sel = self.frame_of == f
             if int(sel.sum()) != n:
                 continue
-            sim = (kn * torch.nn.functional.normalize(self.keys[:, sel], dim=-1)).sum(-1).mean()
+            sim = (kn * torch.nn.functional.normalize(self.keys[:, sel].float(), dim=-1)).sum(-1).mean()
             if float(sim) > self.params.sim_thresh:
                 return True
         return False
@@ -358,7 +362,7 @@ class Spann3RMemory(MemoryPolicy):
             return
         b, n = key.shape[:2]
         self.keys, self.values = _cat(self.keys, key), _cat(self.values, value)
-        self.usage = _cat(self.usage, key.new_zeros(b, n))
+        self.usage = _cat(self.usage, torch.zeros(b, n, device=key.device))  # fp32: bf16 sums stall (on_read)
         new_frame = torch.full((n,), self.n_written, dtype=torch.long, device=key.device)
         self.frame_of = new_frame if self.frame_of is None else torch.cat([self.frame_of, new_frame])
         new_reads = torch.zeros(n, device=key.device)
@@ -371,17 +375,22 @@ class Spann3RMemory(MemoryPolicy):
         n_long = int((~working).sum())
         if n_long <= self.params.long_mem_size:
             return
-        keep_long = max(self.params.long_mem_size - int(working.sum()), 0)
-        # Mean attention per read; batch items share one token layout, so rank by the batch mean.
-        score = (self.usage / self.reads.clamp_min(1)[None]).mean(0)
-        score = torch.where(working, torch.full_like(score, float("inf")), score)
-        keep = score.topk(int(working.sum()) + keep_long).indices.sort().values
+        n_keep = max(self.params.long_mem_size, int(working.sum()))
+        protect = self.params.protect_frames
+        protect = self.params.work_mem_frames + 5 if protect is None else max(protect, self.params.work_mem_frames)
+        protected = self.frame_of >= self.n_written - protect
+        # Mean attention per read; batch items share one token layout, so rank by the batch mean. Protected tokens
+        # rank above any mean (<= N), newest frame first, so the working frames always survive whole.
+        # float64: in float32 1e9 + i is the same number for every frame i < 64, so "newest first" would be a tie
+        score = (self.usage / self.reads.clamp_min(1)[None]).mean(0).double()
+        score = torch.where(protected, 1e9 + self.frame_of.double(), score)
+        keep = score.topk(n_keep).indices.sort().values
         self.keys, self.values, self.usage = self.keys[:, keep], self.values[:, keep], self.usage[:, keep]
         self.reads, self.frame_of = self.reads[keep], self.frame_of[keep]
 
     def on_read(self, attn: torch.Tensor) -> None:
         if self.usage is not None and attn.shape[-1] == self.usage.shape[1]:
-            self.usage = self.usage + attn.detach().sum(dim=1)
+            self.usage = self.usage + attn.detach().float().sum(dim=1)
             self.reads = self.reads + 1
 
     def _tokens(self):

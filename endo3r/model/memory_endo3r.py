@@ -296,10 +296,11 @@ def _flows(flow_fn: FlowFn, img0: torch.Tensor, img1: torch.Tensor) -> torch.Ten
 
 def _mean_key_similarity(key: torch.Tensor, others) -> float:
     """Max over stored frames of the mean (over batch and tokens) cosine similarity of same-index keys."""
-    kn = F.normalize(key, dim=-1)
+    # fp32 even for bf16 keys (autocast): bf16 resolves 0.004 near the 0.92 threshold, enough to flip admissions
+    kn = F.normalize(key.float(), dim=-1)
     best = -1.0
     for other in others:
-        best = max(best, float((kn * F.normalize(other, dim=-1)).sum(-1).mean()))
+        best = max(best, float((kn * F.normalize(other.float(), dim=-1)).sum(-1).mean()))
     return best
 
 
@@ -564,8 +565,10 @@ class Endo3RMemory(MemoryPolicy):
             keys.append(self.keys)
             values.append(self.values)
             masks.append(self.alive)
-        mask = torch.cat(masks, 1)
-        return torch.cat(keys, 1), torch.cat(values, 1), None, (None if bool(mask.all()) else mask)
+        # Always the mask once the spatial buffer has tokens: testing whether it is all True would cost a host sync
+        # per read, and masking an all-True mask changes nothing.
+        mask = torch.cat(masks, 1) if len(masks) > len(self.temporal) else None
+        return torch.cat(keys, 1), torch.cat(values, 1), None, mask
 
     @property
     def num_tokens(self) -> int:
@@ -652,7 +655,8 @@ class Endo3RReleasedMemory(MemoryPolicy):
         cat = lambda a, b: b if a is None else torch.cat([a, b], -1 if b.ndim == 1 else 1)  # noqa: E731
         self.keys, self.values = cat(self.keys, key), cat(self.values, value)
         self.u = cat(self.u, u_tok)
-        self.usage = cat(self.usage, key.new_zeros(B, N))
+        # fp32 whatever the key dtype: a bf16 sum stops growing at a few hundred reads (its step exceeds one read's)
+        self.usage = cat(self.usage, torch.zeros(B, N, device=key.device))
         self.reads = cat(self.reads, torch.zeros(N, device=key.device))
         self.added_at = cat(self.added_at, torch.full((N,), self.n_added, dtype=torch.long, device=key.device))
         self.n_added += 1
@@ -678,10 +682,11 @@ class Endo3RReleasedMemory(MemoryPolicy):
         cap = self.params.long_term_size
         if self.keys.shape[1] <= cap:
             return
-        score = (self.usage / self.reads.clamp_min(1)[None]).mean(0)
+        score = (self.usage / self.reads.clamp_min(1)[None]).mean(0).double()
         protected = self.added_at >= self.n_added - self.params.protect_additions
-        # protected first, then by usage; the newest win among protected ones if they alone exceed the cap
-        score = torch.where(protected, 1e9 + self.added_at.to(score.dtype), score)
+        # protected first, then by usage; the newest win among protected ones if they alone exceed the cap (float64:
+        # in float32 1e9 + i is one number for every i < 64, a tie)
+        score = torch.where(protected, 1e9 + self.added_at.double(), score)
         keep = score.topk(cap).indices.sort().values
         self.keys, self.values, self.u, self.usage = (t[:, keep] for t in (self.keys, self.values, self.u, self.usage))
         self.reads, self.added_at = self.reads[keep], self.added_at[keep]
@@ -702,7 +707,7 @@ class Endo3RReleasedMemory(MemoryPolicy):
             return
         m = self.usage.shape[1]
         if attn.shape[-1] >= m:
-            self.usage = self.usage + attn.detach()[..., -m:].sum(dim=1).to(self.usage.dtype)
+            self.usage = self.usage + attn.detach()[..., -m:].float().sum(dim=1)
             self.reads = self.reads + 1
 
     @property

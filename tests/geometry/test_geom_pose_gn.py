@@ -3,6 +3,7 @@ RANSAC PnP for streams: exact on clean data from a nearby start, robust to a mov
 Reconstructor uses when asked."""
 
 import numpy as np
+import pytest
 import torch
 from _geom_scene import rigid, rot_angle
 
@@ -60,3 +61,20 @@ def test_reconstructor_runs_with_the_gauss_newton_backend():
     results = rec.run(frames)
     assert len(results) == 4
     assert all(np.isfinite(r.T_wc).all() and np.isfinite(r.depth).all() for r in results)
+
+
+def test_gauss_newton_without_usable_points_raises_instead_of_returning_its_start():
+    # Before: zero-weight points left the fit at its start, returned as if it were the pose (and pose_ok stayed True).
+    rng = np.random.default_rng(2)
+    pts = torch.as_tensor(world_pointmap(np.eye(4), rng))[None]
+    Kt = torch.as_tensor(K)[None]
+    with pytest.raises(ValueError, match="gauss_newton pose"):
+        pose_from_pointmap(torch.full_like(pts, float("nan")), Kt, backend="gauss_newton")
+    behind = pts.clone()
+    behind[..., 2] *= -1  # the whole surface behind the starting camera: no point can weigh in
+    with pytest.raises(ValueError, match="in front of the camera"):
+        pose_from_pointmap(behind, Kt, backend="gauss_newton")
+    pts[:, :, : W // 2] = float("nan")  # half the view missing (outside the field of view) still gives the pose
+    T = pose_from_pointmap(pts, Kt, backend="gauss_newton", n_iters=8)[0].numpy()
+    dt, dr = errors(T, np.eye(4))
+    assert dt < 1e-3 and dr < 1e-4

@@ -76,7 +76,7 @@ def test_spann3r_skips_redundant_frames_and_prunes_by_usage():
         pol.write(torch.randn(1, 6, 8), torch.randn(1, 6, 8), _frame(i))
         assert pol.num_tokens <= pol.capacity == 12 + 2 * 6
     # pruning keeps the working frame and the long-term tokens with the highest mean attention per read
-    pol = build_policy("spann3r", {"long_mem_size": 9, "work_mem_frames": 1, "sim_thresh": 2.0})
+    pol = build_policy("spann3r", {"long_mem_size": 9, "work_mem_frames": 1, "sim_thresh": 2.0, "protect_frames": 1})
     frames = [torch.randn(1, 6, 8) for _ in range(3)]
     pol.write(frames[0], frames[0], _frame(0))
     pol.on_read(torch.tensor([[[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]]]))
@@ -104,3 +104,27 @@ def test_spann3r_capacity_never_exceeded_over_tiny_stream(n_frames):
             assert pol.num_tokens <= 40 + 3 * 6
     assert pol.capacity == 40 + 3 * 6
     assert max(sizes[40:]) == max(sizes) and sizes[-1] >= 40  # it fills, then stays bounded
+
+
+def test_spann3r_protects_the_last_work_plus_5_writes_from_pruning():
+    # Spann3R keeps the tokens of the last work_mem_frames + 5 writes whatever their usage: a frame that just left
+    # the working memory has had too few reads to be judged. Frame 0 is the most attended; frames 1..7 never are.
+    work, n = 1, 4
+    pol = build_policy("spann3r", {"long_mem_size": 6 * n, "work_mem_frames": work, "sim_thresh": 2.0})
+    g = torch.Generator().manual_seed(5)
+    for i in range(8):
+        pol.write(torch.randn(1, n, 8, generator=g), torch.randn(1, n, 8, generator=g), _frame(i))
+        attn = torch.zeros(1, 1, pol.num_tokens)
+        attn[0, 0, :n] = 1.0 / n  # every read goes to frame 0's tokens
+        pol.on_read(attn)
+        assert pol.num_tokens <= pol.capacity
+    # after the 8th write 28 long-term tokens > 24: cut to 24 = the last 6 writes, frame 0 out despite its usage
+    assert sorted(set(pol.frame_of.tolist())) == [2, 3, 4, 5, 6, 7]
+    params = {"long_mem_size": 6 * n, "work_mem_frames": work, "sim_thresh": 2.0, "protect_frames": 1}
+    pol = build_policy("spann3r", params)
+    for i in range(8):
+        pol.write(torch.randn(1, n, 8, generator=g), torch.randn(1, n, 8, generator=g), _frame(i))
+        attn = torch.zeros(1, 1, pol.num_tokens)
+        attn[0, 0, :n] = 1.0 / n
+        pol.on_read(attn)
+    assert 0 in pol.frame_of.tolist()  # without the protection, usage keeps frame 0
