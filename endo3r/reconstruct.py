@@ -281,7 +281,9 @@ class Reconstructor:
         frame = self.state.extras.get("last_frame_state")
         if frame is not None and frame.index == index:
             # `frame` holds the tensors on the model's device; the cameras come back to it from the CPU
-            frame.T_wc, frame.K = T_wc.to(pts3d.device, pts3d.dtype), self.K.to(pts3d.device, pts3d.dtype)
+            # a kept (stale) camera is not handed on: the policy's check must not judge tokens by it
+            frame.T_wc = T_wc.to(pts3d.device, pts3d.dtype) if pose_ok else None
+            frame.K = self.K.to(pts3d.device, pts3d.dtype)
             self.policy.observe(frame)
         self.timings["cameras"], self.timings["memory_observe"] = t1 - t0, self._clock() - t1
         conf_out, depth_out = _mask_outside(fov, conf[0].float().cpu().numpy(), depth[0].float().cpu().numpy())
@@ -332,7 +334,7 @@ class Reconstructor:
         t1 = time.perf_counter()
         result = None
         if job is not None:
-            frame.T_wc, frame.K = T_wc.to(dtype), self.K.to(dtype)
+            frame.T_wc, frame.K = T_wc.to(dtype) if pose_ok else None, self.K.to(dtype)
             result = job(frame)
         return _Finished(index, pts3d, conf, T_wc, depth, pose_ok, result, t1 - t0, time.perf_counter() - t1, fov)
 
@@ -350,7 +352,8 @@ class Reconstructor:
         self.timings["cameras"], self.timings["memory_observe"] = done.cameras_s, done.observe_s
         if frame is not None:
             device, dtype = frame.pts3d_world.device, frame.pts3d_world.dtype
-            frame.T_wc, frame.K = done.T_wc.to(device, dtype), self.K.to(device, dtype)
+            frame.T_wc = done.T_wc.to(device, dtype) if done.pose_ok else None
+            frame.K = self.K.to(device, dtype)
             self.policy.apply_observe(frame, done.observe)
         conf_out, depth_out = _mask_outside(done.fov, done.conf[0].numpy(), done.depth[0].float().numpy())
         return FrameResult(

@@ -9,10 +9,11 @@ Call order, per processed reference frame i of a stream (`Endo3R.stream_step` an
 
 1. ``read(query, reader)`` (skipped for frame 0, whose encoder tokens go to the decoder as they are);
 2. ``write(key, value, frame)`` with ``frame.T_wc is None`` (the pose is not known yet);
-3. ``observe(frame)`` once the frame's cameras are known (``frame.T_wc`` and ``frame.K`` set). Inference only: the
-   training loop has no poses and never calls it. A policy may revise earlier entries here (e.g. drop tokens whose
-   flow correspondences disagree with the now-known poses). A pipelined loop (`Reconstructor(pipeline=True)`) calls
-   it in two halves instead: ``prepare_observe(frame)`` on the memory's thread, the returned job on a worker, then
+3. ``observe(frame)`` once the frame's cameras are known (``frame.T_wc`` and ``frame.K`` set; ``frame.T_wc`` stays
+   None when the camera could not be estimated for that frame, so no check judges it by a stale pose). Inference only:
+   the training loop has no poses and never calls it. A policy may revise earlier entries here (e.g. drop tokens whose
+   flow correspondences disagree with the now-known poses). A pipelined loop (`Reconstructor(pipeline=True)`) calls it
+   in two halves instead: ``prepare_observe(frame)`` on the memory's thread, the returned job on a worker, then
    ``apply_observe(frame, result)`` back on the memory's thread, so the memory is only ever mutated there.
 
 ``reset()`` empties the memory before a new stream. Every inference policy is bounded: ``num_tokens <= capacity``

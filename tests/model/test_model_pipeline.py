@@ -195,3 +195,34 @@ def test_options_switch_the_pipeline_on(tiny):
     rec = build_reconstructor(tiny, ReconstructorOptions(random_init=True, policy="spann3r", pipeline=True))
     assert rec.pipeline is True
     rec.close()
+
+
+@pytest.mark.parametrize("pipeline", [False, True])
+def test_a_lost_camera_is_not_used_by_the_uncertainty_check(tiny, clip, monkeypatch, pipeline):
+    """Frame 4's PnP fails: the loop keeps frame 3's camera for its outputs, but the check of the pairs 3->4 and
+    4->5 is skipped rather than judging tokens by that stale pose (which would flag static tissue as moving)."""
+    params = {**ENDO3R, "temporal_frames": 4}
+    dis = make_flow_backend("dis")
+
+    def run(fail_at):
+        calls = []
+        real = pose_from_pointmap
+        seen = []
+
+        def pnp(pts3d, K, **kw):
+            seen.append(None)
+            # frame k's cameras are the k-th call (frame 0's included): the failing frame raises like RANSAC does
+            if len(seen) - 1 == fail_at:
+                raise ValueError("too few inliers")
+            return real(pts3d, K, **kw)
+
+        monkeypatch.setattr("endo3r.reconstruct.pose_from_pointmap", pnp)
+        rec = Reconstructor(tiny, "endo3r", params, flow=lambda a, b: calls.append(1) or dis(a, b), pipeline=pipeline)
+        return _run(rec, clip), len(calls), rec.policy.stats
+
+    ref, ref_calls, ref_stats = run(fail_at=None)
+    got, got_calls, stats = run(fail_at=4)
+    assert [r.pose_ok for r in got] == [k != 4 for k in range(len(clip))]
+    np.testing.assert_array_equal(got[4].T_wc, got[3].T_wc)  # the output keeps the previous camera
+    assert got_calls == ref_calls - 2  # no flow (and no Sampson mask) for the two pairs that involve frame 4
+    assert stats["checked_tokens"] == ref_stats["checked_tokens"] - 2 * 20  # 20 tokens per tiny frame
