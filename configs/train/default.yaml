@@ -4,7 +4,7 @@ mix: synthetic                    # configs/mixes/<mix>.yaml (datasets, weights,
 model: full                       # configs/model/<model>.yaml
 exp: default                      # run name (and the optional overlay configs/train/<exp>.yaml)
 run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from run_dir/checkpoints/last.ckpt
-init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper starts from Spann3R)
+init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper does not say which)
 cache_root: ${oc.env:ENDO3R_CACHE,cache}   # same default as configs/prepare.yaml
 configs_dir: ""                   # "" = this repository's configs/ (used to recompute the pack cache keys)
 seed: 0

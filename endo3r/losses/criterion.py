@@ -49,6 +49,9 @@ class LossOptions:
     """L_dep: number of gradient-matching scales."""
     depth_camera: CameraFit = field(default_factory=CameraFit)
     """L_dep: how each frame's camera (t > 0) is fitted."""
+    conf_both_branches: bool = True
+    """L_conf: also supervise the target branch's prediction of frames 1..T-2 (pred['steps'][k].pts3d_next), as
+    Spann3R (and DUSt3R, both views) do; false = only the one prediction per frame in pred['pts3d_world']."""
 
 
 def _camera_fit(name: str, value) -> CameraFit:
@@ -62,6 +65,39 @@ def _camera_fit(name: str, value) -> CameraFit:
     if bad:
         raise ValueError(f"unknown key(s) {bad} in loss option {name!r}; valid keys: {valid}")
     return CameraFit(**value)
+
+
+def _full(x: torch.Tensor) -> torch.Tensor:
+    """`x` in fp32 when it is a half type (fp16 / bf16), else unchanged (fp64 tests stay fp64)."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
+def _target_branch(pred: dict, T: int) -> tuple[torch.Tensor | None, torch.Tensor | None, list[int] | None]:
+    """The target branch's predictions of frames 1..T-2 from pred['steps'] (the last frame's is already in
+    pred['pts3d_world']): (B, E, H, W, 3) points, (B, E, H, W) confidences (fp32) and their E frame indices, or
+    Nones when the prediction has no steps or no such frame (T = 2)."""
+    steps = [s for s in pred.get("steps") or [] if s.index + 1 < T - 1]
+    if not steps:
+        return None, None, None
+    pts = torch.stack([_full(s.pts3d_next) for s in steps], 1)
+    conf = torch.stack([_full(s.conf_next) for s in steps], 1)
+    return pts, conf, [s.index + 1 for s in steps]
+
+
+def _check_calibrated(K: torch.Tensor, sup: torch.Tensor, batch: dict) -> None:
+    """L_conf unprojects GT depth with batch['K']: a supervised clip without a calibration (the contract's all-zero
+    K) would turn into NaN pointmaps and a bare non-finite loss, so name the clips instead."""
+    if K.ndim != 3 or K.shape[-2:] != (3, 3):
+        raise ValueError(f"batch['K'] must have shape (B, 3, 3), got {tuple(K.shape)}")
+    ok = torch.isfinite(K).flatten(1).all(1) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)
+    bad = (sup & ~ok).nonzero().flatten().tolist()
+    if bad:
+        meta = batch.get("meta") or [{}] * K.shape[0]
+        clips = [(meta[b].get("dataset"), meta[b].get("sequence"), (meta[b].get("frames") or [None])[0]) for b in bad]
+        raise ValueError(
+            f"batch['sup']['conf'] is set for clips {clips} (dataset, sequence, first frame) whose batch['K'] is not "
+            "a calibration (k.npy missing or zero focal); L_conf needs K to unproject the GT depth"
+        )
 
 
 def _need(batch: dict, key: str) -> torch.Tensor:
@@ -83,15 +119,15 @@ class Criterion:
         weights = dict(weights or {})
         unknown = sorted(set(weights) - set(TERMS))
         if unknown:
-            raise ValueError(f"unknown loss weight(s) {unknown}; valid terms: {list(TERMS)}")
+            raise ValueError(f"unknown loss weight(s) {unknown} (config key loss.weights); valid terms: {list(TERMS)}")
         self.weights = {t: weights.get(t, DEFAULT_WEIGHTS[t]) for t in TERMS}
         for t, w in self.weights.items():
             if w is not None and (not isinstance(w, int | float) or w < 0):
-                raise ValueError(f"loss weight '{t}' must be a non-negative number or None, got {w!r}")
+                raise ValueError(f"loss weight loss.weights.{t} must be a non-negative number or null, got {w!r}")
         valid = [f.name for f in dataclasses.fields(LossOptions)]
         bad = sorted(set(options) - set(valid))
         if bad:
-            raise ValueError(f"unknown loss option(s) {bad}; valid options: {valid}")
+            raise ValueError(f"unknown loss option(s) {bad} (config key loss.options); valid options: {valid}")
         for name in ("flow_camera", "depth_camera"):
             options[name] = _camera_fit(name, options.get(name))
         self.options = LossOptions(**options)
@@ -113,7 +149,8 @@ class Criterion:
         """Total loss of a batch.
 
         Args:
-            pred: model output with "pts3d_world" (B, T, H, W, 3) and "conf" (B, T, H, W).
+            pred: model output with "pts3d_world" (B, T, H, W, 3) and "conf" (B, T, H, W), and optionally "steps"
+                (the `StepOutput`s, whose target-branch predictions L_conf also supervises, `conf_both_branches`).
             batch: the collated batch of the training contract (rgb, K, T_wc, depth, depth_valid, flow_fwd,
                 flow_valid, depth_pseudo, depth_pseudo_valid, sup{conf, flow, depth, metric}); only the fields of
                 the active terms are read.
@@ -127,6 +164,15 @@ class Criterion:
         pts, conf = pred["pts3d_world"], pred["conf"]
         if pts.ndim != 5:
             raise ValueError(f"pred['pts3d_world'] must have shape (B, T, H, W, 3), got {tuple(pts.shape)}")
+        # Lightning's bf16/16-mixed runs the training step under autocast, which would run the terms' einsums
+        # (Gauss-Newton camera fits, projections) in half precision: measured on an exact ray-cast clip at 320x256,
+        # L_Dflow of the exact pointmaps is 0.37 px under bf16 autocast against 6e-5 px in fp32. The losses are cheap
+        # next to the network, so they always run in full precision.
+        with torch.autocast(device_type=pts.device.type, enabled=False):
+            return self._total(_full(pts), _full(conf), _target_branch(pred, pts.shape[1]), batch)
+
+    def _total(self, pts: torch.Tensor, conf: torch.Tensor, extra: tuple, batch: dict) -> tuple[torch.Tensor, dict]:
+        """`__call__` on fp32 predictions with autocast off; `extra` from `_target_branch`."""
         B = pts.shape[0]
         sup = _need(batch, "sup")
         o = self.options
@@ -137,15 +183,30 @@ class Criterion:
         for term in self.active_terms():
             m = sample_mask(sup.get(term), B, pts.device, f"batch['sup']['{term}']")
             if term == "conf":
+                K_conf = _need(batch, "K").to(pts.device)
+                _check_calibrated(K_conf, m, batch)
                 gt, valid = gt_pointmaps(
                     _need(batch, "depth").to(pts.device),
                     _need(batch, "depth_valid").to(pts.device),
-                    _need(batch, "K").to(pts.device),
+                    K_conf,
                     _need(batch, "T_wc").to(pts.device),
                 )
                 metric = sup.get("metric")
                 metric = None if metric is None else sample_mask(metric, B, pts.device, "batch['sup']['metric']")
-                value, d = conf_loss(pts, conf, gt, valid, m, alpha=o.alpha, metric=metric, metric_scale=o.metric_scale)
+                extra_pts, extra_conf, frames = extra if o.conf_both_branches else (None, None, None)
+                value, d = conf_loss(
+                    pts,
+                    conf,
+                    gt,
+                    valid,
+                    m,
+                    alpha=o.alpha,
+                    metric=metric,
+                    metric_scale=o.metric_scale,
+                    extra_pts=extra_pts,
+                    extra_conf=extra_conf,
+                    extra_frames=frames,
+                )
             elif term == "flow":
                 value, d = flow_loss(
                     pts,

@@ -7,7 +7,8 @@ means over all valid pixels of the supervised samples of the batch (each pixel w
 
 `conf_loss` (L_conf): DUSt3R/Spann3R confidence-weighted regression conf * l - alpha * log(conf), with l the
 Euclidean distance between prediction and GT pointmap after each is divided by its mean distance to the origin
-over the valid pixels of the whole clip (Spann3R's 'avg_dis', `fix_first=False`).
+over the valid pixels of the whole clip (Spann3R's 'avg_dis', `fix_first=False`). Like Spann3R, both branches of
+every step are supervised when the criterion passes the target branch's predictions (`extra_pts`).
 
 `flow_loss` (L_Dflow), the paper's Eqs. for frames i -> j = i + 1:
     S(u)   = X_j(u + O(u)) - X_i(u)                      (pointmap-derived scene flow, bilinear sampling)
@@ -144,8 +145,16 @@ def conf_loss(
     metric: torch.Tensor | None = None,
     metric_scale: bool = False,
     eps: float = 1e-8,
+    extra_pts: torch.Tensor | None = None,
+    extra_conf: torch.Tensor | None = None,
+    extra_frames: list[int] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """L_conf: mean over valid pixels of conf * ||X/z_pred - X_gt/z_gt|| - alpha * log(conf).
+
+    Spann3R supervises both branches of every step: the reference prediction of each frame (`pts`) and the target
+    branch's provisional prediction of the next frame (`extra_*`, frames 1..T-2; the last frame's is in `pts`).
+    The extra predictions are divided by the same factor z_pred (computed over `pts` only, as Spann3R does), and
+    their pixels enter the same mean.
 
     Args:
         pts: (B, T, H, W, 3) predicted pointmaps, frame-0 coordinates.
@@ -158,6 +167,9 @@ def conf_loss(
         metric_scale: when true, a metric sample's prediction is divided by the *GT* factor instead of its own,
             so its scale is supervised (the loss stays unit-free); default false = scale-invariant (Spann3R).
         eps: floor of the normalisation factors.
+        extra_pts: optional (B, E, H, W, 3) further predictions (frame-0 coordinates) of the frames `extra_frames`.
+        extra_conf: (B, E, H, W) their confidences (required with `extra_pts`).
+        extra_frames: E clip frame indices the extra predictions are compared with.
 
     Returns:
         loss () and details {"conf", "conf/n", "conf/regr" (mean distance l)}.
@@ -166,8 +178,18 @@ def conf_loss(
     _check_shape("conf (pred)", conf, (B, T, H, W))
     _check_shape("gt pointmaps", gt_pts, (B, T, H, W, 3))
     _check_shape("depth_valid", valid, (B, T, H, W))
+    n_extra = 0 if extra_pts is None else extra_pts.shape[1]
+    if extra_pts is not None:
+        frames = list(extra_frames or [])
+        if extra_conf is None or len(frames) != n_extra or any(not 0 <= f < T for f in frames):
+            raise ValueError(
+                f"conf_loss: extra_pts {tuple(extra_pts.shape)} needs extra_conf and {n_extra} extra_frames in "
+                f"[0, {T}), got {frames}"
+            )
+        _check_shape("extra pts (pred)", extra_pts, (B, n_extra, H, W, 3))
+        _check_shape("extra conf (pred)", extra_conf, (B, n_extra, H, W))
     if not sup.any():
-        z = graph_zero(pts, conf)
+        z = graph_zero(pts, conf, *([] if extra_pts is None else [extra_pts, extra_conf]))
         return z, _details("conf", z, torch.zeros((), dtype=torch.long), regr=z)
     idx = sup.nonzero().squeeze(1)
     p, c, g, v = pts[idx], conf[idx], gt_pts[idx].to(pts.dtype), valid[idx].bool()
@@ -179,6 +201,15 @@ def conf_loss(
     z_pr = _avg_dist(p, v, eps)
     if metric_scale and metric is not None:
         z_pr = torch.where(metric[idx].bool(), z_gt, z_pr)
+    if n_extra:
+        # the target-branch predictions join as further frames, compared with their frames' GT under the same factors
+        frames = list(extra_frames)
+        pe, ce = extra_pts[idx], extra_conf[idx]
+        ve = valid[idx][:, frames].bool() & torch.isfinite(pe).all(-1) & torch.isfinite(ce) & (ce > 0)
+        p = torch.cat([p, torch.where(ve[..., None], pe, torch.zeros_like(pe))], 1)
+        c = torch.cat([c, torch.where(ve, ce, torch.ones_like(ce))], 1)
+        g = torch.cat([g, g[:, frames]], 1)
+        v = torch.cat([v, ve], 1)
     diff = p / z_pr[:, None, None, None, None] - g / z_gt[:, None, None, None, None]
     # sqrt of a shifted square: the plain norm has an undefined derivative where prediction == GT
     sq = (diff * diff).sum(-1)

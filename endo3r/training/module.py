@@ -118,8 +118,16 @@ class Endo3RLitModule(L.LightningModule):
         self.net = Endo3R(ModelConfig(**model_cfg))
         self.loss_cfg = LossConfig(**loss_cfg)
         self.optim_cfg = OptimConfig(**optim_cfg)
-        if len(self.optim_cfg.betas) != 2:
-            raise ValueError(f"config key optim.betas must have 2 values, got {self.optim_cfg.betas}")
+        o = self.optim_cfg
+        if len(o.betas) != 2:
+            raise ValueError(f"config key optim.betas must have 2 values, got {o.betas}")
+        # the schedule is a multiplier of lr (lr_factor divides by it): a zero lr would fail deep inside Lightning
+        if not (o.lr > 0 and 0 <= o.min_lr <= o.lr and o.warmup_steps >= 0 and o.weight_decay >= 0):
+            raise ValueError(
+                "config keys optim.lr > 0, 0 <= optim.min_lr <= optim.lr, optim.warmup_steps >= 0 and "
+                f"optim.weight_decay >= 0 are required (got lr={o.lr}, min_lr={o.min_lr}, "
+                f"warmup_steps={o.warmup_steps}, weight_decay={o.weight_decay})"
+            )
         if criterion is None:
             from endo3r.losses import Criterion
 

@@ -104,3 +104,28 @@ def test_invalid_pixels_ignored_even_if_nan(scene):
     assert torch.isfinite(pred.grad).all()
     loss, d = conf_loss(pred, torch.ones(gt.shape[:-1]), gt, torch.zeros_like(valid), torch.tensor([True]))
     assert loss.item() == 0.0 and d["conf/n"] == 0
+
+
+def test_target_branch_predictions_join_under_the_reference_factor():
+    """Spann3R supervises both branches: an extra (target-branch) prediction of frame 1 is compared with frame 1's GT,
+    divided by the factor of the main predictions (1 here), not by its own.
+
+    GT = pred = the unit axes (both factors 1, conf 1: zero cost); the extra prediction (10, 0, 0) with conf 2
+    costs 2 * ||(10, 0, 0) - (0, 1, 0)|| - alpha * log 2 = 2 sqrt(101) - alpha log 2, averaged over 4 pixels.
+    """
+    gt = torch.eye(3).reshape(1, 3, 1, 1, 3)
+    valid = torch.ones(1, 3, 1, 1, dtype=torch.bool)
+    conf = torch.ones(1, 3, 1, 1)
+    extra = torch.tensor([10.0, 0, 0]).reshape(1, 1, 1, 1, 3).requires_grad_(True)
+    extra_conf = torch.full((1, 1, 1, 1), 2.0)
+    alpha = 0.2
+    loss, d = conf_loss(
+        gt.clone(), conf, gt, valid, torch.tensor([True]), alpha=alpha,
+        extra_pts=extra, extra_conf=extra_conf, extra_frames=[1],
+    )  # fmt: skip
+    assert d["conf/n"] == 4
+    assert loss.item() == pytest.approx((2 * math.sqrt(101) - alpha * math.log(2)) / 4, rel=1e-6)
+    loss.backward()
+    assert extra.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="extra_frames"):
+        conf_loss(gt, conf, gt, valid, torch.tensor([True]), extra_pts=extra, extra_conf=extra_conf, extra_frames=[3])

@@ -1,5 +1,7 @@
 """Criterion: weights, per-sample supervision, all-masked batches, details, end to end on the tiny model."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -91,11 +93,12 @@ def test_zero_or_none_weight_skips_the_term(scene):
 
 
 def test_bad_configuration_and_batch_are_clear_errors(scene):
-    with pytest.raises(ValueError, match="unknown loss weight"):
+    # the messages name the training config keys the criterion is built from
+    with pytest.raises(ValueError, match=r"unknown loss weight\(s\) \['flw'\] \(config key loss.weights\)"):
         Criterion({"flw": 1.0})
-    with pytest.raises(ValueError, match="valid options"):
+    with pytest.raises(ValueError, match=r"\['alfa'\] \(config key loss.options\); valid options"):
         Criterion(alfa=0.2)
-    with pytest.raises(ValueError, match="non-negative"):
+    with pytest.raises(ValueError, match=r"loss.weights.conf must be a non-negative"):
         Criterion({"conf": -1.0})
     batch = _batch(scene, 1, {"conf": [True], "flow": [True], "depth": [True], "metric": [False]})
     del batch["flow_valid"]
@@ -163,3 +166,69 @@ def test_tiny_model_end_to_end_backward():
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
     assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_mixed_precision_autocast_does_not_reach_the_loss_terms(scene):
+    """Lightning's bf16-mixed runs the criterion under autocast; the camera fits must still run in full precision.
+
+    Before the fix the einsums of the Gauss-Newton fit and the projections ran in bf16 there, so the exact
+    pointmaps cost ~60x more L_Dflow (0.034 px instead of 6e-4 px on this 32x24 clip).
+    """
+    pred = {"pts3d_world": torch.cat([scene["pts"]] * 2).float(), "conf": torch.full((2, 3, H, W), 1.5)}
+    sup = {"conf": [True, True], "flow": [True, True], "depth": [True, True], "metric": [False, False]}
+    batch = _batch(scene, 2, sup)
+    crit = Criterion()
+    ref, d_ref = crit(pred, batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        amp, d_amp = crit(pred, batch)
+    assert amp.dtype == torch.float32
+    for k in ("flow", "depth", "conf"):
+        assert d_amp[k] == pytest.approx(d_ref[k], rel=1e-4, abs=1e-7), k
+    # a half-precision prediction (a head run under autocast) is promoted before the terms, not computed in bf16
+    half = {k: v.to(torch.bfloat16) for k, v in pred.items()}
+    loss, _ = crit(half, batch)
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+
+
+def test_conf_supervises_the_target_branch_of_every_step(scene):
+    """The criterion feeds pred['steps'][k].pts3d_next (frames 1..T-2) to L_conf, as Spann3R does; before, the
+    target branch was supervised on the clip's last frame only and its other predictions got no gradient."""
+    from endo3r.model.endo3r import StepOutput
+
+    gt = scene["pts"].float()
+    T = gt.shape[1]
+    conf = torch.ones(1, T, H, W)
+    nxt = (gt[:, 1] + 2.0).requires_grad_(True)  # the target branch's frame-1 guess, off by 2 mm per axis
+    steps = [
+        StepOutput(0, gt[:, 0], conf[:, 0], nxt, torch.ones(1, H, W)),
+        StepOutput(1, gt[:, 1], conf[:, 1], gt[:, 2], conf[:, 2]),
+    ]
+    pred = {"pts3d_world": gt.clone(), "conf": conf, "steps": steps}
+    sup = {"conf": [True], "flow": [False], "depth": [False], "metric": [False]}
+    batch = _batch(scene, 1, sup)
+    weights = {"flow": 0, "depth": 0}
+    loss, d = Criterion(weights)(pred, batch)
+    assert d["conf/n"] == (T + 1) * H * W
+    z_gt = gt.norm(dim=-1).mean()  # pred == GT: both factors equal
+    assert loss.item() == pytest.approx(2.0 * math.sqrt(3) / z_gt.item() / (T + 1), rel=1e-4)
+    loss.backward()
+    assert nxt.grad.abs().sum() > 0
+    off, d_off = Criterion(weights, conf_both_branches=False)(pred, batch)
+    assert d_off["conf/n"] == T * H * W and abs(off.item()) < 1e-6
+
+
+def test_conf_supervision_without_a_calibration_names_the_clip(scene):
+    """A conf-supervised clip whose K is the contract's all-zero 'none' used to give NaN GT points and a bare
+    non-finite loss; now a ValueError names the clip and the missing K."""
+    sup = {"conf": [False, True], "flow": [False, False], "depth": [False, False], "metric": [False, False]}
+    batch = _batch(scene, 2, sup)
+    batch["K"][1] = 0.0
+    batch["meta"] = [
+        {"dataset": "a", "sequence": "s0", "frames": [0, 1, 2]},
+        {"dataset": "b", "sequence": "s1", "frames": [5, 6, 7]},
+    ]
+    with pytest.raises(ValueError, match=r"\('b', 's1', 5\).*K"):
+        Criterion()(_pred(scene, 2), batch)
+    batch["sup"]["conf"] = torch.tensor([True, False])  # the uncalibrated clip unsupervised: fine
+    loss, _ = Criterion()(_pred(scene, 2), batch)
+    assert torch.isfinite(loss)

@@ -171,3 +171,33 @@ def test_collate_refuses_mixed_clip_lengths():
     b = sample_to_contract({"__key__": "b", "rgb.npy": np.zeros((4, 16, 16, 3), np.uint8), "meta.json": {}})
     with pytest.raises(ValueError, match="'rgb' has different shapes"):
         collate([a, b])
+
+
+def _tiny_shard(path, sequence: str, n: int) -> str:
+    """A tar shard of `n` minimal contract samples (2 frames of 4x4 rgb) of one sequence."""
+    import io
+    import json
+
+    import webdataset as wds
+
+    with wds.TarWriter(str(path)) as sink:
+        for i in range(n):
+            buf = io.BytesIO()
+            np.save(buf, np.zeros((2, 4, 4, 3), np.uint8))
+            meta = {"dataset": "d", "sequence": sequence, "frames": [i, i + 1], "supervision": {}}
+            sink.write({"__key__": f"{sequence}/{i:06d}", "rgb.npy": buf.getvalue(), "meta.json": json.dumps(meta)})
+    return str(path)
+
+
+def test_every_clip_is_equally_likely_whatever_its_shard_size(tmp_path):
+    """`pack` writes shards per sequence, so their sizes differ (a 1-clip tail shard next to a 9-clip one). A drawn
+    shard yields all its clips, so uniform shard draws already give every clip the same rate: the lone clip 1 in 10
+    (drawing shards by clip count would square the sizes: 1 in 82)."""
+    from endo3r.training.data import PackSource, SeededMix
+
+    urls = [_tiny_shard(tmp_path / "short.tar", "short", 1), _tiny_shard(tmp_path / "long.tar", "long", 9)]
+    source = PackSource("d", 1.0, urls, [], 10, 0)
+    stream = iter(SeededMix([source], [1.0], shuffle=0, seed=0))
+    n = 1000
+    share = sum(next(stream)["meta"]["sequence"] == "short" for _ in range(n)) / n
+    assert abs(share - 0.1) < 4 * math.sqrt(0.1 * 0.9 / n), share

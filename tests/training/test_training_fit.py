@@ -187,3 +187,13 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
 
     auto = load_model(ReconstructorOptions(ckpt=str(last)), "test")
     assert auto.cfg.enc_embed_dim == 64 and all(torch.equal(v, state["net." + k]) for k, v in auto.state_dict().items())
+
+
+@pytest.mark.parametrize("bad", [{"lr": 0.0}, {"min_lr": 1e-3, "lr": 1e-4}, {"warmup_steps": -5}])
+def test_bad_optim_config_is_an_error_naming_the_keys(bad):
+    """optim.lr = 0 used to pass construction and die in the schedule (lr_factor divides by lr) inside Lightning."""
+    from endo3r.model.config import load_model_config
+    from endo3r.training.module import Endo3RLitModule
+
+    with pytest.raises(ValueError, match=r"optim\.lr > 0, 0 <= optim\.min_lr <= optim\.lr, optim\.warmup_steps"):
+        Endo3RLitModule(load_model_config("tiny").to_dict(), {}, bad)
