@@ -29,6 +29,8 @@ optim:
   weight_decay: 0.05
 loss:
   weights: {flow: 0.0, depth: 0.0, conf: 1.0}
+  # the shipped weights were trained on the reference branch alone (before both-branch L_conf became the default)
+  options: {conf_both_branches: false}
 data:
   batch_size: 2
   num_workers: 0

@@ -34,6 +34,7 @@ optim:
   weight_decay: 0.05
 loss:
   weights: {flow: 0.0, depth: 0.0, conf: 1.0}
+  options: {conf_both_branches: false}  # as bench/results/memory_ablation_160.json was trained
 data:
   batch_size: 2
   num_workers: 0
