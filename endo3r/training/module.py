@@ -157,9 +157,18 @@ class Endo3RLitModule(L.LightningModule):
     def _loss(self, batch: dict) -> tuple[dict, torch.Tensor, dict[str, float]]:
         pred = self.net(batch["rgb"])
         loss, details = self.criterion(pred, batch)
-        if not torch.isfinite(loss):
+        finite = bool(torch.isfinite(loss))
+        everywhere = finite
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1:
+            # One rank raising alone would leave the others blocked in the gradient all-reduce until the collective
+            # times out (30 min); agreeing first makes every rank stop at the same step.
+            everywhere = trainer.strategy.reduce_boolean_decision(finite, all=True)
+        if not finite:
             where = [(m.get("dataset"), m.get("sequence"), m.get("frames", [None])[0]) for m in batch["meta"]]
             raise FloatingPointError(f"non-finite loss {loss.item()} (terms {details}) on clips {where}")
+        if not everywhere:
+            raise FloatingPointError(f"another rank had a non-finite loss at global step {trainer.global_step}")
         return pred, loss, details
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:

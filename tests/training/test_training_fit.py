@@ -197,3 +197,34 @@ def test_bad_optim_config_is_an_error_naming_the_keys(bad):
 
     with pytest.raises(ValueError, match=r"optim\.lr > 0, 0 <= optim\.min_lr <= optim\.lr, optim\.warmup_steps"):
         Endo3RLitModule(load_model_config("tiny").to_dict(), {}, bad)
+
+
+def test_a_non_finite_loss_on_any_rank_stops_every_rank_at_that_step():
+    """Under DDP the ranks agree on finiteness before raising: a rank whose own loss is finite stops too (instead
+    of waiting in the gradient all-reduce for a rank that raised alone until the collective times out)."""
+    from types import SimpleNamespace
+
+    from endo3r.model.config import load_model_config
+    from endo3r.training.module import Endo3RLitModule
+
+    values = iter([1.0, float("nan")])
+
+    def criterion(pred, batch):
+        return torch.tensor(next(values)), {}
+
+    module = Endo3RLitModule(load_model_config("tiny").to_dict(), {}, {}, criterion=criterion)
+    batch = {"rgb": torch.zeros(1, 2, 3, 32, 32), "meta": [{"dataset": "d", "sequence": "s", "frames": [7, 8]}]}
+    decisions = []
+
+    def reduce_boolean_decision(decision, all=True):
+        decisions.append((decision, all))
+        return False  # the other rank's loss was not finite
+
+    module._trainer = SimpleNamespace(
+        world_size=2, global_step=5, strategy=SimpleNamespace(reduce_boolean_decision=reduce_boolean_decision)
+    )
+    with pytest.raises(FloatingPointError, match="another rank had a non-finite loss at global step 5"):
+        module._loss(batch)  # this rank's loss is finite
+    with pytest.raises(FloatingPointError, match=r"non-finite loss nan .* clips \[\('d', 's', 7\)\]"):
+        module._loss(batch)  # this rank's own loss is not
+    assert decisions == [(True, True), (False, True)]
