@@ -249,6 +249,41 @@ def sorted_by_number(paths: list[Path]) -> list[Path]:
     return sorted(paths, key=key)
 
 
+def natural_key(name: str) -> tuple:
+    """Sort key comparing digit runs as numbers (`seq1/frame_2.png` before `seq1/frame_10.png`)."""
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", name) if part)
+
+
+def is_hidden(path: Path) -> bool:
+    """True for dot files such as `.DS_Store` and macOS `._name` resource forks, which copies of a dataset made on
+    macOS or exFAT drives carry beside every real file."""
+    return Path(path).name.startswith(".")
+
+
+def glob_visible(folder: Path, pattern: str, kind: str = "any") -> list[Path]:
+    """`folder.glob(pattern)` without hidden entries (pathlib's glob, unlike the shell's, matches dot files).
+
+    Args:
+        folder: where to look.
+        pattern: a pathlib glob pattern, relative to `folder`.
+        kind: "file", "dir" or "any": which entries to keep.
+
+    Returns:
+        Matching paths, unsorted; an entry is dropped when any component below `folder` is hidden.
+    """
+    if kind not in ("file", "dir", "any"):
+        raise ValueError(f"kind must be 'file', 'dir' or 'any', got {kind!r}")
+    folder = Path(folder)
+    out = []
+    for p in folder.glob(pattern):
+        if any(part.startswith(".") for part in p.relative_to(folder).parts):
+            continue
+        if (kind == "file" and not p.is_file()) or (kind == "dir" and not p.is_dir()):
+            continue
+        out.append(p)
+    return out
+
+
 class MemberStore:
     """Per-frame files that live either in a folder or in a `.tar.gz` archive of that folder (SCARED ships both).
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.data._common import parse_options, safe_id
-from endo3r.data.schema import DataError, Frame, Sequence
+from endo3r.data._common import glob_visible, parse_options, safe_id
+from endo3r.data.schema import DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
@@ -189,27 +189,31 @@ class MonoVideoDataset:
             raise ValueError(f"{self.name}.options.stride: expected >= 1, got {self.options.stride}")
 
     def sequences(self) -> list[MonoVideoSequence]:
-        """One sequence per video matching `video_glob`, sorted by file name."""
+        """One sequence per video matching `video_glob` (hidden files skipped), sorted by file name.
+
+        A video that cannot be opened becomes a sequence that raises its DataError when read, so one corrupt file
+        neither hides nor stops the others.
+        """
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing {self.name} dataset root folder")
-        videos = sorted(p for p in self.root.glob(self.options.video_glob) if p.is_file())
+        videos = sorted(glob_visible(self.root, self.options.video_glob, kind="file"))
         if not videos:
             raise DataError(f"{self.root}: no videos match {self.options.video_glob!r} ({self.name})")
-        out = []
-        for video in videos:
-            info = video_info(video)
-            if info.n_frames < 0:
-                raise DataError(f"{video}: the container does not state a frame count; expected an mp4 that does")
-            out.append(
-                MonoVideoSequence(
-                    dataset=self.name,
-                    id=safe_id(video.stem),
-                    root=video.parent,
-                    fps=info.fps,
-                    video=video,
-                    n_source_frames=info.n_frames,
-                    stride=self.options.stride,
-                    meta={"video": video.name, "source_fps": info.fps},
-                )
-            )
-        return out
+        return [
+            isolate(lambda v=video: self._sequence(v), self.name, safe_id(video.stem), video.parent) for video in videos
+        ]
+
+    def _sequence(self, video: Path) -> MonoVideoSequence:
+        info = video_info(video)
+        if info.n_frames < 0:
+            raise DataError(f"{video}: the container does not state a frame count; expected an mp4 that does")
+        return MonoVideoSequence(
+            dataset=self.name,
+            id=safe_id(video.stem),
+            root=video.parent,
+            fps=info.fps,
+            video=video,
+            n_source_frames=info.n_frames,
+            stride=self.options.stride,
+            meta={"video": video.name, "source_fps": info.fps},
+        )

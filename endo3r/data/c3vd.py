@@ -3,7 +3,7 @@
 Layout read (one sequence per folder holding a `pose.txt`)::
 
     <root>/<sequence>/
-        {i}_color.png          RGB frames, 0-based
+        {i}_color.png          RGB frames, 0-based (or {i:04d}_color.png)
         {i:04d}_depth.tiff     uint16 z-depth, depth_mm = value * 100 / 65535, 0 = unknown   (optional)
         pose.txt               one line per frame: 16 comma-separated floats of a 4x4 camera-to-world (mm),
                                column-major (np.reshape(4, 4).T)
@@ -22,10 +22,10 @@ section header is optional) with either
 The option `K` (fx, fy, cx, cy) overrides the file and declares the images pinhole (no omni model).
 
 Unconfirmed (third-party code, not the dataset page): camera-to-world mm column-major poses, the 0..100 mm
-uint16 depth encoding, the `{i}` vs `{i:04d}` colour-file naming (set `color_pattern`); whether the depth TIFF is
-z-depth (assumed: the usual renderer output) or range along the ray (set `depth_is_range`); whether cx, cy are
-1-based as in MATLAB (set `omni_centre_one_based`; default 0-based). The model's x = column reading of (cx, cy)
-follows from C3VD's values (cx ~ width / 2).
+uint16 depth encoding, the `{i}` vs `{i:04d}` colour-file naming (detected from frame 0, or set
+`color_pattern`); whether the depth TIFF is z-depth (assumed: the usual renderer output) or range along the ray
+(set `depth_is_range`); whether cx, cy are 1-based as in MATLAB (set `omni_centre_one_based`; default 0-based).
+The model's x = column reading of (cx, cy) follows from C3VD's values (cx ~ width / 2).
 """
 
 from __future__ import annotations
@@ -39,10 +39,22 @@ from pathlib import Path
 import numpy as np
 
 from endo3r.backends.omni import cam2world, pinhole_view
-from endo3r.data._common import check_rigid, parse_options, read_image_rgb, read_tiff, require_file, safe_id
+from endo3r.data._common import (
+    check_rigid,
+    glob_visible,
+    parse_options,
+    read_image_rgb,
+    read_tiff,
+    require_file,
+    safe_id,
+)
 from endo3r.data.schema import DataError, Frame, OmniCamera, Sequence, isolate
 
 log = logging.getLogger(__name__)
+
+
+_COLOR_PATTERNS = ("{i}_color.png", "{i:04d}_color.png")
+"""Colour-file namings seen in public C3VD loaders (notes/data.md §1.3), tried in this order."""
 
 
 @dataclass
@@ -51,8 +63,9 @@ class Options:
 
     sequence_glob: str = "*"
     """Glob of sequence folders under the root (folders without the pose file are ignored)."""
-    color_pattern: str = "{i}_color.png"
-    """Colour-image file name for frame index `i` (str.format)."""
+    color_pattern: str = ""
+    """Colour-image file name for frame index `i` (str.format); empty = whichever of `{i}_color.png` and
+    `{i:04d}_color.png` (both namings are read by public loaders) exists for frame 0."""
     depth_pattern: str = "{i:04d}_depth.tiff"
     """Depth TIFF file name for frame index `i`."""
     pose_file: str = "pose.txt"
@@ -166,6 +179,15 @@ class C3vdSequence(Sequence):
     """Millimetres per depth unit."""
     depth_is_range: bool = False
     """Depth TIFFs hold range along the ray; frames convert it to z-depth."""
+    calibration: Path | None = None
+    """The camera file read (it may sit in the dataset root, outside `root`), or None when `K` came from options."""
+
+    def files(self) -> list[Path]:
+        """The sequence folder's files plus the calibration file, which may live in the dataset root."""
+        files = super().files()
+        if self.calibration is not None and self.calibration not in files:
+            files = sorted([*files, self.calibration])
+        return files
 
     def _range_to_z(self, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) z of each pixel's unit ray (cached): z-depth = range * this."""
@@ -226,7 +248,7 @@ class C3vdDataset:
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing C3VD root folder")
         o = self.options
-        folders = sorted(p for p in self.root.glob(o.sequence_glob) if (p / o.pose_file).is_file())
+        folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.pose_file).is_file())
         if o.sequences:
             folders = [p for p in folders if p.name in o.sequences]
         if not folders:
@@ -237,8 +259,11 @@ class C3vdDataset:
         o = self.options
         T_wc = read_pose_file(seq / o.pose_file)
         n = len(T_wc)
-        color = [require_file(seq / o.color_pattern.format(i=i), f"colour image of frame {i}") for i in range(n)]
-        extra = seq / o.color_pattern.format(i=n)
+        pattern = o.color_pattern or next(
+            (c for c in _COLOR_PATTERNS if (seq / c.format(i=0)).is_file()), _COLOR_PATTERNS[0]
+        )
+        color = [require_file(seq / pattern.format(i=i), f"colour image of frame {i}") for i in range(n)]
+        extra = seq / pattern.format(i=n)
         if extra.is_file():
             raise DataError(f"{extra}: more colour images than the {n} poses in {seq / o.pose_file}")
         depth = None
@@ -246,6 +271,7 @@ class C3vdDataset:
             depth = [require_file(seq / o.depth_pattern.format(i=i), f"depth TIFF of frame {i}") for i in range(n)]
         meta: dict = {}
         omni = None
+        calib = None
         if o.K is not None:
             fx, fy, cx, cy = o.K
             K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
@@ -272,4 +298,5 @@ class C3vdDataset:
             K=K,
             depth_scale_mm=o.depth_scale_mm,
             depth_is_range=o.depth_is_range,
+            calibration=calib,
         )

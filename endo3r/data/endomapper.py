@@ -7,10 +7,10 @@ are settings)::
         <model_dir>/     COLMAP model (cameras/images/points3D .bin or .txt), read with `pycolmap.Reconstruction`
         <image_dir>/     the images the model names (`Image.name`, relative to this folder)
 
-Frames = the model's registered images sorted by name. `T_wc` = inverse of `cam_from_world()`, times
-`scale_to_mm` (a COLMAP model has an arbitrary scale: 1.0 keeps model units). `K` = the camera's
-`calibration_matrix()` shifted by -0.5 px, because COLMAP puts the centre of the top-left pixel at (0.5, 0.5)
-and OpenCV at (0, 0). Non-pinhole models (e.g. OPENCV_FISHEYE) keep their full parameters in `Sequence.meta`.
+Frames = the model's registered images sorted by name, digit runs compared as numbers. `T_wc` = inverse of
+`cam_from_world()`, times `scale_to_mm` (a COLMAP model has an arbitrary scale: 1.0 keeps model units). `K` = the
+camera's `calibration_matrix()` shifted by -0.5 px, because COLMAP puts the centre of the top-left pixel at
+(0.5, 0.5) and OpenCV at (0, 0). Non-pinhole models (e.g. OPENCV_FISHEYE) keep their full parameters in `Sequence.meta`.
 No depth. All images of a sequence must share one camera.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3r.data._common import invert_rigid, parse_options, read_image_rgb, safe_id
+from endo3r.data._common import glob_visible, invert_rigid, natural_key, parse_options, read_image_rgb, safe_id
 from endo3r.data.schema import DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
@@ -90,7 +90,7 @@ class EndomapperDataset:
         o = self.options
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing Endomapper root folder")
-        folders = sorted(p for p in self.root.glob(o.sequence_glob) if (p / o.model_dir).is_dir())
+        folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.model_dir).is_dir())
         if o.sequences:
             folders = [p for p in folders if p.name in o.sequences]
         if not folders:
@@ -106,7 +106,8 @@ class EndomapperDataset:
             rec = pycolmap.Reconstruction(str(model))
         except Exception as err:  # pycolmap raises plain RuntimeError/ValueError for unreadable models
             raise DataError(f"{model}: cannot read COLMAP model ({err})") from err
-        registered = sorted((img for img in rec.images.values() if img.has_pose), key=lambda img: img.name)
+        # Natural order: unpadded names (`frame_2.png`, `frame_10.png`) must not sort as text.
+        registered = sorted((img for img in rec.images.values() if img.has_pose), key=lambda img: natural_key(img.name))
         if not registered:
             raise DataError(f"{model}: COLMAP model has no registered images")
         cam_ids = {img.camera_id for img in registered}

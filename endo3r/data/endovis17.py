@@ -12,9 +12,10 @@ Calibration keys (the format seen in a third-party EndoVis18 loader; assumed the
 `Camera-1-F`, `Camera-1-C`, `Camera-1-K`, `Extrinsic-Omega` (Rodrigues vector, left -> right), `Extrinsic-T`
 (left -> right translation, taken as mm). Camera 0 = left.
 
-EndoVis17 frames come from 1920x1080 video with the 1280x1024 camera image at pixel (320, 28); if a release
-ships uncropped frames, set `crop: [320, 28, 1280, 1024]` (x, y, w, h): images are cropped and K's principal
-point is shifted when the calibration's size is the uncropped one. No depth, no poses.
+EndoVis17 frames come from 1920x1080 video with the 1280x1024 camera image at pixel (320, 28), so the default
+`crop` is `[320, 28, 1280, 1024]` (x, y, w, h): larger frames are cropped, frames already 1280x1024 are used as
+they are, and K's principal point is shifted when the calibration's size is the uncropped one. Set `crop: null`
+to use frames uncropped. No depth, no poses.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.data._common import parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
+from endo3r.data._common import glob_visible, parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
 log = logging.getLogger(__name__)
@@ -50,8 +51,9 @@ class Options:
     """Glob of frame files inside the frame folders."""
     calibration: str = "camera_calibration.txt"
     """Stereo calibration text file inside a sequence folder."""
-    crop: list[int] | None = None
-    """(x, y, w, h) crop applied to both views, or None."""
+    crop: list[int] | None = field(default_factory=lambda: [320, 28, 1280, 1024])
+    """(x, y, w, h) crop applied to both views, or None; frames already of size (w, h) are taken as cropped. Default:
+    the 1280x1024 camera image inside EndoVis17's 1920x1080 video frames (notes/data.md §1.6)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
 
@@ -115,7 +117,7 @@ class StereoFolderSequence(Sequence):
 
     def _view(self, path: Path, i: int) -> np.ndarray:
         image = read_image_rgb(path, i)
-        if self.crop is not None:
+        if self.crop is not None and image.shape[:2] != (self.crop[3], self.crop[2]):
             x, y, w, h = self.crop
             if image.shape[0] < y + h or image.shape[1] < x + w:
                 raise DataError(
@@ -152,7 +154,7 @@ class EndoVis17Dataset:
         o = self.options
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing {self.name} root folder")
-        folders = sorted_by_number([p for p in self.root.glob(o.sequence_glob) if p.is_dir()])
+        folders = sorted_by_number(glob_visible(self.root, o.sequence_glob, kind="dir"))
         if o.sequences:
             folders = [p for p in folders if p.name in o.sequences]
         if not folders:
@@ -164,13 +166,18 @@ class EndoVis17Dataset:
         left_dir = seq / o.left_dir
         if not left_dir.is_dir():
             raise DataError(f"{left_dir}: missing left frame folder")
-        left = sorted_by_number(list(left_dir.glob(o.image_glob)))
+        left = sorted_by_number(glob_visible(left_dir, o.image_glob, kind="file"))
         if not left:
             raise DataError(f"{left_dir}: no frames match {o.image_glob!r}")
         right = [require_file(seq / o.right_dir / p.name, f"right frame for {p.name}") for p in left]
         stereo, size = read_calibration(seq / o.calibration)
         crop = tuple(o.crop) if o.crop is not None else None
         if crop is not None and size != (crop[2], crop[3]):
+            if size[0] < crop[0] + crop[2] or size[1] < crop[1] + crop[3]:
+                raise DataError(
+                    f"{seq / o.calibration}: calibration is for {size[0]}x{size[1]} images, neither the crop size "
+                    f"{crop[2]}x{crop[3]} nor a frame containing the crop {list(crop)}; set source.options.crop"
+                )
             # The calibration belongs to the uncropped frame: move the principal points into the crop.
             shift = np.array([[0, 0, -crop[0]], [0, 0, -crop[1]], [0, 0, 0]], dtype=np.float64)
             stereo = StereoCalibration(

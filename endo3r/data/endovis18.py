@@ -22,10 +22,12 @@ from endo3r.data.endovis17 import Options as _EndoVis17Options
 
 @dataclass
 class Options(_EndoVis17Options):
-    """EndoVis18 layout settings (fields as EndoVis17's; only the sequence folder glob differs)."""
+    """EndoVis18 layout settings (fields as EndoVis17's; the sequence folder glob and the crop differ)."""
 
     sequence_glob: str = "seq_*"
     """Glob of sequence folders under the root."""
+    crop: list[int] | None = None
+    """(x, y, w, h) crop applied to both views, or None: EndoVis18 ships the 1280x1024 camera images."""
 
 
 class EndoVis18Dataset(EndoVis17Dataset):

@@ -27,7 +27,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.data._common import parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
+from endo3r.data._common import (
+    glob_visible,
+    is_hidden,
+    parse_options,
+    read_image_rgb,
+    require_file,
+    safe_id,
+    sorted_by_number,
+)
 from endo3r.data.schema import DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
@@ -46,7 +54,7 @@ class Options:
     depth_dir: str = "depth01"
     """Folder of uint16 mm depth PNGs of the left view; skipped when absent."""
     image_ext: str = ".jpg"
-    """Suffix of image files."""
+    """Suffix of image files (case-insensitive)."""
     depth_ext: str = ".png"
     """Suffix of depth files."""
     intrinsics: str = "intrinsics.txt"
@@ -128,7 +136,7 @@ class HamlynDataset:
         """Every sequence folder, sorted by name."""
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing Hamlyn root folder")
-        folders = sorted(p for p in self.root.glob(self.options.sequence_glob) if p.is_dir())
+        folders = sorted(glob_visible(self.root, self.options.sequence_glob, kind="dir"))
         if self.options.sequences:
             folders = [p for p in folders if p.name in self.options.sequences]
         if not folders:
@@ -140,7 +148,11 @@ class HamlynDataset:
         left_dir = seq / o.left_dir
         if not left_dir.is_dir():
             raise DataError(f"{left_dir}: missing left image folder")
-        left = sorted_by_number([p for p in left_dir.iterdir() if p.suffix.lower() == o.image_ext])
+        # Dot files (macOS `._0001.jpg` resource forks) share the suffix but are not images.
+        ext = o.image_ext.lower()
+        left = sorted_by_number(
+            [p for p in left_dir.iterdir() if p.is_file() and not is_hidden(p) and p.suffix.lower() == ext]
+        )
         if not left:
             raise DataError(f"{left_dir}: no *{o.image_ext} images")
         right = None

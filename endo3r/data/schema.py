@@ -137,8 +137,15 @@ class Sequence:
         yield from self._iter_frames()
 
     def files(self) -> list[Path]:
-        """Every raw file this sequence reads (for fingerprinting); default: all files under `root`."""
-        return sorted(p for p in Path(self.root).rglob("*") if p.is_file())
+        """Every raw file this sequence reads (for fingerprinting); default: all non-hidden files under `root`.
+
+        Dot files (`.DS_Store`, macOS `._*` resource forks) are left out: a file browser rewrites them, which must
+        not make cached stages stale.
+        """
+        root = Path(self.root)
+        return sorted(
+            p for p in root.rglob("*") if p.is_file() and not any(c.startswith(".") for c in p.relative_to(root).parts)
+        )
 
 
 @dataclass

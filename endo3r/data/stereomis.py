@@ -14,7 +14,8 @@ Output: raw (unrectified) stereo frames with `Sequence.stereo`, `T_wc` in mm, ti
 ground-truth line, no depth.
 
 Unconfirmed: native resolution; that the ground truth has exactly one line per video frame (checked, error if
-not); the timestamp JSON (not read); the calibration's translation unit (taken as mm). Masks are not read.
+not); the ground-truth timestamp unit (seconds as in TUM; set `timestamp_scale_s`); the timestamp JSON (not read);
+the calibration's translation unit (taken as mm). Masks are not read.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3r.data._common import parse_options, quat_to_rotation, require_file, safe_id
+from endo3r.data._common import glob_visible, parse_options, quat_to_rotation, require_file, safe_id
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
@@ -41,13 +42,16 @@ class Options:
     sequences_file: str = "sequences.txt"
     """Csv listing sequence folders (header line, first column); when absent every folder with a calibration."""
     video_glob: str = "*.mp4"
-    """Glob inside a sequence folder matching exactly one stereo video."""
+    """Glob inside a sequence folder matching exactly one stereo video (hidden files such as `._x.mp4` ignored)."""
     calibration: str = "StereoCalibration.ini"
     """Calibration file inside a sequence folder."""
     groundtruth: str = "groundtruth.txt"
     """TUM trajectory inside a sequence folder."""
     translation_scale_mm: float = 1000.0
     """Millimetres per ground-truth translation unit (metres)."""
+    timestamp_scale_s: float = 1.0
+    """Seconds per ground-truth timestamp unit: 1 for TUM's seconds; e.g. 1e-9 if a file holds integer nanoseconds
+    (the release's unit is unconfirmed; public readers accept both forms)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
 
@@ -116,7 +120,15 @@ def read_tum(path: Path, scale_mm: float) -> tuple[np.ndarray, np.ndarray]:
         poses.append(T)
     if not poses:
         raise DataError(f"{path}: no poses")
-    return np.asarray(ts), np.stack(poses)
+    ts = np.asarray(ts)
+    # Poses are matched to video frames by line order, so time must not run backwards.
+    back = np.flatnonzero(np.diff(ts) < 0)
+    if back.size:
+        raise DataError(
+            f"{path}: timestamp {ts[back[0] + 1]!r} of pose {back[0] + 1} is earlier than {ts[back[0]]!r} of pose "
+            f"{back[0]}; expected one line per video frame in time order"
+        )
+    return ts, np.stack(poses)
 
 
 @dataclass
@@ -172,7 +184,9 @@ class StereoMisDataset:
             lines = [ln for ln in listing.read_text().splitlines()[1:] if ln.strip()]
             folders = [self.root / ln.split(",")[0].strip() for ln in lines]
         else:
-            folders = sorted(p for p in self.root.iterdir() if (p / o.calibration).is_file())
+            folders = sorted(
+                p for p in self.root.iterdir() if not p.name.startswith(".") and (p / o.calibration).is_file()
+            )
         if o.sequences:
             folders = [p for p in folders if p.name in o.sequences]
         if not folders:
@@ -185,7 +199,7 @@ class StereoMisDataset:
         o = self.options
         if not seq.is_dir():
             raise DataError(f"{seq}: sequence folder listed in {self.root / o.sequences_file} is missing")
-        videos = sorted(seq.glob(o.video_glob))
+        videos = sorted(glob_visible(seq, o.video_glob, kind="file"))
         if len(videos) != 1:
             raise DataError(
                 f"{seq}: expected exactly one video matching {o.video_glob!r}, found {[v.name for v in videos]}"
@@ -208,5 +222,5 @@ class StereoMisDataset:
             meta={"video": videos[0].name},
             video=videos[0],
             T_wc=T_wc,
-            timestamps=ts - ts[0],
+            timestamps=(ts - ts[0]) * o.timestamp_scale_s,
         )

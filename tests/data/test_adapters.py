@@ -286,7 +286,8 @@ def write_endovis(clip, seq_dir: Path, crop_offset: tuple[int, int] = (0, 0)) ->
 @pytest.mark.parametrize("adapter,folder", [("endovis17", "instrument_dataset_2"), ("endovis18", "seq_5")])
 def test_endovis_round_trip(clip, tmp_path, adapter, folder):
     write_endovis(clip, tmp_path / folder)
-    (seq,) = open_dataset(adapter, tmp_path, {})
+    # The clip's frames are neither EndoVis17's 1920x1080 video frames nor its 1280x1024 crop: no crop.
+    (seq,) = open_dataset(adapter, tmp_path, {"crop": None} if adapter == "endovis17" else {})
     assert seq.id == folder and len(seq) == T
     assert_stereo_equal(seq.stereo, clip.stereo)
     for f in seq.frames():
