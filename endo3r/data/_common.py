@@ -133,7 +133,9 @@ def read_image_rgb(path: Path, frame: int | None = None) -> np.ndarray:
     where = f"{path}" if frame is None else f"{path} (frame {frame})"
     if not Path(path).is_file():
         raise DataError(f"{where}: missing image file")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    # The sensor's raster as stored: a dataset's calibration (K, stereo extrinsics) refers to it, so an EXIF
+    # orientation tag (which cv2.imread applies by default) must not rotate the pixels under it.
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None:
         raise DataError(f"{where}: cannot decode image (expected a PNG/JPEG colour image)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

@@ -235,3 +235,20 @@ def test_stereomis_timestamp_unit_and_order(clip, tmp_path):
     (seq,) = open_dataset("stereomis", tmp_path, {"timestamp_scale_s": 1e-9})
     with pytest.raises(DataError, match=r"groundtruth\.txt: timestamp .* of pose 2 is earlier"):
         next(seq.frames())
+
+
+def test_dataset_images_ignore_an_exif_orientation_tag(tmp_path):
+    """A JPEG tagged 'rotate 90' is read as stored: the dataset's K refers to the sensor raster, not the view."""
+    from endo3r.data._common import read_image_rgb
+
+    Image = pytest.importorskip("PIL.Image")  # pillow comes with the dev extras (matplotlib)
+
+    rgb = np.zeros((16, 32, 3), np.uint8)
+    rgb[:, :16] = (250, 10, 10)  # left half red, right half blue: a rotation would be visible
+    rgb[:, 16:] = (10, 10, 250)
+    exif = Image.Exif()
+    exif[0x0112] = 6  # Orientation: rotate 90 CW to display
+    Image.fromarray(rgb).save(tmp_path / "f.jpg", quality=95, exif=exif.tobytes())
+    out = read_image_rgb(tmp_path / "f.jpg")
+    assert out.shape == (16, 32, 3)
+    assert out[:, :12, 0].mean() > 200 and out[:, 20:, 2].mean() > 200  # JPEG blurs only the colour edge
