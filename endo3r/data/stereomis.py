@@ -2,7 +2,7 @@
 
 Layout read::
 
-    <root>/sequences.txt              optional csv, header line, first column = sequence folder
+    <root>/sequences.txt              optional csv, header line (optional), first column = sequence folder
     <root>/<seq>/                     (without sequences.txt: every folder holding the calibration file)
         *.mp4                         one stereo video, left stacked over right
         StereoCalibration.ini         [StereoLeft] / [StereoRight]: res_x res_y fc_x fc_y cc_x cc_y kc_0..kc_7;
@@ -181,7 +181,11 @@ class StereoMisDataset:
             raise DataError(f"{self.root}: missing StereoMIS root folder")
         listing = self.root / o.sequences_file
         if listing.is_file():
-            lines = [ln for ln in listing.read_text().splitlines()[1:] if ln.strip()]
+            lines = [ln for ln in listing.read_text().splitlines() if ln.strip()]
+            # The released file starts with a header line; a hand-written one may not, so the first line is data
+            # exactly when it names an existing sequence folder.
+            if lines and not (self.root / lines[0].split(",")[0].strip()).is_dir():
+                lines = lines[1:]
             folders = [self.root / ln.split(",")[0].strip() for ln in lines]
         else:
             folders = sorted(

@@ -13,6 +13,7 @@ import tifffile
 from _clips import H, T, W, psnr
 
 from endo3r.backends.omni import world2cam
+from endo3r.data import open_dataset
 from endo3r.data.layouts import C3VD_DEPTH_SCALE_MM, C3VD_OMNI, c3vd_omni_for, write_layout
 
 
@@ -175,3 +176,12 @@ def test_mono_layout(clip, tmp_path):
 def test_unknown_layout(clip, tmp_path):
     with pytest.raises(ValueError, match="unknown layout"):
         write_layout(clip, "kitti", tmp_path)
+
+
+def test_stereomis_listing_with_or_without_its_header_line(clip, tmp_path):
+    write_layout(clip, "stereomis", tmp_path, index=3)
+    write_layout(clip, "stereomis", tmp_path, index=4)
+    ids = lambda: [s.id for s in open_dataset("stereomis", tmp_path, {})]  # noqa: E731
+    assert ids() == ["P3", "P4"]  # the released header line is skipped
+    (tmp_path / "sequences.txt").write_text("P4\nP3\n")
+    assert ids() == ["P4", "P3"]  # a hand-written listing without one keeps its first entry, in its order
