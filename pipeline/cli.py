@@ -30,30 +30,46 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 
 def shard_from_env(env: Mapping[str, str]) -> tuple[int, int] | None:
-    """The shard of a SLURM array task (SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN of SLURM_ARRAY_TASK_COUNT).
+    """The shard of a SLURM array task: its position in the array, (ID - MIN) / STEP, of SLURM_ARRAY_TASK_COUNT.
 
-    Assumes a contiguous array (`--array=0-N` or `1-N`, no step). None outside an array.
+    A stepped array (`--array=1-7:2`) numbers its tasks 1, 3, 5, 7: the step must be divided out, or shards are
+    skipped and others run twice. An array whose IDs are not evenly stepped (`--array=0,1,5`) cannot be mapped onto
+    I/N and is refused (pass --shard I/N explicitly). None outside an array.
+
+    Raises:
+        ValueError: incomplete or inconsistent SLURM variables, naming them.
     """
     if "SLURM_ARRAY_TASK_ID" not in env:
         return None
+    names = ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_COUNT", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_MAX")
+    seen = {k: env[k] for k in (*names, "SLURM_ARRAY_TASK_STEP") if k in env}
     try:
         tid = int(env["SLURM_ARRAY_TASK_ID"])
         count = int(env["SLURM_ARRAY_TASK_COUNT"])
         first = int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
+        step = int(env.get("SLURM_ARRAY_TASK_STEP", "1"))
+        last = int(env["SLURM_ARRAY_TASK_MAX"]) if "SLURM_ARRAY_TASK_MAX" in env else first + step * (count - 1)
     except (KeyError, ValueError) as e:
-        raise ValueError(f"SLURM array variables are incomplete or not integers ({e!r})") from e
-    return parse_shard(f"{tid - first}/{count}")
+        raise ValueError(f"SLURM array variables are incomplete or not integers ({e!r}; got {seen})") from e
+    offset = tid - first
+    if step < 1 or count < 1 or offset < 0 or offset % step or last - first != step * (count - 1):
+        raise ValueError(
+            f"SLURM array variables {seen} do not describe an evenly stepped array (--array=A-B or A-B:S) containing "
+            "this task; pass --shard I/N explicitly"
+        )
+    return offset // step, count
 
 
 def resume_command(argv: list[str]) -> str:
     """The command that resumes: the original one without --force / --from, which would discard finished units
-    (the forced stages' old outputs are already gone, so a plain rerun recomputes them)."""
+    (the forced stages' old outputs are already gone, so a plain rerun recomputes them), and without --dry-run,
+    which would resume nothing."""
     kept, skip_next = [], False
     for a in argv:
         if skip_next:
             skip_next = False
             continue
-        if a == "--force" or a.startswith("--from="):
+        if a in ("--force", "--dry-run") or a.startswith("--from="):
             continue
         if a == "--from":
             skip_next = True

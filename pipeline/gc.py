@@ -16,7 +16,7 @@ from pathlib import Path
 from pipeline.config import compose
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
-from pipeline.store import remove_tree
+from pipeline.store import PARTIAL_SUFFIX, lock_path, remove_tree
 
 
 @dataclass
@@ -67,3 +67,4 @@ def delete(garbage: Garbage) -> None:
     """Delete the found folders (each vanishes from its name at once, see `remove_tree`)."""
     for folder in garbage.folders:
         remove_tree(folder)
+        lock_path(folder.parent, folder.name.removesuffix(PARTIAL_SUFFIX)).unlink(missing_ok=True)

@@ -8,13 +8,14 @@ or, for ``raw``, to a fingerprint of the raw files by (relative path, size, mtim
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import enum
 import hashlib
 import json
 import logging
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path, PurePath
 from typing import Any
 
@@ -203,47 +204,109 @@ class FileHashCache:
         return digest
 
     def save(self) -> None:
-        """Write the cache back if anything was hashed (atomically; a race between processes loses nothing)."""
+        """Write the cache back if anything was hashed: atomically, merged with entries other processes saved
+        meanwhile (two saves at the very same moment can still drop one's new entries: they are rehashed later)."""
         if self._dirty and not self.readonly:
-            write_json_atomic(self.path, self._entries)
+            # merge what other processes saved since we read the file, so concurrent shards keep each other's hashes
+            on_disk = {}
+            if self.path.is_file():
+                try:
+                    data = read_json(self.path)
+                    on_disk = data if isinstance(data, dict) else {}
+                except (ValueError, OSError):
+                    pass
+            write_json_atomic(self.path, {**on_disk, **self._entries})
             self._dirty = False
 
 
-def _find_param_name(params: Any, target: str, prefix: str = "") -> str | None:
-    """Dotted name of the params field whose value is the path `target` (searching nested dataclasses)."""
+HASHED_MARK = "<content in hashed_files>"
+"""What a path-holding param becomes in the key: its files' sha256 stand for it, so the path never enters."""
+
+
+def _path_params(params: Any, prefix: str = "") -> Iterator[tuple[str, str]]:
+    """(dotted name, value) of every str / Path field of `params`, nested dataclasses and list items included."""
     if not (dataclasses.is_dataclass(params) and not isinstance(params, type)):
-        return None
+        return
     for f in dataclasses.fields(params):
         value = getattr(params, f.name)
         name = f"{prefix}{f.name}"
-        if isinstance(value, str | PurePath) and str(value) == target:
-            return name
-        if isinstance(value, list | tuple):
+        if isinstance(value, str | PurePath):
+            yield name, str(value)
+        elif isinstance(value, list | tuple):
             for i, v in enumerate(value):
-                if isinstance(v, str | PurePath) and str(v) == target:
-                    return f"{name}.{i}"
-        found = _find_param_name(value, target, prefix=f"{name}.")
-        if found:
-            return found
-    return None
+                if isinstance(v, str | PurePath):
+                    yield f"{name}.{i}", str(v)
+        else:
+            yield from _path_params(value, prefix=f"{name}.")
+
+
+def _param_holding(params: Any, target: str) -> tuple[str, str] | None:
+    """(dotted param name, path of `target` inside it) for the param naming `target` itself (rest "") or, failing
+    that, the folder holding it (a model directory); None when no param names it."""
+    candidates = [(n, v) for n, v in _path_params(params) if v]
+    for name, value in candidates:
+        if value == target:
+            return name, ""
+    abs_target = os.path.abspath(target)
+    best: tuple[str, str] | None = None
+    for name, value in candidates:
+        folder = os.path.abspath(value).rstrip(os.sep)
+        # the deepest folder wins: a model directory inside a configured data root names the model's param
+        if folder and abs_target.startswith(folder + os.sep) and (best is None or len(folder) > len(best[1])):
+            best = (name, folder)
+    if best is None:
+        return None
+    return best[0], abs_target[len(best[1]) + 1 :].replace(os.sep, "/")
 
 
 def hash_param_files(stage: str, params: Any, files: Iterable[Path | str], cache: FileHashCache) -> dict[str, str]:
     """sha256 of each file a stage declares as keyed (learned weights), by the name of the param that holds it.
 
-    Keyed by the dotted name of the param holding the path (the path itself is already in the params).
+    Names are machine independent: the dotted param name (`raft.weights`), the param naming a folder plus the
+    file's path inside it (`depth_anything_v2.model/config.json`), or `file:<file name>` for a file no param names.
+    Together with `masked_params` this keeps absolute paths out of the key, so a weights folder at another place on
+    another machine gives the same key.
 
     Raises:
         FileNotFoundError: naming the missing file, the param and the stage.
+        ValueError: two declared files would get the same name.
     """
     out: dict[str, str] = {}
     for p in files:
         target = str(p)
-        name = _find_param_name(params, target) or f"file:{target}"
+        held = _param_holding(params, target)
+        if held is None:
+            name = f"file:{os.path.basename(target)}"
+        else:
+            name = held[0] if not held[1] else f"{held[0]}/{held[1]}"
         if not os.path.isfile(target):
+            param = held[0] if held else name
             raise FileNotFoundError(
-                f"stage {stage!r}: file {target} (param {name!r}) does not exist; it enters the cache key, so it "
-                f"must be present (set stages.{stage}.params.{name.split('.')[0]}=<path> or choose another backend)"
+                f"stage {stage!r}: file {target} (param {param!r}) does not exist; it enters the cache key, so it "
+                f"must be present (set stages.{stage}.params.{param.split('.')[0]}=<path> or choose another backend)"
             )
+        if name in out:
+            raise ValueError(f"stage {stage!r}: hashed_files lists two files named {name!r} (last: {target})")
         out[name] = cache.sha256(target)
+    return out
+
+
+def masked_params(params_json: dict[str, Any], hashed_files: dict[str, str]) -> dict[str, Any]:
+    """`params_json` with each param that names a hashed file or folder replaced by `HASHED_MARK`.
+
+    The content of those files is in the key through `hashed_files`; their path (absolute, and different on every
+    machine or with `ENDO3R_WEIGHTS`) is not a meaning of the output and must not split the cache.
+    """
+    out = copy.deepcopy(params_json)
+    for name in hashed_files:
+        if name.startswith("file:"):
+            continue
+        *parents, leaf = name.split("/", 1)[0].split(".")
+        node: Any = out
+        for part in parents:
+            node = node[int(part)] if isinstance(node, list) else node[part]
+        if isinstance(node, list):
+            node[int(leaf)] = HASHED_MARK
+        else:
+            node[leaf] = HASHED_MARK
     return out

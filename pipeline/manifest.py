@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.store import read_json, sha256_file
+from pipeline.store import fsync_dir, read_json, sha256_file
 
 MANIFEST_SCHEMA = 1
 
@@ -56,13 +56,17 @@ def collect_unit_files(unit_dir: Path, fsync: bool = True) -> tuple[FileEntry, .
 
     Args:
         unit_dir: the unit's output folder.
-        fsync: flush each file to disk before its record can vouch for it.
+        fsync: flush each file, and each folder's entries (the files' names), to disk before its record can vouch
+            for them; fsyncing a file alone does not make its name durable.
     """
     entries = []
     stack = [str(unit_dir)]
     base = str(unit_dir)
     while stack:
-        with os.scandir(stack.pop()) as it:
+        folder = stack.pop()
+        if fsync:
+            fsync_dir(Path(folder))
+        with os.scandir(folder) as it:
             for e in it:
                 if e.is_dir(follow_symlinks=False):
                     stack.append(e.path)

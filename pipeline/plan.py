@@ -9,7 +9,7 @@ from typing import Any
 
 from pipeline.code import code_hashes
 from pipeline.config import DatasetConfig, PrepareConfig
-from pipeline.keys import FileHashCache, cache_key, fingerprint_source, hash_param_files, to_jsonable
+from pipeline.keys import FileHashCache, cache_key, fingerprint_source, hash_param_files, masked_params, to_jsonable
 from pipeline.manifest import UnitRecord, check_unit_files, manifest_records
 from pipeline.stage import RAW, StageSpec
 from pipeline.store import MANIFEST_NAME, StageDirs, check_unit_id, read_json, stage_dirs
@@ -28,7 +28,7 @@ class StagePlan:
     params: Any
     """Resolved Params instance."""
     params_json: dict
-    """Params as plain JSON (what the key and manifest hold)."""
+    """Params as plain JSON, paths as configured here."""
     inputs: dict[str, str]
     """Input name -> upstream key or raw fingerprint."""
     hashed_files: dict[str, str]
@@ -39,6 +39,9 @@ class StagePlan:
     """Its cache folders."""
     code: dict[str, str] | None = None
     """Module -> sha256 of its source file under `strict_code`; None when code is not keyed."""
+    key_params: dict | None = None
+    """Params as they enter the key, key.json and the manifest: paths of hashed files masked (see
+    `keys.masked_params`); None means the same as `params_json`."""
 
     @property
     def upstream(self) -> list[str]:
@@ -57,7 +60,7 @@ class StagePlan:
             "version": self.spec.version,
             "dataset": self.dataset,
             "key": self.key,
-            "params": self.params_json,
+            "params": self.params_json if self.key_params is None else self.key_params,
             "inputs": self.inputs,
             "hashed_files": self.hashed_files,
         }
@@ -115,8 +118,9 @@ def plan_dataset(
         files = spec.hashed_files(params) if spec.hashed_files is not None else []
         hashed = hash_param_files(s, params, files, hashes)
         params_json = to_jsonable(params)
+        keyed = masked_params(params_json, hashed)
         code = code_hashes(spec, code_memo) if cfg.strict_code else None
-        key = cache_key(s, spec.version, ds.name, params_json, inputs, hashed, code)
+        key = cache_key(s, spec.version, ds.name, keyed, inputs, hashed, code)
         plans[s] = StagePlan(
             dataset=ds.name,
             spec=spec,
@@ -127,6 +131,7 @@ def plan_dataset(
             key=key,
             dirs=stage_dirs(cfg.cache_root, ds.name, s, key),
             code=code,
+            key_params=keyed,
         )
     return DatasetPlan(config=ds, source=source, units=units, stages=plans)
 

@@ -39,6 +39,7 @@ from pipeline.store import (
     TMP_PREFIX,
     UNITS_DIR,
     dump_json,
+    folder_lock,
     fsync_dir,
     remove_tree,
     write_json_atomic,
@@ -137,24 +138,44 @@ def _cleanup_tmp(folder: Path) -> None:
                     os.unlink(e.path)
 
 
-def _ensure_partial(plan: StagePlan) -> None:
-    plan.dirs.partial.mkdir(parents=True, exist_ok=True)
-    key_file = plan.dirs.partial / KEY_NAME
-    text = dump_json(plan.key_info())
-    if not key_file.is_file() or key_file.read_text(encoding="utf-8") != text:
-        write_json_atomic(key_file, plan.key_info())
+def _ensure_partial(plan: StagePlan) -> bool:
+    """Create the partial folder (with key.json) unless another shard promoted it to the final name meanwhile.
+
+    Under the stage's lock: a shard that only checked for the finished folder before another one promoted the
+    partial folder would otherwise recreate an empty partial folder beside the finished one.
+
+    Returns:
+        False when the finished folder exists (nothing to do).
+    """
+    with folder_lock(plan.dirs.lock):
+        if load_final(plan) is not None:
+            return False
+        plan.dirs.partial.mkdir(parents=True, exist_ok=True)
+        key_file = plan.dirs.partial / KEY_NAME
+        text = dump_json(plan.key_info())
+        if not key_file.is_file() or key_file.read_text(encoding="utf-8") != text:
+            write_json_atomic(key_file, plan.key_info())
+    return True
 
 
 def _demote_final(plan: StagePlan, bad: dict[str, str]) -> None:
-    """Turn a damaged finished folder back into a partial one without the damaged units' records."""
+    """Turn a damaged finished folder back into a partial one without the damaged units' records.
+
+    Under the stage's lock, and only if the finished folder is still there: a concurrent shard that saw the same
+    damage may have demoted it first, and its partial folder (every intact unit) must not be deleted.
+    """
     dirs = plan.dirs
-    remove_tree(dirs.partial)
-    os.replace(dirs.final, dirs.partial)
-    for name in (MANIFEST_NAME, RUN_INFO_NAME):
-        (dirs.partial / name).unlink(missing_ok=True)
-    for uid in bad:
-        record_path(dirs.partial, uid).unlink(missing_ok=True)
-    fsync_dir(dirs.root)
+    with folder_lock(dirs.lock):
+        if load_final(plan) is None:
+            log.info("%s: another process already reopened %s", plan.label, dirs.final)
+            return
+        remove_tree(dirs.partial)  # with a finished folder beside it, a partial one only holds leftovers
+        os.replace(dirs.final, dirs.partial)
+        for name in (MANIFEST_NAME, RUN_INFO_NAME):
+            (dirs.partial / name).unlink(missing_ok=True)
+        for uid in bad:
+            record_path(dirs.partial, uid).unlink(missing_ok=True)
+        fsync_dir(dirs.root)
 
 
 def _scan_partial(
@@ -223,40 +244,51 @@ def _importable_registry(cfg: PrepareConfig) -> str | None:
     return name if mod is not None and getattr(mod, "STAGES", None) is cfg.registry.STAGES else None
 
 
-def _finalise(plan: StagePlan, records: dict[str, UnitRecord], seconds: float, opts: RunOptions) -> bool:
-    """Write the manifest (last) and rename partial -> final. False if another shard got there first."""
+def _finalise(plan: StagePlan, units: list[str], seconds: float, opts: RunOptions) -> bool:
+    """Write the manifest (last) and rename partial -> final.
+
+    Shards that finish at the same moment all get here: the stage's lock lets one at a time in, and each re-reads
+    the state under it (so one shard never deletes another's temporaries, recreates a partial folder that was
+    just promoted, or promotes a folder a third shard has reopened meanwhile).
+
+    Returns:
+        True when the finished folder exists afterwards (promoted here or by another shard); False when some
+        unit no longer has a record (another shard found it damaged and is redoing it).
+    """
     dirs = plan.dirs
-    if not dirs.partial.is_dir():
-        return load_final(plan) is not None
-    _cleanup_tmp(dirs.partial)
-    remove_tree(dirs.partial / FAILED_DIR)  # every unit has a record now, so these reports are stale
-    manifest = build_manifest(
-        plan.spec.name,
-        plan.spec.version,
-        plan.key,
-        plan.dataset,
-        plan.params_json,
-        plan.inputs,
-        plan.hashed_files,
-        list(records.values()),
-    )
-    run_info = {
-        "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-        "host": socket.gethostname(),
-        "python": platform.python_version(),
-        "seconds_last_run": round(seconds, 3),
-        "shard": list(opts.shard) if opts.shard else None,
-        "command": opts.resume_cmd,
-    }
-    write_json_atomic(dirs.partial / RUN_INFO_NAME, run_info)
-    write_json_atomic(dirs.partial / MANIFEST_NAME, manifest)
-    try:
+    with folder_lock(dirs.lock):
+        if load_final(plan) is not None:
+            return True  # a concurrent shard finalised the same key
+        if not dirs.partial.is_dir():
+            return False
+        records = _scan_partial(plan, units, set(), False, True)
+        if len(records) != len(units):
+            return False
+        _cleanup_tmp(dirs.partial)
+        remove_tree(dirs.partial / FAILED_DIR)  # every unit has a record now, so these reports are stale
+        manifest = build_manifest(
+            plan.spec.name,
+            plan.spec.version,
+            plan.key,
+            plan.dataset,
+            plan.key_info()["params"],
+            plan.inputs,
+            plan.hashed_files,
+            list(records.values()),
+        )
+        run_info = {
+            "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "host": socket.gethostname(),
+            "python": platform.python_version(),
+            "seconds_last_run": round(seconds, 3),
+            "shard": list(opts.shard) if opts.shard else None,
+            "command": opts.resume_cmd,
+            "params_here": plan.params_json,  # with this host's paths, which the key leaves out
+        }
+        write_json_atomic(dirs.partial / RUN_INFO_NAME, run_info)
+        write_json_atomic(dirs.partial / MANIFEST_NAME, manifest)
         os.replace(dirs.partial, dirs.final)
-    except OSError:
-        if load_final(plan) is None:
-            raise
-        remove_tree(dirs.partial)  # a concurrent shard finalised the same key
-    fsync_dir(dirs.root)
+        fsync_dir(dirs.root)
     return True
 
 
@@ -317,7 +349,10 @@ def run_stage(
         log.info("%s would run %d unit(s) (%d/%d done) -> %s", plan.label, len(todo), len(records), n, dirs.final)
         return out
 
-    _ensure_partial(plan)
+    if not _ensure_partial(plan):
+        out.done, out.path = n, dirs.final
+        log.info("%s finished by another process (key %s)", plan.label, dirs.key16)
+        return out
     workers = opts.workers or cfg.workers
     log.info("%s: running %d unit(s), %d/%d already done (key %s)", plan.label, len(todo), len(records), n, dirs.key16)
     runtime = cfg.runtime[plan.spec.name]
@@ -357,10 +392,12 @@ def run_stage(
     # Other shards may have finished units meanwhile: count every record before deciding.
     records.update(_scan_partial(plan, [u for u in units if u not in records], set(), False, True))
     out.done = len(records)
-    if out.done == n:
-        _finalise(plan, records, seconds, opts)
+    if out.done == n and _finalise(plan, units, seconds, opts):
         out.state, out.path = DONE, dirs.final
         log.info("%s done: %d units -> %s", plan.label, n, dirs.final)
+    elif out.done == n:
+        out.state, out.done = PENDING, len(_scan_partial(plan, units, set(), False, True))
+        log.info("%s: %d/%d done; another process is redoing a unit", plan.label, out.done, n)
     elif failed:
         out.state = FAILED
         log.error("%s: %d unit(s) failed; %d/%d units done", plan.label, len(failed), out.done, n)

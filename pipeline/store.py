@@ -12,13 +12,17 @@ Layout of one (dataset, stage) under the cache root::
         units/<unit>.json                              record of a finished unit
         failed/<unit>.json                             error and traceback of a failed unit
         manifest.json                                  written last, then the folder is renamed
+    <cache_root>/.locks/<dataset>/<stage>/<key16>.lock flock held while a process moves either folder
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import hashlib
 import json
+import logging
 import os
 import secrets
 import shutil
@@ -26,6 +30,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 TMP_PREFIX = ".tmp-"
 PARTIAL_SUFFIX = ".partial"
@@ -35,6 +41,8 @@ FAILED_DIR = "failed"
 MANIFEST_NAME = "manifest.json"
 RUN_INFO_NAME = "run_info.json"
 KEY_NAME = "key.json"
+LOCK_SUFFIX = ".lock"
+LOCKS_DIR = ".locks"
 RESERVED_NAMES = frozenset({UNITS_DIR, FAILED_DIR, MANIFEST_NAME, RUN_INFO_NAME, KEY_NAME})
 _HASH_CHUNK = 1 << 20
 
@@ -125,6 +133,33 @@ def sha256_file(path: Path | str, fsync: bool = False) -> str:
     return h.hexdigest()
 
 
+@contextlib.contextmanager
+def folder_lock(lock_file: Path) -> Iterator[None]:
+    """Hold an exclusive `flock` on `lock_file` (created if missing) for the duration of the block.
+
+    Shards on several hosts share one cache folder; moving a stage's folders (partial -> final, final -> partial)
+    must happen in one process at a time, each re-checking the state once it holds the lock. The kernel drops the
+    lock when its holder dies, so a killed run never leaves a stale lock behind. A filesystem without lock support
+    (some NFS setups) gets a warning and runs unlocked, as before this lock existed.
+    """
+    lock_file.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    locked = False
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            locked = True
+        except OSError as e:
+            if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
+                raise
+            log.warning("%s: the filesystem refuses file locks (%s); shards are not serialised", lock_file, e)
+        yield
+    finally:
+        if locked:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
 def remove_tree(path: Path) -> None:
     """Delete a folder by first renaming it to a hidden trash name, so it vanishes from its final name at once."""
     if not path.exists():
@@ -175,6 +210,12 @@ class StageDirs:
         """Work in progress."""
         return self.root / f"{self.key16}{PARTIAL_SUFFIX}"
 
+    @property
+    def lock(self) -> Path:
+        """Lock file serialising moves of the final and partial folders: `<cache_root>/.locks/<dataset>/<stage>/
+        <key16>.lock`, outside the stage folder so it never moves with them nor shows beside the keys."""
+        return lock_path(self.root, self.key16)
+
     def other_keys(self) -> list[str]:
         """Names of finished or partial folders of other keys (the stage is `stale` if there are any)."""
         if not self.root.is_dir():
@@ -183,6 +224,11 @@ class StageDirs:
         return sorted(
             e.name for e in os.scandir(self.root) if e.is_dir() and not e.name.startswith(".") and e.name not in mine
         )
+
+
+def lock_path(stage_root: Path, key16: str) -> Path:
+    """The lock file of key folder `key16` of the stage folder `stage_root` (see `StageDirs.lock`)."""
+    return stage_root.parent.parent / LOCKS_DIR / stage_root.parent.name / stage_root.name / f"{key16}{LOCK_SUFFIX}"
 
 
 def stage_dirs(cache_root: Path, dataset: str, stage: str, key: str) -> StageDirs:

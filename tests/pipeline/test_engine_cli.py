@@ -117,6 +117,9 @@ def test_cli_failure_prints_what_failed_and_how_to_resume(tmp_path, capsys, capl
 def test_resume_command_drops_force_and_from():
     cmd = resume_command(["prepare", "mix=x", "--force", "--from", "flow", "--only=a,b", "--from=pack"])
     assert cmd.endswith("-m pipeline prepare mix=x --only=a,b")
+    # a dry run that fails (a dataset cannot be planned) must not hint a command that again writes nothing
+    cmd = resume_command(["prepare", "--dry-run", "datasets.a.source.root=/my data"])
+    assert cmd.endswith("-m pipeline prepare 'datasets.a.source.root=/my data'")
 
 
 def test_shard_from_slurm_variables():
@@ -143,3 +146,18 @@ def test_datasets_flag_restricts_prepare_and_status_to_some_datasets(tmp_path, c
     assert "beta" not in capsys.readouterr().out
     assert main(["prepare", "--config-dir", str(cfg), "--datasets", "gamma"]) == 2
     assert "['gamma'] not in mix 'toy'; its datasets: ['alpha', 'beta']" in capsys.readouterr().err
+
+
+def test_shard_from_a_stepped_slurm_array_covers_every_shard_once():
+    # sbatch --array=1-7:2 runs tasks 1, 3, 5, 7: they must be shards 0..3 of 4, not 0, 2 and two errors.
+    base = {"SLURM_ARRAY_TASK_COUNT": "4", "SLURM_ARRAY_TASK_MIN": "1", "SLURM_ARRAY_TASK_MAX": "7"}
+    step = {**base, "SLURM_ARRAY_TASK_STEP": "2"}
+    assert [shard_from_env({**step, "SLURM_ARRAY_TASK_ID": str(t)}) for t in (1, 3, 5, 7)] == [
+        (0, 4),
+        (1, 4),
+        (2, 4),
+        (3, 4),
+    ]
+    # IDs 1,3,5,7 reported with step 1 (a list, not a range): not mappable onto I/N, refused by name
+    with pytest.raises(ValueError, match="SLURM_ARRAY_TASK_MAX.*evenly stepped.*--shard I/N"):
+        shard_from_env({**base, "SLURM_ARRAY_TASK_ID": "3"})

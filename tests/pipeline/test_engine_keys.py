@@ -141,3 +141,55 @@ def test_file_hash_cache_does_not_rehash_unchanged_files(tmp_path, monkeypatch):
     assert again.sha256(w) == hashlib.sha256(b"abc").hexdigest() and calls == []
     w.write_bytes(b"abcd")
     assert again.sha256(w) == "x" and len(calls) == 1
+
+
+def test_weights_at_another_path_with_the_same_content_keep_the_key(toy, tmp_path):
+    # Two machines (or ENDO3R_WEIGHTS settings) keep the same weights in different folders: same content, same key.
+    cfg_dir, _ = toy
+    engine_toy.write_configs(cfg_dir, tmp_path / "raw", tmp_path / "cache", stages=("weighted",))
+    a, b = tmp_path / "host_a" / "w.bin", tmp_path / "elsewhere" / "b" / "w.bin"
+    for w in (a, b):
+        w.parent.mkdir(parents=True)
+        w.write_text("3")
+    ka = _keys(cfg_dir, [f"stages.weighted.params.weights={a}"])["weighted"]
+    assert _keys(cfg_dir, [f"stages.weighted.params.weights={b}"])["weighted"] == ka
+    b.write_text("5")
+    assert _keys(cfg_dir, [f"stages.weighted.params.weights={b}"])["weighted"] != ka
+
+
+def test_a_keyed_model_folder_is_named_relative_to_its_param(toy, tmp_path):
+    cfg_dir, _ = toy
+    engine_toy.write_configs(cfg_dir, tmp_path / "raw", tmp_path / "cache", stages=("weighted",))
+    stages = dict(engine_toy.STAGES)
+    stages["weighted"] = dataclasses.replace(
+        stages["weighted"], hashed_files=lambda p: sorted(Path(p.weights).rglob("*.json"))
+    )
+    reg = Registry(STAGES=stages, make_source=engine_toy.make_source)
+    keys, infos = [], []
+    for root in (tmp_path / "m1" / "model", tmp_path / "m2"):
+        (root / "sub").mkdir(parents=True)
+        (root / "config.json").write_text("{}")
+        (root / "sub" / "w.json").write_text("[1]")
+        cfg = compose(cfg_dir, [f"stages.weighted.params.weights={root}"], registry=reg)
+        plan = plan_dataset(cfg, cfg.datasets["alpha"], FileHashCache(tmp_path / "h.json", readonly=True))
+        keys.append(plan.stages["weighted"].key)
+        infos.append(plan.stages["weighted"].key_info())
+    assert keys[0] == keys[1]
+    assert sorted(infos[0]["hashed_files"]) == ["weights/config.json", "weights/sub/w.json"]
+    assert infos[0]["params"]["weights"] == infos[1]["params"]["weights"] and str(tmp_path) not in str(infos[0])
+    # key.json holds exactly what went into the key
+    info = infos[0]
+    assert cache_key("weighted", 1, "alpha", info["params"], info["inputs"], info["hashed_files"]) == keys[0]
+
+
+def test_file_hash_caches_of_two_processes_keep_each_others_entries(tmp_path):
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    a.write_bytes(b"a")
+    b.write_bytes(b"b")
+    path = tmp_path / "hashes.json"
+    first, second = FileHashCache(path), FileHashCache(path)  # both read the (absent) file first
+    first.sha256(a)
+    second.sha256(b)
+    first.save()
+    second.save()
+    assert sorted(json.loads(path.read_text())) == sorted([os.path.abspath(a), os.path.abspath(b)])

@@ -54,3 +54,27 @@ def test_remove_tree_and_unit_ids(tmp_path):
     for bad in ["", "a/b", ".hidden", "units", "failed", " x"]:
         with pytest.raises(ValueError, match="cannot be a folder name"):
             check_unit_id(bad, "test")
+
+
+def test_unit_files_and_their_folders_are_flushed_before_a_record_vouches_for_them(tmp_path, monkeypatch):
+    import os
+
+    import pipeline.manifest as manifest
+    import pipeline.store as store
+
+    unit = tmp_path / "u0"
+    (unit / "sub").mkdir(parents=True)
+    (unit / "a.txt").write_text("1")
+    (unit / "sub" / "b.txt").write_text("22")
+    flushed = []
+    real_fsync = os.fsync
+
+    def spy(fd):
+        flushed.append(os.readlink(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(store.os, "fsync", spy)
+    entries = manifest.collect_unit_files(unit)
+    assert [(e.path, e.bytes) for e in entries] == [("a.txt", 1), ("sub/b.txt", 2)]
+    # a file's name lives in its folder: both folders must be flushed, not only the two files
+    assert sorted(flushed) == sorted(str(p) for p in (unit, unit / "a.txt", unit / "sub", unit / "sub" / "b.txt"))
