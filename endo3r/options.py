@@ -61,6 +61,9 @@ class ReconstructorOptions:
     """Detect the scope's field of view (black surround) and keep pixels outside it out of K, T_wc, depth and PLY."""
     fov_params: dict = field(default_factory=dict)
     """Field-of-view detection (endo3r.backends.fov.FovParams: dark_dn, blur_px, margin_px, min_outside_fraction)."""
+    intrinsics: list[float] | None = None
+    """A calibrated camera [fx, fy, cx, cy] in pixels of the input frames (OpenCV convention), used instead of the
+    estimated K; null = Weiszfeld focal and a centred principal point from frame 0's pointmap."""
 
 
 AMP_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -131,6 +134,7 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
         pipeline=opts.pipeline,
         fov=opts.fov,
         fov_params=opts.fov_params,
+        intrinsics=opts.intrinsics,
     )
 
 

@@ -14,7 +14,7 @@ import dataclasses
 import logging
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
+from endo3r.backends.rectify import crop_intrinsics
 from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, fit_image, iter_frames, source_fps
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
@@ -79,6 +80,19 @@ class FrameResult:
     fov: np.ndarray | None = None
     """(H, W) bool field-of-view mask as it stood when this frame arrived (True = the scope sees the scene there);
     None when the Reconstructor runs with fov=False."""
+
+
+def _intrinsics_matrix(intrinsics) -> np.ndarray:
+    """(3, 3) float64 K from [fx, fy, cx, cy] or a 3x3 matrix; ValueError unless a valid pinhole camera."""
+    K = np.asarray(intrinsics, dtype=np.float64)
+    if K.shape == (4,):
+        fx, fy, cx, cy = K
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    if K.shape != (3, 3):
+        raise ValueError(f"intrinsics: expected [fx, fy, cx, cy] or a 3x3 matrix, got shape {K.shape}")
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
+        raise ValueError(f"intrinsics: expected positive focal lengths and a last row [0, 0, 1], got {K.tolist()}")
+    return K
 
 
 def _mask_outside(fov: np.ndarray | None, conf: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -153,6 +167,7 @@ class Reconstructor:
         pipeline: bool = False,
         fov: bool = True,
         fov_params: dict | None = None,
+        intrinsics: Sequence[float] | np.ndarray | None = None,
     ):
         """
         Args:
@@ -179,6 +194,10 @@ class Reconstructor:
                 estimate, the PnP / Gauss-Newton camera fit, the depth (NaN) and the confidence (0, so no point
                 cloud); each frame uses the mask as it stood when that frame arrived. False: every pixel counts.
             fov_params: `endo3r.backends.fov.FovParams` fields (dark_dn, blur_px, margin_px, ...).
+            intrinsics: a calibrated camera: [fx, fy, cx, cy] (or a 3x3 K) in pixels of the frames as fed to `step`
+                (pixel centres at integers, OpenCV's convention). It is carried through the centre crop and resize
+                to the working size and used instead of the Weiszfeld focal / centred principal point for every
+                frame's PnP and depth; every frame of a stream must then have the size of the first. None: estimated.
 
         Attributes:
             timings: seconds spent in the last `step` / `flush`: 'network' (encode, memory read, decode, heads,
@@ -205,6 +224,7 @@ class Reconstructor:
         self.timings: dict[str, float] = {}
         self.fov = bool(fov)
         self.fov_params = _fov_params(fov_params)
+        self.intrinsics = None if intrinsics is None else _intrinsics_matrix(intrinsics)
         self.pipeline = bool(pipeline)
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="endo3r-cameras") if self.pipeline else None
         self._pending: Future | None = None
@@ -232,6 +252,10 @@ class Reconstructor:
         self._pending, self._pending_frame, self._failed = None, None, None
         self.state = self.model.init_stream(self.policy)
         self.K: torch.Tensor | None = None
+        self._K_given: np.ndarray | None = (
+            None  # `intrinsics` at the working size, once the first frame's size is known
+        )
+        self._input_hw: tuple[int, int] | None = None
         self._last_T_wc = torch.eye(4, dtype=torch.float64)[None]
         self._images: dict[int, np.ndarray] = {}
         self._fov_est = FovEstimator(self.fov_params) if self.fov else None
@@ -259,7 +283,9 @@ class Reconstructor:
             # NaN is what the Weiszfeld focal, both RANSAC PnP backends and Gauss-Newton already skip
             inside = torch.from_numpy(fov).to(pts3d.device)[None, :, :, None]
             fit = torch.where(inside, pts3d, torch.full_like(pts3d, float("nan")))
-        if self.K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
+        if self.K is None and self._K_given is not None:
+            self.K = torch.from_numpy(self._K_given)[None].to(fit.device)
+        elif self.K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
             self.K = intrinsics_from_pointmap(fit.float())
         pose_ok = True
         try:
@@ -383,6 +409,8 @@ class Reconstructor:
         """
         if self.pipeline:
             self._check_usable()
+        if self.intrinsics is not None:
+            self._carry_intrinsics(image)
         image = fit_image(image, self.size_hw)
         self._images[self.state.next_index] = image
         self.timings = {}
@@ -409,6 +437,19 @@ class Reconstructor:
         if out is not None:
             self._submit(out.index, out.pts3d, out.conf)
         return result
+
+    def _carry_intrinsics(self, image: np.ndarray) -> None:
+        """Map `intrinsics` to the working size at a stream's first frame; refuse a later frame of another size."""
+        hw = tuple(image.shape[:2])
+        if self._input_hw is None:
+            self._input_hw = hw
+            src, dst = (hw[1], hw[0]), (self.size_hw[1], self.size_hw[0])
+            self._K_given = crop_intrinsics(self.intrinsics, src, dst)
+        elif hw != self._input_hw:
+            raise ValueError(
+                f"frame {self.state.next_index}: size {hw[1]}x{hw[0]} differs from the stream's first frame "
+                f"{self._input_hw[1]}x{self._input_hw[0]}, which the given intrinsics were mapped from"
+            )
 
     @torch.no_grad()
     def flush(self) -> FrameResult | None:

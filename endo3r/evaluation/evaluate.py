@@ -516,6 +516,11 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
     if cfg.protocol != "all":
         get_protocol(cfg.protocol)
+    if cfg.intrinsics is not None:
+        # one K for every sequence, at a resolution the evaluated frames (rectified, resized) do not have
+        raise ValueError(
+            "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
+        )
     model = load_model(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
     seqs, evaluated = open_eval_sequences(cfg, Path(cfg.configs_dir) if cfg.configs_dir else CONFIGS_DIR)
 

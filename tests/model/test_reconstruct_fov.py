@@ -9,13 +9,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from _gt_model import GroundTruthModel as _GroundTruthModel
 
 from endo3r.backends.fov import detect_fov
 from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.export.writer import save_results
 from endo3r.model import Endo3R, ModelConfig
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
-from endo3r.model.endo3r import StepOutput, StreamState
 from endo3r.model.memory import AppendAllMemory
 from endo3r.options import ReconstructorOptions, build_reconstructor
 from endo3r.reconstruct import Reconstructor, main
@@ -24,27 +24,8 @@ H, W = 64, 80
 CONF_INSIDE = 3.0
 
 
-class GroundTruthModel(torch.nn.Module):
-    """Stands in for `Endo3R` in a `Reconstructor`: the pointmap of stream index i is `pts_world[i]`, whatever the
-    image (reference and target branch alike); it writes nothing to the memory."""
-
-    def __init__(self, pts_world: np.ndarray):
-        super().__init__()
-        self.cfg = SimpleNamespace(img_size=(H, W))
-        self.pts = torch.from_numpy(pts_world)
-        self.conf = torch.full(pts_world.shape[:3], CONF_INSIDE)
-
-    def init_stream(self, policy):
-        policy.reset()
-        return StreamState(policy=policy)
-
-    def stream_step(self, state, img, image_uint8=None, valid=None):
-        i = state.next_index
-        state.next_index += 1
-        if i == 0:
-            return None
-        state.last_target = {"index": i, "pts3d": self.pts[i][None], "conf": self.conf[i][None]}
-        return StepOutput(i - 1, self.pts[i - 1][None], self.conf[i - 1][None], self.pts[i][None], self.conf[i][None])
+def GroundTruthModel(pts_world: np.ndarray) -> _GroundTruthModel:
+    return _GroundTruthModel(pts_world, conf=CONF_INSIDE)
 
 
 @pytest.fixture(scope="module")
