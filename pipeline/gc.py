@@ -10,13 +10,14 @@ command, and folders of datasets or stages no config mentions are never touched.
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.config import compose
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
-from pipeline.store import PARTIAL_SUFFIX, lock_path, remove_tree
+from pipeline.store import PARTIAL_SUFFIX, TRASH_PREFIX, lock_path, remove_tree
 
 
 @dataclass
@@ -24,7 +25,7 @@ class Garbage:
     """What `find_garbage` found."""
 
     folders: list[Path] = field(default_factory=list)
-    """Key folders (finished or partial) no mix reaches."""
+    """Key folders (finished or partial) no mix reaches, and `.trash-*` leftovers of interrupted deletions."""
     skipped: list[str] = field(default_factory=list)
     """Datasets left alone because their current keys could not be computed, with the reason."""
 
@@ -60,11 +61,27 @@ def find_garbage(config_dir: Path | str, overrides: list[str] | None = None) -> 
         out.folders += sorted(
             root / e.name for e in os.scandir(root) if e.is_dir() and not e.name.startswith(".") and e.name not in names
         )
+        out.folders += _trash(root)
     return out
+
+
+def _trash(root: Path) -> list[Path]:
+    """Leftovers of a `remove_tree` that was killed between its rename and its rmtree: in the stage folder and in
+    its key folders (where unit folders are removed), never anything else."""
+    found = []
+    for e in os.scandir(root):
+        if e.is_dir() and e.name.startswith(TRASH_PREFIX):
+            found.append(Path(e.path))
+        elif e.is_dir() and not e.name.startswith("."):
+            found += [Path(u.path) for u in os.scandir(e.path) if u.is_dir() and u.name.startswith(TRASH_PREFIX)]
+    return sorted(found)
 
 
 def delete(garbage: Garbage) -> None:
     """Delete the found folders (each vanishes from its name at once, see `remove_tree`)."""
     for folder in garbage.folders:
+        if folder.name.startswith(TRASH_PREFIX):
+            shutil.rmtree(folder, ignore_errors=True)  # already out of every final name
+            continue
         remove_tree(folder)
         lock_path(folder.parent, folder.name.removesuffix(PARTIAL_SUFFIX)).unlink(missing_ok=True)

@@ -41,3 +41,28 @@ def test_gc_keeps_a_dataset_whose_keys_cannot_be_computed(tmp_path):
     found = find_garbage(toy.cfg_dir)
     assert [s.split(" ")[0] for s in found.skipped] == ["beta"]
     assert all("beta" not in str(p) for p in found.folders) and len(found.folders) == 2
+
+
+def test_gc_collects_the_leftovers_of_a_deletion_killed_midway(tmp_path, monkeypatch):
+    """`remove_tree` renames to `.trash-*` first; a kill before its rmtree leaves that folder, which only gc sees."""
+    import shutil
+
+    from pipeline import store
+
+    toy = Toy(tmp_path)
+    toy.run()
+    root = toy.cache / "alpha" / "count"
+    (key,) = [p for p in root.iterdir() if not p.name.startswith(".")]
+    unit = next(p for p in key.iterdir() if p.is_dir() and p.name not in ("units", "failed"))
+    victim = root / "0000000000000000"
+    shutil.copytree(key, victim)
+    monkeypatch.setattr(store.shutil, "rmtree", lambda *a, **k: None)  # the kill, after the rename
+    store.remove_tree(victim)
+    store.remove_tree(unit)  # a unit folder of a live key, removed for a rerun
+    monkeypatch.undo()
+    trash = sorted(p for p in [*root.iterdir(), *key.iterdir()] if p.name.startswith(store.TRASH_PREFIX))
+    assert len(trash) == 2
+    found = find_garbage(toy.cfg_dir)
+    assert sorted(found.folders) == trash  # nothing live, and the hidden trash is no longer invisible
+    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert not any(p.exists() for p in trash) and key.is_dir()
