@@ -123,6 +123,14 @@ def _parser(command: str) -> argparse.ArgumentParser:
         p.add_argument("--verify", action="store_true", help="rehash recorded files instead of checking sizes only")
         p.add_argument("--workers", type=int, help="processes per stage (overrides workers=)")
         p.add_argument("--shard", help="I/N: run units whose index %% N == I (default: SLURM array variables)")
+        p.add_argument(
+            "--wait-shards",
+            type=float,
+            default=0.0,
+            metavar="SECONDS",
+            help="sharded: at each stage, wait up to this long for the other shards, then go on to the next stage "
+            "(default 0: stop; rerun to advance)",
+        )
     return p
 
 
@@ -170,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             verify=args.verify,
             shard=shard,
             workers=args.workers,
+            wait_shards=args.wait_shards,
             resume_cmd=resume_command(argv),
         )
         if shard is not None:

@@ -70,6 +70,11 @@ class RunOptions:
     """(index, count): run only units whose sorted position % count == index."""
     workers: int | None = None
     """Processes per stage (overrides the config's `workers`)."""
+    wait_shards: float = 0.0
+    """Sharded: seconds a shard waits, at each stage it finished its part of, for the other shards to finish theirs
+    (so it goes on to the next stage in the same pass); 0 = do not wait (rerun the command to advance)."""
+    poll_s: float = 10.0
+    """How often a waiting shard looks for the stage's finished folder."""
     resume_cmd: str | None = None
     """The command line that resumes this run (printed on failure)."""
 
@@ -407,6 +412,23 @@ def run_stage(
     return out
 
 
+def _wait_for_shards(plan: StagePlan, out: StageOutcome, opts: RunOptions) -> StageOutcome:
+    """Poll until the shard that finishes last has promoted the stage (then it counts as cached here) or until
+    `opts.wait_shards` seconds have passed (then it stays pending). Shards of an array that do not all run at once
+    (a throttled `--array=0-63%8`) would wait for shards that cannot start: the deadline ends that."""
+    deadline = time.monotonic() + opts.wait_shards
+    log.info("%s: waiting up to %.0f s for the other shards", plan.label, opts.wait_shards)
+    while True:
+        if load_final(plan) is not None:
+            log.info("%s: the other shards finished -> %s", plan.label, plan.dirs.final)
+            return dataclasses.replace(out, state=CACHED, done=out.total, path=plan.dirs.final)
+        left = deadline - time.monotonic()
+        if left <= 0:
+            log.warning("%s: still waiting for other shards after %.0f s", plan.label, opts.wait_shards)
+            return out
+        time.sleep(min(opts.poll_s, left))
+
+
 def _force_clear(plan: StagePlan, mine: list[str] | None) -> None:
     """Drop a stage's cached and partial outputs so it is recomputed (and a plain rerun resumes it).
 
@@ -488,6 +510,8 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 will_finish.add(s)
                 continue
             o = run_stage(cfg, dplan, plan, opts, finals)
+            if o.state == PENDING and opts.shard is not None and opts.wait_shards > 0:
+                o = _wait_for_shards(plan, o, opts)
             outcomes.append(o)
             states[s] = o.state
             if o.state in (CACHED, DONE):
@@ -515,4 +539,9 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
     lines.append(f"outputs: {result.cache_root}")
     if not result.ok and resume_cmd:
         lines.append(f"to resume (finished units are kept): {resume_cmd}")
+    elif any(o.state == PENDING for o in result.outcomes) and resume_cmd:
+        lines.append(
+            "some stages wait for other shards: once those have finished, rerun each shard (every pass runs the stages "
+            f"whose inputs are complete; --wait-shards SECONDS waits in the same pass instead): {resume_cmd}"
+        )
     return lines

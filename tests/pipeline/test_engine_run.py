@@ -235,3 +235,32 @@ def test_workers_process_pool_gives_the_same_outputs(tmp_path):
     # keys differ (the raw copies have other mtimes) but every unit record and output is the same
     for rel in ["units/u0.json", "units/u3.json", "u2/value.txt"]:
         assert (fa / rel).read_bytes() == (fb / rel).read_bytes()
+
+
+def test_waiting_shards_finish_every_stage_in_one_pass(tmp_path, caplog):
+    """--wait-shards: two shards running at once each wait at `count` for the other, then both go on to `double`;
+    without it the first shard to finish stops there and the summary says to rerun."""
+    import threading
+
+    toy = Toy(tmp_path, n_units=4)
+    results = {}
+
+    def shard(i):
+        results[i] = toy.run(shard=(i, 2), wait_shards=30.0, poll_s=0.05)
+
+    threads = [threading.Thread(target=shard, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert toy.states() == {"count": "cached", "double": "cached"}
+    assert toy.called("count") == toy.called("double") == ["u0", "u1", "u2", "u3"]  # each unit exactly once
+    for r in results.values():
+        assert {o.stage: o.state for o in r.outcomes}["double"] in ("done", "cached")
+
+    # a shard alone cannot be waited for: it gives up at the deadline, pending, and the summary says what to do
+    other = Toy(tmp_path / "alone", n_units=4)
+    r = other.run(shard=(0, 2), wait_shards=0.2, poll_s=0.05)
+    assert [o.state for o in r.outcomes] == ["pending", "pending"] and r.ok
+    assert "still waiting for other shards after 0 s" in caplog.text
+    assert "some stages wait for other shards" in summary(r, "python -m pipeline prepare --shard 0/2")[-1]
