@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-all lint format prepare-data status gc train eval report reconstruct export view demo demo-weights bench clean-cache
+.PHONY: help install test test-all lint format check-data prepare-data status gc train eval report reconstruct export view demo demo-weights bench clean-cache
 
 help: ## list every target with one line each
 	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
@@ -32,6 +32,9 @@ lint: $(STAMP) ## ruff check
 
 format: $(STAMP) ## ruff format + import sort
 	$(PY) -m ruff format . && $(PY) -m ruff check --fix --select I .
+
+check-data: $(STAMP) ## read-only check of the mix's raw datasets before a long prepare (exit 1 on problems): MIX=hybrid ARGS='frames=all'
+	$(PY) -m endo3r.data.check mix=$(MIX) $(ARGS)
 
 prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resumable): MIX=synthetic ARGS='--only optical_flow'
 	$(PY) -m pipeline prepare mix=$(MIX) $(ARGS)

@@ -3,6 +3,7 @@
 Each command is the module a `python -m ...` / `make` target runs, with the same arguments:
 
     endo3r demo [frames=24 seed=100 ...]                 python -m endo3r.demo
+    endo3r check mix=hybrid [frames=all]                 python -m endo3r.data.check
     endo3r prepare mix=hybrid [--datasets a,b ...]       python -m pipeline prepare
     endo3r status mix=hybrid | endo3r gc [--yes]         python -m pipeline status | gc
     endo3r train mix=hybrid exp=base [key=value ...]     python -m endo3r.training.train
@@ -33,6 +34,7 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "reconstruct": ("endo3r.reconstruct", (), "online reconstruction of a video, folder or live source"),
     "export": ("endo3r.export.scene", (), "a reconstruction folder to COLMAP / nerfstudio"),
     "view": ("endo3r.export.view", (), "browse a reconstruction folder in 3D in the browser (viser)"),
+    "check": ("endo3r.data.check", (), "read-only check of a mix's raw datasets before prepare (exit 1 on problems)"),
     "synthetic": ("endo3r.data.synthetic", (), "render a synthetic sequence in a real dataset's layout"),
     "checkpoint": ("endo3r.export.checkpoint", (), "a training last.ckpt to the released {'model': ...} file"),
 }

@@ -1,0 +1,435 @@
+"""`python -m endo3r.data.check`: a quick, read-only look at raw datasets before a long `make prepare-data`.
+
+    python -m endo3r.data.check mix=hybrid                  # every dataset of configs/mixes/hybrid.yaml
+    python -m endo3r.data.check dataset=scared root=/data/scared frames=all
+    python -m endo3r.data.check datasets=[scared,hamlyn] frames=10
+    python -m endo3r.data.check mix=hybrid dataset=c3vd       # one dataset of a mix (the next command says --datasets)
+
+Each dataset is opened exactly as the evaluation opens it (`endo3r.evaluation.evaluate.open_eval_dataset`: the
+dataset yaml's adapter, `source.root` with `${oc.env:ENDO3R_RAW,...}`, `source.options`), and every sequence is
+streamed through its adapter; the selected frames (`frames=ends`: the first and last, `all`, or every N-th) get
+the full checks of `check_sequence`. One table is printed (dataset | sequence | frames | size | has | status), then
+"N of M sequences ok" and the `make prepare-data` command to run next. Exit status 0 when everything is ok, else 1.
+Nothing is written anywhere.
+"""
+
+from __future__ import annotations
+
+import logging
+import shlex
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+from tqdm import tqdm
+
+from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
+
+logger = logging.getLogger(__name__)
+
+CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"
+ROT_TOL = 1e-4
+"""Tolerance of the rotation checks on T_wc (orthonormality and det = 1)."""
+FIELDS = ("K", "depth_gt", "T_wc", "timestamps")
+"""Per-frame fields reported in the `has` column, in order."""
+
+
+@dataclass
+class CheckOptions:
+    """Command-line options of `python -m endo3r.data.check` (key=value)."""
+
+    mix: str | None = None
+    """Check the datasets of configs/mixes/<mix>.yaml; null = prepare.yaml's mix unless dataset(s) are given."""
+    dataset: str | None = None
+    """Check only this dataset (configs/datasets/<id>.yaml; with mix=, one the mix lists)."""
+    datasets: list[str] = field(default_factory=list)
+    """Check only these datasets (with mix=, ones the mix lists)."""
+    frames: str = "ends"
+    """Frames given the full checks: ends (first and last), all, or N (every N-th, from frame 0)."""
+    configs_dir: str = ""
+    """The configs folder (datasets/, mixes/, prepare.yaml); "" = this repository's configs/."""
+    root: str | None = None
+    """Raw root of the single dataset checked (overrides its yaml's source.root); null = the yaml's."""
+
+
+@dataclass
+class SequenceReport:
+    """What `check_sequence` found in one sequence."""
+
+    dataset: str
+    """Dataset id."""
+    id: str
+    """Sequence id."""
+    frames: int
+    """Frames the adapter lists (`len(seq)`)."""
+    checked: int = 0
+    """Frames given the full per-frame checks."""
+    size: tuple[int, int] | None = None
+    """(W, H) of frame 0's left image; None when no frame was read."""
+    camera: str = "mono"
+    """What the rig is: mono, stereo (raw, with calibration), rectified stereo, omni (+ ' + omni' when both)."""
+    has: dict[str, int] = field(default_factory=dict)
+    """Field name (`right`, `K`, `depth_gt`, `T_wc`, `timestamps`) -> how many checked frames carry it."""
+    depth_valid: float | None = None
+    """Mean fraction of depth_gt pixels > 0 over the checked frames that have depth; None without depth."""
+    error: str | None = None
+    """The first problem found (naming the file or sequence folder and frame); None = ok."""
+
+    @property
+    def ok(self) -> bool:
+        """True when no problem was found."""
+        return self.error is None
+
+
+def frame_selection(frames: str | int, n: int) -> set[int]:
+    """The 0-based indices `frames` selects out of `n` frames.
+
+    Args:
+        frames: 'ends' (0 and n-1), 'all', or a positive int N / its string (0, N, 2N, ...).
+        n: frames in the sequence.
+
+    Raises:
+        ValueError: any other value (names the `frames` config key).
+    """
+    if frames == "ends":
+        return {0, n - 1} if n > 0 else set()
+    if frames == "all":
+        return set(range(n))
+    try:
+        step = int(frames)
+    except (TypeError, ValueError):
+        step = 0
+    if isinstance(frames, bool) or step < 1 or str(step) != str(frames).strip():
+        raise ValueError(f"config key frames={frames!r}: expected ends, all or a positive integer N (every N-th frame)")
+    return set(range(0, n, step))
+
+
+def _camera(seq: Sequence) -> str:
+    if seq.rectified:
+        kind = "rectified stereo"
+    elif seq.stereo is not None:
+        kind = "stereo"
+    else:
+        kind = "mono"
+    return f"{kind} + omni" if seq.omni is not None else kind
+
+
+def _check_image(image: np.ndarray | None, what: str, where: str) -> None:
+    if image is None:
+        raise DataError(f"{where}: no {what}")
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        desc = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise DataError(f"{where}: {what} is {desc}, expected RGB uint8 (H, W, 3)")
+
+
+def _check_K(K: np.ndarray, where: str) -> None:
+    K = np.asarray(K)
+    if K.shape != (3, 3):
+        raise DataError(f"{where}: K has shape {K.shape}, expected (3, 3)")
+    if not np.all(np.isfinite(K)):
+        raise DataError(f"{where}: K is not finite: {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DataError(f"{where}: K has focals fx={K[0, 0]:g} fy={K[1, 1]:g}, expected both > 0")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-6):
+        raise DataError(f"{where}: K's last row is {K[2].tolist()}, expected [0, 0, 1]")
+
+
+def _check_depth(depth: np.ndarray, hw: tuple[int, int], where: str) -> float:
+    """Check one depth_gt map; returns its fraction of pixels > 0."""
+    depth = np.asarray(depth)
+    if depth.shape != hw:
+        raise DataError(f"{where}: depth_gt has shape {depth.shape}, expected the image's (H, W) = {hw}")
+    finite = np.isfinite(depth)
+    if not finite.all():
+        raise DataError(
+            f"{where}: depth_gt has {int((~finite).sum())} non-finite pixels, expected finite mm (0 = unknown)"
+        )
+    if (depth < 0).any():
+        raise DataError(
+            f"{where}: depth_gt has {int((depth < 0).sum())} negative pixels (min {depth.min():g}), expected >= 0"
+        )
+    return float((depth > 0).mean())
+
+
+def _check_T_wc(T_wc: np.ndarray, where: str) -> None:
+    T = np.asarray(T_wc, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise DataError(f"{where}: T_wc has shape {T.shape}, expected (4, 4)")
+    if not np.all(np.isfinite(T)):
+        raise DataError(f"{where}: T_wc is not finite: {T.tolist()}")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=ROT_TOL):
+        raise DataError(f"{where}: T_wc's last row is {T[3].tolist()}, expected [0, 0, 0, 1]")
+    R = T[:3, :3]
+    ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if ortho > ROT_TOL or abs(det - 1.0) > ROT_TOL:
+        raise DataError(
+            f"{where}: T_wc's rotation is not a rotation (max |R^T R - I| = {ortho:.2e}, det = {det:.6f}; "
+            f"expected orthonormal to {ROT_TOL:g} with det 1)"
+        )
+
+
+def _check_frame(frame: Frame, first_hw: tuple[int, int] | None, where: str, report: SequenceReport) -> tuple:
+    """Full checks of one frame; once all pass, counts its fields into `report`. Returns its (H, W)."""
+    _check_image(frame.image, "left image", where)
+    hw = tuple(frame.image.shape[:2])
+    if first_hw is not None and hw != first_hw:
+        raise DataError(f"{where}: image is {hw[1]}x{hw[0]}, frame 0 is {first_hw[1]}x{first_hw[0]} (expected equal)")
+    if frame.image_right is not None:
+        _check_image(frame.image_right, "right image", where)
+        if frame.image_right.shape != frame.image.shape:
+            rh, rw = frame.image_right.shape[:2]
+            raise DataError(f"{where}: right image is {rw}x{rh}, left is {hw[1]}x{hw[0]} (expected equal)")
+    if frame.K is not None:
+        _check_K(frame.K, where)
+    valid = None if frame.depth_gt is None else _check_depth(frame.depth_gt, hw, where)
+    if frame.T_wc is not None:
+        _check_T_wc(frame.T_wc, where)
+
+    present = {
+        "right": frame.image_right is not None,
+        "K": frame.K is not None,
+        "depth_gt": valid is not None,
+        "T_wc": frame.T_wc is not None,
+        "timestamps": frame.timestamp is not None,
+    }
+    for name in (n for n, p in present.items() if p):
+        report.has[name] = report.has.get(name, 0) + 1
+    if valid is not None:
+        n = report.has["depth_gt"]  # a running mean over the checked frames that have depth
+        report.depth_valid = valid if n == 1 else report.depth_valid + (valid - report.depth_valid) / n
+    return hw
+
+
+def check_sequence(seq: Sequence, frames: str | int = "ends") -> SequenceReport:
+    """Stream one sequence through its adapter and check it; never raises for bad data.
+
+    Every frame is decoded by the adapter (the `Sequence` interface is sequential), and the cheap checks run on
+    all of them: frame indices 0, 1, 2, ..., timestamps strictly increasing, as many frames as `len(seq)`. The
+    frames `frames` selects also get the full checks: left image RGB uint8 (H, W, 3) of frame 0's size, right image
+    (if any) of the same size, `K` 3x3 finite with positive focals, `depth_gt` finite >= 0 of the image's (H, W),
+    `T_wc` finite with a rotation (orthonormal to 1e-4, det 1).
+
+    Args:
+        seq: an adapter's sequence (a `BrokenSequence` reports its listing error).
+        frames: 'ends', 'all' or N (see `frame_selection`).
+
+    Returns:
+        The report; `error` holds the first problem (the adapter's DataError names the file and frame, the checks
+        here name the sequence folder and frame), None when the sequence is ok.
+
+    Raises:
+        ValueError: an invalid `frames` (a configuration mistake, not bad data).
+    """
+    n = len(seq)
+    selected = frame_selection(frames, n)
+    report = SequenceReport(dataset=seq.dataset, id=seq.id, frames=n, camera=_camera(seq))
+    if isinstance(seq, BrokenSequence):
+        report.error = str(seq.error) if seq.error is not None else f"{seq.root}: unreadable sequence"
+        return report
+    first_hw = None
+    last_t = None
+    k = -1
+    try:
+        for k, frame in enumerate(seq.frames()):
+            where = f"{seq.root} (frame {k})"
+            if frame.index != k:
+                raise DataError(f"{where}: adapter yielded frame index {frame.index}, expected {k} (frames in order)")
+            if frame.timestamp is not None:
+                if not np.isfinite(frame.timestamp) or (last_t is not None and frame.timestamp <= last_t):
+                    raise DataError(
+                        f"{where}: timestamp {frame.timestamp!r} s after {last_t!r} s (expected finite, increasing)"
+                    )
+                last_t = frame.timestamp
+            if k in selected:  # always holds frame 0, so first_hw is set before any size comparison
+                hw = _check_frame(frame, first_hw, where, report)
+                if first_hw is None:
+                    first_hw = hw
+                    report.size = (hw[1], hw[0])
+                report.checked += 1
+        if k + 1 != n:
+            raise DataError(f"{seq.root} (sequence {seq.id}): the adapter yielded {k + 1} frames, it lists {n}")
+        if n == 0:
+            raise DataError(f"{seq.root} (sequence {seq.id}): no frames")
+    except DataError as err:
+        report.error = str(err)
+    except Exception as err:  # an adapter bug on odd data must not hide the other sequences either
+        report.error = f"{type(err).__name__} in the adapter: {err} ({seq.root}, after {k + 1} frame(s) read)"
+        logger.exception("sequence %s/%s: unexpected error", seq.dataset, seq.id)
+    return report
+
+
+@dataclass
+class DatasetIssue:
+    """A dataset that could not be listed at all (missing root, bad yaml, no sequences)."""
+
+    dataset: str
+    """Dataset id."""
+    message: str
+    """What is wrong, naming the folder or file."""
+    fatal: bool = True
+    """False for a root that `make prepare-data` fills itself (the generated synthetic dataset)."""
+
+
+def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
+    """Dataset ids listed by configs/mixes/<mix>.yaml.
+
+    Raises:
+        ValueError: no such mix (listing the known ones) or a mix without a `datasets` list.
+    """
+    path = Path(configs_dir) / "mixes" / f"{mix}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise ValueError(f"config key mix={mix!r}: no {path}; known mixes: {known}")
+    entries = OmegaConf.to_container(OmegaConf.load(path)).get("datasets")
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e for e in entries):
+        raise ValueError(f"{path}: expected 'datasets' to be a list of {{name, weight}}")
+    return [e["name"] for e in entries]
+
+
+def _source(dataset: str, configs_dir: Path, root: str | None) -> tuple[Path, bool]:
+    """(resolved raw root, whether `make prepare-data` generates it) of a dataset yaml."""
+    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
+    source = OmegaConf.load(path).get("source") or {}
+    if root is None:
+        try:
+            root = source.root  # resolves ${oc.env:ENDO3R_RAW,...} here, as the evaluation does
+        except Exception as err:
+            raise ValueError(f"{path}: expected source.root ({err})") from err
+    return Path(str(root)), source.get("generate") is not None
+
+
+def check_dataset(
+    dataset: str, frames: str | int = "ends", configs_dir: Path = CONFIGS_DIR, root: str | None = None
+) -> tuple[list[SequenceReport], DatasetIssue | None]:
+    """Open one dataset as the evaluation does and check every sequence (tqdm bar over sequences).
+
+    Returns:
+        (one report per sequence, None) or ([], the issue) when the dataset cannot be listed.
+    """
+    from endo3r.evaluation.evaluate import open_eval_dataset
+
+    try:
+        raw_root, generated = _source(dataset, configs_dir, root)
+        if not raw_root.is_dir():
+            if generated:
+                return [], DatasetIssue(
+                    dataset, f"{raw_root} does not exist yet; `make prepare-data` renders it on first use", False
+                )
+            return [], DatasetIssue(
+                dataset, f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; or pass root=<folder>)"
+            )
+        seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
+    except (DataError, ValueError, OSError) as err:
+        return [], DatasetIssue(dataset, str(err))
+    return [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")], None
+
+
+def _env_raw() -> str:
+    import os
+
+    value = os.environ.get("ENDO3R_RAW")
+    return "is unset: default data/raw" if value is None else f"= {value}"
+
+
+def _has_text(r: SequenceReport) -> str:
+    parts = [r.camera]
+    for name in FIELDS:
+        count = r.has.get(name, 0)
+        if count == 0:
+            continue
+        label = name
+        if name == "depth_gt" and r.depth_valid is not None:
+            label = f"depth_gt ({100 * r.depth_valid:.0f}% valid)"
+        parts.append(label if count == r.checked else f"{label} {count}/{r.checked}")
+    return ", ".join(parts)
+
+
+def format_table(reports: Iterable[SequenceReport], issues: Iterable[DatasetIssue] = ()) -> str:
+    """The plain-text table: dataset | sequence | frames | size | has | status (one line per dataset issue)."""
+    rows = [("dataset", "sequence", "frames", "size", "has", "status")]
+    for r in reports:
+        size = f"{r.size[0]}x{r.size[1]}" if r.size else "-"
+        rows.append((r.dataset, r.id, str(r.frames), size, _has_text(r), "ok" if r.ok else r.error))
+    for issue in issues:
+        rows.append((issue.dataset, "-", "-", "-", "-", issue.message))
+    widths = [max(len(row[c]) for row in rows) for c in range(5)]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(row[:5], widths)) + "  " + row[5] for row in rows]
+    lines.insert(1, "-" * min(160, len(lines[0]) + 10))
+    return "\n".join(lines)
+
+
+def next_command(mix: str | None, datasets: list[str], root: str | None, configs_dir: Path, only: bool = True) -> str:
+    """The `make prepare-data` command that prepares what was checked (`only`: just `datasets` of the mix)."""
+    from endo3r.evaluation.rectified import mixes_listing
+
+    args: list[str] = []
+    if mix is None:
+        common = set.intersection(*(set(mixes_listing(d, configs_dir)) for d in datasets)) if datasets else set()
+        if not common:
+            return (
+                f"nothing to prepare: no mix in {Path(configs_dir) / 'mixes'} lists {', '.join(datasets)} (add them to "
+                "one; a dataset no mix lists is evaluated on its raw frames: make eval ARGS='dataset=<id> ...')"
+            )
+        mix = sorted(common)[0]
+    if only:
+        args += ["--datasets", ",".join(datasets)]
+    if root is not None:
+        args.append(f"datasets.{datasets[0]}.source.root={root}")
+    return f"make prepare-data MIX={mix}" + (f" ARGS={shlex.quote(shlex.join(args))}" if args else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry: key=value options (see `CheckOptions`); prints the table; returns 0 if all ok, else 1."""
+    from endo3r.options import parse_options
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    opts = parse_options(CheckOptions, list(argv or []), "endo3r.data.check")
+    configs_dir = Path(opts.configs_dir) if opts.configs_dir else CONFIGS_DIR
+    if opts.dataset is not None and opts.datasets:
+        raise ValueError("endo3r.data.check: give dataset= or datasets=, not both")
+    mix = opts.mix
+    only = [opts.dataset] if opts.dataset is not None else list(opts.datasets)
+    if mix is None and not only:
+        mix = str(OmegaConf.load(configs_dir / "prepare.yaml").get("mix", "synthetic"))
+    names = only
+    if mix is not None:
+        listed = mix_datasets(mix, configs_dir)
+        # dataset(s) with a mix (`make check-data MIX=hybrid ARGS=dataset=scared`): just those, prepared by that mix
+        missing = [d for d in only if d not in listed]
+        if missing:
+            raise ValueError(f"endo3r.data.check: mix={mix} does not list {missing}; it lists {listed}")
+        names = only or listed
+    if opts.root is not None and len(names) != 1:
+        raise ValueError(f"endo3r.data.check: root= overrides one dataset's raw folder, but {len(names)} are checked")
+    frame_selection(opts.frames, 1)  # a bad frames= fails before any work
+
+    reports: list[SequenceReport] = []
+    issues: list[DatasetIssue] = []
+    for name in names:
+        got, issue = check_dataset(name, opts.frames, configs_dir, opts.root)
+        reports += got
+        if issue is not None:
+            issues.append(issue)
+    print(format_table(reports, issues))
+    n_ok = sum(r.ok for r in reports)
+    fatal = [i for i in issues if i.fatal]
+    print()
+    summary = f"{n_ok} of {len(reports)} sequences ok"
+    if fatal:
+        summary += f"; {len(fatal)} dataset(s) not readable: {', '.join(i.dataset for i in fatal)}"
+    print(summary)
+    command = next_command(mix, names, opts.root, configs_dir, only=bool(only))
+    everything_ok = n_ok == len(reports) and not fatal
+    print(f"next: {command}" if everything_ok else f"fix the problems above, then: {command}")
+    return 0 if everything_ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
