@@ -15,6 +15,7 @@ trainer:
 optim:
   warmup_steps: 5
 data:
+  reverse_prob: 0.0               # no clip reversal: keeps the debug run's recorded numbers
   batch_size: 2
   num_workers: 0
   samples_per_epoch: 20

@@ -46,3 +46,4 @@ data:
   val_batches: 4
   prepare_overrides: []           # the same key=value overrides `make prepare-data` was given (so the keys match)
   log_samples: false              # per-rank clip ids of every batch -> run_dir/samples/rank<r>.jsonl
+  reverse_prob: 0.5               # p(clip played backwards): Spann3R's frame sampling, kept by the released Endo3R code

@@ -32,6 +32,7 @@ loss:
   # the shipped weights were trained on the reference branch alone (before both-branch L_conf became the default)
   options: {conf_both_branches: false}
 data:
+  reverse_prob: 0.0               # no clip reversal: as the shipped demo weights were trained
   batch_size: 2
   num_workers: 0
   samples_per_epoch: 400

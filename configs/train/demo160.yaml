@@ -36,6 +36,7 @@ loss:
   weights: {flow: 0.0, depth: 0.0, conf: 1.0}
   options: {conf_both_branches: false}  # as bench/results/memory_ablation_160.json was trained
 data:
+  reverse_prob: 0.0               # no clip reversal: as bench/results/memory_ablation_160.json was trained
   batch_size: 2
   num_workers: 0
   samples_per_epoch: 400

@@ -32,6 +32,7 @@ optim:
 loss:
   weights: {flow: 1.0, depth: 1.0, conf: 0.0}
 data:
+  reverse_prob: 0.0               # no clip reversal: as bench/results/selfsup_demo.json was recorded
   batch_size: 2
   num_workers: 0
   samples_per_epoch: 400

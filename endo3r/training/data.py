@@ -42,6 +42,17 @@ What is guaranteed about the data split:
   whole held-out set, as on one device; the other ranks' validation work is redundant.
 - `data.log_samples=true` appends every consumed batch's clip ids (`clip_id`) per rank to
   `<run_dir>/samples/rank<r>.jsonl`, to check what each rank trained and validated on.
+
+Clip reversal (`data.reverse_prob`, training only; Spann3R's sampling, which the released Endo3R code keeps,
+reverses a clip with p = 0.5). Each drawn training clip is reversed with that probability, decided by its own
+seeded stream (seeded like the others, so a re-run or resumed stream reverses the same clips, and switching reversal
+on or off never changes which clips are drawn). A reversed clip is the clip `pack` would have written for the same
+frames in reverse order (`reverse_sample`): per-frame arrays reversed along T; `pack`'s `flow_bwd[t]` maps clip
+frame t+1 back to frame t on frame t+1's grid (stages/optical_flow.py), so the new forward flow is
+`flow_fwd'[t] = flow_bwd[T-2-t]` and the new backward flow `flow_bwd'[t] = flow_fwd[T-2-t]`, with their validities
+swapped alike; `T_wc` is reversed and keeps its world (the contract's world is the sequence's frame 0, not the
+clip's; the losses re-base on the clip's frame 0 themselves); `meta.frames` is reversed and `meta.reversed` is true.
+Validation clips are never reversed.
 """
 
 from __future__ import annotations
@@ -68,6 +79,26 @@ log = logging.getLogger(__name__)
 SUP_FLAGS = ("conf", "flow", "depth", "metric")
 """Supervision flags of `meta.json` and `batch["sup"]`."""
 
+REVERSE_PER_FRAME = ("rgb.npy", "t_wc.npy", "depth.npy", "depth_pseudo.npy", "depth_pseudo_valid.npy")
+"""`pack` fields with one entry per clip frame (T, ...): reversed along T by `reverse_sample`."""
+REVERSE_PAIRS = (("flow_fwd.npy", "flow_bwd.npy"), ("flow_valid.npy", "flow_valid_bwd.npy"))
+"""`pack` fields with one entry per consecutive frame pair (T-1, ...): each swaps with its partner, reversed."""
+REVERSE_UNCHANGED = ("k.npy",)
+"""`pack` fields that do not depend on the frame order."""
+REVERSE_STREAM = "clip reversal"
+"""Name of the random stream that decides the clip reversals (a space: no dataset id can take it)."""
+
+
+def check_reverse_prob(value: float) -> float:
+    """`data.reverse_prob` as a float, or ValueError naming the key when it is not a probability."""
+    try:
+        p = float(value)
+    except (TypeError, ValueError):
+        p = float("nan")
+    if isinstance(value, bool) or not 0.0 <= p <= 1.0:  # NaN fails both comparisons
+        raise ValueError(f"config key data.reverse_prob must be a probability in [0, 1] (0 = off), got {value!r}")
+    return p
+
 
 @dataclass
 class DataConfig:
@@ -91,6 +122,11 @@ class DataConfig:
     """Append the clip ids of every consumed batch to `<run_dir>/samples/rank<r>.jsonl` (checks the DDP split)."""
     prepare_overrides: list[str] = field(default_factory=list)
     """Extra `key=value` overrides for the prepare composition (must match the ones `make prepare-data` used)."""
+    reverse_prob: float = 0.0
+    """Probability that a training clip is played backwards (0 = off; never validation clips)."""
+
+    def __post_init__(self) -> None:
+        self.reverse_prob = check_reverse_prob(self.reverse_prob)
 
 
 @dataclass
@@ -266,6 +302,66 @@ def sample_to_contract(sample: dict) -> dict[str, Any]:
     }
 
 
+def reverse_sample(sample: dict) -> dict:
+    """The decoded `pack` sample of a clip's frames in reverse order (see the module docstring).
+
+    Args:
+        sample: one decoded webdataset sample (`rgb.npy` (T,H,W,3), `flow_fwd.npy` / `flow_bwd.npy` (T-1,H,W,2),
+            ..., `meta.json`), as `pack` writes it.
+
+    Returns:
+        A new sample (the input is not modified) with every array re-ordered, `meta.json` a dict with `frames`
+        reversed and `reversed` toggled (true for a clip drawn backwards; reversing twice gives the clip back).
+
+    Raises:
+        ValueError: naming the sample, for a missing `rgb.npy` / `meta.json`, a pair field without its partner
+            (forward flow without the backward flow, say), a field of the wrong length, or a field this function
+            has no rule for (so a new `pack` field can never go unreversed silently).
+    """
+    where = f"sample {sample.get('__key__')!r} ({sample.get('__url__')})"
+    if "rgb.npy" not in sample or "meta.json" not in sample:
+        raise ValueError(f"{where}: reversal needs rgb.npy and meta.json, has {sorted(k for k in sample if '.' in k)}")
+    T = int(np.shape(sample["rgb.npy"])[0])
+    pair_names = {name for pair in REVERSE_PAIRS for name in pair}
+    known = set(REVERSE_PER_FRAME) | pair_names | set(REVERSE_UNCHANGED) | {"meta.json"}
+    unknown = sorted(k for k in sample if not k.startswith("__") and k not in known)
+    if unknown:
+        raise ValueError(
+            f"{where}: no reversal rule for field(s) {unknown} (endo3r.training.data.REVERSE_*); "
+            "set data.reverse_prob=0 or add the rule"
+        )
+    out = {k: v for k, v in sample.items() if k.startswith("__") or k in REVERSE_UNCHANGED}
+    for name in REVERSE_PER_FRAME:
+        if name in sample:
+            a = np.asarray(sample[name])
+            if a.ndim == 0 or a.shape[0] != T:
+                raise ValueError(f"{where}: field {name} has shape {a.shape}, expected {T} frames first")
+            out[name] = np.ascontiguousarray(a[::-1])
+    for fwd, bwd in REVERSE_PAIRS:
+        present = [n for n in (fwd, bwd) if n in sample]
+        if len(present) == 1:
+            missing = bwd if present == [fwd] else fwd
+            raise ValueError(
+                f"{where}: has {present[0]} but not {missing}; a reversed clip needs both directions "
+                "(repack the dataset or set data.reverse_prob=0)"
+            )
+        for name in present:
+            a = np.asarray(sample[name])
+            if a.ndim == 0 or a.shape[0] != T - 1:
+                raise ValueError(f"{where}: field {name} has shape {a.shape}, expected {T - 1} frame pairs first")
+        if present:
+            # new pair t = old frames (T-1-t -> T-2-t): the old backward entry T-2-t, on the new source frame's grid
+            out[fwd] = np.ascontiguousarray(np.asarray(sample[bwd])[::-1])
+            out[bwd] = np.ascontiguousarray(np.asarray(sample[fwd])[::-1])
+    meta = sample["meta.json"]
+    meta = dict(json.loads(meta) if isinstance(meta, bytes | str) else meta)
+    if "frames" in meta:
+        meta["frames"] = list(meta["frames"])[::-1]
+    meta["reversed"] = not bool(meta.get("reversed", False))
+    out["meta.json"] = meta
+    return out
+
+
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack contract items into a batch (see the module docstring).
 
@@ -299,9 +395,10 @@ def _make_seed(*parts: int | str) -> int:
 
 
 def clip_id(meta: dict) -> str:
-    """`dataset/sequence/first frame` of a clip's meta: names one clip across the whole mix."""
+    """`dataset/sequence/first frame` of a clip's meta: names one stored clip across the whole mix, whichever
+    direction it was drawn in (a reversed clip's stored first frame is its last)."""
     frames = meta.get("frames") or [None]
-    return f"{meta.get('dataset')}/{meta.get('sequence')}/{frames[0]}"
+    return f"{meta.get('dataset')}/{meta.get('sequence')}/{frames[-1] if meta.get('reversed') else frames[0]}"
 
 
 def _worker() -> tuple[int, int]:
@@ -324,25 +421,25 @@ def _buffer_shuffle(items: Iterator, size: int, rng: random.Random) -> Iterator:
     yield from buf
 
 
-def _resampled_clips(urls: list[str], shuffle: int, rng: random.Random) -> Iterator[dict]:
-    """An endless stream of one dataset's clips (contract items): shards drawn with replacement, buffer-shuffled."""
+def _resampled_samples(urls: list[str], shuffle: int, rng: random.Random) -> Iterator[dict]:
+    """An endless stream of one dataset's decoded samples: shards drawn with replacement, buffer-shuffled."""
     import webdataset as wds
 
     shards = ({"url": rng.choice(urls)} for _ in itertools.count())
     samples = wds.tarfile_to_samples()(shards)
     if shuffle > 0:
         samples = _buffer_shuffle(samples, shuffle, rng)
-    for sample in wds.decode()(samples):
-        yield sample_to_contract(sample)
+    yield from wds.decode()(samples)
 
 
 class SeededMix(IterableDataset):
     """Endless mix of the datasets' resampled clip streams, drawn per dataset with probability `probs`.
 
-    Every random draw (which dataset, which shard, the shuffle buffer) comes from generators seeded with
-    (seed, rank, DataLoader worker, epoch, start step) when the iteration starts, so: every rank and worker draws
-    its own stream, the same rank and worker reproduce theirs, and `set_epoch` changes them between epochs and on
-    a mid-epoch resume. No global RNG is touched.
+    Every random draw (which dataset, which shard, the shuffle buffer, which clips are reversed) comes from
+    generators seeded with (seed, rank, DataLoader worker, epoch, start step) when the iteration starts, so: every
+    rank and worker draws its own stream, the same rank and worker reproduce theirs, and `set_epoch` changes them
+    between epochs and on a mid-epoch resume. No global RNG is touched. The reversal stream draws one number per
+    yielded clip whatever `reverse_prob` is, so the clips drawn never depend on it.
 
     Args:
         sources: the datasets (their `train_urls`).
@@ -350,12 +447,22 @@ class SeededMix(IterableDataset):
         shuffle: sample shuffle buffer per dataset (0 = none).
         seed: base seed (`data.seed`).
         rank: global rank of this process (DDP); 0 without DDP.
+        reverse_prob: probability that a clip is reversed (`data.reverse_prob`).
     """
 
-    def __init__(self, sources: list[PackSource], probs: list[float], shuffle: int, seed: int, rank: int = 0):
+    def __init__(
+        self,
+        sources: list[PackSource],
+        probs: list[float],
+        shuffle: int,
+        seed: int,
+        rank: int = 0,
+        reverse_prob: float = 0.0,
+    ):
         super().__init__()
         if len(sources) != len(probs) or not sources:
             raise ValueError(f"SeededMix: {len(sources)} sources but {len(probs)} probabilities")
+        self.reverse_prob = check_reverse_prob(reverse_prob)
         self.urls = [list(s.train_urls) for s in sources]
         self.names = [s.name for s in sources]
         self.cum = list(itertools.accumulate(probs))
@@ -376,16 +483,20 @@ class SeededMix(IterableDataset):
     def __iter__(self) -> Iterator[dict]:
         worker, _ = _worker()
         streams = [
-            _resampled_clips(urls, self.shuffle, random.Random(self.stream_seed(name, worker)))
+            _resampled_samples(urls, self.shuffle, random.Random(self.stream_seed(name, worker)))
             for name, urls in zip(self.names, self.urls, strict=True)
         ]
         rng = random.Random(self.stream_seed("mix", worker))
+        flip = random.Random(self.stream_seed(REVERSE_STREAM, worker))
         last = len(streams) - 1
         while True:
             u = rng.random()
             # the last index also takes rounding of the cumulative sum just below 1
             i = next((k for k, c in enumerate(self.cum) if u < c), last)
-            yield next(streams[i])
+            sample = next(streams[i])
+            if flip.random() < self.reverse_prob:
+                sample = reverse_sample(sample)
+            yield sample_to_contract(sample)
 
 
 class EpochBatches(IterableDataset):
@@ -421,7 +532,7 @@ def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) ->
     """
     weights = [s.weight for s in sources]
     total = float(sum(weights))
-    mix = SeededMix(sources, [w / total for w in weights], cfg.shuffle_buffer, cfg.seed, rank)
+    mix = SeededMix(sources, [w / total for w in weights], cfg.shuffle_buffer, cfg.seed, rank, cfg.reverse_prob)
     return EpochBatches(mix, cfg.batch_size, max(1, cfg.samples_per_epoch // cfg.batch_size)), mix
 
 
@@ -433,6 +544,8 @@ def _take_worker_share(items: Iterator, total: int) -> Iterator:
 
 def val_pipeline(source: PackSource, cfg: DataConfig):
     """One dataset's validation IterableDataset: its held-out shards in order, batched, at most `val_batches`.
+
+    Never reversed (`data.reverse_prob` is a training augmentation): validation scores the clips as recorded.
 
     Not split by node: every DDP rank validates on the same batches, so each rank runs the same number of
     validation steps (no collective can wait on a rank without data) and rank 0's logged metrics cover the whole
@@ -589,6 +702,7 @@ class Endo3RDataModule(L.LightningDataModule):
                 "epoch": int(trainer.current_epoch),
                 "loader": int(dataloader_idx),
                 "clips": [clip_id(m) for m in batch["meta"]],
+                "reversed": [bool(m.get("reversed", False)) for m in batch["meta"]],
             }
             with path.open("a") as f:
                 f.write(json.dumps(record) + "\n")
