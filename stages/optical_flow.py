@@ -1,4 +1,4 @@
-"""Stage `optical_flow`: forward and backward flow of the rectified left view, with validity (DESIGN §5, §9).
+"""Stage `optical_flow`: forward and backward flow of the rectified left view, with validity.
 
 For each stride s in `strides`, the flow between frames t and t+s in both directions, and a validity mask from
 forward-backward consistency, the image border (occluded or leaving pixels are invalid) and rectify's

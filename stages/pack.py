@@ -1,4 +1,4 @@
-"""Stage `pack`: webdataset shards of training clips with per-sample supervision flags (DESIGN §5, §7).
+"""Stage `pack`: webdataset shards of training clips with per-sample supervision flags (conf, flow, depth, metric).
 
 One sample = one clip of `clip_len` frames `stride` apart, from the rectified frames and whichever labels the
 dataset has. Fields (keys contain no dots; arrays are .npy; webdataset lowercases field names, so `K` and

@@ -1,4 +1,4 @@
-"""Stage `rectify`: every sequence to the working resolution, stereo pairs rectified (DESIGN §5).
+"""Stage `rectify`: every sequence to the working resolution, stereo pairs rectified.
 
 Raw stereo (SCARED, StereoMIS, EndoVis, synthetic): OpenCV `stereoRectify` + `initUndistortRectifyMap` + `remap`
 from the dataset's calibration. Already rectified stereo (Hamlyn): resized. Monocular video: centre-cropped to the

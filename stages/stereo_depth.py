@@ -1,4 +1,4 @@
-"""Stage `stereo_depth`: metric depth of the rectified left view from the stereo pair (DESIGN §5, §9).
+"""Stage `stereo_depth`: metric depth of the rectified left view from the stereo pair.
 
 Backends: `sgbm` (OpenCV semi-global matching with a left-right check and speckle filter; needs nothing
 downloaded) and `torchscript` (a learned stereo network exported with TorchScript, e.g. StereoAnything or

@@ -1,4 +1,4 @@
-"""Stage `video_depth`: relative-depth pseudo-labels for every frame (the L_dep supervision, DESIGN §7).
+"""Stage `video_depth`: relative-depth pseudo-labels for every frame (the L_dep supervision, Endo3R paper §2.3).
 
 Backends: `depth_anything_v2` (transformers; a local model directory, hashed into the cache key), per-frame
 predictions aligned across overlapping windows by least-squares scale and shift so they do not flicker;

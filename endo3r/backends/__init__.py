@@ -4,7 +4,7 @@ Pure library code with no knowledge of the stage engine; the wrappers in `stages
 imported on demand (`from endo3r.backends.optical_flow import make_flow_backend`) so that importing the package
 does not pull in torch or transformers.
 
-Learned backends always load real files (DESIGN §9); a configured file that is missing raises
+Learned backends always load real local files (nothing is downloaded); a configured file that is missing raises
 `WeightsNotFoundError` at construction time, naming the file and where it comes from.
 """
 

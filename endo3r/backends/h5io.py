@@ -1,4 +1,4 @@
-"""Per-sequence HDF5 caches: one file per sequence and stage, one frame per chunk, compressed (DESIGN §5).
+"""Per-sequence HDF5 caches: one file per sequence and stage, one frame per chunk, compressed.
 
 Writing is atomic: the file is written under a temporary name in the same folder, fsynced, renamed over the final
 name with `os.replace`, and the folder is fsynced, so a reader never sees a half-written file.
@@ -34,7 +34,7 @@ FLOW_QUANTUM_PX = 1 / 32
 
 
 class FramesH5Writer:
-    """Frame-by-frame writer of one HDF5 file, so a long video never has to sit in memory (DESIGN §5).
+    """Frame-by-frame writer of one HDF5 file, so a long video never has to sit in memory.
 
     Arrays grow along their first (frame) axis, one frame per chunk. Everything goes to a temporary file beside
     `path`, which is fsynced and renamed onto `path` only when the `with` block exits without an error; on an error

@@ -1,4 +1,4 @@
-"""Raw-dataset adapters: `open_dataset(adapter, root, options)` lists a dataset's sequences (DESIGN §5).
+"""Raw-dataset adapters: `open_dataset(adapter, root, options)` lists a dataset's sequences.
 
 Each adapter class takes `(root, options)` (options: the fields of its module's `Options` dataclass, as set
 under `source.options` in `configs/datasets/<id>.yaml`) and has `sequences() -> list[Sequence]`.

@@ -1,4 +1,4 @@
-"""AutoLaparo adapter (Task 1: 21 laparoscopic hysterectomy videos), no calibration, no GT (notes/data.md §1.6).
+"""AutoLaparo adapter (Task 1: 21 laparoscopic hysterectomy videos), no calibration, no GT (Task 1 README).
 
 Layout read::
 

@@ -1,4 +1,4 @@
-"""C3VD (Colonoscopy 3D Video Dataset) adapter, notes/data.md §1.3.
+"""C3VD (Colonoscopy 3D Video Dataset) adapter, layout as EndoDAC and IRMVLab/IRMV-Medical-Datasets read it.
 
 Layout read (one sequence per folder holding a `pose.txt`)::
 
@@ -54,7 +54,7 @@ log = logging.getLogger(__name__)
 
 
 _COLOR_PATTERNS = ("{i}_color.png", "{i:04d}_color.png")
-"""Colour-file namings seen in public C3VD loaders (notes/data.md §1.3), tried in this order."""
+"""Colour-file namings seen in public C3VD loaders (EndoDAC, IRMV-Medical-Datasets), tried in this order."""
 
 
 @dataclass

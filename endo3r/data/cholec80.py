@@ -1,4 +1,4 @@
-"""Cholec80 adapter: 80 monocular cholecystectomy videos, no calibration, no depth or pose GT (notes/data.md §1.6).
+"""Cholec80 adapter: 80 monocular cholecystectomy videos, no calibration, no depth or pose GT.
 
 Layout read::
 

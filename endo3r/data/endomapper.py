@@ -1,4 +1,4 @@
-"""Endomapper adapter: a COLMAP model plus its image folder per sequence, notes/data.md §1.5.
+"""Endomapper adapter: a COLMAP model plus its image folder per sequence (Endomapper, Sci. Data 2023).
 
 Layout read (the release's own file layout, calibration format and COLMAP folder names were NOT found; these
 are settings)::

@@ -1,6 +1,6 @@
 """EndoVis17 (Robotic Instrument Segmentation) adapter, and the stereo-frame-folder reader EndoVis18 shares.
 
-Layout read, notes/data.md §1.6 (folder and file names are unconfirmed; they are options)::
+Layout read, after an mmsegmentation project README (folder and file names are unconfirmed; they are options)::
 
     <root>/instrument_dataset_K/
         left_frames/frameXXX.png     left images (frames sampled at 2 Hz)
@@ -53,7 +53,8 @@ class Options:
     """Stereo calibration text file inside a sequence folder."""
     crop: list[int] | None = field(default_factory=lambda: [320, 28, 1280, 1024])
     """(x, y, w, h) crop applied to both views, or None; frames already of size (w, h) are taken as cropped. Default:
-    the 1280x1024 camera image inside EndoVis17's 1920x1080 video frames (notes/data.md §1.6)."""
+    the 1280x1024 camera image inside EndoVis17's 1920x1080 video frames (the challenge's instructions, as quoted in
+    an mmsegmentation project README)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
 

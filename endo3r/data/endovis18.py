@@ -1,7 +1,7 @@
 """EndoVis18 (Robotic Scene Segmentation) adapter: the EndoVis17 stereo frame-folder reader with EndoVis18 defaults.
 
-Layout read, notes/data.md §1.6 ("16 robotic nephrectomy procedures ... 1280x1024 ... left and right eye camera
-image as well as the stereo camera calibration parameters")::
+Layout read, after the challenge description quoted in an mmsegmentation project README ("16 robotic nephrectomy
+procedures ... 1280x1024 ... left and right eye camera image as well as the stereo camera calibration parameters")::
 
     <root>/seq_K/
         left_frames/frameXXX.png     left images (2 Hz)

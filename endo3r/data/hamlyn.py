@@ -1,4 +1,6 @@
-"""Hamlyn adapter: the rectified release by Recasens et al. (Endo-Depth-and-Motion), notes/data.md §1.2.
+"""Hamlyn adapter: the rectified release by Recasens et al. (Endo-Depth-and-Motion README).
+
+The image and depth folder names are those EndoDAC's `datasets/hamlyn_dataset.py` reads.
 
 Layout read (one sequence per `rectifiedNN` folder)::
 

@@ -1,4 +1,4 @@
-"""Write a `SyntheticClip` as one sequence in a real dataset's on-disk layout (notes/data.md §1).
+"""Write a `SyntheticClip` as one sequence in a real dataset's on-disk layout (as its public loaders read it).
 
 `write_layout(clip, layout, out_dir)` for layout in `LAYOUTS`:
 
@@ -62,7 +62,7 @@ C3VD_OMNI = OmniCamera(
     a4=-1.19662182144280e-09,
     c=0.999986882249990,
 )
-"""C3VD's omnidirectional calibration as seen in third-party code (notes/data.md §1.3; d, e not given there: 0)."""
+"""C3VD's omnidirectional calibration as seen in third-party loaders (DurrLab/C3VD config fields; d, e not given: 0)."""
 
 
 def write_layout(clip: SyntheticClip, layout: str, out_dir: Path, *, index: int = 1, archives: bool = True) -> Path:

@@ -1,4 +1,4 @@
-"""SCARED (MICCAI 2019 EndoVis depth challenge) adapter, raw layout as downloaded (notes/data.md §1.1).
+"""SCARED (MICCAI 2019 EndoVis depth challenge) adapter, raw layout as downloaded (`scared_toolkit` README).
 
 Layout read (one sequence per keyframe folder that has a video)::
 
@@ -16,7 +16,7 @@ members must be in frame order. Output: `T_wc` = inverse of `camera-pose` (camer
 `depth_gt` = Z of the left half of the scene points, `K` = the calibration's left K at the video's half-frame size.
 Without `endoscope_calibration.yaml`, the first JSON's `camera-calibration` is used.
 
-Unconfirmed (notes §"Unconfirmed"): the full key list of the yaml; pose translation in mm (inferred from the
+Unconfirmed (no source read states them): the full key list of the yaml; pose translation in mm (inferred from the
 toolkit); the video frame rate (taken from the container); whether every test-set frame has scene points.
 Keyframe folders without `data/rgb.mp4` (keyframe 5 is a single frame) are skipped with a log message.
 """

@@ -1,6 +1,6 @@
-"""The common sequence / frame interface every raw-dataset adapter returns (DESIGN §5).
+"""The common sequence / frame interface every raw-dataset adapter returns.
 
-Conventions (DESIGN §3): lengths in millimetres, OpenCV camera axes (x right, y down, z forward),
+Conventions (the project's): lengths in millimetres, OpenCV camera axes (x right, y down, z forward),
 poses named by direction (`T_wc` maps camera coordinates to world coordinates), `K` at the resolution
 of the image it belongs to, images RGB uint8 (H, W, 3).
 """

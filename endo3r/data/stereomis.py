@@ -1,4 +1,4 @@
-"""StereoMIS (Hayoz et al. 2023, da Vinci Xi, in-vivo porcine) adapter, notes/data.md §1.4.
+"""StereoMIS (Hayoz et al. 2023, da Vinci Xi, in-vivo porcine) adapter (Zenodo record 7727692, v0.0.1).
 
 Layout read::
 

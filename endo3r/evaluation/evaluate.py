@@ -1,4 +1,4 @@
-"""`make eval`: run a model online over a dataset's sequences and score depth and trajectory (DESIGN §8).
+"""`make eval`: run a model online over a dataset's sequences and score depth and trajectory (`.protocols`, `.pose`).
 
     python -m endo3r.evaluation.evaluate dataset=<id> ckpt=<file> [model=full protocol=released policy=endo3r
         frames=rectified|raw mix=... cache_root=... prepare_overrides=[k=v,...]

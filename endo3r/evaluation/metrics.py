@@ -1,4 +1,4 @@
-"""Depth and trajectory metrics (DESIGN §8): the standard monocular-depth set and Sim(3)-aligned ATE."""
+"""Depth and trajectory metrics: the monocular-depth set of Monodepth2 / EndoDAC and Sim(3)-aligned ATE."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
-"""Trajectory metrics (DESIGN §8): Sim(3)-aligned ATE and RPE, the SfMLearner 5-frame snippet ATE, and evo checks.
+"""Trajectory metrics: Sim(3)-aligned ATE and RPE, the SfMLearner 5-frame snippet ATE, and evo checks.
 
 All trajectories are (N, 4, 4) camera-to-world `T_wc`; lengths come out in the ground truth's units (mm inside the
 project). The numpy/torch implementation is the one the evaluation reports; `evo_ate` / `evo_rpe` compute the same
-numbers through `evo` (notes/data.md §3.4) so the two can be compared on any trajectory.
+numbers through `evo` (`main_ape.ape`, `main_rpe.rpe`) so the two can be compared on any trajectory.
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def rpe(
 
 
 def snippet_ate(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> dict[str, float]:
-    """SfMLearner / Monodepth2 / AF-SfMLearner / EndoDAC snippet ATE (notes/data.md §3.3).
+    """SfMLearner / Monodepth2 / AF-SfMLearner / EndoDAC snippet ATE (their `evaluate_pose.py`).
 
     For every start frame i (0 .. N-2) the snippet is frames i .. i+track_length-1 (shorter at the end), both
     trajectories expressed in frame i's camera (so they start at the origin), the prediction scaled by the
@@ -207,7 +207,7 @@ class PoseMetrics:
 
 
 def pose_metrics(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> PoseMetrics:
-    """Every pose metric of DESIGN §8 for one sequence (N >= 3 poses)."""
+    """ATE, RPE (delta 1 frame) and snippet ATE for one sequence (N >= 3 poses)."""
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
     r = rpe(pred, gt, delta=1)
     s = snippet_ate(pred, gt, track_length)

@@ -1,4 +1,4 @@
-"""Depth evaluation protocols (DESIGN §8, notes/method.md §1.6, notes/data.md §3.1-3.2).
+"""Depth evaluation protocols of the released Endo3R code, EndoDAC and the video-depth benchmarks.
 
 A protocol is a pure function of one sequence's (pred, gt) depth maps: it aligns the prediction's scale (per
 sequence or per frame), applies the depth caps, and computes the standard metrics per frame. Sequences are then
@@ -8,7 +8,8 @@ combined frame-weighted (every evaluated frame counts once), as the released End
   min < gt < max, ONE median ratio over all valid pixels of the sequence, prediction clamped to [min, max].
   The released code divides the SCARED uint16 PNGs by 1000, i.e. it works in metres if the PNGs hold mm, so its
   caps [1e-4, 100] are metres here by default (`cap_unit_mm=1000`: 0.1 mm .. 100 m, the upper cap is inactive).
-  Whether the PNGs really hold mm is an open question (notes/method.md §7); `cap_unit_mm=1` reads the caps as mm.
+  Whether the PNGs really hold mm is unverified (inferred: the paper's SCARED RMSE of 1.209 fits mm, not metres);
+  `cap_unit_mm=1` reads the caps as mm.
 - `per_frame_median`: EndoDAC / AF-SfMLearner / Monodepth2: a median ratio per frame, caps 1e-3 .. 150 mm
   (100 mm on C3VD), prediction clamped to the caps.
 - `scale_shift_disparity`: video-depth papers (DepthCrafter / Video Depth Anything benchmark): one least-squares

@@ -2,7 +2,7 @@
 
 Training reads the `pack` shards, which are built from `rectify.h5` (rectified, undistorted left view at the working
 size, `depth_gt` moved into the rectified left frame, `T_wc` re-based on the rectified frame 0); the released Endo3R
-SCARED protocol likewise scores `left_rectified` against `depthmap_rectified` (notes/method.md §1.6). This module
+SCARED protocol likewise scores `left_rectified` against `depthmap_rectified` (its `eval/eval.py`). This module
 finds a dataset's `rectify` output exactly as the training DataModule finds its `pack` output (the prepare
 composition of the same mix, cache root and `key=value` overrides, so the cache key is the one `make prepare-data`
 produced) and exposes every unit as an `endo3r.data.schema.Sequence`, so the evaluation code is the same for raw

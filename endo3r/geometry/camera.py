@@ -1,6 +1,6 @@
 """Pinhole camera helpers: pixel grids, projection, unprojection, rigid transforms, rescaling `K`.
 
-Conventions (DESIGN §3): OpenCV axes (x right, y down, z forward), millimetres, `T_wc` maps camera to world
+Conventions (the project's): OpenCV axes (x right, y down, z forward), millimetres, `T_wc` maps camera to world
 coordinates and `T_cw` is its inverse. Pixel centres sit at integer coordinates: pixel (row v, column u) is at
 (u, v), so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5]. This matches OpenCV's `projectPoints` and the
 DUSt3R family, whose principal point default is (W/2, H/2).

@@ -1,9 +1,10 @@
 """Focal length of a camera-frame pointmap by Weiszfeld (robust L1) fitting, principal point known.
 
-The model of DUSt3R's `estimate_focal_knowing_depth` (notes/method.md §3): with centred pixel coordinates
-c = (u - cx, v - cy) and the normalised rays r = (x/z, y/z) of the pointmap, find the single focal f (fx = fy)
-minimising sum_i w_i ||c_i - f r_i||. The L2 solution initialises; iteratively reweighted least squares with
-weights 1 / ||c_i - f r_i|| (Weiszfeld's algorithm for this 1-D problem) makes it robust to outlier pixels.
+The model of DUSt3R's `estimate_focal_knowing_depth` (`dust3r/post_process.py`, which the released Endo3R
+`demo.py` calls): with centred pixel coordinates c = (u - cx, v - cy) and the normalised rays r = (x/z, y/z)
+of the pointmap, find the single focal f (fx = fy) minimising sum_i w_i ||c_i - f r_i||. The L2 solution
+initialises; iteratively reweighted least squares with weights 1 / ||c_i - f r_i|| (Weiszfeld's algorithm for
+this 1-D problem) makes it robust to outlier pixels.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""`Criterion`: total = l1 L_Dflow + l2 L_dep + l3 L_conf over a collated batch (DESIGN §7, contract_train).
+"""`Criterion`: total = l1 L_Dflow + l2 L_dep + l3 L_conf over a collated batch (Endo3R paper §2.4).
 
-Default weights. The paper gives no values for l1..l3 (notes/method.md §7), so they are chosen by the terms'
+Default weights. The paper names l1..l3 (§2.4) but gives no values, so they are chosen by the terms'
 natural magnitudes: L_conf is unit-free and, for a decent prediction, of order 0.1-1 (Spann3R trains it with
 weight 1); L_dep is in the pseudo-label's units, which `stages/video_depth` normalises to median 1 per sequence, so
 its MSE is of order 1e-2-1e-1 (weight 1); L_Dflow is in pixels at the training resolution, a few pixels early in

@@ -1,4 +1,4 @@
-"""The three Endo3R loss terms (paper § Self-supervised Losses, DESIGN §7), each returning (loss, details).
+"""The three Endo3R loss terms (paper §2.3 Self-supervised Losses; L_conf §2.4), each returning (loss, details).
 
 Every term takes the predicted global pointmaps `pts` (B, T, H, W, 3) in frame-0 coordinates, its labels, and a
 (B,) per-sample supervision mask; samples outside the mask are removed before any computation, so they get an

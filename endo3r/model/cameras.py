@@ -1,4 +1,7 @@
-"""Cameras from predicted global pointmaps (DESIGN §6): Weiszfeld focal from frame 0, PnP per frame, depth."""
+"""Cameras from predicted global pointmaps (after the released Endo3R `demo.py`): Weiszfeld focal, PnP, depth.
+
+The focal comes from frame 0 alone; PnP runs per frame.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Memory policies: how the key/value token memory is written, read and bounded (DESIGN §6).
+"""Memory policies: how the key/value token memory is written, read and bounded (Spann3R; Endo3R paper §2.2).
 
 The network (`endo3r.model.endo3r.Endo3R`) owns the learned parts of the memory (the value encoder, the key and
 query heads, `norm_q/k/v`, the attention dropout); a *policy* owns the stored tokens and decides what is kept.

@@ -1,6 +1,6 @@
 """Endo3R's uncertainty-aware dual memory (`endo3r`, the paper) and the released code's variant (`endo3r_released`).
 
-`endo3r` (paper §2.2, notes/method.md §1.4 for the numbers):
+`endo3r` (paper §2.2; the numbers from the released code's `SpatialTempralMemory` in `dust3r/model.py`):
 
 * Short-term temporal buffer: the last `temporal_frames` written frames, whole, FIFO.
 * Long-term spatial buffer: a frame leaving the temporal buffer moves here ("older memory keys and values will be
@@ -16,8 +16,8 @@
   thresholds (mean + k std, or the median, of the per-pixel map; see `Endo3RMemory`).
 * Over capacity, the spatial buffer keeps its top-`spatial_capacity` tokens by pooled head confidence.
 
-`endo3r_released` reproduces the released inference code (notes §1.4): the frame is written to both buffers at
-once, a per-token uncertainty u in [0, 1] from the 3D distance of flow correspondences to the last spatial
+`endo3r_released` reproduces the released inference code (`SpatialTempralMemory`): the frame is written to both
+buffers at once, a per-token uncertainty u in [0, 1] from the 3D distance of flow correspondences to the last spatial
 frame, and a soft logit weight clamp(exp(-20 u), 0.1, 1) at read (it multiplies the logits, as released).
 Difference from the release: pruning ranks long-term tokens by the attention they actually received (the
 Spann3R rule, usage / reads), whereas the release commented out the usage update so its ranking was an
@@ -166,7 +166,7 @@ def adaptive_sampson_threshold(
     floor_px: float = 0.0,
     squared: bool = True,
 ) -> torch.Tensor:
-    """Per-frame pixel threshold of the released code's adaptive rules (notes/method.md §1.4), px.
+    """Per-frame pixel threshold of the released code's adaptive rules (`dust3r/utils/geometry.py`), px.
 
     `mean_3sigma`: mean + k std of the frame's per-pixel distances, taken as the released `compute_epipolar_mask`
     takes them on kornia's default *squared* Sampson map (`squared=True`: threshold sqrt(mean(d^2) + k std(d^2)))
@@ -342,26 +342,26 @@ class Endo3RMemory(MemoryPolicy):
     `num_tokens <= spatial_capacity + (temporal_frames + 1) * N`: a frame waits in the temporal buffer until
     its successor's poses are known (one extra frame at most between `write` and `observe`).
 
-    `sampson_rule` picks how the check judges a token. `fixed` (default): its mean Sampson distance over matched
-    pixels exceeds `sampson_thresh_px`. The adaptive rules follow the released code's unused Sampson utilities
-    (notes §1.4), which threshold the *per-pixel* map per frame: `mean_3sigma` at mean + `sampson_k` std (of the
-    squared distance, as released, unless `sampson_squared` is False), `median` at the median. The pixel threshold
-    is max(adaptive, `sampson_floor_px`), a pixel over it is flagged non-rigid, and a token is removed when more
-    than `sampson_token_frac` of its matched pixels are flagged. Pixels rather than pooled token distances carry the
-    statistics because a frame has few tokens (20 at 80x64): two equally bad tokens of 20 already sit exactly at
-    mean + 3 std of the token distances and hide each other, whereas a group of pixels with a common distance stays
-    above mean + 3 std of the map while it covers less than 10 % of it (an instrument covers ~6 %). The share rule
-    turns the pixel mask into token removals without a second threshold in px, and isolated pixels over the
-    threshold (the tail of any noise distribution) remove nothing. The floor defaults to 0 (as released; on exact
-    flow a static scene then loses no token, its flagged pixels being scattered); set it to the flow's noise level,
-    in px, to keep a static scene with spatially coherent flow errors from losing its worst tokens every frame.
-    `median` flags half of every frame's pixels by construction, so it removes about half of the tokens
+    `sampson_rule` picks how the check judges a token. `fixed` (default): its mean Sampson distance over matched pixels
+    exceeds `sampson_thresh_px`. The adaptive rules follow the released code's unused Sampson utilities
+    (`dust3r/utils/geometry.py`, `dust3r/utils/mask_utils.py`), which threshold the *per-pixel* map per frame:
+    `mean_3sigma` at mean + `sampson_k` std (of the squared distance, as released, unless `sampson_squared` is False),
+    `median` at the median. The pixel threshold is max(adaptive, `sampson_floor_px`), a pixel over it is flagged
+    non-rigid, and a token is removed when more than `sampson_token_frac` of its matched pixels are flagged. Pixels
+    rather than pooled token distances carry the statistics because a frame has few tokens (20 at 80x64): two equally
+    bad tokens of 20 already sit exactly at mean + 3 std of the token distances and hide each other, whereas a group of
+    pixels with a common distance stays above mean + 3 std of the map while it covers less than 10 % of it (an
+    instrument covers ~6 %). The share rule turns the pixel mask into token removals without a second threshold in px,
+    and isolated pixels over the threshold (the tail of any noise distribution) remove nothing. The floor defaults to 0
+    (as released; on exact flow a static scene then loses no token, its flagged pixels being scattered); set it to the
+    flow's noise level, in px, to keep a static scene with spatially coherent flow errors from losing its worst tokens
+    every frame. `median` flags half of every frame's pixels by construction, so it removes about half of the tokens
     whatever the scene: it is there for comparison with the release, not for use.
     """
 
     @dataclass
     class Params:
-        """Parameters of `endo3r` (defaults: the released numbers where they exist, notes §1.4)."""
+        """Parameters of `endo3r` (defaults: the released numbers where they exist)."""
 
         temporal_frames: int = 4
         """Frames kept whole in the short-term temporal buffer (FIFO)."""
@@ -596,7 +596,7 @@ class Endo3RReleasedMemory(MemoryPolicy):
 
     @dataclass
     class Params:
-        """Parameters of `endo3r_released` (defaults: the released code, notes §1.4)."""
+        """Parameters of `endo3r_released` (defaults: the released code's `SpatialTempralMemory`)."""
 
         temporal_frames: int = 4
         """Frames in the short-term temporal buffer (FIFO, uncertainty 0)."""

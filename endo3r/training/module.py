@@ -1,4 +1,4 @@
-"""`Endo3RLitModule`: trains the plain `Endo3R` network with the supervision-masked criterion (DESIGN §7).
+"""`Endo3RLitModule`: trains the plain `Endo3R` network with the supervision-masked criterion (Endo3R paper §2.4).
 
 The network is built inside from a plain model-config dict, and every constructor argument saved with
 `save_hyperparameters` is a plain container, so checkpoints load with `torch.load(weights_only=True)`.

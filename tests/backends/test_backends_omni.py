@@ -13,7 +13,7 @@ from endo3r.backends.omni import cam2world, pinhole_view, rho_max, scaled, undis
 from endo3r.data.layouts import C3VD_OMNI
 from endo3r.data.schema import OmniCamera
 
-# C3VD's calibration (notes/data.md §1.3), with a small made-up skew so the stretch matrix is exercised.
+# C3VD's calibration (as third-party C3VD loaders give it), with a made-up skew so the stretch matrix is exercised.
 C3VD = dataclasses.replace(C3VD_OMNI, d=2e-4, e=-3e-4)
 
 

@@ -1,4 +1,4 @@
-"""Regression tests from a review of the raw-dataset adapters against notes/data.md §1: hidden files beside the
+"""Regression tests from a review of the raw-dataset adapters against their public layouts: hidden files beside the
 data (macOS `._*` resource forks, `.DS_Store`), one corrupt video among many, numeric frame order, C3VD's two
 colour-file namings, and EndoVis17's 1920x1080 video frames around the 1280x1024 camera image."""
 
