@@ -9,8 +9,8 @@
 # times every camera backend on a realistic pointmap (random weights are RANSAC's worst case, so the stream's
 # pycolmap times are an upper bound). Each run ends with 5 profiled steps (top kernels, launches per step).
 # Reports fps end to end and of the network alone, the time in cameras and in the memory check, and peak GPU
-# memory. Writes bench/results/gpu.json + cameras_cuda.json (CUDA) or gpu_dryrun_<device>.json (other devices),
-# and copies them into $DEVICE_OUT when set (the device tool's $OUT).
+# memory. Writes gpu.json + cameras_cuda.json (CUDA) or gpu_dryrun_<device>.json (other devices) under
+# bench/results/, or under $DEVICE_OUT when set (the device tool's $OUT; copy them into bench/results/ after).
 #
 #   bench/gpu_wheels.sh                   # here, once: wheels of what the GPU image lacks, into .whl/
 #   bench/gpu.sh                          # on the GPU machine (device tool: carry [".whl"], DEVICE_OUT=$OUT)
@@ -41,26 +41,33 @@ if ! "$PY" -c "import pycolmap, omegaconf" 2>/dev/null; then
   fi
 fi
 export PYTHONUNBUFFERED=1
+# With DEVICE_OUT (the device tool's $OUT) results are written there directly, after every run, so a call cut
+# short by its time limit still brings back what it measured.
+OUTDIR=${DEVICE_OUT:-bench/results}
 if [ "$DEVICE" = cuda ]; then
-  RESULT=${RESULT:-bench/results/gpu.json}
+  RESULT=${RESULT:-$OUTDIR/gpu.json}
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
   THREADS=${THREADS:-8}
   PROFILE=${PROFILE:-5}   # torch.profiler over 5 steps after each stream: top kernels, launches per step
 else
-  RESULT=${RESULT:-bench/results/gpu_dryrun_${DEVICE}.json}
+  RESULT=${RESULT:-$OUTDIR/gpu_dryrun_${DEVICE}.json}
   THREADS=${THREADS:-2}
   PROFILE=${PROFILE:-0}
 fi
 GN="pnp.backend=gauss_newton"
 # The fixed-shape parts as CUDA graphs (Endo3R.compile_static): launch overhead is what a batch-1 step of small
 # kernels mostly costs; a failure there is recorded in the JSON and the other runs stand.
-RUNS="endo3r:none,endo3r:none:$GN,endo3r:dis:$GN,endo3r:raft:$GN,spann3r:none:$GN"
-# (not in the CPU dry run: inductor needs many minutes for the full model there)
-# pipeline=true: cameras + memory check of frame t-1 on a CPU worker while the GPU runs frame t+1 (pycolmap
-# cameras, where the overlap matters most)
-RUNS="$RUNS,endo3r:dis:pipeline=true"
+# Most telling first (the results are kept run by run): the eager network without flow, the CUDA-graph run that
+# the 60 fps goal rests on (not in the CPU dry run: inductor needs many minutes for the full model there), RAFT on
+# the GPU, then the variants. pipeline=true: cameras + memory check of frame t-1 on a CPU worker while the GPU
+# runs frame t+1 (pycolmap cameras, where the overlap matters most).
+RUNS="endo3r:none:$GN"
 if [ "$DEVICE" = cuda ]; then
-  RUNS="$RUNS,endo3r:dis:$GN;compile=reduce-overhead,endo3r:dis:pipeline=true;compile=reduce-overhead"
+  RUNS="$RUNS,endo3r:dis:$GN;compile=reduce-overhead"
+fi
+RUNS="$RUNS,endo3r:raft:$GN,endo3r:none,endo3r:dis:$GN,spann3r:none:$GN,endo3r:dis:pipeline=true"
+if [ "$DEVICE" = cuda ]; then
+  RUNS="$RUNS,endo3r:dis:pipeline=true;compile=reduce-overhead"
 fi
 # Latency windows scale with the stream: early = frames [F/6, F/2), late = the last F/3 (bench/stream.py).
 "$PY" bench/stream.py --config full --device "$DEVICE" --bf16 --frames "$FRAMES" --threads "$THREADS" \
@@ -69,7 +76,4 @@ fi
 echo "wrote $RESULT"
 CAMERAS=$(dirname "$RESULT")/cameras_${DEVICE}.json
 "$PY" bench/cameras.py --device "$DEVICE" --threads 1 --out "$CAMERAS"
-if [ -n "${DEVICE_OUT:-}" ]; then
-  cp "$RESULT" "$CAMERAS" "$DEVICE_OUT"/
-  echo "copied $RESULT $CAMERAS to $DEVICE_OUT"
-fi
+echo "wrote $CAMERAS"

@@ -303,6 +303,16 @@ def main(argv=None) -> dict:
     torch.set_num_threads(a.threads)
     cfg = ModelConfig.full() if a.config == "full" else ModelConfig.tiny()
     results = []
+    record = {
+        "bench": "stream",
+        "config": a.config,
+        "device": a.device,
+        "threads": a.threads,
+        "bf16": a.bf16,
+        "batch": 1,
+        "complete": False,
+        "results": results,
+    }
     with tempfile.TemporaryDirectory() as tmpdir:
         for policy, flow, overrides in parse_runs(a.runs):
             h, w = cfg.img_size
@@ -315,17 +325,11 @@ def main(argv=None) -> dict:
             except Exception as err:  # noqa: BLE001 - one failing variant must not cost the other measurements
                 print(f"{name}: {type(err).__name__}: {err}", file=sys.stderr)
                 results.append({"name": name, "error": f"{type(err).__name__}: {err}"})
-                continue
-            results.append(summarise(name, m, a))
-    record = {
-        "bench": "stream",
-        "config": a.config,
-        "device": a.device,
-        "threads": a.threads,
-        "bf16": a.bf16,
-        "batch": 1,
-        "results": results,
-    }
+            else:
+                results.append(summarise(name, m, a))
+            # after every run, so a session cut short (a device's time limit) keeps what it measured
+            write_result(record, a.out, device=a.device)
+    record["complete"] = True
     write_result(record, a.out, device=a.device)
     return record
 
