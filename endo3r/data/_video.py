@@ -63,7 +63,7 @@ def check_frame_count(path: Path, info: VideoInfo, expected: int, what: str) -> 
         raise DataError(f"{path}: video has {info.n_frames} frames but {what} has {expected}; expected them to match")
 
 
-def iter_video(path: Path, n_frames: int | None = None, stride: int = 1) -> Iterator[np.ndarray]:
+def iter_video(path: Path, n_frames: int | None = None, stride: int = 1, short_ok: int = 0) -> Iterator[np.ndarray]:
     """Decode a video lazily, yielding RGB uint8 frames (H, W, 3).
 
     Args:
@@ -71,9 +71,11 @@ def iter_video(path: Path, n_frames: int | None = None, stride: int = 1) -> Iter
         n_frames: how many frames (counting every source frame, before striding) the video must have;
             decoding stops there. None: read until the video ends.
         stride: yield every `stride`-th frame (skipped frames are grabbed, not converted).
+        short_ok: a video that ends at most this many frames before `n_frames` just ends there, with a warning
+            (containers can over-state their frame count by a frame or two); further short is truncation.
 
     Raises:
-        DataError: the video cannot be opened, or stops decoding before `n_frames` (names the frame).
+        DataError: the video cannot be opened, or stops decoding before `n_frames - short_ok` (names the frame).
     """
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
@@ -88,6 +90,14 @@ def iter_video(path: Path, n_frames: int | None = None, stride: int = 1) -> Iter
                 ok, frame = cap.read()
             if not ok or (index % stride == 0 and frame is None):
                 if n_frames is None:
+                    return
+                if index >= n_frames - short_ok:
+                    log.warning(
+                        "%s: the container states %d frames but decoding ends after %d; using those",
+                        path,
+                        n_frames,
+                        index,
+                    )
                     return
                 raise DataError(
                     f"{path}: frame {index}: cannot decode (video truncated or corrupt; expected {n_frames} frames)"
@@ -150,6 +160,9 @@ class MonoVideoOptions:
     """Glob (relative to the dataset root) matching one video file per sequence."""
     stride: int = 1
     """Keep every `stride`-th frame (e.g. 25 for 1 fps from 25 fps video)."""
+    count_slack: int = 5
+    """A video that decodes at most this many frames fewer than its container states ends where decoding ends
+    (warned) instead of failing its sequence; no GT is aligned to these frames, so nothing shifts."""
 
 
 @dataclass
@@ -162,12 +175,15 @@ class MonoVideoSequence(Sequence):
     """Frames in the video before striding."""
     stride: int = 1
     """Every `stride`-th source frame is a frame of this sequence."""
+    count_slack: int = 0
+    """Source frames the container may over-state (`MonoVideoOptions.count_slack`)."""
 
-    def __len__(self) -> int:
+    def __len__(self) -> int:  # the container's count: an upper bound by at most count_slack source frames
         return (self.n_source_frames + self.stride - 1) // self.stride
 
     def _iter_frames(self) -> Iterator[Frame]:
-        for i, image in enumerate(iter_video(self.video, self.n_source_frames, self.stride)):
+        frames = iter_video(self.video, self.n_source_frames, self.stride, short_ok=self.count_slack)
+        for i, image in enumerate(frames):
             ts = i * self.stride / self.fps if self.fps else None
             yield Frame(index=i, image=image, timestamp=ts)
 
@@ -187,6 +203,8 @@ class MonoVideoDataset:
         self.options = parse_options(self.Options, options, self.name)
         if self.options.stride < 1:
             raise ValueError(f"{self.name}.options.stride: expected >= 1, got {self.options.stride}")
+        if self.options.count_slack < 0:
+            raise ValueError(f"{self.name}.options.count_slack: expected >= 0, got {self.options.count_slack}")
 
     def sequences(self) -> list[MonoVideoSequence]:
         """One sequence per video matching `video_glob` (hidden files skipped), sorted by file name.
@@ -215,5 +233,6 @@ class MonoVideoDataset:
             video=video,
             n_source_frames=info.n_frames,
             stride=self.options.stride,
+            count_slack=self.options.count_slack,
             meta={"video": video.name, "source_fps": info.fps},
         )

@@ -250,7 +250,16 @@ def check_sequence(seq: Sequence, frames: str | int = "ends") -> SequenceReport:
                     first_hw = hw
                     report.size = (hw[1], hw[0])
                 report.checked += 1
-        if k + 1 != n:
+            last = frame
+        # a container that over-states its count by at most the adapter's slack (mono videos) is not an error:
+        # the adapter ends where decoding ends, and so does every stage
+        slack = -(-getattr(seq, "count_slack", 0) // max(getattr(seq, "stride", 1), 1))
+        if 0 < n - (k + 1) <= slack:
+            report.frames = k + 1
+            if k not in selected and k >= 0:  # the real last frame stands in for the listed one
+                _check_frame(last, first_hw, f"{seq.root} (frame {k})", report)
+                report.checked += 1
+        elif k + 1 != n:
             raise DataError(f"{seq.root} (sequence {seq.id}): the adapter yielded {k + 1} frames, it lists {n}")
         if n == 0:
             raise DataError(f"{seq.root} (sequence {seq.id}): no frames")

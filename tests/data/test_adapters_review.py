@@ -252,3 +252,33 @@ def test_dataset_images_ignore_an_exif_orientation_tag(tmp_path):
     out = read_image_rgb(tmp_path / "f.jpg")
     assert out.shape == (16, 32, 3)
     assert out[:, :12, 0].mean() > 200 and out[:, 20:, 2].mean() > 200  # JPEG blurs only the colour edge
+
+
+def test_mono_video_whose_container_overstates_its_count_by_a_little(clip, tmp_path, monkeypatch, caplog):
+    """A container stating 3 frames more than decode (within count_slack) ends where decoding ends, warned; 10 more
+    is a truncated video, and count_slack=0 restores the strict check."""
+    import dataclasses
+
+    import endo3r.data._video as video
+
+    write_layout(clip, "mono", tmp_path, index=1)
+    real = video.video_info
+
+    def overstated(extra):
+        return lambda path: dataclasses.replace(real(path), n_frames=real(path).n_frames + extra)
+
+    monkeypatch.setattr(video, "video_info", overstated(3))
+    (seq,) = open_dataset("cholec80", tmp_path, {})
+    assert len(seq) == T + 3  # the container's word: an upper bound
+    frames = list(seq.frames())
+    assert [f.index for f in frames] == list(range(T)) and psnr(frames[-1].image, clip.left[-1]) > 30
+    assert f"states {T + 3} frames but decoding ends after {T}" in caplog.text
+    (strict,) = open_dataset("cholec80", tmp_path, {"count_slack": 0})
+    with pytest.raises(DataError, match=rf"video01\.mp4: frame {T}: cannot decode"):
+        list(strict.frames())
+    monkeypatch.setattr(video, "video_info", overstated(10))
+    (seq,) = open_dataset("cholec80", tmp_path, {})
+    with pytest.raises(DataError, match=rf"frame {T}: cannot decode .*expected {T + 10} frames"):
+        list(seq.frames())
+    with pytest.raises(ValueError, match="count_slack: expected >= 0"):
+        open_dataset("cholec80", tmp_path, {"count_slack": -1})

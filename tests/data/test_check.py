@@ -259,3 +259,21 @@ def test_unexpected_adapter_exception_is_reported_not_raised(clip):
     crashing = Crashing(dataset="mem", id="seq", root=Path("/mem/seq"), items=seq.items)
     rep = check_sequence(crashing)
     assert rep.size == (W, H) and "KeyError in the adapter" in rep.error and "after 1 frame(s)" in rep.error
+
+
+def test_a_mono_video_short_within_its_count_slack_is_ok(clip, tmp_path, monkeypatch):
+    """The adapter tolerates a container that over-states its count by a few frames; the check agrees and
+    checks the real last frame, while a shortfall beyond the slack stays an error."""
+    import dataclasses
+
+    import endo3r.data._video as video
+    from endo3r.data import open_dataset
+
+    write_layout(clip, "mono", tmp_path, index=1)
+    real = video.video_info
+    monkeypatch.setattr(video, "video_info", lambda p: dataclasses.replace(real(p), n_frames=real(p).n_frames + 2))
+    (seq,) = open_dataset("cholec80", tmp_path, {})
+    report = check_sequence(seq)
+    assert report.error is None and report.frames == T and report.checked == 2  # frame 0 and the real last one
+    (strict,) = open_dataset("cholec80", tmp_path, {"count_slack": 0})
+    assert "cannot decode" in check_sequence(strict).error
