@@ -37,6 +37,9 @@ from endo3r.data.schema import DataError, Sequence
 from pipeline import StageSpec, UnitContext
 
 NAME = "rectify"
+# Nearest neighbour by pixel centres, as K is moved (crop_intrinsics): plain INTER_NEAREST takes source pixel
+# floor(u * s), which is (s - 1) / 2 source px (0.375 working px at s = 4) up-left of where K says pixel u looks.
+_NEAREST = cv2.INTER_NEAREST_EXACT
 
 
 @dataclass
@@ -140,7 +143,10 @@ def run_unit(ctx: UnitContext) -> dict:
             if rect is not None:
                 if frame.image_right is None:
                     raise DataError(f"{where}: stereo sequence frame has no right image")
-                left, right = rect.rectify_pair(frame.image, frame.image_right)
+                try:
+                    left, right = rect.rectify_pair(frame.image, frame.image_right)
+                except ValueError as err:  # a raw frame that does not fit the calibration is a data problem
+                    raise DataError(f"{where}: {err}") from err
                 out.append("right", right[None])
                 depth = None if frame.depth_gt is None else rect.rectify_depth(frame.depth_gt)
             else:
@@ -150,7 +156,10 @@ def run_unit(ctx: UnitContext) -> dict:
                 if frame.K is not None and "K" not in attrs:
                     attrs["K"] = crop_intrinsics(frame.K, (w, h), size)
                 if depth is not None:
-                    depth = crop_resize(depth, (p.height, p.width), cv2.INTER_NEAREST)
+                    # 0 = unknown, as rectify_depth gives on the stereo path: NaN / inf / <= 0 never become labels.
+                    depth = np.asarray(depth, np.float32)
+                    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
+                    depth = crop_resize(depth, (p.height, p.width), _NEAREST)
             out.append("left", left[None])
             counts["left"] += 1
             if fov_est is not None:
@@ -173,7 +182,7 @@ def run_unit(ctx: UnitContext) -> dict:
         if rect is not None:
             covered = np.asarray(rect.valid_left, bool)
         elif omni is not None:
-            covered = crop_resize(omni.valid.astype(np.uint8), (p.height, p.width), cv2.INTER_NEAREST) > 0
+            covered = crop_resize(omni.valid.astype(np.uint8), (p.height, p.width), _NEAREST) > 0
         else:
             covered = np.ones((p.height, p.width), bool)
         inside = fov_est.mask if fov_est is not None else np.ones_like(covered)
@@ -201,7 +210,10 @@ SPEC = StageSpec(
     # images, depth_gt and K change meaning (version 1 read the omni image as a pinhole with fx = fy = |a0|).
     # 3: `valid_area` is always written and also leaves out the detected field of view (the dark surround of a
     # scope's image circle, black corners): downstream labels are masked with it, so their meaning changes too.
-    version=3,
+    # 4: monocular / omni `depth_gt` and the omni coverage are resized by pixel centres (INTER_NEAREST_EXACT), so
+    # they sit where `K` says; INTER_NEAREST shifted them by up to half a working pixel up and to the left. Their
+    # non-finite or negative depth_gt is 0 (unknown), as on the stereo path.
+    version=4,
     inputs=("raw",),
     Params=Params,
     run_unit=run_unit,

@@ -109,6 +109,13 @@ class Rectifier:
                 "Rectifier: the stereo rig is vertical (the baseline is mostly along y); only horizontal rigs are "
                 f"supported (T = {T.ravel().tolist()} mm)"
             )
+        if P2[0, 3] >= 0:
+            # Disparity x_l - x_r would be negative everywhere and every stereo match silently invalid.
+            raise ValueError(
+                "Rectifier: the 'right' camera sits to the left of the 'left' one (rectified P2[0, 3] = "
+                f"{P2[0, 3]:.3g} must be -f * B < 0); the views are swapped or T is given right-to-left "
+                f"(expected X_r = R X_l + T with T_x < 0, got T = {T.ravel().tolist()} mm)"
+            )
         self.R1 = R1
         self.R2 = R2
         self.P1 = P1
