@@ -16,10 +16,14 @@ Which frames are scored (`frames`):
 - `raw`: the adapter's own left frames and GT (distorted and unrectified for raw stereo rigs); the default for a
   dataset no mix prepares (e.g. Hamlyn, whose release is already rectified).
 
-Every sequence's left frames go through `endo3r.reconstruct.Reconstructor` (resized to the model input), the GT
-depth is cropped and resized (nearest) the same way to the prediction's size, and the predicted `T_wc` is compared
-with the GT `T_wc`. Writes `<out>/summary.json` (config, evaluated frames, overall, per sequence),
-`<out>/sequences/<id>.json` and `<out>/results.md`.
+Every sequence's left frames go through `endo3r.reconstruct.Reconstructor` (resized to the model input) and the
+predicted `T_wc` is compared with the GT `T_wc`. The GT depth goes where each protocol scores: for protocols on
+the prediction's grid it is cropped and resized (nearest) the same way as the image; for protocols at the GT's
+resolution (`per_frame_median`, EndoDAC) it is kept as it is and scored frame by frame as predictions arrive
+(a streaming predictor holds at most its lag of full-resolution GT frames). A protocol with an input crop
+(`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn / C3VD boxes) gets its own predictor run on the cropped frames
+where the crop applies; pose metrics come from the uncropped run when there is one. Writes `<out>/summary.json`
+(config, evaluated frames, overall, per sequence), `<out>/sequences/<id>.json` and `<out>/results.md`.
 
 The function-level API takes any `Predictor`, so an oracle or another method is scored by the same code.
 """
@@ -31,6 +35,7 @@ import logging
 import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -43,16 +48,25 @@ from tqdm import tqdm
 
 from endo3r.backends.rectify import crop_resize
 from endo3r.data.schema import DataError, Sequence
+from endo3r.evaluation.crops import InputCrop, input_crop_for
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.pose import pose_metrics
 from endo3r.evaluation.protocols import (
     PROTOCOLS,
+    DepthProtocol,
+    FrameAccumulator,
     SequenceDepthResult,
     combine_sequences,
     evaluate_sequence,
     get_protocol,
 )
-from endo3r.evaluation.rectified import FRAME_SOURCES, locate_rectified, mixes_listing, open_rectified
+from endo3r.evaluation.rectified import (
+    FRAME_SOURCES,
+    RectifiedSequence,
+    locate_rectified,
+    mixes_listing,
+    open_rectified,
+)
 from endo3r.options import ReconstructorOptions, parse_options
 from endo3r.provenance import provenance
 
@@ -74,8 +88,26 @@ class SequencePrediction:
     """(T,) bool, False where the method could not estimate the camera; None = all fine."""
 
 
+@dataclass
+class FramePrediction:
+    """What a streaming method predicts for one frame."""
+
+    depth: np.ndarray
+    """(H, W) z-depth (any scale)."""
+    T_wc: np.ndarray
+    """(4, 4) camera-to-world (any world frame and scale)."""
+    pose_ok: bool | None = None
+    """False where the method could not estimate the camera; None = it does not say."""
+
+
 class Predictor(Protocol):
-    """A method under evaluation: fixed output size, one call per sequence (its state starts fresh)."""
+    """A method under evaluation: fixed output size, one call per sequence (its state starts fresh).
+
+    Optional members, read with `getattr`: `stream(images) -> Iterator[FramePrediction]`, yielding frame k's
+    prediction once it is final (used instead of `__call__` when present, so GT at full resolution is dropped
+    frame by frame), and `input_fit` (`endo3r.evaluation.protocols.PREDICTION_FITS`; default 'centre_crop': the
+    prediction shows the centre of the frame cropped to its aspect, as `crop_resize` does).
+    """
 
     size_hw: tuple[int, int]
     """(H, W) of the predicted depth maps."""
@@ -88,17 +120,25 @@ class Predictor(Protocol):
 class ReconstructorPredictor:
     """`Predictor` over `endo3r.reconstruct.Reconstructor` (the online Endo3R loop)."""
 
+    input_fit = "centre_crop"
+    """The Reconstructor crops the frame's centre to its aspect, then resizes."""
+
     def __init__(self, reconstructor):
         self.rec = reconstructor
         self.size_hw = tuple(reconstructor.size_hw)
 
-    def __call__(self, images: Iterable[np.ndarray]) -> SequencePrediction:
-        depth, T_wc, ok = [], [], []
+    def stream(self, images: Iterable[np.ndarray]) -> Iterator[FramePrediction]:
+        """Each frame's depth and camera as soon as the online loop has it (one frame behind the input)."""
         for r in self.rec.stream(images):  # keep only what is scored: a long sequence's pointmaps never pile up
-            depth.append(r.depth)
-            T_wc.append(r.T_wc)
-            ok.append(r.pose_ok)
-        return SequencePrediction(depth=np.stack(depth), T_wc=np.stack(T_wc), pose_ok=np.array(ok))
+            yield FramePrediction(depth=r.depth, T_wc=r.T_wc, pose_ok=bool(r.pose_ok))
+
+    def __call__(self, images: Iterable[np.ndarray]) -> SequencePrediction:
+        frames = list(self.stream(images))
+        return SequencePrediction(
+            depth=np.stack([f.depth for f in frames]),
+            T_wc=np.stack([f.T_wc for f in frames]),
+            pose_ok=np.array([f.pose_ok for f in frames]),
+        )
 
 
 @dataclass
@@ -121,21 +161,143 @@ class SequenceEval:
     """Why pose metrics are missing although GT T_wc exists: the predictor gave a non-finite T_wc (None: scored)."""
 
 
-def _stream(seq: Sequence, size_hw: tuple[int, int], max_frames: int | None, sink: dict) -> Iterator[np.ndarray]:
-    """Yield the left images while keeping only the GT the evaluation needs (depth at the output size, T_wc)."""
+@dataclass
+class _PendingFrame:
+    """GT of one frame fed to the predictor, waiting for its prediction."""
+
+    depth_small: np.ndarray | None
+    """GT depth on the prediction's grid (protocols scored there), or None."""
+    depth_full: np.ndarray | None
+    """GT depth at its own resolution (protocols scored at the GT's), or None."""
+    T_wc: np.ndarray | None
+    """GT camera-to-world."""
+
+
+def _stream(
+    seq: Sequence,
+    crop: InputCrop | None,
+    size_hw: tuple[int, int],
+    max_frames: int | None,
+    sink: dict,
+    keep_small: bool,
+    keep_full: bool,
+) -> Iterator[np.ndarray]:
+    """Yield the (cropped) left images while queueing only the GT the evaluation needs in `sink['pending']`."""
     for k, frame in enumerate(seq.frames()):
         if max_frames is not None and k >= max_frames:
             break
+        where = f"{seq.root}: sequence {seq.id!r} frame {frame.index}"
         if frame.image is None:
-            raise DataError(f"{seq.root}: sequence {seq.id!r} frame {frame.index} has no image")
-        sink.setdefault("input_hw", list(frame.image.shape[:2]))
-        sink["depth"].append(
-            None
-            if frame.depth_gt is None
-            else crop_resize(frame.depth_gt.astype(np.float32), size_hw, cv2.INTER_NEAREST)
+            raise DataError(f"{where} has no image")
+        image, depth = frame.image, frame.depth_gt
+        if crop is not None:
+            image, depth = crop.apply(image, depth, where)
+        sink.setdefault("input_hw", list(image.shape[:2]))
+        small = full = None
+        if depth is not None:
+            depth = np.asarray(depth, dtype=np.float32)
+            small = crop_resize(depth, size_hw, cv2.INTER_NEAREST) if keep_small else None
+            full = np.array(depth) if keep_full else None  # a copy: a view would pin the whole raw frame
+        sink["pending"].append(_PendingFrame(small, full, frame.T_wc))
+        yield image
+
+
+def _frame_predictions(predictor: Predictor, images: Iterator[np.ndarray]) -> Iterator[FramePrediction]:
+    """The predictor's outputs frame by frame: its `stream` when it has one, else its whole-sequence result."""
+    stream = getattr(predictor, "stream", None)
+    if callable(stream):
+        yield from stream(images)
+        return
+    pred = predictor(images)
+    if pred.depth.shape[0] != pred.T_wc.shape[0]:
+        raise ValueError(f"the predictor returned {pred.depth.shape[0]} depth maps but {pred.T_wc.shape[0]} poses")
+    for k in range(pred.depth.shape[0]):
+        ok = None if pred.pose_ok is None else bool(pred.pose_ok[k])
+        yield FramePrediction(depth=pred.depth[k], T_wc=pred.T_wc[k], pose_ok=ok)
+
+
+@dataclass
+class _Run:
+    """One predictor pass over a sequence (one input crop) and what it scored."""
+
+    frames: int
+    """Frames fed to the predictor."""
+    input_hw: list[int] | None
+    """(H, W) of the frames it was fed (after the crop)."""
+    T_wc: np.ndarray
+    """(T, 4, 4) predicted camera-to-world."""
+    T_wc_gt: list
+    """GT camera-to-world per frame (None where unknown)."""
+    pose_ok: list
+    """Per frame: whether the predictor estimated the camera (None: it does not say)."""
+    depth: dict[str, SequenceDepthResult]
+    """Protocol name -> its result on this run."""
+    has_gt_depth: bool
+    """Some frame had GT depth."""
+
+
+def _run_predictor(
+    seq: Sequence, predictor: Predictor, protos: list[DepthProtocol], crop: InputCrop | None, max_frames: int | None
+) -> _Run:
+    """Feed one sequence (cropped by `crop`) to the predictor and score `protos` on it."""
+    size_hw = tuple(predictor.size_hw)
+    on_pred = [p for p in protos if p.score_at == "prediction"]
+    accs = {
+        p.name: FrameAccumulator(p, getattr(predictor, "input_fit", "centre_crop")) for p in protos if p not in on_pred
+    }
+    sink: dict = {"pending": deque()}
+    images = _stream(seq, crop, size_hw, max_frames, sink, keep_small=bool(on_pred), keep_full=bool(accs))
+    preds, gts, T_wc, T_gt, ok = [], [], [], [], []
+    has_gt = False
+    fed = 0
+    for fp in _frame_predictions(predictor, images):
+        if not sink["pending"]:
+            raise ValueError(f"sequence {seq.id!r}: the predictor returned more predictions than the frames it was fed")
+        gt = sink["pending"].popleft()
+        fed += 1
+        if gt.depth_full is not None or gt.depth_small is not None:
+            has_gt = True
+        if gt.depth_full is not None:
+            for acc in accs.values():
+                acc.add(fp.depth, gt.depth_full)
+        if gt.depth_small is not None:
+            preds.append(fp.depth)
+            gts.append(gt.depth_small)
+        T_wc.append(np.asarray(fp.T_wc))
+        T_gt.append(gt.T_wc)
+        ok.append(fp.pose_ok)
+    if sink["pending"]:
+        raise ValueError(
+            f"sequence {seq.id!r}: the predictor returned {fed} predictions for {fed + len(sink['pending'])} frames"
         )
-        sink["T_wc"].append(frame.T_wc)
-        yield frame.image
+    depth = {name: acc.result() for name, acc in accs.items()}
+    if preds:
+        depth.update({p.name: evaluate_sequence(preds, gts, p) for p in on_pred})
+    return _Run(
+        frames=fed,
+        input_hw=sink.get("input_hw"),
+        T_wc=np.stack(T_wc) if T_wc else np.zeros((0, 4, 4)),
+        T_wc_gt=T_gt,
+        pose_ok=ok,
+        depth=depth,
+        has_gt_depth=has_gt,
+    )
+
+
+def _input_crop(proto: DepthProtocol, seq: Sequence) -> tuple[InputCrop | None, str | None]:
+    """The crop a protocol applies to a sequence, and why a crop the protocol names was not applied (or None)."""
+    if proto.input_crop == "none":
+        return None, None
+    crop = input_crop_for(proto.input_crop, seq.dataset, seq.id)
+    if crop is not None and isinstance(seq, RectifiedSequence):
+        # the boxes are pixels of the raw release; the rectify stage resampled these frames to the working grid
+        note = (
+            f"{proto.input_crop} crop of {seq.dataset} not applied: it is defined on the raw release's frames and "
+            "these are the rectify stage's (evaluate frames=raw to reproduce it)"
+        )
+        logger.warning("sequence %s, protocol %s: %s", seq.id, proto.name, note)
+        return None, note
+    return crop, None
 
 
 def evaluate_sequence_prediction(
@@ -147,47 +309,64 @@ def evaluate_sequence_prediction(
     protocol_params: Mapping | None = None,
     snippet_length: int = 5,
 ) -> tuple[SequenceEval, dict[str, SequenceDepthResult]]:
-    """Run `predictor` over one sequence and score it.
+    """Run `predictor` over one sequence and score it (once per distinct input crop the protocols need).
 
     Returns:
         (the sequence's summary, protocol -> its full depth result for frame-weighted combination).
     """
-    sink: dict[str, list] = {"depth": [], "T_wc": []}
-    pred = predictor(_stream(seq, tuple(predictor.size_hw), max_frames, sink))
-    n = len(sink["depth"])
-    if pred.depth.shape[0] != n or pred.T_wc.shape[0] != n:
-        raise ValueError(
-            f"sequence {seq.id!r}: the predictor returned {pred.depth.shape[0]} depth maps and {pred.T_wc.shape[0]} "
-            f"poses for {n} frames"
-        )
-    out = SequenceEval(id=seq.id, frames=n, input_hw=sink.get("input_hw"))
-    if pred.pose_ok is not None:
-        out.pose_ok_frames = int(np.sum(pred.pose_ok))
+    protos = [get_protocol(name, dataset, protocol_params) for name in protocols]
+    groups: dict[InputCrop | None, list[DepthProtocol]] = {}
+    notes: dict[str, str] = {}
+    for proto in protos:
+        crop, note = _input_crop(proto, seq)
+        groups.setdefault(crop, []).append(proto)
+        if note:
+            notes[proto.name] = note
+    if not groups:
+        groups[None] = []
+    # the uncropped run first: its cameras are the ones the pose metrics score
+    order = sorted(groups, key=lambda c: c is not None)
+    runs = {}
+    for crop in order:
+        if crop is not None:
+            logger.info("sequence %s: predicting on frames cropped to %s", seq.id, crop.describe())
+        runs[crop] = _run_predictor(seq, predictor, groups[crop], crop, max_frames)
+    main_run = runs[order[0]]
+    n = main_run.frames
+    out = SequenceEval(id=seq.id, frames=n, input_hw=main_run.input_hw)
+    if all(v is not None for v in main_run.pose_ok):
+        out.pose_ok_frames = int(sum(main_run.pose_ok))
     depth_results: dict[str, SequenceDepthResult] = {}
-    has_depth = [k for k, d in enumerate(sink["depth"]) if d is not None]
-    if has_depth:
-        preds = [pred.depth[k] for k in has_depth]
-        gts = [sink["depth"][k] for k in has_depth]
-        for name in protocols:
-            res = evaluate_sequence(preds, gts, get_protocol(name, dataset, protocol_params))
-            depth_results[name] = res
-            out.depth[name] = {
-                "frames": res.frames,
-                "gt_frames": res.gt_frames,
-                "coverage": res.coverage,
-                "metrics": res.metrics,
-                "scales": res.scales,
-            }
+    if any(r.has_gt_depth for r in runs.values()):
+        for crop in order:
+            run = runs[crop]
+            for proto in groups[crop]:
+                res = run.depth[proto.name]
+                depth_results[proto.name] = res
+                out.depth[proto.name] = {
+                    "frames": res.frames,
+                    "gt_frames": res.gt_frames,
+                    "coverage": res.coverage,
+                    "metrics": res.metrics,
+                    "scales": res.scales,
+                    "score_at": proto.score_at,
+                    "input_crop": None if crop is None else crop.describe(),
+                    "input_hw": run.input_hw,
+                    **({"input_crop_note": notes[proto.name]} if proto.name in notes else {}),
+                }
     else:
         logger.warning("sequence %s: no ground-truth depth; depth metrics skipped", seq.id)
-    bad_pose = np.flatnonzero(~np.isfinite(np.asarray(pred.T_wc, dtype=np.float64)).reshape(n, -1).all(axis=1))
-    if n >= 3 and all(T is not None for T in sink["T_wc"]) and len(bad_pose):
+    T_gt = main_run.T_wc_gt
+    has_gt_pose = n >= 3 and all(T is not None for T in T_gt)
+    finite = np.isfinite(np.asarray(main_run.T_wc, dtype=np.float64)).reshape(n, -1).all(axis=1) if n else []
+    bad_pose = np.flatnonzero(~np.asarray(finite, dtype=bool))
+    if has_gt_pose and len(bad_pose):
         # A method that lost its camera failed on this sequence: recorded (and daggered in the report) rather than
         # stopping the run or silently leaving the sequence out of the pose numbers.
         out.pose_error = f"non-finite predicted T_wc at {len(bad_pose)} frame(s): {bad_pose[:20].tolist()}"
         logger.error("sequence %s: %s; pose metrics skipped", seq.id, out.pose_error)
-    elif n >= 3 and all(T is not None for T in sink["T_wc"]):
-        out.pose = asdict(pose_metrics(pred.T_wc, np.stack(sink["T_wc"]), track_length=snippet_length))
+    elif has_gt_pose:
+        out.pose = asdict(pose_metrics(main_run.T_wc, np.stack(T_gt), track_length=snippet_length))
     else:
         logger.warning("sequence %s: no ground-truth T_wc on every frame (or < 3 frames); pose metrics skipped", seq.id)
     return out, depth_results

@@ -10,8 +10,15 @@ combined frame-weighted (every evaluated frame counts once), as the released End
   caps [1e-4, 100] are metres here by default (`cap_unit_mm=1000`: 0.1 mm .. 100 m, the upper cap is inactive).
   Whether the PNGs really hold mm is unverified (inferred: the paper's SCARED RMSE of 1.209 fits mm, not metres);
   `cap_unit_mm=1` reads the caps as mm.
-- `per_frame_median`: EndoDAC / AF-SfMLearner / Monodepth2: a median ratio per frame, caps 1e-3 .. 150 mm
-  (100 mm on C3VD), prediction clamped to the caps.
+- `per_frame_median`: EndoDAC / AF-SfMLearner / Monodepth2 (`EndoDAC:evaluate_depth.py`), scored at the GT's own
+  resolution (`score_at="gt"`): the GT is not resized; the predicted depth becomes disparity, is resized
+  bilinearly (`cv2.resize`, INTER_LINEAR) to the GT's size and inverted back to depth; valid GT
+  lo < gt < hi; one median ratio per frame over the valid pixels; prediction clamped to [lo, hi]; metrics per
+  frame, averaged. Caps 1e-3 .. 150 mm (100 mm on C3VD). EndoDAC's per-dataset crops of the raw frames (Hamlyn
+  sequences > 13, C3VD) are applied before the prediction (`input_crop="endodac"`, `endo3r.evaluation.crops`).
+  A predictor that centre-cropped its input to its own aspect (the Reconstructor does; EndoDAC's loader stretches
+  instead) covers only the matching centre window of the GT: its disparity is resized into that window and the
+  GT outside it is not scored, which `coverage` reports.
 - `scale_shift_disparity`: video-depth papers (DepthCrafter / Video Depth Anything benchmark): one least-squares
   scale and shift of the predicted disparity to the GT disparity over the whole sequence, back to depth, clamped.
 
@@ -34,6 +41,7 @@ import cv2
 import numpy as np
 import torch
 
+from endo3r.evaluation.crops import CROP_SETS
 from endo3r.evaluation.metrics import DEPTH_METRICS, depth_metrics
 from endo3r.geometry.align import fit_scale_shift
 
@@ -48,9 +56,17 @@ __all__ = [
     "evaluate_sequence",
     "evaluate_depth",
     "combine_sequences",
+    "FrameAccumulator",
+    "gt_window",
+    "prediction_at_gt",
 ]
 
 ALIGNMENTS = ("sequence_median", "frame_median", "sequence_scale_shift_disparity", "none")
+SCORE_AT = ("prediction", "gt")
+PER_FRAME_ALIGNMENTS = ("frame_median", "none")
+PREDICTION_FITS = ("centre_crop", "resize")
+"""How a predictor mapped its input frame to its output grid: crop the centre to its aspect then resize
+(`endo3r.backends.rectify.crop_resize`, the Reconstructor), or resize the whole frame (EndoDAC's loader)."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +87,10 @@ class DepthProtocol:
     """Resize both maps (nearest, no crop) to this (H, W) before anything else; None keeps the given size."""
     disp_floor: float = 1e-3
     """scale_shift_disparity only: floor of the aligned disparity (1/mm), as the benchmark clips it."""
+    score_at: str = "prediction"
+    """Grid the metrics are computed on: 'prediction' (GT brought to the prediction's size) or 'gt' (the GT's own)."""
+    input_crop: str = "none"
+    """Crop set applied to the raw frames before prediction (`endo3r.evaluation.crops.CROP_SETS`)."""
 
     def __post_init__(self) -> None:
         if self.alignment not in ALIGNMENTS:
@@ -82,6 +102,19 @@ class DepthProtocol:
             )
         if not self.cap_unit_mm > 0:
             raise ValueError(f"DepthProtocol.cap_unit_mm: expected > 0, got {self.cap_unit_mm}")
+        if self.score_at not in SCORE_AT:
+            raise ValueError(f"DepthProtocol.score_at: expected one of {SCORE_AT}, got {self.score_at!r}")
+        # scoring at the GT's resolution streams frame by frame; a sequence-wide alignment would need every
+        # full-resolution GT frame of the sequence in memory at once
+        if self.score_at == "gt" and self.alignment not in PER_FRAME_ALIGNMENTS:
+            raise ValueError(
+                f"DepthProtocol {self.name}: score_at='gt' needs a per-frame alignment {PER_FRAME_ALIGNMENTS}, "
+                f"got alignment={self.alignment!r}"
+            )
+        if self.score_at == "gt" and self.size_hw is not None:
+            raise ValueError(f"DepthProtocol {self.name}: score_at='gt' keeps the GT's size; size_hw must be None")
+        if self.input_crop not in CROP_SETS:
+            raise ValueError(f"DepthProtocol.input_crop: expected one of {CROP_SETS}, got {self.input_crop!r}")
 
     @property
     def caps_mm(self) -> tuple[float, float]:
@@ -91,7 +124,9 @@ class DepthProtocol:
 
 PROTOCOLS: dict[str, DepthProtocol] = {
     "released": DepthProtocol("released", "sequence_median", 1e-4, 100.0, cap_unit_mm=1000.0, size_hw=(256, 320)),
-    "per_frame_median": DepthProtocol("per_frame_median", "frame_median", 1e-3, 150.0),
+    "per_frame_median": DepthProtocol(
+        "per_frame_median", "frame_median", 1e-3, 150.0, score_at="gt", input_crop="endodac"
+    ),
     "scale_shift_disparity": DepthProtocol("scale_shift_disparity", "sequence_scale_shift_disparity", 1e-3, 150.0),
 }
 """Built-in protocols by name."""
@@ -189,21 +224,182 @@ def _frame_metrics(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, lo: float
     return depth_metrics(np.clip(pred, lo, hi), gt, mask)
 
 
+def _log_unscored(proto: DepthProtocol, unscored: list[int], scored_pixels: int, gt_pixels: int) -> None:
+    if unscored:
+        logger.warning(
+            "depth protocol %s: %d frame(s) with ground truth have no finite predicted depth and are not scored: %s",
+            proto.name,
+            len(unscored),
+            unscored[:20],
+        )
+    if scored_pixels < gt_pixels:
+        logger.info(
+            "depth protocol %s: %d of %d valid GT pixels have a finite prediction", proto.name, scored_pixels, gt_pixels
+        )
+
+
+def gt_window(gt_hw: tuple[int, int], pred_hw: tuple[int, int], fit: str = "centre_crop") -> tuple[int, int, int, int]:
+    """The part of the GT grid a prediction covers, as (y0, y1, x0, x1) (end exclusive).
+
+    Args:
+        gt_hw: (H, W) of the GT (the grid of the frame the predictor was given).
+        pred_hw: (h, w) of the prediction.
+        fit: one of `PREDICTION_FITS`; 'centre_crop' reproduces `crop_resize`'s centre crop (same rounding), so
+            the window holds exactly the pixels the predictor saw; 'resize' covers the whole GT.
+
+    Raises:
+        ValueError: unknown fit.
+    """
+    if fit not in PREDICTION_FITS:
+        raise ValueError(f"prediction fit: expected one of {PREDICTION_FITS}, got {fit!r}")
+    h, w = gt_hw
+    th, tw = pred_hw
+    if fit == "resize" or h * tw == w * th:
+        return 0, h, 0, w
+    if h * tw > w * th:  # taller than the prediction's aspect: rows were cut
+        ch = round(w * th / tw)
+        y0 = (h - ch) // 2
+        return y0, y0 + ch, 0, w
+    cw = round(h * tw / th)
+    x0 = (w - cw) // 2
+    return 0, h, x0, x0 + cw
+
+
+def prediction_at_gt(pred: np.ndarray, gt_hw: tuple[int, int], window: tuple[int, int, int, int]) -> np.ndarray:
+    """A predicted depth map moved onto the GT grid the way EndoDAC does it: in disparity, bilinearly.
+
+    Depth -> disparity 1/depth -> `cv2.resize` (INTER_LINEAR, cv2's half-pixel-centre convention) to the window's
+    size -> depth 1/disparity. A prediction already of the window's size is used as it is (the round trip would
+    be an identity). A depth of 0 is an infinite disparity; NaN (no prediction) spreads to the GT pixels whose
+    bilinear footprint touches it, which then go unscored.
+
+    Args:
+        pred: (h, w) predicted depth (any scale).
+        gt_hw: (H, W) of the GT.
+        window: (y0, y1, x0, x1) of the GT the prediction covers (`gt_window`).
+
+    Returns:
+        (H, W) float64 depth; NaN outside the window.
+    """
+    y0, y1, x0, x1 = window
+    p = np.asarray(pred, dtype=np.float64)
+    if p.shape != (y1 - y0, x1 - x0):
+        with np.errstate(divide="ignore"):
+            disp = cv2.resize(1.0 / p, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+            p = 1.0 / disp
+    out = np.full(gt_hw, np.nan)
+    out[y0:y1, x0:x1] = p
+    return out
+
+
+class FrameAccumulator:
+    """A per-frame protocol scored one frame at a time at the GT's resolution (`score_at='gt'`).
+
+    Holds only per-frame numbers, so a caller can drop each full-resolution GT frame as soon as it is added.
+    """
+
+    def __init__(self, protocol: DepthProtocol | str, fit: str = "centre_crop"):
+        """
+        Args:
+            protocol: a protocol with score_at='gt' (a `DepthProtocol` or a built-in name).
+            fit: how the predictor mapped its input to its output (`PREDICTION_FITS`).
+
+        Raises:
+            ValueError: a protocol scored at the prediction's size, or an unknown fit.
+        """
+        self.proto = get_protocol(protocol) if isinstance(protocol, str) else protocol
+        if self.proto.score_at != "gt":
+            raise ValueError(f"FrameAccumulator: protocol {self.proto.name} has score_at={self.proto.score_at!r}")
+        if fit not in PREDICTION_FITS:
+            raise ValueError(f"prediction fit: expected one of {PREDICTION_FITS}, got {fit!r}")
+        self.fit = fit
+        self._added = 0
+        self._gt_frames = self._gt_pixels = self._scored_pixels = 0
+        self._unscored: list[int] = []
+        self._per_frame: list[dict[str, float]] = []
+        self._scales: list[float] = []
+
+    def add(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        """Score one frame.
+
+        Args:
+            pred: (h, w) predicted depth (any scale), NaN where there is none.
+            gt: (H, W) GT depth in mm at its own resolution, <= 0 where unknown.
+        """
+        k = self._added
+        self._added += 1
+        gt = np.asarray(gt, dtype=np.float64)
+        pred = np.asarray(pred)
+        if gt.ndim != 2 or pred.ndim != 2:
+            raise ValueError(f"frame {k}: prediction {pred.shape} and ground truth {gt.shape} must be (H, W) maps")
+        lo, hi = self.proto.caps_mm
+        p = prediction_at_gt(pred, gt.shape, gt_window(gt.shape, pred.shape, self.fit))
+        gt_mask = (gt > lo) & (gt < hi) & np.isfinite(gt)
+        mask = gt_mask & np.isfinite(p)
+        n_gt, n_scored = int(gt_mask.sum()), int(mask.sum())
+        self._gt_pixels += n_gt
+        self._scored_pixels += n_scored
+        self._gt_frames += bool(n_gt)
+        if not n_scored:
+            if n_gt:
+                self._unscored.append(k)
+            return
+        if self.proto.alignment == "frame_median":
+            s = _median_ratio(p[mask], gt[mask])
+            self._scales.append(s)
+            p = p * s
+        self._per_frame.append(_frame_metrics(p, gt, mask, lo, hi))
+
+    def result(self) -> SequenceDepthResult:
+        """The sequence's result over the frames added so far (same fields as `evaluate_sequence`)."""
+        _log_unscored(self.proto, self._unscored, self._scored_pixels, self._gt_pixels)
+        counts = {"gt_frames": self._gt_frames, "gt_pixels": self._gt_pixels, "scored_pixels": self._scored_pixels}
+        if not self._per_frame:
+            logger.warning(
+                "depth protocol %s: no frame has a valid ground-truth pixel with a prediction", self.proto.name
+            )
+            return SequenceDepthResult(frames=0, metrics=dict.fromkeys(DEPTH_METRICS, float("nan")), **counts)
+        if not all(np.isfinite(self._scales)):
+            logger.warning(
+                "depth protocol %s: alignment undefined (median prediction <= 0); frames score NaN", self.proto.name
+            )
+        metrics = {n: float(np.mean([m[n] for m in self._per_frame])) for n in DEPTH_METRICS}
+        return SequenceDepthResult(
+            frames=len(self._per_frame),
+            metrics=metrics,
+            per_frame=list(self._per_frame),
+            scales=list(self._scales),
+            **counts,
+        )
+
+
 def evaluate_sequence(
-    preds: Sequence[np.ndarray], gts: Sequence[np.ndarray], protocol: DepthProtocol | str
+    preds: Sequence[np.ndarray],
+    gts: Sequence[np.ndarray],
+    protocol: DepthProtocol | str,
+    fit: str = "centre_crop",
 ) -> SequenceDepthResult:
     """Depth metrics of one sequence.
 
     Args:
         preds: T predicted depth maps (H, W), mm (any scale for the aligned protocols).
         gts: T ground-truth depth maps (H, W), mm, <= 0 where unknown; same size as the predictions unless the
-            protocol resizes both.
+            protocol resizes both or scores at the GT's resolution (score_at='gt': any size).
         protocol: a `DepthProtocol` or a built-in name.
+        fit: score_at='gt' only: how the predictor mapped its input frame (the GT's grid) to its output
+            (`PREDICTION_FITS`; 'centre_crop' scores only the GT window the prediction saw).
 
     Returns:
         The sequence's result; frames with no valid GT pixel are left out (and do not count in `frames`).
     """
     proto = get_protocol(protocol) if isinstance(protocol, str) else protocol
+    if proto.score_at == "gt":
+        if len(preds) != len(gts):
+            raise ValueError(f"{len(preds)} predicted depth maps but {len(gts)} ground-truth maps")
+        acc = FrameAccumulator(proto, fit)
+        for p, g in zip(preds, gts):
+            acc.add(p, g)
+        return acc.result()
     lo, hi = proto.caps_mm
     preds, gts, gt_masks = _prepare(preds, gts, proto)
     masks = [m & np.isfinite(p) for m, p in zip(gt_masks, preds)]
@@ -214,20 +410,7 @@ def evaluate_sequence(
         "scored_pixels": int(sum(m.sum() for m in masks)),
     }
     unscored = [k for k, (g, m) in enumerate(zip(gt_masks, masks)) if g.any() and not m.any()]
-    if unscored:
-        logger.warning(
-            "depth protocol %s: %d frame(s) with ground truth have no finite predicted depth and are not scored: %s",
-            proto.name,
-            len(unscored),
-            unscored[:20],
-        )
-    if counts["scored_pixels"] < counts["gt_pixels"]:
-        logger.info(
-            "depth protocol %s: %d of %d valid GT pixels have a finite prediction",
-            proto.name,
-            counts["scored_pixels"],
-            counts["gt_pixels"],
-        )
+    _log_unscored(proto, unscored, counts["scored_pixels"], counts["gt_pixels"])
     if not keep:
         logger.warning("depth protocol %s: no frame has a valid ground-truth pixel with a prediction", proto.name)
         return SequenceDepthResult(frames=0, metrics=dict.fromkeys(DEPTH_METRICS, float("nan")), **counts)

@@ -96,6 +96,13 @@ class _Oracle:
 def test_oracle_predictor_scores_zero(raw_root):
     seqs = open_eval_dataset("synthetic", str(raw_root))
     report = evaluate_sequences(seqs, _Oracle(raw_root / "sequence_0003.npz"), "all", dataset="synthetic")
+    # per_frame_median scores at the GT's 64x96 grid: the 48x64 oracle saw only the centre 64x85 columns (crop to
+    # 4:3), so the rest of the GT is unscored, and its upsampled disparity is no longer exact
+    gt = np.load(raw_root / "sequence_0003.npz")["depth"][:4]
+    valid = (gt > 1e-3) & (gt < 150.0)
+    endodac = report["overall"]["depth"].pop("per_frame_median")
+    assert endodac["frames"] == 4 and 0.0 < endodac["abs_rel"] < 0.05
+    assert endodac["coverage"] == pytest.approx(valid[:, :, 5:90].sum() / valid.sum())
     for proto, overall in report["overall"]["depth"].items():
         assert overall["frames"] == 4, proto
         assert overall["abs_rel"] == pytest.approx(0.0, abs=1e-6), proto

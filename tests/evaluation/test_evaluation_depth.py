@@ -119,8 +119,11 @@ def test_released_resizes_both_maps_to_320x256_nearest():
     pred, gt = _quarter_pattern(shape=(64, 80))  # an integer factor: nearest upsampling repeats pixels exactly
     res = evaluate_sequence([pred], [gt], "released")
     assert res.metrics["abs_rel"] == pytest.approx(0.125)
+    # a protocol scored on the prediction's grid refuses maps of different sizes (per_frame_median scores at the
+    # GT's resolution instead: tests/evaluation/test_evaluation_endodac.py)
+    on_pred_grid = get_protocol("per_frame_median", overrides={"score_at": "prediction"})
     with pytest.raises(ValueError, match="must be equal"):
-        evaluate_sequence([pred], [gt[:10]], "per_frame_median")
+        evaluate_sequence([pred], [gt[:10]], on_pred_grid)
 
 
 def test_bad_protocol_names_and_fields():

@@ -98,6 +98,10 @@ def test_rectified_oracle_scores_zero_and_raw_frames_differ(raw, cache):
     assert seqs[0].path == h5 and evaluated["cache_folder"] == str(h5.parent.parent)
     oracle = _RectifiedOracle(h5)
     report = evaluate_sequences(seqs, oracle, "all", dataset="synthetic")
+    # per_frame_median scores at the GT's grid (H x W): the 4:3 oracle covers its centre columns only and its
+    # upsampled disparity is not exact there (exactness at the GT's grid: test_evaluation_endodac.py)
+    endodac = report["overall"]["depth"].pop("per_frame_median")
+    assert endodac["frames"] == FRAMES and 0.0 < endodac["abs_rel"] < 0.05 and endodac["coverage"] < 1.0
     for proto, overall in report["overall"]["depth"].items():
         assert overall["frames"] == FRAMES, proto
         assert overall["abs_rel"] == pytest.approx(0.0, abs=1e-6), proto
