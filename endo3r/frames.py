@@ -1,6 +1,6 @@
 """Input frames of an online reconstruction: where they come from and how they are fitted to the model.
 
-`iter_frames` yields RGB uint8 frames from a video file, a folder of images (sorted by name), a capture device
+`iter_frames` yields RGB uint8 frames from a video file, a folder of images (in natural name order), a capture device
 index (`0` = /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...), decoding
 lazily so a live or arbitrarily long source runs in bounded memory; `source_fps` reads the frame rate such a source
 declares; `fit_image` centre-crops and resizes a frame to the model resolution. OpenCV and numpy only (no torch),
@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from endo3r.backends.rectify import crop_resize
+from endo3r.data._common import is_hidden, natural_key
 
 __all__ = ["IMAGE_SUFFIXES", "STREAM_PREFIXES", "fit_image", "iter_frames", "source_fps"]
 
@@ -46,8 +47,8 @@ def _iter_capture(cap, name: str) -> Iterator[np.ndarray]:
 
 
 def iter_frames(source: str | Path) -> Iterator[np.ndarray]:
-    """RGB uint8 frames of a video file, an image folder (sorted by name), a capture device index (`0` for
-    /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...)."""
+    """RGB uint8 frames of a video file, an image folder (natural name order: 2.png before 10.png), a capture device
+    index (`0` for /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...)."""
     text = str(source)
     if text.isdigit():
         return _iter_capture(cv2.VideoCapture(int(text)), f"capture device {text}")
@@ -71,7 +72,13 @@ def source_fps(source: str | Path) -> float | None:
 
 def _iter_path(source: Path) -> Iterator[np.ndarray]:
     if source.is_dir():
-        files = sorted(p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        # Frame order is time: exporters that number frames without zero padding (ffmpeg's %d.png) must not have
+        # frame 10 read before frame 2.
+        # Dot files (macOS `._0001.png` resource forks beside every frame on exFAT drives) are not frames.
+        files = sorted(
+            (p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not is_hidden(p)),
+            key=lambda p: natural_key(p.name),
+        )
         if not files:
             raise ValueError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
         for p in files:

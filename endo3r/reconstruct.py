@@ -3,8 +3,9 @@
 API: `Reconstructor(model, policy).step(image)` frame by frame, `run(source)` over a video or folder, `save(...)`.
 CLI: ``python -m endo3r.reconstruct input=clip.mp4 ckpt=endo3r.pth out=outputs/clip [model=full policy=spann3r]``
 writes depth maps (npy + png16), a TUM trajectory, K, a fused PLY point cloud and meta.json, frame by frame (a
-live source, `input=0` or `input=rtsp://...`, runs until it ends or max_frames, in bounded memory), plus the input
-frames (images/); `export=[colmap,nerfstudio]` then writes a COLMAP model / transforms.json (`endo3r.export.scene`).
+live source, `input=0` or `input=rtsp://...`, runs until it ends, max_frames or Ctrl-C, which finishes the folder with
+the frames so far, in bounded memory), plus the input frames (images/); `export=[colmap,nerfstudio]` then writes a
+COLMAP model / transforms.json (`endo3r.export.scene`).
 """
 
 from __future__ import annotations
@@ -533,15 +534,29 @@ def main(argv: list[str] | None = None) -> dict:
         check_formats(cfg.export, "endo3r.reconstruct: export")
         if not cfg.images:
             raise ValueError(f"endo3r.reconstruct: export={cfg.export} needs the frames: set images=true")
+    if cfg.fps is not None and not cfg.fps > 0:
+        raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
     rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
     fps = cfg.fps if cfg.fps is not None else (source_fps(cfg.input) or 1.0)
-    writer = ResultWriter(
-        cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
-        voxel=cfg.ply_voxel, min_views=cfg.ply_min_views, min_neighbors=cfg.ply_min_neighbors,
-    )  # fmt: skip
-    for r in rec.stream(cfg.input, max_frames=cfg.max_frames):
-        writer.add(r)
-    meta = writer.close()
+    writer: ResultWriter | None = None
+    interrupted = False
+    try:
+        for r in rec.stream(cfg.input, max_frames=cfg.max_frames):
+            if writer is None:  # at the first result: an unreadable input fails before out= (a previous run?) changes
+                writer = ResultWriter(
+                    cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
+                    voxel=cfg.ply_voxel, min_views=cfg.ply_min_views, min_neighbors=cfg.ply_min_neighbors,
+                )  # fmt: skip
+            writer.add(r)
+    except KeyboardInterrupt:
+        # Ctrl-C is how a live source (a capture card) is stopped: the frames so far still make a complete folder.
+        if writer is None or writer.frames == 0:
+            raise
+        interrupted = True
+        logger.warning("interrupted: finishing %s with the %d frames written so far", cfg.out, writer.frames)
+    finally:
+        rec.close()
+    meta = writer.close(interrupted=interrupted)
     outputs = "depth/, trajectory.txt, K.txt, points.ply" + (", preview.mp4" if meta["preview"] else "")
     outputs += ", images/" if meta["images"] else ""
     try:

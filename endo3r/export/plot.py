@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from endo3r.data.schema import DataError
 from endo3r.data.stereomis import read_tum
 
 PANELS = (("x", "y", 0, 1), ("x", "z", 0, 2), ("z", "y", 2, 1))
@@ -81,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         est = read_tum(folder / "trajectory.txt", scale_mm=1.0)[1]  # our files are already in model units
         gt = read_tum(Path(a.gt), scale_mm=1.0)[1] if a.gt else None
         path = plot_trajectory(est, a.out or folder / "trajectory.png", gt, title=folder.name)
-    except (ImportError, ValueError, FileNotFoundError) as e:
+    except (ImportError, ValueError, FileNotFoundError, DataError) as e:  # read_tum: DataError, a RuntimeError
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"trajectory figure in {path}")

@@ -9,8 +9,12 @@ the folder layout that `endo3r.export.scene` reads. OpenCV and numpy only (no to
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import os
+import re
+import shutil
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,6 +37,42 @@ __all__ = ["ResultWriter", "VoxelFusion", "save_results"]
 _BITS = 21
 _HALF = 1 << (_BITS - 1)  # coordinates must lie in [-_HALF, _HALF)
 _MASK = (1 << _BITS) - 1
+
+
+# Files of a previous run in the same folder that describe that run, not this one: removed when a writer starts, so
+# the folder never pairs them with the new frames (meta.json is also the commit marker of a finished folder).
+_RUN_FILES = ("meta.json", "transforms.json", "preview.mp4", "trajectory.png")
+_RUN_DIRS = (Path("colmap") / "sparse" / "0",)
+_FRAME_FILE = re.compile(r"^\d{6,}\.(npy|png)(\.tmp)?$")  # depth/ and images/ entries the writer names
+_PREVIEW_PARTIAL = ".preview-partial.mp4"  # preview.mp4 until `close()` (an unfinished mp4 is unreadable)
+
+
+def _replace_bytes(path: Path, data: bytes, fsync: bool = False) -> None:
+    """Write `data` to `path` through a temporary name and a rename, so `path` is never half-written.
+
+    Per-frame files skip the fsync (an interrupted process cannot leave them half-written either way, and a sync per
+    file would cost a live stream its frame rate); the files that finish a folder sync.
+    """
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        if fsync:
+            f.flush()
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
+
+
+def _png_bytes(image: np.ndarray, path: Path) -> bytes:
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError(f"{path}: OpenCV could not encode the image as PNG")
+    return buf.tobytes()
 
 
 def _pack(coords: np.ndarray) -> np.ndarray:
@@ -316,6 +356,10 @@ class ResultWriter:
     `min_views` (voxel mode only) leaves out voxels seen by fewer frames, and `min_neighbors` (voxel mode only, 0 =
     off) those with fewer occupied voxels among their 26 neighbours: isolated outliers (flying pixels). meta.json
     counts the voxels each left out. Without `voxel` the output is what it always was.
+
+    A folder that holds a previous run is taken over: its meta.json, exports (transforms.json, colmap/sparse/0),
+    preview, trajectory figure and per-frame files are removed first. Every file appears whole under its final
+    name, and meta.json, written last by `close()`, marks the folder finished.
     """
 
     def __init__(
@@ -339,6 +383,8 @@ class ResultWriter:
             raise ValueError(
                 f"ResultWriter: min_neighbors={min_neighbors} needs a voxel size (voxel=None keeps every point)"
             )
+        if not (np.isfinite(fps) and fps > 0):
+            raise ValueError(f"ResultWriter: fps must be a positive frame rate (trajectory t = index / fps), got {fps}")
         self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views, min_neighbors=min_neighbors)
         self.out = Path(out)
         (self.out / "depth").mkdir(parents=True, exist_ok=True)
@@ -346,6 +392,8 @@ class ResultWriter:
         self._fov_inside: float | None = None
         if self.images:
             (self.out / "images").mkdir(exist_ok=True)
+        self._forget_previous_run()
+        self._adding: int | None = None  # index of a frame whose files are being written (see `close`)
         self.conf_thresh, self.ply_stride, self.fps = conf_thresh, ply_stride, fps
         self.max_points, self.png_headroom = int(max_points), float(png_headroom)
         self._rng = np.random.default_rng(seed)
@@ -362,25 +410,58 @@ class ResultWriter:
         self._video = None
         self._range: tuple[float, float] | None = None
 
+    def _forget_previous_run(self) -> None:
+        """Remove what a previous run left in the folder: its finished-folder files and exports, and its per-frame
+        files (a longer run's frames beyond this one's would otherwise sit beside the new ones)."""
+        removed = 0
+        for name in (*_RUN_FILES, _PREVIEW_PARTIAL):
+            path = self.out / name
+            if path.is_file() or path.is_symlink():
+                path.unlink()
+                removed += 1
+        for sub in _RUN_DIRS:
+            if (self.out / sub).is_dir():
+                shutil.rmtree(self.out / sub)
+                removed += 1
+        for sub in ("depth", "images"):
+            folder = self.out / sub
+            if folder.is_dir():
+                for path in folder.iterdir():
+                    if _FRAME_FILE.match(path.name) and path.is_file():
+                        path.unlink()
+                        removed += 1
+        if removed:
+            logger.info("%s: removed %d file(s) of a previous reconstruction in this folder", self.out, removed)
+
+    def _frame_paths(self, index: int) -> list[Path]:
+        paths = [self.out / "depth" / f"{index:06d}.npy", self.out / "depth" / f"{index:06d}.png"]
+        return paths + ([self.out / "images" / f"{index:06d}.png"] if self.images else [])
+
     def add(self, r: FrameResult) -> None:
-        """Write one frame's depth and camera, and offer its confident points to the point cloud."""
+        """Write one frame's depth and camera, and offer its confident points to the point cloud.
+
+        Each file appears whole under its final name (temporary name, rename); the trajectory line comes after the
+        frame's files, so a frame counts (`frames`, a trajectory line) only once all its files exist.
+        """
         finite = r.depth[np.isfinite(r.depth)]
         if self.scale is None:
             top = float(np.percentile(finite, 99.9)) if finite.size else 1.0
             self.scale = 65535.0 / max(top * self.png_headroom, 1e-6)
             self.K, self.image_size_hw = r.K, tuple(r.depth.shape)
-        np.save(self.out / "depth" / f"{r.index:06d}.npy", r.depth.astype(np.float32))
+        self._adding = r.index
+        npy_path, png_path, *image_path = self._frame_paths(r.index)
+        _replace_bytes(npy_path, _npy_bytes(r.depth.astype(np.float32)))
         png = np.clip(np.nan_to_num(r.depth, nan=0.0) * self.scale, 0, 65535).round().astype(np.uint16)
-        cv2.imwrite(str(self.out / "depth" / f"{r.index:06d}.png"), png)
-        if self.images:
-            path = self.out / "images" / f"{r.index:06d}.png"
-            if not cv2.imwrite(str(path), cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR)):
-                raise OSError(f"{path}: OpenCV could not write the frame image")
+        _replace_bytes(png_path, _png_bytes(png, png_path))
+        if image_path:
+            _replace_bytes(image_path[0], _png_bytes(cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR), image_path[0]))
+        if self.preview:
+            self._write_preview(r, finite)
         q, t = rotation_to_quaternion(r.T_wc[:3, :3]), r.T_wc[:3, 3]
         self._traj.write(f"{r.index / self.fps:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)) + "\n")
         self._traj.flush()
-        if self.preview:
-            self._write_preview(r, finite)
+        self.frames += 1
+        self._adding = None
         s = self.ply_stride
         keep = r.conf[::s, ::s] > self.conf_thresh
         if self.fusion is None:
@@ -388,7 +469,6 @@ class ResultWriter:
         else:
             conf = r.conf[::s, ::s]
             self.fusion.add(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep], conf[keep], frame=r.index)
-        self.frames += 1
         self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
 
     def _offer(self, pts: np.ndarray, cols: np.ndarray) -> None:
@@ -418,10 +498,10 @@ class ResultWriter:
             self._range = (float(lo), float(max(hi, lo + 1e-6)))
         if self._video is None:
             h, w = r.depth.shape
-            path = str(self.out / "preview.mp4")
+            path = str(self.out / _PREVIEW_PARTIAL)  # renamed to preview.mp4 once finished
             self._video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), max(self.fps, 1.0), (2 * w, h))
             if not self._video.isOpened():
-                logger.warning("%s: OpenCV cannot write mp4v video here; no preview", path)
+                logger.warning("%s: OpenCV cannot write mp4v video here; no preview", self.out / "preview.mp4")
                 self.preview, self._video = False, None
                 return
         lo, hi = self._range
@@ -430,14 +510,27 @@ class ResultWriter:
         colour = cv2.applyColorMap(255 - grey, cv2.COLORMAP_TURBO)  # near = red, far = blue
         self._video.write(np.hstack([cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR), colour]))
 
-    def close(self) -> dict:
-        """Finish the files; returns the meta dict (also written as meta.json)."""
+    def close(self, interrupted: bool = False) -> dict:
+        """Finish the files; returns the meta dict (also written as meta.json, last: it marks a finished folder).
+
+        Args:
+            interrupted: the stream was stopped early (e.g. Ctrl-C on a live source); the frames written so far
+                make a complete folder, and a frame whose files an interruption cut short is removed.
+        """
         self._traj.close()
+        if self._adding is not None:  # `add` was interrupted before the frame's trajectory line
+            for path in self._frame_paths(self._adding):
+                path.unlink(missing_ok=True)
+                path.with_name(path.name + ".tmp").unlink(missing_ok=True)
+            self._adding = None
         if self._video is not None:
             self._video.release()
+            os.replace(self.out / _PREVIEW_PARTIAL, self.out / "preview.mp4")
         if self.frames == 0:
             raise ValueError(f"{self.out}: no frame was written")
-        np.savetxt(self.out / "K.txt", self.K)
+        k_text = io.StringIO()
+        np.savetxt(k_text, self.K)
+        _replace_bytes(self.out / "K.txt", k_text.getvalue().encode(), fsync=True)
         if self.fusion is None:
             if self._n_pts > self.max_points:
                 self._thin()
@@ -475,7 +568,9 @@ class ResultWriter:
             meta["ply_min_neighbors"] = self.fusion.min_neighbors
             meta["ply_voxels_isolated"] = self.fusion.dropped_isolated
             meta["ply_points_beyond_grid"] = self.fusion.dropped_far
-        (self.out / "meta.json").write_text(json.dumps(meta, indent=2))
+        if interrupted:  # only then, so that a plain run's meta.json stays what it was
+            meta["interrupted"] = True
+        _replace_bytes(self.out / "meta.json", json.dumps(meta, indent=2).encode(), fsync=True)
         return meta
 
 

@@ -244,3 +244,24 @@ def test_compiled_static_parts_match_eager():
         a, b = eager(imgs, build_policy("spann3r")), compiled(imgs, build_policy("spann3r"))
     torch.testing.assert_close(b["pts3d_world"], a["pts3d_world"], rtol=1e-4, atol=1e-5)
     assert compiled.state_dict().keys() == eager.state_dict().keys()
+
+
+def test_folder_frames_come_in_natural_order_and_any_png_kind_as_rgb_uint8(tmp_path):
+    import endo3r.frames as frames
+
+    # ffmpeg's %d.png numbering: a plain name sort would read 10 before 2
+    grey = {1: 10, 2: 20, 10: 100, 11: 110}
+    for i, level in grey.items():
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.full((8, 10), level, np.uint8))
+    (tmp_path / "._2.png").write_bytes(b"\x00\x05\x16\x07 resource fork")  # macOS copies: not a frame
+    got = list(frames.iter_frames(tmp_path))
+    assert [int(f[0, 0, 0]) for f in got] == [10, 20, 100, 110]
+    assert all(f.shape == (8, 10, 3) and f.dtype == np.uint8 for f in got)
+    for p in tmp_path.iterdir():
+        p.unlink()
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((8, 10), 40000, np.uint16))  # 16-bit grey: scaled to 8 bits
+    cv2.imwrite(
+        str(tmp_path / "b.png"), np.dstack([np.full((8, 10, 3), (0, 0, 200), np.uint8), np.zeros((8, 10), np.uint8)])
+    )
+    a, b = frames.iter_frames(tmp_path)
+    assert a[0, 0].tolist() == [40000 >> 8] * 3 and b[0, 0].tolist() == [200, 0, 0]  # BGRA red -> RGB red

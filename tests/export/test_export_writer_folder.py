@@ -1,0 +1,138 @@
+"""The reconstruction folder as a whole: a rerun into an existing out=, interruptions, and bad inputs or options."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from _gt_folder import gt_results, write_folder
+
+import endo3r.export.writer as writer_mod
+from endo3r.export.scene import export_scene, load_reconstruction_folder
+from endo3r.export.writer import ResultWriter
+
+TINY = ["random_init=true", "model=tiny", "policy=spann3r", "flow=null", "preview=false"]
+TINY += ["pnp={backend: opencv, max_points: 200, ransac_iters: 20}"]
+
+
+@pytest.fixture(scope="module")
+def clip_results():
+    return gt_results(fov_circle=False)
+
+
+def _frame_files(out):
+    return sorted(p.name for p in (out / "depth").iterdir()), sorted(p.name for p in (out / "images").iterdir())
+
+
+def test_a_shorter_rerun_leaves_no_frame_or_export_of_the_longer_one(clip_results, tmp_path):
+    write_folder(clip_results, tmp_path)
+    export_scene(tmp_path, ["colmap", "nerfstudio"])
+    meta = write_folder(clip_results[:2], tmp_path)
+    depth, images = _frame_files(tmp_path)
+    assert depth == ["000000.npy", "000000.png", "000001.npy", "000001.png"]
+    assert images == ["000000.png", "000001.png"] and meta["frames"] == 2
+    # the old exports paired the new frames with the old run's cameras
+    assert not (tmp_path / "transforms.json").exists() and not (tmp_path / "colmap" / "sparse" / "0").exists()
+    assert len(load_reconstruction_folder(tmp_path).indices) == 2
+
+
+def test_a_rerun_in_progress_is_not_a_finished_folder(clip_results, tmp_path):
+    write_folder(clip_results, tmp_path)
+    writer = ResultWriter(tmp_path, preview=True, fps=25.0)
+    writer.add(clip_results[0])
+    assert not (tmp_path / "meta.json").exists()  # the commit marker of the previous run is gone
+    with pytest.raises(FileNotFoundError, match="meta.json"):
+        load_reconstruction_folder(tmp_path)
+    assert not (tmp_path / "preview.mp4").exists()  # an unfinished mp4 has no index: it waits under a hidden name
+    writer.add(clip_results[1])
+    meta = writer.close()
+    assert meta["frames"] == 2 and meta["preview"]
+    cap = cv2.VideoCapture(str(tmp_path / "preview.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 2
+    cap.release()
+    assert not [p for p in tmp_path.rglob("*") if "partial" in p.name or p.name.endswith(".tmp")]
+
+
+def test_an_add_cut_short_leaves_only_whole_frames(clip_results, tmp_path, monkeypatch):
+    writer = ResultWriter(tmp_path, preview=False, fps=25.0)
+    writer.add(clip_results[0])
+    real = writer_mod._png_bytes
+
+    def interrupt_at_the_frame_image(image, path):
+        if path.parent.name == "images":
+            raise KeyboardInterrupt
+        return real(image, path)
+
+    monkeypatch.setattr(writer_mod, "_png_bytes", interrupt_at_the_frame_image)
+    with pytest.raises(KeyboardInterrupt):
+        writer.add(clip_results[1])  # its depth files are written, its image and trajectory line are not
+    monkeypatch.undo()
+    meta = writer.close(interrupted=True)
+    assert meta["frames"] == 1 and meta["interrupted"] is True
+    assert _frame_files(tmp_path) == (["000000.npy", "000000.png"], ["000000.png"])
+    folder = load_reconstruction_folder(tmp_path)
+    np.testing.assert_allclose(folder.T_wc[0], clip_results[0].T_wc, atol=1e-6)
+
+
+def test_reconstruct_cli_finishes_the_folder_on_ctrl_c(tmp_path, monkeypatch):
+    from endo3r import reconstruct
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(5):
+        cv2.imwrite(str(frames / f"{i:03d}.png"), rng.integers(0, 255, (64, 80, 3), dtype=np.uint8))
+    real_add, calls = ResultWriter.add, []
+
+    def add_then_ctrl_c(self, r):
+        calls.append(r.index)
+        if len(calls) == 3:  # a live source is stopped by Ctrl-C, here while the third frame is written
+            raise KeyboardInterrupt
+        real_add(self, r)
+
+    monkeypatch.setattr(reconstruct.ResultWriter, "add", add_then_ctrl_c)
+    out = tmp_path / "out"
+    try:
+        meta = reconstruct.main([f"input={frames}", f"out={out}", "export=[nerfstudio]", *TINY])
+    except KeyboardInterrupt:  # escaping, it would stop the whole pytest session
+        pytest.fail("Ctrl-C escaped endo3r.reconstruct.main instead of finishing the folder")
+    assert meta["frames"] == 2 and meta["interrupted"] is True
+    assert (out / "K.txt").is_file() and (out / "points.ply").is_file()
+    transforms = json.loads((out / "transforms.json").read_text())
+    assert [f["file_path"] for f in transforms["frames"]] == ["images/000000.png", "images/000001.png"]
+
+
+def test_reconstruct_cli_with_an_unreadable_input_leaves_out_as_it_was(clip_results, tmp_path):
+    from endo3r.reconstruct import main as reconstruct_main
+
+    write_folder(clip_results, tmp_path)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    with pytest.raises(FileNotFoundError, match="missing.mp4"):
+        reconstruct_main([f"input={tmp_path / 'missing.mp4'}", f"out={tmp_path}", *TINY])
+    empty = tmp_path.parent / f"{tmp_path.name}_empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no images"):
+        reconstruct_main([f"input={empty}", f"out={tmp_path}", *TINY])
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
+def test_a_frame_rate_that_is_not_positive_is_refused(tmp_path):
+    from endo3r.reconstruct import main as reconstruct_main
+
+    with pytest.raises(ValueError, match="fps"):
+        ResultWriter(tmp_path / "a", fps=0.0)
+    with pytest.raises(ValueError, match="fps=0"):
+        reconstruct_main([f"input={tmp_path}", f"out={tmp_path / 'b'}", "fps=0", *TINY])
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_plot_cli_reports_a_missing_or_malformed_trajectory(tmp_path, capsys):
+    from endo3r.export.plot import main as plot_main
+
+    assert plot_main([str(tmp_path)]) == 2
+    (tmp_path / "trajectory.txt").write_text("0 1 2 3\n")
+    assert plot_main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "missing TUM" in err and "expected 8" in err
