@@ -10,7 +10,8 @@ STAMP := $(VENV)/.installed
 .PHONY: help install test test-all lint format check-data prepare-data status gc train eval report reconstruct export view demo demo-weights bench clean-cache
 
 help: ## list every target with one line each
-	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-14s\033[0m %s\n", $$1, $$2}'
+	@if [ -t 1 ]; then on=$$(printf '\033[36m'); off=$$(printf '\033[0m'); else on=; off=; fi; \
+	grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk -v on="$$on" -v off="$$off" 'BEGIN {FS = ":.*?## "}; {printf "  %s%-14s%s %s\n", on, $$1, off, $$2}'
 	@echo "  variables: MIX=$(MIX) EXP=$(EXP) ARGS='key=value ...'"
 
 $(STAMP): pyproject.toml

@@ -474,7 +474,7 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 def serve(
     root: str | Path,
-    host: str = "0.0.0.0",
+    host: str = "127.0.0.1",
     port: int = 8080,
     max_points: int = 500_000,
     stride: int = 2,
@@ -485,7 +485,8 @@ def serve(
 
     Args:
         root: the reconstruction folder.
-        host: interface to listen on (0.0.0.0: every interface, for a remote machine behind an SSH tunnel).
+        host: interface to listen on. The default, this machine only, is what an SSH tunnel reaches
+            (`ssh -L 8080:localhost:8080`); 0.0.0.0 serves every interface, i.e. the (surgical) scene to the network.
         port: TCP port.
         max_points: fused-cloud subsample size.
         stride: pixel step of the per-frame clouds.
@@ -517,7 +518,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("out_dir", type=Path, help="folder written by python -m endo3r.reconstruct (out=...)")
     parser.add_argument("--port", type=int, default=8080, help="TCP port of the viewer (default 8080)")
-    parser.add_argument("--host", default="0.0.0.0", help="interface to listen on (default every interface)")
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="interface to listen on (default this machine only; 0.0.0.0 serves the scene to the whole network)",
+    )
     parser.add_argument("--max-points", type=int, default=500_000, help="fused-cloud points shown (uniform subset)")
     parser.add_argument("--stride", type=int, default=2, help="pixel step of each frame's own cloud (default 2)")
     parser.add_argument("--max-frustums", type=int, default=300, help="most camera frustums drawn (every k-th)")
