@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from pipeline.config import compose, select_datasets
+from pipeline.history import record_invocation
 from pipeline.runner import RunOptions, prepare, summary
 from pipeline.status import collect_status, format_table
 
@@ -89,6 +90,12 @@ def _gc(config_dir: Path, overrides: list[str], yes: bool) -> int:
     from pipeline.gc import delete, find_garbage
 
     garbage = find_garbage(config_dir, overrides)
+    n = len(garbage.invocations)
+    print(
+        f"kept: the keys of every mix in {config_dir / 'mixes'} and of {n} recorded invocation(s) in {garbage.history}"
+    )
+    for inv in garbage.invocations:
+        print(f"  {inv}")
     for reason in garbage.skipped:
         print(f"kept (keys unknown): {reason}")
     for folder in garbage.folders:
@@ -137,7 +144,8 @@ def _parser(command: str) -> argparse.ArgumentParser:
 COMMANDS = {
     "prepare": "Run every data-preparation stage the mix needs (cached, resumable).",
     "status": "Dataset x stage table: cached / partial k/n / stale / missing.",
-    "gc": "List (and with --yes delete) cache folders of old keys that no mix in configs/mixes reaches.",
+    "gc": "List (and with --yes delete) cache folders of old keys that no mix in configs/mixes and no recorded "
+    "prepare invocation (<cache_root>/.prepare_history.jsonl; delete lines to forget them) reaches.",
 }
 USAGE = "usage: python -m pipeline {prepare,status,gc} [key=value ...] [flags]   (-h after a command for its flags)"
 
@@ -183,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         if shard is not None:
             log.info("shard %d/%d", *shard)
+        if not args.dry_run:
+            # Before running, so gc keeps even the partial folders of an interrupted run of these overrides.
+            record_invocation(cfg.cache_root, cfg.mix, args.overrides)
         result = prepare(cfg, opts)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -1,20 +1,25 @@
 """`python -m pipeline gc`: find, and with `--yes` delete, cache folders that no current config reaches.
 
-A key folder is live when some mix of `configs/mixes/*.yaml`, composed with the same `key=value` overrides,
-plans that (dataset, stage) at that key. Everything else under a live (dataset, stage) folder is an old key
-(params, versions, inputs or weights changed since) and can go. Conservative by construction: a dataset whose keys
-cannot be computed (its raw data or weights are absent here) is left alone, a mix that does not compose stops the
-command, and folders of datasets or stages no config mentions are never touched.
+A key folder is live when some composition plans that (dataset, stage) at that key: every mix of
+`configs/mixes/*.yaml` composed with gc's own `key=value` overrides, and every `prepare` invocation recorded in the
+cache root's history (`pipeline/history.py`: its mix and overrides as given), composed with today's configs.
+Everything else under a live (dataset, stage) folder is an old key (params, versions, inputs or weights changed
+since) and can go. Conservative by construction: a dataset whose keys cannot be computed (its raw data or weights
+are absent here) is left alone, a mix or recorded invocation that does not compose stops the command, and folders
+of datasets or stages no config mentions are never touched. Deleting the history file (or lines of it) forgets
+those invocations, so their folders become unreachable.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.config import compose
+from pipeline.config import PrepareConfig, compose
+from pipeline.history import history_path, read_history, strip_mix
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
 from pipeline.store import PARTIAL_SUFFIX, TRASH_PREFIX, lock_path, remove_tree
@@ -28,33 +33,71 @@ class Garbage:
     """Key folders (finished or partial) no mix reaches, and `.trash-*` leftovers of interrupted deletions."""
     skipped: list[str] = field(default_factory=list)
     """Datasets left alone because their current keys could not be computed, with the reason."""
+    history: Path | None = None
+    """The history file of recorded `prepare` invocations that was read (None: no cache root was composed)."""
+    invocations: list[str] = field(default_factory=list)
+    """Recorded invocations whose keys were kept, as `line N: mix=<m> k=v ... (<UTC time>)`."""
 
     def bytes(self) -> int:
         return sum(p.stat().st_size for f in self.folders for p in f.rglob("*") if p.is_file())
 
 
-def find_garbage(config_dir: Path | str, overrides: list[str] | None = None) -> Garbage:
-    """Unreachable key folders for every mix in `<config_dir>/mixes/` (see the module docstring).
+def _compositions(config_dir: Path, overrides: list[str]) -> tuple[list[tuple[str, PrepareConfig]], Garbage]:
+    """(label, composed config) of every mix and every recorded invocation, all at one cache root.
 
     Raises:
-        ValueError: a mix does not compose (then nothing can be called unreachable safely).
+        ValueError: a mix or a recorded invocation does not compose, or the history file is damaged.
+    """
+    out = [
+        (f"mix {m}", compose(config_dir, [*overrides, f"mix={m}"]))
+        for m in sorted(p.stem for p in (config_dir / "mixes").glob("*.yaml"))
+    ]
+    root = out[0][1].cache_root if out else compose(config_dir, overrides).cache_root
+    path = history_path(root)
+    found = Garbage(history=path)
+    for inv in read_history(root):
+        try:
+            cfg = compose(config_dir, inv.compose_overrides())
+        except ValueError as e:
+            raise ValueError(
+                f"{path}: line {inv.line} ({inv.describe()}) no longer composes with today's configs: {e}. "
+                f"Fix the configs, or delete that line of {path} to forget the invocation (what it prepared then "
+                "counts as unreachable)"
+            ) from e
+        # Its outputs are where its history line is, whatever cache_root it was given (relative to another cwd).
+        out.append((f"recorded invocation line {inv.line}", dataclasses.replace(cfg, cache_root=root)))
+        found.invocations.append(f"line {inv.line}: {inv.describe()} ({inv.time or 'no time'})")
+    return out, found
+
+
+def find_garbage(config_dir: Path | str, overrides: list[str] | None = None) -> Garbage:
+    """Unreachable key folders for every mix in `<config_dir>/mixes/` and every recorded `prepare` invocation
+    (see the module docstring).
+
+    Args:
+        config_dir: the configs folder.
+        overrides: gc's own `key=value` overrides (e.g. `cache_root=`), applied to the plain mix compositions;
+            recorded invocations are composed with their own overrides only.
+
+    Raises:
+        ValueError: a mix or a recorded invocation does not compose, or the history file is damaged (then nothing
+            can be called unreachable safely).
     """
     config_dir = Path(config_dir)
-    overrides = [o for o in (overrides or []) if not o.startswith("mix=")]
+    comps, out = _compositions(config_dir, strip_mix(list(overrides or [])))
     live: dict[Path, set[str]] = {}
     skipped: dict[str, str] = {}
-    for mix in sorted(p.stem for p in (config_dir / "mixes").glob("*.yaml")):
-        cfg = compose(config_dir, [*overrides, f"mix={mix}"])
+    for label, cfg in comps:
         hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
         for name, ds in cfg.datasets.items():
             try:
                 dplan = plan_dataset(cfg, ds, hashes)
             except Exception as err:  # noqa: BLE001 - unknown keys: keep everything of this dataset
-                skipped[name] = f"{type(err).__name__}: {err}"
+                skipped.setdefault(name, f"{label}: {type(err).__name__}: {err}")
                 continue
             for plan in dplan.stages.values():
                 live.setdefault(plan.dirs.root, set()).update({plan.dirs.key16, plan.dirs.partial.name})
-    out = Garbage(skipped=[f"{k} ({v})" for k, v in sorted(skipped.items())])
+    out.skipped = [f"{k} ({v})" for k, v in sorted(skipped.items())]
     for root, names in sorted(live.items()):
         if root.parent.name in skipped or not root.is_dir():
             continue

@@ -1,11 +1,14 @@
-"""`python -m pipeline gc`: old keys are listed, deleted only with --yes; live keys and unknown datasets are kept."""
+"""`python -m pipeline gc`: old keys are listed, deleted only with --yes; live keys, unknown datasets and what a
+recorded `prepare` invocation (with overrides) reaches are kept."""
 
 from __future__ import annotations
 
+import pytest
 from test_engine_run import Toy
 
 from pipeline.cli import main
 from pipeline.gc import find_garbage
+from pipeline.history import HISTORY_NAME, history_path, read_history, record_invocation
 
 
 def test_gc_lists_then_deletes_only_unreachable_keys(tmp_path, capsys):
@@ -66,3 +69,125 @@ def test_gc_collects_the_leftovers_of_a_deletion_killed_midway(tmp_path, monkeyp
     assert sorted(found.folders) == trash  # nothing live, and the hidden trash is no longer invisible
     assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
     assert not any(p.exists() for p in trash) and key.is_dir()
+
+
+def _keys(root) -> set[str]:
+    return {p.name for p in root.iterdir() if not p.name.startswith(".")}
+
+
+def _prepare(toy: Toy, *args: str) -> None:
+    assert main(["prepare", "--config-dir", str(toy.cfg_dir), *args]) == 0
+
+
+def test_gc_keeps_what_prepare_with_overrides_wrote_until_the_configs_change(tmp_path, capsys):
+    toy = Toy(tmp_path)
+    _prepare(toy, "stages.count.params.scale=2")
+    _prepare(toy)
+    roots = [toy.stage_root(s) for s in ("count", "double")]
+    old = {r: _keys(r) for r in roots}
+    assert all(len(k) == 2 for k in old.values())  # the override's key and the plain one, per stage
+
+    # Reruns (also with runtime flags), dry runs and a differently ordered mix= do not add lines.
+    _prepare(toy, "--workers", "1", "stages.count.params.scale=2", "--only", "count", "--force")
+    _prepare(toy, "mix=toy", "stages.count.params.scale=2")
+    _prepare(toy, "--dry-run", "stages.count.params.tag=q")
+    history = read_history(toy.cache)
+    assert [(h.mix, h.overrides) for h in history] == [("toy", ("stages.count.params.scale=2",)), ("toy", ())]
+    assert all(h.time.endswith("Z") for h in history)
+
+    found = find_garbage(toy.cfg_dir)
+    assert found.folders == [] and len(found.invocations) == 2
+    capsys.readouterr()
+    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    out = capsys.readouterr().out
+    assert "2 recorded invocation(s)" in out and "mix=toy stages.count.params.scale=2" in out
+    assert "deleted 0 folder(s)" in out and {r: _keys(r) for r in roots} == old
+
+    # A param default changes: every folder on disk is an old key now, but the recorded invocation's new key is live.
+    (toy.cfg_dir / "stages" / "count.yaml").write_text("params:\n  scale: 1\n  tag: b\n")
+    found = find_garbage(toy.cfg_dir)
+    assert sorted(found.folders) == sorted(r / k for r in roots for k in old[r])
+    toy.run("stages.count.params.scale=2")  # through the Python API: the keys an invocation would write today
+    new = {r: _keys(r) - old[r] for r in roots}
+    assert all(len(k) == 1 for k in new.values())
+    assert sorted(find_garbage(toy.cfg_dir).folders) == sorted(r / k for r in roots for k in old[r])
+    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert {r: _keys(r) for r in roots} == new
+
+
+def test_a_recorded_invocation_that_no_longer_composes_stops_gc(tmp_path, capsys, monkeypatch):
+    import dataclasses
+
+    import engine_toy
+
+    toy = Toy(tmp_path)
+    _prepare(toy, "stages.count.params.tag=z")
+    toy.run("stages.count.params.scale=3")  # an unreachable key, which a failed gc must not delete
+    before = _keys(toy.stage_root("count"))
+
+    @dataclasses.dataclass
+    class NoTag:
+        scale: int = 1
+        """Multiplier of the sum."""
+
+    monkeypatch.setitem(engine_toy.STAGES, "count", dataclasses.replace(engine_toy.STAGES["count"], Params=NoTag))
+    with pytest.raises(ValueError, match=r"line 1 \(mix=toy stages.count.params.tag=z\) no longer composes") as err:
+        find_garbage(toy.cfg_dir)
+    assert str(history_path(toy.cache)) in str(err.value) and "'tag'" in str(err.value)
+    capsys.readouterr()
+    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 2
+    assert HISTORY_NAME in capsys.readouterr().err
+    assert _keys(toy.stage_root("count")) == before
+
+    # Deleting the line forgets the invocation: its folder and the scale=3 one are unreachable then.
+    history_path(toy.cache).write_text("")
+    assert len(find_garbage(toy.cfg_dir).folders) == 4
+
+
+def test_a_damaged_history_line_stops_gc_naming_it(tmp_path):
+    toy = Toy(tmp_path)
+    record_invocation(toy.cache, "toy", [])
+    with open(history_path(toy.cache), "a") as f:
+        f.write('{"mix": "toy", "overr\n')
+    with pytest.raises(ValueError, match=rf"{HISTORY_NAME}: line 2 is not valid JSON"):
+        find_garbage(toy.cfg_dir)
+    history_path(toy.cache).write_text('{"mix": "toy", "overrides": "scale=2"}\n')
+    with pytest.raises(ValueError, match="line 1 is"):
+        read_history(toy.cache)
+
+
+def test_concurrent_records_leave_a_parseable_history_with_each_invocation_once(tmp_path, monkeypatch):
+    import json
+    import threading
+    import time
+
+    from pipeline import history
+
+    read = history.read_history
+
+    def slow_read(root):
+        out = read(root)
+        time.sleep(0.01)  # widen the window between the check and the append, where an unlocked writer races
+        return out
+
+    monkeypatch.setattr(history, "read_history", slow_read)
+    n = 12
+    start = threading.Barrier(2 * n)
+    added: list[bool] = []
+
+    def worker(overrides: list[str]) -> None:
+        start.wait()
+        added.append(record_invocation(tmp_path / "cache", "toy", overrides))
+
+    threads = [threading.Thread(target=worker, args=([f"stages.count.params.scale={i}"],)) for i in range(n)]
+    threads += [threading.Thread(target=worker, args=(["workers=2"],)) for _ in range(n)]  # one invocation, n times
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    lines = history_path(tmp_path / "cache").read_text().splitlines()
+    parsed = [json.loads(line) for line in lines]
+    assert len(lines) == n + 1 and sorted(added) == [False] * (n - 1) + [True] * (n + 1)
+    assert sorted(tuple(p["overrides"]) for p in parsed) == sorted(
+        [(f"stages.count.params.scale={i}",) for i in range(n)] + [("workers=2",)]
+    )

@@ -1,0 +1,137 @@
+"""The record of `prepare` invocations in a cache root, so `gc` keeps what overrides prepared.
+
+A plain `mix=<name>` composition does not reach the keys an invocation with `key=value` overrides wrote (other
+params, another raw root, strict code keys), so `gc` would call those folders unreachable. Every `prepare` that
+writes therefore appends its mix and overrides, as given, to `<cache_root>/.prepare_history.jsonl`, one JSON
+object a line::
+
+    {"mix": "synthetic", "overrides": ["stages.count.params.scale=2"], "time": "2025-01-01T12:00:00Z"}
+
+Identical invocations are recorded once (the first time). Runtime flags (--workers, --shard, ...) are not
+recorded: they never change a key. Deleting the file, or some of its lines, forgets those invocations.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+from pipeline.store import LOCK_SUFFIX, LOCKS_DIR, folder_lock
+
+HISTORY_NAME = ".prepare_history.jsonl"
+
+
+@dataclass(frozen=True)
+class Invocation:
+    """One recorded `prepare` invocation."""
+
+    mix: str
+    """The mix it prepared (the resolved name, also when it came from prepare.yaml's default)."""
+    overrides: tuple[str, ...]
+    """Its `key=value` overrides exactly as given, `mix=` ones left out."""
+    time: str = ""
+    """UTC time of its first recording, ISO 8601."""
+    line: int = 0
+    """1-based line of the history file it was read from (0: not read from a file)."""
+
+    def same_as(self, other: Invocation) -> bool:
+        """Whether both would compose the same keys from the same configs (time and line do not count)."""
+        return self.mix == other.mix and self.overrides == other.overrides
+
+    def compose_overrides(self) -> list[str]:
+        """The overrides that compose it again, mix last so it wins."""
+        return [*self.overrides, f"mix={self.mix}"]
+
+    def describe(self) -> str:
+        """`mix=<m> k=v ...`, as one would type it."""
+        return " ".join([f"mix={self.mix}", *self.overrides])
+
+
+def history_path(cache_root: Path | str) -> Path:
+    """The history file of a cache root."""
+    return Path(cache_root) / HISTORY_NAME
+
+
+def _lock_file(cache_root: Path) -> Path:
+    return cache_root / LOCKS_DIR / f"prepare_history{LOCK_SUFFIX}"
+
+
+def strip_mix(overrides: list[str]) -> list[str]:
+    """Overrides without their `mix=` entries (the mix is recorded on its own)."""
+    return [o for o in overrides if not o.startswith("mix=")]
+
+
+def read_history(cache_root: Path | str) -> list[Invocation]:
+    """The recorded invocations of a cache root, in file order; none when there is no history file.
+
+    Raises:
+        ValueError: a line that is not a recorded invocation, naming the file and line (gc must not guess what a
+            damaged line meant).
+    """
+    path = history_path(cache_root)
+    if not path.is_file():
+        return []
+    out = []
+    for n, text in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if not text.strip():
+            continue
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(
+                f"{path}: line {n} is not valid JSON ({e}); fix or delete that line (deleting forgets the invocation)"
+            ) from e
+        ok = (
+            isinstance(obj, dict)
+            and isinstance(obj.get("mix"), str)
+            and isinstance(obj.get("overrides"), list)
+            and all(isinstance(o, str) for o in obj["overrides"])
+        )
+        if not ok:
+            raise ValueError(
+                f'{path}: line {n} is {text!r}; expected {{"mix": str, "overrides": [str, ...], "time": str}}; '
+                "fix or delete that line (deleting forgets the invocation)"
+            )
+        out.append(Invocation(obj["mix"], tuple(obj["overrides"]), str(obj.get("time", "")), n))
+    return out
+
+
+def record_invocation(cache_root: Path | str, mix: str, overrides: list[str]) -> bool:
+    """Append an invocation to the cache root's history unless an identical one is there.
+
+    Shards of one SLURM array record at the same moment: the check and the append run under a file lock, and
+    the line goes out in one `O_APPEND` write, so even where the filesystem refuses locks (then a duplicate
+    line is possible, which is harmless) lines never interleave.
+
+    Args:
+        cache_root: the cache root `prepare` writes to (created if missing).
+        mix: the mix name.
+        overrides: the `key=value` overrides as given; `mix=` ones are dropped.
+
+    Returns:
+        True if a line was appended, False if the invocation was already recorded.
+
+    Raises:
+        ValueError: the existing history file is damaged (see `read_history`).
+    """
+    cache_root = Path(cache_root)
+    new = Invocation(mix, tuple(strip_mix(list(overrides))))
+    cache_root.mkdir(parents=True, exist_ok=True)
+    with folder_lock(_lock_file(cache_root)):
+        if any(new.same_as(old) for old in read_history(cache_root)):
+            return False
+        stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+        line = json.dumps({"mix": new.mix, "overrides": list(new.overrides), "time": stamp}, ensure_ascii=True)
+        data = (line + "\n").encode("utf-8")
+        fd = os.open(history_path(cache_root), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            written = os.write(fd, data)
+            if written != len(data):  # a short write would leave half a line; say so rather than hide it
+                raise OSError(f"{history_path(cache_root)}: wrote {written} of {len(data)} bytes of a history line")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    return True
