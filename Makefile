@@ -43,7 +43,7 @@ prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resum
 status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale (what changed) / missing
 	$(PY) -m pipeline status mix=$(MIX) $(ARGS)
 
-gc: $(STAMP) ## list cache folders of old keys no mix reaches; ARGS=--yes deletes them
+gc: $(STAMP) ## list cache folders of old keys no mix or recorded prepare reaches; ARGS=--yes deletes them
 	$(PY) -m pipeline gc $(ARGS)
 
 train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (EXP=debug: tiny CPU run)
