@@ -9,7 +9,13 @@ subclass the schema with their own options.
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import difflib
+import inspect
 import logging
+import textwrap
+import typing
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -23,7 +29,15 @@ if TYPE_CHECKING:  # endo3r.reconstruct imports this module (its CLI schema subc
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["AMP_DTYPES", "ReconstructorOptions", "build_reconstructor", "load_model", "parse_options"]
+__all__ = [
+    "AMP_DTYPES",
+    "ReconstructorOptions",
+    "build_reconstructor",
+    "field_docs",
+    "load_model",
+    "options_help",
+    "parse_options",
+]
 
 
 @dataclass
@@ -37,8 +51,8 @@ class ReconstructorOptions:
     random_init: bool = False
     """Run with random weights (demo / smoke test only)."""
     model: str | None = None
-    """Model config name under configs/model/ or a YAML path; null = the one a training checkpoint (last.ckpt)
-    records, else full."""
+    """Model config name under configs/model/ or a YAML path; null = the one the checkpoint records (a training
+    last.ckpt or its export), else the one its weights' shapes fit (full for the public files)."""
     policy: str = "endo3r"
     """Memory policy name: endo3r (the paper), endo3r_released, spann3r."""
     policy_params: dict = field(default_factory=dict)
@@ -72,9 +86,10 @@ AMP_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
     """The network of `opts`: its config, and its checkpoint unless random weights were asked for.
 
-    With `model` unset, a checkpoint written by `make train` brings its own config (its `hyper_parameters`), so
-    `ckpt=runs/<mix>/<exp>/checkpoints/last.ckpt` is all a trained run needs; any other file gets the config in
-    configs/model/ whose shapes fit its weights (full for the public checkpoints).
+    With `model` unset, a checkpoint that records its config brings it: a `make train` last.ckpt (its
+    `hyper_parameters`) and a file exported from one (`model_config` beside `model`), so
+    `ckpt=runs/<mix>/<exp>/checkpoints/last.ckpt` or its export is all a trained run needs; any other file gets the
+    config in configs/model/ whose shapes fit its weights (full for the public checkpoints).
 
     Raises:
         ValueError: no ckpt without random_init; weights whose shapes do not fit the model (naming the config
@@ -95,11 +110,19 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
             )  # fmt: skip
         elif fits:
             logger.info("%s: its weights fit model=%s", opts.ckpt, name)
-    cfg = ModelConfig(**recorded) if recorded is not None else load_model_config(name or "full")
+    if recorded is not None:
+        try:
+            cfg = ModelConfig(**recorded)
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"{prog}: {opts.ckpt} records a model config that is not a ModelConfig ({err}); pass model=<name>"
+            ) from err
+        logger.info("%s: using the model config it records", opts.ckpt)
+    else:
+        cfg = load_model_config(name or "full")
     model = Endo3R(cfg)
     if opts.ckpt is not None:
-        report = load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust)
-        logger.info(report.summary())
+        report = load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust)  # logs its own summary
         if report.mismatched:
             key, got, want = report.mismatched[0]
             fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
@@ -138,10 +161,151 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
     )
 
 
-def parse_options(schema: type, argv: list[str], prog: str):
-    """`key=value` arguments into the dataclass `schema` (a misspelt key fails listing the valid ones)."""
+HELP_FLAGS = ("-h", "--help")
+"""Arguments that ask a key=value command for its help instead of running it."""
+
+
+def field_docs(schema: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass's fields: the string literal under each field, subclasses winning.
+
+    Read from the source of every class in the MRO (`inspect.getsource` + `ast`); a class whose source cannot be
+    found (built in a REPL, frozen) contributes nothing.
+    """
+    docs: dict[str, str] = {}
+    for cls in reversed(schema.__mro__):
+        if cls is object or not dataclasses.is_dataclass(cls):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = next((n.body for n in tree.body if isinstance(n, ast.ClassDef)), [])
+        for node, after in zip(body, body[1:]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                docs[node.target.id] = inspect.cleandoc(after.value.value)
+    return docs
+
+
+def _field_types(schema: type) -> dict[str, object]:
+    # resolved where possible, so nested dataclass fields can be recognised; else the annotation as written
     try:
-        cfg = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(list(argv)))
-        return schema(**OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True))
+        hints = typing.get_type_hints(schema)
+    except Exception:  # noqa: BLE001 - an annotation naming a TYPE_CHECKING-only type: keep the strings
+        hints = {}
+    return {f.name: hints.get(f.name, f.type) for f in dataclasses.fields(schema)}
+
+
+def _nested_schema(tp: object) -> type | None:
+    return tp if isinstance(tp, type) and dataclasses.is_dataclass(tp) else None
+
+
+def _type_text(f: dataclasses.Field) -> str:
+    tp = f.type
+    if isinstance(tp, str):
+        return tp
+    return tp.__name__ if isinstance(tp, type) else str(tp).replace("typing.", "")
+
+
+def _default_text(f: dataclasses.Field) -> str:
+    if f.default is not dataclasses.MISSING:
+        value = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        value = f.default_factory()
+    else:
+        return "(required)"
+    if value == "???":  # omegaconf's mandatory marker
+        return "(required)"
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if dataclasses.is_dataclass(value):
+        return "(see below)"
+    return repr(value) if isinstance(value, str) and (value == "" or " " in value) else str(value)
+
+
+def _help_lines(schema: type, prefix: str) -> list[str]:
+    lines: list[str] = []
+    docs = field_docs(schema)
+    types = _field_types(schema)
+    nested: list[tuple[str, type]] = []
+    for f in dataclasses.fields(schema):
+        lines.append(f"  {prefix}{f.name}: {_type_text(f)} = {_default_text(f)}")
+        lines += [f"      {line}" for line in docs.get(f.name, "").splitlines()]
+        sub = _nested_schema(types[f.name])
+        if sub is not None:
+            nested.append((f"{prefix}{f.name}.", sub))
+    for sub_prefix, sub in nested:
+        lines += ["", f"  {sub_prefix}* ({sub.__name__}):"] + _help_lines(sub, sub_prefix)
+    return lines
+
+
+def options_help(schema: type, prog: str) -> str:
+    """The `--help` text of a key=value command: usage, the schema's summary, then every field (inherited ones
+    too, in declaration order; nested dataclasses as `outer.inner`) with its type, default and docstring."""
+    summary = (inspect.getdoc(schema) or "").split("\n\n", 1)[0]
+    lines = [f"usage: {prog} key=value ...", ""]
+    if summary:
+        lines += [summary, ""]
+    lines += ["options (key: type = default):"]
+    lines += _help_lines(schema, "")
+    lines += ["", "Values are YAML: key=null, flags=true, items=[a,b], params={k: v}."]
+    return "\n".join(lines)
+
+
+def _unknown_key_error(prog: str, key: str, valid: list[str]) -> ValueError:
+    close = difflib.get_close_matches(key, valid, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return ValueError(f"{prog}: unknown key {key!r}{hint}; valid keys: {', '.join(valid)} (see {prog} --help)")
+
+
+def _check_keys(given: dict, schema: type, prog: str, prefix: str = "") -> None:
+    """Refuse keys `schema` lacks (naming the valid ones and the closest) and dotted keys into list fields."""
+    types = _field_types(schema)
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    for key, value in given.items():
+        if key not in fields:
+            raise _unknown_key_error(prog, prefix + str(key), [prefix + k for k in fields])
+        sub = _nested_schema(types[key])
+        if sub is not None and isinstance(value, dict):
+            _check_keys(value, sub, prog, f"{prefix}{key}.")
+        elif isinstance(value, dict) and _type_text(fields[key]).startswith("list"):
+            raise ValueError(
+                f"{prog}: {prefix}{key} is a list ({_type_text(fields[key])}): give it whole, e.g. "
+                f"{prefix}{key}=[a,b], not {prefix}{key}.<something>=..."
+            )
+
+
+def parse_options(schema: type, argv: list[str], prog: str):
+    """`key=value` arguments into the dataclass `schema`.
+
+    `-h` / `--help` prints `options_help` and exits 0; an unknown key fails naming the valid keys and the closest
+    one.
+
+    Raises:
+        SystemExit: (code 0) after printing the help.
+        ValueError: an argument that is not key=value, an unknown key, or a value omegaconf refuses (naming `prog`).
+    """
+    argv = [str(a) for a in argv]
+    if any(a in HELP_FLAGS for a in argv):
+        print(options_help(schema, prog))
+        raise SystemExit(0)
+    for a in argv:
+        if "=" not in a or a.startswith("="):
+            raise ValueError(f"{prog}: argument {a!r} must look like key=value (see {prog} --help)")
+    try:
+        given = OmegaConf.to_container(OmegaConf.from_dotlist(argv), resolve=False) or {}
+    except Exception as err:
+        raise ValueError(f"{prog}: cannot parse {argv}: {err}") from err
+    _check_keys(given, schema, prog)
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(schema), given)
+        return OmegaConf.to_object(cfg)  # the schema's instance, nested dataclasses as instances too
     except Exception as err:
         raise ValueError(f"{prog}: {err}") from err

@@ -43,3 +43,23 @@ def test_runs_as_a_module_without_importing_torch():
     code = "import sys, endo3r.cli as c; c.main(['--help']); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().endswith("False")
+
+
+@pytest.mark.parametrize(
+    ("command", "field"),
+    [("check", "  frames: str = ends"), ("eval", "  protocol: str = released"), ("reconstruct", "  ckpt: str | None")],
+)
+def test_key_value_commands_print_their_options_on_help(command, field, capsys):
+    # the promise of `endo3r --help`: each command's own help, exit status 0, no traceback
+    module = COMMANDS[command][0]
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: {module} key=value ...") and field in out
+
+
+def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
+    assert main(["check", "framez=all"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "unknown key 'framez' (did you mean 'frames'?)" in err and "valid keys:" in err

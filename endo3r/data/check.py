@@ -331,9 +331,9 @@ def check_dataset(
                 return [], DatasetIssue(
                     dataset, f"{raw_root} does not exist yet; `make prepare-data` renders it on first use", False
                 )
-            return [], DatasetIssue(
-                dataset, f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; or pass root=<folder>)"
-            )
+            # the hint names the dataset: root= alone is refused when a mix checks several
+            hint = f"or pass dataset={dataset} root=<folder>"
+            return [], DatasetIssue(dataset, f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; {hint})")
         seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
     except (DataError, ValueError, OSError) as err:
         return [], DatasetIssue(dataset, str(err))
@@ -394,12 +394,36 @@ def next_command(mix: str | None, datasets: list[str], root: str | None, configs
     return f"make prepare-data MIX={mix}" + (f" ARGS={shlex.quote(shlex.join(args))}" if args else "")
 
 
+def _refuse_prepare_overrides(argv: list[str]) -> None:
+    """A `make prepare-data` override (`datasets.<id>.source.root=<dir>`) is not a check option: say which is.
+
+    Raises:
+        ValueError: for any `datasets.<...>=...` argument (`datasets` here is a list of ids), naming the
+            `dataset=<id> root=<dir>` equivalent.
+    """
+    for arg in argv:
+        key, _, value = arg.partition("=")
+        if not key.startswith("datasets."):
+            continue
+        parts = key.split(".")
+        if len(parts) == 4 and parts[2:] == ["source", "root"]:
+            instead = f"dataset={parts[1]} root={value}"
+        else:
+            instead = "dataset=<id> root=<dir> (other source settings come from configs/datasets/<id>.yaml)"
+        raise ValueError(
+            f"endo3r.data.check: {arg!r} is a `make prepare-data` override; the check takes datasets=[id,...] as a "
+            f"list of ids and a raw folder as {instead}"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: key=value options (see `CheckOptions`); prints the table; returns 0 if all ok, else 1."""
     from endo3r.options import parse_options
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    opts = parse_options(CheckOptions, list(argv or []), "endo3r.data.check")
+    argv = list(argv or [])
+    _refuse_prepare_overrides(argv)
+    opts = parse_options(CheckOptions, argv, "endo3r.data.check")
     configs_dir = Path(opts.configs_dir) if opts.configs_dir else CONFIGS_DIR
     if opts.dataset is not None and opts.datasets:
         raise ValueError("endo3r.data.check: give dataset= or datasets=, not both")
@@ -416,7 +440,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"endo3r.data.check: mix={mix} does not list {missing}; it lists {listed}")
         names = only or listed
     if opts.root is not None and len(names) != 1:
-        raise ValueError(f"endo3r.data.check: root= overrides one dataset's raw folder, but {len(names)} are checked")
+        raise ValueError(
+            f"endo3r.data.check: root= overrides one dataset's raw folder, but {len(names)} are checked "
+            f"({', '.join(names)}); pass dataset=<id> root=<folder>"
+        )
     frame_selection(opts.frames, 1)  # a bad frames= fails before any work
 
     reports: list[SequenceReport] = []

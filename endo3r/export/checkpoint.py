@@ -2,10 +2,12 @@
 
     python -m endo3r.export.checkpoint runs/<mix>/<exp>/checkpoints/last.ckpt endo3r_mine.pth
 
-The output holds `{'model': state_dict}` in fp32 with the public parameter names (the Lightning wrapper's `net.`
-prefix stripped), which `torch.load(weights_only=True)` reads and every consumer of the released `endo3r.pth`
-(this project's loader, Spann3R/Endo3R code) accepts; the optimiser state and the rest of the training checkpoint
-stay behind (a full-model last.ckpt is ~3x larger).
+The output holds `{'model': state_dict, 'model_config': {...}}`: the weights in fp32 with the public parameter names
+(the Lightning wrapper's `net.` prefix stripped), which `torch.load(weights_only=True)` reads and every consumer of
+the released `endo3r.pth` accepts (they read `ckpt['model']` only), and the `ModelConfig` the checkpoint was
+trained with, so `reconstruct ckpt=mine.pth` builds that network instead of guessing among configs of the same
+shapes (tiny and tiny160). A source that records no config gets `--model <name>`'s, or none (with a warning).
+The optimiser state and the rest of the training checkpoint stay behind (a full-model last.ckpt is ~3x larger).
 """
 
 from __future__ import annotations
@@ -20,28 +22,63 @@ import torch
 log = logging.getLogger(__name__)
 
 
-def export_weights(ckpt: str | Path, out: str | Path) -> Path:
-    """Write the network weights of a checkpoint as `{'model': state_dict}` (fp32) at `out`, atomically.
+def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) -> Path:
+    """Write the network weights of a checkpoint, and its model config, as `{'model': ..., 'model_config': ...}`.
 
     Args:
         ckpt: a `make train` last.ckpt, or any file `endo3r.model.checkpoint.read_state_dict` reads.
-        out: destination file.
+        out: destination file (written atomically).
+        model: a model config name under configs/model/ or a YAML path, recorded instead of the one `ckpt` holds
+            (needed for files that hold none); None = `ckpt`'s own.
 
     Returns:
         `out` as a Path.
+
+    Raises:
+        ValueError: unreadable `ckpt`, an unknown `model`, or a `model` the weights' shapes do not fit.
     """
-    from endo3r.model.checkpoint import read_state_dict
+    from endo3r.model.checkpoint import MODEL_CONFIG_KEY, read_model_config, read_state_dict
+    from endo3r.model.config import ModelConfig, load_model_config
     from pipeline import atomic_write
 
     sd, _ = read_state_dict(ckpt)
+    if model is not None:
+        config = load_model_config(model).to_dict()
+        _check_fits(sd, config, ckpt, model)
+    else:
+        config = read_model_config(ckpt)
+        if config is not None:
+            config = ModelConfig(**config).to_dict()  # validated and complete (defaults of newer fields filled)
     # No clone: the DPT head's aliased names (layer{i}_rn / layer_rn.{i}) keep sharing one tensor in the file.
-    clean = {k: v.detach().to(torch.float32) for k, v in sd.items()}
+    payload: dict = {"model": {k: v.detach().to(torch.float32) for k, v in sd.items()}}
+    if config is not None:
+        payload[MODEL_CONFIG_KEY] = config
+    else:
+        log.warning("%s records no model config: %s will not either (pass --model <name> to record one)", ckpt, out)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(out) as tmp:
-        torch.save({"model": clean}, tmp)
-    log.info("wrote %d tensors (%.2f MB) to %s", len(clean), out.stat().st_size / 2**20, out)
+        torch.save(payload, tmp)
+    log.info("wrote %d tensors (%.2f MB) to %s", len(payload["model"]), out.stat().st_size / 2**20, out)
     return out
+
+
+def _check_fits(sd: dict[str, torch.Tensor], config: dict, ckpt: str | Path, name: str) -> None:
+    """Refuse to record a config whose network the weights do not fit (it would mislabel the file)."""
+    from endo3r.model.checkpoint import BACKBONE_PREFIX
+    from endo3r.model.config import ModelConfig
+    from endo3r.model.endo3r import Endo3R
+
+    with torch.device("meta"):  # shapes only: no memory for the full model's weights
+        own = Endo3R(ModelConfig(**config)).state_dict()
+    file_prefixed = any(k.startswith(BACKBONE_PREFIX) for k in sd)
+    for k, v in sd.items():
+        key = k if file_prefixed or k in own else BACKBONE_PREFIX + k
+        if key in own and tuple(own[key].shape) != tuple(v.shape):
+            raise ValueError(
+                f"{ckpt}: its weights do not fit model={name} (e.g. {k}: file {tuple(v.shape)}, "
+                f"model {tuple(own[key].shape)})"
+            )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,9 +87,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m endo3r.export.checkpoint", description=__doc__.splitlines()[0])
     p.add_argument("ckpt", help="training checkpoint (runs/<mix>/<exp>/checkpoints/last.ckpt) or any loadable file")
     p.add_argument("out", help="output .pth")
+    p.add_argument(
+        "--model",
+        default=None,
+        help="model config (configs/model/<name> or a YAML) to record; default: the one the checkpoint records",
+    )
     a = p.parse_args(argv)
     try:
-        path = export_weights(a.ckpt, a.out)
+        path = export_weights(a.ckpt, a.out, model=a.model)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -20,6 +20,8 @@ SOURCES = (
     "Endo3R: endo3r.pth from the wrld/Endo3R README (Google Drive id 11hbBHEqBWes4oK2e8OeNi2RM-QtzhKE0)"
 )
 BACKBONE_PREFIX = "dust3r."
+MODEL_CONFIG_KEY = "model_config"
+"""Key of the `ModelConfig` dict an exported `{'model': state_dict}` file keeps beside its weights."""
 
 
 @dataclass
@@ -114,14 +116,21 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
 
 
 def read_model_config(path: str | Path, trust: bool = False) -> dict | None:
-    """The model config a training checkpoint records (`hyper_parameters.model_cfg` of a `make train` last.ckpt),
-    or None for files that carry none (DUSt3R / Spann3R / Endo3R releases)."""
+    """The model config a checkpoint records, or None for files that carry none (DUSt3R / Spann3R / Endo3R releases).
+
+    Two places hold one: `model_config` beside `model` (a file written by `python -m endo3r.export.checkpoint`)
+    and `hyper_parameters.model_cfg` (a `make train` last.ckpt).
+    """
     path = Path(path)
     if path.suffix == ".safetensors" or not path.is_file():
         return None
     ckpt = _torch_load(path, trust)
-    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
-    cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
+    if not isinstance(ckpt, dict):
+        return None
+    cfg = ckpt.get(MODEL_CONFIG_KEY)
+    if not isinstance(cfg, dict):
+        hp = ckpt.get("hyper_parameters")
+        cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
     return dict(cfg) if isinstance(cfg, dict) else None
 
 

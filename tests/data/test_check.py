@@ -202,6 +202,8 @@ def test_mix_ok_and_missing_root_reported(scared_root, clip_rect, tmp_path, monk
     assert main([f"configs_dir={cfg}", "frames=all"]) == 1
     out = capsys.readouterr().out
     assert f"raw folder {raw / 'hamlyn'} does not exist" in out and "ENDO3R_RAW" in out
+    # several datasets are checked, where root= alone is refused: the hint names the dataset
+    assert "or pass dataset=hamlyn root=<folder>" in out
     assert "3 of 3 sequences ok; 1 dataset(s) not readable: hamlyn" in out
 
     write_layout(clip_rect, "hamlyn", raw / "hamlyn", index=1)
@@ -240,12 +242,22 @@ def test_generated_dataset_without_root_is_not_a_failure(tmp_path, capsys):
 def test_option_errors(tmp_path):
     with pytest.raises(ValueError, match="frames="):
         main(["dataset=scared", "frames=sometimes"])
-    with pytest.raises(ValueError, match="root="):
+    with pytest.raises(ValueError, match=r"2 are checked \(scared, hamlyn\); pass dataset=<id> root=<folder>"):
         main(["datasets=[scared,hamlyn]", f"root={tmp_path}"])
     with pytest.raises(ValueError, match="framez"):
         main(["framez=all"])
     reports, issue = check_dataset("no_such_dataset")
     assert reports == [] and "known datasets" in issue.message
+
+
+def test_a_prepare_style_root_override_says_what_the_check_takes():
+    # `make prepare-data` spells a raw folder datasets.<id>.source.root=...; here datasets= is a list of ids
+    with pytest.raises(ValueError) as err:
+        main(["mix=hybrid", "datasets.synthetic.source.root=/data/syn"])
+    msg = str(err.value)
+    assert "is a `make prepare-data` override" in msg and msg.endswith("dataset=synthetic root=/data/syn")
+    with pytest.raises(ValueError, match=r"dataset=<id> root=<dir>"):
+        main(["datasets.scared.source.options.left_dir=x"])
 
 
 def test_unexpected_adapter_exception_is_reported_not_raised(clip):

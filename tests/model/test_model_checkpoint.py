@@ -148,3 +148,68 @@ def test_a_config_less_checkpoint_gets_the_config_its_shapes_fit(tmp_path):
     path = tmp_path / "other.pth"
     torch.save({"model": other.state_dict()}, path)
     assert match_model_configs(path) == []
+
+
+def _training_ckpt(path: Path, model: Endo3R) -> Path:
+    """A file in the layout `make train` writes: the LightningModule's `net.` weights and its model_cfg."""
+    state = {"net." + k: v for k, v in model.state_dict().items()}
+    torch.save({"state_dict": state, "hyper_parameters": {"model_cfg": model.cfg.to_dict()}, "epoch": 3}, path)
+    return path
+
+
+def test_export_keeps_the_model_config_and_load_model_builds_it_without_guessing(tmp_path, caplog):
+    import logging
+
+    from endo3r.export.checkpoint import main as export_main
+    from endo3r.model.checkpoint import match_model_configs, read_model_config
+    from endo3r.model.config import load_model_config
+    from endo3r.options import ReconstructorOptions, load_model
+
+    # tiny160 has tiny's shapes: without the config a loader would take tiny (the first fit) and warn
+    cfg = load_model_config("tiny160")
+    torch.manual_seed(0)
+    trained = Endo3R(cfg)
+    ckpt = _training_ckpt(tmp_path / "last.ckpt", trained)
+    out = tmp_path / "mine.pth"
+    assert export_main([str(ckpt), str(out)]) == 0
+    data = torch.load(out, map_location="cpu", weights_only=True)  # still the released, weights-only layout
+    assert set(data) == {"model", "model_config"}
+    assert data["model_config"] == cfg.to_dict() and read_model_config(out) == cfg.to_dict()
+    assert match_model_configs(out) == ["tiny", "tiny160"]
+
+    caplog.set_level(logging.INFO)
+    model = load_model(ReconstructorOptions(ckpt=str(out)), "test")
+    assert model.cfg == cfg
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert sum("loaded " in r.getMessage() for r in caplog.records) == 1  # the load summary, logged once
+    _assert_same(model.state_dict(), trained.state_dict(), trained.state_dict())
+    # an explicit model= still wins over the recorded one
+    assert load_model(ReconstructorOptions(ckpt=str(out), model="tiny"), "test").cfg == load_model_config("tiny")
+
+
+def test_export_of_a_file_without_config_records_the_named_one_or_refuses_a_misfit(tmp_path, capsys):
+    from endo3r.export.checkpoint import export_weights
+    from endo3r.export.checkpoint import main as export_main
+    from endo3r.model.checkpoint import read_model_config
+    from endo3r.model.config import load_model_config
+
+    src = tmp_path / "released.pth"
+    torch.save({"model": _model(0).state_dict()}, src)  # the released layout: weights only
+    assert read_model_config(src) is None
+    plain = export_weights(src, tmp_path / "plain.pth")
+    assert set(torch.load(plain, weights_only=True)) == {"model"}
+    named = export_weights(src, tmp_path / "named.pth", model="tiny160")
+    assert read_model_config(named) == load_model_config("tiny160").to_dict()
+    assert export_main([str(src), str(tmp_path / "bad.pth"), "--model", "full"]) == 2
+    err = capsys.readouterr().err
+    assert "do not fit model=full" in err and "mask_token: file (1, 1, 48), model (1, 1, 768)" in err
+    assert not (tmp_path / "bad.pth").exists()
+
+
+def test_a_recorded_config_that_is_not_a_model_config_is_named(tmp_path):
+    from endo3r.options import ReconstructorOptions, load_model
+
+    path = tmp_path / "odd.pth"
+    torch.save({"model": _model(0).state_dict(), "model_config": {"enc_widht": 64}}, path)
+    with pytest.raises(ValueError, match=r"odd\.pth records a model config that is not a ModelConfig.*enc_widht"):
+        load_model(ReconstructorOptions(ckpt=str(path)), "test")
