@@ -63,3 +63,10 @@ def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
     assert main(["check", "framez=all"]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "unknown key 'framez' (did you mean 'frames'?)" in err and "valid keys:" in err
+
+
+def test_train_answers_help_with_its_nested_options(capsys):
+    assert main(["train", "--help"]) == 0  # train composes its own configs, so it answers without SystemExit
+    out = capsys.readouterr().out
+    assert out.startswith("usage: endo3r.training.train key=value ...")
+    assert "  data.reverse_prob: float = 0.0" in out and "  trainer.max_steps" in out

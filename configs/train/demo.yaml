@@ -1,7 +1,10 @@
 # `exp=demo`: trains the tiny model from random init into the weights `make demo` ships (endo3r/assets/demo_tiny.pth).
 # Whole recipe: `python -m endo3r.demo_train` (prepare, train, export), about 10 minutes on one CPU core (prepare
-# 2-3 min, 800 steps at ~1.8 steps/s). By hand, prepare the shards first with
-#   python -m pipeline prepare mix=synthetic <the data.prepare_overrides below, space-separated>
+# 2-3 min, 800 steps at ~1.8 steps/s). By hand, prepare the shards first with the one line below (data.prepare_overrides,
+# space-separated; kept equal to them by tests/training/test_training_configs.py)
+#
+# make prepare-data MIX=synthetic ARGS="datasets.synthetic.source.root=${ENDO3R_RAW:-data/raw}/synthetic_demo datasets.synthetic.source.generate.sequences=12 datasets.synthetic.source.generate.frames=48 stages.rectify.params.width=80 stages.rectify.params.height=64 stages.pack.params.clip_len=8 stages.pack.params.clip_step=2 stages.stereo_depth.params.sgbm.num_disparities=16"
+#
 # then `python -m endo3r.training.train mix=synthetic exp=demo`.
 #
 # Why these values: the synthetic mix has exact GT depth and T_wc, so L_conf alone supervises the pointmaps fully;

@@ -2,8 +2,11 @@
 # 160x128 (configs/model/tiny160.yaml), for bench/memory_ablation.py at a resolution where the instrument's flow
 # spans more of a token. The result is NOT shipped; export it with
 #   python -m endo3r.export.checkpoint runs/synthetic/demo160/checkpoints/last.ckpt runs/synthetic/demo160/weights.pth
-# By hand, prepare the shards first with
-#   python -m pipeline prepare mix=synthetic <the data.prepare_overrides below, space-separated>
+# By hand, prepare the shards first with the one line below (data.prepare_overrides, space-separated; kept equal to
+# them by tests/training/test_training_configs.py)
+#
+# make prepare-data MIX=synthetic ARGS="datasets.synthetic.source.root=${ENDO3R_RAW:-data/raw}/synthetic_demo160 datasets.synthetic.source.generate.sequences=12 datasets.synthetic.source.generate.frames=48 stages.rectify.params.width=160 stages.rectify.params.height=128 stages.pack.params.clip_len=8 stages.pack.params.clip_step=2 stages.stereo_depth.params.sgbm.num_disparities=32"
+#
 # then `python -m endo3r.training.train mix=synthetic exp=demo160`.
 #
 # Why these values: the same supervision as exp=demo (synthetic GT depth and T_wc, L_conf alone; see demo.yaml).

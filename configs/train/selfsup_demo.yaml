@@ -1,8 +1,12 @@
 # `exp=selfsup_demo`: GT-free fine-tuning of the demo's tiny weights (endo3r/assets/demo_tiny.pth) with L_Dflow + L_dep
 # only, as the paper fine-tunes on surgical video without ground truth. Run and score it with `python bench/selfsup_demo.py`
 # (renders unseen clips, prepares them, fine-tunes, scores held-out clips before/after; bench/results/selfsup_demo.json).
-# By hand: python -m pipeline prepare mix=synthetic <data.prepare_overrides below, space-separated>, then
-#   python -m endo3r.training.train mix=synthetic exp=selfsup_demo
+# By hand, once bench/selfsup_demo.py has rendered the raw clips (`generate` is off), prepare the shards with the one
+# line below (data.prepare_overrides, space-separated; kept equal to them by tests/training/test_training_configs.py)
+#
+# make prepare-data MIX=synthetic ARGS="datasets.synthetic.source.root=${ENDO3R_RAW:-data/raw}/synthetic_selfsup datasets.synthetic.source.generate=null stages.rectify.params.width=80 stages.rectify.params.height=64 stages.pack.params.clip_len=8 stages.pack.params.clip_step=2 stages.stereo_depth.params.sgbm.num_disparities=16 stages.stereo_depth.params.scale=4"
+#
+# then `python -m endo3r.training.train mix=synthetic exp=selfsup_demo`.
 #
 # Why these values: L_conf is off (weight 0), so no GT depth or T_wc reaches the network; the labels are the pack
 # stage's DIS optical flow (L_Dflow) and SGBM stereo pseudo-depth (L_dep, scale/shift invariant inverse depth), both

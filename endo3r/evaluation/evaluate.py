@@ -9,10 +9,11 @@ Which frames are scored (`frames`):
 
 - `rectified` (the default for every dataset a mix prepares with the `rectify` stage): the stage's `rectify.h5`
   from the prepared cache, found by recomputing its key exactly as training finds its shards (same mix, cache
-  root and prepare overrides): the rectified, undistorted left view at the working size, `depth_gt` in that frame
-  (pixels outside `valid_area` masked) and `T_wc` re-based on the rectified frame 0. These are the frames the
-  network is trained on, and the released Endo3R SCARED protocol scores `left_rectified` against
-  `depthmap_rectified`, so raw distorted frames would measure a different task.
+  root and prepare overrides; for a `ckpt` in a training run folder, `runs/<mix>/<exp>/checkpoints/*.ckpt`, the
+  ones left unset come from the run's `config.yaml`): the rectified, undistorted left view at the working size,
+  `depth_gt` in that frame (pixels outside `valid_area` masked) and `T_wc` re-based on the rectified frame 0.
+  These are the frames the network is trained on, and the released Endo3R SCARED protocol scores
+  `left_rectified` against `depthmap_rectified`, so raw distorted frames would measure a different task.
 - `raw`: the adapter's own left frames and GT (distorted and unrectified for raw stereo rigs); the default for a
   dataset no mix prepares (e.g. Hamlyn, whose release is already rectified).
 
@@ -37,7 +38,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -509,15 +510,19 @@ class EvalConfig(ReconstructorOptions):
     """Frames scored: rectified (the prepared `rectify` output) or raw (the adapter's); null = rectified when a
     mix prepares the dataset with the rectify stage (the frames the network trains on), else raw."""
     mix: str | None = None
-    """frames=rectified: prepare mix whose composition keys the cache; null = the mixes listing the dataset."""
+    """frames=rectified: prepare mix whose composition keys the cache; null = the ckpt's training run's mix (when
+    it lists the dataset), else the mixes listing the dataset."""
     cache_root: str | None = None
-    """frames=rectified: the cache folder `make prepare-data` wrote; null = configs/prepare.yaml's cache_root."""
+    """frames=rectified: the cache folder `make prepare-data` wrote; null = the ckpt's training run's cache_root,
+    else configs/prepare.yaml's cache_root."""
     prepare_overrides: list[str] = field(default_factory=list)
-    """frames=rectified: the `key=value` overrides `make prepare-data` was given (so the cache keys match)."""
+    """frames=rectified: the `key=value` overrides `make prepare-data` was given (so the cache keys match); empty =
+    the ckpt's training run's data.prepare_overrides (ckpt=<run_dir>/checkpoints/*.ckpt beside config.yaml)."""
     root: str | None = None
     """Raw dataset root; null = source.root of the dataset yaml (frames=rectified: it enters the cache key)."""
     configs_dir: str = ""
-    """The configs folder (datasets, mixes, prepare.yaml); "" = this repository's configs/."""
+    """The configs folder (datasets, mixes, prepare.yaml); "" = the ckpt's training run's, else this repository's
+    configs/."""
     source_options: dict = field(default_factory=dict)
     """frames=raw: adapter Options over the dataset yaml's `source.options` (another release's folder names, e.g.
     `{left_dir: cropped01, depth_dir: depth_cropped01}` for Hamlyn; the adapter's Options list the keys)."""
@@ -550,6 +555,86 @@ def resolve_frames(dataset: str, frames: str | None, configs_dir: Path = CONFIGS
     stages = OmegaConf.load(path).get("stages") or []
     # Only a dataset that `make prepare-data` prepares (listed by a mix) can have the rectified frames training saw.
     return "rectified" if "rectify" in stages and mixes_listing(dataset, Path(configs_dir)) else "raw"
+
+
+RUN_CONFIG = "config.yaml"
+"""The file `endo3r.training.train` writes into its run folder (`run_dir/config.yaml`, beside `checkpoints/`)."""
+
+
+def training_run_config(ckpt: str | Path | None) -> tuple[Path, dict] | None:
+    """The saved training config of the run a checkpoint belongs to, if it lies in a run folder.
+
+    A run folder is `run_dir/` with `run_dir/checkpoints/<file>.ckpt` and `run_dir/config.yaml` (the layout of
+    `endo3r.training.train`, `runs/<mix>/<exp>/` by default).
+
+    Returns:
+        (path of config.yaml, its contents resolved), or None for a checkpoint outside a run folder.
+
+    Raises:
+        ValueError: a config.yaml that is not a YAML mapping.
+    """
+    if not ckpt:
+        return None
+    ckpt = Path(ckpt)
+    path = ckpt.parent.parent / RUN_CONFIG
+    if ckpt.parent.name != "checkpoints" or not path.is_file():
+        return None
+    try:
+        data = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except Exception as err:  # yaml and interpolation errors come in several types
+        raise ValueError(f"{path}: cannot read the training run's config ({err})") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping (a training run's config), got {type(data).__name__}")
+    return path, data
+
+
+def apply_run_defaults(cfg: EvalConfig, configs_dir: Path = CONFIGS_DIR) -> tuple[EvalConfig, dict]:
+    """Fill the rectified-frame lookup options the user left unset from the checkpoint's training run folder.
+
+    A run trained on shards prepared with `data.prepare_overrides` (a raw root, a working size ...) has its
+    `rectify` output under the key those overrides give, so evaluating its checkpoint must recompute the same key.
+    For `frames=rectified` and a `ckpt` inside a run folder (`training_run_config`), `prepare_overrides` (when
+    empty), `cache_root`, `configs_dir` (when unset) and `mix` (when unset and the run's mix lists the dataset)
+    are taken from the run's config.yaml, and a log line says so.
+
+    Returns:
+        (the config to use, {'config': path, 'keys': {key: value taken}}; {} when nothing was taken).
+
+    Raises:
+        ValueError: a run config.yaml whose keys have the wrong types (naming the file and key).
+    """
+    found = training_run_config(cfg.ckpt)
+    if found is None or resolve_frames(cfg.dataset, cfg.frames, configs_dir) != "rectified":
+        return cfg, {}
+    path, run = found
+    data = run.get("data") if isinstance(run.get("data"), dict) else {}
+    overrides = data.get("prepare_overrides") or []
+    if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+        raise ValueError(f"{path}: data.prepare_overrides must be a list of key=value strings, got {overrides!r}")
+    for key in ("cache_root", "configs_dir", "mix"):
+        if run.get(key) is not None and not isinstance(run[key], str):
+            raise ValueError(f"{path}: {key} must be a string, got {run[key]!r}")
+    taken: dict = {}
+    if cfg.root is not None:  # the user's raw root wins over the one the run was prepared from
+        overrides = [o for o in overrides if not o.startswith(f"datasets.{cfg.dataset}.source.root=")]
+    if not cfg.prepare_overrides and overrides:
+        taken["prepare_overrides"] = list(overrides)
+    if cfg.cache_root is None and run.get("cache_root"):
+        taken["cache_root"] = run["cache_root"]
+    if not cfg.configs_dir and run.get("configs_dir"):
+        taken["configs_dir"] = run["configs_dir"]
+    run_configs = Path(taken.get("configs_dir") or cfg.configs_dir or configs_dir)
+    if cfg.mix is None and run.get("mix") and run["mix"] in mixes_listing(cfg.dataset, run_configs):
+        taken["mix"] = run["mix"]
+    if not taken:
+        return cfg, {}
+    logger.info(
+        "%s lies in a training run folder: taking %s from %s (pass them to override)",
+        cfg.ckpt,
+        ", ".join(f"{k}={v}" for k, v in taken.items()),
+        path,
+    )
+    return replace(cfg, **taken), {"config": str(path), "keys": taken}
 
 
 def open_eval_sequences(cfg: EvalConfig, configs_dir: Path = CONFIGS_DIR) -> tuple[list[Sequence], dict]:
@@ -701,7 +786,10 @@ def main(argv: list[str] | None = None) -> dict:
             "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
         )
     model = load_model(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
+    cfg, from_run = apply_run_defaults(cfg, Path(cfg.configs_dir) if cfg.configs_dir else CONFIGS_DIR)
     seqs, evaluated = open_eval_sequences(cfg, Path(cfg.configs_dir) if cfg.configs_dir else CONFIGS_DIR)
+    if from_run:
+        evaluated["options_from_run"] = from_run
 
     def make(flow: str | None) -> Reconstructor:
         return build_reconstructor(model, cfg, flow=flow)
@@ -757,5 +845,15 @@ def main(argv: list[str] | None = None) -> dict:
     return report
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """`python -m endo3r.evaluation.evaluate`: `main`, with input errors printed as one line (exit status 2)."""
+    try:
+        main(list(sys.argv[1:] if argv is None else argv))
+    except (ValueError, FileNotFoundError, DataError) as err:
+        print(f"endo3r.evaluation.evaluate: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(cli())

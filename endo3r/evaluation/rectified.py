@@ -158,8 +158,11 @@ def locate_rectified(
         try:
             plan = plan_dataset(cfg, ds, hashes)
         except FileNotFoundError as err:
+            # the sources already name the dataset ("dataset 'x': raw folder ... does not exist")
+            prefix = f"dataset {dataset!r}: "
+            what = str(err) if str(err).startswith(prefix) else prefix + str(err)
             raise FileNotFoundError(
-                f"dataset {dataset!r}: {err}; then make the rectified frames with: {command}"
+                f"{what}; then make the rectified frames with: {command}{_overrides_hint(overrides)}"
             ) from err
         rect = plan.stages[STAGE]
         records = load_final(rect)
@@ -182,6 +185,17 @@ def locate_rectified(
     raise FileNotFoundError(
         f"dataset {dataset!r}: the {STAGE} stage output for the current configs (mix {name!r}, key {key16}) is "
         f"{state} at {final}{others}; make it with: {command}   (or evaluate the raw adapter frames: frames=raw)"
+        f"{_overrides_hint(overrides)}"
+    )
+
+
+def _overrides_hint(overrides: list[str] | tuple[str, ...]) -> str:
+    """A reminder for a lookup without prepare overrides: a cache prepared with some has other keys."""
+    if overrides:
+        return ""
+    return (
+        "; if the data was prepared with key=value overrides (a training run's data.prepare_overrides), pass the "
+        "same ones as prepare_overrides=[k=v,...], or a ckpt inside its run folder (runs/<mix>/<exp>/checkpoints/)"
     )
 
 

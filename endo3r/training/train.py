@@ -164,7 +164,9 @@ def config_diff(old: dict, new: dict) -> list[str]:
 
 
 def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
-    """Write `run_dir/config.yaml`; when resuming, report (log) how it differs from the previous one.
+    """Write `run_dir/config.yaml`; when resuming, log (once, as a warning) how it differs from the previous one.
+
+    Call it only once the launch is known to train (data found): the file describes the run that happened.
 
     Returns:
         The difference lines (empty for a fresh run or an identical config).
@@ -177,8 +179,7 @@ def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
         previous = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
         diff = config_diff(previous, resolved)
         if diff:
-            log.warning("resuming %s with a config that differs from the saved one:\n  %s", run_dir, "\n  ".join(diff))
-            print(f"resume: config differs from {path}:\n  " + "\n  ".join(diff))
+            log.warning("resuming %s with a config that differs from %s:\n  %s", run_dir, path, "\n  ".join(diff))
     run_dir.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as tmp:
         Path(tmp).write_text(OmegaConf.to_yaml(OmegaConf.create(resolved)))
@@ -198,6 +199,67 @@ def _loggers(run_dir: Path) -> list:
     return loggers
 
 
+def checkpoint_step(path: Path) -> int:
+    """The optimiser step a Lightning checkpoint was saved at (its `global_step`).
+
+    Raises:
+        ValueError: the file cannot be read as a checkpoint or has no `global_step`.
+    """
+    import torch
+
+    try:
+        # mmap: only the few bytes of the step are read, not the weights and optimiser state
+        ckpt = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
+    except Exception as e:  # pickle, zip and unpickling errors come in many types
+        raise ValueError(f"{path}: cannot read it as a Lightning checkpoint ({type(e).__name__}: {e})") from e
+    step = ckpt.get("global_step") if isinstance(ckpt, dict) else None
+    if not isinstance(step, int):
+        raise ValueError(f"{path}: expected a Lightning checkpoint with an integer 'global_step', got {step!r}")
+    return step
+
+
+def finished_step(cfg: TrainConfig) -> int | None:
+    """The step `cfg.run_dir`'s last checkpoint reached, when it is already at `trainer.max_steps` or beyond.
+
+    Returns:
+        That step, or None when there is something to train (no checkpoint, or one below max_steps).
+
+    Raises:
+        ValueError: an unreadable last.ckpt (see `checkpoint_step`).
+    """
+    last = Path(cfg.run_dir) / "checkpoints" / "last.ckpt"
+    if not last.is_file():
+        return None
+    reached = checkpoint_step(last)
+    return reached if reached >= cfg.trainer.max_steps else None
+
+
+def _progress_bar(t: TrainerConfig) -> list:
+    """The progress bar callback: Lightning's rich bar, described by step (its "Epoch 1/-2" says nothing here).
+
+    Training is bounded by `max_steps` with unbounded epochs (`max_epochs=-1`), so the default description
+    "Epoch e/max_epochs-1" shows a negative bound. Empty without rich (the tqdm bar prints "Epoch e" only) or
+    with the bar off.
+    """
+    if not t.enable_progress_bar:
+        return []
+    from importlib.util import find_spec
+
+    if find_spec("rich") is None:  # Lightning then uses its tqdm bar
+        return []
+    from lightning.pytorch.callbacks import RichProgressBar
+
+    class StepBoundBar(RichProgressBar):
+        """Rich bar whose training description is `Epoch e (max_steps M)`."""
+
+        def _get_train_description(self, current_epoch: int) -> str:
+            text = f"Epoch {current_epoch} (max_steps {self.trainer.max_steps})"
+            # as Lightning does: pad to the validation description so the two bars do not flicker
+            return f"{text:{len(self.validation_description)}}"
+
+    return [StepBoundBar()]
+
+
 def _record_launch(run_dir: Path, resuming: bool) -> None:
     """One line per launch in run_dir/provenance.jsonl (global rank 0 only): a run resumed by another revision
     or software stack says so."""
@@ -210,11 +272,15 @@ def _record_launch(run_dir: Path, resuming: bool) -> None:
 
 
 def run(cfg: TrainConfig, criterion: Callable | None = None):
-    """Train (or resume) according to `cfg`; returns the finished `lightning.Trainer`.
+    """Train (or resume) according to `cfg`.
 
     Args:
         cfg: the composed config.
         criterion: optional stand-in for `endo3r.losses.Criterion` (tests).
+
+    Returns:
+        The finished `lightning.Trainer` (for a run already at `max_steps`, Lightning restores it and trains
+        nothing; the command line stops before that, see `finished_step`).
     """
     import lightning as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
@@ -229,11 +295,12 @@ def run(cfg: TrainConfig, criterion: Callable | None = None):
     last = run_dir / "checkpoints" / "last.ckpt"
     resuming = last.is_file()
     resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
-    save_config(run_dir, resolved, resuming)
 
     L.seed_everything(cfg.seed, workers=True)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or REPO / "configs")
     dm.setup("fit")  # fail fast (missing shards) before building the model
+    # only now: a launch that fails on missing data must not replace the config of the run that exists
+    save_config(run_dir, resolved, resuming)
     module = Endo3RLitModule(
         model_cfg=model_cfg,
         loss_cfg=dataclasses.asdict(cfg.loss),
@@ -268,7 +335,13 @@ def run(cfg: TrainConfig, criterion: Callable | None = None):
         num_sanity_val_steps=t.num_sanity_val_steps,
         enable_progress_bar=t.enable_progress_bar,
         logger=_loggers(run_dir),
-        callbacks=[ckpt, EpochSeed(), ProgressLog(t.log_every_n_steps), LearningRateMonitor(logging_interval="step")],
+        callbacks=[
+            ckpt,
+            EpochSeed(),
+            ProgressLog(t.log_every_n_steps),
+            LearningRateMonitor(logging_interval="step"),
+            *_progress_bar(t),
+        ],
     )
     log.info("%s from %s", "resuming" if resuming else "starting", last if resuming else "scratch")
     _record_launch(run_dir, resuming)
@@ -286,8 +359,20 @@ def main(argv: list[str] | None = None) -> int:
     """Command-line entry point; returns the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help") for a in argv):
+        from endo3r.options import options_help
+
+        print(options_help(TrainConfig, "endo3r.training.train"))
+        print("  (the values come from configs/train/default.yaml, then configs/train/<exp>.yaml, then key=value)")
+        return 0
     try:
         cfg = compose(argv)
+        reached = finished_step(cfg)
+        if reached is not None:
+            # Lightning would restore the run, find its loop finished and still rewrite the run folder's files
+            steps = f"step {reached} >= max_steps {cfg.trainer.max_steps}"
+            print(f"{cfg.run_dir}: the run is already at {steps}; nothing to do (raise trainer.max_steps to go on)")
+            return 0
         run(cfg)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

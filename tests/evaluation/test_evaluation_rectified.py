@@ -188,6 +188,12 @@ def test_missing_cache_names_the_prepare_command(raw, cache, tmp_path):
         locate_rectified("scared", CONFIGS_DIR, mix="synthetic")
     with pytest.raises(ValueError, match="no mix .* lists it.*frames=raw"):
         locate_rectified("hamlyn", CONFIGS_DIR)
+    # Without any prepare overrides the message reminds that a cache prepared with some has other keys.
+    with pytest.raises(FileNotFoundError) as err:
+        locate_rectified("synthetic", CONFIGS_DIR, cache_root=str(empty), root=str(tmp_path / "none"))
+    msg = str(err.value)
+    assert msg.count("dataset 'synthetic':") == 1 and "raw folder" in msg
+    assert "pass the same ones as prepare_overrides=[k=v,...]" in msg
 
 
 def test_partial_cache_is_reported(raw, cache, tmp_path):
@@ -227,3 +233,87 @@ def test_cli_tiny_random_model_on_rectified_frames(raw, cache, tmp_path):
     assert seq["frames"] == 3 and seq["input_hw"] == [H, W]
     assert summary["overall"]["depth"]["released"]["frames"] == 3
     assert summary["overall"]["depth"]["released"]["abs_rel"] is not None and seq["pose"]["ate"] is not None
+
+
+def _training_run(base, cache_root, overrides) -> str:
+    """A run folder as `endo3r.training.train` leaves it: config.yaml and a tiny checkpoint; returns its ckpt."""
+    import dataclasses
+
+    import torch
+
+    from endo3r.model.config import load_model_config
+    from endo3r.model.endo3r import Endo3R
+    from endo3r.training.data import DataConfig
+    from endo3r.training.train import TrainConfig, save_config
+
+    run_dir = base / "runs" / "synthetic" / "debug"
+    cfg = TrainConfig(mix="synthetic", exp="debug", model="tiny", run_dir=str(run_dir), cache_root=str(cache_root))
+    cfg.data = DataConfig(prepare_overrides=list(overrides))
+    save_config(run_dir, {**dataclasses.asdict(cfg), "model_config": load_model_config("tiny").to_dict()}, False)
+    ckpt = run_dir / "checkpoints" / "last.ckpt"
+    ckpt.parent.mkdir(parents=True)
+    torch.manual_seed(0)
+    torch.save({"model": Endo3R(load_model_config("tiny")).state_dict()}, ckpt)
+    return str(ckpt)
+
+
+def test_eval_of_a_run_checkpoint_takes_the_runs_prepare_overrides(raw, cache, tmp_path, caplog):
+    import logging
+
+    from endo3r.evaluation.evaluate import apply_run_defaults
+
+    ckpt = _training_run(tmp_path, cache, prep_overrides(raw))
+    out = tmp_path / "eval"
+    with caplog.at_level(logging.INFO, logger="endo3r.evaluation.evaluate"):
+        main(["dataset=synthetic", f"ckpt={ckpt}", "model=tiny", "flow=null", f"out={out}", "max_frames=2"])
+    assert any("lies in a training run folder" in r.getMessage() for r in caplog.records)
+    summary = json.loads((out / "summary.json").read_text())
+    ev = summary["evaluated_frames"]
+    assert ev["source"] == "rectified" and ev["working_size_hw"] == [H, W] and ev["mix"] == "synthetic"
+    assert ev["prepare_overrides"] == [f"cache_root={cache}", *prep_overrides(raw)]
+    assert ev["options_from_run"]["keys"]["prepare_overrides"] == prep_overrides(raw)
+    assert ev["options_from_run"]["config"].endswith("runs/synthetic/debug/config.yaml")
+    assert summary["sequences"][SEQ]["frames"] == 2
+
+    base = EvalConfig(dataset="synthetic", ckpt=ckpt)
+    # what the user passes wins; a root= drops the run's raw root from the overrides it takes
+    mine, taken = apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt, prepare_overrides=["a.b=1"]))
+    assert mine.prepare_overrides == ["a.b=1"] and "prepare_overrides" not in taken["keys"]
+    rooted, _ = apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt, root=str(raw)))
+    assert rooted.prepare_overrides == prep_overrides(raw)[1:]
+    # nothing is taken for raw frames or for a checkpoint outside a run folder
+    assert apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt, frames="raw"))[1] == {}
+    loose = tmp_path / "loose.ckpt"
+    loose.write_bytes(b"")
+    assert apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=str(loose))) == (
+        EvalConfig(dataset="synthetic", ckpt=str(loose)),
+        {},
+    )
+    assert apply_run_defaults(base)[0].cache_root == str(cache)
+    (tmp_path / "runs" / "synthetic" / "debug" / "config.yaml").write_text("data: {prepare_overrides: 3}\n")
+    with pytest.raises(ValueError, match=r"config.yaml: data.prepare_overrides must be a list"):
+        apply_run_defaults(base)
+
+
+def test_eval_errors_of_a_run_checkpoint_name_the_runs_prepare_command(raw, tmp_path, capsys):
+    from endo3r.evaluation.evaluate import apply_run_defaults, cli
+
+    empty = tmp_path / "empty_cache"
+    ckpt = _training_run(tmp_path / "a", empty, prep_overrides(raw))
+    with pytest.raises(FileNotFoundError) as err:
+        open_eval_sequences(apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt))[0])
+    msg = str(err.value)
+    assert "is missing at" in msg and f"cache_root={empty}" in msg
+    assert f"datasets.synthetic.source.root={raw} datasets.synthetic.source.generate=null" in msg
+    assert "pass the same ones as prepare_overrides" not in msg  # the overrides are there: no reminder
+
+    # a missing raw folder: one clean line, the dataset named once, the command with the run's overrides
+    gone = tmp_path / "gone"
+    ckpt = _training_run(tmp_path / "b", empty, [f"datasets.synthetic.source.root={gone}", *prep_overrides(raw)[1:]])
+    assert cli(["dataset=synthetic", f"ckpt={ckpt}", "model=tiny", "flow=null", f"out={tmp_path / 'out'}"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("endo3r.evaluation.evaluate: error: dataset 'synthetic': raw folder")
+    assert line.count("dataset 'synthetic':") == 1 and "Traceback" not in line
+    assert f"make prepare-data MIX=synthetic ARGS='--only rectify --datasets synthetic cache_root={empty}" in line
+    assert f"datasets.synthetic.source.root={gone}" in line and f"stages.rectify.params.width={W}" in line
+    assert not (tmp_path / "out").exists()

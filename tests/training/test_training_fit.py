@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 
 import pytest
 import torch
 
 from endo3r.training.module import lr_factor, param_groups
-from endo3r.training.train import TRAIN_CONFIGS, compose, config_diff, run
+from endo3r.training.train import (
+    TRAIN_CONFIGS,
+    checkpoint_step,
+    compose,
+    config_diff,
+    finished_step,
+    main,
+    run,
+)
 
 
 def tiny_overrides(shards, run_dir, *extra: str) -> list[str]:
@@ -145,7 +154,7 @@ def test_init_checkpoint_is_loaded_for_a_fresh_fit(tmp_path):
     assert all(torch.equal(v, sd[k]) for k, v in module.net.state_dict().items())
 
 
-def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
+def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys, caplog):
     run_dir, init = tmp_path / "run", tmp_path / "init.pth"
     _save_init(init)
     first = run(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=2", f"init_ckpt={init}")))
@@ -159,11 +168,22 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
     capsys.readouterr()
     init.unlink()  # a resumed run restores last.ckpt and never reads the init file again
 
-    second = run(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=4", f"init_ckpt={init}")))
+    with caplog.at_level(logging.WARNING, logger="endo3r.training.train"):
+        second = run(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=4", f"init_ckpt={init}")))
     out = capsys.readouterr().out
     assert second.ckpt_path is not None and second.ckpt_path.endswith("last.ckpt")
     assert second.global_step == 4
-    assert "trainer.max_steps: 2 -> 4" in out and f"run folder: {run_dir}" in out
+    assert f"run folder: {run_dir}" in out
+    # the config change is reported once (a warning), not also printed
+    diffs = [r for r in caplog.records if "differs from" in r.getMessage()]
+    assert len(diffs) == 1 and "trainer.max_steps: 2 -> 4" in diffs[0].getMessage()
+    assert "trainer.max_steps: 2 -> 4" not in out
+    # A rerun whose max_steps the run has reached trains nothing and leaves the run folder as it is.
+    saved = {name: (run_dir / name).read_bytes() for name in ("config.yaml", "provenance.jsonl")}
+    ckpt_mtime = last.stat().st_mtime_ns
+    assert main(tiny_overrides(shards, run_dir, "trainer.max_steps=4", "seed=5")) == 0
+    assert "the run is already at step 4 >= max_steps 4; nothing to do" in capsys.readouterr().out
+    assert {name: (run_dir / name).read_bytes() for name in saved} == saved and last.stat().st_mtime_ns == ckpt_mtime
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 4
     # Each launch recorded the code and software that trained it.
     launches = [json.loads(line) for line in (run_dir / "provenance.jsonl").read_text().splitlines()]
@@ -187,6 +207,58 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys):
 
     auto = load_model(ReconstructorOptions(ckpt=str(last)), "test")
     assert auto.cfg.enc_embed_dim == 64 and all(torch.equal(v, state["net." + k]) for k, v in auto.state_dict().items())
+
+
+def test_a_launch_that_fails_on_missing_data_keeps_the_saved_config(shards, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    previous = "mix: synthetic\nnote: the config of the run that happened\n"
+    (run_dir / "config.yaml").write_text(previous)
+    empty = tmp_path / "empty_cache"
+    bad = compose([*tiny_overrides(shards, run_dir), f"cache_root={empty}"])
+    with pytest.raises(FileNotFoundError, match="no finished pack output.*make prepare-data MIX=synthetic"):
+        run(bad)
+    assert (run_dir / "config.yaml").read_text() == previous
+    fresh = tmp_path / "fresh"
+    with pytest.raises(FileNotFoundError):
+        run(compose([*tiny_overrides(shards, fresh), f"cache_root={empty}"]))
+    assert not (fresh / "config.yaml").exists()  # no record of a run that never started
+
+
+def test_rerun_past_max_steps_says_so_and_exits_0(shards, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    last = run_dir / "checkpoints" / "last.ckpt"
+    last.parent.mkdir(parents=True)
+    torch.save({"global_step": 7, "state_dict": {"w": torch.zeros(3)}}, last)
+    assert checkpoint_step(last) == 7
+    assert finished_step(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=7"))) == 7
+    assert finished_step(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=8"))) is None
+    assert finished_step(compose(tiny_overrides(shards, tmp_path / "new", "trainer.max_steps=1"))) is None
+    empty = tmp_path / "no_cache"  # the data is never looked at: the run is done
+    assert main([*tiny_overrides(shards, run_dir, "trainer.max_steps=5"), f"cache_root={empty}"]) == 0
+    assert "the run is already at step 7 >= max_steps 5; nothing to do" in capsys.readouterr().out
+    assert sorted(p.name for p in run_dir.rglob("*")) == ["checkpoints", "last.ckpt"]
+    # one step further than reached: it resumes, and then fails on the (missing) data as a real launch would
+    assert main([*tiny_overrides(shards, run_dir, "trainer.max_steps=8"), f"cache_root={empty}"]) == 2
+    assert "no finished pack output" in capsys.readouterr().err
+    (run_dir / "checkpoints" / "broken.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="broken.ckpt: cannot read it as a Lightning checkpoint"):
+        checkpoint_step(run_dir / "checkpoints" / "broken.ckpt")
+
+
+def test_progress_bar_describes_the_step_bound_not_a_negative_epoch():
+    import lightning as L
+
+    from endo3r.training.train import TrainerConfig, _progress_bar
+
+    pytest.importorskip("rich")
+    (bar,) = _progress_bar(TrainerConfig(max_steps=20))
+    trainer = L.Trainer(max_steps=20, max_epochs=-1, callbacks=[bar], logger=False, accelerator="cpu", devices=1)
+    assert trainer.progress_bar_callback is bar and trainer.max_epochs == -1
+    bar.setup(trainer, None, "fit")
+    text = bar._get_train_description(1)
+    assert text.strip() == "Epoch 1 (max_steps 20)" and "-" not in text
+    assert _progress_bar(TrainerConfig(enable_progress_bar=False)) == []
 
 
 @pytest.mark.parametrize("bad", [{"lr": 0.0}, {"min_lr": 1e-3, "lr": 1e-4}, {"warmup_steps": -5}])

@@ -70,7 +70,7 @@ def test_short_fit_lowers_the_loss_on_fixed_data(shards, tmp_path, caplog):
     out = tmp_path / "weights.pth"
     assert export_main([str(ckpt), str(out)]) == 0
     data = torch.load(out, map_location="cpu", weights_only=True)
-    assert set(data) == {"model"}
+    assert set(data) == {"model", "model_config"}  # the released layout, plus the config it was trained with
     net = Endo3R(load_model_config("tiny"))
     report = load_checkpoint(net, out)
     assert report.missing == [] and report.unexpected == [] and report.mismatched == []
