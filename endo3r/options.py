@@ -13,6 +13,7 @@ import ast
 import dataclasses
 import difflib
 import inspect
+import json
 import logging
 import textwrap
 import typing
@@ -230,31 +231,39 @@ def _default_text(f: dataclasses.Field) -> str:
     return repr(value) if isinstance(value, str) and (value == "" or " " in value) else str(value)
 
 
-def _help_lines(schema: type, prefix: str) -> list[str]:
+def _help_lines(schema: type, prefix: str, values: dict | None = None) -> list[str]:
     lines: list[str] = []
     docs = field_docs(schema)
     types = _field_types(schema)
-    nested: list[tuple[str, type]] = []
+    nested: list[tuple[str, type, dict | None]] = []
     for f in dataclasses.fields(schema):
-        lines.append(f"  {prefix}{f.name}: {_type_text(f)} = {_default_text(f)}")
+        if values is not None and f.name in values and not isinstance(values[f.name], dict):
+            shown = json.dumps(values[f.name]) if not isinstance(values[f.name], str) else values[f.name]
+        else:
+            shown = _default_text(f)
+        lines.append(f"  {prefix}{f.name}: {_type_text(f)} = {shown}")
         lines += [f"      {line}" for line in docs.get(f.name, "").splitlines()]
         sub = _nested_schema(types[f.name])
         if sub is not None:
-            nested.append((f"{prefix}{f.name}.", sub))
-    for sub_prefix, sub in nested:
-        lines += ["", f"  {sub_prefix}* ({sub.__name__}):"] + _help_lines(sub, sub_prefix)
+            sub_values = values.get(f.name) if values is not None and isinstance(values.get(f.name), dict) else None
+            nested.append((f"{prefix}{f.name}.", sub, sub_values))
+    for sub_prefix, sub, sub_values in nested:
+        lines += ["", f"  {sub_prefix}* ({sub.__name__}):"] + _help_lines(sub, sub_prefix, sub_values)
     return lines
 
 
-def options_help(schema: type, prog: str) -> str:
+def options_help(schema: type, prog: str, values: dict | None = None) -> str:
     """The `--help` text of a key=value command: usage, the schema's summary, then every field (inherited ones
-    too, in declaration order; nested dataclasses as `outer.inner`) with its type, default and docstring."""
+    too, in declaration order; nested dataclasses as `outer.inner`) with its type, default and docstring.
+
+    `values` (a nested dict, e.g. a composed config) replaces the schema's defaults where the command's effective
+    values come from config files rather than from the dataclass."""
     summary = (inspect.getdoc(schema) or "").split("\n\n", 1)[0]
     lines = [f"usage: {prog} key=value ...", ""]
     if summary:
         lines += [summary, ""]
     lines += ["options (key: type = default):"]
-    lines += _help_lines(schema, "")
+    lines += _help_lines(schema, "", values)
     lines += ["", "Values are YAML: key=null, flags=true, items=[a,b], params={k: v}."]
     return "\n".join(lines)
 

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
+from endo3r.data.schema import DataError
 from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, fit_image, iter_frames, source_fps
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
@@ -578,5 +579,16 @@ def main(argv: list[str] | None = None) -> dict:
     return meta
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """`python -m endo3r.reconstruct` (`make reconstruct`): `main`, with input errors printed as one line (exit
+    status 2), as `endo3r reconstruct` and `make eval` print them."""
+    try:
+        main(list(sys.argv[1:] if argv is None else argv))
+    except (ValueError, FileNotFoundError, DataError) as err:
+        print(f"endo3r.reconstruct: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(cli())

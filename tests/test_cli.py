@@ -69,4 +69,20 @@ def test_train_answers_help_with_its_nested_options(capsys):
     assert main(["train", "--help"]) == 0  # train composes its own configs, so it answers without SystemExit
     out = capsys.readouterr().out
     assert out.startswith("usage: endo3r.training.train key=value ...")
-    assert "  data.reverse_prob: float = 0.0" in out and "  trainer.max_steps" in out
+    # the values that command line would train with (default.yaml, then the exp's file), not the bare dataclass's
+    assert "  data.reverse_prob: float = 0.5" in out and "  trainer.max_steps: int = 100000" in out
+    assert main(["train", "exp=demo", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "  data.reverse_prob: float = 0.0" in out and "  trainer.max_steps: int = 800" in out
+
+
+def test_reconstruct_module_entry_prints_input_errors_as_one_line(tmp_path, capsys):
+    # `make reconstruct` runs `python -m endo3r.reconstruct`, whose entry is `cli`: no traceback for a bad input
+    from endo3r.reconstruct import cli
+
+    assert cli([f"ckpt={tmp_path / 'no_such.pth'}", f"input={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("endo3r.reconstruct: error:") and "no_such.pth" in err
+    assert "Traceback" not in err
+    assert cli(["ckpt=x"]) == 2  # input= is required
+    assert "input" in capsys.readouterr().err

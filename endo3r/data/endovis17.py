@@ -122,7 +122,9 @@ class StereoFolderSequence(Sequence):
             x, y, w, h = self.crop
             if image.shape[0] < y + h or image.shape[1] < x + w:
                 raise DataError(
-                    f"{path} (frame {i}): image {image.shape[1]}x{image.shape[0]} too small for crop {self.crop}"
+                    f"{path} (frame {i}): image {image.shape[1]}x{image.shape[0]} too small for crop {self.crop} "
+                    f"(x, y, w, h; expected {w}x{h} frames or larger ones containing the crop); set "
+                    "source.options.crop, null to read the frames uncropped"
                 )
             image = image[y : y + h, x : x + w]
         size = self.stereo.image_size

@@ -362,8 +362,13 @@ def main(argv: list[str] | None = None) -> int:
     if any(a in ("-h", "--help") for a in argv):
         from endo3r.options import options_help
 
-        print(options_help(TrainConfig, "endo3r.training.train"))
-        print("  (the values come from configs/train/default.yaml, then configs/train/<exp>.yaml, then key=value)")
+        rest = [a for a in argv if a not in ("-h", "--help")]
+        try:  # the values this command line would train with: default.yaml, then <exp>.yaml, then key=value
+            values = dataclasses.asdict(compose(rest))
+        except Exception:  # noqa: BLE001 - a bad override must not hide the help; show the schema's defaults
+            values = None
+        print(options_help(TrainConfig, "endo3r.training.train", values))
+        print("  (values: configs/train/default.yaml, then configs/train/<exp>.yaml, then key=value)")
         return 0
     try:
         cfg = compose(argv)

@@ -183,6 +183,14 @@ def test_endovis17_default_crop_takes_the_camera_image_out_of_video_frames(tmp_p
         np.testing.assert_array_equal(f.image, inner[f.index])
         np.testing.assert_allclose(f.K, K_cam)
 
+    # Frames smaller than the default crop (a downscaled copy): the error names the crop and how to change it.
+    small = np.zeros((512, 640, 3), np.uint8)
+    for side in ("left_frames", "right_frames"):
+        cv2.imwrite(str(seq_dir / side / "frame000.png"), small)
+    (seq,) = open_dataset("endovis17", tmp_path, {})
+    with pytest.raises(DataError, match=r"frame000\.png \(frame 0\): image 640x512 too small.*source\.options\.crop"):
+        next(seq.frames())
+
 
 def test_endovis_ignores_hidden_frame_files_and_rejects_an_unmatched_calibration(clip, tmp_path):
     from test_adapters import write_endovis

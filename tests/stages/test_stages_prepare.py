@@ -49,11 +49,12 @@ def run(raw: Path, cache: Path, *extra: str, **opts):
 
 
 def tree(root: Path) -> dict[str, bytes]:
-    """relpath -> bytes of every file under root (run_info.json holds times and the host: left out)."""
+    """relpath -> bytes of every file under root (run_info.json holds times and the host, the prepare history the
+    invocations with their times and cache path: left out)."""
     return {
         p.relative_to(root).as_posix(): p.read_bytes()
         for p in sorted(root.rglob("*"))
-        if p.is_file() and p.name != "run_info.json"
+        if p.is_file() and p.name not in ("run_info.json", ".prepare_history.jsonl")
     }
 
 

@@ -208,7 +208,7 @@ def test_two_process_cpu_ddp_through_the_command_line_trains_checkpoints_and_res
 
     second = _cli(shards, run_dir, max_steps=8)
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-6000:]
-    assert "global step: 8" in second.stdout and "trainer.max_steps: 4 -> 8" in second.stdout
+    assert "global step: 8" in second.stdout and "trainer.max_steps: 4 -> 8" in second.stderr  # logged once
     assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 8
     for r in (0, 1):
         resumed = [rec for rec in _records(run_dir, r) if rec["stage"] == "train"][4:]
