@@ -15,6 +15,7 @@ import difflib
 import inspect
 import json
 import logging
+import sys
 import textwrap
 import typing
 from dataclasses import dataclass, field
@@ -318,3 +319,16 @@ def parse_options(schema: type, argv: list[str], prog: str):
         return OmegaConf.to_object(cfg)  # the schema's instance, nested dataclasses as instances too
     except Exception as err:
         raise ValueError(f"{prog}: {err}") from err
+
+
+def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
+    """Run a key=value command's `main(argv)` for `python -m`: input errors (a bad option, a missing file, broken
+    raw data) are printed as one line and give exit status 2 instead of a traceback; returns the exit status."""
+    from endo3r.data.schema import DataError  # here: endo3r.data imports nothing of this module, but keep it lazy
+
+    try:
+        main(list(sys.argv[1:] if argv is None else argv))
+    except (ValueError, FileNotFoundError, DataError) as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return 2
+    return 0

@@ -26,14 +26,20 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.data.schema import DataError
 from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, fit_image, iter_frames, source_fps
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
 from endo3r.model.memory import FrameState, MemoryPolicy, ObserveJob, build_policy
 from endo3r.model.memory_endo3r import Endo3RMemory
-from endo3r.options import AMP_DTYPES, ReconstructorOptions, build_reconstructor, load_model, parse_options
+from endo3r.options import (
+    AMP_DTYPES,
+    ReconstructorOptions,
+    build_reconstructor,
+    load_model,
+    parse_options,
+    run_cli,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -582,12 +588,7 @@ def main(argv: list[str] | None = None) -> dict:
 def cli(argv: list[str] | None = None) -> int:
     """`python -m endo3r.reconstruct` (`make reconstruct`): `main`, with input errors printed as one line (exit
     status 2), as `endo3r reconstruct` and `make eval` print them."""
-    try:
-        main(list(sys.argv[1:] if argv is None else argv))
-    except (ValueError, FileNotFoundError, DataError) as err:
-        print(f"endo3r.reconstruct: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(main, "endo3r.reconstruct", argv)
 
 
 if __name__ == "__main__":

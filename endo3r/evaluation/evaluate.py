@@ -68,7 +68,7 @@ from endo3r.evaluation.rectified import (
     mixes_listing,
     open_rectified,
 )
-from endo3r.options import ReconstructorOptions, parse_options
+from endo3r.options import ReconstructorOptions, parse_options, run_cli
 from endo3r.provenance import provenance
 
 logger = logging.getLogger(__name__)
@@ -847,12 +847,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 def cli(argv: list[str] | None = None) -> int:
     """`python -m endo3r.evaluation.evaluate`: `main`, with input errors printed as one line (exit status 2)."""
-    try:
-        main(list(sys.argv[1:] if argv is None else argv))
-    except (ValueError, FileNotFoundError, DataError) as err:
-        print(f"endo3r.evaluation.evaluate: error: {err}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(main, "endo3r.evaluation.evaluate", argv)
 
 
 if __name__ == "__main__":
