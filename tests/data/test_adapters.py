@@ -222,8 +222,10 @@ def test_synthetic_npz_round_trip(clip, tmp_path):
     np.testing.assert_array_equal(seq.array("flow_fwd"), clip.flow_fwd)
 
 
-def write_colmap(clip, seq_dir: Path, scale: float = 1.0) -> None:
-    """A COLMAP model of the clip's left camera (model units = mm / scale) plus its images."""
+def write_colmap(clip, seq_dir: Path, scale: float = 1.0, names: list[str] | None = None) -> None:
+    """A COLMAP model of the clip's left camera (model units = mm / scale) plus its images (frame t named
+    `names[t]`, default `frame_{t:04d}.png`)."""
+    names = names or [f"frame_{t:04d}.png" for t in range(len(clip))]
     import pycolmap
 
     (seq_dir / "sparse" / "0").mkdir(parents=True)
@@ -240,9 +242,9 @@ def write_colmap(clip, seq_dir: Path, scale: float = 1.0) -> None:
         T_cw = np.linalg.inv(clip.T_wc[t])
         T_cw[:3, 3] /= scale
         rec.add_image_with_trivial_frame(
-            pycolmap.Image(name=f"frame_{t:04d}.png", camera_id=1, image_id=t + 1), pycolmap.Rigid3d(T_cw[:3])
+            pycolmap.Image(name=names[t], camera_id=1, image_id=t + 1), pycolmap.Rigid3d(T_cw[:3])
         )
-        cv2.imwrite(str(seq_dir / "images" / f"frame_{t:04d}.png"), cv2.cvtColor(clip.left[t], cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(seq_dir / "images" / names[t]), cv2.cvtColor(clip.left[t], cv2.COLOR_RGB2BGR))
     rec.write(str(seq_dir / "sparse" / "0"))
 
 

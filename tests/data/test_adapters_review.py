@@ -9,7 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from _clips import H, T, W, psnr
+from _clips import T, psnr
+from test_adapters import write_colmap
 
 from endo3r.data import open_dataset
 from endo3r.data._common import natural_key
@@ -100,26 +101,9 @@ def test_c3vd_zero_padded_colour_names_are_detected(clip, tmp_path):
 
 
 def test_endomapper_frames_follow_numeric_order_of_unpadded_names(clip, tmp_path):
-    import pycolmap
-
-    seq_dir = tmp_path / "seq_b"
-    (seq_dir / "sparse" / "0").mkdir(parents=True)
-    (seq_dir / "images").mkdir()
-    K = clip.K
-    cam = pycolmap.Camera(
-        model="PINHOLE", width=W, height=H, params=[K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5], camera_id=1
-    )
-    rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(cam)
     # Unpadded numbers: as text, frame_10 sorts before frame_5.
     names = [f"frame_{5 * t}.png" for t in range(T)]
-    for t, name in enumerate(names):
-        T_cw = np.linalg.inv(clip.T_wc[t])
-        rec.add_image_with_trivial_frame(
-            pycolmap.Image(name=name, camera_id=1, image_id=t + 1), pycolmap.Rigid3d(T_cw[:3])
-        )
-        cv2.imwrite(str(seq_dir / "images" / name), cv2.cvtColor(clip.left[t], cv2.COLOR_RGB2BGR))
-    rec.write(str(seq_dir / "sparse" / "0"))
+    write_colmap(clip, tmp_path / "seq_b", names=names)
     (seq,) = open_dataset("endomapper", tmp_path, {})
     assert seq.meta["image_names"] == names
     for f in seq.frames():

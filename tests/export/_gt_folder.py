@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 
 from endo3r.data.synthetic import SyntheticConfig, generate
@@ -52,3 +55,12 @@ def write_folder(results, out, **kw) -> dict:
     for r in results:
         writer.add(r)
     return writer.close()
+
+
+def noise_frames(folder: Path, n: int, seed: int = 0) -> Path:
+    """`folder` filled with n random 80x64 PNG frames (000.png, ...): an input for the reconstruct CLI."""
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), rng.integers(0, 255, (64, 80, 3), dtype=np.uint8))
+    return folder

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-from _gt_folder import H, W, gt_results, write_folder
+from _gt_folder import H, W, gt_results, noise_frames, write_folder
 
 from endo3r.data._common import quat_to_rotation
 from endo3r.export.ply import read_ply
@@ -125,11 +125,7 @@ def test_cli_on_a_folder_without_images_says_to_rerun(clip_results, tmp_path, ca
 def test_reconstruct_with_export_writes_frames_and_model(tmp_path, capsys):
     from endo3r.reconstruct import main as reconstruct_main
 
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    rng = np.random.default_rng(3)
-    for i in range(3):
-        cv2.imwrite(str(frames / f"{i:03d}.png"), rng.integers(0, 255, (64, 80, 3), dtype=np.uint8))
+    frames = noise_frames(tmp_path / "frames", 3, seed=3)
     out = tmp_path / "out"
     args = [f"input={frames}", f"out={out}", "random_init=true", "model=tiny", "policy=spann3r", "flow=null"]
     args += ["preview=false", "pnp={backend: opencv, max_points: 200, ransac_iters: 20}"]

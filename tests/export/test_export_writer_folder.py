@@ -7,7 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
-from _gt_folder import gt_results, write_folder
+from _gt_folder import gt_results, noise_frames, write_folder
 
 import endo3r.export.writer as writer_mod
 from endo3r.export.scene import export_scene, load_reconstruction_folder
@@ -79,11 +79,7 @@ def test_an_add_cut_short_leaves_only_whole_frames(clip_results, tmp_path, monke
 def test_reconstruct_cli_finishes_the_folder_on_ctrl_c(tmp_path, monkeypatch):
     from endo3r import reconstruct
 
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(5):
-        cv2.imwrite(str(frames / f"{i:03d}.png"), rng.integers(0, 255, (64, 80, 3), dtype=np.uint8))
+    frames = noise_frames(tmp_path / "frames", 5, seed=0)
     real_add, calls = ResultWriter.add, []
 
     def add_then_ctrl_c(self, r):
