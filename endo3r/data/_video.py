@@ -181,6 +181,10 @@ class MonoVideoSequence(Sequence):
     def __len__(self) -> int:  # the container's count: an upper bound by at most count_slack source frames
         return (self.n_source_frames + self.stride - 1) // self.stride
 
+    @property
+    def length_slack(self) -> int:
+        return -(-self.count_slack // self.stride)  # source frames -> frames of this sequence, rounded up
+
     def _iter_frames(self) -> Iterator[Frame]:
         frames = iter_video(self.video, self.n_source_frames, self.stride, short_ok=self.count_slack)
         for i, image in enumerate(frames):

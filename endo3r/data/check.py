@@ -251,10 +251,9 @@ def check_sequence(seq: Sequence, frames: str | int = "ends") -> SequenceReport:
                     report.size = (hw[1], hw[0])
                 report.checked += 1
             last = frame
-        # a container that over-states its count by at most the adapter's slack (mono videos) is not an error:
+        # a container that over-states its count by at most the sequence's slack (mono videos) is not an error:
         # the adapter ends where decoding ends, and so does every stage
-        slack = -(-getattr(seq, "count_slack", 0) // max(getattr(seq, "stride", 1), 1))
-        if 0 < n - (k + 1) <= slack:
+        if 0 < n - (k + 1) <= seq.length_slack:
             report.frames = k + 1
             if k not in selected and k >= 0:  # the real last frame stands in for the listed one
                 _check_frame(last, first_hw, f"{seq.root} (frame {k})", report)

@@ -129,6 +129,12 @@ class Sequence:
     def __len__(self) -> int:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    @property
+    def length_slack(self) -> int:
+        """How many frames fewer than `len(self)` iteration may yield without that being an error (0: exactly
+        `len(self)`); a container's frame count can be an over-statement (`MonoVideoSequence`)."""
+        return 0
+
     def _iter_frames(self) -> Iterator[Frame]:  # pragma: no cover - abstract
         raise NotImplementedError
 
