@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import logging
 import re
+import shutil
 import tarfile
+import tempfile
 import types
 import typing
 from collections.abc import Iterator, Mapping
@@ -21,6 +24,8 @@ import numpy as np
 import tifffile
 
 from endo3r.data.schema import DataError
+
+log = logging.getLogger(__name__)
 
 OptionsT = TypeVar("OptionsT")
 
@@ -346,8 +351,11 @@ class MemberStore:
     def iter_ordered(self, names: list[str]) -> Iterator[tuple[str, bytes]]:
         """Yield (name, bytes) for `names` in order, streaming the archive (large members: point maps).
 
-        A streamed `.tar.gz` cannot seek back, so its members must be stored in the order of `names`
-        (true for archives made from a sorted folder); otherwise untar it.
+        A streamed `.tar.gz` cannot seek back, and `tar czf` stores a folder in the file system's directory order,
+        which is not sorted on most file systems. A member that arrives before its turn is therefore spilled to a
+        temporary folder (the system's, `TMPDIR`) and handed out when its turn comes, so any member order works;
+        an archive in frame order spills nothing. The spill holds at most the members that arrived early (all of
+        them, for an archive in reverse order), and is deleted when the iteration ends or is abandoned.
         """
         if self.folder.is_dir():
             for name in names:
@@ -358,25 +366,51 @@ class MemberStore:
             return
         order = {name: i for i, name in enumerate(names)}
         nxt = 0
+        spill: Path | None = None
+        early: dict[int, Path] = {}
         try:
             with tarfile.open(self.archive, "r|gz") as tar:
                 for member in tar:
                     base = Path(member.name).name
-                    if not member.isfile() or base not in order:
+                    if not member.isfile() or base not in order or order[base] < nxt or order[base] in early:
                         continue
+                    data = tar.extractfile(member).read()
                     pos = order[base]
-                    if pos < nxt:
-                        continue
                     if pos > nxt:
-                        raise DataError(
-                            f"{self.archive}: member {names[nxt]} ({self.what}) missing or stored after {base}; "
-                            "expected members in frame order (untar the archive if its order differs)"
-                        )
-                    yield base, tar.extractfile(member).read()
+                        try:
+                            if spill is None:
+                                spill = Path(tempfile.mkdtemp(prefix="endo3r-spill-"))
+                                log.warning(
+                                    "%s: members are not in frame order (%s before %s); spilling early ones to %s "
+                                    "(untar the archive next to it to avoid this)",
+                                    self.archive,
+                                    base,
+                                    names[nxt],
+                                    spill,
+                                )
+                            path = spill / f"{pos:08d}"
+                            path.write_bytes(data)
+                        except OSError as err:  # not the archive's fault: say so, and where
+                            raise DataError(
+                                f"{self.archive}: cannot spill out-of-order member {base} under "
+                                f"{spill or tempfile.gettempdir()} ({err}); free space under TMPDIR or untar it"
+                            ) from err
+                        early[pos] = path
+                        continue
+                    yield base, data
                     nxt += 1
+                    while nxt in early:
+                        path = early.pop(nxt)
+                        data = path.read_bytes()
+                        path.unlink()
+                        yield names[nxt], data
+                        nxt += 1
                     if nxt == len(names):
                         return
         except (tarfile.TarError, OSError, EOFError) as err:
             raise DataError(f"{self.archive}: archive of {self.what} is truncated or corrupt ({err})") from err
+        finally:
+            if spill is not None:
+                shutil.rmtree(spill, ignore_errors=True)
         if nxt < len(names):
             raise DataError(f"{self.archive}: member {names[nxt]} ({self.what}) missing from the archive")

@@ -11,8 +11,8 @@ Layout read (one sequence per keyframe folder that has a video)::
         data/scene_points/ | data/scene_points.tar.gz      (optional: depth is None without it)
             scene_pointsXXXXXX.tiff    float32 XYZ (mm) in the left camera, left rows stacked over right; 0 = unknown
 
-Both the untarred folders and the `.tar.gz` archives are read (folders win); archives are streamed, so their
-members must be in frame order. Output: `T_wc` = inverse of `camera-pose` (camera -> keyframe camera),
+Both the untarred folders and the `.tar.gz` archives are read (folders win); archives are streamed, and members
+stored out of frame order (`tar` keeps directory order) are spilled to a temporary folder until their turn. Output: `T_wc` = inverse of `camera-pose` (camera -> keyframe camera),
 `depth_gt` = Z of the left half of the scene points, `K` = the calibration's left K at the video's half-frame size.
 Without `endoscope_calibration.yaml`, the first JSON's `camera-calibration` is used.
 

@@ -423,6 +423,54 @@ def test_scared_archive_missing_member(clip, tmp_path):
         list(seq.frames())
 
 
+def _rewrite_archive(arch: Path, order) -> None:
+    """Rewrite a .tar.gz with its members in `order(list of members) -> list of members` (as `tar czf` of an
+    unsorted directory would)."""
+    import io
+    import tarfile
+
+    with tarfile.open(arch) as tar:
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    with tarfile.open(arch, "w:gz") as tar:
+        for m, data in order(members):
+            tar.addfile(m, io.BytesIO(data))
+
+
+def test_scared_archive_out_of_frame_order(clip, tmp_path, monkeypatch, caplog):
+    import tempfile
+
+    spill_root = tmp_path / "tmp"
+    spill_root.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(spill_root))
+    seq_dir = write_layout(clip, "scared", tmp_path / "raw", archives=True)
+    rng = np.random.default_rng(0)
+    # shuffled, with one member stored twice (a re-added file): the first copy in frame order is the one read
+    _rewrite_archive(
+        seq_dir / "data" / "scene_points.tar.gz",
+        lambda ms: [ms[i] for i in rng.permutation(len(ms))] + [ms[0]],
+    )
+    (seq,) = open_dataset("scared", tmp_path / "raw", {})
+    with caplog.at_level("WARNING", logger="endo3r.data._common"):
+        frames = list(seq.frames())
+    assert [f.index for f in frames] == list(range(T))
+    for f in frames:
+        np.testing.assert_array_equal(f.depth_gt, clip.depth[f.index])
+    assert "not in frame order" in caplog.text
+    assert list(spill_root.iterdir()) == []  # the spill is deleted when the sequence ends
+
+    _rewrite_archive(
+        seq_dir / "data" / "scene_points.tar.gz", lambda ms: sorted(ms, key=lambda m: m[0].name)[::-1]
+    )  # worst case: all but one spilled
+    (seq,) = open_dataset("scared", tmp_path / "raw", {})
+    it = seq.frames()
+    first = next(it)
+    np.testing.assert_array_equal(first.depth_gt, clip.depth[0])
+    (spill,) = spill_root.iterdir()
+    assert len(list(spill.iterdir())) == T - 1  # the rest waits in the spill ...
+    it.close()
+    assert list(spill_root.iterdir()) == []  # ... and is deleted when the reader is abandoned
+
+
 def test_scared_truncated_video_file(scared_dir):
     video = scared_dir / "data" / "rgb.mp4"
     data = video.read_bytes()
