@@ -10,10 +10,10 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
-from pipeline.config import compose, select_datasets
-from pipeline.history import record_invocation
+from pipeline.config import PrepareConfig, compose, select_datasets
+from pipeline.history import compose_invocation, last_invocation, record_invocation, strip_mix
 from pipeline.runner import RunOptions, prepare, summary
-from pipeline.status import collect_status, format_table
+from pipeline.status import collect_status, format_notes, format_table, mark_recorded
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +109,41 @@ def _gc(config_dir: Path, overrides: list[str], yes: bool) -> int:
     return 0
 
 
+def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
+    """Print the status table of `cfg`, or with --last of the mix's last recorded prepare, with footnotes for
+    stages cached under a recorded invocation's overrides."""
+    if args.last:
+        # The recorded overrides define the keys; anything else given here would silently describe another state.
+        extra = [o for o in strip_mix(args.overrides) if not o.startswith("cache_root=")]
+        if extra:
+            raise ValueError(
+                f"status --last shows the recorded prepare's own overrides, so it takes only mix= and cache_root=; "
+                f"got {extra} (drop them, or run status without --last)"
+            )
+        inv = last_invocation(cfg.cache_root, cfg.mix)
+        cfg, _ = compose_invocation(inv, cfg.config_dir, cfg.cache_root)
+        if args.datasets:
+            cfg = select_datasets(cfg, [d.strip() for d in args.datasets.split(",") if d.strip()])
+        shown = shlex.join(inv.overrides) if inv.overrides else "none"
+        when = inv.time or "no time"
+        print(f"under the overrides of the last recorded prepare of mix {inv.mix} ({when}, history line {inv.line}):")
+        print(f"  {shown}")
+    rows = collect_status(cfg)
+    problems = mark_recorded(cfg, rows)
+    print(format_table(rows))
+    cmd = ["status"]
+    if args.config_dir != "configs":
+        cmd += ["--config-dir", args.config_dir]
+    if args.datasets:
+        cmd += ["--datasets", args.datasets]
+    for line in format_notes(rows, shlex.split(resume_command(cmd))):
+        print(line)
+    for p in problems:
+        print(f"note: {p}")
+    print(f"cache: {cfg.cache_root}")
+    return 0
+
+
 def _parser(command: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command])
     p.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. mix=synthetic workers=2")
@@ -120,6 +155,13 @@ def _parser(command: str) -> argparse.ArgumentParser:
     )
     if command in ("prepare", "status"):
         p.add_argument("--datasets", help="comma-separated datasets of the mix to work on (default: all of them)")
+    if command == "status":
+        p.add_argument(
+            "--last",
+            action="store_true",
+            help="show the state under the overrides of the mix's last recorded prepare (<cache_root>/"
+            ".prepare_history.jsonl), printing them; takes no other overrides than mix= and cache_root=",
+        )
     if command == "gc":
         p.add_argument("--yes", action="store_true", help="delete what was found (without it: only list)")
     if command == "prepare":
@@ -143,7 +185,8 @@ def _parser(command: str) -> argparse.ArgumentParser:
 
 COMMANDS = {
     "prepare": "Run every data-preparation stage the mix needs (cached, resumable).",
-    "status": "Dataset x stage table: cached / partial k/n / stale / missing.",
+    "status": "Dataset x stage table: cached / partial k/n / stale / missing; a footnote names the recorded prepare "
+    "invocation (<cache_root>/.prepare_history.jsonl) under whose overrides a stage that is not cached here is.",
     "gc": "List (and with --yes delete) cache folders of old keys that no mix in configs/mixes and no recorded "
     "prepare invocation (<cache_root>/.prepare_history.jsonl; delete lines to forget them) reaches.",
 }
@@ -172,9 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "gc":
             return _gc(Path(args.config_dir), args.overrides, args.yes)
         if args.command == "status":
-            print(format_table(collect_status(cfg)))
-            print(f"cache: {cfg.cache_root}")
-            return 0
+            return _status(cfg, args)
         if args.workers is not None and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
         shard = parse_shard(args.shard) if args.shard else shard_from_env(os.environ)

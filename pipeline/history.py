@@ -9,16 +9,22 @@ object a line::
 
 Identical invocations are recorded once (the first time). Runtime flags (--workers, --shard, ...) are not
 recorded: they never change a key. Deleting the file, or some of its lines, forgets those invocations.
+
+`status` reads the history too (`invocations_of`, `compose_invocation`): a stage that is not cached under the
+composition it shows may be cached under a recorded invocation's overrides, and it says so.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
+from pipeline.config import PrepareConfig, compose
 from pipeline.store import LOCK_SUFFIX, LOCKS_DIR, folder_lock
 
 HISTORY_NAME = ".prepare_history.jsonl"
@@ -135,3 +141,61 @@ def record_invocation(cache_root: Path | str, mix: str, overrides: list[str]) ->
         finally:
             os.close(fd)
     return True
+
+
+def invocations_of(cache_root: Path | str, mix: str) -> list[Invocation]:
+    """The recorded invocations of one mix, most recently recorded first.
+
+    An invocation is recorded at its first run only, so "most recent" is the order of first runs: rerunning an
+    older invocation does not move it to the front.
+
+    Raises:
+        ValueError: the history file is damaged (see `read_history`).
+    """
+    return [inv for inv in reversed(read_history(cache_root)) if inv.mix == mix]
+
+
+def last_invocation(cache_root: Path | str, mix: str) -> Invocation:
+    """The invocation of `mix` recorded last in the cache root's history.
+
+    Raises:
+        ValueError: the history is damaged, or holds no invocation of `mix` (naming the file and the mixes it has).
+    """
+    found = invocations_of(cache_root, mix)
+    if not found:
+        path = history_path(cache_root)
+        mixes = sorted({inv.mix for inv in read_history(cache_root)})
+        where = f"{path} records mixes {mixes}" if mixes else f"{path} does not exist or is empty"
+        raise ValueError(f"no recorded prepare of mix {mix!r}: {where}; run `prepare mix={mix}` first")
+    return found[0]
+
+
+def compose_invocation(
+    inv: Invocation, config_dir: Path | str, cache_root: Path | str, registry: Any = None
+) -> tuple[PrepareConfig, bool]:
+    """Compose a recorded invocation with today's configs, at the cache root whose history recorded it.
+
+    Args:
+        inv: the recorded invocation.
+        config_dir: the configs folder.
+        cache_root: the cache root holding its history line: its outputs are there, whatever `cache_root=` it was
+            given (a relative one resolves against another working directory).
+        registry: passed on to `compose` (default: the `registry` config key).
+
+    Returns:
+        (the composed config, whether its own `cache_root` differed from `cache_root` and was replaced).
+
+    Raises:
+        ValueError: it no longer composes, naming the history line and how to forget it.
+    """
+    path = history_path(cache_root)
+    try:
+        cfg = compose(config_dir, inv.compose_overrides(), registry=registry)
+    except ValueError as e:
+        raise ValueError(
+            f"{path}: line {inv.line} ({inv.describe()}) no longer composes with today's configs: {e}. "
+            f"Fix the configs, or delete that line of {path} to forget the invocation"
+        ) from e
+    root = Path(cache_root).expanduser().resolve()
+    moved = Path(cfg.cache_root).resolve() != root
+    return (dataclasses.replace(cfg, cache_root=root) if moved else cfg), moved

@@ -1,13 +1,22 @@
-"""`status`: a dataset x stage table of cached / partial k/n (failed: ...) / stale / missing. Writes nothing."""
+"""`status`: a dataset x stage table of cached / partial k/n (failed: ...) / stale / missing. Writes nothing.
+
+The table shows the keys of one composition (a mix plus overrides). A stage that is not cached there may still be
+cached under the overrides of a recorded `prepare` (`pipeline/history.py`); `mark_recorded` finds the most recent
+such invocation of the same mix, composed with today's configs and raw data (so a stage whose inputs changed
+since that run is not called cached under it), and the table marks the cell with a footnote (`format_notes`)
+instead of changing its state: the composition shown really is stale there.
+"""
 
 from __future__ import annotations
 
 import logging
 import os
+import shlex
 from dataclasses import dataclass, field
 
-from pipeline.config import PrepareConfig
+from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.explain import key_changes, newest_key_info
+from pipeline.history import Invocation, compose_invocation, invocations_of
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import StagePlan, damaged_units, load_final, plan_dataset
 from pipeline.store import FAILED_DIR, UNITS_DIR
@@ -37,7 +46,13 @@ class StageStatus:
     key16: str = ""
     """Current key's folder name."""
     detail: str = ""
-    """Error text, what is damaged, or why the stage is stale (what changed since the newest folder on disk)."""
+    """Error text, what is damaged, or why the stage is stale (what changed since the folder of the recorded
+    invocation it is cached under, else since the newest folder on disk)."""
+    cached_under: RecordedCache | None = None
+    """The most recent recorded `prepare` of the mix under whose overrides this stage is cached (set by
+    `mark_recorded`, only when it is not cached under the composition shown)."""
+    plan: StagePlan | None = field(default=None, repr=False, compare=False)
+    """The plan its state was read from (None when the dataset could not be planned)."""
 
     @property
     def cell(self) -> str:
@@ -56,6 +71,19 @@ class StageStatus:
         return self.state
 
 
+@dataclass(frozen=True)
+class RecordedCache:
+    """A recorded `prepare` invocation under whose overrides a stage is cached."""
+
+    invocation: Invocation
+    """The history entry."""
+    overrides: tuple[str, ...]
+    """What `status` needs besides `mix=` to show that state: its overrides, plus `cache_root=` where its own one
+    pointed elsewhere (a relative path from another working directory)."""
+    latest: bool
+    """Whether it is the mix's last recorded invocation (the one `status --last` shows)."""
+
+
 def _names_in(folder, suffix: str = ".json") -> list[str]:
     if not folder.is_dir():
         return []
@@ -64,10 +92,26 @@ def _names_in(folder, suffix: str = ".json") -> list[str]:
     )
 
 
+def _shorten(changes: list[str]) -> str:
+    extra = len(changes) - STALE_SHOWN
+    return "; ".join(changes[:STALE_SHOWN]) + (f"; +{extra} more" if extra > 0 else "")
+
+
+def is_cached(plan: StagePlan) -> bool:
+    """Whether the plan's key has a finished folder whose recorded files are all there (sizes checked)."""
+    records = load_final(plan)
+    return records is not None and not damaged_units(records, plan.dirs.final, rehash=False)
+
+
 def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
     """Look at one (dataset, stage)'s folders (sizes of finished outputs are checked; nothing is hashed)."""
     st = StageStatus(
-        dataset=plan.dataset, stage=plan.spec.name, state="missing", total=len(units), key16=plan.dirs.key16
+        dataset=plan.dataset,
+        stage=plan.spec.name,
+        state="missing",
+        total=len(units),
+        key16=plan.dirs.key16,
+        plan=plan,
     )
     records = load_final(plan)
     if records is not None:
@@ -90,10 +134,7 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
         st.state = "stale"
         old = newest_key_info(plan.dirs.root, others)
         if old is not None:
-            changes = key_changes(old, plan.key_info())
-            st.detail = "; ".join(changes[:STALE_SHOWN]) + (
-                f"; +{len(changes) - STALE_SHOWN} more" if len(changes) > STALE_SHOWN else ""
-            )
+            st.detail = _shorten(key_changes(old, plan.key_info()))
     return st
 
 
@@ -115,16 +156,115 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
     return out
 
 
+def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
+    """Mark the rows that are not cached under `cfg` but are under a recorded `prepare` of the same mix.
+
+    Invocations are tried most recently recorded first and each row takes the first one that has its stage's key
+    cached, composed today (today's configs, raw fingerprints and weights: a stage whose inputs changed since that
+    run has another key now, so it is not marked). The row's state stays as it is; a stale row's detail then says
+    what differs from that invocation's folder. Invocations are only planned while unmarked rows remain, and a
+    dataset whose recorded config equals one already looked at (the shown one included) is not planned again.
+
+    Args:
+        cfg: the composition the rows were collected from (`collect_status`); its cache root holds the history.
+        rows: its rows, changed in place (`cached_under`, `detail`).
+
+    Returns:
+        One line per recorded invocation that could not be used (it no longer composes) or a damaged history.
+    """
+    pending = [r for r in rows if r.state != "cached"]
+    if not pending:
+        return []
+    try:
+        invocations = invocations_of(cfg.cache_root, cfg.mix)
+    except ValueError as e:
+        return [f"recorded prepare invocations not compared: {e}"]
+    problems = []
+    hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
+    # Same dataset config and code keying -> same keys: planning it again could not find anything new.
+    looked_at: dict[str, list[tuple[bool, DatasetConfig]]] = {
+        n: [(cfg.strict_code, d)] for n, d in cfg.datasets.items()
+    }
+    for i, inv in enumerate(invocations):
+        if not pending:
+            break
+        try:
+            rcfg, moved = compose_invocation(inv, cfg.config_dir, cfg.cache_root)
+        except ValueError as e:
+            problems.append(str(e))
+            continue
+        extra = (f"cache_root={rcfg.cache_root}",) if moved else ()
+        found = RecordedCache(invocation=inv, overrides=(*inv.overrides, *extra), latest=i == 0)
+        for name in dict.fromkeys(r.dataset for r in pending):
+            ds = rcfg.datasets.get(name)
+            seen = looked_at.setdefault(name, [])
+            if ds is None or (rcfg.strict_code, ds) in seen:
+                continue
+            seen.append((rcfg.strict_code, ds))
+            try:
+                dplan = plan_dataset(rcfg, ds, hashes)
+            except Exception as e:  # noqa: BLE001 - its raw data is gone or broken here: nothing is cached under it
+                log.debug("recorded invocation line %d, dataset %s: %s", inv.line, name, e)
+                continue
+            for row in (r for r in pending if r.dataset == name):
+                recorded = dplan.stages.get(row.stage)
+                if recorded is None or not is_cached(recorded):
+                    continue
+                row.cached_under = found
+                if row.state == "stale" and row.plan is not None:
+                    row.detail = _shorten(key_changes(recorded.key_info(), row.plan.key_info()))
+        pending = [r for r in pending if r.cached_under is None]
+    return problems
+
+
+def _note_numbers(rows: list[StageStatus]) -> dict[int, int]:
+    """History line -> footnote number, numbered in table order."""
+    lines = dict.fromkeys(r.cached_under.invocation.line for r in rows if r.cached_under is not None)
+    return {line: n for n, line in enumerate(lines, start=1)}
+
+
 def format_table(rows: list[StageStatus]) -> str:
-    """Dataset rows x stage columns (a stage a dataset does not use shows '-')."""
+    """Dataset rows x stage columns (a stage a dataset does not use shows '-'); a cell cached under a recorded
+    invocation's overrides ends in its footnote number, `[n]` (see `format_notes`)."""
     stages: list[str] = []
     for r in rows:
         if r.stage not in stages:
             stages.append(r.stage)
     datasets = list(dict.fromkeys(r.dataset for r in rows))
-    cells = {(r.dataset, r.stage): r.cell for r in rows}
+    numbers = _note_numbers(rows)
+    cells = {
+        (r.dataset, r.stage): r.cell + (f" [{numbers[r.cached_under.invocation.line]}]" if r.cached_under else "")
+        for r in rows
+    }
     header = ["dataset", *stages]
     body = [[d, *(cells.get((d, s), "-") for s in stages)] for d in datasets]
     widths = [max(len(row[i]) for row in [header, *body]) for i in range(len(header))]
     fmt = lambda row: "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip()
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(r) for r in body)])
+
+
+def format_notes(rows: list[StageStatus], status_cmd: list[str]) -> list[str]:
+    """The footnotes of `format_table`: per recorded invocation, when it was recorded, its overrides and the
+    command that shows its state.
+
+    Args:
+        rows: the rows after `mark_recorded`.
+        status_cmd: the command that runs `status` here, without overrides (e.g. `python -m pipeline status`), as
+            arguments.
+    """
+    numbers = _note_numbers(rows)
+    out = []
+    done: set[int] = set()
+    for r in rows:
+        if r.cached_under is None or r.cached_under.invocation.line in done:
+            continue
+        rec = r.cached_under
+        inv = rec.invocation
+        done.add(inv.line)
+        overrides = shlex.join(inv.overrides) if inv.overrides else "none"
+        when = inv.time or "at an unknown time"
+        head = f"[{numbers[inv.line]}] cached under the overrides of the prepare recorded {when}"
+        out.append(f"{head} (history line {inv.line}): {overrides}")
+        cmd = shlex.join([*status_cmd, f"mix={inv.mix}", *rec.overrides])
+        out.append(f"    see that state: {cmd}" + ("   (or: --last)" if rec.latest else ""))
+    return out

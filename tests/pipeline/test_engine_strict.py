@@ -177,7 +177,8 @@ def test_status_and_prepare_after_a_code_edit(toy, tmp_path, capsys):
     assert table["double"] == "stale (input count changed)"
     assert table["weighted"] == "cached"
     # the same cache seen without strict_code: those keys were never made
-    assert _table(capsys, toy.cfg_dir)["weighted"] == "stale (strict_code turned off (code no longer keyed))"
+    # ... but they are cached under the recorded --strict-code prepare: the footnote says so
+    assert _table(capsys, toy.cfg_dir)["weighted"] == "stale (strict_code turned off (code no longer keyed)) [1]"
 
     assert main(run) == 0
     capsys.readouterr()
