@@ -52,6 +52,8 @@ class ReconstructorOptions:
     """Allow a full unpickle of the checkpoint (only for files you trust)."""
     random_init: bool = False
     """Run with random weights (demo / smoke test only)."""
+    seed: int = 0
+    """Seed of the random weights with random_init=true: the same seed gives the same weights and outputs."""
     model: str | None = None
     """Model config name under configs/model/ or a YAML path; null = the one the checkpoint records (a training
     last.ckpt or its export), else the one its weights' shapes fit (full for the public files)."""
@@ -122,7 +124,12 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
         logger.info("%s: using the model config it records", opts.ckpt)
     else:
         cfg = load_model_config(name or "full")
-    model = Endo3R(cfg)
+    if opts.ckpt is None and opts.random_init:
+        with torch.random.fork_rng(devices=[]):  # reproducible weights without reseeding the caller's stream
+            torch.manual_seed(opts.seed)
+            model = Endo3R(cfg)
+    else:
+        model = Endo3R(cfg)
     if opts.ckpt is not None:
         report = load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust)  # logs its own summary
         if report.mismatched:

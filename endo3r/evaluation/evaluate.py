@@ -24,7 +24,10 @@ resolution (`per_frame_median`, EndoDAC) it is kept as it is and scored frame by
 (a streaming predictor holds at most its lag of full-resolution GT frames). A protocol with an input crop
 (`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn / C3VD boxes) gets its own predictor run on the cropped frames
 where the crop applies; pose metrics come from the uncropped run when there is one. Writes `<out>/summary.json`
-(config, evaluated frames, overall, per sequence), `<out>/sequences/<id>.json` and `<out>/results.md`.
+(config, evaluated frames, overall, per sequence), `<out>/sequences/<id>.json` and `<out>/results.md`. Every depth
+average over frames (per sequence and overall) comes with `ci95`, its 95% Student-t interval over those frames as
+EndoDAC prints it (`endo3r.evaluation.metrics.metric_intervals`: n, t, and per metric half_width / lo / hi, null
+when undefined, e.g. n < 2).
 
 The function-level API takes any `Predictor`, so an oracle or another method is scored by the same code.
 """
@@ -151,7 +154,8 @@ class SequenceEval:
     frames: int
     """Frames fed to the predictor."""
     depth: dict[str, dict] = field(default_factory=dict)
-    """Protocol name -> {'frames', 'gt_frames', 'coverage', 'metrics', 'scales'}; empty without GT depth."""
+    """Protocol name -> {'frames', 'gt_frames', 'coverage', 'metrics', 'ci95' (t-intervals of the metrics over the
+    frames, `endo3r.evaluation.metrics.metric_intervals`), 'scales', ...}; empty without GT depth."""
     pose: dict[str, float] | None = None
     """Pose metrics (GT units, degrees), None without GT `T_wc` on every frame or with < 3 frames."""
     pose_ok_frames: int | None = None
@@ -349,6 +353,7 @@ def evaluate_sequence_prediction(
                     "gt_frames": res.gt_frames,
                     "coverage": res.coverage,
                     "metrics": res.metrics,
+                    "ci95": res.intervals(),
                     "scales": res.scales,
                     "score_at": proto.score_at,
                     "input_crop": None if crop is None else crop.describe(),
@@ -712,6 +717,13 @@ def _fmt(v) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f}"
 
 
+def _fmt_ci(depth: dict, metric: str) -> str:
+    """'mean ± half-width of its t-interval' (just the mean when the interval is undefined or not recorded)."""
+    text = _fmt(depth["metrics"][metric] if "metrics" in depth else depth[metric])
+    ci = ((depth.get("ci95") or {}).get("metrics") or {}).get(metric)
+    return text if ci is None or text == "-" else f"{text} ± {ci['half_width']:.4f}"
+
+
 def markdown_table(report: dict) -> str:
     """Depth and pose tables (per sequence and overall) of an `evaluate_sequences` report."""
     lines = []
@@ -729,15 +741,15 @@ def markdown_table(report: dict) -> str:
         for sid, s in report["sequences"].items():
             d = s["depth"].get(proto)
             if d is not None:
-                lines.append(
-                    f"| {sid} | {d['frames']} | " + " | ".join(_fmt(d["metrics"][m]) for m in DEPTH_METRICS) + " |"
-                )
+                lines.append(f"| {sid} | {d['frames']} | " + " | ".join(_fmt_ci(d, m) for m in DEPTH_METRICS) + " |")
         lines.append(
             f"| **all (frame-weighted)** | {overall['frames']} | "
-            + " | ".join(_fmt(overall[m]) for m in DEPTH_METRICS)
+            + " | ".join(_fmt_ci(overall, m) for m in DEPTH_METRICS)
             + " |"
         )
         lines.append("")
+    if report["overall"]["depth"]:
+        lines += ["± : half-width of the 95% Student-t interval of the mean over the row's frames (EndoDAC's).", ""]
     lines += [
         "### Pose (Sim(3)-aligned; GT length units, degrees)",
         "",

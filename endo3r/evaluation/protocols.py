@@ -27,6 +27,12 @@ prediction cannot choose where it is scored. A non-finite predicted pixel (NaN o
 view, or a failed frame) has no depth to align or score: it is left out of both, and counted, so each result says
 how many GT frames and pixels went unscored (`gt_frames`, `coverage`) instead of hiding them.
 
+Uncertainty: beside every average over frames (one sequence's, and the frame-weighted one over sequences, which is
+the mean over all their frames) the results carry the Student-t interval of that mean over its frames, as EndoDAC
+prints it (`scipy.stats.t.interval(0.95, n-1, loc=mean, scale=sem)`; `endo3r.evaluation.metrics.metric_intervals`).
+Frames of one video are correlated, so it describes the spread of the per-frame numbers rather than a confidence
+interval over independent samples; it is the protocol's number, reported for fidelity.
+
 Depth maps are millimetres; RMSE and SqRel come out in mm.
 """
 
@@ -42,7 +48,7 @@ import numpy as np
 import torch
 
 from endo3r.evaluation.crops import CROP_SETS
-from endo3r.evaluation.metrics import DEPTH_METRICS, depth_metrics
+from endo3r.evaluation.metrics import CI_LEVEL, DEPTH_METRICS, depth_metrics, metric_intervals
 from endo3r.geometry.align import fit_scale_shift
 
 logger = logging.getLogger(__name__)
@@ -186,6 +192,17 @@ class SequenceDepthResult:
     def coverage(self) -> float:
         """scored_pixels / gt_pixels (NaN without valid GT)."""
         return self.scored_pixels / self.gt_pixels if self.gt_pixels else float("nan")
+
+    def intervals(self, level: float = CI_LEVEL) -> dict:
+        """Student-t intervals of `metrics` over the sequence's frames (`metrics.metric_intervals`; n = frames)."""
+        return _intervals(self.per_frame, self.metrics, level)
+
+
+def _intervals(per_frame: list[dict[str, float]], means: Mapping[str, float], level: float) -> dict:
+    record = metric_intervals(per_frame, DEPTH_METRICS, means, level)
+    if record["reason"] and len(per_frame) >= 2:
+        logger.warning("depth t-intervals: %s", record["reason"])
+    return record
 
 
 def _prepare(
@@ -444,12 +461,13 @@ def evaluate_sequence(
     return result
 
 
-def combine_sequences(results: Sequence[SequenceDepthResult]) -> dict[str, float]:
+def combine_sequences(results: Sequence[SequenceDepthResult], level: float = CI_LEVEL) -> dict:
     """Frame-weighted mean over sequences (each evaluated frame counts once); adds 'frames', 'sequences',
-    'gt_frames' and 'coverage' (scored / valid GT pixels over all sequences)."""
+    'gt_frames', 'coverage' (scored / valid GT pixels over all sequences) and 'ci95' (Student-t intervals of those
+    means over all the frames pooled, `metrics.metric_intervals`; the key keeps its name at any `level`)."""
     used = [r for r in results if r.frames > 0]
     total = sum(r.frames for r in used)
-    out: dict[str, float] = {}
+    out: dict = {}
     for n in DEPTH_METRICS:
         out[n] = float(sum(r.frames * r.metrics[n] for r in used) / total) if total else float("nan")
     out["frames"] = total
@@ -457,6 +475,13 @@ def combine_sequences(results: Sequence[SequenceDepthResult]) -> dict[str, float
     out["gt_frames"] = sum(r.gt_frames for r in results)
     gt_pixels = sum(r.gt_pixels for r in results)
     out["coverage"] = sum(r.scored_pixels for r in results) / gt_pixels if gt_pixels else float("nan")
+    pooled = [m for r in used for m in r.per_frame]
+    if len(pooled) == total:
+        out["ci95"] = _intervals(pooled, out, level)
+    else:  # a result built without its per-frame metrics: the spread is unknown, so no interval is made up
+        out["ci95"] = metric_intervals([], DEPTH_METRICS, level=level)
+        out["ci95"].update(n=total, reason=f"per-frame metrics kept for {len(pooled)} of {total} frames")
+        logger.warning("depth t-intervals: %s", out["ci95"]["reason"])
     return out
 
 

@@ -1,7 +1,7 @@
 """The paper's results tables from evaluation runs: `python -m endo3r.evaluation.report RUN_DIR [RUN_DIR ...]`.
 
     python -m endo3r.evaluation.report outputs/eval/* [--label NAME ...] [--protocol released]
-        [--ate full|snippet] [--fps auto|with_flow|without_flow] [--out table.md] [--csv table.csv]
+        [--ate full|snippet] [--fps auto|with_flow|without_flow] [--no-ci] [--out table.md] [--csv table.csv]
 
 Each RUN_DIR is an `endo3r.evaluation.evaluate` output folder (`out=`), or any folder searched recursively for
 their `summary.json`. One row per (method, dataset), grouped by dataset in the order the runs were given:
@@ -13,6 +13,12 @@ Lengths are in the ground truth's units, millimetres for every adapter of this p
 decimals (FPS with 2, as the paper does); the best value of each column within a dataset is bold (lower is better,
 higher for delta and FPS). Missing metrics print as "-" (Markdown) or an empty cell (CSV, which keeps full
 precision so it reads back to the summaries' own numbers).
+
+Uncertainty: each depth metric is an average over frames, and a summary records the Student-t interval of that
+average (`overall.depth[<protocol>].ci95`, EndoDAC's `scipy.stats.t.interval(0.95, n-1, mean, sem)`). The Markdown
+prints it as `mean ± half-width` (same decimals; bold judged on the mean; `--no-ci` prints the means alone), the
+CSV as separate `<metric>_ci95` half-width columns plus `depth_ci95_n`, after the columns it always had. Summaries
+written before the intervals existed, and intervals undefined (< 2 frames), print the mean alone / an empty cell.
 
 Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequences); pose = `overall.pose`
 (frame-weighted; `--ate full` the Sim(3)-aligned whole-trajectory ATE RMSE, `--ate snippet` the 5-frame snippet ATE
@@ -107,6 +113,10 @@ class ReportRow:
     """Frames the depth metrics average over (None without depth under the protocol)."""
     depth_coverage: float | None = None
     """Fraction of valid GT pixels the prediction gave a depth for (None when the summary does not record it)."""
+    intervals: dict[str, float | None] = field(default_factory=dict)
+    """Depth column key -> half-width of the 95% t-interval of its mean over frames (None = not recorded)."""
+    interval_frames: int | None = None
+    """Frames the intervals are over (None when the summary records none)."""
     pose_frames: int | None = None
     """Poses the pose metrics average over (None without pose)."""
     fps_kind: str | None = None
@@ -174,6 +184,7 @@ def load_summary(path: str | Path) -> dict:
         _require(isinstance(metrics, dict), path, f"'overall.depth.{proto}' to be an object")
         for m in DEPTH_METRICS:
             _require(m in metrics and _is_number(metrics[m]), path, f"a number or null 'overall.depth.{proto}.{m}'")
+        _check_intervals(metrics.get("ci95"), path, f"overall.depth.{proto}.ci95", DEPTH_METRICS)
     pose = overall.get("pose")
     _require(pose is None or isinstance(pose, dict), path, "'overall.pose' to be an object or null")
     if pose is not None:
@@ -188,6 +199,21 @@ def load_summary(path: str | Path) -> dict:
     for key in ("config", "evaluated_frames"):
         _require(summary.get(key) is None or isinstance(summary[key], dict), path, f"'{key}' to be an object")
     return summary
+
+
+def _check_intervals(ci, path: Path, where: str, names: Sequence[str]) -> None:
+    """A `ci95` record (absent in older summaries): {'n', 'metrics': {name: {'half_width', ...} or null}}."""
+    if ci is None:
+        return
+    _require(isinstance(ci, dict) and isinstance(ci.get("metrics"), dict), path, f"'{where}.metrics' to be an object")
+    _require(ci.get("n") is None or _is_number(ci["n"]), path, f"a number or null '{where}.n'")
+    for m in names:
+        entry = ci["metrics"].get(m)
+        _require(
+            entry is None or (isinstance(entry, dict) and _is_number(entry.get("half_width"))),
+            path,
+            f"'{where}.metrics.{m}' to be null or an object with a number 'half_width'",
+        )
 
 
 def _auto_label(summary: dict, path: Path) -> str:
@@ -257,6 +283,12 @@ def summary_row(
             )
     for col in DEPTH_COLUMNS[:-1]:
         row.values[col.key] = None if depth is None else depth[col.key]
+    ci = (depth or {}).get("ci95")
+    if ci is not None:
+        row.interval_frames = None if ci.get("n") is None else int(ci["n"])
+        for col in DEPTH_COLUMNS[:-1]:
+            entry = ci["metrics"].get(col.key)
+            row.intervals[col.key] = None if entry is None else entry["half_width"]
     pose = summary["overall"]["pose"]
     if pose is not None and ATE_KINDS[ate] not in pose:
         raise ValueError(f"{path}: not an evaluation summary: expected 'overall.pose.{ATE_KINDS[ate]}' for --ate {ate}")
@@ -324,19 +356,23 @@ def _rounded(v: float | None, decimals: int) -> float | None:
     return None if v is None or not math.isfinite(v) else round(v, decimals)
 
 
-def _cell(v: float | None, decimals: int, bold: bool) -> str:
+def _cell(v: float | None, decimals: int, bold: bool, half_width: float | None = None) -> str:
     if v is None or not math.isfinite(v):
         return "-"
     text = f"{v:.{decimals}f}"
-    return f"**{text}**" if bold else text
+    text = f"**{text}**" if bold else text
+    if half_width is not None and math.isfinite(half_width):
+        text += f" ± {half_width:.{decimals}f}"
+    return text
 
 
 def _escape(text: str) -> str:
     return text.replace("|", "\\|")
 
 
-def _table(rows: list[ReportRow], columns: Sequence[Column]) -> list[str]:
-    """Markdown lines: one group of rows per dataset, the best printed value per column and dataset in bold."""
+def _table(rows: list[ReportRow], columns: Sequence[Column], ci: bool = True) -> list[str]:
+    """Markdown lines: one group of rows per dataset, the best printed value per column and dataset in bold (and
+    with `ci`, each value's recorded t-interval half-width after a ±)."""
     lines = [
         "| Dataset | Method | " + " | ".join(c.header for c in columns) + " |",
         "|---|---|" + "---:|" * len(columns),
@@ -354,17 +390,22 @@ def _table(rows: list[ReportRow], columns: Sequence[Column]) -> list[str]:
             cells = []
             for c in columns:
                 v = r.values.get(c.key)
-                cells.append(_cell(v, c.decimals, c.key in best and _rounded(v, c.decimals) == best[c.key]))
+                bold = c.key in best and _rounded(v, c.decimals) == best[c.key]
+                cells.append(_cell(v, c.decimals, bold, r.intervals.get(c.key) if ci else None))
             mark = " †" if r.failed else ""  # numbers over fewer sequences than the others: not comparable as is
             lines.append(f"| {_escape(dataset)} | {_escape(r.label)}{mark} | " + " | ".join(cells) + " |")
     return lines
 
 
-def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str = "full") -> str:
-    """The depth table, the pose table (datasets with poses only) and the notes that say what the numbers are."""
+def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str = "full", ci: bool = True) -> str:
+    """The depth table, the pose table (datasets with poses only) and the notes that say what the numbers are.
+
+    Args:
+        ci: print each depth metric's recorded 95% t-interval half-width after it (`mean ± half-width`).
+    """
     if not rows:
         raise ValueError("markdown_report: no rows")
-    lines = [f"### Depth (protocol `{protocol}`) and FPS", "", *_table(rows, DEPTH_COLUMNS), ""]
+    lines = [f"### Depth (protocol `{protocol}`) and FPS", "", *_table(rows, DEPTH_COLUMNS, ci), ""]
     posed = {r.dataset for r in rows if any(r.values.get(c.key) is not None for c in POSE_COLUMNS)}
     if posed:
         ate_name = "Sim(3)-aligned trajectory ATE RMSE" if ate == "full" else "5-frame snippet ATE (mean)"
@@ -375,6 +416,13 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
             "",
         ]
     lines += ["Lengths in mm (the ground truth's units), rotations in degrees. Best per dataset in bold.", ""]
+    if ci and any(v is not None for r in rows for v in r.intervals.values()):
+        lines += [
+            "Depth ± : half-width of the 95% Student-t interval of the mean over the run's evaluated frames (EndoDAC's"
+            " `t.interval`); frames of a video are correlated, so it shows the per-frame spread, not independent"
+            " samples' uncertainty.",
+            "",
+        ]
     if any(r.failed for r in rows):
         lines += [
             "† some sequences of that run failed (broken raw data, or no finite camera estimate); its numbers cover"
@@ -410,8 +458,10 @@ CSV_FIELDS = (
     "flow",
     "device",
     "summary",
+    *(f"{c.csv_name}_ci95" for c in DEPTH_COLUMNS[:-1]),
+    "depth_ci95_n",
 )
-"""CSV header, in column order."""
+"""CSV header, in column order (the t-interval half-widths last, so the older columns keep their places)."""
 
 
 def csv_report(rows: list[ReportRow]) -> str:
@@ -421,6 +471,7 @@ def csv_report(rows: list[ReportRow]) -> str:
     writer.writerow(CSV_FIELDS)
     for r in rows:
         nums = [r.values.get(c.key) for c in (*DEPTH_COLUMNS, *POSE_COLUMNS)]
+        halves = [r.intervals.get(c.key) for c in DEPTH_COLUMNS[:-1]]
         writer.writerow(
             [
                 r.dataset,
@@ -434,6 +485,8 @@ def csv_report(rows: list[ReportRow]) -> str:
                 r.flow or "",
                 r.device or "",
                 str(r.summary),
+                *("" if h is None else repr(float(h)) for h in halves),
+                "" if r.interval_frames is None else r.interval_frames,
             ]
         )
     return buf.getvalue()
@@ -464,6 +517,12 @@ def _parser() -> argparse.ArgumentParser:
         default="auto",
         help="which FPS: auto = the loop as run (with its flow network when it had one)",
     )
+    p.add_argument(
+        "--no-ci",
+        dest="ci",
+        action="store_false",
+        help="print the depth means alone, without their 95%% t-interval half-widths (the CSV always has them)",
+    )
     p.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
     p.add_argument("--csv", type=Path, default=None, help="also write the table as CSV here")
     return p
@@ -475,7 +534,7 @@ def main(argv: list[str] | None = None) -> str:
     parser = _parser()
     args = parser.parse_args(argv)
     rows = collect_rows(args.run_dirs, args.label, args.protocol, args.ate, args.fps)
-    text = markdown_report(rows, args.protocol, args.ate)
+    text = markdown_report(rows, args.protocol, args.ate, args.ci)
     print(text, end="")
     for path, body in ((args.out, text), (args.csv, csv_report(rows) if args.csv else None)):
         if path is not None:

@@ -6,45 +6,11 @@ import json
 import math
 
 import pytest
-import torch
 
-from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
-from endo3r.evaluation.evaluate import main as evaluate_main
 from endo3r.evaluation.report import collect_rows, csv_report, load_summary, main
 
 DEPTH = [("abs_rel", 3, False), ("sq_rel", 3, False), ("rmse", 3, False), ("rmse_log", 3, False), ("delta1", 3, True)]
 POSE = [("ate", 3, False), ("rpe_rot_deg", 3, False), ("rpe_trans", 3, False)]
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """Two evaluation runs of random tiny models (different weights and memory policies) on one synthetic clip."""
-    raw = tmp_path_factory.mktemp("synthetic_raw")
-    save_npz(
-        generate(SyntheticConfig(num_frames=4, width=96, height=64, texture_face_px=32, seed=5)),
-        raw / "sequence_0005.npz",
-    )
-    outs = tmp_path_factory.mktemp("eval")
-    dirs = []
-    for seed, policy in ((0, "endo3r"), (1, "spann3r")):
-        torch.manual_seed(seed)  # random_init draws from the global generator: two seeds, two different models
-        out = outs / f"run_{policy}"
-        evaluate_main(
-            [
-                f"root={raw}",
-                "dataset=synthetic",
-                "frames=raw",
-                "random_init=true",
-                "model=tiny",
-                f"policy={policy}",
-                f"out={out}",
-                "protocol=all",
-                "max_frames=4",
-                "fps_frames=3",
-            ]
-        )
-        dirs.append(out)
-    return dirs
 
 
 def _tables(markdown: str) -> dict[str, list[list[str]]]:
@@ -62,9 +28,14 @@ def _tables(markdown: str) -> dict[str, list[list[str]]]:
     return {k: [r for r in v[1:] if not r[0].startswith("---")] for k, v in out.items()}
 
 
+def _mean_text(cell: str) -> str:
+    """The printed mean of a cell ('**0.052** ± 0.004' -> '0.052')."""
+    return cell.split(" ± ")[0].strip("*")
+
+
 def _number(cell: str) -> tuple[float, bool]:
     bold = cell.startswith("**")
-    return float(cell.strip("*")), bold
+    return float(_mean_text(cell)), bold
 
 
 def _expected(values, decimals, higher):
@@ -100,7 +71,7 @@ def test_tables_match_summaries_and_bold_the_best(runs, tmp_path):
         for row, value in zip(rows, values):
             printed, bold = _number(row[col])
             assert printed == pytest.approx(round(value, decimals), abs=0.6 * 10**-decimals)
-            assert len(row[col].strip("*").split(".")[1]) == decimals
+            assert len(_mean_text(row[col]).split(".")[1]) == decimals
             assert bold == (round(value, decimals) == best), (col, row)
     assert differing >= 3  # the two models really differ, so the bold test means something
 
