@@ -29,6 +29,21 @@ from pipeline.graph import stage_order
 from pipeline.stage import Registry, StageSpec, load_registry
 
 
+def _register_hint(reg: Registry, name: str) -> str:
+    """Where a stage the registry lacks gets registered (appended to "unknown stage" messages)."""
+    import importlib.util
+
+    try:
+        package = importlib.util.find_spec(reg.name)
+        module = importlib.util.find_spec(f"{reg.name}.{name}") if package is not None else None
+    except (ImportError, ValueError):  # a programmatic registry (no module), or a registry module, not a package
+        package = module = None
+    where = f"the STAGES dict of {package.origin}" if package is not None and package.origin else "the STAGES dict"
+    if module is not None:
+        return f"module {reg.name}.{name} exists but is not registered: add its SPEC to {where}"
+    return f"if {name!r} is a new stage (not a misspelt one), add its module's SPEC to {where} (registry {reg.name!r})"
+
+
 @dataclass
 class PrepareFile:
     """Schema of configs/prepare.yaml (runtime settings that never enter a key, except `strict_code`)."""
@@ -245,10 +260,14 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
     mix_path = config_dir / "mixes" / f"{prep.mix}.yaml"
     for s in mix_params:
         if s not in reg.STAGES:
-            raise ValueError(f"{mix_path}: params: unknown stage {s!r}; valid stages: {sorted(reg.STAGES)}")
+            raise ValueError(
+                f"{mix_path}: params: unknown stage {s!r}; valid stages: {sorted(reg.STAGES)}; {_register_hint(reg, s)}"
+            )
     for s, v in cli_stages.items():
         if s not in reg.STAGES:
-            raise ValueError(f"command line: stages.{s}: unknown stage; valid stages: {sorted(reg.STAGES)}")
+            raise ValueError(
+                f"command line: stages.{s}: unknown stage; valid stages: {sorted(reg.STAGES)}; {_register_hint(reg, s)}"
+            )
         check_keys(_as_mapping(v, f"command line: stages.{s}"), StageFile, f"command line: stages.{s}")
     mix_names = [n for n, _ in mix_entries]
     for d in cli_datasets:
@@ -275,6 +294,12 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
         )
         if ds.name != name:
             raise ValueError(f"{path}: name is {ds.name!r}, expected {name!r} (the file name)")
+        for s in ds.stages:
+            if s not in reg.STAGES:  # before stage_order, whose generic message cannot say where stages register
+                raise ValueError(
+                    f"configs/datasets/{name}.yaml: stages: unknown stage {s!r}; valid stages: {sorted(reg.STAGES)}; "
+                    f"{_register_hint(reg, s)}"
+                )
         order = stage_order(name, ds.stages, reg.STAGES)
         for s in ds.params:
             if s not in order:

@@ -12,14 +12,13 @@ those invocations, so their folders become unreachable.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.config import PrepareConfig, compose
-from pipeline.history import history_path, read_history, strip_mix
+from pipeline.history import compose_invocation, history_path, read_history, strip_mix
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
 from pipeline.store import PARTIAL_SUFFIX, TRASH_PREFIX, lock_path, remove_tree
@@ -57,15 +56,10 @@ def _compositions(config_dir: Path, overrides: list[str]) -> tuple[list[tuple[st
     found = Garbage(history=path)
     for inv in read_history(root):
         try:
-            cfg = compose(config_dir, inv.compose_overrides())
+            cfg, _ = compose_invocation(inv, config_dir, root)
         except ValueError as e:
-            raise ValueError(
-                f"{path}: line {inv.line} ({inv.describe()}) no longer composes with today's configs: {e}. "
-                f"Fix the configs, or delete that line of {path} to forget the invocation (what it prepared then "
-                "counts as unreachable)"
-            ) from e
-        # Its outputs are where its history line is, whatever cache_root it was given (relative to another cwd).
-        out.append((f"recorded invocation line {inv.line}", dataclasses.replace(cfg, cache_root=root)))
+            raise ValueError(f"{e} (what it prepared then counts as unreachable)") from e
+        out.append((f"recorded invocation line {inv.line}", cfg))
         found.invocations.append(f"line {inv.line}: {inv.describe()} ({inv.time or 'no time'})")
     return out, found
 

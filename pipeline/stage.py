@@ -55,7 +55,13 @@ class UnitContext:
 
 @dataclass(frozen=True, kw_only=True)
 class StageSpec:
-    """Declaration of one stage: a name, a version, its inputs, typed params and one pure per-unit function."""
+    """Declaration of one stage: a name, a version, its inputs, typed params and one pure per-unit function.
+
+    A stage module defines `SPEC = StageSpec(...)`; the engine only sees the stages of the registry's `STAGES`
+    dict (the module named by `registry:` in configs/prepare.yaml; in this project `stages/__init__.py`), keyed by
+    `name`, so a new stage must be added there before a dataset's `stages:` list can name it. Its config file
+    `configs/stages/<name>.yaml` (`params:` and `runtime:` defaults) is optional.
+    """
 
     name: str
     """Stage name == module name == config name == cache folder."""

@@ -2,6 +2,30 @@
 
 `STAGES` lists every stage (module name == stage name == config name == cache folder); `make_source` turns a
 dataset yaml's `source:` block into the engine's raw Source over the dataset adapters of `endo3r.data`.
+
+Adding a stage `<name>`:
+
+1. `stages/<name>.py` with a `Params` dataclass (keyed; a one-line docstring per field), optionally a `Runtime`
+   dataclass (device, threads, batch size: never keyed), `run_unit(ctx: pipeline.UnitContext) -> dict` and
+   `SPEC = pipeline.StageSpec(name="<name>", version=1, inputs=(...), Params=Params, Runtime=Runtime,
+   run_unit=run_unit)`. `run_unit` processes one sequence: `ctx.inputs["raw"]` is the adapter's `Sequence`,
+   `ctx.inputs["<upstream>"]` a `pipeline.UpstreamUnit`, and every file it writes goes under `ctx.out_dir`; the
+   returned dict (JSON-serialisable) is the unit's `info`. Write one `<name>.h5` with
+   `endo3r.backends.h5io.FramesH5Writer` (frame by frame, written atomically), because downstream stages open an
+   upstream's file by that name with `stages._io.upstream_h5(ctx.inputs["<upstream>"], "<upstream>")`
+   (`.read(array, t)`, `.length(array)`, `.attrs`); the arrays each stage writes are listed under "Output per
+   unit" in its module docstring (e.g. `rectify.h5`: `left` (T, H, W, 3) uint8, attribute `K`).
+2. Register it: import the module below and add it to the tuple `STAGES` is built from. An unregistered name in a
+   dataset's `stages:` fails with "unknown stage".
+3. Optionally `configs/stages/<name>.yaml` with `params:` / `runtime:` defaults (without it the dataclass
+   defaults apply; a misspelt key fails listing the valid ones).
+4. Add `<name>` to `stages:` of each `configs/datasets/<id>.yaml` that needs it (its `inputs` must be listed there
+   too); `make prepare-data` then runs it after its inputs and `make status` gets a column for it. Training only
+   sees what `pack` writes into the shards, so a stage whose output should reach the losses also needs `pack` to
+   read it (a new input of `pack` and a field of its samples).
+
+Bump `version` whenever the meaning of the output changes; list the backend modules `run_unit` calls in
+`StageSpec.code`, so `strict_code` notices edits to them.
 """
 
 from __future__ import annotations

@@ -2,6 +2,29 @@
 
 Each adapter class takes `(root, options)` (options: the fields of its module's `Options` dataclass, as set
 under `source.options` in `configs/datasets/<id>.yaml`) and has `sequences() -> list[Sequence]`.
+
+Adding a dataset `<id>` (every step is needed; `python -m endo3r.data.check dataset=<id> root=<folder>` checks the
+first three without a mix):
+
+1. `endo3r/data/<id>.py`: a module docstring stating the layout it reads; an `Options` dataclass (a one-line
+   docstring per field; build it with `endo3r.data._common.parse_options(Options, options, "<id>")`, which rejects
+   unknown keys listing the valid ones) also set as the class attribute `Options`; the adapter class taking
+   `(root, options=None)`. `sequences()` returns `endo3r.data.schema.Sequence` subclasses implementing `__len__` and
+   `_iter_frames` (yielding `Frame`s: RGB uint8 (H, W, 3), `K` (3, 3) at that resolution, `depth_gt` mm, `T_wc`
+   camera-to-world in mm and OpenCV axes; None for what the dataset lacks) and, where the default (every visible
+   file under `Sequence.root`) is wrong, `files()` for the raw fingerprint. Build each sequence through
+   `schema.isolate(...)` so one whose files are broken fails alone; raise `DataError` naming the file and frame.
+   `endo3r/data/_common.py` has the file helpers (`glob_visible`, `sorted_by_number`, `read_image_rgb`, ...).
+2. Register the class here: import it and add `"<id>": Class` to `ADAPTERS` (the key is `source.adapter`).
+3. `configs/datasets/<id>.yaml` with `name: <id>` (must equal the file name), `source: {adapter, root, options}`
+   (`stages.SourceConfig`), `stages:` and per-dataset `params:`. `pack` reads `rectify`, `optical_flow` and
+   `video_depth` (and `stereo_depth` where listed), so every dataset lists those three; `video_depth`'s default
+   backend needs Depth Anything V2 weights, so a dataset without them sets `params.video_depth.backend: none` (or
+   `stereo` for stereo data). `params.pack.supervision: {conf, flow, depth, metric}` switches loss terms off; a flag
+   whose labels are missing (`conf` without depth and `T_wc`, `depth` without pseudo-depth) is cleared by `pack`.
+4. List `{name: <id>, weight: w}` under `datasets:` of a `configs/mixes/<mix>.yaml`; then `make check-data
+   MIX=<mix>` and `make prepare-data MIX=<mix>`. `endo3r.data.layouts` writes synthetic clips in the real
+   layouts (and `endo3r.data.synthetic.generate` gives the frames and ground truth) for a test of the adapter.
 """
 
 from __future__ import annotations
@@ -53,13 +76,25 @@ def open_dataset(adapter: str, root: Path, options: Mapping[str, Any] | None = N
         DataError: missing or malformed raw files.
     """
     if adapter not in ADAPTERS:
-        raise ValueError(f"unknown adapter {adapter!r}; expected one of {sorted(ADAPTERS)}")
+        raise ValueError(f"unknown adapter {adapter!r}; expected one of {sorted(ADAPTERS)}; {_register_hint(adapter)}")
     if options is not None and not isinstance(options, dict):
         from omegaconf import DictConfig, OmegaConf
 
         if isinstance(options, DictConfig):
             options = OmegaConf.to_container(options, resolve=True)
     return ADAPTERS[adapter](Path(root), options).sequences()
+
+
+def _register_hint(adapter: str) -> str:
+    """What to add where for an adapter id that is not in `ADAPTERS` (a new adapter's missing registration)."""
+    module = Path(__file__).with_name(f"{adapter}.py")
+    register = "import its adapter class in endo3r/data/__init__.py and add it to ADAPTERS there"
+    if module.is_file():
+        return f"endo3r/data/{adapter}.py exists but is not registered: {register}"
+    return (
+        f"if {adapter!r} is a new dataset (not a misspelt one), write its adapter in endo3r/data/{adapter}.py and "
+        f"{register} (the key is `source.adapter` of configs/datasets/<id>.yaml)"
+    )
 
 
 __all__ = ["ADAPTERS", "DataError", "Frame", "Sequence", "StereoCalibration", "open_dataset"]

@@ -119,7 +119,11 @@ class Criterion:
         weights = dict(weights or {})
         unknown = sorted(set(weights) - set(TERMS))
         if unknown:
-            raise ValueError(f"unknown loss weight(s) {unknown} (config key loss.weights); valid terms: {list(TERMS)}")
+            raise ValueError(
+                f"unknown loss weight(s) {unknown} (config key loss.weights); valid terms: {list(TERMS)}; a new term "
+                "is added to TERMS, DEFAULT_WEIGHTS and a branch of Criterion._total in endo3r/losses/criterion.py "
+                "(see the module docstring of endo3r/losses/terms.py)"
+            )
         self.weights = {t: weights.get(t, DEFAULT_WEIGHTS[t]) for t in TERMS}
         for t, w in self.weights.items():
             if w is not None and (not isinstance(w, int | float) or w < 0):
@@ -216,7 +220,7 @@ class Criterion:
                     camera=o.flow_camera,
                     K=K,
                 )
-            else:
+            elif term == "depth":
                 value, d = depth_loss(
                     pts,
                     _need(batch, "depth_pseudo").to(pts.device),
@@ -226,6 +230,11 @@ class Criterion:
                     scales=o.depth_scales,
                     camera=o.depth_camera,
                     K=K,
+                )
+            else:  # a name added to TERMS without a branch must not fall through to another term's loss
+                raise ValueError(
+                    f"loss term {term!r} is in TERMS but Criterion._total has no branch for it: add "
+                    f'`elif term == "{term}":` calling its function in endo3r/losses/criterion.py'
                 )
             total = total + float(self.weights[term]) * value
             details.update(d)

@@ -40,6 +40,23 @@ aligning the prediction to the label instead keeps the loss in the label's units
 prediction's scale, which otherwise could shrink the loss by shrinking the scene), then MSE plus the MiDaS
 gradient-matching term over 4 scales (|d/dx R| + |d/dy R| of the residual R on pairs of valid pixels,
 sub-sampled by 2^k, each scale divided by its number of valid pixels).
+
+Adding a term `<name>` (a term here is not selectable until `endo3r/losses/criterion.py` knows it):
+
+1. Here: `<name>_loss(pts, <labels>, sup, ...) -> (loss, details)` on `pts` (B, T, H, W, 3) and a (B,) bool `sup`,
+   following the rules above: select `pts[sup]` before computing anything, return `graph_zero(pts)` when nothing
+   is supervised, average with `masked_mean`, and build `details` with `_details("<name>", value, n, ...)` (keys
+   `<name>`, `<name>/n`, `<name>/<diagnostic>`: the training logs show them as `train/<name>...`). Add it to
+   `__all__` (and to `endo3r/losses/__init__.py` to export it).
+2. In `endo3r/losses/criterion.py`: add `"<name>"` to `TERMS` and a default weight to `DEFAULT_WEIGHTS`, and a
+   branch `elif term == "<name>":` in `Criterion._total` that calls the term with the batch fields it needs
+   (`_need(batch, "<field>")` names a missing one). Options of the term go into `LossOptions` (config
+   `loss.options.<field>`).
+3. Select it from a training config: `loss.weights.<name>=<w>` (0 or null skips it). Its per-sample mask is
+   `batch["sup"]["<name>"]`; the batches' flags are only `endo3r.training.data.SUP_FLAGS` (`conf`, `flow`,
+   `depth`, `metric`: `meta.json` of the shards, written by `stages/pack.py` from `pack.params.supervision`), so a
+   term without a flag of its own supervises every sample (`masking.sample_mask(None, ...)`), and a new flag needs
+   `pack`'s `Supervision` to write it and `SUP_FLAGS` (and the sample decoding there) to read it.
 """
 
 from __future__ import annotations

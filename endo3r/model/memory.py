@@ -19,9 +19,22 @@ Call order, per processed reference frame i of a stream (`Endo3R.stream_step` an
 ``reset()`` empties the memory before a new stream. Every inference policy is bounded: ``num_tokens <= capacity``
 after each call, whatever the stream length.
 
-Extending: add a module (e.g. ``endo3r/model/memory_endo3r.py``) with a subclass decorated by
-``@register_policy("endo3r")`` that declares a ``Params`` dataclass, and import the module in
-``endo3r/model/__init__.py`` so the registration runs.
+Adding a policy ``<name>``:
+
+1. A module ``endo3r/model/memory_<name>.py`` with a ``MemoryPolicy`` subclass decorated by
+   ``@register_policy("<name>")``. It declares a nested ``Params`` dataclass (a one-line docstring per field;
+   ``policy_params.<field>=...`` on reconstruct / eval sets them, an unknown field fails listing the valid ones; a
+   field ``attn_thresh`` is the read-time attention threshold, see `MemoryPolicy.attn_thresh`) and implements
+   ``reset`` (create the empty storage; the constructor calls it), ``write``, ``_tokens`` (the stored keys and
+   values (B, M, C), and optional logit weights / key mask (B, M)), and the properties ``num_tokens`` and
+   ``capacity``; ``read`` (given), ``observe`` / ``prepare_observe`` / ``apply_observe`` and ``on_read`` have
+   working defaults. The base class raises NotImplementedError for every required one it lacks.
+2. Register the module's import: add ``"endo3r.model.memory_<name>"`` to the tuple of the ``for _mod in (...)``
+   loop in ``endo3r/model/__init__.py``; ``@register_policy`` only runs when the module is imported, and until then
+   ``build_policy("<name>")`` fails with "unknown memory policy".
+3. Select it: ``policy=<name> policy_params.<field>=...`` on ``python -m endo3r.reconstruct``, ``endo3r.demo`` and
+   ``endo3r.evaluation.evaluate``, or ``Reconstructor(model, policy="<name>", policy_params={...})``. Training
+   streams its clips through ``Endo3R``'s default memory, ``append_all`` (short clips, every frame kept).
 """
 
 from __future__ import annotations
@@ -246,6 +259,24 @@ def register_policy(name: str) -> Callable[[type[MemoryPolicy]], type[MemoryPoli
     return deco
 
 
+def _register_hint(name: str) -> str:
+    """What to add where for a policy name nobody registered (appended to the "unknown memory policy" error)."""
+    import importlib.util
+
+    module = f"endo3r.model.memory_{name}"
+    try:
+        exists = importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        exists = False
+    imported = f"add {module!r} to the `for _mod in (...)` imports in endo3r/model/__init__.py"
+    if exists:
+        return f"{module} exists but is not imported, so its @register_policy never ran: {imported}"
+    return (
+        f"if {name!r} is a new policy (not a misspelt one), decorate its MemoryPolicy subclass with "
+        f"@register_policy({name!r}) in endo3r/model/memory_{name}.py and {imported}"
+    )
+
+
 def build_policy(name: str, params: dict | None = None) -> MemoryPolicy:
     """Instantiate the policy registered as `name` with its `Params` built from `params`.
 
@@ -253,7 +284,7 @@ def build_policy(name: str, params: dict | None = None) -> MemoryPolicy:
         ValueError: unknown policy name or parameter (the message lists the valid ones).
     """
     if name not in POLICIES:
-        raise ValueError(f"unknown memory policy {name!r}; registered: {sorted(POLICIES)}")
+        raise ValueError(f"unknown memory policy {name!r}; registered: {sorted(POLICIES)}; {_register_hint(name)}")
     cls = POLICIES[name]
     params = dict(params or {})
     valid = {f.name for f in fields(cls.Params)}
