@@ -26,26 +26,10 @@ from pathlib import Path
 
 import torch
 from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
+from _synthetic_mix import REPO, prepare_synthetic
 from tqdm import tqdm
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from endo3r.training.data import DataConfig, Endo3RDataModule  # noqa: E402
-from pipeline import RunOptions, compose, prepare  # noqa: E402
-
-
-def _prepare(cache: Path, frames: int) -> list[str]:
-    """Prepare the synthetic mix under `cache` (cached after the first call); returns the prepare overrides."""
-    overrides = [
-        f"datasets.synthetic.source.root={cache / 'raw' / 'synthetic'}",
-        f"datasets.synthetic.source.generate.frames={frames}",
-    ]
-    result = prepare(compose(REPO / "configs", ["mix=synthetic", f"cache_root={cache}", *overrides]), RunOptions())
-    if not result.ok:
-        failed = [(o.stage, o.state, o.failed) for o in result.outcomes if o.state != "cached"]
-        raise SystemExit(f"bench/loader.py: preparing the synthetic mix under {cache} failed: {failed}")
-    return overrides
+from endo3r.training.data import DataConfig, Endo3RDataModule
 
 
 def _batch_bytes(batch) -> int:
@@ -115,7 +99,7 @@ def main() -> None:
         tmp = tempfile.TemporaryDirectory(prefix="endo3r-bench-loader-")
         cache = Path(tmp.name)
     cache = cache.resolve()
-    overrides = _prepare(cache, args.frames)
+    overrides = prepare_synthetic(cache, args.frames)
     runs = [time_loader(cache, overrides, int(w), args.batches, args.batch_size) for w in args.workers.split(",")]
     by_workers = {r["workers"]: r for r in runs}
     record = {

@@ -271,12 +271,13 @@ def _record_launch(run_dir: Path, resuming: bool) -> None:
         append_provenance(run_dir / "provenance.jsonl", launch="resume" if resuming else "start")
 
 
-def run(cfg: TrainConfig, criterion: Callable | None = None):
+def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | None = None):
     """Train (or resume) according to `cfg`.
 
     Args:
         cfg: the composed config.
         criterion: optional stand-in for `endo3r.losses.Criterion` (tests).
+        callbacks: extra Lightning callbacks (e.g. bench/train_step.py's step timer), after the run's own.
 
     Returns:
         The finished `lightning.Trainer` (for a run already at `max_steps`, Lightning restores it and trains
@@ -341,6 +342,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None):
             ProgressLog(t.log_every_n_steps),
             LearningRateMonitor(logging_interval="step"),
             *_progress_bar(t),
+            *(callbacks or []),
         ],
     )
     log.info("%s from %s", "resuming" if resuming else "starting", last if resuming else "scratch")
