@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from endo3r.export.writer import save_results
-from endo3r.options import ReconstructorOptions, build_reconstructor, load_model, parse_options
+from endo3r.options import ReconstructorOptions, build_reconstructor, load_model, parse_options, run_cli
 
 log = logging.getLogger("endo3r.demo")
 
@@ -49,7 +49,8 @@ class DemoConfig(ReconstructorOptions):
     frames: int = 24
     """Length of the synthetic clip."""
     seed: int = 100
-    """Seed of the synthetic scene (the shipped weights were trained on seeds 0..11)."""
+    """Seed of the synthetic scene (the shipped weights were trained on seeds 0..11), and of the random weights
+    with random_init=true."""
     out: str = "outputs/demo"
     """Output folder (frames, depth maps, trajectory, point cloud, summary.json)."""
     model: str = "tiny"
@@ -99,12 +100,13 @@ def main(argv: list[str] | None = None) -> dict:
     if bad:
         raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
     realism = dict(cfg.realism)
+    # the model and the memory policy first: a bad option fails before the clip is rendered
+    rec = build_reconstructor(load_model(cfg, "endo3r.demo"), cfg)
     clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **realism), progress=True)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(clip.left):
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
-    rec = build_reconstructor(load_model(cfg, "endo3r.demo"), cfg)
     results = rec.run(list(clip.left))
     save_results(results, out, fps=clip.fps)
 
@@ -151,4 +153,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(run_cli(main, "endo3r.demo"))

@@ -141,7 +141,8 @@ def memory_attention(
 
 
 class MemoryPolicy:
-    """Base class of every memory policy; subclasses override `write`, `_tokens` and optionally the hooks.
+    """Base class of every memory policy; subclasses implement `reset`, `write`, `_tokens`, `num_tokens` and
+    `capacity` (the methods that raise NotImplementedError here) and optionally override the hooks.
 
     Attributes:
         Params: the policy's typed parameter dataclass (every field has a one-line docstring).

@@ -297,6 +297,10 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     resuming = last.is_file()
     resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
 
+    if criterion is None:  # a bad loss.weights / loss.options key fails here, not after the data setup
+        from endo3r.losses import Criterion
+
+        Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
     L.seed_everything(cfg.seed, workers=True)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or REPO / "configs")
     dm.setup("fit")  # fail fast (missing shards) before building the model

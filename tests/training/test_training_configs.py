@@ -59,3 +59,20 @@ def test_header_prepare_line_gives_the_configs_overrides(name, raw, monkeypatch)
     assert args["MIX"] == cfg.mix
     assert args["ARGS"].split() == cfg.data.prepare_overrides  # make splits $(ARGS) at whitespace
     assert f"{raw or 'data/raw'}/" in args["ARGS"]
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("loss.weights.smoothness=0.1", r"unknown loss weight\(s\) \['smoothness'\]"),
+        ("loss.options.alhpa=0.5", r"alhpa"),
+    ],
+)
+def test_bad_loss_keys_fail_before_the_data_setup(tmp_path, override, message):
+    from endo3r.training.train import run
+
+    # no shards under this cache root: a data setup that ran first would fail with the prepare command instead
+    cfg = compose(["exp=debug", f"cache_root={tmp_path / 'no_cache'}", f"run_dir={tmp_path / 'run'}", override])
+    with pytest.raises(ValueError, match=message):
+        run(cfg)
+    assert not (tmp_path / "run").exists()
