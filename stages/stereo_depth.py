@@ -1,8 +1,8 @@
 """Stage `stereo_depth`: metric depth of the rectified left view from the stereo pair.
 
 Backends: `sgbm` (OpenCV semi-global matching with a left-right check and speckle filter; needs nothing
-downloaded) and `torchscript` (a learned stereo network exported with TorchScript, e.g. StereoAnything or
-RAFT-Stereo, given by path; its sha256 enters the cache key). Depth = f * B / disparity in mm.
+downloaded) and `torchscript` (a learned stereo network exported with torch.export (.pt2) or TorchScript, e.g.
+StereoAnything or RAFT-Stereo, given by path; its sha256 enters the cache key). Depth = f * B / disparity in mm.
 
 `scale` s > 1 matches a finer pair: the raw frames are rectified at (s*W, s*H) with the same rotations and the
 working K scaled by the pixel-centre convention (so every fine block of s x s pixels shares its working pixel's
@@ -39,7 +39,7 @@ class TorchScriptParams:
     """Keyed parameters of the TorchScript stereo backend (its device is a runtime knob)."""
 
     weights: str = ""
-    """Path of the exported model (torch.jit.save); input/output contract in endo3r.backends.stereo_depth."""
+    """Path of the exported model (torch.export .pt2, or torch.jit.save); contract: endo3r.backends.stereo_depth."""
     pad_multiple: int = 32
     """Inputs are padded to a multiple of this (8 for RAFT-Stereo, 32 for most others)."""
     min_depth_mm: float = 1.0

@@ -1,4 +1,4 @@
-"""Stereo depth from a rectified pair: OpenCV SGBM (default, no weights) or a TorchScript stereo network.
+"""Stereo depth from a rectified pair: OpenCV SGBM (default, no weights) or an exported stereo network.
 
 Both backends take rectified RGB uint8 views (left, right) and the rectified focal length and baseline, and
 return a `StereoResult` with disparity (px), metric depth = f * B / disparity (mm) and a validity mask.
@@ -7,6 +7,12 @@ TorchScript contract (for exported StereoAnything, RAFT-Stereo, ...): the script
 takes two float32 tensors (1, 3, H, W), RGB in [0, 1], with H and W multiples of `pad_multiple` (the backend pads
 with edge replication and crops the result), and returns the left-view disparity in pixels, positive, as
 (1, 1, H, W), (1, H, W) or (H, W). A tuple/list output uses its last element (the finest iteration).
+
+The file is either a TorchScript file (`torch.jit.script` / `trace` + `torch.jit.save`) or, as torch.jit is
+deprecated since torch 2.10, a `torch.export` archive (`torch.export.save(torch.export.export(net, (left, right),
+dynamic_shapes=...), "net.pt2")`): the zip's contents tell which. An exported program keeps the input shapes it
+was exported with unless `dynamic_shapes` made H and W dynamic (`torch.export.Dim`, multiples of `pad_multiple`),
+so export it at the padded working resolution or with dynamic sizes.
 """
 
 from __future__ import annotations
@@ -362,12 +368,28 @@ def textbook_sgbm(left: np.ndarray, right: np.ndarray, num_disparities: int = 64
     return m.compute(left, right).astype(np.float32) / 16.0
 
 
+def model_file_format(path: Path) -> str:
+    """'export' for a torch.export archive, 'torchscript' for anything else (torch.jit.load judges it).
+
+    Both are zip files; an export archive holds `<root>/archive_format` (its format marker), TorchScript files a
+    `<root>/code/` folder and no such marker.
+    """
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError):
+        return "torchscript"
+    return "export" if any(n.split("/", 1)[-1] == "archive_format" for n in names) else "torchscript"
+
+
 @dataclass
 class TorchScriptStereoParams:
     """Parameters of the TorchScript stereo backend."""
 
     weights: str = ""
-    """Path of the scripted/traced model file (torch.jit.save output)."""
+    """Path of the model file: torch.jit.save output, or a torch.export archive (.pt2, torch.export.save)."""
     device: str = "cpu"
     """Torch device the model runs on (runtime knob, not part of the cache key)."""
     pad_multiple: int = 32
@@ -379,12 +401,14 @@ class TorchScriptStereoParams:
 
 
 class TorchScriptStereo:
-    """A learned stereo network loaded from a TorchScript file (see the module docstring for the contract)."""
+    """A learned stereo network loaded from a TorchScript file or a torch.export archive (see the module docstring
+    for the contract)."""
 
     name = "torchscript"
     SOURCE = (
-        "export a stereo network with torch.jit.script/trace + torch.jit.save (e.g. StereoAnything from "
-        "XiandaGuo/OpenStereo, RAFT-Stereo) and set stereo_depth.torchscript.weights to the file"
+        "export a stereo network with torch.export.export + torch.export.save (.pt2), or torch.jit.script/trace + "
+        "torch.jit.save (e.g. StereoAnything from XiandaGuo/OpenStereo, RAFT-Stereo) and set "
+        "stereo_depth.torchscript.weights to the file"
     )
 
     def __init__(self, params: TorchScriptStereoParams):
@@ -393,10 +417,22 @@ class TorchScriptStereo:
         path = require_weights_file(params.weights or "<unset>", "TorchScript stereo model", self.SOURCE)
         self.params = params
         self.device = torch.device(params.device)
+        self.format = model_file_format(Path(path))
         try:
-            self.model = torch.jit.load(str(path), map_location=self.device).eval()
-        except RuntimeError as e:
-            raise ValueError(f"stereo_depth.torchscript: '{path}' is not a TorchScript file ({e})") from e
+            if self.format == "export":
+                program = torch.export.load(str(path))
+                if self.device.type != "cpu":
+                    from torch.export.passes import move_to_device_pass
+
+                    program = move_to_device_pass(program, self.device)
+                self.model = program.module()
+            else:
+                self.model = torch.jit.load(str(path), map_location=self.device).eval()
+        except (RuntimeError, ValueError, KeyError) as e:
+            raise ValueError(
+                f"stereo_depth.torchscript: '{path}' is not a loadable {self.format} file "
+                f"({'torch.export.load' if self.format == 'export' else 'torch.jit.load'}: {e})"
+            ) from e
         self.weights_path = Path(path)
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:

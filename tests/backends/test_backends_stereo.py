@@ -92,6 +92,51 @@ def test_torchscript_backend_loads_scripted_file(tmp_path):
     assert res.valid.all()
 
 
+def _check_toy_disparity(be, h: int, w: int, seed: int = 0) -> None:
+    rng = np.random.default_rng(seed)
+    left = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    right = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    res = be(left, right, focal_px=100.0, baseline_mm=5.0)
+    disp = 4.0 + 8.0 * left.astype(np.float32).mean(-1) / 255.0
+    np.testing.assert_allclose(res.disparity, disp, rtol=1e-5)
+    np.testing.assert_allclose(res.depth_mm, 500.0 / disp, rtol=1e-5)
+
+
+class ToyStereoExportable(torch.nn.Module):
+    """ToyStereo's function without its data-dependent check (torch.export traces shapes symbolically)."""
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return 4.0 + 8.0 * left.mean(dim=1, keepdim=True) + 0.0 * right[:, :1]
+
+
+def test_torchscript_backend_loads_a_torch_export_archive(tmp_path):
+    from endo3r.backends.stereo_depth import model_file_format
+
+    # exported at the padded working size (50x70 pads to 64x96): a fixed-shape program
+    example = (torch.zeros(1, 3, 64, 96), torch.zeros(1, 3, 64, 96))
+    fixed = tmp_path / "toy_fixed.pt2"
+    torch.export.save(torch.export.export(ToyStereoExportable(), example), str(fixed))
+    assert model_file_format(fixed) == "export"
+    be = make_stereo_backend("torchscript", weights=str(fixed))
+    assert be.format == "export"
+    _check_toy_disparity(be, 50, 70)
+    # with dynamic H and W (multiples of 32): any working size
+    h, w = torch.export.Dim("h", min=1, max=64), torch.export.Dim("w", min=1, max=64)
+    dims = {"left": {2: 32 * h, 3: 32 * w}, "right": {2: 32 * h, 3: 32 * w}}
+    dynamic = tmp_path / "toy_dynamic.pt2"
+    torch.export.save(torch.export.export(ToyStereoExportable(), example, dynamic_shapes=dims), str(dynamic))
+    be = make_stereo_backend("torchscript", weights=str(dynamic))
+    _check_toy_disparity(be, 50, 70)
+    _check_toy_disparity(be, 100, 130, seed=1)
+
+
+def test_torchscript_backend_names_an_unloadable_file(tmp_path):
+    bad = tmp_path / "not_a_model.pt"
+    bad.write_bytes(b"definitely not a zip")
+    with pytest.raises(ValueError, match=r"not_a_model\.pt' is not a loadable torchscript file"):
+        make_stereo_backend("torchscript", weights=str(bad))
+
+
 def test_torchscript_missing_file_names_it(tmp_path):
     missing = tmp_path / "stereoanything.pt"
     with pytest.raises(WeightsNotFoundError, match="stereoanything.pt") as e:
