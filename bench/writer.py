@@ -13,7 +13,7 @@ same grid, filtered), to judge whether dropping rarely seen voxels should be the
     python bench/writer.py --frames 200 --none-frames 200 --out bench/results/writer_quick.json
 
 voxel=None runs fewer frames by default: once its cloud holds max_points (2M; after ~100 frames here), every
-frame re-samples all of it (about 0.2 s a frame), and its per-frame cost and point quality are steady from then on.
+frame re-samples all of it, and its per-frame cost and point quality are steady from then on.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@
 # rendered ones. lr 1e-4 (10x below the from-scratch demo recipe) because this starts from trained weights; a short
 # warmup keeps the first steps, whose Adam moments are empty, from jolting them. Same 80x64 rectify as the demo.
 # Stereo is matched at 4x (the raw 320x256 pair, rectified onto the 80x64 rays) and reduced to 80x64: on these clips
-# SGBM AbsRel 0.14 -> 0.03 against matching the 80x64 pair (bench/results/stereo_scale.json).
+# SGBM AbsRel 0.189 -> 0.041 against matching the 80x64 pair (bench/results/stereo_scale.json, 80x64_from_320x256).
 model: tiny
 init_ckpt: endo3r/assets/demo_tiny.pth
 seed: 0
