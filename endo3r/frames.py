@@ -3,8 +3,8 @@
 `iter_frames` yields RGB uint8 frames from a video file, a folder of images (in natural name order), a capture device
 index (`0` = /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...), decoding
 lazily so a live or arbitrarily long source runs in bounded memory; `source_fps` reads the frame rate such a source
-declares; `fit_image` centre-crops and resizes a frame to the model resolution. OpenCV and numpy only (no torch),
-so tools that only read frames stay light.
+declares; `as_rgb_frame` checks a frame fed to the online loop and `fit_image` centre-crops and resizes it to the model
+resolution. OpenCV and numpy only (no torch import), so tools that only read frames stay light.
 """
 
 from __future__ import annotations
@@ -18,16 +18,90 @@ import numpy as np
 from endo3r.backends.rectify import crop_resize
 from endo3r.data._common import is_hidden, natural_key
 
-__all__ = ["IMAGE_SUFFIXES", "STREAM_PREFIXES", "fit_image", "iter_frames", "source_fps"]
+__all__ = ["IMAGE_SUFFIXES", "STREAM_PREFIXES", "as_rgb_frame", "fit_image", "iter_frames", "source_fps"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
-def fit_image(image: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
-    """Centre-crop to the target aspect ratio, then resize (INTER_AREA) to (H, W); uint8 RGB in and out."""
+def _frame_name(index: int | None) -> str:
+    return "frame" if index is None else f"frame {index}"
+
+
+def _conversion_hint(shape: tuple[int, ...], dtype: np.dtype) -> str:
+    """How to turn a frame of this shape / dtype into RGB uint8, for the error message."""
+    if len(shape) == 2 or (len(shape) == 3 and shape[2] == 1):
+        return "a grey image: replicate it to 3 channels, e.g. np.repeat(img.reshape(h, w, 1), 3, axis=2)"
+    if len(shape) == 3 and shape[2] == 4:
+        return "4 channels (RGBA / BGRA): drop the alpha: img[..., :3] (RGBA), cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)"
+    if len(shape) == 3 and shape[0] in (1, 3) and shape[2] not in (1, 3, 4):
+        return "channels first (C, H, W): move them last, e.g. img.transpose(1, 2, 0) (torch: img.permute(1, 2, 0))"
+    if len(shape) == 3 and shape[2] == 3 and np.issubdtype(dtype, np.floating):
+        return "a float image: scale 0..1 to 0..255 and round, e.g. np.clip(img * 255, 0, 255).round().astype(np.uint8)"
+    if len(shape) == 3 and shape[2] == 3 and dtype == np.uint16:
+        return "a 16-bit image: keep the high byte, e.g. (img >> 8).astype(np.uint8), or rescale its own range"
+    return "convert it to 8-bit RGB (H, W, 3)"
+
+
+def as_rgb_frame(image, index: int | None = None) -> np.ndarray:
+    """Check one input frame and return it as an (H, W, 3) uint8 numpy array (no copy where none is needed).
+
+    Accepts a numpy array or a torch tensor (on any device) of shape (H, W, 3) and dtype uint8, in RGB order.
+    Nothing else is converted silently: the channel order cannot be told from the pixels (OpenCV's `VideoCapture`
+    and `imread` give BGR; convert with `cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)` first), and grey, RGBA, 16-bit or
+    float frames each have more than one right conversion.
+
+    Args:
+        image: (H, W, 3) uint8 RGB frame, numpy or torch.
+        index: the frame's stream index, named in the error.
+
+    Returns:
+        (H, W, 3) uint8 numpy array (a view of `image` where possible).
+
+    Raises:
+        ValueError: any other type, shape or dtype, or an empty frame, naming the frame and how to convert it.
+    """
+    name = _frame_name(index)
+    if type(image).__module__.startswith("torch"):  # duck-typed: this module stays free of a torch import
+        if getattr(image, "ndim", None) == 3 and image.shape[-1] == 3 and str(image.dtype) == "torch.uint8":
+            image = image.detach().cpu().numpy()
+        else:
+            hint = _conversion_hint(tuple(image.shape), np.dtype("float32" if image.is_floating_point() else "int64"))
+            raise ValueError(
+                f"{name}: expected an RGB uint8 image (H, W, 3), got a torch tensor {image.dtype} "
+                f"{tuple(image.shape)}; {hint}"
+            )
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"{name}: expected an RGB uint8 image (H, W, 3) as a numpy array, got {type(image).__name__}")
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"expected an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}")
-    return crop_resize(image, size_hw, cv2.INTER_AREA)
+        raise ValueError(
+            f"{name}: expected an RGB uint8 image (H, W, 3), got {image.dtype} {image.shape}; "
+            f"{_conversion_hint(image.shape, image.dtype)}"
+        )
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"{name}: expected an RGB uint8 image (H, W, 3), got an empty image {image.shape}")
+    return image
+
+
+def fit_image(image: np.ndarray, size_hw: tuple[int, int], index: int | None = None) -> np.ndarray:
+    """Centre-crop to the target aspect ratio, then resize (INTER_AREA) to (H, W); uint8 RGB in and out.
+
+    The result never shares memory with `image`: a capture loop may refill its buffer while the fitted frame is
+    still in use (the online loop keeps it until the next frame, its memory longer).
+
+    Args:
+        image: (H, W, 3) uint8 RGB, numpy or torch (see `as_rgb_frame`).
+        size_hw: target (H, W).
+        index: the frame's stream index, named in errors.
+
+    Returns:
+        (H, W, 3) uint8 RGB, C-contiguous, owning its data.
+
+    Raises:
+        ValueError: not an (H, W, 3) uint8 image (see `as_rgb_frame`).
+    """
+    image = as_rgb_frame(image, index)
+    out = crop_resize(image, size_hw, cv2.INTER_AREA)
+    return out.copy() if np.shares_memory(out, image) else out
 
 
 STREAM_PREFIXES = ("rtsp://", "rtmp://", "http://", "https://", "udp://", "tcp://")

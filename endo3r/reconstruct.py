@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import sys
 import time
+import weakref
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ from tqdm import tqdm
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
 from endo3r.export.writer import ResultWriter, save_results
-from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, fit_image, iter_frames, source_fps
+from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, as_rgb_frame, fit_image, iter_frames, source_fps
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
 from endo3r.model.memory import FrameState, MemoryPolicy, ObserveJob, build_policy
@@ -67,27 +68,65 @@ __all__ = [
 
 @dataclass
 class FrameResult:
-    """Everything recovered for one frame, at the model resolution (H, W)."""
+    """Everything recovered for one frame, at the model resolution (H, W) = `model.cfg.img_size`.
+
+    Every array is at the model resolution, not the input's: the input frame was centre-cropped to the model's
+    aspect ratio and resized (`endo3r.frames.fit_image`); `intrinsics_at_input()` gives `K` at the input size.
+    Units are the model's: millimetres for a model trained with metric supervision, else an arbitrary scale. Within
+    one stream (from `reset()` / `run` to the next) every frame shares that scale and the frame-0 coordinates, so
+    depths and camera centres are comparable across frames; a new stream has its own scale and its own world.
+    """
 
     index: int
-    """0-based frame index in the stream."""
+    """0-based frame index in the stream (counts every frame fed to `step` since the last `reset()`)."""
     pts3d_world: np.ndarray
-    """(H, W, 3) float32 pointmap in frame-0 camera coordinates (model units; mm for a metric model)."""
+    """(H, W, 3) float32 pointmap in world coordinates = frame 0's camera (OpenCV axes: x right, y down, z forward),
+    in model units (mm for a metric model); defined everywhere, also outside `fov`."""
     conf: np.ndarray
-    """(H, W) float32 confidence (> 1; 0 outside the field of view `fov`)."""
+    """(H, W) float32 confidence of the pointmap: >= 1 (DUSt3R's 1 + exp), relative, not a probability; higher is
+    more reliable (the point cloud keeps conf > `conf_thresh`, 1.5 by default); 0 outside the field of view `fov`."""
     depth: np.ndarray
-    """(H, W) float32 z-depth in the frame's camera (NaN outside the field of view `fov`)."""
+    """(H, W) float32 z-depth along this frame's optical axis (the pointmap moved into its camera by `T_wc`), in
+    model units (mm for a metric model), scale-consistent over the stream; NaN outside the field of view `fov`."""
     K: np.ndarray
-    """(3, 3) float64 intrinsics (focal from frame 0, principal point at the centre)."""
+    """(3, 3) float64 intrinsics at the model resolution (H, W), pixel centres at integers: the given `intrinsics`
+    carried through the crop and resize, else the Weiszfeld focal of frame 0 (fx = fy) with the principal point at
+    (W/2, H/2). The same for every frame of a stream."""
     T_wc: np.ndarray
-    """(4, 4) float64 camera-to-world."""
+    """(4, 4) float64 camera-to-world of this frame: x_world = T_wc @ [x_cam, 1], world = frame 0's camera as the
+    network predicted it (frame 0's own T_wc is estimated by PnP too, so it is near, not exactly, the identity)."""
     image: np.ndarray
-    """(H, W, 3) uint8 RGB input as the model saw it."""
+    """(H, W, 3) uint8 RGB input as the model saw it (cropped and resized; a copy, never the caller's buffer)."""
     pose_ok: bool = True
-    """False when PnP failed and `T_wc` was carried over from the previous frame (identity for frame 0)."""
+    """False when PnP failed and `T_wc` was carried over from the previous frame (identity for frame 0): the frame's
+    depth is then computed with that stale camera, so treat its `T_wc` and `depth` as unknown."""
     fov: np.ndarray | None = None
     """(H, W) bool field-of-view mask as it stood when this frame arrived (True = the scope sees the scene there);
     None when the Reconstructor runs with fov=False."""
+    input_hw: tuple[int, int] | None = None
+    """(H, W) of the frame as fed to `step`, before the crop and resize; None where unknown."""
+
+    def intrinsics_at_input(self) -> np.ndarray:
+        """(3, 3) float64 `K` at the input frame's resolution `input_hw` (the inverse of the centre crop and resize).
+
+        Only the cropped centre of the input was seen, so the principal point is offset by the crop.
+
+        Raises:
+            ValueError: `input_hw` is unknown.
+        """
+        if self.input_hw is None:
+            raise ValueError(f"frame {self.index}: input_hw unknown, so K cannot be mapped to the input resolution")
+        h, w = self.input_hw
+        th, tw = self.image.shape[:2]
+        # the same crop as endo3r.backends.rectify.crop_resize / crop_intrinsics, undone
+        cw, ch = (round(h * tw / th), h) if h * tw < w * th else (w, round(w * th / tw))
+        sx, sy = tw / cw, th / ch
+        K = np.asarray(self.K, np.float64).copy()
+        K[0, 0] /= sx
+        K[1, 1] /= sy
+        K[0, 2] = (K[0, 2] + 0.5) / sx - 0.5 + (w - cw) // 2
+        K[1, 2] = (K[1, 2] + 0.5) / sy - 0.5 + (h - ch) // 2
+        return K
 
 
 def _intrinsics_matrix(intrinsics) -> np.ndarray:
@@ -117,6 +156,27 @@ def _fov_params(params: dict | None) -> FovParams:
     if unknown:
         raise ValueError(f"fov_params: unknown key(s) {unknown}; valid keys are {valid}")
     return FovParams(**dict(params or {}))
+
+
+# Which live Reconstructor holds each policy object (by id; the Reconstructor keeps its policy alive): one policy
+# fed by two streams would interleave their tokens in one memory.
+_POLICY_OWNERS: weakref.WeakValueDictionary[int, Reconstructor] = weakref.WeakValueDictionary()
+
+BLANK_SPREAD_DN = 8.0
+"""Grey-level spread (99th - 1st percentile, 0-255) below which a fitted frame counts as blank (a no-signal screen,
+a saturating flash): it carries no field-of-view evidence, and one bright blank frame would otherwise light the
+scope's black surround in the field-of-view estimate's running maximum for the rest of the stream."""
+
+
+def _is_blank(image: np.ndarray) -> bool:
+    """True for a (nearly) uniform (H, W, 3) uint8 frame."""
+    lo, hi = np.percentile(image.max(axis=2), [1.0, 99.0])
+    return float(hi - lo) < BLANK_SPREAD_DN
+
+
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    """`cuda` and `cuda:0` are the same place for a model; torch.device equality says they differ."""
+    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
 
 
 @dataclass
@@ -159,6 +219,20 @@ class Reconstructor:
     the device queue the main thread fills; the memory is only mutated on the calling thread
     (`MemoryPolicy.prepare_observe` / `apply_observe`). An exception raised on the worker is raised again by the
     next `step` / `flush`, after which the stream must be `reset()`.
+
+    Integrating a live source:
+
+    - Frames are RGB uint8 (H, W, 3), numpy or torch (see `step`); OpenCV captures give BGR, so convert first. Any
+      input size works (centre crop to the model's aspect, then resize), but one stream keeps one size: a frame of
+      another size (a scope or capture-mode switch is a new camera) is refused until `reset()`.
+    - `step` copies what it keeps, so the caller may refill its capture buffer at once.
+    - A refused frame (ValueError) leaves the stream as it was: the next valid frame continues it.
+    - One stream per Reconstructor. Several Reconstructors may share one model (interleaved on one thread, or one
+      per thread: each has its own memory), on one device: the model is moved to `device`. Each needs its own
+      policy; a policy object already held by another live Reconstructor is refused.
+    - Blank frames (no signal, a saturating flash) go through the network like any other and their tokens enter
+      the memory; drop them before `step` if the source produces them (they are kept out of the field-of-view
+      estimate, see `BLANK_SPREAD_DN`).
     """
 
     def __init__(
@@ -220,6 +294,15 @@ class Reconstructor:
             self.model.compile_static(compile)
         self.device = torch.device(device)
         self.policy = build_policy(policy, policy_params) if isinstance(policy, str) else policy
+        owner = _POLICY_OWNERS.get(id(self.policy))
+        if owner is not None and owner.policy is self.policy:
+            raise ValueError(
+                f"policy: this {type(self.policy).__name__} object is already the memory of another live "
+                "Reconstructor; "
+                "two streams would write into one memory: give each Reconstructor its own policy (a name, or a new "
+                "instance), or close() the other first"
+            )
+        _POLICY_OWNERS[id(self.policy)] = self
         if hasattr(self.policy, "set_flow_fn") and getattr(self.policy, "flow_fn", None) is None and flow is not None:
             if isinstance(flow, str):
                 from endo3r.backends.optical_flow import make_flow_backend
@@ -270,14 +353,16 @@ class Reconstructor:
         self._fov_masks: dict[int, np.ndarray] = {}  # per stream index, captured when the frame arrived
 
     def close(self) -> None:
-        """Stop the pipeline's worker thread, discarding its in-flight frame (the memory is kept, for inspection);
-        a pipelined reconstructor cannot step after it."""
+        """Stop the pipeline's worker thread, discarding its in-flight frame (the memory is kept, for inspection),
+        and release the policy for another Reconstructor; a pipelined reconstructor cannot step after it."""
         if self._pending is not None:
             with contextlib.suppress(BaseException):
                 self._pending.result()
             self._pending, self._pending_frame = None, None
         if self._worker is not None:
             self._worker.shutdown(wait=True)
+        if _POLICY_OWNERS.get(id(self.policy)) is self:  # the policy may now serve another Reconstructor
+            del _POLICY_OWNERS[id(self.policy)]
 
     def _cameras(
         self, index: int, pts3d: torch.Tensor, fov: np.ndarray | None = None
@@ -329,6 +414,7 @@ class Reconstructor:
             K=self.K[0].cpu().numpy(),
             T_wc=T_wc[0].cpu().numpy(),
             image=self._images.pop(index),
+            input_hw=self._input_hw,
             pose_ok=pose_ok,
             fov=fov,
         )
@@ -398,6 +484,7 @@ class Reconstructor:
             K=self.K[0].cpu().numpy(),
             T_wc=done.T_wc[0].numpy(),
             image=self._images.pop(done.index),
+            input_hw=self._input_hw,
             pose_ok=done.pose_ok,
             fov=done.fov,
         )
@@ -410,22 +497,61 @@ class Reconstructor:
             ) from self._failed
 
     @torch.no_grad()
-    def step(self, image: np.ndarray) -> FrameResult | None:
-        """Feed one RGB uint8 (H, W, 3) frame; returns the previous frame's result (None on the first call).
+    def step(self, image: np.ndarray | torch.Tensor) -> FrameResult | None:
+        """Feed one frame; returns the previous frame's result (None on the first call).
 
         Pipelined: the result of the frame before the previous one (None on the first two calls).
+
+        Args:
+            image: (H, W, 3) uint8 in RGB order, a numpy array (any strides) or a torch tensor (any device). OpenCV
+                capture and `imread` give BGR: pass `cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)`; the channel order
+                cannot be checked here and BGR gives silently worse output. Grey, RGBA, 16-bit and float frames are
+                refused (each has more than one right conversion; the error says how). Any size: it is
+                centre-cropped to the model's aspect ratio and resized, the same size for every frame of a stream.
+                The frame is copied: the caller may reuse its buffer as soon as `step` returns.
+
+        Raises:
+            ValueError: a frame that is not (H, W, 3) uint8, or whose size differs from the stream's first frame
+                (call `reset()` to start a stream at the new size), naming the frame index; the stream is left as
+                it was, so the next valid frame continues it.
+            RuntimeError: the pipeline's worker failed (see the class docstring), or the shared model was moved to
+                another device by another Reconstructor.
         """
         if self.pipeline:
             self._check_usable()
-        if self.intrinsics is not None:
-            self._carry_intrinsics(image)
-        image = fit_image(image, self.size_hw)
-        self._images[self.state.next_index] = image
+        index = self.state.next_index
+        raw = as_rgb_frame(image, index)
+        hw = tuple(raw.shape[:2])
+        if self._input_hw is not None and hw != self._input_hw:
+            raise ValueError(
+                f"frame {index}: size {hw[1]}x{hw[0]} differs from the stream's first frame "
+                f"{self._input_hw[1]}x{self._input_hw[0]}; another size is another camera (a scope or capture-mode "
+                "switch), whose K, field of view and memory this stream's do not fit: call reset() to start a new "
+                "stream at the new size, or resize the frames to one size before step"
+            )
+        param = next(self.model.parameters(), None)
+        if param is not None and not _same_device(param.device, self.device):
+            raise RuntimeError(
+                f"frame {index}: the model is on {param.device}, this Reconstructor runs on {self.device}: another "
+                "Reconstructor over the same model moved it; Reconstructors sharing a model must use one device"
+            )
+        if self.intrinsics is not None and self._input_hw is None:
+            src, dst = (hw[1], hw[0]), (self.size_hw[1], self.size_hw[0])
+            self._K_given = crop_intrinsics(self.intrinsics, src, dst)
+        image = fit_image(raw, self.size_hw, index)
+        self._input_hw = hw
+        self._images[index] = image
         self.timings = {}
         valid = None  # what the memory is told of this frame's field of view (None: every pixel)
         if self._fov_est is not None:  # the mask as it stands with this frame, before any later frame grows it
             t_fov = time.perf_counter()
-            mask = self._fov_masks[self.state.next_index] = self._fov_est.update(image).copy()
+            if self._fov_est.frames > 0 and _is_blank(image):  # no evidence of the view: keep the mask as it stands
+                mask = self._fov_est.mask.copy()
+            elif _is_blank(image):  # nothing seen yet: every pixel, without letting this frame's level into the peak
+                mask = np.ones(image.shape[:2], bool)
+            else:
+                mask = self._fov_est.update(image).copy()
+            self._fov_masks[index] = mask
             if not mask.all():
                 valid = torch.from_numpy(mask)[None].to(self.device)
             self.timings["fov"] = time.perf_counter() - t_fov
@@ -445,19 +571,6 @@ class Reconstructor:
         if out is not None:
             self._submit(out.index, out.pts3d, out.conf)
         return result
-
-    def _carry_intrinsics(self, image: np.ndarray) -> None:
-        """Map `intrinsics` to the working size at a stream's first frame; refuse a later frame of another size."""
-        hw = tuple(image.shape[:2])
-        if self._input_hw is None:
-            self._input_hw = hw
-            src, dst = (hw[1], hw[0]), (self.size_hw[1], self.size_hw[0])
-            self._K_given = crop_intrinsics(self.intrinsics, src, dst)
-        elif hw != self._input_hw:
-            raise ValueError(
-                f"frame {self.state.next_index}: size {hw[1]}x{hw[0]} differs from the stream's first frame "
-                f"{self._input_hw[1]}x{self._input_hw[0]}, which the given intrinsics were mapped from"
-            )
 
     @torch.no_grad()
     def flush(self) -> FrameResult | None:
@@ -494,7 +607,8 @@ class Reconstructor:
             produced += 1
             yield res
         if not produced:
-            raise ValueError(f"{source}: needs at least 2 frames to reconstruct")
+            name = str(source) if isinstance(source, str | Path) else "the input frames"
+            raise ValueError(f"{name}: needs at least 2 frames to reconstruct")
 
     def run(self, source: str | Path | Iterable[np.ndarray], max_frames: int | None = None) -> list[FrameResult]:
         """Every frame's result of `stream(source)` as a list (holds them all in memory)."""
