@@ -162,17 +162,6 @@ def _fov_params(params: dict | None) -> FovParams:
 # fed by two streams would interleave their tokens in one memory.
 _POLICY_OWNERS: weakref.WeakValueDictionary[int, Reconstructor] = weakref.WeakValueDictionary()
 
-BLANK_SPREAD_DN = 8.0
-"""Grey-level spread (99th - 1st percentile, 0-255) below which a fitted frame counts as blank (a no-signal screen,
-a saturating flash): it carries no field-of-view evidence, and one bright blank frame would otherwise light the
-scope's black surround in the field-of-view estimate's running maximum for the rest of the stream."""
-
-
-def _is_blank(image: np.ndarray) -> bool:
-    """True for a (nearly) uniform (H, W, 3) uint8 frame."""
-    lo, hi = np.percentile(image.max(axis=2), [1.0, 99.0])
-    return float(hi - lo) < BLANK_SPREAD_DN
-
 
 def _same_device(a: torch.device, b: torch.device) -> bool:
     """`cuda` and `cuda:0` are the same place for a model; torch.device equality says they differ."""
@@ -231,8 +220,8 @@ class Reconstructor:
       per thread: each has its own memory), on one device: the model is moved to `device`. Each needs its own
       policy; a policy object already held by another live Reconstructor is refused.
     - Blank frames (no signal, a saturating flash) go through the network like any other and their tokens enter
-      the memory; drop them before `step` if the source produces them (they are kept out of the field-of-view
-      estimate, see `BLANK_SPREAD_DN`).
+      the memory; drop them before `step` if the source produces them (the field-of-view estimate skips them,
+      `FovParams.blank_spread_dn`).
     """
 
     def __init__(
@@ -545,13 +534,8 @@ class Reconstructor:
         valid = None  # what the memory is told of this frame's field of view (None: every pixel)
         if self._fov_est is not None:  # the mask as it stands with this frame, before any later frame grows it
             t_fov = time.perf_counter()
-            if self._fov_est.frames > 0 and _is_blank(image):  # no evidence of the view: keep the mask as it stands
-                mask = self._fov_est.mask.copy()
-            elif _is_blank(image):  # nothing seen yet: every pixel, without letting this frame's level into the peak
-                mask = np.ones(image.shape[:2], bool)
-            else:
-                mask = self._fov_est.update(image).copy()
-            self._fov_masks[index] = mask
+            # blank frames (no signal, a flash) leave the mask as it stood (FovParams.blank_spread_dn)
+            mask = self._fov_masks[index] = self._fov_est.update(image).copy()
             if not mask.all():
                 valid = torch.from_numpy(mask)[None].to(self.device)
             self.timings["fov"] = time.perf_counter() - t_fov

@@ -64,13 +64,15 @@ class Params:
     """FovParams.min_outside_fraction: below this outside fraction the whole frame is inside."""
     min_inside_fraction: float = FovParams.min_inside_fraction
     """FovParams.min_inside_fraction: below this inside fraction (too dark to tell) the whole frame is inside."""
+    blank_spread_dn: float = FovParams.blank_spread_dn
+    """FovParams.blank_spread_dn: frames whose grey levels spread less than this (no signal, a flash) are skipped."""
 
 
 def fov_params(p: Params) -> FovParams | None:
     """The field-of-view detector settings of `p` (None when `fov` is off); ValueError naming the config key."""
     if not p.fov:
         return None
-    names = ("dark_dn", "blur_px", "margin_px", "min_outside_fraction", "min_inside_fraction")
+    names = ("dark_dn", "blur_px", "margin_px", "min_outside_fraction", "min_inside_fraction", "blank_spread_dn")
     try:
         return FovParams(**{k: getattr(p, k) for k in names})
     except ValueError as err:

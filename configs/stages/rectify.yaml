@@ -9,3 +9,4 @@ params:
   margin_px: 2      #   the inside is eroded by this much (blur_px // 2 undoes the blur's spread)
   min_outside_fraction: 0.002   # less outside than this = no surround (all inside)
   min_inside_fraction: 0.05     # less inside than this = too dark to tell (all inside, with a warning)
+  blank_spread_dn: 8.0          # frames spreading fewer grey levels (no signal, a flash) are skipped

@@ -48,6 +48,10 @@ class FovParams:
     min_inside_fraction: float = 0.05
     """If less than this fraction is inside (a video too dark everywhere to tell view from surround), the whole frame
     is taken as inside, with a warning, rather than silently dropping every label and every point of it."""
+    blank_spread_dn: float = 8.0
+    """A frame whose grey levels spread less than this (99th - 1st percentile, 0-255) is blank (a no-signal screen, a
+    saturating flash) and is skipped: it shows nothing of the view, and one bright blank frame would otherwise light
+    the surround in the running maximum for the rest of the video. 0 = never skip."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.dark_dn < 255.0:
@@ -60,6 +64,10 @@ class FovParams:
             raise ValueError(f"FovParams.min_outside_fraction: expected [0, 1), got {self.min_outside_fraction!r}")
         if not 0.0 <= self.min_inside_fraction < 1.0:
             raise ValueError(f"FovParams.min_inside_fraction: expected [0, 1), got {self.min_inside_fraction!r}")
+        if not 0.0 <= self.blank_spread_dn <= 255.0:
+            raise ValueError(
+                f"FovParams.blank_spread_dn: expected a grey-level spread in [0, 255], got {self.blank_spread_dn!r}"
+            )
 
 
 class FovEstimator:
@@ -67,12 +75,15 @@ class FovEstimator:
 
     Attributes:
         params: the detection parameters.
-        frames: how many frames have been seen.
+        frames: how many frames have been taken into account.
+        blank_frames: how many blank frames were skipped (`FovParams.blank_spread_dn`).
     """
 
     def __init__(self, params: FovParams | None = None):
         self.params = params if params is not None else FovParams()
         self.frames = 0
+        self.blank_frames = 0
+        self._shape: tuple[int, int] | None = None  # (H, W) of the video, from its first frame (blank or not)
         self._peak: np.ndarray | None = None  # (H, W) float32 running maximum of the blurred grey level
         self._mask: np.ndarray | None = None
         self._dark: np.ndarray | None = None  # (H, W) bool, peak < dark_dn: all the mask depends on
@@ -85,22 +96,31 @@ class FovEstimator:
             image: (H, W, 3) uint8 RGB or (H, W) uint8 grey; every frame of a video has the same size.
 
         Returns:
-            (H, W) bool, True inside the field of view.
+            (H, W) bool, True inside the field of view (every pixel while only blank frames were seen).
         """
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
             raise ValueError(
                 f"FovEstimator.update: expected (H, W, 3) or (H, W) uint8, got {image.dtype} {image.shape}"
             )
+        seen = self.frames + self.blank_frames
+        if self._shape is None:
+            self._shape = image.shape[:2]
+        elif image.shape[:2] != self._shape:
+            raise ValueError(
+                f"FovEstimator.update: frame {seen} is {image.shape[:2]}, earlier frames were {self._shape}"
+            )
         grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+        if self.params.blank_spread_dn > 0:
+            # a strided sample is plenty for a spread threshold and keeps this at a fraction of a millisecond
+            lo, hi = np.percentile(grey[::4, ::4], (1.0, 99.0))
+            if hi - lo < self.params.blank_spread_dn:
+                self.blank_frames += 1
+                return self.mask
         k = self.params.blur_px
         level = cv2.blur(grey.astype(np.float32), (k, k)) if k > 1 else grey.astype(np.float32)
         if self._peak is None:
             self._peak = level
-        elif self._peak.shape != level.shape:
-            raise ValueError(
-                f"FovEstimator.update: frame {self.frames} is {level.shape}, earlier frames were {self._peak.shape}"
-            )
         else:
             np.maximum(self._peak, level, out=self._peak)
         self.frames += 1
@@ -113,9 +133,12 @@ class FovEstimator:
 
     @property
     def mask(self) -> np.ndarray:
-        """(H, W) bool, True inside the field of view (ValueError before the first frame)."""
+        """(H, W) bool, True inside the field of view; every pixel while only blank frames were seen (ValueError
+        before the first frame)."""
         if self._peak is None:
-            raise ValueError("FovEstimator.mask: no frame seen yet")
+            if self._shape is None:
+                raise ValueError("FovEstimator.mask: no frame seen yet")
+            return np.ones(self._shape, bool)
         if self._mask is None:
             mask = _inside(self._dark, self.params)
             if mask.mean() < self.params.min_inside_fraction:
@@ -170,6 +193,6 @@ def detect_fov(frames: Iterable[np.ndarray], params: FovParams | None = None) ->
     est = FovEstimator(params)
     for frame in frames:
         est.update(frame)
-    if est.frames == 0:
+    if est.frames + est.blank_frames == 0:
         raise ValueError("detect_fov: no frames")
     return est.mask

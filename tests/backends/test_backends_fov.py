@@ -105,7 +105,8 @@ def test_bad_input_is_a_clear_error():
 
 
 def test_a_video_too_dark_to_tell_is_all_inside_with_one_warning(caplog):
-    dim = np.full((H, W, 3), 9, np.uint8)  # under dark_dn everywhere: no view can be told from a surround
+    # under dark_dn everywhere (but not blank: noisy levels 0-20): no view can be told from a surround
+    dim = np.random.default_rng(0).integers(0, 21, (H, W, 3), dtype=np.uint8)
     est = FovEstimator()
     for _ in range(3):
         mask = est.update(dim)
@@ -127,3 +128,24 @@ def test_the_mask_is_recomputed_only_when_a_pixel_crosses_dark_dn(monkeypatch):
     assert len(calls) == 1 and all(np.array_equal(m, masks[0]) for m in masks)
     est.update(scope_frame(1, radius=R + 10))  # a wider view lights pixels: recomputed
     assert len(calls) == 2
+
+
+def test_blank_frames_are_skipped_so_a_flash_does_not_light_the_surround():
+    frames = [scope_frame(i) for i in range(4)]
+    want = detect_fov(frames)
+    assert not want.all()  # the test needs a surround
+    white = np.full_like(frames[0], 255)  # a saturating flash: brighter than dark_dn everywhere
+    blue = np.zeros_like(frames[0])
+    blue[..., 2] = 200  # a no-signal screen
+    est = FovEstimator()
+    assert est.update(white).all()  # nothing seen yet: every pixel, and the flash leaves no trace
+    masks = [est.update(f) for f in (frames[0], frames[1], white, blue, frames[2], frames[3])]
+    np.testing.assert_array_equal(masks[2], masks[1])  # a blank frame keeps the mask as it stood
+    np.testing.assert_array_equal(masks[-1], want)
+    assert est.frames == 4 and est.blank_frames == 3
+    # with the check off, the one flash makes every pixel inside for the rest of the video
+    assert detect_fov([*frames[:2], white, *frames[2:]], FovParams(blank_spread_dn=0)).all()
+    only_blank = detect_fov([white, blue])
+    assert only_blank.shape == white.shape[:2] and only_blank.all()
+    with pytest.raises(ValueError, match="blank_spread_dn"):
+        FovParams(blank_spread_dn=-1)
