@@ -37,6 +37,7 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "check": ("endo3r.data.check", (), "read-only check of a mix's raw datasets before prepare (exit 1 on problems)"),
     "synthetic": ("endo3r.data.synthetic", (), "render a synthetic sequence in a real dataset's layout"),
     "checkpoint": ("endo3r.export.checkpoint", (), "a training last.ckpt to the released {'model': ...} file"),
+    "configs": ("endo3r.paths", (), "print the configs folder in use (--copy DIR: a copy to edit, for ENDO3R_CONFIGS)"),
 }
 """Command -> (module with `main(argv)`, leading arguments, one-line help)."""
 
@@ -60,6 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"endo3r: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module, lead, _ = COMMANDS[name]
+    if module == "pipeline.cli" and not any(a == "--config-dir" or a.startswith("--config-dir=") for a in rest):
+        # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
+        # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS)
+        from endo3r.paths import configs_dir
+
+        rest = ["--config-dir", str(configs_dir()), *rest]
     entry = importlib.import_module(module).main
     from endo3r.data.schema import DataError
 

@@ -148,7 +148,10 @@ def main(argv: list[str] | None = None) -> dict:
     keys = ("frames", "weights", "depth_median_scaled", "ate_rmse_mm", "ate_static_mm", "fov_iou")
     print(json.dumps({k: summary[k] for k in keys if k in summary}))
     print(f"demo outputs in {out}/: {outputs}")
-    print(f"next: look at it in 3D with `make view ARGS={out}`, or export it with `make export ARGS={out}`")
+    print(
+        f"next: look at it in 3D with `endo3r view {out}` (`make view ARGS={out}` in a clone), or export it with "
+        f"`endo3r export {out}`"
+    )
     return summary
 
 

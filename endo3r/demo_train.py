@@ -26,7 +26,8 @@ log = logging.getLogger(__name__)
 
 def main(argv: list[str] | None = None) -> int:
     """Prepare, train, export; returns the exit status."""
-    from endo3r.training.train import REPO, compose, run
+    from endo3r.paths import configs_dir
+    from endo3r.training.train import compose, run
     from pipeline import RunOptions, prepare
     from pipeline import compose as compose_prepare
 
@@ -37,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)  # the machines are shared: one thread per process beats oversubscription
     try:
         cfg = compose(["mix=synthetic", "exp=demo", *overrides])
-        configs = Path(cfg.configs_dir) if cfg.configs_dir else REPO / "configs"
+        configs = Path(cfg.configs_dir) if cfg.configs_dir else configs_dir()
         prep = compose_prepare(configs, [f"mix={cfg.mix}", f"cache_root={cfg.cache_root}", *cfg.data.prepare_overrides])
         result = prepare(prep, RunOptions())
         if not result.ok:

@@ -15,12 +15,18 @@ import sys
 import time
 from pathlib import Path
 
+from endo3r.paths import source_checkout
+
 __all__ = ["provenance", "append_provenance"]
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = source_checkout()
+"""The source checkout this code runs from; None for an installed wheel, whose site-packages may lie inside some
+other git repository (a project's .venv) whose revision is not this code's."""
 
 
 def _git(*args: str) -> str | None:
+    if REPO is None:
+        return None
     try:
         out = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.TimeoutExpired):

@@ -86,3 +86,14 @@ def test_reconstruct_module_entry_prints_input_errors_as_one_line(tmp_path, caps
     assert "Traceback" not in err
     assert cli(["ckpt=x"]) == 2  # input= is required
     assert "input" in capsys.readouterr().err
+
+
+def test_pipeline_commands_read_the_projects_configs_from_any_folder(tmp_path, monkeypatch, capsys):
+    # `python -m pipeline` reads ./configs; `endo3r status` means the project's configs wherever it runs
+    monkeypatch.chdir(tmp_path)
+    assert main(["status", "mix=synthetic", f"cache_root={tmp_path / 'cache'}"]) == 0
+    assert "synthetic" in capsys.readouterr().out
+    # an explicit --config-dir still wins
+    assert main(["status", "--config-dir", str(tmp_path / "nowhere"), "mix=synthetic"]) == 2
+    captured = capsys.readouterr()
+    assert "nowhere" in captured.out + captured.err

@@ -26,11 +26,11 @@ import numpy as np
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from endo3r import paths
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
 
 logger = logging.getLogger(__name__)
 
-CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"
 ROT_TOL = 1e-4
 """Tolerance of the rotation checks on T_wc (orthonormality and det = 1)."""
 FIELDS = ("K", "depth_gt", "T_wc", "timestamps")
@@ -50,7 +50,7 @@ class CheckOptions:
     frames: str = "ends"
     """Frames given the full checks: ends (first and last), all, or N (every N-th, from frame 0)."""
     configs_dir: str = ""
-    """The configs folder (datasets/, mixes/, prepare.yaml); "" = this repository's configs/."""
+    """The configs folder (datasets/, mixes/, prepare.yaml); "" = `endo3r.paths.configs_dir()`."""
     root: str | None = None
     """Raw root of the single dataset checked (overrides its yaml's source.root); null = the yaml's."""
 
@@ -314,7 +314,7 @@ def _source(dataset: str, configs_dir: Path, root: str | None) -> tuple[Path, bo
 
 
 def check_dataset(
-    dataset: str, frames: str | int = "ends", configs_dir: Path = CONFIGS_DIR, root: str | None = None
+    dataset: str, frames: str | int = "ends", configs_dir: Path | None = None, root: str | None = None
 ) -> tuple[list[SequenceReport], DatasetIssue | None]:
     """Open one dataset as the evaluation does and check every sequence (tqdm bar over sequences).
 
@@ -323,6 +323,7 @@ def check_dataset(
     """
     from endo3r.evaluation.evaluate import open_eval_dataset
 
+    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     try:
         raw_root, generated = _source(dataset, configs_dir, root)
         if not raw_root.is_dir():
@@ -423,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(argv or [])
     _refuse_prepare_overrides(argv)
     opts = parse_options(CheckOptions, argv, "endo3r.data.check")
-    configs_dir = Path(opts.configs_dir) if opts.configs_dir else CONFIGS_DIR
+    configs_dir = Path(opts.configs_dir) if opts.configs_dir else paths.configs_dir()
     if opts.dataset is not None and opts.datasets:
         raise ValueError("endo3r.data.check: give dataset= or datasets=, not both")
     mix = opts.mix

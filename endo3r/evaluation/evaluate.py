@@ -50,6 +50,7 @@ import numpy as np
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from endo3r import paths
 from endo3r.backends.rectify import crop_resize
 from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
@@ -76,7 +77,14 @@ from endo3r.provenance import provenance
 
 logger = logging.getLogger(__name__)
 
-CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+def __getattr__(name: str):
+    # CONFIGS_DIR stays importable (tests, scripts) but follows endo3r.paths (checkout / wheel / ENDO3R_CONFIGS)
+    if name == "CONFIGS_DIR":
+        return paths.configs_dir()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 POSE_KEYS = ("ate", "rpe_trans", "rpe_rot_deg", "snippet_ate", "snippet_re_deg")
 
 
@@ -526,8 +534,8 @@ class EvalConfig(ReconstructorOptions):
     root: str | None = None
     """Raw dataset root; null = source.root of the dataset yaml (frames=rectified: it enters the cache key)."""
     configs_dir: str = ""
-    """The configs folder (datasets, mixes, prepare.yaml); "" = the ckpt's training run's, else this repository's
-    configs/."""
+    """The configs folder (datasets, mixes, prepare.yaml); "" = the ckpt's training run's, else the default one
+    (`endo3r.paths.configs_dir()`: $ENDO3R_CONFIGS, a checkout's configs/, or the installed copy)."""
     source_options: dict = field(default_factory=dict)
     """frames=raw: adapter Options over the dataset yaml's `source.options` (another release's folder names, e.g.
     `{left_dir: cropped01, depth_dir: depth_cropped01}` for Hamlyn; the adapter's Options list the keys)."""
@@ -543,7 +551,7 @@ class EvalConfig(ReconstructorOptions):
     """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
 
-def resolve_frames(dataset: str, frames: str | None, configs_dir: Path = CONFIGS_DIR) -> str:
+def resolve_frames(dataset: str, frames: str | None, configs_dir: Path | None = None) -> str:
     """The frame source to score: `frames` itself, or its default for the dataset (see `EvalConfig.frames`).
 
     Raises:
@@ -553,7 +561,8 @@ def resolve_frames(dataset: str, frames: str | None, configs_dir: Path = CONFIGS
         if frames not in FRAME_SOURCES:
             raise ValueError(f"config key frames={frames!r}: expected one of {list(FRAME_SOURCES)}")
         return frames
-    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+    path = configs_dir / "datasets" / f"{dataset}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
@@ -593,7 +602,7 @@ def training_run_config(ckpt: str | Path | None) -> tuple[Path, dict] | None:
     return path, data
 
 
-def apply_run_defaults(cfg: EvalConfig, configs_dir: Path = CONFIGS_DIR) -> tuple[EvalConfig, dict]:
+def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tuple[EvalConfig, dict]:
     """Fill the rectified-frame lookup options the user left unset from the checkpoint's training run folder.
 
     A run trained on shards prepared with `data.prepare_overrides` (a raw root, a working size ...) has its
@@ -608,6 +617,7 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path = CONFIGS_DIR) -> tupl
     Raises:
         ValueError: a run config.yaml whose keys have the wrong types (naming the file and key).
     """
+    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     found = training_run_config(cfg.ckpt)
     if found is None or resolve_frames(cfg.dataset, cfg.frames, configs_dir) != "rectified":
         return cfg, {}
@@ -642,13 +652,14 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path = CONFIGS_DIR) -> tupl
     return replace(cfg, **taken), {"config": str(path), "keys": taken}
 
 
-def open_eval_sequences(cfg: EvalConfig, configs_dir: Path = CONFIGS_DIR) -> tuple[list[Sequence], dict]:
+def open_eval_sequences(cfg: EvalConfig, configs_dir: Path | None = None) -> tuple[list[Sequence], dict]:
     """The sequences `cfg` asks to score and a record of which frames they are (for summary.json).
 
     Raises:
         ValueError: config problems (see `resolve_frames`, `open_eval_dataset`, `locate_rectified`).
         FileNotFoundError: frames=rectified without a finished rectify output; the message holds the command.
     """
+    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     source = resolve_frames(cfg.dataset, cfg.frames, configs_dir)
     if source == "raw":
         seqs = open_eval_dataset(cfg.dataset, cfg.root, cfg.sequences, cfg.source_options, configs_dir)
@@ -667,7 +678,7 @@ def open_eval_dataset(
     root: str | None = None,
     only: list[str] | None = None,
     options: Mapping | None = None,
-    configs_dir: Path = CONFIGS_DIR,
+    configs_dir: Path | None = None,
 ) -> list[Sequence]:
     """The sequences of `configs/datasets/<dataset>.yaml`, opened with its adapter (`options` override the yaml's
     `source.options`, e.g. another release's folder names).
@@ -677,7 +688,8 @@ def open_eval_dataset(
     """
     from endo3r.data import open_dataset
 
-    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+    path = configs_dir / "datasets" / f"{dataset}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
@@ -798,8 +810,8 @@ def main(argv: list[str] | None = None) -> dict:
             "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
         )
     model = load_model(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
-    cfg, from_run = apply_run_defaults(cfg, Path(cfg.configs_dir) if cfg.configs_dir else CONFIGS_DIR)
-    seqs, evaluated = open_eval_sequences(cfg, Path(cfg.configs_dir) if cfg.configs_dir else CONFIGS_DIR)
+    cfg, from_run = apply_run_defaults(cfg, Path(cfg.configs_dir) if cfg.configs_dir else None)
+    seqs, evaluated = open_eval_sequences(cfg, Path(cfg.configs_dir) if cfg.configs_dir else None)
     if from_run:
         evaluated["options_from_run"] = from_run
 

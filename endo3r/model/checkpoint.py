@@ -147,7 +147,8 @@ def match_model_configs(path: str | Path, trust: bool = False) -> list[str]:
 
     Only shapes are compared, so a file of another architecture matches none.
     """
-    from endo3r.model.config import CONFIG_DIR, load_model_config
+    from endo3r.model.config import load_model_config
+    from endo3r.paths import configs_dir
 
     sd, _ = read_state_dict(path, trust=trust)
     sd = {k.removeprefix(BACKBONE_PREFIX): v for k, v in sd.items()}
@@ -162,7 +163,7 @@ def match_model_configs(path: str | Path, trust: bool = False) -> list[str]:
         "dec_depth": _block_count(sd, "dec_blocks."),
     }
     names = []
-    for yaml in sorted(CONFIG_DIR.glob("*.yaml"), key=lambda q: (q.stem != "full", q.stem)):
+    for yaml in sorted((configs_dir() / "model").glob("*.yaml"), key=lambda q: (q.stem != "full", q.stem)):
         cfg = load_model_config(yaml)
         if all(getattr(cfg, k) == v for k, v in found.items()):
             names.append(yaml.stem)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from endo3r.paths import configs_dir
+
 
 @dataclass
 class DPTConfig:
@@ -105,9 +107,6 @@ class ModelConfig:
         return asdict(self)
 
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "model"
-
-
 def load_model_config(name_or_path: str | Path = "full", overrides: list[str] | None = None) -> ModelConfig:
     """Read `configs/model/<name>.yaml` (or a YAML path) over the typed schema, then `key=value` overrides.
 
@@ -115,12 +114,13 @@ def load_model_config(name_or_path: str | Path = "full", overrides: list[str] | 
         ValueError: unknown config name; a misspelt key (omegaconf lists the valid ones).
     """
     path = Path(name_or_path)
+    model_dir = configs_dir() / "model"
     if path.suffix not in (".yaml", ".yml"):
-        path = CONFIG_DIR / f"{name_or_path}.yaml"
+        path = model_dir / f"{name_or_path}.yaml"
     if not path.is_file():
         raise ValueError(
             f"model config {name_or_path!r} not found at {path}; available: "
-            f"{sorted(p.stem for p in CONFIG_DIR.glob('*.yaml'))}"
+            f"{sorted(p.stem for p in model_dir.glob('*.yaml'))}"
         )
     schema = OmegaConf.structured(ModelConfig)
     try:

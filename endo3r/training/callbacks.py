@@ -6,6 +6,7 @@ import logging
 import time
 
 import lightning as L
+from lightning.pytorch.callbacks import ModelCheckpoint
 
 log = logging.getLogger(__name__)
 
@@ -58,3 +59,22 @@ class ProgressLog(L.Callback):
             f"{lrs[0]:.3g}" if lrs else "n/a",
             rate,
         )
+
+
+class RunCheckpoint(ModelCheckpoint):
+    """`ModelCheckpoint` whose last.ckpt always holds the step training ended at.
+
+    Lightning writes last.ckpt at the end of training only when the launch saved nothing before, so a run whose
+    `max_steps` is not a multiple of `every_n_train_steps` kept the last periodic step: the final steps were lost
+    and a rerun trained them again. Checkpoints keep ModelCheckpoint's state key, so runs saved before resume alike.
+    """
+
+    @property
+    def state_key(self) -> str:
+        return super().state_key.replace(type(self).__qualname__, ModelCheckpoint.__qualname__, 1)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        super().on_train_end(trainer, pl_module)
+        # _last_global_step_saved / _save_last_checkpoint: the base class's own bookkeeping of what it saved
+        if self.save_last and trainer.global_step > 0 and self._last_global_step_saved != trainer.global_step:
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))

@@ -35,7 +35,9 @@ What is guaranteed about the data split:
   of different ranks or workers are independent and never copies of each other, the same rank and worker with
   the same seed reproduce theirs (for a fixed num_workers), and a resumed run draws new clips rather than
   replaying its epoch's beginning. Every rank yields exactly `samples_per_epoch // batch_size` batches per
-  epoch, shared out over its workers, so no rank waits for another at an epoch's end.
+  epoch, shared out over its workers, so no rank waits for another at an epoch's end (an epoch resumed part-way
+  runs that many again from the resume step: epochs only bound the data pipeline, training stops at max_steps).
+  A checkpoint saved on an epoch's last batch resumes with the next epoch's stream.
 - Validation: not split by node. Every rank reads the same held-out batches in the same order (their shards
   split over the DataLoader workers, at most `val_batches` per dataset in all), so every rank runs the same
   number of validation steps (nothing can deadlock on a rank without data) and the metrics rank 0 logs cover the
@@ -73,6 +75,8 @@ import lightning as L
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
+
+from endo3r import paths
 
 log = logging.getLogger(__name__)
 
@@ -590,7 +594,7 @@ class Endo3RDataModule(L.LightningDataModule):
         mix: mix name (configs/mixes/<mix>.yaml).
         cache_root: cache folder of `make prepare-data`.
         data: the `data:` config (DataConfig or a plain dict of its fields).
-        configs_dir: the configs folder.
+        configs_dir: the configs folder; None = `endo3r.paths.configs_dir()` (not the working directory's).
         rank: global rank whose stream to draw (default: the trainer's `global_rank`, 0 without a trainer).
     """
 
@@ -599,7 +603,7 @@ class Endo3RDataModule(L.LightningDataModule):
         mix: str,
         cache_root: str,
         data: DataConfig | dict,
-        configs_dir: Path | str = "configs",
+        configs_dir: Path | str | None = None,
         rank: int | None = None,
     ):
         super().__init__()
@@ -613,7 +617,7 @@ class Endo3RDataModule(L.LightningDataModule):
             )
         if rank is not None and rank < 0:
             raise ValueError(f"Endo3RDataModule: rank must be >= 0, got {rank}")
-        self.configs_dir = Path(configs_dir)
+        self.configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
         self.rank = rank
         self.sources: list[PackSource] | None = None
         self._mix: SeededMix | None = None
@@ -673,13 +677,24 @@ class Endo3RDataModule(L.LightningDataModule):
         dataset, self._mix = train_pipeline(self.sources, self.cfg, self.global_rank)
         if self.trainer is not None:
             # Lightning builds this loader after restoring a checkpoint, and skips on_train_epoch_start (so EpochSeed)
-            # when it resumes in the middle of an epoch: seed from the restored epoch and step here.
-            self.set_epoch(int(self.trainer.current_epoch))
+            # when it resumes in the middle of an epoch: seed from the restored epoch and step here. A checkpoint
+            # written on an epoch's last batch restores that epoch as unfinished, but the first batch drawn belongs
+            # to the next one (drawn before any epoch hook runs), so it is seeded as that next epoch.
+            epoch = int(self.trainer.current_epoch)
+            loop = self.trainer.fit_loop
+            batches, epochs = loop.epoch_loop.batch_progress, loop.epoch_progress.current
+            # on the last batch of an epoch that was started but not completed (a checkpoint saved after the
+            # epoch ended restores the next epoch already, with the same stale last-batch flag)
+            if self.trainer.global_step > 0 and batches.is_last_batch and epochs.completed < epochs.ready:
+                epoch += 1
+            self.set_epoch(epoch)
             log.info(
-                "rank %d of %d: training stream seeded from data.seed=%d, %d batches per epoch",
+                "rank %d of %d: training stream seeded from data.seed=%d, epoch %d, step %d; %d batches per epoch",
                 self.global_rank,
                 self.trainer.world_size,
                 self.cfg.seed,
+                epoch,
+                int(self.trainer.global_step),
                 dataset.n_batches,
             )
         return self._loader(dataset)

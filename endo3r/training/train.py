@@ -4,15 +4,18 @@ Config layers, lowest first: `configs/train/default.yaml`, then `configs/train/<
 (an experiment overlay, e.g. `exp=debug`), then the command line. Every key is checked against `TrainConfig`, so
 a misspelt one fails at once with the valid keys. The model structure comes from `configs/model/<model>.yaml`.
 
-The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from
-`run_dir/checkpoints/last.ckpt`. With webdataset's resampled shards a resumed run is statistically, not
-bit-for-bit, the same as an uninterrupted one.
+The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from the
+newest checkpoint in it (`resume_checkpoint`: the highest global step among `checkpoints/*.ckpt` and SLURM's
+`hpc_ckpt_*.ckpt`). SIGTERM (a time limit, scancel, a requeue) stops the run at the end of the current batch with
+a checkpoint of that step and exit status 143. With webdataset's resampled shards a resumed run is statistically,
+not bit-for-bit, the same as an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,13 +25,20 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from endo3r import paths
 from endo3r.training.data import DataConfig
 from endo3r.training.module import LossConfig, OptimConfig
 
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
-TRAIN_CONFIGS = REPO / "configs" / "train"
+
+
+def __getattr__(name: str):
+    # TRAIN_CONFIGS stays importable (tests, scripts) but follows endo3r.paths (checkout / wheel / ENDO3R_CONFIGS)
+    if name == "TRAIN_CONFIGS":
+        return paths.configs_dir() / "train"
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -80,7 +90,7 @@ class TrainConfig:
     cache_root: str = "cache"
     """Cache folder of `make prepare-data` (same default as configs/prepare.yaml)."""
     configs_dir: str = ""
-    """Configs folder used to recompute the pack cache keys ("" = this repository's configs/)."""
+    """Configs folder used to recompute the pack cache keys ("" = `endo3r.paths.configs_dir()`)."""
     seed: int = 0
     """Global seed (torch, numpy, random; the data pipeline derives its own from data.seed)."""
     model_overrides: list[str] = field(default_factory=list)
@@ -105,7 +115,7 @@ def _load(path: Path) -> dict:
     return data or {}
 
 
-def compose(overrides: list[str] | None = None, config_dir: Path | str = TRAIN_CONFIGS) -> TrainConfig:
+def compose(overrides: list[str] | None = None, config_dir: Path | str | None = None) -> TrainConfig:
     """Compose the training config: default.yaml < <exp>.yaml (if present) < `key=value` overrides.
 
     Raises:
@@ -113,7 +123,7 @@ def compose(overrides: list[str] | None = None, config_dir: Path | str = TRAIN_C
     """
     from pipeline.config import check_keys
 
-    config_dir = Path(config_dir)
+    config_dir = Path(config_dir) if config_dir else paths.configs_dir() / "train"
     for o in overrides or []:
         if "=" not in o or o.startswith("="):
             raise ValueError(f"command line: override {o!r} must look like key=value (e.g. mix=synthetic)")
@@ -218,20 +228,70 @@ def checkpoint_step(path: Path) -> int:
     return step
 
 
+HPC_PATTERN = "hpc_ckpt_*.ckpt"
+"""Lightning's SLURM checkpoints: written to the run folder on the requeue signal (SIGUSR1), numbered upwards."""
+
+
+def _resume_rank(path: Path) -> int:
+    """Tie-break among checkpoints of one step: last*.ckpt (saved at a batch end) over the periodic / on-exception
+    files, over an hpc checkpoint (saved from a signal handler, at whatever point the step had reached)."""
+    if path.name.startswith("last"):
+        return 2
+    return 0 if path.name.startswith("hpc_ckpt_") else 1
+
+
+def resume_checkpoint(run_dir: Path | str) -> tuple[Path, int] | None:
+    """The checkpoint a rerun resumes from: the one with the highest `global_step` in the run folder.
+
+    Candidates are `run_dir/checkpoints/*.ckpt` (last.ckpt, the periodic and on-exception `epoch=E-step=S.ckpt`)
+    and Lightning's SLURM `run_dir/hpc_ckpt_*.ckpt`. Lightning's own `ckpt_path="last"` ignores the hpc files, so
+    a job killed after its requeue checkpoint would silently resume from an older last.ckpt. Ties go to last.ckpt.
+    An unreadable candidate (a truncated file) is skipped with a warning.
+
+    Returns:
+        (path, global_step), or None when the folder holds no checkpoint (a fresh run).
+
+    Raises:
+        ValueError: there are checkpoints but none can be read (starting over would silently drop the run).
+    """
+    run_dir = Path(run_dir)
+    paths = sorted((run_dir / "checkpoints").glob("*.ckpt")) + sorted(run_dir.glob(HPC_PATTERN))
+    found: list[tuple[int, int, int, Path]] = []
+    broken: list[str] = []
+    for path in paths:
+        try:
+            step = checkpoint_step(path)
+        except ValueError as e:
+            log.warning("skipping checkpoint %s: %s", path, e)
+            broken.append(str(path))
+            continue
+        found.append((step, _resume_rank(path), path.stat().st_mtime_ns, path))
+    if not found:
+        if broken:
+            raise ValueError(
+                f"{run_dir}: no readable checkpoint to resume from ({', '.join(broken)} cannot be read); "
+                "move them away to start the run over"
+            )
+        return None
+    step, _, _, best = max(found)
+    others = ", ".join(f"{p.name} (step {s})" for s, _, _, p in sorted(found, reverse=True) if p != best)
+    log.info("resume checkpoint: %s at step %d%s", best, step, f"; also found {others}" if others else "")
+    return best, step
+
+
 def finished_step(cfg: TrainConfig) -> int | None:
-    """The step `cfg.run_dir`'s last checkpoint reached, when it is already at `trainer.max_steps` or beyond.
+    """The step `cfg.run_dir`'s newest checkpoint (see `resume_checkpoint`) reached, when it is at `max_steps`.
 
     Returns:
         That step, or None when there is something to train (no checkpoint, or one below max_steps).
 
     Raises:
-        ValueError: an unreadable last.ckpt (see `checkpoint_step`).
+        ValueError: checkpoints exist but none is readable (see `resume_checkpoint`).
     """
-    last = Path(cfg.run_dir) / "checkpoints" / "last.ckpt"
-    if not last.is_file():
+    chosen = resume_checkpoint(cfg.run_dir)
+    if chosen is None:
         return None
-    reached = checkpoint_step(last)
-    return reached if reached >= cfg.trainer.max_steps else None
+    return chosen[1] if chosen[1] >= cfg.trainer.max_steps else None
 
 
 def _progress_bar(t: TrainerConfig) -> list:
@@ -284,17 +344,19 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         nothing; the command line stops before that, see `finished_step`).
     """
     import lightning as L
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import LearningRateMonitor
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
 
     from endo3r.model.config import load_model_config
-    from endo3r.training.callbacks import EpochSeed, ProgressLog
+    from endo3r.training.callbacks import EpochSeed, ProgressLog, RunCheckpoint
     from endo3r.training.data import Endo3RDataModule
     from endo3r.training.module import Endo3RLitModule
 
     model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
     run_dir = Path(cfg.run_dir)
-    last = run_dir / "checkpoints" / "last.ckpt"
-    resuming = last.is_file()
+    chosen = resume_checkpoint(run_dir)
+    resume_from = chosen[0] if chosen is not None else None
+    resuming = resume_from is not None
     resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
 
     if criterion is None:  # a bad loss.weights / loss.options key fails here, not after the data setup
@@ -302,7 +364,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
 
         Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
     L.seed_everything(cfg.seed, workers=True)
-    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or REPO / "configs")
+    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())
     dm.setup("fit")  # fail fast (missing shards) before building the model
     # only now: a launch that fails on missing data must not replace the config of the run that exists
     save_config(run_dir, resolved, resuming)
@@ -315,7 +377,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         val_names=dm.val_names,
     )
     t = cfg.trainer
-    ckpt = ModelCheckpoint(
+    ckpt = RunCheckpoint(
         dirpath=str(run_dir / "checkpoints"),
         save_last=True,
         every_n_train_steps=t.checkpoint_every_n_steps,
@@ -349,9 +411,21 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
             *(callbacks or []),
         ],
     )
-    log.info("%s from %s", "resuming" if resuming else "starting", last if resuming else "scratch")
+    log.info("%s from %s", "resuming" if resuming else "starting", resume_from if resuming else "scratch")
     _record_launch(run_dir, resuming)
-    trainer.fit(module, datamodule=dm, ckpt_path="last" if resuming else None)
+    try:
+        # an explicit path: Lightning's "last" would not see the SLURM hpc checkpoints (see resume_checkpoint)
+        trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resuming else None)
+    except SIGTERMException:
+        # the loops raise it at the end of the batch SIGTERM arrived in; ModelCheckpoint(save_on_exception) has
+        # saved that step by now
+        if trainer.is_global_zero:
+            log.warning(
+                "stopped by SIGTERM at step %d (checkpoint %s); rerun the same command to resume",
+                trainer.global_step,
+                ckpt.last_model_path or "none",
+            )
+        raise
     if trainer.is_global_zero:
         print(f"run folder: {run_dir}")
         print(f"  config: {run_dir / 'config.yaml'} (code and software of every launch: provenance.jsonl)")
@@ -385,6 +459,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{cfg.run_dir}: the run is already at {steps}; nothing to do (raise trainer.max_steps to go on)")
             return 0
         run(cfg)
+    except SystemExit as e:
+        from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+        if isinstance(e, SIGTERMException):
+            # Lightning's exit code would be 0: a job chain must not take a preempted run for a finished one
+            return 128 + signal.SIGTERM
+        raise
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

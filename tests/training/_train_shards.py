@@ -76,3 +76,29 @@ def first_clips(cache: Path, n: int = 2) -> dict:
         if len(items) == n:
             break
     return collate(items)
+
+
+def tiny_overrides(shards, run_dir, *extra: str) -> list[str]:
+    """The real default.yaml, shrunk: tiny model, CPU, the session's shards, no progress bar."""
+    return [
+        "mix=synthetic",
+        "exp=tiny",
+        "model=tiny",
+        f"run_dir={run_dir}",
+        f"cache_root={shards.cache}",
+        f"configs_dir={shards.configs}",
+        "trainer.accelerator=cpu",
+        "trainer.devices=1",
+        "trainer.log_every_n_steps=1",
+        "trainer.val_check_interval=2",
+        "trainer.checkpoint_every_n_steps=1",
+        "trainer.enable_progress_bar=false",
+        "optim.warmup_steps=1",
+        "optim.lr=1e-3",
+        "data.batch_size=1",
+        "data.num_workers=0",
+        "data.samples_per_epoch=4",
+        "data.val_batches=1",
+        f"data.prepare_overrides=[{','.join(shards.overrides)}]",
+        *extra,
+    ]

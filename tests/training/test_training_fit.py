@@ -8,6 +8,7 @@ import math
 
 import pytest
 import torch
+from _train_shards import tiny_overrides
 
 from endo3r.training.module import lr_factor, param_groups
 from endo3r.training.train import (
@@ -19,32 +20,6 @@ from endo3r.training.train import (
     main,
     run,
 )
-
-
-def tiny_overrides(shards, run_dir, *extra: str) -> list[str]:
-    """The real default.yaml, shrunk: tiny model, CPU, the session's shards, no progress bar."""
-    return [
-        "mix=synthetic",
-        "exp=tiny",
-        "model=tiny",
-        f"run_dir={run_dir}",
-        f"cache_root={shards.cache}",
-        f"configs_dir={shards.configs}",
-        "trainer.accelerator=cpu",
-        "trainer.devices=1",
-        "trainer.log_every_n_steps=1",
-        "trainer.val_check_interval=2",
-        "trainer.checkpoint_every_n_steps=1",
-        "trainer.enable_progress_bar=false",
-        "optim.warmup_steps=1",
-        "optim.lr=1e-3",
-        "data.batch_size=1",
-        "data.num_workers=0",
-        "data.samples_per_epoch=4",
-        "data.val_batches=1",
-        f"data.prepare_overrides=[{','.join(shards.overrides)}]",
-        *extra,
-    ]
 
 
 def test_compose_layers_and_interpolation():
