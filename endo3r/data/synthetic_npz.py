@@ -8,9 +8,10 @@ Layout read::
                       optional `rectified` (bool) and `image_size` (W, H), as `synthetic.save_npz` writes
 
 Everything is ground truth: raw stereo pair, `K`, `depth_gt` (mm, 0 where the surface is not hit), `T_wc`,
-timestamps. An `.npz` member is decompressed whole on first access (the format has no per-frame access),
-so a sequence holds its arrays in memory while it is iterated; synthetic clips are small. Extra members
-(flow, occlusion, dynamic masks) are available through `SyntheticNpzSequence.array(name)`.
+timestamps. Frames are read one at a time: each per-frame member (`left`, `right`, `depth`) is streamed from the
+zip (compressed or not) row by row of its first axis, so iterating a long clip holds one frame, not the clip
+(`bench/prepare_memory.py`). Extra members (flow, occlusion, dynamic masks) are available whole through
+`SyntheticNpzSequence.array(name)`.
 """
 
 from __future__ import annotations
@@ -77,6 +78,24 @@ def _member_shapes(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     return out
 
 
+def _iter_rows(zf: zipfile.ZipFile, name: str, where: Path) -> Iterator[np.ndarray]:
+    """The arrays `x[0], x[1], ...` of member `<name>.npy`, each decoded from the stream as it is read."""
+    with zf.open(f"{name}.npy") as fh:
+        major, _ = np.lib.format.read_magic(fh)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(fh)
+        if fortran or dtype.hasobject or not shape:  # not row-contiguous: no per-row reads (never written so)
+            yield from np.lib.format.read_array(fh, allow_pickle=False)
+            return
+        row_shape = tuple(shape[1:])
+        row_bytes = int(np.prod(row_shape, dtype=np.int64)) * dtype.itemsize
+        for i in range(shape[0]):
+            buf = fh.read(row_bytes)
+            if len(buf) != row_bytes:
+                raise DataError(f"{where}: member {name}.npy ends inside row {i} of {shape[0]}")
+            yield np.frombuffer(buf, dtype=dtype).reshape(row_shape)
+
+
 @dataclass
 class SyntheticNpzSequence(Sequence):
     """One synthetic clip stored as an npz file."""
@@ -97,20 +116,24 @@ class SyntheticNpzSequence(Sequence):
             return z[name]
 
     def _iter_frames(self) -> Iterator[Frame]:
-        with _load(self.path) as z:
-            left, right, depth = z["left"], z["right"], z["depth"]
+        with _load(self.path) as z:  # the small per-clip arrays whole
             T_wc, K, ts = z["T_wc"], z["K"].astype(np.float64), z["timestamps"]
-        for i in range(self.n_frames):
-            d = depth[i].astype(np.float32)
-            yield Frame(
-                index=i,
-                image=left[i],
-                image_right=right[i],
-                K=K.copy(),
-                depth_gt=np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)),
-                T_wc=T_wc[i].astype(np.float64),
-                timestamp=float(ts[i]),
-            )
+        try:
+            with zipfile.ZipFile(self.path) as zf:
+                rows = zip(*(_iter_rows(zf, m, self.path) for m in ("left", "right", "depth")))
+                for i, (left, right, depth) in zip(range(self.n_frames), rows):
+                    d = depth.astype(np.float32)
+                    yield Frame(
+                        index=i,
+                        image=left.copy(),  # writable, owning its memory, as a decoded image is
+                        image_right=right.copy(),
+                        K=K.copy(),
+                        depth_gt=np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)),
+                        T_wc=T_wc[i].astype(np.float64),
+                        timestamp=float(ts[i]),
+                    )
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+            raise DataError(f"{self.path}: cannot read npz ({err})") from err
 
     def files(self) -> list[Path]:
         return [self.path]

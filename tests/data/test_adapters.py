@@ -222,6 +222,34 @@ def test_synthetic_npz_round_trip(clip, tmp_path):
     np.testing.assert_array_equal(seq.array("flow_fwd"), clip.flow_fwd)
 
 
+def test_synthetic_npz_frames_stream_one_at_a_time(clip, tmp_path, monkeypatch):
+    save_npz(clip, tmp_path / "compressed" / "sequence_0001.npz")
+    # the same members stored uncompressed (np.savez), read the same way
+    with np.load(tmp_path / "compressed" / "sequence_0001.npz") as z:
+        members = {k: z[k] for k in z.files}
+    (tmp_path / "plain").mkdir()
+    np.savez(tmp_path / "plain" / "sequence_0001.npz", **members)
+    # the per-frame members are never decoded whole
+    real = np.lib.format.read_array
+
+    def whole(fh, *a, **kw):
+        name = str(getattr(fh, "name", "")).rsplit("/", 1)[-1]
+        assert name not in ("left.npy", "right.npy", "depth.npy"), name
+        return real(fh, *a, **kw)
+
+    monkeypatch.setattr(np.lib.format, "read_array", whole)
+    for folder in ("compressed", "plain"):
+        (seq,) = open_dataset("synthetic_npz", tmp_path / folder, {})
+        frames = seq.frames()
+        first = next(frames)
+        np.testing.assert_array_equal(first.image, clip.left[0])
+        assert first.image.flags.writeable and first.image.flags.owndata
+        rest = list(frames)
+        assert [f.index for f in rest] == list(range(1, T))
+        np.testing.assert_array_equal(rest[-1].image_right, clip.right[T - 1])
+        np.testing.assert_array_equal(rest[-1].depth_gt, clip.depth[T - 1])
+
+
 def write_colmap(clip, seq_dir: Path, scale: float = 1.0, names: list[str] | None = None) -> None:
     """A COLMAP model of the clip's left camera (model units = mm / scale) plus its images (frame t named
     `names[t]`, default `frame_{t:04d}.png`)."""
