@@ -49,6 +49,7 @@ def test_resume_picks_the_highest_step_among_last_periodic_and_hpc_checkpoints(t
     assert resume_checkpoint(run_dir) == (run_dir / "checkpoints" / "last.ckpt", 4)  # a tie goes to last.ckpt
     _save(run_dir / "hpc_ckpt_1.ckpt", 6)
     _save(run_dir / "hpc_ckpt_2.ckpt", 5)  # Lightning would take the highest number; the step decides here
+    caplog.clear()  # the calls above log too when an earlier test left the logger at INFO
     with caplog.at_level(logging.INFO, logger="endo3r.training.train"):
         assert resume_checkpoint(run_dir) == (run_dir / "hpc_ckpt_1.ckpt", 6)
     (line,) = [r.getMessage() for r in caplog.records if "resume checkpoint" in r.getMessage()]
