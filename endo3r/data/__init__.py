@@ -44,6 +44,7 @@ from endo3r.data.scared import ScaredDataset
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration
 from endo3r.data.stereomis import StereoMisDataset
 from endo3r.data.synthetic_npz import SyntheticNpzDataset
+from endo3r.data.videos import VideosDataset
 
 ADAPTERS: dict[str, type] = {
     "scared": ScaredDataset,
@@ -56,6 +57,7 @@ ADAPTERS: dict[str, type] = {
     "endovis17": EndoVis17Dataset,
     "endovis18": EndoVis18Dataset,
     "synthetic_npz": SyntheticNpzDataset,
+    "videos": VideosDataset,
 }
 """Adapter name (`source.adapter` in a dataset yaml) -> adapter class."""
 

@@ -12,8 +12,9 @@ Layout read (one sequence per keyframe folder that has a video)::
             scene_pointsXXXXXX.tiff    float32 XYZ (mm) in the left camera, left rows stacked over right; 0 = unknown
 
 Both the untarred folders and the `.tar.gz` archives are read (folders win); archives are streamed, and members
-stored out of frame order (`tar` keeps directory order) are spilled to a temporary folder until their turn. Output: `T_wc` = inverse of `camera-pose` (camera -> keyframe camera),
-`depth_gt` = Z of the left half of the scene points, `K` = the calibration's left K at the video's half-frame size.
+stored out of frame order (`tar` keeps directory order) are spilled to a temporary folder until their turn.
+Output: `T_wc` = inverse of `camera-pose` (camera -> keyframe camera), `depth_gt` = Z of the left half of the
+scene points, `K` = the calibration's left K at the video's half-frame size.
 Without `endoscope_calibration.yaml`, the first JSON's `camera-calibration` is used.
 
 Unconfirmed (no source read states them): the full key list of the yaml; pose translation in mm (inferred from the

@@ -363,6 +363,12 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         from endo3r.losses import Criterion
 
         Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
+    if cfg.init_ckpt and not resuming and not Path(cfg.init_ckpt).expanduser().is_file():
+        # read only when the fit starts (after the data setup and config.yaml): say it before any of that
+        raise FileNotFoundError(
+            f"config key init_ckpt: checkpoint file {cfg.init_ckpt} not found (a DUSt3R / MonST3R / Spann3R / "
+            "Endo3R file; pass init_ckpt=<file>, or init_ckpt=null for random weights)"
+        )
     L.seed_everything(cfg.seed, workers=True)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())
     dm.setup("fit")  # fail fast (missing shards) before building the model

@@ -76,3 +76,13 @@ def test_bad_loss_keys_fail_before_the_data_setup(tmp_path, override, message):
     with pytest.raises(ValueError, match=message):
         run(cfg)
     assert not (tmp_path / "run").exists()
+
+
+def test_a_missing_init_checkpoint_fails_before_the_data_setup(tmp_path):
+    from endo3r.training.train import run
+
+    missing = f"init_ckpt={tmp_path / 'x.pth'}"
+    cfg = compose(["exp=debug", f"cache_root={tmp_path / 'no_cache'}", f"run_dir={tmp_path / 'run'}", missing])
+    with pytest.raises(FileNotFoundError, match=r"init_ckpt: checkpoint file .*x\.pth not found"):
+        run(cfg)
+    assert not (tmp_path / "run").exists()
