@@ -29,13 +29,20 @@ class StereoCalibration:
     exactly what `cv2.stereoCalibrate` returns and `cv2.stereoRectify` takes.
     """
 
-    K_left: np.ndarray  # (3, 3)
-    dist_left: np.ndarray  # (k,) OpenCV distortion (k1, k2, p1, p2[, k3, ...])
-    K_right: np.ndarray  # (3, 3)
-    dist_right: np.ndarray  # (k,)
-    R: np.ndarray  # (3, 3) left -> right rotation
-    T: np.ndarray  # (3,) left -> right translation, mm
-    image_size: tuple[int, int]  # (W, H) the calibration belongs to
+    K_left: np.ndarray
+    """(3, 3) left intrinsics at `image_size`."""
+    dist_left: np.ndarray
+    """(k,) OpenCV distortion (k1, k2, p1, p2[, k3, ...])."""
+    K_right: np.ndarray
+    """(3, 3) right intrinsics at `image_size`."""
+    dist_right: np.ndarray
+    """(k,) OpenCV distortion of the right view."""
+    R: np.ndarray
+    """(3, 3) left -> right rotation."""
+    T: np.ndarray
+    """(3,) left -> right translation, mm."""
+    image_size: tuple[int, int]
+    """(W, H) the calibration belongs to."""
 
     @property
     def baseline_mm(self) -> float:

@@ -63,19 +63,32 @@ class SyntheticClip:
     including its lens distortion `stereo.dist_left`; `K` is `stereo.K_left`.
     """
 
-    left: np.ndarray  # (T, H, W, 3) uint8 RGB, raw left view (distorted unless the rig is ideal)
-    right: np.ndarray  # (T, H, W, 3) uint8 RGB, raw right view
-    depth: np.ndarray  # (T, H, W) float32 z-depth of the left view, mm (> 0 where the surface is hit)
-    T_wc: np.ndarray  # (T, 4, 4) float64 left camera -> world; world = left camera at frame 0
-    K: np.ndarray  # (3, 3) float64 left intrinsics
-    stereo: StereoCalibration  # raw stereo calibration (X_r = R X_l + T, mm)
-    flow_fwd: np.ndarray  # (T-1, H, W, 2) float32 px: pixel p of frame t moves to p + flow in frame t+1
-    occlusion: np.ndarray  # (T-1, H, W) bool: frame-t pixel not visible in frame t+1 (occluded or out of view)
-    dynamic: np.ndarray  # (T, H, W) bool: pixels of moving objects (the instrument)
-    timestamps: np.ndarray  # (T,) float64 seconds
+    left: np.ndarray
+    """(T, H, W, 3) uint8 RGB, raw left view (distorted unless the rig is ideal)."""
+    right: np.ndarray
+    """(T, H, W, 3) uint8 RGB, raw right view."""
+    depth: np.ndarray
+    """(T, H, W) float32 z-depth of the left view, mm (> 0 where the surface is hit)."""
+    T_wc: np.ndarray
+    """(T, 4, 4) float64 left camera -> world; world = left camera at frame 0."""
+    K: np.ndarray
+    """(3, 3) float64 left intrinsics."""
+    stereo: StereoCalibration
+    """Raw stereo calibration (X_r = R X_l + T, mm)."""
+    flow_fwd: np.ndarray
+    """(T-1, H, W, 2) float32 px: pixel p of frame t moves to p + flow in frame t+1."""
+    occlusion: np.ndarray
+    """(T-1, H, W) bool: frame-t pixel not visible in frame t+1 (occluded or out of view)."""
+    dynamic: np.ndarray
+    """(T, H, W) bool: pixels of moving objects (the instrument)."""
+    timestamps: np.ndarray
+    """(T,) float64 seconds."""
     fps: float
-    rectified: bool = False  # True for the ideal rig (no distortion, R = I, same K): the pair is already rectified
-    fov_mask: np.ndarray | None = None  # (H, W) bool: inside the scope's image circle (both views); None = all inside
+    """Frame rate of the clip (frames per second)."""
+    rectified: bool = False
+    """True for the ideal rig (no distortion, R = I, same K): the pair is already rectified."""
+    fov_mask: np.ndarray | None = None
+    """(H, W) bool: inside the scope's image circle (both views); None = all inside."""
 
     def __len__(self) -> int:
         return int(self.left.shape[0])
