@@ -47,18 +47,18 @@ STAGES: dict[str, StageSpec] = {m.SPEC.name: m.SPEC for m in (rectify, stereo_de
 
 @dataclass
 class GenerateConfig:
-    """`source.generate` of the synthetic dataset: clips rendered on first use when the root has none."""
+    """`source.generate` of the synthetic dataset: sequences rendered on first use when the root has none."""
 
     sequences: int = 2
-    """Number of clips (seeds 0 .. sequences-1)."""
+    """Number of sequences (seeds 0 .. sequences-1)."""
     frames: int = 48
-    """Frames per clip."""
+    """Frames per sequence."""
     width: int = 320
     """Raw image width."""
     height: int = 256
     """Raw image height."""
     realism: dict = field(default_factory=dict)
-    """Camera realism of the clips: `SyntheticConfig` fields of `endo3r.data.synthetic.REALISM_FIELDS` (e.g.
+    """Camera realism of the sequences: `SyntheticConfig` fields of `endo3r.data.synthetic.REALISM_FIELDS` (e.g.
     {fov_radius: 0.9, noise_photons: 400, jpeg_quality: 80}); empty = the clean default rendering."""
 
 
@@ -73,7 +73,7 @@ class SourceConfig:
     options: dict = field(default_factory=dict)
     """The adapter's Options fields (file patterns that vary between releases)."""
     generate: GenerateConfig | None = None
-    """Synthetic only: render clips into `root` on first use."""
+    """Synthetic only: render sequences into `root` on first use."""
 
 
 def _source_config(dataset: str, cfg: dict) -> SourceConfig:
@@ -114,11 +114,11 @@ def _source_config(dataset: str, cfg: dict) -> SourceConfig:
 
 
 GENERATED_WITH = "generate.json"
-"""File in a generated root recording the `GenerateConfig` its clips were rendered with."""
+"""File in a generated root recording the `GenerateConfig` its sequences were rendered with."""
 
 
 def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
-    """Refuse to mix clips of different generator settings in one root (only missing clips are ever rendered)."""
+    """Refuse to mix sequences of different generator settings in one root (only missing ones are ever rendered)."""
     record = root / GENERATED_WITH
     want = {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
     if record.exists():
@@ -126,16 +126,16 @@ def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
         if have != want:
             changed = sorted(k for k in want.keys() | have.keys() if have.get(k) != want.get(k))
             raise ValueError(
-                f"{root}: its clips were rendered with {have}, source.generate now asks for {want} (changed: "
+                f"{root}: its sequences were rendered with {have}, source.generate now asks for {want} (changed: "
                 f"{changed}); delete {root} to render them again, or point source.root at another folder"
             )
         return
-    have = _unrecorded_clips(root)
+    have = _unrecorded_sequences(root)
     if have is not None and have != want:
-        # Clips from before the record existed: writing `want` over them would hide that they differ.
+        # Sequences from before the record existed: writing `want` over them would hide that they differ.
         changed = sorted(k for k in want if have.get(k) != want[k])
         raise ValueError(
-            f"{root}: holds clips without a {GENERATED_WITH} (rendered with {have}), source.generate asks for "
+            f"{root}: holds sequences without a {GENERATED_WITH} (rendered with {have}), source.generate asks for "
             f"{want} (changed: {changed}); delete {root} to render them again, or point source.root at another folder"
         )
     root.mkdir(parents=True, exist_ok=True)
@@ -145,21 +145,21 @@ def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
     os.replace(tmp, record)
 
 
-def _unrecorded_clips(root: Path) -> dict | None:
-    """Settings of clips already in `root` when it has no record (None when it has none): frames and size from
-    the first clip; realism {} (the renderer before the record existed had none) unless the clip carries a
+def _unrecorded_sequences(root: Path) -> dict | None:
+    """Settings of sequences already in `root` when it has no record (None when it has none): frames and size
+    from the first one; realism {} (the renderer before the record existed had none) unless it carries a
     field-of-view mask, which only a realism setting gives."""
     import numpy as np
 
-    clips = sorted(root.glob("sequence_*.npz")) if root.is_dir() else []
-    if not clips:
+    found = sorted(root.glob("sequence_*.npz")) if root.is_dir() else []
+    if not found:
         return None
-    with np.load(clips[0], allow_pickle=False) as data:
+    with np.load(found[0], allow_pickle=False) as data:
         if "image_size" in data.files and "timestamps" in data.files:  # small members: no image decompressed
             (w, h), frames = (int(v) for v in data["image_size"]), int(data["timestamps"].shape[0])
         else:
             frames, h, w = data["left"].shape[:3]
-        realism = {"unknown": f"{clips[0].name} has a fov_mask"} if "fov_mask" in data.files else {}
+        realism = {"unknown": f"{found[0].name} has a fov_mask"} if "fov_mask" in data.files else {}
     return {"frames": frames, "width": w, "height": h, "realism": realism}
 
 
@@ -167,7 +167,7 @@ def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:
     """Render the synthetic dataset (one .npz per seed) into `root`; each file is written atomically.
 
     Raises:
-        ValueError: `root` holds clips rendered with other settings (its generate.json says which).
+        ValueError: `root` holds sequences rendered with other settings (its generate.json says which).
     """
     from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 
@@ -198,7 +198,7 @@ class DatasetSource:
         self._seqs: dict[str, Any] | None = None
 
     def materialize(self) -> None:
-        """Render a generated dataset's missing clips (`source.generate`); real datasets have nothing to do."""
+        """Render a generated dataset's missing sequences (`source.generate`); real datasets have nothing to do."""
         if self.cfg.generate is not None:
             generate_synthetic(Path(self.cfg.root), self.cfg.generate)
             self._seqs = None

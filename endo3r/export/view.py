@@ -143,7 +143,7 @@ class ViewerScene:
     cameras: list[CameraView]
     """One per frame, in trajectory order."""
     fov: float
-    """Vertical field of view of every frustum, radians."""
+    """Vertical view angle of every frustum, radians (viser's `fov`; not the scope's field-of-view mask `fov`)."""
     aspect: float
     """tan(fov_x / 2) / tan(fov_y / 2) of every frustum."""
     fps: float

@@ -3,7 +3,7 @@
 The shards are found by recomputing each dataset's `pack` cache key from the current configs (the same
 composition `make prepare-data` uses), so training never reads shards made with other parameters. Training draws
 from one resampled stream per dataset, mixed by the mix weights (`SeededMix`); validation runs one
-non-resampled loader per dataset over held-out sequences (the last `val_units` units of each dataset).
+non-resampled loader per dataset over held-out sequences (the last `val_units` sequences of each dataset).
 
 Batch contract (B clips of T frames):
 
