@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Mapping
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import torch
@@ -172,7 +173,12 @@ class Criterion:
         # (Gauss-Newton camera fits, projections) in half precision: measured on an exact ray-cast clip at 320x256,
         # L_Dflow of the exact pointmaps is 0.37 px under bf16 autocast against 6e-5 px in fp32. The losses are cheap
         # next to the network, so they always run in full precision.
-        with torch.autocast(device_type=pts.device.type, enabled=False):
+        dev = pts.device.type
+        # a device type without autocast (meta, used by the device-placement tests) cannot even disable it
+        no_amp = (
+            torch.autocast(device_type=dev, enabled=False) if torch.amp.is_autocast_available(dev) else nullcontext()
+        )
+        with no_amp:
             return self._total(_full(pts), _full(conf), _target_branch(pred, pts.shape[1]), batch)
 
     def _total(self, pts: torch.Tensor, conf: torch.Tensor, extra: tuple, batch: dict) -> tuple[torch.Tensor, dict]:

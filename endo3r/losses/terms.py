@@ -88,8 +88,12 @@ def _check_shape(name: str, x: torch.Tensor, shape: tuple[int, ...]) -> None:
 
 
 def _details(name: str, value: torch.Tensor, n: torch.Tensor, **extra: torch.Tensor) -> dict[str, float]:
-    out = {name: float(value.detach()), f"{name}/n": int(n)}
-    out.update({f"{name}/{k}": float(v.detach()) for k, v in extra.items()})
+    # One host read for all of a term's numbers: each float() of a CUDA tensor is a stream synchronise. float64
+    # holds every float32 value and every pixel count exactly, so the numbers are those of float() / int().
+    parts = [value.detach(), n, *(v.detach() for v in extra.values())]
+    vals = torch.stack([p.to(value.device, torch.float64).reshape(()) for p in parts]).tolist()
+    out = {name: vals[0], f"{name}/n": int(vals[1])}
+    out.update({f"{name}/{k}": v for k, v in zip(extra, vals[2:])})
     return out
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import torch
 from torch import nn
 
@@ -76,7 +78,12 @@ class DUSt3R(nn.Module):
     def head(self, which: int, tokens: list[torch.Tensor], image_size: tuple[int, int]):
         """DPT head `which` (1 or 2) in fp32 with autocast off -> pts3d (B, H, W, 3), conf (B, H, W)."""
         head = self.downstream_head1 if which == 1 else self.downstream_head2
-        with torch.autocast(device_type=tokens[0].device.type, enabled=False):
+        dev = tokens[0].device.type
+        # a device type without autocast (meta, used by the device-placement tests) cannot even disable it
+        no_amp = (
+            torch.autocast(device_type=dev, enabled=False) if torch.amp.is_autocast_available(dev) else nullcontext()
+        )
+        with no_amp:
             return postprocess(head([t.float() for t in tokens], image_size))
 
     def forward(self, img1: torch.Tensor, img2: torch.Tensor) -> tuple[dict, dict]:
