@@ -41,6 +41,9 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
 }
 """Command -> (module with `main(argv)`, leading arguments, one-line help)."""
 
+PATH_ERRORS = (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError)
+"""OS errors that mean a bad path on the command line (out= is a file, a folder in the way, no write access)."""
+
 
 def usage() -> str:
     """The help text: every command with its line."""
@@ -72,9 +75,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         result = entry([*lead, *rest])
-    except (ValueError, FileNotFoundError, DataError) as err:
+    except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
         print(f"endo3r {name}: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # Ctrl-C is how a user stops a command, not a bug: no traceback (writers keep final names whole themselves)
+        print(f"endo3r {name}: interrupted; rerun the same command to start again or resume", file=sys.stderr)
+        return 130
     return result if isinstance(result, int) else 0
 
 

@@ -94,6 +94,8 @@ def main(argv: list[str] | None = None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = resolve_weights(parse_options(DemoConfig, list(argv or []), "endo3r.demo"))
     out = Path(cfg.out)
+    if out.exists() and not out.is_dir():  # before the model loads and the clip renders
+        raise ValueError(f"endo3r.demo: out={out}: is a file, expected a folder (new or a previous demo's)")
     torch.manual_seed(cfg.seed)
 
     bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))

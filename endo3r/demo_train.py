@@ -32,7 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline import compose as compose_prepare
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    parser = argparse.ArgumentParser(prog="python -m endo3r.demo_train", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m endo3r.demo_train",
+        description=__doc__.splitlines()[0],
+        epilog="Other key=value arguments go to the training config of exp=demo (e.g. trainer.max_steps=50); "
+        "`endo3r train --help` lists the keys.",
+    )
     parser.add_argument("--out", default=str(demo_weights_path()), help="where to write the weights")
     args, overrides = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(1)  # the machines are shared: one thread per process beats oversubscription

@@ -331,11 +331,15 @@ def parse_options(schema: type, argv: list[str], prog: str):
 def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
     """Run a key=value command's `main(argv)` for `python -m`: input errors (a bad option, a missing file, broken
     raw data) are printed as one line and give exit status 2 instead of a traceback; returns the exit status."""
+    from endo3r.cli import PATH_ERRORS
     from endo3r.data.schema import DataError  # here: endo3r.data imports nothing of this module, but keep it lazy
 
     try:
-        main(list(sys.argv[1:] if argv is None else argv))
-    except (ValueError, FileNotFoundError, DataError) as err:
+        result = main(list(sys.argv[1:] if argv is None else argv))
+    except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
-    return 0
+    except KeyboardInterrupt:  # the same as `endo3r <command>`: Ctrl-C is how a user stops, not a bug
+        print(f"{prog}: interrupted; rerun the same command to start again or resume", file=sys.stderr)
+        return 130
+    return result if isinstance(result, int) else 0

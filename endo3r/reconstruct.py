@@ -632,6 +632,8 @@ def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `ReconstructConfig`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
+    if Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # before the video runs, not at its first result
+        raise ValueError(f"endo3r.reconstruct: out={cfg.out}: is a file, expected a folder (new or a previous run's)")
     if cfg.export:
         from endo3r.export.scene import check_formats
 
@@ -680,6 +682,8 @@ def main(argv: list[str] | None = None) -> dict:
         for fmt, path in written.items():
             print(f"exported {fmt}: {path}")
         meta = {**meta, "exported": {fmt: str(path) for fmt, path in written.items()}}
+    else:
+        print(f"next: look at it in 3D with `endo3r view {cfg.out}`, or export it with `endo3r export {cfg.out}`")
     return meta
 
 

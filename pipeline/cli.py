@@ -239,6 +239,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # finished units keep their records and unfinished ones stay in .partial folders, so a rerun resumes
+        print(f"interrupted: finished units are kept; to resume: {resume_command(argv)}", file=sys.stderr)
+        return 130
     for line in summary(result, opts.resume_cmd):
         print(line)
     if args.dry_run:

@@ -467,5 +467,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if everything_ok else 1
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """`python -m endo3r.data.check` (`make check-data`): `main`'s status, with input errors (a bad key, an unknown
+    mix) printed as one line and exit status 2 instead of a traceback."""
+    try:
+        return main(list(sys.argv[1:] if argv is None else argv))
+    except (ValueError, FileNotFoundError, DataError) as err:
+        print(f"endo3r.data.check: error: {err}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(cli())

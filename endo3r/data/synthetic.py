@@ -356,9 +356,15 @@ def save_npz(clip: SyntheticClip, path: Path) -> Path:
     if clip.fov_mask is not None:
         arrays["fov_mask"] = np.asarray(clip.fov_mask, bool)
     # per process: shards of a batch job may render the same missing clip into one shared root at once
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
+    # Not ending in .npz: a file left by a kill must not match the adapter's `*.npz` glob as a (corrupt) clip.
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
+    try:
+        with open(tmp, "wb") as f:  # a file object: numpy appends .npz to a path without it
+            np.savez_compressed(f, **arrays)
+        tmp.replace(path)
+    except BaseException:  # Ctrl-C included: leave nothing behind
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -426,6 +432,8 @@ def main(argv: list[str] | None = None) -> Path:
     """CLI entry point: render a clip and write it in the chosen layout; returns the written path."""
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.out.exists() and not args.out.is_dir():  # before rendering, not after it
+        raise ValueError(f"--out {args.out}: is a file, expected a folder (new or existing)")
     rig = args.rig or ("rectified" if args.layout == "hamlyn" else "raw")
     if args.layout == "hamlyn" and rig != "rectified":
         raise ValueError("--layout hamlyn holds a rectified pair: use --rig rectified (or leave --rig out)")
@@ -450,8 +458,29 @@ def main(argv: list[str] | None = None) -> Path:
 
         out = write_layout(clip, args.layout, Path(args.out))
     print(f"wrote {args.layout} layout of {len(clip)} frames to {out}")
+    dataset = LAYOUT_DATASETS.get(args.layout)
+    if dataset is not None:
+        print(f"next: endo3r check dataset={dataset} root={args.out}")
+    elif args.layout == "mono":
+        print(f"next: endo3r reconstruct input={out} random_init=true out={args.out / 'reconstruction'}")
     return out
 
 
+LAYOUT_DATASETS = {"scared": "scared", "hamlyn": "hamlyn", "c3vd": "c3vd", "stereomis": "stereomis", "npz": "synthetic"}
+"""Layout -> the dataset id (configs/datasets/<id>.yaml) whose adapter reads it, for the `next:` line."""
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """`python -m endo3r.data.synthetic`: `main`, with input errors as one line and exit status 2."""
+    import sys
+
+    try:
+        main(argv)
+    except (ValueError, DataError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError) as err:
+        print(f"python -m endo3r.data.synthetic: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
 if __name__ == "__main__":
-    main()
+    raise SystemExit(cli())

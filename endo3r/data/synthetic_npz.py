@@ -154,7 +154,10 @@ class SyntheticNpzDataset:
         """Every npz clip, sorted by name."""
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing synthetic dataset folder")
-        paths = sorted(self.root.glob(self.options.glob))
+        # hidden files and the temporary files of an interrupted `save_npz` (`<name>.<pid>.partial[.npz]`) are no clips
+        paths = sorted(
+            p for p in self.root.glob(self.options.glob) if not p.name.startswith(".") and ".partial" not in p.name
+        )
         if self.options.sequences:
             paths = [p for p in paths if p.stem in self.options.sequences]
         if not paths:

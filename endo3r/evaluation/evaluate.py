@@ -802,8 +802,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
-    if cfg.protocol != "all":
-        get_protocol(cfg.protocol)
+    if cfg.protocol != "all" and cfg.protocol not in PROTOCOLS:
+        raise ValueError(
+            f"endo3r.evaluation.evaluate: protocol={cfg.protocol!r}: expected all or one of {sorted(PROTOCOLS)}"
+        )
+    if cfg.out is not None and Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # not after the scoring
+        raise ValueError(f"endo3r.evaluation.evaluate: out={cfg.out}: is a file, expected a folder")
     if cfg.intrinsics is not None:
         # one K for every sequence, at a resolution the evaluated frames (rectified, resized) do not have
         raise ValueError(
@@ -856,6 +860,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"evaluation of {len(seqs)} sequence(s), {evaluated['source']} frames, written to {path} "
         f"(+ {out / 'results.md'}, {out / 'sequences'}/)"
     )
+    print(f"next: the paper's tables with `endo3r report {out}` (several runs: `endo3r report outputs/eval/*`)")
     if report["failed"]:
         print(
             f"WARNING: {len(report['failed'])} of {len(seqs)} sequence(s) failed and are not in the overall numbers: "

@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     try:
         path = export_weights(a.ckpt, a.out, model=a.model)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError) as e:
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2
     print(f"weights in {path}")
     return 0

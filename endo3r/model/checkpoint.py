@@ -72,11 +72,17 @@ def _torch_load(path: Path, trust: bool):
 
 def _load_mapped(path: Path, weights_only: bool):
     try:
-        return torch.load(path, map_location="cpu", weights_only=weights_only, mmap=True)
-    except RuntimeError as err:
-        if "mmap" not in str(err) and "zipfile" not in str(err):
-            raise
-        return torch.load(path, map_location="cpu", weights_only=weights_only)
+        try:
+            return torch.load(path, map_location="cpu", weights_only=weights_only, mmap=True)
+        except RuntimeError as err:
+            if "mmap" not in str(err) and "zipfile" not in str(err):
+                raise
+            return torch.load(path, map_location="cpu", weights_only=weights_only)
+    except (EOFError, RuntimeError) as err:  # empty, truncated or not a torch file at all
+        raise ValueError(
+            f"{path}: not a readable checkpoint ({type(err).__name__}: {err}); expected a file written by torch.save "
+            "(a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt): re-download or re-export it"
+        ) from err
 
 
 def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, torch.Tensor], str | None]:
