@@ -11,9 +11,11 @@
 # Reports fps end to end and of the network alone, the time in cameras and in the memory check, and peak GPU
 # memory. Between the main runs and the variants, bench/train_step.py times the real training step (full model,
 # bf16-mixed, batch 2 of 8-frame 320x256 clips of the prepared synthetic mix) and its peak memory.
-# Writes gpu.json (main runs), train_step_cuda.json, gpu_variants.json, cameras_cuda.json (CUDA), or the same with
-# _dryrun_<device> (other devices), under bench/results/, or under $DEVICE_OUT when set (the device tool's $OUT;
-# copy them into bench/results/ after).
+# Last, bench/gpu_checks.py compares the CUDA-graph network with the eager one on the same frames and lists the
+# host syncs of one frame (torch.cuda.set_sync_debug_mode) with their source lines.
+# Writes gpu.json (main runs), train_step_cuda.json, gpu_variants.json, cameras_cuda.json, gpu_checks_cuda.json,
+# or the same with _dryrun_<device> (other devices), under bench/results/, or under $DEVICE_OUT when set (the
+# device tool's $OUT; copy them into bench/results/ after).
 #
 #   bench/gpu_wheels.sh                   # here, once: wheels of what the GPU image lacks, into .whl/
 #   bench/gpu.sh                          # on the GPU machine (device tool: carry [".whl"], DEVICE_OUT=$OUT)
@@ -91,3 +93,9 @@ stream "$(dirname "$RESULT")/gpu_variants${SUFFIX}.json" "$VARIANTS"
 CAMERAS=$(dirname "$RESULT")/cameras_${DEVICE}.json
 "$PY" bench/cameras.py --device "$DEVICE" --threads 1 --out "$CAMERAS"
 echo "wrote $CAMERAS"
+# Last: the compiled network against the eager one on the same frames, and the host syncs of one frame.
+CHECKS=$(dirname "$RESULT")/gpu_checks${SUFFIX:-_cuda}.json
+if [ "$DEVICE" = cuda ]; then CHECK_ARGS="--device cuda --model full"; else
+  CHECK_ARGS="--device $DEVICE --model tiny --compile none --frames 4"; fi
+# shellcheck disable=SC2086
+"$PY" bench/gpu_checks.py $CHECK_ARGS --out "$CHECKS" || echo "gpu_checks failed (see $CHECKS)"
