@@ -15,6 +15,7 @@ checked against its dataclass, so a misspelt key fails at once with the list of 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -143,7 +144,9 @@ def check_keys(data: Mapping[str, Any], schema: type, where: str) -> None:
     valid = _dataclass_fields(schema)
     for k, v in data.items():
         if k not in valid:
-            raise ValueError(f"{where}: unknown key {k!r}; valid keys: {sorted(valid)}")
+            close = difflib.get_close_matches(str(k), list(valid), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"{where}: unknown key {k!r}; valid keys: {sorted(valid)}{hint}")
         sub = valid[k]
         if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
             check_keys(v, sub, f"{where}.{k}")

@@ -225,3 +225,9 @@ def test_leftover_partial_npz_files_are_not_clips(tmp_path):
     (tmp_path / "s.npz.123.partial.npz").write_bytes(b"half a file")  # an older version's temporary name
     (tmp_path / "._s.npz").write_bytes(b"macOS resource fork")
     assert [s.id for s in open_dataset("synthetic_npz", tmp_path, {})] == ["s"]
+
+
+def test_a_misspelt_training_key_names_the_closest(capsys):
+    assert main(["train", "trainer.max_step=3"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'max_step'; valid keys:" in err and err.rstrip().endswith("did you mean 'max_steps'?")

@@ -438,6 +438,12 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         print(f"  checkpoints: {run_dir / 'checkpoints'} (last: {ckpt.last_model_path or 'none'})")
         print(f"  logs: {trainer.loggers[0].log_dir if trainer.loggers else 'none'}")
         print(f"  global step: {trainer.global_step}")
+        if ckpt.last_model_path:
+            last_ckpt = ckpt.last_model_path
+            print(
+                f"next: endo3r eval ckpt={last_ckpt} dataset=<id>, endo3r reconstruct input=<video> ckpt={last_ckpt}, "
+                f"or endo3r checkpoint {last_ckpt} <file>.pth (the released {{'model': ...}} layout)"
+            )
     return trainer
 
 
