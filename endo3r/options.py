@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import torch
 from omegaconf import OmegaConf
+from omegaconf.errors import MissingMandatoryValue
 
 from endo3r.model.endo3r import Endo3R
 
@@ -324,6 +325,9 @@ def parse_options(schema: type, argv: list[str], prog: str):
     try:
         cfg = OmegaConf.merge(OmegaConf.structured(schema), given)
         return OmegaConf.to_object(cfg)  # the schema's instance, nested dataclasses as instances too
+    except MissingMandatoryValue as err:  # omegaconf's own text runs over three lines of internals
+        key = getattr(err, "full_key", None) or "?"
+        raise ValueError(f"{prog}: missing required option {key}=... (see {prog} --help)") from err
     except Exception as err:
         raise ValueError(f"{prog}: {err}") from err
 

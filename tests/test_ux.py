@@ -231,3 +231,9 @@ def test_a_misspelt_training_key_names_the_closest(capsys):
     assert main(["train", "trainer.max_step=3"]) == 2
     err = capsys.readouterr().err
     assert "unknown key 'max_step'; valid keys:" in err and err.rstrip().endswith("did you mean 'max_steps'?")
+
+
+def test_a_missing_required_option_is_one_line(capsys):
+    assert main(["reconstruct", "ckpt=x.pth"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("missing required option input=... (see endo3r.reconstruct --help)") and "\n" not in err
