@@ -18,7 +18,7 @@ import numpy as np
 from endo3r.backends.rectify import crop_resize
 from endo3r.data._common import is_hidden, natural_key
 
-__all__ = ["IMAGE_SUFFIXES", "STREAM_PREFIXES", "as_rgb_frame", "fit_image", "iter_frames", "source_fps"]
+__all__ = ["IMAGE_SUFFIXES", "STREAM_PREFIXES", "as_rgb_frame", "fit_image", "frame_count", "iter_frames", "source_fps"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -144,15 +144,39 @@ def source_fps(source: str | Path) -> float | None:
     return fps if np.isfinite(fps) and fps > 0 else None
 
 
+def frame_count(source: str | Path) -> int | None:
+    """How many frames `iter_frames(source)` should yield: an image folder's images, or the count a video file's
+    container declares (for a progress bar: a container may over-state it); None for devices, streams, a count
+    the container leaves out, or a path that is neither."""
+    text = str(source)
+    if text.isdigit() or text.startswith(STREAM_PREFIXES):
+        return None
+    path = Path(source)
+    if path.is_dir():
+        return len(_image_files(path))
+    if not path.is_file():
+        return None
+    cap = cv2.VideoCapture(str(path))
+    try:
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
+    finally:
+        cap.release()
+    return n if n > 0 else None
+
+
+def _image_files(folder: Path) -> list[Path]:
+    # Frame order is time: exporters that number frames without zero padding (ffmpeg's %d.png) must not have
+    # frame 10 read before frame 2.
+    # Dot files (macOS `._0001.png` resource forks beside every frame on exFAT drives) are not frames.
+    return sorted(
+        (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not is_hidden(p)),
+        key=lambda p: natural_key(p.name),
+    )
+
+
 def _iter_path(source: Path) -> Iterator[np.ndarray]:
     if source.is_dir():
-        # Frame order is time: exporters that number frames without zero padding (ffmpeg's %d.png) must not have
-        # frame 10 read before frame 2.
-        # Dot files (macOS `._0001.png` resource forks beside every frame on exFAT drives) are not frames.
-        files = sorted(
-            (p for p in source.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not is_hidden(p)),
-            key=lambda p: natural_key(p.name),
-        )
+        files = _image_files(source)
         if not files:
             raise ValueError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
         for p in files:

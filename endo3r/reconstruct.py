@@ -28,7 +28,15 @@ from tqdm import tqdm
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
 from endo3r.export.writer import ResultWriter, save_results
-from endo3r.frames import IMAGE_SUFFIXES, STREAM_PREFIXES, as_rgb_frame, fit_image, iter_frames, source_fps
+from endo3r.frames import (
+    IMAGE_SUFFIXES,
+    STREAM_PREFIXES,
+    as_rgb_frame,
+    fit_image,
+    frame_count,
+    iter_frames,
+    source_fps,
+)
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
 from endo3r.model.memory import FrameState, MemoryPolicy, ObserveJob, build_policy
@@ -579,9 +587,15 @@ class Reconstructor:
         soon as it is final (one frame behind the input), so an arbitrarily long or live source runs in bounded
         memory."""
         self.reset()
-        frames = iter_frames(source) if isinstance(source, str | Path) else iter(source)
+        if isinstance(source, str | Path):
+            frames, total = iter_frames(source), frame_count(source)
+        else:
+            total = len(source) if hasattr(source, "__len__") else None
+            frames = iter(source)
+        if total is not None and max_frames is not None:
+            total = min(total, max_frames)
         produced = 0
-        for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame")):
+        for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame", total=total)):
             if max_frames is not None and i >= max_frames:
                 break
             if (res := self.step(image)) is not None:

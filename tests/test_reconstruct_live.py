@@ -201,3 +201,26 @@ def test_too_short_an_input_names_it_without_dumping_the_frames(tiny, clips):
     with pytest.raises(ValueError) as err:
         _rec(tiny).run(clips[0][:1])
     assert str(err.value) == "the input frames: needs at least 2 frames to reconstruct"
+
+
+def test_frame_count_gives_the_progress_bar_its_total(tmp_path):
+    import cv2
+
+    from endo3r.frames import frame_count, iter_frames
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    img = np.zeros((16, 24, 3), np.uint8)
+    for i in (1, 2, 10):
+        cv2.imwrite(str(folder / f"{i}.png"), img)
+    (folder / "._1.png").write_bytes(b"resource fork")  # not a frame
+    (folder / "notes.txt").write_text("x")
+    assert frame_count(folder) == 3 == len(list(iter_frames(folder)))
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (24, 16))
+    for _ in range(5):
+        writer.write(img)
+    writer.release()
+    assert frame_count(video) == 5 == len(list(iter_frames(video)))
+    for live in ("0", "rtsp://camera/stream", tmp_path / "missing.mp4"):
+        assert frame_count(live) is None
