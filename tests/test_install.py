@@ -96,7 +96,6 @@ def test_this_checkout_resolves_to_its_top_level_configs():
 
 
 def test_modules_read_the_configs_through_the_lookup_at_call_time(tmp_path, monkeypatch):
-    from endo3r.evaluation import evaluate
     from endo3r.model.config import load_model_config
     from endo3r.training import train
 
@@ -111,8 +110,8 @@ def test_modules_read_the_configs_through_the_lookup_at_call_time(tmp_path, monk
     monkeypatch.setenv(paths.ENV_VAR, str(copy))
     assert load_model_config("tiny").enc_depth == depth + 1
     assert load_model_config("only_here").enc_depth == depth  # a name only the copy has
-    assert evaluate.CONFIGS_DIR == copy.resolve()
-    assert train.TRAIN_CONFIGS == copy.resolve() / "train"
+    (copy / "train" / "only_here.yaml").write_text("trainer: {max_steps: 7}\n")
+    assert train.compose(["exp=only_here"]).trainer.max_steps == 7  # train reads the copy's train/ too
     monkeypatch.delenv(paths.ENV_VAR)
     with pytest.raises(ValueError, match="only_here"):
         load_model_config("only_here")

@@ -78,13 +78,6 @@ from endo3r.provenance import provenance
 logger = logging.getLogger(__name__)
 
 
-def __getattr__(name: str):
-    # CONFIGS_DIR stays importable (tests, scripts) but follows endo3r.paths (checkout / wheel / ENDO3R_CONFIGS)
-    if name == "CONFIGS_DIR":
-        return paths.configs_dir()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 POSE_KEYS = ("ate", "rpe_trans", "rpe_rot_deg", "snippet_ate", "snippet_re_deg")
 
 

@@ -31,15 +31,6 @@ from endo3r.training.module import LossConfig, OptimConfig
 
 log = logging.getLogger(__name__)
 
-REPO = Path(__file__).resolve().parents[2]
-
-
-def __getattr__(name: str):
-    # TRAIN_CONFIGS stays importable (tests, scripts) but follows endo3r.paths (checkout / wheel / ENDO3R_CONFIGS)
-    if name == "TRAIN_CONFIGS":
-        return paths.configs_dir() / "train"
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 @dataclass
 class TrainerConfig:

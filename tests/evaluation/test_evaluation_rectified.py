@@ -12,7 +12,6 @@ from endo3r.backends.rectify import crop_resize
 from endo3r.data.schema import DataError
 from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 from endo3r.evaluation.evaluate import (
-    CONFIGS_DIR,
     EvalConfig,
     SequencePrediction,
     evaluate_sequences,
@@ -22,10 +21,13 @@ from endo3r.evaluation.evaluate import (
     resolve_frames,
 )
 from endo3r.evaluation.rectified import RectifiedSequence, locate_rectified, open_rectified
+from endo3r.paths import configs_dir
 from pipeline import RunOptions, compose, prepare
 
 W, H, FRAMES = 80, 64, 4
 SEQ = "sequence_0000"
+
+CONFIGS_DIR = configs_dir()
 
 
 def prep_overrides(raw) -> list[str]:

@@ -8,7 +8,10 @@ import subprocess
 
 import pytest
 
-from endo3r.training.train import TRAIN_CONFIGS, compose
+from endo3r.paths import configs_dir
+from endo3r.training.train import compose
+
+TRAIN_CONFIGS = configs_dir() / "train"
 
 PREPARE = "# make prepare-data "
 

@@ -10,9 +10,9 @@ import pytest
 import torch
 from _train_shards import tiny_overrides
 
+from endo3r.paths import configs_dir
 from endo3r.training.module import lr_factor, param_groups
 from endo3r.training.train import (
-    TRAIN_CONFIGS,
     checkpoint_step,
     compose,
     config_diff,
@@ -20,6 +20,8 @@ from endo3r.training.train import (
     main,
     run,
 )
+
+TRAIN_CONFIGS = configs_dir() / "train"
 
 
 def test_compose_layers_and_interpolation():

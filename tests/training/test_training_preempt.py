@@ -20,7 +20,9 @@ import pytest
 import torch
 from _train_shards import tiny_overrides
 
-from endo3r.training.train import REPO, compose, finished_step, resume_checkpoint
+from endo3r.training.train import compose, finished_step, resume_checkpoint
+
+REPO = Path(__file__).resolve().parents[2]
 
 BATCHES_PER_EPOCH = 8  # data.samples_per_epoch / data.batch_size: every signal below lands mid-epoch
 SLURM_ENV = {
