@@ -80,7 +80,7 @@ if [ "$DEVICE" = cuda ]; then
 fi
 # Latency windows scale with the stream: early = frames [F/6, F/2), late = the last F/3 (bench/stream.py).
 stream() {
-  "$PY" bench/stream.py --config full --device "$DEVICE" --bf16 --frames "$FRAMES" --threads "$THREADS" \
+  "$PY" bench/stream.py --model full --device "$DEVICE" --bf16 --frames "$FRAMES" --threads "$THREADS" \
     --raft-weights "$RAFT_WEIGHTS" --out "$1" --profile-frames "$PROFILE" --runs "$2"
   echo "wrote $1"
 }

@@ -49,7 +49,7 @@ def time_loader(cache: Path, overrides: list[str], workers: int, batches: int, b
         num_workers=workers,
         samples_per_epoch=batch_size * (batches + 1),
         shuffle_buffer=16,
-        val_units=0,
+        val_sequences=0,
         prepare_overrides=overrides,
         reverse_prob=0.5,
     )

@@ -7,8 +7,8 @@ early window (default frames 20-120), and that memory (RSS, peak RSS, and GPU me
 the memory buffers are full.
 
     python bench/stream.py                                   # tiny config, CPU, 500 frames, endo3r+DIS and spann3r
-    python bench/stream.py --config full --frames 60 --runs endo3r:dis --threads 2 --out bench/results/x.json
-    python bench/stream.py --config full --device cuda --bf16 --runs endo3r:none,endo3r:raft   # what gpu.sh runs
+    python bench/stream.py --model full --frames 60 --runs endo3r:dis --threads 2 --out bench/results/x.json
+    python bench/stream.py --model full --device cuda --bf16 --runs endo3r:none,endo3r:raft   # what gpu.sh runs
 
 A run is `policy:flow[:key=value;...]` with flow in none | dis | raft (`--raft-weights FILE`, or `random` for a
 timing-only raft_large with random weights saved and loaded through the real loading path) and optional policy
@@ -280,7 +280,7 @@ def parse_runs(spec: str) -> list[tuple[str, str, dict]]:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", default="tiny", choices=["tiny", "full"], help="model configuration")
+    p.add_argument("--model", default="tiny", choices=["tiny", "full"], help="model configuration")
     p.add_argument("--frames", type=int, default=500, help="stream length")
     p.add_argument(
         "--runs",
@@ -301,11 +301,11 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=str(RESULTS / "stream.json"))
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
-    cfg = ModelConfig.full() if a.config == "full" else ModelConfig.tiny()
+    cfg = ModelConfig.full() if a.model == "full" else ModelConfig.tiny()
     results = []
     record = {
         "bench": "stream",
-        "config": a.config,
+        "model": a.model,
         "device": a.device,
         "threads": a.threads,
         "bf16": a.bf16,
@@ -316,7 +316,7 @@ def main(argv=None) -> dict:
     with tempfile.TemporaryDirectory() as tmpdir:
         for policy, flow, overrides in parse_runs(a.runs):
             h, w = cfg.img_size
-            name = f"{a.config}_{w}x{h}{'_bf16' if a.bf16 else ''}_{policy}_flow-{flow}"
+            name = f"{a.model}_{w}x{h}{'_bf16' if a.bf16 else ''}_{policy}_flow-{flow}"
             name += "".join(f"_{k}-{v}" for k, v in overrides.items())
             if flow == "raft":
                 name += "_random-weights" if a.raft_weights == "random" else ""

@@ -101,7 +101,7 @@ def main() -> None:
             f"trainer.log_every_n_steps={max(1, args.steps // 5)}",
             f"data.batch_size={args.batch_size}",
             f"data.num_workers={args.workers}",
-            "data.val_units=0",
+            "data.val_sequences=0",
             f"data.prepare_overrides=[{','.join(overrides)}]",
         ]
     )

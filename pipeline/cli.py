@@ -86,13 +86,13 @@ def resume_command(argv: list[str]) -> str:
     return shlex.join([exe, "-m", "pipeline", *kept])
 
 
-def _gc(config_dir: Path, overrides: list[str], yes: bool) -> int:
+def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
     from pipeline.gc import delete, find_garbage
 
-    garbage = find_garbage(config_dir, overrides)
+    garbage = find_garbage(configs_dir, overrides)
     n = len(garbage.invocations)
     print(
-        f"kept: the keys of every mix in {config_dir / 'mixes'} and of {n} recorded invocation(s) in {garbage.history}"
+        f"kept: the keys of every mix in {configs_dir / 'mixes'} and of {n} recorded invocation(s) in {garbage.history}"
     )
     for inv in garbage.invocations:
         print(f"  {inv}")
@@ -121,7 +121,7 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
                 f"got {extra} (drop them, or run status without --last)"
             )
         inv = last_invocation(cfg.cache_root, cfg.mix)
-        cfg, _ = compose_invocation(inv, cfg.config_dir, cfg.cache_root)
+        cfg, _ = compose_invocation(inv, cfg.configs_dir, cfg.cache_root)
         if args.datasets:
             cfg = select_datasets(cfg, [d.strip() for d in args.datasets.split(",") if d.strip()])
         shown = shlex.join(inv.overrides) if inv.overrides else "none"
@@ -132,8 +132,8 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
     problems = mark_recorded(cfg, rows)
     print(format_table(rows))
     cmd = ["status"]
-    if args.config_dir != "configs":
-        cmd += ["--config-dir", args.config_dir]
+    if args.configs_dir != "configs":
+        cmd += ["--configs-dir", args.configs_dir]
     if args.datasets:
         cmd += ["--datasets", args.datasets]
     for line in format_notes(rows, shlex.split(resume_command(cmd))):
@@ -147,7 +147,7 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
 def _parser(command: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command])
     p.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. mix=synthetic workers=2")
-    p.add_argument("--config-dir", default="configs", help="folder holding prepare.yaml (default: configs)")
+    p.add_argument("--configs-dir", default="configs", help="folder holding prepare.yaml (default: configs)")
     p.add_argument(
         "--strict-code",
         action="store_true",
@@ -209,11 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     elif root.level > logging.INFO or root.level == logging.NOTSET:
         root.setLevel(logging.INFO)
     try:
-        cfg = compose(Path(args.config_dir), args.overrides)
+        cfg = compose(Path(args.configs_dir), args.overrides)
         if getattr(args, "datasets", None):
             cfg = select_datasets(cfg, [d.strip() for d in args.datasets.split(",") if d.strip()])
         if args.command == "gc":
-            return _gc(Path(args.config_dir), args.overrides, args.yes)
+            return _gc(Path(args.configs_dir), args.overrides, args.yes)
         if args.command == "status":
             return _status(cfg, args)
         if args.workers is not None and args.workers < 1:

@@ -121,7 +121,7 @@ class PrepareConfig:
     """Dataset name -> config, in mix order."""
     runtime: dict[str, Any]
     """Stage name -> resolved Runtime instance."""
-    config_dir: Path
+    configs_dir: Path
     """The configs folder composed from."""
     strict_code: bool = False
     """Keys also hold the sha256 of each stage's code modules (see pipeline/code.py)."""
@@ -214,9 +214,9 @@ def _as_mapping(value: Any, where: str) -> dict[str, Any]:
     return dict(value)
 
 
-def _read_mix(config_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict[str, Any]]:
-    path = config_dir / "mixes" / f"{mix}.yaml"
-    data = _load_yaml(path, f"config key 'mix={mix}'", config_dir / "mixes")
+def _read_mix(configs_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict[str, Any]]:
+    path = configs_dir / "mixes" / f"{mix}.yaml"
+    data = _load_yaml(path, f"config key 'mix={mix}'", configs_dir / "mixes")
     entries = data.get("datasets")
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: 'datasets' must be a non-empty list of {{name, weight}}")
@@ -231,11 +231,11 @@ def _read_mix(config_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict
     return out, _as_mapping(data.get("params"), f"{path}: params")
 
 
-def compose(config_dir: Path | str, overrides: list[str] | None = None, registry: Any = None) -> PrepareConfig:
+def compose(configs_dir: Path | str, overrides: list[str] | None = None, registry: Any = None) -> PrepareConfig:
     """Compose the prepare configuration.
 
     Args:
-        config_dir: the configs folder (holding prepare.yaml).
+        configs_dir: the configs folder (holding prepare.yaml).
         overrides: `key=value` strings: `mix=synthetic`, `workers=2`, `stages.<s>.params.<f>=v`,
             `stages.<s>.runtime.<f>=v`, `datasets.<d>.source.root=/x`.
         registry: a Registry / module / module name; default: the `registry` config key, imported.
@@ -243,7 +243,7 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
     Raises:
         ValueError: any config problem, naming the file or override and, for keys, the valid ones.
     """
-    config_dir = Path(config_dir)
+    configs_dir = Path(configs_dir)
     cli = _parse_overrides(list(overrides or []))
     cli_stages = _as_mapping(cli.pop("stages", None), "command line: stages")
     cli_datasets = _as_mapping(cli.pop("datasets", None), "command line: datasets")
@@ -251,7 +251,7 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
     for k in cli:
         if k not in top_valid:
             raise ValueError(f"command line: unknown key {k!r}; valid keys: {top_valid}")
-    prepare_path = config_dir / "prepare.yaml"
+    prepare_path = configs_dir / "prepare.yaml"
     prep: PrepareFile = build_typed(
         PrepareFile, [(str(prepare_path), _load_yaml(prepare_path, "configs")), ("command line", cli)]
     )
@@ -259,8 +259,8 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
     if prep.workers < 1:
         raise ValueError(f"config key 'workers' must be >= 1, got {prep.workers}")
 
-    mix_entries, mix_params = _read_mix(config_dir, prep.mix)
-    mix_path = config_dir / "mixes" / f"{prep.mix}.yaml"
+    mix_entries, mix_params = _read_mix(configs_dir, prep.mix)
+    mix_path = configs_dir / "mixes" / f"{prep.mix}.yaml"
     for s in mix_params:
         if s not in reg.STAGES:
             raise ValueError(
@@ -281,7 +281,7 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
 
     def stage_file(name: str) -> StageFile:
         if name not in stage_files:
-            path = config_dir / "stages" / f"{name}.yaml"
+            path = configs_dir / "stages" / f"{name}.yaml"
             data = _load_yaml(path, "stage config") if path.is_file() else {}
             stage_files[name] = build_typed(StageFile, [(str(path), data)])
         return stage_files[name]
@@ -289,8 +289,8 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
     datasets: dict[str, DatasetConfig] = {}
     used: set[str] = set()
     for name, weight in mix_entries:
-        path = config_dir / "datasets" / f"{name}.yaml"
-        data = _load_yaml(path, f"mix {prep.mix!r} dataset {name!r}", config_dir / "datasets")
+        path = configs_dir / "datasets" / f"{name}.yaml"
+        data = _load_yaml(path, f"mix {prep.mix!r} dataset {name!r}", configs_dir / "datasets")
         ds: DatasetFile = build_typed(
             DatasetFile,
             [(str(path), data), (f"command line: datasets.{name}", _as_mapping(cli_datasets.get(name), ""))],
@@ -346,7 +346,7 @@ def compose(config_dir: Path | str, overrides: list[str] | None = None, registry
         progress=prep.progress,
         datasets=datasets,
         runtime=runtime,
-        config_dir=config_dir,
+        configs_dir=configs_dir,
         strict_code=prep.strict_code,
     )
 

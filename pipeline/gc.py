@@ -41,22 +41,22 @@ class Garbage:
         return sum(p.stat().st_size for f in self.folders for p in f.rglob("*") if p.is_file())
 
 
-def _compositions(config_dir: Path, overrides: list[str]) -> tuple[list[tuple[str, PrepareConfig]], Garbage]:
+def _compositions(configs_dir: Path, overrides: list[str]) -> tuple[list[tuple[str, PrepareConfig]], Garbage]:
     """(label, composed config) of every mix and every recorded invocation, all at one cache root.
 
     Raises:
         ValueError: a mix or a recorded invocation does not compose, or the history file is damaged.
     """
     out = [
-        (f"mix {m}", compose(config_dir, [*overrides, f"mix={m}"]))
-        for m in sorted(p.stem for p in (config_dir / "mixes").glob("*.yaml"))
+        (f"mix {m}", compose(configs_dir, [*overrides, f"mix={m}"]))
+        for m in sorted(p.stem for p in (configs_dir / "mixes").glob("*.yaml"))
     ]
-    root = out[0][1].cache_root if out else compose(config_dir, overrides).cache_root
+    root = out[0][1].cache_root if out else compose(configs_dir, overrides).cache_root
     path = history_path(root)
     found = Garbage(history=path)
     for inv in read_history(root):
         try:
-            cfg, _ = compose_invocation(inv, config_dir, root)
+            cfg, _ = compose_invocation(inv, configs_dir, root)
         except ValueError as e:
             raise ValueError(f"{e} (what it prepared then counts as unreachable)") from e
         out.append((f"recorded invocation line {inv.line}", cfg))
@@ -64,12 +64,12 @@ def _compositions(config_dir: Path, overrides: list[str]) -> tuple[list[tuple[st
     return out, found
 
 
-def find_garbage(config_dir: Path | str, overrides: list[str] | None = None) -> Garbage:
-    """Unreachable key folders for every mix in `<config_dir>/mixes/` and every recorded `prepare` invocation
+def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) -> Garbage:
+    """Unreachable key folders for every mix in `<configs_dir>/mixes/` and every recorded `prepare` invocation
     (see the module docstring).
 
     Args:
-        config_dir: the configs folder.
+        configs_dir: the configs folder.
         overrides: gc's own `key=value` overrides (e.g. `cache_root=`), applied to the plain mix compositions;
             recorded invocations are composed with their own overrides only.
 
@@ -77,8 +77,8 @@ def find_garbage(config_dir: Path | str, overrides: list[str] | None = None) -> 
         ValueError: a mix or a recorded invocation does not compose, or the history file is damaged (then nothing
             can be called unreachable safely).
     """
-    config_dir = Path(config_dir)
-    comps, out = _compositions(config_dir, strip_mix(list(overrides or [])))
+    configs_dir = Path(configs_dir)
+    comps, out = _compositions(configs_dir, strip_mix(list(overrides or [])))
     live: dict[Path, set[str]] = {}
     skipped: dict[str, str] = {}
     for label, cfg in comps:

@@ -171,13 +171,13 @@ def last_invocation(cache_root: Path | str, mix: str) -> Invocation:
 
 
 def compose_invocation(
-    inv: Invocation, config_dir: Path | str, cache_root: Path | str, registry: Any = None
+    inv: Invocation, configs_dir: Path | str, cache_root: Path | str, registry: Any = None
 ) -> tuple[PrepareConfig, bool]:
     """Compose a recorded invocation with today's configs, at the cache root whose history recorded it.
 
     Args:
         inv: the recorded invocation.
-        config_dir: the configs folder.
+        configs_dir: the configs folder.
         cache_root: the cache root holding its history line: its outputs are there, whatever `cache_root=` it was
             given (a relative one resolves against another working directory).
         registry: passed on to `compose` (default: the `registry` config key).
@@ -190,7 +190,7 @@ def compose_invocation(
     """
     path = history_path(cache_root)
     try:
-        cfg = compose(config_dir, inv.compose_overrides(), registry=registry)
+        cfg = compose(configs_dir, inv.compose_overrides(), registry=registry)
     except ValueError as e:
         raise ValueError(
             f"{path}: line {inv.line} ({inv.describe()}) no longer composes with today's configs: {e}. "

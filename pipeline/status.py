@@ -189,7 +189,7 @@ def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
         if not pending:
             break
         try:
-            rcfg, moved = compose_invocation(inv, cfg.config_dir, cfg.cache_root)
+            rcfg, moved = compose_invocation(inv, cfg.configs_dir, cfg.cache_root)
         except ValueError as e:
             problems.append(str(e))
             continue

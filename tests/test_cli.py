@@ -93,7 +93,7 @@ def test_pipeline_commands_read_the_projects_configs_from_any_folder(tmp_path, m
     monkeypatch.chdir(tmp_path)
     assert main(["status", "mix=synthetic", f"cache_root={tmp_path / 'cache'}"]) == 0
     assert "synthetic" in capsys.readouterr().out
-    # an explicit --config-dir still wins
-    assert main(["status", "--config-dir", str(tmp_path / "nowhere"), "mix=synthetic"]) == 2
+    # an explicit --configs-dir still wins
+    assert main(["status", "--configs-dir", str(tmp_path / "nowhere"), "mix=synthetic"]) == 2
     captured = capsys.readouterr()
     assert "nowhere" in captured.out + captured.err

@@ -126,7 +126,7 @@ def test_no_module_locates_configs_relative_to_its_own_file():
             for n, line in enumerate(py.read_text().splitlines(), 1):
                 if pattern.search(line) and py.name != "paths.py":
                     offenders.append(f"{py.relative_to(REPO)}:{n}: {line.strip()}")
-    # pipeline/cli.py's `--config-dir` default is the working directory's configs/ by design (a generic engine)
+    # pipeline/cli.py's `--configs-dir` default is the working directory's configs/ by design (a generic engine)
     offenders = [o for o in offenders if not o.startswith("pipeline/cli.py")]
     assert offenders == []
 

@@ -40,7 +40,7 @@ KEY_SYNONYMS = {
     "config_dir": "configs_dir",
 }
 FLAG_SYNONYMS = {"--output": "--out", "--output-dir": "--out", "--out-dir": "--out", "--outdir": "--out",
-                 "--checkpoint": "--ckpt", "--confidence": "--conf"}  # fmt: skip
+                 "--checkpoint": "--ckpt", "--confidence": "--conf", "--config-dir": "--configs-dir"}  # fmt: skip
 TRANSFORM_SYNONYMS = {"pose", "poses", "c2w", "w2c", "cam2world", "world2cam", "extrinsic", "extrinsics",
                       "camera_pose", "cam_pose"}  # fmt: skip
 ARRAY_TYPES = re.compile(r"\b(ndarray|Tensor|ArrayLike)\b")
@@ -54,6 +54,7 @@ SCHEMA_FILES = (
     "endo3r/data/check.py",
     "endo3r/training/train.py",
     "endo3r/training/data.py",
+    "pipeline/config.py",
     *(f"stages/{name}.py" for name in stages.STAGES),
 )
 

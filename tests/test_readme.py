@@ -202,7 +202,7 @@ def test_performance_numbers_match_bench_results():
     assert tiny["early_window"] == [int(early0), int(early1)] and tiny["memory_flat"] is True
     fw, fh, full_s = _claim(r"full model at (\d+)x(\d+) costs ([\d.]+) s per frame")
     full = _bench("stream_full_cpu")
-    assert full["config"] == "full" and f"_{fw}x{fh}_" in full["results"][0]["name"]
+    assert full["model"] == "full" and f"_{fw}x{fh}_" in full["results"][0]["name"]
     _check(
         [(engine_s, eng["cached_rerun_s"]), (fp_s, eng["fingerprint_s"]),
          (_claim(r"rerun takes (\d+)% of the first run")[0], 100 * cache["cached_rerun_s"] / cache["first_run_s"]),

@@ -178,7 +178,7 @@ def test_reconstruct_and_eval_end_with_where_the_outputs_are_and_what_next(npz_r
     assert main(nxt.split("`")[3].split()[1:]) == 0  # the export it names works on that folder
 
     ev_out = tmp_path / "ev"
-    args = ["dataset=synthetic", f"root={root}", "frames=raw", *model, f"out={ev_out}"]
+    args = ["dataset=synthetic", f"root={root}", "frame_source=raw", *model, f"out={ev_out}"]
     assert main(["eval", *args]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[-2].startswith("evaluation of 1 sequence(s), raw frames, written to ")

@@ -32,7 +32,7 @@ def test_scared_prepare_train_evaluate(tmp_path, monkeypatch):
     for dataset in (1, 2, 8):  # 1 and 2 train (2 is held out for validation), 8 is the test split
         write_layout(clip, "scared", tmp_path / "raw" / "scared", index=dataset)
     cache = tmp_path / "cache"
-    common = ["--config-dir", str(configs), f"cache_root={cache}", *STAGES]
+    common = ["--configs-dir", str(configs), f"cache_root={cache}", *STAGES]
 
     assert pipeline(["prepare", "mix=scared_only", *common]) == 0
     assert pipeline(["prepare", "mix=eval", *common]) == 0

@@ -42,7 +42,7 @@ data:
   samples_per_epoch: 10000        # per device; an epoch only bounds the data pipeline (training stops at max_steps)
   shuffle_buffer: 64
   seed: 0
-  val_units: 1                    # last sequence of each dataset held out for validation (0 = none)
+  val_sequences: 1                # last sequence of each dataset held out for validation (0 = none)
   val_batches: 4
   prepare_overrides: []           # the same key=value overrides `make prepare-data` was given (so the keys match)
   log_samples: false              # per-rank clip ids of every batch -> run_dir/samples/rank<r>.jsonl

@@ -44,7 +44,7 @@ data:
   num_workers: 0
   samples_per_epoch: 400
   shuffle_buffer: 64
-  val_units: 1
+  val_sequences: 1
   val_batches: 4
   prepare_overrides:
     - datasets.synthetic.source.root=${oc.env:ENDO3R_RAW,data/raw}/synthetic_demo160

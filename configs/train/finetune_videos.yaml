@@ -17,8 +17,8 @@
 # 320x256, so it would dominate at 1 : 1) with conf 0. lr 5e-6, 10x below default.yaml's, because this starts from
 # trained weights (as selfsup_demo.yaml is 10x below its from-scratch recipe: at lr 1e-4 its GT-free steps raised
 # depth AbsRel 0.038 -> 0.057, at 1e-5 only to 0.041, bench/results/selfsup_demo.json); a short warmup keeps the first
-# steps, whose Adam moments are empty, from jolting the weights. Validation holds the last video out (data.val_units;
-# with a single video set data.val_units=0).
+# steps, whose Adam moments are empty, from jolting the weights. Validation holds the last video out
+# (data.val_sequences; with a single video set data.val_sequences=0).
 mix: videos
 model: full
 init_ckpt: ${oc.env:ENDO3R_WEIGHTS,weights}/endo3r.pth

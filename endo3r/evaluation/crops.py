@@ -2,7 +2,7 @@
 
 A crop set (the `DepthProtocol.input_crop` field) maps a dataset (adapter id) to a rule; the rule says which
 sequences it crops and the pixel boxes of the image and of the GT depth. Boxes are numpy slices of the frame as
-the raw release stores it, so a crop only applies to adapter frames (`frames=raw`): the `rectify` stage's frames
+the raw release stores it, so a crop only applies to adapter frames (`frame_source=raw`): the `rectify` stage's frames
 are resampled to the working size (and, for C3VD, from the omnidirectional lens to a pinhole view), where the
 release's pixel boxes mean nothing.
 

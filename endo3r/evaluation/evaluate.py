@@ -1,11 +1,11 @@
 """`make eval`: run a model online over a dataset's sequences and score depth and trajectory (`.protocols`, `.pose`).
 
     python -m endo3r.evaluation.evaluate dataset=<id> ckpt=<file> [model=full protocol=released policy=endo3r
-        frames=rectified|raw mix=... cache_root=... prepare_overrides=[k=v,...]
+        frame_source=rectified|raw mix=... cache_root=... prepare_overrides=[k=v,...]
         max_frames=... out=outputs/eval/<id> root=... device=cuda fps_frames=50
         label=<method name for endo3r.evaluation.report>]
 
-Which frames are scored (`frames`):
+Which frames are scored (`frame_source`):
 
 - `rectified` (the default for every dataset a mix prepares with the `rectify` stage): the stage's `rectify.h5`
   from the prepared cache, found by recomputing its key exactly as training finds its shards (same mix, cache
@@ -299,7 +299,7 @@ def _input_crop(proto: DepthProtocol, seq: Sequence) -> tuple[InputCrop | None, 
         # the boxes are pixels of the raw release; the rectify stage resampled these frames to the working grid
         note = (
             f"{proto.input_crop} crop of {seq.dataset} not applied: it is defined on the raw release's frames and "
-            "these are the rectify stage's (evaluate frames=raw to reproduce it)"
+            "these are the rectify stage's (evaluate frame_source=raw to reproduce it)"
         )
         logger.warning("sequence %s, protocol %s: %s", seq.id, proto.name, note)
         return None, note
@@ -512,25 +512,25 @@ class EvalConfig(ReconstructorOptions):
     """Frames per sequence (from the start); null = all."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids; empty = all."""
-    frames: str | None = None
+    frame_source: str | None = None
     """Frames scored: rectified (the prepared `rectify` output) or raw (the adapter's); null = rectified when a
     mix prepares the dataset with the rectify stage (the frames the network trains on), else raw."""
     mix: str | None = None
-    """frames=rectified: prepare mix whose composition keys the cache; null = the ckpt's training run's mix (when
+    """frame_source=rectified: prepare mix whose composition keys the cache; null = the ckpt's training run's mix (when
     it lists the dataset), else the mixes listing the dataset."""
     cache_root: str | None = None
-    """frames=rectified: the cache folder `make prepare-data` wrote; null = the ckpt's training run's cache_root,
+    """frame_source=rectified: the cache folder `make prepare-data` wrote; null = the ckpt's training run's cache_root,
     else configs/prepare.yaml's cache_root."""
     prepare_overrides: list[str] = field(default_factory=list)
-    """frames=rectified: the `key=value` overrides `make prepare-data` was given (so the cache keys match); empty =
-    the ckpt's training run's data.prepare_overrides (ckpt=<run_dir>/checkpoints/*.ckpt beside config.yaml)."""
+    """frame_source=rectified: the `key=value` overrides `make prepare-data` was given (so the cache keys match);
+    empty = the ckpt's training run's data.prepare_overrides (ckpt=<run_dir>/checkpoints/*.ckpt beside config.yaml)."""
     root: str | None = None
-    """Raw dataset root; null = source.root of the dataset yaml (frames=rectified: it enters the cache key)."""
+    """Raw dataset root; null = source.root of the dataset yaml (frame_source=rectified: it enters the cache key)."""
     configs_dir: str = ""
     """The configs folder (datasets, mixes, prepare.yaml); "" = the ckpt's training run's, else the default one
     (`endo3r.paths.configs_dir()`: $ENDO3R_CONFIGS, a checkout's configs/, or the installed copy)."""
     source_options: dict = field(default_factory=dict)
-    """frames=raw: adapter Options over the dataset yaml's `source.options` (another release's folder names, e.g.
+    """frame_source=raw: adapter Options over the dataset yaml's `source.options` (another release's folder names, e.g.
     `{left_dir: cropped01, depth_dir: depth_cropped01}` for Hamlyn; the adapter's Options list the keys)."""
     snippet_length: int = 5
     """Frames per snippet of the snippet ATE."""
@@ -544,16 +544,16 @@ class EvalConfig(ReconstructorOptions):
     """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
 
-def resolve_frames(dataset: str, frames: str | None, configs_dir: Path | None = None) -> str:
-    """The frame source to score: `frames` itself, or its default for the dataset (see `EvalConfig.frames`).
+def resolve_frame_source(dataset: str, frame_source: str | None, configs_dir: Path | None = None) -> str:
+    """The frame source to score: `frame_source` itself, or its default for the dataset (see `EvalConfig.frame_source`).
 
     Raises:
         ValueError: an unknown frame source; an unknown dataset id.
     """
-    if frames is not None:
-        if frames not in FRAME_SOURCES:
-            raise ValueError(f"config key frames={frames!r}: expected one of {list(FRAME_SOURCES)}")
-        return frames
+    if frame_source is not None:
+        if frame_source not in FRAME_SOURCES:
+            raise ValueError(f"config key frame_source={frame_source!r}: expected one of {list(FRAME_SOURCES)}")
+        return frame_source
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     path = configs_dir / "datasets" / f"{dataset}.yaml"
     if not path.is_file():
@@ -600,7 +600,7 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tupl
 
     A run trained on shards prepared with `data.prepare_overrides` (a raw root, a working size ...) has its
     `rectify` output under the key those overrides give, so evaluating its checkpoint must recompute the same key.
-    For `frames=rectified` and a `ckpt` inside a run folder (`training_run_config`), `prepare_overrides` (when
+    For `frame_source=rectified` and a `ckpt` inside a run folder (`training_run_config`), `prepare_overrides` (when
     empty), `cache_root`, `configs_dir` (when unset) and `mix` (when unset and the run's mix lists the dataset)
     are taken from the run's config.yaml, and a log line says so.
 
@@ -612,7 +612,7 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tupl
     """
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     found = training_run_config(cfg.ckpt)
-    if found is None or resolve_frames(cfg.dataset, cfg.frames, configs_dir) != "rectified":
+    if found is None or resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir) != "rectified":
         return cfg, {}
     path, run = found
     data = run.get("data") if isinstance(run.get("data"), dict) else {}
@@ -649,11 +649,11 @@ def open_eval_sequences(cfg: EvalConfig, configs_dir: Path | None = None) -> tup
     """The sequences `cfg` asks to score and a record of which frames they are (for summary.json).
 
     Raises:
-        ValueError: config problems (see `resolve_frames`, `open_eval_dataset`, `locate_rectified`).
-        FileNotFoundError: frames=rectified without a finished rectify output; the message holds the command.
+        ValueError: config problems (see `resolve_frame_source`, `open_eval_dataset`, `locate_rectified`).
+        FileNotFoundError: frame_source=rectified without a finished rectify output; the message holds the command.
     """
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
-    source = resolve_frames(cfg.dataset, cfg.frames, configs_dir)
+    source = resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir)
     if source == "raw":
         seqs = open_eval_dataset(cfg.dataset, cfg.root, cfg.sequences, cfg.source_options, configs_dir)
         root = (

@@ -31,7 +31,7 @@ STAGE = "rectify"
 FILE_NAME = f"{STAGE}.h5"
 """Its per-unit file."""
 FRAME_SOURCES = ("raw", "rectified")
-"""Values of the evaluation's `frames` option."""
+"""Values of the evaluation's `frame_source` option."""
 
 
 def prepare_command(mix: str, dataset: str, overrides: list[str]) -> str:
@@ -139,7 +139,7 @@ def locate_rectified(
         if not listing:
             raise ValueError(
                 f"dataset={dataset!r}: no mix in {configs_dir / 'mixes'} lists it, so `make prepare-data` never "
-                "rectifies it; evaluate its adapter frames with frames=raw, or add it to a mix and prepare it"
+                "rectifies it; evaluate its adapter frames with frame_source=raw, or add it to a mix and prepare it"
             )
         candidates = listing
     elif mix not in listing:
@@ -184,7 +184,7 @@ def locate_rectified(
     others = "" if len(problems) == 1 else f" (also tried mixes {[p[0] for p in problems[1:]]})"
     raise FileNotFoundError(
         f"dataset {dataset!r}: the {STAGE} stage output for the current configs (mix {name!r}, key {key16}) is "
-        f"{state} at {final}{others}; make it with: {command}   (or evaluate the raw adapter frames: frames=raw)"
+        f"{state} at {final}{others}; make it with: {command}   (or evaluate the raw adapter frames: frame_source=raw)"
         f"{_overrides_hint(overrides)}"
     )
 

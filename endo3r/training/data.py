@@ -3,7 +3,7 @@
 The shards are found by recomputing each dataset's `pack` cache key from the current configs (the same
 composition `make prepare-data` uses), so training never reads shards made with other parameters. Training draws
 from one resampled stream per dataset, mixed by the mix weights (`SeededMix`); validation runs one
-non-resampled loader per dataset over held-out sequences (the last `val_units` sequences of each dataset).
+non-resampled loader per dataset over held-out sequences (the last `val_sequences` sequences of each dataset).
 
 Batch contract (B clips of T frames):
 
@@ -118,7 +118,7 @@ class DataConfig:
     """Sample shuffle buffer of each dataset's pipeline (0 = none)."""
     seed: int = 0
     """Base seed of the mixing and shuffling; each rank and worker derives its own (see the module docstring)."""
-    val_units: int = 1
+    val_sequences: int = 1
     """Sequences per dataset held out for validation (the last ones by name); 0 = no validation."""
     val_batches: int = 4
     """Validation batches per dataset (0 = all of the held-out sequences)."""
@@ -158,7 +158,7 @@ def prepare_hint(mix: str, overrides: list[str]) -> str:
 
 
 def find_pack_sources(
-    configs_dir: Path | str, mix: str, cache_root: str, overrides: list[str], val_units: int
+    configs_dir: Path | str, mix: str, cache_root: str, overrides: list[str], val_sequences: int
 ) -> list[PackSource]:
     """Locate every mix dataset's finished `pack` output by recomputing its cache key from the current configs.
 
@@ -167,11 +167,11 @@ def find_pack_sources(
         mix: mix name (configs/mixes/<mix>.yaml).
         cache_root: the cache folder `make prepare-data` wrote to.
         overrides: extra prepare overrides (`stages.pack.params.clip_len=4`, ...).
-        val_units: sequences per dataset held out for validation.
+        val_sequences: sequences per dataset held out for validation.
 
     Raises:
         FileNotFoundError: a dataset's pack output (for the current key) is missing, with the prepare command.
-        ValueError: config problems; a dataset with too few sequences to hold `val_units` out.
+        ValueError: config problems; a dataset with too few sequences to hold `val_sequences` out.
     """
     import pipeline
     from pipeline.keys import HASH_CACHE_NAME, FileHashCache
@@ -201,12 +201,12 @@ def find_pack_sources(
         unit_ids = sorted(records)
         if not unit_ids:
             raise ValueError(f"{manifest_path}: lists no units")
-        if val_units and val_units >= len(unit_ids):
+        if val_sequences and val_sequences >= len(unit_ids):
             raise ValueError(
-                f"config key data.val_units={val_units}: dataset {name!r} has only {len(unit_ids)} sequence(s); "
-                "at least one must remain for training (set data.val_units=0 to disable validation)"
+                f"config key data.val_sequences={val_sequences}: dataset {name!r} has only {len(unit_ids)} "
+                "sequence(s); at least one must remain for training (set data.val_sequences=0 to disable validation)"
             )
-        split = len(unit_ids) - val_units
+        split = len(unit_ids) - val_sequences
         train_urls, val_urls, counts = [], [], [0, 0]
         for i, uid in enumerate(unit_ids):
             shards = records[uid].info.get("shards")
@@ -626,7 +626,7 @@ class Endo3RDataModule(L.LightningDataModule):
         """Find the shards (fails fast with the prepare command when a dataset's pack output is missing)."""
         if self.sources is None:
             self.sources = find_pack_sources(
-                self.configs_dir, self.mix, self.cache_root, list(self.cfg.prepare_overrides), self.cfg.val_units
+                self.configs_dir, self.mix, self.cache_root, list(self.cfg.prepare_overrides), self.cfg.val_sequences
             )
             for s in self.sources:
                 log.info(

@@ -106,15 +106,19 @@ def _load(path: Path) -> dict:
     return data or {}
 
 
-def compose(overrides: list[str] | None = None, config_dir: Path | str | None = None) -> TrainConfig:
+def compose(overrides: list[str] | None = None, train_dir: Path | str | None = None) -> TrainConfig:
     """Compose the training config: default.yaml < <exp>.yaml (if present) < `key=value` overrides.
+
+    Args:
+        overrides: `key=value` strings (the command line).
+        train_dir: the folder holding default.yaml and the <exp>.yaml recipes; None = `configs_dir()/train`.
 
     Raises:
         ValueError: a malformed override, an unknown key (listing the valid ones, naming the layer), a bad type.
     """
     from pipeline.config import check_keys
 
-    config_dir = Path(config_dir) if config_dir else paths.configs_dir() / "train"
+    train_dir = Path(train_dir) if train_dir else paths.configs_dir() / "train"
     for o in overrides or []:
         if "=" not in o or o.startswith("="):
             raise ValueError(f"command line: override {o!r} must look like key=value (e.g. mix=synthetic)")
@@ -122,12 +126,12 @@ def compose(overrides: list[str] | None = None, config_dir: Path | str | None = 
         cli = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides or [])), resolve=False) or {}
     except OmegaConfBaseException as e:
         raise ValueError(f"command line: cannot parse overrides {overrides}: {getattr(e, 'msg', e)}") from e
-    default_path = config_dir / "default.yaml"
+    default_path = train_dir / "default.yaml"
     if not default_path.is_file():
         raise ValueError(f"training config {default_path} does not exist")
     layers = [(str(default_path), _load(default_path))]
     exp = cli.get("exp", layers[0][1].get("exp", TrainConfig.exp))
-    exp_path = config_dir / f"{exp}.yaml"
+    exp_path = train_dir / f"{exp}.yaml"
     if exp != "default" and exp_path.is_file():
         layers.append((str(exp_path), _load(exp_path)))
     layers.append(("command line", cli))

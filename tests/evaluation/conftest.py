@@ -25,7 +25,7 @@ def runs(tmp_path_factory):
                 [
                     f"root={raw}",
                     "dataset=synthetic",
-                    "frames=raw",
+                    "frame_source=raw",
                     "random_init=true",
                     f"seed={seed}",
                     "model=tiny",

@@ -35,7 +35,7 @@ def test_cli_tiny_random_model_writes_finite_json(raw_root, tmp_path):
         [
             f"root={raw_root}",
             "dataset=synthetic",
-            "frames=raw",
+            "frame_source=raw",
             "random_init=true",
             "model=tiny",
             f"out={out}",
@@ -168,7 +168,7 @@ def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path):
     (root / "sequence_0003.npz").write_bytes((raw_root / "sequence_0003.npz").read_bytes())
     (root / "sequence_0001.npz").write_bytes(b"not a zip file")
     out = tmp_path / "eval"
-    argv = [f"root={root}", "dataset=synthetic", "frames=raw", "random_init=true", "model=tiny", f"out={out}"]
+    argv = [f"root={root}", "dataset=synthetic", "frame_source=raw", "random_init=true", "model=tiny", f"out={out}"]
     main([*argv, "max_frames=3", "fps_frames=3", "flow=null"])
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["failed"]) == ["sequence_0001"] and list(summary["sequences"]) == ["sequence_0003"]

@@ -18,7 +18,7 @@ from endo3r.evaluation.evaluate import (
     main,
     open_eval_dataset,
     open_eval_sequences,
-    resolve_frames,
+    resolve_frame_source,
 )
 from endo3r.evaluation.rectified import RectifiedSequence, locate_rectified, open_rectified
 from endo3r.paths import configs_dir
@@ -85,16 +85,16 @@ class _RectifiedOracle:
         return SequencePrediction(depth=depth, T_wc=T)
 
 
-def test_default_frames_follow_the_dataset_config():
-    assert resolve_frames("synthetic", None) == "rectified"  # a mix prepares it with the rectify stage
-    assert resolve_frames("hamlyn", None) == "raw"  # in no mix: nothing rectified to read
-    assert resolve_frames("synthetic", "raw") == "raw"
-    with pytest.raises(ValueError, match="frames='rectify'"):
-        resolve_frames("synthetic", "rectify")
+def test_default_frame_source_follows_the_dataset_config():
+    assert resolve_frame_source("synthetic", None) == "rectified"  # a mix prepares it with the rectify stage
+    assert resolve_frame_source("hamlyn", None) == "raw"  # in no mix: nothing rectified to read
+    assert resolve_frame_source("synthetic", "raw") == "raw"
+    with pytest.raises(ValueError, match="frame_source='rectify'"):
+        resolve_frame_source("synthetic", "rectify")
 
 
 def test_rectified_oracle_scores_zero_and_raw_frames_differ(raw, cache):
-    seqs, evaluated = open_eval_sequences(eval_cfg(raw, cache, frames="rectified"))
+    seqs, evaluated = open_eval_sequences(eval_cfg(raw, cache, frame_source="rectified"))
     assert evaluated["source"] == "rectified" and evaluated["working_size_hw"] == [H, W]
     h5 = cache / "synthetic" / "rectify" / evaluated["key16"] / SEQ / "rectify.h5"
     assert seqs[0].path == h5 and evaluated["cache_folder"] == str(h5.parent.parent)
@@ -181,14 +181,14 @@ def test_missing_cache_names_the_prepare_command(raw, cache, tmp_path):
     msg = str(err.value)
     assert "make prepare-data MIX=synthetic ARGS='--only rectify --datasets synthetic" in msg
     assert f"cache_root={empty}" in msg
-    assert f"stages.rectify.params.width={W}" in msg and "is missing at" in msg and "frames=raw" in msg
+    assert f"stages.rectify.params.width={W}" in msg and "is missing at" in msg and "frame_source=raw" in msg
     # Another working size is another key: the prepared 80 x 64 output must not stand in for it.
     other = [*prep_overrides(raw), "stages.rectify.params.width=96"]
     with pytest.raises(FileNotFoundError, match=r"is stale.* at .*stages\.rectify\.params\.width=96"):
         locate_rectified("synthetic", CONFIGS_DIR, cache_root=str(cache), overrides=other)
     with pytest.raises(ValueError, match="does not list dataset"):
         locate_rectified("scared", CONFIGS_DIR, mix="synthetic")
-    with pytest.raises(ValueError, match="no mix .* lists it.*frames=raw"):
+    with pytest.raises(ValueError, match="no mix .* lists it.*frame_source=raw"):
         locate_rectified("hamlyn", CONFIGS_DIR)
     # Without any prepare overrides the message reminds that a cache prepared with some has other keys.
     with pytest.raises(FileNotFoundError) as err:
@@ -216,7 +216,7 @@ def test_cli_tiny_random_model_on_rectified_frames(raw, cache, tmp_path):
     main(
         [
             "dataset=synthetic",
-            "frames=rectified",
+            "frame_source=rectified",
             f"cache_root={cache}",
             f"prepare_overrides={listed}",
             "random_init=true",
@@ -284,7 +284,7 @@ def test_eval_of_a_run_checkpoint_takes_the_runs_prepare_overrides(raw, cache, t
     rooted, _ = apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt, root=str(raw)))
     assert rooted.prepare_overrides == prep_overrides(raw)[1:]
     # nothing is taken for raw frames or for a checkpoint outside a run folder
-    assert apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt, frames="raw"))[1] == {}
+    assert apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=ckpt, frame_source="raw"))[1] == {}
     loose = tmp_path / "loose.ckpt"
     loose.write_bytes(b"")
     assert apply_run_defaults(EvalConfig(dataset="synthetic", ckpt=str(loose))) == (

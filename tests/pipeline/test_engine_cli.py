@@ -42,7 +42,7 @@ def test_sigkill_then_resume_is_byte_identical_to_an_uninterrupted_run(tmp_path)
     proc = subprocess.Popen(
         [
             *cmd,
-            "--config-dir",
+            "--configs-dir",
             str(cfg_a),
             "stages.count.runtime.sleep=0.3",
             f"stages.count.runtime.calls_dir={calls1}",
@@ -69,7 +69,7 @@ def test_sigkill_then_resume_is_byte_identical_to_an_uninterrupted_run(tmp_path)
     assert 2 <= len(finished) < 6 and not [p for p in count_root.iterdir() if p.suffix != ".partial"]
 
     resumed = subprocess.run(
-        [*cmd, "--config-dir", str(cfg_a), f"stages.count.runtime.calls_dir={calls2}"],
+        [*cmd, "--configs-dir", str(cfg_a), f"stages.count.runtime.calls_dir={calls2}"],
         env=env,
         cwd=tmp_path,
         capture_output=True,
@@ -81,7 +81,7 @@ def test_sigkill_then_resume_is_byte_identical_to_an_uninterrupted_run(tmp_path)
     rerun = sorted(p.name.split("-")[1] for p in calls2.glob("count-*"))
     assert rerun == sorted({f"u{i}" for i in range(6)} - set(finished))  # finished units were not redone
 
-    fresh = subprocess.run([*cmd, "--config-dir", str(cfg_b)], env=env, cwd=tmp_path, capture_output=True, timeout=60)
+    fresh = subprocess.run([*cmd, "--configs-dir", str(cfg_b)], env=env, cwd=tmp_path, capture_output=True, timeout=60)
     assert fresh.returncode == 0, fresh.stdout
     a, b = _tree(tmp_path / "cache_a" / "alpha"), _tree(tmp_path / "cache_b" / "alpha")
     assert sorted(a) == sorted(b) and any(k.endswith("/manifest.json") for k in a)
@@ -91,27 +91,27 @@ def test_sigkill_then_resume_is_byte_identical_to_an_uninterrupted_run(tmp_path)
 def test_cli_failure_prints_what_failed_and_how_to_resume(tmp_path, capsys, caplog):
     raw = engine_toy.write_raw(tmp_path / "raw")
     cfg = engine_toy.write_configs(tmp_path / "configs", raw, tmp_path / "cache")
-    argv = ["prepare", "--config-dir", str(cfg), "stages.count.runtime.fail_units=[u1]", "--force"]
+    argv = ["prepare", "--configs-dir", str(cfg), "stages.count.runtime.fail_units=[u1]", "--force"]
     assert main(argv) == 1
     out = capsys.readouterr().out
     assert "FAILED count[alpha]: 3/4 units done" in out and "unit u1: RuntimeError: injected failure in unit u1" in out
     assert "SKIPPED double[alpha]: input count not finished" in out
     assert f"outputs: {tmp_path / 'cache'}" in out
     hint = next(ln for ln in out.splitlines() if ln.startswith("to resume"))
-    assert hint.endswith(f"-m pipeline prepare --config-dir {cfg} 'stages.count.runtime.fail_units=[u1]'")
+    assert hint.endswith(f"-m pipeline prepare --configs-dir {cfg} 'stages.count.runtime.fail_units=[u1]'")
 
-    assert main(["status", "--config-dir", str(cfg)]) == 0
+    assert main(["status", "--configs-dir", str(cfg)]) == 0
     out = capsys.readouterr().out
     assert "partial 3/4 (failed: u1)" in out and "missing" in out and f"cache: {tmp_path / 'cache'}" in out
 
     caplog.set_level("INFO")
-    assert main(["prepare", "--config-dir", str(cfg), "--dry-run"]) == 0
+    assert main(["prepare", "--configs-dir", str(cfg), "--dry-run"]) == 0
     assert "dry run: nothing was written" in capsys.readouterr().out
     assert "count[alpha] would run 1 unit(s) (3/4 done)" in caplog.text
-    assert main(["prepare", "--config-dir", str(cfg), "wrkers=1"]) == 2
+    assert main(["prepare", "--configs-dir", str(cfg), "wrkers=1"]) == 2
     assert "unknown key 'wrkers'" in capsys.readouterr().err
-    assert main(["prepare", "--config-dir", str(cfg), "--shard", "0/2"]) == 0
-    assert main(["prepare", "--config-dir", str(cfg), "--shard", "2/2"]) == 2
+    assert main(["prepare", "--configs-dir", str(cfg), "--shard", "0/2"]) == 0
+    assert main(["prepare", "--configs-dir", str(cfg), "--shard", "2/2"]) == 2
 
 
 def test_resume_command_drops_force_and_from():
@@ -136,15 +136,15 @@ def test_datasets_flag_restricts_prepare_and_status_to_some_datasets(tmp_path, c
     cfg = engine_toy.write_configs(tmp_path / "configs", raw, tmp_path / "cache")
     (cfg / "datasets" / "beta.yaml").write_text(f"name: beta\nsource: {{root: {raw}}}\nstages: [count]\n")
     (cfg / "mixes" / "toy.yaml").write_text("datasets:\n  - {name: alpha}\n  - {name: beta}\n")
-    assert main(["prepare", "--config-dir", str(cfg), "--datasets", "beta"]) == 0
+    assert main(["prepare", "--configs-dir", str(cfg), "--datasets", "beta"]) == 0
     assert (tmp_path / "cache" / "beta").is_dir() and not (tmp_path / "cache" / "alpha").exists()
     capsys.readouterr()
-    assert main(["status", "--config-dir", str(cfg)]) == 0
+    assert main(["status", "--configs-dir", str(cfg)]) == 0
     rows = {ln.split()[0]: ln.split()[1:] for ln in capsys.readouterr().out.splitlines()[2:4]}
     assert rows == {"alpha": ["missing", "missing"], "beta": ["cached", "-"]}
-    assert main(["status", "--config-dir", str(cfg), "--datasets", "alpha"]) == 0
+    assert main(["status", "--configs-dir", str(cfg), "--datasets", "alpha"]) == 0
     assert "beta" not in capsys.readouterr().out
-    assert main(["prepare", "--config-dir", str(cfg), "--datasets", "gamma"]) == 2
+    assert main(["prepare", "--configs-dir", str(cfg), "--datasets", "gamma"]) == 2
     assert "['gamma'] not in mix 'toy'; its datasets: ['alpha', 'beta']" in capsys.readouterr().err
 
 

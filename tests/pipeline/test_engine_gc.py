@@ -21,11 +21,11 @@ def test_gc_lists_then_deletes_only_unreachable_keys(tmp_path, capsys):
 
     found = find_garbage(toy.cfg_dir)
     assert sorted(p.parent.name for p in found.folders) == ["count", "double"] and not found.skipped
-    assert main(["gc", "--config-dir", str(toy.cfg_dir)]) == 0
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir)]) == 0
     assert "rerun with --yes" in capsys.readouterr().out
     assert sorted(p.name for p in (toy.cache / "alpha" / "count").iterdir()) == before  # listing deletes nothing
 
-    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir), "--yes"]) == 0
     assert "deleted 2 folder(s)" in capsys.readouterr().out
     assert toy.states() == {"count": "cached", "double": "cached"}  # the live keys are untouched
     assert all(len(list((toy.cache / "alpha" / s).iterdir())) == 1 for s in ("count", "double"))
@@ -67,7 +67,7 @@ def test_gc_collects_the_leftovers_of_a_deletion_killed_midway(tmp_path, monkeyp
     assert len(trash) == 2
     found = find_garbage(toy.cfg_dir)
     assert sorted(found.folders) == trash  # nothing live, and the hidden trash is no longer invisible
-    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir), "--yes"]) == 0
     assert not any(p.exists() for p in trash) and key.is_dir()
 
 
@@ -76,7 +76,7 @@ def _keys(root) -> set[str]:
 
 
 def _prepare(toy: Toy, *args: str) -> None:
-    assert main(["prepare", "--config-dir", str(toy.cfg_dir), *args]) == 0
+    assert main(["prepare", "--configs-dir", str(toy.cfg_dir), *args]) == 0
 
 
 def test_gc_keeps_what_prepare_with_overrides_wrote_until_the_configs_change(tmp_path, capsys):
@@ -98,7 +98,7 @@ def test_gc_keeps_what_prepare_with_overrides_wrote_until_the_configs_change(tmp
     found = find_garbage(toy.cfg_dir)
     assert found.folders == [] and len(found.invocations) == 2
     capsys.readouterr()
-    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir), "--yes"]) == 0
     out = capsys.readouterr().out
     assert "2 recorded invocation(s)" in out and "mix=toy stages.count.params.scale=2" in out
     assert "deleted 0 folder(s)" in out and {r: _keys(r) for r in roots} == old
@@ -111,7 +111,7 @@ def test_gc_keeps_what_prepare_with_overrides_wrote_until_the_configs_change(tmp
     new = {r: _keys(r) - old[r] for r in roots}
     assert all(len(k) == 1 for k in new.values())
     assert sorted(find_garbage(toy.cfg_dir).folders) == sorted(r / k for r in roots for k in old[r])
-    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir), "--yes"]) == 0
     assert {r: _keys(r) for r in roots} == new
 
 
@@ -135,7 +135,7 @@ def test_a_recorded_invocation_that_no_longer_composes_stops_gc(tmp_path, capsys
         find_garbage(toy.cfg_dir)
     assert str(history_path(toy.cache)) in str(err.value) and "'tag'" in str(err.value)
     capsys.readouterr()
-    assert main(["gc", "--config-dir", str(toy.cfg_dir), "--yes"]) == 2
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir), "--yes"]) == 2
     assert HISTORY_NAME in capsys.readouterr().err
     assert _keys(toy.stage_root("count")) == before
 

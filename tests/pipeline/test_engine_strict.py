@@ -149,7 +149,7 @@ def test_editing_code_stales_the_stage_and_its_downstream_only(toy):
 
 def _table(capsys, cfg_dir: Path, *flags: str) -> dict[str, str]:
     """`python -m pipeline status` row of dataset alpha: stage -> cell."""
-    assert main(["status", "--config-dir", str(cfg_dir), *flags]) == 0
+    assert main(["status", "--configs-dir", str(cfg_dir), *flags]) == 0
     lines = capsys.readouterr().out.splitlines()
     header = lines[0].split()
     row = next(line for line in lines if line.startswith("alpha"))
@@ -162,7 +162,7 @@ def _table(capsys, cfg_dir: Path, *flags: str) -> dict[str, str]:
 def test_status_and_prepare_after_a_code_edit(toy, tmp_path, capsys):
     calls = tmp_path / "calls"
     knobs = [f"stages.{s}.runtime.calls_dir={calls}" for s in ("count", "double", "weighted")]
-    run = ["prepare", "--config-dir", str(toy.cfg_dir), "--strict-code", *knobs]
+    run = ["prepare", "--configs-dir", str(toy.cfg_dir), "--strict-code", *knobs]
     assert main(run) == 0
     capsys.readouterr()
     assert _table(capsys, toy.cfg_dir, "--strict-code") == {
@@ -228,7 +228,7 @@ def test_unresolvable_module_is_a_clear_error(toy, module, says):
 
 def test_cli_reports_a_missing_module_and_exits_2(toy, capsys):
     toy.backend(REG_MODULE).write_text(REGISTRY_SOURCE.replace('"strict_backend_b"', '"strict_backend_missing"'))
-    assert main(["status", "--config-dir", str(toy.cfg_dir), "--strict-code"]) == 2
+    assert main(["status", "--configs-dir", str(toy.cfg_dir), "--strict-code"]) == 2
     err = capsys.readouterr().err
     assert "stage 'weighted': code module 'strict_backend_missing' cannot be found" in err
 

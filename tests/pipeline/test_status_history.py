@@ -16,12 +16,12 @@ from pipeline.status import collect_status, format_notes, format_table, mark_rec
 
 
 def _prepare(toy: Toy, *args: str) -> None:
-    assert main(["prepare", "--config-dir", str(toy.cfg_dir), *args]) == 0
+    assert main(["prepare", "--configs-dir", str(toy.cfg_dir), *args]) == 0
 
 
 def _status(toy: Toy, capsys, *args: str, rc: int = 0) -> str:
     capsys.readouterr()
-    assert main(["status", "--config-dir", str(toy.cfg_dir), *args]) == rc
+    assert main(["status", "--configs-dir", str(toy.cfg_dir), *args]) == rc
     captured = capsys.readouterr()
     return captured.out + captured.err
 
@@ -55,12 +55,12 @@ def test_status_names_the_recorded_overrides_a_stale_stage_is_cached_under(tmp_p
     # The hinted command is copyable: run it (minus the interpreter) and the stages read cached.
     words = shlex.split(hint.split("see that state:", 1)[1].split("   (or")[0])
     args = words[words.index("status") + 1 :]
-    assert args == ["--config-dir", str(toy.cfg_dir), "mix=toy", "stages.count.params.scale=2"]
+    assert args == ["--configs-dir", str(toy.cfg_dir), "mix=toy", "stages.count.params.scale=2"]
     again = _status(toy, capsys, *args[2:])
     assert _cells(again) == {"count": "cached", "double": "cached"} and "[1]" not in again
 
     out = _status(toy, capsys, "--datasets", "alpha")  # the hint keeps the flags that shape the table
-    assert f"status --config-dir {toy.cfg_dir} --datasets alpha mix=toy stages.count.params.scale=2" in out
+    assert f"status --configs-dir {toy.cfg_dir} --datasets alpha mix=toy stages.count.params.scale=2" in out
 
     # Once the plain composition is prepared too, nothing needs a footnote.
     _prepare(toy)

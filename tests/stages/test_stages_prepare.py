@@ -186,7 +186,7 @@ def test_missing_weights_fail_at_once_naming_the_file(raw, tmp_path):
 @pytest.mark.slow
 def test_sigkill_then_resume_gives_identical_manifests_and_shards(raw, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "pipeline", "prepare", "--config-dir", str(REPO / "configs")]
+    cmd = [sys.executable, "-m", "pipeline", "prepare", "--configs-dir", str(REPO / "configs")]
     killed, clean = tmp_path / "killed", tmp_path / "clean"
     proc = subprocess.Popen(
         [*cmd, *overrides(raw, killed)], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL

@@ -98,7 +98,7 @@ def test_epoch_length_counts_batches(shards):
 
 
 def _dataset_draws(shards, seed: int, n: int) -> list[str]:
-    dm = datamodule(shards, mix="two", val_units=0, batch_size=1, shuffle_buffer=0, seed=seed, samples_per_epoch=n)
+    dm = datamodule(shards, mix="two", val_sequences=0, batch_size=1, shuffle_buffer=0, seed=seed, samples_per_epoch=n)
     dm.setup("fit")
     pipe, _ = train_pipeline(dm.sources, dm.cfg)
     return [batch["meta"][0]["dataset"] for batch in pipe]
@@ -125,8 +125,8 @@ def test_missing_pack_output_names_the_prepare_command(shards, tmp_path):
 
 
 def test_too_few_sequences_for_validation_is_a_config_error(shards):
-    with pytest.raises(ValueError, match="data.val_units=2"):
-        datamodule(shards, val_units=2).setup("fit")
+    with pytest.raises(ValueError, match="data.val_sequences=2"):
+        datamodule(shards, val_sequences=2).setup("fit")
 
 
 def test_absent_labels_are_zeros_with_flags_off():
