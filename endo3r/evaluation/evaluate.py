@@ -27,7 +27,9 @@ where the crop applies; pose metrics come from the uncropped run when there is o
 (config, evaluated frames, overall, per sequence), `<out>/sequences/<id>.json` and `<out>/results.md`. Every depth
 average over frames (per sequence and overall) comes with `ci95`, its 95% Student-t interval over those frames as
 EndoDAC prints it (`endo3r.evaluation.metrics.metric_intervals`: n, t, and per metric half_width / lo / hi, null
-when undefined, e.g. n < 2).
+when undefined, e.g. n < 2). The pose numbers carry the same `ci95` record (`endo3r.evaluation.pose`: over snippets
+for the snippet ATE / RE, over frame pairs for RPE, none for the whole-trajectory ATE), pooled over all sequences'
+snippets and pairs for the overall one.
 
 The function-level API takes any `Predictor`, so an oracle or another method is scored by the same code.
 """
@@ -55,7 +57,7 @@ from endo3r.backends.rectify import crop_resize
 from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
 from endo3r.evaluation.metrics import DEPTH_METRICS
-from endo3r.evaluation.pose import pose_metrics
+from endo3r.evaluation.pose import pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
     PROTOCOLS,
     DepthProtocol,
@@ -157,8 +159,9 @@ class SequenceEval:
     depth: dict[str, dict] = field(default_factory=dict)
     """Protocol name -> {'frames', 'gt_frames', 'coverage', 'metrics', 'ci95' (t-intervals of the metrics over the
     frames, `endo3r.evaluation.metrics.metric_intervals`), 'scales', ...}; empty without GT depth."""
-    pose: dict[str, float] | None = None
-    """Pose metrics (GT units, degrees), None without GT `T_wc` on every frame or with < 3 frames."""
+    pose: dict | None = None
+    """Pose metrics (GT units, degrees) and their 'ci95' record (`endo3r.evaluation.pose.PoseErrors.intervals`),
+    None without GT `T_wc` on every frame or with < 3 frames."""
     pose_ok_frames: int | None = None
     """Frames whose camera the predictor estimated (None when it does not say)."""
     input_hw: list[int] | None = None
@@ -373,7 +376,8 @@ def evaluate_sequence_prediction(
         out.pose_error = f"non-finite predicted T_wc at {len(bad_pose)} frame(s): {bad_pose[:20].tolist()}"
         logger.error("sequence %s: %s; pose metrics skipped", seq.id, out.pose_error)
     elif has_gt_pose:
-        out.pose = asdict(pose_metrics(main_run.T_wc, np.stack(T_gt), track_length=snippet_length))
+        errors = pose_errors(main_run.T_wc, np.stack(T_gt), track_length=snippet_length)
+        out.pose = {**asdict(errors.metrics()), "ci95": errors.intervals()}
     else:
         logger.warning("sequence %s: no ground-truth T_wc on every frame (or < 3 frames); pose metrics skipped", seq.id)
     return out, depth_results
@@ -407,7 +411,8 @@ def evaluate_sequences(
         strict: stop at the first broken sequence.
 
     Returns:
-        {'overall': {'depth': {protocol: metrics + frames}, 'pose': frame-weighted mean pose metrics},
+        {'overall': {'depth': {protocol: metrics + frames}, 'pose': frame-weighted mean pose metrics + frames,
+            sequences and 'ci95' (t-intervals over every sequence's snippets / pairs pooled)},
          'sequences': {id: SequenceEval as a dict}, 'failed': {id: error message},
          'pose_failed': {id: why its poses could not be scored (non-finite predicted T_wc)}}.
 
@@ -442,6 +447,7 @@ def evaluate_sequences(
         total = sum(s.pose["frames"] for s in posed)
         overall_pose = {k: sum(s.pose["frames"] * s.pose[k] for s in posed) / total for k in POSE_KEYS}
         overall_pose.update(frames=total, sequences=len(posed))
+        overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose)
     return {
         "overall": {"depth": {n: combine_sequences(r) for n, r in depth_by_proto.items()}, "pose": overall_pose},
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
@@ -764,13 +770,18 @@ def markdown_table(report: dict) -> str:
     for sid, s in report["sequences"].items():
         if s["pose"] is not None:
             lines.append(
-                f"| {sid} | {s['pose']['frames']} | " + " | ".join(_fmt(s["pose"][k]) for k in POSE_KEYS) + " |"
+                f"| {sid} | {s['pose']['frames']} | " + " | ".join(_fmt_ci(s["pose"], k) for k in POSE_KEYS) + " |"
             )
     if report["overall"]["pose"] is not None:
         p = report["overall"]["pose"]
         lines.append(
-            f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt(p[k]) for k in POSE_KEYS) + " |"
+            f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt_ci(p, k) for k in POSE_KEYS) + " |"
         )
+        lines += [
+            "",
+            "± : half-width of the 95% Student-t interval over the row's snippets (snippet_*) or 1-frame pairs (rpe_*,"
+            " an RMSE: delta method); ate has none (one Sim(3) fit over all frames).",
+        ]
     return "\n".join(lines) + "\n"
 
 

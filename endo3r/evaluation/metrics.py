@@ -234,9 +234,35 @@ def t_interval(values, level: float = CI_LEVEL) -> TInterval | None:
     n = x.size
     if n < 2 or not np.isfinite(x).all():
         return None
+    return t_interval_from_moments(n, float(np.mean(x)), float(np.std(x, ddof=1)), level)
+
+
+def t_interval_from_moments(n: int, mean: float, std: float, level: float = CI_LEVEL) -> TInterval | None:
+    """The Student-t interval of a mean from the sample's size, mean and standard deviation (ddof=1).
+
+    The same interval as `t_interval` on the values themselves; callers that pool samples kept only as moments
+    (e.g. the per-sequence pose records, `endo3r.evaluation.pose.pool_pose_intervals`) use it directly.
+
+    Args:
+        n: number of values.
+        mean: their mean.
+        std: their standard deviation with ddof=1.
+        level: confidence level in (0, 1).
+
+    Returns:
+        The interval; None when n < 2 or the mean or std is not finite.
+
+    Raises:
+        ValueError: level outside (0, 1) or a negative std.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"t_interval_from_moments: level must be in (0, 1), got {level}")
+    if n < 2 or not (math.isfinite(mean) and math.isfinite(std)):
+        return None
+    if std < 0:
+        raise ValueError(f"t_interval_from_moments: std must be >= 0, got {std}")
     t, source = student_t_ppf(0.5 * (1.0 + level), n - 1)
-    sem = float(np.std(x, ddof=1)) / math.sqrt(n)
-    return TInterval(mean=float(np.mean(x)), half_width=t * sem, n=n, t=t, level=level, quantile=source)
+    return TInterval(mean=mean, half_width=t * std / math.sqrt(n), n=n, t=t, level=level, quantile=source)
 
 
 def metric_intervals(

@@ -3,19 +3,41 @@
 All trajectories are (N, 4, 4) camera-to-world `T_wc`; lengths come out in the ground truth's units (mm inside the
 project). The numpy/torch implementation is the one the evaluation reports; `evo_ate` / `evo_rpe` compute the same
 numbers through `evo` (`main_ape.ape`, `main_rpe.rpe`) so the two can be compared on any trajectory.
+
+Intervals (`PoseErrors.intervals`, `pool_pose_intervals`): the 95% Student-t interval of each pose number that is
+an average over separate units, in the `ci95` record shape of the depth metrics (`metrics.metric_intervals`):
+
+- `snippet_ate`, `snippet_re_deg`: over the snippets, the published protocol's own unit (it reports mean and std
+  over snippets).
+- `rpe_trans`, `rpe_rot_deg`: over the frame pairs. They are RMSEs, sqrt(mean of e^2) over the pairs' errors e, so
+  the t-interval is that of the mean of e^2, carried to the RMSE to first order (delta method): half-width
+  h / (2 RMSE) for the MSE half-width h (0 when every error is 0).
+- `ate`: none. It is the RMSE of residuals left by one Sim(3) fitted to all the frames at once: the residuals are
+  not separate samples (the 7-parameter fit uses them all, and drift makes neighbours move together), so a
+  t-interval over frames would claim a precision the number does not have.
+
+Snippets overlap (each frame is in up to 5) and neighbouring pairs share frames, so these intervals, like
+EndoDAC's depth ones, show the spread of the units rather than the uncertainty of independent samples.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from endo3r.evaluation.metrics import CI_LEVEL, t_interval_from_moments
 from endo3r.geometry.align import umeyama_sim3
 
 __all__ = [
+    "POSE_METRICS",
+    "PoseErrors",
     "PoseMetrics",
+    "pose_errors",
+    "pool_pose_intervals",
     "align_trajectory",
     "ate",
     "rpe",
@@ -107,6 +129,19 @@ def _relative(T: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     return out
 
 
+def _rpe_pair_errors(pred: np.ndarray, gt: np.ndarray, delta: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pair (i, i + delta) of checked, already aligned trajectories: translation error (GT units) and rotation
+    error (degrees) of E = inv(inv(Q_i) Q_j) inv(P_i) P_j, each (N - delta,)."""
+    if delta < 1 or delta >= len(gt):
+        raise ValueError(f"rpe: delta must be in 1..{len(gt) - 1} for {len(gt)} poses, got {delta}")
+    i = np.arange(len(gt) - delta)
+    rel_gt = _relative(gt, i, i + delta)
+    rel_pred = _relative(pred, i, i + delta)
+    rot_err = np.swapaxes(rel_gt[:, :3, :3], -1, -2) @ rel_pred[:, :3, :3]
+    trans_err = np.einsum("nba,nb->na", rel_gt[:, :3, :3], rel_pred[:, :3, 3] - rel_gt[:, :3, 3])
+    return np.linalg.norm(trans_err, axis=-1), rotation_angle_deg(rot_err)
+
+
 def rpe(
     T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, delta: int = 1, align: bool = True, with_scale: bool = True
 ) -> dict[str, float]:
@@ -126,24 +161,35 @@ def rpe(
         {'rpe_trans_rmse', 'rpe_trans_mean', 'rpe_rot_deg_rmse', 'rpe_rot_deg_mean'}.
     """
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
-    if delta < 1 or delta >= len(gt):
-        raise ValueError(f"rpe: delta must be in 1..{len(gt) - 1} for {len(gt)} poses, got {delta}")
     if align:
         pred = align_trajectory(pred, gt, with_scale)
-    i = np.arange(len(gt) - delta)
-    rel_gt = _relative(gt, i, i + delta)
-    rel_pred = _relative(pred, i, i + delta)
-    E = np.zeros_like(rel_gt)
-    E[:, :3, :3] = np.swapaxes(rel_gt[:, :3, :3], -1, -2) @ rel_pred[:, :3, :3]
-    E[:, :3, 3] = np.einsum("nba,nb->na", rel_gt[:, :3, :3], rel_pred[:, :3, 3] - rel_gt[:, :3, 3])
-    trans = np.linalg.norm(E[:, :3, 3], axis=-1)
-    rot = rotation_angle_deg(E[:, :3, :3])
+    trans, rot = _rpe_pair_errors(pred, gt, delta)
     return {
         "rpe_trans_rmse": float(np.sqrt(np.mean(trans**2))),
         "rpe_trans_mean": float(np.mean(trans)),
         "rpe_rot_deg_rmse": float(np.sqrt(np.mean(rot**2))),
         "rpe_rot_deg_mean": float(np.mean(rot)),
     }
+
+
+def _snippet_errors(pred: np.ndarray, gt: np.ndarray, track_length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per snippet (start frame 0 .. N-2) of checked trajectories: its ATE and mean rotation error (degrees),
+    each (N - 1,); see `snippet_ate`."""
+    n = len(gt)
+    if n < 2 or track_length < 2:
+        raise ValueError(f"snippet_ate needs >= 2 poses and track_length >= 2, got {n} and {track_length}")
+    ates, res = np.zeros(n - 1), np.zeros(n - 1)
+    for i in range(n - 1):
+        j = np.arange(i, min(i + track_length, n))
+        xyz_pred = _relative(pred, np.full(len(j), i), j)[:, :3, 3]
+        xyz_gt = _relative(gt, np.full(len(j), i), j)[:, :3, 3]
+        den = float(np.sum(xyz_pred**2))
+        scale = float(np.sum(xyz_gt * xyz_pred)) / den if den > 0 else 0.0
+        ates[i] = np.sqrt(np.sum((scale * xyz_pred - xyz_gt) ** 2)) / len(j)
+        step_gt = _relative(gt, j[:-1], j[1:])[:, :3, :3]
+        step_pred = _relative(pred, j[:-1], j[1:])[:, :3, :3]
+        res[i] = np.mean(rotation_angle_deg(step_gt @ np.swapaxes(step_pred, -1, -2)))
+    return ates, res
 
 
 def snippet_ate(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> dict[str, float]:
@@ -164,20 +210,7 @@ def snippet_ate(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 
         {'snippet_ate_mean', 'snippet_ate_std', 'snippet_re_deg_mean', 'snippets'}.
     """
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
-    n = len(gt)
-    if n < 2 or track_length < 2:
-        raise ValueError(f"snippet_ate needs >= 2 poses and track_length >= 2, got {n} and {track_length}")
-    ates, res = [], []
-    for i in range(n - 1):
-        j = np.arange(i, min(i + track_length, n))
-        xyz_pred = _relative(pred, np.full(len(j), i), j)[:, :3, 3]
-        xyz_gt = _relative(gt, np.full(len(j), i), j)[:, :3, 3]
-        den = float(np.sum(xyz_pred**2))
-        scale = float(np.sum(xyz_gt * xyz_pred)) / den if den > 0 else 0.0
-        ates.append(np.sqrt(np.sum((scale * xyz_pred - xyz_gt) ** 2)) / len(j))
-        step_gt = _relative(gt, j[:-1], j[1:])[:, :3, :3]
-        step_pred = _relative(pred, j[:-1], j[1:])[:, :3, :3]
-        res.append(np.mean(rotation_angle_deg(step_gt @ np.swapaxes(step_pred, -1, -2))))
+    ates, res = _snippet_errors(pred, gt, track_length)
     return {
         "snippet_ate_mean": float(np.mean(ates)),
         "snippet_ate_std": float(np.std(ates)),
@@ -206,20 +239,172 @@ class PoseMetrics:
     """Number of poses compared."""
 
 
+POSE_METRICS = ("ate", "rpe_trans", "rpe_rot_deg", "snippet_ate", "snippet_re_deg")
+"""Names of the pose metrics a sequence reports (the `PoseMetrics` fields they fill), in table order."""
+
+_INTERVAL_SAMPLES = {
+    "rpe_trans": "squared translation error per frame pair (delta method to the RMSE)",
+    "rpe_rot_deg": "squared rotation error (deg^2) per frame pair (delta method to the RMSE)",
+    "snippet_ate": "ATE per snippet",
+    "snippet_re_deg": "mean rotation error (deg) per snippet",
+}
+"""Pose metric -> the per-unit value its t-interval is over (metrics left out have no interval)."""
+
+_RMSE_METRICS = ("rpe_trans", "rpe_rot_deg")
+"""Metrics that are the square root of the mean of their samples."""
+
+ATE_NO_INTERVAL = (
+    "ate: no interval; one Sim(3) is fitted to every frame at once, so its per-frame residuals are not separate "
+    "samples (see endo3r.evaluation.pose)"
+)
+"""The `reason` a pose `ci95` record gives for the ATE's missing interval."""
+
+
+@dataclass
+class PoseErrors:
+    """The per-unit errors of one sequence, from which its `PoseMetrics` and their t-intervals follow."""
+
+    ate_residual: np.ndarray
+    """(N,) distance between each Sim(3)-aligned predicted camera centre and the GT one (GT units)."""
+    rpe_trans: np.ndarray
+    """(N-1,) RPE translation error of each 1-frame pair (GT units)."""
+    rpe_rot_deg: np.ndarray
+    """(N-1,) RPE rotation error of each 1-frame pair (degrees)."""
+    snippet_ate: np.ndarray
+    """(N-1,) ATE of each snippet (SfMLearner protocol)."""
+    snippet_re_deg: np.ndarray
+    """(N-1,) mean rotation error of each snippet (degrees)."""
+
+    def metrics(self) -> PoseMetrics:
+        """The sequence's pose numbers (RMSEs for ATE and RPE, means over snippets)."""
+        return PoseMetrics(
+            ate=float(np.sqrt(np.mean(self.ate_residual**2))),
+            rpe_trans=float(np.sqrt(np.mean(self.rpe_trans**2))),
+            rpe_rot_deg=float(np.sqrt(np.mean(self.rpe_rot_deg**2))),
+            snippet_ate=float(np.mean(self.snippet_ate)),
+            snippet_ate_std=float(np.std(self.snippet_ate)),
+            snippet_re_deg=float(np.mean(self.snippet_re_deg)),
+            frames=len(self.ate_residual),
+        )
+
+    def samples(self) -> dict[str, np.ndarray]:
+        """Metric -> (n,) the values its t-interval is over (squared errors for the RMSE metrics)."""
+        out = {name: np.asarray(getattr(self, name), dtype=np.float64) for name in _INTERVAL_SAMPLES}
+        return {name: v**2 if name in _RMSE_METRICS else v for name, v in out.items()}
+
+    def intervals(self, means: Mapping[str, float] | None = None, level: float = CI_LEVEL) -> dict:
+        """The sequence's pose `ci95` record (see `pool_pose_intervals` for its shape).
+
+        Args:
+            means: the printed values the intervals centre on; None = this sequence's own `metrics()`.
+            level: confidence level.
+        """
+        if means is None:
+            own = self.metrics()
+            means = {k: getattr(own, k) for k in POSE_METRICS}
+        return _interval_record({k: _moments(v) for k, v in self.samples().items()}, means, level)
+
+
+def _moments(values: np.ndarray) -> dict:
+    """{'n', 'mean', 'std' (ddof=1; 0.0 for a single value, None for none)} of a 1-D sample."""
+    n = int(values.size)
+    return {
+        "n": n,
+        "mean": float(np.mean(values)) if n else None,
+        "std": float(np.std(values, ddof=1)) if n >= 2 else 0.0 if n == 1 else None,
+    }
+
+
+def _pool_moments(parts: Sequence[Mapping]) -> dict:
+    """The moments of the union of samples given by their moments (exact: within- plus between-sample squares)."""
+    used = [p for p in parts if p["n"]]
+    n = sum(p["n"] for p in used)
+    if n == 0:
+        return {"n": 0, "mean": None, "std": None}
+    mean = sum(p["n"] * p["mean"] for p in used) / n
+    squares = sum((p["n"] - 1) * p["std"] ** 2 + p["n"] * (p["mean"] - mean) ** 2 for p in used)
+    return {"n": n, "mean": mean, "std": math.sqrt(squares / (n - 1)) if n >= 2 else 0.0}
+
+
+def _interval_record(moments: Mapping[str, Mapping], means: Mapping[str, float], level: float) -> dict:
+    """A JSON-ready pose `ci95` record from each interval metric's sample moments, centred on `means`."""
+    record: dict = {"level": level, "n": None, "t": None, "quantile": None, "reason": None, "metrics": {}}
+    record["metrics"]["ate"] = None
+    reasons = [ATE_NO_INTERVAL]
+    counts = set()
+    for name, m in moments.items():
+        counts.add(m["n"])
+        ci = None if m["mean"] is None else t_interval_from_moments(m["n"], m["mean"], m["std"], level)
+        centre = None if means.get(name) is None else float(means[name])
+        if ci is None or centre is None or not math.isfinite(centre):
+            record["metrics"][name] = None
+            reasons.append(f"{name}: {m['n']} value(s) or a non-finite value or centre: no t-interval")
+            continue
+        half = ci.half_width
+        if name in _RMSE_METRICS:
+            # d sqrt(x) = dx / (2 sqrt(x)); an MSE of 0 means every error is 0, so the RMSE has no spread either
+            rms = math.sqrt(ci.mean)
+            half = half / (2.0 * rms) if rms > 0 else 0.0
+        record["t"], record["quantile"] = ci.t, ci.quantile
+        record["metrics"][name] = {"half_width": half, "lo": centre - half, "hi": centre + half}
+    record["metrics"] = {k: record["metrics"][k] for k in POSE_METRICS}
+    record["n"] = counts.pop() if len(counts) == 1 else None
+    if record["n"] is None:  # metrics over different unit counts: one shared t would be wrong
+        record["t"] = None
+    record["reason"] = "; ".join(reasons)
+    record["samples"] = {name: {**moments[name], "of": _INTERVAL_SAMPLES[name]} for name in moments}
+    return record
+
+
+def pool_pose_intervals(records: Sequence[Mapping], means: Mapping[str, float], level: float = CI_LEVEL) -> dict:
+    """The pose `ci95` record of several sequences together: the t-interval over all their units pooled.
+
+    Every sequence's snippets (or frame pairs) join one sample, as the frames of all sequences do for the depth
+    intervals; half-widths are never averaged. The pooled moments are exact (each record keeps its sample's n,
+    mean and std), so the result equals a t-interval over the concatenated per-unit values. It is centred on the
+    printed overall values (`means`, frame-weighted over sequences), which differ from the pooled unit means by
+    the weights only (a sequence of N frames has N - 1 snippets and pairs).
+
+    Args:
+        records: per-sequence `PoseErrors.intervals` records (or pooled ones).
+        means: metric -> the overall value printed for it.
+        level: confidence level.
+
+    Returns:
+        {'level', 'n' (units per metric when they agree, else None), 't', 'quantile', 'reason' (why a metric has
+        no interval: the ATE never has one), 'metrics': {name: {'half_width', 'lo', 'hi'} or None for every name
+        of `POSE_METRICS`}, 'samples': {name: {'n', 'mean', 'std', 'of'}} (the moments it was built from)}.
+
+    Raises:
+        ValueError: a record without 'samples' (one written before pose intervals existed).
+    """
+    for k, rec in enumerate(records):
+        if not isinstance(rec.get("samples"), Mapping) or set(rec["samples"]) != set(_INTERVAL_SAMPLES):
+            raise ValueError(
+                f"pool_pose_intervals: record {k} has no 'samples' moments for {sorted(_INTERVAL_SAMPLES)}"
+            )
+    pooled = {name: _pool_moments([rec["samples"][name] for rec in records]) for name in _INTERVAL_SAMPLES}
+    return _interval_record(pooled, means, level)
+
+
+def pose_errors(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> PoseErrors:
+    """Per-frame ATE residuals, per-pair RPE (delta 1 frame, Sim(3)-aligned) and per-snippet errors (N >= 3)."""
+    pred, gt = _check_pair(T_wc_pred, T_wc_gt)
+    aligned = align_trajectory(pred, gt)
+    trans, rot = _rpe_pair_errors(aligned, gt, 1)
+    ates, res = _snippet_errors(pred, gt, track_length)
+    return PoseErrors(
+        ate_residual=np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=-1),
+        rpe_trans=trans,
+        rpe_rot_deg=rot,
+        snippet_ate=ates,
+        snippet_re_deg=res,
+    )
+
+
 def pose_metrics(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> PoseMetrics:
     """ATE, RPE (delta 1 frame) and snippet ATE for one sequence (N >= 3 poses)."""
-    pred, gt = _check_pair(T_wc_pred, T_wc_gt)
-    r = rpe(pred, gt, delta=1)
-    s = snippet_ate(pred, gt, track_length)
-    return PoseMetrics(
-        ate=ate(pred, gt),
-        rpe_trans=r["rpe_trans_rmse"],
-        rpe_rot_deg=r["rpe_rot_deg_rmse"],
-        snippet_ate=s["snippet_ate_mean"],
-        snippet_ate_std=s["snippet_ate_std"],
-        snippet_re_deg=s["snippet_re_deg_mean"],
-        frames=len(gt),
-    )
+    return pose_errors(T_wc_pred, T_wc_gt, track_length).metrics()
 
 
 def _evo_paths(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray):

@@ -17,8 +17,12 @@ precision so it reads back to the summaries' own numbers).
 Uncertainty: each depth metric is an average over frames, and a summary records the Student-t interval of that
 average (`overall.depth[<protocol>].ci95`, EndoDAC's `scipy.stats.t.interval(0.95, n-1, mean, sem)`). The Markdown
 prints it as `mean ± half-width` (same decimals; bold judged on the mean; `--no-ci` prints the means alone), the
-CSV as separate `<metric>_ci95` half-width columns plus `depth_ci95_n`, after the columns it always had. Summaries
-written before the intervals existed, and intervals undefined (< 2 frames), print the mean alone / an empty cell.
+CSV as separate `<metric>_ci95` half-width columns plus `depth_ci95_n`, after the columns it always had. The pose
+columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE over all 1-frame pairs, the snippet ATE
+over all snippets, pooled over sequences; the whole-trajectory ATE has none (one Sim(3) fit over every frame), so
+`--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`, `rpe_trans_mm_ci95`, `pose_ci95_n` (units the
+pose intervals are over), last. Summaries written before the intervals existed, and intervals undefined (< 2
+frames), print the mean alone / an empty cell.
 
 Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequences); pose = `overall.pose`
 (frame-weighted; `--ate full` the Sim(3)-aligned whole-trajectory ATE RMSE, `--ate snippet` the 5-frame snippet ATE
@@ -117,6 +121,10 @@ class ReportRow:
     """Depth column key -> half-width of the 95% t-interval of its mean over frames (None = not recorded)."""
     interval_frames: int | None = None
     """Frames the intervals are over (None when the summary records none)."""
+    pose_intervals: dict[str, float | None] = field(default_factory=dict)
+    """Pose column key -> half-width of the 95% t-interval of its value (None = none: the full ATE never has one)."""
+    pose_interval_n: int | None = None
+    """Snippets / frame pairs the pose intervals are over (None when the summary records none)."""
     pose_frames: int | None = None
     """Poses the pose metrics average over (None without pose)."""
     fps_kind: str | None = None
@@ -127,6 +135,10 @@ class ReportRow:
     """Device the run used (its GPU's name when recorded)."""
     failed: list[str] = field(default_factory=list)
     """Sequences the run could not score (broken raw data, or non-finite predicted poses): numbers cover the rest."""
+
+    def half_width(self, key: str) -> float | None:
+        """The recorded t-interval half-width of a depth or pose column (None when there is none)."""
+        return self.intervals.get(key) if key in self.intervals else self.pose_intervals.get(key)
 
 
 def find_summaries(run_dir: str | Path) -> list[Path]:
@@ -190,6 +202,7 @@ def load_summary(path: str | Path) -> dict:
     if pose is not None:
         for k in ("ate", "rpe_trans", "rpe_rot_deg"):
             _require(k in pose and _is_number(pose[k]), path, f"a number or null 'overall.pose.{k}'")
+        _check_intervals(pose.get("ci95"), path, "overall.pose.ci95", (*ATE_KINDS.values(), "rpe_trans", "rpe_rot_deg"))
     fps = summary.get("fps")
     _require(fps is None or isinstance(fps, dict), path, "'fps' to be an object or absent")
     for kind in ("with_flow", "without_flow"):
@@ -296,6 +309,12 @@ def summary_row(
     row.values["rpe_rot_deg"] = None if pose is None else pose["rpe_rot_deg"]
     row.values["rpe_trans"] = None if pose is None else pose["rpe_trans"]
     row.pose_frames = None if pose is None else pose.get("frames")
+    pose_ci = (pose or {}).get("ci95")
+    if pose_ci is not None:
+        row.pose_interval_n = None if pose_ci.get("n") is None else int(pose_ci["n"])
+        for key, metric in (("ate", ATE_KINDS[ate]), ("rpe_rot_deg", "rpe_rot_deg"), ("rpe_trans", "rpe_trans")):
+            entry = pose_ci["metrics"].get(metric)
+            row.pose_intervals[key] = None if entry is None else entry["half_width"]
     measured = summary.get("fps") or {}
     kind = fps if fps != "auto" else "with_flow" if "with_flow" in measured else "without_flow"
     row.values["fps"] = measured[kind]["fps"] if kind in measured else None
@@ -391,7 +410,7 @@ def _table(rows: list[ReportRow], columns: Sequence[Column], ci: bool = True) ->
             for c in columns:
                 v = r.values.get(c.key)
                 bold = c.key in best and _rounded(v, c.decimals) == best[c.key]
-                cells.append(_cell(v, c.decimals, bold, r.intervals.get(c.key) if ci else None))
+                cells.append(_cell(v, c.decimals, bold, r.half_width(c.key) if ci else None))
             mark = " †" if r.failed else ""  # numbers over fewer sequences than the others: not comparable as is
             lines.append(f"| {_escape(dataset)} | {_escape(r.label)}{mark} | " + " | ".join(cells) + " |")
     return lines
@@ -401,7 +420,7 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
     """The depth table, the pose table (datasets with poses only) and the notes that say what the numbers are.
 
     Args:
-        ci: print each depth metric's recorded 95% t-interval half-width after it (`mean ± half-width`).
+        ci: print each depth and pose metric's recorded 95% t-interval half-width after it (`mean ± half-width`).
     """
     if not rows:
         raise ValueError("markdown_report: no rows")
@@ -412,7 +431,7 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
         lines += [
             f"### Pose ({ate_name}; RPE Sim(3)-aligned, 1-frame pairs, RMSE)",
             "",
-            *_table([r for r in rows if r.dataset in posed], POSE_COLUMNS),
+            *_table([r for r in rows if r.dataset in posed], POSE_COLUMNS, ci),
             "",
         ]
     lines += ["Lengths in mm (the ground truth's units), rotations in degrees. Best per dataset in bold.", ""]
@@ -421,6 +440,13 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
             "Depth ± : half-width of the 95% Student-t interval of the mean over the run's evaluated frames (EndoDAC's"
             " `t.interval`); frames of a video are correlated, so it shows the per-frame spread, not independent"
             " samples' uncertainty.",
+            "",
+        ]
+    if ci and any(v is not None for r in rows for v in r.pose_intervals.values()):
+        lines += [
+            "Pose ± : half-width of the 95% Student-t interval over all the run's 1-frame pairs (RPE, an RMSE: the"
+            " interval of the mean squared error carried to it to first order) or snippets (snippet ATE), pooled"
+            " over sequences; the whole-trajectory ATE has none (one Sim(3) fit over every frame).",
             "",
         ]
     if any(r.failed for r in rows):
@@ -460,6 +486,8 @@ CSV_FIELDS = (
     "summary",
     *(f"{c.csv_name}_ci95" for c in DEPTH_COLUMNS[:-1]),
     "depth_ci95_n",
+    *(f"{c.csv_name}_ci95" for c in POSE_COLUMNS),
+    "pose_ci95_n",
 )
 """CSV header, in column order (the t-interval half-widths last, so the older columns keep their places)."""
 
@@ -472,6 +500,7 @@ def csv_report(rows: list[ReportRow]) -> str:
     for r in rows:
         nums = [r.values.get(c.key) for c in (*DEPTH_COLUMNS, *POSE_COLUMNS)]
         halves = [r.intervals.get(c.key) for c in DEPTH_COLUMNS[:-1]]
+        pose_halves = [r.pose_intervals.get(c.key) for c in POSE_COLUMNS]
         writer.writerow(
             [
                 r.dataset,
@@ -487,6 +516,8 @@ def csv_report(rows: list[ReportRow]) -> str:
                 str(r.summary),
                 *("" if h is None else repr(float(h)) for h in halves),
                 "" if r.interval_frames is None else r.interval_frames,
+                *("" if h is None else repr(float(h)) for h in pose_halves),
+                "" if r.pose_interval_n is None else r.pose_interval_n,
             ]
         )
     return buf.getvalue()
@@ -521,7 +552,7 @@ def _parser() -> argparse.ArgumentParser:
         "--no-ci",
         dest="ci",
         action="store_false",
-        help="print the depth means alone, without their 95%% t-interval half-widths (the CSV always has them)",
+        help="print the depth and pose means alone, without their 95%% t-interval half-widths (the CSV has them)",
     )
     p.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
     p.add_argument("--csv", type=Path, default=None, help="also write the table as CSV here")

@@ -245,6 +245,7 @@ def test_cli_runs_record_intervals_over_their_frames(runs, tmp_path):
     # a summary from before the intervals: means alone, empty CSV cells
     old = json.loads((runs[0] / "summary.json").read_text())
     del old["overall"]["depth"]["released"]["ci95"]
+    del old["overall"]["pose"]["ci95"]
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "summary.json").write_text(json.dumps(old))
     rows = collect_rows([tmp_path / "old"])
