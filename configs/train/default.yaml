@@ -43,6 +43,7 @@ data:
   shuffle_buffer: 64
   seed: 0
   val_sequences: 1                # last sequence of each dataset held out for validation (0 = none)
+  max_bad_shards: 0               # corrupt shards to skip with a warning (per worker); 0 = stop at the first
   val_batches: 4
   prepare_overrides: []           # the same key=value overrides `make prepare-data` was given (so the keys match)
   log_samples: false              # per-rank clip ids of every batch -> run_dir/samples/rank<r>.jsonl

@@ -55,6 +55,18 @@ frame t+1 back to frame t on frame t+1's grid (stages/optical_flow.py), so the n
 swapped alike; `T_wc` is reversed and keeps its world (the contract's world is the sequence's frame 0, not the
 clip's; the losses re-base on the clip's frame 0 themselves); `meta.frames` is reversed and `meta.reversed` is true.
 Validation clips are never reversed.
+
+Bad shards (`data.max_bad_shards`, `BadShardBudget`). `pack` writes shards atomically, so a bad one comes from a disk
+fault or a partial copy of the cache: a shard whose size differs from the pack manifest's (checked before it is
+opened), a tar that breaks off, a member that does not decode, or a sample `sample_to_contract` rejects. With the
+default budget 0 the first one stops the run with a `DataError` naming the shard and the fault. With N > 0 each pipeline
+(per DataLoader worker, see the field) skips them with one WARNING per distinct shard and raises once more than N
+distinct shards were bad, listing them all. What is skipped: a shard of the wrong size entirely; of a tar that breaks
+off mid-way, the samples from the fault on (and the one before it, which may be cut short); a sample that fails to
+decode or convert, alone. Determinism: a bad shard still takes its draw from the shard stream, and the shuffle
+buffer draws from its own stream, so the good shards are drawn exactly as with an intact cache; only the order in
+which their clips leave the shuffle buffer shifts, from the first skipped clip on. Without any bad shard the streams
+are the same whatever the budget.
 """
 
 from __future__ import annotations
@@ -64,9 +76,10 @@ import hashlib
 import itertools
 import json
 import logging
+import os
 import random
 import shlex
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,6 +90,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset
 
 from endo3r import paths
+from endo3r.data.schema import DataError
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +105,17 @@ REVERSE_UNCHANGED = ("k.npy",)
 """`pack` fields that do not depend on the frame order."""
 REVERSE_STREAM = "clip reversal"
 """Name of the random stream that decides the clip reversals (a space: no dataset id can take it)."""
+SHUFFLE_STREAM = "{} shuffle buffer"
+"""Name of a dataset's shuffle-buffer stream (its shard draws use the dataset id; a space: no id can take it)."""
+BAD_SHARDS_KEY = "data.max_bad_shards"
+"""The config key of the bad-shard budget, named in every bad-shard error."""
+
+
+def check_max_bad_shards(value: int) -> int:
+    """`data.max_bad_shards` as an int, or ValueError naming the key when it is not a count >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise ValueError(f"config key {BAD_SHARDS_KEY} must be an integer >= 0 (0 = stop at the first), got {value!r}")
+    return int(value)
 
 
 def check_reverse_prob(value: float) -> float:
@@ -128,9 +153,14 @@ class DataConfig:
     """Extra `key=value` overrides for the prepare composition (must match the ones `make prepare-data` used)."""
     reverse_prob: float = 0.0
     """Probability that a training clip is played backwards (0 = off; never validation clips)."""
+    max_bad_shards: int = 0
+    """Distinct bad shards (truncated, undecodable, wrong shapes) to skip with a warning before stopping; 0 = stop at
+    the first. Counted per pipeline in each DataLoader worker (the training mix, each validation dataset) and per
+    epoch, since workers are separate processes that share no counter: with W workers up to W * N may be skipped."""
 
     def __post_init__(self) -> None:
         self.reverse_prob = check_reverse_prob(self.reverse_prob)
+        self.max_bad_shards = check_max_bad_shards(self.max_bad_shards)
 
 
 @dataclass
@@ -149,6 +179,8 @@ class PackSource:
     """Clips in the training shards."""
     val_samples: int
     """Clips in the validation shards."""
+    shard_bytes: dict[str, int] = field(default_factory=dict)
+    """Size in bytes the pack manifest records for each shard path (a shard of another size is bad)."""
 
 
 def prepare_hint(mix: str, overrides: list[str]) -> str:
@@ -207,8 +239,9 @@ def find_pack_sources(
                 "sequence(s); at least one must remain for training (set data.val_sequences=0 to disable validation)"
             )
         split = len(unit_ids) - val_sequences
-        train_urls, val_urls, counts = [], [], [0, 0]
+        train_urls, val_urls, counts, sizes = [], [], [0, 0], {}
         for i, uid in enumerate(unit_ids):
+            file_bytes = {f.path: int(f.bytes) for f in records[uid].files}
             shards = records[uid].info.get("shards")
             if not isinstance(shards, list):
                 raise ValueError(f"{manifest_path}: units[{uid!r}].info.shards is missing (expected a list)")
@@ -217,10 +250,12 @@ def find_pack_sources(
                 if not path.is_file():
                     raise FileNotFoundError(f"{manifest_path}: lists shard {path}, which does not exist; rerun: {hint}")
                 (train_urls if i < split else val_urls).append(str(path))
+                if s["shard"] in file_bytes:
+                    sizes[str(path)] = file_bytes[s["shard"]]
                 counts[0 if i < split else 1] += int(s["samples"])
         if counts[0] == 0:
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")
-        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1]))
+        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1], sizes))
     if not sources:
         raise ValueError(f"configs/mixes/{mix}.yaml: no dataset has a positive weight")
     return sources
@@ -425,15 +460,178 @@ def _buffer_shuffle(items: Iterator, size: int, rng: random.Random) -> Iterator:
     yield from buf
 
 
-def _resampled_samples(urls: list[str], shuffle: int, rng: random.Random) -> Iterator[dict]:
-    """An endless stream of one dataset's decoded samples: shards drawn with replacement, buffer-shuffled."""
+def _describe(exn: BaseException) -> str:
+    """What went wrong, in one line, without the stream objects webdataset appends to the exception's args."""
+    from webdataset.autodecode import DecodingError
+
+    if isinstance(exn, DecodingError):
+        cause = exn.__cause__ or exn.__context__
+        return f"field {exn.k!r} of sample {exn.key!r} does not decode ({type(cause).__name__}: {cause})"
+    head = exn.args[0] if exn.args else ""
+    if isinstance(head, str) and " @ <" in head:  # tar_file_iterator appends " @ <the file object's repr>"
+        head = head.split(" @ <", 1)[0]
+    return f"{type(exn).__name__}: {head}"
+
+
+class BadShardBudget:
+    """Counts the distinct bad shards one pipeline meets; webdataset exception handlers and skipping stages.
+
+    Each shard is reported once (a WARNING), however often it is drawn or fails; once more than `max_bad`
+    distinct shards were bad, or every shard of a resampled dataset is, a `DataError` lists them all.
+
+    Args:
+        max_bad: `data.max_bad_shards`.
+        what: the pipeline, for the messages ("training", "validation of <dataset>").
+        sizes: shard path -> size in bytes from the pack manifest (a shard of another size is bad, unread).
+        pools: dataset id -> its shard paths, for the resampled streams that would wait forever if all were bad.
+    """
+
+    def __init__(
+        self,
+        max_bad: int,
+        what: str,
+        sizes: dict[str, int] | None = None,
+        pools: dict[str, list[str]] | None = None,
+    ):
+        self.max_bad = check_max_bad_shards(max_bad)
+        self.what = what
+        self.sizes = dict(sizes or {})
+        self.pools = {name: set(urls) for name, urls in (pools or {}).items()}
+        self.bad: dict[str, str] = {}  # bad shard path -> its first fault, in the order they were met
+
+    def _message(self, headline: str) -> str:
+        listed = "\n".join(f"  {url}: {why}" for url, why in self.bad.items())
+        return (
+            f"{headline}:\n{listed}\nset {BAD_SHARDS_KEY}=N (now {self.max_bad}) to skip up to N bad shards per "
+            "DataLoader worker, or remake the shards (copy the cache again, or delete the pack output and rerun "
+            "make prepare-data)"
+        )
+
+    def record(self, url: str | None, why: str, exn: BaseException | None = None) -> None:
+        """Note that shard `url` is bad because `why`: warn the first time, raise past the budget.
+
+        Raises:
+            DataError: more than `max_bad` distinct bad shards, or every shard of a resampled dataset bad.
+        """
+        url = str(url) if url else "<unknown shard>"
+        if url in self.bad:
+            return
+        self.bad[url] = why
+        if len(self.bad) > self.max_bad:
+            raise DataError(
+                self._message(f"{self.what}: {len(self.bad)} bad shard(s), more than {BAD_SHARDS_KEY}={self.max_bad}")
+            ) from exn
+        for name, pool in self.pools.items():
+            if url in pool and pool.issubset(self.bad):
+                raise DataError(
+                    self._message(f"{self.what}: every shard of dataset {name!r} is bad, nothing left to train on")
+                ) from exn
+        n, key = len(self.bad), BAD_SHARDS_KEY
+        log.warning("%s: skipping bad shard %s (%d of %s=%d): %s", self.what, url, n, key, self.max_bad, why)
+
+    def read(self, urls: Iterable[dict]) -> Iterator[dict]:
+        """webdataset stage: `{"url": ...}` items -> the shards' grouped (undecoded) samples, bad shards skipped."""
+        return _ShardReader(self).samples(urls)
+
+    def on_decode_error(self, exn: Exception) -> bool:
+        """`handler=` of `webdataset.decode`: count the sample's shard (its `DecodingError` names it), skip it."""
+        if isinstance(exn, DataError):  # our own verdict, passing through a handler further up the chain
+            exn.args = exn.args[:1]
+            raise exn
+        self.record(getattr(exn, "url", None), _describe(exn), exn)
+        return True
+
+    def convert(self, sample: dict, reverse: bool = False) -> dict[str, Any] | None:
+        """`sample_to_contract` (of the reversed clip when `reverse`), or None for a sample it rejects (counted)."""
+        try:
+            return sample_to_contract(reverse_sample(sample) if reverse else sample)
+        except ValueError as exn:
+            self.record(sample.get("__url__"), str(exn), exn)
+            return None
+
+
+class _ShardReader:
+    """One tar stream of a `BadShardBudget`: knows which shard it is reading, so it can blame a tar fault on it.
+
+    The tar stages of webdataset report a fault without a reliable url (the grouper appends None), but they read
+    one shard at a time, so the shard this reader last let through is the one at fault.
+    """
+
+    def __init__(self, budget: BadShardBudget):
+        self.budget = budget
+        self.current: str | None = None
+        self.cut: str | None = None  # shard that broke off: the sample held by the grouper may be incomplete
+
+    def shards(self, urls: Iterable[dict]) -> Iterator[dict]:
+        """Pass the shard items on, skipping (and counting) the ones whose size is not the manifest's."""
+        for item in urls:
+            url = item["url"]
+            self.current = url
+            expected = self.budget.sizes.get(url)
+            if expected is not None:
+                try:
+                    size = os.path.getsize(url)
+                except OSError as exn:
+                    self.budget.record(url, f"cannot be read ({exn})", exn)
+                    continue
+                if size != expected:
+                    self.budget.record(url, f"is {size} bytes, the pack manifest records {expected} (truncated?)")
+                    continue
+            yield item
+
+    def on_error(self, exn: Exception) -> bool:
+        """`handler=` of `webdataset.tarfile_to_samples`: count the current shard, go on with the next one."""
+        if isinstance(exn, DataError):
+            # the tar stages nest (the shard expander catches what the member iterator's handler raised): a verdict
+            # of this budget must pass through the outer handler, not count as a new fault; the expander appended
+            # its stream and url to the args on the way, which would garble the message
+            exn.args = exn.args[:1]
+            raise exn
+        self.cut = self.current
+        self.budget.record(self.current, _describe(exn), exn)
+        return True
+
+    def complete(self, samples: Iterable[dict]) -> Iterator[dict]:
+        """Drop the sample the grouper still held when its shard broke off (it is yielded after the fault)."""
+        for sample in samples:
+            if self.cut is not None:
+                cut, self.cut = self.cut, None
+                if sample.get("__url__") == cut:
+                    continue
+            yield sample
+
+    def samples(self, urls: Iterable[dict]) -> Iterator[dict]:
+        """The grouped samples of the shards `urls` names."""
+        import webdataset as wds
+
+        return self.complete(wds.tarfile_to_samples(handler=self.on_error)(self.shards(urls)))
+
+
+def _resampled_samples(
+    urls: list[str],
+    shuffle: int,
+    rng: random.Random,
+    budget: BadShardBudget | None = None,
+    shuffle_rng: random.Random | None = None,
+) -> Iterator[dict]:
+    """An endless stream of one dataset's decoded samples: shards drawn with replacement, buffer-shuffled.
+
+    Args:
+        urls: the dataset's shard paths.
+        shuffle: shuffle buffer size (0 = none).
+        rng: draws the shards.
+        budget: skips and counts bad shards (None: a budget of 0).
+        shuffle_rng: draws the shuffle buffer (None: `rng`); its own stream keeps the shard draws independent of
+            how many samples a (bad) shard yields.
+    """
     import webdataset as wds
 
+    budget = budget if budget is not None else BadShardBudget(0, "training")
     shards = ({"url": rng.choice(urls)} for _ in itertools.count())
-    samples = wds.tarfile_to_samples()(shards)
+    samples = budget.read(shards)
     if shuffle > 0:
-        samples = _buffer_shuffle(samples, shuffle, rng)
-    yield from wds.decode()(samples)
+        samples = _buffer_shuffle(samples, shuffle, shuffle_rng if shuffle_rng is not None else rng)
+    yield from wds.decode(handler=budget.on_decode_error)(samples)
 
 
 class SeededMix(IterableDataset):
@@ -452,6 +650,8 @@ class SeededMix(IterableDataset):
         seed: base seed (`data.seed`).
         rank: global rank of this process (DDP); 0 without DDP.
         reverse_prob: probability that a clip is reversed (`data.reverse_prob`).
+        max_bad_shards: bad shards to skip (`data.max_bad_shards`); counted afresh by every iteration, so per
+            DataLoader worker and epoch.
     """
 
     def __init__(
@@ -462,6 +662,7 @@ class SeededMix(IterableDataset):
         seed: int,
         rank: int = 0,
         reverse_prob: float = 0.0,
+        max_bad_shards: int = 0,
     ):
         super().__init__()
         if len(sources) != len(probs) or not sources:
@@ -469,6 +670,8 @@ class SeededMix(IterableDataset):
         self.reverse_prob = check_reverse_prob(reverse_prob)
         self.urls = [list(s.train_urls) for s in sources]
         self.names = [s.name for s in sources]
+        self.shard_bytes = {url: n for s in sources for url, n in s.shard_bytes.items()}
+        self.max_bad_shards = check_max_bad_shards(max_bad_shards)
         self.cum = list(itertools.accumulate(probs))
         self.shuffle = shuffle
         self.seed = seed
@@ -486,8 +689,18 @@ class SeededMix(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         worker, _ = _worker()
+        where = f"training (rank {self.rank}, worker {worker}, epoch {self.epoch})"
+        budget = BadShardBudget(
+            self.max_bad_shards, where, self.shard_bytes, dict(zip(self.names, self.urls, strict=True))
+        )
         streams = [
-            _resampled_samples(urls, self.shuffle, random.Random(self.stream_seed(name, worker)))
+            _resampled_samples(
+                urls,
+                self.shuffle,
+                random.Random(self.stream_seed(name, worker)),
+                budget,
+                random.Random(self.stream_seed(SHUFFLE_STREAM.format(name), worker)),
+            )
             for name, urls in zip(self.names, self.urls, strict=True)
         ]
         rng = random.Random(self.stream_seed("mix", worker))
@@ -497,10 +710,13 @@ class SeededMix(IterableDataset):
             u = rng.random()
             # the last index also takes rounding of the cumulative sum just below 1
             i = next((k for k, c in enumerate(self.cum) if u < c), last)
-            sample = next(streams[i])
-            if flip.random() < self.reverse_prob:
-                sample = reverse_sample(sample)
-            yield sample_to_contract(sample)
+            reverse = flip.random() < self.reverse_prob
+            # a rejected sample is replaced from the same dataset with the same draws, so the mix and the reversals
+            # of the clips that follow stay as they would be without it
+            item = None
+            while item is None:
+                item = budget.convert(next(streams[i]), reverse)
+            yield item
 
 
 class EpochBatches(IterableDataset):
@@ -536,7 +752,8 @@ def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) ->
     """
     weights = [s.weight for s in sources]
     total = float(sum(weights))
-    mix = SeededMix(sources, [w / total for w in weights], cfg.shuffle_buffer, cfg.seed, rank, cfg.reverse_prob)
+    probs = [w / total for w in weights]
+    mix = SeededMix(sources, probs, cfg.shuffle_buffer, cfg.seed, rank, cfg.reverse_prob, cfg.max_bad_shards)
     return EpochBatches(mix, cfg.batch_size, max(1, cfg.samples_per_epoch // cfg.batch_size)), mix
 
 
@@ -554,19 +771,23 @@ def val_pipeline(source: PackSource, cfg: DataConfig):
     Not split by node: every DDP rank validates on the same batches, so each rank runs the same number of
     validation steps (no collective can wait on a rank without data) and rank 0's logged metrics cover the whole
     held-out set, as on one device. The shards are split over the DataLoader workers.
+
+    Bad shards are skipped within `data.max_bad_shards` (see `BadShardBudget`), counted by each worker over the
+    lifetime of its copy of the pipeline.
     """
     import webdataset as wds
 
-    ds = wds.WebDataset(
-        source.val_urls,
-        shardshuffle=False,
-        nodesplitter=None,
-        workersplitter=wds.split_by_worker,
-        empty_check=False,  # a worker may get no shard at all
+    budget = BadShardBudget(cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes)
+    ds = wds.DataPipeline(
+        wds.SimpleShardList(list(source.val_urls)),
+        wds.split_by_worker,  # no node split; a worker may get no shard at all
+        budget.read,
+        wds.decode(handler=budget.on_decode_error),
+        wds.map(budget.convert),  # None (a rejected sample) is dropped by map
+        wds.batched(cfg.batch_size, collation_fn=collate, partial=True),
     )
-    ds = ds.decode().map(sample_to_contract).batched(cfg.batch_size, collation_fn=collate, partial=True)
     if cfg.val_batches > 0:
-        ds = ds.compose(functools.partial(_take_worker_share, total=cfg.val_batches))
+        ds.append(functools.partial(_take_worker_share, total=cfg.val_batches))
     return ds
 
 
