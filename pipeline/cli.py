@@ -13,7 +13,7 @@ from pathlib import Path
 from pipeline.config import PrepareConfig, compose, select_datasets
 from pipeline.history import compose_invocation, last_invocation, record_invocation, strip_mix
 from pipeline.runner import RunOptions, prepare, summary
-from pipeline.status import collect_status, format_notes, format_table, mark_recorded
+from pipeline.status import collect_status, format_notes, format_table, mark_recorded, raw_notes
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,11 @@ def resume_command(argv: list[str]) -> str:
             skip_next = True
             continue
         kept.append(a)
+    return command_line(kept)
+
+
+def command_line(argv: list[str]) -> str:
+    """`python -m pipeline <argv>` as a shell line, with this interpreter (relative when below the cwd)."""
     exe = sys.executable
     try:
         rel = os.path.relpath(exe)
@@ -83,7 +88,18 @@ def resume_command(argv: list[str]) -> str:
             exe = rel
     except ValueError:
         pass
-    return shlex.join([exe, "-m", "pipeline", *kept])
+    return shlex.join([exe, "-m", "pipeline", *argv])
+
+
+def interrupted_line(argv: list[str], dry_run: bool = False) -> str:
+    """The one line Ctrl-C prints: what is kept and the command that goes on (`resume_command` for a prepare that
+    writes; the same command again for a dry run, status and gc, which have nothing to resume)."""
+    if argv[0] == "prepare" and not dry_run:
+        # finished units keep their records, unfinished ones stay in .partial folders and raw data made so far
+        # (rendered synthetic sequences) is complete under its final names, so a rerun resumes
+        return f"interrupted: finished units are kept; to resume: {resume_command(argv)}"
+    written = "" if argv[0] == "gc" else " (nothing was written)"  # gc --yes may have deleted some folders
+    return f"interrupted{written}; to run it again: {command_line(argv)}"
 
 
 def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
@@ -140,6 +156,8 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         print(line)
     for p in problems:
         print(f"note: {p}")
+    for line in raw_notes(rows):
+        print(f"note: {line}")
     print(f"cache: {cfg.cache_root}")
     return 0
 
@@ -239,9 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        # finished units keep their records and unfinished ones stay in .partial folders, so a rerun resumes
-        print(f"interrupted: finished units are kept; to resume: {resume_command(argv)}", file=sys.stderr)
+    except KeyboardInterrupt:  # Ctrl-C is how a user stops a command, not a bug: one line, no traceback
+        print(interrupted_line(argv, getattr(args, "dry_run", False)), file=sys.stderr)
         return 130
     for line in summary(result, opts.resume_cmd):
         print(line)

@@ -70,6 +70,42 @@ class StagePlan:
 
 
 @dataclass
+class PendingRaw:
+    """Raw data a source's `materialize()` has still to make (what its optional `to_materialize()` returns)."""
+
+    action: str
+    """Past participle of what is done to it, for messages ("rendered", "downloaded")."""
+    description: str
+    """What will be made and where, e.g. "2 sequences x 48 frames (320x256) into data/raw/synthetic"."""
+    units: list[str] | None = None
+    """The unit ids the source will list once it is made; None when they cannot be known before."""
+    problem: str = ""
+    """What is missing now, for errors of commands that need the data (naming the folder); empty = "raw data not
+    <action> yet (<description>)"."""
+
+    def sentence(self) -> str:
+        """One line for messages: `the raw data will be rendered first: <description>`."""
+        return f"the raw data will be {self.action} first: {self.description}"
+
+
+class RawNotReady(FileNotFoundError):
+    """A source's raw data has not been made yet (only `prepare` makes it); planning without making it stops here.
+
+    A FileNotFoundError, as an absent raw folder always was, so callers that report missing raw data keep doing so.
+    """
+
+    def __init__(self, dataset: str, pending: PendingRaw):
+        what = (
+            pending.problem or f"raw data not {pending.action} yet ({pending.description}); `prepare` does that first"
+        )
+        super().__init__(f"dataset {dataset!r}: {what}")
+        self.dataset = dataset
+        """The dataset's name."""
+        self.pending = pending
+        """What is still to be made."""
+
+
+@dataclass
 class DatasetPlan:
     """A dataset's source, units and stage plans."""
 
@@ -89,17 +125,24 @@ def plan_dataset(
     """Make the dataset's source, list its units and compute every stage's key.
 
     Nothing is written unless `materialize` is set: then a source with a `materialize()` method is asked to make
-    its raw data exist first (what `prepare` does; a generated dataset is rendered there).
+    its raw data exist first (what `prepare` does; a generated dataset is rendered there). Without it, a source
+    with a `to_materialize() -> PendingRaw | None` method that still has something to make stops the planning
+    (RawNotReady): its units and raw fingerprint, hence every key, are only known once the data exists.
 
     Under `cfg.strict_code` each key also holds the sha256 of the stage's code modules' source files.
 
     Raises:
+        RawNotReady: (without `materialize`) the source's raw data is not made yet, saying what will be made.
         ValueError: bad unit ids (naming the dataset), a code module that cannot be found (strict_code), and
             whatever the source raises for bad raw data.
     """
     source = cfg.registry.make_source(ds.name, ds.source)
     if materialize and callable(getattr(source, "materialize", None)):
         source.materialize()
+    elif not materialize and callable(getattr(source, "to_materialize", None)):
+        pending = source.to_materialize()
+        if pending is not None:
+            raise RawNotReady(ds.name, pending)
     units = sorted(source.units())
     if not units:
         raise ValueError(f"dataset {ds.name!r}: the source lists no units (check configs/datasets/{ds.name}.yaml)")

@@ -25,11 +25,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.config import PrepareConfig
+from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.graph import parse_stage_list, select
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.manifest import UnitRecord, build_manifest, check_unit_files, load_record
-from pipeline.plan import DatasetPlan, StagePlan, damaged_units, load_final, plan_dataset
+from pipeline.plan import DatasetPlan, RawNotReady, StagePlan, damaged_units, load_final, plan_dataset
 from pipeline.stage import RAW, UpstreamUnit
 from pipeline.store import (
     FAILED_DIR,
@@ -445,6 +445,36 @@ def _force_clear(plan: StagePlan, mine: list[str] | None) -> None:
             record_path(plan.dirs.partial, u).unlink(missing_ok=True)
 
 
+def _unmade_dry_run(ds: DatasetConfig, err: RawNotReady, specs, only, from_, force: bool) -> list[StageOutcome]:
+    """What a dry run says of a dataset whose raw data the real run makes first (a synthetic root not rendered
+    yet): that it will be made, then every selected stage would run on all its units. Keys hold the raw files'
+    fingerprint, so nothing can be cached for data that does not exist: a stage that is not selected is not
+    finished by then, and the selected stages reading it would be skipped."""
+    pending = err.pending
+    log.info("dataset %s: %s", ds.name, pending.sentence())
+    total = len(pending.units) if pending.units is not None else 0
+    count = f"{total} unit(s)" if pending.units is not None else "every unit (how many is known once it is made)"
+    selected, _ = select(ds.stages, specs, only=only, from_=from_, force=force)
+    will_finish: set[str] = set()
+    out = []
+    for s in ds.stages:
+        if s not in selected:
+            continue
+        label = f"{s}[{ds.name}]"
+        blocked = [u for u in specs[s].inputs_in(ds.stages) if u != RAW and u not in will_finish]
+        if blocked:
+            msg = (
+                f"input {', '.join(blocked)} not finished (not selected, and nothing is cached before the raw data is)"
+            )
+            log.warning("%s skipped: %s", label, msg)
+            out.append(StageOutcome(dataset=ds.name, stage=s, state=SKIPPED, total=total, message=msg))
+            continue
+        log.info("%s would run %s once the raw data is %s (key known then)", label, count, pending.action)
+        out.append(StageOutcome(dataset=ds.name, stage=s, state=WOULD_RUN, total=total, message=pending.sentence()))
+        will_finish.add(s)
+    return out
+
+
 def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult:
     """Run the selected stages of every dataset of the mix.
 
@@ -464,6 +494,9 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
     for name, ds in cfg.datasets.items():
         try:
             dplan = plan_dataset(cfg, ds, hashes, materialize=not opts.dry_run)
+        except RawNotReady as e:  # dry run only: the real run makes the raw data first
+            outcomes.extend(_unmade_dry_run(ds, e, specs, only, from_, opts.force))
+            continue
         except Exception as e:  # noqa: BLE001 - one dataset's bad raw data does not stop the others
             log.error("dataset %s: %s: %s", name, type(e).__name__, e)
             for s in ds.stages:

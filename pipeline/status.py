@@ -18,7 +18,7 @@ from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.explain import key_changes, newest_key_info
 from pipeline.history import Invocation, compose_invocation, invocations_of
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
-from pipeline.plan import StagePlan, damaged_units, load_final, plan_dataset
+from pipeline.plan import PendingRaw, RawNotReady, StagePlan, damaged_units, load_final, plan_dataset
 from pipeline.store import FAILED_DIR, UNITS_DIR
 
 log = logging.getLogger(__name__)
@@ -53,6 +53,8 @@ class StageStatus:
     `mark_recorded`, only when it is not cached under the composition shown)."""
     plan: StagePlan | None = field(default=None, repr=False, compare=False)
     """The plan its state was read from (None when the dataset could not be planned)."""
+    raw_pending: PendingRaw | None = None
+    """The dataset's raw data `prepare` makes first (a synthetic root not rendered yet); None when it exists."""
 
     @property
     def cell(self) -> str:
@@ -145,6 +147,10 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
     for name, ds in cfg.datasets.items():
         try:
             dplan = plan_dataset(cfg, ds, hashes)
+        except RawNotReady as e:  # made by the first prepare (a synthetic root): say so, it is no problem
+            detail = f"not {e.pending.action} yet"
+            out.extend(StageStatus(name, s, "missing", detail=detail, raw_pending=e.pending) for s in ds.stages)
+            continue
         except FileNotFoundError as e:  # no raw data yet: nothing can be cached, which is not an error of the cache
             log.info("dataset %s: %s", name, e)
             out.extend(StageStatus(name, s, "missing", detail="no raw data") for s in ds.stages)
@@ -154,6 +160,14 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
             continue
         out.extend(stage_status(dplan.stages[s], dplan.units) for s in ds.stages)
     return out
+
+
+def raw_notes(rows: list[StageStatus]) -> list[str]:
+    """One line per dataset whose raw data the first `prepare` makes (what and where)."""
+    pending = {r.dataset: r.raw_pending for r in rows if r.raw_pending is not None}
+    return [
+        f"dataset {name}: not {p.action} yet; prepare does that first: {p.description}" for name, p in pending.items()
+    ]
 
 
 def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import StageSpec
+from pipeline.plan import PendingRaw
 from stages import optical_flow, pack, rectify, stereo_depth, video_depth
 
 log = logging.getLogger(__name__)
@@ -117,31 +118,48 @@ GENERATED_WITH = "generate.json"
 """File in a generated root recording the `GenerateConfig` its sequences were rendered with."""
 
 
-def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
-    """Refuse to mix sequences of different generator settings in one root (only missing ones are ever rendered)."""
+def _generated_with_conflict(root: Path, gen: GenerateConfig) -> str | None:
+    """Why `root` cannot take sequences rendered with `gen` (its clips have other settings), or None. Reads only."""
     record = root / GENERATED_WITH
-    want = {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
+    want = _settings(gen)
     if record.exists():
         have = json.loads(record.read_text())
         if have != want:
             changed = sorted(k for k in want.keys() | have.keys() if have.get(k) != want.get(k))
-            raise ValueError(
+            return (
                 f"{root}: its sequences were rendered with {have}, source.generate now asks for {want} (changed: "
                 f"{changed}); delete {root} to render them again, or point source.root at another folder"
             )
-        return
+        return None
     have = _unrecorded_sequences(root)
     if have is not None and have != want:
         # Sequences from before the record existed: writing `want` over them would hide that they differ.
         changed = sorted(k for k in want if have.get(k) != want[k])
-        raise ValueError(
+        return (
             f"{root}: holds sequences without a {GENERATED_WITH} (rendered with {have}), source.generate asks for "
             f"{want} (changed: {changed}); delete {root} to render them again, or point source.root at another folder"
         )
+    return None
+
+
+def _settings(gen: GenerateConfig) -> dict:
+    """What `generate.json` records: everything but the sequence count (more seeds may be added later)."""
+    return {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
+
+
+def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
+    """Refuse to mix sequences of different generator settings in one root (only missing ones are ever rendered);
+    record the settings when the root has no record yet."""
+    conflict = _generated_with_conflict(root, gen)
+    if conflict is not None:
+        raise ValueError(conflict)
+    record = root / GENERATED_WITH
+    if record.exists():
+        return
     root.mkdir(parents=True, exist_ok=True)
     # Per-process name: shards of a batch job may materialise the same shared root at once.
     tmp = record.with_name(f"{record.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(want, indent=2, sort_keys=True))
+    tmp.write_text(json.dumps(_settings(gen), indent=2, sort_keys=True))
     os.replace(tmp, record)
 
 
@@ -163,30 +181,69 @@ def _unrecorded_sequences(root: Path) -> dict | None:
     return {"frames": frames, "width": w, "height": h, "realism": realism}
 
 
+def sequence_path(root: Path, seed: int) -> Path:
+    """Where the sequence of `seed` lives in a generated root."""
+    return root / f"sequence_{seed:04d}.npz"
+
+
+def missing_seeds(root: Path, gen: GenerateConfig) -> list[int]:
+    """Seeds of `gen` whose sequence file is not in `root` yet (all of them when `root` does not exist)."""
+    return [seed for seed in range(gen.sequences) if not sequence_path(root, seed).exists()]
+
+
+def render_sequence(root: Path, seed: int, gen: GenerateConfig) -> Path:
+    """Render the sequence of `seed` and write it to `sequence_path(root, seed)` atomically (`save_npz`)."""
+    from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
+
+    clip = generate(
+        SyntheticConfig(num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height, **dict(gen.realism)),
+        progress=True,
+    )
+    return save_npz(clip, sequence_path(root, seed))
+
+
 def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:
-    """Render the synthetic dataset (one .npz per seed) into `root`; each file is written atomically.
+    """Render the synthetic dataset's missing sequences (one .npz per seed) into `root`.
+
+    Each file appears under its final name only once complete, so an interrupted run (Ctrl-C, a kill) leaves the
+    finished sequences and a rerun renders only the missing ones.
+
+    Returns:
+        The path of every sequence, rendered now or before.
 
     Raises:
         ValueError: `root` holds sequences rendered with other settings (its generate.json says which).
     """
-    from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
-
     _check_generated_with(root, gen)
-    paths = []
-    for seed in range(gen.sequences):
-        path = root / f"sequence_{seed:04d}.npz"
-        if not path.exists():
-            log.info("rendering synthetic sequence %d of %d into %s", seed + 1, gen.sequences, path)
-            clip = generate(
-                SyntheticConfig(
-                    num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height, **dict(gen.realism)
-                ),
-                progress=True,
-            )
-            save_npz(clip, path)
-        paths.append(path)
+    todo = missing_seeds(root, gen)
+    for n, seed in enumerate(todo, start=1):
+        path = sequence_path(root, seed)
+        log.info("rendering synthetic sequence %d of %d (seed %d) into %s", n, len(todo), seed, path)
+        render_sequence(root, seed, gen)
+    paths = [sequence_path(root, seed) for seed in range(gen.sequences)]
     print(f"synthetic dataset: {len(paths)} sequences in {root}")
     return paths
+
+
+def _listed_units(adapter: str, root: Path, options: dict, extra: list[str]) -> list[str] | None:
+    """The unit ids the `synthetic_npz` adapter will list once the files named `extra` exist in `root` too, or
+    None for another adapter or a glob that is not a plain pattern of top-level names (not worth predicting)."""
+    from fnmatch import fnmatchcase
+
+    from endo3r.data._common import parse_options, safe_id
+    from endo3r.data.synthetic_npz import Options
+
+    if adapter != "synthetic_npz":
+        return None
+    opts = parse_options(Options, options, "synthetic")
+    if "/" in opts.glob or "**" in opts.glob:
+        return None
+    names = set(extra) | ({e.name for e in os.scandir(root) if e.is_file()} if root.is_dir() else set())
+    # the adapter's rules: hidden files and interrupted writes (`.partial`) are no clips
+    stems = [Path(n).stem for n in names if fnmatchcase(n, opts.glob) and not n.startswith(".") and ".partial" not in n]
+    if opts.sequences:
+        stems = [s for s in stems if s in opts.sequences]
+    return sorted(safe_id(s) for s in stems)
 
 
 class DatasetSource:
@@ -202,6 +259,32 @@ class DatasetSource:
         if self.cfg.generate is not None:
             generate_synthetic(Path(self.cfg.root), self.cfg.generate)
             self._seqs = None
+
+    def to_materialize(self) -> PendingRaw | None:
+        """What `materialize()` would still render (None when nothing), without writing anything.
+
+        Raises:
+            ValueError: the root holds sequences of other generator settings (what `materialize` would raise).
+        """
+        gen = self.cfg.generate
+        if gen is None:
+            return None
+        root = Path(self.cfg.root)
+        todo = missing_seeds(root, gen)
+        if not todo:
+            return None
+        conflict = _generated_with_conflict(root, gen)
+        if conflict is not None:
+            raise ValueError(conflict)
+        count = f"{len(todo)} sequences" if len(todo) == gen.sequences else f"{len(todo)} of {gen.sequences} sequences"
+        realism = f", realism {dict(gen.realism)}" if gen.realism else ""
+        what = f"{count} x {gen.frames} frames ({gen.width}x{gen.height}{realism})"
+        if root.is_dir():
+            problem = f"raw folder {root} is not fully rendered yet (the first `make prepare-data` renders {what})"
+        else:  # the wording of an absent raw folder, as every dataset has it
+            problem = f"raw folder {root} does not exist (the first `make prepare-data` renders it: {what})"
+        units = _listed_units(self.cfg.adapter, root, self.cfg.options, [sequence_path(root, s).name for s in todo])
+        return PendingRaw(action="rendered", description=f"{what} into {root}", units=units, problem=problem)
 
     def _sequences(self) -> dict[str, Any]:
         if self._seqs is None:

@@ -264,11 +264,12 @@ def test_only_prepare_renders_the_generated_dataset(tmp_path):
     tiny = ("datasets.synthetic.source.generate.sequences=1", "datasets.synthetic.source.generate.frames=2")
     cfg = compose(REPO / "configs", overrides(raw, tmp_path / "cache", *tiny))
     rows = collect_status(cfg)
-    assert {r.cell for r in rows} == {"missing (no raw data)"} and len(rows) == len(cfg.datasets["synthetic"].stages)
+    assert {r.cell for r in rows} == {"missing (not rendered yet)"}
+    assert len(rows) == len(cfg.datasets["synthetic"].stages)
     assert not raw.exists()
     result = prepare(cfg, RunOptions(dry_run=True))
     assert not raw.exists() and not (tmp_path / "cache").exists()
-    assert not result.ok  # nothing to list without raw data, and the dry run says so
+    assert result.ok  # every stage "would run" once the dry run's announced render has happened
     dplan = plan_dataset(cfg, cfg.datasets["synthetic"], FileHashCache(tmp_path / "hashes.json"), materialize=True)
     assert dplan.units == ["sequence_0000"]
     assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]

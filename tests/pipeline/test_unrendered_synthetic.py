@@ -1,0 +1,130 @@
+"""The synthetic dataset before its raw root is rendered: `prepare --dry-run` and `status` say it will be rendered
+(and write nothing), and Ctrl-C during the rendering is one line with the resume command, after which a rerun
+renders only the missing sequences."""
+
+from __future__ import annotations
+
+import shlex
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+FRAMES, W, H = 3, 80, 64
+
+
+def overrides(raw: Path, cache: Path) -> list[str]:
+    """The real configs with a tiny generated dataset (2 sequences of 3 frames at 80x64)."""
+    return [
+        "mix=synthetic",
+        f"cache_root={cache}",
+        f"datasets.synthetic.source.root={raw}",
+        f"datasets.synthetic.source.generate.frames={FRAMES}",
+        f"datasets.synthetic.source.generate.width={W}",
+        f"datasets.synthetic.source.generate.height={H}",
+        f"stages.rectify.params.width={W}",
+        f"stages.rectify.params.height={H}",
+        "progress=false",
+    ]
+
+
+def pipeline_cli(*argv: str, code: str = "") -> subprocess.CompletedProcess:
+    """`python -m pipeline ARGV` in a fresh process (what `make prepare-data` runs), after running `code`."""
+    script = f"import sys\n{code}\nfrom pipeline.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+    return subprocess.run(
+        [sys.executable, "-c", script, *argv], cwd=REPO, capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+STAGES = ("rectify", "stereo_depth", "optical_flow", "video_depth", "pack")
+
+
+def test_dry_run_of_an_unrendered_root_says_it_will_be_rendered_and_writes_nothing(tmp_path):
+    raw, cache = tmp_path / "raw" / "synthetic", tmp_path / "cache"
+    res = pipeline_cli("prepare", *overrides(raw, cache), "--dry-run")
+    assert res.returncode == 0, res.stdout + res.stderr
+    out = res.stdout
+    will = f"dataset synthetic: the raw data will be rendered first: 2 sequences x {FRAMES} frames ({W}x{H}) into {raw}"
+    assert will in out.splitlines()
+    for stage in STAGES:  # unit count from the generate config: 2 seeds, nothing else in the root
+        assert f"{stage}[synthetic] would run 2 unit(s) once the raw data is rendered (key known then)" in out
+    assert "FAILED" not in out + res.stderr and "Traceback" not in res.stderr
+    assert not raw.exists() and not cache.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_status_of_an_unrendered_root_says_not_rendered_yet(tmp_path):
+    raw, cache = tmp_path / "raw" / "synthetic", tmp_path / "cache"
+    res = pipeline_cli("status", *overrides(raw, cache))
+    assert res.returncode == 0, res.stdout + res.stderr
+    lines = res.stdout.splitlines()
+    row = next(line for line in lines if line.startswith("synthetic "))
+    assert row.split()[1:] == ["missing", "(not", "rendered", "yet)"] * len(STAGES)
+    expected = f"note: dataset synthetic: not rendered yet; prepare does that first: 2 sequences x {FRAMES} frames"
+    assert any(line.startswith(expected) and line.endswith(f"into {raw}") for line in lines), lines
+    assert "error" not in res.stdout + res.stderr and not raw.exists() and not cache.exists()
+
+
+# Renders seed 0 for real; seed 1 is rendered, saved whole to REFERENCE (what an uninterrupted render writes), then
+# interrupted inside its npz write with part of the archive on disk.
+INTERRUPT_SECOND = textwrap.dedent(
+    """
+    import numpy as np
+    import stages
+    from endo3r.data import synthetic
+
+    real_render, real_savez = stages.render_sequence, np.savez_compressed
+
+    def half_written(file, **arrays):
+        real_savez(REFERENCE, **arrays)
+        real_savez(file, **dict(list(arrays.items())[:2]))
+        raise KeyboardInterrupt
+
+    def render(root, seed, gen):
+        if seed >= 1:
+            synthetic.np.savez_compressed = half_written
+        return real_render(root, seed, gen)
+
+    stages.render_sequence = render
+    """
+)
+
+
+def test_ctrl_c_while_rendering_is_one_line_and_a_rerun_renders_only_what_is_missing(tmp_path):
+    raw, cache = tmp_path / "raw" / "synthetic", tmp_path / "cache"
+    args = overrides(raw, cache)
+    reference = tmp_path / "reference_0001.npz"
+    res = pipeline_cli("prepare", *args, code=f"REFERENCE = {str(reference)!r}\n{INTERRUPT_SECOND}")
+    assert res.returncode == 130, res.stdout + res.stderr
+    assert "Traceback" not in res.stderr
+    # the renderer's frame bar is all stderr holds besides the one line
+    (line,) = [x for x in res.stderr.replace("\r", "\n").splitlines() if x.strip() and "synthetic frames" not in x]
+    assert line.startswith("interrupted: finished units are kept; to resume: ")
+    resume = shlex.split(line.split("to resume: ", 1)[1])
+    assert resume[1:] == ["-m", "pipeline", "prepare", *args]
+    # nothing half-written under a final name: the first sequence whole, no trace of the second
+    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]
+    first = raw / "sequence_0000.npz"
+    before = (first.stat().st_ino, first.stat().st_mtime_ns)
+
+    # what is left to do is told as such, without rendering
+    res = pipeline_cli("prepare", *args, "--dry-run")
+    assert res.returncode == 0 and "FAILED" not in res.stdout, res.stdout + res.stderr
+    assert f"the raw data will be rendered first: 1 of 2 sequences x {FRAMES} frames ({W}x{H}) into {raw}" in res.stdout
+    assert "rectify[synthetic] would run 2 unit(s)" in res.stdout
+    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]
+
+    res = pipeline_cli("prepare", *args, "--only", "rectify")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "(seed 0)" not in res.stdout and "rendering synthetic sequence 1 of 1 (seed 1)" in res.stdout
+    assert (first.stat().st_ino, first.stat().st_mtime_ns) == before  # not rewritten
+    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz", "sequence_0001.npz"]
+    assert "rectify[synthetic] done: 2 units" in res.stdout
+
+    # the sequence rendered by the rerun is the one the interrupted render would have written
+    with np.load(raw / "sequence_0001.npz") as got, np.load(reference) as want:
+        assert sorted(got.files) == sorted(want.files) and got["left"].shape == (FRAMES, H, W, 3)
+        for name in want.files:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
