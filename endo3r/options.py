@@ -26,6 +26,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import MissingMandatoryValue
 
 from endo3r.model.endo3r import Endo3R
+from pipeline.config import parse_overrides
 
 if TYPE_CHECKING:  # endo3r.reconstruct imports this module (its CLI schema subclasses ReconstructorOptions)
     from endo3r.reconstruct import Reconstructor
@@ -317,10 +318,7 @@ def parse_options(schema: type, argv: list[str], prog: str):
     for a in argv:
         if "=" not in a or a.startswith("="):
             raise ValueError(f"{prog}: argument {a!r} must look like key=value (see {prog} --help)")
-    try:
-        given = OmegaConf.to_container(OmegaConf.from_dotlist(argv), resolve=False) or {}
-    except Exception as err:
-        raise ValueError(f"{prog}: cannot parse {argv}: {err}") from err
+    given = parse_overrides(argv, prog, resolve=False)
     _check_keys(given, schema, prog)
     try:
         cfg = OmegaConf.merge(OmegaConf.structured(schema), given)

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -196,14 +197,34 @@ def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[s
     return data
 
 
-def _parse_overrides(overrides: list[str]) -> dict[str, Any]:
+def parse_overrides(overrides: list[str], where: str = "command line", resolve: bool = True) -> dict[str, Any]:
+    """`key=value` strings (dotted keys, YAML values) as one nested dict, as `OmegaConf.from_dotlist` reads them.
+
+    Args:
+        overrides: the strings, e.g. ["mix=synthetic", "stages.rectify.params.width=320"].
+        where: who gave them, for the messages ("command line", a command's name).
+        resolve: resolve `${...}` interpolations.
+
+    Raises:
+        ValueError: a string that is not key=value, or whose value is not valid YAML (naming that override and how
+            to quote it; YAML reads a leading `*` as an alias, so a glob like `**/*.npz` needs quotes).
+    """
     for o in overrides:
         if "=" not in o or o.startswith("="):
-            raise ValueError(f"command line: override {o!r} must look like key=value (e.g. mix=synthetic)")
+            raise ValueError(f"{where}: override {o!r} must look like key=value (e.g. mix=synthetic)")
     try:
-        return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)), resolve=True) or {}
-    except OmegaConfBaseException as e:
-        raise ValueError(f"command line: cannot parse overrides {overrides}: {getattr(e, 'msg', e)}") from e
+        return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)), resolve=resolve) or {}
+    except (OmegaConfBaseException, yaml.YAMLError) as e:
+        for o in overrides:  # name the override at fault, not the whole list
+            try:
+                OmegaConf.from_dotlist([o])
+            except (OmegaConfBaseException, yaml.YAMLError) as one:
+                key, value = o.split("=", 1)
+                why = str(getattr(one, "msg", None) or one).strip().splitlines()[0]
+                raise ValueError(
+                    f"{where}: override {o!r}: the value is not valid YAML ({why}); quote it, e.g. {key}='\"{value}\"'"
+                ) from e
+        raise ValueError(f"{where}: cannot parse overrides {overrides}: {getattr(e, 'msg', e)}") from e
 
 
 def _as_mapping(value: Any, where: str) -> dict[str, Any]:
@@ -244,7 +265,7 @@ def compose(configs_dir: Path | str, overrides: list[str] | None = None, registr
         ValueError: any config problem, naming the file or override and, for keys, the valid ones.
     """
     configs_dir = Path(configs_dir)
-    cli = _parse_overrides(list(overrides or []))
+    cli = parse_overrides(list(overrides or []))
     cli_stages = _as_mapping(cli.pop("stages", None), "command line: stages")
     cli_datasets = _as_mapping(cli.pop("datasets", None), "command line: datasets")
     top_valid = sorted([f.name for f in dataclasses.fields(PrepareFile)] + ["stages", "datasets"])

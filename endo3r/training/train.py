@@ -116,16 +116,10 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
     Raises:
         ValueError: a malformed override, an unknown key (listing the valid ones, naming the layer), a bad type.
     """
-    from pipeline.config import check_keys
+    from pipeline.config import check_keys, parse_overrides
 
     train_dir = Path(train_dir) if train_dir else paths.configs_dir() / "train"
-    for o in overrides or []:
-        if "=" not in o or o.startswith("="):
-            raise ValueError(f"command line: override {o!r} must look like key=value (e.g. mix=synthetic)")
-    try:
-        cli = OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides or [])), resolve=False) or {}
-    except OmegaConfBaseException as e:
-        raise ValueError(f"command line: cannot parse overrides {overrides}: {getattr(e, 'msg', e)}") from e
+    cli = parse_overrides(list(overrides or []), resolve=False)
     default_path = train_dir / "default.yaml"
     if not default_path.is_file():
         raise ValueError(f"training config {default_path} does not exist")
