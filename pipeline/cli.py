@@ -13,7 +13,7 @@ from pathlib import Path
 from pipeline.config import PrepareConfig, compose, select_datasets
 from pipeline.history import compose_invocation, last_invocation, record_invocation, strip_mix
 from pipeline.runner import RunOptions, prepare, summary
-from pipeline.status import collect_status, format_notes, format_table, mark_recorded, raw_notes
+from pipeline.status import collect_status, dataset_notes, format_notes, format_table, mark_recorded
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +156,7 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         print(line)
     for p in problems:
         print(f"note: {p}")
-    for line in raw_notes(rows):
+    for line in dataset_notes(rows):
         print(f"note: {line}")
     print(f"cache: {cfg.cache_root}")
     return 0

@@ -55,6 +55,9 @@ class StageStatus:
     """The plan its state was read from (None when the dataset could not be planned)."""
     raw_pending: PendingRaw | None = None
     """The dataset's raw data `prepare` makes first (a synthetic root not rendered yet); None when it exists."""
+    dataset_error: bool = False
+    """The error is the dataset's (it could not be planned), the same for every stage: the cell points to one note
+    (`dataset_notes`) instead of repeating it per column."""
 
     @property
     def cell(self) -> str:
@@ -67,7 +70,7 @@ class StageStatus:
                 text += f" ({self.detail})"
             return text
         if self.state == "error":
-            return f"error: {self.detail}"
+            return "error (see note)" if self.dataset_error else f"error: {self.detail}"
         if self.state in ("missing", "stale") and self.detail:
             return f"{self.state} ({self.detail})"
         return self.state
@@ -156,18 +159,26 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
             out.extend(StageStatus(name, s, "missing", detail="no raw data") for s in ds.stages)
             continue
         except Exception as e:  # noqa: BLE001 - show the problem in the table, go on with the others
-            out.extend(StageStatus(name, s, "error", detail=f"{type(e).__name__}: {e}") for s in ds.stages)
+            why = f"{type(e).__name__}: {e}"
+            out.extend(StageStatus(name, s, "error", detail=why, dataset_error=True) for s in ds.stages)
             continue
         out.extend(stage_status(dplan.stages[s], dplan.units) for s in ds.stages)
     return out
 
 
-def raw_notes(rows: list[StageStatus]) -> list[str]:
-    """One line per dataset whose raw data the first `prepare` makes (what and where)."""
-    pending = {r.dataset: r.raw_pending for r in rows if r.raw_pending is not None}
-    return [
-        f"dataset {name}: not {p.action} yet; prepare does that first: {p.description}" for name, p in pending.items()
-    ]
+def dataset_notes(rows: list[StageStatus]) -> list[str]:
+    """One line per dataset that could not be planned (its error) or whose raw data the first `prepare` makes
+    (what and where)."""
+    out: dict[str, str] = {}
+    for r in rows:
+        if r.dataset in out:
+            continue
+        if r.raw_pending is not None:
+            p = r.raw_pending
+            out[r.dataset] = f"dataset {r.dataset}: not {p.action} yet; prepare does that first: {p.description}"
+        elif r.dataset_error:
+            out[r.dataset] = f"dataset {r.dataset}: cannot be planned: {r.detail}"
+    return list(out.values())
 
 
 def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:

@@ -270,12 +270,13 @@ class DatasetSource:
         if gen is None:
             return None
         root = Path(self.cfg.root)
+        # checked even when every seed is there: `materialize` refuses such a root, so a dry run must not call it cached
+        conflict = _generated_with_conflict(root, gen) if root.is_dir() else None
+        if conflict is not None:
+            raise ValueError(conflict)
         todo = missing_seeds(root, gen)
         if not todo:
             return None
-        conflict = _generated_with_conflict(root, gen)
-        if conflict is not None:
-            raise ValueError(conflict)
         count = f"{len(todo)} sequences" if len(todo) == gen.sequences else f"{len(todo)} of {gen.sequences} sequences"
         realism = f", realism {dict(gen.realism)}" if gen.realism else ""
         what = f"{count} x {gen.frames} frames ({gen.width}x{gen.height}{realism})"

@@ -4,6 +4,7 @@ renders only the missing sequences."""
 
 from __future__ import annotations
 
+import json
 import shlex
 import subprocess
 import sys
@@ -128,3 +129,22 @@ def test_ctrl_c_while_rendering_is_one_line_and_a_rerun_renders_only_what_is_mis
         assert sorted(got.files) == sorted(want.files) and got["left"].shape == (FRAMES, H, W, 3)
         for name in want.files:
             np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+
+
+def test_a_rendered_root_of_other_settings_is_one_error_note_not_cached(tmp_path, capsys):
+    from pipeline.cli import main
+
+    raw, cache = tmp_path / "raw" / "synthetic", tmp_path / "cache"
+    raw.mkdir(parents=True)
+    (raw / "generate.json").write_text(json.dumps({"frames": FRAMES + 1, "width": W, "height": H, "realism": {}}))
+    for seed in (0, 1):  # every seed present: only the settings record differs
+        (raw / f"sequence_{seed:04d}.npz").write_bytes(b"")
+    assert main(["status", *overrides(raw, cache)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    row = next(line for line in out if line.startswith("synthetic "))
+    assert row.split()[1:] == ["error", "(see", "note)"] * len(STAGES)
+    (note,) = [line for line in out if line.startswith("note: dataset synthetic: cannot be planned: ValueError: ")]
+    assert f"rendered with {{'frames': {FRAMES + 1}" in note and "(changed: ['frames'])" in note
+    # what `prepare` would refuse, a dry run does not call cached
+    assert main(["prepare", *overrides(raw, cache), "--dry-run"]) == 1
+    assert "FAILED rectify[synthetic]" in capsys.readouterr().out and not cache.exists()
