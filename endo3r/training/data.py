@@ -529,6 +529,18 @@ class BadShardBudget:
         n, key = len(self.bad), BAD_SHARDS_KEY
         log.warning("%s: skipping bad shard %s (%d of %s=%d): %s", self.what, url, n, key, self.max_bad, why)
 
+    def size_fault(self, url: str) -> str | None:
+        """Why shard `url` is bad by its size alone (unreadable, or not the size the pack manifest records), or
+        None (also when the manifest records no size for it). Reads only the file's metadata."""
+        expected = self.sizes.get(url)
+        if expected is None:
+            return None
+        try:
+            size = os.path.getsize(url)
+        except OSError as exn:
+            return f"cannot be read ({exn})"
+        return None if size == expected else f"is {size} bytes, the pack manifest records {expected} (truncated?)"
+
     def read(self, urls: Iterable[dict]) -> Iterator[dict]:
         """webdataset stage: `{"url": ...}` items -> the shards' grouped (undecoded) samples, bad shards skipped."""
         return _ShardReader(self).samples(urls)
@@ -567,16 +579,10 @@ class _ShardReader:
         for item in urls:
             url = item["url"]
             self.current = url
-            expected = self.budget.sizes.get(url)
-            if expected is not None:
-                try:
-                    size = os.path.getsize(url)
-                except OSError as exn:
-                    self.budget.record(url, f"cannot be read ({exn})", exn)
-                    continue
-                if size != expected:
-                    self.budget.record(url, f"is {size} bytes, the pack manifest records {expected} (truncated?)")
-                    continue
+            fault = self.budget.size_fault(url)
+            if fault is not None:
+                self.budget.record(url, fault)
+                continue
             yield item
 
     def on_error(self, exn: Exception) -> bool:
@@ -605,6 +611,36 @@ class _ShardReader:
         import webdataset as wds
 
         return self.complete(wds.tarfile_to_samples(handler=self.on_error)(self.shards(urls)))
+
+
+def check_shard_sizes(sources: list[PackSource], max_bad: int) -> list[str]:
+    """Compare every shard's size with the pack manifest's before training starts (metadata only, no reading).
+
+    A truncated copy of the cache is then reported at once rather than hours in, when a worker first draws it.
+    Within the budget the bad shards are warned about here and skipped by the workers as they meet them.
+
+    Args:
+        sources: the datasets' shards (`find_pack_sources`).
+        max_bad: `data.max_bad_shards`.
+
+    Returns:
+        The bad shard paths (at most `max_bad`).
+
+    Raises:
+        DataError: more than `max_bad` bad shards (listing them), or every training shard of a dataset bad.
+    """
+    budget = BadShardBudget(
+        max_bad,
+        "training data (shard sizes checked before training)",
+        {url: n for s in sources for url, n in s.shard_bytes.items()},
+        {s.name: list(s.train_urls) for s in sources},
+    )
+    for s in sources:
+        for url in [*s.train_urls, *s.val_urls]:
+            fault = budget.size_fault(url)
+            if fault is not None:
+                budget.record(url, fault)
+    return list(budget.bad)
 
 
 def _resampled_samples(
@@ -858,6 +894,7 @@ class Endo3RDataModule(L.LightningDataModule):
                     len(s.train_urls),
                     s.val_samples,
                 )
+            check_shard_sizes(self.sources, self.cfg.max_bad_shards)
 
     @property
     def global_rank(self) -> int:

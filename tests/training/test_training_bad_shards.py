@@ -221,12 +221,15 @@ def test_the_datamodule_checks_shard_sizes_from_the_pack_manifest(shards, tmp_pa
     (val_url,) = source.val_urls
     assert source.shard_bytes[val_url] == Path(val_url).stat().st_size
     Path(val_url).write_bytes(Path(val_url).read_bytes()[:4096])
-    (loader,) = module(0).val_dataloader()
-    with pytest.raises(DataError, match=rf"(?s)validation of synthetic.*{val_url}: is 4096 bytes"):
-        list(loader)
-    dm = module(1)
+    # found by setup, before any training step: a partial copy fails at once, not when a worker first draws it
+    with pytest.raises(DataError, match=rf"(?s)checked before training.*{val_url}: is 4096 bytes.*max_bad_shards"):
+        module(0)
     with caplog.at_level(logging.WARNING, logger=LOGGER):
-        assert list(dm.val_dataloader()[0]) == []
+        dm = module(1)
+        (warning,) = _warnings(caplog)
+        assert "checked before training" in warning and val_url in warning
+        caplog.clear()
+        assert list(dm.val_dataloader()[0]) == []  # the validation pipeline skips it too (its own count)
         assert len(list(dm.train_dataloader())) == 2  # training is untouched
     (warning,) = _warnings(caplog)
-    assert val_url in warning
+    assert "validation of synthetic" in warning and val_url in warning
