@@ -57,6 +57,19 @@ def video_info(path: Path) -> VideoInfo:
     return VideoInfo(n_frames=n if n > 0 else -1, fps=fps if fps > 0 else None, width=w, height=h)
 
 
+def count_frames(path: Path) -> int:
+    """Count a video's frames by demuxing it to the end (`grab`, no colour conversion): for containers that do not
+    state a count (streams recorded without an index). Costs one pass over the file."""
+    cap = _open(path)
+    try:
+        n = 0
+        while cap.grab():
+            n += 1
+    finally:
+        cap.release()
+    return n
+
+
 def check_frame_count(path: Path, info: VideoInfo, expected: int, what: str) -> None:
     """DataError when the container's frame count is known and differs from `expected` (`what` counts them)."""
     if info.n_frames >= 0 and info.n_frames != expected:
@@ -172,13 +185,20 @@ class MonoVideoSequence(Sequence):
     video: Path = Path()
     """The video file."""
     n_source_frames: int = 0
-    """Frames in the video before striding."""
+    """Frames in the video before striding; -1 when the container states none (counted on first `len()`, decoded
+    to the end)."""
     stride: int = 1
     """Every `stride`-th source frame is a frame of this sequence."""
     count_slack: int = 0
     """Source frames the container may over-state (`MonoVideoOptions.count_slack`)."""
 
     def __len__(self) -> int:  # the container's count: an upper bound by at most count_slack source frames
+        if self.n_source_frames < 0:
+            # Counted here, not when the dataset is listed: listing (status, planning) stays cheap, and only what
+            # needs the length (progress totals, check-data) pays the pass over the file.
+            log.info("%s: the container states no frame count; counting its frames", self.video)
+            self.n_source_frames = count_frames(self.video)
+            self.count_slack = 0  # counted by the same demuxer that decodes: exact
         return (self.n_source_frames + self.stride - 1) // self.stride
 
     @property
@@ -186,7 +206,8 @@ class MonoVideoSequence(Sequence):
         return -(-self.count_slack // self.stride)  # source frames -> frames of this sequence, rounded up
 
     def _iter_frames(self) -> Iterator[Frame]:
-        frames = iter_video(self.video, self.n_source_frames, self.stride, short_ok=self.count_slack)
+        n = self.n_source_frames if self.n_source_frames >= 0 else None  # unknown: to the end
+        frames = iter_video(self.video, n, self.stride, short_ok=self.count_slack)
         for i, image in enumerate(frames):
             ts = i * self.stride / self.fps if self.fps else None
             yield Frame(index=i, image=image, timestamp=ts)
@@ -227,8 +248,6 @@ class MonoVideoDataset:
 
     def _sequence(self, video: Path) -> MonoVideoSequence:
         info = video_info(video)
-        if info.n_frames < 0:
-            raise DataError(f"{video}: the container does not state a frame count; expected an mp4 that does")
         return MonoVideoSequence(
             dataset=self.name,
             id=safe_id(video.stem),

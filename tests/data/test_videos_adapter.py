@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 from pathlib import Path
 
@@ -128,3 +129,27 @@ def test_dataset_yaml_matches_the_adapter():
     assert str(cfg.source.root).endswith("/videos")
     assert list(cfg.stages) == ["rectify", "optical_flow", "video_depth", "pack"]  # monocular: no stereo_depth
     assert cfg.params.video_depth.backend == "depth_anything_v2"  # the default backend, stated where users look
+
+
+def test_a_container_without_a_frame_count_is_counted_when_its_length_is_needed(clip, tree, monkeypatch):
+    import endo3r.data._video as video_mod
+
+    real_info, counted = video_mod.video_info, []
+
+    def no_count(path):  # what OpenCV reports for a stream recorded without an index
+        return dataclasses.replace(real_info(path), n_frames=-1)
+
+    def count(path):
+        counted.append(Path(path).name)
+        return real_count(path)
+
+    real_count = video_mod.count_frames
+    monkeypatch.setattr(video_mod, "video_info", no_count)
+    monkeypatch.setattr(video_mod, "count_frames", count)
+    seqs = open_dataset("videos", tree, {"stride": 2})
+    assert counted == [] and all(not isinstance(s, BrokenSequence) for s in seqs)  # listing stays cheap
+    seq = seqs[0]
+    assert [f.index for f in seq.frames()] == list(range((T + 1) // 2))  # decoded to the end, no count needed
+    assert len(seq) == (T + 1) // 2 and counted == ["case1.mp4"]
+    assert len(seq) == (T + 1) // 2 and counted == ["case1.mp4"]  # counted once
+    assert seq.count_slack == 0  # the count is exact
