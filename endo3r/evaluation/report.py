@@ -127,6 +127,8 @@ class ReportRow:
     """Snippets / frame pairs the pose intervals are over (None when the summary records none)."""
     pose_frames: int | None = None
     """Poses the pose metrics average over (None without pose)."""
+    snippet_length: int | None = None
+    """Frames per snippet of the run's snippet ATE (`evaluate snippet_length=`; None when the summary does not say)."""
     fps_kind: str | None = None
     """Which FPS was read: with_flow / without_flow (None without FPS)."""
     flow: str | None = None
@@ -309,6 +311,8 @@ def summary_row(
     row.values["rpe_rot_deg"] = None if pose is None else pose["rpe_rot_deg"]
     row.values["rpe_trans"] = None if pose is None else pose["rpe_trans"]
     row.pose_frames = None if pose is None else pose.get("frames")
+    length = (summary.get("config") or {}).get("snippet_length")
+    row.snippet_length = int(length) if isinstance(length, int) and not isinstance(length, bool) else None
     pose_ci = (pose or {}).get("ci95")
     if pose_ci is not None:
         row.pose_interval_n = None if pose_ci.get("n") is None else int(pose_ci["n"])
@@ -416,6 +420,15 @@ def _table(rows: list[ReportRow], columns: Sequence[Column], ci: bool = True) ->
     return lines
 
 
+def _snippet_name(rows: list[ReportRow], posed: set[str]) -> str:
+    """ "5-frame snippet" (the runs' snippet length; 5, the published one, when no summary records it), or the
+    lengths when the runs differ (their snippet ATEs are then not comparable)."""
+    lengths = sorted({r.snippet_length or 5 for r in rows if r.dataset in posed})
+    if len(lengths) == 1:
+        return f"{lengths[0]}-frame snippet"
+    return f"snippet (lengths differ between runs: {', '.join(map(str, lengths))} frames)"
+
+
 def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str = "full", ci: bool = True) -> str:
     """The depth table, the pose table (datasets with poses only) and the notes that say what the numbers are.
 
@@ -427,7 +440,7 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
     lines = [f"### Depth (protocol `{protocol}`) and FPS", "", *_table(rows, DEPTH_COLUMNS, ci), ""]
     posed = {r.dataset for r in rows if any(r.values.get(c.key) is not None for c in POSE_COLUMNS)}
     if posed:
-        ate_name = "Sim(3)-aligned trajectory ATE RMSE" if ate == "full" else "5-frame snippet ATE (mean)"
+        ate_name = "Sim(3)-aligned trajectory ATE RMSE" if ate == "full" else f"{_snippet_name(rows, posed)} ATE (mean)"
         lines += [
             f"### Pose ({ate_name}; RPE Sim(3)-aligned, 1-frame pairs, RMSE)",
             "",

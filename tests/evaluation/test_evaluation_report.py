@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from endo3r.evaluation.report import collect_rows, csv_report, load_summary, main
+from endo3r.evaluation.report import ReportRow, collect_rows, csv_report, load_summary, main, markdown_report
 
 DEPTH = [("abs_rel", 3, False), ("sq_rel", 3, False), ("rmse", 3, False), ("rmse_log", 3, False), ("delta1", 3, True)]
 POSE = [("ate", 3, False), ("rpe_rot_deg", 3, False), ("rpe_trans", 3, False)]
@@ -194,3 +194,17 @@ def test_depth_coverage_is_carried_into_the_tables(runs, tmp_path):
     assert "| 37.5% |" in text
     record = next(csv.DictReader(io.StringIO(csv_report(rows))))
     assert float(record["depth_coverage"]) == 0.375
+
+
+def test_the_pose_heading_names_the_runs_snippet_length(tmp_path):
+    def row(label: str, length: int | None) -> ReportRow:
+        values = {"ate": 1.0, "rpe_rot_deg": 0.1, "rpe_trans": 0.2}
+        return ReportRow(label, "scared", tmp_path / f"{label}.json", values=values, snippet_length=length)
+
+    def heading(rows) -> str:
+        return next(x for x in markdown_report(rows, ate="snippet").splitlines() if x.startswith("### Pose"))
+
+    assert heading([row("a", None)]).startswith("### Pose (5-frame snippet ATE (mean)")  # the published length
+    assert heading([row("a", 3), row("b", 3)]).startswith("### Pose (3-frame snippet ATE (mean)")
+    assert "snippet (lengths differ between runs: 3, 5 frames) ATE" in heading([row("a", 3), row("b", 5)])
+    assert "Sim(3)-aligned trajectory ATE RMSE" in markdown_report([row("a", 3)], ate="full")
