@@ -219,7 +219,10 @@ def find_pack_sources(
         if ds.weight <= 0:
             log.info("dataset %s has weight %s in mix %s: skipped", name, ds.weight, mix)
             continue
-        plan = plan_dataset(cfg, ds, hashes)
+        try:
+            plan = plan_dataset(cfg, ds, hashes)
+        except FileNotFoundError as e:  # raw data absent (or a synthetic root not rendered yet): prepare comes first
+            raise FileNotFoundError(f"{e}; prepare the training data first: {hint}") from e
         if "pack" not in plan.stages:
             raise ValueError(f"configs/datasets/{name}.yaml: its stages {ds.stages} do not include 'pack'")
         pack = plan.stages["pack"]

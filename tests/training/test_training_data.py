@@ -124,6 +124,16 @@ def test_missing_pack_output_names_the_prepare_command(shards, tmp_path):
         dm.setup("fit")
 
 
+def test_raw_data_not_made_yet_names_the_prepare_command(shards, tmp_path):
+    raw = tmp_path / "not_rendered"
+    overrides = [*shards.overrides, f"datasets.synthetic.source.root={raw}"]
+    dm = Endo3RDataModule("synthetic", str(tmp_path / "cache"), DataConfig(prepare_overrides=overrides), shards.configs)
+    want = r"does not exist \(the first `make prepare-data` renders it.*prepare the training data first: make prepare"
+    with pytest.raises(FileNotFoundError, match=want):
+        dm.setup("fit")
+    assert not raw.exists()  # training never renders
+
+
 def test_too_few_sequences_for_validation_is_a_config_error(shards):
     with pytest.raises(ValueError, match="data.val_sequences=2"):
         datamodule(shards, val_sequences=2).setup("fit")
