@@ -118,6 +118,10 @@ def check_max_bad_shards(value: int) -> int:
     return int(value)
 
 
+class MissingReversalRule(ValueError):
+    """A pack field `reverse_sample` has no rule for (REVERSE_*): the code's gap, so never skipped as a bad shard."""
+
+
 def check_reverse_prob(value: float) -> float:
     """`data.reverse_prob` as a float, or ValueError naming the key when it is not a probability."""
     try:
@@ -368,7 +372,7 @@ def reverse_sample(sample: dict) -> dict:
     known = set(REVERSE_PER_FRAME) | pair_names | set(REVERSE_UNCHANGED) | {"meta.json"}
     unknown = sorted(k for k in sample if not k.startswith("__") and k not in known)
     if unknown:
-        raise ValueError(
+        raise MissingReversalRule(
             f"{where}: no reversal rule for field(s) {unknown} (endo3r.training.data.REVERSE_*); "
             "set data.reverse_prob=0 or add the rule"
         )
@@ -506,8 +510,8 @@ class BadShardBudget:
         listed = "\n".join(f"  {url}: {why}" for url, why in self.bad.items())
         return (
             f"{headline}:\n{listed}\nset {BAD_SHARDS_KEY}=N (now {self.max_bad}) to skip up to N bad shards per "
-            "DataLoader worker, or remake the shards (copy the cache again, or delete the pack output and rerun "
-            "make prepare-data)"
+            "pipeline (training; each dataset's validation) and DataLoader worker, or remake the shards (copy the "
+            "cache again, or delete the pack output and rerun make prepare-data)"
         )
 
     def record(self, url: str | None, why: str, exn: BaseException | None = None) -> None:
@@ -527,7 +531,7 @@ class BadShardBudget:
         for name, pool in self.pools.items():
             if url in pool and pool.issubset(self.bad):
                 raise DataError(
-                    self._message(f"{self.what}: every shard of dataset {name!r} is bad, nothing left to train on")
+                    self._message(f"{self.what}: every shard of dataset {name!r} is bad, nothing left to read")
                 ) from exn
         n, key = len(self.bad), BAD_SHARDS_KEY
         log.warning("%s: skipping bad shard %s (%d of %s=%d): %s", self.what, url, n, key, self.max_bad, why)
@@ -560,6 +564,8 @@ class BadShardBudget:
         """`sample_to_contract` (of the reversed clip when `reverse`), or None for a sample it rejects (counted)."""
         try:
             return sample_to_contract(reverse_sample(sample) if reverse else sample)
+        except MissingReversalRule:
+            raise  # a field the code has no rule for is the code's gap, not a bad shard: never skipped
         except ValueError as exn:
             self.record(sample.get("__url__"), str(exn), exn)
             return None
@@ -575,7 +581,9 @@ class _ShardReader:
     def __init__(self, budget: BadShardBudget):
         self.budget = budget
         self.current: str | None = None
-        self.cut: str | None = None  # shard that broke off: the sample held by the grouper may be incomplete
+        # shards that broke off since the last sample went out: the one sample the grouper still held may be
+        # incomplete (a set: the next shard can fail before yielding a member, and the held sample is still A's)
+        self.cut: set[str] = set()
 
     def shards(self, urls: Iterable[dict]) -> Iterator[dict]:
         """Pass the shard items on, skipping (and counting) the ones whose size is not the manifest's."""
@@ -596,16 +604,17 @@ class _ShardReader:
             # its stream and url to the args on the way, which would garble the message
             exn.args = exn.args[:1]
             raise exn
-        self.cut = self.current
+        if self.current is not None:
+            self.cut.add(self.current)
         self.budget.record(self.current, _describe(exn), exn)
         return True
 
     def complete(self, samples: Iterable[dict]) -> Iterator[dict]:
         """Drop the sample the grouper still held when its shard broke off (it is yielded after the fault)."""
         for sample in samples:
-            if self.cut is not None:
-                cut, self.cut = self.cut, None
-                if sample.get("__url__") == cut:
+            if self.cut:
+                cut, self.cut = self.cut, set()
+                if sample.get("__url__") in cut:
                     continue
             yield sample
 
@@ -620,30 +629,37 @@ def check_shard_sizes(sources: list[PackSource], max_bad: int) -> list[str]:
     """Compare every shard's size with the pack manifest's before training starts (metadata only, no reading).
 
     A truncated copy of the cache is then reported at once rather than hours in, when a worker first draws it.
-    Within the budget the bad shards are warned about here and skipped by the workers as they meet them.
+    Counted as the pipelines count at run time: the training shards of all datasets together (one mix), the
+    validation shards of each dataset apart. Within the budget the bad shards are warned about here and skipped by
+    the workers as they meet them.
 
     Args:
         sources: the datasets' shards (`find_pack_sources`).
         max_bad: `data.max_bad_shards`.
 
     Returns:
-        The bad shard paths (at most `max_bad`).
+        The bad shard paths.
 
     Raises:
-        DataError: more than `max_bad` bad shards (listing them), or every training shard of a dataset bad.
+        DataError: more than `max_bad` bad shards in one pipeline (listing them), or every training or every
+            validation shard of a dataset bad.
     """
-    budget = BadShardBudget(
-        max_bad,
-        "training data (shard sizes checked before training)",
-        {url: n for s in sources for url, n in s.shard_bytes.items()},
-        {s.name: list(s.train_urls) for s in sources},
-    )
-    for s in sources:
-        for url in [*s.train_urls, *s.val_urls]:
+    sizes = {url: n for s in sources for url, n in s.shard_bytes.items()}
+    where = "(shard sizes checked before training)"
+    budgets = [
+        (BadShardBudget(max_bad, f"training {where}", sizes, {s.name: list(s.train_urls) for s in sources}),
+         [u for s in sources for u in s.train_urls]),
+        *((BadShardBudget(max_bad, f"validation of {s.name} {where}", sizes, {s.name: list(s.val_urls)}),
+           list(s.val_urls)) for s in sources if s.val_urls),
+    ]  # fmt: skip
+    bad: list[str] = []
+    for budget, urls in budgets:
+        for url in urls:
             fault = budget.size_fault(url)
             if fault is not None:
                 budget.record(url, fault)
-    return list(budget.bad)
+        bad += list(budget.bad)
+    return bad
 
 
 def _resampled_samples(
@@ -816,7 +832,10 @@ def val_pipeline(source: PackSource, cfg: DataConfig):
     """
     import webdataset as wds
 
-    budget = BadShardBudget(cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes)
+    # all held-out shards bad would leave validation silently empty (and a monitored metric missing): an error
+    budget = BadShardBudget(
+        cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes, {source.name: list(source.val_urls)}
+    )
     ds = wds.DataPipeline(
         wds.SimpleShardList(list(source.val_urls)),
         wds.split_by_worker,  # no node split; a worker may get no shard at all

@@ -224,12 +224,54 @@ def test_the_datamodule_checks_shard_sizes_from_the_pack_manifest(shards, tmp_pa
     # found by setup, before any training step: a partial copy fails at once, not when a worker first draws it
     with pytest.raises(DataError, match=rf"(?s)checked before training.*{val_url}: is 4096 bytes.*max_bad_shards"):
         module(0)
+    # its only held-out shard: skipping it would leave validation silently empty, so even a budget refuses
+    with pytest.raises(DataError, match=r"validation of synthetic .*every shard of dataset 'synthetic' is bad"):
+        module(1)
+
+
+def test_a_truncated_clip_does_not_leak_when_the_next_shard_fails_before_any_member(pool, tmp_path):
+    garbage = tmp_path / "garbage.tar"
+    garbage.write_bytes(b"\x00\x01 not a tar at all " * 64)
+    urls = [pool["truncated"], str(garbage), pool["good"][0]]
+    clips = _val_clips(urls, 2)
+    # the truncated shard's cut clip 1 (its t_wc.npy half read) would come out after the garbage shard's fault
+    assert sorted(clips) == sorted(pool["truncated_clips"] | _clips("a", range(3)))
+
+
+def test_a_field_without_a_reversal_rule_is_the_codes_gap_not_a_bad_shard(tmp_path):
+    from endo3r.training.data import MissingReversalRule
+
+    odd = _shard(
+        tmp_path / "odd.tar", "o", 2, {0: {"novel.npy": _npy(np.zeros(2))}, 1: {"novel.npy": _npy(np.zeros(2))}}
+    )
+    source = PackSource("d", 1.0, [odd], [], 0, 0)
+    stream = iter(SeededMix([source], [1.0], shuffle=0, seed=1, reverse_prob=1.0, max_bad_shards=5))
+    with pytest.raises(MissingReversalRule, match="no reversal rule for field"):
+        next(stream)
+
+
+def test_setup_counts_the_shard_sizes_per_pipeline_as_the_workers_do(pool, tmp_path, caplog):
+    from endo3r.training.data import check_shard_sizes
+
+    def copy(name: str) -> str:
+        dst = tmp_path / name
+        shutil.copy(pool["good"][0], dst)
+        return str(dst)
+
+    a_train, a_cut, b_train, b_val, b_cut = (copy(n) for n in ("a0.tar", "a1.tar", "b0.tar", "b1.tar", "b2.tar"))
+    sizes = {u: Path(u).stat().st_size for u in (a_train, a_cut, b_train, b_val, b_cut)}
+    for cut in (a_cut, b_cut):
+        Path(cut).write_bytes(Path(cut).read_bytes()[:1024])
+    a = PackSource("A", 1.0, [a_train, a_cut], [], 3, 0, sizes)
+    b = PackSource("B", 1.0, [b_train], [b_val, b_cut], 3, 3, sizes)
+    # one bad training shard (A) and one bad validation shard (B): no pipeline holds more than 1
     with caplog.at_level(logging.WARNING, logger=LOGGER):
-        dm = module(1)
-        (warning,) = _warnings(caplog)
-        assert "checked before training" in warning and val_url in warning
-        caplog.clear()
-        assert list(dm.val_dataloader()[0]) == []  # the validation pipeline skips it too (its own count)
-        assert len(list(dm.train_dataloader())) == 2  # training is untouched
-    (warning,) = _warnings(caplog)
-    assert "validation of synthetic" in warning and val_url in warning
+        assert check_shard_sizes([a, b], 1) == [a_cut, b_cut]
+    assert len(_warnings(caplog)) == 2 and "is 1024 bytes" in _warnings(caplog)[0]
+    assert check_shard_sizes([PackSource("A", 1.0, [a_train], [], 3, 0, sizes)], 0) == []
+    with pytest.raises(DataError, match=rf"(?s)^training \(shard sizes checked before training\).*{a_cut}"):
+        check_shard_sizes([a, b], 0)
+    # two bad training shards of two datasets: one training pipeline, over a budget of 1
+    b_bad_train = PackSource("B", 1.0, [b_train, b_cut], [b_val], 3, 3, sizes)
+    with pytest.raises(DataError, match=r"2 bad shard\(s\), more than data.max_bad_shards=1"):
+        check_shard_sizes([a, b_bad_train], 1)
