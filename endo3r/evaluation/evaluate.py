@@ -28,8 +28,8 @@ where the crop applies; pose metrics come from the uncropped run when there is o
 average over frames (per sequence and overall) comes with `ci95`, its 95% Student-t interval over those frames as
 EndoDAC prints it (`endo3r.evaluation.metrics.metric_intervals`: n, t, and per metric half_width / lo / hi, null
 when undefined, e.g. n < 2). The pose numbers carry the same `ci95` record (`endo3r.evaluation.pose`: over snippets
-for the snippet ATE / RE, over frame pairs for RPE, none for the whole-trajectory ATE), pooled over all sequences'
-snippets and pairs for the overall one.
+for the snippet ATE / RE, over frame pairs for RPE, none for the whole-trajectory ATE); the overall one pools all
+sequences' snippets, and for RPE is the interval of the frame-weighted mean of the sequences' RMSEs.
 
 The function-level API takes any `Predictor`, so an oracle or another method is scored by the same code.
 """
@@ -447,7 +447,8 @@ def evaluate_sequences(
         total = sum(s.pose["frames"] for s in posed)
         overall_pose = {k: sum(s.pose["frames"] * s.pose[k] for s in posed) / total for k in POSE_KEYS}
         overall_pose.update(frames=total, sequences=len(posed))
-        overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose)
+        weights = [s.pose["frames"] for s in posed]  # the printed overall's weights
+        overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose, weights=weights)
     return {
         "overall": {"depth": {n: combine_sequences(r) for n, r in depth_by_proto.items()}, "pose": overall_pose},
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},

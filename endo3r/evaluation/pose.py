@@ -11,13 +11,15 @@ an average over separate units, in the `ci95` record shape of the depth metrics 
   over snippets).
 - `rpe_trans`, `rpe_rot_deg`: over the frame pairs. They are RMSEs, sqrt(mean of e^2) over the pairs' errors e, so
   the t-interval is that of the mean of e^2, carried to the RMSE to first order (delta method): half-width
-  h / (2 RMSE) for the MSE half-width h (0 when every error is 0).
+  h / (2 RMSE) for the MSE half-width h (0 when every error is 0). Over several sequences the printed RPE is the
+  frame-weighted mean of their RMSEs, so its interval is that of this weighted mean (`pool_pose_intervals`).
 - `ate`: none. It is the RMSE of residuals left by one Sim(3) fitted to all the frames at once: the residuals are
   not separate samples (the 7-parameter fit uses them all, and drift makes neighbours move together), so a
   t-interval over frames would claim a precision the number does not have.
 
 Snippets overlap (each frame is in up to 5) and neighbouring pairs share frames, so these intervals, like
-EndoDAC's depth ones, show the spread of the units rather than the uncertainty of independent samples.
+EndoDAC's depth ones, show the spread of the units rather than the uncertainty of independent samples. `lo` stops
+at 0 (errors are never negative); `half_width` is the symmetric one printed as `± hw`.
 """
 
 from __future__ import annotations
@@ -326,6 +328,12 @@ def _pool_moments(parts: Sequence[Mapping]) -> dict:
     return {"n": n, "mean": mean, "std": math.sqrt(squares / (n - 1)) if n >= 2 else 0.0}
 
 
+def _bounds(centre: float, half: float) -> dict:
+    """{'half_width', 'lo', 'hi'}; `lo` stops at 0, since an error is never negative (a symmetric half-width
+    near 0 would reach below it)."""
+    return {"half_width": half, "lo": max(0.0, centre - half), "hi": centre + half}
+
+
 def _interval_record(moments: Mapping[str, Mapping], means: Mapping[str, float], level: float) -> dict:
     """A JSON-ready pose `ci95` record from each interval metric's sample moments, centred on `means`."""
     record: dict = {"level": level, "n": None, "t": None, "quantile": None, "reason": None, "metrics": {}}
@@ -346,7 +354,7 @@ def _interval_record(moments: Mapping[str, Mapping], means: Mapping[str, float],
             rms = math.sqrt(ci.mean)
             half = half / (2.0 * rms) if rms > 0 else 0.0
         record["t"], record["quantile"] = ci.t, ci.quantile
-        record["metrics"][name] = {"half_width": half, "lo": centre - half, "hi": centre + half}
+        record["metrics"][name] = _bounds(centre, half)
     record["metrics"] = {k: record["metrics"][k] for k in POSE_METRICS}
     record["n"] = counts.pop() if len(counts) == 1 else None
     if record["n"] is None:  # metrics over different unit counts: one shared t would be wrong
@@ -356,19 +364,31 @@ def _interval_record(moments: Mapping[str, Mapping], means: Mapping[str, float],
     return record
 
 
-def pool_pose_intervals(records: Sequence[Mapping], means: Mapping[str, float], level: float = CI_LEVEL) -> dict:
-    """The pose `ci95` record of several sequences together: the t-interval over all their units pooled.
+def pool_pose_intervals(
+    records: Sequence[Mapping],
+    means: Mapping[str, float],
+    level: float = CI_LEVEL,
+    weights: Sequence[float] | None = None,
+) -> dict:
+    """The pose `ci95` record of several sequences together.
 
-    Every sequence's snippets (or frame pairs) join one sample, as the frames of all sequences do for the depth
+    Snippet metrics: every sequence's snippets join one sample, as the frames of all sequences do for the depth
     intervals; half-widths are never averaged. The pooled moments are exact (each record keeps its sample's n,
-    mean and std), so the result equals a t-interval over the concatenated per-unit values. It is centred on the
-    printed overall values (`means`, frame-weighted over sequences), which differ from the pooled unit means by
-    the weights only (a sequence of N frames has N - 1 snippets and pairs).
+    mean and std), so the interval equals a t-interval over the concatenated snippet values, centred on the
+    printed overall value (`means`, frame-weighted over sequences), which differs from the pooled snippet mean
+    by the weights only (a sequence of N frames has N - 1 snippets).
+
+    RPE (an RMSE per sequence): the printed overall is the frame-weighted mean of the sequences' RMSEs, not the
+    RMSE of all pairs pooled (which is larger whenever the sequences differ), so its half-width is that of this
+    weighted mean: t * sqrt(sum_i w_i^2 var_i), var_i = s_i^2 / (4 n_i MSE_i) the delta-method variance of
+    sequence i's RMSE (n_i pairs, mean MSE_i and std s_i of their squared errors), t at the pooled pair count.
 
     Args:
-        records: per-sequence `PoseErrors.intervals` records (or pooled ones).
+        records: per-sequence `PoseErrors.intervals` records.
         means: metric -> the overall value printed for it.
         level: confidence level.
+        weights: each record's weight in the printed overall (its frame count); None = n + 1 (the frames of a
+            sequence with n pairs).
 
     Returns:
         {'level', 'n' (units per metric when they agree, else None), 't', 'quantile', 'reason' (why a metric has
@@ -384,7 +404,22 @@ def pool_pose_intervals(records: Sequence[Mapping], means: Mapping[str, float], 
                 f"pool_pose_intervals: record {k} has no 'samples' moments for {sorted(_INTERVAL_SAMPLES)}"
             )
     pooled = {name: _pool_moments([rec["samples"][name] for rec in records]) for name in _INTERVAL_SAMPLES}
-    return _interval_record(pooled, means, level)
+    out = _interval_record(pooled, means, level)
+    if weights is not None and len(weights) != len(records):
+        raise ValueError(f"pool_pose_intervals: {len(weights)} weights for {len(records)} records")
+    for name in _RMSE_METRICS:
+        entry, parts = out["metrics"].get(name), [rec["samples"][name] for rec in records]
+        if entry is None or out["t"] is None:
+            continue
+        w = np.asarray(weights if weights is not None else [p["n"] + 1 for p in parts], dtype=np.float64)
+        w = w / w.sum()
+        var = sum(
+            wi**2 * p["std"] ** 2 / (4.0 * p["n"] * p["mean"])
+            for wi, p in zip(w, parts, strict=True)
+            if p["n"] and p["mean"]  # no pairs, or every error 0: that sequence's RMSE has no spread
+        )
+        out["metrics"][name] = _bounds(float(means[name]), out["t"] * math.sqrt(var))
+    return out
 
 
 def pose_errors(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> PoseErrors:

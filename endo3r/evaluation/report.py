@@ -18,11 +18,11 @@ Uncertainty: each depth metric is an average over frames, and a summary records 
 average (`overall.depth[<protocol>].ci95`, EndoDAC's `scipy.stats.t.interval(0.95, n-1, mean, sem)`). The Markdown
 prints it as `mean ± half-width` (same decimals; bold judged on the mean; `--no-ci` prints the means alone), the
 CSV as separate `<metric>_ci95` half-width columns plus `depth_ci95_n`, after the columns it always had. The pose
-columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE over all 1-frame pairs, the snippet ATE
-over all snippets, pooled over sequences; the whole-trajectory ATE has none (one Sim(3) fit over every frame), so
-`--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`, `rpe_trans_mm_ci95`, `pose_ci95_n` (units the
-pose intervals are over), last. Summaries written before the intervals existed, and intervals undefined (< 2
-frames), print the mean alone / an empty cell.
+columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE over the 1-frame pairs (of the frame-
+weighted mean of the sequences' RMSEs), the snippet ATE over all snippets pooled; the whole-trajectory ATE has none (one
+Sim(3) fit over every frame), so `--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`,
+`rpe_trans_mm_ci95`, `pose_ci95_n` (units the pose intervals are over), last. Summaries written before the intervals
+existed, and intervals undefined (< 2 frames), print the mean alone / an empty cell.
 
 Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequences); pose = `overall.pose`
 (frame-weighted; `--ate full` the Sim(3)-aligned whole-trajectory ATE RMSE, `--ate snippet` the 5-frame snippet ATE
@@ -457,9 +457,10 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
         ]
     if ci and any(v is not None for r in rows for v in r.pose_intervals.values()):
         lines += [
-            "Pose ± : half-width of the 95% Student-t interval over all the run's 1-frame pairs (RPE, an RMSE: the"
-            " interval of the mean squared error carried to it to first order) or snippets (snippet ATE), pooled"
-            " over sequences; the whole-trajectory ATE has none (one Sim(3) fit over every frame).",
+            "Pose ± : half-width of the 95% Student-t interval over the run's snippets (snippet ATE, pooled over"
+            " sequences) or 1-frame pairs (RPE: each sequence's RMSE by the delta method, combined with the"
+            " frame weights of the printed mean); the whole-trajectory ATE has none (one Sim(3) fit over every"
+            " frame).",
             "",
         ]
     if any(r.failed for r in rows):

@@ -12,7 +12,7 @@ import pytest
 from endo3r.data.schema import Frame, Sequence
 from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences, write_report
 from endo3r.evaluation.metrics import t_interval
-from endo3r.evaluation.pose import POSE_METRICS, pool_pose_intervals, pose_errors, pose_metrics
+from endo3r.evaluation.pose import POSE_METRICS, PoseErrors, pool_pose_intervals, pose_errors, pose_metrics
 from endo3r.evaluation.report import collect_rows, csv_report, load_summary, main, markdown_report
 
 T_975_4 = 2.7764451051977987  # t_{0.975, 4}
@@ -139,13 +139,50 @@ def test_pooling_is_the_interval_over_all_units_not_averaged_half_widths():
     other = pose_errors(_random_trajectory(7, seed=4), _random_trajectory(7, seed=5))
     mine = pose_errors(pred, gt, track_length=2)
     pooled = pool_pose_intervals([mine.intervals(), other.intervals()], dict.fromkeys(POSE_METRICS, 1.0))
-    for name in ("snippet_ate", "snippet_re_deg", "rpe_trans", "rpe_rot_deg"):
+    for name in ("snippet_ate", "snippet_re_deg"):  # snippets: the t-interval over all of them
         joint = t_interval(np.concatenate([mine.samples()[name], other.samples()[name]]))
-        want = joint.half_width / (2 * math.sqrt(joint.mean)) if name.startswith("rpe") else joint.half_width
-        assert pooled["metrics"][name]["half_width"] == pytest.approx(want, rel=1e-9), name
+        assert pooled["metrics"][name]["half_width"] == pytest.approx(joint.half_width, rel=1e-9), name
         assert pooled["samples"][name]["n"] == 11
+    for name in ("rpe_trans", "rpe_rot_deg"):  # the frame-weighted mean of two RMSEs (6 and 7 frames)
+        sq = [mine.samples()[name], other.samples()[name]]
+        var = sum((w / 13) ** 2 * np.var(x, ddof=1) / (4 * len(x) * np.mean(x)) for w, x in zip((6, 7), sq))
+        t = t_interval(np.concatenate(sq)).t  # at the pooled pair count, 11
+        assert pooled["metrics"][name]["half_width"] == pytest.approx(t * math.sqrt(var), rel=1e-9), name
+    with pytest.raises(ValueError, match="2 weights for 1 records"):
+        pool_pose_intervals([rec], dict.fromkeys(POSE_METRICS, 0.0), weights=[1, 2])
     with pytest.raises(ValueError, match="record 1 has no 'samples'"):
         pool_pose_intervals([rec, {"metrics": {}}], dict.fromkeys(POSE_METRICS, 0.0))
+
+
+def test_the_overall_rpe_interval_is_that_of_the_printed_frame_weighted_mean():
+    """Two sequences whose errors differ by 100x: the pooled RMSE (7.1) is far from the printed weighted mean of
+    the RMSEs (5.0); the interval is around the printed number and sized by a bootstrap of it."""
+    rng = np.random.default_rng(0)
+    gt = _random_trajectory(50, seed=1)
+    records, rmses = [], []
+    for scale in (0.1, 10.0):
+        pred = gt.copy()
+        pred[:, :3, 3] += rng.normal(0, scale, (50, 3)).cumsum(0)  # drift: pairwise errors of size `scale`
+        errors = pose_errors(pred, gt)
+        records.append(errors.intervals())
+        rmses.append(errors.metrics().rpe_trans)
+    printed = float(np.mean(rmses))
+    ci = pool_pose_intervals(records, dict.fromkeys(POSE_METRICS, printed), weights=[50, 50])["metrics"]["rpe_trans"]
+    assert ci["lo"] < printed < ci["hi"]
+    pooled_rmse = math.sqrt(np.mean([r["samples"]["rpe_trans"]["mean"] for r in records]))
+    assert pooled_rmse > ci["hi"]  # an interval around the pooled RMSE would miss the printed number
+
+
+def test_lower_bounds_stop_at_zero():
+    one_bad = np.array([0.0, 0.0, 0.0, 0.0, 1.0])  # mean 0.2, RMSE 0.447: symmetric half-widths reach below 0
+    zero = np.zeros(5)
+    errors = PoseErrors(ate_residual=np.zeros(6), rpe_trans=one_bad, rpe_rot_deg=zero, snippet_ate=one_bad,
+                        snippet_re_deg=zero)  # fmt: skip
+    ci = errors.intervals()["metrics"]
+    for name, centre in (("rpe_trans", math.sqrt(0.2)), ("snippet_ate", 0.2)):
+        assert ci[name]["half_width"] > centre and ci[name]["lo"] == 0.0
+        assert ci[name]["hi"] == pytest.approx(centre + ci[name]["half_width"])
+    assert ci["rpe_rot_deg"] == {"half_width": 0.0, "lo": 0.0, "hi": 0.0}
 
 
 # ----------------------------------------------------------------------------------------- evaluation end to end
