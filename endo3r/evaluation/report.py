@@ -18,9 +18,9 @@ Uncertainty: each depth metric is an average over frames, and a summary records 
 average (`overall.depth[<protocol>].ci95`, EndoDAC's `scipy.stats.t.interval(0.95, n-1, mean, sem)`). The Markdown
 prints it as `mean ± half-width` (same decimals; bold judged on the mean; `--no-ci` prints the means alone), the
 CSV as separate `<metric>_ci95` half-width columns plus `depth_ci95_n`, after the columns it always had. The pose
-columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE over the 1-frame pairs (of the frame-
-weighted mean of the sequences' RMSEs), the snippet ATE over all snippets pooled; the whole-trajectory ATE has none (one
-Sim(3) fit over every frame), so `--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`,
+columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE over the 1-frame pairs (of the
+frame-weighted mean of the sequences' RMSEs), the snippet ATE over all snippets pooled; the whole-trajectory ATE has
+none (one Sim(3) fit over every frame), so `--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`,
 `rpe_trans_mm_ci95`, `pose_ci95_n` (units the pose intervals are over), last. Summaries written before the intervals
 existed, and intervals undefined (< 2 frames), print the mean alone / an empty cell.
 
