@@ -122,9 +122,12 @@ def load_model_config(name_or_path: str | Path = "full", overrides: list[str] | 
             f"model config {name_or_path!r} not found at {path}; available: "
             f"{sorted(p.stem for p in model_dir.glob('*.yaml'))}"
         )
+    from pipeline.config import parse_overrides
+
+    given = parse_overrides(list(overrides or []), f"model config {path}", resolve=False)  # names a bad override
     schema = OmegaConf.structured(ModelConfig)
     try:
-        merged = OmegaConf.merge(schema, OmegaConf.load(path), OmegaConf.from_dotlist(list(overrides or [])))
+        merged = OmegaConf.merge(schema, OmegaConf.load(path), given)
     except Exception as err:  # omegaconf's message names the bad key and the valid ones
         raise ValueError(f"model config {path}: {err}") from err
     return ModelConfig(**OmegaConf.to_container(merged, resolve=True))

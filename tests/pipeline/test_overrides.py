@@ -39,3 +39,11 @@ def test_not_key_value_is_refused():
 def test_command_schemas_report_the_same_way():
     with pytest.raises(ValueError, match=r"^endo3r.reconstruct: override 'out=\*a': the value is not valid YAML"):
         parse_options(ReconstructConfig, ["input=x.mp4", "out=*a"], "endo3r.reconstruct")
+
+
+def test_model_config_overrides_report_the_same_way():
+    from endo3r.model.config import load_model_config
+
+    with pytest.raises(ValueError, match=r"tiny.yaml: override 'dec_depth=\*x': the value is not valid YAML"):
+        load_model_config("tiny", ["dec_depth=*x"])
+    assert load_model_config("tiny", ["dec_depth=2"]).dec_depth == 2
