@@ -64,16 +64,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"endo3r: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module, lead, _ = COMMANDS[name]
-    if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
-        # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
-        # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS)
-        from endo3r.paths import configs_dir
-
-        rest = ["--configs-dir", str(configs_dir()), *rest]
     entry = importlib.import_module(module).main
     from endo3r.data.schema import DataError
 
     try:
+        if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
+            # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
+            # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS, whose
+            # misuse, e.g. a file, is an input error like any other)
+            from endo3r.paths import configs_dir
+
+            rest = ["--configs-dir", str(configs_dir()), *rest]
         result = entry([*lead, *rest])
     except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
         print(f"endo3r {name}: error: {err}", file=sys.stderr)

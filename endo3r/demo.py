@@ -93,6 +93,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = resolve_weights(parse_options(DemoConfig, list(argv or []), "endo3r.demo"))
+    if cfg.frames < 3:  # the summary's Sim(3) trajectory alignment needs 3 cameras; fail before any rendering
+        raise ValueError(f"endo3r.demo: frames={cfg.frames}: expected at least 3 (the trajectory is scored by Sim(3))")
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():  # before the model loads and the clip renders
         raise ValueError(f"endo3r.demo: out={out}: is a file, expected a folder (new or a previous demo's)")

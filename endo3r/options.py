@@ -23,10 +23,10 @@ from typing import TYPE_CHECKING
 
 import torch
 from omegaconf import OmegaConf
-from omegaconf.errors import MissingMandatoryValue
+from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
 from endo3r.model.endo3r import Endo3R
-from pipeline.config import parse_overrides
+from pipeline.config import config_error_line, parse_overrides
 
 if TYPE_CHECKING:  # endo3r.reconstruct imports this module (its CLI schema subclasses ReconstructorOptions)
     from endo3r.reconstruct import Reconstructor
@@ -37,6 +37,7 @@ __all__ = [
     "AMP_DTYPES",
     "ReconstructorOptions",
     "build_reconstructor",
+    "check_device",
     "field_docs",
     "load_model",
     "options_help",
@@ -134,6 +135,13 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
         model = Endo3R(cfg)
     if opts.ckpt is not None:
         report = load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust)  # logs its own summary
+        if not report.loaded and not report.mismatched:
+            # every layer would stay random and the run would look like a working one
+            example = f" (e.g. {report.unexpected[0]!r})" if report.unexpected else ""
+            raise ValueError(
+                f"{prog}: {opts.ckpt}: none of its tensors is a parameter of the model{example}; expected a DUSt3R / "
+                "MonST3R / Spann3R / Endo3R checkpoint, not another network's weights"
+            )
         if report.mismatched:
             key, got, want = report.mismatched[0]
             fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
@@ -155,6 +163,7 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
 
     if opts.precision not in AMP_DTYPES:
         raise ValueError(f"precision={opts.precision!r}: expected one of {sorted(AMP_DTYPES)}")
+    check_device(opts.device)
     return Reconstructor(
         model,
         opts.policy,
@@ -170,6 +179,28 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
         fov_params=opts.fov_params,
         intrinsics=opts.intrinsics,
     )
+
+
+def check_device(device: str) -> torch.device:
+    """`device=` as a torch device that exists here.
+
+    Raises:
+        ValueError: a name torch does not know, or a CUDA / MPS device this machine lacks (torch would otherwise fail
+            at the first tensor moved there, with a driver message).
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device={device!r}: not a torch device; expected cpu, cuda, cuda:<index> or mps") from err
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ValueError(f"device={device!r}: torch sees no CUDA GPU on this machine; use device=cpu")
+        if dev.index is not None and dev.index >= count:
+            raise ValueError(f"device={device!r}: this machine has {count} CUDA GPU(s), cuda:0 .. cuda:{count - 1}")
+    elif dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device={device!r}: MPS (Apple GPU) is not available here; use device=cpu")
+    return dev
 
 
 HELP_FLAGS = ("-h", "--help")
@@ -326,6 +357,8 @@ def parse_options(schema: type, argv: list[str], prog: str):
     except MissingMandatoryValue as err:  # omegaconf's own text runs over three lines of internals
         key = getattr(err, "full_key", None) or "?"
         raise ValueError(f"{prog}: missing required option {key}=... (see {prog} --help)") from err
+    except OmegaConfBaseException as err:
+        raise ValueError(f"{prog}: {config_error_line(err, given)} (see {prog} --help)") from err
     except Exception as err:
         raise ValueError(f"{prog}: {err}") from err
 

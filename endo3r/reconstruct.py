@@ -37,7 +37,12 @@ from endo3r.frames import (
     iter_frames,
     source_fps,
 )
-from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
+from endo3r.model.cameras import (
+    check_pnp_options,
+    depth_from_global,
+    intrinsics_from_pointmap,
+    pose_from_pointmap,
+)
 from endo3r.model.endo3r import Endo3R, StepOutput, normalize_image
 from endo3r.model.memory import FrameState, MemoryPolicy, ObserveJob, build_policy
 from endo3r.model.memory_endo3r import Endo3RMemory
@@ -306,7 +311,7 @@ class Reconstructor:
 
                 flow = make_flow_backend(flow, **dict(flow_params or {}))
             self.policy.set_flow_fn(flow)
-        self.pnp = dict(pnp or {})
+        self.pnp = check_pnp_options(pnp)
         self.size_hw = tuple(model.cfg.img_size)
         self.amp_dtype = amp_dtype
         self.timings: dict[str, float] = {}

@@ -153,6 +153,43 @@ def check_keys(data: Mapping[str, Any], schema: type, where: str) -> None:
             check_keys(v, sub, f"{where}.{k}")
 
 
+def config_error_line(err: OmegaConfBaseException, given: Mapping[str, Any] | None = None) -> str:
+    """One line for an omegaconf error: the key, the value given there and what the schema expects.
+
+    omegaconf's own text runs over several lines (full_key, reference_type, object_type); a user needs the key, the
+    value and the expected kind, on the line that starts with the command's name.
+
+    Args:
+        err: the error omegaconf raised while merging `given` onto a schema (or converting it).
+        given: the nested mapping that was merged (a layer, the command line), to show the value at fault.
+    """
+    first = str(getattr(err, "msg", None) or err).strip().splitlines()
+    why = first[0] if first else type(err).__name__
+    key = getattr(err, "full_key", None)
+    if not key:
+        return why
+    node: Any = given
+    found = given is not None
+    for part in str(key).split("."):
+        if isinstance(node, Mapping) and part in node:
+            node = node[part]
+        else:
+            found = False
+            break
+    if not found:
+        return f"config key {key!r}: {why}"
+    if isinstance(node, Mapping):
+        return f"config key {key!r} holds one value, not a group: set {key}=<value>, not {key}.<name>=... ({why})"
+    if node is None:
+        return f"config key {key!r} is empty or null; expected a value ({why})"
+    shown = "[" + ", ".join(map(str, node)) + "]" if isinstance(node, list | tuple) else str(node)
+    if isinstance(node, list | tuple):
+        return f"config key {key}={shown}: a list where one value is expected ({why})"
+    if "ListConfig" in why or "list" in why.split(":")[0].lower():
+        return f"config key {key}={shown}: expected a list, e.g. {key}=[{shown}] ({why})"
+    return f"config key {key}={shown}: {why}"
+
+
 def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> Any:
     """Merge layers (lowest precedence first) onto `schema`'s defaults; return a validated instance.
 
@@ -171,11 +208,11 @@ def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> An
         try:
             cfg = OmegaConf.merge(cfg, layer)
         except OmegaConfBaseException as e:
-            raise ValueError(f"{where}: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+            raise ValueError(f"{where}: {type(e).__name__}: {config_error_line(e, layer)}") from e
     try:
         return OmegaConf.to_object(cfg)
     except OmegaConfBaseException as e:
-        raise ValueError(f"{schema.__name__}: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+        raise ValueError(f"{schema.__name__}: {type(e).__name__}: {config_error_line(e)}") from e
 
 
 def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[str, Any]:

@@ -83,11 +83,11 @@ def test_demo_with_a_scope_circle_finds_the_true_field_of_view(tmp_path):
     assert summary["fov_iou"] > 0.95  # the detected view against the generator's ground-truth circle
     assert summary["depth_median_scaled"]["abs_rel"] < 0.1  # the shipped weights still see the scene inside it
     with pytest.raises(ValueError, match=r"unknown realism key\(s\) \['fov_radus'\]"):
-        main(["frames=2", f"out={tmp_path / 'bad'}", "realism.fov_radus=0.8"])
+        main(["frames=3", f"out={tmp_path / 'bad'}", "realism.fov_radus=0.8"])
 
 
 def test_bad_policy_fails_before_rendering(tmp_path):
     out = tmp_path / "demo"
     with pytest.raises(ValueError, match="unknown memory policy 'nope'"):
-        main(["policy=nope", f"out={out}", "frames=2"])
+        main(["policy=nope", f"out={out}", "frames=3"])
     assert not out.exists()  # nothing rendered or written

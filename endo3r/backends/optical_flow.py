@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import pickle
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -259,13 +260,33 @@ class RAFTFlow(FlowBackend):
         else:
             path = require_weights_file(w, f"RAFT ({params.model}) state_dict", self.SOURCE)
             model = builder(weights=None)
-            state = torch.load(str(path), map_location="cpu", weights_only=True)
+            try:
+                state = torch.load(str(path), map_location="cpu", weights_only=True)
+            except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError) as e:  # a text file, a truncated download
+                why = str(e).rsplit("WeightsUnpickler error:", 1)[-1].strip().splitlines()
+                raise ValueError(
+                    f"optical_flow.raft.weights: '{path}' is not a torch.save file ({type(e).__name__}: "
+                    f"{why[0] if why else ''}); expected the torchvision {params.model} .pth ({self.SOURCE})"
+                ) from e
             if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
                 state = state["state_dict"]
+            if not isinstance(state, dict):
+                raise ValueError(
+                    f"optical_flow.raft.weights: '{path}' holds a {type(state).__name__}, "
+                    f"not a {params.model} state_dict"
+                )
             try:
                 model.load_state_dict(state, strict=True)
             except RuntimeError as e:
-                raise ValueError(f"optical_flow.raft.weights: '{path}' is not a {params.model} state_dict: {e}") from e
+                # torch lists every missing and unexpected key over many lines; the counts and a first key do here
+                sd_keys, want = set(map(str, state)), set(model.state_dict())
+                missing, extra = sorted(want - sd_keys), sorted(sd_keys - want)
+                detail = f"{len(missing)} missing (e.g. {missing[:1]}), {len(extra)} unexpected (e.g. {extra[:1]})"
+                if not missing and not extra:
+                    detail = str(e).strip().splitlines()[-1].strip()
+                raise ValueError(
+                    f"optical_flow.raft.weights: '{path}' is not a {params.model} state_dict: {detail}"
+                ) from e
             self.weights_path = path
         self.model = model.to(self.device).eval()
 

@@ -326,6 +326,11 @@ def check_dataset(
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     try:
         raw_root, generated = _source(dataset, configs_dir, root)
+        blocked = next((p for p in (raw_root, *raw_root.parents) if p.exists() and not p.is_dir()), None)
+        if blocked is not None:  # nothing can be read or rendered there: not "not rendered yet"
+            return [], DatasetIssue(
+                dataset, f"raw folder {raw_root}: {blocked} is a file, expected a folder (ENDO3R_RAW {_env_raw()})"
+            )
         if not raw_root.is_dir():
             if generated:
                 return [], DatasetIssue(

@@ -41,6 +41,7 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) 
     from endo3r.model.config import ModelConfig, load_model_config
     from pipeline import atomic_write
 
+    _check_out(Path(out))
     sd, _ = read_state_dict(ckpt)
     if model is not None:
         config = load_model_config(model).to_dict()
@@ -49,6 +50,7 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) 
         config = read_model_config(ckpt)
         if config is not None:
             config = ModelConfig(**config).to_dict()  # validated and complete (defaults of newer fields filled)
+    _check_names(sd, config or load_model_config("tiny").to_dict(), ckpt)
     # No clone: the DPT head's aliased names (layer{i}_rn / layer_rn.{i}) keep sharing one tensor in the file.
     payload: dict = {"model": {k: v.detach().to(torch.float32) for k, v in sd.items()}}
     if config is not None:
@@ -61,6 +63,37 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) 
         torch.save(payload, tmp)
     log.info("wrote %d tensors (%.2f MB) to %s", len(payload["model"]), out.stat().st_size / 2**20, out)
     return out
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an output path that is a folder or lies under a file, before the checkpoint is read."""
+    if out.is_dir():
+        raise ValueError(f"out {out}: is a folder, expected the path of the .pth file to write (e.g. {out}/mine.pth)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"out {out}: {parent} is a file, expected a folder to write into")
+            break
+
+
+def _check_names(sd: dict[str, torch.Tensor], config: dict, ckpt: str | Path) -> None:
+    """Refuse weights none of whose names is an Endo3R parameter (another network's file would export as garbage).
+
+    Names do not depend on the model's size except for block indices past the smallest config's depth, so the
+    recorded config (or tiny's) serves to tell an Endo3R / DUSt3R / Spann3R file from another model's.
+    """
+    from endo3r.model.checkpoint import BACKBONE_PREFIX
+    from endo3r.model.config import ModelConfig
+    from endo3r.model.endo3r import Endo3R
+
+    with torch.device("meta"):
+        own = set(Endo3R(ModelConfig(**config)).state_dict())
+    if not any(k in own or BACKBONE_PREFIX + k in own for k in sd):
+        raise ValueError(
+            f"{ckpt}: none of its {len(sd)} tensors is an Endo3R / DUSt3R / Spann3R parameter "
+            f"(e.g. {next(iter(sd), '')!r}; expected names like {BACKBONE_PREFIX}patch_embed.proj.weight): "
+            "another model's weights?"
+        )
 
 
 def _check_fits(sd: dict[str, torch.Tensor], config: dict, ckpt: str | Path, name: str) -> None:

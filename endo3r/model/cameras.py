@@ -38,6 +38,39 @@ def intrinsics_from_pointmap(pts3d_cam: torch.Tensor, conf: torch.Tensor | None 
     return K
 
 
+PNP_FIXED_ARGS = ("pts3d_world", "uv", "K", "conf", "T_wc_init", "pnp_kwargs")
+"""Arguments of `pose_from_pointmap` / `solve_pnp` that the caller supplies per frame, never a `pnp` option."""
+
+
+def check_pnp_options(pnp: dict | None) -> dict:
+    """The `pnp` options of `pose_from_pointmap` (a reconstruct / eval `pnp.*` key), checked once up front.
+
+    A per-frame PnP failure keeps the previous camera, so a misspelt backend or key must fail here instead of
+    silently freezing every camera of a run.
+
+    Raises:
+        ValueError: an unknown backend or key, naming the valid ones.
+    """
+    import inspect
+
+    from endo3r.geometry.pnp import PNP_BACKENDS, solve_pnp
+
+    pnp = dict(pnp or {})
+    backends = (*PNP_BACKENDS, "gauss_newton")
+    if pnp.get("backend", "pycolmap") not in backends:
+        raise ValueError(f"pnp.backend={pnp['backend']!r}: expected one of {list(backends)}")
+    valid = {
+        name
+        for fn in (pose_from_pointmap, solve_pnp)
+        for name in inspect.signature(fn).parameters
+        if name not in PNP_FIXED_ARGS
+    }
+    unknown = sorted(set(map(str, pnp)) - valid)
+    if unknown:
+        raise ValueError(f"pnp: unknown key(s) {unknown}; valid keys are {sorted(valid)}")
+    return pnp
+
+
 def pose_from_pointmap(
     pts3d_world: torch.Tensor,
     K: torch.Tensor,

@@ -57,17 +57,44 @@ def _torch_load(path: Path, trust: bool):
     # Memory-mapped: the tensors stay in the file's pages until copied into a model, so the full 2 GB checkpoint
     # is never duplicated in RAM, and the second and third look at one file (config, shapes, weights) cost only
     # the unpickling. Files from before torch's zip format cannot be mapped and are read whole.
+    _check_torch_file(path)
     try:
         with torch.serialization.safe_globals([argparse.Namespace]):
             return _load_mapped(path, weights_only=True)
     except pickle.UnpicklingError as err:
         if not trust:
+            # torch's text runs over several paragraphs; its last "WeightsUnpickler error:" line names the object
+            detail = str(err).rsplit("WeightsUnpickler error:", 1)[-1].strip().splitlines()
             raise ValueError(
-                f"{path}: holds objects outside the weights-only allow-list ({err}); pass trust=True "
-                "(CLI: ckpt_trust=true) only if you trust the file's origin"
+                f"{path}: holds objects outside the weights-only allow-list ({detail[0] if detail else err}); pass "
+                "trust=True (CLI: ckpt_trust=true) only if you trust the file's origin"
             ) from err
         logger.warning("%s: loading with weights_only=False (trust=True)", path)
-        return _load_mapped(path, weights_only=False)
+        try:
+            return _load_mapped(path, weights_only=False)
+        except (pickle.UnpicklingError, AttributeError, ImportError, KeyError) as full:
+            # a class the file names that this environment lacks, or a pickle torch did not write
+            raise ValueError(f"{path}: cannot be unpickled ({type(full).__name__}: {full})") from full
+
+
+TORCH_FILE_MAGIC = (b"PK\x03\x04", b"\x80")
+"""First bytes of what torch.save writes: a zip archive (torch >= 1.6) or a bare pickle (the legacy format)."""
+
+
+def _check_torch_file(path: Path) -> None:
+    # a text, JSON or image file would otherwise fail deep in the unpickler with "Unsupported operand 123"
+    with open(path, "rb") as f:
+        head = f.read(16)
+    if not head:
+        raise ValueError(
+            f"{path}: not a readable checkpoint (the file is empty, 0 bytes); expected a file written by torch.save: "
+            "re-download or re-export it"
+        )
+    if not head.startswith(TORCH_FILE_MAGIC):
+        raise ValueError(
+            f"{path}: not a readable checkpoint (it starts with {head[:8]!r}, neither a zip archive nor a pickle); "
+            "expected a file written by torch.save (a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt)"
+        )
 
 
 def _load_mapped(path: Path, weights_only: bool):
@@ -78,7 +105,7 @@ def _load_mapped(path: Path, weights_only: bool):
             if "mmap" not in str(err) and "zipfile" not in str(err):
                 raise
             return torch.load(path, map_location="cpu", weights_only=weights_only)
-    except (EOFError, RuntimeError) as err:  # empty, truncated or not a torch file at all
+    except (EOFError, RuntimeError, KeyError) as err:  # empty, truncated or not a torch file at all
         raise ValueError(
             f"{path}: not a readable checkpoint ({type(err).__name__}: {err}); expected a file written by torch.save "
             "(a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt): re-download or re-export it"
@@ -100,6 +127,8 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
         ValueError: unreadable content.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"checkpoint {path}: is a folder, expected a checkpoint file (.pth, .ckpt, .safetensors)")
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file {path} not found. Public weights: {SOURCES}")
     args = None

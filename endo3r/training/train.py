@@ -116,7 +116,7 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
     Raises:
         ValueError: a malformed override, an unknown key (listing the valid ones, naming the layer), a bad type.
     """
-    from pipeline.config import check_keys, parse_overrides
+    from pipeline.config import check_keys, config_error_line, parse_overrides
 
     train_dir = Path(train_dir) if train_dir else paths.configs_dir() / "train"
     cli = parse_overrides(list(overrides or []), resolve=False)
@@ -135,11 +135,11 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
         try:
             cfg = OmegaConf.merge(cfg, layer)
         except OmegaConfBaseException as e:
-            raise ValueError(f"{where}: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+            raise ValueError(f"{where}: {type(e).__name__}: {config_error_line(e, layer)}") from e
     try:
         out: TrainConfig = OmegaConf.to_object(cfg)
     except OmegaConfBaseException as e:
-        raise ValueError(f"training config: {type(e).__name__}: {getattr(e, 'msg', e)}") from e
+        raise ValueError(f"training config: {type(e).__name__}: {config_error_line(e)}") from e
     return out
 
 

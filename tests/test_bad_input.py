@@ -1,0 +1,228 @@
+"""Adversarial input to every command: each mistake a user makes is one stderr line with exit status 2 that names the
+key, file or value at fault and what was expected, never a traceback and never a silent success."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from endo3r.cli import main
+from pipeline.config import config_error_line
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO_WEIGHTS = REPO / "endo3r" / "assets" / "demo_tiny.pth"
+TINY = ["random_init=true", "model=tiny", "flow=null"]
+
+
+def _one_error_line(err: str, prefix: str) -> str:
+    """The single stderr line of an input error, checked to start with `prefix` and carry no traceback."""
+    lines = [line.rsplit("\r", 1)[-1] for line in err.split("\n")]  # a tqdm bar redraws its line after \r
+    lines = [line for line in lines if line.strip() and "%|" not in line and not line.startswith(("INFO ", "WARNING "))]
+    lines = [line for line in lines if not line.startswith(("reconstruct:", "Seed set"))]  # a 0-frame bar, Lightning
+    assert len(lines) == 1, err
+    assert lines[0].startswith(prefix) and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.fixture
+def frames_dir(tmp_path) -> Path:
+    """Three 80x64 RGB frames as PNGs."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), rng.integers(0, 255, (64, 80, 3), dtype=np.uint8))
+    return folder
+
+
+def _omegaconf_error(given: dict) -> OmegaConfBaseException:
+    """What omegaconf raises when `given` is merged onto a schema with an int, a str and a list field."""
+    from dataclasses import field, make_dataclass
+
+    fields = [("frames", int, 24), ("out", str, "x"), ("export", list, field(default_factory=list))]
+    schema = make_dataclass("S", fields)
+    with pytest.raises(OmegaConfBaseException) as err:
+        OmegaConf.merge(OmegaConf.structured(schema), given)
+    return err.value
+
+
+@pytest.mark.parametrize(
+    "given, expected",
+    [
+        ({"frames": "abc"}, "config key frames=abc: Value 'abc' of type 'str' could not be converted to Integer"),
+        ({"frames": {"x": 1}}, "config key 'frames' holds one value, not a group: set frames=<value>, not frames."),
+        ({"frames": [1, 2]}, "config key frames=[1, 2]: a list where one value is expected"),
+        ({"out": None}, "config key 'out' is empty or null; expected a value"),
+        ({"export": "colmap"}, "config key export=colmap: expected a list, e.g. export=[colmap]"),
+    ],
+)
+def test_config_error_line_names_key_value_and_expectation(given, expected):
+    line = config_error_line(_omegaconf_error(given), given)
+    assert "\n" not in line and line.startswith(expected), line
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["demo", "frames=abc"], "config key frames=abc: Value 'abc'"),
+        (["demo", "seed.x=1"], "config key 'seed' holds one value, not a group"),
+        (["demo", "frames=[1,2]"], "config key frames=[1, 2]: a list where one value is expected"),
+        (["demo", "out="], "config key 'out' is empty or null"),
+        (["reconstruct", "input=x", "export=colmap"], "export=colmap: expected a list, e.g. export=[colmap]"),
+        (["demo", "frames=2"], "frames=2: expected at least 3"),
+    ],
+)
+def test_key_value_type_errors_are_one_line(argv, needle, capsys):
+    assert main(argv) == 2
+    line = _one_error_line(capsys.readouterr().err, f"endo3r {argv[0]}: error:")
+    assert needle in line, line
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["status", "mix=synthetic", "workers=abc"], "config key workers=abc"),
+        (["status", "mix=synthetic", "workers.x=1"], "config key 'workers' holds one value, not a group"),
+        (["status", "mix="], "config key 'mix' is empty or null"),
+    ],
+)
+def test_prepare_config_type_errors_are_one_line(argv, needle, capsys):
+    assert main(argv) == 2
+    assert needle in _one_error_line(capsys.readouterr().err, "error: command line:")  # the engine's own prefix
+
+
+def test_train_config_type_errors_are_one_line():
+    from endo3r.training.train import compose
+
+    with pytest.raises(ValueError) as err:
+        compose(["mix=synthetic", "exp=x", "trainer.max_steps=abc"])
+    assert "\n" not in str(err.value) and "config key trainer.max_steps=abc:" in str(err.value)
+    with pytest.raises(ValueError, match=r"config key 'data.seed' holds one value, not a group"):
+        compose(["mix=synthetic", "exp=x", "data.seed.x=1"])
+
+
+def test_configs_env_pointing_at_a_file_is_one_line_for_prepare_commands(tmp_path, monkeypatch, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    monkeypatch.setenv("ENDO3R_CONFIGS", str(a_file))
+    assert main(["status", "mix=synthetic"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r status: error:")
+    assert f"ENDO3R_CONFIGS='{a_file}'" in line and "is a file" in line
+
+
+def test_raw_root_that_is_a_file_is_a_problem_for_check(tmp_path, monkeypatch, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    monkeypatch.setenv("ENDO3R_RAW", str(a_file))
+    assert main(["check", "mix=synthetic"]) == 1  # before: "0 of 0 sequences ok", exit 0
+    out = capsys.readouterr().out
+    assert f"{a_file} is a file, expected a folder" in out and "1 dataset(s) not readable: synthetic" in out
+
+
+@pytest.fixture
+def bad_checkpoints(tmp_path) -> dict[str, Path]:
+    """Files a user passes as ckpt= that are not the model's weights."""
+    text = tmp_path / "notes.pth"
+    text.write_text("hello, this is not a checkpoint\n")
+    folder = tmp_path / "weights_dir"
+    folder.mkdir()
+    other = tmp_path / "other_net.pth"
+    torch.save({"fc.weight": torch.zeros(2, 2), "fc.bias": torch.zeros(2)}, other)
+    return {"text": text, "folder": folder, "other": other}
+
+
+@pytest.mark.parametrize(
+    "which, trust, needle",
+    [
+        ("text", False, "not a readable checkpoint (it starts with b'hello, t', neither a zip archive nor a pickle)"),
+        ("text", True, "not a readable checkpoint (it starts with b'hello, t'"),
+        ("folder", False, "is a folder, expected a checkpoint file"),
+        ("other", False, "none of its tensors is a parameter of the model (e.g. 'fc.weight')"),
+    ],
+)
+def test_a_checkpoint_that_is_not_one_is_one_line(bad_checkpoints, frames_dir, tmp_path, which, trust, needle, capsys):
+    path = bad_checkpoints[which]
+    argv = ["reconstruct", f"input={frames_dir}", f"ckpt={path}", "model=tiny", f"out={tmp_path / 'out'}"]
+    assert main([*argv, f"ckpt_trust={str(trust).lower()}"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    assert str(path) in line and needle in line, line
+    assert not (tmp_path / "out").exists()  # before: another network's weights ran as random weights, exit 0
+
+
+def test_torch_allow_list_refusal_is_one_line(tmp_path):
+    from endo3r.model.checkpoint import read_state_dict
+
+    path = tmp_path / "pickled.pth"
+    torch.save({"model": {"w": torch.zeros(1)}, "extra": Path("x")}, path)  # a class outside the allow-list
+    with pytest.raises(ValueError) as err:
+        read_state_dict(path)
+    assert "\n" not in str(err.value) and "weights-only allow-list" in str(err.value) and "ckpt_trust" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "option, needle",
+    [
+        ("device=bogus", "device='bogus': not a torch device; expected cpu, cuda"),
+        ("pnp.backend=bogus", "pnp.backend='bogus': expected one of ['pycolmap', 'opencv', 'gauss_newton']"),
+        ("pnp.ransac_iter=5", "pnp: unknown key(s) ['ransac_iter']; valid keys are"),
+    ],
+)
+def test_reconstructor_options_fail_before_the_run(frames_dir, tmp_path, option, needle, capsys):
+    # before: device=bogus was a torch traceback; pnp.backend=bogus froze every camera with a warning, exit 0
+    argv = ["reconstruct", f"input={frames_dir}", *TINY, f"out={tmp_path / 'out'}", option]
+    assert main(argv) == 2
+    assert needle in _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA GPU")
+def test_cuda_device_without_a_gpu_is_one_line():
+    from endo3r.options import check_device
+
+    with pytest.raises(ValueError, match=r"device='cuda:1': torch sees no CUDA GPU on this machine; use device=cpu"):
+        check_device("cuda:1")
+    assert check_device("cpu") == torch.device("cpu")
+
+
+def test_check_pnp_options_accepts_every_real_option():
+    from endo3r.model.cameras import check_pnp_options
+
+    good = {"backend": "opencv", "ransac_iters": 10, "conf_thresh": 1.0, "stride": 2, "n_iters": 3, "seed": 1}
+    assert check_pnp_options(good) == good and check_pnp_options(None) == {}
+
+
+def test_raft_weights_that_are_not_a_torch_file_are_one_line(bad_checkpoints, tmp_path):
+    from endo3r.backends.optical_flow import make_flow_backend
+
+    with pytest.raises(ValueError, match=r"notes.pth' is not a torch.save file \(KeyError"):
+        make_flow_backend("raft", model="raft_small", weights=str(bad_checkpoints["text"]))
+    listed = tmp_path / "list.pth"
+    torch.save([1, 2], listed)
+    with pytest.raises(ValueError, match=r"list.pth' holds a list, not a raft_small state_dict"):
+        make_flow_backend("raft", model="raft_small", weights=str(listed))
+    with pytest.raises(ValueError) as err:
+        make_flow_backend("raft", model="raft_small", weights=str(bad_checkpoints["other"]))
+    assert "\n" not in str(err.value) and "missing (e.g. [" in str(err.value) and "2 unexpected" in str(err.value)
+
+
+def test_checkpoint_export_refuses_a_folder_out_and_another_network(bad_checkpoints, tmp_path, capsys):
+    prefix = "python -m endo3r.export.checkpoint: error:"
+    out_dir = tmp_path / "exports"
+    out_dir.mkdir()
+    assert main(["checkpoint", str(DEMO_WEIGHTS), str(out_dir)]) == 2  # before: a torch RuntimeError traceback
+    assert f"out {out_dir}: is a folder, expected the path of the .pth file" in _one_error_line(
+        capsys.readouterr().err, prefix
+    )
+    mine = tmp_path / "mine.pth"
+    assert main(["checkpoint", str(bad_checkpoints["other"]), str(mine)]) == 2  # before: written, exit 0
+    line = _one_error_line(capsys.readouterr().err, prefix)
+    assert "none of its 2 tensors is an Endo3R / DUSt3R / Spann3R parameter" in line and not mine.exists()
+    assert main(["checkpoint", str(bad_checkpoints["text"]), str(mine)]) == 2  # before: KeyError traceback
+    assert "not a readable checkpoint" in _one_error_line(capsys.readouterr().err, prefix)
+    assert main(["checkpoint", str(DEMO_WEIGHTS), str(mine)]) == 0 and mine.is_file()  # the real file still exports
