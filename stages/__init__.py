@@ -254,10 +254,21 @@ class DatasetSource:
         self.cfg = cfg
         self._seqs: dict[str, Any] | None = None
 
+    def _check_root(self) -> Path:
+        """The raw root; ValueError when it, or a folder above it, is a file (e.g. ENDO3R_RAW set to a file)."""
+        root = Path(self.cfg.root)
+        first = next((p for p in (root, *root.parents) if p.exists()), None)
+        if first is not None and not first.is_dir():
+            raise ValueError(
+                f"dataset {self.dataset!r}: source.root {root}: {first} is a file, expected a folder (check "
+                f"ENDO3R_RAW or datasets.{self.dataset}.source.root)"
+            )
+        return root
+
     def materialize(self) -> None:
         """Render a generated dataset's missing sequences (`source.generate`); real datasets have nothing to do."""
         if self.cfg.generate is not None:
-            generate_synthetic(Path(self.cfg.root), self.cfg.generate)
+            generate_synthetic(self._check_root(), self.cfg.generate)
             self._seqs = None
 
     def to_materialize(self) -> PendingRaw | None:
@@ -269,7 +280,7 @@ class DatasetSource:
         gen = self.cfg.generate
         if gen is None:
             return None
-        root = Path(self.cfg.root)
+        root = self._check_root()
         # checked even when every seed is there: `materialize` refuses such a root, so a dry run must not call it cached
         conflict = _generated_with_conflict(root, gen) if root.is_dir() else None
         if conflict is not None:

@@ -148,3 +148,16 @@ def test_a_rendered_root_of_other_settings_is_one_error_note_not_cached(tmp_path
     # what `prepare` would refuse, a dry run does not call cached
     assert main(["prepare", *overrides(raw, cache), "--dry-run"]) == 1
     assert "FAILED rectify[synthetic]" in capsys.readouterr().out and not cache.exists()
+
+
+def test_a_raw_root_below_a_file_is_named_not_promised_a_render(tmp_path, capsys):
+    from pipeline.cli import main
+
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder\n")
+    raw = afile / "synthetic"  # what ENDO3R_RAW=<a file> gives
+    assert main(["status", *overrides(raw, tmp_path / "cache")]) == 0
+    out = capsys.readouterr().out
+    assert f"source.root {raw}: {afile} is a file, expected a folder (check ENDO3R_RAW" in out
+    assert "will be rendered" not in out and "prepare does that first" not in out
+    assert main(["prepare", *overrides(raw, tmp_path / "cache"), "--dry-run"]) == 1
