@@ -599,10 +599,19 @@ class Reconstructor:
             frames = iter(source)
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
-        produced = 0
+        produced, first_hw = 0, None
         for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame", total=total)):
             if max_frames is not None and i >= max_frames:
                 break
+            if isinstance(source, str | Path):  # a file or folder: say so in its terms, not step()'s reset() advice
+                hw = tuple(np.shape(image)[:2])
+                first_hw = first_hw or hw
+                if hw != first_hw:
+                    raise ValueError(
+                        f"{source}: frame {i} is {hw[1]}x{hw[0]}, frame 0 {first_hw[1]}x{first_hw[0]}; the frames of "
+                        "one video or image folder must share a size (another size is another camera: split the "
+                        "folder into one per size, or resize the frames)"
+                    )
             if (res := self.step(image)) is not None:
                 produced += 1
                 yield res

@@ -117,6 +117,17 @@ def test_a_size_change_mid_stream_is_refused_until_reset(tiny, clips, reference)
     assert [r.index for r in big] == [0, 1, 2, 3] and all(r.input_hw == (128, 160) for r in big)
 
 
+def test_an_image_folder_of_two_sizes_is_named_in_its_own_terms(tiny, clips, tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(clips[0][:3]):
+        img = cv2.resize(f, (160, 128)) if i == 2 else f
+        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    with pytest.raises(ValueError, match=rf"^{folder}: frame 2 is 160x128, frame 0 80x64; .*split the folder") as err:
+        _rec(tiny).run(folder)
+    assert "reset()" not in str(err.value)  # the API advice means nothing to a command-line user
+
+
 @pytest.mark.parametrize("wh, crop_w", [((1920, 1080), 1350), ((721, 577), 721)])
 def test_odd_input_sizes_and_K_at_the_input_resolution(tiny, clips, wh, crop_w):
     frames = [cv2.resize(f, wh, interpolation=cv2.INTER_LINEAR) for f in clips[0][:2]]
