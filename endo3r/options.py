@@ -105,6 +105,7 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
     from endo3r.model.checkpoint import load_checkpoint, match_model_configs, read_model_config
     from endo3r.model.config import ModelConfig, load_model_config
 
+    check_device(opts.device)  # before a checkpoint of up to 2 GB is read
     recorded = read_model_config(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt and opts.model is None else None
     name = opts.model
     if recorded is None and name is None and opts.ckpt is not None:

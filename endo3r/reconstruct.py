@@ -607,10 +607,11 @@ class Reconstructor:
                 hw = tuple(np.shape(image)[:2])
                 first_hw = first_hw or hw
                 if hw != first_hw:
+                    fix = "split the folder into one per size" if Path(source).is_dir() else "cut the video there"
                     raise ValueError(
                         f"{source}: frame {i} is {hw[1]}x{hw[0]}, frame 0 {first_hw[1]}x{first_hw[0]}; the frames of "
-                        "one video or image folder must share a size (another size is another camera: split the "
-                        "folder into one per size, or resize the frames)"
+                        f"one video or image folder must share a size (another size is another camera: {fix}, or "
+                        "resize the frames)"
                     )
             if (res := self.step(image)) is not None:
                 produced += 1

@@ -140,7 +140,7 @@ def bad_checkpoints(tmp_path) -> dict[str, Path]:
 @pytest.mark.parametrize(
     "which, trust, needle",
     [
-        ("text", False, "not a readable checkpoint (it starts with b'hello, t', neither a zip archive nor a pickle)"),
+        ("text", False, "not a readable checkpoint (it starts with b'hello, t': neither a torch.save zip archive"),
         ("text", True, "not a readable checkpoint (it starts with b'hello, t'"),
         ("folder", False, "is a folder, expected a checkpoint file"),
         ("other", False, "none of its tensors is a parameter of the model (e.g. 'fc.weight')"),
@@ -155,6 +155,19 @@ def test_a_checkpoint_that_is_not_one_is_one_line(bad_checkpoints, frames_dir, t
     assert not (tmp_path / "out").exists()  # before: another network's weights ran as random weights, exit 0
 
 
+def test_a_safetensors_file_is_read_whatever_its_suffix(tmp_path):
+    from safetensors.torch import save_file
+
+    from endo3r.model.checkpoint import read_model_config, read_state_dict
+
+    sd = {"a.weight": torch.arange(6.0).reshape(2, 3)}
+    for name in ("w.safetensors", "w.SAFETENSORS", "w.bin"):
+        save_file(sd, str(tmp_path / name))
+        got, args = read_state_dict(tmp_path / name)
+        assert args is None and torch.equal(got["a.weight"], sd["a.weight"]), name
+        assert read_model_config(tmp_path / name) is None
+
+
 def test_torch_allow_list_refusal_is_one_line(tmp_path):
     from endo3r.model.checkpoint import read_state_dict
 
@@ -165,12 +178,23 @@ def test_torch_allow_list_refusal_is_one_line(tmp_path):
     assert "\n" not in str(err.value) and "weights-only allow-list" in str(err.value) and "ckpt_trust" in str(err.value)
 
 
+def test_each_pnp_backend_takes_only_the_keys_it_reads():
+    from endo3r.model.cameras import check_pnp_options
+
+    assert check_pnp_options({"backend": "gauss_newton", "stride": 2, "n_iters": 3}) == {
+        "backend": "gauss_newton", "stride": 2, "n_iters": 3}  # fmt: skip
+    assert check_pnp_options({"backend": "opencv", "max_points": 100, "ransac_iters": 5})["max_points"] == 100
+    with pytest.raises(ValueError, match=r"\['max_points'\] are not read by pnp.backend=gauss_newton"):
+        check_pnp_options({"backend": "gauss_newton", "max_points": 100})
+
+
 @pytest.mark.parametrize(
     "option, needle",
     [
         ("device=bogus", "device='bogus': not a torch device; expected cpu, cuda"),
         ("pnp.backend=bogus", "pnp.backend='bogus': expected one of ['pycolmap', 'opencv', 'gauss_newton']"),
-        ("pnp.ransac_iter=5", "pnp: unknown key(s) ['ransac_iter']; valid keys are"),
+        ("pnp.ransac_iter=5", "pnp: key(s) ['ransac_iter'] are not read by pnp.backend=pycolmap; its keys are"),
+        ("pnp.n_iters=3", "pnp: key(s) ['n_iters'] are not read by pnp.backend=pycolmap"),  # a Gauss-Newton key
     ],
 )
 def test_reconstructor_options_fail_before_the_run(frames_dir, tmp_path, option, needle, capsys):
@@ -193,8 +217,10 @@ def test_cuda_device_without_a_gpu_is_one_line():
 def test_check_pnp_options_accepts_every_real_option():
     from endo3r.model.cameras import check_pnp_options
 
-    good = {"backend": "opencv", "ransac_iters": 10, "conf_thresh": 1.0, "stride": 2, "n_iters": 3, "seed": 1}
+    good = {"backend": "opencv", "ransac_iters": 10, "conf_thresh": 1.0, "max_points": 64, "seed": 1}
     assert check_pnp_options(good) == good and check_pnp_options(None) == {}
+    # every pnp option this repository passes: bench scripts, tests, README
+    assert check_pnp_options({"backend": "gauss_newton"}) == {"backend": "gauss_newton"}
 
 
 def test_raft_weights_that_are_not_a_torch_file_are_one_line(bad_checkpoints, tmp_path):

@@ -781,7 +781,8 @@ def markdown_table(report: dict) -> str:
         lines += [
             "",
             "± : half-width of the 95% Student-t interval over the row's snippets (snippet_*) or 1-frame pairs (rpe_*,"
-            " an RMSE: delta method); ate has none (one Sim(3) fit over all frames).",
+            " an RMSE: delta method; the overall row's is that of the frame-weighted mean of the sequences' RMSEs);"
+            " ate has none (one Sim(3) fit over all frames).",
         ]
     return "\n".join(lines) + "\n"
 

@@ -11,6 +11,12 @@ import numpy as np
 
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
 """Names of the depth metrics, in table order."""
+METRIC_RANGES = {
+    **{n: (0.0, math.inf) for n in ("abs_rel", "sq_rel", "rmse", "rmse_log")},
+    **{n: (0.0, 1.0) for n in ("delta1", "delta2", "delta3")},
+}
+"""The values each depth metric can take: an interval's `lo` / `hi` stop there (errors are never negative, a
+delta accuracy is a fraction), while `half_width` stays the symmetric one printed as `± hw`."""
 
 
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> dict[str, float]:
@@ -296,10 +302,11 @@ def metric_intervals(
             continue
         centre = ci.mean if means is None else float(means[name])
         record["t"], record["quantile"] = ci.t, ci.quantile
+        low, high = METRIC_RANGES.get(name, (-math.inf, math.inf))
         record["metrics"][name] = {
             "half_width": ci.half_width,
-            "lo": centre - ci.half_width,
-            "hi": centre + ci.half_width,
+            "lo": max(low, centre - ci.half_width),
+            "hi": min(high, centre + ci.half_width),
         }
     if missing:
         record["reason"] = (

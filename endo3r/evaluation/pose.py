@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from endo3r.evaluation.metrics import CI_LEVEL, t_interval_from_moments
+from endo3r.evaluation.metrics import CI_LEVEL, student_t_ppf, t_interval_from_moments
 from endo3r.geometry.align import umeyama_sim3
 
 __all__ = [
@@ -381,7 +381,8 @@ def pool_pose_intervals(
     RPE (an RMSE per sequence): the printed overall is the frame-weighted mean of the sequences' RMSEs, not the
     RMSE of all pairs pooled (which is larger whenever the sequences differ), so its half-width is that of this
     weighted mean: t * sqrt(sum_i w_i^2 var_i), var_i = s_i^2 / (4 n_i MSE_i) the delta-method variance of
-    sequence i's RMSE (n_i pairs, mean MSE_i and std s_i of their squared errors), t at the pooled pair count.
+    sequence i's RMSE (n_i pairs, mean MSE_i and std s_i of their squared errors), t at the Welch-Satterthwaite
+    degrees of freedom (recorded with it as the entry's 't' and 'df'); none when a weighted sequence has < 2 pairs.
 
     Args:
         records: per-sequence `PoseErrors.intervals` records.
@@ -409,16 +410,27 @@ def pool_pose_intervals(
         raise ValueError(f"pool_pose_intervals: {len(weights)} weights for {len(records)} records")
     for name in _RMSE_METRICS:
         entry, parts = out["metrics"].get(name), [rec["samples"][name] for rec in records]
-        if entry is None or out["t"] is None:
+        if entry is None:
             continue
         w = np.asarray(weights if weights is not None else [p["n"] + 1 for p in parts], dtype=np.float64)
         w = w / w.sum()
-        var = sum(
-            wi**2 * p["std"] ** 2 / (4.0 * p["n"] * p["mean"])
-            for wi, p in zip(w, parts, strict=True)
-            if p["n"] and p["mean"]  # no pairs, or every error 0: that sequence's RMSE has no spread
-        )
-        out["metrics"][name] = _bounds(float(means[name]), out["t"] * math.sqrt(var))
+        if any(wi > 0 and p["n"] < 2 for wi, p in zip(w, parts, strict=True)):
+            # a weighted sequence whose RMSE has no variance estimate would silently narrow the interval
+            out["metrics"][name] = None
+            out["reason"] += f"; {name}: a weighted sequence has fewer than 2 frame pairs: no t-interval"
+            continue
+        # delta-method variance of each sequence's RMSE, s^2 / (4 n MSE), weighted as the printed mean weights it;
+        # an MSE of 0 (every error 0) gives that RMSE no spread
+        v = [wi**2 * p["std"] ** 2 / (4.0 * p["n"] * p["mean"]) if p["mean"] else 0.0 for wi, p in zip(w, parts)]
+        total = float(sum(v))
+        if total == 0.0:
+            out["metrics"][name] = {**_bounds(float(means[name]), 0.0), "t": None, "df": None}
+            continue
+        # Welch-Satterthwaite: short sequences with large weights have few degrees of freedom, the pooled pair
+        # count would overstate them
+        df = total**2 / sum(vi**2 / (p["n"] - 1) for vi, p in zip(v, parts) if vi > 0)
+        t, _ = student_t_ppf(0.5 * (1.0 + level), df)
+        out["metrics"][name] = {**_bounds(float(means[name]), t * math.sqrt(total)), "t": t, "df": df}
     return out
 
 

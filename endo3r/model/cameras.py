@@ -57,17 +57,20 @@ def check_pnp_options(pnp: dict | None) -> dict:
 
     pnp = dict(pnp or {})
     backends = (*PNP_BACKENDS, "gauss_newton")
-    if pnp.get("backend", "pycolmap") not in backends:
-        raise ValueError(f"pnp.backend={pnp['backend']!r}: expected one of {list(backends)}")
-    valid = {
-        name
-        for fn in (pose_from_pointmap, solve_pnp)
-        for name in inspect.signature(fn).parameters
-        if name not in PNP_FIXED_ARGS
-    }
+    backend = pnp.get("backend", "pycolmap")
+    if backend not in backends:
+        raise ValueError(f"pnp.backend={backend!r}: expected one of {list(backends)}")
+    # each backend reads its own keys: one it ignores would be as silent as a misspelt one
+    gn_only = {"T_wc_init", "stride", "n_iters"} - set(PNP_FIXED_ARGS)
+    own = {n for n in inspect.signature(pose_from_pointmap).parameters if n not in PNP_FIXED_ARGS}
+    if backend == "gauss_newton":
+        valid = own
+    else:
+        ransac = {n for n in inspect.signature(solve_pnp).parameters if n not in PNP_FIXED_ARGS}
+        valid = (own - gn_only) | ransac
     unknown = sorted(set(map(str, pnp)) - valid)
     if unknown:
-        raise ValueError(f"pnp: unknown key(s) {unknown}; valid keys are {sorted(valid)}")
+        raise ValueError(f"pnp: key(s) {unknown} are not read by pnp.backend={backend}; its keys are {sorted(valid)}")
     return pnp
 
 

@@ -77,6 +77,16 @@ def _torch_load(path: Path, trust: bool):
             raise ValueError(f"{path}: cannot be unpickled ({type(full).__name__}: {full})") from full
 
 
+def is_safetensors(path: Path) -> bool:
+    """Whether `path` is a safetensors file: by its suffix (any case) or its header, an 8-byte little-endian length
+    followed by a JSON object (so a renamed file is still read as what it is)."""
+    if Path(path).suffix.lower() == ".safetensors":
+        return True
+    with open(path, "rb") as f:
+        head = f.read(9)
+    return len(head) == 9 and head[8:9] == b"{" and 0 < int.from_bytes(head[:8], "little") < Path(path).stat().st_size
+
+
 TORCH_FILE_MAGIC = (b"PK\x03\x04", b"\x80")
 """First bytes of what torch.save writes: a zip archive (torch >= 1.6) or a bare pickle (the legacy format)."""
 
@@ -92,8 +102,9 @@ def _check_torch_file(path: Path) -> None:
         )
     if not head.startswith(TORCH_FILE_MAGIC):
         raise ValueError(
-            f"{path}: not a readable checkpoint (it starts with {head[:8]!r}, neither a zip archive nor a pickle); "
-            "expected a file written by torch.save (a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt)"
+            f"{path}: not a readable checkpoint (it starts with {head[:8]!r}: neither a torch.save zip archive or "
+            "pickle nor a safetensors file); expected a DUSt3R / MonST3R / Spann3R / Endo3R .pth, a training .ckpt "
+            "or a .safetensors state dict"
         )
 
 
@@ -132,7 +143,7 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file {path} not found. Public weights: {SOURCES}")
     args = None
-    if path.suffix == ".safetensors":
+    if is_safetensors(path):
         try:
             from safetensors.torch import load_file
         except ImportError as err:
@@ -157,7 +168,7 @@ def read_model_config(path: str | Path, trust: bool = False) -> dict | None:
     and `hyper_parameters.model_cfg` (a `make train` last.ckpt).
     """
     path = Path(path)
-    if path.suffix == ".safetensors" or not path.is_file():
+    if not path.is_file() or is_safetensors(path):
         return None
     ckpt = _torch_load(path, trust)
     if not isinstance(ckpt, dict):

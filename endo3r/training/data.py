@@ -531,7 +531,7 @@ class BadShardBudget:
         for name, pool in self.pools.items():
             if url in pool and pool.issubset(self.bad):
                 raise DataError(
-                    self._message(f"{self.what}: every shard of dataset {name!r} is bad, nothing left to read")
+                    self._message(f"{self.what}: every shard of dataset {name!r} it reads is bad, nothing left")
                 ) from exn
         n, key = len(self.bad), BAD_SHARDS_KEY
         log.warning("%s: skipping bad shard %s (%d of %s=%d): %s", self.what, url, n, key, self.max_bad, why)
@@ -547,6 +547,14 @@ class BadShardBudget:
         except OSError as exn:
             return f"cannot be read ({exn})"
         return None if size == expected else f"is {size} bytes, the pack manifest records {expected} (truncated?)"
+
+    def scope(self, name: str, urls: Iterable[dict]) -> Iterator[dict]:
+        """webdataset stage: pass the shard items on, noting them as dataset `name`'s pool (what "every shard bad"
+        is judged on). After a worker split, the pool is this worker's share, since no worker sees the others'."""
+        items = list(urls)
+        if items:
+            self.pools = {name: {item["url"] for item in items}}
+        yield from items
 
     def read(self, urls: Iterable[dict]) -> Iterator[dict]:
         """webdataset stage: `{"url": ...}` items -> the shards' grouped (undecoded) samples, bad shards skipped."""
@@ -629,8 +637,9 @@ def check_shard_sizes(sources: list[PackSource], max_bad: int) -> list[str]:
     """Compare every shard's size with the pack manifest's before training starts (metadata only, no reading).
 
     A truncated copy of the cache is then reported at once rather than hours in, when a worker first draws it.
-    Counted as the pipelines count at run time: the training shards of all datasets together (one mix), the
-    validation shards of each dataset apart. Within the budget the bad shards are warned about here and skipped by
+    Counted per pipeline as at run time (the training shards of all datasets together, the validation shards of
+    each dataset apart) but over all DataLoader workers at once, so stricter than the workers, each of which meets
+    only its share of the validation shards. Within the budget the bad shards are warned about here and skipped by
     the workers as they meet them.
 
     Args:
@@ -832,13 +841,11 @@ def val_pipeline(source: PackSource, cfg: DataConfig):
     """
     import webdataset as wds
 
-    # all held-out shards bad would leave validation silently empty (and a monitored metric missing): an error
-    budget = BadShardBudget(
-        cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes, {source.name: list(source.val_urls)}
-    )
+    budget = BadShardBudget(cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes)
     ds = wds.DataPipeline(
         wds.SimpleShardList(list(source.val_urls)),
         wds.split_by_worker,  # no node split; a worker may get no shard at all
+        functools.partial(budget.scope, source.name),
         budget.read,
         wds.decode(handler=budget.on_decode_error),
         wds.map(budget.convert),  # None (a rejected sample) is dropped by map

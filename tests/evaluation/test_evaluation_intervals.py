@@ -15,6 +15,7 @@ from endo3r.data.schema import Frame, Sequence
 from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences, write_report
 from endo3r.evaluation.metrics import (
     DEPTH_METRICS,
+    METRIC_RANGES,
     metric_intervals,
     regularized_incomplete_beta,
     student_t_ppf,
@@ -235,7 +236,10 @@ def test_cli_runs_record_intervals_over_their_frames(runs, tmp_path):
             entry = ci["metrics"][m]
             assert seq["depth"][proto]["ci95"]["metrics"][m] == pytest.approx(entry, abs=1e-12)
             assert entry["half_width"] >= 0.0
-            assert entry["hi"] - overall[m] == pytest.approx(entry["half_width"], abs=1e-12)
+            # centred on the printed value, stopping at the metric's range (delta <= 1, errors >= 0)
+            low, high = METRIC_RANGES[m]
+            assert entry["hi"] == pytest.approx(min(high, overall[m] + entry["half_width"]), abs=1e-12)
+            assert entry["lo"] == pytest.approx(max(low, overall[m] - entry["half_width"]), abs=1e-12)
         assert ci["metrics"]["abs_rel"]["half_width"] > 0  # a random model's frames really differ
     text = main([str(runs[0])])
     d = summary["overall"]["depth"]["released"]
@@ -262,3 +266,12 @@ def test_a_malformed_interval_record_names_the_file(runs, tmp_path):
     path.write_text(json.dumps(s))
     with pytest.raises(ValueError, match=rf"{path}: .*overall\.depth\.released\.ci95\.metrics\.rmse"):
         load_summary(path)
+
+
+def test_interval_bounds_stop_at_the_metrics_range():
+    frames = [{"abs_rel": 0.0, "delta1": 1.0}] * 4 + [{"abs_rel": 1.0, "delta1": 0.0}]
+    ci = metric_intervals(frames, ("abs_rel", "delta1"))["metrics"]
+    for name in ("abs_rel", "delta1"):
+        assert ci[name]["half_width"] > 0.5  # symmetric, as printed
+    assert ci["abs_rel"]["lo"] == 0.0 and ci["abs_rel"]["hi"] == pytest.approx(0.2 + ci["abs_rel"]["half_width"])
+    assert ci["delta1"]["hi"] == 1.0 and ci["delta1"]["lo"] == pytest.approx(0.8 - ci["delta1"]["half_width"])

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from endo3r.data.schema import Frame, Sequence
 from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences, write_report
@@ -145,9 +146,16 @@ def test_pooling_is_the_interval_over_all_units_not_averaged_half_widths():
         assert pooled["samples"][name]["n"] == 11
     for name in ("rpe_trans", "rpe_rot_deg"):  # the frame-weighted mean of two RMSEs (6 and 7 frames)
         sq = [mine.samples()[name], other.samples()[name]]
-        var = sum((w / 13) ** 2 * np.var(x, ddof=1) / (4 * len(x) * np.mean(x)) for w, x in zip((6, 7), sq))
-        t = t_interval(np.concatenate(sq)).t  # at the pooled pair count, 11
-        assert pooled["metrics"][name]["half_width"] == pytest.approx(t * math.sqrt(var), rel=1e-9), name
+        v = [(w / 13) ** 2 * np.var(x, ddof=1) / (4 * len(x) * np.mean(x)) for w, x in zip((6, 7), sq)]
+        df = sum(v) ** 2 / sum(vi**2 / (len(x) - 1) for vi, x in zip(v, sq))  # Welch-Satterthwaite
+        t = scipy.stats.t.ppf(0.975, df)
+        assert pooled["metrics"][name]["half_width"] == pytest.approx(t * math.sqrt(sum(v)), rel=1e-9), name
+        assert pooled["metrics"][name]["df"] == pytest.approx(df, rel=1e-12) and 4 <= df <= 9
+    # a weighted sequence of one frame pair has no variance estimate: no RPE interval rather than a narrow one
+    short = pose_errors(pred[:2].repeat(2, 0)[:3], gt[:2].repeat(2, 0)[:3]).intervals()
+    short["samples"]["rpe_trans"] = {**short["samples"]["rpe_trans"], "n": 1, "std": 0.0}
+    mixed = pool_pose_intervals([mine.intervals(), short], dict.fromkeys(POSE_METRICS, 1.0), weights=[6, 1000])
+    assert mixed["metrics"]["rpe_trans"] is None and "fewer than 2 frame pairs" in mixed["reason"]
     with pytest.raises(ValueError, match="2 weights for 1 records"):
         pool_pose_intervals([rec], dict.fromkeys(POSE_METRICS, 0.0), weights=[1, 2])
     with pytest.raises(ValueError, match="record 1 has no 'samples'"):
@@ -155,8 +163,9 @@ def test_pooling_is_the_interval_over_all_units_not_averaged_half_widths():
 
 
 def test_the_overall_rpe_interval_is_that_of_the_printed_frame_weighted_mean():
-    """Two sequences whose errors differ by 100x: the pooled RMSE (7.1) is far from the printed weighted mean of
-    the RMSEs (5.0); the interval is around the printed number and sized by a bootstrap of it."""
+    """Two sequences whose errors differ by 100x: the RMSE of all pairs pooled lies far above the printed
+    frame-weighted mean of the two RMSEs; the interval is around the printed number (its size is checked against
+    the analytic formula in the pooling test above)."""
     rng = np.random.default_rng(0)
     gt = _random_trajectory(50, seed=1)
     records, rmses = [], []

@@ -193,7 +193,7 @@ def test_every_shard_of_a_dataset_bad_raises_instead_of_waiting_forever(tmp_path
     """Within the budget, but a resampled stream with no good shard left would never yield again."""
     cut = [_cut_inside(_shard(tmp_path / f"{s}.tar", s, 2), f"{s}/000000.rgb.npy") for s in ("p", "q")]
     with pytest.raises(
-        DataError, match=r"^training \(rank 0, worker 0, epoch 0\): every shard of dataset 'd' is bad"
+        DataError, match=r"^training \(rank 0, worker 0, epoch 0\): every shard of dataset 'd' it reads is bad"
     ) as err:
         _train_clips(cut, 5, 1)
     assert all(f"\n  {url}: ReadError: unexpected end of data\n" in str(err.value) for url in cut)
@@ -225,7 +225,7 @@ def test_the_datamodule_checks_shard_sizes_from_the_pack_manifest(shards, tmp_pa
     with pytest.raises(DataError, match=rf"(?s)checked before training.*{val_url}: is 4096 bytes.*max_bad_shards"):
         module(0)
     # its only held-out shard: skipping it would leave validation silently empty, so even a budget refuses
-    with pytest.raises(DataError, match=r"validation of synthetic .*every shard of dataset 'synthetic' is bad"):
+    with pytest.raises(DataError, match=r"validation of synthetic .*every shard of dataset 'synthetic' it reads"):
         module(1)
 
 
@@ -275,3 +275,19 @@ def test_setup_counts_the_shard_sizes_per_pipeline_as_the_workers_do(pool, tmp_p
     b_bad_train = PackSource("B", 1.0, [b_train, b_cut], [b_val], 3, 3, sizes)
     with pytest.raises(DataError, match=r"2 bad shard\(s\), more than data.max_bad_shards=1"):
         check_shard_sizes([a, b_bad_train], 1)
+
+
+def test_every_validation_shard_of_a_worker_bad_raises_in_that_worker(pool, monkeypatch):
+    """With 2 workers each sees half the held-out shards; all of one worker's share bad is its error."""
+    import torch.utils.data
+
+    class FakeInfo:  # what webdataset's split_by_worker reads inside a DataLoader worker
+        id, num_workers, seed, dataset = 1, 2, 0, None
+
+    monkeypatch.setattr(torch.utils.data, "get_worker_info", lambda: FakeInfo)
+    # worker 1 gets shards 1 and 3 (split_by_worker takes every num_workers-th from its id)
+    urls = [pool["good"][0], pool["truncated"], pool["good"][1], pool["undecodable"]]
+    with pytest.raises(DataError, match=r"validation of d: every shard of dataset 'd' it reads is bad"):
+        _val_clips(urls, 5)
+    FakeInfo.id = 0  # worker 0's share is good
+    assert sorted(_val_clips(urls, 5)) == sorted(pool["good_clips"])
