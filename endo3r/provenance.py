@@ -82,9 +82,17 @@ def provenance(device: str | None = None) -> dict:
 
 def append_provenance(path: str | Path, **extra) -> dict:
     """Add one `provenance()` entry (plus `extra`, e.g. the step a run resumed from) to a JSON-lines file,
-    rewriting it under a temporary name so a crash never leaves a torn line. Returns the entry."""
+    rewriting it under a temporary name so a crash never leaves a torn line. Returns the entry.
+
+    Raises:
+        ValueError: an `extra` key is also a `provenance()` key (one of the two values would be lost).
+    """
     path = Path(path)
-    entry = {**extra, **provenance()}
+    base = provenance()
+    clash = sorted(set(extra) & set(base))
+    if clash:
+        raise ValueError(f"append_provenance: extra key(s) {clash} would be overwritten by provenance(); rename them")
+    entry = {**extra, **base}
     lines = path.read_text().splitlines() if path.is_file() else []
     lines.append(json.dumps(entry, sort_keys=True))
     path.parent.mkdir(parents=True, exist_ok=True)

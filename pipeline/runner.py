@@ -484,7 +484,15 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
     opts = opts or RunOptions()
     specs = cfg.registry.STAGES
     only = parse_stage_list(",".join(opts.only), specs, "--only") if opts.only else None
-    from_ = parse_stage_list(opts.from_, specs, "--from")[0] if opts.from_ else None
+    from_ = None
+    if opts.from_:
+        names = parse_stage_list(opts.from_, specs, "--from")
+        if len(names) != 1:  # keeping the first would silently drop the others
+            raise ValueError(
+                f"--from {opts.from_!r}: takes one stage (it and everything downstream of it run); "
+                "to run several chosen stages use --only a,b"
+            )
+        from_ = names[0]
     if opts.shard is not None:
         i, k = opts.shard
         if not (k >= 1 and 0 <= i < k):

@@ -93,6 +93,9 @@ class StageSpec:
         if not self.inputs:
             raise ValueError(f"{where}: inputs is empty; a stage reads 'raw' or at least one upstream stage")
         object.__setattr__(self, "inputs", tuple(self.inputs))
+        # a bare string would become a tuple of its characters, silently reading none of the intended stages
+        if isinstance(self.optional_inputs, str) or not all(isinstance(i, str) for i in self.optional_inputs):
+            raise ValueError(f"{where}: optional_inputs must be a tuple of stage names, got {self.optional_inputs!r}")
         object.__setattr__(self, "optional_inputs", tuple(self.optional_inputs))
         if RAW in self.optional_inputs or set(self.optional_inputs) & set(self.inputs):
             raise ValueError(f"{where}: optional_inputs must be stages not already in inputs")

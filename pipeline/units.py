@@ -43,7 +43,10 @@ class UnitTask:
         if self.spec is not None:
             return self.spec
         module, name = self.spec_ref
-        return load_registry(module).STAGES[name]
+        stages = load_registry(module).STAGES
+        if name not in stages:  # the registry changed on disk since the run started
+            raise ValueError(f"registry {module!r} has no stage {name!r} (its stages: {sorted(stages)})")
+        return stages[name]
 
 
 @dataclass
