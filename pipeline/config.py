@@ -358,10 +358,9 @@ def compose(configs_dir: Path | str, overrides: list[str] | None = None, registr
         for s in ds.stages:
             if s not in reg.STAGES:  # before stage_order, whose generic message cannot say where stages register
                 raise ValueError(
-                    f"configs/datasets/{name}.yaml: stages: unknown stage {s!r}; valid stages: {sorted(reg.STAGES)}; "
-                    f"{_register_hint(reg, s)}"
+                    f"{path}: stages: unknown stage {s!r}; valid stages: {sorted(reg.STAGES)}; {_register_hint(reg, s)}"
                 )
-        order = stage_order(name, ds.stages, reg.STAGES)
+        order = stage_order(name, ds.stages, reg.STAGES, f"{path}: stages")
         for s in ds.params:
             if s not in order:
                 raise ValueError(f"{path}: params: unknown stage {s!r}; this dataset's stages: {order}")

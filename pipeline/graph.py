@@ -7,18 +7,21 @@ from collections.abc import Iterable, Mapping, Sequence
 from pipeline.stage import RAW, StageSpec
 
 
-def stage_order(dataset: str, stages: Sequence[str], specs: Mapping[str, StageSpec]) -> list[str]:
+def stage_order(
+    dataset: str, stages: Sequence[str], specs: Mapping[str, StageSpec], where: str | None = None
+) -> list[str]:
     """Topological order of a dataset's stages (ties keep the listed order).
 
     Args:
         dataset: dataset name (for messages).
         stages: the dataset's `stages:` list.
         specs: every registered stage.
+        where: what the messages start with (the yaml that lists the stages); None = configs/datasets/<dataset>.yaml.
 
     Raises:
         ValueError: unknown stage (listing the valid ones), an input missing from the list, a duplicate, a cycle.
     """
-    where = f"configs/datasets/{dataset}.yaml: stages"
+    where = where or f"configs/datasets/{dataset}.yaml: stages"
     seen: set[str] = set()
     for s in stages:
         if s not in specs:
