@@ -62,7 +62,11 @@ class Options:
 def read_calibration(path: Path) -> tuple[StereoCalibration, tuple[int, int]]:
     """Parse an EndoVis `key: values // comment` calibration -> (StereoCalibration, (W, H) it belongs to)."""
     values: dict[str, list[float]] = {}
-    for lineno, line in enumerate(require_file(path, "stereo calibration text").read_text().splitlines(), 1):
+    try:
+        text = require_file(path, "stereo calibration text").read_text()
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: not a text file ({err}); expected 'key: values' lines") from err
+    for lineno, line in enumerate(text.splitlines(), 1):
         line = line.split("//")[0].strip()
         if not line:
             continue

@@ -77,7 +77,10 @@ def _read_yaml_calibration(path: Path, image_size: tuple[int, int]) -> StereoCal
         for name in names:
             node = fs.getNode(name)
             if not node.empty():
-                m = node.mat()
+                try:
+                    m = node.mat()
+                except cv2.error:  # a scalar or string where a matrix belongs: OpenCV asserts instead of None
+                    m = None
                 if m is None:
                     raise DataError(f"{path}: key {name} is not an OpenCV matrix")
                 return np.asarray(m, dtype=np.float64)

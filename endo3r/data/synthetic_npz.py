@@ -17,6 +17,7 @@ zip (compressed or not) row by row of its first axis, so iterating a long clip h
 from __future__ import annotations
 
 import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +43,10 @@ REQUIRED = (
     "T",
 )
 
+# What a damaged npz raises while it is read: zipfile's and numpy's errors, and zlib's for corrupt deflate data
+# (not an OSError, so it must be named).
+_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
+
 
 @dataclass
 class Options:
@@ -56,7 +61,7 @@ class Options:
 def _load(path: Path) -> np.lib.npyio.NpzFile:
     try:
         return np.load(path, allow_pickle=False)
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
+    except _READ_ERRORS as err:
         raise DataError(f"{path}: cannot read npz ({err})") from err
 
 
@@ -73,7 +78,7 @@ def _member_shapes(path: Path) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
                     read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
                     shape, _, dtype = read(fh)
                 out[info.filename[:-4]] = (tuple(shape), np.dtype(dtype))
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
+    except _READ_ERRORS as err:
         raise DataError(f"{path}: cannot read npz ({err})") from err
     return out
 
@@ -84,8 +89,14 @@ def _iter_rows(zf: zipfile.ZipFile, name: str, where: Path) -> Iterator[np.ndarr
         major, _ = np.lib.format.read_magic(fh)
         read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
         shape, fortran, dtype = read(fh)
-        if fortran or dtype.hasobject or not shape:  # not row-contiguous: no per-row reads (never written so)
-            yield from np.lib.format.read_array(fh, allow_pickle=False)
+        if dtype.hasobject:
+            raise DataError(f"{where}: member {name}.npy holds Python objects, expected a numeric array")
+        if fortran:  # not row-contiguous (np.savez of a transposed array): decoded whole
+            count = int(np.prod(shape, dtype=np.int64))
+            data = np.frombuffer(fh.read(count * dtype.itemsize), dtype=dtype)
+            if data.size != count:
+                raise DataError(f"{where}: member {name}.npy ends after {data.size} of {count} values")
+            yield from data.reshape(shape, order="F")
             return
         row_shape = tuple(shape[1:])
         row_bytes = int(np.prod(row_shape, dtype=np.int64)) * dtype.itemsize
@@ -113,12 +124,15 @@ class SyntheticNpzSequence(Sequence):
         with _load(self.path) as z:
             if name not in z.files:
                 raise DataError(f"{self.path}: no member {name!r} (has {sorted(z.files)})")
-            return z[name]
+            try:
+                return z[name]
+            except _READ_ERRORS as err:
+                raise DataError(f"{self.path}: cannot read member {name!r} ({err})") from err
 
     def _iter_frames(self) -> Iterator[Frame]:
-        with _load(self.path) as z:  # the small per-clip arrays whole
-            T_wc, K, ts = z["T_wc"], z["K"].astype(np.float64), z["timestamps"]
         try:
+            with _load(self.path) as z:  # the small per-clip arrays whole
+                T_wc, K, ts = z["T_wc"], z["K"].astype(np.float64), z["timestamps"]
             with zipfile.ZipFile(self.path) as zf:
                 rows = zip(*(_iter_rows(zf, m, self.path) for m in ("left", "right", "depth")))
                 for i, (left, right, depth) in zip(range(self.n_frames), rows):
@@ -132,7 +146,7 @@ class SyntheticNpzSequence(Sequence):
                         T_wc=T_wc[i].astype(np.float64),
                         timestamp=float(ts[i]),
                     )
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
+        except _READ_ERRORS as err:
             raise DataError(f"{self.path}: cannot read npz ({err})") from err
 
     def files(self) -> list[Path]:
@@ -168,38 +182,41 @@ class SyntheticNpzDataset:
         # Listing must stay cheap (every cached `prepare` lists the units): big members are checked from their
         # .npy headers here and only decompressed when the sequence is read.
         shapes = _member_shapes(path)
-        with _load(path) as z:
-            missing = [k for k in REQUIRED if k not in z.files]
-            if missing:
-                raise DataError(f"{path}: missing member(s) {missing}; expected {list(REQUIRED)}")
-            (left_shape, left_dtype) = shapes["left"]
-            T_wc = z["T_wc"]
-            n = left_shape[0] if left_shape else 0
-            if len(left_shape) != 4 or left_shape[3] != 3 or left_dtype != np.uint8:
-                raise DataError(f"{path}: 'left' is {left_dtype} {left_shape}, expected uint8 (T, H, W, 3)")
-            h, w = left_shape[1:3]
-            for name, shape in (
-                ("right", (n, h, w, 3)),
-                ("depth", (n, h, w)),
-                ("T_wc", (n, 4, 4)),
-                ("timestamps", (n,)),
-            ):
-                if shapes[name][0] != shape:
-                    raise DataError(f"{path}: '{name}' has shape {shapes[name][0]}, expected {shape}")
-            for i in range(n):
-                check_rigid(T_wc[i], f"{path}: T_wc[{i}]")
-            stereo = StereoCalibration(
-                K_left=z["K_left"].astype(np.float64),
-                dist_left=z["dist_left"].astype(np.float64).ravel(),
-                K_right=z["K_right"].astype(np.float64),
-                dist_right=z["dist_right"].astype(np.float64).ravel(),
-                R=z["R"].astype(np.float64),
-                T=z["T"].astype(np.float64).ravel(),
-                image_size=(int(w), int(h)),
-            )
-            fps = float(z["fps"])
-            # An ideal rig (R = I, no distortion) is already rectified; the calibration stays available either way.
-            rectified = bool(z["rectified"]) if "rectified" in z.files else False
+        try:
+            with _load(path) as z:
+                missing = [k for k in REQUIRED if k not in z.files]
+                if missing:
+                    raise DataError(f"{path}: missing member(s) {missing}; expected {list(REQUIRED)}")
+                (left_shape, left_dtype) = shapes["left"]
+                T_wc = z["T_wc"]
+                n = left_shape[0] if left_shape else 0
+                if len(left_shape) != 4 or left_shape[3] != 3 or left_dtype != np.uint8:
+                    raise DataError(f"{path}: 'left' is {left_dtype} {left_shape}, expected uint8 (T, H, W, 3)")
+                h, w = left_shape[1:3]
+                for name, shape in (
+                    ("right", (n, h, w, 3)),
+                    ("depth", (n, h, w)),
+                    ("T_wc", (n, 4, 4)),
+                    ("timestamps", (n,)),
+                ):
+                    if shapes[name][0] != shape:
+                        raise DataError(f"{path}: '{name}' has shape {shapes[name][0]}, expected {shape}")
+                for i in range(n):
+                    check_rigid(T_wc[i], f"{path}: T_wc[{i}]")
+                stereo = StereoCalibration(
+                    K_left=z["K_left"].astype(np.float64),
+                    dist_left=z["dist_left"].astype(np.float64).ravel(),
+                    K_right=z["K_right"].astype(np.float64),
+                    dist_right=z["dist_right"].astype(np.float64).ravel(),
+                    R=z["R"].astype(np.float64),
+                    T=z["T"].astype(np.float64).ravel(),
+                    image_size=(int(w), int(h)),
+                )
+                fps = float(z["fps"])
+                # An ideal rig (R = I, no distortion) is already rectified; the calibration stays available.
+                rectified = bool(z["rectified"]) if "rectified" in z.files else False
+        except _READ_ERRORS as err:  # a member whose data (not header) is damaged
+            raise DataError(f"{path}: cannot read npz ({err})") from err
         return SyntheticNpzSequence(
             dataset=self.name,
             id=safe_id(path.stem),
