@@ -201,6 +201,8 @@ class SyntheticNpzDataset:
                 ):
                     if shapes[name][0] != shape:
                         raise DataError(f"{path}: '{name}' has shape {shapes[name][0]}, expected {shape}")
+                if shapes["right"][1] != np.uint8:  # the right view feeds stereo as the left one does
+                    raise DataError(f"{path}: 'right' is {shapes['right'][1]}, expected uint8 like 'left'")
                 for i in range(n):
                     check_rigid(T_wc[i], f"{path}: T_wc[{i}]")
                 stereo = StereoCalibration(
@@ -212,7 +214,10 @@ class SyntheticNpzDataset:
                     T=z["T"].astype(np.float64).ravel(),
                     image_size=(int(w), int(h)),
                 )
-                fps = float(z["fps"])
+                fps_value = np.asarray(z["fps"])
+                if fps_value.size != 1 or not np.issubdtype(fps_value.dtype, np.number):
+                    raise DataError(f"{path}: 'fps' is {fps_value.dtype} {fps_value.shape}, expected one number")
+                fps = float(fps_value.reshape(()))
                 # An ideal rig (R = I, no distortion) is already rectified; the calibration stays available.
                 rectified = bool(z["rectified"]) if "rectified" in z.files else False
         except _READ_ERRORS as err:  # a member whose data (not header) is damaged

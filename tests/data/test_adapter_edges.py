@@ -388,6 +388,15 @@ def test_synthetic_npz_listing_and_member_checks(clip, tmp_path):
     assert "d.npz: cannot read npz" in _broken_error(d)
     with pytest.raises(DataError, match=r"e\.npz: member depth\.npy holds Python objects, expected a numeric array"):
         next(e.frames())
+    # listing checks what no frame read would: the right view's dtype, fps as one number
+    for stem, bad, want in (
+        ("f", {"right": members["right"].astype(np.uint16)}, "f.npz: 'right' is uint16, expected uint8 like 'left'"),
+        ("g", {"fps": np.array(["fast"])}, "g.npz: 'fps' is <U4 (1,), expected one number"),
+        ("h", {"fps": np.array([25.0, 30.0])}, "h.npz: 'fps' is float64 (2,), expected one number"),
+    ):
+        np.savez(root / f"{stem}.npz", **{**members, **bad})
+        (seq,) = open_dataset("synthetic_npz", root, {"sequences": [stem]})
+        assert _broken_error(seq).endswith(want), stem
 
 
 def test_synthetic_npz_fortran_ordered_member_reads_the_same(clip, tmp_path):
