@@ -119,6 +119,8 @@ def run_unit(ctx: UnitContext) -> dict:
     seq: Sequence = ctx.inputs["raw"]
     p = ctx.params
     size = (p.width, p.height)
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in size):
+        raise ValueError(f"stages.rectify.params.width and height must be integers >= 1, got {p.width}x{p.height}")
     rp = RectifyParams(width=p.width, height=p.height, alpha=p.alpha)
     frames = seq.frames()
     first = next(frames, None)

@@ -12,6 +12,7 @@ far below any flow network's error). Bool and integer arrays keep their dtype.
 from __future__ import annotations
 
 import logging
+import numbers
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -68,6 +69,12 @@ class FramesH5Writer:
         """
         if compression not in ("gzip", "lzf"):
             raise ValueError(f"write_frames_h5: compression must be 'gzip' or 'lzf', got {compression!r}")
+        if float_dtype not in ("float16", "float32", "float64"):
+            raise ValueError(f"write_frames_h5: float_dtype must be float16, float32 or float64, got {float_dtype!r}")
+        for name, q in (quantum or {}).items():
+            # q = 0 would store NaN (0/0) and a negative or NaN step is meaningless: refuse before writing anything.
+            if isinstance(q, bool) or not (isinstance(q, numbers.Real) and np.isfinite(q) and q > 0):
+                raise ValueError(f"write_frames_h5: quantum['{name}'] must be a finite step > 0, got {q!r}")
         self.path = Path(path)
         self.float_dtype = float_dtype
         self.dtypes = dict(dtypes or {})
@@ -132,6 +139,12 @@ class FramesH5Writer:
                 f"{ds.dtype} {ds.shape[1:]}"
             )
         n = ds.shape[0]
+        if ds.chunks is None:
+            # Empty frames cannot be chunked, so that dataset is not resizable: it holds no values, only a
+            # count, and is recreated one size larger.
+            del self._file[name]
+            self._file.create_dataset(name, data=np.empty((n + arr.shape[0], *arr.shape[1:]), arr.dtype))
+            return
         ds.resize(n + arr.shape[0], axis=0)
         ds[n:] = arr
 

@@ -66,13 +66,10 @@ def warp_flow(field: np.ndarray, flow: np.ndarray) -> np.ndarray:
         (H, W, C) float32 on the source grid.
     """
     gx, gy = _grid(*flow.shape[:2])
-    return cv2.remap(
-        np.asarray(field, np.float32),
-        gx + flow[..., 0],
-        gy + flow[..., 1],
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
+    field = np.asarray(field, np.float32)
+    out = cv2.remap(field, gx + flow[..., 0], gy + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    # cv2.remap drops a length-1 channel axis; the caller asked for (H, W, C).
+    return out.reshape(flow.shape[:2] + field.shape[2:])
 
 
 def fb_consistency(fwd: np.ndarray, bwd: np.ndarray, alpha: float = 0.01, beta: float = 0.5) -> np.ndarray:

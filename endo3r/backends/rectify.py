@@ -64,6 +64,11 @@ def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[i
     return out
 
 
+def _check_size(size: tuple[int, int]) -> None:
+    if size[0] < 1 or size[1] < 1:
+        raise ValueError(f"rectify: width and height must be >= 1 px, got {size[0]}x{size[1]}")
+
+
 def _resize(img: np.ndarray, size: tuple[int, int], interpolation: int = cv2.INTER_AREA) -> np.ndarray:
     if (img.shape[1], img.shape[0]) == tuple(size):
         return img
@@ -92,6 +97,7 @@ class Rectifier:
         p = params or RectifyParams()
         self.params = p
         self.size = (int(p.width), int(p.height))
+        _check_size(self.size)
         self.native_size = (int(calib.image_size[0]), int(calib.image_size[1]))
         self.identity = False
         K1 = scale_intrinsics(calib.K_left, self.native_size, self.size)
@@ -152,6 +158,7 @@ class Rectifier:
         p = params or RectifyParams()
         self.params = p
         self.size = (int(p.width), int(p.height))
+        _check_size(self.size)
         self.native_size = (int(native_size[0]), int(native_size[1]))
         self.identity = True
         self.K_rect = scale_intrinsics(K, self.native_size, self.size)

@@ -200,6 +200,12 @@ class SGBMStereo:
                 "stereo_depth.sgbm.denoise_sigma and denoise_min_noise_dn must be >= 0, got "
                 f"{p.denoise_sigma}, {p.denoise_min_noise_dn}"
             )
+        # cv2.medianBlur filters float32 only with 3 or 5; other sizes fail on the first frame, not here.
+        if p.median_ksize not in (0, 1, 3, 5):
+            raise ValueError(f"stereo_depth.sgbm.median_ksize must be 0, 1 (off), 3 or 5, got {p.median_ksize}")
+        if p.clahe_clip > 0 and int(p.clahe_tile) < 1:
+            # OpenCV's CLAHE divides by the tile count: 0 tiles kills the process with SIGFPE.
+            raise ValueError(f"stereo_depth.sgbm.clahe_tile must be >= 1 when clahe_clip > 0, got {p.clahe_tile}")
         self.params = p
         t = int(p.clahe_tile)
         self._clahe = cv2.createCLAHE(float(p.clahe_clip), (t, t)) if p.clahe_clip > 0 else None
@@ -415,6 +421,8 @@ class TorchScriptStereo:
         import torch
 
         path = require_weights_file(params.weights or "<unset>", "TorchScript stereo model", self.SOURCE)
+        if int(params.pad_multiple) < 1:
+            raise ValueError(f"stereo_depth.torchscript.pad_multiple must be >= 1, got {params.pad_multiple}")
         self.params = params
         self.device = torch.device(params.device)
         self.format = model_file_format(Path(path))
@@ -440,8 +448,12 @@ class TorchScriptStereo:
         import torch
         import torch.nn.functional as F
 
-        if left.shape != right.shape or left.ndim != 3 or left.dtype != np.uint8:
-            raise ValueError(f"stereo_depth: need two RGB uint8 images of equal size, got {left.shape} {right.shape}")
+        ok = all(im.ndim == 3 and im.shape[2] == 3 and im.dtype == np.uint8 for im in (left, right))
+        if not ok or left.shape != right.shape:
+            raise ValueError(
+                "stereo_depth: need two RGB uint8 (H, W, 3) images of equal size, got "
+                f"{left.dtype} {left.shape} and {right.dtype} {right.shape}"
+            )
         h, w = left.shape[:2]
         m = self.params.pad_multiple
         ph, pw = (-h) % m, (-w) % m
