@@ -47,16 +47,38 @@ def write_ply(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None) 
 
 
 def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a PLY written by `write_ply` -> xyz (N, 3) float32, rgb (N, 3) uint8 or None."""
+    """Read a PLY written by `write_ply` -> xyz (N, 3) float32, rgb (N, 3) uint8 or None.
+
+    Raises:
+        ValueError: not a binary little-endian PLY with float x, y, z (and uchar colours), or fewer vertex bytes
+            than its header declares (a truncated file), naming the file.
+    """
     raw = Path(path).read_bytes()
-    end = raw.index(b"end_header\n") + len(b"end_header\n")
-    lines = raw[:end].decode("ascii").splitlines()
+    marker = b"end_header\n"
+    if not raw.startswith(b"ply\n") or marker not in raw:
+        raise ValueError(f"{path}: not a PLY file (expected a 'ply' ... 'end_header' header)")
+    end = raw.index(marker) + len(marker)
+    lines = raw[:end].decode("ascii", errors="replace").splitlines()
     if lines[1] != "format binary_little_endian 1.0":
         raise ValueError(f"{path}: only binary little-endian PLY is supported, got {lines[1]!r}")
-    n = int(next(ln for ln in lines if ln.startswith("element vertex")).split()[-1])
-    names = [ln.split()[-1] for ln in lines if ln.startswith("property")]
+    counts = [ln.split()[-1] for ln in lines if ln.startswith("element vertex")]
+    if not counts:
+        raise ValueError(f"{path}: no 'element vertex <count>' line in the PLY header")
+    n = int(counts[0])
+    props = [ln.split() for ln in lines if ln.startswith("property")]
+    names = [p[-1] for p in props]
     types = {"float": "<f4", "uchar": "u1"}
-    dtype = [(ln.split()[-1], types[ln.split()[1]]) for ln in lines if ln.startswith("property")]
+    odd = [" ".join(p[1:]) for p in props if len(p) != 3 or p[1] not in types]
+    if odd:
+        raise ValueError(f"{path}: unsupported PLY properties {odd} (expected float x, y, z, uchar red, green, blue)")
+    if not {"x", "y", "z"} <= set(names):
+        raise ValueError(f"{path}: expected vertex properties x, y, z, got {names}")
+    dtype = np.dtype([(p[2], types[p[1]]) for p in props])
+    if len(raw) - end < n * dtype.itemsize:
+        raise ValueError(
+            f"{path}: truncated: the header declares {n} vertices ({n * dtype.itemsize} bytes), "
+            f"{len(raw) - end} bytes follow it"
+        )
     data = np.frombuffer(raw[end:], dtype=dtype, count=n)
     xyz = np.stack([data["x"], data["y"], data["z"]], -1)
     rgb = np.stack([data["red"], data["green"], data["blue"]], -1) if "red" in names else None

@@ -61,7 +61,13 @@ class ReconstructionFolder:
 
 
 def check_formats(formats: Iterable[str], what: str = "export") -> list[str]:
-    """The formats as a list, each checked against `FORMATS` (ValueError naming `what` otherwise)."""
+    """The formats (an iterable, or one comma-separated string) as a list, each checked against `FORMATS`.
+
+    Raises:
+        ValueError: an unknown format or none at all, naming `what`.
+    """
+    if isinstance(formats, str):  # "colmap" or "colmap,nerfstudio": a bare string would iterate per character
+        formats = formats.split(",")
     formats = [str(f).strip() for f in formats if str(f).strip()]
     bad = [f for f in formats if f not in FORMATS]
     if bad or not formats:
@@ -92,7 +98,12 @@ def load_reconstruction_folder(root: str | Path) -> ReconstructionFolder:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{meta_path}: not valid JSON ({err})") from err
-    K = np.loadtxt(_require(root / "K.txt", "K.txt (3x3 intrinsics)"), dtype=np.float64)
+    if not isinstance(meta, dict):
+        raise ValueError(f"{meta_path}: expected a JSON object (fps, image_size_hw, ...), got {type(meta).__name__}")
+    try:
+        K = np.loadtxt(_require(root / "K.txt", "K.txt (3x3 intrinsics)"), dtype=np.float64, ndmin=2)
+    except ValueError as err:  # numpy's message names neither the file nor what it should hold
+        raise ValueError(f"{root / 'K.txt'}: expected a 3x3 matrix of numbers ({err})") from err
     if K.shape != (3, 3):
         raise ValueError(f"{root / 'K.txt'}: expected a 3x3 matrix, got shape {K.shape}")
     ply = _require(root / "points.ply", "points.ply (fused point cloud)")
@@ -102,8 +113,14 @@ def load_reconstruction_folder(root: str | Path) -> ReconstructionFolder:
         raise FileNotFoundError(f"{images_dir}: missing the input frames (images/{{index:06d}}.png); {RERUN_HINT}")
     if "fps" not in meta or "image_size_hw" not in meta:
         raise ValueError(f"{meta_path}: expected keys fps and image_size_hw; {RERUN_HINT}")
+    try:
+        fps = float(meta["fps"])
+    except (TypeError, ValueError):
+        fps = float("nan")
+    if not (np.isfinite(fps) and fps > 0):
+        raise ValueError(f"{meta_path}: expected a positive frame rate under fps, got {meta['fps']!r}")
     # trajectory.txt holds timestamps index / fps, the only record of which frame each line is
-    indices = np.rint(times * float(meta["fps"])).astype(int)
+    indices = np.rint(times * fps).astype(int)
     if len(np.unique(indices)) != len(indices):
         raise ValueError(f"{root / 'trajectory.txt'}: timestamps x fps={meta['fps']} give repeated frame indices")
     if "frames" in meta and int(meta["frames"]) != len(indices):

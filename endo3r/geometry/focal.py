@@ -48,7 +48,8 @@ def estimate_focal(
         eps: floor on residual norms (Weiszfeld weights) and on denominators.
 
     Returns:
-        (B,) focal lengths in pixels; NaN for a pointmap without a single valid pixel (z > 0, finite, conf > 0).
+        (B,) focal lengths in pixels; NaN for a pointmap without a single valid pixel (z > 0, finite, conf > 0)
+        off the optical axis (the focal is then undetermined).
     """
     if pts3d_cam.ndim != 4 or pts3d_cam.shape[-1] != 3:
         raise ValueError(f"pts3d_cam must have shape (B, H, W, 3), got {tuple(pts3d_cam.shape)}")
@@ -85,9 +86,13 @@ def estimate_focal(
         focal = weighted_ls(w0 / residual.clamp_min(eps))
     base = focal_base(H, W)
     focal = focal.clamp(min=min_focal * base, max=max_focal * base)
-    empty = w0.sum(-1) <= 0
+    # No valid pixel, or every valid ray on the optical axis (x = y = 0, e.g. a collapsed pointmap): any focal fits,
+    # and the L2 solution's 0 / eps would pass for a measured focal of 0
+    empty = (w0.sum(-1) <= 0) | ((w0 * (rays * rays).sum(-1)).sum(-1) <= 0)
     if empty.any():
         # a model output, not bad input (e.g. an untrained network's pointmap behind the camera): the caller decides
-        logger.warning("estimate_focal: %d of %d pointmaps have no valid pixel; focal is NaN", int(empty.sum()), B)
+        logger.warning(
+            "estimate_focal: %d of %d pointmaps have no valid off-axis pixel; focal is NaN", int(empty.sum()), B
+        )
         focal = torch.where(empty, torch.full_like(focal, float("nan")), focal)
     return focal
