@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from endo3r.data.schema import StereoCalibration
+from endo3r.data.schema import Sequence, StereoCalibration
 
 
 @dataclass
@@ -187,3 +187,17 @@ def make_flow_scene(size=(320, 256), seed: int = 1) -> FlowScene:
     out_of_view = (x1 < 0) | (x1 > w - 1) | (y1 < 0) | (y1 > h - 1)
     covered = (~m0) & ((x1 - cx - fdx) ** 2 + (y1 - cy - fdy) ** 2 <= r * r)
     return FlowScene(img0, img1, flow.astype(np.float32), covered | out_of_view)
+
+
+@dataclass
+class ListSequence(Sequence):
+    """A sequence held in memory (the frames are given, not read)."""
+
+    items: list = None
+    """The frames, in order."""
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _iter_frames(self):
+        yield from self.items

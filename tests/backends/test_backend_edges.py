@@ -4,7 +4,6 @@ inputs give the analytic result."""
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import logging
@@ -14,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from backend_scenes import ListSequence
 
 from endo3r.backends.h5io import FramesH5, FramesH5Writer, write_frames_h5
 from endo3r.backends.optical_flow import fb_consistency, make_flow_backend, warp_flow
@@ -33,7 +33,7 @@ from endo3r.backends.video_depth import (
     make_video_depth_backend,
     stream_video_windows,
 )
-from endo3r.data.schema import DataError, Frame, OmniCamera, Sequence, StereoCalibration
+from endo3r.data.schema import DataError, Frame, OmniCamera, StereoCalibration
 from pipeline import UnitContext, UpstreamUnit
 from stages import optical_flow as flow_stage
 from stages import pack as pack_stage
@@ -46,19 +46,6 @@ LOG = logging.getLogger(__name__)
 RNG = np.random.default_rng(0)
 H, W = 16, 24
 IMG = RNG.integers(0, 256, (H, W, 3), dtype=np.uint8)
-
-
-@dataclasses.dataclass
-class ListSequence(Sequence):
-    """A sequence held in memory."""
-
-    items: list = None
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def _iter_frames(self):
-        yield from self.items
 
 
 def _seq(items, **kw) -> ListSequence:

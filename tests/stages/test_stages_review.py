@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,22 +16,9 @@ from pipeline import UnitContext
 from stages import rectify
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "backends"))
-from backend_scenes import make_stereo_scene  # noqa: E402
+from backend_scenes import ListSequence, make_stereo_scene  # noqa: E402
 
 LOG = logging.getLogger(__name__)
-
-
-@dataclass
-class ListSequence(Sequence):
-    """A sequence held in memory (the frames are given, not read)."""
-
-    items: list = None
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def _iter_frames(self):
-        yield from self.items
 
 
 def _rectify(seq: Sequence, out: Path, width: int, height: int) -> FramesH5:
