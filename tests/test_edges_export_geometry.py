@@ -398,3 +398,21 @@ def test_a_checkout_without_configs_falls_back_to_the_shipped_copy_or_names_both
     assert paths.source_checkout(pkg) is None
     (tmp_path / "repo" / "pyproject.toml").unlink()
     assert paths.source_checkout(pkg) is None and paths.configs_source(pkg) == (pkg / "_configs", "installed")
+
+
+def test_rescale_K_of_an_integer_K_is_not_truncated():
+    from endo3r.geometry.camera import rescale_K
+
+    K = torch.tensor([[100, 0, 63], [0, 100, 47], [0, 0, 1]])
+    out = rescale_K(K, (128, 96), (64, 48))  # halve: fx 50, cx 0.5 * 63.5 - 0.5 = 31.25
+    assert out.dtype == torch.float64
+    assert out[0, 0].item() == 50.0 and out[0, 2].item() == 31.25 and out[1, 2].item() == 23.25
+
+
+def test_report_of_a_file_says_it_is_a_file(tmp_path):
+    from endo3r.evaluation.report import find_summaries
+
+    f = tmp_path / "table.md"
+    f.write_text("# not a summary\n")
+    with pytest.raises(FileNotFoundError, match=r"table\.md: is a file, expected an evaluation output folder"):
+        find_summaries(f)

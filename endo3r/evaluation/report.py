@@ -152,6 +152,8 @@ def find_summaries(run_dir: str | Path) -> list[Path]:
     run_dir = Path(run_dir)
     if run_dir.is_file() and run_dir.name == "summary.json":
         return [run_dir]
+    if run_dir.is_file():
+        raise FileNotFoundError(f"{run_dir}: is a file, expected an evaluation output folder (or its summary.json)")
     if not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: no such folder (expected an evaluation output folder with summary.json)")
     if (run_dir / "summary.json").is_file():

@@ -204,7 +204,7 @@ def rescale_K(K: torch.Tensor, src_size: tuple[int, int], dst_size: tuple[int, i
     if min(ws, hs, wd, hd) <= 0:
         raise ValueError(f"image sizes must be positive, got src_size={src_size}, dst_size={dst_size}")
     sx, sy = wd / ws, hd / hs
-    out = K.clone()
+    out = K.clone() if K.is_floating_point() else K.double()  # an integer K would truncate the scaled entries
     out[..., 0, 0] = K[..., 0, 0] * sx
     out[..., 0, 1] = K[..., 0, 1] * sx
     out[..., 1, 1] = K[..., 1, 1] * sy
