@@ -197,6 +197,19 @@ class _Finished:
     fov: np.ndarray | None = None  # (H, W) bool field of view captured with the frame (None with fov=False)
 
 
+class FrameSizeError(ValueError):
+    """A frame whose size differs from its stream's first frame (`Reconstructor.step`)."""
+
+    def __init__(self, index: int, hw: tuple[int, int], first_hw: tuple[int, int], message: str):
+        super().__init__(message)
+        self.index = index
+        """The frame's index in the stream."""
+        self.hw = hw
+        """Its (H, W)."""
+        self.first_hw = first_hw
+        """(H, W) of the stream's first frame."""
+
+
 class Reconstructor:
     """Streaming reconstruction: feed frames one at a time.
 
@@ -525,11 +538,14 @@ class Reconstructor:
         raw = as_rgb_frame(image, index)
         hw = tuple(raw.shape[:2])
         if self._input_hw is not None and hw != self._input_hw:
-            raise ValueError(
+            raise FrameSizeError(
+                index,
+                hw,
+                self._input_hw,
                 f"frame {index}: size {hw[1]}x{hw[0]} differs from the stream's first frame "
                 f"{self._input_hw[1]}x{self._input_hw[0]}; another size is another camera (a scope or capture-mode "
                 "switch), whose K, field of view and memory this stream's do not fit: call reset() to start a new "
-                "stream at the new size, or resize the frames to one size before step"
+                "stream at the new size, or resize the frames to one size before step",
             )
         param = next(self.model.parameters(), None)
         if param is not None and not _same_device(param.device, self.device):
@@ -599,21 +615,23 @@ class Reconstructor:
             frames = iter(source)
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
-        produced, first_hw = 0, None
+        produced = 0
         for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame", total=total)):
             if max_frames is not None and i >= max_frames:
                 break
-            if isinstance(source, str | Path):  # a file or folder: say so in its terms, not step()'s reset() advice
-                hw = tuple(np.shape(image)[:2])
-                first_hw = first_hw or hw
-                if hw != first_hw:
-                    fix = "split the folder into one per size" if Path(source).is_dir() else "cut the video there"
-                    raise ValueError(
-                        f"{source}: frame {i} is {hw[1]}x{hw[0]}, frame 0 {first_hw[1]}x{first_hw[0]}; the frames of "
-                        f"one video or image folder must share a size (another size is another camera: {fix}, or "
-                        "resize the frames)"
-                    )
-            if (res := self.step(image)) is not None:
+            try:
+                res = self.step(image)
+            except FrameSizeError as err:
+                if not isinstance(source, str | Path):
+                    raise
+                # a file or folder: say so in its terms, not step()'s reset() advice
+                (h, w), (h0, w0) = err.hw, err.first_hw
+                fix = "split the folder into one per size" if Path(source).is_dir() else "cut the video there"
+                raise ValueError(
+                    f"{source}: frame {i} is {w}x{h}, frame 0 {w0}x{h0}; the frames of one video or image folder "
+                    f"must share a size (another size is another camera: {fix}, or resize the frames)"
+                ) from err
+            if res is not None:
                 produced += 1
                 yield res
         while (res := self.flush()) is not None:

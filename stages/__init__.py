@@ -230,20 +230,18 @@ def _listed_units(adapter: str, root: Path, options: dict, extra: list[str]) -> 
     None for another adapter or a glob that is not a plain pattern of top-level names (not worth predicting)."""
     from fnmatch import fnmatchcase
 
-    from endo3r.data._common import parse_options, safe_id
-    from endo3r.data.synthetic_npz import Options
+    from endo3r.data._common import safe_id
+    from endo3r.data.synthetic_npz import SyntheticNpzDataset
 
     if adapter != "synthetic_npz":
         return None
-    opts = parse_options(Options, options, "synthetic")
-    if "/" in opts.glob or "**" in opts.glob:
+    adapter_ = SyntheticNpzDataset(root, options)
+    glob = adapter_.options.glob
+    if "/" in glob or "**" in glob:
         return None
     names = set(extra) | ({e.name for e in os.scandir(root) if e.is_file()} if root.is_dir() else set())
-    # the adapter's rules: hidden files and interrupted writes (`.partial`) are no clips
-    stems = [Path(n).stem for n in names if fnmatchcase(n, opts.glob) and not n.startswith(".") and ".partial" not in n]
-    if opts.sequences:
-        stems = [s for s in stems if s in opts.sequences]
-    return sorted(safe_id(s) for s in stems)
+    clips = [Path(n) for n in names if fnmatchcase(n, glob) and adapter_.is_clip(Path(n))]  # the adapter's rules
+    return sorted(safe_id(c.stem) for c in clips)
 
 
 class DatasetSource:

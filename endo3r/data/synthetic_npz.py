@@ -164,16 +164,19 @@ class SyntheticNpzDataset:
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
 
+    def is_clip(self, path: Path) -> bool:
+        """Whether a file the glob matched is a clip this dataset lists: hidden files and the temporary files of an
+        interrupted `save_npz` (`<name>.<pid>.partial[.npz]`) are not, nor clips outside `sequences` when given."""
+        name = Path(path).name
+        if name.startswith(".") or ".partial" in name:
+            return False
+        return not self.options.sequences or Path(path).stem in self.options.sequences
+
     def sequences(self) -> list[SyntheticNpzSequence]:
         """Every npz clip, sorted by name."""
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing synthetic dataset folder")
-        # hidden files and the temporary files of an interrupted `save_npz` (`<name>.<pid>.partial[.npz]`) are no clips
-        paths = sorted(
-            p for p in self.root.glob(self.options.glob) if not p.name.startswith(".") and ".partial" not in p.name
-        )
-        if self.options.sequences:
-            paths = [p for p in paths if p.stem in self.options.sequences]
+        paths = [p for p in sorted(self.root.glob(self.options.glob)) if self.is_clip(p)]
         if not paths:
             raise DataError(f"{self.root}: no clips match {self.options.glob!r}")
         return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.stem), p.parent) for p in paths]

@@ -12,6 +12,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+from _prepare_overrides import synthetic_overrides
 
 REPO = Path(__file__).resolve().parents[2]
 FRAMES, W, H = 3, 80, 64
@@ -19,17 +20,7 @@ FRAMES, W, H = 3, 80, 64
 
 def overrides(raw: Path, cache: Path) -> list[str]:
     """The real configs with a tiny generated dataset (2 sequences of 3 frames at 80x64)."""
-    return [
-        "mix=synthetic",
-        f"cache_root={cache}",
-        f"datasets.synthetic.source.root={raw}",
-        f"datasets.synthetic.source.generate.frames={FRAMES}",
-        f"datasets.synthetic.source.generate.width={W}",
-        f"datasets.synthetic.source.generate.height={H}",
-        f"stages.rectify.params.width={W}",
-        f"stages.rectify.params.height={H}",
-        "progress=false",
-    ]
+    return synthetic_overrides(raw, cache, FRAMES, W, H, "progress=false")
 
 
 def pipeline_cli(*argv: str, code: str = "") -> subprocess.CompletedProcess:

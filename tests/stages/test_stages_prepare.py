@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _prepare_overrides import synthetic_overrides
 
 from endo3r.backends.h5io import FramesH5
 from pipeline import RunOptions, compose, prepare
@@ -28,19 +29,8 @@ W, H, FRAMES = 160, 128, 10
 
 def overrides(raw: Path, cache: Path, *extra: str) -> list[str]:
     """The real configs, shrunk: 2 sequences of 10 frames at 160x128, clips of 4 frames."""
-    return [
-        "mix=synthetic",
-        f"cache_root={cache}",
-        f"datasets.synthetic.source.root={raw}",
-        f"datasets.synthetic.source.generate.frames={FRAMES}",
-        f"datasets.synthetic.source.generate.width={W}",
-        f"datasets.synthetic.source.generate.height={H}",
-        f"stages.rectify.params.width={W}",
-        f"stages.rectify.params.height={H}",
-        "stages.pack.params.clip_len=4",
-        "stages.pack.params.clip_step=3",
-        *extra,
-    ]
+    clips = ("stages.pack.params.clip_len=4", "stages.pack.params.clip_step=3")
+    return synthetic_overrides(raw, cache, FRAMES, W, H, *clips, *extra)
 
 
 def run(raw: Path, cache: Path, *extra: str, **opts):
