@@ -45,6 +45,28 @@ PATH_ERRORS = (FileExistsError, NotADirectoryError, IsADirectoryError, Permissio
 """OS errors that mean a bad path on the command line (out= is a file, a folder in the way, no write access)."""
 
 
+def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> str:
+    """The one line a command prints for an input error: `<prog>: error: <message>`.
+
+    Messages name their command themselves (`endo3r.demo: unknown key ...`), so they stay clear when the function
+    that raised them is called from Python; printed after `<prog>: error:`, that leading name would say the command
+    twice. It is dropped there, only where the message starts with exactly `<own_prog>: `.
+
+    Args:
+        prog: the command as the user typed it (`endo3r demo`, `endo3r.reconstruct`).
+        err: the error.
+        own_prog: the name the command's messages start with (its module: `endo3r.demo`); None: `prog`.
+
+    Returns:
+        The line, without a newline.
+    """
+    message = str(err)
+    lead = f"{own_prog or prog}: "
+    if message.startswith(lead) and len(message) > len(lead):
+        message = message[len(lead) :]
+    return f"{prog}: error: {message}"
+
+
 def usage() -> str:
     """The help text: every command with its line."""
     width = max(map(len, COMMANDS))
@@ -77,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             rest = ["--configs-dir", str(configs_dir()), *rest]
         result = entry([*lead, *rest])
     except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
-        print(f"endo3r {name}: error: {err}", file=sys.stderr)
+        print(error_line(f"endo3r {name}", err, module), file=sys.stderr)  # a module's messages start with its name
         return 2
     except KeyboardInterrupt:
         # Ctrl-C is how a user stops a command, not a bug: no traceback (writers keep final names whole themselves)

@@ -1,9 +1,10 @@
 """Input frames of an online reconstruction: where they come from and how they are fitted to the model.
 
-`iter_frames` yields RGB uint8 frames from a video file, a folder of images (in natural name order), a capture device
-index (`0` = /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...), decoding
-lazily so a live or arbitrarily long source runs in bounded memory; `source_fps` reads the frame rate such a source
-declares; `as_rgb_frame` checks a frame fed to the online loop and `fit_image` centre-crops and resizes it to the model
+`open_frames` opens a video file, a folder of images (in natural name order), a capture device index (`0` =
+/dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...) once, as a `FrameSource`
+that yields RGB uint8 frames, decoding lazily so a live or arbitrarily long source runs in bounded memory, and tells
+the frame count and rate the source declares; `iter_frames`, `frame_count` and `source_fps` each ask it one thing;
+`as_rgb_frame` checks a frame fed to the online loop and `fit_image` centre-crops and resizes it to the model
 resolution. OpenCV and numpy only (no torch import), so tools that only read frames stay light.
 """
 
@@ -18,7 +19,18 @@ import numpy as np
 from endo3r.backends.rectify import crop_resize
 from endo3r.data._common import is_hidden, natural_key
 
-__all__ = ["IMAGE_SUFFIXES", "STREAM_PREFIXES", "as_rgb_frame", "fit_image", "frame_count", "iter_frames", "source_fps"]
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "SOURCE_KINDS",
+    "STREAM_PREFIXES",
+    "FrameSource",
+    "as_rgb_frame",
+    "fit_image",
+    "frame_count",
+    "iter_frames",
+    "open_frames",
+    "source_fps",
+]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -106,62 +118,179 @@ def fit_image(image: np.ndarray, size_hw: tuple[int, int], index: int | None = N
 
 STREAM_PREFIXES = ("rtsp://", "rtmp://", "http://", "https://", "udp://", "tcp://")
 
+SOURCE_KINDS = ("device", "stream", "video", "folder", "missing")
+"""What `open_frames` takes an input for; `missing` is a path that is neither a file nor a folder."""
 
-def _iter_capture(cap, name: str) -> Iterator[np.ndarray]:
-    if not cap.isOpened():
-        raise ValueError(f"{name}: OpenCV cannot open it as a video")
-    try:
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    finally:
-        cap.release()
+
+def _source_kind(source: str | Path) -> str:
+    text = str(source)
+    if text.isdigit():
+        return "device"
+    if text.startswith(STREAM_PREFIXES):
+        return "stream"
+    path = Path(source)
+    if path.is_dir():
+        return "folder"
+    return "video" if path.is_file() else "missing"
+
+
+class FrameSource:
+    """An input opened once: its frames, and the frame count and rate it declares.
+
+    Built by `open_frames`. Iterating it (once) yields RGB uint8 (H, W, 3) frames, decoded lazily; the errors of an
+    input that cannot be read (a missing path, a file OpenCV cannot open, a folder without images, an unreadable
+    image) come from that iteration, at its first frame, so a caller can open the input, ask its fps, and still fail
+    where the frames are read. A capture (video file, device, stream) is released when its frames run out, by
+    `close()`, or on leaving a `with` block; a folder's file list is read once, when it is opened.
+
+    Attributes:
+        source: the input as given (`str(source)`), for messages in the caller's terms.
+        name: the input as the frame errors name it (the path, the URL, or `capture device N`).
+        kind: one of `SOURCE_KINDS`.
+    """
+
+    def __init__(self, source: str, name: str, kind: str, capture=None, files: list[Path] | None = None) -> None:
+        self.source = source
+        self.name = name
+        self.kind = kind
+        self._capture = capture
+        self._files = files
+        self._declared: dict[int, float] = {}
+        self._released = False
+        self._iterated = False
+
+    def _declared_value(self, prop: int, what: str) -> float:
+        # Read on first use rather than at opening: a caller that only wants the frames never asks the capture for
+        # properties, and a device answers them only once it is open.
+        if prop not in self._declared:
+            if self._released:
+                raise ValueError(
+                    f"{self.name}: its {what} was asked after the capture was released (frames read to the end, or "
+                    "close()); ask for it before reading the frames"
+                )
+            cap = self._capture
+            self._declared[prop] = float(cap.get(prop)) if cap.isOpened() else 0.0
+        return self._declared[prop]
+
+    @property
+    def count(self) -> int | None:
+        """How many frames the iteration should yield: a folder's images, or the count a video file's container
+        declares (a container may over-state it: for a progress bar); None for a device, a stream, a missing path,
+        a video OpenCV cannot open or a container that leaves the count out."""
+        if self._files is not None:
+            return len(self._files)
+        if self.kind != "video":
+            return None
+        n = int(self._declared_value(cv2.CAP_PROP_FRAME_COUNT, "frame count"))
+        return n if n > 0 else None
+
+    @property
+    def fps(self) -> float | None:
+        """Frame rate a video file, device or stream declares; None for a folder, a missing path, or none declared."""
+        if self._capture is None:
+            return None
+        fps = self._declared_value(cv2.CAP_PROP_FPS, "frame rate")
+        return fps if np.isfinite(fps) and fps > 0 else None
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        if self._iterated:
+            # a second pass would silently yield nothing (a capture reads forward only)
+            raise ValueError(f"{self.name}: its frames were read already; open it again (open_frames) to reread")
+        self._iterated = True
+        return self._read()
+
+    def _read(self) -> Iterator[np.ndarray]:
+        if self._capture is not None:
+            try:
+                if not self._capture.isOpened():
+                    raise ValueError(f"{self.name}: OpenCV cannot open it as a video")
+                while True:
+                    ok, bgr = self._capture.read()
+                    if not ok:
+                        break
+                    yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            finally:
+                self.close()
+        elif self._files is not None:
+            if not self._files:
+                raise ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+            for p in self._files:
+                bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                if bgr is None:
+                    raise ValueError(f"{p}: not a readable image")
+                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        else:
+            raise FileNotFoundError(
+                f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
+                "or a stream URL)"
+            )
+
+    def close(self) -> None:
+        """Release the capture (idempotent; nothing to do for a folder)."""
+        if self._capture is not None and not self._released:
+            self._released = True
+            self._capture.release()
+
+    def __enter__(self) -> FrameSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"FrameSource({self.name!r}, kind={self.kind!r})"
+
+
+def open_frames(source: str | Path) -> FrameSource:
+    """Open a video file, an image folder (natural name order: 2.png before 10.png), a capture device index (`0` for
+    /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...) once.
+
+    A file or stream gets one `cv2.VideoCapture`, for its frames, its declared count and fps; a folder is listed
+    once, for its frames and its count. Nothing is decoded here, and errors of an unreadable input are raised by
+    the iteration (see `FrameSource`).
+
+    Args:
+        source: the input; a string of digits is a device index.
+
+    Returns:
+        The opened `FrameSource`; use it in a `with` block (or `close()` it) unless its frames are read to the end.
+    """
+    text, kind = str(source), _source_kind(source)
+    if kind == "device":
+        return FrameSource(text, f"capture device {text}", kind, capture=cv2.VideoCapture(int(text)))
+    if kind == "stream":
+        return FrameSource(text, text, kind, capture=cv2.VideoCapture(text))
+    path = Path(source)
+    if kind == "video":
+        return FrameSource(text, str(path), kind, capture=cv2.VideoCapture(str(path)))
+    if kind == "folder":
+        return FrameSource(text, str(path), kind, files=_image_files(path))
+    return FrameSource(text, str(path), kind)
 
 
 def iter_frames(source: str | Path) -> Iterator[np.ndarray]:
     """RGB uint8 frames of a video file, an image folder (natural name order: 2.png before 10.png), a capture device
-    index (`0` for /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...)."""
-    text = str(source)
-    if text.isdigit():
-        return _iter_capture(cv2.VideoCapture(int(text)), f"capture device {text}")
-    if text.startswith(STREAM_PREFIXES):
-        return _iter_capture(cv2.VideoCapture(text), text)
-    return _iter_path(Path(source))
+    index (`0` for /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...):
+    `iter(open_frames(source))`."""
+    return iter(open_frames(source))
 
 
 def source_fps(source: str | Path) -> float | None:
     """Frame rate a video file or stream declares (None for an image folder or when it declares none)."""
-    text = str(source)
-    if not (text.isdigit() or text.startswith(STREAM_PREFIXES) or Path(source).is_file()):
+    if _source_kind(source) in ("folder", "missing"):  # nothing to open: a folder is not even listed
         return None
-    cap = cv2.VideoCapture(int(text) if text.isdigit() else text)
-    try:
-        fps = float(cap.get(cv2.CAP_PROP_FPS)) if cap.isOpened() else 0.0
-    finally:
-        cap.release()
-    return fps if np.isfinite(fps) and fps > 0 else None
+    with open_frames(source) as opened:
+        return opened.fps
 
 
 def frame_count(source: str | Path) -> int | None:
     """How many frames `iter_frames(source)` should yield: an image folder's images, or the count a video file's
     container declares (for a progress bar: a container may over-state it); None for devices, streams, a count
     the container leaves out, or a path that is neither."""
-    text = str(source)
-    if text.isdigit() or text.startswith(STREAM_PREFIXES):
+    if _source_kind(source) in ("device", "stream"):  # a live source has no length: not worth opening a camera
         return None
-    path = Path(source)
-    if path.is_dir():
-        return len(_image_files(path))
-    if not path.is_file():
-        return None
-    cap = cv2.VideoCapture(str(path))
-    try:
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else 0
-    finally:
-        cap.release()
-    return n if n > 0 else None
+    with open_frames(source) as opened:
+        return opened.count
 
 
 def _image_files(folder: Path) -> list[Path]:
@@ -172,22 +301,3 @@ def _image_files(folder: Path) -> list[Path]:
         (p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not is_hidden(p)),
         key=lambda p: natural_key(p.name),
     )
-
-
-def _iter_path(source: Path) -> Iterator[np.ndarray]:
-    if source.is_dir():
-        files = _image_files(source)
-        if not files:
-            raise ValueError(f"{source}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
-        for p in files:
-            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise ValueError(f"{p}: not a readable image")
-            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    elif source.is_file():
-        yield from _iter_capture(cv2.VideoCapture(str(source)), str(source))
-    else:
-        raise FileNotFoundError(
-            f"input {source} does not exist (expected a video file, a folder of images, a capture device index or "
-            "a stream URL)"
-        )

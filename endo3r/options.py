@@ -347,10 +347,7 @@ def parse_options(schema: type, argv: list[str], prog: str):
     if any(a in HELP_FLAGS for a in argv):
         print(options_help(schema, prog))
         raise SystemExit(0)
-    for a in argv:
-        if "=" not in a or a.startswith("="):
-            raise ValueError(f"{prog}: argument {a!r} must look like key=value (see {prog} --help)")
-    given = parse_overrides(argv, prog, resolve=False)
+    given = parse_overrides(argv, prog, resolve=False, hint=f"see {prog} --help")
     _check_keys(given, schema, prog)
     try:
         cfg = OmegaConf.merge(OmegaConf.structured(schema), given)
@@ -367,13 +364,13 @@ def parse_options(schema: type, argv: list[str], prog: str):
 def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
     """Run a key=value command's `main(argv)` for `python -m`: input errors (a bad option, a missing file, broken
     raw data) are printed as one line and give exit status 2 instead of a traceback; returns the exit status."""
-    from endo3r.cli import PATH_ERRORS
+    from endo3r.cli import PATH_ERRORS, error_line
     from endo3r.data.schema import DataError  # here: endo3r.data imports nothing of this module, but keep it lazy
 
     try:
         result = main(list(sys.argv[1:] if argv is None else argv))
     except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
+        print(error_line(prog, err), file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # the same as `endo3r <command>`: Ctrl-C is how a user stops, not a bug
         print(f"{prog}: interrupted; rerun the same command to start again or resume", file=sys.stderr)

@@ -31,10 +31,11 @@ from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
     STREAM_PREFIXES,
+    FrameSource,
     as_rgb_frame,
     fit_image,
-    frame_count,
     iter_frames,
+    open_frames,
     source_fps,
 )
 from endo3r.model.cameras import (
@@ -156,10 +157,20 @@ def _intrinsics_matrix(intrinsics) -> np.ndarray:
 
 
 def _mask_outside(fov: np.ndarray | None, conf: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """conf 0 and depth NaN outside the field of view (new arrays; the inputs may be shared with the memory)."""
-    if fov is None or fov.all():
-        return conf, depth
-    return np.where(fov, conf, np.float32(0.0)), np.where(fov, depth, np.float32(np.nan))
+    """conf 0 and depth NaN outside the field of view, in place: both are the result's own arrays (`_owned_numpy`)."""
+    if fov is not None and not fov.all():
+        conf[~fov], depth[~fov] = 0.0, np.nan
+    return conf, depth
+
+
+def _owned_numpy(t: torch.Tensor, dtype: torch.dtype | None = None) -> np.ndarray:
+    """`t` (any device) as a numpy array of `dtype` (None: its own) that shares memory with no tensor: one copy.
+
+    `.cpu().numpy()` of a CPU tensor is a view of it, and the memory policy and the Reconstructor keep the tensors a
+    result is made of; a result edited in place (an overlay, a unit change) must not change later frames. The
+    transfer off a GPU or a dtype conversion is that one copy, so nothing is copied twice.
+    """
+    return t.detach().to("cpu", dtype or t.dtype, copy=True).numpy()
 
 
 def _fov_params(params: dict | None) -> FovParams:
@@ -215,7 +226,8 @@ class Reconstructor:
 
     The loop needs frame t to finalise frame t-1 (Spann3R/Endo3R predict the reference frame of each pair), so
     `step(frame t)` returns the result of frame t-1 (None for the first frame) and `flush()` returns the last
-    frame's result (its target-branch prediction). `run` does both.
+    frame's result (its target-branch prediction). `run` does both. `flush()` does not end the stream: a `step`
+    after it goes on and returns the flushed frame again, final (see `flush`).
 
     Pipelined (`pipeline=True`): the cameras, depth and the policy's check of frame t-1 run on one worker thread
     while the caller goes on to the network step of frame t+1 (on a GPU the network is queued kernels, the cameras
@@ -366,6 +378,7 @@ class Reconstructor:
         self._images: dict[int, np.ndarray] = {}
         self._fov_est = FovEstimator(self.fov_params) if self.fov else None
         self._fov_masks: dict[int, np.ndarray] = {}  # per stream index, captured when the frame arrived
+        self._flushed_index: int | None = None  # the frame whose provisional result `flush` gave last
 
     def close(self) -> None:
         """Stop the pipeline's worker thread, discarding its in-flight frame (the memory is kept, for inspection),
@@ -407,28 +420,43 @@ class Reconstructor:
         self._last_T_wc = T_wc
         return T_wc, depth_from_global(pts3d, T_wc), pose_ok
 
-    def _finish(self, index: int, pts3d: torch.Tensor, conf: torch.Tensor) -> FrameResult:
+    def _finish(self, index: int, pts3d: torch.Tensor, conf: torch.Tensor, provisional: bool = False) -> FrameResult:
+        """Cameras, the policy's check and the result of frame `index` (sequential loop, and `flush`).
+
+        provisional: the last frame's target-branch result for `flush`; the stream stays as it was (the K and the
+        previous camera the next frame's fit starts from, the frame's image and mask, the memory), so the frame's
+        final result from the next `step` is the one a run without the flush gives.
+        """
         t0 = self._clock()
-        fov = self._fov_masks.pop(index, None)
+        fov = self._fov_masks.get(index) if provisional else self._fov_masks.pop(index, None)
+        kept = self.K, self._last_T_wc
         T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
+        K = self.K
         t1 = self._clock()
-        frame = self.state.extras.get("last_frame_state")
+        frame = None if provisional else self.state.extras.get("last_frame_state")
+        if provisional:
+            self.K, self._last_T_wc = kept
+            # the final result hands out the same image and mask (the memory's `valid` is a view of the mask on CPU)
+            image, fov = self._images[index].copy(), None if fov is None else fov.copy()
+        else:
+            image = self._images.pop(index)
         if frame is not None and frame.index == index:
             # `frame` holds the tensors on the model's device; the cameras come back to it from the CPU
             # a kept (stale) camera is not handed on: the policy's check must not judge tokens by it
             frame.T_wc = T_wc.to(pts3d.device, pts3d.dtype) if pose_ok else None
-            frame.K = self.K.to(pts3d.device, pts3d.dtype)
+            frame.K = K.to(pts3d.device, pts3d.dtype)
             self.policy.observe(frame)
         self.timings["cameras"], self.timings["memory_observe"] = t1 - t0, self._clock() - t1
-        conf_out, depth_out = _mask_outside(fov, conf[0].float().cpu().numpy(), depth[0].float().cpu().numpy())
+        # depth is a fresh tensor (float64 -> float32); the rest are kept by the memory or by this Reconstructor
+        conf_out, depth_out = _mask_outside(fov, _owned_numpy(conf[0], torch.float32), depth[0].float().cpu().numpy())
         return FrameResult(
             index=index,
-            pts3d_world=pts3d[0].float().cpu().numpy(),
+            pts3d_world=_owned_numpy(pts3d[0], torch.float32),
             conf=conf_out,
             depth=depth_out,
-            K=self.K[0].cpu().numpy(),
-            T_wc=T_wc[0].cpu().numpy(),
-            image=self._images.pop(index),
+            K=_owned_numpy(K[0]),
+            T_wc=_owned_numpy(T_wc[0]),
+            image=image,
             input_hw=self._input_hw,
             pose_ok=pose_ok,
             fov=fov,
@@ -439,7 +467,8 @@ class Reconstructor:
         """Hand frame `index` to the worker; the CPU copies and the policy's job are taken here, on this thread."""
         frame = self.state.extras.get("last_frame_state")
         frame = frame if frame is not None and frame.index == index else None
-        pts_cpu, conf_cpu = pts3d.float().cpu(), conf.float().cpu()
+        # copies, never views (on CPU `.cpu()` is one): the result hands them out and the memory keeps `pts3d`
+        pts_cpu, conf_cpu = pts3d.to("cpu", torch.float32, copy=True), conf.to("cpu", torch.float32, copy=True)
         job, frame_cpu = None, None
         if frame is not None:
             job = self.policy.prepare_observe(frame, device="cpu")
@@ -496,8 +525,8 @@ class Reconstructor:
             pts3d_world=done.pts3d[0].numpy(),
             conf=conf_out,
             depth=depth_out,
-            K=self.K[0].cpu().numpy(),
-            T_wc=done.T_wc[0].numpy(),
+            K=_owned_numpy(self.K[0]),
+            T_wc=_owned_numpy(done.T_wc[0]),  # the next frame's fit starts from this very tensor
             image=self._images.pop(done.index),
             input_hw=self._input_hw,
             pose_ok=done.pose_ok,
@@ -569,7 +598,9 @@ class Reconstructor:
                 valid = torch.from_numpy(mask)[None].to(self.device)
             self.timings["fov"] = time.perf_counter() - t_fov
         t0 = self._clock()
-        img_u8 = torch.from_numpy(image)[None].to(self.device)
+        # the network's own copy (on a GPU the transfer is it): the memory keeps this tensor for its later checks,
+        # and `image` itself goes out as FrameResult.image, which the caller may draw on
+        img_u8 = torch.from_numpy(image)[None].to(self.device, copy=True)
         amp = (
             torch.autocast(device_type=self.device.type, dtype=self.amp_dtype)
             if self.amp_dtype is not None
@@ -587,10 +618,19 @@ class Reconstructor:
 
     @torch.no_grad()
     def flush(self) -> FrameResult | None:
-        """Result of the last fed frame (from the last pair's target branch); None if fewer than 2 frames.
+        """Result of the last fed frame (from the last pair's target branch); None if fewer than 2 frames, or when
+        it was already given and no frame came since.
 
         Pipelined, each call returns the oldest result not yet returned (the in-flight frame, then the last one)
         and None once none is left.
+
+        flush does not end the stream: a live display may flush to show the newest frame and go on with `step`.
+        The last frame's result is then provisional (its target-branch prediction; the flush leaves the stream as
+        it was): the next `step` (pipelined: the one after) returns that frame again, final, from its own pair's
+        reference branch, and every result from then on is the one a run without the flush gives. Pipelined, the
+        flush applies the in-flight frame's memory check before the next network step, as a sequential loop does
+        (see the class docstring for the policies and settings where that changes nothing). At the end of a stream
+        the provisional result is the final one. Call `reset()` to start a new stream.
         """
         if self.pipeline:
             self._check_usable()
@@ -598,21 +638,31 @@ class Reconstructor:
                 self.timings = {"network": 0.0}
                 return self._collect()
         last = self.state.last_target
-        if last is None or last["index"] not in self._images:
+        if last is None or last["index"] == self._flushed_index:
             return None
         self.timings = {"network": 0.0}
-        return self._finish(last["index"], last["pts3d"], last["conf"])
+        self._flushed_index = last["index"]
+        return self._finish(last["index"], last["pts3d"], last["conf"], provisional=True)
 
-    def stream(self, source: str | Path | Iterable[np.ndarray], max_frames: int | None = None) -> Iterator[FrameResult]:
-        """Reconstruct a video / image folder / iterable of frames from scratch, yielding each frame's result as
-        soon as it is final (one frame behind the input), so an arbitrarily long or live source runs in bounded
-        memory."""
+    def stream(
+        self, source: str | Path | FrameSource | Iterable[np.ndarray], max_frames: int | None = None
+    ) -> Iterator[FrameResult]:
+        """Reconstruct a video / image folder / live source (a path, URL or device index, or a `FrameSource` the
+        caller opened, e.g. to read its fps first) or an iterable of frames from scratch, yielding each frame's
+        result as soon as it is final (one frame behind the input), so an arbitrarily long or live source runs in
+        bounded memory. A source opened here is released when the stream ends or is closed."""
         self.reset()
-        if isinstance(source, str | Path):
-            frames, total = iter_frames(source), frame_count(source)
-        else:
-            total = len(source) if hasattr(source, "__len__") else None
-            frames = iter(source)
+        with contextlib.ExitStack() as opened:
+            if isinstance(source, str | Path):
+                source = opened.enter_context(open_frames(source))
+            if isinstance(source, FrameSource):
+                yield from self._stream(iter(source), source.count, max_frames, source)
+            else:
+                yield from self._stream(iter(source), len(source) if hasattr(source, "__len__") else None, max_frames)
+
+    def _stream(
+        self, frames: Iterator, total: int | None, max_frames: int | None, source: FrameSource | None = None
+    ) -> Iterator[FrameResult]:
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
         produced = 0
@@ -622,14 +672,14 @@ class Reconstructor:
             try:
                 res = self.step(image)
             except FrameSizeError as err:
-                if not isinstance(source, str | Path):
+                if source is None:
                     raise
                 # a file or folder: say so in its terms, not step()'s reset() advice
                 (h, w), (h0, w0) = err.hw, err.first_hw
-                fix = "split the folder into one per size" if Path(source).is_dir() else "cut the video there"
+                fix = "split the folder into one per size" if source.kind == "folder" else "cut the video there"
                 raise ValueError(
-                    f"{source}: frame {i} is {w}x{h}, frame 0 {w0}x{h0}; the frames of one video or image folder "
-                    f"must share a size (another size is another camera: {fix}, or resize the frames)"
+                    f"{source.source}: frame {i} is {w}x{h}, frame 0 {w0}x{h0}; the frames of one video or image "
+                    f"folder must share a size (another size is another camera: {fix}, or resize the frames)"
                 ) from err
             if res is not None:
                 produced += 1
@@ -638,10 +688,12 @@ class Reconstructor:
             produced += 1
             yield res
         if not produced:
-            name = str(source) if isinstance(source, str | Path) else "the input frames"
+            name = source.source if source is not None else "the input frames"
             raise ValueError(f"{name}: needs at least 2 frames to reconstruct")
 
-    def run(self, source: str | Path | Iterable[np.ndarray], max_frames: int | None = None) -> list[FrameResult]:
+    def run(
+        self, source: str | Path | FrameSource | Iterable[np.ndarray], max_frames: int | None = None
+    ) -> list[FrameResult]:
         """Every frame's result of `stream(source)` as a list (holds them all in memory)."""
         return list(self.stream(source, max_frames))
 
@@ -691,11 +743,12 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.fps is not None and not cfg.fps > 0:
         raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
     rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
-    fps = cfg.fps if cfg.fps is not None else (source_fps(cfg.input) or 1.0)
+    source = open_frames(cfg.input)  # one open for the frames, the progress bar's count and the fps
+    fps = cfg.fps if cfg.fps is not None else (source.fps or 1.0)
     writer: ResultWriter | None = None
     interrupted = False
     try:
-        for r in rec.stream(cfg.input, max_frames=cfg.max_frames):
+        for r in rec.stream(source, max_frames=cfg.max_frames):
             if writer is None:  # at the first result: an unreadable input fails before out= (a previous run?) changes
                 writer = ResultWriter(
                     cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
@@ -709,6 +762,7 @@ def main(argv: list[str] | None = None) -> dict:
         interrupted = True
         logger.warning("interrupted: finishing %s with the %d frames written so far", cfg.out, writer.frames)
     finally:
+        source.close()
         rec.close()
     meta = writer.close(interrupted=interrupted)
     outputs = "depth/, trajectory.txt, K.txt, points.ply" + (", preview.mp4" if meta["preview"] else "")

@@ -234,13 +234,16 @@ def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[s
     return data
 
 
-def parse_overrides(overrides: list[str], where: str = "command line", resolve: bool = True) -> dict[str, Any]:
+def parse_overrides(
+    overrides: list[str], where: str = "command line", resolve: bool = True, hint: str = "e.g. mix=synthetic"
+) -> dict[str, Any]:
     """`key=value` strings (dotted keys, YAML values) as one nested dict, as `OmegaConf.from_dotlist` reads them.
 
     Args:
         overrides: the strings, e.g. ["mix=synthetic", "stages.rectify.params.width=320"].
         where: who gave them, for the messages ("command line", a command's name).
         resolve: resolve `${...}` interpolations.
+        hint: what the not-key=value message adds in brackets (an example, or where the valid keys are listed).
 
     Raises:
         ValueError: a string that is not key=value, or whose value is not valid YAML (naming that override and how
@@ -248,7 +251,7 @@ def parse_overrides(overrides: list[str], where: str = "command line", resolve: 
     """
     for o in overrides:
         if "=" not in o or o.startswith("="):
-            raise ValueError(f"{where}: override {o!r} must look like key=value (e.g. mix=synthetic)")
+            raise ValueError(f"{where}: override {o!r} must look like key=value ({hint})")
     try:
         return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)), resolve=resolve) or {}
     except (OmegaConfBaseException, yaml.YAMLError) as e:

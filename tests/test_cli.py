@@ -97,3 +97,35 @@ def test_pipeline_commands_read_the_projects_configs_from_any_folder(tmp_path, m
     assert main(["status", "--configs-dir", str(tmp_path / "nowhere"), "mix=synthetic"]) == 2
     captured = capsys.readouterr()
     assert "nowhere" in captured.out + captured.err
+
+
+@pytest.mark.parametrize(
+    ("argv", "line"),
+    [
+        (["demo", "foo"], "endo3r demo: error: override 'foo' must look like key=value (see endo3r.demo --help)"),
+        (["reconstruct", "bad=1"], "endo3r reconstruct: error: unknown key 'bad'; valid keys: ckpt, "),
+        (["eval", "x"], "endo3r eval: error: override 'x' must look like key=value (see endo3r.evaluation.evaluate"),
+    ],
+)
+def test_key_value_errors_name_the_command_once(argv, line, capsys):
+    # the message names its module (`endo3r.demo: ...`) for library callers; the printed line says it once
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(line) and "\n" not in err
+    assert err.count(COMMANDS[argv[0]][0] + ":") == 0
+
+
+def test_module_entries_name_the_command_once_and_library_errors_keep_it(capsys):
+    from endo3r.options import parse_options, run_cli
+    from endo3r.reconstruct import ReconstructConfig, cli
+
+    with pytest.raises(ValueError, match=r"^endo3r.reconstruct: unknown key 'bad'"):  # called from Python: named
+        parse_options(ReconstructConfig, ["bad=1"], "endo3r.reconstruct")
+    assert cli(["bad=1"]) == 2
+    assert capsys.readouterr().err.startswith("endo3r.reconstruct: error: unknown key 'bad'; valid keys:")
+
+    def other(argv):  # a message naming something else than the command keeps its name
+        raise ValueError("endo3r.reconstructed: not this command's name")
+
+    assert run_cli(other, "endo3r.reconstruct", []) == 2
+    assert capsys.readouterr().err.strip() == "endo3r.reconstruct: error: endo3r.reconstructed: not this command's name"

@@ -108,8 +108,11 @@ def test_unknown_key_lists_the_valid_keys_and_the_closest():
 
 
 def test_other_argument_errors_name_the_argument():
-    with pytest.raises(ValueError, match=r"argument 'clip.mp4' must look like key=value"):
+    # the one key=value check (pipeline.config.parse_overrides), pointing at this command's --help
+    with pytest.raises(ValueError, match=r"^prog: override 'clip.mp4' must look like key=value \(see prog --help\)$"):
         parse_options(Child, ["clip.mp4"], "prog")
+    with pytest.raises(ValueError, match=r"^prog: override '=1' must look like key=value \(see prog --help\)$"):
+        parse_options(Child, ["label=x", "=1"], "prog")
     with pytest.raises(ValueError, match=r"names is a list \(list\[str\]\): give it whole, e.g. names=\[a,b\]"):
         parse_options(Child, ["label=x", "names.first=a"], "prog")
     with pytest.raises(ValueError, match="prog: .*label"):  # the mandatory field left unset

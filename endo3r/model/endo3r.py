@@ -184,13 +184,17 @@ class Endo3R(nn.Module):
             )
         feat2, pos2 = self.dust3r.encode(img)
         index = state.next_index
+        if state.feat is not None and state.feat.shape != feat2.shape:
+            # before the index moves on: a refused frame leaves the stream as it was, later frames keep their index
+            raise ValueError(
+                f"frame {index}: size {tuple(img.shape[-2:])} differs from the stream's earlier frames (tokens "
+                f"(B, N, C) {tuple(feat2.shape)}, expected {tuple(state.feat.shape)})"
+            )
         state.next_index += 1
         if state.feat is None:
             state.feat, state.pos, state.image, state.valid = feat2, pos2, image_uint8, valid
             return None
         feat1, pos1 = state.feat, state.pos
-        if feat1.shape != feat2.shape:
-            raise ValueError(f"frame {index}: size {tuple(img.shape[-2:])} differs from the stream's earlier frames")
         fused = feat1 if state.query is None else state.policy.read(state.query, self.reader())
         dec1, dec2 = self.dust3r.decode(fused, pos1, feat2, pos2)
         key = self.attn_head_1(torch.cat([feat1, dec1[-1]], dim=-1))
