@@ -183,14 +183,19 @@ def _snippet_errors(pred: np.ndarray, gt: np.ndarray, track_length: int) -> tupl
     ates, res = np.zeros(n - 1), np.zeros(n - 1)
     for i in range(n - 1):
         j = np.arange(i, min(i + track_length, n))
-        xyz_pred = _relative(pred, np.full(len(j), i), j)[:, :3, 3]
-        xyz_gt = _relative(gt, np.full(len(j), i), j)[:, :3, 3]
+        # The reference accumulates local poses from an identity origin ("cumulative" in notes/data.md 3.3); the
+        # notes do not record the order of that product. inv(T_i) T_j is the accumulation that telescopes;
+        # right-multiplying Monodepth2-style T_{k<-k-1} does not, and moves snippet ATEs by 1-2% on random
+        # trajectories (measured in review). Kept as is until the notes settle it; the rotation error uses the
+        # same poses.
+        rel_pred = _relative(pred, np.full(len(j), i), j)
+        rel_gt = _relative(gt, np.full(len(j), i), j)
+        xyz_pred, xyz_gt = rel_pred[:, :3, 3], rel_gt[:, :3, 3]
         den = float(np.sum(xyz_pred**2))
         scale = float(np.sum(xyz_gt * xyz_pred)) / den if den > 0 else 0.0
         ates[i] = np.sqrt(np.sum((scale * xyz_pred - xyz_gt) ** 2)) / len(j)
-        step_gt = _relative(gt, j[:-1], j[1:])[:, :3, :3]
-        step_pred = _relative(pred, j[:-1], j[1:])[:, :3, :3]
-        res[i] = np.mean(rotation_angle_deg(step_gt @ np.swapaxes(step_pred, -1, -2)))
+        # angles of R_gt R_pred^-1 of the accumulated snippet rotations, the identity entry included (compute_re)
+        res[i] = np.mean(rotation_angle_deg(rel_gt[:, :3, :3] @ np.swapaxes(rel_pred[:, :3, :3], -1, -2)))
     return ates, res
 
 
@@ -201,7 +206,14 @@ def snippet_ate(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 
     trajectories expressed in frame i's camera (so they start at the origin), the prediction scaled by the
     least-squares factor sum(gt . pred) / sum(pred^2) (no rotation alignment), and the snippet error is
     sqrt(sum ||s pred - gt||^2) / n with n the snippet's frame count (the published sqrt(sum)/N, not an RMSE).
-    The rotation error of a snippet is the mean angle between GT and predicted frame-to-frame rotations.
+
+    The rotation error of a snippet is that of their `compute_re`: over the snippet's n accumulated poses (the
+    first the identity) the angle of R_gt R_pred^-1, arctan2(||s||, trace - 1) with s the skew vector of
+    R - R^T, averaged over the n entries. For a rotation by theta about a unit axis a, R - R^T = 2 sin(theta) [a]x,
+    so ||s|| = 2 sin(theta) >= 0 whatever the order and signs in which s lists its entries, trace - 1 =
+    2 cos(theta), and the arctan2 is theta in [0, pi] (`rotation_angle_deg`). Degrees: the reference code
+    returns radians (notes/data.md 3.3), but the notes record no published table of this RE, and this project's
+    pose numbers (and the paper's RPE_r) are degrees; multiply by pi / 180 to compare with the raw script.
 
     Args:
         T_wc_pred: (N, 4, 4) estimated camera-to-world, N >= 2.
@@ -236,7 +248,7 @@ class PoseMetrics:
     snippet_ate_std: float
     """Standard deviation of the snippet ATEs."""
     snippet_re_deg: float
-    """Mean snippet rotation error in degrees."""
+    """Mean snippet rotation error in degrees (AF-SfMLearner `compute_re`, see `snippet_ate`)."""
     frames: int
     """Number of poses compared."""
 
@@ -275,7 +287,7 @@ class PoseErrors:
     snippet_ate: np.ndarray
     """(N-1,) ATE of each snippet (SfMLearner protocol)."""
     snippet_re_deg: np.ndarray
-    """(N-1,) mean rotation error of each snippet (degrees)."""
+    """(N-1,) rotation error of each snippet: mean angle over its accumulated poses (degrees)."""
 
     def metrics(self) -> PoseMetrics:
         """The sequence's pose numbers (RMSEs for ATE and RPE, means over snippets)."""

@@ -103,24 +103,33 @@ def fit_scale_shift(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Least-squares (s, b) minimising sum w (s pred + b - target)^2 over the last dim (MiDaS alignment).
 
+    Solved on the prediction standardised by its weighted mean and standard deviation, then mapped back, so the
+    result does not depend on the prediction's unit: fitting k * pred gives s / k and the same b for any k > 0
+    (the raw 2x2 normal equations cancel catastrophically when the spread is small against the mean, and an
+    absolute determinant floor would call a prediction in small units singular).
+
     Args:
         pred: (..., N), target: (..., N), weights: optional (..., N) non-negative (a mask works).
-        eps: determinant floor; where the system is singular (constant pred, < 2 points) s = 0 and b is the
-            weighted mean of the target.
+        eps: relative variance floor: where the weighted variance of pred is at most eps times its weighted mean
+            square (constant pred up to rounding, fewer than 2 weighted points) the system is singular, and
+            s = 0 with b the weighted mean of the target (0 where all weights are 0).
 
     Returns:
-        s (...), b (...).
+        s (...), b (...); differentiable in pred and target.
     """
     w = _weights(weights, pred)
-    a00 = (w * pred * pred).sum(-1)
-    a01 = (w * pred).sum(-1)
-    a11 = w.sum(-1)
-    b0 = (w * pred * target).sum(-1)
-    b1 = (w * target).sum(-1)
-    det = a00 * a11 - a01 * a01
-    ok = det > eps * a11.clamp_min(1.0) ** 2
-    det_safe = torch.where(ok, det, torch.ones_like(det))
-    s = torch.where(ok, (a11 * b0 - a01 * b1) / det_safe, torch.zeros_like(det))
-    mean_t = b1 / a11.clamp_min(eps)
-    b = torch.where(ok, (a00 * b1 - a01 * b0) / det_safe, mean_t)
+    wsum = w.sum(-1)
+    has_w = wsum > 0
+    wn = w / torch.where(has_w, wsum, torch.ones_like(wsum))[..., None]
+    mu = (wn * pred).sum(-1)
+    mean_t = (wn * target).sum(-1)
+    centred = pred - mu[..., None]
+    var = (wn * centred * centred).sum(-1)
+    ok = has_w & (var > eps * (var + mu * mu))
+    # sqrt only where it is positive, so the singular branch has finite gradients too
+    sd = torch.sqrt(torch.where(ok, var, torch.ones_like(var)))
+    unit = centred / sd[..., None]  # weighted mean 0, weighted variance 1: the normal matrix is diagonal
+    s_unit = (wn * unit * (target - mean_t[..., None])).sum(-1)
+    s = torch.where(ok, s_unit / sd, torch.zeros_like(var))
+    b = mean_t - s * mu
     return s, b

@@ -36,6 +36,24 @@ def _geman_mcclure(res: torch.Tensor, valid: torch.Tensor, min_scale: float) -> 
     return 1.0 / (1.0 + (res / c) ** 2) ** 2
 
 
+def _scene_unit(P: torch.Tensor, w: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(B,) the power of two nearest the mean distance of the weighted, finite points P (B, N, 3) from the camera
+    (R, t); 1 where there is none.
+
+    A power of two makes the rescaling exact in floating point: it adds no rounding to an unrolled fit whose
+    gradient, on an untrained network's pointmaps, is sensitive to it (and a factor up to sqrt(2) off the mean
+    distance is immaterial to the conditioning). Falls back to all finite points when no weight is positive.
+    """
+    dist = (torch.einsum("bij,bnj->bni", R, P) + t[:, None, :]).norm(dim=-1)
+    finite = torch.isfinite(dist)
+    use = finite & (w > 0)
+    use = torch.where(use.any(-1, keepdim=True), use, finite)
+    n = use.sum(-1)
+    mean = torch.where(use, dist, torch.zeros_like(dist)).sum(-1) / n.clamp_min(1)
+    ok = (n > 0) & (mean > 0) & torch.isfinite(mean)
+    return torch.exp2(torch.round(torch.log2(torch.where(ok, mean, torch.ones_like(mean)))))
+
+
 def fit_T_cw(
     pts_world: torch.Tensor,
     uv: torch.Tensor,
@@ -50,7 +68,11 @@ def fit_T_cw(
     """World-to-camera transform minimising sum_i w_i rho(||project(T X_i) - uv_i||), unrolled Gauss-Newton.
 
     The update is a left perturbation exp([omega]x) applied to (R, t) plus a translation v, whose first-order
-    effect on a camera point p is omega x p + v; its Jacobian through the pinhole gives each 2x6 block.
+    effect on a camera point p is omega x p + v; its Jacobian through the pinhole gives each 2x6 block. The
+    fit runs on the points divided by the power of two nearest their mean distance from the starting camera
+    (t scaled back at the end), so the recovered camera does not depend on the scene's length unit (mm, m, or
+    an arbitrary network scale): for X and k X the damping and its floor see normal matrices whose translation
+    blocks differ by a factor of at most 2, instead of k^-2.
 
     Args:
         pts_world: (B, N, 3) world points.
@@ -85,6 +107,14 @@ def fit_T_cw(
         T_init = torch.eye(4, dtype=torch.float64, device=P.device).expand(B, 4, 4)
     T_init = T_init.detach().double()
     R, t = T_init[:, :3, :3], T_init[:, :3, 3]
+    # Work in units of about the points' mean distance from the starting camera: the rotation columns of J scale
+    # like f * |X| / z (unit-free) but the translation columns like f / z, so in large units (z ~ 1e3..1e5) the
+    # translation block of H is ~1e-10 of the rotation block and the damping floor (relative to the largest
+    # diagonal entry) freezes t. Rescaling the world leaves the optimum unchanged up to t -> t / unit, so the fit
+    # becomes unit invariant; the unit is detached, a pure change of units (the optimum is homogeneous in P).
+    unit = _scene_unit(P.detach(), w_data, R, t)
+    P = P / unit[:, None, None]
+    t = t / unit[:, None]
     fx, fy, cx, cy = K64[:, 0, 0, None], K64[:, 1, 1, None], K64[:, 0, 2, None], K64[:, 1, 2, None]
     # points closer than this to the camera plane are dropped from the fit (their projection is meaningless)
     z_min = 1e-6 * P.detach().norm(dim=-1).mean(-1, keepdim=True).clamp_min(1e-12)
@@ -116,5 +146,6 @@ def fit_T_cw(
         dR = torch.linalg.matrix_exp(skew(omega))
         R = dR @ R
         t = torch.einsum("bij,bj->bi", dR, t) + v
+    t = t * unit[:, None]
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=P.device).expand(B, 1, 4)
     return torch.cat([torch.cat([R, t[..., None]], -1), bottom], -2).to(out_dtype)

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from endo3r.evaluation.metrics import ate_rmse
-from endo3r.evaluation.pose import ate, evo_ate, evo_rpe, pose_metrics, rpe, snippet_ate
+from endo3r.evaluation.pose import ate, evo_ate, evo_rpe, pose_metrics, rotation_angle_deg, rpe, snippet_ate
 
 
 def _trajectory(n, seed):
@@ -104,8 +104,65 @@ def test_snippet_rotation_error():
     zero = np.zeros((3, 3))
     gt = _positions(zero)
     pred = _positions(zero, np.stack([np.eye(3), Rz, Rz]))
-    # snippet 0: steps 0->1 (10 deg) and 1->2 (0 deg) -> 5; snippet 1: one step of 0 deg
-    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(2.5)
+    # AF-SfMLearner compute_re: angles of the accumulated snippet rotations, the identity entry included.
+    # snippet 0 (frames 0-2): 0, 10, 10 deg -> 20/3; snippet 1 (frames 1-2): 0, 0 -> 0. The old mean of
+    # frame-to-frame steps gave (10 + 0) / 2 = 5 and 0 -> 2.5.
+    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(10 / 3)
+
+
+def test_snippet_rotation_error_of_a_steady_drift():
+    # GT never turns, the estimate turns beta more each frame: a snippet of m frames has accumulated angles
+    # 0, beta, .., (m-1) beta, mean (m-1) beta / 2. 8 frames, length 5: m = 5,5,5,5,4,3,2 -> 2,2,2,2,1.5,1,0.5 beta.
+    beta = 3.0
+    gt = _positions(np.zeros((8, 3)))
+    pred = _positions(
+        np.zeros((8, 3)), Rotation.from_rotvec(np.outer(np.radians(beta * np.arange(8)), [1.0, 0, 0])).as_matrix()
+    )
+    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(11 * beta / 7, rel=1e-12)
+
+
+def _compute_re_rad(T_wc_pred, T_wc_gt, length=5):
+    """AF-SfMLearner compute_re from its formula: accumulate each snippet's local poses inv(T_{k-1}) T_k from the
+    identity (right-multiplied, the order that telescopes; see `pose._snippet_errors`), then average over the
+    entries arctan2(||(R01-R10, R12-R21, R02-R20)||, trace(R) - 1), R = gt_k inv(pred_k); radians."""
+
+    def accumulated(T, i):
+        c, out = np.eye(4), [np.eye(3)]
+        for k in range(i + 1, min(i + length, len(T))):
+            c = c @ np.linalg.inv(T[k - 1]) @ T[k]
+            out.append(c[:3, :3])
+        return out
+
+    res = []
+    for i in range(len(T_wc_gt) - 1):
+        errs = []
+        for g, p in zip(accumulated(T_wc_gt, i), accumulated(T_wc_pred, i)):
+            R = g @ np.linalg.inv(p)
+            s = np.linalg.norm([R[0, 1] - R[1, 0], R[1, 2] - R[2, 1], R[0, 2] - R[2, 0]])
+            errs.append(np.arctan2(s, np.trace(R) - 1))
+        res.append(np.mean(errs))
+    return float(np.mean(res))
+
+
+def test_snippet_rotation_error_is_the_published_compute_re_in_degrees():
+    gt = _trajectory(12, 3)
+    pred = _noisy(gt, 4)
+    expected = math.degrees(_compute_re_rad(pred, gt))
+    assert expected > 1.0  # a real error, not the trivial 0
+    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(expected, rel=1e-10)
+    assert pose_metrics(pred, gt).snippet_re_deg == pytest.approx(expected, rel=1e-10)
+
+
+def test_rotation_angle_is_the_geodesic_angle():
+    # ||s|| of the skew part is 2 sin(theta) and trace - 1 is 2 cos(theta), so arctan2 gives theta in [0, 180]
+    rng = np.random.default_rng(7)
+    axes = rng.normal(size=(50, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    theta = np.concatenate([rng.uniform(0, np.pi, 47), [0.0, 1e-9, np.pi - 1e-9]])
+    R = Rotation.from_rotvec(axes * theta[:, None]).as_matrix()
+    np.testing.assert_allclose(rotation_angle_deg(R), np.degrees(theta), atol=1e-6)
+    s = np.stack([R[:, 0, 1] - R[:, 1, 0], R[:, 1, 2] - R[:, 2, 1], R[:, 0, 2] - R[:, 2, 0]], -1)
+    np.testing.assert_allclose(np.linalg.norm(s, axis=-1), 2 * np.sin(theta), atol=1e-12)
 
 
 def test_bad_trajectories_raise():

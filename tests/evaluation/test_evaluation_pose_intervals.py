@@ -36,8 +36,10 @@ SNIPPET_HALF = T_975_4 * math.sqrt(0.007576)
 # sem = sqrt(0.070016); the RMSE's half-width is the MSE's over 2 RMSE (delta method).
 RPE_T_RMSE = math.sqrt(0.544)
 RPE_T_HALF = T_975_4 * math.sqrt(0.070016) / (2 * RPE_T_RMSE)
-# Rotation errors, pairs and (2-frame) snippets alike: the relative turn |beta_{i+1} - beta_i|.
+# Rotation error of a 1-frame pair: the relative turn |beta_{i+1} - beta_i|. A 2-frame snippet averages the angles
+# of its 2 accumulated poses (compute_re): the identity (0) and that turn, so half of it.
 TURNS = [abs(b - a) for a, b in zip(BETA_DEG[:-1], BETA_DEG[1:])]
+SNIPPET_RE = [t / 2 for t in TURNS]
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -86,7 +88,7 @@ def test_known_snippet_and_pair_errors_give_the_hand_computed_intervals():
     errors = pose_errors(pred, gt, track_length=2)
     np.testing.assert_allclose(errors.snippet_ate, [s / 2 for s in SIN], atol=1e-12)
     np.testing.assert_allclose(errors.rpe_trans**2, [2 * (1 - c) for c in COS], atol=1e-12)
-    np.testing.assert_allclose(errors.snippet_re_deg, TURNS, atol=1e-9)
+    np.testing.assert_allclose(errors.snippet_re_deg, SNIPPET_RE, atol=1e-9)
     np.testing.assert_allclose(errors.rpe_rot_deg, TURNS, atol=1e-9)
     ci = errors.intervals()
     m = errors.metrics()
@@ -96,7 +98,7 @@ def test_known_snippet_and_pair_errors_give_the_hand_computed_intervals():
     assert m.snippet_ate == pytest.approx(SNIPPET_MEAN, abs=1e-12)
     assert snip["half_width"] == pytest.approx(SNIPPET_HALF, rel=1e-9)
     assert (snip["lo"], snip["hi"]) == pytest.approx((SNIPPET_MEAN - SNIPPET_HALF, SNIPPET_MEAN + SNIPPET_HALF))
-    re_mean, re_half = _by_hand(TURNS)
+    re_mean, re_half = _by_hand(SNIPPET_RE)
     assert m.snippet_re_deg == pytest.approx(re_mean, abs=1e-9)
     assert ci["metrics"]["snippet_re_deg"]["half_width"] == pytest.approx(re_half, rel=1e-9)
     assert m.rpe_trans == pytest.approx(RPE_T_RMSE, abs=1e-12)
