@@ -2,22 +2,25 @@
 
 Raw stereo (SCARED, StereoMIS, EndoVis, synthetic): OpenCV `stereoRectify` + `initUndistortRectifyMap` + `remap`
 from the dataset's calibration. Already rectified stereo (Hamlyn): resized. Monocular video: centre-cropped to the
-working aspect ratio and resized; with an omnidirectional model (`Sequence.omni`, C3VD) each frame is first
-resampled to the pinhole view `Frame.K` describes (`endo3r.backends.omni.undistort_maps`: images bilinear, depth
-nearest; same camera centre and axes, so z-depth and `T_wc` carry over unchanged). Ground truth follows the
+working aspect ratio and resized; with a lens model (`Sequence.raw_camera()`: C3VD's omnidirectional `omni`, or
+Endomapper's distorted COLMAP `colmap_camera` such as OPENCV_FISHEYE) each frame is first resampled to the pinhole
+view `Frame.K` describes (`endo3r.backends.undistort.undistort_maps`: images bilinear, depth nearest; same camera
+centre and axes, so z-depth and `T_wc` carry over unchanged). PINHOLE / SIMPLE_PINHOLE COLMAP cameras and other
+pinhole data are used as they are. Ground truth follows the
 images: `depth_gt` is moved into the rectified left frame, `T_wc` is turned by the rectifying rotation R1 and
 re-based so frame 0's rectified camera is the world.
 
 Field of view: many endoscopes image a circle on a wider sensor (Cholec80, AutoLaparo, Endomapper, Hamlyn), and
 rectification or undistortion leaves black corners. `valid_area` is every pixel that sees the scene: inside the raw
-image (rectifier / omni coverage, where there is one) AND inside the field of view detected on the rectified left
-frames (`endo3r.backends.fov`: dark in every frame and connected to the border = outside), fed frame by frame in
+image (rectifier / undistortion coverage, where there is one) AND inside the field of view detected on the rectified
+left frames (`endo3r.backends.fov`: dark in every frame and connected to the border = outside), fed frame by frame in
 the same pass. Downstream stages mask their labels with it (stereo_depth, optical_flow, video_depth, pack).
 
 Output per unit: `rectify.h5` with `left` (T,H,W,3) uint8, `right` (stereo), `depth_gt` (T,H,W) float32 mm,
 `T_wc` (T,4,4) float64, `timestamps` (T,), `valid_area` (1,H,W) bool (always; see above); attributes `K` (3x3 at
 the working size, when known), `baseline_mm`, `R1`, `kind` (stereo / rectified / mono),
-`omni` (True when an omnidirectional image was undistorted).
+`omni` (True when an omnidirectional image was undistorted), `undistorted` (the lens model a mono sequence was
+undistorted from: `omnidirectional` or the COLMAP model name).
 """
 
 from __future__ import annotations
@@ -31,9 +34,9 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.h5io import FramesH5Writer
-from endo3r.backends.omni import undistort_maps
 from endo3r.backends.rectify import Rectifier, RectifyParams, crop_intrinsics, crop_resize
-from endo3r.data.schema import DataError, Sequence
+from endo3r.backends.undistort import undistort_maps
+from endo3r.data.schema import ColmapCamera, DataError, OmniCamera, Sequence
 from pipeline import StageSpec, UnitContext
 
 NAME = "rectify"
@@ -90,22 +93,31 @@ def _rectifier(seq: Sequence, first, p: RectifyParams) -> Rectifier | None:
     return None  # monocular
 
 
-class _OmniUndistorter:
-    """Resamples one sequence's omni frames to the pinhole view of `Frame.K` (maps built once, on the first frame)."""
+def lens_name(camera: OmniCamera | ColmapCamera) -> str:
+    """`omnidirectional` or the COLMAP model name: what the `undistorted` attribute records."""
+    return "omnidirectional" if isinstance(camera, OmniCamera) else camera.model
 
-    def __init__(self, seq: Sequence, first) -> None:
-        omni = seq.omni
+
+class _Undistorter:
+    """Resamples one sequence's raw lens frames (omni or distorted COLMAP) to the pinhole view of `Frame.K` (maps
+    built once, on the first frame)."""
+
+    def __init__(self, seq: Sequence, first, camera: OmniCamera | ColmapCamera) -> None:
+        self.name = lens_name(camera)
+        self.short = "omni" if isinstance(camera, OmniCamera) else camera.model  # what error messages call it
         if first.K is None:
-            raise DataError(f"{seq.root}: sequence {seq.id!r} has an omnidirectional model but no pinhole K")
-        self.size = (omni.width, omni.height)
-        self.mx, self.my, self.valid = undistort_maps(omni, first.K, self.size)
+            raise DataError(f"{seq.root}: sequence {seq.id!r} has an {self.name} model but no pinhole K")
+        self.size = (int(camera.width), int(camera.height))
+        self.mx, self.my, self.valid = undistort_maps(camera, first.K, self.size)
         self.fmap = cv2.convertMaps(self.mx, self.my, cv2.CV_16SC2)
         self.where = seq.root
 
     def __call__(self, frame) -> tuple[np.ndarray, np.ndarray | None]:
         got = (frame.image.shape[1], frame.image.shape[0])
         if got != self.size:
-            raise DataError(f"{self.where} frame {frame.index}: image is {got}, the omni model is for {self.size}")
+            raise DataError(
+                f"{self.where} frame {frame.index}: image is {got}, the {self.short} model is for {self.size}"
+            )
         image = cv2.remap(frame.image, *self.fmap, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         depth = None
         if frame.depth_gt is not None:
@@ -133,9 +145,12 @@ def run_unit(ctx: UnitContext) -> dict:
         attrs.update(K=rect.K_rect, baseline_mm=rect.baseline_mm, R1=R1)
     fov = fov_params(p)
     fov_est = FovEstimator(fov) if fov is not None else None
-    omni = _OmniUndistorter(seq, first) if rect is None and seq.omni is not None else None
-    if omni is not None:
-        attrs["omni"] = True
+    lens = seq.raw_camera() if rect is None else None
+    undistort = _Undistorter(seq, first, lens) if lens is not None else None
+    if undistort is not None:
+        attrs["undistorted"] = undistort.name
+        if isinstance(lens, OmniCamera):
+            attrs["omni"] = True
     counts = dict.fromkeys(("left", "depth_gt", "T_wc", "timestamps"), 0)
     rebase = None  # frame 0's rectified camera-to-world, inverted: the world of the output poses
     dtypes = {"depth_gt": "float32", "T_wc": "float64", "timestamps": "float64"}
@@ -154,7 +169,7 @@ def run_unit(ctx: UnitContext) -> dict:
                 out.append("right", right[None])
                 depth = None if frame.depth_gt is None else rect.rectify_depth(frame.depth_gt)
             else:
-                image, depth = (frame.image, frame.depth_gt) if omni is None else omni(frame)
+                image, depth = (frame.image, frame.depth_gt) if undistort is None else undistort(frame)
                 h, w = image.shape[:2]
                 left = crop_resize(image, (p.height, p.width), cv2.INTER_AREA)
                 if frame.K is not None and "K" not in attrs:
@@ -185,8 +200,8 @@ def run_unit(ctx: UnitContext) -> dict:
                 raise DataError(f"{seq.root}: {name} is given for {counts[name]} of {n} frames of {seq.id!r}")
         if rect is not None:
             covered = np.asarray(rect.valid_left, bool)
-        elif omni is not None:
-            covered = crop_resize(omni.valid.astype(np.uint8), (p.height, p.width), _NEAREST) > 0
+        elif undistort is not None:
+            covered = crop_resize(undistort.valid.astype(np.uint8), (p.height, p.width), _NEAREST) > 0
         else:
             covered = np.ones((p.height, p.width), bool)
         inside = fov_est.mask if fov_est is not None else np.ones_like(covered)
@@ -217,13 +232,19 @@ SPEC = StageSpec(
     # 4: monocular / omni `depth_gt` and the omni coverage are resized by pixel centres (INTER_NEAREST_EXACT), so
     # they sit where `K` says; INTER_NEAREST shifted them by up to half a working pixel up and to the left. Their
     # non-finite or negative depth_gt is 0 (unknown), as on the stereo path.
-    version=4,
+    # 5: monocular sequences with a distorted COLMAP camera (Endomapper: OPENCV_FISHEYE, SIMPLE_RADIAL, RADIAL,
+    # OPENCV, ...) are undistorted to the pinhole view of `Frame.K` (version 4 stored the distorted image with that K,
+    # ~28 px off at the border for a typical fisheye), and their valid_area leaves out pixels without a source. Output
+    # of every other dataset (stereo, pinhole mono, PINHOLE / SIMPLE_PINHOLE COLMAP, C3VD omni) is unchanged, apart
+    # from the new `undistorted` attribute; the bump only re-keys the cache.
+    version=5,
     inputs=("raw",),
     Params=Params,
     run_unit=run_unit,
     code=(
         "endo3r.backends.rectify",
         "endo3r.backends.omni",
+        "endo3r.backends.undistort",
         "endo3r.backends.fov",
         "endo3r.backends.h5io",
         "endo3r.data.schema",

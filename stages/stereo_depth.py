@@ -46,6 +46,9 @@ class TorchScriptParams:
     """Depths below this are invalid."""
     max_depth_mm: float = 300.0
     """Depths above this are invalid."""
+    disparity_sign: int = 1
+    """+1: the model returns disparity x_left - x_right (> 0); -1: it returns the left-to-right x-flow (RAFT-Stereo).
+    A frame whose disparities are mostly negative stops the stage with a message naming this key."""
 
 
 @dataclass

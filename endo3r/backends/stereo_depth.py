@@ -5,8 +5,13 @@ return a `StereoResult` with disparity (px), metric depth = f * B / disparity (m
 
 TorchScript contract (for exported StereoAnything, RAFT-Stereo, ...): the scripted module's `forward(left, right)`
 takes two float32 tensors (1, 3, H, W), RGB in [0, 1], with H and W multiples of `pad_multiple` (the backend pads
-with edge replication and crops the result), and returns the left-view disparity in pixels, positive, as
-(1, 1, H, W), (1, H, W) or (H, W). A tuple/list output uses its last element (the finest iteration).
+with edge replication and crops the result), and returns the left-view disparity in pixels as (1, 1, H, W),
+(1, H, W) or (H, W). A tuple/list output uses its last element (the finest iteration). The backend multiplies the
+output by `disparity_sign`: +1 (default) for networks that return a positive disparity x_left - x_right
+(StereoAnything, most exported nets), -1 for those that return the x-flow from left to right, which is the negative
+disparity (RAFT-Stereo's own forward). A frame whose clearly non-zero disparities are mostly negative after the sign
+raises a ValueError naming `disparity_sign`: it can only be the other convention, and every pixel would otherwise be
+silently invalid.
 
 The file is either a TorchScript file (`torch.jit.script` / `trace` + `torch.jit.save`) or, as torch.jit is
 deprecated since torch 2.10, a `torch.export` archive (`torch.export.save(torch.export.export(net, (left, right),
@@ -36,6 +41,7 @@ __all__ = [
     "make_stereo_backend",
     "textbook_sgbm",
     "disparity_to_depth",
+    "check_disparity_sign",
     "estimate_noise_dn",
     "ReduceParams",
     "reduce_depth",
@@ -404,6 +410,42 @@ class TorchScriptStereoParams:
     """Depths below this are invalid."""
     max_depth_mm: float = 300.0
     """Depths above this are invalid."""
+    disparity_sign: int = 1
+    """+1: the model returns disparity x_left - x_right (> 0); -1: it returns the left-to-right x-flow (RAFT-Stereo)."""
+
+
+# A pixel's disparity is "clearly non-zero" from this magnitude on: a blank or textureless view gives small values of
+# either sign, which say nothing about the convention.
+_SIGN_MIN_ABS_PX = 0.5
+# The sign check needs this fraction of the allowed pixels to be clearly non-zero before it judges a frame.
+_SIGN_MIN_SUPPORT = 0.05
+
+
+def check_disparity_sign(disparity: np.ndarray, mask: np.ndarray | None, where: str, sign: int = 1) -> None:
+    """Raise ValueError when most clearly non-zero disparities of a frame are negative.
+
+    Rectified views of a scene in front of the cameras have disparity >= 0 everywhere, so a majority of negative
+    values means the network uses the other sign convention (x-flow = -disparity), not a hard frame.
+
+    Args:
+        disparity: (H, W) disparity in px, after the configured sign.
+        mask: optional (H, W) bool of the pixels that count (the rectified valid area).
+        where: the config key prefix to name in the message.
+        sign: the `disparity_sign` the disparity was produced with (the message suggests the other one).
+    """
+    d = np.asarray(disparity, np.float32)
+    allowed = np.isfinite(d) if mask is None else (np.asarray(mask, bool) & np.isfinite(d))
+    clear = allowed & (np.abs(d) >= _SIGN_MIN_ABS_PX)
+    n_clear, n_allowed = int(clear.sum()), int(allowed.sum())
+    if n_allowed == 0 or n_clear < _SIGN_MIN_SUPPORT * n_allowed:
+        return
+    neg = float((d[clear] < 0).mean())
+    if neg > 0.5:
+        raise ValueError(
+            f"{where}: {neg:.0%} of the model's clearly non-zero disparities are negative, so every such pixel would "
+            f"be invalid; the model returns the other sign convention (e.g. RAFT-Stereo's x-flow = -disparity). "
+            f"Set {where}.disparity_sign={-sign} (it is {sign})"
+        )
 
 
 class TorchScriptStereo:
@@ -423,6 +465,8 @@ class TorchScriptStereo:
         path = require_weights_file(params.weights or "<unset>", "TorchScript stereo model", self.SOURCE)
         if int(params.pad_multiple) < 1:
             raise ValueError(f"stereo_depth.torchscript.pad_multiple must be >= 1, got {params.pad_multiple}")
+        if params.disparity_sign not in (1, -1) or isinstance(params.disparity_sign, bool):
+            raise ValueError(f"stereo_depth.torchscript.disparity_sign must be 1 or -1, got {params.disparity_sign!r}")
         self.params = params
         self.device = torch.device(params.device)
         self.format = model_file_format(Path(path))
@@ -444,7 +488,7 @@ class TorchScriptStereo:
         self.weights_path = Path(path)
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """(H, W) float32 left disparity in px from the network."""
+        """(H, W) float32 left disparity in px from the network, times `disparity_sign`."""
         import torch
         import torch.nn.functional as F
 
@@ -475,13 +519,16 @@ class TorchScriptStereo:
                 f"stereo_depth.torchscript: model returned shape {tuple(out.shape)}, expected disparity "
                 f"of the padded input {(h + ph, w + pw)} as (1,1,H,W), (1,H,W) or (H,W)"
             )
-        return out[:h, :w].float().cpu().numpy()
+        disp = out[:h, :w].float().cpu().numpy()
+        return disp if self.params.disparity_sign == 1 else -disp
 
     def __call__(
         self, left: np.ndarray, right: np.ndarray, focal_px: float, baseline_mm: float, mask: np.ndarray | None = None
     ) -> StereoResult:
         """Same interface as `SGBMStereo.__call__`."""
         disp = self.disparity(left, right)
+        # Before the > 0 test of disparity_to_depth: a wrong convention must fail loudly, not yield 0 % valid.
+        check_disparity_sign(disp, mask, "stages.stereo_depth.params.torchscript", self.params.disparity_sign)
         valid = np.ones(disp.shape, bool) if mask is None else mask.copy()
         p = self.params
         return disparity_to_depth(disp, focal_px, baseline_mm, valid, p.min_depth_mm, p.max_depth_mm)

@@ -27,6 +27,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from endo3r import paths
+from endo3r.cli import error_line
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
 
 logger = logging.getLogger(__name__)
@@ -114,7 +115,11 @@ def _camera(seq: Sequence) -> str:
         kind = "stereo"
     else:
         kind = "mono"
-    return f"{kind} + omni" if seq.omni is not None else kind
+    if seq.omni is not None:
+        return f"{kind} + omni"
+    if seq.colmap_camera is not None:  # a distorting COLMAP lens model, undistorted by rectify
+        return f"{kind} + {seq.colmap_camera.model} lens"
+    return kind
 
 
 def _check_image(image: np.ndarray | None, what: str, where: str) -> None:
@@ -478,7 +483,7 @@ def cli(argv: list[str] | None = None) -> int:
     try:
         return main(list(sys.argv[1:] if argv is None else argv))
     except (ValueError, FileNotFoundError, DataError) as err:
-        print(f"endo3r.data.check: error: {err}", file=sys.stderr)
+        print(error_line("endo3r.data.check", err), file=sys.stderr)
         return 2
 
 

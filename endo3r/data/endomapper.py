@@ -10,7 +10,13 @@ are settings)::
 Frames = the model's registered images sorted by name, digit runs compared as numbers. `T_wc` = inverse of
 `cam_from_world()`, times `scale_to_mm` (a COLMAP model has an arbitrary scale: 1.0 keeps model units). `K` = the
 camera's `calibration_matrix()` shifted by -0.5 px, because COLMAP puts the centre of the top-left pixel at
-(0.5, 0.5) and OpenCV at (0, 0). Non-pinhole models (e.g. OPENCV_FISHEYE) keep their full parameters in `Sequence.meta`.
+(0.5, 0.5) and OpenCV at (0, 0).
+
+Distorted models (every model but SIMPLE_PINHOLE / PINHOLE; Endomapper's real cameras are fisheye): the model goes
+into `Sequence.colmap_camera` and `K` is the pinhole of the undistorted view
+(`endo3r.backends.undistort.colmap_pinhole_view`: the camera's focal lengths and principal point, the raw size).
+`Frame.image` stays the raw distorted image; the `rectify` stage resamples it to that pinhole view, as it does for
+C3VD's omnidirectional images. The parameters are also kept in `Sequence.meta`.
 No depth. All images of a sequence must share one camera.
 """
 
@@ -23,8 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from endo3r.backends.undistort import PINHOLE_MODELS, colmap_pinhole_view
 from endo3r.data._common import glob_visible, invert_rigid, natural_key, parse_options, read_image_rgb, safe_id
-from endo3r.data.schema import DataError, Frame, Sequence, isolate
+from endo3r.data.schema import ColmapCamera, DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +61,7 @@ class EndomapperSequence(Sequence):
     T_wc: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     """(N, 4, 4) camera-to-world, mm (model units * scale_to_mm)."""
     K: np.ndarray = field(default_factory=lambda: np.eye(3))
-    """(3, 3) intrinsics, OpenCV pixel convention."""
+    """(3, 3) intrinsics, OpenCV pixel convention; with `colmap_camera` set, those of the undistorted view."""
     image_size: tuple[int, int] = (0, 0)
     """(W, H) of the COLMAP camera."""
 
@@ -114,9 +121,23 @@ class EndomapperDataset:
         if len(cam_ids) != 1:
             raise DataError(f"{model}: images use {len(cam_ids)} cameras {sorted(cam_ids)}; expected one per sequence")
         cam = rec.cameras[cam_ids.pop()]
-        K = np.asarray(cam.calibration_matrix(), dtype=np.float64).copy()
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
+        lens = None
+        if cam.model_name in PINHOLE_MODELS:
+            K = np.asarray(cam.calibration_matrix(), dtype=np.float64).copy()
+            K[0, 2] -= 0.5
+            K[1, 2] -= 0.5
+        else:
+            # The raw image is not a pinhole image: K describes the view rectify undistorts it to.
+            lens = ColmapCamera(
+                model=cam.model_name,
+                width=int(cam.width),
+                height=int(cam.height),
+                params=tuple(float(x) for x in np.asarray(cam.params, dtype=np.float64)),
+            )
+            try:
+                K = colmap_pinhole_view(lens)
+            except ValueError as err:
+                raise DataError(f"{model}: camera {cam.camera_id}: {err}") from err
         T_wc = []
         for img in registered:
             T_cw = np.eye(4)
@@ -133,6 +154,7 @@ class EndomapperDataset:
             dataset=self.name,
             id=safe_id(seq.name),
             root=seq,
+            colmap_camera=lens,
             meta={
                 "camera_model": cam.model_name,
                 "camera_params": np.asarray(cam.params, dtype=np.float64).tolist(),

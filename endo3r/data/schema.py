@@ -85,6 +85,22 @@ class OmniCamera:
     """Stretch matrix entry (1, 0)."""
 
 
+@dataclass(frozen=True)
+class ColmapCamera:
+    """A COLMAP camera with lens distortion (OPENCV_FISHEYE, SIMPLE_RADIAL, RADIAL, OPENCV, ...), exactly as COLMAP
+    stores it; `endo3r.backends.undistort` evaluates it with pycolmap. COLMAP's pixel convention (centre of the
+    top-left pixel at (0.5, 0.5)) applies to `params`; the backend converts to OpenCV's (0, 0)."""
+
+    model: str
+    """COLMAP model name (`pycolmap.Camera.model_name`), e.g. OPENCV_FISHEYE."""
+    width: int
+    """Image width (px) the model belongs to."""
+    height: int
+    """Image height (px)."""
+    params: tuple[float, ...]
+    """The model's parameters in COLMAP's order (e.g. fx, fy, cx, cy, k1, k2, k3, k4 for OPENCV_FISHEYE)."""
+
+
 @dataclass
 class Frame:
     """One frame of a sequence; fields a dataset does not have are None."""
@@ -130,6 +146,10 @@ class Sequence:
     omni: OmniCamera | None = None
     """Omnidirectional model of the raw images (C3VD), or None for pinhole data. When set, `Frame.K` is the
     pinhole of the undistorted view (`endo3r.backends.omni.pinhole_view`), which `rectify` resamples the images to."""
+    colmap_camera: ColmapCamera | None = None
+    """Distorting COLMAP camera of the raw images (Endomapper), or None for pinhole data. When set, `Frame.K` is the
+    pinhole of the undistorted view (`endo3r.backends.undistort.colmap_pinhole_view`), which `rectify` resamples the
+    images to. At most one of `omni` and `colmap_camera` is set."""
     meta: dict = field(default_factory=dict)
     """Anything dataset-specific worth keeping (split, keyframe id, ...)."""
 
@@ -144,6 +164,12 @@ class Sequence:
 
     def _iter_frames(self) -> Iterator[Frame]:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def raw_camera(self) -> OmniCamera | ColmapCamera | None:
+        """The distorting lens model of the raw images (`omni` or `colmap_camera`); None for pinhole images."""
+        if self.omni is not None and self.colmap_camera is not None:
+            raise ValueError(f"sequence {self.dataset}/{self.id}: both omni and colmap_camera are set; expected one")
+        return self.omni if self.omni is not None else self.colmap_camera
 
     def frames(self) -> Iterator[Frame]:
         """Yield every frame in order, decoding lazily."""
