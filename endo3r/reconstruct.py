@@ -119,6 +119,9 @@ class FrameResult:
     None when the Reconstructor runs with fov=False."""
     input_hw: tuple[int, int] | None = None
     """(H, W) of the frame as fed to `step`, before the crop and resize; None where unknown."""
+    provisional: bool = False
+    """True for the last frame's result as `flush()` gives it (its target-branch prediction): if the stream goes on,
+    the next `step` returns this frame again, final; if it ends here, this is the frame's final result."""
 
     def intrinsics_at_input(self) -> np.ndarray:
         """(3, 3) float64 `K` at the input frame's resolution `input_hw` (the inverse of the centre crop and resize).
@@ -460,6 +463,7 @@ class Reconstructor:
             input_hw=self._input_hw,
             pose_ok=pose_ok,
             fov=fov,
+            provisional=provisional,
         )
 
     # ---- the pipeline --------------------------------------------------------------------------------------

@@ -142,6 +142,7 @@ def test_step_after_flush_goes_on_and_ends_as_a_run_without_the_flush(tiny, fram
     rec.close()
     # frame 2 comes twice: provisionally from the flush, final from a later step
     assert [r.index for r in got + later] == [0, 1, 2, 2, 3, 4, 5]
+    assert [r.provisional for r in got + later] == [False, False, True, False, False, False, True]
     _assert_same(before[:-1] + [_snapshot(r) for r in later], want)
 
 
