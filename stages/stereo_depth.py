@@ -11,6 +11,11 @@ the agreeing fine pixels, no blending across edges). Disparity error is about a 
 depth error shrinks with s (measured in bench/stereo_scale.py). `raw` is always an input: the StageSpec is static,
 and the raw fingerprint already reaches this key through rectify's, so declaring it adds no new invalidation.
 
+SGBM has no systematic offset of its own at the working resolution (bench/sgbm_bias.py, exact synthetic GT: median
+signed disparity error -0.003 px at 320x256 and +0.03 px at 160x128, median depth ratio 1.000 / 0.996); what it has
+is pixel locking, a sub-pixel error of up to about +-0.1 px signed by frac(d) and near zero-mean over it, plus
+OpenCV's truncating rounding of the parabola vertex (at most +1/32 px), so it is reported, not corrected.
+
 Output per unit: `stereo_depth.h5` with `depth_stereo` (T,H,W) float16 mm (0 = invalid) and `valid` (T,H,W) bool.
 """
 

@@ -183,7 +183,11 @@ def disparity_to_depth(
 
 
 class SGBMStereo:
-    """OpenCV StereoSGBM with a mirrored-image left-right check, speckle filtering and a validity mask."""
+    """OpenCV StereoSGBM with a mirrored-image left-right check, speckle filtering and a validity mask.
+
+    Disparities are OpenCV's, unshifted (bench/sgbm_bias.py): pixel locking pulls them towards integers (a frontal
+    plane comes back integer), zero-mean over frac(d) but signed per frac(d); the checks only select pixels.
+    """
 
     name = "sgbm"
 
