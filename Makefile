@@ -72,7 +72,7 @@ demo-weights: $(STAMP) ## retrain the demo's tiny model into endo3r/assets/demo_
 
 # The CPU benchmarks of the issues' performance targets (minutes); bench/selfsup_demo.py (training runs, ~1 h) and
 # bench/gpu.sh (a GPU machine) are run by hand.
-BENCHES := engine synthetic prepare prepare_cache stream cameras realism loader
+BENCHES := engine synthetic prepare prepare_cache stream cameras realism sgbm_bias loader
 
 bench: $(STAMP) ## run the CPU benchmarks in bench/ (JSON lines, also under bench/results/); bench/gpu.sh on a GPU
 	@for b in $(BENCHES); do echo "== bench/$$b.py"; $(PY) bench/$$b.py || exit 1; done
