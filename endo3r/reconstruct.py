@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
+from endo3r.export.checkpoint import read_metric
 from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
@@ -747,6 +748,7 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.fps is not None and not cfg.fps > 0:
         raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
     rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
+    metric = bool(cfg.ckpt) and read_metric(cfg.ckpt) is True  # meta.json's `units`: mm only when the file says so
     source = open_frames(cfg.input)  # one open for the frames, the progress bar's count and the fps
     fps = cfg.fps if cfg.fps is not None else (source.fps or 1.0)
     writer: ResultWriter | None = None
@@ -757,6 +759,7 @@ def main(argv: list[str] | None = None) -> dict:
                 writer = ResultWriter(
                     cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
                     voxel=cfg.ply_voxel, min_views=cfg.ply_min_views, min_neighbors=cfg.ply_min_neighbors,
+                    metric=metric,
                 )  # fmt: skip
             writer.add(r)
     except KeyboardInterrupt:

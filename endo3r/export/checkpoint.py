@@ -2,11 +2,14 @@
 
     python -m endo3r.export.checkpoint runs/<mix>/<exp>/checkpoints/last.ckpt endo3r_mine.pth
 
-The output holds `{'model': state_dict, 'model_config': {...}}`: the weights in fp32 with the public parameter names
-(the Lightning wrapper's `net.` prefix stripped), which `torch.load(weights_only=True)` reads and every consumer of
-the released `endo3r.pth` accepts (they read `ckpt['model']` only), and the `ModelConfig` the checkpoint was
-trained with, so `reconstruct ckpt=mine.pth` builds that network instead of guessing among configs of the same
-shapes (tiny and tiny160). A source that records no config gets `--model <name>`'s, or none (with a warning).
+The output holds `{'model': state_dict, 'model_config': {...}}` (and `'metric': True`): the weights in fp32 with
+the public parameter names (the Lightning wrapper's `net.` prefix stripped), which `torch.load(weights_only=True)`
+reads and every consumer of the released `endo3r.pth` accepts (they read `ckpt['model']` only), and the `ModelConfig`
+the checkpoint was trained with, so `reconstruct ckpt=mine.pth` builds that network instead of guessing among configs
+of the same shapes (tiny and tiny160). A source that records no config gets `--model <name>`'s, or none, with a warning.
+`metric: True` records that training supervised the metric scale (the training config's `loss.options.metric_scale`
+with a non-zero L_conf weight), so `reconstruct` can label its outputs mm (`read_metric`); any other file gets no
+`metric` key: its scale is the network's own (released files record nothing either).
 The optimiser state and the rest of the training checkpoint stay behind (a full-model last.ckpt is ~3x larger).
 """
 
@@ -14,12 +17,66 @@ from __future__ import annotations
 
 import argparse
 import logging
+import pickle
 import sys
 from pathlib import Path
 
 import torch
 
 log = logging.getLogger(__name__)
+
+METRIC_KEY = "metric"
+"""Key of the bool an exported file keeps beside its weights: True when training supervised the metric scale."""
+
+
+def _read_dict(path: str | Path) -> dict | None:
+    """A torch checkpoint file's top-level dict (tensors memory-mapped), or None for a file that is not one (a
+    safetensors file, a bare state dict's pickle of other objects, a file outside the weights-only allow-list)."""
+    from endo3r.model.checkpoint import is_safetensors
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file {path} not found")
+    if is_safetensors(path):
+        return None
+    try:
+        with torch.serialization.safe_globals([argparse.Namespace]):  # the DUSt3R files pickle their argparse args
+            ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as err:
+        log.debug("%s: no metric record readable (%s)", path, err)
+        return None
+    return ckpt if isinstance(ckpt, dict) else None
+
+
+def metric_from_hparams(hparams: dict) -> bool | None:
+    """Whether a `make train` run supervised the metric scale, from its checkpoint's `hyper_parameters`.
+
+    `endo3r.losses.LossOptions.metric_scale` makes L_conf normalise metric-flagged samples by their GT factor, so
+    the network learns their scale in mm; it has no effect when the L_conf weight is 0 (or null). Which samples of
+    the mix are metric is not in the checkpoint, so this says what the loss was set to supervise.
+
+    Returns:
+        True / False, or None when `hparams` holds no loss config.
+    """
+    loss = hparams.get("loss_cfg") if isinstance(hparams, dict) else None
+    if not isinstance(loss, dict):
+        return None
+    from endo3r.losses.criterion import DEFAULT_WEIGHTS
+
+    options = loss.get("options") or {}
+    conf_weight = (loss.get("weights") or {}).get("conf", DEFAULT_WEIGHTS["conf"])  # as `Criterion` fills it
+    return bool(options.get("metric_scale", False)) and bool(conf_weight)
+
+
+def read_metric(path: str | Path) -> bool | None:
+    """Whether a checkpoint's network predicts millimetres: an exported file's `metric` record, or a `make train`
+    last.ckpt's loss config (`metric_from_hparams`); None when the file records neither (released checkpoints)."""
+    ckpt = _read_dict(path)
+    if ckpt is None:
+        return None
+    if isinstance(ckpt.get(METRIC_KEY), bool):
+        return ckpt[METRIC_KEY]
+    return metric_from_hparams(ckpt.get("hyper_parameters"))
 
 
 def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) -> Path:
@@ -51,12 +108,15 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) 
         if config is not None:
             config = ModelConfig(**config).to_dict()  # validated and complete (defaults of newer fields filled)
     _check_names(sd, config or load_model_config("tiny").to_dict(), ckpt)
+    metric = read_metric(ckpt)
     # No clone: the DPT head's aliased names (layer{i}_rn / layer_rn.{i}) keep sharing one tensor in the file.
     payload: dict = {"model": {k: v.detach().to(torch.float32) for k, v in sd.items()}}
     if config is not None:
         payload[MODEL_CONFIG_KEY] = config
     else:
         log.warning("%s records no model config: %s will not either (pass --model <name> to record one)", ckpt, out)
+    if metric:  # only then: a file without the key is what it was (the released layout), of unknown scale
+        payload[METRIC_KEY] = True
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(out) as tmp:

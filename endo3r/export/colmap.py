@@ -66,6 +66,12 @@ def _points(xyz: np.ndarray, rgb: np.ndarray | None, where: str) -> tuple[np.nda
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"{where}: xyz must be (P, 3), got {xyz.shape}")
+    bad = ~np.isfinite(xyz).all(1)
+    if bad.any():  # COLMAP reads a NaN / inf point without complaint; the tools downstream (splatting) do not
+        raise ValueError(
+            f"{where}: {int(bad.sum())} of {len(xyz)} points have non-finite coordinates (e.g. row "
+            f"{int(np.flatnonzero(bad)[0])}: {xyz[bad][0].tolist()}); expected finite positions only"
+        )
     cols = np.full(xyz.shape, 128, np.uint8) if rgb is None else np.asarray(rgb)
     if cols.shape != xyz.shape:
         raise ValueError(f"{where}: rgb must be (P, 3) like xyz {xyz.shape}, got {cols.shape}")

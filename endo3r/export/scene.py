@@ -1,6 +1,6 @@
 """Export a finished `python -m endo3r.reconstruct` folder to COLMAP and / or nerfstudio.
 
-CLI: ``python -m endo3r.export.scene <out_dir> --to colmap,nerfstudio [--text]``
+CLI: ``python -m endo3r.export.scene <out_dir> --to colmap,nerfstudio [--text] [--keep-failed-poses]``
 
 Reads trajectory.txt (TUM, camera-to-world), K.txt, meta.json, points.ply, images/ and depth/*.png, and writes, in
 the same folder, the layout the downstream tools expect:
@@ -10,6 +10,10 @@ the same folder, the layout the downstream tools expect:
   dataset (its defaults: colmap/sparse/0 and images/) and `<out>/colmap` a plain COLMAP project (images/ +
   sparse/0, what 3D Gaussian splatting trainers take as their source path).
 - nerfstudio: `<out>/transforms.json` referencing images/, depth/*.png and points.ply.
+
+Frames whose camera fit failed (meta.json `pose_failed_frames`: their T_wc is the previous frame's) are left out of
+both unless `keep_failed_poses` (`--keep-failed-poses`): a stale camera would teach a NeRF / splatting trainer the
+wrong view of that image. Folders written before the key existed have no such record and export every frame.
 """
 
 from __future__ import annotations
@@ -58,6 +62,34 @@ class ReconstructionFolder:
     """Whether depth/{index:06d}.png exists for every frame."""
     ply: Path
     """The fused point cloud (binary PLY)."""
+    pose_failed: np.ndarray | None = None
+    """(N,) bool, True for frames whose camera fit failed (meta.json `pose_failed_frames`); None = all False (a
+    folder that records none)."""
+
+    def __post_init__(self) -> None:
+        if self.pose_failed is None:
+            self.pose_failed = np.zeros(len(self.indices), bool)
+
+    def frames_to_export(self, keep_failed_poses: bool = False) -> tuple[np.ndarray, list[str]]:
+        """T_wc (M, 4, 4) and the M image names of the frames an export writes: those whose camera fit succeeded,
+        or every frame with `keep_failed_poses`; logs how many it leaves out.
+
+        Raises:
+            ValueError: every frame's camera fit failed (and `keep_failed_poses` is off): nothing to export.
+        """
+        keep = np.ones(len(self.indices), bool) if keep_failed_poses else ~self.pose_failed
+        left_out = int((~keep).sum())
+        if left_out:
+            logger.info(
+                "%s: leaving out %d of %d frames whose camera fit failed (meta.json pose_failed_frames; "
+                "--keep-failed-poses keeps them)", self.root, left_out, len(keep),
+            )  # fmt: skip
+        if not keep.any():
+            raise ValueError(
+                f"{self.root}: the camera fit failed for all {len(keep)} frames (meta.json pose_failed_frames): "
+                "nothing to export; --keep-failed-poses (keep_failed_poses=True) exports their carried-over cameras"
+            )
+        return self.T_wc[keep], [n for n, k in zip(self.image_names, keep, strict=True) if k]
 
 
 def check_formats(formats: Iterable[str], what: str = "export") -> list[str]:
@@ -134,6 +166,7 @@ def load_reconstruction_folder(root: str | Path) -> ReconstructionFolder:
     if first is None or first.shape[:2] != size_hw:
         got = "unreadable" if first is None else f"{first.shape[1]}x{first.shape[0]}"
         raise ValueError(f"{images_dir / names[0]}: expected a {size_hw[1]}x{size_hw[0]} image (K's size), got {got}")
+    pose_failed = _pose_failed(meta, meta_path, indices)
     scale = meta.get("depth_png_scale")
     has_depth = scale is not None and all((root / "depth" / n).is_file() for n in names)
     return ReconstructionFolder(
@@ -146,17 +179,39 @@ def load_reconstruction_folder(root: str | Path) -> ReconstructionFolder:
         depth_png_scale=float(scale) if scale is not None else None,
         has_depth_png=has_depth,
         ply=ply,
+        pose_failed=pose_failed,
     )
 
 
-def export_colmap(folder: ReconstructionFolder, text: bool = False) -> Path:
-    """Write `<root>/colmap/sparse/0` (binary; `text` adds the .txt files) and link `<root>/colmap/images`."""
+def _pose_failed(meta: dict, meta_path: Path, indices: np.ndarray) -> np.ndarray:
+    """(N,) bool over `indices`: the frames meta.json lists under `pose_failed_frames` (none when it has no key)."""
+    listed = meta.get("pose_failed_frames", [])
+    if not isinstance(listed, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in listed):
+        raise ValueError(f"{meta_path}: expected pose_failed_frames to be a list of frame indices, got {listed!r}")
+    unknown = sorted(set(listed) - set(indices.tolist()))
+    if unknown:
+        raise ValueError(
+            f"{meta_path}: pose_failed_frames lists frame(s) {unknown[:5]} that trajectory.txt does not have"
+        )
+    return np.isin(indices, listed)
+
+
+def export_colmap(folder: ReconstructionFolder, text: bool = False, keep_failed_poses: bool = False) -> Path:
+    """Write `<root>/colmap/sparse/0` (binary; `text` adds the .txt files) and link `<root>/colmap/images`.
+
+    Frames whose camera fit failed are left out unless `keep_failed_poses` (see the module docstring).
+    """
     from endo3r.export.colmap import write_colmap
     from endo3r.export.ply import read_ply
 
+    T_wc, names = folder.frames_to_export(keep_failed_poses)
     xyz, rgb = read_ply(folder.ply)
+    finite = np.isfinite(xyz).all(1)  # folders written before the writer dropped non-finite points may hold some
+    if not finite.all():
+        logger.warning("%s: leaving out %d non-finite point(s)", folder.ply, int((~finite).sum()))
+        xyz, rgb = xyz[finite], rgb[finite]
     sparse = write_colmap(
-        folder.root / "colmap" / "sparse" / "0", folder.K, folder.size_hw, folder.T_wc, folder.image_names,
+        folder.root / "colmap" / "sparse" / "0", folder.K, folder.size_hw, T_wc, names,
         xyz, rgb, binary=True, text=text,
     )  # fmt: skip
     link = folder.root / "colmap" / "images"
@@ -170,27 +225,39 @@ def export_colmap(folder: ReconstructionFolder, text: bool = False) -> Path:
     return sparse
 
 
-def export_nerfstudio(folder: ReconstructionFolder) -> Path:
-    """Write `<root>/transforms.json` (with depth PNGs when present, and the PLY for splatfacto)."""
+def export_nerfstudio(folder: ReconstructionFolder, keep_failed_poses: bool = False) -> Path:
+    """Write `<root>/transforms.json` (with depth PNGs when present, and the PLY for splatfacto).
+
+    Frames whose camera fit failed are left out unless `keep_failed_poses` (see the module docstring).
+    """
     from endo3r.export.nerfstudio import transforms_dict, write_transforms
 
-    depth = [f"depth/{n}" for n in folder.image_names] if folder.has_depth_png else None
+    T_wc, names = folder.frames_to_export(keep_failed_poses)
+    depth = [f"depth/{n}" for n in names] if folder.has_depth_png else None
     if depth is None:
         logger.warning("%s: no depth PNGs for every frame; transforms.json without depth_file_path", folder.root)
     content = transforms_dict(
-        folder.K, folder.size_hw, folder.T_wc, [f"images/{n}" for n in folder.image_names],
+        folder.K, folder.size_hw, T_wc, [f"images/{n}" for n in names],
         depth_paths=depth, depth_png_scale=folder.depth_png_scale, ply_path=folder.ply.name,
     )  # fmt: skip
     return write_transforms(folder.root / "transforms.json", content)
 
 
-def export_scene(root: str | Path, formats: Iterable[str] = FORMATS, text: bool = False) -> dict[str, Path]:
-    """Export a reconstruction folder to each of `formats`; returns {format: path written}."""
+def export_scene(
+    root: str | Path, formats: Iterable[str] = FORMATS, text: bool = False, keep_failed_poses: bool = False
+) -> dict[str, Path]:
+    """Export a reconstruction folder to each of `formats`; returns {format: path written}.
+
+    Frames whose camera fit failed (meta.json `pose_failed_frames`) are left out unless `keep_failed_poses`.
+    """
     formats = check_formats(formats)
     folder = load_reconstruction_folder(root)
     written: dict[str, Path] = {}
     for fmt in formats:
-        written[fmt] = export_colmap(folder, text=text) if fmt == "colmap" else export_nerfstudio(folder)
+        if fmt == "colmap":
+            written[fmt] = export_colmap(folder, text=text, keep_failed_poses=keep_failed_poses)
+        else:
+            written[fmt] = export_nerfstudio(folder, keep_failed_poses=keep_failed_poses)
     return written
 
 
@@ -202,10 +269,18 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
     parser.add_argument("out_dir", type=Path, help="folder written by python -m endo3r.reconstruct (out=...)")
     parser.add_argument("--to", default=",".join(FORMATS), help=f"comma-separated formats: {', '.join(FORMATS)}")
     parser.add_argument("--text", action="store_true", help="also write the COLMAP model as .txt files")
+    parser.add_argument(
+        "--keep-failed-poses",
+        action="store_true",
+        help="also export frames whose camera fit failed (meta.json pose_failed_frames; their T_wc is the previous "
+        "frame's); left out by default",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        written = export_scene(args.out_dir, args.to.split(","), text=args.text)
+        written = export_scene(
+            args.out_dir, args.to.split(","), text=args.text, keep_failed_poses=args.keep_failed_poses
+        )
     except (FileNotFoundError, ValueError, DataError) as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     for fmt, path in written.items():

@@ -30,7 +30,14 @@ if TYPE_CHECKING:  # the results' type only; endo3r.reconstruct imports this mod
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ResultWriter", "VoxelFusion", "save_results"]
+__all__ = ["UNITS_MM", "UNITS_MODEL", "ResultWriter", "VoxelFusion", "save_results"]
+
+UNITS_MM = "mm"
+"""meta.json `units` of a folder written by a model known to be metric (its checkpoint records metric scale)."""
+UNITS_MODEL = "model units: arbitrary scale, shared by every frame of this stream (not metric)"
+"""meta.json `units` otherwise: lengths are consistent within the stream, but their scale is the network's own."""
+
+_PNG_MAX = 65535  # the largest value of a 16-bit depth PNG; 0 is reserved for "no depth"
 
 # A voxel's integer coordinates are packed into one int64 key, 21 bits per axis (offset to be non-negative), so that
 # merging a frame into the grid is a sort and a binary search over plain integers instead of a row-wise np.unique.
@@ -357,6 +364,14 @@ class ResultWriter:
     off) those with fewer occupied voxels among their 26 neighbours: isolated outliers (flying pixels). meta.json
     counts the voxels each left out. Without `voxel` the output is what it always was.
 
+    A frame whose camera fit failed (`FrameResult.pose_ok` False: its T_wc carried over from the previous frame) keeps
+    its line in trajectory.txt and its depth files, so every frame index stays in every per-frame file, but it is
+    listed in meta.json `pose_failed_frames` and gives no point to points.ply (PnP failing on a pointmap says it fits
+    no camera under K: a prediction not to fuse). Depth PNGs hold 0 ("no depth") wherever the depth is not finite,
+    not positive or deeper than the PNG range; meta.json counts the last (`depth_png_overflow_px`), with a warning at
+    the first frame that has any. Only finite points reach points.ply. meta.json `units` says what a length is: mm for
+    a `metric` model, else `UNITS_MODEL`.
+
     A folder that holds a previous run is taken over: its meta.json, exports (transforms.json, colmap/sparse/0),
     preview, trajectory figure and per-frame files are removed first. Every file appears whole under its final
     name, and meta.json, written last by `close()`, marks the folder finished.
@@ -376,6 +391,7 @@ class ResultWriter:
         voxel: float | None = None,
         min_views: int = 1,
         min_neighbors: int = 0,
+        metric: bool = False,
     ):
         if voxel is None and min_views != 1:
             raise ValueError(f"ResultWriter: min_views={min_views} needs a voxel size (voxel=None keeps every point)")
@@ -409,6 +425,10 @@ class ResultWriter:
         self.preview = preview
         self._video = None
         self._range: tuple[float, float] | None = None
+        self.units = UNITS_MM if metric else UNITS_MODEL
+        self.pose_failed: list[int] = []  # indices of frames whose camera fit failed (FrameResult.pose_ok False)
+        self.depth_png_overflow_px = 0  # finite or +inf depths too deep for the PNG range, written as 0
+        self.depth_png_nonpositive_px = 0  # depths <= 0 (also -inf), written as 0
 
     def _forget_previous_run(self) -> None:
         """Remove what a previous run left in the folder: its finished-folder files and exports, and its per-frame
@@ -445,13 +465,14 @@ class ResultWriter:
         """
         finite = r.depth[np.isfinite(r.depth)]
         if self.scale is None:
-            top = float(np.percentile(finite, 99.9)) if finite.size else 1.0
-            self.scale = 65535.0 / max(top * self.png_headroom, 1e-6)
+            usable = finite[finite > 0]  # a non-positive depth is no depth: it must not set the range
+            top = float(np.percentile(usable, 99.9)) if usable.size else 1.0
+            self.scale = _PNG_MAX / max(top * self.png_headroom, 1e-6)
             self.K, self.image_size_hw = r.K, tuple(r.depth.shape)
         self._adding = r.index
         npy_path, png_path, *image_path = self._frame_paths(r.index)
         _replace_bytes(npy_path, _npy_bytes(r.depth.astype(np.float32)))
-        png = np.clip(np.nan_to_num(r.depth, nan=0.0) * self.scale, 0, 65535).round().astype(np.uint16)
+        png = self._depth_png(r)
         _replace_bytes(png_path, _png_bytes(png, png_path))
         if image_path:
             _replace_bytes(image_path[0], _png_bytes(cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR), image_path[0]))
@@ -462,14 +483,47 @@ class ResultWriter:
         self._traj.flush()
         self.frames += 1
         self._adding = None
+        self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
+        if not r.pose_ok:
+            if not self.pose_failed:  # once: a bad stretch of video fails many frames in a row
+                logger.warning(
+                    "frame %d: its camera fit failed (T_wc carried over from the previous frame); such frames are "
+                    "listed in meta.json pose_failed_frames and give no points to points.ply", r.index,
+                )  # fmt: skip
+            self.pose_failed.append(int(r.index))
+            return
         s = self.ply_stride
-        keep = r.conf[::s, ::s] > self.conf_thresh
+        pts = r.pts3d_world[::s, ::s]
+        # confidence alone is not enough: a NaN / inf point would reach points.ply and COLMAP's points3D
+        keep = (r.conf[::s, ::s] > self.conf_thresh) & np.isfinite(pts).all(-1)
         if self.fusion is None:
-            self._offer(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep])
+            self._offer(pts[keep], r.image[::s, ::s][keep])
         else:
             conf = r.conf[::s, ::s]
-            self.fusion.add(r.pts3d_world[::s, ::s][keep], r.image[::s, ::s][keep], conf[keep], frame=r.index)
-        self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
+            self.fusion.add(pts[keep], r.image[::s, ::s][keep], conf[keep], frame=r.index)
+
+    def _depth_png(self, r: FrameResult) -> np.ndarray:
+        """(H, W) uint16 `depth * depth_png_scale`, 0 where the depth is not finite, not positive or too deep.
+
+        The scale is fixed by frame 0, so a later frame can be deeper than the range: clipping it to 65535 would read
+        back as a wrong but valid-looking depth, so it becomes 0 ("no depth"), is counted and warned about once.
+        """
+        z = np.asarray(r.depth, np.float64) * self.scale  # float64: a huge float32 depth must not overflow to inf
+        with np.errstate(invalid="ignore"):  # NaN compares False: counted in neither, written as 0
+            over = z > _PNG_MAX  # +inf included
+            nonpositive = z <= 0  # -inf included
+        valid = np.isfinite(z) & ~over & ~nonpositive
+        n_over = int(over.sum())
+        if n_over and not self.depth_png_overflow_px:
+            logger.warning(
+                "frame %d: %d pixel(s) deeper than the depth PNGs' range (depth %.6g, fixed by frame 0 at %g x "
+                "its 99.9th percentile) are 0 in depth/*.png (counted in meta.json depth_png_overflow_px); the .npy "
+                "files hold their values; a larger png_headroom widens the range",
+                r.index, n_over, _PNG_MAX / self.scale, self.png_headroom,
+            )  # fmt: skip
+        self.depth_png_overflow_px += n_over
+        self.depth_png_nonpositive_px += int(nonpositive.sum())
+        return np.rint(np.where(valid, z, 0.0)).astype(np.uint16)
 
     def _offer(self, pts: np.ndarray, cols: np.ndarray) -> None:
         # Every confident point ever offered is held with the same probability `_keep_p`: new points are thinned to
@@ -505,7 +559,7 @@ class ResultWriter:
                 self.preview, self._video = False, None
                 return
         lo, hi = self._range
-        d = np.nan_to_num(r.depth, nan=hi)
+        d = np.nan_to_num(r.depth.astype(np.float64), nan=hi, posinf=hi, neginf=lo)
         grey = np.clip(255.0 * (d - lo) / (hi - lo), 0, 255).astype(np.uint8)
         colour = cv2.applyColorMap(255 - grey, cv2.COLORMAP_TURBO)  # near = red, far = blue
         self._video.write(np.hstack([cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR), colour]))
@@ -534,7 +588,9 @@ class ResultWriter:
         if self.fusion is None:
             if self._n_pts > self.max_points:
                 self._thin()
-            write_ply(self.out / "points.ply", np.concatenate(self._pts), np.concatenate(self._cols))
+            pts = np.concatenate(self._pts) if self._pts else np.empty((0, 3), np.float32)  # every frame failed
+            cols = np.concatenate(self._cols) if self._cols else np.empty((0, 3), np.uint8)
+            write_ply(self.out / "points.ply", pts, cols)
         else:
             xyz, rgb, dropped = self.fusion.result()
             write_ply(self.out / "points.ply", xyz, rgb)
@@ -544,18 +600,29 @@ class ResultWriter:
                 self.out / "points.ply", len(xyz), self.fusion.voxel, dropped, self.fusion.min_views,
                 self.fusion.dropped_isolated, self.fusion.min_neighbors,
             )  # fmt: skip
+        if self.pose_failed:
+            logger.warning(
+                "%s: the camera fit failed for %d of %d frames (meta.json pose_failed_frames); exports leave them out",
+                self.out, len(self.pose_failed), self.frames,
+            )  # fmt: skip
         meta = {
             "frames": self.frames,
             "image_size_hw": list(self.image_size_hw),
             "depth_png_scale": self.scale,
-            "depth_png_note": "depth = png / depth_png_scale (model units); the npy files hold exact values",
+            "depth_png_note": "depth = png / depth_png_scale (in `units`), 0 = no depth (invalid, not positive or "
+            "deeper than the range); the npy files hold exact values (NaN = no depth)",
             "conf_thresh_ply": self.conf_thresh,
             "ply_points": self._n_pts,
             "fov_inside_fraction": self._fov_inside,
             "preview": "preview.mp4 (input | depth, turbo: near red, far blue)" if self.preview else None,
             "preview_depth_range": list(self._range) if self._range else None,
             "fps": self.fps,
-            "trajectory_note": "trajectory.txt timestamp = frame index / fps",
+            "units": self.units,
+            "trajectory_note": "trajectory.txt timestamp = frame index / fps; frames in pose_failed_frames carry the "
+            "previous frame's T_wc (drop them before scoring a trajectory)",
+            "pose_failed_frames": self.pose_failed,
+            "depth_png_overflow_px": self.depth_png_overflow_px,
+            "depth_png_nonpositive_px": self.depth_png_nonpositive_px,
             "images": "images/{index:06d}.png (RGB input at image_size_hw, K's resolution)" if self.images else None,
         }
         if self.fusion is not None:  # only here, so that a plain run's meta.json stays what it was
@@ -582,11 +649,15 @@ def save_results(
     fps: float = 1.0,
     images: bool = True,
     voxel: float | None = None,
+    metric: bool = False,
 ) -> dict:
     """Write results (a list, or `Reconstructor.stream(...)` for bounded memory) with a `ResultWriter`: depth maps,
     trajectory.txt (TUM, camera-to-world), K.txt, points.ply, meta.json and (with `images`) the input frames under
-    `out`; with `voxel`, points.ply is voxel-fused (see `ResultWriter`). Returns the meta dict."""
-    writer = ResultWriter(out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images, voxel=voxel)
+    `out`; with `voxel`, points.ply is voxel-fused (see `ResultWriter`); `metric` (the model is known to be metric)
+    makes meta.json `units` "mm". Returns the meta dict."""
+    writer = ResultWriter(
+        out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images, voxel=voxel, metric=metric
+    )
     for r in results:
         writer.add(r)
     return writer.close()

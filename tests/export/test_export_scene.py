@@ -128,7 +128,8 @@ def test_reconstruct_with_export_writes_frames_and_model(tmp_path, capsys):
     frames = noise_frames(tmp_path / "frames", 3, seed=3)
     out = tmp_path / "out"
     args = [f"input={frames}", f"out={out}", "random_init=true", "model=tiny", "policy=spann3r", "flow=null"]
-    args += ["preview=false", "pnp={backend: opencv, max_points: 200, ransac_iters: 20}"]
+    # pycolmap: its adaptive RANSAC finds cameras even for random weights, and only those frames are exported
+    args += ["preview=false", "pnp={backend: pycolmap, max_points: 200}"]
     with pytest.raises(ValueError, match="export"):  # a misspelt format fails before the model runs
         reconstruct_main([*args, "export=[colmapp]"])
     assert not out.exists()
@@ -136,6 +137,6 @@ def test_reconstruct_with_export_writes_frames_and_model(tmp_path, capsys):
     assert meta["exported"] == {"colmap": str(out / "colmap" / "sparse" / "0")}
     assert "exported colmap" in capsys.readouterr().out
     rec = pycolmap.Reconstruction(str(out / "colmap" / "sparse" / "0"))
-    assert rec.num_images() == meta["frames"] == 3
+    assert meta["frames"] == 3 and 0 < rec.num_images() == 3 - len(meta["pose_failed_frames"])
     assert all((out / "images" / img.name).is_file() for img in rec.images.values())
     assert not (out / "transforms.json").exists()

@@ -14,7 +14,9 @@ from endo3r.export.scene import export_scene, load_reconstruction_folder
 from endo3r.export.writer import ResultWriter
 
 TINY = ["random_init=true", "model=tiny", "policy=spann3r", "flow=null", "preview=false"]
-TINY += ["pnp={backend: opencv, max_points: 200, ransac_iters: 20}"]
+# pycolmap's adaptive RANSAC finds cameras even for random weights (OpenCV's 20 iterations do not), so the exports,
+# which leave out frames whose camera fit failed, have frames to write
+TINY += ["pnp={backend: pycolmap, max_points: 200}"]
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +99,8 @@ def test_reconstruct_cli_finishes_the_folder_on_ctrl_c(tmp_path, monkeypatch):
     assert meta["frames"] == 2 and meta["interrupted"] is True
     assert (out / "K.txt").is_file() and (out / "points.ply").is_file()
     transforms = json.loads((out / "transforms.json").read_text())
-    assert [f["file_path"] for f in transforms["frames"]] == ["images/000000.png", "images/000001.png"]
+    kept = [i for i in (0, 1) if i not in meta["pose_failed_frames"]]
+    assert kept and [f["file_path"] for f in transforms["frames"]] == [f"images/{i:06d}.png" for i in kept]
 
 
 def test_reconstruct_cli_with_an_unreadable_input_leaves_out_as_it_was(clip_results, tmp_path):
