@@ -12,12 +12,17 @@ to the scene depth. Then, on CUDA, one more eager frame runs under `torch.cuda.s
 which reports every host wait of the step (a `.item()`, a `.cpu()`, a boolean-mask index) with its source
 line: what keeps the GPU idle between kernels. Cameras by the Gauss-Newton backend (on the device), memory
 `endo3r` without flow, as the main stream run of bench/gpu.sh.
+
+The parts run in their own `try` and the JSON is written after each: first the sync report (eager, cheap), then
+the eager stream, then the compiled one (compilation can take minutes, or fail: its error is recorded under
+`compile`). SIGTERM (bench/gpu.sh's `timeout`) stops the part in progress; later parts are marked skipped.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import signal
 import sys
 import time
 import traceback
@@ -105,6 +110,29 @@ def sync_report(model: Endo3R, frames: list[np.ndarray], args) -> dict:
     return {"syncs_per_frame": len(caught), "by_line": [{"where": k, "count": n} for k, n in top]}
 
 
+_signalled: list[int] = []
+"""Signals received: a TimeoutError that library code wrapped in its own error (dynamo does) still stops the rest."""
+
+
+def _stop_on_sigterm(signum, frame) -> None:
+    _signalled.append(signum)
+    raise TimeoutError(f"stopped by signal {signum} (a time limit)")
+
+
+def _install_stop_handler() -> None:
+    """SIGTERM -> TimeoutError. pycolmap is imported first: its glog installs a failure handler for SIGTERM at
+    import that would abort the process (a stack dump, no JSON) if it were imported later."""
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:
+        pass
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+
+
+def _error(err: BaseException) -> dict:
+    return {"error": f"{type(err).__name__}: {err}", "traceback_tail": traceback.format_exc().splitlines()[-8:]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -115,28 +143,65 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="result file (default bench/results/gpu_checks_<device>.json)")
     args = ap.parse_args()
     args.bf16 = not args.fp32
-    torch.manual_seed(0)
-    cfg = ModelConfig.full() if args.model == "full" else ModelConfig.tiny()
-    h, w = cfg.img_size
-    clip = generate(SyntheticConfig(num_frames=args.frames, width=w, height=h, seed=100, rig="rectified"))
-    frames = list(clip.left)
-    base = Endo3R(cfg).eval()
-    record: dict = {"bench": "gpu_checks", "device": args.device, "model": args.model, "bf16": args.bf16}
-    try:
-        eager, eager_s = _stream(copy.deepcopy(base), frames, args, None)
-        record["eager_s"] = round(eager_s, 3)
-        if args.compile != "none":
-            compiled, compiled_s = _stream(copy.deepcopy(base), frames, args, args.compile)
-            record["compile"] = {"mode": args.compile, "wall_s_with_compilation": round(compiled_s, 3)}
-            record["compile"].update(compare(eager, compiled))
-        if args.device.startswith("cuda"):
-            record["sync"] = sync_report(copy.deepcopy(base), frames[: min(6, len(frames))], args)
-    except Exception as err:  # recorded, so a GPU session still brings back why
-        record["error"] = f"{type(err).__name__}: {err}"
-        record["traceback_tail"] = traceback.format_exc().splitlines()[-8:]
-    path = write_result(record, args.out or f"gpu_checks_{args.device.split(':')[0]}.json", device=args.device)
-    print(f"bench/gpu_checks.py: wrote {path}", file=sys.stderr)
-    if "error" in record:
+    record: dict = {
+        "bench": "gpu_checks",
+        "device": args.device,
+        "model": args.model,
+        "bf16": args.bf16,
+        "compile_mode": None if args.compile == "none" else args.compile,
+    }
+    out = args.out or f"gpu_checks_{args.device.split(':')[0]}.json"
+    _install_stop_handler()
+    failed: list[str] = []
+    state: dict = {}
+
+    def part(key: str, fn, needs: tuple[str, ...] = ()) -> None:
+        """record[key] = fn() or its error; the JSON is rewritten after every part (a time limit keeps the rest)."""
+        missing = [k for k in needs if k not in state]
+        if state.get("stopped"):
+            record[key] = {"skipped": "stopped by a time limit"}
+        elif missing:
+            record[key] = {"skipped": f"needs {missing}, which failed"}
+        else:
+            try:
+                record[key] = fn()
+            except Exception as err:  # recorded, so a GPU session still brings back why
+                record[key] = _error(err)
+                failed.append(key)
+                state["stopped"] = bool(_signalled)
+        record["failed"] = failed
+        write_result(record, out, device=args.device)
+
+    def setup() -> dict:
+        torch.manual_seed(0)
+        cfg = ModelConfig.full() if args.model == "full" else ModelConfig.tiny()
+        h, w = cfg.img_size
+        clip = generate(SyntheticConfig(num_frames=args.frames, width=w, height=h, seed=100, rig="rectified"))
+        state["frames"] = list(clip.left)
+        state["base"] = Endo3R(cfg).eval()
+        return {"frames": args.frames, "img_size": {"width": w, "height": h}}
+
+    def run_sync() -> dict:
+        return sync_report(copy.deepcopy(state["base"]), state["frames"][: min(6, args.frames)], args)
+
+    def run_eager() -> dict:
+        results, seconds = _stream(copy.deepcopy(state["base"]), state["frames"], args, None)
+        state["eager"] = results
+        return {"wall_s": round(seconds, 3), "frames": len(results)}
+
+    def run_compiled() -> dict:
+        compiled, seconds = _stream(copy.deepcopy(state["base"]), state["frames"], args, args.compile)
+        return {"mode": args.compile, "wall_s_with_compilation": round(seconds, 3), **compare(state["eager"], compiled)}
+
+    part("setup", setup)
+    # The cheap eager parts first: a compilation that fails or runs out of time must not cost them.
+    if args.device.startswith("cuda"):
+        part("sync", run_sync, needs=("base",))
+    part("eager", run_eager, needs=("base",))
+    if args.compile != "none":
+        part("compile", run_compiled, needs=("base", "eager"))
+    print(f"bench/gpu_checks.py: wrote {out}", file=sys.stderr)
+    if failed:
         sys.exit(1)
 
 

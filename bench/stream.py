@@ -18,7 +18,10 @@ parts (`Endo3R.compile_static`; the first frames then include compilation, outsi
 `pipeline=true` runs the cameras and the memory check on a worker thread overlapping the next network step
 (`Reconstructor(pipeline=True)`; 'cameras' / 'memory_observe' are then worker seconds, `pipeline_wait` the time the
 loop waited for the worker).
-A run that fails is recorded with its error and the others go on. Values are JSON, or plain strings. With the
+A run that fails is recorded with its error and the others go on; a profiler failure is recorded in the run's
+`profile` entry and keeps its measured frames. On SIGTERM (bench/gpu.sh's `timeout`) the run in progress is
+summarised over the frames it measured (`stopped` says why), the remaining runs are listed as skipped, the JSON is
+written and the script exits with status 124. Values are JSON, or plain strings. With the
 tiny config the memory sizes are scaled so the buffers hold as many frames as at the full config.
 Weights are random (the costs do not depend on them; the pointmaps do, so PnP meets its worst case: few inliers).
 """
@@ -29,6 +32,7 @@ import argparse
 import json
 import os
 import resource
+import signal
 import sys
 import tempfile
 import time
@@ -47,6 +51,29 @@ from endo3r.reconstruct import Reconstructor  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 FULL_TOKENS = (256 // 16) * (320 // 16)  # tokens per frame of the full config at 320x256
 FLOWS = ("none", "dis", "raft")
+
+
+class Stopped(Exception):
+    """Raised in the main thread on SIGTERM, so the frames measured so far are summarised and written."""
+
+
+_signalled: list[int] = []
+"""Signals received: a `Stopped` that library code wrapped in its own error (dynamo does) still stops the runs."""
+
+
+def _stop_on_sigterm(signum, frame) -> None:
+    _signalled.append(signum)
+    raise Stopped(f"stopped by signal {signum} (a time limit) before the end")
+
+
+def _install_stop_handler():
+    """SIGTERM -> `Stopped`; returns the previous handler. pycolmap is imported first: its glog installs a failure
+    handler for SIGTERM at import that would abort the process (a stack dump, nothing written) instead."""
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:  # the opencv / gauss_newton backends run without it
+        pass
+    return signal.signal(signal.SIGTERM, _stop_on_sigterm)
 
 
 def _rss_mib() -> float:
@@ -128,28 +155,43 @@ def run_stream(cfg: ModelConfig, policy: str, flow: str, overrides: dict, n_fram
     h, w = cfg.img_size
     frames = synthetic_frames(n_frames, h, w, args.seed)
     img = None
-    for img in tqdm(frames, total=n_frames, desc=f"{policy}:{flow}", unit="frame", leave=False, disable=None):
-        t0, c0 = time.perf_counter(), time.process_time()
-        rec.step(img)
-        if cuda:
-            torch.cuda.synchronize()
-        m["lat"].append(time.perf_counter() - t0)
-        m["cpu"].append(time.process_time() - c0)
-        for k in ("network", "cameras", "memory_observe", "pipeline_wait"):
-            m[k].append(rec.timings.get(k, 0.0))
-        m["rss"].append(_rss_mib())
-        m["peak_rss"].append(_peak_rss_mib())
-        m["tokens"].append(rec.policy.num_tokens)
-        m["gpu_peak"].append(torch.cuda.max_memory_allocated() / 2**20 if cuda else 0.0)
-    if args.profile_frames and img is not None:  # after the timed stream, so the profiler disturbs no window
-        m["profile"] = profile_steps(rec, img, args.profile_frames, cuda)
+    try:
+        for img in tqdm(frames, total=n_frames, desc=f"{policy}:{flow}", unit="frame", leave=False, disable=None):
+            t0, c0 = time.perf_counter(), time.process_time()
+            rec.step(img)
+            if cuda:
+                torch.cuda.synchronize()
+            # a frame counts only once all its entries are in, so a stop between them leaves equal lengths
+            lat, cpu = time.perf_counter() - t0, time.process_time() - c0
+            row = {k: rec.timings.get(k, 0.0) for k in ("network", "cameras", "memory_observe", "pipeline_wait")}
+            row.update(lat=lat, cpu=cpu, rss=_rss_mib(), peak_rss=_peak_rss_mib(), tokens=rec.policy.num_tokens)
+            row["gpu_peak"] = torch.cuda.max_memory_allocated() / 2**20 if cuda else 0.0
+            for k, v in row.items():
+                m[k].append(v)
+        if args.profile_frames and img is not None:  # after the timed stream, so the profiler disturbs no window
+            try:
+                m["profile"] = profile_steps(rec, img, args.profile_frames, cuda)
+            except Stopped:
+                m["profile"] = {"error": "stopped by a time limit"}
+                raise
+            except Exception as err:  # noqa: BLE001 - a profiler / CUPTI failure must not cost the measured frames
+                m["profile"] = {"error": f"{type(err).__name__}: {err}"}
+    except Stopped as err:
+        if not m["lat"]:
+            raise
+        m["stopped"] = str(err)
+        n_done = min(len(v) for k, v in m.items() if isinstance(v, list))
+        for k in keys:
+            del m[k][n_done:]
+    m["img_size"] = {"width": w, "height": h}
     m["capacity"] = rec.policy.capacity
     m["stats"] = dict(getattr(rec.policy, "stats", {}))
     m["policy_params"] = params
     m["pnp"] = pnp
     m["compile"] = compile_mode
     m["pipeline"] = pipeline
-    rec.close()
+    if "stopped" not in m:  # a stopped pipeline worker may be mid-task: leave it to the interpreter's exit
+        rec.close()
     return m
 
 
@@ -199,6 +241,10 @@ def summarise(name: str, m: dict, args) -> dict:
     out = {
         "name": name,
         "frames": n,
+        "img_size": m["img_size"],
+        "warmup_frames": min(max(1, e0), n),
+        "measured_frames": max(n - max(1, e0), 0),
+        "stopped": m.get("stopped"),
         "policy_params": m["policy_params"],
         "pnp": m["pnp"],
         "compile": m["compile"],
@@ -313,26 +359,43 @@ def main(argv=None) -> dict:
         "complete": False,
         "results": results,
     }
-    with tempfile.TemporaryDirectory() as tmpdir:
-        for policy, flow, overrides in parse_runs(a.runs):
-            h, w = cfg.img_size
-            name = f"{a.model}_{w}x{h}{'_bf16' if a.bf16 else ''}_{policy}_flow-{flow}"
-            name += "".join(f"_{k}-{v}" for k, v in overrides.items())
-            if flow == "raft":
-                name += "_random-weights" if a.raft_weights == "random" else ""
-            try:
-                m = run_stream(cfg, policy, flow, overrides, a.frames, a, tmpdir)
-            except Exception as err:  # noqa: BLE001 - one failing variant must not cost the other measurements
-                print(f"{name}: {type(err).__name__}: {err}", file=sys.stderr)
-                results.append({"name": name, "error": f"{type(err).__name__}: {err}"})
-            else:
-                results.append(summarise(name, m, a))
-            # after every run, so a session cut short (a device's time limit) keeps what it measured
-            write_result(record, a.out, device=a.device)
-    record["complete"] = True
+    previous = _install_stop_handler()
+    stopped = None
+    h, w = cfg.img_size
+    try:
+        with tempfile.TemporaryDirectory() as tmpdir:
+            for policy, flow, overrides in parse_runs(a.runs):
+                name = f"{a.model}_{w}x{h}{'_bf16' if a.bf16 else ''}_{policy}_flow-{flow}"
+                name += "".join(f"_{k}-{v}" for k, v in overrides.items())
+                if flow == "raft":
+                    name += "_random-weights" if a.raft_weights == "random" else ""
+                size = {"width": w, "height": h}
+                if stopped is not None:
+                    results.append({"name": name, "img_size": size, "skipped": stopped})
+                    continue
+                try:
+                    m = run_stream(cfg, policy, flow, overrides, a.frames, a, tmpdir)
+                except Stopped as err:  # before the first frame: nothing measured
+                    stopped = str(err)
+                    results.append({"name": name, "img_size": size, "error": f"Stopped: {err}"})
+                except Exception as err:  # noqa: BLE001 - one failing variant must not cost the other measurements
+                    print(f"{name}: {type(err).__name__}: {err}", file=sys.stderr)
+                    results.append({"name": name, "img_size": size, "error": f"{type(err).__name__}: {err}"})
+                    if _signalled:
+                        stopped = f"stopped by signal {_signalled[0]} (a time limit) before the end"
+                else:
+                    results.append(summarise(name, m, a))
+                    stopped = m.get("stopped")
+                # after every run, so a session cut short (a device's time limit) keeps what it measured
+                write_result(record, a.out, device=a.device)
+    finally:
+        if previous is not None:  # None: a handler installed outside Python, which cannot be put back
+            signal.signal(signal.SIGTERM, previous)
+    record["complete"] = stopped is None
+    record["stopped"] = stopped
     write_result(record, a.out, device=a.device)
     return record
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(124 if main().get("stopped") else 0)

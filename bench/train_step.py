@@ -11,12 +11,15 @@ with checkpoints and validation pushed past the end so only training steps are t
 optimiser step (CUDA synchronised at both ends); the first `--warmup` steps (allocator, cuDNN autotuning, worker
 start-up) are left out of `step_s_*`. Reports the median / mean step time, clips/s, peak GPU memory
 (`torch.cuda.max_memory_allocated`) and the loss of the first and last step (finite: the step really trains).
-A failure (e.g. out of memory) is recorded in the JSON with its message instead of a traceback alone.
+A failure anywhere (preparing the mix, composing the config, out of memory in a step) is recorded in the JSON with
+its message instead of a traceback alone, and so is SIGTERM (bench/gpu.sh's `timeout`): the steps timed until then
+are reported.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import statistics
 import sys
 import tempfile
@@ -58,6 +61,31 @@ class StepTimer(L.Callback):
         self.losses.append(float(loss.detach()) if torch.is_tensor(loss) else float("nan"))
 
 
+def _peak_gpu_mib(device: str) -> int | None:
+    """Peak allocated GPU memory of this process, or None off CUDA / when CUDA itself is what failed."""
+    if device != "cuda":
+        return None
+    try:
+        return round(torch.cuda.max_memory_allocated() / 2**20)
+    except Exception:  # noqa: BLE001 - a broken CUDA context must not cost the JSON
+        return None
+
+
+def _stop_on_sigterm(signum, frame) -> None:
+    raise TimeoutError(f"stopped by signal {signum} (a time limit) before the last step")
+
+
+def _install_stop_handler() -> None:
+    """SIGTERM -> TimeoutError in the main thread. pycolmap is imported first: its glog installs a failure handler
+    for SIGTERM at import that would abort the process (a stack dump, no JSON) instead. Lightning keeps it: its
+    own SIGTERM handler calls the one it finds."""
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:
+        pass
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", choices=["cuda", "cpu"])
@@ -74,37 +102,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.steps <= args.warmup:
         ap.error(f"--steps ({args.steps}) must exceed --warmup ({args.warmup})")
-    from endo3r.training.train import compose, run
-
+    _install_stop_handler()
     tmp = tempfile.TemporaryDirectory(prefix="endo3r-bench-train-")
     cache = (args.cache or Path(tmp.name) / "cache").resolve()
-    extra = []
-    if args.size:
-        w, h = (int(v) for v in args.size.lower().split("x"))
-        extra = [f"stages.rectify.params.width={w}", f"stages.rectify.params.height={h}"]
-    overrides = prepare_synthetic(cache, args.frames, extra)
-    cfg = compose(
-        [
-            "mix=synthetic",
-            f"model={args.model}",
-            "exp=bench_train_step",
-            f"run_dir={Path(tmp.name) / 'run'}",
-            f"cache_root={cache}",
-            f"configs_dir={REPO / 'configs'}",
-            f"trainer.max_steps={args.steps}",
-            f"trainer.precision={args.precision}",
-            f"trainer.accelerator={'gpu' if args.device == 'cuda' else 'cpu'}",
-            "trainer.devices=1",
-            f"trainer.checkpoint_every_n_steps={args.steps + 1}",
-            f"trainer.val_check_interval={args.steps + 1}",
-            "trainer.enable_progress_bar=false",
-            f"trainer.log_every_n_steps={max(1, args.steps // 5)}",
-            f"data.batch_size={args.batch_size}",
-            f"data.num_workers={args.workers}",
-            "data.val_sequences=0",
-            f"data.prepare_overrides=[{','.join(overrides)}]",
-        ]
-    )
     timer = StepTimer(args.device)
     record: dict = {
         "bench": "train_step",
@@ -113,13 +113,46 @@ def main() -> None:
         "precision": args.precision,
         "batch_size": args.batch_size,
         "workers": args.workers,
-        "prepare_overrides": overrides,
+        "prepare_overrides": None,
     }
-    if args.device == "cuda":
-        torch.cuda.reset_peak_memory_stats()
+    # Everything that can fail is inside the try, so the JSON always comes back with what went wrong.
     try:
+        from endo3r.training.train import compose, run
+
+        extra = []
+        if args.size:
+            w, h = (int(v) for v in args.size.lower().split("x"))
+            extra = [f"stages.rectify.params.width={w}", f"stages.rectify.params.height={h}"]
+        t0 = time.perf_counter()
+        overrides = prepare_synthetic(cache, args.frames, extra)
+        record["prepare_overrides"] = overrides
+        record["prepare_s"] = round(time.perf_counter() - t0, 2)
+        cfg = compose(
+            [
+                "mix=synthetic",
+                f"model={args.model}",
+                "exp=bench_train_step",
+                f"run_dir={Path(tmp.name) / 'run'}",
+                f"cache_root={cache}",
+                f"configs_dir={REPO / 'configs'}",
+                f"trainer.max_steps={args.steps}",
+                f"trainer.precision={args.precision}",
+                f"trainer.accelerator={'gpu' if args.device == 'cuda' else 'cpu'}",
+                "trainer.devices=1",
+                f"trainer.checkpoint_every_n_steps={args.steps + 1}",
+                f"trainer.val_check_interval={args.steps + 1}",
+                "trainer.enable_progress_bar=false",
+                f"trainer.log_every_n_steps={max(1, args.steps // 5)}",
+                f"data.batch_size={args.batch_size}",
+                f"data.num_workers={args.workers}",
+                "data.val_sequences=0",
+                f"data.prepare_overrides=[{','.join(overrides)}]",
+            ]
+        )
+        if args.device == "cuda":
+            torch.cuda.reset_peak_memory_stats()
         run(cfg, callbacks=[timer])
-    except Exception as err:  # recorded, so a GPU session still brings back why
+    except (Exception, SystemExit) as err:  # prepare_synthetic exits with a message; recorded for a GPU session
         record["error"] = f"{type(err).__name__}: {err}"
         record["traceback_tail"] = traceback.format_exc().splitlines()[-8:]
     steady = timer.times[args.warmup :]
@@ -133,7 +166,7 @@ def main() -> None:
             "clip_shape": timer.clip_shape,
             "loss_first": timer.losses[0] if timer.losses else None,
             "loss_last": timer.losses[-1] if timer.losses else None,
-            "peak_gpu_mib": round(torch.cuda.max_memory_allocated() / 2**20) if args.device == "cuda" else None,
+            "peak_gpu_mib": _peak_gpu_mib(args.device),
         }
     )
     out = args.out or f"train_step_{args.device}.json"

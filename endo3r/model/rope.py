@@ -3,7 +3,7 @@
 The cos/sin tables depend only on the positions, the head dim, the base and the dtype, and one frame uses the
 same positions in every attention layer (144 calls per frame at the full config), so they are computed once per
 positions tensor and kept in a small LRU cache. `token_positions` returns one cached tensor per grid, so the
-tables are also shared across frames.
+tables are also shared across frames. While `torch.compile` traces, the cache is bypassed (see `_rope_tables`).
 """
 
 from __future__ import annotations
@@ -31,7 +31,10 @@ def token_positions(h: int, w: int, batch: int = 1, device: torch.device | None 
     Returns:
         (batch, h*w, 2) long tensor; [..., 0] = row y, [..., 1] = column x.
     """
-    return _grid_positions(h, w, torch.device(device if device is not None else "cpu")).expand(batch, -1, -1)
+    dev = torch.device(device if device is not None else "cpu")
+    # While compiling the grid is traced inline (dynamo would ignore the lru_cache wrapper anyway, with a warning).
+    grid = _grid_positions.__wrapped__ if torch.compiler.is_compiling() else _grid_positions
+    return grid(h, w, dev).expand(batch, -1, -1)
 
 
 def _half_tables(pos: torch.Tensor, d: int, base: float, adt: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,15 +44,8 @@ def _half_tables(pos: torch.Tensor, d: int, base: float, adt: torch.dtype) -> tu
     return angle.cos()[:, None], angle.sin()[:, None]
 
 
-def _rope_tables(pos: torch.Tensor, d: int, base: float, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """Full-width tables COS, SIN (B, 1, N, d) with x_rot = x * COS + swap(x) * SIN (see `apply_rope2d`)."""
-    # Identity of the positions (storage, layout, in-place version) + everything the values depend on. The cache
-    # holds a reference to `pos`, so its storage cannot be freed and reused by other positions while cached.
-    key = (pos.data_ptr(), tuple(pos.shape), pos.stride(), pos._version, pos.device, d, float(base), dtype)
-    hit = _tables.get(key)
-    if hit is not None:
-        _tables.move_to_end(key)
-        return hit[1], hit[2]
+def _compute_tables(pos: torch.Tensor, d: int, base: float, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Uncached full-width tables COS, SIN (B, 1, N, d) of `pos` (B, N, 2)."""
     # Angles in at least fp32 even under bf16 autocast: large positions times low frequencies lose precision.
     adt = torch.promote_types(dtype, torch.float32)
     half = d // 2
@@ -57,6 +53,24 @@ def _rope_tables(pos: torch.Tensor, d: int, base: float, dtype: torch.dtype) -> 
     cx, sx = _half_tables(pos[..., 1], half, base, adt)
     cos = torch.cat([cy, cy, cx, cx], dim=-1).to(dtype)
     sin = torch.cat([-sy, sy, -sx, sx], dim=-1).to(dtype)
+    return cos, sin
+
+
+def _rope_tables(pos: torch.Tensor, d: int, base: float, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-width tables COS, SIN (B, 1, N, d) with x_rot = x * COS + swap(x) * SIN (see `apply_rope2d`)."""
+    if torch.compiler.is_compiling():
+        # Under torch.compile the tables are traced inline: a lookup keyed by data_ptr() breaks the graph, and
+        # under CUDA graphs (reduce-overhead) a cached table would be a graph output that the next replay
+        # overwrites. Inside a compiled graph the few table ops are fused or constant-folded anyway.
+        return _compute_tables(pos, d, base, dtype)
+    # Identity of the positions (storage, layout, in-place version) + everything the values depend on. The cache
+    # holds a reference to `pos`, so its storage cannot be freed and reused by other positions while cached.
+    key = (pos.data_ptr(), tuple(pos.shape), pos.stride(), pos._version, pos.device, d, float(base), dtype)
+    hit = _tables.get(key)
+    if hit is not None:
+        _tables.move_to_end(key)
+        return hit[1], hit[2]
+    cos, sin = _compute_tables(pos, d, base, dtype)
     _tables[key] = (pos, cos, sin)
     if len(_tables) > _TABLE_CACHE_SIZE:
         _tables.popitem(last=False)
