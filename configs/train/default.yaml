@@ -4,15 +4,17 @@ mix: synthetic                    # configs/mixes/<mix>.yaml (datasets, weights,
 model: full                       # configs/model/<model>.yaml
 exp: default                      # run name (and the optional overlay configs/train/<exp>.yaml)
 run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from run_dir/checkpoints/last.ckpt
-init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper does not say which)
+init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper starts from
+                                  # Spann3R / DUSt3R; null = random weights, warned for a ViT-L; must fit `model`)
 cache_root: ${oc.env:ENDO3R_CACHE,cache}   # same default as configs/prepare.yaml
 configs_dir: ""                   # "" = this repository's configs/ (used to recompute the pack cache keys)
 seed: 0
 model_overrides: []               # e.g. [mem_dropout=0.1]
 
 trainer:
-  max_steps: 100000
-  precision: 32-true              # bf16-mixed on GPUs that have it (Spann3R trains without AMP)
+  max_steps: 100000               # > 0: the run and the cosine schedule end here
+  precision: 32-true              # bf16-mixed on GPUs that have it (Spann3R trains without AMP); a non-finite
+                                  # gradient stops the run, except under 16-mixed where the GradScaler skips it
   accelerator: auto
   devices: auto
   num_nodes: 1

@@ -62,7 +62,8 @@ class ProgressLog(L.Callback):
 
 
 class RunCheckpoint(ModelCheckpoint):
-    """`ModelCheckpoint` whose last.ckpt always holds the step training ended at.
+    """`ModelCheckpoint` whose last.ckpt always holds the step training ended at, and is never saved with non-finite
+    weights on an exception.
 
     Lightning writes last.ckpt at the end of training only when the launch saved nothing before, so a run whose
     `max_steps` is not a multiple of `every_n_train_steps` kept the last periodic step: the final steps were lost
@@ -78,3 +79,18 @@ class RunCheckpoint(ModelCheckpoint):
         # _last_global_step_saved / _save_last_checkpoint: the base class's own bookkeeping of what it saved
         if self.save_last and trainer.global_step > 0 and self._last_global_step_saved != trainer.global_step:
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        # The checkpoint saved on an exception becomes last.ckpt, the file a rerun resumes from: with non-finite
+        # weights the rerun would fail at once, and the newest good checkpoint is the periodic one before it.
+        from endo3r.training.module import nonfinite_tensors
+
+        bad = nonfinite_tensors(pl_module.state_dict())
+        if bad:
+            log.error(
+                "no checkpoint saved on %s: %d weight tensor(s) are non-finite (e.g. %s); a rerun resumes from the "
+                "newest checkpoint saved before",
+                type(exception).__name__, len(bad), bad[:3],
+            )  # fmt: skip
+            return
+        super().on_exception(trainer, pl_module, exception)

@@ -38,8 +38,9 @@ What is guaranteed about the data split:
   epoch, shared out over its workers, so no rank waits for another at an epoch's end (an epoch resumed part-way
   runs that many again from the resume step: epochs only bound the data pipeline, training stops at max_steps).
   A checkpoint saved on an epoch's last batch resumes with the next epoch's stream.
-- Validation: not split by node. Every rank reads the same held-out batches in the same order (their shards
-  split over the DataLoader workers, at most `val_batches` per dataset in all), so every rank runs the same
+- Validation: not split by node. Every rank reads the same held-out batches in the same order (at most
+  `val_batches` per dataset, planned per shard from the pack manifest, so the same batches whatever
+  `data.num_workers`; the shards are dealt out over the DataLoader workers), so every rank runs the same
   number of validation steps (nothing can deadlock on a rank without data) and the metrics rank 0 logs cover the
   whole held-out set, as on one device; the other ranks' validation work is redundant.
 - `data.log_samples=true` appends every consumed batch's clip ids (`clip_id`) per rank to
@@ -71,7 +72,6 @@ are the same whatever the budget.
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import itertools
 import json
@@ -185,6 +185,8 @@ class PackSource:
     """Clips in the validation shards."""
     shard_bytes: dict[str, int] = field(default_factory=dict)
     """Size in bytes the pack manifest records for each shard path (a shard of another size is bad)."""
+    shard_samples: dict[str, int] = field(default_factory=dict)
+    """Clips the pack manifest records for each shard path (plans the validation cap over the workers)."""
 
 
 def prepare_hint(mix: str, overrides: list[str]) -> str:
@@ -246,7 +248,7 @@ def find_pack_sources(
                 "sequence(s); at least one must remain for training (set data.val_sequences=0 to disable validation)"
             )
         split = len(unit_ids) - val_sequences
-        train_urls, val_urls, counts, sizes = [], [], [0, 0], {}
+        train_urls, val_urls, counts, sizes, samples = [], [], [0, 0], {}, {}
         for i, uid in enumerate(unit_ids):
             file_bytes = {f.path: int(f.bytes) for f in records[uid].files}
             shards = records[uid].info.get("shards")
@@ -260,9 +262,10 @@ def find_pack_sources(
                 if s["shard"] in file_bytes:
                     sizes[str(path)] = file_bytes[s["shard"]]
                 counts[0 if i < split else 1] += int(s["samples"])
+                samples[str(path)] = int(s["samples"])
         if counts[0] == 0:
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")
-        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1], sizes))
+        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1], sizes, samples))
     if not sources:
         raise ValueError(f"configs/mixes/{mix}.yaml: no dataset has a positive weight")
     return sources
@@ -821,39 +824,99 @@ def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) ->
     return EpochBatches(mix, cfg.batch_size, max(1, cfg.samples_per_epoch // cfg.batch_size)), mix
 
 
-def _take_worker_share(items: Iterator, total: int) -> Iterator:
-    """The first `total // workers` (+1 for the low worker ids) items: `total` over all the DataLoader workers."""
-    worker, n = _worker()
-    yield from itertools.islice(items, total // n + (1 if worker < total % n else 0))
+def val_plan(source: PackSource, batch_size: int, val_batches: int) -> list[tuple[str, int | None]] | None:
+    """Which held-out shards one dataset's validation reads, and at most how many batches of each.
+
+    The batches are those of the shards in order, each shard batched on its own, cut after `val_batches` in all:
+    fixed by the shards alone, so any DataLoader worker can read any shard and the set is the same for every
+    `data.num_workers`.
+
+    Returns:
+        (shard path, batch cap or None for all) per shard that contributes, or None when the cap cannot be planned
+        ahead (`val_batches` > 0 and a shard's clip count unknown): then one reader applies it as it goes.
+    """
+    if val_batches <= 0:
+        return [(url, None) for url in source.val_urls]
+    if any(url not in source.shard_samples for url in source.val_urls):
+        return None
+    plan, left = [], val_batches
+    for url in source.val_urls:
+        if left <= 0:
+            break
+        n = min(left, -(-source.shard_samples[url] // batch_size))
+        if n > 0:
+            plan.append((url, n))
+            left -= n
+    return plan
 
 
-def val_pipeline(source: PackSource, cfg: DataConfig):
+class ValidationShards(IterableDataset):
+    """One dataset's validation batches: its held-out shards in order, each batched on its own, at most
+    `val_batches` in all (`val_plan`); the planned shards are dealt out round-robin over the DataLoader workers.
+
+    Args:
+        source: the dataset's shards.
+        cfg: the data config (batch_size, val_batches, max_bad_shards).
+    """
+
+    def __init__(self, source: PackSource, cfg: DataConfig):
+        super().__init__()
+        self.name = source.name
+        self.batch_size = cfg.batch_size
+        self.plan = val_plan(source, cfg.batch_size, cfg.val_batches)
+        # unplanned: every shard, one reader (worker 0) counting the cap down as it goes
+        self.shards = self.plan if self.plan is not None else [(url, None) for url in source.val_urls]
+        self.total = cfg.val_batches if self.plan is None else None
+        self.budget = BadShardBudget(cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes)
+
+    def max_workers(self) -> int:
+        """DataLoader workers that get a share (more would start, read nothing and stop)."""
+        return len(self.shards) if self.plan is not None else 1
+
+    def _batches(self, url: str) -> Iterator[dict]:
+        """The batches of one shard (bad shards and samples skipped within the budget)."""
+        import webdataset as wds
+
+        samples = self.budget.read(iter([{"url": url}]))
+        decoded = wds.decode(handler=self.budget.on_decode_error)(samples)
+        items = (item for item in map(self.budget.convert, decoded) if item is not None)
+        return wds.batched(self.batch_size, collation_fn=collate, partial=True)(items)
+
+    def __iter__(self) -> Iterator[dict]:
+        worker, n = _worker()
+        mine = self.shards[worker::n] if self.plan is not None else (self.shards if worker == 0 else [])
+        if mine:
+            # "every shard bad" is judged on what this worker reads: no worker sees the others' shards
+            self.budget.pools = {self.name: {url for url, _ in mine}}
+        left = self.total
+        for url, cap in mine:
+            if left is not None:
+                if left <= 0:
+                    return
+                cap = left
+            taken = 0
+            for batch in itertools.islice(self._batches(url), cap):
+                taken += 1
+                yield batch
+            if left is not None:
+                left -= taken
+
+
+def val_pipeline(source: PackSource, cfg: DataConfig) -> ValidationShards:
     """One dataset's validation IterableDataset: its held-out shards in order, batched, at most `val_batches`.
 
     Never reversed (`data.reverse_prob` is a training augmentation): validation scores the clips as recorded.
 
     Not split by node: every DDP rank validates on the same batches, so each rank runs the same number of
     validation steps (no collective can wait on a rank without data) and rank 0's logged metrics cover the whole
-    held-out set, as on one device. The shards are split over the DataLoader workers.
+    held-out set, as on one device. The batches do not depend on `data.num_workers` either (`ValidationShards`):
+    a batch never spans two shards and the cap is planned per shard from the pack manifest's clip counts, so only
+    the order in which the workers deliver them varies, which no mean over the batches sees.
 
     Bad shards are skipped within `data.max_bad_shards` (see `BadShardBudget`), counted by each worker over the
     lifetime of its copy of the pipeline.
     """
-    import webdataset as wds
-
-    budget = BadShardBudget(cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes)
-    ds = wds.DataPipeline(
-        wds.SimpleShardList(list(source.val_urls)),
-        wds.split_by_worker,  # no node split; a worker may get no shard at all
-        functools.partial(budget.scope, source.name),
-        budget.read,
-        wds.decode(handler=budget.on_decode_error),
-        wds.map(budget.convert),  # None (a rejected sample) is dropped by map
-        wds.batched(cfg.batch_size, collation_fn=collate, partial=True),
-    )
-    if cfg.val_batches > 0:
-        ds.append(functools.partial(_take_worker_share, total=cfg.val_batches))
-    return ds
+    return ValidationShards(source, cfg)
 
 
 class WorkerSeed:
@@ -948,11 +1011,11 @@ class Endo3RDataModule(L.LightningDataModule):
             step = int(self.trainer.global_step) if self.trainer is not None else 0
             self._mix.set_epoch(epoch, step)
 
-    def _loader(self, dataset) -> DataLoader:
+    def _loader(self, dataset, num_workers: int | None = None) -> DataLoader:
         return DataLoader(
             dataset,
             batch_size=None,  # the pipeline batches inside each worker
-            num_workers=self.cfg.num_workers,
+            num_workers=self.cfg.num_workers if num_workers is None else num_workers,
             worker_init_fn=WorkerSeed(self.global_rank),
             persistent_workers=False,  # so each epoch's workers see the new epoch seed
             pin_memory=torch.cuda.is_available(),
@@ -989,7 +1052,12 @@ class Endo3RDataModule(L.LightningDataModule):
     def val_dataloader(self) -> list[DataLoader]:
         """One loader per dataset with held-out sequences (empty list when validation is off)."""
         self.setup()
-        return [self._loader(val_pipeline(s, self.cfg)) for s in self.sources if s.val_urls]
+        loaders = []
+        for source in self.sources:
+            if source.val_urls:
+                dataset = val_pipeline(source, self.cfg)
+                loaders.append(self._loader(dataset, min(self.cfg.num_workers, dataset.max_workers())))
+        return loaders
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         """With `data.log_samples`, append the clips of every batch this rank consumes to its samples file."""

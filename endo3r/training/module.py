@@ -91,6 +91,56 @@ def frame0_depth_metrics(pred: dict, batch: dict) -> list[dict[str, float]]:
     return out
 
 
+def nonfinite_tensors(tensors: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors of `tensors` (a state dict, gradients) holding a NaN or inf."""
+    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
+def finite_per_clip(pred: dict) -> torch.Tensor:
+    """(B,) bool: clip b's predictions (every floating (B, ...) tensor of the output dict) are all finite."""
+    ok = None
+    for v in pred.values():
+        if torch.is_tensor(v) and v.is_floating_point() and v.ndim >= 1:
+            clip = torch.isfinite(v.detach()).reshape(v.shape[0], -1).all(1)
+            ok = clip if ok is None else ok & clip
+    if ok is None:
+        raise ValueError(f"the network output {sorted(pred)} holds no floating-point tensor to check")
+    return ok
+
+
+def clip_names(batch: dict) -> list[tuple]:
+    """(dataset, sequence, first frame) of each clip of a batch, for error messages."""
+    return [(m.get("dataset"), m.get("sequence"), (m.get("frames") or [None])[0]) for m in batch.get("meta", [])]
+
+
+def check_init_report(report) -> None:
+    """Raise when an init checkpoint's `LoadReport` shows it does not fit the network.
+
+    Allowed: keys outside the DUSt3R backbone (`dust3r.`: the Spann3R memory modules) missing from a 'dust3r'
+    layout file (DUSt3R / MonST3R have none). Anything else missing, and any shape mismatch, means another model
+    size or another network, which would train half-initialised.
+
+    Raises:
+        ValueError: naming the file and the first offending keys.
+    """
+    from endo3r.model.checkpoint import BACKBONE_PREFIX
+
+    problems = []
+    if report.mismatched:
+        shown = ", ".join(f"{k} file {a} vs model {b}" for k, a, b in report.mismatched[:3])
+        problems.append(f"{len(report.mismatched)} tensor(s) of another shape ({shown})")
+    missing = report.missing
+    if report.layout == "dust3r":  # a DUSt3R / MonST3R file: the memory modules are trained from scratch
+        missing = [k for k in missing if k.startswith(BACKBONE_PREFIX)]
+    if missing:
+        problems.append(f"{len(missing)} key(s) of the network missing from it (e.g. {missing[:3]})")
+    if problems:
+        raise ValueError(
+            f"config key init_ckpt: {report.path} ({report.layout} layout) does not fit the network: "
+            f"{'; '.join(problems)}; check that `model=` matches the checkpoint's model size"
+        )
+
+
 class Endo3RLitModule(L.LightningModule):
     """Lightning wrapper around `Endo3R` and the criterion.
 
@@ -135,13 +185,27 @@ class Endo3RLitModule(L.LightningModule):
         self.criterion = criterion
         self.init_ckpt = init_ckpt
         self._val_names = val_names
+        self._step_clips: list[tuple] = []  # clips of the batches since the last optimiser step (gradient messages)
 
     def load_init(self) -> None:
-        """Load `init_ckpt` (if set) into the network: whatever matches by name and shape."""
+        """Load `init_ckpt` (if set) into the network.
+
+        Raises:
+            ValueError: the file does not fit the network: a tensor of another shape (another model size), or keys
+                the network has that the file lacks, beyond the memory modules a DUSt3R / MonST3R file has none of.
+        """
         if self.init_ckpt:
             from endo3r.model.checkpoint import load_checkpoint
 
             report = load_checkpoint(self.net, self.init_ckpt)
+            check_init_report(report)
+            if report.unexpected:
+                log.warning(
+                    "init_ckpt %s: %d keys the network does not have were ignored, e.g. %s",
+                    self.init_ckpt,
+                    len(report.unexpected),
+                    report.unexpected[:3],
+                )
             log.info("initialised from %s: %s", self.init_ckpt, report.summary())
 
     def on_fit_start(self) -> None:
@@ -149,36 +213,94 @@ class Endo3RLitModule(L.LightningModule):
         # the init file is read for a fresh run only; in-place loading keeps the optimiser's parameter references.
         if not self.trainer.ckpt_path:
             self.load_init()
+        bad = nonfinite_tensors(self.net.state_dict())
+        if bad:
+            # e.g. a last.ckpt written before these checks existed: training on would only save more of it
+            source = self.trainer.ckpt_path or self.init_ckpt or "the random initialisation"
+            raise FloatingPointError(
+                f"{source}: {len(bad)} weight tensor(s) are non-finite, e.g. {bad[:3]}; resume from an earlier "
+                "checkpoint (move this one out of the run folder) or start over"
+            )
 
     def forward(self, rgb: torch.Tensor) -> dict:
         """rgb (B, T, 3, H, W) in [-1, 1] -> the `Endo3R` output dict (append-all training memory)."""
         return self.net(rgb)
 
+    def _agree(self, ok: bool) -> bool:
+        """Whether `ok` holds on every rank (the local value on one device).
+
+        One rank raising alone would leave the others blocked in the next collective (the gradient all-reduce,
+        sync_dist) until it times out (30 min); agreeing first makes every rank stop at the same step.
+        """
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1:
+            return bool(trainer.strategy.reduce_boolean_decision(ok, all=True))
+        return ok
+
+    def _where(self) -> str:
+        trainer = self._trainer
+        return f"global step {trainer.global_step}" if trainer is not None else "outside a trainer"
+
     def _loss(self, batch: dict) -> tuple[dict, torch.Tensor, dict[str, float]]:
         pred = self.net(batch["rgb"])
         loss, details = self.criterion(pred, batch)
-        finite = bool(torch.isfinite(loss))
-        everywhere = finite
-        trainer = self._trainer
-        if trainer is not None and trainer.world_size > 1:
-            # One rank raising alone would leave the others blocked in the gradient all-reduce until the collective
-            # times out (30 min); agreeing first makes every rank stop at the same step.
-            everywhere = trainer.strategy.reduce_boolean_decision(finite, all=True)
-        if not finite:
-            where = [(m.get("dataset"), m.get("sequence"), m.get("frames", [None])[0]) for m in batch["meta"]]
-            raise FloatingPointError(f"non-finite loss {loss.item()} (terms {details}) on clips {where}")
+        # The loss terms mask non-finite predicted pixels out, so a network whose output is NaN everywhere scores a
+        # finite 0 with zero gradients: the predictions are checked themselves, not only the loss.
+        clip_ok = finite_per_clip(pred)
+        loss_ok = bool(torch.isfinite(loss))
+        pred_ok = bool(clip_ok.all())
+        everywhere = self._agree(loss_ok and pred_ok)
+        clips = clip_names(batch)
+        if not pred_ok:
+            keys = [k for k, v in pred.items() if torch.is_tensor(v) and v.is_floating_point()]
+            bad = [c for c, ok in zip(clips, clip_ok.tolist(), strict=True) if not ok]
+            weights = nonfinite_tensors(self.net.state_dict())
+            why = f"; non-finite weights, e.g. {weights[:3]}" if weights else " (the weights are finite)"
+            raise FloatingPointError(
+                f"non-finite predictions ({', '.join(keys)}) at {self._where()} on clips {bad} of {clips}{why}"
+            )
+        if not loss_ok:
+            raise FloatingPointError(
+                f"non-finite loss {loss.item()} (terms {details}) at {self._where()} on clips {clips}"
+            )
         if not everywhere:
-            raise FloatingPointError(f"another rank had a non-finite loss at global step {trainer.global_step}")
+            raise FloatingPointError(
+                f"another rank had a non-finite loss at {self._where()} (or non-finite predictions)"
+            )
         return pred, loss, details
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         _, loss, details = self._loss(batch)
+        self._step_clips.extend(clip_names(batch))
         bs = batch["rgb"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         for k, v in details.items():
             if k != "loss":  # the valid-pixel counts (`<term>/n`) too: a term with no pixels teaches nothing
                 self.log(f"train/{k}", float(v), batch_size=bs)
         return loss
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        """Stop before a non-finite gradient reaches the weights (it would make them NaN, for good).
+
+        A hook rather than `clip_grad_norm_(error_if_nonfinite=True)`: Lightning's clipping path calls
+        `clip_grad_norm_` without that flag and is off with `trainer.gradient_clip_val=0`, while this hook runs
+        for every optimiser step, after the gradients are unscaled and before clipping. Under fp16 mixed precision
+        (a GradScaler) a non-finite gradient is the scaler's normal signal to skip the step and lower its scale,
+        so the check is left to it there; 32-true and bf16-mixed have no scaler and must raise.
+        """
+        clips, self._step_clips = self._step_clips, []
+        if getattr(self.trainer.precision_plugin, "scaler", None) is not None:
+            return
+        grads = {n: p.grad for n, p in self.net.named_parameters() if p.grad is not None}
+        # one fused norm: a non-finite entry makes it non-finite; only then look for the tensors
+        ok = not grads or bool(torch.isfinite(torch.nn.utils.get_total_norm(list(grads.values()))))
+        bad = [] if ok else nonfinite_tensors(grads)
+        ok = not bad  # a norm that overflowed on finite gradients is no reason to stop
+        if not self._agree(ok):
+            what = f"in {len(bad)} parameter(s), e.g. {bad[:3]}" if bad else "on another rank"
+            raise FloatingPointError(
+                f"non-finite gradient at {self._where()} {what} (the weights are unchanged; clips {clips})"
+            )
 
     def val_name(self, dataloader_idx: int) -> str:
         """Dataset id of validation dataloader `dataloader_idx`."""

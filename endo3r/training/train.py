@@ -140,7 +140,21 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
         out: TrainConfig = OmegaConf.to_object(cfg)
     except OmegaConfBaseException as e:
         raise ValueError(f"training config: {type(e).__name__}: {config_error_line(e)}") from e
+    check_trainer(out.trainer)
     return out
+
+
+def check_trainer(t: TrainerConfig) -> None:
+    """Raise ValueError naming the key when a `trainer:` value cannot bound the run.
+
+    Training is bounded by `max_steps` alone (epochs are unbounded), so Lightning's -1 = "no limit" would train
+    forever and the cosine schedule would need a length of infinity.
+    """
+    if isinstance(t.max_steps, bool) or not isinstance(t.max_steps, int) or t.max_steps <= 0:
+        raise ValueError(
+            f"config key trainer.max_steps must be a positive number of optimiser steps (the run and the cosine "
+            f"schedule end there), got {t.max_steps!r}"
+        )
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -217,6 +231,8 @@ def checkpoint_step(path: Path) -> int:
     return step
 
 
+VIT_L_DIM = 1024
+"""Encoder width of ViT-L (DUSt3R / Spann3R): a model this large is not meant to train from random weights."""
 HPC_PATTERN = "hpc_ckpt_*.ckpt"
 """Lightning's SLURM checkpoints: written to the run folder on the requeue signal (SIGUSR1), numbered upwards."""
 
@@ -341,6 +357,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     from endo3r.training.data import Endo3RDataModule
     from endo3r.training.module import Endo3RLitModule
 
+    check_trainer(cfg.trainer)
     model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
     run_dir = Path(cfg.run_dir)
     chosen = resume_checkpoint(run_dir)
@@ -352,6 +369,12 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         from endo3r.losses import Criterion
 
         Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
+    if not cfg.init_ckpt and not resuming and int(model_cfg.get("enc_embed_dim", 0)) >= VIT_L_DIM:
+        log.warning(
+            "model=%s (a ViT-L encoder) trains from random weights because init_ckpt is null; the paper starts "
+            "from Spann3R / DUSt3R weights: pass init_ckpt=<spann3r.pth or DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth>",
+            cfg.model,
+        )
     if cfg.init_ckpt and not resuming and not Path(cfg.init_ckpt).expanduser().is_file():
         # read only when the fit starts (after the data setup and config.yaml): say it before any of that
         raise FileNotFoundError(
@@ -377,6 +400,9 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         save_last=True,
         every_n_train_steps=t.checkpoint_every_n_steps,
         save_on_exception=True,
+        # A run folder moved or copied elsewhere restores no last_model_path (the dirpath differs), so with the
+        # counter Lightning would write last-v1.ckpt beside the stale last.ckpt; one name per step is all we need
+        enable_version_counter=False,
     )
     validate = bool(dm.val_names)
     trainer = L.Trainer(

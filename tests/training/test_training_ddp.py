@@ -107,10 +107,11 @@ def test_every_rank_validates_on_the_same_held_out_batches(shards):
     v0, v1 = val(0, val_batches=2), val(1, val_batches=2)
     assert v0 == v1 and [len(v) for v in v0] == [2, 2]
     assert {c.split("/")[0] for c in v0[0]} == {"synthetic"} and {c.split("/")[0] for c in v0[1]} == {"synthetic_b"}
-    # val_batches bounds the batches of all workers together (one held-out shard: only worker 0 has data).
+    # val_batches bounds the batches of all workers together, and the same ones whatever data.num_workers (one
+    # held-out shard: a worker without a shard must not take a share of the cap and leave it unused).
     full = val(0, val_batches=0)
     assert [len(v) for v in full] == [3, 3]
-    assert [len(v) for v in val(1, val_batches=2, num_workers=2)] == [1, 1]
+    assert val(1, val_batches=2, num_workers=2) == v0
     assert val(1, val_batches=0, num_workers=2) == full
 
 
