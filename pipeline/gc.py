@@ -2,7 +2,9 @@
 
 A key folder is live when some composition plans that (dataset, stage) at that key: every mix of
 `configs/mixes/*.yaml` composed with gc's own `key=value` overrides, and every `prepare` invocation recorded in the
-cache root's history (`pipeline/history.py`: its mix and overrides as given), composed with today's configs.
+cache root's history (`pipeline/history.py`: its mix and overrides as given), composed with today's configs under
+the environment variables and working directory that prepare had (recorded beside them), so a gc from another
+shell (another ENDO3R_RAW) or folder (a relative source.root) still reaches what it wrote.
 Everything else under a live (dataset, stage) folder is an old key (params, versions, inputs or weights changed
 since) and can go. Conservative by construction: a dataset whose keys cannot be computed (its raw data or weights
 are absent here) is left alone, a mix or recorded invocation that does not compose stops the command, and folders
@@ -22,6 +24,7 @@ from pipeline.history import compose_invocation, history_path, read_history, str
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
 from pipeline.store import PARTIAL_SUFFIX, TRASH_PREFIX, lock_path, remove_tree
+from pipeline.units import UnitLocks
 
 
 @dataclass
@@ -35,7 +38,7 @@ class Garbage:
     history: Path | None = None
     """The history file of recorded `prepare` invocations that was read (None: no cache root was composed)."""
     invocations: list[str] = field(default_factory=list)
-    """Recorded invocations whose keys were kept, as `line N: mix=<m> k=v ... (<UTC time>)`."""
+    """Recorded invocations whose keys were kept, as `line N: mix=<m> k=v ... (<UTC time>; env ...; cwd ...)`."""
 
     def bytes(self) -> int:
         return sum(p.stat().st_size for f in self.folders for p in f.rglob("*") if p.is_file())
@@ -60,7 +63,8 @@ def _compositions(configs_dir: Path, overrides: list[str]) -> tuple[list[tuple[s
         except ValueError as e:
             raise ValueError(f"{e} (what it prepared then counts as unreachable)") from e
         out.append((f"recorded invocation line {inv.line}", cfg))
-        found.invocations.append(f"line {inv.line}: {inv.describe()} ({inv.time or 'no time'})")
+        context = f"; {inv.context()}" if inv.context() else ""
+        found.invocations.append(f"line {inv.line}: {inv.describe()} ({inv.time or 'no time'}{context})")
     return out, found
 
 
@@ -121,4 +125,6 @@ def delete(garbage: Garbage) -> None:
             shutil.rmtree(folder, ignore_errors=True)  # already out of every final name
             continue
         remove_tree(folder)
-        lock_path(folder.parent, folder.name.removesuffix(PARTIAL_SUFFIX)).unlink(missing_ok=True)
+        stage_lock = lock_path(folder.parent, folder.name.removesuffix(PARTIAL_SUFFIX))
+        shutil.rmtree(UnitLocks(stage_lock).folder, ignore_errors=True)  # its per-unit lock files
+        stage_lock.unlink(missing_ok=True)

@@ -5,10 +5,19 @@ params, another raw root, strict code keys), so `gc` would call those folders un
 writes therefore appends its mix and overrides, as given, to `<cache_root>/.prepare_history.jsonl`, one JSON
 object a line::
 
-    {"mix": "synthetic", "overrides": ["stages.count.params.scale=2"], "time": "2025-01-01T12:00:00Z"}
+    {"mix": "synthetic", "overrides": ["stages.count.params.scale=2"], "env": {"ENDO3R_RAW": "/data/raw"},
+     "cwd": "/work/main", "time": "2025-01-01T12:00:00Z"}
 
-Identical invocations are recorded once (the first time). Runtime flags (--workers, --shard, ...) are not
-recorded: they never change a key. Deleting the file, or some of its lines, forgets those invocations.
+The overrides alone do not fix the keys: the configs interpolate environment variables (`${oc.env:ENDO3R_RAW}` in
+a dataset's `source.root`) and a relative `source.root` resolves against the working directory. So a line also
+records the value of every environment variable the composition read (`env`, null for an unset one) and the
+working directory (`cwd`); `compose_invocation` composes with that environment again and makes relative source
+roots absolute against that folder, so `gc` run from another shell or folder keeps what the prepare wrote. Lines
+written before (no `env` / `cwd`) are composed with the current environment and folder, as they always were.
+
+Identical invocations (same mix, overrides, environment and folder) are recorded once (the first time). Runtime
+flags (--workers, --shard, ...) are not recorded: they never change a key. Deleting the file, or some of its lines,
+forgets those invocations.
 
 `status` reads the history too (`invocations_of`, `compose_invocation`): a stage that is not cached under the
 composition it shows may be cached under a recorded invocation's overrides, and it says so.
@@ -16,18 +25,73 @@ composition it shows may be cached under a recorded invocation's overrides, and 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from omegaconf import OmegaConf
+from omegaconf.resolvers import oc
+
 from pipeline.config import PrepareConfig, compose
 from pipeline.store import LOCK_SUFFIX, LOCKS_DIR, folder_lock
 
 HISTORY_NAME = ".prepare_history.jsonl"
+
+_ENV_READ: dict[str, str | None] = {}
+"""Name -> value (None: unset) of every environment variable a `${oc.env:...}` interpolation read in this process."""
+
+
+def _tracking_env(key: str, *default: Any) -> Any:
+    """omegaconf's `oc.env`, noting which variable it read and the value it found."""
+    _ENV_READ[key] = os.environ.get(key)
+    return oc.env(key, *default)
+
+
+# Config composition reads the environment through this resolver only; noting each read here is what lets a
+# history line say which values its keys were composed with, without the caller having to pass them.
+OmegaConf.register_resolver("oc.env", _tracking_env, replace=True, annotation_validation="off")
+
+
+def environment_read() -> dict[str, str | None]:
+    """The environment variables `${oc.env:...}` interpolations read so far in this process (name -> value or None
+    when unset): for `prepare`, which composes once, exactly those its configs and overrides read."""
+    return dict(_ENV_READ)
+
+
+@contextlib.contextmanager
+def recorded_environment(env: Mapping[str, str | None] | None) -> Iterator[None]:
+    """Set (value) or unset (None) the given environment variables inside the block, restoring them after.
+
+    The reads made inside do not count as this process's own (`environment_read` is restored too). None or {}
+    changes nothing.
+    """
+    if not env:
+        yield
+        return
+    saved = {k: os.environ.get(k) for k in env}
+    seen = dict(_ENV_READ)
+    try:
+        for k, v in env.items():
+            _set_env(k, v)
+        yield
+    finally:
+        for k, v in saved.items():
+            _set_env(k, v)
+        _ENV_READ.clear()
+        _ENV_READ.update(seen)
+
+
+def _set_env(name: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = value
 
 
 @dataclass(frozen=True)
@@ -42,10 +106,25 @@ class Invocation:
     """UTC time of its first recording, ISO 8601."""
     line: int = 0
     """1-based line of the history file it was read from (0: not read from a file)."""
+    env: tuple[tuple[str, str | None], ...] | None = None
+    """(name, value) of each environment variable its composition read, sorted (value None: unset); None for a
+    line written before these were recorded (it composes with the current environment)."""
+    cwd: str | None = None
+    """Its absolute working directory (relative source roots resolve against it); None: not recorded (the
+    current one then)."""
 
     def same_as(self, other: Invocation) -> bool:
         """Whether both would compose the same keys from the same configs (time and line do not count)."""
-        return self.mix == other.mix and self.overrides == other.overrides
+        return (self.mix, self.overrides, self.env, self.cwd) == (other.mix, other.overrides, other.env, other.cwd)
+
+    def context(self) -> str:
+        """The recorded environment and folder, for messages (`env ENDO3R_RAW=/x; cwd /w`), or "" if none."""
+        parts = []
+        if self.env:
+            parts.append("env " + " ".join(f"{k}={'(unset)' if v is None else v}" for k, v in self.env))
+        if self.cwd:
+            parts.append(f"cwd {self.cwd}")
+        return "; ".join(parts)
 
     def compose_overrides(self) -> list[str]:
         """The overrides that compose it again, mix last so it wins."""
@@ -95,17 +174,43 @@ def read_history(cache_root: Path | str) -> list[Invocation]:
             and isinstance(obj.get("mix"), str)
             and isinstance(obj.get("overrides"), list)
             and all(isinstance(o, str) for o in obj["overrides"])
+            and _valid_env(obj.get("env"))
+            and (obj.get("cwd") is None or (isinstance(obj["cwd"], str) and os.path.isabs(obj["cwd"])))
         )
         if not ok:
             raise ValueError(
-                f'{path}: line {n} is {text!r}; expected {{"mix": str, "overrides": [str, ...], "time": str}}; '
-                "fix or delete that line (deleting forgets the invocation)"
+                f'{path}: line {n} is {text!r}; expected {{"mix": str, "overrides": [str, ...], "env": {{name: str '
+                'or null}, "cwd": absolute path, "time": str}} (env and cwd optional); fix or delete that line '
+                "(deleting forgets the invocation)"
             )
-        out.append(Invocation(obj["mix"], tuple(obj["overrides"]), str(obj.get("time", "")), n))
+        env = obj.get("env")
+        out.append(
+            Invocation(
+                obj["mix"],
+                tuple(obj["overrides"]),
+                str(obj.get("time", "")),
+                n,
+                env=None if env is None else tuple(sorted(env.items())),
+                cwd=obj.get("cwd"),
+            )
+        )
     return out
 
 
-def record_invocation(cache_root: Path | str, mix: str, overrides: list[str]) -> bool:
+def _valid_env(env: Any) -> bool:
+    """Whether a line's `env` is absent or a mapping of names to strings or null."""
+    if env is None:
+        return True
+    return isinstance(env, dict) and all(isinstance(k, str) and isinstance(v, str | None) for k, v in env.items())
+
+
+def record_invocation(
+    cache_root: Path | str,
+    mix: str,
+    overrides: list[str],
+    env: Mapping[str, str | None] | None = None,
+    cwd: Path | str | None = None,
+) -> bool:
     """Append an invocation to the cache root's history unless an identical one is there.
 
     Shards of one SLURM array record at the same moment: the check and the append run under a file lock, and
@@ -116,6 +221,9 @@ def record_invocation(cache_root: Path | str, mix: str, overrides: list[str]) ->
         cache_root: the cache root `prepare` writes to (created if missing).
         mix: the mix name.
         overrides: the `key=value` overrides as given; `mix=` ones are dropped.
+        env: the environment variables its composition read (name -> value, None: unset); default: those this
+            process's compositions read (`environment_read`), right for `prepare`, which composes just before.
+        cwd: its working directory; default: the current one.
 
     Returns:
         True if a line was appended, False if the invocation was already recorded.
@@ -124,13 +232,20 @@ def record_invocation(cache_root: Path | str, mix: str, overrides: list[str]) ->
         ValueError: the existing history file is damaged (see `read_history`).
     """
     cache_root = Path(cache_root)
-    new = Invocation(mix, tuple(strip_mix(list(overrides))))
+    env = environment_read() if env is None else dict(env)
+    new = Invocation(
+        mix,
+        tuple(strip_mix(list(overrides))),
+        env=tuple(sorted(env.items())),
+        cwd=os.path.abspath(os.getcwd() if cwd is None else cwd),
+    )
     cache_root.mkdir(parents=True, exist_ok=True)
     with folder_lock(_lock_file(cache_root)):
         if any(new.same_as(old) for old in read_history(cache_root)):
             return False
         stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-        line = json.dumps({"mix": new.mix, "overrides": list(new.overrides), "time": stamp}, ensure_ascii=True)
+        record = {"mix": new.mix, "overrides": list(new.overrides), "env": dict(new.env), "cwd": new.cwd, "time": stamp}
+        line = json.dumps(record, ensure_ascii=True)
         data = (line + "\n").encode("utf-8")
         fd = os.open(history_path(cache_root), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
@@ -175,6 +290,10 @@ def compose_invocation(
 ) -> tuple[PrepareConfig, bool]:
     """Compose a recorded invocation with today's configs, at the cache root whose history recorded it.
 
+    Its recorded environment is set while composing (so `${oc.env:ENDO3R_RAW}` gives what it gave then), and a
+    relative `root` of a dataset's source mapping is made absolute against its recorded working directory. A line
+    without them composes with the current environment and folder.
+
     Args:
         inv: the recorded invocation.
         configs_dir: the configs folder.
@@ -190,12 +309,31 @@ def compose_invocation(
     """
     path = history_path(cache_root)
     try:
-        cfg = compose(configs_dir, inv.compose_overrides(), registry=registry)
+        with recorded_environment(dict(inv.env) if inv.env is not None else None):
+            cfg = compose(configs_dir, inv.compose_overrides(), registry=registry)
     except ValueError as e:
         raise ValueError(
             f"{path}: line {inv.line} ({inv.describe()}) no longer composes with today's configs: {e}. "
             f"Fix the configs, or delete that line of {path} to forget the invocation"
         ) from e
+    if inv.cwd is not None:
+        cfg = _roots_against(cfg, inv.cwd)
     root = Path(cache_root).expanduser().resolve()
     moved = Path(cfg.cache_root).resolve() != root
     return (dataclasses.replace(cfg, cache_root=root) if moved else cfg), moved
+
+
+def _roots_against(cfg: PrepareConfig, cwd: str) -> PrepareConfig:
+    """`cfg` with each dataset's relative `source.root` joined to `cwd` (the folder it was relative to).
+
+    The source mapping is opaque to the engine; `root` is the one entry every registry's sources take for their
+    folder, so it is the one the working directory decides. Other relative paths (a weights file) are left as
+    they are: where they name nothing here the dataset's keys cannot be computed, and gc keeps its folders.
+    """
+    datasets = {}
+    for name, ds in cfg.datasets.items():
+        root = ds.source.get("root") if isinstance(ds.source, Mapping) else None
+        if isinstance(root, str) and root and not os.path.isabs(root):
+            ds = dataclasses.replace(ds, source={**ds.source, "root": os.path.normpath(os.path.join(cwd, root))})
+        datasets[name] = ds
+    return dataclasses.replace(cfg, datasets=datasets)

@@ -151,8 +151,8 @@ def fingerprint_source(source: Any, units: Sequence[str]) -> str:
     """Fingerprint of a raw dataset: every unit's files by (relpath, size, mtime_ns), hashed.
 
     Paths are relative to the common folder of all files, so moving the raw data elsewhere (keeping mtimes,
-    e.g. `mv` or `cp -p`) keeps the key. A source may also expose `fingerprint_info() -> dict` (for instance
-    a procedural generator's seed and sizes); it enters the fingerprint too.
+    e.g. `mv` or `cp -p`) keeps the key. A source may also expose `fingerprint_info() -> dict` (JSON types: how
+    the files are read, e.g. an adapter and its resolved options); it enters the fingerprint too.
 
     Args:
         source: object with `files(unit) -> list[Path]`.
@@ -167,6 +167,9 @@ def fingerprint_source(source: Any, units: Sequence[str]) -> str:
     payload: dict[str, Any] = {"units": {u: fingerprint_entries(ps, base) for u, ps in per_unit.items()}}
     extra = getattr(source, "fingerprint_info", None)
     if callable(extra):
+        # The project's DatasetSource gives its adapter and resolved options here (stages/__init__.py), so the same
+        # files read another way get another key. Adding that (pre-release) changed every existing cache key of
+        # every dataset once; on purpose no stage version was bumped for it.
         payload["info"] = extra()
     return sha256_text(canonical_json(payload))
 

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import StageSpec
+from pipeline.keys import to_jsonable
 from pipeline.plan import PendingRaw
 from stages import optical_flow, pack, rectify, stereo_depth, video_depth
 
@@ -244,6 +245,25 @@ def _listed_units(adapter: str, root: Path, options: dict, extra: list[str]) -> 
     return sorted(safe_id(c.stem) for c in clips)
 
 
+def resolved_options(dataset: str, cfg: SourceConfig) -> dict[str, Any]:
+    """The adapter's `Options` of `cfg.options` with defaults filled in, as a JSON-ready dict.
+
+    Raises:
+        ValueError: unknown adapter or option (naming the dataset yaml and the valid ones).
+    """
+    from endo3r.data import ADAPTERS
+    from endo3r.data._common import parse_options
+
+    adapter = ADAPTERS.get(cfg.adapter)
+    if adapter is None:
+        raise ValueError(
+            f"configs/datasets/{dataset}.yaml: source.adapter {cfg.adapter!r} is not an adapter; expected one of "
+            f"{sorted(ADAPTERS)}"
+        )
+    options = parse_options(adapter.Options, cfg.options, cfg.adapter)
+    return to_jsonable(options)
+
+
 class DatasetSource:
     """The engine's view of a raw dataset: units are the adapter's sequence ids (sequences opened lazily)."""
 
@@ -312,6 +332,23 @@ class DatasetSource:
             seqs = open_dataset(self.cfg.adapter, root, self.cfg.options)
             self._seqs = {s.id: s for s in seqs}
         return self._seqs
+
+    def fingerprint_info(self) -> dict[str, Any]:
+        """What, besides the raw files, decides what the stages read from them: the adapter and its options.
+
+        The options are resolved (the adapter's `Options` dataclass with its defaults filled in), so writing a
+        default explicitly keeps the key, while e.g. hamlyn's `baseline_mm` or c3vd's `depth_scale_mm` turn the same
+        files into other depths and must give another key. Every option is kept: none only tunes listing speed or
+        logging (`count_slack` of the video adapters decides whether a short video is accepted, which is a meaning).
+        `source.generate` stays out: it says how missing files are rendered, and the rendered files are fingerprinted.
+
+        Returns:
+            {"adapter": str, "options": {field: value}} (JSON types).
+
+        Raises:
+            ValueError: unknown adapter, or an option it does not have (naming the valid ones).
+        """
+        return {"adapter": self.cfg.adapter, "options": resolved_options(self.dataset, self.cfg)}
 
     def units(self) -> list[str]:
         return sorted(self._sequences())
