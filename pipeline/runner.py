@@ -5,17 +5,27 @@ sizes) is up to date. Otherwise the `.partial` folder is (re)used: units with an
 run (in a process pool with workers > 1). When every unit has a record the manifest is written and the folder is
 renamed to its final name. A failing unit writes `failed/<unit>.json` and the other units still run; the stage
 then stays partial and the stages downstream of it are skipped for that dataset.
+
+Several processes may prepare one key at once, sharded (`--shard I/N`) or not (the same command started twice).
+Each unit is claimed with a per-unit flock (see `pipeline.units`): a unit another process holds is skipped and
+counted as pending, and the folder is promoted only when every unit has a record and no unit is claimed. A run
+left with units another process holds ends like a shard without `--wait-shards`: exit 0, the stage pending, one
+line saying so. Pool workers die with the main process (`_die_with_parent`), so a SIGKILLed prepare leaves no
+process writing into the cache or holding GPU memory.
 """
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import logging
 import multiprocessing
 import os
 import platform
+import signal
 import socket
 import sys
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -44,12 +54,25 @@ from pipeline.store import (
     remove_tree,
     write_json_atomic,
 )
-from pipeline.units import UnitResult, UnitTask, execute_unit, record_path, write_failure
+from pipeline.units import (
+    BUSY,
+    GONE,
+    RAN,
+    UnitLocks,
+    UnitResult,
+    UnitTask,
+    claimed_elsewhere,
+    execute_unit,
+    record_path,
+    write_failure,
+)
 
 log = logging.getLogger(__name__)
 
 # Outcome states of one (dataset, stage).
 CACHED, DONE, FAILED, PENDING, SKIPPED, WOULD_RUN = "cached", "done", "failed", "pending", "skipped", "would run"
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_PARENT_POLL_S = 1.0  # how often a pool worker without prctl checks that its parent is alive
 
 
 @dataclass
@@ -101,6 +124,8 @@ class StageOutcome:
     """Why it was skipped, etc."""
     ran: list[str] = field(default_factory=list)
     """Units run_unit was called for in this run."""
+    busy: list[str] = field(default_factory=list)
+    """Units skipped because another process held them (it is running them)."""
 
 
 @dataclass
@@ -213,6 +238,33 @@ def _scan_partial(
     return records
 
 
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        time.sleep(_PARENT_POLL_S)
+        if os.getppid() != parent_pid:  # reparented: the main process is gone
+            os._exit(1)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool initializer: end this worker when the main process dies, even by SIGKILL.
+
+    Without it the workers of a killed prepare keep running queued units into the cache (racing a rerun) and keep
+    their GPU memory, then wait forever on the dead pipe. Linux: the kernel sends SIGTERM on the parent's death
+    (prctl PR_SET_PDEATHSIG). Everywhere: a daemon thread exits once the parent pid changes (covers kernels
+    without prctl and a parent that died before prctl was set).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+                log.warning("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
+        except (OSError, AttributeError) as e:
+            log.warning("prctl unavailable (%s); pool workers poll for their parent instead", e)
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
+
+
 def _run_units(tasks: list[UnitTask], workers: int, bar: tqdm, registry_module: str | None) -> list[UnitResult]:
     results: list[UnitResult] = []
     if workers <= 1 or len(tasks) <= 1:
@@ -225,7 +277,12 @@ def _run_units(tasks: list[UnitTask], workers: int, bar: tqdm, registry_module: 
         tasks = [dataclasses.replace(t, spec=None, spec_ref=(registry_module, t.spec.name)) for t in tasks]
     # spawn: workers start clean (no forked torch / CUDA / thread state); they get this process's sys.path.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(tasks)),
+        mp_context=ctx,
+        initializer=_die_with_parent,
+        initargs=(os.getpid(),),
+    ) as pool:
         futures = {pool.submit(execute_unit, t): t for t in tasks}
         for fut in as_completed(futures):
             t = futures[fut]
@@ -256,9 +313,13 @@ def _finalise(plan: StagePlan, units: list[str], seconds: float, opts: RunOption
     the state under it (so one shard never deletes another's temporaries, recreates a partial folder that was
     just promoted, or promotes a folder a third shard has reopened meanwhile).
 
+    Claimers of units hold the same lock shared, so once no unit is claimed here none can start before the
+    rename; a unit claimed by another process (redoing it) leaves the folder partial.
+
     Returns:
         True when the finished folder exists afterwards (promoted here or by another shard); False when some
-        unit no longer has a record (another shard found it damaged and is redoing it).
+        unit no longer has a record (another shard found it damaged and is redoing it) or is claimed by another
+        process.
     """
     dirs = plan.dirs
     with folder_lock(dirs.lock):
@@ -268,6 +329,10 @@ def _finalise(plan: StagePlan, units: list[str], seconds: float, opts: RunOption
             return False
         records = _scan_partial(plan, units, set(), False, True)
         if len(records) != len(units):
+            return False
+        busy = claimed_elsewhere(UnitLocks(dirs.lock), units)
+        if busy:
+            log.info("%s: not promoting yet, another process holds unit(s) %s", plan.label, ", ".join(busy))
             return False
         _cleanup_tmp(dirs.partial)
         remove_tree(dirs.partial / FAILED_DIR)  # every unit has a record now, so these reports are stale
@@ -371,7 +436,19 @@ def run_stage(
             failed[u] = str(e)
             write_failure(dirs.partial, u, str(e), "")
             continue
-        tasks.append(UnitTask(plan.spec, plan.dataset, u, plan.params, runtime, dirs.partial, source, upstream))
+        tasks.append(
+            UnitTask(
+                plan.spec,
+                plan.dataset,
+                u,
+                plan.params,
+                runtime,
+                dirs.partial,
+                source,
+                upstream,
+                locks=UnitLocks(dirs.lock),
+            )
+        )
     bar = tqdm(
         total=len(mine),
         initial=len(mine) - len(todo),
@@ -384,32 +461,52 @@ def run_stage(
         results = _run_units(tasks, workers, bar, _importable_registry(cfg))
     finally:
         bar.close()
-    out.ran = [t.unit for t in tasks]
+    out.ran = [r.unit for r in results if r.status == RAN]
+    gone = False
     for r in results:
-        if r.record is not None:
+        if r.status == BUSY:
+            out.busy.append(r.unit)
+        elif r.status == GONE:
+            gone = True
+        elif r.record is not None:
             records[r.unit] = r.record
         else:
             failed[r.unit] = r.error or "unknown error"
             log.error("%s: unit %s failed: %s", plan.label, r.unit, r.error)
     out.failed = dict(sorted(failed.items()))
+    if out.busy:
+        log.info("%s: skipped unit(s) another process is running: %s", plan.label, ", ".join(out.busy))
     seconds = time.monotonic() - t0
 
-    # Other shards may have finished units meanwhile: count every record before deciding.
+    # Other shards or processes may have finished units meanwhile: count every record before deciding.
     records.update(_scan_partial(plan, [u for u in units if u not in records], set(), False, True))
     out.done = len(records)
-    if out.done == n and _finalise(plan, units, seconds, opts):
-        out.state, out.path = DONE, dirs.final
+    if (out.done == n or gone) and _finalise(plan, units, seconds, opts):
+        out.state, out.done, out.path = DONE, n, dirs.final
+        out.failed = {}  # another process finished the units that failed here
         log.info("%s done: %d units -> %s", plan.label, n, dirs.final)
     elif out.done == n:
         out.state, out.done = PENDING, len(_scan_partial(plan, units, set(), False, True))
-        log.info("%s: %d/%d done; another process is redoing a unit", plan.label, out.done, n)
+        out.message = f"{out.done}/{n} done; another process is running or redoing a unit"
+        log.info("%s: %s", plan.label, out.message)
     elif failed:
         out.state = FAILED
         log.error("%s: %d unit(s) failed; %d/%d units done", plan.label, len(failed), out.done, n)
+    elif out.busy or opts.shard is None:
+        out.state = PENDING
+        held = out.busy or sorted(set(units) - set(records))
+        out.message = f"{out.done}/{n} done; {len(held)} unit(s) held by another prepare ({_some(held)})"
+        log.info("%s: %s", plan.label, out.message)
     else:
         out.state = PENDING
         log.info("%s: %d/%d done; other shards pending", plan.label, out.done, n)
     return out
+
+
+def _some(units: list[str], k: int = 3) -> str:
+    """The first k unit ids, then how many more."""
+    more = f" and {len(units) - k} more" if len(units) > k else ""
+    return ", ".join(units[:k]) + more
 
 
 def _wait_for_shards(plan: StagePlan, out: StageOutcome, opts: RunOptions) -> StageOutcome:
@@ -531,7 +628,8 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 # Waiting on other shards is the normal course of a sharded run, not a failure.
                 waiting = all(states.get(u) == PENDING for u in blocked)
                 state = PENDING if waiting else SKIPPED
-                msg = f"input {', '.join(blocked)} " + ("pending on other shards" if waiting else "not finished")
+                other = "other shards" if opts.shard is not None else "another prepare"
+                msg = f"input {', '.join(blocked)} " + (f"pending on {other}" if waiting else "not finished")
                 log.warning("%s skipped: %s", plan.label, msg)
                 states[s] = state
                 outcomes.append(StageOutcome(dataset=name, stage=s, state=state, total=len(dplan.units), message=msg))
@@ -580,6 +678,11 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
     lines.append(f"outputs: {result.cache_root}")
     if not result.ok and resume_cmd:
         lines.append(f"to resume (finished units are kept): {resume_cmd}")
+    elif any(o.busy for o in result.outcomes) and resume_cmd:
+        lines.append(
+            "another prepare of the same cache keys is running some units; this run left them to it (nothing is "
+            f"wrong). Once it has finished, a rerun finishes what is left: {resume_cmd}"
+        )
     elif any(o.state == PENDING for o in result.outcomes) and resume_cmd:
         lines.append(
             "some stages wait for other shards: once those have finished, rerun each shard (every pass runs the stages "

@@ -13,6 +13,7 @@ Layout of one (dataset, stage) under the cache root::
         failed/<unit>.json                             error and traceback of a failed unit
         manifest.json                                  written last, then the folder is renamed
     <cache_root>/.locks/<dataset>/<stage>/<key16>.lock flock held while a process moves either folder
+    <cache_root>/.locks/<dataset>/<stage>/<key16>.units/<unit>.lock  flock held while a process computes that unit
 """
 
 from __future__ import annotations

@@ -1,18 +1,127 @@
-"""Running one unit: wipe its folder, call the stage's function, record its files (also inside worker processes)."""
+"""Running one unit: claim it, wipe its folder, call the stage's function, record its files (also in workers).
+
+Two plain `prepare`s of one key may run at once (a user starting the same command twice, two mixes sharing a
+dataset). They share the stage's `.partial` folder, so each unit is claimed with an exclusive `flock` on its own lock
+file, `<cache_root>/.locks/<dataset>/<stage>/<key16>.units/<unit>.lock` (beside the stage's lock file, outside the
+stage folder so it never moves when partial is renamed to final). The claim is held from before the unit's folder is
+cleared until its record is written; a unit claimed by another process is skipped (`BUSY`) and left to it. Claims
+are taken while holding the stage lock shared, and the finaliser holds it exclusive while it checks that no unit is
+claimed and renames the folder, so no unit can start writing into a folder that is being promoted. The kernel
+drops a claim when its holder dies, so SIGKILL never leaves a stale lock.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import logging
+import os
 import shutil
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline.keys import canonical_json
-from pipeline.manifest import UnitRecord, collect_unit_files
+from pipeline.manifest import UnitRecord, check_unit_files, collect_unit_files, load_record
 from pipeline.stage import RAW, StageSpec, UnitContext, UpstreamUnit, load_registry
-from pipeline.store import FAILED_DIR, UNITS_DIR, write_json_atomic
+from pipeline.store import FAILED_DIR, LOCK_SUFFIX, UNITS_DIR, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+# How a unit task ended (UnitResult.status).
+RAN = "ran"
+"""run_unit was called (the unit succeeded or failed)."""
+FOUND = "found"
+"""Another process finished the unit after this run scanned the folder; its record is taken as it is."""
+BUSY = "busy"
+"""Another process holds the unit's lock: it is running it now."""
+GONE = "gone"
+"""The partial folder no longer exists (another process promoted or removed it): nothing was written."""
+
+UNIT_LOCKS_SUFFIX = ".units"
+_NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
+
+
+@dataclass(frozen=True)
+class UnitLocks:
+    """Where the locks of one (dataset, stage, key) live; picklable, so it travels with a task to a worker."""
+
+    stage: Path
+    """The stage's lock file (`StageDirs.lock`): held shared while claiming a unit, exclusive while promoting."""
+
+    @property
+    def folder(self) -> Path:
+        """The folder of the per-unit lock files: the stage lock's name with `.units` for `.lock`."""
+        return self.stage.with_name(self.stage.name.removesuffix(LOCK_SUFFIX) + UNIT_LOCKS_SUFFIX)
+
+    def unit(self, unit: str) -> Path:
+        """The lock file of one unit."""
+        return self.folder / f"{unit}{LOCK_SUFFIX}"
+
+
+def _open_lock_file(path: Path) -> int:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+
+
+def try_claim(path: Path) -> int | None:
+    """Take an exclusive, non-blocking flock on `path`.
+
+    Returns:
+        The open descriptor holding the lock (close it to release), or None when another holder has it. A
+        filesystem without lock support gets a warning and the descriptor unlocked, as `store.folder_lock` does.
+    """
+    fd = _open_lock_file(path)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    except OSError as e:
+        if e.errno not in _NO_LOCK_SUPPORT:
+            os.close(fd)
+            raise
+        log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
+    return fd
+
+
+def release(fd: int | None) -> None:
+    """Release a claim from `try_claim` (closing the descriptor drops the flock)."""
+    if fd is not None:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def shared_lock(path: Path) -> Iterator[None]:
+    """Hold a shared flock on `path` for the block (many claimers at once; excludes `store.folder_lock`)."""
+    fd = _open_lock_file(path)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH)
+        except OSError as e:
+            if e.errno not in _NO_LOCK_SUPPORT:
+                raise
+            log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
+        yield
+    finally:
+        os.close(fd)
+
+
+def claimed_elsewhere(locks: UnitLocks, units: list[str]) -> list[str]:
+    """Units whose lock another holder has now (each is taken and released at once; call it under the stage lock
+    held exclusive, so no new claim can start meanwhile)."""
+    busy = []
+    for u in units:
+        if not locks.unit(u).exists():  # never claimed by anyone: nothing to probe
+            continue
+        fd = try_claim(locks.unit(u))
+        if fd is None:
+            busy.append(u)
+        release(fd)
+    return busy
 
 
 @dataclass
@@ -37,6 +146,8 @@ class UnitTask:
     """Upstream stage name -> its finished files for this unit."""
     spec_ref: tuple[str, str] | None = None
     """(registry module, stage name): how a worker process finds the spec by importing the registry."""
+    locks: UnitLocks | None = None
+    """The stage's locks; None runs the unit unclaimed (a caller that knows it is alone)."""
 
     def resolve_spec(self) -> StageSpec:
         """The spec, importing the registry module when it was sent by reference."""
@@ -56,9 +167,11 @@ class UnitResult:
     unit: str
     """Unit id."""
     record: UnitRecord | None
-    """Its record on success."""
+    """Its record on success (or the record another process wrote, status FOUND)."""
     error: str | None
     """One-line error on failure."""
+    status: str = RAN
+    """RAN, FOUND, BUSY or GONE (see the module constants)."""
 
 
 def failed_path(partial: Path, unit: str) -> Path:
@@ -76,18 +189,77 @@ def write_failure(partial: Path, unit: str, error: str, tb: str) -> None:
     write_json_atomic(failed_path(partial, unit), {"unit": unit, "error": error, "traceback": tb})
 
 
-def execute_unit(task: UnitTask) -> UnitResult:
-    """Run one unit into `<partial>/<unit>/` and write its record; a failure writes `failed/<unit>.json` instead.
+def _intact_record(task: UnitTask) -> UnitRecord | None:
+    """The unit's record if one is there and its files match it; a bad one is dropped (the caller holds the claim,
+    so redoing the unit is its job now)."""
+    path = record_path(task.partial, task.unit)
+    if not path.is_file():
+        return None
+    try:
+        rec = load_record(path)
+        reason = None if rec.id == task.unit else f"record names unit {rec.id!r}"
+    except (ValueError, OSError) as e:
+        rec, reason = None, str(e)
+    if reason is None:
+        reason = check_unit_files(rec, task.partial / task.unit)
+    if reason is None:
+        return rec
+    log.warning("unit %s: %s; redoing it", task.unit, reason)
+    path.unlink(missing_ok=True)
+    return None
 
-    Never raises for an error of the unit itself, so one bad unit does not stop the others.
+
+def _claim(task: UnitTask) -> tuple[str | None, int | None, UnitRecord | None]:
+    """Claim the unit and give it an empty folder, under the stage lock held shared.
+
+    Returns:
+        (status or None to run it, descriptor holding the claim, record found).
     """
     out_dir = task.partial / task.unit
+    if task.locks is None:
+        fd = None
+    else:
+        with shared_lock(task.locks.stage):
+            if not task.partial.is_dir():
+                return GONE, None, None
+            fd = try_claim(task.locks.unit(task.unit))
+            if fd is None:
+                return BUSY, None, None
+            try:
+                rec = _intact_record(task)
+                if rec is not None:
+                    release(fd)
+                    return FOUND, None, rec
+                _fresh_dir(out_dir, parents=False)
+            except BaseException:
+                release(fd)
+                raise
+        return None, fd, None
+    _fresh_dir(out_dir, parents=True)
+    return None, fd, None
+
+
+def _fresh_dir(out_dir: Path, parents: bool) -> None:
+    # Whatever an earlier, interrupted attempt left here is garbage: it has no record. Without parents=True the
+    # partial folder is never recreated here once another process has renamed it.
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=parents)
+
+
+def execute_unit(task: UnitTask) -> UnitResult:
+    """Claim one unit, run it into `<partial>/<unit>/` and write its record; a failure writes `failed/<unit>.json`.
+
+    Never raises for an error of the unit itself, so one bad unit does not stop the others. A unit another process
+    holds (BUSY), has finished meanwhile (FOUND) or whose folder was promoted meanwhile (GONE) is not run.
+    """
+    out_dir = task.partial / task.unit
+    fd = None
     try:
+        status, fd, found = _claim(task)
+        if status is not None:
+            return UnitResult(unit=task.unit, record=found, error=None, status=status)
         spec = task.resolve_spec()
-        # Whatever an earlier, interrupted attempt left here is garbage: it has no record.
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        out_dir.mkdir(parents=True)
         inputs: dict[str, Any] = dict(task.upstream)
         if RAW in spec.inputs:
             inputs[RAW] = task.source.open(task.unit)
@@ -117,5 +289,8 @@ def execute_unit(task: UnitTask) -> UnitResult:
         return UnitResult(unit=task.unit, record=record, error=None)
     except Exception as e:  # noqa: BLE001 - the unit's error is reported, the other units go on
         error = f"{type(e).__name__}: {e}"
-        write_failure(task.partial, task.unit, error, traceback.format_exc())
+        if task.partial.is_dir():  # a folder another process promoted meanwhile is not recreated for a report
+            write_failure(task.partial, task.unit, error, traceback.format_exc())
         return UnitResult(unit=task.unit, record=None, error=error)
+    finally:
+        release(fd)  # after the record: until then no other process may clear or promote this unit

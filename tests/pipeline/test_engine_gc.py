@@ -29,6 +29,11 @@ def test_gc_lists_then_deletes_only_unreachable_keys(tmp_path, capsys):
     assert "deleted 2 folder(s)" in capsys.readouterr().out
     assert toy.states() == {"count": "cached", "double": "cached"}  # the live keys are untouched
     assert all(len(list((toy.cache / "alpha" / s).iterdir())) == 1 for s in ("count", "double"))
+    # the deleted keys' lock files (the stage's and its per-unit ones) go with them; the live keys' stay
+    for stage in ("count", "double"):
+        locks = toy.cache / ".locks" / "alpha" / stage
+        live = {p.name for p in (toy.cache / "alpha" / stage).iterdir()}
+        assert {p.name.split(".")[0] for p in locks.iterdir()} <= live
 
 
 def test_gc_keeps_a_dataset_whose_keys_cannot_be_computed(tmp_path):
