@@ -85,10 +85,11 @@ def test_cameras_recovered_from_ground_truth_pointmap():
 def test_reconstructor_streams_and_writes_outputs(tiny, tmp_path):
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 255, (96, 140, 3), dtype=np.uint8) for _ in range(3)]
-    rec = Reconstructor(tiny, "spann3r", pnp={"max_points": 200, "backend": "opencv", "ransac_iters": 20})
+    # pycolmap cameras: its adaptive RANSAC finds them even for random weights (a pose-failed frame gives no points)
+    rec = Reconstructor(tiny, "spann3r", pnp={"backend": "pycolmap", "max_points": 200})
     assert rec.step(frames[0]) is None  # frame 0 is finalised once frame 1 arrives
     res = rec.run(frames)
-    assert [r.index for r in res] == [0, 1, 2]
+    assert [r.index for r in res] == [0, 1, 2] and all(r.pose_ok for r in res)
     for r in res:
         assert r.pts3d_world.shape == (64, 80, 3) and r.conf.shape == r.depth.shape == (64, 80)
         assert r.K.shape == (3, 3) and r.T_wc.shape == (4, 4) and r.image.shape == (64, 80, 3)
@@ -151,7 +152,7 @@ def test_result_writer_streams_and_bounds_the_point_cloud(tiny, tmp_path):
 
     rng = np.random.default_rng(2)
     frames = [rng.integers(0, 255, (64, 80, 3), dtype=np.uint8) for _ in range(6)]
-    rec = Reconstructor(tiny, "spann3r", pnp={"max_points": 200, "backend": "opencv", "ransac_iters": 20})
+    rec = Reconstructor(tiny, "spann3r", pnp={"backend": "pycolmap", "max_points": 200})  # every camera found (above)
     writer = ResultWriter(tmp_path, conf_thresh=0.0, ply_stride=1, max_points=5000)
     stream = rec.stream(frames)
     first = next(stream)
@@ -161,7 +162,7 @@ def test_result_writer_streams_and_bounds_the_point_cloud(tiny, tmp_path):
     for r in stream:
         writer.add(r)
     meta = writer.close()
-    assert meta["frames"] == 6 and len(list((tmp_path / "depth").glob("*.png"))) == 6
+    assert meta["frames"] == 6 and len(list((tmp_path / "depth").glob("*.png"))) == 6 and not meta["pose_failed_frames"]
     # 6 frames x 64 x 80 = 30720 confident points offered, thinned uniformly to about max_points
     xyz, _ = read_ply(tmp_path / "points.ply")
     assert len(xyz) == meta["ply_points"] and 3500 < len(xyz) <= 5000
