@@ -29,7 +29,7 @@ def _show(v: Any) -> str:
 
 def key_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """What changed from one key.json record to another, one short line per change (params by dotted path,
-    code modules by name, e.g. "code pkg.backend changed").
+    code modules by name, e.g. "code pkg.backend changed"; the raw input as in `raw_changes`).
 
     Args:
         old: key info of the folder on disk (`StagePlan.key_info()` as it was written).
@@ -50,13 +50,49 @@ def key_changes(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
         if i_old.get(name) != i_new.get(name):
             if name not in i_old or name not in i_new:
                 changes.append(f"input {name} {'added' if name in i_new else 'removed'}")
+            elif name == RAW:
+                changes.extend(raw_changes(old.get("raw_source"), new.get("raw_source")))
             else:
-                changes.append("raw data changed" if name == RAW else f"input {name} changed")
+                changes.append(f"input {name} changed")
     h_old, h_new = old.get("hashed_files", {}), new.get("hashed_files", {})
     for name in sorted(set(h_old) | set(h_new)):
         if h_old.get(name) != h_new.get(name):
             changes.append(f"file {name} changed")
     return changes
+
+
+def raw_changes(old: dict[str, Any] | None, new: dict[str, Any] | None) -> list[str]:
+    """Why the raw fingerprint changed, from the `raw_source` parts of two key.json records.
+
+    "raw data changed" when the files changed (added, removed, other size or mtime); one line per changed entry
+    of the source's fingerprint_info, `adapter: "a" -> "b"` and `source option <name>: old -> new`; both when both.
+    An adapter change lists no options: another adapter's options are not comparable one by one. A record without
+    the parts (written before they were stored) can only say "raw data changed".
+
+    Args:
+        old: `raw_source` of the folder's key.json (None when it has none).
+        new: `raw_source` of the current plan.
+    """
+    if not isinstance(old, dict) or not isinstance(new, dict):
+        return ["raw data changed"]
+    out = []
+    if old.get("files") != new.get("files"):
+        out.append("raw data changed")
+    i_old, i_new = old.get("info"), new.get("info")
+    if i_old != i_new:
+        if not isinstance(i_old, dict) or not isinstance(i_new, dict):
+            out.append("how the raw data is read changed (source fingerprint_info added or removed)")
+        elif i_old.get("adapter") != i_new.get("adapter"):
+            out.append(f"adapter: {_show(i_old.get('adapter', _MISSING))} -> {_show(i_new.get('adapter', _MISSING))}")
+        else:
+            f_old, f_new = _flatten(i_old), _flatten(i_new)
+            for path in sorted(set(f_old) | set(f_new)):
+                a, b = f_old.get(path, _MISSING), f_new.get(path, _MISSING)
+                if a != b:
+                    label = f"source option {path[len('options.') :]}" if path.startswith("options.") else path
+                    out.append(f"{label}: {_show(a)} -> {_show(b)}")
+    # the fingerprint changed while neither part did: only the way it is computed can have (an older engine)
+    return out or ["raw data changed"]
 
 
 def _code_changes(old: dict[str, str] | None, new: dict[str, str] | None) -> list[str]:

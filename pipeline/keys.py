@@ -147,8 +147,27 @@ def fingerprint_entries(files: Iterable[Path | str], base: Path | str) -> list[l
     return rows
 
 
-def fingerprint_source(source: Any, units: Sequence[str]) -> str:
-    """Fingerprint of a raw dataset: every unit's files by (relpath, size, mtime_ns), hashed.
+@dataclasses.dataclass(frozen=True)
+class RawFingerprint:
+    """A raw dataset's fingerprint and its two parts, so a stale reason can tell changed files from files read
+    another way (key.json keeps the parts, see `record`)."""
+
+    key: str
+    """What enters the cache key as the `raw` input (64 hex digits)."""
+    files: str
+    """sha256 of the files alone (every unit's (relpath, size, mtime_ns)); equals `key` for a source without
+    `fingerprint_info`."""
+    info: dict[str, Any] | None
+    """The source's `fingerprint_info()` (how the files are read), None when it has none."""
+
+    def record(self) -> dict[str, Any]:
+        """The parts as key.json stores them: {"files": sha256, "info": dict or None}."""
+        return {"files": self.files, "info": self.info}
+
+
+def raw_fingerprint(source: Any, units: Sequence[str]) -> RawFingerprint:
+    """Fingerprint of a raw dataset with its parts: every unit's files by (relpath, size, mtime_ns), plus the
+    source's `fingerprint_info()` where it has one; the files are listed and stat'ed once.
 
     Paths are relative to the common folder of all files, so moving the raw data elsewhere (keeping mtimes,
     e.g. `mv` or `cp -p`) keeps the key. A source may also expose `fingerprint_info() -> dict` (JSON types: how
@@ -157,21 +176,34 @@ def fingerprint_source(source: Any, units: Sequence[str]) -> str:
     Args:
         source: object with `files(unit) -> list[Path]`.
         units: the unit ids, in any order.
-
-    Returns:
-        64 hex digits.
     """
     per_unit = {u: [os.path.abspath(p) for p in source.files(u)] for u in units}
     all_dirs = {os.path.dirname(p) for ps in per_unit.values() for p in ps}
     base = os.path.commonpath(sorted(all_dirs)) if all_dirs else "."
     payload: dict[str, Any] = {"units": {u: fingerprint_entries(ps, base) for u, ps in per_unit.items()}}
+    files = sha256_text(canonical_json(payload))
     extra = getattr(source, "fingerprint_info", None)
-    if callable(extra):
-        # The project's DatasetSource gives its adapter and resolved options here (stages/__init__.py), so the same
-        # files read another way get another key. Adding that (pre-release) changed every existing cache key of
-        # every dataset once; on purpose no stage version was bumped for it.
-        payload["info"] = extra()
-    return sha256_text(canonical_json(payload))
+    if not callable(extra):
+        return RawFingerprint(key=files, files=files, info=None)
+    # The project's DatasetSource gives its adapter and resolved options here (stages/__init__.py), so the same
+    # files read another way get another key. Adding that (pre-release) changed every existing cache key of
+    # every dataset once; on purpose no stage version was bumped for it.
+    info = to_jsonable(extra())
+    payload["info"] = info
+    return RawFingerprint(key=sha256_text(canonical_json(payload)), files=files, info=info)
+
+
+def fingerprint_source(source: Any, units: Sequence[str]) -> str:
+    """The cache key's fingerprint of a raw dataset (`raw_fingerprint(source, units).key`, see there).
+
+    Args:
+        source: object with `files(unit) -> list[Path]`.
+        units: the unit ids, in any order.
+
+    Returns:
+        64 hex digits.
+    """
+    return raw_fingerprint(source, units).key
 
 
 class FileHashCache:

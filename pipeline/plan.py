@@ -9,7 +9,7 @@ from typing import Any
 
 from pipeline.code import code_hashes
 from pipeline.config import DatasetConfig, PrepareConfig
-from pipeline.keys import FileHashCache, cache_key, fingerprint_source, hash_param_files, masked_params, to_jsonable
+from pipeline.keys import FileHashCache, cache_key, hash_param_files, masked_params, raw_fingerprint, to_jsonable
 from pipeline.manifest import UnitRecord, check_unit_files, manifest_records
 from pipeline.stage import RAW, StageSpec
 from pipeline.store import MANIFEST_NAME, StageDirs, check_unit_id, read_json, stage_dirs
@@ -42,6 +42,9 @@ class StagePlan:
     key_params: dict | None = None
     """Params as they enter the key, key.json and the manifest: paths of hashed files masked (see
     `keys.masked_params`); None means the same as `params_json`."""
+    raw_source: dict | None = None
+    """For a stage reading `raw`: the parts of its raw fingerprint, {"files": sha256 of the files alone, "info": the
+    source's fingerprint_info or None} (`keys.RawFingerprint.record`), so a stale reason can say which changed."""
 
     @property
     def upstream(self) -> list[str]:
@@ -66,6 +69,8 @@ class StagePlan:
         }
         if self.code is not None:  # absent without strict_code, so key.json stays as it always was
             info["code"] = self.code
+        if self.raw_source is not None:  # not part of the key's payload: `inputs.raw` already hashes both parts
+            info["raw_source"] = self.raw_source
         return info
 
 
@@ -151,13 +156,13 @@ def plan_dataset(
     if len(set(units)) != len(units):
         raise ValueError(f"dataset {ds.name!r}: the source lists a unit twice")
     needs_raw = any(RAW in cfg.registry.STAGES[s].inputs for s in ds.stages)
-    raw_fp = fingerprint_source(source, units) if needs_raw else ""
+    raw_fp = raw_fingerprint(source, units) if needs_raw else None
     plans: dict[str, StagePlan] = {}
     code_memo: dict[str, str] = {}
     for s in ds.stages:
         spec = cfg.registry.STAGES[s]
         params = ds.params[s]
-        inputs = {i: (raw_fp if i == RAW else plans[i].key) for i in spec.inputs_in(ds.stages)}
+        inputs = {i: (raw_fp.key if i == RAW else plans[i].key) for i in spec.inputs_in(ds.stages)}
         files = spec.hashed_files(params) if spec.hashed_files is not None else []
         hashed = hash_param_files(s, params, files, hashes)
         params_json = to_jsonable(params)
@@ -175,6 +180,7 @@ def plan_dataset(
             dirs=stage_dirs(cfg.cache_root, ds.name, s, key),
             code=code,
             key_params=keyed,
+            raw_source=raw_fp.record() if RAW in inputs else None,
         )
     return DatasetPlan(config=ds, source=source, units=units, stages=plans)
 

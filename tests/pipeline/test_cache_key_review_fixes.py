@@ -104,7 +104,7 @@ def test_status_calls_the_stage_stale_after_an_option_change(hamlyn_root, hamlyn
 
     assert rectify_row("datasets.hamlyn.source.options.baseline_mm=4.0").state == "cached"
     row = rectify_row("datasets.hamlyn.source.options.baseline_mm=8.0")
-    assert row.state == "stale" and row.detail == "raw data changed"
+    assert row.state == "stale" and row.detail == "source option baseline_mm: 4.0 -> 8.0"
     # a second prepare with the new baseline runs instead of calling the old folder up to date
     assert main(["prepare", *args, *common, "datasets.hamlyn.source.options.baseline_mm=8.0", "--only", "rectify"]) == 0
     assert rectify_row("datasets.hamlyn.source.options.baseline_mm=8.0").state == "cached"
