@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+from hamlyn_toy import write_hamlyn_configs, write_hamlyn_root
 from test_engine_run import Toy
 
 from pipeline.cli import main
@@ -18,7 +19,6 @@ from pipeline.keys import fingerprint_source
 from pipeline.status import collect_status
 from stages import make_source
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TINY = ["stages.rectify.params.width=64", "stages.rectify.params.height=48", "progress=false"]
 
 
@@ -30,23 +30,13 @@ def _raw_key(adapter: str, root: Path, options: dict) -> str:
 @pytest.fixture(scope="module")
 def hamlyn_root(tmp_path_factory) -> Path:
     """One tiny rectified Hamlyn sequence without extrinsics.txt, so `baseline_mm` decides the baseline."""
-    from endo3r.data.layouts import write_layout
-    from endo3r.data.synthetic import SyntheticConfig, generate
-
-    root = tmp_path_factory.mktemp("hamlyn")
-    clip = generate(SyntheticConfig(num_frames=2, width=64, height=48, rig="rectified", instrument=False))
-    seq = write_layout(clip, "hamlyn", root)
-    (seq / "extrinsics.txt").unlink()
-    return root
+    return write_hamlyn_root(tmp_path_factory.mktemp("hamlyn"))
 
 
 @pytest.fixture()
 def hamlyn_configs(tmp_path) -> Path:
     """The project's configs plus a mix of Hamlyn alone."""
-    cfg_dir = tmp_path / "configs"
-    shutil.copytree(CONFIGS, cfg_dir)
-    (cfg_dir / "mixes" / "h.yaml").write_text("datasets:\n  - {name: hamlyn, weight: 1.0}\n")
-    return cfg_dir
+    return write_hamlyn_configs(tmp_path)
 
 
 def test_an_adapter_option_changes_the_raw_key_and_its_default_written_out_does_not(hamlyn_root):

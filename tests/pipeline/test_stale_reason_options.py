@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import pytest
+from hamlyn_toy import write_hamlyn_configs, write_hamlyn_root
 from test_engine_run import Toy
 
 from pipeline.cli import main
@@ -18,7 +18,6 @@ from pipeline.keys import canonical_json, fingerprint_entries, raw_fingerprint, 
 from pipeline.status import collect_status
 from stages import make_source
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 TINY = ["stages.rectify.params.width=64", "stages.rectify.params.height=48", "progress=false"]
 OPT = "datasets.hamlyn.source.options."
 
@@ -114,23 +113,13 @@ def test_the_files_part_is_the_fingerprint_of_the_files_alone(hamlyn_root):
 @pytest.fixture()
 def hamlyn_root(tmp_path) -> Path:
     """One tiny rectified Hamlyn sequence without extrinsics.txt, so `baseline_mm` decides the baseline."""
-    from endo3r.data.layouts import write_layout
-    from endo3r.data.synthetic import SyntheticConfig, generate
-
-    root = tmp_path / "hamlyn"
-    clip = generate(SyntheticConfig(num_frames=2, width=64, height=48, rig="rectified", instrument=False))
-    seq = write_layout(clip, "hamlyn", root)
-    (seq / "extrinsics.txt").unlink()
-    return root
+    return write_hamlyn_root(tmp_path / "hamlyn")
 
 
 @pytest.fixture()
 def hamlyn_configs(tmp_path) -> Path:
     """The project's configs plus a mix of Hamlyn alone."""
-    cfg_dir = tmp_path / "configs"
-    shutil.copytree(CONFIGS, cfg_dir)
-    (cfg_dir / "mixes" / "h.yaml").write_text("datasets:\n  - {name: hamlyn, weight: 1.0}\n")
-    return cfg_dir
+    return write_hamlyn_configs(tmp_path)
 
 
 def _touch_a_raw_file(root: Path) -> None:
