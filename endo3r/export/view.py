@@ -9,6 +9,14 @@ frustum, drawn in a highlight colour. The folder only holds confident points in 
 there is no confidence threshold to adjust here; the GUI toggles the fused cloud, the frame cloud, the frustums and
 the trajectory instead.
 
+Frames whose camera fit failed (meta.json `pose_failed_frames`; their T_wc is the last good frame's, carried over)
+keep their frustum, drawn grey, so the slider's frames and the frustums still match one to one and the failures show
+where along the video they happened; a "failed cameras" toggle hides them (each sits on a good frame's frustum). The
+trajectory line joins the good cameras only, and the info text says how many frames failed and whether the selected
+one did. A folder without the key has no failed frames.
+
+`frustum_colors`, `trajectory_segments` and `info_text` decide what is drawn, without viser.
+
 The geometry (`scene_for_viewer`) is plain numpy and needs no viser; `build_viewer` puts it into a running
 `viser.ViserServer`, and `serve` runs one until Ctrl-C. viser (an optional dependency, the `viz` extra) is imported
 only there.
@@ -44,7 +52,10 @@ from endo3r.export.scene import ReconstructionFolder, load_reconstruction_folder
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CameraView", "ViewerScene", "ViewerHandles", "scene_for_viewer", "build_viewer", "serve", "main"]
+__all__ = [
+    "CameraView", "ViewerScene", "ViewerHandles", "scene_for_viewer", "frustum_colors", "trajectory_segments",
+    "info_text", "build_viewer", "serve", "main",
+]  # fmt: skip
 
 VIZ_HINT = 'install the viewer\'s dependency with `pip install -e ".[viz]"` (viser)'
 """What to do when viser is missing."""
@@ -57,6 +68,12 @@ FRUSTUM_RGB = (40, 90, 200)
 
 TRAJECTORY_RGB = (220, 30, 30)
 """Colour of the trajectory line."""
+
+FAILED_RGB = (150, 150, 150)
+"""Colour of the frustums of frames whose camera fit failed."""
+
+FAILED_HIGHLIGHT_RGB = (90, 90, 90)
+"""Colour of the selected frame's frustum when its camera fit failed."""
 
 
 def wxyz_from_rotation(R: np.ndarray) -> np.ndarray:
@@ -126,6 +143,8 @@ class CameraView:
     """(4,) camera-to-world rotation as a unit quaternion (w, x, y, z)."""
     position: np.ndarray
     """(3,) camera centre in world coordinates (T_wc[:3, 3])."""
+    pose_failed: bool = False
+    """The camera fit failed for this frame: T_wc is the last good frame's (meta.json `pose_failed_frames`)."""
 
 
 @dataclass
@@ -160,6 +179,11 @@ class ViewerScene:
 
     def __len__(self) -> int:
         return len(self.cameras)
+
+    @property
+    def num_failed(self) -> int:
+        """How many frames' camera fit failed."""
+        return sum(c.pose_failed for c in self.cameras)
 
     def _cached(self, key: tuple, make) -> Any:
         if key in self._cache:
@@ -253,8 +277,10 @@ def scene_for_viewer(
     xyz = np.ascontiguousarray(xyz[take], np.float32)
     rgb = np.full((len(xyz), 3), 160, np.uint8) if rgb is None else np.ascontiguousarray(rgb[take])
     cameras = [
-        CameraView(index=int(i), T_wc=T, wxyz=wxyz_from_rotation(T[:3, :3]), position=T[:3, 3].copy())
-        for i, T in zip(folder.indices, folder.T_wc, strict=True)
+        CameraView(
+            index=int(i), T_wc=T, wxyz=wxyz_from_rotation(T[:3, :3]), position=T[:3, 3].copy(), pose_failed=bool(bad)
+        )
+        for i, T, bad in zip(folder.indices, folder.T_wc, folder.pose_failed, strict=True)
     ]
     fov, aspect = frustum_fov_aspect(folder.K, folder.size_hw)
     fps = float(json.loads((folder.root / "meta.json").read_text())["fps"])  # the loader checked that it is there
@@ -265,13 +291,57 @@ def scene_for_viewer(
         d = d[np.isfinite(d) & (d > 0)]
         extent = float(np.median(d)) if d.size else 1.0
     logger.info(
-        "%s: %d frames, fused cloud %d of %d points, scene extent %.3g",
-        folder.root, len(cameras), len(xyz), total, extent,
+        "%s: %d frames (%d with a failed camera fit), fused cloud %d of %d points, scene extent %.3g",
+        folder.root, len(cameras), int(folder.pose_failed.sum()), len(xyz), total, extent,
     )  # fmt: skip
     return ViewerScene(
         folder=folder, fused_xyz=xyz, fused_rgb=rgb, fused_total=total, cameras=cameras, fov=fov, aspect=aspect,
         fps=fps, extent=extent, stride=int(stride), thumb_px=int(thumb_px),
     )  # fmt: skip
+
+
+def frustum_colors(scene: ViewerScene, max_frustums: int = 300) -> dict[int, tuple[int, int, int]]:
+    """The plain frustums to draw: position in `scene.cameras` -> RGB colour.
+
+    Args:
+        scene: from `scene_for_viewer`.
+        max_frustums: at most this many (every k-th camera, from the first, when there are more).
+
+    Returns:
+        Every k-th camera with k = ceil(N / max_frustums), coloured `FRUSTUM_RGB`, or `FAILED_RGB` where its camera
+        fit failed.
+    """
+    if int(max_frustums) < 1:
+        raise ValueError(f"max_frustums: expected >= 1, got {max_frustums}")
+    every = -(-len(scene) // int(max_frustums))
+    return {k: FAILED_RGB if scene.cameras[k].pose_failed else FRUSTUM_RGB for k in range(0, len(scene), every)}
+
+
+def trajectory_segments(scene: ViewerScene) -> np.ndarray | None:
+    """The trajectory line: (S, 2, 3) float32 segments joining consecutive cameras whose fit succeeded.
+
+    A failed frame only repeats the last good camera, so it is skipped and the line runs straight from the good
+    camera before it to the good one after it. None when fewer than two cameras succeeded (nothing to join).
+    """
+    good = np.array([c.position for c in scene.cameras if not c.pose_failed], np.float32).reshape(-1, 3)
+    if len(good) < 2:
+        return None
+    return np.stack([good[:-1], good[1:]], axis=1)
+
+
+def info_text(scene: ViewerScene, k: int, num_points: int) -> str:
+    """The info markdown shown for the k-th camera (k indexes `scene.cameras`) whose cloud has `num_points` points:
+    its frame number, position and time, and, when any camera fit failed, how many and whether this one did."""
+    cam = scene.cameras[k]
+    t = cam.index / float(scene.fps)
+    text = f"frame **{cam.index}** ({k + 1} of {len(scene)}), t = {t:.3f} s, {num_points} points"
+    if scene.num_failed:
+        text += f"  \ncamera fit failed for {scene.num_failed} of {len(scene)} frames (grey frustums)"
+    if cam.pose_failed:
+        before = [c.index for c in scene.cameras[:k] if not c.pose_failed]
+        source = f"frame {before[-1]}'s" if before else "a placeholder"
+        text += f"  \n**this frame's camera fit failed**: it is shown with {source} camera"
+    return text
 
 
 def _import_viser():
@@ -293,7 +363,7 @@ class ViewerHandles:
     fused: Any
     """Point-cloud handle of the fused cloud."""
     trajectory: Any
-    """Line-segments handle of the trajectory (None for a single frame)."""
+    """Line-segments handle of the trajectory (None when fewer than two camera fits succeeded)."""
     frustums: dict[int, Any]
     """Frustum handles by position in `scene.cameras` (every k-th camera when there are many)."""
     current: Any
@@ -302,7 +372,7 @@ class ViewerHandles:
     """Point-cloud handle of the selected frame's own cloud."""
     gui: dict[str, Any]
     """GUI handles by name: frame, play, point_size, frustum_size, show_fused, show_frame, show_cameras,
-    show_trajectory, info."""
+    show_failed, show_trajectory, info."""
     selected: int = 0
     """Position in `scene.cameras` of the frame shown."""
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -319,17 +389,17 @@ class ViewerHandles:
             self.current.wxyz, self.current.position = cam.wxyz, cam.position
             self.current.image = self.scene.thumbnail(k)
             # the plain frustum of the selected camera would overlap the highlighted one
-            if self.selected in self.frustums:
-                self.frustums[self.selected].visible = bool(self.gui["show_cameras"].value)
-            if k in self.frustums:
-                self.frustums[k].visible = False
+            self.current.color = FAILED_HIGHLIGHT_RGB if cam.pose_failed else HIGHLIGHT_RGB
             self.selected = k
-            fps = float(self.scene.fps)
-            self.gui[
-                "info"
-            ].content = (
-                f"frame **{cam.index}** ({k + 1} of {len(self.scene)}), t = {cam.index / fps:.3f} s, {len(xyz)} points"
-            )
+            self.update_frustum_visibility()
+            self.gui["info"].content = info_text(self.scene, k, len(xyz))
+
+    def update_frustum_visibility(self) -> None:
+        """Show the plain frustums the camera toggles ask for, except the selected one's, which the highlighted
+        frustum covers."""
+        show_all, show_failed = bool(self.gui["show_cameras"].value), bool(self.gui["show_failed"].value)
+        for k, f in self.frustums.items():
+            f.visible = show_all and k != self.selected and (show_failed or not self.scene.cameras[k].pose_failed)
 
     def step(self) -> None:
         """Advance the frame slider by one (wrapping), as the play toggle does."""
@@ -356,8 +426,7 @@ def build_viewer(
     Returns:
         The handles; the frame slider is wired to `ViewerHandles.show_frame`, which has shown frame 0.
     """
-    if int(max_frustums) < 1:
-        raise ValueError(f"max_frustums: expected >= 1, got {max_frustums}")
+    colors = frustum_colors(scene, max_frustums)
     ext = scene.extent
     point_size = 0.003 * ext if point_size is None else float(point_size)
     frustum_scale = 0.05 * ext if frustum_scale is None else float(frustum_scale)
@@ -374,20 +443,18 @@ def build_viewer(
     fused = server.scene.add_point_cloud(
         "/fused", scene.fused_xyz, scene.fused_rgb, point_size=point_size, precision="float32", point_shading="flat"
     )
-    centres = np.array([c.position for c in scene.cameras], np.float32)
+    segments = trajectory_segments(scene)
     trajectory = None
-    if len(centres) > 1:
-        segments = np.stack([centres[:-1], centres[1:]], axis=1)  # (N-1, 2, 3)
+    if segments is not None:
         trajectory = server.scene.add_line_segments(
             "/trajectory", segments, TRAJECTORY_RGB, thickness=3.0, thickness_units="screen"
         )
-    every = -(-len(scene) // int(max_frustums))
     frustums: dict[int, Any] = {}
-    for k in range(0, len(scene), every):
+    for k, color in colors.items():
         cam = scene.cameras[k]
         frustums[k] = server.scene.add_camera_frustum(
             f"/cameras/{cam.index:06d}", scene.fov, scene.aspect, scale=frustum_scale, thickness=1.5,
-            thickness_units="screen", color=FRUSTUM_RGB, image=scene.thumbnail(k), format="jpeg",
+            thickness_units="screen", color=color, image=scene.thumbnail(k), format="jpeg",
             wxyz=cam.wxyz, position=cam.position,
         )  # fmt: skip
     current = server.scene.add_camera_frustum(
@@ -412,6 +479,10 @@ def build_viewer(
         gui["show_fused"] = server.gui.add_checkbox("fused cloud", True)
         gui["show_frame"] = server.gui.add_checkbox("frame cloud", True)
         gui["show_cameras"] = server.gui.add_checkbox("all cameras", True)
+        gui["show_failed"] = server.gui.add_checkbox(
+            "failed cameras", True, disabled=scene.num_failed == 0,
+            hint="frames whose camera fit failed (grey; each repeats the last good frame's camera)",
+        )  # fmt: skip
         gui["show_trajectory"] = server.gui.add_checkbox("trajectory", True, disabled=trajectory is None)
         gui["point_size"] = server.gui.add_slider(
             "point size", min=point_size / 10, max=point_size * 10, step=point_size / 10, initial_value=point_size
@@ -441,8 +512,11 @@ def build_viewer(
 
     @gui["show_cameras"].on_update
     def _(_event) -> None:
-        for k, f in frustums.items():
-            f.visible = bool(gui["show_cameras"].value) and k != handles.selected
+        handles.update_frustum_visibility()
+
+    @gui["show_failed"].on_update
+    def _(_event) -> None:
+        handles.update_frustum_visibility()
 
     @gui["show_trajectory"].on_update
     def _(_event) -> None:
