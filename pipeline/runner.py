@@ -10,8 +10,11 @@ Several processes may prepare one key at once, sharded (`--shard I/N`) or not (t
 Each unit is claimed with a per-unit flock (see `pipeline.units`): a unit another process holds is skipped and
 counted as pending, and the folder is promoted only when every unit has a record and no unit is claimed. A run
 left with units another process holds ends like a shard without `--wait-shards`: exit 0, the stage pending, one
-line saying so. Pool workers die with the main process (`_die_with_parent`), so a SIGKILLed prepare leaves no
-process writing into the cache or holding GPU memory.
+line saying so. A forced recompute (`--force`, `--from`) deletes a stage's outputs only under the stage lock held
+exclusive and only when no unit of it is claimed elsewhere; otherwise the stage (and what is forced downstream of it)
+is left as it was and ends SKIPPED, exit 1 like a stage whose input is unfinished: what was asked was not done.
+Pool workers die with the main process (`_die_with_parent`), so a SIGKILLed prepare leaves no process writing into
+the cache or holding GPU memory.
 """
 
 from __future__ import annotations
@@ -126,6 +129,9 @@ class StageOutcome:
     """Units run_unit was called for in this run."""
     busy: list[str] = field(default_factory=list)
     """Units skipped because another process held them (it is running them)."""
+    refused: bool = False
+    """A forced recompute (--force / --from) was refused because another prepare holds units of the stage:
+    nothing of it was deleted and it did not run (state SKIPPED)."""
 
 
 @dataclass
@@ -447,6 +453,7 @@ def run_stage(
                 source,
                 upstream,
                 locks=UnitLocks(dirs.lock),
+                progress=cfg.progress,
             )
         )
     bar = tqdm(
@@ -526,20 +533,53 @@ def _wait_for_shards(plan: StagePlan, out: StageOutcome, opts: RunOptions) -> St
         time.sleep(min(opts.poll_s, left))
 
 
-def _force_clear(plan: StagePlan, mine: list[str] | None) -> None:
+def _force_clear(plan: StagePlan, units: list[str], mine: list[str] | None) -> list[str]:
     """Drop a stage's cached and partial outputs so it is recomputed (and a plain rerun resumes it).
 
-    A shard (mine = its units) only drops its own units' records from the partial folder: the other shards
-    share that folder and may be running already.
+    Under the stage lock held exclusive, so no unit can be claimed meanwhile; if another process holds a claim on
+    one of the units this run would recompute, nothing is deleted: that process is writing into the partial
+    folder, and its records (computed before the forced rerun) would be taken as this run's.
+
+    A shard (mine = its units) only drops its own units' records from the partial folder and checks only its own
+    units: the other shards of the same forced array share that folder and may be running theirs already.
+
+    Args:
+        plan: the stage's plan.
+        units: every unit of the dataset.
+        mine: this shard's units, or None when not sharded.
+
+    Returns:
+        The units another process holds (sorted; nothing was deleted then), or [] once the outputs are dropped.
     """
-    if plan.dirs.final.exists():
-        log.info("%s: --force/--from: removing %s", plan.label, plan.dirs.final)
-        remove_tree(plan.dirs.final)
-    if mine is None:
-        remove_tree(plan.dirs.partial)
+    with folder_lock(plan.dirs.lock):
+        busy = claimed_elsewhere(UnitLocks(plan.dirs.lock), units if mine is None else mine)
+        if busy:
+            return sorted(busy)
+        if plan.dirs.final.exists():
+            log.info("%s: --force/--from: removing %s", plan.label, plan.dirs.final)
+            remove_tree(plan.dirs.final)
+        if mine is None:
+            remove_tree(plan.dirs.partial)
+        else:
+            for u in mine:
+                record_path(plan.dirs.partial, u).unlink(missing_ok=True)
+    return []
+
+
+def _refused_outcome(plan: StagePlan, total: int, busy: list[str], held_inputs: list[str]) -> StageOutcome:
+    """The outcome of a forced stage left alone (one warning line): another prepare holds `busy` of its units, or
+    `held_inputs` (upstream stages) were left alone for that reason."""
+    if busy:
+        why = f"another prepare holds {len(busy)} unit(s) of stage {plan.spec.name} of dataset {plan.dataset} "
+        why += f"({_some(busy)})"
     else:
-        for u in mine:
-            record_path(plan.dirs.partial, u).unlink(missing_ok=True)
+        why = f"input {', '.join(held_inputs)} of dataset {plan.dataset} was not recomputed (another prepare holds "
+        why += "units of it)"
+    msg = f"--force/--from not applied: {why}; nothing of it was deleted; rerun when it has finished"
+    log.warning("%s skipped: %s", plan.label, msg)
+    return StageOutcome(
+        dataset=plan.dataset, stage=plan.spec.name, state=SKIPPED, total=total, message=msg, busy=busy, refused=True
+    )
 
 
 def _unmade_dry_run(ds: DatasetConfig, err: RawNotReady, specs, only, from_, force: bool) -> list[StageOutcome]:
@@ -608,15 +648,29 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 outcomes.append(StageOutcome(dataset=name, stage=s, state=FAILED, message=f"{type(e).__name__}: {e}"))
             continue
         selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
+        refused: dict[str, StageOutcome] = {}
         if not opts.dry_run:
+            mine = shard_units(dplan.units, opts.shard) if opts.shard else None
             for s in ds.stages:
-                if s in forced:
-                    _force_clear(dplan.stages[s], shard_units(dplan.units, opts.shard) if opts.shard else None)
+                if s not in forced:
+                    continue
+                plan = dplan.stages[s]
+                held = [u for u in plan.upstream if u in refused]
+                if held:  # it cannot run on an input left as it was: keep its outputs too, until the rerun
+                    refused[s] = _refused_outcome(plan, len(dplan.units), [], held)
+                    continue
+                busy = _force_clear(plan, dplan.units, mine)
+                if busy:
+                    refused[s] = _refused_outcome(plan, len(dplan.units), busy, [])
         finals: dict[str, dict[str, UnitRecord]] = {}
         will_finish: set[str] = set()  # dry run: stages that would be finished by the time downstream runs
         states: dict[str, str] = {}
         for s in ds.stages:
             plan = dplan.stages[s]
+            if s in refused:
+                states[s] = SKIPPED
+                outcomes.append(refused[s])
+                continue
             if s not in selected:
                 recs = load_final(plan)
                 if recs is not None:
@@ -676,8 +730,17 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
         elif o.state == PENDING:
             lines.append(f"{label}: " + (o.message if o.message else f"{o.done}/{o.total} done; other shards pending"))
     lines.append(f"outputs: {result.cache_root}")
-    if not result.ok and resume_cmd:
+    refused = [o for o in result.outcomes if o.refused]
+    if refused:
+        # The resume command drops --force/--from, and a plain rerun would keep the refused stages' old outputs.
+        lines.append(
+            f"{len(refused)} forced stage(s) were left as they were (another prepare is running units of them or of "
+            "their inputs): once it has finished, rerun this command with the same --force/--from"
+        )
+    if any(o.state in (FAILED, SKIPPED) and not o.refused for o in result.outcomes) and resume_cmd:
         lines.append(f"to resume (finished units are kept): {resume_cmd}")
+    elif refused:
+        return lines  # the busy-unit and shard lines below would advise a plain rerun
     elif any(o.busy for o in result.outcomes) and resume_cmd:
         lines.append(
             "another prepare of the same cache keys is running some units; this run left them to it (nothing is "

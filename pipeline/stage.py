@@ -51,6 +51,8 @@ class UnitContext:
     """"raw" -> `source.open(unit)`; upstream stage name -> UpstreamUnit."""
     log: logging.Logger
     """Logger to report through."""
+    progress: bool = True
+    """Whether to show progress bars (PrepareConfig.progress): pass `disable=not ctx.progress` to tqdm."""
 
 
 @dataclass(frozen=True, kw_only=True)

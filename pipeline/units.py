@@ -13,6 +13,7 @@ drops a claim when its holder dies, so SIGKILL never leaves a stale lock.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import errno
 import fcntl
 import logging
@@ -42,6 +43,8 @@ GONE = "gone"
 """The partial folder no longer exists (another process promoted or removed it): nothing was written."""
 
 UNIT_LOCKS_SUFFIX = ".units"
+# The running unit's progress setting, for helpers that do not get its UnitContext (stages._io.imap_frames).
+_PROGRESS: contextvars.ContextVar[bool] = contextvars.ContextVar("unit_progress", default=True)
 _NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 
 
@@ -60,6 +63,14 @@ class UnitLocks:
     def unit(self, unit: str) -> Path:
         """The lock file of one unit."""
         return self.folder / f"{unit}{LOCK_SUFFIX}"
+
+
+def unit_progress() -> bool:
+    """Whether the unit running in this thread may show progress bars (True outside a unit).
+
+    `UnitContext.progress` is the same setting; this is for helpers a stage calls without its context.
+    """
+    return _PROGRESS.get()
 
 
 def _open_lock_file(path: Path) -> int:
@@ -148,6 +159,8 @@ class UnitTask:
     """(registry module, stage name): how a worker process finds the spec by importing the registry."""
     locks: UnitLocks | None = None
     """The stage's locks; None runs the unit unclaimed (a caller that knows it is alone)."""
+    progress: bool = True
+    """Whether the unit may show progress bars (PrepareConfig.progress; runtime only, never keyed)."""
 
     def resolve_spec(self) -> StageSpec:
         """The spec, importing the registry module when it was sent by reference."""
@@ -271,8 +284,13 @@ def execute_unit(task: UnitTask) -> UnitResult:
             out_dir=out_dir,
             inputs=inputs,
             log=logging.getLogger(f"pipeline.stage.{spec.name}"),
+            progress=task.progress,
         )
-        info = spec.run_unit(ctx)
+        token = _PROGRESS.set(task.progress)
+        try:
+            info = spec.run_unit(ctx)
+        finally:
+            _PROGRESS.reset(token)
         if info is None:
             info = {}
         if not isinstance(info, dict):

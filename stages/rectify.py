@@ -157,7 +157,10 @@ def run_unit(ctx: UnitContext) -> dict:
     # Frames stream into the file: a long video never has to fit in memory.
     with FramesH5Writer(ctx.out_dir / f"{NAME}.h5", dtypes=dtypes) as out:
         frames = itertools.chain([first], frames)
-        for frame in tqdm(frames, total=len(seq), desc=f"rectify {seq.id}", unit="frame", leave=False):
+        bar = tqdm(
+            frames, total=len(seq), desc=f"rectify {seq.id}", unit="frame", leave=False, disable=not ctx.progress
+        )
+        for frame in bar:
             where = f"{seq.root} frame {frame.index}"
             if rect is not None:
                 if frame.image_right is None:

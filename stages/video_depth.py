@@ -144,10 +144,16 @@ def _network(ctx: UnitContext):
             align_window=q.align_window,
             device=rt.device,
             batch_size=rt.batch_size,
+            progress=ctx.progress,
         )
     q = p.video_depth_anything
     return make_video_depth_backend(
-        "video_depth_anything", weights=q.weights, encoder=q.encoder, input_size=q.input_size, device=rt.device
+        "video_depth_anything",
+        weights=q.weights,
+        encoder=q.encoder,
+        input_size=q.input_size,
+        device=rt.device,
+        progress=ctx.progress,
     )
 
 
@@ -165,7 +171,7 @@ def _network_labels(
     labels = net.stream(frames, area) if ctx.params.backend == "depth_anything_v2" else net.stream(frames, fps=30.0)
     # lzf: fast enough not to slow the network down; float32 so the final division sees the network's own values.
     with FramesH5Writer(tmp, float_dtype="float32", compression="lzf") as w:
-        for lab in tqdm(labels, desc=f"video_depth {ctx.unit}", unit="chunk", leave=False):
+        for lab in tqdm(labels, desc=f"video_depth {ctx.unit}", unit="chunk", leave=False, disable=not ctx.progress):
             lab = _masked(lab, area)  # before the temporary: its NaNs then already are the masked invalid pixels
             w.append("inv", np.where(lab.valid, lab.inv_depth, np.nan).astype(np.float32))
             median.add(lab.inv_depth[lab.valid])
@@ -200,7 +206,9 @@ def run_unit(ctx: UnitContext) -> dict:
                     f"{ctx.dataset}: video_depth backend 'stereo' needs the stereo_depth stage in its list"
                 )
             replay = _stereo_labels(upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth"), size, area)
-            for lab in tqdm(replay(), desc=f"video_depth {ctx.unit} median", unit="chunk", leave=False):
+            for lab in tqdm(
+                replay(), desc=f"video_depth {ctx.unit} median", unit="chunk", leave=False, disable=not ctx.progress
+            ):
                 median.add(lab.inv_depth[lab.valid])
         else:
             replay, store = _network_labels(ctx, tmp, size, median, area)
@@ -210,13 +218,17 @@ def run_unit(ctx: UnitContext) -> dict:
         # recomputed, a network's output is replayed from the float32 temporary (4 B/px on disk, deleted below)
         # because running the network twice would double the stage's cost.
         median.end_first_pass()
-        for lab in tqdm(replay(), desc=f"video_depth {ctx.unit} median 2/2", unit="chunk", leave=False):
+        for lab in tqdm(
+            replay(), desc=f"video_depth {ctx.unit} median 2/2", unit="chunk", leave=False, disable=not ctx.progress
+        ):
             median.add(lab.inv_depth[lab.valid])
         med = median.value()
         med = 1.0 if med is None else med
         n_frames = valid_px = total_px = 0
         with FramesH5Writer(ctx.out_dir / f"{NAME}.h5") as out:
-            for lab in tqdm(replay(), desc=f"video_depth {ctx.unit} write", unit="chunk", leave=False):
+            for lab in tqdm(
+                replay(), desc=f"video_depth {ctx.unit} write", unit="chunk", leave=False, disable=not ctx.progress
+            ):
                 # Affine-invariant inverse depth has an arbitrary scale; a median of 1 keeps float16 in range.
                 out.append("depth_pseudo", lab.inv_depth / max(med, 1e-12))
                 out.append("valid", lab.valid)

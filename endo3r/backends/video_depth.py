@@ -281,6 +281,7 @@ class DepthAnythingV2:
         batch_size: int = 4,
         align_window: int = 4,
         online: bool = False,
+        progress: bool = True,
     ):
         """Load the model.
 
@@ -291,6 +292,7 @@ class DepthAnythingV2:
             batch_size: frames per forward pass.
             align_window: `align_windows` window (0 or 1 disables the alignment).
             online: allow `model` to be a hub id downloaded by transformers.
+            progress: show a progress bar over the batches of a long input.
         """
         import torch
         from transformers import AutoModelForDepthEstimation
@@ -313,6 +315,7 @@ class DepthAnythingV2:
         self.device = torch.device(device)
         self.batch_size = max(1, int(batch_size))
         self.align_window = int(align_window)
+        self.progress = bool(progress)
 
     def _net_size(self, h: int, w: int) -> tuple[int, int]:
         s = self.input_size / min(h, w)
@@ -329,7 +332,9 @@ class DepthAnythingV2:
         nh, nw = self._net_size(h, w)
         out = np.empty((T, h, w), np.float32)
         with torch.inference_mode():
-            for i in tqdm(range(0, T, self.batch_size), desc="depth_anything_v2", leave=False, disable=T < 8):
+            for i in tqdm(
+                range(0, T, self.batch_size), desc="depth_anything_v2", leave=False, disable=not self.progress or T < 8
+            ):
                 batch = [
                     cv2.resize(f, (nw, nh), interpolation=cv2.INTER_CUBIC) for f in frames[i : i + self.batch_size]
                 ]
@@ -426,7 +431,12 @@ def _iter_frames(chunks: Iterable[np.ndarray]) -> Iterator[np.ndarray]:
 
 
 def stream_video_windows(
-    forward: Callable, chunks: Iterable[np.ndarray], input_size: int = 518, device: str = "cpu", fp32: bool = True
+    forward: Callable,
+    chunks: Iterable[np.ndarray],
+    input_size: int = 518,
+    device: str = "cpu",
+    fp32: bool = True,
+    progress: bool = True,
 ) -> Iterator[np.ndarray]:
     """Video Depth Anything's windowed inference over a video streamed in chunks, yielding aligned frames in order.
 
@@ -443,6 +453,7 @@ def stream_video_windows(
         input_size: network input size (see `vda_net_size`).
         device: torch device of the network.
         fp32: False runs the network under autocast (half precision), as the package's `fp32=False`.
+        progress: show a progress bar over the frames.
 
     Yields:
         (n, H, W) float32 chunks of aligned relative inverse depth; all of them together are the T frames.
@@ -463,7 +474,7 @@ def stream_video_windows(
     n_real, exhausted, start = 1, False, 0
     keep = ref = tail = None
     emitted = 0
-    bar = tqdm(desc="video_depth_anything", unit="frame", leave=False)
+    bar = tqdm(desc="video_depth_anything", unit="frame", leave=False, disable=not progress)
     try:
         while True:
             while len(buf) < VDA_INFER_LEN and not exhausted:
@@ -537,8 +548,10 @@ class VideoDepthAnything:
         device: str = "cpu",
         target_fps: float = -1.0,
         fp32: bool = True,
+        progress: bool = True,
     ):
-        """Load the checkpoint (encoder inferred from the file name when not given)."""
+        """Load the checkpoint (encoder inferred from the file name when not given); `progress` shows a bar over
+        the frames of each video."""
         import torch
 
         path = require_weights_file(weights or "<unset>", "Video Depth Anything checkpoint", self.SOURCE)
@@ -561,13 +574,16 @@ class VideoDepthAnything:
         self.model = self.model.to(device).eval()
         self.weights_path = path
         self.device, self.input_size, self.target_fps, self.fp32 = device, input_size, target_fps, fp32
+        self.progress = bool(progress)
 
     def stream(self, chunks: Iterable[np.ndarray], fps: float = 30.0) -> Iterator[PseudoDepth]:
         """Labels of a video given as consecutive (n, H, W, 3) uint8 chunks, in order (chunking of the output
         follows the windows, not the input). `fps` is accepted for the package's signature; it does not change
         the result."""
         del fps
-        for inv in stream_video_windows(self.model, chunks, self.input_size, self.device, self.fp32):
+        for inv in stream_video_windows(
+            self.model, chunks, self.input_size, self.device, self.fp32, progress=self.progress
+        ):
             valid = np.isfinite(inv) & (inv > 0)
             yield PseudoDepth(np.where(valid, inv, 0).astype(np.float32), valid)
 
