@@ -13,7 +13,6 @@ drops a claim when its holder dies, so SIGKILL never leaves a stale lock.
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import errno
 import fcntl
 import logging
@@ -43,8 +42,6 @@ GONE = "gone"
 """The partial folder no longer exists (another process promoted or removed it): nothing was written."""
 
 UNIT_LOCKS_SUFFIX = ".units"
-# The running unit's progress setting, for helpers that do not get its UnitContext (stages._io.imap_frames).
-_PROGRESS: contextvars.ContextVar[bool] = contextvars.ContextVar("unit_progress", default=True)
 _NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 
 
@@ -63,14 +60,6 @@ class UnitLocks:
     def unit(self, unit: str) -> Path:
         """The lock file of one unit."""
         return self.folder / f"{unit}{LOCK_SUFFIX}"
-
-
-def unit_progress() -> bool:
-    """Whether the unit running in this thread may show progress bars (True outside a unit).
-
-    `UnitContext.progress` is the same setting; this is for helpers a stage calls without its context.
-    """
-    return _PROGRESS.get()
 
 
 def _open_lock_file(path: Path) -> int:
@@ -286,11 +275,7 @@ def execute_unit(task: UnitTask) -> UnitResult:
             log=logging.getLogger(f"pipeline.stage.{spec.name}"),
             progress=task.progress,
         )
-        token = _PROGRESS.set(task.progress)
-        try:
-            info = spec.run_unit(ctx)
-        finally:
-            _PROGRESS.reset(token)
+        info = spec.run_unit(ctx)
         if info is None:
             info = {}
         if not isinstance(info, dict):

@@ -8,7 +8,6 @@ import numpy as np
 
 from endo3r.backends.h5io import FramesH5
 from pipeline import UpstreamUnit
-from pipeline.units import unit_progress
 
 
 def upstream_h5(up: UpstreamUnit, stage: str) -> FramesH5:
@@ -25,16 +24,14 @@ def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:
     return None if value is None else np.asarray(value, dtype=np.float64)
 
 
-def imap_frames(
-    fn, items, threads: int, make_state, desc: str, lookahead: int | None = None, progress: bool | None = None
-):
+def imap_frames(fn, items, threads: int, make_state, desc: str, progress: bool, lookahead: int | None = None):
     """`fn(state, item)` for each item, yielded in input order, over a thread pool with one `make_state()` (a
     backend) per thread.
 
     OpenCV's matchers release the GIL but keep per-call state, so each thread gets its own instance. At most
     `lookahead` (default 4 x threads) results wait to be consumed, so a stage can write a long video frame by frame
-    without holding it in memory. `threads <= 1` runs in the calling thread. `progress` shows the frame bar; None
-    follows the running unit's setting (`UnitContext.progress`, i.e. the prepare's `progress`).
+    without holding it in memory. `threads <= 1` runs in the calling thread. `progress` shows the frame bar (a
+    stage passes `UnitContext.progress`, the prepare's `progress`).
     """
     import threading
     from collections import deque
@@ -45,8 +42,7 @@ def imap_frames(
     from tqdm import tqdm
 
     items = list(items)
-    show = unit_progress() if progress is None else progress
-    bar = tqdm(total=len(items), desc=desc, unit="frame", leave=False, disable=not show)
+    bar = tqdm(total=len(items), desc=desc, unit="frame", leave=False, disable=not progress)
     if threads <= 1:
         state = make_state()
         try:

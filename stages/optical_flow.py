@@ -140,6 +140,7 @@ def run_unit(ctx: UnitContext) -> dict:
                 threads,
                 lambda: build_backend(p, ctx.runtime),
                 f"optical_flow {ctx.unit} s={s}",
+                ctx.progress,
             )
             for fp in pairs:
                 if area is not None:

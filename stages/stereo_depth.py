@@ -158,7 +158,12 @@ def run_unit(ctx: UnitContext) -> dict:
     valid_px = total_px = 0
     with FramesH5Writer(ctx.out_dir / f"{NAME}.h5") as out:  # frame by frame: a long video never sits in memory
         for depth, valid in imap_frames(
-            match, range(n), threads, lambda: build_backend(ctx.params, ctx.runtime), f"stereo_depth {ctx.unit}"
+            match,
+            range(n),
+            threads,
+            lambda: build_backend(ctx.params, ctx.runtime),
+            f"stereo_depth {ctx.unit}",
+            ctx.progress,
         ):
             out.append("depth_stereo", depth[None])
             out.append("valid", valid[None])
@@ -200,7 +205,9 @@ def _run_fine(ctx: UnitContext, rect, scale: int) -> dict:
     valid_px = total_px = 0
     with FramesH5Writer(ctx.out_dir / f"{NAME}.h5") as out:
         desc = f"stereo_depth x{scale} {ctx.unit}"
-        for depth, valid in imap_frames(match, range(n), threads, lambda: build_backend(ctx.params, ctx.runtime), desc):
+        for depth, valid in imap_frames(
+            match, range(n), threads, lambda: build_backend(ctx.params, ctx.runtime), desc, ctx.progress
+        ):
             out.append("depth_stereo", depth[None])
             out.append("valid", valid[None])
             valid_px, total_px = valid_px + int(valid.sum()), total_px + valid.size

@@ -19,7 +19,7 @@ from pipeline.config import compose
 from pipeline.keys import FileHashCache
 from pipeline.plan import load_final, plan_dataset
 from pipeline.store import PARTIAL_SUFFIX
-from pipeline.units import UnitLocks, UnitTask, execute_unit, release, try_claim, unit_progress
+from pipeline.units import UnitLocks, UnitTask, execute_unit, release, try_claim
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -189,11 +189,11 @@ class _P:
     """Unused."""
 
 
-def test_a_unit_learns_the_progress_setting_from_its_context_and_helpers_from_the_unit(tmp_path):
+def test_a_unit_learns_the_progress_setting_from_its_context(tmp_path):
     seen = []
 
     def run(ctx):
-        seen.append((ctx.progress, unit_progress()))
+        seen.append(ctx.progress)
         (ctx.out_dir / "x.txt").write_text("x")
 
     spec = StageSpec(name="s", version=1, inputs=("raw",), Params=_P, run_unit=run)
@@ -203,8 +203,7 @@ def test_a_unit_learns_the_progress_setting_from_its_context_and_helpers_from_th
     for flag in (False, True):
         task = UnitTask(spec, "d", "u0", _P(), None, partial, src, {}, progress=flag)
         assert execute_unit(task).error is None
-    assert seen == [(False, False), (True, True)]
-    assert unit_progress() is True  # outside a unit: bars as usual
+    assert seen == [False, True]
 
 
 _BAR = re.compile(r"\d+%\||\d+/\d+ \[|it/s\]|frame/s\]|chunk/s\]")  # what a tqdm bar line carries

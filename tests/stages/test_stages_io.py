@@ -24,7 +24,7 @@ def _run(threads, n=40, lookahead=None, consume_delay=0.0):
         return item * item
 
     out, ahead = [], []
-    for k, value in enumerate(imap_frames(fn, range(n), threads, make_state, "test", lookahead=lookahead)):
+    for k, value in enumerate(imap_frames(fn, range(n), threads, make_state, "test", False, lookahead=lookahead)):
         time.sleep(consume_delay)
         with lock:
             ahead.append(len(started) - (k + 1))  # computed but not yet consumed
@@ -51,7 +51,7 @@ def test_an_error_in_one_item_surfaces_and_stops_the_pool():
             raise RuntimeError("bad frame 5")
         return item
 
-    gen = imap_frames(fn, range(100), 2, lambda: None, "test")
+    gen = imap_frames(fn, range(100), 2, lambda: None, "test", False)
     got = []
     with pytest.raises(RuntimeError, match="bad frame 5"):
         for v in gen:
