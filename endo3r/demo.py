@@ -28,7 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.export.checkpoint import read_metric
+from endo3r.export.checkpoint import predicts_mm
 from endo3r.export.writer import save_results
 from endo3r.options import ReconstructorOptions, build_reconstructor, load_model, parse_options, run_cli
 
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
     results = rec.run(list(clip.left))
-    save_results(results, out, fps=clip.fps, metric=bool(cfg.ckpt) and read_metric(cfg.ckpt) is True)
+    save_results(results, out, fps=clip.fps, metric=predicts_mm(cfg.ckpt))
 
     # Ground truth at the model's resolution (nearest, as the released evaluation resizes depth).
     h, w = results[0].depth.shape

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.export.checkpoint import read_metric
+from endo3r.export.checkpoint import predicts_mm
 from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
@@ -748,7 +748,7 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg.fps is not None and not cfg.fps > 0:
         raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
     rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
-    metric = bool(cfg.ckpt) and read_metric(cfg.ckpt) is True  # meta.json's `units`: mm only when the file says so
+    metric = predicts_mm(cfg.ckpt)  # meta.json's `units`: mm only when the file says so
     source = open_frames(cfg.input)  # one open for the frames, the progress bar's count and the fps
     fps = cfg.fps if cfg.fps is not None else (source.fps or 1.0)
     writer: ResultWriter | None = None

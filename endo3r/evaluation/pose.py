@@ -185,9 +185,8 @@ def _snippet_errors(pred: np.ndarray, gt: np.ndarray, track_length: int) -> tupl
         j = np.arange(i, min(i + track_length, n))
         # The reference accumulates local poses from an identity origin ("cumulative" in notes/data.md 3.3); the
         # notes do not record the order of that product. inv(T_i) T_j is the accumulation that telescopes;
-        # right-multiplying Monodepth2-style T_{k<-k-1} does not, and moves snippet ATEs by 1-2% on random
-        # trajectories (measured in review). Kept as is until the notes settle it; the rotation error uses the
-        # same poses.
+        # right-multiplying Monodepth2-style T_{k<-k-1} does not, and gives slightly other snippet ATEs.
+        # Kept as is until the notes settle it; the rotation error uses the same poses.
         rel_pred = _relative(pred, np.full(len(j), i), j)
         rel_gt = _relative(gt, np.full(len(j), i), j)
         xyz_pred, xyz_gt = rel_pred[:, :3, 3], rel_gt[:, :3, 3]

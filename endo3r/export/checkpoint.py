@@ -79,6 +79,12 @@ def read_metric(path: str | Path) -> bool | None:
     return metric_from_hparams(ckpt.get("hyper_parameters"))
 
 
+def predicts_mm(ckpt: str | Path | None) -> bool:
+    """Whether the network loaded from `ckpt` predicts millimetres (False for random weights or no record), for the
+    `units` an output folder states."""
+    return ckpt is not None and read_metric(ckpt) is True
+
+
 def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) -> Path:
     """Write the network weights of a checkpoint, and its model config, as `{'model': ..., 'model_config': ...}`.
 

@@ -42,8 +42,8 @@ def estimate_focal(
             values are ignored.
         pp: principal point (cx, cy) in pixels, a pair or a (B, 2) tensor; default (W/2, H/2), DUSt3R's and the released
             Endo3R's choice, kept so a checkpoint's cameras come out as its authors' code gives them: with this
-            project's pixel centres at integers the true centre is ((W-1)/2, (H-1)/2), half a pixel away, which moves
-            frame 0's camera by about 0.05 degrees at 320x256 (measured in a review, session 7).
+            project's pixel centres at integers the true centre is ((W-1)/2, (H-1)/2), half a pixel away
+            (a small tilt of every estimated camera, well under a degree at the working resolution).
         conf: optional (B, H, W) non-negative per-pixel weights (e.g. head confidence); 0 drops a pixel.
         n_iters: IRLS iterations after the L2 initialisation.
         min_focal: lower clip, as a multiple of `focal_base(H, W)`.

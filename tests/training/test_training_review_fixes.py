@@ -15,7 +15,7 @@ from test_training_data import _tiny_shard
 
 from endo3r.model.config import load_model_config
 from endo3r.training.data import DataConfig, Endo3RDataModule, PackSource, clip_id, val_pipeline
-from endo3r.training.module import Endo3RLitModule
+from endo3r.training.module import Endo3RLitModule, nonfinite_tensors
 from endo3r.training.train import compose, resume_checkpoint, run
 
 CONF_ONLY = "loss.weights={flow: 0.0, depth: 0.0, conf: 1.0}"
@@ -30,7 +30,7 @@ def _module(**model_overrides) -> Endo3RLitModule:
 
 def _nonfinite_weights(path) -> list[str]:
     sd = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
-    return [k for k, v in sd.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    return nonfinite_tensors(sd)
 
 
 # 1. non-finite predictions and gradients ------------------------------------------------------------------------
