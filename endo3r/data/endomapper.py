@@ -121,23 +121,16 @@ class EndomapperDataset:
         if len(cam_ids) != 1:
             raise DataError(f"{model}: images use {len(cam_ids)} cameras {sorted(cam_ids)}; expected one per sequence")
         cam = rec.cameras[cam_ids.pop()]
-        lens = None
-        if cam.model_name in PINHOLE_MODELS:
-            K = np.asarray(cam.calibration_matrix(), dtype=np.float64).copy()
-            K[0, 2] -= 0.5
-            K[1, 2] -= 0.5
-        else:
-            # The raw image is not a pinhole image: K describes the view rectify undistorts it to.
-            lens = ColmapCamera(
-                model=cam.model_name,
-                width=int(cam.width),
-                height=int(cam.height),
-                params=tuple(float(x) for x in np.asarray(cam.params, dtype=np.float64)),
-            )
-            try:
-                K = colmap_pinhole_view(lens)
-            except ValueError as err:
-                raise DataError(f"{model}: camera {cam.camera_id}: {err}") from err
+        camera = ColmapCamera(
+            model=cam.model_name,
+            width=int(cam.width),
+            height=int(cam.height),
+            params=tuple(float(x) for x in np.asarray(cam.params, dtype=np.float64)),
+        )
+        # A pinhole model's own K; for a distorting lens model the raw image is no pinhole image, and K describes
+        # the view rectify undistorts it to (the same numbers: the camera's focal and principal point).
+        K = colmap_pinhole_view(camera)
+        lens = None if cam.model_name in PINHOLE_MODELS else camera
         T_wc = []
         for img in registered:
             T_cw = np.eye(4)
