@@ -192,22 +192,25 @@ def missing_seeds(root: Path, gen: GenerateConfig) -> list[int]:
     return [seed for seed in range(gen.sequences) if not sequence_path(root, seed).exists()]
 
 
-def render_sequence(root: Path, seed: int, gen: GenerateConfig) -> Path:
-    """Render the sequence of `seed` and write it to `sequence_path(root, seed)` atomically (`save_npz`)."""
+def render_sequence(root: Path, seed: int, gen: GenerateConfig, progress: bool = True) -> Path:
+    """Render the sequence of `seed` and write it to `sequence_path(root, seed)` atomically (`save_npz`).
+
+    `progress` shows a bar over the rendered frames (`PrepareConfig.progress`)."""
     from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 
     clip = generate(
         SyntheticConfig(num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height, **dict(gen.realism)),
-        progress=True,
+        progress=progress,
     )
     return save_npz(clip, sequence_path(root, seed))
 
 
-def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:
+def generate_synthetic(root: Path, gen: GenerateConfig, progress: bool = True) -> list[Path]:
     """Render the synthetic dataset's missing sequences (one .npz per seed) into `root`.
 
     Each file appears under its final name only once complete, so an interrupted run (Ctrl-C, a kill) leaves the
-    finished sequences and a rerun renders only the missing ones.
+    finished sequences and a rerun renders only the missing ones. `progress` shows the renderer's frame bars
+    (`PrepareConfig.progress`).
 
     Returns:
         The path of every sequence, rendered now or before.
@@ -220,7 +223,7 @@ def generate_synthetic(root: Path, gen: GenerateConfig) -> list[Path]:
     for n, seed in enumerate(todo, start=1):
         path = sequence_path(root, seed)
         log.info("rendering synthetic sequence %d of %d (seed %d) into %s", n, len(todo), seed, path)
-        render_sequence(root, seed, gen)
+        render_sequence(root, seed, gen, progress=progress)
     paths = [sequence_path(root, seed) for seed in range(gen.sequences)]
     print(f"synthetic dataset: {len(paths)} sequences in {root}")
     return paths
@@ -251,15 +254,10 @@ def resolved_options(dataset: str, cfg: SourceConfig) -> dict[str, Any]:
     Raises:
         ValueError: unknown adapter or option (naming the dataset yaml and the valid ones).
     """
-    from endo3r.data import ADAPTERS
+    from endo3r.data import adapter_class
     from endo3r.data._common import parse_options
 
-    adapter = ADAPTERS.get(cfg.adapter)
-    if adapter is None:
-        raise ValueError(
-            f"configs/datasets/{dataset}.yaml: source.adapter {cfg.adapter!r} is not an adapter; expected one of "
-            f"{sorted(ADAPTERS)}"
-        )
+    adapter = adapter_class(cfg.adapter, f"configs/datasets/{dataset}.yaml: source.adapter")
     options = parse_options(adapter.Options, cfg.options, cfg.adapter)
     return to_jsonable(options)
 
@@ -283,10 +281,14 @@ class DatasetSource:
             )
         return root
 
-    def materialize(self) -> None:
-        """Render a generated dataset's missing sequences (`source.generate`); real datasets have nothing to do."""
+    def materialize(self, progress: bool = True) -> None:
+        """Render a generated dataset's missing sequences (`source.generate`); real datasets have nothing to do.
+
+        Args:
+            progress: show the renderer's progress bars (the engine passes `PrepareConfig.progress`).
+        """
         if self.cfg.generate is not None:
-            generate_synthetic(self._check_root(), self.cfg.generate)
+            generate_synthetic(self._check_root(), self.cfg.generate, progress=progress)
             self._seqs = None
 
     def to_materialize(self) -> PendingRaw | None:
@@ -318,8 +320,10 @@ class DatasetSource:
 
     def _sequences(self) -> dict[str, Any]:
         if self._seqs is None:
-            from endo3r.data import open_dataset
+            from endo3r.data import adapter_class, open_dataset
 
+            # first: a misspelt adapter would otherwise surface as a missing root pointing at its (absent) module
+            adapter_class(self.cfg.adapter, f"configs/datasets/{self.dataset}.yaml: source.adapter")
             root = Path(self.cfg.root)
             if not root.is_dir():
                 how = (

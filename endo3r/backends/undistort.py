@@ -83,8 +83,13 @@ def colmap_project(cam: ColmapCamera, points: np.ndarray) -> tuple[np.ndarray, n
         pix: (N, 2) float64 (column, row), pixel centres at integers; NaN where the model gives none.
         valid: (N,) bool, in front of the camera with a finite projection.
     """
+    return _project(colmap_camera_of(cam), points)
+
+
+def _project(camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`colmap_project` with an already built `pycolmap.Camera` (building one is the costly part of a call)."""
     pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-    pix = np.asarray(colmap_camera_of(cam).img_from_cam(pts), dtype=np.float64).reshape(-1, 2) - 0.5
+    pix = np.asarray(camera.img_from_cam(pts), dtype=np.float64).reshape(-1, 2) - 0.5
     valid = np.isfinite(pix).all(axis=1) & (pts[:, 2] > 0)
     pix[~valid] = np.nan
     return pix, valid
@@ -113,13 +118,14 @@ def colmap_undistort_maps(
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     rays = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3) @ np.linalg.inv(K).T
     rays /= rays[:, 2:]
-    pix, ok = colmap_project(cam, rays)
+    camera = colmap_camera_of(cam)  # one pycolmap camera serves the projection and the back-projection
+    pix, ok = _project(camera, rays)
     with np.errstate(invalid="ignore"):
         ok &= (pix[:, 0] >= 0) & (pix[:, 0] <= cam.width - 1) & (pix[:, 1] >= 0) & (pix[:, 1] <= cam.height - 1)
     # Back-projection of the raw pixel must give the ray again: beyond a fold-over it gives another one.
     back = np.full((len(rays), 2), np.nan)
     if ok.any():
-        back[ok] = np.asarray(colmap_camera_of(cam).cam_from_img(np.ascontiguousarray(pix[ok] + 0.5)), np.float64)
+        back[ok] = np.asarray(camera.cam_from_img(np.ascontiguousarray(pix[ok] + 0.5)), np.float64)
     err_px = np.linalg.norm((back - rays[:, :2]) * np.array([K[0, 0], K[1, 1]]), axis=1)
     with np.errstate(invalid="ignore"):
         ok &= err_px <= roundtrip_tol_px

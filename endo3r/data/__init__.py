@@ -12,7 +12,9 @@ first three without a mix):
    `(root, options=None)`. `sequences()` returns `endo3r.data.schema.Sequence` subclasses implementing `__len__` and
    `_iter_frames` (yielding `Frame`s: RGB uint8 (H, W, 3), `K` (3, 3) at that resolution, `depth_gt` mm, `T_wc`
    camera-to-world in mm and OpenCV axes; None for what the dataset lacks) and, where the default (every visible
-   file under `Sequence.root`) is wrong, `files()` for the raw fingerprint. Build each sequence through
+   file under `Sequence.root`) is wrong, `files()` for the raw fingerprint. An adapter that recognises a sequence
+   folder by one file (a pose file, a model folder) also has `skipped_folders() -> list[(Path, why)]`, the
+   folders its glob matches but `sequences()` leaves out, which `check-data` reports. Build each sequence through
    `schema.isolate(...)` so one whose files are broken fails alone; raise `DataError` naming the file and frame.
    `endo3r/data/_common.py` has the file helpers (`glob_visible`, `sorted_by_number`, `read_image_rgb`, ...).
 2. Register the class here: import it and add `"<id>": Class` to `ADAPTERS` (the key is `source.adapter`).
@@ -77,14 +79,30 @@ def open_dataset(adapter: str, root: Path, options: Mapping[str, Any] | None = N
         ValueError: unknown adapter or option.
         DataError: missing or malformed raw files.
     """
-    if adapter not in ADAPTERS:
-        raise ValueError(f"unknown adapter {adapter!r}; expected one of {sorted(ADAPTERS)}; {_register_hint(adapter)}")
+    cls = adapter_class(adapter)
     if options is not None and not isinstance(options, dict):
         from omegaconf import DictConfig, OmegaConf
 
         if isinstance(options, DictConfig):
             options = OmegaConf.to_container(options, resolve=True)
-    return ADAPTERS[adapter](Path(root), options).sequences()
+    return cls(Path(root), options).sequences()
+
+
+def adapter_class(name: str, key: str = "source.adapter") -> type:
+    """The adapter class registered as `name` in `ADAPTERS`.
+
+    Args:
+        name: the adapter id (`source.adapter` of a dataset yaml).
+        key: where `name` was set, for the message (e.g. "configs/datasets/<id>.yaml: source.adapter").
+
+    Raises:
+        ValueError: `name` is not registered; the message names `key`, the known adapters and what to add where
+            if `name` is a new adapter.
+    """
+    cls = ADAPTERS.get(name)
+    if cls is None:
+        raise ValueError(f"{key}: unknown adapter {name!r}; expected one of {sorted(ADAPTERS)}; {_register_hint(name)}")
+    return cls
 
 
 def _register_hint(adapter: str) -> str:
@@ -99,4 +117,4 @@ def _register_hint(adapter: str) -> str:
     )
 
 
-__all__ = ["ADAPTERS", "DataError", "Frame", "Sequence", "StereoCalibration", "open_dataset"]
+__all__ = ["ADAPTERS", "DataError", "Frame", "Sequence", "StereoCalibration", "adapter_class", "open_dataset"]

@@ -255,6 +255,19 @@ class C3vdDataset:
             raise DataError(f"{self.root}: no sequence folders with a {o.pose_file}")
         return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
+    def skipped_folders(self) -> list[tuple[Path, str]]:
+        """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a pose file, with why (what
+        `check-data` reports: a sequence whose pose file went missing would otherwise just vanish)."""
+        o = self.options
+        if not self.root.is_dir():
+            return []
+        folders = glob_visible(self.root, o.sequence_glob, kind="dir")
+        return [
+            (p, f"no {o.pose_file}")
+            for p in sorted(folders)
+            if not (p / o.pose_file).is_file() and (not o.sequences or p.name in o.sequences)
+        ]
+
     def _sequence(self, seq: Path) -> C3vdSequence:
         o = self.options
         T_wc = read_pose_file(seq / o.pose_file)

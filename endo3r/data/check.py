@@ -284,7 +284,10 @@ class DatasetIssue:
     message: str
     """What is wrong, naming the folder or file."""
     fatal: bool = True
-    """False for a root that `make prepare-data` fills itself (the generated synthetic dataset)."""
+    """False for a root that `make prepare-data` fills itself (the generated synthetic dataset) and for a note
+    beside readable sequences (folders the adapter did not read as sequences)."""
+    skipped: int = 0
+    """How many folders the note says the adapter left out (0 for every other issue)."""
 
 
 def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
@@ -303,19 +306,103 @@ def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
     return [e["name"] for e in entries]
 
 
-def _source(dataset: str, configs_dir: Path, root: str | None) -> tuple[Path, bool]:
-    """(resolved raw root, whether `make prepare-data` generates it) of a dataset yaml."""
+@dataclass
+class _Source:
+    """What the check needs of a dataset yaml's `source:` block."""
+
+    root: Path
+    """The resolved raw root (or the `root=` override)."""
+    generated: bool
+    """Whether `make prepare-data` renders the root (`source.generate`)."""
+    adapter: str | None
+    """`source.adapter`; None when the yaml has none (the evaluation's opening then says so)."""
+    options: dict
+    """`source.options` (resolved)."""
+
+
+def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
+    """The `source:` block of configs/datasets/<dataset>.yaml, with `root` (when given) instead of its root."""
     path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
-    source = OmegaConf.load(path).get("source") or {}
-    if root is None:
-        try:
+    source = OmegaConf.load(path).get("source") or OmegaConf.create({})
+    try:
+        if root is None:
             root = source.root  # resolves ${oc.env:ENDO3R_RAW,...} here, as the evaluation does
-        except Exception as err:
-            raise ValueError(f"{path}: expected source.root ({err})") from err
-    return Path(str(root)), source.get("generate") is not None
+        options = OmegaConf.to_container(source.get("options") or OmegaConf.create({}), resolve=True)
+    except Exception as err:
+        raise ValueError(f"{path}: expected source.root and source.options ({err})") from err
+    adapter = source.get("adapter")
+    generated = source.get("generate") is not None
+    return _Source(Path(str(root)), generated, None if adapter is None else str(adapter), options)
+
+
+_PROBE_CHILDREN = 20
+"""At most this many sub-folders of a root are tried as the real root (a wrong root may be a big folder)."""
+
+
+def _recursive(options: dict) -> bool:
+    """Whether an adapter's options hold a recursive glob (`**`): such an adapter is never tried on a folder above
+    the root, which could be a whole disk."""
+    values = [v for value in options.values() for v in (value if isinstance(value, list) else [value])]
+    return any(isinstance(v, str) and "**" in v for v in values)
+
+
+def _sequences_in(adapter: str, options: dict, folder: Path) -> int:
+    """How many sequences `adapter` lists in `folder` (0 when it lists none or cannot read the folder)."""
+    from endo3r.data import open_dataset
+
+    previous = logging.root.manager.disable
+    logging.disable(logging.INFO)  # a probe's own listing messages are not the user's dataset
+    try:
+        return len(open_dataset(adapter, folder, options))
+    except (DataError, ValueError, OSError):
+        return 0
+    finally:
+        logging.disable(previous)
+
+
+def _root_hint(dataset: str, src: _Source) -> str:
+    """A hint ("; but <folder> holds N sequence(s) ...") when a folder next to a root the adapter cannot list (its
+    parent, its grandparent or one of its sub-folders) is a root it can: the usual wrong-root mistakes; else ""."""
+    if src.adapter is None:
+        return ""
+    root = src.root
+    candidates: list[Path] = []
+    if not _recursive(src.options):
+        candidates += [p for p in root.parents[:2] if p.is_dir()]
+    if root.is_dir():
+        children = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        candidates += children[:_PROBE_CHILDREN]
+    for folder in candidates:
+        n = _sequences_in(src.adapter, src.options, folder)
+        if n:
+            return (
+                f"; but {folder} holds {n} {dataset} sequence(s): is that the raw root? (pass dataset={dataset} "
+                f"root={folder}, or make source.root resolve to it: ENDO3R_RAW {_env_raw()})"
+            )
+    return ""
+
+
+def _skipped_note(dataset: str, src: _Source) -> DatasetIssue | None:
+    """A non-fatal note listing the folders the adapter leaves out (one whose identifying file, e.g. a pose or
+    calibration file, went missing vanishes from the dataset without an error), or None."""
+    from endo3r.data import ADAPTERS
+
+    cls = ADAPTERS.get(src.adapter or "")
+    if cls is None or not hasattr(cls, "skipped_folders"):
+        return None
+    skipped = cls(src.root, src.options).skipped_folders()
+    if not skipped:
+        return None
+    listed = "; ".join(f"{path}: {why}" for path, why in skipped)
+    return DatasetIssue(
+        dataset,
+        f"{len(skipped)} folder(s) not read as sequences ({listed}); if one is a sequence, add what it lacks",
+        fatal=False,
+        skipped=len(skipped),
+    )
 
 
 def check_dataset(
@@ -324,13 +411,16 @@ def check_dataset(
     """Open one dataset as the evaluation does and check every sequence (tqdm bar over sequences).
 
     Returns:
-        (one report per sequence, None) or ([], the issue) when the dataset cannot be listed.
+        (one report per sequence, None), (the reports, a non-fatal note) when the adapter leaves folders out that
+        look like sequences (`skipped_folders()` of the adapter), or ([], the issue) when the dataset cannot be
+        listed (with a hint when a folder next to the root is one the adapter can list).
     """
     from endo3r.evaluation.evaluate import open_eval_dataset
 
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     try:
-        raw_root, generated = _source(dataset, configs_dir, root)
+        src = _source(dataset, configs_dir, root)
+        raw_root, generated = src.root, src.generated
         blocked = next((p for p in (raw_root, *raw_root.parents) if p.exists() and not p.is_dir()), None)
         if blocked is not None:  # nothing can be read or rendered there: not "not rendered yet"
             return [], DatasetIssue(
@@ -343,11 +433,24 @@ def check_dataset(
                 )
             # the hint names the dataset: root= alone is refused when a mix checks several
             hint = f"or pass dataset={dataset} root=<folder>"
-            return [], DatasetIssue(dataset, f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; {hint})")
-        seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
+            return [], DatasetIssue(
+                dataset,
+                f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; {hint}){_root_hint(dataset, src)}",
+            )
+        try:
+            seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
+        except DataError as err:  # the adapter lists nothing: say what the folder holds and where the layout is
+            if not any(not p.name.startswith(".") for p in raw_root.iterdir()):
+                message = f"raw folder {raw_root} is empty"
+            else:
+                message = str(err)
+            if src.adapter is not None:
+                message += f" (layout read: see endo3r/data/{src.adapter}.py)"
+            return [], DatasetIssue(dataset, message + _root_hint(dataset, src))
+        note = _skipped_note(dataset, src)
     except (DataError, ValueError, OSError) as err:
         return [], DatasetIssue(dataset, str(err))
-    return [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")], None
+    return [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")], note
 
 
 def _env_raw() -> str:
@@ -470,6 +573,9 @@ def main(argv: list[str] | None = None) -> int:
     summary = f"{n_ok} of {len(reports)} sequences ok"
     if fatal:
         summary += f"; {len(fatal)} dataset(s) not readable: {', '.join(i.dataset for i in fatal)}"
+    skipped = sum(i.skipped for i in issues)
+    if skipped:
+        summary += f"; {skipped} folder(s) not read as sequences (see the table)"
     print(summary)
     command = next_command(mix, names, opts.root, configs_dir, only=bool(only))
     everything_ok = n_ok == len(reports) and not fatal

@@ -104,6 +104,19 @@ class EndomapperDataset:
             raise DataError(f"{self.root}: no sequence folders with a COLMAP model in {o.model_dir!r}")
         return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
+    def skipped_folders(self) -> list[tuple[Path, str]]:
+        """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a model folder, with why (what
+        `check-data` reports: a sequence whose model went missing would otherwise just vanish)."""
+        o = self.options
+        if not self.root.is_dir():
+            return []
+        folders = glob_visible(self.root, o.sequence_glob, kind="dir")
+        return [
+            (p, f"no COLMAP model folder {o.model_dir}")
+            for p in sorted(folders)
+            if not (p / o.model_dir).is_dir() and (not o.sequences or p.name in o.sequences)
+        ]
+
     def _sequence(self, seq: Path) -> EndomapperSequence:
         import pycolmap  # heavy import, only when Endomapper is used
 

@@ -65,7 +65,9 @@ C3VD_OMNI = OmniCamera(
 """C3VD's omnidirectional calibration as seen in third-party loaders (DurrLab/C3VD config fields; d, e not given: 0)."""
 
 
-def write_layout(clip: SyntheticClip, layout: str, out_dir: Path, *, index: int = 1, archives: bool = True) -> Path:
+def write_layout(
+    clip: SyntheticClip, layout: str, out_dir: Path, *, index: int = 1, archives: bool = True, progress: bool = True
+) -> Path:
     """Write `clip` as one sequence in a dataset's real layout under `out_dir`.
 
     Args:
@@ -75,14 +77,15 @@ def write_layout(clip: SyntheticClip, layout: str, out_dir: Path, *, index: int 
         index: number used in the sequence's folder / file name (SCARED dataset N with keyframe 1, Hamlyn
             rectifiedNN, C3VD ``seqN``, StereoMIS ``PN``, mono ``videoNN``).
         archives: SCARED only: write ``frame_data`` / ``scene_points`` as ``.tar.gz`` (True) or folders.
+        progress: show a bar over the frames of the per-frame writers (clips of 50 frames or more).
 
     Returns:
         The sequence folder (for ``mono``: the video file).
     """
     writers = {
-        "scared": lambda: _write_scared(clip, Path(out_dir), index, archives),
-        "hamlyn": lambda: _write_hamlyn(clip, Path(out_dir), index),
-        "c3vd": lambda: _write_c3vd(clip, Path(out_dir), index),
+        "scared": lambda: _write_scared(clip, Path(out_dir), index, archives, progress),
+        "hamlyn": lambda: _write_hamlyn(clip, Path(out_dir), index, progress),
+        "c3vd": lambda: write_c3vd(clip, Path(out_dir), index, progress=progress),
         "stereomis": lambda: _write_stereomis(clip, Path(out_dir), index),
         "mono": lambda: _write_mono(clip, Path(out_dir), index),
     }
@@ -100,8 +103,9 @@ def _stacked(clip: SyntheticClip):
         yield np.concatenate([left, right], axis=0)
 
 
-def _progress(n: int, what: str):
-    return tqdm(range(n), desc=what, leave=False, disable=n < 50)
+def _progress(n: int, what: str, progress: bool):
+    # A short clip writes in a blink: its bar would only clutter test output.
+    return tqdm(range(n), desc=what, leave=False, disable=not progress or n < 50)
 
 
 def left_pointmap(clip: SyntheticClip, t: int) -> np.ndarray:
@@ -148,7 +152,7 @@ def _tiff_bytes(arr: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _write_scared(clip: SyntheticClip, out_dir: Path, index: int, archives: bool) -> Path:
+def _write_scared(clip: SyntheticClip, out_dir: Path, index: int, archives: bool, progress: bool) -> Path:
     st = clip.stereo
     seq = out_dir / f"dataset_{index}" / "keyframe_1"
     data = seq / "data"
@@ -191,7 +195,7 @@ def _write_scared(clip: SyntheticClip, out_dir: Path, index: int, archives: bool
             yield f"frame_data{t:06d}.json", json.dumps(doc, indent=1).encode()
 
     def scene_points():
-        for t in _progress(len(clip), "scene_points"):
+        for t in _progress(len(clip), "scene_points", progress):
             xyz = np.concatenate([left_pointmap(clip, t), np.zeros((h, w, 3), np.float32)], axis=0)
             yield f"scene_points{t:06d}.tiff", _tiff_bytes(xyz)
 
@@ -200,7 +204,7 @@ def _write_scared(clip: SyntheticClip, out_dir: Path, index: int, archives: bool
     return seq
 
 
-def _write_hamlyn(clip: SyntheticClip, out_dir: Path, index: int) -> Path:
+def _write_hamlyn(clip: SyntheticClip, out_dir: Path, index: int, progress: bool) -> Path:
     st = clip.stereo
     rectified = (
         np.allclose(st.R, np.eye(3), atol=1e-9)
@@ -220,7 +224,7 @@ def _write_hamlyn(clip: SyntheticClip, out_dir: Path, index: int) -> Path:
     np.savetxt(seq / "intrinsics.txt", np.asarray(st.K_left, dtype=np.float64), fmt="%.17g")
     ext = np.hstack([np.asarray(st.R, dtype=np.float64), np.asarray(st.T, dtype=np.float64).reshape(3, 1)])
     np.savetxt(seq / "extrinsics.txt", ext, fmt="%.17g")
-    for t in _progress(len(clip), "hamlyn"):
+    for t in _progress(len(clip), "hamlyn", progress):
         name = f"{t:010d}"
         write_image_rgb(seq / "image01" / f"{name}.jpg", clip.left[t])
         write_image_rgb(seq / "image02" / f"{name}.jpg", clip.right[t])
@@ -265,11 +269,9 @@ def omni_from_clip_maps(clip: SyntheticClip, omni: OmniCamera) -> tuple[np.ndarr
     return pix[:, 0].reshape(shape).astype(np.float32), pix[:, 1].reshape(shape).astype(np.float32)
 
 
-def _write_c3vd(clip: SyntheticClip, out_dir: Path, index: int) -> Path:
-    return write_c3vd(clip, out_dir, index)
-
-
-def write_c3vd(clip: SyntheticClip, out_dir: Path, index: int = 1, omni: OmniCamera | None = None) -> Path:
+def write_c3vd(
+    clip: SyntheticClip, out_dir: Path, index: int = 1, omni: OmniCamera | None = None, progress: bool = True
+) -> Path:
     """Write `clip` in the C3VD layout as seen through an omnidirectional camera at the clip's camera centre.
 
     Images are resampled bilinearly, depth by nearest neighbour; the depth written is the z-depth of the clip's
@@ -280,6 +282,7 @@ def write_c3vd(clip: SyntheticClip, out_dir: Path, index: int = 1, omni: OmniCam
         out_dir: dataset root.
         index: sequence folder ``seq{index}``.
         omni: the omni model to render with (its width/height = the written image size); default `c3vd_omni_for`.
+        progress: show a bar over the frames (clips of 50 frames or more).
 
     Returns:
         The sequence folder.
@@ -296,7 +299,7 @@ def write_c3vd(clip: SyntheticClip, out_dir: Path, index: int = 1, omni: OmniCam
         for T in clip.T_wc:
             f.write(",".join(repr(float(v)) for v in np.asarray(T, dtype=np.float64).T.ravel()) + "\n")
     mx, my = omni_from_clip_maps(clip, omni)
-    for t in _progress(len(clip), "c3vd"):
+    for t in _progress(len(clip), "c3vd", progress):
         image = cv2.remap(clip.left[t], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         write_image_rgb(seq / f"{t}_color.png", image)
         d = np.where(np.isfinite(clip.depth[t]), clip.depth[t], 0.0).astype(np.float32)

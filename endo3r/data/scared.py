@@ -199,6 +199,24 @@ class ScaredDataset:
             )
         return out
 
+    def skipped_folders(self) -> list[tuple[Path, str]]:
+        """Keyframe folders that `sequences()` leaves out for lack of a video, with why (what `check-data` reports:
+        besides the release's single-frame keyframes, one whose video went missing), and dataset folders without
+        any keyframe folder."""
+        o = self.options
+        if not self.root.is_dir():
+            return []
+        out: list[tuple[Path, str]] = []
+        for ds in sorted(p for p in self.root.glob(o.dataset_glob) if p.is_dir()):
+            keyframes = sorted(p for p in ds.glob(o.keyframe_glob) if p.is_dir())
+            if not keyframes:
+                out.append((ds, f"no keyframe folders matching {o.keyframe_glob!r}"))
+            for kf in keyframes:
+                seq_id = safe_id(ds.name.replace("_", ""), kf.name.replace("_", ""))
+                if not (kf / o.video).is_file() and (not o.sequences or seq_id in o.sequences):
+                    out.append((kf, f"no {o.video}, a single-frame keyframe or a missing video"))
+        return out
+
     def _sequence(self, kf: Path, seq_id: str) -> ScaredSequence:
         o = self.options
         video = kf / o.video

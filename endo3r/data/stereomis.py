@@ -199,6 +199,19 @@ class StereoMisDataset:
             )
         return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
+    def skipped_folders(self) -> list[tuple[Path, str]]:
+        """Folders of the root that `sequences()` leaves out for lack of a calibration file, with why (what
+        `check-data` reports). Only without a sequences file: with one, every listed folder is read or fails."""
+        o = self.options
+        if not self.root.is_dir() or (self.root / o.sequences_file).is_file():
+            return []
+        folders = glob_visible(self.root, "*", kind="dir")
+        return [
+            (p, f"no {o.calibration}, and no {o.sequences_file} in the root lists the sequences")
+            for p in sorted(folders)
+            if not (p / o.calibration).is_file() and (not o.sequences or p.name in o.sequences)
+        ]
+
     def _sequence(self, seq: Path) -> StereoMisSequence:
         o = self.options
         if not seq.is_dir():
