@@ -28,9 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.export.checkpoint import predicts_mm
 from endo3r.export.writer import save_results
-from endo3r.options import ReconstructorOptions, build_reconstructor, load_model, parse_options, run_cli
+from endo3r.options import ReconstructorOptions, build_reconstructor, load_network, parse_options, run_cli
 
 log = logging.getLogger("endo3r.demo")
 
@@ -66,7 +65,7 @@ class DemoConfig(ReconstructorOptions):
 
 
 def resolve_weights(cfg: DemoConfig) -> DemoConfig:
-    """The options `load_model` gets: no checkpoint for random weights, else `ckpt` or the shipped file.
+    """The options `load_network` gets: no checkpoint for random weights, else `ckpt` or the shipped file.
 
     Raises:
         FileNotFoundError: the shipped checkpoint is missing (the message gives the command that rebuilds it).
@@ -106,14 +105,15 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
     realism = dict(cfg.realism)
     # the model and the memory policy first: a bad option fails before the clip is rendered
-    rec = build_reconstructor(load_model(cfg, "endo3r.demo"), cfg)
+    loaded = load_network(cfg, "endo3r.demo")  # the checkpoint's one read: the weights and their `metric` record
+    rec = build_reconstructor(loaded.model, cfg)
     clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **realism), progress=True)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(clip.left):
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
     results = rec.run(list(clip.left))
-    save_results(results, out, fps=clip.fps, metric=predicts_mm(cfg.ckpt))
+    save_results(results, out, fps=clip.fps, metric=loaded.metric)
 
     # Ground truth at the model's resolution (nearest, as the released evaluation resizes depth).
     h, w = results[0].depth.shape

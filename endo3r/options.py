@@ -1,7 +1,9 @@
 """Building a `Reconstructor` from `key=value` options, shared by every command that runs the online loop.
 
 `ReconstructorOptions` is the typed schema of those options (checkpoint, model config, memory policy, flow, cameras,
-device, precision, compile, pipeline, field of view); `load_model` builds the network and loads its checkpoint,
+device, precision, compile, pipeline, field of view); `load_network` builds the network and loads its checkpoint
+from one read of the file, returning it with what the checkpoint says of its outputs (`LoadedModel`; `load_model`
+is its network alone),
 `build_reconstructor` wraps it in an `endo3r.reconstruct.Reconstructor`, and `parse_options` turns a command line
 into any such dataclass schema. `python -m endo3r.reconstruct`, `endo3r.evaluation.evaluate` and `endo3r.demo`
 subclass the schema with their own options.
@@ -29,17 +31,20 @@ from endo3r.model.endo3r import Endo3R
 from pipeline.config import config_error_line, parse_overrides
 
 if TYPE_CHECKING:  # endo3r.reconstruct imports this module (its CLI schema subclasses ReconstructorOptions)
+    from endo3r.model.checkpoint import LoadReport
     from endo3r.reconstruct import Reconstructor
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "AMP_DTYPES",
+    "LoadedModel",
     "ReconstructorOptions",
     "build_reconstructor",
     "check_device",
     "field_docs",
     "load_model",
+    "load_network",
     "options_help",
     "parse_options",
 ]
@@ -90,8 +95,30 @@ class ReconstructorOptions:
 AMP_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
+@dataclass
+class LoadedModel:
+    """The network of a command's options and what its checkpoint says of its outputs (`load_network`)."""
+
+    model: Endo3R
+    """The network, its weights loaded (its config is `model.cfg`)."""
+    metric: bool = False
+    """Whether it predicts millimetres (the checkpoint records metric scale), for the `units` an output folder
+    states; False for random weights and for files that record nothing (the released checkpoints)."""
+    ckpt: str | None = None
+    """The checkpoint file read, None for random weights."""
+    report: LoadReport | None = None
+    """What loading the checkpoint did (None for random weights)."""
+
+
 def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
-    """The network of `opts`: its config, and its checkpoint unless random weights were asked for.
+    """The network of `opts` (`load_network`'s, for callers that need no more)."""
+    return load_network(opts, prog).model
+
+
+def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
+    """The network of `opts`: its config, and its checkpoint unless random weights were asked for, from one read
+    of the file (the config it records, the shapes it fits, its weights and its `metric` record all come from it;
+    `ckpt_trust` applies to that read).
 
     With `model` unset, a checkpoint that records its config brings it: a `make train` last.ckpt (its
     `hyper_parameters`) and a file exported from one (`model_config` beside `model`), so
@@ -102,14 +129,16 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
         ValueError: no ckpt without random_init; weights whose shapes do not fit the model (naming the config
             that would fit), which would otherwise leave those layers random.
     """
-    from endo3r.model.checkpoint import load_checkpoint, match_model_configs, read_model_config
+    from endo3r.model.checkpoint import load_checkpoint, match_model_configs, read_checkpoint
     from endo3r.model.config import ModelConfig, load_model_config
 
     check_device(opts.device)  # before a checkpoint of up to 2 GB is read
-    recorded = read_model_config(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt and opts.model is None else None
+    # the one read (memory-mapped): the rest below looks at this, not at the file
+    ckpt = read_checkpoint(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt is not None else None
+    recorded = ckpt.model_config if ckpt is not None and opts.model is None else None
     name = opts.model
-    if recorded is None and name is None and opts.ckpt is not None:
-        fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
+    if recorded is None and name is None and ckpt is not None:
+        fits = match_model_configs(ckpt)
         name = fits[0] if fits else "full"
         if len(fits) > 1:  # same shapes, other settings (e.g. tiny and tiny160 differ in img_size only)
             logger.warning(
@@ -134,8 +163,9 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
             model = Endo3R(cfg)
     else:
         model = Endo3R(cfg)
-    if opts.ckpt is not None:
-        report = load_checkpoint(model, opts.ckpt, trust=opts.ckpt_trust)  # logs its own summary
+    report = None
+    if ckpt is not None:
+        report = load_checkpoint(model, ckpt)  # logs its own summary
         if not report.loaded and not report.mismatched:
             # every layer would stay random and the run would look like a working one
             example = f" (e.g. {report.unexpected[0]!r})" if report.unexpected else ""
@@ -145,7 +175,7 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
             )
         if report.mismatched:
             key, got, want = report.mismatched[0]
-            fits = match_model_configs(opts.ckpt, trust=opts.ckpt_trust)
+            fits = match_model_configs(ckpt)
             hint = f"pass model={fits[0]}" if fits else "no config in configs/model/ fits it"
             raise ValueError(
                 f"{prog}: {opts.ckpt} does not fit model={name or 'full'}: {len(report.mismatched)} tensors differ in "
@@ -155,7 +185,8 @@ def load_model(opts: ReconstructorOptions, prog: str) -> Endo3R:
         raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
     else:
         logger.warning("random_init=true: the %s model has random weights; outputs test the plumbing only", opts.model)
-    return model
+    # the file's mapped tensors go with `ckpt` here: the model holds copies
+    return LoadedModel(model, metric=ckpt is not None and ckpt.metric is True, ckpt=opts.ckpt, report=report)
 
 
 def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | None | bool = True) -> Reconstructor:

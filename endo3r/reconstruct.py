@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -27,7 +28,6 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.export.checkpoint import predicts_mm
 from endo3r.export.writer import ResultWriter, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
@@ -53,6 +53,7 @@ from endo3r.options import (
     ReconstructorOptions,
     build_reconstructor,
     load_model,
+    load_network,
     parse_options,
     run_cli,
 )
@@ -203,6 +204,7 @@ class _Finished:
     index: int  # stream index
     pts3d: torch.Tensor  # (1, H, W, 3) CPU copy of the pointmap
     conf: torch.Tensor  # (1, H, W) CPU copy of the confidence
+    K: torch.Tensor  # (1, 3, 3) the stream's K (estimated on frame 0)
     T_wc: torch.Tensor  # (1, 4, 4) float64
     depth: torch.Tensor  # (1, H, W)
     pose_ok: bool
@@ -210,6 +212,15 @@ class _Finished:
     cameras_s: float  # worker seconds in the cameras
     observe_s: float  # worker seconds in the policy's check
     fov: np.ndarray | None = None  # (H, W) bool field of view captured with the frame (None with fov=False)
+
+
+class _Cameras(NamedTuple):
+    """What `Reconstructor._cameras` computed for one frame."""
+
+    K: torch.Tensor  # (1, 3, 3) the stream's K: estimated from frame 0's pointmap (or given), then kept
+    T_wc: torch.Tensor  # (1, 4, 4) float64 camera-to-world (the previous one's copy when the fit failed)
+    depth: torch.Tensor  # (1, H, W) z of the pointmap in this camera
+    pose_ok: bool  # False when the fit failed
 
 
 class FrameSizeError(ValueError):
@@ -396,33 +407,37 @@ class Reconstructor:
         if _POLICY_OWNERS.get(id(self.policy)) is self:  # the policy may now serve another Reconstructor
             del _POLICY_OWNERS[id(self.policy)]
 
-    def _cameras(
-        self, index: int, pts3d: torch.Tensor, fov: np.ndarray | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, bool]:
-        """Focal (frame 0), `T_wc` by PnP and depth of one frame: T_wc (1, 4, 4), depth (1, H, W), pose_ok.
+    def _cameras(self, index: int, pts3d: torch.Tensor, fov: np.ndarray | None = None) -> _Cameras:
+        """Focal (frame 0), `T_wc` by PnP and depth of one frame, from the stream's K and previous camera.
 
-        Only pixels inside `fov` ((H, W) bool, None = all) constrain K and T_wc; the depth covers every pixel.
+        Pure: reads `K` / `_last_T_wc` and sets neither (`_keep_cameras` does, for a final result), so a provisional
+        result (`flush`) and the pipeline's worker thread leave the stream's state alone. Only pixels inside `fov`
+        ((H, W) bool, None = all) constrain K and T_wc; the depth covers every pixel.
         """
         fit = pts3d
         if fov is not None and not fov.all():
             # NaN is what the Weiszfeld focal, both RANSAC PnP backends and Gauss-Newton already skip
             inside = torch.from_numpy(fov).to(pts3d.device)[None, :, :, None]
             fit = torch.where(inside, pts3d, torch.full_like(pts3d, float("nan")))
-        if self.K is None and self._K_given is not None:
-            self.K = torch.from_numpy(self._K_given)[None].to(fit.device)
-        elif self.K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
-            self.K = intrinsics_from_pointmap(fit.float())
+        K = self.K
+        if K is None and self._K_given is not None:
+            K = torch.from_numpy(self._K_given)[None].to(fit.device)
+        elif K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
+            K = intrinsics_from_pointmap(fit.float())
         pose_ok = True
         try:
             # Streams move smoothly: the previous camera is the Gauss-Newton backend's start (RANSAC ignores it).
             warm = {"T_wc_init": self._last_T_wc} if self.pnp.get("backend") == "gauss_newton" else {}
-            T_wc = pose_from_pointmap(fit.float(), self.K, **self.pnp, **warm)
+            T_wc = pose_from_pointmap(fit.float(), K, **self.pnp, **warm)
         except ValueError as err:
             # A live stream must not stop on one bad frame; the flag lets evaluation count these.
             logger.warning("frame %d: %s; keeping the previous camera", index, err)
             T_wc, pose_ok = self._last_T_wc.to(pts3d.device, copy=True), False
-        self._last_T_wc = T_wc
-        return T_wc, depth_from_global(pts3d, T_wc), pose_ok
+        return _Cameras(K, T_wc, depth_from_global(pts3d, T_wc), pose_ok)
+
+    def _keep_cameras(self, K: torch.Tensor, T_wc: torch.Tensor) -> None:
+        """Make a final result's K and camera the stream's: the next frame's fit starts from them."""
+        self.K, self._last_T_wc = K, T_wc
 
     def _finish(self, index: int, pts3d: torch.Tensor, conf: torch.Tensor, provisional: bool = False) -> FrameResult:
         """Cameras, the policy's check and the result of frame `index` (sequential loop, and `flush`).
@@ -433,16 +448,14 @@ class Reconstructor:
         """
         t0 = self._clock()
         fov = self._fov_masks.get(index) if provisional else self._fov_masks.pop(index, None)
-        kept = self.K, self._last_T_wc
-        T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
-        K = self.K
+        K, T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
         t1 = self._clock()
         frame = None if provisional else self.state.extras.get("last_frame_state")
         if provisional:
-            self.K, self._last_T_wc = kept
             # the final result hands out the same image and mask (the memory's `valid` is a view of the mask on CPU)
             image, fov = self._images[index].copy(), None if fov is None else fov.copy()
         else:
+            self._keep_cameras(K, T_wc)
             image = self._images.pop(index)
         if frame is not None and frame.index == index:
             # `frame` holds the tensors on the model's device; the cameras come back to it from the CPU
@@ -499,13 +512,16 @@ class Reconstructor:
     ) -> _Finished:
         # Worker thread: CPU tensors only; no device synchronise (it would wait for the main thread's kernels).
         t0 = time.perf_counter()
-        T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
+        cams = self._cameras(index, pts3d, fov)
         t1 = time.perf_counter()
         result = None
         if job is not None:
-            frame.T_wc, frame.K = T_wc.to(dtype) if pose_ok else None, self.K.to(dtype)
+            frame.T_wc, frame.K = cams.T_wc.to(dtype) if cams.pose_ok else None, cams.K.to(dtype)
             result = job(frame)
-        return _Finished(index, pts3d, conf, T_wc, depth, pose_ok, result, t1 - t0, time.perf_counter() - t1, fov)
+        return _Finished(
+            index, pts3d, conf, cams.K, cams.T_wc, cams.depth, cams.pose_ok, result, t1 - t0,
+            time.perf_counter() - t1, fov,
+        )  # fmt: skip
 
     def _collect(self) -> FrameResult:
         """Wait for the worker's frame, apply its check to the memory (on this thread) and build its result."""
@@ -519,10 +535,12 @@ class Reconstructor:
             raise
         self.timings["pipeline_wait"] = time.perf_counter() - t0
         self.timings["cameras"], self.timings["memory_observe"] = done.cameras_s, done.observe_s
+        # here, before the next frame goes to the worker (step collects, then submits): its fit starts from these
+        self._keep_cameras(done.K, done.T_wc)
         if frame is not None:
             device, dtype = frame.pts3d_world.device, frame.pts3d_world.dtype
             frame.T_wc = done.T_wc.to(device, dtype) if done.pose_ok else None
-            frame.K = self.K.to(device, dtype)
+            frame.K = done.K.to(device, dtype)
             self.policy.apply_observe(frame, done.observe)
         conf_out, depth_out = _mask_outside(done.fov, done.conf[0].numpy(), done.depth[0].float().numpy())
         return FrameResult(
@@ -530,7 +548,7 @@ class Reconstructor:
             pts3d_world=done.pts3d[0].numpy(),
             conf=conf_out,
             depth=depth_out,
-            K=_owned_numpy(self.K[0]),
+            K=_owned_numpy(done.K[0]),
             T_wc=_owned_numpy(done.T_wc[0]),  # the next frame's fit starts from this very tensor
             image=self._images.pop(done.index),
             input_hw=self._input_hw,
@@ -747,8 +765,9 @@ def main(argv: list[str] | None = None) -> dict:
             raise ValueError(f"endo3r.reconstruct: export={cfg.export} needs the frames: set images=true")
     if cfg.fps is not None and not cfg.fps > 0:
         raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
-    rec = build_reconstructor(load_model(cfg, "endo3r.reconstruct"), cfg)
-    metric = predicts_mm(cfg.ckpt)  # meta.json's `units`: mm only when the file says so
+    loaded = load_network(cfg, "endo3r.reconstruct")  # the checkpoint's one read
+    rec = build_reconstructor(loaded.model, cfg)
+    metric = loaded.metric  # meta.json's `units`: mm only when the file says so
     source = open_frames(cfg.input)  # one open for the frames, the progress bar's count and the fps
     fps = cfg.fps if cfg.fps is not None else (source.fps or 1.0)
     writer: ResultWriter | None = None

@@ -135,6 +135,9 @@ def test_step_after_flush_goes_on_and_ends_as_a_run_without_the_flush(tiny, fram
     got = [r for f in frames[:3] if (r := rec.step(f)) is not None]
     got += list(iter(rec.flush, None))  # a UI shows the newest frame now
     assert rec.flush() is None  # nothing new since: no endless repeat of the provisional result
+    # the next fit starts from the last final frame's K and camera (frame 1's), not the provisional frame 2's
+    np.testing.assert_array_equal(rec._last_T_wc[0].numpy(), got[-2].T_wc)
+    np.testing.assert_array_equal(rec.K[0].numpy(), got[-2].K)
     before = [_snapshot(r) for r in got]
     _assert_same(before[-1:], short[-1:])  # the provisional result is what a stream ending there gives
     _vandalise(got[-1])  # and it is the caller's too
@@ -144,6 +147,31 @@ def test_step_after_flush_goes_on_and_ends_as_a_run_without_the_flush(tiny, fram
     assert [r.index for r in got + later] == [0, 1, 2, 2, 3, 4, 5]
     assert [r.provisional for r in got + later] == [False, False, True, False, False, False, True]
     _assert_same(before[:-1] + [_snapshot(r) for r in later], want)
+
+
+@pytest.mark.parametrize("pipeline", [False, True], ids=["sequential", "pipelined"])
+def test_the_cameras_of_a_frame_change_the_stream_only_once_its_result_is_final(tiny, frames, pipeline):
+    rec = _rec(tiny, "endo3r", pipeline)
+    assert rec.step(frames[0]) is None
+    if pipeline:
+        assert rec.step(frames[1]) is None
+        rec._pending.result()  # the worker has fitted frame 0's cameras, its result is not collected yet
+        assert rec.K is None  # before: the worker thread set the stream's K (and camera) itself
+        first = rec.flush()
+    else:
+        first = rec.step(frames[1])
+    assert first.index == 0 and not first.provisional
+    K, T_wc = rec.K, rec._last_T_wc
+    np.testing.assert_array_equal(K[0].numpy(), first.K)
+    np.testing.assert_array_equal(T_wc[0].numpy(), first.T_wc)
+    last = rec.state.last_target  # frame 1's target-branch pointmap, what a flush fits
+    cams = rec._cameras(last["index"], last["pts3d"], None)
+    assert rec.K is K and rec._last_T_wc is T_wc  # a provisional fit leaves the stream's K and camera alone
+    assert cams.K is K and cams.T_wc is not T_wc  # a fresh camera (a failed fit's is a copy of the last)
+    provisional = rec.flush()
+    assert provisional.provisional and rec.K is K and rec._last_T_wc is T_wc
+    np.testing.assert_array_equal(provisional.T_wc, cams.T_wc[0].numpy())
+    rec.close()
 
 
 def test_a_refused_frame_does_not_advance_the_stream_index(tiny):

@@ -17,75 +17,33 @@ from __future__ import annotations
 
 import argparse
 import logging
-import pickle
 import sys
 from pathlib import Path
 
 import torch
 
+from endo3r.model.checkpoint import METRIC_KEY, metric_from_hparams
+
 log = logging.getLogger(__name__)
 
-METRIC_KEY = "metric"
-"""Key of the bool an exported file keeps beside its weights: True when training supervised the metric scale."""
+__all__ = ["METRIC_KEY", "export_weights", "main", "metric_from_hparams", "read_metric"]
 
 
-def _read_dict(path: str | Path) -> dict | None:
-    """A torch checkpoint file's top-level dict (tensors memory-mapped), or None for a file that is not one (a
-    safetensors file, a bare state dict's pickle of other objects, a file outside the weights-only allow-list)."""
-    from endo3r.model.checkpoint import is_safetensors
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file {path} not found")
-    if is_safetensors(path):
-        return None
-    try:
-        with torch.serialization.safe_globals([argparse.Namespace]):  # the DUSt3R files pickle their argparse args
-            ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError) as err:
-        log.debug("%s: no metric record readable (%s)", path, err)
-        return None
-    return ckpt if isinstance(ckpt, dict) else None
-
-
-def metric_from_hparams(hparams: dict) -> bool | None:
-    """Whether a `make train` run supervised the metric scale, from its checkpoint's `hyper_parameters`.
-
-    `endo3r.losses.LossOptions.metric_scale` makes L_conf normalise metric-flagged samples by their GT factor, so
-    the network learns their scale in mm; it has no effect when the L_conf weight is 0 (or null). Which samples of
-    the mix are metric is not in the checkpoint, so this says what the loss was set to supervise.
-
-    Returns:
-        True / False, or None when `hparams` holds no loss config.
-    """
-    loss = hparams.get("loss_cfg") if isinstance(hparams, dict) else None
-    if not isinstance(loss, dict):
-        return None
-    from endo3r.losses.criterion import DEFAULT_WEIGHTS
-
-    options = loss.get("options") or {}
-    conf_weight = (loss.get("weights") or {}).get("conf", DEFAULT_WEIGHTS["conf"])  # as `Criterion` fills it
-    return bool(options.get("metric_scale", False)) and bool(conf_weight)
-
-
-def read_metric(path: str | Path) -> bool | None:
+def read_metric(path: str | Path, trust: bool = False) -> bool | None:
     """Whether a checkpoint's network predicts millimetres: an exported file's `metric` record, or a `make train`
-    last.ckpt's loss config (`metric_from_hparams`); None when the file records neither (released checkpoints)."""
-    ckpt = _read_dict(path)
-    if ckpt is None:
-        return None
-    if isinstance(ckpt.get(METRIC_KEY), bool):
-        return ckpt[METRIC_KEY]
-    return metric_from_hparams(ckpt.get("hyper_parameters"))
+    last.ckpt's loss config (`metric_from_hparams`); None when the file records neither (released checkpoints).
+
+    A command that also loads the weights takes `CheckpointFile.metric` from its one read instead (`load_network`).
+
+    Raises:
+        FileNotFoundError / ValueError: as `endo3r.model.checkpoint.read_checkpoint`.
+    """
+    from endo3r.model.checkpoint import read_checkpoint
+
+    return read_checkpoint(path, trust).metric
 
 
-def predicts_mm(ckpt: str | Path | None) -> bool:
-    """Whether the network loaded from `ckpt` predicts millimetres (False for random weights or no record), for the
-    `units` an output folder states."""
-    return ckpt is not None and read_metric(ckpt) is True
-
-
-def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) -> Path:
+def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None, trust: bool = False) -> Path:
     """Write the network weights of a checkpoint, and its model config, as `{'model': ..., 'model_config': ...}`.
 
     Args:
@@ -93,6 +51,7 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) 
         out: destination file (written atomically).
         model: a model config name under configs/model/ or a YAML path, recorded instead of the one `ckpt` holds
             (needed for files that hold none); None = `ckpt`'s own.
+        trust: allow a full (non weights-only) unpickle of `ckpt` if it needs it (only for files you trust).
 
     Returns:
         `out` as a Path.
@@ -100,21 +59,22 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None) 
     Raises:
         ValueError: unreadable `ckpt`, an unknown `model`, or a `model` the weights' shapes do not fit.
     """
-    from endo3r.model.checkpoint import MODEL_CONFIG_KEY, read_model_config, read_state_dict
+    from endo3r.model.checkpoint import MODEL_CONFIG_KEY, read_checkpoint
     from endo3r.model.config import ModelConfig, load_model_config
     from pipeline import atomic_write
 
     _check_out(Path(out))
-    sd, _ = read_state_dict(ckpt)
+    source = read_checkpoint(ckpt, trust)  # one read: weights, recorded config and metric flag
+    sd = source.state_dict
     if model is not None:
         config = load_model_config(model).to_dict()
         _check_fits(sd, config, ckpt, model)
     else:
-        config = read_model_config(ckpt)
+        config = source.model_config
         if config is not None:
             config = ModelConfig(**config).to_dict()  # validated and complete (defaults of newer fields filled)
     _check_names(sd, config or load_model_config("tiny").to_dict(), ckpt)
-    metric = read_metric(ckpt)
+    metric = source.metric
     # No clone: the DPT head's aliased names (layer{i}_rn / layer_rn.{i}) keep sharing one tensor in the file.
     payload: dict = {"model": {k: v.detach().to(torch.float32) for k, v in sd.items()}}
     if config is not None:
@@ -191,9 +151,10 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="model config (configs/model/<name> or a YAML) to record; default: the one the checkpoint records",
     )
+    p.add_argument("--trust", action="store_true", help="allow a full unpickle of ckpt (only for files you trust)")
     a = p.parse_args(argv)
     try:
-        path = export_weights(a.ckpt, a.out, model=a.model)
+        path = export_weights(a.ckpt, a.out, model=a.model, trust=a.trust)
     except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError) as e:
         print(f"{p.prog}: error: {e}", file=sys.stderr)
         return 2

@@ -376,6 +376,8 @@ class ViewerHandles:
     selected: int = 0
     """Position in `scene.cameras` of the frame shown."""
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _shown: dict[int, bool] = field(default_factory=dict, repr=False)
+    """The visibility last given to each plain frustum, so a slider step touches only the ones that change."""
 
     def show_frame(self, k: int) -> None:
         """Show the k-th camera's cloud and move the highlighted frustum to it (k indexes `scene.cameras`)."""
@@ -390,16 +392,28 @@ class ViewerHandles:
             self.current.image = self.scene.thumbnail(k)
             # the plain frustum of the selected camera would overlap the highlighted one
             self.current.color = FAILED_HIGHLIGHT_RGB if cam.pose_failed else HIGHLIGHT_RGB
-            self.selected = k
-            self.update_frustum_visibility()
+            previous, self.selected = self.selected, k
+            # only the frustums of the old and the new selection can change: O(1) per slider step on long videos
+            self._apply_visibility((previous, k) if self._shown else self.frustums)
             self.gui["info"].content = info_text(self.scene, k, len(xyz))
 
     def update_frustum_visibility(self) -> None:
         """Show the plain frustums the camera toggles ask for, except the selected one's, which the highlighted
         frustum covers."""
+        with self._lock:  # a toggle's callback may run while the slider's does
+            self._apply_visibility(self.frustums)
+
+    def _apply_visibility(self, keys) -> None:
+        """Set the visibility of the plain frustums at `keys` (positions in `scene.cameras`) where it changes."""
         show_all, show_failed = bool(self.gui["show_cameras"].value), bool(self.gui["show_failed"].value)
-        for k, f in self.frustums.items():
-            f.visible = show_all and k != self.selected and (show_failed or not self.scene.cameras[k].pose_failed)
+        for k in keys:
+            f = self.frustums.get(k)
+            if f is None:  # a camera without a plain frustum (every k-th is drawn when there are many)
+                continue
+            want = show_all and k != self.selected and (show_failed or not self.scene.cameras[k].pose_failed)
+            if self._shown.get(k) != want:
+                f.visible = want  # each change is a message to every connected browser
+                self._shown[k] = want
 
     def step(self) -> None:
         """Advance the frame slider by one (wrapping), as the play toggle does."""

@@ -22,6 +22,24 @@ SOURCES = (
 BACKBONE_PREFIX = "dust3r."
 MODEL_CONFIG_KEY = "model_config"
 """Key of the `ModelConfig` dict an exported `{'model': state_dict}` file keeps beside its weights."""
+METRIC_KEY = "metric"
+"""Key of the bool an exported file keeps beside its weights: True when training supervised the metric scale."""
+
+
+@dataclass
+class CheckpointFile:
+    """What the consumers of a checkpoint file use, from one read of it (`read_checkpoint`)."""
+
+    path: str
+    """The file read."""
+    state_dict: dict[str, torch.Tensor]
+    """The network's weights, flat (memory-mapped from the file where torch could map it)."""
+    args: str | None = None
+    """The constructor string of a DUSt3R-style file (`ckpt['args'].model`), for information only."""
+    model_config: dict | None = None
+    """The `ModelConfig` dict the file records (`read_model_config`), None for files that carry none."""
+    metric: bool | None = None
+    """Whether the network predicts millimetres (`metric_from_checkpoint`); None when the file records nothing."""
 
 
 @dataclass
@@ -67,7 +85,8 @@ def _torch_load(path: Path, trust: bool):
             detail = str(err).rsplit("WeightsUnpickler error:", 1)[-1].strip().splitlines()
             raise ValueError(
                 f"{path}: holds objects outside the weights-only allow-list ({detail[0] if detail else err}); pass "
-                "trust=True (CLI: ckpt_trust=true) only if you trust the file's origin"
+                "trust=True (reconstruct / eval: ckpt_trust=true; endo3r checkpoint: --trust) only if you trust "
+                "the file's origin"
             ) from err
         logger.warning("%s: loading with weights_only=False (trust=True)", path)
         try:
@@ -123,15 +142,55 @@ def _load_mapped(path: Path, weights_only: bool):
         ) from err
 
 
-def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, torch.Tensor], str | None]:
-    """Read a checkpoint file into a flat state dict.
+def metric_from_hparams(hparams: dict) -> bool | None:
+    """Whether a `make train` run supervised the metric scale, from its checkpoint's `hyper_parameters`.
+
+    `endo3r.losses.LossOptions.metric_scale` makes L_conf normalise metric-flagged samples by their GT factor, so
+    the network learns their scale in mm; it has no effect when the L_conf weight is 0 (or null). Which samples of
+    the mix are metric is not in the checkpoint, so this says what the loss was set to supervise.
+
+    Returns:
+        True / False, or None when `hparams` holds no loss config.
+    """
+    loss = hparams.get("loss_cfg") if isinstance(hparams, dict) else None
+    if not isinstance(loss, dict):
+        return None
+    from endo3r.losses.criterion import DEFAULT_WEIGHTS  # here: the loss package is not needed to load weights
+
+    options = loss.get("options") or {}
+    conf_weight = (loss.get("weights") or {}).get("conf", DEFAULT_WEIGHTS["conf"])  # as `Criterion` fills it
+    return bool(options.get("metric_scale", False)) and bool(conf_weight)
+
+
+def _recorded_config(ckpt: dict) -> dict | None:
+    cfg = ckpt.get(MODEL_CONFIG_KEY)
+    if not isinstance(cfg, dict):
+        hp = ckpt.get("hyper_parameters")
+        cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
+    return dict(cfg) if isinstance(cfg, dict) else None
+
+
+def _recorded_metric(ckpt: dict) -> bool | None:
+    if isinstance(ckpt.get(METRIC_KEY), bool):
+        return ckpt[METRIC_KEY]
+    return metric_from_hparams(ckpt.get("hyper_parameters"))
+
+
+def read_checkpoint(path: str | Path, trust: bool = False) -> CheckpointFile:
+    """Read a checkpoint file once: its weights and what it records about them.
 
     Accepts `{'model': sd, ...}` (DUSt3R/MonST3R/Spann3R/Endo3R, Lightning-free training files), `{'state_dict': sd}`
     (Lightning: the LightningModule's attribute prefix such as 'net.' is removed), a plain state dict, and
-    `.safetensors`.
+    `.safetensors`. The model config is `model_config` beside `model` (a file written by `python -m
+    endo3r.export.checkpoint`) or `hyper_parameters.model_cfg` (a `make train` last.ckpt); the metric flag is an
+    exported file's `metric` record or a last.ckpt's loss config (`metric_from_hparams`).
+
+    Args:
+        path: the file.
+        trust: allow a full (non weights-only) unpickle if the file needs it (CLI: ckpt_trust=true).
 
     Returns:
-        (state dict, the DUSt3R constructor string from `ckpt['args'].model` or None).
+        The `CheckpointFile`.
 
     Raises:
         FileNotFoundError: the file does not exist (the message says where the public files come from).
@@ -142,42 +201,45 @@ def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, to
         raise ValueError(f"checkpoint {path}: is a folder, expected a checkpoint file (.pth, .ckpt, .safetensors)")
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file {path} not found. Public weights: {SOURCES}")
-    args = None
     if is_safetensors(path):
         try:
             from safetensors.torch import load_file
         except ImportError as err:
             raise ValueError(f"{path}: reading .safetensors needs the 'safetensors' package") from err
-        return load_file(str(path)), None
-    ckpt = _torch_load(path, trust)
-    if isinstance(ckpt, dict) and "model" in ckpt and isinstance(ckpt["model"], dict):
-        if isinstance(ckpt.get("args"), argparse.Namespace):
-            args = getattr(ckpt["args"], "model", None)
-        ckpt = ckpt["model"]
-    elif isinstance(ckpt, dict) and isinstance(ckpt.get("state_dict"), dict):
-        ckpt = _strip_module_prefix(ckpt["state_dict"])
-    if not isinstance(ckpt, dict) or not all(isinstance(v, torch.Tensor) for v in ckpt.values()):
-        raise ValueError(f"{path}: expected a state dict (or a dict with 'model'/'state_dict'), got {type(ckpt)}")
-    return dict(ckpt), args
+        return CheckpointFile(str(path), load_file(str(path)))
+    top = _torch_load(path, trust)
+    sd, args, config, metric = top, None, None, None
+    if isinstance(top, dict):
+        config, metric = _recorded_config(top), _recorded_metric(top)
+        if isinstance(top.get("model"), dict):
+            if isinstance(top.get("args"), argparse.Namespace):
+                args = getattr(top["args"], "model", None)
+            sd = top["model"]
+        elif isinstance(top.get("state_dict"), dict):
+            sd = _strip_module_prefix(top["state_dict"])
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise ValueError(f"{path}: expected a state dict (or a dict with 'model'/'state_dict'), got {type(sd)}")
+    return CheckpointFile(str(path), dict(sd), args=args, model_config=config, metric=metric)
+
+
+def _as_checkpoint(source: str | Path | CheckpointFile, trust: bool) -> CheckpointFile:
+    return source if isinstance(source, CheckpointFile) else read_checkpoint(source, trust)
+
+
+def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, torch.Tensor], str | None]:
+    """A checkpoint file's flat state dict and the DUSt3R constructor string from `ckpt['args'].model` (or None);
+    see `read_checkpoint` for the layouts read and the errors raised."""
+    ckpt = read_checkpoint(path, trust)
+    return ckpt.state_dict, ckpt.args
 
 
 def read_model_config(path: str | Path, trust: bool = False) -> dict | None:
-    """The model config a checkpoint records, or None for files that carry none (DUSt3R / Spann3R / Endo3R releases).
-
-    Two places hold one: `model_config` beside `model` (a file written by `python -m endo3r.export.checkpoint`)
-    and `hyper_parameters.model_cfg` (a `make train` last.ckpt).
-    """
+    """The model config a checkpoint records, or None for files that carry none (DUSt3R / Spann3R / Endo3R releases,
+    safetensors files) and for a path that is no file; see `read_checkpoint`."""
     path = Path(path)
     if not path.is_file() or is_safetensors(path):
         return None
-    ckpt = _torch_load(path, trust)
-    if not isinstance(ckpt, dict):
-        return None
-    cfg = ckpt.get(MODEL_CONFIG_KEY)
-    if not isinstance(cfg, dict):
-        hp = ckpt.get("hyper_parameters")
-        cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
-    return dict(cfg) if isinstance(cfg, dict) else None
+    return read_checkpoint(path, trust).model_config
 
 
 def _block_count(sd: dict, prefix: str) -> int:
@@ -187,17 +249,17 @@ def _block_count(sd: dict, prefix: str) -> int:
     return max(idx) + 1 if idx else 0
 
 
-def match_model_configs(path: str | Path, trust: bool = False) -> list[str]:
+def match_model_configs(source: str | Path | CheckpointFile, trust: bool = False) -> list[str]:
     """Names of the `configs/model/*.yaml` whose backbone fits a checkpoint's weights (patch size, widths, depths),
     for files that do not record their config (a released or exported `{'model': ...}`); full first.
 
-    Only shapes are compared, so a file of another architecture matches none.
+    Only shapes are compared, so a file of another architecture matches none. `source` is a file, or one already
+    read (`read_checkpoint`: not read again).
     """
     from endo3r.model.config import load_model_config
     from endo3r.paths import configs_dir
 
-    sd, _ = read_state_dict(path, trust=trust)
-    sd = {k.removeprefix(BACKBONE_PREFIX): v for k, v in sd.items()}
+    sd = {k.removeprefix(BACKBONE_PREFIX): v for k, v in _as_checkpoint(source, trust).state_dict.items()}
     patch, dec = sd.get("patch_embed.proj.weight"), sd.get("decoder_embed.weight")
     if patch is None or dec is None:
         return []
@@ -237,7 +299,7 @@ def _adapt_prefix(sd: dict[str, torch.Tensor], model_keys: set[str]) -> tuple[di
     return sd, layout
 
 
-def load_checkpoint(model: nn.Module, path: str | Path, trust: bool = False) -> LoadReport:
+def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: bool = False) -> LoadReport:
     """Load whatever matches from a checkpoint file into `model` (an `Endo3R` or a bare `DUSt3R`).
 
     A DUSt3R/MonST3R file goes under `dust3r.`; it also initialises `pos_patch_embed` from `patch_embed` (as
@@ -246,16 +308,17 @@ def load_checkpoint(model: nn.Module, path: str | Path, trust: bool = False) -> 
 
     Args:
         model: the module to fill (in place).
-        path: checkpoint file.
+        path: checkpoint file, or one already read (`read_checkpoint`: not read again).
         trust: allow a full (non weights-only) unpickle if the file needs it.
 
     Returns:
         The `LoadReport`.
     """
-    sd, args = read_state_dict(path, trust)
+    ckpt = _as_checkpoint(path, trust)
+    path = ckpt.path
     own = model.state_dict()
-    sd, layout = _adapt_prefix(sd, set(own))
-    report = LoadReport(path=str(path), layout=layout, args=args)
+    sd, layout = _adapt_prefix(dict(ckpt.state_dict), set(own))  # a copy: the renames below leave `ckpt` as read
+    report = LoadReport(path=path, layout=layout, args=ckpt.args)
     pre = BACKBONE_PREFIX if any(k.startswith(BACKBONE_PREFIX) for k in own) else ""
     if layout == "dust3r":
         for k in list(sd):

@@ -153,3 +153,56 @@ def test_viser_viewer_builds_and_follows_the_slider(folder):
             h.show_frame(len(scene))
     finally:
         server.stop()
+
+
+class _RecordingFrustum:
+    """A frustum handle that logs every visibility it is given (each is a message to every browser)."""
+
+    def __init__(self, handle, k: int, log: list[int]):
+        object.__setattr__(self, "_handle", handle)
+        object.__setattr__(self, "_k", k)
+        object.__setattr__(self, "_log", log)
+
+    def __getattr__(self, name):
+        return getattr(self._handle, name)
+
+    def __setattr__(self, name, value):
+        if name == "visible":
+            self._log.append(self._k)
+        setattr(self._handle, name, value)
+
+
+def test_a_slider_step_sets_only_the_frustums_whose_visibility_changes(folder):
+    viser = pytest.importorskip("viser")
+    from endo3r.export.view import build_viewer
+
+    scene = scene_for_viewer(folder, max_points=50, stride=2)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        h = build_viewer(server, scene)
+        assert sorted(h.frustums) == [0, 1, 2]
+        log: list[int] = []
+        h.frustums = {k: _RecordingFrustum(f, k, log) for k, f in h.frustums.items()}
+
+        def visible() -> list[bool]:
+            return [bool(h.frustums[k].visible) for k in range(3)]
+
+        h.gui["frame"].value = 1
+        assert visible() == [True, False, True] and sorted(log) == [0, 1]  # frame 2's frustum is left alone
+        log.clear()
+        h.gui["frame"].value = 2
+        assert visible() == [True, True, False] and sorted(log) == [1, 2]
+        log.clear()
+        h.show_frame(2)  # the same frame again: nothing changes
+        assert log == []
+        h.gui["show_failed"].value = False  # no camera failed here: nothing to hide
+        assert visible() == [True, True, False] and log == []
+        h.gui["show_cameras"].value = False
+        assert visible() == [False, False, False] and sorted(log) == [0, 1]
+        log.clear()
+        h.gui["frame"].value = 0  # hidden cameras stay hidden as the slider moves
+        assert visible() == [False, False, False] and log == []
+        h.gui["show_cameras"].value = True
+        assert visible() == [False, True, True] and sorted(log) == [1, 2]
+    finally:
+        server.stop()
