@@ -12,8 +12,8 @@ from pathlib import Path
 
 from pipeline.config import PrepareConfig, compose, select_datasets
 from pipeline.history import compose_invocation, last_invocation, record_invocation, strip_mix
-from pipeline.runner import RunOptions, prepare, summary
-from pipeline.status import collect_status, dataset_notes, format_notes, format_table, mark_recorded
+from pipeline.runner import WOULD_RUN, PrepareResult, RunOptions, prepare, summary
+from pipeline.status import collect_status, dataset_notes, format_notes, format_table, mark_recorded, reuse_notes
 
 log = logging.getLogger(__name__)
 
@@ -158,8 +158,48 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         print(f"note: {p}")
     for line in dataset_notes(rows):
         print(f"note: {line}")
+    for line in reuse_notes(rows):
+        print(f"note: {line}")
     print(f"cache: {cfg.cache_root}")
     return 0
+
+
+def dry_run_reasons(cfg: PrepareConfig, result: PrepareResult, forced: bool = False) -> list[str]:
+    """Why each stage a dry run would run would run: the cell `status` shows for it (`stale (scale: 1 -> 2)`,
+    `partial 2/4`, `missing`), from the same functions, so both always say the same. Reads only.
+
+    Args:
+        cfg: the composition the dry run planned.
+        result: its outcomes.
+        forced: it was given --force or --from (a stage cached at its key runs because it was selected then).
+
+    Returns:
+        One line per (dataset, stage) the dry run would run, e.g. `count[alpha]: stale (scale: 1 -> 2)`.
+    """
+    todo = [o for o in result.outcomes if o.state == WOULD_RUN]
+    if not todo:
+        return []
+    rows = collect_status(cfg)
+    # as status does: a stale row's reason then names what differs from the recorded prepare it is cached under
+    mark_recorded(cfg, rows)
+    by_cell = {(r.dataset, r.stage): r for r in rows}
+    out = []
+    for o in todo:
+        row = by_cell.get((o.dataset, o.stage))
+        if row is None:
+            why = "not in the status table"
+        elif row.state == "cached" and forced:
+            why = "cached; recomputed because --force / --from selects it"
+        elif row.state == "cached":  # the runner runs a stage after inputs that are not finished yet
+            why = "cached; would run after its inputs, which are not finished"
+        else:
+            why = row.cell
+            if row.cached_under is not None:
+                inv = row.cached_under.invocation
+                # status's footnote: the key of that recorded prepare is cached, and the reason compares with it
+                why += f" (compared with the cached output of the prepare recorded at history line {inv.line})"
+        out.append(f"{o.stage}[{o.dataset}]: {why}")
+    return out
 
 
 def _parser(command: str) -> argparse.ArgumentParser:
@@ -188,6 +228,12 @@ def _parser(command: str) -> argparse.ArgumentParser:
         p.add_argument("--force", action="store_true", help="recompute the selected stages even if cached")
         p.add_argument("--dry-run", action="store_true", help="print what would run; write nothing")
         p.add_argument("--verify", action="store_true", help="rehash recorded files instead of checking sizes only")
+        p.add_argument(
+            "--no-reuse",
+            action="store_true",
+            help="run every unit of a stage whose key changed, instead of hard-linking the units whose own inputs "
+            "are unchanged from an older key's folder",
+        )
         p.add_argument("--workers", type=int, help="processes per stage (overrides workers=)")
         p.add_argument("--shard", help="I/N: run units whose index %% N == I (default: SLURM array variables)")
         p.add_argument(
@@ -247,13 +293,15 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             wait_shards=args.wait_shards,
             resume_cmd=resume_command(argv),
+            reuse=not args.no_reuse,
         )
         if shard is not None:
             log.info("shard %d/%d", *shard)
         if not args.dry_run:
             # Before running, so gc keeps even the partial folders of an interrupted run of these overrides.
-            record_invocation(cfg.cache_root, cfg.mix, args.overrides)
+            record_invocation(cfg.cache_root, cfg.mix, args.overrides, env=cfg.env_read)
         result = prepare(cfg, opts)
+        reasons = dry_run_reasons(cfg, result, forced=args.force or bool(args.from_)) if args.dry_run else []
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -263,5 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     for line in summary(result, opts.resume_cmd):
         print(line)
     if args.dry_run:
+        if reasons:
+            print("would run, and why (as status says it):")
+            for line in reasons:
+                print(f"  {line}")
         print("dry run: nothing was written")
     return 0 if result.ok else 1

@@ -10,14 +10,22 @@ Files (all optional except prepare.yaml, the mix and each dataset of the mix)::
 Param precedence, lowest first: Params defaults < stage yaml < dataset yaml < mix < command line
 (`stages.<stage>.params.<field>=v`). Runtime: Runtime defaults < stage yaml < command line. Every layer is
 checked against its dataclass, so a misspelt key fails at once with the list of valid keys and the file it is in.
+
+Environment variables: `${oc.env:NAME[,default]}` works everywhere as in omegaconf, and `compose` notes the
+variables it read, with the values it found, on its result (`PrepareConfig.env_read`), so a `prepare` can record
+them and a later `gc` can compose the same keys again under them (`compose(..., env=...)`).
 """
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import difflib
+import os
+import re
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -126,6 +134,99 @@ class PrepareConfig:
     """The configs folder composed from."""
     strict_code: bool = False
     """Keys also hold the sha256 of each stage's code modules (see pipeline/code.py)."""
+    env_read: dict[str, str | None] = field(default_factory=dict)
+    """Name -> value (None: unset) of every environment variable this composition's `${oc.env:...}` read, sorted."""
+
+
+# --- environment reads -------------------------------------------------------------------------------------------
+# omegaconf keeps one resolver table per process, so replacing `oc.env` to watch reads would change it for every
+# other user of omegaconf here and mix up the reads of separate compositions. Instead, while composing, each
+# `${oc.env:` is renamed to a resolver name only this module uses, and that resolver notes its reads in the
+# collector of the composition running in this context (a ContextVar: nested or concurrent composes each get their
+# own). Renaming, rather than scanning the interpolation strings, records exactly the reads that happened (a
+# variable named by another interpolation, a default that is itself `${oc.env:...}`) with the value they found.
+_ENV_RESOLVER = "_pipeline_env"
+_OC_ENV = re.compile(r"(?<!\\)((?:\\\\)*)\$\{(\s*)oc\.env(\s*):")
+"""`${oc.env:` (spaces allowed as omegaconf allows them) not escaped by an odd number of backslashes."""
+
+
+@dataclass
+class _EnvScope:
+    """The environment one `compose` reads through."""
+
+    given: Mapping[str, str | None]
+    """Values that replace the process environment's (None: unset), e.g. a recorded invocation's."""
+    reads: dict[str, str | None] = field(default_factory=dict)
+    """What was read so far: name -> value found (None: unset)."""
+
+
+_env_scope: contextvars.ContextVar[_EnvScope | None] = contextvars.ContextVar("pipeline_env_scope", default=None)
+
+
+def _read_env(key: str, *default: Any) -> Any:
+    """`oc.env` as omegaconf defines it (value, else the default as a string, None kept; else KeyError), reading
+    the running composition's given values first and noting what it found."""
+    scope = _env_scope.get()
+    if scope is not None and key in scope.given:
+        value = scope.given[key]
+    else:
+        value = os.environ.get(key)
+    if scope is not None:
+        scope.reads[key] = value
+    if value is not None:
+        return value
+    if not default:
+        raise KeyError(f"Environment variable '{key}' not found")
+    d = default[0]
+    return d if d is None or isinstance(d, str) else str(d)
+
+
+def _ensure_env_resolver() -> None:
+    """Register the noting resolver under its private name if it is not (before every use that needs it)."""
+    # On use, not at import, and again after someone's OmegaConf.clear_resolvers(); replace=True only ever
+    # replaces this same function (two threads registering at once).
+    if not OmegaConf.has_resolver(_ENV_RESOLVER):
+        OmegaConf.register_resolver(_ENV_RESOLVER, _read_env, replace=True, annotation_validation="off")
+
+
+@contextmanager
+def _reading_env(given: Mapping[str, str | None] | None) -> Iterator[_EnvScope]:
+    """The block's `${oc.env:...}` reads (through `_env_targets`) go to a fresh scope, which it yields."""
+    scope = _EnvScope(given=dict(given or {}))
+    token = _env_scope.set(scope)
+    try:
+        yield scope
+    finally:
+        _env_scope.reset(token)
+
+
+def _env_targets(obj: Any) -> Any:
+    """A plain container (dicts, lists, strings) with every `${oc.env:` pointed at the noting resolver."""
+    if isinstance(obj, str):
+        return _OC_ENV.sub(lambda m: f"{m.group(1)}${{{m.group(2)}{_ENV_RESOLVER}{m.group(3)}:", obj)
+    if isinstance(obj, Mapping):
+        return {k: _env_targets(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_env_targets(v) for v in obj]
+    return obj
+
+
+def _env_changes(obj: Any) -> Any:
+    """Only the parts of a plain container that `_env_targets` changes (None: nothing), to merge onto a typed
+    config without touching its other nodes; a list with a changed item comes whole (merging replaces lists)."""
+    new = _env_targets(obj)
+    if new == obj:
+        return None
+    if isinstance(obj, Mapping):
+        return {k: c for k, v in obj.items() if (c := _env_changes(v)) is not None}
+    return new
+
+
+def _resolved(cfg: Any) -> Any:
+    """`OmegaConf.to_container(cfg, resolve=True)` with the environment read through the noting resolver."""
+    _ensure_env_resolver()
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    return OmegaConf.to_container(OmegaConf.create(_env_targets(raw)), resolve=True)
 
 
 def _dataclass_fields(schema: type) -> dict[str, Any]:
@@ -200,13 +301,18 @@ def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> An
     Raises:
         ValueError: unknown key, wrong type or a missing mandatory value, naming the layer.
     """
+    _ensure_env_resolver()  # also called outside `compose` (then its reads are nobody's)
     cfg = OmegaConf.structured(schema)
+    defaults = _env_changes(OmegaConf.to_container(cfg, resolve=False))  # a default like "${oc.env:W,w}/model"
+    if defaults:
+        cfg = OmegaConf.merge(cfg, defaults)
     for where, layer in layers:
         if not layer:
             continue
         check_keys(layer, schema, where)
         try:
-            cfg = OmegaConf.merge(cfg, layer)
+            # layers come resolved; a value that still holds `${oc.env:` (escaped in its file) resolves here
+            cfg = OmegaConf.merge(cfg, _env_targets(layer))
         except OmegaConfBaseException as e:
             raise ValueError(f"{where}: {type(e).__name__}: {config_error_line(e, layer)}") from e
     try:
@@ -222,7 +328,7 @@ def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[s
             hint = f"; available: {sorted(p.stem for p in options_dir.glob('*.yaml'))}"
         raise ValueError(f"{what}: {path} does not exist{hint}")
     try:
-        data = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+        data = _resolved(OmegaConf.load(path))
     except OmegaConfBaseException as e:
         raise ValueError(f"{path}: {getattr(e, 'msg', e)}") from e
     except Exception as e:  # yaml.YAMLError and friends
@@ -253,7 +359,8 @@ def parse_overrides(
         if "=" not in o or o.startswith("="):
             raise ValueError(f"{where}: override {o!r} must look like key=value ({hint})")
     try:
-        return OmegaConf.to_container(OmegaConf.from_dotlist(list(overrides)), resolve=resolve) or {}
+        parsed = OmegaConf.from_dotlist(list(overrides))
+        return (_resolved(parsed) if resolve else OmegaConf.to_container(parsed, resolve=False)) or {}
     except (OmegaConfBaseException, yaml.YAMLError) as e:
         for o in overrides:  # name the override at fault, not the whole list
             try:
@@ -292,19 +399,35 @@ def _read_mix(configs_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dic
     return out, _as_mapping(data.get("params"), f"{path}: params")
 
 
-def compose(configs_dir: Path | str, overrides: list[str] | None = None, registry: Any = None) -> PrepareConfig:
+def compose(
+    configs_dir: Path | str,
+    overrides: list[str] | None = None,
+    registry: Any = None,
+    env: Mapping[str, str | None] | None = None,
+) -> PrepareConfig:
     """Compose the prepare configuration.
+
+    The process environment is neither read outside `${oc.env:...}` nor changed; the variables those read are on
+    the result (`env_read`).
 
     Args:
         configs_dir: the configs folder (holding prepare.yaml).
         overrides: `key=value` strings: `mix=synthetic`, `workers=2`, `stages.<s>.params.<f>=v`,
             `stages.<s>.runtime.<f>=v`, `datasets.<d>.source.root=/x`.
         registry: a Registry / module / module name; default: the `registry` config key, imported.
+        env: environment variables `${oc.env:...}` reads instead of the process's (value None: unset), e.g. those a
+            recorded invocation read; variables not named here come from the process environment.
 
     Raises:
         ValueError: any config problem, naming the file or override and, for keys, the valid ones.
     """
-    configs_dir = Path(configs_dir)
+    with _reading_env(env) as scope:
+        cfg = _compose(Path(configs_dir), overrides, registry)
+    return dataclasses.replace(cfg, env_read=dict(sorted(scope.reads.items())))
+
+
+def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> PrepareConfig:
+    """`compose` without the environment scope."""
     cli = parse_overrides(list(overrides or []))
     cli_stages = _as_mapping(cli.pop("stages", None), "command line: stages")
     cli_datasets = _as_mapping(cli.pop("datasets", None), "command line: datasets")

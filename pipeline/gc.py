@@ -41,7 +41,19 @@ class Garbage:
     """Recorded invocations whose keys were kept, as `line N: mix=<m> k=v ... (<UTC time>; env ...; cwd ...)`."""
 
     def bytes(self) -> int:
-        return sum(p.stat().st_size for f in self.folders for p in f.rglob("*") if p.is_file())
+        """Bytes deleting the folders frees: a file hard-linked from elsewhere (a unit a newer key reused, see
+        pipeline/reuse.py) keeps its data until its last link goes, so it counts only if all its links are here."""
+        links: dict[tuple[int, int], list[int]] = {}  # (device, inode) -> [links found here, st_nlink, size]
+        for folder in self.folders:
+            for p in folder.rglob("*"):
+                try:
+                    st = p.lstat()
+                except FileNotFoundError:
+                    continue
+                if not p.is_symlink() and p.is_file():
+                    entry = links.setdefault((st.st_dev, st.st_ino), [0, st.st_nlink, st.st_size])
+                    entry[0] += 1
+        return sum(size for here, nlink, size in links.values() if here >= nlink)
 
 
 def _compositions(configs_dir: Path, overrides: list[str]) -> tuple[list[tuple[str, PrepareConfig]], Garbage]:

@@ -10,10 +10,12 @@ object a line::
 
 The overrides alone do not fix the keys: the configs interpolate environment variables (`${oc.env:ENDO3R_RAW}` in
 a dataset's `source.root`) and a relative `source.root` resolves against the working directory. So a line also
-records the value of every environment variable the composition read (`env`, null for an unset one) and the
-working directory (`cwd`); `compose_invocation` composes with that environment again and makes relative source
-roots absolute against that folder, so `gc` run from another shell or folder keeps what the prepare wrote. Lines
-written before (no `env` / `cwd`) are composed with the current environment and folder, as they always were.
+records the value of every environment variable the composition read (`env`, null for an unset one; `compose`
+collects them on `PrepareConfig.env_read`) and the working directory (`cwd`); `compose_invocation` composes with
+those values again (without touching the process environment) and makes relative source roots absolute against
+that folder, so `gc` run from another shell or folder keeps what the prepare wrote. Lines without `env` / `cwd`
+(written before they were recorded, or by a caller that did not know them) are composed with the current
+environment and folder.
 
 Identical invocations (same mix, overrides, environment and folder) are recorded once (the first time). Runtime
 flags (--workers, --shard, ...) are not recorded: they never change a key. Deleting the file, or some of its lines,
@@ -25,73 +27,19 @@ composition it shows may be cached under a recorded invocation's overrides, and 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
-from omegaconf.resolvers import oc
-
 from pipeline.config import PrepareConfig, compose
 from pipeline.store import LOCK_SUFFIX, LOCKS_DIR, folder_lock
 
 HISTORY_NAME = ".prepare_history.jsonl"
-
-_ENV_READ: dict[str, str | None] = {}
-"""Name -> value (None: unset) of every environment variable a `${oc.env:...}` interpolation read in this process."""
-
-
-def _tracking_env(key: str, *default: Any) -> Any:
-    """omegaconf's `oc.env`, noting which variable it read and the value it found."""
-    _ENV_READ[key] = os.environ.get(key)
-    return oc.env(key, *default)
-
-
-# Config composition reads the environment through this resolver only; noting each read here is what lets a
-# history line say which values its keys were composed with, without the caller having to pass them.
-OmegaConf.register_resolver("oc.env", _tracking_env, replace=True, annotation_validation="off")
-
-
-def environment_read() -> dict[str, str | None]:
-    """The environment variables `${oc.env:...}` interpolations read so far in this process (name -> value or None
-    when unset): for `prepare`, which composes once, exactly those its configs and overrides read."""
-    return dict(_ENV_READ)
-
-
-@contextlib.contextmanager
-def recorded_environment(env: Mapping[str, str | None] | None) -> Iterator[None]:
-    """Set (value) or unset (None) the given environment variables inside the block, restoring them after.
-
-    The reads made inside do not count as this process's own (`environment_read` is restored too). None or {}
-    changes nothing.
-    """
-    if not env:
-        yield
-        return
-    saved = {k: os.environ.get(k) for k in env}
-    seen = dict(_ENV_READ)
-    try:
-        for k, v in env.items():
-            _set_env(k, v)
-        yield
-    finally:
-        for k, v in saved.items():
-            _set_env(k, v)
-        _ENV_READ.clear()
-        _ENV_READ.update(seen)
-
-
-def _set_env(name: str, value: str | None) -> None:
-    if value is None:
-        os.environ.pop(name, None)
-    else:
-        os.environ[name] = value
 
 
 @dataclass(frozen=True)
@@ -108,7 +56,8 @@ class Invocation:
     """1-based line of the history file it was read from (0: not read from a file)."""
     env: tuple[tuple[str, str | None], ...] | None = None
     """(name, value) of each environment variable its composition read, sorted (value None: unset); None for a
-    line written before these were recorded (it composes with the current environment)."""
+    line without them (written before they were recorded, or by a caller that did not pass them): it composes with
+    the current environment."""
     cwd: str | None = None
     """Its absolute working directory (relative source roots resolve against it); None: not recorded (the
     current one then)."""
@@ -221,8 +170,8 @@ def record_invocation(
         cache_root: the cache root `prepare` writes to (created if missing).
         mix: the mix name.
         overrides: the `key=value` overrides as given; `mix=` ones are dropped.
-        env: the environment variables its composition read (name -> value, None: unset); default: those this
-            process's compositions read (`environment_read`), right for `prepare`, which composes just before.
+        env: the environment variables its composition read (`PrepareConfig.env_read`: name -> value, None:
+            unset); None when unknown: the line then has no `env` and composes with the environment gc finds.
         cwd: its working directory; default: the current one.
 
     Returns:
@@ -232,11 +181,10 @@ def record_invocation(
         ValueError: the existing history file is damaged (see `read_history`).
     """
     cache_root = Path(cache_root)
-    env = environment_read() if env is None else dict(env)
     new = Invocation(
         mix,
         tuple(strip_mix(list(overrides))),
-        env=tuple(sorted(env.items())),
+        env=None if env is None else tuple(sorted(dict(env).items())),
         cwd=os.path.abspath(os.getcwd() if cwd is None else cwd),
     )
     cache_root.mkdir(parents=True, exist_ok=True)
@@ -244,7 +192,10 @@ def record_invocation(
         if any(new.same_as(old) for old in read_history(cache_root)):
             return False
         stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-        record = {"mix": new.mix, "overrides": list(new.overrides), "env": dict(new.env), "cwd": new.cwd, "time": stamp}
+        record: dict[str, Any] = {"mix": new.mix, "overrides": list(new.overrides)}
+        if new.env is not None:
+            record["env"] = dict(new.env)
+        record.update(cwd=new.cwd, time=stamp)
         line = json.dumps(record, ensure_ascii=True)
         data = (line + "\n").encode("utf-8")
         fd = os.open(history_path(cache_root), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -290,7 +241,7 @@ def compose_invocation(
 ) -> tuple[PrepareConfig, bool]:
     """Compose a recorded invocation with today's configs, at the cache root whose history recorded it.
 
-    Its recorded environment is set while composing (so `${oc.env:ENDO3R_RAW}` gives what it gave then), and a
+    Its recorded environment is what `${oc.env:...}` reads (so `${oc.env:ENDO3R_RAW}` gives what it gave then), and a
     relative `root` of a dataset's source mapping is made absolute against its recorded working directory. A line
     without them composes with the current environment and folder.
 
@@ -309,8 +260,8 @@ def compose_invocation(
     """
     path = history_path(cache_root)
     try:
-        with recorded_environment(dict(inv.env) if inv.env is not None else None):
-            cfg = compose(configs_dir, inv.compose_overrides(), registry=registry)
+        env = dict(inv.env) if inv.env is not None else None
+        cfg = compose(configs_dir, inv.compose_overrides(), registry=registry, env=env)
     except ValueError as e:
         raise ValueError(
             f"{path}: line {inv.line} ({inv.describe()}) no longer composes with today's configs: {e}. "

@@ -4,6 +4,9 @@ A (dataset, stage) key is the sha256 of the canonical JSON of ``{stage, version,
 hashed_files}``, plus ``code`` (module -> sha256 of its source, see pipeline/code.py) under ``strict_code`` only;
 ``inputs`` maps each input to the upstream stage's key (Merkle style, so large upstream outputs are never rehashed)
 or, for ``raw``, to a fingerprint of the raw files by (relative path, size, mtime_ns). Runtime knobs never enter.
+
+Each unit also gets its own input digest (`unit_digest`: the same ingredients, but only that unit's raw entries and
+upstream records), so a stage whose key changed because one sequence changed reuses the other units' outputs.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path, PurePath
 from typing import Any
 
@@ -99,6 +102,78 @@ def cache_key(
     return sha256_text(canonical_json(payload))
 
 
+def _upstream_part(rec: Any) -> dict[str, Any]:
+    """What of an upstream unit record enters a downstream unit's digest (see `unit_digest`)."""
+    if rec.digest is not None:
+        return {"digest": rec.digest}
+    return {"files": [[f.path, f.bytes, f.sha256] for f in rec.files], "info": rec.info}
+
+
+def unit_digest(
+    *,
+    stage: str,
+    version: int,
+    dataset: str,
+    unit: str,
+    params: Any,
+    hashed_files: dict[str, str],
+    code: dict[str, str] | None,
+    raw_files: str | None,
+    raw_info: dict[str, Any] | None,
+    upstream: Mapping[str, Any],
+) -> str:
+    """The per-unit input digest: sha256 of canonical JSON of everything that decides one unit's output.
+
+    Two units with the same digest have the same output, so a unit of an older key folder of the same (dataset,
+    stage) with this digest can be reused instead of recomputed (pipeline/reuse.py). What goes in, exactly:
+
+    - `stage`, `version`, `dataset` and `unit` (run_unit is told the dataset and unit, and may write them);
+    - `params` as the key sees them (`masked_params`: paths of hashed files masked) and `hashed_files` (param name
+      -> sha256 of the weights file), and `code` (module -> sha256) under `strict_code` only, as in the key;
+    - for a stage reading `raw`: `raw_files`, the unit's OWN raw entries (`unit_file_hash`, (relpath, size,
+      mtime_ns) of the files `source.files(unit)` lists), and `raw_info`, the source's `fingerprint_info()` (the
+      adapter and its resolved options: dataset-wide, so changing it changes every unit's digest);
+    - per upstream stage the unit's record there: its own digest, so a unit reruns whenever its upstream unit's
+      inputs changed (Merkle style, as keys chain: editing a stage's code under strict_code reruns everything after
+      it, even where the upstream bytes came out the same); for an upstream record written before digests existed,
+      what the unit reads of it instead: its files (path, bytes, sha256) and its `info` dict.
+
+    Nothing else of the dataset enters: a unit sees only its own raw data and its own upstream units (the engine
+    hands `run_unit` nothing else; `pipeline/stage.py` has no way for a stage to read other units). A stage that
+    read the whole dataset could not be reused per unit, and would have to be excluded from reuse by the engine.
+    Runtime knobs never enter, as for the key.
+
+    Args:
+        stage: stage name.
+        version: stage version.
+        dataset: dataset name.
+        unit: unit id.
+        params: params as in the key (JSON types).
+        hashed_files: param name -> sha256.
+        code: module -> sha256 under strict_code, else None (then absent from the payload).
+        raw_files: `RawFingerprint.units[unit]`; None for a stage that does not read raw.
+        raw_info: `RawFingerprint.info` (None when the source has none or the stage does not read raw).
+        upstream: upstream stage name -> that stage's `UnitRecord` of this unit (anything with a `digest`, `files`
+            of (path, bytes, sha256) entries and an `info` dict).
+
+    Returns:
+        64 hex digits.
+    """
+    payload: dict[str, Any] = {
+        "stage": stage,
+        "version": version,
+        "dataset": dataset,
+        "unit": unit,
+        "params": params,
+        "hashed_files": hashed_files,
+        "raw": None if raw_files is None else {"files": raw_files, "info": raw_info},
+        "upstream": {name: _upstream_part(rec) for name, rec in upstream.items()},
+    }
+    if code is not None:
+        payload["code"] = code
+    return sha256_text(canonical_json(payload))
+
+
 def scan_files(root: Path | str) -> list[Path]:
     """Every regular file under `root`, recursively, with os.scandir (fast on 10^4+ files); hidden names skipped.
 
@@ -125,14 +200,12 @@ def scan_files(root: Path | str) -> list[Path]:
     return [Path(p) for p in out]
 
 
-def fingerprint_entries(files: Iterable[Path | str], base: Path | str) -> list[list[Any]]:
-    """(relative path, size, mtime_ns) of each file, sorted by path.
+def _stat_files(files: Iterable[Path | str]) -> list[tuple[str, int, int]]:
+    """(absolute path, size, mtime_ns) of each file, in the given order.
 
     Raises:
         FileNotFoundError: naming the missing file.
     """
-    base = os.path.abspath(base)
-    prefix = base.rstrip(os.sep) + os.sep
     rows = []
     for p in files:
         sp = os.path.abspath(p)
@@ -140,11 +213,48 @@ def fingerprint_entries(files: Iterable[Path | str], base: Path | str) -> list[l
             st = os.stat(sp)
         except FileNotFoundError as e:
             raise FileNotFoundError(f"raw file {sp} listed by the source does not exist") from e
-        # plain prefix slicing: os.path.relpath costs as much as the stat itself
-        rel = sp[len(prefix) :] if sp.startswith(prefix) else os.path.relpath(sp, base)
-        rows.append([rel, st.st_size, st.st_mtime_ns])
+        rows.append((sp, st.st_size, st.st_mtime_ns))
+    return rows
+
+
+def _relative_rows(stats: list[tuple[str, int, int]], base: str) -> list[list[Any]]:
+    """`stats` as sorted [relative path, size, mtime_ns] rows, paths relative to the absolute folder `base`."""
+    prefix = base.rstrip(os.sep) + os.sep
+    # plain prefix slicing: os.path.relpath costs as much as the stat itself
+    rows = [
+        [sp[len(prefix) :] if sp.startswith(prefix) else os.path.relpath(sp, base), size, mtime]
+        for sp, size, mtime in stats
+    ]
     rows.sort()
     return rows
+
+
+def _common_folder(abs_paths: Iterable[str]) -> str:
+    """The deepest folder holding every path's folder ("." when there are none)."""
+    dirs = {os.path.dirname(p) for p in abs_paths}
+    return os.path.commonpath(sorted(dirs)) if dirs else "."
+
+
+def fingerprint_entries(files: Iterable[Path | str], base: Path | str) -> list[list[Any]]:
+    """(relative path, size, mtime_ns) of each file, sorted by path.
+
+    Raises:
+        FileNotFoundError: naming the missing file.
+    """
+    return _relative_rows(_stat_files(files), os.path.abspath(base))
+
+
+def unit_file_hash(stats: list[tuple[str, int, int]]) -> str:
+    """sha256 of one unit's own raw entries: canonical JSON of its sorted (relative path, size, mtime_ns) rows.
+
+    Paths are relative to the deepest folder holding all of the unit's files, not to the whole dataset's common
+    folder: adding or removing another unit can move that folder (one unit -> two, a unit in another subtree) and
+    must not change this unit's hash. Moving the unit's files elsewhere (keeping mtimes) keeps it, as for the key.
+
+    Args:
+        stats: (absolute path, size, mtime_ns) of each of the unit's files.
+    """
+    return sha256_text(canonical_json(_relative_rows(stats, _common_folder(sp for sp, _, _ in stats))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,6 +269,9 @@ class RawFingerprint:
     `fingerprint_info`."""
     info: dict[str, Any] | None
     """The source's `fingerprint_info()` (how the files are read), None when it has none."""
+    units: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Unit id -> `unit_file_hash` of that unit's own files: the per-unit part of `files`, for the per-unit input
+    digest (`unit_digest`); never stored in key.json."""
 
     def record(self) -> dict[str, Any]:
         """The parts as key.json stores them: {"files": sha256, "info": dict or None}."""
@@ -171,26 +284,29 @@ def raw_fingerprint(source: Any, units: Sequence[str]) -> RawFingerprint:
 
     Paths are relative to the common folder of all files, so moving the raw data elsewhere (keeping mtimes,
     e.g. `mv` or `cp -p`) keeps the key. A source may also expose `fingerprint_info() -> dict` (JSON types: how
-    the files are read, e.g. an adapter and its resolved options); it enters the fingerprint too.
+    the files are read, e.g. an adapter and its resolved options); it enters the fingerprint too. Each unit's own
+    entries are also hashed alone (`RawFingerprint.units`, see `unit_file_hash`) for the per-unit input digest.
 
     Args:
-        source: object with `files(unit) -> list[Path]`.
+        source: object with `files(unit) -> list[Path]`; it must list every file `open(unit)` reads (a file
+            shared by several units, such as a calibration file in the dataset root, in each of them), or a change
+            of that file would not rerun the unit when units are reused (`unit_digest`).
         units: the unit ids, in any order.
     """
-    per_unit = {u: [os.path.abspath(p) for p in source.files(u)] for u in units}
-    all_dirs = {os.path.dirname(p) for ps in per_unit.values() for p in ps}
-    base = os.path.commonpath(sorted(all_dirs)) if all_dirs else "."
-    payload: dict[str, Any] = {"units": {u: fingerprint_entries(ps, base) for u, ps in per_unit.items()}}
+    stats = {u: _stat_files(source.files(u)) for u in units}
+    base = _common_folder(sp for rows in stats.values() for sp, _, _ in rows)
+    payload: dict[str, Any] = {"units": {u: _relative_rows(rows, base) for u, rows in stats.items()}}
     files = sha256_text(canonical_json(payload))
+    per_unit = {u: unit_file_hash(rows) for u, rows in stats.items()}
     extra = getattr(source, "fingerprint_info", None)
     if not callable(extra):
-        return RawFingerprint(key=files, files=files, info=None)
+        return RawFingerprint(key=files, files=files, info=None, units=per_unit)
     # The project's DatasetSource gives its adapter and resolved options here (stages/__init__.py), so the same
     # files read another way get another key. Adding that (pre-release) changed every existing cache key of
     # every dataset once; on purpose no stage version was bumped for it.
     info = to_jsonable(extra())
     payload["info"] = info
-    return RawFingerprint(key=sha256_text(canonical_json(payload)), files=files, info=info)
+    return RawFingerprint(key=sha256_text(canonical_json(payload)), files=files, info=info, units=per_unit)
 
 
 def fingerprint_source(source: Any, units: Sequence[str]) -> str:

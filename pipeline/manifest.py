@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.store import fsync_dir, read_json, sha256_file
+from pipeline.store import UNITS_DIR, fsync_dir, read_json, sha256_file
 
 MANIFEST_SCHEMA = 1
 
@@ -34,10 +34,16 @@ class UnitRecord:
     """Its files, sorted by path."""
     info: dict = field(default_factory=dict)
     """What `run_unit` returned."""
+    digest: str | None = None
+    """The unit's input digest (`keys.unit_digest`): equal digests mean equal outputs, so a later key can reuse the
+    unit. None in records written before digests existed (or by callers that give none); those are never reused."""
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON form."""
-        return {"id": self.id, "files": [asdict(f) for f in self.files], "info": self.info}
+        """Plain-JSON form (`digest` only when there is one, so records without it read as they always did)."""
+        out = {"id": self.id, "files": [asdict(f) for f in self.files], "info": self.info}
+        if self.digest is not None:
+            out["digest"] = self.digest
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str) -> UnitRecord:
@@ -46,7 +52,13 @@ class UnitRecord:
             files = tuple(
                 FileEntry(path=str(f["path"]), bytes=int(f["bytes"]), sha256=str(f["sha256"])) for f in d["files"]
             )
-            return cls(id=str(d["id"]), files=files, info=dict(d.get("info", {})))
+            digest = d.get("digest")
+            return cls(
+                id=str(d["id"]),
+                files=files,
+                info=dict(d.get("info", {})),
+                digest=None if digest is None else str(digest),
+            )
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{where}: malformed unit record ({e!r})") from e
 
@@ -105,6 +117,52 @@ def check_unit_files(record: UnitRecord, unit_dir: Path, rehash: bool = False) -
 def load_record(path: Path) -> UnitRecord:
     """Read `units/<id>.json`."""
     return UnitRecord.from_dict(read_json(path), where=str(path))
+
+
+def record_path(partial: Path, unit: str) -> Path:
+    """Where a unit's record goes inside a stage folder (partial or finished)."""
+    return Path(partial) / UNITS_DIR / f"{unit}.json"
+
+
+def read_record(partial_dir: Path, unit: str) -> tuple[UnitRecord | None, str | None]:
+    """A unit's record in a stage folder, read but not checked against its files.
+
+    Returns:
+        (record, None) when it reads and names `unit`; (None, reason) when it is malformed or names another unit;
+        (None, None) when there is none.
+    """
+    path = record_path(partial_dir, unit)
+    try:
+        rec = load_record(path)
+    except FileNotFoundError:
+        return None, None
+    except (ValueError, OSError) as e:
+        return None, str(e)
+    if rec.id != unit:
+        return None, f"record names unit {rec.id!r}"
+    return rec, None
+
+
+def check_record(partial_dir: Path, unit: str, rehash: bool) -> tuple[UnitRecord | None, str | None]:
+    """A unit's record in a stage folder if it is intact: it reads, names `unit`, and its files match it.
+
+    The one check of a partial folder's records (resume, claim, reuse of an old key's unit); it never deletes:
+    dropping a bad record is the job of the caller that owns the unit.
+
+    Args:
+        partial_dir: the stage folder holding `units/<unit>.json` and `<unit>/`.
+        unit: unit id.
+        rehash: also compare every file's sha256 (`--verify`); otherwise existence and size only.
+
+    Returns:
+        (record, None) when intact; (None, reason) when it is bad (naming the file); (None, None) when there is no
+        record.
+    """
+    rec, reason = read_record(partial_dir, unit)
+    if rec is None:
+        return None, reason
+    reason = check_unit_files(rec, Path(partial_dir) / unit, rehash=rehash)
+    return (rec, None) if reason is None else (None, reason)
 
 
 def build_manifest(

@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline.code import code_hashes
 from pipeline.config import DatasetConfig, PrepareConfig
-from pipeline.keys import FileHashCache, cache_key, hash_param_files, masked_params, raw_fingerprint, to_jsonable
+from pipeline.keys import (
+    FileHashCache,
+    cache_key,
+    hash_param_files,
+    masked_params,
+    raw_fingerprint,
+    to_jsonable,
+    unit_digest,
+)
 from pipeline.manifest import UnitRecord, check_unit_files, manifest_records
 from pipeline.stage import RAW, StageSpec
 from pipeline.store import MANIFEST_NAME, StageDirs, check_unit_id, read_json, stage_dirs
@@ -45,6 +54,9 @@ class StagePlan:
     raw_source: dict | None = None
     """For a stage reading `raw`: the parts of its raw fingerprint, {"files": sha256 of the files alone, "info": the
     source's fingerprint_info or None} (`keys.RawFingerprint.record`), so a stale reason can say which changed."""
+    raw_units: dict[str, str] | None = None
+    """For a stage reading `raw`: unit id -> hash of that unit's own raw files (`keys.RawFingerprint.units`), for
+    the per-unit input digest; None otherwise."""
 
     @property
     def upstream(self) -> list[str]:
@@ -55,6 +67,35 @@ class StagePlan:
     def label(self) -> str:
         """`stage[dataset]`, as messages name it."""
         return f"{self.spec.name}[{self.dataset}]"
+
+    def unit_digest(self, unit: str, upstream: Mapping[str, UnitRecord]) -> str:
+        """The unit's input digest (`keys.unit_digest`) under this plan.
+
+        Args:
+            unit: unit id.
+            upstream: each upstream stage of the plan -> its record of this unit.
+
+        Raises:
+            ValueError: an upstream stage of the plan is missing from `upstream`, or the unit has no raw entries.
+        """
+        missing = [s for s in self.upstream if s not in upstream]
+        if missing:
+            raise ValueError(f"{self.label}: unit {unit!r}: no record of upstream {', '.join(missing)} to digest")
+        reads_raw = RAW in self.inputs
+        if reads_raw and (self.raw_units is None or unit not in self.raw_units):
+            raise ValueError(f"{self.label}: unit {unit!r} has no raw fingerprint entries")
+        return unit_digest(
+            stage=self.spec.name,
+            version=self.spec.version,
+            dataset=self.dataset,
+            unit=unit,
+            params=self.params_json if self.key_params is None else self.key_params,
+            hashed_files=self.hashed_files,
+            code=self.code,
+            raw_files=self.raw_units[unit] if reads_raw else None,
+            raw_info=self.raw_source["info"] if reads_raw and self.raw_source is not None else None,
+            upstream={s: upstream[s] for s in self.upstream},
+        )
 
     def key_info(self) -> dict[str, Any]:
         """What went into the key (stored as key.json in the stage folder)."""
@@ -143,7 +184,7 @@ def plan_dataset(
     """
     source = cfg.registry.make_source(ds.name, ds.source)
     if materialize and callable(getattr(source, "materialize", None)):
-        source.materialize()
+        source.materialize(progress=cfg.progress)
     elif not materialize and callable(getattr(source, "to_materialize", None)):
         pending = source.to_materialize()
         if pending is not None:
@@ -181,6 +222,7 @@ def plan_dataset(
             code=code,
             key_params=keyed,
             raw_source=raw_fp.record() if RAW in inputs else None,
+            raw_units=raw_fp.units if RAW in inputs else None,
         )
     return DatasetPlan(config=ds, source=source, units=units, stages=plans)
 

@@ -6,6 +6,15 @@ run (in a process pool with workers > 1). When every unit has a record the manif
 renamed to its final name. A failing unit writes `failed/<unit>.json` and the other units still run; the stage
 then stays partial and the stages downstream of it are skipped for that dataset.
 
+A stage under a new key does not rerun everything: each unit's record holds its input digest (`keys.unit_digest`:
+stage, version, params, weights, adapter + options, the unit's OWN raw files, its upstream units' records), and a
+unit whose digest an older key folder of the same (dataset, stage) already has is hard-linked from there
+(`pipeline.reuse`, `units._adopt`; a copy across filesystems) instead of run. So touching or adding one raw sequence
+reruns that sequence's units only (and a downstream unit only if its upstream unit's files or info changed), while a
+param, weights or adapter-option change still reruns every unit. Reused units go through the same per-unit claim
+and end in the same record as run ones; the outcome and summary say `12 reused, 1 ran`. Stages forced by `--force` /
+`--from` never reuse; `RunOptions.reuse` (`--no-reuse`) turns it off. A dry run counts what it would reuse.
+
 Several processes may prepare one key at once, sharded (`--shard I/N`) or not (the same command started twice).
 Each unit is claimed with a per-unit flock (see `pipeline.units`): a unit another process holds is skipped and
 counted as pending, and the folder is promoted only when every unit has a record and no unit is claimed. A run
@@ -41,8 +50,9 @@ from tqdm import tqdm
 from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.graph import parse_stage_list, select
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
-from pipeline.manifest import UnitRecord, build_manifest, check_unit_files, load_record
+from pipeline.manifest import UnitRecord, build_manifest, check_record, read_record
 from pipeline.plan import DatasetPlan, RawNotReady, StagePlan, damaged_units, load_final, plan_dataset
+from pipeline.reuse import find_donors, unit_digests
 from pipeline.stage import RAW, UpstreamUnit
 from pipeline.store import (
     FAILED_DIR,
@@ -61,6 +71,7 @@ from pipeline.units import (
     BUSY,
     GONE,
     RAN,
+    REUSED,
     UnitLocks,
     UnitResult,
     UnitTask,
@@ -103,6 +114,9 @@ class RunOptions:
     """How often a waiting shard looks for the stage's finished folder."""
     resume_cmd: str | None = None
     """The command line that resumes this run (printed on failure)."""
+    reuse: bool = True
+    """Take each unit whose input digest is unchanged from an older key's folder of the same (dataset, stage)
+    (hard links) instead of running it; `--no-reuse` turns it off. Stages forced by --force / --from never reuse."""
 
 
 @dataclass
@@ -127,6 +141,11 @@ class StageOutcome:
     """Why it was skipped, etc."""
     ran: list[str] = field(default_factory=list)
     """Units run_unit was called for in this run."""
+    reused: list[str] = field(default_factory=list)
+    """Units taken from an older key's folder (same input digest) in this run; a dry run: those it would take."""
+    known: dict[str, UnitRecord] = field(default_factory=dict, repr=False)
+    """Dry run only: the records the stage would have without running anything (intact ones of its partial folder
+    and the reusable ones), so a downstream stage can count what it would reuse."""
     busy: list[str] = field(default_factory=list)
     """Units skipped because another process held them (it is running them)."""
     refused: bool = False
@@ -227,20 +246,13 @@ def _scan_partial(
     for u in units:
         if u not in present:
             continue
-        path = record_path(part, u)
-        try:
-            rec = load_record(path)
-            reason = None if rec.id == u else f"record names unit {rec.id!r}"
-        except (ValueError, OSError) as e:
-            rec, reason = None, str(e)
-        if reason is None and u in mine:
-            reason = check_unit_files(rec, part / u, rehash=verify)
-        if reason is None:
+        rec, reason = check_record(part, u, rehash=verify) if u in mine else read_record(part, u)
+        if rec is not None:
             records[u] = rec
-        elif u in mine:
+        elif u in mine and reason is not None:
             log.warning("%s: unit %s: %s; redoing it", plan.label, u, reason)
             if not dry_run:
-                path.unlink(missing_ok=True)
+                record_path(part, u).unlink(missing_ok=True)
     return records
 
 
@@ -379,12 +391,24 @@ def _upstream_units(dplan: DatasetPlan, plan: StagePlan, finals: dict[str, dict[
     return out
 
 
+def _donors(plan: StagePlan, units: list[str], upstream: dict[str, dict[str, UnitRecord]], reuse: bool):
+    """(unit -> input digest, unit -> donor of an older key) for `units`; no donors when reuse is off."""
+    digests = unit_digests(plan, units, upstream)
+    return digests, (find_donors(plan.dirs, digests) if reuse else {})
+
+
+def _ran_line(out: StageOutcome) -> str:
+    """`12 reused, 1 ran` (what a summary says of a stage that reused units)."""
+    return f"{len(out.reused)} reused, {len(out.ran)} ran"
+
+
 def run_stage(
     cfg: PrepareConfig,
     dplan: DatasetPlan,
     plan: StagePlan,
     opts: RunOptions,
     finals: dict[str, dict[str, UnitRecord]],
+    reuse: bool = True,
 ) -> StageOutcome:
     """Bring one (dataset, stage) up to date (or, with dry_run, say what that would take).
 
@@ -393,7 +417,9 @@ def run_stage(
         dplan: the dataset's plan.
         plan: this stage's plan.
         opts: flags.
-        finals: upstream stage name -> unit records of its finished folder (for every finished upstream).
+        finals: upstream stage name -> unit records of its finished folder (for every finished upstream; in a dry
+            run also the records an unfinished upstream is known to get, see `StageOutcome.known`).
+        reuse: take units with an unchanged input digest from older key folders (`opts.reuse`, and not forced).
     """
     units = dplan.units
     n = len(units)
@@ -420,9 +446,14 @@ def run_stage(
     records = _scan_partial(plan, units, set(mine), opts.verify, opts.dry_run) if dirs.partial.is_dir() else {}
     todo = [u for u in mine if u not in records]
     out.path = dirs.partial
+    digests, donors = _donors(plan, todo, finals, reuse)
     if opts.dry_run:
-        out.state, out.done = WOULD_RUN, len(records)
-        log.info("%s would run %d unit(s) (%d/%d done) -> %s", plan.label, len(todo), len(records), n, dirs.final)
+        out.state, out.done, out.reused = WOULD_RUN, len(records), sorted(donors)
+        out.known = {**records, **{u: d.record for u, d in donors.items()}}
+        reusing = f", reusing {len(donors)} of them from older keys" if donors else ""
+        log.info(
+            "%s would run %d unit(s)%s (%d/%d done) -> %s", plan.label, len(todo), reusing, len(records), n, dirs.final
+        )
         return out
 
     if not _ensure_partial(plan):
@@ -430,7 +461,16 @@ def run_stage(
         log.info("%s finished by another process (key %s)", plan.label, dirs.key16)
         return out
     workers = opts.workers or cfg.workers
-    log.info("%s: running %d unit(s), %d/%d already done (key %s)", plan.label, len(todo), len(records), n, dirs.key16)
+    reusing = f" ({len(donors)} reused from older keys)" if donors else ""
+    log.info(
+        "%s: running %d unit(s)%s, %d/%d already done (key %s)",
+        plan.label,
+        len(todo),
+        reusing,
+        len(records),
+        n,
+        dirs.key16,
+    )
     runtime = cfg.runtime[plan.spec.name]
     source = dplan.source if RAW in plan.spec.inputs else None
     t0 = time.monotonic()
@@ -454,6 +494,9 @@ def run_stage(
                 upstream,
                 locks=UnitLocks(dirs.lock),
                 progress=cfg.progress,
+                digest=digests.get(u),
+                donor=donors.get(u),
+                verify=opts.verify,
             )
         )
     bar = tqdm(
@@ -468,7 +511,8 @@ def run_stage(
         results = _run_units(tasks, workers, bar, _importable_registry(cfg))
     finally:
         bar.close()
-    out.ran = [r.unit for r in results if r.status == RAN]
+    out.ran = sorted(r.unit for r in results if r.status == RAN)
+    out.reused = sorted(r.unit for r in results if r.status == REUSED)
     gone = False
     for r in results:
         if r.status == BUSY:
@@ -491,7 +535,7 @@ def run_stage(
     if (out.done == n or gone) and _finalise(plan, units, seconds, opts):
         out.state, out.done, out.path = DONE, n, dirs.final
         out.failed = {}  # another process finished the units that failed here
-        log.info("%s done: %d units -> %s", plan.label, n, dirs.final)
+        log.info("%s done: %d units (%s) -> %s", plan.label, n, _ran_line(out), dirs.final)
     elif out.done == n:
         out.state, out.done = PENDING, len(_scan_partial(plan, units, set(), False, True))
         out.message = f"{out.done}/{n} done; another process is running or redoing a unit"
@@ -663,6 +707,7 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 if busy:
                     refused[s] = _refused_outcome(plan, len(dplan.units), busy, [])
         finals: dict[str, dict[str, UnitRecord]] = {}
+        known: dict[str, dict[str, UnitRecord]] = {}  # dry run: records unfinished stages would get without running
         will_finish: set[str] = set()  # dry run: stages that would be finished by the time downstream runs
         states: dict[str, str] = {}
         for s in ds.stages:
@@ -695,14 +740,37 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 outcomes.append(StageOutcome(dataset=name, stage=s, state=WOULD_RUN, total=len(dplan.units)))
                 will_finish.add(s)
                 continue
+            reuse = opts.reuse and s not in forced
             if opts.dry_run and any(u not in finals for u in plan.upstream):
-                log.info(
-                    "%s would run after its inputs (%d units) -> %s", plan.label, len(dplan.units), plan.dirs.final
+                # Units whose every upstream record is known already (cached, or reused there) can be digested.
+                _, donors = _donors(
+                    plan, dplan.units, {u: finals.get(u, known.get(u, {})) for u in plan.upstream}, reuse
                 )
-                outcomes.append(StageOutcome(dataset=name, stage=s, state=WOULD_RUN, total=len(dplan.units)))
+                reusing = f", reusing {len(donors)} from older keys" if donors else ""
+                log.info(
+                    "%s would run after its inputs (%d units%s) -> %s",
+                    plan.label,
+                    len(dplan.units),
+                    reusing,
+                    plan.dirs.final,
+                )
+                recs = {u: d.record for u, d in donors.items()}
+                outcomes.append(
+                    StageOutcome(
+                        dataset=name,
+                        stage=s,
+                        state=WOULD_RUN,
+                        total=len(dplan.units),
+                        reused=sorted(donors),
+                        known=recs,
+                    )
+                )
+                known[s] = recs
                 will_finish.add(s)
                 continue
-            o = run_stage(cfg, dplan, plan, opts, finals)
+            o = run_stage(cfg, dplan, plan, opts, {**known, **finals}, reuse=reuse)
+            if o.state == WOULD_RUN:
+                known[s] = o.known
             if o.state == PENDING and opts.shard is not None and opts.wait_shards > 0:
                 o = _wait_for_shards(plan, o, opts)
             outcomes.append(o)
@@ -720,6 +788,10 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
     lines = []
     for o in result.outcomes:
         label = f"{o.stage}[{o.dataset}]"
+        if o.reused and o.state == WOULD_RUN:
+            lines.append(f"{label}: would reuse {len(o.reused)} of {o.total} unit(s) from older keys")
+        elif o.reused:
+            lines.append(f"{label}: {_ran_line(o)} (units with unchanged inputs were taken from older keys)")
         if o.state == FAILED:
             lines.append(f"FAILED {label}: {o.done}/{o.total} units done" + (f" ({o.message})" if o.message else ""))
             lines.extend(f"  unit {u}: {err}" for u, err in o.failed.items())

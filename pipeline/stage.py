@@ -146,8 +146,9 @@ class Source(Protocol):
     def open(self, unit: str) -> Any:
         """What `run_unit` receives as inputs["raw"]."""
 
-    # Optional: `materialize() -> None` makes the raw data exist (e.g. renders a generated dataset). Only `prepare`
-    # calls it, before listing units; `status`, `gc` and `--dry-run` never do, since they must write nothing.
+    # Optional: `materialize(progress: bool) -> None` makes the raw data exist (e.g. renders a generated dataset;
+    # `progress` is `PrepareConfig.progress`, for its bars). Only `prepare` calls it, before listing units;
+    # `status`, `gc` and `--dry-run` never do, since they must write nothing.
 
 
 @dataclass

@@ -18,7 +18,9 @@ from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.explain import key_changes, newest_key_info
 from pipeline.history import Invocation, compose_invocation, invocations_of
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
+from pipeline.manifest import UnitRecord
 from pipeline.plan import PendingRaw, RawNotReady, StagePlan, damaged_units, load_final, plan_dataset
+from pipeline.reuse import find_donors, unit_digests
 from pipeline.store import FAILED_DIR, UNITS_DIR
 
 log = logging.getLogger(__name__)
@@ -58,6 +60,9 @@ class StageStatus:
     dataset_error: bool = False
     """The error is the dataset's (it could not be planned), the same for every stage: the cell points to one note
     (`dataset_notes`) instead of repeating it per column."""
+    reusable: list[str] = field(default_factory=list)
+    """A stale stage: the units a prepare would take from older key folders (unchanged input digest) instead of
+    running them, where that is known without running anything (see `collect_status`; `reuse_notes`)."""
 
     @property
     def cell(self) -> str:
@@ -162,7 +167,41 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
             why = f"{type(e).__name__}: {e}"
             out.extend(StageStatus(name, s, "error", detail=why, dataset_error=True) for s in ds.stages)
             continue
-        out.extend(stage_status(dplan.stages[s], dplan.units) for s in ds.stages)
+        known: dict[str, dict[str, UnitRecord]] = {}
+        for s in ds.stages:
+            st = stage_status(dplan.stages[s], dplan.units)
+            _count_reusable(st, dplan.units, known)
+            out.append(st)
+    return out
+
+
+def _count_reusable(st: StageStatus, units: list[str], known: dict[str, dict[str, UnitRecord]]) -> None:
+    """Fill `st.reusable` for a stale stage and note in `known` the records the stage would have without running.
+
+    Cheap to know only where every upstream record of a unit is known: an upstream stage that is cached, or stale
+    with that unit reusable (its record would be the old one). Reads manifests and records and stats files only.
+    """
+    plan = st.plan
+    if plan is None:
+        return
+    if st.state == "cached":
+        known[st.stage] = load_final(plan) or {}
+    elif st.state == "stale":
+        donors = find_donors(plan.dirs, unit_digests(plan, units, known))
+        st.reusable = sorted(donors)
+        known[st.stage] = {u: d.record for u, d in donors.items()}
+
+
+def reuse_notes(rows: list[StageStatus]) -> list[str]:
+    """One line per stale stage a prepare would partly reuse: how many units would be taken from older keys."""
+    out = []
+    for r in rows:
+        if r.reusable:
+            left = r.total - len(r.reusable)
+            out.append(
+                f"{r.stage}[{r.dataset}] is stale, but a prepare would reuse {len(r.reusable)} of {r.total} units "
+                f"from older keys (their own inputs are unchanged) and run {left}"
+            )
     return out
 
 

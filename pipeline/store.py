@@ -8,8 +8,8 @@ Layout of one (dataset, stage) under the cache root::
     <cache_root>/<dataset>/<stage>/<key16>/            finished: manifest.json is inside
     <cache_root>/<dataset>/<stage>/<key16>.partial/    in progress (deterministic name, so a rerun finds it)
         key.json                                       full key and what went into it
-        <unit>/...                                     files one unit wrote
-        units/<unit>.json                              record of a finished unit
+        <unit>/...                                     files one unit wrote (or hard links to an older key's, reused)
+        units/<unit>.json                              record of a finished unit (files, info, input digest)
         failed/<unit>.json                             error and traceback of a failed unit
         manifest.json                                  written last, then the folder is renamed
     <cache_root>/.locks/<dataset>/<stage>/<key16>.lock flock held while a process moves either folder

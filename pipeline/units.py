@@ -8,6 +8,11 @@ cleared until its record is written; a unit claimed by another process is skippe
 are taken while holding the stage lock shared, and the finaliser holds it exclusive while it checks that no unit is
 claimed and renames the folder, so no unit can start writing into a folder that is being promoted. The kernel
 drops a claim when its holder dies, so SIGKILL never leaves a stale lock.
+
+A task may carry a donor (pipeline/reuse.py): the same unit of an older key with the same input digest. Under the
+same claim its files are then hard-linked (or copied, to a temporary name first) into the empty unit folder, checked
+against the donor's record, and the record written last, exactly as for a unit that ran: a crash midway leaves the
+unit without a record, i.e. not done. The donor's folder is only read, with the donor unit's own claim held.
 """
 
 from __future__ import annotations
@@ -25,9 +30,9 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.keys import canonical_json
-from pipeline.manifest import UnitRecord, check_unit_files, collect_unit_files, load_record
+from pipeline.manifest import UnitRecord, check_record, check_unit_files, collect_unit_files, record_path
 from pipeline.stage import RAW, StageSpec, UnitContext, UpstreamUnit, load_registry
-from pipeline.store import FAILED_DIR, LOCK_SUFFIX, UNITS_DIR, write_json_atomic
+from pipeline.store import FAILED_DIR, LOCK_SUFFIX, atomic_write, fsync_dir, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +45,8 @@ BUSY = "busy"
 """Another process holds the unit's lock: it is running it now."""
 GONE = "gone"
 """The partial folder no longer exists (another process promoted or removed it): nothing was written."""
+REUSED = "reused"
+"""The unit's files were hard-linked (or copied) from an older key's folder with the same input digest."""
 
 UNIT_LOCKS_SUFFIX = ".units"
 _NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
@@ -124,6 +131,23 @@ def claimed_elsewhere(locks: UnitLocks, units: list[str]) -> list[str]:
     return busy
 
 
+@dataclass(frozen=True)
+class Donor:
+    """A finished unit of an older key of the same (dataset, stage) with the same input digest (see pipeline/reuse.py).
+
+    Picklable, so it travels with a task to a worker.
+    """
+
+    folder: Path
+    """The older key's stage folder (finished or partial) holding `<unit>/` and the record."""
+    record: UnitRecord
+    """Its record there (checked when found: sizes, and sha256 under --verify)."""
+    lock: Path
+    """The unit's lock file of that key: held while linking, so no process redoes it there meanwhile."""
+    finished: bool
+    """Whether `folder` is a finished (manifest) folder rather than a partial one."""
+
+
 @dataclass
 class UnitTask:
     """Everything needed to run one unit; picklable, so it can go to a worker process."""
@@ -150,6 +174,12 @@ class UnitTask:
     """The stage's locks; None runs the unit unclaimed (a caller that knows it is alone)."""
     progress: bool = True
     """Whether the unit may show progress bars (PrepareConfig.progress; runtime only, never keyed)."""
+    digest: str | None = None
+    """The unit's input digest (`keys.unit_digest`), written into its record; None writes a record without one."""
+    donor: Donor | None = None
+    """An older key's unit with the same digest to link instead of running; None runs the unit."""
+    verify: bool = False
+    """--verify: an existing record here and a donor's linked files are checked by sha256, not only by size."""
 
     def resolve_spec(self) -> StageSpec:
         """The spec, importing the registry module when it was sent by reference."""
@@ -173,17 +203,12 @@ class UnitResult:
     error: str | None
     """One-line error on failure."""
     status: str = RAN
-    """RAN, FOUND, BUSY or GONE (see the module constants)."""
+    """RAN, REUSED, FOUND, BUSY or GONE (see the module constants)."""
 
 
 def failed_path(partial: Path, unit: str) -> Path:
     """Where a unit's failure report goes."""
     return partial / FAILED_DIR / f"{unit}.json"
-
-
-def record_path(partial: Path, unit: str) -> Path:
-    """Where a unit's record goes."""
-    return partial / UNITS_DIR / f"{unit}.json"
 
 
 def write_failure(partial: Path, unit: str, error: str, tb: str) -> None:
@@ -192,22 +217,13 @@ def write_failure(partial: Path, unit: str, error: str, tb: str) -> None:
 
 
 def _intact_record(task: UnitTask) -> UnitRecord | None:
-    """The unit's record if one is there and its files match it; a bad one is dropped (the caller holds the claim,
-    so redoing the unit is its job now)."""
-    path = record_path(task.partial, task.unit)
-    if not path.is_file():
-        return None
-    try:
-        rec = load_record(path)
-        reason = None if rec.id == task.unit else f"record names unit {rec.id!r}"
-    except (ValueError, OSError) as e:
-        rec, reason = None, str(e)
-    if reason is None:
-        reason = check_unit_files(rec, task.partial / task.unit)
+    """The unit's record if one is there and its files match it (sha256 under --verify); a bad one is dropped (the
+    caller holds the claim, so redoing the unit is its job now)."""
+    rec, reason = check_record(task.partial, task.unit, rehash=task.verify)
     if reason is None:
         return rec
     log.warning("unit %s: %s; redoing it", task.unit, reason)
-    path.unlink(missing_ok=True)
+    record_path(task.partial, task.unit).unlink(missing_ok=True)
     return None
 
 
@@ -249,11 +265,75 @@ def _fresh_dir(out_dir: Path, parents: bool) -> None:
     out_dir.mkdir(parents=parents)
 
 
+_COPY_INSTEAD = (errno.EXDEV, errno.EPERM, errno.EMLINK, errno.EOPNOTSUPP, errno.ENOTSUP)
+"""os.link errors that mean "no hard link here" (another filesystem, no link support, too many links): copy."""
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """Give `dst` the content of `src`: a hard link (no bytes copied, and the data outlives a gc of the old folder),
+    else a copy written to a temporary name and renamed, so no half-copied file ever has the final name."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError as e:
+        if e.errno not in _COPY_INSTEAD:
+            raise
+        with atomic_write(dst) as tmp:
+            shutil.copyfile(src, tmp)
+
+
+def _adopt(task: UnitTask, out_dir: Path) -> UnitRecord | None:
+    """Fill the claimed, empty `out_dir` with the donor's files and return the unit's record (not written yet).
+
+    The donor's folder is only read: its unit is claimed (non-blocking: a process redoing it there means it is not
+    reused) so it cannot be wiped while the links are made, and every linked file is then checked against the
+    donor's record (sizes; sha256 under --verify), which catches a folder demoted, gc'd or damaged meanwhile.
+
+    Returns:
+        The record (the donor's files and info, this task's digest), or None (logged) when the donor cannot be
+        used; `out_dir` may then hold some links, which the caller wipes before running the unit.
+    """
+    donor = task.donor
+    src = donor.folder / task.unit
+    try:
+        fd = try_claim(donor.lock)
+        if fd is None:
+            log.info("unit %s: %s holds it in another process; running it instead", task.unit, donor.folder.name)
+            return None
+        try:
+            reason = check_unit_files(donor.record, src)
+            if reason is None:
+                for f in donor.record.files:
+                    _link_or_copy(src / f.path, out_dir / f.path)
+        finally:
+            release(fd)
+        if reason is None:
+            reason = check_unit_files(donor.record, out_dir, rehash=task.verify)
+    except OSError as e:
+        reason = f"{type(e).__name__}: {e}"
+    if reason is not None:
+        log.warning("unit %s: not reusing it from %s (%s); running it instead", task.unit, donor.folder, reason)
+        return None
+    # The links' names must be durable before the record vouches for them (the data already is: the donor's was).
+    for folder in sorted({(out_dir / f.path).parent for f in donor.record.files} | {out_dir}):
+        fsync_dir(folder)
+    return UnitRecord(id=task.unit, files=donor.record.files, info=donor.record.info, digest=task.digest)
+
+
+def _write_record(task: UnitTask, record: UnitRecord) -> None:
+    """Write the unit's record (which makes it done) and drop an old failure report."""
+    write_json_atomic(record_path(task.partial, task.unit), record.to_dict())
+    failed = failed_path(task.partial, task.unit)
+    if failed.exists():
+        failed.unlink()
+
+
 def execute_unit(task: UnitTask) -> UnitResult:
     """Claim one unit, run it into `<partial>/<unit>/` and write its record; a failure writes `failed/<unit>.json`.
 
     Never raises for an error of the unit itself, so one bad unit does not stop the others. A unit another process
-    holds (BUSY), has finished meanwhile (FOUND) or whose folder was promoted meanwhile (GONE) is not run.
+    holds (BUSY), has finished meanwhile (FOUND) or whose folder was promoted meanwhile (GONE) is not run. A task
+    with a donor takes the donor's files instead (REUSED), under the same claim; if that fails the unit runs.
     """
     out_dir = task.partial / task.unit
     fd = None
@@ -261,6 +341,12 @@ def execute_unit(task: UnitTask) -> UnitResult:
         status, fd, found = _claim(task)
         if status is not None:
             return UnitResult(unit=task.unit, record=found, error=None, status=status)
+        if task.donor is not None:
+            record = _adopt(task, out_dir)
+            if record is not None:
+                _write_record(task, record)
+                return UnitResult(unit=task.unit, record=record, error=None, status=REUSED)
+            _fresh_dir(out_dir, parents=False)
         spec = task.resolve_spec()
         inputs: dict[str, Any] = dict(task.upstream)
         if RAW in spec.inputs:
@@ -284,11 +370,8 @@ def execute_unit(task: UnitTask) -> UnitResult:
             canonical_json(info)
         except (TypeError, ValueError) as e:
             raise ValueError(f"run_unit of stage {spec.name!r} returned info that is not plain JSON: {e}") from e
-        record = UnitRecord(id=task.unit, files=collect_unit_files(out_dir), info=info)
-        write_json_atomic(record_path(task.partial, task.unit), record.to_dict())
-        failed = failed_path(task.partial, task.unit)
-        if failed.exists():
-            failed.unlink()
+        record = UnitRecord(id=task.unit, files=collect_unit_files(out_dir), info=info, digest=task.digest)
+        _write_record(task, record)
         return UnitResult(unit=task.unit, record=record, error=None)
     except Exception as e:  # noqa: BLE001 - the unit's error is reported, the other units go on
         error = f"{type(e).__name__}: {e}"

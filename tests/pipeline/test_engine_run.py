@@ -232,9 +232,11 @@ def test_workers_process_pool_gives_the_same_outputs(tmp_path):
     assert res.ok and b.called("weighted") == ["u0", "u1", "u2", "u3"]
     assert str(os.getpid()) not in {p.read_text() for p in b.calls.iterdir()}  # units ran in worker processes
     fa, fb = a.final("weighted"), b.final("weighted")
-    # keys differ (the raw copies have other mtimes) but every unit record and output is the same
-    for rel in ["units/u0.json", "units/u3.json", "u2/value.txt"]:
-        assert (fa / rel).read_bytes() == (fb / rel).read_bytes()
+    # keys and unit digests differ (the raw copies have other mtimes) but every record's files and every output match
+    for rel in ["units/u0.json", "units/u3.json"]:
+        ra, rb = (json.loads((f / rel).read_text()) for f in (fa, fb))
+        assert ra.pop("digest") != rb.pop("digest") and ra == rb
+    assert (fa / "u2/value.txt").read_bytes() == (fb / "u2/value.txt").read_bytes()
 
 
 def test_waiting_shards_finish_every_stage_in_one_pass(tmp_path, caplog):

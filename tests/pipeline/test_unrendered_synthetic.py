@@ -74,10 +74,10 @@ INTERRUPT_SECOND = textwrap.dedent(
         real_savez(file, **dict(list(arrays.items())[:2]))
         raise KeyboardInterrupt
 
-    def render(root, seed, gen):
+    def render(root, seed, gen, progress=True):
         if seed >= 1:
             synthetic.np.savez_compressed = half_written
-        return real_render(root, seed, gen)
+        return real_render(root, seed, gen, progress=progress)
 
     stages.render_sequence = render
     """
@@ -91,8 +91,8 @@ def test_ctrl_c_while_rendering_is_one_line_and_a_rerun_renders_only_what_is_mis
     res = pipeline_cli("prepare", *args, code=f"REFERENCE = {str(reference)!r}\n{INTERRUPT_SECOND}")
     assert res.returncode == 130, res.stdout + res.stderr
     assert "Traceback" not in res.stderr
-    # the renderer's frame bar is all stderr holds besides the one line
-    (line,) = [x for x in res.stderr.replace("\r", "\n").splitlines() if x.strip() and "synthetic frames" not in x]
+    # progress=false reaches the renderer: stderr holds the one line and no frame bar
+    (line,) = [x for x in res.stderr.replace("\r", "\n").splitlines() if x.strip()]
     assert line.startswith("interrupted: finished units are kept; to resume: ")
     resume = shlex.split(line.split("to resume: ", 1)[1])
     assert resume[1:] == ["-m", "pipeline", "prepare", *args]

@@ -1,0 +1,139 @@
+"""Per-unit reuse: find, in the older key folders of a (dataset, stage), units whose input digest is unchanged.
+
+A stage's key covers the whole dataset, so one changed sequence gives every stage of the dataset a new key. Each
+unit record also holds the unit's own input digest (`keys.unit_digest`: stage, version, params, weights, adapter
+and options, the unit's own raw files and its upstream units' records). When a stage runs under a new key, every
+unit whose digest some older folder of the same (dataset, stage) already has is taken from there (its files
+hard-linked into the new partial folder, see `units._adopt`) instead of being run: only the changed units rerun.
+
+Older folders are only read. Finished ones are searched first (newest first), then partial ones, whose records are
+used only when intact (`manifest.check_record`). Records written before digests existed are never reused.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+from pipeline.manifest import UnitRecord, check_record, check_unit_files, manifest_records
+from pipeline.plan import StagePlan
+from pipeline.store import MANIFEST_NAME, PARTIAL_SUFFIX, UNITS_DIR, StageDirs, lock_path, read_json
+from pipeline.units import Donor, UnitLocks
+
+log = logging.getLogger(__name__)
+
+
+def unit_digests(plan: StagePlan, units: list[str], upstream: Mapping[str, Mapping[str, UnitRecord]]) -> dict[str, str]:
+    """Input digest of each unit whose upstream records are all known.
+
+    Args:
+        plan: the stage's plan (its key's ingredients).
+        units: the units wanted.
+        upstream: upstream stage name -> unit id -> record (a finished upstream folder's records, or in a dry run
+            the records it is known it would have); an upstream stage missing here leaves every unit out.
+
+    Returns:
+        Unit id -> digest, for the units that could be digested.
+    """
+    out = {}
+    for u in units:
+        recs = {}
+        for name in plan.upstream:
+            rec = upstream.get(name, {}).get(u)
+            if rec is None:
+                break
+            recs[name] = rec
+        else:
+            out[u] = plan.unit_digest(u, recs)
+    return out
+
+
+def _newest_first(root: Path, names: list[str], marker: str | None) -> list[str]:
+    """Folder names sorted by the mtime of `marker` inside them (the folder itself when None), newest first."""
+
+    def mtime(name: str) -> int:
+        try:
+            return os.stat(root / name / marker if marker else root / name).st_mtime_ns
+        except OSError:
+            return -1
+
+    return sorted(names, key=lambda n: (-mtime(n), n))
+
+
+def _donor(root: Path, name: str, unit: str, record: UnitRecord, finished: bool) -> Donor:
+    key16 = name.removesuffix(PARTIAL_SUFFIX)
+    lock = UnitLocks(lock_path(root, key16)).unit(unit)
+    return Donor(folder=root / name, record=record, lock=lock, finished=finished)
+
+
+def find_donors(dirs: StageDirs, wanted: Mapping[str, str]) -> dict[str, Donor]:
+    """For each wanted unit, an older key's unit of the same (dataset, stage) with the same digest, if any.
+
+    Writes nothing. Files are checked by size here (a damaged old unit is not offered); `--verify` rehashes the
+    linked files afterwards (`units._adopt`), so each file is read once.
+
+    Args:
+        dirs: the stage's folders at the current key (the other key folders beside them are searched).
+        wanted: unit id -> its input digest.
+
+    Returns:
+        Unit id -> donor, for the units found.
+    """
+    found: dict[str, Donor] = {}
+    if not wanted:
+        return found
+    others = dirs.other_keys()
+    finished = _newest_first(dirs.root, [n for n in others if not n.endswith(PARTIAL_SUFFIX)], MANIFEST_NAME)
+    partial = _newest_first(dirs.root, [n for n in others if n.endswith(PARTIAL_SUFFIX)], None)
+    for name, is_finished in [(n, True) for n in finished] + [(n, False) for n in partial]:
+        left = {u: d for u, d in wanted.items() if u not in found}
+        if not left:
+            break
+        folder = dirs.root / name
+        for u, rec in (_finished_records if is_finished else _partial_records)(folder, name, left).items():
+            found[u] = _donor(dirs.root, name, u, rec, finished=is_finished)
+    return found
+
+
+def _finished_records(folder: Path, name: str, wanted: Mapping[str, str]) -> dict[str, UnitRecord]:
+    """The records of a finished folder's manifest whose digest is wanted and whose files have their sizes."""
+    try:
+        manifest = read_json(folder / MANIFEST_NAME)
+        if str(manifest.get("key", ""))[:16] != name:
+            return {}  # not this folder's manifest (copied in by hand): its records vouch for nothing here
+        records = manifest_records(manifest, where=str(folder / MANIFEST_NAME))
+    except (OSError, ValueError, AttributeError) as e:
+        log.debug("%s: not searched for reusable units (%s)", folder, e)
+        return {}
+    out = {}
+    for u, digest in wanted.items():
+        rec = records.get(u)
+        if rec is None or rec.digest != digest:
+            continue
+        reason = check_unit_files(rec, folder / u)
+        if reason is not None:
+            log.info("%s: unit %s is not reused: %s", folder, u, reason)
+            continue
+        out[u] = rec
+    return out
+
+
+def _partial_records(folder: Path, name: str, wanted: Mapping[str, str]) -> dict[str, UnitRecord]:
+    """The intact unit records of a partial folder (`manifest.check_record`) whose digest is wanted."""
+    try:
+        present = {e.name.removesuffix(".json") for e in os.scandir(folder / UNITS_DIR) if e.name.endswith(".json")}
+    except OSError:
+        return {}
+    out = {}
+    for u, digest in wanted.items():
+        if u not in present:
+            continue
+        rec, reason = check_record(folder, u, rehash=False)
+        if rec is None or rec.digest != digest:
+            if reason is not None:
+                log.info("%s: unit %s is not reused: %s", folder, u, reason)
+            continue
+        out[u] = rec
+    return out
