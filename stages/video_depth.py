@@ -159,9 +159,10 @@ def _network(ctx: UnitContext):
 
 def _network_labels(
     ctx: UnitContext, tmp: Path, size: int, median: StreamingMedian, area: np.ndarray | None
-) -> tuple[Callable[[], Iterator[PseudoDepth]], FramesH5]:
+) -> tuple[Callable[[], Iterator[PseudoDepth]], FramesH5, int | None]:
     """Run the network once over the video (the median's first pass on the way) into a float32 temporary file
-    (NaN = invalid, so one array holds label and mask); returns a replay of it and the open file."""
+    (NaN = invalid, so one array holds label and mask); returns a replay of it, the open file and how often the
+    backend's frame-to-frame alignment restarted at a view change (None: the backend has no such alignment)."""
     rect = upstream_h5(ctx.inputs["rectify"], "rectify")
     n = rect.length("left")
     net = _network(ctx)
@@ -185,7 +186,7 @@ def _network_labels(
             valid = ~np.isnan(x)
             yield PseudoDepth(np.where(valid, x, np.float32(0)), valid)
 
-    return replay, store
+    return replay, store, getattr(net, "align_restarts", None)
 
 
 def run_unit(ctx: UnitContext) -> dict:
@@ -197,7 +198,7 @@ def run_unit(ctx: UnitContext) -> dict:
     size = max(1, int(rt.batch_size))
     median = StreamingMedian()
     tmp = ctx.out_dir / f".{NAME}.float32.h5"
-    store = None
+    store = restarts = None
     area = valid_area(ctx)
     try:
         if p.backend == "stereo":
@@ -211,7 +212,7 @@ def run_unit(ctx: UnitContext) -> dict:
             ):
                 median.add(lab.inv_depth[lab.valid])
         else:
-            replay, store = _network_labels(ctx, tmp, size, median, area)
+            replay, store, restarts = _network_labels(ctx, tmp, size, median, area)
         # Why this way: an exact median (radix selection, StreamingMedian) keeps the stored labels bit-identical to
         # normalising the whole sequence at once (so streaming did not need a version bump); a pixel subsample or a
         # histogram would be approximate and change them. It needs a second look at the values: the stereo label is
@@ -239,14 +240,19 @@ def run_unit(ctx: UnitContext) -> dict:
         if store is not None:
             store.close()
         tmp.unlink(missing_ok=True)  # the unit's files are what is left in out_dir
-    return {"backend": p.backend, "n_frames": n_frames, "valid_fraction": round(valid_px / max(total_px, 1), 4)}
+    info = {"backend": p.backend, "n_frames": n_frames, "valid_fraction": round(valid_px / max(total_px, 1), 4)}
+    if restarts is not None:
+        info["align_restarts"] = int(restarts)
+    return info
 
 
 SPEC = StageSpec(
     name=NAME,
     # 2: `valid` (and so the median the labels are divided by) leaves out pixels outside rectify's valid_area (the
     # field of view), for every backend; depth_anything_v2's frame-to-frame alignment leaves them out too.
-    version=2,
+    # 3: depth_anything_v2's alignment restarts at a view change (fit scale <= 0 or correlation < 0.5) instead of
+    # inverting / flattening every later frame; clips without such a fit are unchanged. Info: `align_restarts`.
+    version=3,
     inputs=("rectify",),
     optional_inputs=("stereo_depth",),
     Params=Params,

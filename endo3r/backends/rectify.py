@@ -35,8 +35,9 @@ class RectifyParams:
     """Working height in pixels of the rectified output."""
     alpha: float = 0.0
     """`cv2.stereoRectify` free scaling: 0 keeps only valid pixels, 1 keeps every source pixel, -1 OpenCV default."""
-    zero_disparity: bool = True
-    """Use CALIB_ZERO_DISPARITY so both rectified views share the principal point (disparity = x_l - x_r)."""
+    # No zero-disparity switch: the rectified views always share their principal point (CALIB_ZERO_DISPARITY),
+    # because `K_rect` and `baseline_mm` (depth = f * B / (x_l - x_r)) are all a Rectifier reports; without the flag
+    # the right view's cx differs and every depth would be silently off by the cx offset.
 
 
 def scale_intrinsics(K: np.ndarray, src_size: tuple[int, int], dst_size: tuple[int, int]) -> np.ndarray:
@@ -92,7 +93,7 @@ class Rectifier:
 
         Args:
             calib: raw stereo calibration (X_r = R X_l + T, mm) at `calib.image_size`.
-            params: working size, alpha and flags.
+            params: working size and alpha.
         """
         p = params or RectifyParams()
         self.params = p
@@ -106,9 +107,8 @@ class Rectifier:
         D2 = np.asarray(calib.dist_right, dtype=np.float64).ravel()
         R = np.asarray(calib.R, dtype=np.float64).reshape(3, 3)
         T = np.asarray(calib.T, dtype=np.float64).reshape(3, 1)
-        flags = cv2.CALIB_ZERO_DISPARITY if p.zero_disparity else 0
         R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
-            K1, D1, K2, D2, self.size, R, T, flags=flags, alpha=p.alpha
+            K1, D1, K2, D2, self.size, R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=p.alpha
         )
         if abs(P2[1, 3]) > abs(P2[0, 3]):
             raise ValueError(
@@ -150,7 +150,7 @@ class Rectifier:
             K: (3, 3) intrinsics of the rectified left view at `native_size`.
             baseline_mm: baseline of the rectified pair, mm.
             native_size: (W, H) of the input images.
-            params: working size (alpha and flags are ignored).
+            params: working size (alpha is ignored).
         """
         if not baseline_mm or baseline_mm <= 0:
             raise ValueError(f"Rectifier.already_rectified: baseline_mm must be > 0, got {baseline_mm}")

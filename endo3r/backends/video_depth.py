@@ -5,7 +5,8 @@ sense): larger = nearer, defined up to one scale and shift per sequence (the los
 shift anyway). Per-frame models (Depth Anything V2) give each frame its own unknown scale and shift, which makes
 labels flicker; `align_windows` removes that by fitting, for every frame, the least-squares scale and shift that
 best matches the already-aligned frames of a sliding window before it, so the whole sequence shares frame 0's
-scale and shift. Backends:
+scale and shift (at a view change, where no positive, well-correlated fit exists, the chain restarts instead of
+inverting or flattening every later frame). Backends:
 
 - `depth_anything_v2`: transformers `AutoModelForDepthEstimation` from a local directory (or a hub id when
   online); output resized to the frame size; relative inverse depth.
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "PseudoDepth",
     "fit_scale_shift",
+    "ALIGN_MIN_CORR",
     "WindowAligner",
     "align_windows",
     "StreamingMedian",
@@ -86,6 +88,29 @@ def _check_frames(frames: np.ndarray) -> np.ndarray:
     return frames
 
 
+def _fit_stats(
+    pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None
+) -> tuple[float, float, float | None]:
+    """`fit_scale_shift` plus the Pearson correlation r of the fitted samples (None where the fit is degenerate,
+    i.e. where (1, 0) is returned; 0 when the target is constant: no scale can carry the prediction onto it)."""
+    m = np.isfinite(pred) & np.isfinite(target)
+    if mask is not None:
+        m &= mask
+    x = pred[m].astype(np.float64)
+    y = target[m].astype(np.float64)
+    if x.size < 2:
+        return 1.0, 0.0, None
+    xm, ym = x.mean(), y.mean()
+    var = np.mean((x - xm) ** 2)
+    if var < 1e-12 * max(1.0, xm * xm):
+        return 1.0, 0.0, None
+    cov = np.mean((x - xm) * (y - ym))
+    s = float(cov / var)
+    var_y = np.mean((y - ym) ** 2)
+    r = float(cov / np.sqrt(var * var_y)) if var_y > 1e-12 * max(1.0, ym * ym) else 0.0
+    return s, float(ym - s * xm), r
+
+
 def fit_scale_shift(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> tuple[float, float]:
     """Least-squares s, t minimising sum over mask of (s * pred + t - target)^2.
 
@@ -97,19 +122,18 @@ def fit_scale_shift(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | Non
     Returns:
         (scale, shift); (1, 0) when fewer than 2 distinct samples are available.
     """
-    m = np.isfinite(pred) & np.isfinite(target)
-    if mask is not None:
-        m &= mask
-    x = pred[m].astype(np.float64)
-    y = target[m].astype(np.float64)
-    if x.size < 2:
-        return 1.0, 0.0
-    xm, ym = x.mean(), y.mean()
-    var = np.mean((x - xm) ** 2)
-    if var < 1e-12 * max(1.0, xm * xm):
-        return 1.0, 0.0
-    s = float(np.mean((x - xm) * (y - ym)) / var)
-    return s, float(ym - s * xm)
+    s, t, _ = _fit_stats(pred, target, mask)
+    return s, t
+
+
+# Below this correlation between a frame and the aligned frames of its window, the frame does not continue the chain
+# (a cut, the scope pulled out and re-inserted, smoke, a flash) and the chain restarts at it. Why a correlation: the
+# least-squares scale is r * spread(target) / spread(pred) (regression dilution), so accepting a fit of correlation
+# r multiplies the frame's contrast by r, every later frame inherits it, and r <= 0 (s <= 0) flattens or inverts
+# near and far for the rest of the video. Why 0.5: consecutive frames of one view correlate far above it (the
+# window's frames are a few frames apart), while at 0.5 one accepted fit would already halve the labels' contrast;
+# a restart costs only the frame-to-frame consistency across the cut, which the view change has broken anyway.
+ALIGN_MIN_CORR = 0.5
 
 
 class WindowAligner:
@@ -120,18 +144,35 @@ class WindowAligner:
         aligned = [aligner.push(p, v) for p, v in zip(preds, valid)]  # == align_windows(preds, valid, 4)
     """
 
-    def __init__(self, window: int = 4):
+    def __init__(self, window: int = 4, min_corr: float = ALIGN_MIN_CORR):
         """
         Args:
             window: frames per window (>= 2); window - 1 previous frames are matched.
+            min_corr: restart the chain at a frame whose fit onto its window correlates below this (in [0, 1); a
+                fit with scale <= 0 always restarts). See `ALIGN_MIN_CORR`.
         """
         if window < 2:
             raise ValueError(f"align_windows: window must be >= 2, got {window}")
+        if not 0.0 <= min_corr < 1.0:
+            raise ValueError(f"align_windows: min_corr must be in [0, 1), got {min_corr}")
         self.window = int(window)
+        self.min_corr = float(min_corr)
         self._ref: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.window - 1)
+        self.frames = 0
+        """Frames pushed so far."""
+        self.restarts = 0
+        """Frames at which the chain restarted (see `push`)."""
 
     def push(self, pred: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
         """Align the next frame.
+
+        The frame's least-squares scale and shift onto the aligned frames of its window is applied, unless the fit
+        has scale <= 0 or correlation below `min_corr`: then the chain restarts at this frame (the window is
+        cleared) and the frame is only rescaled by a positive factor, the ratio of the window's median to its own
+        (over valid pixels), so it keeps its own ranking of near and far and the sequence keeps one value range. A
+        scale without a shift keeps positive predictions positive (a shift could push part of the frame to <= 0,
+        which the labels treat as invalid); where either median is not positive the frame is kept as it is, like
+        the first frame.
 
         Args:
             pred: (H, W) prediction of the next frame.
@@ -148,11 +189,27 @@ class WindowAligner:
             out = pred.copy()
         else:
             ref = np.stack([a for a, _ in self._ref])
-            m = np.stack([b for _, b in self._ref]) & v[None]
-            s, b = fit_scale_shift(np.broadcast_to(pred, ref.shape), ref, m)
-            out = s * pred + b
+            ref_valid = np.stack([b for _, b in self._ref])
+            s, b, r = _fit_stats(np.broadcast_to(pred, ref.shape), ref, ref_valid & v[None])
+            if r is not None and (s <= 0 or r < self.min_corr):
+                out = self._restart(pred, v, ref[ref_valid & np.isfinite(ref)])
+                log.debug("WindowAligner: chain restarted at frame %d (fit scale %.3g, correlation %.3f)",
+                          self.frames, s, r)  # fmt: skip
+            else:
+                out = s * pred + b
         self._ref.append((out, v))
+        self.frames += 1
         return out
+
+    def _restart(self, pred: np.ndarray, valid: np.ndarray, ref_values: np.ndarray) -> np.ndarray:
+        self._ref.clear()
+        self.restarts += 1
+        own = pred[valid]
+        med_ref = float(np.median(ref_values)) if ref_values.size else 0.0
+        med_own = float(np.median(own)) if own.size else 0.0
+        if med_ref > 0 and med_own > 0:
+            return (pred * np.float32(med_ref / med_own)).astype(np.float32)
+        return pred.copy()
 
 
 def align_windows(preds: np.ndarray, valid: np.ndarray | None = None, window: int = 4) -> np.ndarray:
@@ -160,8 +217,9 @@ def align_windows(preds: np.ndarray, valid: np.ndarray | None = None, window: in
 
     Frame 0 is the anchor. Frame t gets the single least-squares (s_t, b_t) that maps it onto the already-aligned
     frames t-window+1 .. t-1 (pixel-wise, where both are valid); overlapping windows make the chain robust to one
-    bad frame. Exact when the scene's inverse depth is static; with motion it follows the slow change. The same
-    computation frame by frame is `WindowAligner`.
+    bad frame. Exact when the scene's inverse depth is static; with motion it follows the slow change. At a view
+    change (a fit with scale <= 0 or correlation below `ALIGN_MIN_CORR`) the chain restarts, see
+    `WindowAligner.push`. The same computation frame by frame is `WindowAligner`.
 
     Args:
         preds: (T, H, W) per-frame predictions, each an unknown affine map of the true inverse depth.
@@ -262,6 +320,33 @@ class StreamingMedian:
         return float(np.float32(np.float32(picked[0] + picked[1]) / np.float32(2)))
 
 
+def _check_loading_info(info: dict, src: str) -> None:
+    """Raise `WeightsNotFoundError` when transformers' loading info lists missing or wrong-shaped tensors.
+
+    Args:
+        info: `from_pretrained(..., output_loading_info=True)`'s dict (missing_keys: names, mismatched_keys:
+            (name, checkpoint shape, model shape) tuples).
+        src: the model folder or hub id, for the message.
+    """
+    missing = sorted(info.get("missing_keys") or ())
+    mismatched = sorted(info.get("mismatched_keys") or (), key=lambda k: k[0])
+    if missing:
+        raise WeightsNotFoundError(
+            f"Depth Anything V2 model '{src}': {len(missing)} tensor(s) of the network are missing from its weights "
+            f"(first: {missing[0]}); the folder is incomplete or belongs to another architecture. Download it again "
+            f"({DepthAnythingV2.SOURCE})"
+        )
+    if mismatched:
+        name, got, want = mismatched[0]
+        raise WeightsNotFoundError(
+            f"Depth Anything V2 model '{src}': {len(mismatched)} tensor(s) have the wrong shape for its config.json "
+            f"(first: {name}, weights {tuple(got)} vs network {tuple(want)}); weights and config.json do not belong "
+            f"together. Download the folder again ({DepthAnythingV2.SOURCE})"
+        )
+    if info.get("unexpected_keys"):
+        log.debug("Depth Anything V2 model '%s': %d unused tensors in its weights", src, len(info["unexpected_keys"]))
+
+
 class DepthAnythingV2:
     """Depth Anything V2 (transformers) per-frame relative inverse depth, then `align_windows` (incrementally)."""
 
@@ -295,7 +380,7 @@ class DepthAnythingV2:
             progress: show a progress bar over the batches of a long input.
         """
         import torch
-        from transformers import AutoModelForDepthEstimation
+        from transformers import AutoConfig, AutoModelForDepthEstimation
 
         looks_local = Path(model).expanduser().exists() or not online or model.startswith((".", "/", "~"))
         if looks_local:
@@ -308,7 +393,24 @@ class DepthAnythingV2:
             src = str(path)
         else:
             src = model
-        self.model = AutoModelForDepthEstimation.from_pretrained(src, local_files_only=looks_local).to(device).eval()
+        config = AutoConfig.from_pretrained(src, local_files_only=looks_local)
+        kind = getattr(config, "depth_estimation_type", "relative")
+        if kind != "relative":
+            # A metric model outputs depth in metres (larger = farther); stored as inverse depth it would rank every
+            # pixel backwards, and nothing downstream could tell.
+            raise ValueError(
+                f"Depth Anything V2 model '{src}' is a {kind} depth model (config.json depth_estimation_type = "
+                f"{kind!r}); video_depth.depth_anything_v2.model needs the relative one, e.g. "
+                "depth-anything/Depth-Anything-V2-Small-hf (not the Metric-*-hf models)"
+            )
+        # ignore_mismatched_sizes: let transformers report wrong-shaped tensors (some versions only warn about them,
+        # others raise a generic error) so that one check below names them; left as they are, they and missing
+        # tensors would be randomly initialised layers producing plausible-looking garbage labels.
+        model, info = AutoModelForDepthEstimation.from_pretrained(
+            src, config=config, local_files_only=looks_local, output_loading_info=True, ignore_mismatched_sizes=True
+        )
+        _check_loading_info(info, src)
+        self.model = model.to(device).eval()
         self.weights_path = Path(src) if looks_local else None
         self.patch = int(getattr(self.model.config, "patch_size", 14))
         self.input_size = int(input_size)
@@ -316,6 +418,8 @@ class DepthAnythingV2:
         self.batch_size = max(1, int(batch_size))
         self.align_window = int(align_window)
         self.progress = bool(progress)
+        self.align_restarts = 0
+        """Alignment chain restarts (view changes) in the video `stream` is labelling or labelled last."""
 
     def _net_size(self, h: int, w: int) -> tuple[int, int]:
         s = self.input_size / min(h, w)
@@ -354,6 +458,7 @@ class DepthAnythingV2:
         scale-and-shift fit (the network's guess for a black surround would pull every frame's alignment).
         """
         aligner = WindowAligner(self.align_window) if self.align_window >= 2 else None
+        self.align_restarts = 0
         for frames in chunks:
             raw = self.predict_frames(frames)
             valid = np.isfinite(raw) & (raw > 0)
@@ -361,7 +466,14 @@ class DepthAnythingV2:
                 valid &= np.asarray(area, bool)[None]
             inv = raw if aligner is None else np.stack([aligner.push(r, v) for r, v in zip(raw, valid)])
             valid &= inv > 0
+            if aligner is not None:
+                self.align_restarts = aligner.restarts
             yield PseudoDepth(np.where(valid, inv, 0).astype(np.float32), valid)
+        if aligner is not None and aligner.restarts:
+            log.info(
+                "depth_anything_v2: the frame-to-frame alignment restarted %d time(s) in %d frames (view changes: "
+                "fits with correlation below %.2f)", aligner.restarts, aligner.frames, aligner.min_corr,
+            )  # fmt: skip
 
     def __call__(self, frames: np.ndarray) -> PseudoDepth:
         """Aligned relative inverse depth of a whole (short) sequence of RGB uint8 frames (T, H, W, 3)."""
@@ -555,6 +667,15 @@ class VideoDepthAnything:
         import torch
 
         path = require_weights_file(weights or "<unset>", "Video Depth Anything checkpoint", self.SOURCE)
+        if path.name.lower().startswith("metric_"):
+            # The metric checkpoints output depth in metres (larger = farther), not relative inverse depth; using
+            # one needs the package's metric network variant, 1 / depth to meet this module's inverse-depth
+            # contract, and the window alignment checked on those values. None of that is implemented, and the
+            # encoder guess below would otherwise take metric_..._vits.pth for the relative 'vits' network.
+            raise ValueError(
+                f"video_depth.video_depth_anything.weights '{path}' is a metric Video Depth Anything checkpoint; "
+                "only the relative ones are supported (video_depth_anything_{vits,vitb,vitl}.pth)"
+            )
         try:
             from video_depth_anything.video_depth import VideoDepthAnything as VDA
         except ImportError as e:

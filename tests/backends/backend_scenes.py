@@ -201,3 +201,20 @@ class ListSequence(Sequence):
 
     def _iter_frames(self):
         yield from self.items
+
+
+def amplify_depth_anything(backend, factor: float = 1e7, seen: list | None = None) -> None:
+    """Scale a Depth Anything backend's raw output by `factor` (in place), noting each input shape in `seen`.
+
+    A tiny random-weights network predicts ~1e-8; at O(1) the alignment's least-squares fits are well conditioned.
+    """
+    forward = backend.model.forward
+
+    def amplified(pixel_values, **kw):
+        if seen is not None:
+            seen.append(tuple(pixel_values.shape))
+        out = forward(pixel_values)
+        out.predicted_depth = out.predicted_depth * factor
+        return out
+
+    backend.model.forward = amplified

@@ -4,6 +4,7 @@ streamed (bounded-memory) computations against whole-sequence references written
 import cv2
 import numpy as np
 import pytest
+from backend_scenes import amplify_depth_anything
 
 from endo3r.backends import WeightsNotFoundError
 from endo3r.backends.video_depth import (
@@ -126,6 +127,13 @@ def reference_align(preds, valid, window):
     return out
 
 
+def near_static_frames(rng, T, h=24, w=32, noise=20.0):
+    """(T, h, w, 3) uint8: one random image plus per-frame noise, so a network's predictions of consecutive frames
+    correlate like frames of one view (independent noise images would be a view change at every frame)."""
+    base = rng.integers(0, 255, (h, w, 3)).astype(np.float64)
+    return np.clip(base[None] + rng.normal(0, noise, (T, h, w, 3)), 0, 255).astype(np.uint8)
+
+
 def test_window_aligner_streams_the_whole_sequence_alignment():
     rng = np.random.default_rng(3)
     true = inv_depth_sequence(T=11)
@@ -172,18 +180,8 @@ def test_depth_anything_stream_matches_whole_sequence_in_bounded_batches(tiny_de
     path, _ = tiny_depth_anything
     be = make_video_depth_backend("depth_anything_v2", model=str(path), input_size=28, batch_size=2, align_window=3)
     seen = []
-    forward = be.model.forward
-
-    def spy(pixel_values, **kw):
-        seen.append(tuple(pixel_values.shape))
-        out = forward(pixel_values)
-        # random weights give ~1e-8; scaled to O(1) so the least-squares fits are well conditioned
-        out.predicted_depth = out.predicted_depth * 1e7
-        return out
-
-    be.model.forward = spy
-    rng = np.random.default_rng(0)
-    frames = rng.integers(0, 255, (7, 24, 32, 3), dtype=np.uint8)
+    amplify_depth_anything(be, seen=seen)
+    frames = near_static_frames(np.random.default_rng(0), 7)
     raw = be.predict_frames(frames)  # the unaligned network output of the whole clip
     seen.clear()
     chunks = list(be.stream(frames[i : i + 2] for i in range(0, 7, 2)))
@@ -194,6 +192,7 @@ def test_depth_anything_stream_matches_whole_sequence_in_bounded_batches(tiny_de
     v0 = np.isfinite(raw) & (raw > 0)
     ref = reference_align(raw, v0, 3)
     ref_valid = v0 & (ref > 0)
+    assert be.align_restarts == 0  # one view throughout: the plain chain, which reference_align writes out
     np.testing.assert_array_equal(valid, ref_valid)
     np.testing.assert_allclose(inv, np.where(ref_valid, ref, 0), rtol=1e-4, atol=1e-6 * np.abs(ref).max())
 
@@ -294,15 +293,8 @@ def test_vda_windows_stream_matches_the_whole_video_inference(T, chunk):
 def test_depth_anything_alignment_leaves_the_field_of_view_surround_out(tiny_depth_anything):
     path, _ = tiny_depth_anything
     be = make_video_depth_backend("depth_anything_v2", model=str(path), input_size=28, batch_size=2, align_window=3)
-    forward = be.model.forward
-
-    def scaled(pixel_values, **kw):
-        out = forward(pixel_values)
-        out.predicted_depth = out.predicted_depth * 1e7  # random weights give ~1e-8: O(1) for a well-posed fit
-        return out
-
-    be.model.forward = scaled
-    frames = np.random.default_rng(1).integers(0, 255, (5, 24, 32, 3), dtype=np.uint8)
+    amplify_depth_anything(be)
+    frames = near_static_frames(np.random.default_rng(1), 5)
     area = np.zeros((24, 32), bool)
     area[4:20, 6:26] = True
     raw = be.predict_frames(frames)
@@ -314,5 +306,6 @@ def test_depth_anything_alignment_leaves_the_field_of_view_surround_out(tiny_dep
     v0 = np.isfinite(raw) & (raw > 0) & area[None]
     ref = reference_align(raw, v0, 3)
     ref_valid = v0 & (ref > 0)
+    assert be.align_restarts == 0
     np.testing.assert_array_equal(valid, ref_valid)
     np.testing.assert_allclose(inv, np.where(ref_valid, ref, 0), rtol=1e-4, atol=1e-6 * np.abs(ref).max())

@@ -147,6 +147,7 @@ def test_depth_anything_streams_in_batches_and_equals_the_whole_sequence(tmp_pat
     expected = normalised(np.where(v, ref, 0), v).astype(np.float32)
     np.testing.assert_allclose(stored.astype(np.float32), expected, rtol=2e-3, atol=1e-6)
     assert info["n_frames"] == 9 and info["valid_fraction"] > 0.5, info
+    assert info["align_restarts"] == 0  # one steady view: the reference chain above never restarts
 
 
 class FakeVDA:
@@ -195,7 +196,7 @@ def test_video_depth_anything_streams_windows_and_equals_the_whole_sequence(tmp_
     whole = make_video_depth_backend("video_depth_anything", weights=str(weights), input_size=28)(frames)
     np.testing.assert_array_equal(stored_valid, whole.valid)
     np.testing.assert_array_equal(stored, normalised(whole.inv_depth, whole.valid))
-    assert info["n_frames"] == 30
+    assert info["n_frames"] == 30 and "align_restarts" not in info  # the package aligns its own windows
 
 
 def test_none_writes_nothing(tmp_path):
