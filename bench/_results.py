@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -47,3 +48,48 @@ def write_result(record: dict, out: str | Path, device: str = "cpu", compact: bo
     print(json.dumps(record))
     print(f"wrote {path}", file=sys.stderr)
     return path
+
+
+class Stopped(TimeoutError):
+    """Raised in the main thread on SIGTERM (bench/gpu.sh's `timeout`), so a benchmark writes what it measured."""
+
+
+_signalled: list[int] = []
+"""Signals `install_stop_handler`'s handler received, in order."""
+
+
+def stop_signal() -> int | None:
+    """The first signal that stopped this process (`install_stop_handler`), or None.
+
+    Library code may wrap our `Stopped` in an error of its own (dynamo does): this tells such an error, which must
+    stop the remaining parts too, from an ordinary failure of one part.
+    """
+    return _signalled[0] if _signalled else None
+
+
+def install_stop_handler(when: str = ""):
+    """Make SIGTERM raise `Stopped` ("stopped by signal N (a time limit) <when>") in the main thread.
+
+    Why pycolmap is imported here first: its glog installs a failure-signal handler for SIGTERM when the module is
+    imported, which dumps a stack and aborts the process, so a benchmark stopped by `timeout` would write nothing.
+    Imported before our handler is set, it is replaced by ours; imported after (the camera backends import it
+    lazily, mid-run), it would replace ours. Lightning keeps ours: its own SIGTERM handler calls the one it finds.
+
+    Args:
+        when: what the stop came before, for the message ("before the end", "before the last step").
+
+    Returns:
+        The previous SIGTERM handler, for `signal.signal` to put back (None: one installed outside Python, which
+        cannot be put back).
+    """
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:  # the opencv / gauss_newton camera backends run without it
+        pass
+    suffix = f" {when}" if when else ""
+
+    def stop(signum, frame) -> None:
+        _signalled.append(signum)
+        raise Stopped(f"stopped by signal {signum} (a time limit){suffix}")
+
+    return signal.signal(signal.SIGTERM, stop)

@@ -4,7 +4,8 @@
 #
 # Steps, most valuable first; each runs under `timeout` with what is left of the budget, and one that fails or runs
 # out of time never costs the others' JSONs (stream, train_step and gpu_checks write their JSON as they go and on
-# SIGTERM; cameras, seconds long, writes at its end):
+# SIGTERM, through bench/_results.py's install_stop_handler, which imports pycolmap before it sets the handler:
+# pycolmap's glog installs an aborting SIGTERM handler at import; cameras, seconds long, writes at its end):
 #   main      gpu.json: the paper's `endo3r` memory, eager, without a flow network (uncertainty check off), with
 #             DIS flow (OpenCV, CPU) and with RAFT on the GPU (RAFT_WEIGHTS=<raft_large .pth>; default `random`:
 #             random weights saved and loaded through the real loading path, timing only); Gauss-Newton cameras

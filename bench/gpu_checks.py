@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import signal
 import sys
 import time
 import traceback
@@ -30,7 +29,7 @@ import warnings
 
 import numpy as np
 import torch
-from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
+from _results import install_stop_handler, stop_signal, write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.model.config import ModelConfig
@@ -110,25 +109,6 @@ def sync_report(model: Endo3R, frames: list[np.ndarray], args) -> dict:
     return {"syncs_per_frame": len(caught), "by_line": [{"where": k, "count": n} for k, n in top]}
 
 
-_signalled: list[int] = []
-"""Signals received: a TimeoutError that library code wrapped in its own error (dynamo does) still stops the rest."""
-
-
-def _stop_on_sigterm(signum, frame) -> None:
-    _signalled.append(signum)
-    raise TimeoutError(f"stopped by signal {signum} (a time limit)")
-
-
-def _install_stop_handler() -> None:
-    """SIGTERM -> TimeoutError. pycolmap is imported first: its glog installs a failure handler for SIGTERM at
-    import that would abort the process (a stack dump, no JSON) if it were imported later."""
-    try:
-        import pycolmap  # noqa: F401
-    except ImportError:
-        pass
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
-
-
 def _error(err: BaseException) -> dict:
     return {"error": f"{type(err).__name__}: {err}", "traceback_tail": traceback.format_exc().splitlines()[-8:]}
 
@@ -151,9 +131,10 @@ def main() -> None:
         "compile_mode": None if args.compile == "none" else args.compile,
     }
     out = args.out or f"gpu_checks_{args.device.split(':')[0]}.json"
-    _install_stop_handler()
+    install_stop_handler()
     failed: list[str] = []
     state: dict = {}
+    written: list = []  # the path write_result resolved `out` to (a bare name lands under bench/results/)
 
     def part(key: str, fn, needs: tuple[str, ...] = ()) -> None:
         """record[key] = fn() or its error; the JSON is rewritten after every part (a time limit keeps the rest)."""
@@ -168,9 +149,9 @@ def main() -> None:
             except Exception as err:  # recorded, so a GPU session still brings back why
                 record[key] = _error(err)
                 failed.append(key)
-                state["stopped"] = bool(_signalled)
+                state["stopped"] = stop_signal() is not None
         record["failed"] = failed
-        write_result(record, out, device=args.device)
+        written.append(write_result(record, out, device=args.device))
 
     def setup() -> dict:
         torch.manual_seed(0)
@@ -200,7 +181,7 @@ def main() -> None:
     part("eager", run_eager, needs=("base",))
     if args.compile != "none":
         part("compile", run_compiled, needs=("base", "eager"))
-    print(f"bench/gpu_checks.py: wrote {out}", file=sys.stderr)
+    print(f"bench/gpu_checks.py: wrote {written[-1]}", file=sys.stderr)
     if failed:
         sys.exit(1)
 

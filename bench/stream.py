@@ -43,7 +43,7 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
+from _results import Stopped, install_stop_handler, stop_signal, write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 from endo3r.model import Endo3R, ModelConfig  # noqa: E402
 from endo3r.reconstruct import Reconstructor  # noqa: E402
@@ -51,29 +51,6 @@ from endo3r.reconstruct import Reconstructor  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 FULL_TOKENS = (256 // 16) * (320 // 16)  # tokens per frame of the full config at 320x256
 FLOWS = ("none", "dis", "raft")
-
-
-class Stopped(Exception):
-    """Raised in the main thread on SIGTERM, so the frames measured so far are summarised and written."""
-
-
-_signalled: list[int] = []
-"""Signals received: a `Stopped` that library code wrapped in its own error (dynamo does) still stops the runs."""
-
-
-def _stop_on_sigterm(signum, frame) -> None:
-    _signalled.append(signum)
-    raise Stopped(f"stopped by signal {signum} (a time limit) before the end")
-
-
-def _install_stop_handler():
-    """SIGTERM -> `Stopped`; returns the previous handler. pycolmap is imported first: its glog installs a failure
-    handler for SIGTERM at import that would abort the process (a stack dump, nothing written) instead."""
-    try:
-        import pycolmap  # noqa: F401
-    except ImportError:  # the opencv / gauss_newton backends run without it
-        pass
-    return signal.signal(signal.SIGTERM, _stop_on_sigterm)
 
 
 def _rss_mib() -> float:
@@ -359,7 +336,7 @@ def main(argv=None) -> dict:
         "complete": False,
         "results": results,
     }
-    previous = _install_stop_handler()
+    previous = install_stop_handler("before the end")
     stopped = None
     h, w = cfg.img_size
     try:
@@ -381,8 +358,8 @@ def main(argv=None) -> dict:
                 except Exception as err:  # noqa: BLE001 - one failing variant must not cost the other measurements
                     print(f"{name}: {type(err).__name__}: {err}", file=sys.stderr)
                     results.append({"name": name, "img_size": size, "error": f"{type(err).__name__}: {err}"})
-                    if _signalled:
-                        stopped = f"stopped by signal {_signalled[0]} (a time limit) before the end"
+                    if stop_signal() is not None:
+                        stopped = f"stopped by signal {stop_signal()} (a time limit) before the end"
                 else:
                     results.append(summarise(name, m, a))
                     stopped = m.get("stopped")

@@ -19,7 +19,6 @@ are reported.
 from __future__ import annotations
 
 import argparse
-import signal
 import statistics
 import sys
 import tempfile
@@ -29,7 +28,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from _results import write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
+from _results import install_stop_handler, write_result  # noqa: E402  (bench/ is on sys.path when a script runs)
 from _synthetic_mix import REPO, prepare_synthetic
 
 
@@ -71,21 +70,6 @@ def _peak_gpu_mib(device: str) -> int | None:
         return None
 
 
-def _stop_on_sigterm(signum, frame) -> None:
-    raise TimeoutError(f"stopped by signal {signum} (a time limit) before the last step")
-
-
-def _install_stop_handler() -> None:
-    """SIGTERM -> TimeoutError in the main thread. pycolmap is imported first: its glog installs a failure handler
-    for SIGTERM at import that would abort the process (a stack dump, no JSON) instead. Lightning keeps it: its
-    own SIGTERM handler calls the one it finds."""
-    try:
-        import pycolmap  # noqa: F401
-    except ImportError:
-        pass
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", choices=["cuda", "cpu"])
@@ -102,7 +86,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.steps <= args.warmup:
         ap.error(f"--steps ({args.steps}) must exceed --warmup ({args.warmup})")
-    _install_stop_handler()
+    install_stop_handler("before the last step")
     tmp = tempfile.TemporaryDirectory(prefix="endo3r-bench-train-")
     cache = (args.cache or Path(tmp.name) / "cache").resolve()
     timer = StepTimer(args.device)

@@ -11,7 +11,9 @@ output by `disparity_sign`: +1 (default) for networks that return a positive dis
 (StereoAnything, most exported nets), -1 for those that return the x-flow from left to right, which is the negative
 disparity (RAFT-Stereo's own forward). A frame whose clearly non-zero disparities are mostly negative after the sign
 raises a ValueError naming `disparity_sign`: it can only be the other convention, and every pixel would otherwise be
-silently invalid.
+silently invalid. The convention is the model's, the same for every frame, so a backend judges it until the first
+frame with enough clearly non-zero pixels (blank frames before it are not judged) and not after: a later hard frame
+(glare, smoke) with many mismatches cannot stop a long run, and no frame after the first pays for the check.
 
 The file is either a TorchScript file (`torch.jit.script` / `trace` + `torch.jit.save`) or, as torch.jit is
 deprecated since torch 2.10, a `torch.export` archive (`torch.export.save(torch.export.export(net, (left, right),
@@ -425,7 +427,7 @@ _SIGN_MIN_ABS_PX = 0.5
 _SIGN_MIN_SUPPORT = 0.05
 
 
-def check_disparity_sign(disparity: np.ndarray, mask: np.ndarray | None, where: str, sign: int = 1) -> None:
+def check_disparity_sign(disparity: np.ndarray, mask: np.ndarray | None, where: str, sign: int = 1) -> bool:
     """Raise ValueError when most clearly non-zero disparities of a frame are negative.
 
     Rectified views of a scene in front of the cameras have disparity >= 0 everywhere, so a majority of negative
@@ -436,13 +438,16 @@ def check_disparity_sign(disparity: np.ndarray, mask: np.ndarray | None, where: 
         mask: optional (H, W) bool of the pixels that count (the rectified valid area).
         where: the config key prefix to name in the message.
         sign: the `disparity_sign` the disparity was produced with (the message suggests the other one).
+
+    Returns:
+        Whether the frame was judged (and passed): False when too few pixels are clearly non-zero to say.
     """
     d = np.asarray(disparity, np.float32)
     allowed = np.isfinite(d) if mask is None else (np.asarray(mask, bool) & np.isfinite(d))
     clear = allowed & (np.abs(d) >= _SIGN_MIN_ABS_PX)
     n_clear, n_allowed = int(clear.sum()), int(allowed.sum())
     if n_allowed == 0 or n_clear < _SIGN_MIN_SUPPORT * n_allowed:
-        return
+        return False
     neg = float((d[clear] < 0).mean())
     if neg > 0.5:
         raise ValueError(
@@ -450,6 +455,7 @@ def check_disparity_sign(disparity: np.ndarray, mask: np.ndarray | None, where: 
             f"be invalid; the model returns the other sign convention (e.g. RAFT-Stereo's x-flow = -disparity). "
             f"Set {where}.disparity_sign={-sign} (it is {sign})"
         )
+    return True
 
 
 class TorchScriptStereo:
@@ -490,6 +496,8 @@ class TorchScriptStereo:
                 f"({'torch.export.load' if self.format == 'export' else 'torch.jit.load'}: {e})"
             ) from e
         self.weights_path = Path(path)
+        # the sign convention is the model's: judged on frames until one has enough support, then never again
+        self.sign_judged = False
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(H, W) float32 left disparity in px from the network, times `disparity_sign`."""
@@ -532,7 +540,9 @@ class TorchScriptStereo:
         """Same interface as `SGBMStereo.__call__`."""
         disp = self.disparity(left, right)
         # Before the > 0 test of disparity_to_depth: a wrong convention must fail loudly, not yield 0 % valid.
-        check_disparity_sign(disp, mask, "stages.stereo_depth.params.torchscript", self.params.disparity_sign)
+        if not self.sign_judged:
+            where, sign = "stages.stereo_depth.params.torchscript", self.params.disparity_sign
+            self.sign_judged = check_disparity_sign(disp, mask, where, sign)
         valid = np.ones(disp.shape, bool) if mask is None else mask.copy()
         p = self.params
         return disparity_to_depth(disp, focal_px, baseline_mm, valid, p.min_depth_mm, p.max_depth_mm)

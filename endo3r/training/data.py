@@ -183,10 +183,25 @@ class PackSource:
     """Clips in the training shards."""
     val_samples: int
     """Clips in the validation shards."""
+    shard_samples: dict[str, int]
+    """Clips the pack manifest records for each shard path, every training and validation shard (plans the
+    validation cap over the workers)."""
     shard_bytes: dict[str, int] = field(default_factory=dict)
     """Size in bytes the pack manifest records for each shard path (a shard of another size is bad)."""
-    shard_samples: dict[str, int] = field(default_factory=dict)
-    """Clips the pack manifest records for each shard path (plans the validation cap over the workers)."""
+
+    def __post_init__(self) -> None:
+        for url in (*self.train_urls, *self.val_urls):
+            self.samples_of(url)
+
+    def samples_of(self, url: str) -> int:
+        """Clips in shard `url`, or ValueError naming the shard when no count is recorded for it."""
+        n = self.shard_samples.get(url)
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
+            raise ValueError(
+                f"dataset {self.name!r}: shard {url} has no clip count (shard_samples holds {n!r}; expected the "
+                "integer >= 0 its pack manifest records)"
+            )
+        return int(n)
 
 
 def prepare_hint(mix: str, overrides: list[str]) -> str:
@@ -254,18 +269,24 @@ def find_pack_sources(
             shards = records[uid].info.get("shards")
             if not isinstance(shards, list):
                 raise ValueError(f"{manifest_path}: units[{uid!r}].info.shards is missing (expected a list)")
-            for s in shards:
+            for j, s in enumerate(shards):
                 path = final / uid / s["shard"]
                 if not path.is_file():
                     raise FileNotFoundError(f"{manifest_path}: lists shard {path}, which does not exist; rerun: {hint}")
+                n = s.get("samples")
+                if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+                    raise ValueError(
+                        f"{manifest_path}: units[{uid!r}].info.shards[{j}] (shard {path}) has samples={n!r}, "
+                        f"expected its clip count (an integer >= 0); rerun: {hint}"
+                    )
                 (train_urls if i < split else val_urls).append(str(path))
                 if s["shard"] in file_bytes:
                     sizes[str(path)] = file_bytes[s["shard"]]
-                counts[0 if i < split else 1] += int(s["samples"])
-                samples[str(path)] = int(s["samples"])
+                counts[0 if i < split else 1] += n
+                samples[str(path)] = n
         if counts[0] == 0:
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")
-        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1], sizes, samples))
+        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1], samples, sizes))
     if not sources:
         raise ValueError(f"configs/mixes/{mix}.yaml: no dataset has a positive weight")
     return sources
@@ -551,13 +572,12 @@ class BadShardBudget:
             return f"cannot be read ({exn})"
         return None if size == expected else f"is {size} bytes, the pack manifest records {expected} (truncated?)"
 
-    def scope(self, name: str, urls: Iterable[dict]) -> Iterator[dict]:
-        """webdataset stage: pass the shard items on, noting them as dataset `name`'s pool (what "every shard bad"
-        is judged on). After a worker split, the pool is this worker's share, since no worker sees the others'."""
-        items = list(urls)
-        if items:
-            self.pools = {name: {item["url"] for item in items}}
-        yield from items
+    def restrict_pool(self, name: str, urls: Iterable[str]) -> None:
+        """Judge "every shard of dataset `name` bad" on `urls` alone: a DataLoader worker's share of the shards, since
+        no worker sees the others'. An empty share leaves the pools as they are."""
+        urls = set(urls)
+        if urls:
+            self.pools = {name: urls}
 
     def read(self, urls: Iterable[dict]) -> Iterator[dict]:
         """webdataset stage: `{"url": ...}` items -> the shards' grouped (undecoded) samples, bad shards skipped."""
@@ -824,26 +844,26 @@ def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) ->
     return EpochBatches(mix, cfg.batch_size, max(1, cfg.samples_per_epoch // cfg.batch_size)), mix
 
 
-def val_plan(source: PackSource, batch_size: int, val_batches: int) -> list[tuple[str, int | None]] | None:
+def val_plan(source: PackSource, batch_size: int, val_batches: int) -> list[tuple[str, int | None]]:
     """Which held-out shards one dataset's validation reads, and at most how many batches of each.
 
     The batches are those of the shards in order, each shard batched on its own, cut after `val_batches` in all:
-    fixed by the shards alone, so any DataLoader worker can read any shard and the set is the same for every
-    `data.num_workers`.
+    fixed by the shards and their manifest clip counts alone, so any DataLoader worker can read any shard and the
+    set is the same for every `data.num_workers`.
 
     Returns:
-        (shard path, batch cap or None for all) per shard that contributes, or None when the cap cannot be planned
-        ahead (`val_batches` > 0 and a shard's clip count unknown): then one reader applies it as it goes.
+        (shard path, batch cap or None for all) per shard that contributes.
+
+    Raises:
+        ValueError: a held-out shard without a clip count (`PackSource.samples_of`), naming it.
     """
     if val_batches <= 0:
         return [(url, None) for url in source.val_urls]
-    if any(url not in source.shard_samples for url in source.val_urls):
-        return None
     plan, left = [], val_batches
     for url in source.val_urls:
         if left <= 0:
             break
-        n = min(left, -(-source.shard_samples[url] // batch_size))
+        n = min(left, -(-source.samples_of(url) // batch_size))
         if n > 0:
             plan.append((url, n))
             left -= n
@@ -863,15 +883,12 @@ class ValidationShards(IterableDataset):
         super().__init__()
         self.name = source.name
         self.batch_size = cfg.batch_size
-        self.plan = val_plan(source, cfg.batch_size, cfg.val_batches)
-        # unplanned: every shard, one reader (worker 0) counting the cap down as it goes
-        self.shards = self.plan if self.plan is not None else [(url, None) for url in source.val_urls]
-        self.total = cfg.val_batches if self.plan is None else None
+        self.shards = val_plan(source, cfg.batch_size, cfg.val_batches)
         self.budget = BadShardBudget(cfg.max_bad_shards, f"validation of {source.name}", source.shard_bytes)
 
     def max_workers(self) -> int:
         """DataLoader workers that get a share (more would start, read nothing and stop)."""
-        return len(self.shards) if self.plan is not None else 1
+        return len(self.shards)
 
     def _batches(self, url: str) -> Iterator[dict]:
         """The batches of one shard (bad shards and samples skipped within the budget)."""
@@ -884,22 +901,10 @@ class ValidationShards(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         worker, n = _worker()
-        mine = self.shards[worker::n] if self.plan is not None else (self.shards if worker == 0 else [])
-        if mine:
-            # "every shard bad" is judged on what this worker reads: no worker sees the others' shards
-            self.budget.pools = {self.name: {url for url, _ in mine}}
-        left = self.total
+        mine = self.shards[worker::n]
+        self.budget.restrict_pool(self.name, (url for url, _ in mine))
         for url, cap in mine:
-            if left is not None:
-                if left <= 0:
-                    return
-                cap = left
-            taken = 0
-            for batch in itertools.islice(self._batches(url), cap):
-                taken += 1
-                yield batch
-            if left is not None:
-                left -= taken
+            yield from itertools.islice(self._batches(url), cap)
 
 
 def val_pipeline(source: PackSource, cfg: DataConfig) -> ValidationShards:

@@ -108,6 +108,24 @@ def finite_per_clip(pred: dict) -> torch.Tensor:
     return ok
 
 
+def finite_loss_and_clips(loss: torch.Tensor, pred: dict) -> tuple[bool, list[bool]]:
+    """Whether the loss is finite, and which clips' predictions are (`finite_per_clip`), in ONE host transfer.
+
+    Each `bool(tensor)` waits for the device to finish the step so far; both answers are stacked into one small
+    (1 + B,) device tensor and fetched together, so a training step synchronises once for its finiteness checks.
+
+    Args:
+        loss: () the criterion's total.
+        pred: the network's output dict (B, ...) tensors.
+
+    Returns:
+        (loss finite, per-clip predictions finite: B bools).
+    """
+    flags = torch.cat([torch.isfinite(loss.detach()).reshape(1), finite_per_clip(pred).to(loss.device)])
+    loss_ok, *clip_ok = flags.tolist()
+    return bool(loss_ok), [bool(ok) for ok in clip_ok]
+
+
 def clip_names(batch: dict) -> list[tuple]:
     """(dataset, sequence, first frame) of each clip of a batch, for error messages."""
     return [(m.get("dataset"), m.get("sequence"), (m.get("frames") or [None])[0]) for m in batch.get("meta", [])]
@@ -246,14 +264,13 @@ class Endo3RLitModule(L.LightningModule):
         loss, details = self.criterion(pred, batch)
         # The loss terms mask non-finite predicted pixels out, so a network whose output is NaN everywhere scores a
         # finite 0 with zero gradients: the predictions are checked themselves, not only the loss.
-        clip_ok = finite_per_clip(pred)
-        loss_ok = bool(torch.isfinite(loss))
-        pred_ok = bool(clip_ok.all())
+        loss_ok, clip_ok = finite_loss_and_clips(loss, pred)
+        pred_ok = all(clip_ok)
         everywhere = self._agree(loss_ok and pred_ok)
         clips = clip_names(batch)
         if not pred_ok:
             keys = [k for k, v in pred.items() if torch.is_tensor(v) and v.is_floating_point()]
-            bad = [c for c, ok in zip(clips, clip_ok.tolist(), strict=True) if not ok]
+            bad = [c for c, ok in zip(clips, clip_ok, strict=True) if not ok]
             weights = nonfinite_tensors(self.net.state_dict())
             why = f"; non-finite weights, e.g. {weights[:3]}" if weights else " (the weights are finite)"
             raise FloatingPointError(

@@ -134,6 +134,28 @@ def test_raw_data_not_made_yet_names_the_prepare_command(shards, tmp_path):
     assert not raw.exists()  # training never renders
 
 
+def test_a_manifest_shard_without_its_clip_count_is_refused_naming_the_shard(shards, monkeypatch):
+    import copy
+
+    import pipeline.plan
+
+    real = pipeline.plan.load_final
+    dropped = []
+
+    def without_one_count(plan):
+        records = copy.deepcopy(real(plan))
+        uid = sorted(records)[-1]  # a held-out sequence: its count plans the validation cap
+        dropped.append(records[uid].info["shards"][0].pop("samples"))
+        return records
+
+    monkeypatch.setattr(pipeline.plan, "load_final", without_one_count)
+    with pytest.raises(
+        ValueError, match=r"manifest\.json: units\['.*'\]\.info\.shards\[0\] \(shard .*\.tar\) has samples=None"
+    ):
+        datamodule(shards).setup("fit")
+    assert dropped and dropped[0] > 0
+
+
 def test_too_few_sequences_for_validation_is_a_config_error(shards):
     with pytest.raises(ValueError, match="data.val_sequences=2"):
         datamodule(shards, val_sequences=2).setup("fit")
@@ -183,6 +205,24 @@ def test_collate_refuses_mixed_clip_lengths():
         collate([a, b])
 
 
+def clip_counts(urls: list[str]) -> dict[str, int]:
+    """Shard path -> the distinct sample keys its tar holds, as far as it reads (a whole shard: the clip count the
+    pack manifest records for it)."""
+    import tarfile
+
+    counts = {}
+    for url in urls:
+        keys = set()
+        try:
+            with tarfile.open(url) as tar:
+                for member in tar:
+                    keys.add(member.name.split(".", 1)[0])
+        except (tarfile.ReadError, EOFError):
+            pass  # a truncated tar: the keys before the cut
+        counts[url] = len(keys)
+    return counts
+
+
 def _tiny_shard(path, sequence: str, n: int) -> str:
     """A tar shard of `n` minimal contract samples (2 frames of 4x4 rgb) of one sequence."""
     import io
@@ -206,7 +246,7 @@ def test_every_clip_is_equally_likely_whatever_its_shard_size(tmp_path):
     from endo3r.training.data import PackSource, SeededMix
 
     urls = [_tiny_shard(tmp_path / "short.tar", "short", 1), _tiny_shard(tmp_path / "long.tar", "long", 9)]
-    source = PackSource("d", 1.0, urls, [], 10, 0)
+    source = PackSource("d", 1.0, urls, [], 10, 0, clip_counts(urls))
     stream = iter(SeededMix([source], [1.0], shuffle=0, seed=0))
     n = 1000
     share = sum(next(stream)["meta"]["sequence"] == "short" for _ in range(n)) / n
