@@ -4,7 +4,7 @@ Files (all optional except prepare.yaml, the mix and each dataset of the mix)::
 
     configs/prepare.yaml          registry, cache_root, mix, workers, progress, strict_code
     configs/mixes/<mix>.yaml      datasets: [{name, weight}], params: {stage: {...}} (other keys: training's)
-    configs/datasets/<id>.yaml    name, source (opaque, for make_source), stages, params: {stage: {...}}
+    configs/datasets/<id>.yaml    name, source (opaque, for make_source), stages, params: {stage: {...}}, exclude
     configs/stages/<stage>.yaml   params: (validated by the spec's Params), runtime: (by its Runtime)
 
 Param precedence, lowest first: Params defaults < stage yaml < dataset yaml < mix < command line
@@ -84,6 +84,8 @@ class DatasetFile:
     """Stages this dataset needs; order comes from their inputs."""
     params: dict[str, Any] = field(default_factory=dict)
     """Per-dataset stage-param overrides: {stage: {field: value}}."""
+    exclude: list[str] = field(default_factory=list)
+    """Unit ids the source lists that every stage leaves out (broken sequences); empty: none."""
 
 
 @dataclass
@@ -110,6 +112,8 @@ class DatasetConfig:
     """Its stages in topological order."""
     params: dict[str, Any]
     """Stage name -> resolved Params instance."""
+    exclude: list[str] = field(default_factory=list)
+    """Unit ids left out before planning (`exclude:` of its yaml or `datasets.<id>.exclude=[...]`), sorted."""
 
 
 @dataclass
@@ -413,7 +417,7 @@ def compose(
     Args:
         configs_dir: the configs folder (holding prepare.yaml).
         overrides: `key=value` strings: `mix=synthetic`, `workers=2`, `stages.<s>.params.<f>=v`,
-            `stages.<s>.runtime.<f>=v`, `datasets.<d>.source.root=/x`.
+            `stages.<s>.runtime.<f>=v`, `datasets.<d>.source.root=/x`, `datasets.<d>.exclude=[u1,u2]`.
         registry: a Registry / module / module name; default: the `registry` config key, imported.
         env: environment variables `${oc.env:...}` reads instead of the process's (value None: unset), e.g. those a
             recorded invocation read; variables not named here come from the process environment.
@@ -504,7 +508,14 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> P
                 ],
             )
             used.add(s)
-        datasets[name] = DatasetConfig(name=name, weight=weight, source=ds.source, stages=order, params=params)
+        datasets[name] = DatasetConfig(
+            name=name,
+            weight=weight,
+            source=ds.source,
+            stages=order,
+            params=params,
+            exclude=_exclude_list(ds.exclude, path, name),
+        )
 
     if prep.strict_code:
         for s in sorted(used):  # a module that cannot be found fails here, before any dataset is listed
@@ -532,6 +543,21 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> P
         configs_dir=configs_dir,
         strict_code=prep.strict_code,
     )
+
+
+def _exclude_list(exclude: list[str], path: Path, name: str) -> list[str]:
+    """The dataset's `exclude:` ids, sorted and once each (whether they are units is checked when planning).
+
+    Raises:
+        ValueError: an empty id, naming the yaml key and the override.
+    """
+    for u in exclude:
+        if not u or u.strip() != u:
+            raise ValueError(
+                f"{path}: exclude: {u!r} is not a unit id (empty or with surrounding blanks); also settable as "
+                f"datasets.{name}.exclude=[...] on the command line"
+            )
+    return sorted(set(exclude))
 
 
 def select_datasets(cfg: PrepareConfig, names: list[str]) -> PrepareConfig:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import difflib
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -163,6 +164,57 @@ class DatasetPlan:
     """Sorted unit ids (every stage of a dataset processes the same units)."""
     stages: dict[str, StagePlan]
     """Stage name -> plan, in topological order."""
+    excluded: list[str] = field(default_factory=list)
+    """Unit ids the source lists that the config's `exclude` left out (sorted); not in `units`."""
+
+
+def exclude_where(cfg: PrepareConfig, dataset: str) -> str:
+    """How a user sets a dataset's exclusions: its yaml's key and the command-line override (for messages)."""
+    return f"key 'exclude' of {cfg.configs_dir / 'datasets' / f'{dataset}.yaml'} (or datasets.{dataset}.exclude=[...])"
+
+
+def apply_exclude(listed: list[str], exclude: list[str], dataset: str, where: str) -> list[str]:
+    """The listed units without the excluded ones, refusing ids the source does not list and excluding everything.
+
+    A misspelt id must fail rather than exclude nothing: the broken unit would then run (and fail) again.
+
+    Args:
+        listed: the unit ids the source lists.
+        exclude: the ids to leave out.
+        dataset: dataset id, for messages.
+        where: where `exclude` is set (`exclude_where`), for messages.
+
+    Returns:
+        The kept ids, in the order of `listed`.
+
+    Raises:
+        ValueError: an excluded id that is not listed (with the closest listed ids), or nothing left.
+    """
+    known = set(listed)
+    unknown = [u for u in exclude if u not in known]
+    if unknown:
+        parts = []
+        for u in unknown:
+            close = difflib.get_close_matches(u, listed, n=3, cutoff=0.5)
+            parts.append(f"{u!r} (closest listed: {', '.join(close)})" if close else repr(u))
+        some = ", ".join(listed[:10]) + (f" and {len(listed) - 10} more" if len(listed) > 10 else "")
+        raise ValueError(
+            f"dataset {dataset!r}: {where} names unit(s) the source does not list: {'; '.join(parts)}; "
+            f"its units: {some}"
+        )
+    dropped = set(exclude)
+    kept = [u for u in listed if u not in dropped]
+    if not kept:
+        raise ValueError(
+            f"dataset {dataset!r}: {where} excludes every one of its {len(listed)} unit(s); leave at least one in, "
+            "or drop the dataset from the mix"
+        )
+    return kept
+
+
+def exclusion_note(dataset: str, excluded: list[str]) -> str:
+    """`dataset scared: 2 unit(s) excluded (exclude: a, b)`, what status and prepare say of a dataset's exclusions."""
+    return f"dataset {dataset}: {len(excluded)} unit(s) excluded (exclude: {', '.join(excluded)})"
 
 
 def plan_dataset(
@@ -175,12 +227,17 @@ def plan_dataset(
     with a `to_materialize() -> PendingRaw | None` method that still has something to make stops the planning
     (RawNotReady): its units and raw fingerprint, hence every key, are only known once the data exists.
 
+    Units in `ds.exclude` are dropped right after the source lists them, before any fingerprint or key: they are
+    in no stage's key, folder or manifest (so excluding one gives the dataset new keys, and per-unit reuse takes
+    every other unit from the older folders).
+
     Under `cfg.strict_code` each key also holds the sha256 of the stage's code modules' source files.
 
     Raises:
         RawNotReady: (without `materialize`) the source's raw data is not made yet, saying what will be made.
-        ValueError: bad unit ids (naming the dataset), a code module that cannot be found (strict_code), and
-            whatever the source raises for bad raw data.
+        ValueError: bad unit ids (naming the dataset), an excluded id the source does not list or an `exclude`
+            leaving no unit (naming the yaml key), a code module that cannot be found (strict_code), and whatever
+            the source raises for bad raw data.
     """
     source = cfg.registry.make_source(ds.name, ds.source)
     if materialize and callable(getattr(source, "materialize", None)):
@@ -196,6 +253,8 @@ def plan_dataset(
         check_unit_id(u, f"dataset {ds.name!r}")
     if len(set(units)) != len(units):
         raise ValueError(f"dataset {ds.name!r}: the source lists a unit twice")
+    if ds.exclude:
+        units = apply_exclude(units, ds.exclude, ds.name, exclude_where(cfg, ds.name))
     needs_raw = any(RAW in cfg.registry.STAGES[s].inputs for s in ds.stages)
     raw_fp = raw_fingerprint(source, units) if needs_raw else None
     plans: dict[str, StagePlan] = {}
@@ -224,7 +283,7 @@ def plan_dataset(
             raw_source=raw_fp.record() if RAW in inputs else None,
             raw_units=raw_fp.units if RAW in inputs else None,
         )
-    return DatasetPlan(config=ds, source=source, units=units, stages=plans)
+    return DatasetPlan(config=ds, source=source, units=units, stages=plans, excluded=sorted(ds.exclude))
 
 
 def load_final(plan: StagePlan) -> dict[str, UnitRecord] | None:

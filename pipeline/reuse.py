@@ -12,6 +12,7 @@ used only when intact (`manifest.check_record`). Records written before digests 
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from collections.abc import Mapping
@@ -19,8 +20,8 @@ from pathlib import Path
 
 from pipeline.manifest import UnitRecord, check_record, check_unit_files, manifest_records
 from pipeline.plan import StagePlan
-from pipeline.store import MANIFEST_NAME, PARTIAL_SUFFIX, UNITS_DIR, StageDirs, lock_path, read_json
-from pipeline.units import Donor, UnitLocks
+from pipeline.store import MANIFEST_NAME, PARTIAL_SUFFIX, UNITS_DIR, StageDirs, lock_path
+from pipeline.units import Donor, UnitLocks, file_identity
 
 log = logging.getLogger(__name__)
 
@@ -62,10 +63,11 @@ def _newest_first(root: Path, names: list[str], marker: str | None) -> list[str]
     return sorted(names, key=lambda n: (-mtime(n), n))
 
 
-def _donor(root: Path, name: str, unit: str, record: UnitRecord, finished: bool) -> Donor:
+def _donor(root: Path, name: str, unit: str, record: UnitRecord, manifest_id: tuple[int, ...] | None) -> Donor:
     key16 = name.removesuffix(PARTIAL_SUFFIX)
     lock = UnitLocks(lock_path(root, key16)).unit(unit)
-    return Donor(folder=root / name, record=record, lock=lock, finished=finished)
+    finished = not name.endswith(PARTIAL_SUFFIX)
+    return Donor(folder=root / name, record=record, lock=lock, finished=finished, manifest_id=manifest_id)
 
 
 def find_donors(dirs: StageDirs, wanted: Mapping[str, str]) -> dict[str, Donor]:
@@ -87,26 +89,45 @@ def find_donors(dirs: StageDirs, wanted: Mapping[str, str]) -> dict[str, Donor]:
     others = dirs.other_keys()
     finished = _newest_first(dirs.root, [n for n in others if not n.endswith(PARTIAL_SUFFIX)], MANIFEST_NAME)
     partial = _newest_first(dirs.root, [n for n in others if n.endswith(PARTIAL_SUFFIX)], None)
-    for name, is_finished in [(n, True) for n in finished] + [(n, False) for n in partial]:
+    for name in finished + partial:
         left = {u: d for u, d in wanted.items() if u not in found}
         if not left:
             break
         folder = dirs.root / name
-        for u, rec in (_finished_records if is_finished else _partial_records)(folder, name, left).items():
-            found[u] = _donor(dirs.root, name, u, rec, finished=is_finished)
+        if name in partial:
+            recs, manifest_id = _partial_records(folder, left), None
+        else:
+            recs, manifest_id = _finished_records(folder, name, left)
+        for u, rec in recs.items():
+            found[u] = _donor(dirs.root, name, u, rec, manifest_id)
     return found
 
 
-def _finished_records(folder: Path, name: str, wanted: Mapping[str, str]) -> dict[str, UnitRecord]:
-    """The records of a finished folder's manifest whose digest is wanted and whose files have their sizes."""
+def _read_manifest(path: Path) -> tuple[dict, tuple[int, ...]]:
+    """A manifest and the identity of the very file read (one descriptor for both, so a manifest replaced in
+    between cannot lend its identity to the old content)."""
+    with open(path, "rb") as f:
+        identity = file_identity(os.fstat(f.fileno()))
+        data = f.read()
     try:
-        manifest = read_json(folder / MANIFEST_NAME)
+        return json.loads(data.decode("utf-8")), identity
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+
+
+def _finished_records(
+    folder: Path, name: str, wanted: Mapping[str, str]
+) -> tuple[dict[str, UnitRecord], tuple[int, ...] | None]:
+    """The records of a finished folder's manifest whose digest is wanted and whose files have their sizes, and
+    the manifest's `file_identity`."""
+    try:
+        manifest, identity = _read_manifest(folder / MANIFEST_NAME)
         if str(manifest.get("key", ""))[:16] != name:
-            return {}  # not this folder's manifest (copied in by hand): its records vouch for nothing here
+            return {}, None  # not this folder's manifest (copied in by hand): its records vouch for nothing here
         records = manifest_records(manifest, where=str(folder / MANIFEST_NAME))
     except (OSError, ValueError, AttributeError) as e:
         log.debug("%s: not searched for reusable units (%s)", folder, e)
-        return {}
+        return {}, None
     out = {}
     for u, digest in wanted.items():
         rec = records.get(u)
@@ -117,23 +138,48 @@ def _finished_records(folder: Path, name: str, wanted: Mapping[str, str]) -> dic
             log.info("%s: unit %s is not reused: %s", folder, u, reason)
             continue
         out[u] = rec
-    return out
+    return out, identity
 
 
-def _partial_records(folder: Path, name: str, wanted: Mapping[str, str]) -> dict[str, UnitRecord]:
+def _partial_records(folder: Path, wanted: Mapping[str, str]) -> dict[str, UnitRecord]:
     """The intact unit records of a partial folder (`manifest.check_record`) whose digest is wanted."""
+    return {u: rec for u, rec in intact_records(folder, list(wanted)).items() if rec.digest == wanted[u]}
+
+
+def intact_records(folder: Path, units: list[str]) -> dict[str, UnitRecord]:
+    """The records of `units` in a stage folder whose files are all there by size (`manifest.check_record`)."""
     try:
         present = {e.name.removesuffix(".json") for e in os.scandir(folder / UNITS_DIR) if e.name.endswith(".json")}
     except OSError:
         return {}
     out = {}
-    for u, digest in wanted.items():
+    for u in units:
         if u not in present:
             continue
         rec, reason = check_record(folder, u, rehash=False)
-        if rec is None or rec.digest != digest:
-            if reason is not None:
-                log.info("%s: unit %s is not reused: %s", folder, u, reason)
-            continue
-        out[u] = rec
+        if rec is not None:
+            out[u] = rec
+        elif reason is not None:
+            log.info("%s: unit %s: %s", folder, u, reason)
     return out
+
+
+def known_without_running(
+    plan: StagePlan, units: list[str], upstream: Mapping[str, Mapping[str, UnitRecord]]
+) -> tuple[dict[str, UnitRecord], dict[str, Donor]]:
+    """What an unfinished stage is known to hold once a prepare has been through it, without running anything.
+
+    The intact records of its partial folder at the current key (by size), and for each other unit whose upstream
+    records are all known an older key's unit with the same digest (`find_donors`). Writes nothing.
+
+    Args:
+        plan: the stage's plan (its finished folder, if any, is not looked at: the caller reads that).
+        units: the dataset's units.
+        upstream: as for `unit_digests`.
+
+    Returns:
+        (unit -> record of the partial folder, unit -> donor for the units without one).
+    """
+    records = intact_records(plan.dirs.partial, units)
+    todo = [u for u in units if u not in records]
+    return records, find_donors(plan.dirs, unit_digests(plan, todo, upstream))

@@ -7,10 +7,11 @@ renamed to its final name. A failing unit writes `failed/<unit>.json` and the ot
 then stays partial and the stages downstream of it are skipped for that dataset.
 
 A stage under a new key does not rerun everything: each unit's record holds its input digest (`keys.unit_digest`:
-stage, version, params, weights, adapter + options, the unit's OWN raw files, its upstream units' records), and a
+stage, version, params, weights, adapter + options, the unit's OWN raw files, its upstream units' digests), and a
 unit whose digest an older key folder of the same (dataset, stage) already has is hard-linked from there
 (`pipeline.reuse`, `units._adopt`; a copy across filesystems) instead of run. So touching or adding one raw sequence
-reruns that sequence's units only (and a downstream unit only if its upstream unit's files or info changed), while a
+reruns that sequence's units only (and a downstream unit whenever its upstream unit's inputs changed, even if that
+unit then wrote the same bytes: the digests chain, as a code edit must rerun what follows it), while a
 param, weights or adapter-option change still reruns every unit. Reused units go through the same per-unit claim
 and end in the same record as run ones; the outcome and summary say `12 reused, 1 ran`. Stages forced by `--force` /
 `--from` never reuse; `RunOptions.reuse` (`--no-reuse`) turns it off. A dry run counts what it would reuse.
@@ -30,10 +31,12 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import json
 import logging
 import multiprocessing
 import os
 import platform
+import shlex
 import signal
 import socket
 import sys
@@ -45,13 +48,22 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import yaml
 from tqdm import tqdm
 
 from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.graph import parse_stage_list, select
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.manifest import UnitRecord, build_manifest, check_record, read_record
-from pipeline.plan import DatasetPlan, RawNotReady, StagePlan, damaged_units, load_final, plan_dataset
+from pipeline.plan import (
+    DatasetPlan,
+    RawNotReady,
+    StagePlan,
+    damaged_units,
+    exclusion_note,
+    load_final,
+    plan_dataset,
+)
 from pipeline.reuse import find_donors, unit_digests
 from pipeline.stage import RAW, UpstreamUnit
 from pipeline.store import (
@@ -161,6 +173,12 @@ class PrepareResult:
     """In the order they were processed."""
     cache_root: Path
     """Where outputs went."""
+    excluded: dict[str, list[str]] = field(default_factory=dict)
+    """Dataset -> the unit ids its config excludes (datasets without exclusions absent)."""
+    configs_dir: Path | None = None
+    """The configs folder composed from (where the dataset yamls of the exclude hint are)."""
+    sharded: bool = False
+    """The run was one shard (`--shard`): a pending stage may be waiting for the other shards."""
 
     @property
     def ok(self) -> bool:
@@ -332,7 +350,8 @@ def _finalise(plan: StagePlan, units: list[str], seconds: float, opts: RunOption
     just promoted, or promotes a folder a third shard has reopened meanwhile).
 
     Claimers of units hold the same lock shared, so once no unit is claimed here none can start before the
-    rename; a unit claimed by another process (redoing it) leaves the folder partial.
+    rename; a unit claimed by another writer (redoing it) leaves the folder partial. Newer keys' prepares linking
+    files out of this folder hold units shared and do not block it (`units.claimed_elsewhere`).
 
     Returns:
         True when the finished folder exists afterwards (promoted here or by another shard); False when some
@@ -691,6 +710,8 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
             for s in ds.stages:
                 outcomes.append(StageOutcome(dataset=name, stage=s, state=FAILED, message=f"{type(e).__name__}: {e}"))
             continue
+        if dplan.excluded:
+            log.info("%s", exclusion_note(name, dplan.excluded))
         selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
         refused: dict[str, StageOutcome] = {}
         if not opts.dry_run:
@@ -780,13 +801,48 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
             if o.state in (CACHED, DONE, WOULD_RUN):
                 will_finish.add(s)
     hashes.save()
-    return PrepareResult(outcomes=outcomes, cache_root=cfg.cache_root)
+    excluded = {n: list(d.exclude) for n, d in cfg.datasets.items() if d.exclude}
+    return PrepareResult(
+        outcomes=outcomes,
+        cache_root=cfg.cache_root,
+        excluded=excluded,
+        configs_dir=cfg.configs_dir,
+        sharded=opts.shard is not None,
+    )
+
+
+def _flow_list(units: list[str]) -> str:
+    """`[u1, u2]` as YAML reads it back as these strings: an id YAML would misread (`007`, `a,b`) in double quotes,
+    which are JSON's (valid YAML) and, unlike YAML's single quotes, stay readable inside a shell's single quotes."""
+    items = []
+    for u in units:
+        plain = yaml.safe_dump([u], default_flow_style=True, width=1 << 30).strip()[1:-1]
+        items.append(plain if plain == u else json.dumps(u))
+    return "[" + ", ".join(items) + "]"
+
+
+def exclude_hint(result: PrepareResult, dataset: str, failed: list[str]) -> str:
+    """The line telling how to leave a dataset's failed units out: its yaml's `exclude:` and the override, each
+    listing the units excluded already too (an override replaces the list), the override quoted for a shell."""
+    ids = sorted(set(result.excluded.get(dataset, [])) | set(failed))
+    flow = _flow_list(ids)
+    yaml_path = Path(result.configs_dir or "configs") / "datasets" / f"{dataset}.yaml"
+    verb = "set" if result.excluded.get(dataset) else "add"
+    override = shlex.quote(f"datasets.{dataset}.exclude={flow}")
+    return f"  to leave them out: {verb} exclude: {flow} in {yaml_path} (or pass {override})"
 
 
 def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
-    """Closing lines: what failed (k of n units done), what was skipped, where outputs went, how to resume."""
+    """Closing lines: what failed (k of n units done) and how to leave the failed units out, what was skipped,
+    where outputs went, how to resume."""
     lines = []
-    for o in result.outcomes:
+    failed_units: dict[str, set[str]] = {}
+    last_failed: dict[str, int] = {}  # dataset -> index of its last outcome with failed units: the hint goes there
+    for i, o in enumerate(result.outcomes):
+        if o.state == FAILED and o.failed:
+            failed_units.setdefault(o.dataset, set()).update(o.failed)
+            last_failed[o.dataset] = i
+    for i, o in enumerate(result.outcomes):
         label = f"{o.stage}[{o.dataset}]"
         if o.reused and o.state == WOULD_RUN:
             lines.append(f"{label}: would reuse {len(o.reused)} of {o.total} unit(s) from older keys")
@@ -797,11 +853,14 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
             lines.extend(f"  unit {u}: {err}" for u, err in o.failed.items())
             if o.path is not None:
                 lines.append(f"  details: {o.path / FAILED_DIR}/<unit>.json")
+            if last_failed.get(o.dataset) == i:
+                lines.append(exclude_hint(result, o.dataset, sorted(failed_units[o.dataset])))
         elif o.state == SKIPPED:
             lines.append(f"SKIPPED {label}: {o.message}")
         elif o.state == PENDING:
             lines.append(f"{label}: " + (o.message if o.message else f"{o.done}/{o.total} done; other shards pending"))
     lines.append(f"outputs: {result.cache_root}")
+    pending = any(o.state == PENDING for o in result.outcomes)
     refused = [o for o in result.outcomes if o.refused]
     if refused:
         # The resume command drops --force/--from, and a plain rerun would keep the refused stages' old outputs.
@@ -813,12 +872,13 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
         lines.append(f"to resume (finished units are kept): {resume_cmd}")
     elif refused:
         return lines  # the busy-unit and shard lines below would advise a plain rerun
-    elif any(o.busy for o in result.outcomes) and resume_cmd:
+    elif (any(o.busy for o in result.outcomes) or (pending and not result.sharded)) and resume_cmd:
+        # unsharded, a stage stays pending only because another prepare holds or redoes some of its units
         lines.append(
             "another prepare of the same cache keys is running some units; this run left them to it (nothing is "
             f"wrong). Once it has finished, a rerun finishes what is left: {resume_cmd}"
         )
-    elif any(o.state == PENDING for o in result.outcomes) and resume_cmd:
+    elif pending and resume_cmd:
         lines.append(
             "some stages wait for other shards: once those have finished, rerun each shard (every pass runs the stages "
             f"whose inputs are complete; --wait-shards SECONDS waits in the same pass instead): {resume_cmd}"

@@ -19,8 +19,16 @@ from pipeline.explain import key_changes, newest_key_info
 from pipeline.history import Invocation, compose_invocation, invocations_of
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.manifest import UnitRecord
-from pipeline.plan import PendingRaw, RawNotReady, StagePlan, damaged_units, load_final, plan_dataset
-from pipeline.reuse import find_donors, unit_digests
+from pipeline.plan import (
+    PendingRaw,
+    RawNotReady,
+    StagePlan,
+    damaged_units,
+    exclusion_note,
+    load_final,
+    plan_dataset,
+)
+from pipeline.reuse import known_without_running
 from pipeline.store import FAILED_DIR, UNITS_DIR
 
 log = logging.getLogger(__name__)
@@ -63,6 +71,8 @@ class StageStatus:
     reusable: list[str] = field(default_factory=list)
     """A stale stage: the units a prepare would take from older key folders (unchanged input digest) instead of
     running them, where that is known without running anything (see `collect_status`; `reuse_notes`)."""
+    excluded: list[str] = field(default_factory=list)
+    """The units the dataset's `exclude` leaves out of every stage (set when it could be planned; `dataset_notes`)."""
 
     @property
     def cell(self) -> str:
@@ -170,6 +180,7 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
         known: dict[str, dict[str, UnitRecord]] = {}
         for s in ds.stages:
             st = stage_status(dplan.stages[s], dplan.units)
+            st.excluded = list(dplan.excluded)
             _count_reusable(st, dplan.units, known)
             out.append(st)
     return out
@@ -178,18 +189,23 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
 def _count_reusable(st: StageStatus, units: list[str], known: dict[str, dict[str, UnitRecord]]) -> None:
     """Fill `st.reusable` for a stale stage and note in `known` the records the stage would have without running.
 
-    Cheap to know only where every upstream record of a unit is known: an upstream stage that is cached, or stale
-    with that unit reusable (its record would be the old one). Reads manifests and records and stats files only.
+    Cheap to know only where every upstream record of a unit is known: an upstream stage that is cached, stale
+    with that unit reusable (its record would be the old one), or partial at its key (an interrupted run) with that
+    unit's record intact there or reusable. The same records a dry run counts with (`reuse.known_without_running`).
+    Reads manifests and records and stats files only.
     """
     plan = st.plan
     if plan is None:
         return
     if st.state == "cached":
         known[st.stage] = load_final(plan) or {}
-    elif st.state == "stale":
-        donors = find_donors(plan.dirs, unit_digests(plan, units, known))
-        st.reusable = sorted(donors)
-        known[st.stage] = {u: d.record for u, d in donors.items()}
+    elif st.state == "stale" or (st.state == "partial" and load_final(plan) is None):
+        # A damaged finished folder (partial too) is left out, as in the dry run: which units it keeps is only
+        # known once the prepare has demoted it.
+        records, donors = known_without_running(plan, units, known)
+        if st.state == "stale":
+            st.reusable = sorted(donors)
+        known[st.stage] = {**records, **{u: d.record for u, d in donors.items()}}
 
 
 def reuse_notes(rows: list[StageStatus]) -> list[str]:
@@ -207,8 +223,9 @@ def reuse_notes(rows: list[StageStatus]) -> list[str]:
 
 def dataset_notes(rows: list[StageStatus]) -> list[str]:
     """One line per dataset that could not be planned (its error) or whose raw data the first `prepare` makes
-    (what and where)."""
+    (what and where); then one per dataset with excluded units (how many, which)."""
     out: dict[str, str] = {}
+    excluded = {r.dataset: exclusion_note(r.dataset, r.excluded) for r in rows if r.excluded}
     for r in rows:
         if r.dataset in out:
             continue
@@ -217,7 +234,7 @@ def dataset_notes(rows: list[StageStatus]) -> list[str]:
             out[r.dataset] = f"dataset {r.dataset}: not {p.action} yet; prepare does that first: {p.description}"
         elif r.dataset_error:
             out[r.dataset] = f"dataset {r.dataset}: cannot be planned: {r.detail}"
-    return list(out.values())
+    return [*out.values(), *excluded.values()]
 
 
 def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:

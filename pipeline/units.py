@@ -1,18 +1,28 @@
 """Running one unit: claim it, wipe its folder, call the stage's function, record its files (also in workers).
 
 Two plain `prepare`s of one key may run at once (a user starting the same command twice, two mixes sharing a
-dataset). They share the stage's `.partial` folder, so each unit is claimed with an exclusive `flock` on its own lock
-file, `<cache_root>/.locks/<dataset>/<stage>/<key16>.units/<unit>.lock` (beside the stage's lock file, outside the
-stage folder so it never moves when partial is renamed to final). The claim is held from before the unit's folder is
-cleared until its record is written; a unit claimed by another process is skipped (`BUSY`) and left to it. Claims
-are taken while holding the stage lock shared, and the finaliser holds it exclusive while it checks that no unit is
-claimed and renames the folder, so no unit can start writing into a folder that is being promoted. The kernel
-drops a claim when its holder dies, so SIGKILL never leaves a stale lock.
+dataset). They share the stage's `.partial` folder, so each unit has its own lock file,
+`<cache_root>/.locks/<dataset>/<stage>/<key16>.units/<unit>.lock` (beside the stage's lock file, outside the
+stage folder so it never moves when partial is renamed to final; the same file for the key's partial and finished
+folder). Lock protocol (all `flock`, which the kernel drops when its holder dies, so SIGKILL never leaves a stale
+lock):
+
+- A writer (a process that will clear, run or fill the unit in this key's folder) claims it EXCLUSIVE, taken
+  non-blocking while holding the stage lock shared; the claim is held from before the unit's folder is cleared
+  until its record is written. A unit another writer holds is skipped (`BUSY`) and left to it. While only readers
+  hold it the writer retries for up to `READERS_WAIT_S` (they hold it only while linking), then gives up (`BUSY`).
+- A reader (`_adopt` of a newer key, linking the unit's files out of this folder) holds it SHARED, non-blocking
+  and without the stage lock; it never waits for anything while holding it, so no cycle of waits can form. A
+  writer holding the unit means it is being redone: the reader runs its own unit instead.
+- The finaliser holds the stage lock exclusive while it checks that no WRITER holds a unit (`claimed_elsewhere`
+  probes with a shared lock, which readers do not block) and renames the folder, so no unit can start writing
+  into a folder being promoted; a reader linking from it meanwhile sees its links fail (the folder moved) or
+  complete (hard links keep the data), and checks them after. A forced recompute probes the same way.
 
 A task may carry a donor (pipeline/reuse.py): the same unit of an older key with the same input digest. Under the
-same claim its files are then hard-linked (or copied, to a temporary name first) into the empty unit folder, checked
-against the donor's record, and the record written last, exactly as for a unit that ran: a crash midway leaves the
-unit without a record, i.e. not done. The donor's folder is only read, with the donor unit's own claim held.
+task's own claim its files are then hard-linked (or copied, to a temporary name first) into the empty unit folder,
+checked against the donor's record as re-read under the reader's lock, and the record written last, exactly as for
+a unit that ran: a crash midway leaves the unit without a record, i.e. not done.
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ import fcntl
 import logging
 import os
 import shutil
+import time
 import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -30,9 +41,16 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.keys import canonical_json
-from pipeline.manifest import UnitRecord, check_record, check_unit_files, collect_unit_files, record_path
+from pipeline.manifest import (
+    UnitRecord,
+    check_record,
+    check_unit_files,
+    collect_unit_files,
+    manifest_records,
+    record_path,
+)
 from pipeline.stage import RAW, StageSpec, UnitContext, UpstreamUnit, load_registry
-from pipeline.store import FAILED_DIR, LOCK_SUFFIX, atomic_write, fsync_dir, write_json_atomic
+from pipeline.store import FAILED_DIR, LOCK_SUFFIX, MANIFEST_NAME, atomic_write, fsync_dir, read_json, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +68,9 @@ REUSED = "reused"
 
 UNIT_LOCKS_SUFFIX = ".units"
 _NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
+READERS_WAIT_S = 10.0
+"""How long a writer's claim waits for readers of the unit (adopters linking its files) to let go."""
+_READER_POLL_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -74,16 +95,16 @@ def _open_lock_file(path: Path) -> int:
     return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
 
 
-def try_claim(path: Path) -> int | None:
-    """Take an exclusive, non-blocking flock on `path`.
+def _flock_nb(path: Path, op: int) -> int | None:
+    """Take a non-blocking flock (`op`: LOCK_EX or LOCK_SH) on `path`.
 
     Returns:
-        The open descriptor holding the lock (close it to release), or None when another holder has it. A
+        The open descriptor holding it (close it to release), or None when a conflicting holder has it. A
         filesystem without lock support gets a warning and the descriptor unlocked, as `store.folder_lock` does.
     """
     fd = _open_lock_file(path)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, op | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
         return None
@@ -93,6 +114,44 @@ def try_claim(path: Path) -> int | None:
             raise
         log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
     return fd
+
+
+def held_by_writer(path: Path) -> bool:
+    """Whether a writer (an exclusive claim) holds `path` now; readers' shared locks do not count."""
+    fd = _flock_nb(path, fcntl.LOCK_SH)
+    release(fd)
+    return fd is None
+
+
+def try_claim(path: Path, wait_readers_s: float = 0.0) -> int | None:
+    """Claim a unit for writing: an exclusive, non-blocking flock on `path`.
+
+    Args:
+        path: the unit's lock file.
+        wait_readers_s: while only readers (`try_read`) hold it, retry for up to this long: they only link files
+            out of the unit (milliseconds; longer where they copy), and giving up would leave the unit to a
+            process that never writes it. A writer holding it ends the wait at once.
+
+    Returns:
+        The open descriptor holding the claim (close it to release), or None when another process holds it.
+    """
+    deadline = time.monotonic() + wait_readers_s
+    while True:
+        fd = _flock_nb(path, fcntl.LOCK_EX)
+        if fd is not None or time.monotonic() >= deadline or held_by_writer(path):
+            return fd
+        time.sleep(_READER_POLL_S)
+
+
+def try_read(path: Path) -> int | None:
+    """Hold a unit for reading (linking its files elsewhere): a shared, non-blocking flock on `path`.
+
+    Many readers may hold it at once; a writer's claim excludes them and they it.
+
+    Returns:
+        The open descriptor (close it to release), or None when a writer holds the unit.
+    """
+    return _flock_nb(path, fcntl.LOCK_SH)
 
 
 def release(fd: int | None) -> None:
@@ -118,17 +177,10 @@ def shared_lock(path: Path) -> Iterator[None]:
 
 
 def claimed_elsewhere(locks: UnitLocks, units: list[str]) -> list[str]:
-    """Units whose lock another holder has now (each is taken and released at once; call it under the stage lock
-    held exclusive, so no new claim can start meanwhile)."""
-    busy = []
-    for u in units:
-        if not locks.unit(u).exists():  # never claimed by anyone: nothing to probe
-            continue
-        fd = try_claim(locks.unit(u))
-        if fd is None:
-            busy.append(u)
-        release(fd)
-    return busy
+    """Units a writer holds now (each is probed with a shared lock, taken and released at once: readers linking
+    files out of a unit do not count, they write nothing here). Call it under the stage lock held exclusive, so no
+    new claim can start meanwhile."""
+    return [u for u in units if locks.unit(u).exists() and held_by_writer(locks.unit(u))]
 
 
 @dataclass(frozen=True)
@@ -141,11 +193,19 @@ class Donor:
     folder: Path
     """The older key's stage folder (finished or partial) holding `<unit>/` and the record."""
     record: UnitRecord
-    """Its record there (checked when found: sizes, and sha256 under --verify)."""
+    """Its record there when found (files checked by size); `_adopt` re-reads it under the unit's lock."""
     lock: Path
-    """The unit's lock file of that key: held while linking, so no process redoes it there meanwhile."""
+    """The unit's lock file of that key: held shared while linking, so no process redoes it there meanwhile."""
     finished: bool
     """Whether `folder` is a finished (manifest) folder rather than a partial one."""
+    manifest_id: tuple[int, ...] | None = None
+    """A finished donor: `file_identity` of the manifest `record` was read from, so `_adopt` re-reads the
+    manifest only when it was replaced since; None always re-reads it."""
+
+
+def file_identity(st: os.stat_result) -> tuple[int, ...]:
+    """What tells a file apart from one written under its name later (atomic writes give it a new inode)."""
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
 @dataclass
@@ -240,7 +300,7 @@ def _claim(task: UnitTask) -> tuple[str | None, int | None, UnitRecord | None]:
         with shared_lock(task.locks.stage):
             if not task.partial.is_dir():
                 return GONE, None, None
-            fd = try_claim(task.locks.unit(task.unit))
+            fd = try_claim(task.locks.unit(task.unit), wait_readers_s=READERS_WAIT_S)
             if fd is None:
                 return BUSY, None, None
             try:
@@ -282,12 +342,39 @@ def _link_or_copy(src: Path, dst: Path) -> None:
             shutil.copyfile(src, tmp)
 
 
+def _donor_record_now(donor: Donor, unit: str) -> tuple[UnitRecord | None, str | None]:
+    """The donor unit's record as it is now, with its files there by size (call it holding the unit's lock).
+
+    Returns:
+        (record, None), or (None, reason) when it has none now or its files do not match it.
+    """
+    if not donor.finished:
+        rec, reason = check_record(donor.folder, unit, rehash=False)
+        return (rec, None) if rec is not None else (None, reason or "its record is gone")
+    path = donor.folder / MANIFEST_NAME
+    try:
+        if donor.manifest_id is not None and file_identity(os.stat(path)) == donor.manifest_id:
+            rec = donor.record  # the very file it was read from
+        else:
+            rec = manifest_records(read_json(path), where=str(path)).get(unit)
+    except (OSError, ValueError, AttributeError) as e:
+        return None, f"{type(e).__name__}: {e}"
+    if rec is None:
+        return None, f"{path} has no record of it now"
+    reason = check_unit_files(rec, donor.folder / unit)
+    return (rec, None) if reason is None else (None, reason)
+
+
 def _adopt(task: UnitTask, out_dir: Path) -> UnitRecord | None:
     """Fill the claimed, empty `out_dir` with the donor's files and return the unit's record (not written yet).
 
-    The donor's folder is only read: its unit is claimed (non-blocking: a process redoing it there means it is not
-    reused) so it cannot be wiped while the links are made, and every linked file is then checked against the
-    donor's record (sizes; sha256 under --verify), which catches a folder demoted, gc'd or damaged meanwhile.
+    The donor's folder is only read. Its unit is held for reading (a shared lock, non-blocking: a process
+    redoing it there means it is not reused), so no writer can wipe or redo it while the links are made. Under
+    that lock its record is read again: the one remembered from the scan may have been replaced since by a
+    process that redid the unit there (same sizes, other bytes), so the unit is reused only if the record now has
+    this task's digest and the remembered files (names, sizes, sha256). A donor folder renamed (promoted, demoted)
+    or removed meanwhile makes a link fail, and the linked files are checked against the record (sizes; sha256
+    under --verify): either way the unit is run instead.
 
     Returns:
         The record (the donor's files and info, this task's digest), or None (logged) when the donor cannot be
@@ -296,28 +383,32 @@ def _adopt(task: UnitTask, out_dir: Path) -> UnitRecord | None:
     donor = task.donor
     src = donor.folder / task.unit
     try:
-        fd = try_claim(donor.lock)
+        fd = try_read(donor.lock)
         if fd is None:
-            log.info("unit %s: %s holds it in another process; running it instead", task.unit, donor.folder.name)
+            log.info("unit %s: another process is redoing it in %s; running it instead", task.unit, donor.folder.name)
             return None
         try:
-            reason = check_unit_files(donor.record, src)
+            now, reason = _donor_record_now(donor, task.unit)
+            if now is not None and (task.digest is None or now.digest != task.digest):
+                reason = "its input digest there is not this unit's any more"
+            elif now is not None and now.files != donor.record.files:
+                reason = "it was redone there since it was found (its files changed)"
             if reason is None:
-                for f in donor.record.files:
+                for f in now.files:
                     _link_or_copy(src / f.path, out_dir / f.path)
         finally:
             release(fd)
         if reason is None:
-            reason = check_unit_files(donor.record, out_dir, rehash=task.verify)
+            reason = check_unit_files(now, out_dir, rehash=task.verify)
     except OSError as e:
         reason = f"{type(e).__name__}: {e}"
     if reason is not None:
         log.warning("unit %s: not reusing it from %s (%s); running it instead", task.unit, donor.folder, reason)
         return None
     # The links' names must be durable before the record vouches for them (the data already is: the donor's was).
-    for folder in sorted({(out_dir / f.path).parent for f in donor.record.files} | {out_dir}):
+    for folder in sorted({(out_dir / f.path).parent for f in now.files} | {out_dir}):
         fsync_dir(folder)
-    return UnitRecord(id=task.unit, files=donor.record.files, info=donor.record.info, digest=task.digest)
+    return UnitRecord(id=task.unit, files=now.files, info=now.info, digest=task.digest)
 
 
 def _write_record(task: UnitTask, record: UnitRecord) -> None:

@@ -240,6 +240,10 @@ SPEC = StageSpec(
     # ~28 px off at the border for a typical fisheye), and their valid_area leaves out pixels without a source. Output
     # of every other dataset (stereo, pinhole mono, PINHOLE / SIMPLE_PINHOLE COLMAP, C3VD omni) is unchanged, apart
     # from the new `undistorted` attribute; the bump only re-keys the cache.
+    # Not bumped for the adapter fixes of session 8 (C3VD raw 65535 and Hamlyn depth >= 300 mm read as unknown,
+    # Endomapper split at unregistered frames, stereo baselines checked to be mm): each came with a new adapter option
+    # (saturated_is_unknown, max_valid_mm, min_segment_frames / frame_step, baseline_range_mm), and the resolved
+    # options enter the raw fingerprint, so exactly those datasets' keys changed; a bump would re-key every dataset.
     version=5,
     inputs=("raw",),
     Params=Params,

@@ -4,6 +4,6 @@ source:
   root: ${oc.env:ENDO3R_RAW,data/raw}/endovis17
   # crop defaults to [320, 28, 1280, 1024]: the camera image inside the 1920x1080 video frames (1280x1024 frames
   # are taken as already cropped); `crop: null` reads frames as they are.
-  options: {}            # endo3r.data.endovis17.Options: sequence_glob, left_dir, right_dir, image_glob, calibration, crop, sequences
+  options: {}            # endo3r.data.endovis17.Options: sequence_glob, left_dir, right_dir, image_glob, calibration, crop, baseline_range_mm, sequences
 stages: [rectify, stereo_depth, optical_flow, video_depth, pack]
 params: {}               # stage defaults: pseudo-depth from Depth Anything V2 (weights needed)

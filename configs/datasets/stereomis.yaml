@@ -2,7 +2,7 @@ name: stereomis
 source:
   adapter: stereomis
   root: ${oc.env:ENDO3R_RAW,data/raw}/stereomis
-  options: {}            # endo3r.data.stereomis.Options: sequences_file, video_glob, calibration, groundtruth, translation_scale_mm, timestamp_scale_s, sequences
+  options: {}            # endo3r.data.stereomis.Options: sequences_file, video_glob, calibration, groundtruth, translation_scale_mm, timestamp_scale_s, baseline_range_mm, sequences
 stages: [rectify, stereo_depth, optical_flow, video_depth, pack]
 params:                # per-dataset stage params (override configs/stages/*.yaml)
   video_depth: {backend: none}        # stereo depth + GT trajectory

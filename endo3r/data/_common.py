@@ -108,6 +108,51 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
+BASELINE_RANGE_MM: tuple[float, float] = (1.0, 30.0)
+"""Plausible stereo baselines (mm) of surgical stereo endoscopes, the default of every real-data stereo adapter's
+`baseline_range_mm` option. Rigs that fit a trocar have baselines of a few mm (da Vinci ~4-5.5 mm, Hamlyn's
+rectified pairs ~5.3 mm; no such rig is wider than its ~10-15 mm shaft), so a wide margin either side still tells
+a calibration in millimetres from one in metres (0.004) or centimetres (0.4), which would make every stereo depth
+1000x or 10x too small."""
+
+
+def check_baseline_mm(value: float, file: Path | str, option_key: str, valid_range: Any = BASELINE_RANGE_MM) -> float:
+    """Check a stereo baseline read from a calibration file against a plausible range for surgical endoscopes.
+
+    Args:
+        value: the baseline (|T| of the left -> right translation) as read, taken to be millimetres.
+        file: the calibration file it came from (named in the error).
+        option_key: the adapter option that widens the range (e.g. `scared.options.baseline_range_mm`).
+        valid_range: (min, max) accepted baseline in mm; a range with min > max or min < 0 is a ValueError.
+
+    Returns:
+        `value`, unchanged.
+
+    Raises:
+        DataError: the baseline is not finite or lies outside `valid_range`.
+        ValueError: `valid_range` is not two numbers 0 <= min <= max.
+    """
+    lo, hi = check_baseline_range(valid_range, option_key)
+    if not np.isfinite(value) or not lo <= value <= hi:
+        raise DataError(
+            f"{file}: stereo baseline {value!r} is outside {lo:g} .. {hi:g} mm, the plausible range for surgical "
+            "stereo endoscopes; the calibration's translation T must be in mm (a value in metres or centimetres "
+            f"gives depth 1000x or 10x too small). For a rig that really is outside it, set {option_key}"
+        )
+    return value
+
+
+def check_baseline_range(valid_range: Any, option_key: str) -> tuple[float, float]:
+    """(min, max) of a `baseline_range_mm` option, checked: two numbers with 0 <= min <= max; ValueError otherwise."""
+    try:
+        lo, hi = (float(v) for v in valid_range)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{option_key}: expected [min_mm, max_mm], got {valid_range!r}") from err
+    if not (0.0 <= lo <= hi):
+        raise ValueError(f"{option_key}: expected 0 <= min_mm <= max_mm, got {valid_range!r}")
+    return lo, hi
+
+
 def safe_id(*parts: str) -> str:
     """Join name parts into a sequence id usable as a file name (letters, digits, '_' and '-' only)."""
     joined = "_".join(p for p in parts if p)

@@ -4,7 +4,7 @@ Layout read (one sequence per folder holding a `pose.txt`)::
 
     <root>/<sequence>/
         {i}_color.png          RGB frames, 0-based (or {i:04d}_color.png)
-        {i:04d}_depth.tiff     uint16 z-depth, depth_mm = value * 100 / 65535, 0 = unknown   (optional)
+        {i:04d}_depth.tiff     uint16 z-depth, depth_mm = value * 100 / 65535, 0 and 65535 = unknown   (optional)
         pose.txt               one line per frame: 16 comma-separated floats of a 4x4 camera-to-world (mm),
                                column-major (np.reshape(4, 4).T)
         calibration.ini        camera model (looked up in the sequence folder, then in the root)
@@ -22,9 +22,10 @@ section header is optional) with either
 The option `K` (fx, fy, cx, cy) overrides the file and declares the images pinhole (no omni model).
 
 Unconfirmed (third-party code, not the dataset page): camera-to-world mm column-major poses, the 0..100 mm
-uint16 depth encoding, the `{i}` vs `{i:04d}` colour-file naming (detected from frame 0, or set
-`color_pattern`); whether the depth TIFF is z-depth (assumed: the usual renderer output) or range along the ray
-(set `depth_is_range`); whether cx, cy are 1-based as in MATLAB (set `omni_centre_one_based`; default 0-based).
+uint16 depth encoding (65535, its ceiling, is read as "100 mm or farther" = 0 unknown: `saturated_is_unknown`),
+the `{i}` vs `{i:04d}` colour-file naming (detected from frame 0, or set `color_pattern`); whether the depth TIFF
+is z-depth (assumed: the usual renderer output) or range along the ray (set `depth_is_range`);
+whether cx, cy are 1-based as in MATLAB (set `omni_centre_one_based`; default 0-based).
 The model's x = column reading of (cx, cy) follows from C3VD's values (cx ~ width / 2).
 """
 
@@ -82,6 +83,9 @@ class Options:
     """The depth TIFF holds distance along each pixel's ray (converted to z-depth here) instead of z-depth."""
     omni_centre_one_based: bool = False
     """The omnidirectional model's cx, cy are 1-based (MATLAB) pixel coordinates; 1 is subtracted."""
+    saturated_is_unknown: bool = True
+    """A depth TIFF value of 65535 (the uint16 ceiling, i.e. 100 mm or farther) becomes 0 = unknown instead of a valid
+    100 mm. The C3VD docs do not say so; EndoDAC's C3VD evaluation keeps only gt < 100 mm, which suggests it."""
 
 
 def read_pose_file(path: Path) -> np.ndarray:
@@ -179,6 +183,8 @@ class C3vdSequence(Sequence):
     """Millimetres per depth unit."""
     depth_is_range: bool = False
     """Depth TIFFs hold range along the ray; frames convert it to z-depth."""
+    saturated_is_unknown: bool = True
+    """Raw depth 65535 (the encoding's ceiling) becomes 0 = unknown."""
     calibration: Path | None = None
     """The camera file read (it may sit in the dataset root, outside `root`), or None when `K` came from options."""
 
@@ -224,6 +230,9 @@ class C3vdSequence(Sequence):
                         f"expected uint16 {image.shape[:2]}"
                     )
                 depth = raw.astype(np.float64) * self.depth_scale_mm
+                if self.saturated_is_unknown:
+                    # The ceiling of a clipped encoding: the surface is at least that far, its depth is not known.
+                    depth[raw == np.iinfo(np.uint16).max] = 0.0
                 if self.depth_is_range:
                     depth = depth * self._range_to_z(depth.shape)
                 depth = depth.astype(np.float32)
@@ -311,5 +320,6 @@ class C3vdDataset:
             K=K,
             depth_scale_mm=o.depth_scale_mm,
             depth_is_range=o.depth_is_range,
+            saturated_is_unknown=o.saturated_is_unknown,
             calibration=calib,
         )

@@ -18,19 +18,29 @@ into `Sequence.colmap_camera` and `K` is the pinhole of the undistorted view
 `Frame.image` stays the raw distorted image; the `rectify` stage resamples it to that pinhole view, as it does for
 C3VD's omnidirectional images. The parameters are also kept in `Sequence.meta`.
 No depth. All images of a sequence must share one camera.
+
+Unregistered frames: COLMAP leaves some video frames out (motion blur, fluid, a view it cannot place), and a hole can
+span minutes. The frame number of an image is the last digit run of its name (`frame_000123.png` -> 123); where
+consecutive registered frames differ by more than the video's step (`frame_step`, or the smallest difference seen),
+the sequence is split there into contiguous segments, each its own `Sequence` named `<folder>_<first frame number>`,
+so optical flow and stride-1 clips never pair frames across a hole. Segments shorter than `min_segment_frames` are
+dropped (logged). A model without gaps stays one sequence named after its folder. `Sequence.meta["source_frames"]`
+holds each frame's number. Names without a number (or numbers out of name order) cannot show gaps: such a model
+stays one sequence, with a warning.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from endo3r.backends.undistort import PINHOLE_MODELS, colmap_pinhole_view
 from endo3r.data._common import glob_visible, invert_rigid, natural_key, parse_options, read_image_rgb, safe_id
+from endo3r.data._frame_numbers import contiguous_runs, frame_number
 from endo3r.data.schema import ColmapCamera, DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
@@ -49,7 +59,15 @@ class Options:
     scale_to_mm: float = 1.0
     """Millimetres per COLMAP model unit."""
     sequences: list[str] = field(default_factory=list)
-    """Only these sequence ids (folder names); empty = all."""
+    """Only these sequence ids: folder names (all of a folder's segments) or segment ids `<folder>_<first frame>`;
+    empty = all."""
+    min_segment_frames: int = 8
+    """When a sequence is split at unregistered frames, segments with fewer frames are dropped: 8 is the training clip
+    length (configs/stages/pack.yaml `clip_len`), so a shorter run gives no clip. A model without gaps is kept whole
+    at any length."""
+    frame_step: int = 0
+    """Difference of the frame numbers in the names of two consecutive video frames (e.g. 5 for every 5th frame
+    extracted); 0 = the smallest difference between consecutive registered frames. A larger difference is a gap."""
 
 
 @dataclass
@@ -91,18 +109,38 @@ class EndomapperDataset:
         self.options = parse_options(Options, options, self.name)
         if self.options.scale_to_mm <= 0:
             raise ValueError(f"endomapper.options.scale_to_mm: expected > 0, got {self.options.scale_to_mm}")
+        if self.options.min_segment_frames < 1:
+            raise ValueError(
+                f"endomapper.options.min_segment_frames: expected >= 1, got {self.options.min_segment_frames}"
+            )
+        if self.options.frame_step < 0:
+            raise ValueError(
+                f"endomapper.options.frame_step: expected >= 0 (0 = inferred), got {self.options.frame_step}"
+            )
 
     def sequences(self) -> list[EndomapperSequence]:
-        """Every folder with a model folder, sorted by name."""
+        """Every folder with a model folder, sorted by name; a model with unregistered frames gives one sequence per
+        contiguous segment (see the module docstring)."""
         o = self.options
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing Endomapper root folder")
         folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.model_dir).is_dir())
-        if o.sequences:
-            folders = [p for p in folders if p.name in o.sequences]
+        wanted = set(o.sequences)
+        if wanted:
+            # a segment id is `<folder id>_<number>`: its folder must be read to find it
+            folders = [
+                p for p in folders if p.name in wanted or any(w.startswith(safe_id(p.name) + "_") for w in wanted)
+            ]
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a COLMAP model in {o.model_dir!r}")
-        return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
+        out: list[EndomapperSequence] = []
+        for p in folders:
+            built = isolate(lambda p=p: self._segments(p), self.name, safe_id(p.name), p)
+            segments = built if isinstance(built, list) else [built]
+            if wanted and p.name not in wanted:
+                segments = [s for s in segments if s.id in wanted]
+            out.extend(segments)
+        return out
 
     def skipped_folders(self) -> list[tuple[Path, str]]:
         """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a model folder, with why (what
@@ -115,6 +153,62 @@ class EndomapperDataset:
             (p, f"no COLMAP model folder {o.model_dir}")
             for p in sorted(folders)
             if not (p / o.model_dir).is_dir() and (not o.sequences or p.name in o.sequences)
+        ]
+
+    def _segments(self, seq: Path) -> list[EndomapperSequence]:
+        """The folder's model as one sequence, or one per contiguous segment of registered frames."""
+        whole = self._sequence(seq)
+        names = whole.meta["image_names"]
+        numbers = [frame_number(n) for n in names]
+        if any(n is None for n in numbers) or any(b <= a for a, b in zip(numbers, numbers[1:])):
+            log.warning(
+                "%s: registered image names do not carry increasing frame numbers (e.g. %r); unregistered frames "
+                "cannot be found, so the model stays one sequence",
+                seq,
+                names[0],
+            )
+            return [whole]
+        whole.meta["source_frames"] = list(numbers)
+        runs, step = contiguous_runs(numbers, self.options.frame_step)
+        if len(runs) == 1:
+            return [whole]
+        missing = sum((numbers[b] - numbers[b - 1]) // step - 1 for b in (r.start for r in runs[1:]))
+        kept = [r for r in runs if len(r) >= self.options.min_segment_frames]
+        dropped = sum(len(r) for r in runs) - sum(len(r) for r in kept)
+        log.warning(
+            "%s: %d gap(s) of unregistered frames (about %d frames at step %d); split into %d segment(s) of >= %d "
+            "frames, %d frame(s) in %d shorter segment(s) dropped (min_segment_frames)",
+            seq,
+            len(runs) - 1,
+            missing,
+            step,
+            len(kept),
+            self.options.min_segment_frames,
+            dropped,
+            len(runs) - len(kept),
+        )
+        if not kept:
+            raise DataError(
+                f"{seq / self.options.model_dir}: every contiguous run of registered frames is shorter than "
+                f"min_segment_frames={self.options.min_segment_frames} (runs of {[len(r) for r in runs]} frames "
+                "between unregistered ones); lower source.options.min_segment_frames to keep them"
+            )
+        # Named by the first frame's number, not by the segment's ordinal: the name then says where in the video the
+        # segment is and stays the same when another segment is dropped or a re-run of COLMAP registers more frames.
+        return [
+            replace(
+                whole,
+                id=safe_id(seq.name, str(numbers[r.start])),
+                meta={
+                    **whole.meta,
+                    "image_names": names[r.start : r.stop],
+                    "source_frames": numbers[r.start : r.stop],
+                    "segment_of": whole.id,
+                },
+                images=whole.images[r.start : r.stop],
+                T_wc=whole.T_wc[r.start : r.stop].copy(),
+            )
+            for r in kept
         ]
 
     def _sequence(self, seq: Path) -> EndomapperSequence:

@@ -10,7 +10,8 @@ Layout read, after an mmsegmentation project README (folder and file names are u
 Calibration keys (the format seen in a third-party EndoVis18 loader; assumed the same for EndoVis17):
 `width`, `height`, `Camera-0-F` (fx fy), `Camera-0-C` (cx cy), `Camera-0-K` (OpenCV distortion),
 `Camera-1-F`, `Camera-1-C`, `Camera-1-K`, `Extrinsic-Omega` (Rodrigues vector, left -> right), `Extrinsic-T`
-(left -> right translation, taken as mm). Camera 0 = left.
+(left -> right translation, taken as mm: a baseline outside `baseline_range_mm`, 1 .. 30 mm by default, is
+rejected as a file in other units). Camera 0 = left.
 
 EndoVis17 frames come from 1920x1080 video with the 1280x1024 camera image at pixel (320, 28), so the default
 `crop` is `[320, 28, 1280, 1024]` (x, y, w, h): larger frames are cropped, frames already 1280x1024 are used as
@@ -25,11 +26,22 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from endo3r.data._common import glob_visible, parse_options, read_image_rgb, require_file, safe_id, sorted_by_number
+from endo3r.data._common import (
+    BASELINE_RANGE_MM,
+    check_baseline_mm,
+    check_baseline_range,
+    glob_visible,
+    parse_options,
+    read_image_rgb,
+    require_file,
+    safe_id,
+    sorted_by_number,
+)
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
 log = logging.getLogger(__name__)
@@ -57,10 +69,24 @@ class Options:
     an mmsegmentation project README)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
+    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
+    """(min, max) stereo baseline (mm) accepted from the calibration; outside it the file is taken to be in other
+    units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
-def read_calibration(path: Path) -> tuple[StereoCalibration, tuple[int, int]]:
-    """Parse an EndoVis `key: values // comment` calibration -> (StereoCalibration, (W, H) it belongs to)."""
+def read_calibration(
+    path: Path, baseline_range_mm: Any = BASELINE_RANGE_MM, option_key: str = "endovis17.options.baseline_range_mm"
+) -> tuple[StereoCalibration, tuple[int, int]]:
+    """Parse an EndoVis `key: values // comment` calibration -> (StereoCalibration, (W, H) it belongs to).
+
+    Args:
+        path: the calibration text file.
+        baseline_range_mm: (min, max) accepted |Extrinsic-T| in mm (`check_baseline_mm`).
+        option_key: the option named when the baseline is out of range.
+
+    Raises:
+        DataError: a missing or malformed key, or a baseline outside `baseline_range_mm` (T not in mm).
+    """
     values: dict[str, list[float]] = {}
     try:
         text = require_file(path, "stereo calibration text").read_text()
@@ -103,6 +129,7 @@ def read_calibration(path: Path) -> tuple[StereoCalibration, tuple[int, int]]:
         T=np.asarray(get("Extrinsic-T", 3), dtype=np.float64),
         image_size=size,
     )
+    check_baseline_mm(calib.baseline_mm, path, option_key, baseline_range_mm)
     return calib, size
 
 
@@ -155,6 +182,7 @@ class EndoVis17Dataset:
         self.options = parse_options(self.Options, options, self.name)
         if self.options.crop is not None and len(self.options.crop) != 4:
             raise ValueError(f"{self.name}.options.crop: expected [x, y, w, h], got {self.options.crop}")
+        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
 
     def sequences(self) -> list[StereoFolderSequence]:
         """Every sequence folder, sorted by the number in its name."""
@@ -177,7 +205,9 @@ class EndoVis17Dataset:
         if not left:
             raise DataError(f"{left_dir}: no frames match {o.image_glob!r}")
         right = [require_file(seq / o.right_dir / p.name, f"right frame for {p.name}") for p in left]
-        stereo, size = read_calibration(seq / o.calibration)
+        stereo, size = read_calibration(
+            seq / o.calibration, o.baseline_range_mm, f"{self.name}.options.baseline_range_mm"
+        )
         crop = tuple(o.crop) if o.crop is not None else None
         if crop is not None and size != (crop[2], crop[3]):
             if size[0] < crop[0] + crop[2] or size[1] < crop[1] + crop[3]:

@@ -9,7 +9,8 @@ procedures ... 1280x1024 ... left and right eye camera image as well as the ster
         camera_calibration.txt       `key: values // comment` lines (see `endo3r.data.endovis17`)
 
 Unconfirmed: the folder and file names (`seq_K`, `left_frames`, `right_frames`, `camera_calibration.txt` come from
-one third-party loader) and the translation unit of `Extrinsic-T` (taken as mm). No depth, no poses.
+one third-party loader) and the translation unit of `Extrinsic-T` (taken as mm; checked against
+`baseline_range_mm`). No depth, no poses.
 """
 
 from __future__ import annotations

@@ -7,12 +7,14 @@ Layout read (one sequence per `rectifiedNN` folder)::
     <root>/rectifiedNN/
         image01/<stem>.jpg     left, rectified, RGB uint8 (stem = an integer frame number)
         image02/<stem>.jpg     right, rectified
-        depth01/<stem>.png     uint16 depth of the left view in mm, 0 = unknown   (optional folder)
+        depth01/<stem>.png     uint16 depth of the left view in mm, 0 = unknown, saturates at 300 mm (optional folder)
         intrinsics.txt         whitespace matrix, the top-left 3x3 is K (np.loadtxt, as EDaM reads it)
         extrinsics.txt         optional 3x4 [R|T] left -> right in mm; only |T| (the baseline) is used
 
 The pair is already rectified, so `Sequence.stereo` is None, `rectified` is True and `baseline_mm` comes from
-`extrinsics.txt` or, without it, the `baseline_mm` option (None: unknown). No poses (T_wc is None).
+`extrinsics.txt` or, without it, the `baseline_mm` option (None: unknown); either must lie in `baseline_range_mm`
+(1 .. 30 mm by default, so a value in metres is an error). No poses (T_wc is None). Depth >= `max_valid_mm`
+(300 mm: the release's saturation value, which EDaM's evaluation ignores) becomes 0 = unknown.
 
 Unconfirmed: file-name zero-padding (frames are ordered by the integer in the stem, whatever the padding);
 whether the release's `extrinsics.txt` exists per sequence and what it holds; native image sizes. The
@@ -30,6 +32,9 @@ import cv2
 import numpy as np
 
 from endo3r.data._common import (
+    BASELINE_RANGE_MM,
+    check_baseline_mm,
+    check_baseline_range,
     glob_visible,
     is_hidden,
     parse_options,
@@ -67,6 +72,12 @@ class Options:
     """Baseline to report when the sequence has no extrinsics file (None = unknown)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
+    max_valid_mm: float = 300.0
+    """Depth values >= this (mm) become 0 (unknown): the release's depth saturates at 300 mm (EDaM README), so a
+    300 mm pixel means "300 mm or farther", and EDaM's evaluation ignores depths above 300 mm."""
+    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
+    """(min, max) stereo baseline (mm) accepted from `extrinsics.txt` or `baseline_mm`; outside it the value is
+    taken to be in other units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
 @dataclass
@@ -81,6 +92,8 @@ class HamlynSequence(Sequence):
     """Depth PNG per frame, or None."""
     K: np.ndarray = field(default_factory=lambda: np.eye(3))
     """(3, 3) rectified intrinsics."""
+    max_valid_mm: float = 300.0
+    """Depths >= this (mm) are saturated and become 0 (unknown)."""
 
     def __len__(self) -> int:
         return len(self.left)
@@ -108,6 +121,8 @@ class HamlynSequence(Sequence):
                         f"{self.depth[i]} (frame {i}): depth {raw.shape} differs from image {image.shape[:2]}"
                     )
                 depth = raw.astype(np.float32)
+                # Saturated pixels say "this far or farther": not a depth to supervise or score with.
+                depth[depth >= self.max_valid_mm] = 0.0
             yield Frame(index=i, image=image, image_right=right, K=self.K.copy(), depth_gt=depth)
 
 
@@ -133,6 +148,9 @@ class HamlynDataset:
         """Args: root: folder holding `rectifiedNN/`. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
+        if not self.options.max_valid_mm > 0:
+            raise ValueError(f"hamlyn.options.max_valid_mm: expected > 0, got {self.options.max_valid_mm}")
+        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
 
     def sequences(self) -> list[HamlynSequence]:
         """Every sequence folder, sorted by name."""
@@ -167,9 +185,13 @@ class HamlynDataset:
         if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise DataError(f"{seq / o.intrinsics}: not an intrinsics matrix: {K.tolist()}")
         baseline = o.baseline_mm
+        where = f"{seq}: option hamlyn.options.baseline_mm"
         if (seq / o.extrinsics).is_file():
             ext = _load_matrix(seq / o.extrinsics, (3, 4))
             baseline = float(np.linalg.norm(ext[:3, 3]))
+            where = seq / o.extrinsics
+        if baseline is not None:
+            check_baseline_mm(baseline, where, f"{self.name}.options.baseline_range_mm", o.baseline_range_mm)
         return HamlynSequence(
             dataset=self.name,
             id=safe_id(seq.name),
@@ -181,4 +203,5 @@ class HamlynDataset:
             right=right,
             depth=depth,
             K=K,
+            max_valid_mm=o.max_valid_mm,
         )

@@ -18,7 +18,8 @@ scene points, `K` = the calibration's left K at the video's half-frame size.
 Without `endoscope_calibration.yaml`, the first JSON's `camera-calibration` is used.
 
 Unconfirmed (no source read states them): the full key list of the yaml; pose translation in mm (inferred from the
-toolkit); the video frame rate (taken from the container); whether every test-set frame has scene points.
+toolkit); the calibration's T in mm (a baseline outside `baseline_range_mm`, 1 .. 30 mm by default, is rejected as
+a file in other units); the video frame rate (taken from the container); whether every test-set frame has scene points.
 Keyframe folders without `data/rgb.mp4` (keyframe 5 is a single frame) are skipped with a log message.
 """
 
@@ -34,7 +35,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.data._common import MemberStore, as_matrix, check_rigid, invert_rigid, parse_options, read_tiff, safe_id
+from endo3r.data._common import (
+    BASELINE_RANGE_MM,
+    MemberStore,
+    as_matrix,
+    check_baseline_mm,
+    check_baseline_range,
+    check_rigid,
+    invert_rigid,
+    parse_options,
+    read_tiff,
+    safe_id,
+)
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
@@ -63,6 +75,9 @@ class Options:
     """Point-map file name for a frame index."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (e.g. `dataset1_keyframe2`); empty = all."""
+    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
+    """(min, max) stereo baseline (mm) accepted from the calibration; outside it the file is taken to be in other
+    units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
 def _read_yaml_calibration(path: Path, image_size: tuple[int, int]) -> StereoCalibration:
@@ -177,6 +192,7 @@ class ScaredDataset:
         """Args: root: folder holding `dataset_N/`. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
+        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
 
     def sequences(self) -> list[ScaredSequence]:
         """Every keyframe folder with a video, sorted by dataset and keyframe number."""
@@ -261,6 +277,12 @@ class ScaredDataset:
         else:
             log.info("%s: no %s, using camera-calibration of the first frame JSON", kf, o.calibration)
             stereo = _json_calibration(first, f"{store.path}:{ordered[0]}", image_size)
+        check_baseline_mm(
+            stereo.baseline_mm,
+            calib_path if calib_path.is_file() else f"{store.path}:{ordered[0]} (camera-calibration)",
+            f"{self.name}.options.baseline_range_mm",
+            o.baseline_range_mm,
+        )
 
         points = MemberStore(kf / o.scene_points, "scene-point TIFF")
         return ScaredSequence(

@@ -15,7 +15,8 @@ ground-truth line, no depth.
 
 Unconfirmed: native resolution; that the ground truth has exactly one line per video frame (checked, error if
 not); the ground-truth timestamp unit (seconds as in TUM; set `timestamp_scale_s`); the timestamp JSON (not read);
-the calibration's translation unit (taken as mm). Masks are not read.
+the calibration's translation unit (taken as mm; a baseline outside `baseline_range_mm`, 1 .. 30 mm by
+default, is rejected as a file in other units). Masks are not read.
 """
 
 from __future__ import annotations
@@ -25,10 +26,20 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from endo3r.data._common import glob_visible, parse_options, quat_to_rotation, require_file, safe_id
+from endo3r.data._common import (
+    BASELINE_RANGE_MM,
+    check_baseline_mm,
+    check_baseline_range,
+    glob_visible,
+    parse_options,
+    quat_to_rotation,
+    require_file,
+    safe_id,
+)
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
 
@@ -54,10 +65,21 @@ class Options:
     (the release's unit is unconfirmed; public readers accept both forms)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
+    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
+    """(min, max) stereo baseline (mm) accepted from the calibration; outside it the file is taken to be in other
+    units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
-def read_calibration(path: Path) -> StereoCalibration:
-    """Read `StereoCalibration.ini` into a StereoCalibration (X_r = R X_l + T, mm)."""
+def read_calibration(path: Path, baseline_range_mm: Any = BASELINE_RANGE_MM) -> StereoCalibration:
+    """Read `StereoCalibration.ini` into a StereoCalibration (X_r = R X_l + T, mm).
+
+    Args:
+        path: the INI file.
+        baseline_range_mm: (min, max) accepted |T| in mm (`check_baseline_mm`).
+
+    Raises:
+        DataError: a missing or malformed key, or a baseline outside `baseline_range_mm` (T not in mm).
+    """
     cfg = configparser.ConfigParser()
     try:
         if not cfg.read(require_file(path, "stereo calibration INI")):
@@ -92,6 +114,7 @@ def read_calibration(path: Path) -> StereoCalibration:
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
         raise DataError(f"{path}: [StereoRight] R_0..R_8 is not a rotation matrix")
     T = np.array([num("StereoRight", f"T_{i}") for i in range(3)])
+    check_baseline_mm(float(np.linalg.norm(T)), path, "stereomis.options.baseline_range_mm", baseline_range_mm)
     return StereoCalibration(K_left=K_l, dist_left=d_l, K_right=K_r, dist_right=d_r, R=R, T=T, image_size=size_l)
 
 
@@ -173,6 +196,7 @@ class StereoMisDataset:
         """Args: root: the `StereoMIS` folder. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
+        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
 
     def sequences(self) -> list[StereoMisSequence]:
         """Sequences from `sequences.txt` (in its order), or every folder with a calibration file (sorted)."""
@@ -221,7 +245,7 @@ class StereoMisDataset:
             raise DataError(
                 f"{seq}: expected exactly one video matching {o.video_glob!r}, found {[v.name for v in videos]}"
             )
-        stereo = read_calibration(seq / o.calibration)
+        stereo = read_calibration(seq / o.calibration, o.baseline_range_mm)
         ts, T_wc = read_tum(seq / o.groundtruth, o.translation_scale_mm)
         info = video_info(videos[0])
         check_frame_count(videos[0], info, len(T_wc), f"{seq / o.groundtruth} (poses)")

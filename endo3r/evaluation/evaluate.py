@@ -309,6 +309,28 @@ def _input_crop(proto: DepthProtocol, seq: Sequence) -> tuple[InputCrop | None, 
     return crop, None
 
 
+def cap_adapter(seq: Sequence, adapter: str | None) -> str | None:
+    """The adapter id whose per-dataset depth caps (`DATASET_MAX_DEPTH_MM`) apply to a sequence.
+
+    An adapter's own sequence carries its adapter id in `Sequence.dataset`, the key its input crop is looked up by,
+    so the cap uses it too; the rectify stage's frames carry the dataset config's name there (`c3vd_test`), so for
+    them the caller's `adapter` (the config's `source.adapter`) decides, falling back to `Sequence.dataset`.
+    """
+    if isinstance(seq, RectifiedSequence):
+        return adapter if adapter is not None else seq.dataset
+    return seq.dataset
+
+
+def dataset_adapter(dataset: str, configs_dir: Path | None = None) -> str:
+    """`source.adapter` of `configs/datasets/<dataset>.yaml` (the dataset config's name when the yaml has none)."""
+    path = (Path(configs_dir) if configs_dir else paths.configs_dir()) / "datasets" / f"{dataset}.yaml"
+    if not path.is_file():
+        return dataset
+    source = OmegaConf.load(path).get("source", None)
+    adapter = source.get("adapter", None) if source is not None else None
+    return str(adapter) if adapter else dataset
+
+
 def evaluate_sequence_prediction(
     seq: Sequence,
     predictor: Predictor,
@@ -320,10 +342,14 @@ def evaluate_sequence_prediction(
 ) -> tuple[SequenceEval, dict[str, SequenceDepthResult]]:
     """Run `predictor` over one sequence and score it (once per distinct input crop the protocols need).
 
+    Args:
+        dataset: adapter id of the data (`source.adapter`): the depth caps of rectified frames (see `cap_adapter`;
+            an adapter's own sequences use their `Sequence.dataset`).
+
     Returns:
         (the sequence's summary, protocol -> its full depth result for frame-weighted combination).
     """
-    protos = [get_protocol(name, dataset, protocol_params) for name in protocols]
+    protos = [get_protocol(name, cap_adapter(seq, dataset), protocol_params) for name in protocols]
     groups: dict[InputCrop | None, list[DepthProtocol]] = {}
     notes: dict[str, str] = {}
     for proto in protos:
@@ -405,7 +431,8 @@ def evaluate_sequences(
         predictor: the method (see `Predictor`).
         protocols: depth protocol name(s) of `endo3r.evaluation.protocols.PROTOCOLS`, or 'all'.
         max_frames: frames per sequence (from the start); None = all.
-        dataset: dataset id (selects its depth caps).
+        dataset: adapter id of the data (`source.adapter` of the dataset yaml, not the yaml's name): selects the
+            depth caps of rectified frames; an adapter's own sequences use their `Sequence.dataset` (`cap_adapter`).
         protocol_params: DepthProtocol field overrides applied to every protocol.
         snippet_length: frames per snippet of the snippet ATE.
         strict: stop at the first broken sequence.
@@ -683,10 +710,15 @@ def open_eval_dataset(
     """The sequences of `configs/datasets/<dataset>.yaml`, opened with its adapter (`options` override the yaml's
     `source.options`, e.g. another release's folder names).
 
+    The yaml's `exclude:` ids (broken sequences `make prepare-data` leaves out) are left out here too, unless `only`
+    names one explicitly; the rectified frames (`locate_rectified`) leave them out through the prepare plan.
+
     Raises:
-        ValueError: unknown dataset id or a yaml without source.adapter / source.root; an unknown sequence id.
+        ValueError: unknown dataset id or a yaml without source.adapter / source.root; an unknown sequence id; an
+            `exclude:` id the adapter does not list, or one excluding every sequence.
     """
     from endo3r.data import open_dataset
+    from pipeline.plan import apply_exclude
 
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     path = configs_dir / "datasets" / f"{dataset}.yaml"
@@ -700,13 +732,25 @@ def open_eval_dataset(
         options = {**OmegaConf.to_container(cfg.source.get("options", None) or OmegaConf.create({})), **(options or {})}
     except Exception as err:
         raise ValueError(f"{path}: expected source.adapter and source.root ({err})") from err
+    exclude = OmegaConf.to_container(cfg).get("exclude") or []
+    if not isinstance(exclude, list):
+        raise ValueError(f"{path}: exclude: expected a list of sequence ids, e.g. [a, b]; got {exclude!r}")
+    exclude = sorted({str(u) for u in exclude})
     seqs = open_dataset(adapter, Path(root), options)
+    if exclude:
+        kept = set(apply_exclude([s.id for s in seqs], exclude, dataset, f"key 'exclude' of {path}"))
     if only:
         by_id = {s.id: s for s in seqs}
         missing = sorted(set(only) - set(by_id))
         if missing:
             raise ValueError(f"sequences={missing} not in dataset {dataset!r}; available: {sorted(by_id)}")
+        asked = [s for s in only if exclude and s not in kept]
+        if asked:
+            logger.warning("sequences=%s: scored although %s excludes them (asked for by name)", asked, path)
         seqs = [by_id[s] for s in only]
+    elif exclude:
+        logger.info("dataset %s: %d sequence(s) left out (exclude: %s)", dataset, len(exclude), ", ".join(exclude))
+        seqs = [s for s in seqs if s.id in kept]
     if not seqs:
         raise DataError(f"{root}: dataset {dataset!r} has no sequences")
     return seqs
@@ -835,7 +879,8 @@ def main(argv: list[str] | None = None) -> dict:
         predictor,
         cfg.protocol,
         cfg.max_frames,
-        cfg.dataset,
+        # the caps belong to the adapter (c3vd_test reads C3VD's 100 mm-saturated GT), as the input crops do
+        dataset_adapter(cfg.dataset, Path(cfg.configs_dir) if cfg.configs_dir else None),
         cfg.protocol_params,
         cfg.snippet_length,
         cfg.strict,

@@ -138,7 +138,10 @@ PROTOCOLS: dict[str, DepthProtocol] = {
 """Built-in protocols by name."""
 
 DATASET_MAX_DEPTH_MM: dict[str, float] = {"c3vd": 100.0}
-"""Upper depth cap (mm) of the mm-capped protocols where a dataset differs from 150 mm (EndoDAC: C3VD 100)."""
+"""Upper depth cap (mm) of the mm-capped protocols where a dataset differs from 150 mm (EndoDAC: C3VD 100), keyed by
+ADAPTER id (`Sequence.dataset` of the adapter's frames, a dataset yaml's `source.adapter`), as the input crops of
+`endo3r.evaluation.crops` are: the cap belongs to the data's encoding (C3VD's GT saturates at 100 mm), so every
+dataset config reading it (`c3vd`, a `c3vd_test` split, ...) gets it."""
 
 
 def get_protocol(name: str, dataset: str | None = None, overrides: Mapping | None = None) -> DepthProtocol:
@@ -146,7 +149,8 @@ def get_protocol(name: str, dataset: str | None = None, overrides: Mapping | Non
 
     Args:
         name: a key of `PROTOCOLS`.
-        dataset: dataset id; sets `max_depth` from `DATASET_MAX_DEPTH_MM` for the mm-capped protocols.
+        dataset: adapter id of the frames (`Sequence.dataset` of an adapter's sequence, `source.adapter` of a dataset
+            yaml; not the yaml's own name); sets `max_depth` from `DATASET_MAX_DEPTH_MM` for the mm-capped protocols.
         overrides: DepthProtocol fields to replace (e.g. {'cap_unit_mm': 1.0}).
 
     Raises:

@@ -82,7 +82,8 @@ def test_misspelt_keys_in_files_name_the_file(cfg_dir, tmp_path):
         compose(cfg_dir, [])
     (cfg_dir / "stages" / "count.yaml").unlink()
     (cfg_dir / "datasets" / "alpha.yaml").write_text(f"name: alpha\nsource: {{root: {tmp_path}}}\nstagse: [count]\n")
-    with pytest.raises(ValueError, match=r"alpha.yaml: unknown key 'stagse'; valid keys: \['name', 'params', 'source'"):
+    valid = r"valid keys: \['exclude', 'name', 'params', 'source'"
+    with pytest.raises(ValueError, match=r"alpha.yaml: unknown key 'stagse'; " + valid):
         compose(cfg_dir, [])
     (cfg_dir / "prepare.yaml").write_text("registry: engine_toy\nmixx: toy\n")
     with pytest.raises(ValueError, match=r"prepare.yaml: unknown key 'mixx'"):
