@@ -64,7 +64,7 @@ from pipeline.plan import (
     load_final,
     plan_dataset,
 )
-from pipeline.reuse import find_donors, unit_digests
+from pipeline.reuse import find_donors, known_without_running, unit_digests
 from pipeline.stage import RAW, UpstreamUnit
 from pipeline.store import (
     FAILED_DIR,
@@ -763,25 +763,27 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 continue
             reuse = opts.reuse and s not in forced
             if opts.dry_run and any(u not in finals for u in plan.upstream):
-                # Units whose every upstream record is known already (cached, or reused there) can be digested.
-                _, donors = _donors(
-                    plan, dplan.units, {u: finals.get(u, known.get(u, {})) for u in plan.upstream}, reuse
-                )
+                # Units whose every upstream record is known already (cached, or reused there) can be digested;
+                # the same function status counts with, so the two agree.
+                upstream = {u: finals.get(u, known.get(u, {})) for u in plan.upstream}
+                held, donors = known_without_running(plan, dplan.units, upstream)
+                donors = donors if reuse else {}
                 reusing = f", reusing {len(donors)} from older keys" if donors else ""
                 log.info(
                     "%s would run after its inputs (%d units%s) -> %s",
                     plan.label,
-                    len(dplan.units),
+                    len(dplan.units) - len(held),
                     reusing,
                     plan.dirs.final,
                 )
-                recs = {u: d.record for u, d in donors.items()}
+                recs = {**held, **{u: d.record for u, d in donors.items()}}
                 outcomes.append(
                     StageOutcome(
                         dataset=name,
                         stage=s,
                         state=WOULD_RUN,
                         total=len(dplan.units),
+                        done=len(held),
                         reused=sorted(donors),
                         known=recs,
                     )

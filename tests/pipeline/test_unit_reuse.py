@@ -327,3 +327,17 @@ def test_reuse_in_worker_processes(tmp_path, workers):
     assert toy.called("count") == ["u1"] and res.get("alpha", "count").reused == ["u0", "u2"]
     new = _new_final(toy, "count", old)
     assert os.stat(new / "u2" / "value.txt").st_ino == os.stat(old / "u2" / "value.txt").st_ino
+
+
+def test_dry_run_behind_an_unfinished_input_counts_the_stages_own_intact_units(tmp_path):
+    """`double` stopped at u1 (2 of 3 intact in its partial folder); then a damaged unit of the finished `count`
+    makes count unfinished again: the dry run says double holds 2 and would run 1, as status does."""
+    toy = _toy(tmp_path)
+    assert not toy.run("stages.double.runtime.fail_units=[u1]").ok
+    (toy.final("count") / "u0" / "value.txt").write_text("damaged, another size\n")
+    toy.reset_calls()
+    res = toy.run(dry_run=True, verify=True)
+    assert res.get("alpha", "count").state == "would run"
+    o = res.get("alpha", "double")
+    assert o.state == "would run" and o.done == 2 and sorted(o.known) == ["u0", "u2"]
+    assert toy.called("count") == [] and toy.called("double") == []
