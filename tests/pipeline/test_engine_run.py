@@ -266,3 +266,15 @@ def test_waiting_shards_finish_every_stage_in_one_pass(tmp_path, caplog):
     assert [o.state for o in r.outcomes] == ["pending", "pending"] and r.ok
     assert "still waiting for other shards after 0 s" in caplog.text
     assert "some stages wait for other shards" in summary(r, "python -m pipeline prepare --shard 0/2")[-1]
+
+
+def test_an_unsharded_pending_stage_is_told_another_prepare_holds_it_not_other_shards(tmp_path):
+    from pipeline.runner import PENDING, PrepareResult, StageOutcome
+
+    pending = StageOutcome(dataset="alpha", stage="count", state=PENDING, total=3, done=3)
+    pending.message = "3/3 done; another process is running or redoing a unit"
+    cmd = "python -m pipeline prepare"
+    alone = summary(PrepareResult(outcomes=[pending], cache_root=tmp_path), cmd)[-1]
+    assert alone.startswith("another prepare of the same cache keys is running some units") and "shard" not in alone
+    sharded = summary(PrepareResult(outcomes=[pending], cache_root=tmp_path, sharded=True), cmd + " --shard 0/2")[-1]
+    assert sharded.startswith("some stages wait for other shards")
