@@ -54,6 +54,8 @@ class TorchScriptParams:
     disparity_sign: int = 1
     """+1: the model returns disparity x_left - x_right (> 0); -1: it returns the left-to-right x-flow (RAFT-Stereo).
     A frame whose disparities are mostly negative stops the stage with a message naming this key."""
+    input_scale: float = 1.0
+    """The exported forward takes RGB in [0, input_scale]: 1 for most nets, 255 for RAFT-Stereo's and IGEV's own."""
 
 
 @dataclass

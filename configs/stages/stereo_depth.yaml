@@ -8,6 +8,8 @@ params:
     weights: ""     # e.g. weights/stereo_anything.ts ; its sha256 enters the cache key
     disparity_sign: 1   # 1: the net returns disparity x_left - x_right (> 0); -1: it returns the left-to-right
                         # x-flow (RAFT-Stereo's own forward: -disparity). Mostly negative output stops with an error.
+    input_scale: 1.0    # the forward takes RGB in [0, input_scale]: 1 for most exports, 255 for RAFT-Stereo's and
+                        # IGEV's own forwards (they compute 2 * (x / 255) - 1 themselves)
   scale: 1          # match the raw pair rectified at scale x the working size, reduce depth to the working grid
                     # (1 = the stored working pair; 2-4 cut SGBM AbsRel 2-5x, bench/results/stereo_scale.json)
   reduce: {}        # endo3r.backends.stereo_depth.ReduceParams: min_valid_fraction (0.5), max_rel_spread (0.05)

@@ -4,16 +4,19 @@ Both backends take rectified RGB uint8 views (left, right) and the rectified foc
 return a `StereoResult` with disparity (px), metric depth = f * B / disparity (mm) and a validity mask.
 
 TorchScript contract (for exported StereoAnything, RAFT-Stereo, ...): the scripted module's `forward(left, right)`
-takes two float32 tensors (1, 3, H, W), RGB in [0, 1], with H and W multiples of `pad_multiple` (the backend pads
-with edge replication and crops the result), and returns the left-view disparity in pixels as (1, 1, H, W),
-(1, H, W) or (H, W). A tuple/list output uses its last element (the finest iteration). The backend multiplies the
-output by `disparity_sign`: +1 (default) for networks that return a positive disparity x_left - x_right
+takes two float32 tensors (1, 3, H, W), RGB in [0, `input_scale`], with H and W multiples of `pad_multiple` (the
+backend pads with edge replication and crops the result), and returns the left-view disparity in pixels as
+(1, 1, H, W), (1, H, W) or (H, W). A tuple/list output uses its last element (the finest iteration). The backend
+multiplies the output by `disparity_sign`: +1 (default) for networks that return a positive disparity x_left - x_right
 (StereoAnything, most exported nets), -1 for those that return the x-flow from left to right, which is the negative
-disparity (RAFT-Stereo's own forward). A frame whose clearly non-zero disparities are mostly negative after the sign
-raises a ValueError naming `disparity_sign`: it can only be the other convention, and every pixel would otherwise be
-silently invalid. The convention is the model's, the same for every frame, so a backend judges it until the first
-frame with enough clearly non-zero pixels (blank frames before it are not judged) and not after: a later hard frame
-(glare, smoke) with many mismatches cannot stop a long run, and no frame after the first pays for the check.
+disparity (RAFT-Stereo's own forward). `input_scale` is 1 (default) for a forward that takes [0, 1] images and 255
+for one that normalises 0..255 itself (RAFT-Stereo's and IGEV-Stereo's own forwards compute 2 * (x / 255) - 1: fed
+[0, 1], such a network sees an almost constant image and returns garbage without any error). A frame whose clearly
+non-zero disparities are mostly negative after the sign raises a ValueError naming `disparity_sign`: it can only be
+the other convention, and every pixel would otherwise be silently invalid. The convention is the model's, the same
+for every frame, so a backend judges it until the first frame with enough clearly non-zero pixels (blank frames
+before it are not judged) and not after: a later hard frame (glare, smoke) with many mismatches cannot stop a long
+run, and no frame after the first pays for the check.
 
 The file is either a TorchScript file (`torch.jit.script` / `trace` + `torch.jit.save`) or, as torch.jit is
 deprecated since torch 2.10, a `torch.export` archive (`torch.export.save(torch.export.export(net, (left, right),
@@ -418,6 +421,8 @@ class TorchScriptStereoParams:
     """Depths above this are invalid."""
     disparity_sign: int = 1
     """+1: the model returns disparity x_left - x_right (> 0); -1: it returns the left-to-right x-flow (RAFT-Stereo)."""
+    input_scale: float = 1.0
+    """The exported forward takes RGB in [0, input_scale]: 1 for most nets, 255 for RAFT-Stereo's and IGEV's own."""
 
 
 # A pixel's disparity is "clearly non-zero" from this magnitude on: a blank or textureless view gives small values of
@@ -477,6 +482,12 @@ class TorchScriptStereo:
             raise ValueError(f"stereo_depth.torchscript.pad_multiple must be >= 1, got {params.pad_multiple}")
         if params.disparity_sign not in (1, -1) or isinstance(params.disparity_sign, bool):
             raise ValueError(f"stereo_depth.torchscript.disparity_sign must be 1 or -1, got {params.disparity_sign!r}")
+        scale = params.input_scale
+        if isinstance(scale, bool) or not isinstance(scale, int | float) or not np.isfinite(scale) or scale <= 0:
+            raise ValueError(
+                "stages.stereo_depth.params.torchscript.input_scale must be a number > 0 (1 for a forward taking "
+                f"[0, 1] images, 255 for RAFT-Stereo's / IGEV's own forward taking 0..255), got {scale!r}"
+            )
         self.params = params
         self.device = torch.device(params.device)
         self.format = model_file_format(Path(path))
@@ -514,8 +525,13 @@ class TorchScriptStereo:
         m = self.params.pad_multiple
         ph, pw = (-h) % m, (-w) % m
 
+        scale = float(self.params.input_scale)
+
         def to_t(img):
-            t = torch.from_numpy(np.ascontiguousarray(img)).to(self.device).permute(2, 0, 1)[None].float() / 255.0
+            t = torch.from_numpy(np.ascontiguousarray(img)).to(self.device).permute(2, 0, 1)[None].float()
+            # (x * s) / 255, not x * (s / 255): for s = 1 it is bit for bit the x / 255 of before (so the default
+            # keeps every cached output), for s = 255 exactly x
+            t = t * scale / 255.0
             return F.pad(t, (0, pw, 0, ph), mode="replicate") if (ph or pw) else t
 
         with torch.inference_mode():

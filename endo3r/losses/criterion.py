@@ -91,7 +91,8 @@ def _check_calibrated(K: torch.Tensor, sup: torch.Tensor, batch: dict) -> None:
     if K.ndim != 3 or K.shape[-2:] != (3, 3):
         raise ValueError(f"batch['K'] must have shape (B, 3, 3), got {tuple(K.shape)}")
     ok = torch.isfinite(K).flatten(1).all(1) & (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)
-    bad = (sup & ~ok).nonzero().flatten().tolist()
+    # one transfer of B flags (nonzero + tolist would wait for the device twice)
+    bad = [b for b, flag in enumerate((sup & ~ok).tolist()) if flag]
     if bad:
         meta = batch.get("meta") or [{}] * K.shape[0]
         clips = [(meta[b].get("dataset"), meta[b].get("sequence"), (meta[b].get("frames") or [None])[0]) for b in bad]
@@ -150,7 +151,7 @@ class Criterion:
         """Terms with a positive weight, in evaluation order."""
         return [t for t in TERMS if self.weights[t]]
 
-    def __call__(self, pred: dict, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+    def __call__(self, pred: dict, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Total loss of a batch.
 
         Args:
@@ -162,7 +163,9 @@ class Criterion:
 
         Returns:
             loss () and details: "loss", and for each active term "<term>" (unweighted value), "<term>/n" (valid
-            pixel count) and term-specific diagnostics "<term>/<name>".
+            pixel count, int64) and term-specific diagnostics "<term>/<name>". Every detail is a detached () tensor
+            on the loss's device, never a Python number: reading one is a host synchronisation (a stream wait on
+            CUDA), left to whoever needs the number (`float(details["conf"])`); a logger takes them as they are.
         """
         if "pts3d_world" not in pred or "conf" not in pred:
             raise ValueError(f"pred must hold 'pts3d_world' and 'conf', got keys {sorted(pred)}")
@@ -187,7 +190,7 @@ class Criterion:
         sup = _need(batch, "sup")
         o = self.options
         total = graph_zero(pts, conf)
-        details: dict[str, float] = {}
+        details: dict[str, torch.Tensor] = {}
         K = batch.get("K") if o.calibrated_K else None
         K = None if K is None else K.to(pts.device)
         for term in self.active_terms():
@@ -244,5 +247,5 @@ class Criterion:
                 )
             total = total + float(self.weights[term]) * value
             details.update(d)
-        details["loss"] = float(total.detach())
+        details["loss"] = total.detach()
         return total, details

@@ -87,13 +87,12 @@ def _check_shape(name: str, x: torch.Tensor, shape: tuple[int, ...]) -> None:
         raise ValueError(f"batch['{name}'] must have shape {tuple(shape)}, got {tuple(x.shape)}")
 
 
-def _details(name: str, value: torch.Tensor, n: torch.Tensor, **extra: torch.Tensor) -> dict[str, float]:
-    # One host read for all of a term's numbers: each float() of a CUDA tensor is a stream synchronise. float64
-    # holds every float32 value and every pixel count exactly, so the numbers are those of float() / int().
-    parts = [value.detach(), n, *(v.detach() for v in extra.values())]
-    vals = torch.stack([p.to(value.device, torch.float64).reshape(()) for p in parts]).tolist()
-    out = {name: vals[0], f"{name}/n": int(vals[1])}
-    out.update({f"{name}/{k}": v for k, v in zip(extra, vals[2:])})
+def _details(name: str, value: torch.Tensor, n: torch.Tensor, **extra: torch.Tensor) -> dict[str, torch.Tensor]:
+    """A term's details as detached () tensors on the loss's device: `name` (its value), `name/n` (int64 valid pixel
+    count) and `name/<key>` per extra diagnostic. No host read: each float() of a CUDA tensor is a stream
+    synchronise, so the numbers stay on the device until a logger (or a test) reads them."""
+    out = {name: value.detach().reshape(()), f"{name}/n": n.detach().to(value.device).reshape(())}
+    out.update({f"{name}/{k}": v.detach().reshape(()) for k, v in extra.items()})
     return out
 
 
@@ -169,7 +168,7 @@ def conf_loss(
     extra_pts: torch.Tensor | None = None,
     extra_conf: torch.Tensor | None = None,
     extra_frames: list[int] | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_conf: mean over valid pixels of conf * ||X/z_pred - X_gt/z_gt|| - alpha * log(conf).
 
     Spann3R supervises both branches of every step: the reference prediction of each frame (`pts`) and the target
@@ -209,10 +208,12 @@ def conf_loss(
             )
         _check_shape("extra pts (pred)", extra_pts, (B, n_extra, H, W, 3))
         _check_shape("extra conf (pred)", extra_conf, (B, n_extra, H, W))
-    if not sup.any():
+    # the supervised samples' indices; their count (a shape, known once nonzero returns) says whether any is, with
+    # no separate host read of sup.any()
+    idx = sup.nonzero().squeeze(1)
+    if idx.numel() == 0:
         z = graph_zero(pts, conf, *([] if extra_pts is None else [extra_pts, extra_conf]))
         return z, _details("conf", z, torch.zeros((), dtype=torch.long), regr=z)
-    idx = sup.nonzero().squeeze(1)
     p, c, g, v = pts[idx], conf[idx], gt_pts[idx].to(pts.dtype), valid[idx].bool()
     v = v & torch.isfinite(p).all(-1) & torch.isfinite(c) & (c > 0)
     # safe values at invalid pixels keep norm / log derivatives finite there
@@ -259,7 +260,7 @@ def flow_loss(
     sup: torch.Tensor,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_Dflow: L1 between the induced flow (pose-induced motion + scene flow) and the pseudo-GT flow.
 
     Args:
@@ -279,10 +280,10 @@ def flow_loss(
     B, T, H, W = _check_pts(pts)
     _check_shape("flow_fwd", flow, (B, T - 1, 2, H, W))
     _check_shape("flow_valid", flow_valid, (B, T - 1, H, W))
-    if T < 2 or not sup.any():
+    idx = sup.nonzero().squeeze(1)  # its count tells whether any sample is supervised (no sup.any() read)
+    if T < 2 or idx.numel() == 0:
         z = graph_zero(pts)
         return z, _details("flow", z, torch.zeros((), dtype=torch.long), rigid=z, scene_flow=z)
-    idx = sup.nonzero().squeeze(1)
     p_all = pts[idx]
     b = p_all.shape[0]
     finite = torch.isfinite(p_all).all(-1)
@@ -326,8 +327,9 @@ def flow_loss(
         masks.append(ok)
     mask = torch.stack(masks, 1)
     loss, n = masked_mean(torch.stack(terms, 1), mask)
-    if int(n) == 0:
-        loss = loss + graph_zero(pts)
+    # exact zeros on every prediction's graph, needed when no pixel is valid; added always, so nothing asks the
+    # device whether n == 0 (adding 0 changes neither the value nor the gradient)
+    loss = loss + graph_zero(pts)
     rigid_l, _ = masked_mean(torch.stack(rigid_terms, 1), mask)
     sf, _ = masked_mean(torch.stack(sf_terms, 1), mask)
     return loss, _details("flow", loss, n, rigid=rigid_l, scene_flow=sf)
@@ -402,7 +404,7 @@ def depth_loss(
     scales: int = 4,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_dep: scale-and-shift-aligned inverse-depth MSE plus multi-scale gradient matching.
 
     Args:
@@ -421,12 +423,12 @@ def depth_loss(
     B, T, H, W = _check_pts(pts)
     _check_shape("depth_pseudo", label, (B, T, H, W))
     _check_shape("depth_pseudo_valid", label_valid, (B, T, H, W))
-    if not sup.any():
-        z = graph_zero(pts)
-        return z, _details("depth", z, torch.zeros((), dtype=torch.long), mse=z, grad=z)
     if K is not None:
         _check_shape("K", K, (B, 3, 3))
-    idx = sup.nonzero().squeeze(1)
+    idx = sup.nonzero().squeeze(1)  # its count tells whether any sample is supervised (no sup.any() read)
+    if idx.numel() == 0:
+        z = graph_zero(pts)
+        return z, _details("depth", z, torch.zeros((), dtype=torch.long), mse=z, grad=z)
     p, lab = pts[idx], label[idx].to(pts.dtype)
     finite = torch.isfinite(p).all(-1)
     p = torch.where(finite[..., None], p, torch.zeros_like(p))
@@ -445,6 +447,5 @@ def depth_loss(
     mse, n = masked_mean(res * res, vm)
     grad = gradient_matching(res, vm, scales)
     loss = (mse + grad_weight * grad).to(pts.dtype)
-    if int(n) == 0:
-        loss = loss + graph_zero(pts)
+    loss = loss + graph_zero(pts)  # always, as in flow_loss: no host read of n == 0
     return loss, _details("depth", loss, n, mse=mse, grad=grad)

@@ -126,6 +126,19 @@ def finite_loss_and_clips(loss: torch.Tensor, pred: dict) -> tuple[bool, list[bo
     return bool(loss_ok), [bool(ok) for ok in clip_ok]
 
 
+def _loggable(value: torch.Tensor | float) -> torch.Tensor | float:
+    """A criterion detail as `self.log` takes it without a host read: a () tensor stays on its device (floating, so
+    Lightning neither warns about nor converts an int64 pixel count); a Python number (a custom criterion) as is."""
+    if torch.is_tensor(value):
+        return value if value.is_floating_point() else value.to(torch.float32)
+    return float(value)
+
+
+def _numbers(details: dict) -> dict[str, float]:
+    """The details as Python numbers, for an error message (a host read; only on the way to raising)."""
+    return {k: float(v) for k, v in details.items()}
+
+
 def clip_names(batch: dict) -> list[tuple]:
     """(dataset, sequence, first frame) of each clip of a batch, for error messages."""
     return [(m.get("dataset"), m.get("sequence"), (m.get("frames") or [None])[0]) for m in batch.get("meta", [])]
@@ -259,7 +272,7 @@ class Endo3RLitModule(L.LightningModule):
         trainer = self._trainer
         return f"global step {trainer.global_step}" if trainer is not None else "outside a trainer"
 
-    def _loss(self, batch: dict) -> tuple[dict, torch.Tensor, dict[str, float]]:
+    def _loss(self, batch: dict) -> tuple[dict, torch.Tensor, dict[str, torch.Tensor]]:
         pred = self.net(batch["rgb"])
         loss, details = self.criterion(pred, batch)
         # The loss terms mask non-finite predicted pixels out, so a network whose output is NaN everywhere scores a
@@ -278,7 +291,7 @@ class Endo3RLitModule(L.LightningModule):
             )
         if not loss_ok:
             raise FloatingPointError(
-                f"non-finite loss {loss.item()} (terms {details}) at {self._where()} on clips {clips}"
+                f"non-finite loss {loss.item()} (terms {_numbers(details)}) at {self._where()} on clips {clips}"
             )
         if not everywhere:
             raise FloatingPointError(
@@ -293,7 +306,7 @@ class Endo3RLitModule(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         for k, v in details.items():
             if k != "loss":  # the valid-pixel counts (`<term>/n`) too: a term with no pixels teaches nothing
-                self.log(f"train/{k}", float(v), batch_size=bs)
+                self.log(f"train/{k}", _loggable(v), batch_size=bs)
         return loss
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
@@ -337,7 +350,7 @@ class Endo3RLitModule(L.LightningModule):
         self.log(f"val/{name}/loss", loss, **opts)
         for k, v in details.items():
             if k != "loss" and not k.endswith("/n"):
-                self.log(f"val/{name}/{k}", float(v), **opts)
+                self.log(f"val/{name}/{k}", _loggable(v), **opts)
         per_clip = frame0_depth_metrics(pred, batch)
         for metric in ("abs_rel", "rmse", "delta1"):
             if per_clip:

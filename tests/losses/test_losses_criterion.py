@@ -89,7 +89,7 @@ def test_zero_or_none_weight_skips_the_term(scene):
     del batch["flow_fwd"], batch["depth_pseudo"]
     loss, d = Criterion({"flow": 0, "depth": None})(pred, batch)
     assert "flow" not in d and "flow/n" not in d and "depth" not in d
-    assert d["conf/n"] > 0 and loss.item() == pytest.approx(DEFAULT_WEIGHTS["conf"] * d["conf"], rel=1e-6)
+    assert d["conf/n"] > 0 and loss.item() == pytest.approx(DEFAULT_WEIGHTS["conf"] * float(d["conf"]), rel=1e-6)
 
 
 def test_bad_configuration_and_batch_are_clear_errors(scene):
@@ -183,7 +183,7 @@ def test_mixed_precision_autocast_does_not_reach_the_loss_terms(scene):
         amp, d_amp = crit(pred, batch)
     assert amp.dtype == torch.float32
     for k in ("flow", "depth", "conf"):
-        assert d_amp[k] == pytest.approx(d_ref[k], rel=1e-4, abs=1e-7), k
+        assert float(d_amp[k]) == pytest.approx(float(d_ref[k]), rel=1e-4, abs=1e-7), k
     # a half-precision prediction (a head run under autocast) is promoted before the terms, not computed in bf16
     half = {k: v.to(torch.bfloat16) for k, v in pred.items()}
     loss, _ = crit(half, batch)

@@ -38,7 +38,11 @@ def test_non_affine_label_costs(scene):
     label = (1.0 / s["depth"]) ** 2 * 1e4  # a convex, not affine, function of inverse depth
     valid = torch.ones_like(label, dtype=torch.bool)
     loss, d = depth_loss(s["pts"].float(), label.float(), valid, SUP)
-    assert d["depth/mse"] > 0 and d["depth/grad"] > 0 and loss.item() == pytest.approx(d["depth/mse"] + d["depth/grad"])
+    assert (
+        d["depth/mse"] > 0
+        and d["depth/grad"] > 0
+        and loss.item() == pytest.approx(float(d["depth/mse"] + d["depth/grad"]))
+    )
 
 
 def test_gradient_matching_horizontal_ramp():

@@ -23,6 +23,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+from _host_reads import plane_clip_batch
 from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_map
@@ -241,22 +242,8 @@ def frames():
     return [np.roll(base, 2 * k, axis=1) for k in range(6)]  # a panning camera: DIS flow finds the motion
 
 
-def _clip_batch(B: int = 1, T: int = 3, h: int = 32, w: int = 48) -> dict:
-    """A contract-shaped batch with every term supervised: a fronto-parallel plane 80 mm away, static camera."""
-    K = torch.tensor([[40.0, 0, w / 2], [0, 40.0, h / 2], [0, 0, 1]]).expand(B, 3, 3).clone()
-    return {
-        "rgb": torch.rand(B, T, 3, h, w, generator=torch.Generator().manual_seed(1)) * 2 - 1,
-        "K": K,
-        "T_wc": torch.eye(4).expand(B, T, 4, 4).clone(),
-        "depth": torch.full((B, T, h, w), 80.0),
-        "depth_valid": torch.ones(B, T, h, w, dtype=torch.bool),
-        "flow_fwd": torch.zeros(B, T - 1, 2, h, w),
-        "flow_valid": torch.ones(B, T - 1, h, w, dtype=torch.bool),
-        "depth_pseudo": torch.rand(B, T, h, w, generator=torch.Generator().manual_seed(2)) + 0.5,
-        "depth_pseudo_valid": torch.ones(B, T, h, w, dtype=torch.bool),
-        "sup": {k: torch.ones(B, dtype=torch.bool) for k in ("conf", "flow", "depth", "metric")},
-        "meta": [{"dataset": "plane", "sequence": "s", "frames": [0, 1, 2]} for _ in range(B)],
-    }
+def _clip_batch(B: int = 1) -> dict:
+    return plane_clip_batch(B, seed=1)
 
 
 # ---- the harness itself can fail -------------------------------------------------------------------------------
@@ -335,6 +322,7 @@ def test_criterion_and_lightning_loss_on_the_fake_device_match_the_cpu():
         lit_dev = copy.deepcopy(lit).to(DEV)
         torch.manual_seed(1)
         _, loss, details = lit_dev._loss(to_dev(batch))
+        details = {k: float(v) for k, v in details.items()}  # () device tensors: read here, inside the fake device
         loss.backward()
         loss = float(loss.detach())
         grad = host(lit_dev.net.value_out.weight.grad)
@@ -347,7 +335,7 @@ def test_criterion_and_lightning_loss_on_the_fake_device_match_the_cpu():
         value_host_batch = float(loss_host_batch.detach())
     assert details.keys() == ref_details.keys()
     for k, v in ref_details.items():
-        assert details[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+        assert details[k] == pytest.approx(float(v), rel=1e-5, abs=1e-6), k
     assert loss == pytest.approx(float(ref_loss.detach()), rel=1e-5)
     assert value_host_batch == pytest.approx(float(ref_loss.detach()), rel=1e-5)
     # A handful per term (supervision masks, focal fallbacks, one read of the details), 14 when written; a host

@@ -35,7 +35,7 @@ def _quality(module: Endo3RLitModule, batch: dict) -> tuple[float, float]:
     abs_rel = float(np.mean([m["abs_rel"] for m in frame0_depth_metrics(pred, batch)]))
     _, d = Criterion({"flow": 0.0, "depth": 0.0, "conf": 1.0})(pred, batch)
     module.train()
-    return abs_rel, d["conf/regr"]
+    return abs_rel, float(d["conf/regr"])
 
 
 def _fine_tune(batch: dict, loss_weights: dict[str, float], recipe) -> tuple[tuple[float, float], tuple[float, float]]:

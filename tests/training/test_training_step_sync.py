@@ -6,13 +6,11 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+from _host_reads import HOST_READS, count_located_reads, plane_clip_batch
 from torch import nn
 
 from endo3r.model.config import load_model_config
 from endo3r.training.module import Endo3RLitModule, finite_loss_and_clips
-
-# Every way a tensor's value reaches the host (each one waits for the device to finish its queued work).
-HOST_READS = ("__bool__", "item", "tolist", "numpy", "__float__", "__int__", "cpu")
 
 
 @pytest.fixture
@@ -87,3 +85,47 @@ def test_the_messages_still_name_the_bad_clips():
         FloatingPointError, match=r"non-finite loss nan .* at global step 3 on clips \[\('d', 's0', 0\)"
     ):
         _module(_pred([]), float("nan"))._loss(_batch())
+
+
+# ---- a whole training step: the real criterion, `_loss` and the logging path ------------------------------------
+@pytest.fixture
+def located_reads(monkeypatch) -> list[tuple[str, str]]:
+    """(read, project file that made it) per host read; `nonzero` too: its output size waits for the device."""
+    return count_located_reads(monkeypatch, (*HOST_READS, "nonzero"))
+
+
+def test_a_whole_training_step_reads_the_host_once_outside_the_supervision_selection(located_reads):
+    torch.manual_seed(0)
+    module = Endo3RLitModule(load_model_config("tiny").to_dict(), {}, {})
+    module._trainer = SimpleNamespace(world_size=1, global_step=0)
+    logged = {}
+    # Lightning's own self.log needs a running trainer; only our code is counted (its `_ResultMetric.update` keeps
+    # tensors on the device; it reads them at the progress bar / logger cadence, which is Lightning's choice)
+    module.log = lambda name, value, **kw: logged.__setitem__(name, value)
+    batch = plane_clip_batch()
+    located_reads.clear()
+    loss = module.training_step(batch, 0)
+    reads = sorted(located_reads)
+
+    # our step: the one finiteness read of `_loss` and nothing from the details or the logging
+    assert [r for r in reads if r[1].startswith("training/")] == [("tolist", "training/module.py")]
+    # the criterion: one per active term to pick its supervised samples (nonzero: the selected batch's size is a
+    # shape) and the calibration check naming uncalibrated clips; before the details were tensors, 15 reads in all
+    assert [r for r in reads if r[1].startswith("losses/") and "camera_fit" not in r[1]] == [
+        ("nonzero", "losses/terms.py")
+    ] * 3 + [("tolist", "losses/criterion.py")]
+    # the rest are the focal estimate's fallbacks (`if bad.any()`, `if empty.any()`), outside the details path:
+    # 2 per step (L_Dflow, L_dep). Removing them (torch.where without the test) is welcome: update these counts.
+    rest = [r for r in reads if not r[1].startswith(("training/", "losses/terms", "losses/criterion"))]
+    assert rest == sorted([("__bool__", "geometry/focal.py")] * 2 + [("__bool__", "losses/camera_fit.py")] * 2)
+
+    # what was logged: every criterion detail, as a floating () tensor not yet read
+    keys = {"flow", "flow/n", "flow/rigid", "flow/scene_flow", "depth", "depth/n", "depth/mse", "depth/grad"}
+    keys |= {"conf", "conf/n", "conf/regr"}
+    assert set(logged) == {"train/loss"} | {f"train/{k}" for k in keys}
+    for name, value in logged.items():
+        assert torch.is_tensor(value) and value.shape == () and value.is_floating_point(), name
+        assert not value.requires_grad or name == "train/loss", name
+    # every pixel of the plane is valid GT, in the T = 3 frames and the target branch's frame 1 (conf_both_branches)
+    assert logged["train/conf/n"] == 2 * (3 + 1) * 32 * 48
+    assert float(logged["train/loss"]) == float(loss)
