@@ -122,7 +122,7 @@ def check_baseline_mm(value: float, file: Path | str, option_key: str, valid_ran
     Args:
         value: the baseline (|T| of the left -> right translation) as read, taken to be millimetres.
         file: the calibration file it came from (named in the error).
-        option_key: the adapter option that widens the range (e.g. `scared.options.baseline_range_mm`).
+        option_key: the adapter option that widens the range, as the message names it.
         valid_range: (min, max) accepted baseline in mm; a range with min > max or min < 0 is a ValueError.
 
     Returns:
@@ -137,7 +137,9 @@ def check_baseline_mm(value: float, file: Path | str, option_key: str, valid_ran
         raise DataError(
             f"{file}: stereo baseline {value!r} is outside {lo:g} .. {hi:g} mm, the plausible range for surgical "
             "stereo endoscopes; the calibration's translation T must be in mm (a value in metres or centimetres "
-            f"gives depth 1000x or 10x too small). For a rig that really is outside it, set {option_key}"
+            f"gives depth 1000x or 10x too small). For a rig that really is outside it, set {option_key} to "
+            "[min_mm, max_mm] in the dataset's yaml (or datasets.<id>.source.options.baseline_range_mm=[..] on the "
+            "command line)"
         )
     return value
 

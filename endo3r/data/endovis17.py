@@ -75,7 +75,9 @@ class Options:
 
 
 def read_calibration(
-    path: Path, baseline_range_mm: Any = BASELINE_RANGE_MM, option_key: str = "endovis17.options.baseline_range_mm"
+    path: Path,
+    baseline_range_mm: Any = BASELINE_RANGE_MM,
+    option_key: str = "source.options.baseline_range_mm (adapter endovis17)",
 ) -> tuple[StereoCalibration, tuple[int, int]]:
     """Parse an EndoVis `key: values // comment` calibration -> (StereoCalibration, (W, H) it belongs to).
 
@@ -182,7 +184,7 @@ class EndoVis17Dataset:
         self.options = parse_options(self.Options, options, self.name)
         if self.options.crop is not None and len(self.options.crop) != 4:
             raise ValueError(f"{self.name}.options.crop: expected [x, y, w, h], got {self.options.crop}")
-        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
+        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
 
     def sequences(self) -> list[StereoFolderSequence]:
         """Every sequence folder, sorted by the number in its name."""
@@ -206,7 +208,7 @@ class EndoVis17Dataset:
             raise DataError(f"{left_dir}: no frames match {o.image_glob!r}")
         right = [require_file(seq / o.right_dir / p.name, f"right frame for {p.name}") for p in left]
         stereo, size = read_calibration(
-            seq / o.calibration, o.baseline_range_mm, f"{self.name}.options.baseline_range_mm"
+            seq / o.calibration, o.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})"
         )
         crop = tuple(o.crop) if o.crop is not None else None
         if crop is not None and size != (crop[2], crop[3]):

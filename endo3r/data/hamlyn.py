@@ -150,7 +150,7 @@ class HamlynDataset:
         self.options = parse_options(Options, options, self.name)
         if not self.options.max_valid_mm > 0:
             raise ValueError(f"hamlyn.options.max_valid_mm: expected > 0, got {self.options.max_valid_mm}")
-        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
+        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
 
     def sequences(self) -> list[HamlynSequence]:
         """Every sequence folder, sorted by name."""
@@ -191,7 +191,9 @@ class HamlynDataset:
             baseline = float(np.linalg.norm(ext[:3, 3]))
             where = seq / o.extrinsics
         if baseline is not None:
-            check_baseline_mm(baseline, where, f"{self.name}.options.baseline_range_mm", o.baseline_range_mm)
+            check_baseline_mm(
+                baseline, where, f"source.options.baseline_range_mm (adapter {self.name})", o.baseline_range_mm
+            )
         return HamlynSequence(
             dataset=self.name,
             id=safe_id(seq.name),

@@ -192,7 +192,7 @@ class ScaredDataset:
         """Args: root: folder holding `dataset_N/`. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
-        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
+        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
 
     def sequences(self) -> list[ScaredSequence]:
         """Every keyframe folder with a video, sorted by dataset and keyframe number."""
@@ -280,7 +280,7 @@ class ScaredDataset:
         check_baseline_mm(
             stereo.baseline_mm,
             calib_path if calib_path.is_file() else f"{store.path}:{ordered[0]} (camera-calibration)",
-            f"{self.name}.options.baseline_range_mm",
+            f"source.options.baseline_range_mm (adapter {self.name})",
             o.baseline_range_mm,
         )
 

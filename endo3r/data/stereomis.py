@@ -114,7 +114,9 @@ def read_calibration(path: Path, baseline_range_mm: Any = BASELINE_RANGE_MM) -> 
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
         raise DataError(f"{path}: [StereoRight] R_0..R_8 is not a rotation matrix")
     T = np.array([num("StereoRight", f"T_{i}") for i in range(3)])
-    check_baseline_mm(float(np.linalg.norm(T)), path, "stereomis.options.baseline_range_mm", baseline_range_mm)
+    check_baseline_mm(
+        float(np.linalg.norm(T)), path, "source.options.baseline_range_mm (adapter stereomis)", baseline_range_mm
+    )
     return StereoCalibration(K_left=K_l, dist_left=d_l, K_right=K_r, dist_right=d_r, R=R, T=T, image_size=size_l)
 
 
@@ -196,7 +198,7 @@ class StereoMisDataset:
         """Args: root: the `StereoMIS` folder. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
-        check_baseline_range(self.options.baseline_range_mm, f"{self.name}.options.baseline_range_mm")
+        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
 
     def sequences(self) -> list[StereoMisSequence]:
         """Sequences from `sequences.txt` (in its order), or every folder with a calibration file (sorted)."""

@@ -114,7 +114,8 @@ def _stereomis_ini(path: Path, T0: float) -> Path:
 def test_stereomis_baseline_in_metres_is_an_error(tmp_path):
     assert read_stereomis_calibration(_stereomis_ini(tmp_path / "mm.ini", -4.5)).baseline_mm == pytest.approx(4.5)
     metres = _stereomis_ini(tmp_path / "m.ini", -0.0045)
-    with pytest.raises(DataError, match=r"m\.ini: stereo baseline 0\.0045 .*stereomis\.options\.baseline_range_mm"):
+    named = r"source\.options\.baseline_range_mm \(adapter stereomis\)"
+    with pytest.raises(DataError, match=r"m\.ini: stereo baseline 0\.0045 .*" + named):
         read_stereomis_calibration(metres)
     # through the adapter: the sequence is listed broken, naming the file; the option widens the range
     seq = tmp_path / "smis" / "P1"
@@ -126,7 +127,7 @@ def test_stereomis_baseline_in_metres_is_an_error(tmp_path):
     assert isinstance(broken, BrokenSequence) and "StereoCalibration.ini: stereo baseline" in str(broken.error)
     (ok,) = open_dataset("stereomis", seq.parent, {"baseline_range_mm": [0.001, 30.0]})
     assert not isinstance(ok, BrokenSequence) and ok.stereo.baseline_mm == pytest.approx(0.0045)
-    with pytest.raises(ValueError, match=r"stereomis\.options\.baseline_range_mm: expected \[min_mm, max_mm\]"):
+    with pytest.raises(ValueError, match=r"baseline_range_mm \(adapter stereomis\): expected \[min_mm, max_mm\]"):
         open_dataset("stereomis", seq.parent, {"baseline_range_mm": [1.0]})
 
 
@@ -154,7 +155,8 @@ def test_scared_baseline_in_metres_is_an_error(tmp_path):
     (bad,) = open_dataset("scared", _scared(tmp_path / "m", [-0.0042, 0.0, 0.0]), {})
     assert isinstance(bad, BrokenSequence)
     assert "endoscope_calibration.yaml: stereo baseline 0.0042" in str(bad.error)
-    assert "scared.options.baseline_range_mm" in str(bad.error)
+    assert "source.options.baseline_range_mm (adapter scared)" in str(bad.error)
+    assert "datasets.<id>.source.options.baseline_range_mm=" in str(bad.error)
 
 
 def test_endovis_baseline_in_metres_is_an_error(tmp_path):
