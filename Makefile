@@ -1,10 +1,22 @@
 # Endo3R: `make help` lists every target. Targets that need the environment create `.venv` on first use.
+#
+# Which Python runs the targets:
+#   (default)          $(VENV)/bin/python; make creates $(VENV) and installs the project editable with its dev extras
+#                      into it, once, and again only when pyproject.toml or setup.py change in content
+#   VENV=dir           the same with another folder (an existing venv gets the project installed into it once)
+#   PY=/path/python    an environment you manage: make runs that interpreter and never installs into it
 MIX ?= synthetic
 EXP ?= $(MIX)
 ARGS ?=
 VENV ?= .venv
+# A PY given on the command line or in the environment names the user's own environment: make must not pip-install
+# into it, nor keep a stamp for it in a venv it did not create.
+ifeq ($(origin PY),undefined)
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+else
+STAMP :=
+endif
 
 .DEFAULT_GOAL := help
 .PHONY: help install test test-all lint format check-data prepare-data status gc train eval report reconstruct export view demo demo-weights bench clean-cache
@@ -13,14 +25,21 @@ help: ## list every target with one line each
 	@if [ -t 1 ]; then on=$$(printf '\033[36m'); off=$$(printf '\033[0m'); else on=; off=; fi; \
 	grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk -v on="$$on" -v off="$$off" 'BEGIN {FS = ":.*?## "}; {printf "  %s%-14s%s %s\n", on, $$1, off, $$2}'
 	@echo "  variables: MIX=$(MIX) EXP=$(EXP) ARGS='key=value ...'"
+	@echo "  python:    $(PY)$(if $(STAMP), (make installs the project into $(VENV) when needed; VENV=dir for another venv), (PY= given: your environment, make installs nothing))"
 
-$(STAMP): pyproject.toml
+# The stamp holds a checksum of the packaging files: a newer mtime with the same content (a checkout, a touch) only
+# refreshes the stamp, so the editable install reruns only when the dependencies or packages really changed.
+ifdef STAMP
+$(STAMP): pyproject.toml setup.py
 	@test -x $(PY) || python3 -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e ".[dev]"
-	@touch $(STAMP)
+	@sum=$$(cat pyproject.toml setup.py | cksum); \
+	if [ -f $@ ] && [ "$$(cat $@)" = "$$sum" ]; then touch $@; else \
+	  echo "installing the project into $(VENV) (editable, dev extras)"; \
+	  $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e ".[dev]" && echo "$$sum" > $@; fi
+endif
 
-install: $(STAMP) ## create .venv and install the project with its dev extras (torch 2.14.1 + torchvision 0.29.1)
+install: $(STAMP) ## create the venv (.venv, or VENV=dir) and install the project with its dev extras (torch 2.14.1 + torchvision 0.29.1); with PY= it does nothing
+	@$(if $(STAMP),:,echo "PY=$(PY) is an environment you manage: make installs nothing; there run $(PY) -m pip install -e '.[dev]'")
 
 test: $(STAMP) ## run the fast test suite (what CI runs)
 	$(PY) -m pytest -m "not slow and not gpu" -q $(ARGS)
@@ -46,7 +65,7 @@ status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale (what
 gc: $(STAMP) ## list cache folders of old keys no mix or recorded prepare reaches; ARGS=--yes deletes them
 	$(PY) -m pipeline gc $(ARGS)
 
-train: $(STAMP) ## train Endo3R on a mix into runs/$(MIX)/$(EXP); rerunning resumes (EXP=debug: tiny CPU run)
+train: $(STAMP) ## train Endo3R on a mix into runs/<mix>/<exp>; rerunning resumes (EXP=debug: tiny CPU run)
 	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
 
 eval: $(STAMP) ## depth + pose protocols on a dataset: ARGS='dataset=scared_test ckpt=endo3r.pth protocol=all'
@@ -70,11 +89,12 @@ demo: $(STAMP) ## reconstruct a held-out synthetic clip with the trained tiny mo
 demo-weights: $(STAMP) ## retrain the demo's tiny model into endo3r/assets/demo_tiny.pth (~10 min CPU)
 	$(PY) -m endo3r.demo_train $(ARGS)
 
-# The CPU benchmarks of the issues' performance targets (minutes); bench/selfsup_demo.py (training runs, ~1 h) and
-# bench/gpu.sh (a GPU machine) are run by hand.
+# The quick CPU benchmarks (minutes in all). Run by hand: bench/selfsup_demo.py (training runs, ~1 h),
+# memory_ablation.py (~5 min), stereo_scale.py, writer.py, export.py, prepare_memory.py, and bench/gpu.sh on a GPU
+# machine (it runs stream.py --model full, cameras.py, train_step.py and gpu_checks.py there).
 BENCHES := engine synthetic prepare prepare_cache stream cameras realism sgbm_bias loader
 
-bench: $(STAMP) ## run the CPU benchmarks in bench/ (JSON lines, also under bench/results/); bench/gpu.sh on a GPU
+bench: $(STAMP) ## the quick CPU benchmarks (BENCHES in the Makefile; JSON lines, also under bench/results/); the others and bench/gpu.sh by hand
 	@for b in $(BENCHES); do echo "== bench/$$b.py"; $(PY) bench/$$b.py || exit 1; done
 
 clean-cache: ## delete cache/ (asks first)

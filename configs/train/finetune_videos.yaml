@@ -14,8 +14,8 @@
 # camera (README, "Initialise from ..."). `model` must match the checkpoint (full = the released Endo3R).
 #
 # Why these values: loss weights are default.yaml's flow : depth ratio (0.1 : 1; L_Dflow is an L1 in pixels at
-# 320x256, so it would dominate at 1 : 1) with conf 0. lr 5e-6, 10x below default.yaml's, because this starts from
-# trained weights (as selfsup_demo.yaml is 10x below its from-scratch recipe: at lr 1e-4 its GT-free steps raised
+# 320x256, so it would dominate at 1 : 1) with conf 0. lr 5e-6, a tenth of default.yaml's 5e-5 (itself Spann3R's
+# fine-tuning value), because this adapts trained weights to GT-free video only (as selfsup_demo.yaml is 10x below its from-scratch recipe: at lr 1e-4 its GT-free steps raised
 # depth AbsRel 0.038 -> 0.057, at 1e-5 only to 0.041, bench/results/selfsup_demo.json); a short warmup keeps the first
 # steps, whose Adam moments are empty, from jolting the weights. Validation holds the last video out
 # (data.val_sequences; with a single video set data.val_sequences=0).

@@ -85,8 +85,9 @@ def _torch_load(path: Path, trust: bool):
             detail = str(err).rsplit("WeightsUnpickler error:", 1)[-1].strip().splitlines()
             raise ValueError(
                 f"{path}: holds objects outside the weights-only allow-list ({detail[0] if detail else err}); pass "
-                "trust=True (reconstruct / eval: ckpt_trust=true; endo3r checkpoint: --trust) only if you trust "
-                "the file's origin"
+                "trust=True (reconstruct / eval / demo: ckpt_trust=true; endo3r checkpoint: --trust; for a training "
+                "init_ckpt, convert it first with `endo3r checkpoint --trust in.pth out.pth`) only if you trust the "
+                "file's origin"
             ) from err
         logger.warning("%s: loading with weights_only=False (trust=True)", path)
         try:
