@@ -21,7 +21,12 @@ Commands are imported only when run, so `endo3r --help` costs no torch import.
 from __future__ import annotations
 
 import importlib
+import os
+import re
+import shlex
+import shutil
 import sys
+from pathlib import Path
 
 COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "demo": ("endo3r.demo", (), "reconstruct a synthetic clip with the shipped tiny model (CPU, no downloads)"),
@@ -65,6 +70,118 @@ def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> st
     if message.startswith(lead) and len(message) > len(lead):
         message = message[len(lead) :]
     return f"{prog}: error: {message}"
+
+
+PYTHON_MODULES = {"pipeline.cli": "pipeline"}
+"""Modules whose `python -m` form is another name (the engine's `__main__` is the package's)."""
+
+_PLAIN_ARG = re.compile(r"[\w@%+=:,./<>*-]+")  # needs no shell quoting; `<id>` placeholders and globs stay readable
+_MAKE_PLAIN = re.compile(r"[\w@%+=:,./-]+")  # one word no shell expands: ARGS=<it> needs no quotes
+_TARGET = re.compile(r"^([A-Za-z0-9_.-]+)\s*:(?!=)")  # a rule's first line (not a `:=` assignment)
+
+
+def _shell_arg(arg: str) -> str:
+    return arg if _PLAIN_ARG.fullmatch(arg) else shlex.quote(arg)
+
+
+def make_target(command: str, makefile: str | Path = "Makefile") -> str | None:
+    """The Makefile target that runs `command` with nothing but `$(ARGS)` after its own arguments, if there is one.
+
+    A target whose recipe adds other variables (`train`: `mix=$(MIX) exp=$(EXP)`) is not taken: a hint written as
+    `make train ARGS="mix=..."` would pass the key twice.
+
+    Args:
+        command: a `COMMANDS` name (`reconstruct`, `view`, ...).
+        makefile: the Makefile to read.
+
+    Returns:
+        The target's name, or None (no such Makefile, or no target runs exactly that command).
+    """
+    if command not in COMMANDS:
+        raise ValueError(f"unknown command {command!r}; expected one of {sorted(COMMANDS)}")
+    try:
+        lines = Path(makefile).read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    module, lead, _ = COMMANDS[command]
+    wanted = " ".join(["$(PY)", "-m", module, *lead, "$(ARGS)"])
+    target = None
+    for line in lines:
+        rule = _TARGET.match(line)
+        if rule:
+            target = rule.group(1)
+        elif line.startswith("\t") and target is not None:
+            if " ".join(line.split()) == wanted:
+                return target
+        elif line.strip() and not line.startswith("#"):
+            target = None
+    return None
+
+
+def _python() -> str:
+    """How to name this interpreter in a hint: `python` when that is what PATH finds, else its path (relative to the
+    working folder when inside it, e.g. `.venv/bin/python`)."""
+    exe = Path(sys.executable)
+    found = shutil.which("python")
+    if found and Path(found).resolve() == exe.resolve():
+        return "python"
+    try:
+        return str(exe.relative_to(Path.cwd()))
+    except ValueError:
+        return str(exe)
+
+
+def display_path(path: str | Path) -> str:
+    """`path` as a hint shows it: relative to the working folder when it lies inside it, else as given."""
+    p = Path(path)
+    if p.is_absolute():
+        try:
+            return str(p.relative_to(Path.cwd()))
+        except ValueError:
+            pass
+    return str(p)
+
+
+def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str:
+    """A project command as the user can run it from here, for `next:` hints.
+
+    `make <target> ARGS="..."` in a clone (the working folder's Makefile has a target running the command), else
+    `endo3r <command> ...` when the `endo3r` script is on PATH, else `<python> -m <module> ...` (after `make install`
+    the script sits in .venv/bin, which need not be on PATH).
+
+    Args:
+        command: a `COMMANDS` name.
+        *args: the command's arguments, unquoted (each is quoted for the shell as needed; `<id>`-style placeholders
+            and `*` globs are left as written).
+        cwd: the folder the user runs it from; None = the current one.
+
+    Returns:
+        One shell command line.
+
+    Raises:
+        ValueError: an unknown command.
+    """
+    if command not in COMMANDS:
+        raise ValueError(f"unknown command {command!r}; expected one of {sorted(COMMANDS)}")
+    rendered = " ".join(_shell_arg(str(a)) for a in args)
+    target = make_target(command, Path(cwd or os.getcwd()) / "Makefile")
+    if target is not None:
+        if not rendered:
+            return f"make {target}"
+        # make hands ARGS to a shell again, so the words keep their quoting inside the outer quotes
+        if _MAKE_PLAIN.fullmatch(rendered):
+            outer = rendered
+        elif not re.search(r'["$`\\]', rendered):
+            outer = f'"{rendered}"'
+        else:
+            outer = shlex.quote(rendered)
+        return f"make {target} ARGS={outer}"
+    module, lead, _ = COMMANDS[command]
+    if shutil.which("endo3r"):
+        head = f"endo3r {command}"
+    else:
+        head = " ".join([_python(), "-m", PYTHON_MODULES.get(module, module), *lead])
+    return f"{head} {rendered}" if rendered else head
 
 
 def usage() -> str:

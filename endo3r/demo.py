@@ -8,7 +8,11 @@ tiny-config weights, `random_init=true` runs random weights (the plumbing only).
 (after one median scale per clip) and the trajectory (Sim(3)-aligned ATE) against the generator's ground truth, and
 gives `ate_static_mm`, the ATE of a camera that never moves, as the scale of a meaningless trajectory.
 
-    python -m endo3r.demo [frames=24 seed=100 out=outputs/demo ckpt=... random_init=false]
+    python -m endo3r.demo [frames=24 seed=100 ckpt=... random_init=false out=...]
+
+`out=` defaults to outputs/demo for the shipped weights and to outputs/demo_<label> for any other `ckpt` (label: the
+training run's `<exp>` for runs/<mix>/<exp>/checkpoints/last.ckpt, else the file's stem) or for random_init=true
+(`outputs/demo_random-init`), so outputs/demo stays the shipped weights' reference result.
 
 Regenerate the shipped weights (about 10 minutes on one CPU core; prepares the shards of configs/train/demo.yaml,
 trains `exp=demo` into runs/synthetic/demo and exports its last.ckpt):
@@ -28,7 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.export.writer import save_results
+from endo3r.cli import next_command
+from endo3r.export.writer import output_names, save_results
 from endo3r.options import ReconstructorOptions, build_reconstructor, load_network, parse_options, run_cli
 
 log = logging.getLogger("endo3r.demo")
@@ -51,8 +56,10 @@ class DemoConfig(ReconstructorOptions):
     seed: int = 100
     """Seed of the synthetic scene (the shipped weights were trained on seeds 0..11), and of the random weights
     with random_init=true."""
-    out: str = "outputs/demo"
-    """Output folder (frames, depth maps, trajectory, point cloud, summary.json)."""
+    out: str | None = None
+    """Output folder (frames, depth maps, trajectory, point cloud, summary.json); null = outputs/demo for the shipped
+    weights, outputs/demo_<label> for other ones (the run's `<exp>` or the file's stem; `random-init`), so that
+    trying a checkpoint keeps the shipped weights' reference result."""
     model: str = "tiny"
     """Model config (configs/model/<name>.yaml)."""
     random_init: bool = False
@@ -83,6 +90,23 @@ def resolve_weights(cfg: DemoConfig) -> DemoConfig:
     return replace(cfg, ckpt=str(path))
 
 
+DEFAULT_OUT = "outputs/demo"
+"""The shipped weights' output folder."""
+
+
+def resolve_out(cfg: DemoConfig) -> DemoConfig:
+    """`cfg` with `out` set: as given, else `DEFAULT_OUT` for the shipped weights and `outputs/demo_<label>` for
+    other weights (`endo3r.evaluation.labels.checkpoint_label`: a run's `<exp>`, a file's stem, `random-init`)."""
+    from endo3r.evaluation.labels import checkpoint_label, folder_name, is_same_file
+
+    if cfg.out is not None:
+        return cfg
+    if not cfg.random_init and (cfg.ckpt is None or is_same_file(cfg.ckpt, demo_weights_path())):
+        return replace(cfg, out=DEFAULT_OUT)
+    label = checkpoint_label(None if cfg.random_init else cfg.ckpt)
+    return replace(cfg, out=f"{DEFAULT_OUT}_{folder_name(label)}")
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the demo; returns the summary it writes to `<out>/summary.json`."""
     import torch
@@ -92,7 +116,11 @@ def main(argv: list[str] | None = None) -> dict:
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = resolve_weights(parse_options(DemoConfig, list(argv or []), "endo3r.demo"))
+    given = parse_options(DemoConfig, list(argv or []), "endo3r.demo")
+    cfg = resolve_weights(resolve_out(given))
+    if given.out is None and cfg.out != DEFAULT_OUT:
+        weights = "random weights" if cfg.random_init else f"ckpt={cfg.ckpt}"
+        print(f"{weights}: writing to {cfg.out}/ ({DEFAULT_OUT}/ keeps the shipped weights' result; out=... to choose)")
     if cfg.frames < 3:  # the summary's Sim(3) trajectory alignment needs 3 cameras; fail before any rendering
         raise ValueError(f"endo3r.demo: frames={cfg.frames}: expected at least 3 (the trajectory is scored by Sim(3))")
     out = Path(cfg.out)
@@ -113,7 +141,7 @@ def main(argv: list[str] | None = None) -> dict:
         cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
     results = rec.run(list(clip.left))
-    save_results(results, out, fps=clip.fps, metric=loaded.metric)
+    meta = save_results(results, out, fps=clip.fps, metric=loaded.metric)
 
     # Ground truth at the model's resolution (nearest, as the released evaluation resizes depth).
     h, w = results[0].depth.shape
@@ -140,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
         found = results[-1].fov
         summary["fov_iou"] = float((found & truth).sum() / max((found | truth).sum(), 1))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    outputs = "frames/, images/, depth/, trajectory.txt, K.txt, points.ply, preview.mp4, summary.json"
+    outputs = ", ".join(["frames/", *output_names(meta), "summary.json"])
     try:
         from endo3r.export.plot import plot_trajectory
 
@@ -154,8 +182,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(json.dumps({k: summary[k] for k in keys if k in summary}))
     print(f"demo outputs in {out}/: {outputs}")
     print(
-        f"next: look at it in 3D with `endo3r view {out}` (`make view ARGS={out}` in a clone), or export it with "
-        f"`endo3r export {out}`"
+        f"next: look at it in 3D with `{next_command('view', str(out))}`, or export it with "
+        f"`{next_command('export', str(out))}`"
     )
     return summary
 

@@ -6,7 +6,9 @@ Three steps, each the project's real entry point: `pipeline prepare` of the synt
 `data.prepare_overrides` of configs/train/demo.yaml (cached: a rerun skips it), `endo3r.training.train mix=synthetic
 exp=demo` into runs/synthetic/demo (resumes if that folder holds a last.ckpt; delete it for a fresh run), and
 `export_weights`, which writes the network's weights of the final last.ckpt in Spann3R's public layout
-(`{'model': state_dict}`, fp32, readable with `torch.load(weights_only=True)`). `--out PATH` writes elsewhere.
+(`{'model': state_dict}`, fp32, readable with `torch.load(weights_only=True)`) plus the `model_config` the run trained
+(as `endo3r checkpoint` does), so `reconstruct ckpt=endo3r/assets/demo_tiny.pth` builds the tiny network without
+guessing among the configs its shapes fit (tiny, tiny160). `--out PATH` writes elsewhere.
 """
 
 from __future__ import annotations

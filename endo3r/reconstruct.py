@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.export.writer import ResultWriter, save_results
+from endo3r.export.writer import ResultWriter, output_names, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
     STREAM_PREFIXES,
@@ -791,8 +791,7 @@ def main(argv: list[str] | None = None) -> dict:
         source.close()
         rec.close()
     meta = writer.close(interrupted=interrupted)
-    outputs = "depth/, trajectory.txt, K.txt, points.ply" + (", preview.mp4" if meta["preview"] else "")
-    outputs += ", images/" if meta["images"] else ""
+    outputs = ", ".join(output_names(meta))
     try:
         from endo3r.data.stereomis import read_tum
         from endo3r.export.plot import plot_trajectory
@@ -803,14 +802,21 @@ def main(argv: list[str] | None = None) -> dict:
         logger.info("%s; no trajectory.png", err)
     print(f"reconstruction of {meta['frames']} frames in {cfg.out}/: {outputs}")
     if cfg.export:
-        from endo3r.export.scene import export_scene
+        from endo3r.export.scene import export_scene, mask_notes
 
         written = export_scene(cfg.out, cfg.export)
         for fmt, path in written.items():
             print(f"exported {fmt}: {path}")
+        for line in mask_notes(cfg.out, written):
+            print(line)
         meta = {**meta, "exported": {fmt: str(path) for fmt, path in written.items()}}
     else:
-        print(f"next: look at it in 3D with `endo3r view {cfg.out}`, or export it with `endo3r export {cfg.out}`")
+        from endo3r.cli import next_command
+
+        print(
+            f"next: look at it in 3D with `{next_command('view', str(cfg.out))}`, or export it with "
+            f"`{next_command('export', str(cfg.out))}`"
+        )
     return meta
 
 

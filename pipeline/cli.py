@@ -114,6 +114,10 @@ def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
         print(f"  {inv}")
     for reason in garbage.skipped:
         print(f"kept (keys unknown): {reason}")
+    if garbage.uncached:
+        # keys unknown too, but with nothing cached there is nothing to keep: one line, not one reason per dataset
+        names = ", ".join(garbage.uncached)
+        print(f"{len(garbage.uncached)} dataset(s) of recorded mixes have no cache folders (nothing to keep): {names}")
     for folder in garbage.folders:
         print(("deleting " if yes else "unreachable ") + str(folder))
     size = garbage.bytes() / 1e9

@@ -34,7 +34,10 @@ class Garbage:
     folders: list[Path] = field(default_factory=list)
     """Key folders (finished or partial) no mix reaches, and `.trash-*` leftovers of interrupted deletions."""
     skipped: list[str] = field(default_factory=list)
-    """Datasets left alone because their current keys could not be computed, with the reason."""
+    """Datasets with cache folders left alone because their current keys could not be computed, with the reason."""
+    uncached: list[str] = field(default_factory=list)
+    """Datasets whose keys could not be computed either but that have nothing under the cache root (nothing to
+    keep or delete, so no reason is worth printing), sorted."""
     history: Path | None = None
     """The history file of recorded `prepare` invocations that was read (None: no cache root was composed)."""
     invocations: list[str] = field(default_factory=list)
@@ -97,17 +100,22 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
     comps, out = _compositions(configs_dir, strip_mix(list(overrides or [])))
     live: dict[Path, set[str]] = {}
     skipped: dict[str, str] = {}
+    uncached: set[str] = set()
     for label, cfg in comps:
         hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
         for name, ds in cfg.datasets.items():
             try:
                 dplan = plan_dataset(cfg, ds, hashes)
             except Exception as err:  # noqa: BLE001 - unknown keys: keep everything of this dataset
-                skipped.setdefault(name, f"{label}: {type(err).__name__}: {err}")
+                if _has_cache_folders(cfg.cache_root / name):
+                    skipped.setdefault(name, f"{label}: {type(err).__name__}: {err}")
+                else:  # e.g. a dataset of the hybrid mix whose raw data is not on this machine: nothing to keep
+                    uncached.add(name)
                 continue
             for plan in dplan.stages.values():
                 live.setdefault(plan.dirs.root, set()).update({plan.dirs.key16, plan.dirs.partial.name})
     out.skipped = [f"{k} ({v})" for k, v in sorted(skipped.items())]
+    out.uncached = sorted(uncached - set(skipped))
     for root, names in sorted(live.items()):
         if root.parent.name in skipped or not root.is_dir():
             continue
@@ -116,6 +124,13 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
         )
         out.folders += _trash(root)
     return out
+
+
+def _has_cache_folders(folder: Path) -> bool:
+    """Whether a dataset's cache folder holds any stage folder (lock files and hidden entries do not count)."""
+    if not folder.is_dir():
+        return False
+    return any(e.is_dir() and not e.name.startswith(".") for e in os.scandir(folder))
 
 
 def _trash(root: Path) -> list[Path]:

@@ -163,6 +163,9 @@ class StageOutcome:
     refused: bool = False
     """A forced recompute (--force / --from) was refused because another prepare holds units of the stage:
     nothing of it was deleted and it did not run (state SKIPPED)."""
+    unplanned: bool = False
+    """The dataset could not be planned (bad config or raw data, e.g. a root rendered with other settings): the
+    stage did not run (state FAILED, `message` the error); rerunning the same command cannot help."""
 
 
 @dataclass
@@ -301,7 +304,42 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
 
 
-def _run_units(tasks: list[UnitTask], workers: int, bar: tqdm, registry_module: str | None) -> list[UnitResult]:
+class _UnitLines:
+    """The unit counter where stderr is not a terminal (a SLURM log, a pipe): one plain line per finished unit.
+
+    A tqdm bar there would be redrawn with carriage returns, and the stages' own bars inside a unit would nest below
+    it with cursor moves (`\\x1b[A` in the log); without an open engine bar they draw on line 0 and move nothing."""
+
+    def __init__(self, total: int, initial: int, desc: str, enabled: bool):
+        self.n, self.total, self.desc, self.enabled = initial, total, desc, enabled
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+        if self.enabled:
+            print(f"{self.desc}: {self.n}/{self.total} units", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """Nothing to clear (the counterpart of tqdm's)."""
+
+
+def _stderr_is_tty() -> bool:
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
+        return False
+
+
+def _unit_bar(total: int, initial: int, desc: str, progress: bool) -> tqdm | _UnitLines:
+    """The engine's counter over a stage's units: a tqdm bar on a terminal, else `_UnitLines` (both silent
+    without `progress`)."""
+    if progress and _stderr_is_tty():
+        return tqdm(total=total, initial=initial, desc=desc, unit="unit", file=sys.stderr)
+    return _UnitLines(total, initial, desc, progress)
+
+
+def _run_units(
+    tasks: list[UnitTask], workers: int, bar: tqdm | _UnitLines, registry_module: str | None
+) -> list[UnitResult]:
     results: list[UnitResult] = []
     if workers <= 1 or len(tasks) <= 1:
         for t in tasks:
@@ -518,14 +556,7 @@ def run_stage(
                 verify=opts.verify,
             )
         )
-    bar = tqdm(
-        total=len(mine),
-        initial=len(mine) - len(todo),
-        desc=plan.label,
-        unit="unit",
-        disable=not cfg.progress,
-        file=sys.stderr,
-    )
+    bar = _unit_bar(len(mine), len(mine) - len(todo), plan.label, cfg.progress)
     try:
         results = _run_units(tasks, workers, bar, _importable_registry(cfg))
     finally:
@@ -706,9 +737,10 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
             outcomes.extend(_unmade_dry_run(ds, e, specs, only, from_, opts.force))
             continue
         except Exception as e:  # noqa: BLE001 - one dataset's bad raw data does not stop the others
-            log.error("dataset %s: %s: %s", name, type(e).__name__, e)
-            for s in ds.stages:
-                outcomes.append(StageOutcome(dataset=name, stage=s, state=FAILED, message=f"{type(e).__name__}: {e}"))
+            # The error itself is printed once, by the summary: here only that the dataset's stages do not run.
+            log.error("dataset %s cannot be planned (%s, see the summary): no stage of it runs", name, type(e).__name__)
+            msg = f"{type(e).__name__}: {e}"
+            outcomes += [StageOutcome(name, s, FAILED, message=msg, unplanned=True) for s in ds.stages]
             continue
         if dplan.excluded:
             log.info("%s", exclusion_note(name, dplan.excluded))
@@ -836,7 +868,8 @@ def exclude_hint(result: PrepareResult, dataset: str, failed: list[str]) -> str:
 
 def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
     """Closing lines: what failed (k of n units done) and how to leave the failed units out, what was skipped,
-    where outputs went, how to resume."""
+    where outputs went, how to resume. A dataset that could not be planned is one error naming its stages, and
+    gets no resume line (rerunning cannot help it)."""
     lines = []
     failed_units: dict[str, set[str]] = {}
     last_failed: dict[str, int] = {}  # dataset -> index of its last outcome with failed units: the hint goes there
@@ -844,8 +877,15 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
         if o.state == FAILED and o.failed:
             failed_units.setdefault(o.dataset, set()).update(o.failed)
             last_failed[o.dataset] = i
+    unplanned_shown: set[str] = set()
     for i, o in enumerate(result.outcomes):
         label = f"{o.stage}[{o.dataset}]"
+        if o.unplanned:
+            if o.dataset not in unplanned_shown:  # one error per dataset, not one per stage
+                unplanned_shown.add(o.dataset)
+                stages = [f"{u.stage}[{u.dataset}]" for u in result.outcomes if u.unplanned and u.dataset == o.dataset]
+                lines.append(f"FAILED {', '.join(stages)}: not run, dataset {o.dataset} cannot be planned: {o.message}")
+            continue
         if o.reused and o.state == WOULD_RUN:
             lines.append(f"{label}: would reuse {len(o.reused)} of {o.total} unit(s) from older keys")
         elif o.reused:
@@ -870,7 +910,9 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
             f"{len(refused)} forced stage(s) were left as they were (another prepare is running units of them or of "
             "their inputs): once it has finished, rerun this command with the same --force/--from"
         )
-    if any(o.state in (FAILED, SKIPPED) and not o.refused for o in result.outcomes) and resume_cmd:
+    # A resume helps interrupted or failed units; a dataset that cannot be planned needs its config or data fixed.
+    resumable = [o for o in result.outcomes if o.state in (FAILED, SKIPPED) and not o.refused and not o.unplanned]
+    if resumable and resume_cmd:
         lines.append(f"to resume (finished units are kept): {resume_cmd}")
     elif refused:
         return lines  # the busy-unit and shard lines below would advise a plain rerun

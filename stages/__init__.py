@@ -119,28 +119,62 @@ GENERATED_WITH = "generate.json"
 """File in a generated root recording the `GenerateConfig` its sequences were rendered with."""
 
 
-def _generated_with_conflict(root: Path, gen: GenerateConfig) -> str | None:
-    """Why `root` cannot take sequences rendered with `gen` (its clips have other settings), or None. Reads only."""
-    record = root / GENERATED_WITH
+def _generated_with_conflict(root: Path, gen: GenerateConfig, dataset: str | None = None) -> str | None:
+    """Why `root` cannot take sequences rendered with `gen` (its clips have other settings), or None. Reads only.
+
+    The message names both ways out: the overrides that match the rendered sequences (`generate_overrides`; keys
+    under `datasets.<dataset>.` when `dataset` is given, else the yaml's `source.generate.` keys), and deleting the
+    root so the config's settings are rendered."""
+    have = rendered_settings(root)
     want = _settings(gen)
-    if record.exists():
-        have = json.loads(record.read_text())
-        if have != want:
-            changed = sorted(k for k in want.keys() | have.keys() if have.get(k) != want.get(k))
-            return (
-                f"{root}: its sequences were rendered with {have}, source.generate now asks for {want} (changed: "
-                f"{changed}); delete {root} to render them again, or point source.root at another folder"
-            )
+    if have is None or have == want:
         return None
-    have = _unrecorded_sequences(root)
-    if have is not None and have != want:
+    changed = sorted(k for k in want.keys() | have.keys() if have.get(k) != want.get(k))
+    if (root / GENERATED_WITH).exists():
+        what = f"{root}: its sequences were rendered with {have}, source.generate now asks for {want}"
+        what += f" (changed: {changed})"
+    else:
         # Sequences from before the record existed: writing `want` over them would hide that they differ.
-        changed = sorted(k for k in want if have.get(k) != want[k])
-        return (
+        what = (
             f"{root}: holds sequences without a {GENERATED_WITH} (rendered with {have}), source.generate asks for "
-            f"{want} (changed: {changed}); delete {root} to render them again, or point source.root at another folder"
+            f"{want} (changed: {changed})"
         )
-    return None
+    matching = generate_overrides(have, gen, dataset)
+    delete = f"delete {root} to render them again at the config's settings (or point source.root at another folder)"
+    if matching is None:
+        return f"{what}; no override reproduces the rendered settings: {delete}"
+    return f"{what}; either pass the overrides that match the rendered sequences: {' '.join(matching)}, or {delete}"
+
+
+def rendered_settings(root: Path) -> dict | None:
+    """The settings the sequences in a generated root were rendered with (`generate.json`, or read off the clips of
+    a root from before the record existed), or None when the root holds no sequences and no record. Reads only."""
+    record = root / GENERATED_WITH
+    if record.exists():
+        return json.loads(record.read_text())
+    return _unrecorded_sequences(root)
+
+
+def generate_overrides(have: dict, gen: GenerateConfig, dataset: str | None = None) -> list[str] | None:
+    """`key=value` overrides that turn `gen` into the settings `have` (what `rendered_settings` read), only for the
+    settings that differ ([] when none do); None when no override can (a realism setting `have` lacks cannot be
+    removed by an override, which merges; clips of unknown realism).
+
+    Args:
+        have: rendered settings {frames, width, height, realism}.
+        gen: the generate config to override.
+        dataset: the dataset id; the keys are then `datasets.<dataset>.source.generate.<k>` (prepare overrides),
+            else `source.generate.<k>` (the yaml's keys).
+    """
+    prefix = f"datasets.{dataset}.source.generate." if dataset else "source.generate."
+    want = _settings(gen)
+    out = [f"{prefix}{k}={have[k]}" for k in ("frames", "width", "height") if k in have and have[k] != want[k]]
+    realism = have.get("realism", {})
+    if not isinstance(realism, dict) or "unknown" in realism or set(want["realism"]) - set(realism):
+        return None
+    changed = {k: v for k, v in realism.items() if want["realism"].get(k) != v}
+    out += [f"{prefix}realism.{k}={json.dumps(v)}" for k, v in sorted(changed.items())]
+    return out
 
 
 def _settings(gen: GenerateConfig) -> dict:
@@ -148,10 +182,10 @@ def _settings(gen: GenerateConfig) -> dict:
     return {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
 
 
-def _check_generated_with(root: Path, gen: GenerateConfig) -> None:
+def _check_generated_with(root: Path, gen: GenerateConfig, dataset: str | None = None) -> None:
     """Refuse to mix sequences of different generator settings in one root (only missing ones are ever rendered);
     record the settings when the root has no record yet."""
-    conflict = _generated_with_conflict(root, gen)
+    conflict = _generated_with_conflict(root, gen, dataset)
     if conflict is not None:
         raise ValueError(conflict)
     record = root / GENERATED_WITH
@@ -205,12 +239,14 @@ def render_sequence(root: Path, seed: int, gen: GenerateConfig, progress: bool =
     return save_npz(clip, sequence_path(root, seed))
 
 
-def generate_synthetic(root: Path, gen: GenerateConfig, progress: bool = True) -> list[Path]:
+def generate_synthetic(
+    root: Path, gen: GenerateConfig, progress: bool = True, dataset: str | None = None
+) -> list[Path]:
     """Render the synthetic dataset's missing sequences (one .npz per seed) into `root`.
 
     Each file appears under its final name only once complete, so an interrupted run (Ctrl-C, a kill) leaves the
     finished sequences and a rerun renders only the missing ones. `progress` shows the renderer's frame bars
-    (`PrepareConfig.progress`).
+    (`PrepareConfig.progress`). `dataset` (its id) spells the overrides a conflict names as prepare overrides.
 
     Returns:
         The path of every sequence, rendered now or before.
@@ -218,7 +254,7 @@ def generate_synthetic(root: Path, gen: GenerateConfig, progress: bool = True) -
     Raises:
         ValueError: `root` holds sequences rendered with other settings (its generate.json says which).
     """
-    _check_generated_with(root, gen)
+    _check_generated_with(root, gen, dataset)
     todo = missing_seeds(root, gen)
     for n, seed in enumerate(todo, start=1):
         path = sequence_path(root, seed)
@@ -288,7 +324,7 @@ class DatasetSource:
             progress: show the renderer's progress bars (the engine passes `PrepareConfig.progress`).
         """
         if self.cfg.generate is not None:
-            generate_synthetic(self._check_root(), self.cfg.generate, progress=progress)
+            generate_synthetic(self._check_root(), self.cfg.generate, progress=progress, dataset=self.dataset)
             self._seqs = None
 
     def to_materialize(self) -> PendingRaw | None:
@@ -302,7 +338,7 @@ class DatasetSource:
             return None
         root = self._check_root()
         # checked even when every seed is there: `materialize` refuses such a root, so a dry run must not call it cached
-        conflict = _generated_with_conflict(root, gen) if root.is_dir() else None
+        conflict = _generated_with_conflict(root, gen, self.dataset) if root.is_dir() else None
         if conflict is not None:
             raise ValueError(conflict)
         todo = missing_seeds(root, gen)

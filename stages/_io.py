@@ -1,10 +1,13 @@
-"""Helpers shared by the stage modules: the per-unit HDF5 file of an upstream stage, and its arrays."""
+"""Helpers shared by the stage modules: the per-unit HDF5 file of an upstream stage, its arrays, and the progress
+bars a stage draws inside a unit (`frame_bar`)."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from endo3r.backends.h5io import FramesH5
 from pipeline import UpstreamUnit
@@ -24,6 +27,43 @@ def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:
     return None if value is None else np.asarray(value, dtype=np.float64)
 
 
+def stderr_is_tty() -> bool:
+    """Whether stderr (where the bars go) is a terminal; False for a log file (SLURM), a pipe or a capture."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
+        return False
+
+
+def frame_bar(iterable=None, *, total: int | None, desc: str, progress: bool, unit: str = "frame") -> tqdm:
+    """The progress bar of a loop inside a unit (over frames or chunks), below the engine's unit bar.
+
+    Always with a total, so a pass reads `k/n` rather than `0chunk`. On a terminal it takes the next free line (tqdm
+    moves the cursor up and down to redraw it) and is cleared when done. Into a log (stderr not a tty) it draws on
+    line 0, because a nested bar's cursor moves would land in the file as `\\x1b[A` escapes (the engine draws no bar
+    of its own there: it prints a line per finished unit), and its final state stays as a line of the log, so the
+    log shows that the pass ran to `n/n` instead of a bar cleared at `0/n`.
+
+    Args:
+        iterable: what to iterate, or None for a manual bar (`update`).
+        total: steps of the loop (frames or chunks).
+        desc: the bar's label, e.g. `rectify sequence_0000`.
+        progress: show it (`UnitContext.progress`, the prepare's `progress`).
+        unit: what one step is.
+    """
+    tty = stderr_is_tty()
+    return tqdm(
+        iterable,
+        total=total,
+        desc=desc,
+        unit=unit,
+        leave=not tty,
+        disable=not progress,
+        position=None if tty else 0,
+        file=sys.stderr,
+    )
+
+
 def imap_frames(fn, items, threads: int, make_state, desc: str, progress: bool, lookahead: int | None = None):
     """`fn(state, item)` for each item, yielded in input order, over a thread pool with one `make_state()` (a
     backend) per thread.
@@ -39,10 +79,9 @@ def imap_frames(fn, items, threads: int, make_state, desc: str, progress: bool, 
 
     import cv2
     from threadpoolctl import threadpool_limits
-    from tqdm import tqdm
 
     items = list(items)
-    bar = tqdm(total=len(items), desc=desc, unit="frame", leave=False, disable=not progress)
+    bar = frame_bar(total=len(items), desc=desc, progress=progress)
     if threads <= 1:
         state = make_state()
         try:

@@ -26,12 +26,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from endo3r.backends.h5io import FramesH5, FramesH5Writer
 from endo3r.backends.video_depth import PseudoDepth, StreamingMedian, make_video_depth_backend
 from pipeline import StageSpec, UnitContext
-from stages._io import upstream_h5
+from stages._io import frame_bar, stderr_is_tty, upstream_h5
 
 NAME = "video_depth"
 BACKENDS = ("none", "stereo", "depth_anything_v2", "video_depth_anything")
@@ -133,6 +132,21 @@ def _stereo_labels(sd: FramesH5, size: int, area: np.ndarray | None) -> Callable
     return replay
 
 
+def _inner_progress(ctx: UnitContext) -> bool:
+    """Whether a network backend may draw its own bar: it nests inside the stage's label bar, which is fine on a
+    terminal, but into a log (stderr not a tty) its cursor moves would be written as escapes; the stage's bar
+    already counts the same frames."""
+    return ctx.progress and stderr_is_tty()
+
+
+def _frames_bar(labels: Iterator[PseudoDepth], n: int, desc: str, ctx: UnitContext) -> Iterator[PseudoDepth]:
+    """`labels` (chunks of frames) with a bar over the `n` frames they hold, so every pass shows `k/n`."""
+    with frame_bar(total=n, desc=desc, progress=ctx.progress) as bar:
+        for lab in labels:
+            yield lab
+            bar.update(len(lab.valid))
+
+
 def _network(ctx: UnitContext):
     p, rt = ctx.params, ctx.runtime
     if p.backend == "depth_anything_v2":
@@ -144,7 +158,7 @@ def _network(ctx: UnitContext):
             align_window=q.align_window,
             device=rt.device,
             batch_size=rt.batch_size,
-            progress=ctx.progress,
+            progress=_inner_progress(ctx),
         )
     q = p.video_depth_anything
     return make_video_depth_backend(
@@ -153,7 +167,7 @@ def _network(ctx: UnitContext):
         encoder=q.encoder,
         input_size=q.input_size,
         device=rt.device,
-        progress=ctx.progress,
+        progress=_inner_progress(ctx),
     )
 
 
@@ -172,7 +186,7 @@ def _network_labels(
     labels = net.stream(frames, area) if ctx.params.backend == "depth_anything_v2" else net.stream(frames, fps=30.0)
     # lzf: fast enough not to slow the network down; float32 so the final division sees the network's own values.
     with FramesH5Writer(tmp, float_dtype="float32", compression="lzf") as w:
-        for lab in tqdm(labels, desc=f"video_depth {ctx.unit}", unit="chunk", leave=False, disable=not ctx.progress):
+        for lab in _frames_bar(labels, n, f"video_depth {ctx.unit}", ctx):
             lab = _masked(lab, area)  # before the temporary: its NaNs then already are the masked invalid pixels
             w.append("inv", np.where(lab.valid, lab.inv_depth, np.nan).astype(np.float32))
             median.add(lab.inv_depth[lab.valid])
@@ -206,30 +220,27 @@ def run_unit(ctx: UnitContext) -> dict:
                 raise ValueError(
                     f"{ctx.dataset}: video_depth backend 'stereo' needs the stereo_depth stage in its list"
                 )
-            replay = _stereo_labels(upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth"), size, area)
-            for lab in tqdm(
-                replay(), desc=f"video_depth {ctx.unit} median", unit="chunk", leave=False, disable=not ctx.progress
-            ):
+            sd = upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth")
+            n = sd.length("depth_stereo")
+            replay = _stereo_labels(sd, size, area)
+            for lab in _frames_bar(replay(), n, f"video_depth {ctx.unit} median 1/2", ctx):
                 median.add(lab.inv_depth[lab.valid])
         else:
             replay, store, restarts = _network_labels(ctx, tmp, size, median, area)
+            n = store.length("inv")
         # Why this way: an exact median (radix selection, StreamingMedian) keeps the stored labels bit-identical to
         # normalising the whole sequence at once (so streaming did not need a version bump); a pixel subsample or a
         # histogram would be approximate and change them. It needs a second look at the values: the stereo label is
         # recomputed, a network's output is replayed from the float32 temporary (4 B/px on disk, deleted below)
         # because running the network twice would double the stage's cost.
         median.end_first_pass()
-        for lab in tqdm(
-            replay(), desc=f"video_depth {ctx.unit} median 2/2", unit="chunk", leave=False, disable=not ctx.progress
-        ):
+        for lab in _frames_bar(replay(), n, f"video_depth {ctx.unit} median 2/2", ctx):
             median.add(lab.inv_depth[lab.valid])
         med = median.value()
         med = 1.0 if med is None else med
         n_frames = valid_px = total_px = 0
         with FramesH5Writer(ctx.out_dir / f"{NAME}.h5") as out:
-            for lab in tqdm(
-                replay(), desc=f"video_depth {ctx.unit} write", unit="chunk", leave=False, disable=not ctx.progress
-            ):
+            for lab in _frames_bar(replay(), n, f"video_depth {ctx.unit} write", ctx):
                 # Affine-invariant inverse depth has an arbitrary scale; a median of 1 keeps float16 in range.
                 out.append("depth_pseudo", lab.inv_depth / max(med, 1e-12))
                 out.append("valid", lab.valid)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import shlex
 from pathlib import Path
 
@@ -38,12 +39,29 @@ def a_file(tmp_path) -> Path:
     return path
 
 
+def _script_on_path(mp: pytest.MonkeyPatch, folder: Path) -> None:
+    """Hints in their `endo3r <cmd>` form (`endo3r.cli.next_command`): no Makefile in the working folder, an
+    `endo3r` script on PATH (a stand-in: the tests run the hinted commands through `main`)."""
+    bin_dir = folder / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    (bin_dir / "endo3r").write_text("#!/bin/sh\n")
+    (bin_dir / "endo3r").chmod(0o755)
+    mp.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    mp.chdir(folder)
+
+
+@pytest.fixture
+def script_hints(tmp_path, monkeypatch) -> None:
+    _script_on_path(monkeypatch, tmp_path)
+
+
 @pytest.fixture(scope="module")
 def npz_root(tmp_path_factory) -> tuple[Path, str]:
     """A synthetic npz dataset of 3 frames written by `endo3r synthetic`, with its stdout."""
     root = tmp_path_factory.mktemp("synthetic_npz")
     out = io.StringIO()
-    with contextlib.redirect_stdout(out):
+    with contextlib.redirect_stdout(out), pytest.MonkeyPatch.context() as mp:
+        _script_on_path(mp, root.parent)
         assert main(["synthetic", "--out", str(root), "--layout", "npz", "--frames", "3"]) == 0
     return root, out.getvalue()
 
@@ -161,7 +179,7 @@ def test_demo_train_help_names_the_key_value_overrides(capsys):
     assert "key=value" in out and "trainer.max_steps=50" in out and "endo3r train --help" in out
 
 
-def test_reconstruct_and_eval_end_with_where_the_outputs_are_and_what_next(npz_root, tmp_path, capsys):
+def test_reconstruct_and_eval_end_with_where_the_outputs_are_and_what_next(npz_root, tmp_path, capsys, script_hints):
     root, _ = npz_root
     rec_out = tmp_path / "rec"
     frames = tmp_path / "frames"

@@ -4,13 +4,23 @@
     python -m endo3r.data.check dataset=scared root=/data/scared frames=all
     python -m endo3r.data.check datasets=[scared,hamlyn] frames=10
     python -m endo3r.data.check mix=hybrid dataset=c3vd       # one dataset of a mix (the next command says --datasets)
+    python -m endo3r.data.check mix=synthetic datasets.synthetic.source.root=data/raw/synthetic_debug \
+        datasets.synthetic.source.generate.frames=12          # the `make prepare-data` overrides, as prepare takes them
+
+Everything `make prepare-data` takes besides the check's own options (`mix=`, `datasets.<id>.source.*`,
+`datasets.<id>.exclude`, `stages.*`, `cache_root=`, ..., and `--datasets a,b`) is accepted too: the check composes the
+real prepare config with them (`pipeline.config.compose`) and checks the sources it names, so the two steps take the
+same ARGS.
 
 Each dataset is opened exactly as the evaluation opens it (`endo3r.evaluation.evaluate.open_eval_dataset`: the
 dataset yaml's adapter, `source.root` with `${oc.env:ENDO3R_RAW,...}`, `source.options`), and every sequence is
 streamed through its adapter; the selected frames (`frames=ends`: the first and last, `all`, or every N-th) get
 the full checks of `check_sequence`. One table is printed (dataset | sequence | frames | size | has | status), then
-"N of M sequences ok" and the `make prepare-data` command to run next. Exit status 0 when everything is ok, else 1.
-Nothing is written anywhere.
+"N of M sequences ok" and the `make prepare-data` command to run next: with every prepare override given, and for a
+generated dataset whose root was rendered with other settings than its config asks for (its `generate.json`), the
+overrides that match them (a note in the table says so). That command is composed and planned before it is printed
+(reading only), so a command that cannot work is never printed as the next one. Exit status 0 when everything is ok,
+else 1. Nothing is written anywhere.
 """
 
 from __future__ import annotations
@@ -19,7 +29,7 @@ import logging
 import shlex
 import sys
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -318,6 +328,20 @@ class _Source:
     """`source.adapter`; None when the yaml has none (the evaluation's opening then says so)."""
     options: dict
     """`source.options` (resolved)."""
+    generate: dict | None = None
+    """`source.generate` (resolved; None for a dataset that is not generated)."""
+
+
+def _composed_source(dataset: str, source: dict, root: str | None) -> _Source:
+    """A `_Source` of the resolved `source:` mapping of a composed prepare config (`DatasetConfig.source`)."""
+    generate = source.get("generate")
+    return _Source(
+        Path(str(root if root is not None else source.get("root"))),
+        generate is not None,
+        None if source.get("adapter") is None else str(source["adapter"]),
+        dict(source.get("options") or {}),
+        None if generate is None else dict(generate),
+    )
 
 
 def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
@@ -334,8 +358,9 @@ def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
     except Exception as err:
         raise ValueError(f"{path}: expected source.root and source.options ({err})") from err
     adapter = source.get("adapter")
-    generated = source.get("generate") is not None
-    return _Source(Path(str(root)), generated, None if adapter is None else str(adapter), options)
+    generate = source.get("generate")
+    generate = None if generate is None else OmegaConf.to_container(generate, resolve=True)
+    return _Source(Path(str(root)), generate is not None, None if adapter is None else str(adapter), options, generate)
 
 
 _PROBE_CHILDREN = 20
@@ -406,9 +431,16 @@ def _skipped_note(dataset: str, src: _Source) -> DatasetIssue | None:
 
 
 def check_dataset(
-    dataset: str, frames: str | int = "ends", configs_dir: Path | None = None, root: str | None = None
+    dataset: str,
+    frames: str | int = "ends",
+    configs_dir: Path | None = None,
+    root: str | None = None,
+    source: dict | None = None,
 ) -> tuple[list[SequenceReport], DatasetIssue | None]:
     """Open one dataset as the evaluation does and check every sequence (tqdm bar over sequences).
+
+    `source` (the resolved `source:` of a composed prepare config, with its overrides) replaces the yaml's root and
+    options; `root` (when given) replaces the root of either.
 
     Returns:
         (one report per sequence, None), (the reports, a non-fatal note) when the adapter leaves folders out that
@@ -419,7 +451,7 @@ def check_dataset(
 
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
     try:
-        src = _source(dataset, configs_dir, root)
+        src = _source(dataset, configs_dir, root) if source is None else _composed_source(dataset, source, root)
         raw_root, generated = src.root, src.generated
         blocked = next((p for p in (raw_root, *raw_root.parents) if p.exists() and not p.is_dir()), None)
         if blocked is not None:  # nothing can be read or rendered there: not "not rendered yet"
@@ -438,7 +470,10 @@ def check_dataset(
                 f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; {hint}){_root_hint(dataset, src)}",
             )
         try:
-            seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
+            if source is None:
+                seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
+            else:
+                seqs = open_eval_dataset(dataset, str(raw_root), options=src.options, configs_dir=Path(configs_dir))
         except DataError as err:  # the adapter lists nothing: say what the folder holds and where the layout is
             if not any(not p.name.startswith(".") for p in raw_root.iterdir()):
                 message = f"raw folder {raw_root} is empty"
@@ -487,57 +522,152 @@ def format_table(reports: Iterable[SequenceReport], issues: Iterable[DatasetIssu
     return "\n".join(lines)
 
 
-def next_command(mix: str | None, datasets: list[str], root: str | None, configs_dir: Path, only: bool = True) -> str:
-    """The `make prepare-data` command that prepares what was checked (`only`: just `datasets` of the mix)."""
-    from endo3r.evaluation.rectified import mixes_listing
-
+def next_command(
+    mix: str | None,
+    datasets: list[str],
+    root: str | None,
+    configs_dir: Path,
+    only: bool = True,
+    overrides: Iterable[str] = (),
+) -> str:
+    """The `make prepare-data` command that prepares what was checked (`only`: just `datasets` of the mix), with
+    the prepare `overrides` (in order) after the root override."""
     args: list[str] = []
     if mix is None:
-        common = set.intersection(*(set(mixes_listing(d, configs_dir)) for d in datasets)) if datasets else set()
-        if not common:
+        mix = _common_mix(datasets, configs_dir)
+        if mix is None:
             return (
                 f"nothing to prepare: no mix in {Path(configs_dir) / 'mixes'} lists {', '.join(datasets)} (add them to "
                 "one; a dataset no mix lists is evaluated on its raw frames: make eval ARGS='dataset=<id> ...')"
             )
-        mix = sorted(common)[0]
     if only:
         args += ["--datasets", ",".join(datasets)]
     if root is not None:
         args.append(f"datasets.{datasets[0]}.source.root={root}")
+    args += list(overrides)
     return f"make prepare-data MIX={mix}" + (f" ARGS={shlex.quote(shlex.join(args))}" if args else "")
 
 
-def _refuse_prepare_overrides(argv: list[str]) -> None:
-    """A `make prepare-data` override (`datasets.<id>.source.root=<dir>`) is not a check option: say which is.
+def _common_mix(datasets: list[str], configs_dir: Path) -> str | None:
+    """The first (by name) mix listing every one of `datasets`, or None."""
+    from endo3r.evaluation.rectified import mixes_listing
+
+    common = set.intersection(*(set(mixes_listing(d, configs_dir)) for d in datasets)) if datasets else set()
+    return sorted(common)[0] if common else None
+
+
+_CHECK_KEYS = frozenset(f.name for f in fields(CheckOptions))
+"""The check's own option names; `mix` is shared with `make prepare-data`."""
+
+
+def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | None]:
+    """Separate the check's options from `make prepare-data`'s arguments.
+
+    A `key=value` whose key is an option of `CheckOptions` is the check's; one with a dotted key
+    (`datasets.<id>.source.root=...`, `stages.<s>.params.<f>=...`) or a top-level prepare.yaml key (`cache_root`,
+    `workers`, ...) is a prepare override; `--datasets a,b` (prepare's flag) names the datasets. Anything else is left
+    to the check's option parser, which names the valid keys.
+
+    Returns:
+        (check options, prepare overrides in order, the `--datasets` ids or None).
 
     Raises:
-        ValueError: for any `datasets.<...>=...` argument (`datasets` here is a list of ids), naming the
-            `dataset=<id> root=<dir>` equivalent.
+        ValueError: `--datasets` without a value.
     """
-    for arg in argv:
-        key, _, value = arg.partition("=")
-        if not key.startswith("datasets."):
+    from pipeline.config import PrepareFile
+
+    prepare_keys = {f.name for f in fields(PrepareFile)} - _CHECK_KEYS
+    check, overrides, flag = [], [], None
+    items = iter(argv)
+    for arg in items:
+        if arg == "--datasets":
+            flag = next(items, None)
+            if flag is None or flag.startswith("-"):
+                raise ValueError("endo3r.data.check: --datasets takes comma-separated dataset ids, e.g. --datasets a,b")
             continue
-        parts = key.split(".")
-        if len(parts) == 4 and parts[2:] == ["source", "root"]:
-            instead = f"dataset={parts[1]} root={value}"
+        if arg.startswith("--datasets="):
+            flag = arg.partition("=")[2]
+            continue
+        key, eq, _ = arg.partition("=")
+        if eq and key not in _CHECK_KEYS and ("." in key or key in prepare_keys):
+            overrides.append(arg)
         else:
-            instead = "dataset=<id> root=<dir> (other source settings come from configs/datasets/<id>.yaml)"
-        raise ValueError(
-            f"endo3r.data.check: {arg!r} is a `make prepare-data` override; the check takes datasets=[id,...] as a "
-            f"list of ids and a raw folder as {instead}"
-        )
+            check.append(arg)
+    return check, overrides, None if flag is None else [d.strip() for d in flag.split(",") if d.strip()]
+
+
+def generate_match(dataset: str, src: _Source) -> tuple[DatasetIssue | None, list[str]]:
+    """For a generated dataset whose root holds sequences rendered with other settings than its `source.generate`
+    asks for (`generate.json`, or the clips of a root from before the record): a note saying so and the prepare
+    overrides that match the rendered settings (a fatal issue and [] when no override can); (None, []) otherwise.
+    Reads only."""
+    if src.generate is None or not src.root.is_dir():
+        return None, []
+    from stages import generate_overrides, make_source, rendered_settings
+
+    source = {"adapter": src.adapter or "?", "root": str(src.root), "options": src.options, "generate": src.generate}
+    try:
+        gen = make_source(dataset, source).cfg.generate
+    except ValueError as err:
+        return DatasetIssue(dataset, str(err)), []
+    have = rendered_settings(src.root)
+    if have is None:
+        return None, []
+    matching = generate_overrides(have, gen, dataset)
+    if matching == []:
+        return None, []
+    asks = {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
+    what = f"{src.root} was rendered with {have}, source.generate asks for {asks}"
+    delete = f"delete {src.root} to render the config's settings, or point source.root at another folder"
+    if matching is None:
+        return DatasetIssue(dataset, f"{what}; no override reproduces the rendered settings: {delete}"), []
+    note = f"{what}: the command below passes the overrides that match the rendered sequences (or {delete})"
+    return DatasetIssue(dataset, note, fatal=False), matching
+
+
+def _replace_keys(overrides: list[str], replacements: list[str]) -> list[str]:
+    """`overrides` without those whose key one of `replacements` sets, then `replacements`."""
+    keys = {r.partition("=")[0] for r in replacements}
+    return [o for o in overrides if o.partition("=")[0] not in keys] + list(replacements)
+
+
+def plan_problem(configs_dir: Path, mix: str, overrides: list[str], names: list[str]) -> str | None:
+    """Why `make prepare-data MIX=<mix> ARGS=<overrides>` cannot plan the datasets `names`, or None: the prepare
+    config must compose and each dataset's source must open and say what it would render (a generated root of other
+    settings is refused here, as prepare refuses it). Reads only: nothing is rendered or hashed."""
+    from pipeline.config import compose
+
+    try:
+        cfg = compose(Path(configs_dir), [f"mix={mix}", *overrides])
+    except ValueError as err:
+        return str(err)
+    for name in names:
+        if name not in cfg.datasets:
+            return f"mix {mix} does not list dataset {name}"
+        try:
+            source = cfg.registry.make_source(name, cfg.datasets[name].source)
+            pending = getattr(source, "to_materialize", None)
+            if pending is not None:
+                pending()
+        except (ValueError, DataError, OSError) as err:
+            return f"dataset {name}: {err}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry: key=value options (see `CheckOptions`); prints the table; returns 0 if all ok, else 1."""
+    """CLI entry: key=value options (see `CheckOptions`) and `make prepare-data`'s overrides (`split_arguments`);
+    prints the table; returns 0 if all ok, else 1."""
     from endo3r.options import parse_options
+    from pipeline.config import compose
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    argv = list(argv or [])
-    _refuse_prepare_overrides(argv)
-    opts = parse_options(CheckOptions, argv, "endo3r.data.check")
+    check_argv, overrides, flag = split_arguments(list(argv or []))
+    opts = parse_options(CheckOptions, check_argv, "endo3r.data.check")
     configs_dir = Path(opts.configs_dir) if opts.configs_dir else paths.configs_dir()
+    if flag is not None:
+        if opts.dataset is not None or opts.datasets:
+            raise ValueError("endo3r.data.check: give --datasets or dataset= / datasets=, not two of them")
+        opts.datasets = flag
     if opts.dataset is not None and opts.datasets:
         raise ValueError("endo3r.data.check: give dataset= or datasets=, not both")
     mix = opts.mix
@@ -559,13 +689,46 @@ def main(argv: list[str] | None = None) -> int:
         )
     frame_selection(opts.frames, 1)  # a bad frames= fails before any work
 
+    # The sources are those of the prepare config the next command composes, so both steps read the same roots.
+    prepare_mix = mix if mix is not None else _common_mix(names, configs_dir)
+    if overrides and prepare_mix is None:
+        raise ValueError(
+            f"endo3r.data.check: {overrides[0]!r} is a `make prepare-data` override, but no mix in "
+            f"{configs_dir / 'mixes'} lists {', '.join(names)}; pass mix=<name>, or check a raw folder alone with "
+            "dataset=<id> root=<dir>"
+        )
+    root_override = [] if opts.root is None else [f"datasets.{names[0]}.source.root={opts.root}"]
+    sources: dict[str, dict] = {}
+    problem = None
+    if prepare_mix is not None:
+        try:
+            cfg = compose(configs_dir, [f"mix={prepare_mix}", *root_override, *overrides])
+            sources = {n: cfg.datasets[n].source for n in names if n in cfg.datasets}
+        except ValueError as err:
+            if overrides:
+                raise  # the overrides given are wrong: say so now, as prepare would
+            problem = str(err)  # the configs themselves: the datasets are still checked, from their yamls
+
     reports: list[SequenceReport] = []
     issues: list[DatasetIssue] = []
+    matching: list[str] = []
     for name in names:
-        got, issue = check_dataset(name, opts.frames, configs_dir, opts.root)
+        got, issue = check_dataset(name, opts.frames, configs_dir, opts.root, source=sources.get(name))
         reports += got
         if issue is not None:
             issues.append(issue)
+        try:
+            src = (
+                _composed_source(name, sources[name], opts.root)
+                if name in sources
+                else _source(name, configs_dir, opts.root)
+            )
+        except ValueError:
+            continue  # check_dataset reported it
+        note, extra = generate_match(name, src)
+        if note is not None:
+            issues.append(note)
+        matching += extra
     print(format_table(reports, issues))
     n_ok = sum(r.ok for r in reports)
     fatal = [i for i in issues if i.fatal]
@@ -577,9 +740,17 @@ def main(argv: list[str] | None = None) -> int:
     if skipped:
         summary += f"; {skipped} folder(s) not read as sequences (see the table)"
     print(summary)
-    command = next_command(mix, names, opts.root, configs_dir, only=bool(only))
-    everything_ok = n_ok == len(reports) and not fatal
-    print(f"next: {command}" if everything_ok else f"fix the problems above, then: {command}")
+    given = _replace_keys(overrides, matching)
+    command = next_command(mix, names, opts.root, configs_dir, only=bool(only), overrides=given)
+    if prepare_mix is not None and problem is None and not fatal:
+        problem = plan_problem(configs_dir, prepare_mix, [*root_override, *given], names)
+    everything_ok = n_ok == len(reports) and not fatal and problem is None
+    if problem is not None:  # never print a command as the next step that would fail at once
+        print(f"make prepare-data cannot work yet: {problem}")
+    elif everything_ok:
+        print(f"next: {command}")
+    else:
+        print(f"fix the problems above, then: {command}")
     return 0 if everything_ok else 1
 
 

@@ -458,12 +458,25 @@ def main(argv: list[str] | None = None) -> Path:
 
         out = write_layout(clip, args.layout, Path(args.out))
     print(f"wrote {args.layout} layout of {len(clip)} frames to {out}")
+    from endo3r.cli import next_command
+
+    recon = args.out / "reconstruction"
     dataset = LAYOUT_DATASETS.get(args.layout)
     if dataset is not None:
-        print(f"next: endo3r check dataset={dataset} root={args.out}")
+        print(f"next: {next_command('check', f'dataset={dataset}', f'root={args.out}')}")
     elif args.layout == "mono":
-        print(f"next: endo3r reconstruct input={out} random_init=true out={args.out / 'reconstruction'}")
+        print(f"next: {next_command('reconstruct', f'input={out}', *_demo_weights_args(), f'out={recon}')}")
     return out
+
+
+def _demo_weights_args() -> list[str]:
+    """The `reconstruct` arguments of the hint's weights: the shipped demo checkpoint (its file records the tiny
+    model's config), or random weights where this install has none."""
+    from endo3r.cli import display_path
+    from endo3r.demo import demo_weights_path
+
+    path = demo_weights_path()
+    return [f"ckpt={display_path(path)}"] if path.is_file() else ["random_init=true"]
 
 
 LAYOUT_DATASETS = {"scared": "scared", "hamlyn": "hamlyn", "c3vd": "c3vd", "stereomis": "stereomis", "npz": "synthetic"}

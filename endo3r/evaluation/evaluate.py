@@ -911,7 +911,12 @@ def main(argv: list[str] | None = None) -> dict:
         f"evaluation of {len(seqs)} sequence(s), {evaluated['source']} frames, written to {path} "
         f"(+ {out / 'results.md'}, {out / 'sequences'}/)"
     )
-    print(f"next: the paper's tables with `endo3r report {out}` (several runs: `endo3r report outputs/eval/*`)")
+    from endo3r.cli import next_command
+
+    print(
+        f"next: the paper's tables with `{next_command('report', str(out))}` "
+        f"(several runs: `{next_command('report', 'outputs/eval/*')}`)"
+    )
     if report["failed"]:
         print(
             f"WARNING: {len(report['failed'])} of {len(seqs)} sequence(s) failed and are not in the overall numbers: "

@@ -29,7 +29,9 @@ Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequence
 of the SfMLearner line; RPE is always Sim(3)-aligned, delta = 1 frame, RMSE); FPS = `fps.with_flow.fps` or
 `fps.without_flow.fps` (`--fps auto`: the loop as the run configured it, i.e. with its flow network when it had one).
 Method names: `--label` (one per RUN_DIR, for every summary under it), else the run's recorded `config.label`, else
-its checkpoint's file name (plus the memory policy when it is not the paper's), else the folder name.
+its checkpoint's name (plus the memory policy when it is not the paper's), else the folder name. A checkpoint's name
+is its training run's (`runs/<mix>/<exp>/checkpoints/last.ckpt` is `<exp>`, `<mix>/<exp>` where runs of two mixes
+share the `<exp>`), or a released file's stem (`endo3r.pth` is `endo3r`).
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from endo3r.evaluation.labels import checkpoint_label
 
 logger = logging.getLogger(__name__)
 
@@ -233,14 +237,18 @@ def _check_intervals(ci, path: Path, where: str, names: Sequence[str]) -> None:
         )
 
 
-def _auto_label(summary: dict, path: Path) -> str:
-    """config.label, else the checkpoint's name (+ a non-default memory policy), else the run folder's name."""
+def _auto_label(summary: dict, path: Path, qualified: bool = False) -> str:
+    """config.label, else the checkpoint's name (+ a non-default memory policy), else the run folder's name.
+
+    The checkpoint's name is `endo3r.evaluation.labels.checkpoint_label`'s: a training run's `<exp>` (`<mix>/<exp>`
+    with `qualified`) for its last.ckpt, a released file's stem.
+    """
     config = summary.get("config") or {}
     if config.get("label"):
         return str(config["label"])
     ckpt = config.get("ckpt") or (summary.get("weights") if summary.get("weights") != "random" else None)
     if ckpt:
-        name = Path(str(ckpt)).stem
+        name = checkpoint_label(str(ckpt), qualified=qualified)
     elif config.get("random_init") or summary.get("weights") == "random":
         name = f"random-init {config.get('model') or 'full'}"
     else:
@@ -352,11 +360,23 @@ def collect_rows(
     if labels and len(labels) != len(run_dirs):
         raise ValueError(f"--label given {len(labels)} times for {len(run_dirs)} run folder(s): give one per folder")
     rows = []
-    for k, run_dir in enumerate(run_dirs):
-        for path in find_summaries(run_dir):
-            rows.append(summary_row(load_summary(path), path, protocol, labels[k] if labels else None, ate, fps))
+    found = [(k, path, load_summary(path)) for k, run_dir in enumerate(run_dirs) for path in find_summaries(run_dir)]
+    names = _run_labels([(summary, path) for _, path, summary in found]) if not labels else None
+    for i, (k, path, summary) in enumerate(found):
+        rows.append(summary_row(summary, path, protocol, labels[k] if labels else names[i], ate, fps))
     _unique_labels(rows, explicit=bool(labels))
     return rows
+
+
+def _run_labels(summaries: list[tuple[dict, Path]]) -> list[str]:
+    """The recorded names of the summaries (`_auto_label`), `<mix>/<exp>` for runs whose `<exp>` alone is shared by
+    runs of other mixes (runs/a/base and runs/b/base are `a/base` and `b/base`)."""
+    short = [_auto_label(summary, path) for summary, path in summaries]
+    long = [_auto_label(summary, path, qualified=True) for summary, path in summaries]
+    spellings: dict[str, set[str]] = {}
+    for s, q in zip(short, long, strict=True):
+        spellings.setdefault(s, set()).add(q)
+    return [q if len(spellings[s]) > 1 else s for s, q in zip(short, long, strict=True)]
 
 
 def _unique_labels(rows: list[ReportRow], explicit: bool) -> None:

@@ -7,6 +7,8 @@ COLMAP conventions this module converts to:
 - One PINHOLE camera (fx, fy, cx, cy) shared by all images; COLMAP 4.x wants every image in a frame of a rig, so the
   camera gets a trivial rig and each image a trivial frame (what `pycolmap` builds for single-camera models).
 - Image names are relative to the image folder that tools are pointed at (`<out>/images`).
+- Masks (`--ImageReader.mask_path`): a folder holding `<image name>.png` per image (`colmap_mask_name`), same
+  sub-path, grey 0 = no features there.
 
 The points carry their colours and no tracks (the reconstruction has no 2D feature observations); Gaussian
 splatting initialisers read only positions and colours. pycolmap writes the cameras, rigs, frames and images;
@@ -41,6 +43,12 @@ _POINT3D_BIN = np.dtype(
     [("id", "<u8"), ("xyz", "<f8", (3,)), ("rgb", "u1", (3,)), ("error", "<f8"), ("track_length", "<u8")]
 )
 _TEXT_CHUNK = 1 << 16  # rows formatted per string operation: bounded memory, few Python-level calls
+
+
+def colmap_mask_name(image_name: str) -> str:
+    """The mask file COLMAP's feature extractor reads for `image_name` under `--ImageReader.mask_path`: the image's
+    own name (sub-path included) with ".png" added (`000000.png` -> `000000.png.png`); 0 there means no features."""
+    return f"{image_name}.png"
 
 
 def colmap_camera(K: np.ndarray, size_hw: tuple[int, int], camera_id: int = 1) -> pycolmap.Camera:

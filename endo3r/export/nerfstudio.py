@@ -12,6 +12,8 @@ Conventions converted to (nerfstudio's "Data conventions" page and its dataparse
   (`--pipeline.datamanager.dataparser.depth-unit-scale-factor`, default 1e-3), not from the file; it is written
   here as well so the file is self-describing (and for parsers that read it). The PNGs hold z-depth, 0 = invalid.
 - `ply_file_path`: the initial points of splatfacto, in the same world frame as the poses.
+- `mask_path` (per frame): a single-channel PNG of the image's size; nerfstudio keeps the pixels where it is
+  non-zero (255 here) and ignores those where it is 0 (the scope's black surround).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def transforms_dict(
     depth_paths: Sequence[str] | None = None,
     depth_png_scale: float | None = None,
     ply_path: str | None = None,
+    mask_paths: Sequence[str] | None = None,
 ) -> dict:
     """The transforms.json content.
 
@@ -52,6 +55,7 @@ def transforms_dict(
         depth_paths: optional N uint16 depth PNG paths (relative likewise), `depth = png / depth_png_scale`.
         depth_png_scale: PNG value per model unit; required with `depth_paths`.
         ply_path: optional point cloud path (relative likewise).
+        mask_paths: optional N mask PNG paths (relative likewise; 0 = ignore the pixel, 255 = keep it).
 
     Returns:
         A JSON-serialisable dict.
@@ -69,6 +73,8 @@ def transforms_dict(
             raise ValueError(f"transforms_dict: {len(depth_paths)} depth paths for {len(image_paths)} images")
         if depth_png_scale is None or not depth_png_scale > 0:
             raise ValueError(f"transforms_dict: depth_paths need a positive depth_png_scale, got {depth_png_scale}")
+    if mask_paths is not None and len(mask_paths) != len(image_paths):
+        raise ValueError(f"transforms_dict: {len(mask_paths)} mask paths for {len(image_paths)} images")
     h, w = (int(v) for v in size_hw)
     out: dict = {
         "camera_model": "OPENCV",
@@ -92,6 +98,8 @@ def transforms_dict(
         frame = {"file_path": str(path), "transform_matrix": (T @ OPENCV_TO_OPENGL).tolist()}
         if depth_paths is not None:
             frame["depth_file_path"] = str(depth_paths[i])
+        if mask_paths is not None:
+            frame["mask_path"] = str(mask_paths[i])
         frames.append(frame)
     out["frames"] = frames
     return out

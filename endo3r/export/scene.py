@@ -11,6 +11,20 @@ the same folder, the layout the downstream tools expect:
   sparse/0, what 3D Gaussian splatting trainers take as their source path).
 - nerfstudio: `<out>/transforms.json` referencing images/, depth/*.png and points.ply.
 
+Field-of-view masks: when the reconstruction tracked a scope's black surround (meta.json `fov_mask`, the file
+`fov_mask.png` the writer keeps: the last frame's mask, the widest, since masks only grow), the exports carry it so
+splatting / NeRF trainers and COLMAP ignore the surround (PNG, single channel, the image's size, 255 = keep,
+0 = ignore):
+
+- nerfstudio: `<out>/masks/<image name>` and a `mask_path` in every frame of transforms.json; the same folder is
+  what nerfstudio's `colmap` dataparser takes with `--masks-path masks` (it looks for `masks/<image stem>.png`).
+- colmap: `<out>/colmap/masks/<image name>.png` (`000000.png.png`), the layout COLMAP's feature extractor reads
+  with `--ImageReader.mask_path <out>/colmap/masks` (no features where the mask is 0).
+
+Without a mask (no surround found, `fov=false`, or a folder written before masks were kept) nothing of this is
+written, and mask files a previous export left are removed. The depth PNGs are already 0 outside each frame's mask
+(the writer gets NaN depth there), and a frame's mask lies inside the last one, so the depth needs no change.
+
 Frames whose camera fit failed (meta.json `pose_failed_frames`: their T_wc is the previous frame's) are left out of
 both unless `keep_failed_poses` (`--keep-failed-poses`): a stale camera would teach a NeRF / splatting trainer the
 wrong view of that image. Folders written before the key existed have no such record and export every frame.
@@ -22,6 +36,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -29,6 +44,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from endo3r.data.schema import DataError
 
@@ -36,6 +52,14 @@ logger = logging.getLogger(__name__)
 
 FORMATS = ("colmap", "nerfstudio")
 """Export formats `export_scene` knows."""
+
+FOV_MASK_FILE = "fov_mask.png"
+"""The writer's field-of-view mask in a reconstruction folder (uint8, 255 = inside, 0 = the surround)."""
+NERFSTUDIO_MASKS = "masks"
+"""Folder (under the reconstruction folder) of the per-frame masks transforms.json's `mask_path` names."""
+COLMAP_MASKS = Path("colmap") / "masks"
+"""Folder (under the reconstruction folder) of COLMAP's per-image masks (`--ImageReader.mask_path`)."""
+_MASK_FILE = re.compile(r"^\d{6,}\.png(\.png)?(\.tmp)?$")  # the mask names the exports write, nothing else
 
 RERUN_HINT = "rerun `python -m endo3r.reconstruct ... images=true` (folders written before images/ existed lack it)"
 
@@ -65,6 +89,8 @@ class ReconstructionFolder:
     pose_failed: np.ndarray | None = None
     """(N,) bool, True for frames whose camera fit failed (meta.json `pose_failed_frames`); None = all False (a
     folder that records none)."""
+    fov_mask: np.ndarray | None = None
+    """(H, W) bool field of view, True inside (fov_mask.png); None when the folder has none (no surround)."""
 
     def __post_init__(self) -> None:
         if self.pose_failed is None:
@@ -167,6 +193,7 @@ def load_reconstruction_folder(root: str | Path) -> ReconstructionFolder:
         got = "unreadable" if first is None else f"{first.shape[1]}x{first.shape[0]}"
         raise ValueError(f"{images_dir / names[0]}: expected a {size_hw[1]}x{size_hw[0]} image (K's size), got {got}")
     pose_failed = _pose_failed(meta, meta_path, indices)
+    fov_mask = _fov_mask(root, meta, size_hw)
     scale = meta.get("depth_png_scale")
     has_depth = scale is not None and all((root / "depth" / n).is_file() for n in names)
     return ReconstructionFolder(
@@ -180,6 +207,7 @@ def load_reconstruction_folder(root: str | Path) -> ReconstructionFolder:
         has_depth_png=has_depth,
         ply=ply,
         pose_failed=pose_failed,
+        fov_mask=fov_mask,
     )
 
 
@@ -196,8 +224,80 @@ def _pose_failed(meta: dict, meta_path: Path, indices: np.ndarray) -> np.ndarray
     return np.isin(indices, listed)
 
 
+def _fov_mask(root: Path, meta: dict, size_hw: tuple[int, int]) -> np.ndarray | None:
+    """(H, W) bool field of view from fov_mask.png when meta.json lists one (`fov_mask`), else None.
+
+    Raises:
+        FileNotFoundError: meta.json lists the mask but the file is missing.
+        ValueError: the file is not a single-channel 8-bit image of the frames' size, or holds no inside pixel.
+    """
+    if meta.get("fov_mask") is None:
+        return None
+    path = _require(root / FOV_MASK_FILE, f"{FOV_MASK_FILE} (meta.json fov_mask lists it)")
+    png = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    h, w = size_hw
+    if png is None or png.dtype != np.uint8 or png.shape != (h, w):
+        got = "unreadable" if png is None else f"{png.dtype} {png.shape}"
+        raise ValueError(f"{path}: expected a single-channel uint8 {w}x{h} mask (the frames' size), got {got}")
+    mask = png > 0
+    if not mask.any():  # an all-0 mask would tell every trainer to ignore every pixel
+        raise ValueError(f"{path}: no pixel is inside the field of view (expected 255 inside, 0 outside)")
+    return mask
+
+
+def _mask_png(mask: np.ndarray, where: Path) -> bytes:
+    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+    if not ok:
+        raise OSError(f"{where}: OpenCV could not encode the field-of-view mask as PNG")
+    return buf.tobytes()
+
+
+def _clear_masks(folder: Path) -> int:
+    """Remove the mask files an earlier export wrote in `folder` (only names it writes); returns how many."""
+    removed = 0
+    if folder.is_dir():
+        for path in folder.iterdir():
+            if _MASK_FILE.match(path.name) and path.is_file():
+                path.unlink()
+                removed += 1
+    return removed
+
+
+def write_masks(folder: Path, mask: np.ndarray | None, file_names: Iterable[str]) -> Path | None:
+    """Write `mask` as `folder/<name>` for every name (replacing what an earlier export left there); with no mask,
+    only remove an earlier export's mask files.
+
+    Args:
+        folder: the masks folder.
+        mask: (H, W) bool, True = keep; None = no mask.
+        file_names: the mask file names, one per exported image.
+
+    Returns:
+        `folder`, or None without a mask.
+    """
+    removed = _clear_masks(folder)
+    if mask is None:
+        if removed:
+            logger.info("%s: removed %d mask file(s) of an earlier export (no fov mask now)", folder, removed)
+        return None
+    folder.mkdir(parents=True, exist_ok=True)
+    data = _mask_png(mask, folder)  # one mask for every frame: encoded once
+    for name in tqdm(list(file_names), desc="fov masks", unit="file", leave=False):
+        path = folder / name
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    return folder
+
+
+def colmap_mask_hint(root: str | Path) -> str:
+    """The COLMAP feature-extractor option that reads the exported masks of reconstruction folder `root`."""
+    return f"--ImageReader.mask_path {Path(root) / COLMAP_MASKS}"
+
+
 def export_colmap(folder: ReconstructionFolder, text: bool = False, keep_failed_poses: bool = False) -> Path:
-    """Write `<root>/colmap/sparse/0` (binary; `text` adds the .txt files) and link `<root>/colmap/images`.
+    """Write `<root>/colmap/sparse/0` (binary; `text` adds the .txt files), link `<root>/colmap/images` and, with a
+    field-of-view mask, write `<root>/colmap/masks/<image name>.png` (`--ImageReader.mask_path`).
 
     Frames whose camera fit failed are left out unless `keep_failed_poses` (see the module docstring).
     """
@@ -214,6 +314,11 @@ def export_colmap(folder: ReconstructionFolder, text: bool = False, keep_failed_
         folder.root / "colmap" / "sparse" / "0", folder.K, folder.size_hw, T_wc, names,
         xyz, rgb, binary=True, text=text,
     )  # fmt: skip
+    from endo3r.export.colmap import colmap_mask_name
+
+    masks = write_masks(folder.root / COLMAP_MASKS, folder.fov_mask, [colmap_mask_name(n) for n in names])
+    if masks is not None:
+        logger.info("%s: field-of-view masks for COLMAP (%s)", masks, colmap_mask_hint(folder.root))
     link = folder.root / "colmap" / "images"
     if not link.exists():
         try:
@@ -226,7 +331,8 @@ def export_colmap(folder: ReconstructionFolder, text: bool = False, keep_failed_
 
 
 def export_nerfstudio(folder: ReconstructionFolder, keep_failed_poses: bool = False) -> Path:
-    """Write `<root>/transforms.json` (with depth PNGs when present, and the PLY for splatfacto).
+    """Write `<root>/transforms.json` (with depth PNGs when present, the PLY for splatfacto, and with a field-of-view
+    mask `<root>/masks/<image name>` and each frame's `mask_path`).
 
     Frames whose camera fit failed are left out unless `keep_failed_poses` (see the module docstring).
     """
@@ -236,9 +342,11 @@ def export_nerfstudio(folder: ReconstructionFolder, keep_failed_poses: bool = Fa
     depth = [f"depth/{n}" for n in names] if folder.has_depth_png else None
     if depth is None:
         logger.warning("%s: no depth PNGs for every frame; transforms.json without depth_file_path", folder.root)
+    masks = write_masks(folder.root / NERFSTUDIO_MASKS, folder.fov_mask, names)  # masks/<image name>
     content = transforms_dict(
         folder.K, folder.size_hw, T_wc, [f"images/{n}" for n in names],
         depth_paths=depth, depth_png_scale=folder.depth_png_scale, ply_path=folder.ply.name,
+        mask_paths=None if masks is None else [f"{NERFSTUDIO_MASKS}/{n}" for n in names],
     )  # fmt: skip
     return write_transforms(folder.root / "transforms.json", content)
 
@@ -264,7 +372,13 @@ def export_scene(
 def main(argv: list[str] | None = None) -> dict[str, Path]:
     """CLI entry (see the module docstring)."""
     parser = argparse.ArgumentParser(
-        prog="python -m endo3r.export.scene", description="Export an endo3r.reconstruct folder to COLMAP / nerfstudio."
+        prog="python -m endo3r.export.scene",
+        description="Export an endo3r.reconstruct folder to COLMAP / nerfstudio.",
+        epilog="Field-of-view mask: when the folder has one (fov_mask.png, the scope's black surround), the exports "
+        "carry it (255 = keep, 0 = ignore): nerfstudio gets masks/<image> and a mask_path per frame of "
+        "transforms.json (the colmap dataparser reads the same folder with --masks-path masks); COLMAP gets "
+        "colmap/masks/<image>.png, for `colmap feature_extractor --ImageReader.mask_path OUT/colmap/masks`. "
+        "Without a mask nothing of this is written.",
     )
     parser.add_argument("out_dir", type=Path, help="folder written by python -m endo3r.reconstruct (out=...)")
     parser.add_argument("--to", default=",".join(FORMATS), help=f"comma-separated formats: {', '.join(FORMATS)}")
@@ -285,7 +399,30 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     for fmt, path in written.items():
         print(f"{fmt}: wrote {path}")
+    for line in mask_notes(args.out_dir, written):
+        print(line)
     return written
+
+
+def mask_notes(root: str | Path, written: dict[str, Path]) -> list[str]:
+    """One line per export of `written` (from `export_scene(root, ...)`) that carries field-of-view masks: where they
+    are and how to pass them on; none without a mask."""
+    root = Path(root)
+    notes = []
+    if "nerfstudio" in written and any(_MASK_FILE.match(p.name) for p in _listing(root / NERFSTUDIO_MASKS)):
+        notes.append(
+            f"nerfstudio: field-of-view masks in {root / NERFSTUDIO_MASKS} (mask_path in transforms.json; for the "
+            "colmap dataparser: --masks-path masks)"
+        )
+    if "colmap" in written and any(_MASK_FILE.match(p.name) for p in _listing(root / COLMAP_MASKS)):
+        notes.append(
+            f"colmap: field-of-view masks in {root / COLMAP_MASKS}: colmap feature_extractor {colmap_mask_hint(root)}"
+        )
+    return notes
+
+
+def _listing(folder: Path) -> list[Path]:
+    return list(folder.iterdir()) if folder.is_dir() else []
 
 
 if __name__ == "__main__":

@@ -9,13 +9,17 @@ the folder layout that `endo3r.export.scene` reads. OpenCV and numpy only (no to
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import io
 import json
 import logging
 import os
 import re
 import shutil
-from collections.abc import Iterable
+import sys
+import tempfile
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -30,7 +34,20 @@ if TYPE_CHECKING:  # the results' type only; endo3r.reconstruct imports this mod
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["UNITS_MM", "UNITS_MODEL", "ResultWriter", "VoxelFusion", "save_results"]
+__all__ = [
+    "PREVIEW_CODECS",
+    "UNITS_MM",
+    "UNITS_MODEL",
+    "ResultWriter",
+    "VoxelFusion",
+    "codec_works",
+    "output_names",
+    "save_results",
+]
+
+PREVIEW_CODECS = ("avc1", "H264", "mp4v")
+"""preview.mp4 fourccs in order of preference: H.264 plays in browsers and VS Code, MPEG-4 part 2 (mp4v) does not,
+but every OpenCV build writes it (the pip wheels' FFmpeg often has no H.264 encoder)."""
 
 UNITS_MM = "mm"
 """meta.json `units` of a folder written by a model known to be metric (its checkpoint records metric scale)."""
@@ -48,10 +65,54 @@ _MASK = (1 << _BITS) - 1
 
 # Files of a previous run in the same folder that describe that run, not this one: removed when a writer starts, so
 # the folder never pairs them with the new frames (meta.json is also the commit marker of a finished folder).
-_RUN_FILES = ("meta.json", "transforms.json", "preview.mp4", "trajectory.png")
+_RUN_FILES = ("meta.json", "transforms.json", "preview.mp4", "trajectory.png", "fov_mask.png")
 _RUN_DIRS = (Path("colmap") / "sparse" / "0",)
 _FRAME_FILE = re.compile(r"^\d{6,}\.(npy|png)(\.tmp)?$")  # depth/ and images/ entries the writer names
 _PREVIEW_PARTIAL = ".preview-partial.mp4"  # preview.mp4 until `close()` (an unfinished mp4 is unreadable)
+
+
+@contextlib.contextmanager
+def _quiet_opencv() -> Iterator[None]:
+    """Silence OpenCV and FFmpeg while a codec is tried: a missing encoder prints errors (some straight to fd 2,
+    past OpenCV's logger) that would read as a failure of the run rather than of one candidate codec."""
+    cv_logging = getattr(getattr(cv2, "utils", None), "logging", None)
+    level = cv_logging.getLogLevel() if cv_logging is not None else None
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        if cv_logging is not None:
+            cv_logging.setLogLevel(cv_logging.LOG_LEVEL_SILENT)
+        yield
+    finally:
+        if cv_logging is not None:
+            cv_logging.setLogLevel(level)
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+@functools.cache
+def codec_works(fourcc: str) -> bool:
+    """Whether this OpenCV writes an .mp4 with `fourcc`: a two-frame test video in a temporary folder (once per
+    process and codec; opening the writer is not enough, as some builds open and then write nothing)."""
+    frame = np.zeros((48, 64, 3), np.uint8)
+    with tempfile.TemporaryDirectory(prefix="endo3r-codec-") as tmp, _quiet_opencv():
+        path = os.path.join(tmp, "probe.mp4")
+        video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), 5.0, (64, 48))
+        if not video.isOpened():
+            return False
+        video.write(frame)
+        video.write(frame)
+        video.release()
+        return os.path.isfile(path) and os.path.getsize(path) > 0
+
+
+def output_names(meta: dict) -> list[str]:
+    """The files and folders a `ResultWriter` wrote, from its meta dict (`close()`'s), for a command's summary line."""
+    names = ["depth/", "trajectory.txt", "K.txt", "points.ply"] + (["preview.mp4"] if meta.get("preview") else [])
+    names += (["images/"] if meta.get("images") else []) + (["fov_mask.png"] if meta.get("fov_mask") else [])
+    return [*names, "meta.json"]
 
 
 def _replace_bytes(path: Path, data: bytes, fsync: bool = False) -> None:
@@ -406,6 +467,7 @@ class ResultWriter:
         (self.out / "depth").mkdir(parents=True, exist_ok=True)
         self.images = bool(images)
         self._fov_inside: float | None = None
+        self._fov_mask: np.ndarray | None = None  # the last frame's (H, W) bool field of view (the widest)
         if self.images:
             (self.out / "images").mkdir(exist_ok=True)
         self._forget_previous_run()
@@ -423,6 +485,7 @@ class ResultWriter:
         self.frames = 0
         self.image_size_hw: tuple[int, int] | None = None
         self.preview = preview
+        self.preview_codec: str | None = None  # the fourcc preview.mp4 is written with (see `_open_preview`)
         self._video = None
         self._range: tuple[float, float] | None = None
         self.units = UNITS_MM if metric else UNITS_MODEL
@@ -484,6 +547,7 @@ class ResultWriter:
         self.frames += 1
         self._adding = None
         self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
+        self._fov_mask = r.fov
         if not r.pose_ok:
             if not self.pose_failed:  # once: a bad stretch of video fails many frames in a row
                 logger.warning(
@@ -551,18 +615,38 @@ class ResultWriter:
             lo, hi = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
             self._range = (float(lo), float(max(hi, lo + 1e-6)))
         if self._video is None:
-            h, w = r.depth.shape
-            path = str(self.out / _PREVIEW_PARTIAL)  # renamed to preview.mp4 once finished
-            self._video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), max(self.fps, 1.0), (2 * w, h))
-            if not self._video.isOpened():
-                logger.warning("%s: OpenCV cannot write mp4v video here; no preview", self.out / "preview.mp4")
-                self.preview, self._video = False, None
+            self._video, self.preview_codec = self._open_preview(r.depth.shape)
+            if self._video is None:
+                logger.warning(
+                    "%s: OpenCV cannot write any of %s video here; no preview", self.out / "preview.mp4",
+                    "/".join(PREVIEW_CODECS),
+                )  # fmt: skip
+                self.preview = False
                 return
         lo, hi = self._range
         d = np.nan_to_num(r.depth.astype(np.float64), nan=hi, posinf=hi, neginf=lo)
         grey = np.clip(255.0 * (d - lo) / (hi - lo), 0, 255).astype(np.uint8)
         colour = cv2.applyColorMap(255 - grey, cv2.COLORMAP_TURBO)  # near = red, far = blue
         self._video.write(np.hstack([cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR), colour]))
+
+    def _open_preview(self, size_hw: tuple[int, int]) -> tuple[cv2.VideoWriter | None, str | None]:
+        """A video writer for the preview (input | depth side by side) with the first of `PREVIEW_CODECS` that this
+        OpenCV writes and that opens at the preview's size (H.264 encoders refuse some sizes), and its fourcc."""
+        h, w = size_hw
+        path = str(self.out / _PREVIEW_PARTIAL)  # renamed to preview.mp4 once finished
+        for fourcc in PREVIEW_CODECS:
+            if not codec_works(fourcc):
+                continue
+            with _quiet_opencv():
+                video = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), max(self.fps, 1.0), (2 * w, h))
+            if video.isOpened():
+                if fourcc != PREVIEW_CODECS[0]:
+                    logger.info("%s: written as %s (this OpenCV has no %s encoder)", self.out / "preview.mp4",
+                                fourcc, "/".join(PREVIEW_CODECS[: PREVIEW_CODECS.index(fourcc)]))  # fmt: skip
+                return video, fourcc
+            video.release()
+        Path(path).unlink(missing_ok=True)
+        return None, None
 
     def close(self, interrupted: bool = False) -> dict:
         """Finish the files; returns the meta dict (also written as meta.json, last: it marks a finished folder).
@@ -616,6 +700,7 @@ class ResultWriter:
             "fov_inside_fraction": self._fov_inside,
             "preview": "preview.mp4 (input | depth, turbo: near red, far blue)" if self.preview else None,
             "preview_depth_range": list(self._range) if self._range else None,
+            "preview_codec": self.preview_codec,
             "fps": self.fps,
             "units": self.units,
             "trajectory_note": "trajectory.txt timestamp = frame index / fps; frames in pose_failed_frames carry the "
@@ -635,6 +720,10 @@ class ResultWriter:
             meta["ply_min_neighbors"] = self.fusion.min_neighbors
             meta["ply_voxels_isolated"] = self.fusion.dropped_isolated
             meta["ply_points_beyond_grid"] = self.fusion.dropped_far
+        if self._fov_mask is not None and not self._fov_mask.all():  # exports hand it to splatting / COLMAP
+            mask_png = self.out / "fov_mask.png"
+            _replace_bytes(mask_png, _png_bytes(self._fov_mask.astype(np.uint8) * 255, mask_png), fsync=True)
+            meta["fov_mask"] = "fov_mask.png (255 = inside the field of view, 0 = the surround; the last frame's)"
         if interrupted:  # only then, so that a plain run's meta.json stays what it was
             meta["interrupted"] = True
         _replace_bytes(self.out / "meta.json", json.dumps(meta, indent=2).encode(), fsync=True)

@@ -245,13 +245,18 @@ def _resume_rank(path: Path) -> int:
     return 0 if path.name.startswith("hpc_ckpt_") else 1
 
 
-def resume_checkpoint(run_dir: Path | str) -> tuple[Path, int] | None:
+def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path, int] | None:
     """The checkpoint a rerun resumes from: the one with the highest `global_step` in the run folder.
 
     Candidates are `run_dir/checkpoints/*.ckpt` (last.ckpt, the periodic and on-exception `epoch=E-step=S.ckpt`)
     and Lightning's SLURM `run_dir/hpc_ckpt_*.ckpt`. Lightning's own `ckpt_path="last"` ignores the hpc files, so
     a job killed after its requeue checkpoint would silently resume from an older last.ckpt. Ties go to last.ckpt.
     An unreadable candidate (a truncated file) is skipped with a warning.
+
+    Args:
+        run_dir: the run folder.
+        announce: log the choice (`run` does; the command line's look ahead with `finished_step` does not, so a
+            launch says it once).
 
     Returns:
         (path, global_step), or None when the folder holds no checkpoint (a fresh run).
@@ -280,7 +285,8 @@ def resume_checkpoint(run_dir: Path | str) -> tuple[Path, int] | None:
         return None
     step, _, _, best = max(found)
     others = ", ".join(f"{p.name} (step {s})" for s, _, _, p in sorted(found, reverse=True) if p != best)
-    log.info("resume checkpoint: %s at step %d%s", best, step, f"; also found {others}" if others else "")
+    if announce:
+        log.info("resume checkpoint: %s at step %d%s", best, step, f"; also found {others}" if others else "")
     return best, step
 
 
@@ -293,7 +299,7 @@ def finished_step(cfg: TrainConfig) -> int | None:
     Raises:
         ValueError: checkpoints exist but none is readable (see `resume_checkpoint`).
     """
-    chosen = resume_checkpoint(cfg.run_dir)
+    chosen = resume_checkpoint(cfg.run_dir, announce=False)
     if chosen is None:
         return None
     return chosen[1] if chosen[1] >= cfg.trainer.max_steps else None
@@ -454,10 +460,13 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         print(f"  logs: {trainer.loggers[0].log_dir if trainer.loggers else 'none'}")
         print(f"  global step: {trainer.global_step}")
         if ckpt.last_model_path:
-            last_ckpt = ckpt.last_model_path
+            from endo3r.cli import display_path, next_command
+
+            last_ckpt = display_path(ckpt.last_model_path)
             print(
-                f"next: endo3r eval ckpt={last_ckpt} dataset=<id>, endo3r reconstruct input=<video> ckpt={last_ckpt}, "
-                f"or endo3r checkpoint {last_ckpt} <file>.pth (the released {{'model': ...}} layout)"
+                f"next: {next_command('eval', f'ckpt={last_ckpt}', 'dataset=<id>')}, "
+                f"{next_command('reconstruct', 'input=<video>', f'ckpt={last_ckpt}')}, "
+                f"or {next_command('checkpoint', last_ckpt, '<file>.pth')} (the released {{'model': ...}} layout)"
             )
     return trainer
 

@@ -250,16 +250,6 @@ def test_option_errors(tmp_path):
     assert reports == [] and "known datasets" in issue.message
 
 
-def test_a_prepare_style_root_override_says_what_the_check_takes():
-    # `make prepare-data` spells a raw folder datasets.<id>.source.root=...; here datasets= is a list of ids
-    with pytest.raises(ValueError) as err:
-        main(["mix=hybrid", "datasets.synthetic.source.root=/data/syn"])
-    msg = str(err.value)
-    assert "is a `make prepare-data` override" in msg and msg.endswith("dataset=synthetic root=/data/syn")
-    with pytest.raises(ValueError, match=r"dataset=<id> root=<dir>"):
-        main(["datasets.scared.source.options.left_dir=x"])
-
-
 def test_unexpected_adapter_exception_is_reported_not_raised(clip):
     seq = memory_sequence(clip)
 

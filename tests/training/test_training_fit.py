@@ -151,7 +151,10 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys, caplog):
     assert second.ckpt_path is not None and second.ckpt_path.endswith("last.ckpt")
     assert second.global_step == 4
     assert f"run folder: {run_dir}" in out
-    assert f"next: endo3r eval ckpt={run_dir / 'checkpoints' / 'last.ckpt'} dataset=<id>" in out
+    from endo3r.cli import display_path, next_command
+
+    shown = display_path(last)
+    assert f"next: {next_command('eval', f'ckpt={shown}', 'dataset=<id>')}" in out
     # the config change is reported once (a warning), not also printed
     diffs = [r for r in caplog.records if "differs from" in r.getMessage()]
     assert len(diffs) == 1 and "trainer.max_steps: 2 -> 4" in diffs[0].getMessage()

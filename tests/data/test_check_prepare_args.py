@@ -1,0 +1,134 @@
+"""`make check-data` takes the same ARGS as `make prepare-data` (prepare overrides composed into the real prepare
+config), and its `next:` line is a command that plans: for a generated root rendered with other settings than the
+config asks for, it carries the overrides that match the rendered sequences."""
+
+from __future__ import annotations
+
+import json
+import shlex
+from pathlib import Path
+
+import pytest
+
+from endo3r.data.check import main, split_arguments
+from pipeline.cli import main as pipeline_main
+from stages import GenerateConfig, generate_synthetic
+
+REPO = Path(__file__).resolve().parents[2]
+CONFIGS = REPO / "configs"
+G = "datasets.synthetic.source.generate."
+MATCHING = [f"{G}frames=3", f"{G}width=48", f"{G}height=32"]  # what the root below was rendered with
+
+
+@pytest.fixture(scope="module")
+def debug_root(tmp_path_factory) -> Path:
+    """A synthetic root rendered with debug settings (2 sequences of 3 frames at 48x32), not the yaml's 48 x 320x256."""
+    root = tmp_path_factory.mktemp("raw") / "synthetic_debug"
+    generate_synthetic(root, GenerateConfig(sequences=2, frames=3, width=48, height=32), progress=False)
+    return root
+
+
+def _next_line(out: str) -> str:
+    (line,) = [ln for ln in out.splitlines() if ln.startswith("next: ")]
+    return line.removeprefix("next: ")
+
+
+def _prepare_args(command: str) -> tuple[str, list[str]]:
+    """(MIX, the ARGS words) of a printed `make prepare-data MIX=<m> ARGS='...'`."""
+    words = shlex.split(command)
+    assert words[:2] == ["make", "prepare-data"], command
+    mix = words[2].removeprefix("MIX=")
+    args = shlex.split(words[3].removeprefix("ARGS=")) if len(words) > 3 else []
+    return mix, args
+
+
+def _dry_run_plans(command: str, cache: Path, capsys) -> None:
+    """The printed command, as a dry run into `cache`, plans every stage (exit 0, nothing failed)."""
+    mix, args = _prepare_args(command)
+    code = pipeline_main(
+        ["prepare", "--configs-dir", str(CONFIGS), f"mix={mix}", f"cache_root={cache}", *args, "--dry-run"]
+    )
+    out = capsys.readouterr().out
+    assert code == 0 and "FAILED" not in out, out
+
+
+def test_dataset_root_form_gets_the_overrides_of_the_rendered_settings(debug_root, tmp_path, capsys):
+    assert main(["mix=synthetic", "dataset=synthetic", f"root={debug_root}"]) == 0
+    out = capsys.readouterr().out
+    assert f"{debug_root} was rendered with " in out and "the command below passes the overrides" in out
+    command = _next_line(out)
+    mix, args = _prepare_args(command)
+    assert mix == "synthetic"
+    assert args == ["--datasets", "synthetic", f"datasets.synthetic.source.root={debug_root}", *MATCHING]
+    _dry_run_plans(command, tmp_path / "cache", capsys)
+
+
+def test_without_the_matching_overrides_prepare_would_refuse_the_root(debug_root, tmp_path, capsys):
+    # the ground truth the `next:` line is checked against: the walkthrough's command fails to plan
+    code = pipeline_main(
+        [
+            "prepare",
+            "--configs-dir",
+            str(CONFIGS),
+            "mix=synthetic",
+            f"cache_root={tmp_path / 'cache'}",
+            f"datasets.synthetic.source.root={debug_root}",
+            "--dry-run",
+        ]
+    )
+    assert code == 1 and "cannot be planned" in capsys.readouterr().out
+
+
+def test_prepare_overrides_are_accepted_and_carried_to_the_next_line(debug_root, tmp_path, capsys):
+    given = [f"datasets.synthetic.source.root={debug_root}", *MATCHING, "stages.pack.params.clip_len=2"]
+    assert main(["mix=synthetic", *given, "--datasets", "synthetic"]) == 0
+    out = capsys.readouterr().out
+    assert "2 of 2 sequences ok" in out and "was rendered with" not in out  # the overrides match: no note
+    command = _next_line(out)
+    assert _prepare_args(command) == ("synthetic", ["--datasets", "synthetic", *given])
+    _dry_run_plans(command, tmp_path / "cache", capsys)
+
+
+def test_a_conflicting_generate_override_is_replaced_by_the_matching_one(debug_root, capsys):
+    assert main(["mix=synthetic", f"datasets.synthetic.source.root={debug_root}", f"{G}frames=5"]) == 0
+    args = _prepare_args(_next_line(capsys.readouterr().out))[1]
+    assert f"{G}frames=5" not in args and args == [f"datasets.synthetic.source.root={debug_root}", *MATCHING]
+
+
+def test_a_root_no_override_reproduces_prints_no_next_command(debug_root, capsys):
+    # the root is clean; a realism setting cannot be removed by an override, so only deleting the root helps
+    argv = ["mix=synthetic", f"datasets.synthetic.source.root={debug_root}", *MATCHING, f"{G}realism.fov_radius=0.9"]
+    assert main(argv) == 1
+    out = capsys.readouterr().out
+    assert "no override reproduces the rendered settings" in out and f"delete {debug_root}" in out
+    assert "next:" not in out
+
+
+def test_a_prepare_override_for_a_dataset_the_mix_lacks_is_refused_naming_it(debug_root):
+    with pytest.raises(ValueError, match=r"datasets.scared: not in mix 'synthetic'"):
+        main(["mix=synthetic", f"datasets.scared.source.root={debug_root}"])
+
+
+def test_a_generated_root_without_a_record_is_read_off_its_clips(debug_root, tmp_path, capsys):
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(debug_root, old)
+    (old / "generate.json").unlink()  # as a root rendered before the record existed
+    assert main(["mix=synthetic", f"datasets.synthetic.source.root={old}"]) == 0
+    args = _prepare_args(_next_line(capsys.readouterr().out))[1]
+    assert args == [f"datasets.synthetic.source.root={old}", *MATCHING]
+    assert json.loads((debug_root / "generate.json").read_text())["frames"] == 3  # nothing written by the check
+    assert not (old / "generate.json").exists()
+
+
+def test_split_arguments():
+    argv = ["mix=m", "frames=all", "datasets=[a]", "datasets.a.source.root=/x", "cache_root=c", "--datasets", "a,b"]
+    assert split_arguments(argv) == (
+        ["mix=m", "frames=all", "datasets=[a]"],
+        ["datasets.a.source.root=/x", "cache_root=c"],
+        ["a", "b"],
+    )
+    assert split_arguments(["framez=all"])[0] == ["framez=all"]  # left to the option parser, which names it
+    with pytest.raises(ValueError, match="--datasets takes"):
+        split_arguments(["--datasets"])

@@ -1,0 +1,128 @@
+"""`next:` hints in the form the user can run: `make <target> ARGS=...` in a clone, `endo3r <cmd>` when the script
+is on PATH, else `<python> -m <module>`; the generator's hint names the shipped weights; a training launch says
+once which checkpoint it resumes."""
+
+import logging
+import os
+import shlex
+import stat
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from endo3r.cli import COMMANDS, display_path, make_target, next_command
+
+REPO = Path(__file__).resolve().parents[1]
+
+MAKEFILE = """\
+PY := .venv/bin/python
+view: $(STAMP) ## browse
+\t$(PY) -m endo3r.export.view $(ARGS)
+
+# a target adding its own variables is not a plain runner of the command
+train: $(STAMP) ## train
+\t$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
+"""
+
+
+def _path_with(tmp_path: Path, script: bool) -> str:
+    """A PATH of one folder holding an executable `endo3r` (or nothing)."""
+    folder = tmp_path / ("bin_with" if script else "bin_without")
+    folder.mkdir()
+    if script:
+        exe = folder / "endo3r"
+        exe.write_text("#!/bin/sh\n")
+        exe.chmod(exe.stat().st_mode | stat.S_IXUSR)
+    return str(folder)
+
+
+def test_make_form_in_a_clone_keeps_every_argument_through_both_shells(tmp_path, monkeypatch):
+    (tmp_path / "Makefile").write_text(MAKEFILE)
+    monkeypatch.setenv("PATH", _path_with(tmp_path, script=True))  # the make form wins even with the script
+    args = ["outputs/my clip", "--port", "8080"]
+    line = next_command("view", *args, cwd=tmp_path)
+    assert line == "make view ARGS=\"'outputs/my clip' --port 8080\""
+    # what the user's shell gives make, and what make's recipe shell then gives the command
+    make, target, assign = shlex.split(line)
+    assert (make, target) == ("make", "view") and assign.startswith("ARGS=")
+    assert shlex.split(assign[len("ARGS=") :]) == args
+    assert next_command("view", "outputs/demo", cwd=tmp_path) == "make view ARGS=outputs/demo"
+    assert next_command("view", cwd=tmp_path) == "make view"
+    # `train` exists but passes mix=$(MIX) itself: not taken, the script form instead
+    assert make_target("train", tmp_path / "Makefile") is None
+    assert next_command("train", "mix=a", cwd=tmp_path) == "endo3r train mix=a"
+
+
+def test_script_form_when_endo3r_is_on_path(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", _path_with(tmp_path, script=True))
+    line = next_command("reconstruct", "input=<video>", "ckpt=runs/a b/last.ckpt", cwd=tmp_path)
+    assert line == "endo3r reconstruct input=<video> 'ckpt=runs/a b/last.ckpt'"
+    assert next_command("report", "outputs/eval/*", cwd=tmp_path) == "endo3r report outputs/eval/*"
+
+
+def test_python_module_form_without_the_script(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", _path_with(tmp_path, script=False))
+    monkeypatch.chdir(tmp_path)  # the interpreter lies outside it: named by its full path
+    assert next_command("view", "outputs/x") == f"{sys.executable} -m endo3r.export.view outputs/x"
+    # the engine runs as `python -m pipeline <subcommand>`
+    assert next_command("prepare", "mix=hybrid") == f"{sys.executable} -m pipeline prepare mix=hybrid"
+    with pytest.raises(ValueError, match="unknown command 'vew'"):
+        next_command("vew")
+
+
+def test_the_repository_makefile_targets_of_the_hinted_commands():
+    makefile = REPO / "Makefile"
+    for command in ("view", "export", "reconstruct", "report", "eval", "demo"):
+        assert make_target(command, makefile) == command, command
+    # their recipes add MIX / EXP (train, check-data) or there is no target (checkpoint, synthetic)
+    for command in ("train", "check", "checkpoint", "synthetic"):
+        assert make_target(command, makefile) is None, command
+    assert set(COMMANDS) >= {"view", "export", "reconstruct", "report", "eval", "demo"}
+
+
+def test_display_path_is_relative_inside_the_working_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert display_path(tmp_path / "runs" / "last.ckpt") == os.path.join("runs", "last.ckpt")
+    assert display_path("/elsewhere/x.pth") == "/elsewhere/x.pth"
+
+
+def test_mono_generator_hint_runs_the_shipped_weights_in_a_clone(tmp_path, monkeypatch, capsys):
+    from endo3r.data.synthetic import main
+    from endo3r.demo import demo_weights_path
+
+    monkeypatch.chdir(REPO)  # a clone: the hint is a make line
+    out = tmp_path / "mono"
+    video = main(["--out", str(out), "--layout", "mono", "--frames", "3", "--width", "80", "--height", "64"])
+    (hint,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("next: ")]
+    words = shlex.split(hint[len("next: ") :])
+    assert words[:2] == ["make", "reconstruct"]
+    args = shlex.split(words[2][len("ARGS=") :])
+    assert args == [f"input={video}", f"ckpt={display_path(demo_weights_path())}", f"out={out / 'reconstruction'}"]
+    assert (REPO / args[1][len("ckpt=") :]).resolve() == demo_weights_path().resolve()
+    assert not any("random_init" in a for a in args)
+
+
+def _save_ckpt(path: Path, step: int) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"global_step": step, "state_dict": {}}, path)
+
+
+def test_a_resumed_launch_names_its_checkpoint_once(tmp_path, monkeypatch, caplog):
+    import endo3r.training.train as train
+
+    run_dir = tmp_path / "run"
+    _save_ckpt(run_dir / "checkpoints" / "last.ckpt", 3)
+    # `run` up to the fit: its own choice of the checkpoint (the real function), nothing trained
+    monkeypatch.setattr(train, "run", lambda cfg: train.resume_checkpoint(cfg.run_dir))
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="endo3r.training.train"):
+        assert train.main(["model=tiny", f"run_dir={run_dir}", "trainer.max_steps=5"]) == 0
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("resume checkpoint:")]
+    assert len(lines) == 1 and "last.ckpt at step 3" in lines[0]
+    # a finished run: the look-ahead says nothing about resuming (the command prints that it is finished)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="endo3r.training.train"):
+        assert train.main(["model=tiny", f"run_dir={run_dir}", "trainer.max_steps=3"]) == 0
+    assert not [r for r in caplog.records if r.getMessage().startswith("resume checkpoint:")]
