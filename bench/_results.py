@@ -50,7 +50,7 @@ def write_result(record: dict, out: str | Path, device: str = "cpu", compact: bo
     return path
 
 
-class Stopped(TimeoutError):
+class Stopped(Exception):
     """Raised in the main thread on SIGTERM (bench/gpu.sh's `timeout`), so a benchmark writes what it measured."""
 
 

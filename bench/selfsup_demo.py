@@ -170,7 +170,7 @@ def label_diagnostics(cfg, weights: dict[str, str], batches: int = 2) -> dict:
         for name, pts in preds.items():
             _, fd = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, K=batch["K"])
             _, dd = depth_loss(pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], sup, K=batch["K"])
-            rows[name].append({**fd, **dd})
+            rows[name].append({k: float(v) for k, v in {**fd, **dd}.items()})  # details are 0-dim tensors
         for b in range(batch["rgb"].shape[0]):
             for t in range(batch["rgb"].shape[1]):
                 label_abs_rel.append(

@@ -123,12 +123,21 @@ def _python() -> str:
     working folder when inside it, e.g. `.venv/bin/python`)."""
     exe = Path(sys.executable)
     found = shutil.which("python")
-    if found and Path(found).resolve() == exe.resolve():
+    # the link itself, not its target: a venv's bin/python links to a base interpreter that cannot import endo3r
+    if found and os.path.abspath(found) == os.path.abspath(exe):
         return "python"
     try:
         return str(exe.relative_to(Path.cwd()))
     except ValueError:
         return str(exe)
+
+
+def _runs_from(venv: Path) -> bool:
+    """Whether this interpreter is the one of the virtual environment `venv` (the Makefile's default)."""
+    try:
+        return Path(sys.prefix).resolve() == venv.resolve()
+    except OSError:
+        return False
 
 
 def display_path(path: str | Path) -> str:
@@ -145,7 +154,8 @@ def display_path(path: str | Path) -> str:
 def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str:
     """A project command as the user can run it from here, for `next:` hints.
 
-    `make <target> ARGS="..."` in a clone (the working folder's Makefile has a target running the command), else
+    `make <target> ARGS="..."` in a clone run from its own `.venv` (the working folder's Makefile has a target
+    running the command; from another environment make would create and install `.venv` first), else
     `endo3r <command> ...` when the `endo3r` script is on PATH, else `<python> -m <module> ...` (after `make install`
     the script sits in .venv/bin, which need not be on PATH).
 
@@ -164,8 +174,10 @@ def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str
     if command not in COMMANDS:
         raise ValueError(f"unknown command {command!r}; expected one of {sorted(COMMANDS)}")
     rendered = " ".join(_shell_arg(str(a)) for a in args)
-    target = make_target(command, Path(cwd or os.getcwd()) / "Makefile")
-    if target is not None:
+    here = Path(cwd or os.getcwd())
+    target = make_target(command, here / "Makefile")
+    # make expands `$` inside ARGS (`$HOME`, `$(x)`): such arguments get the plain command form
+    if target is not None and _runs_from(here / ".venv") and "$" not in rendered:
         if not rendered:
             return f"make {target}"
         # make hands ARGS to a shell again, so the words keep their quoting inside the outer quotes

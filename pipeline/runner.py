@@ -49,6 +49,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import yaml
+from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from pipeline.config import DatasetConfig, PrepareConfig
@@ -65,7 +66,7 @@ from pipeline.plan import (
     plan_dataset,
 )
 from pipeline.reuse import find_donors, known_without_running, unit_digests
-from pipeline.stage import RAW, UpstreamUnit
+from pipeline.stage import RAW, UpstreamUnit, stderr_is_tty
 from pipeline.store import (
     FAILED_DIR,
     KEY_NAME,
@@ -322,17 +323,10 @@ class _UnitLines:
         """Nothing to clear (the counterpart of tqdm's)."""
 
 
-def _stderr_is_tty() -> bool:
-    try:
-        return sys.stderr.isatty()
-    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
-        return False
-
-
 def _unit_bar(total: int, initial: int, desc: str, progress: bool) -> tqdm | _UnitLines:
     """The engine's counter over a stage's units: a tqdm bar on a terminal, else `_UnitLines` (both silent
     without `progress`)."""
-    if progress and _stderr_is_tty():
+    if progress and stderr_is_tty():
         return tqdm(total=total, initial=initial, desc=desc, unit="unit", file=sys.stderr)
     return _UnitLines(total, initial, desc, progress)
 
@@ -851,8 +845,18 @@ def _flow_list(units: list[str]) -> str:
     items = []
     for u in units:
         plain = yaml.safe_dump([u], default_flow_style=True, width=1 << 30).strip()[1:-1]
-        items.append(plain if plain == u else json.dumps(u))
+        items.append(plain if plain == u and _reads_back(plain, u) else json.dumps(u))
     return "[" + ", ".join(items) + "]"
+
+
+def _reads_back(item: str, unit: str) -> bool:
+    """Whether omegaconf (which reads both the yaml file and the override, with its own float / int grammar:
+    `1e3` is a float to it, not to PyYAML) reads the flow-list item `item` back as the string `unit`."""
+    try:
+        got = OmegaConf.to_container(OmegaConf.from_dotlist([f"x=[{item}]"]))["x"]
+    except Exception:  # noqa: BLE001 -- any parse failure means: quote it
+        return False
+    return got == [unit]
 
 
 def exclude_hint(result: PrepareResult, dataset: str, failed: list[str]) -> str:

@@ -6,6 +6,7 @@ import dataclasses
 import importlib
 import logging
 import re
+import sys
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,3 +191,11 @@ def load_registry(obj: Any) -> Registry:
         if not isinstance(spec, StageSpec) or spec.name != key:
             raise ValueError(f"registry {reg.name!r}: STAGES[{key!r}] must be a StageSpec named {key!r}")
     return reg
+
+
+def stderr_is_tty() -> bool:
+    """Whether stderr (where progress bars go) is a terminal; False for a log file (SLURM), a pipe or a capture."""
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
+        return False

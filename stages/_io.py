@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from endo3r.backends.h5io import FramesH5
 from pipeline import UpstreamUnit
+from pipeline.stage import stderr_is_tty
 
 
 def upstream_h5(up: UpstreamUnit, stage: str) -> FramesH5:
@@ -25,14 +26,6 @@ def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:
     """A matrix stored as a file attribute (K, R1), or None when the dataset does not have it."""
     value = h5.attrs.get(name)
     return None if value is None else np.asarray(value, dtype=np.float64)
-
-
-def stderr_is_tty() -> bool:
-    """Whether stderr (where the bars go) is a terminal; False for a log file (SLURM), a pipe or a capture."""
-    try:
-        return sys.stderr.isatty()
-    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
-        return False
 
 
 def frame_bar(iterable=None, *, total: int | None, desc: str, progress: bool, unit: str = "frame") -> tqdm:

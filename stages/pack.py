@@ -161,7 +161,11 @@ def run_unit(ctx: UnitContext) -> dict:
                         sample["depth_pseudo_valid.npy"] = _npy(pseudo.read("valid", idx))
                     sink.write(sample)
         shards.append({"shard": name, "samples": len(batch)})
-    return {"n_frames": n, "samples": len(starts), "shards": shards, "supervision": sup, "depth_source": depth_source}
+    info = {"n_frames": n, "samples": len(starts), "shards": shards, "supervision": sup, "depth_source": depth_source}
+    video = ctx.inputs["rectify"].info.get("video")
+    if video:  # the video this unit is a segment of (rectify's info): validation holds out whole videos
+        info["video"] = video
+    return info
 
 
 def _f16(a: np.ndarray) -> np.ndarray:

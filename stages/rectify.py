@@ -211,7 +211,11 @@ def run_unit(ctx: UnitContext) -> dict:
         out.append("valid_area", (covered & inside)[None])
         out.attrs.update(attrs)
     has = {"has_depth_gt": counts["depth_gt"] > 0, "has_T_wc": counts["T_wc"] > 0}
-    return {"n_frames": n, "kind": attrs["kind"], **has, "fov_fraction": round(float(inside.mean()), 4)}
+    info = {"n_frames": n, "kind": attrs["kind"], **has, "fov_fraction": round(float(inside.mean()), 4)}
+    video = (getattr(seq, "meta", None) or {}).get("segment_of")
+    if video:  # a segment of a longer video (Endomapper): training holds the video's segments out together
+        info["video"] = str(video)
+    return info
 
 
 def rectified_T_wc(T_wc: np.ndarray, R1: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ CHILD = textwrap.dedent(
         os.kill(os.getpid(), signal.SIGTERM)
         signal.pause()  # the handler runs at the next bytecode; never reached once it raised
     except Stopped as err:
-        assert isinstance(err, TimeoutError)
+        assert not isinstance(err, OSError)  # an `except OSError` in the timed code must not swallow a stop
         print(f"caught: {err}; first signal {stop_signal()}; previous default {previous == signal.SIG_DFL}")
     """
 )

@@ -41,6 +41,9 @@ def _path_with(tmp_path: Path, script: bool) -> str:
 def test_make_form_in_a_clone_keeps_every_argument_through_both_shells(tmp_path, monkeypatch):
     (tmp_path / "Makefile").write_text(MAKEFILE)
     monkeypatch.setenv("PATH", _path_with(tmp_path, script=True))  # the make form wins even with the script
+    # run from another environment, make would create and install .venv first: the script form instead
+    assert next_command("view", "outputs/demo", cwd=tmp_path) == "endo3r view outputs/demo"
+    (tmp_path / ".venv").symlink_to(sys.prefix)  # this interpreter is the clone's .venv
     args = ["outputs/my clip", "--port", "8080"]
     line = next_command("view", *args, cwd=tmp_path)
     assert line == "make view ARGS=\"'outputs/my clip' --port 8080\""
@@ -50,6 +53,8 @@ def test_make_form_in_a_clone_keeps_every_argument_through_both_shells(tmp_path,
     assert shlex.split(assign[len("ARGS=") :]) == args
     assert next_command("view", "outputs/demo", cwd=tmp_path) == "make view ARGS=outputs/demo"
     assert next_command("view", cwd=tmp_path) == "make view"
+    # make would expand `$HOME` inside ARGS: such an argument gets the script form
+    assert next_command("view", "cost$HOME", cwd=tmp_path) == "endo3r view 'cost$HOME'"
     # `train` exists but passes mix=$(MIX) itself: not taken, the script form instead
     assert make_target("train", tmp_path / "Makefile") is None
     assert next_command("train", "mix=a", cwd=tmp_path) == "endo3r train mix=a"
@@ -60,6 +65,17 @@ def test_script_form_when_endo3r_is_on_path(tmp_path, monkeypatch):
     line = next_command("reconstruct", "input=<video>", "ckpt=runs/a b/last.ckpt", cwd=tmp_path)
     assert line == "endo3r reconstruct input=<video> 'ckpt=runs/a b/last.ckpt'"
     assert next_command("report", "outputs/eval/*", cwd=tmp_path) == "endo3r report outputs/eval/*"
+
+
+def test_a_python_on_path_linking_to_the_base_interpreter_is_not_this_one(tmp_path, monkeypatch):
+    """A venv's bin/python links to its base interpreter, which cannot import endo3r: only the same path counts."""
+    bin_dir = tmp_path / "base_bin"
+    bin_dir.mkdir()
+    (bin_dir / "python").symlink_to(Path(sys.executable).resolve())
+    monkeypatch.setenv("PATH", str(bin_dir))
+    monkeypatch.chdir(tmp_path)
+    same = os.path.abspath(sys.executable) == str(bin_dir / "python")
+    assert next_command("view", "x").startswith("python -m" if same else f"{sys.executable} -m")
 
 
 def test_python_module_form_without_the_script(tmp_path, monkeypatch):

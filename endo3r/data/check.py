@@ -7,10 +7,11 @@
     python -m endo3r.data.check mix=synthetic datasets.synthetic.source.root=data/raw/synthetic_debug \
         datasets.synthetic.source.generate.frames=12          # the `make prepare-data` overrides, as prepare takes them
 
-Everything `make prepare-data` takes besides the check's own options (`mix=`, `datasets.<id>.source.*`,
-`datasets.<id>.exclude`, `stages.*`, `cache_root=`, ..., and `--datasets a,b`) is accepted too: the check composes the
-real prepare config with them (`pipeline.config.compose`) and checks the sources it names, so the two steps take the
-same ARGS.
+`make prepare-data`'s key=value overrides besides the check's own options (`mix=`, `datasets.<id>.source.*`,
+`datasets.<id>.exclude`, `stages.*`, `cache_root=`, ...) and `--datasets a,b` are accepted too (prepare's run flags,
+`--workers`, `--only`, `--verify`, ..., are not): the check composes the real prepare config with them
+(`pipeline.config.compose`), checks the sources it names and leaves its excluded sequences out, so the two steps
+take the same overrides.
 
 Each dataset is opened exactly as the evaluation opens it (`endo3r.evaluation.evaluate.open_eval_dataset`: the
 dataset yaml's adapter, `source.root` with `${oc.env:ENDO3R_RAW,...}`, `source.options`), and every sequence is
@@ -436,11 +437,13 @@ def check_dataset(
     configs_dir: Path | None = None,
     root: str | None = None,
     source: dict | None = None,
+    exclude: list[str] | None = None,
 ) -> tuple[list[SequenceReport], DatasetIssue | None]:
     """Open one dataset as the evaluation does and check every sequence (tqdm bar over sequences).
 
     `source` (the resolved `source:` of a composed prepare config, with its overrides) replaces the yaml's root and
-    options; `root` (when given) replaces the root of either.
+    options; `root` (when given) replaces the root of either; `exclude` (that config's `datasets.<id>.exclude`)
+    replaces the yaml's `exclude:` -- excluded sequences are not checked, as prepare does not read them.
 
     Returns:
         (one report per sequence, None), (the reports, a non-fatal note) when the adapter leaves folders out that
@@ -473,7 +476,9 @@ def check_dataset(
             if source is None:
                 seqs = open_eval_dataset(dataset, None if root is None else str(root), configs_dir=Path(configs_dir))
             else:
-                seqs = open_eval_dataset(dataset, str(raw_root), options=src.options, configs_dir=Path(configs_dir))
+                seqs = open_eval_dataset(
+                    dataset, str(raw_root), options=src.options, configs_dir=Path(configs_dir), exclude=exclude
+                )
         except DataError as err:  # the adapter lists nothing: say what the folder holds and where the layout is
             if not any(not p.name.startswith(".") for p in raw_root.iterdir()):
                 message = f"raw folder {raw_root} is empty"
@@ -483,6 +488,11 @@ def check_dataset(
                 message += f" (layout read: see endo3r/data/{src.adapter}.py)"
             return [], DatasetIssue(dataset, message + _root_hint(dataset, src))
         note = _skipped_note(dataset, src)
+        if exclude:
+            left_out = f"{len(exclude)} sequence(s) excluded, not checked (exclude: {', '.join(exclude)})"
+            note = DatasetIssue(dataset, left_out, fatal=False) if note is None else note
+            if note.message != left_out:
+                note.message = f"{note.message}; {left_out}"
     except (DataError, ValueError, OSError) as err:
         return [], DatasetIssue(dataset, str(err))
     return [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")], note
@@ -636,6 +646,7 @@ def plan_problem(configs_dir: Path, mix: str, overrides: list[str], names: list[
     config must compose and each dataset's source must open and say what it would render (a generated root of other
     settings is refused here, as prepare refuses it). Reads only: nothing is rendered or hashed."""
     from pipeline.config import compose
+    from pipeline.plan import apply_exclude, exclude_where
 
     try:
         cfg = compose(Path(configs_dir), [f"mix={mix}", *overrides])
@@ -647,8 +658,8 @@ def plan_problem(configs_dir: Path, mix: str, overrides: list[str], names: list[
         try:
             source = cfg.registry.make_source(name, cfg.datasets[name].source)
             pending = getattr(source, "to_materialize", None)
-            if pending is not None:
-                pending()
+            if (pending() if pending is not None else None) is None:  # listable now: its exclusions must name units
+                apply_exclude(sorted(source.units()), cfg.datasets[name].exclude, name, exclude_where(cfg, name))
         except (ValueError, DataError, OSError) as err:
             return f"dataset {name}: {err}"
     return None
@@ -699,11 +710,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     root_override = [] if opts.root is None else [f"datasets.{names[0]}.source.root={opts.root}"]
     sources: dict[str, dict] = {}
+    excludes: dict[str, list[str]] = {}
     problem = None
     if prepare_mix is not None:
         try:
             cfg = compose(configs_dir, [f"mix={prepare_mix}", *root_override, *overrides])
             sources = {n: cfg.datasets[n].source for n in names if n in cfg.datasets}
+            excludes = {n: list(cfg.datasets[n].exclude) for n in names if n in cfg.datasets}
         except ValueError as err:
             if overrides:
                 raise  # the overrides given are wrong: say so now, as prepare would
@@ -713,7 +726,9 @@ def main(argv: list[str] | None = None) -> int:
     issues: list[DatasetIssue] = []
     matching: list[str] = []
     for name in names:
-        got, issue = check_dataset(name, opts.frames, configs_dir, opts.root, source=sources.get(name))
+        got, issue = check_dataset(
+            name, opts.frames, configs_dir, opts.root, source=sources.get(name), exclude=excludes.get(name)
+        )
         reports += got
         if issue is not None:
             issues.append(issue)

@@ -41,7 +41,7 @@ import numpy as np
 from endo3r.backends.undistort import PINHOLE_MODELS, colmap_pinhole_view
 from endo3r.data._common import glob_visible, invert_rigid, natural_key, parse_options, read_image_rgb, safe_id
 from endo3r.data._frame_numbers import contiguous_runs, frame_number
-from endo3r.data.schema import ColmapCamera, DataError, Frame, Sequence, isolate
+from endo3r.data.schema import BrokenSequence, ColmapCamera, DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +138,8 @@ class EndomapperDataset:
             built = isolate(lambda p=p: self._segments(p), self.name, safe_id(p.name), p)
             segments = built if isinstance(built, list) else [built]
             if wanted and p.name not in wanted:
-                segments = [s for s in segments if s.id in wanted]
+                # a folder that cannot be read stays listed broken: a selected segment of it must fail, not vanish
+                segments = [s for s in segments if s.id in wanted or isinstance(s, BrokenSequence)]
             out.extend(segments)
         return out
 

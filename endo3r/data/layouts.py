@@ -305,7 +305,7 @@ def write_c3vd(
         d = np.where(np.isfinite(clip.depth[t]), clip.depth[t], 0.0).astype(np.float32)
         d = cv2.remap(d, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float64)
         units = np.round(d / C3VD_DEPTH_SCALE_MM)
-        units[(units > 65535) | (d <= 0)] = 0  # beyond the encodable range: unknown
+        units[(units >= 65535) | (d <= 0)] = 0  # the ceiling and beyond: unknown (the reader's saturated_is_unknown)
         tifffile.imwrite(seq / f"{t:04d}_depth.tiff", units.astype(np.uint16))
     return seq
 

@@ -706,12 +706,14 @@ def open_eval_dataset(
     only: list[str] | None = None,
     options: Mapping | None = None,
     configs_dir: Path | None = None,
+    exclude: list[str] | None = None,
 ) -> list[Sequence]:
     """The sequences of `configs/datasets/<dataset>.yaml`, opened with its adapter (`options` override the yaml's
     `source.options`, e.g. another release's folder names).
 
-    The yaml's `exclude:` ids (broken sequences `make prepare-data` leaves out) are left out here too, unless `only`
-    names one explicitly; the rectified frames (`locate_rectified`) leave them out through the prepare plan.
+    The yaml's `exclude:` ids (broken sequences `make prepare-data` leaves out; `exclude` given: these instead, e.g.
+    a composed prepare config's, command-line overrides included) are left out here too, unless `only` names one
+    explicitly; the rectified frames (`locate_rectified`) leave them out through the prepare plan.
 
     Raises:
         ValueError: unknown dataset id or a yaml without source.adapter / source.root; an unknown sequence id; an
@@ -732,13 +734,17 @@ def open_eval_dataset(
         options = {**OmegaConf.to_container(cfg.source.get("options", None) or OmegaConf.create({})), **(options or {})}
     except Exception as err:
         raise ValueError(f"{path}: expected source.adapter and source.root ({err})") from err
-    exclude = OmegaConf.to_container(cfg).get("exclude") or []
-    if not isinstance(exclude, list):
-        raise ValueError(f"{path}: exclude: expected a list of sequence ids, e.g. [a, b]; got {exclude!r}")
+    where = f"key 'exclude' of {path}"
+    if exclude is None:
+        exclude = OmegaConf.to_container(cfg).get("exclude") or []
+        if not isinstance(exclude, list):
+            raise ValueError(f"{path}: exclude: expected a list of sequence ids, e.g. [a, b]; got {exclude!r}")
+    else:
+        where = f"datasets.{dataset}.exclude (the composed prepare config)"
     exclude = sorted({str(u) for u in exclude})
     seqs = open_dataset(adapter, Path(root), options)
     if exclude:
-        kept = set(apply_exclude([s.id for s in seqs], exclude, dataset, f"key 'exclude' of {path}"))
+        kept = set(apply_exclude([s.id for s in seqs], exclude, dataset, where))
     if only:
         by_id = {s.id: s for s in seqs}
         missing = sorted(set(only) - set(by_id))

@@ -8,7 +8,8 @@ reads and every consumer of the released `endo3r.pth` accepts (they read `ckpt['
 the checkpoint was trained with, so `reconstruct ckpt=mine.pth` builds that network instead of guessing among configs
 of the same shapes (tiny and tiny160). A source that records no config gets `--model <name>`'s, or none, with a warning.
 `metric: True` records that training supervised the metric scale (the training config's `loss.options.metric_scale`
-with a non-zero L_conf weight), so `reconstruct` can label its outputs mm (`read_metric`); any other file gets no
+with a non-zero L_conf weight), so `reconstruct` can label its outputs mm (`CheckpointFile.metric`, read with the
+weights by `endo3r.options.load_network`); any other file gets no
 `metric` key: its scale is the network's own (released files record nothing either).
 The optimiser state and the rest of the training checkpoint stay behind (a full-model last.ckpt is ~3x larger).
 """

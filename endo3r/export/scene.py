@@ -22,8 +22,10 @@ splatting / NeRF trainers and COLMAP ignore the surround (PNG, single channel, t
   with `--ImageReader.mask_path <out>/colmap/masks` (no features where the mask is 0).
 
 Without a mask (no surround found, `fov=false`, or a folder written before masks were kept) nothing of this is
-written, and mask files a previous export left are removed. The depth PNGs are already 0 outside each frame's mask
-(the writer gets NaN depth there), and a frame's mask lies inside the last one, so the depth needs no change.
+written, and mask files a previous export left are removed. The depth PNGs are already 0 outside each frame's own
+mask (the writer gets NaN depth there); that mask lies inside the exported (last) one except for the first frames
+of a dim start, which the estimator still took as all inside: their PNGs hold depth in the surround, which the
+exported mask hides from a trainer (COLMAP reads no depth).
 
 Frames whose camera fit failed (meta.json `pose_failed_frames`: their T_wc is the previous frame's) are left out of
 both unless `keep_failed_poses` (`--keep-failed-poses`): a stale camera would teach a NeRF / splatting trainer the

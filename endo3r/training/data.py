@@ -3,7 +3,8 @@
 The shards are found by recomputing each dataset's `pack` cache key from the current configs (the same
 composition `make prepare-data` uses), so training never reads shards made with other parameters. Training draws
 from one resampled stream per dataset, mixed by the mix weights (`SeededMix`); validation runs one
-non-resampled loader per dataset over held-out sequences (the last `val_sequences` sequences of each dataset).
+non-resampled loader per dataset over held-out sequences (the last `val_sequences` sequences of each dataset; units
+cut from one video, Endomapper's segments, count as one and are held out together).
 
 Batch contract (B clips of T frames):
 
@@ -148,7 +149,7 @@ class DataConfig:
     seed: int = 0
     """Base seed of the mixing and shuffling; each rank and worker derives its own (see the module docstring)."""
     val_sequences: int = 1
-    """Sequences per dataset held out for validation (the last ones by name); 0 = no validation."""
+    """Sequences per dataset held out for validation (the last by name; a video's segments count once); 0 = none."""
     val_batches: int = 4
     """Validation batches per dataset (0 = all of the held-out sequences)."""
     log_samples: bool = False
@@ -257,14 +258,19 @@ def find_pack_sources(
         unit_ids = sorted(records)
         if not unit_ids:
             raise ValueError(f"{manifest_path}: lists no units")
-        if val_sequences and val_sequences >= len(unit_ids):
+        # Units cut from one video (Endomapper's segments between unregistered frames: pack info `video`) are held
+        # out together: a segment validating while its neighbours of the same footage train would leak.
+        video_of = {uid: str(records[uid].info.get("video", uid)) for uid in unit_ids}
+        videos = sorted(set(video_of.values()))
+        if val_sequences and val_sequences >= len(videos):
             raise ValueError(
-                f"config key data.val_sequences={val_sequences}: dataset {name!r} has only {len(unit_ids)} "
+                f"config key data.val_sequences={val_sequences}: dataset {name!r} has only {len(videos)} "
                 "sequence(s); at least one must remain for training (set data.val_sequences=0 to disable validation)"
             )
-        split = len(unit_ids) - val_sequences
+        held_out = set(videos[len(videos) - val_sequences :]) if val_sequences else set()
         train_urls, val_urls, counts, sizes, samples = [], [], [0, 0], {}, {}
-        for i, uid in enumerate(unit_ids):
+        for uid in unit_ids:
+            trains = video_of[uid] not in held_out
             file_bytes = {f.path: int(f.bytes) for f in records[uid].files}
             shards = records[uid].info.get("shards")
             if not isinstance(shards, list):
@@ -279,10 +285,10 @@ def find_pack_sources(
                         f"{manifest_path}: units[{uid!r}].info.shards[{j}] (shard {path}) has samples={n!r}, "
                         f"expected its clip count (an integer >= 0); rerun: {hint}"
                     )
-                (train_urls if i < split else val_urls).append(str(path))
+                (train_urls if trains else val_urls).append(str(path))
                 if s["shard"] in file_bytes:
                     sizes[str(path)] = file_bytes[s["shard"]]
-                counts[0 if i < split else 1] += n
+                counts[0 if trains else 1] += n
                 samples[str(path)] = n
         if counts[0] == 0:
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")

@@ -132,3 +132,31 @@ def test_split_arguments():
     assert split_arguments(["framez=all"])[0] == ["framez=all"]  # left to the option parser, which names it
     with pytest.raises(ValueError, match="--datasets takes"):
         split_arguments(["--datasets"])
+
+
+def test_an_excluded_broken_sequence_is_not_checked_and_a_misspelt_exclusion_prints_no_next(
+    debug_root, tmp_path, capsys
+):
+    root = tmp_path / "synthetic_broken"
+    generate_synthetic(root, GenerateConfig(sequences=2, frames=3, width=48, height=32), progress=False)
+    (root / "sequence_0001.npz").write_bytes(b"not an npz")
+    base = ["mix=synthetic", f"datasets.synthetic.source.root={root}", *MATCHING]
+    assert main(base) == 1  # the broken sequence is checked and fails
+    capsys.readouterr()
+    assert main([*base, "datasets.synthetic.exclude=[sequence_0001]"]) == 0
+    out = capsys.readouterr().out
+    assert "sequence_0001" in out and "excluded, not checked" in out and "1 of 1 sequences ok" in out, out
+    # an id the source does not list: prepare refuses it, so no next command is printed
+    main([*base, "datasets.synthetic.exclude=[sequence_001]"])
+    out = capsys.readouterr().out
+    assert not any(ln.startswith("next: ") for ln in out.splitlines()) and "closest listed: sequence_0001" in out, out
+
+
+def test_the_exclude_hint_quotes_ids_omegaconf_would_read_as_numbers():
+    from omegaconf import OmegaConf
+
+    from pipeline.runner import _flow_list
+
+    ids = ["1e3", "007", "a b", "seq_1", "1.5", "true"]
+    line = _flow_list(ids)
+    assert OmegaConf.to_container(OmegaConf.from_dotlist([f"x={line}"]))["x"] == ids, line

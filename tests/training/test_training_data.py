@@ -251,3 +251,27 @@ def test_every_clip_is_equally_likely_whatever_its_shard_size(tmp_path):
     n = 1000
     share = sum(next(stream)["meta"]["sequence"] == "short" for _ in range(n)) / n
     assert abs(share - 0.1) < 4 * math.sqrt(0.1 * 0.9 / n), share
+
+
+def test_segments_of_one_video_are_held_out_together(shards, monkeypatch):
+    """Units whose pack info names the same `video` (Endomapper's segments of one recording) count as one sequence
+    for `val_sequences`: one of them validating while the others train would leak the same footage."""
+    import copy
+
+    import pipeline.plan
+
+    real = pipeline.plan.load_final
+
+    def one_video(plan):
+        records = copy.deepcopy(real(plan))
+        if records is not None and plan.spec.name == "pack":
+            for rec in records.values():
+                rec.info["video"] = "case1"
+        return records
+
+    dm = datamodule(shards)
+    dm.setup("fit")
+    assert dm.sources[0].train_urls and dm.sources[0].val_urls  # two videos: the last one validates
+    monkeypatch.setattr(pipeline.plan, "load_final", one_video)
+    with pytest.raises(ValueError, match=r"data.val_sequences=1: dataset 'synthetic' has only 1 sequence"):
+        datamodule(shards).setup("fit")
