@@ -73,7 +73,7 @@ def test_config_error_line_names_key_value_and_expectation(given, expected):
         (["demo", "frames=abc"], "config key frames=abc: Value 'abc'"),
         (["demo", "seed.x=1"], "config key 'seed' holds one value, not a group"),
         (["demo", "frames=[1,2]"], "config key frames=[1, 2]: a list where one value is expected"),
-        (["demo", "out="], "config key 'out' is empty or null"),
+        (["demo", "frames="], "config key 'frames' is empty or null"),  # out= is valid: null = per weights
         (["reconstruct", "input=x", "export=colmap"], "export=colmap: expected a list, e.g. export=[colmap]"),
         (["demo", "frames=2"], "frames=2: expected at least 3"),
     ],

@@ -15,7 +15,7 @@ import tarfile
 import tempfile
 import types
 import typing
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -336,6 +336,39 @@ def glob_visible(folder: Path, pattern: str, kind: str = "any") -> list[Path]:
             continue
         out.append(p)
     return out
+
+
+def folders_lacking(
+    root: Path,
+    pattern: str,
+    has: Callable[[Path], bool],
+    why: str,
+    selected: Callable[[Path], bool] | None = None,
+) -> list[tuple[Path, str]]:
+    """Visible folders matching `pattern` under `root` that lack what makes them a sequence, for `skipped_folders()`.
+
+    A sequence folder that lost its identifying file (a pose file, a model folder) drops out of an adapter's listing
+    without an error; `check-data` reports these folders instead.
+
+    Args:
+        root: where to look; a missing root gives [] (listing it is `sequences()`'s error to raise).
+        pattern: pathlib glob of candidate folders, relative to `root` (hidden entries never match).
+        has: True for a folder that has what a sequence needs (it is then read, not skipped).
+        why: the reason reported for every folder left out (e.g. "no pose.txt").
+        selected: True for a folder the adapter's `sequences` option selects; None = every folder is selected.
+            An unselected folder is not read either way, so it is not reported.
+
+    Returns:
+        (folder, why) per folder lacking it, sorted by path.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return [
+        (p, why)
+        for p in sorted(glob_visible(root, pattern, kind="dir"))
+        if (selected is None or selected(p)) and not has(p)
+    ]
 
 
 class MemberStore:

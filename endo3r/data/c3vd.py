@@ -42,6 +42,7 @@ import numpy as np
 from endo3r.backends.omni import cam2world, pinhole_view
 from endo3r.data._common import (
     check_rigid,
+    folders_lacking,
     glob_visible,
     parse_options,
     read_image_rgb,
@@ -268,14 +269,13 @@ class C3vdDataset:
         """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a pose file, with why (what
         `check-data` reports: a sequence whose pose file went missing would otherwise just vanish)."""
         o = self.options
-        if not self.root.is_dir():
-            return []
-        folders = glob_visible(self.root, o.sequence_glob, kind="dir")
-        return [
-            (p, f"no {o.pose_file}")
-            for p in sorted(folders)
-            if not (p / o.pose_file).is_file() and (not o.sequences or p.name in o.sequences)
-        ]
+        return folders_lacking(
+            self.root,
+            o.sequence_glob,
+            has=lambda p: (p / o.pose_file).is_file(),
+            why=f"no {o.pose_file}",
+            selected=(lambda p: p.name in o.sequences) if o.sequences else None,
+        )
 
     def _sequence(self, seq: Path) -> C3vdSequence:
         o = self.options

@@ -32,6 +32,7 @@ stays one sequence, with a warning.
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -39,11 +40,22 @@ from pathlib import Path
 import numpy as np
 
 from endo3r.backends.undistort import PINHOLE_MODELS, colmap_pinhole_view
-from endo3r.data._common import glob_visible, invert_rigid, natural_key, parse_options, read_image_rgb, safe_id
+from endo3r.data._common import (
+    folders_lacking,
+    glob_visible,
+    invert_rigid,
+    natural_key,
+    parse_options,
+    read_image_rgb,
+    safe_id,
+)
 from endo3r.data._frame_numbers import contiguous_runs, frame_number
 from endo3r.data.schema import BrokenSequence, ColmapCamera, DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)
+
+_SEGMENT_ID = re.compile(r".+_(\d+)")
+"""A segment id `<folder id>_<first frame number>`; group 1 is the number."""
 
 
 @dataclass
@@ -126,11 +138,7 @@ class EndomapperDataset:
             raise DataError(f"{self.root}: missing Endomapper root folder")
         folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.model_dir).is_dir())
         wanted = set(o.sequences)
-        if wanted:
-            # a segment id is `<folder id>_<number>`: its folder must be read to find it
-            folders = [
-                p for p in folders if p.name in wanted or any(w.startswith(safe_id(p.name) + "_") for w in wanted)
-            ]
+        folders = [p for p in folders if self._selected(p)]
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a COLMAP model in {o.model_dir!r}")
         out: list[EndomapperSequence] = []
@@ -147,14 +155,28 @@ class EndomapperDataset:
         """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a model folder, with why (what
         `check-data` reports: a sequence whose model went missing would otherwise just vanish)."""
         o = self.options
-        if not self.root.is_dir():
-            return []
-        folders = glob_visible(self.root, o.sequence_glob, kind="dir")
-        return [
-            (p, f"no COLMAP model folder {o.model_dir}")
-            for p in sorted(folders)
-            if not (p / o.model_dir).is_dir() and (not o.sequences or p.name in o.sequences)
-        ]
+        return folders_lacking(
+            self.root,
+            o.sequence_glob,
+            has=lambda p: (p / o.model_dir).is_dir(),
+            why=f"no COLMAP model folder {o.model_dir}",
+            selected=self._selected,
+        )
+
+    def _selected(self, folder: Path) -> bool:
+        """Whether the `sequences` option selects `folder`: empty, naming the folder, or naming one of its segments.
+
+        A segment id is `safe_id(<folder>, <first frame number>)`, so the folder must be read to find the segment;
+        the id's last digit run is taken as that number and the id rebuilt from the folder's name to compare.
+        """
+        wanted = self.options.sequences
+        if not wanted or folder.name in wanted:
+            return True
+        for w in wanted:
+            m = _SEGMENT_ID.fullmatch(w)
+            if m is not None and safe_id(folder.name, m.group(1)) == w:
+                return True
+        return False
 
     def _segments(self, seq: Path) -> list[EndomapperSequence]:
         """The folder's model as one sequence, or one per contiguous segment of registered frames."""

@@ -42,6 +42,8 @@ from endo3r.data._common import (
     check_baseline_mm,
     check_baseline_range,
     check_rigid,
+    folders_lacking,
+    glob_visible,
     invert_rigid,
     parse_options,
     read_tiff,
@@ -182,6 +184,16 @@ class ScaredSequence(Sequence):
             )
 
 
+def _dataset_part(ds: Path) -> str:
+    """The part of a sequence id that names its dataset folder (`dataset_1` -> `dataset1`)."""
+    return safe_id(ds.name.replace("_", ""))
+
+
+def _sequence_id(ds: Path, kf: Path) -> str:
+    """Sequence id of a keyframe folder: `dataset_1/keyframe_2` -> `dataset1_keyframe2`."""
+    return safe_id(ds.name.replace("_", ""), kf.name.replace("_", ""))
+
+
 class ScaredDataset:
     """Lists SCARED keyframe sequences under a root folder."""
 
@@ -202,7 +214,7 @@ class ScaredDataset:
         out = []
         for ds in sorted(p for p in self.root.glob(o.dataset_glob) if p.is_dir()):
             for kf in sorted(p for p in ds.glob(o.keyframe_glob) if p.is_dir()):
-                seq_id = safe_id(ds.name.replace("_", ""), kf.name.replace("_", ""))
+                seq_id = _sequence_id(ds, kf)
                 if o.sequences and seq_id not in o.sequences:
                     continue
                 if not (kf / o.video).is_file():
@@ -220,18 +232,29 @@ class ScaredDataset:
         besides the release's single-frame keyframes, one whose video went missing), and dataset folders without
         any keyframe folder."""
         o = self.options
+        wanted = set(o.sequences)
         if not self.root.is_dir():
             return []
-        out: list[tuple[Path, str]] = []
-        for ds in sorted(p for p in self.root.glob(o.dataset_glob) if p.is_dir()):
-            keyframes = sorted(p for p in ds.glob(o.keyframe_glob) if p.is_dir())
-            if not keyframes:
-                out.append((ds, f"no keyframe folders matching {o.keyframe_glob!r}"))
-            for kf in keyframes:
-                seq_id = safe_id(ds.name.replace("_", ""), kf.name.replace("_", ""))
-                if not (kf / o.video).is_file() and (not o.sequences or seq_id in o.sequences):
-                    out.append((kf, f"no {o.video}, a single-frame keyframe or a missing video"))
-        return out
+        no_keyframes = folders_lacking(
+            self.root,
+            o.dataset_glob,
+            has=lambda ds: bool(glob_visible(ds, o.keyframe_glob, kind="dir")),
+            why=f"no keyframe folders matching {o.keyframe_glob!r}",
+            # a sequence id starts with its dataset folder's part, so a selection names the dataset folders it reads
+            selected=(lambda ds: any(w.startswith(_dataset_part(ds) + "_") for w in wanted)) if wanted else None,
+        )
+        no_video = [
+            skipped
+            for ds in glob_visible(self.root, o.dataset_glob, kind="dir")
+            for skipped in folders_lacking(
+                ds,
+                o.keyframe_glob,
+                has=lambda kf: (kf / o.video).is_file(),
+                why=f"no {o.video}, a single-frame keyframe or a missing video",
+                selected=(lambda kf, ds=ds: _sequence_id(ds, kf) in wanted) if wanted else None,
+            )
+        ]
+        return sorted(no_keyframes + no_video)
 
     def _sequence(self, kf: Path, seq_id: str) -> ScaredSequence:
         o = self.options

@@ -34,6 +34,7 @@ from endo3r.data._common import (
     BASELINE_RANGE_MM,
     check_baseline_mm,
     check_baseline_range,
+    folders_lacking,
     glob_visible,
     parse_options,
     quat_to_rotation,
@@ -229,14 +230,15 @@ class StereoMisDataset:
         """Folders of the root that `sequences()` leaves out for lack of a calibration file, with why (what
         `check-data` reports). Only without a sequences file: with one, every listed folder is read or fails."""
         o = self.options
-        if not self.root.is_dir() or (self.root / o.sequences_file).is_file():
+        if (self.root / o.sequences_file).is_file():
             return []
-        folders = glob_visible(self.root, "*", kind="dir")
-        return [
-            (p, f"no {o.calibration}, and no {o.sequences_file} in the root lists the sequences")
-            for p in sorted(folders)
-            if not (p / o.calibration).is_file() and (not o.sequences or p.name in o.sequences)
-        ]
+        return folders_lacking(
+            self.root,
+            "*",
+            has=lambda p: (p / o.calibration).is_file(),
+            why=f"no {o.calibration}, and no {o.sequences_file} in the root lists the sequences",
+            selected=(lambda p: p.name in o.sequences) if o.sequences else None,
+        )
 
     def _sequence(self, seq: Path) -> StereoMisSequence:
         o = self.options

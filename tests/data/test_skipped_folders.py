@@ -1,0 +1,95 @@
+"""`skipped_folders()` through the shared `folders_lacking` helper: which folders are reported, and that a
+`sequences` selection reports exactly the folders it would read (Endomapper: a segment id selects its folder;
+SCARED: a dataset folder outside the selection is not reported)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from endo3r.data._common import folders_lacking
+from endo3r.data.c3vd import C3vdDataset
+from endo3r.data.endomapper import EndomapperDataset
+from endo3r.data.scared import ScaredDataset
+from endo3r.data.stereomis import StereoMisDataset
+
+
+def _touch(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("")
+
+
+def test_folders_lacking_reports_visible_unselected_folders_sorted(tmp_path):
+    for name in ("s10", "s2", "s1"):
+        (tmp_path / name).mkdir()
+    _touch(tmp_path / "s1" / "mark")
+    (tmp_path / ".hidden").mkdir()  # hidden: never a candidate
+    _touch(tmp_path / "s3")  # a file, not a folder
+    has = lambda p: (p / "mark").is_file()  # noqa: E731
+    got = folders_lacking(tmp_path, "s*", has, "no mark")
+    assert got == [(tmp_path / "s10", "no mark"), (tmp_path / "s2", "no mark")]
+    assert folders_lacking(tmp_path, "*", has, "no mark", selected=lambda p: p.name == "s2") == [
+        (tmp_path / "s2", "no mark")
+    ]
+    assert folders_lacking(tmp_path, "*", has, "x", selected=lambda p: p.name == "s1") == []  # selected but has it
+    assert folders_lacking(tmp_path / "absent", "*", has, "x") == []
+
+
+def test_c3vd_and_stereomis_report_only_selected_folders(tmp_path):
+    c3vd = tmp_path / "c3vd"
+    (c3vd / "seq2").mkdir(parents=True)
+    (c3vd / "seq3").mkdir()
+    assert C3vdDataset(c3vd, {"sequences": ["seq3"]}).skipped_folders() == [(c3vd / "seq3", "no pose.txt")]
+    sm = tmp_path / "stereomis"
+    (sm / "P2").mkdir(parents=True)
+    (sm / "P3").mkdir()
+    assert [p for p, _ in StereoMisDataset(sm, {"sequences": ["P2"]}).skipped_folders()] == [sm / "P2"]
+
+
+def test_endomapper_segment_id_selects_its_folder(tmp_path):
+    root = tmp_path / "endomapper"
+    (root / "case1" / "images").mkdir(parents=True)  # lost its model
+    (root / "case2" / "images").mkdir(parents=True)
+    why = "no COLMAP model folder sparse/0"
+    # selected only by one of its segments `<folder>_<first frame>`: reading it is what selecting it means
+    assert EndomapperDataset(root, {"sequences": ["case1_120"]}).skipped_folders() == [(root / "case1", why)]
+    assert EndomapperDataset(root, {"sequences": ["case1"]}).skipped_folders() == [(root / "case1", why)]
+    got = EndomapperDataset(root, {"sequences": ["case2_5", "case1_0"]}).skipped_folders()
+    assert got == [(root / "case1", why), (root / "case2", why)]
+    # neither a folder name nor `<folder>_<number>` of one: no folder is selected
+    assert EndomapperDataset(root, {"sequences": ["case3_7", "case1_x"]}).skipped_folders() == []
+
+
+def test_endomapper_segment_id_of_a_folder_name_needing_cleaning(tmp_path):
+    root = tmp_path / "endomapper"
+    (root / "case 1!").mkdir(parents=True)  # safe_id("case 1!", "40") == "case_1__40"
+    got = EndomapperDataset(root, {"sequences": ["case_1__40"]}).skipped_folders()
+    assert [p for p, _ in got] == [root / "case 1!"]
+    assert EndomapperDataset(root, {"sequences": ["case_1_40"]}).skipped_folders() == []
+
+
+def test_scared_reports_only_selected_dataset_folders(tmp_path):
+    sc = tmp_path / "scared"
+    _touch(sc / "dataset_1" / "keyframe_1" / "data" / "rgb.mp4")
+    (sc / "dataset_1" / "keyframe_2").mkdir(parents=True)  # no video
+    (sc / "dataset_2" / "keyframe_1").mkdir(parents=True)  # no video
+    (sc / "dataset_3").mkdir()  # no keyframes
+    (sc / "dataset_10").mkdir()  # no keyframes; its id part `dataset10` must not pass for `dataset1`
+    no_kf = "no keyframe folders matching 'keyframe_*'"
+
+    def skipped(sequences):
+        return [
+            (p.relative_to(sc).as_posix(), why)
+            for p, why in ScaredDataset(sc, {"sequences": sequences}).skipped_folders()
+        ]
+
+    got = skipped(["dataset1_keyframe1", "dataset1_keyframe2"])
+    assert [p for p, _ in got] == ["dataset_1/keyframe_2"]
+    assert got[0][1].startswith("no data/rgb.mp4")
+    assert skipped(["dataset1_keyframe1"]) == []
+    assert skipped(["dataset3_keyframe1"]) == [("dataset_3", no_kf)]
+    assert [p for p, _ in skipped(["dataset2_keyframe1", "dataset10_keyframe4"])] == [
+        "dataset_10",
+        "dataset_2/keyframe_1",
+    ]
+    # no selection: everything lacking, sorted by path
+    assert [p for p, _ in skipped([])] == ["dataset_1/keyframe_2", "dataset_10", "dataset_2/keyframe_1", "dataset_3"]
