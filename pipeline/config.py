@@ -215,6 +215,22 @@ def _env_targets(obj: Any) -> Any:
     return obj
 
 
+_INTERP_OPEN = re.compile(r"(\\*)\$\{")
+"""`${` with the backslashes before it: what omegaconf's grammar reads as an interpolation or its escape."""
+
+
+def _literal(obj: Any) -> Any:
+    """A plain container whose strings omegaconf gives back unchanged: every `${` escaped (n backslashes before
+    it become 2n + 1, which omegaconf reads as n backslashes and a literal `${`)."""
+    if isinstance(obj, str):
+        return _INTERP_OPEN.sub(lambda m: "\\" * (2 * len(m.group(1)) + 1) + "${", obj)
+    if isinstance(obj, Mapping):
+        return {k: _literal(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_literal(v) for v in obj]
+    return obj
+
+
 def _env_changes(obj: Any) -> Any:
     """Only the parts of a plain container that `_env_targets` changes (None: nothing), to merge onto a typed
     config without touching its other nodes; a list with a changed item comes whole (merging replaces lists)."""
@@ -300,7 +316,9 @@ def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> An
 
     Args:
         schema: a dataclass type.
-        layers: (where, mapping) pairs; `where` names the file or flag in error messages.
+        layers: (where, mapping) pairs of plain, already resolved values (`_load_yaml`, `parse_overrides`, an
+            earlier `build_typed`'s fields); `where` names the file or flag in error messages. Their strings are
+            kept as given, `${...}` included; only the schema's own defaults are resolved here.
 
     Raises:
         ValueError: unknown key, wrong type or a missing mandatory value, naming the layer.
@@ -315,8 +333,9 @@ def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> An
             continue
         check_keys(layer, schema, where)
         try:
-            # layers come resolved; a value that still holds `${oc.env:` (escaped in its file) resolves here
-            cfg = OmegaConf.merge(cfg, _env_targets(layer))
+            # layers come resolved: a `${` left in one was escaped in its file (or came from a variable's value), so
+            # it is escaped again, else the merge would make it an interpolation and resolve it a second time
+            cfg = OmegaConf.merge(cfg, _literal(layer))
         except OmegaConfBaseException as e:
             raise ValueError(f"{where}: {type(e).__name__}: {config_error_line(e, layer)}") from e
     try:

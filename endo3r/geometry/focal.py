@@ -52,7 +52,8 @@ def estimate_focal(
 
     Returns:
         (B,) focal lengths in pixels; NaN for a pointmap without a single valid pixel (z > 0, finite, conf > 0)
-        off the optical axis (the focal is then undetermined).
+        off the optical axis (the focal is then undetermined). A CPU input logs a warning naming how many; on
+        another device nothing is read back to the host (no synchronisation), so the caller checks for NaN.
     """
     if pts3d_cam.ndim != 4 or pts3d_cam.shape[-1] != 3:
         raise ValueError(f"pts3d_cam must have shape (B, H, W, 3), got {tuple(pts3d_cam.shape)}")
@@ -92,10 +93,13 @@ def estimate_focal(
     # No valid pixel, or every valid ray on the optical axis (x = y = 0, e.g. a collapsed pointmap): any focal fits,
     # and the L2 solution's 0 / eps would pass for a measured focal of 0
     empty = (w0.sum(-1) <= 0) | ((w0 * (rays * rays).sum(-1)).sum(-1) <= 0)
-    if empty.any():
+    focal = torch.where(empty, torch.full_like(focal, float("nan")), focal)
+    # Warn only where looking is free: on an accelerator `empty.any()` would stall the stream once per call (twice
+    # per training step, in the losses' `estimate_K`). Every project caller replaces the NaN itself and the one that
+    # reads the focal anyway (`endo3r.model.cameras.intrinsics_from_pointmap`, the Reconstructor's cameras) warns.
+    if empty.device.type == "cpu" and empty.any():
         # a model output, not bad input (e.g. an untrained network's pointmap behind the camera): the caller decides
         logger.warning(
             "estimate_focal: %d of %d pointmaps have no valid off-axis pixel; focal is NaN", int(empty.sum()), B
         )
-        focal = torch.where(empty, torch.full_like(focal, float("nan")), focal)
     return focal

@@ -66,10 +66,9 @@ def estimate_K(pts3d_frame0: torch.Tensor, min_focal: float = 0.1, max_focal: fl
         raise ValueError(f"pts3d_frame0 must have shape (B, H, W, 3), got {tuple(pts3d_frame0.shape)}")
     B, H, W, _ = pts3d_frame0.shape
     f = estimate_focal(pts3d_frame0, min_focal=min_focal, max_focal=max_focal)
-    bad = ~torch.isfinite(f)
-    if bad.any():
-        # a pointmap entirely behind the camera (untrained network): a 60-degree FOV keeps the loss finite
-        f = torch.where(bad, torch.full_like(f, focal_base(H, W)), f)
+    # a pointmap entirely behind the camera (untrained network): a 60-degree FOV keeps the loss finite. Unconditional,
+    # as `if bad.any()` would cost a device synchronisation per call (twice per training step)
+    f = torch.where(torch.isfinite(f), f, torch.full_like(f, focal_base(H, W)))
     zeros, ones = torch.zeros_like(f), torch.ones_like(f)
     cx, cy = torch.full_like(f, W / 2.0), torch.full_like(f, H / 2.0)
     rows = [torch.stack([f, zeros, cx], -1), torch.stack([zeros, f, cy], -1), torch.stack([zeros, zeros, ones], -1)]

@@ -1,10 +1,13 @@
 """Weiszfeld focal estimation on synthetic pointmaps from a known K."""
 
+import logging
+
 import pytest
 import torch
 
 from endo3r.geometry.camera import depth_to_pts3d_cam
-from endo3r.geometry.focal import estimate_focal
+from endo3r.geometry.focal import estimate_focal, focal_base
+from endo3r.losses.camera_fit import estimate_K
 
 
 def _pointmap(f, H=48, W=64, B=2, seed=0):
@@ -61,3 +64,32 @@ def test_no_valid_pixel_gives_nan():
 def test_bad_shape_raises():
     with pytest.raises(ValueError, match="pts3d_cam"):
         estimate_focal(torch.zeros(4, 4, 3))
+
+
+def test_an_empty_pointmap_warns_on_the_cpu(caplog):
+    pts, _ = _pointmap(60.0, B=3)
+    pts[0, ..., 2] = -1.0
+    pts[2, ..., 2] = float("nan")
+    with caplog.at_level(logging.WARNING, logger="endo3r.geometry.focal"):
+        est = estimate_focal(pts)
+    assert torch.isnan(est[0]) and torch.isnan(est[2]) and abs(float(est[1]) - 60.0) < 1e-6
+    assert "2 of 3 pointmaps have no valid off-axis pixel" in caplog.text
+
+
+def test_off_the_cpu_nothing_is_read_back_to_the_host():
+    # a meta tensor has no values: any host read (`if empty.any()`, `int(...)`) raises, as on a GPU it would stall
+    pts = torch.zeros(2, 6, 8, 3, device="meta")
+    est = estimate_focal(pts, conf=torch.ones(2, 6, 8, device="meta"))
+    assert est.shape == (2,) and est.device.type == "meta"
+    K = estimate_K(pts)  # the losses' caller, with its 60-degree fallback for a NaN focal
+    assert K.shape == (2, 3, 3) and K.device.type == "meta"
+
+
+def test_the_losses_fall_back_to_the_60_degree_focal_for_an_empty_pointmap():
+    H, W = 48, 64
+    pts, _ = _pointmap(60.0, H=H, W=W, B=2)
+    pts[1, ..., 2] = -1.0
+    K = estimate_K(pts)
+    torch.testing.assert_close(K[:, 0, 0], torch.tensor([60.0, focal_base(H, W)], dtype=torch.float64))
+    torch.testing.assert_close(K[:, 1, 1], K[:, 0, 0])
+    torch.testing.assert_close(K[:, :2, 2], torch.tensor([[W / 2, H / 2]] * 2, dtype=torch.float64))

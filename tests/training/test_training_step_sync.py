@@ -114,10 +114,11 @@ def test_a_whole_training_step_reads_the_host_once_outside_the_supervision_selec
     assert [r for r in reads if r[1].startswith("losses/") and "camera_fit" not in r[1]] == [
         ("nonzero", "losses/terms.py")
     ] * 3 + [("tolist", "losses/criterion.py")]
-    # the rest are the focal estimate's fallbacks (`if bad.any()`, `if empty.any()`), outside the details path:
-    # 2 per step (L_Dflow, L_dep). Removing them (torch.where without the test) is welcome: update these counts.
+    # the rest: the focal estimate's empty-pointmap warning check, one per `estimate_K` (L_Dflow, L_dep), made on a
+    # CPU input only, where it costs no synchronisation (off the CPU it is skipped: test_geom_focal's meta-device
+    # test). `estimate_K`'s own fallback is an unconditional torch.where, so camera_fit.py reads nothing.
     rest = [r for r in reads if not r[1].startswith(("training/", "losses/terms", "losses/criterion"))]
-    assert rest == sorted([("__bool__", "geometry/focal.py")] * 2 + [("__bool__", "losses/camera_fit.py")] * 2)
+    assert rest == [("__bool__", "geometry/focal.py")] * 2
 
     # what was logged: every criterion detail, as a floating () tensor not yet read
     keys = {"flow", "flow/n", "flow/rigid", "flow/scene_flow", "depth", "depth/n", "depth/mse", "depth/grad"}
