@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from endo3r.backends.omni import cam2world, scaled
 from endo3r.data._common import invert_rigid, rotation_to_quat, write_image_rgb
+from endo3r.data._render_camera import pixel_rays
 from endo3r.data._video import write_video
 from endo3r.data.schema import OmniCamera
 from endo3r.data.synthetic import SyntheticClip
@@ -114,9 +115,8 @@ def left_pointmap(clip: SyntheticClip, t: int) -> np.ndarray:
     Depth belongs to the raw (distorted) pixel grid, so each pixel's ray comes from undistorting it.
     """
     h, w = clip.depth.shape[1:]
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    pix = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    rays = cv2.undistortPoints(pix, clip.stereo.K_left, clip.stereo.dist_left).reshape(h, w, 2)
+    # the renderer's own rays (undistorted to convergence; cv2.undistortPoints' 5 default iterations leave ~1e-3 px)
+    rays = pixel_rays(clip.stereo.K_left, clip.stereo.dist_left, w, h)
     z = clip.depth[t].astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     z = np.where(valid, z, 0.0)

@@ -80,7 +80,7 @@ class SyntheticClip:
     occlusion: np.ndarray
     """(T-1, H, W) bool: frame-t pixel not visible in frame t+1 (occluded or out of view)."""
     dynamic: np.ndarray
-    """(T, H, W) bool: pixels of moving objects (the instrument)."""
+    """(T, H, W) bool: pixels of moving objects (the instrument); breathing (`deformation_mm`) moves all tissue too."""
     timestamps: np.ndarray
     """(T,) float64 seconds."""
     fps: float
