@@ -71,8 +71,8 @@ class Options:
     scale_to_mm: float = 1.0
     """Millimetres per COLMAP model unit."""
     sequences: list[str] = field(default_factory=list)
-    """Only these sequence ids: folder names (all of a folder's segments) or segment ids `<folder>_<first frame>`;
-    empty = all."""
+    """Only these sequence ids: folder names or their unit ids (all of a folder's segments), or segment ids
+    `<folder>_<first frame>`; empty = all."""
     min_segment_frames: int = 8
     """When a sequence is split at unregistered frames, segments with fewer frames are dropped: 8 is the training clip
     length (configs/stages/pack.yaml `clip_len`), so a shorter run gives no clip. A model without gaps is kept whole
@@ -139,15 +139,18 @@ class EndomapperDataset:
         folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.model_dir).is_dir())
         wanted = set(o.sequences)
         folders = [p for p in folders if self._selected(p)]
+        named = {w for w in wanted if any(_names(p, [w]) for p in folders)}  # ids that name a whole folder
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a COLMAP model in {o.model_dir!r}")
         out: list[EndomapperSequence] = []
         for p in folders:
             built = isolate(lambda p=p: self._segments(p), self.name, safe_id(p.name), p)
             segments = built if isinstance(built, list) else [built]
-            if wanted and p.name not in wanted:
-                # a folder that cannot be read stays listed broken: a selected segment of it must fail, not vanish
-                segments = [s for s in segments if s.id in wanted or isinstance(s, BrokenSequence)]
+            if wanted and not _names(p, wanted):
+                # a folder that cannot be read stays listed broken when a selected segment id is its (the segment
+                # must fail, not vanish), not when that id names another folder (`Seq_5` beside `Seq`)
+                asked = _segment_ids_of(p, wanted - named)
+                segments = [s for s in segments if s.id in wanted or (isinstance(s, BrokenSequence) and asked)]
             out.extend(segments)
         return out
 
@@ -170,13 +173,7 @@ class EndomapperDataset:
         the id's last digit run is taken as that number and the id rebuilt from the folder's name to compare.
         """
         wanted = self.options.sequences
-        if not wanted or folder.name in wanted:
-            return True
-        for w in wanted:
-            m = _SEGMENT_ID.fullmatch(w)
-            if m is not None and safe_id(folder.name, m.group(1)) == w:
-                return True
-        return False
+        return not wanted or _names(folder, wanted) or bool(_segment_ids_of(folder, wanted))
 
     def _segments(self, seq: Path) -> list[EndomapperSequence]:
         """The folder's model as one sequence, or one per contiguous segment of registered frames."""
@@ -288,3 +285,18 @@ class EndomapperDataset:
             K=K,
             image_size=(int(cam.width), int(cam.height)),
         )
+
+
+def _names(folder: Path, ids) -> bool:
+    """Whether one of `ids` names the whole folder: by its name or its unit id (`safe_id` of the name)."""
+    return folder.name in ids or safe_id(folder.name) in ids
+
+
+def _segment_ids_of(folder: Path, ids) -> set[str]:
+    """The ids of `ids` that are segment ids of `folder`: `safe_id(<folder name>, <a frame number>)`."""
+    out = set()
+    for w in ids:
+        m = _SEGMENT_ID.fullmatch(w)
+        if m is not None and safe_id(folder.name, m.group(1)) == w:
+            out.add(w)
+    return out

@@ -93,3 +93,16 @@ def test_scared_reports_only_selected_dataset_folders(tmp_path):
     ]
     # no selection: everything lacking, sorted by path
     assert [p for p, _ in skipped([])] == ["dataset_1/keyframe_2", "dataset_10", "dataset_2/keyframe_1", "dataset_3"]
+
+
+def test_endomapper_selection_by_unit_id_and_a_segment_look_alike(tmp_path):
+    """`sequences` may name a folder by its unit id (`safe_id` of an unsafe name); an id naming one folder
+    (`Seq_5`) that also reads as a segment of another (`Seq`) does not drag that other folder's failure in."""
+    root = tmp_path / "endomapper"
+    for name in ("Seq 001", "Seq", "Seq_5"):
+        (root / name / "sparse" / "0").mkdir(parents=True)  # a model folder without a model: listed broken
+    (seq,) = EndomapperDataset(root, {"sequences": ["Seq_001"]}).sequences()
+    assert seq.id == "Seq_001"
+    assert [s.id for s in EndomapperDataset(root, {"sequences": ["Seq_5"]}).sequences()] == ["Seq_5"]
+    # a segment id of a broken folder still fails there rather than vanishing
+    assert [s.id for s in EndomapperDataset(root, {"sequences": ["Seq_7"]}).sequences()] == ["Seq"]
