@@ -42,6 +42,17 @@ def _pred(scene, B, noise=0.5, seed=0):
     return {"pts3d_world": pts, "conf": conf}
 
 
+def terms_by_hand(pred: dict, batch: dict, sup: dict):
+    """((L_conf, details), (L_Dflow, details), (L_dep, details), GT validity) computed term by term, as the
+    criterion should: the clips' calibration goes to both self-supervised terms (LossOptions.calibrated_K)."""
+    pts, conf = pred["pts3d_world"], pred["conf"]
+    gt, valid = gt_pointmaps(batch["depth"], batch["depth_valid"], batch["K"], batch["T_wc"])
+    c = conf_loss(pts, conf, gt, valid, torch.tensor(sup["conf"]))
+    f = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], torch.tensor(sup["flow"]), K=batch["K"])
+    d = depth_loss(pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], torch.tensor(sup["depth"]), K=batch["K"])
+    return c, f, d, valid
+
+
 def test_all_masked_batch_is_exact_zero_with_finite_grads(scene):
     pred = _pred(scene, 2)
     off = {"conf": [False, False], "flow": [False, False], "depth": [False, False], "metric": [False, False]}
@@ -65,13 +76,7 @@ def test_total_is_the_weighted_sum_of_masked_terms(scene):
     w = {"flow": 0.3, "depth": 2.0, "conf": 0.5}
     loss, d = Criterion(w)(pred, batch)
     pts, conf = pred["pts3d_world"], pred["conf"]
-    gt, valid = gt_pointmaps(batch["depth"], batch["depth_valid"], batch["K"], batch["T_wc"])
-    lc, _ = conf_loss(pts, conf, gt, valid, torch.tensor(sup["conf"]))
-    # the criterion hands the clips' calibration to both self-supervised terms (LossOptions.calibrated_K)
-    lf, _ = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], torch.tensor(sup["flow"]), K=batch["K"])
-    ld, _ = depth_loss(
-        pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], torch.tensor(sup["depth"]), K=batch["K"]
-    )
+    (lc, _), (lf, _), (ld, _), valid = terms_by_hand(pred, batch, sup)
     assert loss.item() == pytest.approx(0.3 * lf.item() + 2.0 * ld.item() + 0.5 * lc.item(), rel=1e-5)
     assert d["conf"] == pytest.approx(lc.item(), rel=1e-6) and d["conf/n"] == 2 * valid[0].sum()
     assert d["depth/n"] == 2 * 3 * H * W and d["flow/n"] > 0

@@ -6,9 +6,9 @@ import pytest
 import torch
 from _host_reads import count_located_reads
 from _loss_scene import H, W, default_cameras, make_scene
-from test_losses_criterion import _batch, _pred
+from test_losses_criterion import _batch, _pred, terms_by_hand
 
-from endo3r.losses import Criterion, conf_loss, depth_loss, flow_loss, gt_pointmaps
+from endo3r.losses import Criterion, depth_loss, flow_loss
 
 
 @pytest.fixture(scope="module")
@@ -39,13 +39,7 @@ def test_details_are_detached_scalar_tensors_equal_to_the_terms(scene, reads):
         assert v.dtype == torch.int64 if k.endswith("/n") else v.is_floating_point(), k
     assert torch.equal(d["loss"], loss.detach())
 
-    pts, conf = pred["pts3d_world"], pred["conf"]
-    gt, valid = gt_pointmaps(batch["depth"], batch["depth_valid"], batch["K"], batch["T_wc"])
-    lc, dc = conf_loss(pts, conf, gt, valid, torch.tensor(sup["conf"]))
-    lf, df = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], torch.tensor(sup["flow"]), K=batch["K"])
-    ld, dd = depth_loss(
-        pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], torch.tensor(sup["depth"]), K=batch["K"]
-    )
+    (lc, dc), (lf, df), (ld, dd), _ = terms_by_hand(pred, batch, sup)
     assert float(d["conf"]) == pytest.approx(float(lc), rel=1e-6)
     assert float(d["flow"]) == pytest.approx(float(lf), rel=1e-6)
     assert float(d["depth"]) == pytest.approx(float(ld), rel=1e-6)

@@ -135,6 +135,25 @@ def write_raw(root: Path, n_units: int = 4, files_per_unit: int = 2) -> Path:
     return root
 
 
+@dataclass
+class NoParams:
+    n: int = 1
+    """Unused."""
+
+
+def one_unit_task(tmp_path: Path, run, **task_kw):
+    """(unit task, its stage's partial folder) of a one-stage toy: unit u0 of a one-unit raw folder under
+    `tmp_path`, run by `run(ctx)`; `task_kw` go to UnitTask (locks=, progress=, ...)."""
+    from pipeline.store import PARTIAL_SUFFIX
+    from pipeline.units import UnitTask
+
+    spec = StageSpec(name="s", version=1, inputs=("raw",), Params=NoParams, run_unit=run)
+    raw = tmp_path / "raw"
+    src = FolderSource(str(raw if (raw / "u0").is_dir() else write_raw(raw, n_units=1)))
+    partial = tmp_path / "s" / f"k{PARTIAL_SUFFIX}"
+    return UnitTask(spec, "d", "u0", NoParams(), None, partial, src, {}, **task_kw), partial
+
+
 def write_configs(
     cfg_dir: Path, raw: Path, cache: Path, stages=("count", "double"), registry: str = "engine_toy"
 ) -> Path:

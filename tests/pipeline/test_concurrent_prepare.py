@@ -10,19 +10,17 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import engine_toy
 from test_engine_run import Toy
 
 import pipeline.runner as runner
-from pipeline import StageSpec
 from pipeline.cli import main
 from pipeline.keys import FileHashCache
 from pipeline.plan import load_final, plan_dataset
 from pipeline.store import MANIFEST_NAME, PARTIAL_SUFFIX, RESERVED_NAMES, TMP_PREFIX
-from pipeline.units import BUSY, FOUND, GONE, RAN, UnitLocks, UnitTask, execute_unit, release, try_claim
+from pipeline.units import BUSY, FOUND, GONE, RAN, UnitLocks, execute_unit, release, try_claim
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -114,12 +112,6 @@ def test_finalise_does_not_promote_while_another_process_holds_a_unit(tmp_path, 
     assert sorted(load_final(plan)) == dplan.units and not plan.dirs.partial.exists()
 
 
-@dataclass
-class _P:
-    n: int = 1
-    """Unused."""
-
-
 def test_a_claimed_found_or_promoted_unit_is_not_touched(tmp_path):
     calls = []
 
@@ -127,11 +119,8 @@ def test_a_claimed_found_or_promoted_unit_is_not_touched(tmp_path):
         calls.append(ctx.unit)
         (ctx.out_dir / "x.txt").write_text("new")
 
-    spec = StageSpec(name="s", version=1, inputs=("raw",), Params=_P, run_unit=run)
-    src = engine_toy.FolderSource(str(engine_toy.write_raw(tmp_path / "raw", n_units=1)))
-    partial = tmp_path / "s" / f"k{PARTIAL_SUFFIX}"
     locks = UnitLocks(tmp_path / ".locks" / "k.lock")
-    task = UnitTask(spec, "d", "u0", _P(), None, partial, src, {}, locks=locks)
+    task, partial = engine_toy.one_unit_task(tmp_path, run, locks=locks)
 
     # The partial folder was promoted (renamed away) by another process: nothing is recreated.
     res = execute_unit(task)

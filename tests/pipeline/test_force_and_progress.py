@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import engine_toy
@@ -13,13 +12,11 @@ from _prepare_overrides import synthetic_overrides
 from test_engine_run import Toy
 
 import pipeline.runner as runner
-from pipeline import StageSpec
 from pipeline.cli import main
 from pipeline.config import compose
 from pipeline.keys import FileHashCache
 from pipeline.plan import load_final, plan_dataset
-from pipeline.store import PARTIAL_SUFFIX
-from pipeline.units import UnitLocks, UnitTask, execute_unit, release, try_claim
+from pipeline.units import UnitLocks, execute_unit, release, try_claim
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -183,12 +180,6 @@ def test_dry_run_force_with_a_held_unit_deletes_nothing(tmp_path):
 # ---------------------------------------------------------------- progress=false reaches the stages
 
 
-@dataclass
-class _P:
-    n: int = 1
-    """Unused."""
-
-
 def test_a_unit_learns_the_progress_setting_from_its_context(tmp_path):
     seen = []
 
@@ -196,12 +187,9 @@ def test_a_unit_learns_the_progress_setting_from_its_context(tmp_path):
         seen.append(ctx.progress)
         (ctx.out_dir / "x.txt").write_text("x")
 
-    spec = StageSpec(name="s", version=1, inputs=("raw",), Params=_P, run_unit=run)
-    src = engine_toy.FolderSource(str(engine_toy.write_raw(tmp_path / "raw", n_units=1)))
-    partial = tmp_path / "s" / f"k{PARTIAL_SUFFIX}"
-    partial.mkdir(parents=True)
     for flag in (False, True):
-        task = UnitTask(spec, "d", "u0", _P(), None, partial, src, {}, progress=flag)
+        task, partial = engine_toy.one_unit_task(tmp_path, run, progress=flag)
+        partial.mkdir(parents=True, exist_ok=True)
         assert execute_unit(task).error is None
     assert seen == [False, True]
 
