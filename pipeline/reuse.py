@@ -165,7 +165,7 @@ def intact_records(folder: Path, units: list[str]) -> dict[str, UnitRecord]:
 
 
 def known_without_running(
-    plan: StagePlan, units: list[str], upstream: Mapping[str, Mapping[str, UnitRecord]]
+    plan: StagePlan, units: list[str], upstream: Mapping[str, Mapping[str, UnitRecord]], reuse: bool = True
 ) -> tuple[dict[str, UnitRecord], dict[str, Donor]]:
     """What an unfinished stage is known to hold once a prepare has been through it, without running anything.
 
@@ -176,10 +176,13 @@ def known_without_running(
         plan: the stage's plan (its finished folder, if any, is not looked at: the caller reads that).
         units: the dataset's units.
         upstream: as for `unit_digests`.
+        reuse: look for donors at all (False: `--no-reuse` or a forced stage; no older folder is read).
 
     Returns:
         (unit -> record of the partial folder, unit -> donor for the units without one).
     """
     records = intact_records(plan.dirs.partial, units)
+    if not reuse:
+        return records, {}
     todo = [u for u in units if u not in records]
     return records, find_donors(plan.dirs, unit_digests(plan, todo, upstream))

@@ -792,8 +792,7 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 # Units whose every upstream record is known already (cached, or reused there) can be digested;
                 # the same function status counts with, so the two agree.
                 upstream = {u: finals.get(u, known.get(u, {})) for u in plan.upstream}
-                held, donors = known_without_running(plan, dplan.units, upstream)
-                donors = donors if reuse else {}
+                held, donors = known_without_running(plan, dplan.units, upstream, reuse)
                 reusing = f", reusing {len(donors)} from older keys" if donors else ""
                 log.info(
                     "%s would run after its inputs (%d units%s) -> %s",

@@ -63,6 +63,8 @@ class StageStatus:
     `mark_recorded`, only when it is not cached under the composition shown)."""
     plan: StagePlan | None = field(default=None, repr=False, compare=False)
     """The plan its state was read from (None when the dataset could not be planned)."""
+    final_records: dict[str, UnitRecord] | None = field(default=None, repr=False, compare=False)
+    """The records of its finished folder's manifest (None: no finished folder), as `stage_status` read them."""
     raw_pending: PendingRaw | None = None
     """The dataset's raw data `prepare` makes first (a synthetic root not rendered yet); None when it exists."""
     dataset_error: bool = False
@@ -133,7 +135,7 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
         key16=plan.dirs.key16,
         plan=plan,
     )
-    records = load_final(plan)
+    records = st.final_records = load_final(plan)
     if records is not None:
         bad = damaged_units(records, plan.dirs.final, rehash=False)
         if not bad:
@@ -198,8 +200,8 @@ def _count_reusable(st: StageStatus, units: list[str], known: dict[str, dict[str
     if plan is None:
         return
     if st.state == "cached":
-        known[st.stage] = load_final(plan) or {}
-    elif st.state == "stale" or (st.state == "partial" and load_final(plan) is None):
+        known[st.stage] = st.final_records or {}
+    elif st.state == "stale" or (st.state == "partial" and st.final_records is None):
         # A damaged finished folder (partial too) is left out, as in the dry run: which units it keeps is only
         # known once the prepare has demoted it.
         records, donors = known_without_running(plan, units, known)

@@ -119,14 +119,14 @@ GENERATED_WITH = "generate.json"
 """File in a generated root recording the `GenerateConfig` its sequences were rendered with."""
 
 
-def _generated_with_conflict(root: Path, gen: GenerateConfig, dataset: str | None = None) -> str | None:
+def generated_with_conflict(root: Path, gen: GenerateConfig, dataset: str | None = None) -> str | None:
     """Why `root` cannot take sequences rendered with `gen` (its clips have other settings), or None. Reads only.
 
     The message names both ways out: the overrides that match the rendered sequences (`generate_overrides`; keys
     under `datasets.<dataset>.` when `dataset` is given, else the yaml's `source.generate.` keys), and deleting the
     root so the config's settings are rendered."""
     have = rendered_settings(root)
-    want = _settings(gen)
+    want = generate_settings(gen)
     if have is None or have == want:
         return None
     changed = sorted(k for k in want.keys() | have.keys() if have.get(k) != want.get(k))
@@ -167,7 +167,7 @@ def generate_overrides(have: dict, gen: GenerateConfig, dataset: str | None = No
             else `source.generate.<k>` (the yaml's keys).
     """
     prefix = f"datasets.{dataset}.source.generate." if dataset else "source.generate."
-    want = _settings(gen)
+    want = generate_settings(gen)
     out = [f"{prefix}{k}={have[k]}" for k in ("frames", "width", "height") if k in have and have[k] != want[k]]
     realism = have.get("realism", {})
     if not isinstance(realism, dict) or "unknown" in realism or set(want["realism"]) - set(realism):
@@ -177,7 +177,7 @@ def generate_overrides(have: dict, gen: GenerateConfig, dataset: str | None = No
     return out
 
 
-def _settings(gen: GenerateConfig) -> dict:
+def generate_settings(gen: GenerateConfig) -> dict:
     """What `generate.json` records: everything but the sequence count (more seeds may be added later)."""
     return {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
 
@@ -185,7 +185,7 @@ def _settings(gen: GenerateConfig) -> dict:
 def _check_generated_with(root: Path, gen: GenerateConfig, dataset: str | None = None) -> None:
     """Refuse to mix sequences of different generator settings in one root (only missing ones are ever rendered);
     record the settings when the root has no record yet."""
-    conflict = _generated_with_conflict(root, gen, dataset)
+    conflict = generated_with_conflict(root, gen, dataset)
     if conflict is not None:
         raise ValueError(conflict)
     record = root / GENERATED_WITH
@@ -194,7 +194,7 @@ def _check_generated_with(root: Path, gen: GenerateConfig, dataset: str | None =
     root.mkdir(parents=True, exist_ok=True)
     # Per-process name: shards of a batch job may materialise the same shared root at once.
     tmp = record.with_name(f"{record.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(_settings(gen), indent=2, sort_keys=True))
+    tmp.write_text(json.dumps(generate_settings(gen), indent=2, sort_keys=True))
     os.replace(tmp, record)
 
 
@@ -338,7 +338,7 @@ class DatasetSource:
             return None
         root = self._check_root()
         # checked even when every seed is there: `materialize` refuses such a root, so a dry run must not call it cached
-        conflict = _generated_with_conflict(root, gen, self.dataset) if root.is_dir() else None
+        conflict = generated_with_conflict(root, gen, self.dataset) if root.is_dir() else None
         if conflict is not None:
             raise ValueError(conflict)
         todo = missing_seeds(root, gen)

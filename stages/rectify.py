@@ -30,7 +30,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.h5io import FramesH5Writer
@@ -38,6 +37,7 @@ from endo3r.backends.rectify import Rectifier, RectifyParams, crop_intrinsics, c
 from endo3r.backends.undistort import undistort_maps
 from endo3r.data.schema import ColmapCamera, DataError, OmniCamera, Sequence
 from pipeline import StageSpec, UnitContext
+from stages._io import frame_bar
 
 NAME = "rectify"
 # Nearest neighbour by pixel centres, as K is moved (crop_intrinsics): plain INTER_NEAREST takes source pixel
@@ -157,9 +157,7 @@ def run_unit(ctx: UnitContext) -> dict:
     # Frames stream into the file: a long video never has to fit in memory.
     with FramesH5Writer(ctx.out_dir / f"{NAME}.h5", dtypes=dtypes) as out:
         frames = itertools.chain([first], frames)
-        bar = tqdm(
-            frames, total=len(seq), desc=f"rectify {seq.id}", unit="frame", leave=False, disable=not ctx.progress
-        )
+        bar = frame_bar(frames, total=len(seq), desc=f"rectify {seq.id}", progress=ctx.progress)
         for frame in bar:
             where = f"{seq.root} frame {frame.index}"
             if rect is not None:
@@ -259,5 +257,6 @@ SPEC = StageSpec(
         "endo3r.backends.fov",
         "endo3r.backends.h5io",
         "endo3r.data.schema",
+        "stages._io",
     ),
 )

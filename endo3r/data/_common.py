@@ -16,7 +16,7 @@ import tempfile
 import types
 import typing
 from collections.abc import Callable, Iterator, Mapping
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
 
 import cv2
@@ -293,12 +293,21 @@ def rotation_to_quat(R: np.ndarray) -> np.ndarray:
     return q if q[3] >= 0 else -q
 
 
+def frame_number(name: str | Path) -> int | None:
+    """The frame number in a file name: the last digit run of its stem (`seq/frame_000123.png` -> 123), or None.
+
+    Only the file's own stem counts, so digits in a folder part of the name (`run2/frame_7.png`) are ignored.
+    """
+    found = re.findall(r"\d+", PurePosixPath(str(name).replace("\\", "/")).stem)
+    return int(found[-1]) if found else None
+
+
 def sorted_by_number(paths: list[Path]) -> list[Path]:
     """Sort files by the last integer in their stem (`frame12.png` before `frame100.png`); others last by name."""
 
     def key(p: Path) -> tuple[int, int, str]:
-        nums = re.findall(r"\d+", p.stem)
-        return (0, int(nums[-1]), p.name) if nums else (1, 0, p.name)
+        n = frame_number(p.name)
+        return (0, n, p.name) if n is not None else (1, 0, p.name)
 
     return sorted(paths, key=key)
 

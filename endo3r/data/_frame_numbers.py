@@ -1,20 +1,6 @@
-"""Video frame numbers from image names, and the contiguous runs of a set of numbered frames (gap splitting)."""
+"""The contiguous runs of a set of numbered video frames (gap splitting; the numbers: `_common.frame_number`)."""
 
 from __future__ import annotations
-
-import re
-from pathlib import PurePosixPath
-
-_DIGITS = re.compile(r"\d+")
-
-
-def frame_number(name: str) -> int | None:
-    """The frame number in an image name: the last digit run of its stem (`seq/frame_000123.png` -> 123), or None.
-
-    Only the file's own stem counts, so digits in a folder part of the name (`run2/frame_7.png`) are ignored.
-    """
-    found = _DIGITS.findall(PurePosixPath(name.replace("\\", "/")).stem)
-    return int(found[-1]) if found else None
 
 
 def contiguous_runs(numbers: list[int], step: int = 0) -> tuple[list[range], int]:

@@ -613,7 +613,7 @@ def generate_match(dataset: str, src: _Source) -> tuple[DatasetIssue | None, lis
     Reads only."""
     if src.generate is None or not src.root.is_dir():
         return None, []
-    from stages import generate_overrides, make_source, rendered_settings
+    from stages import generate_overrides, generate_settings, generated_with_conflict, make_source, rendered_settings
 
     source = {"adapter": src.adapter or "?", "root": str(src.root), "options": src.options, "generate": src.generate}
     try:
@@ -626,11 +626,10 @@ def generate_match(dataset: str, src: _Source) -> tuple[DatasetIssue | None, lis
     matching = generate_overrides(have, gen, dataset)
     if matching == []:
         return None, []
-    asks = {"frames": gen.frames, "width": gen.width, "height": gen.height, "realism": dict(gen.realism)}
-    what = f"{src.root} was rendered with {have}, source.generate asks for {asks}"
+    if matching is None:  # prepare's own refusal, word for word
+        return DatasetIssue(dataset, generated_with_conflict(src.root, gen, dataset) or ""), []
+    what = f"{src.root} was rendered with {have}, source.generate asks for {generate_settings(gen)}"
     delete = f"delete {src.root} to render the config's settings, or point source.root at another folder"
-    if matching is None:
-        return DatasetIssue(dataset, f"{what}; no override reproduces the rendered settings: {delete}"), []
     note = f"{what}: the command below passes the overrides that match the rendered sequences (or {delete})"
     return DatasetIssue(dataset, note, fatal=False), matching
 

@@ -42,6 +42,7 @@ import numpy as np
 from endo3r.backends.undistort import PINHOLE_MODELS, colmap_pinhole_view
 from endo3r.data._common import (
     folders_lacking,
+    frame_number,
     glob_visible,
     invert_rigid,
     natural_key,
@@ -49,7 +50,7 @@ from endo3r.data._common import (
     read_image_rgb,
     safe_id,
 )
-from endo3r.data._frame_numbers import contiguous_runs, frame_number
+from endo3r.data._frame_numbers import contiguous_runs
 from endo3r.data.schema import BrokenSequence, ColmapCamera, DataError, Frame, Sequence, isolate
 
 log = logging.getLogger(__name__)

@@ -247,13 +247,6 @@ def _fov_mask(root: Path, meta: dict, size_hw: tuple[int, int]) -> np.ndarray | 
     return mask
 
 
-def _mask_png(mask: np.ndarray, where: Path) -> bytes:
-    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
-    if not ok:
-        raise OSError(f"{where}: OpenCV could not encode the field-of-view mask as PNG")
-    return buf.tobytes()
-
-
 def _clear_masks(folder: Path) -> int:
     """Remove the mask files an earlier export wrote in `folder` (only names it writes); returns how many."""
     removed = 0
@@ -283,12 +276,11 @@ def write_masks(folder: Path, mask: np.ndarray | None, file_names: Iterable[str]
             logger.info("%s: removed %d mask file(s) of an earlier export (no fov mask now)", folder, removed)
         return None
     folder.mkdir(parents=True, exist_ok=True)
-    data = _mask_png(mask, folder)  # one mask for every frame: encoded once
+    from endo3r.export.writer import _png_bytes, _replace_bytes
+
+    data = _png_bytes(mask.astype(np.uint8) * 255, folder)  # one mask for every frame: encoded once
     for name in tqdm(list(file_names), desc="fov masks", unit="file", leave=False):
-        path = folder / name
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        _replace_bytes(folder / name, data)
     return folder
 
 
@@ -411,20 +403,18 @@ def mask_notes(root: str | Path, written: dict[str, Path]) -> list[str]:
     are and how to pass them on; none without a mask."""
     root = Path(root)
     notes = []
-    if "nerfstudio" in written and any(_MASK_FILE.match(p.name) for p in _listing(root / NERFSTUDIO_MASKS)):
+    if not (root / FOV_MASK_FILE).is_file():  # what the exporters wrote their masks from
+        return notes
+    if "nerfstudio" in written:
         notes.append(
             f"nerfstudio: field-of-view masks in {root / NERFSTUDIO_MASKS} (mask_path in transforms.json; for the "
             "colmap dataparser: --masks-path masks)"
         )
-    if "colmap" in written and any(_MASK_FILE.match(p.name) for p in _listing(root / COLMAP_MASKS)):
+    if "colmap" in written:
         notes.append(
             f"colmap: field-of-view masks in {root / COLMAP_MASKS}: colmap feature_extractor {colmap_mask_hint(root)}"
         )
     return notes
-
-
-def _listing(folder: Path) -> list[Path]:
-    return list(folder.iterdir()) if folder.is_dir() else []
 
 
 if __name__ == "__main__":

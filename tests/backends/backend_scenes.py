@@ -218,3 +218,17 @@ def amplify_depth_anything(backend, factor: float = 1e7, seen: list | None = Non
         return out
 
     backend.model.forward = amplified
+
+
+def reference_align(preds, valid, window):
+    """Whole-sequence window alignment from its definition: frame t's least-squares (s, b) onto the aligned frames
+    t-window+1 .. t-1 where both are valid (solved with lstsq, independently of fit_scale_shift)."""
+    out = preds.astype(np.float64).copy()
+    for t in range(1, len(preds)):
+        lo = max(0, t - window + 1)
+        m = valid[lo:t] & valid[t][None]
+        x = np.broadcast_to(preds[t], m.shape)[m].astype(np.float64)
+        A = np.stack([x, np.ones_like(x)], 1)
+        (s, b), *_ = np.linalg.lstsq(A, out[lo:t][m], rcond=None)
+        out[t] = s * preds[t] + b
+    return out

@@ -4,7 +4,7 @@ streamed (bounded-memory) computations against whole-sequence references written
 import cv2
 import numpy as np
 import pytest
-from backend_scenes import amplify_depth_anything
+from backend_scenes import amplify_depth_anything, reference_align
 
 from endo3r.backends import WeightsNotFoundError
 from endo3r.backends.video_depth import (
@@ -111,20 +111,6 @@ def test_video_depth_anything_errors(tmp_path):
 
 
 # ---------------------------------------------------------------- streaming: references from the formulas
-
-
-def reference_align(preds, valid, window):
-    """Whole-sequence window alignment from its definition: frame t's least-squares (s, b) onto the aligned frames
-    t-window+1 .. t-1 where both are valid (solved with lstsq, independently of fit_scale_shift)."""
-    out = preds.astype(np.float64).copy()
-    for t in range(1, len(preds)):
-        lo = max(0, t - window + 1)
-        m = valid[lo:t] & valid[t][None]
-        x = np.broadcast_to(preds[t], m.shape)[m].astype(np.float64)
-        A = np.stack([x, np.ones_like(x)], 1)
-        (s, b), *_ = np.linalg.lstsq(A, out[lo:t][m], rcond=None)
-        out[t] = s * preds[t] + b
-    return out
 
 
 def near_static_frames(rng, T, h=24, w=32, noise=20.0):

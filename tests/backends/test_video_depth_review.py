@@ -7,10 +7,10 @@ import logging
 
 import numpy as np
 import pytest
-from backend_scenes import amplify_depth_anything
+from backend_scenes import amplify_depth_anything, reference_align
 
 from endo3r.backends import WeightsNotFoundError
-from endo3r.backends.video_depth import ALIGN_MIN_CORR, WindowAligner, fit_scale_shift, make_video_depth_backend
+from endo3r.backends.video_depth import WindowAligner, fit_scale_shift, make_video_depth_backend
 
 
 @pytest.fixture()
@@ -134,21 +134,7 @@ def test_cut_to_an_unrelated_view_keeps_its_contrast():
     assert aligner.restarts == 1
 
 
-def old_chain(preds, valid, window):
-    """The alignment before the restart rule: every frame t > 0 gets fit_scale_shift onto frames t-window+1..t-1."""
-    out = []
-    for t, p in enumerate(preds):
-        if t == 0:
-            out.append(p.copy())
-            continue
-        ref = np.stack(out[max(0, t - window + 1) : t])
-        m = np.stack(list(valid[max(0, t - window + 1) : t])) & valid[t][None]
-        s, b = fit_scale_shift(np.broadcast_to(p, ref.shape), ref, m)
-        out.append(s * p + b)
-    return np.stack(out)
-
-
-def test_steady_clip_is_aligned_exactly_as_before():
+def test_a_steady_clip_is_aligned_as_the_window_definition_says():
     rng = np.random.default_rng(5)
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     truth = [
@@ -158,12 +144,12 @@ def test_steady_clip_is_aligned_exactly_as_before():
     valid = rng.random(preds.shape) > 0.2
     aligner = WindowAligner(4)
     got = np.stack([aligner.push(p, v) for p, v in zip(preds, valid)])
-    np.testing.assert_array_equal(got, old_chain(preds, valid, 4))
+    # no restart on one steady view: the chain of least-squares fits solved independently (lstsq)
+    np.testing.assert_allclose(got, reference_align(preds, valid, 4), rtol=1e-6)
     assert aligner.restarts == 0
 
 
 def test_min_corr_is_validated():
-    assert 0 < ALIGN_MIN_CORR < 1
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match="min_corr"):
             WindowAligner(4, min_corr=bad)

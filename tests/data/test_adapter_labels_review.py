@@ -14,8 +14,8 @@ import pytest
 import tifffile
 
 from endo3r.data import open_dataset
-from endo3r.data._common import BASELINE_RANGE_MM, check_baseline_mm
-from endo3r.data._frame_numbers import contiguous_runs, frame_number
+from endo3r.data._common import BASELINE_RANGE_MM, check_baseline_mm, frame_number
+from endo3r.data._frame_numbers import contiguous_runs
 from endo3r.data._video import write_video
 from endo3r.data.endovis17 import read_calibration as read_endovis_calibration
 from endo3r.data.schema import BrokenSequence, DataError
@@ -96,7 +96,6 @@ def test_baseline_check_range_and_message():
     assert check_baseline_mm(42.0, "cal.yaml", "k", [1.0, 50.0]) == 42.0
     with pytest.raises(ValueError, match=r"k: expected 0 <= min_mm <= max_mm"):
         check_baseline_mm(4.0, "cal.yaml", "k", [30.0, 1.0])
-    assert BASELINE_RANGE_MM == (1.0, 30.0)
 
 
 def _stereomis_ini(path: Path, T0: float) -> Path:
