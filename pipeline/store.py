@@ -134,26 +134,36 @@ def sha256_file(path: Path | str, fsync: bool = False) -> str:
     return h.hexdigest()
 
 
+NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
+"""flock errors of a filesystem without lock support (some NFS setups): warned about, then run unlocked."""
+
+
+def open_lock_file(path: Path) -> int:
+    """An open descriptor of the lock file `path` (created, with its folder, if missing)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+
+
 @contextlib.contextmanager
-def folder_lock(lock_file: Path) -> Iterator[None]:
-    """Hold an exclusive `flock` on `lock_file` (created if missing) for the duration of the block.
+def folder_lock(lock_file: Path, shared: bool = False) -> Iterator[None]:
+    """Hold an exclusive (`shared`: a shared) `flock` on `lock_file` (created if missing) for the block.
 
     Shards on several hosts share one cache folder; moving a stage's folders (partial -> final, final -> partial)
-    must happen in one process at a time, each re-checking the state once it holds the lock. The kernel drops the
-    lock when its holder dies, so a killed run never leaves a stale lock behind. A filesystem without lock support
-    (some NFS setups) gets a warning and runs unlocked, as before this lock existed.
+    must happen in one process at a time, each re-checking the state once it holds the lock; unit claims hold it
+    shared (many at once, none while a move holds it). The kernel drops the lock when its holder dies, so a killed
+    run never leaves a stale lock behind. A filesystem without lock support (some NFS setups) gets a warning and
+    runs unlocked, as before this lock existed.
     """
-    lock_file.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = open_lock_file(lock_file)
     locked = False
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
+            fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
             locked = True
         except OSError as e:
-            if e.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
+            if e.errno not in NO_LOCK_SUPPORT:
                 raise
-            log.warning("%s: the filesystem refuses file locks (%s); shards are not serialised", lock_file, e)
+            log.warning("%s: the filesystem refuses file locks (%s); prepares are not serialised", lock_file, e)
         yield
     finally:
         if locked:

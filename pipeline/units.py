@@ -27,7 +27,6 @@ a unit that ran: a crash midway leaves the unit without a record, i.e. not done.
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import fcntl
 import logging
@@ -35,7 +34,6 @@ import os
 import shutil
 import time
 import traceback
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,7 +48,18 @@ from pipeline.manifest import (
     record_path,
 )
 from pipeline.stage import RAW, StageSpec, UnitContext, UpstreamUnit, load_registry
-from pipeline.store import FAILED_DIR, LOCK_SUFFIX, MANIFEST_NAME, atomic_write, fsync_dir, read_json, write_json_atomic
+from pipeline.store import (
+    FAILED_DIR,
+    LOCK_SUFFIX,
+    MANIFEST_NAME,
+    NO_LOCK_SUPPORT,
+    atomic_write,
+    folder_lock,
+    fsync_dir,
+    open_lock_file,
+    read_json,
+    write_json_atomic,
+)
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +76,6 @@ REUSED = "reused"
 """The unit's files were hard-linked (or copied) from an older key's folder with the same input digest."""
 
 UNIT_LOCKS_SUFFIX = ".units"
-_NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 READERS_WAIT_S = 10.0
 """How long a writer's claim waits for readers of the unit (adopters linking its files) to let go."""
 _READER_POLL_S = 0.01
@@ -90,11 +98,6 @@ class UnitLocks:
         return self.folder / f"{unit}{LOCK_SUFFIX}"
 
 
-def _open_lock_file(path: Path) -> int:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-
-
 def _flock_nb(path: Path, op: int) -> int | None:
     """Take a non-blocking flock (`op`: LOCK_EX or LOCK_SH) on `path`.
 
@@ -102,14 +105,14 @@ def _flock_nb(path: Path, op: int) -> int | None:
         The open descriptor holding it (close it to release), or None when a conflicting holder has it. A
         filesystem without lock support gets a warning and the descriptor unlocked, as `store.folder_lock` does.
     """
-    fd = _open_lock_file(path)
+    fd = open_lock_file(path)
     try:
         fcntl.flock(fd, op | fcntl.LOCK_NB)
     except BlockingIOError:
         os.close(fd)
         return None
     except OSError as e:
-        if e.errno not in _NO_LOCK_SUPPORT:
+        if e.errno not in NO_LOCK_SUPPORT:
             os.close(fd)
             raise
         log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
@@ -157,22 +160,6 @@ def try_read(path: Path) -> int | None:
 def release(fd: int | None) -> None:
     """Release a claim from `try_claim` (closing the descriptor drops the flock)."""
     if fd is not None:
-        os.close(fd)
-
-
-@contextlib.contextmanager
-def shared_lock(path: Path) -> Iterator[None]:
-    """Hold a shared flock on `path` for the block (many claimers at once; excludes `store.folder_lock`)."""
-    fd = _open_lock_file(path)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH)
-        except OSError as e:
-            if e.errno not in _NO_LOCK_SUPPORT:
-                raise
-            log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
-        yield
-    finally:
         os.close(fd)
 
 
@@ -297,7 +284,7 @@ def _claim(task: UnitTask) -> tuple[str | None, int | None, UnitRecord | None]:
     if task.locks is None:
         fd = None
     else:
-        with shared_lock(task.locks.stage):
+        with folder_lock(task.locks.stage, shared=True):
             if not task.partial.is_dir():
                 return GONE, None, None
             fd = try_claim(task.locks.unit(task.unit), wait_readers_s=READERS_WAIT_S)
