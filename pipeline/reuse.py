@@ -15,10 +15,10 @@ from __future__ import annotations
 import json
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 
-from pipeline.manifest import UnitRecord, check_record, check_unit_files, manifest_records
+from pipeline.manifest import UnitRecord, check_record, check_unit_files, manifest_records, read_record
 from pipeline.plan import StagePlan
 from pipeline.store import MANIFEST_NAME, PARTIAL_SUFFIX, UNITS_DIR, StageDirs, lock_path
 from pipeline.units import Donor, UnitLocks, file_identity
@@ -146,22 +146,60 @@ def _partial_records(folder: Path, wanted: Mapping[str, str]) -> dict[str, UnitR
     return {u: rec for u, rec in intact_records(folder, list(wanted)).items() if rec.digest == wanted[u]}
 
 
-def intact_records(folder: Path, units: list[str]) -> dict[str, UnitRecord]:
-    """The records of `units` in a stage folder whose files are all there by size (`manifest.check_record`)."""
+def scan_records(
+    folder: Path, units: list[str], rehash: bool = False, checked: Collection[str] | None = None
+) -> tuple[dict[str, UnitRecord], dict[str, str]]:
+    """The records of `units` in a stage folder, each checked against its files or only read.
+
+    The one loop over a stage folder's unit records: the resume scan of a run's own partial folder and the reuse
+    search of older folders both go through it. It never deletes: dropping a bad record is the job of the caller
+    that owns the unit.
+
+    Args:
+        folder: the stage folder (partial or finished) holding `units/<unit>.json` and `<unit>/`.
+        units: the units wanted (a unit without a record file is left out).
+        rehash: also compare the checked units' sha256 (`--verify`); otherwise existence and size only.
+        checked: the units whose records are checked (`manifest.check_record`); the others' records are only read
+            (`manifest.read_record`: another shard owns them, and a record being written is not judged). None:
+            every unit is checked.
+
+    Returns:
+        (unit -> intact record, unit -> why its record is bad), the second for checked units only, in the order
+        of `units`.
+
+    Raises:
+        OSError: the units folder exists but cannot be listed (a missing one holds no records).
+    """
     try:
-        present = {e.name.removesuffix(".json") for e in os.scandir(folder / UNITS_DIR) if e.name.endswith(".json")}
-    except OSError:
-        return {}
-    out = {}
+        with os.scandir(folder / UNITS_DIR) as it:
+            present = {e.name.removesuffix(".json") for e in it if e.name.endswith(".json")}
+    except (FileNotFoundError, NotADirectoryError):
+        return {}, {}
+    records: dict[str, UnitRecord] = {}
+    bad: dict[str, str] = {}
     for u in units:
         if u not in present:
             continue
-        rec, reason = check_record(folder, u, rehash=False)
+        check = checked is None or u in checked
+        rec, reason = check_record(folder, u, rehash=rehash) if check else read_record(folder, u)
         if rec is not None:
-            out[u] = rec
-        elif reason is not None:
-            log.info("%s: unit %s: %s", folder, u, reason)
-    return out
+            records[u] = rec
+        elif check and reason is not None:
+            bad[u] = reason
+    return records, bad
+
+
+def intact_records(folder: Path, units: list[str]) -> dict[str, UnitRecord]:
+    """The records of `units` in a stage folder whose files are all there by size (`scan_records`); a bad record
+    is logged, an unreadable folder holds none (this folder is another key's, or read for a dry run)."""
+    try:
+        records, bad = scan_records(folder, units)
+    except OSError as e:
+        log.debug("%s: unit records not read (%s)", folder, e)
+        return {}
+    for u, reason in bad.items():
+        log.info("%s: unit %s: %s", folder, u, reason)
+    return records
 
 
 def known_without_running(

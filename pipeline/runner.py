@@ -55,7 +55,7 @@ from tqdm import tqdm
 from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.graph import parse_stage_list, select
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
-from pipeline.manifest import UnitRecord, build_manifest, check_record, read_record
+from pipeline.manifest import UnitRecord, build_manifest
 from pipeline.plan import (
     DatasetPlan,
     RawNotReady,
@@ -65,7 +65,7 @@ from pipeline.plan import (
     load_final,
     plan_dataset,
 )
-from pipeline.reuse import find_donors, known_without_running, unit_digests
+from pipeline.reuse import find_donors, known_without_running, scan_records, unit_digests
 from pipeline.stage import RAW, UpstreamUnit, stderr_is_tty
 from pipeline.store import (
     FAILED_DIR,
@@ -85,6 +85,7 @@ from pipeline.units import (
     GONE,
     RAN,
     REUSED,
+    Donor,
     UnitLocks,
     UnitResult,
     UnitTask,
@@ -260,21 +261,12 @@ def _scan_partial(
 ) -> dict[str, UnitRecord]:
     """Intact unit records in the partial folder. Records of this shard's units are checked (sizes; sha256 with
     verify) and a bad one is dropped so the unit reruns; other shards' records are only read."""
-    records: dict[str, UnitRecord] = {}
     part = plan.dirs.partial
-    if not (part / UNITS_DIR).is_dir():
-        return records
-    present = {e.name[: -len(".json")] for e in os.scandir(part / UNITS_DIR) if e.name.endswith(".json")}
-    for u in units:
-        if u not in present:
-            continue
-        rec, reason = check_record(part, u, rehash=verify) if u in mine else read_record(part, u)
-        if rec is not None:
-            records[u] = rec
-        elif u in mine and reason is not None:
-            log.warning("%s: unit %s: %s; redoing it", plan.label, u, reason)
-            if not dry_run:
-                record_path(part, u).unlink(missing_ok=True)
+    records, bad = scan_records(part, units, rehash=verify, checked=mine)
+    for u, reason in bad.items():
+        log.warning("%s: unit %s: %s; redoing it", plan.label, u, reason)
+        if not dry_run:
+            record_path(part, u).unlink(missing_ok=True)
     return records
 
 
@@ -453,6 +445,50 @@ def _ran_line(out: StageOutcome) -> str:
     return f"{len(out.reused)} reused, {len(out.ran)} ran"
 
 
+def _would_run(
+    plan: StagePlan,
+    total: int,
+    todo: int,
+    records: dict[str, UnitRecord],
+    donors: dict[str, Donor],
+    when: str = "",
+    path: Path | None = None,
+) -> StageOutcome:
+    """A dry run's outcome for a stage it would run, and its log line (`... would run 3 unit(s), reusing 2 of them
+    from older keys (1/4 done) -> <final>`).
+
+    Args:
+        plan: the stage's plan.
+        total: units of the dataset.
+        todo: units it would run or reuse (this shard's units without a record).
+        records: the intact records it holds already.
+        donors: unit -> the older key's unit it would reuse.
+        when: said after the count (" after its inputs": once its unfinished inputs have run).
+        path: the folder its outputs are in now, if any.
+    """
+    reusing = f", reusing {len(donors)} of them from older keys" if donors else ""
+    log.info(
+        "%s would run %d unit(s)%s%s (%d/%d done) -> %s",
+        plan.label,
+        todo,
+        when,
+        reusing,
+        len(records),
+        total,
+        plan.dirs.final,
+    )
+    return StageOutcome(
+        dataset=plan.dataset,
+        stage=plan.spec.name,
+        state=WOULD_RUN,
+        done=len(records),
+        total=total,
+        path=path,
+        reused=sorted(donors),
+        known={**records, **{u: d.record for u, d in donors.items()}},
+    )
+
+
 def run_stage(
     cfg: PrepareConfig,
     dplan: DatasetPlan,
@@ -499,13 +535,7 @@ def run_stage(
     out.path = dirs.partial
     digests, donors = _donors(plan, todo, finals, reuse)
     if opts.dry_run:
-        out.state, out.done, out.reused = WOULD_RUN, len(records), sorted(donors)
-        out.known = {**records, **{u: d.record for u, d in donors.items()}}
-        reusing = f", reusing {len(donors)} of them from older keys" if donors else ""
-        log.info(
-            "%s would run %d unit(s)%s (%d/%d done) -> %s", plan.label, len(todo), reusing, len(records), n, dirs.final
-        )
-        return out
+        return _would_run(plan, n, len(todo), records, donors, path=dirs.partial)
 
     if not _ensure_partial(plan):
         out.done, out.path = n, dirs.final
@@ -793,30 +823,10 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 # the same function status counts with, so the two agree.
                 upstream = {u: finals.get(u, known.get(u, {})) for u in plan.upstream}
                 held, donors = known_without_running(plan, dplan.units, upstream, reuse)
-                reusing = f", reusing {len(donors)} from older keys" if donors else ""
-                log.info(
-                    "%s would run after its inputs (%d units%s) -> %s",
-                    plan.label,
-                    len(dplan.units) - len(held),
-                    reusing,
-                    plan.dirs.final,
-                )
-                recs = {**held, **{u: d.record for u, d in donors.items()}}
-                outcomes.append(
-                    StageOutcome(
-                        dataset=name,
-                        stage=s,
-                        state=WOULD_RUN,
-                        total=len(dplan.units),
-                        done=len(held),
-                        reused=sorted(donors),
-                        known=recs,
-                    )
-                )
-                known[s] = recs
-                will_finish.add(s)
-                continue
-            o = run_stage(cfg, dplan, plan, opts, {**known, **finals}, reuse=reuse)
+                todo = len(dplan.units) - len(held)
+                o = _would_run(plan, len(dplan.units), todo, held, donors, when=" after its inputs")
+            else:
+                o = run_stage(cfg, dplan, plan, opts, {**known, **finals}, reuse=reuse)
             if o.state == WOULD_RUN:
                 known[s] = o.known
             if o.state == PENDING and opts.shard is not None and opts.wait_shards > 0:
