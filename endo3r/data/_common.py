@@ -116,23 +116,40 @@ a calibration in millimetres from one in metres (0.004) or centimetres (0.4), wh
 1000x or 10x too small."""
 
 
-def check_baseline_mm(value: float, file: Path | str, option_key: str, valid_range: Any = BASELINE_RANGE_MM) -> float:
+@dataclasses.dataclass
+class StereoBaselineOptions:
+    """The option every real-data stereo adapter's `Options` shares (subclass it): the plausible baseline range."""
+
+    baseline_range_mm: list[float] = dataclasses.field(default_factory=lambda: list(BASELINE_RANGE_MM))
+    """(min, max) stereo baseline (mm) accepted from a sequence's calibration (the file or option the adapter's
+    docstring names); outside it the value is taken to be in other units (metres, cm) and rejected. Widen it only for
+    a rig that really has such a baseline."""
+
+
+def baseline_option_key(adapter: str) -> str:
+    """How messages name adapter `adapter`'s `baseline_range_mm` option, where a user widens it."""
+    return f"source.options.baseline_range_mm (adapter {adapter})"
+
+
+def check_baseline_mm(
+    value: float, file: Path | str, option_key: str, valid_range: tuple[float, float] = BASELINE_RANGE_MM
+) -> float:
     """Check a stereo baseline read from a calibration file against a plausible range for surgical endoscopes.
 
     Args:
         value: the baseline (|T| of the left -> right translation) as read, taken to be millimetres.
         file: the calibration file it came from (named in the error).
-        option_key: the adapter option that widens the range, as the message names it.
-        valid_range: (min, max) accepted baseline in mm; a range with min > max or min < 0 is a ValueError.
+        option_key: the adapter option that widens the range, as the message names it (`baseline_option_key`).
+        valid_range: (min, max) accepted baseline in mm, as `check_baseline_range` returns it (an adapter checks
+            its option once, when it is built, and passes the result to every sequence's check).
 
     Returns:
         `value`, unchanged.
 
     Raises:
         DataError: the baseline is not finite or lies outside `valid_range`.
-        ValueError: `valid_range` is not two numbers 0 <= min <= max.
     """
-    lo, hi = check_baseline_range(valid_range, option_key)
+    lo, hi = valid_range
     if not np.isfinite(value) or not lo <= value <= hi:
         raise DataError(
             f"{file}: stereo baseline {value!r} is outside {lo:g} .. {hi:g} mm, the plausible range for surgical "
@@ -347,37 +364,38 @@ def glob_visible(folder: Path, pattern: str, kind: str = "any") -> list[Path]:
     return out
 
 
-def folders_lacking(
+def split_folders(
     root: Path,
     pattern: str,
     has: Callable[[Path], bool],
-    why: str,
     selected: Callable[[Path], bool] | None = None,
-) -> list[tuple[Path, str]]:
-    """Visible folders matching `pattern` under `root` that lack what makes them a sequence, for `skipped_folders()`.
+) -> tuple[list[Path], list[Path]]:
+    """The folders an adapter reads as sequences and those it leaves out, from one test both lists come from.
 
-    A sequence folder that lost its identifying file (a pose file, a model folder) drops out of an adapter's listing
-    without an error; `check-data` reports these folders instead.
+    An adapter's `sequences()` reads the first list and its `skipped_folders()` reports the second (a sequence folder
+    that lost its identifying file, e.g. a pose file or a model folder, drops out of the listing without an error;
+    `check-data` reports it instead), so the two cannot disagree about what a sequence folder is.
 
     Args:
-        root: where to look; a missing root gives [] (listing it is `sequences()`'s error to raise).
-        pattern: pathlib glob of candidate folders, relative to `root` (hidden entries never match).
-        has: True for a folder that has what a sequence needs (it is then read, not skipped).
-        why: the reason reported for every folder left out (e.g. "no pose.txt").
+        root: where to look; a missing root gives ([], []) (listing it is `sequences()`'s error to raise).
+        pattern: pathlib glob of candidate folders, relative to `root`. Hidden entries (`.cache`, `.DS_Store`) never
+            match: they are neither a sequence nor reported as skipped.
+        has: True for a folder that has what a sequence needs.
         selected: True for a folder the adapter's `sequences` option selects; None = every folder is selected.
-            An unselected folder is not read either way, so it is not reported.
+            An unselected folder is in neither list: it is not read either way.
 
     Returns:
-        (folder, why) per folder lacking it, sorted by path.
+        (selected folders with it, selected folders lacking it), each sorted by path.
     """
     root = Path(root)
     if not root.is_dir():
-        return []
-    return [
-        (p, why)
-        for p in sorted(glob_visible(root, pattern, kind="dir"))
-        if (selected is None or selected(p)) and not has(p)
-    ]
+        return [], []
+    kept: list[Path] = []
+    lacking: list[Path] = []
+    for p in sorted(glob_visible(root, pattern, kind="dir")):
+        if selected is None or selected(p):
+            (kept if has(p) else lacking).append(p)
+    return kept, lacking
 
 
 class MemberStore:

@@ -42,13 +42,12 @@ import numpy as np
 from endo3r.backends.omni import cam2world, pinhole_view
 from endo3r.data._common import (
     check_rigid,
-    folders_lacking,
-    glob_visible,
     parse_options,
     read_image_rgb,
     read_tiff,
     require_file,
     safe_id,
+    split_folders,
 )
 from endo3r.data.schema import DataError, Frame, OmniCamera, Sequence, isolate
 
@@ -258,9 +257,7 @@ class C3vdDataset:
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing C3VD root folder")
         o = self.options
-        folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.pose_file).is_file())
-        if o.sequences:
-            folders = [p for p in folders if p.name in o.sequences]
+        folders, _ = self._folders()
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a {o.pose_file}")
         return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
@@ -268,12 +265,16 @@ class C3vdDataset:
     def skipped_folders(self) -> list[tuple[Path, str]]:
         """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a pose file, with why (what
         `check-data` reports: a sequence whose pose file went missing would otherwise just vanish)."""
+        _, lacking = self._folders()
+        return [(p, f"no {self.options.pose_file}") for p in lacking]
+
+    def _folders(self) -> tuple[list[Path], list[Path]]:
+        """(selected folders matching `sequence_glob` with a pose file, those without one), each sorted by name."""
         o = self.options
-        return folders_lacking(
+        return split_folders(
             self.root,
             o.sequence_glob,
             has=lambda p: (p / o.pose_file).is_file(),
-            why=f"no {o.pose_file}",
             selected=(lambda p: p.name in o.sequences) if o.sequences else None,
         )
 

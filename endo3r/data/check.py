@@ -414,10 +414,12 @@ def _root_hint(dataset: str, src: _Source) -> str:
 def _skipped_note(dataset: str, src: _Source) -> DatasetIssue | None:
     """A non-fatal note listing the folders the adapter leaves out (one whose identifying file, e.g. a pose or
     calibration file, went missing vanishes from the dataset without an error), or None."""
-    from endo3r.data import ADAPTERS
+    from endo3r.data import adapter_class
 
-    cls = ADAPTERS.get(src.adapter or "")
-    if cls is None or not hasattr(cls, "skipped_folders"):
+    if src.adapter is None:
+        return None
+    cls = adapter_class(src.adapter, f"dataset {dataset}: source.adapter")
+    if not hasattr(cls, "skipped_folders"):
         return None
     skipped = cls(src.root, src.options).skipped_folders()
     if not skipped:

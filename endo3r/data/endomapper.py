@@ -41,14 +41,13 @@ import numpy as np
 
 from endo3r.backends.undistort import PINHOLE_MODELS, colmap_pinhole_view
 from endo3r.data._common import (
-    folders_lacking,
     frame_number,
-    glob_visible,
     invert_rigid,
     natural_key,
     parse_options,
     read_image_rgb,
     safe_id,
+    split_folders,
 )
 from endo3r.data._frame_numbers import contiguous_runs
 from endo3r.data.schema import BrokenSequence, ColmapCamera, DataError, Frame, Sequence, isolate
@@ -131,21 +130,23 @@ class EndomapperDataset:
                 f"endomapper.options.frame_step: expected >= 0 (0 = inferred), got {self.options.frame_step}"
             )
 
-    def sequences(self) -> list[EndomapperSequence]:
+    def sequences(self) -> list[EndomapperSequence | BrokenSequence]:
         """Every folder with a model folder, sorted by name; a model with unregistered frames gives one sequence per
         contiguous segment (see the module docstring)."""
         o = self.options
         if not self.root.is_dir():
             raise DataError(f"{self.root}: missing Endomapper root folder")
-        folders = sorted(p for p in glob_visible(self.root, o.sequence_glob, kind="dir") if (p / o.model_dir).is_dir())
+        folders, _ = self._folders()
         wanted = set(o.sequences)
-        folders = [p for p in folders if self._selected(p)]
         named = {w for w in wanted if any(_names(p, [w]) for p in folders)}  # ids that name a whole folder
         if not folders:
             raise DataError(f"{self.root}: no sequence folders with a COLMAP model in {o.model_dir!r}")
-        out: list[EndomapperSequence] = []
+        out: list[EndomapperSequence | BrokenSequence] = []
         for p in folders:
-            built = isolate(lambda p=p: self._segments(p), self.name, safe_id(p.name), p)
+            # isolate hands back what its builder returns, here the folder's list of segments, or a BrokenSequence
+            built: list[EndomapperSequence] | BrokenSequence = isolate(
+                lambda p=p: self._segments(p), self.name, safe_id(p.name), p
+            )
             segments = built if isinstance(built, list) else [built]
             if wanted and not _names(p, wanted):
                 # a folder that cannot be read stays listed broken when a selected segment id is its (the segment
@@ -158,12 +159,15 @@ class EndomapperDataset:
     def skipped_folders(self) -> list[tuple[Path, str]]:
         """Folders matching `sequence_glob` that `sequences()` leaves out for lack of a model folder, with why (what
         `check-data` reports: a sequence whose model went missing would otherwise just vanish)."""
-        o = self.options
-        return folders_lacking(
+        _, lacking = self._folders()
+        return [(p, f"no COLMAP model folder {self.options.model_dir}") for p in lacking]
+
+    def _folders(self) -> tuple[list[Path], list[Path]]:
+        """(selected folders matching `sequence_glob` with a model folder, those without one), each sorted by name."""
+        return split_folders(
             self.root,
-            o.sequence_glob,
-            has=lambda p: (p / o.model_dir).is_dir(),
-            why=f"no COLMAP model folder {o.model_dir}",
+            self.options.sequence_glob,
+            has=lambda p: (p / self.options.model_dir).is_dir(),
             selected=self._selected,
         )
 

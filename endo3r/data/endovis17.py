@@ -26,13 +26,14 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 
 from endo3r.data._common import (
     BASELINE_RANGE_MM,
+    StereoBaselineOptions,
+    baseline_option_key,
     check_baseline_mm,
     check_baseline_range,
     glob_visible,
@@ -50,7 +51,7 @@ _CALIB_KEYS = ("Camera-0-F", "Camera-0-C", "Camera-0-K", "Camera-1-F", "Camera-1
 
 
 @dataclass
-class Options:
+class Options(StereoBaselineOptions):
     """Stereo frame-folder layout settings (defaults: EndoVis17)."""
 
     sequence_glob: str = "instrument_dataset_*"
@@ -69,22 +70,19 @@ class Options:
     an mmsegmentation project README)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
-    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
-    """(min, max) stereo baseline (mm) accepted from the calibration; outside it the file is taken to be in other
-    units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
 def read_calibration(
     path: Path,
-    baseline_range_mm: Any = BASELINE_RANGE_MM,
-    option_key: str = "source.options.baseline_range_mm (adapter endovis17)",
+    baseline_range_mm: tuple[float, float] = BASELINE_RANGE_MM,
+    option_key: str = baseline_option_key("endovis17"),
 ) -> tuple[StereoCalibration, tuple[int, int]]:
     """Parse an EndoVis `key: values // comment` calibration -> (StereoCalibration, (W, H) it belongs to).
 
     Args:
         path: the calibration text file.
-        baseline_range_mm: (min, max) accepted |Extrinsic-T| in mm (`check_baseline_mm`).
-        option_key: the option named when the baseline is out of range.
+        baseline_range_mm: (min, max) accepted |Extrinsic-T| in mm, as `check_baseline_range` returns it.
+        option_key: the option named when the baseline is out of range (`baseline_option_key`).
 
     Raises:
         DataError: a missing or malformed key, or a baseline outside `baseline_range_mm` (T not in mm).
@@ -184,7 +182,8 @@ class EndoVis17Dataset:
         self.options = parse_options(self.Options, options, self.name)
         if self.options.crop is not None and len(self.options.crop) != 4:
             raise ValueError(f"{self.name}.options.crop: expected [x, y, w, h], got {self.options.crop}")
-        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
+        # checked once here; every sequence's calibration is compared with the parsed (min, max)
+        self.baseline_range = check_baseline_range(self.options.baseline_range_mm, baseline_option_key(self.name))
 
     def sequences(self) -> list[StereoFolderSequence]:
         """Every sequence folder, sorted by the number in its name."""
@@ -207,9 +206,7 @@ class EndoVis17Dataset:
         if not left:
             raise DataError(f"{left_dir}: no frames match {o.image_glob!r}")
         right = [require_file(seq / o.right_dir / p.name, f"right frame for {p.name}") for p in left]
-        stereo, size = read_calibration(
-            seq / o.calibration, o.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})"
-        )
+        stereo, size = read_calibration(seq / o.calibration, self.baseline_range, baseline_option_key(self.name))
         crop = tuple(o.crop) if o.crop is not None else None
         if crop is not None and size != (crop[2], crop[3]):
             if size[0] < crop[0] + crop[2] or size[1] < crop[1] + crop[3]:

@@ -32,7 +32,8 @@ import cv2
 import numpy as np
 
 from endo3r.data._common import (
-    BASELINE_RANGE_MM,
+    StereoBaselineOptions,
+    baseline_option_key,
     check_baseline_mm,
     check_baseline_range,
     glob_visible,
@@ -49,7 +50,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class Options:
+class Options(StereoBaselineOptions):
     """Hamlyn layout settings (defaults: the depth-evaluation layout of the rectified release)."""
 
     sequence_glob: str = "rectified*"
@@ -75,9 +76,6 @@ class Options:
     max_valid_mm: float = 300.0
     """Depth values >= this (mm) become 0 (unknown): the release's depth saturates at 300 mm (EDaM README), so a
     300 mm pixel means "300 mm or farther", and EDaM's evaluation ignores depths above 300 mm."""
-    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
-    """(min, max) stereo baseline (mm) accepted from `extrinsics.txt` or `baseline_mm`; outside it the value is
-    taken to be in other units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
 @dataclass
@@ -150,7 +148,8 @@ class HamlynDataset:
         self.options = parse_options(Options, options, self.name)
         if not self.options.max_valid_mm > 0:
             raise ValueError(f"hamlyn.options.max_valid_mm: expected > 0, got {self.options.max_valid_mm}")
-        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
+        # checked once here; every sequence's baseline is compared with the parsed (min, max)
+        self.baseline_range = check_baseline_range(self.options.baseline_range_mm, baseline_option_key(self.name))
 
     def sequences(self) -> list[HamlynSequence]:
         """Every sequence folder, sorted by name."""
@@ -191,9 +190,7 @@ class HamlynDataset:
             baseline = float(np.linalg.norm(ext[:3, 3]))
             where = seq / o.extrinsics
         if baseline is not None:
-            check_baseline_mm(
-                baseline, where, f"source.options.baseline_range_mm (adapter {self.name})", o.baseline_range_mm
-            )
+            check_baseline_mm(baseline, where, baseline_option_key(self.name), self.baseline_range)
         return HamlynSequence(
             dataset=self.name,
             id=safe_id(seq.name),

@@ -36,18 +36,19 @@ import cv2
 import numpy as np
 
 from endo3r.data._common import (
-    BASELINE_RANGE_MM,
     MemberStore,
+    StereoBaselineOptions,
     as_matrix,
+    baseline_option_key,
     check_baseline_mm,
     check_baseline_range,
     check_rigid,
-    folders_lacking,
     glob_visible,
     invert_rigid,
     parse_options,
     read_tiff,
     safe_id,
+    split_folders,
 )
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
@@ -56,7 +57,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class Options:
+class Options(StereoBaselineOptions):
     """SCARED layout settings (defaults: the raw release)."""
 
     dataset_glob: str = "dataset_*"
@@ -77,9 +78,6 @@ class Options:
     """Point-map file name for a frame index."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (e.g. `dataset1_keyframe2`); empty = all."""
-    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
-    """(min, max) stereo baseline (mm) accepted from the calibration; outside it the file is taken to be in other
-    units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
 def _read_yaml_calibration(path: Path, image_size: tuple[int, int]) -> StereoCalibration:
@@ -204,7 +202,8 @@ class ScaredDataset:
         """Args: root: folder holding `dataset_N/`. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
-        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
+        # checked once here; every sequence's calibration is compared with the parsed (min, max)
+        self.baseline_range = check_baseline_range(self.options.baseline_range_mm, baseline_option_key(self.name))
 
     def sequences(self) -> list[ScaredSequence]:
         """Every keyframe folder with a video, sorted by dataset and keyframe number."""
@@ -212,14 +211,12 @@ class ScaredDataset:
             raise DataError(f"{self.root}: missing SCARED root folder")
         o = self.options
         out = []
-        for ds in sorted(p for p in self.root.glob(o.dataset_glob) if p.is_dir()):
-            for kf in sorted(p for p in ds.glob(o.keyframe_glob) if p.is_dir()):
+        for ds in sorted(glob_visible(self.root, o.dataset_glob, kind="dir")):
+            keyframes, no_video = self._keyframes(ds)
+            for kf in no_video:
+                log.info("skipping %s: no %s (single-frame keyframe)", kf, o.video)
+            for kf in keyframes:
                 seq_id = _sequence_id(ds, kf)
-                if o.sequences and seq_id not in o.sequences:
-                    continue
-                if not (kf / o.video).is_file():
-                    log.info("skipping %s: no %s (single-frame keyframe)", kf, o.video)
-                    continue
                 out.append(isolate(lambda kf=kf, seq_id=seq_id: self._sequence(kf, seq_id), self.name, seq_id, kf))
         if not out:
             raise DataError(
@@ -233,28 +230,29 @@ class ScaredDataset:
         any keyframe folder."""
         o = self.options
         wanted = set(o.sequences)
-        if not self.root.is_dir():
-            return []
-        no_keyframes = folders_lacking(
+        _, no_keyframes = split_folders(
             self.root,
             o.dataset_glob,
             has=lambda ds: bool(glob_visible(ds, o.keyframe_glob, kind="dir")),
-            why=f"no keyframe folders matching {o.keyframe_glob!r}",
             # a sequence id starts with its dataset folder's part, so a selection names the dataset folders it reads
             selected=(lambda ds: any(w.startswith(_dataset_part(ds) + "_") for w in wanted)) if wanted else None,
         )
-        no_video = [
-            skipped
-            for ds in glob_visible(self.root, o.dataset_glob, kind="dir")
-            for skipped in folders_lacking(
-                ds,
-                o.keyframe_glob,
-                has=lambda kf: (kf / o.video).is_file(),
-                why=f"no {o.video}, a single-frame keyframe or a missing video",
-                selected=(lambda kf, ds=ds: _sequence_id(ds, kf) in wanted) if wanted else None,
-            )
-        ]
-        return sorted(no_keyframes + no_video)
+        no_video = [kf for ds in glob_visible(self.root, o.dataset_glob, kind="dir") for kf in self._keyframes(ds)[1]]
+        return sorted(
+            [(ds, f"no keyframe folders matching {o.keyframe_glob!r}") for ds in no_keyframes]
+            + [(kf, f"no {o.video}, a single-frame keyframe or a missing video") for kf in no_video]
+        )
+
+    def _keyframes(self, ds: Path) -> tuple[list[Path], list[Path]]:
+        """(selected keyframe folders of dataset folder `ds` with a video, those without one), each sorted."""
+        o = self.options
+        wanted = set(o.sequences)
+        return split_folders(
+            ds,
+            o.keyframe_glob,
+            has=lambda kf: (kf / o.video).is_file(),
+            selected=(lambda kf: _sequence_id(ds, kf) in wanted) if wanted else None,
+        )
 
     def _sequence(self, kf: Path, seq_id: str) -> ScaredSequence:
         o = self.options
@@ -303,8 +301,8 @@ class ScaredDataset:
         check_baseline_mm(
             stereo.baseline_mm,
             calib_path if calib_path.is_file() else f"{store.path}:{ordered[0]} (camera-calibration)",
-            f"source.options.baseline_range_mm (adapter {self.name})",
-            o.baseline_range_mm,
+            baseline_option_key(self.name),
+            self.baseline_range,
         )
 
         points = MemberStore(kf / o.scene_points, "scene-point TIFF")

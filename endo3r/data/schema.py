@@ -8,9 +8,10 @@ of the image it belongs to, images RGB uint8 (H, W, 3).
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -203,8 +204,12 @@ class BrokenSequence(Sequence):
         yield  # pragma: no cover - makes this a generator
 
 
-def isolate(build, dataset: str, seq_id: str, root: Path) -> Sequence:
-    """`build()` (an adapter's per-sequence constructor), or a `BrokenSequence` carrying its DataError."""
+_Built = TypeVar("_Built")
+
+
+def isolate(build: Callable[[], _Built], dataset: str, seq_id: str, root: Path) -> _Built | BrokenSequence:
+    """`build()` (an adapter's per-sequence constructor: one Sequence, or a list of them where one folder gives
+    several, as Endomapper's segments), or a `BrokenSequence` carrying its DataError."""
     try:
         return build()
     except DataError as err:

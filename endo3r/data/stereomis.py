@@ -26,20 +26,21 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from endo3r.data._common import (
     BASELINE_RANGE_MM,
+    StereoBaselineOptions,
+    baseline_option_key,
     check_baseline_mm,
     check_baseline_range,
-    folders_lacking,
     glob_visible,
     parse_options,
     quat_to_rotation,
     require_file,
     safe_id,
+    split_folders,
 )
 from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
@@ -48,7 +49,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class Options:
+class Options(StereoBaselineOptions):
     """StereoMIS layout settings."""
 
     sequences_file: str = "sequences.txt"
@@ -66,17 +67,14 @@ class Options:
     (the release's unit is unconfirmed; public readers accept both forms)."""
     sequences: list[str] = field(default_factory=list)
     """Only these sequence ids (folder names); empty = all."""
-    baseline_range_mm: list[float] = field(default_factory=lambda: list(BASELINE_RANGE_MM))
-    """(min, max) stereo baseline (mm) accepted from the calibration; outside it the file is taken to be in other
-    units (metres, cm) and rejected. Widen it only for a rig that really has such a baseline."""
 
 
-def read_calibration(path: Path, baseline_range_mm: Any = BASELINE_RANGE_MM) -> StereoCalibration:
+def read_calibration(path: Path, baseline_range_mm: tuple[float, float] = BASELINE_RANGE_MM) -> StereoCalibration:
     """Read `StereoCalibration.ini` into a StereoCalibration (X_r = R X_l + T, mm).
 
     Args:
         path: the INI file.
-        baseline_range_mm: (min, max) accepted |T| in mm (`check_baseline_mm`).
+        baseline_range_mm: (min, max) accepted |T| in mm, as `check_baseline_range` returns it.
 
     Raises:
         DataError: a missing or malformed key, or a baseline outside `baseline_range_mm` (T not in mm).
@@ -115,9 +113,7 @@ def read_calibration(path: Path, baseline_range_mm: Any = BASELINE_RANGE_MM) -> 
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
         raise DataError(f"{path}: [StereoRight] R_0..R_8 is not a rotation matrix")
     T = np.array([num("StereoRight", f"T_{i}") for i in range(3)])
-    check_baseline_mm(
-        float(np.linalg.norm(T)), path, "source.options.baseline_range_mm (adapter stereomis)", baseline_range_mm
-    )
+    check_baseline_mm(float(np.linalg.norm(T)), path, baseline_option_key("stereomis"), baseline_range_mm)
     return StereoCalibration(K_left=K_l, dist_left=d_l, K_right=K_r, dist_right=d_r, R=R, T=T, image_size=size_l)
 
 
@@ -199,7 +195,8 @@ class StereoMisDataset:
         """Args: root: the `StereoMIS` folder. options: `Options` fields."""
         self.root = Path(root)
         self.options = parse_options(Options, options, self.name)
-        check_baseline_range(self.options.baseline_range_mm, f"source.options.baseline_range_mm (adapter {self.name})")
+        # checked once here; every sequence's calibration is compared with the parsed (min, max)
+        self.baseline_range = check_baseline_range(self.options.baseline_range_mm, baseline_option_key(self.name))
 
     def sequences(self) -> list[StereoMisSequence]:
         """Sequences from `sequences.txt` (in its order), or every folder with a calibration file (sorted)."""
@@ -214,12 +211,10 @@ class StereoMisDataset:
             if lines and not (self.root / lines[0].split(",")[0].strip()).is_dir():
                 lines = lines[1:]
             folders = [self.root / ln.split(",")[0].strip() for ln in lines]
+            if o.sequences:
+                folders = [p for p in folders if p.name in o.sequences]
         else:
-            folders = sorted(
-                p for p in self.root.iterdir() if not p.name.startswith(".") and (p / o.calibration).is_file()
-            )
-        if o.sequences:
-            folders = [p for p in folders if p.name in o.sequences]
+            folders, _ = self._unlisted_folders()
         if not folders:
             raise DataError(
                 f"{self.root}: no StereoMIS sequences (no {o.sequences_file}, no folders with {o.calibration})"
@@ -232,11 +227,16 @@ class StereoMisDataset:
         o = self.options
         if (self.root / o.sequences_file).is_file():
             return []
-        return folders_lacking(
+        _, lacking = self._unlisted_folders()
+        return [(p, f"no {o.calibration}, and no {o.sequences_file} in the root lists the sequences") for p in lacking]
+
+    def _unlisted_folders(self) -> tuple[list[Path], list[Path]]:
+        """Without a sequences file: (selected folders of the root with a calibration file, those without one)."""
+        o = self.options
+        return split_folders(
             self.root,
             "*",
             has=lambda p: (p / o.calibration).is_file(),
-            why=f"no {o.calibration}, and no {o.sequences_file} in the root lists the sequences",
             selected=(lambda p: p.name in o.sequences) if o.sequences else None,
         )
 
@@ -249,7 +249,7 @@ class StereoMisDataset:
             raise DataError(
                 f"{seq}: expected exactly one video matching {o.video_glob!r}, found {[v.name for v in videos]}"
             )
-        stereo = read_calibration(seq / o.calibration, o.baseline_range_mm)
+        stereo = read_calibration(seq / o.calibration, self.baseline_range)
         ts, T_wc = read_tum(seq / o.groundtruth, o.translation_scale_mm)
         info = video_info(videos[0])
         check_frame_count(videos[0], info, len(T_wc), f"{seq / o.groundtruth} (poses)")

@@ -14,7 +14,12 @@ import pytest
 import tifffile
 
 from endo3r.data import open_dataset
-from endo3r.data._common import BASELINE_RANGE_MM, check_baseline_mm, frame_number
+from endo3r.data._common import (
+    baseline_option_key,
+    check_baseline_mm,
+    check_baseline_range,
+    frame_number,
+)
 from endo3r.data._frame_numbers import contiguous_runs
 from endo3r.data._video import write_video
 from endo3r.data.endovis17 import read_calibration as read_endovis_calibration
@@ -93,9 +98,14 @@ def test_baseline_check_range_and_message():
     for bad in (0.0042, 0.42, 42.0, float("nan")):
         with pytest.raises(DataError, match=r"cal\.yaml: stereo baseline .* outside 1 \.\. 30 mm.*must be in mm"):
             check_baseline_mm(bad, "cal.yaml", "x.options.baseline_range_mm")
-    assert check_baseline_mm(42.0, "cal.yaml", "k", [1.0, 50.0]) == 42.0
+    assert check_baseline_mm(42.0, "cal.yaml", "k", (1.0, 50.0)) == 42.0
+    # the range is checked once, where an adapter is built, and the parsed (min, max) passed on
+    assert check_baseline_range([1, 50], "k") == (1.0, 50.0)
     with pytest.raises(ValueError, match=r"k: expected 0 <= min_mm <= max_mm"):
-        check_baseline_mm(4.0, "cal.yaml", "k", [30.0, 1.0])
+        check_baseline_range([30.0, 1.0], "k")
+    with pytest.raises(ValueError, match=r"k: expected \[min_mm, max_mm\]"):
+        check_baseline_range([1.0], "k")
+    assert baseline_option_key("scared") == "source.options.baseline_range_mm (adapter scared)"
 
 
 def _stereomis_ini(path: Path, T0: float) -> Path:

@@ -1,4 +1,4 @@
-"""`skipped_folders()` through the shared `folders_lacking` helper: which folders are reported, and that a
+"""`skipped_folders()` through the shared `split_folders` helper: which folders are reported, and that a
 `sequences` selection reports exactly the folders it would read (Endomapper: a segment id selects its folder;
 SCARED: a dataset folder outside the selection is not reported)."""
 
@@ -6,10 +6,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from endo3r.data._common import folders_lacking
+import pytest
+
+from endo3r.data._common import split_folders
 from endo3r.data.c3vd import C3vdDataset
 from endo3r.data.endomapper import EndomapperDataset
 from endo3r.data.scared import ScaredDataset
+from endo3r.data.schema import DataError
 from endo3r.data.stereomis import StereoMisDataset
 
 
@@ -18,20 +21,38 @@ def _touch(path: Path) -> None:
     path.write_text("")
 
 
-def test_folders_lacking_reports_visible_unselected_folders_sorted(tmp_path):
+def test_split_folders_splits_visible_selected_folders_sorted(tmp_path):
     for name in ("s10", "s2", "s1"):
         (tmp_path / name).mkdir()
     _touch(tmp_path / "s1" / "mark")
-    (tmp_path / ".hidden").mkdir()  # hidden: never a candidate
+    (tmp_path / ".hidden").mkdir()  # hidden: in neither list, even with a "*" glob
+    _touch(tmp_path / ".hidden" / "mark")
     _touch(tmp_path / "s3")  # a file, not a folder
     has = lambda p: (p / "mark").is_file()  # noqa: E731
-    got = folders_lacking(tmp_path, "s*", has, "no mark")
-    assert got == [(tmp_path / "s10", "no mark"), (tmp_path / "s2", "no mark")]
-    assert folders_lacking(tmp_path, "*", has, "no mark", selected=lambda p: p.name == "s2") == [
-        (tmp_path / "s2", "no mark")
-    ]
-    assert folders_lacking(tmp_path, "*", has, "x", selected=lambda p: p.name == "s1") == []  # selected but has it
-    assert folders_lacking(tmp_path / "absent", "*", has, "x") == []
+    assert split_folders(tmp_path, "s*", has) == ([tmp_path / "s1"], [tmp_path / "s10", tmp_path / "s2"])
+    assert split_folders(tmp_path, "*", has) == ([tmp_path / "s1"], [tmp_path / "s10", tmp_path / "s2"])
+    assert split_folders(tmp_path, "*", has, selected=lambda p: p.name == "s2") == ([], [tmp_path / "s2"])
+    assert split_folders(tmp_path, "*", has, selected=lambda p: p.name == "s1") == ([tmp_path / "s1"], [])
+    assert split_folders(tmp_path / "absent", "*", has) == ([], [])
+
+
+def test_sequences_and_skipped_folders_partition_the_candidates(tmp_path):
+    """What `sequences()` lists and what `skipped_folders()` reports come from one test: a hidden folder that has
+    the identifying file is neither, a visible one without it is reported."""
+    root = tmp_path / "c3vd"
+    for name in ("seq1", ".cache", "._seq1"):
+        _touch(root / name / "pose.txt")
+    (root / "seq2").mkdir()
+    adapter = C3vdDataset(root)
+    assert [s.root for s in adapter.sequences()] == [root / "seq1"]
+    assert adapter.skipped_folders() == [(root / "seq2", "no pose.txt")]
+    sc = tmp_path / "scared"
+    _touch(sc / ".dataset_1" / "keyframe_1" / "data" / "rgb.mp4")  # hidden: not a dataset folder even with `*`
+    _touch(sc / "dataset_2" / ".keyframe_1" / "data" / "rgb.mp4")
+    adapter = ScaredDataset(sc, {"dataset_glob": "*", "keyframe_glob": "*"})
+    assert adapter.skipped_folders() == [(sc / "dataset_2", "no keyframe folders matching '*'")]
+    with pytest.raises(DataError, match="no SCARED keyframe folders"):  # the hidden ones are no sequences either
+        adapter.sequences()
 
 
 def test_c3vd_and_stereomis_report_only_selected_folders(tmp_path):
