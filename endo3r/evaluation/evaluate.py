@@ -49,7 +49,7 @@ from typing import Protocol
 
 import cv2
 import numpy as np
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from endo3r import paths
@@ -321,12 +321,38 @@ def cap_adapter(seq: Sequence, adapter: str | None) -> str | None:
     return seq.dataset
 
 
-def dataset_adapter(dataset: str, configs_dir: Path | None = None) -> str:
-    """`source.adapter` of `configs/datasets/<dataset>.yaml` (the dataset config's name when the yaml has none)."""
-    path = (Path(configs_dir) if configs_dir else paths.configs_dir()) / "datasets" / f"{dataset}.yaml"
+def _dataset_yaml_path(dataset: str, configs_dir: Path | None = None) -> Path:
+    """Where `dataset`'s config lies: `<configs_dir>/datasets/<dataset>.yaml` (None: the default configs folder)."""
+    return (Path(configs_dir) if configs_dir else paths.configs_dir()) / "datasets" / f"{dataset}.yaml"
+
+
+def read_dataset_yaml(dataset: str, configs_dir: Path | None = None) -> DictConfig:
+    """`configs/datasets/<dataset>.yaml`, read (callers pass it on rather than reading it again).
+
+    Raises:
+        ValueError: no such yaml, listing the dataset ids there are.
+    """
+    path = _dataset_yaml_path(dataset, configs_dir)
     if not path.is_file():
-        return dataset
-    source = OmegaConf.load(path).get("source", None)
+        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
+    return OmegaConf.load(path)
+
+
+def dataset_adapter(dataset: str, configs_dir: Path | None = None, dataset_cfg: DictConfig | None = None) -> str:
+    """`source.adapter` of `configs/datasets/<dataset>.yaml` (the dataset config's name when the yaml has none).
+
+    Args:
+        dataset: dataset id.
+        configs_dir: the configs folder (None: the default one); not read when `dataset_cfg` is given.
+        dataset_cfg: the yaml, already read (`read_dataset_yaml`).
+    """
+    if dataset_cfg is None:
+        path = _dataset_yaml_path(dataset, configs_dir)
+        if not path.is_file():
+            return dataset
+        dataset_cfg = OmegaConf.load(path)
+    source = dataset_cfg.get("source", None)
     adapter = source.get("adapter", None) if source is not None else None
     return str(adapter) if adapter else dataset
 
@@ -578,8 +604,12 @@ class EvalConfig(ReconstructorOptions):
     """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
 
-def resolve_frame_source(dataset: str, frame_source: str | None, configs_dir: Path | None = None) -> str:
+def resolve_frame_source(
+    dataset: str, frame_source: str | None, configs_dir: Path | None = None, dataset_cfg: DictConfig | None = None
+) -> str:
     """The frame source to score: `frame_source` itself, or its default for the dataset (see `EvalConfig.frame_source`).
+
+    `dataset_cfg` is the dataset's yaml when the caller has read it already (`read_dataset_yaml`).
 
     Raises:
         ValueError: an unknown frame source; an unknown dataset id.
@@ -589,11 +619,9 @@ def resolve_frame_source(dataset: str, frame_source: str | None, configs_dir: Pa
             raise ValueError(f"config key frame_source={frame_source!r}: expected one of {list(FRAME_SOURCES)}")
         return frame_source
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
-    path = configs_dir / "datasets" / f"{dataset}.yaml"
-    if not path.is_file():
-        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
-    stages = OmegaConf.load(path).get("stages") or []
+    if dataset_cfg is None:
+        dataset_cfg = read_dataset_yaml(dataset, configs_dir)
+    stages = dataset_cfg.get("stages") or []
     # Only a dataset that `make prepare-data` prepares (listed by a mix) can have the rectified frames training saw.
     return "rectified" if "rectify" in stages and mixes_listing(dataset, Path(configs_dir)) else "raw"
 
@@ -679,22 +707,27 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tupl
     return replace(cfg, **taken), {"config": str(path), "keys": taken}
 
 
-def open_eval_sequences(cfg: EvalConfig, configs_dir: Path | None = None) -> tuple[list[Sequence], dict]:
+def open_eval_sequences(
+    cfg: EvalConfig, configs_dir: Path | None = None, dataset_cfg: DictConfig | None = None
+) -> tuple[list[Sequence], dict]:
     """The sequences `cfg` asks to score and a record of which frames they are (for summary.json).
+
+    `dataset_cfg` is the dataset's yaml when the caller has read it already (`read_dataset_yaml`); else it is read
+    here when the frame source needs it.
 
     Raises:
         ValueError: config problems (see `resolve_frame_source`, `open_eval_dataset`, `locate_rectified`).
         FileNotFoundError: frame_source=rectified without a finished rectify output; the message holds the command.
     """
     configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
-    source = resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir)
+    if dataset_cfg is None and cfg.frame_source in (None, "raw"):  # what the default and the raw frames read
+        dataset_cfg = read_dataset_yaml(cfg.dataset, configs_dir)
+    source = resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir, dataset_cfg)
     if source == "raw":
-        seqs = open_eval_dataset(cfg.dataset, cfg.root, cfg.sequences, cfg.source_options, configs_dir)
-        root = (
-            cfg.root
-            if cfg.root is not None
-            else OmegaConf.load(configs_dir / "datasets" / f"{cfg.dataset}.yaml").source.root
+        seqs = open_eval_dataset(
+            cfg.dataset, cfg.root, cfg.sequences, cfg.source_options, configs_dir, dataset_cfg=dataset_cfg
         )
+        root = cfg.root if cfg.root is not None else dataset_cfg.source.root
         return seqs, {"source": "raw", "dataset": cfg.dataset, "root": str(root)}
     cache = locate_rectified(cfg.dataset, configs_dir, cfg.mix, cfg.cache_root, cfg.root, cfg.prepare_overrides)
     return open_rectified(cache, cfg.sequences), cache.describe()
@@ -707,9 +740,11 @@ def open_eval_dataset(
     options: Mapping | None = None,
     configs_dir: Path | None = None,
     exclude: list[str] | None = None,
+    dataset_cfg: DictConfig | None = None,
 ) -> list[Sequence]:
     """The sequences of `configs/datasets/<dataset>.yaml`, opened with its adapter (`options` override the yaml's
-    `source.options`, e.g. another release's folder names).
+    `source.options`, e.g. another release's folder names); `dataset_cfg` is that yaml when the caller has read it
+    already (`read_dataset_yaml`).
 
     The yaml's `exclude:` ids (broken sequences `make prepare-data` leaves out; `exclude` given: these instead, e.g.
     a composed prepare config's, command-line overrides included) are left out here too, unless `only` names one
@@ -722,12 +757,8 @@ def open_eval_dataset(
     from endo3r.data import open_dataset
     from pipeline.plan import apply_exclude
 
-    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
-    path = configs_dir / "datasets" / f"{dataset}.yaml"
-    if not path.is_file():
-        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
-    cfg = OmegaConf.load(path)
+    path = _dataset_yaml_path(dataset, configs_dir)  # for the messages
+    cfg = dataset_cfg if dataset_cfg is not None else read_dataset_yaml(dataset, configs_dir)
     try:
         adapter = cfg.source.adapter
         root = root if root is not None else cfg.source.root
@@ -871,7 +902,9 @@ def main(argv: list[str] | None = None) -> dict:
         )
     model = load_model(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
     cfg, from_run = apply_run_defaults(cfg, Path(cfg.configs_dir) if cfg.configs_dir else None)
-    seqs, evaluated = open_eval_sequences(cfg, Path(cfg.configs_dir) if cfg.configs_dir else None)
+    configs_dir = Path(cfg.configs_dir) if cfg.configs_dir else None  # the run's, when apply_run_defaults took it
+    dataset_cfg = read_dataset_yaml(cfg.dataset, configs_dir)  # one read: frame source, raw root, adapter
+    seqs, evaluated = open_eval_sequences(cfg, configs_dir, dataset_cfg)
     if from_run:
         evaluated["options_from_run"] = from_run
 
@@ -886,7 +919,7 @@ def main(argv: list[str] | None = None) -> dict:
         cfg.protocol,
         cfg.max_frames,
         # the caps belong to the adapter (c3vd_test reads C3VD's 100 mm-saturated GT), as the input crops do
-        dataset_adapter(cfg.dataset, Path(cfg.configs_dir) if cfg.configs_dir else None),
+        dataset_adapter(cfg.dataset, dataset_cfg=dataset_cfg),
         cfg.protocol_params,
         cfg.snippet_length,
         cfg.strict,

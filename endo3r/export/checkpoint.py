@@ -27,28 +27,14 @@ from endo3r.model.checkpoint import METRIC_KEY, metric_from_hparams
 
 log = logging.getLogger(__name__)
 
-__all__ = ["METRIC_KEY", "export_weights", "main", "metric_from_hparams", "read_metric"]
-
-
-def read_metric(path: str | Path, trust: bool = False) -> bool | None:
-    """Whether a checkpoint's network predicts millimetres: an exported file's `metric` record, or a `make train`
-    last.ckpt's loss config (`metric_from_hparams`); None when the file records neither (released checkpoints).
-
-    A command that also loads the weights takes `CheckpointFile.metric` from its one read instead (`load_network`).
-
-    Raises:
-        FileNotFoundError / ValueError: as `endo3r.model.checkpoint.read_checkpoint`.
-    """
-    from endo3r.model.checkpoint import read_checkpoint
-
-    return read_checkpoint(path, trust).metric
+__all__ = ["METRIC_KEY", "export_weights", "main", "metric_from_hparams"]
 
 
 def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None, trust: bool = False) -> Path:
     """Write the network weights of a checkpoint, and its model config, as `{'model': ..., 'model_config': ...}`.
 
     Args:
-        ckpt: a `make train` last.ckpt, or any file `endo3r.model.checkpoint.read_state_dict` reads.
+        ckpt: a `make train` last.ckpt, or any file `endo3r.model.checkpoint.read_checkpoint` reads.
         out: destination file (written atomically).
         model: a model config name under configs/model/ or a YAML path, recorded instead of the one `ckpt` holds
             (needed for files that hold none); None = `ckpt`'s own.

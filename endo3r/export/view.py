@@ -176,14 +176,21 @@ class ViewerScene:
     cache_frames: int = 64
     """How many frames' clouds and thumbnails are kept in memory."""
     _cache: OrderedDict = field(default_factory=OrderedDict, repr=False)
+    num_failed: int = field(init=False)
+    """How many frames' camera fit failed (counted once from `cameras`, so a slider step costs no scan)."""
+    last_good: list[int | None] = field(init=False, repr=False)
+    """Per camera: the frame number of the last camera before it whose fit succeeded (None when there is none)."""
+
+    def __post_init__(self) -> None:
+        self.num_failed = sum(c.pose_failed for c in self.cameras)
+        self.last_good, good = [], None
+        for cam in self.cameras:
+            self.last_good.append(good)
+            if not cam.pose_failed:
+                good = cam.index
 
     def __len__(self) -> int:
         return len(self.cameras)
-
-    @property
-    def num_failed(self) -> int:
-        """How many frames' camera fit failed."""
-        return sum(c.pose_failed for c in self.cameras)
 
     def _cached(self, key: tuple, make) -> Any:
         if key in self._cache:
@@ -331,15 +338,17 @@ def trajectory_segments(scene: ViewerScene) -> np.ndarray | None:
 
 def info_text(scene: ViewerScene, k: int, num_points: int) -> str:
     """The info markdown shown for the k-th camera (k indexes `scene.cameras`) whose cloud has `num_points` points:
-    its frame number, position and time, and, when any camera fit failed, how many and whether this one did."""
+    its frame number, position and time, and, when any camera fit failed, how many and whether this one did.
+
+    O(1) per call (a slider step): the failure count and the last good camera come precomputed with the scene."""
     cam = scene.cameras[k]
     t = cam.index / float(scene.fps)
     text = f"frame **{cam.index}** ({k + 1} of {len(scene)}), t = {t:.3f} s, {num_points} points"
     if scene.num_failed:
         text += f"  \ncamera fit failed for {scene.num_failed} of {len(scene)} frames (grey frustums)"
     if cam.pose_failed:
-        before = [c.index for c in scene.cameras[:k] if not c.pose_failed]
-        source = f"frame {before[-1]}'s" if before else "a placeholder"
+        before = scene.last_good[k]
+        source = f"frame {before}'s" if before is not None else "a placeholder"
         text += f"  \n**this frame's camera fit failed**: it is shown with {source} camera"
     return text
 

@@ -466,7 +466,6 @@ class ResultWriter:
         self.out = Path(out)
         (self.out / "depth").mkdir(parents=True, exist_ok=True)
         self.images = bool(images)
-        self._fov_inside: float | None = None
         self._fov_mask: np.ndarray | None = None  # the last frame's (H, W) bool field of view (the widest)
         if self.images:
             (self.out / "images").mkdir(exist_ok=True)
@@ -546,8 +545,7 @@ class ResultWriter:
         self._traj.flush()
         self.frames += 1
         self._adding = None
-        self._fov_inside = None if r.fov is None else float(r.fov.mean())  # masks only grow: the last is the widest
-        self._fov_mask = r.fov
+        self._fov_mask = r.fov  # masks only grow: the last is the widest (its inside fraction is taken at close)
         if not r.pose_ok:
             if not self.pose_failed:  # once: a bad stretch of video fails many frames in a row
                 logger.warning(
@@ -697,7 +695,7 @@ class ResultWriter:
             "deeper than the range); the npy files hold exact values (NaN = no depth)",
             "conf_thresh_ply": self.conf_thresh,
             "ply_points": self._n_pts,
-            "fov_inside_fraction": self._fov_inside,
+            "fov_inside_fraction": None if self._fov_mask is None else float(self._fov_mask.mean()),
             "preview": "preview.mp4 (input | depth, turbo: near red, far blue)" if self.preview else None,
             "preview_depth_range": list(self._range) if self._range else None,
             "preview_codec": self.preview_codec,

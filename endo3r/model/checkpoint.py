@@ -37,7 +37,7 @@ class CheckpointFile:
     args: str | None = None
     """The constructor string of a DUSt3R-style file (`ckpt['args'].model`), for information only."""
     model_config: dict | None = None
-    """The `ModelConfig` dict the file records (`read_model_config`), None for files that carry none."""
+    """The `ModelConfig` dict the file records, None for files that carry none."""
     metric: bool | None = None
     """Whether the network predicts millimetres (`metric_from_checkpoint`); None when the file records nothing."""
 

@@ -180,29 +180,44 @@ class PackSource:
     """Shard paths used for training."""
     val_urls: list[str]
     """Shard paths of the held-out sequences."""
-    train_samples: int
-    """Clips in the training shards."""
-    val_samples: int
-    """Clips in the validation shards."""
     shard_samples: dict[str, int]
     """Clips the pack manifest records for each shard path, every training and validation shard (plans the
-    validation cap over the workers)."""
+    validation cap over the workers); checked once, when the source is made."""
     shard_bytes: dict[str, int] = field(default_factory=dict)
     """Size in bytes the pack manifest records for each shard path (a shard of another size is bad)."""
 
     def __post_init__(self) -> None:
+        counts = dict(self.shard_samples)
         for url in (*self.train_urls, *self.val_urls):
-            self.samples_of(url)
+            n = _clip_count(counts.get(url))
+            if n is None:
+                raise ValueError(
+                    f"dataset {self.name!r}: shard {url} has no clip count (shard_samples holds "
+                    f"{counts.get(url)!r}; expected the integer >= 0 its pack manifest records)"
+                )
+            counts[url] = n
+        self.shard_samples = counts
 
     def samples_of(self, url: str) -> int:
-        """Clips in shard `url`, or ValueError naming the shard when no count is recorded for it."""
-        n = self.shard_samples.get(url)
-        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
-            raise ValueError(
-                f"dataset {self.name!r}: shard {url} has no clip count (shard_samples holds {n!r}; expected the "
-                "integer >= 0 its pack manifest records)"
-            )
-        return int(n)
+        """Clips in shard `url` (one of `train_urls` / `val_urls`: their counts were checked when it was made)."""
+        return self.shard_samples[url]
+
+    @property
+    def train_samples(self) -> int:
+        """Clips in the training shards."""
+        return sum(self.shard_samples[url] for url in self.train_urls)
+
+    @property
+    def val_samples(self) -> int:
+        """Clips in the validation shards."""
+        return sum(self.shard_samples[url] for url in self.val_urls)
+
+
+def _clip_count(value: Any) -> int | None:
+    """`value` as a shard's clip count (an integer >= 0; a bool is none), or None when it is none."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        return None
+    return int(value)
 
 
 def prepare_hint(mix: str, overrides: list[str]) -> str:
@@ -268,7 +283,7 @@ def find_pack_sources(
                 "sequence(s); at least one must remain for training (set data.val_sequences=0 to disable validation)"
             )
         held_out = set(videos[len(videos) - val_sequences :]) if val_sequences else set()
-        train_urls, val_urls, counts, sizes, samples = [], [], [0, 0], {}, {}
+        train_urls, val_urls, sizes, samples = [], [], {}, {}
         for uid in unit_ids:
             trains = video_of[uid] not in held_out
             file_bytes = {f.path: int(f.bytes) for f in records[uid].files}
@@ -279,20 +294,21 @@ def find_pack_sources(
                 path = final / uid / s["shard"]
                 if not path.is_file():
                     raise FileNotFoundError(f"{manifest_path}: lists shard {path}, which does not exist; rerun: {hint}")
-                n = s.get("samples")
-                if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+                n = _clip_count(s.get("samples"))
+                if n is None:
                     raise ValueError(
-                        f"{manifest_path}: units[{uid!r}].info.shards[{j}] (shard {path}) has samples={n!r}, "
+                        f"{manifest_path}: units[{uid!r}].info.shards[{j}] (shard {path}) has "
+                        f"samples={s.get('samples')!r}, "
                         f"expected its clip count (an integer >= 0); rerun: {hint}"
                     )
                 (train_urls if trains else val_urls).append(str(path))
                 if s["shard"] in file_bytes:
                     sizes[str(path)] = file_bytes[s["shard"]]
-                counts[0 if trains else 1] += n
                 samples[str(path)] = n
-        if counts[0] == 0:
+        source = PackSource(name, ds.weight, train_urls, val_urls, samples, sizes)
+        if source.train_samples == 0:
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")
-        sources.append(PackSource(name, ds.weight, train_urls, val_urls, counts[0], counts[1], samples, sizes))
+        sources.append(source)
     if not sources:
         raise ValueError(f"configs/mixes/{mix}.yaml: no dataset has a positive weight")
     return sources

@@ -83,3 +83,16 @@ def test_dataset_adapter_reads_the_yaml(tmp_path):
     assert dataset_adapter("c3vd_test", tmp_path) == "c3vd"
     assert dataset_adapter("no_such_config", tmp_path) == "no_such_config"
     assert dataset_adapter("scared_test") == "scared"  # the repository's own configs
+
+
+def test_read_dataset_yaml_is_read_once_and_passed_on(tmp_path):
+    from endo3r.evaluation.evaluate import read_dataset_yaml
+
+    (tmp_path / "datasets").mkdir()
+    (tmp_path / "datasets" / "c3vd_test.yaml").write_text("name: c3vd_test\nsource:\n  adapter: c3vd\n  root: x\n")
+    spec = read_dataset_yaml("c3vd_test", tmp_path)
+    assert spec.source.root == "x" and spec.name == "c3vd_test"
+    (tmp_path / "datasets" / "c3vd_test.yaml").unlink()  # what was read is used, not the file
+    assert dataset_adapter("c3vd_test", tmp_path, dataset_cfg=spec) == "c3vd"
+    with pytest.raises(ValueError, match=r"dataset='c3vd_test': no .*c3vd_test\.yaml; known datasets: \[\]"):
+        read_dataset_yaml("c3vd_test", tmp_path)

@@ -42,6 +42,7 @@ def failed_folder(clip, tmp_path_factory):
 def test_failed_frame_is_grey_skipped_by_the_trajectory_and_counted(clip, failed_folder):
     scene = scene_for_viewer(failed_folder, stride=4)
     assert [c.pose_failed for c in scene.cameras] == [False, True, False] and scene.num_failed == 1
+    assert scene.last_good == [None, 0, 0]  # per camera: the frame number of the last good camera before it
     np.testing.assert_allclose(scene.cameras[1].position, clip[0].T_wc[:3, 3], atol=1e-9)  # carried over
     assert frustum_colors(scene) == {0: FRUSTUM_RGB, 1: FAILED_RGB, 2: FRUSTUM_RGB}
     assert frustum_colors(scene, max_frustums=2) == {0: FRUSTUM_RGB, 2: FRUSTUM_RGB}  # every 2nd of 3
@@ -80,6 +81,7 @@ def test_all_or_all_but_one_failed_leaves_no_trajectory(clip, tmp_path):
     write_folder([_failed(r, I) for r in clip], tmp_path / "all")
     scene = scene_for_viewer(tmp_path / "all", stride=4)
     assert scene.num_failed == 3 and trajectory_segments(scene) is None
+    assert scene.last_good == [None, None, None]
     assert set(frustum_colors(scene).values()) == {FAILED_RGB}
     assert "failed for 3 of 3 frames" in info_text(scene, 0, 1) and "a placeholder camera" in info_text(scene, 0, 1)
     write_folder([clip[0], _failed(clip[1], clip[0].T_wc), _failed(clip[2], clip[0].T_wc)], tmp_path / "one")

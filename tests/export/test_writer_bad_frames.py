@@ -13,12 +13,13 @@ import pycolmap
 import pytest
 import torch
 
-from endo3r.export.checkpoint import METRIC_KEY, export_weights, metric_from_hparams, read_metric
+from endo3r.export.checkpoint import METRIC_KEY, export_weights, metric_from_hparams
 from endo3r.export.colmap import write_colmap
 from endo3r.export.ply import read_ply, write_ply
 from endo3r.export.scene import export_scene, load_reconstruction_folder
 from endo3r.export.scene import main as export_main
 from endo3r.export.writer import UNITS_MM, UNITS_MODEL
+from endo3r.model.checkpoint import read_checkpoint
 from tests.export._gt_folder import gt_results, write_folder
 
 
@@ -227,14 +228,14 @@ def test_exported_checkpoint_records_metric_and_reads_it_back(tmp_path):
         ckpt = tmp_path / f"last_{metric_scale}.ckpt"
         torch.save({"state_dict": state, "hyper_parameters": {**_hparams(metric_scale), "model_cfg": cfg.to_dict()}},
                    ckpt)  # fmt: skip
-        assert read_metric(ckpt) is bool(metric_scale)
+        assert read_checkpoint(ckpt).metric is bool(metric_scale)
         out = export_weights(ckpt, tmp_path / f"mine_{metric_scale}.pth")
         data = torch.load(out, map_location="cpu", weights_only=True)
         assert data.get(METRIC_KEY) is want
-        assert read_metric(out) is want
+        assert read_checkpoint(out).metric is want
     released = tmp_path / "released.pth"
     torch.save({"model": {k.removeprefix("net."): v for k, v in state.items()}}, released)
-    assert read_metric(released) is None
+    assert read_checkpoint(released).metric is None
 
 
 def test_reconstruct_writes_mm_units_only_for_a_checkpoint_that_records_metric(tmp_path):

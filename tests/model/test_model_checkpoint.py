@@ -161,7 +161,7 @@ def test_export_keeps_the_model_config_and_load_model_builds_it_without_guessing
     import logging
 
     from endo3r.export.checkpoint import main as export_main
-    from endo3r.model.checkpoint import match_model_configs, read_model_config
+    from endo3r.model.checkpoint import match_model_configs, read_checkpoint
     from endo3r.model.config import load_model_config
     from endo3r.options import ReconstructorOptions, load_model
 
@@ -174,7 +174,7 @@ def test_export_keeps_the_model_config_and_load_model_builds_it_without_guessing
     assert export_main([str(ckpt), str(out)]) == 0
     data = torch.load(out, map_location="cpu", weights_only=True)  # still the released, weights-only layout
     assert set(data) == {"model", "model_config"}
-    assert data["model_config"] == cfg.to_dict() and read_model_config(out) == cfg.to_dict()
+    assert data["model_config"] == cfg.to_dict() and read_checkpoint(out).model_config == cfg.to_dict()
     assert match_model_configs(out) == ["tiny", "tiny160"]
 
     caplog.set_level(logging.INFO)
@@ -190,16 +190,16 @@ def test_export_keeps_the_model_config_and_load_model_builds_it_without_guessing
 def test_export_of_a_file_without_config_records_the_named_one_or_refuses_a_misfit(tmp_path, capsys):
     from endo3r.export.checkpoint import export_weights
     from endo3r.export.checkpoint import main as export_main
-    from endo3r.model.checkpoint import read_model_config
+    from endo3r.model.checkpoint import read_checkpoint
     from endo3r.model.config import load_model_config
 
     src = tmp_path / "released.pth"
     torch.save({"model": _model(0).state_dict()}, src)  # the released layout: weights only
-    assert read_model_config(src) is None
+    assert read_checkpoint(src).model_config is None
     plain = export_weights(src, tmp_path / "plain.pth")
     assert set(torch.load(plain, weights_only=True)) == {"model"}
     named = export_weights(src, tmp_path / "named.pth", model="tiny160")
-    assert read_model_config(named) == load_model_config("tiny160").to_dict()
+    assert read_checkpoint(named).model_config == load_model_config("tiny160").to_dict()
     assert export_main([str(src), str(tmp_path / "bad.pth"), "--model", "full"]) == 2
     err = capsys.readouterr().err
     assert "do not fit model=full" in err and "mask_token: file (1, 1, 48), model (1, 1, 768)" in err

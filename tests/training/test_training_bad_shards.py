@@ -86,13 +86,13 @@ def pool(tmp_path):
 
 
 def _val_clips(urls: list[str], budget: int, sizes: dict[str, int] | None = None) -> list[str]:
-    source = PackSource("d", 1.0, [], urls, 0, 0, clip_counts(urls), dict(sizes or {}))
+    source = PackSource("d", 1.0, [], urls, clip_counts(urls), dict(sizes or {}))
     cfg = DataConfig(batch_size=2, num_workers=0, val_batches=0, max_bad_shards=budget)
     return [clip_id(m) for batch in val_pipeline(source, cfg) for m in batch["meta"]]
 
 
 def _train_clips(urls: list[str], budget: int, n: int, shuffle: int = 0, sizes: dict[str, int] | None = None):
-    source = PackSource("d", 1.0, urls, [], 0, 0, clip_counts(urls), dict(sizes or {}))
+    source = PackSource("d", 1.0, urls, [], clip_counts(urls), dict(sizes or {}))
     stream = iter(SeededMix([source], [1.0], shuffle=shuffle, seed=1, max_bad_shards=budget))
     return [clip_id(item["meta"]) for item in itertools.islice(stream, n)]
 
@@ -244,7 +244,7 @@ def test_a_field_without_a_reversal_rule_is_the_codes_gap_not_a_bad_shard(tmp_pa
     odd = _shard(
         tmp_path / "odd.tar", "o", 2, {0: {"novel.npy": _npy(np.zeros(2))}, 1: {"novel.npy": _npy(np.zeros(2))}}
     )
-    source = PackSource("d", 1.0, [odd], [], 2, 0, clip_counts([odd]))
+    source = PackSource("d", 1.0, [odd], [], clip_counts([odd]))
     stream = iter(SeededMix([source], [1.0], shuffle=0, seed=1, reverse_prob=1.0, max_bad_shards=5))
     with pytest.raises(MissingReversalRule, match="no reversal rule for field"):
         next(stream)
@@ -263,17 +263,17 @@ def test_setup_counts_the_shard_sizes_per_pipeline_as_the_workers_do(pool, tmp_p
     counts = clip_counts(list(sizes))
     for cut in (a_cut, b_cut):
         Path(cut).write_bytes(Path(cut).read_bytes()[:1024])
-    a = PackSource("A", 1.0, [a_train, a_cut], [], 3, 0, counts, sizes)
-    b = PackSource("B", 1.0, [b_train], [b_val, b_cut], 3, 3, counts, sizes)
+    a = PackSource("A", 1.0, [a_train, a_cut], [], counts, sizes)
+    b = PackSource("B", 1.0, [b_train], [b_val, b_cut], counts, sizes)
     # one bad training shard (A) and one bad validation shard (B): no pipeline holds more than 1
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         assert check_shard_sizes([a, b], 1) == [a_cut, b_cut]
     assert len(_warnings(caplog)) == 2 and "is 1024 bytes" in _warnings(caplog)[0]
-    assert check_shard_sizes([PackSource("A", 1.0, [a_train], [], 3, 0, counts, sizes)], 0) == []
+    assert check_shard_sizes([PackSource("A", 1.0, [a_train], [], counts, sizes)], 0) == []
     with pytest.raises(DataError, match=rf"(?s)^training \(shard sizes checked before training\).*{a_cut}"):
         check_shard_sizes([a, b], 0)
     # two bad training shards of two datasets: one training pipeline, over a budget of 1
-    b_bad_train = PackSource("B", 1.0, [b_train, b_cut], [b_val], 3, 3, counts, sizes)
+    b_bad_train = PackSource("B", 1.0, [b_train, b_cut], [b_val], counts, sizes)
     with pytest.raises(DataError, match=r"2 bad shard\(s\), more than data.max_bad_shards=1"):
         check_shard_sizes([a, b_bad_train], 1)
 

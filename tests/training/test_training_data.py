@@ -246,7 +246,8 @@ def test_every_clip_is_equally_likely_whatever_its_shard_size(tmp_path):
     from endo3r.training.data import PackSource, SeededMix
 
     urls = [_tiny_shard(tmp_path / "short.tar", "short", 1), _tiny_shard(tmp_path / "long.tar", "long", 9)]
-    source = PackSource("d", 1.0, urls, [], 10, 0, clip_counts(urls))
+    source = PackSource("d", 1.0, urls, [], clip_counts(urls))
+    assert (source.train_samples, source.val_samples) == (10, 0)  # 1 + 9 clips, counted from the tars
     stream = iter(SeededMix([source], [1.0], shuffle=0, seed=0))
     n = 1000
     share = sum(next(stream)["meta"]["sequence"] == "short" for _ in range(n)) / n

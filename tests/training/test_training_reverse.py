@@ -377,4 +377,4 @@ def test_training_config_composition_sets_reverse_prob():
 def _source():
     from endo3r.training.data import PackSource
 
-    return PackSource("d", 1.0, ["unused.tar"], [], 1, 0, {"unused.tar": 1})
+    return PackSource("d", 1.0, ["unused.tar"], [], {"unused.tar": 1})

@@ -148,7 +148,8 @@ def _val_batches(dataset, num_workers: int) -> list[list[str]]:
 def test_validation_batches_are_the_first_ones_of_the_shards_whatever_the_workers(tmp_path):
     sizes = {"a": 3, "b": 2, "c": 4}
     urls = [_tiny_shard(tmp_path / f"{s}.tar", s, n) for s, n in sizes.items()]
-    source = PackSource("d", 1.0, [], urls, 0, sum(sizes.values()), dict(zip(urls, sizes.values(), strict=True)))
+    source = PackSource("d", 1.0, [], urls, dict(zip(urls, sizes.values(), strict=True)))
+    assert (source.train_samples, source.val_samples) == (0, 9)
     # batch size 2, each shard batched alone: a0 a1 | a2 | b0 b1 | c0 c1 | c2 c3; the first 4 of them
     expected = sorted([["d/a/0", "d/a/1"], ["d/a/2"], ["d/b/0", "d/b/1"], ["d/c/0", "d/c/1"]])
     dataset = val_pipeline(source, DataConfig(batch_size=2, val_batches=4))
@@ -162,9 +163,9 @@ def test_validation_batches_are_the_first_ones_of_the_shards_whatever_the_worker
 def test_a_shard_without_a_clip_count_is_refused_naming_it(tmp_path):
     urls = [_tiny_shard(tmp_path / f"{s}.tar", s, 2) for s in ("a", "b")]
     with pytest.raises(ValueError, match=rf"dataset 'd': shard {urls[1]} has no clip count \(shard_samples holds None"):
-        PackSource("d", 1.0, [], urls, 0, 4, {urls[0]: 2})
+        PackSource("d", 1.0, [], urls, {urls[0]: 2})
     with pytest.raises(ValueError, match=rf"shard {urls[0]} has no clip count \(shard_samples holds -1"):
-        PackSource("d", 1.0, urls[:1], urls[1:], 2, 2, {urls[0]: -1, urls[1]: 2})
+        PackSource("d", 1.0, urls[:1], urls[1:], {urls[0]: -1, urls[1]: 2})
 
 
 def test_the_datamodule_validates_the_same_batches_for_any_num_workers(shards):
