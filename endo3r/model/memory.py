@@ -63,7 +63,7 @@ class FrameState:
     pts3d_world: torch.Tensor
     """(B, H, W, 3) predicted pointmap in frame-0 camera coordinates (mm up to the model's scale)."""
     conf: torch.Tensor
-    """(B, H, W) predicted confidence (> 1)."""
+    """(B, H, W) predicted confidence (> 1; 0 outside the frame's field of view, see `Endo3R.stream_step`)."""
     grid: tuple[int, int]
     """(h, w) token grid; token n sits at row n // w, column n % w."""
     T_wc: torch.Tensor | None = None

@@ -43,7 +43,7 @@ class OptimConfig:
 class LossConfig:
     """`loss:` section, handed to `endo3r.losses.Criterion(weights=..., **options)`."""
 
-    weights: dict[str, float] = field(default_factory=lambda: {"flow": 0.1, "depth": 1.0, "conf": 1.0})
+    weights: dict[str, float | None] = field(default_factory=lambda: {"flow": 0.1, "depth": 1.0, "conf": 1.0})
     """Term weights (lambda1 flow, lambda2 depth, lambda3 conf); 0 or null skips a term."""
     options: dict[str, Any] = field(default_factory=dict)
     """Further keyword options of the criterion's terms."""
