@@ -407,7 +407,9 @@ class Reconstructor:
         if _POLICY_OWNERS.get(id(self.policy)) is self:  # the policy may now serve another Reconstructor
             del _POLICY_OWNERS[id(self.policy)]
 
-    def _cameras(self, index: int, pts3d: torch.Tensor, fov: np.ndarray | None = None) -> _Cameras:
+    def _cameras(
+        self, index: int, pts3d: torch.Tensor, conf: torch.Tensor | None = None, fov: np.ndarray | None = None
+    ) -> _Cameras:
         """Focal (frame 0), `T_wc` by PnP and depth of one frame, from the stream's K and previous camera.
 
         Pure: reads `K` / `_last_T_wc` and sets neither (`_keep_cameras` does, for a final result), so a provisional
@@ -428,7 +430,10 @@ class Reconstructor:
         try:
             # Streams move smoothly: the previous camera is the Gauss-Newton backend's start (RANSAC ignores it).
             warm = {"T_wc_init": self._last_T_wc} if self.pnp.get("backend") == "gauss_newton" else {}
-            T_wc = pose_from_pointmap(fit.float(), K, **self.pnp, **warm)
+            # the network's own say on which points to trust: `pnp.conf_thresh` drops the points below it and
+            # Gauss-Newton weights by it (RANSAC's subset stays uniform: `geometry.pnp._select` says why)
+            c = None if conf is None else conf.float()
+            T_wc = pose_from_pointmap(fit.float(), K, conf=c, **self.pnp, **warm)
         except ValueError as err:
             # A live stream must not stop on one bad frame; the flag lets evaluation count these.
             logger.warning("frame %d: %s; keeping the previous camera", index, err)
@@ -448,7 +453,7 @@ class Reconstructor:
         """
         t0 = self._clock()
         fov = self._fov_masks.get(index) if provisional else self._fov_masks.pop(index, None)
-        K, T_wc, depth, pose_ok = self._cameras(index, pts3d, fov)
+        K, T_wc, depth, pose_ok = self._cameras(index, pts3d, conf, fov)
         t1 = self._clock()
         frame = None if provisional else self.state.extras.get("last_frame_state")
         if provisional:
@@ -512,7 +517,7 @@ class Reconstructor:
     ) -> _Finished:
         # Worker thread: CPU tensors only; no device synchronise (it would wait for the main thread's kernels).
         t0 = time.perf_counter()
-        cams = self._cameras(index, pts3d, fov)
+        cams = self._cameras(index, pts3d, conf, fov)
         t1 = time.perf_counter()
         result = None
         if job is not None:

@@ -165,7 +165,7 @@ def test_the_cameras_of_a_frame_change_the_stream_only_once_its_result_is_final(
     np.testing.assert_array_equal(K[0].numpy(), first.K)
     np.testing.assert_array_equal(T_wc[0].numpy(), first.T_wc)
     last = rec.state.last_target  # frame 1's target-branch pointmap, what a flush fits
-    cams = rec._cameras(last["index"], last["pts3d"], None)
+    cams = rec._cameras(last["index"], last["pts3d"], last["conf"])
     assert rec.K is K and rec._last_T_wc is T_wc  # a provisional fit leaves the stream's K and camera alone
     assert cams.K is K and cams.T_wc is not T_wc  # a fresh camera (a failed fit's is a copy of the last)
     provisional = rec.flush()

@@ -45,15 +45,18 @@ def _to_numpy(x, name: str, shape_tail: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def _select(n: int, valid: np.ndarray, conf: np.ndarray | None, max_points: int | None, seed: int) -> np.ndarray:
-    """Indices of the correspondences to feed the solver: valid ones, the most confident when too many."""
+def _select(valid: np.ndarray, max_points: int | None, seed: int) -> np.ndarray:
+    """Indices of the correspondences to feed the solver: the valid ones, a uniform random `max_points` of them when
+    there are more.
+
+    Uniform, not the most confident: a network's confidence is high in whole regions (well-textured, near tissue),
+    so its top points crowd one part of the image and the pose loses the leverage of the rest. On the demo clip the
+    most confident 4096 of 81920 points gave twice the camera error of a uniform 4096 (ATE 0.52 vs 0.26 mm, the
+    same as using all of them); `conf_thresh` is the way to drop points the network doubts.
+    """
     idx = np.flatnonzero(valid)
     if max_points is None or idx.size <= max_points:
         return idx
-    if conf is not None:
-        # most confident first; ties are broken by index, so the choice is deterministic
-        order = np.argsort(-conf[idx], kind="stable")
-        return np.sort(idx[order[:max_points]])
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(idx, size=max_points, replace=False))
 
@@ -155,12 +158,12 @@ def solve_pnp(
         pts3d_world: (N, 3) world points (mm), numpy or torch.
         uv: (N, 2) pixel coordinates of those points in the image (pixel centres at integers).
         K: (3, 3) intrinsics of that image.
-        conf: optional (N,) confidence; with `conf_thresh` points below it are dropped, and when more than
-            `max_points` remain the most confident are kept.
+        conf: optional (N,) confidence; with `conf_thresh` points below it are dropped.
         conf_thresh: minimum confidence of a usable correspondence (None: keep all).
         max_error_px: RANSAC inlier threshold on the reprojection error, pixels.
-        max_points: subsample to at most this many correspondences for the refinement (None: use all). A 320x256
-            pointmap has 81920 points; 4096 keeps the pose accuracy well under 0.1 mm.
+        max_points: subsample uniformly to at most this many correspondences for the refinement (None: use all;
+            `_select` says why not by confidence). A 320x256 pointmap has 81920 points; 4096 keeps the pose
+            accuracy well under 0.1 mm.
         backend: "pycolmap" (default) or "opencv" (see the module docstring for why).
         ransac_iters: iteration count for the OpenCV backend (pycolmap stops adaptively).
         image_size: (W, H) for the pycolmap camera; default inferred from the principal point.
@@ -201,7 +204,7 @@ def solve_pnp(
     valid = np.isfinite(X).all(1) & np.isfinite(p).all(1)
     if c is not None and conf_thresh is not None:
         valid &= c >= conf_thresh
-    idx = _select(len(X), valid, c, max_points, seed)
+    idx = _select(valid, max_points, seed)
     if idx.size < 4:
         raise ValueError(f"solve_pnp needs at least 4 valid correspondences, got {idx.size}")
     Xs, ps = np.ascontiguousarray(X[idx]), np.ascontiguousarray(p[idx])

@@ -11,13 +11,14 @@ from endo3r.model.endo3r import StepOutput, StreamState
 
 class GroundTruthModel(torch.nn.Module):
     """The pointmap of stream index i is `pts[i]` ((N, H, W, 3), world coordinates) whatever the image, reference
-    and target branch alike, with a constant confidence; it writes nothing to the memory."""
+    and target branch alike, with a known confidence; it writes nothing to the memory."""
 
-    def __init__(self, pts: np.ndarray, conf: float = 3.0):
+    def __init__(self, pts: np.ndarray, conf: float | np.ndarray = 3.0):
+        """pts: (N, H, W, 3) world pointmaps. conf: one confidence for every pixel, or (N, H, W) per frame."""
         super().__init__()
         self.cfg = SimpleNamespace(img_size=tuple(pts.shape[1:3]))
         self.pts = torch.from_numpy(pts)
-        self.conf = torch.full(pts.shape[:3], conf)
+        self.conf = torch.broadcast_to(torch.as_tensor(conf, dtype=torch.float32), pts.shape[:3]).clone()
 
     def init_stream(self, policy):
         policy.reset()
