@@ -104,8 +104,6 @@ class LoadedModel:
     metric: bool = False
     """Whether it predicts millimetres (the checkpoint records metric scale), for the `units` an output folder
     states; False for random weights and for files that record nothing (the released checkpoints)."""
-    ckpt: str | None = None
-    """The checkpoint file read, None for random weights."""
     report: LoadReport | None = None
     """What loading the checkpoint did (None for random weights)."""
 
@@ -186,7 +184,7 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
     else:
         logger.warning("random_init=true: the %s model has random weights; outputs test the plumbing only", opts.model)
     # the file's mapped tensors go with `ckpt` here: the model holds copies
-    return LoadedModel(model, metric=ckpt is not None and ckpt.metric is True, ckpt=opts.ckpt, report=report)
+    return LoadedModel(model, metric=ckpt is not None and ckpt.metric is True, report=report)
 
 
 def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | None | bool = True) -> Reconstructor:

@@ -158,23 +158,23 @@ def test_a_checkpoint_that_is_not_one_is_one_line(bad_checkpoints, frames_dir, t
 def test_a_safetensors_file_is_read_whatever_its_suffix(tmp_path):
     from safetensors.torch import save_file
 
-    from endo3r.model.checkpoint import read_model_config, read_state_dict
+    from endo3r.model.checkpoint import read_checkpoint
 
     sd = {"a.weight": torch.arange(6.0).reshape(2, 3)}
     for name in ("w.safetensors", "w.SAFETENSORS", "w.bin"):
         save_file(sd, str(tmp_path / name))
-        got, args = read_state_dict(tmp_path / name)
-        assert args is None and torch.equal(got["a.weight"], sd["a.weight"]), name
-        assert read_model_config(tmp_path / name) is None
+        ckpt = read_checkpoint(tmp_path / name)
+        assert ckpt.args is None and torch.equal(ckpt.state_dict["a.weight"], sd["a.weight"]), name
+        assert ckpt.model_config is None
 
 
 def test_torch_allow_list_refusal_is_one_line(tmp_path):
-    from endo3r.model.checkpoint import read_state_dict
+    from endo3r.model.checkpoint import read_checkpoint
 
     path = tmp_path / "pickled.pth"
     torch.save({"model": {"w": torch.zeros(1)}, "extra": Path("x")}, path)  # a class outside the allow-list
     with pytest.raises(ValueError) as err:
-        read_state_dict(path)
+        read_checkpoint(path)
     assert "\n" not in str(err.value) and "weights-only allow-list" in str(err.value) and "ckpt_trust" in str(err.value)
 
 

@@ -227,22 +227,6 @@ def _as_checkpoint(source: str | Path | CheckpointFile, trust: bool) -> Checkpoi
     return source if isinstance(source, CheckpointFile) else read_checkpoint(source, trust)
 
 
-def read_state_dict(path: str | Path, trust: bool = False) -> tuple[dict[str, torch.Tensor], str | None]:
-    """A checkpoint file's flat state dict and the DUSt3R constructor string from `ckpt['args'].model` (or None);
-    see `read_checkpoint` for the layouts read and the errors raised."""
-    ckpt = read_checkpoint(path, trust)
-    return ckpt.state_dict, ckpt.args
-
-
-def read_model_config(path: str | Path, trust: bool = False) -> dict | None:
-    """The model config a checkpoint records, or None for files that carry none (DUSt3R / Spann3R / Endo3R releases,
-    safetensors files) and for a path that is no file; see `read_checkpoint`."""
-    path = Path(path)
-    if not path.is_file() or is_safetensors(path):
-        return None
-    return read_checkpoint(path, trust).model_config
-
-
 def _block_count(sd: dict, prefix: str) -> int:
     """Blocks of a ModuleList in a state dict (`enc_blocks.0...` .. `enc_blocks.23...` -> 24)."""
     rests = [k[len(prefix) :] for k in sd if k.startswith(prefix)]

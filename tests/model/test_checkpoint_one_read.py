@@ -75,7 +75,7 @@ def test_a_trusted_only_metric_checkpoint_reports_mm_with_ckpt_trust(tmp_path, c
         load_network(ReconstructorOptions(ckpt=str(ckpt)), "test")
     loaded = load_network(ReconstructorOptions(ckpt=str(ckpt), ckpt_trust=True), "test")
     assert loaded.metric is True and loaded.model.cfg == load_model_config("tiny")
-    assert loaded.report.missing == [] and loaded.ckpt == str(ckpt)
+    assert loaded.report.missing == []
     count_loads.clear()
     assert _reconstruct(tmp_path, ckpt, "ckpt_trust=true") == UNITS_MM  # before: model units (the file "not metric")
     # one file read: the weights-only attempt torch refuses, then the trusted unpickle
