@@ -8,8 +8,9 @@
 # then `python -m endo3r.training.train mix=synthetic exp=demo`.
 #
 # Why these values: the synthetic mix has exact GT depth and T_wc, so L_conf alone supervises the pointmaps fully;
-# L_Dflow has no valid pixel from random init (pointmaps behind the camera) and L_dep (stereo pseudo-depth) only
-# repeats what L_conf already sees, at the cost of two unrolled camera fits per frame, so both are off. A tiny
+# L_Dflow has no valid pixel from random init (pointmaps behind the camera) and L_dep (stereo pseudo-depth) reaches
+# only frame 0 there (the fitted cameras of later frames see their points behind them) and otherwise repeats what
+# L_conf already sees, at the cost of two unrolled camera fits per frame, so both are off. A tiny
 # network trained from scratch needs a far larger lr than Spann3R's fine-tuning value (5e-5).
 # The clips are rendered at the demo's 320x256 and area-resized to 64x80 by `rectify`, as the demo resizes its
 # input, so the network sees the same image statistics in training and in the demo. Seeds 0..11 are training

@@ -407,6 +407,10 @@ def depth_loss(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_dep: scale-and-shift-aligned inverse-depth MSE plus multi-scale gradient matching.
 
+    Frame t > 0's depth comes from its fitted camera, so it needs pointmaps good enough for that fit: from random
+    weights the fit puts a frame's points behind its camera, no pixel is valid and only frame 0 is supervised (the
+    GT-free recipes start from trained weights; `configs/train/demo.yaml` trains from scratch on L_conf alone).
+
     Args:
         pts: (B, T, H, W, 3) predicted pointmaps, frame-0 coordinates.
         label: (B, T, H, W) affine-invariant inverse-depth pseudo-label (batch['depth_pseudo']).
