@@ -175,13 +175,18 @@ def rpe(
 
 
 def _snippet_errors(pred: np.ndarray, gt: np.ndarray, track_length: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per snippet (start frame 0 .. N-2) of checked trajectories: its ATE and mean rotation error (degrees),
-    each (N - 1,); see `snippet_ate`."""
+    """Per snippet (start frame 0 .. N-3) of checked trajectories: its ATE and mean rotation error (degrees),
+    each (N - 2,); see `snippet_ate`."""
     n = len(gt)
-    if n < 2 or track_length < 2:
-        raise ValueError(f"snippet_ate needs >= 2 poses and track_length >= 2, got {n} and {track_length}")
-    ates, res = np.zeros(n - 1), np.zeros(n - 1)
-    for i in range(n - 1):
+    if n < 3 or track_length < 2:
+        raise ValueError(
+            f"snippet_ate needs >= 3 poses (N - 2 snippets) and track_length >= 2, got {n} poses and "
+            f"track_length {track_length}"
+        )
+    ates, res = np.zeros(n - 2), np.zeros(n - 2)
+    # The reference loops over range(num_frames - 1) with num_frames its count of RELATIVE poses (N - 1): the last
+    # pair is never a snippet of its own.
+    for i in range(n - 2):
         j = np.arange(i, min(i + track_length, n))
         # The reference accumulates local poses from an identity origin ("cumulative" in notes/data.md 3.3); the
         # notes do not record the order of that product. inv(T_i) T_j is the accumulation that telescopes;
@@ -201,10 +206,13 @@ def _snippet_errors(pred: np.ndarray, gt: np.ndarray, track_length: int) -> tupl
 def snippet_ate(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> dict[str, float]:
     """SfMLearner / Monodepth2 / AF-SfMLearner / EndoDAC snippet ATE (their `evaluate_pose.py`).
 
-    For every start frame i (0 .. N-2) the snippet is frames i .. i+track_length-1 (shorter at the end), both
-    trajectories expressed in frame i's camera (so they start at the origin), the prediction scaled by the
-    least-squares factor sum(gt . pred) / sum(pred^2) (no rotation alignment), and the snippet error is
-    sqrt(sum ||s pred - gt||^2) / n with n the snippet's frame count (the published sqrt(sum)/N, not an RMSE).
+    For every start frame i (0 .. N-3, so N - 2 snippets) the snippet is frames i .. i+track_length-1 (shorter at
+    the end, down to 3 frames), both trajectories expressed in frame i's camera (so they start at the origin), the
+    prediction scaled by the least-squares factor sum(gt . pred) / sum(pred^2) (no rotation alignment), and the
+    snippet error is sqrt(sum ||s pred - gt||^2) / n with n the snippet's frame count (the published sqrt(sum)/N,
+    not an RMSE).
+    The count follows AF-SfMLearner / EndoDAC: their loop `range(num_frames - 1)` counts relative poses (N - 1 of
+    them), so the last frame pair is never a 2-frame snippet of its own (Monodepth2, counting frames, has N - 1).
 
     The rotation error of a snippet is that of their `compute_re`: over the snippet's n accumulated poses (the
     first the identity) the angle of R_gt R_pred^-1, arctan2(||s||, trace - 1) with s the skew vector of
@@ -215,12 +223,15 @@ def snippet_ate(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 
     pose numbers (and the paper's RPE_r) are degrees; multiply by pi / 180 to compare with the raw script.
 
     Args:
-        T_wc_pred: (N, 4, 4) estimated camera-to-world, N >= 2.
+        T_wc_pred: (N, 4, 4) estimated camera-to-world, N >= 3.
         T_wc_gt: (N, 4, 4) ground-truth camera-to-world.
-        track_length: frames per snippet (5 in the published protocol).
+        track_length: frames per snippet (5 in the published protocol), >= 2.
 
     Returns:
-        {'snippet_ate_mean', 'snippet_ate_std', 'snippet_re_deg_mean', 'snippets'}.
+        {'snippet_ate_mean', 'snippet_ate_std', 'snippet_re_deg_mean', 'snippets' (N - 2)}.
+
+    Raises:
+        ValueError: fewer than 3 poses or track_length < 2.
     """
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
     ates, res = _snippet_errors(pred, gt, track_length)
@@ -284,9 +295,9 @@ class PoseErrors:
     rpe_rot_deg: np.ndarray
     """(N-1,) RPE rotation error of each 1-frame pair (degrees)."""
     snippet_ate: np.ndarray
-    """(N-1,) ATE of each snippet (SfMLearner protocol)."""
+    """(N-2,) ATE of each snippet (start frames 0 .. N-3, SfMLearner / EndoDAC protocol)."""
     snippet_re_deg: np.ndarray
-    """(N-1,) rotation error of each snippet: mean angle over its accumulated poses (degrees)."""
+    """(N-2,) rotation error of each snippet: mean angle over its accumulated poses (degrees)."""
 
     def metrics(self) -> PoseMetrics:
         """The sequence's pose numbers (RMSEs for ATE and RPE, means over snippets)."""
@@ -387,7 +398,7 @@ def pool_pose_intervals(
     intervals; half-widths are never averaged. The pooled moments are exact (each record keeps its sample's n,
     mean and std), so the interval equals a t-interval over the concatenated snippet values, centred on the
     printed overall value (`means`, frame-weighted over sequences), which differs from the pooled snippet mean
-    by the weights only (a sequence of N frames has N - 1 snippets).
+    by the weights only (a sequence of N frames has N - 2 snippets).
 
     RPE (an RMSE per sequence): the printed overall is the frame-weighted mean of the sequences' RMSEs, not the
     RMSE of all pairs pooled (which is larger whenever the sequences differ), so its half-width is that of this
@@ -403,9 +414,11 @@ def pool_pose_intervals(
             sequence with n pairs).
 
     Returns:
-        {'level', 'n' (units per metric when they agree, else None), 't', 'quantile', 'reason' (why a metric has
-        no interval: the ATE never has one), 'metrics': {name: {'half_width', 'lo', 'hi'} or None for every name
-        of `POSE_METRICS`}, 'samples': {name: {'n', 'mean', 'std', 'of'}} (the moments it was built from)}.
+        {'level', 'n' (units per metric when they agree, else None: a sequence of N frames has N - 2 snippets
+        but N - 1 pairs, so a trajectory's record has None and each metric's count is in 'samples'), 't',
+        'quantile', 'reason' (why a metric has no interval: the ATE never has one), 'metrics': {name:
+        {'half_width', 'lo', 'hi'} or None for every name of `POSE_METRICS`}, 'samples': {name: {'n', 'mean',
+        'std', 'of'}} (the moments it was built from)}.
 
     Raises:
         ValueError: a record without 'samples' (one written before pose intervals existed).
@@ -446,8 +459,14 @@ def pool_pose_intervals(
 
 
 def pose_errors(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 5) -> PoseErrors:
-    """Per-frame ATE residuals, per-pair RPE (delta 1 frame, Sim(3)-aligned) and per-snippet errors (N >= 3)."""
+    """Per-frame ATE residuals, per-pair RPE (delta 1 frame, Sim(3)-aligned) and per-snippet errors (N >= 3).
+
+    Raises:
+        ValueError: fewer than 3 poses (the caller, `evaluate`, skips such sequences' pose metrics).
+    """
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
+    if len(gt) < 3:
+        raise ValueError(f"pose metrics need >= 3 poses (a Sim(3) fit and N - 2 >= 1 snippets), got {len(gt)}")
     aligned = align_trajectory(pred, gt)
     trans, rot = _rpe_pair_errors(aligned, gt, 1)
     ates, res = _snippet_errors(pred, gt, track_length)

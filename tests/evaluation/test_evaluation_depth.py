@@ -116,9 +116,27 @@ def test_scale_shift_disparity_recovers_affine_disparity():
 
 
 def test_released_resizes_both_maps_to_320x256_nearest():
-    pred, gt = _quarter_pattern(shape=(64, 80))  # an integer factor: nearest upsampling repeats pixels exactly
+    """Prediction and GT of different sizes, patterns of whole columns, so only resizing both to one grid can score
+    them, and the value is that of the 256x320 grid (nearest: 8x and 4x column repeats)."""
+    gt = np.full((64, 80), 100.0)
+    gt[:, :31] = 50.0  # x4 -> columns 0..123 at 50 mm, 124..319 at 100 mm
+    pred = np.full((32, 40), 50.0)
+    pred[:, :10] = 25.0  # x8 -> columns 0..79 at 25, 80..319 at 50
+    # On 256x320: median GT 100 (196 of 320 columns), median prediction 50 (240 of 320): scale 2, so the prediction
+    # is 50 on columns 0..79 and 100 on 80..319. Columns 80..123 (44 of 320) have GT 50 and prediction 100 (ratio
+    # 2), every other pixel is exact: AbsRel 44/320 = 0.1375, SqRel 0.1375 * 50^2 / 50, RMSE sqrt(0.1375 * 50^2),
+    # RMSE log ln 2 sqrt(0.1375), delta < 1.25^k 1 - 0.1375 for k = 1..3 (2 > 1.25^3). Scored at the prediction's
+    # 32x40 instead (GT nearest-downsampled: columns 0..15 at 50) it would be 6/40 = 0.15; a bilinear resize would
+    # blend the GT's step; and without any resize the two sizes cannot be compared at all.
+    frac = 44 / 320
     res = evaluate_sequence([pred], [gt], "released")
-    assert res.metrics["abs_rel"] == pytest.approx(0.125)
+    assert res.metrics["abs_rel"] == pytest.approx(frac, rel=1e-12)
+    assert res.metrics["sq_rel"] == pytest.approx(frac * 50.0, rel=1e-12)
+    assert res.metrics["rmse"] == pytest.approx(math.sqrt(frac * 2500.0), rel=1e-12)
+    assert res.metrics["rmse_log"] == pytest.approx(math.log(2.0) * math.sqrt(frac), rel=1e-12)
+    for k in (1, 2, 3):
+        assert res.metrics[f"delta{k}"] == pytest.approx(1.0 - frac, rel=1e-12)
+    assert res.scales == pytest.approx([2.0])  # the one median ratio of the sequence
     # a protocol scored on the prediction's grid refuses maps of different sizes (per_frame_median scores at the
     # GT's resolution instead: tests/evaluation/test_evaluation_endodac.py)
     on_pred_grid = get_protocol("per_frame_median", overrides={"score_at": "prediction"})

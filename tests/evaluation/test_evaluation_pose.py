@@ -7,7 +7,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from endo3r.evaluation.metrics import ate_rmse
-from endo3r.evaluation.pose import ate, evo_ate, evo_rpe, pose_metrics, rotation_angle_deg, rpe, snippet_ate
+from endo3r.evaluation.pose import (
+    ate,
+    evo_ate,
+    evo_rpe,
+    pose_errors,
+    pose_metrics,
+    rotation_angle_deg,
+    rpe,
+    snippet_ate,
+)
 
 
 def _trajectory(n, seed):
@@ -87,16 +96,31 @@ def _positions(xyz, rotations=None):
 
 
 def test_snippet_ate_hand_made():
-    gt = _positions([[0, 0, 0], [1, 0, 0], [2, 0, 0]])
-    pred = _positions([[0, 0, 0], [1, 0, 0], [1, 1, 0]])
-    # snippet 0 (frames 0-2): scale 3/3 = 1, residual (1, -1, 0) -> sqrt(2)/3
-    # snippet 1 (frames 1-2, in frame 1): pred (0, 1, 0) vs gt (1, 0, 0) -> scale 0 -> sqrt(1)/2
+    gt = _positions([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    pred = _positions([[0, 0, 0], [1, 0, 0], [1, 1, 0], [1, 1, 1]])
+    # 4 frames: start frames 0 .. N-3 = 0, 1 (the last pair, frames 2-3, is no snippet of its own)
+    # snippet 0 (frames 0-3): scale (0 + 1 + 2 + 3) / (0 + 1 + 2 + 3) = 1, residuals 0, 0, (-1, 1, 0), (-2, 1, 1)
+    #   -> sqrt(2 + 6) / 4 = sqrt(2) / 2
+    # snippet 1 (frames 1-3, in frame 1): pred (0,0,0), (0,1,0), (0,1,1) vs gt (0,0,0), (1,0,0), (2,0,0): gt . pred
+    #   = 0 -> scale 0, residual -gt -> sqrt(1 + 4) / 3 = sqrt(5) / 3
     out = snippet_ate(pred, gt)
     assert out["snippets"] == 2
-    assert out["snippet_ate_mean"] == pytest.approx((math.sqrt(2) / 3 + 0.5) / 2)
+    assert out["snippet_ate_mean"] == pytest.approx((math.sqrt(2) / 2 + math.sqrt(5) / 3) / 2, rel=1e-12)
+    assert out["snippet_ate_std"] == pytest.approx(abs(math.sqrt(2) / 2 - math.sqrt(5) / 3) / 2, rel=1e-12)
     assert out["snippet_re_deg_mean"] == pytest.approx(0.0)
     # a doubled trajectory is only a scale: zero error
-    assert snippet_ate(_positions([[0, 0, 0], [2, 0, 0], [4, 0, 0]]), gt)["snippet_ate_mean"] == pytest.approx(0.0)
+    doubled = _positions(2 * gt[:, :3, 3])
+    assert snippet_ate(doubled, gt)["snippet_ate_mean"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_snippet_ate_needs_three_poses():
+    gt = _positions([[0, 0, 0], [1, 0, 0]])
+    with pytest.raises(ValueError, match=r"snippet_ate needs >= 3 poses .* got 2 poses"):
+        snippet_ate(gt, gt)
+    with pytest.raises(ValueError, match=r"pose metrics need >= 3 poses .* got 2"):
+        pose_metrics(gt, gt)
+    with pytest.raises(ValueError, match="track_length 1"):
+        snippet_ate(_positions(np.zeros((4, 3))), _positions(np.zeros((4, 3))), track_length=1)
 
 
 def test_snippet_rotation_error():
@@ -105,20 +129,21 @@ def test_snippet_rotation_error():
     gt = _positions(zero)
     pred = _positions(zero, np.stack([np.eye(3), Rz, Rz]))
     # AF-SfMLearner compute_re: angles of the accumulated snippet rotations, the identity entry included.
-    # snippet 0 (frames 0-2): 0, 10, 10 deg -> 20/3; snippet 1 (frames 1-2): 0, 0 -> 0. The old mean of
-    # frame-to-frame steps gave (10 + 0) / 2 = 5 and 0 -> 2.5.
-    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(10 / 3)
+    # 3 frames: one snippet (frames 0-2): 0, 10, 10 deg -> 20/3 (a mean of the frame-to-frame steps 10, 0 would
+    # give 5).
+    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(20 / 3)
 
 
 def test_snippet_rotation_error_of_a_steady_drift():
     # GT never turns, the estimate turns beta more each frame: a snippet of m frames has accumulated angles
-    # 0, beta, .., (m-1) beta, mean (m-1) beta / 2. 8 frames, length 5: m = 5,5,5,5,4,3,2 -> 2,2,2,2,1.5,1,0.5 beta.
+    # 0, beta, .., (m-1) beta, mean (m-1) beta / 2. 8 frames, length 5, start frames 0 .. 5: m = 5,5,5,5,4,3
+    # -> 2,2,2,2,1.5,1 beta, mean 10.5 beta / 6 = 7 beta / 4.
     beta = 3.0
     gt = _positions(np.zeros((8, 3)))
     pred = _positions(
         np.zeros((8, 3)), Rotation.from_rotvec(np.outer(np.radians(beta * np.arange(8)), [1.0, 0, 0])).as_matrix()
     )
-    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(11 * beta / 7, rel=1e-12)
+    assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(7 * beta / 4, rel=1e-12)
 
 
 def _compute_re_rad(T_wc_pred, T_wc_gt, length=5):
@@ -134,7 +159,7 @@ def _compute_re_rad(T_wc_pred, T_wc_gt, length=5):
         return out
 
     res = []
-    for i in range(len(T_wc_gt) - 1):
+    for i in range(len(T_wc_gt) - 2):  # the reference's range(num_frames - 1), num_frames = N - 1 relative poses
         errs = []
         for g, p in zip(accumulated(T_wc_gt, i), accumulated(T_wc_pred, i)):
             R = g @ np.linalg.inv(p)
@@ -151,6 +176,51 @@ def test_snippet_rotation_error_is_the_published_compute_re_in_degrees():
     assert expected > 1.0  # a real error, not the trivial 0
     assert snippet_ate(pred, gt)["snippet_re_deg_mean"] == pytest.approx(expected, rel=1e-10)
     assert pose_metrics(pred, gt).snippet_re_deg == pytest.approx(expected, rel=1e-10)
+
+
+def _reference_snippet_loop(T_wc_pred, T_wc_gt, track_length=5):
+    """The AF-SfMLearner / EndoDAC `evaluate_pose.py` loop as notes/data.md 3.3 writes it, on local (relative)
+    poses: num_frames is the number of RELATIVE poses, snippets start at range(num_frames - 1), each takes
+    local[i : i + track_length - 1] accumulated from an identity origin (dump_xyz), then offset, LS scale and
+    sqrt(sum) / N. Returns the per-snippet ATEs."""
+
+    def local(T):  # T_{k-1 <- k}: camera k in camera k-1, one per frame pair
+        return np.array([np.linalg.inv(T[k - 1]) @ T[k] for k in range(1, len(T))])
+
+    def dump_xyz(rel):
+        c, xyzs = np.eye(4), [np.zeros(3)]
+        for T in rel:
+            c = c @ T
+            xyzs.append(c[:3, 3].copy())
+        return np.array(xyzs)
+
+    gt_local, pred_local = local(T_wc_gt), local(T_wc_pred)
+    num_frames = gt_local.shape[0]
+    ates = []
+    for i in range(num_frames - 1):
+        xyz_gt = dump_xyz(gt_local[i : i + track_length - 1])
+        xyz_pred = dump_xyz(pred_local[i : i + track_length - 1])
+        offset = xyz_gt[0] - xyz_pred[0]
+        pred = xyz_pred + offset[None, :]
+        scale = np.sum(xyz_gt * pred) / np.sum(pred**2)
+        ates.append(np.sqrt(np.sum((pred * scale - xyz_gt) ** 2)) / xyz_gt.shape[0])
+    return np.array(ates)
+
+
+@pytest.mark.parametrize(("frames", "track_length"), [(3, 5), (4, 5), (9, 5), (9, 3), (6, 2)])
+def test_snippet_ate_is_the_reference_loop(frames, track_length):
+    gt = _trajectory(frames, 20 + frames)
+    pred = _sim3(_noisy(gt, 30 + frames), 0.2, Rotation.from_rotvec([0.4, -0.3, 1.0]).as_matrix(), np.ones(3))
+    expected = _reference_snippet_loop(pred, gt, track_length)
+    assert len(expected) == frames - 2  # N - 2 snippets, start frames 0 .. N-3
+    out = snippet_ate(pred, gt, track_length)
+    assert out["snippets"] == len(expected)
+    assert expected.mean() > 1e-3  # a real error, not the trivial 0
+    assert out["snippet_ate_mean"] == pytest.approx(expected.mean(), rel=1e-10)
+    assert out["snippet_ate_std"] == pytest.approx(expected.std(), rel=1e-9)
+    errors = pose_errors(pred, gt, track_length)
+    np.testing.assert_allclose(errors.snippet_ate, expected, rtol=1e-10)
+    assert errors.snippet_re_deg.shape == (frames - 2,) and errors.rpe_trans.shape == (frames - 1,)
 
 
 def test_rotation_angle_is_the_geodesic_angle():

@@ -16,20 +16,24 @@ from endo3r.evaluation.metrics import t_interval
 from endo3r.evaluation.pose import POSE_METRICS, PoseErrors, pool_pose_intervals, pose_errors, pose_metrics
 from endo3r.evaluation.report import collect_rows, csv_report, load_summary, main, markdown_report
 
+T_975_3 = 3.1824463052837078  # t_{0.975, 3}
 T_975_4 = 2.7764451051977987  # t_{0.975, 4}
-T_975_9 = 2.262157162798205  # t_{0.975, 9}
+T_975_7 = 2.364624251592784  # t_{0.975, 7}
+T_975 = {3: T_975_3, 4: T_975_4}
+"""t_{0.975, df} by degrees of freedom, for the hand-computed intervals below."""
 SIN = [0.6, 0.8, 0.0, 0.28, 0.96]
 """sin(beta_i) of the predicted camera turns (3-4-5 and 7-24-25 triangles, so every error below is exact)."""
 COS = [0.8, 0.6, 1.0, 0.96, 0.28]
 BETA_DEG = [math.degrees(math.atan2(s, c)) for s, c in zip(SIN, COS)] + [0.0]
 """Turn of each of the 6 predicted cameras about the optical axis z (the last one unturned)."""
 
-# Snippets of 2 frames: GT step d (unit, in the xy-plane), predicted step Rz(-beta) d: the LS scale is cos(beta)
-# and the snippet ATE sqrt(|d_perp|^2) / 2 = sin(beta) / 2 -> 0.3, 0.4, 0, 0.14, 0.48. By hand: mean 0.264,
-# squared deviations 0.001296 + 0.018496 + 0.069696 + 0.015376 + 0.046656 = 0.15152, var 0.03788,
-# sem = sqrt(0.03788 / 5) = sqrt(0.007576).
-SNIPPET_MEAN = 0.264
-SNIPPET_HALF = T_975_4 * math.sqrt(0.007576)
+# Snippets of 2 frames: GT step d (unit, in the xy-plane), predicted step Rz(-beta_i) d: the LS scale is cos(beta_i)
+# and the snippet ATE sqrt(|d_perp|^2) / 2 = sin(beta_i) / 2. 6 frames give 4 snippets (start frames 0 .. N-3;
+# the last pair, frames 4-5, is no snippet, as in the reference): 0.3, 0.4, 0, 0.14. By hand: mean 0.84 / 4 = 0.21,
+# squared deviations 0.0081 + 0.0361 + 0.0441 + 0.0049 = 0.0932, var 0.0932 / 3, sem = sqrt(0.0932 / 12).
+SNIPPET_SIN = SIN[:4]
+SNIPPET_MEAN = 0.21
+SNIPPET_HALF = T_975_3 * math.sqrt(0.0932 / 12)
 # 1-frame pairs (the cameras sit on the GT centres, so the Sim(3) alignment is the identity): translation error
 # |Rz(-beta) d - d| = 2 sin(beta / 2), squared 2 (1 - cos beta) -> 0.4, 0.8, 0, 0.08, 1.44. Mean 0.544 (RMSE
 # sqrt(0.544)); squared deviations 0.020736 + 0.065536 + 0.295936 + 0.215296 + 0.802816 = 1.40032, var 0.35008,
@@ -37,9 +41,9 @@ SNIPPET_HALF = T_975_4 * math.sqrt(0.007576)
 RPE_T_RMSE = math.sqrt(0.544)
 RPE_T_HALF = T_975_4 * math.sqrt(0.070016) / (2 * RPE_T_RMSE)
 # Rotation error of a 1-frame pair: the relative turn |beta_{i+1} - beta_i|. A 2-frame snippet averages the angles
-# of its 2 accumulated poses (compute_re): the identity (0) and that turn, so half of it.
+# of its 2 accumulated poses (compute_re): the identity (0) and that turn, so half of it (first 4 pairs only).
 TURNS = [abs(b - a) for a, b in zip(BETA_DEG[:-1], BETA_DEG[1:])]
-SNIPPET_RE = [t / 2 for t in TURNS]
+SNIPPET_RE = [t / 2 for t in TURNS[:4]]
 
 
 def _rz(deg: float) -> np.ndarray:
@@ -61,11 +65,11 @@ def _known_pair() -> tuple[np.ndarray, np.ndarray]:
 
 
 def _by_hand(values) -> tuple[float, float]:
-    """(mean, half-width) of the 95% t-interval of 5 values, from the textbook formulas."""
+    """(mean, half-width) of the 95% t-interval of 4 or 5 values, from the textbook formulas."""
     x = [float(v) for v in values]
     mean = sum(x) / len(x)
     var = sum((v - mean) ** 2 for v in x) / (len(x) - 1)
-    return mean, T_975_4 * math.sqrt(var / len(x))
+    return mean, T_975[len(x) - 1] * math.sqrt(var / len(x))
 
 
 def _random_trajectory(n: int, seed: int) -> np.ndarray:
@@ -86,18 +90,21 @@ def _random_trajectory(n: int, seed: int) -> np.ndarray:
 def test_known_snippet_and_pair_errors_give_the_hand_computed_intervals():
     pred, gt = _known_pair()
     errors = pose_errors(pred, gt, track_length=2)
-    np.testing.assert_allclose(errors.snippet_ate, [s / 2 for s in SIN], atol=1e-12)
+    np.testing.assert_allclose(errors.snippet_ate, [s / 2 for s in SNIPPET_SIN], atol=1e-12)
     np.testing.assert_allclose(errors.rpe_trans**2, [2 * (1 - c) for c in COS], atol=1e-12)
     np.testing.assert_allclose(errors.snippet_re_deg, SNIPPET_RE, atol=1e-9)
     np.testing.assert_allclose(errors.rpe_rot_deg, TURNS, atol=1e-9)
     ci = errors.intervals()
     m = errors.metrics()
-    assert ci["n"] == 5 and ci["t"] == pytest.approx(T_975_4, abs=1e-12) and ci["level"] == 0.95
+    # 4 snippets but 5 frame pairs: no single unit count or t for the record, each metric has its own
+    assert ci["n"] is None and ci["t"] is None and ci["level"] == 0.95
+    assert ci["samples"]["snippet_ate"]["n"] == 4 and ci["samples"]["rpe_trans"]["n"] == 5
     assert ci["metrics"]["ate"] is None and "ate" in ci["reason"]
     snip = ci["metrics"]["snippet_ate"]
     assert m.snippet_ate == pytest.approx(SNIPPET_MEAN, abs=1e-12)
     assert snip["half_width"] == pytest.approx(SNIPPET_HALF, rel=1e-9)
-    assert (snip["lo"], snip["hi"]) == pytest.approx((SNIPPET_MEAN - SNIPPET_HALF, SNIPPET_MEAN + SNIPPET_HALF))
+    # 0.21 - 0.2805 < 0: `lo` stops at 0 (an error is never negative)
+    assert SNIPPET_MEAN < SNIPPET_HALF and (snip["lo"], snip["hi"]) == pytest.approx((0.0, SNIPPET_MEAN + SNIPPET_HALF))
     re_mean, re_half = _by_hand(SNIPPET_RE)
     assert m.snippet_re_deg == pytest.approx(re_mean, abs=1e-9)
     assert ci["metrics"]["snippet_re_deg"]["half_width"] == pytest.approx(re_half, rel=1e-9)
@@ -107,7 +114,7 @@ def test_known_snippet_and_pair_errors_give_the_hand_computed_intervals():
     sq_mean, sq_half = _by_hand([t * t for t in TURNS])
     assert m.rpe_rot_deg == pytest.approx(math.sqrt(sq_mean), rel=1e-12)
     assert ci["metrics"]["rpe_rot_deg"]["half_width"] == pytest.approx(sq_half / (2 * math.sqrt(sq_mean)), rel=1e-9)
-    assert ci["samples"]["snippet_ate"]["n"] == 5 and "snippet" in ci["samples"]["snippet_ate"]["of"]
+    assert "snippet" in ci["samples"]["snippet_ate"]["of"] and ci["samples"]["snippet_re_deg"]["n"] == 4
     json.loads(json.dumps(ci, allow_nan=False))
     # the refactored metrics are still the published ones
     assert pose_metrics(pred, gt, track_length=2) == m and m.ate == pytest.approx(0.0, abs=1e-12)
@@ -121,7 +128,8 @@ def test_zero_noise_trajectories_have_zero_half_widths():
     pred[:, :3, 3] = s * gt[:, :3, 3] @ R.T + np.array([5.0, -3.0, 1.0])  # one Sim(3) of the GT
     errors = pose_errors(pred, gt)
     ci = errors.intervals()
-    assert ci["n"] == 8 and ci["metrics"]["ate"] is None
+    assert ci["samples"]["snippet_ate"]["n"] == 7 and ci["samples"]["rpe_trans"]["n"] == 8
+    assert ci["n"] is None and ci["metrics"]["ate"] is None
     for name in ("rpe_trans", "rpe_rot_deg", "snippet_ate", "snippet_re_deg"):
         assert ci["metrics"][name]["half_width"] == pytest.approx(0.0, abs=1e-6), name
         assert getattr(errors.metrics(), name) == pytest.approx(0.0, abs=1e-6), name
@@ -132,10 +140,11 @@ def test_zero_noise_trajectories_have_zero_half_widths():
 def test_pooling_is_the_interval_over_all_units_not_averaged_half_widths():
     pred, gt = _known_pair()
     rec = pose_errors(pred, gt, track_length=2).intervals()
-    # two copies of the same five snippets: n 10, mean unchanged, var = 2 * 0.15152 / 9
+    # two copies of the same four snippets: n 8, mean unchanged, squared deviations 2 * 0.0932, var 0.1864 / 7
     twice = pool_pose_intervals([rec, rec], {k: 0.0 if k == "ate" else SNIPPET_MEAN for k in POSE_METRICS})
-    assert twice["n"] == 10 and twice["t"] == pytest.approx(T_975_9, abs=1e-9)
-    half = T_975_9 * math.sqrt(2 * 0.15152 / 9 / 10)
+    assert twice["samples"]["snippet_ate"]["n"] == 8 and twice["samples"]["rpe_trans"]["n"] == 10
+    assert twice["n"] is None and twice["t"] is None
+    half = T_975_7 * math.sqrt(0.1864 / 7 / 8)
     assert twice["metrics"]["snippet_ate"]["half_width"] == pytest.approx(half, rel=1e-9)
     assert twice["metrics"]["snippet_ate"]["hi"] == pytest.approx(SNIPPET_MEAN + half, abs=1e-12)
     # two different sequences: exactly the t-interval over the concatenated per-unit values
@@ -145,7 +154,7 @@ def test_pooling_is_the_interval_over_all_units_not_averaged_half_widths():
     for name in ("snippet_ate", "snippet_re_deg"):  # snippets: the t-interval over all of them
         joint = t_interval(np.concatenate([mine.samples()[name], other.samples()[name]]))
         assert pooled["metrics"][name]["half_width"] == pytest.approx(joint.half_width, rel=1e-9), name
-        assert pooled["samples"][name]["n"] == 11
+        assert pooled["samples"][name]["n"] == 4 + 5  # 6 and 7 frames
     for name in ("rpe_trans", "rpe_rot_deg"):  # the frame-weighted mean of two RMSEs (6 and 7 frames)
         sq = [mine.samples()[name], other.samples()[name]]
         v = [(w / 13) ** 2 * np.var(x, ddof=1) / (4 * len(x) * np.mean(x)) for w, x in zip((6, 7), sq)]
@@ -237,21 +246,22 @@ def test_summary_results_and_report_show_pose_intervals(tmp_path):
     assert seq_ci["metrics"]["snippet_ate"]["half_width"] == pytest.approx(SNIPPET_HALF, rel=1e-9)
     overall = summary["overall"]["pose"]
     assert overall["frames"] == 12 and overall["snippet_ate"] == pytest.approx(SNIPPET_MEAN, abs=1e-12)
-    # the overall pools both sequences' snippets (n 10), it does not average the two 5-snippet half-widths
-    half10 = T_975_9 * math.sqrt(2 * 0.15152 / 9 / 10)
-    assert overall["ci95"]["n"] == 10 and overall["ci95"]["metrics"]["ate"] is None
-    assert overall["ci95"]["metrics"]["snippet_ate"]["half_width"] == pytest.approx(half10, rel=1e-9)
+    # the overall pools both sequences' snippets (n 8), it does not average the two 4-snippet half-widths
+    half8 = T_975_7 * math.sqrt(0.1864 / 7 / 8)
+    assert overall["ci95"]["samples"]["snippet_ate"]["n"] == 8 and overall["ci95"]["metrics"]["ate"] is None
+    assert overall["ci95"]["metrics"]["snippet_ate"]["half_width"] == pytest.approx(half8, rel=1e-9)
     rpe_half = overall["ci95"]["metrics"]["rpe_trans"]["half_width"]
     results = (tmp_path / "results.md").read_text()
-    assert f"{SNIPPET_MEAN:.4f} ± {SNIPPET_HALF:.4f}" in results and f"{SNIPPET_MEAN:.4f} ± {half10:.4f}" in results
+    assert f"{SNIPPET_MEAN:.4f} ± {SNIPPET_HALF:.4f}" in results and f"{SNIPPET_MEAN:.4f} ± {half8:.4f}" in results
     assert f"{RPE_T_RMSE:.4f} ± {rpe_half:.4f}" in results
-    assert load_summary(tmp_path / "summary.json")["overall"]["pose"]["ci95"]["n"] == 10
+    loaded = load_summary(tmp_path / "summary.json")["overall"]["pose"]["ci95"]
+    assert loaded["n"] is None and loaded["samples"]["rpe_trans"]["n"] == 10  # 8 snippets, 10 pairs: no one count
 
     text = main([str(tmp_path), "--ate", "snippet"])
-    assert f"| {SNIPPET_MEAN:.3f} ± {half10:.3f} |" in text and f"| {RPE_T_RMSE:.3f} ± {rpe_half:.3f} |" in text
+    assert f"| {SNIPPET_MEAN:.3f} ± {half8:.3f} |" in text and f"| {RPE_T_RMSE:.3f} ± {rpe_half:.3f} |" in text
     assert "Pose ± :" in text
     (row,) = collect_rows([tmp_path])  # --ate full: the ATE has no interval, the RPE columns still do
-    assert row.pose_intervals["ate"] is None and row.pose_interval_n == 10
+    assert row.pose_intervals["ate"] is None and row.pose_interval_n is None  # snippets and pairs differ
     full = markdown_report([row])
     pose_table = full.split("### Pose")[1]
     assert f"| {row.values['ate']:.3f} | " in pose_table and f"{RPE_T_RMSE:.3f} ± {rpe_half:.3f}" in pose_table
@@ -259,7 +269,7 @@ def test_summary_results_and_report_show_pose_intervals(tmp_path):
     assert "±" not in hidden and f"| {SNIPPET_MEAN:.3f} |" in hidden
     record = next(csv.DictReader(io.StringIO(csv_report(collect_rows([tmp_path], ate="snippet")))))
     assert float(record["ate_mm_ci95"]) == overall["ci95"]["metrics"]["snippet_ate"]["half_width"]
-    assert float(record["rpe_trans_mm_ci95"]) == rpe_half and int(record["pose_ci95_n"]) == 10
+    assert float(record["rpe_trans_mm_ci95"]) == rpe_half and record["pose_ci95_n"] == ""
     assert next(csv.DictReader(io.StringIO(csv_report([row]))))["ate_mm_ci95"] == ""
     # a summary from before the pose intervals: means alone, empty CSV cells
     for where in (summary["overall"], *summary["sequences"].values()):
@@ -285,3 +295,19 @@ def test_a_malformed_pose_interval_record_names_the_file(tmp_path):
     (tmp_path / "summary.json").write_text(json.dumps(s))
     with pytest.raises(ValueError, match=r"overall\.pose\.ci95\.metrics\.rpe_trans"):
         load_summary(tmp_path / "summary.json")
+
+
+def test_a_two_frame_sequence_skips_its_pose_metrics_and_the_rest_is_scored(caplog):
+    """N - 2 snippets need N >= 3: a 2-frame sequence gets no pose numbers (logged), its depth is still scored and
+    the overall pose numbers are those of the other sequence."""
+    gt = _known_pair()[1]
+    seqs = [_PosedSequence("short", gt[:2]), _PosedSequence("long", gt)]
+    with caplog.at_level("WARNING", logger="endo3r.evaluation.evaluate"):
+        report = evaluate_sequences(seqs, _KnownPoses(), "released", dataset="synthetic", snippet_length=2)
+    assert "sequence short" in caplog.text and "pose metrics skipped" in caplog.text
+    short, long = report["sequences"]["short"], report["sequences"]["long"]
+    assert not short.get("pose") and short["depth"]["released"]["frames"] == 2
+    assert long["pose"]["snippet_ate"] == pytest.approx(SNIPPET_MEAN, abs=1e-12)
+    overall = report["overall"]["pose"]
+    assert overall["frames"] == 6 and overall["snippet_ate"] == pytest.approx(SNIPPET_MEAN, abs=1e-12)
+    assert overall["ci95"]["metrics"]["snippet_ate"]["half_width"] == pytest.approx(SNIPPET_HALF, rel=1e-9)
