@@ -21,7 +21,8 @@ CSV as separate `<metric>_ci95` half-width columns plus `depth_ci95_n`, after th
 columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE over the 1-frame pairs (of the
 frame-weighted mean of the sequences' RMSEs), the snippet ATE over all snippets pooled; the whole-trajectory ATE has
 none (one Sim(3) fit over every frame), so `--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`,
-`rpe_trans_mm_ci95`, `pose_ci95_n` (units the pose intervals are over), last. Summaries written before the intervals
+`rpe_trans_mm_ci95`, `pose_ci95_n` (frame pairs the RPE intervals are over), `snippet_ci95_n` (snippets the
+snippet ATE's is over), last. Summaries written before the intervals
 existed, and intervals undefined (< 2 frames), print the mean alone / an empty cell.
 
 Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequences); pose = `overall.pose`
@@ -128,7 +129,9 @@ class ReportRow:
     pose_intervals: dict[str, float | None] = field(default_factory=dict)
     """Pose column key -> half-width of the 95% t-interval of its value (None = none: the full ATE never has one)."""
     pose_interval_n: int | None = None
-    """Snippets / frame pairs the pose intervals are over (None when the summary records none)."""
+    """Frame pairs the RPE intervals are over (None when the summary records none)."""
+    snippet_interval_n: int | None = None
+    """Snippets the snippet-ATE interval is over (N - 2 per sequence, pooled; None when the summary records none)."""
     pose_frames: int | None = None
     """Poses the pose metrics average over (None without pose)."""
     snippet_length: int | None = None
@@ -325,7 +328,10 @@ def summary_row(
     row.snippet_length = int(length) if isinstance(length, int) and not isinstance(length, bool) else None
     pose_ci = (pose or {}).get("ci95")
     if pose_ci is not None:
-        row.pose_interval_n = None if pose_ci.get("n") is None else int(pose_ci["n"])
+        # one count per kind: a sequence of N poses has N - 1 frame pairs but N - 2 snippets
+        samples = pose_ci.get("samples") or {}
+        row.pose_interval_n = _sample_count(samples.get("rpe_trans"))
+        row.snippet_interval_n = _sample_count(samples.get("snippet_ate"))
         for key, metric in (("ate", ATE_KINDS[ate]), ("rpe_rot_deg", "rpe_rot_deg"), ("rpe_trans", "rpe_trans")):
             entry = pose_ci["metrics"].get(metric)
             row.pose_intervals[key] = None if entry is None else entry["half_width"]
@@ -524,8 +530,15 @@ CSV_FIELDS = (
     "depth_ci95_n",
     *(f"{c.csv_name}_ci95" for c in POSE_COLUMNS),
     "pose_ci95_n",
+    "snippet_ci95_n",
 )
 """CSV header, in column order (the t-interval half-widths last, so the older columns keep their places)."""
+
+
+def _sample_count(entry: dict | None) -> int | None:
+    """The `n` of a pose interval's sample record (`ci95.samples[<metric>]`), or None without one."""
+    n = None if entry is None else entry.get("n")
+    return None if n is None else int(n)
 
 
 def csv_report(rows: list[ReportRow]) -> str:
@@ -554,6 +567,7 @@ def csv_report(rows: list[ReportRow]) -> str:
                 "" if r.interval_frames is None else r.interval_frames,
                 *("" if h is None else repr(float(h)) for h in pose_halves),
                 "" if r.pose_interval_n is None else r.pose_interval_n,
+                "" if r.snippet_interval_n is None else r.snippet_interval_n,
             ]
         )
     return buf.getvalue()

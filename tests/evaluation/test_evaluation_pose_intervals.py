@@ -261,7 +261,8 @@ def test_summary_results_and_report_show_pose_intervals(tmp_path):
     assert f"| {SNIPPET_MEAN:.3f} ± {half8:.3f} |" in text and f"| {RPE_T_RMSE:.3f} ± {rpe_half:.3f} |" in text
     assert "Pose ± :" in text
     (row,) = collect_rows([tmp_path])  # --ate full: the ATE has no interval, the RPE columns still do
-    assert row.pose_intervals["ate"] is None and row.pose_interval_n is None  # snippets and pairs differ
+    assert row.pose_intervals["ate"] is None
+    assert (row.pose_interval_n, row.snippet_interval_n) == (10, 8)  # two sequences of 6 poses: 2 x 5 pairs, 2 x 4
     full = markdown_report([row])
     pose_table = full.split("### Pose")[1]
     assert f"| {row.values['ate']:.3f} | " in pose_table and f"{RPE_T_RMSE:.3f} ± {rpe_half:.3f}" in pose_table
@@ -269,7 +270,8 @@ def test_summary_results_and_report_show_pose_intervals(tmp_path):
     assert "±" not in hidden and f"| {SNIPPET_MEAN:.3f} |" in hidden
     record = next(csv.DictReader(io.StringIO(csv_report(collect_rows([tmp_path], ate="snippet")))))
     assert float(record["ate_mm_ci95"]) == overall["ci95"]["metrics"]["snippet_ate"]["half_width"]
-    assert float(record["rpe_trans_mm_ci95"]) == rpe_half and record["pose_ci95_n"] == ""
+    assert float(record["rpe_trans_mm_ci95"]) == rpe_half
+    assert (record["pose_ci95_n"], record["snippet_ci95_n"]) == ("10", "8")
     assert next(csv.DictReader(io.StringIO(csv_report([row]))))["ate_mm_ci95"] == ""
     # a summary from before the pose intervals: means alone, empty CSV cells
     for where in (summary["overall"], *summary["sequences"].values()):
