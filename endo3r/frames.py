@@ -2,14 +2,16 @@
 
 `open_frames` opens a video file, a folder of images (in natural name order), a capture device index (`0` =
 /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...) once, as a `FrameSource`
-that yields RGB uint8 frames, decoding lazily so a live or arbitrarily long source runs in bounded memory, and tells
-the frame count and rate the source declares; `iter_frames`, `frame_count` and `source_fps` each ask it one thing;
+that yields RGB uint8 frames, decoding lazily so a live or arbitrarily long source runs in bounded memory (every
+`stride`-th frame, optionally one `view` of a stereo frame: `select_view`), and tells the frame count and rate the
+source declares; `iter_frames`, `frame_count` and `source_fps` each ask it one thing;
 `as_rgb_frame` checks a frame fed to the online loop and `fit_image` centre-crops and resizes it to the model
 resolution. OpenCV and numpy only (no torch import), so tools that only read frames stay light.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,21 +20,41 @@ import numpy as np
 
 from endo3r.backends.rectify import crop_resize
 from endo3r.data._common import is_hidden, natural_key
+from endo3r.data._video import split_side_by_side, split_stacked
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "IMAGE_SUFFIXES",
     "SOURCE_KINDS",
     "STREAM_PREFIXES",
+    "BIT_DEPTHS",
+    "COUNT_SLACK",
+    "VIEWS",
     "FrameSource",
     "as_rgb_frame",
+    "check_stride",
+    "crop_kept_fraction",
     "fit_image",
     "frame_count",
     "iter_frames",
     "open_frames",
+    "select_view",
     "source_fps",
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+VIEWS = ("full", "top", "bottom", "left", "right")
+"""Which part of each frame `open_frames(view=...)` keeps: the whole frame, or one view of a stereo pair stacked top
+(left camera) over bottom (SCARED rgb.mp4, StereoMIS) or laid out left | right (a da Vinci side-by-side output)."""
+
+BIT_DEPTHS = (10, 12, 14, 16)
+"""Bit depths a 16-bit image may hold (a 12-bit sensor's frames saved as 16-bit PNG use values below 4096)."""
+
+COUNT_SLACK = 2
+"""Frames a video container may over-state its count by without it being truncation (a common muxer off-by-one or
+two; `endo3r.data._video.iter_video` has the same allowance as `short_ok`)."""
 
 
 def _frame_name(index: int | None) -> str:
@@ -116,6 +138,35 @@ def fit_image(image: np.ndarray, size_hw: tuple[int, int], index: int | None = N
     return out.copy() if np.shares_memory(out, image) else out
 
 
+def crop_kept_fraction(input_hw: tuple[int, int], size_hw: tuple[int, int]) -> float:
+    """Fraction of an (H, W) frame's area that `fit_image`'s centre crop to the aspect of `size_hw` keeps (0..1]."""
+    (h, w), (th, tw) = input_hw, size_hw
+    if h * tw > w * th:  # too tall: rows are cut (the same rounding as crop_resize)
+        return round(w * th / tw) / h
+    if h * tw < w * th:
+        return round(h * tw / th) / w
+    return 1.0
+
+
+def select_view(frame: np.ndarray, view: str, name: str = "frame", index: int = 0) -> np.ndarray:
+    """The part of an (H, W, 3) frame that `view` (one of `VIEWS`) names: the frame itself for `full`, else one half
+    of a stereo pair (top / bottom of a stacked frame, left / right of a side-by-side one); a view, not a copy.
+
+    Raises:
+        DataError: a stacked frame of odd height or a side-by-side one of odd width (the seam is not a row / column).
+        ValueError: `view` is not one of `VIEWS`.
+    """
+    if view == "full":
+        return frame
+    if view in ("top", "bottom"):
+        top, bottom = split_stacked(frame, Path(name), index)
+        return top if view == "top" else bottom
+    if view in ("left", "right"):
+        left, right = split_side_by_side(frame, Path(name), index)
+        return left if view == "left" else right
+    raise ValueError(f"view={view!r}: expected one of {', '.join(VIEWS)}")
+
+
 STREAM_PREFIXES = ("rtsp://", "rtmp://", "http://", "https://", "udp://", "tcp://")
 
 SOURCE_KINDS = ("device", "stream", "video", "folder", "missing")
@@ -137,27 +188,55 @@ def _source_kind(source: str | Path) -> str:
 class FrameSource:
     """An input opened once: its frames, and the frame count and rate it declares.
 
-    Built by `open_frames`. Iterating it (once) yields RGB uint8 (H, W, 3) frames, decoded lazily; the errors of an
-    input that cannot be read (a missing path, a file OpenCV cannot open, a folder without images, an unreadable
-    image) come from that iteration, at its first frame, so a caller can open the input, ask its fps, and still fail
-    where the frames are read. A capture (video file, device, stream) is released when its frames run out, by
-    `close()`, or on leaving a `with` block; a folder's file list is read once, when it is opened.
+    Built by `open_frames`. Iterating it (once) yields RGB uint8 (H, W, 3) frames, decoded lazily: every `stride`-th
+    frame of the source (the others are skipped undecoded), each cut to its `view`. The errors of an input that
+    cannot be read (a missing path, a file OpenCV cannot open, a folder without images, an unreadable image) come
+    from that iteration, at the frame concerned, so a caller can open the input, ask its fps, and still fail where
+    the frames are read. A capture (video file, device, stream) is released when its frames run out, by `close()`,
+    or on leaving a `with` block; a folder's file list is read once, when it is opened.
+
+    A folder's 16-bit images are scaled to 8 bits by the bit depth of the first one (the smallest of `BIT_DEPTHS`
+    that holds its maximum: a 12-bit sensor's frames fill 0..4095, not 0..65535), logged once as `bit_depth`. A video
+    that ends more than `COUNT_SLACK` frames before the count its container declares is warned about (truncated?).
 
     Attributes:
         source: the input as given (`str(source)`), for messages in the caller's terms.
         name: the input as the frame errors name it (the path, the URL, or `capture device N`).
         kind: one of `SOURCE_KINDS`.
+        view: which part of each frame is yielded (one of `VIEWS`).
+        stride: every `stride`-th source frame is yielded (frame i of the iteration is source frame i * stride).
+        frames_read: source frames consumed so far (decoded or skipped by the stride).
+        frames_declared: `source_count` as it stood when the iteration began (None before, or where unknown), still
+            known after the capture is released: with `frames_read`, what a run's metadata records.
+        ended: True once the source ran out (not when the caller stopped early).
+        bit_depth: the bit depth a folder's 16-bit images were scaled by; None until one is read.
     """
 
-    def __init__(self, source: str, name: str, kind: str, capture=None, files: list[Path] | None = None) -> None:
+    def __init__(
+        self,
+        source: str,
+        name: str,
+        kind: str,
+        capture=None,
+        files: list[Path] | None = None,
+        view: str = "full",
+        stride: int = 1,
+    ) -> None:
         self.source = source
         self.name = name
         self.kind = kind
+        self.view = view
+        self.stride = stride
         self._capture = capture
         self._files = files
         self._declared: dict[int, float] = {}
         self._released = False
         self._iterated = False
+        self.frames_read = 0
+        self.frames_declared: int | None = None
+        self.ended = False
+        self.bit_depth: int | None = None
+        self._clip_warned = False
 
     def _declared_value(self, prop: int, what: str) -> float:
         # Read on first use rather than at opening: a caller that only wants the frames never asks the capture for
@@ -173,10 +252,9 @@ class FrameSource:
         return self._declared[prop]
 
     @property
-    def count(self) -> int | None:
-        """How many frames the iteration should yield: a folder's images, or the count a video file's container
-        declares (a container may over-state it: for a progress bar); None for a device, a stream, a missing path,
-        a video OpenCV cannot open or a container that leaves the count out."""
+    def source_count(self) -> int | None:
+        """Frames of the source before the stride: a folder's images, or the count a video file's container declares
+        (a container may over-state it); None where `count` is None."""
         if self._files is not None:
             return len(self._files)
         if self.kind != "video":
@@ -185,12 +263,64 @@ class FrameSource:
         return n if n > 0 else None
 
     @property
+    def count(self) -> int | None:
+        """How many frames the iteration should yield (after the stride): from a folder's images, or from the count a
+        video file's container declares (a container may over-state it: for a progress bar); None for a device, a
+        stream, a missing path, a video OpenCV cannot open or a container that leaves the count out."""
+        n = self.source_count
+        return None if n is None else -(-n // self.stride)
+
+    @property
     def fps(self) -> float | None:
-        """Frame rate a video file, device or stream declares; None for a folder, a missing path, or none declared."""
+        """Frame rate a video file, device or stream declares (of the source, before the stride); None for a
+        folder, a missing path, or none declared."""
         if self._capture is None:
             return None
         fps = self._declared_value(cv2.CAP_PROP_FPS, "frame rate")
         return fps if np.isfinite(fps) and fps > 0 else None
+
+    def frame_file(self, index: int) -> Path | None:
+        """The image file of the iteration's frame `index` (a folder); None for any other source."""
+        if self._files is None or not 0 <= index * self.stride < len(self._files):
+            return None
+        return self._files[index * self.stride]
+
+    def describe(self, index: int) -> str:
+        """Frame `index` of the iteration in the input's terms: its file (folders) or its frame number in the
+        video (with the source frame number when `stride` skips frames), for error messages."""
+        path = self.frame_file(index)
+        if path is not None:
+            return f"{path.name} (frame {index})"
+        return f"frame {index}" + (f" (source frame {index * self.stride})" if self.stride > 1 else "")
+
+    def size_error(self, index: int, hw: tuple[int, int], first_hw: tuple[int, int]) -> str:
+        """The message for frame `index`, of size `hw`, in an input whose frame 0 is `first_hw` (both (H, W) as
+        decoded, after `view`): which files, and why a file may decode at another size than it is stored at."""
+        (h, w), (h0, w0) = hw, first_hw
+        notes = [note for i in (index, 0) if (note := self._orientation_note(i))]
+        odd, first = self.frame_file(index), self.frame_file(0)
+        if odd is not None and first is not None and _is_numbered(first.name) and not _is_numbered(odd.name):
+            notes.append(f"{odd.name} is not numbered like the frames: a thumbnail or stray image? move it out")
+        fix = "split the folder into one per size" if self.kind == "folder" else "cut the video there"
+        return (
+            f"{self.source}: {self.describe(index)} is {w}x{h}, {self.describe(0)} {w0}x{h0}"
+            + "".join(f" ({n})" for n in notes)
+            + "; the frames of one video or image folder must share a size (another size is another camera: "
+            f"{fix}, or resize the frames)"
+        )
+
+    def _orientation_note(self, index: int) -> str | None:
+        # cv2.imread turns an image by its EXIF orientation tag (a phone or camera that was held rotated), so a
+        # file may decode transposed; the stored size is only read here, on the error path.
+        path = self.frame_file(index)
+        if path is None:
+            return None
+        flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH
+        shown, stored = cv2.imread(str(path), flags), cv2.imread(str(path), flags | cv2.IMREAD_IGNORE_ORIENTATION)
+        if shown is None or stored is None or shown.shape[:2] == stored.shape[:2]:
+            return None
+        (hs, ws), (hd, wd) = stored.shape[:2], shown.shape[:2]
+        return f"{path.name} is stored {ws}x{hs}; its EXIF orientation tag rotates it to {wd}x{hd}"
 
     def __iter__(self) -> Iterator[np.ndarray]:
         if self._iterated:
@@ -201,29 +331,82 @@ class FrameSource:
 
     def _read(self) -> Iterator[np.ndarray]:
         if self._capture is not None:
-            try:
-                if not self._capture.isOpened():
-                    raise ValueError(f"{self.name}: OpenCV cannot open it as a video")
-                while True:
-                    ok, bgr = self._capture.read()
-                    if not ok:
-                        break
-                    yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            finally:
-                self.close()
+            yield from self._read_capture()
         elif self._files is not None:
             if not self._files:
                 raise ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
-            for p in self._files:
-                bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-                if bgr is None:
-                    raise ValueError(f"{p}: not a readable image")
-                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            self.frames_declared = len(self._files)
+            for j in range(0, len(self._files), self.stride):
+                image = self._read_image(self._files[j], j // self.stride)
+                self.frames_read = j + 1
+                yield select_view(image, self.view, str(self._files[j]), j // self.stride)
+            self.frames_read, self.ended = len(self._files), True
         else:
             raise FileNotFoundError(
                 f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
                 "or a stream URL)"
             )
+
+    def _read_capture(self) -> Iterator[np.ndarray]:
+        try:
+            if not self._capture.isOpened():
+                raise ValueError(f"{self.name}: OpenCV cannot open it as a video")
+            declared = self.frames_declared = self.source_count  # now: gone once the capture is released
+            while True:
+                if self.frames_read % self.stride:  # demuxed, not decoded: a stride of 25 costs little more
+                    ok, bgr = self._capture.grab(), None
+                else:
+                    ok, bgr = self._capture.read()
+                    ok = ok and bgr is not None
+                if not ok:
+                    break
+                index = self.frames_read // self.stride
+                self.frames_read += 1
+                if bgr is not None:
+                    yield select_view(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.view, self.name, index)
+            self.ended = True
+            if declared is not None and self.frames_read < declared - COUNT_SLACK:
+                logger.warning(
+                    "%s: decoded %d of the %d frames its container declares: the file may be truncated (a copy or "
+                    "recording cut short); the reconstruction covers the frames decoded",
+                    self.name, self.frames_read, declared,
+                )  # fmt: skip
+        finally:
+            self.close()
+
+    def _read_image(self, path: Path, index: int) -> np.ndarray:
+        """One folder image as RGB uint8 (grey replicated, alpha dropped, 16-bit scaled by the detected depth)."""
+        # ANYDEPTH keeps 16-bit pixels 16-bit (IMREAD_COLOR would silently keep the high byte, turning 12-bit data
+        # near-black); ANYCOLOR keeps 3 channels or 1; unlike IMREAD_UNCHANGED both honour the EXIF orientation.
+        raw = cv2.imread(str(path), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+        if raw is None:
+            raise ValueError(f"{path} (frame {index}): not a readable image (corrupt, truncated or another format)")
+        if raw.dtype == np.uint16:
+            raw = self._to_8bit(raw, path)
+        elif raw.dtype != np.uint8:
+            raise ValueError(
+                f"{path} (frame {index}): {raw.dtype} pixels; expected an 8- or 16-bit integer image (convert it)"
+            )
+        if raw.ndim == 2 or raw.shape[2] == 1:
+            return cv2.cvtColor(raw, cv2.COLOR_GRAY2RGB)
+        return cv2.cvtColor(raw, cv2.COLOR_BGRA2RGB if raw.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+
+    def _to_8bit(self, raw: np.ndarray, path: Path) -> np.ndarray:
+        peak = int(raw.max())
+        if self.bit_depth is None:  # once: one depth for the whole folder, so every frame gets the same scale
+            self.bit_depth = next(b for b in BIT_DEPTHS if peak < 1 << b)
+            logger.info(
+                "%s: 16-bit images holding %d-bit data (%s: maximum %d); scaling 0..%d to 0..255",
+                self.name, self.bit_depth, path.name, peak, (1 << self.bit_depth) - 1,
+            )  # fmt: skip
+        top = (1 << self.bit_depth) - 1
+        if peak > top and not self._clip_warned:
+            self._clip_warned = True
+            logger.warning(
+                "%s: %s has values up to %d, beyond the %d-bit range detected on the first 16-bit image; they clip "
+                "to 255", self.name, path.name, peak, self.bit_depth,
+            )  # fmt: skip
+        return cv2.convertScaleAbs(raw, alpha=255.0 / top)  # rounds and saturates to uint8
 
     def close(self) -> None:
         """Release the capture (idempotent; nothing to do for a folder)."""
@@ -241,7 +424,18 @@ class FrameSource:
         return f"FrameSource({self.name!r}, kind={self.kind!r})"
 
 
-def open_frames(source: str | Path) -> FrameSource:
+def _is_numbered(name: str) -> bool:
+    return any(c.isdigit() for c in Path(name).stem)
+
+
+def check_stride(stride, what: str = "stride") -> int:
+    """`stride` as an int >= 1; ValueError naming `what` otherwise."""
+    if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or stride < 1:
+        raise ValueError(f"{what}={stride!r}: expected an integer >= 1 (keep every stride-th frame; 1 = all)")
+    return int(stride)
+
+
+def open_frames(source: str | Path, view: str = "full", stride: int = 1) -> FrameSource:
     """Open a video file, an image folder (natural name order: 2.png before 10.png), a capture device index (`0` for
     /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...) once.
 
@@ -251,21 +445,31 @@ def open_frames(source: str | Path) -> FrameSource:
 
     Args:
         source: the input; a string of digits is a device index.
+        view: the part of each frame to yield (`VIEWS`): `full`, or one view of a stereo pair stacked (`top`,
+            `bottom`) or side by side (`left`, `right`), cut before anything else sees the frame.
+        stride: yield every `stride`-th frame (1 = all); the others are skipped without decoding them.
 
     Returns:
         The opened `FrameSource`; use it in a `with` block (or `close()` it) unless its frames are read to the end.
+
+    Raises:
+        ValueError: `view` not one of `VIEWS`, or `stride` not an integer >= 1.
     """
+    if view not in VIEWS:
+        raise ValueError(f"view={view!r}: expected one of {', '.join(VIEWS)}")
+    stride = check_stride(stride)
     text, kind = str(source), _source_kind(source)
+    opts = {"view": view, "stride": stride}
     if kind == "device":
-        return FrameSource(text, f"capture device {text}", kind, capture=cv2.VideoCapture(int(text)))
+        return FrameSource(text, f"capture device {text}", kind, capture=cv2.VideoCapture(int(text)), **opts)
     if kind == "stream":
-        return FrameSource(text, text, kind, capture=cv2.VideoCapture(text))
+        return FrameSource(text, text, kind, capture=cv2.VideoCapture(text), **opts)
     path = Path(source)
     if kind == "video":
-        return FrameSource(text, str(path), kind, capture=cv2.VideoCapture(str(path)))
+        return FrameSource(text, str(path), kind, capture=cv2.VideoCapture(str(path)), **opts)
     if kind == "folder":
-        return FrameSource(text, str(path), kind, files=_image_files(path))
-    return FrameSource(text, str(path), kind)
+        return FrameSource(text, str(path), kind, files=_image_files(path), **opts)
+    return FrameSource(text, str(path), kind, **opts)
 
 
 def iter_frames(source: str | Path) -> Iterator[np.ndarray]:

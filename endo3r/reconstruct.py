@@ -19,6 +19,7 @@ import weakref
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import NamedTuple
 
@@ -32,8 +33,11 @@ from endo3r.export.writer import ResultWriter, output_names, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
     STREAM_PREFIXES,
+    VIEWS,
     FrameSource,
     as_rgb_frame,
+    check_stride,
+    crop_kept_fraction,
     fit_image,
     iter_frames,
     open_frames,
@@ -59,6 +63,10 @@ from endo3r.options import (
 )
 
 logger = logging.getLogger(__name__)
+
+MIN_CROP_KEPT = 0.6
+"""A first frame whose centre crop to the model's aspect keeps less of its area than this is warned about: a 2:1
+frame (a stereo pair stacked or side by side) would be cut across the seam between its views."""
 
 # The frame sources, the writer and the options live in their own modules; they stay importable from here, where
 # user code and the README have always found them.
@@ -161,6 +169,65 @@ def _intrinsics_matrix(intrinsics) -> np.ndarray:
     return K
 
 
+def _scale_hint(K: np.ndarray, w: int, h: int) -> str:
+    """'; calibrated at 1920x1080? scale K by 1/3' when one calibration size, (w, h) times a simple factor, puts
+    the principal point near that size's centre; '' when none does."""
+    # a calibrated principal point sits near the centre of the image it was calibrated on: (2cx + 1, 2cy + 1) is
+    # that image's size, give or take the lens's decentring
+    sx, sy = (2 * K[0, 2] + 1) / w, (2 * K[1, 2] + 1) / h
+    if not (sx > 0 and sy > 0 and abs(sx / sy - 1) < 0.1):
+        return ""
+    s = Fraction((sx + sy) / 2).limit_denominator(4)
+    cal_w, cal_h = w * s, h * s
+    if s <= 0 or s == 1 or cal_w.denominator != 1 or cal_h.denominator != 1:
+        return ""
+    inv = 1 / s
+    factor = f"1/{s.numerator}" if s.denominator == 1 else f"{inv.numerator}/{inv.denominator}"
+    return f"; calibrated at {cal_w}x{cal_h}? scale K by {factor} for these frames (fx, fy, cx + 0.5, cy + 0.5)"
+
+
+def _check_intrinsics(K: np.ndarray, hw: tuple[int, int]) -> None:
+    """Refuse given intrinsics that cannot belong to a frame of size `hw` (H, W); warn of an off-centre one.
+
+    Raises:
+        ValueError: the principal point lies outside the frame, or a focal length is below 0.1 or above 10 times the
+            frame's longer side (fields of view of about 157 and 6 degrees), naming `intrinsics` and the frame size.
+    """
+    h, w = hw
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    given = f"intrinsics=[{fx:g}, {fy:g}, {cx:g}, {cy:g}]"
+    problems = []
+    if not (-0.5 < cx < w - 0.5 and -0.5 < cy < h - 0.5):  # pixel centres at integers: the frame spans -0.5..w-0.5
+        problems.append(f"the principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} input frame")
+    side = max(w, h)
+    if not (0.1 * side <= min(fx, fy) and max(fx, fy) <= 10 * side):
+        problems.append(
+            f"focal lengths fx={fx:g}, fy={fy:g} are implausible for a {w}x{h} input frame (expected 0.1 to 10 times "
+            f"its {side} px longer side)"
+        )
+    if problems:
+        raise ValueError(
+            f"{given}: {'; '.join(problems)}; expected [fx, fy, cx, cy] in pixels of the frames as read (with view=, "
+            f"of the chosen half){_scale_hint(K, w, h)}"
+        )
+    if abs(cx - (w - 1) / 2) > w / 4 or abs(cy - (h - 1) / 2) > h / 4:
+        logger.warning(
+            "%s: the principal point is far from the centre of the %dx%d input frame (K of another resolution?)%s",
+            given, w, h, _scale_hint(K, w, h),
+        )  # fmt: skip
+
+
+def _crop_warning(hw: tuple[int, int], size_hw: tuple[int, int], index: int) -> None:
+    kept = crop_kept_fraction(hw, size_hw)
+    if kept < MIN_CROP_KEPT:
+        logger.warning(
+            "frame %d: the centre crop of the %dx%d frame to the model's %dx%d aspect keeps only %.0f%% of it; a "
+            "stereo pair stacked or side by side? reconstruct one of its views with view=top|bottom|left|right "
+            "(open_frames(view=...) in the API)",
+            index, hw[1], hw[0], size_hw[1], size_hw[0], 100 * kept,
+        )  # fmt: skip
+
+
 def _mask_outside(fov: np.ndarray | None, conf: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """conf 0 and depth NaN outside the field of view, in place: both are the result's own arrays (`_owned_numpy`)."""
     if fov is not None and not fov.all():
@@ -221,6 +288,20 @@ class _Cameras(NamedTuple):
     T_wc: torch.Tensor  # (1, 4, 4) float64 camera-to-world (the previous one's copy when the fit failed)
     depth: torch.Tensor  # (1, H, W) z of the pointmap in this camera
     pose_ok: bool  # False when the fit failed
+
+
+def check_max_frames(max_frames, what: str = "max_frames") -> int | None:
+    """`max_frames` as an int >= 2, or None (every frame); ValueError naming `what` otherwise."""
+    if max_frames is None:
+        return None
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int | np.integer) or max_frames < 1:
+        raise ValueError(f"{what}={max_frames!r}: expected an integer >= 2 (frames to reconstruct), or null for all")
+    if max_frames == 1:
+        raise ValueError(
+            f"{what}=1: a reconstruction needs at least 2 frames (the network works on pairs); expected {what} >= 2 "
+            "or null for all"
+        )
+    return int(max_frames)
 
 
 class FrameSizeError(ValueError):
@@ -321,7 +402,9 @@ class Reconstructor:
             intrinsics: a calibrated camera: [fx, fy, cx, cy] (or a 3x3 K) in pixels of the frames as fed to `step`
                 (pixel centres at integers, OpenCV's convention). It is carried through the centre crop and resize
                 to the working size and used instead of the Weiszfeld focal / centred principal point for every
-                frame's PnP and depth; every frame of a stream must then have the size of the first. None: estimated.
+                frame's PnP and depth; every frame of a stream must then have the size of the first. The first frame
+                refuses a K whose principal point lies outside it or whose focal lengths are implausible for its size
+                (K of another resolution: the error suggests the scale). None: estimated.
 
         Attributes:
             timings: seconds spent in the last `step` / `flush`: 'network' (encode, memory read, decode, heads,
@@ -610,9 +693,12 @@ class Reconstructor:
                 f"frame {index}: the model is on {param.device}, this Reconstructor runs on {self.device}: another "
                 "Reconstructor over the same model moved it; Reconstructors sharing a model must use one device"
             )
-        if self.intrinsics is not None and self._input_hw is None:
-            src, dst = (hw[1], hw[0]), (self.size_hw[1], self.size_hw[0])
-            self._K_given = crop_intrinsics(self.intrinsics, src, dst)
+        if self._input_hw is None:  # a stream's first frame: its size fixes the crop (and the given K's mapping)
+            if self.intrinsics is not None:
+                _check_intrinsics(self.intrinsics, hw)  # before anything changes: a refused frame leaves the stream
+                src, dst = (hw[1], hw[0]), (self.size_hw[1], self.size_hw[0])
+                self._K_given = crop_intrinsics(self.intrinsics, src, dst)
+            _crop_warning(hw, self.size_hw, index)
         image = fit_image(raw, self.size_hw, index)
         self._input_hw = hw
         self._images[index] = image
@@ -678,7 +764,12 @@ class Reconstructor:
         """Reconstruct a video / image folder / live source (a path, URL or device index, or a `FrameSource` the
         caller opened, e.g. to read its fps first) or an iterable of frames from scratch, yielding each frame's
         result as soon as it is final (one frame behind the input), so an arbitrarily long or live source runs in
-        bounded memory. A source opened here is released when the stream ends or is closed."""
+        bounded memory. A source opened here is released when the stream ends or is closed.
+
+        Raises:
+            ValueError: `max_frames` is not None and not an integer >= 2 (a reconstruction needs a pair of frames).
+        """
+        check_max_frames(max_frames)
         self.reset()
         with contextlib.ExitStack() as opened:
             if isinstance(source, str | Path):
@@ -702,13 +793,8 @@ class Reconstructor:
             except FrameSizeError as err:
                 if source is None:
                     raise
-                # a file or folder: say so in its terms, not step()'s reset() advice
-                (h, w), (h0, w0) = err.hw, err.first_hw
-                fix = "split the folder into one per size" if source.kind == "folder" else "cut the video there"
-                raise ValueError(
-                    f"{source.source}: frame {i} is {w}x{h}, frame 0 {w0}x{h0}; the frames of one video or image "
-                    f"folder must share a size (another size is another camera: {fix}, or resize the frames)"
-                ) from err
+                # a file or folder: say so in its terms (which file, which frame), not step()'s reset() advice
+                raise ValueError(source.size_error(i, err.hw, err.first_hw)) from err
             if res is not None:
                 produced += 1
                 yield res
@@ -735,7 +821,11 @@ class ReconstructConfig(ReconstructorOptions):
     out: str = "outputs/reconstruct"
     """Output folder."""
     max_frames: int | None = None
-    """Stop after this many frames."""
+    """Stop after this many frames (counted after stride; at least 2); null = every frame."""
+    stride: int = 1
+    """Keep every stride-th frame (5: 5 fps of a 25 fps video); trajectory timestamps are index * stride / fps."""
+    view: str = "full"
+    """full, or one view of stereo frames: top / bottom (stacked), left / right (side by side); intrinsics= its own."""
     conf_thresh: float = 1.5
     """Confidence threshold of the fused point cloud."""
     ply_voxel: float | None = None
@@ -746,7 +836,8 @@ class ReconstructConfig(ReconstructorOptions):
     ply_min_neighbors: int = 0
     """With ply_voxel: drop voxels with fewer occupied voxels among their 26 neighbours (isolated outliers); 0 = off."""
     fps: float | None = None
-    """Frame rate of the trajectory timestamps and preview.mp4; null = the video's own (1 for an image folder)."""
+    """Frame rate of the input (before stride) for the trajectory timestamps and preview.mp4; null = the video's own
+    (1 for an image folder)."""
     preview: bool = True
     """Write preview.mp4 (input | colour-mapped depth)."""
     images: bool = True
@@ -755,12 +846,42 @@ class ReconstructConfig(ReconstructorOptions):
     """Formats to export the finished folder to (endo3r.export.scene): colmap, nerfstudio; [] = none."""
 
 
+# What `ResultWriter` writes directly under out= (folders, and files a previous run leaves that a user might take as
+# an input): an input there is removed or replaced by the run reading it.
+_WRITER_DIRS = ("images", "depth", "colmap", "masks", "frames")
+_WRITER_FILES = ("preview.mp4", ".preview-partial.mp4", "trajectory.png", "fov_mask.png")
+
+
+def _check_input_outside_out(input: str, out: str) -> None:
+    """ValueError when the input is out= itself or lies where the writer writes (images/, depth/, ... or a hidden
+    staging folder): a rerun from a previous run's frames into the same folder would delete them as it reads."""
+    if input.isdigit() or input.startswith(STREAM_PREFIXES):
+        return
+    src, dst = Path(input).resolve(), Path(out).resolve()
+    if src != dst and dst not in src.parents:
+        return
+    rel = src.relative_to(dst).parts
+    if not rel or rel[0] in _WRITER_DIRS or rel[0].startswith(".") or (len(rel) == 1 and rel[0] in _WRITER_FILES):
+        where = (
+            "is out= itself" if not rel else f"lies in {rel[0]}/ of out=" if len(rel) > 1 else f"is {rel[0]} of out="
+        )
+        raise ValueError(
+            f"endo3r.reconstruct: input={input} {where} {out}, which this run rewrites: out= would overwrite the "
+            "input frames; choose another out= (or copy the input elsewhere first)"
+        )
+
+
 def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `ReconstructConfig`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # before the video runs, not at its first result
         raise ValueError(f"endo3r.reconstruct: out={cfg.out}: is a file, expected a folder (new or a previous run's)")
+    _check_input_outside_out(cfg.input, cfg.out)  # before anything in out= is removed
+    check_max_frames(cfg.max_frames)
+    check_stride(cfg.stride)
+    if cfg.view not in VIEWS:
+        raise ValueError(f"endo3r.reconstruct: view={cfg.view!r}: expected one of {', '.join(VIEWS)}")
     if cfg.export:
         from endo3r.export.scene import check_formats
 
@@ -773,13 +894,15 @@ def main(argv: list[str] | None = None) -> dict:
     loaded = load_network(cfg, "endo3r.reconstruct")  # the checkpoint's one read
     rec = build_reconstructor(loaded.model, cfg)
     metric = loaded.metric  # meta.json's `units`: mm only when the file says so
-    source = open_frames(cfg.input)  # one open for the frames, the progress bar's count and the fps
-    fps = cfg.fps if cfg.fps is not None else (source.fps or 1.0)
+    # one open for the frames, the progress bar's count and the fps
+    source = open_frames(cfg.input, view=cfg.view, stride=cfg.stride)
+    # the folder's frames are every stride-th of the source's: their own rate gives t = index * stride / fps
+    fps = (cfg.fps if cfg.fps is not None else (source.fps or 1.0)) / cfg.stride
     writer: ResultWriter | None = None
     interrupted = False
     try:
         for r in rec.stream(source, max_frames=cfg.max_frames):
-            if writer is None:  # at the first result: an unreadable input fails before out= (a previous run?) changes
+            if writer is None:  # at the first result (a run that fails leaves out= as it was: the writer stages)
                 writer = ResultWriter(
                     cfg.out, conf_thresh=cfg.conf_thresh, fps=fps, preview=cfg.preview, images=cfg.images,
                     voxel=cfg.ply_voxel, min_views=cfg.ply_min_views, min_neighbors=cfg.ply_min_neighbors,
@@ -789,13 +912,21 @@ def main(argv: list[str] | None = None) -> dict:
     except KeyboardInterrupt:
         # Ctrl-C is how a live source (a capture card) is stopped: the frames so far still make a complete folder.
         if writer is None or writer.frames == 0:
+            if writer is not None:
+                writer.abort()
             raise
         interrupted = True
         logger.warning("interrupted: finishing %s with the %d frames written so far", cfg.out, writer.frames)
+    except BaseException:
+        if writer is not None:
+            writer.abort()  # now, so its log line comes before the error; out= keeps the previous run
+        raise
     finally:
         source.close()
         rec.close()
-    meta = writer.close(interrupted=interrupted)
+    # source frames (before stride) the container declared and the run decoded: a truncated file shows here
+    counts = {"frames_read": source.frames_read, "frames_declared": source.frames_declared}
+    meta = writer.close(interrupted=interrupted, extra={**counts, "stride": cfg.stride, "view": cfg.view})
     outputs = ", ".join(output_names(meta))
     try:
         from endo3r.data.stereomis import read_tum

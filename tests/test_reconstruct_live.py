@@ -123,7 +123,9 @@ def test_an_image_folder_of_two_sizes_is_named_in_its_own_terms(tiny, clips, tmp
     for i, f in enumerate(clips[0][:3]):
         img = cv2.resize(f, (160, 128)) if i == 2 else f
         cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    with pytest.raises(ValueError, match=rf"^{folder}: frame 2 is 160x128, frame 0 80x64; .*split the folder") as err:
+    with pytest.raises(
+        ValueError, match=rf"^{folder}: 0002.png \(frame 2\) is 160x128, 0000.png \(frame 0\) 80x64; .*split the folder"
+    ) as err:
         _rec(tiny).run(folder)
     assert "reset()" not in str(err.value)  # the API advice means nothing to a command-line user
 

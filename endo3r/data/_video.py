@@ -132,6 +132,17 @@ def split_stacked(frame: np.ndarray, path: Path, index: int) -> tuple[np.ndarray
     return frame[: h // 2], frame[h // 2 :]
 
 
+def split_side_by_side(frame: np.ndarray, path: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split a stereo frame laid out left view | right view (a da Vinci tower's side-by-side output) into its two
+    views."""
+    w = frame.shape[1]
+    if w % 2:
+        raise DataError(
+            f"{path}: frame {index}: side-by-side stereo frame has odd width {w}; expected left/right halves"
+        )
+    return frame[:, : w // 2], frame[:, w // 2 :]
+
+
 def write_video(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
     """Write RGB uint8 frames (all the same even size) to an mp4 file with the mp4v codec (lossy).
 

@@ -16,11 +16,10 @@ import json
 import logging
 import os
 import re
-import shutil
 import sys
 import tempfile
 from collections.abc import Iterable, Iterator
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING
 
 import cv2
@@ -28,6 +27,7 @@ import numpy as np
 
 from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import write_ply
+from endo3r.export.staging import CARRY, CONTAINER, RUN, StagedFolder
 
 if TYPE_CHECKING:  # the results' type only; endo3r.reconstruct imports this module
     from endo3r.reconstruct import FrameResult
@@ -40,6 +40,7 @@ __all__ = [
     "UNITS_MODEL",
     "ResultWriter",
     "VoxelFusion",
+    "classify_entry",
     "codec_works",
     "output_names",
     "save_results",
@@ -63,12 +64,43 @@ _HALF = 1 << (_BITS - 1)  # coordinates must lie in [-_HALF, _HALF)
 _MASK = (1 << _BITS) - 1
 
 
-# Files of a previous run in the same folder that describe that run, not this one: removed when a writer starts, so
-# the folder never pairs them with the new frames (meta.json is also the commit marker of a finished folder).
-_RUN_FILES = ("meta.json", "transforms.json", "preview.mp4", "trajectory.png", "fov_mask.png")
-_RUN_DIRS = (Path("colmap") / "sparse" / "0",)
 _FRAME_FILE = re.compile(r"^\d{6,}\.(npy|png)(\.tmp)?$")  # depth/ and images/ entries the writer names
 _PREVIEW_PARTIAL = ".preview-partial.mp4"  # preview.mp4 until `close()` (an unfinished mp4 is unreadable)
+# Top-level files of a run: the writer's, the command's (trajectory.png) and the exports' (transforms.json). A new
+# run replaces the folder, and these go with the old run (its exports would pair its cameras with the new frames).
+_RUN_FILES = frozenset(
+    {"meta.json", "K.txt", "points.ply", "trajectory.txt", "preview.mp4", _PREVIEW_PARTIAL, "trajectory.png",
+     "fov_mask.png", "transforms.json"}
+)  # fmt: skip
+_FRAME_DIRS = ("depth", "images")
+
+
+def classify_entry(rel: PurePosixPath, kind: str) -> str:
+    """Whether an entry of a previous run's folder is the run's (`staging.RUN`: replaced by the new run), a folder the
+    run writes into (`CONTAINER`) or the user's (`CARRY`: kept): only names the writer, the reconstruct command
+    and the exports write are a run's, as `_forget_previous_run` removed them before runs were staged.
+
+    Args:
+        rel: the entry's path relative to the folder.
+        kind: "file", "dir" or "link".
+    """
+    from endo3r.export.scene import _MASK_FILE, COLMAP_MASKS, NERFSTUDIO_MASKS
+
+    path, parent, name = rel.as_posix(), rel.parent.as_posix(), rel.name
+    plain = name.removesuffix(".tmp")  # an interrupted write's temporary name
+    if kind == "dir" and path in (*_FRAME_DIRS, NERFSTUDIO_MASKS, "colmap", "colmap/sparse", COLMAP_MASKS.as_posix()):
+        return CONTAINER
+    if parent == "." and kind != "dir" and plain in _RUN_FILES:
+        return RUN
+    if parent in _FRAME_DIRS and kind != "dir" and _FRAME_FILE.match(name):
+        return RUN
+    if parent in (NERFSTUDIO_MASKS, COLMAP_MASKS.as_posix()) and kind != "dir" and _MASK_FILE.match(name):
+        return RUN
+    if path == "colmap/images" and kind == "link":  # the COLMAP export's link to ../images
+        return RUN
+    if parent == "colmap/sparse" and name in ("0", "0.partial"):  # the COLMAP model (written whole, renamed)
+        return RUN
+    return CARRY
 
 
 @contextlib.contextmanager
@@ -404,6 +436,19 @@ class VoxelFusion:
         return xyz, rgb, int((~keep).sum()) - self.dropped_isolated
 
 
+def _check_previous_layout(out: Path) -> None:
+    """Refuse a folder whose entries at the writer's names have the wrong type: carried over, they would collide with
+    the new run's files (and a rerun must not drop them)."""
+    for name in _FRAME_DIRS:
+        if os.path.lexists(out / name) and not (out / name).is_dir():
+            raise ValueError(
+                f"{out / name}: is a file; out= must have {name}/ as a folder (a previous run's) or not at all"
+            )
+    for name in _RUN_FILES:
+        if (out / name).is_dir():
+            raise ValueError(f"{out / name}: is a folder; the reconstruction writes a file of that name into out=")
+
+
 class ResultWriter:
     """Writes a reconstruction frame by frame, so memory does not grow with the video.
 
@@ -433,9 +478,12 @@ class ResultWriter:
     the first frame that has any. Only finite points reach points.ply. meta.json `units` says what a length is: mm for
     a `metric` model, else `UNITS_MODEL`.
 
-    A folder that holds a previous run is taken over: its meta.json, exports (transforms.json, colmap/sparse/0),
-    preview, trajectory figure and per-frame files are removed first. Every file appears whole under its final
-    name, and meta.json, written last by `close()`, marks the folder finished.
+    The run is written into `folder`, a hidden staging folder beside `out` (`endo3r.export.staging`), and `close()`
+    swaps it in whole: until then `out` keeps what it held (a previous run stays complete, viewable and exportable),
+    and a run that fails (or `abort()`) leaves `out` as it was and removes its staging folder. A previous run's
+    files and exports go with it; entries of `out` the run does not write (`classify_entry`) are carried over into
+    the new folder. Every file appears whole under its final name, and meta.json, written last by `close()`, marks
+    the folder finished. A second writer into the same `out` while one is running is refused (ValueError).
     """
 
     def __init__(
@@ -464,17 +512,22 @@ class ResultWriter:
             raise ValueError(f"ResultWriter: fps must be a positive frame rate (trajectory t = index / fps), got {fps}")
         self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views, min_neighbors=min_neighbors)
         self.out = Path(out)
-        (self.out / "depth").mkdir(parents=True, exist_ok=True)
+        _check_previous_layout(self.out)
+        self._staging = StagedFolder(self.out)
+        self.folder = self._staging.path
+        """Where the run is being written: the staging folder until `close()`, then `out`."""
+        logger.info("%s: writing into %s until the run finishes (then it replaces %s)", self.out, self.folder,
+                    self.out)  # fmt: skip
+        (self.folder / "depth").mkdir()
         self.images = bool(images)
         self._fov_mask: np.ndarray | None = None  # the last frame's (H, W) bool field of view (the widest)
         if self.images:
-            (self.out / "images").mkdir(exist_ok=True)
-        self._forget_previous_run()
+            (self.folder / "images").mkdir()
         self._adding: int | None = None  # index of a frame whose files are being written (see `close`)
         self.conf_thresh, self.ply_stride, self.fps = conf_thresh, ply_stride, fps
         self.max_points, self.png_headroom = int(max_points), float(png_headroom)
         self._rng = np.random.default_rng(seed)
-        self._traj = open(self.out / "trajectory.txt", "w")
+        self._traj = open(self.folder / "trajectory.txt", "w")
         self._pts: list[np.ndarray] = []
         self._cols: list[np.ndarray] = []
         self._n_pts = 0  # points currently held
@@ -492,32 +545,9 @@ class ResultWriter:
         self.depth_png_overflow_px = 0  # finite or +inf depths too deep for the PNG range, written as 0
         self.depth_png_nonpositive_px = 0  # depths <= 0 (also -inf), written as 0
 
-    def _forget_previous_run(self) -> None:
-        """Remove what a previous run left in the folder: its finished-folder files and exports, and its per-frame
-        files (a longer run's frames beyond this one's would otherwise sit beside the new ones)."""
-        removed = 0
-        for name in (*_RUN_FILES, _PREVIEW_PARTIAL):
-            path = self.out / name
-            if path.is_file() or path.is_symlink():
-                path.unlink()
-                removed += 1
-        for sub in _RUN_DIRS:
-            if (self.out / sub).is_dir():
-                shutil.rmtree(self.out / sub)
-                removed += 1
-        for sub in ("depth", "images"):
-            folder = self.out / sub
-            if folder.is_dir():
-                for path in folder.iterdir():
-                    if _FRAME_FILE.match(path.name) and path.is_file():
-                        path.unlink()
-                        removed += 1
-        if removed:
-            logger.info("%s: removed %d file(s) of a previous reconstruction in this folder", self.out, removed)
-
     def _frame_paths(self, index: int) -> list[Path]:
-        paths = [self.out / "depth" / f"{index:06d}.npy", self.out / "depth" / f"{index:06d}.png"]
-        return paths + ([self.out / "images" / f"{index:06d}.png"] if self.images else [])
+        paths = [self.folder / "depth" / f"{index:06d}.npy", self.folder / "depth" / f"{index:06d}.png"]
+        return paths + ([self.folder / "images" / f"{index:06d}.png"] if self.images else [])
 
     def add(self, r: FrameResult) -> None:
         """Write one frame's depth and camera, and offer its confident points to the point cloud.
@@ -631,7 +661,7 @@ class ResultWriter:
         """A video writer for the preview (input | depth side by side) with the first of `PREVIEW_CODECS` that this
         OpenCV writes and that opens at the preview's size (H.264 encoders refuse some sizes), and its fourcc."""
         h, w = size_hw
-        path = str(self.out / _PREVIEW_PARTIAL)  # renamed to preview.mp4 once finished
+        path = str(self.folder / _PREVIEW_PARTIAL)  # renamed to preview.mp4 once finished
         for fourcc in PREVIEW_CODECS:
             if not codec_works(fourcc):
                 continue
@@ -646,13 +676,37 @@ class ResultWriter:
         Path(path).unlink(missing_ok=True)
         return None, None
 
-    def close(self, interrupted: bool = False) -> dict:
-        """Finish the files; returns the meta dict (also written as meta.json, last: it marks a finished folder).
+    def close(self, interrupted: bool = False, extra: dict | None = None) -> dict:
+        """Finish the files and swap the folder in as `out`; returns the meta dict (also written as meta.json, last:
+        it marks a finished folder). If finishing fails, `out` is left as it was (see `abort`).
 
         Args:
             interrupted: the stream was stopped early (e.g. Ctrl-C on a live source); the frames written so far
                 make a complete folder, and a frame whose files an interruption cut short is removed.
+            extra: further meta.json entries from the caller (what the writer cannot know, e.g. the source's
+                frame counts); they may not replace the writer's own.
         """
+        try:
+            meta = self._finish(interrupted, extra or {})
+            self._staging.commit(classify_entry)
+        except BaseException:
+            self.abort()
+            raise
+        self.folder = self.out
+        return meta
+
+    def abort(self) -> None:
+        """Give the run up: its staging folder is removed and `out` keeps what it held before (e.g. the previous
+        run, whole). For a run that failed; `close()` finishes one that was interrupted. A no-op after `close()`."""
+        if not self._traj.closed:
+            self._traj.close()
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+        self._staging.discard()
+
+    def _finish(self, interrupted: bool, extra: dict) -> dict:
+        """Write the closing files into the staging folder; returns the meta dict (meta.json, written last)."""
         self._traj.close()
         if self._adding is not None:  # `add` was interrupted before the frame's trajectory line
             for path in self._frame_paths(self._adding):
@@ -661,21 +715,22 @@ class ResultWriter:
             self._adding = None
         if self._video is not None:
             self._video.release()
-            os.replace(self.out / _PREVIEW_PARTIAL, self.out / "preview.mp4")
+            self._video = None
+            os.replace(self.folder / _PREVIEW_PARTIAL, self.folder / "preview.mp4")
         if self.frames == 0:
             raise ValueError(f"{self.out}: no frame was written")
         k_text = io.StringIO()
         np.savetxt(k_text, self.K)
-        _replace_bytes(self.out / "K.txt", k_text.getvalue().encode(), fsync=True)
+        _replace_bytes(self.folder / "K.txt", k_text.getvalue().encode(), fsync=True)
         if self.fusion is None:
             if self._n_pts > self.max_points:
                 self._thin()
             pts = np.concatenate(self._pts) if self._pts else np.empty((0, 3), np.float32)  # every frame failed
             cols = np.concatenate(self._cols) if self._cols else np.empty((0, 3), np.uint8)
-            write_ply(self.out / "points.ply", pts, cols)
+            write_ply(self.folder / "points.ply", pts, cols)
         else:
             xyz, rgb, dropped = self.fusion.result()
-            write_ply(self.out / "points.ply", xyz, rgb)
+            write_ply(self.folder / "points.ply", xyz, rgb)
             self._n_pts = len(xyz)
             logger.info(
                 "%s: %d fused voxels of %g; left out %d seen in < %d frames, %d with < %d occupied neighbours",
@@ -719,12 +774,16 @@ class ResultWriter:
             meta["ply_voxels_isolated"] = self.fusion.dropped_isolated
             meta["ply_points_beyond_grid"] = self.fusion.dropped_far
         if self._fov_mask is not None and not self._fov_mask.all():  # exports hand it to splatting / COLMAP
-            mask_png = self.out / "fov_mask.png"
+            mask_png = self.folder / "fov_mask.png"
             _replace_bytes(mask_png, _png_bytes(self._fov_mask.astype(np.uint8) * 255, mask_png), fsync=True)
             meta["fov_mask"] = "fov_mask.png (255 = inside the field of view, 0 = the surround; the last frame's)"
         if interrupted:  # only then, so that a plain run's meta.json stays what it was
             meta["interrupted"] = True
-        _replace_bytes(self.out / "meta.json", json.dumps(meta, indent=2).encode(), fsync=True)
+        clash = sorted(set(extra) & set(meta))
+        if clash:
+            raise ValueError(f"ResultWriter.close(extra=...): {clash} are the writer's own meta.json entries")
+        meta.update(extra)
+        _replace_bytes(self.folder / "meta.json", json.dumps(meta, indent=2).encode(), fsync=True)
         return meta
 
 
@@ -745,6 +804,10 @@ def save_results(
     writer = ResultWriter(
         out, conf_thresh=conf_thresh, ply_stride=ply_stride, fps=fps, images=images, voxel=voxel, metric=metric
     )
-    for r in results:
-        writer.add(r)
+    try:
+        for r in results:
+            writer.add(r)
+    except BaseException:
+        writer.abort()  # `out` keeps what it held
+        raise
     return writer.close()

@@ -99,7 +99,8 @@ def test_without_fov_nothing_changes_and_an_earlier_exports_masks_go(tmp_path, c
     assert "field-of-view masks" not in capsys.readouterr().out
     tf = json.loads((tmp_path / "transforms.json").read_text())
     assert all("mask_path" not in f for f in tf["frames"]) and "mask_path" not in tf
-    assert not list((tmp_path / NERFSTUDIO_MASKS).iterdir()) and not list((tmp_path / COLMAP_MASKS).iterdir())
+    # the rerun replaced the folder: the earlier export's masks went with it (glob: the folders may be gone)
+    assert not list((tmp_path / NERFSTUDIO_MASKS).glob("*")) and not list((tmp_path / COLMAP_MASKS).glob("*"))
 
 
 def test_a_wrong_size_mask_is_refused_naming_the_file(tmp_path):

@@ -40,21 +40,25 @@ def test_a_shorter_rerun_leaves_no_frame_or_export_of_the_longer_one(clip_result
     assert len(load_reconstruction_folder(tmp_path).indices) == 2
 
 
-def test_a_rerun_in_progress_is_not_a_finished_folder(clip_results, tmp_path):
+def test_a_rerun_in_progress_leaves_the_finished_folder_readable(clip_results, tmp_path):
     write_folder(clip_results, tmp_path)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     writer = ResultWriter(tmp_path, preview=True, fps=25.0)
     writer.add(clip_results[0])
-    assert not (tmp_path / "meta.json").exists()  # the commit marker of the previous run is gone
-    with pytest.raises(FileNotFoundError, match="meta.json"):
-        load_reconstruction_folder(tmp_path)
-    assert not (tmp_path / "preview.mp4").exists()  # an unfinished mp4 has no index: it waits under a hidden name
+    # the new frames go to a hidden sibling; out= is still the previous, finished run
+    assert writer.folder.parent == tmp_path.parent and writer.folder.name.startswith(f".{tmp_path.name}.partial-")
+    assert (writer.folder / "depth" / "000000.npy").is_file() and not (writer.folder / "meta.json").exists()
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    assert len(load_reconstruction_folder(tmp_path).indices) == 3
+    assert not (writer.folder / "preview.mp4").exists()  # an unfinished mp4 has no index: it waits under a hidden name
     writer.add(clip_results[1])
     meta = writer.close()
-    assert meta["frames"] == 2 and meta["preview"]
+    assert meta["frames"] == 2 and meta["preview"] and writer.folder == tmp_path
     cap = cv2.VideoCapture(str(tmp_path / "preview.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 2
     cap.release()
     assert not [p for p in tmp_path.rglob("*") if "partial" in p.name or p.name.endswith(".tmp")]
+    assert not [p for p in tmp_path.parent.iterdir() if p.name.startswith(f".{tmp_path.name}.")]
 
 
 def test_an_add_cut_short_leaves_only_whole_frames(clip_results, tmp_path, monkeypatch):

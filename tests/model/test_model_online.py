@@ -157,8 +157,9 @@ def test_result_writer_streams_and_bounds_the_point_cloud(tiny, tmp_path):
     stream = rec.stream(frames)
     first = next(stream)
     writer.add(first)
-    # written as it comes: frame 0's files exist before the stream is finished
-    assert (tmp_path / "depth" / "000000.npy").is_file() and len((tmp_path / "trajectory.txt").read_text().split())
+    # written as it comes (into the run's staging folder): frame 0's files exist before the stream is finished
+    staged = writer.folder
+    assert (staged / "depth" / "000000.npy").is_file() and len((staged / "trajectory.txt").read_text().split())
     for r in stream:
         writer.add(r)
     meta = writer.close()

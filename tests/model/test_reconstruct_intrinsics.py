@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from _gt_model import GroundTruthModel
 
-from endo3r.backends.rectify import scale_intrinsics
+from endo3r.backends.rectify import crop_intrinsics, scale_intrinsics
 from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.evaluation.evaluate import main as evaluate_main
 from endo3r.options import ReconstructorOptions, build_reconstructor
@@ -74,8 +74,8 @@ def test_a_frame_of_another_size_is_refused_and_reset_remaps(scene):
     with pytest.raises(ValueError, match=r"frame 1: size 80x64 differs from the stream's first frame 160x128"):
         rec.step(cv2.resize(scene.frames[1], (W, H)))
     rec.reset()  # a new stream may come at another size: its first frame maps the intrinsics again
-    results = rec.run([cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA) for f in scene.frames])
-    np.testing.assert_allclose(results[0].K, scene.K_input, atol=1e-9)  # already at the working size: no change
+    results = rec.run([cv2.resize(f, (4 * W, 4 * H), interpolation=cv2.INTER_LINEAR) for f in scene.frames])
+    np.testing.assert_allclose(results[0].K, crop_intrinsics(scene.K_input, (4 * W, 4 * H), (W, H)), atol=1e-9)
 
 
 @pytest.mark.parametrize(
