@@ -227,7 +227,8 @@ def missing_seeds(root: Path, gen: GenerateConfig) -> list[int]:
 
 
 def render_sequence(root: Path, seed: int, gen: GenerateConfig, progress: bool = True) -> Path:
-    """Render the sequence of `seed` and write it to `sequence_path(root, seed)` atomically (`save_npz`).
+    """Render the sequence of `seed` and write it to `sequence_path(root, seed)` atomically (`save_npz`), keeping a
+    file another process wrote there meanwhile: a sequence enters the cache keys by its mtime, so it is never replaced.
 
     `progress` shows a bar over the rendered frames (`PrepareConfig.progress`)."""
     from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
@@ -236,7 +237,7 @@ def render_sequence(root: Path, seed: int, gen: GenerateConfig, progress: bool =
         SyntheticConfig(num_frames=gen.frames, seed=seed, width=gen.width, height=gen.height, **dict(gen.realism)),
         progress=progress,
     )
-    return save_npz(clip, sequence_path(root, seed))
+    return save_npz(clip, sequence_path(root, seed), replace=False)
 
 
 def generate_synthetic(
@@ -245,8 +246,11 @@ def generate_synthetic(
     """Render the synthetic dataset's missing sequences (one .npz per seed) into `root`.
 
     Each file appears under its final name only once complete, so an interrupted run (Ctrl-C, a kill) leaves the
-    finished sequences and a rerun renders only the missing ones. `progress` shows the renderer's frame bars
-    (`PrepareConfig.progress`). `dataset` (its id) spells the overrides a conflict names as prepare overrides.
+    finished sequences and a rerun renders only the missing ones. Processes started at once on one root (the shards
+    of a batch job) render one at a time under `<root>/.render.lock`, each re-checking what is missing once it holds
+    it, so all of them fingerprint the same files. A root with nothing missing is only read (it may be read-only).
+    `progress` shows the renderer's frame bars (`PrepareConfig.progress`). `dataset` (its id) spells the overrides a
+    conflict names as prepare overrides.
 
     Returns:
         The path of every sequence, rendered now or before.
@@ -254,12 +258,18 @@ def generate_synthetic(
     Raises:
         ValueError: `root` holds sequences rendered with other settings (its generate.json says which).
     """
-    _check_generated_with(root, gen, dataset)
-    todo = missing_seeds(root, gen)
-    for n, seed in enumerate(todo, start=1):
-        path = sequence_path(root, seed)
-        log.info("rendering synthetic sequence %d of %d (seed %d) into %s", n, len(todo), seed, path)
-        render_sequence(root, seed, gen, progress=progress)
+    from endo3r.data.synthetic import render_lock
+
+    if not missing_seeds(root, gen):
+        _check_generated_with(root, gen, dataset)
+    else:
+        with render_lock(root):
+            _check_generated_with(root, gen, dataset)
+            todo = missing_seeds(root, gen)  # again: another process may have rendered them while this one waited
+            for n, seed in enumerate(todo, start=1):
+                path = sequence_path(root, seed)
+                log.info("rendering synthetic sequence %d of %d (seed %d) into %s", n, len(todo), seed, path)
+                render_sequence(root, seed, gen, progress=progress)
     paths = [sequence_path(root, seed) for seed in range(gen.sequences)]
     print(f"synthetic dataset: {len(paths)} sequences in {root}")
     return paths

@@ -18,6 +18,9 @@ A flag is true only when the dataset yaml enables it and the labels exist: `conf
 needs flow, `depth` needs pseudo-depth, `metric` means lengths are in mm. Shards are `<unit>-NNNNNN.tar`, each
 written under a temporary name and renamed when closed (tar member times fixed, so reruns are byte-identical);
 the unit record lists each shard with its sample count and sha256.
+
+A sequence shorter than one clip packs no sample: a warning names it and `stages.pack.params.clip_len` (not a
+failure: the other sequences may hold clips; a dataset with none at all is training's clear "hold no clips" error).
 """
 
 from __future__ import annotations
@@ -78,9 +81,28 @@ def clip_starts(n_frames: int, p: Params) -> list[int]:
             "stages.pack.params: clip_len must be >= 2, stride >= 1, clip_step >= 0, samples_per_shard >= 1 "
             f"(got {p.clip_len}, {p.stride}, {p.clip_step}, {p.samples_per_shard})"
         )
-    span = (p.clip_len - 1) * p.stride + 1
     step = p.clip_step or p.clip_len * p.stride
-    return list(range(0, n_frames - span + 1, step))
+    return list(range(0, n_frames - clip_span(p) + 1, step))
+
+
+def clip_span(p: Params) -> int:
+    """Frames one clip spans: its first to its last frame, `stride` apart."""
+    return (p.clip_len - 1) * p.stride + 1
+
+
+def _span_words(p: Params) -> str:
+    """The span of a clip with the keys that set it, for messages."""
+    stride = f" with stages.pack.params.stride={p.stride}" if p.stride != 1 else ""
+    return f"{clip_span(p)} frames: stages.pack.params.clip_len={p.clip_len}{stride}"
+
+
+def short_sequence_warning(dataset: str, unit: str, n_frames: int, p: Params) -> str:
+    """The warning for a sequence of `n_frames` frames that holds no clip of `p`."""
+    return (
+        f"pack[{dataset}]: sequence {unit} has {n_frames} frames, fewer than one clip spans ({_span_words(p)}), so "
+        f"it packs no clips; lower stages.pack.params.clip_len to train on it (stages.pack.params.clip_step only "
+        f"spaces the clips of a long enough sequence)"
+    )
 
 
 def run_unit(ctx: UnitContext) -> dict:
@@ -118,6 +140,8 @@ def run_unit(ctx: UnitContext) -> dict:
     area = np.asarray(rect.read("valid_area", 0), bool) if "valid_area" in rect else None
     area = None if area is None or area.all() else area
     starts = clip_starts(n, p)
+    if not starts:
+        ctx.log.warning("%s", short_sequence_warning(ctx.dataset, ctx.unit, n, p))
     K = attrs.get("K")
     shards: list[dict] = []
     for first in range(0, len(starts), p.samples_per_shard):

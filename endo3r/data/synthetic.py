@@ -23,7 +23,10 @@ every camera-realism field has a flag named after it (`--noise-photons`, `--fov-
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import errno
+import fcntl
 import logging
 import os
 from collections.abc import Iterator
@@ -339,12 +342,70 @@ _CLIP_ARRAYS = ("left", "right", "depth", "T_wc", "K", "flow_fwd", "occlusion", 
 _CALIB_ARRAYS = ("K_left", "dist_left", "K_right", "dist_right", "R", "T")
 
 
-def save_npz(clip: SyntheticClip, path: Path) -> Path:
+RENDER_LOCK = ".render.lock"
+"""Lock file in a generated root, held while a process renders into it. Hidden, so no adapter lists it as a clip and
+no raw fingerprint (which hashes only the files each sequence lists) sees it."""
+
+# flock errors of a filesystem without lock support (some NFS setups): warned about, then rendered unlocked.
+_NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
+# os.link errors of a filesystem without hard links (some FUSE / SMB mounts): fall back to a checked rename.
+_NO_LINK_SUPPORT = (errno.EPERM, errno.EOPNOTSUPP, errno.ENOSYS, errno.EXDEV, errno.EMLINK)
+
+
+@contextlib.contextmanager
+def render_lock(root: Path) -> Iterator[None]:
+    """Hold an exclusive `flock` on `<root>/RENDER_LOCK` (root and lock file created if missing) for the block.
+
+    The shards of a batch job (a SLURM array) start on one shared raw root at once; rendering under this lock lets
+    one of them render the missing sequences while the others wait, so every process then fingerprints the same
+    files. The holder must re-check what is missing once it holds the lock. The kernel drops the lock when its
+    holder dies, so a killed render never leaves a stale lock. A filesystem without lock support gets a warning
+    and renders unlocked (`save_npz(replace=False)` still keeps the first complete file of each sequence).
+
+    Args:
+        root: the generated dataset's raw folder.
+    """
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    lock_file = root / RENDER_LOCK
+    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+    locked = False
+    try:
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:  # said once, so a shard that seems idle is known to be waiting
+                logger.info("%s: another process is rendering into %s; waiting for it", lock_file, root)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            locked = True
+        except OSError as err:
+            if err.errno not in _NO_LOCK_SUPPORT:
+                raise
+            logger.warning("%s: the filesystem refuses file locks (%s); renders are not serialised", lock_file, err)
+        yield
+    finally:
+        if locked:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def save_npz(clip: SyntheticClip, path: Path, replace: bool = True) -> Path:
     """Write a clip as the raw "synthetic" dataset format: one compressed `.npz` of plain arrays.
 
     Keys: every array field of `SyntheticClip`, `fps`, `rectified`, the calibration as `K_left`, `dist_left`,
     `K_right`, `dist_right`, `R`, `T` and `image_size` (W, H); `fov_mask` (H, W) bool only when the clip has one.
-    Readable with `allow_pickle=False`.
+    Readable with `allow_pickle=False`. The file appears under `path` only once complete (temporary name, fsync,
+    then a link or rename).
+
+    Args:
+        clip: the clip to write.
+        path: the target `.npz` file.
+        replace: replace an existing file at `path` (the CLI re-rendering a clip). False keeps an existing file
+            and drops this one: a raw root's sequence, once there, is fingerprinted by its mtime, so replacing it
+            (another process rendering the same seed) would change every cache key built on it.
+
+    Returns:
+        `path`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -361,11 +422,31 @@ def save_npz(clip: SyntheticClip, path: Path) -> Path:
     try:
         with open(tmp, "wb") as f:  # a file object: numpy appends .npz to a path without it
             np.savez_compressed(f, **arrays)
-        tmp.replace(path)
-    except BaseException:  # Ctrl-C included: leave nothing behind
+            f.flush()
+            os.fsync(f.fileno())
+        if replace:
+            tmp.replace(path)
+        else:
+            _link_if_absent(tmp, path)
+    finally:  # Ctrl-C included: leave nothing behind (after a link, the temporary name is a second name)
         tmp.unlink(missing_ok=True)
-        raise
     return path
+
+
+def _link_if_absent(tmp: Path, path: Path) -> None:
+    """Give the complete file `tmp` the name `path` unless `path` exists (then `tmp` is left to be deleted)."""
+    try:
+        os.link(tmp, path)  # atomic and refuses an existing target, unlike a rename
+    except FileExistsError:
+        logger.info("%s exists already (another process wrote it); keeping it", path)
+    except OSError as err:
+        if err.errno not in _NO_LINK_SUPPORT:
+            raise
+        # No hard links here: a checked rename, safe under `render_lock` (the only writer then).
+        if path.exists():
+            logger.info("%s exists already (another process wrote it); keeping it", path)
+        else:
+            tmp.replace(path)
 
 
 def load_npz(path: Path) -> SyntheticClip:

@@ -97,7 +97,7 @@ def test_ctrl_c_while_rendering_is_one_line_and_a_rerun_renders_only_what_is_mis
     resume = shlex.split(line.split("to resume: ", 1)[1])
     assert resume[1:] == ["-m", "pipeline", "prepare", *args]
     # nothing half-written under a final name: the first sequence whole, no trace of the second
-    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]
+    assert sorted(p.name for p in raw.iterdir()) == [".render.lock", "generate.json", "sequence_0000.npz"]
     first = raw / "sequence_0000.npz"
     before = (first.stat().st_ino, first.stat().st_mtime_ns)
 
@@ -106,13 +106,18 @@ def test_ctrl_c_while_rendering_is_one_line_and_a_rerun_renders_only_what_is_mis
     assert res.returncode == 0 and "FAILED" not in res.stdout, res.stdout + res.stderr
     assert f"the raw data will be rendered first: 1 of 2 sequences x {FRAMES} frames ({W}x{H}) into {raw}" in res.stdout
     assert "rectify[synthetic] would run 2 unit(s)" in res.stdout
-    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]
+    assert sorted(p.name for p in raw.iterdir()) == [".render.lock", "generate.json", "sequence_0000.npz"]
 
     res = pipeline_cli("prepare", *args, "--only", "rectify")
     assert res.returncode == 0, res.stdout + res.stderr
     assert "(seed 0)" not in res.stdout and "rendering synthetic sequence 1 of 1 (seed 1)" in res.stdout
     assert (first.stat().st_ino, first.stat().st_mtime_ns) == before  # not rewritten
-    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz", "sequence_0001.npz"]
+    assert sorted(p.name for p in raw.iterdir()) == [
+        ".render.lock",
+        "generate.json",
+        "sequence_0000.npz",
+        "sequence_0001.npz",
+    ]
     assert "rectify[synthetic] done: 2 units" in res.stdout
 
     # the sequence rendered by the rerun is the one the interrupted render would have written

@@ -262,4 +262,4 @@ def test_only_prepare_renders_the_generated_dataset(tmp_path):
     assert result.ok  # every stage "would run" once the dry run's announced render has happened
     dplan = plan_dataset(cfg, cfg.datasets["synthetic"], FileHashCache(tmp_path / "hashes.json"), materialize=True)
     assert dplan.units == ["sequence_0000"]
-    assert sorted(p.name for p in raw.iterdir()) == ["generate.json", "sequence_0000.npz"]
+    assert sorted(p.name for p in raw.iterdir()) == [".render.lock", "generate.json", "sequence_0000.npz"]
