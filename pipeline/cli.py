@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from pipeline.config import PrepareConfig, compose, select_datasets
-from pipeline.history import compose_invocation, last_invocation, record_invocation, strip_mix
+from pipeline.history import compose_invocation, history_path, last_invocation, record_invocation, strip_mix
 from pipeline.runner import WOULD_RUN, PrepareResult, RunOptions, prepare, summary
 from pipeline.status import collect_status, dataset_notes, format_notes, format_table, mark_recorded, reuse_notes
 
@@ -118,15 +118,50 @@ def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
         # keys unknown too, but with nothing cached there is nothing to keep: one line, not one reason per dataset
         names = ", ".join(garbage.uncached)
         print(f"{len(garbage.uncached)} dataset(s) of recorded mixes have no cache folders (nothing to keep): {names}")
-    for folder in garbage.folders:
-        print(("deleting " if yes else "unreachable ") + str(folder))
+    if not yes:
+        for folder in garbage.folders:
+            print(f"unreachable {folder}")
     size = garbage.bytes() / 1e9
     if yes:
-        delete(garbage)
-        print(f"deleted {len(garbage.folders)} folder(s), {size:.2f} GB")
+        done = delete(garbage)  # printed after, so a folder left alone (in use) is never announced as deleted
+        for folder in done.folders:
+            print(f"deleted {folder}")
+        for line in done.in_use:
+            print(f"kept (in use): {line}")
+        if done.in_use:
+            print(
+                f"deleted {len(done.folders)} of {len(garbage.folders)} folder(s) (found {size:.2f} GB); "
+                f"{len(done.in_use)} in use by a running process were kept: rerun gc --yes when it has finished"
+            )
+        else:
+            print(f"deleted {len(done.folders)} folder(s), {size:.2f} GB")
     else:
         print(f"{len(garbage.folders)} folder(s), {size:.2f} GB unreachable; rerun with --yes to delete them")
     return 0
+
+
+def _record(cfg: PrepareConfig, overrides: list[str]) -> None:
+    """Record the prepare in the cache root's history, before running, so gc keeps even the partial folders of an
+    interrupted run of these overrides. A cache this user cannot write only gets a warning here: with everything
+    cached the prepare writes nothing else, and if it has work to do it fails on its first write, in one line."""
+    try:
+        record_invocation(cfg.cache_root, cfg.mix, overrides, env=cfg.env_read, configs_dir=cfg.configs_dir)
+    except PermissionError as e:
+        log.warning(
+            "warning: this prepare could not be recorded in %s (permission denied on %s), so gc will not know its "
+            "overrides; going on (a stage with work to do fails on its first write)",
+            history_path(cfg.cache_root),
+            e.filename or "a file",
+        )
+
+
+def permission_line(err: PermissionError) -> str:
+    """One line for a folder this user may not write: which file, and what to do."""
+    where = err.filename or "a file"
+    return (
+        f"permission denied on {where}: that folder is not writable by this user; run as a user who can write it, "
+        "or pass cache_root=<a folder you can write> (status only reads)"
+    )
 
 
 def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
@@ -302,12 +337,14 @@ def main(argv: list[str] | None = None) -> int:
         if shard is not None:
             log.info("shard %d/%d", *shard)
         if not args.dry_run:
-            # Before running, so gc keeps even the partial folders of an interrupted run of these overrides.
-            record_invocation(cfg.cache_root, cfg.mix, args.overrides, env=cfg.env_read)
+            _record(cfg, args.overrides)
         result = prepare(cfg, opts)
         reasons = dry_run_reasons(cfg, result, forced=args.force or bool(args.from_)) if args.dry_run else []
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except PermissionError as e:  # a cache (or configs) folder of another user or read-only: one line, as `endo3r`
+        print(f"error: {permission_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C is how a user stops a command, not a bug: one line, no traceback
         print(interrupted_line(argv, getattr(args, "dry_run", False)), file=sys.stderr)

@@ -2,14 +2,23 @@
 
 A key folder is live when some composition plans that (dataset, stage) at that key: every mix of
 `configs/mixes/*.yaml` composed with gc's own `key=value` overrides, and every `prepare` invocation recorded in the
-cache root's history (`pipeline/history.py`: its mix and overrides as given), composed with today's configs under
-the environment variables and working directory that prepare had (recorded beside them), so a gc from another
-shell (another ENDO3R_RAW) or folder (a relative source.root) still reaches what it wrote.
+cache root's history (`pipeline/history.py`: its mix and overrides as given), composed with today's configs in
+the configs folder that prepare read, under the environment variables and working directory it had (all recorded
+beside them), so a gc from another shell (another ENDO3R_RAW), folder (a relative source.root) or configs folder
+(`endo3r prepare` under ENDO3R_CONFIGS) still reaches what it wrote. A recorded configs folder that is gone stops
+the command (its keys cannot be known; restore it or delete the line), as a damaged history line does.
 Everything else under a live (dataset, stage) folder is an old key (params, versions, inputs or weights changed
 since) and can go. Conservative by construction: a dataset whose keys cannot be computed (its raw data or weights
 are absent here) is left alone, a mix or recorded invocation that does not compose stops the command, and folders
 of datasets or stages no config mentions are never touched. Deleting the history file (or lines of it) forgets
 those invocations, so their folders become unreachable.
+
+Deleting goes by the writers' lock protocol (`pipeline/units.py`): each key folder is removed holding its stage
+lock exclusive (so no unit can be claimed or the folder promoted meanwhile) and every unit lock of the key
+exclusive, taken without waiting; a folder whose stage lock or any unit lock another process holds (a prepare
+computing a unit there, another key's prepare linking files out of it) is left alone and reported. Lock files are
+unlinked only while gc holds them, and only once neither the key's finished nor its partial folder is left;
+`store.folder_lock` re-checks the name after locking, so a process that waited on an unlinked file locks afresh.
 """
 
 from __future__ import annotations
@@ -23,8 +32,11 @@ from pipeline.config import PrepareConfig, compose
 from pipeline.history import compose_invocation, history_path, read_history, strip_mix
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
-from pipeline.store import PARTIAL_SUFFIX, TRASH_PREFIX, lock_path, remove_tree
-from pipeline.units import UnitLocks
+from pipeline.store import LOCK_SUFFIX, PARTIAL_SUFFIX, TRASH_PREFIX, is_current, lock_path, remove_tree
+from pipeline.units import UnitLocks, release, try_claim
+
+STAGE_LOCK_WAIT_S = 2.0
+"""How long gc waits for unit claimers holding a stage lock shared (they hold it for milliseconds) to let go."""
 
 
 @dataclass
@@ -76,7 +88,7 @@ def _compositions(configs_dir: Path, overrides: list[str]) -> tuple[list[tuple[s
         try:
             cfg, _ = compose_invocation(inv, configs_dir, root)
         except ValueError as e:
-            raise ValueError(f"{e} (what it prepared then counts as unreachable)") from e
+            raise ValueError(f"{e}; gc deletes nothing until then") from e
         out.append((f"recorded invocation line {inv.line}", cfg))
         context = f"; {inv.context()}" if inv.context() else ""
         found.invocations.append(f"line {inv.line}: {inv.describe()} ({inv.time or 'no time'}{context})")
@@ -145,13 +157,90 @@ def _trash(root: Path) -> list[Path]:
     return sorted(found)
 
 
-def delete(garbage: Garbage) -> None:
-    """Delete the found folders (each vanishes from its name at once, see `remove_tree`)."""
+@dataclass
+class Deleted:
+    """What `delete` did."""
+
+    folders: list[Path] = field(default_factory=list)
+    """The folders it deleted."""
+    in_use: list[str] = field(default_factory=list)
+    """Folders it left alone because another process holds their lock or units, as `<folder> (<who holds what>)`."""
+
+
+def delete(garbage: Garbage) -> Deleted:
+    """Delete the found folders that no other process is using (see the module docstring).
+
+    Each vanishes from its name at once (`remove_tree`); the lock files of a key go once both its folders are gone.
+    """
+    out = Deleted()
     for folder in garbage.folders:
         if folder.name.startswith(TRASH_PREFIX):
             shutil.rmtree(folder, ignore_errors=True)  # already out of every final name
+            out.folders.append(folder)
             continue
+        busy = _delete_key_folder(folder)
+        if busy:
+            out.in_use.append(f"{folder} ({busy})")
+        else:
+            out.folders.append(folder)
+    return out
+
+
+def _delete_key_folder(folder: Path) -> str:
+    """Remove one key folder (finished or partial) under its locks, held without waiting.
+
+    Returns:
+        "" when it was removed (or was already gone), else what another process holds (nothing was touched).
+    """
+    key16 = folder.name.removesuffix(PARTIAL_SUFFIX)
+    locks = UnitLocks(lock_path(folder.parent, key16))
+    stage_fd = _claim_stage(locks.stage)
+    if stage_fd is None:
+        return f"another process holds its stage lock {locks.stage} (a prepare claiming or promoting)"
+    held: dict[Path, int] = {}
+    try:
+        unit_files = sorted(locks.folder.glob(f"*{LOCK_SUFFIX}")) if locks.folder.is_dir() else []
+        busy = []
+        for path in unit_files:
+            fd = try_claim(path)
+            if fd is None:
+                busy.append(path.name.removesuffix(LOCK_SUFFIX))
+            else:
+                held[path] = fd
+        if busy:
+            shown = ", ".join(busy[:3]) + (f" and {len(busy) - 3} more" if len(busy) > 3 else "")
+            return f"another process holds {len(busy)} of its unit(s): {shown}"
         remove_tree(folder)
-        stage_lock = lock_path(folder.parent, folder.name.removesuffix(PARTIAL_SUFFIX))
-        shutil.rmtree(UnitLocks(stage_lock).folder, ignore_errors=True)  # its per-unit lock files
-        stage_lock.unlink(missing_ok=True)
+        if not (folder.parent / key16).exists() and not (folder.parent / f"{key16}{PARTIAL_SUFFIX}").exists():
+            _unlink_held(held, locks, stage_fd)
+        return ""
+    finally:
+        for fd in held.values():
+            release(fd)
+        release(stage_fd)
+
+
+def _claim_stage(lock: Path) -> int | None:
+    """The stage lock held exclusive, or None when another process holds it.
+
+    Unit claimers hold it shared for a moment only, so a short wait for them is worth it; a promoter holding it
+    exclusive ends the wait. Another gc may unlink the file under us: then lock the file its name has now.
+    """
+    while True:
+        fd = try_claim(lock, wait_readers_s=STAGE_LOCK_WAIT_S)
+        if fd is None or is_current(fd, lock):
+            return fd
+        release(fd)
+
+
+def _unlink_held(held: dict[Path, int], locks: UnitLocks, stage_fd: int) -> None:
+    """Unlink the lock files of a deleted key, each only if the descriptor gc holds locked is still that file."""
+    for path, fd in held.items():
+        if is_current(fd, path):
+            path.unlink(missing_ok=True)
+    try:
+        locks.folder.rmdir()
+    except OSError:  # missing, or a reader created a unit lock file meanwhile: leave it (empty files, harmless)
+        pass
+    if is_current(stage_fd, locks.stage):
+        locks.stage.unlink(missing_ok=True)

@@ -139,9 +139,24 @@ NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 
 
 def open_lock_file(path: Path) -> int:
-    """An open descriptor of the lock file `path` (created, with its folder, if missing)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    """An open descriptor of the lock file `path` (created, with its folder, if missing).
+
+    An existing lock file this user may not write (a shared cache of another user, a read-only one) is opened
+    read-only: `flock` needs no write access, so reading a cache never depends on owning its lock files.
+
+    Raises:
+        PermissionError: the lock file is missing and its folder cannot be created or written here.
+    """
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise
+        try:
+            return os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            raise PermissionError(e.errno, f"{e.strerror} (cannot create the lock file)", str(path)) from e
 
 
 @contextlib.contextmanager
@@ -154,21 +169,48 @@ def folder_lock(lock_file: Path, shared: bool = False) -> Iterator[None]:
     run never leaves a stale lock behind. A filesystem without lock support (some NFS setups) gets a warning and
     runs unlocked, as before this lock existed.
     """
-    fd = open_lock_file(lock_file)
-    locked = False
+    fd, locked = _lock_current(lock_file, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
-            locked = True
-        except OSError as e:
-            if e.errno not in NO_LOCK_SUPPORT:
-                raise
-            log.warning("%s: the filesystem refuses file locks (%s); prepares are not serialised", lock_file, e)
         yield
     finally:
         if locked:
             fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
+
+
+def _lock_current(lock_file: Path, op: int) -> tuple[int, bool]:
+    """Open `lock_file` and flock it (blocking), retrying until the locked file is still the one under its name.
+
+    gc unlinks the lock files of the keys it deletes, holding them exclusive; a process that opened the file
+    before the unlink and got the lock after would hold a file nobody else can find any more, and a newcomer would
+    create a fresh one and lock it too. Re-checking the name after locking closes that gap.
+
+    Returns:
+        (the open descriptor, whether it is locked: False where the filesystem refuses locks, after a warning).
+    """
+    while True:
+        fd = open_lock_file(lock_file)
+        try:
+            fcntl.flock(fd, op)
+        except OSError as e:
+            if e.errno not in NO_LOCK_SUPPORT:
+                os.close(fd)
+                raise
+            log.warning("%s: the filesystem refuses file locks (%s); prepares are not serialised", lock_file, e)
+            return fd, False
+        if is_current(fd, lock_file):
+            return fd, True
+        os.close(fd)  # unlinked (or replaced) while we waited: lock the file that is there now
+
+
+def is_current(fd: int, path: Path) -> bool:
+    """Whether the open descriptor `fd` is the file that `path` names now (not unlinked or replaced since)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
 
 
 def remove_tree(path: Path) -> None:
