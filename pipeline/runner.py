@@ -23,27 +23,26 @@ left with units another process holds ends like a shard without `--wait-shards`:
 line saying so. A forced recompute (`--force`, `--from`) deletes a stage's outputs only under the stage lock held
 exclusive and only when no unit of it is claimed elsewhere; otherwise the stage (and what is forced downstream of it)
 is left as it was and ends SKIPPED, exit 1 like a stage whose input is unfinished: what was asked was not done.
-Pool workers die with the main process (`_die_with_parent`), so a SIGKILLed prepare leaves no process writing into
+Pool workers die with the main process (`pool.die_with_parent`), so a SIGKILLed prepare leaves no process writing into
 the cache or holding GPU memory.
+A worker that dies itself (segfault, OOM kill) fails only the unit it was running: the units a broken pool left
+unfinished run again, those that were running one at a time, and one that kills its worker alone fails with the
+signal (`pool.run_pooled`). Stages that are not selected (`--only`, `--from`) but are read by selected ones are checked
+like a stage's own finished folder before anything is deleted: a damaged one keeps the stages reading it as they
+were (SKIPPED), and the resume line adds it to `--only` (`_unselected_inputs`).
 """
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
 import logging
-import multiprocessing
 import os
 import platform
 import shlex
-import signal
 import socket
 import sys
-import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -65,6 +64,7 @@ from pipeline.plan import (
     load_final,
     plan_dataset,
 )
+from pipeline.pool import run_pooled
 from pipeline.reuse import find_donors, known_without_running, scan_records, unit_digests
 from pipeline.stage import RAW, UpstreamUnit, stderr_is_tty
 from pipeline.store import (
@@ -99,8 +99,6 @@ log = logging.getLogger(__name__)
 
 # Outcome states of one (dataset, stage).
 CACHED, DONE, FAILED, PENDING, SKIPPED, WOULD_RUN = "cached", "done", "failed", "pending", "skipped", "would run"
-_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
-_PARENT_POLL_S = 1.0  # how often a pool worker without prctl checks that its parent is alive
 
 
 @dataclass
@@ -168,6 +166,12 @@ class StageOutcome:
     unplanned: bool = False
     """The dataset could not be planned (bad config or raw data, e.g. a root rendered with other settings): the
     stage did not run (state FAILED, `message` the error); rerunning the same command cannot help."""
+    inputs_to_redo: list[str] = field(default_factory=list)
+    """Upstream stages that were not selected (`--only`, `--from`) and that it could not read, damaged or not
+    finished (state SKIPPED): the resume line selects them too, so their missing or damaged units are redone."""
+    force_kept: bool = False
+    """A forced stage (--force / --from) left as it was because of `inputs_to_redo`: nothing of it was deleted, so
+    the resume line (which drops --force / --from) does not recompute it."""
 
 
 @dataclass
@@ -270,33 +274,6 @@ def _scan_partial(
     return records
 
 
-def _watch_parent(parent_pid: int) -> None:
-    while True:
-        time.sleep(_PARENT_POLL_S)
-        if os.getppid() != parent_pid:  # reparented: the main process is gone
-            os._exit(1)
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Pool initializer: end this worker when the main process dies, even by SIGKILL.
-
-    Without it the workers of a killed prepare keep running queued units into the cache (racing a rerun) and keep
-    their GPU memory, then wait forever on the dead pipe. Linux: the kernel sends SIGTERM on the parent's death
-    (prctl PR_SET_PDEATHSIG). Everywhere: a daemon thread exits once the parent pid changes (covers kernels
-    without prctl and a parent that died before prctl was set).
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
-                log.warning("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
-        except (OSError, AttributeError) as e:
-            log.warning("prctl unavailable (%s); pool workers poll for their parent instead", e)
-    if os.getppid() != parent_pid:
-        os._exit(1)
-    threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
-
-
 class _UnitLines:
     """The unit counter where stderr is not a terminal (a SLURM log, a pipe): one plain line per finished unit.
 
@@ -326,37 +303,22 @@ def _unit_bar(total: int, initial: int, desc: str, progress: bool) -> tqdm | _Un
 def _run_units(
     tasks: list[UnitTask], workers: int, bar: tqdm | _UnitLines, registry_module: str | None
 ) -> list[UnitResult]:
-    results: list[UnitResult] = []
-    if workers <= 1 or len(tasks) <= 1:
+    """Run the units in this process (workers <= 1) or in worker processes (`pool.run_pooled`).
+
+    With workers > 1 even a single unit goes to a worker, so a unit that crashes its process (the resume of a run
+    where one did) fails alone instead of killing the prepare before its summary."""
+    if workers <= 1:
+        results = []
         for t in tasks:
             results.append(execute_unit(t))
             bar.update(1)
         return results
+    if not tasks:
+        return []
     if registry_module is not None:
         # Workers import the registry and look the spec up by name: specs need not be picklable.
         tasks = [dataclasses.replace(t, spec=None, spec_ref=(registry_module, t.spec.name)) for t in tasks]
-    # spawn: workers start clean (no forked torch / CUDA / thread state); they get this process's sys.path.
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        max_workers=min(workers, len(tasks)),
-        mp_context=ctx,
-        initializer=_die_with_parent,
-        initargs=(os.getpid(),),
-    ) as pool:
-        futures = {pool.submit(execute_unit, t): t for t in tasks}
-        for fut in as_completed(futures):
-            t = futures[fut]
-            try:
-                res = fut.result()
-            except BrokenProcessPool as e:
-                res = UnitResult(unit=t.unit, record=None, error=f"worker process died ({e})")
-                write_failure(t.partial, t.unit, res.error, "")
-            except Exception as e:  # noqa: BLE001 - e.g. the task could not be pickled
-                res = UnitResult(unit=t.unit, record=None, error=f"{type(e).__name__}: {e}")
-                write_failure(t.partial, t.unit, res.error, "")
-            results.append(res)
-            bar.update(1)
-    return results
+    return run_pooled(tasks, workers, bar)
 
 
 def _importable_registry(cfg: PrepareConfig) -> str | None:
@@ -730,6 +692,97 @@ def _unmade_dry_run(ds: DatasetConfig, err: RawNotReady, specs, only, from_, for
     return out
 
 
+def _unselected_inputs(
+    dplan: DatasetPlan, selected: list[str], units: list[str], verify: bool
+) -> tuple[dict[str, dict[str, UnitRecord]], dict[str, str]]:
+    """Check the finished folders of the stages that are not selected but that selected stages read.
+
+    A stage's own finished folder is checked on every run (`run_stage`), an unselected one is not run at all: its
+    files must be checked here, before a forced stage downstream of it is deleted, or that stage would be deleted
+    and then fail on the damaged file (and so would every resume of it).
+
+    Args:
+        dplan: the dataset's plan.
+        selected: the selected stages.
+        units: the units the selected stages will read (this shard's, or all).
+        verify: compare sha256 too (`--verify`), not only sizes.
+
+    Returns:
+        (stage -> its records, for the intact finished ones; stage -> what is wrong, for the damaged ones). A stage
+        that is not finished is in neither.
+    """
+    needed = [s for s in dplan.stages if s not in selected and any(s in dplan.stages[t].upstream for t in selected)]
+    intact: dict[str, dict[str, UnitRecord]] = {}
+    damaged: dict[str, str] = {}
+    for s in needed:
+        plan = dplan.stages[s]
+        try:
+            records = load_final(plan)
+        except (OSError, ValueError) as e:
+            damaged[s] = f"its manifest cannot be read ({e})"
+            continue
+        if records is None:
+            continue
+        bad = damaged_units({u: records[u] for u in units if u in records}, plan.dirs.final, rehash=verify)
+        bad.update({u: "no record in the manifest" for u in units if u not in records})
+        if bad:
+            for u, reason in sorted(bad.items()):
+                log.warning("%s: finished output of unit %s is damaged: %s", plan.label, u, reason)
+            listed = [f"unit {u}: {bad[u]}" for u in sorted(bad)]
+            more = f"; and {len(listed) - 3} more unit(s)" if len(listed) > 3 else ""
+            damaged[s] = f"is damaged in {plan.dirs.final} ({'; '.join(listed[:3])}{more})"
+        else:
+            intact[s] = records
+    return intact, damaged
+
+
+def _unreadable_input_outcomes(
+    dplan: DatasetPlan,
+    selected: list[str],
+    forced: list[str],
+    intact: dict[str, dict[str, UnitRecord]],
+    damaged: dict[str, str],
+) -> dict[str, StageOutcome]:
+    """SKIPPED outcomes of the selected stages that read a damaged unselected stage (`_unselected_inputs`), directly
+    or through another such stage: none of them runs, and a forced one is not deleted."""
+    out: dict[str, StageOutcome] = {}
+    for s in dplan.stages:
+        if s not in selected:
+            continue
+        plan = dplan.stages[s]
+        bad = [u for u in plan.upstream if u in damaged]
+        held = [u for u in plan.upstream if u in out]
+        if not bad and not held:
+            continue
+        parts = [f"input {dplan.stages[u].label} {damaged[u]}" for u in bad]
+        parts += [f"input {dplan.stages[u].label} did not run (its input is damaged)" for u in held]
+        keep = "nothing of it was deleted (--force/--from not applied)" if s in forced else "nothing of it ran"
+        msg = f"{'; '.join(parts)}; {keep}"
+        log.warning("%s skipped: %s", plan.label, msg)
+        redo = sorted(set(bad) | {r for u in held for r in out[u].inputs_to_redo})
+        out[s] = StageOutcome(
+            dataset=plan.dataset,
+            stage=s,
+            state=SKIPPED,
+            total=len(dplan.units),
+            message=msg,
+            inputs_to_redo=redo,
+            force_kept=s in forced,
+        )
+    return out
+
+
+def _redo_of(stage: str, selected: list[str], outcomes: list[StageOutcome], dataset: str) -> list[str]:
+    """The unselected stages a resume must add to run `stage`: itself when it is not selected, else those its own
+    outcome in `outcomes` needs."""
+    if stage not in selected:
+        return [stage]
+    for o in outcomes:
+        if o.dataset == dataset and o.stage == stage:
+            return list(o.inputs_to_redo)
+    return []
+
+
 def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult:
     """Run the selected stages of every dataset of the mix.
 
@@ -769,13 +822,21 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
         if dplan.excluded:
             log.info("%s", exclusion_note(name, dplan.excluded))
         selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
+        mine = shard_units(dplan.units, opts.shard) if opts.shard else None
+        # Before anything is deleted: the unselected inputs are read as they are, so check them as a stage's own
+        # finished folder is checked (sizes; sha256 with --verify).
+        inputs, damaged = _unselected_inputs(dplan, selected, mine or dplan.units, opts.verify)
+        unreadable = _unreadable_input_outcomes(dplan, selected, forced, inputs, damaged)
         refused: dict[str, StageOutcome] = {}
+        kept: set[str] = set()  # forced stages left as they were because an input cannot be read
         if not opts.dry_run:
-            mine = shard_units(dplan.units, opts.shard) if opts.shard else None
             for s in ds.stages:
                 if s not in forced:
                     continue
                 plan = dplan.stages[s]
+                if s in unreadable or any(u in kept or (u not in selected and u not in inputs) for u in plan.upstream):
+                    kept.add(s)  # it cannot run: keep its outputs until a rerun that can
+                    continue
                 held = [u for u in plan.upstream if u in refused]
                 if held:  # it cannot run on an input left as it was: keep its outputs too, until the rerun
                     refused[s] = _refused_outcome(plan, len(dplan.units), [], held)
@@ -789,14 +850,17 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
         states: dict[str, str] = {}
         for s in ds.stages:
             plan = dplan.stages[s]
+            if s in unreadable:
+                states[s] = SKIPPED
+                outcomes.append(unreadable[s])
+                continue
             if s in refused:
                 states[s] = SKIPPED
                 outcomes.append(refused[s])
                 continue
             if s not in selected:
-                recs = load_final(plan)
-                if recs is not None:
-                    finals[s] = recs
+                if s in inputs:
+                    finals[s] = inputs[s]
                     will_finish.add(s)
                 continue
             blocked = [u for u in plan.upstream if u not in finals and u not in will_finish]
@@ -806,9 +870,17 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 state = PENDING if waiting else SKIPPED
                 other = "other shards" if opts.shard is not None else "another prepare"
                 msg = f"input {', '.join(blocked)} " + (f"pending on {other}" if waiting else "not finished")
+                redo = sorted({r for u in blocked for r in _redo_of(u, selected, outcomes, name)})
+                if redo and not waiting:
+                    msg += f" ({', '.join(redo)} not selected)"
+                if s in kept:
+                    msg += "; --force/--from not applied: nothing of it was deleted"
                 log.warning("%s skipped: %s", plan.label, msg)
                 states[s] = state
-                outcomes.append(StageOutcome(dataset=name, stage=s, state=state, total=len(dplan.units), message=msg))
+                o = StageOutcome(dataset=name, stage=s, state=state, total=len(dplan.units), message=msg)
+                if not waiting:
+                    o.inputs_to_redo, o.force_kept = redo, s in kept
+                outcomes.append(o)
                 continue
             if opts.dry_run and s in forced:
                 log.info(
@@ -879,6 +951,24 @@ def exclude_hint(result: PrepareResult, dataset: str, failed: list[str]) -> str:
     return f"  to leave them out: {verb} exclude: {flow} in {yaml_path} (or pass {override})"
 
 
+def with_only_added(cmd: str, stages: list[str]) -> str:
+    """`cmd` (a shell line) with `stages` added to its `--only` list, in front (the engine runs stages in the
+    pipeline's order whatever the list's); a command without --only runs every stage already and is returned as is."""
+    argv = shlex.split(cmd)
+    for i, a in enumerate(argv):
+        if a == "--only" and i + 1 < len(argv):
+            at, value = i + 1, argv[i + 1]
+        elif a.startswith("--only="):
+            at, value = i, a.removeprefix("--only=")
+        else:
+            continue
+        have = [x for x in value.split(",") if x]
+        merged = ",".join([x for x in stages if x not in have] + have)
+        argv[at] = merged if at == i + 1 else f"--only={merged}"
+        return shlex.join(argv)
+    return cmd
+
+
 def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
     """Closing lines: what failed (k of n units done) and how to leave the failed units out, what was skipped,
     where outputs went, how to resume. A dataset that could not be planned is one error naming its stages, and
@@ -923,10 +1013,20 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
             f"{len(refused)} forced stage(s) were left as they were (another prepare is running units of them or of "
             "their inputs): once it has finished, rerun this command with the same --force/--from"
         )
+    redo = sorted({u for o in result.outcomes for u in o.inputs_to_redo})
+    if redo and resume_cmd:
+        # The same command would read the same unselected inputs again: the resume selects them too.
+        resume_cmd = with_only_added(resume_cmd, redo)
+        if any(o.force_kept for o in result.outcomes):
+            lines.append(
+                "forced stage(s) were left as they were (an input they read is damaged or not finished): once the "
+                "line below has run, rerun this command with the same --force/--from"
+            )
     # A resume helps interrupted or failed units; a dataset that cannot be planned needs its config or data fixed.
     resumable = [o for o in result.outcomes if o.state in (FAILED, SKIPPED) and not o.refused and not o.unplanned]
     if resumable and resume_cmd:
-        lines.append(f"to resume (finished units are kept): {resume_cmd}")
+        why = f"; it also runs {', '.join(redo)}, redoing only their damaged or missing units" if redo else ""
+        lines.append(f"to resume (finished units are kept{why}): {resume_cmd}")
     elif refused:
         return lines  # the busy-unit and shard lines below would advise a plain rerun
     elif (any(o.busy for o in result.outcomes) or (pending and not result.sharded)) and resume_cmd:

@@ -213,7 +213,10 @@ class FramesH5:
     def _f(self) -> h5py.File:
         # A handle opened before a fork must not be used by the child (h5py/HDF5 are not fork-safe).
         if self._file is None or self._pid != os.getpid():
-            self._file = h5py.File(self.path, "r")
+            try:
+                self._file = h5py.File(self.path, "r")
+            except OSError as e:  # h5py's message (e.g. "truncated file: eof = ...") does not name the file
+                raise OSError(f"FramesH5: cannot open '{self.path}' as HDF5: {e}") from e
             self._pid = os.getpid()
         return self._file
 

@@ -1,0 +1,231 @@
+"""Unit execution in worker processes that survive their workers' deaths, and workers that die with their parent.
+
+`run_pooled` runs a stage's units in spawn process pools. A worker that dies (segfault, OOM kill) breaks its pool,
+which then fails every unfinished unit alike; only the unit that killed it fails, the others run again (see
+`run_pooled`). `die_with_parent` is each worker's initializer: a SIGKILLed prepare leaves no process writing into
+the cache or holding GPU memory.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from typing import Protocol
+
+from pipeline.units import UnitResult, UnitTask, execute_unit, write_failure
+
+log = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_PARENT_POLL_S = 1.0  # how often a pool worker without prctl checks that its parent is alive
+
+
+class Progress(Protocol):
+    """What counts finished units (the runner's tqdm bar or its log lines)."""
+
+    def update(self, n: int = 1) -> object: ...
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while True:
+        time.sleep(_PARENT_POLL_S)
+        if os.getppid() != parent_pid:  # reparented: the main process is gone
+            os._exit(1)
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Pool initializer: end this worker when the main process dies, even by SIGKILL.
+
+    Without it the workers of a killed prepare keep running queued units into the cache (racing a rerun) and keep
+    their GPU memory, then wait forever on the dead pipe. Linux: the kernel sends SIGTERM on the parent's death
+    (prctl PR_SET_PDEATHSIG). Everywhere: a daemon thread exits once the parent pid changes (covers kernels
+    without prctl and a parent that died before prctl was set).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+                log.warning("prctl(PR_SET_PDEATHSIG) failed: %s", os.strerror(ctypes.get_errno()))
+        except (OSError, AttributeError) as e:
+            log.warning("prctl unavailable (%s); pool workers poll for their parent instead", e)
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
+
+
+_WORKER_STARTS = None
+"""In a pool worker: the pipe it announces each unit on before running it (set by `_init_worker`)."""
+
+
+def _init_worker(parent_pid: int, starts) -> None:
+    """Pool initializer: die with the main process (`die_with_parent`) and keep the pipe units are announced on."""
+    global _WORKER_STARTS
+    die_with_parent(parent_pid)
+    _WORKER_STARTS = starts
+
+
+def _execute_announced(task: UnitTask) -> UnitResult:
+    """`execute_unit` in a pool worker, after telling the main process which worker took the unit: when a worker
+    dies (segfault, OOM kill) the pool fails every unfinished future alike, and only this tells the units that were
+    running from those still queued."""
+    if _WORKER_STARTS is not None:
+        _WORKER_STARTS.send((task.unit, os.getpid()))
+    return execute_unit(task)
+
+
+def _exit_text(code: int | None) -> str:
+    """`killed by signal SIGKILL` / `exit code 3` / `exit code unknown` for a worker's `Process.exitcode`."""
+    if code is None:
+        return "exit code unknown"
+    if code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+@dataclass
+class _PoolRound:
+    """What one process pool did before it ended (normally or broken by a dead worker)."""
+
+    results: list[UnitResult]
+    """Units that came back (succeeded or failed in the unit's own code)."""
+    unfinished: list[UnitTask]
+    """Units whose futures the broken pool failed, in submission order (running ones and queued ones alike)."""
+    started: dict[str, int]
+    """Unit -> pid of the worker that took it (announced before running it)."""
+    exit_codes: dict[int, int | None]
+    """Worker pid -> its exit code (negative: the signal), where the pool lets it be read."""
+
+    @property
+    def broken(self) -> bool:
+        """Whether a worker died and the pool failed the unfinished units."""
+        return bool(self.unfinished)
+
+    def running(self) -> list[UnitTask]:
+        """The unfinished units a worker had taken when the pool broke."""
+        return [t for t in self.unfinished if t.unit in self.started]
+
+
+def _pool_round(tasks: list[UnitTask], workers: int, bar: Progress) -> _PoolRound:
+    """Run `tasks` in one fresh spawn pool of `workers` processes until all came back or the pool broke."""
+    # spawn: workers start clean (no forked torch / CUDA / thread state); they get this process's sys.path.
+    ctx = multiprocessing.get_context("spawn")
+    # A bare pipe, no lock: a worker killed while holding a queue's lock would block every later writer. Each
+    # announcement is one write of far less than PIPE_BUF bytes, which POSIX makes atomic between writers.
+    reader_end, starts = ctx.Pipe(duplex=False)
+    started: dict[str, int] = {}
+
+    def drain() -> None:
+        # Read while the pool runs: a pipe nobody reads fills up (64 KiB) and would block the workers' announcements.
+        while (item := reader_end.recv()) is not None:
+            started[item[0]] = item[1]
+
+    reader = threading.Thread(target=drain, name="unit-starts", daemon=True)
+    reader.start()
+    results: list[UnitResult] = []
+    unfinished: list[UnitTask] = []
+    procs: dict = {}
+    try:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(tasks)),
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(os.getpid(), starts),
+        ) as pool:
+            futures = {pool.submit(_execute_announced, t): t for t in tasks}
+            for fut in as_completed(futures):
+                t = futures[fut]
+                try:
+                    res = fut.result()
+                except BrokenProcessPool:
+                    if not unfinished:
+                        # The pool's workers, for their exit codes once it has joined them (a private attribute,
+                        # hence the fallback: the codes are then unknown, the units still retried).
+                        procs = dict(getattr(pool, "_processes", None) or {})
+                    unfinished.append(t)
+                    continue
+                except Exception as e:  # noqa: BLE001 - e.g. the task could not be pickled
+                    res = UnitResult(unit=t.unit, record=None, error=f"{type(e).__name__}: {e}")
+                    write_failure(t.partial, t.unit, res.error, "")
+                results.append(res)
+                bar.update(1)
+    finally:
+        starts.send(None)  # every worker has exited: nothing else writes now
+        reader.join()
+        starts.close()
+        reader_end.close()
+    order = {t.unit: i for i, t in enumerate(tasks)}
+    unfinished.sort(key=lambda t: order[t.unit])
+    codes = {pid: getattr(p, "exitcode", None) for pid, p in procs.items()}
+    return _PoolRound(results=results, unfinished=unfinished, started=started, exit_codes=codes)
+
+
+def _died(task: UnitTask, why: str) -> UnitResult:
+    """The result (and `failed/<unit>.json`) of a unit whose worker process died."""
+    error = f"worker process died ({why})"
+    if task.partial.is_dir():
+        write_failure(task.partial, task.unit, error, "")
+    return UnitResult(unit=task.unit, record=None, error=error)
+
+
+def run_pooled(tasks: list[UnitTask], workers: int, bar: Progress) -> list[UnitResult]:
+    """Run units in process pools, surviving workers that die (segfault, OOM kill).
+
+    A dead worker breaks its pool, which then fails every unfinished unit alike. Only the unit that killed it may
+    fail: the units running when it broke become suspects and rerun later one at a time (a pool of one worker), the
+    ones still queued go on in a new pool. A suspect that breaks the pool when it runs alone is the culprit and fails
+    with the dead worker's signal or exit code; the others just ran late. A unit that finished just before the break
+    finds its own record when resubmitted (`units.FOUND`), so nothing is run twice.
+
+    Bounded: each broken parallel pool moves at least one unit to the suspects (all unfinished ones when none was
+    known to be running) and each broken single-worker pool fails at least one, so a crash that repeats every time
+    ends after at most 2 x len(tasks) pools.
+    """
+    results: list[UnitResult] = []
+    queued, suspects = list(tasks), []
+    while queued or suspects:
+        alone = not queued
+        batch = suspects if alone else queued
+        rnd = _pool_round(batch, 1 if alone else workers, bar)
+        results += rnd.results
+        running = rnd.running()
+        if not alone:
+            ran = {t.unit for t in running}
+            queued = [t for t in rnd.unfinished if t.unit not in ran] if running else []
+            suspects += running if running else rnd.unfinished
+            if rnd.broken:
+                log.warning(
+                    "a worker process died; unit(s) %s were running: each reruns alone later, %d queued unit(s) go on "
+                    "in a new pool",
+                    ", ".join(t.unit for t in (running or rnd.unfinished)),
+                    len(queued),
+                )
+            continue
+        if not rnd.broken:
+            suspects = []
+            continue
+        if not rnd.started:  # no worker ever took a unit: the pool cannot start one, retrying cannot help
+            why = "before running any unit (the pool's worker could not start)"
+            results += [_died(t, why) for t in rnd.unfinished]
+            suspects = []
+            continue
+        # One worker runs one unit at a time: the unfinished unit it had taken broke it (the first one in
+        # submission order when its announcement was lost with the worker).
+        culprit = running[0] if running else rnd.unfinished[0]
+        pid = rnd.started.get(culprit.unit)
+        why = _exit_text(rnd.exit_codes.get(pid) if pid is not None else None) + " while running this unit alone"
+        log.error("unit %s: worker process died (%s)", culprit.unit, why)
+        results.append(_died(culprit, why))
+        suspects = [t for t in rnd.unfinished if t.unit != culprit.unit]
+    return results
