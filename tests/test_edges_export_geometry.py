@@ -350,7 +350,7 @@ def test_frame_folders_with_only_dot_files_or_a_corrupt_image_and_non_videos(tmp
     (bad / "2.png").write_bytes(b"not a png")
     it = frames.iter_frames(bad)
     assert next(it)[0, 0].tolist() == [200, 200, 200]
-    with pytest.raises(ValueError, match=re.escape(f"{bad / '2.png'}: not a readable image")):
+    with pytest.raises(ValueError, match=re.escape(f"{bad / '2.png'} (frame 1): not a readable image")):
         next(it)
     fake = tmp_path / "clip.mp4"
     fake.write_bytes(b"\x00" * 64)
