@@ -242,7 +242,8 @@ def dry_run_reasons(cfg: PrepareConfig, result: PrepareResult, forced: bool = Fa
 
 
 def _parser(command: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command])
+    # no abbreviations (`--onl`): the resume line rewrites `--only` / `--from` by their full names
+    p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command], allow_abbrev=False)
     p.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. mix=synthetic workers=2")
     p.add_argument("--configs-dir", default="configs", help="folder holding prepare.yaml (default: configs)")
     p.add_argument(

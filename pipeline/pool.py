@@ -143,13 +143,19 @@ def _pool_round(tasks: list[UnitTask], workers: int, bar: Progress) -> _PoolRoun
             initializer=_init_worker,
             initargs=(os.getpid(), starts),
         ) as pool:
-            futures = {pool.submit(_execute_announced, t): t for t in tasks}
+            futures = {}
+            for t in tasks:
+                try:
+                    futures[pool.submit(_execute_announced, t)] = t
+                except BrokenProcessPool:  # a worker died while units were still being handed over
+                    procs = dict(getattr(pool, "_processes", None) or {})
+                    unfinished.append(t)
             for fut in as_completed(futures):
                 t = futures[fut]
                 try:
                     res = fut.result()
                 except BrokenProcessPool:
-                    if not unfinished:
+                    if not procs:
                         # The pool's workers, for their exit codes once it has joined them (a private attribute,
                         # hence the fallback: the codes are then unknown, the units still retried).
                         procs = dict(getattr(pool, "_processes", None) or {})
@@ -184,41 +190,60 @@ def run_pooled(tasks: list[UnitTask], workers: int, bar: Progress) -> list[UnitR
 
     A dead worker breaks its pool, which then fails every unfinished unit alike. Only the unit that killed it may
     fail: the units running when it broke become suspects and rerun later one at a time (a pool of one worker), the
-    ones still queued go on in a new pool. A suspect that breaks the pool when it runs alone is the culprit and fails
-    with the dead worker's signal or exit code; the others just ran late. A unit that finished just before the break
-    finds its own record when resubmitted (`units.FOUND`), so nothing is run twice.
+    ones still queued go on in a new pool. In a pool of one worker the unit it had taken is the culprit: it fails
+    with the dead worker's signal or exit code; the others just ran late. A worker that dies while no unit is
+    running (an idle worker the OOM killer chose) costs the units a new parallel pool, not their parallelism; only a
+    second such break in a row sends them to run one at a time. A unit that finished just before a break finds its
+    own record when resubmitted (`units.FOUND`), so nothing is run twice.
 
-    Bounded: each broken parallel pool moves at least one unit to the suspects (all unfinished ones when none was
-    known to be running) and each broken single-worker pool fails at least one, so a crash that repeats every time
-    ends after at most 2 x len(tasks) pools.
+    Bounded: a broken parallel pool moves at least one unit to the suspects (or is one of at most two idle breaks
+    in a row) and a broken single-worker pool fails at least one, so a crash that repeats every time ends after at
+    most 3 x len(tasks) pools.
     """
     results: list[UnitResult] = []
     queued, suspects = list(tasks), []
+    idle_breaks = 0
     while queued or suspects:
-        alone = not queued
-        batch = suspects if alone else queued
-        rnd = _pool_round(batch, 1 if alone else workers, bar)
+        from_queue = bool(queued)
+        batch = queued if from_queue else suspects
+        n = min(workers, len(batch)) if from_queue else 1
+        rnd = _pool_round(batch, n, bar)
         results += rnd.results
+        if from_queue:
+            queued = []
+        else:
+            suspects = []
+        if not rnd.broken:
+            continue
         running = rnd.running()
-        if not alone:
-            ran = {t.unit for t in running}
-            queued = [t for t in rnd.unfinished if t.unit not in ran] if running else []
-            suspects += running if running else rnd.unfinished
-            if rnd.broken:
+        if n > 1:
+            if running:
+                idle_breaks = 0
+                ran = {t.unit for t in running}
+                queued = [t for t in rnd.unfinished if t.unit not in ran]
+                suspects += running
                 log.warning(
                     "a worker process died; unit(s) %s were running: each reruns alone later, %d queued unit(s) go on "
                     "in a new pool",
-                    ", ".join(t.unit for t in (running or rnd.unfinished)),
+                    ", ".join(t.unit for t in running),
                     len(queued),
                 )
-            continue
-        if not rnd.broken:
-            suspects = []
+            elif idle_breaks == 0:
+                idle_breaks = 1
+                queued = rnd.unfinished
+                log.warning("a worker process died while no unit was running; %d unit(s) go on in a new pool",
+                            len(queued))  # fmt: skip
+            else:
+                idle_breaks = 0
+                suspects += rnd.unfinished
+                log.warning("a worker process died again while no unit was running; %d unit(s) run one at a time",
+                            len(rnd.unfinished))  # fmt: skip
             continue
         if not rnd.started:  # no worker ever took a unit: the pool cannot start one, retrying cannot help
             why = "before running any unit (the pool's worker could not start)"
-            results += [_died(t, why) for t in rnd.unfinished]
-            suspects = []
+            for t in rnd.unfinished:
+                results.append(_died(t, why))
+                bar.update(1)
             continue
         # One worker runs one unit at a time: the unfinished unit it had taken broke it (the first one in
         # submission order when its announcement was lost with the worker).
@@ -227,5 +252,6 @@ def run_pooled(tasks: list[UnitTask], workers: int, bar: Progress) -> list[UnitR
         why = _exit_text(rnd.exit_codes.get(pid) if pid is not None else None) + " while running this unit alone"
         log.error("unit %s: worker process died (%s)", culprit.unit, why)
         results.append(_died(culprit, why))
-        suspects = [t for t in rnd.unfinished if t.unit != culprit.unit]
+        bar.update(1)
+        suspects += [t for t in rnd.unfinished if t.unit != culprit.unit]
     return results

@@ -34,6 +34,7 @@ were (SKIPPED), and the resume line adds it to `--only` (`_unselected_inputs`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -736,6 +737,17 @@ def _unselected_inputs(
     return intact, damaged
 
 
+def _finished_intact(plan: StagePlan, units: list[str]) -> bool:
+    """Whether the stage's finished folder holds every unit with its files there (sizes), as `run_stage` finds a
+    cached stage."""
+    records = load_final(plan)
+    return (
+        records is not None
+        and all(u in records for u in units)
+        and not damaged_units(records, plan.dirs.final, rehash=False)
+    )
+
+
 def _unreadable_input_outcomes(
     dplan: DatasetPlan,
     selected: list[str],
@@ -750,6 +762,8 @@ def _unreadable_input_outcomes(
         if s not in selected:
             continue
         plan = dplan.stages[s]
+        if s not in forced and _finished_intact(plan, dplan.units):
+            continue  # cached: it reads none of its inputs (run_stage says CACHED)
         bad = [u for u in plan.upstream if u in damaged]
         held = [u for u in plan.upstream if u in out]
         if not bad and not held:
@@ -862,6 +876,14 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 if s in inputs:
                     finals[s] = inputs[s]
                     will_finish.add(s)
+                elif s in damaged:
+                    # its records still plan the stages below it; only cached ones are left (the others are in
+                    # `unreadable`), and they read none of it
+                    with contextlib.suppress(OSError, ValueError):
+                        records = load_final(plan)
+                        if records is not None:
+                            finals[s] = records
+                            will_finish.add(s)
                 continue
             blocked = [u for u in plan.upstream if u not in finals and u not in will_finish]
             if blocked:

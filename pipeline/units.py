@@ -451,7 +451,8 @@ def execute_unit(task: UnitTask) -> UnitResult:
         record = UnitRecord(id=task.unit, files=collect_unit_files(out_dir), info=info, digest=task.digest)
         _write_record(task, record)
         return UnitResult(unit=task.unit, record=record, error=None)
-    except Exception as e:  # noqa: BLE001 - the unit's error is reported, the other units go on
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - the unit's error is reported, the other units go on
+        # SystemExit too: a library's sys.exit() in one unit must not end the prepare (or its worker) unreported
         error = f"{type(e).__name__}: {e}"
         if task.partial.is_dir():  # a folder another process promoted meanwhile is not recreated for a report
             write_failure(task.partial, task.unit, error, traceback.format_exc())

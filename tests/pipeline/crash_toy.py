@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 from dataclasses import dataclass, field
 
 from engine_toy import FolderSource, NoParams
@@ -18,9 +19,13 @@ class CrashRuntime:
     """Units whose worker process is SIGKILLed."""
     main_pid: int = 0
     """The test's own process: never killed (a unit run there raises instead)."""
+    exit_units: list[str] = field(default_factory=list)
+    """Units that call sys.exit(3), as a library giving up might."""
 
 
 def run_crashy(ctx: UnitContext) -> dict:
+    if ctx.unit in ctx.runtime.exit_units:
+        sys.exit(3)
     if ctx.unit in ctx.runtime.crash_units:
         if os.getpid() == ctx.runtime.main_pid:
             raise RuntimeError("crashy: would have killed the test process")

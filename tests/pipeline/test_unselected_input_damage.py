@@ -70,3 +70,13 @@ def test_framesh5_open_error_names_the_file(tmp_path):
     _truncate(path, path.stat().st_size // 2)
     with pytest.raises(OSError, match=f"cannot open '{path}' as HDF5: .*truncated"):
         FramesH5(path).read("x")
+
+
+def test_a_cached_stage_over_a_damaged_unselected_input_stays_cached(tmp_path):
+    toy = Toy(tmp_path)
+    assert toy.run().ok
+    (toy.final("count") / "u2" / "value.txt").unlink()  # e.g. a user freeing disk from an intermediate stage
+    toy.reset_calls()
+    res = toy.run(only=["double"])
+    o = res.get("alpha", "double")
+    assert res.ok and o.state == "cached" and toy.called("double") == [] and toy.called("count") == []
