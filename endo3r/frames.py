@@ -195,9 +195,11 @@ class FrameSource:
     the frames are read. A capture (video file, device, stream) is released when its frames run out, by `close()`,
     or on leaving a `with` block; a folder's file list is read once, when it is opened.
 
-    A folder's 16-bit images are scaled to 8 bits by the bit depth of the first one (the smallest of `BIT_DEPTHS`
-    that holds its maximum: a 12-bit sensor's frames fill 0..4095, not 0..65535), logged once as `bit_depth`. A video
-    that ends more than `COUNT_SLACK` frames before the count its container declares is warned about (truncated?).
+    A folder's 16-bit images are scaled to 8 bits by one bit depth, the smallest of `BIT_DEPTHS` that holds the
+    largest value of the first 16-bit frame read and of the folder's first, middle and last images (a 12-bit
+    sensor's frames fill 0..4095, not 0..65535; a dark first frame alone would understate it), logged once as
+    `bit_depth`. A video that ends more than `COUNT_SLACK` frames before the count its container declares is warned
+    about (truncated?).
 
     Attributes:
         source: the input as given (`str(source)`), for messages in the caller's terms.
@@ -394,19 +396,36 @@ class FrameSource:
     def _to_8bit(self, raw: np.ndarray, path: Path) -> np.ndarray:
         peak = int(raw.max())
         if self.bit_depth is None:  # once: one depth for the whole folder, so every frame gets the same scale
-            self.bit_depth = next(b for b in BIT_DEPTHS if peak < 1 << b)
+            peaks = self._sample_peaks(path, peak)
+            folder_peak = max(peaks.values())
+            self.bit_depth = next(b for b in BIT_DEPTHS if folder_peak < 1 << b)
             logger.info(
-                "%s: 16-bit images holding %d-bit data (%s: maximum %d); scaling 0..%d to 0..255",
-                self.name, self.bit_depth, path.name, peak, (1 << self.bit_depth) - 1,
+                "%s: 16-bit images holding %d-bit data (maximum %d over %s); scaling 0..%d to 0..255",
+                self.name, self.bit_depth, folder_peak, ", ".join(f"{n}: {v}" for n, v in peaks.items()),
+                (1 << self.bit_depth) - 1,
             )  # fmt: skip
         top = (1 << self.bit_depth) - 1
         if peak > top and not self._clip_warned:
             self._clip_warned = True
             logger.warning(
-                "%s: %s has values up to %d, beyond the %d-bit range detected on the first 16-bit image; they clip "
-                "to 255", self.name, path.name, peak, self.bit_depth,
+                "%s: %s has values up to %d, beyond the %d-bit range detected on the folder's sampled 16-bit images; "
+                "they clip to 255", self.name, path.name, peak, self.bit_depth,
             )  # fmt: skip
         return cv2.convertScaleAbs(raw, alpha=255.0 / top)  # rounds and saturates to uint8
+
+    def _sample_peaks(self, path: Path, peak: int) -> dict[str, int]:
+        """The maxima of `path` (the first 16-bit frame read, `peak`) and of the folder's first, middle and last
+        images where they are 16-bit: one dark frame (the scope not yet inside, the light off) must not set the
+        bit depth of the whole folder. A sample that cannot be read is left out (its own frame fails if read)."""
+        peaks = {path.name: peak}
+        files = self._files or []
+        for sample in dict.fromkeys(files[i] for i in (0, len(files) // 2, len(files) - 1) if files):
+            if sample.name in peaks:
+                continue
+            image = cv2.imread(str(sample), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+            if image is not None and image.dtype == np.uint16:
+                peaks[sample.name] = int(image.max())
+        return peaks
 
     def close(self) -> None:
         """Release the capture (idempotent; nothing to do for a folder)."""

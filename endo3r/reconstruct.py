@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import logging
 import sys
 import time
@@ -20,7 +21,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from fractions import Fraction
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import NamedTuple
 
 import numpy as np
@@ -29,7 +30,8 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.export.writer import ResultWriter, output_names, save_results
+from endo3r.export.staging import CARRY, RUN, check_not_cwd
+from endo3r.export.writer import ResultWriter, classify_entry, output_names, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
     STREAM_PREFIXES,
@@ -785,9 +787,9 @@ class Reconstructor:
         if total is not None and max_frames is not None:
             total = min(total, max_frames)
         produced = 0
+        if max_frames is not None:  # cut before the loop: a frame past max_frames is never read (nor counted read)
+            frames = itertools.islice(frames, max_frames)
         for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame", total=total)):
-            if max_frames is not None and i >= max_frames:
-                break
             try:
                 res = self.step(image)
             except FrameSizeError as err:
@@ -846,29 +848,32 @@ class ReconstructConfig(ReconstructorOptions):
     """Formats to export the finished folder to (endo3r.export.scene): colmap, nerfstudio; [] = none."""
 
 
-# What `ResultWriter` writes directly under out= (folders, and files a previous run leaves that a user might take as
-# an input): an input there is removed or replaced by the run reading it.
-_WRITER_DIRS = ("images", "depth", "colmap", "masks", "frames")
-_WRITER_FILES = ("preview.mp4", ".preview-partial.mp4", "trajectory.png", "fov_mask.png")
-
-
 def _check_input_outside_out(input: str, out: str) -> None:
-    """ValueError when the input is out= itself or lies where the writer writes (images/, depth/, ... or a hidden
-    staging folder): a rerun from a previous run's frames into the same folder would delete them as it reads."""
+    """ValueError when the input is out= itself or lies where a run writes: in a hidden folder beside its files (a
+    staging folder), or on an entry `classify_entry` calls the run's (images/000001.png, preview.mp4) or a folder
+    the run writes into (images/, depth/): a rerun from a previous run's frames into the same folder would replace
+    them as it reads. The user's own entries (`CARRY`, e.g. out=/frames/) are carried over by the swap: accepted."""
     if input.isdigit() or input.startswith(STREAM_PREFIXES):
         return
     src, dst = Path(input).resolve(), Path(out).resolve()
     if src != dst and dst not in src.parents:
         return
-    rel = src.relative_to(dst).parts
-    if not rel or rel[0] in _WRITER_DIRS or rel[0].startswith(".") or (len(rel) == 1 and rel[0] in _WRITER_FILES):
-        where = (
-            "is out= itself" if not rel else f"lies in {rel[0]}/ of out=" if len(rel) > 1 else f"is {rel[0]} of out="
-        )
-        raise ValueError(
-            f"endo3r.reconstruct: input={input} {where} {out}, which this run rewrites: out= would overwrite the "
-            "input frames; choose another out= (or copy the input elsewhere first)"
-        )
+    parts = src.relative_to(dst).parts
+    refuse = "is out= itself" if not parts else None
+    rel = PurePosixPath()
+    for depth, part in enumerate(parts):
+        rel /= part
+        kind = "dir" if depth < len(parts) - 1 or (dst / rel).is_dir() else "file"
+        verdict = RUN if part.startswith(".") else classify_entry(rel, kind)
+        if verdict == CARRY:
+            return
+        if verdict == RUN or depth == len(parts) - 1:  # a CONTAINER itself: the run writes into it
+            refuse = f"lies in {rel.as_posix()}/ of out=" if depth < len(parts) - 1 else f"is {rel.as_posix()} of out="
+            break
+    raise ValueError(
+        f"endo3r.reconstruct: input={input} {refuse} {out}, which this run rewrites: out= would overwrite the "
+        "input frames; choose another out= (or copy the input elsewhere first)"
+    )
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -877,6 +882,7 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # before the video runs, not at its first result
         raise ValueError(f"endo3r.reconstruct: out={cfg.out}: is a file, expected a folder (new or a previous run's)")
+    check_not_cwd(cfg.out)  # now, not at the first result (the writer's staging refuses it too)
     _check_input_outside_out(cfg.input, cfg.out)  # before anything in out= is removed
     check_max_frames(cfg.max_frames)
     check_stride(cfg.stride)

@@ -8,6 +8,7 @@ Frame-level tests need no model; the few end-to-end runs use the tiny random mod
 from __future__ import annotations
 
 import logging
+import os
 
 import cv2
 import numpy as np
@@ -194,12 +195,27 @@ def test_16_bit_pngs_are_scaled_by_their_detected_bit_depth(tmp_path, bits, capl
 def test_a_later_16_bit_frame_beyond_the_detected_depth_clips_with_a_warning(tmp_path, caplog):
     folder = tmp_path / "mixed"
     folder.mkdir()
-    cv2.imwrite(str(folder / "0.png"), np.full((H, W), 4000, np.uint16))  # grey, 12-bit
-    cv2.imwrite(str(folder / "1.png"), np.full((H, W), 8190, np.uint16))
+    for i in range(5):  # grey, 12-bit, but for 1.png: not one of the sampled first, middle and last files
+        cv2.imwrite(str(folder / f"{i}.png"), np.full((H, W), 8190 if i == 1 else 4000, np.uint16))
     with caplog.at_level(logging.WARNING, logger="endo3r.frames"):
-        first, second = list(open_frames(folder))
+        first, second, *_ = list(open_frames(folder))
     assert first.shape == (H, W, 3) and int(first[0, 0, 0]) == round(4000 * 255 / 4095)
     assert int(second[0, 0, 0]) == 255 and "1.png has values up to 8190, beyond the 12-bit range" in caplog.text
+
+
+def test_a_dark_first_16_bit_frame_does_not_set_the_folder_bit_depth(tmp_path, caplog):
+    images = _images(5, seed=12)
+    folder = _folder(tmp_path / "deep", images, dtype_scale=65535 / 255)  # 16-bit data, full range
+    dark = np.round(cv2.cvtColor(images[0], cv2.COLOR_RGB2BGR) * (650 / 255)).astype(np.uint16)
+    cv2.imwrite(str(folder / "0.png"), dark)  # the scope not yet inside: a peak of 10-bit data
+    with caplog.at_level(logging.INFO, logger="endo3r.frames"):
+        src = open_frames(folder)
+        got = list(src)
+    assert src.bit_depth == 16 and "holding 16-bit data" in caplog.text
+    assert all(name in caplog.text for name in ("0.png", "2.png", "4.png"))  # first, middle and last sampled
+    for g, w in zip(got[1:], images[1:]):  # the normally exposed frames come back exactly, not saturated
+        np.testing.assert_array_equal(g, w)
+    assert "clip" not in caplog.text
 
 
 # ---- folder errors name the file ---------------------------------------------------------------------------
@@ -277,6 +293,13 @@ def test_max_frames_below_two_names_the_option(tmp_path, value, needle):
         reconstruct.check_max_frames(2.5)
 
 
+def test_max_frames_with_stride_reads_no_frame_past_the_last_kept_one(tmp_path):
+    frames = _folder(tmp_path / "frames", _images(20, seed=13))
+    (frames / "10.png").write_bytes(b"garbage")  # the next kept frame: never needed, so never read
+    meta = reconstruct.main([f"input={frames}", f"out={tmp_path / 'out'}", "stride=5", "max_frames=2", *ARGS, PNP])
+    assert meta["frames"] == 2 and meta["frames_read"] == 6 and meta["frames_declared"] == 20
+
+
 # ---- input inside out= -------------------------------------------------------------------------------------
 
 
@@ -285,11 +308,32 @@ def test_an_input_inside_out_is_refused_before_anything_is_removed(tmp_path):
     _folder(out / "images", _images(3), name="{i:06d}.png")
     (out / "meta.json").write_text("{}")
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    for given in (out / "images", out, out / "depth" / "x", out / "preview.mp4", out / ".partial-1"):
-        with pytest.raises(ValueError, match=rf"input={given} .*{out}.*out= would overwrite the input"):
+    (out / "colmap" / "sparse").mkdir(parents=True)
+    refused = {
+        out / "images": "is images of out=",  # a folder the run writes into
+        out: "is out= itself",
+        out / "images" / "000001.png": "is images/000001.png of out=",  # a file the run writes
+        out / "preview.mp4": "is preview.mp4 of out=",
+        out / ".partial-1": "is .partial-1 of out=",  # hidden: a staging folder
+        out / ".partial-1" / "x": "lies in .partial-1/ of out=",
+        out / "colmap" / "sparse": "is colmap/sparse of out=",
+    }
+    for given, where in refused.items():
+        with pytest.raises(ValueError, match=rf"input={given} {where} {out}.*out= would overwrite the input"):
             reconstruct.main([f"input={given}", f"out={out}", *ARGS])
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
-    # beside out=, or a user's own folder in it, is not where the writer writes
-    for fine in (tmp_path / "run2" / "images", out / "raw" / "clip.mp4", tmp_path / "clip.mp4"):
-        reconstruct._check_input_outside_out(str(fine), str(out))
+    # beside out=, or the user's own entries in it (the swap carries them over), is not where the writer writes
+    fine = (tmp_path / "run2" / "images", out / "raw" / "clip.mp4", tmp_path / "clip.mp4", out / "frames")
+    for given in (*fine, out / "depth" / "mine", out / "colmap" / "my_video.mp4"):
+        reconstruct._check_input_outside_out(str(given), str(out))
     reconstruct._check_input_outside_out("rtsp://tower/live", str(out))
+
+
+def test_out_at_the_working_folder_is_refused_before_the_model_loads(tmp_path, monkeypatch):
+    frames = _folder(tmp_path / "frames", _images(3))
+    (tmp_path / "case").mkdir()
+    monkeypatch.chdir(tmp_path / "case")
+    for given in (".", ".."):
+        with pytest.raises(ValueError, match=rf"out={given}: is the working folder"):
+            reconstruct.main([f"input={frames}", f"out={given}", *ARGS, PNP])
+    assert sorted(os.listdir(tmp_path)) == ["case", "frames"] and os.listdir(tmp_path / "case") == []

@@ -7,10 +7,13 @@ file system: the swap is a rename, not a copy) and holds an exclusive `flock` on
 folder in) and removes the previous run. Until then `final` is untouched: a run that fails leaves it as it was and
 its staging folder is removed (`discard`, or when the object is collected or the interpreter exits without a commit).
 
-A process killed outright (kill -9, power loss) leaves its staging folder behind, unlocked: the next `StagedFolder`
-for the same `final` removes it (and, if the kill came between the swap's two renames, puts the previous folder
-back). One whose lock is still held belongs to a live run writing into the same `final`: that is a clear error
-rather than two runs interleaving their files.
+A process killed outright (kill -9, SIGHUP, power loss) leaves its staging folder behind, unlocked: the next
+`StagedFolder` for the same `final` removes it if it is empty, and otherwise keeps it, renamed
+`.<name>.unfinished-<pid>-<tag>` (a name no run removes: a live session's frames cannot be recorded again), with a
+warning. A kill between the swap's two renames is mended: a finished run (its meta.json written) is swapped in,
+anything else puts the previous folder back. One whose lock is still held belongs to a live run writing into the
+same `final`: that is a clear error rather than two runs interleaving their files. `final` may not be the working
+folder or one above it (the swap would rename the process's own folder aside).
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ except ImportError:  # pragma: no cover - Windows
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CARRY", "CONTAINER", "RUN", "StagedFolder", "staging_prefix"]
+__all__ = ["CARRY", "CONTAINER", "RUN", "StagedFolder", "check_not_cwd", "staging_prefix"]
 
 RUN = "run"
 """`classify` verdict: a file or folder the run writes: it is replaced by the new run's (or goes, if it has none)."""
@@ -46,8 +49,44 @@ Classify = Callable[[PurePosixPath, str], str]
 
 
 def staging_prefix(final: Path, kind: str) -> str:
-    """The name prefix of `final`'s staging ("partial") or swapped-out ("replaced") sibling folders."""
+    """The name prefix of `final`'s staging ("partial"), swapped-out ("replaced") or kept ("unfinished") siblings."""
     return f".{final.name}.{kind}-"
+
+
+def check_not_cwd(final: str | Path, what: str = "out=") -> None:
+    """ValueError when `final` is the working folder or a folder above it.
+
+    The swap renames `final` aside and removes it: the process would be left in a deleted folder, and every later
+    relative path (its own out=) would point into nothing.
+    """
+    try:
+        cwd = Path(os.getcwd())
+    except FileNotFoundError:  # the working folder is gone already: nothing of it to protect
+        return
+    target = Path(os.path.realpath(final))
+    if target == cwd or target in cwd.parents:
+        raise ValueError(
+            f"{what}{final}: is the working folder {cwd} or above it; a run is written beside {what} and renamed into "
+            f"its place, which would take the working folder away: choose a folder inside it (e.g. {what}outputs/run)"
+        )
+
+
+def _has_frames(path: Path) -> bool:
+    """Whether a staging folder holds recorded frames: a trajectory line, or any depth file."""
+    with contextlib.suppress(OSError):
+        if (path / "trajectory.txt").stat().st_size > 0:
+            return True
+    with contextlib.suppress(OSError), os.scandir(path / "depth") as entries:
+        return any(True for _ in entries)
+    return False
+
+
+def _keep(path: Path, final: Path) -> Path:
+    """Rename a staging folder to `.<name>.unfinished-<tag>` (no run removes that name); returns the new path."""
+    tag = path.name.rsplit(".partial-", 1)[-1]
+    kept = path.with_name(staging_prefix(final, "unfinished") + tag)
+    os.rename(path, kept)
+    return kept
 
 
 @contextlib.contextmanager
@@ -143,6 +182,7 @@ class StagedFolder:
     def __init__(self, final: str | Path):
         self.final = Path(os.path.realpath(final))  # a symlinked out= keeps its link: the swap is at the target
         given = Path(final)
+        check_not_cwd(final)
         if self.final.exists() and not self.final.is_dir():
             raise ValueError(f"{given}: is a file, expected a folder (new or a previous run's)")
         parent = self.final.parent
@@ -193,65 +233,105 @@ class StagedFolder:
         raise OSError(f"{self.final}: could not create a staging folder in {parent}")
 
     def _recover(self) -> None:
-        """Deal with the siblings other runs left: refuse a live one, remove a dead one's, restore a swapped-out one."""
+        """Deal with the siblings other runs left: refuse a live one, finish or undo a swap cut short, keep a dead
+        run's frames (as `.unfinished-`) and remove its empty staging folder."""
         parent = self.final.parent
         partial, replaced = staging_prefix(self.final, "partial"), staging_prefix(self.final, "replaced")
         others = sorted(p for p in parent.iterdir() if p.name.startswith(partial) and p != self.path and p.is_dir())
-        stale = []
-        for other in others:
-            if fcntl is None:
-                logger.warning("%s: another run's unfinished folder (no locks here to tell if it is live)", other)
-                continue
-            try:
-                fd = _try_lock(other)
-            except FileNotFoundError:  # finished or cleaned up meanwhile
-                continue
-            if fd is None:
-                pid = other.name[len(partial) :].split("-")[0]
-                raise ValueError(
-                    f"{self.final}: another run (pid {pid}) is writing into it now (its unfinished folder: {other}); "
-                    f"wait for it to finish or choose another out="
-                )
-            stale.append((other, fd))
-        for other, fd in stale:
-            shutil.rmtree(other, ignore_errors=True)
-            os.close(fd)
-            logger.warning("%s: removed %s, left unfinished by a run that stopped (killed?)", self.final, other.name)
+        stale: dict[str, tuple[Path, int]] = {}  # tag -> (folder, fd holding its lock)
+        try:
+            for other in others:
+                if fcntl is None:
+                    logger.warning("%s: another run's unfinished folder (no locks here to tell if it is live)", other)
+                    continue
+                try:
+                    fd = _try_lock(other)
+                except FileNotFoundError:  # finished or cleaned up meanwhile
+                    continue
+                if fd is None:
+                    pid = other.name[len(partial) :].split("-")[0]
+                    raise ValueError(
+                        f"{self.final}: another run (pid {pid}) is writing into it now (its unfinished folder: "
+                        f"{other}); wait for it to finish or choose another out="
+                    )
+                stale[other.name[len(partial) :]] = (other, fd)
+            self._mend_swap(parent, replaced, stale)
+            for other, _ in stale.values():
+                if not os.path.lexists(other):  # swapped in by `_mend_swap`
+                    continue
+                if _has_frames(other):
+                    kept = _keep(other, self.final)
+                    logger.warning(
+                        "%s: a run that stopped (killed? hung up?) left its frames in %s (kept: they may be the only "
+                        "copy of a live session); delete that folder if you do not need them", self.final, kept,
+                    )  # fmt: skip
+                else:
+                    shutil.rmtree(other, ignore_errors=True)
+                    logger.info("%s: removed %s, left empty by a run that stopped", self.final, other.name)
+        finally:
+            for _, fd in stale.values():
+                os.close(fd)
+
+    def _mend_swap(self, parent: Path, replaced: str, stale: dict[str, tuple[Path, int]]) -> None:
+        """Previous runs a swap set aside: if `final` is gone (a kill between the two renames), swap in the new run
+        when its staging folder was finished (meta.json), else put the previous one back; otherwise remove them."""
         swapped_out = sorted(
             (p for p in parent.iterdir() if p.name.startswith(replaced) and p.is_dir()),
             key=lambda p: p.stat().st_mtime,
             reverse=True,
         )
         for old in swapped_out:
-            if not os.path.lexists(self.final):  # killed between the swap's two renames
+            if os.path.lexists(self.final):
+                shutil.rmtree(old, ignore_errors=True)
+                continue
+            new = stale.get(old.name[len(replaced) :], (None, None))[0]
+            if new is not None and (new / "meta.json").is_file():
+                os.rename(new, self.final)
+                shutil.rmtree(old, ignore_errors=True)
+                logger.warning("%s: finished the swap a kill cut short: the new run (%s) is in place, the previous "
+                               "one removed", self.final, new.name)  # fmt: skip
+            else:
                 os.rename(old, self.final)
                 logger.warning("%s: put back the previous run (%s), left aside by a swap that was cut short",
                                self.final, old.name)  # fmt: skip
-            else:
-                shutil.rmtree(old, ignore_errors=True)
 
-    def commit(self, classify: Classify) -> int:
+    def commit(self, classify: Classify, keep: bool = False) -> int:
         """Make the staging folder `final`: carry the user's entries of the previous `final` over, swap, remove the
-        previous run. On an error `final` is as it was (and the staging folder is removed). Returns the number of
-        entries carried over."""
+        previous run. On an error before the swap `final` is as it was, and the staging folder is removed or, with
+        `keep`, kept as `.<name>.unfinished-<tag>` (`keep_unfinished`). Once the new run is in place nothing raises:
+        a failure to remove the previous run (even a Ctrl-C) is a warning. Returns the number of entries carried."""
         if not self._finalizer.alive:
             raise ValueError(f"{self.final}: this staging folder was already committed or discarded")
         try:
-            carried = self._swap(classify)
+            carried, old = self._swap(classify)
         except BaseException:
-            self.discard()
+            if keep:
+                self.keep_unfinished()
+            else:
+                self.discard()
             raise
+        # the new run is in place: from here on nothing may undo it or say that `final` is as it was
         self._finalizer.detach()
         if self._fd:
             os.close(self._fd.pop())
+        if old is not None:
+            try:
+                _fsync_dir(self.final.parent)
+                shutil.rmtree(old)
+            except BaseException as err:  # even a Ctrl-C: the finished run must not be reported lost
+                logger.warning(
+                    "%s: the new run is in place, but removing the previous one (%s) failed (%r); the next run into "
+                    "it removes the rest, or delete it", self.final, old, err,
+                )  # fmt: skip
         return carried
 
-    def _swap(self, classify: Classify) -> int:
+    def _swap(self, classify: Classify) -> tuple[int, Path | None]:
+        """Carry and rename; returns the entries carried and the previous run's folder, set aside (or None)."""
         _fsync_dir(self.path)
         if not os.path.lexists(self.final):
             os.rename(self.path, self.final)
             _fsync_dir(self.final.parent)
-            return 0
+            return 0, None
         carried = _carry(self.final, self.path, PurePosixPath(), classify)
         if carried:
             logger.info("%s: carried over %d file(s)/folder(s) of yours the run does not write", self.final, carried)
@@ -264,10 +344,29 @@ class StagedFolder:
         except BaseException:
             os.rename(old, self.final)
             raise
-        _fsync_dir(self.final.parent)
-        with _no_errors(f"{old}: removing the previous run"):
-            shutil.rmtree(old)
-        return carried
+        return carried, old
+
+    def keep_unfinished(self) -> Path | None:
+        """Give the run up but keep its files: rename the staging folder `.<name>.unfinished-<tag>` (a name no run
+        removes), release its lock and log where it is. For frames that cannot be had again (a live session) whose
+        finishing failed. Returns the kept folder (None after `commit` / `discard`, or if the rename failed: then
+        the staging folder stays as it is, to be kept by the next run's recovery)."""
+        if not self._finalizer.alive:
+            return None
+        self._finalizer.detach()
+        try:
+            kept = _keep(self.path, self.final)
+        except OSError as err:
+            logger.warning("%s: could not rename the unfinished run's folder %s (%s); it is left as it is",
+                           self.final, self.path, err)  # fmt: skip
+            kept = None
+        finally:
+            if self._fd:
+                os.close(self._fd.pop())
+        if kept is not None:
+            logger.warning("%s: the run could not be finished; its files are kept in %s (%s is as it was)",
+                           self.final, kept, self.final)  # fmt: skip
+        return kept
 
     def discard(self) -> None:
         """Remove the staging folder and release its lock (`final` is left as it was); a no-op after `commit`."""

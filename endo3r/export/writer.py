@@ -678,19 +678,26 @@ class ResultWriter:
 
     def close(self, interrupted: bool = False, extra: dict | None = None) -> dict:
         """Finish the files and swap the folder in as `out`; returns the meta dict (also written as meta.json, last:
-        it marks a finished folder). If finishing fails, `out` is left as it was (see `abort`).
+        it marks a finished folder). If finishing fails, `out` is left as it was (see `abort`); an interrupted run's
+        frames are kept even then (see `interrupted`).
 
         Args:
             interrupted: the stream was stopped early (e.g. Ctrl-C on a live source); the frames written so far
-                make a complete folder, and a frame whose files an interruption cut short is removed.
+                make a complete folder, and a frame whose files an interruption cut short is removed. If finishing
+                fails (a second Ctrl-C, a full disk), the staging folder is not removed but kept, renamed
+                `.<name>.unfinished-<tag>` beside `out` (its path is logged): a live session cannot be recorded again.
             extra: further meta.json entries from the caller (what the writer cannot know, e.g. the source's
                 frame counts); they may not replace the writer's own.
         """
         try:
             meta = self._finish(interrupted, extra or {})
-            self._staging.commit(classify_entry)
+            self._staging.commit(classify_entry, keep=interrupted)
         except BaseException:
-            self.abort()
+            if interrupted:
+                self._release()
+                self._staging.keep_unfinished()  # a no-op if `commit` kept it already
+            else:
+                self.abort()
             raise
         self.folder = self.out
         return meta
@@ -698,12 +705,16 @@ class ResultWriter:
     def abort(self) -> None:
         """Give the run up: its staging folder is removed and `out` keeps what it held before (e.g. the previous
         run, whole). For a run that failed; `close()` finishes one that was interrupted. A no-op after `close()`."""
+        self._release()
+        self._staging.discard()
+
+    def _release(self) -> None:
+        """Close the open trajectory file and preview video (idempotent)."""
         if not self._traj.closed:
             self._traj.close()
         if self._video is not None:
             self._video.release()
             self._video = None
-        self._staging.discard()
 
     def _finish(self, interrupted: bool, extra: dict) -> dict:
         """Write the closing files into the staging folder; returns the meta dict (meta.json, written last)."""

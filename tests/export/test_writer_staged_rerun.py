@@ -101,16 +101,47 @@ def test_a_finished_rerun_replaces_every_file_of_the_old_run_but_keeps_the_users
 def test_a_stale_staging_folder_of_a_killed_run_does_not_break_the_next(clip, tmp_path, caplog):
     out = tmp_path / "out"
     write_folder(clip, out)
-    stale = tmp_path / ".out.partial-999999-deadbeef"  # a kill -9 leaves it unlocked, with some frames in it
+    stale = tmp_path / ".out.partial-999999-deadbeef"  # a kill -9 leaves it unlocked, with a frame in it
     (stale / "depth").mkdir(parents=True)
     (stale / "depth" / "000000.npy").write_bytes(b"half a run")
+    empty = tmp_path / ".out.partial-999998-deadbeef"  # killed before its first frame
+    (empty / "depth").mkdir(parents=True)
+    (empty / "trajectory.txt").write_text("")
     with caplog.at_level("WARNING", logger="endo3r.export.staging"):
         meta = write_folder(clip[:2], out)
-    assert meta["frames"] == 2 and not stale.exists() and _siblings(out) == []
-    assert any(stale.name in r.getMessage() and "stopped" in r.getMessage() for r in caplog.records)
+    kept = tmp_path / ".out.unfinished-999999-deadbeef"  # frames are kept, under a name no run removes
+    assert meta["frames"] == 2 and not stale.exists() and not empty.exists()
+    assert _siblings(out) == [kept.name] and (kept / "depth" / "000000.npy").read_bytes() == b"half a run"
+    assert any(str(kept) in r.getMessage() and "delete" in r.getMessage() for r in caplog.records)
     assert sorted(p.name for p in (out / "depth").iterdir()) == [
         f"{i:06d}.{e}" for i in range(2) for e in ("npy", "png")
     ]
+    assert write_folder(clip, out)["frames"] == 3 and _siblings(out) == [kept.name]  # and later runs leave it
+
+
+def test_a_live_run_killed_by_a_hang_up_keeps_its_frames_for_the_next_run_to_set_aside(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    out = tmp_path / "live"
+    child = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from _gt_folder import gt_results
+        from endo3r.export.writer import ResultWriter
+        w = ResultWriter({str(out)!r}, preview=False)
+        for r in gt_results():
+            w.add(r)
+        os.kill(os.getpid(), signal.SIGHUP)
+    """)
+    assert subprocess.run([sys.executable, "-c", child]).returncode == -signal.SIGHUP
+    (partial,) = _siblings(out)
+    ResultWriter(out, preview=False).abort()  # the next run into the same out=
+    assert _siblings(out) == [partial.replace(".partial-", ".unfinished-")]
+    kept = tmp_path / _siblings(out)[0]
+    assert len((kept / "trajectory.txt").read_text().splitlines()) == 3 and len(list((kept / "depth").iterdir())) == 6
 
 
 def test_a_swap_cut_between_its_two_renames_puts_the_previous_run_back(clip, tmp_path):
@@ -121,6 +152,86 @@ def test_a_swap_cut_between_its_two_renames_puts_the_previous_run_back(clip, tmp
     assert _snapshot(out) == before  # put back before anything else
     writer.abort()
     assert _snapshot(out) == before and _siblings(out) == []
+
+
+def test_a_swap_cut_between_its_two_renames_after_a_finished_run_completes_it(clip, tmp_path):
+    out = tmp_path / "out"
+    write_folder(clip[:2], out)
+    write_folder(clip, tmp_path / "new")  # finished: meta.json written, as `close()` does before the swap
+    new = _snapshot(tmp_path / "new")
+    os.rename(out, tmp_path / ".out.replaced-999999-deadbeef")  # killed between the swap's two renames
+    os.rename(tmp_path / "new", tmp_path / ".out.partial-999999-deadbeef")
+    ResultWriter(out, preview=False, fps=25.0).abort()
+    assert _snapshot(out) == new and _siblings(out) == []
+    # an unfinished staging folder of the same tag (no meta.json) is not swapped in: the previous run goes back
+    os.rename(out, tmp_path / ".out.replaced-999999-cafecafe")
+    (tmp_path / ".out.partial-999999-cafecafe" / "depth").mkdir(parents=True)
+    (tmp_path / ".out.partial-999999-cafecafe" / "depth" / "000000.npy").write_bytes(b"a frame")
+    ResultWriter(out, preview=False, fps=25.0).abort()
+    assert _snapshot(out) == new and _siblings(out) == [".out.unfinished-999999-cafecafe"]
+
+
+def test_a_second_ctrl_c_while_an_interrupted_run_is_finished_keeps_its_frames(clip, tmp_path, monkeypatch):
+    import endo3r.export.writer as writer_module
+
+    out = tmp_path / "out"
+    write_folder(clip[:2], out)
+    before = _snapshot(out)
+    writer = ResultWriter(out, preview=False, fps=25.0)
+    for r in clip:
+        writer.add(r)
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt  # the user's second Ctrl-C lands while points.ply is written
+
+    monkeypatch.setattr(writer_module, "write_ply", ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        writer.close(interrupted=True)
+    assert _snapshot(out) == before  # the previous run is untouched
+    (kept,) = _siblings(out)
+    assert kept.startswith(".out.unfinished-")
+    assert len((tmp_path / kept / "trajectory.txt").read_text().splitlines()) == 3
+    assert sorted(p.name for p in (tmp_path / kept / "depth").iterdir()) == [
+        f"{i:06d}.{e}" for i in range(3) for e in ("npy", "png")
+    ]
+
+
+def test_a_ctrl_c_while_the_previous_run_is_removed_leaves_the_new_run_in_place(clip, tmp_path, monkeypatch, caplog):
+    import endo3r.export.staging as staging
+
+    out = tmp_path / "out"
+    write_folder(clip[:2], out)
+    writer = ResultWriter(out, preview=False, fps=25.0)
+    for r in clip:
+        writer.add(r)
+    real = staging.shutil.rmtree
+
+    def rmtree(path, *args, **kwargs):
+        if ".replaced-" in str(path) and not kwargs.get("ignore_errors"):
+            raise KeyboardInterrupt
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(staging.shutil, "rmtree", rmtree)
+    with caplog.at_level("INFO", logger="endo3r.export.staging"):
+        meta = writer.close(interrupted=True)
+    assert meta["frames"] == 3 and len(load_reconstruction_folder(out).indices) == 3
+    assert "the new run is in place" in caplog.text and "as it was" not in caplog.text
+    (left,) = _siblings(out)
+    assert left.startswith(".out.replaced-")
+    monkeypatch.setattr(staging.shutil, "rmtree", real)
+    write_folder(clip, out)
+    assert _siblings(out) == []  # the next run removes the leftover
+
+
+def test_out_at_or_above_the_working_folder_is_refused_up_front(clip, tmp_path, monkeypatch):
+    work = tmp_path / "case"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    for given in (".", str(work), "..", str(tmp_path)):
+        with pytest.raises(ValueError, match=rf"{given}: is the working folder .* or above it"):
+            ResultWriter(given, preview=False)
+    assert os.listdir(work) == [] and os.listdir(tmp_path) == ["case"]
+    assert write_folder(clip, "sub")["frames"] == 3  # a folder inside it is fine
 
 
 def test_a_second_run_into_the_same_out_is_refused_while_the_first_runs(clip, tmp_path):
