@@ -56,6 +56,7 @@ from pipeline.store import (
     atomic_write,
     folder_lock,
     fsync_dir,
+    is_current,
     open_lock_file,
     read_json,
     write_json_atomic,
@@ -105,18 +106,23 @@ def _flock_nb(path: Path, op: int) -> int | None:
         The open descriptor holding it (close it to release), or None when a conflicting holder has it. A
         filesystem without lock support gets a warning and the descriptor unlocked, as `store.folder_lock` does.
     """
-    fd = open_lock_file(path)
-    try:
-        fcntl.flock(fd, op | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        return None
-    except OSError as e:
-        if e.errno not in NO_LOCK_SUPPORT:
+    for _ in range(5):
+        fd = open_lock_file(path)
+        try:
+            fcntl.flock(fd, op | fcntl.LOCK_NB)
+        except BlockingIOError:
             os.close(fd)
-            raise
-        log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
-    return fd
+            return None
+        except OSError as e:
+            if e.errno not in NO_LOCK_SUPPORT:
+                os.close(fd)
+                raise
+            log.warning("%s: the filesystem refuses file locks (%s); concurrent prepares are not serialised", path, e)
+            return fd
+        if is_current(fd, path):
+            return fd
+        os.close(fd)  # gc unlinked the file after we opened it: a lock on it guards nothing, take the new one
+    raise OSError(f"{path}: the lock file keeps being replaced; is `gc` running in a loop?")
 
 
 def held_by_writer(path: Path) -> bool:

@@ -193,3 +193,27 @@ def test_read_only_cache_with_work_fails_in_one_line(tmp_path, monkeypatch, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: permission denied on {toy.cache}")
     assert "cache_root=" in err[0] and "Traceback" not in err[0]
+
+
+def test_a_unit_claim_on_a_lock_file_unlinked_meanwhile_takes_the_file_of_that_name(tmp_path, monkeypatch):
+    """gc unlinks a lock file between a claimer's open and its flock: the claim must hold the file the name has now,
+    or a second claimer would lock the new file and both would run the unit."""
+    import pipeline.units as units
+
+    path = tmp_path / "locks" / "u0.lock"
+    opened = []
+    real_open = units.open_lock_file
+
+    def open_then_unlinked(p):
+        fd = real_open(p)
+        if not opened:  # the first open: its file is unlinked before the flock, as gc would
+            os.unlink(p)
+        opened.append(fd)
+        return fd
+
+    monkeypatch.setattr(units, "open_lock_file", open_then_unlinked)
+    fd = units._flock_nb(path, fcntl.LOCK_EX)
+    assert fd is not None and len(opened) == 2 and is_current(fd, path)
+    monkeypatch.setattr(units, "open_lock_file", real_open)
+    assert units._flock_nb(path, fcntl.LOCK_EX) is None  # a second claimer is excluded by the held lock
+    os.close(fd)
