@@ -34,7 +34,6 @@ were (SKIPPED), and the resume line adds it to `--only` (`_unselected_inputs`).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
@@ -709,11 +708,11 @@ def _unselected_inputs(
         verify: compare sha256 too (`--verify`), not only sizes.
 
     Returns:
-        (stage -> its records, for the intact finished ones; stage -> what is wrong, for the damaged ones). A stage
-        that is not finished is in neither.
+        (stage -> its records, for every finished one, damaged or not; stage -> what is wrong, for the damaged
+        ones). A stage that is not finished is in neither.
     """
     needed = [s for s in dplan.stages if s not in selected and any(s in dplan.stages[t].upstream for t in selected)]
-    intact: dict[str, dict[str, UnitRecord]] = {}
+    finished: dict[str, dict[str, UnitRecord]] = {}
     damaged: dict[str, str] = {}
     for s in needed:
         plan = dplan.stages[s]
@@ -724,28 +723,30 @@ def _unselected_inputs(
             continue
         if records is None:
             continue
-        bad = damaged_units({u: records[u] for u in units if u in records}, plan.dirs.final, rehash=verify)
-        bad.update({u: "no record in the manifest" for u in units if u not in records})
+        finished[s] = records  # damaged or not: they still plan the stages below (the cached ones read none of it)
+        bad = _final_damage(plan, records, units, verify)
         if bad:
             for u, reason in sorted(bad.items()):
                 log.warning("%s: finished output of unit %s is damaged: %s", plan.label, u, reason)
             listed = [f"unit {u}: {bad[u]}" for u in sorted(bad)]
             more = f"; and {len(listed) - 3} more unit(s)" if len(listed) > 3 else ""
             damaged[s] = f"is damaged in {plan.dirs.final} ({'; '.join(listed[:3])}{more})"
-        else:
-            intact[s] = records
-    return intact, damaged
+    return finished, damaged
+
+
+def _final_damage(plan: StagePlan, records: dict[str, UnitRecord], units: list[str], rehash: bool) -> dict[str, str]:
+    """Unit -> what is wrong with it, for the `units` of a finished folder's `records`: files missing or of another
+    size (sha256 too with `rehash`), or no record at all."""
+    bad = damaged_units({u: records[u] for u in units if u in records}, plan.dirs.final, rehash=rehash)
+    bad.update({u: "no record in the manifest" for u in units if u not in records})
+    return bad
 
 
 def _finished_intact(plan: StagePlan, units: list[str]) -> bool:
     """Whether the stage's finished folder holds every unit with its files there (sizes), as `run_stage` finds a
     cached stage."""
     records = load_final(plan)
-    return (
-        records is not None
-        and all(u in records for u in units)
-        and not damaged_units(records, plan.dirs.final, rehash=False)
-    )
+    return records is not None and not _final_damage(plan, records, units, rehash=False)
 
 
 def _unreadable_input_outcomes(
@@ -876,14 +877,6 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 if s in inputs:
                     finals[s] = inputs[s]
                     will_finish.add(s)
-                elif s in damaged:
-                    # its records still plan the stages below it; only cached ones are left (the others are in
-                    # `unreadable`), and they read none of it
-                    with contextlib.suppress(OSError, ValueError):
-                        records = load_final(plan)
-                        if records is not None:
-                            finals[s] = records
-                            will_finish.add(s)
                 continue
             blocked = [u for u in plan.upstream if u not in finals and u not in will_finish]
             if blocked:
