@@ -510,7 +510,11 @@ def evaluate_sequences(
     }
 
 
-def measure_fps(reconstructor, images: list[np.ndarray], warmup: int = 2) -> dict[str, float]:
+FPS_WARMUP = 2
+"""Frames that start an FPS stream untimed (allocation, autotuning); `fps_frames` must exceed it."""
+
+
+def measure_fps(reconstructor, images: list[np.ndarray], warmup: int = FPS_WARMUP) -> dict[str, float]:
     """Frames per second of `Reconstructor.step` (network, cameras and memory check) on a stream of frames.
 
     The first `warmup` frames start the stream but are not timed (allocation, autotuning); the memory is reset
@@ -538,6 +542,18 @@ def measure_fps(reconstructor, images: list[np.ndarray], warmup: int = 2) -> dic
     out.update({f"{key}_ms": 1e3 * v / timed for key, v in parts.items()})
     out["frames"] = timed
     return out
+
+
+def fps_images(seqs: list, failed: dict, count: int) -> list[np.ndarray] | None:
+    """Up to `count` frames of the first scored sequence (not in `failed`) that has more than `FPS_WARMUP`
+    frames to time within them; None when no sequence has."""
+    for seq in seqs:
+        if seq.id in failed:  # a broken sequence would raise here, after the scoring
+            continue
+        images = [f.image for _, f in zip(range(count), seq.frames())]
+        if len(images) > FPS_WARMUP:
+            return images
+    return None
 
 
 def fps_with_without_flow(make_reconstructor: Callable[[str | None], object], images: list[np.ndarray], flow: str):
@@ -597,7 +613,8 @@ class EvalConfig(ReconstructorOptions):
     strict: bool = False
     """Stop at the first sequence whose raw data is broken (default: record it under `failed` and go on)."""
     fps_frames: int = 0
-    """Measure FPS with and without flow on this many frames of the first sequence; 0 = skip."""
+    """Measure FPS with and without flow on this many frames (more than 2: two are warm-up) of the first scored
+    sequence long enough; 0 = skip."""
     out: str | None = None
     """Output folder; null = outputs/eval/<dataset>."""
     label: str | None = None
@@ -893,6 +910,11 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(
             f"endo3r.evaluation.evaluate: protocol={cfg.protocol!r}: expected all or one of {sorted(PROTOCOLS)}"
         )
+    if cfg.fps_frames < 0 or 0 < cfg.fps_frames <= FPS_WARMUP:  # not after the scoring
+        raise ValueError(
+            f"endo3r.evaluation.evaluate: fps_frames={cfg.fps_frames}: expected 0 (no FPS) or more than "
+            f"{FPS_WARMUP} (the first {FPS_WARMUP} frames are warm-up, not timed)"
+        )
     if cfg.out is not None and Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # not after the scoring
         raise ValueError(f"endo3r.evaluation.evaluate: out={cfg.out}: is a file, expected a folder")
     if cfg.intrinsics is not None:
@@ -926,14 +948,19 @@ def main(argv: list[str] | None = None) -> dict:
     )
     report["wall_s"] = time.perf_counter() - t0
     if cfg.fps_frames > 0:
-        # a broken first sequence would raise here, after the scoring, and lose the whole summary
-        timed_seq = next(s for s in seqs if s.id not in report["failed"])
-        images = [f.image for _, f in zip(range(cfg.fps_frames), timed_seq.frames())]
-        report["fps"] = (
-            fps_with_without_flow(make, images, cfg.flow)
-            if cfg.flow
-            else {"without_flow": measure_fps(make(None), images)}
-        )
+        images = fps_images(seqs, report["failed"], cfg.fps_frames)
+        if images is None:
+            # raising here, after the scoring, would lose the whole summary: it is written without FPS instead
+            report["fps_error"] = (
+                f"fps_frames={cfg.fps_frames}: no scored sequence has more than {FPS_WARMUP} frames to time"
+            )
+            logger.error("%s; the summary has no FPS", report["fps_error"])
+        else:
+            report["fps"] = (
+                fps_with_without_flow(make, images, cfg.flow)
+                if cfg.flow
+                else {"without_flow": measure_fps(make(None), images)}
+            )
     evaluated["prediction_size_hw"] = list(predictor.size_hw)
     report["evaluated_frames"] = evaluated
     report["config"] = asdict(cfg)

@@ -361,12 +361,16 @@ def collect_rows(
         labels: one method name per run dir (for every summary under it), or None for the recorded names.
 
     Raises:
-        FileNotFoundError, ValueError: see `find_summaries`, `load_summary`; a label count that does not match.
+        FileNotFoundError, ValueError: see `find_summaries`, `load_summary`; a label count that does not match; a
+            protocol no summary has.
     """
     if labels and len(labels) != len(run_dirs):
         raise ValueError(f"--label given {len(labels)} times for {len(run_dirs)} run folder(s): give one per folder")
     rows = []
     found = [(k, path, load_summary(path)) for k, run_dir in enumerate(run_dirs) for path in find_summaries(run_dir)]
+    held = {p for _, _, summary in found for p in summary["overall"]["depth"]}
+    if found and protocol not in held:  # one summary without it is a warning (summary_row); none is a mistake
+        raise ValueError(f"--protocol {protocol}: no summary has that depth protocol; they have {sorted(held)}")
     names = _run_labels([(summary, path) for _, path, summary in found]) if not labels else None
     for i, (k, path, summary) in enumerate(found):
         rows.append(summary_row(summary, path, protocol, labels[k] if labels else names[i], ate, fps))
