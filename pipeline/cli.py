@@ -13,7 +13,15 @@ from pathlib import Path
 from pipeline.config import PrepareConfig, compose, select_datasets
 from pipeline.history import compose_invocation, history_path, last_invocation, record_invocation, strip_mix
 from pipeline.runner import WOULD_RUN, PrepareResult, RunOptions, prepare, summary
-from pipeline.status import collect_status, dataset_notes, format_notes, format_table, mark_recorded, reuse_notes
+from pipeline.status import (
+    collect_status,
+    damage_notes,
+    dataset_notes,
+    format_notes,
+    format_table,
+    mark_recorded,
+    reuse_notes,
+)
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +175,7 @@ def permission_line(err: PermissionError) -> str:
 def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
     """Print the status table of `cfg`, or with --last of the mix's last recorded prepare, with footnotes for
     stages cached under a recorded invocation's overrides."""
+    overrides = list(args.overrides)  # what composed the rows: the prepare of a damage note needs the same
     if args.last:
         # The recorded overrides define the keys; anything else given here would silently describe another state.
         extra = [o for o in strip_mix(args.overrides) if not o.startswith("cache_root=")]
@@ -176,7 +185,8 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
                 f"got {extra} (drop them, or run status without --last)"
             )
         inv = last_invocation(cfg.cache_root, cfg.mix)
-        cfg, _ = compose_invocation(inv, cfg.configs_dir, cfg.cache_root)
+        cfg, moved = compose_invocation(inv, cfg.configs_dir, cfg.cache_root)
+        overrides = [f"mix={inv.mix}", *inv.overrides, *([f"cache_root={cfg.cache_root}"] if moved else [])]
         if args.datasets:
             cfg = select_datasets(cfg, [d.strip() for d in args.datasets.split(",") if d.strip()])
         shown = shlex.join(inv.overrides) if inv.overrides else "none"
@@ -193,6 +203,9 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         cmd += ["--datasets", args.datasets]
     for line in format_notes(rows, shlex.split(resume_command(cmd))):
         print(line)
+    configs = ["--configs-dir", args.configs_dir] if args.configs_dir != "configs" else []
+    for line in damage_notes(rows, shlex.split(command_line(["prepare", *configs, *overrides]))):
+        print(f"note: {line}")
     for p in problems:
         print(f"note: {p}")
     for line in dataset_notes(rows):

@@ -14,11 +14,13 @@ of datasets or stages no config mentions are never touched. Deleting the history
 those invocations, so their folders become unreachable.
 
 Deleting goes by the writers' lock protocol (`pipeline/units.py`): each key folder is removed holding its stage
-lock exclusive (so no unit can be claimed or the folder promoted meanwhile) and every unit lock of the key
-exclusive, taken without waiting; a folder whose stage lock or any unit lock another process holds (a prepare
-computing a unit there, another key's prepare linking files out of it) is left alone and reported. Lock files are
-unlinked only while gc holds them, and only once neither the key's finished nor its partial folder is left;
-`store.folder_lock` re-checks the name after locking, so a process that waited on an unlinked file locks afresh.
+lock exclusive (so no unit can be claimed or the folder promoted meanwhile), its run lock and every unit lock of
+the key exclusive, taken without waiting; a folder whose stage lock, run lock or any unit lock another process
+holds (a prepare computing a unit there, or working on the key at all: between two units, before the promotion,
+in an earlier stage, reading it as a finished input; another key's prepare linking files out of it) is left alone
+and reported. Lock files are unlinked only while gc holds them, and only once neither the key's finished nor its
+partial folder is left; `store.folder_lock` re-checks the name after locking, so a process that waited on an
+unlinked file locks afresh. `gc` without `--yes` takes no lock at all.
 """
 
 from __future__ import annotations
@@ -194,11 +196,17 @@ def _delete_key_folder(folder: Path) -> str:
     """
     key16 = folder.name.removesuffix(PARTIAL_SUFFIX)
     locks = UnitLocks(lock_path(folder.parent, key16))
-    stage_fd = _claim_stage(locks.stage)
+    stage_fd = _claim_current(locks.stage, wait_s=STAGE_LOCK_WAIT_S)
     if stage_fd is None:
         return f"another process holds its stage lock {locks.stage} (a prepare claiming or promoting)"
     held: dict[Path, int] = {}
     try:
+        # A prepare holds the run lock shared from planning the key to its end (`units.hold_run`): the only lock
+        # it holds between two units or while another stage runs, when the unit and stage locks are all free.
+        run_fd = _claim_current(locks.run, wait_s=0.0)
+        if run_fd is None:
+            return f"a prepare is working on this key: {locks.run} is held"
+        held[locks.run] = run_fd
         unit_files = sorted(locks.folder.glob(f"*{LOCK_SUFFIX}")) if locks.folder.is_dir() else []
         busy = []
         for path in unit_files:
@@ -220,14 +228,16 @@ def _delete_key_folder(folder: Path) -> str:
         release(stage_fd)
 
 
-def _claim_stage(lock: Path) -> int | None:
-    """The stage lock held exclusive, or None when another process holds it.
+def _claim_current(lock: Path, wait_s: float) -> int | None:
+    """The lock file `lock` held exclusive, or None when another process holds it.
 
-    Unit claimers hold it shared for a moment only, so a short wait for them is worth it; a promoter holding it
-    exclusive ends the wait. Another gc may unlink the file under us: then lock the file its name has now.
+    Waits up to `wait_s` while only shared holders have it: unit claimers hold the stage lock shared for a moment
+    only, so a short wait for them is worth it (a promoter holding it exclusive ends the wait); a prepare holds the
+    run lock shared for hours, so that one is only probed. Another gc may unlink the file under us: then lock the
+    file its name has now.
     """
     while True:
-        fd = try_claim(lock, wait_readers_s=STAGE_LOCK_WAIT_S)
+        fd = try_claim(lock, wait_readers_s=wait_s)
         if fd is None or is_current(fd, lock):
             return fd
         release(fd)

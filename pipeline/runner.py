@@ -23,6 +23,8 @@ left with units another process holds ends like a shard without `--wait-shards`:
 line saying so. A forced recompute (`--force`, `--from`) deletes a stage's outputs only under the stage lock held
 exclusive and only when no unit of it is claimed elsewhere; otherwise the stage (and what is forced downstream of it)
 is left as it was and ends SKIPPED, exit 1 like a stage whose input is unfinished: what was asked was not done.
+From planning a dataset to its end a prepare holds the run lock (`units.hold_run`) of every key it runs or reads, so a
+`gc --yes` meanwhile keeps those folders even between two units, when it holds no other lock.
 Pool workers die with the main process (`pool.die_with_parent`), so a SIGKILLed prepare leaves no process writing into
 the cache or holding GPU memory.
 A worker that dies itself (segfault, OOM kill) fails only the unit it was running: the units a broken pool left
@@ -91,7 +93,9 @@ from pipeline.units import (
     UnitTask,
     claimed_elsewhere,
     execute_unit,
+    hold_run,
     record_path,
+    release,
     write_failure,
 )
 
@@ -476,9 +480,7 @@ def run_stage(
     out = StageOutcome(dataset=plan.dataset, stage=plan.spec.name, state=CACHED, total=n)
     records = load_final(plan)
     if records is not None:
-        bad = damaged_units(records, dirs.final, rehash=opts.verify)
-        missing = [u for u in units if u not in records]
-        bad.update({u: "no record in the manifest" for u in missing})
+        bad = final_damage(plan, records, units, rehash=opts.verify)
         if not bad:
             out.done, out.path = n, dirs.final
             log.info("%s up to date (key %s), skipping", plan.label, dirs.key16)
@@ -724,7 +726,7 @@ def _unselected_inputs(
         if records is None:
             continue
         finished[s] = records  # damaged or not: they still plan the stages below (the cached ones read none of it)
-        bad = _final_damage(plan, records, units, verify)
+        bad = final_damage(plan, records, units, verify)
         if bad:
             for u, reason in sorted(bad.items()):
                 log.warning("%s: finished output of unit %s is damaged: %s", plan.label, u, reason)
@@ -734,19 +736,20 @@ def _unselected_inputs(
     return finished, damaged
 
 
-def _final_damage(plan: StagePlan, records: dict[str, UnitRecord], units: list[str], rehash: bool) -> dict[str, str]:
+def final_damage(plan: StagePlan, records: dict[str, UnitRecord], units: list[str], rehash: bool) -> dict[str, str]:
     """Unit -> what is wrong with it, for the `units` of a finished folder's `records`: files missing or of another
-    size (sha256 too with `rehash`), or no record at all."""
+    size (sha256 too with `rehash`), or no record at all. The one check of a finished folder: `run_stage`, the
+    unselected inputs and `status` all use it, so they agree on what is damaged."""
     bad = damaged_units({u: records[u] for u in units if u in records}, plan.dirs.final, rehash=rehash)
     bad.update({u: "no record in the manifest" for u in units if u not in records})
     return bad
 
 
-def _finished_intact(plan: StagePlan, units: list[str]) -> bool:
+def finished_intact(plan: StagePlan, units: list[str]) -> bool:
     """Whether the stage's finished folder holds every unit with its files there (sizes), as `run_stage` finds a
     cached stage."""
     records = load_final(plan)
-    return records is not None and not _final_damage(plan, records, units, rehash=False)
+    return records is not None and not final_damage(plan, records, units, rehash=False)
 
 
 def _unreadable_input_outcomes(
@@ -763,7 +766,7 @@ def _unreadable_input_outcomes(
         if s not in selected:
             continue
         plan = dplan.stages[s]
-        if s not in forced and _finished_intact(plan, dplan.units):
+        if s not in forced and finished_intact(plan, dplan.units):
             continue  # cached: it reads none of its inputs (run_stage says CACHED)
         bad = [u for u in plan.upstream if u in damaged]
         held = [u for u in plan.upstream if u in out]
@@ -822,6 +825,35 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
             raise ValueError(f"--shard {i}/{k}: expected I/N with 0 <= I < N")
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=opts.dry_run)
     outcomes: list[StageOutcome] = []
+    held: list[int | None] = []  # run locks (`units.hold_run`) of every key this prepare works on, released at its end
+    try:
+        _prepare_datasets(cfg, opts, hashes, only, from_, outcomes, held)
+    finally:
+        for fd in held:
+            release(fd)
+    hashes.save()
+    excluded = {n: list(d.exclude) for n, d in cfg.datasets.items() if d.exclude}
+    return PrepareResult(
+        outcomes=outcomes,
+        cache_root=cfg.cache_root,
+        excluded=excluded,
+        configs_dir=cfg.configs_dir,
+        sharded=opts.shard is not None,
+    )
+
+
+def _prepare_datasets(
+    cfg: PrepareConfig,
+    opts: RunOptions,
+    hashes: FileHashCache,
+    only: list[str] | None,
+    from_: str | None,
+    outcomes: list[StageOutcome],
+    held: list[int | None],
+) -> None:
+    """The body of `prepare`: plan and run each dataset, appending to `outcomes`; every run lock taken goes to
+    `held` (the caller releases them once all datasets are done)."""
+    specs = cfg.registry.STAGES
     for name, ds in cfg.datasets.items():
         try:
             dplan = plan_dataset(cfg, ds, hashes, materialize=not opts.dry_run)
@@ -837,6 +869,13 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
         if dplan.excluded:
             log.info("%s", exclusion_note(name, dplan.excluded))
         selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
+        if not opts.dry_run:
+            # From here to the end of the prepare gc must leave these keys' folders alone: the partial folders it
+            # fills between units hold no other lock, and the finished inputs it reads hold none at all.
+            read = {u for s in selected for u in dplan.stages[s].upstream}
+            for s in ds.stages:
+                if s in selected or s in read:
+                    held.append(hold_run(UnitLocks(dplan.stages[s].dirs.lock)))
         mine = shard_units(dplan.units, opts.shard) if opts.shard else None
         # Before anything is deleted: the unselected inputs are read as they are, so check them as a stage's own
         # finished folder is checked (sizes; sha256 with --verify).
@@ -924,15 +963,6 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
                 finals[s] = load_final(plan) or {}
             if o.state in (CACHED, DONE, WOULD_RUN):
                 will_finish.add(s)
-    hashes.save()
-    excluded = {n: list(d.exclude) for n, d in cfg.datasets.items() if d.exclude}
-    return PrepareResult(
-        outcomes=outcomes,
-        cache_root=cfg.cache_root,
-        excluded=excluded,
-        configs_dir=cfg.configs_dir,
-        sharded=opts.shard is not None,
-    )
 
 
 def _flow_list(units: list[str]) -> str:

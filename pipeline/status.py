@@ -1,4 +1,8 @@
-"""`status`: a dataset x stage table of cached / partial k/n (failed: ...) / stale / missing. Writes nothing.
+"""`status`: a dataset x stage table of cached / partial k/n (failed: ... / damaged: ...) / stale / missing.
+
+Writes nothing and takes no lock. A finished folder is checked as `prepare` checks it (`runner.final_damage`,
+sizes only): one whose files no longer match their records shows as `partial k/n (damaged: ...)`, with a note
+(`damage_notes`) naming the first damaged unit and the command that redoes the damaged units.
 
 The table shows the keys of one composition (a mix plus overrides). A stage that is not cached there may still be
 cached under the overrides of a recorded `prepare` (`pipeline/history.py`); `mark_recorded` finds the most recent
@@ -19,16 +23,9 @@ from pipeline.explain import key_changes, newest_key_info
 from pipeline.history import Invocation, compose_invocation, invocations_of
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.manifest import UnitRecord
-from pipeline.plan import (
-    PendingRaw,
-    RawNotReady,
-    StagePlan,
-    damaged_units,
-    exclusion_note,
-    load_final,
-    plan_dataset,
-)
+from pipeline.plan import PendingRaw, RawNotReady, StagePlan, exclusion_note, load_final, plan_dataset
 from pipeline.reuse import known_without_running
+from pipeline.runner import final_damage, finished_intact
 from pipeline.store import FAILED_DIR, UNITS_DIR
 
 log = logging.getLogger(__name__)
@@ -75,6 +72,9 @@ class StageStatus:
     running them, where that is known without running anything (see `collect_status`; `reuse_notes`)."""
     excluded: list[str] = field(default_factory=list)
     """The units the dataset's `exclude` leaves out of every stage (set when it could be planned; `dataset_notes`)."""
+    damaged: dict[str, str] = field(default_factory=dict)
+    """Unit -> what is wrong with its files, for the units of a finished folder that no longer match their records
+    (`runner.final_damage`, sizes only; sorted by unit); the stage then shows as partial (`damage_notes`)."""
 
     @property
     def cell(self) -> str:
@@ -119,12 +119,6 @@ def _shorten(changes: list[str]) -> str:
     return "; ".join(changes[:STALE_SHOWN]) + (f"; +{extra} more" if extra > 0 else "")
 
 
-def is_cached(plan: StagePlan) -> bool:
-    """Whether the plan's key has a finished folder whose recorded files are all there (sizes checked)."""
-    records = load_final(plan)
-    return records is not None and not damaged_units(records, plan.dirs.final, rehash=False)
-
-
 def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
     """Look at one (dataset, stage)'s folders (sizes of finished outputs are checked; nothing is hashed)."""
     st = StageStatus(
@@ -137,12 +131,13 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
     )
     records = st.final_records = load_final(plan)
     if records is not None:
-        bad = damaged_units(records, plan.dirs.final, rehash=False)
-        if not bad:
+        # prepare's own check of a finished folder (sizes only here), so status calls damaged what prepare redoes
+        st.damaged = dict(sorted(final_damage(plan, records, units, rehash=False).items()))
+        if not st.damaged:
             st.state, st.done = "cached", len(units)
             return st
-        st.state, st.done = "partial", len(units) - len(bad)
-        st.detail = "damaged: " + ", ".join(sorted(bad))
+        st.state, st.done = "partial", len(units) - len(st.damaged)
+        st.detail = "damaged: " + ", ".join(st.damaged)
         return st
     part = plan.dirs.partial
     if part.is_dir():
@@ -223,6 +218,28 @@ def reuse_notes(rows: list[StageStatus]) -> list[str]:
     return out
 
 
+def damage_notes(rows: list[StageStatus], prepare_cmd: list[str]) -> list[str]:
+    """One line per finished stage with damaged units: how many, the first one and what is wrong with it, and the
+    prepare that redoes only those units (the damaged finished folder is reopened, its intact units kept).
+
+    Args:
+        rows: the rows of `collect_status`.
+        prepare_cmd: the `prepare` command with the overrides the rows were composed with, as arguments (e.g.
+            `python -m pipeline prepare mix=synthetic`); `--datasets` and `--only` are added per stage.
+    """
+    out = []
+    for r in rows:
+        if not r.damaged:
+            continue
+        first, why = next(iter(r.damaged.items()))
+        cmd = shlex.join([*prepare_cmd, "--datasets", r.dataset, "--only", r.stage])
+        out.append(
+            f"{r.stage}[{r.dataset}]: {len(r.damaged)} of {r.total} finished unit(s) damaged (first: unit {first}: "
+            f"{why}); to redo only those: {cmd}"
+        )
+    return out
+
+
 def dataset_notes(rows: list[StageStatus]) -> list[str]:
     """One line per dataset that could not be planned (its error) or whose raw data the first `prepare` makes
     (what and where); then one per dataset with excluded units (how many, which)."""
@@ -291,7 +308,7 @@ def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
                 continue
             for row in (r for r in pending if r.dataset == name):
                 recorded = dplan.stages.get(row.stage)
-                if recorded is None or not is_cached(recorded):
+                if recorded is None or not finished_intact(recorded, dplan.units):
                     continue
                 row.cached_under = found
                 if row.state == "stale" and row.plan is not None:

@@ -14,6 +14,8 @@ Layout of one (dataset, stage) under the cache root::
         manifest.json                                  written last, then the folder is renamed
     <cache_root>/.locks/<dataset>/<stage>/<key16>.lock flock held while a process moves either folder
     <cache_root>/.locks/<dataset>/<stage>/<key16>.units/<unit>.lock  flock held while a process computes that unit
+    <cache_root>/.locks/<dataset>/<stage>/<key16>.run  flock held shared by every prepare working on the key, from
+                                                       planning it to its end; gc deletes only while it is free
 """
 
 from __future__ import annotations
@@ -169,7 +171,7 @@ def folder_lock(lock_file: Path, shared: bool = False) -> Iterator[None]:
     run never leaves a stale lock behind. A filesystem without lock support (some NFS setups) gets a warning and
     runs unlocked, as before this lock existed.
     """
-    fd, locked = _lock_current(lock_file, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
+    fd, locked = lock_current(lock_file, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
     try:
         yield
     finally:
@@ -178,7 +180,7 @@ def folder_lock(lock_file: Path, shared: bool = False) -> Iterator[None]:
         os.close(fd)
 
 
-def _lock_current(lock_file: Path, op: int) -> tuple[int, bool]:
+def lock_current(lock_file: Path, op: int) -> tuple[int, bool]:
     """Open `lock_file` and flock it (blocking), retrying until the locked file is still the one under its name.
 
     gc unlinks the lock files of the keys it deletes, holding them exclusive; a process that opened the file

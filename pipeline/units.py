@@ -18,6 +18,12 @@ lock):
   probes with a shared lock, which readers do not block) and renames the folder, so no unit can start writing
   into a folder being promoted; a reader linking from it meanwhile sees its links fail (the folder moved) or
   complete (hard links keep the data), and checks them after. A forced recompute probes the same way.
+- A prepare (not a dry run) holds the key's run lock, `<key16>.run` beside the stage lock, SHARED from planning
+  the stage until it ends, for every stage it runs or reads (`hold_run`). The locks above cover only the moments of
+  a claim or a unit; between two units, before the promotion or while an earlier stage runs a prepare holds nothing
+  else, and gc (which probes the run lock exclusive, never waiting) would delete the folder under it. Shared, so
+  shards and concurrent prepares of one key never wait for each other; a separate file from the stage lock, so
+  the promotion (stage lock exclusive) never waits for it either.
 
 A task may carry a donor (pipeline/reuse.py): the same unit of an older key with the same input digest. Under the
 task's own claim its files are then hard-linked (or copied, to a temporary name first) into the empty unit folder,
@@ -57,6 +63,7 @@ from pipeline.store import (
     folder_lock,
     fsync_dir,
     is_current,
+    lock_current,
     open_lock_file,
     read_json,
     write_json_atomic,
@@ -77,6 +84,7 @@ REUSED = "reused"
 """The unit's files were hard-linked (or copied) from an older key's folder with the same input digest."""
 
 UNIT_LOCKS_SUFFIX = ".units"
+RUN_SUFFIX = ".run"
 READERS_WAIT_S = 10.0
 """How long a writer's claim waits for readers of the unit (adopters linking its files) to let go."""
 _READER_POLL_S = 0.01
@@ -97,6 +105,11 @@ class UnitLocks:
     def unit(self, unit: str) -> Path:
         """The lock file of one unit."""
         return self.folder / f"{unit}{LOCK_SUFFIX}"
+
+    @property
+    def run(self) -> Path:
+        """The key's run lock file (see the module docstring): the stage lock's name with `.run` for `.lock`."""
+        return self.stage.with_name(self.stage.name.removesuffix(LOCK_SUFFIX) + RUN_SUFFIX)
 
 
 def _flock_nb(path: Path, op: int) -> int | None:
@@ -161,6 +174,24 @@ def try_read(path: Path) -> int | None:
         The open descriptor (close it to release), or None when a writer holds the unit.
     """
     return _flock_nb(path, fcntl.LOCK_SH)
+
+
+def hold_run(locks: UnitLocks) -> int | None:
+    """Hold the key's run lock shared for a prepare working on it (see the module docstring); `release` it.
+
+    Blocking, but only gc ever holds it exclusive, and only while it deletes the key's folders without waiting for
+    anything: then this waits for that and locks the file the name has afterwards (`store.lock_current`).
+
+    Returns:
+        The open descriptor, or None (after a warning) where the lock file is missing and cannot be created (a cache
+        this user may only read: a fully cached prepare still works there, as before the run lock existed).
+    """
+    try:
+        fd, _ = lock_current(locks.run, fcntl.LOCK_SH)
+    except PermissionError as e:
+        log.warning("%s: cannot create the run lock (%s); a gc meanwhile may delete this key's folders", locks.run, e)
+        return None
+    return fd
 
 
 def release(fd: int | None) -> None:
