@@ -306,3 +306,19 @@ def damaged_units(records: dict[str, UnitRecord], base: Path, rehash: bool) -> d
         if reason:
             bad[uid] = reason
     return bad
+
+
+def final_damage(plan: StagePlan, records: dict[str, UnitRecord], units: list[str], rehash: bool) -> dict[str, str]:
+    """Unit -> what is wrong with it, for the `units` of a finished folder's `records`: files missing or of another
+    size (sha256 too with `rehash`), or no record at all. The one check of a finished folder: `run_stage`, the
+    unselected inputs and `status` all use it, so they agree on what is damaged."""
+    bad = damaged_units({u: records[u] for u in units if u in records}, plan.dirs.final, rehash=rehash)
+    bad.update({u: "no record in the manifest" for u in units if u not in records})
+    return bad
+
+
+def finished_intact(plan: StagePlan, units: list[str]) -> bool:
+    """Whether the stage's finished folder holds every unit with its files there (sizes), as `run_stage` finds a
+    cached stage."""
+    records = load_final(plan)
+    return records is not None and not final_damage(plan, records, units, rehash=False)

@@ -1,6 +1,6 @@
 """`status`: a dataset x stage table of cached / partial k/n (failed: ... / damaged: ...) / stale / missing.
 
-Writes nothing and takes no lock. A finished folder is checked as `prepare` checks it (`runner.final_damage`,
+Writes nothing and takes no lock. A finished folder is checked as `prepare` checks it (`plan.final_damage`,
 sizes only): one whose files no longer match their records shows as `partial k/n (damaged: ...)`, with a note
 (`damage_notes`) naming the first damaged unit and the command that redoes the damaged units.
 
@@ -23,9 +23,17 @@ from pipeline.explain import key_changes, newest_key_info
 from pipeline.history import Invocation, compose_invocation, invocations_of
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.manifest import UnitRecord
-from pipeline.plan import PendingRaw, RawNotReady, StagePlan, exclusion_note, load_final, plan_dataset
+from pipeline.plan import (
+    PendingRaw,
+    RawNotReady,
+    StagePlan,
+    exclusion_note,
+    final_damage,
+    finished_intact,
+    load_final,
+    plan_dataset,
+)
 from pipeline.reuse import known_without_running
-from pipeline.runner import final_damage, finished_intact
 from pipeline.store import FAILED_DIR, UNITS_DIR
 
 log = logging.getLogger(__name__)
@@ -74,7 +82,7 @@ class StageStatus:
     """The units the dataset's `exclude` leaves out of every stage (set when it could be planned; `dataset_notes`)."""
     damaged: dict[str, str] = field(default_factory=dict)
     """Unit -> what is wrong with its files, for the units of a finished folder that no longer match their records
-    (`runner.final_damage`, sizes only; sorted by unit); the stage then shows as partial (`damage_notes`)."""
+    (`plan.final_damage`, sizes only; sorted by unit); the stage then shows as partial (`damage_notes`)."""
 
     @property
     def cell(self) -> str:
