@@ -434,7 +434,7 @@ def hash_param_files(stage: str, params: Any, files: Iterable[Path | str], cache
             param = held[0] if held else name
             raise FileNotFoundError(
                 f"stage {stage!r}: file {target} (param {param!r}) does not exist; it enters the cache key, so it "
-                f"must be present (set stages.{stage}.params.{param.split('.')[0]}=<path> or choose another backend)"
+                f"must be present (set stages.{stage}.params.{param}=<path> or choose another backend)"
             )
         if name in out:
             raise ValueError(f"stage {stage!r}: hashed_files lists two files named {name!r} (last: {target})")

@@ -1,5 +1,5 @@
-"""Helpers shared by the stage modules: the per-unit HDF5 file of an upstream stage, its arrays, and the progress
-bars a stage draws inside a unit (`frame_bar`)."""
+"""Helpers shared by the stage modules: the per-unit HDF5 file of an upstream stage, its arrays, the progress
+bars a stage draws inside a unit (`frame_bar`) and the weights a learned backend is configured with."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from endo3r.backends import require_weights_file
 from endo3r.backends.h5io import FramesH5
 from pipeline import UpstreamUnit
 from pipeline.stage import stderr_is_tty
@@ -20,6 +21,18 @@ def upstream_h5(up: UpstreamUnit, stage: str) -> FramesH5:
     if path is None:
         raise ValueError(f"upstream unit {up.dir} has no {stage}.h5 (files: {sorted(up.files)})")
     return FramesH5(Path(path))
+
+
+def weights_path(stage: str, key: str, value: str, what: str, source: str, directory: bool = False) -> Path:
+    """The weights file (`directory`: model folder) a stage's learned backend is configured with, for its
+    `hashed_files`: they enter the cache key, so planning needs them before any unit runs.
+
+    Raises:
+        WeightsNotFoundError: naming the prepare override to set (`stages.<stage>.params.<key>`), where the
+            weights come from (`source`) and the other way out (another backend).
+    """
+    where = f"{source}; or choose another stages.{stage}.params.backend"
+    return require_weights_file(value or "<unset>", f"{what} (stages.{stage}.params.{key})", where, directory=directory)
 
 
 def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:

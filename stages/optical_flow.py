@@ -23,9 +23,9 @@ import cv2
 import numpy as np
 
 from endo3r.backends.h5io import FLOW_QUANTUM_PX, FramesH5Writer
-from endo3r.backends.optical_flow import DISParams, make_flow_backend
+from endo3r.backends.optical_flow import DISParams, RAFTFlow, make_flow_backend
 from pipeline import StageSpec, UnitContext
-from stages._io import imap_frames, upstream_h5
+from stages._io import imap_frames, upstream_h5, weights_path
 
 NAME = "optical_flow"
 
@@ -82,7 +82,9 @@ def build_backend(params: Params, runtime: Runtime):
 
 
 def hashed_files(params: Params) -> list[Path]:
-    return [Path(params.raft.weights)] if params.backend == "raft" else []
+    if params.backend != "raft":
+        return []
+    return [weights_path("optical_flow", "raft.weights", params.raft.weights, "RAFT state_dict", RAFTFlow.SOURCE)]
 
 
 def suffix(stride: int) -> str:

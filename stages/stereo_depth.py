@@ -30,10 +30,10 @@ import numpy as np
 
 from endo3r.backends.h5io import FramesH5Writer
 from endo3r.backends.rectify import FinePairs
-from endo3r.backends.stereo_depth import ReduceParams, SGBMParams, make_stereo_backend, reduce_depth
+from endo3r.backends.stereo_depth import ReduceParams, SGBMParams, TorchScriptStereo, make_stereo_backend, reduce_depth
 from endo3r.data.schema import DataError, Sequence
 from pipeline import StageSpec, UnitContext
-from stages._io import attr_array, imap_frames, upstream_h5
+from stages._io import attr_array, imap_frames, upstream_h5, weights_path
 
 NAME = "stereo_depth"
 log = logging.getLogger(__name__)
@@ -111,7 +111,10 @@ def build_backend(params: Params, runtime: Runtime):
 
 
 def hashed_files(params: Params) -> list[Path]:
-    return [Path(params.torchscript.weights)] if params.backend == "torchscript" else []
+    if params.backend != "torchscript":
+        return []
+    w, what = params.torchscript.weights, "TorchScript stereo model"
+    return [weights_path("stereo_depth", "torchscript.weights", w, what, TorchScriptStereo.SOURCE)]
 
 
 class _InOrder:

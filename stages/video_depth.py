@@ -28,9 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from endo3r.backends.h5io import FramesH5, FramesH5Writer
-from endo3r.backends.video_depth import PseudoDepth, StreamingMedian, make_video_depth_backend
+from endo3r.backends.video_depth import (
+    DepthAnythingV2,
+    PseudoDepth,
+    StreamingMedian,
+    VideoDepthAnything,
+    make_video_depth_backend,
+)
 from pipeline import StageSpec, UnitContext
-from stages._io import frame_bar, stderr_is_tty, upstream_h5
+from stages._io import frame_bar, stderr_is_tty, upstream_h5, weights_path
 
 NAME = "video_depth"
 BACKENDS = ("none", "stereo", "depth_anything_v2", "video_depth_anything")
@@ -85,16 +91,14 @@ class Runtime:
 
 def hashed_files(params: Params) -> list[Path]:
     if params.backend == "depth_anything_v2":
-        folder = Path(params.depth_anything_v2.model)
-        if not folder.is_dir():
-            raise FileNotFoundError(
-                f"stage 'video_depth': model directory {folder} (param depth_anything_v2.model) does not exist; "
-                "download depth-anything/Depth-Anything-V2-Small-hf with `huggingface-cli download ... --local-dir` "
-                "on a machine with internet, or set stages.video_depth.params.backend=stereo|none"
-            )
+        model = params.depth_anything_v2.model
+        what = "Depth Anything V2 model directory"
+        folder = weights_path("video_depth", "depth_anything_v2.model", model, what, DepthAnythingV2.SOURCE, True)
         return sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     if params.backend == "video_depth_anything":
-        return [Path(params.video_depth_anything.weights)]
+        w = params.video_depth_anything.weights
+        what = "Video Depth Anything checkpoint"
+        return [weights_path("video_depth", "video_depth_anything.weights", w, what, VideoDepthAnything.SOURCE)]
     return []
 
 

@@ -230,7 +230,7 @@ class RAFTFlow(FlowBackend):
     name = "raft"
     SOURCE = (
         "torchvision RAFT weights, e.g. https://download.pytorch.org/models/raft_large_C_T_SKHT_V2-ff5fadd5.pth "
-        "or raft_small_C_T_V2-01064c6d.pth (download on a machine with internet, set optical_flow.raft.weights)"
+        "or raft_small_C_T_V2-01064c6d.pth (download on a machine with internet)"
     )
 
     def __init__(self, params: RAFTParams):

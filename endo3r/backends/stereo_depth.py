@@ -470,8 +470,7 @@ class TorchScriptStereo:
     name = "torchscript"
     SOURCE = (
         "export a stereo network with torch.export.export + torch.export.save (.pt2), or torch.jit.script/trace + "
-        "torch.jit.save (e.g. StereoAnything from XiandaGuo/OpenStereo, RAFT-Stereo) and set "
-        "stereo_depth.torchscript.weights to the file"
+        "torch.jit.save (e.g. StereoAnything from XiandaGuo/OpenStereo, RAFT-Stereo)"
     )
 
     def __init__(self, params: TorchScriptStereoParams):

@@ -481,11 +481,13 @@ def test_video_depth_stage_params_files_and_inputs(tmp_path):
     p.depth_anything_v2.model = str(folder)
     assert vd_stage.hashed_files(p) == [folder / "config.json", folder / "model.safetensors"]
     p.depth_anything_v2.model = str(tmp_path / "missing")
-    with pytest.raises(FileNotFoundError, match=r"missing \(param depth_anything_v2.model\) does not exist"):
+    want = r"\(stages.video_depth.params.depth_anything_v2.model\): directory '.*missing' does not exist. It comes from"
+    with pytest.raises(FileNotFoundError, match=want):
         vd_stage.hashed_files(p)
     vda = vd_stage.Params(backend="video_depth_anything")
-    vda.video_depth_anything.weights = "w/video_depth_anything_vits.pth"
-    assert [str(f) for f in vd_stage.hashed_files(vda)] == ["w/video_depth_anything_vits.pth"]
+    (tmp_path / "video_depth_anything_vits.pth").write_bytes(b"x")
+    vda.video_depth_anything.weights = str(tmp_path / "video_depth_anything_vits.pth")
+    assert vd_stage.hashed_files(vda) == [tmp_path / "video_depth_anything_vits.pth"]
     area = np.ones((1, H, W), bool)
     area[0, 0, 0] = False
     rect = _upstream(tmp_path, "rectify", {"left": IMG[None], "valid_area": area})
