@@ -572,13 +572,30 @@ _CHECK_KEYS = frozenset(f.name for f in fields(CheckOptions))
 """The check's own option names; `mix` is shared with `make prepare-data`."""
 
 
+PREPARE_RUN_FLAGS = {
+    "--only": True,
+    "--from": True,
+    "--force": False,
+    "--dry-run": False,
+    "--verify": False,
+    "--no-reuse": False,
+    "--workers": True,
+    "--shard": True,
+    "--wait-shards": True,
+    "--strict-code": False,
+}
+"""`python -m pipeline prepare`'s flags that say how a prepare runs, not which raw data it reads (flag -> whether it
+takes a value): the check skips them, so one ARGS serves both targets (a test keeps this in step with the parser)."""
+
+
 def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | None]:
     """Separate the check's options from `make prepare-data`'s arguments.
 
     A `key=value` whose key is an option of `CheckOptions` is the check's; one with a dotted key
     (`datasets.<id>.source.root=...`, `stages.<s>.params.<f>=...`) or a top-level prepare.yaml key (`cache_root`,
-    `workers`, ...) is a prepare override; `--datasets a,b` (prepare's flag) names the datasets. Anything else is left
-    to the check's option parser, which names the valid keys.
+    `workers`, ...) is a prepare override; `--datasets a,b` (prepare's flag) names the datasets, `--configs-dir D`
+    is the check's `configs_dir=D`, and prepare's run flags (`PREPARE_RUN_FLAGS`: `--only`, `--workers 4`, ...) are
+    skipped with a warning. Anything else is left to the check's option parser, which names the valid keys.
 
     Returns:
         (check options, prepare overrides in order, the `--datasets` ids or None).
@@ -589,7 +606,7 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
     from pipeline.config import PrepareFile
 
     prepare_keys = {f.name for f in fields(PrepareFile)} - _CHECK_KEYS
-    check, overrides, flag = [], [], None
+    check, overrides, flag, skipped = [], [], None, []
     items = iter(argv)
     for arg in items:
         if arg == "--datasets":
@@ -600,11 +617,24 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
         if arg.startswith("--datasets="):
             flag = arg.partition("=")[2]
             continue
+        name, eq, value = arg.partition("=")
+        if name == "--configs-dir":
+            value = value if eq else next(items, None)
+            if value is None:
+                raise ValueError("endo3r.data.check: --configs-dir takes a folder")
+            check.append(f"configs_dir={value}")
+            continue
+        if name in PREPARE_RUN_FLAGS:
+            value = value if eq or not PREPARE_RUN_FLAGS[name] else next(items, "")
+            skipped.append(f"{name} {value}".strip())
+            continue
         key, eq, _ = arg.partition("=")
         if eq and key not in _CHECK_KEYS and ("." in key or key in prepare_keys):
             overrides.append(arg)
         else:
             check.append(arg)
+    if skipped:
+        logger.warning("ignored prepare run flag(s) %s: check-data reads the raw data only", ", ".join(skipped))
     return check, overrides, None if flag is None else [d.strip() for d in flag.split(",") if d.strip()]
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from endo3r.data.check import main, split_arguments
+from endo3r.data.check import PREPARE_RUN_FLAGS, main, split_arguments
 from pipeline.cli import main as pipeline_main
 from stages import GenerateConfig, generate_synthetic
 
@@ -132,6 +132,25 @@ def test_split_arguments():
     assert split_arguments(["framez=all"])[0] == ["framez=all"]  # left to the option parser, which names it
     with pytest.raises(ValueError, match="--datasets takes"):
         split_arguments(["--datasets"])
+
+
+def test_prepare_run_flags_are_skipped_and_configs_dir_is_the_checks(caplog):
+    argv = ["--only", "optical_flow", "mix=m", "--workers=4", "--force", "--configs-dir", "cfg", "--shard", "0/2"]
+    with caplog.at_level("WARNING", logger="endo3r.data.check"):
+        assert split_arguments(argv) == (["mix=m", "configs_dir=cfg"], [], None)
+    assert "ignored prepare run flag(s) --only optical_flow, --workers 4, --force, --shard 0/2" in caplog.text
+    assert split_arguments(["--configs-dir=x", "--datasets=a"]) == (["configs_dir=x"], [], ["a"])
+
+
+def test_the_run_flags_table_matches_the_prepare_parser():
+    from pipeline.cli import _parser
+
+    flags = {}
+    for action in _parser("prepare")._actions:  # a test may read argparse's action list; the product does not
+        for option in action.option_strings:
+            if option not in ("-h", "--help", "--datasets", "--configs-dir"):
+                flags[option] = action.nargs != 0
+    assert flags == PREPARE_RUN_FLAGS
 
 
 def test_an_excluded_broken_sequence_is_not_checked_and_a_misspelt_exclusion_prints_no_next(
