@@ -65,7 +65,7 @@ status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale (what
 gc: $(STAMP) ## list cache folders of old keys no mix or recorded prepare reaches; ARGS=--yes deletes them
 	$(PY) -m pipeline gc $(ARGS)
 
-train: $(STAMP) ## train Endo3R on a mix into runs/<mix>/<exp>; rerunning resumes (EXP=debug: tiny CPU run)
+train: $(STAMP) ## train Endo3R on a mix into runs/<mix>/<exp> (EXP defaults to MIX); rerunning resumes (EXP=debug: tiny CPU run)
 	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
 
 eval: $(STAMP) ## depth + pose protocols on a dataset: ARGS='dataset=scared_test ckpt=endo3r.pth protocol=all'

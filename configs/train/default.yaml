@@ -2,7 +2,7 @@
 # Layers: this file < configs/train/<exp>.yaml (when it exists) < the command line. Schema: endo3r/training/train.py.
 mix: synthetic                    # configs/mixes/<mix>.yaml (datasets, weights, clip length); shards from its pack stage
 model: full                       # configs/model/<model>.yaml
-exp: default                      # run name (and the optional overlay configs/train/<exp>.yaml)
+exp: default                      # run name and the overlay configs/train/<exp>.yaml (a name without one: warned)
 run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from run_dir/checkpoints/last.ckpt
 init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper starts from
                                   # Spann3R / DUSt3R; null = random weights, warned for a ViT-L; must fit `model`)

@@ -58,6 +58,46 @@ def lr_factor(step: int, warmup_steps: int, total_steps: int, lr: float, min_lr:
     return (min_lr + (lr - min_lr) * 0.5 * (1.0 + math.cos(math.pi * progress))) / lr
 
 
+def apply_config_hyperparams(
+    opt: torch.optim.Optimizer, schedulers: list[torch.optim.lr_scheduler.LRScheduler], config_groups: list[dict]
+) -> None:
+    """Give a restored optimiser the hyperparameters of the current config, keeping its state (AdamW moments).
+
+    `optimizer.load_state_dict` restores every param group's `lr`, `initial_lr`, `weight_decay` and `betas`, and
+    `LRScheduler.load_state_dict` the old `base_lrs`, while the schedule function is the current config's (it divides
+    by the current `optim.lr`): a resumed run with a changed `optim.lr` trained at old lr x new schedule / new lr.
+    Here every group takes the freshly built values again and its lr is recomputed by the scheduler at the restored
+    step, so the run follows exactly the schedule the current config gives that step (the same float as an
+    uninterrupted run when nothing changed).
+
+    Args:
+        opt: the optimiser after its state was restored.
+        schedulers: the schedulers stepping `opt` (restored too).
+        config_groups: per param group, its hyperparameters as the current config built them (no "params").
+
+    Raises:
+        ValueError: the optimiser's group count differs from the config's.
+    """
+    if len(config_groups) != len(opt.param_groups):
+        raise ValueError(
+            f"the restored optimiser has {len(opt.param_groups)} param groups, the current config builds "
+            f"{len(config_groups)}"
+        )
+    for group, fresh in zip(opt.param_groups, config_groups, strict=True):
+        # with a scheduler the lr is its to set (below); without one the built lr is the lr
+        group.update({k: v for k, v in fresh.items() if k != "lr" or not schedulers})
+    for sched in schedulers:
+        sched.base_lrs = [g["initial_lr"] for g in opt.param_groups]
+        # re-take the restored step through the scheduler's own update (last_epoch is the number of steps taken), so
+        # the lr is computed by the same expression as in an uninterrupted run
+        sched.last_epoch -= 1
+        sched.step()
+
+
+def _fmt_lrs(lrs: list) -> str:
+    return "[" + ", ".join(f"{float(v):.4g}" for v in lrs) + "]"
+
+
 def param_groups(net: nn.Module, weight_decay: float) -> list[dict]:
     """AdamW groups: decay on matrices, none on biases and 1-D parameters (norms, embeddings of size 1)."""
     decay, no_decay = [], []
@@ -363,8 +403,33 @@ class Endo3RLitModule(L.LightningModule):
         total = int(self.trainer.max_steps) if self.trainer.max_steps and self.trainer.max_steps > 0 else None
         if total is None:
             total = int(self.trainer.estimated_stepping_batches)
-        # A plain function (not a callable object) keeps the scheduler's state_dict free of pickled objects.
+        # A plain function (not a callable object) keeps the scheduler's state_dict free of pickled objects, and
+        # LambdaLR saves no lambda of that kind: a resumed run's schedule is this config's.
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda step: lr_factor(step, o.warmup_steps, total, o.lr, o.min_lr)
         )
+        # What this config makes of every group (base lr with any per-group multiplier, weight decay, betas); a resume
+        # overwrites them with the checkpoint's, and `on_train_start` puts them back (see `apply_config_hyperparams`).
+        self._config_groups = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step", "frequency": 1}}
+
+    def on_train_start(self) -> None:
+        # Lightning restores the optimiser and scheduler states after `on_fit_start` and before this hook.
+        if self.trainer.ckpt_path:
+            for opt, cfg in zip(self.trainer.optimizers, self._optimizer_configs(), strict=True):
+                scheds = [c.scheduler for c in self.trainer.lr_scheduler_configs if c.scheduler.optimizer is opt]
+                before = [g["lr"] for g in opt.param_groups]
+                apply_config_hyperparams(opt, scheds, cfg)
+                after = [g["lr"] for g in opt.param_groups]
+                if before != after:
+                    log.info(
+                        "resumed at step %d with the schedule of the current optim config: lr %s (the checkpoint's "
+                        "schedule gave %s); AdamW moments kept",
+                        self.trainer.global_step, _fmt_lrs(after), _fmt_lrs(before),
+                    )  # fmt: skip
+
+    def _optimizer_configs(self) -> list[list[dict]]:
+        groups = getattr(self, "_config_groups", None)
+        if groups is None:
+            raise RuntimeError("on_train_start before configure_optimizers: no optimiser config to apply")
+        return [groups]

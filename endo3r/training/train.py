@@ -1,19 +1,25 @@
 """`python -m endo3r.training.train mix=<mix> exp=<exp> [key=value ...]` (or `make train MIX=... EXP=...`).
 
 Config layers, lowest first: `configs/train/default.yaml`, then `configs/train/<exp>.yaml` when that file exists
-(an experiment overlay, e.g. `exp=debug`), then the command line. Every key is checked against `TrainConfig`, so
-a misspelt one fails at once with the valid keys. The model structure comes from `configs/model/<model>.yaml`.
+(an experiment overlay, e.g. `exp=debug`), then the command line; the layers used are logged (`recipe: ...`). An
+`exp=` without a recipe file is a free run name, warned about with the recipes there and a "did you mean". Every
+key is checked against `TrainConfig`, so a misspelt one fails at once with the valid keys. The model structure
+comes from `configs/model/<model>.yaml`; a ViT-L model that `trainer.accelerator=auto` would put on the CPU stops
+with an error (`trainer.accelerator=cpu` trains it there anyway, with a warning).
 
 The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from the
 newest checkpoint in it (`resume_checkpoint`: the highest global step among `checkpoints/*.ckpt` and SLURM's
 `hpc_ckpt_*.ckpt`). SIGTERM (a time limit, scancel, a requeue) stops the run at the end of the current batch with
 a checkpoint of that step and exit status 143. With webdataset's resampled shards a resumed run is statistically,
-not bit-for-bit, the same as an uninterrupted one.
+not bit-for-bit, the same as an uninterrupted one. A resume keeps the AdamW moments but takes the optimiser values
+(`optim.lr`, `min_lr`, `warmup_steps`, `weight_decay`, `betas`, `trainer.max_steps`) from the current config: the
+learning rate is the new schedule's at the restored step.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import logging
 import signal
 import sys
@@ -73,7 +79,7 @@ class TrainConfig:
     model: str = "full"
     """configs/model/<model>.yaml: the network structure."""
     exp: str = "default"
-    """Run name; configs/train/<exp>.yaml, when it exists, is merged over default.yaml."""
+    """Run name; configs/train/<exp>.yaml, when it exists, is merged over default.yaml (else a warning)."""
     run_dir: str = "runs/${mix}/${exp}"
     """Fixed output folder (checkpoints, logs, config.yaml); rerunning resumes from it."""
     init_ckpt: str | None = None
@@ -124,11 +130,13 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
     if not default_path.is_file():
         raise ValueError(f"training config {default_path} does not exist")
     layers = [(str(default_path), _load(default_path))]
-    exp = cli.get("exp", layers[0][1].get("exp", TrainConfig.exp))
+    exp = str(cli.get("exp", layers[0][1].get("exp", TrainConfig.exp)))
     exp_path = train_dir / f"{exp}.yaml"
     if exp != "default" and exp_path.is_file():
         layers.append((str(exp_path), _load(exp_path)))
     layers.append(("command line", cli))
+    recipe = [_shown(Path(where)) for where, _ in layers[:-1]]
+    log.info("recipe: %s%s", " + ".join(recipe), f" + command line ({', '.join(sorted(_flatten(cli)))})" if cli else "")
     cfg = OmegaConf.structured(TrainConfig)
     for where, layer in layers:
         check_keys(layer, TrainConfig, where)
@@ -141,7 +149,93 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
     except OmegaConfBaseException as e:
         raise ValueError(f"training config: {type(e).__name__}: {config_error_line(e)}") from e
     check_trainer(out.trainer)
+    if exp != "default" and not exp_path.is_file():
+        log.warning("%s", missing_recipe_message(out, exp_path))
     return out
+
+
+def _shown(path: Path) -> str:
+    """`path` relative to the working folder when it lies inside it (as the user typed the recipe), else absolute."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
+def missing_recipe_message(cfg: TrainConfig, exp_path: Path) -> str:
+    """The warning for an `exp=` that names no recipe file.
+
+    A free run name is documented (`make train MIX=hybrid EXP=base`, and make's `EXP` defaults to `MIX`), so it is not
+    an error; but a misspelt recipe (`EXP=debgu`) would otherwise train default.yaml's full recipe in silence.
+
+    Args:
+        cfg: the composed config (its values are quoted, so the user sees what the run will be).
+        exp_path: the recipe file `exp=` would have named.
+
+    Returns:
+        One message naming the missing file, what the run gets instead, the recipes there and the closest matches.
+    """
+    exp = exp_path.stem
+    recipes = sorted(p.stem for p in exp_path.parent.glob("*.yaml") if p.stem != "default")
+    close = difflib.get_close_matches(exp, recipes, n=3, cutoff=0.6)
+    t = cfg.trainer
+    parts = [
+        f"exp={exp}: {_shown(exp_path)} does not exist; using {_shown(exp_path.parent / 'default.yaml')} only "
+        f"(model={cfg.model}, trainer.max_steps={t.max_steps}, trainer.accelerator={t.accelerator}, "
+        f"data.num_workers={cfg.data.num_workers}) under the run name '{exp}' in {cfg.run_dir}",
+        f"recipes there: {', '.join(recipes) if recipes else 'none'}",
+    ]
+    if exp == cfg.mix:
+        parts.append("`make train` names the run after MIX when EXP is not given (was EXP misspelt?)")
+    if close:
+        parts.append(f"did you mean {' or '.join(f'exp={c}' for c in close)}?")
+    return "; ".join(parts)
+
+
+def accelerator_found() -> str:
+    """What Lightning's `accelerator="auto"` picks on this machine: "gpu" (CUDA / MPS), "tpu" (XLA) or "cpu"."""
+    from lightning.pytorch.accelerators import CUDAAccelerator, MPSAccelerator, XLAAccelerator
+
+    if XLAAccelerator.is_available():
+        return "tpu"
+    return "gpu" if CUDAAccelerator.is_available() or MPSAccelerator.is_available() else "cpu"
+
+
+def check_model_fits_accelerator(cfg: TrainConfig, model_cfg: dict, found: str | None = None) -> None:
+    """Stop a ViT-L model from training on a CPU nobody chose; warn when the CPU was chosen.
+
+    Error vs warning: `trainer.accelerator=auto` falling back to the CPU with the full model is what a misspelt
+    `EXP=` gives on a laptop (default.yaml's recipe), and it fails minutes later as an out-of-memory kill with no
+    message, possibly taking the machine's other jobs with it; nobody means that, so it is an error before anything
+    is built or written. `accelerator: cpu` set in a recipe or on the command line is a choice (a large-memory node,
+    a crash to reproduce), so it trains, with a warning.
+
+    Args:
+        cfg: the composed config.
+        model_cfg: the resolved model config (`enc_embed_dim` tells a ViT-L).
+        found: what `accelerator="auto"` resolves to (default: `accelerator_found()`; tests pass it).
+
+    Raises:
+        ValueError: a ViT-L model with `trainer.accelerator=auto` resolving to the CPU.
+    """
+    if int(model_cfg.get("enc_embed_dim", 0)) < VIT_L_DIM:
+        return
+    asked = str(cfg.trainer.accelerator).lower()
+    if asked not in ("auto", "cpu"):
+        return
+    if asked == "auto" and (found or accelerator_found()) != "cpu":
+        return
+    what = (
+        f"model={cfg.model} (a ViT-L encoder) on the CPU will be extremely slow and memory-hungry (it can exhaust "
+        "the machine's RAM); for a CPU run use EXP=debug (exp=debug, the tiny model)"
+    )
+    if asked == "cpu":
+        log.warning("%s; training on the CPU as trainer.accelerator=cpu asks", what)
+        return
+    raise ValueError(
+        f"trainer.accelerator=auto found no GPU, and {what}; to train this model on the CPU anyway pass "
+        "trainer.accelerator=cpu"
+    )
 
 
 def check_trainer(t: TrainerConfig) -> None:
@@ -390,6 +484,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     L.seed_everything(cfg.seed, workers=True)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())
     dm.setup("fit")  # fail fast (missing shards) before building the model
+    check_model_fits_accelerator(cfg, model_cfg)
     # only now: a launch that fails on missing data must not replace the config of the run that exists
     save_config(run_dir, resolved, resuming)
     module = Endo3RLitModule(
