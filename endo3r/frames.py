@@ -53,8 +53,10 @@ BIT_DEPTHS = (10, 12, 14, 16)
 """Bit depths a 16-bit image may hold (a 12-bit sensor's frames saved as 16-bit PNG use values below 4096)."""
 
 COUNT_SLACK = 2
-"""Frames a video container may over-state its count by without it being truncation (a common muxer off-by-one or
-two; `endo3r.data._video.iter_video` has the same allowance as `short_ok`)."""
+"""Frames a video container may over-state its count by before a reconstruct warns that the video looks truncated
+(a muxer's off-by-one or two). Not the adapters' `count_slack` (default 5, `endo3r.data._video.MonoVideoOptions`):
+past that bound a dataset's sequence fails, so it is looser; a reconstruct always goes on with the frames it
+decoded, and this bound only decides whether it says so."""
 
 
 def _frame_name(index: int | None) -> str:
