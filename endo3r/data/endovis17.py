@@ -100,25 +100,29 @@ def read_calibration(
             raise DataError(f"{path}: line {lineno}: {line!r} is not 'key: values'")
         key, rest = line.split(":", 1)
         try:
-            values[key.strip()] = [float(v) for v in re.split(r"[\s,;]+", rest.strip()) if v]
+            # keys by lower case: the release writes `Width:` / `Height:`, a loader's notes `width`; both mean one key
+            values[key.strip().lower()] = [float(v) for v in re.split(r"[\s,;]+", rest.strip()) if v]
         except ValueError as err:
             raise DataError(f"{path}: line {lineno}: values of {key.strip()!r} are not numbers ({err})") from err
 
     def get(key: str, n: int | None = None) -> list[float]:
-        if key not in values:
+        found = values.get(key.lower())
+        if found is None:
             raise DataError(
-                f"{path}: missing key {key!r} (expected width, height, {', '.join(_CALIB_KEYS)}, "
-                "Extrinsic-Omega, Extrinsic-T)"
+                f"{path}: missing key {key!r} (expected Width, Height, {', '.join(_CALIB_KEYS)}, "
+                "Extrinsic-Omega, Extrinsic-T; any letter case)"
             )
-        if n is not None and len(values[key]) != n:
-            raise DataError(f"{path}: {key!r} has {len(values[key])} values, expected {n}")
-        return values[key]
+        if n is not None and len(found) != n:
+            raise DataError(f"{path}: {key!r} has {len(found)} values, expected {n}")
+        return found
 
     def K(cam: int) -> np.ndarray:
         (fx, fy), (cx, cy) = get(f"Camera-{cam}-F", 2), get(f"Camera-{cam}-C", 2)
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        # Bouguet's skew coefficient (the angle between the pixel axes; 0 for every sensor in practice)
+        (alpha,) = get(f"Camera-{cam}-Alpha", 1) if f"camera-{cam}-alpha" in values else (0.0,)
+        return np.array([[fx, alpha * fx, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
-    size = (int(get("width", 1)[0]), int(get("height", 1)[0]))
+    size = (int(get("Width", 1)[0]), int(get("Height", 1)[0]))
     R, _ = cv2.Rodrigues(np.asarray(get("Extrinsic-Omega", 3), dtype=np.float64))
     calib = StereoCalibration(
         K_left=K(0),

@@ -62,8 +62,9 @@ class Options(StereoBaselineOptions):
 
     dataset_glob: str = "dataset_*"
     """Glob of dataset folders under the root (`dataset*` also matches the underscore-less re-packaging)."""
-    keyframe_glob: str = "keyframe_*"
-    """Glob of keyframe folders inside a dataset folder."""
+    keyframe_glob: str = "keyframe*"
+    """Glob of keyframe folders inside a dataset folder (`keyframe_1` of the release, `keyframe1` of the
+    underscore-less re-packaging)."""
     video: str = "data/rgb.mp4"
     """Stacked stereo video, relative to the keyframe folder."""
     frame_data: str = "data/frame_data"

@@ -260,10 +260,18 @@ def test_scared_listing_quirks(clip, scared_root, caplog):
         seqs = open_dataset("scared", scared_root, {})
     assert [s.id for s in seqs] == ["dataset1_keyframe1"]
     assert "keyframe_5: no data/rgb.mp4" in caplog.text
-    with pytest.raises(DataError, match=r"no SCARED keyframe folders with data/rgb\.mp4 under dataset_\*/keyframe_\*"):
+    with pytest.raises(DataError, match=r"no SCARED keyframe folders with data/rgb\.mp4 under dataset_\*/keyframe\*"):
         open_dataset("scared", scared_root, {"sequences": ["dataset1_keyframe5"]})
     (seq,) = open_dataset("scared", scared_root, {"sequences": ["dataset1_keyframe1"]})
     assert len(seq) == T
+    # the underscore-less re-packaging (dataset1/keyframe1) lists under the same ids with the defaults
+    (scared_root / "dataset_1" / "keyframe_5").rmdir()
+    (scared_root / "dataset_1" / "keyframe_1").rename(scared_root / "dataset_1" / "keyframe1")
+    (scared_root / "dataset_1").rename(scared_root / "dataset1")
+    (seq,) = open_dataset("scared", scared_root, {"dataset_glob": "dataset*"})
+    assert seq.id == "dataset1_keyframe1" and len(seq) == T
+    (scared_root / "dataset1").rename(scared_root / "dataset_1")
+    (scared_root / "dataset_1" / "keyframe1").rename(kf)
 
     for p in (kf / "data" / "frame_data").iterdir():
         p.rename(p.with_name(p.name.replace("frame_data", "frame-data")))

@@ -113,5 +113,5 @@ def test_skipped_folders_of_each_adapter(tmp_path):
     (sc / "dataset_3").mkdir()
     got = ScaredDataset(sc).skipped_folders()
     assert [p for p, _ in got] == [sc / "dataset_2" / "keyframe_1", sc / "dataset_3"]
-    assert got[0][1].startswith("no data/rgb.mp4") and got[1][1] == "no keyframe folders matching 'keyframe_*'"
+    assert got[0][1].startswith("no data/rgb.mp4") and got[1][1] == "no keyframe folders matching 'keyframe*'"
     assert C3vdDataset(tmp_path / "absent").skipped_folders() == []

@@ -95,7 +95,7 @@ def test_scared_reports_only_selected_dataset_folders(tmp_path):
     (sc / "dataset_2" / "keyframe_1").mkdir(parents=True)  # no video
     (sc / "dataset_3").mkdir()  # no keyframes
     (sc / "dataset_10").mkdir()  # no keyframes; its id part `dataset10` must not pass for `dataset1`
-    no_kf = "no keyframe folders matching 'keyframe_*'"
+    no_kf = "no keyframe folders matching 'keyframe*'"
 
     def skipped(sequences):
         return [
