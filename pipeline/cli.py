@@ -12,6 +12,7 @@ from pathlib import Path
 
 from pipeline.config import PrepareConfig, compose, select_datasets
 from pipeline.history import compose_invocation, history_path, last_invocation, record_invocation, strip_mix
+from pipeline.pool import enable_faulthandler
 from pipeline.runner import WOULD_RUN, PrepareResult, RunOptions, prepare, summary
 from pipeline.status import (
     collect_status,
@@ -312,6 +313,7 @@ USAGE = "usage: python -m pipeline {prepare,status,gc} [key=value ...] [flags]  
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 something failed, 2 bad config or arguments)."""
+    enable_faulthandler()  # a unit segfaulting in this process (workers: 1) then at least shows where it was
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
         print(USAGE, file=sys.stderr)

@@ -18,9 +18,9 @@ lock exclusive (so no unit can be claimed or the folder promoted meanwhile), its
 the key exclusive, taken without waiting; a folder whose stage lock, run lock or any unit lock another process
 holds (a prepare computing a unit there, or working on the key at all: between two units, before the promotion,
 in an earlier stage, reading it as a finished input; another key's prepare linking files out of it) is left alone
-and reported. Lock files are unlinked only while gc holds them, and only once neither the key's finished nor its
-partial folder is left; `store.folder_lock` re-checks the name after locking, so a process that waited on an
-unlinked file locks afresh. `gc` without `--yes` takes no lock at all.
+and reported. Lock files (and the units' started markers beside them) are unlinked only while gc holds them, and
+only once neither the key's finished nor its partial folder is left; `store.folder_lock` re-checks the name after
+locking, so a process that waited on an unlinked file locks afresh. `gc` without `--yes` takes no lock at all.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from pipeline.history import compose_invocation, history_path, read_history, str
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import plan_dataset
 from pipeline.store import LOCK_SUFFIX, PARTIAL_SUFFIX, TRASH_PREFIX, is_current, lock_path, remove_tree
-from pipeline.units import UnitLocks, release, try_claim
+from pipeline.units import UnitLocks, clear_stale_markers, release, try_claim
 
 STAGE_LOCK_WAIT_S = 2.0
 """How long gc waits for unit claimers holding a stage lock shared (they hold it for milliseconds) to let go."""
@@ -248,6 +248,8 @@ def _unlink_held(held: dict[Path, int], locks: UnitLocks, stage_fd: int) -> None
     for path, fd in held.items():
         if is_current(fd, path):
             path.unlink(missing_ok=True)
+    # Every unit lock is held here, so no unit runs: its started markers (a unit whose process died) are stale.
+    clear_stale_markers(locks)
     try:
         locks.folder.rmdir()
     except OSError:  # missing, or a reader created a unit lock file meanwhile: leave it (empty files, harmless)

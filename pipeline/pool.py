@@ -9,6 +9,7 @@ the cache or holding GPU memory.
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import logging
 import multiprocessing
 import os
@@ -62,14 +63,30 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=_watch_parent, args=(parent_pid,), name="parent-watch", daemon=True).start()
 
 
+def enable_faulthandler() -> None:
+    """Make a native crash (segfault in OpenCV / ffmpeg / h5py, abort) print every thread's Python stack on stderr.
+
+    The only trace such a crash leaves of which unit and which line it was in. A host that enabled it already
+    (pytest, `python -X faulthandler`) keeps its own; a stderr without a file descriptor (a notebook) goes without.
+    """
+    if faulthandler.is_enabled():
+        return
+    try:
+        faulthandler.enable(file=sys.stderr, all_threads=True)
+    except (AttributeError, OSError, RuntimeError, ValueError):  # io.UnsupportedOperation is an OSError
+        pass
+
+
 _WORKER_STARTS = None
 """In a pool worker: the pipe it announces each unit on before running it (set by `_init_worker`)."""
 
 
 def _init_worker(parent_pid: int, starts) -> None:
-    """Pool initializer: die with the main process (`die_with_parent`) and keep the pipe units are announced on."""
+    """Pool initializer: die with the main process (`die_with_parent`), print the Python stack on a native crash
+    (`enable_faulthandler`) and keep the pipe units are announced on."""
     global _WORKER_STARTS
     die_with_parent(parent_pid)
+    enable_faulthandler()
     _WORKER_STARTS = starts
 
 

@@ -27,6 +27,9 @@ From planning a dataset to its end a prepare holds the run lock (`units.hold_run
 `gc --yes` meanwhile keeps those folders even between two units, when it holds no other lock.
 Pool workers die with the main process (`pool.die_with_parent`), so a SIGKILLed prepare leaves no process writing into
 the cache or holding GPU memory.
+With `workers: 1` the units run in the prepare process, each leaving a started marker while it runs; the next
+prepare runs the units whose marker a dead process left after all the others, isolated in a worker process, so a
+unit that crashes the prepare (segfault, OOM kill) stops the others only once (`_run_units`).
 A worker that dies itself (segfault, OOM kill) fails only the unit it was running: the units a broken pool left
 unfinished run again, those that were running one at a time, and one that kills its worker alone fails with the
 signal (`pool.run_pooled`). Stages that are not selected (`--only`, `--from`) but are read by selected ones are checked
@@ -93,6 +96,8 @@ from pipeline.units import (
     UnitResult,
     UnitTask,
     claimed_elsewhere,
+    clear_stale_markers,
+    crash_suspects,
     execute_unit,
     hold_run,
     record_path,
@@ -311,13 +316,52 @@ def _run_units(
     """Run the units in this process (workers <= 1) or in worker processes (`pool.run_pooled`).
 
     With workers > 1 even a single unit goes to a worker, so a unit that crashes its process (the resume of a run
-    where one did) fails alone instead of killing the prepare before its summary."""
-    if workers <= 1:
-        results = []
-        for t in tasks:
+    where one did) fails alone instead of killing the prepare before its summary.
+
+    In this process, each unit leaves a started marker while it runs (`UnitTask.mark_started`), so a unit that
+    kills the process (segfault, OOM kill) is known to the next prepare. Units whose marker a dead process left
+    (`units.crash_suspects`) run last, one at a time in a worker, after every other unit has run here: a second
+    crash then fails only that unit, and the units after it in the list are no longer starved by it."""
+    if workers > 1:
+        return _pooled(tasks, workers, bar, registry_module)
+    suspects = _suspects(tasks)
+    results = []
+    for t in tasks:
+        if t.unit not in suspects:
             results.append(execute_unit(t))
             bar.update(1)
-        return results
+    return results + _pooled([t for t in tasks if t.unit in suspects], 1, bar, registry_module)
+
+
+def _suspects(tasks: list[UnitTask]) -> set[str]:
+    """The units of `tasks` that were running when a process died (see `_run_units`), each logged once."""
+    by_locks: dict[UnitLocks, list[UnitTask]] = {}
+    for t in tasks:
+        if t.locks is not None:
+            by_locks.setdefault(t.locks, []).append(t)
+    out = set()
+    for locks, group in by_locks.items():
+        for unit, marker in crash_suspects(locks, [t.unit for t in group]).items():
+            t = next(t for t in group if t.unit == unit)
+            pid = "unknown" if marker.pid is None else str(marker.pid)
+            where = f" on {marker.host}" if marker.host and marker.host != socket.gethostname() else ""
+            log.warning(
+                "unit %s of stage %s[%s] was running when a prepare process died (pid %s%s); running it isolated in "
+                "a worker process",
+                unit,
+                t.resolve_spec().name,
+                t.dataset,
+                pid,
+                where,
+            )
+            out.add(unit)
+    return out
+
+
+def _pooled(
+    tasks: list[UnitTask], workers: int, bar: tqdm | _UnitLines, registry_module: str | None
+) -> list[UnitResult]:
+    """`pool.run_pooled` of `tasks`, the specs sent by reference where the registry can be imported."""
     if not tasks:
         return []
     if registry_module is not None:
@@ -364,6 +408,9 @@ def _finalise(plan: StagePlan, units: list[str], seconds: float, opts: RunOption
             return False
         _cleanup_tmp(dirs.partial)
         remove_tree(dirs.partial / FAILED_DIR)  # every unit has a record now, so these reports are stale
+        # No unit is claimed and none can be now: a started marker left (a unit another process finished after
+        # its first runner died) names no running unit; the finished key keeps none.
+        clear_stale_markers(UnitLocks(dirs.lock))
         manifest = build_manifest(
             plan.spec.name,
             plan.spec.version,
@@ -543,6 +590,7 @@ def run_stage(
                 digest=digests.get(u),
                 donor=donors.get(u),
                 verify=opts.verify,
+                mark_started=workers <= 1,
             )
         )
     bar = _unit_bar(len(mine), len(mine) - len(todo), plan.label, cfg.progress)

@@ -29,18 +29,30 @@ A task may carry a donor (pipeline/reuse.py): the same unit of an older key with
 task's own claim its files are then hard-linked (or copied, to a temporary name first) into the empty unit folder,
 checked against the donor's record as re-read under the reader's lock, and the record written last, exactly as for
 a unit that ran: a crash midway leaves the unit without a record, i.e. not done.
+
+A unit run in the prepare process itself (`workers: 1`) that segfaults or is OOM-killed takes the prepare down with
+it, and a rerun would meet it first again. So such a unit, once claimed, leaves a started marker,
+`<key16>.units/<unit>.started` beside its lock file (`mark_started`: pid, host, time), removed when the unit returns
+(done, failed, interrupted): one that is still there while nobody holds the unit's claim names a unit that was running
+when its process died (`crash_suspects`), which the runner then runs isolated in a worker process. Beside the lock
+rather than in the stage folder: it belongs to the claim (written and removed under it), it never moves with a
+promotion (so a finished folder carries no markers), and gc already removes that folder with a key's lock files.
 """
 
 from __future__ import annotations
 
 import errno
 import fcntl
+import json
 import logging
 import os
+import secrets
 import shutil
+import socket
 import time
 import traceback
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +71,7 @@ from pipeline.store import (
     LOCK_SUFFIX,
     MANIFEST_NAME,
     NO_LOCK_SUPPORT,
+    TMP_PREFIX,
     atomic_write,
     folder_lock,
     fsync_dir,
@@ -85,6 +98,7 @@ REUSED = "reused"
 
 UNIT_LOCKS_SUFFIX = ".units"
 RUN_SUFFIX = ".run"
+STARTED_SUFFIX = ".started"
 READERS_WAIT_S = 10.0
 """How long a writer's claim waits for readers of the unit (adopters linking its files) to let go."""
 _READER_POLL_S = 0.01
@@ -105,6 +119,10 @@ class UnitLocks:
     def unit(self, unit: str) -> Path:
         """The lock file of one unit."""
         return self.folder / f"{unit}{LOCK_SUFFIX}"
+
+    def started(self, unit: str) -> Path:
+        """The started marker of one unit (see the module docstring), beside its lock file."""
+        return self.folder / f"{unit}{STARTED_SUFFIX}"
 
     @property
     def run(self) -> Path:
@@ -208,6 +226,111 @@ def claimed_elsewhere(locks: UnitLocks, units: list[str]) -> list[str]:
 
 
 @dataclass(frozen=True)
+class StartedMarker:
+    """What a unit's started marker says: which process started it, where and when."""
+
+    unit: str
+    """Unit id."""
+    pid: int | None
+    """The process that ran it (None: the marker cannot be read, e.g. cut short by a machine crash)."""
+    host: str
+    """The host that process ran on."""
+    started_utc: str
+    """When it started (ISO 8601, UTC)."""
+
+
+def mark_started(locks: UnitLocks, unit: str) -> None:
+    """Leave the unit's started marker (call it holding the unit's claim, before running it).
+
+    Written to a temporary name and renamed, so a reader never sees half a marker. Not fsynced: it only has to
+    outlive the death of this process, which keeps the kernel's page cache; after a machine crash nothing in
+    particular points at the unit anyway.
+    """
+    path = locks.started(unit)
+    info = {"unit": unit, "pid": os.getpid(), "host": socket.gethostname(), "started_utc": _utc_now()}
+    tmp = path.with_name(f"{TMP_PREFIX}{secrets.token_hex(4)}-{path.name}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        tmp.write_text(json.dumps(info, sort_keys=True) + "\n", encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def clear_started(locks: UnitLocks, unit: str) -> None:
+    """Remove the unit's started marker, if any (call it holding the unit's claim, when the unit has returned).
+
+    A marker that cannot be removed is logged, not raised: the unit's own result matters more, and a stale marker
+    only makes the next prepare run the unit in a worker process."""
+    try:
+        locks.started(unit).unlink(missing_ok=True)
+    except OSError as e:
+        log.warning("unit %s: cannot remove its started marker %s (%s)", unit, locks.started(unit), e)
+
+
+def read_started(locks: UnitLocks, unit: str) -> StartedMarker | None:
+    """The unit's started marker, or None when it has none."""
+    path = locks.started(unit)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    try:
+        info = json.loads(text)
+        pid = info.get("pid")
+        return StartedMarker(
+            unit=unit,
+            pid=pid if isinstance(pid, int) else None,
+            host=str(info.get("host", "")),
+            started_utc=str(info.get("started_utc", "")),
+        )
+    except (ValueError, AttributeError):  # damaged: still a unit that was started and did not return
+        return StartedMarker(unit=unit, pid=None, host="", started_utc="")
+
+
+def crash_suspects(locks: UnitLocks, units: list[str]) -> dict[str, StartedMarker]:
+    """The units of `units` whose process died while running them: a started marker, and no writer holds the claim.
+
+    A live process holding the unit's claim (another prepare, a shard) left its marker while running it now: that
+    one is not a suspect, and claiming the unit will say it is busy. The claim, not the pid, tells the two apart:
+    a pid may be reused, or belong to another host of a shared cache.
+
+    Returns:
+        Unit -> its marker, in the order of `units`.
+    """
+    out = {}
+    for u in units:
+        marker = read_started(locks, u)
+        if marker is not None and not held_by_writer(locks.unit(u)):
+            out[u] = marker
+    return out
+
+
+def clear_stale_markers(locks: UnitLocks) -> list[Path]:
+    """Remove every started marker of a key (and temporaries of interrupted marker writes).
+
+    Only for a caller that knows no unit of the key is running: holding the stage lock exclusive with no unit
+    claimed (the finaliser), or holding every unit lock (gc).
+
+    Returns:
+        The files removed.
+    """
+    if not locks.folder.is_dir():
+        return []
+    gone = []
+    for e in os.scandir(locks.folder):
+        if e.name.endswith(STARTED_SUFFIX) and e.is_file():
+            os.unlink(e.path)
+            gone.append(Path(e.path))
+    return gone
+
+
+@dataclass(frozen=True)
 class Donor:
     """A finished unit of an older key of the same (dataset, stage) with the same input digest (see pipeline/reuse.py).
 
@@ -264,6 +387,9 @@ class UnitTask:
     """An older key's unit with the same digest to link instead of running; None runs the unit."""
     verify: bool = False
     """--verify: an existing record here and a donor's linked files are checked by sha256, not only by size."""
+    mark_started: bool = False
+    """Leave the started marker while the unit runs (see the module docstring); set for units run in the prepare
+    process and for those then isolated in a worker. A unit that returns loses its marker either way."""
 
     def resolve_spec(self) -> StageSpec:
         """The spec, importing the registry module when it was sent by reference."""
@@ -452,10 +578,14 @@ def execute_unit(task: UnitTask) -> UnitResult:
     """
     out_dir = task.partial / task.unit
     fd = None
+    claimed = False
     try:
         status, fd, found = _claim(task)
         if status is not None:
             return UnitResult(unit=task.unit, record=found, error=None, status=status)
+        claimed = task.locks is not None
+        if claimed and task.mark_started:
+            mark_started(task.locks, task.unit)
         if task.donor is not None:
             record = _adopt(task, out_dir)
             if record is not None:
@@ -495,4 +625,6 @@ def execute_unit(task: UnitTask) -> UnitResult:
             write_failure(task.partial, task.unit, error, traceback.format_exc())
         return UnitResult(unit=task.unit, record=None, error=error)
     finally:
+        if claimed:  # returned (done, failed) or interrupted (KeyboardInterrupt): not a crash of this unit
+            clear_started(task.locks, task.unit)
         release(fd)  # after the record: until then no other process may clear or promote this unit
