@@ -22,6 +22,7 @@ from pipeline.status import (
     format_table,
     mark_recorded,
     reuse_notes,
+    started_notes,
 )
 
 log = logging.getLogger(__name__)
@@ -206,6 +207,8 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         print(line)
     configs = ["--configs-dir", args.configs_dir] if args.configs_dir != "configs" else []
     for line in damage_notes(rows, shlex.split(command_line(["prepare", *configs, *overrides]))):
+        print(f"note: {line}")
+    for line in started_notes(rows):
         print(f"note: {line}")
     for p in problems:
         print(f"note: {p}")

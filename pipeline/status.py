@@ -35,6 +35,7 @@ from pipeline.plan import (
 )
 from pipeline.reuse import known_without_running
 from pipeline.store import FAILED_DIR, UNITS_DIR
+from pipeline.units import STARTED_SUFFIX, StartedMarker, UnitLocks, read_started
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +81,10 @@ class StageStatus:
     running them, where that is known without running anything (see `collect_status`; `reuse_notes`)."""
     excluded: list[str] = field(default_factory=list)
     """The units the dataset's `exclude` leaves out of every stage (set when it could be planned; `dataset_notes`)."""
+    started: dict[str, StartedMarker] = field(default_factory=dict)
+    """Unit -> its started marker, for the units of a partial folder that a `--workers 1` prepare started and that
+    have no record: one running now, or one whose process died in it (`started_notes`; status cannot tell which
+    without taking the unit's lock)."""
     damaged: dict[str, str] = field(default_factory=dict)
     """Unit -> what is wrong with its files, for the units of a finished folder that no longer match their records
     (`plan.final_damage`, sizes only; sorted by unit); the stage then shows as partial (`damage_notes`)."""
@@ -153,6 +158,12 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
         st.state = "partial"
         st.done = sum(1 for u in _names_in(part / UNITS_DIR) if u in unit_set)
         st.failed = [u for u in _names_in(part / FAILED_DIR) if u in unit_set]
+        locks = UnitLocks(plan.dirs.lock)
+        have = set(_names_in(part / UNITS_DIR))
+        for u in _names_in(locks.folder, STARTED_SUFFIX):  # one listing, then only the marked units are read
+            marker = read_started(locks, u) if u in unit_set and u not in have else None
+            if marker is not None:
+                st.started[u] = marker
         return st
     others = plan.dirs.other_keys()
     if others:
@@ -245,6 +256,20 @@ def damage_notes(rows: list[StageStatus], prepare_cmd: list[str]) -> list[str]:
             f"{r.stage}[{r.dataset}]: {len(r.damaged)} of {r.total} finished unit(s) damaged (first: unit {first}: "
             f"{why}); to redo only those: {cmd}"
         )
+    return out
+
+
+def started_notes(rows: list[StageStatus]) -> list[str]:
+    """One line per unit a `--workers 1` prepare started and did not finish (`StageStatus.started`)."""
+    out = []
+    for r in rows:
+        for u, m in r.started.items():
+            who = f"pid {m.pid}" if m.pid is not None else "a process"
+            out.append(
+                f"{r.stage}[{r.dataset}]: unit {u} was started by {who} on {m.host or '?'} at {m.started_utc or '?'} "
+                "and has no record: a prepare running it now, or one that died in it (a segfault, an OOM kill); the "
+                "next prepare runs it after the others, alone in a worker process"
+            )
     return out
 
 
