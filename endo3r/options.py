@@ -194,21 +194,27 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
     if opts.precision not in AMP_DTYPES:
         raise ValueError(f"precision={opts.precision!r}: expected one of {sorted(AMP_DTYPES)}")
     check_device(opts.device)
-    return Reconstructor(
-        model,
-        opts.policy,
-        opts.policy_params,
-        device=opts.device,
-        pnp=opts.pnp,
-        flow=opts.flow if flow is True else flow,
-        flow_params=opts.flow_params,
-        amp_dtype=AMP_DTYPES[opts.precision],
-        compile=opts.compile,
-        pipeline=opts.pipeline,
-        fov=opts.fov,
-        fov_params=opts.fov_params,
-        intrinsics=opts.intrinsics,
-    )
+    from endo3r.backends import WeightsNotFoundError
+
+    chosen = opts.flow if flow is True else flow
+    try:
+        return Reconstructor(
+            model,
+            opts.policy,
+            opts.policy_params,
+            device=opts.device,
+            pnp=opts.pnp,
+            flow=chosen,
+            flow_params=opts.flow_params,
+            amp_dtype=AMP_DTYPES[opts.precision],
+            compile=opts.compile,
+            pipeline=opts.pipeline,
+            fov=opts.fov,
+            fov_params=opts.fov_params,
+            intrinsics=opts.intrinsics,
+        )
+    except WeightsNotFoundError as err:  # the backend cannot know the key: here it is flow_params.weights
+        raise WeightsNotFoundError(f"flow={chosen} (set flow_params.weights=<file>): {err}") from err
 
 
 def check_device(device: str) -> torch.device:

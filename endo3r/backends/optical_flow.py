@@ -27,7 +27,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from endo3r.backends import require_weights_file
+from endo3r.backends import WeightsNotFoundError, require_weights_file
 
 log = logging.getLogger(__name__)
 
@@ -249,7 +249,11 @@ class RAFTFlow(FlowBackend):
         w = params.weights
         enum_name = w.split(".", 1)[1] if w.startswith(enum_cls.__name__ + ".") else w
         if not w:
-            raise ValueError(f"optical_flow.raft.weights is empty: set a local .pth path ({self.SOURCE})")
+            # no key named: prepare (stages.optical_flow.params.raft.weights) and reconstruct (flow_params.weights)
+            # set it under different names, and each names its own
+            raise WeightsNotFoundError(
+                f"RAFT ({params.model}) state_dict: no weights file given. It comes from: {self.SOURCE}"
+            )
         if enum_name in enum_cls.__members__ or enum_name == "DEFAULT":
             # Online path: torchvision downloads and verifies the file itself.
             model = builder(weights=enum_cls[enum_name] if enum_name != "DEFAULT" else enum_cls.DEFAULT)

@@ -77,7 +77,7 @@ def open_dataset(adapter: str, root: Path, options: Mapping[str, Any] | None = N
 
     Raises:
         ValueError: unknown adapter or option.
-        DataError: missing or malformed raw files.
+        DataError: missing or malformed raw files; two folders giving one sequence id.
     """
     cls = adapter_class(adapter)
     if options is not None and not isinstance(options, dict):
@@ -85,7 +85,18 @@ def open_dataset(adapter: str, root: Path, options: Mapping[str, Any] | None = N
 
         if isinstance(options, DictConfig):
             options = OmegaConf.to_container(options, resolve=True)
-    return cls(Path(root), options).sequences()
+    seqs = cls(Path(root), options).sequences()
+    seen: dict[str, Sequence] = {}
+    for s in seqs:
+        # ids drop separators (SCARED's `dataset_1/keyframe_1` and a re-packaged `dataset1/keyframe1` are both
+        # `dataset1_keyframe1`): everything keyed by id (cache units, evaluation) would silently keep one of them
+        first = seen.setdefault(s.id, s)
+        if first is not s:
+            raise DataError(
+                f"{adapter}: sequence id {s.id!r} from two folders, {first.root} and {s.root}; remove one, or narrow "
+                "the adapter's globs (source.options) so that only one matches"
+            )
+    return seqs
 
 
 def adapter_class(name: str, key: str = "source.adapter") -> type:

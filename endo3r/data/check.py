@@ -543,7 +543,7 @@ def next_command(
     overrides: Iterable[str] = (),
 ) -> str:
     """The `make prepare-data` command that prepares what was checked (`only`: just `datasets` of the mix), with
-    the prepare `overrides` (in order) after the root override."""
+    the prepare `overrides` (in order; prepare's run flags may be among them) after the root override."""
     args: list[str] = []
     if mix is None:
         mix = _common_mix(datasets, configs_dir)
@@ -588,17 +588,19 @@ PREPARE_RUN_FLAGS = {
 takes a value): the check skips them, so one ARGS serves both targets (a test keeps this in step with the parser)."""
 
 
-def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | None]:
+def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | None, list[str]]:
     """Separate the check's options from `make prepare-data`'s arguments.
 
     A `key=value` whose key is an option of `CheckOptions` is the check's; one with a dotted key
     (`datasets.<id>.source.root=...`, `stages.<s>.params.<f>=...`) or a top-level prepare.yaml key (`cache_root`,
     `workers`, ...) is a prepare override; `--datasets a,b` (prepare's flag) names the datasets, `--configs-dir D`
     is the check's `configs_dir=D`, and prepare's run flags (`PREPARE_RUN_FLAGS`: `--only`, `--workers 4`, ...) are
-    skipped with a warning. Anything else is left to the check's option parser, which names the valid keys.
+    skipped with a warning (and kept for the printed prepare command). Anything else is left to the check's option
+    parser, which names the valid keys.
 
     Returns:
-        (check options, prepare overrides in order, the `--datasets` ids or None).
+        (check options, prepare overrides in order, the `--datasets` ids or None, the skipped run flags as the
+        words they were given in).
 
     Raises:
         ValueError: `--datasets` without a value.
@@ -606,7 +608,7 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
     from pipeline.config import PrepareFile
 
     prepare_keys = {f.name for f in fields(PrepareFile)} - _CHECK_KEYS
-    check, overrides, flag, skipped = [], [], None, []
+    check, overrides, flag, skipped, flags = [], [], None, [], []
     items = iter(argv)
     for arg in items:
         if arg == "--datasets":
@@ -625,7 +627,10 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
             check.append(f"configs_dir={value}")
             continue
         if name in PREPARE_RUN_FLAGS:
-            value = value if eq or not PREPARE_RUN_FLAGS[name] else next(items, "")
+            flags.append(arg)
+            if not eq and PREPARE_RUN_FLAGS[name]:
+                value = next(items, "")
+                flags.append(value)
             skipped.append(f"{name} {value}".strip())
             continue
         key, eq, _ = arg.partition("=")
@@ -635,7 +640,8 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
             check.append(arg)
     if skipped:
         logger.warning("ignored prepare run flag(s) %s: check-data reads the raw data only", ", ".join(skipped))
-    return check, overrides, None if flag is None else [d.strip() for d in flag.split(",") if d.strip()]
+    datasets = None if flag is None else [d.strip() for d in flag.split(",") if d.strip()]
+    return check, overrides, datasets, flags
 
 
 def generate_match(dataset: str, src: _Source) -> tuple[DatasetIssue | None, list[str]]:
@@ -703,7 +709,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.config import compose
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    check_argv, overrides, flag = split_arguments(list(argv or []))
+    check_argv, overrides, flag, run_flags = split_arguments(list(argv or []))
     opts = parse_options(CheckOptions, check_argv, "endo3r.data.check")
     configs_dir = Path(opts.configs_dir) if opts.configs_dir else paths.configs_dir()
     if flag is not None:
@@ -787,7 +793,7 @@ def main(argv: list[str] | None = None) -> int:
         summary += f"; {skipped} folder(s) not read as sequences (see the table)"
     print(summary)
     given = _replace_keys(overrides, matching)
-    command = next_command(mix, names, opts.root, configs_dir, only=bool(only), overrides=given)
+    command = next_command(mix, names, opts.root, configs_dir, only=bool(only), overrides=[*given, *run_flags])
     if prepare_mix is not None and problem is None and not fatal:
         problem = plan_problem(configs_dir, prepare_mix, [*root_override, *given], names)
     everything_ok = n_ok == len(reports) and not fatal and problem is None

@@ -118,9 +118,15 @@ def read_calibration(
 
     def K(cam: int) -> np.ndarray:
         (fx, fy), (cx, cy) = get(f"Camera-{cam}-F", 2), get(f"Camera-{cam}-C", 2)
-        # Bouguet's skew coefficient (the angle between the pixel axes; 0 for every sensor in practice)
+        # Bouguet's skew coefficient (0 in the release): OpenCV's rectification reads fx, fy, cx, cy only, so a
+        # skew in K would disagree with the rectified frames; refused rather than dropped in silence
         (alpha,) = get(f"Camera-{cam}-Alpha", 1) if f"camera-{cam}-alpha" in values else (0.0,)
-        return np.array([[fx, alpha * fx, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        if abs(alpha) > 1e-6:
+            raise DataError(
+                f"{path}: Camera-{cam}-Alpha = {alpha}: a skewed pixel grid is not supported (OpenCV rectification "
+                "ignores skew); expected 0"
+            )
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     size = (int(get("Width", 1)[0]), int(get("Height", 1)[0]))
     R, _ = cv2.Rodrigues(np.asarray(get("Extrinsic-Omega", 3), dtype=np.float64))

@@ -75,7 +75,7 @@ def test_raft_loads_state_dict_file_and_runs(raft_small_file, size):
 def test_raft_missing_or_wrong_weights(tmp_path):
     with pytest.raises(WeightsNotFoundError, match="raft_large_C_T_SKHT_V2.pth"):
         make_flow_backend("raft", weights=str(tmp_path / "raft_large_C_T_SKHT_V2.pth"))
-    with pytest.raises(ValueError, match="weights is empty"):
+    with pytest.raises(WeightsNotFoundError, match=r"RAFT \(raft_large\) state_dict: no weights file given"):
         make_flow_backend("raft", weights="")
     bogus = tmp_path / "bogus.pth"
     torch.save({"x": torch.zeros(1)}, bogus)

@@ -271,7 +271,11 @@ def test_scared_listing_quirks(clip, scared_root, caplog):
     (seq,) = open_dataset("scared", scared_root, {"dataset_glob": "dataset*"})
     assert seq.id == "dataset1_keyframe1" and len(seq) == T
     (scared_root / "dataset1").rename(scared_root / "dataset_1")
-    (scared_root / "dataset_1" / "keyframe1").rename(kf)
+    # both spellings in one folder: one id from two folders is refused, naming both, never one kept in silence
+    shutil.copytree(scared_root / "dataset_1" / "keyframe1", kf)
+    with pytest.raises(DataError, match=r"sequence id 'dataset1_keyframe1' from two folders, .*keyframe1 and .*"):
+        open_dataset("scared", scared_root, {})
+    shutil.rmtree(scared_root / "dataset_1" / "keyframe1")
 
     for p in (kf / "data" / "frame_data").iterdir():
         p.rename(p.with_name(p.name.replace("frame_data", "frame-data")))

@@ -89,6 +89,14 @@ def test_prepare_overrides_are_accepted_and_carried_to_the_next_line(debug_root,
     _dry_run_plans(command, tmp_path / "cache", capsys)
 
 
+def test_skipped_run_flags_come_back_in_the_next_line(debug_root, tmp_path, capsys):
+    given = [f"datasets.synthetic.source.root={debug_root}", *MATCHING]
+    assert main(["mix=synthetic", *given, "--only", "rectify", "--strict-code"]) == 0
+    command = _next_line(capsys.readouterr().out)
+    assert _prepare_args(command) == ("synthetic", [*given, "--only", "rectify", "--strict-code"])
+    _dry_run_plans(command, tmp_path / "cache", capsys)
+
+
 def test_a_conflicting_generate_override_is_replaced_by_the_matching_one(debug_root, capsys):
     assert main(["mix=synthetic", f"datasets.synthetic.source.root={debug_root}", f"{G}frames=5"]) == 0
     args = _prepare_args(_next_line(capsys.readouterr().out))[1]
@@ -128,6 +136,7 @@ def test_split_arguments():
         ["mix=m", "frames=all", "datasets=[a]"],
         ["datasets.a.source.root=/x", "cache_root=c"],
         ["a", "b"],
+        [],
     )
     assert split_arguments(["framez=all"])[0] == ["framez=all"]  # left to the option parser, which names it
     with pytest.raises(ValueError, match="--datasets takes"):
@@ -137,9 +146,10 @@ def test_split_arguments():
 def test_prepare_run_flags_are_skipped_and_configs_dir_is_the_checks(caplog):
     argv = ["--only", "optical_flow", "mix=m", "--workers=4", "--force", "--configs-dir", "cfg", "--shard", "0/2"]
     with caplog.at_level("WARNING", logger="endo3r.data.check"):
-        assert split_arguments(argv) == (["mix=m", "configs_dir=cfg"], [], None)
+        flags = ["--only", "optical_flow", "--workers=4", "--force", "--shard", "0/2"]
+        assert split_arguments(argv) == (["mix=m", "configs_dir=cfg"], [], None, flags)
     assert "ignored prepare run flag(s) --only optical_flow, --workers 4, --force, --shard 0/2" in caplog.text
-    assert split_arguments(["--configs-dir=x", "--datasets=a"]) == (["configs_dir=x"], [], ["a"])
+    assert split_arguments(["--configs-dir=x", "--datasets=a"]) == (["configs_dir=x"], [], ["a"], [])
 
 
 def test_the_run_flags_table_matches_the_prepare_parser():

@@ -1,5 +1,5 @@
 """EndoVis calibration files as the release writes them (`Width:` / `Height:`, a `Camera-N-Alpha` skew line) read
-the same as the lower-case spelling, and a nonzero skew enters K."""
+the same as the lower-case spelling; a nonzero skew, which OpenCV's rectification cannot honour, is refused."""
 
 from __future__ import annotations
 
@@ -36,11 +36,11 @@ def test_the_release_spelling_reads_like_the_lower_case_one(tmp_path):
     assert a.baseline_mm == pytest.approx(np.linalg.norm([4.3499, 0.0137, 0.0064]))
 
 
-def test_a_nonzero_skew_enters_K_and_a_missing_size_names_the_key(tmp_path):
+def test_a_nonzero_skew_is_refused_and_a_missing_size_names_the_key(tmp_path):
     path = tmp_path / "camera_calibration.txt"
     path.write_text(RELEASE.format(alpha0=0.002))
-    calib, _ = read_calibration(path)
-    assert calib.K_left[0, 1] == pytest.approx(0.002 * 1035.5) and calib.K_right[0, 1] == 0.0
+    with pytest.raises(DataError, match=r"camera_calibration\.txt: Camera-0-Alpha = 0\.002: a skewed pixel grid"):
+        read_calibration(path)
     path.write_text("\n".join(ln for ln in RELEASE.format(alpha0=0.0).splitlines() if not ln.startswith("Height")))
     with pytest.raises(DataError, match=r"camera_calibration\.txt: missing key 'Height' \(expected Width, Height"):
         read_calibration(path)

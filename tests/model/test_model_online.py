@@ -267,3 +267,14 @@ def test_folder_frames_come_in_natural_order_and_any_png_kind_as_rgb_uint8(tmp_p
     )
     a, b = frames.iter_frames(tmp_path)
     assert a[0, 0].tolist() == [40000 >> 8] * 3 and b[0, 0].tolist() == [200, 0, 0]  # BGRA red -> RGB red
+
+
+def test_raft_without_weights_names_the_reconstruct_key(tiny, tmp_path):
+    from endo3r.backends import WeightsNotFoundError
+    from endo3r.options import ReconstructorOptions, build_reconstructor
+
+    with pytest.raises(WeightsNotFoundError, match=r"flow=raft \(set flow_params.weights=<file>\): RAFT .*no weights"):
+        build_reconstructor(tiny, ReconstructorOptions(policy="endo3r", flow="raft"))
+    missing = str(tmp_path / "raft_large.pth")
+    with pytest.raises(WeightsNotFoundError, match=r"flow=raft \(set flow_params.weights=<file>\): .*raft_large.pth"):
+        build_reconstructor(tiny, ReconstructorOptions(policy="endo3r", flow="raft", flow_params={"weights": missing}))
