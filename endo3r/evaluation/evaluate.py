@@ -910,6 +910,11 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(
             f"endo3r.evaluation.evaluate: protocol={cfg.protocol!r}: expected all or one of {sorted(PROTOCOLS)}"
         )
+    if cfg.snippet_length < 2:  # not after the scoring: the first sequence's pose metrics would raise
+        raise ValueError(
+            f"endo3r.evaluation.evaluate: snippet_length={cfg.snippet_length}: expected >= 2 (frames per snippet of "
+            "the snippet ATE; the AF-SfMLearner / EndoDAC protocol uses 5)"
+        )
     if cfg.fps_frames < 0 or 0 < cfg.fps_frames <= FPS_WARMUP:  # not after the scoring
         raise ValueError(
             f"endo3r.evaluation.evaluate: fps_frames={cfg.fps_frames}: expected 0 (no FPS) or more than "

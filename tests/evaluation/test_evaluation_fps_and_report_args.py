@@ -36,6 +36,14 @@ def test_an_untimeable_fps_frames_is_refused_before_any_scoring(short_then_long,
     assert not out.exists()
 
 
+@pytest.mark.parametrize("length", [0, 1])
+def test_a_snippet_length_below_two_is_refused_before_any_scoring(short_then_long, tmp_path, length):
+    out = tmp_path / "eval"
+    with pytest.raises(ValueError, match=f"snippet_length={length}: expected >= 2"):
+        evaluate_main(_argv(short_then_long, out, f"snippet_length={length}"))
+    assert not out.exists()
+
+
 def test_fps_is_timed_on_the_first_sequence_long_enough(short_then_long, tmp_path):
     out = tmp_path / "eval"
     evaluate_main(_argv(short_then_long, out, "fps_frames=4"))
