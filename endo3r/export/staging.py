@@ -140,10 +140,10 @@ def _link_or_copy(src: str, dst: Path) -> None:
         shutil.copy2(src, dst, follow_symlinks=False)
 
 
-def _carry(src: Path, dst: Path, rel: PurePosixPath, classify: Classify) -> int:
-    """Carry the CARRY entries under `src` into `dst` (made only when something goes into it); returns how many
-    entries were carried (a carried folder counts once)."""
-    carried = 0
+def _carry(src: Path, dst: Path, rel: PurePosixPath, classify: Classify) -> list[str]:
+    """Carry the CARRY entries under `src` into `dst` (made only when something goes into it); returns the entries
+    carried, relative to the top folder (a carried folder is one entry)."""
+    carried: list[str] = []
     for entry in sorted(os.scandir(src), key=lambda e: e.name):
         kind = "link" if entry.is_symlink() else "dir" if entry.is_dir() else "file"
         r = rel / entry.name
@@ -163,7 +163,7 @@ def _carry(src: Path, dst: Path, rel: PurePosixPath, classify: Classify) -> int:
             os.symlink(os.readlink(entry.path), target)
         else:
             _link_or_copy(entry.path, target)
-        carried += 1
+        carried.append(str(r) + ("/" if kind == "dir" else ""))
     return carried
 
 
@@ -332,9 +332,11 @@ class StagedFolder:
             os.rename(self.path, self.final)
             _fsync_dir(self.final.parent)
             return 0, None
-        carried = _carry(self.final, self.path, PurePosixPath(), classify)
-        if carried:
-            logger.info("%s: carried over %d file(s)/folder(s) of yours the run does not write", self.final, carried)
+        names = _carry(self.final, self.path, PurePosixPath(), classify)
+        carried = len(names)
+        if names:
+            shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+            logger.info("%s: kept %s (not written by the run) in the new run's folder", self.final, shown)
         os.chmod(self.path, stat.S_IMODE(os.stat(self.final).st_mode))
         # Two renames, not Linux's renameat2(RENAME_EXCHANGE): portable, and `_recover` mends a kill between them.
         old = self.final.parent / (staging_prefix(self.final, "replaced") + self.path.name.rsplit(".partial-")[-1])

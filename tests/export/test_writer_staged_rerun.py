@@ -79,10 +79,13 @@ def test_a_writer_dropped_without_close_leaves_no_staging_folder(clip, tmp_path)
     assert not staged.exists() and _siblings(out) == [] and _snapshot(out) == before
 
 
-def test_a_finished_rerun_replaces_every_file_of_the_old_run_but_keeps_the_users(clip, tmp_path):
+def test_a_finished_rerun_replaces_every_file_of_the_old_run_but_keeps_the_users(clip, tmp_path, caplog):
     out = tmp_path / "out"
     before = _finished_run_with_user_files(clip, out)
-    meta = write_folder(clip[:2], out)
+    with caplog.at_level("INFO", logger="endo3r.export.staging"):
+        meta = write_folder(clip[:2], out)
+    # the log names what it kept (the first three, sorted; a folder once), so nobody wonders which files were "theirs"
+    assert f"{out}: kept clips/, depth/README, masks/tool.png and 1 more (not written by the run)" in caplog.text
     after = _snapshot(out)
     assert meta["frames"] == 2 and _siblings(out) == []
     mine = ["notes.txt", "clips/case1.mp4", "depth/README", "masks/tool.png"]
