@@ -35,7 +35,7 @@ from pipeline.plan import (
 )
 from pipeline.reuse import known_without_running
 from pipeline.store import FAILED_DIR, UNITS_DIR
-from pipeline.units import STARTED_SUFFIX, StartedMarker, UnitLocks, read_started
+from pipeline.units import StartedMarker, UnitLocks, read_started, started_units
 
 log = logging.getLogger(__name__)
 
@@ -156,12 +156,12 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
     if part.is_dir():
         unit_set = set(units)
         st.state = "partial"
-        st.done = sum(1 for u in _names_in(part / UNITS_DIR) if u in unit_set)
+        have = set(_names_in(part / UNITS_DIR))
+        st.done = len(have & unit_set)
         st.failed = [u for u in _names_in(part / FAILED_DIR) if u in unit_set]
         locks = UnitLocks(plan.dirs.lock)
-        have = set(_names_in(part / UNITS_DIR))
-        for u in _names_in(locks.folder, STARTED_SUFFIX):  # one listing, then only the marked units are read
-            marker = read_started(locks, u) if u in unit_set and u not in have else None
+        for u in sorted(started_units(locks) & (unit_set - have)):  # one listing, then only the marked units are read
+            marker = read_started(locks, u)
             if marker is not None:
                 st.started[u] = marker
         return st

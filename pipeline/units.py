@@ -303,12 +303,24 @@ def crash_suspects(locks: UnitLocks, units: list[str]) -> dict[str, StartedMarke
     Returns:
         Unit -> its marker, in the order of `units`.
     """
+    marked = started_units(locks)
     out = {}
     for u in units:
-        marker = read_started(locks, u)
+        marker = read_started(locks, u) if u in marked else None
         if marker is not None and not held_by_writer(locks.unit(u)):
             out[u] = marker
     return out
+
+
+def started_units(locks: UnitLocks) -> set[str]:
+    """The units of a key with a started marker, from one listing of its lock folder (temporaries excluded)."""
+    if not locks.folder.is_dir():
+        return set()
+    return {
+        e.name.removesuffix(STARTED_SUFFIX)
+        for e in os.scandir(locks.folder)
+        if e.name.endswith(STARTED_SUFFIX) and not e.name.startswith(TMP_PREFIX)
+    }
 
 
 def clear_stale_markers(locks: UnitLocks) -> list[Path]:

@@ -608,7 +608,7 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
     from pipeline.config import PrepareFile
 
     prepare_keys = {f.name for f in fields(PrepareFile)} - _CHECK_KEYS
-    check, overrides, flag, skipped, flags = [], [], None, [], []
+    check, overrides, flag, flags = [], [], None, []
     items = iter(argv)
     for arg in items:
         if arg == "--datasets":
@@ -629,17 +629,15 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
         if name in PREPARE_RUN_FLAGS:
             flags.append(arg)
             if not eq and PREPARE_RUN_FLAGS[name]:
-                value = next(items, "")
-                flags.append(value)
-            skipped.append(f"{name} {value}".strip())
+                flags.append(next(items, ""))
             continue
         key, eq, _ = arg.partition("=")
         if eq and key not in _CHECK_KEYS and ("." in key or key in prepare_keys):
             overrides.append(arg)
         else:
             check.append(arg)
-    if skipped:
-        logger.warning("ignored prepare run flag(s) %s: check-data reads the raw data only", ", ".join(skipped))
+    if flags:
+        logger.warning("ignored prepare run flag(s) %s: check-data reads the raw data only", shlex.join(flags))
     datasets = None if flag is None else [d.strip() for d in flag.split(",") if d.strip()]
     return check, overrides, datasets, flags
 

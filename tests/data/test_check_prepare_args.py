@@ -148,7 +148,7 @@ def test_prepare_run_flags_are_skipped_and_configs_dir_is_the_checks(caplog):
     with caplog.at_level("WARNING", logger="endo3r.data.check"):
         flags = ["--only", "optical_flow", "--workers=4", "--force", "--shard", "0/2"]
         assert split_arguments(argv) == (["mix=m", "configs_dir=cfg"], [], None, flags)
-    assert "ignored prepare run flag(s) --only optical_flow, --workers 4, --force, --shard 0/2" in caplog.text
+    assert "ignored prepare run flag(s) --only optical_flow --workers=4 --force --shard 0/2" in caplog.text
     assert split_arguments(["--configs-dir=x", "--datasets=a"]) == (["configs_dir=x"], [], ["a"], [])
 
 
