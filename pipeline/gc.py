@@ -196,14 +196,16 @@ def _delete_key_folder(folder: Path) -> str:
     """
     key16 = folder.name.removesuffix(PARTIAL_SUFFIX)
     locks = UnitLocks(lock_path(folder.parent, key16))
-    stage_fd = _claim_current(locks.stage, wait_s=STAGE_LOCK_WAIT_S)
+    # unit claimers hold the stage lock shared for a moment only: a short wait for them is worth it (a promoter
+    # holding it exclusive ends the wait); `try_claim` locks the file the name has now, should another gc unlink it
+    stage_fd = try_claim(locks.stage, wait_readers_s=STAGE_LOCK_WAIT_S)
     if stage_fd is None:
         return f"another process holds its stage lock {locks.stage} (a prepare claiming or promoting)"
     held: dict[Path, int] = {}
     try:
         # A prepare holds the run lock shared from planning the key to its end (`units.hold_run`): the only lock
         # it holds between two units or while another stage runs, when the unit and stage locks are all free.
-        run_fd = _claim_current(locks.run, wait_s=0.0)
+        run_fd = try_claim(locks.run)
         if run_fd is None:
             return f"a prepare is working on this key: {locks.run} is held"
         held[locks.run] = run_fd
@@ -226,21 +228,6 @@ def _delete_key_folder(folder: Path) -> str:
         for fd in held.values():
             release(fd)
         release(stage_fd)
-
-
-def _claim_current(lock: Path, wait_s: float) -> int | None:
-    """The lock file `lock` held exclusive, or None when another process holds it.
-
-    Waits up to `wait_s` while only shared holders have it: unit claimers hold the stage lock shared for a moment
-    only, so a short wait for them is worth it (a promoter holding it exclusive ends the wait); a prepare holds the
-    run lock shared for hours, so that one is only probed. Another gc may unlink the file under us: then lock the
-    file its name has now.
-    """
-    while True:
-        fd = try_claim(lock, wait_readers_s=wait_s)
-        if fd is None or is_current(fd, lock):
-            return fd
-        release(fd)
 
 
 def _unlink_held(held: dict[Path, int], locks: UnitLocks, stage_fd: int) -> None:

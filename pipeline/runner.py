@@ -334,28 +334,22 @@ def _run_units(
 
 
 def _suspects(tasks: list[UnitTask]) -> set[str]:
-    """The units of `tasks` that were running when a process died (see `_run_units`), each logged once."""
-    by_locks: dict[UnitLocks, list[UnitTask]] = {}
-    for t in tasks:
-        if t.locks is not None:
-            by_locks.setdefault(t.locks, []).append(t)
-    out = set()
-    for locks, group in by_locks.items():
-        for unit, marker in crash_suspects(locks, [t.unit for t in group]).items():
-            t = next(t for t in group if t.unit == unit)
-            pid = "unknown" if marker.pid is None else str(marker.pid)
-            where = f" on {marker.host}" if marker.host and marker.host != socket.gethostname() else ""
-            log.warning(
-                "unit %s of stage %s[%s] was running when a prepare process died (pid %s%s); running it isolated in "
-                "a worker process",
-                unit,
-                t.resolve_spec().name,
-                t.dataset,
-                pid,
-                where,
-            )
-            out.add(unit)
-    return out
+    """The units of `tasks` (one stage's, sharing its `UnitLocks`) that were running when a process died (see
+    `_run_units`), each logged once."""
+    locks = next((t.locks for t in tasks if t.locks is not None), None)
+    if locks is None:
+        return set()
+    first = tasks[0]
+    found = crash_suspects(locks, [t.unit for t in tasks if t.locks is not None])
+    for unit, marker in found.items():
+        pid = "unknown" if marker.pid is None else str(marker.pid)
+        where = f" on {marker.host}" if marker.host and marker.host != socket.gethostname() else ""
+        log.warning(
+            "unit %s of stage %s[%s] was running when a prepare process died (pid %s%s); running it isolated in a "
+            "worker process",
+            unit, first.resolve_spec().name, first.dataset, pid, where,
+        )  # fmt: skip
+    return set(found)
 
 
 def _pooled(
@@ -795,16 +789,18 @@ def _unreadable_input_outcomes(
     """SKIPPED outcomes of the selected stages that read a damaged unselected stage (`_unselected_inputs`), directly
     or through another such stage: none of them runs, and a forced one is not deleted."""
     out: dict[str, StageOutcome] = {}
+    if not damaged:
+        return out
     for s in dplan.stages:
         if s not in selected:
             continue
         plan = dplan.stages[s]
-        if s not in forced and finished_intact(plan, dplan.units):
-            continue  # cached: it reads none of its inputs (run_stage says CACHED)
         bad = [u for u in plan.upstream if u in damaged]
         held = [u for u in plan.upstream if u in out]
         if not bad and not held:
             continue
+        if s not in forced and finished_intact(plan, dplan.units):
+            continue  # cached: it reads none of its inputs (run_stage says CACHED)
         parts = [f"input {dplan.stages[u].label} {damaged[u]}" for u in bad]
         parts += [f"input {dplan.stages[u].label} did not run (its input is damaged)" for u in held]
         keep = "nothing of it was deleted (--force/--from not applied)" if s in forced else "nothing of it ran"
@@ -858,11 +854,11 @@ def prepare(cfg: PrepareConfig, opts: RunOptions | None = None) -> PrepareResult
             raise ValueError(f"--shard {i}/{k}: expected I/N with 0 <= I < N")
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=opts.dry_run)
     outcomes: list[StageOutcome] = []
-    held: list[int | None] = []  # run locks (`units.hold_run`) of every key this prepare works on, released at its end
+    run_locks: list[int | None] = []  # `units.hold_run` of every key this prepare works on, released at its end
     try:
-        _prepare_datasets(cfg, opts, hashes, only, from_, outcomes, held)
+        _prepare_datasets(cfg, opts, hashes, only, from_, outcomes, run_locks)
     finally:
-        for fd in held:
+        for fd in run_locks:
             release(fd)
     hashes.save()
     excluded = {n: list(d.exclude) for n, d in cfg.datasets.items() if d.exclude}
@@ -882,10 +878,10 @@ def _prepare_datasets(
     only: list[str] | None,
     from_: str | None,
     outcomes: list[StageOutcome],
-    held: list[int | None],
+    run_locks: list[int | None],
 ) -> None:
     """The body of `prepare`: plan and run each dataset, appending to `outcomes`; every run lock taken goes to
-    `held` (the caller releases them once all datasets are done)."""
+    `run_locks` (the caller releases them once all datasets are done)."""
     specs = cfg.registry.STAGES
     for name, ds in cfg.datasets.items():
         try:
@@ -908,7 +904,7 @@ def _prepare_datasets(
             read = {u for s in selected for u in dplan.stages[s].upstream}
             for s in ds.stages:
                 if s in selected or s in read:
-                    held.append(hold_run(UnitLocks(dplan.stages[s].dirs.lock)))
+                    run_locks.append(hold_run(UnitLocks(dplan.stages[s].dirs.lock)))
         mine = shard_units(dplan.units, opts.shard) if opts.shard else None
         # Before anything is deleted: the unselected inputs are read as they are, so check them as a stage's own
         # finished folder is checked (sizes; sha256 with --verify).

@@ -416,20 +416,14 @@ class Endo3RLitModule(L.LightningModule):
     def on_train_start(self) -> None:
         # Lightning restores the optimiser and scheduler states after `on_fit_start` and before this hook.
         if self.trainer.ckpt_path:
-            for opt, cfg in zip(self.trainer.optimizers, self._optimizer_configs(), strict=True):
-                scheds = [c.scheduler for c in self.trainer.lr_scheduler_configs if c.scheduler.optimizer is opt]
-                before = [g["lr"] for g in opt.param_groups]
-                apply_config_hyperparams(opt, scheds, cfg)
-                after = [g["lr"] for g in opt.param_groups]
-                if before != after:
-                    log.info(
-                        "resumed at step %d with the schedule of the current optim config: lr %s (the checkpoint's "
-                        "schedule gave %s); AdamW moments kept",
-                        self.trainer.global_step, _fmt_lrs(after), _fmt_lrs(before),
-                    )  # fmt: skip
-
-    def _optimizer_configs(self) -> list[list[dict]]:
-        groups = getattr(self, "_config_groups", None)
-        if groups is None:
-            raise RuntimeError("on_train_start before configure_optimizers: no optimiser config to apply")
-        return [groups]
+            (opt,) = self.trainer.optimizers  # configure_optimizers builds one
+            scheds = [c.scheduler for c in self.trainer.lr_scheduler_configs if c.scheduler.optimizer is opt]
+            before = [g["lr"] for g in opt.param_groups]
+            apply_config_hyperparams(opt, scheds, self._config_groups)
+            after = [g["lr"] for g in opt.param_groups]
+            if before != after:
+                log.info(
+                    "resumed at step %d with the schedule of the current optim config: lr %s (the checkpoint's "
+                    "schedule gave %s); AdamW moments kept",
+                    self.trainer.global_step, _fmt_lrs(after), _fmt_lrs(before),
+                )  # fmt: skip

@@ -19,7 +19,7 @@ import pipeline.runner as runner
 from pipeline.gc import delete, find_garbage
 from pipeline.runner import DONE
 from pipeline.store import lock_path
-from pipeline.units import UnitLocks
+from pipeline.units import UnitLocks, release, try_claim
 
 SCALE = "stages.count.params.scale=2"
 
@@ -168,3 +168,21 @@ def test_a_held_run_lock_keeps_the_folder_and_its_lock_file(tmp_path):
         os.close(fd)
     deleted, in_use = _gc(toy)
     assert deleted == [old] and in_use == [] and not run.exists() and not old.exists()
+
+
+def test_every_datasets_run_locks_are_released_when_prepare_returns(tmp_path):
+    # with --force, a later name in the loop once shadowed the list of held locks: datasets after the first kept theirs
+    toy = Toy(tmp_path)
+    datasets = toy.cfg_dir / "datasets"
+    (datasets / "beta.yaml").write_text((datasets / "alpha.yaml").read_text().replace("alpha", "beta"))
+    (toy.cfg_dir / "mixes" / "toy.yaml").write_text(
+        "datasets:\n  - {name: alpha, weight: 0.5}\n  - {name: beta, weight: 0.5}\nepochs: 3\n"
+    )
+    toy.run()
+    assert toy.run(force=True).ok
+    stage_locks = sorted((toy.cache / ".locks").glob("*/*/*.lock"))
+    assert {p.parts[-3] for p in stage_locks} == {"alpha", "beta"}
+    for lock in stage_locks:
+        fd = try_claim(UnitLocks(lock).run)
+        assert fd is not None, f"{UnitLocks(lock).run} is still held after prepare returned"
+        release(fd)
