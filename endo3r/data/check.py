@@ -631,8 +631,7 @@ def split_arguments(argv: list[str]) -> tuple[list[str], list[str], list[str] | 
             if not eq and PREPARE_RUN_FLAGS[name]:
                 flags.append(next(items, ""))
             continue
-        key, eq, _ = arg.partition("=")
-        if eq and key not in _CHECK_KEYS and ("." in key or key in prepare_keys):
+        if eq and name not in _CHECK_KEYS and ("." in name or name in prepare_keys):
             overrides.append(arg)
         else:
             check.append(arg)

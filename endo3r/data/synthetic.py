@@ -26,7 +26,6 @@ import argparse
 import contextlib
 import dataclasses
 import errno
-import fcntl
 import logging
 import os
 from collections.abc import Iterator
@@ -346,8 +345,6 @@ RENDER_LOCK = ".render.lock"
 """Lock file in a generated root, held while a process renders into it. Hidden, so no adapter lists it as a clip and
 no raw fingerprint (which hashes only the files each sequence lists) sees it."""
 
-# flock errors of a filesystem without lock support (some NFS setups): warned about, then rendered unlocked.
-_NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 # os.link errors of a filesystem without hard links (some FUSE / SMB mounts): fall back to a checked rename.
 _NO_LINK_SUPPORT = (errno.EPERM, errno.EOPNOTSUPP, errno.ENOSYS, errno.EXDEV, errno.EMLINK)
 
@@ -359,34 +356,19 @@ def render_lock(root: Path) -> Iterator[None]:
     The shards of a batch job (a SLURM array) start on one shared raw root at once; rendering under this lock lets
     one of them render the missing sequences while the others wait, so every process then fingerprints the same
     files. The holder must re-check what is missing once it holds the lock. The kernel drops the lock when its
-    holder dies, so a killed render never leaves a stale lock. A filesystem without lock support gets a warning
-    and renders unlocked (`save_npz(replace=False)` still keeps the first complete file of each sequence).
+    holder dies, so a killed render never leaves a stale lock. The cache's lock (`pipeline.store.folder_lock`):
+    a filesystem without lock support gets a warning and renders unlocked (`save_npz(replace=False)` still keeps
+    the first complete file of each sequence).
 
     Args:
         root: the generated dataset's raw folder.
     """
+    from pipeline.store import folder_lock
+
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    lock_file = root / RENDER_LOCK
-    fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
-    locked = False
-    try:
-        try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:  # said once, so a shard that seems idle is known to be waiting
-                logger.info("%s: another process is rendering into %s; waiting for it", lock_file, root)
-                fcntl.flock(fd, fcntl.LOCK_EX)
-            locked = True
-        except OSError as err:
-            if err.errno not in _NO_LOCK_SUPPORT:
-                raise
-            logger.warning("%s: the filesystem refuses file locks (%s); renders are not serialised", lock_file, err)
+    with folder_lock(root / RENDER_LOCK):
         yield
-    finally:
-        if locked:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-        os.close(fd)
 
 
 def save_npz(clip: SyntheticClip, path: Path, replace: bool = True) -> Path:

@@ -28,6 +28,8 @@ import weakref
 from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 
+from pipeline.store import fsync_dir
+
 try:  # POSIX only; without it there is no lock and another run's staging folder is left alone
     import fcntl
 except ImportError:  # pragma: no cover - Windows
@@ -89,15 +91,6 @@ def _keep(path: Path, final: Path) -> Path:
     return kept
 
 
-@contextlib.contextmanager
-def _no_errors(what: str):
-    """Best-effort cleanup: a failure is logged, not raised over the error being handled."""
-    try:
-        yield
-    except OSError as err:
-        logger.warning("%s: %s", what, err)
-
-
 def _try_lock(path: Path) -> int | None:
     """An fd holding an exclusive lock on folder `path`, or None if another process (or fd) holds it."""
     fd = os.open(path, os.O_RDONLY)
@@ -110,15 +103,6 @@ def _try_lock(path: Path) -> int | None:
         os.close(fd)
         raise
     return fd
-
-
-def _fsync_dir(path: Path) -> None:
-    with _no_errors(f"{path}: fsync"):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def _discard(path: Path, fd_box: list[int], made: list[Path], final: Path) -> None:
@@ -295,28 +279,21 @@ class StagedFolder:
                 logger.warning("%s: put back the previous run (%s), left aside by a swap that was cut short",
                                self.final, old.name)  # fmt: skip
 
-    def commit(self, classify: Classify, keep: bool = False) -> int:
+    def commit(self, classify: Classify) -> int:
         """Make the staging folder `final`: carry the user's entries of the previous `final` over, swap, remove the
-        previous run. On an error before the swap `final` is as it was, and the staging folder is removed or, with
-        `keep`, kept as `.<name>.unfinished-<tag>` (`keep_unfinished`). Once the new run is in place nothing raises:
-        a failure to remove the previous run (even a Ctrl-C) is a warning. Returns the number of entries carried."""
+        previous run. On an error before the swap `final` is as it was and the staging folder is left to the caller
+        (`discard`, or `keep_unfinished`). Once the new run is in place nothing raises: a failure to remove the
+        previous run (even a Ctrl-C) is a warning. Returns the number of entries carried."""
         if not self._finalizer.alive:
             raise ValueError(f"{self.final}: this staging folder was already committed or discarded")
-        try:
-            carried, old = self._swap(classify)
-        except BaseException:
-            if keep:
-                self.keep_unfinished()
-            else:
-                self.discard()
-            raise
+        carried, old = self._swap(classify)
         # the new run is in place: from here on nothing may undo it or say that `final` is as it was
         self._finalizer.detach()
         if self._fd:
             os.close(self._fd.pop())
         if old is not None:
             try:
-                _fsync_dir(self.final.parent)
+                fsync_dir(self.final.parent)
                 shutil.rmtree(old)
             except BaseException as err:  # even a Ctrl-C: the finished run must not be reported lost
                 logger.warning(
@@ -327,10 +304,10 @@ class StagedFolder:
 
     def _swap(self, classify: Classify) -> tuple[int, Path | None]:
         """Carry and rename; returns the entries carried and the previous run's folder, set aside (or None)."""
-        _fsync_dir(self.path)
+        fsync_dir(self.path)
         if not os.path.lexists(self.final):
             os.rename(self.path, self.final)
-            _fsync_dir(self.final.parent)
+            fsync_dir(self.final.parent)
             return 0, None
         names = _carry(self.final, self.path, PurePosixPath(), classify)
         carried = len(names)

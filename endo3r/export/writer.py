@@ -691,11 +691,11 @@ class ResultWriter:
         """
         try:
             meta = self._finish(interrupted, extra or {})
-            self._staging.commit(classify_entry, keep=interrupted)
+            self._staging.commit(classify_entry)
         except BaseException:
             if interrupted:
                 self._release()
-                self._staging.keep_unfinished()  # a no-op if `commit` kept it already
+                self._staging.keep_unfinished()
             else:
                 self.abort()
             raise
@@ -718,15 +718,14 @@ class ResultWriter:
 
     def _finish(self, interrupted: bool, extra: dict) -> dict:
         """Write the closing files into the staging folder; returns the meta dict (meta.json, written last)."""
-        self._traj.close()
+        had_video = self._video is not None
+        self._release()
         if self._adding is not None:  # `add` was interrupted before the frame's trajectory line
             for path in self._frame_paths(self._adding):
                 path.unlink(missing_ok=True)
                 path.with_name(path.name + ".tmp").unlink(missing_ok=True)
             self._adding = None
-        if self._video is not None:
-            self._video.release()
-            self._video = None
+        if had_video:
             os.replace(self.folder / _PREVIEW_PARTIAL, self.folder / "preview.mp4")
         if self.frames == 0:
             raise ValueError(f"{self.out}: no frame was written")
