@@ -41,6 +41,7 @@ promotion (so a finished folder carries no markers), and gc already removes that
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import json
@@ -239,23 +240,34 @@ class StartedMarker:
     """When it started (ISO 8601, UTC)."""
 
 
-def mark_started(locks: UnitLocks, unit: str) -> None:
+def mark_started(locks: UnitLocks, unit: str) -> bool:
     """Leave the unit's started marker (call it holding the unit's claim, before running it).
 
     Written to a temporary name and renamed, so a reader never sees half a marker. Not fsynced: it only has to
     outlive the death of this process, which keeps the kernel's page cache; after a machine crash nothing in
-    particular points at the unit anyway.
+    particular points at the unit anyway. A marker that cannot be written (a lock folder this user may not write,
+    a full disk) is logged, not raised: it is a diagnostic for a later prepare, and the unit itself may well succeed
+    (it only loses its crash isolation on a rerun).
+
+    Returns:
+        Whether the marker was written (only then has the caller one to `clear_started`).
     """
     path = locks.started(unit)
     info = {"unit": unit, "pid": os.getpid(), "host": socket.gethostname(), "started_utc": _utc_now()}
     tmp = path.with_name(f"{TMP_PREFIX}{secrets.token_hex(4)}-{path.name}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps(info, sort_keys=True) + "\n", encoding="utf-8")
         os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        return True
+    except OSError as e:
+        log.warning(
+            "unit %s: cannot write its started marker %s (%s); a crash in it will not be isolated", unit, path, e
+        )
+        return False
+    finally:
+        with contextlib.suppress(OSError):  # the temporary is gone after the rename, or was never created
+            tmp.unlink(missing_ok=True)
 
 
 def _utc_now() -> str:
@@ -590,14 +602,12 @@ def execute_unit(task: UnitTask) -> UnitResult:
     """
     out_dir = task.partial / task.unit
     fd = None
-    claimed = False
+    marked = False
     try:
         status, fd, found = _claim(task)
         if status is not None:
             return UnitResult(unit=task.unit, record=found, error=None, status=status)
-        claimed = task.locks is not None
-        if claimed and task.mark_started:
-            mark_started(task.locks, task.unit)
+        marked = task.locks is not None and task.mark_started and mark_started(task.locks, task.unit)
         if task.donor is not None:
             record = _adopt(task, out_dir)
             if record is not None:
@@ -637,6 +647,6 @@ def execute_unit(task: UnitTask) -> UnitResult:
             write_failure(task.partial, task.unit, error, traceback.format_exc())
         return UnitResult(unit=task.unit, record=None, error=error)
     finally:
-        if claimed:  # returned (done, failed) or interrupted (KeyboardInterrupt): not a crash of this unit
+        if marked:  # returned (done, failed) or interrupted (KeyboardInterrupt): not a crash of this unit
             clear_started(task.locks, task.unit)
         release(fd)  # after the record: until then no other process may clear or promote this unit

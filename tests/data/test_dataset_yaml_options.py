@@ -9,6 +9,7 @@ import re
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "datasets"
 COMMENT = re.compile(r"#\s*(endo3r\.data\.\w+)\.Options:\s*(.*)$")
@@ -24,8 +25,11 @@ def _listed(text: str) -> list[str]:
 def test_options_comment_lists_the_adapters_fields(yaml):
     lines = yaml.read_text().splitlines()
     found = [(i, m) for i, line in enumerate(lines) if (m := COMMENT.search(line))]
-    if not found:
-        pytest.skip(f"{yaml.name} has no options comment")
+    if not found:  # a second config of an adapter (scared_test): its first one carries the comment
+        adapter = OmegaConf.load(yaml).source.adapter
+        commented = [p for p in CONFIGS.glob("*.yaml") if f"endo3r.data.{adapter}.Options:" in p.read_text()]
+        assert commented, f"{yaml.name}: no dataset yaml lists the options of adapter {adapter!r}"
+        return
     ((i, m),) = found
     text, column = m.group(2), lines[i].index("#")
     for line in lines[i + 1 :]:  # a comment continued on the next lines, at the same column

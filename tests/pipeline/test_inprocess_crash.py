@@ -192,3 +192,22 @@ def test_the_promotion_sweeps_the_marker_of_a_unit_whose_process_died_after_its_
     o = res.get("alpha", "crashy")
     assert res.ok and o.ran == ["u1"] and (o.path / "manifest.json").is_file()
     assert _markers(tmp_path / "cache") == []
+
+
+def test_a_started_marker_that_cannot_be_written_is_a_warning_and_the_units_still_run(tmp_path, monkeypatch, caplog):
+    real_replace = os.replace
+
+    def full_disk_for_markers(src, dst):  # a full disk (or a lock folder this user may not write) at the rename
+        if str(dst).endswith(STARTED_SUFFIX):
+            raise OSError(28, "No space left on device")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", full_disk_for_markers)
+    with caplog.at_level(logging.WARNING):
+        res = prepare(_cfg(tmp_path), RunOptions(workers=1))
+    o = res.get("alpha", "crashy")
+    assert res.ok and sorted(o.ran) == ["u0", "u1", "u2", "u3"] and (o.path / "manifest.json").is_file()
+    assert all(r["info"]["marker_pid"] is None for r in _records(o.path).values())
+    warned = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warned) == 4 and all("cannot write its started marker" in m and "No space" in m for m in warned)
+    assert _markers(tmp_path / "cache") == []  # no temporary left behind either
