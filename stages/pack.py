@@ -7,8 +7,9 @@ dataset has. Fields (keys contain no dots; arrays are .npy; webdataset lowercase
     rgb.npy            (T, H, W, 3) uint8
     k.npy              (3, 3) float64 intrinsics K at the working size (when known)
     t_wc.npy           (T, 4, 4) float64 camera-to-world T_wc, world = the sequence's frame 0 (GT pose datasets)
-    depth.npy          (T, H, W) float16 mm, 0 = invalid: GT depth if the dataset has it, else stereo depth;
-                       0 outside rectify's valid_area too (the field of view: the network cannot see there)
+    depth.npy          (T, H, W) float16 mm, 0 = invalid: by `depth_source` (default: GT depth if the dataset
+                       has it, else stereo depth); 0 outside rectify's valid_area too (the field of view: the
+                       network cannot see there)
     flow_fwd.npy       (T-1, H, W, 2) float16 px between consecutive clip frames; flow_bwd.npy the reverse
     flow_valid.npy     (T-1, H, W) bool forward validity (not occluded, inside the image); flow_valid_bwd.npy
     depth_pseudo.npy   (T, H, W) float16 affine-invariant inverse depth; depth_pseudo_valid.npy (T, H, W) bool
@@ -66,6 +67,12 @@ class Params:
     """Clips per tar shard."""
     supervision: Supervision = field(default_factory=Supervision)
     """Supervision the dataset may provide."""
+    depth_source: str = "auto"
+    """Where depth.npy comes from: "auto" (GT depth where rectify stored it, else stereo_depth, else none), "gt"
+    or "stereo" (the paper's choice for SCARED and StereoMIS: StereoAnything depth of the left view)."""
+
+
+DEPTH_SOURCES = ("auto", "gt", "stereo")
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -105,6 +112,28 @@ def short_sequence_warning(dataset: str, unit: str, n_frames: int, p: Params) ->
     )
 
 
+def _depth_source(ctx: UnitContext, p: Params, has_gt: bool) -> str:
+    """The depth this unit packs ("gt", "stereo" or "none") for `p.depth_source`; a source asked for by name that
+    the dataset lacks is an error (a silent fallback would train on other labels than the config says)."""
+    has_stereo = "stereo_depth" in ctx.inputs
+    key = "stages.pack.params.depth_source"
+    if p.depth_source not in DEPTH_SOURCES:
+        raise ValueError(f"{key} must be one of {DEPTH_SOURCES}, got {p.depth_source!r}")
+    if p.depth_source == "gt" and not has_gt:
+        raise ValueError(
+            f"{ctx.dataset}/{ctx.unit}: {key}=gt but rectify stored no GT depth for it (the dataset has none, or its "
+            f"depth files are missing); use {key}=auto or stereo"
+        )
+    if p.depth_source == "stereo" and not has_stereo:
+        raise ValueError(
+            f"{ctx.dataset}/{ctx.unit}: {key}=stereo but the dataset's stages list has no stereo_depth; add it to "
+            f"the dataset yaml's `stages:` (a stereo dataset) or use {key}=auto or gt"
+        )
+    if p.depth_source == "auto":
+        return "gt" if has_gt else "stereo" if has_stereo else "none"
+    return p.depth_source
+
+
 def run_unit(ctx: UnitContext) -> dict:
     import webdataset as wds  # imports torch (~3 s): only when packing, not on every cached rerun
 
@@ -121,13 +150,13 @@ def run_unit(ctx: UnitContext) -> dict:
     pseudo = None
     if ctx.inputs["video_depth"].info.get("backend") != "none":
         pseudo = upstream_h5(ctx.inputs["video_depth"], "video_depth")
-    if "depth_gt" in rect:
-        depth_h5, depth_name, depth_source = rect, "depth_gt", "gt"
-    elif "stereo_depth" in ctx.inputs:
+    depth_source = _depth_source(ctx, p, has_gt="depth_gt" in rect)
+    if depth_source == "gt":
+        depth_h5, depth_name = rect, "depth_gt"
+    elif depth_source == "stereo":
         depth_h5, depth_name = upstream_h5(ctx.inputs["stereo_depth"], "stereo_depth"), "depth_stereo"
-        depth_source = "stereo"
     else:
-        depth_h5, depth_name, depth_source = None, None, "none"
+        depth_h5, depth_name = None, None
     has_pose = "T_wc" in rect
     sup = {
         "conf": bool(p.supervision.conf and depth_h5 is not None and has_pose),

@@ -11,3 +11,8 @@ params:                # per-dataset stage params (override configs/stages/*.yam
   video_depth: {backend: none}        # GT depth and pose: no pseudo-labels needed
   pack:
     supervision: {metric: true}
+    # depth.npy: the dataset's GT (auto). The paper trains SCARED on StereoAnything depth of the left view instead;
+    # to follow it, set a learned stereo model (stages.stereo_depth.params.backend: torchscript) and
+    # `depth_source: stereo`. auto keeps the dataset's structured-light GT over the depth of SGBM, the classical
+    # stereo default.
+    depth_source: auto

@@ -502,10 +502,13 @@ def test_video_depth_stage_params_files_and_inputs(tmp_path):
     assert not (tmp_path / "out" / ".video_depth.float32.h5").exists()
 
 
-def _pack_inputs(tmp_path, T=3, stereo=True):
+def _pack_inputs(tmp_path, T=3, stereo=True, gt=False):
     area = np.ones((1, H, W), bool)
     area[0, :, :2] = False
-    rect = _upstream(tmp_path, "rectify", {"left": np.stack([IMG] * T), "valid_area": area}, {"K": K_TOY})
+    arrays = {"left": np.stack([IMG] * T), "valid_area": area}
+    if gt:
+        arrays["depth_gt"] = np.full((T, H, W), 17.0, np.float32)
+    rect = _upstream(tmp_path, "rectify", arrays, {"K": K_TOY})
     flows = {n: np.zeros((T - 1, H, W, 2), np.float32) for n in ("flow_fwd", "flow_bwd")}
     flows.update({n: np.ones((T - 1, H, W), bool) for n in ("valid_fwd", "valid_bwd")})
     vd = UpstreamUnit(dir=tmp_path, files={}, info={"backend": "none"})
@@ -544,3 +547,28 @@ def test_pack_depth_sources_and_bad_params(tmp_path):
         pack_stage.run_unit(_ctx(tmp_path, pack_stage.Params(stride=2), None, _pack_inputs(tmp_path / "s2")))
     with pytest.raises(ValueError, match=r"clip_len must be >= 2.*\(got 1, 1, 0, 64\)"):
         pack_stage.clip_starts(10, pack_stage.Params(clip_len=1))
+
+
+def test_pack_depth_source_picks_gt_or_stereo_and_refuses_a_source_the_dataset_lacks(tmp_path):
+    def packed_depth(folder, **params):
+        folder.mkdir()
+        inputs = _pack_inputs(folder, stereo=params.pop("stereo", True), gt=params.pop("gt", True))
+        info = pack_stage.run_unit(_ctx(folder, pack_stage.Params(clip_len=3, **params), None, inputs))
+        s = _samples(folder / "out" / "seq-000000.tar")
+        return info["depth_source"], json.loads(s["meta.json"])["depth_source"], np.load(io.BytesIO(s["depth.npy"]))
+
+    # auto: the dataset's GT wins over stereo (17 mm vs 42 mm); "stereo" follows the paper for a stereo dataset
+    source, meta, depth = packed_depth(tmp_path / "auto")
+    assert source == meta == "gt" and np.all(depth[:, :, 2:] == 17.0) and np.all(depth[:, :, :2] == 0)
+    source, meta, depth = packed_depth(tmp_path / "stereo", depth_source="stereo")
+    assert source == meta == "stereo" and np.all(depth[:, :, 2:] == 42.0)
+    source, _, depth = packed_depth(tmp_path / "gt", depth_source="gt", stereo=False)
+    assert source == "gt" and np.all(depth[:, :, 2:] == 17.0)
+
+    key = "stages.pack.params.depth_source"
+    with pytest.raises(ValueError, match=rf"toy/seq: {key}=gt but rectify stored no GT depth"):
+        packed_depth(tmp_path / "no_gt", depth_source="gt", gt=False)
+    with pytest.raises(ValueError, match=rf"toy/seq: {key}=stereo but the dataset's stages list has no stereo_depth"):
+        packed_depth(tmp_path / "no_stereo", depth_source="stereo", stereo=False)
+    with pytest.raises(ValueError, match=rf"{key} must be one of \('auto', 'gt', 'stereo'\), got 'lidar'"):
+        packed_depth(tmp_path / "bad", depth_source="lidar")
