@@ -7,3 +7,4 @@ stages: [rectify, optical_flow, video_depth, pack]   # monocular: rectify = cent
 params:                # per-dataset stage params (override configs/stages/*.yaml)
   pack:
     supervision: {metric: false}     # COLMAP poses have an arbitrary scale and no depth
+    # so no L_conf (it needs depth): Endomapper trains on L_Dflow and L_dep only; its poses feed no loss

@@ -13,5 +13,5 @@ datasets:
   - {name: endovis18, weight: 0.1}
 params:
   pack:
-    clip_len: 8             # frames per training sample (the paper's probable clip length, 8)
+    clip_len: 8             # frames per training sample (the paper gives none; Spann3R trains on 5)
     stride: 1               # frame step inside a clip

@@ -4,5 +4,5 @@ datasets:
   - {name: synthetic, weight: 1.0}
 params:                     # stage-param overrides for every dataset of this mix
   pack:
-    clip_len: 8             # frames per training sample (the paper's probable clip length, 8)
+    clip_len: 8             # frames per training sample (the paper gives none; Spann3R trains on 5)
     stride: 1               # frame step inside a clip

@@ -4,8 +4,9 @@ mix: synthetic                    # configs/mixes/<mix>.yaml (datasets, weights,
 model: full                       # configs/model/<model>.yaml
 exp: default                      # run name and the overlay configs/train/<exp>.yaml (a name without one: warned)
 run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from run_dir/checkpoints/last.ckpt
-init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper starts from
-                                  # Spann3R / DUSt3R; null = random weights, warned for a ViT-L; must fit `model`)
+init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper does not say
+                                  # which; its ablation baseline is MonST3R's numbers; null = random weights, warned
+                                  # for a ViT-L; must fit `model`)
 cache_root: ${oc.env:ENDO3R_CACHE,cache}   # same default as configs/prepare.yaml
 configs_dir: ""                   # "" = this repository's configs/ (used to recompute the pack cache keys)
 seed: 0

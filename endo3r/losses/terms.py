@@ -39,7 +39,9 @@ inverse depth gets a per-image least-squares scale and shift onto the label (the
 aligning the prediction to the label instead keeps the loss in the label's units and independent of the
 prediction's scale, which otherwise could shrink the loss by shrinking the scene), then MSE plus the MiDaS
 gradient-matching term over 4 scales (|d/dx R| + |d/dy R| of the residual R on pairs of valid pixels,
-sub-sampled by 2^k, each scale divided by its number of valid pixels).
+sub-sampled by 2^k, each scale divided by its number of valid pixels). The paper prints |d/dx R + d/dy R| over the
+image's pixel count M and cites MiDaS; that sum of signed gradients would cost nothing for R = x - y, a tilted
+residual, so this follows MiDaS's definition (the two absolute values, valid pixels only).
 
 Adding a term `<name>` (a term here is not selectable until `endo3r/losses/criterion.py` knows it):
 

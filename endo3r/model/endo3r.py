@@ -2,6 +2,11 @@
 
 State-dict layout = Spann3R / released Endo3R (1101 entries at the full config): `dust3r.*`, `value_encoder`,
 `value_norm`, `value_out`, `pos_patch_embed`, `norm_q/k/v`, `attn_head_1/2`.
+
+Each step decodes a pair (frame t-1 as the reference view, frame t as the target, with the memory read of t-1's
+query). Frame t-1's output and its memory entry come from the reference branch of that step, frame t's query from
+the target branch, as in Spann3R and the released code; the paper's Eq. 2 reads as if frame i's own decoder output
+gave both. Only the last frame of a stream takes its output from a target branch (`forward`).
 """
 
 from __future__ import annotations

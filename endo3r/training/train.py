@@ -471,8 +471,9 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
     if not cfg.init_ckpt and not resuming and int(model_cfg.get("enc_embed_dim", 0)) >= VIT_L_DIM:
         log.warning(
-            "model=%s (a ViT-L encoder) trains from random weights because init_ckpt is null; the paper starts "
-            "from Spann3R / DUSt3R weights: pass init_ckpt=<spann3r.pth or DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth>",
+            "model=%s (a ViT-L encoder) trains from random weights because init_ckpt is null; start from "
+            "pretrained weights (the paper's ablation baseline is MonST3R): pass init_ckpt=<MonST3R_PO-TA-S-W_"
+            "ViTLarge_BaseDecoder_512_dpt.pth, spann3r.pth or DUSt3R_ViTLarge_BaseDecoder_512_dpt.pth>",
             cfg.model,
         )
     if cfg.init_ckpt and not resuming and not Path(cfg.init_ckpt).expanduser().is_file():
