@@ -214,6 +214,7 @@ def load_summary(path: str | Path) -> dict:
         for k in ("ate", "rpe_trans", "rpe_rot_deg"):
             _require(k in pose and _is_number(pose[k]), path, f"a number or null 'overall.pose.{k}'")
         _check_intervals(pose.get("ci95"), path, "overall.pose.ci95", (*ATE_KINDS.values(), "rpe_trans", "rpe_rot_deg"))
+        _check_samples((pose.get("ci95") or {}).get("samples"), path, "overall.pose.ci95.samples")
     fps = summary.get("fps")
     _require(fps is None or isinstance(fps, dict), path, "'fps' to be an object or absent")
     for kind in ("with_flow", "without_flow"):
@@ -237,6 +238,19 @@ def _check_intervals(ci, path: Path, where: str, names: Sequence[str]) -> None:
             entry is None or (isinstance(entry, dict) and _is_number(entry.get("half_width"))),
             path,
             f"'{where}.metrics.{m}' to be null or an object with a number 'half_width'",
+        )
+
+
+def _check_samples(samples, path: Path, where: str) -> None:
+    """A pose interval's sample records (absent in older summaries): {metric: {'n': number or null, ...} or null}."""
+    if samples is None:
+        return
+    _require(isinstance(samples, dict), path, f"'{where}' to be an object")
+    for m, entry in samples.items():
+        _require(
+            entry is None or (isinstance(entry, dict) and (entry.get("n") is None or _is_number(entry["n"]))),
+            path,
+            f"'{where}.{m}' to be null or an object with a number or null 'n'",
         )
 
 

@@ -131,6 +131,7 @@ def test_a_live_run_killed_by_a_hang_up_keeps_its_frames_for_the_next_run_to_set
     out = tmp_path / "live"
     child = textwrap.dedent(f"""
         import os, signal, sys
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)  # a pytest under nohup passes its children SIGHUP ignored
         sys.path.insert(0, {os.path.dirname(__file__)!r})
         from _gt_folder import gt_results
         from endo3r.export.writer import ResultWriter
