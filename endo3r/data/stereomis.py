@@ -143,12 +143,14 @@ def read_tum(path: Path, scale_mm: float) -> tuple[np.ndarray, np.ndarray]:
     if not poses:
         raise DataError(f"{path}: no poses")
     ts = np.asarray(ts)
-    # Poses are matched to video frames by line order, so time must not run backwards.
-    back = np.flatnonzero(np.diff(ts) < 0)
+    # Poses are matched to video frames by line order, so time must run forwards; a repeated time is a repeated
+    # line (two frames cannot be taken at once), which check-data's strictly increasing timestamps refuse too.
+    back = np.flatnonzero(np.diff(ts) <= 0)
     if back.size:
+        i = int(back[0]) + 1
         raise DataError(
-            f"{path}: timestamp {ts[back[0] + 1]!r} of pose {back[0] + 1} is earlier than {ts[back[0]]!r} of pose "
-            f"{back[0]}; expected one line per video frame in time order"
+            f"{path}: timestamp {float(ts[i])} of pose {i} is not later than {float(ts[i - 1])} of pose {i - 1}; "
+            f"expected one line per video frame in time order"
         )
     return ts, np.stack(poses)
 

@@ -225,7 +225,7 @@ def test_stereomis_timestamp_unit_and_order(clip, tmp_path):
     # Lines out of time order would pair poses with the wrong frames: refused, naming the file and pose.
     _rewrite_groundtruth(gt, lambda rows: [rows[0], rows[2], rows[1], *rows[3:]])
     (seq,) = open_dataset("stereomis", tmp_path, {"timestamp_scale_s": 1e-9})
-    with pytest.raises(DataError, match=r"groundtruth\.txt: timestamp .* of pose 2 is earlier"):
+    with pytest.raises(DataError, match=r"groundtruth\.txt: timestamp .* of pose 2 is not later"):
         next(seq.frames())
 
 
