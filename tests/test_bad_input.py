@@ -155,6 +155,21 @@ def test_a_checkpoint_that_is_not_one_is_one_line(bad_checkpoints, frames_dir, t
     assert not (tmp_path / "out").exists()  # before: another network's weights ran as random weights, exit 0
 
 
+@pytest.mark.parametrize("trust", [False, True])
+@pytest.mark.parametrize("legacy", [False, True])
+def test_a_truncated_checkpoint_is_a_named_error_wherever_it_was_cut(tmp_path, legacy, trust):
+    from endo3r.model.checkpoint import read_checkpoint
+
+    whole = tmp_path / "whole.pth"
+    torch.save({"model": {"w": torch.zeros(100)}}, whole, _use_new_zipfile_serialization=not legacy)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.pth"
+    for n in (1, 2, 10, len(data) // 2, len(data) - 10):  # 1: a legacy pickle's PROTO byte alone (an IndexError)
+        cut.write_bytes(data[:n])
+        with pytest.raises(ValueError, match=rf"{cut}: not a readable checkpoint"):
+            read_checkpoint(cut, trust=trust)
+
+
 def test_a_safetensors_file_is_read_whatever_its_suffix(tmp_path):
     from safetensors.torch import save_file
 
