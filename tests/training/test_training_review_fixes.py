@@ -228,7 +228,7 @@ def test_a_vit_l_from_random_weights_warns_once(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="endo3r.training.train"), pytest.raises(FileNotFoundError):
         run(compose(overrides))  # stops at the data setup, after the warning and before building the network
     warned = [r.getMessage() for r in caplog.records if "random weights" in r.getMessage()]
-    assert len(warned) == 1 and "init_ckpt=" in warned[0] and "Spann3R / DUSt3R" in warned[0]
+    assert len(warned) == 1 and "init_ckpt=" in warned[0] and "MonST3R" in warned[0] and "spann3r.pth" in warned[0]
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="endo3r.training.train"), pytest.raises(FileNotFoundError):
         run(compose([*overrides, "model=tiny"]))
