@@ -155,6 +155,8 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
         logger.info("%s: using the model config it records", opts.ckpt)
     else:
         cfg = load_model_config(name or "full")
+    if ckpt is None and not opts.random_init:  # before building: `full` takes seconds and ~1.2 GB
+        raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
     if opts.ckpt is None and opts.random_init:
         with torch.random.fork_rng(devices=[]):  # reproducible weights without reseeding the caller's stream
             torch.manual_seed(opts.seed)
@@ -179,8 +181,6 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
                 f"{prog}: {opts.ckpt} does not fit model={name or 'full'}: {len(report.mismatched)} tensors differ in "
                 f"shape (e.g. {key}: file {tuple(got)}, model {tuple(want)}), so they would stay random; {hint}"
             )
-    elif not opts.random_init:
-        raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
     else:
         logger.warning("random_init=true: the %s model has random weights; outputs test the plumbing only", opts.model)
     # the file's mapped tensors go with `ckpt` here: the model holds copies

@@ -140,7 +140,7 @@ class DataConfig:
 
     batch_size: int = 2
     """Clips per batch (per device)."""
-    num_workers: int = 2
+    num_workers: int = 4
     """DataLoader worker processes (0 = in the main process)."""
     samples_per_epoch: int = 10000
     """Clips per epoch of each DDP rank (all its workers); an epoch is samples_per_epoch // batch_size batches."""
@@ -156,7 +156,7 @@ class DataConfig:
     """Append the clip ids of every consumed batch to `<run_dir>/samples/rank<r>.jsonl` (checks the DDP split)."""
     prepare_overrides: list[str] = field(default_factory=list)
     """Extra `key=value` overrides for the prepare composition (must match the ones `make prepare-data` used)."""
-    reverse_prob: float = 0.0
+    reverse_prob: float = 0.5
     """Probability that a training clip is played backwards (0 = off; never validation clips)."""
     max_bad_shards: int = 0
     """Distinct bad shards (truncated, undecodable, wrong shapes) to skip with a warning before stopping; 0 = stop at

@@ -130,11 +130,15 @@ def test_a_config_less_checkpoint_gets_the_config_its_shapes_fit(tmp_path):
     from endo3r.model.config import load_model_config
     from endo3r.options import ReconstructorOptions, load_model
 
-    shipped = str(demo_weights_path())  # {'model': ...} of the tiny config, no config recorded
+    # the shipped demo weights record their config: keep only their tensors, as the released checkpoints have
+    weights = torch.load(demo_weights_path(), map_location="cpu", weights_only=True)
+    assert "model_config" in weights
+    shipped = str(tmp_path / "released_layout.pth")
+    torch.save({"model": weights["model"]}, shipped)
     # tiny160 is tiny at another image size: the same shapes fit both, and the first (tiny) is the one taken
     assert match_model_configs(shipped) == ["tiny", "tiny160"]
     model = load_model(ReconstructorOptions(ckpt=shipped), "test")
-    assert model.cfg.enc_embed_dim == load_model_config("tiny").enc_embed_dim
+    assert model.cfg == load_model_config("tiny")
     # an explicit config the weights do not fit is an error naming the one that fits, not silently random layers
     narrow = tmp_path / "tiny_narrow.yaml"
     tiny_yaml = Path(__file__).resolve().parents[2] / "configs" / "model" / "tiny.yaml"

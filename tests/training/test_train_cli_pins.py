@@ -52,6 +52,18 @@ def test_the_default_options_refuse_to_run_without_a_checkpoint():
         load_network(ReconstructorOptions(model="tiny"), "prog")  # tiny: the full model takes seconds to build
 
 
+def test_a_missing_checkpoint_is_refused_before_the_network_is_built(monkeypatch):
+    # the full network takes seconds and ~1.2 GB to build: a forgotten ckpt= must say so at once
+    import endo3r.options
+
+    def no_build(cfg):
+        raise AssertionError("the network was built before the missing ckpt= was reported")
+
+    monkeypatch.setattr(endo3r.options, "Endo3R", no_build)
+    with pytest.raises(ValueError, match=r"prog: ckpt=<file> is required"):
+        load_network(ReconstructorOptions(), "prog")
+
+
 def test_random_weights_follow_the_seed_and_leave_the_callers_generator_alone():
     torch.manual_seed(123)
     state = torch.random.get_rng_state()
@@ -129,10 +141,11 @@ def train_dir(tmp_path):
 
 def test_the_schema_defaults_are_the_shipped_default_yaml(monkeypatch):
     # `--help` falls back on the schema's defaults when the command line does not compose: they must be the values
-    # a run gets. (The data section's defaults belong to DataConfig.)
+    # a run gets, and a library user's bare DataConfig() / OptimConfig() gets the shipped recipe.
     monkeypatch.delenv("ENDO3R_CACHE", raising=False)
     shipped, schema = dataclasses.asdict(compose([])), dataclasses.asdict(TrainConfig())
-    assert shipped["trainer"] == schema["trainer"]
+    for section in ("trainer", "optim", "loss", "data"):
+        assert shipped[section] == schema[section], section
     for key in ("mix", "model", "exp", "init_ckpt", "cache_root", "configs_dir", "seed", "model_overrides"):
         assert shipped[key] == schema[key], key
     assert schema["run_dir"] == "runs/${mix}/${exp}" and shipped["run_dir"] == "runs/synthetic/default"
