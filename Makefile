@@ -57,13 +57,13 @@ check-data: $(STAMP) ## read-only check of the mix's raw datasets before a long 
 	$(PY) -m endo3r.data.check mix=$(MIX) $(ARGS)
 
 prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resumable): MIX=synthetic ARGS='--only optical_flow'
-	$(PY) -m pipeline prepare mix=$(MIX) $(ARGS)
+	$(PY) -m endo3r.cli prepare mix=$(MIX) $(ARGS)
 
 status: $(STAMP) ## dataset x stage table: cached / partial k of n / stale (what changed) / missing
-	$(PY) -m pipeline status mix=$(MIX) $(ARGS)
+	$(PY) -m endo3r.cli status mix=$(MIX) $(ARGS)
 
 gc: $(STAMP) ## list cache folders of old keys no mix or recorded prepare reaches; ARGS=--yes deletes them
-	$(PY) -m pipeline gc $(ARGS)
+	$(PY) -m endo3r.cli gc $(ARGS)
 
 train: $(STAMP) ## train Endo3R on a mix into runs/<mix>/<exp> (EXP defaults to MIX); rerunning resumes (EXP=debug: tiny CPU run)
 	$(PY) -m endo3r.training.train mix=$(MIX) exp=$(EXP) $(ARGS)
@@ -97,5 +97,9 @@ BENCHES := engine synthetic prepare prepare_cache stream cameras realism sgbm_bi
 bench: $(STAMP) ## the quick CPU benchmarks (BENCHES in the Makefile; JSON lines, also under bench/results/); the others and bench/gpu.sh by hand
 	@for b in $(BENCHES); do echo "== bench/$$b.py"; $(PY) bench/$$b.py || exit 1; done
 
-clean-cache: ## delete cache/ (asks first)
-	@read -p "Delete everything under cache/ ? [y/N] " ans; [ "$$ans" = y ] && rm -rf cache && echo "deleted cache/" || echo "kept cache/"
+# the same folder configs/prepare.yaml writes to: $$ENDO3R_CACHE when set, else ./cache
+clean-cache: ## delete the cache folder (ENDO3R_CACHE when set, else cache/; asks first)
+	@dir="$${ENDO3R_CACHE:-cache}"; \
+	if [ ! -e "$$dir" ]; then echo "$$dir does not exist: nothing to delete"; exit 0; fi; \
+	read -p "Delete everything under $$dir/ ? [y/N] " ans; \
+	if [ "$$ans" = y ]; then rm -rf -- "$$dir" && echo "deleted $$dir/"; else echo "kept $$dir/"; fi

@@ -204,11 +204,20 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+def print_help(text: str) -> None:
+    """Print a command's help on stdout; a reader that closes the pipe early (`--help | head`) is not an error."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        # Python would report the pipe again when it flushes stdout at exit: point stdout at /dev/null first
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Dispatch to the command's `main`; returns the exit status (2 for a usage or input error)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
-        print(usage())
+        print_help(usage())
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
@@ -225,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             # misuse, e.g. a file, is an input error like any other)
             from endo3r.paths import configs_dir
 
-            rest = ["--configs-dir", str(configs_dir()), *rest]
+            rest = ["--configs-dir", display_path(configs_dir()), *rest]  # relative: the resume line stays short
         result = entry([*lead, *rest])
     except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
         print(error_line(f"endo3r {name}", err, module), file=sys.stderr)  # a module's messages start with its name

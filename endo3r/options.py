@@ -27,6 +27,7 @@ import torch
 from omegaconf import OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
+from endo3r.cli import print_help
 from endo3r.model.endo3r import Endo3R
 from pipeline.config import config_error_line, parse_overrides
 
@@ -380,7 +381,7 @@ def parse_options(schema: type, argv: list[str], prog: str):
     """
     argv = [str(a) for a in argv]
     if any(a in HELP_FLAGS for a in argv):
-        print(options_help(schema, prog))
+        print_help(options_help(schema, prog))
         raise SystemExit(0)
     given = parse_overrides(argv, prog, resolve=False, hint=f"see {prog} --help")
     _check_keys(given, schema, prog)

@@ -129,3 +129,36 @@ def test_module_entries_name_the_command_once_and_library_errors_keep_it(capsys)
 
     assert run_cli(other, "endo3r.reconstruct", []) == 2
     assert capsys.readouterr().err.strip() == "endo3r.reconstruct: error: endo3r.reconstructed: not this command's name"
+
+
+@pytest.mark.parametrize("target", ["status", "prepare-data"])
+def test_the_make_targets_of_the_engine_read_endo3r_configs(tmp_path, target):
+    # `make status` / `make prepare-data` are `endo3r status` / `endo3r prepare`: a configs copy under
+    # ENDO3R_CONFIGS is the one read (train and eval read it too; ./configs would give other pack keys)
+    from pathlib import Path
+
+    from endo3r.paths import configs_dir
+
+    repo = Path(__file__).resolve().parents[1]
+    copy = tmp_path / "my_configs"
+    subprocess.run([sys.executable, "-m", "endo3r.paths", "--copy", str(copy)], check=True, capture_output=True)
+    (copy / "mixes" / "synthetic.yaml").unlink()  # the copy lacks the mix that ./configs has
+    env = {**__import__("os").environ, "ENDO3R_CONFIGS": str(copy), "ENDO3R_CACHE": str(tmp_path / "cache")}
+    args = "--dry-run" if target == "prepare-data" else ""
+    done = subprocess.run(
+        ["make", "-s", target, f"PY={sys.executable}", "MIX=synthetic", f"ARGS={args}"],
+        cwd=repo, env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode != 0 and str(copy) in done.stdout + done.stderr
+    assert (configs_dir() / "mixes" / "synthetic.yaml").is_file()  # ./configs would have planned it
+
+
+@pytest.mark.parametrize("module", ["endo3r.cli", "endo3r.demo"])
+def test_help_read_through_head_ends_quietly(module):
+    # `--help | head -1` may close the pipe before the help is written out: no BrokenPipeError traceback. `true`
+    # reads nothing and exits long before the interpreter has started, so the pipe is always closed here.
+    import shlex
+
+    line = f"{shlex.quote(sys.executable)} -m {module} --help | true"
+    done = subprocess.run(["bash", "-o", "pipefail", "-c", line], capture_output=True, text=True, timeout=60)
+    assert "Traceback" not in done.stderr and done.returncode == 0, done.stderr

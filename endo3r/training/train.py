@@ -572,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help") for a in argv):
+        from endo3r.cli import print_help
         from endo3r.options import options_help
 
         rest = [a for a in argv if a not in ("-h", "--help")]
@@ -579,8 +580,8 @@ def main(argv: list[str] | None = None) -> int:
             values = dataclasses.asdict(compose(rest))
         except Exception:  # noqa: BLE001 - a bad override must not hide the help; show the schema's defaults
             values = None
-        print(options_help(TrainConfig, "endo3r.training.train", values))
-        print("  (values: configs/train/default.yaml, then configs/train/<exp>.yaml, then key=value)")
+        values_note = "  (values: configs/train/default.yaml, then configs/train/<exp>.yaml, then key=value)"
+        print_help(options_help(TrainConfig, "endo3r.training.train", values) + "\n" + values_note)
         return 0
     try:
         cfg = compose(argv)
