@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from endo3r.cli import next_command
-from endo3r.export.writer import output_names, save_results
+from endo3r.export.writer import ResultWriter, output_names
 from endo3r.options import ReconstructorOptions, build_reconstructor, load_network, parse_options, run_cli
 
 log = logging.getLogger("endo3r.demo")
@@ -107,42 +107,15 @@ def resolve_out(cfg: DemoConfig) -> DemoConfig:
     return replace(cfg, out=f"{DEFAULT_OUT}_{folder_name(label)}")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """Run the demo; returns the summary it writes to `<out>/summary.json`."""
-    import torch
-
+def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> tuple[dict, bool]:
+    """Write the input frames (frames/), summary.json and, with matplotlib, trajectory.png into `folder`; returns
+    the summary and whether the figure was written."""
     from endo3r.backends.rectify import crop_resize
-    from endo3r.data.synthetic import REALISM_FIELDS, SyntheticConfig, generate
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    given = parse_options(DemoConfig, list(argv or []), "endo3r.demo")
-    cfg = resolve_weights(resolve_out(given))
-    if given.out is None and cfg.out != DEFAULT_OUT:
-        weights = "random weights" if cfg.random_init else f"ckpt={cfg.ckpt}"
-        print(f"{weights}: writing to {cfg.out}/ ({DEFAULT_OUT}/ keeps the shipped weights' result; out=... to choose)")
-    if cfg.frames < 3:  # the summary's Sim(3) trajectory alignment needs 3 cameras; fail before any rendering
-        raise ValueError(f"endo3r.demo: frames={cfg.frames}: expected at least 3 (the trajectory is scored by Sim(3))")
-    out = Path(cfg.out)
-    if out.exists() and not out.is_dir():  # before the model loads and the clip renders
-        raise ValueError(f"endo3r.demo: out={out}: is a file, expected a folder (new or a previous demo's)")
-    torch.manual_seed(cfg.seed)
-
-    bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
-    if bad:
-        raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
-    realism = dict(cfg.realism)
-    # the model and the memory policy first: a bad option fails before the clip is rendered
-    loaded = load_network(cfg, "endo3r.demo")  # the checkpoint's one read: the weights and their `metric` record
-    rec = build_reconstructor(loaded.model, cfg)
-    clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **realism), progress=True)
-    (out / "frames").mkdir(parents=True, exist_ok=True)
+    (folder / "frames").mkdir()
     for i, img in enumerate(clip.left):
-        cv2.imwrite(str(out / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-
-    results = rec.run(list(clip.left))
-    meta = save_results(results, out, fps=clip.fps, metric=loaded.metric)
-
+        cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     # Ground truth at the model's resolution (nearest, as the released evaluation resizes depth).
     h, w = results[0].depth.shape
     depth_gt = np.stack([crop_resize(d, (h, w), cv2.INTER_NEAREST) for d in clip.depth[: len(results)]])
@@ -167,17 +140,59 @@ def main(argv: list[str] | None = None) -> dict:
         truth = crop_resize(clip.fov_mask.astype(np.uint8), (h, w), cv2.INTER_NEAREST) > 0
         found = results[-1].fov
         summary["fov_iou"] = float((found & truth).sum() / max((found | truth).sum(), 1))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    outputs = ", ".join(["frames/", *output_names(meta), "summary.json"])
-    try:
-        from endo3r.export.plot import plot_trajectory
+    (folder / "summary.json").write_text(json.dumps(summary, indent=2))
+    from endo3r.export.plot import plot_trajectory
 
-        ate, static = summary["ate_rmse_mm"], summary["ate_static_mm"]
-        title = f"demo seed {cfg.seed}: ATE {ate:.2f} mm (a static camera: {static:.2f} mm)"
-        plot_trajectory(np.stack([r.T_wc for r in results]), out / "trajectory.png", T_wc_gt, title=title)
-        outputs += ", trajectory.png"
+    ate, static = summary["ate_rmse_mm"], summary["ate_static_mm"]
+    title = f"demo seed {cfg.seed}: ATE {ate:.2f} mm (a static camera: {static:.2f} mm)"
+    try:
+        plot_trajectory(np.stack([r.T_wc for r in results]), folder / "trajectory.png", T_wc_gt, title=title)
     except ImportError as err:  # the figure is optional (matplotlib: the viz extra)
         log.info("%s; no trajectory.png", err)
+        return summary, False
+    return summary, True
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the demo; returns the summary it writes to `<out>/summary.json`."""
+    import torch
+
+    from endo3r.data.synthetic import REALISM_FIELDS, SyntheticConfig, generate
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    given = parse_options(DemoConfig, list(argv or []), "endo3r.demo")
+    cfg = resolve_weights(resolve_out(given))
+    if given.out is None and cfg.out != DEFAULT_OUT:
+        weights = "random weights" if cfg.random_init else f"ckpt={cfg.ckpt}"
+        print(f"{weights}: writing to {cfg.out}/ ({DEFAULT_OUT}/ keeps the shipped weights' result; out=... to choose)")
+    if cfg.frames < 3:  # the summary's Sim(3) trajectory alignment needs 3 cameras; fail before any rendering
+        raise ValueError(f"endo3r.demo: frames={cfg.frames}: expected at least 3 (the trajectory is scored by Sim(3))")
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():  # before the model loads and the clip renders
+        raise ValueError(f"endo3r.demo: out={out}: is a file, expected a folder (new or a previous demo's)")
+    torch.manual_seed(cfg.seed)
+
+    bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
+    if bad:
+        raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
+    realism = dict(cfg.realism)
+    # the model and the memory policy first: a bad option fails before the clip is rendered
+    loaded = load_network(cfg, "endo3r.demo")  # the checkpoint's one read: the weights and their `metric` record
+    rec = build_reconstructor(loaded.model, cfg)
+    clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **realism), progress=True)
+    results = rec.run(list(clip.left))
+    # frames/, summary.json and trajectory.png go into the writer's staging folder: the folder is swapped in whole,
+    # and a previous demo's files (other frame counts) go with the previous run instead of mixing with this one
+    writer = ResultWriter(out, fps=clip.fps, metric=loaded.metric, own=("frames", "summary.json"))
+    try:
+        for r in results:
+            writer.add(r)
+        summary, figure = _write_summary(cfg, clip, results, rec, writer.folder)
+    except BaseException:
+        writer.abort()  # `out` keeps what it held
+        raise
+    meta = writer.close()
+    outputs = ", ".join(["frames/", *output_names(meta), "summary.json", *(["trajectory.png"] if figure else [])])
     keys = ("frames", "weights", "depth_median_scaled", "ate_rmse_mm", "ate_static_mm", "fov_iou")
     print(json.dumps({k: summary[k] for k in keys if k in summary}))
     print(f"demo outputs in {out}/: {outputs}")

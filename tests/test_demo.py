@@ -91,3 +91,27 @@ def test_bad_policy_fails_before_rendering(tmp_path):
     with pytest.raises(ValueError, match="unknown memory policy 'nope'"):
         main(["policy=nope", f"out={out}", "frames=3"])
     assert not out.exists()  # nothing rendered or written
+
+
+def test_a_rerun_replaces_the_previous_demo_whole_and_a_failed_one_leaves_it(tmp_path, monkeypatch):
+    out = tmp_path / "demo"
+    main(["frames=5", f"out={out}", "random_init=true", "model=tiny"])
+    (out / "notes.txt").write_text("mine")  # the user's file beside the run: carried over
+    main(["frames=3", f"out={out}", "random_init=true", "model=tiny"])
+    # no frame of the 5-frame run is left beside the 3-frame one
+    assert sorted(p.name for p in (out / "frames").iterdir()) == [f"{i:06d}.png" for i in range(3)]
+    assert json.loads((out / "summary.json").read_text())["frames"] == 3
+    assert (out / "notes.txt").read_text() == "mine"
+
+    import endo3r.export.plot
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(endo3r.export.plot, "plot_trajectory", broken)
+    with pytest.raises(RuntimeError, match="disk full"):
+        main(["frames=4", f"out={out}", "random_init=true", "model=tiny"])
+    # the failed run wrote nothing into out: the 3-frame run is whole
+    assert len(list((out / "frames").glob("*.png"))) == 3 and len(list((out / "depth").glob("*.npy"))) == 3
+    assert json.loads((out / "summary.json").read_text())["frames"] == 3
+    assert [p.name for p in tmp_path.iterdir()] == ["demo"]  # no staging folder left beside it

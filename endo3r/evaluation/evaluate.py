@@ -2,7 +2,7 @@
 
     python -m endo3r.evaluation.evaluate dataset=<id> ckpt=<file> [model=full protocol=released policy=endo3r
         frame_source=rectified|raw mix=... cache_root=... prepare_overrides=[k=v,...]
-        max_frames=... out=outputs/eval/<id> root=... device=cuda fps_frames=50
+        max_frames=... out=outputs/eval/<id>_<label> root=... device=cuda fps_frames=50
         label=<method name for endo3r.evaluation.report>]
 
 Which frames are scored (`frame_source`):
@@ -44,7 +44,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Protocol
 
 import cv2
@@ -56,6 +56,7 @@ from endo3r import paths
 from endo3r.backends.rectify import crop_resize
 from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
+from endo3r.evaluation.labels import checkpoint_label, folder_name
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.pose import pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
@@ -74,6 +75,7 @@ from endo3r.evaluation.rectified import (
     mixes_listing,
     open_rectified,
 )
+from endo3r.export.staging import CARRY, RUN, StagedFolder
 from endo3r.options import ReconstructorOptions, parse_options, run_cli
 from endo3r.provenance import provenance
 
@@ -616,7 +618,8 @@ class EvalConfig(ReconstructorOptions):
     """Measure FPS with and without flow on this many frames (more than 2: two are warm-up) of the first scored
     sequence long enough; 0 = skip."""
     out: str | None = None
-    """Output folder; null = outputs/eval/<dataset>."""
+    """Output folder (a previous evaluation there is replaced whole); null = outputs/eval/<dataset>_<label>, the label
+    (below) or else the checkpoint's run or file name (`random-init` for random weights)."""
     label: str | None = None
     """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
@@ -885,16 +888,40 @@ def markdown_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+_RUN_ENTRIES = frozenset({"summary.json", "results.md", "sequences"})
+"""Top-level entries of an evaluation folder that are the run's: a rerun replaces them, with all of sequences/."""
+
+
+def _eval_entry(rel: PurePosixPath, kind: str) -> str:
+    """`StagedFolder.commit`'s verdict on an entry of a previous evaluation folder: the run's, or the user's."""
+    return RUN if rel.parts[0] in _RUN_ENTRIES else CARRY
+
+
 def write_report(report: dict, out: Path) -> Path:
-    """Write summary.json, sequences/<id>.json and results.md under `out`; returns the summary path."""
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sequences").mkdir(exist_ok=True)
-    clean = _clean(report)
-    for sid, s in clean["sequences"].items():
-        (out / "sequences" / f"{sid}.json").write_text(json.dumps(s, indent=2))
-    (out / "summary.json").write_text(json.dumps(clean, indent=2))
-    (out / "results.md").write_text(markdown_table(report))
-    return out / "summary.json"
+    """Write summary.json, sequences/<id>.json and results.md as the folder `out`; returns the summary path.
+
+    The files are written into a staging folder beside `out` and swapped in whole: a previous evaluation there is
+    replaced, never mixed with this one (its sequences/ file of a sequence this run did not score would otherwise
+    stay beside the new summary), and a failure leaves it as it was. Other files in `out` are carried over."""
+    staged = StagedFolder(out)
+    try:
+        (staged.path / "sequences").mkdir()
+        clean = _clean(report)
+        for sid, s in clean["sequences"].items():
+            (staged.path / "sequences" / f"{sid}.json").write_text(json.dumps(s, indent=2))
+        (staged.path / "results.md").write_text(markdown_table(report))
+        (staged.path / "summary.json").write_text(json.dumps(clean, indent=2))
+        staged.commit(_eval_entry)
+    except BaseException:
+        staged.discard()
+        raise
+    return Path(out) / "summary.json"
+
+
+def default_out(cfg: EvalConfig) -> Path:
+    """`outputs/eval/<dataset>_<label>` (`label`, else the checkpoint's run or file name): evaluations of other
+    weights land in folders of their own, side by side for `report outputs/eval/*`."""
+    return Path("outputs/eval") / folder_name(f"{cfg.dataset}_{cfg.label or checkpoint_label(cfg.ckpt)}")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -975,12 +1002,13 @@ def main(argv: list[str] | None = None) -> dict:
     # FPS only compares across runs on the same card, so the table needs the card's name, not just "cuda"
     report["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     report["provenance"] = provenance(cfg.device)
-    out = Path(cfg.out or f"outputs/eval/{cfg.dataset}")
+    out = Path(cfg.out) if cfg.out else default_out(cfg)
+    replaced = out.is_dir() and (out / "summary.json").is_file()
     path = write_report(report, out)
     print(markdown_table(report))
     print(
         f"evaluation of {len(seqs)} sequence(s), {evaluated['source']} frames, written to {path} "
-        f"(+ {out / 'results.md'}, {out / 'sequences'}/)"
+        f"(+ {out / 'results.md'}, {out / 'sequences'}/)" + ("; it replaced the evaluation there" if replaced else "")
     )
     from endo3r.cli import next_command
 

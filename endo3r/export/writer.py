@@ -501,6 +501,7 @@ class ResultWriter:
         min_views: int = 1,
         min_neighbors: int = 0,
         metric: bool = False,
+        own: tuple[str, ...] = (),
     ):
         if voxel is None and min_views != 1:
             raise ValueError(f"ResultWriter: min_views={min_views} needs a voxel size (voxel=None keeps every point)")
@@ -513,6 +514,12 @@ class ResultWriter:
         self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views, min_neighbors=min_neighbors)
         self.out = Path(out)
         _check_previous_layout(self.out)
+        bad = [name for name in own if not name or "/" in name or name in (".", "..")]
+        if bad:
+            raise ValueError(f"ResultWriter: own= takes top-level names of `out`, got {bad}")
+        self.own = frozenset(own)
+        """Further top-level names the caller writes into `folder` (the demo's frames/, summary.json): the run's,
+        replaced with the rest of a previous run rather than carried over as the user's."""
         self._staging = StagedFolder(self.out)
         self.folder = self._staging.path
         """Where the run is being written: the staging folder until `close()`, then `out`."""
@@ -691,7 +698,7 @@ class ResultWriter:
         """
         try:
             meta = self._finish(interrupted, extra or {})
-            self._staging.commit(classify_entry)
+            self._staging.commit(self._classify)
         except BaseException:
             if interrupted:
                 self._release()
@@ -701,6 +708,10 @@ class ResultWriter:
             raise
         self.folder = self.out
         return meta
+
+    def _classify(self, rel: PurePosixPath, kind: str) -> str:
+        """`classify_entry`, with the caller's `own` names (and all below them) the run's."""
+        return RUN if rel.parts[0] in self.own else classify_entry(rel, kind)
 
     def abort(self) -> None:
         """Give the run up: its staging folder is removed and `out` keeps what it held before (e.g. the previous

@@ -2,6 +2,7 @@
 
 import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -173,3 +174,34 @@ def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["failed"]) == ["sequence_0001"] and list(summary["sequences"]) == ["sequence_0003"]
     assert summary["fps"]["without_flow"]["fps"] > 0 and summary["fps"]["without_flow"]["frames"] == 1
+
+
+def test_the_default_folder_is_named_by_dataset_and_weights(raw_root, tmp_path, monkeypatch):
+    from endo3r.evaluation.evaluate import EvalConfig, default_out
+
+    # evaluations of other weights land side by side under outputs/eval/ (one `report outputs/eval/*`)
+    assert default_out(EvalConfig(dataset="scared_test", ckpt="runs/hybrid/base/checkpoints/last.ckpt")) == (
+        Path("outputs/eval/scared_test_base")
+    )
+    assert default_out(EvalConfig(dataset="hamlyn", ckpt="w/endo3r.pth", label="w/ L_dep")) == Path(
+        "outputs/eval/hamlyn_w_L_dep"
+    )
+    monkeypatch.chdir(tmp_path)
+    args = [f"root={raw_root}", "dataset=synthetic", "frame_source=raw", "model=tiny", "max_frames=3"]
+    main([*args, "random_init=true"])
+    assert json.loads((tmp_path / "outputs/eval/synthetic_random-init/summary.json").read_text())["weights"] == "random"
+
+
+def test_a_rerun_into_the_same_folder_replaces_the_previous_evaluation_whole(raw_root, tmp_path):
+    out = tmp_path / "eval"
+    (out / "sequences").mkdir(parents=True)
+    # a previous evaluation of another sequence, and the user's notes beside it
+    (out / "sequences" / "sequence_0009.json").write_text("{}")
+    (out / "summary.json").write_text("{}")
+    (out / "notes.md").write_text("mine")
+    args = [f"root={raw_root}", "dataset=synthetic", "frame_source=raw", "random_init=true", "model=tiny"]
+    main([*args, "max_frames=3", f"out={out}"])
+    assert sorted(p.name for p in (out / "sequences").iterdir()) == ["sequence_0003.json"]
+    assert json.loads((out / "summary.json").read_text())["sequences"]["sequence_0003"]["frames"] == 3
+    assert (out / "notes.md").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval"]  # no staging folder left beside it

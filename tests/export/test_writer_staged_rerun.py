@@ -291,3 +291,11 @@ def test_an_entry_at_a_name_the_run_writes_but_of_another_type_is_refused_before
     with pytest.raises(ValueError, match=r"out/meta.json: is a folder"):
         ResultWriter(out, preview=False)
     assert _siblings(out) == [] and [p.name for p in out.iterdir()] == ["meta.json"]
+
+
+@pytest.mark.parametrize("name", ["frames/x", "", ".."])
+def test_own_names_must_be_top_level_entries(tmp_path, name):
+    # `own` marks whole top-level entries as the run's: a nested or empty name would reach into another folder
+    with pytest.raises(ValueError, match=r"own= takes top-level names"):
+        ResultWriter(tmp_path / "out", own=(name,))
+    assert not (tmp_path / "out").exists()
