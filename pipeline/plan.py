@@ -239,6 +239,8 @@ def plan_dataset(
             leaving no unit (naming the yaml key), a code module that cannot be found (strict_code), and whatever
             the source raises for bad raw data.
     """
+    # the stages' configs first: a misspelt backend or a missing weights file fails before raw data is rendered
+    files = {s: stage_files(cfg.registry.STAGES[s], ds.params[s]) for s in ds.stages}
     source = cfg.registry.make_source(ds.name, ds.source)
     if materialize and callable(getattr(source, "materialize", None)):
         source.materialize(progress=cfg.progress)
@@ -263,8 +265,7 @@ def plan_dataset(
         spec = cfg.registry.STAGES[s]
         params = ds.params[s]
         inputs = {i: (raw_fp.key if i == RAW else plans[i].key) for i in spec.inputs_in(ds.stages)}
-        files = spec.hashed_files(params) if spec.hashed_files is not None else []
-        hashed = hash_param_files(s, params, files, hashes)
+        hashed = hash_param_files(s, params, files[s], hashes)
         params_json = to_jsonable(params)
         keyed = masked_params(params_json, hashed)
         code = code_hashes(spec, code_memo) if cfg.strict_code else None
@@ -284,6 +285,18 @@ def plan_dataset(
             raw_units=raw_fp.units if RAW in inputs else None,
         )
     return DatasetPlan(config=ds, source=source, units=units, stages=plans, excluded=sorted(ds.exclude))
+
+
+def stage_files(spec, params) -> list[Path]:
+    """The files whose content enters the stage's key (`spec.hashed_files`), after `spec.check_params` accepted
+    `params`: what planning asks of a stage's config, without hashing (read-only checks call it too).
+
+    Raises:
+        ValueError: a param value the stage refuses; whatever `hashed_files` raises for a missing file.
+    """
+    if spec.check_params is not None:
+        spec.check_params(params)
+    return spec.hashed_files(params) if spec.hashed_files is not None else []
 
 
 def load_final(plan: StagePlan) -> dict[str, UnitRecord] | None:

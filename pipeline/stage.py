@@ -80,6 +80,10 @@ class StageSpec:
     """Processes one unit into files under ctx.out_dir; returns a JSON-serialisable info dict."""
     hashed_files: Callable[[Any], list[Path]] | None = None
     """Given Params, the files whose sha256 enters the key (learned weights)."""
+    check_params: Callable[[Any], None] | None = None
+    """Given Params, raise ValueError naming the config key for a value no unit can run with (a misspelt backend, a
+    stride of 0); called when a dataset is planned, before any unit runs, so a bad value is one error up front
+    rather than the same failure in every unit."""
     optional_inputs: tuple[str, ...] = ()
     """Upstream stages read only by datasets that list them (e.g. stereo depth, which monocular data lacks)."""
     code: tuple[str, ...] = ()
@@ -110,8 +114,9 @@ class StageSpec:
                 raise ValueError(f"{where}: {attr} must be a dataclass type, got {cls!r}")
         if not callable(self.run_unit):
             raise ValueError(f"{where}: run_unit must be callable")
-        if self.hashed_files is not None and not callable(self.hashed_files):
-            raise ValueError(f"{where}: hashed_files must be callable or None")
+        for attr in ("hashed_files", "check_params"):
+            if getattr(self, attr) is not None and not callable(getattr(self, attr)):
+                raise ValueError(f"{where}: {attr} must be callable or None")
         if isinstance(self.code, str) or not all(isinstance(m, str) and _MODULE_RE.match(m) for m in self.code):
             raise ValueError(
                 f"{where}: code must be a tuple of dotted module names (e.g. ('pkg.backend',)), got {self.code!r}"

@@ -25,7 +25,9 @@ Adding a stage `<name>`:
    read it (a new input of `pack` and a field of its samples).
 
 Bump `version` whenever the meaning of the output changes; list the backend modules `run_unit` calls in
-`StageSpec.code`, so `strict_code` notices edits to them.
+`StageSpec.code`, so `strict_code` notices edits to them. Give `StageSpec.check_params` a function that refuses a
+param value no unit can run with (naming its `stages.<name>.params.<key>`): it runs when the dataset is planned, so
+a misspelt backend is one error before anything is rendered or run, and `make check-data` reports it too.
 """
 
 from __future__ import annotations

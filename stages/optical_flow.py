@@ -72,6 +72,14 @@ class Runtime:
     """DIS pairs computed in parallel (OpenCV releases the GIL; one DIS instance per thread)."""
 
 
+def check_params(p: Params) -> None:
+    """Refuse, naming the key, a backend or strides no unit can run with (when the dataset is planned)."""
+    if p.backend not in ("dis", "raft"):
+        raise ValueError(f"stages.optical_flow.params.backend must be 'dis' or 'raft', got {p.backend!r}")
+    if not p.strides or any(not isinstance(s, int) or isinstance(s, bool) or s < 1 for s in p.strides):
+        raise ValueError(f"stages.optical_flow.params.strides must be positive integers, got {list(p.strides)}")
+
+
 def build_backend(params: Params, runtime: Runtime):
     """The configured flow backend."""
     if params.backend == "dis":
@@ -115,8 +123,7 @@ def within_area(valid: np.ndarray, flow: np.ndarray, area: np.ndarray) -> np.nda
 
 def run_unit(ctx: UnitContext) -> dict:
     p = ctx.params
-    if not p.strides or any(s < 1 for s in p.strides):
-        raise ValueError(f"stages.optical_flow.params.strides must be positive integers, got {list(p.strides)}")
+    check_params(p)
     rect = upstream_h5(ctx.inputs["rectify"], "rectify")
     n = rect.length("left")
     threads = ctx.runtime.threads if p.backend == "dis" else 1  # RAFT batches on its device instead
@@ -178,5 +185,6 @@ SPEC = StageSpec(
     Runtime=Runtime,
     run_unit=run_unit,
     hashed_files=hashed_files,
+    check_params=check_params,
     code=("endo3r.backends.optical_flow", "endo3r.backends.h5io", "stages._io"),
 )

@@ -81,13 +81,21 @@ def _npy(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def clip_starts(n_frames: int, p: Params) -> list[int]:
-    """First frame of every clip that fits in a sequence of `n_frames` frames."""
+def check_params(p: Params) -> None:
+    """Refuse, naming the keys, clip settings or a depth source no unit can be packed with (when the dataset is
+    planned; whether the dataset has the depth source asked for is up to each unit)."""
     if p.clip_len < 2 or p.stride < 1 or p.clip_step < 0 or p.samples_per_shard < 1:
         raise ValueError(
             "stages.pack.params: clip_len must be >= 2, stride >= 1, clip_step >= 0, samples_per_shard >= 1 "
             f"(got {p.clip_len}, {p.stride}, {p.clip_step}, {p.samples_per_shard})"
         )
+    if p.depth_source not in DEPTH_SOURCES:
+        raise ValueError(f"stages.pack.params.depth_source must be one of {DEPTH_SOURCES}, got {p.depth_source!r}")
+
+
+def clip_starts(n_frames: int, p: Params) -> list[int]:
+    """First frame of every clip that fits in a sequence of `n_frames` frames."""
+    check_params(p)
     step = p.clip_step or p.clip_len * p.stride
     return list(range(0, n_frames - clip_span(p) + 1, step))
 
@@ -117,8 +125,6 @@ def _depth_source(ctx: UnitContext, p: Params, has_gt: bool) -> str:
     the dataset lacks is an error (a silent fallback would train on other labels than the config says)."""
     has_stereo = "stereo_depth" in ctx.inputs
     key = "stages.pack.params.depth_source"
-    if p.depth_source not in DEPTH_SOURCES:
-        raise ValueError(f"{key} must be one of {DEPTH_SOURCES}, got {p.depth_source!r}")
     if p.depth_source == "gt" and not has_gt:
         raise ValueError(
             f"{ctx.dataset}/{ctx.unit}: {key}=gt but rectify stored no GT depth for it (the dataset has none, or its "
@@ -138,6 +144,7 @@ def run_unit(ctx: UnitContext) -> dict:
     import webdataset as wds  # imports torch (~3 s): only when packing, not on every cached rerun
 
     p: Params = ctx.params
+    check_params(p)
     rect = upstream_h5(ctx.inputs["rectify"], "rectify")
     attrs = rect.attrs
     flow = upstream_h5(ctx.inputs["optical_flow"], "optical_flow")
@@ -164,6 +171,14 @@ def run_unit(ctx: UnitContext) -> dict:
         "depth": bool(p.supervision.depth and pseudo is not None),
         "metric": bool(p.supervision.metric and depth_source != "none"),
     }
+    if sup["flow"] and not (sup["depth"] or sup["conf"]):
+        # L_Dflow puts each point on the ray its camera implies, not at a depth along it: alone it trains no depth
+        ctx.log.warning(
+            "pack[%s]: sequence %s gets flow supervision only (no pseudo-depth: video_depth backend %r, and no GT / "
+            "stereo depth with poses), and the flow loss does not constrain depth along the rays; give it depth "
+            "(stages.video_depth.params.backend) or switch flow off (stages.pack.params.supervision.flow=false)",
+            ctx.dataset, ctx.unit, ctx.inputs["video_depth"].info.get("backend"),
+        )  # fmt: skip
     n = rect.length("left")
     # Read once per unit; an old rectify file without it means every pixel is inside.
     area = np.asarray(rect.read("valid_area", 0), bool) if "valid_area" in rect else None
@@ -233,5 +248,6 @@ SPEC = StageSpec(
     optional_inputs=("stereo_depth",),
     Params=Params,
     run_unit=run_unit,
+    check_params=check_params,
     code=("stages._io", "stages.optical_flow", "endo3r.backends.h5io"),
 )

@@ -127,12 +127,17 @@ class _Undistorter:
         return image, depth
 
 
+def check_params(p: Params) -> None:
+    """Refuse, naming the keys, an output size no unit can be rectified to (when the dataset is planned)."""
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (p.width, p.height)):
+        raise ValueError(f"stages.rectify.params.width and height must be integers >= 1, got {p.width}x{p.height}")
+
+
 def run_unit(ctx: UnitContext) -> dict:
     seq: Sequence = ctx.inputs["raw"]
     p = ctx.params
+    check_params(p)
     size = (p.width, p.height)
-    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in size):
-        raise ValueError(f"stages.rectify.params.width and height must be integers >= 1, got {p.width}x{p.height}")
     rp = RectifyParams(width=p.width, height=p.height, alpha=p.alpha)
     frames = seq.frames()
     first = next(frames, None)
@@ -250,6 +255,7 @@ SPEC = StageSpec(
     inputs=("raw",),
     Params=Params,
     run_unit=run_unit,
+    check_params=check_params,
     code=(
         "endo3r.backends.rectify",
         "endo3r.backends.omni",

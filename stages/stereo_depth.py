@@ -101,6 +101,14 @@ def fine_sgbm(p: SGBMParams, scale: int) -> SGBMParams:
     )
 
 
+def check_params(p: Params) -> None:
+    """Refuse, naming the key, a backend or matching scale no unit can run with (when the dataset is planned)."""
+    if p.backend not in ("sgbm", "torchscript"):
+        raise ValueError(f"stages.stereo_depth.params.backend must be 'sgbm' or 'torchscript', got {p.backend!r}")
+    if not isinstance(p.scale, int) or isinstance(p.scale, bool) or p.scale < 1:
+        raise ValueError(f"stages.stereo_depth.params.scale must be an integer >= 1, got {p.scale!r}")
+
+
 def build_backend(params: Params, runtime: Runtime):
     """The configured stereo backend (SGBM settings moved to the matching grid when `scale` > 1)."""
     if params.backend == "sgbm":
@@ -145,9 +153,8 @@ def run_unit(ctx: UnitContext) -> dict:
     rect = upstream_h5(ctx.inputs["rectify"], "rectify")
     if "right" not in rect:
         raise ValueError(f"{ctx.dataset}/{ctx.unit}: stereo_depth needs a stereo dataset, rectify has no right view")
+    check_params(ctx.params)
     scale = ctx.params.scale
-    if not isinstance(scale, int) or isinstance(scale, bool) or scale < 1:
-        raise ValueError(f"stages.stereo_depth.params.scale must be an integer >= 1, got {scale!r}")
     if scale > 1:
         return _run_fine(ctx, rect, scale)
     attrs = rect.attrs
@@ -227,6 +234,7 @@ SPEC = StageSpec(
     Runtime=Runtime,
     run_unit=run_unit,
     hashed_files=hashed_files,
+    check_params=check_params,
     code=(
         "endo3r.backends.stereo_depth",
         "endo3r.backends.rectify",

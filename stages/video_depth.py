@@ -207,10 +207,15 @@ def _network_labels(
     return replay, store, getattr(net, "align_restarts", None)
 
 
-def run_unit(ctx: UnitContext) -> dict:
-    p, rt = ctx.params, ctx.runtime
+def check_params(p: Params) -> None:
+    """Refuse, naming the key, a backend this stage does not have (when the dataset is planned)."""
     if p.backend not in BACKENDS:
         raise ValueError(f"stages.video_depth.params.backend must be one of {BACKENDS}, got {p.backend!r}")
+
+
+def run_unit(ctx: UnitContext) -> dict:
+    p, rt = ctx.params, ctx.runtime
+    check_params(p)
     if p.backend == "none":
         return {"backend": "none", "n_frames": 0}
     size = max(1, int(rt.batch_size))
@@ -274,5 +279,6 @@ SPEC = StageSpec(
     Runtime=Runtime,
     run_unit=run_unit,
     hashed_files=hashed_files,
+    check_params=check_params,
     code=("endo3r.backends.video_depth", "endo3r.backends.h5io", "stages._io"),
 )

@@ -678,9 +678,10 @@ def _replace_keys(overrides: list[str], replacements: list[str]) -> list[str]:
 def plan_problem(configs_dir: Path, mix: str, overrides: list[str], names: list[str]) -> str | None:
     """Why `make prepare-data MIX=<mix> ARGS=<overrides>` cannot plan the datasets `names`, or None: the prepare
     config must compose and each dataset's source must open and say what it would render (a generated root of other
-    settings is refused here, as prepare refuses it). Reads only: nothing is rendered or hashed."""
+    settings is refused here, as prepare refuses it), and each of its stages must accept its params and find the
+    weights files they name (`pipeline.plan.stage_files`). Reads only: nothing is rendered or hashed."""
     from pipeline.config import compose
-    from pipeline.plan import apply_exclude, exclude_where
+    from pipeline.plan import apply_exclude, exclude_where, stage_files
 
     try:
         cfg = compose(Path(configs_dir), [f"mix={mix}", *overrides])
@@ -690,10 +691,13 @@ def plan_problem(configs_dir: Path, mix: str, overrides: list[str], names: list[
         if name not in cfg.datasets:
             return f"mix {mix} does not list dataset {name}"
         try:
-            source = cfg.registry.make_source(name, cfg.datasets[name].source)
+            ds = cfg.datasets[name]
+            for stage in ds.stages:
+                stage_files(cfg.registry.STAGES[stage], ds.params[stage])
+            source = cfg.registry.make_source(name, ds.source)
             pending = getattr(source, "to_materialize", None)
             if (pending() if pending is not None else None) is None:  # listable now: its exclusions must name units
-                apply_exclude(sorted(source.units()), cfg.datasets[name].exclude, name, exclude_where(cfg, name))
+                apply_exclude(sorted(source.units()), ds.exclude, name, exclude_where(cfg, name))
         except (ValueError, DataError, OSError) as err:
             return f"dataset {name}: {err}"
     return None

@@ -57,9 +57,30 @@ def test_a_short_sequence_warns_naming_it_and_packs_nothing_while_the_dataset_ha
     with caplog.at_level(logging.WARNING, logger=LOG.name):
         short = _run(tmp_path, "short", 3, p)
     assert short["samples"] == 0 and short["shards"] == []
-    (warning,) = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    (warning,) = _short_warnings(caplog)
     assert "sequence short has 3 frames" in warning and "stages.pack.params.clip_len" in warning
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger=LOG.name):
         long = _run(tmp_path, "long", 9, p)
-    assert long["samples"] == len(pack.clip_starts(9, p)) == 2 and not caplog.records
+    assert long["samples"] == len(pack.clip_starts(9, p)) == 2 and not _short_warnings(caplog)
+
+
+def _short_warnings(caplog) -> list[str]:
+    # these hand-made sequences have flow only, which is warned about too (below)
+    return [
+        r.getMessage() for r in caplog.records if r.levelno == logging.WARNING and "fewer than one clip" in r.message
+    ]
+
+
+def test_clips_with_flow_supervision_only_are_warned_about(tmp_path, caplog):
+    # the flow loss says nothing of depth along the rays: a dataset packed without any depth label trains none
+    with caplog.at_level(logging.WARNING, logger=LOG.name):
+        info = _run(tmp_path, "flow_only", 5, pack.Params(clip_len=4))
+    assert info["supervision"] == {"conf": False, "flow": True, "depth": False, "metric": False}
+    (warning,) = [r.getMessage() for r in caplog.records if "flow supervision only" in r.getMessage()]
+    assert "toy" in warning and "flow_only" in warning and "stages.video_depth.params.backend" in warning
+    caplog.clear()
+    off = pack.Params(clip_len=4, supervision=pack.Supervision(flow=False))
+    with caplog.at_level(logging.WARNING, logger=LOG.name):
+        _run(tmp_path, "nothing", 5, off)
+    assert not caplog.records
