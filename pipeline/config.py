@@ -348,7 +348,9 @@ def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[s
     if not path.is_file():
         hint = ""
         if options_dir is not None and options_dir.is_dir():
-            hint = f"; available: {sorted(p.stem for p in options_dir.glob('*.yaml'))}"
+            names = sorted(p.stem for p in options_dir.glob("*.yaml"))
+            close = difflib.get_close_matches(path.stem, names, n=1)
+            hint = (f" (did you mean {close[0]!r}?)" if close else "") + f"; available: {names}"
         raise ValueError(f"{what}: {path} does not exist{hint}")
     try:
         data = _resolved(OmegaConf.load(path))

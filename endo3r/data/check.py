@@ -26,6 +26,7 @@ else 1. Nothing is written anywhere.
 
 from __future__ import annotations
 
+import difflib
 import logging
 import shlex
 import sys
@@ -301,6 +302,21 @@ class DatasetIssue:
     """How many folders the note says the adapter left out (0 for every other issue)."""
 
 
+def _mixes_listing(datasets: list[str], configs_dir: Path) -> str:
+    """A hint naming the mixes that list every one of `datasets` (their prepare makes them), or ""."""
+    found = []
+    for path in sorted((Path(configs_dir) / "mixes").glob("*.yaml")):
+        try:
+            if set(datasets) <= set(mix_datasets(path.stem, configs_dir)):
+                found.append(path.stem)
+        except ValueError:  # a broken mix file is reported when it is the one asked for
+            continue
+    if not found:
+        return ""
+    listing = f" (the mixes listing it: {', '.join(found)})" if len(found) > 1 else ""
+    return f"; check it with the mix that prepares it: mix={found[0]} (make check-data MIX={found[0]}){listing}"
+
+
 def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
     """Dataset ids listed by configs/mixes/<mix>.yaml.
 
@@ -310,7 +326,9 @@ def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
     path = Path(configs_dir) / "mixes" / f"{mix}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"config key mix={mix!r}: no {path}; known mixes: {known}")
+        close = difflib.get_close_matches(mix, known, n=1)
+        mean = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"config key mix={mix!r}: no {path}{mean}; known mixes: {known}")
     entries = OmegaConf.to_container(OmegaConf.load(path)).get("datasets")
     if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e for e in entries):
         raise ValueError(f"{path}: expected 'datasets' to be a list of {{name, weight}}")
@@ -729,7 +747,8 @@ def main(argv: list[str] | None = None) -> int:
         # dataset(s) with a mix (`make check-data MIX=hybrid ARGS=dataset=scared`): just those, prepared by that mix
         missing = [d for d in only if d not in listed]
         if missing:
-            raise ValueError(f"endo3r.data.check: mix={mix} does not list {missing}; it lists {listed}")
+            hint = _mixes_listing(missing, configs_dir)
+            raise ValueError(f"endo3r.data.check: mix={mix} does not list {missing}; it lists {listed}{hint}")
         names = only or listed
     if opts.root is not None and len(names) != 1:
         raise ValueError(

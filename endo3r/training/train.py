@@ -534,7 +534,8 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
             *(callbacks or []),
         ],
     )
-    log.info("%s from %s", "resuming" if resuming else "starting", resume_from if resuming else "scratch")
+    # "from scratch" would read wrong beside the init_ckpt line: a new run may start from a checkpoint's weights
+    log.info("resuming from %s" if resuming else "starting a new run in %s", resume_from if resuming else run_dir)
     _record_launch(run_dir, resuming)
     try:
         # an explicit path: Lightning's "last" would not see the SLURM hpc checkpoints (see resume_checkpoint)
@@ -545,6 +546,15 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         if trainer.is_global_zero:
             log.warning(
                 "stopped by SIGTERM at step %d (checkpoint %s); rerun the same command to resume",
+                trainer.global_step,
+                ckpt.last_model_path or "none",
+            )
+        raise
+    except SystemExit:
+        # Lightning answers Ctrl-C by saving (ModelCheckpoint's save_on_exception) and exiting with status 1
+        if trainer.interrupted and trainer.is_global_zero:
+            log.warning(
+                "interrupted at step %d (checkpoint %s); rerun the same command to resume",
                 trainer.global_step,
                 ckpt.last_model_path or "none",
             )

@@ -279,3 +279,11 @@ def test_a_mono_video_short_within_its_count_slack_is_ok(clip, tmp_path, monkeyp
     assert report.error is None and report.frames == T and report.checked == 2  # frame 0 and the real last one
     (strict,) = open_dataset("cholec80", tmp_path, {"count_slack": 0})
     assert "cannot decode" in check_sequence(strict).error
+
+
+def test_a_dataset_outside_the_mix_names_the_mix_that_prepares_it():
+    # `make check-data ARGS=dataset=scared` runs with the Makefile's MIX=synthetic: say which mix to pass instead
+    with pytest.raises(ValueError, match=r"does not list \['scared'\].*mix=hybrid \(make check-data MIX=hybrid\)"):
+        main(["mix=synthetic", "dataset=scared"])
+    with pytest.raises(ValueError, match=r"no .*hybird\.yaml \(did you mean 'hybrid'\?\); known mixes"):
+        main(["mix=hybird"])

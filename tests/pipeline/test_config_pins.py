@@ -16,3 +16,12 @@ def test_a_relative_cache_root_is_made_absolute_at_compose_time(tmp_path, monkey
     cfg = compose(cfg_dir, ["cache_root=rel/cache"])
     assert cfg.cache_root.is_absolute()
     assert cfg.cache_root == (tmp_path / "rel" / "cache").resolve()
+
+
+def test_a_misspelt_mix_gets_the_closest_name():
+    import pytest
+
+    from endo3r.paths import configs_dir
+
+    with pytest.raises(ValueError, match=r"hybird\.yaml does not exist \(did you mean 'hybrid'\?\); available: \["):
+        compose(configs_dir(), ["mix=hybird"])

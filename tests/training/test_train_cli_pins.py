@@ -343,3 +343,21 @@ def test_a_sigterm_stop_exits_143_for_the_job_chain(monkeypatch, tmp_path):
 
     monkeypatch.setattr(train, "run", stopped)
     assert main(["model=tiny", f"run_dir={tmp_path / 'run'}"]) == 143
+
+
+def test_ctrl_c_says_where_training_stopped_and_how_to_resume(fake_fit, tmp_path, monkeypatch, caplog):
+    # Lightning answers Ctrl-C with a checkpoint and sys.exit(1); the run's own line says what to do next
+    class Interrupted:
+        is_global_zero, interrupted, global_step = True, True, 3
+
+        def __init__(self, **kw):
+            pass
+
+        def fit(self, module, datamodule=None, ckpt_path=None):
+            raise SystemExit(1)
+
+    monkeypatch.setattr("lightning.Trainer", Interrupted)
+    with caplog.at_level("WARNING", logger="endo3r.training.train"), pytest.raises(SystemExit):
+        run(_tiny_cfg(tmp_path))
+    (line,) = [r.getMessage() for r in caplog.records if "interrupted" in r.getMessage()]
+    assert line.startswith("interrupted at step 3 (checkpoint ") and "rerun the same command to resume" in line
