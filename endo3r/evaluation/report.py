@@ -144,6 +144,9 @@ class ReportRow:
     """Device the run used (its GPU's name when recorded)."""
     failed: list[str] = field(default_factory=list)
     """Sequences the run could not score (broken raw data, or non-finite predicted poses): numbers cover the rest."""
+    scored: dict = field(default_factory=dict)
+    """What it scored: frame source, its data (rectify cache key or raw root), sequences and frame counts; runs of
+    one dataset that differ here (another max_frames, other prepared data) are noted as not comparable as is."""
 
     def half_width(self, key: str) -> float | None:
         """The recorded t-interval half-width of a depth or pose column (None when there is none)."""
@@ -356,6 +359,14 @@ def summary_row(
         row.fps_kind = kind
         row.flow = measured.get("flow") if kind == "with_flow" else None
     row.device = summary.get("device_name") or summary.get("device")
+    ev = summary.get("evaluated_frames") if isinstance(summary.get("evaluated_frames"), dict) else {}
+    row.scored = {
+        "frame source": ev.get("source"),
+        "data": ev.get("key16") or ev.get("root"),
+        "sequences": sorted(summary.get("sequences") or {}),
+        "depth frames": row.depth_frames,
+        "poses": row.pose_frames,
+    }
     row.failed = sorted({*(summary.get("failed") or {}), *(summary.get("pose_failed") or {})})
     if row.failed:
         logger.warning("%s: %d sequence(s) failed and are not in its numbers: %s", path, len(row.failed), row.failed)
@@ -475,6 +486,17 @@ def _snippet_name(rows: list[ReportRow], posed: set[str]) -> str:
     return f"snippet (lengths differ between runs: {', '.join(map(str, lengths))} frames)"
 
 
+def _scored_differently(rows: list[ReportRow]) -> dict[str, list[str]]:
+    """Dataset -> the `ReportRow.scored` entries its runs differ in (datasets whose runs all agree are left out)."""
+    out: dict[str, list[str]] = {}
+    for dataset in dict.fromkeys(r.dataset for r in rows):
+        group = [r.scored for r in rows if r.dataset == dataset]
+        differ = [k for k in group[0] if any(g.get(k) != group[0][k] for g in group[1:])]
+        if differ:
+            out[dataset] = differ
+    return out
+
+
 def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str = "full", ci: bool = True) -> str:
     """The depth table, the pose table (datasets with poses only) and the notes that say what the numbers are.
 
@@ -507,6 +529,12 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
             " sequences) or 1-frame pairs (RPE: each sequence's RMSE by the delta method, combined with the"
             " frame weights of the printed mean); the whole-trajectory ATE has none (one Sim(3) fit over every"
             " frame).",
+            "",
+        ]
+    for dataset, differ in _scored_differently(rows).items():
+        lines += [
+            f"Not comparable as is: the {_escape(dataset)} runs scored different frames (they differ in "
+            f"{', '.join(differ)}; see the table below); bold marks the best printed value all the same.",
             "",
         ]
     if any(r.failed for r in rows):

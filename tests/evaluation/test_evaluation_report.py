@@ -208,3 +208,18 @@ def test_the_pose_heading_names_the_runs_snippet_length(tmp_path):
     assert heading([row("a", 3), row("b", 3)]).startswith("### Pose (3-frame snippet ATE (mean)")
     assert "snippet (lengths differ between runs: 3, 5 frames) ATE" in heading([row("a", 3), row("b", 5)])
     assert "Sim(3)-aligned trajectory ATE RMSE" in markdown_report([row("a", 3)], ate="full")
+
+
+def test_runs_that_scored_different_frames_are_noted_as_not_comparable(runs, tmp_path):
+    # the two session runs scored the same 4 frames of the same clip: no note
+    assert "Not comparable as is" not in main([str(runs[0]), str(runs[1])])
+    # a copy of the second run as if evaluated with max_frames=3 (fewer depth frames and poses)
+    fewer = tmp_path / "fewer"
+    fewer.mkdir()
+    summary = json.loads((runs[1] / "summary.json").read_text())
+    summary["overall"]["depth"]["released"]["frames"] = 3
+    summary["overall"]["pose"]["frames"] = 3
+    (fewer / "summary.json").write_text(json.dumps(summary))
+    text = main([str(runs[0]), str(fewer)])
+    (note,) = [line for line in text.splitlines() if line.startswith("Not comparable as is")]
+    assert "the synthetic runs scored different frames" in note and "depth frames, poses" in note
