@@ -455,9 +455,9 @@ class ResultWriter:
     Per frame: depth/{i:06d}.npy (float32, exact) and .png (uint16, `depth = png / depth_png_scale`), a line of
     trajectory.txt (TUM: t tx ty tz qx qy qz qw, camera-to-world). On `close()`: K.txt, points.ply (confident
     points of every `ply_stride`-th pixel, at most `max_points`, a uniform sample of them beyond that) and
-    meta.json. The PNG scale is fixed by the first frame (its 99.9th depth percentile maps to 1/`png_headroom` of
-    the range), since later frames are not known yet; deeper values saturate in the PNG only. With `preview`,
-    preview.mp4 shows each input beside its depth (turbo colour map over the first frame's 1st-99th percentile
+    meta.json. The PNG scale is fixed by the first frame that has a depth (its 99.9th depth percentile maps to
+    1/`png_headroom` of the range), since later frames are not known yet; deeper values are 0 in the PNG only. With
+    `preview`, preview.mp4 shows each input beside its depth (turbo colour map over that frame's 1st-99th percentile
     range, so colours mean the same depth in every frame). With `images`, images/{i:06d}.png holds each input frame
     as the model saw it (RGB at the model resolution, the one K belongs to), so `endo3r.export.scene` can hand the
     folder to COLMAP / nerfstudio / Gaussian-splatting tools.
@@ -563,11 +563,14 @@ class ResultWriter:
         frame's files, so a frame counts (`frames`, a trajectory line) only once all its files exist.
         """
         finite = r.depth[np.isfinite(r.depth)]
-        if self.scale is None:
-            usable = finite[finite > 0]  # a non-positive depth is no depth: it must not set the range
-            top = float(np.percentile(usable, 99.9)) if usable.size else 1.0
-            self.scale = _PNG_MAX / max(top * self.png_headroom, 1e-6)
+        if self.K is None:
             self.K, self.image_size_hw = r.K, tuple(r.depth.shape)
+        if self.scale is None:
+            # the first frame with a depth fixes the range: a frame without any (a black frame before the scope sees
+            # tissue) would fix a made-up one that later depths overflow; its own PNG is all 0 whatever the scale
+            usable = finite[finite > 0]  # a non-positive depth is no depth: it must not set the range
+            if usable.size:
+                self.scale = _PNG_MAX / max(float(np.percentile(usable, 99.9)) * self.png_headroom, 1e-6)
         self._adding = r.index
         npy_path, png_path, *image_path = self._frame_paths(r.index)
         _replace_bytes(npy_path, _npy_bytes(r.depth.astype(np.float32)))
@@ -604,10 +607,12 @@ class ResultWriter:
     def _depth_png(self, r: FrameResult) -> np.ndarray:
         """(H, W) uint16 `depth * depth_png_scale`, 0 where the depth is not finite, not positive or too deep.
 
-        The scale is fixed by frame 0, so a later frame can be deeper than the range: clipping it to 65535 would read
-        back as a wrong but valid-looking depth, so it becomes 0 ("no depth"), is counted and warned about once.
+        The scale is fixed by the first frame with a depth, so a later frame can be deeper than the range: clipping it
+        to 65535 would read back as a wrong but valid-looking depth, so it becomes 0 ("no depth"), is counted and
+        warned about once. Before that frame no depth is positive and finite, so any scale writes all 0.
         """
-        z = np.asarray(r.depth, np.float64) * self.scale  # float64: a huge float32 depth must not overflow to inf
+        scale = self.scale if self.scale is not None else _PNG_MAX / max(self.png_headroom, 1e-6)
+        z = np.asarray(r.depth, np.float64) * scale  # float64: a huge float32 depth must not overflow to inf
         with np.errstate(invalid="ignore"):  # NaN compares False: counted in neither, written as 0
             over = z > _PNG_MAX  # +inf included
             nonpositive = z <= 0  # -inf included
@@ -615,10 +620,10 @@ class ResultWriter:
         n_over = int(over.sum())
         if n_over and not self.depth_png_overflow_px:
             logger.warning(
-                "frame %d: %d pixel(s) deeper than the depth PNGs' range (depth %.6g, fixed by frame 0 at %g x "
-                "its 99.9th percentile) are 0 in depth/*.png (counted in meta.json depth_png_overflow_px); the .npy "
-                "files hold their values; a larger png_headroom widens the range",
-                r.index, n_over, _PNG_MAX / self.scale, self.png_headroom,
+                "frame %d: %d pixel(s) deeper than the depth PNGs' range (depth %.6g, fixed by the first frame with a "
+                "depth at %g x its 99.9th percentile) are 0 in depth/*.png (counted in meta.json "
+                "depth_png_overflow_px); the .npy files hold their values; a larger png_headroom widens the range",
+                r.index, n_over, _PNG_MAX / scale, self.png_headroom,
             )  # fmt: skip
         self.depth_png_overflow_px += n_over
         self.depth_png_nonpositive_px += int(nonpositive.sum())
@@ -646,8 +651,8 @@ class ResultWriter:
         self._pts, self._cols, self._n_pts = [P[take]], [C[take]], self.max_points
 
     def _write_preview(self, r: FrameResult, finite: np.ndarray) -> None:
-        if self._range is None:
-            lo, hi = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
+        if self._range is None and finite.size:  # fixed by the first frame with a depth, as the PNG scale
+            lo, hi = np.percentile(finite, [1, 99])
             self._range = (float(lo), float(max(hi, lo + 1e-6)))
         if self._video is None:
             self._video, self.preview_codec = self._open_preview(r.depth.shape)
@@ -658,7 +663,7 @@ class ResultWriter:
                 )  # fmt: skip
                 self.preview = False
                 return
-        lo, hi = self._range
+        lo, hi = self._range or (0.0, 1.0)  # no depth yet: the frame is drawn all far whatever the range
         d = np.nan_to_num(r.depth.astype(np.float64), nan=hi, posinf=hi, neginf=lo)
         grey = np.clip(255.0 * (d - lo) / (hi - lo), 0, 255).astype(np.uint8)
         colour = cv2.applyColorMap(255 - grey, cv2.COLORMAP_TURBO)  # near = red, far = blue
@@ -766,7 +771,8 @@ class ResultWriter:
         meta = {
             "frames": self.frames,
             "image_size_hw": list(self.image_size_hw),
-            "depth_png_scale": self.scale,
+            # no frame had a depth: every PNG is 0, and the scale is that of a 1-unit range top
+            "depth_png_scale": self.scale if self.scale is not None else _PNG_MAX / max(self.png_headroom, 1e-6),
             "depth_png_note": "depth = png / depth_png_scale (in `units`), 0 = no depth (invalid, not positive or "
             "deeper than the range); the npy files hold exact values (NaN = no depth)",
             "conf_thresh_ply": self.conf_thresh,
