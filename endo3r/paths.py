@@ -32,6 +32,16 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 _PROJECT_NAME = re.compile(r'^name\s*=\s*"endo3r"\s*$', re.MULTILINE)
 
 
+RAW_ENV_VAR = "ENDO3R_RAW"
+"""Environment variable the dataset yamls' `source.root` defaults read (`${oc.env:ENDO3R_RAW,data/raw}/<id>`)."""
+
+
+def raw_env() -> str:
+    """What ENDO3R_RAW is, for a message about a raw folder that is not there ("is unset: default data/raw")."""
+    value = os.environ.get(RAW_ENV_VAR)
+    return "is unset: default data/raw" if value is None else f"= {value}"
+
+
 def source_checkout(package_dir: Path = PACKAGE_DIR) -> Path | None:
     """The repository root when `package_dir` sits in a source checkout of this project, else None.
 

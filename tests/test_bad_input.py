@@ -267,3 +267,12 @@ def test_checkpoint_export_refuses_a_folder_out_and_another_network(bad_checkpoi
     assert main(["checkpoint", str(bad_checkpoints["text"]), str(mine)]) == 2  # before: KeyError traceback
     assert "not a readable checkpoint" in _one_error_line(capsys.readouterr().err, prefix)
     assert main(["checkpoint", str(DEMO_WEIGHTS), str(mine)]) == 0 and mine.is_file()  # the real file still exports
+
+
+def test_eval_of_a_raw_dataset_that_is_not_there_names_the_folder_and_endo3r_raw(tmp_path, monkeypatch, capsys):
+    # hamlyn is scored on its raw frames: the adapter's "missing Hamlyn root folder" alone did not say what to set
+    monkeypatch.setenv("ENDO3R_RAW", str(tmp_path / "raw"))
+    assert main(["eval", "dataset=hamlyn", "random_init=true", "model=tiny"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r eval: error:")
+    assert f"{tmp_path / 'raw' / 'hamlyn'}: the raw folder of dataset hamlyn does not exist" in line
+    assert f"ENDO3R_RAW = {tmp_path / 'raw'}" in line and "root=<folder>" in line

@@ -424,7 +424,7 @@ def _root_hint(dataset: str, src: _Source) -> str:
         if n:
             return (
                 f"; but {folder} holds {n} {dataset} sequence(s): is that the raw root? (pass dataset={dataset} "
-                f"root={folder}, or make source.root resolve to it: ENDO3R_RAW {_env_raw()})"
+                f"root={folder}, or make source.root resolve to it: ENDO3R_RAW {paths.raw_env()})"
             )
     return ""
 
@@ -479,7 +479,7 @@ def check_dataset(
         blocked = next((p for p in (raw_root, *raw_root.parents) if p.exists() and not p.is_dir()), None)
         if blocked is not None:  # nothing can be read or rendered there: not "not rendered yet"
             return [], DatasetIssue(
-                dataset, f"raw folder {raw_root}: {blocked} is a file, expected a folder (ENDO3R_RAW {_env_raw()})"
+                dataset, f"raw folder {raw_root}: {blocked} is a file, expected a folder (ENDO3R_RAW {paths.raw_env()})"
             )
         if not raw_root.is_dir():
             if generated:
@@ -490,7 +490,7 @@ def check_dataset(
             hint = f"or pass dataset={dataset} root=<folder>"
             return [], DatasetIssue(
                 dataset,
-                f"raw folder {raw_root} does not exist (ENDO3R_RAW {_env_raw()}; {hint}){_root_hint(dataset, src)}",
+                f"raw folder {raw_root} does not exist (ENDO3R_RAW {paths.raw_env()}; {hint}){_root_hint(dataset, src)}",
             )
         try:
             if source is None:
@@ -516,13 +516,6 @@ def check_dataset(
     except (DataError, ValueError, OSError) as err:
         return [], DatasetIssue(dataset, str(err))
     return [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")], note
-
-
-def _env_raw() -> str:
-    import os
-
-    value = os.environ.get("ENDO3R_RAW")
-    return "is unset: default data/raw" if value is None else f"= {value}"
 
 
 def _has_text(r: SequenceReport) -> str:

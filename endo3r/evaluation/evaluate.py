@@ -793,6 +793,11 @@ def open_eval_dataset(
     else:
         where = f"datasets.{dataset}.exclude (the composed prepare config)"
     exclude = sorted({str(u) for u in exclude})
+    if not Path(root).is_dir():  # the adapter would only say "missing root folder"
+        raise DataError(
+            f"{root}: the raw folder of dataset {dataset} does not exist (ENDO3R_RAW {paths.raw_env()}); pass "
+            f"root=<folder>, or put the dataset there (the layout: configs/datasets/{dataset}.yaml names the adapter)"
+        )
     seqs = open_dataset(adapter, Path(root), options)
     if exclude:
         kept = set(apply_exclude([s.id for s in seqs], exclude, dataset, where))
