@@ -23,6 +23,7 @@ import difflib
 import logging
 import signal
 import sys
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -436,6 +437,22 @@ def _record_launch(run_dir: Path, resuming: bool) -> None:
         append_provenance(run_dir / "provenance.jsonl", launch="resume" if resuming else "start")
 
 
+class _NoTips(logging.Filter):
+    """Drops Lightning's "💡 Tip: ... try installing litlogger / litmodels" lines: advertisements for a cloud
+    service printed on every launch, not something about this run."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("💡 Tip")
+
+
+def _quiet_lightning_tips() -> None:
+    """Install `_NoTips` on the loggers Lightning's rank-zero messages go through (once per process)."""
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+        target = logging.getLogger(name)
+        if not any(isinstance(f, _NoTips) for f in target.filters):
+            target.addFilter(_NoTips())
+
+
 def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | None = None):
     """Train (or resume) according to `cfg`.
 
@@ -458,6 +475,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     from endo3r.training.module import Endo3RLitModule
 
     check_trainer(cfg.trainer)
+    _quiet_lightning_tips()
     model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
     run_dir = Path(cfg.run_dir)
     chosen = resume_checkpoint(run_dir)
@@ -538,8 +556,11 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     log.info("resuming from %s" if resuming else "starting a new run in %s", resume_from if resuming else run_dir)
     _record_launch(run_dir, resuming)
     try:
-        # an explicit path: Lightning's "last" would not see the SLURM hpc checkpoints (see resume_checkpoint)
-        trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resuming else None)
+        with warnings.catch_warnings():
+            if resuming:  # the checkpoints being resumed are in it: Lightning's warning about that is noise here
+                warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
+            # an explicit path: Lightning's "last" would not see the SLURM hpc checkpoints (see resume_checkpoint)
+            trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resuming else None)
     except SIGTERMException:
         # the loops raise it at the end of the batch SIGTERM arrived in; ModelCheckpoint(save_on_exception) has
         # saved that step by now

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import shutil
+import warnings
 
 import lightning as L
 import pytest
@@ -89,11 +90,22 @@ def resumed(shards, tmp_path_factory):
     assert restored_step == STOP
     restored = torch.load(restored_path, map_location="cpu", weights_only=True)
     same = _Record()
-    run(_cfg(shards, base / "same", OLD), callbacks=[same])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        run(_cfg(shards, base / "same", OLD), callbacks=[same])
     new = _Record()
     run(_cfg(shards, base / "new", NEW), callbacks=[new])
     final = torch.load(base / "new" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
-    return {"straight": straight, "first": first, "same": same, "new": new, "restored": restored, "final": final}
+    warned = [str(w.message) for w in caught]
+    return {
+        "straight": straight, "first": first, "same": same, "new": new, "restored": restored, "final": final,
+        "resume_warnings": warned,
+    }  # fmt: skip
+
+
+def test_a_resume_does_not_warn_that_its_checkpoint_folder_is_not_empty(resumed):
+    # the folder holds the checkpoint being resumed: Lightning's "exists and is not empty" is noise there
+    assert not [w for w in resumed["resume_warnings"] if "exists and is not empty" in w]
 
 
 @pytest.mark.filterwarnings("ignore")

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import logging
 import os
 import random
 import shutil
@@ -361,3 +362,16 @@ def test_ctrl_c_says_where_training_stopped_and_how_to_resume(fake_fit, tmp_path
         run(_tiny_cfg(tmp_path))
     (line,) = [r.getMessage() for r in caplog.records if "interrupted" in r.getMessage()]
     assert line.startswith("interrupted at step 3 (checkpoint ") and "rerun the same command to resume" in line
+
+
+def test_lightnings_cloud_service_tips_are_dropped_and_its_other_lines_kept(caplog):
+    from lightning.pytorch.utilities.rank_zero import rank_zero_info
+
+    train._quiet_lightning_tips()
+    train._quiet_lightning_tips()  # once per process: a second call adds no second filter
+    target = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    assert sum(isinstance(f, train._NoTips) for f in target.filters) == 1
+    with caplog.at_level(logging.INFO):
+        rank_zero_info("💡 Tip: For seamless cloud logging, try installing litlogger")
+        rank_zero_info("GPU available: False")
+    assert [r.getMessage() for r in caplog.records] == ["GPU available: False"]
