@@ -248,7 +248,14 @@ def find_pack_sources(
     from pipeline.store import MANIFEST_NAME
 
     prep_overrides = [f"mix={mix}", f"cache_root={cache_root}", *overrides]
-    cfg = pipeline.compose(Path(configs_dir), prep_overrides)
+    try:
+        cfg = pipeline.compose(Path(configs_dir), prep_overrides)
+    except ValueError as err:
+        # the engine calls its overrides "command line"; here they are the training config's
+        text = str(err)
+        if not text.startswith("command line"):
+            raise
+        raise ValueError(f"data.prepare_overrides (with mix={mix}){text.removeprefix('command line')}") from err
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
     hint = prepare_hint(mix, [f"cache_root={cache_root}", *overrides])
     sources = []

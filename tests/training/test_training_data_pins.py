@@ -7,6 +7,7 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+import pytest
 import yaml
 
 from endo3r.training.data import DataConfig, Endo3RDataModule, EpochBatches, sample_to_contract
@@ -60,3 +61,13 @@ def test_a_dataset_of_weight_zero_is_left_out_of_the_mix(shards, tmp_path):
     dm.setup("fit")
     assert [s.name for s in dm.sources] == ["synthetic"]
     assert dm.val_names == ["synthetic"]  # no validation loader for a dataset the mix switched off
+
+
+def test_a_prepare_override_the_mix_cannot_take_names_data_prepare_overrides(tmp_path):
+    # `train mix=hybrid exp=debug`: debug.yaml's overrides are for the synthetic mix; the engine would say
+    # "command line", which the user did not type
+    from endo3r.paths import configs_dir
+    from endo3r.training.data import find_pack_sources
+
+    with pytest.raises(ValueError, match=r"^data\.prepare_overrides \(with mix=hybrid\): datasets\.synthetic: not in"):
+        find_pack_sources(configs_dir(), "hybrid", str(tmp_path), ["datasets.synthetic.source.generate.frames=12"], 1)
