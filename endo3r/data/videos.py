@@ -27,6 +27,8 @@ from endo3r.data._video import MonoVideoDataset, MonoVideoSequence
 from endo3r.data.schema import DataError, Sequence, isolate
 
 log = logging.getLogger(__name__)
+_ANNOUNCED: set[tuple[str, str, int]] = set()
+"""(dataset, root, count) already logged by `sequences` in this process."""
 
 VIDEO_SUFFIXES = ("mp4", "avi", "mov", "mkv", "mpg")
 """Container suffixes matched by the default `video_globs`."""
@@ -143,7 +145,10 @@ class VideosDataset(MonoVideoDataset):
                     f"with {self.name}.options.exclude_globs"
                 )
             by_id[seq_id] = video
-        log.info("%s: %d videos under %s", self.name, len(by_id), self.root)
+        announced = (self.name, str(self.root), len(by_id))
+        if announced not in _ANNOUNCED:  # once per process: gc and status list the same folder for every mix
+            _ANNOUNCED.add(announced)
+            log.info("%s: %d videos under %s", self.name, len(by_id), self.root)
         return [isolate(lambda v=v, s=s: self._sequence_as(v, s), self.name, s, v.parent) for s, v in by_id.items()]
 
     def _sequence_as(self, video: Path, seq_id: str) -> MonoVideoSequence:

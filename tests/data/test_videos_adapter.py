@@ -153,3 +153,11 @@ def test_a_container_without_a_frame_count_is_counted_when_its_length_is_needed(
     assert len(seq) == (T + 1) // 2 and counted == ["case1.mp4"]
     assert len(seq) == (T + 1) // 2 and counted == ["case1.mp4"]  # counted once
     assert seq.count_slack == 0  # the count is exact
+
+
+def test_the_video_count_is_logged_once_per_folder(tree, caplog):
+    # gc and status list the same folder once per mix: one line says how many videos it holds
+    with caplog.at_level("INFO", logger="endo3r.data.videos"):
+        open_dataset("videos", tree, {})
+        open_dataset("videos", tree, {})
+    assert [r.getMessage() for r in caplog.records].count(f"videos: 3 videos under {tree}") == 1
