@@ -185,6 +185,8 @@ class PackSource:
     validation cap over the workers); checked once, when the source is made."""
     shard_bytes: dict[str, int] = field(default_factory=dict)
     """Size in bytes the pack manifest records for each shard path (a shard of another size is bad)."""
+    size_hw: tuple[int, int] | None = None
+    """(H, W) of its clips' frames: the rectify stage's output size (None when not known)."""
 
     def __post_init__(self) -> None:
         counts = dict(self.shard_samples)
@@ -312,7 +314,9 @@ def find_pack_sources(
                 if s["shard"] in file_bytes:
                     sizes[str(path)] = file_bytes[s["shard"]]
                 samples[str(path)] = n
-        source = PackSource(name, ds.weight, train_urls, val_urls, samples, sizes)
+        rect = plan.stages.get("rectify")
+        size_hw = (int(rect.params.height), int(rect.params.width)) if rect is not None else None
+        source = PackSource(name, ds.weight, train_urls, val_urls, samples, sizes, size_hw)
         if source.train_samples == 0:
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")
         sources.append(source)

@@ -453,6 +453,25 @@ def _quiet_lightning_tips() -> None:
             target.addFilter(_NoTips())
 
 
+def check_clip_size(sources: list, model_cfg: dict, model: str) -> None:
+    """Refuse clips of another size than the model's `img_size`: the network would train at one resolution and
+    `reconstruct` / `eval`, which resize every input to `img_size`, would run it at another.
+
+    Raises:
+        ValueError: naming the dataset, both sizes and the two ways to make them agree.
+    """
+    want = tuple(int(v) for v in model_cfg["img_size"])
+    for s in sources:
+        if s.size_hw is not None and tuple(s.size_hw) != want:
+            (h, w), (mh, mw) = s.size_hw, want
+            raise ValueError(
+                f"dataset {s.name}: its clips are {w}x{h} (stages.rectify.params.width/height), but model={model} "
+                f"has img_size [{mh}, {mw}], the size reconstruct and eval run it at; prepare the clips at {mw}x{mh} "
+                f"(data.prepare_overrides=[stages.rectify.params.width={mw},stages.rectify.params.height={mh},...], "
+                f"the same overrides as make prepare-data) or train another model (model=, model_overrides=)"
+            )
+
+
 def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | None = None):
     """Train (or resume) according to `cfg`.
 
@@ -504,6 +523,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())
     dm.setup("fit")  # fail fast (missing shards) before building the model
     check_model_fits_accelerator(cfg, model_cfg)
+    check_clip_size(dm.sources, model_cfg, cfg.model)
     # only now: a launch that fails on missing data must not replace the config of the run that exists
     save_config(run_dir, resolved, resuming)
     module = Endo3RLitModule(

@@ -259,6 +259,7 @@ def fake_fit(monkeypatch):
 
     class DataModule:
         val_names: list = []
+        sources: list = []
 
         def __init__(self, *args):
             seen["data"] = args
@@ -375,3 +376,15 @@ def test_lightnings_cloud_service_tips_are_dropped_and_its_other_lines_kept(capl
         rank_zero_info("💡 Tip: For seamless cloud logging, try installing litlogger")
         rank_zero_info("GPU available: False")
     assert [r.getMessage() for r in caplog.records] == ["GPU available: False"]
+
+
+def test_clips_of_another_size_than_the_models_img_size_are_refused():
+    # reconstruct / eval resize every input to img_size: training at another size would not be what they run
+    from endo3r.training.data import PackSource
+    from endo3r.training.train import check_clip_size
+
+    source = PackSource("videos", 1.0, ["a.tar"], [], {"a.tar": 1}, size_hw=(256, 320))
+    with pytest.raises(ValueError, match=r"dataset videos: its clips are 320x256 .* has img_size \[64, 80\]"):
+        check_clip_size([source], {"img_size": [64, 80]}, "tiny")
+    check_clip_size([source], {"img_size": [256, 320]}, "full")  # the same size: fine
+    check_clip_size([PackSource("old", 1.0, ["a.tar"], [], {"a.tar": 1})], {"img_size": [64, 80]}, "tiny")
