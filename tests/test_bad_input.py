@@ -3,6 +3,7 @@ key, file or value at fault and what was expected, never a traceback and never a
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -276,3 +277,34 @@ def test_eval_of_a_raw_dataset_that_is_not_there_names_the_folder_and_endo3r_raw
     line = _one_error_line(capsys.readouterr().err, "endo3r eval: error:")
     assert f"{tmp_path / 'raw' / 'hamlyn'}: the raw folder of dataset hamlyn does not exist" in line
     assert f"ENDO3R_RAW = {tmp_path / 'raw'}" in line and "root=<folder>" in line
+
+
+@pytest.mark.parametrize(
+    ("arg", "message"),
+    [
+        ("compile=foo", r"compile='foo': expected one of \['default', 'reduce-overhead'"),
+        (
+            "flow_params.foo=1",
+            r"flow_params of the dis flow backend: unknown key\(s\) \['foo'\]; valid keys: \['preset'",
+        ),
+    ],
+)
+def test_a_bad_compile_mode_or_flow_param_is_one_line(tmp_path, capsys, arg, message):
+    # both reached torch.compile / the params dataclass and ended as a traceback
+    assert main(["reconstruct", f"input={tmp_path}", "random_init=true", "model=tiny", arg]) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    assert re.search(message, line), line
+
+
+def test_backend_params_name_unknown_keys_and_compile_static_refuses_a_mode():
+    from endo3r.backends.optical_flow import make_flow_backend
+    from endo3r.backends.stereo_depth import make_stereo_backend
+    from endo3r.model import Endo3R
+    from endo3r.model.config import load_model_config
+
+    with pytest.raises(ValueError, match=r"raft flow backend: unknown key\(s\) \['iters'\]; valid keys: \["):
+        make_flow_backend("raft", iters=12)
+    with pytest.raises(ValueError, match=r"sgbm stereo backend: unknown key\(s\) \['num_disparity'\]"):
+        make_stereo_backend("sgbm", num_disparity=64)
+    with pytest.raises(ValueError, match=r"compile='fast': expected one of"):
+        Endo3R(load_model_config("tiny")).compile_static("fast")

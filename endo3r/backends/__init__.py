@@ -12,11 +12,29 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["WeightsNotFoundError", "require_weights_file"]
+__all__ = ["WeightsNotFoundError", "backend_params", "require_weights_file"]
 
 
 class WeightsNotFoundError(FileNotFoundError):
     """A learned backend was configured with a weights file or model directory that does not exist."""
+
+
+def backend_params(cls: type, kw: dict, what: str):
+    """`cls(**kw)` for a backend's params dataclass, with a ValueError naming unknown keys and the valid ones (the
+    dataclass's TypeError would reach a user as a traceback).
+
+    Args:
+        cls: the params dataclass (e.g. `DISParams`).
+        kw: the keyword arguments, e.g. a command line's `flow_params`.
+        what: how the caller names them in the message, e.g. "flow_params of the dis backend".
+    """
+    import dataclasses
+
+    valid = [f.name for f in dataclasses.fields(cls)]
+    bad = sorted(set(kw) - set(valid))
+    if bad:
+        raise ValueError(f"{what}: unknown key(s) {bad}; valid keys: {valid}")
+    return cls(**kw)
 
 
 def require_weights_file(path: str | Path, what: str, source: str, *, directory: bool = False) -> Path:

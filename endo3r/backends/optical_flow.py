@@ -27,7 +27,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from endo3r.backends import WeightsNotFoundError, require_weights_file
+from endo3r.backends import WeightsNotFoundError, backend_params, require_weights_file
 
 log = logging.getLogger(__name__)
 
@@ -319,7 +319,7 @@ class RAFTFlow(FlowBackend):
 def make_flow_backend(name: str, **kw) -> FlowBackend:
     """Build a flow backend: 'dis' (DISParams fields) or 'raft' (RAFTParams fields)."""
     if name == "dis":
-        return DISFlow(DISParams(**kw))
+        return DISFlow(backend_params(DISParams, kw, "flow_params of the dis flow backend"))
     if name == "raft":
-        return RAFTFlow(RAFTParams(**kw))
+        return RAFTFlow(backend_params(RAFTParams, kw, "flow_params of the raft flow backend"))
     raise ValueError(f"optical_flow.backend must be 'dis' or 'raft', got {name!r}")

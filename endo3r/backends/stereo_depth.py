@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.backends import require_weights_file
+from endo3r.backends import backend_params, require_weights_file
 
 log = logging.getLogger(__name__)
 
@@ -635,7 +635,8 @@ def reduce_depth(
 def make_stereo_backend(name: str, **kw) -> SGBMStereo | TorchScriptStereo:
     """Build a stereo backend by name ('sgbm' or 'torchscript'); keyword arguments are its params' fields."""
     if name == "sgbm":
-        return SGBMStereo(SGBMParams(**kw))
+        return SGBMStereo(backend_params(SGBMParams, kw, "params of the sgbm stereo backend"))
     if name == "torchscript":
-        return TorchScriptStereo(TorchScriptStereoParams(**kw))
+        params = backend_params(TorchScriptStereoParams, kw, "params of the torchscript stereo backend")
+        return TorchScriptStereo(params)
     raise ValueError(f"stereo_depth.backend must be 'sgbm' or 'torchscript', got {name!r}")

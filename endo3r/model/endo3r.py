@@ -22,6 +22,9 @@ from endo3r.model.config import ModelConfig
 from endo3r.model.dust3r import DUSt3R
 from endo3r.model.memory import AppendAllMemory, FrameState, MemoryPolicy, memory_attention
 
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+"""The `torch.compile` modes `Endo3R.compile_static` (the `compile=` option) takes."""
+
 
 def _key_head(ce: int, cd: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(ce + cd, ce + cd), nn.GELU(), nn.Linear(ce + cd, ce))
@@ -128,6 +131,8 @@ class Endo3R(nn.Module):
         Returns:
             self (for chaining).
         """
+        if mode not in COMPILE_MODES:  # torch.compile would fail deep inside, with a traceback
+            raise ValueError(f"compile={mode!r}: expected one of {list(COMPILE_MODES)} (or null: eager)")
         done = getattr(self, "_compiled_mode", None)
         if done is not None:  # a second Reconstructor over the same network (e.g. eval's FPS runs)
             if done != mode:
