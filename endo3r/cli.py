@@ -26,6 +26,7 @@ import re
 import shlex
 import shutil
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
@@ -194,6 +195,22 @@ def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str
     else:
         head = " ".join([_python(), "-m", PYTHON_MODULES.get(module, module), *lead])
     return f"{head} {rendered}" if rendered else head
+
+
+def prepare_line(mix: str, args: Iterable[str] = (), cwd: str | Path | None = None) -> str:
+    """The prepare command of `mix` with the prepare arguments `args`, as the user can run it from here: `make
+    prepare-data MIX=<mix> ARGS='...'` in a clone (its Makefile has the target; the recipe passes mix= itself, so
+    `next_command` cannot build it), else `endo3r prepare mix=<mix> ...`, or `<python> -m endo3r.cli prepare ...`
+    without the script on PATH."""
+    args = [str(a) for a in args]
+    try:
+        lines = (Path(cwd or os.getcwd()) / "Makefile").read_text(errors="replace").splitlines()
+    except OSError:
+        lines = []
+    if any((m := _TARGET.match(line)) and m.group(1) == "prepare-data" for line in lines):
+        return f"make prepare-data MIX={mix}" + (f" ARGS={shlex.quote(shlex.join(args))}" if args else "")
+    head = "endo3r prepare" if shutil.which("endo3r") else f"{_python()} -m endo3r.cli prepare"
+    return " ".join([head, shlex.quote(f"mix={mix}"), *(_shell_arg(a) for a in args)])
 
 
 def usage() -> str:

@@ -142,3 +142,20 @@ def test_a_resumed_launch_names_its_checkpoint_once(tmp_path, monkeypatch, caplo
     with caplog.at_level(logging.INFO, logger="endo3r.training.train"):
         assert train.main(["model=tiny", f"run_dir={run_dir}", "trainer.max_steps=3"]) == 0
     assert not [r for r in caplog.records if r.getMessage().startswith("resume checkpoint:")]
+
+
+def test_the_prepare_line_is_the_make_target_in_a_clone_and_the_script_elsewhere(tmp_path, monkeypatch):
+    from endo3r.cli import prepare_line
+
+    args = ["--datasets", "scared", "datasets.scared.source.root=my data"]
+    assert prepare_line("hybrid", args, cwd=REPO) == (
+        "make prepare-data MIX=hybrid ARGS='--datasets scared '\"'\"'datasets.scared.source.root=my data'\"'\"''"
+    )
+    assert prepare_line("synthetic", cwd=REPO) == "make prepare-data MIX=synthetic"
+    # outside a clone `make prepare-data` has no rule: the script, with the keys as prepare takes them
+    monkeypatch.setenv("PATH", _path_with(tmp_path, script=True))
+    line = prepare_line("hybrid", args, cwd=tmp_path)
+    assert line == "endo3r prepare mix=hybrid --datasets scared 'datasets.scared.source.root=my data'"
+    assert shlex.split(line)[2:] == ["mix=hybrid", *args]
+    monkeypatch.setenv("PATH", str(tmp_path / "bin_with") + "_missing")
+    assert prepare_line("hybrid", cwd=tmp_path).endswith(" -m endo3r.cli prepare mix=hybrid")

@@ -39,7 +39,7 @@ from omegaconf import OmegaConf
 from tqdm import tqdm
 
 from endo3r import paths
-from endo3r.cli import error_line
+from endo3r.cli import error_line, prepare_line
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
 
 logger = logging.getLogger(__name__)
@@ -568,7 +568,7 @@ def next_command(
     if root is not None:
         args.append(f"datasets.{datasets[0]}.source.root={root}")
     args += list(overrides)
-    return f"make prepare-data MIX={mix}" + (f" ARGS={shlex.quote(shlex.join(args))}" if args else "")
+    return prepare_line(mix, args)
 
 
 def _common_mix(datasets: list[str], configs_dir: Path) -> str | None:
@@ -811,7 +811,7 @@ def main(argv: list[str] | None = None) -> int:
         problem = plan_problem(configs_dir, prepare_mix, [*root_override, *given], names)
     everything_ok = n_ok == len(reports) and not fatal and problem is None
     if problem is not None:  # never print a command as the next step that would fail at once
-        print(f"make prepare-data cannot work yet: {problem}")
+        print(f"prepare cannot work yet: {problem}")
     elif everything_ok:
         print(f"next: {command}")
     else:

@@ -12,7 +12,6 @@ and rectified frames.
 from __future__ import annotations
 
 import logging
-import shlex
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,8 +35,9 @@ FRAME_SOURCES = ("raw", "rectified")
 
 def prepare_command(mix: str, dataset: str, overrides: list[str]) -> str:
     """The `make prepare-data` command that writes `dataset`'s `rectify` output of `mix` under these overrides."""
-    args = shlex.join(["--only", STAGE, "--datasets", dataset, *overrides])
-    return f"make prepare-data MIX={mix} ARGS={shlex.quote(args)}"
+    from endo3r.cli import prepare_line
+
+    return prepare_line(mix, ["--only", STAGE, "--datasets", dataset, *overrides])
 
 
 def mixes_listing(dataset: str, configs_dir: Path) -> list[str]:

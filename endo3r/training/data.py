@@ -79,7 +79,6 @@ import json
 import logging
 import os
 import random
-import shlex
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,8 +223,9 @@ def _clip_count(value: Any) -> int | None:
 
 def prepare_hint(mix: str, overrides: list[str]) -> str:
     """The command that makes the shards this training run needs."""
-    args = f" ARGS={shlex.quote(' '.join(overrides))}" if overrides else ""
-    return f"make prepare-data MIX={mix}{args}"
+    from endo3r.cli import prepare_line
+
+    return prepare_line(mix, overrides)
 
 
 def find_pack_sources(
