@@ -67,7 +67,7 @@ class ReconstructorOptions:
     """Model config name under configs/model/ or a YAML path; null = the one the checkpoint records (a training
     last.ckpt or its export), else the one its weights' shapes fit (full for the public files)."""
     policy: str = "endo3r"
-    """Memory policy name: endo3r (the paper), endo3r_released, spann3r."""
+    """Memory policy name: endo3r (the paper), endo3r_released, spann3r, append_all (unbounded: training's)."""
     policy_params: dict = field(default_factory=dict)
     """Parameters of the memory policy."""
     flow: str | None = "dis"

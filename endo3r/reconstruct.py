@@ -789,7 +789,9 @@ class Reconstructor:
         produced = 0
         if max_frames is not None:  # cut before the loop: a frame past max_frames is never read (nor counted read)
             frames = itertools.islice(frames, max_frames)
+        seen = 0
         for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame", total=total)):
+            seen = i + 1
             try:
                 res = self.step(image)
             except FrameSizeError as err:
@@ -805,7 +807,9 @@ class Reconstructor:
             yield res
         if not produced:
             name = source.source if source is not None else "the input frames"
-            raise ValueError(f"{name}: needs at least 2 frames to reconstruct")
+            stride = getattr(source, "stride", 1)
+            given = f" (stride={stride} kept {seen} of its {source.frames_read} frames)" if stride != 1 else ""
+            raise ValueError(f"{name}: needs at least 2 frames to reconstruct{given}")
 
     def run(
         self, source: str | Path | FrameSource | Iterable[np.ndarray], max_frames: int | None = None

@@ -308,3 +308,23 @@ def test_backend_params_name_unknown_keys_and_compile_static_refuses_a_mode():
         make_stereo_backend("sgbm", num_disparity=64)
     with pytest.raises(ValueError, match=r"compile='fast': expected one of"):
         Endo3R(load_model_config("tiny")).compile_static("fast")
+
+
+def test_a_port_out_of_range_is_an_argument_error(tmp_path, capsys):
+    from endo3r.export.view import main as view
+
+    with pytest.raises(SystemExit) as exit_:
+        view([str(tmp_path), "--port", "80000"])
+    assert exit_.value.code == 2 and "a TCP port is 0 to 65535, got 80000" in capsys.readouterr().err
+
+
+def test_a_stride_that_leaves_one_frame_names_it(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    for i in range(5):
+        cv2.imwrite(str(tmp_path / f"{i:03d}.png"), np.full((48, 64, 3), 30 * i, np.uint8))
+    args = ["reconstruct", f"input={tmp_path}", "random_init=true", "model=tiny", f"out={tmp_path / 'out'}"]
+    assert main([*args, "stride=5"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    assert "needs at least 2 frames to reconstruct (stride=5 kept 1 of its 5 frames)" in line

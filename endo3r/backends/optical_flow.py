@@ -322,4 +322,5 @@ def make_flow_backend(name: str, **kw) -> FlowBackend:
         return DISFlow(backend_params(DISParams, kw, "flow_params of the dis flow backend"))
     if name == "raft":
         return RAFTFlow(backend_params(RAFTParams, kw, "flow_params of the raft flow backend"))
-    raise ValueError(f"optical_flow.backend must be 'dis' or 'raft', got {name!r}")
+    # named as both callers take it: reconstruct's flow= and the optical_flow stage's backend
+    raise ValueError(f"flow backend must be 'dis' or 'raft' (flow= / stages.optical_flow.params.backend), got {name!r}")

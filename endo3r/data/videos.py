@@ -106,7 +106,9 @@ class VideosDataset(MonoVideoDataset):
         """Args: root: the folder holding the videos (any depth). options: `Options` fields."""
         super().__init__(root, options)
         if not self.options.video_globs:
-            raise ValueError(f"{self.name}.options.video_globs: expected at least one glob, got an empty list")
+            raise ValueError(
+                f"datasets.{self.name}.source.options.video_globs: expected at least one glob, got an empty list"
+            )
 
     def find_videos(self) -> list[Path]:
         """Every visible file matching any of `video_globs` and none of `exclude_globs`, once each, in natural order
@@ -134,7 +136,8 @@ class VideosDataset(MonoVideoDataset):
         videos = self.find_videos()
         if not videos:
             raise DataError(
-                f"{self.root}: no videos match {list(self.options.video_globs)} ({self.name}.options.video_globs)"
+                f"{self.root}: no videos match {list(self.options.video_globs)} "
+                f"(datasets.{self.name}.source.options.video_globs)"
             )
         by_id: dict[str, Path] = {}
         for video in videos:
@@ -142,7 +145,7 @@ class VideosDataset(MonoVideoDataset):
             if seq_id in by_id:
                 raise DataError(
                     f"{by_id[seq_id]} and {video}: both give sequence id {seq_id!r}; rename one, or leave one out "
-                    f"with {self.name}.options.exclude_globs"
+                    f"with datasets.{self.name}.source.options.exclude_globs"
                 )
             by_id[seq_id] = video
         announced = (self.name, str(self.root), len(by_id))

@@ -375,7 +375,9 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
         "Without a mask nothing of this is written.",
     )
     parser.add_argument("out_dir", type=Path, help="folder written by python -m endo3r.reconstruct (out=...)")
-    parser.add_argument("--to", default=",".join(FORMATS), help=f"comma-separated formats: {', '.join(FORMATS)}")
+    parser.add_argument(
+        "--to", default=",".join(FORMATS), help=f"comma-separated formats: {', '.join(FORMATS)} (default: all of them)"
+    )
     parser.add_argument("--text", action="store_true", help="also write the COLMAP model as .txt files")
     parser.add_argument(
         "--keep-failed-poses",

@@ -562,6 +562,17 @@ def build_viewer(
     return handles
 
 
+def _tcp_port(text: str) -> int:
+    """argparse type of --port: a TCP port number, 0 (any free one) to 65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 0 to 65535, got {port}")
+    return port
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port nothing listens on right now (the OS picks it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -614,7 +625,7 @@ def main(argv: list[str] | None = None) -> None:
         prog="python -m endo3r.export.view", description="Browse an endo3r.reconstruct folder in 3D (viser)."
     )
     parser.add_argument("out_dir", type=Path, help="folder written by python -m endo3r.reconstruct (out=...)")
-    parser.add_argument("--port", type=int, default=8080, help="TCP port of the viewer (default 8080)")
+    parser.add_argument("--port", type=_tcp_port, default=8080, help="TCP port of the viewer (default 8080)")
     parser.add_argument(
         "--host",
         default="127.0.0.1",

@@ -763,6 +763,14 @@ class ResultWriter:
                 self.out / "points.ply", len(xyz), self.fusion.voxel, dropped, self.fusion.min_views,
                 self.fusion.dropped_isolated, self.fusion.min_neighbors,
             )  # fmt: skip
+        if self._n_pts == 0 and self.frames > len(self.pose_failed):
+            # an empty cloud reads as a broken run in a viewer or an export: say which setting left it empty
+            logger.warning(
+                "%s: no point is above conf_thresh=%g in any frame%s, so points.ply is empty (the depth maps and "
+                "cameras are written); a lower conf_thresh keeps more points",
+                self.out / "points.ply", self.conf_thresh,
+                "" if self.fusion is None else " or kept by the voxel filters (min_views, min_neighbors)",
+            )  # fmt: skip
         if self.pose_failed:
             logger.warning(
                 "%s: the camera fit failed for %d of %d frames (meta.json pose_failed_frames); exports leave them out",

@@ -424,3 +424,16 @@ def test_a_first_frame_without_depth_does_not_fix_the_png_range(tmp_path):
     second = cv2.imread(str(tmp_path / "rec" / "depth" / "000001.png"), cv2.IMREAD_UNCHANGED)
     assert not first.any() and second.all()
     np.testing.assert_allclose(second / meta["depth_png_scale"], clip[1].depth, atol=1 / meta["depth_png_scale"])
+
+
+def test_an_empty_point_cloud_is_warned_about_naming_conf_thresh(tmp_path, caplog):
+    clip = gt_results()
+    with caplog.at_level("WARNING", logger="endo3r.export.writer"):
+        meta = save_results(clip, tmp_path / "rec", conf_thresh=1e9)
+    assert meta["ply_points"] == 0
+    (line,) = [r.getMessage() for r in caplog.records if "points.ply is empty" in r.getMessage()]
+    assert "conf_thresh=1e+09" in line
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="endo3r.export.writer"):
+        save_results(clip, tmp_path / "rec2")
+    assert not [r for r in caplog.records if "points.ply is empty" in r.getMessage()]
