@@ -146,6 +146,37 @@ class SceneRenderer:
         )
         # Both lenses sit behind the same kind of scope optics: one image circle, centred on each sensor.
         self.fov = fov_gain(w, h, cfg.fov_radius, cfg.fov_rim_px) if cfg.fov_radius > 0 else None
+        self._check_cameras_inside()
+
+    def _check_cameras_inside(self) -> None:
+        """Refuse settings whose camera path leaves the cavity: rays from outside the wall see its back or nothing,
+        and the depth would be NaN or negative instead of the closed scene's everywhere-positive ground truth.
+
+        Checked at every instant an image integrates over, for both lenses, against the undeformed wall shrunk by
+        the deepest breathing (the instrument's bulge only pushes the wall outward).
+        """
+        cfg = self.cfg
+        shrink = 1.0 - abs(self.tissue.breathing_amp)
+        half = 0.5 * cfg.motion_blur_exposure_s if cfg.motion_blur_samples > 1 else 0.0
+        for index in range(cfg.num_frames):
+            t0 = index / cfg.fps
+            for t in (t0 - half, t0, t0 + half):
+                T_wc = self.trajectory.T_wc(t)
+                for lens, T in (("left", T_wc), ("right", T_wc @ self.T_lr)):
+                    q = (T[:3, 3] - self.tissue.center) / self.tissue.axes
+                    r = float(np.linalg.norm(q))
+                    if r == 0.0:
+                        continue
+                    relief, _ = self.tissue.relief((q / r).astype(np.float32).reshape(3, 1))
+                    wall = (1.0 + float(relief[0])) * shrink
+                    if r >= wall:
+                        raise ValueError(
+                            f"SyntheticConfig: the {lens} camera leaves the tissue cavity at frame {index} "
+                            f"(t = {t:.3g} s; {r / wall:.2f}x the wall's distance from the centre): it starts at the "
+                            f"origin and travels travel_mm={cfg.travel_mm:g} along the cavity axis, whose centre is "
+                            f"cavity_offset_mm={cfg.cavity_offset_mm:g} ahead, semi-axes cavity_axes_mm="
+                            f"{tuple(cfg.cavity_axes_mm)}; keep the path inside (a smaller travel_mm or offset)"
+                        )
 
     def _sub_times(self, t: float) -> list[float]:
         """Instants whose renders average into the exposure centred on t (just [t] without motion blur)."""

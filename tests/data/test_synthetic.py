@@ -278,3 +278,13 @@ def test_bad_config_and_bad_file(tmp_path):
     np.savez(tmp_path / "bad.npz", left=np.zeros(3))
     with pytest.raises(DataError, match="lacks key"):
         load_npz(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize(
+    ("kw", "lens"), [({"cavity_offset_mm": 80.0}, "left"), ({"travel_mm": 150.0, "speed_mm_s": 200.0}, "left")]
+)
+def test_settings_that_take_the_camera_out_of_the_cavity_are_refused(kw, lens):
+    # from outside the wall the depth would be NaN or negative: the clip would break its own ground-truth contract
+    cfg = SyntheticConfig(num_frames=3, width=32, height=24, texture_face_px=16, vessel_trees=2, fps=2.0, **kw)
+    with pytest.raises(ValueError, match=rf"the {lens} camera leaves the tissue cavity at frame \d"):
+        generate(cfg)
