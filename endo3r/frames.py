@@ -326,6 +326,22 @@ class FrameSource:
         (hs, ws), (hd, wd) = stored.shape[:2], shown.shape[:2]
         return f"{path.name} is stored {ws}x{hs}; its EXIF orientation tag rotates it to {wd}x{hd}"
 
+    def open_error(self) -> Exception | None:
+        """What reading would fail with at once (a path that does not exist, a folder without images, a capture
+        OpenCV cannot open), or None; lets a command refuse the input before slow work such as loading a model."""
+        if self._capture is not None:
+            return None if self._capture.isOpened() else ValueError(f"{self.name}: OpenCV cannot open it as a video")
+        if self._files is not None:
+            return (
+                None
+                if self._files
+                else ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+            )
+        return FileNotFoundError(
+            f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
+            "or a stream URL)"
+        )
+
     def __iter__(self) -> Iterator[np.ndarray]:
         if self._iterated:
             # a second pass would silently yield nothing (a capture reads forward only)
@@ -338,7 +354,7 @@ class FrameSource:
             yield from self._read_capture()
         elif self._files is not None:
             if not self._files:
-                raise ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+                raise self.open_error()
             self.frames_declared = len(self._files)
             for j in range(0, len(self._files), self.stride):
                 image = self._read_image(self._files[j], j // self.stride)
@@ -346,15 +362,12 @@ class FrameSource:
                 yield select_view(image, self.view, str(self._files[j]), j // self.stride)
             self.frames_read, self.ended = len(self._files), True
         else:
-            raise FileNotFoundError(
-                f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
-                "or a stream URL)"
-            )
+            raise self.open_error()
 
     def _read_capture(self) -> Iterator[np.ndarray]:
         try:
             if not self._capture.isOpened():
-                raise ValueError(f"{self.name}: OpenCV cannot open it as a video")
+                raise self.open_error()
             declared = self.frames_declared = self.source_count  # now: gone once the capture is released
             while True:
                 if self.frames_read % self.stride:  # demuxed, not decoded: a stride of 25 costs little more

@@ -901,11 +901,19 @@ def main(argv: list[str] | None = None) -> dict:
             raise ValueError(f"endo3r.reconstruct: export={cfg.export} needs the frames: set images=true")
     if cfg.fps is not None and not cfg.fps > 0:
         raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
-    loaded = load_network(cfg, "endo3r.reconstruct")  # the checkpoint's one read
-    rec = build_reconstructor(loaded.model, cfg)
-    metric = loaded.metric  # meta.json's `units`: mm only when the file says so
-    # one open for the frames, the progress bar's count and the fps
+    # one open for the frames, the progress bar's count and the fps; before the model, so a missing file, an absent
+    # camera or an unreadable video is reported without waiting for a checkpoint to load
     source = open_frames(cfg.input, view=cfg.view, stride=cfg.stride)
+    try:
+        error = source.open_error()
+        if error is not None:
+            raise error
+        loaded = load_network(cfg, "endo3r.reconstruct")  # the checkpoint's one read
+        rec = build_reconstructor(loaded.model, cfg)
+    except BaseException:
+        source.close()
+        raise
+    metric = loaded.metric  # meta.json's `units`: mm only when the file says so
     # the folder's frames are every stride-th of the source's: their own rate gives t = index * stride / fps
     fps = (cfg.fps if cfg.fps is not None else (source.fps or 1.0)) / cfg.stride
     writer: ResultWriter | None = None

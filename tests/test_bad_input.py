@@ -291,6 +291,11 @@ def test_eval_of_a_raw_dataset_that_is_not_there_names_the_folder_and_endo3r_raw
 )
 def test_a_bad_compile_mode_or_flow_param_is_one_line(tmp_path, capsys, arg, message):
     # both reached torch.compile / the params dataclass and ended as a traceback
+    import cv2
+    import numpy as np
+
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
     assert main(["reconstruct", f"input={tmp_path}", "random_init=true", "model=tiny", arg]) == 2
     line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
     assert re.search(message, line), line
@@ -328,3 +333,11 @@ def test_a_stride_that_leaves_one_frame_names_it(tmp_path, capsys):
     assert main([*args, "stride=5"]) == 2
     line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
     assert "needs at least 2 frames to reconstruct (stride=5 kept 1 of its 5 frames)" in line
+
+
+def test_reconstruct_reports_a_missing_input_before_loading_any_checkpoint(tmp_path, capsys):
+    # the input is opened first: a wrong path must not wait for (or be hidden behind) a multi-GB checkpoint load
+    args = ["reconstruct", f"input={tmp_path / 'no_such.mp4'}", f"ckpt={tmp_path / 'no_such.pth'}"]
+    assert main(args) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    assert "no_such.mp4" in line and "no_such.pth" not in line

@@ -80,6 +80,11 @@ def test_reconstruct_module_entry_prints_input_errors_as_one_line(tmp_path, caps
     # `make reconstruct` runs `python -m endo3r.reconstruct`, whose entry is `cli`: no traceback for a bad input
     from endo3r.reconstruct import cli
 
+    import cv2
+    import numpy as np
+
+    for i in range(2):  # a readable input: the missing checkpoint is what is wrong
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
     assert cli([f"ckpt={tmp_path / 'no_such.pth'}", f"input={tmp_path}"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("endo3r.reconstruct: error:") and "no_such.pth" in err
