@@ -78,10 +78,10 @@ def test_train_answers_help_with_its_nested_options(capsys):
 
 def test_reconstruct_module_entry_prints_input_errors_as_one_line(tmp_path, capsys):
     # `make reconstruct` runs `python -m endo3r.reconstruct`, whose entry is `cli`: no traceback for a bad input
-    from endo3r.reconstruct import cli
-
     import cv2
     import numpy as np
+
+    from endo3r.reconstruct import cli
 
     for i in range(2):  # a readable input: the missing checkpoint is what is wrong
         cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
