@@ -245,6 +245,7 @@ def find_pack_sources(
         ValueError: config problems; a dataset with too few sequences to hold `val_sequences` out.
     """
     import pipeline
+    from endo3r.backends import WeightsNotFoundError
     from pipeline.keys import HASH_CACHE_NAME, FileHashCache
     from pipeline.plan import load_final, plan_dataset
     from pipeline.store import MANIFEST_NAME
@@ -267,6 +268,12 @@ def find_pack_sources(
             continue
         try:
             plan = plan_dataset(cfg, ds, hashes)
+        except WeightsNotFoundError as e:
+            # planning asks for the stages' weights: a prepare that ran without them had other overrides
+            raise FileNotFoundError(
+                f"{e}; if make prepare-data ran with other stage settings (e.g. "
+                "stages.video_depth.params.backend=none), give training the same ones: data.prepare_overrides=[...]"
+            ) from e
         except FileNotFoundError as e:  # raw data absent (or a synthetic root not rendered yet): prepare comes first
             raise FileNotFoundError(f"{e}; prepare the training data first: {hint}") from e
         if "pack" not in plan.stages:

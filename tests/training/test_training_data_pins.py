@@ -71,3 +71,16 @@ def test_a_prepare_override_the_mix_cannot_take_names_data_prepare_overrides(tmp
 
     with pytest.raises(ValueError, match=r"^data\.prepare_overrides \(with mix=hybrid\): datasets\.synthetic: not in"):
         find_pack_sources(configs_dir(), "hybrid", str(tmp_path), ["datasets.synthetic.source.generate.frames=12"], 1)
+
+
+def test_missing_stage_weights_point_at_data_prepare_overrides(tmp_path):
+    # prepared with a setting that needs no weights, trained without it: planning asks for the weights, and the
+    # fix is to give training the prepare's overrides, not to prepare again
+    from endo3r.paths import configs_dir
+    from endo3r.training.data import find_pack_sources
+
+    model = tmp_path / "no_depth_anything_here"
+    overrides = [f"datasets.videos.source.root={tmp_path}"]
+    overrides.append(f"stages.video_depth.params.depth_anything_v2.model={model}")
+    with pytest.raises(FileNotFoundError, match=r"no_depth_anything_here.*same ones: data\.prepare_overrides=\["):
+        find_pack_sources(configs_dir(), "videos", str(tmp_path / "cache"), overrides, 0)
