@@ -515,9 +515,13 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         )
     if cfg.init_ckpt and not resuming and not Path(cfg.init_ckpt).expanduser().is_file():
         # read only when the fit starts (after the data setup and config.yaml): say it before any of that
+        from endo3r.model.checkpoint import SOURCES
+
+        # null only where the recipe trains from scratch: a GT-free recipe (finetune_videos) learns nothing from it
+        null = "" if float(cfg.loss.weights.get("conf", 0.0)) <= 0 else ", or init_ckpt=null for random weights"
         raise FileNotFoundError(
             f"config key init_ckpt: checkpoint file {cfg.init_ckpt} not found (a DUSt3R / MonST3R / Spann3R / "
-            "Endo3R file; pass init_ckpt=<file>, or init_ckpt=null for random weights)"
+            f"Endo3R file; pass init_ckpt=<file>{null}). Public weights: {SOURCES}"
         )
     L.seed_everything(cfg.seed, workers=True)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())

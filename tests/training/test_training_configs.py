@@ -89,3 +89,16 @@ def test_a_missing_init_checkpoint_fails_before_the_data_setup(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"init_ckpt: checkpoint file .*x\.pth not found"):
         run(cfg)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(("exp", "offers_null"), [("debug", True), ("finetune_videos", False)])
+def test_a_missing_init_checkpoint_says_where_weights_come_from(tmp_path, exp, offers_null):
+    # a GT-free recipe (no L_conf) learns nothing from random weights: null is offered only where L_conf trains
+    from endo3r.training.train import run
+
+    missing = f"init_ckpt={tmp_path / 'x.pth'}"
+    cfg = compose([f"exp={exp}", f"cache_root={tmp_path / 'no_cache'}", f"run_dir={tmp_path / 'run'}", missing])
+    with pytest.raises(FileNotFoundError) as err:
+        run(cfg)
+    assert "Public weights: DUSt3R:" in str(err.value) and "endo3r.pth from the wrld/Endo3R README" in str(err.value)
+    assert ("init_ckpt=null" in str(err.value)) == offers_null
