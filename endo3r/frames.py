@@ -330,7 +330,16 @@ class FrameSource:
         """What reading would fail with at once (a path that does not exist, a folder without images, a capture
         OpenCV cannot open), or None; lets a command refuse the input before slow work such as loading a model."""
         if self._capture is not None:
-            return None if self._capture.isOpened() else ValueError(f"{self.name}: OpenCV cannot open it as a video")
+            if self._capture.isOpened():
+                return None
+            if self.kind == "device":
+                return ValueError(
+                    f"{self.name}: cannot be opened (no camera at that index, e.g. /dev/video{self.source} on Linux, "
+                    "or another program holds it)"
+                )
+            if self.kind == "stream":
+                return ValueError(f"{self.name}: cannot be opened (check the URL and that the stream is live)")
+            return ValueError(f"{self.name}: OpenCV cannot open it as a video")
         if self._files is not None:
             return (
                 None

@@ -158,3 +158,10 @@ def test_unreadable_inputs_fail_at_the_first_frame_as_before(tmp_path):
     assert frames.open_frames(empty).count == 0
     with pytest.raises(ValueError, match=f"{empty}: no images"):
         next(iter(frames.open_frames(empty)))
+
+
+def test_a_capture_device_that_is_not_there_says_so_before_any_frame():
+    # "OpenCV cannot open it as a video" reads wrong for a camera index: say what to check
+    with frames.open_frames("9") as src:
+        err = src.open_error()
+    assert isinstance(err, ValueError) and str(err).startswith("capture device 9: cannot be opened (no camera at")
