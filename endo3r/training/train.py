@@ -583,6 +583,8 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         with warnings.catch_warnings():
             if resuming:  # the checkpoints being resumed are in it: Lightning's warning about that is noise here
                 warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
+            # Lightning's own use of a torch API torch 2.14 deprecates, once per batch fetch: not the user's to fix
+            warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
             # an explicit path: Lightning's "last" would not see the SLURM hpc checkpoints (see resume_checkpoint)
             trainer.fit(module, datamodule=dm, ckpt_path=str(resume_from) if resuming else None)
     except SIGTERMException:

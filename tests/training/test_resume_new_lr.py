@@ -106,6 +106,7 @@ def resumed(shards, tmp_path_factory):
 def test_a_resume_does_not_warn_that_its_checkpoint_folder_is_not_empty(resumed):
     # the folder holds the checkpoint being resumed: Lightning's "exists and is not empty" is noise there
     assert not [w for w in resumed["resume_warnings"] if "exists and is not empty" in w]
+    assert not [w for w in resumed["resume_warnings"] if "LeafSpec" in w]  # Lightning's own deprecated torch call
 
 
 @pytest.mark.filterwarnings("ignore")
