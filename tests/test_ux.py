@@ -214,8 +214,12 @@ def test_truncated_checkpoint_is_one_line_naming_the_file(tmp_path, capsys):
     bad.write_bytes(good.read_bytes()[:40])  # a download cut short
     empty = tmp_path / "empty.pth"
     empty.write_bytes(b"")
+    frames = tmp_path / "frames"  # a readable input (checked first): the checkpoint is what is wrong
+    frames.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(frames / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
     for path in (bad, empty):
-        assert main(["reconstruct", f"input={tmp_path}", f"ckpt={path}", "model=tiny"]) == 2
+        assert main(["reconstruct", f"input={frames}", f"ckpt={path}", "model=tiny"]) == 2
         err = capsys.readouterr().err
         assert f"{path}: not a readable checkpoint" in err and "Traceback" not in err
 

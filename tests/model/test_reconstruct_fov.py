@@ -6,6 +6,7 @@ that widens over the clip, and random points outside it; the frames are painted 
 
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -129,7 +130,7 @@ def test_fov_false_is_todays_behaviour_and_no_surround_changes_nothing(scene):
     assert all(r.fov.all() for r in runs["fov=True, no surround"])
 
 
-def test_options_thread_fov_through_and_reject_unknown_params(scene):
+def test_options_thread_fov_through_and_reject_unknown_params(scene, tmp_path):
     model = GroundTruthModel(scene.pts)
     rec = build_reconstructor(model, ReconstructorOptions(policy="append_all", flow=None, fov=False))
     assert rec.fov is False
@@ -139,7 +140,9 @@ def test_options_thread_fov_through_and_reject_unknown_params(scene):
     with pytest.raises(ValueError, match=r"fov_params: unknown key\(s\) \['dark_level'\].*dark_dn"):
         build_reconstructor(model, ReconstructorOptions(policy="append_all", flow=None, fov_params={"dark_level": 5}))
     with pytest.raises(ValueError, match=r"fov_params: unknown key\(s\) \['blur'\]"):  # the CLI, before any frame
-        main(["input=missing.mp4", "random_init=true", "model=tiny", "flow=null", "fov_params.blur=3"])
+        for i in range(2):  # a readable input (checked first): the bad option is what is wrong
+            cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
+        main([f"input={tmp_path}", "random_init=true", "model=tiny", "flow=null", "fov_params.blur=3"])
 
 
 def test_reset_forgets_the_previous_streams_view(scene):
