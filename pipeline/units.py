@@ -483,12 +483,36 @@ def _claim(task: UnitTask) -> tuple[str | None, int | None, UnitRecord | None]:
                     release(fd)
                     return FOUND, None, rec
                 _fresh_dir(out_dir, parents=False)
+                _drop_record_temporaries(task.partial, task.unit)
             except BaseException:
                 release(fd)
                 raise
         return None, fd, None
     _fresh_dir(out_dir, parents=True)
+    _drop_record_temporaries(task.partial, task.unit)
     return None, fd, None
+
+
+_TMP_HEX = 8  # `store.atomic_write`'s temporaries: TMP_PREFIX + 8 hex digits + "-" + the final name
+
+
+def _drop_record_temporaries(partial: Path, unit: str) -> None:
+    """Remove the temporaries of this unit's record and failure report that a killed writer left (a worker killed
+    while it wrote them: a pool whose other worker crashed terminates it). Only the unit's claimer writes those two
+    files, so under the claim none of them is another writer's live temporary; the promotion's sweep would keep
+    them in a stage that stays partial."""
+    for path in (record_path(partial, unit), failed_path(partial, unit)):
+        if not path.parent.is_dir():
+            continue
+        for e in os.scandir(path.parent):
+            name = e.name
+            if (
+                name.startswith(TMP_PREFIX)
+                and name[len(TMP_PREFIX) + _TMP_HEX : len(TMP_PREFIX) + _TMP_HEX + 1] == "-"
+                and name[len(TMP_PREFIX) + _TMP_HEX + 1 :] == path.name
+            ):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(e.path)
 
 
 def _fresh_dir(out_dir: Path, parents: bool) -> None:
