@@ -326,9 +326,10 @@ class FrameSource:
         (hs, ws), (hd, wd) = stored.shape[:2], shown.shape[:2]
         return f"{path.name} is stored {ws}x{hs}; its EXIF orientation tag rotates it to {wd}x{hd}"
 
-    def open_error(self) -> Exception | None:
+    def open_error(self, max_frames: int | None = None) -> Exception | None:
         """What reading would fail with at once (a path that does not exist, a folder without images, a capture
-        OpenCV cannot open), or None; lets a command refuse the input before slow work such as loading a model."""
+        OpenCV cannot open, a folder file that is no image among the first `max_frames` kept by the stride), or
+        None; lets a command refuse the input before slow work such as loading a model."""
         if self._capture is not None:
             if self._capture.isOpened():
                 return None
@@ -341,11 +342,18 @@ class FrameSource:
                 return ValueError(f"{self.name}: cannot be opened (check the URL and that the stream is live)")
             return ValueError(f"{self.name}: OpenCV cannot open it as a video")
         if self._files is not None:
-            return (
-                None
-                if self._files
-                else ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
-            )
+            if not self._files:
+                return ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+            # OpenCV reads only each file's signature here (microseconds): a file that is not an image at all would
+            # otherwise fail the run at its frame, after every frame before it ran (a truncated one still does)
+            kept = self._files[:: self.stride][:max_frames]  # the files a run will read, no others
+            bad = next((p for p in kept if not cv2.haveImageReader(str(p))), None)
+            if bad is not None:
+                return ValueError(
+                    f"{bad}: not a readable image (its first bytes are no image format OpenCV reads); move it out of "
+                    f"the folder {self.name}"
+                )
+            return None
         return FileNotFoundError(
             f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
             "or a stream URL)"

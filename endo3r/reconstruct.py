@@ -905,7 +905,7 @@ def main(argv: list[str] | None = None) -> dict:
     # camera or an unreadable video is reported without waiting for a checkpoint to load
     source = open_frames(cfg.input, view=cfg.view, stride=cfg.stride)
     try:
-        error = source.open_error()
+        error = source.open_error(cfg.max_frames)
         if error is not None:
             raise error
         loaded = load_network(cfg, "endo3r.reconstruct")  # the checkpoint's one read

@@ -341,3 +341,17 @@ def test_reconstruct_reports_a_missing_input_before_loading_any_checkpoint(tmp_p
     assert main(args) == 2
     line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
     assert "no_such.mp4" in line and "no_such.pth" not in line
+
+
+def test_a_file_in_the_folder_that_is_no_image_is_refused_before_any_frame(tmp_path, capsys):
+    # it sorts last: without the up-front check every other frame ran first and the run was then thrown away
+    import cv2
+    import numpy as np
+
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.png"), np.zeros((16, 16, 3), np.uint8))
+    (tmp_path / "zz_broken.png").write_bytes(b"this is not an image")
+    args = ["reconstruct", f"input={tmp_path}", f"ckpt={tmp_path / 'no_such.pth'}", f"out={tmp_path / 'out'}"]
+    assert main(args) == 2  # the input is what is reported, before the (missing) checkpoint
+    line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    assert f"{tmp_path / 'zz_broken.png'}: not a readable image" in line and "no_such.pth" not in line
