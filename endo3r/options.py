@@ -28,7 +28,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
 from endo3r.cli import print_help
-from endo3r.model.endo3r import COMPILE_MODES, Endo3R
+from endo3r.model.endo3r import Endo3R
 from pipeline.config import config_error_line, parse_overrides
 
 if TYPE_CHECKING:  # endo3r.reconstruct imports this module (its CLI schema subclasses ReconstructorOptions)
@@ -194,8 +194,6 @@ def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | N
 
     if opts.precision not in AMP_DTYPES:
         raise ValueError(f"precision={opts.precision!r}: expected one of {sorted(AMP_DTYPES)}")
-    if opts.compile is not None and opts.compile not in COMPILE_MODES:
-        raise ValueError(f"compile={opts.compile!r}: expected one of {list(COMPILE_MODES)} (or null: eager)")
     check_device(opts.device)
     from endo3r.backends import WeightsNotFoundError
 

@@ -429,6 +429,7 @@ def compose(
     overrides: list[str] | None = None,
     registry: Any = None,
     env: Mapping[str, str | None] | None = None,
+    where: str = "command line",
 ) -> PrepareConfig:
     """Compose the prepare configuration.
 
@@ -442,27 +443,28 @@ def compose(
         registry: a Registry / module / module name; default: the `registry` config key, imported.
         env: environment variables `${oc.env:...}` reads instead of the process's (value None: unset), e.g. those a
             recorded invocation read; variables not named here come from the process environment.
+        where: who gave `overrides`, for the messages (e.g. a training config's `data.prepare_overrides`).
 
     Raises:
         ValueError: any config problem, naming the file or override and, for keys, the valid ones.
     """
     with _reading_env(env) as scope:
-        cfg = _compose(Path(configs_dir), overrides, registry)
+        cfg = _compose(Path(configs_dir), overrides, registry, where)
     return dataclasses.replace(cfg, env_read=dict(sorted(scope.reads.items())))
 
 
-def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> PrepareConfig:
+def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, where: str) -> PrepareConfig:
     """`compose` without the environment scope."""
-    cli = parse_overrides(list(overrides or []))
-    cli_stages = _as_mapping(cli.pop("stages", None), "command line: stages")
-    cli_datasets = _as_mapping(cli.pop("datasets", None), "command line: datasets")
+    cli = parse_overrides(list(overrides or []), where)
+    cli_stages = _as_mapping(cli.pop("stages", None), f"{where}: stages")
+    cli_datasets = _as_mapping(cli.pop("datasets", None), f"{where}: datasets")
     top_valid = sorted([f.name for f in dataclasses.fields(PrepareFile)] + ["stages", "datasets"])
     for k in cli:
         if k not in top_valid:
-            raise ValueError(f"command line: unknown key {k!r}; valid keys: {top_valid}")
+            raise ValueError(f"{where}: unknown key {k!r}; valid keys: {top_valid}")
     prepare_path = configs_dir / "prepare.yaml"
     prep: PrepareFile = build_typed(
-        PrepareFile, [(str(prepare_path), _load_yaml(prepare_path, "configs")), ("command line", cli)]
+        PrepareFile, [(str(prepare_path), _load_yaml(prepare_path, "configs")), (where, cli)]
     )
     reg = load_registry(registry if registry is not None else prep.registry)
     if prep.workers < 1:
@@ -478,13 +480,13 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> P
     for s, v in cli_stages.items():
         if s not in reg.STAGES:
             raise ValueError(
-                f"command line: stages.{s}: unknown stage; valid stages: {sorted(reg.STAGES)}; {_register_hint(reg, s)}"
+                f"{where}: stages.{s}: unknown stage; valid stages: {sorted(reg.STAGES)}; {_register_hint(reg, s)}"
             )
-        check_keys(_as_mapping(v, f"command line: stages.{s}"), StageFile, f"command line: stages.{s}")
+        check_keys(_as_mapping(v, f"{where}: stages.{s}"), StageFile, f"{where}: stages.{s}")
     mix_names = [n for n, _ in mix_entries]
     for d in cli_datasets:
         if d not in mix_names:
-            raise ValueError(f"command line: datasets.{d}: not in mix {prep.mix!r}; its datasets: {mix_names}")
+            raise ValueError(f"{where}: datasets.{d}: not in mix {prep.mix!r}; its datasets: {mix_names}")
 
     stage_files: dict[str, StageFile] = {}
 
@@ -502,7 +504,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> P
         data = _load_yaml(path, f"mix {prep.mix!r} dataset {name!r}", configs_dir / "datasets")
         ds: DatasetFile = build_typed(
             DatasetFile,
-            [(str(path), data), (f"command line: datasets.{name}", _as_mapping(cli_datasets.get(name), ""))],
+            [(str(path), data), (f"{where}: datasets.{name}", _as_mapping(cli_datasets.get(name), ""))],
         )
         if ds.name != name:
             raise ValueError(f"{path}: name is {ds.name!r}, expected {name!r} (the file name)")
@@ -525,7 +527,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> P
                     (f"configs/stages/{s}.yaml: params", stage_file(s).params),
                     (f"{path}: params.{s}", _as_mapping(ds.params.get(s), f"{path}: params.{s}")),
                     (f"{mix_path}: params.{s}", _as_mapping(mix_params.get(s), f"{mix_path}: params.{s}")),
-                    (f"command line: stages.{s}.params", _as_mapping(cli_s.get("params"), "")),
+                    (f"{where}: stages.{s}.params", _as_mapping(cli_s.get("params"), "")),
                 ],
             )
             used.add(s)
@@ -550,7 +552,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any) -> P
             reg.STAGES[s].Runtime,
             [
                 (f"configs/stages/{s}.yaml: runtime", stage_file(s).runtime),
-                (f"command line: stages.{s}.runtime", _as_mapping(cli_s.get("runtime"), "")),
+                (f"{where}: stages.{s}.runtime", _as_mapping(cli_s.get("runtime"), "")),
             ],
         )
     return PrepareConfig(

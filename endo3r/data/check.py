@@ -302,15 +302,9 @@ class DatasetIssue:
     """How many folders the note says the adapter left out (0 for every other issue)."""
 
 
-def _mixes_listing(datasets: list[str], configs_dir: Path) -> str:
+def _mixes_hint(datasets: list[str], configs_dir: Path) -> str:
     """A hint naming the mixes that list every one of `datasets` (their prepare makes them), or ""."""
-    found = []
-    for path in sorted((Path(configs_dir) / "mixes").glob("*.yaml")):
-        try:
-            if set(datasets) <= set(mix_datasets(path.stem, configs_dir)):
-                found.append(path.stem)
-        except ValueError:  # a broken mix file is reported when it is the one asked for
-            continue
+    found = _common_mixes(datasets, configs_dir)
     if not found:
         return ""
     listing = f" (the mixes listing it: {', '.join(found)})" if len(found) > 1 else ""
@@ -571,12 +565,17 @@ def next_command(
     return prepare_line(mix, args)
 
 
-def _common_mix(datasets: list[str], configs_dir: Path) -> str | None:
-    """The first (by name) mix listing every one of `datasets`, or None."""
+def _common_mixes(datasets: list[str], configs_dir: Path) -> list[str]:
+    """The mixes listing every one of `datasets`, sorted by name."""
     from endo3r.evaluation.rectified import mixes_listing
 
-    common = set.intersection(*(set(mixes_listing(d, configs_dir)) for d in datasets)) if datasets else set()
-    return sorted(common)[0] if common else None
+    return sorted(set.intersection(*(set(mixes_listing(d, configs_dir)) for d in datasets))) if datasets else []
+
+
+def _common_mix(datasets: list[str], configs_dir: Path) -> str | None:
+    """The first (by name) mix listing every one of `datasets`, or None."""
+    common = _common_mixes(datasets, configs_dir)
+    return common[0] if common else None
 
 
 _CHECK_KEYS = frozenset(f.name for f in fields(CheckOptions))
@@ -740,7 +739,7 @@ def main(argv: list[str] | None = None) -> int:
         # dataset(s) with a mix (`make check-data MIX=hybrid ARGS=dataset=scared`): just those, prepared by that mix
         missing = [d for d in only if d not in listed]
         if missing:
-            hint = _mixes_listing(missing, configs_dir)
+            hint = _mixes_hint(missing, configs_dir)
             raise ValueError(f"endo3r.data.check: mix={mix} does not list {missing}; it lists {listed}{hint}")
         names = only or listed
     if opts.root is not None and len(names) != 1:

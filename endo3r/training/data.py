@@ -251,14 +251,8 @@ def find_pack_sources(
     from pipeline.store import MANIFEST_NAME
 
     prep_overrides = [f"mix={mix}", f"cache_root={cache_root}", *overrides]
-    try:
-        cfg = pipeline.compose(Path(configs_dir), prep_overrides)
-    except ValueError as err:
-        # the engine calls its overrides "command line"; here they are the training config's
-        text = str(err)
-        if not text.startswith("command line"):
-            raise
-        raise ValueError(f"data.prepare_overrides (with mix={mix}){text.removeprefix('command line')}") from err
+    # the overrides are the training config's, not a command line the user typed
+    cfg = pipeline.compose(Path(configs_dir), prep_overrides, where=f"data.prepare_overrides (with mix={mix})")
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
     hint = prepare_hint(mix, [f"cache_root={cache_root}", *overrides])
     sources = []
