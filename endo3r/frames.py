@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from endo3r.backends.rectify import crop_resize
-from endo3r.data._common import is_hidden, natural_key
+from endo3r.data._common import is_hidden, natural_key, truncation
 from endo3r.data._video import split_side_by_side, split_stacked
 
 logger = logging.getLogger(__name__)
@@ -345,14 +345,16 @@ class FrameSource:
             if not self._files:
                 return ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
             # OpenCV reads only each file's signature here (microseconds): a file that is not an image at all would
-            # otherwise fail the run at its frame, after every frame before it ran (a truncated one still does)
-            kept = self._files[:: self.stride][:max_frames]  # the files a run will read, no others
-            bad = next((p for p in kept if not cv2.haveImageReader(str(p))), None)
-            if bad is not None:
-                return ValueError(
-                    f"{bad}: not a readable image (its first bytes are no image format OpenCV reads); move it out of "
-                    f"the folder {self.name}"
-                )
+            # otherwise fail the run at its frame, after every frame before it ran (a truncated one of another format
+            # failed at its frame; a truncated PNG or JPEG too, found from the file's last bytes, see `truncation`)
+            for path in self._files[:: self.stride][:max_frames]:  # the files a run will read, no others
+                if not cv2.haveImageReader(str(path)):
+                    return ValueError(
+                        f"{path}: not a readable image (its first bytes are no image format OpenCV reads); move it out "
+                        f"of the folder {self.name}"
+                    )
+                if (why := truncation(path)) is not None:
+                    return ValueError(f"{path}: {why}; copy it again, or move it out of the folder {self.name}")
             return None
         return FileNotFoundError(
             f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
@@ -412,6 +414,8 @@ class FrameSource:
         """One folder image as RGB uint8 (grey replicated, alpha dropped, 16-bit scaled by the detected depth)."""
         # ANYDEPTH keeps 16-bit pixels 16-bit (IMREAD_COLOR would silently keep the high byte, turning 12-bit data
         # near-black); ANYCOLOR keeps 3 channels or 1; unlike IMREAD_UNCHANGED both honour the EXIF orientation.
+        if (why := truncation(path)) is not None:  # a truncated JPEG decodes, its missing rows filled grey
+            raise ValueError(f"{path} (frame {index}): {why}")
         raw = cv2.imread(str(path), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
         if raw is None:
             raise ValueError(f"{path} (frame {index}): not a readable image (corrupt, truncated or another format)")

@@ -355,3 +355,45 @@ def test_a_file_in_the_folder_that_is_no_image_is_refused_before_any_frame(tmp_p
     assert main(args) == 2  # the input is what is reported, before the (missing) checkpoint
     line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
     assert f"{tmp_path / 'zz_broken.png'}: not a readable image" in line and "no_such.pth" not in line
+
+
+@pytest.mark.parametrize("suffix", [".png", ".jpg"])
+def test_a_truncated_frame_is_refused_before_any_frame_and_names_the_file(tmp_path, capsys, suffix):
+    # a copy cut short keeps a valid signature; a JPEG even decodes, its missing rows grey, so it would run silently
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}{suffix}"), rng.integers(0, 255, (64, 80, 3), dtype=np.uint8))
+    cut = tmp_path / f"1{suffix}"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 2 // 3])
+    args = ["reconstruct", f"input={tmp_path}", f"ckpt={tmp_path / 'no_such.pth'}", f"out={tmp_path / 'out'}"]
+    assert main(args) == 2
+    line = _one_error_line(capsys.readouterr().err, "endo3r reconstruct: error:")
+    kind = "PNG" if suffix == ".png" else "JPEG"
+    assert f"{cut}: truncated (the {kind} ends before its end-of-image marker" in line and "no_such.pth" not in line
+
+
+def test_truncation_tells_a_cut_short_image_from_a_complete_one_with_data_appended(tmp_path):
+    from endo3r.data._common import truncation
+    from endo3r.frames import open_frames
+
+    image = np.random.default_rng(2).integers(0, 255, (64, 80, 3), dtype=np.uint8)
+    for suffix in (".png", ".jpg"):
+        whole = tmp_path / f"whole{suffix}"
+        cv2.imwrite(str(whole), image)
+        assert truncation(whole) is None
+        # a phone's motion photo appends a video after the JPEG's end marker: far from the file's end, yet complete
+        appended = tmp_path / f"appended{suffix}"
+        appended.write_bytes(whole.read_bytes() + bytes(range(256)) * 64)
+        assert truncation(appended) is None and cv2.imread(str(appended)) is not None
+        short = tmp_path / f"short{suffix}"
+        short.write_bytes(whole.read_bytes()[:-40])
+        assert truncation(short) is not None
+    assert truncation(tmp_path / "whole.bmp") is None  # other formats are left to their decoder
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "0.jpg"), image)
+    (folder / "1.jpg").write_bytes((tmp_path / "short.jpg").read_bytes())
+    frames = iter(open_frames(folder))  # read frame by frame (the Python API): the short JPEG fails at its frame
+    assert next(frames).shape == (64, 80, 3)
+    with pytest.raises(ValueError, match=re.escape(f"{folder / '1.jpg'} (frame 1): truncated (the JPEG ends")):
+        next(frames)

@@ -197,6 +197,46 @@ def require_dir(path: Path, what: str) -> Path:
     return path
 
 
+# The last chunk of a PNG and the end-of-image marker of a JPEG. A file cut short (a copy or download interrupted)
+# lacks them; other formats are not checked (their decoder fails on a short file, at its frame).
+_SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".jpg": b"\xff\xd8", ".jpeg": b"\xff\xd8"}
+_END_MARKERS = {".png": b"IEND", ".jpg": b"\xff\xd9", ".jpeg": b"\xff\xd9"}
+_TAIL_BYTES = 4096  # writers may append a few bytes after the marker (a JPEG's trailer, PNG padding)
+
+
+def truncation(path: Path) -> str | None:
+    """Why the PNG or JPEG `path` is truncated, or None (complete, another format, or not starting as its suffix's
+    format: for the decoder to refuse). Reads the file's signature and its last 4 KiB; only a file whose end marker
+    is not there is decoded, to tell a cut-short file from one carrying more data after its image (a JPEG's appended
+    video, say). Matters most for JPEG: OpenCV decodes a truncated one without an error, its missing rows grey, so a
+    frame would silently feed the model half an image."""
+    suffix = path.suffix.lower()
+    if suffix not in _END_MARKERS:
+        return None
+    with open(path, "rb") as f:
+        if f.read(len(_SIGNATURES[suffix])) != _SIGNATURES[suffix]:
+            return None
+        size = f.seek(0, 2)
+        f.seek(max(0, size - _TAIL_BYTES))
+        if _END_MARKERS[suffix] in f.read():
+            return None
+    if suffix == ".png":
+        complete = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is not None  # libpng fails a short stream
+    else:
+        from PIL import Image  # Pillow, unlike OpenCV's libjpeg build, raises on a short JPEG
+
+        try:
+            with Image.open(path) as image:
+                image.load()
+            complete = True
+        except OSError:
+            complete = False
+    if complete:
+        return None
+    kind = "PNG" if suffix == ".png" else "JPEG"
+    return f"truncated (the {kind} ends before its end-of-image marker: a copy or download cut short?)"
+
+
 def read_image_rgb(path: Path, frame: int | None = None) -> np.ndarray:
     """Read a colour image file as RGB uint8 (H, W, 3); DataError if missing or undecodable."""
     where = f"{path}" if frame is None else f"{path} (frame {frame})"
@@ -204,6 +244,8 @@ def read_image_rgb(path: Path, frame: int | None = None) -> np.ndarray:
         raise DataError(f"{where}: missing image file")
     # The sensor's raster as stored: a dataset's calibration (K, stereo extrinsics) refers to it, so an EXIF
     # orientation tag (which cv2.imread applies by default) must not rotate the pixels under it.
+    if (why := truncation(Path(path))) is not None:
+        raise DataError(f"{where}: {why}")
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
     if bgr is None:
         raise DataError(f"{where}: cannot decode image (expected a PNG/JPEG colour image)")

@@ -4,6 +4,7 @@ colour-file namings, and EndoVis17's 1920x1080 video frames around the 1280x1024
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -244,6 +245,19 @@ def test_dataset_images_ignore_an_exif_orientation_tag(tmp_path):
     out = read_image_rgb(tmp_path / "f.jpg")
     assert out.shape == (16, 32, 3)
     assert out[:, :12, 0].mean() > 200 and out[:, 20:, 2].mean() > 200  # JPEG blurs only the colour edge
+
+
+def test_a_truncated_dataset_jpeg_is_a_data_error_naming_its_frame(tmp_path):
+    # OpenCV decodes a JPEG cut short with grey rows and no error: training would take them as tissue
+    from endo3r.data._common import read_image_rgb
+
+    rgb = np.random.default_rng(3).integers(0, 255, (32, 40, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "f.jpg"), rgb)
+    data = (tmp_path / "f.jpg").read_bytes()
+    (tmp_path / "f.jpg").write_bytes(data[: len(data) // 2])
+    assert cv2.imread(str(tmp_path / "f.jpg")) is not None  # why the check exists
+    with pytest.raises(DataError, match=re.escape(f"{tmp_path / 'f.jpg'} (frame 7): truncated (the JPEG ends")):
+        read_image_rgb(tmp_path / "f.jpg", 7)
 
 
 def test_mono_video_whose_container_overstates_its_count_by_a_little(clip, tmp_path, monkeypatch, caplog):
