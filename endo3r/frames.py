@@ -490,6 +490,18 @@ def check_stride(stride, what: str = "stride") -> int:
     return int(stride)
 
 
+def _video_capture(target: int | str) -> cv2.VideoCapture:
+    """`cv2.VideoCapture(target)` with OpenCV's warnings held back while it opens: an absent camera makes every
+    backend it tries print one ("can't open camera by index", "should be configured with libavdevice"), where
+    `FrameSource.open_error` says in one line what to check."""
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(target)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+
+
 def open_frames(source: str | Path, view: str = "full", stride: int = 1) -> FrameSource:
     """Open a video file, an image folder (natural name order: 2.png before 10.png), a capture device index (`0` for
     /dev/video0, e.g. an endoscope tower's capture card) or a stream URL (rtsp://, http://, ...) once.
@@ -516,12 +528,12 @@ def open_frames(source: str | Path, view: str = "full", stride: int = 1) -> Fram
     text, kind = str(source), _source_kind(source)
     opts = {"view": view, "stride": stride}
     if kind == "device":
-        return FrameSource(text, f"capture device {text}", kind, capture=cv2.VideoCapture(int(text)), **opts)
+        return FrameSource(text, f"capture device {text}", kind, capture=_video_capture(int(text)), **opts)
     if kind == "stream":
-        return FrameSource(text, text, kind, capture=cv2.VideoCapture(text), **opts)
+        return FrameSource(text, text, kind, capture=_video_capture(text), **opts)
     path = Path(source)
     if kind == "video":
-        return FrameSource(text, str(path), kind, capture=cv2.VideoCapture(str(path)), **opts)
+        return FrameSource(text, str(path), kind, capture=_video_capture(str(path)), **opts)
     if kind == "folder":
         return FrameSource(text, str(path), kind, files=_image_files(path), **opts)
     return FrameSource(text, str(path), kind, **opts)

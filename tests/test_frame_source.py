@@ -165,3 +165,12 @@ def test_a_capture_device_that_is_not_there_says_so_before_any_frame():
     with frames.open_frames("9") as src:
         err = src.open_error()
     assert isinstance(err, ValueError) and str(err).startswith("capture device 9: cannot be opened (no camera at")
+
+
+def test_an_absent_camera_prints_no_opencv_warnings_and_leaves_its_log_level(capfd):
+    # each capture backend OpenCV tries warns on its own (V4L2, FFMPEG, ...); the one line of open_error says it all
+    level = cv2.utils.logging.getLogLevel()
+    with frames.open_frames("9") as src:
+        assert not src._capture.isOpened()
+    assert "WARN" not in capfd.readouterr().err
+    assert cv2.utils.logging.getLogLevel() == level
