@@ -151,9 +151,11 @@ def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
 
 
 def _record(cfg: PrepareConfig, overrides: list[str]) -> None:
-    """Record the prepare in the cache root's history, before running, so gc keeps even the partial folders of an
-    interrupted run of these overrides. A cache this user cannot write only gets a warning here: with everything
-    cached the prepare writes nothing else, and if it has work to do it fails on its first write, in one line."""
+    """Record the prepare in the cache root's history once a dataset has planned, before anything is written, so gc
+    keeps even the partial folders of an interrupted run of these overrides (a prepare that plans nothing, such as
+    one with a misspelt backend, is not recorded: it wrote nothing to keep). A cache this user cannot write only
+    gets a warning here: with everything cached the prepare writes nothing else, and if it has work to do it fails
+    on its first write, in one line."""
     try:
         record_invocation(cfg.cache_root, cfg.mix, overrides, env=cfg.env_read, configs_dir=cfg.configs_dir)
     except PermissionError as e:
@@ -352,11 +354,10 @@ def main(argv: list[str] | None = None) -> int:
             wait_shards=args.wait_shards,
             resume_cmd=resume_command(argv),
             reuse=not args.no_reuse,
+            on_planned=None if args.dry_run else lambda: _record(cfg, args.overrides),
         )
         if shard is not None:
             log.info("shard %d/%d", *shard)
-        if not args.dry_run:
-            _record(cfg, args.overrides)
         result = prepare(cfg, opts)
         reasons = dry_run_reasons(cfg, result, forced=args.force or bool(args.from_)) if args.dry_run else []
     except ValueError as e:

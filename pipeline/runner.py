@@ -48,6 +48,7 @@ import shlex
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -139,6 +140,10 @@ class RunOptions:
     reuse: bool = True
     """Take each unit whose input digest is unchanged from an older key's folder of the same (dataset, stage)
     (hard links) instead of running it; `--no-reuse` turns it off. Stages forced by --force / --from never reuse."""
+    on_planned: Callable[[], None] | None = None
+    """Called once, when the first dataset has been planned and before anything is written to the cache (the CLI
+    records the invocation in gc's history there: a prepare whose every dataset fails to plan writes nothing, so
+    it is not recorded)."""
 
 
 @dataclass
@@ -895,6 +900,9 @@ def _prepare_datasets(
             msg = f"{type(e).__name__}: {e}"
             outcomes += [StageOutcome(name, s, FAILED, message=msg, unplanned=True) for s in ds.stages]
             continue
+        if opts.on_planned is not None:
+            opts.on_planned()
+            opts = dataclasses.replace(opts, on_planned=None)
         if dplan.excluded:
             log.info("%s", exclusion_note(name, dplan.excluded))
         selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)

@@ -11,6 +11,7 @@ import shutil
 import threading
 import time
 
+import engine_toy
 from test_engine_run import Toy
 
 from pipeline.cli import main
@@ -217,3 +218,18 @@ def test_a_unit_claim_on_a_lock_file_unlinked_meanwhile_takes_the_file_of_that_n
     monkeypatch.setattr(units, "open_lock_file", real_open)
     assert units._flock_nb(path, fcntl.LOCK_EX) is None  # a second claimer is excluded by the held lock
     os.close(fd)
+
+
+def test_a_prepare_that_plans_no_dataset_is_not_recorded_for_gc(tmp_path, capsys):
+    # it wrote nothing to keep: a line would only make gc compose a failing invocation forever
+    toy = Toy(tmp_path)
+    shutil.rmtree(toy.raw)
+    assert main(["prepare", "--configs-dir", str(toy.cfg_dir)]) == 1
+    assert "cannot be planned" in capsys.readouterr().out
+    assert not history_path(toy.cache).exists()
+    engine_toy.write_raw(toy.raw, n_units=4)
+    assert main(["prepare", "--configs-dir", str(toy.cfg_dir)]) == 0
+    (inv,) = read_history(toy.cache)
+    assert inv.configs_dir == str(toy.cfg_dir)
+    assert main(["prepare", "--configs-dir", str(toy.cfg_dir), "--dry-run"]) == 0  # a dry run writes no line either
+    assert len(read_history(toy.cache)) == 1
