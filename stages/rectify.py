@@ -247,11 +247,14 @@ SPEC = StageSpec(
     # ~28 px off at the border for a typical fisheye), and their valid_area leaves out pixels without a source. Output
     # of every other dataset (stereo, pinhole mono, PINHOLE / SIMPLE_PINHOLE COLMAP, C3VD omni) is unchanged, apart
     # from the new `undistorted` attribute; the bump only re-keys the cache.
+    # 6: already-rectified stereo (Hamlyn) whose aspect differs from the working size's is centre-cropped to it, as
+    # monocular frames are (version 5 resized it whole: Hamlyn's 640x288 pairs had pixels 1.78 times taller than
+    # wide, fy != fx in `K`); 5:4 rectified pairs and every other kind of sequence are unchanged.
     # Not bumped for the adapter fixes of session 8 (C3VD raw 65535 and Hamlyn depth >= 300 mm read as unknown,
     # Endomapper split at unregistered frames, stereo baselines checked to be mm): each came with a new adapter option
     # (saturated_is_unknown, max_valid_mm, min_segment_frames / frame_step, baseline_range_mm), and the resolved
     # options enter the raw fingerprint, so exactly those datasets' keys changed; a bump would re-key every dataset.
-    version=5,
+    version=6,
     inputs=("raw",),
     Params=Params,
     run_unit=run_unit,

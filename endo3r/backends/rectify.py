@@ -144,7 +144,9 @@ class Rectifier:
     def already_rectified(
         cls, K: np.ndarray, baseline_mm: float, native_size: tuple[int, int], params: RectifyParams | None = None
     ) -> Rectifier:
-        """Rectifier for data that is already rectified: only resizes to the working size.
+        """Rectifier for data that is already rectified: centre-crops both views to the working aspect and resizes
+        them (`crop_resize`, as monocular frames are), so square pixels stay square; a plain resize would stretch a
+        640x288 Hamlyn pair into 320x256 pixels 1.78 times taller than wide.
 
         Args:
             K: (3, 3) intrinsics of the rectified left view at `native_size`.
@@ -161,8 +163,10 @@ class Rectifier:
         _check_size(self.size)
         self.native_size = (int(native_size[0]), int(native_size[1]))
         self.identity = True
-        self.K_rect = scale_intrinsics(K, self.native_size, self.size)
-        self._K_left_raw = self.K_rect
+        self.K_rect = crop_intrinsics(K, self.native_size, self.size)
+        # the whole native view resized to the working size: `rectify_depth` scales it to a depth map's grid, and its
+        # map through P1 (the cropped K) then samples the crop
+        self._K_left_raw = scale_intrinsics(K, self.native_size, self.size)
         self._dist_left = np.zeros(5)
         self.baseline_mm = float(baseline_mm)
         self.R1 = np.eye(3)
@@ -202,9 +206,9 @@ class Rectifier:
         if side not in ("left", "right"):
             raise ValueError(f"Rectifier.rectify_image: side must be 'left' or 'right', got {side!r}")
         self._check_image(img, side)
-        small = _resize(img, self.size)
         if self.identity:
-            return np.ascontiguousarray(small)
+            return crop_resize(img, self.size[::-1], cv2.INTER_AREA)
+        small = _resize(img, self.size)
         m = self._fmap_l if side == "left" else self._fmap_r
         return cv2.remap(small, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -342,8 +346,9 @@ class FinePairs:
                 raise DataError(f"{seq.root}: rectified stereo sequence {seq.id!r} needs K and baseline_mm")
             ih, iw = first.image.shape[:2]
             self.native = (iw, ih)
-            self._maps = None  # already rectified: a resize, like rectify's
-            self.K = scale_intrinsics(first.K, self.native, self.size)
+            self._maps = None  # already rectified: a centre crop and resize, like rectify's
+            if not np.allclose(crop_intrinsics(first.K, self.native, work_size), K_work, atol=1e-6):
+                raise ValueError(f"{self.where}: rectify's K differs from the sequence's cropped K; rerun rectify")
             self.valid = np.ones(self.size[::-1], bool)
         else:
             raise ValueError(f"{self.where}: stereo_depth scale > 1 needs a stereo sequence, this one is monocular")
@@ -362,11 +367,12 @@ class FinePairs:
             got = (img.shape[1], img.shape[0])
             if got != self.native:
                 raise DataError(f"{self.where} frame {frame.index}: {side} image is {got}, expected {self.native}")
+            if self._maps is None:  # already rectified: rectify's centre crop, at the fine size
+                out.append(crop_resize(img, self.size[::-1], cv2.INTER_AREA))
+                continue
             # Area-resize first, then one remap at the target size: the order rectify uses (no aliasing).
-            if got != self.size:
-                img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
-            if self._maps is not None:
-                m = self._maps[len(out)]
-                img = cv2.remap(img, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            img = _resize(img, self.size)
+            m = self._maps[len(out)]
+            img = cv2.remap(img, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             out.append(np.ascontiguousarray(img))
         return out[0], out[1]

@@ -79,6 +79,28 @@ def test_already_rectified_is_resize_only():
     assert np.all(out[20:] == pytest.approx(40.0)) and np.all(out[:20] == 0)
 
 
+def test_already_rectified_pair_of_another_aspect_is_centre_cropped_with_square_pixels():
+    # Hamlyn's 640x288 rectified pairs: a plain resize to 320x256 made fy = 1.78 fx
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 143.5], [0, 0, 1]])
+    rect = Rectifier.already_rectified(K, 5.3, (640, 288), RectifyParams(width=320, height=256))
+    assert rect.K_rect[0, 0] == pytest.approx(rect.K_rect[1, 1]) and rect.K_rect[0, 0] == pytest.approx(600 * 8 / 9)
+    # the 360 x 288 centre: columns 140..499 of the native view, scaled by 320 / 360
+    assert rect.K_rect[0, 2] == pytest.approx((319.5 - 140 + 0.5) * 8 / 9 - 0.5)
+    assert rect.K_rect[1, 2] == pytest.approx(127.5)
+    assert rect.P2[0, 3] == pytest.approx(-rect.K_rect[0, 0] * 5.3)  # depth = f B / d with the cropped f
+    # a vertical stripe at native column c lands where K_rect projects its ray: u' = (c - 140 + 0.5) * 8 / 9 - 0.5
+    img = np.zeros((288, 640, 3), np.uint8)
+    img[:, 302:320] = 255  # 18 native columns -> 16 working ones
+    left, _ = rect.rectify_pair(img, img)
+    lit = np.flatnonzero(left[128, :, 0] > 127)
+    assert (lit[0], lit[-1] + 1) == (144, 160)  # (302 - 140) * 8 / 9 = 144, (320 - 140) * 8 / 9 = 160
+    # ground-truth depth follows the same crop: a step at native row 144 / column 320 moves with it
+    depth = np.full((288, 640), 50.0, np.float32)
+    depth[:, 320:] = 80.0
+    z = rect.rectify_depth(depth)
+    assert np.all(z[:, :159] == pytest.approx(50.0)) and np.all(z[:, 161:] == pytest.approx(80.0))
+
+
 def test_bad_inputs_raise_clear_errors():
     scene = make_stereo_scene()
     rect = Rectifier(scene.calib)

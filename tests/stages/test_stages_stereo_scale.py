@@ -27,17 +27,20 @@ def _run(stage, params, out_dir, inputs, runtime=None) -> UpstreamUnit:
     return UpstreamUnit(dir=out_dir, files={p.name: p for p in out_dir.iterdir()}, info=info)
 
 
-def _prepared(root, rig: str):
-    cfg = SyntheticConfig(num_frames=FRAMES, width=2 * W, height=2 * H, texture_face_px=96, vessel_trees=10, seed=5)
+def _prepared(root, rig: str, width: int = 2 * W):
+    cfg = SyntheticConfig(num_frames=FRAMES, width=width, height=2 * H, texture_face_px=96, vessel_trees=10, seed=5)
     save_npz(generate(SyntheticConfig(**{**cfg.__dict__, "rig": rig})), root / "raw" / "sequence_0005.npz")
     (seq,) = open_dataset("synthetic_npz", root / "raw", {})
     ups = {"raw": seq, "rectify": _run(rectify, rectify.Params(width=W, height=H), root / "rectify", {"raw": seq})}
     return seq, ups
 
 
-@pytest.fixture(scope="module", params=["raw", "rectified"])
+@pytest.fixture(scope="module", params=["raw", "rectified", "rectified_wide"])
 def prepared(request, tmp_path_factory):
-    return _prepared(tmp_path_factory.mktemp(f"scale_{request.param}"), request.param)
+    # rectified_wide: a 224x128 rectified pair (Hamlyn's pairs are wider than 5:4), centre-cropped by rectify and,
+    # at scale 2, by the fine pairs alike (a fine view resized whole would sit off the working grid's rays)
+    rig, width = ("rectified", 2 * W + 64) if request.param == "rectified_wide" else (request.param, 2 * W)
+    return _prepared(tmp_path_factory.mktemp(f"scale_{request.param}"), rig, width)
 
 
 def _depth(up: UpstreamUnit) -> tuple[np.ndarray, np.ndarray]:
@@ -54,6 +57,7 @@ def test_scale_two_writes_the_working_grid_and_beats_scale_one(prepared, tmp_pat
     seq, ups = prepared
     rect = FramesH5(ups["rectify"].files["rectify.h5"])
     gt, area = rect.read("depth_gt"), rect.read("valid_area", 0)
+    assert rect.attrs["K"][0][0] == pytest.approx(rect.attrs["K"][1][1])  # square pixels, whatever the raw aspect
     one = _run(stereo_depth, stereo_depth.Params(), tmp_path / "s1", ups, stereo_depth.Runtime(threads=1))
     two = _run(stereo_depth, stereo_depth.Params(scale=2), tmp_path / "s2", ups, stereo_depth.Runtime(threads=2))
     d1, v1 = _depth(one)
