@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import difflib
 import logging
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,9 +218,15 @@ def exclusion_note(dataset: str, excluded: list[str]) -> str:
 
 
 def plan_dataset(
-    cfg: PrepareConfig, ds: DatasetConfig, hashes: FileHashCache, materialize: bool = False
+    cfg: PrepareConfig,
+    ds: DatasetConfig,
+    hashes: FileHashCache,
+    materialize: bool = False,
+    stages: Collection[str] | None = None,
 ) -> DatasetPlan:
-    """Make the dataset's source, list its units and compute every stage's key.
+    """Make the dataset's source, list its units and compute every stage's key (or only the keys of `stages` and
+    of the stages they read, directly or not: `upstream_closure`; the others' configs are not looked at, so e.g.
+    `--only rectify` needs no video_depth weights).
 
     Nothing is written unless `materialize` is set: then a source with a `materialize()` method is asked to make
     its raw data exist first (what `prepare` does; a generated dataset is rendered there). Without it, a source
@@ -239,8 +245,9 @@ def plan_dataset(
             leaving no unit (naming the yaml key), a code module that cannot be found (strict_code), and whatever
             the source raises for bad raw data.
     """
+    planned = ds.stages if stages is None else upstream_closure(ds.stages, cfg.registry.STAGES, stages)
     # the stages' configs first: a misspelt backend or a missing weights file fails before raw data is rendered
-    files = {s: stage_files(cfg.registry.STAGES[s], ds.params[s]) for s in ds.stages}
+    files = {s: stage_files(cfg.registry.STAGES[s], ds.params[s]) for s in planned}
     source = cfg.registry.make_source(ds.name, ds.source)
     if materialize and callable(getattr(source, "materialize", None)):
         source.materialize(progress=cfg.progress)
@@ -257,11 +264,11 @@ def plan_dataset(
         raise ValueError(f"dataset {ds.name!r}: the source lists a unit twice")
     if ds.exclude:
         units = apply_exclude(units, ds.exclude, ds.name, exclude_where(cfg, ds.name))
-    needs_raw = any(RAW in cfg.registry.STAGES[s].inputs for s in ds.stages)
+    needs_raw = any(RAW in cfg.registry.STAGES[s].inputs for s in planned)
     raw_fp = raw_fingerprint(source, units) if needs_raw else None
     plans: dict[str, StagePlan] = {}
     code_memo: dict[str, str] = {}
-    for s in ds.stages:
+    for s in planned:
         spec = cfg.registry.STAGES[s]
         params = ds.params[s]
         inputs = {i: (raw_fp.key if i == RAW else plans[i].key) for i in spec.inputs_in(ds.stages)}
@@ -285,6 +292,35 @@ def plan_dataset(
             raw_units=raw_fp.units if RAW in inputs else None,
         )
     return DatasetPlan(config=ds, source=source, units=units, stages=plans, excluded=sorted(ds.exclude))
+
+
+def upstream_closure(order: Sequence[str], specs: Mapping[str, StageSpec], stages: Collection[str]) -> list[str]:
+    """`stages` and every stage of `order` (a dataset's stages, in order) they read, directly or not: the stages
+    whose keys theirs are made of. In `order`'s order."""
+    reached = set(stages)
+    for s in reversed(order):
+        if s in reached:
+            reached.update(i for i in specs[s].inputs_in(order) if i != RAW)
+    return [s for s in order if s in reached]
+
+
+def unplannable(cfg: PrepareConfig, ds: DatasetConfig, hashes: FileHashCache) -> dict[str, tuple[str, Exception]]:
+    """Stage -> (the stage whose config planning refuses, what planning it raises), for each stage of `ds` whose
+    own config planning refuses (a value `check_params` refuses, a missing weights file) and each stage that reads
+    one, directly or not. Hashes the weights files into `hashes` (planning then finds them there), writes nothing;
+    `plan_dataset(stages=...)` can plan the others."""
+    out: dict[str, tuple[str, Exception]] = {}
+    for s in ds.stages:  # in order: a stage's inputs come before it
+        spec = cfg.registry.STAGES[s]
+        upstream = next((out[i] for i in spec.inputs_in(ds.stages) if i in out), None)
+        if upstream is not None:
+            out[s] = upstream
+            continue
+        try:
+            hash_param_files(s, ds.params[s], stage_files(spec, ds.params[s]), hashes)
+        except Exception as e:  # noqa: BLE001 - whatever the stage's checks raise is what planning would raise
+            out[s] = (s, e)
+    return out
 
 
 def stage_files(spec, params) -> list[Path]:

@@ -70,6 +70,7 @@ from pipeline.plan import (
     finished_intact,
     load_final,
     plan_dataset,
+    unplannable,
 )
 from pipeline.pool import run_pooled
 from pipeline.reuse import find_donors, known_without_running, scan_records, unit_digests
@@ -889,15 +890,18 @@ def _prepare_datasets(
     `run_locks` (the caller releases them once all datasets are done)."""
     specs = cfg.registry.STAGES
     for name, ds in cfg.datasets.items():
+        selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
+        # with --only / --from, the stages neither selected nor read are not planned: their configs do not matter
+        planned = selected if only is not None or from_ is not None else None
         try:
-            dplan = plan_dataset(cfg, ds, hashes, materialize=not opts.dry_run)
+            dplan = plan_dataset(cfg, ds, hashes, materialize=not opts.dry_run, stages=planned)
         except RawNotReady as e:  # dry run only: the real run makes the raw data first
             outcomes.extend(_unmade_dry_run(ds, e, specs, only, from_, opts.force))
             continue
         except Exception as e:  # noqa: BLE001 - one dataset's bad raw data does not stop the others
             # The error itself is printed once, by the summary: here only that the dataset's stages do not run.
             log.error("dataset %s cannot be planned (%s, see the summary): no stage of it runs", name, type(e).__name__)
-            msg = f"{type(e).__name__}: {e}"
+            msg = f"{type(e).__name__}: {e}" + (_runnable_meanwhile(cfg, ds, hashes, e) if planned is None else "")
             outcomes += [StageOutcome(name, s, FAILED, message=msg, unplanned=True) for s in ds.stages]
             continue
         if opts.on_planned is not None:
@@ -905,7 +909,6 @@ def _prepare_datasets(
             opts = dataclasses.replace(opts, on_planned=None)
         if dplan.excluded:
             log.info("%s", exclusion_note(name, dplan.excluded))
-        selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
         if not opts.dry_run:
             # From here to the end of the prepare gc must leave these keys' folders alone: the partial folders it
             # fills between units hold no other lock, and the finished inputs it reads hold none at all.
@@ -940,6 +943,8 @@ def _prepare_datasets(
         will_finish: set[str] = set()  # dry run: stages that would be finished by the time downstream runs
         states: dict[str, str] = {}
         for s in ds.stages:
+            if s not in dplan.stages:  # neither selected nor read (`planned`)
+                continue
             plan = dplan.stages[s]
             if s in unreadable:
                 states[s] = SKIPPED
@@ -1000,6 +1005,20 @@ def _prepare_datasets(
                 finals[s] = load_final(plan) or {}
             if o.state in (CACHED, DONE, WOULD_RUN):
                 will_finish.add(s)
+
+
+def _runnable_meanwhile(cfg: PrepareConfig, ds: DatasetConfig, hashes: FileHashCache, err: Exception) -> str:
+    """For a dataset whose planning failed on a stage's config (a missing weights file, say): the `--only` that runs
+    the stages not needing that stage meanwhile, as a clause to append to the error; "" when there are none, or the
+    failure was another (raw data)."""
+    if not isinstance(err, FileNotFoundError):  # a misspelt value is fixed at once; a file may take a download
+        return ""
+    blocked = unplannable(cfg, ds, hashes)
+    roots = sorted({root for root, e in blocked.values() if type(e) is type(err) and str(e) == str(err)})
+    runnable = [s for s in ds.stages if s not in blocked]
+    if not roots or not runnable:
+        return ""
+    return f" (the stages that do not read {', '.join(roots)} can run meanwhile: --only {','.join(runnable)})"
 
 
 def _flow_list(units: list[str]) -> str:

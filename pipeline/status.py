@@ -32,6 +32,7 @@ from pipeline.plan import (
     finished_intact,
     load_final,
     plan_dataset,
+    unplannable,
 )
 from pipeline.reuse import known_without_running
 from pipeline.store import FAILED_DIR, UNITS_DIR
@@ -179,8 +180,11 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
     out = []
     for name, ds in cfg.datasets.items():
+        # a stage whose config planning refuses (a missing weights file) and those reading it are errors of their
+        # own: the other stages are planned and shown as they are
+        blocked = unplannable(cfg, ds, hashes)
         try:
-            dplan = plan_dataset(cfg, ds, hashes)
+            dplan = plan_dataset(cfg, ds, hashes, stages=[s for s in ds.stages if s not in blocked])
         except RawNotReady as e:  # made by the first prepare (a synthetic root): say so, it is no problem
             detail = f"not {e.pending.action} yet"
             out.extend(StageStatus(name, s, "missing", detail=detail, raw_pending=e.pending) for s in ds.stages)
@@ -195,6 +199,10 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
             continue
         known: dict[str, dict[str, UnitRecord]] = {}
         for s in ds.stages:
+            if s in blocked:
+                why = f"{type(blocked[s][1]).__name__}: {blocked[s][1]}"
+                out.append(StageStatus(name, s, "error", detail=why, dataset_error=True, excluded=list(dplan.excluded)))
+                continue
             st = stage_status(dplan.stages[s], dplan.units)
             st.excluded = list(dplan.excluded)
             _count_reusable(st, dplan.units, known)
@@ -274,19 +282,29 @@ def started_notes(rows: list[StageStatus]) -> list[str]:
 
 
 def dataset_notes(rows: list[StageStatus]) -> list[str]:
-    """One line per dataset that could not be planned (its error) or whose raw data the first `prepare` makes
+    """One line per dataset that could not be planned (its error; per error where only some of its stages could
+    not be: a missing weights file, and the stages reading that stage) or whose raw data the first `prepare` makes
     (what and where); then one per dataset with excluded units (how many, which)."""
-    out: dict[str, str] = {}
+    out: dict[str, list[str]] = {}
     excluded = {r.dataset: exclusion_note(r.dataset, r.excluded) for r in rows if r.excluded}
     for r in rows:
         if r.dataset in out:
             continue
         if r.raw_pending is not None:
             p = r.raw_pending
-            out[r.dataset] = f"dataset {r.dataset}: not {p.action} yet; prepare does that first: {p.description}"
+            out[r.dataset] = [f"dataset {r.dataset}: not {p.action} yet; prepare does that first: {p.description}"]
         elif r.dataset_error:
-            out[r.dataset] = f"dataset {r.dataset}: cannot be planned: {r.detail}"
-    return [*out.values(), *excluded.values()]
+            mine = [x for x in rows if x.dataset == r.dataset]
+            by_error: dict[str, list[str]] = {}
+            for x in mine:
+                if x.dataset_error:
+                    by_error.setdefault(x.detail, []).append(x.stage)
+            if sum(map(len, by_error.values())) == len(mine):
+                out[r.dataset] = [f"dataset {r.dataset}: cannot be planned: {r.detail}"]
+            else:  # a stage's config (and the stages reading it); the others were planned
+                d = r.dataset
+                out[d] = [f"dataset {d}: {', '.join(v)} cannot be planned: {why}" for why, v in by_error.items()]
+    return [line for lines in out.values() for line in lines] + list(excluded.values())
 
 
 def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:

@@ -156,7 +156,7 @@ def locate_rectified(
         command = prepare_command(name, dataset, extra)
         hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
         try:
-            plan = plan_dataset(cfg, ds, hashes)
+            plan = plan_dataset(cfg, ds, hashes, stages=[STAGE])  # the later stages' weights do not matter here
         except FileNotFoundError as err:
             # the sources already name the dataset ("dataset 'x': raw folder ... does not exist")
             prefix = f"dataset {dataset!r}: "

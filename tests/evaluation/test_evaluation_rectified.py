@@ -142,6 +142,16 @@ def test_rectified_frames_match_the_stage_output(raw, cache):
         open_rectified(rc, ["sequence_0042"])
 
 
+def test_rectified_frames_are_found_without_the_later_stages_weights(raw, cache, tmp_path):
+    # scoring reads rectify's output only: Depth Anything weights not downloaded yet must not stop it
+    missing = [
+        "stages.video_depth.params.backend=depth_anything_v2",
+        f"stages.video_depth.params.depth_anything_v2.model={tmp_path / 'no_such_model'}",
+    ]
+    rc = locate_rectified("synthetic", CONFIGS_DIR, cache_root=str(cache), overrides=[*prep_overrides(raw), *missing])
+    assert rc.units == [SEQ]
+
+
 def test_valid_area_and_bad_depth_are_masked(tmp_path):
     depth = np.full((2, 8, 10), 40.0, np.float32)
     depth[1, 0, 0], depth[1, 0, 1] = np.nan, -3.0
