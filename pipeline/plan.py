@@ -366,8 +366,18 @@ def final_damage(plan: StagePlan, records: dict[str, UnitRecord], units: list[st
     return bad
 
 
+def read_final(plan: StagePlan) -> tuple[dict[str, UnitRecord] | None, str | None]:
+    """`load_final` for callers that go on past a damaged manifest: (records, None); (None, None) when there is no
+    finished folder of this key; (None, why) when its manifest cannot be read (truncated, not JSON): damage that
+    `prepare` repairs by reopening the folder, each unit's own record beside it checked and the intact units kept."""
+    try:
+        return load_final(plan), None
+    except (OSError, ValueError) as e:
+        return None, f"{MANIFEST_NAME} cannot be read ({e})"
+
+
 def finished_intact(plan: StagePlan, units: list[str]) -> bool:
     """Whether the stage's finished folder holds every unit with its files there (sizes), as `run_stage` finds a
-    cached stage."""
-    records = load_final(plan)
+    cached stage (a manifest that cannot be read is not intact)."""
+    records, _ = read_final(plan)
     return records is not None and not final_damage(plan, records, units, rehash=False)

@@ -70,6 +70,7 @@ from pipeline.plan import (
     finished_intact,
     load_final,
     plan_dataset,
+    read_final,
     unplannable,
 )
 from pipeline.pool import run_pooled
@@ -264,7 +265,7 @@ def _demote_final(plan: StagePlan, bad: dict[str, str]) -> None:
     """
     dirs = plan.dirs
     with folder_lock(dirs.lock):
-        if load_final(plan) is None:
+        if not (dirs.final / MANIFEST_NAME).is_file():  # not read: the damage may be its manifest's own
             log.info("%s: another process already reopened %s", plan.label, dirs.final)
             return
         remove_tree(dirs.partial)  # with a finished folder beside it, a partial one only holds leftovers
@@ -526,8 +527,17 @@ def run_stage(
     n = len(units)
     dirs = plan.dirs
     out = StageOutcome(dataset=plan.dataset, stage=plan.spec.name, state=CACHED, total=n)
-    records = load_final(plan)
-    if records is not None:
+    records, unreadable = read_final(plan)
+    if unreadable is not None:
+        log.warning(
+            "%s: the finished folder's %s; reopening it (each unit's own record is checked, intact units are kept)",
+            plan.label, unreadable,
+        )  # fmt: skip
+        if opts.dry_run:
+            out.state, out.path = WOULD_RUN, dirs.final
+            return out
+        _demote_final(plan, {})
+    elif records is not None:
         bad = final_damage(plan, records, units, rehash=opts.verify)
         if not bad:
             out.done, out.path = n, dirs.final
@@ -767,10 +777,10 @@ def _unselected_inputs(
     damaged: dict[str, str] = {}
     for s in needed:
         plan = dplan.stages[s]
-        try:
-            records = load_final(plan)
-        except (OSError, ValueError) as e:
-            damaged[s] = f"its manifest cannot be read ({e})"
+        records, unreadable = read_final(plan)
+        if unreadable is not None:
+            log.warning("%s: the finished folder's %s", plan.label, unreadable)
+            damaged[s] = f"is damaged in {plan.dirs.final} (its {unreadable})"
             continue
         if records is None:
             continue
@@ -960,6 +970,8 @@ def _prepare_datasets(
                     will_finish.add(s)
                 continue
             blocked = [u for u in plan.upstream if u not in finals and u not in will_finish]
+            if blocked and s not in forced and finished_intact(plan, dplan.units):
+                blocked = []  # cached at its key: it reads none of its inputs (run_stage says CACHED)
             if blocked:
                 # Waiting on other shards is the normal course of a sharded run, not a failure.
                 waiting = all(states.get(u) == PENDING for u in blocked)

@@ -30,12 +30,12 @@ from pipeline.plan import (
     exclusion_note,
     final_damage,
     finished_intact,
-    load_final,
     plan_dataset,
+    read_final,
     unplannable,
 )
 from pipeline.reuse import known_without_running
-from pipeline.store import FAILED_DIR, UNITS_DIR
+from pipeline.store import FAILED_DIR, MANIFEST_NAME, UNITS_DIR
 from pipeline.units import StartedMarker, UnitLocks, read_started, started_units
 
 log = logging.getLogger(__name__)
@@ -89,6 +89,9 @@ class StageStatus:
     damaged: dict[str, str] = field(default_factory=dict)
     """Unit -> what is wrong with its files, for the units of a finished folder that no longer match their records
     (`plan.final_damage`, sizes only; sorted by unit); the stage then shows as partial (`damage_notes`)."""
+    unreadable: str = ""
+    """Why its finished folder's manifest cannot be read (truncated, not JSON), else ""; the stage then shows as
+    partial, counting the unit records beside the manifest (`damage_notes`)."""
 
     @property
     def cell(self) -> str:
@@ -143,7 +146,13 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
         key16=plan.dirs.key16,
         plan=plan,
     )
-    records = st.final_records = load_final(plan)
+    records, unreadable = read_final(plan)
+    st.final_records = records
+    if unreadable is not None:  # prepare reopens the folder and keeps the units whose own records are intact
+        st.state, st.unreadable = "partial", unreadable
+        st.done = len(set(_names_in(plan.dirs.final / UNITS_DIR)) & set(units))
+        st.detail = f"damaged: {MANIFEST_NAME}"
+        return st
     if records is not None:
         # prepare's own check of a finished folder (sizes only here), so status calls damaged what prepare redoes
         st.damaged = dict(sorted(final_damage(plan, records, units, rehash=False).items()))
@@ -246,8 +255,9 @@ def reuse_notes(rows: list[StageStatus]) -> list[str]:
 
 
 def damage_notes(rows: list[StageStatus], prepare_cmd: list[str]) -> list[str]:
-    """One line per finished stage with damaged units: how many, the first one and what is wrong with it, and the
-    prepare that redoes only those units (the damaged finished folder is reopened, its intact units kept).
+    """One line per finished stage with damaged units (or an unreadable manifest): how many, the first one and what
+    is wrong with it, and the prepare that redoes only those units (the damaged finished folder is reopened, its
+    intact units kept).
 
     Args:
         rows: the rows of `collect_status`.
@@ -256,10 +266,15 @@ def damage_notes(rows: list[StageStatus], prepare_cmd: list[str]) -> list[str]:
     """
     out = []
     for r in rows:
+        cmd = shlex.join([*prepare_cmd, "--datasets", r.dataset, "--only", r.stage])
+        if r.unreadable:
+            out.append(
+                f"{r.stage}[{r.dataset}]: its finished folder's {r.unreadable}; to reopen it (the {r.done} unit(s) "
+                f"whose own records are intact are kept): {cmd}"
+            )
         if not r.damaged:
             continue
         first, why = next(iter(r.damaged.items()))
-        cmd = shlex.join([*prepare_cmd, "--datasets", r.dataset, "--only", r.stage])
         out.append(
             f"{r.stage}[{r.dataset}]: {len(r.damaged)} of {r.total} finished unit(s) damaged (first: unit {first}: "
             f"{why}); to redo only those: {cmd}"

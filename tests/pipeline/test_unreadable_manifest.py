@@ -1,0 +1,41 @@
+"""A finished stage whose manifest.json cannot be read (truncated by a full disk, overwritten): `status` shows it
+partial with the command that reopens it, a stage reading it that is cached stays cached, and reopening keeps every
+unit whose own record and files are intact (nothing reruns). Before, status and prepare both raised."""
+
+from __future__ import annotations
+
+from test_engine_run import Toy
+
+from pipeline.runner import summary
+from pipeline.status import collect_status, damage_notes
+from pipeline.store import MANIFEST_NAME
+
+
+def test_an_unreadable_manifest_is_reopened_keeping_its_intact_units(tmp_path):
+    toy = Toy(tmp_path)
+    assert toy.run().ok
+    manifest = toy.final("count") / MANIFEST_NAME
+    manifest.write_text(manifest.read_text()[:40])  # cut short mid-write
+    toy.reset_calls()
+
+    rows = collect_status(toy.cfg())
+    assert [(r.stage, r.cell) for r in rows] == [
+        ("count", "partial 4/4 (damaged: manifest.json)"),
+        ("double", "cached"),
+    ]
+    (note,) = damage_notes(rows, ["prepare"])
+    assert note.startswith("count[alpha]: its finished folder's manifest.json cannot be read (")
+    assert note.endswith(
+        "to reopen it (the 4 unit(s) whose own records are intact are kept): prepare --datasets alpha --only count"
+    )
+
+    # the stage reading it is cached at its key: it reads none of it, so it is not held up
+    res = toy.run(only=["double"])
+    assert res.ok and res.get("alpha", "double").state == "cached"
+
+    (toy.final("count") / "u2" / "value.txt").unlink()  # and one unit's file lost with it: only that one reruns
+    res = toy.run(only=["count"])
+    assert res.ok and res.get("alpha", "count").state == "done", summary(res, "prepare")
+    assert toy.called("count") == ["u2"]
+    assert {r.stage: r.cell for r in collect_status(toy.cfg())} == {"count": "cached", "double": "cached"}
+    assert (toy.final("count") / "u2" / "value.txt").read_text() == "a 41\n"  # tag a, 20 + 21
