@@ -86,8 +86,8 @@ def _rectifier(seq: Sequence, first, p: RectifyParams) -> Rectifier | None:
     if seq.stereo is not None and not seq.rectified:
         return Rectifier(seq.stereo, p)
     if seq.rectified and first.image_right is not None:
-        if first.K is None or not seq.baseline_mm:
-            raise DataError(f"{seq.root}: rectified stereo sequence {seq.id!r} needs K and baseline_mm")
+        if (err := seq.rectified_pair_error(first)) is not None:
+            raise err
         h, w = first.image.shape[:2]
         return Rectifier.already_rectified(first.K, seq.baseline_mm, (w, h), p)
     return None  # monocular

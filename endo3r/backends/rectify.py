@@ -342,8 +342,8 @@ class FinePairs:
             self.valid = (mx >= 0) & (mx <= self.size[0] - 1) & (my >= 0) & (my <= self.size[1] - 1)
             self._maps = [cv2.convertMaps(mx, my, cv2.CV_16SC2) for mx, my in maps]
         elif seq.rectified and first.image_right is not None:
-            if first.K is None or not seq.baseline_mm:
-                raise DataError(f"{seq.root}: rectified stereo sequence {seq.id!r} needs K and baseline_mm")
+            if (err := seq.rectified_pair_error(first)) is not None:
+                raise err
             ih, iw = first.image.shape[:2]
             self.native = (iw, ih)
             self._maps = None  # already rectified: a centre crop and resize, like rectify's

@@ -7,7 +7,7 @@ Layout read (one sequence per folder holding a `pose.txt`)::
         {i:04d}_depth.tiff     uint16 z-depth, depth_mm = value * 100 / 65535, 0 and 65535 = unknown   (optional)
         pose.txt               one line per frame: 16 comma-separated floats of a 4x4 camera-to-world (mm),
                                column-major (np.reshape(4, 4).T)
-        calibration.ini        camera model (looked up in the sequence folder, then in the root)
+        calibration.ini        camera model (looked up in the sequence folder, then in the root; config.ini too)
 
 Calibration: the real release uses Scaramuzza's omnidirectional model (fields width, height, cx, cy, a0..a4, c,
 d, e in its config file; its name and location in the release are unconfirmed). This adapter reads an INI file (a
@@ -53,6 +53,9 @@ from endo3r.data.schema import DataError, Frame, OmniCamera, Sequence, isolate
 
 log = logging.getLogger(__name__)
 
+DURRLAB_CALIBRATION = "config.ini"
+"""The calibration file name of DurrLab's C3VD README; looked up after `Options.calibration_file`."""
+
 
 _COLOR_PATTERNS = ("{i}_color.png", "{i:04d}_color.png")
 """Colour-file namings seen in public C3VD loaders (EndoDAC, IRMV-Medical-Datasets), tried in this order."""
@@ -74,7 +77,8 @@ class Options:
     depth_scale_mm: float = 100.0 / 65535.0
     """Millimetres per depth-TIFF unit."""
     calibration_file: str = "calibration.ini"
-    """Camera calibration file, looked up in the sequence folder then the root."""
+    """Camera calibration file, looked up in the sequence folder then the root (then `config.ini`, the name in
+    DurrLab's README, likewise)."""
     K: list[float] | None = None
     """(fx, fy, cx, cy) in pixels at the image resolution; overrides the calibration file."""
     sequences: list[str] = field(default_factory=list)
@@ -299,13 +303,13 @@ class C3vdDataset:
             fx, fy, cx, cy = o.K
             K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         else:
-            calib = seq / o.calibration_file
-            if not calib.is_file():
-                calib = self.root / o.calibration_file
-            if not calib.is_file():
+            # DurrLab's README names the file config.ini: found too where calibration_file is not there
+            names = list(dict.fromkeys([o.calibration_file, DURRLAB_CALIBRATION]))
+            calib = next((d / n for n in names for d in (seq, self.root) if (d / n).is_file()), None)
+            if calib is None:
                 raise DataError(
-                    f"{seq / o.calibration_file}: missing camera calibration (also not in {self.root}); "
-                    "set source.options.K or provide the file"
+                    f"{seq}: no camera calibration ({' or '.join(names)}, in the sequence folder or {self.root}); set "
+                    "source.options.calibration_file to the file's name, or source.options.K=[fx,fy,cx,cy]"
                 )
             K, meta, omni = read_calibration(calib, o.omni_centre_one_based)
         meta["has_depth"] = depth is not None

@@ -261,6 +261,8 @@ def check_sequence(seq: Sequence, frames: str | int = "ends") -> SequenceReport:
                         f"{where}: timestamp {frame.timestamp!r} s after {last_t!r} s (expected finite, increasing)"
                     )
                 last_t = frame.timestamp
+            if k == 0 and (err := seq.rectified_pair_error(frame)) is not None:
+                raise err  # rectify would refuse the sequence: a prepare needs both
             if k in selected:  # always holds frame 0, so first_hw is set before any size comparison
                 hw = _check_frame(frame, first_hw, where, report)
                 if first_hw is None:
@@ -376,6 +378,21 @@ def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
     return _Source(Path(str(root)), generate is not None, None if adapter is None else str(adapter), options, generate)
 
 
+def _yaml_source_with(dataset: str, configs_dir: Path, overrides: list[str]) -> dict:
+    """The resolved `source:` of configs/datasets/<dataset>.yaml with the `datasets.<dataset>.source.*` overrides
+    applied, as `DatasetConfig.source` holds it for a dataset a mix lists."""
+    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+    _source(dataset, configs_dir, None)  # the yaml's own errors, named as for any dataset
+    prefix = f"datasets.{dataset}.source."
+    mine = [o[len(prefix) :] for o in overrides if o.startswith(prefix)]
+    try:
+        merged = OmegaConf.merge(OmegaConf.load(path).get("source") or {}, OmegaConf.from_dotlist(mine))
+        return OmegaConf.to_container(merged, resolve=True)
+    except Exception as err:
+        given = ", ".join(prefix + m for m in mine)
+        raise ValueError(f"endo3r.data.check: {given}: not valid for {path} ({err})") from err
+
+
 _PROBE_CHILDREN = 20
 """At most this many sub-folders of a root are tried as the real root (a wrong root may be a big folder)."""
 
@@ -484,7 +501,8 @@ def check_dataset(
             hint = f"or pass dataset={dataset} root=<folder>"
             return [], DatasetIssue(
                 dataset,
-                f"raw folder {raw_root} does not exist (ENDO3R_RAW {paths.raw_env()}; {hint}){_root_hint(dataset, src)}",
+                f"raw folder {raw_root} does not exist (ENDO3R_RAW {paths.raw_env()}; {hint})"
+                + _root_hint(dataset, src),
             )
         try:
             if source is None:
@@ -751,14 +769,18 @@ def main(argv: list[str] | None = None) -> int:
 
     # The sources are those of the prepare config the next command composes, so both steps read the same roots.
     prepare_mix = mix if mix is not None else _common_mix(names, configs_dir)
-    if overrides and prepare_mix is None:
-        raise ValueError(
-            f"endo3r.data.check: {overrides[0]!r} is a `make prepare-data` override, but no mix in "
-            f"{configs_dir / 'mixes'} lists {', '.join(names)}; pass mix=<name>, or check a raw folder alone with "
-            "dataset=<id> root=<dir>"
-        )
-    root_override = [] if opts.root is None else [f"datasets.{names[0]}.source.root={opts.root}"]
     sources: dict[str, dict] = {}
+    if overrides and prepare_mix is None:
+        # a dataset no mix lists (Hamlyn) is read with its yaml's source: its own source keys still apply to it
+        alone = [o for o in overrides if not any(o.startswith(f"datasets.{n}.source.") for n in names)]
+        if alone:
+            raise ValueError(
+                f"endo3r.data.check: {alone[0]!r} is a `make prepare-data` override, but no mix in "
+                f"{configs_dir / 'mixes'} lists {', '.join(names)}; pass mix=<name>, or check a raw folder alone "
+                f"with dataset=<id> root=<dir> (and datasets.<id>.source.* keys)"
+            )
+        sources = {n: _yaml_source_with(n, configs_dir, overrides) for n in names}
+    root_override = [] if opts.root is None else [f"datasets.{names[0]}.source.root={opts.root}"]
     excludes: dict[str, list[str]] = {}
     problem = None
     if prepare_mix is not None:

@@ -8,7 +8,8 @@ Layout read (one sequence per `rectifiedNN` folder)::
         image01/<stem>.jpg     left, rectified, RGB uint8 (stem = an integer frame number)
         image02/<stem>.jpg     right, rectified
         depth01/<stem>.png     uint16 depth of the left view in mm, 0 = unknown, saturates at 300 mm (optional folder)
-        intrinsics.txt         whitespace matrix, the top-left 3x3 is K (np.loadtxt, as EDaM reads it)
+        intrinsics.txt         whitespace matrix, the top-left 3x3 is K (np.loadtxt, as EDaM reads it); data.md
+                               lists it for the tracking layout only: without it, give K as the `K` option
         extrinsics.txt         optional 3x4 [R|T] left -> right in mm; only |T| (the baseline) is used
 
 The pair is already rectified, so `Sequence.stereo` is None, `rectified` is True and `baseline_mm` comes from
@@ -67,6 +68,8 @@ class Options(StereoBaselineOptions):
     """Suffix of depth files."""
     intrinsics: str = "intrinsics.txt"
     """Intrinsics file inside the sequence folder."""
+    K: list[float] | None = None
+    """(fx, fy, cx, cy) in pixels of the images; overrides the intrinsics file (for sequences that have none)."""
     extrinsics: str = "extrinsics.txt"
     """Optional [R|T] file inside the sequence folder (for the baseline)."""
     baseline_mm: float | None = None
@@ -148,6 +151,9 @@ class HamlynDataset:
         self.options = parse_options(Options, options, self.name)
         if not self.options.max_valid_mm > 0:
             raise ValueError(f"hamlyn.options.max_valid_mm: expected > 0, got {self.options.max_valid_mm}")
+        K = self.options.K
+        if K is not None and (len(K) != 4 or not all(np.isfinite(K)) or K[0] <= 0 or K[1] <= 0):
+            raise ValueError(f"hamlyn.options.K: expected [fx, fy, cx, cy] with fx, fy > 0, got {K}")
         # checked once here; every sequence's baseline is compared with the parsed (min, max)
         self.baseline_range = check_baseline_range(self.options.baseline_range_mm, baseline_option_key(self.name))
 
@@ -166,7 +172,11 @@ class HamlynDataset:
         o = self.options
         left_dir = seq / o.left_dir
         if not left_dir.is_dir():
-            raise DataError(f"{left_dir}: missing left image folder")
+            hint = ""
+            if (seq / "color").is_dir() and o.left_dir != "color":  # the same data in EDaM's tracking layout
+                hint = "; this is the tracking layout (color/, depth/): set source.options left_dir=color, "
+                hint += "depth_dir=depth, right_dir=''"
+            raise DataError(f"{left_dir}: missing left image folder{hint}")
         # Dot files (macOS `._0001.jpg` resource forks) share the suffix but are not images.
         ext = o.image_ext.lower()
         left = sorted_by_number(
@@ -180,9 +190,18 @@ class HamlynDataset:
         depth = None
         if (seq / o.depth_dir).is_dir():
             depth = [require_file(seq / o.depth_dir / (p.stem + o.depth_ext), f"depth for {p.name}") for p in left]
-        K = _load_matrix(require_file(seq / o.intrinsics, "intrinsics file (3x3 K)"), (3, 3))[:3, :3]
-        if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise DataError(f"{seq / o.intrinsics}: not an intrinsics matrix: {K.tolist()}")
+        if o.K is not None:
+            fx, fy, cx, cy = o.K
+            K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        elif not (seq / o.intrinsics).is_file():
+            raise DataError(
+                f"{seq / o.intrinsics}: missing intrinsics file (3x3 K); set source.options.K=[fx,fy,cx,cy] (pixels of "
+                "these images) or source.options.intrinsics to the file's name"
+            )
+        else:
+            K = _load_matrix(seq / o.intrinsics, (3, 3))[:3, :3]
+            if K[2, 2] == 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
+                raise DataError(f"{seq / o.intrinsics}: not an intrinsics matrix: {K.tolist()}")
         baseline = o.baseline_mm
         where = f"{seq}: option hamlyn.options.baseline_mm"
         if (seq / o.extrinsics).is_file():

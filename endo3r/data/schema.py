@@ -176,6 +176,20 @@ class Sequence:
         """Yield every frame in order, decoding lazily."""
         yield from self._iter_frames()
 
+    def rectified_pair_error(self, first: Frame) -> DataError | None:
+        """What a rectified stereo sequence whose frame 0 is `first` lacks for stereo depth (depth = f B / d needs
+        its `K` and `baseline_mm`), naming where they come from; None when it has both or is not a rectified pair."""
+        if not self.rectified or first.image_right is None or (first.K is not None and self.baseline_mm):
+            return None
+        missing = " and ".join(
+            what for what, gone in (("K", first.K is None), ("baseline_mm", not self.baseline_mm)) if gone
+        )
+        return DataError(
+            f"{self.root}: rectified stereo sequence {self.id!r} has no {missing} (stereo depth is f * B / d): give "
+            f"the calibration file endo3r/data/{self.dataset}.py's docstring names, or set its option "
+            f"(datasets.{self.dataset}.source.options.baseline_mm=<mm>, .K=[fx,fy,cx,cy] where the adapter has them)"
+        )
+
     def files(self) -> list[Path]:
         """Every raw file this sequence reads (for fingerprinting); default: all non-hidden files under `root`.
 

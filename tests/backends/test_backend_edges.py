@@ -374,7 +374,7 @@ def test_fine_pairs_resize_and_errors():
         fp.pair(Frame(4, raw))
     with pytest.raises(DataError, match=r"frame 5: right image is \(48, 32\), expected \(96, 64\)"):
         fp.pair(Frame(5, raw, image_right=fine_img))
-    with pytest.raises(DataError, match="needs K and baseline_mm"):
+    with pytest.raises(DataError, match=r"has no baseline_mm \(stereo depth is f \* B / d\)"):
         FinePairs(_seq([first], rectified=True), first, K_TOY, None, (W, H), 2)
     with pytest.raises(ValueError, match="this one is monocular"):
         FinePairs(_seq([Frame(0, raw)]), Frame(0, raw), K_TOY, None, (W, H), 2)
@@ -414,7 +414,9 @@ def test_rectify_stage_bad_sequences(tmp_path):
 
     with pytest.raises(DataError, match="sequence 'seq' has no frames"):
         run(_seq([]))
-    with pytest.raises(DataError, match="rectified stereo sequence 'seq' needs K and baseline_mm"):
+    with pytest.raises(
+        DataError, match=r"rectified stereo sequence 'seq' has no K \(.*source\.options\.baseline_mm=<mm>"
+    ):
         run(_seq([Frame(0, IMG, IMG)], rectified=True, baseline_mm=4.0))
     omni = OmniCamera(width=W, height=H, cx=11.5, cy=7.5, a0=20.0)
     with pytest.raises(DataError, match="has an omnidirectional model but no pinhole K"):

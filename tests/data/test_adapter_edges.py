@@ -186,6 +186,23 @@ def test_hamlyn_layout_errors(clip_rect, tmp_path):
     assert all(f.depth_gt is None for f in s3.frames())
 
 
+def test_hamlyn_without_intrinsics_file_takes_the_K_option_and_names_the_tracking_layout(clip_rect, tmp_path):
+    # data.md lists intrinsics.txt for the tracking layout only: a depth-evaluation copy may have none
+    seq_dir = write_layout(clip_rect, "hamlyn", tmp_path)
+    K = np.loadtxt(seq_dir / "intrinsics.txt")
+    (seq_dir / "intrinsics.txt").unlink()
+    (seq,) = open_dataset("hamlyn", tmp_path, {})
+    with pytest.raises(DataError, match=r"intrinsics\.txt: missing intrinsics file \(3x3 K\); set source\.options\.K="):
+        list(seq.frames())
+    (seq,) = open_dataset("hamlyn", tmp_path, {"K": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]})
+    np.testing.assert_allclose(next(seq.frames()).K, K)
+    with pytest.raises(ValueError, match=r"hamlyn\.options\.K: expected \[fx, fy, cx, cy\]"):
+        open_dataset("hamlyn", tmp_path, {"K": [500.0, 500.0, 64.0]})
+    (seq_dir / "image01").rename(seq_dir / "color")  # EDaM's tracking layout of the same data
+    (seq,) = open_dataset("hamlyn", tmp_path, {"K": [1.0, 1.0, 0.0, 0.0]})
+    assert _broken_error(seq).endswith("set source.options left_dir=color, depth_dir=depth, right_dir=''")
+
+
 @pytest.mark.parametrize(
     "content,message",
     [

@@ -608,9 +608,13 @@ def test_c3vd_bad_input(clip, tmp_path):
     (seq,) = open_dataset("c3vd", tmp_path, {})
     with pytest.raises(DataError, match=r"0003_depth\.tiff \(frame 3\): cannot decode TIFF"):
         list(seq.frames())
+    ini = (seq_dir / "calibration.ini").read_text()
     (seq_dir / "calibration.ini").unlink()
-    with pytest.raises(DataError, match=r"calibration\.ini: missing camera calibration"):
+    with pytest.raises(DataError, match=r"no camera calibration \(calibration\.ini or config\.ini, .*calibration_file"):
         read_all(open_dataset("c3vd", tmp_path, {}))
+    (tmp_path / "config.ini").write_text(ini)  # DurrLab's README name, in the dataset root: found too
+    (seq,) = open_dataset("c3vd", tmp_path, {})
+    assert seq.calibration == tmp_path / "config.ini" and seq.calibration in seq.files()
 
 
 def test_stereomis_bad_input(clip, tmp_path):

@@ -219,6 +219,16 @@ def test_mix_ok_and_missing_root_reported(scared_root, clip_rect, tmp_path, monk
     assert main(["mix=both", "dataset=hamlyn", f"configs_dir={cfg}"]) == 0
     out = capsys.readouterr().out
     assert "1 of 1 sequences ok" in out and "make prepare-data MIX=both ARGS='--datasets hamlyn'" in out
+    # no baseline (no extrinsics file, no option): rectify refuses the pair, so check-data does not call it ok
+    (raw / "hamlyn" / "rectified01" / "extrinsics.txt").unlink()
+    assert main(["mix=both", "dataset=hamlyn", f"configs_dir={cfg}"]) == 1
+    out = capsys.readouterr().out
+    assert "rectified stereo sequence 'rectified01' has no baseline_mm (stereo depth is f * B / d)" in out
+    assert "datasets.hamlyn.source.options.baseline_mm=<mm>" in out
+    assert (
+        main(["mix=both", "dataset=hamlyn", f"configs_dir={cfg}", "datasets.hamlyn.source.options.baseline_mm=5"]) == 0
+    )
+    capsys.readouterr()
     with pytest.raises(ValueError, match="does not list"):
         main(["mix=both", "dataset=c3vd", f"configs_dir={cfg}"])
 
@@ -287,3 +297,16 @@ def test_a_dataset_outside_the_mix_names_the_mix_that_prepares_it():
         main(["mix=synthetic", "dataset=scared"])
     with pytest.raises(ValueError, match=r"no .*hybird\.yaml \(did you mean 'hybrid'\?\); known mixes"):
         main(["mix=hybird"])
+
+
+def test_a_dataset_no_mix_lists_takes_its_own_source_keys(clip_rect, tmp_path, capsys):
+    # Hamlyn is in no shipped mix: its source options (a missing baseline here) must still be settable
+    seq = write_layout(clip_rect, "hamlyn", tmp_path / "hamlyn", index=1)
+    (seq / "extrinsics.txt").unlink()
+    args = ["dataset=hamlyn", f"root={tmp_path / 'hamlyn'}"]
+    assert main(args) == 1
+    assert "has no baseline_mm" in capsys.readouterr().out
+    assert main([*args, "datasets.hamlyn.source.options.baseline_mm=4.5"]) == 0
+    assert "1 of 1 sequences ok" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"'stages\.rectify\.params\.width=80' is a `make prepare-data` override"):
+        main([*args, "stages.rectify.params.width=80"])
