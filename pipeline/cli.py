@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import shlex
+import signal
 import sys
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -24,6 +27,7 @@ from pipeline.status import (
     reuse_notes,
     started_notes,
 )
+from pipeline.store import NOT_WRITABLE
 
 log = logging.getLogger(__name__)
 
@@ -101,15 +105,24 @@ def command_line(argv: list[str]) -> str:
     return shlex.join([exe, "-m", "pipeline", *argv])
 
 
-def interrupted_line(argv: list[str], dry_run: bool = False) -> str:
-    """The one line Ctrl-C prints: what is kept and the command that goes on (`resume_command` for a prepare that
-    writes; the same command again for a dry run, status and gc, which have nothing to resume)."""
+def interrupted_line(argv: list[str], dry_run: bool = False, how: str = "interrupted") -> str:
+    """The one line Ctrl-C (or SIGTERM: `how`) prints: what is kept and the command that goes on (`resume_command`
+    for a prepare that writes; the same command again for a dry run, status and gc, which have nothing to resume)."""
     if argv[0] == "prepare" and not dry_run:
         # finished units keep their records, unfinished ones stay in .partial folders and raw data made so far
         # (rendered synthetic sequences) is complete under its final names, so a rerun resumes
-        return f"interrupted: finished units are kept; to resume: {resume_command(argv)}"
+        return f"{how}: finished units are kept; to resume: {resume_command(argv)}"
     written = "" if argv[0] == "gc" else " (nothing was written)"  # gc --yes may have deleted some folders
-    return f"interrupted{written}; to run it again: {command_line(argv)}"
+    return f"{how}{written}; to run it again: {command_line(argv)}"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (scancel, a SLURM time limit, `kill`), raised in the main thread so it ends as Ctrl-C does: the pool
+    stopped, the line that resumes printed (exit status 143, the shell's for SIGTERM)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
 
 
 def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
@@ -158,7 +171,9 @@ def _record(cfg: PrepareConfig, overrides: list[str]) -> None:
     on its first write, in one line."""
     try:
         record_invocation(cfg.cache_root, cfg.mix, overrides, env=cfg.env_read, configs_dir=cfg.configs_dir)
-    except PermissionError as e:
+    except OSError as e:
+        if e.errno not in NOT_WRITABLE:
+            raise
         log.warning(
             "warning: this prepare could not be recorded in %s (permission denied on %s), so gc will not know its "
             "overrides; going on (a stage with work to do fails on its first write)",
@@ -167,9 +182,14 @@ def _record(cfg: PrepareConfig, overrides: list[str]) -> None:
         )
 
 
-def permission_line(err: PermissionError) -> str:
-    """One line for a folder this user may not write: which file, and what to do."""
+def permission_line(err: OSError) -> str:
+    """One line for a folder this user may not write (or a read-only filesystem): which file, and what to do."""
     where = err.filename or "a file"
+    if err.errno == errno.EROFS:
+        return (
+            f"read-only file system at {where}: mount it writable, or pass cache_root=<a folder you can write> "
+            "(status only reads)"
+        )
     return (
         f"permission denied on {where}: that folder is not writable by this user; run as a user who can write it, "
         "or pass cache_root=<a folder you can write> (status only reads)"
@@ -317,7 +337,18 @@ USAGE = "usage: python -m pipeline {prepare,status,gc} [key=value ...] [flags]  
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 1 something failed, 2 bad config or arguments)."""
+    """Entry point; returns the exit status (0 ok, 1 something failed, 2 bad config or arguments, 130 / 143
+    interrupted by Ctrl-C / SIGTERM)."""
+    if threading.current_thread() is not threading.main_thread():  # signal handlers live in the main thread only
+        return _main(argv)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     enable_faulthandler()  # a unit segfaulting in this process (workers: 1) then at least shows where it was
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
@@ -363,12 +394,15 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except PermissionError as e:  # a cache (or configs) folder of another user or read-only: one line, as `endo3r`
+    except OSError as e:  # a cache (or configs) folder of another user or read-only: one line, as `endo3r`
+        if e.errno not in NOT_WRITABLE:
+            raise
         print(f"error: {permission_line(e)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:  # Ctrl-C is how a user stops a command, not a bug: one line, no traceback
-        print(interrupted_line(argv, getattr(args, "dry_run", False)), file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C is how a user stops a command, not a bug: one line, no traceback
+        how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        print(interrupted_line(argv, getattr(args, "dry_run", False), how), file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
     for line in summary(result, opts.resume_cmd):
         print(line)
     if args.dry_run:

@@ -368,12 +368,18 @@ def final_damage(plan: StagePlan, records: dict[str, UnitRecord], units: list[st
 
 def read_final(plan: StagePlan) -> tuple[dict[str, UnitRecord] | None, str | None]:
     """`load_final` for callers that go on past a damaged manifest: (records, None); (None, None) when there is no
-    finished folder of this key; (None, why) when its manifest cannot be read (truncated, not JSON): damage that
-    `prepare` repairs by reopening the folder, each unit's own record beside it checked and the intact units kept."""
+    finished folder of this key; (None, why) when its manifest is missing or cannot be read (truncated, not JSON):
+    damage that `prepare` repairs by reopening the folder, each unit's own record beside it checked and the intact
+    units kept."""
     try:
-        return load_final(plan), None
+        records = load_final(plan)
     except (OSError, ValueError) as e:
         return None, f"{MANIFEST_NAME} cannot be read ({e})"
+    if records is None and plan.dirs.final.is_dir() and not (plan.dirs.final / MANIFEST_NAME).exists():
+        # promotion renames a folder that holds its manifest already: only a copy cut short (cp, rsync) or a
+        # deletion leaves the finished folder without one
+        return None, f"{MANIFEST_NAME} is missing"
+    return records, None
 
 
 def finished_intact(plan: StagePlan, units: list[str]) -> bool:

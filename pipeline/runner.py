@@ -265,7 +265,7 @@ def _demote_final(plan: StagePlan, bad: dict[str, str]) -> None:
     """
     dirs = plan.dirs
     with folder_lock(dirs.lock):
-        if not (dirs.final / MANIFEST_NAME).is_file():  # not read: the damage may be its manifest's own
+        if not dirs.final.is_dir():  # its manifest is not read: the damage may be the manifest's own
             log.info("%s: another process already reopened %s", plan.label, dirs.final)
             return
         remove_tree(dirs.partial)  # with a finished folder beside it, a partial one only holds leftovers

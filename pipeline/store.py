@@ -140,6 +140,10 @@ NO_LOCK_SUPPORT = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS)
 """flock errors of a filesystem without lock support (some NFS setups): warned about, then run unlocked."""
 
 
+NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+"""errnos of a write refused for this user or filesystem (another user's cache, a read-only mount)."""
+
+
 def open_lock_file(path: Path) -> int:
     """An open descriptor of the lock file `path` (created, with its folder, if missing).
 
@@ -153,7 +157,7 @@ def open_lock_file(path: Path) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as e:
-        if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+        if e.errno not in NOT_WRITABLE:
             raise
         try:
             return os.open(path, os.O_RDONLY)

@@ -311,6 +311,27 @@ def test_ctrl_c_prints_one_line_with_the_resume_command(toy_cfg, capsys, monkeyp
     assert cli.interrupted_line(["gc", "--yes"]) == f"interrupted; to run it again: {cli.command_line(['gc', '--yes'])}"
 
 
+def test_sigterm_ends_a_prepare_with_the_resume_line_and_status_143(toy_cfg, capsys, monkeypatch):
+    # scancel or a SLURM time limit sends SIGTERM: it used to end the prepare silently (exit 143, no resume line)
+    import os
+    import signal
+    import time
+
+    cfg, _ = toy_cfg
+    before = signal.getsignal(signal.SIGTERM)
+
+    def terminated(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("SIGTERM was not turned into an exception")
+
+    monkeypatch.setattr(cli, "prepare", terminated)
+    assert cli.main(["prepare", "--configs-dir", str(cfg)]) == 143
+    resume = cli.command_line(["prepare", "--configs-dir", str(cfg)])
+    assert capsys.readouterr().err.strip() == f"terminated (SIGTERM): finished units are kept; to resume: {resume}"
+    assert signal.getsignal(signal.SIGTERM) is before  # a host's own handler is back
+
+
 def test_status_last_with_datasets(toy_cfg, capsys):
     cfg, cache = toy_cfg
     assert cli.main(["prepare", "--configs-dir", str(cfg), "stages.count.params.scale=3"]) == 0

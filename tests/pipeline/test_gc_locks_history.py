@@ -12,6 +12,7 @@ import threading
 import time
 
 import engine_toy
+import pytest
 from test_engine_run import Toy
 
 from pipeline.cli import main
@@ -150,13 +151,14 @@ def test_damaged_history_line_warns_a_prepare_but_stops_gc(tmp_path, capsys, cap
     assert len(_keys(toy.stage_root("count"))) == 2  # nothing deleted
 
 
-def _read_only(monkeypatch, root):
-    """Every write below `root` is refused, as for a user without write access to it."""
+def _read_only(monkeypatch, root, code=errno.EACCES):
+    """Every write below `root` is refused, as for a user without write access to it (EACCES: PermissionError) or
+    on a read-only mount (EROFS: a plain OSError)."""
     real_open, real_mkdir = os.open, os.mkdir
     writes = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND
 
     def refuse(path):
-        raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        raise OSError(code, os.strerror(code), str(path))  # OSError(EACCES, ...) is a PermissionError
 
     def fake_open(path, flags, *a, **k):
         if str(path).startswith(str(root)) and flags & writes:
@@ -172,27 +174,31 @@ def _read_only(monkeypatch, root):
     monkeypatch.setattr(os, "mkdir", fake_mkdir)
 
 
-def test_read_only_cache_cached_prepare_warns_and_exits_0(tmp_path, monkeypatch, caplog):
+@pytest.mark.parametrize("code", [errno.EACCES, errno.EROFS])
+def test_read_only_cache_cached_prepare_warns_and_exits_0(tmp_path, monkeypatch, caplog, code):
     toy = Toy(tmp_path)
     cli = ["--configs-dir", str(toy.cfg_dir)]
     assert main(["prepare", *cli]) == 0
     history_path(toy.cache).unlink()  # so this prepare has a line to record
     caplog.clear()
-    _read_only(monkeypatch, toy.cache)
+    _read_only(monkeypatch, toy.cache, code)
     assert main(["prepare", *cli]) == 0
     assert f"could not be recorded in {history_path(toy.cache)}" in caplog.text and "up to date" in caplog.text
 
 
-def test_read_only_cache_with_work_fails_in_one_line(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize(
+    ("code", "said"), [(errno.EACCES, "permission denied on"), (errno.EROFS, "read-only file system at")]
+)
+def test_read_only_cache_with_work_fails_in_one_line(tmp_path, monkeypatch, capsys, code, said):
     toy = Toy(tmp_path)
     cli = ["--configs-dir", str(toy.cfg_dir)]
     assert main(["prepare", *cli]) == 0
     shutil.rmtree(toy.final("double"))
     capsys.readouterr()
-    _read_only(monkeypatch, toy.cache)
+    _read_only(monkeypatch, toy.cache, code)
     assert main(["prepare", *cli]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"error: permission denied on {toy.cache}")
+    assert len(err) == 1 and err[0].startswith(f"error: {said} {toy.cache}")
     assert "cache_root=" in err[0] and "Traceback" not in err[0]
 
 

@@ -39,3 +39,19 @@ def test_an_unreadable_manifest_is_reopened_keeping_its_intact_units(tmp_path):
     assert toy.called("count") == ["u2"]
     assert {r.stage: r.cell for r in collect_status(toy.cfg())} == {"count": "cached", "double": "cached"}
     assert (toy.final("count") / "u2" / "value.txt").read_text() == "a 41\n"  # tag a, 20 + 21
+
+
+def test_a_finished_folder_without_its_manifest_is_reopened_not_stuck(tmp_path):
+    # an interrupted cp -r / rsync of a cache: the folder is there, its manifest not; promotion then failed forever
+    # ("Directory not empty") and status called the stage missing
+    toy = Toy(tmp_path)
+    assert toy.run().ok
+    (toy.final("count") / MANIFEST_NAME).unlink()
+    toy.reset_calls()
+    rows = collect_status(toy.cfg())
+    cells = [(r.stage, r.cell) for r in rows]
+    assert cells == [("count", "partial 4/4 (damaged: manifest.json)"), ("double", "cached")]
+    assert damage_notes(rows, ["prepare"])[0].startswith("count[alpha]: its finished folder's manifest.json is missing")
+    res = toy.run()
+    assert res.ok and res.get("alpha", "count").state == "done" and toy.called("count") == []
+    assert {r.stage: r.cell for r in collect_status(toy.cfg())} == {"count": "cached", "double": "cached"}
