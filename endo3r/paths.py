@@ -21,7 +21,15 @@ import shutil
 import sys
 from pathlib import Path
 
-__all__ = ["ENV_VAR", "configs_dir", "configs_source", "shipped_configs_dir", "source_checkout"]
+__all__ = [
+    "ENV_VAR",
+    "RUN_CHECKPOINTS",
+    "RUN_CONFIG",
+    "configs_dir",
+    "configs_source",
+    "shipped_configs_dir",
+    "source_checkout",
+]
 
 ENV_VAR = "ENDO3R_CONFIGS"
 """Environment variable naming a configs folder that overrides both the checkout's and the shipped one."""
@@ -31,6 +39,14 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 
 _PROJECT_NAME = re.compile(r'^name\s*=\s*"endo3r"\s*$', re.MULTILINE)
 
+
+RUN_CONFIG = "config.yaml"
+"""A training run folder's config (`run_dir/config.yaml`, written by `endo3r.training.train` and read back by the
+evaluation for the run's data options)."""
+
+RUN_CHECKPOINTS = "checkpoints"
+"""A training run folder's checkpoint folder (`run_dir/checkpoints/*.ckpt`: last.ckpt and the periodic ones; Lightning's
+SLURM `hpc_ckpt_<n>.ckpt` lie in `run_dir` itself)."""
 
 RAW_ENV_VAR = "ENDO3R_RAW"
 """Environment variable the dataset yamls' `source.root` defaults read (`${oc.env:ENDO3R_RAW,data/raw}/<id>`)."""

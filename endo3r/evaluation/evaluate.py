@@ -23,8 +23,10 @@ the prediction's grid it is cropped and resized (nearest) the same way as the im
 resolution (`per_frame_median`, EndoDAC) it is kept as it is and scored frame by frame as predictions arrive
 (a streaming predictor holds at most its lag of full-resolution GT frames). A protocol with an input crop
 (`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn / C3VD boxes) gets its own predictor run on the cropped frames
-where the crop applies; pose metrics come from the uncropped run when there is one. Writes `<out>/summary.json`
-(config, evaluated frames, overall, per sequence), `<out>/sequences/<id>.json` and `<out>/results.md`. Every depth
+where the crop applies (a frame the crop does not fit fails that protocol alone, under `depth_failed`); pose
+metrics come from the uncropped run when there is one. Writes `<out>/summary.json` (config, evaluated frames, the
+checkpoint's training step when it records one, overall, per sequence), `<out>/sequences/<id>.json` and
+`<out>/results.md`. Every depth
 average over frames (per sequence and overall) comes with `ci95`, its 95% Student-t interval over those frames as
 EndoDAC prints it (`endo3r.evaluation.metrics.metric_intervals`: n, t, and per metric half_width / lo / hi, null
 when undefined, e.g. n < 2). The pose numbers carry the same `ci95` record (`endo3r.evaluation.pose`: over snippets
@@ -56,17 +58,17 @@ from endo3r import paths
 from endo3r.backends.rectify import crop_resize
 from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
-from endo3r.evaluation.labels import checkpoint_label, folder_name
+from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.pose import pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
-    PROTOCOLS,
     DepthProtocol,
     FrameAccumulator,
     SequenceDepthResult,
     combine_sequences,
     evaluate_sequence,
     get_protocol,
+    resolve_protocols,
 )
 from endo3r.evaluation.rectified import (
     FRAME_SOURCES,
@@ -170,6 +172,9 @@ class SequenceEval:
     """(H, W) of the frames fed to the predictor (before its own resize)."""
     pose_error: str | None = None
     """Why pose metrics are missing although GT T_wc exists: the predictor gave a non-finite T_wc (None: scored)."""
+    depth_errors: dict[str, str] = field(default_factory=dict)
+    """Protocol name -> why it could not score this sequence (its input crop does not fit the frames); the other
+    protocols are scored, and the overall numbers of these leave the sequence out."""
 
 
 @dataclass
@@ -390,13 +395,26 @@ def evaluate_sequence_prediction(
     # the uncropped run first: its cameras are the ones the pose metrics score
     order = sorted(groups, key=lambda c: c is not None)
     runs = {}
+    crop_errors: dict[str, str] = {}
     for crop in order:
         if crop is not None:
             logger.info("sequence %s: predicting on frames cropped to %s", seq.id, crop.describe())
-        runs[crop] = _run_predictor(seq, predictor, groups[crop], crop, max_frames)
+        try:
+            runs[crop] = _run_predictor(seq, predictor, groups[crop], crop, max_frames)
+        except DataError as err:
+            if crop is None:
+                raise
+            names = [p.name for p in groups[crop]]
+            why = f"protocol(s) {names} not scored: the {groups[crop][0].input_crop} input crop does not fit ({err})"
+            if len(order) == 1:  # no other run to score or to take the cameras from: the sequence fails
+                raise DataError(why) from err
+            # frames that do not fit one protocol's crop (e.g. a resized copy of the release) cost that protocol only
+            logger.error("sequence %s: %s", seq.id, why)
+            crop_errors.update(dict.fromkeys(names, why))
+    order = [c for c in order if c in runs]
     main_run = runs[order[0]]
     n = main_run.frames
-    out = SequenceEval(id=seq.id, frames=n, input_hw=main_run.input_hw)
+    out = SequenceEval(id=seq.id, frames=n, input_hw=main_run.input_hw, depth_errors=crop_errors)
     if all(v is not None for v in main_run.pose_ok):
         out.pose_ok_frames = int(sum(main_run.pose_ok))
     depth_results: dict[str, SequenceDepthResult] = {}
@@ -469,14 +487,13 @@ def evaluate_sequences(
         {'overall': {'depth': {protocol: metrics + frames}, 'pose': frame-weighted mean pose metrics + frames,
             sequences and 'ci95' (t-intervals over every sequence's snippets / pairs pooled)},
          'sequences': {id: SequenceEval as a dict}, 'failed': {id: error message},
-         'pose_failed': {id: why its poses could not be scored (non-finite predicted T_wc)}}.
+         'pose_failed': {id: why its poses could not be scored (non-finite predicted T_wc)},
+         'depth_failed': {id: {protocol: why that protocol could not score it (its input crop does not fit)}}}.
 
     Raises:
         DataError: every sequence failed (or the first that failed, with `strict`).
     """
-    names = sorted(PROTOCOLS) if protocols == "all" else [protocols] if isinstance(protocols, str) else list(protocols)
-    for name in names:
-        get_protocol(name)  # fail before any work on a misspelt protocol
+    names = resolve_protocols(protocols, protocol_params)  # before any work: a misspelt name or field
     per_seq: dict[str, SequenceEval] = {}
     depth_by_proto: dict[str, list[SequenceDepthResult]] = {n: [] for n in names}
     failed: dict[str, str] = {}
@@ -509,6 +526,7 @@ def evaluate_sequences(
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
         "failed": failed,
         "pose_failed": {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error},
+        "depth_failed": {sid: dict(s.depth_errors) for sid, s in per_seq.items() if s.depth_errors},
     }
 
 
@@ -548,11 +566,23 @@ def measure_fps(reconstructor, images: list[np.ndarray], warmup: int = FPS_WARMU
 
 def fps_images(seqs: list, failed: dict, count: int) -> list[np.ndarray] | None:
     """Up to `count` frames of the first scored sequence (not in `failed`) that has more than `FPS_WARMUP`
-    frames to time within them; None when no sequence has."""
+    frames to time within them; None when no sequence has.
+
+    Raises:
+        DataError: a frame without an image, or of another size than the first (frames past the scored
+            `max_frames` were never checked by the scoring), naming the sequence and frame.
+    """
     for seq in seqs:
         if seq.id in failed:  # a broken sequence would raise here, after the scoring
             continue
-        images = [f.image for _, f in zip(range(count), seq.frames())]
+        images = []
+        for _, frame in zip(range(count), seq.frames()):
+            where = f"{seq.root}: sequence {seq.id!r} frame {frame.index}"
+            if frame.image is None:
+                raise DataError(f"{where} has no image to time")
+            if images and frame.image.shape != images[0].shape:
+                raise DataError(f"{where}: image is {frame.image.shape}, the sequence's first {images[0].shape}")
+            images.append(frame.image)
         if len(images) > FPS_WARMUP:
             return images
     return None
@@ -646,15 +676,12 @@ def resolve_frame_source(
     return "rectified" if "rectify" in stages and mixes_listing(dataset, Path(configs_dir)) else "raw"
 
 
-RUN_CONFIG = "config.yaml"
-"""The file `endo3r.training.train` writes into its run folder (`run_dir/config.yaml`, beside `checkpoints/`)."""
-
-
 def training_run_config(ckpt: str | Path | None) -> tuple[Path, dict] | None:
     """The saved training config of the run a checkpoint belongs to, if it lies in a run folder.
 
-    A run folder is `run_dir/` with `run_dir/checkpoints/<file>.ckpt` and `run_dir/config.yaml` (the layout of
-    `endo3r.training.train`, `runs/<mix>/<exp>/` by default).
+    A run folder is `run_dir/` with `run_dir/config.yaml` (`paths.RUN_CONFIG`) and its checkpoints where
+    `endo3r.evaluation.labels.run_folder` finds them: `run_dir/checkpoints/<file>.ckpt` and Lightning's SLURM
+    `run_dir/hpc_ckpt_<n>.ckpt` (the layout of `endo3r.training.train`, `runs/<mix>/<exp>/` by default).
 
     Returns:
         (path of config.yaml, its contents resolved), or None for a checkpoint outside a run folder.
@@ -664,9 +691,9 @@ def training_run_config(ckpt: str | Path | None) -> tuple[Path, dict] | None:
     """
     if not ckpt:
         return None
-    ckpt = Path(ckpt)
-    path = ckpt.parent.parent / RUN_CONFIG
-    if ckpt.parent.name != "checkpoints" or not path.is_file():
+    run = run_folder(ckpt)
+    path = None if run is None else Path(run) / paths.RUN_CONFIG
+    if path is None or not path.is_file():
         return None
     try:
         data = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
@@ -678,13 +705,17 @@ def training_run_config(ckpt: str | Path | None) -> tuple[Path, dict] | None:
 
 
 def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tuple[EvalConfig, dict]:
-    """Fill the rectified-frame lookup options the user left unset from the checkpoint's training run folder.
+    """Fill the options the user left unset from the checkpoint's training run folder.
 
-    A run trained on shards prepared with `data.prepare_overrides` (a raw root, a working size ...) has its
-    `rectify` output under the key those overrides give, so evaluating its checkpoint must recompute the same key.
-    For `frame_source=rectified` and a `ckpt` inside a run folder (`training_run_config`), `prepare_overrides` (when
-    empty), `cache_root`, `configs_dir` (when unset) and `mix` (when unset and the run's mix lists the dataset)
-    are taken from the run's config.yaml, and a log line says so.
+    For a `ckpt` inside a run folder (`training_run_config`), `configs_dir` (when unset) is taken from the run's
+    config.yaml first: the dataset id names a yaml of the configs folder the run used, and the default frame source
+    is decided from it. A run trained on shards prepared with `data.prepare_overrides` (a raw root, a working size
+    ...) has its `rectify` output under the key those overrides give, so for `frame_source=rectified` the
+    evaluation must recompute the same key: `prepare_overrides` (when empty), `cache_root` and `mix` (when unset
+    and the run's mix lists the dataset) are taken too. A log line says what was taken.
+
+    Args:
+        configs_dir: the configs folder when neither the user nor the run names one (None: the default one).
 
     Returns:
         (the config to use, {'config': path, 'keys': {key: value taken}}; {} when nothing was taken).
@@ -692,10 +723,15 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tupl
     Raises:
         ValueError: a run config.yaml whose keys have the wrong types (naming the file and key).
     """
-    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+    return _run_defaults(cfg, configs_dir)[:2]
+
+
+def _run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tuple[EvalConfig, dict, DictConfig | None]:
+    """`apply_run_defaults`, plus the dataset yaml it read from the configs folder it settled on (None: not read),
+    so that `main` reads it once."""
     found = training_run_config(cfg.ckpt)
-    if found is None or resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir) != "rectified":
-        return cfg, {}
+    if found is None:
+        return cfg, {}, None
     path, run = found
     data = run.get("data") if isinstance(run.get("data"), dict) else {}
     overrides = data.get("prepare_overrides") or []
@@ -705,26 +741,28 @@ def apply_run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tupl
         if run.get(key) is not None and not isinstance(run[key], str):
             raise ValueError(f"{path}: {key} must be a string, got {run[key]!r}")
     taken: dict = {}
-    if cfg.root is not None:  # the user's raw root wins over the one the run was prepared from
-        overrides = [o for o in overrides if not o.startswith(f"datasets.{cfg.dataset}.source.root=")]
-    if not cfg.prepare_overrides and overrides:
-        taken["prepare_overrides"] = list(overrides)
-    if cfg.cache_root is None and run.get("cache_root"):
-        taken["cache_root"] = run["cache_root"]
     if not cfg.configs_dir and run.get("configs_dir"):
         taken["configs_dir"] = run["configs_dir"]
-    run_configs = Path(taken.get("configs_dir") or cfg.configs_dir or configs_dir)
-    if cfg.mix is None and run.get("mix") and run["mix"] in mixes_listing(cfg.dataset, run_configs):
-        taken["mix"] = run["mix"]
+    run_configs = Path(taken.get("configs_dir") or cfg.configs_dir or configs_dir or paths.configs_dir())
+    dataset_cfg = read_dataset_yaml(cfg.dataset, run_configs) if cfg.frame_source is None else None
+    if resolve_frame_source(cfg.dataset, cfg.frame_source, run_configs, dataset_cfg) == "rectified":
+        if cfg.root is not None:  # the user's raw root wins over the one the run was prepared from
+            overrides = [o for o in overrides if not o.startswith(f"datasets.{cfg.dataset}.source.root=")]
+        if not cfg.prepare_overrides and overrides:
+            taken["prepare_overrides"] = list(overrides)
+        if cfg.cache_root is None and run.get("cache_root"):
+            taken["cache_root"] = run["cache_root"]
+        if cfg.mix is None and run.get("mix") and run["mix"] in mixes_listing(cfg.dataset, run_configs):
+            taken["mix"] = run["mix"]
     if not taken:
-        return cfg, {}
+        return cfg, {}, dataset_cfg
     logger.info(
         "%s lies in a training run folder: taking %s from %s (pass them to override)",
         cfg.ckpt,
         ", ".join(f"{k}={v}" for k, v in taken.items()),
         path,
     )
-    return replace(cfg, **taken), {"config": str(path), "keys": taken}
+    return replace(cfg, **taken), {"config": str(path), "keys": taken}, dataset_cfg
 
 
 def open_eval_sequences(
@@ -866,6 +904,8 @@ def markdown_table(report: dict) -> str:
             + " |"
         )
         lines.append("")
+    for sid, errors in (report.get("depth_failed") or {}).items():
+        lines += [f"Not scored on {sid}: " + "; ".join(sorted(set(errors.values()))), ""]
     if report["overall"]["depth"]:
         lines += ["± : half-width of the 95% Student-t interval of the mean over the row's frames (EndoDAC's).", ""]
     lines += [
@@ -923,6 +963,35 @@ def write_report(report: dict, out: Path) -> Path:
     return Path(out) / "summary.json"
 
 
+def checkpoint_progress(ckpt: str | Path | None, trust: bool = False) -> dict | None:
+    """{'global_step', 'epoch'} a Lightning checkpoint (`.ckpt`) was saved at, so that evaluations of one
+    `last.ckpt` before and after more training tell apart; None for other files and for files recording neither.
+
+    Read memory-mapped: only the pickle is unpacked, not the weights (the model has them already). Other suffixes
+    (a released `.pth`, possibly in torch's old format that cannot be mapped) are not read a second time.
+    """
+    if not ckpt or Path(ckpt).suffix != ".ckpt":
+        return None
+    import torch
+
+    top = None
+    for weights_only in (True, False) if trust else (True,):  # trust: as load_network read it
+        try:
+            top = torch.load(ckpt, map_location="cpu", mmap=True, weights_only=weights_only)
+            break
+        except Exception as err:  # the model loaded from it: a failure here only costs the step record
+            reason = f"{type(err).__name__}: {(str(err).splitlines() or [''])[0]}"
+    else:
+        logger.warning("%s: cannot read its training step (%s); summary.json will not record it", ckpt, reason)
+        return None
+    if not isinstance(top, dict):
+        return None
+    found = {
+        k: top[k] for k in ("global_step", "epoch") if isinstance(top.get(k), int) and not isinstance(top[k], bool)
+    }
+    return found or None
+
+
 def default_out(cfg: EvalConfig) -> Path:
     """`outputs/eval/<dataset>_<label>` (`label`, else the checkpoint's run or file name): evaluations of other
     weights land in folders of their own, side by side for `report outputs/eval/*`."""
@@ -934,14 +1003,15 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from endo3r.options import build_reconstructor, load_model
-    from endo3r.reconstruct import Reconstructor
+    from endo3r.reconstruct import Reconstructor, check_max_frames
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
-    if cfg.protocol != "all" and cfg.protocol not in PROTOCOLS:
-        raise ValueError(
-            f"endo3r.evaluation.evaluate: protocol={cfg.protocol!r}: expected all or one of {sorted(PROTOCOLS)}"
-        )
+    try:  # before the model loads, not at the first sequence with a message naming neither option nor sequence
+        resolve_protocols(cfg.protocol, cfg.protocol_params)
+        check_max_frames(cfg.max_frames)
+    except ValueError as err:
+        raise ValueError(f"endo3r.evaluation.evaluate: {err}") from err
     if cfg.snippet_length < 2:  # not after the scoring: the first sequence's pose metrics would raise
         raise ValueError(
             f"endo3r.evaluation.evaluate: snippet_length={cfg.snippet_length}: expected >= 2 (frames per snippet of "
@@ -960,9 +1030,10 @@ def main(argv: list[str] | None = None) -> dict:
             "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
         )
     model = load_model(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
-    cfg, from_run = apply_run_defaults(cfg, Path(cfg.configs_dir) if cfg.configs_dir else None)
-    configs_dir = Path(cfg.configs_dir) if cfg.configs_dir else None  # the run's, when apply_run_defaults took it
-    dataset_cfg = read_dataset_yaml(cfg.dataset, configs_dir)  # one read: frame source, raw root, adapter
+    cfg, from_run, dataset_cfg = _run_defaults(cfg)
+    configs_dir = Path(cfg.configs_dir) if cfg.configs_dir else None  # the run's, when _run_defaults took it
+    if dataset_cfg is None:  # one read in all: frame source, raw root, adapter
+        dataset_cfg = read_dataset_yaml(cfg.dataset, configs_dir)
     seqs, evaluated = open_eval_sequences(cfg, configs_dir, dataset_cfg)
     if from_run:
         evaluated["options_from_run"] = from_run
@@ -985,11 +1056,15 @@ def main(argv: list[str] | None = None) -> dict:
     )
     report["wall_s"] = time.perf_counter() - t0
     if cfg.fps_frames > 0:
-        images = fps_images(seqs, report["failed"], cfg.fps_frames)
+        # raising here, after the scoring, would lose the whole summary: it is written without FPS instead
+        try:
+            images = fps_images(seqs, report["failed"], cfg.fps_frames)
+        except DataError as err:
+            images, report["fps_error"] = None, f"fps_frames={cfg.fps_frames}: {err}"
         if images is None:
-            # raising here, after the scoring, would lose the whole summary: it is written without FPS instead
-            report["fps_error"] = (
-                f"fps_frames={cfg.fps_frames}: no scored sequence has more than {FPS_WARMUP} frames to time"
+            report.setdefault(
+                "fps_error",
+                f"fps_frames={cfg.fps_frames}: no scored sequence has more than {FPS_WARMUP} frames to time",
             )
             logger.error("%s; the summary has no FPS", report["fps_error"])
         else:
@@ -1002,6 +1077,9 @@ def main(argv: list[str] | None = None) -> dict:
     report["evaluated_frames"] = evaluated
     report["config"] = asdict(cfg)
     report["weights"] = cfg.ckpt or "random"
+    progress = checkpoint_progress(cfg.ckpt, cfg.ckpt_trust)
+    if progress:
+        report["checkpoint"] = progress
     device = torch.device(cfg.device)
     report["device"] = str(device)
     # FPS only compares across runs on the same card, so the table needs the card's name, not just "cuda"
@@ -1011,8 +1089,11 @@ def main(argv: list[str] | None = None) -> dict:
     replaced = out.is_dir() and (out / "summary.json").is_file()
     path = write_report(report, out)
     print(markdown_table(report))
+    failed = (
+        f" ({len(seqs) - len(report['failed'])} scored, {len(report['failed'])} failed)" if report["failed"] else ""
+    )
     print(
-        f"evaluation of {len(seqs)} sequence(s), {evaluated['source']} frames, written to {path} "
+        f"evaluation of {len(seqs)} sequence(s){failed}, {evaluated['source']} frames, written to {path} "
         f"(+ {out / 'results.md'}, {out / 'sequences'}/)" + ("; it replaced the evaluation there" if replaced else "")
     )
     from endo3r.cli import next_command
@@ -1030,6 +1111,13 @@ def main(argv: list[str] | None = None) -> dict:
         print(
             f"WARNING: {len(report['pose_failed'])} sequence(s) have no pose metrics (the method lost its camera): "
             + "; ".join(f"{k}: {v}" for k, v in report["pose_failed"].items())
+        )
+    if report["depth_failed"]:
+        print(
+            f"WARNING: {len(report['depth_failed'])} sequence(s) are missing from some protocols' numbers: "
+            + "; ".join(
+                f"{k}: {why}" for k, errors in report["depth_failed"].items() for why in sorted(set(errors.values()))
+            )
         )
     return report
 

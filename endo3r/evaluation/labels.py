@@ -11,6 +11,8 @@ from __future__ import annotations
 import re
 from pathlib import Path, PurePath
 
+from endo3r.paths import RUN_CHECKPOINTS
+
 RANDOM_LABEL = "random-init"
 """The name of random weights (no checkpoint)."""
 
@@ -22,7 +24,7 @@ def run_folder(ckpt: str | PurePath) -> PurePath | None:
     path = PurePath(ckpt)
     if path.suffix != ".ckpt":
         return None
-    if path.parent.name == "checkpoints" and path.parent.parent.name:
+    if path.parent.name == RUN_CHECKPOINTS and path.parent.parent.name:
         return path.parent.parent
     if _HPC.match(path.name) and path.parent.name:
         return path.parent

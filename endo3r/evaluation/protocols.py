@@ -59,6 +59,7 @@ __all__ = [
     "PROTOCOLS",
     "DATASET_MAX_DEPTH_MM",
     "get_protocol",
+    "resolve_protocols",
     "evaluate_sequence",
     "evaluate_depth",
     "combine_sequences",
@@ -169,6 +170,31 @@ def get_protocol(name: str, dataset: str | None = None, overrides: Mapping | Non
     if "size_hw" in overrides and overrides["size_hw"] is not None:
         overrides["size_hw"] = tuple(int(v) for v in overrides["size_hw"])
     return dataclasses.replace(proto, **overrides)
+
+
+def resolve_protocols(
+    protocols: str | Sequence[str], overrides: Mapping | None = None, dataset: str | None = None
+) -> list[str]:
+    """The protocol names `protocols` stands for ('all': every built-in one, sorted), each built once with
+    `overrides` so that a misspelt name or field fails before any prediction rather than at the first sequence.
+
+    Args:
+        protocols: 'all', one name of `PROTOCOLS`, or a list of them.
+        overrides: DepthProtocol field overrides applied to every protocol (`protocol_params`).
+        dataset: adapter id whose depth caps apply (see `get_protocol`); None: the default caps.
+
+    Raises:
+        ValueError: an unknown name; an unknown field, or a value DepthProtocol refuses, naming `protocol_params`.
+    """
+    names = sorted(PROTOCOLS) if protocols == "all" else [protocols] if isinstance(protocols, str) else list(protocols)
+    for name in names:
+        if name not in PROTOCOLS:
+            raise ValueError(f"protocol={name!r}: unknown depth protocol; expected all or one of {sorted(PROTOCOLS)}")
+        try:
+            get_protocol(name, dataset, overrides)
+        except (TypeError, ValueError) as err:  # TypeError: a value of the wrong type meets a comparison
+            raise ValueError(f"protocol_params={dict(overrides or {})}: {err}") from err
+    return names
 
 
 @dataclass

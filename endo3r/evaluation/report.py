@@ -32,7 +32,9 @@ of the SfMLearner line; RPE is always Sim(3)-aligned, delta = 1 frame, RMSE); FP
 Method names: `--label` (one per RUN_DIR, for every summary under it), else the run's recorded `config.label`, else
 its checkpoint's name (plus the memory policy when it is not the paper's), else the folder name. A checkpoint's name
 is its training run's (`runs/<mix>/<exp>/checkpoints/last.ckpt` is `<exp>`, `<mix>/<exp>` where runs of two mixes
-share the `<exp>`), or a released file's stem (`endo3r.pth` is `endo3r`).
+share the `<exp>`), or a released file's stem (`endo3r.pth` is `endo3r`). Two runs of one dataset under one name get
+the training step their summaries record (`checkpoint.global_step`, `<exp> (step 800)`) where it differs, else their
+folder names.
 """
 
 from __future__ import annotations
@@ -143,7 +145,11 @@ class ReportRow:
     device: str | None = None
     """Device the run used (its GPU's name when recorded)."""
     failed: list[str] = field(default_factory=list)
-    """Sequences the run could not score (broken raw data, or non-finite predicted poses): numbers cover the rest."""
+    """Sequences the run could not score (broken raw data, non-finite predicted poses, or an input crop of the
+    protocol that does not fit their frames): numbers cover the rest."""
+    checkpoint_step: int | None = None
+    """The training step of the checkpoint evaluated (`checkpoint.global_step` of the summary: a Lightning file's;
+    None when it records none)."""
     scored: dict = field(default_factory=dict)
     """What it scored: frame source, its data (rectify cache key or raw root), sequences and frame counts; runs of
     one dataset that differ here (another max_frames, other prepared data) are noted as not comparable as is."""
@@ -359,6 +365,8 @@ def summary_row(
         row.fps_kind = kind
         row.flow = measured.get("flow") if kind == "with_flow" else None
     row.device = summary.get("device_name") or summary.get("device")
+    step = (summary.get("checkpoint") or {}).get("global_step") if isinstance(summary.get("checkpoint"), dict) else None
+    row.checkpoint_step = step if isinstance(step, int) and not isinstance(step, bool) else None
     ev = summary.get("evaluated_frames") if isinstance(summary.get("evaluated_frames"), dict) else {}
     row.scored = {
         "frame source": ev.get("source"),
@@ -367,7 +375,9 @@ def summary_row(
         "depth frames": row.depth_frames,
         "poses": row.pose_frames,
     }
-    row.failed = sorted({*(summary.get("failed") or {}), *(summary.get("pose_failed") or {})})
+    depth_failed = summary.get("depth_failed") if isinstance(summary.get("depth_failed"), dict) else {}
+    lost = {sid for sid, errors in depth_failed.items() if isinstance(errors, dict) and protocol in errors}
+    row.failed = sorted({*(summary.get("failed") or {}), *(summary.get("pose_failed") or {}), *lost})
     if row.failed:
         logger.warning("%s: %d sequence(s) failed and are not in its numbers: %s", path, len(row.failed), row.failed)
     return row
@@ -415,7 +425,9 @@ def _run_labels(summaries: list[tuple[dict, Path]]) -> list[str]:
 
 
 def _unique_labels(rows: list[ReportRow], explicit: bool) -> None:
-    """Two runs of one dataset under one recorded name (e.g. two random-init seeds) get their folder names."""
+    """Two runs of one dataset under one recorded name get the training steps of their checkpoints where those
+    differ (one last.ckpt evaluated before and after more training), else their folder names (e.g. two random-init
+    seeds)."""
     seen: dict[tuple[str, str], list[ReportRow]] = {}
     for r in rows:
         seen.setdefault((r.dataset, r.label), []).append(r)
@@ -427,6 +439,11 @@ def _unique_labels(rows: list[ReportRow], explicit: bool) -> None:
                 f"{len(group)} runs on dataset {dataset!r} are all labelled {label!r}: "
                 + ", ".join(str(r.summary) for r in group)
             )
+        steps = [r.checkpoint_step for r in group]
+        if None not in steps and len(set(steps)) == len(steps):
+            for r in group:
+                r.label = f"{label} (step {r.checkpoint_step})"
+            continue
         logger.warning("%d runs on %s are named %r; telling them apart by folder", len(group), dataset, label)
         for r in group:
             r.label = f"{label} [{r.summary.parent.name}]"

@@ -162,7 +162,7 @@ def test_a_lost_camera_is_recorded_not_fatal(raw_root, tmp_path):
     assert row.failed == ["sequence_0003"]
 
 
-def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path):
+def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path, capsys):
     # sequence_0001 sorts first and is broken: the FPS run must not read it and lose the finished evaluation
     root = tmp_path / "raw"
     root.mkdir()
@@ -174,6 +174,8 @@ def test_cli_measures_fps_on_a_sequence_that_did_not_fail(raw_root, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["failed"]) == ["sequence_0001"] and list(summary["sequences"]) == ["sequence_0003"]
     assert summary["fps"]["without_flow"]["fps"] > 0 and summary["fps"]["without_flow"]["frames"] == 1
+    # the closing line counts what was scored, not what was asked for
+    assert f"evaluation of 2 sequence(s) (1 scored, 1 failed), raw frames, written to {out}" in capsys.readouterr().out
 
 
 def test_the_default_folder_is_named_by_dataset_and_weights(raw_root, tmp_path, monkeypatch):

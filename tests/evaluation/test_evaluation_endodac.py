@@ -1,6 +1,7 @@
 """EndoDAC's per-frame depth protocol at the GT's resolution, and its dataset crops (endo3r.evaluation)."""
 
 import dataclasses
+import json
 import math
 
 import cv2
@@ -16,6 +17,7 @@ from endo3r.evaluation.crops import INPUT_CROPS, input_crop_for, sequence_number
 from endo3r.evaluation.evaluate import FramePrediction, SequencePrediction, evaluate_sequences, open_eval_dataset
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.protocols import FrameAccumulator, evaluate_sequence, get_protocol, gt_window
+from endo3r.evaluation.report import collect_rows
 
 RNG = np.random.default_rng(7)
 
@@ -270,3 +272,36 @@ def test_released_numbers_unchanged(synthetic_root):
     for k in DEPTH_METRICS:
         assert alone[k] == pytest.approx(float(np.mean([r[k] for r in ref])), rel=1e-9), k
     assert alone["coverage"] == 1.0 and alone["frames"] == 4 and not math.isnan(alone["abs_rel"])
+
+
+def test_a_crop_that_does_not_fit_the_frames_fails_its_protocol_alone(tmp_path):
+    # a resized copy of C3VD: EndoDAC's box (rows 180:900, columns 200:1150) cannot apply to 64x96 frames
+    clip = generate(SyntheticConfig(num_frames=3, width=96, height=64, texture_face_px=32, seed=2))
+    write_layout(clip, "c3vd", tmp_path, index=1)
+    seqs = open_eval_dataset("c3vd", str(tmp_path))
+
+    class _Flat:
+        size_hw = (48, 64)
+
+        def __call__(self, images):
+            n = sum(1 for _ in images)
+            return SequencePrediction(depth=np.full((n, 48, 64), 50.0), T_wc=np.stack([np.eye(4)] * n))
+
+    report = evaluate_sequences(seqs, _Flat(), "all", dataset="c3vd")
+    why = (
+        "protocol(s) ['per_frame_median'] not scored: the endodac input crop does not fit "
+        f"({tmp_path / 'seq1'}: sequence 'seq1' frame 0: image is 64x96 (HxW), smaller than the crop's rows "
+        "(180, 900) / columns (200, 1150))"
+    )
+    assert report["failed"] == {} and report["depth_failed"] == {"seq1": {"per_frame_median": why}}
+    depth = report["sequences"]["seq1"]["depth"]
+    assert sorted(depth) == ["released", "scale_shift_disparity"] and depth["released"]["frames"] == 3
+    assert report["overall"]["depth"]["per_frame_median"]["frames"] == 0
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "summary.json").write_text(json.dumps({**report, "config": {"dataset": "c3vd"}}))
+    # the report daggers the run under the protocol that left the sequence out, not under the others
+    assert collect_rows([tmp_path / "run"], protocol="per_frame_median")[0].failed == ["seq1"]
+    assert collect_rows([tmp_path / "run"], protocol="released")[0].failed == []
+    # with no other protocol to score, the sequence fails, with the same message
+    with pytest.raises(DataError, match=r"every sequence failed: .*endodac input crop does not fit \(.*64x96"):
+        evaluate_sequences(seqs, _Flat(), "per_frame_median", dataset="c3vd")

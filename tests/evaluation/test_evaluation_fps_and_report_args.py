@@ -3,11 +3,13 @@ no summary has is an error, not a table of empty columns."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 
 from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
+from endo3r.evaluation import evaluate
 from endo3r.evaluation.evaluate import FPS_WARMUP
 from endo3r.evaluation.evaluate import main as evaluate_main
 from endo3r.evaluation.report import collect_rows
@@ -63,3 +65,35 @@ def test_no_sequence_long_enough_writes_the_summary_without_fps(short_then_long,
     assert row.values["fps"] is None
     with pytest.raises(ValueError, match=r"--protocol per_frame_medain: no summary has .*'released'"):
         collect_rows([out], protocol="per_frame_medain")
+
+
+class _NoImageFrom:
+    """A sequence whose frames from `first` on have no image (a gap past the scored max_frames)."""
+
+    def __init__(self, seq, first):
+        self._seq, self._first = seq, first
+
+    def __getattr__(self, name):
+        return getattr(self._seq, name)
+
+    def frames(self):
+        for k, frame in enumerate(self._seq.frames()):
+            yield dataclasses.replace(frame, image=None) if k >= self._first else frame
+
+
+def test_an_fps_frame_without_image_is_recorded_and_the_summary_still_written(short_then_long, tmp_path, monkeypatch):
+    opened = evaluate.open_eval_sequences
+
+    def open_with_gap(*args, **kwargs):
+        seqs, evaluated = opened(*args, **kwargs)
+        return [_NoImageFrom(s, 2) for s in seqs], evaluated
+
+    monkeypatch.setattr(evaluate, "open_eval_sequences", open_with_gap)
+    out = tmp_path / "eval"
+    # frames 0-1 are scored; the FPS run would read frame 2 too, which the scoring never checked
+    evaluate_main(_argv(short_then_long, out, "max_frames=2", "fps_frames=4", "sequences=[sequence_0002]"))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sequences"]["sequence_0002"]["frames"] == 2 and "fps" not in summary
+    assert summary["fps_error"] == (
+        f"fps_frames=4: {short_then_long}: sequence 'sequence_0002' frame 2 has no image to time"
+    )

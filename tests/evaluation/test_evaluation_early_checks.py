@@ -1,0 +1,61 @@
+"""Option mistakes of `make eval` fail before the model loads, naming the option, not at the first sequence."""
+
+import pytest
+
+from endo3r.evaluation import evaluate
+from endo3r.evaluation.protocols import PROTOCOLS, resolve_protocols
+
+
+@pytest.fixture
+def no_model(monkeypatch):
+    """Loading the model is what the checks must come before: it fails the test if reached."""
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("the model was loaded before the options were checked")
+
+    import endo3r.options
+
+    monkeypatch.setattr(endo3r.options, "load_model", refuse)
+
+
+ARGS = ["dataset=synthetic", "frame_source=raw", "random_init=true", "model=tiny"]
+
+
+@pytest.mark.parametrize(
+    ("value", "needle"),
+    [
+        ("1", "max_frames=1: a reconstruction needs at least 2 frames"),
+        ("0", "max_frames=0: expected an integer >= 2"),
+        ("-1", "max_frames=-1: expected an integer >= 2"),
+    ],
+)
+def test_a_max_frames_below_two_is_refused_before_the_model_loads(no_model, value, needle):
+    with pytest.raises(ValueError, match=needle):
+        evaluate.main([*ARGS, f"max_frames={value}"])
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["protocol=median"], r"evaluate: protocol='median': unknown depth protocol; expected all or one of"),
+        (
+            ["protocol_params={max_dpeth: 3}"],
+            r"protocol_params=\{'max_dpeth': 3\}: .*unknown field\(s\) \['max_dpeth'\]",
+        ),
+        (
+            ["protocol=all", "protocol_params={min_depth: 500.0}"],
+            r"protocol_params=\{'min_depth': 500.0\}: .*min_depth",
+        ),
+    ],
+)
+def test_a_bad_protocol_or_protocol_param_is_refused_before_the_model_loads(no_model, extra, needle):
+    with pytest.raises(ValueError, match=needle):
+        evaluate.main([*ARGS, *extra])
+
+
+def test_resolve_protocols_names_and_checks_every_protocol():
+    assert resolve_protocols("all") == sorted(PROTOCOLS)
+    assert resolve_protocols(["released", "per_frame_median"], {"max_depth": 90.0}) == ["released", "per_frame_median"]
+    # a value of the wrong type is a bad option too, not a TypeError from inside DepthProtocol
+    with pytest.raises(ValueError, match=r"protocol_params=\{'max_depth': 'far'\}"):
+        resolve_protocols("released", {"max_depth": "far"})
