@@ -228,6 +228,20 @@ def prepare_hint(mix: str, overrides: list[str]) -> str:
     return prepare_line(mix, overrides)
 
 
+_HELD_RUNS: dict[Path, int | None] = {}
+"""Run lock of each pack key this process reads (held shared until it exits): `_hold_while_training`."""
+
+
+def _hold_while_training(pack) -> None:
+    """Hold the run lock of a pack key's folders, as a prepare working on it does, until this process exits: `make
+    gc` then keeps the shards a running training reads (`kept (in use)`) even once a raw file changed and the key
+    became unreachable. DataLoader workers inherit the descriptor; a key already held here is not locked again."""
+    from pipeline.units import UnitLocks, hold_run
+
+    if pack.dirs.lock not in _HELD_RUNS:
+        _HELD_RUNS[pack.dirs.lock] = hold_run(UnitLocks(pack.dirs.lock))
+
+
 def find_pack_sources(
     configs_dir: Path | str, mix: str, cache_root: str, overrides: list[str], val_sequences: int
 ) -> list[PackSource]:
@@ -273,6 +287,7 @@ def find_pack_sources(
         if "pack" not in plan.stages:
             raise ValueError(f"configs/datasets/{name}.yaml: its stages {ds.stages} do not include 'pack'")
         pack = plan.stages["pack"]
+        _hold_while_training(pack)
         final, manifest_path = pack.dirs.final, pack.dirs.final / MANIFEST_NAME
         records = load_final(pack)
         if records is None:
