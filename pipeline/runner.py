@@ -45,6 +45,7 @@ import logging
 import os
 import platform
 import shlex
+import shutil
 import socket
 import sys
 import time
@@ -103,6 +104,7 @@ from pipeline.units import (
     crash_suspects,
     execute_unit,
     hold_run,
+    record_bytes,
     record_path,
     release,
     write_failure,
@@ -180,6 +182,9 @@ class StageOutcome:
     refused: bool = False
     """A forced recompute (--force / --from) was refused because another prepare holds units of the stage:
     nothing of it was deleted and it did not run (state SKIPPED)."""
+    disk_full: bool = False
+    """A unit failed because the disk or quota is full (`units.is_disk_full`): the stage stopped there, and the
+    summary says to free space rather than to leave units out."""
     unplanned: bool = False
     """The dataset could not be planned (bad config or raw data, e.g. a root rendered with other settings): the
     stage did not run (state FAILED, `message` the error); rerunning the same command cannot help."""
@@ -335,8 +340,13 @@ def _run_units(
     results = []
     for t in tasks:
         if t.unit not in suspects:
+            done = [r.record for r in results if r.record is not None]
+            t.needs_bytes = max([t.needs_bytes, *map(record_bytes, done)])  # the units run so far count too
             results.append(execute_unit(t))
             bar.update(1)
+            if results[-1].disk_full:  # every unit after it would fail alike, each after its own work
+                log.error("unit %s: the disk is full; the stage's other units are not run", t.unit)
+                return results
     return results + _pooled([t for t in tasks if t.unit in suspects], 1, bar, registry_module)
 
 
@@ -601,6 +611,7 @@ def run_stage(
                 donor=donors.get(u),
                 verify=opts.verify,
                 mark_started=workers <= 1,
+                needs_bytes=max(map(record_bytes, records.values()), default=0),
             )
         )
     bar = _unit_bar(len(mine), len(mine) - len(todo), plan.label, cfg.progress)
@@ -620,6 +631,7 @@ def run_stage(
             records[r.unit] = r.record
         else:
             failed[r.unit] = r.error or "unknown error"
+            out.disk_full = out.disk_full or r.disk_full
             log.error("%s: unit %s failed: %s", plan.label, r.unit, r.error)
     out.failed = dict(sorted(failed.items()))
     if out.busy:
@@ -639,6 +651,10 @@ def run_stage(
         log.info("%s: %s", plan.label, out.message)
     elif failed:
         out.state = FAILED
+        if out.disk_full:
+            free = _free_bytes(dirs.partial)
+            left = f" ({free / 1e6:.0f} MB free)" if free is not None else ""
+            out.message = f"the disk of {cfg.cache_root} is (nearly) full{left}"
         log.error("%s: %d unit(s) failed; %d/%d units done", plan.label, len(failed), out.done, n)
     elif out.busy or opts.shard is None:
         out.state = PENDING
@@ -649,6 +665,14 @@ def run_stage(
         out.state = PENDING
         log.info("%s: %d/%d done; other shards pending", plan.label, out.done, n)
     return out
+
+
+def _free_bytes(path: Path) -> int | None:
+    """Free bytes on the filesystem of `path` for this user, None where that cannot be asked."""
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return None
 
 
 def _some(units: list[str], k: int = 3) -> str:
@@ -1111,7 +1135,9 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
             lines.extend(f"  unit {u}: {err}" for u, err in o.failed.items())
             if o.path is not None:
                 lines.append(f"  details: {o.path / FAILED_DIR}/<unit>.json")
-            if last_failed.get(o.dataset) == i:
+            if o.disk_full:  # leaving units out cannot help: every unit needs space
+                lines.append(f"  free space under {result.cache_root} (or give cache_root= a larger disk), then resume")
+            elif last_failed.get(o.dataset) == i:
                 lines.append(exclude_hint(result, o.dataset, sorted(failed_units[o.dataset])))
         elif o.state == SKIPPED:
             lines.append(f"SKIPPED {label}: {o.message}")

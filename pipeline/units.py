@@ -414,6 +414,10 @@ class UnitTask:
     mark_started: bool = False
     """Leave the started marker while the unit runs (see the module docstring); set for units run in the prepare
     process and for those then isolated in a worker. A unit that returns loses its marker either way."""
+    needs_bytes: int = 0
+    """Free bytes the unit must find on the cache's disk before it runs (the largest output of a unit of this stage
+    so far): below that it fails at once as a full disk, instead of mid-write (HDF5 can crash the process on ENOSPC
+    when it closes the file); 0 = no check."""
 
     def resolve_spec(self) -> StageSpec:
         """The spec, importing the registry module when it was sent by reference."""
@@ -438,6 +442,24 @@ class UnitResult:
     """One-line error on failure."""
     status: str = RAN
     """RAN, REUSED, FOUND, BUSY or GONE (see the module constants)."""
+    disk_full: bool = False
+    """It failed because the disk (or the user's quota) is full (`is_disk_full`): the other units would too."""
+
+
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
+"""No space left on the device, disk quota exceeded."""
+
+
+def is_disk_full(err: BaseException | None) -> bool:
+    """Whether `err`, or an exception it was raised from or while handling, is a full disk or quota (a library such
+    as h5py re-raises the OSError as its own error)."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS:
+            return True
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return False
 
 
 def failed_path(partial: Path, unit: str) -> Path:
@@ -446,8 +468,12 @@ def failed_path(partial: Path, unit: str) -> Path:
 
 
 def write_failure(partial: Path, unit: str, error: str, tb: str) -> None:
-    """Write `failed/<unit>.json` (error and traceback)."""
-    write_json_atomic(failed_path(partial, unit), {"unit": unit, "error": error, "traceback": tb})
+    """Write `failed/<unit>.json` (error and traceback); best effort: on a full disk, the very failure it reports, a
+    report that cannot be written is logged instead (the summary still lists the unit's error)."""
+    try:
+        write_json_atomic(failed_path(partial, unit), {"unit": unit, "error": error, "traceback": tb})
+    except OSError as e:
+        log.warning("unit %s: its failure report %s could not be written (%s)", unit, failed_path(partial, unit), e)
 
 
 def _intact_record(task: UnitTask) -> UnitRecord | None:
@@ -617,6 +643,27 @@ def _write_record(task: UnitTask, record: UnitRecord) -> None:
         failed.unlink()
 
 
+def record_bytes(record: UnitRecord) -> int:
+    """Bytes of a unit's files, as its record lists them."""
+    return sum(int(f.bytes) for f in record.files)
+
+
+def _check_free_space(task: UnitTask) -> None:
+    """Raise a full-disk OSError before running a unit that would not fit (`UnitTask.needs_bytes`)."""
+    if not task.needs_bytes:
+        return
+    try:
+        free = shutil.disk_usage(task.partial).free
+    except OSError:
+        return  # cannot be asked here: the unit runs and a write fails on its own if the disk is full
+    if free < task.needs_bytes:
+        raise OSError(
+            errno.ENOSPC,
+            f"not started: {free / 1e6:.1f} MB free under {task.partial.parent}, and a unit of this stage wrote "
+            f"{task.needs_bytes / 1e6:.1f} MB",
+        )
+
+
 def execute_unit(task: UnitTask) -> UnitResult:
     """Claim one unit, run it into `<partial>/<unit>/` and write its record; a failure writes `failed/<unit>.json`.
 
@@ -638,6 +685,7 @@ def execute_unit(task: UnitTask) -> UnitResult:
                 _write_record(task, record)
                 return UnitResult(unit=task.unit, record=record, error=None, status=REUSED)
             _fresh_dir(out_dir, parents=False)
+        _check_free_space(task)
         spec = task.resolve_spec()
         inputs: dict[str, Any] = dict(task.upstream)
         if RAW in spec.inputs:
@@ -669,7 +717,7 @@ def execute_unit(task: UnitTask) -> UnitResult:
         error = f"{type(e).__name__}: {e}"
         if task.partial.is_dir():  # a folder another process promoted meanwhile is not recreated for a report
             write_failure(task.partial, task.unit, error, traceback.format_exc())
-        return UnitResult(unit=task.unit, record=None, error=error)
+        return UnitResult(unit=task.unit, record=None, error=error, disk_full=is_disk_full(e))
     finally:
         if marked:  # returned (done, failed) or interrupted (KeyboardInterrupt): not a crash of this unit
             clear_started(task.locks, task.unit)

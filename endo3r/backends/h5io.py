@@ -11,9 +11,11 @@ far below any flow network's error). Bool and integer arrays keep their dtype.
 
 from __future__ import annotations
 
+import errno
 import logging
 import numbers
 import os
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -27,6 +29,10 @@ log = logging.getLogger(__name__)
 __all__ = ["write_frames_h5", "FramesH5", "FramesH5Writer", "FLOW_QUANTUM_PX"]
 
 _F16_MAX = float(np.finfo(np.float16).max)
+
+ROOM_MARGIN = 8 << 20
+"""Bytes a write must leave free beyond its own (`FramesH5Writer._check_room`): HDF5's chunk cache (1 MiB per
+dataset by default) and metadata go to disk when the file closes."""
 
 FLOW_QUANTUM_PX = 1 / 32
 """Recommended `quantum` of stored flow, px. Rounding to 1/32 px adds at most 0.016 px (RMS 0.009) to DIS's
@@ -145,8 +151,24 @@ class FramesH5Writer:
             del self._file[name]
             self._file.create_dataset(name, data=np.empty((n + arr.shape[0], *arr.shape[1:]), arr.dtype))
             return
+        self._check_room(arr.nbytes)
         ds.resize(n + arr.shape[0], axis=0)
         ds[n:] = arr
+
+    def _check_room(self, nbytes: int) -> None:
+        """Raise a full-disk OSError before HDF5 writes `nbytes` (uncompressed: an upper bound) where the disk
+        has not that much free plus `ROOM_MARGIN` (the chunk cache HDF5 flushes at close): a write that fails on a
+        full disk can crash the whole process when HDF5 then closes the file (a segfault in h5py's close)."""
+        try:
+            free = shutil.disk_usage(self._tmp.parent).free
+        except OSError:
+            return
+        if free < nbytes + ROOM_MARGIN:
+            raise OSError(
+                errno.ENOSPC,
+                f"{self.path}: no space left on device for {nbytes / 1e6:.1f} MB more ({free / 1e6:.1f} MB free; "
+                "checked before HDF5 writes it)",
+            )
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:

@@ -1,0 +1,89 @@
+"""A full disk (ENOSPC, a quota) while units run: the stage stops at the first such unit instead of failing every
+other one after its work, the summary says to free space (not to leave the units out), a failure report that cannot
+be written is only logged, and the resume after freeing space finishes."""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import shutil
+
+import engine_toy
+import pytest
+from test_engine_run import Toy
+
+from pipeline import units
+from pipeline.runner import summary
+
+
+def _full_disk_from(unit: str, monkeypatch):
+    """Make `count` raise ENOSPC from `unit` on (as h5py does: its own error raised from the OSError), and writing
+    failure reports fail too, as they would on that disk."""
+    real = engine_toy.STAGES["count"]
+    full = {"on": True}
+
+    def run(ctx):
+        if full["on"] and ctx.unit >= unit:
+            try:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            except OSError as e:
+                raise RuntimeError("Can't write data (file write failed)") from e
+        return real.run_unit(ctx)
+
+    monkeypatch.setitem(engine_toy.STAGES, "count", dataclasses.replace(real, run_unit=run))
+    real_write = units.write_json_atomic
+
+    def write(path, data):
+        if full["on"] and path.parent.name == units.FAILED_DIR:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real_write(path, data)
+
+    monkeypatch.setattr(units, "write_json_atomic", write)
+    return full
+
+
+def test_a_full_disk_stops_the_stage_and_the_summary_says_to_free_space(tmp_path, monkeypatch, caplog):
+    toy = Toy(tmp_path)
+    full = _full_disk_from("u1", monkeypatch)
+    res = toy.run()
+    count = res.get("alpha", "count")
+    assert count.state == "failed" and count.disk_full and count.done == 1
+    assert list(count.failed) == ["u1"]  # u2, u3 were not run: they would have failed alike
+    assert "RuntimeError: Can't write data" in count.failed["u1"]
+    assert "its failure report" in caplog.text and "could not be written" in caplog.text
+    lines = summary(res, "prepare")
+    assert any(line.startswith("FAILED count[alpha]: 1/4 units done (the disk of ") for line in lines)
+    assert any("free space under" in line and "then resume" in line for line in lines)
+    assert not any("exclude" in line for line in lines)  # leaving units out cannot help
+    full["on"] = False
+    assert toy.run().ok
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT])
+def test_is_disk_full_follows_the_exception_chain(code):
+    try:
+        try:
+            raise OSError(code, "full")
+        except OSError as e:
+            raise ValueError("wrapped") from e
+    except ValueError as outer:
+        assert units.is_disk_full(outer)
+    assert not units.is_disk_full(OSError(errno.EACCES, "denied")) and not units.is_disk_full(None)
+
+
+def test_a_unit_is_not_started_where_the_disk_has_less_room_than_a_unit_so_far_wrote(tmp_path, monkeypatch):
+    toy = Toy(tmp_path)
+    real = shutil.disk_usage
+    room = {"free": 10**12}
+
+    def usage(path):
+        return real(path)._replace(free=room["free"])
+
+    monkeypatch.setattr(units.shutil, "disk_usage", usage)
+    first = toy.run(only=["count"], shard=(0, 2))  # u0, u2 written: the stage's size per unit is known
+    assert first.get("alpha", "count").done == 2
+    room["free"] = 5  # bytes: less than a unit of count wrote
+    res = toy.run(only=["count"])
+    count = res.get("alpha", "count")
+    assert count.disk_full and list(count.failed) == ["u1"] and toy.called("count") == ["u0", "u2"]
+    assert "not started: 0.0 MB free under" in count.failed["u1"] and "a unit of this stage wrote" in count.failed["u1"]
