@@ -257,6 +257,16 @@ def unit_file_hash(stats: list[tuple[str, int, int]]) -> str:
     return sha256_text(canonical_json(_relative_rows(stats, _common_folder(sp for sp, _, _ in stats))))
 
 
+def unit_raw_hash(source: Any, unit: str) -> str:
+    """`unit_file_hash` of one unit's raw files as they are now (stat only): compared with the planned one after the
+    unit ran, it tells whether they changed meanwhile.
+
+    Raises:
+        FileNotFoundError: naming a file the source lists that does not exist (any more).
+    """
+    return unit_file_hash(_stat_files(source.files(unit)))
+
+
 @dataclasses.dataclass(frozen=True)
 class RawFingerprint:
     """A raw dataset's fingerprint and its two parts, so a stale reason can tell changed files from files read

@@ -611,6 +611,7 @@ def run_stage(
                 donor=donors.get(u),
                 verify=opts.verify,
                 mark_started=workers <= 1,
+                raw_hash=plan.raw_units.get(u) if plan.raw_units else None,
                 needs_bytes=max(map(record_bytes, records.values()), default=0),
             )
         )

@@ -57,7 +57,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from pipeline.keys import canonical_json
+from pipeline.keys import canonical_json, unit_raw_hash
 from pipeline.manifest import (
     UnitRecord,
     check_record,
@@ -414,6 +414,9 @@ class UnitTask:
     mark_started: bool = False
     """Leave the started marker while the unit runs (see the module docstring); set for units run in the prepare
     process and for those then isolated in a worker. A unit that returns loses its marker either way."""
+    raw_hash: str | None = None
+    """The unit's raw-file hash the key was planned with (`keys.unit_raw_hash`), for a stage reading raw data: a
+    unit whose raw files no longer hash to it after it ran is failed, not recorded; None = not checked."""
     needs_bytes: int = 0
     """Free bytes the unit must find on the cache's disk before it runs (the largest output of a unit of this stage
     so far): below that it fails at once as a full disk, instead of mid-write (HDF5 can crash the process on ENOSPC
@@ -648,6 +651,22 @@ def record_bytes(record: UnitRecord) -> int:
     return sum(int(f.bytes) for f in record.files)
 
 
+def _check_raw_unchanged(task: UnitTask) -> None:
+    """Raise where the unit's raw files changed while it ran (a sync or copy into the raw folder): its outputs may
+    come from other bytes than the key was planned with, and a rerun gives them their own key."""
+    try:
+        now = unit_raw_hash(task.source, task.unit)
+    except FileNotFoundError as e:
+        now, gone = None, f" ({e})"
+    else:
+        gone = ""
+    if now != task.raw_hash:
+        raise ValueError(
+            f"unit {task.unit}: its raw files changed while it ran{gone}; its outputs may mix old and new data, so "
+            "they are not kept: rerun once the raw data is settled (the changed unit then gets a new key)"
+        )
+
+
 def _check_free_space(task: UnitTask) -> None:
     """Raise a full-disk OSError before running a unit that would not fit (`UnitTask.needs_bytes`)."""
     if not task.needs_bytes:
@@ -701,6 +720,8 @@ def execute_unit(task: UnitTask) -> UnitResult:
             progress=task.progress,
         )
         info = spec.run_unit(ctx)
+        if RAW in spec.inputs and task.raw_hash is not None:
+            _check_raw_unchanged(task)
         if info is None:
             info = {}
         if not isinstance(info, dict):
