@@ -137,6 +137,8 @@ def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
         print(f"  {inv}")
     for reason in garbage.skipped:
         print(f"kept (keys unknown): {reason}")
+    for folder in garbage.reusable:
+        print(f"kept (the next prepare reuses its unchanged units; it goes once that key is finished): {folder}")
     if garbage.uncached:
         # keys unknown too, but with nothing cached there is nothing to keep: one line, not one reason per dataset
         names = ", ".join(garbage.uncached)

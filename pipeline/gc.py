@@ -33,8 +33,18 @@ from pathlib import Path
 from pipeline.config import PrepareConfig, compose
 from pipeline.history import compose_invocation, history_path, read_history, strip_mix
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
-from pipeline.plan import plan_dataset
-from pipeline.store import LOCK_SUFFIX, PARTIAL_SUFFIX, TRASH_PREFIX, is_current, lock_path, remove_tree
+from pipeline.plan import StagePlan, plan_dataset
+from pipeline.store import (
+    KEY_NAME,
+    LOCK_SUFFIX,
+    MANIFEST_NAME,
+    PARTIAL_SUFFIX,
+    TRASH_PREFIX,
+    is_current,
+    lock_path,
+    read_json,
+    remove_tree,
+)
 from pipeline.units import UnitLocks, clear_stale_markers, release, try_claim
 
 STAGE_LOCK_WAIT_S = 2.0
@@ -56,6 +66,10 @@ class Garbage:
     """The history file of recorded `prepare` invocations that was read (None: no cache root was composed)."""
     invocations: list[str] = field(default_factory=list)
     """Recorded invocations whose keys were kept, as `line N: mix=<m> k=v ... (<UTC time>; env ...; cwd ...)`."""
+    reusable: list[Path] = field(default_factory=list)
+    """Older key folders kept because the stage is not finished at a reached key: the newest finished folder of
+    another key, whose units with unchanged inputs the next prepare takes instead of running them (pipeline/reuse.py);
+    it goes once that key is finished."""
 
     def bytes(self) -> int:
         """Bytes deleting the folders frees: a file hard-linked from elsewhere (a unit a newer key reused, see
@@ -113,6 +127,7 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
     configs_dir = Path(configs_dir)
     comps, out = _compositions(configs_dir, strip_mix(list(overrides or [])))
     live: dict[Path, set[str]] = {}
+    reusable: set[Path] = set()
     skipped: dict[str, str] = {}
     uncached: set[str] = set()
     for label, cfg in comps:
@@ -126,8 +141,19 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
                 else:  # e.g. a dataset of the hybrid mix whose raw data is not on this machine: nothing to keep
                     uncached.add(name)
                 continue
-            for plan in dplan.stages.values():
+            can_reuse: set[str] = set()  # stages whose units keep their digests where their inputs did
+            for s, plan in dplan.stages.items():
                 live.setdefault(plan.dirs.root, set()).update({plan.dirs.key16, plan.dirs.partial.name})
+                if (plan.dirs.final / MANIFEST_NAME).is_file():
+                    can_reuse.add(s)
+                elif all(u in can_reuse for u in plan.upstream):  # an input of other params: no digest is kept
+                    donor = _reuse_donor(plan)
+                    if donor is not None:
+                        reusable.add(donor)
+                        can_reuse.add(s)
+    out.reusable = sorted(p for p in reusable if p.name not in live.get(p.parent, set()))
+    for p in out.reusable:
+        live.setdefault(p.parent, set()).add(p.name)
     out.skipped = [f"{k} ({v})" for k, v in sorted(skipped.items())]
     out.uncached = sorted(uncached - set(skipped))
     for root, names in sorted(live.items()):
@@ -138,6 +164,24 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
         )
         out.folders += _trash(root)
     return out
+
+
+def _reuse_donor(plan: StagePlan) -> Path | None:
+    """The newest finished folder of another key that the stage's prepare could reuse units from (a stage not
+    finished at its key), else None: one of the same version, params and weights (only raw data or inputs changed,
+    so units with unchanged inputs keep their digests; see pipeline/reuse.py). Kept until that prepare has run."""
+    dirs = plan.dirs
+    same = ("stage", "version", "params", "hashed_files", "code")
+    want = {k: plan.key_info().get(k) for k in same}
+    finished = [dirs.root / n for n in dirs.other_keys() if (dirs.root / n / MANIFEST_NAME).is_file()]
+    for folder in sorted(finished, key=lambda p: (p / MANIFEST_NAME).stat().st_mtime, reverse=True):
+        try:
+            info = read_json(folder / KEY_NAME)
+        except (OSError, ValueError):
+            continue
+        if isinstance(info, dict) and {k: info.get(k) for k in same} == want:
+            return folder
+    return None
 
 
 def _has_cache_folders(folder: Path) -> bool:

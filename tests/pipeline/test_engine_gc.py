@@ -3,6 +3,8 @@ recorded `prepare` invocation (with overrides) reaches are kept."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 from test_engine_run import Toy
 
@@ -196,3 +198,22 @@ def test_concurrent_records_leave_a_parseable_history_with_each_invocation_once(
     assert sorted(tuple(p["overrides"]) for p in parsed) == sorted(
         [(f"stages.count.params.scale={i}",) for i in range(n)] + [("workers=2",)]
     )
+
+
+def test_gc_keeps_the_old_key_a_prepare_will_reuse_until_it_has_run(tmp_path, capsys):
+    # one raw file touched gives every stage a new key; deleting the old folders then made the next prepare rerun
+    # every unit instead of only the touched one
+    toy = Toy(tmp_path)
+    assert toy.run().ok
+    f = toy.raw / "u1" / "f0.txt"
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))
+    found = find_garbage(toy.cfg_dir)
+    assert found.folders == [] and sorted(p.parent.name for p in found.reusable) == ["count", "double"]
+    assert main(["gc", "--configs-dir", str(toy.cfg_dir), "--yes"]) == 0
+    assert "kept (the next prepare reuses its unchanged units" in capsys.readouterr().out
+    toy.reset_calls()
+    assert toy.run().ok and toy.called("count") == ["u1"] and toy.called("double") == ["u1"]
+    found = find_garbage(toy.cfg_dir)  # the new keys are finished: the old ones are garbage now
+    assert found.reusable == [] and sorted(p.parent.name for p in found.folders) == ["count", "double"]
+    # another param (not a raw change): no unit can be reused, so nothing is kept for it
+    assert not find_garbage(toy.cfg_dir, ["stages.count.params.scale=3"]).reusable
