@@ -123,13 +123,19 @@ def read_calibration(path: Path, centre_one_based: bool = False) -> tuple[np.nda
         `omni` (dict of the file's values), and the `OmniCamera` (None for a pinhole file).
     """
     text = require_file(path, "camera calibration (INI with model, fx fy cx cy or a0 .. e)").read_text()
-    if not text.lstrip().startswith("["):
+    headless = not text.lstrip().startswith("[")  # the release's bare `key = value` lines
+    if headless:
         text = "[intrinsics]\n" + text
     cfg = configparser.ConfigParser()
     try:
         cfg.read_string(text)
+    except configparser.ParsingError as err:
+        shift = 1 if headless else 0  # configparser counts the header added above: give the file's own lines
+        parsed = text.splitlines()
+        why = "; ".join(f"line {n - shift}: {parsed[n - 1].strip()!r}" for n, _ in err.errors)
+        raise DataError(f"{path}: malformed calibration INI ({why})") from err
     except configparser.Error as err:
-        raise DataError(f"{path}: malformed calibration INI ({err})") from err
+        raise DataError(f"{path}: malformed calibration INI ({' '.join(str(err).split())})") from err
     sec = cfg[cfg.sections()[0]] if cfg.sections() else {}
 
     def num(key: str) -> float:

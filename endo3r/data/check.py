@@ -527,7 +527,10 @@ def check_dataset(
                 note.message = f"{note.message}; {left_out}"
     except (DataError, ValueError, OSError) as err:
         return [], DatasetIssue(dataset, str(err))
-    return [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")], note
+    reports = [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")]
+    for r in reports:  # the config's dataset id (scared_test), not the adapter's (scared): the table names what to fix
+        r.dataset = dataset
+    return reports, note
 
 
 def _has_text(r: SequenceReport) -> str:

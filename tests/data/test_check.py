@@ -310,3 +310,10 @@ def test_a_dataset_no_mix_lists_takes_its_own_source_keys(clip_rect, tmp_path, c
     assert "1 of 1 sequences ok" in capsys.readouterr().out
     with pytest.raises(ValueError, match=r"'stages\.rectify\.params\.width=80' is a `make prepare-data` override"):
         main([*args, "stages.rectify.params.width=80"])
+
+
+def test_the_table_names_the_configs_dataset_not_the_adapter(clip, tmp_path):
+    # scared_test reads with the scared adapter: its rows must say scared_test, the dataset to fix or prepare
+    write_layout(clip, "scared", tmp_path / "scared", index=8, archives=False)
+    reports, issue = check_dataset("scared_test", root=str(tmp_path / "scared"))
+    assert issue is None and [(r.dataset, r.id) for r in reports] == [("scared_test", "dataset8_keyframe1")]

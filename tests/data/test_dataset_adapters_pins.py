@@ -94,6 +94,14 @@ def test_c3vd_omni_calibration_refuses_a_zero_a0_and_a_fractional_size(tmp_path)
         read_c3vd_calibration(path)
 
 
+def test_c3vd_headless_calibration_errors_give_the_files_own_line_numbers(tmp_path):
+    # the bare key = value file gets a section header before parsing: its errors must not count that line
+    path = tmp_path / "calibration.ini"
+    path.write_text("width=32\nheight=24\nthis line has no equals sign\n")
+    with pytest.raises(DataError, match=r"malformed calibration INI \(line 3: 'this line has no equals sign'\)"):
+        read_c3vd_calibration(path)
+
+
 # --- C3VD: frames --------------------------------------------------------------------------------------------------
 
 
