@@ -659,7 +659,7 @@ def run_stage(
         log.error("%s: %d unit(s) failed; %d/%d units done", plan.label, len(failed), out.done, n)
     elif out.busy or opts.shard is None:
         out.state = PENDING
-        held = out.busy or sorted(set(units) - set(records))
+        held = sorted(set(units) - set(records))  # busy units that finished meanwhile are among the done
         out.message = f"{out.done}/{n} done; {len(held)} unit(s) held by another prepare ({_some(held)})"
         log.info("%s: %s", plan.label, out.message)
     else:

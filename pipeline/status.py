@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import shlex
+import socket
 from dataclasses import dataclass, field
 
 from pipeline.config import DatasetConfig, PrepareConfig
@@ -288,12 +289,34 @@ def started_notes(rows: list[StageStatus]) -> list[str]:
     for r in rows:
         for u, m in r.started.items():
             who = f"pid {m.pid}" if m.pid is not None else "a process"
+            alive = _alive_here(m.pid, m.host)
+            if alive is None:  # another machine's process: only it can tell
+                what = "a prepare running it now, or one that died in it (a segfault, an OOM kill); the next prepare"
+                what += " runs it after the others, alone in a worker process"
+            elif alive:
+                what = f"the prepare running it now ({who} is alive)"
+            else:
+                what = f"the prepare died in it ({who} is gone: a segfault, an OOM kill?); the next prepare runs it"
+                what += " after the others, alone in a worker process"
             out.append(
                 f"{r.stage}[{r.dataset}]: unit {u} was started by {who} on {m.host or '?'} at {m.started_utc or '?'} "
-                "and has no record: a prepare running it now, or one that died in it (a segfault, an OOM kill); the "
-                "next prepare runs it after the others, alone in a worker process"
+                f"and has no record: {what}"
             )
     return out
+
+
+def _alive_here(pid: int | None, host: str | None) -> bool | None:
+    """Whether process `pid` of machine `host` still runs, where this machine can tell (it is `host`); else None. A
+    pid reused since by another process reads as alive: the note then says "running", which a rerun corrects."""
+    if pid is None or host != socket.gethostname():
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
 
 
 def dataset_notes(rows: list[StageStatus]) -> list[str]:

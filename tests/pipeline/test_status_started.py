@@ -3,7 +3,10 @@ partial folder has no record of it), reading files only."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 
 import engine_toy
 
@@ -30,5 +33,12 @@ def test_status_notes_a_started_unit_without_a_record(tmp_path, capsys):
     out = capsys.readouterr().out
     (line,) = [ln for ln in out.splitlines() if "was started by" in ln]
     assert line.startswith(f"note: crashy[alpha]: unit u1 was started by pid {os.getpid()} on ")
-    assert "alone in a worker process" in line
+    # this machine can tell: the marker's pid (this test) is alive, so a prepare is running it now
+    assert line.endswith(f"has no record: the prepare running it now (pid {os.getpid()} is alive)")
     assert sorted(p for p in (tmp_path / "cache").rglob("*")) == before  # status wrote nothing
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    marker = UnitLocks(lock).started("u1")
+    marker.write_text(json.dumps({**json.loads(marker.read_text()), "pid": int(gone.stdout)}))
+    assert main(argv) == 0
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if "was started by" in ln]
+    assert f"the prepare died in it (pid {int(gone.stdout)} is gone" in line and "alone in a worker process" in line
