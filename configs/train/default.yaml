@@ -3,7 +3,7 @@
 mix: synthetic                    # configs/mixes/<mix>.yaml (datasets, weights, clip length); shards from its pack stage
 model: full                       # configs/model/<model>.yaml
 exp: default                      # run name and the overlay configs/train/<exp>.yaml (a name without one: warned)
-run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from run_dir/checkpoints/last.ckpt
+run_dir: runs/${mix}/${exp}       # fixed: rerunning the same command resumes from its newest checkpoint (by step)
 init_ckpt: null                   # DUSt3R / MonST3R / Spann3R / Endo3R file for a fresh run (the paper does not say
                                   # which; its ablation baseline is MonST3R's numbers; null = random weights, warned
                                   # for a ViT-L; must fit `model`)

@@ -8,7 +8,8 @@
 # then `python -m endo3r.training.train mix=synthetic exp=demo`.
 #
 # Why these values: the synthetic mix has exact GT depth and T_wc, so L_conf alone supervises the pointmaps fully;
-# L_Dflow has no valid pixel from random init (pointmaps behind the camera) and L_dep (stereo pseudo-depth) reaches
+# from random init L_Dflow counts only the pixels whose pointmaps happen to lie in front of the camera (few or none,
+# depending on the init; train/flow/n logs them) and L_dep (stereo pseudo-depth) reaches
 # only frame 0 there (the fitted cameras of later frames see their points behind them) and otherwise repeats what
 # L_conf already sees, at the cost of two unrolled camera fits per frame, so both are off. A tiny
 # network trained from scratch needs a far larger lr than Spann3R's fine-tuning value (5e-5).

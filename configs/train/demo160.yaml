@@ -21,7 +21,8 @@ init_ckpt: endo3r/assets/demo_tiny.pth
 seed: 0
 trainer:
   # measured here: ~1.1 steps/s on one shared CPU core (4x the tokens of exp=demo's 1.8 steps/s at 80x64), so
-  # 600 steps are ~9 min plus two validations; the loss is flat well before that (train.log)
+  # 600 steps are ~9 min plus two validations; the loss is flat well before that (train/loss in
+  # runs/synthetic/demo160/logs/version_N/metrics.csv)
   max_steps: 600
   accelerator: cpu
   devices: 1

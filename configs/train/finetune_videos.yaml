@@ -10,8 +10,9 @@
 # Pass to `make train` (as `data.prepare_overrides=[...]`) any key=value you gave `make prepare-data`, so the shard
 # keys match. init_ckpt defaults to weights/endo3r.pth (ENDO3R_WEIGHTS): the released checkpoint put where the other
 # learned weights go. It must name a trained checkpoint: a missing file stops the run naming it, and training from
-# random weights is pointless here, since the flow term sees no valid pixels until the pointmaps lie in front of the
-# camera (README, "Initialise from ..."). `model` must match the checkpoint (full = the released Endo3R).
+# random weights is pointless here, since the flow term sees only the pixels whose untrained pointmaps happen to lie
+# in front of the camera, few or none depending on the init (README, "Initialise from ..."). `model` must match the
+# checkpoint (full = the released Endo3R).
 #
 # Why these values: loss weights are default.yaml's flow : depth ratio (0.1 : 1; L_Dflow is an L1 in pixels at
 # 320x256, so it would dominate at 1 : 1) with conf 0. lr 5e-6, a tenth of default.yaml's 5e-5 (itself Spann3R's

@@ -691,7 +691,7 @@ def training_run_config(ckpt: str | Path | None) -> tuple[Path, dict] | None:
     """
     if not ckpt:
         return None
-    run = run_folder(ckpt)
+    run = run_folder(Path(ckpt).expanduser())  # `~` as read_checkpoint reads it: no shell expands a key=value's
     path = None if run is None else Path(run) / paths.RUN_CONFIG
     if path is None or not path.is_file():
         return None

@@ -198,7 +198,7 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> CheckpointFile:
         FileNotFoundError: the file does not exist (the message says where the public files come from).
         ValueError: unreadable content.
     """
-    path = Path(path)
+    path = Path(path).expanduser()  # `init_ckpt=~/x.pth`, `ckpt=~/x.pth`: no shell expands the `~` of a key=value
     if path.is_dir():
         raise ValueError(f"checkpoint {path}: is a folder, expected a checkpoint file (.pth, .ckpt, .safetensors)")
     if not path.is_file():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
 import lightning as L
 from lightning.pytorch.callbacks import ModelCheckpoint
@@ -62,8 +63,8 @@ class ProgressLog(L.Callback):
 
 
 class RunCheckpoint(ModelCheckpoint):
-    """`ModelCheckpoint` whose last.ckpt always holds the step training ended at, and is never saved with non-finite
-    weights on an exception.
+    """`ModelCheckpoint` whose last.ckpt always holds the step training ended at, is never saved with non-finite
+    weights on an exception, and is the only file an exception's save leaves (no `epoch=...` copy piles up).
 
     Lightning writes last.ckpt at the end of training only when the launch saved nothing before, so a run whose
     `max_steps` is not a multiple of `every_n_train_steps` kept the last periodic step: the final steps were lost
@@ -93,4 +94,13 @@ class RunCheckpoint(ModelCheckpoint):
                 type(exception).__name__, len(bad), bad[:3],
             )  # fmt: skip
             return
+        # Lightning saves this step twice, as `epoch=E-step=S.ckpt` and as last.ckpt, and never rotates the first:
+        # each interrupt left one more file with the optimiser state (GBs for ViT-L). last.ckpt alone is what a
+        # rerun resumes from (the newest step; ties go to it), so once it is written the copy goes, unless it is
+        # the periodic checkpoint of that step.
+        copy = self.format_checkpoint_name(metrics=self._monitor_candidates(trainer))
         super().on_exception(trainer, pl_module, exception)
+        # removed only after last.ckpt is complete: a kill during that save still leaves the copy to resume from
+        saved_last = bool(self.last_model_path) and self._last_global_step_saved == trainer.global_step
+        if saved_last and copy not in (self.best_model_path, self.last_model_path) and Path(copy).is_file():
+            self._remove_checkpoint(trainer, copy)

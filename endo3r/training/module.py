@@ -255,11 +255,12 @@ class Endo3RLitModule(L.LightningModule):
             criterion = Criterion(weights=dict(self.loss_cfg.weights), **self.loss_cfg.options)
         self.criterion = criterion
         self.init_ckpt = init_ckpt
+        self._init_loaded = False  # `endo3r.training.train.run` loads it before the fit (to refuse a misfit early)
         self._val_names = val_names
         self._step_clips: list[tuple] = []  # clips of the batches since the last optimiser step (gradient messages)
 
     def load_init(self) -> None:
-        """Load `init_ckpt` (if set) into the network.
+        """Load `init_ckpt` (if set) into the network; a fit started after this does not load it again.
 
         Raises:
             ValueError: the file does not fit the network: a tensor of another shape (another model size), or keys
@@ -278,11 +279,12 @@ class Endo3RLitModule(L.LightningModule):
                     report.unexpected[:3],
                 )
             log.info("initialised from %s: %s", self.init_ckpt, report.summary())
+        self._init_loaded = True
 
     def on_fit_start(self) -> None:
         # Lightning has restored a resumed run's checkpoint by now (trainer.ckpt_path is only known from here on), so
         # the init file is read for a fresh run only; in-place loading keeps the optimiser's parameter references.
-        if not self.trainer.ckpt_path:
+        if not self.trainer.ckpt_path and not self._init_loaded:
             self.load_init()
         bad = nonfinite_tensors(self.net.state_dict())
         if bad:

@@ -10,10 +10,11 @@ with an error (`trainer.accelerator=cpu` trains it there anyway, with a warning)
 The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from the
 newest checkpoint in it (`resume_checkpoint`: the highest global step among `checkpoints/*.ckpt` and SLURM's
 `hpc_ckpt_*.ckpt`). SIGTERM (a time limit, scancel, a requeue) stops the run at the end of the current batch with
-a checkpoint of that step and exit status 143. With webdataset's resampled shards a resumed run is statistically,
-not bit-for-bit, the same as an uninterrupted one. A resume keeps the AdamW moments but takes the optimiser values
-(`optim.lr`, `min_lr`, `warmup_steps`, `weight_decay`, `betas`, `trainer.max_steps`) from the current config: the
-learning rate is the new schedule's at the restored step.
+a checkpoint of that step (last.ckpt, with no extra copy: `callbacks.RunCheckpoint`) and exit status 143.
+With webdataset's resampled shards a resumed run is statistically, not bit-for-bit, the same as an uninterrupted
+one. A resume keeps the AdamW moments but takes the optimiser values (`optim.lr`, `min_lr`, `warmup_steps`,
+`weight_decay`, `betas`, `trainer.max_steps`) from the current config: the learning rate is the new schedule's at
+the restored step.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from endo3r import paths
+from endo3r.training.callbacks import RunCheckpoint
 from endo3r.training.data import DataConfig
 from endo3r.training.module import LossConfig, OptimConfig
 
@@ -46,7 +48,7 @@ class TrainerConfig:
     max_steps: int = 100000
     """Optimiser steps to train for (the cosine schedule spans them)."""
     precision: str = "32-true"
-    """Lightning precision ("32-true", "bf16-mixed", "16-mixed")."""
+    """Lightning precision: "32-true", "bf16-mixed" or "16-mixed" (the others are refused, see `PRECISIONS`)."""
     accelerator: str = "auto"
     """"cpu", "gpu", "auto"."""
     devices: Any = "auto"
@@ -239,8 +241,16 @@ def check_model_fits_accelerator(cfg: TrainConfig, model_cfg: dict, found: str |
     )
 
 
+PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
+"""The `trainer.precision` values training supports. The other Lightning values ("64-true", "bf16-true", "16-true",
+"transformer-engine", ...) convert the weights but not the batch, whose clips stay float32 (and the loss terms run in
+fp32 by design), so they failed at step 0 with a dtype mismatch inside the first convolution."""
+PRECISION_ALIASES = {"32": "32-true", "16": "16-mixed", "bf16": "bf16-mixed"}
+"""Lightning's short names of the supported values (a YAML `precision: 32` reads as "32")."""
+
+
 def check_trainer(t: TrainerConfig) -> None:
-    """Raise ValueError naming the key when a `trainer:` value cannot bound the run.
+    """Raise ValueError naming the key when a `trainer:` value cannot bound the run or cannot train.
 
     Training is bounded by `max_steps` alone (epochs are unbounded), so Lightning's -1 = "no limit" would train
     forever and the cosine schedule would need a length of infinity.
@@ -250,6 +260,82 @@ def check_trainer(t: TrainerConfig) -> None:
             f"config key trainer.max_steps must be a positive number of optimiser steps (the run and the cosine "
             f"schedule end there), got {t.max_steps!r}"
         )
+    if str(t.precision) not in PRECISIONS and str(t.precision) not in PRECISION_ALIASES:
+        raise ValueError(
+            f"config key trainer.precision: {t.precision!r} is not supported for training; expected one of "
+            f"{', '.join(PRECISIONS)} (bf16-mixed on GPUs that have bf16; the '-true' low-precision and 64-bit "
+            "modes do not convert the float32 clips and fail at the first step)"
+        )
+
+
+def check_loss_weights(weights: dict) -> None:
+    """Refuse a loss config that enables no term: the run would train (and checkpoint) a network nothing
+    supervises, with a loss of 0 at every step.
+
+    Raises:
+        ValueError: naming the weight keys and what a term needs.
+    """
+    from endo3r.losses.criterion import DEFAULT_WEIGHTS, TERMS
+
+    # as `Criterion` fills them: a missing key takes its default, 0 or null turns the term off
+    if not any(weights.get(t, DEFAULT_WEIGHTS[t]) for t in TERMS):
+        keys = ", ".join(f"loss.weights.{t}={weights.get(t, DEFAULT_WEIGHTS[t])}" for t in TERMS)
+        raise ValueError(
+            f"config keys {keys}: every loss term is off, so nothing would be trained; give at least one term a "
+            f"positive weight (the defaults: {', '.join(f'{t}={w}' for t, w in DEFAULT_WEIGHTS.items())})"
+        )
+
+
+def check_resume_fits(resume_from: Path, module: Any, cfg: TrainConfig, model_cfg: dict) -> None:
+    """Refuse a resume whose checkpoint's weights do not fit the network the current config builds.
+
+    Lightning's restore would fail on it with a bare "Missing key(s) in state_dict" RuntimeError; a model config
+    change that leaves the weights' names and shapes alone (e.g. `mem_dropout`) resumes, with save_config's diff
+    warning.
+
+    Args:
+        resume_from: the checkpoint the run resumes from.
+        module: the freshly built LightningModule.
+        cfg: the composed config (its `model` / `model_overrides` are quoted).
+        model_cfg: the model config this launch built.
+
+    Raises:
+        ValueError: naming the checkpoint, the model config keys that differ and the ways out.
+    """
+    import torch
+
+    ckpt = torch.load(resume_from, map_location="cpu", mmap=True, weights_only=True)
+    saved = ckpt.get("state_dict") or {}
+    own = module.state_dict()
+    missing = [k for k in own if k not in saved]
+    unexpected = [k for k in saved if k not in own]
+    reshaped = [k for k in own if k in saved and tuple(saved[k].shape) != tuple(own[k].shape)]
+    if not (missing or unexpected or reshaped):
+        return
+    hp = ckpt.get("hyper_parameters")
+    old_cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
+    if isinstance(old_cfg, dict):
+        diff = config_diff(_plain(old_cfg), _plain(model_cfg))
+        what = f"model config {'; '.join(diff)} (checkpoint -> this launch)" if diff else "the same model config"
+    else:
+        what = "no recorded model config"
+    counts = f"{len(missing)} missing, {len(unexpected)} unexpected, {len(reshaped)} of another shape"
+    example = (missing or unexpected or reshaped)[:3]
+    raise ValueError(
+        f"cannot resume {resume_from} with model={cfg.model} model_overrides={list(cfg.model_overrides)}: the run was "
+        f"trained with another network ({what}); its weights do not fit ({counts}, e.g. {example}). A resume cannot "
+        "change the model: drop the override (use the run's model= and model_overrides=) to resume it, or pass a new "
+        "run_dir= to train this model from the start"
+    )
+
+
+def _plain(d: Any) -> Any:
+    """Lists for tuples, so a config read back from a checkpoint compares equal to the one built now."""
+    if isinstance(d, dict):
+        return {k: _plain(v) for k, v in d.items()}
+    if isinstance(d, list | tuple):
+        return [_plain(v) for v in d]
+    return d
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -274,7 +360,8 @@ def config_diff(old: dict, new: dict) -> list[str]:
 def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
     """Write `run_dir/config.yaml`; when resuming, log (once, as a warning) how it differs from the previous one.
 
-    Call it only once the launch is known to train (data found): the file describes the run that happened.
+    Call it only once the launch is known to train (every check of `run` passed: data found, the resumed or
+    init checkpoint fits the network): the file describes the run that happened.
 
     Returns:
         The difference lines (empty for a fresh run or an identical config).
@@ -489,7 +576,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     from lightning.pytorch.utilities.exceptions import SIGTERMException
 
     from endo3r.model.config import load_model_config
-    from endo3r.training.callbacks import EpochSeed, ProgressLog, RunCheckpoint
+    from endo3r.training.callbacks import EpochSeed, ProgressLog
     from endo3r.training.data import Endo3RDataModule
     from endo3r.training.module import Endo3RLitModule
 
@@ -506,6 +593,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         from endo3r.losses import Criterion
 
         Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
+        check_loss_weights(dict(cfg.loss.weights))
     if not cfg.init_ckpt and not resuming and int(model_cfg.get("enc_embed_dim", 0)) >= VIT_L_DIM:
         log.warning(
             "model=%s (a ViT-L encoder) trains from random weights because init_ckpt is null; start from "
@@ -514,7 +602,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
             cfg.model,
         )
     if cfg.init_ckpt and not resuming and not Path(cfg.init_ckpt).expanduser().is_file():
-        # read only when the fit starts (after the data setup and config.yaml): say it before any of that
+        # read only after the data setup and the model build: say it before either
         from endo3r.model.checkpoint import SOURCES
 
         # null only where the recipe trains from scratch: a GT-free recipe (finetune_videos) learns nothing from it
@@ -523,13 +611,12 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
             f"config key init_ckpt: checkpoint file {cfg.init_ckpt} not found (a DUSt3R / MonST3R / Spann3R / "
             f"Endo3R file; pass init_ckpt=<file>{null}). Public weights: {SOURCES}"
         )
+    # before the data check: a run that cannot start here must not first send the user to prepare its data
+    check_model_fits_accelerator(cfg, model_cfg)
     L.seed_everything(cfg.seed, workers=True)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())
     dm.setup("fit")  # fail fast (missing shards) before building the model
-    check_model_fits_accelerator(cfg, model_cfg)
     check_clip_size(dm.sources, model_cfg, cfg.model)
-    # only now: a launch that fails on missing data must not replace the config of the run that exists
-    save_config(run_dir, resolved, resuming)
     module = Endo3RLitModule(
         model_cfg=model_cfg,
         loss_cfg=dataclasses.asdict(cfg.loss),
@@ -538,6 +625,10 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         criterion=criterion,
         val_names=dm.val_names,
     )
+    if resuming:
+        check_resume_fits(resume_from, module, cfg, model_cfg)
+    else:
+        module.load_init()  # here rather than at fit start: a file of another model size is refused before any write
     t = cfg.trainer
     ckpt = RunCheckpoint(
         dirpath=str(run_dir / "checkpoints"),
@@ -576,6 +667,8 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
             *(callbacks or []),
         ],
     )
+    # only now: a launch refused by any check above must not create or replace the config of the run folder
+    save_config(run_dir, resolved, resuming)
     # "from scratch" would read wrong beside the init_ckpt line: a new run may start from a checkpoint's weights
     log.info("resuming from %s" if resuming else "starting a new run in %s", resume_from if resuming else run_dir)
     _record_launch(run_dir, resuming)

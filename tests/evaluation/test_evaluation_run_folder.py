@@ -40,6 +40,14 @@ def test_an_hpc_checkpoint_gets_its_runs_config(tmp_path):
     assert training_run_config(tmp_path / "hpc_ckpt_1.ckpt") is None  # no config.yaml beside it
 
 
+def test_a_checkpoint_path_with_a_tilde_finds_its_runs_config(tmp_path, monkeypatch):
+    # `ckpt=~/runs/...` reaches no shell: the weights were read from the home folder, the run's config was missed
+    monkeypatch.setenv("HOME", str(tmp_path))
+    run = _run_folder(tmp_path, {"mix": "mix", "cache_root": "/cache"})
+    found = training_run_config(f"~/{run.relative_to(tmp_path)}/{paths.RUN_CHECKPOINTS}/last.ckpt")
+    assert found is not None and found[0] == run / "config.yaml"
+
+
 def test_a_dataset_only_in_the_runs_configs_folder_is_found(tmp_path):
     raw = tmp_path / "raw"
     raw.mkdir()

@@ -267,9 +267,18 @@ def fake_fit(monkeypatch):
         def setup(self, stage):
             pass
 
+    class LitModule:
+        """What run() asks of the module before the fit: the init load and, on a resume, its weights' names."""
+
+        def load_init(self):
+            seen["init_loaded"] = True
+
+        def state_dict(self):
+            return {}  # as the checkpoints of _ckpt hold
+
     def lit_module(**kw):
         seen["module"] = kw
-        return "module"
+        return LitModule()
 
     class Trainer:
         is_global_zero = False

@@ -60,12 +60,13 @@ def test_no_checkpoint_is_saved_on_an_exception_with_non_finite_weights(tmp_path
         "lightning.pytorch.callbacks.ModelCheckpoint.on_exception", lambda self, *a, **k: saved.append(True)
     )
     cb = RunCheckpoint(dirpath=str(tmp_path), save_last=True, save_on_exception=True)
-    cb.on_exception(SimpleNamespace(), m, FloatingPointError("nan"))
+    trainer = SimpleNamespace(callback_metrics={}, current_epoch=0, global_step=3)  # what naming the file reads
+    cb.on_exception(trainer, m, FloatingPointError("nan"))
     assert saved == []
     with torch.no_grad():
         for p in m.net.parameters():
             p.nan_to_num_(0.0)
-    cb.on_exception(SimpleNamespace(), m, KeyboardInterrupt())
+    cb.on_exception(trainer, m, KeyboardInterrupt())
     assert saved == [True]
 
 

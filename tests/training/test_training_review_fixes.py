@@ -224,7 +224,13 @@ def test_max_steps_must_be_positive(value):
 
 
 def test_a_vit_l_from_random_weights_warns_once(tmp_path, caplog):
-    overrides = ["model=full", f"run_dir={tmp_path / 'run'}", f"cache_root={tmp_path / 'no_cache'}"]
+    # accelerator=cpu: on a machine without a GPU `auto` now stops at the accelerator check, before this warning
+    overrides = [
+        "model=full",
+        "trainer.accelerator=cpu",
+        f"run_dir={tmp_path / 'run'}",
+        f"cache_root={tmp_path / 'no_cache'}",
+    ]
     with caplog.at_level(logging.WARNING, logger="endo3r.training.train"), pytest.raises(FileNotFoundError):
         run(compose(overrides))  # stops at the data setup, after the warning and before building the network
     warned = [r.getMessage() for r in caplog.records if "random weights" in r.getMessage()]
