@@ -219,6 +219,15 @@ def _check_intrinsics(K: np.ndarray, hw: tuple[int, int]) -> None:
         )  # fmt: skip
 
 
+def _hand_cameras(
+    frame: FrameState, K: torch.Tensor, T_wc: torch.Tensor, pose_ok: bool, device: torch.device | str, dtype
+) -> None:
+    """Give the memory's frame state its cameras, on its device and dtype, for the policy's check. A kept (stale)
+    camera (`pose_ok` False) is not handed on: the check must not judge tokens by it."""
+    frame.T_wc = T_wc.to(device, dtype) if pose_ok else None
+    frame.K = K.to(device, dtype)
+
+
 def _crop_warning(hw: tuple[int, int], size_hw: tuple[int, int], index: int) -> None:
     kept = crop_kept_fraction(hw, size_hw)
     if kept < MIN_CROP_KEPT:
@@ -464,10 +473,8 @@ class Reconstructor:
 
     def reset(self) -> None:
         """Start a new stream (empties the memory; waits for and discards the pipeline's in-flight frame)."""
-        if getattr(self, "_pending", None) is not None:
-            with contextlib.suppress(BaseException):  # the discarded frame's error belongs to the old stream
-                self._pending.result()
-        self._pending, self._pending_frame, self._failed = None, None, None
+        self._discard_pending()
+        self._failed = None
         self.state = self.model.init_stream(self.policy)
         self.K: torch.Tensor | None = None
         self._K_given: np.ndarray | None = (
@@ -483,14 +490,18 @@ class Reconstructor:
     def close(self) -> None:
         """Stop the pipeline's worker thread, discarding its in-flight frame (the memory is kept, for inspection),
         and release the policy for another Reconstructor; a pipelined reconstructor cannot step after it."""
-        if self._pending is not None:
-            with contextlib.suppress(BaseException):
-                self._pending.result()
-            self._pending, self._pending_frame = None, None
+        self._discard_pending()
         if self._worker is not None:
             self._worker.shutdown(wait=True)
         if _POLICY_OWNERS.get(id(self.policy)) is self:  # the policy may now serve another Reconstructor
             del _POLICY_OWNERS[id(self.policy)]
+
+    def _discard_pending(self) -> None:
+        """Wait for the pipeline's in-flight frame, if any, and drop it."""
+        if self._pending is not None:
+            with contextlib.suppress(BaseException):  # the discarded frame's error belongs to the old stream
+                self._pending.result()
+        self._pending, self._pending_frame = None, None
 
     def _cameras(
         self, index: int, pts3d: torch.Tensor, conf: torch.Tensor | None = None, fov: np.ndarray | None = None
@@ -549,18 +560,35 @@ class Reconstructor:
             image = self._images.pop(index)
         if frame is not None and frame.index == index:
             # `frame` holds the tensors on the model's device; the cameras come back to it from the CPU
-            # a kept (stale) camera is not handed on: the policy's check must not judge tokens by it
-            frame.T_wc = T_wc.to(pts3d.device, pts3d.dtype) if pose_ok else None
-            frame.K = K.to(pts3d.device, pts3d.dtype)
+            _hand_cameras(frame, K, T_wc, pose_ok, pts3d.device, pts3d.dtype)
             self.policy.observe(frame)
         self.timings["cameras"], self.timings["memory_observe"] = t1 - t0, self._clock() - t1
         # depth is a fresh tensor (float64 -> float32); the rest are kept by the memory or by this Reconstructor
-        conf_out, depth_out = _mask_outside(fov, _owned_numpy(conf[0], torch.float32), depth[0].float().cpu().numpy())
+        arrays = (_owned_numpy(t[0], torch.float32) for t in (pts3d, conf))
+        return self._result(index, *arrays, depth[0].float().cpu().numpy(), K, T_wc, image, pose_ok, fov, provisional)
+
+    def _result(
+        self,
+        index: int,
+        pts3d: np.ndarray,
+        conf: np.ndarray,
+        depth: np.ndarray,
+        K: torch.Tensor,
+        T_wc: torch.Tensor,
+        image: np.ndarray,
+        pose_ok: bool,
+        fov: np.ndarray | None,
+        provisional: bool = False,
+    ) -> FrameResult:
+        """The `FrameResult` of one frame (sequential and pipelined loops alike), conf and depth masked outside its
+        field of view; `pts3d`, `conf`, `depth` are the result's own arrays, (H, W[, 3]); `K`, `T_wc` (1, 3, 3) and
+        (1, 4, 4) are copied (the next frame's fit starts from `T_wc`)."""
+        conf, depth = _mask_outside(fov, conf, depth)
         return FrameResult(
             index=index,
-            pts3d_world=_owned_numpy(pts3d[0], torch.float32),
-            conf=conf_out,
-            depth=depth_out,
+            pts3d_world=pts3d,
+            conf=conf,
+            depth=depth,
             K=_owned_numpy(K[0]),
             T_wc=_owned_numpy(T_wc[0]),
             image=image,
@@ -606,7 +634,7 @@ class Reconstructor:
         t1 = time.perf_counter()
         result = None
         if job is not None:
-            frame.T_wc, frame.K = cams.T_wc.to(dtype) if cams.pose_ok else None, cams.K.to(dtype)
+            _hand_cameras(frame, cams.K, cams.T_wc, cams.pose_ok, "cpu", dtype)
             result = job(frame)
         return _Finished(
             index, pts3d, conf, cams.K, cams.T_wc, cams.depth, cams.pose_ok, result, t1 - t0,
@@ -628,23 +656,11 @@ class Reconstructor:
         # here, before the next frame goes to the worker (step collects, then submits): its fit starts from these
         self._keep_cameras(done.K, done.T_wc)
         if frame is not None:
-            device, dtype = frame.pts3d_world.device, frame.pts3d_world.dtype
-            frame.T_wc = done.T_wc.to(device, dtype) if done.pose_ok else None
-            frame.K = done.K.to(device, dtype)
+            _hand_cameras(frame, done.K, done.T_wc, done.pose_ok, frame.pts3d_world.device, frame.pts3d_world.dtype)
             self.policy.apply_observe(frame, done.observe)
-        conf_out, depth_out = _mask_outside(done.fov, done.conf[0].numpy(), done.depth[0].float().numpy())
-        return FrameResult(
-            index=done.index,
-            pts3d_world=done.pts3d[0].numpy(),
-            conf=conf_out,
-            depth=depth_out,
-            K=_owned_numpy(done.K[0]),
-            T_wc=_owned_numpy(done.T_wc[0]),  # the next frame's fit starts from this very tensor
-            image=self._images.pop(done.index),
-            input_hw=self._input_hw,
-            pose_ok=done.pose_ok,
-            fov=done.fov,
-        )
+        arrays = (done.pts3d[0].numpy(), done.conf[0].numpy(), done.depth[0].float().numpy())  # the worker's copies
+        image = self._images.pop(done.index)
+        return self._result(done.index, *arrays, done.K, done.T_wc, image, done.pose_ok, done.fov)
 
     def _check_usable(self) -> None:
         if self._failed is not None:
@@ -765,8 +781,8 @@ class Reconstructor:
     ) -> Iterator[FrameResult]:
         """Reconstruct a video / image folder / live source (a path, URL or device index, or a `FrameSource` the
         caller opened, e.g. to read its fps first) or an iterable of frames from scratch, yielding each frame's
-        result as soon as it is final (one frame behind the input), so an arbitrarily long or live source runs in
-        bounded memory. A source opened here is released when the stream ends or is closed.
+        result as soon as it is final (one frame behind the input, two with `pipeline=true`), so an arbitrarily long
+        or live source runs in bounded memory. A source opened here is released when the stream ends or is closed.
 
         Raises:
             ValueError: `max_frames` is not None and not an integer >= 2 (a reconstruction needs a pair of frames).

@@ -524,7 +524,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, wher
             params[s] = build_typed(
                 spec.Params,
                 [
-                    (f"configs/stages/{s}.yaml: params", stage_file(s).params),
+                    (f"{configs_dir / 'stages' / s}.yaml: params", stage_file(s).params),
                     (f"{path}: params.{s}", _as_mapping(ds.params.get(s), f"{path}: params.{s}")),
                     (f"{mix_path}: params.{s}", _as_mapping(mix_params.get(s), f"{mix_path}: params.{s}")),
                     (f"{where}: stages.{s}.params", _as_mapping(cli_s.get("params"), "")),
@@ -551,7 +551,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, wher
         runtime[s] = build_typed(
             reg.STAGES[s].Runtime,
             [
-                (f"configs/stages/{s}.yaml: runtime", stage_file(s).runtime),
+                (f"{configs_dir / 'stages' / s}.yaml: runtime", stage_file(s).runtime),
                 (f"{where}: stages.{s}.runtime", _as_mapping(cli_s.get("runtime"), "")),
             ],
         )

@@ -257,7 +257,9 @@ def plan_dataset(
             raise RawNotReady(ds.name, pending)
     units = sorted(source.units())
     if not units:
-        raise ValueError(f"dataset {ds.name!r}: the source lists no units (check configs/datasets/{ds.name}.yaml)")
+        raise ValueError(
+            f"dataset {ds.name!r}: the source lists no units (check {cfg.configs_dir / 'datasets' / ds.name}.yaml)"
+        )
     for u in units:
         check_unit_id(u, f"dataset {ds.name!r}")
     if len(set(units)) != len(units):

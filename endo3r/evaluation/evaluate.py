@@ -60,7 +60,7 @@ from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
 from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
 from endo3r.evaluation.metrics import DEPTH_METRICS
-from endo3r.evaluation.pose import pool_pose_intervals, pose_errors
+from endo3r.evaluation.pose import POSE_METRICS, pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
     DepthProtocol,
     FrameAccumulator,
@@ -82,9 +82,6 @@ from endo3r.options import ReconstructorOptions, parse_options, run_cli
 from endo3r.provenance import provenance
 
 logger = logging.getLogger(__name__)
-
-
-POSE_KEYS = ("ate", "rpe_trans", "rpe_rot_deg", "snippet_ate", "snippet_re_deg")
 
 
 @dataclass
@@ -139,7 +136,8 @@ class ReconstructorPredictor:
         self.size_hw = tuple(reconstructor.size_hw)
 
     def stream(self, images: Iterable[np.ndarray]) -> Iterator[FramePrediction]:
-        """Each frame's depth and camera as soon as the online loop has it (one frame behind the input)."""
+        """Each frame's depth and camera as soon as the online loop has it (one frame behind the input, two with
+        `pipeline=true`)."""
         for r in self.rec.stream(images):  # keep only what is scored: a long sequence's pointmaps never pile up
             yield FramePrediction(depth=r.depth, T_wc=r.T_wc, pose_ok=bool(r.pose_ok))
 
@@ -517,7 +515,7 @@ def evaluate_sequences(
     posed = [s for s in per_seq.values() if s.pose is not None]
     if posed:
         total = sum(s.pose["frames"] for s in posed)
-        overall_pose = {k: sum(s.pose["frames"] * s.pose[k] for s in posed) / total for k in POSE_KEYS}
+        overall_pose = {k: sum(s.pose["frames"] * s.pose[k] for s in posed) / total for k in POSE_METRICS}
         overall_pose.update(frames=total, sequences=len(posed))
         weights = [s.pose["frames"] for s in posed]  # the printed overall's weights
         overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose, weights=weights)
@@ -834,7 +832,7 @@ def open_eval_dataset(
     if not Path(root).is_dir():  # the adapter would only say "missing root folder"
         raise DataError(
             f"{root}: the raw folder of dataset {dataset} does not exist (ENDO3R_RAW {paths.raw_env()}); pass "
-            f"root=<folder>, or put the dataset there (the layout: configs/datasets/{dataset}.yaml names the adapter)"
+            f"root=<folder>, or put the dataset there (the layout: {path} names the adapter)"
         )
     seqs = open_dataset(adapter, Path(root), options)
     if exclude:
@@ -911,18 +909,18 @@ def markdown_table(report: dict) -> str:
     lines += [
         "### Pose (Sim(3)-aligned; GT length units, degrees)",
         "",
-        "| sequence | frames | " + " | ".join(POSE_KEYS) + " |",
-        "|---|---|" + "---|" * len(POSE_KEYS),
+        "| sequence | frames | " + " | ".join(POSE_METRICS) + " |",
+        "|---|---|" + "---|" * len(POSE_METRICS),
     ]
     for sid, s in report["sequences"].items():
         if s["pose"] is not None:
             lines.append(
-                f"| {sid} | {s['pose']['frames']} | " + " | ".join(_fmt_ci(s["pose"], k) for k in POSE_KEYS) + " |"
+                f"| {sid} | {s['pose']['frames']} | " + " | ".join(_fmt_ci(s["pose"], k) for k in POSE_METRICS) + " |"
             )
     if report["overall"]["pose"] is not None:
         p = report["overall"]["pose"]
         lines.append(
-            f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt_ci(p, k) for k in POSE_KEYS) + " |"
+            f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt_ci(p, k) for k in POSE_METRICS) + " |"
         )
         lines += [
             "",

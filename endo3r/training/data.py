@@ -111,6 +111,13 @@ BAD_SHARDS_KEY = "data.max_bad_shards"
 """The config key of the bad-shard budget, named in every bad-shard error."""
 
 
+def _check_count(key: str, value: Any, least: int, least_is: str | None = None) -> None:
+    """ValueError naming `data.<key>` unless `value` is an integer >= `least` (`least_is`: what that bound is)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+        bound = f"{least_is} ({least})" if least_is else str(least)
+        raise ValueError(f"config key data.{key} must be an integer >= {bound}, got {value!r}")
+
+
 def check_max_bad_shards(value: int) -> int:
     """`data.max_bad_shards` as an int, or ValueError naming the key when it is not a count >= 0."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
@@ -160,11 +167,17 @@ class DataConfig:
     max_bad_shards: int = 0
     """Distinct bad shards (truncated, undecodable, wrong shapes) to skip with a warning before stopping; 0 = stop at
     the first. Counted per pipeline in each DataLoader worker (the training mix, each validation dataset) and per
-    epoch, since workers are separate processes that share no counter: with W workers up to W * N may be skipped."""
+    epoch (workers are started again each epoch), since workers are separate processes that share no counter: with W
+    workers up to W * N may be skipped; with `num_workers=0` the main process's pipelines count over the whole run."""
 
     def __post_init__(self) -> None:
         self.reverse_prob = check_reverse_prob(self.reverse_prob)
         self.max_bad_shards = check_max_bad_shards(self.max_bad_shards)
+        # one message per key: a negative count would silently mean "none" (shuffle_buffer, val_*)
+        for key in ("num_workers", "shuffle_buffer", "val_sequences", "val_batches"):
+            _check_count(key, getattr(self, key), 0)
+        _check_count("batch_size", self.batch_size, 1)
+        _check_count("samples_per_epoch", self.samples_per_epoch, self.batch_size, "data.batch_size")
 
 
 @dataclass
@@ -285,7 +298,8 @@ def find_pack_sources(
         except FileNotFoundError as e:  # raw data absent (or a synthetic root not rendered yet): prepare comes first
             raise FileNotFoundError(f"{e}; prepare the training data first: {hint}") from e
         if "pack" not in plan.stages:
-            raise ValueError(f"configs/datasets/{name}.yaml: its stages {ds.stages} do not include 'pack'")
+            yaml_path = cfg.configs_dir / "datasets" / f"{name}.yaml"
+            raise ValueError(f"{yaml_path}: its stages {ds.stages} do not include 'pack'")
         pack = plan.stages["pack"]
         _hold_while_training(pack)
         final, manifest_path = pack.dirs.final, pack.dirs.final / MANIFEST_NAME
@@ -337,7 +351,7 @@ def find_pack_sources(
             raise ValueError(f"{manifest_path}: the training sequences of {name!r} hold no clips")
         sources.append(source)
     if not sources:
-        raise ValueError(f"configs/mixes/{mix}.yaml: no dataset has a positive weight")
+        raise ValueError(f"{cfg.configs_dir / 'mixes' / mix}.yaml: no dataset has a positive weight")
     return sources
 
 
@@ -1013,11 +1027,6 @@ class Endo3RDataModule(L.LightningDataModule):
         self.mix = mix
         self.cache_root = str(cache_root)
         self.cfg = data if isinstance(data, DataConfig) else DataConfig(**data)
-        if self.cfg.batch_size < 1 or self.cfg.num_workers < 0 or self.cfg.samples_per_epoch < self.cfg.batch_size:
-            raise ValueError(
-                "config keys data.batch_size >= 1, data.num_workers >= 0 and data.samples_per_epoch >= batch_size "
-                f"are required (got {self.cfg.batch_size}, {self.cfg.num_workers}, {self.cfg.samples_per_epoch})"
-            )
         if rank is not None and rank < 0:
             raise ValueError(f"Endo3RDataModule: rank must be >= 0, got {rank}")
         self.configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
