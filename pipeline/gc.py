@@ -40,6 +40,7 @@ from pipeline.store import (
     MANIFEST_NAME,
     PARTIAL_SUFFIX,
     TRASH_PREFIX,
+    first_few,
     is_current,
     lock_path,
     read_json,
@@ -262,8 +263,7 @@ def _delete_key_folder(folder: Path) -> str:
             else:
                 held[path] = fd
         if busy:
-            shown = ", ".join(busy[:3]) + (f" and {len(busy) - 3} more" if len(busy) > 3 else "")
-            return f"another process holds {len(busy)} of its unit(s): {shown}"
+            return f"another process holds {len(busy)} of its unit(s): {first_few(busy)}"
         remove_tree(folder)
         if not (folder.parent / key16).exists() and not (folder.parent / f"{key16}{PARTIAL_SUFFIX}").exists():
             _unlink_held(held, locks, stage_fd)

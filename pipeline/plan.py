@@ -22,7 +22,7 @@ from pipeline.keys import (
 )
 from pipeline.manifest import UnitRecord, check_unit_files, manifest_records
 from pipeline.stage import RAW, StageSpec
-from pipeline.store import MANIFEST_NAME, StageDirs, check_unit_id, read_json, stage_dirs
+from pipeline.store import MANIFEST_NAME, StageDirs, check_unit_id, first_few, read_json, stage_dirs
 
 log = logging.getLogger(__name__)
 
@@ -197,7 +197,7 @@ def apply_exclude(listed: list[str], exclude: list[str], dataset: str, where: st
         for u in unknown:
             close = difflib.get_close_matches(u, listed, n=3, cutoff=0.5)
             parts.append(f"{u!r} (closest listed: {', '.join(close)})" if close else repr(u))
-        some = ", ".join(listed[:10]) + (f" and {len(listed) - 10} more" if len(listed) > 10 else "")
+        some = first_few(listed, k=10)
         raise ValueError(
             f"dataset {dataset!r}: {where} names unit(s) the source does not list: {'; '.join(parts)}; "
             f"its units: {some}"

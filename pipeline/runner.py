@@ -85,6 +85,7 @@ from pipeline.store import (
     TMP_PREFIX,
     UNITS_DIR,
     dump_json,
+    first_few,
     folder_lock,
     fsync_dir,
     remove_tree,
@@ -296,6 +297,12 @@ def _scan_partial(
     return records
 
 
+def _read_partial(plan: StagePlan, units: list[str]) -> dict[str, UnitRecord]:
+    """The records of `units` in the partial folder, only read (no unit's files are checked, nothing removed): what
+    other processes or shards finished there."""
+    return _scan_partial(plan, units, set(), verify=False, dry_run=True)
+
+
 class _UnitLines:
     """The unit counter where stderr is not a terminal (a SLURM log, a pipe): one plain line per finished unit.
 
@@ -410,7 +417,7 @@ def _finalise(plan: StagePlan, units: list[str], seconds: float, opts: RunOption
             return True  # a concurrent shard finalised the same key
         if not dirs.partial.is_dir():
             return False
-        records = _scan_partial(plan, units, set(), False, True)
+        records = _read_partial(plan, units)
         if len(records) != len(units):
             return False
         busy = claimed_elsewhere(UnitLocks(dirs.lock), units)
@@ -640,14 +647,14 @@ def run_stage(
     seconds = time.monotonic() - t0
 
     # Other shards or processes may have finished units meanwhile: count every record before deciding.
-    records.update(_scan_partial(plan, [u for u in units if u not in records], set(), False, True))
+    records.update(_read_partial(plan, [u for u in units if u not in records]))
     out.done = len(records)
     if (out.done == n or gone) and _finalise(plan, units, seconds, opts):
         out.state, out.done, out.path = DONE, n, dirs.final
         out.failed = {}  # another process finished the units that failed here
         log.info("%s done: %d units (%s) -> %s", plan.label, n, _ran_line(out), dirs.final)
     elif out.done == n:
-        out.state, out.done = PENDING, len(_scan_partial(plan, units, set(), False, True))
+        out.state, out.done = PENDING, len(_read_partial(plan, units))
         out.message = f"{out.done}/{n} done; another process is running or redoing a unit"
         log.info("%s: %s", plan.label, out.message)
     elif failed:
@@ -660,7 +667,7 @@ def run_stage(
     elif out.busy or opts.shard is None:
         out.state = PENDING
         held = sorted(set(units) - set(records))  # busy units that finished meanwhile are among the done
-        out.message = f"{out.done}/{n} done; {len(held)} unit(s) held by another prepare ({_some(held)})"
+        out.message = f"{out.done}/{n} done; {len(held)} unit(s) held by another prepare ({first_few(held)})"
         log.info("%s: %s", plan.label, out.message)
     else:
         out.state = PENDING
@@ -674,12 +681,6 @@ def _free_bytes(path: Path) -> int | None:
         return shutil.disk_usage(path).free
     except OSError:
         return None
-
-
-def _some(units: list[str], k: int = 3) -> str:
-    """The first k unit ids, then how many more."""
-    more = f" and {len(units) - k} more" if len(units) > k else ""
-    return ", ".join(units[:k]) + more
 
 
 def _wait_for_shards(plan: StagePlan, out: StageOutcome, opts: RunOptions) -> StageOutcome:
@@ -737,7 +738,7 @@ def _refused_outcome(plan: StagePlan, total: int, busy: list[str], held_inputs: 
     `held_inputs` (upstream stages) were left alone for that reason."""
     if busy:
         why = f"another prepare holds {len(busy)} unit(s) of stage {plan.spec.name} of dataset {plan.dataset} "
-        why += f"({_some(busy)})"
+        why += f"({first_few(busy)})"
     else:
         why = f"input {', '.join(held_inputs)} of dataset {plan.dataset} was not recomputed (another prepare holds "
         why += "units of it)"
@@ -815,8 +816,7 @@ def _unselected_inputs(
             for u, reason in sorted(bad.items()):
                 log.warning("%s: finished output of unit %s is damaged: %s", plan.label, u, reason)
             listed = [f"unit {u}: {bad[u]}" for u in sorted(bad)]
-            more = f"; and {len(listed) - 3} more unit(s)" if len(listed) > 3 else ""
-            damaged[s] = f"is damaged in {plan.dirs.final} ({'; '.join(listed[:3])}{more})"
+            damaged[s] = f"is damaged in {plan.dirs.final} ({first_few(listed, sep='; ', unit='unit(s)')})"
     return finished, damaged
 
 

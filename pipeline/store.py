@@ -50,6 +50,16 @@ RESERVED_NAMES = frozenset({UNITS_DIR, FAILED_DIR, MANIFEST_NAME, RUN_INFO_NAME,
 _HASH_CHUNK = 1 << 20
 
 
+def first_few(items: list[str], k: int = 3, sep: str = ", ", unit: str = "") -> str:
+    """The first `k` of `items` joined by `sep`, then how many more (`a, b, c and 4 more`; `unit` names them:
+    `... and 4 more unit(s)`), for messages that must stay one line however long the list."""
+    shown = sep.join(items[:k])
+    if len(items) <= k:
+        return shown
+    tail = f"and {len(items) - k} more" + (f" {unit}" if unit else "")
+    return f"{shown} {tail}" if sep == ", " else f"{shown}{sep}{tail}"  # "a, b and 2 more"; "a; b; and 2 more"
+
+
 def fsync_dir(path: Path) -> None:
     """Flush a directory entry table so a rename inside it survives a power cut (no-op where unsupported)."""
     try:

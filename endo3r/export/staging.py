@@ -28,7 +28,7 @@ import weakref
 from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 
-from pipeline.store import fsync_dir
+from pipeline.store import first_few, fsync_dir
 
 try:  # POSIX only; without it there is no lock and another run's staging folder is left alone
     import fcntl
@@ -312,8 +312,7 @@ class StagedFolder:
         names = _carry(self.final, self.path, PurePosixPath(), classify)
         carried = len(names)
         if names:
-            shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
-            logger.info("%s: kept %s (not written by the run) in the new run's folder", self.final, shown)
+            logger.info("%s: kept %s (not written by the run) in the new run's folder", self.final, first_few(names))
         os.chmod(self.path, stat.S_IMODE(os.stat(self.final).st_mode))
         # Two renames, not Linux's renameat2(RENAME_EXCHANGE): portable, and `_recover` mends a kill between them.
         old = self.final.parent / (staging_prefix(self.final, "replaced") + self.path.name.rsplit(".partial-")[-1])

@@ -64,3 +64,14 @@ def test_other_keys_ignores_hidden_folders(tmp_path):
     (root / ".trash-0123abcd-bbbbbbbbbbbbbbbb").mkdir()
     (root / "cccccccccccccccc").mkdir()
     assert dirs.other_keys() == ["cccccccccccccccc"]
+
+
+def test_first_few_keeps_a_long_list_to_one_line():
+    from pipeline.store import first_few
+
+    assert first_few(["a", "b"]) == "a, b"
+    assert first_few(["a", "b", "c", "d", "e"]) == "a, b, c and 2 more"
+    assert (
+        first_few(["u1: x", "u2: y", "u3: z", "u4: w"], k=2, sep="; ", unit="unit(s)")
+        == "u1: x; u2: y; and 2 more unit(s)"
+    )
