@@ -330,6 +330,11 @@ def find_pack_sources(
             if not isinstance(shards, list):
                 raise ValueError(f"{manifest_path}: units[{uid!r}].info.shards is missing (expected a list)")
             for j, s in enumerate(shards):
+                if not isinstance(s, dict) or not isinstance(s.get("shard"), str):
+                    raise ValueError(
+                        f"{manifest_path}: units[{uid!r}].info.shards[{j}] is {s!r}, expected a mapping with the "
+                        f"shard's file name under 'shard'; rerun: {hint}"
+                    )
                 path = final / uid / s["shard"]
                 if not path.is_file():
                     raise FileNotFoundError(f"{manifest_path}: lists shard {path}, which does not exist; rerun: {hint}")
@@ -367,6 +372,21 @@ def _array(sample: dict, field_name: str, dtype, shape: tuple[int, ...], where: 
     return a.astype(dtype, copy=False)
 
 
+def _finite_label(
+    label: np.ndarray | None, valid: np.ndarray | None, shape: tuple[int, ...], vector: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(values, validity) of one stored label: zeros and all-invalid where the clip has none (`shape`); else its
+    non-finite pixels invalid and zeroed (labels stored as float16 may hold inf/NaN: a masked-out pixel must never
+    leak a NaN into a loss through 0 * NaN), finite values as stored, valid or not. `vector`: the last axis holds one
+    pixel's components (flow), finite only if all are; `valid` None: every finite pixel is valid."""
+    pixel_shape = shape[:-1] if vector else shape
+    if label is None:
+        return np.zeros(shape, np.float32), np.zeros(pixel_shape, bool)
+    finite = np.isfinite(label).all(-1) if vector else np.isfinite(label)
+    values = np.where(finite[..., None] if vector else finite, label, 0.0).astype(np.float32)
+    return values, finite & (valid if valid is not None else True)
+
+
 def sample_to_contract(sample: dict) -> dict[str, Any]:
     """One decoded webdataset sample (fields `rgb.npy`, `meta.json`, ...) -> one item of the batch contract.
 
@@ -393,26 +413,9 @@ def sample_to_contract(sample: dict) -> dict[str, Any]:
     pseudo = _array(sample, "depth_pseudo.npy", np.float32, (T, H, W), where)
     pseudo_valid = _array(sample, "depth_pseudo_valid.npy", bool, (T, H, W), where)
 
-    # Labels stored as float16 may hold inf/NaN: such pixels are invalid and their values zeroed, so that a masked-out
-    # pixel can never leak a NaN into a loss through 0 * NaN. Finite values stay as stored, valid or not.
-    if depth is not None:
-        finite = np.isfinite(depth)
-        depth_valid = finite & (depth > 0)
-        depth = np.where(finite, depth, 0.0).astype(np.float32)
-    else:
-        depth, depth_valid = np.zeros((T, H, W), np.float32), np.zeros((T, H, W), bool)
-    if flow is not None:
-        finite = np.isfinite(flow).all(-1)
-        flow_valid = finite & (flow_valid if flow_valid is not None else True)
-        flow = np.where(finite[..., None], flow, 0.0).astype(np.float32)
-    else:
-        flow, flow_valid = np.zeros((T - 1, H, W, 2), np.float32), np.zeros((T - 1, H, W), bool)
-    if pseudo is not None:
-        finite = np.isfinite(pseudo)
-        pseudo_valid = finite & (pseudo_valid if pseudo_valid is not None else True)
-        pseudo = np.where(finite, pseudo, 0.0).astype(np.float32)
-    else:
-        pseudo, pseudo_valid = np.zeros((T, H, W), np.float32), np.zeros((T, H, W), bool)
+    depth, depth_valid = _finite_label(depth, None if depth is None else depth > 0, (T, H, W))
+    flow, flow_valid = _finite_label(flow, flow_valid, (T - 1, H, W, 2), vector=True)
+    pseudo, pseudo_valid = _finite_label(pseudo, pseudo_valid, (T, H, W))
     has_pose = T_wc is not None
     sup = {
         "conf": bool(flags.get("conf", False)) and has_pose and bool(depth_valid.any()),

@@ -276,3 +276,22 @@ def test_segments_of_one_video_are_held_out_together(shards, monkeypatch):
     monkeypatch.setattr(pipeline.plan, "load_final", one_video)
     with pytest.raises(ValueError, match=r"data.val_sequences=1: dataset 'synthetic' has only 1 sequence"):
         datamodule(shards).setup("fit")
+
+
+@pytest.mark.parametrize("entry", [None, {"samples": 3}, {"shard": 7}])
+def test_a_malformed_manifest_shard_entry_is_refused_naming_it(shards, monkeypatch, entry):
+    # a hand-edited or foreign manifest: a bare KeyError / TypeError named nothing
+    import copy
+
+    import pipeline.plan
+
+    real = pipeline.plan.load_final
+
+    def malformed(plan):
+        records = copy.deepcopy(real(plan))
+        records[sorted(records)[0]].info["shards"][0] = entry
+        return records
+
+    monkeypatch.setattr(pipeline.plan, "load_final", malformed)
+    with pytest.raises(ValueError, match=r"info\.shards\[0\] is .*, expected a mapping with the shard's file name"):
+        datamodule(shards).setup("fit")
