@@ -12,6 +12,8 @@ Layout read (one sequence per `rectifiedNN` folder)::
                                lists it for the tracking layout only: without it, give K as the `K` option
         extrinsics.txt         optional 3x4 [R|T] left -> right in mm; only |T| (the baseline) is used
 
+A sequence unpacked one level deeper, `rectifiedNN/rectifiedNN/image01/...`, is read from the inner folder.
+
 The pair is already rectified, so `Sequence.stereo` is None, `rectified` is True and `baseline_mm` comes from
 `extrinsics.txt` or, without it, the `baseline_mm` option (None: unknown); either must lie in `baseline_range_mm`
 (1 .. 30 mm by default, so a value in metres is an error). No poses (T_wc is None). Depth >= `max_valid_mm`
@@ -168,8 +170,11 @@ class HamlynDataset:
             raise DataError(f"{self.root}: no sequence folders match {self.options.sequence_glob!r}")
         return [isolate(lambda p=p: self._sequence(p), self.name, safe_id(p.name), p) for p in folders]
 
-    def _sequence(self, seq: Path) -> HamlynSequence:
+    def _sequence(self, folder: Path) -> HamlynSequence:
         o = self.options
+        # an archive unpacked into its own folder gives rectifiedNN/rectifiedNN/ (EndoDAC maps one to the other)
+        nested = folder / folder.name
+        seq = nested if not (folder / o.left_dir).is_dir() and (nested / o.left_dir).is_dir() else folder
         left_dir = seq / o.left_dir
         if not left_dir.is_dir():
             hint = ""

@@ -534,3 +534,16 @@ def test_synthetic_npz_corrupt_compressed_data_is_a_data_error(clip, tmp_path):
     _corrupt_member(tmp_path / "plain.npz", tmp_path / "poses" / "d.npz", "T_wc.npy", "end")
     (d,) = open_dataset("synthetic_npz", tmp_path / "poses", {})
     assert "d.npz: cannot read npz" in _broken_error(d)
+
+
+def test_hamlyn_sequence_unpacked_one_level_deeper_is_read_from_the_inner_folder(clip_rect, tmp_path):
+    # rectifiedNN.zip unpacked into its own folder: rectified01/rectified01/image01/... (EndoDAC maps one to the other)
+    seq_dir = write_layout(clip_rect, "hamlyn", tmp_path / "flat")
+    (flat,) = open_dataset("hamlyn", tmp_path / "flat", {})
+    inner = tmp_path / "nested" / seq_dir.name / seq_dir.name
+    shutil.copytree(seq_dir, inner)
+    (seq,) = open_dataset("hamlyn", tmp_path / "nested", {})
+    assert seq.id == flat.id and len(seq) == len(flat) and seq.baseline_mm == flat.baseline_mm
+    a, b = next(seq.frames()), next(flat.frames())
+    np.testing.assert_array_equal(a.image, b.image)
+    np.testing.assert_array_equal(a.depth_gt, b.depth_gt)
