@@ -926,18 +926,8 @@ def _prepare_datasets(
     specs = cfg.registry.STAGES
     for name, ds in cfg.datasets.items():
         selected, forced = select(ds.stages, specs, only=only, from_=from_, force=opts.force)
-        # with --only / --from, the stages neither selected nor read are not planned: their configs do not matter
-        planned = selected if only is not None or from_ is not None else None
-        try:
-            dplan = plan_dataset(cfg, ds, hashes, materialize=not opts.dry_run, stages=planned)
-        except RawNotReady as e:  # dry run only: the real run makes the raw data first
-            outcomes.extend(_unmade_dry_run(ds, e, specs, only, from_, opts.force))
-            continue
-        except Exception as e:  # noqa: BLE001 - one dataset's bad raw data does not stop the others
-            # The error itself is printed once, by the summary: here only that the dataset's stages do not run.
-            log.error("dataset %s cannot be planned (%s, see the summary): no stage of it runs", name, type(e).__name__)
-            msg = f"{type(e).__name__}: {e}" + (_runnable_meanwhile(cfg, ds, hashes, e) if planned is None else "")
-            outcomes += [StageOutcome(name, s, FAILED, message=msg, unplanned=True) for s in ds.stages]
+        dplan = _plan_or_fail(cfg, ds, hashes, opts, only, from_, selected, outcomes)
+        if dplan is None:
             continue
         if opts.on_planned is not None:
             opts.on_planned()
@@ -947,32 +937,15 @@ def _prepare_datasets(
         if not opts.dry_run:
             # From here to the end of the prepare gc must leave these keys' folders alone: the partial folders it
             # fills between units hold no other lock, and the finished inputs it reads hold none at all.
-            read = {u for s in selected for u in dplan.stages[s].upstream}
-            for s in ds.stages:
-                if s in selected or s in read:
-                    run_locks.append(hold_run(UnitLocks(dplan.stages[s].dirs.lock)))
+            held = set(selected) | {u for s in selected for u in dplan.stages[s].upstream}
+            run_locks += [hold_run(UnitLocks(p.dirs.lock)) for s, p in dplan.stages.items() if s in held]
         mine = shard_units(dplan.units, opts.shard) if opts.shard else None
         # Before anything is deleted: the unselected inputs are read as they are, so check them as a stage's own
         # finished folder is checked (sizes; sha256 with --verify).
         inputs, damaged = _unselected_inputs(dplan, selected, mine or dplan.units, opts.verify)
         unreadable = _unreadable_input_outcomes(dplan, selected, forced, inputs, damaged)
-        refused: dict[str, StageOutcome] = {}
-        kept: set[str] = set()  # forced stages left as they were because an input cannot be read
-        if not opts.dry_run:
-            for s in ds.stages:
-                if s not in forced:
-                    continue
-                plan = dplan.stages[s]
-                if s in unreadable or any(u in kept or (u not in selected and u not in inputs) for u in plan.upstream):
-                    kept.add(s)  # it cannot run: keep its outputs until a rerun that can
-                    continue
-                held = [u for u in plan.upstream if u in refused]
-                if held:  # it cannot run on an input left as it was: keep its outputs too, until the rerun
-                    refused[s] = _refused_outcome(plan, len(dplan.units), [], held)
-                    continue
-                busy = _force_clear(plan, dplan.units, mine)
-                if busy:
-                    refused[s] = _refused_outcome(plan, len(dplan.units), busy, [])
+        deleting = set() if opts.dry_run else forced  # a dry run deletes nothing
+        refused, kept = _clear_forced(dplan, selected, deleting, inputs, unreadable, mine)
         finals: dict[str, dict[str, UnitRecord]] = {}
         known: dict[str, dict[str, UnitRecord]] = {}  # dry run: records unfinished stages would get without running
         will_finish: set[str] = set()  # dry run: stages that would be finished by the time downstream runs
@@ -1042,6 +1015,61 @@ def _prepare_datasets(
                 finals[s] = load_final(plan) or {}
             if o.state in (CACHED, DONE, WOULD_RUN):
                 will_finish.add(s)
+
+
+def _plan_or_fail(
+    cfg: PrepareConfig,
+    ds: DatasetConfig,
+    hashes: FileHashCache,
+    opts: RunOptions,
+    only: list[str] | None,
+    from_: str | None,
+    selected: list[str],
+    outcomes: list[StageOutcome],
+) -> DatasetPlan | None:
+    """The dataset's plan, or None after appending the outcomes of a dataset that cannot be planned (a dry run's
+    unmade raw data, or the error, once, for every stage). With --only / --from the stages neither selected nor read
+    are not planned: their configs do not matter."""
+    planned = selected if only is not None or from_ is not None else None
+    try:
+        return plan_dataset(cfg, ds, hashes, materialize=not opts.dry_run, stages=planned)
+    except RawNotReady as e:  # dry run only: the real run makes the raw data first
+        outcomes.extend(_unmade_dry_run(ds, e, cfg.registry.STAGES, only, from_, opts.force))
+    except Exception as e:  # noqa: BLE001 - one dataset's bad raw data does not stop the others
+        # The error itself is printed once, by the summary: here only that the dataset's stages do not run.
+        log.error("dataset %s cannot be planned (%s, see the summary): no stage of it runs", ds.name, type(e).__name__)
+        msg = f"{type(e).__name__}: {e}" + (_runnable_meanwhile(cfg, ds, hashes, e) if planned is None else "")
+        outcomes += [StageOutcome(ds.name, s, FAILED, message=msg, unplanned=True) for s in ds.stages]
+    return None
+
+
+def _clear_forced(
+    dplan: DatasetPlan,
+    selected: list[str],
+    forced: set[str],
+    inputs: dict[str, dict[str, UnitRecord]],
+    unreadable: dict[str, StageOutcome],
+    mine: list[str] | None,
+) -> tuple[dict[str, StageOutcome], set[str]]:
+    """Delete the outputs of the forced stages that can run (`_force_clear`), in order; returns (stage -> refused
+    outcome: another process holds its units, or an input it reads was itself refused; the forced stages left as
+    they were because an input cannot be read)."""
+    refused: dict[str, StageOutcome] = {}
+    kept: set[str] = set()
+    for s, plan in dplan.stages.items():
+        if s not in forced:
+            continue
+        if s in unreadable or any(u in kept or (u not in selected and u not in inputs) for u in plan.upstream):
+            kept.add(s)  # it cannot run: keep its outputs until a rerun that can
+            continue
+        held = [u for u in plan.upstream if u in refused]
+        if held:  # it cannot run on an input left as it was: keep its outputs too, until the rerun
+            refused[s] = _refused_outcome(plan, len(dplan.units), [], held)
+            continue
+        busy = _force_clear(plan, dplan.units, mine)
+        if busy:
+            refused[s] = _refused_outcome(plan, len(dplan.units), busy, [])
+    return refused, kept
 
 
 def _runnable_meanwhile(cfg: PrepareConfig, ds: DatasetConfig, hashes: FileHashCache, err: Exception) -> str:
