@@ -26,8 +26,10 @@ import argparse
 import contextlib
 import dataclasses
 import errno
+import glob
 import logging
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -400,6 +402,7 @@ def save_npz(clip: SyntheticClip, path: Path, replace: bool = True) -> Path:
         arrays["fov_mask"] = np.asarray(clip.fov_mask, bool)
     # per process: shards of a batch job may render the same missing clip into one shared root at once
     # Not ending in .npz: a file left by a kill must not match the adapter's `*.npz` glob as a (corrupt) clip.
+    _remove_stale_partials(path)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.partial")
     try:
         with open(tmp, "wb") as f:  # a file object: numpy appends .npz to a path without it
@@ -413,6 +416,36 @@ def save_npz(clip: SyntheticClip, path: Path, replace: bool = True) -> Path:
     finally:  # Ctrl-C included: leave nothing behind (after a link, the temporary name is a second name)
         tmp.unlink(missing_ok=True)
     return path
+
+
+STALE_PARTIAL_S = 600.0
+"""Seconds a `<clip>.npz.<pid>.partial` must have stood unmodified before another render of that clip removes it."""
+
+
+def _remove_stale_partials(path: Path) -> None:
+    """Remove the temporaries of `path` a killed render left (`kill -9` skips the cleanup; each holds a whole clip):
+    unmodified for `STALE_PARTIAL_S` and of no live process here. A render on another machine over a shared root
+    keeps writing (so its file's mtime moves) and is left alone."""
+    now = time.time()
+    for tmp in path.parent.glob(f"{glob.escape(path.name)}.*.partial"):
+        pid = tmp.name[len(path.name) + 1 : -len(".partial")]
+        try:
+            old = now - tmp.stat().st_mtime > STALE_PARTIAL_S
+            if old and pid.isdigit() and not _alive(int(pid)):
+                tmp.unlink()
+                logger.info("%s: removed %s, left by a render that was killed", path.parent, tmp.name)
+        except FileNotFoundError:  # another process removed it meanwhile
+            continue
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _link_if_absent(tmp: Path, path: Path) -> None:

@@ -468,3 +468,27 @@ def test_tissue_albedo_stays_a_reflectance():
     texture = CubeTexture(np.random.default_rng([0, 4]), face_size=64)
     assert texture.atlas.min() >= 0.0 and texture.atlas.max() <= 1.0
     assert texture.atlas.max() > 0.95  # the bright end of the noise reaches the clip
+
+
+def test_a_render_removes_the_stale_temporaries_a_killed_render_left(tmp_path):
+    # kill -9 skips the cleanup: each leftover holds a whole clip and nothing else ever removed it
+    import os
+    import subprocess
+    import sys
+    import time
+
+    from endo3r.data import synthetic
+
+    clip = synthetic.generate(synthetic.SyntheticConfig(num_frames=2, width=32, height=24, texture_face_px=16))
+    path = tmp_path / "sequence_0000.npz"
+    dead = int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True).stdout)
+    stale, live = (tmp_path / f"{path.name}.{pid}.partial" for pid in (dead, os.getppid()))
+    fresh = tmp_path / f"{path.name}.{dead + 1000000}.partial"  # a pid no process has: only its age protects it
+    for p in (stale, fresh, live):
+        p.write_bytes(b"half a clip")
+    old = time.time() - 2 * synthetic.STALE_PARTIAL_S
+    for p in (stale, live):
+        os.utime(p, (old, old))
+    synthetic.save_npz(clip, path)
+    assert path.is_file() and not stale.exists()
+    assert fresh.exists() and live.exists()  # still being written (recent), or by a live process
