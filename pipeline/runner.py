@@ -544,30 +544,8 @@ def run_stage(
     n = len(units)
     dirs = plan.dirs
     out = StageOutcome(dataset=plan.dataset, stage=plan.spec.name, state=CACHED, total=n)
-    records, unreadable = read_final(plan)
-    if unreadable is not None:
-        log.warning(
-            "%s: the finished folder's %s; reopening it (each unit's own record is checked, intact units are kept)",
-            plan.label, unreadable,
-        )  # fmt: skip
-        if opts.dry_run:
-            out.state, out.path = WOULD_RUN, dirs.final
-            return out
-        _demote_final(plan, {})
-    elif records is not None:
-        bad = final_damage(plan, records, units, rehash=opts.verify)
-        if not bad:
-            out.done, out.path = n, dirs.final
-            log.info("%s up to date (key %s), skipping", plan.label, dirs.key16)
-            return out
-        for uid, reason in sorted(bad.items()):
-            log.warning("%s: finished output of unit %s is damaged: %s; redoing it", plan.label, uid, reason)
-        if opts.dry_run:
-            out.state, out.done, out.path = WOULD_RUN, n - len(bad), dirs.final
-            log.info("%s would redo %d damaged unit(s) (key %s)", plan.label, len(bad), dirs.key16)
-            return out
-        _demote_final(plan, bad)
-
+    if _check_final(plan, units, opts, out):
+        return out
     mine = shard_units(units, opts.shard)
     records = _scan_partial(plan, units, set(mine), opts.verify, opts.dry_run) if dirs.partial.is_dir() else {}
     todo = [u for u in mine if u not in records]
@@ -583,24 +561,82 @@ def run_stage(
     workers = opts.workers or cfg.workers
     reusing = f" ({len(donors)} reused from older keys)" if donors else ""
     log.info(
-        "%s: running %d unit(s)%s, %d/%d already done (key %s)",
-        plan.label,
-        len(todo),
-        reusing,
-        len(records),
-        n,
+        "%s: running %d unit(s)%s, %d/%d already done (key %s)", plan.label, len(todo), reusing, len(records), n,
         dirs.key16,
-    )
+    )  # fmt: skip
+    t0 = time.monotonic()
+    failed: dict[str, str] = {}
+    tasks = _unit_tasks(cfg, dplan, plan, opts, finals, todo, records, digests, donors, workers, failed)
+    bar = _unit_bar(len(mine), len(mine) - len(todo), plan.label, cfg.progress)
+    try:
+        results = _run_units(tasks, workers, bar, _importable_registry(cfg))
+    finally:
+        bar.close()
+    gone = _tally(plan, results, records, failed, out)
+    # Other shards or processes may have finished units meanwhile: count every record before deciding.
+    records.update(_read_partial(plan, [u for u in units if u not in records]))
+    _settle(cfg, plan, units, records, failed, gone, time.monotonic() - t0, opts, out)
+    return out
+
+
+def _check_final(plan: StagePlan, units: list[str], opts: RunOptions, out: StageOutcome) -> bool:
+    """Check the stage's finished folder of this key: True when `out` is final (cached, or in a dry run what
+    redoing its damage would take); a damaged folder is reopened as the partial one (its intact units kept) and
+    False returned, as when there is none."""
+    n, dirs = len(units), plan.dirs
+    records, unreadable = read_final(plan)
+    if unreadable is not None:
+        log.warning(
+            "%s: the finished folder's %s; reopening it (each unit's own record is checked, intact units are kept)",
+            plan.label, unreadable,
+        )  # fmt: skip
+        if opts.dry_run:
+            out.state, out.path = WOULD_RUN, dirs.final
+            return True
+        _demote_final(plan, {})
+        return False
+    if records is None:
+        return False
+    bad = final_damage(plan, records, units, rehash=opts.verify)
+    if not bad:
+        out.done, out.path = n, dirs.final
+        log.info("%s up to date (key %s), skipping", plan.label, dirs.key16)
+        return True
+    for uid, reason in sorted(bad.items()):
+        log.warning("%s: finished output of unit %s is damaged: %s; redoing it", plan.label, uid, reason)
+    if opts.dry_run:
+        out.state, out.done, out.path = WOULD_RUN, n - len(bad), dirs.final
+        log.info("%s would redo %d damaged unit(s) (key %s)", plan.label, len(bad), dirs.key16)
+        return True
+    _demote_final(plan, bad)
+    return False
+
+
+def _unit_tasks(
+    cfg: PrepareConfig,
+    dplan: DatasetPlan,
+    plan: StagePlan,
+    opts: RunOptions,
+    finals: dict[str, dict[str, UnitRecord]],
+    todo: list[str],
+    records: dict[str, UnitRecord],
+    digests: dict[str, str],
+    donors: dict[str, Donor],
+    workers: int,
+    failed: dict[str, str],
+) -> list[UnitTask]:
+    """One task per unit of `todo`; a unit whose upstream records are missing goes to `failed` (with its report)
+    instead."""
     runtime = cfg.runtime[plan.spec.name]
     source = dplan.source if RAW in plan.spec.inputs else None
-    t0 = time.monotonic()
-    tasks, failed = [], {}
+    needs = max(map(record_bytes, records.values()), default=0)
+    tasks = []
     for u in todo:
         try:
             upstream = _upstream_units(dplan, plan, finals, u)
         except ValueError as e:
             failed[u] = str(e)
-            write_failure(dirs.partial, u, str(e), "")
+            write_failure(plan.dirs.partial, u, str(e), "")
             continue
         tasks.append(
             UnitTask(
@@ -609,24 +645,31 @@ def run_stage(
                 u,
                 plan.params,
                 runtime,
-                dirs.partial,
+                plan.dirs.partial,
                 source,
                 upstream,
-                locks=UnitLocks(dirs.lock),
+                locks=UnitLocks(plan.dirs.lock),
                 progress=cfg.progress,
                 digest=digests.get(u),
                 donor=donors.get(u),
                 verify=opts.verify,
                 mark_started=workers <= 1,
                 raw_hash=plan.raw_units.get(u) if plan.raw_units else None,
-                needs_bytes=max(map(record_bytes, records.values()), default=0),
+                needs_bytes=needs,
             )
         )
-    bar = _unit_bar(len(mine), len(mine) - len(todo), plan.label, cfg.progress)
-    try:
-        results = _run_units(tasks, workers, bar, _importable_registry(cfg))
-    finally:
-        bar.close()
+    return tasks
+
+
+def _tally(
+    plan: StagePlan,
+    results: list[UnitResult],
+    records: dict[str, UnitRecord],
+    failed: dict[str, str],
+    out: StageOutcome,
+) -> bool:
+    """Sort the units' results into `records`, `failed` and `out` (ran, reused, busy, failed, disk_full); True when
+    a unit found its folder promoted by another process (the stage is finished there)."""
     out.ran = sorted(r.unit for r in results if r.status == RAN)
     out.reused = sorted(r.unit for r in results if r.status == REUSED)
     gone = False
@@ -644,10 +687,23 @@ def run_stage(
     out.failed = dict(sorted(failed.items()))
     if out.busy:
         log.info("%s: skipped unit(s) another process is running: %s", plan.label, ", ".join(out.busy))
-    seconds = time.monotonic() - t0
+    return gone
 
-    # Other shards or processes may have finished units meanwhile: count every record before deciding.
-    records.update(_read_partial(plan, [u for u in units if u not in records]))
+
+def _settle(
+    cfg: PrepareConfig,
+    plan: StagePlan,
+    units: list[str],
+    records: dict[str, UnitRecord],
+    failed: dict[str, str],
+    gone: bool,
+    seconds: float,
+    opts: RunOptions,
+    out: StageOutcome,
+) -> None:
+    """The stage's state once its units ran: finished (promoted here or by another process), pending (another
+    process or shard holds units), or failed; sets `out`'s state, counts and message."""
+    n, dirs = len(units), plan.dirs
     out.done = len(records)
     if (out.done == n or gone) and _finalise(plan, units, seconds, opts):
         out.state, out.done, out.path = DONE, n, dirs.final
@@ -672,7 +728,6 @@ def run_stage(
     else:
         out.state = PENDING
         log.info("%s: %d/%d done; other shards pending", plan.label, out.done, n)
-    return out
 
 
 def _free_bytes(path: Path) -> int | None:
