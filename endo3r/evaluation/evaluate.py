@@ -1001,32 +1001,11 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     from endo3r.options import build_reconstructor, load_model
-    from endo3r.reconstruct import Reconstructor, check_max_frames
+    from endo3r.reconstruct import Reconstructor
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
-    try:  # before the model loads, not at the first sequence with a message naming neither option nor sequence
-        resolve_protocols(cfg.protocol, cfg.protocol_params)
-        check_max_frames(cfg.max_frames)
-    except ValueError as err:
-        raise ValueError(f"endo3r.evaluation.evaluate: {err}") from err
-    if cfg.snippet_length < 2:  # not after the scoring: the first sequence's pose metrics would raise
-        raise ValueError(
-            f"endo3r.evaluation.evaluate: snippet_length={cfg.snippet_length}: expected >= 2 (frames per snippet of "
-            "the snippet ATE; the AF-SfMLearner / EndoDAC protocol uses 5)"
-        )
-    if cfg.fps_frames < 0 or 0 < cfg.fps_frames <= FPS_WARMUP:  # not after the scoring
-        raise ValueError(
-            f"endo3r.evaluation.evaluate: fps_frames={cfg.fps_frames}: expected 0 (no FPS) or more than "
-            f"{FPS_WARMUP} (the first {FPS_WARMUP} frames are warm-up, not timed)"
-        )
-    if cfg.out is not None and Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # not after the scoring
-        raise ValueError(f"endo3r.evaluation.evaluate: out={cfg.out}: is a file, expected a folder")
-    if cfg.intrinsics is not None:
-        # one K for every sequence, at a resolution the evaluated frames (rectified, resized) do not have
-        raise ValueError(
-            "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
-        )
+    _check_options(cfg)
     model = load_model(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
     cfg, from_run, dataset_cfg = _run_defaults(cfg)
     configs_dir = Path(cfg.configs_dir) if cfg.configs_dir else None  # the run's, when _run_defaults took it
@@ -1054,23 +1033,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     report["wall_s"] = time.perf_counter() - t0
     if cfg.fps_frames > 0:
-        # raising here, after the scoring, would lose the whole summary: it is written without FPS instead
-        try:
-            images = fps_images(seqs, report["failed"], cfg.fps_frames)
-        except DataError as err:
-            images, report["fps_error"] = None, f"fps_frames={cfg.fps_frames}: {err}"
-        if images is None:
-            report.setdefault(
-                "fps_error",
-                f"fps_frames={cfg.fps_frames}: no scored sequence has more than {FPS_WARMUP} frames to time",
-            )
-            logger.error("%s; the summary has no FPS", report["fps_error"])
-        else:
-            report["fps"] = (
-                fps_with_without_flow(make, images, cfg.flow)
-                if cfg.flow
-                else {"without_flow": measure_fps(make(None), images)}
-            )
+        _add_fps(report, seqs, cfg, make)
     evaluated["prediction_size_hw"] = list(predictor.size_hw)
     report["evaluated_frames"] = evaluated
     report["config"] = asdict(cfg)
@@ -1086,12 +1049,64 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(cfg.out) if cfg.out else default_out(cfg)
     replaced = out.is_dir() and (out / "summary.json").is_file()
     path = write_report(report, out)
+    _print_outcome(report, len(seqs), evaluated["source"], out, path, replaced)
+    return report
+
+
+def _check_options(cfg: EvalConfig) -> None:
+    """Refuse option mistakes before the model loads: each would otherwise fail only at the first sequence, or
+    after the scoring (losing it), with a message naming neither the option nor the sequence."""
+    from endo3r.reconstruct import check_max_frames
+
+    try:
+        resolve_protocols(cfg.protocol, cfg.protocol_params)
+        check_max_frames(cfg.max_frames)
+    except ValueError as err:
+        raise ValueError(f"endo3r.evaluation.evaluate: {err}") from err
+    if cfg.snippet_length < 2:
+        raise ValueError(
+            f"endo3r.evaluation.evaluate: snippet_length={cfg.snippet_length}: expected >= 2 (frames per snippet of "
+            "the snippet ATE; the AF-SfMLearner / EndoDAC protocol uses 5)"
+        )
+    if cfg.fps_frames < 0 or 0 < cfg.fps_frames <= FPS_WARMUP:
+        raise ValueError(
+            f"endo3r.evaluation.evaluate: fps_frames={cfg.fps_frames}: expected 0 (no FPS) or more than "
+            f"{FPS_WARMUP} (the first {FPS_WARMUP} frames are warm-up, not timed)"
+        )
+    if cfg.out is not None and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
+        raise ValueError(f"endo3r.evaluation.evaluate: out={cfg.out}: is a file, expected a folder")
+    if cfg.intrinsics is not None:
+        # one K for every sequence, at a resolution the evaluated frames (rectified, resized) do not have
+        raise ValueError(
+            "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
+        )
+
+
+def _add_fps(report: dict, seqs: list[Sequence], cfg: EvalConfig, make: Callable) -> None:
+    """Time the first scored sequence long enough into `report["fps"]` (with and without flow where `cfg.flow`);
+    where none can be timed, `report["fps_error"]` says why: raising after the scoring would lose the summary."""
+    try:
+        images = fps_images(seqs, report["failed"], cfg.fps_frames)
+    except DataError as err:
+        images, report["fps_error"] = None, f"fps_frames={cfg.fps_frames}: {err}"
+    if images is None:
+        report.setdefault(
+            "fps_error", f"fps_frames={cfg.fps_frames}: no scored sequence has more than {FPS_WARMUP} frames to time"
+        )
+        logger.error("%s; the summary has no FPS", report["fps_error"])
+        return
+    if cfg.flow:
+        report["fps"] = fps_with_without_flow(make, images, cfg.flow)
+    else:
+        report["fps"] = {"without_flow": measure_fps(make(None), images)}
+
+
+def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path, replaced: bool) -> None:
+    """The run's closing lines: the table, where it went, the next command, and a warning per kind of failure."""
     print(markdown_table(report))
-    failed = (
-        f" ({len(seqs) - len(report['failed'])} scored, {len(report['failed'])} failed)" if report["failed"] else ""
-    )
+    failed = f" ({n_seqs - len(report['failed'])} scored, {len(report['failed'])} failed)" if report["failed"] else ""
     print(
-        f"evaluation of {len(seqs)} sequence(s){failed}, {evaluated['source']} frames, written to {path} "
+        f"evaluation of {n_seqs} sequence(s){failed}, {source} frames, written to {path} "
         f"(+ {out / 'results.md'}, {out / 'sequences'}/)" + ("; it replaced the evaluation there" if replaced else "")
     )
     from endo3r.cli import next_command
@@ -1102,7 +1117,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     if report["failed"]:
         print(
-            f"WARNING: {len(report['failed'])} of {len(seqs)} sequence(s) failed and are not in the overall numbers: "
+            f"WARNING: {len(report['failed'])} of {n_seqs} sequence(s) failed and are not in the overall numbers: "
             + "; ".join(f"{k}: {v}" for k, v in report["failed"].items())
         )
     if report["pose_failed"]:
@@ -1117,7 +1132,6 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{k}: {why}" for k, errors in report["depth_failed"].items() for why in sorted(set(errors.values()))
             )
         )
-    return report
 
 
 def cli(argv: list[str] | None = None) -> int:
