@@ -39,7 +39,7 @@ def write_result(record: dict, out: str | Path, device: str = "cpu", compact: bo
     """
     record.setdefault("environment", environment(device))
     path = Path(out)
-    if path.parent == Path("."):
+    if "/" not in str(out) and os.sep not in str(out):  # a bare name; `./x.json` is a path (the current folder)
         path = RESULTS / path
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

@@ -5,6 +5,7 @@ Prints one JSON line and writes it to bench/results/engine.json. Targets: cached
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import sys
@@ -67,7 +68,10 @@ def _write_tree(root: Path, n_units: int, files_per_unit: int) -> None:
             (d / ("x.txt" if f == 0 else f"f{f}.txt")).write_text(str(u))
 
 
-def main() -> dict:
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="engine.json", help="a name under bench/results/, or a path")
+    a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -119,7 +123,7 @@ def main() -> dict:
         "fingerprint_warm_s": round(fp_warm_s, 3),
         "targets_met": (t2 - t0) < 1.0 and fp_s < 1.0,
     }
-    write_result(result, "engine.json", compact=True)
+    write_result(result, a.out, compact=True)
     return result
 
 

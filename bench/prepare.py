@@ -162,7 +162,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=2, help="threads of the frame-level pool (wall-time figure)")
     ap.add_argument("--repeats", type=int, default=3, help="timed passes; the best is kept")
     ap.add_argument("--learned", action="store_true", help="also time random-weight raft_small / raft_large")
-    ap.add_argument("--out", default="bench/results/prepare.json")
+    ap.add_argument("--out", default="prepare.json", help="a name under bench/results/, or a path")
     a = ap.parse_args(argv)
     if a.frames < 2:
         raise ValueError(f"--frames must be >= 2 (flow needs pairs), got {a.frames}")

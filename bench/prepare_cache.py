@@ -7,6 +7,7 @@ costs under 5% of the first run). Also written to bench/results/prepare_cache.js
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 import tempfile
@@ -29,25 +30,33 @@ def timed_prepare(raw: Path, cache: Path) -> float:
         f"datasets.synthetic.source.root={raw}",
     ]
     start = time.perf_counter()
-    subprocess.run(cmd, cwd=REPO, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _run(cmd)
     return time.perf_counter() - start
 
 
-def main() -> dict:
+def _run(cmd: list[str]) -> None:
+    """Run `cmd` from the repository quietly; a failure raises with the end of its output (a bare exit status
+    would say nothing of why a prepare failed)."""
+    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    if done.returncode != 0:
+        tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-20:])
+        raise RuntimeError(f"{' '.join(cmd[:5])} ... exited with status {done.returncode}:\n{tail}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="prepare_cache.json", help="a name under bench/results/, or a path")
+    a = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         raw, cache = Path(tmp) / "raw", Path(tmp) / "cache"
         # Render the raw clips first so the first run times the stages, not the generator.
-        subprocess.run(
+        _run(
             [
                 sys.executable,
                 "-c",
                 f"from pathlib import Path; from stages import GenerateConfig, "
                 f"generate_synthetic; generate_synthetic(Path({str(raw)!r}), GenerateConfig())",
-            ],
-            cwd=REPO,
-            check=True,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+            ]
         )
         first = timed_prepare(raw, cache)
         second = timed_prepare(raw, cache)
@@ -58,7 +67,7 @@ def main() -> dict:
         "cached_rerun_s": round(second, 3),
         "ratio": round(second / first, 4),
     }
-    write_result(result, "prepare_cache.json", compact=True)
+    write_result(result, a.out, compact=True)
     return result
 
 

@@ -2,13 +2,15 @@
 
 Each run streams synthetic frames through `endo3r.reconstruct.Reconstructor.step` (network, cameras by PnP, the
 memory policy's check with its optical flow): the per-frame cost a live user sees. Checks, per run, that the mean
-latency over the late window (default the last 100 frames) is at most `--max-ratio` (1.15) x the mean over the
-early window (default frames 20-120), and that memory (RSS, peak RSS, and GPU memory on CUDA) stops growing once
+latency over the late window (default the last 100 frames; the last third of a stream shorter than 220) is at most
+`--max-ratio` (1.15) x the mean over the early window (default frames 20-120; frames n/6 .. n/2 of a shorter one),
+and that memory (RSS, peak RSS, and GPU memory on CUDA) stops growing once
 the memory buffers are full.
 
     python bench/stream.py                                   # tiny config, CPU, 500 frames, endo3r+DIS and spann3r
     python bench/stream.py --model full --frames 60 --runs endo3r:dis --threads 2 --out bench/results/x.json
-    python bench/stream.py --model full --device cuda --bf16 --runs endo3r:none,endo3r:raft   # what gpu.sh runs
+    python bench/stream.py --model full --device cuda --bf16 --runs endo3r:none,endo3r:dis
+        # as gpu.sh runs it, which adds endo3r:raft and pnp.backend=gauss_newton to each run
 
 A run is `policy:flow[:key=value;...]` with flow in none | dis | raft (`--raft-weights FILE`, or `random` for a
 timing-only raft_large with random weights saved and loaded through the real loading path) and optional policy
@@ -316,8 +318,10 @@ def main(argv=None) -> dict:
     p.add_argument("--raft-updates", type=int, default=12, help="RAFT refinement iterations")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--early", type=int, nargs=2, default=None, help="early window [a, b) (default 20 120)")
-    p.add_argument("--late", type=int, default=None, help="late window: the last N frames (default 100)")
+    p.add_argument(
+        "--early", type=int, nargs=2, default=None, help="early window [a, b) (default 20 120; n/6 n/2 under 220)"
+    )
+    p.add_argument("--late", type=int, default=None, help="late window: the last N frames (default 100; n/3 under 220)")
     p.add_argument("--max-ratio", type=float, default=1.15, help="allowed late / early mean latency")
     p.add_argument("--mem-tol-mib", type=float, default=16.0, help="allowed memory growth after the buffers fill")
     p.add_argument("--profile-frames", type=int, default=0, help="profile this many mid-stream steps (torch.profiler)")

@@ -2,7 +2,7 @@
 
 Usage:
     .venv/bin/python bench/train_step.py --device cuda --model full --precision bf16-mixed   # what gpu.sh runs
-    .venv/bin/python bench/train_step.py --device cpu --model tiny --steps 6                 # CPU dry run
+    .venv/bin/python bench/train_step.py --device cpu --model tiny --size 80x64 --steps 6    # CPU dry run
 
 Runs `endo3r.training.train.run`, the same code path as `make train`, on the real `synthetic` mix prepared at its
 default settings into `--cache` (or a temporary folder): the default recipe (configs/train/default.yaml: batch 2,

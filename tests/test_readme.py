@@ -169,12 +169,6 @@ def test_training_defaults():
     for exp in re.split(r", | and ", recipes):
         layer = OmegaConf.load(train / f"{exp}.yaml")  # an exp overlay wins over default.yaml key by key
         assert OmegaConf.select(layer, "data.reverse_prob", default=default.data.reverse_prob) == float(p_recipes), exp
-    workers, step_s, batch = _claim(
-        r"the default (\d+) keep ahead of any step slower than ([\d.]+) s per batch of (\d+)"
-    )
-    assert (int(workers), int(batch)) == (default.data.num_workers, default.data.batch_size)
-    cpu_s = _bench("loader")["cpu_s_per_clip"]
-    assert float(step_s) >= int(batch) * cpu_s / int(workers)  # the workers produce a batch faster than that
     _claim(r"`loss\.options\.calibrated_K`, on by default")
     _claim(r"`loss\.options\.conf_both_branches=false`: the reference branch only")
     assert LossOptions().calibrated_K is True and LossOptions().conf_both_branches is True
@@ -183,16 +177,17 @@ def test_training_defaults():
 
 
 def test_performance_numbers_match_bench_results():
-    units, engine_s, files, fp_s = _claim(
-        r"cached rerun of ([\d,]+) units costs the engine ([\d.]+) s, fingerprinting ([\d,]+) raw files ([\d.]+) s"
-    )
+    # ratios of one run: absolute CPU times do not carry over to another machine, so the README quotes none
+    units, engine_pct = _claim(r"A cached rerun of ([\d,]+) units costs the engine (\d+)% of the first run")
     eng = _bench("engine")
-    assert (int(units.replace(",", "")), int(files.replace(",", ""))) == (eng["units"], eng["fingerprint_files"])
+    assert int(units.replace(",", "")) == eng["units"]
     cache = _bench("prepare_cache")
-    prep = _bench("prepare")
-    fps, w, h = _claim(r"run at (\d+) frames/s at (\d+)x(\d+)")
-    assert (int(w), int(h)) == (prep["width"], prep["height"])
-    loader = _bench("loader")
+    prep = _bench("prepare")["after"]
+    sgbm, dis, rect, pool = _claim(
+        r"SGBM takes (\d+)% of rectify \+ SGBM \+ DIS, DIS forward \+ backward (\d+)%, rectify (\d+)%, and the stages' "
+        r"2-thread pool runs them ([\d.]+)x faster than one core"
+    )
+    frame_ms = prep["rectify_sgbm_dis_cpu_ms"]
     frames, last, ratio, early0, early1 = _claim(
         r"over a (\d+)-frame stream of the tiny model the mean latency of the last (\d+) frames is ([\d.]+)x that "
         r"of frames (\d+)-(\d+)"
@@ -200,26 +195,36 @@ def test_performance_numbers_match_bench_results():
     tiny = next(r for r in _bench("stream")["results"] if r["name"] == "tiny_80x64_endo3r_flow-dis")
     assert int(frames) == tiny["frames"] and tiny["late_window"] == [tiny["frames"] - int(last), tiny["frames"]]
     assert tiny["early_window"] == [int(early0), int(early1)] and tiny["memory_flat"] is True
-    fw, fh, full_s = _claim(r"full model at (\d+)x(\d+) costs ([\d.]+) s per frame")
-    full = _bench("stream_full_cpu")
-    assert full["model"] == "full" and f"_{fw}x{fh}_" in full["results"][0]["name"]
+    fw, fh, net_pct = _claim(r"for the full model at (\d+)x(\d+) the network is (\d+)% of a frame's time")
+    full = _bench("stream_full_cpu")["results"][0]
+    assert f"_{fw}x{fh}_" in full["name"]
+    loader = {r["workers"]: r for r in _bench("loader")["runs"]}
+    faster, workers, main_pct = _claim(
+        r"delivers ([\d.]+)x the clips per second with (\d+) `data\.num_workers` than in the main process alone, "
+        r"which then spends (\d+)% of the per-clip CPU time"
+    )
+    w = int(workers)
     _check(
-        [(engine_s, eng["cached_rerun_s"]), (fp_s, eng["fingerprint_s"]),
-         (_claim(r"rerun takes (\d+)% of the first run")[0], 100 * cache["cached_rerun_s"] / cache["first_run_s"]),
-         (fps, prep["rectify_sgbm_dis_wall_fps_pool"]),
-         (_claim(r"holds (\d+) KB per frame")[0], prep["cache_bytes_depth_flow_mask"] / 1000),
-         (ratio, tiny["latency_ratio"]), (full_s, full["results"][0]["mean_s"]),
-         (_claim(r"costs (\d+) ms of one core per clip")[0], 1000 * loader["cpu_s_per_clip"]),
-         (_claim(r"([\d.]+) MB per clip")[0], loader["runs"][0]["mb_per_clip"]),
-         (_claim(r"feeds about (\d+) clips/s")[0], 1 / loader["cpu_s_per_clip"])],
+        [(engine_pct, 100 * eng["cached_rerun_s"] / eng["first_run_s"]),
+         (_claim(r"a cached `make prepare-data` rerun (\d+)%")[0],
+          100 * cache["cached_rerun_s"] / cache["first_run_s"]),
+         (sgbm, 100 * 1000 / prep["sgbm_cpu_fps"] / frame_ms), (dis, 100 * 1000 / prep["dis_pair_cpu_fps"] / frame_ms),
+         (rect, 100 * 1000 / prep["rectify_cpu_fps"] / frame_ms),
+         (pool, prep["rectify_sgbm_dis_wall_fps_pool"] / prep["rectify_sgbm_dis_wall_fps"]),
+         (_claim(r"holds (\d+) KB per frame")[0], prep["cache_bytes_per_frame"]["depth_flow_mask"] / 1000),
+         (ratio, tiny["latency_ratio"]), (net_pct, 100 * full["network_mean_s"] / full["mean_s"]),
+         (_claim(r"([\d.]+) MB per clip")[0], loader[0]["mb_per_clip"]),
+         (faster, loader[w]["clips_per_s"] / loader[0]["clips_per_s"]),
+         (main_pct, 100 * loader[w]["main_cpu_s_per_clip"] / loader[0]["main_cpu_s_per_clip"])],
         "Performance section vs bench/results",
     )  # fmt: skip
 
 
 def test_stereo_scale_and_selfsup_numbers_match_bench_results():
-    s1, s2, s4, ms1, ms2, ms4, big1, big2, cost = _claim(
-        r"SGBM AbsRel at 80x64 from 320x256 raw is ([\d.]+) / ([\d.]+) / ([\d.]+) for s = 1 / 2 / 4 \((\d+) / (\d+) / "
-        r"(\d+) ms per frame\), at 320x256 from 640x512 ([\d.]+) -> ([\d.]+) for s = 2 at (\d+)x the cost"
+    s1, s2, s4, x2, x4, big1, big2, cost = _claim(
+        r"SGBM AbsRel at 80x64 from 320x256 raw is ([\d.]+) / ([\d.]+) / ([\d.]+) for s = 1 / 2 / 4 "
+        r"\(at (\d+)x / (\d+)x the CPU time of s = 1 for s = 2 / 4\), at 320x256 from 640x512 ([\d.]+) -> ([\d.]+) "
+        r"for s = 2 at (\d+)x the cost"
     )
     small = _bench("stereo_scale")["cases"]["80x64_from_320x256"]["clean"]
     big = _bench("stereo_scale")["cases"]["320x256_from_640x512"]["clean"]
@@ -238,8 +243,9 @@ def test_stereo_scale_and_selfsup_numbers_match_bench_results():
     )
     _check(
         [(s1, small["scale_1"]["abs_rel"]), (s2, small["scale_2"]["abs_rel"]), (s4, small["scale_4"]["abs_rel"]),
-         (ms1, small["scale_1"]["cpu_ms_per_frame"]), (ms2, small["scale_2"]["cpu_ms_per_frame"]),
-         (ms4, small["scale_4"]["cpu_ms_per_frame"]), (big1, big["scale_1"]["abs_rel"]),
+         (x2, small["scale_2"]["cpu_ms_per_frame"] / small["scale_1"]["cpu_ms_per_frame"]),
+         (x4, small["scale_4"]["cpu_ms_per_frame"] / small["scale_1"]["cpu_ms_per_frame"]),
+         (big1, big["scale_1"]["abs_rel"]),
          (big2, big["scale_2"]["abs_rel"]),
          (cost, big["scale_2"]["cpu_ms_per_frame"] / big["scale_1"]["cpu_ms_per_frame"]),
          (_claim(r"best-case affine AbsRel ([\d.]+)\)")[0], sel["diagnostics"]["pseudo_depth_best_affine_abs_rel"]),
@@ -252,17 +258,18 @@ def test_stereo_scale_and_selfsup_numbers_match_bench_results():
 
 
 def test_point_cloud_and_export_numbers_match_bench_results():
-    frames, noise, flying, vox_pct, vox, views3_pct, uniform_pct, uniform_ms = _claim(
+    frames, noise, flying, vox_pct, vox, views3_pct, uniform_pct, sample_frames, p99 = _claim(
         r"(\d+)-frame stream with ([\d.]+) mm noise and ([\d.]+)% flying pixels (\d+)% of a ([\d.]+) mm grid's points "
         r"lie beyond 1 mm of the surface \((\d+)% with `ply_min_views=3`\) where the default uniform sample has "
-        r"([\d.]+)%; the default sample costs under (\d+) ms per frame"
+        r"([\d.]+)%; the default sample's cost per frame stays flat at any length \(over (\d+) frames its 99th "
+        r"percentile is ([\d.]+)x its median"
     )
     writer = _bench("writer")
     assert f"noise {noise} mm, {flying}% flying pixels" in writer["scene"]
     runs = [r for r in writer["runs"] if r["frames"] == int(frames) and r["max_points"] == 2_000_000]
     uniform = next(r for r in runs if r["voxel"] is None)
     grid = next(r for r in runs if r["voxel"] == float(vox))
-    assert uniform["cloud_ms"]["mean"] < float(uniform_ms)
+    assert int(sample_frames) == int(frames)
     ex_frames, ex_vox, share0, share4, kept = _claim(
         r"`bench/export\.py`'s (\d+)-frame stream at ([\d.]+) mm, points beyond 1 mm of the surface go from "
         r"([\d.]+)% to ([\d.]+)% while ([\d.]+)% of those within 1 mm stay"
@@ -270,7 +277,7 @@ def test_point_cloud_and_export_numbers_match_bench_results():
     fusion = _bench("export")["fusion"]
     assert (fusion["frames"], fusion["voxel"]) == (int(ex_frames), float(ex_vox))
     by = {(r["min_views"], r["min_neighbors"]): r["cloud"] for r in fusion["runs"]}
-    millions, colmap_s, speedup = _claim(r"\((\d+)M points in ([\d.]+) s, (\d+)x pycolmap's one-by-one path")
+    speedup, millions = _claim(r"\((\d+)x faster than pycolmap's one-by-one path on (\d+)M points")
     colmap = next(r for r in _bench("export")["colmap"] if r["format"] == "binary")
     assert colmap["points"] == int(millions) * 1_000_000 and colmap["points3D_identical"] is True
     _check(
@@ -279,7 +286,7 @@ def test_point_cloud_and_export_numbers_match_bench_results():
          (uniform_pct, 100 * uniform["cloud"]["beyond_1mm_share"]),
          (share0, 100 * by[1, 0]["beyond_1mm_share"]), (share4, 100 * by[1, 4]["beyond_1mm_share"]),
          (kept, 100 * by[1, 4]["within_1mm_points"] / by[1, 0]["within_1mm_points"]),
-         (colmap_s, colmap["new_s"]), (speedup, colmap["speedup"])],
+         (p99, uniform["cloud_ms"]["p99"] / uniform["cloud_ms"]["median"]), (speedup, colmap["speedup"])],
         "writer.json / export.json",
     )  # fmt: skip
 
