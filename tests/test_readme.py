@@ -329,7 +329,8 @@ def test_memory_ablation_numbers_match_bench_results():
     admitted = [s["attribution"]["admitted_frames"] for s in v["endo3r"]["per_seed"].values()]
     assert (min(admitted), max(admitted)) == (int(adm_lo), int(adm_hi))
     n_removed, n_checked, instr_pct, base_pct = _claim(
-        r"it removes (\d+) of (\d+) tokens per clip, (\d+)% of them instrument against a ([\d.]+)% base rate"
+        r"`mean_3sigma` on d² \(the default\) removes (\d+) of (\d+) tokens per clip, (\d+)% of them instrument "
+        r"against a ([\d.]+)% base rate"
     )
     m3 = v["endo3r_mean3sigma"]
     assert m3["params"] == {"sampson_rule": "mean_3sigma"}
