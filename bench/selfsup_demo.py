@@ -260,7 +260,8 @@ def main(argv: list[str] | None = None) -> dict:
     weights = {k: v["weights"] for k, v in results["runs"].items() if k in ("shipped", "shipped+both", "partial")}
     results["diagnostics"] = label_diagnostics(cfg, weights)
     _write(args.out, results)
-    print(json.dumps({k: v.get("mean") for k, v in results["runs"].items()}))
+    print(json.dumps(results))  # the record, the last line printed, as every bench script does
+    print(f"wrote {args.out}", file=sys.stderr)
     return results
 
 

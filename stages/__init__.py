@@ -273,7 +273,7 @@ def generate_synthetic(
                 log.info("rendering synthetic sequence %d of %d (seed %d) into %s", n, len(todo), seed, path)
                 render_sequence(root, seed, gen, progress=progress)
     paths = [sequence_path(root, seed) for seed in range(gen.sequences)]
-    print(f"synthetic dataset: {len(paths)} sequences in {root}")
+    log.info("synthetic dataset: %d sequences in %s", len(paths), root)
     return paths
 
 
