@@ -220,8 +220,16 @@ class ScaredDataset:
                 seq_id = _sequence_id(ds, kf)
                 out.append(isolate(lambda kf=kf, seq_id=seq_id: self._sequence(kf, seq_id), self.name, seq_id, kf))
         if not out:
+            hint = ""
+            if next(self.root.glob("*/*/data/left"), None) or next(self.root.glob("*/*/left"), None):
+                # EndoDAC-style exports of the videos as left/ (and right/) image folders
+                hint = (
+                    "; this looks like a pre-processed copy (left/ image folders): Endo3R reads the release itself, "
+                    f"each keyframe's {o.video} with its calibration (the README's Real-data workflow)"
+                )
             raise DataError(
                 f"{self.root}: no SCARED keyframe folders with {o.video} under {o.dataset_glob}/{o.keyframe_glob}"
+                + hint
             )
         return out
 

@@ -547,3 +547,10 @@ def test_hamlyn_sequence_unpacked_one_level_deeper_is_read_from_the_inner_folder
     a, b = next(seq.frames()), next(flat.frames())
     np.testing.assert_array_equal(a.image, b.image)
     np.testing.assert_array_equal(a.depth_gt, b.depth_gt)
+
+
+def test_scared_pre_processed_copy_gets_a_hint(tmp_path):
+    # an EndoDAC-style export (frames as left/ image folders, no rgb.mp4) is no release: say what is read instead
+    (tmp_path / "dataset_1" / "keyframe_1" / "data" / "left").mkdir(parents=True)
+    with pytest.raises(DataError, match=r"no SCARED keyframe folders .*; this looks like a pre-processed copy"):
+        open_dataset("scared", tmp_path, {})
