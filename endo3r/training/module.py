@@ -278,6 +278,12 @@ class Endo3RLitModule(L.LightningModule):
                     len(report.unexpected),
                     report.unexpected[:3],
                 )
+            bad = nonfinite_tensors(self.net.state_dict())
+            if bad:  # here, before the run folder is written: training from it would only save more of it
+                raise ValueError(
+                    f"config key init_ckpt: {self.init_ckpt}: {len(bad)} weight tensor(s) are non-finite after "
+                    f"loading it, e.g. {bad[:3]}; pass another checkpoint"
+                )
             log.info("initialised from %s: %s", self.init_ckpt, report.summary())
         self._init_loaded = True
 

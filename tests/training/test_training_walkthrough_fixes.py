@@ -68,6 +68,18 @@ def test_an_init_ckpt_of_another_model_size_writes_no_run_folder(shards, tmp_pat
     assert not (run_dir / "config.yaml").exists() and _launches(run_dir) == 0
 
 
+def test_a_non_finite_init_ckpt_writes_no_run_folder(shards, tmp_path):
+    # it was only caught when the fit started, after config.yaml and a provenance line were written
+    bad = tmp_path / "nan.pth"
+    weights = Endo3RLitModule(load_model_config("tiny").to_dict(), {}, {}).net.state_dict()
+    next(v for v in weights.values() if v.is_floating_point()).fill_(float("nan"))
+    torch.save({"model": weights}, bad)
+    run_dir = tmp_path / "run"
+    with pytest.raises(ValueError, match=r"config key init_ckpt: .*nan\.pth: 1 weight tensor\(s\) are non-finite"):
+        run(_tiny(shards, run_dir, f"init_ckpt={bad}", "trainer.max_steps=1"))
+    assert not (run_dir / "config.yaml").exists() and _launches(run_dir) == 0
+
+
 # 2. `~` in checkpoint paths ----------------------------------------------------------------------------------------
 
 
