@@ -27,6 +27,7 @@ __all__ = [
     "RUN_CONFIG",
     "configs_dir",
     "configs_source",
+    "resolve_configs_dir",
     "shipped_configs_dir",
     "source_checkout",
 ]
@@ -124,6 +125,12 @@ def configs_dir(package_dir: Path = PACKAGE_DIR) -> Path:
         FileNotFoundError: no configs folder in this layout.
     """
     return configs_source(package_dir)[0]
+
+
+def resolve_configs_dir(given: str | Path | None) -> Path:
+    """`given` as a Path, or the configs folder in use (`configs_dir`) where it is None or empty (an option left
+    unset)."""
+    return Path(given) if given else configs_dir()
 
 
 def copy_configs(dest: str | Path) -> Path:

@@ -483,7 +483,7 @@ def check_dataset(
     """
     from endo3r.evaluation.evaluate import open_eval_dataset
 
-    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+    configs_dir = paths.resolve_configs_dir(configs_dir)
     try:
         src = _source(dataset, configs_dir, root) if source is None else _composed_source(dataset, source, root)
         raw_root, generated = src.root, src.generated

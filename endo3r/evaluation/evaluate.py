@@ -328,7 +328,7 @@ def cap_adapter(seq: Sequence, adapter: str | None) -> str | None:
 
 def _dataset_yaml_path(dataset: str, configs_dir: Path | None = None) -> Path:
     """Where `dataset`'s config lies: `<configs_dir>/datasets/<dataset>.yaml` (None: the default configs folder)."""
-    return (Path(configs_dir) if configs_dir else paths.configs_dir()) / "datasets" / f"{dataset}.yaml"
+    return paths.resolve_configs_dir(configs_dir) / "datasets" / f"{dataset}.yaml"
 
 
 def read_dataset_yaml(dataset: str, configs_dir: Path | None = None) -> DictConfig:
@@ -666,7 +666,7 @@ def resolve_frame_source(
         if frame_source not in FRAME_SOURCES:
             raise ValueError(f"config key frame_source={frame_source!r}: expected one of {list(FRAME_SOURCES)}")
         return frame_source
-    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+    configs_dir = paths.resolve_configs_dir(configs_dir)
     if dataset_cfg is None:
         dataset_cfg = read_dataset_yaml(dataset, configs_dir)
     stages = dataset_cfg.get("stages") or []
@@ -741,7 +741,7 @@ def _run_defaults(cfg: EvalConfig, configs_dir: Path | None = None) -> tuple[Eva
     taken: dict = {}
     if not cfg.configs_dir and run.get("configs_dir"):
         taken["configs_dir"] = run["configs_dir"]
-    run_configs = Path(taken.get("configs_dir") or cfg.configs_dir or configs_dir or paths.configs_dir())
+    run_configs = paths.resolve_configs_dir(taken.get("configs_dir") or cfg.configs_dir or configs_dir)
     dataset_cfg = read_dataset_yaml(cfg.dataset, run_configs) if cfg.frame_source is None else None
     if resolve_frame_source(cfg.dataset, cfg.frame_source, run_configs, dataset_cfg) == "rectified":
         if cfg.root is not None:  # the user's raw root wins over the one the run was prepared from
@@ -775,7 +775,7 @@ def open_eval_sequences(
         ValueError: config problems (see `resolve_frame_source`, `open_eval_dataset`, `locate_rectified`).
         FileNotFoundError: frame_source=rectified without a finished rectify output; the message holds the command.
     """
-    configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+    configs_dir = paths.resolve_configs_dir(configs_dir)
     if dataset_cfg is None and cfg.frame_source in (None, "raw"):  # what the default and the raw frames read
         dataset_cfg = read_dataset_yaml(cfg.dataset, configs_dir)
     source = resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir, dataset_cfg)

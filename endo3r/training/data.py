@@ -1032,7 +1032,7 @@ class Endo3RDataModule(L.LightningDataModule):
         self.cfg = data if isinstance(data, DataConfig) else DataConfig(**data)
         if rank is not None and rank < 0:
             raise ValueError(f"Endo3RDataModule: rank must be >= 0, got {rank}")
-        self.configs_dir = Path(configs_dir) if configs_dir else paths.configs_dir()
+        self.configs_dir = paths.resolve_configs_dir(configs_dir)
         self.rank = rank
         self.sources: list[PackSource] | None = None
         self._mix: SeededMix | None = None

@@ -614,7 +614,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     # before the data check: a run that cannot start here must not first send the user to prepare its data
     check_model_fits_accelerator(cfg, model_cfg)
     L.seed_everything(cfg.seed, workers=True)
-    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir or paths.configs_dir())
+    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, paths.resolve_configs_dir(cfg.configs_dir))
     dm.setup("fit")  # fail fast (missing shards) before building the model
     check_clip_size(dm.sources, model_cfg, cfg.model)
     module = Endo3RLitModule(
