@@ -13,6 +13,7 @@ import threading
 from collections.abc import Mapping
 from pathlib import Path
 
+from pipeline import stop
 from pipeline.config import PrepareConfig, compose, select_datasets
 from pipeline.history import compose_invocation, history_path, last_invocation, record_invocation, strip_mix
 from pipeline.pool import enable_faulthandler
@@ -116,15 +117,6 @@ def interrupted_line(argv: list[str], dry_run: bool = False, how: str = "interru
     return f"{how}{written}; to run it again: {command_line(argv)}"
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM (scancel, a SLURM time limit, `kill`), raised in the main thread so it ends as Ctrl-C does: the pool
-    stopped, the line that resumes printed (exit status 143, the shell's for SIGTERM)."""
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated()
-
-
 def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
     from pipeline.gc import delete, find_garbage
 
@@ -176,12 +168,12 @@ def _record(cfg: PrepareConfig, overrides: list[str]) -> None:
     except OSError as e:
         if e.errno not in NOT_WRITABLE:
             raise
+        why = "read-only file system at" if e.errno == errno.EROFS else "permission denied on"
         log.warning(
-            "warning: this prepare could not be recorded in %s (permission denied on %s), so gc will not know its "
-            "overrides; going on (a stage with work to do fails on its first write)",
-            history_path(cfg.cache_root),
-            e.filename or "a file",
-        )
+            "warning: this prepare could not be recorded in %s (%s %s), so gc will not know its overrides; going on "
+            "(a stage with work to do fails on its first write)",
+            history_path(cfg.cache_root), why, e.filename or "a file",
+        )  # fmt: skip
 
 
 def permission_line(err: OSError) -> str:
@@ -343,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
     interrupted by Ctrl-C / SIGTERM)."""
     if threading.current_thread() is not threading.main_thread():  # signal handlers live in the main thread only
         return _main(argv)
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    stop.reset()
+    previous = signal.signal(signal.SIGTERM, stop.on_sigterm)
     try:
         return _main(argv)
     finally:
@@ -402,9 +395,9 @@ def _main(argv: list[str] | None) -> int:
         print(f"error: {permission_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # Ctrl-C is how a user stops a command, not a bug: one line, no traceback
-        how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        how = "terminated (SIGTERM)" if isinstance(e, stop.Terminated) else "interrupted"
         print(interrupted_line(argv, getattr(args, "dry_run", False), how), file=sys.stderr)
-        return 143 if isinstance(e, Terminated) else 130
+        return 143 if isinstance(e, stop.Terminated) else 130
     for line in summary(result, opts.resume_cmd):
         print(line)
     if args.dry_run:

@@ -148,9 +148,9 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
                 if (plan.dirs.final / MANIFEST_NAME).is_file():
                     can_reuse.add(s)
                 elif all(u in can_reuse for u in plan.upstream):  # an input of other params: no digest is kept
-                    donor = _reuse_donor(plan)
-                    if donor is not None:
-                        reusable.add(donor)
+                    donors = _reuse_donors(plan)
+                    if donors:
+                        reusable.update(donors)
                         can_reuse.add(s)
     out.reusable = sorted(p for p in reusable if p.name not in live.get(p.parent, set()))
     for p in out.reusable:
@@ -167,22 +167,28 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
     return out
 
 
-def _reuse_donor(plan: StagePlan) -> Path | None:
-    """The newest finished folder of another key that the stage's prepare could reuse units from (a stage not
-    finished at its key), else None: one of the same version, params and weights (only raw data or inputs changed,
-    so units with unchanged inputs keep their digests; see pipeline/reuse.py). Kept until that prepare has run."""
+def _reuse_donors(plan: StagePlan) -> list[Path]:
+    """The folders of other keys a prepare of the stage (not finished at its key) could reuse units from: the newest
+    finished one and the newest partial one (an interrupted run's intact units) of the same version, params and
+    weights (only raw data or inputs changed, so units with unchanged inputs keep their digests; see
+    pipeline/reuse.py). Kept until that prepare has run."""
     dirs = plan.dirs
     same = ("stage", "version", "params", "hashed_files", "code")
     want = {k: plan.key_info().get(k) for k in same}
-    finished = [dirs.root / n for n in dirs.other_keys() if (dirs.root / n / MANIFEST_NAME).is_file()]
-    for folder in sorted(finished, key=lambda p: (p / MANIFEST_NAME).stat().st_mtime, reverse=True):
-        try:
-            info = read_json(folder / KEY_NAME)
-        except (OSError, ValueError):
-            continue
-        if isinstance(info, dict) and {k: info.get(k) for k in same} == want:
-            return folder
-    return None
+    out = []
+    for partial in (False, True):
+        stamp = KEY_NAME if partial else MANIFEST_NAME  # a partial folder's key.json is written when it is made
+        folders = [dirs.root / n for n in dirs.other_keys() if n.endswith(PARTIAL_SUFFIX) == partial]
+        folders = [p for p in folders if (p / stamp).is_file()]
+        for folder in sorted(folders, key=lambda p: (p / stamp).stat().st_mtime, reverse=True):
+            try:
+                info = read_json(folder / KEY_NAME)
+            except (OSError, ValueError):
+                continue
+            if isinstance(info, dict) and {k: info.get(k) for k in same} == want:
+                out.append(folder)
+                break
+    return out
 
 
 def _has_cache_folders(folder: Path) -> bool:
@@ -252,7 +258,7 @@ def _delete_key_folder(folder: Path) -> str:
         # it holds between two units or while another stage runs, when the unit and stage locks are all free.
         run_fd = try_claim(locks.run)
         if run_fd is None:
-            return f"a prepare is working on this key: {locks.run} is held"
+            return f"a prepare or a training is using this key: {locks.run} is held"
         held[locks.run] = run_fd
         unit_files = sorted(locks.folder.glob(f"*{LOCK_SUFFIX}")) if locks.folder.is_dir() else []
         busy = []

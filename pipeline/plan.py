@@ -343,6 +343,8 @@ def load_final(plan: StagePlan) -> dict[str, UnitRecord] | None:
     if not path.is_file():
         return None
     manifest = read_json(path)
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("units"), list):
+        raise ValueError(f"{path}: not a stage manifest (expected a mapping with a 'units' list)")
     if manifest.get("key") != plan.key:
         log.warning("%s: %s holds key %s, expected %s; ignoring it", plan.label, path, manifest.get("key"), plan.key)
         return None
@@ -377,11 +379,25 @@ def read_final(plan: StagePlan) -> tuple[dict[str, UnitRecord] | None, str | Non
         records = load_final(plan)
     except (OSError, ValueError) as e:
         return None, f"{MANIFEST_NAME} cannot be read ({e})"
-    if records is None and plan.dirs.final.is_dir() and not (plan.dirs.final / MANIFEST_NAME).exists():
-        # promotion renames a folder that holds its manifest already: only a copy cut short (cp, rsync) or a
-        # deletion leaves the finished folder without one
-        return None, f"{MANIFEST_NAME} is missing"
+    if records is None and plan.dirs.final.is_dir():
+        path = plan.dirs.final / MANIFEST_NAME
+        if not path.exists():
+            # promotion renames a folder that holds its manifest already: only a copy cut short (cp, rsync) or a
+            # deletion leaves the finished folder without one
+            return None, f"{MANIFEST_NAME} is missing"
+        # the folder is named after this key: a manifest of another is a copy or an edit gone wrong
+        return None, f"{MANIFEST_NAME} holds key {str(read_json(path).get('key'))[:16]}, not this folder's"
     return records, None
+
+
+def foreign_manifest(plan: StagePlan) -> bool:
+    """Whether the stage's finished folder holds the manifest of another key: its unit records may be that key's
+    too (a folder copied under this name), so none of them is trusted."""
+    try:
+        manifest = read_json(plan.dirs.final / MANIFEST_NAME)
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and isinstance(manifest.get("units"), list) and manifest.get("key") != plan.key
 
 
 def finished_intact(plan: StagePlan, units: list[str]) -> bool:

@@ -51,7 +51,7 @@ def die_with_parent(parent_pid: int) -> None:
     (prctl PR_SET_PDEATHSIG). Everywhere: a daemon thread exits once the parent pid changes (covers kernels
     without prctl and a parent that died before prctl was set).
     """
-    # a forked worker inherits the prepare's SIGTERM handler (cli.Terminated): it must die of SIGTERM instead
+    # a forked worker inherits the prepare's SIGTERM handler (pipeline.stop): it must die of SIGTERM instead
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if sys.platform.startswith("linux"):
         try:

@@ -58,6 +58,7 @@ import yaml
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from pipeline import stop
 from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.graph import parse_stage_list, select
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
@@ -69,6 +70,7 @@ from pipeline.plan import (
     exclusion_note,
     final_damage,
     finished_intact,
+    foreign_manifest,
     load_final,
     plan_dataset,
     read_final,
@@ -347,6 +349,7 @@ def _run_units(
     results = []
     for t in tasks:
         if t.unit not in suspects:
+            stop.check()  # a SIGTERM whose exception a weakref callback swallowed (pipeline/stop.py)
             done = [r.record for r in results if r.record is not None]
             t.needs_bytes = max([t.needs_bytes, *map(record_bytes, done)])  # the units run so far count too
             results.append(execute_unit(t))
@@ -593,7 +596,8 @@ def _check_final(plan: StagePlan, units: list[str], opts: RunOptions, out: Stage
         if opts.dry_run:
             out.state, out.path = WOULD_RUN, dirs.final
             return True
-        _demote_final(plan, {})
+        # another key's manifest: its unit records may be that key's as well, so every unit is redone
+        _demote_final(plan, dict.fromkeys(units, "another key's") if foreign_manifest(plan) else {})
         return False
     if records is None:
         return False
@@ -1006,6 +1010,7 @@ def _prepare_datasets(
         will_finish: set[str] = set()  # dry run: stages that would be finished by the time downstream runs
         states: dict[str, str] = {}
         for s in ds.stages:
+            stop.check()
             if s not in dplan.stages:  # neither selected nor read (`planned`)
                 continue
             plan = dplan.stages[s]

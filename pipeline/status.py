@@ -31,6 +31,7 @@ from pipeline.plan import (
     exclusion_note,
     final_damage,
     finished_intact,
+    foreign_manifest,
     plan_dataset,
     read_final,
     unplannable,
@@ -151,7 +152,8 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
     st.final_records = records
     if unreadable is not None:  # prepare reopens the folder and keeps the units whose own records are intact
         st.state, st.unreadable = "partial", unreadable
-        st.done = len(set(_names_in(plan.dirs.final / UNITS_DIR)) & set(units))
+        kept = set() if foreign_manifest(plan) else set(_names_in(plan.dirs.final / UNITS_DIR))  # see run_stage
+        st.done = len(kept & set(units))
         st.detail = f"damaged: {MANIFEST_NAME}"
         return st
     if records is not None:

@@ -332,6 +332,31 @@ def test_sigterm_ends_a_prepare_with_the_resume_line_and_status_143(toy_cfg, cap
     assert signal.getsignal(signal.SIGTERM) is before  # a host's own handler is back
 
 
+def test_a_sigterm_whose_exception_was_swallowed_still_stops_at_the_next_unit(toy_cfg, capsys, monkeypatch):
+    # raised inside a weakref callback, the handler's exception is only printed ("Exception ignored in ..."): the
+    # prepare ran on to rc 0 without a resume line
+    import dataclasses
+    import signal
+
+    import engine_toy
+
+    from pipeline import stop
+
+    cfg, _ = toy_cfg
+    real = engine_toy.STAGES["count"]
+    ran = []
+
+    def run(ctx):
+        ran.append(ctx.unit)
+        stop._received.append(signal.SIGTERM)  # what the handler leaves when its raise is swallowed
+        return real.run_unit(ctx)
+
+    monkeypatch.setitem(engine_toy.STAGES, "count", dataclasses.replace(real, run_unit=run))
+    assert cli.main(["prepare", "--configs-dir", str(cfg), "--workers", "1"]) == 143
+    assert ran == ["u0"] and "terminated (SIGTERM): finished units are kept" in capsys.readouterr().err
+    stop.reset()
+
+
 def test_status_last_with_datasets(toy_cfg, capsys):
     cfg, cache = toy_cfg
     assert cli.main(["prepare", "--configs-dir", str(cfg), "stages.count.params.scale=3"]) == 0

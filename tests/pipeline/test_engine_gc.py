@@ -9,7 +9,7 @@ import pytest
 from test_engine_run import Toy
 
 from pipeline.cli import main
-from pipeline.gc import find_garbage
+from pipeline.gc import delete, find_garbage
 from pipeline.history import HISTORY_NAME, history_path, read_history, record_invocation
 
 
@@ -217,3 +217,17 @@ def test_gc_keeps_the_old_key_a_prepare_will_reuse_until_it_has_run(tmp_path, ca
     assert found.reusable == [] and sorted(p.parent.name for p in found.folders) == ["count", "double"]
     # another param (not a raw change): no unit can be reused, so nothing is kept for it
     assert not find_garbage(toy.cfg_dir, ["stages.count.params.scale=3"]).reusable
+
+
+def test_gc_keeps_an_interrupted_older_key_whose_intact_units_a_prepare_will_reuse(tmp_path):
+    # a stopped prepare's .partial folder, then one raw file touched: gc deleted the partial and its intact units
+    toy = Toy(tmp_path)
+    assert not toy.run("stages.count.runtime.fail_units=[u3]").ok  # count stays partial, 3 of 4 units done
+    f = toy.raw / "u1" / "f0.txt"
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))
+    found = find_garbage(toy.cfg_dir)
+    assert [p.name for p in found.reusable if p.parent.name == "count"][0].endswith(".partial")
+    assert not [p for p in found.folders if p.parent.name == "count"]
+    delete(found)
+    toy.reset_calls()
+    assert toy.run().ok and toy.called("count") == ["u1", "u3"]  # u0, u2 taken from the interrupted key

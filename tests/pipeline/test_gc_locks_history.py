@@ -184,6 +184,8 @@ def test_read_only_cache_cached_prepare_warns_and_exits_0(tmp_path, monkeypatch,
     _read_only(monkeypatch, toy.cache, code)
     assert main(["prepare", *cli]) == 0
     assert f"could not be recorded in {history_path(toy.cache)}" in caplog.text and "up to date" in caplog.text
+    said = "read-only file system at" if code == errno.EROFS else "permission denied on"
+    assert f"({said} " in caplog.text
 
 
 @pytest.mark.parametrize(

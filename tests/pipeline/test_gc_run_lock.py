@@ -53,7 +53,8 @@ def test_gc_between_two_units_keeps_the_partial_folder(tmp_path, monkeypatch):
     res = toy.run(SCALE)
     assert seen["before"] and seen["after"], seen
     assert seen["deleted"] == []
-    assert any(line.startswith(f"{seen['partial']} (a prepare is working on this key") for line in seen["in_use"])
+    held = f"{seen['partial']} (a prepare or a training is using this key"
+    assert any(line.startswith(held) for line in seen["in_use"])
     assert res.ok and res.get("alpha", "count").state == DONE and res.get("alpha", "double").state == DONE
     assert toy.called("count") == ["u0", "u1", "u2", "u3"]  # nothing ran twice
 
@@ -162,7 +163,7 @@ def test_a_held_run_lock_keeps_the_folder_and_its_lock_file(tmp_path):
     fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
     try:
         deleted, in_use = _gc(toy)
-        assert deleted == [] and in_use == [f"{old} (a prepare is working on this key: {run} is held)"]
+        assert deleted == [] and in_use == [f"{old} (a prepare or a training is using this key: {run} is held)"]
         assert old.is_dir() and run.exists()
     finally:
         os.close(fd)

@@ -123,8 +123,10 @@ def test_gc_of_a_key_removes_its_started_markers(tmp_path):
     part = _partial(tmp_path)
     key16 = part.name.removesuffix(".partial")
     (marker,) = _markers(cache)
-    # a raw file changes: the recorded invocation now plans a new key, so the crashed one is unreachable
+    # a raw file changes: the recorded invocation now plans a new key; once that key is finished (it reused what it
+    # could), the crashed one is unreachable
     (tmp_path / "raw" / "u0" / "f0.txt").write_text("7")
+    assert prepare(_cfg(tmp_path), RunOptions(workers=1)).ok
     garbage = find_garbage(_configs(tmp_path))
     assert garbage.folders == [part]
     done = delete(garbage)

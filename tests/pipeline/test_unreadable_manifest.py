@@ -4,6 +4,8 @@ unit whose own record and files are intact (nothing reruns). Before, status and 
 
 from __future__ import annotations
 
+import json
+
 from test_engine_run import Toy
 
 from pipeline.runner import summary
@@ -55,3 +57,22 @@ def test_a_finished_folder_without_its_manifest_is_reopened_not_stuck(tmp_path):
     res = toy.run()
     assert res.ok and res.get("alpha", "count").state == "done" and toy.called("count") == []
     assert {r.stage: r.cell for r in collect_status(toy.cfg())} == {"count": "cached", "double": "cached"}
+
+
+def test_a_manifest_of_another_key_or_of_no_stage_is_damage_not_a_stuck_folder(tmp_path):
+    # another key's manifest (a folder copied under this name) made every prepare fail on "Directory not empty";
+    # a JSON list crashed status and prepare with an AttributeError
+    toy = Toy(tmp_path)
+    assert toy.run().ok
+    manifest = toy.final("count") / MANIFEST_NAME
+    good = json.loads(manifest.read_text())
+    manifest.write_text(json.dumps({**good, "key": "0" * 64}))
+    (cell,) = [r.cell for r in collect_status(toy.cfg()) if r.stage == "count"]
+    assert cell == "partial 0/4 (damaged: manifest.json)"  # its unit records may be the other key's: none kept
+    toy.reset_calls()
+    assert toy.run().ok and toy.called("count") == ["u0", "u1", "u2", "u3"]
+    for shape in ([1, 2], "text", {"key": good["key"]}):
+        manifest = toy.final("count") / MANIFEST_NAME
+        manifest.write_text(json.dumps(shape))
+        toy.reset_calls()
+        assert toy.run().ok and toy.called("count") == [], shape  # unreadable: intact units kept
