@@ -40,6 +40,7 @@ were (SKIPPED), and the resume line adds it to `--only` (`_unselected_inputs`).
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
 import os
@@ -719,7 +720,9 @@ def _settle(
         log.info("%s: %s", plan.label, out.message)
     elif failed:
         out.state = FAILED
-        if out.disk_full:
+        if out.disk_full and any(f"[Errno {errno.EFBIG}]" in why for why in failed.values()):
+            out.message = "a file reached this process's file-size limit (`ulimit -f`)"
+        elif out.disk_full:
             free = _free_bytes(dirs.partial)
             left = f" ({free / 1e6:.0f} MB free)" if free is not None else ""
             out.message = f"the disk of {cfg.cache_root} is (nearly) full{left}"
@@ -1225,7 +1228,9 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
             if o.path is not None:
                 lines.append(f"  details: {o.path / FAILED_DIR}/<unit>.json")
             if o.disk_full:  # leaving units out cannot help: every unit needs space
-                lines.append(f"  free space under {result.cache_root} (or give cache_root= a larger disk), then resume")
+                limit = "ulimit -f" in (o.message or "")
+                fix = "raise `ulimit -f`" if limit else f"free space under {result.cache_root}"
+                lines.append(f"  {fix} (or give cache_root= a larger disk), then resume")
             elif last_failed.get(o.dataset) == i:
                 lines.append(exclude_hint(result, o.dataset, sorted(failed_units[o.dataset])))
         elif o.state == SKIPPED:

@@ -449,8 +449,8 @@ class UnitResult:
     """It failed because the disk (or the user's quota) is full (`is_disk_full`): the other units would too."""
 
 
-DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)
-"""No space left on the device, disk quota exceeded."""
+DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+"""No space left on the device, disk quota exceeded, the process's file-size limit (`ulimit -f`) reached."""
 
 
 def is_disk_full(err: BaseException | None) -> bool:

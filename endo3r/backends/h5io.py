@@ -15,6 +15,7 @@ import errno
 import logging
 import numbers
 import os
+import resource
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
@@ -157,17 +158,26 @@ class FramesH5Writer:
 
     def _check_room(self, nbytes: int) -> None:
         """Raise a full-disk OSError before HDF5 writes `nbytes` (uncompressed: an upper bound) where the disk
-        has not that much free plus `ROOM_MARGIN` (the chunk cache HDF5 flushes at close): a write that fails on a
-        full disk can crash the whole process when HDF5 then closes the file (a segfault in h5py's close)."""
+        has not that much free plus `ROOM_MARGIN` (the chunk cache HDF5 flushes at close), or the file would pass
+        the process's file-size limit (EFBIG): a write that fails there can crash the whole process when HDF5 then
+        closes the file (a segfault in h5py's close)."""
+        need = nbytes + ROOM_MARGIN
+        limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]  # `ulimit -f`: a write past it fails with EFBIG
+        if limit != resource.RLIM_INFINITY and os.path.getsize(self._tmp) + need > limit:
+            raise OSError(
+                errno.EFBIG,
+                f"{self.path}: {nbytes / 1e6:.1f} MB more would pass this process's file-size limit of "
+                f"{limit / 1e6:.1f} MB (`ulimit -f`; {ROOM_MARGIN >> 20} MB kept for HDF5's close)",
+            )
         try:
             free = shutil.disk_usage(self._tmp.parent).free
         except OSError:
             return
-        if free < nbytes + ROOM_MARGIN:
+        if free < need:
             raise OSError(
                 errno.ENOSPC,
-                f"{self.path}: no space left on device for {nbytes / 1e6:.1f} MB more ({free / 1e6:.1f} MB free; "
-                "checked before HDF5 writes it)",
+                f"{self.path}: no space left on device for {nbytes / 1e6:.1f} MB more ({free / 1e6:.1f} MB free, "
+                f"{ROOM_MARGIN >> 20} MB of it kept for HDF5's close; checked before HDF5 writes it)",
             )
 
     def __exit__(self, exc_type, exc, tb) -> None:
