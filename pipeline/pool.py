@@ -171,6 +171,8 @@ def _pool_round(tasks: list[UnitTask], workers: int, bar: Progress) -> _PoolRoun
                     unfinished.append(t)
             for fut in as_completed(futures):
                 t = futures[fut]
+                if fut.cancelled():  # not started after another unit found the disk full (below)
+                    continue
                 try:
                     res = fut.result()
                 except BrokenProcessPool:
@@ -185,6 +187,10 @@ def _pool_round(tasks: list[UnitTask], workers: int, bar: Progress) -> _PoolRoun
                     write_failure(t.partial, t.unit, res.error, "")
                 results.append(res)
                 bar.update(1)
+                if res.disk_full:  # every queued unit would fail alike, each after its own work
+                    dropped = sum(f.cancel() for f in futures if not f.done())
+                    if dropped:
+                        log.error("unit %s: the disk is full; %d queued unit(s) are not run", t.unit, dropped)
     finally:
         starts.send(None)  # every worker has exited: nothing else writes now
         reader.join()

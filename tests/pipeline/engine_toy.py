@@ -7,6 +7,7 @@ and count run_unit calls (one file per call in `calls_dir`).
 
 from __future__ import annotations
 
+import errno
 import os
 import time
 from dataclasses import dataclass, field
@@ -46,6 +47,8 @@ class ToyRuntime:
     """Seconds each unit sleeps (to interrupt a run in the middle)."""
     fail_units: list[str] = field(default_factory=list)
     """Units that raise."""
+    disk_full_units: list[str] = field(default_factory=list)
+    """Units that raise OSError ENOSPC, as a write on a full disk does."""
     calls_dir: str = ""
     """If set, every run_unit call writes a file <stage>-<unit>-<n> here."""
     batch_size: int = 1
@@ -62,6 +65,8 @@ def _note_call(ctx: UnitContext, stage: str) -> None:
         time.sleep(ctx.runtime.sleep)
     if ctx.unit in ctx.runtime.fail_units:
         raise RuntimeError(f"injected failure in unit {ctx.unit}")
+    if ctx.unit in ctx.runtime.disk_full_units:
+        raise OSError(errno.ENOSPC, f"No space left on device (injected in unit {ctx.unit})")
 
 
 def run_count(ctx: UnitContext) -> dict:

@@ -87,3 +87,13 @@ def test_a_unit_is_not_started_where_the_disk_has_less_room_than_a_unit_so_far_w
     count = res.get("alpha", "count")
     assert count.disk_full and list(count.failed) == ["u1"] and toy.called("count") == ["u0", "u2"]
     assert "not started: 0.0 MB free under" in count.failed["u1"] and "a unit of this stage wrote" in count.failed["u1"]
+
+
+def test_with_workers_a_full_disk_cancels_the_queued_units(tmp_path):
+    # every queued unit would fail alike after its own work: the pool drops those not started yet
+    toy = Toy(tmp_path, n_units=10)
+    res = toy.run("stages.count.runtime.disk_full_units=[u1]", "stages.count.runtime.sleep=0.3", workers=2)
+    count = res.get("alpha", "count")
+    assert count.state == "failed" and count.disk_full and list(count.failed) == ["u1"]
+    assert len(toy.called("count")) < 10  # the ones still queued when u1 failed never ran
+    assert toy.run(workers=2).ok  # the disk "freed": the resume runs only what is left
