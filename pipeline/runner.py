@@ -590,15 +590,14 @@ def _check_final(plan: StagePlan, units: list[str], opts: RunOptions, out: Stage
     n, dirs = len(units), plan.dirs
     records, unreadable = read_final(plan)
     if unreadable is not None:
-        log.warning(
-            "%s: the finished folder's %s; reopening it (each unit's own record is checked, intact units are kept)",
-            plan.label, unreadable,
-        )  # fmt: skip
+        # another key's manifest: its unit records may be that key's as well, so every unit is redone
+        foreign = foreign_manifest(plan)
+        how = "every unit is redone" if foreign else "each unit's own record is checked, intact units are kept"
+        log.warning("%s: the finished folder's %s; reopening it (%s)", plan.label, unreadable, how)
         if opts.dry_run:
             out.state, out.path = WOULD_RUN, dirs.final
             return True
-        # another key's manifest: its unit records may be that key's as well, so every unit is redone
-        _demote_final(plan, dict.fromkeys(units, "another key's") if foreign_manifest(plan) else {})
+        _demote_final(plan, dict.fromkeys(units, "another key's") if foreign else {})
         return False
     if records is None:
         return False
