@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from endo3r import paths
 from endo3r.demo import demo_weights_path
 from endo3r.export.checkpoint import export_weights
 
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
             print("error: data preparation failed; rerun this command to resume it", file=sys.stderr)
             return 1
         trainer = run(cfg)
-        last = Path(cfg.run_dir) / "checkpoints" / "last.ckpt"
+        last = Path(cfg.run_dir) / paths.RUN_CHECKPOINTS / "last.ckpt"
         if not last.is_file():
             print(f"error: training wrote no {last}", file=sys.stderr)
             return 1

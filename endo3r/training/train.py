@@ -368,7 +368,7 @@ def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
     """
     from pipeline import atomic_write
 
-    path = run_dir / "config.yaml"
+    path = run_dir / paths.RUN_CONFIG
     diff: list[str] = []
     if resuming and path.is_file():
         previous = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
@@ -447,10 +447,10 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
         ValueError: there are checkpoints but none can be read (starting over would silently drop the run).
     """
     run_dir = Path(run_dir)
-    paths = sorted((run_dir / "checkpoints").glob("*.ckpt")) + sorted(run_dir.glob(HPC_PATTERN))
+    files = sorted((run_dir / paths.RUN_CHECKPOINTS).glob("*.ckpt")) + sorted(run_dir.glob(HPC_PATTERN))
     found: list[tuple[int, int, int, Path]] = []
     broken: list[str] = []
-    for path in paths:
+    for path in files:
         try:
             step = checkpoint_step(path)
         except ValueError as e:
@@ -572,11 +572,8 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         nothing; the command line stops before that, see `finished_step`).
     """
     import lightning as L
-    from lightning.pytorch.callbacks import LearningRateMonitor
-    from lightning.pytorch.utilities.exceptions import SIGTERMException
 
     from endo3r.model.config import load_model_config
-    from endo3r.training.callbacks import EpochSeed, ProgressLog
     from endo3r.training.data import Endo3RDataModule
     from endo3r.training.module import Endo3RLitModule
 
@@ -589,7 +586,40 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     resuming = resume_from is not None
     resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
 
-    if criterion is None:  # a bad loss.weights / loss.options key fails here, not after the data setup
+    _check_launch(cfg, model_cfg, resuming, criterion is None)
+    L.seed_everything(cfg.seed, workers=True)
+    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, paths.resolve_configs_dir(cfg.configs_dir))
+    dm.setup("fit")  # fail fast (missing shards) before building the model
+    check_clip_size(dm.sources, model_cfg, cfg.model)
+    module = Endo3RLitModule(
+        model_cfg=model_cfg,
+        loss_cfg=dataclasses.asdict(cfg.loss),
+        optim_cfg=dataclasses.asdict(cfg.optim),
+        init_ckpt=cfg.init_ckpt,
+        criterion=criterion,
+        val_names=dm.val_names,
+    )
+    if resuming:
+        check_resume_fits(resume_from, module, cfg, model_cfg)
+    else:
+        module.load_init()  # here rather than at fit start: a file of another model size is refused before any write
+    trainer, ckpt = _trainer(cfg, run_dir, bool(dm.val_names), callbacks)
+    # only now: a launch refused by any check above must not create or replace the config of the run folder
+    save_config(run_dir, resolved, resuming)
+    # "from scratch" would read wrong beside the init_ckpt line: a new run may start from a checkpoint's weights
+    log.info("resuming from %s" if resuming else "starting a new run in %s", resume_from if resuming else run_dir)
+    _record_launch(run_dir, resuming)
+    _fit(trainer, module, dm, resume_from, ckpt)
+    if trainer.is_global_zero:
+        _print_run(trainer, run_dir, ckpt)
+    return trainer
+
+
+def _check_launch(cfg: TrainConfig, model_cfg: dict, resuming: bool, check_criterion: bool) -> None:
+    """The checks that need neither the data nor the network: the loss config (`check_criterion`: no stand-in
+    criterion), a ViT-L from random weights (a warning), the init checkpoint's file, the accelerator; each fails with
+    its config key before the data setup, which may send the user to prepare data for a run that cannot start."""
+    if check_criterion:  # a bad loss.weights / loss.options key fails here, not after the data setup
         from endo3r.losses import Criterion
 
         Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
@@ -613,25 +643,18 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         )
     # before the data check: a run that cannot start here must not first send the user to prepare its data
     check_model_fits_accelerator(cfg, model_cfg)
-    L.seed_everything(cfg.seed, workers=True)
-    dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, paths.resolve_configs_dir(cfg.configs_dir))
-    dm.setup("fit")  # fail fast (missing shards) before building the model
-    check_clip_size(dm.sources, model_cfg, cfg.model)
-    module = Endo3RLitModule(
-        model_cfg=model_cfg,
-        loss_cfg=dataclasses.asdict(cfg.loss),
-        optim_cfg=dataclasses.asdict(cfg.optim),
-        init_ckpt=cfg.init_ckpt,
-        criterion=criterion,
-        val_names=dm.val_names,
-    )
-    if resuming:
-        check_resume_fits(resume_from, module, cfg, model_cfg)
-    else:
-        module.load_init()  # here rather than at fit start: a file of another model size is refused before any write
+
+
+def _trainer(cfg: TrainConfig, run_dir: Path, validate: bool, callbacks: list | None):
+    """The Lightning Trainer of the run and its checkpoint callback (`RunCheckpoint` under run_dir/checkpoints)."""
+    import lightning as L
+    from lightning.pytorch.callbacks import LearningRateMonitor
+
+    from endo3r.training.callbacks import EpochSeed, ProgressLog
+
     t = cfg.trainer
     ckpt = RunCheckpoint(
-        dirpath=str(run_dir / "checkpoints"),
+        dirpath=str(run_dir / paths.RUN_CHECKPOINTS),
         save_last=True,
         every_n_train_steps=t.checkpoint_every_n_steps,
         save_on_exception=True,
@@ -639,7 +662,6 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         # counter Lightning would write last-v1.ckpt beside the stale last.ckpt; one name per step is all we need
         enable_version_counter=False,
     )
-    validate = bool(dm.val_names)
     trainer = L.Trainer(
         default_root_dir=str(run_dir),
         max_steps=t.max_steps,
@@ -667,11 +689,15 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
             *(callbacks or []),
         ],
     )
-    # only now: a launch refused by any check above must not create or replace the config of the run folder
-    save_config(run_dir, resolved, resuming)
-    # "from scratch" would read wrong beside the init_ckpt line: a new run may start from a checkpoint's weights
-    log.info("resuming from %s" if resuming else "starting a new run in %s", resume_from if resuming else run_dir)
-    _record_launch(run_dir, resuming)
+    return trainer, ckpt
+
+
+def _fit(trainer, module, dm, resume_from: Path | None, ckpt) -> None:
+    """`trainer.fit`, resuming from `resume_from` where given; SIGTERM and Ctrl-C are logged with the step and the
+    checkpoint a rerun resumes from, then re-raised."""
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    resuming = resume_from is not None
     try:
         with warnings.catch_warnings():
             if resuming:  # the checkpoints being resumed are in it: Lightning's warning about that is noise here
@@ -699,22 +725,24 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
                 ckpt.last_model_path or "none",
             )
         raise
-    if trainer.is_global_zero:
-        print(f"run folder: {run_dir}")
-        print(f"  config: {run_dir / 'config.yaml'} (code and software of every launch: provenance.jsonl)")
-        print(f"  checkpoints: {run_dir / 'checkpoints'} (last: {ckpt.last_model_path or 'none'})")
-        print(f"  logs: {trainer.loggers[0].log_dir if trainer.loggers else 'none'}")
-        print(f"  global step: {trainer.global_step}")
-        if ckpt.last_model_path:
-            from endo3r.cli import display_path, next_command
 
-            last_ckpt = display_path(ckpt.last_model_path)
-            print(
-                f"next: {next_command('eval', f'ckpt={last_ckpt}', 'dataset=<id>')}, "
-                f"{next_command('reconstruct', 'input=<video>', f'ckpt={last_ckpt}')}, "
-                f"or {next_command('checkpoint', last_ckpt, '<file>.pth')} (the released {{'model': ...}} layout)"
-            )
-    return trainer
+
+def _print_run(trainer, run_dir: Path, ckpt) -> None:
+    """Where the run's config, checkpoints and logs went, and the commands to go on with."""
+    print(f"run folder: {run_dir}")
+    print(f"  config: {run_dir / paths.RUN_CONFIG} (code and software of every launch: provenance.jsonl)")
+    print(f"  checkpoints: {run_dir / paths.RUN_CHECKPOINTS} (last: {ckpt.last_model_path or 'none'})")
+    print(f"  logs: {trainer.loggers[0].log_dir if trainer.loggers else 'none'}")
+    print(f"  global step: {trainer.global_step}")
+    if ckpt.last_model_path:
+        from endo3r.cli import display_path, next_command
+
+        last_ckpt = display_path(ckpt.last_model_path)
+        print(
+            f"next: {next_command('eval', f'ckpt={last_ckpt}', 'dataset=<id>')}, "
+            f"{next_command('reconstruct', 'input=<video>', f'ckpt={last_ckpt}')}, "
+            f"or {next_command('checkpoint', last_ckpt, '<file>.pth')} (the released {{'model': ...}} layout)"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
