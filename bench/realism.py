@@ -106,6 +106,7 @@ def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="realism.json", help="a name under bench/results/, or a path")
     args = p.parse_args()
     cv2.setNumThreads(1)
     base = SyntheticConfig(num_frames=args.frames, width=320, height=256, seed=args.seed)
@@ -138,7 +139,7 @@ def main() -> dict:
         "settings": rows,
         "sgbm_candidates": candidates,
     }
-    write_result(result, "realism.json")
+    write_result(result, args.out)
     return result
 
 

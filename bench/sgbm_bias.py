@@ -227,6 +227,7 @@ def main() -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--frames", type=int, default=2)
+    ap.add_argument("--out", default="sgbm_bias.json", help="a name under bench/results/, or a path")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
@@ -261,7 +262,7 @@ def main() -> dict:
         result["sizes"][f"{w}x{h}"] = row
     result["summary"] = {size: summary(row) for size, row in result["sizes"].items()}
     result["wall_s"] = round(time.perf_counter() - t0, 1)
-    write_result(result, "sgbm_bias.json")
+    write_result(result, args.out)
     return result
 
 

@@ -103,6 +103,7 @@ def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="stereo_scale.json", help="a name under bench/results/, or a path")
     args = p.parse_args()
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
@@ -122,7 +123,7 @@ def main() -> dict:
         "wall_s": round(time.perf_counter() - t0, 1),
         "cases": cases,
     }
-    write_result(result, "stereo_scale.json")
+    write_result(result, args.out)
     return result
 
 

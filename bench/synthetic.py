@@ -25,6 +25,7 @@ def main() -> dict:
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=256)
+    p.add_argument("--out", default="synthetic.json", help="a name under bench/results/, or a path")
     args = p.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -48,7 +49,7 @@ def main() -> dict:
         "fps_wall_incl_setup": round(n / (wall2 - wall0), 2),
         "target_fps": 8.0,
     }
-    write_result(result, "synthetic.json")
+    write_result(result, args.out)
     return result
 
 
