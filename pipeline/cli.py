@@ -211,7 +211,7 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         when = inv.time or "no time"
         print(f"under the overrides of the last recorded prepare of mix {inv.mix} ({when}, history line {inv.line}):")
         print(f"  {shown}")
-    rows = collect_status(cfg)
+    rows = collect_status(cfg, verify=args.verify)
     problems = mark_recorded(cfg, rows)
     print(format_table(rows))
     cmd = ["status"]
@@ -287,6 +287,11 @@ def _parser(command: str) -> argparse.ArgumentParser:
     if command in ("prepare", "status"):
         p.add_argument("--datasets", help="comma-separated datasets of the mix to work on (default: all of them)")
     if command == "status":
+        p.add_argument(
+            "--verify",
+            action="store_true",
+            help="rehash every finished output (sha256, as prepare --verify) instead of checking sizes only; reads all",
+        )
         p.add_argument(
             "--last",
             action="store_true",

@@ -138,8 +138,9 @@ def _shorten(changes: list[str]) -> str:
     return "; ".join(changes[:STALE_SHOWN]) + (f"; +{extra} more" if extra > 0 else "")
 
 
-def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
-    """Look at one (dataset, stage)'s folders (sizes of finished outputs are checked; nothing is hashed)."""
+def stage_status(plan: StagePlan, units: list[str], verify: bool = False) -> StageStatus:
+    """Look at one (dataset, stage)'s folders: the sizes of finished outputs are checked (with `verify` their sha256
+    too, as `prepare --verify` does: every file is read)."""
     st = StageStatus(
         dataset=plan.dataset,
         stage=plan.spec.name,
@@ -158,7 +159,7 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
         return st
     if records is not None:
         # prepare's own check of a finished folder (sizes only here), so status calls damaged what prepare redoes
-        st.damaged = dict(sorted(final_damage(plan, records, units, rehash=False).items()))
+        st.damaged = dict(sorted(final_damage(plan, records, units, rehash=verify).items()))
         if not st.damaged:
             st.state, st.done = "cached", len(units)
             return st
@@ -187,8 +188,8 @@ def stage_status(plan: StagePlan, units: list[str]) -> StageStatus:
     return st
 
 
-def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
-    """Status of every (dataset, stage) of the mix."""
+def collect_status(cfg: PrepareConfig, verify: bool = False) -> list[StageStatus]:
+    """Status of every (dataset, stage) of the mix (`verify`: finished outputs rehashed, see `stage_status`)."""
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
     out = []
     for name, ds in cfg.datasets.items():
@@ -215,7 +216,7 @@ def collect_status(cfg: PrepareConfig) -> list[StageStatus]:
                 why = f"{type(blocked[s][1]).__name__}: {blocked[s][1]}"
                 out.append(StageStatus(name, s, "error", detail=why, dataset_error=True, excluded=list(dplan.excluded)))
                 continue
-            st = stage_status(dplan.stages[s], dplan.units)
+            st = stage_status(dplan.stages[s], dplan.units, verify)
             st.excluded = list(dplan.excluded)
             _count_reusable(st, dplan.units, known)
             out.append(st)

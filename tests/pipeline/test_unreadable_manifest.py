@@ -76,3 +76,20 @@ def test_a_manifest_of_another_key_or_of_no_stage_is_damage_not_a_stuck_folder(t
         manifest.write_text(json.dumps(shape))
         toy.reset_calls()
         assert toy.run().ok and toy.called("count") == [], shape  # unreadable: intact units kept
+
+
+def test_status_verify_finds_a_same_size_corruption_that_sizes_miss(tmp_path, capsys):
+    # a flipped byte keeps the size: only a rehash sees it (prepare --verify repairs it; status --verify shows it)
+    from pipeline.cli import main
+
+    toy = Toy(tmp_path)
+    assert toy.run().ok
+    out = toy.final("count") / "u2" / "value.txt"
+    out.write_text(out.read_text().replace("41", "14"))
+    cli = ["status", "--configs-dir", str(toy.cfg_dir)]
+    assert main(cli) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("alpha")]
+    assert row.split()[1] == "cached"
+    assert main([*cli, "--verify"]) == 0
+    text = capsys.readouterr().out
+    assert "partial 3/4 (damaged: u2)" in text and "1 of 4 finished unit(s) damaged (first: unit u2" in text
