@@ -38,7 +38,7 @@ from pipeline.plan import (
 )
 from pipeline.reuse import known_without_running
 from pipeline.store import FAILED_DIR, MANIFEST_NAME, UNITS_DIR
-from pipeline.units import StartedMarker, UnitLocks, read_started, started_units
+from pipeline.units import StartedMarker, UnitLocks, process_alive, read_started, started_units
 
 log = logging.getLogger(__name__)
 
@@ -313,13 +313,7 @@ def _alive_here(pid: int | None, host: str | None) -> bool | None:
     pid reused since by another process reads as alive: the note then says "running", which a rerun corrects."""
     if pid is None or host != socket.gethostname():
         return None
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's live process
-        return True
-    return True
+    return process_alive(pid)
 
 
 def dataset_notes(rows: list[StageStatus]) -> list[str]:

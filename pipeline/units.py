@@ -453,6 +453,18 @@ DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 """No space left on the device, disk quota exceeded, the process's file-size limit (`ulimit -f`) reached."""
 
 
+def process_alive(pid: int) -> bool:
+    """Whether process `pid` of this machine runs (another user's included). A pid reused since by another process
+    reads as alive: callers treat that as the safe answer."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
 def is_disk_full(err: BaseException | None) -> bool:
     """Whether `err`, or an exception it was raised from or while handling, is a full disk or quota (a library such
     as h5py re-raises the OSError as its own error)."""

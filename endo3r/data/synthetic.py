@@ -38,6 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from endo3r.data.schema import DataError, StereoCalibration
+from pipeline.units import process_alive
 
 logger = logging.getLogger(__name__)
 
@@ -431,21 +432,11 @@ def _remove_stale_partials(path: Path) -> None:
         pid = tmp.name[len(path.name) + 1 : -len(".partial")]
         try:
             old = now - tmp.stat().st_mtime > STALE_PARTIAL_S
-            if old and pid.isdigit() and not _alive(int(pid)):
+            if old and pid.isdigit() and not process_alive(int(pid)):
                 tmp.unlink()
                 logger.info("%s: removed %s, left by a render that was killed", path.parent, tmp.name)
         except FileNotFoundError:  # another process removed it meanwhile
             continue
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _link_if_absent(tmp: Path, path: Path) -> None:
