@@ -241,6 +241,7 @@ class FrameSource:
         self.ended = False
         self.bit_depth: int | None = None
         self._clip_warned = False
+        self._complete: set[Path] = set()  # folder files `open_error` found complete: not checked again when read
 
     def _declared_value(self, prop: int, what: str) -> float:
         # Read on first use rather than at opening: a caller that only wants the frames never asks the capture for
@@ -355,6 +356,7 @@ class FrameSource:
                     )
                 if (why := truncation(path)) is not None:
                     return ValueError(f"{path}: {why}; copy it again, or move it out of the folder {self.name}")
+                self._complete.add(path)
             return None
         return FileNotFoundError(
             f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
@@ -414,7 +416,8 @@ class FrameSource:
         """One folder image as RGB uint8 (grey replicated, alpha dropped, 16-bit scaled by the detected depth)."""
         # ANYDEPTH keeps 16-bit pixels 16-bit (IMREAD_COLOR would silently keep the high byte, turning 12-bit data
         # near-black); ANYCOLOR keeps 3 channels or 1; unlike IMREAD_UNCHANGED both honour the EXIF orientation.
-        if (why := truncation(path)) is not None:  # a truncated JPEG decodes, its missing rows filled grey
+        # a truncated JPEG decodes, its missing rows filled grey (checked once: open_error may have done it)
+        if path not in self._complete and (why := truncation(path)) is not None:
             raise ValueError(f"{path} (frame {index}): {why}")
         raw = cv2.imread(str(path), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
         if raw is None:

@@ -174,3 +174,15 @@ def test_an_absent_camera_prints_no_opencv_warnings_and_leaves_its_log_level(cap
         assert not src._capture.isOpened()
     assert "WARN" not in capfd.readouterr().err
     assert cv2.utils.logging.getLogLevel() == level
+
+
+def test_files_open_error_found_complete_are_not_checked_again_when_read(tmp_path, monkeypatch):
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i}.jpg"), np.full((8, 8, 3), 100, np.uint8))
+    calls = []
+    real = frames.truncation
+    monkeypatch.setattr(frames, "truncation", lambda p: calls.append(p) or real(p))
+    src = frames.open_frames(tmp_path)
+    assert src.open_error() is None and len(calls) == 3
+    assert len(list(src)) == 3 and len(calls) == 3  # the tails were read once, up front
+    assert len(list(frames.open_frames(tmp_path))) == 3 and len(calls) == 6  # without open_error: at each frame
