@@ -34,6 +34,7 @@ from pipeline.config import PrepareConfig, compose
 from pipeline.history import compose_invocation, history_path, read_history, strip_mix
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
 from pipeline.plan import StagePlan, plan_dataset
+from pipeline.reuse import newest_first
 from pipeline.store import (
     KEY_NAME,
     LOCK_SUFFIX,
@@ -177,10 +178,10 @@ def _reuse_donors(plan: StagePlan) -> list[Path]:
     want = {k: plan.key_info().get(k) for k in same}
     out = []
     for partial in (False, True):
-        stamp = KEY_NAME if partial else MANIFEST_NAME  # a partial folder's key.json is written when it is made
-        folders = [dirs.root / n for n in dirs.other_keys() if n.endswith(PARTIAL_SUFFIX) == partial]
-        folders = [p for p in folders if (p / stamp).is_file()]
-        for folder in sorted(folders, key=lambda p: (p / stamp).stat().st_mtime, reverse=True):
+        names = [n for n in dirs.other_keys() if n.endswith(PARTIAL_SUFFIX) == partial]
+        # the order `reuse.find_donors` tries them in, so the one kept is the one a prepare would take from
+        for name in newest_first(dirs.root, names, None if partial else MANIFEST_NAME):
+            folder = dirs.root / name
             try:
                 info = read_json(folder / KEY_NAME)
             except (OSError, ValueError):

@@ -345,8 +345,7 @@ def load_final(plan: StagePlan) -> dict[str, UnitRecord] | None:
     manifest = read_json(path)
     if not isinstance(manifest, dict) or not isinstance(manifest.get("units"), list):
         raise ValueError(f"{path}: not a stage manifest (expected a mapping with a 'units' list)")
-    if manifest.get("key") != plan.key:
-        log.warning("%s: %s holds key %s, expected %s; ignoring it", plan.label, path, manifest.get("key"), plan.key)
+    if manifest.get("key") != plan.key:  # damage (see `read_final`), which the callers that repair it report
         return None
     return manifest_records(manifest, where=str(path))
 

@@ -51,7 +51,7 @@ def unit_digests(plan: StagePlan, units: list[str], upstream: Mapping[str, Mappi
     return out
 
 
-def _newest_first(root: Path, names: list[str], marker: str | None) -> list[str]:
+def newest_first(root: Path, names: list[str], marker: str | None) -> list[str]:
     """Folder names sorted by the mtime of `marker` inside them (the folder itself when None), newest first."""
 
     def mtime(name: str) -> int:
@@ -87,8 +87,8 @@ def find_donors(dirs: StageDirs, wanted: Mapping[str, str]) -> dict[str, Donor]:
     if not wanted:
         return found
     others = dirs.other_keys()
-    finished = _newest_first(dirs.root, [n for n in others if not n.endswith(PARTIAL_SUFFIX)], MANIFEST_NAME)
-    partial = _newest_first(dirs.root, [n for n in others if n.endswith(PARTIAL_SUFFIX)], None)
+    finished = newest_first(dirs.root, [n for n in others if not n.endswith(PARTIAL_SUFFIX)], MANIFEST_NAME)
+    partial = newest_first(dirs.root, [n for n in others if n.endswith(PARTIAL_SUFFIX)], None)
     for name in finished + partial:
         left = {u: d for u, d in wanted.items() if u not in found}
         if not left:

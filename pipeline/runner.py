@@ -108,7 +108,6 @@ from pipeline.units import (
     crash_suspects,
     execute_unit,
     hold_run,
-    record_bytes,
     record_path,
     release,
     write_failure,
@@ -186,9 +185,15 @@ class StageOutcome:
     refused: bool = False
     """A forced recompute (--force / --from) was refused because another prepare holds units of the stage:
     nothing of it was deleted and it did not run (state SKIPPED)."""
-    disk_full: bool = False
-    """A unit failed because the disk or quota is full (`units.is_disk_full`): the stage stopped there, and the
-    summary says to free space rather than to leave units out."""
+    disk_errno: int | None = None
+    """The errno of a unit that failed on a full disk, quota or file-size limit (`units.full_disk_errno`): the stage
+    stopped there, and the summary says what to free or raise rather than to leave units out."""
+
+    @property
+    def disk_full(self) -> bool:
+        """A unit failed on a full disk, quota or file-size limit (`disk_errno`)."""
+        return self.disk_errno is not None
+
     unplanned: bool = False
     """The dataset could not be planned (bad config or raw data, e.g. a root rendered with other settings): the
     stage did not run (state FAILED, `message` the error); rerunning the same command cannot help."""
@@ -351,8 +356,6 @@ def _run_units(
     for t in tasks:
         if t.unit not in suspects:
             stop.check()  # a SIGTERM whose exception a weakref callback swallowed (pipeline/stop.py)
-            done = [r.record for r in results if r.record is not None]
-            t.needs_bytes = max([t.needs_bytes, *map(record_bytes, done)])  # the units run so far count too
             results.append(execute_unit(t))
             bar.update(1)
             if results[-1].disk_full:  # every unit after it would fail alike, each after its own work
@@ -570,7 +573,7 @@ def run_stage(
     )  # fmt: skip
     t0 = time.monotonic()
     failed: dict[str, str] = {}
-    tasks = _unit_tasks(cfg, dplan, plan, opts, finals, todo, records, digests, donors, workers, failed)
+    tasks = _unit_tasks(cfg, dplan, plan, opts, finals, todo, digests, donors, workers, failed)
     bar = _unit_bar(len(mine), len(mine) - len(todo), plan.label, cfg.progress)
     try:
         results = _run_units(tasks, workers, bar, _importable_registry(cfg))
@@ -623,7 +626,6 @@ def _unit_tasks(
     opts: RunOptions,
     finals: dict[str, dict[str, UnitRecord]],
     todo: list[str],
-    records: dict[str, UnitRecord],
     digests: dict[str, str],
     donors: dict[str, Donor],
     workers: int,
@@ -633,7 +635,6 @@ def _unit_tasks(
     instead."""
     runtime = cfg.runtime[plan.spec.name]
     source = dplan.source if RAW in plan.spec.inputs else None
-    needs = max(map(record_bytes, records.values()), default=0)
     tasks = []
     for u in todo:
         try:
@@ -659,7 +660,6 @@ def _unit_tasks(
                 verify=opts.verify,
                 mark_started=workers <= 1,
                 raw_hash=plan.raw_units.get(u) if plan.raw_units else None,
-                needs_bytes=needs,
             )
         )
     return tasks
@@ -686,7 +686,7 @@ def _tally(
             records[r.unit] = r.record
         else:
             failed[r.unit] = r.error or "unknown error"
-            out.disk_full = out.disk_full or r.disk_full
+            out.disk_errno = out.disk_errno or r.disk_errno
             log.error("%s: unit %s failed: %s", plan.label, r.unit, r.error)
     out.failed = dict(sorted(failed.items()))
     if out.busy:
@@ -719,7 +719,7 @@ def _settle(
         log.info("%s: %s", plan.label, out.message)
     elif failed:
         out.state = FAILED
-        if out.disk_full and any(f"[Errno {errno.EFBIG}]" in why for why in failed.values()):
+        if out.disk_errno == errno.EFBIG:
             out.message = "a file reached this process's file-size limit (`ulimit -f`)"
         elif out.disk_full:
             free = _free_bytes(dirs.partial)
@@ -1227,8 +1227,7 @@ def summary(result: PrepareResult, resume_cmd: str | None) -> list[str]:
             if o.path is not None:
                 lines.append(f"  details: {o.path / FAILED_DIR}/<unit>.json")
             if o.disk_full:  # leaving units out cannot help: every unit needs space
-                limit = "ulimit -f" in (o.message or "")
-                fix = "raise `ulimit -f`" if limit else f"free space under {result.cache_root}"
+                fix = "raise `ulimit -f`" if o.disk_errno == errno.EFBIG else f"free space under {result.cache_root}"
                 lines.append(f"  {fix} (or give cache_root= a larger disk), then resume")
             elif last_failed.get(o.dataset) == i:
                 lines.append(exclude_hint(result, o.dataset, sorted(failed_units[o.dataset])))

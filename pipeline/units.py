@@ -417,10 +417,6 @@ class UnitTask:
     raw_hash: str | None = None
     """The unit's raw-file hash the key was planned with (`keys.unit_raw_hash`), for a stage reading raw data: a
     unit whose raw files no longer hash to it after it ran is failed, not recorded; None = not checked."""
-    needs_bytes: int = 0
-    """Free bytes the unit must find on the cache's disk before it runs (the largest output of a unit of this stage
-    so far): below that it fails at once as a full disk, instead of mid-write (HDF5 can crash the process on ENOSPC
-    when it closes the file); 0 = no check."""
 
     def resolve_spec(self) -> StageSpec:
         """The spec, importing the registry module when it was sent by reference."""
@@ -445,8 +441,14 @@ class UnitResult:
     """One-line error on failure."""
     status: str = RAN
     """RAN, REUSED, FOUND, BUSY or GONE (see the module constants)."""
-    disk_full: bool = False
-    """It failed because the disk (or the user's quota) is full (`is_disk_full`): the other units would too."""
+    disk_errno: int | None = None
+    """It failed because the disk, the user's quota or the file-size limit is full: that errno (`full_disk_errno`);
+    the other units would fail alike."""
+
+    @property
+    def disk_full(self) -> bool:
+        """It failed on a full disk, quota or file-size limit (`disk_errno`)."""
+        return self.disk_errno is not None
 
 
 DISK_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
@@ -465,16 +467,16 @@ def process_alive(pid: int) -> bool:
     return True
 
 
-def is_disk_full(err: BaseException | None) -> bool:
-    """Whether `err`, or an exception it was raised from or while handling, is a full disk or quota (a library such
-    as h5py re-raises the OSError as its own error)."""
+def full_disk_errno(err: BaseException | None) -> int | None:
+    """The errno of `DISK_FULL_ERRNOS` that `err`, or an exception it was raised from or while handling, carries
+    (a library such as h5py re-raises the OSError as its own error); None when it is no full disk."""
     seen = set()
     while err is not None and id(err) not in seen:
         if isinstance(err, OSError) and err.errno in DISK_FULL_ERRNOS:
-            return True
+            return err.errno
         seen.add(id(err))
         err = err.__cause__ or err.__context__
-    return False
+    return None
 
 
 def failed_path(partial: Path, unit: str) -> Path:
@@ -658,11 +660,6 @@ def _write_record(task: UnitTask, record: UnitRecord) -> None:
         failed.unlink()
 
 
-def record_bytes(record: UnitRecord) -> int:
-    """Bytes of a unit's files, as its record lists them."""
-    return sum(int(f.bytes) for f in record.files)
-
-
 def _check_raw_unchanged(task: UnitTask) -> None:
     """Raise where the unit's raw files changed while it ran (a sync or copy into the raw folder): its outputs may
     come from other bytes than the key was planned with, and a rerun gives them their own key."""
@@ -676,22 +673,6 @@ def _check_raw_unchanged(task: UnitTask) -> None:
         raise ValueError(
             f"unit {task.unit}: its raw files changed while it ran{gone}; its outputs may mix old and new data, so "
             "they are not kept: rerun once the raw data is settled (the changed unit then gets a new key)"
-        )
-
-
-def _check_free_space(task: UnitTask) -> None:
-    """Raise a full-disk OSError before running a unit that would not fit (`UnitTask.needs_bytes`)."""
-    if not task.needs_bytes:
-        return
-    try:
-        free = shutil.disk_usage(task.partial).free
-    except OSError:
-        return  # cannot be asked here: the unit runs and a write fails on its own if the disk is full
-    if free < task.needs_bytes:
-        raise OSError(
-            errno.ENOSPC,
-            f"not started: {free / 1e6:.1f} MB free under {task.partial.parent}, and a unit of this stage wrote "
-            f"{task.needs_bytes / 1e6:.1f} MB",
         )
 
 
@@ -716,7 +697,6 @@ def execute_unit(task: UnitTask) -> UnitResult:
                 _write_record(task, record)
                 return UnitResult(unit=task.unit, record=record, error=None, status=REUSED)
             _fresh_dir(out_dir, parents=False)
-        _check_free_space(task)
         spec = task.resolve_spec()
         inputs: dict[str, Any] = dict(task.upstream)
         if RAW in spec.inputs:
@@ -750,7 +730,7 @@ def execute_unit(task: UnitTask) -> UnitResult:
         error = f"{type(e).__name__}: {e}"
         if task.partial.is_dir():  # a folder another process promoted meanwhile is not recreated for a report
             write_failure(task.partial, task.unit, error, traceback.format_exc())
-        return UnitResult(unit=task.unit, record=None, error=error, disk_full=is_disk_full(e))
+        return UnitResult(unit=task.unit, record=None, error=error, disk_errno=full_disk_errno(e))
     finally:
         if marked:  # returned (done, failed) or interrupted (KeyboardInterrupt): not a crash of this unit
             clear_started(task.locks, task.unit)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import shutil
 
 import engine_toy
 import pytest
@@ -59,34 +58,34 @@ def test_a_full_disk_stops_the_stage_and_the_summary_says_to_free_space(tmp_path
     assert toy.run().ok
 
 
-@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT])
-def test_is_disk_full_follows_the_exception_chain(code):
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT, errno.EFBIG])
+def test_full_disk_errno_follows_the_exception_chain(code):
     try:
         try:
             raise OSError(code, "full")
         except OSError as e:
             raise ValueError("wrapped") from e
     except ValueError as outer:
-        assert units.is_disk_full(outer)
-    assert not units.is_disk_full(OSError(errno.EACCES, "denied")) and not units.is_disk_full(None)
+        assert units.full_disk_errno(outer) == code
+    assert units.full_disk_errno(OSError(errno.EACCES, "denied")) is None and units.full_disk_errno(None) is None
 
 
-def test_a_unit_is_not_started_where_the_disk_has_less_room_than_a_unit_so_far_wrote(tmp_path, monkeypatch):
+def test_a_wrapped_file_size_limit_error_says_to_raise_the_limit(tmp_path, monkeypatch):
+    # h5py re-raises EFBIG as its own error: the advice comes from the chain, not from the message text
     toy = Toy(tmp_path)
-    real = shutil.disk_usage
-    room = {"free": 10**12}
+    real = engine_toy.STAGES["count"]
 
-    def usage(path):
-        return real(path)._replace(free=room["free"])
+    def run(ctx):
+        try:
+            raise OSError(errno.EFBIG, "File too large")
+        except OSError as e:
+            raise RuntimeError("Can't write data") from e
 
-    monkeypatch.setattr(units.shutil, "disk_usage", usage)
-    first = toy.run(only=["count"], shard=(0, 2))  # u0, u2 written: the stage's size per unit is known
-    assert first.get("alpha", "count").done == 2
-    room["free"] = 5  # bytes: less than a unit of count wrote
-    res = toy.run(only=["count"])
+    monkeypatch.setitem(engine_toy.STAGES, "count", dataclasses.replace(real, run_unit=run))
+    res = toy.run()
     count = res.get("alpha", "count")
-    assert count.disk_full and list(count.failed) == ["u1"] and toy.called("count") == ["u0", "u2"]
-    assert "not started: 0.0 MB free under" in count.failed["u1"] and "a unit of this stage wrote" in count.failed["u1"]
+    assert count.disk_errno == errno.EFBIG and "file-size limit" in count.message
+    assert any("raise `ulimit -f`" in line for line in summary(res, "prepare"))
 
 
 def test_with_workers_a_full_disk_cancels_the_queued_units(tmp_path):
