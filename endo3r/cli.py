@@ -207,8 +207,10 @@ def prepare_line(mix: str, args: Iterable[str] = (), cwd: str | Path | None = No
         lines = (Path(cwd or os.getcwd()) / "Makefile").read_text(errors="replace").splitlines()
     except OSError:
         lines = []
-    if any((m := _TARGET.match(line)) and m.group(1) == "prepare-data" for line in lines):
-        return f"make prepare-data MIX={mix}" + (f" ARGS={shlex.quote(shlex.join(args))}" if args else "")
+    make_args = shlex.quote(shlex.join(args)) if args else ""
+    # make expands `$` inside ARGS (`$HOME` would lose its `$H`): such arguments get the plain command form
+    if "$" not in make_args and any((m := _TARGET.match(line)) and m.group(1) == "prepare-data" for line in lines):
+        return f"make prepare-data MIX={mix}" + (f" ARGS={make_args}" if args else "")
     head = "endo3r prepare" if shutil.which("endo3r") else f"{_python()} -m endo3r.cli prepare"
     return " ".join([head, shlex.quote(f"mix={mix}"), *(_shell_arg(a) for a in args)])
 

@@ -157,5 +157,8 @@ def test_the_prepare_line_is_the_make_target_in_a_clone_and_the_script_elsewhere
     line = prepare_line("hybrid", args, cwd=tmp_path)
     assert line == "endo3r prepare mix=hybrid --datasets scared 'datasets.scared.source.root=my data'"
     assert shlex.split(line)[2:] == ["mix=hybrid", *args]
+    # make would expand the `$H` of `$HOME` inside ARGS to nothing: in a clone too, such a line is the plain command
+    dollar = prepare_line("synthetic", ["datasets.scared.source.root=$HOME/raw"], cwd=REPO)
+    assert dollar == "endo3r prepare mix=synthetic 'datasets.scared.source.root=$HOME/raw'"
     monkeypatch.setenv("PATH", str(tmp_path / "bin_with") + "_missing")
     assert prepare_line("hybrid", cwd=tmp_path).endswith(" -m endo3r.cli prepare mix=hybrid")

@@ -404,11 +404,11 @@ def evaluate_sequence_prediction(
                 raise
             names = [p.name for p in groups[crop]]
             why = f"protocol(s) {names} not scored: the {groups[crop][0].input_crop} input crop does not fit ({err})"
-            if len(order) == 1:  # no other run to score or to take the cameras from: the sequence fails
-                raise DataError(why) from err
             # frames that do not fit one protocol's crop (e.g. a resized copy of the release) cost that protocol only
             logger.error("sequence %s: %s", seq.id, why)
             crop_errors.update(dict.fromkeys(names, why))
+    if not runs:  # no other run to score or to take the cameras from: the sequence fails
+        raise DataError("; ".join(sorted(set(crop_errors.values()))))
     order = [c for c in order if c in runs]
     main_run = runs[order[0]]
     n = main_run.frames

@@ -268,18 +268,17 @@ def check_trainer(t: TrainerConfig) -> None:
         )
 
 
-def check_loss_weights(weights: dict) -> None:
-    """Refuse a loss config that enables no term: the run would train (and checkpoint) a network nothing
+def check_loss_weights(criterion) -> None:
+    """Refuse a `Criterion` that enables no term: the run would train (and checkpoint) a network nothing
     supervises, with a loss of 0 at every step.
 
     Raises:
         ValueError: naming the weight keys and what a term needs.
     """
-    from endo3r.losses.criterion import DEFAULT_WEIGHTS, TERMS
+    from endo3r.losses.criterion import DEFAULT_WEIGHTS
 
-    # as `Criterion` fills them: a missing key takes its default, 0 or null turns the term off
-    if not any(weights.get(t, DEFAULT_WEIGHTS[t]) for t in TERMS):
-        keys = ", ".join(f"loss.weights.{t}={weights.get(t, DEFAULT_WEIGHTS[t])}" for t in TERMS)
+    if not criterion.active_terms():
+        keys = ", ".join(f"loss.weights.{t}={w}" for t, w in criterion.weights.items())
         raise ValueError(
             f"config keys {keys}: every loss term is off, so nothing would be trained; give at least one term a "
             f"positive weight (the defaults: {', '.join(f'{t}={w}' for t, w in DEFAULT_WEIGHTS.items())})"
@@ -622,8 +621,7 @@ def _check_launch(cfg: TrainConfig, model_cfg: dict, resuming: bool, check_crite
     if check_criterion:  # a bad loss.weights / loss.options key fails here, not after the data setup
         from endo3r.losses import Criterion
 
-        Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
-        check_loss_weights(dict(cfg.loss.weights))
+        check_loss_weights(Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options))
     if not cfg.init_ckpt and not resuming and int(model_cfg.get("enc_embed_dim", 0)) >= VIT_L_DIM:
         log.warning(
             "model=%s (a ViT-L encoder) trains from random weights because init_ckpt is null; start from "

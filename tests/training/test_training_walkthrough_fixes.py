@@ -11,11 +11,12 @@ import pytest
 import torch
 from _train_shards import tiny_overrides
 
+from endo3r.losses import Criterion
 from endo3r.model.checkpoint import read_checkpoint
 from endo3r.model.config import load_model_config
 from endo3r.training import train
 from endo3r.training.module import Endo3RLitModule
-from endo3r.training.train import PRECISIONS, check_loss_weights, check_resume_fits, compose, resume_checkpoint, run
+from endo3r.training.train import PRECISIONS, check_loss_weights, compose, resume_checkpoint, run
 
 CONF_ONLY = "loss.weights={flow: 0.0, depth: 0.0, conf: 1.0}"
 QUIET = ["trainer.val_check_interval=100", CONF_ONLY]
@@ -51,11 +52,9 @@ def test_resume_with_another_model_size_is_refused_before_anything_is_written(sh
 def test_a_model_config_change_that_keeps_the_weights_resumes(shards, tmp_path):
     run_dir = tmp_path / "run"
     run(_tiny(shards, run_dir, "trainer.max_steps=1"))
-    last, _ = resume_checkpoint(run_dir)
-    cfg = _tiny(shards, run_dir, "model_overrides=[mem_dropout=0.3]")
-    model_cfg = load_model_config("tiny", ["mem_dropout=0.3"]).to_dict()
-    module = Endo3RLitModule(model_cfg, {"weights": {"flow": 0.0, "depth": 0.0, "conf": 1.0}}, {})
-    check_resume_fits(last, module, cfg, model_cfg)  # dropout has no weights: Lightning restores this fine
+    # dropout has no weights: the check lets it through and Lightning restores the run, which goes on to step 2
+    trainer = run(_tiny(shards, run_dir, "trainer.max_steps=2", "model_overrides=[mem_dropout=0.3]"))
+    assert trainer.global_step == 2 and resume_checkpoint(run_dir)[1] == 2
 
 
 def test_an_init_ckpt_of_another_model_size_writes_no_run_folder(shards, tmp_path):
@@ -121,9 +120,9 @@ def test_all_loss_weights_zero_is_refused_before_anything_is_written(shards, tmp
 
 def test_loss_weights_null_or_missing_count_as_criterion_reads_them():
     with pytest.raises(ValueError, match="every loss term is off"):
-        check_loss_weights({"flow": None, "depth": 0.0, "conf": None})
-    check_loss_weights({"flow": 0.0, "depth": 0.0})  # conf missing: its default weight 1.0
-    check_loss_weights({"flow": 0.1, "depth": 0.0, "conf": 0.0})
+        check_loss_weights(Criterion(weights={"flow": None, "depth": 0.0, "conf": None}))
+    check_loss_weights(Criterion(weights={"flow": 0.0, "depth": 0.0}))  # conf missing: its default weight 1.0
+    check_loss_weights(Criterion(weights={"flow": 0.1, "depth": 0.0, "conf": 0.0}))
 
 
 # 5. the accelerator before the data ------------------------------------------------------------------------------
