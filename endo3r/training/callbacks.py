@@ -100,7 +100,7 @@ class RunCheckpoint(ModelCheckpoint):
         # the periodic checkpoint of that step.
         copy = self.format_checkpoint_name(metrics=self._monitor_candidates(trainer))
         super().on_exception(trainer, pl_module, exception)
-        # removed only after last.ckpt is complete: a kill during that save still leaves the copy to resume from
-        saved_last = bool(self.last_model_path) and self._last_global_step_saved == trainer.global_step
-        if saved_last and copy not in (self.best_model_path, self.last_model_path) and Path(copy).is_file():
+        # reached only once last.ckpt is complete (a failed save raises above): a kill during that save still leaves
+        # the copy to resume from
+        if self.last_model_path and copy not in (self.best_model_path, self.last_model_path) and Path(copy).is_file():
             self._remove_checkpoint(trainer, copy)

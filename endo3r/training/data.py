@@ -112,16 +112,15 @@ BAD_SHARDS_KEY = "data.max_bad_shards"
 
 
 def _check_count(key: str, value: Any, least: int, least_is: str | None = None) -> None:
-    """ValueError naming `data.<key>` unless `value` is an integer >= `least` (`least_is`: what that bound is)."""
+    """ValueError naming `data.<key>` unless `value` is an integer >= `least` (`least_is`: how to name that bound)."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
-        bound = f"{least_is} ({least})" if least_is else str(least)
+        bound = least_is if least_is else str(least)
         raise ValueError(f"config key data.{key} must be an integer >= {bound}, got {value!r}")
 
 
 def check_max_bad_shards(value: int) -> int:
     """`data.max_bad_shards` as an int, or ValueError naming the key when it is not a count >= 0."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-        raise ValueError(f"config key {BAD_SHARDS_KEY} must be an integer >= 0 (0 = stop at the first), got {value!r}")
+    _check_count("max_bad_shards", value, 0, "0 (0 = stop at the first)")
     return int(value)
 
 
@@ -177,7 +176,8 @@ class DataConfig:
         for key in ("num_workers", "shuffle_buffer", "val_sequences", "val_batches"):
             _check_count(key, getattr(self, key), 0)
         _check_count("batch_size", self.batch_size, 1)
-        _check_count("samples_per_epoch", self.samples_per_epoch, self.batch_size, "data.batch_size")
+        batch = self.batch_size
+        _check_count("samples_per_epoch", self.samples_per_epoch, batch, f"data.batch_size ({batch})")
 
 
 @dataclass
