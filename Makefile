@@ -54,7 +54,7 @@ format: $(STAMP) ## ruff format + import sort
 	$(PY) -m ruff format . && $(PY) -m ruff check --fix --select I .
 
 check-data: $(STAMP) ## read-only check of the mix's raw datasets before a long prepare (exit 1 on problems): MIX=hybrid ARGS='frames=all'
-	$(PY) -m endo3r.data.check mix=$(MIX) $(ARGS)
+	$(PY) -m endo3r.data.check $(if $(filter command line environment,$(origin MIX)),mix=$(MIX)) $(ARGS)
 
 prepare-data: $(STAMP) ## run every data-prep stage the mix needs (cached, resumable): MIX=synthetic ARGS='--only optical_flow'
 	$(PY) -m endo3r.cli prepare mix=$(MIX) $(ARGS)

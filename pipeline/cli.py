@@ -222,7 +222,9 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
     for line in format_notes(rows, shlex.split(resume_command(cmd))):
         print(line)
     configs = ["--configs-dir", args.configs_dir] if args.configs_dir != "configs" else []
-    for line in damage_notes(rows, shlex.split(command_line(["prepare", *configs, *overrides]))):
+    # a damage only a rehash found (status --verify) is only redone by a prepare that rehashes too
+    verify = ["--verify"] if args.verify else []
+    for line in damage_notes(rows, shlex.split(command_line(["prepare", *configs, *overrides, *verify]))):
         print(f"note: {line}")
     for line in started_notes(rows):
         print(f"note: {line}")

@@ -5,6 +5,7 @@ unit whose own record and files are intact (nothing reruns). Before, status and 
 from __future__ import annotations
 
 import json
+import shlex
 
 from test_engine_run import Toy
 
@@ -93,3 +94,12 @@ def test_status_verify_finds_a_same_size_corruption_that_sizes_miss(tmp_path, ca
     assert main([*cli, "--verify"]) == 0
     text = capsys.readouterr().out
     assert "partial 3/4 (damaged: u2)" in text and "1 of 4 finished unit(s) damaged (first: unit u2" in text
+    # the repair it prints rehashes too: a plain prepare checks sizes only and calls the stage up to date
+    (note,) = [line for line in text.splitlines() if "to redo only those:" in line]
+    repair = shlex.split(note.split("to redo only those: ", 1)[1])
+    assert "--verify" in repair
+    assert main(repair[repair.index("prepare") :]) == 0
+    capsys.readouterr()
+    assert main([*cli, "--verify"]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("alpha")]
+    assert row.split()[1] == "cached" and out.read_text() == "a 41\n"  # u2 redone
