@@ -259,82 +259,93 @@ def _dataclass_fields(schema: type) -> dict[str, Any]:
     return {f.name: hints.get(f.name) for f in dataclasses.fields(schema)}
 
 
-def _container_kind(hint: Any) -> str | None:
-    """'list' or 'mapping' when a field's annotation (or a member of its `X | None` union) is that container (a
-    dataclass counts as a mapping), else None."""
+def _container(hint: Any) -> tuple[str, Any] | None:
+    """('list' or 'mapping', the annotation) when a field's annotation (or a member of its `X | None` union) is that
+    container (a dataclass counts as a mapping), else None."""
     members = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
     for t in members:
         base = typing.get_origin(t) or t
         if base in (list, tuple):
-            return "list"
+            return "list", t
         if base is dict or (isinstance(base, type) and (issubclass(base, Mapping) or dataclasses.is_dataclass(base))):
-            return "mapping"
+            return "mapping", t
     return None
 
 
-def _leaves(value: Any) -> list[Any]:
-    """The scalar values at the bottom of nested mappings, in order."""
+def _entries(value: Any, path: str = "") -> list[tuple[str, Any]]:
+    """(dotted key, scalar) for each value at the bottom of nested mappings, in order."""
     if isinstance(value, Mapping):
-        return [leaf for v in value.values() for leaf in _leaves(v)]
-    return [value]
+        return [e for k, v in value.items() for e in _entries(v, f"{path}.{k}" if path else str(k))]
+    return [(path, value)]
 
 
-def _check_container(key: str, value: Any, hint: Any, where: str) -> None:
+def _list_items(value: Mapping[str, Any], hint: Any, key_value_lists: bool) -> str:
+    """The items of the list to suggest for a list key that was given the mapping `value`."""
+    if key_value_lists:
+        if typing.get_args(hint) == (str,):
+            # `{enc_depth:1}` without a space is YAML for the key "enc_depth:1" with no value
+            return ",".join(f"{k}={v}" if v is not None else k.replace(":", "=", 1) for k, v in _entries(value))
+        return "<value>,<value>"
+    leaves = [leaf for _, leaf in _entries(value)]
+    return ", ".join(map(str, leaves)) if leaves and None not in leaves else "<value>, <value>"
+
+
+def _check_container(key: str, name: str, value: Any, hint: Any, where: str, key_value_lists: bool) -> None:
     """Refuse a mapping for a list key and a list for a mapping key: omegaconf's merge would fail on either with a
-    bare "Cannot merge incompatible container types" TypeError that names neither the key nor the layer (the
-    training config has its own check, `endo3r.training.train.check_list_keys`, whose lists are override strings).
+    bare "Cannot merge incompatible container types" TypeError that names neither the key nor the layer.
+
+    Args:
+        key: the dotted key within the layer (`optim.betas`); name: its last part, the key in a YAML mapping.
 
     Raises:
         ValueError: naming `where`, the key and the form it takes (built from the value given where it can be).
     """
-    kind = _container_kind(hint)
+    kind, annotation = _container(hint) or (None, None)
     if kind == "list" and isinstance(value, Mapping):
-        leaves = _leaves(value)
-        shown = ", ".join(map(str, leaves)) if leaves and None not in leaves else "<value>, <value>"
+        shown = _list_items(value, annotation, key_value_lists)
         raise ValueError(
             f"{where}: config key {key} is a list, got a mapping ({key}.<name>=... or {key}={{...}}); give it as "
-            f"{key}=[{shown}] (in a YAML file: `{key}: [{shown}]`)"
+            f"{key}=[{shown}] (in a YAML file: `{name}: [{shown}]`)"
         )
     if kind == "mapping" and isinstance(value, list | tuple):
         names = f"; valid names: {sorted(_dataclass_fields(hint))}" if dataclasses.is_dataclass(hint) else ""
         raise ValueError(
             f"{where}: config key {key} is a mapping, got a list ([{', '.join(map(str, value))}]); give it as "
-            f"{key}.<name>=<value> (in a YAML file: `{key}: {{<name>: <value>}}`){names}"
+            f"{key}.<name>=<value> (in a YAML file: `{name}: {{<name>: <value>}}`){names}"
         )
 
 
-def check_keys(data: Mapping[str, Any], schema: type, where: str) -> None:
-    """Refuse keys `schema` (a dataclass, nested ones included) does not have, listing the valid ones.
+def check_keys(data: Mapping[str, Any], schema: type, where: str, *, key_value_lists: bool = False) -> None:
+    """Refuse keys `schema` (a dataclass, nested ones included) does not have, listing the valid ones, a mapping
+    given to one of its list keys and a list given to a mapping key.
+
+    Args:
+        data: one layer (a file's mapping, the command line's overrides).
+        where: the layer, first in each message.
+        key_value_lists: the schema's `list[str]` keys hold `key=value` strings (the training config's
+            `model_overrides`, `data.prepare_overrides`): a mapping given to one is suggested as its `k=v`
+            entries, and every suggested list is one shell word (no spaces; `<value>,<value>` for other lists).
 
     Raises:
-        ValueError: naming `where`, the bad key and the valid keys.
+        ValueError: naming `where`, the bad key and the valid keys (an unknown key: `where.<parent key>`; a
+            container of the wrong kind: the dotted key from the layer's top and the form it takes).
     """
+    _check_layer(data, schema, where, "", key_value_lists)
+
+
+def _check_layer(data: Mapping[str, Any], schema: type, where: str, path: str, key_value_lists: bool) -> None:
+    """`check_keys` for the part of a layer at dotted key `path` ("" for its top), whose schema is `schema`."""
     valid = _dataclass_fields(schema)
     for k, v in data.items():
         if k not in valid:
             close = difflib.get_close_matches(str(k), list(valid), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"{where}: unknown key {k!r}; valid keys: {sorted(valid)}{hint}")
-        sub = valid[k]
+            at = f"{where}.{path}" if path else where
+            raise ValueError(f"{at}: unknown key {k!r}; valid keys: {sorted(valid)}{hint}")
+        key, sub = f"{path}.{k}" if path else str(k), valid[k]
+        _check_container(key, str(k), v, sub, where, key_value_lists)
         if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
-            check_keys(v, sub, f"{where}.{k}")
-
-
-def check_container_keys(data: Mapping[str, Any], schema: type, where: str) -> None:
-    """Refuse a mapping given to a list key of `schema` (nested dataclasses included) and a list given to a mapping
-    key; run after `check_keys` (keys it does not know are skipped).
-
-    Raises:
-        ValueError: naming `where`, the key and the form it takes.
-    """
-    valid = _dataclass_fields(schema)
-    for k, v in data.items():
-        if k not in valid:
-            continue
-        sub = valid[k]
-        _check_container(str(k), v, sub, where)
-        if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
-            check_container_keys(v, sub, f"{where}.{k}")
+            _check_layer(v, sub, where, key, key_value_lists)
 
 
 def config_error_line(err: OmegaConfBaseException, given: Mapping[str, Any] | None = None) -> str:
@@ -395,7 +406,6 @@ def build_typed(schema: type, layers: list[tuple[str, Mapping[str, Any]]]) -> An
         if not layer:
             continue
         check_keys(layer, schema, where)
-        check_container_keys(layer, schema, where)
         try:
             # layers come resolved: a `${` left in one was escaped in its file (or came from a variable's value), so
             # it is escaped again, else the merge would make it an interpolation and resolve it a second time
@@ -547,7 +557,6 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, wher
                 f"{where}: stages.{s}: unknown stage; valid stages: {sorted(reg.STAGES)}; {_register_hint(reg, s)}"
             )
         check_keys(_as_mapping(v, f"{where}: stages.{s}"), StageFile, f"{where}: stages.{s}")
-        check_container_keys(v, StageFile, f"{where}: stages.{s}")
     mix_names = [n for n, _ in mix_entries]
     for d in cli_datasets:
         if d not in mix_names:

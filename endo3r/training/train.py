@@ -26,10 +26,10 @@ import logging
 import signal
 import sys
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, get_args, get_origin, get_type_hints
+from typing import Any
 
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -143,8 +143,7 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
     log.info("recipe: %s%s", " + ".join(recipe), f" + command line ({', '.join(sorted(_flatten(cli)))})" if cli else "")
     cfg = OmegaConf.structured(TrainConfig)
     for where, layer in layers:
-        check_keys(layer, TrainConfig, where)
-        check_list_keys(layer, TrainConfig, where)
+        check_keys(layer, TrainConfig, where, key_value_lists=True)
         try:
             cfg = OmegaConf.merge(cfg, layer)
         except OmegaConfBaseException as e:
@@ -157,36 +156,6 @@ def compose(overrides: list[str] | None = None, train_dir: Path | str | None = N
     if exp != "default" and not exp_path.is_file():
         log.warning("%s", missing_recipe_message(out, exp_path))
     return out
-
-
-def check_list_keys(layer: Mapping[str, Any], schema: type, where: str, prefix: str = "") -> None:
-    """Refuse a mapping given to a list key (`model_overrides.enc_depth=1`, `model_overrides={enc_depth: 1}`):
-    omegaconf's merge would fail on it with a bare "Cannot merge incompatible container types" TypeError.
-
-    Raises:
-        ValueError: naming `where`, the key and the list it expects (built from the mapping given).
-    """
-    types = get_type_hints(schema)
-    for f in dataclasses.fields(schema):
-        value, kind, key = layer.get(f.name), types[f.name], f"{prefix}{f.name}"
-        if not isinstance(value, Mapping):
-            continue
-        if dataclasses.is_dataclass(kind):
-            check_list_keys(value, kind, where, f"{key}.")
-            continue
-        lists = [t for t in (kind, *get_args(kind)) if get_origin(t) is list]  # list[...], list[...] | None
-        if not lists:
-            continue
-        if get_args(lists[0]) == (str,):  # the key=value override lists: the mapping's entries, as items
-            # `{enc_depth:1}` without a space is YAML for the key "enc_depth:1" with no value
-            entries = _flatten(value).items()
-            shown = ",".join(f"{k}={v}" if v is not None else str(k).replace(":", "=", 1) for k, v in entries)
-        else:
-            shown = "<value>,<value>"
-        raise ValueError(
-            f"{where}: config key {key} is a list, got a mapping ({key}.<name>=... or {key}={{...}}); give it "
-            f"as {key}=[{shown}] (in a YAML file: `{key.rsplit('.', 1)[-1]}: [{shown}]`)"
-        )
 
 
 def _shown(path: Path) -> str:

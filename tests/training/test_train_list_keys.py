@@ -54,3 +54,15 @@ def test_the_list_form_still_works_and_a_recipe_file_is_named(tmp_path):
 def test_the_command_line_prints_it_as_an_input_error(capsys):
     assert main(["model_overrides.enc_depth=1"]) == 2
     assert "error: command line: config key model_overrides is a list" in capsys.readouterr().err
+
+
+def test_a_list_for_a_section_names_the_section_and_its_keys():
+    # before, omegaconf's "Merge error: list is not a subclass of OptimConfig", naming neither the key nor its form
+    with pytest.raises(ValueError) as err:
+        compose(["optim=[1]"])
+    message = str(err.value)
+    assert message.startswith(
+        "command line: config key optim is a mapping, got a list ([1]); give it as optim.<name>=<value> "
+        "(in a YAML file: `optim: {<name>: <value>}`); valid names: ["
+    )
+    assert "'betas'" in message and "'lr'" in message
