@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.data._common import pinhole_K
+from endo3r.data._common import check_K, pinhole_K
 from endo3r.export.staging import CARRY, RUN, check_not_cwd
 from endo3r.export.writer import ResultWriter, classify_entry, output_names, save_results
 from endo3r.frames import (
@@ -166,9 +166,7 @@ def _intrinsics_matrix(intrinsics) -> np.ndarray:
         return pinhole_K(K, "intrinsics")
     if K.shape != (3, 3):
         raise ValueError(f"intrinsics: expected [fx, fy, cx, cy] or a 3x3 matrix, got shape {K.shape}")
-    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1])):
-        raise ValueError(f"intrinsics: expected positive focal lengths and a last row [0, 0, 1], got {K.tolist()}")
-    return K
+    return check_K(K, "intrinsics")
 
 
 def _scale_hint(K: np.ndarray, w: int, h: int) -> str:

@@ -312,8 +312,48 @@ def as_matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     return arr
 
 
+def check_K(K: Any, source: str, error: type[Exception] = ValueError, values: Any = None) -> np.ndarray:
+    """`K` as a (3, 3) float64 pinhole intrinsics matrix: finite, with positive focal lengths and a last row
+    [0, 0, 1] (no skew check: no caller reads K[0, 1]).
+
+    Args:
+        K: the matrix (nested lists or an array).
+        source: where it came from (a file, an option key), named in the error.
+        error: what to raise: ValueError for a configuration option or an output folder, `DataError` for a raw
+            calibration file.
+        values: the [fx, fy, cx, cy] that `K` was built from (`pinhole_K`): a message then shows those, as the
+            user wrote them, rather than entries of a matrix they never wrote.
+
+    Raises:
+        `error`: not a 3x3 matrix of numbers, a non-finite entry, a focal length that is not positive (a zero focal
+            would divide every unprojection by zero; a negative one mirrors the image) or another last row (a
+            scaled homogeneous K: fx, fy, cx, cy read from it would be another camera).
+    """
+    try:
+        M = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise error(f"{source}: expected a 3x3 matrix of numbers, got {K!r}") from err
+    if M.shape != (3, 3):
+        raise error(f"{source}: expected a 3x3 matrix, got shape {M.shape}")
+    fx, fy = M[0, 0], M[1, 1]
+    nonfinite = np.argwhere(~np.isfinite(M))
+    if values is not None and (len(nonfinite) or not (fx > 0 and fy > 0)):
+        shown = ", ".join(f"{float(v):g}" for v in values)
+        raise error(
+            f"{source}: expected [fx, fy, cx, cy] of finite numbers with positive focal lengths fx, fy, got [{shown}]"
+        )
+    if len(nonfinite):
+        i, j = nonfinite[0]
+        raise error(f"{source}: expected finite intrinsics, got K[{i}, {j}] = {M[i, j]}")
+    if not (fx > 0 and fy > 0):
+        raise error(f"{source}: expected positive focal lengths, got fx = K[0, 0] = {fx}, fy = K[1, 1] = {fy}")
+    if not np.allclose(M[2], [0.0, 0.0, 1.0]):
+        raise error(f"{source}: expected a last row [0, 0, 1], got {M[2].tolist()}")
+    return M
+
+
 def pinhole_K(values: Any, source: str, error: type[Exception] = ValueError) -> np.ndarray:
-    """(3, 3) float64 pinhole intrinsics from [fx, fy, cx, cy] (pixels, no skew).
+    """(3, 3) float64 pinhole intrinsics from [fx, fy, cx, cy] (pixels, no skew), checked by `check_K`.
 
     Args:
         values: the four numbers, as an option or a calibration file gives them.
@@ -321,19 +361,13 @@ def pinhole_K(values: Any, source: str, error: type[Exception] = ValueError) -> 
         error: what to raise: ValueError for a configuration option, `DataError` for a raw calibration file.
 
     Raises:
-        `error`: not four numbers, a non-finite value, or a focal length that is not positive (a zero focal would
-            divide every unprojection by zero; a negative one mirrors the image).
+        `error`: not four numbers, a non-finite value, or a focal length that is not positive.
     """
     try:
         fx, fy, cx, cy = (float(v) for v in values)
     except (TypeError, ValueError) as err:
         raise error(f"{source}: expected [fx, fy, cx, cy], got {values!r}") from err
-    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
-        raise error(
-            f"{source}: expected [fx, fy, cx, cy] of finite numbers with positive focal lengths fx, fy, "
-            f"got [{fx:g}, {fy:g}, {cx:g}, {cy:g}]"
-        )
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return check_K([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], source, error, values=[fx, fy, cx, cy])
 
 
 def check_rigid(T: np.ndarray, where: str, tol: float = 1e-4) -> np.ndarray:

@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from endo3r.data._common import _SIGNATURES
+from endo3r.data._common import _SIGNATURES, check_K
 from endo3r.data.schema import DataError
 
 logger = logging.getLogger(__name__)
@@ -167,9 +167,9 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
 
     Raises:
         FileNotFoundError: a file the exporters need is missing (named; for images/ with the hint to rerun).
-        ValueError / DataError: a file is malformed (non-finite intrinsics or a focal length that is not positive, a
-            non-finite camera, a meta.json key of the wrong type) or the files disagree (frame count, image size),
-            naming the file (and the meta.json key or trajectory.txt line).
+        ValueError / DataError: a file is malformed (intrinsics not finite, with a focal length that is not positive
+            or a last row other than [0, 0, 1], a non-finite camera, a meta.json key of the wrong type) or the files
+            disagree (frame count, image size), naming the file (and the meta.json key or trajectory.txt line).
     """
     from endo3r.data.stereomis import read_tum
 
@@ -182,9 +182,9 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
         K = np.loadtxt(_require(root / "K.txt", "K.txt (3x3 intrinsics)"), dtype=np.float64, ndmin=2)
     except ValueError as err:  # numpy's message names neither the file nor what it should hold
         raise ValueError(f"{root / 'K.txt'}: expected a 3x3 matrix of numbers ({err})") from err
-    if K.shape != (3, 3):
-        raise ValueError(f"{root / 'K.txt'}: expected a 3x3 matrix, got shape {K.shape}")
-    _check_intrinsics(K, root / "K.txt")
+    # the last row is checked too: the exporters write fx, fy, cx, cy alone, so a K.txt with another last row (a
+    # scaled homogeneous K) would export as another camera than the one it holds
+    K = check_K(K, str(root / "K.txt"))
     ply = _require(root / "points.ply", "points.ply (fused point cloud)")
     trajectory = _require(root / "trajectory.txt", "trajectory.txt (TUM camera-to-world)")
     times, T_wc = read_tum(trajectory, 1.0)
@@ -250,19 +250,6 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
 def _is_int(value: object) -> bool:
     """Whether a JSON value is an integer (JSON true / false load as bool, an int subclass)."""
     return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _check_intrinsics(K: np.ndarray, path: Path) -> None:
-    """Refuse intrinsics with a non-finite entry or a focal length that is not positive: they would export as a
-    bogus COLMAP / nerfstudio camera."""
-    nonfinite = np.argwhere(~np.isfinite(K))
-    if len(nonfinite):
-        i, j = nonfinite[0]
-        raise ValueError(f"{path}: expected finite intrinsics, got K[{i}, {j}] = {K[i, j]}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise ValueError(
-            f"{path}: expected positive focal lengths, got fx = K[0, 0] = {K[0, 0]}, fy = K[1, 1] = {K[1, 1]}"
-        )
 
 
 def _check_finite_poses(path: Path, times: np.ndarray, T_wc: np.ndarray) -> None:

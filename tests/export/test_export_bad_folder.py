@@ -54,6 +54,7 @@ def _refused(folder, *words):
         ((1, 1), -40.0, "fy = K[1, 1] = -40.0"),
         ((0, 2), np.nan, "finite intrinsics, got K[0, 2] = nan"),
         ((1, 2), np.inf, "K[1, 2] = inf"),
+        ((2, 2), 2.0, "expected a last row [0, 0, 1], got [0.0, 0.0, 2.0]"),  # fx / 2 in pixels: another camera
     ],
 )
 def test_intrinsics_that_are_not_finite_or_have_no_positive_focal_are_refused(folder, entry, value, what):
