@@ -70,10 +70,40 @@ def count_frames(path: Path) -> int:
     return n
 
 
-def check_frame_count(path: Path, info: VideoInfo, expected: int, what: str) -> None:
-    """DataError when the container's frame count is known and differs from `expected` (`what` counts them)."""
-    if info.n_frames >= 0 and info.n_frames != expected:
-        raise DataError(f"{path}: video has {info.n_frames} frames but {what} has {expected}; expected them to match")
+def check_frame_count(
+    path: Path, info: VideoInfo, expected: int, what: str, longer: str = "error", counting: str = ""
+) -> None:
+    """DataError when the container's frame count is known and differs from `expected` (`what` counts them).
+
+    Args:
+        longer: "error": a longer video is refused too; "warn": a longer video is read up to its first `expected`
+            frames, with a warning naming how many are dropped (StereoMIS, whose frames past the last pose have
+            none), and only a shorter one is refused.
+        counting: what `expected` counts, named after the number ("poses"); "" names nothing.
+    """
+    if longer not in ("error", "warn"):
+        raise ValueError(f"check_frame_count: longer must be 'error' or 'warn', got {longer!r}")
+    n = info.n_frames
+    if n < 0 or n == expected:
+        return
+    count = f"{expected} {counting}" if counting else str(expected)
+    if longer == "warn" and n > expected:
+        log.warning(
+            "%s: video has %d frames, %s has %s; the %d frame(s) past the first %d are dropped",
+            path,
+            n,
+            what,
+            count,
+            n - expected,
+            expected,
+        )
+        return
+    why = (
+        "them to match"
+        if longer == "error"
+        else f"at least {expected} frames (the frames of a longer video past the first {expected} are dropped)"
+    )
+    raise DataError(f"{path}: video has {n} frames but {what} has {count}; expected {why}")
 
 
 def iter_video(path: Path, n_frames: int | None = None, stride: int = 1, short_ok: int = 0) -> Iterator[np.ndarray]:

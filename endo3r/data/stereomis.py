@@ -35,7 +35,6 @@ outside `baseline_range_mm`, 1 .. 30 mm by default, is rejected as a file in oth
 from __future__ import annotations
 
 import configparser
-import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,10 +54,8 @@ from endo3r.data._common import (
     safe_id,
     split_folders,
 )
-from endo3r.data._video import iter_video, split_stacked, video_info
+from endo3r.data._video import check_frame_count, iter_video, split_stacked, video_info
 from endo3r.data.schema import DataError, Frame, Sequence, StereoCalibration, isolate
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -297,20 +294,7 @@ class StereoMisDataset:
         stereo = read_calibration(seq / o.calibration, self.baseline_range)
         ts, T_wc = read_tum(seq / o.groundtruth, o.translation_scale_mm)
         info = video_info(videos[0])
-        if info.n_frames > len(T_wc):
-            log.warning(
-                "%s: video has %d frames, %s has %d poses; the %d frame(s) past the last pose are dropped",
-                videos[0],
-                info.n_frames,
-                seq / o.groundtruth,
-                len(T_wc),
-                info.n_frames - len(T_wc),
-            )
-        elif info.n_frames >= 0 and info.n_frames < len(T_wc):
-            raise DataError(
-                f"{videos[0]}: video has {info.n_frames} frames but {seq / o.groundtruth} has {len(T_wc)} poses; "
-                "expected a pose per frame (a longer video is read up to its last pose)"
-            )
+        check_frame_count(videos[0], info, len(T_wc), str(seq / o.groundtruth), longer="warn", counting="poses")
         if (info.width, info.height // 2) != stereo.image_size:
             raise DataError(
                 f"{videos[0]}: {info.width}x{info.height} stacked frames, expected "
