@@ -295,7 +295,8 @@ def _check_container(key: str, name: str, value: Any, hint: Any, where: str, key
     bare "Cannot merge incompatible container types" TypeError that names neither the key nor the layer.
 
     Args:
-        key: the dotted key within the layer (`optim.betas`); name: its last part, the key in a YAML mapping.
+        key: the dotted key within the layer (`optim.betas`), as the command line writes it.
+        name: its last part, as a YAML mapping writes it (`betas`).
 
     Raises:
         ValueError: naming `where`, the key and the form it takes (built from the value given where it can be).
