@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from endo3r import paths
 from endo3r.cli import error_line, prepare_line
+from endo3r.data._common import check_K
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
 
 logger = logging.getLogger(__name__)
@@ -142,18 +143,6 @@ def _check_image(image: np.ndarray | None, what: str, where: str) -> None:
         raise DataError(f"{where}: {what} is {desc}, expected RGB uint8 (H, W, 3)")
 
 
-def _check_K(K: np.ndarray, where: str) -> None:
-    K = np.asarray(K)
-    if K.shape != (3, 3):
-        raise DataError(f"{where}: K has shape {K.shape}, expected (3, 3)")
-    if not np.all(np.isfinite(K)):
-        raise DataError(f"{where}: K is not finite: {K.tolist()}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise DataError(f"{where}: K has focals fx={K[0, 0]:g} fy={K[1, 1]:g}, expected both > 0")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0], atol=1e-6):
-        raise DataError(f"{where}: K's last row is {K[2].tolist()}, expected [0, 0, 1]")
-
-
 def _check_depth(depth: np.ndarray, hw: tuple[int, int], where: str) -> float:
     """Check one depth_gt map; returns its fraction of pixels > 0."""
     depth = np.asarray(depth)
@@ -201,7 +190,7 @@ def _check_frame(frame: Frame, first_hw: tuple[int, int] | None, where: str, rep
             rh, rw = frame.image_right.shape[:2]
             raise DataError(f"{where}: right image is {rw}x{rh}, left is {hw[1]}x{hw[0]} (expected equal)")
     if frame.K is not None:
-        _check_K(frame.K, where)
+        check_K(frame.K, f"{where}: K", DataError)
     valid = None if frame.depth_gt is None else _check_depth(frame.depth_gt, hw, where)
     if frame.T_wc is not None:
         _check_T_wc(frame.T_wc, where)
@@ -227,8 +216,9 @@ def check_sequence(seq: Sequence, frames: str | int = "ends") -> SequenceReport:
     Every frame is decoded by the adapter (the `Sequence` interface is sequential), and the cheap checks run on
     all of them: frame indices 0, 1, 2, ..., timestamps strictly increasing, as many frames as `len(seq)`. The
     frames `frames` selects also get the full checks: left image RGB uint8 (H, W, 3) of frame 0's size, right image
-    (if any) of the same size, `K` 3x3 finite with positive focals, `depth_gt` finite >= 0 of the image's (H, W),
-    `T_wc` finite with a rotation (orthonormal to 1e-4, det 1).
+    (if any) of the same size, `K` 3x3 finite with positive focals and a last row [0, 0, 1] (`check_K`, the check
+    of every K the package reads), `depth_gt` finite >= 0 of the image's (H, W), `T_wc` finite with a rotation
+    (orthonormal to 1e-4, det 1).
 
     Args:
         seq: an adapter's sequence (a `BrokenSequence` reports its listing error).

@@ -39,9 +39,18 @@ def test_frames_must_be_a_whole_number_as_written():
     ("override", "message"),
     [
         ({"image": np.zeros((H, W, 4), np.uint8)}, f"left image is uint8 ({H}, {W}, 4), expected RGB uint8"),
-        ({"K": np.diag([500.0, 0.0, 1.0])}, "K has focals fx=500 fy=0, expected both > 0"),
-        ({"K": np.array([[500.0, 0, 64], [0, 500.0, 48], [0, 0, 2.0]])}, "K's last row is [0.0, 0.0, 2.0]"),
-        ({"K": np.array([[500.0, 0, np.nan], [0, 500.0, 48], [0, 0, 1.0]])}, "K is not finite"),
+        (
+            {"K": np.diag([500.0, 0.0, 1.0])},
+            "K: expected positive focal lengths, got fx = K[0, 0] = 500.0, fy = K[1, 1] = 0.0",
+        ),
+        (
+            {"K": np.array([[500.0, 0, 64], [0, 500.0, 48], [0, 0, 2.0]])},
+            "K: expected a last row [0, 0, 1], got [0.0, 0.0, 2.0]",
+        ),
+        (
+            {"K": np.array([[500.0, 0, np.nan], [0, 500.0, 48], [0, 0, 1.0]])},
+            "K: expected finite intrinsics, got K[0, 2] = nan",
+        ),
     ],
 )
 def test_each_bad_image_or_K_is_named(clip, override, message):
