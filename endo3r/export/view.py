@@ -45,7 +45,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from endo3r.data._common import rotation_to_quat
+from endo3r.data._common import check_K, rotation_to_quat
 from endo3r.data.schema import DataError
 from endo3r.export.ply import read_ply
 from endo3r.export.scene import ReconstructionFolder, load_reconstruction_folder
@@ -93,11 +93,13 @@ def frustum_fov_aspect(K: np.ndarray, size_hw: tuple[int, int]) -> tuple[float, 
         (fov, aspect): the vertical field of view 2 atan(H / (2 fy)) in radians, and tan(fov_x / 2) / tan(fov_y / 2)
         = (W / fx) / (H / fy), which viser multiplies into the vertical half-extent to get the horizontal one
         (W / H only when fx == fy).
+
+    Raises:
+        ValueError: `K` fails `check_K` (a focal that is not positive would give no frustum, or a mirrored one).
     """
     H, W = size_hw
+    K = check_K(K, "K")
     fx, fy = float(K[0, 0]), float(K[1, 1])
-    if not (fx > 0 and fy > 0):
-        raise ValueError(f"K: expected positive focal lengths, got fx={fx}, fy={fy}")
     return 2.0 * float(np.arctan(H / (2.0 * fy))), (W / fx) / (H / fy)
 
 

@@ -274,7 +274,8 @@ def folder(clip, tmp_path_factory):
 
 
 def test_frustum_shape_of_non_square_pixels_and_refused_focals():
-    """fx != fy: the vertical angle comes from fy and H, the aspect is tan(fov_x / 2) / tan(fov_y / 2), not W / H."""
+    """fx != fy: the vertical angle comes from fy and H, the aspect is tan(fov_x / 2) / tan(fov_y / 2), not W / H;
+    a K that `check_K` refuses gives no frustum."""
     K = np.array([[100.0, 0, 30], [0, 50.0, 20], [0, 0, 1]])
     fov, aspect = frustum_fov_aspect(K, (40, 60))
     assert fov == pytest.approx(2 * np.arctan(40 / 100))  # H / (2 fy) = 0.4
@@ -284,6 +285,9 @@ def test_frustum_shape_of_non_square_pixels_and_refused_focals():
         K_bad[row, row] = focal
         with pytest.raises(ValueError, match="positive focal lengths"):
             frustum_fov_aspect(K_bad, (40, 60))
+    scaled = 2.0 * K  # a homogeneous scale: fx, fy read from it would be another camera's
+    with pytest.raises(ValueError, match=r"^K: expected a last row \[0, 0, 1\], got \[0\.0, 0\.0, 2\.0\]$"):
+        frustum_fov_aspect(scaled, (40, 60))
 
 
 def test_unprojection_keeps_only_finite_positive_depths_at_their_pixels():
