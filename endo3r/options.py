@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import difflib
 import inspect
 import json
 import logging
@@ -29,7 +28,7 @@ from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
 
 from endo3r.cli import print_help
 from endo3r.model.endo3r import Endo3R
-from pipeline.config import config_error_line, parse_overrides
+from pipeline.config import check_keys, config_error_line, parse_overrides
 
 if TYPE_CHECKING:  # endo3r.reconstruct imports this module (its CLI schema subclasses ReconstructorOptions)
     from endo3r.model.checkpoint import LoadReport
@@ -346,45 +345,27 @@ def options_help(schema: type, prog: str, values: dict | None = None) -> str:
     return "\n".join(lines)
 
 
-def _unknown_key_error(prog: str, key: str, valid: list[str]) -> ValueError:
-    close = difflib.get_close_matches(key, valid, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return ValueError(f"{prog}: unknown key {key!r}{hint}; valid keys: {', '.join(valid)} (see {prog} --help)")
-
-
-def _check_keys(given: dict, schema: type, prog: str, prefix: str = "") -> None:
-    """Refuse keys `schema` lacks (naming the valid ones and the closest) and dotted keys into list fields."""
-    types = _field_types(schema)
-    fields = {f.name: f for f in dataclasses.fields(schema)}
-    for key, value in given.items():
-        if key not in fields:
-            raise _unknown_key_error(prog, prefix + str(key), [prefix + k for k in fields])
-        sub = _nested_schema(types[key])
-        if sub is not None and isinstance(value, dict):
-            _check_keys(value, sub, prog, f"{prefix}{key}.")
-        elif isinstance(value, dict) and _type_text(fields[key]).startswith("list"):
-            raise ValueError(
-                f"{prog}: {prefix}{key} is a list ({_type_text(fields[key])}): give it whole, e.g. "
-                f"{prefix}{key}=[a,b], not {prefix}{key}.<something>=..."
-            )
-
-
 def parse_options(schema: type, argv: list[str], prog: str):
     """`key=value` arguments into the dataclass `schema`.
 
-    `-h` / `--help` prints `options_help` and exits 0; an unknown key fails naming the valid keys and the closest
-    one.
+    `-h` / `--help` prints `options_help` and exits 0; the keys go through `pipeline.config.check_keys`, the one
+    check of a config layer's keys that prepare and training use too: an unknown key fails naming the valid keys
+    and the closest one, a mapping given to a list key or a list to a mapping key names the key and its form.
 
     Raises:
         SystemExit: (code 0) after printing the help.
-        ValueError: an argument that is not key=value, an unknown key, or a value omegaconf refuses (naming `prog`).
+        ValueError: an argument that is not key=value, an unknown key, a container of the wrong kind, or a value
+            omegaconf refuses (naming `prog`, pointing at its --help).
     """
     argv = [str(a) for a in argv]
     if any(a in HELP_FLAGS for a in argv):
         print_help(options_help(schema, prog))
         raise SystemExit(0)
     given = parse_overrides(argv, prog, resolve=False, hint=f"see {prog} --help")
-    _check_keys(given, schema, prog)
+    try:
+        check_keys(given, schema, prog)
+    except ValueError as err:
+        raise ValueError(f"{err} (see {prog} --help)") from err
     try:
         cfg = OmegaConf.merge(OmegaConf.structured(schema), given)
         return OmegaConf.to_object(cfg)  # the schema's instance, nested dataclasses as instances too

@@ -62,7 +62,7 @@ def test_key_value_commands_print_their_options_on_help(command, field, capsys):
 def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
     assert main(["check", "framez=all"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "unknown key 'framez' (did you mean 'frames'?)" in err and "valid keys:" in err
+    assert "\n" not in err and "unknown key 'framez'; valid keys:" in err and "did you mean 'frames'?" in err
 
 
 def test_train_answers_help_with_its_nested_options(capsys):
@@ -108,7 +108,7 @@ def test_pipeline_commands_read_the_projects_configs_from_any_folder(tmp_path, m
     ("argv", "line"),
     [
         (["demo", "foo"], "endo3r demo: error: override 'foo' must look like key=value (see endo3r.demo --help)"),
-        (["reconstruct", "bad=1"], "endo3r reconstruct: error: unknown key 'bad'; valid keys: ckpt, "),
+        (["reconstruct", "bad=1"], "endo3r reconstruct: error: unknown key 'bad'; valid keys: ['ckpt', "),
         (["eval", "x"], "endo3r eval: error: override 'x' must look like key=value (see endo3r.evaluation.evaluate"),
     ],
 )

@@ -97,12 +97,13 @@ def test_unknown_key_lists_the_valid_keys_and_the_closest():
     with pytest.raises(ValueError) as err:
         parse_options(CheckOptions, ["framez=all"], "endo3r.data.check")
     msg = str(err.value)
-    assert msg.startswith("endo3r.data.check: unknown key 'framez' (did you mean 'frames'?)")
-    assert "valid keys: mix, dataset, datasets, frames, configs_dir, root" in msg
-    with pytest.raises(ValueError, match=r"unknown key 'zzz'; valid keys: alpha, names, inner, label"):
+    assert msg.startswith("endo3r.data.check: unknown key 'framez'; valid keys: ")
+    assert "['configs_dir', 'dataset', 'datasets', 'frames', 'mix', 'root']" in msg
+    assert msg.endswith("did you mean 'frames'? (see endo3r.data.check --help)")
+    with pytest.raises(ValueError, match=r"^prog: unknown key 'zzz'; valid keys: \['alpha', 'inner', 'label', 'names'"):
         parse_options(Child, ["zzz=1"], "prog")
     with pytest.raises(
-        ValueError, match=r"unknown key 'inner.dept' \(did you mean 'inner.depth'\?\); valid keys: inner.depth"
+        ValueError, match=r"^prog\.inner: unknown key 'dept'; valid keys: \['depth'\]; did you mean 'depth'\?"
     ):
         parse_options(Child, ["label=x", "inner.dept=3"], "prog")
 
@@ -113,10 +114,24 @@ def test_other_argument_errors_name_the_argument():
         parse_options(Child, ["clip.mp4"], "prog")
     with pytest.raises(ValueError, match=r"^prog: override '=1' must look like key=value \(see prog --help\)$"):
         parse_options(Child, ["label=x", "=1"], "prog")
-    with pytest.raises(ValueError, match=r"names is a list \(list\[str\]\): give it whole, e.g. names=\[a,b\]"):
+    with pytest.raises(ValueError, match=r"^prog: config key names is a list, got a mapping .*give it as names=\[a\]"):
         parse_options(Child, ["label=x", "names.first=a"], "prog")
     with pytest.raises(ValueError, match="prog: .*label"):  # the mandatory field left unset
         parse_options(Child, [], "prog")
+
+
+def test_a_list_for_a_mapping_option_names_the_key():
+    """omegaconf's own merge error ("Cannot merge incompatible container types") names neither key nor form."""
+    with pytest.raises(
+        ValueError,
+        match=r"^endo3r\.reconstruct: config key policy_params is a mapping, got a list \(\[1, 2\]\); give it as "
+        r"policy_params\.<name>=<value> .*\(see endo3r\.reconstruct --help\)$",
+    ):
+        parse_options(ReconstructorOptions, ["policy_params=[1,2]"], "endo3r.reconstruct")
+    with pytest.raises(
+        ValueError, match=r"^prog: config key inner is a mapping, got a list .*valid names: \['depth'\]"
+    ):
+        parse_options(Child, ["label=x", "inner=[3]"], "prog")
 
 
 def test_values_parse_into_the_schema_nested_ones_too():
