@@ -313,7 +313,12 @@ def check_max_frames(max_frames, what: str = "max_frames") -> int | None:
     return int(max_frames)
 
 
-class FrameSizeError(ValueError):
+class StreamInputError(ValueError):
+    """Frames a stream cannot reconstruct, whatever the model: fewer than 2 of them, or sizes that differ. A caller
+    that reconstructs many streams (evaluation) records it as that stream's failure and goes on with the others."""
+
+
+class FrameSizeError(StreamInputError):
     """A frame whose size differs from its stream's first frame (`Reconstructor.step`)."""
 
     def __init__(self, index: int, hw: tuple[int, int], first_hw: tuple[int, int], message: str):
@@ -812,7 +817,7 @@ class Reconstructor:
                 if source is None:
                     raise
                 # a file or folder: say so in its terms (which file, which frame), not step()'s reset() advice
-                raise ValueError(source.size_error(i, err.hw, err.first_hw)) from err
+                raise StreamInputError(source.size_error(i, err.hw, err.first_hw)) from err
             if res is not None:
                 produced += 1
                 yield res
@@ -823,7 +828,7 @@ class Reconstructor:
             name = source.source if source is not None else "the input frames"
             stride = getattr(source, "stride", 1)
             given = f" (stride={stride} kept {seen} of its {source.frames_read} frames)" if stride != 1 else ""
-            raise ValueError(f"{name}: needs at least 2 frames to reconstruct{given}")
+            raise StreamInputError(f"{name}: needs at least 2 frames to reconstruct{given}")
 
     def run(
         self, source: str | Path | FrameSource | Iterable[np.ndarray], max_frames: int | None = None

@@ -33,16 +33,13 @@ import numpy as np
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.h5io import FramesH5Writer
-from endo3r.backends.rectify import Rectifier, RectifyParams, crop_intrinsics, crop_resize
+from endo3r.backends.rectify import DEPTH_NEAREST, Rectifier, RectifyParams, crop_intrinsics, crop_resize
 from endo3r.backends.undistort import undistort_maps
 from endo3r.data.schema import ColmapCamera, DataError, OmniCamera, Sequence
 from pipeline import StageSpec, UnitContext
 from stages._io import frame_bar
 
 NAME = "rectify"
-# Nearest neighbour by pixel centres, as K is moved (crop_intrinsics): plain INTER_NEAREST takes source pixel
-# floor(u * s), which is (s - 1) / 2 source px (0.375 working px at s = 4) up-left of where K says pixel u looks.
-_NEAREST = cv2.INTER_NEAREST_EXACT
 
 
 @dataclass
@@ -184,7 +181,7 @@ def run_unit(ctx: UnitContext) -> dict:
                     # 0 = unknown, as rectify_depth gives on the stereo path: NaN / inf / <= 0 never become labels.
                     depth = np.asarray(depth, np.float32)
                     depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
-                    depth = crop_resize(depth, (p.height, p.width), _NEAREST)
+                    depth = crop_resize(depth, (p.height, p.width), DEPTH_NEAREST)
             out.append("left", left[None])
             counts["left"] += 1
             if fov_est is not None:
@@ -207,7 +204,7 @@ def run_unit(ctx: UnitContext) -> dict:
         if rect is not None:
             covered = np.asarray(rect.valid_left, bool)
         elif undistort is not None:
-            covered = crop_resize(undistort.valid.astype(np.uint8), (p.height, p.width), _NEAREST) > 0
+            covered = crop_resize(undistort.valid.astype(np.uint8), (p.height, p.width), DEPTH_NEAREST) > 0
         else:
             covered = np.ones((p.height, p.width), bool)
         inside = fov_est.mask if fov_est is not None else np.ones_like(covered)

@@ -272,10 +272,16 @@ class Rectifier:
         return z_rect.astype(np.float32)
 
 
+DEPTH_NEAREST = cv2.INTER_NEAREST_EXACT
+"""How depth maps are resized beside their INTER_AREA image: nearest neighbour by pixel centres, as K is moved
+(`crop_intrinsics`). Plain INTER_NEAREST takes source pixel floor(u * s), which is (s - 1) / 2 source px (0.375
+working px at s = 4) up-left of where the image's pixel u looks; depth must not be blended across edges either."""
+
+
 def crop_resize(array: np.ndarray, size_hw: tuple[int, int], interpolation: int) -> np.ndarray:
     """Centre-crop an (H, W[, C]) array to the aspect ratio of `size_hw`, then resize to it.
 
-    The same crop for images (INTER_AREA) and their ground-truth depth (INTER_NEAREST: depth must not be blended).
+    The same crop for images (INTER_AREA) and their ground-truth depth (`DEPTH_NEAREST`).
     """
     th, tw = size_hw
     h, w = array.shape[:2]

@@ -18,14 +18,17 @@ Which frames are scored (`frame_source`):
   dataset no mix prepares (e.g. Hamlyn, whose release is already rectified).
 
 Every sequence's left frames go through `endo3r.reconstruct.Reconstructor` (resized to the model input) and the
-predicted `T_wc` is compared with the GT `T_wc`. The GT depth goes where each protocol scores: for protocols on
-the prediction's grid it is cropped and resized (nearest) the same way as the image; for protocols at the GT's
-resolution (`per_frame_median`, EndoDAC) it is kept as it is and scored frame by frame as predictions arrive
-(a streaming predictor holds at most its lag of full-resolution GT frames). A protocol with an input crop
-(`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn / C3VD boxes) gets its own predictor run on the cropped frames
-where the crop applies (a frame the crop does not fit fails that protocol alone, under `depth_failed`); pose
-metrics come from the uncropped run when there is one. Writes `<out>/summary.json` (config, evaluated frames, the
-checkpoint's training step when it records one, overall, per sequence), `<out>/sequences/<id>.json` and
+predicted `T_wc` is compared with the GT `T_wc`. The camera's K is estimated from the predicted pointmaps, as the paper
+evaluates (no calibration): the principal point sits at the image centre, so a dataset whose K has it elsewhere (a
+rectified rig's often does) scores below what its calibration would allow, by design (`intrinsics=` is refused here).
+The GT depth goes where each protocol scores: for protocols on the prediction's grid it is cropped and resized (nearest
+by pixel centres, `DEPTH_NEAREST`) the same way as the image; for protocols at the GT's resolution (`per_frame_median`,
+EndoDAC) it is kept as it is and scored frame by frame as predictions arrive (a streaming predictor holds at most its
+lag of full-resolution GT frames). A protocol with an input crop (`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn /
+C3VD boxes) gets its own predictor run on the cropped frames where the crop applies (a frame the crop does not fit fails
+that protocol alone, under `depth_failed`); pose metrics come from the uncropped run when there is one. Writes
+`<out>/summary.json` (config, evaluated frames, the checkpoint's training step when it records one, overall, per
+sequence), `<out>/sequences/<id>.json` and
 `<out>/results.md`. Every depth
 average over frames (per sequence and overall) comes with `ci95`, its 95% Student-t interval over those frames as
 EndoDAC prints it (`endo3r.evaluation.metrics.metric_intervals`: n, t, and per metric half_width / lo / hi, null
@@ -49,13 +52,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Protocol
 
-import cv2
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from endo3r import paths
-from endo3r.backends.rectify import crop_resize
+from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
 from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
 from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
@@ -139,8 +141,13 @@ class ReconstructorPredictor:
     def stream(self, images: Iterable[np.ndarray]) -> Iterator[FramePrediction]:
         """Each frame's depth and camera as soon as the online loop has it (one frame behind the input, two with
         `pipeline=true`)."""
-        for r in self.rec.stream(images):  # keep only what is scored: a long sequence's pointmaps never pile up
-            yield FramePrediction(depth=r.depth, T_wc=r.T_wc, pose_ok=bool(r.pose_ok))
+        from endo3r.reconstruct import StreamInputError
+
+        try:
+            for r in self.rec.stream(images):  # keep only what is scored: a long sequence's pointmaps never pile up
+                yield FramePrediction(depth=r.depth, T_wc=r.T_wc, pose_ok=bool(r.pose_ok))
+        except StreamInputError as err:  # the sequence's own frames (a 1-frame unit): it fails, the others go on
+            raise DataError(str(err)) from err
 
     def __call__(self, images: Iterable[np.ndarray]) -> SequencePrediction:
         frames = list(self.stream(images))
@@ -211,7 +218,7 @@ def _stream(
         small = full = None
         if depth is not None:
             depth = np.asarray(depth, dtype=np.float32)
-            small = crop_resize(depth, size_hw, cv2.INTER_NEAREST) if keep_small else None
+            small = crop_resize(depth, size_hw, DEPTH_NEAREST) if keep_small else None
             full = np.array(depth) if keep_full else None  # a copy: a view would pin the whole raw frame
         sink["pending"].append(_PendingFrame(small, full, frame.T_wc))
         yield image

@@ -4,12 +4,11 @@ import json
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from endo3r.backends.rectify import crop_resize
+from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
 from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences, main, open_eval_dataset
 
@@ -86,7 +85,7 @@ class _Oracle:
 
     def __call__(self, images):
         n = sum(1 for _ in images)  # the evaluation records GT while the images are consumed
-        depth = np.stack([crop_resize(d, self.size_hw, cv2.INTER_NEAREST) * 3.0 for d in self.depth[:n]])
+        depth = np.stack([crop_resize(d, self.size_hw, DEPTH_NEAREST) * 3.0 for d in self.depth[:n]])
         T = self.T_wc[:n].copy()
         R = Rotation.from_rotvec([0.1, 0.4, -0.2]).as_matrix()
         T[:, :3, :3] = R @ T[:, :3, :3]

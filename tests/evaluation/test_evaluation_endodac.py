@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from endo3r.backends.rectify import crop_resize
+from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
 from endo3r.data import open_dataset
 from endo3r.data.layouts import write_layout
 from endo3r.data.schema import DataError
@@ -108,7 +108,7 @@ def test_gt_window_is_the_crop_of_crop_resize(gt_hw, crop_hw):
     # crop_hw has the crop's own size, so crop_resize only crops and its output shows which pixels it kept
     grid = np.arange(gt_hw[0] * gt_hw[1], dtype=np.float64).reshape(gt_hw)
     y0, y1, x0, x1 = gt_window(gt_hw, crop_hw)
-    np.testing.assert_array_equal(crop_resize(grid, crop_hw, cv2.INTER_NEAREST), grid[y0:y1, x0:x1])
+    np.testing.assert_array_equal(crop_resize(grid, crop_hw, DEPTH_NEAREST), grid[y0:y1, x0:x1])
 
 
 def test_a_missing_prediction_is_counted_and_spread_like_bilinear_does():
@@ -246,7 +246,7 @@ def test_released_numbers_unchanged(synthetic_root):
             n = sum(1 for _ in images)
             rng = np.random.default_rng(0)
             d = [
-                crop_resize(g, self.size_hw, cv2.INTER_NEAREST) * 3.0 * rng.uniform(0.8, 1.2, self.size_hw)
+                crop_resize(g, self.size_hw, DEPTH_NEAREST) * 3.0 * rng.uniform(0.8, 1.2, self.size_hw)
                 for g in gt_depth[:n]
             ]
             return SequencePrediction(depth=np.stack(d), T_wc=clip["T_wc"][:n])
@@ -259,7 +259,7 @@ def test_released_numbers_unchanged(synthetic_root):
     lo, hi = 1e-4 * 1000.0, 100.0 * 1000.0
     p = [cv2.resize(x, (320, 256), interpolation=cv2.INTER_NEAREST).astype(np.float64) for x in preds]
     g = [
-        cv2.resize(crop_resize(x, (48, 64), cv2.INTER_NEAREST), (320, 256), interpolation=cv2.INTER_NEAREST).astype(
+        cv2.resize(crop_resize(x, (48, 64), DEPTH_NEAREST), (320, 256), interpolation=cv2.INTER_NEAREST).astype(
             np.float64
         )
         for x in gt_depth

@@ -2,13 +2,12 @@
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from endo3r.backends.h5io import FramesH5, write_frames_h5
-from endo3r.backends.rectify import crop_resize
+from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
 from endo3r.data.schema import DataError
 from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 from endo3r.evaluation.evaluate import (
@@ -77,7 +76,7 @@ class _RectifiedOracle:
 
     def __call__(self, images):
         n = sum(1 for _ in images)
-        depth = np.stack([crop_resize(d, self.size_hw, cv2.INTER_NEAREST) * 2.5 for d in self.depth[:n]])
+        depth = np.stack([crop_resize(d, self.size_hw, DEPTH_NEAREST) * 2.5 for d in self.depth[:n]])
         T = self.T_wc[:n].copy()
         R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
         T[:, :3, :3] = R @ T[:, :3, :3]
