@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from weakref import proxy
 
 import lightning as L
+from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
 from lightning.pytorch.callbacks import ModelCheckpoint
 
 log = logging.getLogger(__name__)
@@ -70,15 +72,20 @@ class ProgressLog(L.Callback):
 
 
 PARTIAL_SUFFIX = ".partial"
-"""Suffix of the name an interrupt checkpoint is written under before it is renamed to last.ckpt: not `*.ckpt`, so
-that `resume_checkpoint` never takes a file a kill cut short for a checkpoint."""
+"""Suffix of the name a checkpoint is written under before it is renamed to its own: not `*.ckpt`, so that
+`resume_checkpoint` never takes a file a kill cut short for a checkpoint."""
 
 
 class RunCheckpoint(ModelCheckpoint):
-    """`ModelCheckpoint` whose last.ckpt always holds the step training ended at, is never saved with non-finite
-    weights on an exception, and is the only file an exception's save writes (no `epoch=...` copy piles up), under a
-    temporary name first so that a save cut short keeps the previous last.ckpt (the periodic and end-of-training
-    saves go through Lightning's own writer).
+    """`ModelCheckpoint` whose every file is written under a temporary name in its folder and renamed into place,
+    whose last.ckpt always holds the step training ended at, which is never saved with non-finite weights on an
+    exception, and which writes only last.ckpt on an exception (no `epoch=...` copy piles up).
+
+    A periodic `epoch=E-step=S.ckpt`, last.ckpt and the end-of-training and exception saves are written as
+    `<name>.partial` and renamed by rank 0 (see `_save_checkpoint`), so a kill or a full disk during a write of up
+    to GBs leaves the previous file whole and no cut-short `*.ckpt` for `resume_checkpoint` to pick; a failed
+    write's temporary is removed. `save_last="link"` builds its link (or the copy it falls back to) the same way.
+    The folder must be local (a rename), and a checkpoint a single file (not a sharded strategy's folder).
 
     Lightning writes last.ckpt at the end of training only when the launch saved nothing before, so a run whose
     `max_steps` is not a multiple of `every_n_train_steps` kept the last periodic step: the final steps were lost
@@ -89,11 +96,19 @@ class RunCheckpoint(ModelCheckpoint):
     def state_key(self) -> str:
         return super().state_key.replace(type(self).__qualname__, ModelCheckpoint.__qualname__, 1)
 
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        super().setup(trainer, pl_module, stage)
+        if self.dirpath is not None and not _is_local_file_protocol(self.dirpath):
+            raise ValueError(
+                f"RunCheckpoint dirpath={self.dirpath}: expected a local folder (each checkpoint is renamed into "
+                "place there after its write)"
+            )
+
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         super().on_train_end(trainer, pl_module)
-        # _last_global_step_saved / _save_last_checkpoint: the base class's own bookkeeping of what it saved
+        # _last_global_step_saved: the base class's own bookkeeping of what it saved
         if self.save_last and trainer.global_step > 0 and self._last_global_step_saved != trainer.global_step:
-            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+            self._save_last_here(trainer)
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
         # The checkpoint saved on an exception becomes last.ckpt, the file a rerun resumes from: with non-finite
@@ -116,30 +131,60 @@ class RunCheckpoint(ModelCheckpoint):
         # Lightning saves this step twice, as `epoch=E-step=S.ckpt` and as last.ckpt, and never rotates the first:
         # each interrupt would leave one more file with the optimiser state (GBs for ViT-L). last.ckpt alone is
         # what a rerun resumes from (the newest step; ties go to it).
-        path = self._save_last_atomically(trainer)
+        path = self._save_last_here(trainer)
         if trainer.is_global_zero:
             log.info("%s: saved step %d to %s", type(exception).__name__, trainer.global_step, path)
 
-    def _save_last_atomically(self, trainer: L.Trainer) -> str:
-        """Save last.ckpt as `last.ckpt.partial` and rename it: a kill during the write (up to GBs, possibly copied
-        across file systems by the writer) leaves the previous last.ckpt whole. Returns last.ckpt's path."""
+    def _save_last_here(self, trainer: L.Trainer) -> str:
+        """Write this step to last.ckpt itself. Lightning's `_save_last_checkpoint` would, with save_last="link",
+        link last.ckpt to the newest file saved, an older step here. Returns last.ckpt's path."""
         path = self.format_checkpoint_name(self._monitor_candidates(trainer), self.CHECKPOINT_NAME_LAST)
         # set before the save, as the base class does: the callback's state in the file names it
         previous, self.last_model_path = self.last_model_path, path
-        partial = path + PARTIAL_SUFFIX
-        try:
-            trainer.save_checkpoint(partial, self.save_weights_only)  # every rank; rank 0 writes, then all wait
-        except BaseException:
-            if trainer.is_global_zero and os.path.isfile(partial):  # a full disk: free what the write took
-                os.remove(partial)
-            raise
-        if trainer.is_global_zero:
-            os.replace(partial, path)
-            for logger in trainer.loggers:
-                logger.after_save_checkpoint(proxy(self))
-        # the base class's bookkeeping of what it saved (see on_train_end)
-        self._last_global_step_saved = trainer.global_step
-        self._last_checkpoint_saved = path
+        self._save_checkpoint(trainer, path)
         if previous and self._should_remove_checkpoint(trainer, previous, path):
             self._remove_checkpoint(trainer, previous)
         return path
+
+    def _save_checkpoint(self, trainer: L.Trainer, filepath: str) -> None:
+        # Every save of the base class (periodic, top-k, last) and of this class comes through here.
+        partial = filepath + PARTIAL_SUFFIX
+        try:
+            trainer.save_checkpoint(partial, self.save_weights_only)  # every rank; rank 0 writes, then all wait
+        except BaseException:
+            if trainer.is_global_zero:  # a full disk: free what the write took
+                _remove_file(partial)
+            raise
+        if trainer.is_global_zero:
+            os.replace(partial, filepath)
+        trainer.strategy.barrier()  # no rank goes on before the file is under its name
+        # the base class's bookkeeping of what it saved
+        self._last_global_step_saved = trainer.global_step
+        self._last_checkpoint_saved = filepath
+        if trainer.is_global_zero:
+            for logger in trainer.loggers:
+                logger.after_save_checkpoint(proxy(self))
+
+    @staticmethod
+    def _link_checkpoint(trainer: L.Trainer, filepath: str, linkpath: str) -> None:
+        # Lightning removes last.ckpt before it links (a kill in between leaves none) and its copy fallback writes
+        # last.ckpt in place; a link or copy made beside it and renamed over it replaces it in one step.
+        if trainer.is_global_zero and os.path.abspath(filepath) != os.path.abspath(linkpath):
+            partial = linkpath + PARTIAL_SUFFIX
+            _remove_file(partial)  # os.symlink does not overwrite: a kill may have left one
+            try:
+                try:
+                    os.symlink(os.path.relpath(filepath, os.path.dirname(linkpath)), partial)
+                except OSError:  # no symbolic links here (Windows without the right): a copy, as Lightning does
+                    shutil.copy(filepath, partial)
+            except BaseException:
+                _remove_file(partial)
+                raise
+            os.replace(partial, linkpath)
+        trainer.strategy.barrier()
+
+
+def _remove_file(path: str) -> None:
+    """Remove a file or symbolic link if there is one."""
+    if os.path.islink(path) or os.path.isfile(path):
+        os.remove(path)

@@ -30,6 +30,13 @@ def _step(path) -> int:
     return torch.load(path, map_location="cpu", weights_only=True)["global_step"]
 
 
+def full_disk(self, checkpoint, path, storage_options=None):
+    """A `TorchCheckpointIO.save_checkpoint` that fails part-way through its file."""
+    with open(path, "wb") as f:
+        f.write(b"PK\x03\x04 cut short")
+    raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+
 def test_an_interrupt_writes_last_ckpt_once_under_a_temporary_name_and_resumes_from_it(shards, tmp_path, monkeypatch):
     writes, real = [], TorchCheckpointIO.save_checkpoint
 
@@ -53,11 +60,6 @@ def test_an_interrupt_save_cut_short_leaves_the_previous_last_ckpt_whole(shards,
     last = run_dir / "checkpoints" / "last.ckpt"
     run(_cfg(shards, run_dir, 1))
     assert _step(last) == 1
-
-    def full_disk(self, checkpoint, path, storage_options=None):
-        with open(path, "wb") as f:  # a writer that fails part-way through its file
-            f.write(b"PK\x03\x04 cut short")
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
     monkeypatch.setattr(TorchCheckpointIO, "save_checkpoint", full_disk)
     with pytest.raises(OSError, match="No space left"):

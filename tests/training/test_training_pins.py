@@ -57,7 +57,7 @@ def test_no_checkpoint_is_saved_on_an_exception_with_non_finite_weights(tmp_path
         next(iter(m.net.parameters())).fill_(float("nan"))
     saved = []
     cb = RunCheckpoint(dirpath=str(tmp_path), save_last=True, save_on_exception=True)
-    monkeypatch.setattr(cb, "_save_last_atomically", lambda trainer: saved.append(True))
+    monkeypatch.setattr(cb, "_save_last_here", lambda trainer: saved.append(True))
     # what deciding to save reads
     trainer = SimpleNamespace(fast_dev_run=False, sanity_checking=False, global_step=3, is_global_zero=True)
     cb.on_exception(trainer, m, FloatingPointError("nan"))
@@ -75,8 +75,7 @@ def test_last_ckpt_is_saved_at_the_step_training_ended(tmp_path, monkeypatch):
     monkeypatch.setattr("lightning.pytorch.callbacks.ModelCheckpoint.on_train_end", lambda self, *a, **k: None)
     cb = RunCheckpoint(dirpath=str(tmp_path), save_last=True, every_n_train_steps=4)
     saves = []
-    monkeypatch.setattr(cb, "_save_last_checkpoint", lambda trainer, candidates: saves.append(trainer.global_step))
-    monkeypatch.setattr(cb, "_monitor_candidates", lambda trainer: {})
+    monkeypatch.setattr(cb, "_save_last_here", lambda trainer: saves.append(trainer.global_step))
     cb._last_global_step_saved = 4
     cb.on_train_end(SimpleNamespace(global_step=6), None)
     assert saves == [6]
