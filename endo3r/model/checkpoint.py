@@ -146,8 +146,9 @@ def _load_mapped(path: Path, weights_only: bool):
             if "mmap" not in str(err) and "zipfile" not in str(err):
                 raise
             return torch.load(path, map_location="cpu", weights_only=weights_only)
-    # empty, truncated or not a torch file at all (IndexError: a legacy pickle cut after its first byte)
-    except (EOFError, RuntimeError, KeyError, IndexError) as err:
+    # empty, truncated or not a torch file at all (IndexError: a legacy pickle cut after its first byte; OSError
+    # EINVAL: torch's zip reader on a zip cut past its first 4 KiB, so nearly any cut-short checkpoint)
+    except (EOFError, RuntimeError, KeyError, IndexError, OSError) as err:
         raise ValueError(
             f"{path}: not a readable checkpoint ({type(err).__name__}: {err}); expected a file written by torch.save "
             "(a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt): re-download or re-export it"

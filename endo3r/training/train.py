@@ -395,21 +395,22 @@ def _loggers(run_dir: Path) -> list:
 
 
 def checkpoint_step(path: Path) -> int:
-    """The optimiser step a Lightning checkpoint was saved at (its `global_step`).
+    """The optimiser step a Lightning checkpoint was saved at (its `global_step`, from `read_checkpoint`).
 
     Raises:
-        ValueError: the file cannot be read as a checkpoint or has no `global_step`.
+        ValueError: the file cannot be read as a checkpoint or has no integer `global_step`.
     """
-    import torch
+    from endo3r.model.checkpoint import read_checkpoint
 
     try:
-        # mmap: only the few bytes of the step are read, not the weights and optimiser state
-        ckpt = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
-    except Exception as e:  # pickle, zip and unpickling errors come in many types
-        raise ValueError(f"{path}: cannot read it as a Lightning checkpoint ({type(e).__name__}: {e})") from e
-    step = ckpt.get("global_step") if isinstance(ckpt, dict) else None
-    if not isinstance(step, int):
-        raise ValueError(f"{path}: expected a Lightning checkpoint with an integer 'global_step', got {step!r}")
+        # memory-mapped: the weights and optimiser state (GBs for ViT-L) are not read, only the pickled structure
+        step = read_checkpoint(path).global_step
+    except FileNotFoundError as e:  # a save_last="link" last.ckpt whose target was removed
+        raise ValueError(f"{path}: cannot read it as a Lightning checkpoint (no file behind the name)") from e
+    except ValueError as e:
+        raise ValueError(f"{path}: cannot read it as a Lightning checkpoint ({e})") from e
+    if step is None:
+        raise ValueError(f"{path}: expected a Lightning checkpoint with an integer 'global_step', it records none")
     return step
 
 

@@ -217,7 +217,7 @@ def _ckpt(path: Path, step, **extra) -> Path:
 
 def test_checkpoint_step_reads_only_plain_checkpoints_with_an_integer_step(tmp_path):
     assert checkpoint_step(_ckpt(tmp_path / "a.ckpt", 12)) == 12
-    with pytest.raises(ValueError, match=r"integer 'global_step', got '12'"):
+    with pytest.raises(ValueError, match=r"integer 'global_step', it records none"):
         checkpoint_step(_ckpt(tmp_path / "b.ckpt", "12"))
     with pytest.raises(ValueError, match="cannot read it as a Lightning checkpoint"):
         checkpoint_step(_ckpt(tmp_path / "c.ckpt", 3, extra=Opaque()))
