@@ -833,7 +833,10 @@ def check_trainable(sources: list[PackSource], weights: dict[str, float], mix_fi
     A dataset whose every training clip has the supervision flag off for every term with a positive weight still
     takes its share of the mix's draws, and each batch of it has a loss of 0: the run spends that share training
     nothing, which otherwise shows only as flat curves much later. Read from the pack manifests
-    (`PackSource.supervision`), so before any shard is opened; a source without that record is passed over.
+    (`PackSource.supervision`), so before any shard is opened; a source without that record is passed over. The
+    warnings are logged on global rank 0 only (Lightning's `rank_zero_only.rank`, which the launcher's environment
+    sets: the trainer does not exist yet), so a DDP run says them once; the error is raised on every rank, so
+    each stops.
 
     Args:
         sources: the datasets' shards (`find_pack_sources`).
@@ -841,11 +844,13 @@ def check_trainable(sources: list[PackSource], weights: dict[str, float], mix_fi
         mix_file: the mix yaml (named as the place to leave a dataset out).
 
     Returns:
-        The ids of the datasets warned about.
+        The ids of the datasets warned about (on rank 0; the same ids on the other ranks, which log nothing).
 
     Raises:
         ValueError: no dataset can be trained, naming each with what would make it trainable.
     """
+    from lightning.pytorch.utilities import rank_zero_only
+
     from endo3r.losses.criterion import TERMS
 
     total = float(sum(s.weight for s in sources))
@@ -876,8 +881,9 @@ def check_trainable(sources: list[PackSource], weights: dict[str, float], mix_fi
             f"no dataset of the mix can be trained by the enabled loss terms ({enabled}): every batch would have a "
             "loss of 0.\n  " + "\n  ".join(messages.values())
         )
-    for text in messages.values():
-        log.warning("%s; or leave it out of the mix (weight 0 in %s)", text, mix_file)
+    if rank_zero_only.rank == 0:
+        for text in messages.values():
+            log.warning("%s; or leave it out of the mix (weight 0 in %s)", text, mix_file)
     return list(messages)
 
 

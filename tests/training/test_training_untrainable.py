@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import logging
 import shutil
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -157,3 +158,19 @@ def test_the_advice_names_what_the_labels_lack():
         "flow: its pack was made with stages.pack.params.supervision.flow=false; prepare it again with "
         "stages.pack.params.supervision.flow=true"
     )
+
+
+def test_the_warning_is_logged_on_rank_0_only_and_the_error_raised_on_every_rank(caplog, monkeypatch):
+    """Under DDP every rank runs the start-up checks: the warning once, not once per GPU; each rank must stop."""
+    from lightning.pytorch.utilities import rank_zero_only
+
+    trainable = SimpleNamespace(name="a", weight=3.0, supervision=_sup(flags={**_sup().flags, "conf": True}))
+    untrainable = SimpleNamespace(name="b", weight=1.0, supervision=_sup())
+    for rank, count in ((0, 1), (1, 0)):
+        monkeypatch.setattr(rank_zero_only, "rank", rank)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            assert check_trainable([trainable, untrainable], {"conf": 1.0}, "mix.yaml") == ["b"]
+        assert len(untrainable_warnings(caplog)) == count, rank
+        with pytest.raises(ValueError, match=r"no dataset of the mix can be trained .*\n  dataset b "):
+            check_trainable([untrainable], {"conf": 1.0}, "mix.yaml")
