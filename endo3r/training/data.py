@@ -1026,7 +1026,7 @@ class EpochBatches(IterableDataset):
             yield collate([next(clips) for _ in range(self.batch_size)])
 
 
-def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) -> tuple[EpochBatches, SeededMix]:
+def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) -> EpochBatches:
     """The training IterableDataset of one rank: mixed, batched (collated), `samples_per_epoch // batch_size` long.
 
     Args:
@@ -1035,13 +1035,13 @@ def train_pipeline(sources: list[PackSource], cfg: DataConfig, rank: int = 0) ->
         rank: global rank of this process (DDP); every rank draws its own stream.
 
     Returns:
-        (the dataset to load, its `SeededMix`).
+        The dataset to load (its `SeededMix`, which `set_epoch` reseeds, is its `mix`).
     """
     weights = [s.weight for s in sources]
     total = float(sum(weights))
     probs = [w / total for w in weights]
     mix = SeededMix(sources, probs, cfg.shuffle_buffer, cfg.seed, rank, cfg.reverse_prob, cfg.max_bad_shards)
-    return EpochBatches(mix, cfg.batch_size, max(1, cfg.samples_per_epoch // cfg.batch_size)), mix
+    return EpochBatches(mix, cfg.batch_size, max(1, cfg.samples_per_epoch // cfg.batch_size))
 
 
 def val_plan(source: PackSource, batch_size: int, val_batches: int) -> list[tuple[str, int | None]]:
@@ -1226,7 +1226,7 @@ class Endo3RDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         """The mixed, resampled training loader of this rank."""
         self.setup()
-        dataset, _ = train_pipeline(self.sources, self.cfg, self.global_rank)
+        dataset = train_pipeline(self.sources, self.cfg, self.global_rank)
         self._train = dataset
         if self.trainer is not None:
             # Lightning builds this loader after restoring a checkpoint and skips on_train_epoch_start (so

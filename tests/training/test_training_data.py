@@ -100,7 +100,7 @@ def test_epoch_length_counts_batches(shards):
 def _dataset_draws(shards, seed: int, n: int) -> list[str]:
     dm = datamodule(shards, mix="two", val_sequences=0, batch_size=1, shuffle_buffer=0, seed=seed, samples_per_epoch=n)
     dm.setup("fit")
-    pipe, _ = train_pipeline(dm.sources, dm.cfg)
+    pipe = train_pipeline(dm.sources, dm.cfg)
     return [batch["meta"][0]["dataset"] for batch in pipe]
 
 

@@ -71,7 +71,8 @@ def test_a_rank_reproduces_its_stream_and_the_seed_changes_it(shards):
 def test_epoch_and_resume_step_reseed_the_stream(shards):
     dm = datamodule(shards, 0)
     dm.setup()
-    pipe, mix = train_pipeline(dm.sources, dm.cfg, rank=0)
+    pipe = train_pipeline(dm.sources, dm.cfg, rank=0)
+    mix = pipe.mix
 
     def draw() -> list[str]:
         return [clip_id(m) for batch in pipe for m in batch["meta"]]
@@ -179,8 +180,8 @@ def _expected_stream(shards, rank: int, start_step: int, n: int) -> list[str]:
     """What rank `rank`'s single DataLoader worker draws in epoch 0 from `start_step`, with the CLI's data config."""
     dm = datamodule(shards, rank, shuffle_buffer=8, seed=0, samples_per_epoch=8)
     dm.setup()
-    pipe, mix = train_pipeline(dm.sources, dm.cfg, rank=rank)
-    mix.set_epoch(0, start_step)
+    pipe = train_pipeline(dm.sources, dm.cfg, rank=rank)
+    pipe.mix.set_epoch(0, start_step)
     return [clip_id(m) for batch in pipe for m in batch["meta"]][:n]
 
 

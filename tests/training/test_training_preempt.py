@@ -134,8 +134,8 @@ def _expected_clips(shards, run_dir: Path, epoch: int, start_step: int, n: int) 
     cfg = compose(_command(shards, run_dir, 1, 1)[3:])
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, cfg.configs_dir)
     dm.setup("fit")
-    dataset, mix = train_pipeline(dm.sources, cfg.data, 0)
-    mix.set_epoch(epoch, start_step)
+    dataset = train_pipeline(dm.sources, cfg.data, 0)
+    dataset.mix.set_epoch(epoch, start_step)
     clips = [(clip_id(m), bool(m.get("reversed", False))) for batch in dataset for m in batch["meta"]]
     return clips[:n]
 

@@ -307,8 +307,8 @@ def datamodule(shards, **data) -> Endo3RDataModule:
 
 def _draws(dm: Endo3RDataModule, p: float, n: int, epoch: int = 0) -> list[tuple[str, bool]]:
     """(clip id, reversed) of the first `n` training clips of rank 0 in `epoch` with reverse_prob `p`."""
-    pipe, mix = train_pipeline(dm.sources, dataclasses.replace(dm.cfg, reverse_prob=p, samples_per_epoch=n))
-    mix.set_epoch(epoch)
+    pipe = train_pipeline(dm.sources, dataclasses.replace(dm.cfg, reverse_prob=p, samples_per_epoch=n))
+    pipe.mix.set_epoch(epoch)
     return [(clip_id(m), bool(m.get("reversed", False))) for b in pipe for m in b["meta"]]
 
 
