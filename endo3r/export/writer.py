@@ -455,12 +455,12 @@ class ResultWriter:
     Per frame: depth/{i:06d}.npy (float32, exact) and .png (uint16, `depth = png / depth_png_scale`), a line of
     trajectory.txt (TUM: t tx ty tz qx qy qz qw, camera-to-world). On `close()`: K.txt, points.ply (confident
     points of every `ply_stride`-th pixel, at most `max_points`, a uniform sample of them beyond that) and
-    meta.json. The PNG scale is fixed by the first frame that has a depth (its 99.9th depth percentile maps to
-    1/`png_headroom` of the range), since later frames are not known yet; deeper values are 0 in the PNG only. With
-    `preview`, preview.mp4 shows each input beside its depth (turbo colour map over that frame's 1st-99th percentile
-    range, so colours mean the same depth in every frame). With `images`, images/{i:06d}.png holds each input frame
-    as the model saw it (RGB at the model resolution, the one K belongs to), so `endo3r.export.scene` can hand the
-    folder to COLMAP / nerfstudio / Gaussian-splatting tools.
+    meta.json. The PNG scale is fixed by the first frame that has a depth (finite and positive: its 99.9th depth
+    percentile maps to 1/`png_headroom` of the range), since later frames are not known yet; deeper values are 0 in
+    the PNG only. With `preview`, preview.mp4 shows each input beside its depth (turbo colour map over that frame's
+    1st-99th percentile range, so colours mean the same depth in every frame). With `images`, images/{i:06d}.png
+    holds each input frame as the model saw it (RGB at the model resolution, the one K belongs to), so
+    `endo3r.export.scene` can hand the folder to COLMAP / nerfstudio / Gaussian-splatting tools.
 
     With `voxel` (a size in model units, e.g. mm) points.ply holds instead one point per occupied voxel, the
     confidence-weighted mean of the confident points (and colours) that fell into it (`VoxelFusion`, `fusion`): a
@@ -565,12 +565,16 @@ class ResultWriter:
         if self.K is None:
             self.K, self.image_size_hw = r.K, tuple(r.depth.shape)
         if self.scale is None:
-            # the first frame with a depth fixes the range: a frame without any (a black frame before the scope sees
-            # tissue) would fix a made-up one that later depths overflow; its own PNG is all 0 whatever the scale
+            # the first frame with a depth fixes the PNG scale and the preview's colour range: a frame without any (a
+            # black frame before the scope sees tissue) would fix made-up ones that later depths overflow; its own PNG
+            # is all 0 whatever the scale
             finite = r.depth[np.isfinite(r.depth)]
-            usable = finite[finite > 0]  # a non-positive depth is no depth: it must not set the range
+            usable = finite[finite > 0]  # a non-positive depth is no depth: it must not set either range
             if usable.size:
-                self.scale = _PNG_MAX / max(float(np.percentile(usable, 99.9)) * self.png_headroom, 1e-6)
+                lo, hi, top = (float(v) for v in np.percentile(usable, [1, 99, 99.9]))
+                self.scale = _PNG_MAX / max(top * self.png_headroom, 1e-6)
+                if self.preview:  # meta.json records a preview range only for a preview
+                    self._range = (lo, max(hi, lo + 1e-6))
         self._adding = r.index
         npy_path, png_path, *image_path = self._frame_paths(r.index)
         _replace_bytes(npy_path, _npy_bytes(r.depth.astype(np.float32)))
@@ -651,11 +655,6 @@ class ResultWriter:
         self._pts, self._cols, self._n_pts = [P[take]], [C[take]], self.max_points
 
     def _write_preview(self, r: FrameResult) -> None:
-        if self._range is None:  # fixed by the first frame with a depth, as the PNG scale: later ones skip this
-            finite = r.depth[np.isfinite(r.depth)]
-            if finite.size:
-                lo, hi = np.percentile(finite, [1, 99])
-                self._range = (float(lo), float(max(hi, lo + 1e-6)))
         if self._video is None:
             self._video, self.preview_codec = self._open_preview(r.depth.shape)
             if self._video is None:
@@ -665,7 +664,8 @@ class ResultWriter:
                 )  # fmt: skip
                 self.preview = False
                 return
-        lo, hi = self._range or (0.0, 1.0)  # no depth yet: the frame is drawn all far whatever the range
+        # the range is fixed in `add` with the PNG scale; no depth yet: the frame is drawn all far whatever the range
+        lo, hi = self._range or (0.0, 1.0)
         d = np.nan_to_num(r.depth.astype(np.float64), nan=hi, posinf=hi, neginf=lo)
         grey = np.clip(255.0 * (d - lo) / (hi - lo), 0, 255).astype(np.uint8)
         colour = cv2.applyColorMap(255 - grey, cv2.COLORMAP_TURBO)  # near = red, far = blue

@@ -407,19 +407,20 @@ def test_save_results_gives_the_run_up_at_once_when_the_results_fail(clip, tmp_p
     assert err.value.__traceback__ is not None and _siblings(out) == [] and not out.exists()
 
 
-def test_a_first_frame_without_depth_does_not_fix_the_png_range(tmp_path):
-    # a black frame before the scope sees tissue has no depth: the next frame's depths set the range instead of a
-    # made-up one that would write every later PNG as 0
+@pytest.mark.parametrize("no_depth", [np.nan, 0.0, -1.0])
+def test_a_first_frame_without_depth_does_not_fix_the_png_or_preview_range(tmp_path, no_depth):
+    # a black frame before the scope sees tissue has no depth (not finite, or not positive): the next frame's depths
+    # set both ranges instead of a made-up one that would write every later PNG as 0 and draw every later preview
+    # frame all far (a first frame of zeros once fixed the preview range at [0, 1e-6])
     clip = gt_results()
     w = ResultWriter(tmp_path / "rec", preview=True)
-    w.add(dataclasses.replace(clip[0], depth=np.full_like(clip[0].depth, np.nan)))
+    w.add(dataclasses.replace(clip[0], depth=np.full_like(clip[0].depth, no_depth)))
     for r in clip[1:]:
         w.add(r)
     meta = w.close()
     usable = clip[1].depth[np.isfinite(clip[1].depth) & (clip[1].depth > 0)]
     assert meta["depth_png_scale"] == pytest.approx(65535 / (np.percentile(usable, 99.9) * 4.0))
-    finite = clip[1].depth[np.isfinite(clip[1].depth)]
-    assert meta["preview_depth_range"] == pytest.approx(list(np.percentile(finite, [1, 99])))
+    assert meta["preview_depth_range"] == pytest.approx(list(np.percentile(usable, [1, 99])))
     first = cv2.imread(str(tmp_path / "rec" / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
     second = cv2.imread(str(tmp_path / "rec" / "depth" / "000001.png"), cv2.IMREAD_UNCHANGED)
     assert not first.any() and second.all()
