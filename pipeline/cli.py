@@ -212,18 +212,15 @@ def _status(cfg: PrepareConfig, args: argparse.Namespace) -> int:
         print(f"under the overrides of the last recorded prepare of mix {inv.mix} ({when}, history line {inv.line}):")
         print(f"  {shown}")
     rows = collect_status(cfg, verify=args.verify)
-    problems = mark_recorded(cfg, rows)
+    problems = mark_recorded(cfg, rows, verify=args.verify)
     print(format_table(rows))
-    cmd = ["status"]
-    if args.configs_dir != "configs":
-        cmd += ["--configs-dir", args.configs_dir]
-    if args.datasets:
-        cmd += ["--datasets", args.datasets]
-    for line in format_notes(rows, shlex.split(resume_command(cmd))):
-        print(line)
     configs = ["--configs-dir", args.configs_dir] if args.configs_dir != "configs" else []
-    # a damage only a rehash found (status --verify) is only redone by a prepare that rehashes too
+    # a damage only a rehash found (status --verify) is only redone by a prepare that rehashes too, and a footnote's
+    # state checked with a rehash is only seen again by a status that rehashes
     verify = ["--verify"] if args.verify else []
+    cmd = ["status", *configs, *(["--datasets", args.datasets] if args.datasets else []), *verify]
+    for line in format_notes(rows, shlex.split(resume_command(cmd)), strict_code=cfg.strict_code):
+        print(line)
     for line in damage_notes(rows, shlex.split(command_line(["prepare", *configs, *overrides, *verify]))):
         print(f"note: {line}")
     for line in started_notes(rows):

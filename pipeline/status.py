@@ -18,6 +18,7 @@ import os
 import shlex
 import socket
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from pipeline.config import DatasetConfig, PrepareConfig
 from pipeline.explain import key_changes, newest_key_info
@@ -133,6 +134,13 @@ class RecordedCache:
     pointed elsewhere (a relative path from another working directory)."""
     latest: bool
     """Whether it is the mix's last recorded invocation (the one `status --last` shows)."""
+    strict_code: bool = False
+    """Whether its composition keys code (`strict_code`): a note says so where the table shown keys code otherwise,
+    since the command that shows its state then lacks (or has) the table's `--strict-code`."""
+    configs_dir: str | None = None
+    """The configs folder its keys were composed from (`compose_invocation`), where that is not the one the table
+    was composed from; None where it is the same (or not recorded): the command that shows its state must compose
+    from it, or it shows other keys."""
 
 
 def _names_in(folder, suffix: str = ".json") -> list[str]:
@@ -394,7 +402,7 @@ def dataset_notes(rows: list[StageStatus]) -> list[str]:
     return [line for lines in out.values() for line in lines] + list(excluded.values())
 
 
-def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
+def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus], verify: bool = False) -> list[str]:
     """Mark the rows that are not cached under `cfg` but are under a recorded `prepare` of the same mix.
 
     Invocations are tried most recently recorded first and each row takes the first one that has its stage's key
@@ -408,6 +416,9 @@ def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
     Args:
         cfg: the composition the rows were collected from (`collect_status`); its cache root holds the history.
         rows: its rows, changed in place (`cached_under`, `detail`).
+        verify: a recorded folder counts as cached only with every file's sha256 matching its record (as the rows
+            were checked with `collect_status(verify=True)`), not its size alone, so that `status --verify` following
+            the note's command finds it cached too.
 
     Returns:
         One line per recorded invocation that could not be used (it no longer composes) or a damaged history.
@@ -434,7 +445,14 @@ def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
             problems.append(str(e))
             continue
         extra = (f"cache_root={rcfg.cache_root}",) if moved else ()
-        found = RecordedCache(invocation=inv, overrides=(*inv.overrides, *extra), latest=i == 0)
+        same_configs = Path(rcfg.configs_dir).resolve() == Path(cfg.configs_dir).resolve()
+        found = RecordedCache(
+            invocation=inv,
+            overrides=(*inv.overrides, *extra),
+            latest=i == 0,
+            strict_code=rcfg.strict_code,
+            configs_dir=None if same_configs else str(rcfg.configs_dir),
+        )
         for name in dict.fromkeys(r.dataset for r in pending):
             ds = rcfg.datasets.get(name)
             seen = looked_at.setdefault(name, [])
@@ -448,7 +466,7 @@ def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
                 continue
             for row in (r for r in pending if r.dataset == name):
                 recorded = dplan.stages.get(row.stage)
-                if recorded is None or not finished_intact(recorded, dplan.units):
+                if recorded is None or not _cached_at(recorded, dplan.units, verify):
                     continue
                 row.cached_under = found
                 if row.state != "stale" or row.plan is None:
@@ -459,6 +477,14 @@ def mark_recorded(cfg: PrepareConfig, rows: list[StageStatus]) -> list[str]:
                     row.reason_recorded = True
         pending = [r for r in pending if r.cached_under is None]
     return problems
+
+
+def _cached_at(plan: StagePlan, units: list[str], verify: bool) -> bool:
+    """`finished_intact`, with `verify` rehashing every file as `status --verify` checks the rows it shows."""
+    if not verify:
+        return finished_intact(plan, units)
+    records, _ = read_final(plan)
+    return records is not None and not final_damage(plan, records, units, rehash=True)
 
 
 def _note_numbers(rows: list[StageStatus]) -> dict[int, int]:
@@ -487,14 +513,20 @@ def format_table(rows: list[StageStatus]) -> str:
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *(fmt(r) for r in body)])
 
 
-def format_notes(rows: list[StageStatus], status_cmd: list[str]) -> list[str]:
+def format_notes(rows: list[StageStatus], status_cmd: list[str], strict_code: bool = False) -> list[str]:
     """The footnotes of `format_table`: per recorded invocation, when it was recorded, its overrides and the
     command that shows its state.
 
+    That command keeps the flags of `status_cmd` and composes as `mark_recorded` composed the invocation: from its
+    own configs folder where that differs (`--configs-dir` replaced), and with its own code keying, which is not the
+    table's `--strict-code` where they differ: the note then says so, since with the table's keying the command
+    would show keys that prepare never made (stale, not cached).
+
     Args:
         rows: the rows after `mark_recorded`.
-        status_cmd: the command that runs `status` here, without overrides (e.g. `python -m pipeline status`), as
-            arguments.
+        status_cmd: the command that runs `status` here, with the flags it was given (`--configs-dir`,
+            `--datasets`, `--verify`) and without overrides (e.g. `python -m pipeline status`), as arguments.
+        strict_code: whether the table's composition keys code (its `strict_code`).
     """
     numbers = _note_numbers(rows)
     out = []
@@ -509,6 +541,25 @@ def format_notes(rows: list[StageStatus], status_cmd: list[str]) -> list[str]:
         when = inv.time or "at an unknown time"
         head = f"[{numbers[inv.line]}] cached under the overrides of the prepare recorded {when}"
         out.append(f"{head} (history line {inv.line}): {overrides}")
-        cmd = shlex.join([*status_cmd, f"mix={inv.mix}", *rec.overrides])
-        out.append(f"    see that state: {cmd}" + ("   (or: --last)" if rec.latest else ""))
+        cmd = shlex.join([*_with_configs(status_cmd, rec.configs_dir), f"mix={inv.mix}", *rec.overrides])
+        keying = ""
+        if rec.strict_code != strict_code:
+            keying = (
+                " (that prepare keyed code: strict_code on, unlike this table)"
+                if rec.strict_code
+                else " (that prepare keyed no code: without --strict-code, which would show keys it never made)"
+            )
+        out.append(f"    see that state{keying}: {cmd}" + ("   (or: --last)" if rec.latest else ""))
     return out
+
+
+def _with_configs(status_cmd: list[str], configs_dir: str | None) -> list[str]:
+    """`status_cmd` composing from `configs_dir` (None: as it is): its `--configs-dir` value replaced, or the flag
+    added after the command word `status`."""
+    if configs_dir is None:
+        return list(status_cmd)
+    if "--configs-dir" in status_cmd:
+        i = status_cmd.index("--configs-dir") + 1
+        return [*status_cmd[:i], configs_dir, *status_cmd[i + 1 :]]
+    i = status_cmd.index("status") + 1
+    return [*status_cmd[:i], "--configs-dir", configs_dir, *status_cmd[i:]]
