@@ -84,11 +84,32 @@ _WORKER_STARTS = None
 """In a pool worker: the pipe it announces each unit on before running it (set by `_init_worker`)."""
 
 
+def _thread_lock_for_progress_bars() -> None:
+    """Give tqdm in this worker a thread lock instead of the multiprocessing lock it makes by default.
+
+    tqdm makes that lock (a named semaphore, registered with the main process's resource tracker) for the first
+    bar of a process, so every worker whose units drew a bar (`stages._io.frame_bar`) held one, unlinked only by
+    the worker's exit finalizers. An interrupt ends the workers with SIGTERM (`_stop_pool`), whose default action
+    runs none, and the tracker then warned "There appear to be N leaked semaphore objects to clean up at shutdown"
+    as the prepare exited. A spawn worker's lock is its own, shared with no other process, so a thread lock guards
+    exactly what it guarded. Not a SIGTERM handler that runs the finalizers: a Python handler runs only when the
+    worker's main thread gets back to Python code, which a unit in native code (or a signal taken by another of
+    its threads) delays until `_STOP_WAIT_S` has passed and the worker is SIGKILLed, and the warning comes back.
+    A semaphore a unit makes itself (its own multiprocessing queue or lock) is still left to the tracker, which
+    unlinks it with that warning.
+    """
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+
+
 def _init_worker(parent_pid: int, starts) -> None:
-    """Pool initializer: die with the main process (`die_with_parent`), print the Python stack on a native crash
-    (`enable_faulthandler`) and keep the pipe units are announced on."""
+    """Pool initializer: die with the main process (`die_with_parent`), keep the units' progress bars from making
+    a semaphore the interrupt would leak (`_thread_lock_for_progress_bars`), print the Python stack on a native
+    crash (`enable_faulthandler`) and keep the pipe units are announced on."""
     global _WORKER_STARTS
     die_with_parent(parent_pid)
+    _thread_lock_for_progress_bars()
     enable_faulthandler()
     _WORKER_STARTS = starts
 
