@@ -6,7 +6,8 @@ checkpoint `endo3r/assets/demo_tiny.pth` (Spann3R's layout, `{'model': state_dic
 synthetic clips of seeds 0..11 only; the demo's default scene (seed 100) is held out. `ckpt=...` runs other
 tiny-config weights, `random_init=true` runs random weights (the plumbing only). The summary compares the depth
 (after one median scale per clip) and the trajectory (Sim(3)-aligned ATE) against the generator's ground truth, and
-gives `ate_static_mm`, the ATE of a camera that never moves, as the scale of a meaningless trajectory.
+gives `ate_static_mm`, the ATE of a camera that never moves, as the scale of a meaningless trajectory; its
+`environment` (`endo3r.provenance`: code revision, software, machine) says what produced the numbers.
 
     python -m endo3r.demo [frames=24 seed=100 ckpt=... random_init=false out=...]
 
@@ -112,6 +113,7 @@ def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> t
     the summary and whether the figure was written."""
     from endo3r.backends.rectify import crop_resize
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
+    from endo3r.provenance import provenance
 
     (folder / "frames").mkdir()
     for i, img in enumerate(clip.left):
@@ -135,6 +137,8 @@ def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> t
         "pose_ok_frames": int(sum(r.pose_ok for r in results)),
         "memory_tokens": int(rec.policy.num_tokens),
         "config": asdict(cfg),
+        # the code revision and software beside the numbers, under the name the bench records use for it
+        "environment": provenance(cfg.device),
     }
     if clip.fov_mask is not None and results[-1].fov is not None:
         truth = crop_resize(clip.fov_mask.astype(np.uint8), (h, w), cv2.INTER_NEAREST) > 0
