@@ -25,7 +25,7 @@
 #   checks    gpu_checks_cuda.json: the host syncs of one frame (torch.cuda.set_sync_debug_mode) by source line,
 #             and the CUDA-graph network against the eager one on the same frames.
 # gpu_steps.json records every step's status (ok / failed / timeout / skipped: budget), exit status, wall and limit
-# seconds; it is rewritten before and after each step. Logs of each step go to a temp folder (a
+# seconds, and the `environment` of bench/_results.py; it is rewritten before and after each step. Logs of each step go to a temp folder (a
 # failed step prints its last lines), so a long log cannot push the step lines out of the device tool's output tail
 # and the JSONs are the only files under $DEVICE_OUT (the device tool brings back at most 8).
 # FRAMES=120 per stream: the first F/6 = 20 frames are warm-up (compilation and CUDA-graph recording included),
@@ -47,6 +47,7 @@ PY=${PY:-.venv/bin/python}
 DEVICE=cuda
 FRAMES=${FRAMES:-120}
 RAFT_WEIGHTS=${RAFT_WEIGHTS:-random}
+GPU_SH_ARGV=("$0" "$@")  # for gpu_steps.json's environment: the loop below consumes "$@"
 while [ $# -gt 0 ]; do
   case "$1" in
     --device) DEVICE=$2; shift 2 ;;
@@ -82,12 +83,14 @@ name() { echo "$OUTDIR/$1${SUFFIX:-${2:-}}.json"; }  # name BASE [CUDA_SUFFIX]
 STEPS_JSON=$(name gpu_steps)
 ROWS=()
 FAILED=0
+ENVIRONMENT=null  # until the Python below can run (the install step may have to come first)
 write_steps() {  # write_steps CURRENT_STEP|"" : atomically, so a cut-off call still brings back a valid file
   local IFS=,
   local fmt='{"bench": "gpu_steps", "device": "%s", "frames": %s, "budget_s": %s, "reserve_s": %s, "elapsed_s": %s,'
-  fmt+=' "running": %s, "steps": [%s]}\n'
+  fmt+=' "running": %s, "steps": [%s], "environment": %s}\n'
   # shellcheck disable=SC2059
-  printf "$fmt" "$DEVICE" "$FRAMES" "$BUDGET" "$RESERVE" "$SECONDS" "${1:-null}" "${ROWS[*]-}" > "$STEPS_JSON.tmp"
+  printf "$fmt" "$DEVICE" "$FRAMES" "$BUDGET" "$RESERVE" "$SECONDS" "${1:-null}" "${ROWS[*]-}" "$ENVIRONMENT" \
+    > "$STEPS_JSON.tmp"
   mv "$STEPS_JSON.tmp" "$STEPS_JSON"
 }
 row() {  # row NAME STATUS RC WALL_S LIMIT_S OUT
@@ -146,6 +149,16 @@ if ! "$PY" -c "import pycolmap, omegaconf, webdataset" 2>/dev/null; then
   [ "$FAILED" -eq 0 ] || exit 1
   export PYTHONPATH=/tmp/endo3r_site${PYTHONPATH:+:$PYTHONPATH}
 fi
+# The `environment` entry every bench record has (bench/_results.py), with torch imported so that its version and
+# the GPUs are in it; argv is this script's command line. Failing to get it costs the entry, never a step.
+ENVIRONMENT=$(timeout 60 "$PY" -c '
+import json, sys
+import torch
+sys.path.insert(0, "bench")
+from _results import environment
+device, sys.argv = sys.argv[1], sys.argv[2:]
+print(json.dumps(environment(device)))' "$DEVICE" "${GPU_SH_ARGV[@]}" 2>/dev/null) || ENVIRONMENT=null
+[ -n "$ENVIRONMENT" ] || ENVIRONMENT=null
 
 # ---- the runs ---------------------------------------------------------------------------------------------------
 # pnp.backend=gauss_newton: cameras on the GPU, off the CPU critical path; pipeline=true: cameras + memory check on
