@@ -83,7 +83,6 @@ name() { echo "$OUTDIR/$1${SUFFIX:-${2:-}}.json"; }  # name BASE [CUDA_SUFFIX]
 STEPS_JSON=$(name gpu_steps)
 ROWS=()
 FAILED=0
-ENVIRONMENT=null  # until the Python below can run (the install step may have to come first)
 write_steps() {  # write_steps CURRENT_STEP|"" : atomically, so a cut-off call still brings back a valid file
   local IFS=,
   local fmt='{"bench": "gpu_steps", "device": "%s", "frames": %s, "budget_s": %s, "reserve_s": %s, "elapsed_s": %s,'
@@ -135,6 +134,18 @@ stream() {  # stream OUT PROFILE_FRAMES RUNS: the command in CMD
     --raft-weights "$RAFT_WEIGHTS" --out "$1" --profile-frames "$2" --runs "$3")
 }
 
+# The `environment` entry every bench record has (bench/_results.py), with torch imported so that its version and
+# the GPUs are in it; argv is this script's command line. Taken before the first write: it needs only torch and the
+# standard library (not the wheels installed below), and the tree is not yet dirtied by this run's own records.
+# Failing to get it costs the entry, never a step.
+ENVIRONMENT=$(timeout 60 "$PY" -c '
+import json, sys
+import torch
+sys.path.insert(0, "bench")
+from _results import environment
+device, sys.argv = sys.argv[1], sys.argv[2:]
+print(json.dumps(environment(device)))' "$DEVICE" "${GPU_SH_ARGV[@]}" 2>/dev/null) || ENVIRONMENT=null
+[ -n "$ENVIRONMENT" ] || ENVIRONMENT=null
 # The GPU image has torch, torchvision, Lightning, OpenCV, numpy, h5py, tqdm but not pycolmap / omegaconf /
 # webdataset: install the carried wheels (bench/gpu_wheels.sh) beside it, never over its torch. Every step needs
 # them, so a failure here ends the script (recorded in gpu_steps.json).
@@ -149,16 +160,6 @@ if ! "$PY" -c "import pycolmap, omegaconf, webdataset" 2>/dev/null; then
   [ "$FAILED" -eq 0 ] || exit 1
   export PYTHONPATH=/tmp/endo3r_site${PYTHONPATH:+:$PYTHONPATH}
 fi
-# The `environment` entry every bench record has (bench/_results.py), with torch imported so that its version and
-# the GPUs are in it; argv is this script's command line. Failing to get it costs the entry, never a step.
-ENVIRONMENT=$(timeout 60 "$PY" -c '
-import json, sys
-import torch
-sys.path.insert(0, "bench")
-from _results import environment
-device, sys.argv = sys.argv[1], sys.argv[2:]
-print(json.dumps(environment(device)))' "$DEVICE" "${GPU_SH_ARGV[@]}" 2>/dev/null) || ENVIRONMENT=null
-[ -n "$ENVIRONMENT" ] || ENVIRONMENT=null
 
 # ---- the runs ---------------------------------------------------------------------------------------------------
 # pnp.backend=gauss_newton: cameras on the GPU, off the CPU critical path; pipeline=true: cameras + memory check on
