@@ -371,6 +371,9 @@ def test_memory_ablation_numbers_match_bench_results():
 
 
 def test_memory_ablation_160_numbers_match_bench_results():
+    (demo_abs_rel,) = _claim(r"demo AbsRel ([\d.]+), `bench/results/demo160_demo_summary\.json`")
+    demo = _bench("demo160_demo_summary")
+    assert demo["model"] == "tiny160" and demo["weights"] == "runs/synthetic/demo160/weights.pth"
     removed_pct, instr_pct, base_pct = _claim(
         r"the check fires: it removes ([\d.]+)% of the checked tokens, (\d+)% of them instrument against a (\d+)% base "
         r"rate"
@@ -378,19 +381,33 @@ def test_memory_ablation_160_numbers_match_bench_results():
     rec = _bench("memory_ablation_160")
     assert rec["size_hw"] == [128, 160]
     sd = rec["sampson_diagnostic"].values()
+    # "with the true cameras no static token is over the threshold": DIS flow, GT cameras
+    assert all(d["dis_gt"]["static"]["frac_over_thresh"] == 0 for d in sd)
     dis_lo, dis_hi, gt_lo, gt_hi = _claim(
         r"median Sampson distance of ([\d.]+)-([\d.]+) px, ground-truth flow ([\d.]+)-([\d.]+) px\)"
     )
-    with_check, without = _claim(r"Depth AbsRel is ([\d.]+) with the check and ([\d.]+) without on seeds")
-    v = rec["variants"]
+    with_check, without, seed0, seed1, with_check2, without2, seed2, seed3 = _claim(
+        r"AbsRel is ([\d.]+) with the check and ([\d.]+) without on seeds (\d+)-(\d+), ([\d.]+) against ([\d.]+) on "
+        r"seeds (\d+)-(\d+) \(`memory_ablation_160_seeds104-111\.json`\)"
+    )
+    held_out = _bench("memory_ablation_160_seeds104-111")
+    assert rec["seeds"] == list(range(int(seed0), int(seed1) + 1))
+    assert held_out["seeds"] == list(range(int(seed2), int(seed3) + 1))
+    assert held_out["size_hw"] == rec["size_hw"] and held_out["weights"] == rec["weights"]
+    ate_lo, ate_hi = _claim(r"ATE stays at ([\d.]+)-([\d.]+) mm")
+    v, v2 = rec["variants"], held_out["variants"]
     removed, instrument, base = _pooled(v["endo3r"])
     _check(
-        [(removed_pct, 100 * removed), (instr_pct, 100 * instrument), (base_pct, 100 * base),
+        [(demo_abs_rel, demo["depth_median_scaled"]["abs_rel"]),
+         (removed_pct, 100 * removed), (instr_pct, 100 * instrument), (base_pct, 100 * base),
          *_range([d["dis_estimated"]["instrument"]["median_px"] for d in sd], dis_lo, dis_hi),
          *_range([d["gt_gt"]["instrument"]["median_px"] for d in sd], gt_lo, gt_hi),
          (with_check, v["endo3r"]["mean"]["depth_all.abs_rel"]),
-         (without, v["endo3r_nocheck"]["mean"]["depth_all.abs_rel"])],
-        "160x128 paragraph vs bench/results/memory_ablation_160.json",
+         (without, v["endo3r_nocheck"]["mean"]["depth_all.abs_rel"]),
+         (with_check2, v2["endo3r"]["mean"]["depth_all.abs_rel"]),
+         (without2, v2["endo3r_nocheck"]["mean"]["depth_all.abs_rel"]),
+         *_range([x["mean"]["ate_mm"] for x in [*v.values(), *v2.values()]], ate_lo, ate_hi)],
+        "160x128 paragraph vs bench/results/memory_ablation_160*.json and demo160_demo_summary.json",
     )  # fmt: skip
 
 
