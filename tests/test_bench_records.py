@@ -1,17 +1,13 @@
 """Every benchmark says what produced its numbers: each bench/ script writes its record through bench/_results.py
 (which adds an `environment` entry: code revision, interpreter, torch, cores, load, GPU), and every committed record
-under bench/results/ has that entry, because a CPU time means something only next to the machine, load and code
+under bench/results/ has that entry (bench/gpu.sh's step log from the same helper, a demo summary copied here from
+`endo3r.demo`, which records it too), because a CPU time means something only next to the machine, load and code
 that produced it."""
 
 import json
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
-
-NOT_BENCH_RECORDS = {
-    "demo160_demo_summary.json": "the summary.json `make demo` wrote for a fine-tuned checkpoint, kept as it was",
-    "gpu_steps_dryrun_cpu.json": "bench/gpu.sh's step log (shell); every step's own record has the entry",
-}
 
 
 def test_every_bench_script_writes_through_the_shared_helper():
@@ -22,7 +18,7 @@ def test_every_bench_script_writes_through_the_shared_helper():
 
 
 def test_every_committed_record_has_its_environment():
-    records = [p for p in sorted((BENCH / "results").glob("*.json")) if p.name not in NOT_BENCH_RECORDS]
+    records = sorted((BENCH / "results").glob("*.json"))
     assert len(records) > 10
     missing = [p.name for p in records if "commit" not in json.loads(p.read_text()).get("environment", {})]
     assert missing == []
