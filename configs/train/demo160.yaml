@@ -7,7 +7,8 @@
 #
 # make prepare-data MIX=synthetic ARGS="datasets.synthetic.source.root=${ENDO3R_RAW:-data/raw}/synthetic_demo160 datasets.synthetic.source.generate.sequences=12 datasets.synthetic.source.generate.frames=48 stages.rectify.params.width=160 stages.rectify.params.height=128 stages.pack.params.clip_len=8 stages.pack.params.clip_step=2 stages.stereo_depth.params.sgbm.num_disparities=32"
 #
-# then `python -m endo3r.training.train mix=synthetic exp=demo160`.
+# then `OMP_NUM_THREADS=1 python -m endo3r.training.train mix=synthetic exp=demo160` (one thread, as `make demo-weights`
+# sets for exp=demo: on a shared 2-core machine torch's default of 2 threads ran over 10x slower).
 #
 # Why these values: the same supervision as exp=demo (synthetic GT depth and T_wc, L_conf alone; see demo.yaml).
 # Every tensor of the network keeps its shape at 160x128 (RoPE positions), so init_ckpt loads all of it and only
@@ -20,7 +21,7 @@ model: tiny160
 init_ckpt: endo3r/assets/demo_tiny.pth
 seed: 0
 trainer:
-  # measured here: ~1.1 steps/s on one shared CPU core (4x the tokens of exp=demo's 1.8 steps/s at 80x64), so
+  # measured here: ~1.1 steps/s on one shared CPU core (OMP_NUM_THREADS=1) (4x the tokens of exp=demo's 1.8 steps/s at 80x64), so
   # 600 steps are ~9 min plus two validations; the loss is flat well before that (train/loss in
   # runs/synthetic/demo160/logs/version_N/metrics.csv)
   max_steps: 600
