@@ -19,6 +19,7 @@ folder or one above it (the swap would rename the process's own folder aside).
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import secrets
@@ -37,7 +38,16 @@ except ImportError:  # pragma: no cover - Windows
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CARRY", "CONTAINER", "RUN", "StagedFolder", "check_not_cwd", "staging_prefix"]
+__all__ = [
+    "CARRY",
+    "CONTAINER",
+    "OUTPUT_ERRNOS",
+    "RUN",
+    "StagedFolder",
+    "check_not_cwd",
+    "output_error",
+    "staging_prefix",
+]
 
 RUN = "run"
 """`classify` verdict: a file or folder the run writes: it is replaced by the new run's (or goes, if it has none)."""
@@ -53,6 +63,29 @@ Classify = Callable[[PurePosixPath, str], str]
 def staging_prefix(final: Path, kind: str) -> str:
     """The name prefix of `final`'s staging ("partial"), swapped-out ("replaced") or kept ("unfinished") siblings."""
     return f".{final.name}.{kind}-"
+
+
+OUTPUT_ERRNOS = {
+    errno.ENOSPC: ("no space is left on the device", "free space there or choose another out="),
+    errno.EDQUOT: ("the disk quota is used up", "free space there or choose another out="),
+    errno.EROFS: ("the file system is read-only", "choose an out= on a writable file system"),
+    errno.EACCES: ("permission denied", "make it writable or choose another out="),
+    errno.EPERM: ("not permitted (an immutable folder? `lsattr -d` shows an i)", "undo that or choose another out="),
+}
+"""errno -> (what it means, what to do) for the errors of writing an output that are the machine's, not the
+program's: a command prints them as one line (`endo3r.options.run_cli`), not a traceback."""
+
+
+def output_error(err: OSError, folder: str | Path, doing: str) -> OSError:
+    """`err`, raised while `doing` in output `folder`, as an error of the same class and errno whose message names
+    the folder, the step, the file and what to do (OS messages name none of these: "[Errno 28] No space left on
+    device", or a bare rename's two paths)."""
+    reason, hint = OUTPUT_ERRNOS.get(err.errno, (err.strerror or str(err), None))
+    where = f" ({err.filename})" if err.filename and str(err.filename) != str(folder) else ""
+    message = f"{folder}: {doing} failed: {reason}{where}" + (f"; {hint}" if hint else "")
+    new = type(err)(message)
+    new.errno = err.errno  # run_cli tells the machine's errors from the program's by it
+    return new
 
 
 def check_not_cwd(final: str | Path, what: str = "out=") -> None:
@@ -316,19 +349,28 @@ class StagedFolder:
         os.chmod(self.path, stat.S_IMODE(os.stat(self.final).st_mode))
         # Two renames, not Linux's renameat2(RENAME_EXCHANGE): portable, and `_recover` mends a kill between them.
         old = self.final.parent / (staging_prefix(self.final, "replaced") + self.path.name.rsplit(".partial-")[-1])
-        os.rename(self.final, old)
+        try:
+            os.rename(self.final, old)
+        except OSError as err:
+            # the bare "[Errno 1] Operation not permitted: out -> .out.replaced-..." names neither the step nor a cause
+            raise output_error(
+                err, self.final, f"renaming it aside (to {old.name}) to put the new run in its place"
+            ) from err
         try:
             os.rename(self.path, self.final)
-        except BaseException:
+        except BaseException as err:
             os.rename(old, self.final)
+            if isinstance(err, OSError):
+                raise output_error(err, self.final, f"renaming the new run ({self.path.name}) into its place") from err
             raise
         return carried, old
 
-    def keep_unfinished(self) -> Path | None:
+    def keep_unfinished(self, finished: bool = False) -> Path | None:
         """Give the run up but keep its files: rename the staging folder `.<name>.unfinished-<tag>` (a name no run
         removes), release its lock and log where it is. For frames that cannot be had again (a live session) whose
-        finishing failed. Returns the kept folder (None after `commit` / `discard`, or if the rename failed: then
-        the staging folder stays as it is, to be kept by the next run's recovery)."""
+        finishing failed, or a `finished` run whose `commit` failed. Returns the kept folder (None after `commit` /
+        `discard`, or if the rename failed: then the staging folder stays as it is, to be kept by the next run's
+        recovery)."""
         if not self._finalizer.alive:
             return None
         self._finalizer.detach()
@@ -341,7 +383,10 @@ class StagedFolder:
         finally:
             if self._fd:
                 os.close(self._fd.pop())
-        if kept is not None:
+        if kept is not None and finished:
+            logger.warning("%s: the finished run could not be swapped in; it is kept in %s (%s is as it was)",
+                           self.final, kept, self.final)  # fmt: skip
+        elif kept is not None:
             logger.warning("%s: the run could not be finished; its files are kept in %s (%s is as it was)",
                            self.final, kept, self.final)  # fmt: skip
         return kept

@@ -27,7 +27,7 @@ import numpy as np
 
 from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import write_ply
-from endo3r.export.staging import CARRY, CONTAINER, RUN, StagedFolder
+from endo3r.export.staging import CARRY, CONTAINER, OUTPUT_ERRNOS, RUN, StagedFolder, output_error
 
 if TYPE_CHECKING:  # the results' type only; endo3r.reconstruct imports this module
     from endo3r.reconstruct import FrameResult
@@ -160,6 +160,21 @@ def _replace_bytes(path: Path, data: bytes, fsync: bool = False) -> None:
             f.flush()
             os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _kept_error(err: OSError, out: Path, kept: Path | None, finished: bool) -> OSError:
+    """`err` (a failure to finish `out`) with where its frames went; same class and errno."""
+    if err.errno in OUTPUT_ERRNOS and not finished:  # the swap's own errors name their step already
+        err = output_error(err, out, "writing the run's closing files")
+    if kept is None:  # the rename failed too: the staging folder stays, for the next run's recovery to keep
+        where = "its frames are left in its staging folder beside it"
+    elif finished:
+        where = f"the finished run is kept in {kept} (move it to {out} once that can be replaced)"
+    else:
+        where = f"its frames are kept in {kept}"
+    new = type(err)(f"{err}; {out} is as it was, and {where}")
+    new.errno = err.errno
+    return new
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
@@ -480,7 +495,8 @@ class ResultWriter:
 
     The run is written into `folder`, a hidden staging folder beside `out` (`endo3r.export.staging`), and `close()`
     swaps it in whole: until then `out` keeps what it held (a previous run stays complete, viewable and exportable),
-    and a run that fails (or `abort()`) leaves `out` as it was and removes its staging folder. A previous run's
+    and a run that fails at a frame (or `abort()`) leaves `out` as it was and removes its staging folder; one whose
+    `close()` fails keeps its frames beside `out` (`.<name>.unfinished-<tag>`: every frame has run). A previous run's
     files and exports go with it; entries of `out` the run does not write (`classify_entry`) are carried over into
     the new folder. Every file appears whole under its final name, and meta.json, written last by `close()`, marks
     the folder finished. A second writer into the same `out` while one is running is refused (ValueError).
@@ -523,6 +539,8 @@ class ResultWriter:
         self._staging = StagedFolder(self.out)
         self.folder = self._staging.path
         """Where the run is being written: the staging folder until `close()`, then `out`."""
+        self.kept: Path | None = None
+        """Where a `close()` that failed kept the frames (`.<name>.unfinished-<tag>`), else None."""
         logger.info("%s: writing into %s until the run finishes (then it replaces %s)", self.out, self.folder,
                     self.out)  # fmt: skip
         (self.folder / "depth").mkdir()
@@ -692,26 +710,33 @@ class ResultWriter:
 
     def close(self, interrupted: bool = False, extra: dict | None = None) -> dict:
         """Finish the files and swap the folder in as `out`; returns the meta dict (also written as meta.json, last:
-        it marks a finished folder). If finishing fails, `out` is left as it was (see `abort`); an interrupted run's
-        frames are kept even then (see `interrupted`).
+        it marks a finished folder).
+
+        If finishing fails (a full disk, an `out` that cannot be renamed aside, a second Ctrl-C), `out` is left as it
+        was and the frames are not removed: the staging folder is kept, renamed `.<name>.unfinished-<tag>` beside
+        `out` (`kept` holds its path, which is logged), since every frame has run by now and a live session cannot
+        be recorded again. With meta.json written (only the swap failed) it is a finished run, to be moved into place
+        by hand. An OSError is raised again with that path in its message. A refused call (ValueError: no frame was
+        written, `extra` names a writer's entry) gives the run up as `abort` does.
 
         Args:
             interrupted: the stream was stopped early (e.g. Ctrl-C on a live source); the frames written so far
-                make a complete folder, and a frame whose files an interruption cut short is removed. If finishing
-                fails (a second Ctrl-C, a full disk), the staging folder is not removed but kept, renamed
-                `.<name>.unfinished-<tag>` beside `out` (its path is logged): a live session cannot be recorded again.
+                make a complete folder, and a frame whose files an interruption cut short is removed.
             extra: further meta.json entries from the caller (what the writer cannot know, e.g. the source's
                 frame counts); they may not replace the writer's own.
         """
+        meta = None
         try:
             meta = self._finish(interrupted, extra or {})
             self._staging.commit(self._classify)
-        except BaseException:
-            if interrupted:
-                self._release()
-                self._staging.keep_unfinished()
-            else:
-                self.abort()
+        except ValueError:  # a refused call (no frame written, `extra` clashing): nothing of a run to keep
+            self.abort()
+            raise
+        except BaseException as err:
+            self._release()
+            self.kept = self._staging.keep_unfinished(finished=meta is not None)
+            if isinstance(err, OSError):
+                raise _kept_error(err, self.out, self.kept, finished=meta is not None) from err
             raise
         self.folder = self.out
         return meta
