@@ -157,7 +157,7 @@ def write_points3D_binary(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | N
     path = Path(path)
     with open(path, "wb") as f:
         f.write(np.uint64(len(xyz)).astype("<u8").tobytes())
-        rec.tofile(f)
+        f.write(rec.data)  # not rec.tofile: a full disk gives numpy's "N requested and M written", without errno
     return path
 
 
@@ -233,14 +233,18 @@ def write_colmap(
     partial = sparse_dir.with_name(sparse_dir.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
-    if binary:
-        rec.write_binary(str(partial))  # its points3D.bin (no points) is replaced below
-        if xyz is not None:
-            write_points3D_binary(partial / "points3D.bin", xyz, rgb)
-    if text:
-        rec.write_text(str(partial))
-        if xyz is not None:
-            write_points3D_text(partial / "points3D.txt", xyz, rgb)
+    try:
+        if binary:
+            rec.write_binary(str(partial))  # its points3D.bin (no points) is replaced below
+            if xyz is not None:
+                write_points3D_binary(partial / "points3D.bin", xyz, rgb)
+        if text:
+            rec.write_text(str(partial))
+            if xyz is not None:
+                write_points3D_text(partial / "points3D.txt", xyz, rgb)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)  # a half model is of no use, and on a full disk it holds the space
+        raise
     if sparse_dir.exists():
         shutil.rmtree(sparse_dir)
     os.replace(partial, sparse_dir)

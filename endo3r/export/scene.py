@@ -51,6 +51,7 @@ from tqdm import tqdm
 
 from endo3r.data._common import _SIGNATURES, check_K
 from endo3r.data.schema import DataError
+from endo3r.export.staging import OUTPUT_ERRNOS, output_error
 
 logger = logging.getLogger(__name__)
 
@@ -438,10 +439,15 @@ def export_scene(
     folder = load_reconstruction_folder(root)
     written: dict[str, Path] = {}
     for fmt in formats:
-        if fmt == "colmap":
-            written[fmt] = export_colmap(folder, text=text, keep_failed_poses=keep_failed_poses)
-        else:
-            written[fmt] = export_nerfstudio(folder, keep_failed_poses=keep_failed_poses)
+        try:
+            if fmt == "colmap":
+                written[fmt] = export_colmap(folder, text=text, keep_failed_poses=keep_failed_poses)
+            else:
+                written[fmt] = export_nerfstudio(folder, keep_failed_poses=keep_failed_poses)
+        except OSError as err:
+            if err.errno not in OUTPUT_ERRNOS:
+                raise
+            raise output_error(err, root, f"writing the {fmt} export", other=None) from err
     return written
 
 
@@ -475,6 +481,12 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
         )
     except (FileNotFoundError, ValueError, DataError) as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
+    except OSError as err:  # a full disk, a read-only folder: the machine's, said in one line (export_scene's)
+        if err.errno not in OUTPUT_ERRNOS:
+            raise
+        parser.exit(1, f"{parser.prog}: error: {err}\n")
+    except KeyboardInterrupt:  # no traceback: every file of an export appears whole under its name, or not at all
+        parser.exit(130, f"{parser.prog}: interrupted; rerun the same command to export again\n")
     for fmt, path in written.items():
         print(f"{fmt}: wrote {path}")
     for line in mask_notes(args.out_dir, written):

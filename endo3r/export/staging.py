@@ -66,23 +66,24 @@ def staging_prefix(final: Path, kind: str) -> str:
 
 
 OUTPUT_ERRNOS = {
-    errno.ENOSPC: ("no space is left on the device", "free space there or choose another out="),
-    errno.EDQUOT: ("the disk quota is used up", "free space there or choose another out="),
-    errno.EROFS: ("the file system is read-only", "choose an out= on a writable file system"),
-    errno.EACCES: ("permission denied", "make it writable or choose another out="),
-    errno.EPERM: ("not permitted (an immutable folder? `lsattr -d` shows an i)", "undo that or choose another out="),
+    errno.ENOSPC: ("no space is left on the device", "free space there"),
+    errno.EDQUOT: ("the disk quota is used up", "free space there"),
+    errno.EROFS: ("the file system is read-only", "remount it writable"),
+    errno.EACCES: ("permission denied", "make it writable"),
+    errno.EPERM: ("not permitted (an immutable folder? `lsattr -d` shows an i)", "undo that"),
 }
 """errno -> (what it means, what to do) for the errors of writing an output that are the machine's, not the
 program's: a command prints them as one line (`endo3r.options.run_cli`), not a traceback."""
 
 
-def output_error(err: OSError, folder: str | Path, doing: str) -> OSError:
+def output_error(err: OSError, folder: str | Path, doing: str, other: str | None = "choose another out=") -> OSError:
     """`err`, raised while `doing` in output `folder`, as an error of the same class and errno whose message names
     the folder, the step, the file and what to do (OS messages name none of these: "[Errno 28] No space left on
-    device", or a bare rename's two paths)."""
+    device", or a bare rename's two paths); `other` is the way round it a command has (None: none)."""
     reason, hint = OUTPUT_ERRNOS.get(err.errno, (err.strerror or str(err), None))
     where = f" ({err.filename})" if err.filename and str(err.filename) != str(folder) else ""
-    message = f"{folder}: {doing} failed: {reason}{where}" + (f"; {hint}" if hint else "")
+    todo = " or ".join(h for h in (hint, other) if h)
+    message = f"{folder}: {doing} failed: {reason}{where}" + (f"; {todo}" if todo else "")
     new = type(err)(message)
     new.errno = err.errno  # run_cli tells the machine's errors from the program's by it
     return new

@@ -578,8 +578,17 @@ class ResultWriter:
         """Write one frame's depth and camera, and offer its confident points to the point cloud.
 
         Each file appears whole under its final name (temporary name, rename); the trajectory line comes after the
-        frame's files, so a frame counts (`frames`, a trajectory line) only once all its files exist.
+        frame's files, so a frame counts (`frames`, a trajectory line) only once all its files exist. A full disk,
+        a read-only file system or a lost write permission is an OSError (its errno kept) naming `out` and the frame.
         """
+        try:
+            self._add(r)
+        except OSError as err:
+            if err.errno not in OUTPUT_ERRNOS:
+                raise
+            raise output_error(err, self.out, f"writing frame {r.index}") from err
+
+    def _add(self, r: FrameResult) -> None:
         if self.K is None:
             self.K, self.image_size_hw = r.K, tuple(r.depth.shape)
         if self.scale is None:
