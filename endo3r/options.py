@@ -378,6 +378,16 @@ def parse_options(schema: type, argv: list[str], prog: str):
         raise ValueError(f"{prog}: {err}") from err
 
 
+class Stopped(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM, raised again by a command after it kept what it had: its message is the command's last line
+    (what was kept, where), which `run_cli` prints in place of its own, exiting with `status` (130, or 143 for
+    SIGTERM: what the shell reports for a process those signals ended, so `make a && make b` stops)."""
+
+    def __init__(self, message: str, sigterm: bool = False):
+        super().__init__(message)
+        self.status = 143 if sigterm else 130
+
+
 def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
     """Run a key=value command's `main(argv)` for `python -m`: input errors (a bad option, a missing file, broken
     raw data) are printed as one line and give exit status 2 instead of a traceback, and so are the machine's errors
@@ -386,6 +396,7 @@ def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
     from endo3r.cli import PATH_ERRORS, error_line
     from endo3r.data.schema import DataError  # here: endo3r.data imports nothing of this module, but keep it lazy
     from endo3r.export.staging import OUTPUT_ERRNOS
+    from pipeline.stop import Terminated
 
     try:
         result = main(list(sys.argv[1:] if argv is None else argv))
@@ -397,7 +408,11 @@ def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
             raise
         print(error_line(prog, err), file=sys.stderr)
         return 1
-    except KeyboardInterrupt:  # the same as `endo3r <command>`: Ctrl-C is how a user stops, not a bug
-        print(f"{prog}: interrupted; rerun the same command to start again or resume", file=sys.stderr)
-        return 130
+    except Stopped as err:
+        print(err, file=sys.stderr)
+        return err.status
+    except KeyboardInterrupt as err:  # the same as `endo3r <command>`: Ctrl-C is how a user stops, not a bug
+        how = "terminated (SIGTERM)" if isinstance(err, Terminated) else "interrupted"
+        print(f"{prog}: {how}; rerun the same command to start again or resume", file=sys.stderr)
+        return 143 if isinstance(err, Terminated) else 130
     return result if isinstance(result, int) else 0

@@ -14,7 +14,9 @@ import contextlib
 import dataclasses
 import itertools
 import logging
+import signal
 import sys
+import threading
 import time
 import weakref
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -58,12 +60,14 @@ from endo3r.model.memory_endo3r import Endo3RMemory
 from endo3r.options import (
     AMP_DTYPES,
     ReconstructorOptions,
+    Stopped,
     build_reconstructor,
     load_model,
     load_network,
     parse_options,
     run_cli,
 )
+from pipeline import stop
 
 logger = logging.getLogger(__name__)
 
@@ -900,7 +904,16 @@ def _check_input_outside_out(input: str, out: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """CLI entry: key=value options (see `ReconstructConfig`)."""
+    """CLI entry: key=value options (see `ReconstructConfig`); returns the folder's meta dict.
+
+    Ctrl-C or SIGTERM after the first frame finishes the folder with the frames so far (meta.json `interrupted`),
+    then raises `Stopped` (a KeyboardInterrupt) whose message says where they are; `cli` exits 130 / 143 with it.
+    """
+    with _sigterm_as_ctrl_c():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # before the video runs, not at its first result
@@ -936,7 +949,8 @@ def main(argv: list[str] | None = None) -> dict:
     # the folder's frames are every stride-th of the source's: their own rate gives t = index * stride / fps
     fps = (cfg.fps if cfg.fps is not None else (source.fps or 1.0)) / cfg.stride
     writer: ResultWriter | None = None
-    interrupted = False
+    stop_signal: KeyboardInterrupt | None = None  # the Ctrl-C / SIGTERM that ended the stream early
+    last = -1  # the index of the last frame written
     try:
         for r in rec.stream(source, max_frames=cfg.max_frames):
             if writer is None:  # at the first result (a run that fails leaves out= as it was: the writer stages)
@@ -946,13 +960,15 @@ def main(argv: list[str] | None = None) -> dict:
                     metric=metric,
                 )  # fmt: skip
             writer.add(r)
-    except KeyboardInterrupt:
+            last = r.index
+            stop.check()  # a SIGTERM whose exception a finalizer swallowed (see pipeline.stop)
+    except KeyboardInterrupt as err:
         # Ctrl-C is how a live source (a capture card) is stopped: the frames so far still make a complete folder.
         if writer is None or writer.frames == 0:
             if writer is not None:
                 writer.abort()
             raise
-        interrupted = True
+        stop_signal = err
         logger.warning("interrupted: finishing %s with the %d frames written so far", cfg.out, writer.frames)
     except BaseException:
         if writer is not None:
@@ -963,37 +979,86 @@ def main(argv: list[str] | None = None) -> dict:
         rec.close()
     # source frames (before stride) the container declared and the run decoded: a truncated file shows here
     counts = {"frames_read": source.frames_read, "frames_declared": source.frames_declared}
-    meta = writer.close(interrupted=interrupted, extra={**counts, "stride": cfg.stride, "view": cfg.view})
+    extra = {**counts, "stride": cfg.stride, "view": cfg.view}
+    try:
+        meta = writer.close(interrupted=stop_signal is not None, extra=extra)
+    except KeyboardInterrupt as err:  # a second Ctrl-C while the folder was finished: the writer kept the frames
+        kept = writer.kept or "its staging folder beside it"
+        what = f"interrupted while finishing {cfg.out}: its {writer.frames} frames are kept in {kept}"
+        raise _stopped(err, f"{what}; {cfg.out} is as it was") from err
     outputs = ", ".join(output_names(meta))
     try:
-        from endo3r.data.stereomis import read_tum
-        from endo3r.export.plot import axis_units, plot_trajectory
+        try:
+            from endo3r.data.stereomis import read_tum
+            from endo3r.export.plot import axis_units, plot_trajectory
 
-        plot_trajectory(
-            read_tum(Path(cfg.out) / "trajectory.txt", 1.0)[1], Path(cfg.out) / "trajectory.png",
-            units=axis_units(meta["units"]),
-        )  # fmt: skip
-        outputs += ", trajectory.png"
-    except ImportError as err:  # the figure is optional (matplotlib: the viz extra)
-        logger.info("%s; no trajectory.png", err)
+            plot_trajectory(
+                read_tum(Path(cfg.out) / "trajectory.txt", 1.0)[1], Path(cfg.out) / "trajectory.png",
+                units=axis_units(meta["units"]),
+            )  # fmt: skip
+            outputs += ", trajectory.png"
+        except ImportError as err:  # the figure is optional (matplotlib: the viz extra)
+            logger.info("%s; no trajectory.png", err)
+    except KeyboardInterrupt as err:  # the folder is finished and in place (meta.json does not name the figure)
+        (Path(cfg.out) / "trajectory.png.tmp").unlink(missing_ok=True)
+        what = f"{cfg.out}/ holds the finished reconstruction of {meta['frames']} frames ({outputs}), without it"
+        raise _stopped(err, f"interrupted while drawing trajectory.png: {what}") from err
     print(f"reconstruction of {meta['frames']} frames in {cfg.out}/: {outputs}")
     if cfg.export:
         from endo3r.export.scene import export_scene, mask_notes
 
-        written = export_scene(cfg.out, cfg.export)
+        try:
+            written = export_scene(cfg.out, cfg.export)
+        except KeyboardInterrupt as err:
+            what = f"{cfg.out}/ holds the finished reconstruction; export it with `{_next_command('export', cfg.out)}`"
+            raise _stopped(err, f"interrupted while exporting: {what}") from err
         for fmt, path in written.items():
             print(f"exported {fmt}: {path}")
         for line in mask_notes(cfg.out, written):
             print(line)
         meta = {**meta, "exported": {fmt: str(path) for fmt, path in written.items()}}
-    else:
-        from endo3r.cli import next_command
-
+    elif stop_signal is None:
         print(
-            f"next: look at it in 3D with `{next_command('view', str(cfg.out))}`, or export it with "
-            f"`{next_command('export', str(cfg.out))}`"
+            f"next: look at it in 3D with `{_next_command('view', cfg.out)}`, or export it with "
+            f"`{_next_command('export', cfg.out)}`"
         )
+    if stop_signal is not None:  # the folder is written: now the status a stopped command has (make stops here)
+        what = f'the {meta["frames"]} frames so far are in {cfg.out}/ (meta.json "interrupted": true)'
+        raise _stopped(stop_signal, f"interrupted after frame {last}: {what}") from stop_signal
     return meta
+
+
+def _next_command(command: str, out: str) -> str:
+    from endo3r.cli import next_command
+
+    return next_command(command, str(out))
+
+
+def _stopped(err: KeyboardInterrupt, what: str) -> Stopped:
+    """The `Stopped` of reconstruct's Ctrl-C / SIGTERM `err`, whose last line says `what` was kept and where."""
+    how = "SIGTERM" if isinstance(err, stop.Terminated) else "Ctrl-C"
+    return Stopped(f"endo3r.reconstruct: {how}: {what}", sigterm=isinstance(err, stop.Terminated))
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (kill, a scheduler's stop) ends the run as Ctrl-C does: `pipeline.stop`'s handler, in the main thread.
+
+    pycolmap is imported first: on import it installs its own handler, which dumps a C++ stack and kills the
+    process, leaving the frames in the staging folder; imported later (the camera fit imports it lazily) it would
+    replace this one."""
+    with contextlib.suppress(ImportError):
+        import pycolmap  # noqa: F401
+
+    if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread only
+        yield
+        return
+    stop.reset()
+    previous = signal.signal(signal.SIGTERM, stop.on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def cli(argv: list[str] | None = None) -> int:
