@@ -525,6 +525,8 @@ class ResultWriter:
             raise ValueError(
                 f"ResultWriter: min_neighbors={min_neighbors} needs a voxel size (voxel=None keeps every point)"
             )
+        if not np.isfinite(conf_thresh):  # NaN keeps no point and makes meta.json invalid JSON
+            raise ValueError(f"ResultWriter: conf_thresh must be a finite number, got {conf_thresh}")
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"ResultWriter: fps must be a positive frame rate (trajectory t = index / fps), got {fps}")
         self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views, min_neighbors=min_neighbors)
