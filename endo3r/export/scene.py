@@ -52,6 +52,7 @@ from tqdm import tqdm
 from endo3r.data._common import _SIGNATURES, check_K
 from endo3r.data.schema import DataError
 from endo3r.export.staging import OUTPUT_ERRNOS, output_error
+from pipeline.store import first_few
 
 logger = logging.getLogger(__name__)
 
@@ -417,8 +418,13 @@ def export_nerfstudio(folder: ReconstructionFolder, keep_failed_poses: bool = Fa
             "%s: no points; transforms.json without ply_file_path (splatfacto starts from random points)", folder.ply
         )
     depth = [f"depth/{n}" for n in names] if folder.has_depth_png else None
-    if depth is None:
-        logger.warning("%s: no depth PNGs for every frame; transforms.json without depth_file_path", folder.root)
+    if depth is None:  # nerfstudio takes a depth for every frame or for none
+        missing = [f"depth/{n}" for n in folder.image_names if not (folder.root / "depth" / n).is_file()]
+        if folder.depth_png_scale is None:
+            why = "meta.json has no depth_png_scale"
+        else:
+            why = f"{first_few(missing)} missing ({len(missing)} of {len(folder.image_names)} frames)"
+        logger.warning("%s: %s; transforms.json without depth_file_path for any frame", folder.root, why)
     masks = write_masks(folder.root / NERFSTUDIO_MASKS, folder.fov_mask, names)  # masks/<image name>
     content = transforms_dict(
         folder.K, folder.size_hw, T_wc, [f"images/{n}" for n in names],
