@@ -84,6 +84,7 @@ def test_an_add_cut_short_leaves_only_whole_frames(clip_results, tmp_path, monke
 
 def test_reconstruct_cli_finishes_the_folder_on_ctrl_c(tmp_path, monkeypatch):
     from endo3r import reconstruct
+    from endo3r.options import Stopped
 
     frames = noise_frames(tmp_path / "frames", 5, seed=0)
     real_add, calls = ResultWriter.add, []
@@ -96,10 +97,10 @@ def test_reconstruct_cli_finishes_the_folder_on_ctrl_c(tmp_path, monkeypatch):
 
     monkeypatch.setattr(reconstruct.ResultWriter, "add", add_then_ctrl_c)
     out = tmp_path / "out"
-    try:
-        meta = reconstruct.main([f"input={frames}", f"out={out}", "export=[nerfstudio]", *TINY])
-    except KeyboardInterrupt:  # escaping, it would stop the whole pytest session
-        pytest.fail("Ctrl-C escaped endo3r.reconstruct.main instead of finishing the folder")
+    # the folder is finished (and exported) first; then the Ctrl-C goes on as `Stopped`, for the exit status 130
+    with pytest.raises(Stopped, match="interrupted after frame 1: the 2 frames so far are in"):
+        reconstruct.main([f"input={frames}", f"out={out}", "export=[nerfstudio]", *TINY])
+    meta = json.loads((out / "meta.json").read_text())
     assert meta["frames"] == 2 and meta["interrupted"] is True
     assert (out / "K.txt").is_file() and (out / "points.ply").is_file()
     transforms = json.loads((out / "transforms.json").read_text())
