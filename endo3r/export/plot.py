@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from endo3r.data._common import require_file
 from endo3r.data.schema import DataError
 from endo3r.data.stereomis import read_tum
 
@@ -111,7 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     folder = Path(a.folder)
     try:
-        est = read_tum(folder / "trajectory.txt", scale_mm=1.0)[1]  # our files are already in model units
+        if not folder.is_dir():
+            raise FileNotFoundError(f"{folder}: no such folder (expected a reconstruct / demo output folder)")
+        # checked here: read_tum's own message calls whatever it reads a ground truth
+        estimate = require_file(folder / "trajectory.txt", "estimated trajectory (written by reconstruct / demo)")
+        est = read_tum(estimate, scale_mm=1.0)[1]  # our files are already in model units
         gt = read_tum(Path(a.gt), scale_mm=1.0)[1] if a.gt else None
         units = None if gt is not None else axis_units(_folder_units(folder))
         path = plot_trajectory(est, a.out or folder / "trajectory.png", gt, title=folder.name, units=units)
