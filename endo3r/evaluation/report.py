@@ -4,7 +4,8 @@
         [--ate full|snippet] [--fps auto|with_flow|without_flow] [--no-ci] [--out table.md] [--csv table.csv]
 
 Each RUN_DIR is an `endo3r.evaluation.evaluate` output folder (`out=`), or any folder searched recursively for
-their `summary.json`. One row per (method, dataset), grouped by dataset in the order the runs were given:
+their `summary.json` (a summary reached twice, e.g. `ev ev/base`, is refused). One row per (method, dataset),
+grouped by dataset in the order the runs were given:
 
 - depth table (paper Table 1): AbsRel, SqRel (mm), RMSE (mm), RMSE log, delta < 1.25, FPS;
 - pose table (paper Table 2, only for datasets where some run has GT poses): ATE (mm), RPE_r (degrees), RPE_t (mm).
@@ -12,7 +13,8 @@ their `summary.json`. One row per (method, dataset), grouped by dataset in the o
 Lengths are in the ground truth's units, millimetres for every adapter of this project. Numbers are printed with 3
 decimals (FPS with 2, as the paper does); the best value of each column within a dataset is bold (lower is better,
 higher for delta and FPS). Missing metrics print as "-" (Markdown) or an empty cell (CSV, which keeps full
-precision so it reads back to the summaries' own numbers).
+precision so it reads back to the summaries' own numbers). `--out` / `--csv` name files in folders that exist;
+each is written through a temporary beside it and a rename, so a previous table is replaced whole or not at all.
 
 Uncertainty: each depth metric is an average over frames, and a summary records the Student-t interval of that
 average (`overall.depth[<protocol>].ci95`, EndoDAC's `scipy.stats.t.interval(0.95, n-1, mean, sem)`). The Markdown
@@ -402,7 +404,18 @@ def collect_rows(
     if labels and len(labels) != len(run_dirs):
         raise ValueError(f"--label given {len(labels)} times for {len(run_dirs)} run folder(s): give one per folder")
     rows = []
-    found = [(k, path, load_summary(path)) for k, run_dir in enumerate(run_dirs) for path in find_summaries(run_dir)]
+    found = []
+    given: dict[Path, int] = {}  # summary (resolved) -> the index of the RUN_DIR that found it first
+    for k, run_dir in enumerate(run_dirs):
+        for path in find_summaries(run_dir):
+            first = given.setdefault(path.resolve(), k)
+            if first != k:
+                # refused, not deduplicated: each RUN_DIR has its --label, and the two would name one row twice
+                raise ValueError(
+                    f"{path}: given twice, by {run_dirs[first]} and by {run_dir}; give each evaluation folder once "
+                    "(a folder stands for every summary.json below it)"
+                )
+            found.append((k, path, load_summary(path)))
     held = {p for _, _, summary in found for p in summary["overall"]["depth"]}
     if found and protocol not in held:  # one summary without it is a warning (summary_row); none is a mistake
         raise ValueError(f"--protocol {protocol}: no summary has that depth protocol; they have {sorted(held)}")
@@ -667,8 +680,12 @@ def _parser() -> argparse.ArgumentParser:
         action="store_false",
         help="print the depth and pose means alone, without their 95%% t-interval half-widths (the CSV has them)",
     )
-    p.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
-    p.add_argument("--csv", type=Path, default=None, help="also write the table as CSV here")
+    p.add_argument(
+        "--out", type=Path, default=None, help="also write the Markdown to this file (its folder must exist)"
+    )
+    p.add_argument(
+        "--csv", type=Path, default=None, help="also write the table as CSV to this file (its folder must exist)"
+    )
     return p
 
 
@@ -677,20 +694,41 @@ def main(argv: list[str] | None = None) -> str:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     parser = _parser()
     args = parser.parse_args(argv)
+    targets = {flag: path for flag, path in (("--out", args.out), ("--csv", args.csv)) if path is not None}
+    for flag, path in targets.items():
+        _check_target(flag, path)
+    if len(targets) == 2 and args.out.resolve() == args.csv.resolve():
+        raise ValueError(f"--out and --csv are both {args.out}: the CSV would replace the Markdown; give two files")
     rows = collect_rows(args.run_dirs, args.label, args.protocol, args.ate, args.fps)
+    for flag, path in targets.items():
+        if any(path.resolve() == r.summary.resolve() for r in rows):
+            raise ValueError(f"{flag} {path}: is a summary this report reads; write the table somewhere else")
     text = markdown_report(rows, args.protocol, args.ate, args.ci)
     print(text, end="")
-    for path, body in ((args.out, text), (args.csv, csv_report(rows) if args.csv else None)):
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(body)
-            logger.info("wrote %s", path)
+    from pipeline.store import write_bytes_atomic  # here: the tables alone need none of the engine
+
+    for flag, path in targets.items():
+        # through a temporary and a rename: an interrupted run leaves the previous table whole, never half of one
+        write_bytes_atomic(path, (text if flag == "--out" else csv_report(rows)).encode("utf-8"))
+        logger.info("wrote %s", path)
     return text
+
+
+def _check_target(flag: str, path: Path) -> None:
+    """ValueError unless `path` can be written as a file: not a folder, and in a folder that exists (one missing is
+    refused rather than made: a mistyped `--csv /tabels/x.csv` would otherwise leave new folders wherever it
+    pointed, the file system's root included)."""
+    if path.is_dir():
+        example = path / ("table.md" if flag == "--out" else "table.csv")
+        raise ValueError(f"{flag} {path}: is a folder, expected the name of the file to write (e.g. {example})")
+    if not path.parent.is_dir():
+        what = "is not a folder" if path.parent.exists() else "does not exist"
+        raise ValueError(f"{flag} {path}: no folder {path.parent} to write it in ({what}); create it first")
 
 
 if __name__ == "__main__":
     try:
         main(sys.argv[1:])
-    except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (FileNotFoundError, ValueError, PermissionError, NotADirectoryError, IsADirectoryError) as err:
+        print(f"error: {err}", file=sys.stderr)  # a read-only folder for --out is an input error too
         sys.exit(2)

@@ -45,6 +45,7 @@ def _expected(values, decimals, higher):
 
 def test_tables_match_summaries_and_bold_the_best(runs, tmp_path):
     md_path, csv_path = tmp_path / "t" / "table.md", tmp_path / "table.csv"
+    md_path.parent.mkdir()  # the report writes into a folder that exists; it makes none
     text = main([str(runs[0]), str(runs[1]), "--out", str(md_path), "--csv", str(csv_path)])
     assert md_path.read_text() == text
     summaries = [json.loads((r / "summary.json").read_text()) for r in runs]
