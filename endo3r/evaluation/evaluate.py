@@ -79,7 +79,7 @@ from endo3r.evaluation.rectified import (
     mixes_listing,
     open_rectified,
 )
-from endo3r.export.staging import CARRY, RUN, StagedFolder
+from endo3r.export.staging import CARRY, RUN, StagedFolder, check_not_cwd
 from endo3r.model.checkpoint import LoadReport
 from endo3r.options import ReconstructorOptions, parse_options, run_cli
 from endo3r.provenance import provenance
@@ -660,7 +660,8 @@ class EvalConfig(ReconstructorOptions):
     sequence long enough; 0 = skip."""
     out: str | None = None
     """Output folder (a previous evaluation there is replaced whole); null = outputs/eval/<dataset>_<label>, the label
-    (below) or else the checkpoint's run or file name (`random-init` for random weights)."""
+    (below) or else the checkpoint's run or file name (`random-init` for random weights). Checked before the scoring:
+    not a file, the working folder or above it, and its folder writable (the run is staged beside it)."""
     label: str | None = None
     """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
@@ -953,13 +954,15 @@ def _eval_entry(rel: PurePosixPath, kind: str) -> str:
     return RUN if rel.parts[0] in _RUN_ENTRIES else CARRY
 
 
-def write_report(report: dict, out: Path) -> Path:
+def write_report(report: dict, out: Path, staged: StagedFolder | None = None) -> Path:
     """Write summary.json, sequences/<id>.json and results.md as the folder `out`; returns the summary path.
 
     The files are written into a staging folder beside `out` and swapped in whole: a previous evaluation there is
     replaced, never mixed with this one (its sequences/ file of a sequence this run did not score would otherwise
-    stay beside the new summary), and a failure leaves it as it was. Other files in `out` are carried over."""
-    staged = StagedFolder(out)
+    stay beside the new summary), and a failure leaves it as it was. Other files in `out` are carried over.
+    `staged` is that staging folder when the caller made it already (`main` does, before the scoring, so that an
+    out= it cannot write is refused before the run rather than after it); it is committed or discarded here."""
+    staged = staged if staged is not None else StagedFolder(out)
     try:
         (staged.path / "sequences").mkdir()
         clean = _clean(report)
@@ -997,14 +1000,12 @@ def main(argv: list[str] | None = None) -> dict:
     """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`."""
     import torch
 
-    from endo3r.options import build_reconstructor, load_network
-    from endo3r.reconstruct import Reconstructor
+    from endo3r.options import load_network
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
     _check_options(cfg)
     loaded = load_network(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
-    model = loaded.model
     cfg, from_run, dataset_cfg = _run_defaults(cfg)
     configs_dir = Path(cfg.configs_dir) if cfg.configs_dir else None  # the run's, when _run_defaults took it
     if dataset_cfg is None:  # one read in all: frame source, raw root, adapter
@@ -1012,6 +1013,38 @@ def main(argv: list[str] | None = None) -> dict:
     seqs, evaluated = open_eval_sequences(cfg, configs_dir, dataset_cfg)
     if from_run:
         evaluated["options_from_run"] = from_run
+    out = Path(cfg.out) if cfg.out else default_out(cfg)
+    replaced = out.is_dir() and (out / "summary.json").is_file()
+    # made now, not when the results are written: an out= whose folder cannot be written into (read-only, another
+    # live evaluation writing there) is refused before the sequences run, not after all of them
+    staged = StagedFolder(out)
+    try:
+        report, size_hw = _score(cfg, loaded.model, seqs, dataset_cfg)
+        evaluated["prediction_size_hw"] = list(size_hw)
+        report["evaluated_frames"] = evaluated
+        report["config"] = asdict(cfg)
+        report["weights"] = cfg.ckpt or "random"
+        progress = checkpoint_progress(loaded.report)
+        if progress:
+            report["checkpoint"] = progress
+        device = torch.device(cfg.device)
+        report["device"] = str(device)
+        # FPS only compares across runs on the same card, so the table needs the card's name, not just "cuda"
+        report["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+        report["provenance"] = provenance(cfg.device)
+    except BaseException:
+        staged.discard()
+        raise
+    path = write_report(report, out, staged)
+    _print_outcome(report, len(seqs), evaluated["source"], out, path, replaced)
+    return report
+
+
+def _score(cfg: EvalConfig, model, seqs: list[Sequence], dataset_cfg: DictConfig) -> tuple[dict, tuple[int, int]]:
+    """`evaluate_sequences` of the Reconstructor `cfg` configures, with its wall time and (`fps_frames`) FPS; and
+    the (H, W) it predicts at."""
+    from endo3r.options import build_reconstructor
+    from endo3r.reconstruct import Reconstructor
 
     def make(flow: str | None) -> Reconstructor:
         return build_reconstructor(model, cfg, flow=flow)
@@ -1032,23 +1065,7 @@ def main(argv: list[str] | None = None) -> dict:
     report["wall_s"] = time.perf_counter() - t0
     if cfg.fps_frames > 0:
         _add_fps(report, seqs, cfg, make)
-    evaluated["prediction_size_hw"] = list(predictor.size_hw)
-    report["evaluated_frames"] = evaluated
-    report["config"] = asdict(cfg)
-    report["weights"] = cfg.ckpt or "random"
-    progress = checkpoint_progress(loaded.report)
-    if progress:
-        report["checkpoint"] = progress
-    device = torch.device(cfg.device)
-    report["device"] = str(device)
-    # FPS only compares across runs on the same card, so the table needs the card's name, not just "cuda"
-    report["device_name"] = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-    report["provenance"] = provenance(cfg.device)
-    out = Path(cfg.out) if cfg.out else default_out(cfg)
-    replaced = out.is_dir() and (out / "summary.json").is_file()
-    path = write_report(report, out)
-    _print_outcome(report, len(seqs), evaluated["source"], out, path, replaced)
-    return report
+    return report, predictor.size_hw
 
 
 def _check_options(cfg: EvalConfig) -> None:
@@ -1071,13 +1088,29 @@ def _check_options(cfg: EvalConfig) -> None:
             f"endo3r.evaluation.evaluate: fps_frames={cfg.fps_frames}: expected 0 (no FPS) or more than "
             f"{FPS_WARMUP} (the first {FPS_WARMUP} frames are warm-up, not timed)"
         )
-    if cfg.out is not None and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
-        raise ValueError(f"endo3r.evaluation.evaluate: out={cfg.out}: is a file, expected a folder")
+    if cfg.out is not None:
+        _check_out(cfg.out)
     if cfg.intrinsics is not None:
         # one K for every sequence, at a resolution the evaluated frames (rectified, resized) do not have
         raise ValueError(
             "endo3r.evaluation.evaluate: intrinsics= is a reconstruct option; evaluation estimates K per sequence"
         )
+
+
+def _check_out(out: str) -> None:
+    """ValueError for an out= no run can be written as: a file, a folder below a file, the working folder or one
+    above it (`check_not_cwd`, as reconstruct checks it); the rest (a folder above it that cannot be written into) is
+    for the staging folder `main` makes before the scoring."""
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"endo3r.evaluation.evaluate: out={out}: is a file, expected a folder")
+    above = next((p for p in path.absolute().parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise ValueError(f"endo3r.evaluation.evaluate: out={out}: {above} is a file, so no folder can be made below it")
+    try:
+        check_not_cwd(out)
+    except ValueError as err:
+        raise ValueError(f"endo3r.evaluation.evaluate: {err}") from err
 
 
 def _add_fps(report: dict, seqs: list[Sequence], cfg: EvalConfig, make: Callable) -> None:
