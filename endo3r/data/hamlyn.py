@@ -7,7 +7,8 @@ Layout read (one sequence per `rectifiedNN` folder)::
     <root>/rectifiedNN/
         image01/<stem>.jpg     left, rectified, RGB uint8 (stem = an integer frame number)
         image02/<stem>.jpg     right, rectified
-        depth01/<stem>.png     uint16 depth of the left view in mm, 0 = unknown, saturates at 300 mm (optional folder)
+        depth01/<stem>.png     uint16 depth of the left view in mm, 0 = unknown, saturates at 300 mm (optional
+                               folder: a sequence without it warns and has no GT depth)
         intrinsics.txt         whitespace matrix, the top-left 3x3 is K (np.loadtxt, as EDaM reads it); data.md
                                lists it for the tracking layout only: without it, give K as the `K` option
         extrinsics.txt         optional 3x4 [R|T] left -> right in mm; only |T| (the baseline) is used
@@ -64,7 +65,8 @@ class Options(StereoBaselineOptions):
     right_dir: str = "image02"
     """Folder of right images; empty string = monocular use (no right image)."""
     depth_dir: str = "depth01"
-    """Folder of uint16 mm depth PNGs of the left view; skipped when absent."""
+    """Folder of uint16 mm depth PNGs of the left view; a sequence without it has no GT depth (with a warning);
+    empty string = read no depth (no warning)."""
     image_ext: str = ".jpg"
     """Suffix of image files (case-insensitive)."""
     depth_ext: str = ".png"
@@ -193,8 +195,16 @@ class HamlynDataset:
         if o.right_dir:
             right = [require_file(seq / o.right_dir / p.name, f"right image for {p.name}") for p in left]
         depth = None
-        if (seq / o.depth_dir).is_dir():
+        if o.depth_dir and (seq / o.depth_dir).is_dir():
             depth = [require_file(seq / o.depth_dir / (p.stem + o.depth_ext), f"depth for {p.name}") for p in left]
+        elif o.depth_dir:
+            # allowed (a release without GT), but said: an evaluation would otherwise score nothing without a word
+            log.warning(
+                "%s: no such folder: sequence %r has no ground-truth depth (nothing to score depth against); if the "
+                "release names its depth folder otherwise, set source.options.depth_dir (evaluate: "
+                "source_options.depth_dir=<name>), or depth_dir='' to read none without this warning",
+                seq / o.depth_dir, safe_id(seq.name),
+            )  # fmt: skip
         if self.option_K is not None:
             K = self.option_K.copy()
         elif not (seq / o.intrinsics).is_file():
