@@ -83,6 +83,7 @@ from endo3r.export.staging import CARRY, RUN, StagedFolder, check_not_cwd
 from endo3r.model.checkpoint import LoadReport
 from endo3r.options import ReconstructorOptions, parse_options, run_cli
 from endo3r.provenance import provenance
+from pipeline.store import first_few
 
 logger = logging.getLogger(__name__)
 
@@ -502,7 +503,8 @@ def evaluate_sequences(
          'depth_failed': {id: {protocol: why that protocol could not score it (its input crop does not fit)}}}.
 
     Raises:
-        DataError: every sequence failed (or the first that failed, with `strict`).
+        DataError: every sequence failed (or the first that failed, with `strict`); none had ground truth to score
+            (no depth frame, no pose: a summary of empty columns).
     """
     names = resolve_protocols(protocols, protocol_params)  # before any work: a misspelt name or field
     per_seq: dict[str, SequenceEval] = {}
@@ -532,13 +534,29 @@ def evaluate_sequences(
         overall_pose.update(frames=total, sequences=len(posed))
         weights = [s.pose["frames"] for s in posed]  # the printed overall's weights
         overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose, weights=weights)
+    overall_depth = {n: combine_sequences(r) for n, r in depth_by_proto.items()}
+    if overall_pose is None and not any(d["frames"] for d in overall_depth.values()):
+        _nothing_scored(per_seq, failed)
     return {
-        "overall": {"depth": {n: combine_sequences(r) for n, r in depth_by_proto.items()}, "pose": overall_pose},
+        "overall": {"depth": overall_depth, "pose": overall_pose},
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
         "failed": failed,
         "pose_failed": {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error},
         "depth_failed": {sid: dict(s.depth_errors) for sid, s in per_seq.items() if s.depth_errors},
     }
+
+
+def _nothing_scored(per_seq: dict[str, SequenceEval], failed: dict[str, str]) -> None:
+    """DataError for a run with no depth frame and no pose scored: its summary would be a row of empty columns that
+    reads as a result (a release without its depth folders, a dataset with no GT at all)."""
+    with_depth = [sid for sid, s in per_seq.items() if s.depth]
+    empty = f"; {len(with_depth)} had depth maps without a valid pixel ({first_few(with_depth)})" if with_depth else ""
+    lost = f"; {len(failed)} more failed ({first_few(sorted(failed))})" if failed else ""
+    raise DataError(
+        f"nothing was scored: none of the {len(per_seq)} sequence(s) read has ground-truth depth or ground-truth "
+        f"poses on every frame{empty}{lost}; the warnings above say what each lacks (a depth folder the adapter did "
+        "not find, say: see its depth option, e.g. source_options.depth_dir)"
+    )
 
 
 FPS_WARMUP = 2
@@ -1136,9 +1154,14 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
     """The run's closing lines: the table, where it went, the next command, and a warning per kind of failure."""
     print(markdown_table(report))
     failed = f" ({n_seqs - len(report['failed'])} scored, {len(report['failed'])} failed)" if report["failed"] else ""
+    scored = report["sequences"].values()
+    # a sequence without GT is scored on what it has: the count says how much of the run the numbers stand on
+    depth = sum(1 for s in scored if s["depth"])
+    poses = sum(1 for s in scored if s["pose"] is not None or s["pose_error"])
     print(
         f"evaluation of {n_seqs} sequence(s){failed}, {source} frames, written to {path} "
-        f"(+ {out / 'results.md'}, {out / 'sequences'}/)" + ("; it replaced the evaluation there" if replaced else "")
+        f"(+ {out / 'results.md'}, {out / 'sequences'}/); ground truth: depth in {depth} of the {len(scored)} scored "
+        f"sequence(s), poses in {poses}" + ("; it replaced the evaluation there" if replaced else "")
     )
     from endo3r.cli import next_command
 

@@ -8,11 +8,9 @@ import shutil
 
 from endo3r.data import open_dataset
 from endo3r.data.layouts import write_layout
-from endo3r.data.synthetic import SyntheticConfig, generate
 
 
-def _root(tmp_path, with_depth=(True, False)):
-    clip = generate(SyntheticConfig(num_frames=2, width=64, height=48, rig="rectified", texture_face_px=32, seed=4))
+def _root(tmp_path, clip, with_depth=(True, False)):
     for index, depth in enumerate(with_depth, 1):
         folder = write_layout(clip, "hamlyn", tmp_path, index=index)
         if not depth:
@@ -20,8 +18,8 @@ def _root(tmp_path, with_depth=(True, False)):
     return tmp_path
 
 
-def test_a_sequence_without_depth01_warns_naming_the_folder_and_the_option(tmp_path, caplog):
-    root = _root(tmp_path)
+def test_a_sequence_without_depth01_warns_naming_the_folder_and_the_option(tmp_path, clip_rect, caplog):
+    root = _root(tmp_path, clip_rect)
     with caplog.at_level(logging.WARNING, logger="endo3r.data.hamlyn"):
         first, second = open_dataset("hamlyn", root, {})
     assert first.meta["has_depth"] and not second.meta["has_depth"]
@@ -32,8 +30,8 @@ def test_a_sequence_without_depth01_warns_naming_the_folder_and_the_option(tmp_p
     assert "source_options.depth_dir" in warned[0]
 
 
-def test_depth_dir_empty_reads_no_depth_without_a_warning(tmp_path, caplog):
-    root = _root(tmp_path, with_depth=(True, True))
+def test_depth_dir_empty_reads_no_depth_without_a_warning(tmp_path, clip_rect, caplog):
+    root = _root(tmp_path, clip_rect, with_depth=(True, True))
     with caplog.at_level(logging.WARNING, logger="endo3r.data.hamlyn"):
         seqs = open_dataset("hamlyn", root, {"depth_dir": ""})
     assert [s.meta["has_depth"] for s in seqs] == [False, False]
