@@ -668,7 +668,8 @@ class EvalConfig(ReconstructorOptions):
     (`endo3r.paths.configs_dir()`: $ENDO3R_CONFIGS, a checkout's configs/, or the installed copy)."""
     source_options: dict = field(default_factory=dict)
     """frame_source=raw: adapter Options over the dataset yaml's `source.options` (another release's folder names, e.g.
-    `{left_dir: cropped01, depth_dir: depth_cropped01}` for Hamlyn; the adapter's Options list the keys)."""
+    `{left_dir: cropped01, depth_dir: depth_cropped01}` for Hamlyn; the adapter's Options list the keys). Refused with
+    rectified frames, as mix, cache_root and prepare_overrides are with raw ones: the other source would ignore them."""
     snippet_length: int = 5
     """Frames per snippet of the snippet ATE."""
     strict: bool = False
@@ -811,6 +812,7 @@ def open_eval_sequences(
     if dataset_cfg is None and cfg.frame_source in (None, "raw"):  # what the default and the raw frames read
         dataset_cfg = read_dataset_yaml(cfg.dataset, configs_dir)
     source = resolve_frame_source(cfg.dataset, cfg.frame_source, configs_dir, dataset_cfg)
+    _check_source_options(cfg, source)
     if source == "raw":
         seqs = open_eval_dataset(
             cfg.dataset, cfg.root, cfg.sequences, cfg.source_options, configs_dir, dataset_cfg=dataset_cfg
@@ -819,6 +821,28 @@ def open_eval_sequences(
         return seqs, {"source": "raw", "dataset": cfg.dataset, "root": str(root)}
     cache = locate_rectified(cfg.dataset, configs_dir, cfg.mix, cfg.cache_root, cfg.root, cfg.prepare_overrides)
     return open_rectified(cache, cfg.sequences), cache.describe()
+
+
+def _check_source_options(cfg: EvalConfig, source: str) -> None:
+    """ValueError for options of the other frame source: each would be ignored, and the run would score frames
+    other than those the user asked for without a word."""
+    if source == "raw":
+        given = [f"{k}={getattr(cfg, k)}" for k in ("mix", "cache_root") if getattr(cfg, k) is not None]
+        given += [f"prepare_overrides={cfg.prepare_overrides}"] if cfg.prepare_overrides else []
+        if given:
+            why = "frame_source=raw"
+            if cfg.frame_source is None:
+                why = f"the default for {cfg.dataset}, which no mix prepares with the rectify stage"
+            raise ValueError(
+                f"endo3r.evaluation.evaluate: {', '.join(given)}: only for frame_source=rectified (they pick the "
+                f"prepared cache), but these frames are raw ({why}); drop them, or pass frame_source=rectified"
+            )
+    elif cfg.source_options:
+        raise ValueError(
+            f"endo3r.evaluation.evaluate: source_options={cfg.source_options}: only for frame_source=raw (the "
+            "adapter's frames); the rectified frames are those the prepare read with the dataset yaml's "
+            "source.options (another prepare of them: prepare_overrides=[...]); pass frame_source=raw to use them"
+        )
 
 
 def open_eval_dataset(
@@ -849,7 +873,8 @@ def open_eval_dataset(
     cfg = dataset_cfg if dataset_cfg is not None else read_dataset_yaml(dataset, configs_dir)
     try:
         adapter = cfg.source.adapter
-        root = root if root is not None else cfg.source.root
+        given_root = root is not None
+        root = root if given_root else cfg.source.root
         options = {**OmegaConf.to_container(cfg.source.get("options", None) or OmegaConf.create({})), **(options or {})}
     except Exception as err:
         raise ValueError(f"{path}: expected source.adapter and source.root ({err})") from err
@@ -861,6 +886,9 @@ def open_eval_dataset(
     else:
         where = f"datasets.{dataset}.exclude (the composed prepare config)"
     exclude = sorted({str(u) for u in exclude})
+    if not Path(root).is_dir() and given_root:
+        what = "not a folder" if Path(root).exists() else "no such folder"
+        raise DataError(f"root={root}: {what} (expected the raw folder of dataset {dataset}; {path} names its adapter)")
     if not Path(root).is_dir():  # the adapter would only say "missing root folder"
         raise DataError(
             f"{root}: the raw folder of dataset {dataset} does not exist (ENDO3R_RAW {paths.raw_env()}); pass "
