@@ -124,15 +124,17 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
     config in configs/model/ whose shapes fit its weights (full for the public checkpoints).
 
     Raises:
-        ValueError: no ckpt without random_init; weights whose shapes do not fit the model (naming the config
-            that would fit), which would otherwise leave those layers random.
+        ValueError: no ckpt without random_init; weights holding NaN or inf (`check_finite`); weights whose shapes
+            do not fit the model (naming the config that would fit), which would otherwise leave those layers random.
     """
-    from endo3r.model.checkpoint import load_checkpoint, match_model_configs, read_checkpoint
+    from endo3r.model.checkpoint import check_finite, load_checkpoint, match_model_configs, read_checkpoint
     from endo3r.model.config import ModelConfig, load_model_config
 
     check_device(opts.device)  # before a checkpoint of up to 2 GB is read
     # the one read (memory-mapped): the rest below looks at this, not at the file
     ckpt = read_checkpoint(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt is not None else None
+    if ckpt is not None:
+        check_finite(ckpt)  # before the model is built
     recorded = ckpt.model_config if ckpt is not None and opts.model is None else None
     name = opts.model
     if recorded is None and name is None and ckpt is not None:

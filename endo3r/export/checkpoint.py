@@ -44,15 +44,16 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None, 
         `out` as a Path.
 
     Raises:
-        ValueError: unreadable `ckpt`, an unknown `model`, or a `model` the weights do not fit (a tensor of another
-            shape) or do not fill (a parameter the file has no tensor for).
+        ValueError: unreadable `ckpt`, weights holding NaN or inf, an unknown `model`, or a `model` the weights do
+            not fit (a tensor of another shape) or do not fill (a parameter the file has no tensor for).
     """
-    from endo3r.model.checkpoint import MODEL_CONFIG_KEY, read_checkpoint
+    from endo3r.model.checkpoint import MODEL_CONFIG_KEY, check_finite, read_checkpoint
     from endo3r.model.config import ModelConfig, load_model_config
     from pipeline import atomic_write
 
     _check_out(Path(out))
     source = read_checkpoint(ckpt, trust)  # one read: weights, recorded config and metric flag
+    check_finite(source)  # a shared file of NaN weights would pass for a working network
     sd = source.state_dict
     if model is not None:
         config = load_model_config(model).to_dict()

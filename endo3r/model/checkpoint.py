@@ -245,6 +245,29 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> CheckpointFile:
     )
 
 
+def nonfinite_tensors(tensors: dict[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors of `tensors` (a state dict, gradients) holding a NaN or inf."""
+    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
+def check_finite(ckpt: CheckpointFile) -> None:
+    """Refuse a checkpoint whose weights hold a NaN or inf (e.g. saved after training diverged).
+
+    Such a network runs without an error and predicts NaN everywhere, so every camera fit fails and a run of it
+    would look like one of a bad clip rather than of a broken file.
+
+    Raises:
+        ValueError: naming the file, how many tensors are non-finite and the first few of them.
+    """
+    bad = nonfinite_tensors(ckpt.state_dict)
+    if bad:
+        raise ValueError(
+            f"{ckpt.path}: {len(bad)} of its {len(ckpt.state_dict)} weight tensors hold NaN or inf (e.g. "
+            f"{', '.join(bad[:3])}); such a network predicts no usable depth or camera: use a checkpoint saved "
+            "before the training diverged"
+        )
+
+
 def _as_checkpoint(source: str | Path | CheckpointFile, trust: bool) -> CheckpointFile:
     return source if isinstance(source, CheckpointFile) else read_checkpoint(source, trust)
 

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from endo3r.model.checkpoint import nonfinite_tensors
 from endo3r.model.config import ModelConfig
 from endo3r.model.endo3r import Endo3R
 
@@ -129,11 +130,6 @@ def frame0_depth_metrics(pred: dict, batch: dict) -> list[dict[str, float]]:
         scale = np.median(gt[b][m]) / np.median(z[b][m])
         out.append(depth_metrics(z[b] * scale, gt[b], m))
     return out
-
-
-def nonfinite_tensors(tensors: dict[str, torch.Tensor]) -> list[str]:
-    """Names of the floating-point tensors of `tensors` (a state dict, gradients) holding a NaN or inf."""
-    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
 
 
 def finite_per_clip(pred: dict) -> torch.Tensor:
