@@ -59,7 +59,7 @@ class ReconstructorOptions:
     ckpt_trust: bool = False
     """Allow a full unpickle of the checkpoint (only for files you trust)."""
     random_init: bool = False
-    """Run with random weights (demo / smoke test only)."""
+    """Run with random weights of `model` (full when unset) instead of a checkpoint (demo / smoke test only)."""
     seed: int = 0
     """Seed of the random weights with random_init=true: the same seed gives the same weights and outputs."""
     model: str | None = None
@@ -121,15 +121,22 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
     With `model` unset, a checkpoint that records its config brings it: a `make train` last.ckpt (its
     `hyper_parameters`) and a file exported from one (`model_config` beside `model`), so
     `ckpt=runs/<mix>/<exp>/checkpoints/last.ckpt` or its export is all a trained run needs; any other file gets the
-    config in configs/model/ whose shapes fit its weights (full for the public checkpoints).
+    config in configs/model/ whose shapes fit its weights (full for the public checkpoints). Random weights
+    (random_init=true, no ckpt) are of `model`, full when it is unset.
 
     Raises:
-        ValueError: no ckpt without random_init; weights holding NaN or inf (`check_finite`); weights whose shapes
-            do not fit the model (naming the config that would fit), which would otherwise leave those layers random.
+        ValueError: no ckpt without random_init, or both; weights holding NaN or inf (`check_finite`); weights whose
+            shapes do not fit the model built (naming the config that would fit), which would otherwise leave those
+            layers random.
     """
     from endo3r.model.checkpoint import check_finite, load_checkpoint, match_model_configs, read_checkpoint
     from endo3r.model.config import ModelConfig, load_model_config
 
+    if opts.ckpt is not None and opts.random_init:  # one of them would be ignored without a word
+        raise ValueError(
+            f"{prog}: ckpt={opts.ckpt} and random_init=true: pass one (random_init=true runs random weights, not the "
+            "checkpoint's)"
+        )
     check_device(opts.device)  # before a checkpoint of up to 2 GB is read
     # the one read (memory-mapped): the rest below looks at this, not at the file
     ckpt = read_checkpoint(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt is not None else None
@@ -155,11 +162,14 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
                 f"{prog}: {opts.ckpt} records a model config that is not a ModelConfig ({err}); pass model=<name>"
             ) from err
         logger.info("%s: using the model config it records", opts.ckpt)
+        built = "the model config it records"
     else:
-        cfg = load_model_config(name or "full")
+        name = name or "full"
+        cfg = load_model_config(name)
+        built = f"model={name}"
     if ckpt is None and not opts.random_init:  # before building: `full` takes seconds and ~1.2 GB
         raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
-    if opts.ckpt is None and opts.random_init:
+    if opts.random_init:
         with torch.random.fork_rng(devices=[]):  # reproducible weights without reseeding the caller's stream
             torch.manual_seed(opts.seed)
             model = Endo3R(cfg)
@@ -180,11 +190,14 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
             fits = match_model_configs(ckpt)
             hint = f"pass model={fits[0]}" if fits else "no config in configs/model/ fits it"
             raise ValueError(
-                f"{prog}: {opts.ckpt} does not fit model={name or 'full'}: {len(report.mismatched)} tensors differ in "
+                f"{prog}: {opts.ckpt} does not fit {built}: {len(report.mismatched)} tensors differ in "
                 f"shape (e.g. {key}: file {tuple(got)}, model {tuple(want)}), so they would stay random; {hint}"
             )
     else:
-        logger.warning("random_init=true: the %s model has random weights; outputs test the plumbing only", opts.model)
+        unset = "" if opts.model is not None else " (model= unset: the default; model=tiny runs far faster)"
+        logger.warning(
+            "random_init=true: the %s model%s has random weights; outputs test the plumbing only", name, unset
+        )
     # the file's mapped tensors go with `ckpt` here: the model holds copies
     return LoadedModel(model, metric=ckpt is not None and ckpt.metric is True, report=report)
 
