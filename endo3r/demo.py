@@ -4,7 +4,8 @@ The clip comes from the project's generator (exact ground truth), the network is
 memory is the paper's `endo3r` policy with DIS flow for its uncertainty check. The weights are the shipped tiny
 checkpoint `endo3r/assets/demo_tiny.pth` (Spann3R's layout, `{'model': state_dict}`), trained from random init on
 synthetic clips of seeds 0..11 only; the demo's default scene (seed 100) is held out. `ckpt=...` runs other
-tiny-config weights, `random_init=true` runs random weights (the plumbing only). The summary compares the depth
+weights (of the model config they record, else of the one their shapes fit: a CPU-sized one such as tiny160), and
+`random_init=true` random tiny weights (the plumbing only). The summary compares the depth
 (after one median scale per clip) and the trajectory (Sim(3)-aligned ATE) against the generator's ground truth, and
 gives `ate_static_mm`, the ATE of a camera that never moves, as the scale of a meaningless trajectory; its
 `environment` (`endo3r.provenance`: code revision, software, machine) says what produced the numbers.
@@ -61,25 +62,29 @@ class DemoConfig(ReconstructorOptions):
     """Output folder (frames, depth maps, trajectory, point cloud, summary.json); null = outputs/demo for the shipped
     weights, outputs/demo_<label> for other ones (the run's `<exp>` or the file's stem; `random-init`), so that
     trying a checkpoint keeps the shipped weights' reference result."""
-    model: str = "tiny"
-    """Model config (configs/model/<name>.yaml)."""
+    model: str | None = None
+    """Model config (configs/model/<name>.yaml or a YAML path); null = the one the checkpoint records (the shipped
+    weights record tiny), else the one its weights fit, and tiny for random_init=true."""
     random_init: bool = False
-    """Random weights instead of `ckpt`."""
+    """Random weights (of `model`) instead of a checkpoint; not with `ckpt`."""
     ckpt: str | None = None
-    """Tiny-config checkpoint; null = the shipped endo3r/assets/demo_tiny.pth."""
+    """Checkpoint of a model small enough for the CPU (tiny, tiny160); null = the shipped
+    endo3r/assets/demo_tiny.pth."""
     realism: dict = field(default_factory=dict)
     """Camera realism of the clip (`endo3r.data.synthetic.REALISM_FIELDS`), e.g. realism.fov_radius=0.9 for a
     scope's image circle (the summary then scores the detected field of view against the true one)."""
 
 
 def resolve_weights(cfg: DemoConfig) -> DemoConfig:
-    """The options `load_network` gets: no checkpoint for random weights, else `ckpt` or the shipped file.
+    """The options `load_network` gets: random weights of `model` (tiny when unset), else `ckpt` or the shipped
+    file (a `ckpt` given with random_init=true goes on, for `load_network` to refuse the pair).
 
     Raises:
         FileNotFoundError: the shipped checkpoint is missing (the message gives the command that rebuilds it).
     """
     if cfg.random_init:
-        return replace(cfg, ckpt=None)
+        # the demo's clip and CPU are the tiny model's: load_network's own default is the full ViT-L
+        return replace(cfg, model=cfg.model or "tiny")
     if cfg.ckpt is not None:
         return cfg
     path = demo_weights_path()
@@ -128,7 +133,8 @@ def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> t
     centres = T_wc_gt[:, :3, 3]
     summary = {
         "frames": len(results),
-        "model": cfg.model,
+        "model": cfg.model,  # null: the checkpoint's own config, given below
+        "model_config": rec.model.cfg.to_dict(),
         "weights": cfg.ckpt or "random",
         "policy": cfg.policy,
         "depth_median_scaled": depth_metrics(depth_pred * scale, depth_gt),
