@@ -180,16 +180,18 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():  # before the model loads and the clip renders
         raise ValueError(f"endo3r.demo: out={out}: is a file, expected a folder (new or a previous demo's)")
-    torch.manual_seed(cfg.seed)
-
     bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
     if bad:
         raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
-    realism = dict(cfg.realism)
+    try:  # checked here, before the model loads: the clip is rendered after it
+        scene = SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **cfg.realism)
+    except ValueError as err:
+        raise ValueError(f"endo3r.demo: {err} (the clip's options: seed=, frames=, realism.<key>=)") from err
+    torch.manual_seed(cfg.seed)
     # the model and the memory policy first: a bad option fails before the clip is rendered
     loaded = load_network(cfg, "endo3r.demo")  # the checkpoint's one read: the weights and their `metric` record
     rec = build_reconstructor(loaded.model, cfg)
-    clip = generate(SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **realism), progress=True)
+    clip = generate(scene, progress=True)
     results = rec.run(list(clip.left))
     # frames/, summary.json and trajectory.png go into the writer's staging folder: the folder is swapped in whole,
     # and a previous demo's files (other frame counts) go with the previous run instead of mixing with this one

@@ -197,6 +197,8 @@ class SyntheticConfig:
         for key in ("num_frames", "width", "height", "texture_face_px", "newton_iters", "motion_blur_samples"):
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"SyntheticConfig.{key}: expected a positive integer, got {getattr(self, key)!r}")
+        if int(self.seed) < 0:  # numpy's generators take none; it said only "expected non-negative integer"
+            raise ValueError(f"SyntheticConfig.seed: expected a non-negative integer, got {self.seed!r}")
         for key in ("fps", "instrument_period_s", "hfov_deg", "light_power"):
             if not float(getattr(self, key)) > 0:
                 raise ValueError(f"SyntheticConfig.{key}: expected a positive number, got {getattr(self, key)!r}")
