@@ -116,16 +116,18 @@ def resolve_out(cfg: DemoConfig) -> DemoConfig:
 def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> tuple[dict, bool]:
     """Write the input frames (frames/), summary.json and, with matplotlib, trajectory.png into `folder`; returns
     the summary and whether the figure was written."""
-    from endo3r.backends.rectify import crop_resize
+    from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
     from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale
     from endo3r.provenance import provenance
 
     (folder / "frames").mkdir()
     for i, img in enumerate(clip.left):
         cv2.imwrite(str(folder / "frames" / f"{i:06d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    # Ground truth at the model's resolution (nearest, as the released evaluation resizes depth).
+    # Ground truth on the prediction's grid, cropped and resized as the input image was: nearest by pixel centres,
+    # so each GT pixel is the one the predicted pixel looks at and no depth is blended across an edge (the
+    # evaluation's protocols on the prediction's grid do the same).
     h, w = results[0].depth.shape
-    depth_gt = np.stack([crop_resize(d, (h, w), cv2.INTER_NEAREST) for d in clip.depth[: len(results)]])
+    depth_gt = np.stack([crop_resize(d, (h, w), DEPTH_NEAREST) for d in clip.depth[: len(results)]])
     depth_pred = np.stack([r.depth for r in results])
     scale = median_scale(depth_pred, depth_gt)
     T_wc_gt = clip.T_wc[: len(results)]
@@ -147,7 +149,7 @@ def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> t
         "environment": provenance(cfg.device),
     }
     if clip.fov_mask is not None and results[-1].fov is not None:
-        truth = crop_resize(clip.fov_mask.astype(np.uint8), (h, w), cv2.INTER_NEAREST) > 0
+        truth = crop_resize(clip.fov_mask.astype(np.uint8), (h, w), DEPTH_NEAREST) > 0
         found = results[-1].fov
         summary["fov_iou"] = float((found & truth).sum() / max((found | truth).sum(), 1))
     (folder / "summary.json").write_text(json.dumps(summary, indent=2))
