@@ -6,7 +6,8 @@ that yields RGB uint8 frames, decoding lazily so a live or arbitrarily long sour
 `stride`-th frame, optionally one `view` of a stereo frame: `select_view`), and tells the frame count and rate the
 source declares; `iter_frames`, `frame_count` and `source_fps` each ask it one thing;
 `as_rgb_frame` checks a frame fed to the online loop and `fit_image` centre-crops and resizes it to the model
-resolution. OpenCV and numpy only (no torch import), so tools that only read frames stay light.
+resolution (`upscale_factor`: how much that enlarges it). OpenCV, numpy and (for a folder's image headers) Pillow
+only, no torch import, so tools that only read frames stay light.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ __all__ = [
     "STREAM_PREFIXES",
     "BIT_DEPTHS",
     "COUNT_SLACK",
+    "MAX_UPSCALE",
     "VIEWS",
     "FrameSource",
     "as_rgb_frame",
@@ -41,6 +43,7 @@ __all__ = [
     "open_frames",
     "select_view",
     "source_fps",
+    "upscale_factor",
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -118,11 +121,26 @@ def as_rgb_frame(image, index: int | None = None) -> np.ndarray:
     return image
 
 
+MAX_UPSCALE = 2.0
+"""Upscale factor of `fit_image` (crop to resized size, the smaller of the two axes) past which a stream's first
+frame is warned about: the network then sees interpolated pixels with none of the detail it was trained on."""
+
+
+def upscale_factor(input_hw: tuple[int, int], size_hw: tuple[int, int]) -> float:
+    """How much `fit_image` enlarges an (H, W) frame: the model size over the centre crop's, on the axis enlarged
+    least (below 1: the frame is shrunk)."""
+    (h, w), (th, tw) = input_hw, size_hw
+    kept = crop_kept_fraction(input_hw, size_hw)
+    ch, cw = (h * kept, w) if h * tw > w * th else (h, w * kept)  # the axis crop_kept_fraction cut
+    return min(th / ch, tw / cw)
+
+
 def fit_image(image: np.ndarray, size_hw: tuple[int, int], index: int | None = None) -> np.ndarray:
     """Centre-crop to the target aspect ratio, then resize (INTER_AREA) to (H, W); uint8 RGB in and out.
 
     The result never shares memory with `image`: a capture loop may refill its buffer while the fitted frame is
-    still in use (the online loop keeps it until the next frame, its memory longer).
+    still in use (the online loop keeps it until the next frame, its memory longer). A stream's first frame
+    (`index` 0) enlarged more than `MAX_UPSCALE` times is warned about, once per stream rather than per frame.
 
     Args:
         image: (H, W, 3) uint8 RGB, numpy or torch (see `as_rgb_frame`).
@@ -136,6 +154,14 @@ def fit_image(image: np.ndarray, size_hw: tuple[int, int], index: int | None = N
         ValueError: not an (H, W, 3) uint8 image (see `as_rgb_frame`).
     """
     image = as_rgb_frame(image, index)
+    if index == 0 and (factor := upscale_factor(image.shape[:2], size_hw)) > MAX_UPSCALE:
+        (h, w), (th, tw) = image.shape[:2], size_hw
+        logger.warning(
+            "frame 0: the %dx%d frames are enlarged %.1fx to the model's %dx%d: the network sees interpolated "
+            "pixels with no detail beyond the frames' own, so depth and cameras come out coarse; reconstruct the "
+            "full-resolution video or images if these are thumbnails",
+            w, h, factor, tw, th,
+        )  # fmt: skip
     out = crop_resize(image, size_hw, cv2.INTER_AREA)
     return out.copy() if np.shares_memory(out, image) else out
 
@@ -331,10 +357,17 @@ class FrameSource:
         (hs, ws), (hd, wd) = stored.shape[:2], shown.shape[:2]
         return f"{path.name} is stored {ws}x{hs}; its EXIF orientation tag rotates it to {wd}x{hd}"
 
-    def open_error(self, max_frames: int | None = None) -> Exception | None:
-        """What reading would fail with at once (a path that does not exist, a folder without images, a capture
-        OpenCV cannot open, a folder file that is no image among the first `max_frames` kept by the stride), or
-        None; lets a command refuse the input before slow work such as loading a model."""
+    def open_error(self, max_frames: int | None = None, min_frames: int = 2) -> Exception | None:
+        """What reading, or a reconstruction of what it reads, would fail with (a path that does not exist, a
+        capture OpenCV cannot open; a folder without images, or keeping fewer than `min_frames` of them, a
+        reconstruction's 2 by default; among the first `max_frames` images kept by the stride, a file that is no
+        image, a truncated one, or the first whose size differs from the first image's), or None; lets a command
+        refuse the input before slow work such as loading a model.
+
+        A folder's sizes are read from each file's header (Pillow reads no pixels), and an image whose stored size
+        differs is decoded, with the first, to compare the sizes the frames will have (an EXIF orientation tag
+        turns a stored size). Images not numbered among numbered ones (a `zzz.png` thumbnail beside `frame_0.png`
+        ..) are warned about here: natural name order reads them as frames wherever their names sort."""
         if self._capture is not None:
             if self._capture.isOpened():
                 return None
@@ -349,10 +382,21 @@ class FrameSource:
         if self._files is not None:
             if not self._files:
                 return ValueError(f"{self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+            kept = self._files[:: self.stride][:max_frames]  # the files a run will read, no others
+            if len(kept) < min_frames:  # before the model loads, not after it has run the one frame
+                # the wording of the Reconstructor's own error, raised where the frames ran out
+                if len(kept) == len(self._files):
+                    why = f"the folder holds {len(kept)}: {', '.join(p.name for p in kept[:3])}"
+                else:
+                    limits = f"stride={self.stride}" + (f", max_frames={max_frames}" if max_frames else "")
+                    why = f"{limits} kept {len(kept)} of its {len(self._files)} frames"
+                return ValueError(f"{self.name}: needs at least {min_frames} frames to reconstruct ({why})")
             # OpenCV reads only each file's signature here (microseconds): a file that is not an image at all would
             # otherwise fail the run at its frame, after every frame before it ran (a truncated one of another format
-            # failed at its frame; a truncated PNG or JPEG too, found from the file's last bytes, see `truncation`)
-            for path in self._files[:: self.stride][:max_frames]:  # the files a run will read, no others
+            # failed at its frame; a truncated PNG or JPEG too, found from the file's last bytes, see `truncation`;
+            # one of another size, after the frames before it were reconstructed, from its header)
+            first_hw = None
+            for index, path in enumerate(kept):
                 if not cv2.haveImageReader(str(path)):
                     return ValueError(
                         f"{path}: not a readable image (its first bytes are no image format OpenCV reads); move it out "
@@ -361,11 +405,45 @@ class FrameSource:
                 if (why := truncation(path)) is not None:
                     return ValueError(f"{path}: {why}; copy it again, or move it out of the folder {self.name}")
                 self._complete.add(path)
+                hw = _stored_hw(path)
+                if index == 0:
+                    first_hw = hw
+                elif hw is not None and first_hw is not None and hw != first_hw:
+                    if (error := self._decoded_size_error(index)) is not None:
+                        return error
+            self._warn_unnumbered(kept)
             return None
         return FileNotFoundError(
             f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
             "or a stream URL)"
         )
+
+    def _decoded_size_error(self, index: int) -> ValueError | None:
+        """The size error of the folder's frame `index` against frame 0, as the decoder gives both (turned by
+        their EXIF orientation, as `_read_image` reads them); None where they decode to one size."""
+        flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH
+        sizes = []
+        for i in (index, 0):
+            path = self.frame_file(i)
+            image = cv2.imread(str(path), flags) if path is not None else None
+            if image is None:
+                return None  # its own read fails at its frame, with that file's error
+            sizes.append(tuple(image.shape[:2]))
+        if sizes[0] == sizes[1]:
+            return None
+        return ValueError(self.size_error(index, sizes[0], sizes[1]))
+
+    def _warn_unnumbered(self, files: list[Path]) -> None:
+        numbered = [p for p in files if _is_numbered(p.name)]
+        strays = [(i, p) for i, p in enumerate(files) if not _is_numbered(p.name)]
+        if numbered and strays:
+            shown = ", ".join(f"{p.name} (read as frame {i})" for i, p in strays[:3])
+            more = f" and {len(strays) - 3} more" if len(strays) > 3 else ""
+            logger.warning(
+                "%s: %s%s not numbered like the other frames (%s ..): natural name order puts an image wherever its "
+                "name sorts; a thumbnail or stray image? move it out of the folder",
+                self.name, shown, more, numbered[0].name,
+            )  # fmt: skip
 
     def __iter__(self) -> Iterator[np.ndarray]:
         if self._iterated:
@@ -493,6 +571,21 @@ class FrameSource:
 
 def _is_numbered(name: str) -> bool:
     return any(c.isdigit() for c in Path(name).stem)
+
+
+def _stored_hw(path: Path) -> tuple[int, int] | None:
+    """(H, W) an image file's header states, from its first bytes only (Pillow parses the header and decodes
+    nothing until asked); None for a file Pillow cannot parse (its read says what is wrong)."""
+    from PIL import Image  # here: only the folder scan needs it
+
+    try:
+        with Image.open(path) as image:
+            w, h = image.size
+    # OSError: no format Pillow knows (UnidentifiedImageError is one); SyntaxError: a header Pillow finds broken;
+    # DecompressionBombError: a header stating more pixels than Pillow opens (OpenCV may still read it)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
+        return None
+    return h, w
 
 
 def check_stride(stride, what: str = "stride") -> int:
