@@ -247,7 +247,13 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> CheckpointFile:
 
 def nonfinite_tensors(tensors: dict[str, torch.Tensor]) -> list[str]:
     """Names of the floating-point tensors of `tensors` (a state dict, gradients) holding a NaN or inf."""
-    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    # A sum is NaN or inf wherever an element is, at a fraction of isfinite's cost (a full ViT-L checkpoint took
+    # seconds); only a sum that overflowed from finite elements needs the element-wise check.
+    return [
+        k
+        for k, v in tensors.items()
+        if v.is_floating_point() and not bool(v.sum().isfinite()) and not bool(torch.isfinite(v).all())
+    ]
 
 
 def check_finite(ckpt: CheckpointFile) -> None:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from endo3r.export.checkpoint import export_weights
-from endo3r.model.checkpoint import MODEL_CONFIG_KEY
+from endo3r.model.checkpoint import MODEL_CONFIG_KEY, nonfinite_tensors
 from endo3r.model.config import load_model_config
 from endo3r.model.endo3r import Endo3R
 from endo3r.options import ReconstructorOptions, load_network
@@ -41,3 +41,15 @@ def test_a_random_init_model_is_finite():
     # the check reads every tensor of the file: a model whose own buffers held inf would fail every checkpoint
     torch.manual_seed(0)
     assert not [k for k, v in Endo3R(load_model_config("tiny")).state_dict().items() if not torch.isfinite(v).all()]
+
+
+def test_finite_tensors_whose_sum_overflows_are_not_flagged():
+    tensors = {
+        "big": torch.full((4,), 3e38),  # finite, sums to inf in float32
+        "half": torch.full((8,), 6e4, dtype=torch.float16),  # the same in float16
+        "nan": torch.tensor([1.0, float("nan")]),
+        "minus_inf": torch.tensor([-float("inf"), 1.0]),
+        "both_infs": torch.tensor([float("inf"), -float("inf")]),
+        "ints": torch.tensor([1, 2]),
+    }
+    assert nonfinite_tensors(tensors) == ["nan", "minus_inf", "both_infs"]
