@@ -2,8 +2,8 @@
 numbers are finite, and the shipped tiny checkpoint beats random weights against the generator's ground truth.
 
 Thresholds of the checkpoint test, measured on the 8-frame clip of seed 100 (the training seeds are 0..11): the
-shipped weights give AbsRel 0.032 / delta1 0.989 after median scaling, random weights 0.92 / 0.25 (24 frames:
-0.038 / 0.979 against 0.75 / 0.33; seed 101: 0.038 against 1.24). The bounds leave the trained model a 3x margin
+shipped weights give AbsRel 0.036 / delta1 0.988 after median scaling, random weights 0.92 / 0.25 (24 frames:
+0.042 / 0.979 against 0.74 / 0.34; seed 101: 0.041 against 1.23). The bounds leave the trained model a 3x margin
 and sit far from anything random weights reach, so a broken checkpoint, loader, model or camera path fails them.
 """
 
@@ -16,11 +16,11 @@ import pytest
 from endo3r.demo import demo_weights_path, main
 
 CKPT_ABS_REL_MAX = 0.10
-"""AbsRel (median-scaled) the shipped weights must stay under on the held-out clip (measured 0.032)."""
+"""AbsRel (median-scaled) the shipped weights must stay under on the held-out clip (measured 0.036)."""
 CKPT_DELTA1_MIN = 0.90
-"""delta < 1.25 the shipped weights must reach on the held-out clip (measured 0.989)."""
+"""delta < 1.25 the shipped weights must reach on the held-out clip (measured 0.988)."""
 MARGIN = 0.25
-"""The shipped weights' AbsRel must be below this fraction of random weights' AbsRel (measured 0.035)."""
+"""The shipped weights' AbsRel must be below this fraction of random weights' AbsRel (measured 0.039)."""
 
 
 def test_demo_writes_every_output(tmp_path):
