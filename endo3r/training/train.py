@@ -10,7 +10,8 @@ with an error (`trainer.accelerator=cpu` trains it there anyway, with a warning)
 The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from the
 newest checkpoint in it (`resume_checkpoint`: the highest global step among `checkpoints/*.ckpt` and SLURM's
 `hpc_ckpt_*.ckpt`). SIGTERM (a time limit, scancel, a requeue) stops the run at the end of the current batch with
-a checkpoint of that step (last.ckpt, with no extra copy: `callbacks.RunCheckpoint`) and exit status 143.
+a checkpoint of that step (last.ckpt, with no extra copy: `callbacks.RunCheckpoint`) and exit status 143;
+Ctrl-C also saves the step reached (last.ckpt) and exits 130.
 With webdataset's resampled shards a resumed run is statistically, not bit-for-bit, the same as an uninterrupted
 one: the rest of an interrupted epoch draws new clips, and from the next epoch on it trains on the uninterrupted
 run's clips (`Endo3RDataModule.stream_position`). A resume keeps the AdamW moments but takes the optimiser values
@@ -40,6 +41,9 @@ from endo3r.training.data import DataConfig
 from endo3r.training.module import LossConfig, OptimConfig
 
 log = logging.getLogger(__name__)
+
+INTERRUPTED_STATUS = 128 + signal.SIGINT
+"""Exit status of a run stopped by Ctrl-C (130, as the shell reports a SIGINT death; SIGTERM gives 143)."""
 
 
 @dataclass
@@ -267,6 +271,65 @@ def check_trainer(t: TrainerConfig) -> None:
             f"{', '.join(PRECISIONS)} (bf16-mixed on GPUs that have bf16; the '-true' low-precision and 64-bit "
             "modes do not convert the float32 clips and fail at the first step)"
         )
+    _check_devices(t.devices, str(t.accelerator).lower())
+    for key, least, why in (
+        ("num_nodes", 1, "machines taking part in DDP"),
+        ("accumulate_grad_batches", 1, "batches per optimiser step (0 divides by zero at the first step)"),
+        ("log_every_n_steps", 1, "training batches between log lines"),
+        (
+            "val_check_interval",
+            1,
+            "training batches between validations (epochs are only a data-pipeline notion here, so no fraction of one)",
+        ),
+        ("checkpoint_every_n_steps", 1, "optimiser steps between checkpoints"),
+        ("num_sanity_val_steps", -1, "validation batches before training (-1: all of them)"),
+    ):
+        value = getattr(t, key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"config key trainer.{key} must be an integer >= {least} ({why}), got {value!r}")
+    clip = t.gradient_clip_val
+    if isinstance(clip, bool) or not isinstance(clip, (int, float)) or not clip >= 0:
+        # a negative clip norm makes torch's clip coefficient negative: every step would flip the gradients
+        raise ValueError(f"config key trainer.gradient_clip_val must be a number >= 0 (0 = off), got {clip!r}")
+
+
+def _devices_error(devices: Any, expected: str) -> ValueError:
+    return ValueError(f"config key trainer.devices: {devices!r} is not a valid value; expected {expected}")
+
+
+def _check_devices(devices: Any, accelerator: str) -> None:
+    """Refuse a `trainer.devices` Lightning would refuse (with a MisconfigurationException or a TypeError naming
+    only `Trainer(devices=...)`), naming the key and what is accepted for `accelerator`.
+
+    What Lightning accepts: "auto"; a number of devices (a positive int, or -1 = every GPU); GPU ids as a list or a
+    comma-separated string. On the CPU (trainer.accelerator=cpu, or auto on a machine without a GPU) a device is a
+    process, so only a positive count means something there. Whether the GPUs asked for exist is left to Lightning,
+    which names the missing ids.
+    """
+    given = devices
+    if devices == "auto" or (type(devices) is int and devices >= 1):
+        return
+    if accelerator == "auto":  # only now: finding the accelerator asks torch about the GPUs
+        accelerator = accelerator_found()
+    if accelerator == "cpu":
+        if not (isinstance(devices, str) and devices.strip().isdigit() and int(devices) >= 1):
+            raise _devices_error(given, "on the CPU a positive number of processes, or auto")
+        return
+    expected = "auto, a positive number of devices, -1 (every GPU), or GPU ids such as [0, 1] or '0,1'"
+    if isinstance(devices, str):
+        text = devices.strip()
+        try:
+            ids = [int(x) for x in text.split(",") if x.strip()] if "," in text else None
+            count = int(text) if ids is None else None
+        except ValueError:
+            raise _devices_error(given, expected) from None
+        devices = ids if ids is not None else count
+    if isinstance(devices, (list, tuple)):
+        ok = bool(devices) and all(type(i) is int and i >= 0 for i in devices) and len(set(devices)) == len(devices)
+    else:
+        ok = type(devices) is int and (devices >= 1 or devices == -1)
+    if not ok:
+        raise _devices_error(given, expected)
 
 
 def check_loss_weights(criterion) -> None:
@@ -708,7 +771,7 @@ def _trainer(cfg: TrainConfig, run_dir: Path, validate: bool, callbacks: list | 
 
 def _fit(trainer, module, dm, resume_from: Path | None, ckpt) -> None:
     """`trainer.fit`, resuming from `resume_from` where given; SIGTERM and Ctrl-C are logged with the step and the
-    checkpoint a rerun resumes from, then re-raised."""
+    checkpoint a rerun resumes from, then re-raised (Ctrl-C as `SystemExit(INTERRUPTED_STATUS)`)."""
     from lightning.pytorch.utilities.exceptions import SIGTERMException
 
     resuming = resume_from is not None
@@ -730,15 +793,18 @@ def _fit(trainer, module, dm, resume_from: Path | None, ckpt) -> None:
                 ckpt.last_model_path or "none",
             )
         raise
-    except SystemExit:
+    except SystemExit as e:
         # Lightning answers Ctrl-C by saving (ModelCheckpoint's save_on_exception) and exiting with status 1
-        if trainer.interrupted and trainer.is_global_zero:
+        if not trainer.interrupted:
+            raise
+        if trainer.is_global_zero:
             log.warning(
                 "interrupted at step %d (checkpoint %s); rerun the same command to resume",
                 trainer.global_step,
                 ckpt.last_model_path or "none",
             )
-        raise
+        # 1 reads as a failure to a shell or job chain; 130 is Ctrl-C's status, as prepare and eval exit with
+        raise SystemExit(INTERRUPTED_STATUS) from e
 
 
 def _print_run(trainer, run_dir: Path, ckpt) -> None:
@@ -760,7 +826,8 @@ def _print_run(trainer, run_dir: Path, ckpt) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns the exit status."""
+    """Command-line entry point; returns the exit status (0 done, 2 a bad config or input, 130 / 143 stopped by
+    Ctrl-C / SIGTERM after saving the step reached)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help") for a in argv):
@@ -790,9 +857,24 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(e, SIGTERMException):
             # Lightning's exit code would be 0: a job chain must not take a preempted run for a finished one
             return 128 + signal.SIGTERM
+        if e.code == INTERRUPTED_STATUS:  # `_fit` has logged the step saved and how to resume
+            return INTERRUPTED_STATUS
         raise
+    except KeyboardInterrupt:  # before training started (data or model setup): nothing was saved
+        print(
+            "interrupted before training started (nothing was saved); rerun the same command to go on", file=sys.stderr
+        )
+        return INTERRUPTED_STATUS
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:
+        from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+        if not isinstance(e, MisconfigurationException):
+            raise
+        # a setting check_trainer does not know (Lightning's messages name the Trainer argument, i.e. trainer.<key>)
+        print(f"error: Lightning refused the trainer settings (trainer.* keys): {e}", file=sys.stderr)
         return 2
     return 0
 
