@@ -36,6 +36,7 @@ from endo3r.backends.h5io import FramesH5Writer
 from endo3r.backends.rectify import DEPTH_NEAREST, Rectifier, RectifyParams, crop_intrinsics, crop_resize
 from endo3r.backends.undistort import undistort_maps
 from endo3r.data.schema import ColmapCamera, DataError, OmniCamera, Sequence
+from endo3r.model.config import ModelConfig
 from pipeline import StageSpec, UnitContext
 from stages._io import frame_bar
 
@@ -47,9 +48,10 @@ class Params:
     """Keyed parameters of `rectify`."""
 
     width: int = 320
-    """Working width (px), a multiple of 16 for the model and 8 for RAFT."""
+    """Working width (px), a multiple of the model's patch size, 16 (planning refuses others: `check_planned_params`;
+    RAFT pads to its multiples of 8 itself)."""
     height: int = 256
-    """Working height (px)."""
+    """Working height (px), a multiple of 16 as `width`."""
     alpha: float = 0.0
     """`cv2.stereoRectify` free scaling: 0 keeps only valid pixels, 1 keeps every source pixel."""
     fov: bool = True
@@ -128,6 +130,31 @@ def check_params(p: Params) -> None:
     """Refuse, naming the keys, an output size no unit can be rectified to (when the dataset is planned)."""
     if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in (p.width, p.height)):
         raise ValueError(f"stages.rectify.params.width and height must be integers >= 1, got {p.width}x{p.height}")
+
+
+def _multiples_near(value: int, step: int) -> str:
+    below = value // step * step
+    return f"{below} or {below + step}" if below else str(step)
+
+
+def check_planned_params(p: Params) -> None:
+    """`check_params`, and the working size the network needs, when the dataset is planned (prepare, status,
+    check-data, eval's key of the rectified frames); ValueError naming the key and the nearest valid values.
+
+    Only planning asks for multiples of the patch size (16 in every configs/model/*.yaml): the stage rectifies to any
+    size (its unit tests use tiny ones), but training refuses clips of another size than the model's `img_size`,
+    itself a multiple of the patch, so a prepare at such a size would fill the cache with data nothing trains on,
+    found only when training starts.
+    """
+    check_params(p)
+    patch = ModelConfig.patch_size
+    for key in ("width", "height"):
+        value = getattr(p, key)
+        if value % patch:
+            raise ValueError(
+                f"stages.rectify.params.{key}={value} is not a multiple of {patch}, the model's patch size (training "
+                f"needs clips at the model's img_size, in whole patches); nearest: {_multiples_near(value, patch)}"
+            )
 
 
 def run_unit(ctx: UnitContext) -> dict:
@@ -255,7 +282,7 @@ SPEC = StageSpec(
     inputs=("raw",),
     Params=Params,
     run_unit=run_unit,
-    check_params=check_params,
+    check_params=check_planned_params,
     code=(
         "endo3r.backends.rectify",
         "endo3r.backends.omni",
