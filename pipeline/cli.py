@@ -373,6 +373,8 @@ def _main(argv: list[str] | None) -> int:
             return _status(cfg, args)
         if args.workers is not None and args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        if not args.wait_shards >= 0:  # also NaN, which no deadline compares with
+            raise ValueError(f"--wait-shards must be a number of seconds >= 0 (0: do not wait), got {args.wait_shards}")
         shard = parse_shard(args.shard) if args.shard else shard_from_env(os.environ)
         opts = RunOptions(
             only=args.only.split(",") if args.only else None,
