@@ -20,6 +20,7 @@ Commands are imported only when run, so `endo3r --help` costs no torch import.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import os
 import re
@@ -240,7 +241,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"endo3r: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        close = difflib.get_close_matches(name, list(COMMANDS), n=1)
+        mean = f" (did you mean {close[0]!r}?)" if close else ""
+        print(f"endo3r: unknown command {name!r}{mean}\n\n{usage()}", file=sys.stderr)
         return 2
     module, lead, _ = COMMANDS[name]
     entry = importlib.import_module(module).main
