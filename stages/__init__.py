@@ -323,9 +323,10 @@ class DatasetSource:
         root = Path(self.cfg.root)
         first = next((p for p in (root, *root.parents) if p.exists()), None)
         if first is not None and not first.is_dir():
+            where = f"source.root {root}" if first == root else f"source.root {root}: {first}"
             raise ValueError(
-                f"dataset {self.dataset!r}: source.root {root}: {first} is a file, expected a folder (check "
-                f"ENDO3R_RAW or datasets.{self.dataset}.source.root)"
+                f"dataset {self.dataset!r}: {where} is a file, expected a folder (check ENDO3R_RAW or "
+                f"datasets.{self.dataset}.source.root)"
             )
         return root
 
@@ -372,7 +373,7 @@ class DatasetSource:
 
             # first: a misspelt adapter would otherwise surface as a missing root pointing at its (absent) module
             adapter_class(self.cfg.adapter, f"configs/datasets/{self.dataset}.yaml: source.adapter")
-            root = Path(self.cfg.root)
+            root = self._check_root()  # a file there is no "does not exist": the user would look for a folder
             if not root.is_dir():
                 how = (
                     "the first `make prepare-data` renders it"
