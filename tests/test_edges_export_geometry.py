@@ -286,7 +286,7 @@ def test_a_missing_depth_png_drops_depth_from_transforms_json(tmp_path, caplog):
     (root / "depth" / "000001.png").unlink()
     with caplog.at_level(logging.WARNING, logger="endo3r.export.scene"):
         tf = json.loads(scene.export_scene(root, ["nerfstudio"])["nerfstudio"].read_text())
-    assert "no depth PNGs for every frame" in caplog.text
+    assert "depth/000001.png missing (1 of 2 frames)" in caplog.text
     assert "depth_unit_scale_factor" not in tf and all("depth_file_path" not in fr for fr in tf["frames"])
     assert [fr["file_path"] for fr in tf["frames"]] == ["images/000000.png", "images/000001.png"]
     assert tf["ply_file_path"] == "points.ply"

@@ -139,4 +139,4 @@ def test_plot_cli_reports_a_missing_or_malformed_trajectory(tmp_path, capsys):
     (tmp_path / "trajectory.txt").write_text("0 1 2 3\n")
     assert plot_main([str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "missing TUM" in err and "expected 8" in err
+    assert "missing estimated trajectory" in err and "expected 8" in err
