@@ -27,8 +27,9 @@ import re
 import shlex
 import shutil
 import sys
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any
 
 COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
     "demo": ("endo3r.demo", (), "reconstruct a synthetic clip with the shipped tiny model (CPU, no downloads)"),
@@ -72,6 +73,42 @@ def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> st
     if message.startswith(lead) and len(message) > len(lead):
         message = message[len(lead) :]
     return f"{prog}: error: {message}"
+
+
+def run_guarded(call: Callable[[], Any], prog: str, own_prog: str | None = None) -> int:
+    """Run a command's entry point as a shell command, `call()`, and return its exit status.
+
+    Input errors (a bad option, a missing file, broken raw data) print one line and give 2 instead of a traceback;
+    the machine's errors of writing an output (`endo3r.export.staging.OUTPUT_ERRNOS`: a full disk, a read-only file
+    system) one line and 1; Ctrl-C 130 and SIGTERM 143 (what the shell reports for a process those signals end, so
+    `make a && make b` stops), with the command's own last line where it kept something (`endo3r.options.Stopped`).
+    `python -m endo3r.<module>` (`endo3r.options.run_cli`) and `endo3r <command>` both go through here, so the two
+    forms of a command end alike. `prog` and `own_prog` as in `error_line`.
+    """
+    from endo3r.data.schema import DataError  # lazy: `endo3r --help` imports no command
+    from endo3r.export.staging import OUTPUT_ERRNOS
+    from endo3r.options import Stopped
+    from pipeline.stop import Terminated
+
+    try:
+        result = call()
+    except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
+        print(error_line(prog, err, own_prog), file=sys.stderr)
+        return 2
+    except OSError as err:  # a full disk, a read-only file system: the machine's, not a bug (writers name the folder)
+        if err.errno not in OUTPUT_ERRNOS:
+            raise
+        print(error_line(prog, err, own_prog), file=sys.stderr)
+        return 1
+    except Stopped as err:
+        print(err, file=sys.stderr)
+        return err.status
+    except KeyboardInterrupt as err:  # how a user stops a command, not a bug (writers keep final names whole)
+        terminated = isinstance(err, Terminated)
+        how = "terminated (SIGTERM)" if terminated else "interrupted"
+        print(f"{prog}: {how}; rerun the same command to start again or resume", file=sys.stderr)
+        return 143 if terminated else 130
+    return result if isinstance(result, int) else 0
 
 
 PYTHON_MODULES = {"pipeline.cli": "pipeline"}
@@ -247,25 +284,20 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module, lead, _ = COMMANDS[name]
     entry = importlib.import_module(module).main
-    from endo3r.data.schema import DataError
+    if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
+        # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
+        # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS, whose
+        # misuse, e.g. a file, is an input error like any other)
+        from endo3r.paths import configs_dir
 
-    try:
-        if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
-            # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
-            # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS, whose
-            # misuse, e.g. a file, is an input error like any other)
-            from endo3r.paths import configs_dir
+        def call():
+            return entry([*lead, "--configs-dir", display_path(configs_dir()), *rest])  # relative: a short resume line
+    else:
 
-            rest = ["--configs-dir", display_path(configs_dir()), *rest]  # relative: the resume line stays short
-        result = entry([*lead, *rest])
-    except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
-        print(error_line(f"endo3r {name}", err, module), file=sys.stderr)  # a module's messages start with its name
-        return 2
-    except KeyboardInterrupt:
-        # Ctrl-C is how a user stops a command, not a bug: no traceback (writers keep final names whole themselves)
-        print(f"endo3r {name}: interrupted; rerun the same command to start again or resume", file=sys.stderr)
-        return 130
-    return result if isinstance(result, int) else 0
+        def call():
+            return entry([*lead, *rest])
+
+    return run_guarded(call, f"endo3r {name}", module)  # a module's messages start with its name
 
 
 if __name__ == "__main__":

@@ -404,30 +404,9 @@ class Stopped(KeyboardInterrupt):
 
 
 def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
-    """Run a key=value command's `main(argv)` for `python -m`: input errors (a bad option, a missing file, broken
-    raw data) are printed as one line and give exit status 2 instead of a traceback, and so are the machine's errors
-    of writing an output (`endo3r.export.staging.OUTPUT_ERRNOS`: a full disk, a read-only file system), with exit
-    status 1; returns the exit status."""
-    from endo3r.cli import PATH_ERRORS, error_line
-    from endo3r.data.schema import DataError  # here: endo3r.data imports nothing of this module, but keep it lazy
-    from endo3r.export.staging import OUTPUT_ERRNOS
-    from pipeline.stop import Terminated
+    """Run a key=value command's `main(argv)` for `python -m`, as `endo3r <command>` runs it
+    (`endo3r.cli.run_guarded`: one line and exit status 2 for an input error, 1 for a full disk or read-only output,
+    130 / 143 for Ctrl-C / SIGTERM); returns the exit status."""
+    from endo3r.cli import run_guarded
 
-    try:
-        result = main(list(sys.argv[1:] if argv is None else argv))
-    except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
-        print(error_line(prog, err), file=sys.stderr)
-        return 2
-    except OSError as err:  # a full disk, a read-only file system: the machine's, not a bug (writers name the folder)
-        if err.errno not in OUTPUT_ERRNOS:
-            raise
-        print(error_line(prog, err), file=sys.stderr)
-        return 1
-    except Stopped as err:
-        print(err, file=sys.stderr)
-        return err.status
-    except KeyboardInterrupt as err:  # the same as `endo3r <command>`: Ctrl-C is how a user stops, not a bug
-        how = "terminated (SIGTERM)" if isinstance(err, Terminated) else "interrupted"
-        print(f"{prog}: {how}; rerun the same command to start again or resume", file=sys.stderr)
-        return 143 if isinstance(err, Terminated) else 130
-    return result if isinstance(result, int) else 0
+    return run_guarded(lambda: main(list(sys.argv[1:] if argv is None else argv)), prog)

@@ -1,6 +1,6 @@
 # Stage `rectify` (stages/rectify.py): raw frames -> working resolution; stereo pairs rectified with OpenCV.
 params:
-  width: 320        # working size (W x H): multiples of 16 for the model, of 8 for RAFT
+  width: 320        # working size (W x H): multiples of 16 (the model's patch; RAFT pads to 8 itself)
   height: 256
   alpha: 0.0        # cv2.stereoRectify free scaling: 0 = only valid pixels (no black borders)
   fov: true         # leave the detected field of view (dark surround connected to the border) out of valid_area

@@ -1,0 +1,61 @@
+"""`endo3r <command>` and `python -m endo3r.<module>` end a command alike (`endo3r.cli.run_guarded`): the
+`endo3r` form used to print a traceback for a full disk, exit 130 for SIGTERM and add its own "interrupted" line
+after the command's last line of what it kept."""
+
+from __future__ import annotations
+
+import errno
+import sys
+import types
+
+import pytest
+
+from endo3r import cli
+from endo3r.options import Stopped, run_cli
+from pipeline.stop import Terminated
+
+RAISES = {
+    "stopped": (Stopped("endo3r.fake: interrupted after frame 3: the 4 frames so far are in out/", sigterm=True), 143),
+    "terminated": (Terminated(), 143),
+    "ctrl_c": (KeyboardInterrupt(), 130),
+    "disk_full": (OSError(errno.ENOSPC, "No space left on device: out/ (free space, or pass another out=)"), 1),
+    "bad_input": (ValueError("endo3r.fake: x=1: expected a folder"), 2),
+}
+
+
+@pytest.fixture
+def fake_command(monkeypatch):
+    module = types.ModuleType("endo3r_fake_command")
+
+    def main(argv):
+        raise RAISES[argv[0]][0]
+
+    module.main = main
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+    monkeypatch.setitem(cli.COMMANDS, "fake", (module.__name__, (), "a command that fails as asked"))
+    return main
+
+
+@pytest.mark.parametrize("case", sorted(RAISES))
+def test_both_forms_give_the_same_status_and_lines(fake_command, case, capsys):
+    status = RAISES[case][1]
+    assert cli.main(["fake", case]) == status
+    endo3r_form = capsys.readouterr().err.splitlines()
+    assert run_cli(fake_command, "endo3r.fake", [case]) == status
+    module_form = capsys.readouterr().err.splitlines()
+    assert len(endo3r_form) == len(module_form) == 1
+    if case == "stopped":  # the command's own last line, alone
+        assert endo3r_form == module_form == [str(RAISES[case][0])]
+    if case == "disk_full":
+        assert "No space left on device" in endo3r_form[0] and "error:" in endo3r_form[0]
+
+
+def test_an_other_os_error_is_not_hidden(fake_command, monkeypatch):
+    other = OSError(errno.EIO, "input/output error")
+
+    def main(argv):
+        raise other
+
+    monkeypatch.setattr(sys.modules["endo3r_fake_command"], "main", main)
+    with pytest.raises(OSError, match="input/output"):
+        cli.main(["fake"])
