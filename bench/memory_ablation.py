@@ -10,7 +10,7 @@ saw (they were trained on 0..11; the self-supervised bench uses 200..207). Every
 `Reconstructor` with `endo3r/assets/demo_tiny.pth` and DIS flow, fresh per clip, and is scored against the
 generator's ground truth exactly as the demo scores: one median depth scale per clip, `depth_metrics` on the stacked
 frames (all valid pixels, static pixels only, instrument pixels only: GT `clip.dynamic` at the model resolution,
-nearest), and the Sim(3) ATE of `ate_rmse`.
+nearest by pixel centres), and the Sim(3) ATE of `ate_rmse`.
 
 Memory bookkeeping read from each policy's state (nothing in a policy is changed):
 - `memory_tokens`: tokens the last read would see; `long_term_tokens`: those in the long-term buffer (Spann3R: older
@@ -60,7 +60,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from _results import write_result  # noqa: E402
 
-from endo3r.backends.rectify import crop_intrinsics, crop_resize  # noqa: E402
+from endo3r.backends.rectify import DEPTH_NEAREST, crop_intrinsics, crop_resize  # noqa: E402
 from endo3r.data.synthetic import SyntheticConfig, generate  # noqa: E402
 from endo3r.evaluation.metrics import ate_rmse, depth_metrics, median_scale  # noqa: E402
 from endo3r.model.endo3r import Endo3R  # noqa: E402
@@ -126,9 +126,9 @@ class EvalClip:
     images: list[np.ndarray]
     """T RGB uint8 frames as rendered (the Reconstructor fits them to the model)."""
     depth_gt: np.ndarray
-    """(T, H, W) float32 GT z-depth, mm (nearest resize)."""
+    """(T, H, W) float32 GT z-depth, mm (`DEPTH_NEAREST` resize)."""
     dynamic: np.ndarray
-    """(T, H, W) bool GT instrument pixels (nearest resize)."""
+    """(T, H, W) bool GT instrument pixels (`DEPTH_NEAREST` resize)."""
     T_wc_gt: np.ndarray
     """(T, 4, 4) GT camera-to-world."""
     K_gt: np.ndarray
@@ -140,7 +140,11 @@ class EvalClip:
 
 
 def render_clip(seed: int, frames: int, size_hw: tuple[int, int]) -> EvalClip:
-    """Render a clip as the demo does and bring its ground truth to `size_hw` (nearest, as the demo's depth)."""
+    """Render a clip as the demo does and bring its ground truth to `size_hw` by `DEPTH_NEAREST`, as the demo's depth.
+
+    Nearest by pixel centres, so each GT pixel sits where the Reconstructor's INTER_AREA image pixel looks (plain
+    INTER_NEAREST reads (s - 1) / 2 source px up-left of it) and depth, masks and flow are never blended across edges.
+    """
     if seed in TRAIN_SEEDS:
         raise ValueError(f"seed {seed} is a training seed of the demo weights or the selfsup bench; use >= 100")
     clip = generate(SyntheticConfig(num_frames=frames, seed=seed, rig="rectified"), progress=False)
@@ -148,7 +152,7 @@ def render_clip(seed: int, frames: int, size_hw: tuple[int, int]) -> EvalClip:
     src_h, src_w = clip.depth.shape[1:]
 
     def near(a: np.ndarray) -> np.ndarray:
-        return crop_resize(a, size_hw, cv2.INTER_NEAREST)
+        return crop_resize(a, size_hw, DEPTH_NEAREST)
 
     # crop_resize only centre-crops and scales, so flow vectors scale by the resize factor of the crop
     crop_w = src_w if src_h * w >= src_w * h else round(src_h * w / h)
