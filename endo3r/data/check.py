@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from endo3r import paths
@@ -353,13 +353,23 @@ def _composed_source(dataset: str, source: dict, root: str | None) -> _Source:
     )
 
 
-def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
-    """The `source:` block of configs/datasets/<dataset>.yaml, with `root` (when given) instead of its root."""
+def read_dataset_yaml(dataset: str, configs_dir: Path) -> DictConfig:
+    """`<configs_dir>/datasets/<dataset>.yaml`, read (the data check's and the evaluation's one reader).
+
+    Raises:
+        ValueError: no such yaml, with the closest dataset id and the ones there are.
+    """
     path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(f"dataset={dataset!r}: no {path}{_did_you_mean(dataset, known)}; known datasets: {known}")
-    source = OmegaConf.load(path).get("source") or OmegaConf.create({})
+    return OmegaConf.load(path)
+
+
+def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
+    """The `source:` block of configs/datasets/<dataset>.yaml, with `root` (when given) instead of its root."""
+    source = read_dataset_yaml(dataset, configs_dir).get("source") or OmegaConf.create({})
+    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"  # for the message below
     try:
         if root is None:
             root = source.root  # resolves ${oc.env:ENDO3R_RAW,...} here, as the evaluation does

@@ -344,13 +344,11 @@ def read_dataset_yaml(dataset: str, configs_dir: Path | None = None) -> DictConf
     """`configs/datasets/<dataset>.yaml`, read (callers pass it on rather than reading it again).
 
     Raises:
-        ValueError: no such yaml, listing the dataset ids there are.
+        ValueError: no such yaml, with the closest dataset id and the ones there are.
     """
-    path = _dataset_yaml_path(dataset, configs_dir)
-    if not path.is_file():
-        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"dataset={dataset!r}: no {path}; known datasets: {known}")
-    return OmegaConf.load(path)
+    from endo3r.data.check import read_dataset_yaml as read
+
+    return read(dataset, paths.resolve_configs_dir(configs_dir))
 
 
 def dataset_adapter(dataset: str, configs_dir: Path | None = None, dataset_cfg: DictConfig | None = None) -> str:
@@ -890,8 +888,9 @@ def open_eval_dataset(
         what = "not a folder" if Path(root).exists() else "no such folder"
         raise DataError(f"root={root}: {what} (expected the raw folder of dataset {dataset}; {path} names its adapter)")
     if not Path(root).is_dir():  # the adapter would only say "missing root folder"
+        what = "is a file, expected a folder" if Path(root).exists() else "does not exist"
         raise DataError(
-            f"{root}: the raw folder of dataset {dataset} does not exist (ENDO3R_RAW {paths.raw_env()}); pass "
+            f"{root}: the raw folder of dataset {dataset} {what} (ENDO3R_RAW {paths.raw_env()}); pass "
             f"root=<folder>, or put the dataset there (the layout: {path} names the adapter)"
         )
     seqs = open_dataset(adapter, Path(root), options)
