@@ -36,7 +36,6 @@ from endo3r.backends.h5io import FramesH5Writer
 from endo3r.backends.rectify import DEPTH_NEAREST, Rectifier, RectifyParams, crop_intrinsics, crop_resize
 from endo3r.backends.undistort import undistort_maps
 from endo3r.data.schema import ColmapCamera, DataError, OmniCamera, Sequence
-from endo3r.model.config import ModelConfig
 from pipeline import StageSpec, UnitContext
 from stages._io import frame_bar
 
@@ -137,6 +136,12 @@ def _multiples_near(value: int, step: int) -> str:
     return f"{below} or {below + step}" if below else str(step)
 
 
+MODEL_PATCH = 16
+"""`endo3r.model.config.ModelConfig.patch_size`, written out rather than imported: an import would put the model's
+config into this stage's strict-code key (`code=` below), so every change to it would re-rectify every dataset
+(tests/stages/test_rectify_planned_size.py checks the two agree)."""
+
+
 def check_planned_params(p: Params) -> None:
     """`check_params`, and the working size the network needs, when the dataset is planned (prepare, status,
     check-data, eval's key of the rectified frames); ValueError naming the key and the nearest valid values.
@@ -147,7 +152,7 @@ def check_planned_params(p: Params) -> None:
     found only when training starts.
     """
     check_params(p)
-    patch = ModelConfig.patch_size
+    patch = MODEL_PATCH
     for key in ("width", "height"):
         value = getattr(p, key)
         if value % patch:

@@ -39,3 +39,14 @@ def test_check_data_reports_the_size_too(tmp_path):
     root = f"datasets.synthetic.source.root={tmp_path / 'raw'}"
     problem = plan_problem(configs_dir(), "synthetic", [root, "stages.rectify.params.height=250"], ["synthetic"])
     assert problem is not None and "height=250 is not a multiple of 16" in problem and "nearest: 240 or 256" in problem
+
+
+def test_the_written_out_patch_size_is_every_model_configs():
+    """stages.rectify.MODEL_PATCH stands for ModelConfig.patch_size (not imported: the stage's strict-code key)."""
+    from omegaconf import OmegaConf
+
+    from endo3r.model.config import ModelConfig
+
+    assert rectify.MODEL_PATCH == ModelConfig.patch_size
+    for path in sorted((configs_dir() / "model").glob("*.yaml")):
+        assert OmegaConf.load(path).get("patch_size", ModelConfig.patch_size) == rectify.MODEL_PATCH, path.name
