@@ -502,7 +502,8 @@ def evaluate_sequences(
 
     Raises:
         DataError: every sequence failed (or the first that failed, with `strict`); none had ground truth to score
-            (no depth frame, no pose: a summary of empty columns).
+            (no depth frame scored and no sequence with GT poses: a summary of empty columns). Sequences with GT
+            poses whose every predicted camera failed are a result, not this error: they are under 'pose_failed'.
     """
     names = resolve_protocols(protocols, protocol_params)  # before any work: a misspelt name or field
     per_seq: dict[str, SequenceEval] = {}
@@ -533,15 +534,24 @@ def evaluate_sequences(
         weights = [s.pose["frames"] for s in posed]  # the printed overall's weights
         overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose, weights=weights)
     overall_depth = {n: combine_sequences(r) for n, r in depth_by_proto.items()}
-    if overall_pose is None and not any(d["frames"] for d in overall_depth.values()):
+    pose_failed = {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error}
+    if overall_pose is None and pose_failed:
+        # GT poses were there and the method lost every camera: that is its result, so the summary is written
+        logger.warning("%s; the overall numbers have no pose metrics", _every_camera_failed(len(pose_failed)))
+    elif overall_pose is None and not any(d["frames"] for d in overall_depth.values()):
         _nothing_scored(per_seq, failed)
     return {
         "overall": {"depth": overall_depth, "pose": overall_pose},
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
         "failed": failed,
-        "pose_failed": {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error},
+        "pose_failed": pose_failed,
         "depth_failed": {sid: dict(s.depth_errors) for sid, s in per_seq.items() if s.depth_errors},
     }
+
+
+def _every_camera_failed(count: int) -> str:
+    """What a run with GT poses but no pose scored says: `count` sequences are under 'pose_failed'."""
+    return f"{count} sequence(s) had GT poses but every predicted camera failed"
 
 
 def _nothing_scored(per_seq: dict[str, SequenceEval], failed: dict[str, str]) -> None:
@@ -1202,9 +1212,14 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
             + "; ".join(f"{k}: {v}" for k, v in report["failed"].items())
         )
     if report["pose_failed"]:
+        lost = report["pose_failed"]
         print(
-            f"WARNING: {len(report['pose_failed'])} sequence(s) have no pose metrics: "
-            + "; ".join(f"{k}: {v}" for k, v in report["pose_failed"].items())
+            (
+                f"WARNING: {_every_camera_failed(len(lost))} (no pose metrics at all): "
+                if report["overall"]["pose"] is None
+                else f"WARNING: {len(lost)} sequence(s) have no pose metrics: "
+            )
+            + "; ".join(f"{k}: {v}" for k, v in lost.items())
         )
     if report["depth_failed"]:
         print(
