@@ -26,7 +26,8 @@ by pixel centres, `DEPTH_NEAREST`) the same way as the image; for protocols at t
 EndoDAC) it is kept as it is and scored frame by frame as predictions arrive (a streaming predictor holds at most its
 lag of full-resolution GT frames). A protocol with an input crop (`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn /
 C3VD boxes) gets its own predictor run on the cropped frames where the crop applies (a frame the crop does not fit fails
-that protocol alone, under `depth_failed`); pose metrics come from the uncropped run when there is one. Writes
+that protocol alone, under `depth_failed`; any other failure of the cropped run, e.g. a 1-frame sequence, fails the
+sequence with its own reason); pose metrics come from the uncropped run when there is one. Writes
 `<out>/summary.json` (config, evaluated frames, the checkpoint's training step when it records one, overall, per
 sequence), `<out>/sequences/<id>.json` and
 `<out>/results.md`. Every depth
@@ -184,6 +185,11 @@ class SequenceEval:
     protocols are scored, and the overall numbers of these leave the sequence out."""
 
 
+class _CropDoesNotFit(DataError):
+    """A frame that a protocol's input crop does not fit (`InputCrop.apply`): that protocol's failure alone. Any
+    other DataError of a cropped run (a frame without an image, too few frames to reconstruct) is the sequence's."""
+
+
 @dataclass
 class _PendingFrame:
     """GT of one frame fed to the predictor, waiting for its prediction."""
@@ -214,7 +220,10 @@ def _stream(
             raise DataError(f"{where} has no image")
         image, depth = frame.image, frame.depth_gt
         if crop is not None:
-            image, depth = crop.apply(image, depth, where)
+            try:
+                image, depth = crop.apply(image, depth, where)
+            except DataError as err:
+                raise _CropDoesNotFit(str(err)) from err
         sink.setdefault("input_hw", list(image.shape[:2]))
         small = full = None
         if depth is not None:
@@ -406,9 +415,7 @@ def evaluate_sequence_prediction(
             logger.info("sequence %s: predicting on frames cropped to %s", seq.id, crop.describe())
         try:
             runs[crop] = _run_predictor(seq, predictor, groups[crop], crop, max_frames)
-        except DataError as err:
-            if crop is None:
-                raise
+        except _CropDoesNotFit as err:
             names = [p.name for p in groups[crop]]
             why = f"protocol(s) {names} not scored: the {groups[crop][0].input_crop} input crop does not fit ({err})"
             # frames that do not fit one protocol's crop (e.g. a resized copy of the release) cost that protocol only
