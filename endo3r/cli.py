@@ -50,7 +50,9 @@ COMMANDS: dict[str, tuple[str, tuple[str, ...], str]] = {
 """Command -> (module with `main(argv)`, leading arguments, one-line help)."""
 
 PATH_ERRORS = (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError)
-"""OS errors that mean a bad path on the command line (out= is a file, a folder in the way, no write access)."""
+"""OS errors that mean a path the user named cannot be used (out= is a file, a folder in the way, no access to an
+input): exit 2. The same classes raised writing an output (`endo3r.export.staging.is_output_error`: a folder that
+lost its write permission mid-run) are the machine's errors, as a full disk is: exit 1."""
 
 
 def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> str:
@@ -68,38 +70,60 @@ def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> st
     Returns:
         The line, without a newline.
     """
+    return f"{prog}: error: {_unnamed_message(err, prog, own_prog)}"
+
+
+def _unnamed_message(err: BaseException, prog: str, own_prog: str | None) -> str:
+    """`err`'s message without the command's own leading name (`error_line`), for a line that starts with `prog`."""
     message = str(err)
     lead = f"{own_prog or prog}: "
     if message.startswith(lead) and len(message) > len(lead):
         message = message[len(lead) :]
-    return f"{prog}: error: {message}"
+    return message
+
+
+def error_status(err: BaseException) -> int | None:
+    """The exit status of an error a command prints as one line, or None for one that is a bug (a traceback).
+
+    1: the machine's errors of writing an output (`endo3r.export.staging.OUTPUT_ERRNOS`: a full disk, a read-only
+    file system, a lost write permission), whatever their class: one that `output_error` marked, or any OSError with
+    such an errno that is not of `PATH_ERRORS`. 2: input errors (a bad option, a missing file, broken raw data, a
+    path of `PATH_ERRORS` the user named).
+    """
+    from endo3r.data.schema import DataError  # lazy: `endo3r --help` imports no command
+    from endo3r.export.staging import OUTPUT_ERRNOS, is_output_error
+
+    # the mark first: an EACCES while writing out= is a PermissionError too, and would read as a bad path
+    if isinstance(err, OSError) and err.errno in OUTPUT_ERRNOS:
+        if is_output_error(err) or not isinstance(err, PATH_ERRORS):
+            return 1
+    if isinstance(err, (ValueError, FileNotFoundError, DataError, *PATH_ERRORS)):
+        return 2
+    return None
 
 
 def run_guarded(call: Callable[[], Any], prog: str, own_prog: str | None = None) -> int:
     """Run a command's entry point as a shell command, `call()`, and return its exit status.
 
     Input errors (a bad option, a missing file, broken raw data) print one line and give 2 instead of a traceback;
-    the machine's errors of writing an output (`endo3r.export.staging.OUTPUT_ERRNOS`: a full disk, a read-only file
-    system) one line and 1; Ctrl-C 130 and SIGTERM 143 (what the shell reports for a process those signals end, so
-    `make a && make b` stops), with the command's own last line where it kept something (`endo3r.options.Stopped`).
+    the machine's errors of writing an output (a full disk, a read-only file system) one line and 1 (`error_status`);
+    Ctrl-C 130 and SIGTERM 143 (what the shell reports for a process those signals end, so `make a && make b`
+    stops), with the command's own last line where it kept something (`endo3r.options.Stopped`).
     `python -m endo3r.<module>` (`endo3r.options.run_cli`) and `endo3r <command>` both go through here, so the two
     forms of a command end alike. `prog` and `own_prog` as in `error_line`.
     """
     from endo3r.data.schema import DataError  # lazy: `endo3r --help` imports no command
-    from endo3r.export.staging import OUTPUT_ERRNOS
     from endo3r.options import Stopped
     from pipeline.stop import Terminated
 
     try:
         result = call()
-    except (ValueError, FileNotFoundError, DataError, *PATH_ERRORS) as err:
-        print(error_line(prog, err, own_prog), file=sys.stderr)
-        return 2
-    except OSError as err:  # a full disk, a read-only file system: the machine's, not a bug (writers name the folder)
-        if err.errno not in OUTPUT_ERRNOS:
+    except (ValueError, DataError, OSError) as err:
+        status = error_status(err)
+        if status is None:  # not the user's nor the machine's: the traceback is what finds the bug
             raise
         print(error_line(prog, err, own_prog), file=sys.stderr)
-        return 1
+        return status
     except Stopped as err:
         print(err, file=sys.stderr)
         return err.status

@@ -49,9 +49,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from endo3r.cli import run_guarded
 from endo3r.data._common import _SIGNATURES, check_K
-from endo3r.data.schema import DataError
 from endo3r.export.staging import OUTPUT_ERRNOS, output_error
+from pipeline.stop import Terminated
 from pipeline.store import first_few
 
 logger = logging.getLogger(__name__)
@@ -481,18 +482,24 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        written = export_scene(
-            args.out_dir, args.to.split(","), text=args.text, keep_failed_poses=args.keep_failed_poses
-        )
-    except (FileNotFoundError, ValueError, DataError) as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
-    except OSError as err:  # a full disk, a read-only folder: the machine's, said in one line (export_scene's)
-        if err.errno not in OUTPUT_ERRNOS:
-            raise
-        parser.exit(1, f"{parser.prog}: error: {err}\n")
-    except KeyboardInterrupt:  # no traceback: every file of an export appears whole under its name, or not at all
-        parser.exit(130, f"{parser.prog}: interrupted; rerun the same command to export again\n")
+    from endo3r.options import Stopped  # lazy: that module imports torch, which the exporters need not
+
+    written: dict[str, Path] = {}
+
+    def export() -> None:
+        try:
+            written.update(
+                export_scene(args.out_dir, args.to.split(","), text=args.text, keep_failed_poses=args.keep_failed_poses)
+            )
+        except KeyboardInterrupt as err:  # every file of an export appears whole under its name, or not at all
+            sigterm = isinstance(err, Terminated)
+            how = "terminated (SIGTERM)" if sigterm else "interrupted"
+            raise Stopped(f"{parser.prog}: {how}; rerun the same command to export again", sigterm=sigterm) from err
+
+    # the exit statuses and one-line messages of every command (a full disk 1, a bad folder 2, Ctrl-C 130)
+    status = run_guarded(export, parser.prog)
+    if status:
+        raise SystemExit(status)
     for fmt, path in written.items():
         print(f"{fmt}: wrote {path}")
     for line in mask_notes(args.out_dir, written):

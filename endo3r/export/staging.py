@@ -45,7 +45,9 @@ __all__ = [
     "RUN",
     "StagedFolder",
     "check_not_cwd",
+    "is_output_error",
     "output_error",
+    "restated_output_error",
     "staging_prefix",
 ]
 
@@ -79,14 +81,29 @@ program's: a command prints them as one line (`endo3r.options.run_cli`), not a t
 def output_error(err: OSError, folder: str | Path, doing: str, other: str | None = "choose another out=") -> OSError:
     """`err`, raised while `doing` in output `folder`, as an error of the same class and errno whose message names
     the folder, the step, the file and what to do (OS messages name none of these: "[Errno 28] No space left on
-    device", or a bare rename's two paths); `other` is the way round it a command has (None: none)."""
+    device", or a bare rename's two paths); `other` is the way round it a command has (None: none). The error is
+    marked a failed write of an output (`restated_output_error`)."""
     reason, hint = OUTPUT_ERRNOS.get(err.errno, (err.strerror or str(err), None))
     where = f" ({err.filename})" if err.filename and str(err.filename) != str(folder) else ""
     todo = " or ".join(h for h in (hint, other) if h)
-    message = f"{folder}: {doing} failed: {reason}{where}" + (f"; {todo}" if todo else "")
+    return restated_output_error(
+        err, folder, f"{folder}: {doing} failed: {reason}{where}" + (f"; {todo}" if todo else "")
+    )
+
+
+def restated_output_error(err: OSError, folder: str | Path, message: str) -> OSError:
+    """`err` with `message`, its class and errno kept (a caller catching PermissionError still catches it), marked a
+    failed write of output `folder` (`is_output_error`)."""
     new = type(err)(message)
-    new.errno = err.errno  # run_cli tells the machine's errors from the program's by it
+    new.errno = err.errno  # run_guarded tells the machine's errors from the program's by it
+    new.output_folder = str(folder)
     return new
+
+
+def is_output_error(err: BaseException) -> bool:
+    """Whether `err` was raised writing an output (`output_error` marked it), as opposed to the same class of error
+    on a path the user named (an EACCES is PermissionError either way: its class cannot tell them apart)."""
+    return getattr(err, "output_folder", None) is not None
 
 
 def check_not_cwd(final: str | Path, what: str = "out=") -> None:

@@ -27,7 +27,15 @@ import numpy as np
 
 from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import write_ply
-from endo3r.export.staging import CARRY, CONTAINER, OUTPUT_ERRNOS, RUN, StagedFolder, output_error
+from endo3r.export.staging import (
+    CARRY,
+    CONTAINER,
+    OUTPUT_ERRNOS,
+    RUN,
+    StagedFolder,
+    output_error,
+    restated_output_error,
+)
 
 if TYPE_CHECKING:  # the results' type only; endo3r.reconstruct imports this module
     from endo3r.reconstruct import FrameResult
@@ -163,7 +171,8 @@ def _replace_bytes(path: Path, data: bytes, fsync: bool = False) -> None:
 
 
 def _kept_error(err: OSError, out: Path, kept: Path | None, finished: bool) -> OSError:
-    """`err` (a failure to finish `out`) with where its frames went; same class and errno."""
+    """`err` (a failure to finish `out`) with where its frames went; same class and errno, marked a failed write of
+    `out` (`restated_output_error`)."""
     if err.errno in OUTPUT_ERRNOS and not finished:  # the swap's own errors name their step already
         err = output_error(err, out, "writing the run's closing files")
     if kept is None:  # the rename failed too: the staging folder stays, for the next run's recovery to keep
@@ -172,9 +181,7 @@ def _kept_error(err: OSError, out: Path, kept: Path | None, finished: bool) -> O
         where = f"the finished run is kept in {kept} (move it to {out} once that can be replaced)"
     else:
         where = f"its frames are kept in {kept}"
-    new = type(err)(f"{err}; {out} is as it was, and {where}")
-    new.errno = err.errno
-    return new
+    return restated_output_error(err, out, f"{err}; {out} is as it was, and {where}")
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:
