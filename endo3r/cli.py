@@ -108,9 +108,9 @@ def run_guarded(call: Callable[[], Any], prog: str, own_prog: str | None = None)
     Input errors (a bad option, a missing file, broken raw data) print one line and give 2 instead of a traceback;
     the machine's errors of writing an output (a full disk, a read-only file system) one line and 1 (`error_status`);
     Ctrl-C 130 and SIGTERM 143 (what the shell reports for a process those signals end, so `make a && make b`
-    stops), with the command's own last line where it kept something (`endo3r.options.Stopped`).
-    `python -m endo3r.<module>` (`endo3r.options.run_cli`) and `endo3r <command>` both go through here, so the two
-    forms of a command end alike. `prog` and `own_prog` as in `error_line`.
+    stops), with the command's own last line where it kept something (`endo3r.options.Stopped`, after `<prog>: `
+    as `error_line` puts a message). `python -m endo3r.<module>` (`endo3r.options.run_cli`) and `endo3r <command>`
+    both go through here, so the two forms of a command end alike. `prog` and `own_prog` as in `error_line`.
     """
     from endo3r.data.schema import DataError  # lazy: `endo3r --help` imports no command
     from endo3r.options import Stopped
@@ -125,7 +125,7 @@ def run_guarded(call: Callable[[], Any], prog: str, own_prog: str | None = None)
         print(error_line(prog, err, own_prog), file=sys.stderr)
         return status
     except Stopped as err:
-        print(err, file=sys.stderr)
+        print(f"{prog}: {_unnamed_message(err, prog, own_prog)}", file=sys.stderr)
         return err.status
     except KeyboardInterrupt as err:  # how a user stops a command, not a bug (writers keep final names whole)
         terminated = isinstance(err, Terminated)

@@ -1,6 +1,7 @@
 """`endo3r <command>` and `python -m endo3r.<module>` end a command alike (`endo3r.cli.run_guarded`): the
 `endo3r` form used to print a traceback for a full disk, exit 130 for SIGTERM and add its own "interrupted" line
-after the command's last line of what it kept."""
+after the command's last line of what it kept; it then printed that last line under the module's name
+(`endo3r.fake: ...` for `endo3r fake`), where its error lines name the command as typed."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ RAISES = {
 
 @pytest.fixture
 def fake_command(monkeypatch):
-    module = types.ModuleType("endo3r_fake_command")
+    module = types.ModuleType("endo3r.fake")  # the name its messages start with, as a real command's
 
     def main(argv):
         raise RAISES[argv[0]][0]
@@ -44,8 +45,12 @@ def test_both_forms_give_the_same_status_and_lines(fake_command, case, capsys):
     assert run_cli(fake_command, "endo3r.fake", [case]) == status
     module_form = capsys.readouterr().err.splitlines()
     assert len(endo3r_form) == len(module_form) == 1
-    if case == "stopped":  # the command's own last line, alone
-        assert endo3r_form == module_form == [str(RAISES[case][0])]
+    if case == "stopped":  # the command's own last line, alone, after the command as it was typed
+        assert module_form == [str(RAISES[case][0])]
+        assert endo3r_form == ["endo3r fake: interrupted after frame 3: the 4 frames so far are in out/"]
+    if case == "bad_input":
+        assert module_form == ["endo3r.fake: error: x=1: expected a folder"]
+        assert endo3r_form == ["endo3r fake: error: x=1: expected a folder"]
     if case == "disk_full":
         assert "No space left on device" in endo3r_form[0] and "error:" in endo3r_form[0]
 
@@ -56,6 +61,6 @@ def test_an_other_os_error_is_not_hidden(fake_command, monkeypatch):
     def main(argv):
         raise other
 
-    monkeypatch.setattr(sys.modules["endo3r_fake_command"], "main", main)
+    monkeypatch.setattr(sys.modules["endo3r.fake"], "main", main)
     with pytest.raises(OSError, match="input/output"):
         cli.main(["fake"])
