@@ -365,7 +365,8 @@ def parse_options(schema: type, argv: list[str], prog: str):
 
     `-h` / `--help` prints `options_help` and exits 0; the keys go through `pipeline.config.check_keys`, the one
     check of a config layer's keys that prepare and training use too: an unknown key fails naming the valid keys
-    and the closest one, a mapping given to a list key or a list to a mapping key names the key and its form.
+    and the closest one, a mapping given to a list key or a list to a mapping key names the key and its form on the
+    command line (`export.colmap=1`: `export=[colmap]`).
 
     Raises:
         SystemExit: (code 0) after printing the help.
@@ -378,7 +379,7 @@ def parse_options(schema: type, argv: list[str], prog: str):
         raise SystemExit(0)
     given = parse_overrides(argv, prog, resolve=False, hint=f"see {prog} --help")
     try:
-        check_keys(given, schema, prog)
+        check_keys(given, schema, prog, yaml_files=False)  # these options come from the command line alone
     except ValueError as err:
         raise ValueError(f"{err} (see {prog} --help)") from err
     try:

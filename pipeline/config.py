@@ -279,44 +279,58 @@ def _entries(value: Any, path: str = "") -> list[tuple[str, Any]]:
     return [(path, value)]
 
 
-def _list_items(value: Mapping[str, Any], hint: Any, key_value_lists: bool) -> str:
-    """The items of the list to suggest for a list key that was given the mapping `value`."""
+def _list_items(value: Mapping[str, Any], hint: Any, key_value_lists: bool, yaml_files: bool) -> str:
+    """The items of the list to suggest for a list key that was given the mapping `value` (`check_keys`)."""
+    entries = _entries(value)
     if key_value_lists:
         if typing.get_args(hint) == (str,):
             # `{enc_depth:1}` without a space is YAML for the key "enc_depth:1" with no value
-            return ",".join(f"{k}={v}" if v is not None else k.replace(":", "=", 1) for k, v in _entries(value))
+            return ",".join(f"{k}={v}" if v is not None else k.replace(":", "=", 1) for k, v in entries)
         return "<value>,<value>"
-    leaves = [leaf for _, leaf in _entries(value)]
-    return ", ".join(map(str, leaves)) if leaves and None not in leaves else "<value>, <value>"
+    if not yaml_files and typing.get_args(hint) == (str,):
+        # a string is the item; `export.colmap=1` or `export={colmap}` names it by its key (a flag-like value, or
+        # none); under a deeper key it is anyone's guess
+        items = [leaf if isinstance(leaf, str) else None if "." in k else k for k, leaf in entries]
+    else:
+        items = [leaf for _, leaf in entries]
+    sep = ", " if yaml_files else ","  # on a command line alone, the list is one shell word
+    return sep.join(map(str, items)) if items and None not in items else sep.join(["<value>", "<value>"])
 
 
-def _check_container(key: str, name: str, value: Any, hint: Any, where: str, key_value_lists: bool) -> None:
+def _check_container(
+    key: str, name: str, value: Any, hint: Any, where: str, key_value_lists: bool, yaml_files: bool
+) -> None:
     """Refuse a mapping for a list key and a list for a mapping key: omegaconf's merge would fail on either with a
     bare "Cannot merge incompatible container types" TypeError that names neither the key nor the layer.
 
     Args:
         key: the dotted key within the layer (`optim.betas`), as the command line writes it.
         name: its last part, as a YAML mapping writes it (`betas`).
+        yaml_files: the form in a YAML file is shown too (`check_keys`).
 
     Raises:
         ValueError: naming `where`, the key and the form it takes (built from the value given where it can be).
     """
     kind, annotation = _container(hint) or (None, None)
     if kind == "list" and isinstance(value, Mapping):
-        shown = _list_items(value, annotation, key_value_lists)
+        shown = _list_items(value, annotation, key_value_lists, yaml_files)
+        in_yaml = f" (in a YAML file: `{name}: [{shown}]`)" if yaml_files else ""
         raise ValueError(
             f"{where}: config key {key} is a list, got a mapping ({key}.<name>=... or {key}={{...}}); give it as "
-            f"{key}=[{shown}] (in a YAML file: `{name}: [{shown}]`)"
+            f"{key}=[{shown}]{in_yaml}"
         )
     if kind == "mapping" and isinstance(value, list | tuple):
         names = f"; valid names: {sorted(_dataclass_fields(hint))}" if dataclasses.is_dataclass(hint) else ""
+        in_yaml = f" (in a YAML file: `{name}: {{<name>: <value>}}`)" if yaml_files else ""
         raise ValueError(
             f"{where}: config key {key} is a mapping, got a list ([{', '.join(map(str, value))}]); give it as "
-            f"{key}.<name>=<value> (in a YAML file: `{name}: {{<name>: <value>}}`){names}"
+            f"{key}.<name>=<value>{in_yaml}{names}"
         )
 
 
-def check_keys(data: Mapping[str, Any], schema: type, where: str, *, key_value_lists: bool = False) -> None:
+def check_keys(
+    data: Mapping[str, Any], schema: type, where: str, *, key_value_lists: bool = False, yaml_files: bool = True
+) -> None:
     """Refuse keys `schema` (a dataclass, nested ones included) does not have, listing the valid ones, a mapping
     given to one of its list keys and a list given to a mapping key.
 
@@ -326,15 +340,22 @@ def check_keys(data: Mapping[str, Any], schema: type, where: str, *, key_value_l
         key_value_lists: the schema's `list[str]` keys hold `key=value` strings (the training config's
             `model_overrides`, `data.prepare_overrides`): a mapping given to one is suggested as its `k=v`
             entries, and every suggested list is one shell word (no spaces; `<value>,<value>` for other lists).
+            Otherwise a mapping for a list key is suggested as its values.
+        yaml_files: the keys can be written in a YAML file too, whose form a message shows beside the command
+            line's; False for a command's key=value options, which no file holds (`endo3r.options.parse_options`):
+            the command-line form alone, every suggested list one shell word, and a mapping for a `list[str]` key
+            suggested as its string values or, where it holds none, its keys (`export.colmap=1`: `export=[colmap]`).
 
     Raises:
         ValueError: naming `where`, the bad key and the valid keys (an unknown key: `where.<parent key>`; a
             container of the wrong kind: the dotted key from the layer's top and the form it takes).
     """
-    _check_layer(data, schema, where, "", key_value_lists)
+    _check_layer(data, schema, where, "", key_value_lists, yaml_files)
 
 
-def _check_layer(data: Mapping[str, Any], schema: type, where: str, path: str, key_value_lists: bool) -> None:
+def _check_layer(
+    data: Mapping[str, Any], schema: type, where: str, path: str, key_value_lists: bool, yaml_files: bool
+) -> None:
     """`check_keys` for the part of a layer at dotted key `path` ("" for its top), whose schema is `schema`."""
     valid = _dataclass_fields(schema)
     for k, v in data.items():
@@ -344,9 +365,9 @@ def _check_layer(data: Mapping[str, Any], schema: type, where: str, path: str, k
             at = f"{where}.{path}" if path else where
             raise ValueError(f"{at}: unknown key {k!r}; valid keys: {sorted(valid)}{hint}")
         key, sub = f"{path}.{k}" if path else str(k), valid[k]
-        _check_container(key, str(k), v, sub, where, key_value_lists)
+        _check_container(key, str(k), v, sub, where, key_value_lists, yaml_files)
         if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
-            _check_layer(v, sub, where, key, key_value_lists)
+            _check_layer(v, sub, where, key, key_value_lists, yaml_files)
 
 
 def config_error_line(err: OmegaConfBaseException, given: Mapping[str, Any] | None = None) -> str:
