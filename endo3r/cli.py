@@ -20,7 +20,6 @@ Commands are imported only when run, so `endo3r --help` costs no torch import.
 
 from __future__ import annotations
 
-import difflib
 import importlib
 import os
 import re
@@ -302,9 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        close = difflib.get_close_matches(name, list(COMMANDS), n=1)
-        mean = f" (did you mean {close[0]!r}?)" if close else ""
-        print(f"endo3r: unknown command {name!r}{mean}\n\n{usage()}", file=sys.stderr)
+        from pipeline.config import did_you_mean  # here: `endo3r --help` needs no omegaconf
+
+        print(f"endo3r: unknown command {name!r}{did_you_mean(name, COMMANDS)}\n\n{usage()}", file=sys.stderr)
         return 2
     module, lead, _ = COMMANDS[name]
     entry = importlib.import_module(module).main

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import difflib
 import errno
 import logging
 import os
@@ -15,7 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from pipeline import stop
-from pipeline.config import PrepareConfig, compose, select_datasets
+from pipeline.config import PrepareConfig, compose, did_you_mean, select_datasets
 from pipeline.history import compose_invocation, history_path, last_invocation, record_invocation, strip_mix
 from pipeline.pool import enable_faulthandler
 from pipeline.runner import WOULD_RUN, PrepareResult, RunOptions, prepare, summary
@@ -353,9 +352,9 @@ def _main(argv: list[str] | None) -> int:
     enable_faulthandler()  # a unit segfaulting in this process (workers: 1) then at least shows where it was
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
-        close = difflib.get_close_matches(argv[0], list(COMMANDS), n=1) if argv else []
-        if close:
-            print(f"unknown command {argv[0]!r} (did you mean {close[0]!r}?)", file=sys.stderr)
+        hint = did_you_mean(argv[0], COMMANDS) if argv else ""
+        if hint:
+            print(f"unknown command {argv[0]!r}{hint}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     args = _parser(argv[0]).parse_intermixed_args(argv[1:])

@@ -26,7 +26,7 @@ import os
 import re
 import types
 import typing
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -259,6 +259,14 @@ def _dataclass_fields(schema: type) -> dict[str, Any]:
     return {f.name: hints.get(f.name) for f in dataclasses.fields(schema)}
 
 
+def did_you_mean(name: str, known: Iterable[str], form: str = " ({})") -> str:
+    """`form` around "did you mean 'x'?" for the name of `known` closest to the misspelt `name`, else "": the one
+    suggestion every command prints for an unknown command, key, mix or dataset. `form` is its place in the
+    sentence: ` (did you mean 'x'?)` by default; after a list of the valid names, `"; {}"`."""
+    close = difflib.get_close_matches(str(name), list(known), n=1)
+    return form.format(f"did you mean {close[0]!r}?") if close else ""
+
+
 def _container(hint: Any) -> tuple[str, Any] | None:
     """('list' or 'mapping', the annotation) when a field's annotation (or a member of its `X | None` union) is that
     container (a dataclass counts as a mapping), else None."""
@@ -360,10 +368,8 @@ def _check_layer(
     valid = _dataclass_fields(schema)
     for k, v in data.items():
         if k not in valid:
-            close = difflib.get_close_matches(str(k), list(valid), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
             at = f"{where}.{path}" if path else where
-            raise ValueError(f"{at}: unknown key {k!r}; valid keys: {sorted(valid)}{hint}")
+            raise ValueError(f"{at}: unknown key {k!r}; valid keys: {sorted(valid)}{did_you_mean(k, valid, '; {}')}")
         key, sub = f"{path}.{k}" if path else str(k), valid[k]
         _check_container(key, str(k), v, sub, where, key_value_lists, yaml_files)
         if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
@@ -445,8 +451,7 @@ def _load_yaml(path: Path, what: str, options_dir: Path | None = None) -> dict[s
         hint = ""
         if options_dir is not None and options_dir.is_dir():
             names = sorted(p.stem for p in options_dir.glob("*.yaml"))
-            close = difflib.get_close_matches(path.stem, names, n=1)
-            hint = (f" (did you mean {close[0]!r}?)" if close else "") + f"; available: {names}"
+            hint = did_you_mean(path.stem, names) + f"; available: {names}"
         raise ValueError(f"{what}: {path} does not exist{hint}")
     try:
         data = _resolved(OmegaConf.load(path))

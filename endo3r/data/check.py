@@ -26,7 +26,6 @@ else 1. Nothing is written anywhere.
 
 from __future__ import annotations
 
-import difflib
 import logging
 import shlex
 import sys
@@ -42,6 +41,7 @@ from endo3r import paths
 from endo3r.cli import error_line, prepare_line
 from endo3r.data._common import check_K
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
+from pipeline.config import did_you_mean
 
 logger = logging.getLogger(__name__)
 
@@ -303,12 +303,6 @@ def _mixes_hint(datasets: list[str], configs_dir: Path) -> str:
     return f"; check it with the mix that prepares it: mix={found[0]} (make check-data MIX={found[0]}){listing}"
 
 
-def _did_you_mean(name: str, known: list[str]) -> str:
-    """` (did you mean 'x'?)` for the known name closest to a misspelt one, else ""."""
-    close = difflib.get_close_matches(name, known, n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
     """Dataset ids listed by configs/mixes/<mix>.yaml.
 
@@ -318,7 +312,7 @@ def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
     path = Path(configs_dir) / "mixes" / f"{mix}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"config key mix={mix!r}: no {path}{_did_you_mean(mix, known)}; known mixes: {known}")
+        raise ValueError(f"config key mix={mix!r}: no {path}{did_you_mean(mix, known)}; known mixes: {known}")
     entries = OmegaConf.to_container(OmegaConf.load(path)).get("datasets")
     if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e for e in entries):
         raise ValueError(f"{path}: expected 'datasets' to be a list of {{name, weight}}")
@@ -362,7 +356,7 @@ def read_dataset_yaml(dataset: str, configs_dir: Path) -> DictConfig:
     path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"dataset={dataset!r}: no {path}{_did_you_mean(dataset, known)}; known datasets: {known}")
+        raise ValueError(f"dataset={dataset!r}: no {path}{did_you_mean(dataset, known)}; known datasets: {known}")
     return OmegaConf.load(path)
 
 
