@@ -101,18 +101,28 @@ def error_status(err: BaseException) -> int | None:
     return None
 
 
+class Stopped(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM, raised again by a command after it kept what it had: its message is the command's last line
+    (what was kept, where), which `run_guarded` prints in place of its own, exiting with `status` (130, or 143 for
+    SIGTERM: what the shell reports for a process those signals ended, so `make a && make b` stops). Defined here,
+    not beside the commands: `run_guarded` catches it for every command, and `endo3r status` must not import torch."""
+
+    def __init__(self, message: str, sigterm: bool = False):
+        super().__init__(message)
+        self.status = 143 if sigterm else 130
+
+
 def run_guarded(call: Callable[[], Any], prog: str, own_prog: str | None = None) -> int:
     """Run a command's entry point as a shell command, `call()`, and return its exit status.
 
     Input errors (a bad option, a missing file, broken raw data) print one line and give 2 instead of a traceback;
     the machine's errors of writing an output (a full disk, a read-only file system) one line and 1 (`error_status`);
     Ctrl-C 130 and SIGTERM 143 (what the shell reports for a process those signals end, so `make a && make b`
-    stops), with the command's own last line where it kept something (`endo3r.options.Stopped`, after `<prog>: `
+    stops), with the command's own last line where it kept something (`Stopped`, after `<prog>: `
     as `error_line` puts a message). `python -m endo3r.<module>` (`endo3r.options.run_cli`) and `endo3r <command>`
     both go through here, so the two forms of a command end alike. `prog` and `own_prog` as in `error_line`.
     """
     from endo3r.data.schema import DataError  # lazy: `endo3r --help` imports no command
-    from endo3r.options import Stopped
     from pipeline.stop import Terminated
 
     try:

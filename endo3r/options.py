@@ -394,16 +394,6 @@ def parse_options(schema: type, argv: list[str], prog: str):
         raise ValueError(f"{prog}: {err}") from err
 
 
-class Stopped(KeyboardInterrupt):
-    """Ctrl-C or SIGTERM, raised again by a command after it kept what it had: its message is the command's last line
-    (what was kept, where), which `run_cli` prints in place of its own, exiting with `status` (130, or 143 for
-    SIGTERM: what the shell reports for a process those signals ended, so `make a && make b` stops)."""
-
-    def __init__(self, message: str, sigterm: bool = False):
-        super().__init__(message)
-        self.status = 143 if sigterm else 130
-
-
 def run_cli(main, prog: str, argv: list[str] | None = None) -> int:
     """Run a key=value command's `main(argv)` for `python -m`, as `endo3r <command>` runs it
     (`endo3r.cli.run_guarded`: one line and exit status 2 for an input error, 1 for a full disk or read-only output,

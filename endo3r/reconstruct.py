@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
+from endo3r.cli import Stopped
 from endo3r.data._common import check_K, pinhole_K
 from endo3r.export.staging import CARRY, RUN, check_not_cwd
 from endo3r.export.writer import ResultWriter, classify_entry, output_names, save_results
@@ -61,7 +62,6 @@ from endo3r.model.memory_endo3r import Endo3RMemory
 from endo3r.options import (
     AMP_DTYPES,
     ReconstructorOptions,
-    Stopped,
     build_reconstructor,
     load_model,
     load_network,

@@ -12,7 +12,8 @@ import types
 import pytest
 
 from endo3r import cli
-from endo3r.options import Stopped, run_cli
+from endo3r.cli import Stopped
+from endo3r.options import run_cli
 from pipeline.stop import Terminated
 
 RAISES = {
@@ -64,3 +65,13 @@ def test_an_other_os_error_is_not_hidden(fake_command, monkeypatch):
     monkeypatch.setattr(sys.modules["endo3r.fake"], "main", main)
     with pytest.raises(OSError, match="input/output"):
         cli.main(["fake"])
+
+
+def test_the_guard_imports_no_torch():
+    """`endo3r status` / `gc` go through run_guarded: the guard must not import torch (Stopped lived in
+    endo3r.options, which does)."""
+    import subprocess
+
+    code = "import sys; from endo3r.cli import run_guarded; run_guarded(lambda: 0, 'x'); print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

@@ -482,7 +482,7 @@ def main(argv: list[str] | None = None) -> dict[str, Path]:
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from endo3r.options import Stopped  # lazy: that module imports torch, which the exporters need not
+    from endo3r.cli import Stopped
 
     written: dict[str, Path] = {}
 

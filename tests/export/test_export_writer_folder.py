@@ -84,7 +84,7 @@ def test_an_add_cut_short_leaves_only_whole_frames(clip_results, tmp_path, monke
 
 def test_reconstruct_cli_finishes_the_folder_on_ctrl_c(tmp_path, monkeypatch):
     from endo3r import reconstruct
-    from endo3r.options import Stopped
+    from endo3r.cli import Stopped
 
     frames = noise_frames(tmp_path / "frames", 5, seed=0)
     real_add, calls = ResultWriter.add, []
