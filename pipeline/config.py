@@ -259,12 +259,11 @@ def _dataclass_fields(schema: type) -> dict[str, Any]:
     return {f.name: hints.get(f.name) for f in dataclasses.fields(schema)}
 
 
-def did_you_mean(name: str, known: Iterable[str], form: str = " ({})") -> str:
-    """`form` around "did you mean 'x'?" for the name of `known` closest to the misspelt `name`, else "": the one
-    suggestion every command prints for an unknown command, key, mix or dataset. `form` is its place in the
-    sentence: ` (did you mean 'x'?)` by default; after a list of the valid names, `"; {}"`."""
+def did_you_mean(name: str, known: Iterable[str]) -> str:
+    """` (did you mean 'x'?)` for the name of `known` closest to the misspelt `name`, else "": the one suggestion
+    every command prints for an unknown command, key, mix or dataset, right after the name it is refusing."""
     close = difflib.get_close_matches(str(name), list(known), n=1)
-    return form.format(f"did you mean {close[0]!r}?") if close else ""
+    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def _container(hint: Any) -> tuple[str, Any] | None:
@@ -369,7 +368,7 @@ def _check_layer(
     for k, v in data.items():
         if k not in valid:
             at = f"{where}.{path}" if path else where
-            raise ValueError(f"{at}: unknown key {k!r}; valid keys: {sorted(valid)}{did_you_mean(k, valid, '; {}')}")
+            raise ValueError(f"{at}: unknown key {k!r}{did_you_mean(k, valid)}; valid keys: {sorted(valid)}")
         key, sub = f"{path}.{k}" if path else str(k), valid[k]
         _check_container(key, str(k), v, sub, where, key_value_lists, yaml_files)
         if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
@@ -562,7 +561,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, wher
     top_valid = sorted([f.name for f in dataclasses.fields(PrepareFile)] + ["stages", "datasets"])
     for k in cli:
         if k not in top_valid:
-            raise ValueError(f"{where}: unknown key {k!r}; valid keys: {top_valid}")
+            raise ValueError(f"{where}: unknown key {k!r}{did_you_mean(k, top_valid)}; valid keys: {top_valid}")
     prepare_path = configs_dir / "prepare.yaml"
     prep: PrepareFile = build_typed(
         PrepareFile, [(str(prepare_path), _load_yaml(prepare_path, "configs")), (where, cli)]

@@ -62,7 +62,7 @@ def test_key_value_commands_print_their_options_on_help(command, field, capsys):
 def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
     assert main(["check", "framez=all"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "unknown key 'framez'; valid keys:" in err and "did you mean 'frames'?" in err
+    assert "\n" not in err and "unknown key 'framez' (did you mean 'frames'?); valid keys: ['configs_dir'," in err
 
 
 def test_train_answers_help_with_its_nested_options(capsys):

@@ -97,13 +97,14 @@ def test_unknown_key_lists_the_valid_keys_and_the_closest():
     with pytest.raises(ValueError) as err:
         parse_options(CheckOptions, ["framez=all"], "endo3r.data.check")
     msg = str(err.value)
-    assert msg.startswith("endo3r.data.check: unknown key 'framez'; valid keys: ")
-    assert "['configs_dir', 'dataset', 'datasets', 'frames', 'mix', 'root']" in msg
-    assert msg.endswith("did you mean 'frames'? (see endo3r.data.check --help)")
+    assert msg == (
+        "endo3r.data.check: unknown key 'framez' (did you mean 'frames'?); valid keys: "
+        "['configs_dir', 'dataset', 'datasets', 'frames', 'mix', 'root'] (see endo3r.data.check --help)"
+    )
     with pytest.raises(ValueError, match=r"^prog: unknown key 'zzz'; valid keys: \['alpha', 'inner', 'label', 'names'"):
         parse_options(Child, ["zzz=1"], "prog")
     with pytest.raises(
-        ValueError, match=r"^prog\.inner: unknown key 'dept'; valid keys: \['depth'\]; did you mean 'depth'\?"
+        ValueError, match=r"^prog\.inner: unknown key 'dept' \(did you mean 'depth'\?\); valid keys: \['depth'\] \(see"
     ):
         parse_options(Child, ["label=x", "inner.dept=3"], "prog")
 

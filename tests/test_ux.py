@@ -252,7 +252,7 @@ def test_leftover_partial_npz_files_are_not_clips(tmp_path):
 def test_a_misspelt_training_key_names_the_closest(capsys):
     assert main(["train", "trainer.max_step=3"]) == 2
     err = capsys.readouterr().err
-    assert "unknown key 'max_step'; valid keys:" in err and err.rstrip().endswith("did you mean 'max_steps'?")
+    assert "unknown key 'max_step' (did you mean 'max_steps'?); valid keys: ['accelerator'," in err
 
 
 def test_a_missing_required_option_is_one_line(capsys):

@@ -54,8 +54,10 @@ def test_key_value_lists_suggest_the_entries_as_one_shell_word():
 
 
 def test_an_unknown_key_is_found_first_in_layer_order_and_named_under_its_parent():
-    assert _message({"inner": {"idz": 1}}).startswith("layer.yaml.inner: unknown key 'idz'; valid keys: ")
-    assert _message({"inner": {"idz": 1}}).endswith("did you mean 'ids'?")
+    assert _message({"inner": {"idz": 1}}) == (
+        "layer.yaml.inner: unknown key 'idz' (did you mean 'ids'?); valid keys: ['extra', 'ids', 'overrides']"
+    )
+    assert _message({"zzz": 1}) == "layer.yaml: unknown key 'zzz'; valid keys: ['inner', 'names']"
     # one pass over the layer: the first bad key met is the one reported, whatever is wrong with it
     assert _message({"names": {"a": 1}, "nme": 1}).startswith("layer.yaml: config key names is a list")
     assert _message({"nme": 1, "names": {"a": 1}}).startswith("layer.yaml: unknown key 'nme'")

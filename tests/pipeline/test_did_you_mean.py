@@ -8,7 +8,7 @@ from pipeline.config import did_you_mean
 
 def test_the_closest_known_name_is_suggested_in_the_sentences_form():
     assert did_you_mean("recnstruct", ["view", "reconstruct", "report"]) == " (did you mean 'reconstruct'?)"
-    assert did_you_mean("max_step", {"max_steps": 1, "lr": 2}, "; {}") == "; did you mean 'max_steps'?"
+    assert did_you_mean("max_step", {"max_steps": 1, "lr": 2}) == " (did you mean 'max_steps'?)"
 
 
 def test_a_name_like_none_of_them_gets_no_suggestion():

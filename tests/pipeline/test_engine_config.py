@@ -56,11 +56,15 @@ def test_dataset_source_override(cfg_dir, tmp_path):
     [
         (
             "stages.count.params.scael=2",
-            r"command line: stages.count.params: unknown key 'scael'; valid keys: \['scale', 'tag'\]",
+            r"command line: stages.count.params: unknown key 'scael' \(did you mean 'scale'\?\); valid keys: "
+            r"\['scale', 'tag'\]",
         ),
-        ("stages.count.runtime.batchsize=2", r"unknown key 'batchsize'; valid keys: \['batch_size', 'calls_dir'"),
-        ("stages.count.parms.scale=2", r"unknown key 'parms'; valid keys: \['params', 'runtime'\]"),
-        ("wrkers=2", r"unknown key 'wrkers'; valid keys: \['cache_root', 'datasets', 'mix'"),
+        (
+            "stages.count.runtime.batchsize=2",
+            r"unknown key 'batchsize' \(did you mean 'batch_size'\?\); valid keys: \['batch_size', 'calls_dir'",
+        ),
+        ("stages.count.parms.scale=2", r"unknown key 'parms' \(did you mean 'params'\?\); valid keys: \['params'"),
+        ("wrkers=2", r"unknown key 'wrkers' \(did you mean 'workers'\?\); valid keys: \['cache_root', 'datasets'"),
         ("stages.cont.params.scale=2", r"stages.cont: unknown stage; valid stages: \['count', 'double', 'weighted'\]"),
         ("datasets.beta.source.root=/x", r"datasets.beta: not in mix 'toy'; its datasets: \['alpha'\]"),
         ("stages.count.params.scale=abc", r"command line: stages.count.params: ValidationError"),
@@ -75,18 +79,22 @@ def test_bad_overrides_fail_clearly(cfg_dir, override, match):
 
 def test_misspelt_keys_in_files_name_the_file(cfg_dir, tmp_path):
     (cfg_dir / "stages" / "count.yaml").write_text("params: {scal: 2}\n")
-    with pytest.raises(ValueError, match=r"count.yaml: params: unknown key 'scal'; valid keys: \['scale', 'tag'\]"):
+    with pytest.raises(
+        ValueError, match=r"count.yaml: params: unknown key 'scal' \(did you mean 'scale'\?\); valid keys: \['scale'"
+    ):
         compose(cfg_dir, [])
     (cfg_dir / "stages" / "count.yaml").write_text("parameters: {scale: 2}\n")
-    with pytest.raises(ValueError, match=r"count.yaml: unknown key 'parameters'; valid keys: \['params', 'runtime'\]"):
+    with pytest.raises(
+        ValueError, match=r"count.yaml: unknown key 'parameters' \(did you mean 'params'\?\); valid keys"
+    ):
         compose(cfg_dir, [])
     (cfg_dir / "stages" / "count.yaml").unlink()
     (cfg_dir / "datasets" / "alpha.yaml").write_text(f"name: alpha\nsource: {{root: {tmp_path}}}\nstagse: [count]\n")
     valid = r"valid keys: \['exclude', 'name', 'params', 'source'"
-    with pytest.raises(ValueError, match=r"alpha.yaml: unknown key 'stagse'; " + valid):
+    with pytest.raises(ValueError, match=r"alpha.yaml: unknown key 'stagse' \(did you mean 'stages'\?\); " + valid):
         compose(cfg_dir, [])
     (cfg_dir / "prepare.yaml").write_text("registry: engine_toy\nmixx: toy\n")
-    with pytest.raises(ValueError, match=r"prepare.yaml: unknown key 'mixx'"):
+    with pytest.raises(ValueError, match=r"prepare.yaml: unknown key 'mixx' \(did you mean 'mix'\?\); valid keys"):
         compose(cfg_dir, [])
 
 
