@@ -294,9 +294,10 @@ def _list_items(value: Mapping[str, Any], hint: Any, key_value_lists: bool, yaml
             # `{enc_depth:1}` without a space is YAML for the key "enc_depth:1" with no value
             return ",".join(f"{k}={v}" if v is not None else k.replace(":", "=", 1) for k, v in entries)
         return "<value>,<value>"
-    if not yaml_files and typing.get_args(hint) == (str,):
-        # a string is the item; `export.colmap=1` or `export={colmap}` names it by its key (a flag-like value, or
-        # none); under a deeper key it is anyone's guess
+    if typing.get_args(hint) == (str,):
+        # every such list holds names (stages, unit ids, export formats): a string is the item; `stages: {rectify: 1}`
+        # or `export={colmap}` names it by its key (a flag-like value, or none); under a deeper key it is anyone's
+        # guess. A list of numbers has no names to offer, so there the values are the items.
         items = [leaf if isinstance(leaf, str) else None if "." in k else k for k, leaf in entries]
     else:
         items = [leaf for _, leaf in entries]
@@ -347,11 +348,12 @@ def check_keys(
         key_value_lists: the schema's `list[str]` keys hold `key=value` strings (the training config's
             `model_overrides`, `data.prepare_overrides`): a mapping given to one is suggested as its `k=v`
             entries, and every suggested list is one shell word (no spaces; `<value>,<value>` for other lists).
-            Otherwise a mapping for a list key is suggested as its values.
+            Otherwise a `list[str]` key holds names: a mapping given to it is suggested as its string values or,
+            where it holds none, its keys (`stages: {rectify: 1}`: `stages=[rectify]`); a mapping for any other
+            list key (numbers) is suggested as its values.
         yaml_files: the keys can be written in a YAML file too, whose form a message shows beside the command
             line's; False for a command's key=value options, which no file holds (`endo3r.options.parse_options`):
-            the command-line form alone, every suggested list one shell word, and a mapping for a `list[str]` key
-            suggested as its string values or, where it holds none, its keys (`export.colmap=1`: `export=[colmap]`).
+            the command-line form alone and every suggested list one shell word.
 
     Raises:
         ValueError: naming `where`, the bad key and the valid keys (an unknown key: `where.<parent key>`; a

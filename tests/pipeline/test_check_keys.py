@@ -46,9 +46,15 @@ def test_key_value_lists_suggest_the_entries_as_one_shell_word():
     assert "give it as inner.overrides=[a.b=1,c=2] (in a YAML file: `overrides: [a.b=1,c=2]`)" in _message(
         given, key_value_lists=True
     )
-    # the same mapping for a list[str] key of a prepare config: its values (a None among them: placeholders)
+    # the same mapping for a list[str] key of a prepare config, a list of names: a string value is the name, else
+    # its key; a number under a deeper key (`a.b: 1`) names nothing, so placeholders
     assert "give it as inner.overrides=[<value>, <value>]" in _message(given)
     assert "give it as names=[x]" in _message({"names": {"a": "x"}})
+    assert "give it as names=[rectify, pack] (in a YAML file: `names: [rectify, pack]`)" in _message(
+        {"names": {"rectify": 1, "pack": None}}
+    )
+    # a list of numbers has no names: its values, never the keys
+    assert "give it as inner.ids=[4] (in a YAML file: `ids: [4]`)" in _message({"inner": {"ids": {"a": 4}}})
     assert "give it as names=[a=x]" in _message({"names": {"a": "x"}}, key_value_lists=True)
     assert "give it as inner.ids=[<value>,<value>]" in _message({"inner": {"ids": {"a": 4}}}, key_value_lists=True)
 

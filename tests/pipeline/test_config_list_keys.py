@@ -80,7 +80,10 @@ def test_a_mapping_for_a_list_key_in_a_yaml_file_names_the_file(tmp_path):
     shutil.copy(CONFIGS / "mixes" / "synthetic.yaml", mix)
     dataset = configs / "datasets" / "synthetic.yaml"
     _edit(dataset, "stages: [rectify, stereo_depth, optical_flow, video_depth, pack]", "stages: {rectify: 1}")
-    with pytest.raises(ValueError, match=rf"^{dataset}: config key stages is a list, got a mapping.*stages=\[1\]"):
+    # a list of stage names: the mapping's keys are the names (a list of numbers, like `strides`, keeps the values)
+    with pytest.raises(
+        ValueError, match=rf"^{dataset}: config key stages is a list, got a mapping.*stages=\[rectify\]"
+    ):
         compose(configs, [])
     shutil.copy(CONFIGS / "datasets" / "synthetic.yaml", dataset)
     stage = configs / "stages" / "optical_flow.yaml"
