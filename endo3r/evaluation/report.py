@@ -705,11 +705,15 @@ def main(argv: list[str] | None = None) -> str:
             raise ValueError(f"{flag} {path}: is a summary this report reads; write the table somewhere else")
     text = markdown_report(rows, args.protocol, args.ate, args.ci)
     print(text, end="")
+    from endo3r.export.staging import output_error
     from pipeline.store import write_bytes_atomic  # here: the tables alone need none of the engine
 
     for flag, path in targets.items():
         # through a temporary and a rename: an interrupted run leaves the previous table whole, never half of one
-        write_bytes_atomic(path, (text if flag == "--out" else csv_report(rows)).encode("utf-8"))
+        try:
+            write_bytes_atomic(path, (text if flag == "--out" else csv_report(rows)).encode("utf-8"))
+        except OSError as err:  # the OS names only the temporary: say which table, where, and what to do
+            raise output_error(err, path.parent, f"writing {flag} {path.name}", f"pass another {flag}") from err
         logger.info("wrote %s", path)
     return text
 
@@ -727,8 +731,6 @@ def _check_target(flag: str, path: Path) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        main(sys.argv[1:])
-    except (FileNotFoundError, ValueError, PermissionError, NotADirectoryError, IsADirectoryError) as err:
-        print(f"error: {err}", file=sys.stderr)  # a read-only folder for --out is an input error too
-        sys.exit(2)
+    from endo3r.cli import run_guarded
+
+    sys.exit(run_guarded(lambda: main(sys.argv[1:]), "endo3r.evaluation.report"))  # as `endo3r report` ends

@@ -96,4 +96,22 @@ def test_the_cli_prints_a_refusal_as_one_line(run, tmp_path):
     argv = [sys.executable, "-m", "endo3r.evaluation.report", str(run), "--out", str(tmp_path)]
     done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=60)
     assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert done.stderr.startswith(f"error: --out {tmp_path}: is a folder"), done.stderr
+    assert done.stderr.startswith(f"endo3r.evaluation.report: error: --out {tmp_path}: is a folder"), done.stderr
+
+
+def test_an_unwritable_table_is_one_line_naming_it_exit_1(run, tmp_path, monkeypatch, capsys):
+    """The OS names only the temporary (`.tmp-...-table.md`); the report says which table, where and what to do, and
+    ends as every command does (`endo3r.cli.run_guarded`: an output write's EACCES is 1, not a traceback or 2)."""
+    import errno
+
+    from endo3r.cli import run_guarded
+
+    def refuse(src, dst):
+        raise PermissionError(errno.EACCES, "Permission denied", str(src))
+
+    monkeypatch.setattr(os, "replace", refuse)
+    md = tmp_path / "table.md"
+    assert run_guarded(lambda: main([str(run), "--out", str(md)]), "endo3r.evaluation.report") == 1
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"endo3r.evaluation.report: error: {tmp_path}: writing --out table.md failed")
+    assert "pass another --out" in line
