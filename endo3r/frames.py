@@ -341,21 +341,14 @@ class FrameSource:
         )
 
     def _orientation_note(self, index: int) -> str | None:
-        # cv2.imread turns an image by its EXIF orientation tag (a phone or camera that was held rotated), so a
-        # file may decode transposed; the stored size is only read here, on the error path.
+        # the decoder turns an image by its EXIF orientation tag (a phone or camera that was held rotated), so a
+        # file may decode transposed; said from the header, no pixels decoded
         path = self.frame_file(index)
-        if path is None:
+        header = _header(path) if path is not None else None
+        if header is None or header[1] not in _TRANSPOSING:
             return None
-        flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH
-        try:
-            data = path.read_bytes()  # once, for both decodes
-        except OSError:
-            return None  # no note: the size error is raised anyway
-        shown, stored = decode_image(data, flags), decode_image(data, flags | cv2.IMREAD_IGNORE_ORIENTATION)
-        if shown is None or stored is None or shown.shape[:2] == stored.shape[:2]:
-            return None
-        (hs, ws), (hd, wd) = stored.shape[:2], shown.shape[:2]
-        return f"{path.name} is stored {ws}x{hs}; its EXIF orientation tag rotates it to {wd}x{hd}"
+        (h, w), _ = header
+        return f"{path.name} is stored {w}x{h}; its EXIF orientation tag rotates it to {h}x{w}"
 
     def open_error(self, max_frames: int | None = None, min_frames: int = 2) -> Exception | None:
         """What reading, or a reconstruction of what it reads, would fail with (a path that does not exist, a
@@ -364,10 +357,10 @@ class FrameSource:
         image, a truncated one, or the first whose size differs from the first image's), or None; lets a command
         refuse the input before slow work such as loading a model.
 
-        A folder's sizes are read from each file's header (Pillow reads no pixels), and an image whose stored size
-        differs is decoded, with the first, to compare the sizes the frames will have (an EXIF orientation tag
-        turns a stored size). Images not numbered among numbered ones (a `zzz.png` thumbnail beside `frame_0.png`
-        ..) are warned about here: natural name order reads them as frames wherever their names sort."""
+        A folder's sizes are read from each file's header (Pillow reads no pixels), turned by its EXIF orientation
+        tag as the decoder turns it, so no image is decoded. Images not numbered among numbered ones (a `zzz.png`
+        thumbnail beside `frame_0.png` ..) are warned about here: natural name order reads them as frames wherever
+        their names sort."""
         if self._capture is not None:
             if self._capture.isOpened():
                 return None
@@ -398,40 +391,21 @@ class FrameSource:
             first_hw = None
             for index, path in enumerate(kept):
                 if not cv2.haveImageReader(str(path)):
-                    return ValueError(
-                        f"{path}: not a readable image (its first bytes are no image format OpenCV reads); move it out "
-                        f"of the folder {self.name}"
-                    )
+                    return ValueError(f"{path}: {_unreadable(path)}; move it out of the folder {self.name}")
                 if (why := truncation(path)) is not None:
                     return ValueError(f"{path}: {why}; copy it again, or move it out of the folder {self.name}")
                 self._complete.add(path)
-                hw = _stored_hw(path)
+                hw = _shown_hw(path)
                 if index == 0:
                     first_hw = hw
                 elif hw is not None and first_hw is not None and hw != first_hw:
-                    if (error := self._decoded_size_error(index)) is not None:
-                        return error
+                    return ValueError(self.size_error(index, hw, first_hw))
             self._warn_unnumbered(kept)
             return None
         return FileNotFoundError(
             f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
             "or a stream URL)"
         )
-
-    def _decoded_size_error(self, index: int) -> ValueError | None:
-        """The size error of the folder's frame `index` against frame 0, as the decoder gives both (turned by
-        their EXIF orientation, as `_read_image` reads them); None where they decode to one size."""
-        flags = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH
-        sizes = []
-        for i in (index, 0):
-            path = self.frame_file(i)
-            image = cv2.imread(str(path), flags) if path is not None else None
-            if image is None:
-                return None  # its own read fails at its frame, with that file's error
-            sizes.append(tuple(image.shape[:2]))
-        if sizes[0] == sizes[1]:
-            return None
-        return ValueError(self.size_error(index, sizes[0], sizes[1]))
 
     def _warn_unnumbered(self, files: list[Path]) -> None:
         numbered = [p for p in files if _is_numbered(p.name)]
@@ -573,19 +547,54 @@ def _is_numbered(name: str) -> bool:
     return any(c.isdigit() for c in Path(name).stem)
 
 
-def _stored_hw(path: Path) -> tuple[int, int] | None:
-    """(H, W) an image file's header states, from its first bytes only (Pillow parses the header and decodes
-    nothing until asked); None for a file Pillow cannot parse (its read says what is wrong)."""
+# EXIF orientations 5-8 turn the image a quarter (or mirror it across a diagonal): it decodes W and H swapped
+_TRANSPOSING = frozenset({5, 6, 7, 8})
+
+
+def _header(path: Path) -> tuple[tuple[int, int], int | None] | None:
+    """((H, W) as stored, EXIF orientation tag or None) from an image file's header only (Pillow parses the header
+    and decodes nothing until asked); None for a file Pillow cannot parse (its read says what is wrong)."""
     from PIL import Image  # here: only the folder scan needs it
 
     try:
         with Image.open(path) as image:
             w, h = image.size
+            # not `getexif()`: for a PNG without an eXIf chunk before its pixels it decodes the whole image to
+            # look after them, and it falls back to an XMP orientation, which OpenCV's decoder does not apply
+            if (raw := image.info.get("exif")) is not None:
+                exif = Image.Exif()
+                exif.load(raw)
+                orientation = exif.get(0x0112)
+            else:
+                orientation = getattr(image, "tag_v2", {}).get(0x0112)  # a TIFF's own tags hold it
     # OSError: no format Pillow knows (UnidentifiedImageError is one); SyntaxError: a header Pillow finds broken;
     # DecompressionBombError: a header stating more pixels than Pillow opens (OpenCV may still read it)
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
         return None
-    return h, w
+    return (h, w), orientation
+
+
+def _shown_hw(path: Path) -> tuple[int, int] | None:
+    """(H, W) the decoder gives the image `path` (cv2.imread and imdecode turn it by its EXIF orientation), from
+    its header alone; None where Pillow cannot parse the header."""
+    if (header := _header(path)) is None:
+        return None
+    (h, w), orientation = header
+    return (w, h) if orientation in _TRANSPOSING else (h, w)
+
+
+def _unreadable(path: Path) -> str:
+    """Why a folder entry OpenCV finds no image reader for is no image, in the words that say what to fix."""
+    if not path.exists():
+        return f"a dangling link (to {path.readlink()}, which does not exist)" if path.is_symlink() else "gone"
+    if path.is_dir():
+        return "is a folder, not an image"
+    try:
+        if path.stat().st_size == 0:
+            return "is empty (0 bytes: a copy or download cut short?)"
+    except OSError as err:
+        return f"cannot be read ({err})"
+    return "not a readable image (its first bytes are no image format OpenCV reads)"
 
 
 def check_stride(stride, what: str = "stride") -> int:

@@ -86,3 +86,59 @@ def test_a_first_frame_enlarged_past_max_upscale_is_warned_about_once(caplog):
     with caplog.at_level(logging.WARNING, logger="endo3r.frames"):
         fit_image(np.zeros((32, 40, 3), np.uint8), (64, 80), 0)  # exactly MAX_UPSCALE: not past it
     assert MAX_UPSCALE == 2.0 and caplog.text == ""
+
+
+def _turned_jpg(path, w, h, orientation):
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    Image.new("RGB", (w, h), (90, 90, 90)).save(path, exif=exif)
+
+
+def test_a_same_size_frame_its_exif_orientation_turns_is_refused_before_the_run(tmp_path):
+    for i in range(3):
+        _png(tmp_path / f"{i:06d}.png", 80, 64)
+    _turned_jpg(tmp_path / "000003.jpg", 80, 64, 6)  # stored 80x64 like the others; decoded 64x80
+    assert cv2.imread(str(tmp_path / "000003.jpg")).shape[:2] == (80, 64)  # what the run would meet
+    error = open_frames(tmp_path).open_error()
+    assert isinstance(error, ValueError)
+    assert "000003.jpg (frame 3) is 64x80, 000000.png (frame 0) 80x64" in str(error)
+    assert "000003.jpg is stored 80x64; its EXIF orientation tag rotates it to 64x80" in str(error)
+    _turned_jpg(tmp_path / "000003.jpg", 80, 64, 3)  # a half turn keeps the size
+    assert open_frames(tmp_path).open_error() is None
+
+
+def test_the_scan_decodes_no_image(tmp_path, monkeypatch):
+    def no_decode(*args, **kwargs):
+        raise AssertionError("the scan decoded an image")
+
+    same, other = tmp_path / "same", tmp_path / "other"
+    for folder in (same, other):
+        folder.mkdir()
+        for i in range(3):
+            _png(folder / f"{i}.png", 80, 64)
+    _turned_jpg(same / "3.jpg", 80, 64, 1)
+    _turned_jpg(same / "4.jpg", 64, 80, 8)  # turned back to 80x64, from its header alone
+    _turned_jpg(other / "3.jpg", 80, 64, 6)  # refused, its orientation note said, from headers only too
+    monkeypatch.setattr(cv2, "imread", no_decode)
+    monkeypatch.setattr(cv2, "imdecode", no_decode)
+    monkeypatch.setattr(Image.Image, "load", no_decode)  # Pillow's PNG getexif() would decode the pixels
+    assert open_frames(same).open_error() is None
+    assert "rotates it to 64x80" in str(open_frames(other).open_error())
+
+
+@pytest.mark.parametrize(
+    ("make", "words"),
+    [
+        (lambda p: p.write_bytes(b""), "000001.png: is empty (0 bytes"),
+        (lambda p: p.mkdir(), "000001.png: is a folder, not an image"),
+        (lambda p: p.symlink_to(p.parent / "gone.png"), "000001.png: a dangling link (to "),
+        (lambda p: p.write_bytes(b"not an image at all"), "000001.png: not a readable image (its first bytes"),
+    ],
+)
+def test_an_entry_that_is_no_image_is_named_for_what_it_is(tmp_path, make, words):
+    _png(tmp_path / "000000.png", 80, 64)
+    make(tmp_path / "000001.png")
+    _png(tmp_path / "000002.png", 80, 64)
+    error = open_frames(tmp_path).open_error()
+    assert isinstance(error, ValueError)
+    assert words in str(error) and str(error).endswith(f"move it out of the folder {tmp_path}")
