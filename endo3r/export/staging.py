@@ -233,6 +233,9 @@ class StagedFolder:
                 f"folder and renamed into place, so choose a folder inside it"
             )
         self._fd: list[int] = []
+        self.in_place = False
+        """Whether `commit` put the new run in place (even if a Ctrl-C / SIGTERM cut it short after that): a
+        caller's interrupt handler reads it before saying that `final` is as it was."""
         self.path = self._make(parent)
         self._finalizer = weakref.finalize(self, _discard, self.path, self._fd, made, self.final)
         try:
@@ -250,10 +253,13 @@ class StagedFolder:
             except FileExistsError:
                 continue
             except PermissionError as err:
-                raise PermissionError(
+                # restated, not a fresh PermissionError: the errno and the output mark make it exit 1 (an unwritable
+                # output folder), not 2 (a bad path the user named)
+                raise restated_output_error(
+                    err, self.final,
                     f"{self.final}: cannot create the folder a run is written into beside it ({path}): {err}; a run "
-                    f"is swapped into place when finished, so {parent} must be writable"
-                ) from err
+                    f"is swapped into place when finished, so {parent} must be writable",
+                ) from err  # fmt: skip
             if fcntl is None:
                 return path
             try:
@@ -333,15 +339,20 @@ class StagedFolder:
     def commit(self, classify: Classify) -> int:
         """Make the staging folder `final`: carry the user's entries of the previous `final` over, swap, remove the
         previous run. On an error before the swap `final` is as it was and the staging folder is left to the caller
-        (`discard`, or `keep_unfinished`). Once the new run is in place nothing raises: a failure to remove the
-        previous run (even a Ctrl-C) is a warning. Returns the number of entries carried."""
+        (`discard`, or `keep_unfinished`). Once the new run is in place (`in_place`) nothing undoes it: a failure to
+        remove the previous run is a warning, and a Ctrl-C / SIGTERM then (or one that cut the swap's bookkeeping
+        short) is raised again only after that bookkeeping, so the command still stops, with the new run in place.
+        Returns the number of entries carried."""
         if not self._finalizer.alive:
             raise ValueError(f"{self.final}: this staging folder was already committed or discarded")
-        carried, old = self._swap(classify)
-        # the new run is in place: from here on nothing may undo it or say that `final` is as it was
-        self._finalizer.detach()
-        if self._fd:
-            os.close(self._fd.pop())
+        try:
+            carried, old = self._swap(classify)
+        except BaseException:
+            if not self.in_place and os.path.lexists(self.path):  # not swapped in: `final` is as it was
+                raise
+            self._release_placed()
+            raise
+        self._release_placed()
         if old is not None:
             try:
                 fsync_dir(self.final.parent)
@@ -351,13 +362,29 @@ class StagedFolder:
                     "%s: the new run is in place, but removing the previous one (%s) failed (%r); the next run into "
                     "it removes the rest, or delete it", self.final, old, err,
                 )  # fmt: skip
+                if isinstance(err, KeyboardInterrupt):  # the user's stop (SIGTERM too) still ends the command
+                    raise
         return carried
+
+    def _placed(self) -> None:
+        """Record that the new run is in place, before anything interruptible: from here on nothing may undo it or
+        say that `final` is as it was (`discard` and `keep_unfinished` become no-ops)."""
+        self.in_place = True
+        self._finalizer.detach()
+
+    def _release_placed(self) -> None:
+        """The bookkeeping of a run in place: recorded (if a signal came before `_swap` could), its lock released."""
+        if self._finalizer.alive:
+            self._placed()
+        if self._fd:
+            os.close(self._fd.pop())
 
     def _swap(self, classify: Classify) -> tuple[int, Path | None]:
         """Carry and rename; returns the entries carried and the previous run's folder, set aside (or None)."""
         fsync_dir(self.path)
         if not os.path.lexists(self.final):
             os.rename(self.path, self.final)
+            self._placed()
             fsync_dir(self.final.parent)
             return 0, None
         names = _carry(self.final, self.path, PurePosixPath(), classify)
@@ -376,7 +403,11 @@ class StagedFolder:
             ) from err
         try:
             os.rename(self.path, self.final)
+            self._placed()
         except BaseException as err:
+            if not os.path.lexists(self.path):  # a signal right after the rename: the new run is in place, kept
+                self._placed()
+                raise
             os.rename(old, self.final)
             if isinstance(err, OSError):
                 raise output_error(err, self.final, f"renaming the new run ({self.path.name}) into its place") from err
