@@ -15,9 +15,7 @@ import dataclasses
 import itertools
 import logging
 import math
-import signal
 import sys
-import threading
 import time
 import weakref
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -940,7 +938,7 @@ def main(argv: list[str] | None = None) -> dict:
     Ctrl-C or SIGTERM after the first frame finishes the folder with the frames so far (meta.json `interrupted`),
     then raises `Stopped` (a KeyboardInterrupt) whose message says where they are; `cli` exits 130 / 143 with it.
     """
-    with _sigterm_as_ctrl_c():
+    with stop.sigterm_as_ctrl_c():
         return _main(argv)
 
 
@@ -1071,27 +1069,6 @@ def _stopped(err: KeyboardInterrupt, what: str) -> Stopped:
     """The `Stopped` of reconstruct's Ctrl-C / SIGTERM `err`, whose last line says `what` was kept and where."""
     how = "SIGTERM" if isinstance(err, stop.Terminated) else "Ctrl-C"
     return Stopped(f"endo3r.reconstruct: {how}: {what}", sigterm=isinstance(err, stop.Terminated))
-
-
-@contextlib.contextmanager
-def _sigterm_as_ctrl_c() -> Iterator[None]:
-    """SIGTERM (kill, a scheduler's stop) ends the run as Ctrl-C does: `pipeline.stop`'s handler, in the main thread.
-
-    pycolmap is imported first: on import it installs its own handler, which dumps a C++ stack and kills the
-    process, leaving the frames in the staging folder; imported later (the camera fit imports it lazily) it would
-    replace this one."""
-    with contextlib.suppress(ImportError):
-        import pycolmap  # noqa: F401
-
-    if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread only
-        yield
-        return
-    stop.reset()
-    previous = signal.signal(signal.SIGTERM, stop.on_sigterm)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -5,7 +5,12 @@ also remembered and `check` raises it again at the next unit or stage boundary."
 
 from __future__ import annotations
 
-__all__ = ["Terminated", "check", "on_sigterm", "reset"]
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
+
+__all__ = ["Terminated", "check", "on_sigterm", "reset", "sigterm_as_ctrl_c"]
 
 _received: list[int] = []
 
@@ -30,3 +35,26 @@ def check() -> None:
 def reset() -> None:
     """Forget a received SIGTERM (a host that runs several prepares in one process, tests)."""
     _received.clear()
+
+
+@contextlib.contextmanager
+def sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (kill, a scheduler's stop) ends a command as Ctrl-C does while inside: `on_sigterm`, in the main
+    thread, so its cleanup (a staging folder removed or kept) runs and it exits 143. Shared by the commands that run
+    the model (`endo3r.reconstruct`, `endo3r.evaluation.evaluate`).
+
+    pycolmap is imported first: on import it installs its own handler, which dumps a C++ stack and kills the
+    process, leaving the staging folder behind; imported later (the camera fit imports it lazily) it would replace
+    this one."""
+    with contextlib.suppress(ImportError):
+        import pycolmap  # noqa: F401
+
+    if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread only
+        yield
+        return
+    reset()
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

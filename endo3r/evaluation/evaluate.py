@@ -84,6 +84,7 @@ from endo3r.export.staging import CARRY, RUN, StagedFolder, check_not_cwd
 from endo3r.model.checkpoint import LoadReport
 from endo3r.options import ReconstructorOptions, parse_options, run_cli
 from endo3r.provenance import provenance
+from pipeline import stop
 from pipeline.store import first_few
 
 logger = logging.getLogger(__name__)
@@ -1059,7 +1060,15 @@ def default_out(cfg: EvalConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`."""
+    """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`.
+
+    SIGTERM ends it as Ctrl-C does (`pipeline.stop.sigterm_as_ctrl_c`): the staging folder is removed, out= is left
+    as it was, and `cli` exits 143."""
+    with stop.sigterm_as_ctrl_c():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> dict:
     import torch
 
     from endo3r.options import load_network
