@@ -1014,6 +1014,8 @@ def _main(argv: list[str] | None) -> dict:
     try:
         meta = writer.close(interrupted=stop_signal is not None, extra=extra)
     except KeyboardInterrupt as err:  # a second Ctrl-C while the folder was finished: the writer kept the frames
+        if writer.folder == writer.out:  # it came after the swap: the run is in place (trajectory.png not drawn)
+            raise _stopped(err, f"{cfg.out}/ holds the finished reconstruction of {writer.frames} frames") from err
         kept = writer.kept or "its staging folder beside it"
         what = f"interrupted while finishing {cfg.out}: its {writer.frames} frames are kept in {kept}"
         raise _stopped(err, f"{what}; {cfg.out} is as it was") from err

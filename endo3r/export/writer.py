@@ -752,6 +752,9 @@ class ResultWriter:
             raise
         except BaseException as err:
             self._release()
+            if self._staging.in_place:  # the stop came after the swap: the run is out= now, nothing to keep aside
+                self.folder = self.out
+                raise
             self.kept = self._staging.keep_unfinished(finished=meta is not None)
             if isinstance(err, OSError):
                 raise _kept_error(err, self.out, self.kept, finished=meta is not None) from err

@@ -81,3 +81,21 @@ def test_a_run_without_frames_leaves_nothing_behind(tmp_path):
     with pytest.raises(ValueError, match="no frame was written"):
         ResultWriter(out, preview=False, fps=25.0).close()
     assert _siblings(out) == [] and not out.exists()
+
+
+def test_a_stop_after_the_swap_leaves_the_run_in_place_not_kept_aside(clip, tmp_path, monkeypatch):
+    """A Ctrl-C while the previous run is removed comes after the new one is out=: the writer says so (folder is
+    out=, nothing kept beside it) and raises the stop again, so reconstruct does not report out= as it was."""
+    out = tmp_path / "out"
+    write_folder(clip[:2], out)
+    writer = _written(clip, out)
+
+    def interrupted_rmtree(path, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(staging.shutil, "rmtree", interrupted_rmtree)
+    with pytest.raises(KeyboardInterrupt):
+        writer.close()
+    assert writer.folder == out and writer.kept is None
+    assert json.loads((out / "meta.json").read_text())["frames"] == len(clip)
+    assert not [s for s in _siblings(out) if ".unfinished-" in s]
