@@ -216,9 +216,9 @@ def test_a_ctrl_c_while_the_previous_run_is_removed_leaves_the_new_run_in_place(
         return real(path, *args, **kwargs)
 
     monkeypatch.setattr(staging.shutil, "rmtree", rmtree)
-    with caplog.at_level("INFO", logger="endo3r.export.staging"):
-        meta = writer.close(interrupted=True)
-    assert meta["frames"] == 3 and len(load_reconstruction_folder(out).indices) == 3
+    with caplog.at_level("INFO", logger="endo3r.export.staging"), pytest.raises(KeyboardInterrupt):
+        writer.close(interrupted=True)  # the stop is raised again once the run is in place: the command ends there
+    assert writer.folder == out and writer.kept is None and len(load_reconstruction_folder(out).indices) == 3
     assert "the new run is in place" in caplog.text and "as it was" not in caplog.text
     (left,) = _siblings(out)
     assert left.startswith(".out.replaced-")
