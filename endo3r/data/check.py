@@ -347,13 +347,18 @@ def _composed_source(dataset: str, source: dict, root: str | None) -> _Source:
     )
 
 
+def dataset_yaml_path(dataset: str, configs_dir: Path) -> Path:
+    """Where `dataset`'s config lies: `<configs_dir>/datasets/<dataset>.yaml`."""
+    return Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+
+
 def read_dataset_yaml(dataset: str, configs_dir: Path) -> DictConfig:
     """`<configs_dir>/datasets/<dataset>.yaml`, read (the data check's and the evaluation's one reader).
 
     Raises:
         ValueError: no such yaml, with the closest dataset id and the ones there are.
     """
-    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+    path = dataset_yaml_path(dataset, configs_dir)
     if not path.is_file():
         known = sorted(p.stem for p in path.parent.glob("*.yaml"))
         raise ValueError(f"dataset={dataset!r}: no {path}{did_you_mean(dataset, known)}; known datasets: {known}")
@@ -363,7 +368,7 @@ def read_dataset_yaml(dataset: str, configs_dir: Path) -> DictConfig:
 def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
     """The `source:` block of configs/datasets/<dataset>.yaml, with `root` (when given) instead of its root."""
     source = read_dataset_yaml(dataset, configs_dir).get("source") or OmegaConf.create({})
-    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"  # for the message below
+    path = dataset_yaml_path(dataset, configs_dir)  # for the message below
     try:
         if root is None:
             root = source.root  # resolves ${oc.env:ENDO3R_RAW,...} here, as the evaluation does
@@ -379,7 +384,7 @@ def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
 def _yaml_source_with(dataset: str, configs_dir: Path, overrides: list[str]) -> dict:
     """The resolved `source:` of configs/datasets/<dataset>.yaml with the `datasets.<dataset>.source.*` overrides
     applied, as `DatasetConfig.source` holds it for a dataset a mix lists."""
-    path = Path(configs_dir) / "datasets" / f"{dataset}.yaml"
+    path = dataset_yaml_path(dataset, configs_dir)
     _source(dataset, configs_dir, None)  # the yaml's own errors, named as for any dataset
     prefix = f"datasets.{dataset}.source."
     mine = [o[len(prefix) :] for o in overrides if o.startswith(prefix)]

@@ -347,7 +347,9 @@ def cap_adapter(seq: Sequence, adapter: str | None) -> str | None:
 
 def _dataset_yaml_path(dataset: str, configs_dir: Path | None = None) -> Path:
     """Where `dataset`'s config lies: `<configs_dir>/datasets/<dataset>.yaml` (None: the default configs folder)."""
-    return paths.resolve_configs_dir(configs_dir) / "datasets" / f"{dataset}.yaml"
+    from endo3r.data.check import dataset_yaml_path
+
+    return dataset_yaml_path(dataset, paths.resolve_configs_dir(configs_dir))
 
 
 def read_dataset_yaml(dataset: str, configs_dir: Path | None = None) -> DictConfig:
