@@ -180,7 +180,10 @@ class SequenceEval:
     input_hw: list[int] | None = None
     """(H, W) of the frames fed to the predictor (before its own resize)."""
     pose_error: str | None = None
-    """Why pose metrics are missing although GT T_wc exists: the predictor gave a non-finite T_wc (None: scored)."""
+    """Why pose metrics are missing although GT T_wc exists: the predictor gave a non-finite T_wc (None: it did not)."""
+    pose_gt_error: str | None = None
+    """Why the GT T_wc cannot score any estimate (a GT camera that never moves has no Sim(3) scale to fit), so the
+    pose metrics are missing through no fault of the predictor (None: the GT could score it)."""
     depth_errors: dict[str, str] = field(default_factory=dict)
     """Protocol name -> why it could not score this sequence (its input crop does not fit the frames); the other
     protocols are scored, and the overall numbers of these leave the sequence out."""
@@ -465,9 +468,11 @@ def evaluate_sequence_prediction(
     elif has_gt_pose:
         try:
             errors = pose_errors(main_run.T_wc, np.stack(T_gt), track_length=snippet_length)
-        except ValueError as err:  # e.g. a ground-truth camera that never moves: no Sim(3) scale to score against
-            out.pose_error = str(err)
-            logger.error("sequence %s: %s; pose metrics skipped", seq.id, out.pose_error)
+        except ValueError as err:
+            # The estimate is finite and there are >= 3 poses, so what is left to refuse is the GT's own: a camera
+            # that never moves (no Sim(3) scale to score against). Kept apart from a camera the method lost.
+            out.pose_gt_error = str(err)
+            logger.error("sequence %s: %s; pose metrics skipped", seq.id, out.pose_gt_error)
         else:
             out.pose = {**asdict(errors.metrics()), "ci95": errors.intervals()}
     else:
@@ -508,12 +513,14 @@ def evaluate_sequences(
             sequences and 'ci95' (t-intervals over every sequence's snippets / pairs pooled)},
          'sequences': {id: SequenceEval as a dict}, 'failed': {id: error message},
          'pose_failed': {id: why its poses could not be scored (non-finite predicted T_wc)},
+         'pose_gt_failed': {id: why its GT poses cannot score any estimate (a GT camera that never moves)},
          'depth_failed': {id: {protocol: why that protocol could not score it (its input crop does not fit)}}}.
 
     Raises:
         DataError: every sequence failed (or the first that failed, with `strict`); none had ground truth to score
             (no depth frame scored and no sequence with GT poses: a summary of empty columns). Sequences with GT
-            poses whose every predicted camera failed are a result, not this error: they are under 'pose_failed'.
+            poses whose every predicted camera failed are a result, not this error: they are under 'pose_failed'
+            (and sequences whose GT poses cannot score any estimate under 'pose_gt_failed').
     """
     names = resolve_protocols(protocols, protocol_params)  # before any work: a misspelt name or field
     per_seq: dict[str, SequenceEval] = {}
@@ -545,9 +552,13 @@ def evaluate_sequences(
         overall_pose["ci95"] = pool_pose_intervals([s.pose["ci95"] for s in posed], overall_pose, weights=weights)
     overall_depth = {n: combine_sequences(r) for n, r in depth_by_proto.items()}
     pose_failed = {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error}
-    if overall_pose is None and pose_failed:
-        # GT poses were there and the method lost every camera: that is its result, so the summary is written
-        logger.warning("%s; the overall numbers have no pose metrics", _every_camera_failed(len(pose_failed)))
+    pose_gt_failed = {sid: s.pose_gt_error for sid, s in per_seq.items() if s.pose_gt_error}
+    if overall_pose is None and (pose_failed or pose_gt_failed):
+        # GT poses were there and none could be scored (the method lost every camera, or the GT cannot score any
+        # estimate): that is the result, so the summary is written
+        why = [_every_camera_failed(len(pose_failed))] if pose_failed else []
+        why += [_gt_cannot_score(len(pose_gt_failed))] if pose_gt_failed else []
+        logger.warning("%s; the overall numbers have no pose metrics", "; ".join(why))
     elif overall_pose is None and not any(d["frames"] for d in overall_depth.values()):
         _nothing_scored(per_seq, failed)
     return {
@@ -555,6 +566,7 @@ def evaluate_sequences(
         "sequences": {sid: asdict(s) for sid, s in per_seq.items()},
         "failed": failed,
         "pose_failed": pose_failed,
+        "pose_gt_failed": pose_gt_failed,
         "depth_failed": {sid: dict(s.depth_errors) for sid, s in per_seq.items() if s.depth_errors},
     }
 
@@ -562,6 +574,11 @@ def evaluate_sequences(
 def _every_camera_failed(count: int) -> str:
     """What a run with GT poses but no pose scored says: `count` sequences are under 'pose_failed'."""
     return f"{count} sequence(s) had GT poses but every predicted camera failed"
+
+
+def _gt_cannot_score(count: int) -> str:
+    """What a run says of the `count` sequences under 'pose_gt_failed': their GT poses, not the method, failed."""
+    return f"{count} sequence(s) have GT poses that cannot score any estimate (no pose metrics)"
 
 
 def _nothing_scored(per_seq: dict[str, SequenceEval], failed: dict[str, str]) -> None:
@@ -1212,7 +1229,7 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
     scored = report["sequences"].values()
     # a sequence without GT is scored on what it has: the count says how much of the run the numbers stand on
     depth = sum(1 for s in scored if s["depth"])
-    poses = sum(1 for s in scored if s["pose"] is not None or s["pose_error"])
+    poses = sum(1 for s in scored if s["pose"] is not None or s["pose_error"] or s["pose_gt_error"])
     print(
         f"evaluation of {n_seqs} sequence(s){failed}, {source} frames, written to {path} "
         f"(+ {out / 'results.md'}, {out / 'sequences'}/); ground truth: depth in {depth} of the {len(scored)} scored "
@@ -1238,6 +1255,11 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
                 else f"WARNING: {len(lost)} sequence(s) have no pose metrics: "
             )
             + "; ".join(f"{k}: {v}" for k, v in lost.items())
+        )
+    if report["pose_gt_failed"]:
+        print(
+            f"WARNING: {_gt_cannot_score(len(report['pose_gt_failed']))}: "
+            + "; ".join(f"{k}: {v}" for k, v in report["pose_gt_failed"].items())
         )
     if report["depth_failed"]:
         print(

@@ -83,5 +83,6 @@ def test_evaluate_records_a_still_gt_camera_as_a_pose_failure_and_still_scores_d
         [_PosedSequence("still", _turning_in_place(6))], _Wanderer(), "released", dataset="synthetic"
     )
     seq = report["sequences"]["still"]
-    assert seq["pose"] is None and "never moves" in report["pose_failed"]["still"]
+    assert seq["pose"] is None and "never moves" in report["pose_gt_failed"]["still"]
+    assert seq["pose_error"] is None and report["pose_failed"] == {}  # the GT's failure, not the method's
     assert seq["depth"]["released"]["metrics"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)
