@@ -368,7 +368,11 @@ def read_dataset_yaml(dataset: str, configs_dir: Path) -> DictConfig:
 def _source(dataset: str, configs_dir: Path, root: str | None) -> _Source:
     """The `source:` block of configs/datasets/<dataset>.yaml, with `root` (when given) instead of its root."""
     source = read_dataset_yaml(dataset, configs_dir).get("source") or OmegaConf.create({})
-    path = dataset_yaml_path(dataset, configs_dir)  # for the message below
+    return _yaml_source(source, dataset_yaml_path(dataset, configs_dir), root)
+
+
+def _yaml_source(source: DictConfig, path: Path, root: str | None) -> _Source:
+    """A `_Source` of the `source:` node read from the dataset yaml at `path` (named in the message)."""
     try:
         if root is None:
             root = source.root  # resolves ${oc.env:ENDO3R_RAW,...} here, as the evaluation does
@@ -385,12 +389,12 @@ def _yaml_source_with(dataset: str, configs_dir: Path, overrides: list[str]) -> 
     """The resolved `source:` of configs/datasets/<dataset>.yaml with the `datasets.<dataset>.source.*` overrides
     applied, as `DatasetConfig.source` holds it for a dataset a mix lists."""
     path = dataset_yaml_path(dataset, configs_dir)
-    _source(dataset, configs_dir, None)  # the yaml's own errors, named as for any dataset
+    source = read_dataset_yaml(dataset, configs_dir).get("source") or OmegaConf.create({})
+    _yaml_source(source, path, None)  # the yaml's own errors, named as for any dataset
     prefix = f"datasets.{dataset}.source."
     mine = [o[len(prefix) :] for o in overrides if o.startswith(prefix)]
     try:
-        merged = OmegaConf.merge(OmegaConf.load(path).get("source") or {}, OmegaConf.from_dotlist(mine))
-        return OmegaConf.to_container(merged, resolve=True)
+        return OmegaConf.to_container(OmegaConf.merge(source, OmegaConf.from_dotlist(mine)), resolve=True)
     except Exception as err:
         given = ", ".join(prefix + m for m in mine)
         raise ValueError(f"endo3r.data.check: {given}: not valid for {path} ({err})") from err
