@@ -351,8 +351,11 @@ def find_pack_sources(
         except FileNotFoundError as e:  # raw data absent (or a synthetic root not rendered yet): prepare comes first
             raise FileNotFoundError(f"{e}; prepare the training data first: {hint}") from e
         if "pack" not in plan.stages:
-            yaml_path = cfg.configs_dir / "datasets" / f"{name}.yaml"
-            raise ValueError(f"{yaml_path}: its stages {ds.stages} do not include 'pack'")
+            from endo3r.data.check import dataset_yaml_path
+
+            raise ValueError(
+                f"{dataset_yaml_path(name, cfg.configs_dir)}: its stages {ds.stages} do not include 'pack'"
+            )
         pack = plan.stages["pack"]
         _hold_while_training(pack)
         final, manifest_path = pack.dirs.final, pack.dirs.final / MANIFEST_NAME
