@@ -22,7 +22,8 @@ predicted `T_wc` is compared with the GT `T_wc`. The camera's K is estimated fro
 evaluates (no calibration): the principal point sits at the image centre, so a dataset whose K has it elsewhere (a
 rectified rig's often does) scores below what its calibration would allow, by design (`intrinsics=` is refused here).
 The GT depth goes where each protocol scores: for protocols on the prediction's grid it is cropped and resized (nearest
-by pixel centres, `DEPTH_NEAREST`) the same way as the image; for protocols at the GT's resolution (`per_frame_median`,
+by pixel centres, `DEPTH_NEAREST`) the way the predictor fits its input (`Predictor.input_fit`: the Reconstructor's
+centre crop, or a resize of the whole frame); for protocols at the GT's resolution (`per_frame_median`,
 EndoDAC) it is kept as it is and scored frame by frame as predictions arrive (a streaming predictor holds at most its
 lag of full-resolution GT frames). A protocol with an input crop (`endo3r.evaluation.crops`, e.g. EndoDAC's Hamlyn /
 C3VD boxes) gets its own predictor run on the cropped frames where the crop applies (a frame the crop does not fit fails
@@ -53,6 +54,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Protocol
 
+import cv2
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
@@ -65,6 +67,7 @@ from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.pose import POSE_METRICS, pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
+    PREDICTION_FITS,
     DepthProtocol,
     FrameAccumulator,
     SequenceDepthResult,
@@ -214,8 +217,10 @@ def _stream(
     sink: dict,
     keep_small: bool,
     keep_full: bool,
+    fit: str = "centre_crop",
 ) -> Iterator[np.ndarray]:
-    """Yield the (cropped) left images while queueing only the GT the evaluation needs in `sink['pending']`."""
+    """Yield the (cropped) left images while queueing only the GT the evaluation needs in `sink['pending']`; the GT
+    on the prediction's grid is brought there as the predictor brings its input (`fit`, its `input_fit`)."""
     for k, frame in enumerate(seq.frames()):
         if max_frames is not None and k >= max_frames:
             break
@@ -232,10 +237,20 @@ def _stream(
         small = full = None
         if depth is not None:
             depth = np.asarray(depth, dtype=np.float32)
-            small = crop_resize(depth, size_hw, DEPTH_NEAREST) if keep_small else None
+            small = _on_prediction_grid(depth, size_hw, fit) if keep_small else None
             full = np.array(depth) if keep_full else None  # a copy: a view would pin the whole raw frame
         sink["pending"].append(_PendingFrame(small, full, frame.T_wc))
         yield image
+
+
+def _on_prediction_grid(depth: np.ndarray, size_hw: tuple[int, int], fit: str) -> np.ndarray:
+    """GT depth moved onto the prediction's (H, W) grid, nearest by pixel centres: the centre crop to its aspect
+    and resize of the Reconstructor's input (`crop_resize`), or a resize of the whole frame (fit 'resize')."""
+    if fit == "centre_crop":
+        return crop_resize(depth, size_hw, DEPTH_NEAREST)
+    if depth.shape[:2] == tuple(size_hw):
+        return depth
+    return cv2.resize(depth, (size_hw[1], size_hw[0]), interpolation=DEPTH_NEAREST)
 
 
 def _frame_predictions(predictor: Predictor, images: Iterator[np.ndarray]) -> Iterator[FramePrediction]:
@@ -277,12 +292,13 @@ def _run_predictor(
 ) -> _Run:
     """Feed one sequence (cropped by `crop`) to the predictor and score `protos` on it."""
     size_hw = tuple(predictor.size_hw)
+    fit = getattr(predictor, "input_fit", "centre_crop")
+    if fit not in PREDICTION_FITS:
+        raise ValueError(f"the predictor's input_fit: expected one of {PREDICTION_FITS}, got {fit!r}")
     on_pred = [p for p in protos if p.score_at == "prediction"]
-    accs = {
-        p.name: FrameAccumulator(p, getattr(predictor, "input_fit", "centre_crop")) for p in protos if p not in on_pred
-    }
+    accs = {p.name: FrameAccumulator(p, fit) for p in protos if p not in on_pred}
     sink: dict = {"pending": deque()}
-    images = _stream(seq, crop, size_hw, max_frames, sink, keep_small=bool(on_pred), keep_full=bool(accs))
+    images = _stream(seq, crop, size_hw, max_frames, sink, keep_small=bool(on_pred), keep_full=bool(accs), fit=fit)
     preds, gts, T_wc, T_gt, ok = [], [], [], [], []
     has_gt = False
     fed = 0
