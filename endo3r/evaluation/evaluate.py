@@ -177,7 +177,7 @@ class SequenceEval:
     frames, `endo3r.evaluation.metrics.metric_intervals`), 'scales', ...}; empty without GT depth."""
     pose: dict | None = None
     """Pose metrics (GT units, degrees) and their 'ci95' record (`endo3r.evaluation.pose.PoseErrors.intervals`),
-    None without GT `T_wc` on every frame or with < 3 frames."""
+    None without GT `T_wc` on every frame or with < 3 frames, and where `pose_error` or `pose_gt_error` says why."""
     pose_ok_frames: int | None = None
     """Frames whose camera the predictor estimated (None when it does not say)."""
     input_hw: list[int] | None = None
