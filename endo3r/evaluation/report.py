@@ -147,8 +147,8 @@ class ReportRow:
     device: str | None = None
     """Device the run used (its GPU's name when recorded)."""
     failed: list[str] = field(default_factory=list)
-    """Sequences the run could not score (broken raw data, non-finite predicted poses, or an input crop of the
-    protocol that does not fit their frames): numbers cover the rest."""
+    """Sequences the run could not score (broken raw data, non-finite predicted poses, a GT camera that never moves,
+    or an input crop of the protocol that does not fit their frames): numbers cover the rest."""
     checkpoint_step: int | None = None
     """The training step of the checkpoint evaluated (`checkpoint.global_step` of the summary: a Lightning file's;
     None when it records none)."""
@@ -379,7 +379,14 @@ def summary_row(
     }
     depth_failed = summary.get("depth_failed") if isinstance(summary.get("depth_failed"), dict) else {}
     lost = {sid for sid, errors in depth_failed.items() if isinstance(errors, dict) and protocol in errors}
-    row.failed = sorted({*(summary.get("failed") or {}), *(summary.get("pose_failed") or {}), *lost})
+    row.failed = sorted(
+        {
+            *(summary.get("failed") or {}),
+            *(summary.get("pose_failed") or {}),
+            *(summary.get("pose_gt_failed") or {}),
+            *lost,
+        }
+    )
     if row.failed:
         logger.warning("%s: %d sequence(s) failed and are not in its numbers: %s", path, len(row.failed), row.failed)
     return row
@@ -569,7 +576,8 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
         ]
     if any(r.failed for r in rows):
         lines += [
-            "† some sequences of that run failed (broken raw data, or no finite camera estimate); its numbers cover"
+            "† some sequences of that run failed (broken raw data, no finite camera estimate, or a GT camera that never"
+            " moves); its numbers cover"
             " the others only.",
             "",
         ]
