@@ -5,10 +5,12 @@
 #                      into it, once, and again only when pyproject.toml or setup.py change in content
 #   VENV=dir           the same with another folder (an existing venv gets the project installed into it once)
 #   PY=/path/python    an environment you manage: make runs that interpreter and never installs into it
+#   PYTHON=python3.11  the interpreter make creates $(VENV) with (default python3; the project needs 3.10-3.12)
 MIX ?= synthetic
 EXP ?= $(MIX)
 ARGS ?=
 VENV ?= .venv
+PYTHON ?= python3
 # A PY given on the command line or in the environment names the user's own environment: make must not pip-install
 # into it, nor keep a stamp for it in a venv it did not create.
 ifeq ($(origin PY),undefined)
@@ -31,7 +33,7 @@ help: ## list every target with one line each
 # refreshes the stamp, so the editable install reruns only when the dependencies or packages really changed.
 ifdef STAMP
 $(STAMP): pyproject.toml setup.py
-	@test -x $(PY) || python3 -m venv $(VENV)
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@sum=$$(cat pyproject.toml setup.py | cksum); \
 	if [ -f $@ ] && [ "$$(cat $@)" = "$$sum" ]; then touch $@; else \
 	  echo "installing the project into $(VENV) (editable, dev extras)"; \
@@ -94,8 +96,12 @@ demo-weights: $(STAMP) ## retrain the demo's tiny model into endo3r/assets/demo_
 # machine (it runs stream.py --model full, cameras.py, train_step.py and gpu_checks.py there).
 BENCHES := engine synthetic prepare prepare_cache stream cameras realism sgbm_bias loader
 
-bench: $(STAMP) ## the quick CPU benchmarks (BENCHES in the Makefile; JSON lines, also under bench/results/); the others and bench/gpu.sh by hand
-	@for b in $(BENCHES); do echo "== bench/$$b.py"; $(PY) bench/$$b.py || exit 1; done
+# BENCH_OUT=dir writes the records there (<name>.json) instead of over the tracked ones in bench/results/.
+BENCH_OUT ?=
+
+bench: $(STAMP) ## the quick CPU benchmarks (BENCHES in the Makefile; JSON lines, also under bench/results/, or BENCH_OUT=dir); the others and bench/gpu.sh by hand
+	@for b in $(BENCHES); do echo "== bench/$$b.py"; \
+	  $(PY) bench/$$b.py $(if $(BENCH_OUT),--out $(BENCH_OUT)/$$b.json) || exit 1; done
 
 # the same folder configs/prepare.yaml writes to: $$ENDO3R_CACHE when set, else ./cache
 clean-cache: ## delete the cache folder (ENDO3R_CACHE when set, else cache/; asks first)

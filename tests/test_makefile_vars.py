@@ -1,0 +1,31 @@
+"""The Makefile's variables reach the commands they name (read from `make -n`, nothing runs)."""
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="no make on this machine")
+
+
+def _dry_run(*args: str) -> str:
+    return subprocess.run(["make", "-n", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+
+
+def test_bench_out_sends_every_record_elsewhere(tmp_path):
+    out = tmp_path / "records"
+    shown = _dry_run("bench", "PY=python", f"BENCH_OUT={out}")
+    names = re.search(r"for b in ([\w ]+); do", shown).group(1).split()
+    assert len(names) >= 5 and f"--out {out}/$b.json" in shown
+    default = _dry_run("bench", "PY=python")
+    assert "--out" not in default  # the tracked records under bench/results/
+
+
+def test_python_picks_the_interpreter_the_venv_is_made_with(tmp_path):
+    venv = tmp_path / "venv"
+    shown = _dry_run("install", f"VENV={venv}", "PYTHON=python3.12")
+    assert f"python3.12 -m venv {venv}" in shown
+    assert f"python3 -m venv {venv}" in _dry_run("install", f"VENV={venv}")
