@@ -33,6 +33,7 @@ from endo3r.export.staging import (
     OUTPUT_ERRNOS,
     RUN,
     StagedFolder,
+    is_output_error,
     output_error,
     restated_output_error,
 )
@@ -503,7 +504,8 @@ class ResultWriter:
     The run is written into `folder`, a hidden staging folder beside `out` (`endo3r.export.staging`), and `close()`
     swaps it in whole: until then `out` keeps what it held (a previous run stays complete, viewable and exportable),
     and a run that fails at a frame (or `abort()`) leaves `out` as it was and removes its staging folder; one whose
-    `close()` fails keeps its frames beside `out` (`.<name>.unfinished-<tag>`: every frame has run). A previous run's
+    `close()` fails keeps its frames beside `out` (`.<name>.unfinished-<tag>`: every frame has run), as does one
+    given up with `keep_written` after a full disk at a frame (the frames before it). A previous run's
     files and exports go with it; entries of `out` the run does not write (`classify_entry`) are carried over into
     the new folder. Every file appears whole under its final name, and meta.json, written last by `close()`, marks
     the folder finished. A second writer into the same `out` while one is running is refused (ValueError).
@@ -561,7 +563,9 @@ class ResultWriter:
         self.conf_thresh, self.ply_stride, self.fps = conf_thresh, ply_stride, fps
         self.max_points, self.png_headroom = int(max_points), float(png_headroom)
         self._rng = np.random.default_rng(seed)
-        self._traj = open(self.folder / "trajectory.txt", "w")
+        self._traj = open(self.folder / "trajectory.txt", "w", newline="\n")
+        self._traj_bytes = 0  # the length of trajectory.txt's complete lines (ASCII: characters are bytes)
+        self._written: tuple[int, int] | None = None  # the first and the last index of the frames written
         self._pts: list[np.ndarray] = []
         self._cols: list[np.ndarray] = []
         self._n_pts = 0  # points currently held
@@ -595,7 +599,15 @@ class ResultWriter:
         except OSError as err:
             if err.errno not in OUTPUT_ERRNOS:
                 raise
-            raise output_error(err, self.out, f"writing frame {r.index}") from err
+            raise output_error(self._in_run(err), self.out, f"writing frame {r.index}") from err
+
+    def _in_run(self, err: OSError) -> OSError:
+        """`err` with its file named as in the run's folder (depth/000003.png): the staging path it names is gone
+        once the folder is kept or removed."""
+        name = err.filename
+        if not isinstance(name, str) or not Path(name).is_relative_to(self.folder):
+            return err
+        return type(err)(err.errno, err.strerror, Path(name).relative_to(self.folder).as_posix())
 
     def _add(self, r: FrameResult) -> None:
         if self.K is None:
@@ -621,9 +633,12 @@ class ResultWriter:
         if self.preview:
             self._write_preview(r)
         q, t = rotation_to_quaternion(r.T_wc[:3, :3]), r.T_wc[:3, 3]
-        self._traj.write(f"{r.index / self.fps:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)) + "\n")
+        line = f"{r.index / self.fps:.6f} " + " ".join(f"{v:.9g}" for v in (*t, *q)) + "\n"
+        self._traj.write(line)
         self._traj.flush()
+        self._traj_bytes += len(line)
         self.frames += 1
+        self._written = (r.index if self._written is None else self._written[0], r.index)
         self._adding = None
         self._fov_mask = r.fov  # masks only grow: the last is the widest (its inside fraction is taken at close)
         if not r.pose_ok:
@@ -772,10 +787,69 @@ class ResultWriter:
         self._release()
         self._staging.discard()
 
+    def keep_written(self, err: OSError) -> OSError:
+        """Give the run up after `add` failed to write `out` (`err`: a full disk, a quota, a read-only file system)
+        but keep the frames written before it: a live session's cannot be had again, and finishing the run
+        (points.ply, meta.json) needs the space the disk has not. The frame `err` cut short is removed, K.txt is
+        written if it fits (the depth maps need it to become points), and the staging folder is renamed
+        `.<name>.unfinished-<tag>` beside `out` (`kept`; no run removes that name): an incomplete run, without
+        points.ply or meta.json, that `view` and `export` do not read. `out` is as it was. Without a frame written
+        there is nothing to keep: the run is given up as `abort` does.
+
+        Returns:
+            `err` with `out`, the frames kept and where, its class and errno kept (a failed write of `out`), for the
+            caller to raise.
+        """
+        if self._written is None:
+            self.abort()
+            return err
+        self._release()
+        with contextlib.suppress(OSError):  # a read-only disk keeps the half frame too: the whole ones still count
+            self._drop_half_frame()
+        k_text = io.StringIO()
+        np.savetxt(k_text, self.K)
+        try:
+            _replace_bytes(self.folder / "K.txt", k_text.getvalue().encode(), fsync=True)
+            has_k = True
+        except OSError:  # no room even for K: the frames are kept without it
+            with contextlib.suppress(OSError):
+                (self.folder / "K.txt.tmp").unlink(missing_ok=True)
+            has_k = False
+        self.kept = self._staging.keep_unfinished()
+        if self.kept is None:  # the rename failed too (a read-only disk): the next run's recovery keeps the folder
+            where = "left in its staging folder beside it"
+        else:
+            where = f"kept in {self.kept}"
+        files = "depth/, " + ("images/, " if self.images else "") + "trajectory.txt" + (" and K.txt" if has_k else "")
+        first, last = self._written
+        frames = f"the frame written before it ({first}) is" if first == last else (
+            f"the {self.frames} frames written before it ({first}-{last}) are"
+        )  # fmt: skip
+        return restated_output_error(
+            err, self.out, f"{err}; {self.out} is as it was, and {frames} {where}, unfinished ({files}; no points.ply "
+            "or meta.json)",
+        )  # fmt: skip
+
+    def _drop_half_frame(self) -> None:
+        """Remove the files of a frame whose `add` was cut short (by an interruption or a failed write) and any part
+        of its trajectory line, so that the folder holds whole frames only."""
+        if self._adding is not None:  # `add` stopped before the frame's trajectory line was complete
+            for path in self._frame_paths(self._adding):
+                path.unlink(missing_ok=True)
+                path.with_name(path.name + ".tmp").unlink(missing_ok=True)
+            self._adding = None
+        traj = self.folder / "trajectory.txt"
+        with contextlib.suppress(FileNotFoundError):
+            if traj.stat().st_size > self._traj_bytes:  # a write of its line that the disk cut short
+                os.truncate(traj, self._traj_bytes)
+
     def _release(self) -> None:
         """Close the open trajectory file and preview video (idempotent)."""
         if not self._traj.closed:
-            self._traj.close()
+            # a line that could not be flushed failed its `add` already (its frame is not counted): closing must not
+            # raise that again and leave the run neither given up nor kept
+            with contextlib.suppress(OSError):
+                self._traj.close()
         if self._video is not None:
             self._video.release()
             self._video = None
@@ -784,11 +858,7 @@ class ResultWriter:
         """Write the closing files into the staging folder; returns the meta dict (meta.json, written last)."""
         had_video = self._video is not None
         self._release()
-        if self._adding is not None:  # `add` was interrupted before the frame's trajectory line
-            for path in self._frame_paths(self._adding):
-                path.unlink(missing_ok=True)
-                path.with_name(path.name + ".tmp").unlink(missing_ok=True)
-            self._adding = None
+        self._drop_half_frame()
         if had_video:
             os.replace(self.folder / _PREVIEW_PARTIAL, self.folder / "preview.mp4")
         if self.frames == 0:
@@ -889,7 +959,9 @@ def save_results(
 
     `finish(folder)`, when given, runs after the last frame with the writer's staging folder, to write the caller's
     own files (named in `own`, as `ResultWriter` takes it) into the run: they are swapped in with it, and if
-    `finish` fails the run is given up like a failed frame, `out` keeping what it held."""
+    `finish` fails the run is given up, `out` keeping what it held. A failed write of `out` at a frame (a full disk)
+    keeps the frames before it, unfinished, beside `out` (`ResultWriter.keep_written`); any other error at a frame
+    gives the run up too."""
     writer = ResultWriter(
         out,
         conf_thresh=conf_thresh,
@@ -903,9 +975,15 @@ def save_results(
     try:
         for r in results:
             writer.add(r)
+    except BaseException as err:
+        if isinstance(err, OSError) and is_output_error(err):  # a full disk at a frame: the frames so far are kept
+            raise writer.keep_written(err) from err
+        writer.abort()  # `out` keeps what it held
+        raise
+    try:
         if finish is not None:
             finish(writer.folder)
     except BaseException:
-        writer.abort()  # `out` keeps what it held
+        writer.abort()
         raise
     return writer.close()
