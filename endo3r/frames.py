@@ -61,6 +61,11 @@ COUNT_SLACK = 2
 past that bound a dataset's sequence fails, so it is looser; a reconstruct always goes on with the frames it
 decoded, and this bound only decides whether it says so."""
 
+# ANYDEPTH keeps 16-bit pixels 16-bit (IMREAD_COLOR would silently keep the high byte, turning 12-bit data
+# near-black); ANYCOLOR keeps 3 channels or 1; unlike IMREAD_UNCHANGED both honour the EXIF orientation.
+_READ_FLAGS = cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH
+_UNDECODABLE = "not a readable image (corrupt, truncated or another format)"
+
 
 def _frame_name(index: int | None) -> str:
     return "frame" if index is None else f"frame {index}"
@@ -358,9 +363,11 @@ class FrameSource:
         refuse the input before slow work such as loading a model.
 
         A folder's sizes are read from each file's header (Pillow reads no pixels), turned by its EXIF orientation
-        tag as the decoder turns it, so no image is decoded. Images not numbered among numbered ones (a `zzz.png`
-        thumbnail beside `frame_0.png` ..) are warned about here: natural name order reads them as frames wherever
-        their names sort."""
+        tag as the decoder turns it, so no image is decoded but one whose header Pillow cannot parse: decoded, a
+        broken header (a PNG's IHDR failing its checksum) is refused here, not at its frame after every frame before
+        it ran, and a header only Pillow is strict about gives the decoded size. Images not numbered among numbered
+        ones (a `zzz.png` thumbnail beside `frame_0.png` ..) are warned about here: natural name order reads them as
+        frames wherever their names sort."""
         if self._capture is not None:
             if self._capture.isOpened():
                 return None
@@ -396,15 +403,27 @@ class FrameSource:
                     return ValueError(f"{path}: {why}; copy it again, or move it out of the folder {self.name}")
                 self._complete.add(path)
                 hw = _shown_hw(path)
+                if hw is None:
+                    # Pillow cannot parse the header: a broken one (a patched IHDR fails its checksum, which the
+                    # decoder refuses too) or one Pillow alone is strict about; the decoder says which, now rather
+                    # than at its frame
+                    hw = _decoded_hw(path)
+                    if hw is None:
+                        return self._undecodable(path, index)
                 if index == 0:
                     first_hw = hw
-                elif hw is not None and first_hw is not None and hw != first_hw:
+                elif hw != first_hw:
                     return ValueError(self.size_error(index, hw, first_hw))
             self._warn_unnumbered(kept)
             return None
         return FileNotFoundError(
             f"input {self.name} does not exist (expected a video file, a folder of images, a capture device index "
             "or a stream URL)"
+        )
+
+    def _undecodable(self, path: Path, index: int) -> ValueError:
+        return ValueError(
+            f"{path} (frame {index}): {_UNDECODABLE}; copy it again, or move it out of the folder {self.name}"
         )
 
     def _warn_unnumbered(self, files: list[Path]) -> None:
@@ -470,8 +489,6 @@ class FrameSource:
 
     def _read_image(self, path: Path, index: int) -> np.ndarray:
         """One folder image as RGB uint8 (grey replicated, alpha dropped, 16-bit scaled by the detected depth)."""
-        # ANYDEPTH keeps 16-bit pixels 16-bit (IMREAD_COLOR would silently keep the high byte, turning 12-bit data
-        # near-black); ANYCOLOR keeps 3 channels or 1; unlike IMREAD_UNCHANGED both honour the EXIF orientation.
         # a truncated JPEG decodes, its missing rows filled grey (checked once: open_error may have done it); the
         # file is read once, for the check and the decoder both
         try:
@@ -480,9 +497,9 @@ class FrameSource:
             raise ValueError(f"{path} (frame {index}): cannot read the file ({err})") from err
         if path not in self._complete and (why := truncation(path, data)) is not None:
             raise ValueError(f"{path} (frame {index}): {why}")
-        raw = decode_image(data, cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+        raw = decode_image(data, _READ_FLAGS)
         if raw is None:
-            raise ValueError(f"{path} (frame {index}): not a readable image (corrupt, truncated or another format)")
+            raise ValueError(f"{path} (frame {index}): {_UNDECODABLE}")
         if raw.dtype == np.uint16:
             raw = self._to_8bit(raw, path)
         elif raw.dtype != np.uint8:
@@ -553,7 +570,7 @@ _TRANSPOSING = frozenset({5, 6, 7, 8})
 
 def _header(path: Path) -> tuple[tuple[int, int], int | None] | None:
     """((H, W) as stored, EXIF orientation tag or None) from an image file's header only (Pillow parses the header
-    and decodes nothing until asked); None for a file Pillow cannot parse (its read says what is wrong)."""
+    and decodes nothing until asked); None for a file Pillow cannot parse (`open_error` decodes it instead)."""
     from PIL import Image  # here: only the folder scan needs it
 
     try:
@@ -581,6 +598,15 @@ def _shown_hw(path: Path) -> tuple[int, int] | None:
         return None
     (h, w), orientation = header
     return (w, h) if orientation in _TRANSPOSING else (h, w)
+
+
+def _decoded_hw(path: Path) -> tuple[int, int] | None:
+    """(H, W) of the image `path` decoded as a run reads it; None where it does not decode."""
+    try:
+        raw = decode_image(path.read_bytes(), _READ_FLAGS)
+    except OSError:
+        return None
+    return None if raw is None else raw.shape[:2]
 
 
 def _unreadable(path: Path) -> str:
