@@ -57,7 +57,7 @@ class DemoConfig(ReconstructorOptions):
     """Length of the synthetic clip."""
     seed: int = 100
     """Seed of the synthetic scene (the shipped weights were trained on seeds 0..11), and of the random weights
-    with random_init=true."""
+    with random_init=true; 0..2**64-1."""
     out: str | None = None
     """Output folder (frames, depth maps, trajectory, point cloud, summary.json); null = outputs/demo for the shipped
     weights, outputs/demo_<label> for other ones (the run's `<exp>` or the file's stem; `random-init`), so that
@@ -185,6 +185,11 @@ def main(argv: list[str] | None = None) -> dict:
     bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
     if bad:
         raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
+    if not 0 <= cfg.seed < 2**64:  # else torch.manual_seed's "Overflow when unpacking long long", naming no key
+        raise ValueError(
+            f"endo3r.demo: seed={cfg.seed}: expected an integer in 0..2**64-1 (it seeds the scene and torch's random "
+            "weights; torch takes 64 bits)"
+        )
     try:  # checked here, before the model loads: the clip is rendered after it
         scene = SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **cfg.realism)
     except ValueError as err:
