@@ -36,7 +36,14 @@ import numpy as np
 
 from endo3r.cli import next_command
 from endo3r.export.writer import output_names, save_results
-from endo3r.options import ReconstructorOptions, build_reconstructor, load_network, parse_options, run_cli
+from endo3r.options import (
+    ReconstructorOptions,
+    build_reconstructor,
+    check_seed,
+    load_network,
+    parse_options,
+    run_cli,
+)
 
 log = logging.getLogger("endo3r.demo")
 
@@ -185,11 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
     bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
     if bad:
         raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
-    if not 0 <= cfg.seed < 2**64:  # else torch.manual_seed's "Overflow when unpacking long long", naming no key
-        raise ValueError(
-            f"endo3r.demo: seed={cfg.seed}: expected an integer in 0..2**64-1 (it seeds the scene and torch's random "
-            "weights; torch takes 64 bits)"
-        )
+    check_seed(cfg.seed, "endo3r.demo")  # here, before the model loads: the scene takes the same seed
     try:  # checked here, before the model loads: the clip is rendered after it
         scene = SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **cfg.realism)
     except ValueError as err:

@@ -61,7 +61,8 @@ class ReconstructorOptions:
     random_init: bool = False
     """Run with random weights of `model` (full when unset) instead of a checkpoint (demo / smoke test only)."""
     seed: int = 0
-    """Seed of the random weights with random_init=true: the same seed gives the same weights and outputs."""
+    """Seed of the random weights with random_init=true (0..2**64-1): the same seed gives the same weights and
+    outputs."""
     model: str | None = None
     """Model config name under configs/model/ or a YAML path; null = the one the checkpoint records (a training
     last.ckpt or its export), else the one its weights' shapes fit (full for the public files)."""
@@ -170,6 +171,7 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
     if ckpt is None and not opts.random_init:  # before building: `full` takes seconds and ~1.2 GB
         raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
     if opts.random_init:
+        check_seed(opts.seed, prog)
         with torch.random.fork_rng(devices=[]):  # reproducible weights without reseeding the caller's stream
             torch.manual_seed(opts.seed)
             model = Endo3R(cfg)
@@ -200,6 +202,13 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
         )
     # the file's mapped tensors go with `ckpt` here: the model holds copies
     return LoadedModel(model, metric=ckpt is not None and ckpt.metric is True, report=report)
+
+
+def check_seed(seed: int, prog: str) -> None:
+    """ValueError naming `seed=` unless it is in 0..2**64-1: torch.manual_seed takes 64 bits, and beyond them fails
+    with "Overflow when unpacking long long", naming no option."""
+    if not 0 <= seed < 2**64:
+        raise ValueError(f"{prog}: seed={seed}: expected an integer in 0..2**64-1 (torch takes 64-bit seeds)")
 
 
 def build_reconstructor(model: Endo3R, opts: ReconstructorOptions, flow: str | None | bool = True) -> Reconstructor:
