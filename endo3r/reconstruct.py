@@ -235,7 +235,8 @@ def _crop_warning(hw: tuple[int, int], size_hw: tuple[int, int], index: int) -> 
         logger.warning(
             "frame %d: the centre crop of the %dx%d frame to the model's %dx%d aspect keeps only %.0f%% of it; a "
             "stereo pair stacked or side by side? reconstruct one of its views with view=top|bottom|left|right "
-            "(open_frames(view=...) in the API)",
+            "(open_frames(view=...) in the API); if view= was given, check it against how the pair is laid out (a "
+            "frame that is not a stereo pair needs view=full)",
             index, hw[1], hw[0], size_hw[1], size_hw[0], 100 * kept,
         )  # fmt: skip
 

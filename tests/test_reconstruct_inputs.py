@@ -101,6 +101,7 @@ def test_a_crop_that_keeps_half_the_frame_is_warned_about_naming_view(tmp_path, 
     with caplog.at_level(logging.WARNING, logger="endo3r.reconstruct"):
         rec.step(np.vstack(_images(2)))  # 128x80 for a 64x80 model: half the rows go
     assert "keeps only 50% of it" in caplog.text and "view=top|bottom|left|right" in caplog.text
+    assert "if view= was given, check it" in caplog.text  # the frame may be a view already, cut the wrong way
     caplog.clear()
     rec.reset()
     with caplog.at_level(logging.WARNING, logger="endo3r.reconstruct"):
