@@ -15,11 +15,14 @@ Each command is the module a `python -m ...` / `make` target runs, with the same
     endo3r synthetic --out DIR --layout scared           python -m endo3r.data.synthetic
     endo3r checkpoint last.ckpt mine.pth                 python -m endo3r.export.checkpoint
 
-Commands are imported only when run, so `endo3r --help` costs no torch import.
+Commands are imported only when run, so `endo3r --help` costs no torch import. A command whose `main` takes a
+`prog` keyword (the argparse ones: export, view, report) is given `endo3r <command>`, so its usage and error lines
+name it as the user typed it; `python -m` leaves the default, `python -m <module>`.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import re
@@ -286,6 +289,16 @@ def prepare_line(mix: str, args: Iterable[str] = (), cwd: str | Path | None = No
     return " ".join([head, shlex.quote(f"mix={mix}"), *(_shell_arg(a) for a in args)])
 
 
+def takes_prog(entry: Callable[..., Any]) -> bool:
+    """Whether a command's `main` takes the name to show for itself as `prog=` (`main` passes `endo3r <command>`)."""
+    import inspect  # here: `endo3r --help` dispatches nothing
+
+    try:
+        return "prog" in inspect.signature(entry).parameters
+    except (TypeError, ValueError):  # a builtin or C callable: no signature to read, so no such keyword
+        return False
+
+
 def usage() -> str:
     """The help text: every command with its line."""
     width = max(map(len, COMMANDS))
@@ -317,6 +330,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module, lead, _ = COMMANDS[name]
     entry = importlib.import_module(module).main
+    prog = f"endo3r {name}"
+    if takes_prog(entry):  # its argparse usage and own lines would otherwise say `python -m <module>`
+        entry = functools.partial(entry, prog=prog)
     if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
         # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
         # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS, whose
@@ -330,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         def call():
             return entry([*lead, *rest])
 
-    return run_guarded(call, f"endo3r {name}", module)  # a module's messages start with its name
+    return run_guarded(call, prog, module)  # a module's messages start with its name
 
 
 if __name__ == "__main__":

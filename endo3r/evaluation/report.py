@@ -657,9 +657,13 @@ def csv_report(rows: list[ReportRow]) -> str:
     return buf.getvalue()
 
 
-def _parser() -> argparse.ArgumentParser:
+PROG = "python -m endo3r.evaluation.report"
+"""The command's name in its usage and error lines when run as a module (`endo3r report` passes its own)."""
+
+
+def _parser(prog: str = PROG) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m endo3r.evaluation.report",
+        prog=prog,
         description="Paper-style depth / pose / FPS tables from `endo3r.evaluation.evaluate` output folders.",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="evaluation out= folder(s), searched recursively")
@@ -697,10 +701,11 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> str:
-    """CLI entry; returns the Markdown it printed."""
+def main(argv: list[str] | None = None, prog: str = PROG) -> str:
+    """CLI entry; returns the Markdown it printed. `prog` is the command as the user typed it, which its usage and
+    error lines name."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    parser = _parser()
+    parser = _parser(prog)
     args = parser.parse_args(argv)
     targets = {flag: path for flag, path in (("--out", args.out), ("--csv", args.csv)) if path is not None}
     for flag, path in targets.items():
@@ -741,4 +746,4 @@ def _check_target(flag: str, path: Path) -> None:
 if __name__ == "__main__":
     from endo3r.cli import run_guarded
 
-    sys.exit(run_guarded(lambda: main(sys.argv[1:]), "endo3r.evaluation.report"))  # as `endo3r report` ends
+    sys.exit(run_guarded(lambda: main(sys.argv[1:]), PROG))  # as `endo3r report` ends

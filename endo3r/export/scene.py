@@ -458,10 +458,11 @@ def export_scene(
     return written
 
 
-def main(argv: list[str] | None = None) -> dict[str, Path]:
-    """CLI entry (see the module docstring)."""
+def main(argv: list[str] | None = None, prog: str = "python -m endo3r.export.scene") -> dict[str, Path]:
+    """CLI entry (see the module docstring); `prog` is the command as the user typed it (`endo3r export` passes its
+    own), which its usage and error lines name."""
     parser = argparse.ArgumentParser(
-        prog="python -m endo3r.export.scene",
+        prog=prog,
         description="Export an endo3r.reconstruct folder to COLMAP / nerfstudio.",
         epilog="Field-of-view mask: when the folder has one (fov_mask.png, the scope's black surround), the exports "
         "carry it (255 = keep, 0 = ignore): nerfstudio gets masks/<image> and a mask_path per frame of "

@@ -621,11 +621,10 @@ def serve(
         server.stop()
 
 
-def main(argv: list[str] | None = None) -> None:
-    """CLI entry (see the module docstring)."""
-    parser = argparse.ArgumentParser(
-        prog="python -m endo3r.export.view", description="Browse an endo3r.reconstruct folder in 3D (viser)."
-    )
+def main(argv: list[str] | None = None, prog: str = "python -m endo3r.export.view") -> None:
+    """CLI entry (see the module docstring); `prog` is the command as the user typed it (`endo3r view` passes its
+    own), which its usage and error lines name."""
+    parser = argparse.ArgumentParser(prog=prog, description="Browse an endo3r.reconstruct folder in 3D (viser).")
     parser.add_argument("out_dir", type=Path, help="folder written by python -m endo3r.reconstruct (out=...)")
     parser.add_argument("--port", type=_tcp_port, default=8080, help="TCP port of the viewer (default 8080)")
     parser.add_argument(
@@ -638,11 +637,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-frustums", type=int, default=300, help="most camera frustums drawn (every k-th)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
+
+    def view() -> None:
         serve(args.out_dir, host=args.host, port=args.port, max_points=args.max_points, stride=args.stride,
               max_frustums=args.max_frustums)  # fmt: skip
-    except (FileNotFoundError, ValueError, DataError, ImportError) as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
+
+    from endo3r.cli import error_line, run_guarded
+
+    # the exit statuses and one-line messages of every command (a bad folder 2, a file in the way 2, ...); a
+    # missing viser is this command's own
+    try:
+        status = run_guarded(view, prog, "endo3r.export.view")  # the name its own messages start with
+    except ImportError as err:
+        parser.exit(2, error_line(prog, err, "endo3r.export.view") + "\n")
+    if status:
+        raise SystemExit(status)
 
 
 if __name__ == "__main__":

@@ -96,7 +96,8 @@ def test_the_cli_prints_a_refusal_as_one_line(run, tmp_path):
     argv = [sys.executable, "-m", "endo3r.evaluation.report", str(run), "--out", str(tmp_path)]
     done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=60)
     assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert done.stderr.startswith(f"endo3r.evaluation.report: error: --out {tmp_path}: is a folder"), done.stderr
+    expected = f"python -m endo3r.evaluation.report: error: --out {tmp_path}: is a folder"  # as argparse names it
+    assert done.stderr.startswith(expected), done.stderr
 
 
 def test_an_unwritable_table_is_one_line_naming_it_exit_1(run, tmp_path, monkeypatch, capsys):
