@@ -29,6 +29,8 @@ import numpy as np
 import pycolmap
 from tqdm import tqdm
 
+from endo3r.export.staging import check_folder_target
+
 logger = logging.getLogger(__name__)
 
 COLMAP_PIXEL_OFFSET = 0.5
@@ -197,6 +199,14 @@ def write_points3D_text(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | Non
     return path
 
 
+def _remove(path: Path) -> None:
+    """Remove `path` whatever it is (a link itself, not where it points); nothing there is fine."""
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        path.unlink()
+    else:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def write_colmap(
     sparse_dir: str | Path,
     K: np.ndarray,
@@ -215,23 +225,30 @@ def write_colmap(
     cores): binary 2M points 8.7 s -> 0.16 s; text ~1.4x faster (bound by formatting floats to 17 digits).
 
     Args:
-        sparse_dir: the model folder (created).
+        sparse_dir: the model folder (created; a previous model there is replaced whole).
         binary: write cameras.bin, images.bin, points3D.bin, rigs.bin, frames.bin.
         text: also (or instead) write the .txt files.
 
     Returns:
         `sparse_dir`.
+
+    Raises:
+        ValueError: `sparse_dir` or a folder above it is a file, a link or the like (named), checked before anything
+            is written.
     """
     if not (binary or text):
         raise ValueError("write_colmap: binary and text are both off; nothing to write")
     sparse_dir = Path(sparse_dir)
+    for above in reversed(sparse_dir.parents):  # the first one in the way is the one to name
+        check_folder_target(above, f"the COLMAP model {sparse_dir}")
+    check_folder_target(sparse_dir, f"the COLMAP model {sparse_dir}", link_ok=False)  # replaced by a rename
     if xyz is not None:
         xyz, rgb = _points(xyz, rgb, "write_colmap")
     n_points = 0 if xyz is None else len(xyz)
     rec = build_reconstruction(K, size_hw, T_wc, names)
     # Written beside the final folder and renamed, so an interrupted export never leaves a half model under it.
     partial = sparse_dir.with_name(sparse_dir.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
+    _remove(partial)  # an interrupted export's, of whatever kind: the name is this function's own
     partial.mkdir(parents=True)
     try:
         if binary:

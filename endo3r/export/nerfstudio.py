@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from endo3r.export.staging import check_file_target
+
 logger = logging.getLogger(__name__)
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -109,10 +111,11 @@ def write_transforms(path: str | Path, content: dict) -> Path:
     """Write `content` (from `transforms_dict`) as JSON, atomically (temporary name, fsync, rename).
 
     Raises:
-        ValueError: `content` holds NaN or infinity (not JSON: nerfstudio's parser would take it as a camera),
-            naming `path`; nothing is written.
+        ValueError: `content` holds NaN or infinity (not JSON: nerfstudio's parser would take it as a camera), or
+            `path` is a folder, a FIFO or the like (the rename would replace it), naming `path`; nothing is written.
     """
     path = Path(path)
+    check_file_target(path, "the nerfstudio transforms.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         text = json.dumps(content, indent=2, allow_nan=False)

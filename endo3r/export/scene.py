@@ -51,7 +51,7 @@ from tqdm import tqdm
 
 from endo3r.cli import run_guarded
 from endo3r.data._common import _SIGNATURES, check_K
-from endo3r.export.staging import OUTPUT_ERRNOS, output_error
+from endo3r.export.staging import OUTPUT_ERRNOS, check_file_target, check_folder_target, output_error, path_kind
 from pipeline.stop import Terminated
 from pipeline.store import first_few
 
@@ -141,9 +141,13 @@ def check_formats(formats: Iterable[str], what: str = "export") -> list[str]:
 
 
 def _require(path: Path, what: str) -> Path:
-    if not path.exists():
+    """`path` if it is a regular file; a folder or a FIFO there would read as a bare OS error, or hang the read."""
+    if path.is_file():
+        return path
+    kind = path_kind(path)
+    if kind == "nothing":
         raise FileNotFoundError(f"{path}: missing {what}; is {path.parent} a finished reconstruction folder?")
-    return path
+    raise ValueError(f"{path}: is {kind}, expected the file {what}")
 
 
 def read_meta(meta_path: Path) -> dict:
@@ -170,7 +174,8 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
 
     Raises:
         FileNotFoundError: a file the exporters need is missing (named; for images/ with the hint to rerun).
-        ValueError / DataError: a file is malformed (intrinsics not finite, with a focal length that is not positive
+        ValueError / DataError: a file the exporters read is a folder, a FIFO or the like (named, with what it is), a
+            file is malformed (intrinsics not finite, with a focal length that is not positive
             or a last row other than [0, 0, 1], a non-finite camera, a meta.json key of the wrong type) or the files
             disagree (frame count, image size), naming the file (and the meta.json key or trajectory.txt line).
     """
@@ -179,10 +184,16 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: not a folder (expected the out= folder of endo3r.reconstruct)")
+    if next(root.iterdir(), None) is None:  # say so, rather than name the first of its files that is missing
+        raise FileNotFoundError(
+            f"{root}: an empty folder (expected the out= folder of endo3r.reconstruct: meta.json, K.txt, "
+            "trajectory.txt, points.ply, images/, depth/)"
+        )
     meta_path = _require(root / "meta.json", "meta.json (written when the reconstruction finished)")
     meta = read_meta(meta_path)
+    K_path = _require(root / "K.txt", "K.txt (3x3 intrinsics)")
     try:
-        K = np.loadtxt(_require(root / "K.txt", "K.txt (3x3 intrinsics)"), dtype=np.float64, ndmin=2)
+        K = np.loadtxt(K_path, dtype=np.float64, ndmin=2)
     except ValueError as err:  # numpy's message names neither the file nor what it should hold
         raise ValueError(f"{root / 'K.txt'}: expected a 3x3 matrix of numbers ({err})") from err
     # the last row is checked too: the exporters write fx, fy, cx, cy alone, so a K.txt with another last row (a
@@ -193,6 +204,8 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
     times, T_wc = read_tum(trajectory, 1.0)
     _check_finite_poses(trajectory, times, T_wc)
     images_dir = root / "images"
+    if os.path.lexists(images_dir) and not images_dir.is_dir():
+        raise ValueError(f"{images_dir}: is {path_kind(images_dir)}, expected the folder of the input frames")
     if not images_dir.is_dir() or not meta.get("images"):
         raise FileNotFoundError(f"{images_dir}: missing the input frames (images/{{index:06d}}.png); {RERUN_HINT}")
     if "fps" not in meta or "image_size_hw" not in meta:
@@ -215,7 +228,11 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
     names = [f"{i:06d}.png" for i in indices]
     missing = [n for n in names if not (images_dir / n).is_file()]
     if missing:
-        raise FileNotFoundError(f"{images_dir}: missing {len(missing)} of {len(names)} frames (e.g. {missing[0]})")
+        kind = path_kind(images_dir / missing[0])
+        there = "" if kind == "nothing" else f", which is {kind}"
+        raise FileNotFoundError(
+            f"{images_dir}: missing {len(missing)} of {len(names)} frames (e.g. {missing[0]}{there})"
+        )
     hw = meta["image_size_hw"]
     if not (isinstance(hw, list) and len(hw) == 2 and all(_is_int(v) and v > 0 for v in hw)):
         raise ValueError(f"{meta_path}: expected image_size_hw to be [height, width] in pixels, got {hw!r}")
@@ -391,15 +408,32 @@ def export_colmap(folder: ReconstructionFolder, text: bool = False, keep_failed_
     masks = write_masks(folder.root / COLMAP_MASKS, folder.fov_mask, [colmap_mask_name(n) for n in names])
     if masks is not None:
         logger.info("%s: field-of-view masks for COLMAP (%s)", masks, colmap_mask_hint(folder.root))
-    link = folder.root / "colmap" / "images"
-    if not link.exists():
-        try:
-            os.symlink(Path("..") / "images", link, target_is_directory=True)
-        except OSError as err:  # e.g. a file system without links: the model itself is complete
-            logger.warning(
-                "%s: cannot link ../images (%s); point COLMAP tools at %s", link, err, folder.root / "images"
-            )
+    link_images(folder.root)
     return sparse
+
+
+def link_images(root: Path) -> None:
+    """Make `<root>/colmap/images` a relative link to `<root>/images`, unless it already leads there (or is a real
+    folder: the user's own copy of the frames).
+
+    A link that leads elsewhere (a stale one, or one whose target is gone) is replaced. The link is relative from
+    where colmap/ really is: through a `colmap` that links to a folder outside `root`, `../images` would name the
+    images beside that folder.
+    """
+    link = root / "colmap" / "images"
+    images = root / "images"
+    if link.is_dir() and not link.is_symlink():
+        return
+    if link.is_symlink():
+        if link.exists() and os.path.samefile(link, images):
+            return
+        logger.info("%s: replacing the link to %s (not %s)", link, os.readlink(link), images)
+        link.unlink()
+    target = os.path.relpath(os.path.realpath(root) + os.sep + "images", os.path.realpath(link.parent))
+    try:
+        os.symlink(target, link, target_is_directory=True)
+    except OSError as err:  # e.g. a file system without links: the model itself is complete
+        logger.warning("%s: cannot link %s (%s); point COLMAP tools at %s", link, target, err, images)
 
 
 def export_nerfstudio(folder: ReconstructionFolder, keep_failed_poses: bool = False) -> Path:
@@ -435,6 +469,37 @@ def export_nerfstudio(folder: ReconstructionFolder, keep_failed_poses: bool = Fa
     return write_transforms(folder.root / "transforms.json", content)
 
 
+def check_export_targets(folder: ReconstructionFolder, formats: Iterable[str]) -> None:
+    """Refuse, before anything is written, a path the exports of `formats` write that holds something of another
+    kind (a file named colmap, a folder named transforms.json, a FIFO): half an export would be written before the OS
+    stopped it with a bare "[Errno 20] Not a directory", naming neither the path nor what belongs there.
+
+    A link to a folder is written through, except at colmap/sparse/0, which is replaced whole by a rename.
+
+    Raises:
+        ValueError: naming the path, what is there and what the export writes there.
+    """
+    root = folder.root
+    masks = folder.fov_mask is not None
+    if "colmap" in formats:
+        model = "the COLMAP model (colmap/sparse/0)"
+        check_folder_target(root / "colmap", model)
+        check_folder_target(root / "colmap" / "sparse", model)
+        check_folder_target(root / "colmap" / "sparse" / "0", model, link_ok=False)
+        images = root / "colmap" / "images"
+        if not (os.path.islink(images) or path_kind(images) in ("nothing", "a folder")):  # a link is remade
+            raise ValueError(
+                f"{images}: is {path_kind(images)}; the colmap export links it to ../images (the frames of the "
+                "COLMAP project): move it away or remove it"
+            )
+        if masks:
+            check_folder_target(root / COLMAP_MASKS, "COLMAP's field-of-view masks")
+    if "nerfstudio" in formats:
+        check_file_target(root / "transforms.json", "the nerfstudio transforms.json")
+        if masks:
+            check_folder_target(root / NERFSTUDIO_MASKS, "nerfstudio's field-of-view masks")
+
+
 def export_scene(
     root: str | Path, formats: Iterable[str] = FORMATS, text: bool = False, keep_failed_poses: bool = False
 ) -> dict[str, Path]:
@@ -444,6 +509,7 @@ def export_scene(
     """
     formats = check_formats(formats)
     folder = load_reconstruction_folder(root)
+    check_export_targets(folder, formats)
     written: dict[str, Path] = {}
     for fmt in formats:
         try:

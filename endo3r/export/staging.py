@@ -44,9 +44,12 @@ __all__ = [
     "OUTPUT_ERRNOS",
     "RUN",
     "StagedFolder",
+    "check_file_target",
+    "check_folder_target",
     "check_not_cwd",
     "is_output_error",
     "output_error",
+    "path_kind",
     "restated_output_error",
     "staging_prefix",
 ]
@@ -122,6 +125,62 @@ def check_not_cwd(final: str | Path, what: str = "out=") -> None:
             f"{what}{final}: is the working folder {cwd} or above it; a run is written beside {what} and renamed into "
             f"its place, which would take the working folder away: choose a folder inside it (e.g. {what}outputs/run)"
         )
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISREG, "a file"),
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+)
+
+
+def path_kind(path: str | Path) -> str:
+    """What is at `path`, in words for a message: "nothing", "a folder", "a file", "a FIFO (named pipe)", ...; a link
+    is named with what it points at ("a link to a folder (../x)", "a link to ../x, which does not exist")."""
+    link = os.readlink(path) if os.path.islink(path) else None
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return "nothing" if link is None else f"a link to {link}, which does not exist"
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            return f"a link to {link}, which leads back to itself (a loop)"
+        raise
+    what = next((word for test, word in _KINDS if test(mode)), "neither a file nor a folder")
+    return what if link is None else f"a link to {what} ({link})"
+
+
+def check_folder_target(path: str | Path, what: str, link_ok: bool = True) -> None:
+    """ValueError unless `path` is a folder or nothing, before a command writes `what` into it; the OS would say only
+    "[Errno 20] Not a directory" (or "File exists"), naming neither the path in the way nor what belongs there.
+
+    Args:
+        path: the folder a command writes into (made when missing).
+        what: what it writes there, for the message ("the COLMAP model (colmap/sparse/0)").
+        link_ok: whether a link to a folder will do (written through); False where the folder is replaced whole by
+            a rename, which would replace the link rather than write where it points.
+    """
+    kind = path_kind(path)
+    if kind == "nothing" or kind == "a folder" or (link_ok and kind.startswith("a link to a folder")):
+        return
+    expected = "a folder or nothing" if link_ok else "a folder (not a link) or nothing"
+    raise ValueError(f"{path}: is {kind}; expected {expected} there, for {what}: move it away or remove it")
+
+
+def check_file_target(path: str | Path, what: str) -> None:
+    """ValueError unless `path` is a regular file (a link to one too) or nothing, before a command replaces it with
+    `what` through a temporary and a rename: the rename would replace a FIFO, a device (/dev/null) or a socket by a
+    plain file, and cannot replace a folder."""
+    kind = path_kind(path)
+    if kind in ("nothing", "a file") or kind.startswith("a link to a file") or kind.endswith("which does not exist"):
+        return  # a dangling link is only a name: the rename replaces the link, nothing it pointed at
+    raise ValueError(
+        f"{path}: is {kind}; expected a regular file or nothing there, for {what} (written beside it, then renamed "
+        "into its place)"
+    )
 
 
 def _has_frames(path: Path) -> bool:

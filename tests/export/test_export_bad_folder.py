@@ -6,31 +6,17 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 
 import cv2
 import numpy as np
 import pycolmap
 import pytest
-from _gt_folder import H, W, gt_results, write_folder
+from _gt_folder import H, W
 
 from endo3r.data.schema import DataError
 from endo3r.export.nerfstudio import transforms_dict, write_transforms
 from endo3r.export.ply import read_ply, write_ply
 from endo3r.export.scene import export_scene, load_reconstruction_folder
-
-
-@pytest.fixture(scope="module")
-def good(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rec") / "rec"
-    write_folder(gt_results(), out)
-    return out
-
-
-@pytest.fixture
-def folder(good, tmp_path):
-    """A fresh copy of the good folder, for one test to corrupt."""
-    return shutil.copytree(good, tmp_path / "rec")
 
 
 def _edit_meta(folder, **changes):
