@@ -47,6 +47,7 @@ import io
 import json
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -732,15 +733,27 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> str:
 
 
 def _check_target(flag: str, path: Path) -> None:
-    """ValueError unless `path` can be written as a file: not a folder, and in a folder that exists (one missing is
-    refused rather than made: a mistyped `--csv /tabels/x.csv` would otherwise leave new folders wherever it
-    pointed, the file system's root included)."""
+    """ValueError unless `path` can be written as a file: not a folder nor a FIFO, device or socket (the rename that
+    writes the table would replace it: `--out /dev/null` would leave a plain file in its place), and in a folder that
+    exists (one missing is refused rather than made: a mistyped `--csv /tabels/x.csv` would otherwise leave new
+    folders wherever it pointed, the file system's root included)."""
+    from endo3r.export.staging import check_file_target, path_kind
+
     if path.is_dir():
         example = path / ("table.md" if flag == "--out" else "table.csv")
         raise ValueError(f"{flag} {path}: is a folder, expected the name of the file to write (e.g. {example})")
     if not path.parent.is_dir():
-        what = "is not a folder" if path.parent.exists() else "does not exist"
-        raise ValueError(f"{flag} {path}: no folder {path.parent} to write it in ({what}); create it first")
+        # the nearest path above that is there: when it is a file, "create it first" cannot be done
+        above = next(a for a in path.parents if os.path.lexists(a))
+        if not above.is_dir():
+            raise ValueError(
+                f"{flag} {path}: {above} is {path_kind(above)}, expected a folder ({path.parent} holds the table)"
+            )
+        raise ValueError(f"{flag} {path}: no folder {path.parent} to write it in (does not exist); create it first")
+    try:
+        check_file_target(path, f"the {'Markdown' if flag == '--out' else 'CSV'} table")
+    except ValueError as err:
+        raise ValueError(f"{flag} {err}") from None
 
 
 if __name__ == "__main__":
