@@ -575,6 +575,29 @@ def _tcp_port(text: str) -> int:
     return port
 
 
+def check_host(host: str) -> None:
+    """ValueError unless this machine can listen on `host` (an address of its own, or a name of one).
+
+    viser takes any failure to listen for a port in use and tries the next port, without end: a mistyped or foreign
+    --host would leave the viewer starting forever, saying nothing.
+    """
+    hint = "expected an address of this machine (127.0.0.1: this machine only; 0.0.0.0: every interface)"
+    try:
+        candidates = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as err:
+        raise ValueError(f"--host {host}: no such address or name ({err}); {hint}") from None
+    failure: OSError | None = None
+    for family, kind, proto, _, address in candidates:
+        try:
+            with socket.socket(family, kind, proto) as probe:
+                probe.bind(address)  # port 0: any free one, so a port in use cannot fail it
+            return
+        except OSError as err:
+            failure = err
+    reason = failure.strerror if failure is not None else "no address to listen on"
+    raise ValueError(f"--host {host}: this machine cannot listen on it ({reason}); {hint}")
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port nothing listens on right now (the OS picks it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -593,6 +616,9 @@ def serve(
 ) -> None:
     """Serve the viewer of a reconstruction folder until Ctrl-C (prints the URL).
 
+    Raises:
+        ValueError: `host` is not an address of this machine (`check_host`); what `scene_for_viewer` raises.
+
     Args:
         root: the reconstruction folder.
         host: interface to listen on. The default, this machine only, is what an SSH tunnel reaches
@@ -604,6 +630,7 @@ def serve(
         play_fps: frames per second of the play toggle (default: the reconstruction's fps, at most 10).
     """
     viser = _import_viser()
+    check_host(host)
     scene = scene_for_viewer(root, max_points=max_points, stride=stride)
     server = viser.ViserServer(host=host, port=int(port), verbose=False)
     try:
