@@ -166,17 +166,27 @@ def find_summaries(run_dir: str | Path) -> list[Path]:
     """The summary.json of an evaluation folder, or every one below a folder (sorted).
 
     Raises:
-        FileNotFoundError: the path does not exist or holds no summary.json.
+        FileNotFoundError: the path does not exist, is neither a file nor a folder, or holds no summary.json.
+        ValueError: its summary.json is a folder, a FIFO or the like.
     """
+    from endo3r.export.staging import path_kind  # here: the tables alone import none of the engine
+
     run_dir = Path(run_dir)
     if run_dir.is_file() and run_dir.name == "summary.json":
         return [run_dir]
     if run_dir.is_file():
         raise FileNotFoundError(f"{run_dir}: is a file, expected an evaluation output folder (or its summary.json)")
     if not run_dir.is_dir():
-        raise FileNotFoundError(f"{run_dir}: no such folder (expected an evaluation output folder with summary.json)")
+        kind = path_kind(run_dir)
+        what = "no such folder" if kind == "nothing" else f"is {kind}"
+        raise FileNotFoundError(f"{run_dir}: {what} (expected an evaluation output folder with summary.json)")
     if (run_dir / "summary.json").is_file():
         return [run_dir / "summary.json"]
+    if os.path.lexists(run_dir / "summary.json"):  # searching below would skip it and say there is none
+        raise ValueError(
+            f"{run_dir / 'summary.json'}: is {path_kind(run_dir / 'summary.json')}, expected the evaluation's summary "
+            "file"
+        )
     found = sorted(p for p in run_dir.rglob("summary.json") if p.is_file())
     if not found:
         raise FileNotFoundError(

@@ -1,7 +1,8 @@
 """--out / --csv naming a FIFO, a device or a socket are refused naming it, before anything is printed: the table is
 written beside the target and renamed into its place, which replaced a FIFO by a plain file (and, run as root,
 `--out /dev/null` left a plain file at /dev/null). A file above the target, where its folder should be, is named as
-the reason ("create it first" cannot be done)."""
+the reason ("create it first" cannot be done). A RUN_DIR that is a FIFO, or holds a folder named summary.json, is
+named as what it is, where the report said "no such folder" / "no summary.json"."""
 
 from __future__ import annotations
 
@@ -65,4 +66,19 @@ def test_a_file_where_the_targets_folder_should_be_is_named(run, tmp_path, below
     assert capsys.readouterr().err == (
         f"endo3r report: error: --out {target}: {tmp_path / 'notes'} is a file, expected a folder ({target.parent} "
         "holds the table)\n"
+    )
+
+
+def test_a_run_dir_that_is_a_fifo_or_holds_a_folder_named_summary_json_is_named(tmp_path, capsys):
+    os.mkfifo(tmp_path / "ev.fifo")
+    assert endo3r(["report", str(tmp_path / "ev.fifo")]) == 2  # it said "no such folder"
+    assert capsys.readouterr().err == (
+        f"endo3r report: error: {tmp_path / 'ev.fifo'}: is a FIFO (named pipe) (expected an evaluation output folder "
+        "with summary.json)\n"
+    )
+    (tmp_path / "run" / "summary.json").mkdir(parents=True)
+    assert endo3r(["report", str(tmp_path / "run")]) == 2  # it said "no summary.json in this folder or below it"
+    assert capsys.readouterr().err == (
+        f"endo3r report: error: {tmp_path / 'run' / 'summary.json'}: is a folder, expected the evaluation's summary "
+        "file\n"
     )
