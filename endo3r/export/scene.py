@@ -184,6 +184,12 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: not a folder (expected the out= folder of endo3r.reconstruct)")
+    if not os.path.lexists(root / "meta.json"):
+        outer = _enclosing_reconstruction(root)
+        if outer is not None:  # `<run>/colmap` or `<run>/images` given for `<run>`
+            raise FileNotFoundError(
+                f"{root}: a folder inside the reconstruction folder {outer}, not one itself; pass {outer}"
+            )
     if next(root.iterdir(), None) is None:  # say so, rather than name the first of its files that is missing
         raise FileNotFoundError(
             f"{root}: an empty folder (expected the out= folder of endo3r.reconstruct: meta.json, K.txt, "
@@ -265,6 +271,17 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
         pose_failed=pose_failed,
         fov_mask=fov_mask,
     )
+
+
+def _enclosing_reconstruction(root: Path) -> str | None:
+    """The nearest folder above `root` that holds a finished reconstruction (meta.json and trajectory.txt), as a
+    message shows it (relative to the working folder when inside it), or None."""
+    from endo3r.cli import display_path
+
+    for above in Path(os.path.abspath(root)).parents:
+        if (above / "meta.json").is_file() and (above / "trajectory.txt").is_file():
+            return display_path(above) if above != Path.cwd() else "."
+    return None
 
 
 def _is_int(value: object) -> bool:

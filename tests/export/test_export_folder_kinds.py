@@ -66,3 +66,14 @@ def test_the_viewer_refuses_such_a_folder_with_one_line_and_status_2(folder, cap
         f"python -m endo3r.export.view: error: {folder / 'meta.json'}: is a folder, expected the file meta.json "
         "(written when the reconstruction finished)\n"
     )
+
+
+@pytest.mark.parametrize("inside", ["images", "depth", "colmap/sparse/0"])
+def test_a_folder_inside_a_reconstruction_folder_names_the_one_to_pass(folder, inside):
+    (folder / inside).mkdir(parents=True, exist_ok=True)
+    with pytest.raises(FileNotFoundError) as err:  # it said "missing meta.json" (or "an empty folder")
+        load_reconstruction_folder(folder / inside)
+    assert (
+        str(err.value)
+        == f"{folder / inside}: a folder inside the reconstruction folder {folder}, not one itself; pass {folder}"
+    )
