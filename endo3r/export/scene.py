@@ -12,6 +12,10 @@ the same folder, the layout the downstream tools expect:
 - nerfstudio: `<out>/transforms.json` referencing images/, depth/*.png and points.ply (not an empty one: splatfacto
   then starts from random points).
 
+A path of that layout that holds something of another kind (a file named colmap, a folder or FIFO named
+transforms.json, a link at colmap/sparse/0, which is replaced whole) is refused before anything is written, naming
+it (exit status 2); a colmap/ that links to a folder elsewhere is written through, its images link made from there.
+
 Field-of-view masks: when the reconstruction tracked a scope's black surround (meta.json `fov_mask`, the file
 `fov_mask.png` the writer keeps: the last frame's mask, the widest, since masks only grow), the exports carry it so
 splatting / NeRF trainers and COLMAP ignore the surround (PNG, single channel, the image's size, 255 = keep,
