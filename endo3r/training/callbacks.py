@@ -9,8 +9,11 @@ import time
 from weakref import proxy
 
 import lightning as L
+import torch
 from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
 from lightning.pytorch.callbacks import ModelCheckpoint
+
+from endo3r.model.checkpoint import nonfinite_tensors
 
 log = logging.getLogger(__name__)
 
@@ -76,16 +79,43 @@ PARTIAL_SUFFIX = ".partial"
 `resume_checkpoint` never takes a file a kill cut short for a checkpoint."""
 
 
+def checkpoint_nonfinite(checkpoint: dict) -> list[str]:
+    """Names of the tensors holding a NaN or inf in a Lightning checkpoint dict (a file's, or `live_state`'s).
+
+    Looked at: the weights (`state_dict`, under their names there) and every floating-point tensor of the optimiser
+    states, named after their place in the file (`optimizer_states[0].state[12].exp_avg_sq`). Finite weights with
+    a NaN AdamW moment turn NaN at the first step after a resume; an inf second moment freezes its weights for good.
+    """
+    tensors = {k: v for k, v in (checkpoint.get("state_dict") or {}).items() if torch.is_tensor(v)}
+    for i, opt in enumerate(checkpoint.get("optimizer_states") or []):
+        for param, values in (opt.get("state") or {}).items():
+            for key, v in values.items():
+                if torch.is_tensor(v):
+                    tensors[f"optimizer_states[{i}].state[{param}].{key}"] = v
+    return nonfinite_tensors(tensors)
+
+
+def live_state(trainer: L.Trainer, pl_module: L.LightningModule) -> dict:
+    """What a save would write of the weights and optimiser states, as `checkpoint_nonfinite` takes it: references
+    to the training tensors (no copy)."""
+    return {"state_dict": pl_module.state_dict(), "optimizer_states": [o.state_dict() for o in trainer.optimizers]}
+
+
 class RunCheckpoint(ModelCheckpoint):
     """`ModelCheckpoint` whose every file is written under a temporary name in its folder and renamed into place,
-    whose last.ckpt always holds the step training ended at, which is never saved with non-finite weights on an
-    exception, and which writes only last.ckpt on an exception (no `epoch=...` copy piles up).
+    whose last.ckpt always holds the step training ended at, which never writes NaN or inf weights or optimiser
+    state, and which writes only last.ckpt on an exception (no `epoch=...` copy piles up).
 
     A periodic `epoch=E-step=S.ckpt`, last.ckpt and the end-of-training and exception saves are written as
     `<name>.partial` and renamed by rank 0 (see `_save_checkpoint`), so a kill or a full disk during a write of up
     to GBs leaves the previous file whole and no cut-short `*.ckpt` for `resume_checkpoint` to pick; a failed
     write's temporary is removed. `save_last="link"` builds its link (or the copy it falls back to) the same way.
     The folder must be local (a rename), and a checkpoint a single file (not a sharded strategy's folder).
+
+    Every save first checks the weights and the optimiser state (`checkpoint_nonfinite`): a non-finite tensor
+    stops the run with a FloatingPointError and nothing is written, so the newest checkpoint on disk, which a rerun
+    resumes from, stays one that can train (a NaN AdamW moment beside finite weights would make every rerun fail at
+    its first step; an inf one freezes its weights without a word).
 
     Lightning writes last.ckpt at the end of training only when the launch saved nothing before, so a run whose
     `max_steps` is not a multiple of `every_n_train_steps` kept the last periodic step: the final steps were lost
@@ -112,15 +142,15 @@ class RunCheckpoint(ModelCheckpoint):
 
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
         # The checkpoint saved on an exception becomes last.ckpt, the file a rerun resumes from: with non-finite
-        # weights the rerun would fail at once, and the newest good checkpoint is the periodic one before it.
-        from endo3r.training.module import nonfinite_tensors
-
-        bad = nonfinite_tensors(pl_module.state_dict())
+        # weights or optimiser state the rerun would fail again, and the newest good checkpoint is the one before.
+        # Checked here, on this rank alone: `_save_checkpoint`'s check agrees across ranks, which an exception
+        # raised on one rank only cannot.
+        bad = checkpoint_nonfinite(live_state(trainer, pl_module))
         if bad:
             log.error(
-                "no checkpoint saved on %s: %d weight tensor(s) are non-finite (e.g. %s); a rerun resumes from the "
-                "newest checkpoint saved before",
-                type(exception).__name__, len(bad), bad[:3],
+                "no checkpoint saved on %s: %d tensor(s) of the weights and optimiser state are NaN or inf (e.g. "
+                "%s); %s",
+                type(exception).__name__, len(bad), bad[:3], self._rerun_note(trainer),
             )  # fmt: skip
             return
         if not self.save_last:
@@ -146,8 +176,29 @@ class RunCheckpoint(ModelCheckpoint):
             self._remove_checkpoint(trainer, previous)
         return path
 
+    def _rerun_note(self, trainer: L.Trainer) -> str:
+        """Which checkpoint a rerun resumes from, for the messages of a save refused: the newest this launch
+        wrote, else the one it resumed from (both passed the finiteness check)."""
+        if self._last_checkpoint_saved:  # the base class's bookkeeping, set by `_save_checkpoint` only
+            return (
+                f"a rerun resumes from {self._last_checkpoint_saved} (step {self._last_global_step_saved}), the "
+                "newest checkpoint saved before"
+            )
+        if trainer.ckpt_path:
+            return f"a rerun resumes from {trainer.ckpt_path}, the checkpoint this launch resumed from"
+        return "no checkpoint was saved before, so a rerun starts the run over"
+
     def _save_checkpoint(self, trainer: L.Trainer, filepath: str) -> None:
         # Every save of the base class (periodic, top-k, last) and of this class comes through here.
+        bad = checkpoint_nonfinite(live_state(trainer, trainer.lightning_module))
+        # every rank saves (rank 0 writes): all must stop, or the others would wait in the write's barrier
+        if not trainer.strategy.reduce_boolean_decision(not bad, all=True):
+            what = f"{len(bad)} tensor(s), e.g. {bad[:3]}" if bad else "on another rank"
+            raise FloatingPointError(
+                f"not saving step {trainer.global_step} to {filepath}: the weights or optimiser state hold NaN or inf "
+                f"({what}); {self._rerun_note(trainer)}. Training diverged by this step: if the rerun does again, "
+                "lower optim.lr or keep trainer.gradient_clip_val > 0"
+            )
         partial = filepath + PARTIAL_SUFFIX
         try:
             trainer.save_checkpoint(partial, self.save_weights_only)  # every rank; rank 0 writes, then all wait

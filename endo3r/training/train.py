@@ -491,6 +491,24 @@ def _resume_rank(path: Path) -> int:
     return 0 if path.name.startswith("hpc_ckpt_") else 1
 
 
+def _resume_candidates(run_dir: Path, announce: bool) -> tuple[list[tuple[int, int, int, Path]], list[str]]:
+    """The readable checkpoints of a run folder as (step, `_resume_rank`, mtime, path), best first, and the
+    unreadable ones (skipped, each with a warning where `announce`)."""
+    files = sorted((run_dir / paths.RUN_CHECKPOINTS).glob("*.ckpt")) + sorted(run_dir.glob(HPC_PATTERN))
+    found: list[tuple[int, int, int, Path]] = []
+    broken: list[str] = []
+    for path in files:
+        try:
+            step = checkpoint_step(path)
+        except ValueError as e:
+            broken.append(str(path))
+            if announce:
+                log.warning("skipping checkpoint %s: %s", path, e)
+            continue
+        found.append((step, _resume_rank(path), path.stat().st_mtime_ns, path))
+    return sorted(found, reverse=True), broken
+
+
 def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path, int] | None:
     """The checkpoint a rerun resumes from: the one with the highest `global_step` in the run folder.
 
@@ -501,8 +519,8 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
 
     Args:
         run_dir: the run folder.
-        announce: log the choice (`run` does; the command line's look ahead with `finished_step` does not, so a
-            launch says it once).
+        announce: log the choice and the files skipped (`run` does; the command line's look ahead with
+            `finished_step` does not, so a launch says it once).
 
     Returns:
         (path, global_step), or None when the folder holds no checkpoint (a fresh run).
@@ -511,17 +529,7 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
         ValueError: there are checkpoints but none can be read (starting over would silently drop the run).
     """
     run_dir = Path(run_dir)
-    files = sorted((run_dir / paths.RUN_CHECKPOINTS).glob("*.ckpt")) + sorted(run_dir.glob(HPC_PATTERN))
-    found: list[tuple[int, int, int, Path]] = []
-    broken: list[str] = []
-    for path in files:
-        try:
-            step = checkpoint_step(path)
-        except ValueError as e:
-            log.warning("skipping checkpoint %s: %s", path, e)
-            broken.append(str(path))
-            continue
-        found.append((step, _resume_rank(path), path.stat().st_mtime_ns, path))
+    found, broken = _resume_candidates(run_dir, announce)
     if not found:
         if broken:
             raise ValueError(
@@ -529,11 +537,79 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
                 "move them away to start the run over"
             )
         return None
-    step, _, _, best = max(found)
-    others = ", ".join(f"{p.name} (step {s})" for s, _, _, p in sorted(found, reverse=True) if p != best)
+    step, _, _, best = found[0]
+    others = ", ".join(f"{p.name} (step {s})" for s, _, _, p in found[1:])
     if announce:
         log.info("resume checkpoint: %s at step %d%s", best, step, f"; also found {others}" if others else "")
     return best, step
+
+
+def _nonfinite_in_file(path: Path) -> list[str]:
+    """`checkpoint_nonfinite` of a checkpoint file (memory-mapped: every tensor is read once, none kept)."""
+    import torch
+
+    from endo3r.training.callbacks import checkpoint_nonfinite
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many kinds for a damaged file; each is this one answer
+        raise ValueError(f"{path}: cannot read it as a Lightning checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{path}: expected a Lightning checkpoint (a dict), got {type(ckpt).__name__}")
+    return checkpoint_nonfinite(ckpt)
+
+
+def check_resume_finite(run_dir: Path | str, resume_from: Path, step: int) -> None:
+    """Refuse to resume a checkpoint whose weights or optimiser state hold NaN or inf.
+
+    Lightning restores such a file without a word: NaN moments turn the weights NaN at the first step (every rerun
+    then fails the same way), an inf second moment freezes its weights. The file is left where it is: it may be
+    the only record of the run's finite weights, and which way out fits (an earlier checkpoint, or these weights
+    with fresh moments) is the user's call, so the message gives both. Files `RunCheckpoint` wrote are checked at
+    their save; this is for older ones and for Lightning's SLURM `hpc_ckpt_*.ckpt`, written without that check.
+    Only the chosen file is read in full (the cost of a second read of it); the others only when it is refused, to
+    name the one a rerun would take once the bad ones are moved.
+
+    Raises:
+        ValueError: naming the file, the first bad tensors, which files to move away and what a rerun then resumes
+            from (or that none is left), and how to keep the weights.
+    """
+    bad = _nonfinite_in_file(resume_from)
+    if not bad:
+        return
+    run_dir = Path(run_dir)
+    found, _ = _resume_candidates(run_dir, announce=False)
+    poisoned, fallback = [resume_from], None
+    for s, _, _, path in found:
+        if path == resume_from:
+            continue
+        if _nonfinite_in_file(path):
+            poisoned.append(path)
+        else:
+            fallback = (path, s)
+            break
+    in_weights = any(not name.startswith("optimizer_states[") for name in bad)
+    parts = "weights" if in_weights else "optimiser state (its weights are finite)"
+    then = (
+        f"a rerun then resumes from {fallback[0]} (step {fallback[1]})"
+        if fallback
+        else "no other checkpoint there is free of NaN / inf, so a rerun then starts the run over"
+    )
+    keep = ""
+    if not in_weights:
+        from endo3r.cli import display_path, next_command
+
+        export = next_command("checkpoint", display_path(resume_from), "weights.pth")
+        keep = (
+            f" To keep these weights with fresh AdamW moments instead, export them (`{export}`) and train a new "
+            "run_dir= with init_ckpt=weights.pth."
+        )
+    raise ValueError(
+        f"cannot resume {resume_from} (step {step}): {len(bad)} tensor(s) of its {parts} hold NaN or inf (e.g. "
+        f"{', '.join(bad[:3])}), so the resumed run would fail or freeze those weights at every rerun: training "
+        f"had diverged by that step. Move (or delete) {', '.join(str(p) for p in poisoned)} out of {run_dir}; "
+        f"{then}.{keep}"
+    )
 
 
 def finished_step(cfg: TrainConfig) -> int | None:
@@ -651,6 +727,8 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
 
     _check_launch(cfg, model_cfg, resuming, criterion is None)
+    if chosen is not None:  # before the data setup and any write to the run folder
+        check_resume_finite(run_dir, *chosen)
     L.seed_everything(cfg.seed, workers=True)
     configs_dir = paths.resolve_configs_dir(cfg.configs_dir)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, configs_dir)

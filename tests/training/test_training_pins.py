@@ -59,7 +59,9 @@ def test_no_checkpoint_is_saved_on_an_exception_with_non_finite_weights(tmp_path
     cb = RunCheckpoint(dirpath=str(tmp_path), save_last=True, save_on_exception=True)
     monkeypatch.setattr(cb, "_save_last_here", lambda trainer: saved.append(True))
     # what deciding to save reads
-    trainer = SimpleNamespace(fast_dev_run=False, sanity_checking=False, global_step=3, is_global_zero=True)
+    trainer = SimpleNamespace(
+        fast_dev_run=False, sanity_checking=False, global_step=3, is_global_zero=True, optimizers=[], ckpt_path=None
+    )
     cb.on_exception(trainer, m, FloatingPointError("nan"))
     assert saved == []
     with torch.no_grad():

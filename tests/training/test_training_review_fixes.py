@@ -113,7 +113,9 @@ def test_resuming_a_poisoned_checkpoint_fails_at_once_and_saves_nothing(shards, 
     ckpt["state_dict"]["net.dust3r.patch_embed.proj.weight"][0, 0, 0, 0] = float("nan")
     torch.save(ckpt, last)
     before = sorted(p.name for p in (run_dir / "checkpoints").iterdir())
-    with pytest.raises(FloatingPointError, match=r"last\.ckpt: 1 weight tensor\(s\) are non-finite"):
+    # refused before the fit (train.check_resume_finite); the fit's own check raised only after the run's config
+    # was rewritten
+    with pytest.raises(ValueError, match=r"last\.ckpt \(step 1\): 1 tensor\(s\) of its weights hold NaN or inf"):
         run(compose(tiny_overrides(shards, run_dir, "trainer.max_steps=3", *QUIET)))
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == before
     assert checkpoint_global_step(last) == 1
