@@ -77,6 +77,10 @@ class ProgressLog(L.Callback):
 PARTIAL_SUFFIX = ".partial"
 """Suffix of the name a checkpoint is written under before it is renamed to its own: not `*.ckpt`, so that
 `resume_checkpoint` never takes a file a kill cut short for a checkpoint."""
+STALE_PARTIAL_S = 60.0
+"""Seconds since its last change after which a `*.ckpt.partial` counts as left by a killed save (`RunCheckpoint`
+removes those when a fit starts). A save in progress changes its file all the time; the margin keeps the sweep off
+the file of another launch writing into the same folder at that moment."""
 
 
 def checkpoint_nonfinite(checkpoint: dict) -> list[str]:
@@ -110,7 +114,8 @@ class RunCheckpoint(ModelCheckpoint):
     `<name>.partial` and renamed by rank 0 (see `_save_checkpoint`), so a kill or a full disk during a write of up
     to GBs leaves the previous file whole and no cut-short `*.ckpt` for `resume_checkpoint` to pick; a failed
     write's temporary is removed. `save_last="link"` builds its link (or the copy it falls back to) the same way.
-    The folder must be local (a rename), and a checkpoint a single file (not a sharded strategy's folder).
+    The folder must be local (a rename), and a checkpoint a single file (not a sharded strategy's folder). When a
+    fit starts, rank 0 removes the `*.ckpt.partial` files a killed save left in the folder (`sweep_partials`).
 
     Every save first checks the weights and the optimiser state (`checkpoint_nonfinite`): a non-finite tensor
     stops the run with a FloatingPointError and nothing is written, so the newest checkpoint on disk, which a rerun
@@ -133,6 +138,8 @@ class RunCheckpoint(ModelCheckpoint):
                 f"RunCheckpoint dirpath={self.dirpath}: expected a local folder (each checkpoint is renamed into "
                 "place there after its write)"
             )
+        if stage == "fit" and trainer.is_global_zero and self.dirpath is not None:
+            sweep_partials(self.dirpath)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         super().on_train_end(trainer, pl_module)
@@ -233,6 +240,34 @@ class RunCheckpoint(ModelCheckpoint):
                 raise
             os.replace(partial, linkpath)
         trainer.strategy.barrier()
+
+
+def sweep_partials(folder: str | os.PathLike) -> list[str]:
+    """Remove the `*.ckpt.partial` files (or links) of `folder` unchanged for `STALE_PARTIAL_S`: a save killed
+    mid-write (SIGKILL, a node lost) leaves one, up to GBs, that no later save of another step overwrites.
+
+    Only this folder and only those names (`RunCheckpoint` writes no other temporaries); each removal is logged.
+
+    Returns:
+        The names removed.
+    """
+    if not os.path.isdir(folder):
+        return []
+    removed = []
+    now = time.time()
+    for entry in sorted(os.scandir(folder), key=lambda e: e.name):
+        if not entry.name.endswith(".ckpt" + PARTIAL_SUFFIX) or entry.is_dir(follow_symlinks=False):
+            continue
+        st = entry.stat(follow_symlinks=False)
+        if now - st.st_mtime < STALE_PARTIAL_S:  # being written, by a launch beside this one
+            continue
+        _remove_file(entry.path)
+        removed.append(entry.name)
+        log.warning(
+            "removed %s (%d bytes), a checkpoint write cut short by a kill (last changed %s)",
+            entry.path, st.st_size, time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(st.st_mtime)),
+        )  # fmt: skip
+    return removed
 
 
 def _remove_file(path: str) -> None:

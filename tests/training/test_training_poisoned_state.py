@@ -11,6 +11,7 @@ the check, or a SLURM hpc file) naming the files to move away and the checkpoint
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 
 import lightning as L
@@ -18,7 +19,7 @@ import pytest
 import torch
 from _train_shards import tiny_overrides
 
-from endo3r.training.callbacks import checkpoint_nonfinite
+from endo3r.training.callbacks import PARTIAL_SUFFIX, checkpoint_nonfinite
 from endo3r.training.train import check_resume_finite, compose, resume_checkpoint, run
 
 QUIET = ["trainer.val_check_interval=100", "loss.weights={flow: 0.0, depth: 0.0, conf: 1.0}"]
@@ -66,9 +67,14 @@ def test_a_resume_refuses_a_nan_moment_names_the_way_out_and_the_way_out_trains(
     # refused before anything was written: not config.yaml, not provenance.jsonl, no checkpoint
     assert {p.name: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()} == before
 
-    # the way out the message gives trains
+    # the way out the message gives trains; a partial a killed save left is swept as the fit starts
     shutil.move(last, tmp_path / "poisoned.ckpt")
+    stale = folder / ("epoch=0-step=3.ckpt" + PARTIAL_SUFFIX)
+    stale.write_bytes(b"PK\x03\x04 cut short by a kill")
+    past = stale.stat().st_mtime - 3600
+    os.utime(stale, (past, past))
     assert run(_cfg(shards, run_dir, 4, 2)).global_step == 4
+    assert not stale.exists()
     assert _load(last)["global_step"] == 4 and checkpoint_nonfinite(_load(last)) == []
 
 
