@@ -502,7 +502,21 @@ def _resume_candidates(run_dir: Path, announce: bool) -> tuple[list[tuple[int, i
             step = checkpoint_step(path)
         except ValueError as e:
             broken.append(str(path))
-            if announce:
+            if not announce:
+                continue
+            if path.match(HPC_PATTERN):
+                # RunCheckpoint renames its files into place, but Lightning writes this one in place from the
+                # requeue signal's handler: a kill (the job's time limit) during that write cuts it short. The
+                # innermost error only: the ones around it name the file again and advise a re-download.
+                cause = e
+                while cause.__cause__ is not None:
+                    cause = cause.__cause__
+                log.warning(
+                    "skipping SLURM checkpoint %s (%d bytes): it cannot be read (%s: %s), most likely cut short by a "
+                    "kill while Lightning wrote it on the requeue signal; it cannot be resumed: delete it",
+                    path, path.stat().st_size, type(cause).__name__, cause,
+                )  # fmt: skip
+            else:
                 log.warning("skipping checkpoint %s: %s", path, e)
             continue
         found.append((step, _resume_rank(path), path.stat().st_mtime_ns, path))
@@ -515,7 +529,8 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
     Candidates are `run_dir/checkpoints/*.ckpt` (last.ckpt, the periodic and on-exception `epoch=E-step=S.ckpt`)
     and Lightning's SLURM `run_dir/hpc_ckpt_*.ckpt`. Lightning's own `ckpt_path="last"` ignores the hpc files, so
     a job killed after its requeue checkpoint would silently resume from an older last.ckpt. Ties go to last.ckpt.
-    An unreadable candidate (a truncated file) is skipped with a warning.
+    An unreadable candidate (a truncated file, e.g. an hpc checkpoint whose in-place write a kill cut short) is
+    skipped with a warning, and the choice's line names it.
 
     Args:
         run_dir: the run folder.
@@ -539,8 +554,11 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
         return None
     step, _, _, best = found[0]
     others = ", ".join(f"{p.name} (step {s})" for s, _, _, p in found[1:])
+    skipped = f"; skipped the unreadable {', '.join(Path(b).name for b in broken)}" if broken else ""
     if announce:
-        log.info("resume checkpoint: %s at step %d%s", best, step, f"; also found {others}" if others else "")
+        log.info(
+            "resume checkpoint: %s at step %d%s%s", best, step, f"; also found {others}" if others else "", skipped
+        )
     return best, step
 
 
