@@ -9,9 +9,11 @@ with an error (`trainer.accelerator=cpu` trains it there anyway, with a warning)
 
 The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the same command resumes from the
 newest checkpoint in it (`resume_checkpoint`: the highest global step among `checkpoints/*.ckpt` and SLURM's
-`hpc_ckpt_*.ckpt`). SIGTERM (a time limit, scancel, a requeue) stops the run at the end of the current batch with
-a checkpoint of that step (last.ckpt, with no extra copy: `callbacks.RunCheckpoint`) and exit status 143;
-Ctrl-C also saves the step reached (last.ckpt) and exits 130.
+`hpc_ckpt_*.ckpt`; a cut-short one is skipped with a warning). No checkpoint is written with NaN / inf weights or
+optimiser state (the run stops instead), and a resume refuses one found there (`check_resume_finite`: the message
+names the files to move away and the checkpoint a rerun then takes). SIGTERM (a time limit, scancel, a requeue)
+stops the run at the end of the current batch with a checkpoint of that step (last.ckpt, with no extra copy:
+`callbacks.RunCheckpoint`) and exit status 143; Ctrl-C also saves the step reached (last.ckpt) and exits 130.
 With webdataset's resampled shards a resumed run is statistically, not bit-for-bit, the same as an uninterrupted
 one: the rest of an interrupted epoch draws new clips, and from the next epoch on it trains on the uninterrupted
 run's clips (`Endo3RDataModule.stream_position`). A resume keeps the AdamW moments but takes the optimiser values
