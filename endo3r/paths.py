@@ -147,9 +147,9 @@ def copy_configs(dest: str | Path) -> Path:
     return dest
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m endo3r.paths") -> int:
     """Print the configs folder in use (or copy it with `--copy DIR`); returns the exit status."""
-    parser = argparse.ArgumentParser(prog="python -m endo3r.paths", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--copy", metavar="DIR", help=f"copy the configs to DIR for editing (then set {ENV_VAR}=DIR)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         path, why = configs_source()
     except (ValueError, FileNotFoundError) as err:
-        print(f"python -m endo3r.paths: error: {err}", file=sys.stderr)
+        print(f"{prog}: error: {err}", file=sys.stderr)
         return 2
     reason = {"env": f"from {ENV_VAR}", "checkout": "the source checkout's", "installed": "shipped with the package"}
     print(f"{path}  ({reason[why]})")

@@ -490,8 +490,8 @@ def load_npz(path: Path) -> SyntheticClip:
         return SyntheticClip(stereo=stereo, fps=float(data["fps"]), rectified=rectified, fov_mask=mask, **fields)
 
 
-def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m endo3r.data.synthetic", description=__doc__.split("\n")[0])
+def _parse_args(argv: list[str] | None, prog: str = "python -m endo3r.data.synthetic") -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--layout", choices=LAYOUTS, default="npz", help="on-disk layout to write")
     p.add_argument("--frames", type=int, default=SyntheticConfig.num_frames, help="number of frames")
@@ -532,9 +532,9 @@ def _field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def main(argv: list[str] | None = None) -> Path:
+def main(argv: list[str] | None = None, prog: str = "python -m endo3r.data.synthetic") -> Path:
     """CLI entry point: render a clip and write it in the chosen layout; returns the written path."""
-    args = _parse_args(argv)
+    args = _parse_args(argv, prog)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.out.exists() and not args.out.is_dir():  # before rendering, not after it
         raise ValueError(f"--out {args.out}: is a file, expected a folder (new or existing)")
