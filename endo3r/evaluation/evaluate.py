@@ -730,8 +730,8 @@ class EvalConfig(ReconstructorOptions):
     sequence long enough; 0 = skip."""
     out: str | None = None
     """Output folder (a previous evaluation there is replaced whole); null = outputs/eval/<dataset>_<label>, the label
-    (below) or else the checkpoint's run or file name (`random-init` for random weights). Checked before the scoring:
-    not a file, the working folder or above it, and its folder writable (the run is staged beside it)."""
+    (below) or else the checkpoint's run or file name (`random-init` for random weights). Checked before the model
+    loads: not a file, the working folder or above it, and its folder writable (the run is staged beside it)."""
     label: str | None = None
     """Method name of this run in results tables (endo3r.evaluation.report); null = the checkpoint's file name."""
 
@@ -1058,7 +1058,7 @@ def write_report(report: dict, out: Path, staged: StagedFolder | None = None) ->
     The files are written into a staging folder beside `out` and swapped in whole: a previous evaluation there is
     replaced, never mixed with this one (its sequences/ file of a sequence this run did not score would otherwise
     stay beside the new summary), and a failure leaves it as it was. Other files in `out` are carried over.
-    `staged` is that staging folder when the caller made it already (`main` does, before the scoring, so that an
+    `staged` is that staging folder when the caller made it already (`main` does, before the model loads, so that an
     out= it cannot write is refused before the run rather than after it); it is committed or discarded here."""
     staged = staged if staged is not None else StagedFolder(out)
     try:
@@ -1111,7 +1111,8 @@ def _main(argv: list[str] | None) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
     _check_options(cfg)
-    loaded = load_network(cfg, "endo3r.evaluation.evaluate")  # option errors (ckpt, model) before any data lookup
+    # Everything below up to the load reads only configs and folders: a misspelt dataset, a missing raw folder or
+    # prepared cache, an out= that cannot be written is said before a checkpoint of up to 2 GB is read, not after.
     cfg, from_run, dataset_cfg = _run_defaults(cfg)
     configs_dir = Path(cfg.configs_dir) if cfg.configs_dir else None  # the run's, when _run_defaults took it
     if dataset_cfg is None:  # one read in all: frame source, raw root, adapter
@@ -1122,9 +1123,10 @@ def _main(argv: list[str] | None) -> dict:
     out = Path(cfg.out) if cfg.out else default_out(cfg)
     replaced = out.is_dir() and (out / "summary.json").is_file()
     # made now, not when the results are written: an out= whose folder cannot be written into (read-only, another
-    # live evaluation writing there) is refused before the sequences run, not after all of them
+    # live evaluation writing there) is refused before the model loads and the sequences run, not after all of them
     staged = StagedFolder(out)
     try:
+        loaded = load_network(cfg, "endo3r.evaluation.evaluate")
         report, size_hw = _score(cfg, loaded.model, seqs, dataset_cfg)
         evaluated["prediction_size_hw"] = list(size_hw)
         report["evaluated_frames"] = evaluated
@@ -1206,7 +1208,7 @@ def _check_options(cfg: EvalConfig) -> None:
 def _check_out(out: str) -> None:
     """ValueError for an out= no run can be written as: a file, a folder below a file, the working folder or one
     above it (`check_not_cwd`, as reconstruct checks it); the rest (a folder above it that cannot be written into) is
-    for the staging folder `main` makes before the scoring."""
+    for the staging folder `main` makes before the model loads."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise ValueError(f"endo3r.evaluation.evaluate: out={out}: is a file, expected a folder")

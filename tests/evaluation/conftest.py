@@ -7,6 +7,18 @@ from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
 from endo3r.evaluation.evaluate import main as evaluate_main
 
 
+@pytest.fixture
+def no_model(monkeypatch):
+    """Loading the model is what the checks of options, data and out= must come before: reaching it fails the test."""
+
+    def refuse(*_args, **_kwargs):
+        raise AssertionError("the model was loaded before the checks that do not need it")
+
+    import endo3r.options
+
+    monkeypatch.setattr(endo3r.options, "load_network", refuse)
+
+
 @pytest.fixture(scope="session")
 def runs(tmp_path_factory):
     """Two evaluation runs of random tiny models (different weights and memory policies) on one synthetic clip."""

@@ -68,8 +68,9 @@ def test_cli_tiny_random_model_writes_finite_json(raw_root, tmp_path):
 def test_cli_bad_options(raw_root):
     with pytest.raises(ValueError, match="no .*datasets"):
         main(["dataset=nope", "random_init=true", "model=tiny"])
+    # frame_source=raw: the raw clip is what is scored (and the data is checked before the missing ckpt is)
     with pytest.raises(ValueError, match="ckpt"):
-        main([f"root={raw_root}", "dataset=synthetic", "model=tiny"])
+        main([f"root={raw_root}", "dataset=synthetic", "frame_source=raw", "model=tiny"])
     with pytest.raises(ValueError, match="protocl"):
         main(["dataset=synthetic", "protocl=released"])
 

@@ -1,22 +1,10 @@
-"""Option mistakes of `make eval` fail before the model loads, naming the option, not at the first sequence."""
+"""Option mistakes of `make eval` fail before the model loads, naming the option, not at the first sequence; so do
+the data's (a misspelt dataset, a missing raw folder or prepared cache), which came after a checkpoint's long read."""
 
 import pytest
 
 from endo3r.evaluation import evaluate
 from endo3r.evaluation.protocols import PROTOCOLS, resolve_protocols
-
-
-@pytest.fixture
-def no_model(monkeypatch):
-    """Loading the model is what the checks must come before: it fails the test if reached."""
-
-    def refuse(*_args, **_kwargs):
-        raise AssertionError("the model was loaded before the options were checked")
-
-    import endo3r.options
-
-    monkeypatch.setattr(endo3r.options, "load_network", refuse)
-
 
 ARGS = ["dataset=synthetic", "frame_source=raw", "random_init=true", "model=tiny"]
 
@@ -59,3 +47,18 @@ def test_resolve_protocols_names_and_checks_every_protocol():
     # a value of the wrong type is a bad option too, not a TypeError from inside DepthProtocol
     with pytest.raises(ValueError, match=r"protocol_params=\{'max_depth': 'far'\}"):
         resolve_protocols("released", {"max_depth": "far"})
+
+
+# ------------------------------------------------------- the data's errors: before the checkpoint is read, too
+
+
+def test_a_misspelt_dataset_is_refused_before_the_model_loads(no_model):
+    with pytest.raises(ValueError, match=r"dataset='hamlin': no .*hamlin\.yaml \(did you mean 'hamlyn'\?\)"):
+        evaluate.main(["dataset=hamlin", "random_init=true", "model=tiny"])
+
+
+def test_a_missing_raw_folder_is_refused_before_the_model_loads(no_model, tmp_path):
+    from endo3r.data.schema import DataError
+
+    with pytest.raises(DataError, match=rf"root={tmp_path / 'gone'}: no such folder"):
+        evaluate.main(["dataset=hamlyn", f"root={tmp_path / 'gone'}", "random_init=true", "model=tiny"])

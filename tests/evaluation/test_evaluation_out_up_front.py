@@ -1,5 +1,6 @@
-"""evaluate checks out= before scoring, not after: the working folder, a file in the way, a folder above out= it
-cannot write into are refused before the first sequence runs (a long evaluation lost at its end otherwise)."""
+"""evaluate checks out= before the model loads, not after the scoring: the working folder, a file in the way, a
+folder above out= it cannot write into are refused before a checkpoint is read (a long evaluation lost at its end
+otherwise)."""
 
 from __future__ import annotations
 
@@ -20,41 +21,25 @@ def raw(tmp_path_factory):
     return root
 
 
-@pytest.fixture
-def no_scoring(monkeypatch):
-    """Scoring is what the out= checks must come before: reaching it fails the test."""
-
-    def refuse(*_args, **_kwargs):
-        raise AssertionError("the sequences were scored before out= was checked")
-
-    monkeypatch.setattr(evaluate, "evaluate_sequences", refuse)
-
-
 def _argv(raw, out):
     return [f"root={raw}", "dataset=synthetic", "frame_source=raw", "random_init=true", "model=tiny", f"out={out}"]
 
 
-def test_out_as_the_working_folder_is_refused_before_the_model_loads(raw, tmp_path, monkeypatch, no_scoring):
-    import endo3r.options
-
-    def refuse(*_args, **_kwargs):
-        raise AssertionError("the model was loaded before out= was checked")
-
-    monkeypatch.setattr(endo3r.options, "load_network", refuse)
+def test_out_as_the_working_folder_is_refused_before_the_model_loads(raw, tmp_path, monkeypatch, no_model):
     monkeypatch.chdir(tmp_path)
     for out in (".", str(tmp_path.parent)):
         with pytest.raises(ValueError, match=rf"evaluate: out={out}: is the working folder"):
             evaluate.main(_argv(raw, out))
 
 
-def test_out_below_a_file_is_refused_before_scoring(raw, tmp_path, no_scoring):
+def test_out_below_a_file_is_refused_before_the_model_loads(raw, tmp_path, no_model):
     (tmp_path / "notes.txt").write_text("mine\n")
     with pytest.raises(ValueError, match=rf"out={tmp_path / 'notes.txt' / 'ev'}: {tmp_path / 'notes.txt'} is a file"):
         evaluate.main(_argv(raw, tmp_path / "notes.txt" / "ev"))
     assert (tmp_path / "notes.txt").read_text() == "mine\n"
 
 
-def test_an_unwritable_folder_above_out_is_refused_before_scoring(raw, tmp_path, no_scoring):
+def test_an_unwritable_folder_above_out_is_refused_before_the_model_loads(raw, tmp_path, no_model):
     locked = tmp_path / "locked"
     locked.mkdir()
     # immutable, not chmod: the tests may run as root, whom permissions do not stop
@@ -75,6 +60,13 @@ def test_a_failed_scoring_leaves_no_staging_folder_and_no_made_parents(raw, tmp_
     with pytest.raises(DataError, match="every sequence failed"):
         evaluate.main(_argv(raw, tmp_path / "new" / "ev"))
     assert list(tmp_path.iterdir()) == []  # the staging folder and the parent made for it are gone
+
+
+def test_a_failed_load_leaves_no_staging_folder_and_no_made_parents(raw, tmp_path):
+    # the staging folder is made before the model loads, so a load that fails must take it away again
+    with pytest.raises(ValueError, match="ckpt=w.pth and random_init=true: pass one"):
+        evaluate.main([*_argv(raw, tmp_path / "new" / "ev"), "ckpt=w.pth"])
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_the_folder_is_still_written_and_replaces_a_previous_run(raw, tmp_path):

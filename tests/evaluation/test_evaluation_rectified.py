@@ -306,6 +306,17 @@ def test_eval_of_a_run_checkpoint_takes_the_runs_prepare_overrides(raw, cache, t
         apply_run_defaults(base)
 
 
+def test_a_missing_cache_names_its_prepare_command_before_the_model_loads(raw, tmp_path, no_model):
+    # the command used to come only after the checkpoint was read (minutes for a ViT-L one)
+    overrides = ",".join(prep_overrides(raw))
+    argv = ["dataset=synthetic", f"cache_root={tmp_path}", f"prepare_overrides=[{overrides}]", "random_init=true"]
+    with pytest.raises(
+        FileNotFoundError, match=rf"is missing at .*make prepare-data MIX=synthetic .*cache_root={tmp_path}"
+    ):
+        main([*argv, "model=tiny", f"out={tmp_path / 'ev'}"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_eval_errors_of_a_run_checkpoint_name_the_runs_prepare_command(raw, tmp_path, capsys):
     from endo3r.evaluation.evaluate import apply_run_defaults, cli
 
