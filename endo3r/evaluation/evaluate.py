@@ -991,12 +991,23 @@ def _fmt_ci(depth: dict, metric: str) -> str:
 
 
 def markdown_table(report: dict) -> str:
-    """Depth and pose tables (per sequence and overall) of an `evaluate_sequences` report."""
+    """Depth and pose tables (per sequence and overall) of an `evaluate_sequences` report.
+
+    A side with nothing to show (no sequence with GT depth; no pose scored) is one line saying why instead of a
+    table: a heading over an empty table reads as a result that went missing."""
     lines = []
     ev = report.get("evaluated_frames")
     if ev is not None:  # a result must say which frames it scored
         where = ev.get("cache_folder") or ev.get("root")
         lines += [f"Frames: {ev['source']} ({where})", ""]
+    return "\n".join(lines + _depth_tables(report) + _pose_table(report)) + "\n"
+
+
+def _depth_tables(report: dict) -> list[str]:
+    """`markdown_table`'s depth part: a table per protocol, or the line saying there is no GT depth."""
+    if not any(s["depth"] for s in report["sequences"].values()):
+        return ["Depth: not scored, no sequence has ground-truth depth.", ""]
+    lines = []
     for proto, overall in report["overall"]["depth"].items():
         lines += [
             f"### Depth, protocol `{proto}`",
@@ -1016,9 +1027,21 @@ def markdown_table(report: dict) -> str:
         lines.append("")
     for sid, errors in (report.get("depth_failed") or {}).items():
         lines += [f"Not scored on {sid}: " + "; ".join(sorted(set(errors.values()))), ""]
-    if report["overall"]["depth"]:
-        lines += ["± : half-width of the 95% Student-t interval of the mean over the row's frames (EndoDAC's).", ""]
-    lines += [
+    lines += ["± : half-width of the 95% Student-t interval of the mean over the row's frames (EndoDAC's).", ""]
+    return lines
+
+
+def _pose_table(report: dict) -> list[str]:
+    """`markdown_table`'s pose part: the table, or the line saying why no sequence has pose metrics."""
+    p = report["overall"]["pose"]
+    if p is None:
+        lost, gt_lost = report.get("pose_failed") or {}, report.get("pose_gt_failed") or {}
+        why = [f"{_every_camera_failed(len(lost))} (summary.json: pose_failed)"] if lost else []
+        why += [f"{_gt_cannot_score(len(gt_lost))} (summary.json: pose_gt_failed)"] if gt_lost else []
+        if why:
+            return [f"Pose: not scored, {'; '.join(why)}."]
+        return ["Pose: not scored, no sequence has ground-truth poses on every frame (and 3 frames or more)."]
+    lines = [
         "### Pose (Sim(3)-aligned; GT length units, degrees)",
         "",
         "| sequence | frames | " + " | ".join(POSE_METRICS) + " |",
@@ -1029,18 +1052,16 @@ def markdown_table(report: dict) -> str:
             lines.append(
                 f"| {sid} | {s['pose']['frames']} | " + " | ".join(_fmt_ci(s["pose"], k) for k in POSE_METRICS) + " |"
             )
-    if report["overall"]["pose"] is not None:
-        p = report["overall"]["pose"]
-        lines.append(
-            f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt_ci(p, k) for k in POSE_METRICS) + " |"
-        )
-        lines += [
-            "",
-            "± : half-width of the 95% Student-t interval over the row's snippets (snippet_*) or 1-frame pairs (rpe_*,"
-            " an RMSE: delta method; the overall row's is that of the frame-weighted mean of the sequences' RMSEs);"
-            " ate has none (one Sim(3) fit over all frames).",
-        ]
-    return "\n".join(lines) + "\n"
+    lines.append(
+        f"| **all (frame-weighted)** | {p['frames']} | " + " | ".join(_fmt_ci(p, k) for k in POSE_METRICS) + " |"
+    )
+    lines += [
+        "",
+        "± : half-width of the 95% Student-t interval over the row's snippets (snippet_*) or 1-frame pairs (rpe_*,"
+        " an RMSE: delta method; the overall row's is that of the frame-weighted mean of the sequences' RMSEs);"
+        " ate has none (one Sim(3) fit over all frames).",
+    ]
+    return lines
 
 
 _RUN_ENTRIES = frozenset({"summary.json", "results.md", "sequences"})
