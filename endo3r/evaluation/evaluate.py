@@ -1278,7 +1278,7 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
 
     print(
         f"next: the paper's tables with `{next_command('report', str(out))}` "
-        f"(several runs: `{next_command('report', 'outputs/eval/*')}`)"
+        f"(several runs: `{next_command('report', *_with_runs_beside(out))}`)"
     )
     if report["failed"]:
         print(
@@ -1307,6 +1307,16 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
                 f"{k}: {why}" for k, errors in report["depth_failed"].items() for why in sorted(set(errors.values()))
             )
         )
+
+
+def _with_runs_beside(out: Path) -> list[str]:
+    """`report`'s arguments for `out` and the evaluations beside it: out='s parent folder (report reads every
+    summary.json below it; `outputs/eval` for the default out=), unless that is the working folder or above it, whose
+    search would go through the whole checkout: then `out` and a placeholder for the other out= folders."""
+    parent, here = out.absolute().parent.resolve(), Path.cwd().resolve()
+    if parent == here or parent in here.parents:
+        return [str(out), "<other_out>"]
+    return [str(out.parent)]
 
 
 def cli(argv: list[str] | None = None) -> int:

@@ -1,0 +1,36 @@
+"""The eval's `next:` line names the out= folder it wrote, also for several runs: it suggested `report
+outputs/eval/*` whatever out= was, a folder that need not hold this run (or exist)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from endo3r.data.layouts import write_layout
+from endo3r.data.synthetic import SyntheticConfig, generate
+from endo3r.evaluation import evaluate
+from endo3r.evaluation.evaluate import _with_runs_beside
+
+
+def test_the_runs_beside_are_out_s_parent_unless_that_is_the_working_folder_or_above(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert _with_runs_beside(Path("outputs/eval/hamlyn_w")) == ["outputs/eval"]  # the default out='s
+    assert _with_runs_beside(tmp_path / "abl" / "0") == [str(tmp_path / "abl")]
+    # report would search the whole working folder (caches, runs) for summaries: out and a placeholder instead
+    for out in (Path("ev"), Path("../ev"), tmp_path.parent / "ev"):
+        assert _with_runs_beside(out) == [str(out), "<other_out>"], out
+
+
+def test_the_next_line_names_the_out_folder_and_a_hamlyn_run_has_no_pose_table(tmp_path, capsys):
+    clip = generate(SyntheticConfig(num_frames=3, width=64, height=48, rig="rectified", texture_face_px=32, seed=6))
+    write_layout(clip, "hamlyn", tmp_path / "raw", index=1)
+    out = tmp_path / "evals" / "ev"
+    evaluate.main(
+        ["dataset=hamlyn", f"root={tmp_path / 'raw'}", "random_init=true", "model=tiny", "flow=null", f"out={out}"]
+    )
+    printed = capsys.readouterr().out
+    nxt = next(line for line in printed.splitlines() if line.startswith("next:"))
+    # the command's form (make / endo3r / python -m) is next_command's; the folders it ends with are this run's
+    one, several = nxt.split("`")[1::2]
+    assert one.endswith(f" {out}") and several.endswith(f" {tmp_path / 'evals'}"), nxt
+    assert "report" in several and "outputs/eval" not in nxt
+    assert "### Pose" not in printed and "Pose: not scored, no sequence has ground-truth poses" in printed
