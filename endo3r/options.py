@@ -133,12 +133,7 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
     from endo3r.model.checkpoint import check_finite, load_checkpoint, match_model_configs, read_checkpoint
     from endo3r.model.config import ModelConfig, load_model_config
 
-    if opts.ckpt is not None and opts.random_init:  # one of them would be ignored without a word
-        raise ValueError(
-            f"{prog}: ckpt={opts.ckpt} and random_init=true: pass one (random_init=true runs random weights, not the "
-            "checkpoint's)"
-        )
-    check_device(opts.device)  # before a checkpoint of up to 2 GB is read
+    check_network_options(opts, prog)  # before a checkpoint of up to 2 GB is read
     # the one read (memory-mapped): the rest below looks at this, not at the file
     ckpt = read_checkpoint(opts.ckpt, trust=opts.ckpt_trust) if opts.ckpt is not None else None
     if ckpt is not None:
@@ -168,10 +163,7 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
         name = name or "full"
         cfg = load_model_config(name)
         built = f"model={name}"
-    if ckpt is None and not opts.random_init:  # before building: `full` takes seconds and ~1.2 GB
-        raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
     if opts.random_init:
-        check_seed(opts.seed, prog)
         with torch.random.fork_rng(devices=[]):  # reproducible weights without reseeding the caller's stream
             torch.manual_seed(opts.seed)
             model = Endo3R(cfg)
@@ -202,6 +194,22 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
         )
     # the file's mapped tensors go with `ckpt` here: the model holds copies
     return LoadedModel(model, metric=ckpt is not None and ckpt.metric is True, report=report)
+
+
+def check_network_options(opts: ReconstructorOptions, prog: str) -> None:
+    """ValueError for network options that cannot load anything (ckpt= and random_init=true, neither of them, a seed
+    out of range, an unusable device): `load_network` checks them first, and a command with slow checks of its own
+    (the evaluation's data) calls this before them, so none of these waits for those."""
+    if opts.ckpt is not None and opts.random_init:  # one of them would be ignored without a word
+        raise ValueError(
+            f"{prog}: ckpt={opts.ckpt} and random_init=true: pass one (random_init=true runs random weights, not the "
+            "checkpoint's)"
+        )
+    if opts.ckpt is None and not opts.random_init:
+        raise ValueError(f"{prog}: ckpt=<file> is required (or random_init=true for a smoke test)")
+    if opts.random_init:
+        check_seed(opts.seed, prog)
+    check_device(opts.device)
 
 
 def check_seed(seed: int, prog: str) -> None:

@@ -85,7 +85,7 @@ from endo3r.evaluation.rectified import (
 )
 from endo3r.export.staging import CARRY, RUN, StagedFolder, check_not_cwd
 from endo3r.model.checkpoint import LoadReport
-from endo3r.options import ReconstructorOptions, parse_options, run_cli
+from endo3r.options import ReconstructorOptions, check_network_options, parse_options, run_cli
 from endo3r.provenance import provenance
 from pipeline import stop
 from pipeline.store import first_few
@@ -1202,6 +1202,7 @@ def _check_options(cfg: EvalConfig) -> None:
     after the scoring (losing it), with a message naming neither the option nor the sequence."""
     from endo3r.reconstruct import check_max_frames
 
+    check_network_options(cfg, "endo3r.evaluation.evaluate")  # instant: before the data's checks, as at the load
     try:
         resolve_protocols(cfg.protocol, cfg.protocol_params)
         check_max_frames(cfg.max_frames)

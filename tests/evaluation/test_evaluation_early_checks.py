@@ -62,3 +62,11 @@ def test_a_missing_raw_folder_is_refused_before_the_model_loads(no_model, tmp_pa
 
     with pytest.raises(DataError, match=rf"root={tmp_path / 'gone'}: no such folder"):
         evaluate.main(["dataset=hamlyn", f"root={tmp_path / 'gone'}", "random_init=true", "model=tiny"])
+
+
+def test_a_missing_ckpt_comes_before_the_data(tmp_path, capsys, no_model):
+    # the data lookup (a missing raw folder here) is slower than this instant check, which used to wait for it
+    argv = ["dataset=hamlyn", "frame_source=raw", f"root={tmp_path / 'nowhere'}", f"out={tmp_path / 'ev'}"]
+    assert evaluate.run_cli(evaluate.main, "endo3r.evaluation.evaluate", argv) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "ckpt=<file> is required" in last and "nowhere" not in last

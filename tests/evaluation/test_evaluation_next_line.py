@@ -31,6 +31,7 @@ def test_the_next_line_names_the_out_folder_and_a_hamlyn_run_has_no_pose_table(t
     nxt = next(line for line in printed.splitlines() if line.startswith("next:"))
     # the command's form (make / endo3r / python -m) is next_command's; the folders it ends with are this run's
     one, several = nxt.split("`")[1::2]
-    assert one.endswith(f" {out}") and several.endswith(f" {tmp_path / 'evals'}"), nxt
+    ends = (f" {out}", f"={out}")  # `python -m ... report <out>` or `make report ARGS=<out>` (a clone's own .venv)
+    assert one.endswith(ends) and several.endswith((f" {tmp_path / 'evals'}", f"={tmp_path / 'evals'}")), nxt
     assert "report" in several and "outputs/eval" not in nxt
     assert "### Pose" not in printed and "Pose: not scored, no sequence has ground-truth poses" in printed
