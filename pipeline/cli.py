@@ -129,6 +129,9 @@ def _gc(configs_dir: Path, overrides: list[str], yes: bool) -> int:
         print(f"  {inv}")
     for reason in garbage.skipped:
         print(f"kept (keys unknown): {reason}")
+    for reason in garbage.unmade:
+        # its folders are then judged by the other compositions alone (none reaching the stage: all kept)
+        print(f"no key of it reached (raw data not made yet, so no folder holds its fingerprint): {reason}")
     for folder in garbage.reusable:
         print(f"kept (the next prepare reuses its unchanged units; it goes once that key is finished): {folder}")
     if garbage.uncached:

@@ -13,6 +13,18 @@ are absent here) is left alone, a mix or recorded invocation that does not compo
 of datasets or stages no config mentions are never touched. Deleting the history file (or lines of it) forgets
 those invocations, so their folders become unreachable.
 
+One exception to "keys unknown, keep everything": a generated dataset (its source makes its raw data, e.g. the
+synthetic renderer) of which nothing is made yet (`RawNotReady` while the source lists no unit: its root does not
+exist). Every key holds the raw fingerprint (each file's path, size and mtime), and files rendered later get new
+mtimes, so no folder can be that composition's: it reaches nothing of the dataset, and the folders are judged by
+the other compositions alone (an orphaned key beside a recorded prepare's goes; with no other composition planning
+the dataset, nothing of it is touched). A generated root that is partly made stays kept: the next prepare reuses the
+outputs of its made units from the older folders (pipeline/reuse.py). A real raw root that is missing (a plain
+FileNotFoundError) stays kept too: it may be a disk not mounted here or another machine's path, whose keys come
+back unchanged with it, and what it cached took hours. The one cost: a generated root on a disk that is not mounted
+reads as never rendered; its folders can then go where another composition reaches the stage, and one prepare
+makes them again.
+
 Deleting goes by the writers' lock protocol (`pipeline/units.py`): each key folder is removed holding its stage
 lock exclusive (so no unit can be claimed or the folder promoted meanwhile), its run lock and every unit lock of
 the key exclusive, taken without waiting; a folder whose stage lock, run lock or any unit lock another process
@@ -30,10 +42,10 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.config import PrepareConfig, compose
+from pipeline.config import DatasetConfig, PrepareConfig, compose
 from pipeline.history import compose_invocation, history_path, read_history, strip_mix
 from pipeline.keys import HASH_CACHE_NAME, FileHashCache
-from pipeline.plan import StagePlan, plan_dataset
+from pipeline.plan import RawNotReady, StagePlan, plan_dataset
 from pipeline.reuse import newest_first
 from pipeline.store import (
     KEY_NAME,
@@ -61,6 +73,9 @@ class Garbage:
     """Key folders (finished or partial) no mix reaches, and `.trash-*` leftovers of interrupted deletions."""
     skipped: list[str] = field(default_factory=list)
     """Datasets with cache folders left alone because their current keys could not be computed, with the reason."""
+    unmade: list[str] = field(default_factory=list)
+    """Datasets with cache folders that some composition reaches nothing of, their generated raw data not being made
+    at all (see the module docstring), as `<dataset> (<composition>: <what is missing>)`, sorted."""
     uncached: list[str] = field(default_factory=list)
     """Datasets whose keys could not be computed either but that have nothing under the cache root (nothing to
     keep or delete, so no reason is worth printing), sorted."""
@@ -131,6 +146,7 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
     live: dict[Path, set[str]] = {}
     reusable: set[Path] = set()
     skipped: dict[str, str] = {}
+    unmade: dict[str, str] = {}
     uncached: set[str] = set()
     for label, cfg in comps:
         hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
@@ -138,10 +154,15 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
             try:
                 dplan = plan_dataset(cfg, ds, hashes)
             except Exception as err:  # noqa: BLE001 - unknown keys: keep everything of this dataset
-                if _has_cache_folders(cfg.cache_root / name):
-                    skipped.setdefault(name, f"{label}: {type(err).__name__}: {err}")
-                else:  # e.g. a dataset of the hybrid mix whose raw data is not on this machine: nothing to keep
-                    uncached.add(name)
+                if not _has_cache_folders(cfg.cache_root / name):
+                    uncached.add(name)  # e.g. a dataset of the hybrid mix whose raw data is not on this machine
+                elif isinstance(err, RawNotReady) and _nothing_made(cfg, ds):
+                    unmade.setdefault(name, f"{label}: {err}")
+                else:
+                    why = f"{label}: {type(err).__name__}: {err}"
+                    if isinstance(err, RawNotReady):
+                        why += "; part of it is made: the next prepare reuses those units"
+                    skipped.setdefault(name, why)
                 continue
             can_reuse: set[str] = set()  # stages whose units keep their digests where their inputs did
             for s, plan in dplan.stages.items():
@@ -157,6 +178,7 @@ def find_garbage(configs_dir: Path | str, overrides: list[str] | None = None) ->
     for p in out.reusable:
         live.setdefault(p.parent, set()).add(p.name)
     out.skipped = [f"{k} ({v})" for k, v in sorted(skipped.items())]
+    out.unmade = [f"{k} ({v})" for k, v in sorted(unmade.items()) if k not in skipped]
     out.uncached = sorted(uncached - set(skipped))
     for root, names in sorted(live.items()):
         if root.parent.name in skipped or not root.is_dir():
@@ -190,6 +212,17 @@ def _reuse_donors(plan: StagePlan) -> list[Path]:
                 out.append(folder)
                 break
     return out
+
+
+def _nothing_made(cfg: PrepareConfig, ds: DatasetConfig) -> bool:
+    """Whether a source whose raw data is still to be made (`RawNotReady`) has none of it: it lists no unit, or
+    cannot list any because its root does not exist. Anything else it raises counts as "some of it is made" (keep)."""
+    try:
+        return not cfg.registry.make_source(ds.name, ds.source).units()
+    except FileNotFoundError:
+        return True
+    except Exception:  # noqa: BLE001 - unreadable, e.g. a half-written file: keep the dataset's folders
+        return False
 
 
 def _has_cache_folders(folder: Path) -> bool:
