@@ -27,7 +27,6 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
@@ -67,6 +66,7 @@ from endo3r.options import (
     run_cli,
 )
 from pipeline import stop
+from pipeline.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -816,7 +816,7 @@ class Reconstructor:
         if max_frames is not None:  # cut before the loop: a frame past max_frames is never read (nor counted read)
             frames = itertools.islice(frames, max_frames)
         seen = 0
-        for i, image in enumerate(tqdm(frames, desc="reconstruct", unit="frame", total=total)):
+        for i, image in enumerate(progress_bar(frames, desc="reconstruct", unit="frame", total=total)):
             seen = i + 1
             try:
                 res = self.step(image)

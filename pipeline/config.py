@@ -69,7 +69,8 @@ class PrepareFile:
     workers: int = 1
     """Processes per stage; 1 runs units in this process."""
     progress: bool = True
-    """Show a tqdm bar per stage."""
+    """Show progress bars: per stage over its units and inside units (pipeline/progress.py: a terminal gets tqdm's
+    bars, a log plain lines)."""
     strict_code: bool = False
     """Key each stage also by the sha256 of its code modules' source files (its module + StageSpec.code)."""
 

@@ -32,7 +32,7 @@ _PARENT_POLL_S = 1.0  # how often a pool worker without prctl checks that its pa
 
 
 class Progress(Protocol):
-    """What counts finished units (the runner's tqdm bar or its log lines)."""
+    """What counts finished units (the runner's `progress_bar`: a tqdm bar or a log's lines)."""
 
     def update(self, n: int = 1) -> object: ...
 

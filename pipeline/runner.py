@@ -60,7 +60,6 @@ from pathlib import Path
 
 import yaml
 from omegaconf import OmegaConf
-from tqdm import tqdm
 
 from pipeline import stop
 from pipeline.config import DatasetConfig, PrepareConfig
@@ -81,9 +80,10 @@ from pipeline.plan import (
     unplannable,
 )
 from pipeline.pool import run_pooled
+from pipeline.progress import Bar, progress_bar
 from pipeline.reuse import find_donors, known_without_running, scan_records, unit_digests
 from pipeline.shards import ShardFiles, ShardHold, ShardStart, dead_shard, shard_files
-from pipeline.stage import RAW, UpstreamUnit, stderr_is_tty
+from pipeline.stage import RAW, UpstreamUnit
 from pipeline.store import (
     FAILED_DIR,
     KEY_NAME,
@@ -328,35 +328,13 @@ def _read_partial(plan: StagePlan, units: list[str]) -> dict[str, UnitRecord]:
     return _scan_partial(plan, units, set(), verify=False, dry_run=True)
 
 
-class _UnitLines:
-    """The unit counter where stderr is not a terminal (a SLURM log, a pipe): one plain line per finished unit.
-
-    A tqdm bar there would be redrawn with carriage returns, and the stages' own bars inside a unit would nest below
-    it with cursor moves (`\\x1b[A` in the log); without an open engine bar they draw on line 0 and move nothing."""
-
-    def __init__(self, total: int, initial: int, desc: str, enabled: bool):
-        self.n, self.total, self.desc, self.enabled = initial, total, desc, enabled
-
-    def update(self, k: int = 1) -> None:
-        self.n += k
-        if self.enabled:
-            print(f"{self.desc}: {self.n}/{self.total} units", file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        """Nothing to clear (the counterpart of tqdm's)."""
+def _unit_bar(total: int, initial: int, desc: str, progress: bool) -> Bar:
+    """The engine's counter over a stage's units: a tqdm bar on a terminal; into a log, a line per finished unit
+    (units are coarse: each one done is news), below which the stages' own bars write lines of their own."""
+    return progress_bar(total=total, initial=initial, desc=desc, unit="unit", disable=not progress, every_s=0)
 
 
-def _unit_bar(total: int, initial: int, desc: str, progress: bool) -> tqdm | _UnitLines:
-    """The engine's counter over a stage's units: a tqdm bar on a terminal, else `_UnitLines` (both silent
-    without `progress`)."""
-    if progress and stderr_is_tty():
-        return tqdm(total=total, initial=initial, desc=desc, unit="unit", file=sys.stderr)
-    return _UnitLines(total, initial, desc, progress)
-
-
-def _run_units(
-    tasks: list[UnitTask], workers: int, bar: tqdm | _UnitLines, registry_module: str | None
-) -> list[UnitResult]:
+def _run_units(tasks: list[UnitTask], workers: int, bar: Bar, registry_module: str | None) -> list[UnitResult]:
     """Run the units in this process (workers <= 1) or in worker processes (`pool.run_pooled`).
 
     With workers > 1 even a single unit goes to a worker, so a unit that crashes its process (the resume of a run
@@ -400,9 +378,7 @@ def _suspects(tasks: list[UnitTask]) -> set[str]:
     return set(found)
 
 
-def _pooled(
-    tasks: list[UnitTask], workers: int, bar: tqdm | _UnitLines, registry_module: str | None
-) -> list[UnitResult]:
+def _pooled(tasks: list[UnitTask], workers: int, bar: Bar, registry_module: str | None) -> list[UnitResult]:
     """`pool.run_pooled` of `tasks`, the specs sent by reference where the registry can be imported."""
     if not tasks:
         return []

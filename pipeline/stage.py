@@ -6,7 +6,6 @@ import dataclasses
 import importlib
 import logging
 import re
-import sys
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,7 +52,8 @@ class UnitContext:
     log: logging.Logger
     """Logger to report through."""
     progress: bool = True
-    """Whether to show progress bars (PrepareConfig.progress): pass `disable=not ctx.progress` to tqdm."""
+    """Whether to show progress bars (PrepareConfig.progress): pass `disable=not ctx.progress` to
+    `pipeline.progress.progress_bar`."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -196,11 +196,3 @@ def load_registry(obj: Any) -> Registry:
         if not isinstance(spec, StageSpec) or spec.name != key:
             raise ValueError(f"registry {reg.name!r}: STAGES[{key!r}] must be a StageSpec named {key!r}")
     return reg
-
-
-def stderr_is_tty() -> bool:
-    """Whether stderr (where progress bars go) is a terminal; False for a log file (SLURM), a pipe or a capture."""
-    try:
-        return sys.stderr.isatty()
-    except (AttributeError, ValueError):  # replaced by an object without isatty, or closed
-        return False

@@ -3,16 +3,14 @@ bars a stage draws inside a unit (`frame_bar`) and the weights a learned backend
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from endo3r.backends import require_weights_file
 from endo3r.backends.h5io import FramesH5
 from pipeline import UpstreamUnit
-from pipeline.stage import stderr_is_tty
+from pipeline.progress import Bar, progress_bar
 
 
 def upstream_h5(up: UpstreamUnit, stage: str) -> FramesH5:
@@ -41,14 +39,12 @@ def attr_array(h5: FramesH5, name: str) -> np.ndarray | None:
     return None if value is None else np.asarray(value, dtype=np.float64)
 
 
-def frame_bar(iterable=None, *, total: int | None, desc: str, progress: bool, unit: str = "frame") -> tqdm:
+def frame_bar(iterable=None, *, total: int | None, desc: str, progress: bool, unit: str = "frame") -> Bar:
     """The progress bar of a loop inside a unit (over frames or chunks), below the engine's unit bar.
 
-    Always with a total, so a pass reads `k/n` rather than `0chunk`. On a terminal it takes the next free line (tqdm
-    moves the cursor up and down to redraw it) and is cleared when done. Into a log (stderr not a tty) it draws on
-    line 0, because a nested bar's cursor moves would land in the file as `\\x1b[A` escapes (the engine draws no bar
-    of its own there: it prints a line per finished unit), and its final state stays as a line of the log, so the
-    log shows that the pass ran to `n/n` instead of a bar cleared at `0/n`.
+    Always with a total, so a pass reads `k/n` rather than `0chunk`. On a terminal it takes the next free line and
+    is cleared when done; into a log (stderr not a tty) it writes plain lines and ends with one at `k/n`, so the log
+    shows that the pass ran to `n/n` (`pipeline.progress`).
 
     Args:
         iterable: what to iterate, or None for a manual bar (`update`).
@@ -57,17 +53,7 @@ def frame_bar(iterable=None, *, total: int | None, desc: str, progress: bool, un
         progress: show it (`UnitContext.progress`, the prepare's `progress`).
         unit: what one step is.
     """
-    tty = stderr_is_tty()
-    return tqdm(
-        iterable,
-        total=total,
-        desc=desc,
-        unit=unit,
-        leave=not tty,
-        disable=not progress,
-        position=None if tty else 0,
-        file=sys.stderr,
-    )
+    return progress_bar(iterable, total=total, desc=desc, unit=unit, leave=False, disable=not progress)
 
 
 def imap_frames(fn, items, threads: int, make_state, desc: str, progress: bool, lookahead: int | None = None):

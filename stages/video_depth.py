@@ -36,7 +36,8 @@ from endo3r.backends.video_depth import (
     make_video_depth_backend,
 )
 from pipeline import StageSpec, UnitContext
-from stages._io import frame_bar, stderr_is_tty, upstream_h5, weights_path
+from pipeline.progress import stderr_is_tty
+from stages._io import frame_bar, upstream_h5, weights_path
 
 NAME = "video_depth"
 BACKENDS = ("none", "stereo", "depth_anything_v2", "video_depth_anything")
@@ -138,8 +139,8 @@ def _stereo_labels(sd: FramesH5, size: int, area: np.ndarray | None) -> Callable
 
 def _inner_progress(ctx: UnitContext) -> bool:
     """Whether a network backend may draw its own bar: it nests inside the stage's label bar, which is fine on a
-    terminal, but into a log (stderr not a tty) its cursor moves would be written as escapes; the stage's bar
-    already counts the same frames."""
+    terminal, but into a log (stderr not a tty) its lines would only repeat the count of the stage's bar, which
+    counts the same frames."""
     return ctx.progress and stderr_is_tty()
 
 

@@ -18,13 +18,16 @@ from pipeline.config import config_error_line
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_WEIGHTS = REPO / "endo3r" / "assets" / "demo_tiny.pth"
+BAR = re.compile(r"%\||\d+(/\d+)? \[\d+:\d\d")  # a progress line: tqdm's bar (a terminal) or a log's line
 TINY = ["random_init=true", "model=tiny", "flow=null"]
 
 
 def _one_error_line(err: str, prefix: str) -> str:
     """The single stderr line of an input error, checked to start with `prefix` and carry no traceback."""
     lines = [line.rsplit("\r", 1)[-1] for line in err.split("\n")]  # a tqdm bar redraws its line after \r
-    lines = [line for line in lines if line.strip() and "%|" not in line and not line.startswith(("INFO ", "WARNING "))]
+    lines = [
+        line for line in lines if line.strip() and not BAR.search(line) and not line.startswith(("INFO ", "WARNING "))
+    ]
     lines = [line for line in lines if not line.startswith(("reconstruct:", "Seed set"))]  # a 0-frame bar, Lightning
     assert len(lines) == 1, err
     assert lines[0].startswith(prefix) and "Traceback" not in err, err

@@ -54,13 +54,13 @@ def test_a_reconstruct_run_opens_its_video_once_for_frames_count_and_fps(tmp_pat
     torch.set_num_threads(1)
     video = _video(tmp_path / "clip.avi", 3, 20.0)
     totals: list = []
-    real_tqdm = reconstruct.tqdm
+    real_bar = reconstruct.progress_bar
 
-    def tqdm(it, **kw):  # the progress bar's total is the container's declared count
+    def progress_bar(it, **kw):  # the progress bar's total is the container's declared count
         totals.append(kw.get("total"))
-        return real_tqdm(it, **kw)
+        return real_bar(it, **kw)
 
-    monkeypatch.setattr(reconstruct, "tqdm", tqdm)
+    monkeypatch.setattr(reconstruct, "progress_bar", progress_bar)
     out = tmp_path / "out"
     meta = reconstruct.main([f"input={video}", f"out={out}", *ARGS, PNP])
     assert meta["frames"] == 3

@@ -32,9 +32,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from endo3r.backends import WeightsNotFoundError, require_weights_file
+from pipeline.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -436,7 +436,7 @@ class DepthAnythingV2:
         nh, nw = self._net_size(h, w)
         out = np.empty((T, h, w), np.float32)
         with torch.inference_mode():
-            for i in tqdm(
+            for i in progress_bar(
                 range(0, T, self.batch_size), desc="depth_anything_v2", leave=False, disable=not self.progress or T < 8
             ):
                 batch = [
@@ -586,7 +586,7 @@ def stream_video_windows(
     n_real, exhausted, start = 1, False, 0
     keep = ref = tail = None
     emitted = 0
-    bar = tqdm(desc="video_depth_anything", unit="frame", leave=False, disable=not progress)
+    bar = progress_bar(desc="video_depth_anything", unit="frame", leave=False, disable=not progress)
     try:
         while True:
             while len(buf) < VDA_INFER_LEN and not exhausted:

@@ -35,13 +35,13 @@ from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
-from tqdm import tqdm
 
 from endo3r import paths
 from endo3r.cli import error_line, prepare_line
 from endo3r.data._common import check_K
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
 from pipeline.config import did_you_mean
+from pipeline.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -477,7 +477,7 @@ def check_dataset(
     source: dict | None = None,
     exclude: list[str] | None = None,
 ) -> tuple[list[SequenceReport], DatasetIssue | None]:
-    """Open one dataset as the evaluation does and check every sequence (tqdm bar over sequences).
+    """Open one dataset as the evaluation does and check every sequence (a progress bar over sequences).
 
     `source` (the resolved `source:` of a composed prepare config, with its overrides) replaces the yaml's root and
     options; `root` (when given) replaces the root of either; `exclude` (that config's `datasets.<id>.exclude`)
@@ -534,7 +534,7 @@ def check_dataset(
                 note.message = f"{note.message}; {left_out}"
     except (DataError, ValueError, OSError) as err:
         return [], DatasetIssue(dataset, str(err))
-    reports = [check_sequence(s, frames) for s in tqdm(seqs, desc=f"check {dataset}", unit="seq")]
+    reports = [check_sequence(s, frames) for s in progress_bar(seqs, desc=f"check {dataset}", unit="seq")]
     for r in reports:  # the config's dataset id (scared_test), not the adapter's (scared): the table names what to fix
         r.dataset = dataset
     return reports, note

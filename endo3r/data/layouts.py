@@ -36,7 +36,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import tifffile
-from tqdm import tqdm
 
 from endo3r.backends.omni import cam2world, scaled
 from endo3r.data._common import invert_rigid, rotation_to_quat, write_image_rgb
@@ -44,6 +43,7 @@ from endo3r.data._render_camera import pixel_rays
 from endo3r.data._video import write_video
 from endo3r.data.schema import OmniCamera
 from endo3r.data.synthetic import SyntheticClip
+from pipeline.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ def _stacked(clip: SyntheticClip):
 
 def _progress(n: int, what: str, progress: bool):
     # A short clip writes in a blink: its bar would only clutter test output.
-    return tqdm(range(n), desc=what, leave=False, disable=not progress or n < 50)
+    return progress_bar(range(n), desc=what, leave=False, disable=not progress or n < 50)
 
 
 def left_pointmap(clip: SyntheticClip, t: int) -> np.ndarray:

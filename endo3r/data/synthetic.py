@@ -35,9 +35,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from endo3r.data.schema import DataError, StereoCalibration
+from pipeline.progress import progress_bar
 from pipeline.units import process_alive
 
 logger = logging.getLogger(__name__)
@@ -313,7 +313,7 @@ def generate(cfg: SyntheticConfig, progress: bool = False) -> SyntheticClip:
 
     Args:
         cfg: the clip parameters.
-        progress: show a tqdm bar over frames.
+        progress: show a progress bar over frames.
 
     Returns:
         The clip with all its ground truth.
@@ -328,7 +328,7 @@ def generate(cfg: SyntheticConfig, progress: bool = False) -> SyntheticClip:
     occlusion = np.empty((max(T - 1, 0), H, W), bool)
     timestamps = np.empty(T, np.float64)
     frames = iter_frames(cfg)
-    for fr in tqdm(frames, total=T, desc="synthetic frames", disable=not progress, unit="frame"):
+    for fr in progress_bar(frames, total=T, desc="synthetic frames", disable=not progress, unit="frame"):
         i = fr.index
         left[i], right[i], depth[i], T_wc[i], dynamic[i] = fr.left, fr.right, fr.depth, fr.T_wc, fr.dynamic
         timestamps[i] = fr.timestamp

@@ -57,7 +57,6 @@ from typing import Protocol
 import cv2
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
-from tqdm import tqdm
 
 from endo3r import paths
 from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
@@ -88,6 +87,7 @@ from endo3r.model.checkpoint import LoadReport
 from endo3r.options import ReconstructorOptions, check_network_options, parse_options, run_cli
 from endo3r.provenance import provenance
 from pipeline import stop
+from pipeline.progress import progress_bar
 from pipeline.store import first_few
 
 logger = logging.getLogger(__name__)
@@ -542,7 +542,7 @@ def evaluate_sequences(
     per_seq: dict[str, SequenceEval] = {}
     depth_by_proto: dict[str, list[SequenceDepthResult]] = {n: [] for n in names}
     failed: dict[str, str] = {}
-    for seq in tqdm(sequences, desc="evaluate", unit="seq"):
+    for seq in progress_bar(sequences, desc="evaluate", unit="seq"):
         try:
             res, depth = evaluate_sequence_prediction(
                 seq, predictor, names, max_frames, dataset, protocol_params, snippet_length
@@ -628,7 +628,7 @@ def measure_fps(reconstructor, images: list[np.ndarray], warmup: int = FPS_WARMU
     reconstructor.reset()
     parts = {"network": 0.0, "cameras": 0.0, "memory_observe": 0.0}
     elapsed = 0.0
-    for k, image in enumerate(tqdm(images, desc="fps", unit="frame")):
+    for k, image in enumerate(progress_bar(images, desc="fps", unit="frame")):
         t0 = reconstructor._clock()
         reconstructor.step(image)
         dt = reconstructor._clock() - t0

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
+
+from pipeline.progress import progress_bar
 
 from endo3r.export.staging import check_folder_target
 
@@ -132,7 +133,7 @@ def build_reconstruction(
     if xyz is not None:
         xyz, cols = _points(xyz, rgb, "build_reconstruction")
         track = pycolmap.Track()
-        for p, c in zip(tqdm(xyz, desc="colmap points", unit="pt", leave=False), cols, strict=True):
+        for p, c in zip(progress_bar(xyz, desc="colmap points", unit="pt", leave=False), cols, strict=True):
             rec.add_point3D(p, track, c)
     return rec
 
@@ -188,7 +189,7 @@ def write_points3D_text(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | Non
         # One %-format of a repeated row template over a flat tuple per chunk: a Python call per chunk, not per row.
         row = "%d %.17g %.17g %.17g %d %d %d %.17g \n"
         ids = np.arange(1, n + 1, dtype=np.int64)
-        for a in tqdm(range(0, n, _TEXT_CHUNK), desc="points3D.txt", unit="chunk", leave=False):
+        for a in progress_bar(range(0, n, _TEXT_CHUNK), desc="points3D.txt", unit="chunk", leave=False):
             b = min(a + _TEXT_CHUNK, n)
             table = np.empty((b - a, 8), dtype=object)
             table[:, 0] = ids[a:b].tolist()

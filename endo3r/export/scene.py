@@ -51,11 +51,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from endo3r.cli import run_guarded
 from endo3r.data._common import _SIGNATURES, check_K
 from endo3r.export.staging import OUTPUT_ERRNOS, check_file_target, check_folder_target, output_error, path_kind
+from pipeline.progress import progress_bar
 from pipeline.stop import Terminated
 from pipeline.store import first_few
 
@@ -395,7 +395,7 @@ def write_masks(folder: Path, mask: np.ndarray | None, file_names: Iterable[str]
     from endo3r.export.writer import _png_bytes, _replace_bytes
 
     data = _png_bytes(mask.astype(np.uint8) * 255, folder)  # one mask for every frame: encoded once
-    for name in tqdm(list(file_names), desc="fov masks", unit="file", leave=False):
+    for name in progress_bar(list(file_names), desc="fov masks", unit="file", leave=False):
         _replace_bytes(folder / name, data)
     return folder
 

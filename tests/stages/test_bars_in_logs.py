@@ -1,5 +1,6 @@
-"""Progress bars written into a log (stderr not a terminal, as under SLURM) carry no cursor escapes, the engine
-counts units in plain lines there, and every video_depth pass has a total (never `0chunk [00:00, ?chunk/s]`)."""
+"""Progress bars written into a log (stderr not a terminal, as under SLURM) are plain lines, with no carriage
+returns or cursor escapes, the engine counts units in a line per unit there, and every video_depth pass has a total
+(never `0chunk [00:00, ?chunk/s]`)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,10 @@ import sys
 from pathlib import Path
 
 from _prepare_overrides import synthetic_overrides
-from tqdm import tqdm
 
 from pipeline import runner
 from pipeline.config import compose
+from pipeline.progress import progress_bar
 from stages._io import frame_bar
 
 REPO = Path(__file__).resolve().parents[2]
@@ -19,7 +20,7 @@ UP = "\x1b[A"  # tqdm's cursor-up: how a nested bar redraws its line on a termin
 
 
 def _nested(desc: str) -> None:
-    with tqdm(total=2, desc="outer", file=sys.stderr) as outer:
+    with progress_bar(total=2, desc="outer", every_s=0) as outer:
         for _ in frame_bar(range(3), total=3, desc=desc, progress=True):
             pass
         outer.update(2)
@@ -28,21 +29,19 @@ def _nested(desc: str) -> None:
 def test_a_nested_frame_bar_moves_the_cursor_only_on_a_terminal(capsys, monkeypatch):
     _nested("into a log")
     err = capsys.readouterr().err
-    assert "into a log" in err and "0/3" in err  # the bar was drawn
-    assert UP not in err
+    assert err.splitlines() == [line for line in err.split("\n") if line]  # whole lines, nothing blank
+    assert "into a log: 100% 3/3 [" in err and "outer: 100% 2/2 [" in err  # each bar's final state is a line
+    assert UP not in err and "\r" not in err
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)  # the same code on a terminal nests with cursor moves
     _nested("on a terminal")
     assert UP in capsys.readouterr().err
 
 
-def test_a_prepare_into_a_log_has_no_cursor_escapes_and_totals_on_every_bar(tmp_path, capfd):
+def test_a_prepare_into_a_log_is_plain_lines_with_totals_on_every_bar(tmp_path, capfd):
     import torch
 
-    from stages import GenerateConfig, generate_synthetic
-
     torch.set_num_threads(1)
-    raw = tmp_path / "raw"
-    generate_synthetic(raw, GenerateConfig(sequences=2, frames=3, width=48, height=32), progress=False)
+    raw = tmp_path / "raw"  # rendered by the prepare, whose renderer draws a bar too
     cfg = compose(
         REPO / "configs",
         synthetic_overrides(
@@ -53,10 +52,11 @@ def test_a_prepare_into_a_log_has_no_cursor_escapes_and_totals_on_every_bar(tmp_
     res = runner.prepare(cfg, runner.RunOptions())
     err = capfd.readouterr().err
     assert res.ok, [(o.stage, o.state, o.message, o.failed) for o in res.outcomes]
-    assert UP not in err
+    assert UP not in err and "\r" not in err and "\n\n" not in err
+    assert "synthetic frames: 100% 3/3 [" in err
     # the engine's unit counter is one plain line per unit here
-    assert "rectify[synthetic]: 1/2 units\n" in err and "pack[synthetic]: 2/2 units\n" in err
+    assert "rectify[synthetic]: 50% 1/2 [" in err and "pack[synthetic]: 100% 2/2 [" in err
     # each video_depth pass of the stereo backend ends as a line of the log at 3/3 frames, none a bare count
     for desc in ("median 1/2", "median 2/2", "write"):
-        assert re.search(rf"video_depth sequence_0000 {desc}: 100%\|[^|]*\| 3/3 \[[^\n]*\n", err), desc
+        assert re.search(rf"video_depth sequence_0000 {desc}: 100% 3/3 \[[^\n]*\n", err), desc
     assert not re.search(r"\d+chunk \[", err)
