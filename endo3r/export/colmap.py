@@ -28,9 +28,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from pipeline.progress import progress_bar
-
 from endo3r.export.staging import check_folder_target
+from pipeline.progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
