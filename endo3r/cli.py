@@ -147,8 +147,12 @@ def run_guarded(call: Callable[[], Any], prog: str, own_prog: str | None = None)
     return result if isinstance(result, int) else 0
 
 
-PYTHON_MODULES = {"pipeline.cli": "pipeline"}
-"""Modules whose `python -m` form is another name (the engine's `__main__` is the package's)."""
+PYTHON_MODULES = {"pipeline.cli": "endo3r.cli"}
+"""Modules whose `python -m` form is another name: the engine's commands run as `endo3r.cli`'s, which passes the
+project's configs folder (`python -m pipeline` reads ./configs, whatever ENDO3R_CONFIGS or the install says)."""
+
+MIX_TARGETS = {"prepare": "prepare-data", "check": "check-data"}
+"""Commands whose Makefile target passes `mix=$(MIX)` itself (so `make_target` does not take it) -> the target."""
 
 _PLAIN_ARG = re.compile(r"[\w@%+=:,./<>*-]+")  # needs no shell quoting; `<id>` placeholders and globs stay readable
 _MAKE_PLAIN = re.compile(r"[\w@%+=:,./-]+")  # one word no shell expands: ARGS=<it> needs no quotes
@@ -226,13 +230,40 @@ def display_path(path: str | Path) -> str:
     return str(p)
 
 
+def uses_make(target: str | None, words: str, cwd: str | Path | None = None) -> bool:
+    """Whether a hint is written as `make <target> ...` (else `endo3r <command>` / `<python> -m <module>`): the one
+    rule of every `next:` line and hint.
+
+    Make only where `target` is a rule of the working folder's Makefile and this interpreter is that folder's own
+    `.venv`: from any other environment `make` would first create `.venv` and pip-install the project (torch
+    included) and then run that install, not the one the user ran. Never when the argument words hold a `$`, which
+    make expands inside ARGS (`$HOME` would lose its `$H`).
+
+    Args:
+        target: the Makefile target running the command (`make_target`, `MIX_TARGETS`), None where there is none.
+        words: the arguments as the line will show them.
+        cwd: the folder the user runs it from; None = the current one.
+    """
+    return target is not None and "$" not in words and _runs_from(Path(cwd or os.getcwd()) / ".venv")
+
+
+def _plain_form(command: str, rendered: str) -> str:
+    """`endo3r <command> ...` when the script is on PATH, else `<python> -m <module> ...` of this interpreter."""
+    module, lead, _ = COMMANDS[command]
+    if shutil.which("endo3r"):
+        head = f"endo3r {command}"
+    else:
+        head = " ".join([_python(), "-m", PYTHON_MODULES.get(module, module), *lead])
+    return f"{head} {rendered}" if rendered else head
+
+
 def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str:
     """A project command as the user can run it from here, for `next:` hints.
 
-    `make <target> ARGS="..."` in a clone run from its own `.venv` (the working folder's Makefile has a target
-    running the command; from another environment make would create and install `.venv` first), else
-    `endo3r <command> ...` when the `endo3r` script is on PATH, else `<python> -m <module> ...` (after `make install`
-    the script sits in .venv/bin, which need not be on PATH).
+    `make <target> ARGS="..."` where `uses_make` says so (the working folder's Makefile has a target running the
+    command and this interpreter is the folder's own `.venv`), else `endo3r <command> ...` when the `endo3r` script
+    is on PATH, else `<python> -m <module> ...` (after `make install` the script sits in .venv/bin, which need not be
+    on PATH).
 
     Args:
         command: a `COMMANDS` name.
@@ -249,10 +280,8 @@ def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str
     if command not in COMMANDS:
         raise ValueError(f"unknown command {command!r}; expected one of {sorted(COMMANDS)}")
     rendered = " ".join(_shell_arg(str(a)) for a in args)
-    here = Path(cwd or os.getcwd())
-    target = make_target(command, here / "Makefile")
-    # make expands `$` inside ARGS (`$HOME`, `$(x)`): such arguments get the plain command form
-    if target is not None and _runs_from(here / ".venv") and "$" not in rendered:
+    target = make_target(command, Path(cwd or os.getcwd()) / "Makefile")
+    if uses_make(target, rendered, cwd):
         if not rendered:
             return f"make {target}"
         # make hands ARGS to a shell again, so the words keep their quoting inside the outer quotes
@@ -263,30 +292,33 @@ def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str
         else:
             outer = shlex.quote(rendered)
         return f"make {target} ARGS={outer}"
-    module, lead, _ = COMMANDS[command]
-    if shutil.which("endo3r"):
-        head = f"endo3r {command}"
-    else:
-        head = " ".join([_python(), "-m", PYTHON_MODULES.get(module, module), *lead])
-    return f"{head} {rendered}" if rendered else head
+    return _plain_form(command, rendered)
 
 
-def prepare_line(mix: str, args: Iterable[str] = (), cwd: str | Path | None = None) -> str:
-    """The prepare command of `mix` with the prepare arguments `args`, as the user can run it from here: `make
-    prepare-data MIX=<mix> ARGS='...'` in a clone (its Makefile has the target; the recipe passes mix= itself, so
-    `next_command` cannot build it), else `endo3r prepare mix=<mix> ...`, or `<python> -m endo3r.cli prepare ...`
-    without the script on PATH."""
+def mix_line(command: str, mix: str, args: Iterable[str] = (), cwd: str | Path | None = None) -> str:
+    """A `MIX_TARGETS` command of `mix` with the arguments `args`, as the user can run it from here: `make
+    <target> MIX=<mix> ARGS='...'` where `uses_make` says so (the recipe passes mix= itself, so `next_command`
+    cannot build it), else `endo3r <command> mix=<mix> ...`, or `<python> -m endo3r.cli <command> ...` without the
+    script on PATH."""
     args = [str(a) for a in args]
+    target = MIX_TARGETS[command]
     try:
         lines = (Path(cwd or os.getcwd()) / "Makefile").read_text(errors="replace").splitlines()
     except OSError:
         lines = []
+    if not any((m := _TARGET.match(line)) and m.group(1) == target for line in lines):
+        target = None
     make_args = shlex.quote(shlex.join(args)) if args else ""
-    # make expands `$` inside ARGS (`$HOME` would lose its `$H`): such arguments get the plain command form
-    if "$" not in make_args and any((m := _TARGET.match(line)) and m.group(1) == "prepare-data" for line in lines):
-        return f"make prepare-data MIX={mix}" + (f" ARGS={make_args}" if args else "")
-    head = "endo3r prepare" if shutil.which("endo3r") else f"{_python()} -m endo3r.cli prepare"
-    return " ".join([head, shlex.quote(f"mix={mix}"), *(_shell_arg(a) for a in args)])
+    if uses_make(target, make_args, cwd):
+        return f"make {target} MIX={mix}" + (f" ARGS={make_args}" if args else "")
+    return _plain_form(command, " ".join([shlex.quote(f"mix={mix}"), *(_shell_arg(a) for a in args)]))
+
+
+def prepare_line(mix: str, args: Iterable[str] = (), cwd: str | Path | None = None) -> str:
+    """The prepare command of `mix` with the prepare arguments `args`, as the user can run it from here
+    (`mix_line`): `make prepare-data MIX=<mix> ARGS='...'` in a clone run from its own `.venv`, else `endo3r prepare
+    mix=<mix> ...`, or `<python> -m endo3r.cli prepare ...` without the script on PATH."""
+    return mix_line("prepare", mix, args, cwd)
 
 
 def takes_prog(entry: Callable[..., Any]) -> bool:

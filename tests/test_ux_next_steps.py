@@ -1,6 +1,6 @@
-"""`next:` hints in the form the user can run: `make <target> ARGS=...` in a clone, `endo3r <cmd>` when the script
-is on PATH, else `<python> -m <module>`; the generator's hint names the shipped weights; a training launch says
-once which checkpoint it resumes."""
+"""`next:` hints in the form the user can run: `make <target> ARGS=...` in a clone run from its own `.venv`,
+`endo3r <cmd>` when the script is on PATH, else `<python> -m <module>` (one rule, `endo3r.cli.uses_make`, for every
+hint); the generator's hint names the shipped weights; a training launch says once which checkpoint it resumes."""
 
 import logging
 import os
@@ -12,9 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from endo3r.cli import COMMANDS, display_path, make_target, next_command
-
-REPO = Path(__file__).resolve().parents[1]
+from endo3r.cli import COMMANDS, display_path, make_target, mix_line, next_command, prepare_line
+from tests._hints import REPO, clone_folder
 
 MAKEFILE = """\
 PY := .venv/bin/python
@@ -82,8 +81,9 @@ def test_python_module_form_without_the_script(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", _path_with(tmp_path, script=False))
     monkeypatch.chdir(tmp_path)  # the interpreter lies outside it: named by its full path
     assert next_command("view", "outputs/x") == f"{sys.executable} -m endo3r.export.view outputs/x"
-    # the engine runs as `python -m pipeline <subcommand>`
-    assert next_command("prepare", "mix=hybrid") == f"{sys.executable} -m pipeline prepare mix=hybrid"
+    # the engine's commands run through endo3r.cli, which passes the project's configs (`python -m pipeline` reads
+    # ./configs), as `endo3r prepare` does
+    assert next_command("prepare", "mix=hybrid") == f"{sys.executable} -m endo3r.cli prepare mix=hybrid"
     with pytest.raises(ValueError, match="unknown command 'vew'"):
         next_command("vew")
 
@@ -104,19 +104,27 @@ def test_display_path_is_relative_inside_the_working_folder(tmp_path, monkeypatc
     assert display_path("/elsewhere/x.pth") == "/elsewhere/x.pth"
 
 
-def test_mono_generator_hint_runs_the_shipped_weights_in_a_clone(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("own_venv", [True, False])
+def test_mono_generator_hint_runs_the_shipped_weights(own_venv, tmp_path, monkeypatch, capsys):
     from endo3r.data.synthetic import main
     from endo3r.demo import demo_weights_path
 
-    monkeypatch.chdir(REPO)  # a clone: the hint is a make line
+    # a clone: run from its own .venv the hint is a make line; from another environment (make would build .venv and
+    # install torch first) it runs this interpreter
+    monkeypatch.chdir(clone_folder(tmp_path, own_venv))
+    monkeypatch.setenv("PATH", _path_with(tmp_path, script=False))
     out = tmp_path / "mono"
     video = main(["--out", str(out), "--layout", "mono", "--frames", "3", "--width", "80", "--height", "64"])
     (hint,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("next: ")]
     words = shlex.split(hint[len("next: ") :])
-    assert words[:2] == ["make", "reconstruct"]
-    args = shlex.split(words[2][len("ARGS=") :])
+    if own_venv:
+        assert words[:2] == ["make", "reconstruct"] and len(words) == 3
+        args = shlex.split(words[2][len("ARGS=") :])
+    else:
+        assert words[:3] == [sys.executable, "-m", "endo3r.reconstruct"]
+        args = words[3:]
     assert args == [f"input={video}", f"ckpt={display_path(demo_weights_path())}", f"out={out / 'reconstruction'}"]
-    assert (REPO / args[1][len("ckpt=") :]).resolve() == demo_weights_path().resolve()
+    assert Path(args[1][len("ckpt=") :]).resolve() == demo_weights_path().resolve()
     assert not any("random_init" in a for a in args)
 
 
@@ -144,21 +152,53 @@ def test_a_resumed_launch_names_its_checkpoint_once(tmp_path, monkeypatch, caplo
     assert not [r for r in caplog.records if r.getMessage().startswith("resume checkpoint:")]
 
 
-def test_the_prepare_line_is_the_make_target_in_a_clone_and_the_script_elsewhere(tmp_path, monkeypatch):
-    from endo3r.cli import prepare_line
-
+def test_the_prepare_line_is_the_make_target_in_a_clone_run_from_its_venv_and_the_script_elsewhere(
+    tmp_path, monkeypatch
+):
+    clone = clone_folder(tmp_path, own_venv=True)
     args = ["--datasets", "scared", "datasets.scared.source.root=my data"]
-    assert prepare_line("hybrid", args, cwd=REPO) == (
+    assert prepare_line("hybrid", args, cwd=clone) == (
         "make prepare-data MIX=hybrid ARGS='--datasets scared '\"'\"'datasets.scared.source.root=my data'\"'\"''"
     )
-    assert prepare_line("synthetic", cwd=REPO) == "make prepare-data MIX=synthetic"
+    assert prepare_line("synthetic", cwd=clone) == "make prepare-data MIX=synthetic"
     # outside a clone `make prepare-data` has no rule: the script, with the keys as prepare takes them
     monkeypatch.setenv("PATH", _path_with(tmp_path, script=True))
     line = prepare_line("hybrid", args, cwd=tmp_path)
     assert line == "endo3r prepare mix=hybrid --datasets scared 'datasets.scared.source.root=my data'"
     assert shlex.split(line)[2:] == ["mix=hybrid", *args]
     # make would expand the `$H` of `$HOME` inside ARGS to nothing: in a clone too, such a line is the plain command
-    dollar = prepare_line("synthetic", ["datasets.scared.source.root=$HOME/raw"], cwd=REPO)
+    dollar = prepare_line("synthetic", ["datasets.scared.source.root=$HOME/raw"], cwd=clone)
     assert dollar == "endo3r prepare mix=synthetic 'datasets.scared.source.root=$HOME/raw'"
     monkeypatch.setenv("PATH", str(tmp_path / "bin_with") + "_missing")
     assert prepare_line("hybrid", cwd=tmp_path).endswith(" -m endo3r.cli prepare mix=hybrid")
+
+
+def test_a_clone_without_its_own_venv_gets_every_hint_for_this_interpreter(tmp_path, monkeypatch):
+    """`make` there would create .venv and pip-install the project (torch included) before running another install:
+    the prepare, check and `next:` lines all name the running interpreter instead, the same rule as `next_command`."""
+    clone = clone_folder(tmp_path, own_venv=False)
+    monkeypatch.setenv("PATH", _path_with(tmp_path, script=False))
+    assert make_target("view", clone / "Makefile") == "view"  # the rule exists: only the environment decides
+    args = ["--datasets", "scared", "datasets.scared.source.root=my data"]
+    line = prepare_line("hybrid", args, cwd=clone)
+    assert shlex.split(line) == [sys.executable, "-m", "endo3r.cli", "prepare", "mix=hybrid", *args]
+    assert mix_line("check", "hybrid", cwd=clone) == f"{sys.executable} -m endo3r.data.check mix=hybrid"
+    assert next_command("view", "outputs/demo", cwd=clone) == f"{sys.executable} -m endo3r.export.view outputs/demo"
+    # the same clone run from its own .venv: the make forms
+    (clone / ".venv").symlink_to(sys.prefix)
+    assert prepare_line("hybrid", cwd=clone) == "make prepare-data MIX=hybrid"
+    assert mix_line("check", "hybrid", ["frames=all"], cwd=clone) == "make check-data MIX=hybrid ARGS=frames=all"
+    assert next_command("view", "outputs/demo", cwd=clone) == "make view ARGS=outputs/demo"
+
+
+def test_the_repository_makefile_runs_the_mix_targets_commands():
+    """`MIX_TARGETS` names the rules whose recipe runs the command's `python -m` form with `mix=$(MIX)`, then ARGS."""
+    from endo3r.cli import MIX_TARGETS, PYTHON_MODULES
+
+    lines = (REPO / "Makefile").read_text().splitlines()
+    for command, target in MIX_TARGETS.items():
+        (at,) = [i for i, line in enumerate(lines) if line.startswith(f"{target}:")]
+        recipe = " ".join(lines[at + 1].split())
+        module, lead, _ = COMMANDS[command]
+        assert recipe.startswith(" ".join(["$(PY)", "-m", PYTHON_MODULES.get(module, module), *lead])), recipe
+        assert "mix=$(MIX)" in recipe and recipe.endswith(" $(ARGS)"), recipe

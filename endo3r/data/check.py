@@ -17,7 +17,8 @@ Each dataset is opened exactly as the evaluation opens it (`endo3r.evaluation.ev
 dataset yaml's adapter, `source.root` with `${oc.env:ENDO3R_RAW,...}`, `source.options`), and every sequence is
 streamed through its adapter; the selected frames (`frames=ends`: the first and last, `all`, or every N-th) get
 the full checks of `check_sequence`. One table is printed (dataset | sequence | frames | size | has | status), then
-"N of M sequences ok" and the `make prepare-data` command to run next: with every prepare override given, and for a
+"N of M sequences ok" and the `make prepare-data` command to run next (`endo3r.cli.prepare_line`: the make form in a
+clone run from its own `.venv`, else this interpreter's): with every prepare override and run flag given, and for a
 generated dataset whose root was rendered with other settings than its config asks for (its `generate.json`), the
 overrides that match them (a note in the table says so). That command is composed and planned before it is printed
 (reading only), so a command that cannot work is never printed as the next one. Exit status 0 when everything is ok,
@@ -37,7 +38,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from endo3r import paths
-from endo3r.cli import error_line, prepare_line
+from endo3r.cli import error_line, mix_line, prepare_line
+from endo3r.cli import next_command as project_command
 from endo3r.data._common import check_K
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
 from pipeline.config import did_you_mean
@@ -300,7 +302,8 @@ def _mixes_hint(datasets: list[str], configs_dir: Path) -> str:
     if not found:
         return ""
     listing = f" (the mixes listing it: {', '.join(found)})" if len(found) > 1 else ""
-    return f"; check it with the mix that prepares it: mix={found[0]} (make check-data MIX={found[0]}){listing}"
+    command = mix_line("check", found[0])
+    return f"; check it with the mix that prepares it: mix={found[0]} ({command}){listing}"
 
 
 def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
@@ -575,15 +578,17 @@ def next_command(
     only: bool = True,
     overrides: Iterable[str] = (),
 ) -> str:
-    """The `make prepare-data` command that prepares what was checked (`only`: just `datasets` of the mix), with
-    the prepare `overrides` (in order; prepare's run flags may be among them) after the root override."""
+    """The `make prepare-data` command (`endo3r.cli.prepare_line`) that prepares what was checked (`only`: just
+    `datasets` of the mix), with the prepare `overrides` (in order; prepare's run flags may be among them) after the
+    root override."""
     args: list[str] = []
     if mix is None:
         mix = _common_mix(datasets, configs_dir)
         if mix is None:
+            evaluate = project_command("eval", "dataset=<id>", "...")
             return (
                 f"nothing to prepare: no mix in {Path(configs_dir) / 'mixes'} lists {', '.join(datasets)} (add them to "
-                "one; a dataset no mix lists is evaluated on its raw frames: make eval ARGS='dataset=<id> ...')"
+                f"one; a dataset no mix lists is evaluated on its raw frames: {evaluate})"
             )
     if only:
         args += ["--datasets", ",".join(datasets)]

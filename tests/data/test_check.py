@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from _clips import H, T, W
 
+from endo3r.cli import mix_line, prepare_line
 from endo3r.data.check import check_dataset, check_sequence, frame_selection, main
 from endo3r.data.layouts import write_layout
 from endo3r.data.schema import Frame, Sequence
@@ -215,14 +216,15 @@ def test_mix_ok_and_missing_root_reported(scared_root, clip_rect, tmp_path, monk
     assert main(["mix=both", f"configs_dir={cfg}"]) == 0
     assert _snapshot(tmp_path) == before  # read-only: nothing written, touched or removed
     out = capsys.readouterr().out
-    assert "4 of 4 sequences ok" in out and "make prepare-data MIX=both" in out
+    assert "4 of 4 sequences ok" in out and f"next: {prepare_line('both')}\n" in out
     hamlyn = [line for line in out.splitlines() if line.startswith("hamlyn")]
     assert len(hamlyn) == 1 and "rectified01" in hamlyn[0] and "rectified stereo" in hamlyn[0]
     assert f"{W}x{H}" in hamlyn[0] and hamlyn[0].rstrip().endswith("ok")
 
     assert main(["mix=both", "dataset=hamlyn", f"configs_dir={cfg}"]) == 0
     out = capsys.readouterr().out
-    assert "1 of 1 sequences ok" in out and "make prepare-data MIX=both ARGS='--datasets hamlyn'" in out
+    next_line = f"next: {prepare_line('both', ['--datasets', 'hamlyn'])}\n"
+    assert "1 of 1 sequences ok" in out and next_line in out
     # no baseline (no extrinsics file, no option): rectify refuses the pair, so check-data does not call it ok
     (raw / "hamlyn" / "rectified01" / "extrinsics.txt").unlink()
     assert main(["mix=both", "dataset=hamlyn", f"configs_dir={cfg}"]) == 1
@@ -297,8 +299,9 @@ def test_a_mono_video_short_within_its_count_slack_is_ok(clip, tmp_path, monkeyp
 
 def test_a_dataset_outside_the_mix_names_the_mix_that_prepares_it():
     # `make check-data ARGS=dataset=scared` runs with the Makefile's MIX=synthetic: say which mix to pass instead
-    with pytest.raises(ValueError, match=r"does not list \['scared'\].*mix=hybrid \(make check-data MIX=hybrid\)"):
+    with pytest.raises(ValueError, match=r"does not list \['scared'\].*mix=hybrid") as raised:
         main(["mix=synthetic", "dataset=scared"])
+    assert f"mix=hybrid ({mix_line('check', 'hybrid')})" in str(raised.value)  # the form the user can run here
     with pytest.raises(ValueError, match=r"no .*hybird\.yaml \(did you mean 'hybrid'\?\); known mixes"):
         main(["mix=hybird"])
 

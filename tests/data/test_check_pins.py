@@ -15,6 +15,8 @@ from _clips import H, T, W
 from test_adapter_labels_review import _c3vd
 from test_check import MemorySequence, _configs, memory_sequence
 
+from endo3r.cli import next_command as project_command
+from endo3r.cli import prepare_line
 from endo3r.data import check
 from endo3r.data.check import (
     check_dataset,
@@ -140,10 +142,12 @@ def test_without_a_mix_the_next_command_uses_the_first_mix_by_name_listing_every
         entries = ", ".join(f"{{name: {d}, weight: 1}}" for d in datasets)
         (cfg / "mixes" / f"{name}.yaml").write_text(f"datasets: [{entries}]\n")
     # `aa` sorts first but lacks scared; of the three listing both, `all` sorts first
-    assert next_command(None, ["scared", "hamlyn"], None, cfg) == (
-        "make prepare-data MIX=all ARGS='--datasets scared,hamlyn'"
-    )
-    assert next_command(None, ["c3vd"], None, cfg).startswith("nothing to prepare: no mix in")
+    want = prepare_line("all", ["--datasets", "scared,hamlyn"])
+    assert next_command(None, ["scared", "hamlyn"], None, cfg) == want
+    nothing = next_command(None, ["c3vd"], None, cfg)
+    # the evaluation it suggests instead, in the form the user can run here
+    evaluate = project_command("eval", "dataset=<id>", "...")
+    assert nothing.startswith("nothing to prepare: no mix in") and nothing.endswith(f"raw frames: {evaluate})")
 
 
 def test_datasets_flag_followed_by_another_flag_has_no_value():

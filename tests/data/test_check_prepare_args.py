@@ -5,7 +5,6 @@ config asks for, it carries the overrides that match the rendered sequences."""
 from __future__ import annotations
 
 import json
-import shlex
 from pathlib import Path
 
 import pytest
@@ -13,6 +12,7 @@ import pytest
 from endo3r.data.check import PREPARE_RUN_FLAGS, main, split_arguments
 from pipeline.cli import main as pipeline_main
 from stages import GenerateConfig, generate_synthetic
+from tests._hints import prepare_words
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "configs"
@@ -33,18 +33,9 @@ def _next_line(out: str) -> str:
     return line.removeprefix("next: ")
 
 
-def _prepare_args(command: str) -> tuple[str, list[str]]:
-    """(MIX, the ARGS words) of a printed `make prepare-data MIX=<m> ARGS='...'`."""
-    words = shlex.split(command)
-    assert words[:2] == ["make", "prepare-data"], command
-    mix = words[2].removeprefix("MIX=")
-    args = shlex.split(words[3].removeprefix("ARGS=")) if len(words) > 3 else []
-    return mix, args
-
-
 def _dry_run_plans(command: str, cache: Path, capsys) -> None:
     """The printed command, as a dry run into `cache`, plans every stage (exit 0, nothing failed)."""
-    mix, args = _prepare_args(command)
+    mix, args = prepare_words(command)
     code = pipeline_main(
         ["prepare", "--configs-dir", str(CONFIGS), f"mix={mix}", f"cache_root={cache}", *args, "--dry-run"]
     )
@@ -57,7 +48,7 @@ def test_dataset_root_form_gets_the_overrides_of_the_rendered_settings(debug_roo
     out = capsys.readouterr().out
     assert f"{debug_root} was rendered with " in out and "the command below passes the overrides" in out
     command = _next_line(out)
-    mix, args = _prepare_args(command)
+    mix, args = prepare_words(command)
     assert mix == "synthetic"
     assert args == ["--datasets", "synthetic", f"datasets.synthetic.source.root={debug_root}", *MATCHING]
     _dry_run_plans(command, tmp_path / "cache", capsys)
@@ -85,7 +76,7 @@ def test_prepare_overrides_are_accepted_and_carried_to_the_next_line(debug_root,
     out = capsys.readouterr().out
     assert "2 of 2 sequences ok" in out and "was rendered with" not in out  # the overrides match: no note
     command = _next_line(out)
-    assert _prepare_args(command) == ("synthetic", ["--datasets", "synthetic", *given])
+    assert prepare_words(command) == ("synthetic", ["--datasets", "synthetic", *given])
     _dry_run_plans(command, tmp_path / "cache", capsys)
 
 
@@ -93,13 +84,13 @@ def test_skipped_run_flags_come_back_in_the_next_line(debug_root, tmp_path, caps
     given = [f"datasets.synthetic.source.root={debug_root}", *MATCHING]
     assert main(["mix=synthetic", *given, "--only", "rectify", "--strict-code"]) == 0
     command = _next_line(capsys.readouterr().out)
-    assert _prepare_args(command) == ("synthetic", [*given, "--only", "rectify", "--strict-code"])
+    assert prepare_words(command) == ("synthetic", [*given, "--only", "rectify", "--strict-code"])
     _dry_run_plans(command, tmp_path / "cache", capsys)
 
 
 def test_a_conflicting_generate_override_is_replaced_by_the_matching_one(debug_root, capsys):
     assert main(["mix=synthetic", f"datasets.synthetic.source.root={debug_root}", f"{G}frames=5"]) == 0
-    args = _prepare_args(_next_line(capsys.readouterr().out))[1]
+    args = prepare_words(_next_line(capsys.readouterr().out))[1]
     assert f"{G}frames=5" not in args and args == [f"datasets.synthetic.source.root={debug_root}", *MATCHING]
 
 
@@ -124,7 +115,7 @@ def test_a_generated_root_without_a_record_is_read_off_its_clips(debug_root, tmp
     shutil.copytree(debug_root, old)
     (old / "generate.json").unlink()  # as a root rendered before the record existed
     assert main(["mix=synthetic", f"datasets.synthetic.source.root={old}"]) == 0
-    args = _prepare_args(_next_line(capsys.readouterr().out))[1]
+    args = prepare_words(_next_line(capsys.readouterr().out))[1]
     assert args == [f"datasets.synthetic.source.root={old}", *MATCHING]
     assert json.loads((debug_root / "generate.json").read_text())["frames"] == 3  # nothing written by the check
     assert not (old / "generate.json").exists()
