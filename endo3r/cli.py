@@ -295,12 +295,33 @@ def next_command(command: str, *args: str, cwd: str | Path | None = None) -> str
     return _plain_form(command, rendered)
 
 
-def mix_line(command: str, mix: str, args: Iterable[str] = (), cwd: str | Path | None = None) -> str:
-    """A `MIX_TARGETS` command of `mix` with the arguments `args`, as the user can run it from here: `make
-    <target> MIX=<mix> ARGS='...'` where `uses_make` says so (the recipe passes mix= itself, so `next_command`
-    cannot build it), else `endo3r <command> mix=<mix> ...`, or `<python> -m endo3r.cli <command> ...` without the
-    script on PATH."""
-    args = [str(a) for a in args]
+def configs_arguments(configs_dir: str | Path | None) -> list[str]:
+    """`["--configs-dir", <configs_dir>]` for a printed check or prepare command when `configs_dir` is not the
+    folder those commands read by default (`endo3r.paths.configs_dir()`), else [] (also for None): without it the
+    command would read the default configs instead of the ones the hint is about."""
+    if configs_dir is None:
+        return []
+    from endo3r.paths import configs_dir as default_configs
+
+    try:
+        default = default_configs().resolve()
+    except (ValueError, FileNotFoundError):  # no default to fall back on: the folder must be named
+        default = None
+    return [] if Path(configs_dir).resolve() == default else ["--configs-dir", str(configs_dir)]
+
+
+def mix_line(
+    command: str,
+    mix: str,
+    args: Iterable[str] = (),
+    cwd: str | Path | None = None,
+    configs_dir: str | Path | None = None,
+) -> str:
+    """A `MIX_TARGETS` command of `mix` with the arguments `args` (after `--configs-dir` when `configs_dir` is not
+    the default folder: `configs_arguments`), as the user can run it from here: `make <target> MIX=<mix> ARGS='...'`
+    where `uses_make` says so (the recipe passes mix= itself, so `next_command` cannot build it), else `endo3r
+    <command> mix=<mix> ...`, or `<python> -m endo3r.cli <command> ...` without the script on PATH."""
+    args = [*configs_arguments(configs_dir), *(str(a) for a in args)]
     target = MIX_TARGETS[command]
     try:
         lines = (Path(cwd or os.getcwd()) / "Makefile").read_text(errors="replace").splitlines()
@@ -314,11 +335,14 @@ def mix_line(command: str, mix: str, args: Iterable[str] = (), cwd: str | Path |
     return _plain_form(command, " ".join([shlex.quote(f"mix={mix}"), *(_shell_arg(a) for a in args)]))
 
 
-def prepare_line(mix: str, args: Iterable[str] = (), cwd: str | Path | None = None) -> str:
-    """The prepare command of `mix` with the prepare arguments `args`, as the user can run it from here
-    (`mix_line`): `make prepare-data MIX=<mix> ARGS='...'` in a clone run from its own `.venv`, else `endo3r prepare
-    mix=<mix> ...`, or `<python> -m endo3r.cli prepare ...` without the script on PATH."""
-    return mix_line("prepare", mix, args, cwd)
+def prepare_line(
+    mix: str, args: Iterable[str] = (), cwd: str | Path | None = None, configs_dir: str | Path | None = None
+) -> str:
+    """The prepare command of `mix` with the prepare arguments `args`, reading `configs_dir` (None: the default
+    folder), as the user can run it from here (`mix_line`): `make prepare-data MIX=<mix> ARGS='...'` in a clone run
+    from its own `.venv`, else `endo3r prepare mix=<mix> ...`, or `<python> -m endo3r.cli prepare ...` without the
+    script on PATH."""
+    return mix_line("prepare", mix, args, cwd, configs_dir)
 
 
 def takes_prog(entry: Callable[..., Any]) -> bool:

@@ -202,3 +202,21 @@ def test_the_repository_makefile_runs_the_mix_targets_commands():
         module, lead, _ = COMMANDS[command]
         assert recipe.startswith(" ".join(["$(PY)", "-m", PYTHON_MODULES.get(module, module), *lead])), recipe
         assert "mix=$(MIX)" in recipe and recipe.endswith(" $(ARGS)"), recipe
+
+
+def test_a_prepare_line_names_a_configs_folder_other_than_the_default(tmp_path, monkeypatch):
+    """Followed as printed, a prepare hint about another configs folder must read that folder, not the default one."""
+    from endo3r import paths
+
+    monkeypatch.delenv(paths.ENV_VAR, raising=False)
+    clone = clone_folder(tmp_path, own_venv=True)
+    mine = tmp_path / "my configs"
+    assert prepare_line("hybrid", ["--datasets", "scared"], cwd=clone, configs_dir=mine) == (
+        f"make prepare-data MIX=hybrid ARGS='--configs-dir '\"'\"'{mine}'\"'\"' --datasets scared'"
+    )
+    # the default folder, however spelt, goes unnamed: the command reads it anyway
+    assert prepare_line("hybrid", cwd=clone, configs_dir=paths.configs_dir() / ".") == "make prepare-data MIX=hybrid"
+    monkeypatch.setenv(paths.ENV_VAR, str(mine))  # ENDO3R_CONFIGS names a folder that is not there: name the folder
+    assert prepare_line("hybrid", cwd=clone, configs_dir=REPO / "configs").endswith(
+        f"--configs-dir {REPO / 'configs'}'"
+    )

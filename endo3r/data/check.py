@@ -18,9 +18,10 @@ dataset yaml's adapter, `source.root` with `${oc.env:ENDO3R_RAW,...}`, `source.o
 streamed through its adapter; the selected frames (`frames=ends`: the first and last, `all`, or every N-th) get
 the full checks of `check_sequence`. One table is printed (dataset | sequence | frames | size | has | status), then
 "N of M sequences ok" and the `make prepare-data` command to run next (`endo3r.cli.prepare_line`: the make form in a
-clone run from its own `.venv`, else this interpreter's): with every prepare override and run flag given, and for a
-generated dataset whose root was rendered with other settings than its config asks for (its `generate.json`), the
-overrides that match them (a note in the table says so). That command is composed and planned before it is printed
+clone run from its own `.venv`, else this interpreter's): with every prepare override and run flag given, the
+configs folder when it is not the default one (`--configs-dir`), and for a generated dataset whose root was
+rendered with other settings than its config asks for (its `generate.json`), the overrides that match them (a note
+in the table says so). That command is composed and planned before it is printed
 (reading only), so a command that cannot work is never printed as the next one. Exit status 0 when everything is ok,
 else 1. Nothing is written anywhere.
 """
@@ -38,7 +39,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from endo3r import paths
-from endo3r.cli import error_line, mix_line, prepare_line
+from endo3r.cli import configs_arguments, error_line, mix_line, prepare_line
 from endo3r.cli import next_command as project_command
 from endo3r.data._common import check_K
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
@@ -302,7 +303,7 @@ def _mixes_hint(datasets: list[str], configs_dir: Path) -> str:
     if not found:
         return ""
     listing = f" (the mixes listing it: {', '.join(found)})" if len(found) > 1 else ""
-    command = mix_line("check", found[0])
+    command = mix_line("check", found[0], configs_dir=configs_dir)
     return f"; check it with the mix that prepares it: mix={found[0]} ({command}){listing}"
 
 
@@ -579,13 +580,15 @@ def next_command(
     overrides: Iterable[str] = (),
 ) -> str:
     """The `make prepare-data` command (`endo3r.cli.prepare_line`) that prepares what was checked (`only`: just
-    `datasets` of the mix), with the prepare `overrides` (in order; prepare's run flags may be among them) after the
-    root override."""
+    `datasets` of the mix) from the configs folder checked (named when it is not the default one), with the prepare
+    `overrides` (in order; prepare's run flags may be among them) after the root override."""
     args: list[str] = []
     if mix is None:
         mix = _common_mix(datasets, configs_dir)
         if mix is None:
-            evaluate = project_command("eval", "dataset=<id>", "...")
+            # the evaluation's spelling of the folder
+            configs = [f"configs_dir={configs_dir}"] if configs_arguments(configs_dir) else []
+            evaluate = project_command("eval", *configs, "dataset=<id>", "...")
             return (
                 f"nothing to prepare: no mix in {Path(configs_dir) / 'mixes'} lists {', '.join(datasets)} (add them to "
                 f"one; a dataset no mix lists is evaluated on its raw frames: {evaluate})"
@@ -595,7 +598,7 @@ def next_command(
     if root is not None:
         args.append(f"datasets.{datasets[0]}.source.root={root}")
     args += list(overrides)
-    return prepare_line(mix, args)
+    return prepare_line(mix, args, configs_dir=configs_dir)
 
 
 def _common_mixes(datasets: list[str], configs_dir: Path) -> list[str]:

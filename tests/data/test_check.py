@@ -216,14 +216,15 @@ def test_mix_ok_and_missing_root_reported(scared_root, clip_rect, tmp_path, monk
     assert main(["mix=both", f"configs_dir={cfg}"]) == 0
     assert _snapshot(tmp_path) == before  # read-only: nothing written, touched or removed
     out = capsys.readouterr().out
-    assert "4 of 4 sequences ok" in out and f"next: {prepare_line('both')}\n" in out
+    # the mix is the configs copy's: the printed command reads that folder too
+    assert "4 of 4 sequences ok" in out and f"next: {prepare_line('both', ['--configs-dir', str(cfg)])}\n" in out
     hamlyn = [line for line in out.splitlines() if line.startswith("hamlyn")]
     assert len(hamlyn) == 1 and "rectified01" in hamlyn[0] and "rectified stereo" in hamlyn[0]
     assert f"{W}x{H}" in hamlyn[0] and hamlyn[0].rstrip().endswith("ok")
 
     assert main(["mix=both", "dataset=hamlyn", f"configs_dir={cfg}"]) == 0
     out = capsys.readouterr().out
-    next_line = f"next: {prepare_line('both', ['--datasets', 'hamlyn'])}\n"
+    next_line = f"next: {prepare_line('both', ['--configs-dir', str(cfg), '--datasets', 'hamlyn'])}\n"
     assert "1 of 1 sequences ok" in out and next_line in out
     # no baseline (no extrinsics file, no option): rectify refuses the pair, so check-data does not call it ok
     (raw / "hamlyn" / "rectified01" / "extrinsics.txt").unlink()

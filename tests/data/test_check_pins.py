@@ -142,11 +142,11 @@ def test_without_a_mix_the_next_command_uses_the_first_mix_by_name_listing_every
         entries = ", ".join(f"{{name: {d}, weight: 1}}" for d in datasets)
         (cfg / "mixes" / f"{name}.yaml").write_text(f"datasets: [{entries}]\n")
     # `aa` sorts first but lacks scared; of the three listing both, `all` sorts first
-    want = prepare_line("all", ["--datasets", "scared,hamlyn"])
+    want = prepare_line("all", ["--configs-dir", str(cfg), "--datasets", "scared,hamlyn"])
     assert next_command(None, ["scared", "hamlyn"], None, cfg) == want
     nothing = next_command(None, ["c3vd"], None, cfg)
-    # the evaluation it suggests instead, in the form the user can run here
-    evaluate = project_command("eval", "dataset=<id>", "...")
+    # the evaluation it suggests instead reads the same configs folder, in the form the user can run here
+    evaluate = project_command("eval", f"configs_dir={cfg}", "dataset=<id>", "...")
     assert nothing.startswith("nothing to prepare: no mix in") and nothing.endswith(f"raw frames: {evaluate})")
 
 
