@@ -178,6 +178,7 @@ def test_a_clone_without_its_own_venv_gets_every_hint_for_this_interpreter(tmp_p
     the prepare, check and `next:` lines all name the running interpreter instead, the same rule as `next_command`."""
     clone = clone_folder(tmp_path, own_venv=False)
     monkeypatch.setenv("PATH", _path_with(tmp_path, script=False))
+    monkeypatch.chdir(tmp_path)  # the interpreter is named by its path from here: absolute, as it lies elsewhere
     assert make_target("view", clone / "Makefile") == "view"  # the rule exists: only the environment decides
     args = ["--datasets", "scared", "datasets.scared.source.root=my data"]
     line = prepare_line("hybrid", args, cwd=clone)

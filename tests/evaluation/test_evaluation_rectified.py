@@ -22,6 +22,7 @@ from endo3r.evaluation.evaluate import (
 from endo3r.evaluation.rectified import RectifiedSequence, locate_rectified, open_rectified
 from endo3r.paths import configs_dir
 from pipeline import RunOptions, compose, prepare
+from tests._hints import clone_folder
 
 W, H, FRAMES = 80, 64, 4
 SEQ = "sequence_0000"
@@ -183,7 +184,8 @@ def test_valid_area_and_bad_depth_are_masked(tmp_path):
         RectifiedSequence("x", "w", tmp_path / "w")
 
 
-def test_missing_cache_names_the_prepare_command(raw, cache, tmp_path):
+def test_missing_cache_names_the_prepare_command(raw, cache, tmp_path, monkeypatch):
+    monkeypatch.chdir(clone_folder(tmp_path, own_venv=True))  # hints in a clone's make form: the form under test
     empty = tmp_path / "empty_cache"
     with pytest.raises(FileNotFoundError) as err:
         open_eval_sequences(eval_cfg(raw, empty))
@@ -306,8 +308,11 @@ def test_eval_of_a_run_checkpoint_takes_the_runs_prepare_overrides(raw, cache, t
         apply_run_defaults(base)
 
 
-def test_a_missing_cache_names_its_prepare_command_before_the_model_loads(raw, tmp_path, no_model):
+def test_a_missing_cache_names_its_prepare_command_before_the_model_loads(
+    raw, tmp_path, tmp_path_factory, no_model, monkeypatch
+):
     # the command used to come only after the checkpoint was read (minutes for a ViT-L one)
+    monkeypatch.chdir(clone_folder(tmp_path_factory.mktemp("here"), own_venv=True))  # the make form under test
     overrides = ",".join(prep_overrides(raw))
     argv = ["dataset=synthetic", f"cache_root={tmp_path}", f"prepare_overrides=[{overrides}]", "random_init=true"]
     with pytest.raises(
@@ -317,7 +322,8 @@ def test_a_missing_cache_names_its_prepare_command_before_the_model_loads(raw, t
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-def test_eval_errors_of_a_run_checkpoint_name_the_runs_prepare_command(raw, tmp_path, capsys):
+def test_eval_errors_of_a_run_checkpoint_name_the_runs_prepare_command(raw, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(clone_folder(tmp_path, own_venv=True))  # hints in a clone's make form: the form under test
     from endo3r.evaluation.evaluate import apply_run_defaults, cli
 
     empty = tmp_path / "empty_cache"

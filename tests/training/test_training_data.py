@@ -11,6 +11,7 @@ import torch
 from _train_shards import CLIP, MIX_WEIGHTS, H, W
 
 from endo3r.training.data import DataConfig, Endo3RDataModule, collate, sample_to_contract, train_pipeline
+from tests._hints import clone_folder
 
 CONTRACT = {
     "rgb": ((CLIP, 3, H, W), torch.float32),
@@ -116,7 +117,8 @@ def test_mix_proportions_follow_the_weights_and_the_seed(shards):
     assert _dataset_draws(shards, seed=4, n=60) != draws[:60]
 
 
-def test_missing_pack_output_names_the_prepare_command(shards, tmp_path):
+def test_missing_pack_output_names_the_prepare_command(shards, tmp_path, monkeypatch):
+    monkeypatch.chdir(clone_folder(tmp_path, own_venv=True))  # hints in a clone's make form: the form under test
     dm = Endo3RDataModule(
         "synthetic", str(tmp_path / "empty_cache"), DataConfig(prepare_overrides=shards.overrides), shards.configs
     )
@@ -124,7 +126,8 @@ def test_missing_pack_output_names_the_prepare_command(shards, tmp_path):
         dm.setup("fit")
 
 
-def test_raw_data_not_made_yet_names_the_prepare_command(shards, tmp_path):
+def test_raw_data_not_made_yet_names_the_prepare_command(shards, tmp_path, monkeypatch):
+    monkeypatch.chdir(clone_folder(tmp_path, own_venv=True))  # hints in a clone's make form: the form under test
     raw = tmp_path / "not_rendered"
     overrides = [*shards.overrides, f"datasets.synthetic.source.root={raw}"]
     dm = Endo3RDataModule("synthetic", str(tmp_path / "cache"), DataConfig(prepare_overrides=overrides), shards.configs)

@@ -20,6 +20,7 @@ from endo3r.training.train import (
     main,
     run,
 )
+from tests._hints import clone_folder
 
 TRAIN_CONFIGS = configs_dir() / "train"
 
@@ -190,7 +191,8 @@ def test_rerun_resumes_from_last_checkpoint(shards, tmp_path, capsys, caplog):
     assert auto.cfg.enc_embed_dim == 64 and all(torch.equal(v, state["net." + k]) for k, v in auto.state_dict().items())
 
 
-def test_a_launch_that_fails_on_missing_data_keeps_the_saved_config(shards, tmp_path):
+def test_a_launch_that_fails_on_missing_data_keeps_the_saved_config(shards, tmp_path, monkeypatch):
+    monkeypatch.chdir(clone_folder(tmp_path, own_venv=True))  # hints in a clone's make form: the form under test
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     previous = "mix: synthetic\nnote: the config of the run that happened\n"
