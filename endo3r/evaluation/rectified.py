@@ -33,11 +33,12 @@ FRAME_SOURCES = ("raw", "rectified")
 """Values of the evaluation's `frame_source` option."""
 
 
-def prepare_command(mix: str, dataset: str, overrides: list[str]) -> str:
-    """The `make prepare-data` command that writes `dataset`'s `rectify` output of `mix` under these overrides."""
+def prepare_command(mix: str, dataset: str, overrides: list[str], configs_dir: Path | str | None = None) -> str:
+    """The prepare command that writes `dataset`'s `rectify` output of `mix` under these overrides, reading the
+    configs folder the evaluation reads."""
     from endo3r.cli import prepare_line
 
-    return prepare_line(mix, ["--only", STAGE, "--datasets", dataset, *overrides])
+    return prepare_line(mix, ["--only", STAGE, "--datasets", dataset, *overrides], configs_dir=configs_dir)
 
 
 def mixes_listing(dataset: str, configs_dir: Path) -> list[str]:
@@ -153,7 +154,7 @@ def locate_rectified(
         ds = cfg.datasets[dataset]
         if STAGE not in ds.stages:
             raise ValueError(f"configs/datasets/{dataset}.yaml: its stages {ds.stages} do not include {STAGE!r}")
-        command = prepare_command(name, dataset, extra)
+        command = prepare_command(name, dataset, extra, configs_dir)
         hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
         try:
             plan = plan_dataset(cfg, ds, hashes, stages=[STAGE])  # the later stages' weights do not matter here

@@ -287,11 +287,11 @@ def _clip_count(value: Any) -> int | None:
     return int(value)
 
 
-def prepare_hint(mix: str, overrides: list[str]) -> str:
-    """The command that makes the shards this training run needs."""
+def prepare_hint(mix: str, overrides: list[str], configs_dir: Path | str | None = None) -> str:
+    """The command that makes the shards this training run needs, reading the configs folder the run reads."""
     from endo3r.cli import prepare_line
 
-    return prepare_line(mix, overrides)
+    return prepare_line(mix, overrides, configs_dir=configs_dir)
 
 
 _HELD_RUNS: dict[Path, int | None] = {}
@@ -334,7 +334,7 @@ def find_pack_sources(
     # the overrides are the training config's, not a command line the user typed
     cfg = pipeline.compose(Path(configs_dir), prep_overrides, where=f"data.prepare_overrides (with mix={mix})")
     hashes = FileHashCache(cfg.cache_root / HASH_CACHE_NAME, readonly=True)
-    hint = prepare_hint(mix, [f"cache_root={cache_root}", *overrides])
+    hint = prepare_hint(mix, [f"cache_root={cache_root}", *overrides], configs_dir)
     sources = []
     for name, ds in cfg.datasets.items():
         if ds.weight <= 0:

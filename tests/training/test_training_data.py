@@ -122,8 +122,9 @@ def test_missing_pack_output_names_the_prepare_command(shards, tmp_path, monkeyp
     dm = Endo3RDataModule(
         "synthetic", str(tmp_path / "empty_cache"), DataConfig(prepare_overrides=shards.overrides), shards.configs
     )
-    with pytest.raises(FileNotFoundError, match=r"make prepare-data MIX=synthetic ARGS=.*clip_len=4"):
+    with pytest.raises(FileNotFoundError, match=r"make prepare-data MIX=synthetic ARGS=.*clip_len=4") as err:
         dm.setup("fit")
+    assert f"--configs-dir {shards.configs}" in str(err.value)  # the run's configs, not the repository's
 
 
 def test_raw_data_not_made_yet_names_the_prepare_command(shards, tmp_path, monkeypatch):
