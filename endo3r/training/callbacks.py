@@ -40,7 +40,8 @@ class EpochSeed(L.Callback):
 class ProgressLog(L.Callback):
     """Logs `step, train/loss, lr, steps/s` every `every` optimiser steps through `logging`.
 
-    Lightning's CSV logger flushes only every 100 steps and its progress bar is off in batch jobs, so without this
+    Lightning's CSV logger flushes only every 100 steps and its progress bar is off in a log (`train._shows_bar`),
+    so without this
     a CPU run shows nothing for minutes; the lines also give the learning curve in the job's own log.
 
     Args:

@@ -77,7 +77,8 @@ class TrainerConfig:
     checkpoint_every_n_steps: int = 1000
     """Optimiser steps between checkpoints (last.ckpt is also written when training ends)."""
     enable_progress_bar: bool = True
-    """Show Lightning's progress bar."""
+    """Show Lightning's progress bar in a terminal (never in a log, where its redraws would be noise: the step lines
+    of `ProgressLog` are there)."""
 
 
 @dataclass
@@ -647,6 +648,15 @@ def finished_step(cfg: TrainConfig) -> int | None:
     return chosen[1] if chosen[1] >= cfg.trainer.max_steps else None
 
 
+def _shows_bar(t: TrainerConfig) -> bool:
+    """Whether the run draws a progress bar: asked for and stderr is a terminal. In a log (a SLURM job's, a pipe)
+    Lightning's tqdm bar writes a carriage-return redraw per step, as the prepare's bars did before
+    `pipeline.progress`; `ProgressLog` writes the progress there as lines instead."""
+    from pipeline.progress import stderr_is_tty
+
+    return t.enable_progress_bar and stderr_is_tty()
+
+
 def _progress_bar(t: TrainerConfig) -> list:
     """The progress bar callback: Lightning's rich bar, described by step (its "Epoch 1/-2" says nothing here).
 
@@ -654,7 +664,7 @@ def _progress_bar(t: TrainerConfig) -> list:
     "Epoch e/max_epochs-1" shows a negative bound. Empty without rich (the tqdm bar prints "Epoch e" only) or
     with the bar off.
     """
-    if not t.enable_progress_bar:
+    if not _shows_bar(t):
         return []
     from importlib.util import find_spec
 
@@ -853,7 +863,7 @@ def _trainer(cfg: TrainConfig, run_dir: Path, validate: bool, callbacks: list | 
         check_val_every_n_epoch=None,
         limit_val_batches=None if validate else 0,
         num_sanity_val_steps=t.num_sanity_val_steps,
-        enable_progress_bar=t.enable_progress_bar,
+        enable_progress_bar=_shows_bar(t),
         logger=_loggers(run_dir),
         callbacks=[
             ckpt,

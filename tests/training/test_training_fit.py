@@ -229,12 +229,14 @@ def test_rerun_past_max_steps_says_so_and_exits_0(shards, tmp_path, capsys):
         checkpoint_step(run_dir / "checkpoints" / "broken.ckpt")
 
 
-def test_progress_bar_describes_the_step_bound_not_a_negative_epoch():
+def test_progress_bar_describes_the_step_bound_not_a_negative_epoch(monkeypatch):
     import lightning as L
 
+    import pipeline.progress
     from endo3r.training.train import TrainerConfig, _progress_bar
 
     pytest.importorskip("rich")
+    monkeypatch.setattr(pipeline.progress, "stderr_is_tty", lambda: True)  # a terminal: the bar is drawn
     (bar,) = _progress_bar(TrainerConfig(max_steps=20))
     trainer = L.Trainer(max_steps=20, max_epochs=-1, callbacks=[bar], logger=False, accelerator="cpu", devices=1)
     assert trainer.progress_bar_callback is bar and trainer.max_epochs == -1
@@ -242,6 +244,17 @@ def test_progress_bar_describes_the_step_bound_not_a_negative_epoch():
     text = bar._get_train_description(1)
     assert text.strip() == "Epoch 1 (max_steps 20)" and "-" not in text
     assert _progress_bar(TrainerConfig(enable_progress_bar=False)) == []
+
+
+def test_no_progress_bar_is_drawn_into_a_log(monkeypatch):
+    # Lightning's tqdm bar (without rich) wrote a carriage-return redraw per step into a SLURM job's log
+    import pipeline.progress
+    from endo3r.training.train import TrainerConfig, _progress_bar, _shows_bar
+
+    monkeypatch.setattr(pipeline.progress, "stderr_is_tty", lambda: False)
+    assert not _shows_bar(TrainerConfig()) and _progress_bar(TrainerConfig()) == []
+    monkeypatch.setattr(pipeline.progress, "stderr_is_tty", lambda: True)
+    assert _shows_bar(TrainerConfig()) and not _shows_bar(TrainerConfig(enable_progress_bar=False))
 
 
 @pytest.mark.parametrize("bad", [{"lr": 0.0}, {"min_lr": 1e-3, "lr": 1e-4}, {"warmup_steps": -5}])
