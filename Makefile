@@ -5,12 +5,13 @@
 #                      into it, once, and again only when pyproject.toml or setup.py change in content
 #   VENV=dir           the same with another folder (an existing venv gets the project installed into it once)
 #   PY=/path/python    an environment you manage: make runs that interpreter and never installs into it
-#   PYTHON=python3.11  the interpreter make creates $(VENV) with (default python3; the project needs 3.10-3.12)
+#   VENV_PYTHON=python3.11  the interpreter make creates $(VENV) with (default python3; the project needs 3.10-3.12);
+#                      given on the command line, make refuses a $(VENV) another Python version made
 MIX ?= synthetic
 EXP ?= $(MIX)
 ARGS ?=
 VENV ?= .venv
-PYTHON ?= python3
+VENV_PYTHON ?= python3
 # A PY given on the command line or in the environment names the user's own environment: make must not pip-install
 # into it, nor keep a stamp for it in a venv it did not create.
 ifeq ($(origin PY),undefined)
@@ -33,7 +34,11 @@ help: ## list every target with one line each
 # refreshes the stamp, so the editable install reruns only when the dependencies or packages really changed.
 ifdef STAMP
 $(STAMP): pyproject.toml setup.py
-	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@if [ -x $(PY) ] && [ "$(origin VENV_PYTHON)" = "command line" ]; then \
+	  v() { "$$1" -c 'import sys; print("%d.%d" % sys.version_info[:2])'; }; \
+	  if [ "$$(v $(PY))" != "$$(v $(VENV_PYTHON))" ]; then \
+	    echo "$(VENV) runs Python $$(v $(PY)), not VENV_PYTHON=$(VENV_PYTHON)'s $$(v $(VENV_PYTHON)): delete it (rm -rf $(VENV)) and rerun" >&2; exit 2; fi; fi
+	@test -x $(PY) || $(VENV_PYTHON) -m venv $(VENV)
 	@sum=$$(cat pyproject.toml setup.py | cksum); \
 	if [ -f $@ ] && [ "$$(cat $@)" = "$$sum" ]; then touch $@; else \
 	  echo "installing the project into $(VENV) (editable, dev extras)"; \

@@ -3,6 +3,7 @@
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -24,8 +25,22 @@ def test_bench_out_sends_every_record_elsewhere(tmp_path):
     assert "--out" not in default  # the tracked records under bench/results/
 
 
-def test_python_picks_the_interpreter_the_venv_is_made_with(tmp_path):
+def test_venv_python_picks_the_interpreter_the_venv_is_made_with(tmp_path):
     venv = tmp_path / "venv"
-    shown = _dry_run("install", f"VENV={venv}", "PYTHON=python3.12")
+    shown = _dry_run("install", f"VENV={venv}", "VENV_PYTHON=python3.12")
     assert f"python3.12 -m venv {venv}" in shown
     assert f"python3 -m venv {venv}" in _dry_run("install", f"VENV={venv}")
+
+
+def test_a_venv_of_another_python_version_is_refused_naming_it(tmp_path):
+    # a first `make` with a python3 the project refuses leaves .venv behind; `make VENV_PYTHON=python3.11` reused it
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / "bin" / "python").write_text("#!/bin/sh\necho 3.99\n")
+    (venv / "bin" / "python").chmod(0o755)
+    done = subprocess.run(
+        ["make", "install", f"VENV={venv}", f"VENV_PYTHON={sys.executable}"], cwd=ROOT, capture_output=True, text=True
+    )
+    assert done.returncode != 0
+    want = f"{venv} runs Python 3.99, not VENV_PYTHON={sys.executable}'s {sys.version_info[0]}.{sys.version_info[1]}"
+    assert want in done.stderr and f"rm -rf {venv}" in done.stderr
