@@ -23,5 +23,5 @@ def test_the_demo_refuses_it_before_the_model_loads(tmp_path, monkeypatch):
         raise AssertionError("the model was loaded before the seed was checked")
 
     monkeypatch.setattr(endo3r.demo, "load_network", no_model)
-    with pytest.raises(ValueError, match=r"endo3r\.demo: SyntheticConfig\.seed: .* got -1 \(the clip's options"):
+    with pytest.raises(ValueError, match=r"endo3r\.demo: seed=-1: expected an integer in 0\.\.2\*\*64-1"):
         endo3r.demo.main(["seed=-1", "frames=3", f"out={tmp_path / 'demo'}"])
