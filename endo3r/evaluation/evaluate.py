@@ -64,7 +64,7 @@ from endo3r.data.schema import DataError, Sequence
 from endo3r.evaluation.crops import InputCrop, input_crop_for
 from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
 from endo3r.evaluation.metrics import DEPTH_METRICS
-from endo3r.evaluation.pose import POSE_METRICS, pool_pose_intervals, pose_errors
+from endo3r.evaluation.pose import POSE_METRICS, StillGroundTruth, pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
     PREDICTION_FITS,
     DepthProtocol,
@@ -484,9 +484,9 @@ def evaluate_sequence_prediction(
     elif has_gt_pose:
         try:
             errors = pose_errors(main_run.T_wc, np.stack(T_gt), track_length=snippet_length)
-        except ValueError as err:
-            # The estimate is finite and there are >= 3 poses, so what is left to refuse is the GT's own: a camera
-            # that never moves (no Sim(3) scale to score against). Kept apart from a camera the method lost.
+        except StillGroundTruth as err:
+            # The GT's own failure (no Sim(3) scale to score against), kept apart from a camera the method lost;
+            # any other ValueError (a snippet length, a shape) is a mistake of the call and goes up as one.
             out.pose_gt_error = str(err)
             logger.error("sequence %s: %s; pose metrics skipped", seq.id, out.pose_gt_error)
         else:
@@ -535,8 +535,9 @@ def evaluate_sequences(
     Raises:
         DataError: every sequence failed (or the first that failed, with `strict`); none had ground truth to score
             (no depth frame scored and no sequence with GT poses: a summary of empty columns). Sequences with GT
-            poses whose every predicted camera failed are a result, not this error: they are under 'pose_failed'
+            poses but a non-finite predicted camera are a result, not this error: they are under 'pose_failed'
             (and sequences whose GT poses cannot score any estimate under 'pose_gt_failed').
+        ValueError: from `pose_errors` other than its still-GT one (e.g. snippet_length < 2).
     """
     names = resolve_protocols(protocols, protocol_params)  # before any work: a misspelt name or field
     per_seq: dict[str, SequenceEval] = {}
@@ -570,9 +571,9 @@ def evaluate_sequences(
     pose_failed = {sid: s.pose_error for sid, s in per_seq.items() if s.pose_error}
     pose_gt_failed = {sid: s.pose_gt_error for sid, s in per_seq.items() if s.pose_gt_error}
     if overall_pose is None and (pose_failed or pose_gt_failed):
-        # GT poses were there and none could be scored (the method lost every camera, or the GT cannot score any
-        # estimate): that is the result, so the summary is written
-        why = [_every_camera_failed(len(pose_failed))] if pose_failed else []
+        # GT poses were there and none could be scored (the method lost a camera on each, or the GT cannot score
+        # any estimate): that is the result, so the summary is written
+        why = [_lost_cameras(len(pose_failed))] if pose_failed else []
         why += [_gt_cannot_score(len(pose_gt_failed))] if pose_gt_failed else []
         logger.warning("%s; the overall numbers have no pose metrics", "; ".join(why))
     elif overall_pose is None and not any(d["frames"] for d in overall_depth.values()):
@@ -587,9 +588,10 @@ def evaluate_sequences(
     }
 
 
-def _every_camera_failed(count: int) -> str:
-    """What a run with GT poses but no pose scored says: `count` sequences are under 'pose_failed'."""
-    return f"{count} sequence(s) had GT poses but every predicted camera failed"
+def _lost_cameras(count: int) -> str:
+    """What a run says of the `count` sequences under 'pose_failed': one non-finite predicted T_wc is enough (a
+    trajectory with a hole cannot be aligned as a whole), so it does not say every camera failed."""
+    return f"{count} sequence(s) had GT poses but a non-finite predicted camera on some frame(s)"
 
 
 def _gt_cannot_score(count: int) -> str:
@@ -1036,7 +1038,7 @@ def _pose_table(report: dict) -> list[str]:
     p = report["overall"]["pose"]
     if p is None:
         lost, gt_lost = report.get("pose_failed") or {}, report.get("pose_gt_failed") or {}
-        why = [f"{_every_camera_failed(len(lost))} (summary.json: pose_failed)"] if lost else []
+        why = [f"{_lost_cameras(len(lost))} (summary.json: pose_failed)"] if lost else []
         why += [f"{_gt_cannot_score(len(gt_lost))} (summary.json: pose_gt_failed)"] if gt_lost else []
         if why:
             return [f"Pose: not scored, {'; '.join(why)}."]
@@ -1290,7 +1292,7 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
         lost = report["pose_failed"]
         print(
             (
-                f"WARNING: {_every_camera_failed(len(lost))} (no pose metrics at all): "
+                f"WARNING: {_lost_cameras(len(lost))} (no pose metrics at all): "
                 if report["overall"]["pose"] is None
                 else f"WARNING: {len(lost)} sequence(s) have no pose metrics: "
             )

@@ -37,6 +37,7 @@ from endo3r.geometry.align import umeyama_sim3
 __all__ = [
     "POSE_METRICS",
     "PoseErrors",
+    "StillGroundTruth",
     "PoseMetrics",
     "pose_errors",
     "pool_pose_intervals",
@@ -49,6 +50,11 @@ __all__ = [
     "evo_rpe",
     "rotation_angle_deg",
 ]
+
+
+class StillGroundTruth(ValueError):
+    """The ground-truth camera centre never moves: no Sim(3) scale to score any estimate against. The data's
+    failure, not the method's, so a caller can tell it from the other ValueErrors (a bad shape, a snippet length)."""
 
 
 def _check_pair(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,7 +106,8 @@ def align_trajectory(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, with_scale: boo
         the GT centroid (scale 0).
 
     Raises:
-        ValueError: fewer than 3 poses, or (Sim(3)) ground-truth centres that never move.
+        ValueError: fewer than 3 poses; StillGroundTruth (a ValueError): (Sim(3)) ground-truth centres that never
+            move.
     """
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
     if len(gt) < 3:  # Umeyama needs 3 centres; one pose "aligned" exactly and scored a perfect 0
@@ -109,7 +116,7 @@ def align_trajectory(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, with_scale: boo
     if with_scale and np.ptp(centres, axis=0).max() <= _STILL * max(1.0, float(np.abs(centres).max())):
         # Every Sim(3) fit onto one point has scale 0: any estimate would score ATE = RPE-trans = 0 (evo refuses
         # this too, "degenerate covariance rank"). SE(3) stays defined: it only moves the estimate rigidly.
-        raise ValueError(
+        raise StillGroundTruth(
             "the ground-truth camera centre never moves (the camera only turns, or is held still): a Sim(3) "
             "alignment has no scale to fit, so ATE / RPE translation would be 0 for any estimate"
         )
@@ -476,7 +483,8 @@ def pose_errors(T_wc_pred: np.ndarray, T_wc_gt: np.ndarray, track_length: int = 
     """Per-frame ATE residuals, per-pair RPE (delta 1 frame, Sim(3)-aligned) and per-snippet errors (N >= 3).
 
     Raises:
-        ValueError: fewer than 3 poses (the caller, `evaluate`, skips such sequences' pose metrics).
+        ValueError: fewer than 3 poses (the caller, `evaluate`, skips such sequences' pose metrics), a track_length
+            < 2; StillGroundTruth (a ValueError): a ground-truth camera centre that never moves.
     """
     pred, gt = _check_pair(T_wc_pred, T_wc_gt)
     if len(gt) < 3:

@@ -43,7 +43,7 @@ def test_every_camera_failing_is_a_result_not_a_missing_ground_truth(stereomis):
     assert report["pose_failed"]["P1"] == "non-finite predicted T_wc at 4 frame(s): [0, 1, 2, 3]"
 
 
-def test_the_cli_writes_the_summary_and_says_every_camera_failed(stereomis, tmp_path, monkeypatch, capsys):
+def test_the_cli_writes_the_summary_and_says_the_cameras_failed(stereomis, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(evaluate, "ReconstructorPredictor", lambda rec: _LostCamera())
     out = tmp_path / "ev"
     argv = [
@@ -59,7 +59,27 @@ def test_the_cli_writes_the_summary_and_says_every_camera_failed(stereomis, tmp_
     summary = (out / "summary.json").read_text()
     assert '"pose_failed"' in summary and "non-finite predicted T_wc" in summary
     printed = capsys.readouterr().out
-    assert "1 sequence(s) had GT poses but every predicted camera failed" in printed, printed
+    assert "1 sequence(s) had GT poses but a non-finite predicted camera on some frame(s)" in printed, printed
+
+
+class _LosesOneCamera(_LostCamera):
+    def __call__(self, images):
+        pred = super().__call__(images)
+        pred.T_wc[:, :3, 3] = np.arange(len(pred.T_wc))[:, None] * 1.0
+        pred.T_wc[2, 0, 3] = np.nan
+        return pred
+
+
+def test_one_lost_camera_is_not_said_to_be_every_camera(stereomis, tmp_path):
+    """The closing line and results.md said "every predicted camera failed" of a sequence with one NaN frame."""
+    seqs = open_dataset("stereomis", stereomis, {})
+    report = evaluate_sequences(seqs, _LosesOneCamera(), "released", dataset="stereomis")
+    assert report["pose_failed"] == {"P1": "non-finite predicted T_wc at 1 frame(s): [2]"}
+    (line,) = [line for line in evaluate.markdown_table(report).splitlines() if line.startswith("Pose:")]
+    assert line == (
+        "Pose: not scored, 1 sequence(s) had GT poses but a non-finite predicted camera on some frame(s) "
+        "(summary.json: pose_failed)."
+    )
 
 
 def test_lost_cameras_without_gt_poses_or_depth_still_stop_the_run(tmp_path):

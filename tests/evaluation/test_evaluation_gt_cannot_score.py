@@ -67,7 +67,7 @@ def test_the_cli_says_each_kind_on_its_own_line(stereomis, tmp_path, monkeypatch
     assert list(summary["pose_failed"]) == ["P1"] and list(summary["pose_gt_failed"]) == ["P2"]
     printed = capsys.readouterr().out
     lines = [line for line in printed.splitlines() if line.startswith("WARNING")]
-    lost = [line for line in lines if "every predicted camera failed" in line]
+    lost = [line for line in lines if "a non-finite predicted camera" in line]
     still = [line for line in lines if "GT poses that cannot score any estimate" in line]
     assert len(lost) == 1 and lost[0].startswith("WARNING: 1 sequence(s) had GT poses") and "P2" not in lost[0]
     assert len(still) == 1 and "P2: " in still[0] and "never moves" in still[0] and "P1" not in still[0]

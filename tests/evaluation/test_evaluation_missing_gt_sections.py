@@ -92,6 +92,6 @@ def test_every_camera_lost_is_said_in_the_pose_line(tmp_path):
     text = _results(report, tmp_path / "ev")
     assert "### Pose" not in text
     assert text == (
-        f"{NO_DEPTH}\n\nPose: not scored, 1 sequence(s) had GT poses but every predicted camera failed "
-        "(summary.json: pose_failed).\n"
+        f"{NO_DEPTH}\n\nPose: not scored, 1 sequence(s) had GT poses but a non-finite predicted camera on some "
+        "frame(s) (summary.json: pose_failed).\n"
     )

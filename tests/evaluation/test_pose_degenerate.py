@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences
 from endo3r.evaluation.metrics import depth_metrics, median_scale
-from endo3r.evaluation.pose import align_trajectory, ate, pose_errors, rpe
+from endo3r.evaluation.pose import StillGroundTruth, align_trajectory, ate, pose_errors, rpe
 from tests.evaluation.test_evaluation_pose_intervals import _PosedSequence
 
 
@@ -86,3 +86,18 @@ def test_evaluate_records_a_still_gt_camera_as_a_pose_failure_and_still_scores_d
     assert seq["pose"] is None and "never moves" in report["pose_gt_failed"]["still"]
     assert seq["pose_error"] is None and report["pose_failed"] == {}  # the GT's failure, not the method's
     assert seq["depth"]["released"]["metrics"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_still_gt_camera_is_its_own_error_class():
+    with pytest.raises(StillGroundTruth, match="never moves"):
+        pose_errors(_wandering(6), _turning_in_place(6))
+
+
+def test_another_pose_value_error_is_not_blamed_on_the_gt():
+    """Every ValueError of pose_errors was recorded as the GT's failure ('pose_gt_failed'): a snippet length of 1
+    through the API, a mistake of the call, read as "a GT camera that never moves" and the run went on."""
+    with pytest.raises(ValueError, match="track_length 1") as caught:
+        evaluate_sequences(
+            [_PosedSequence("moving", _wandering(6))], _Wanderer(), "released", dataset="synthetic", snippet_length=1
+        )
+    assert not isinstance(caught.value, StillGroundTruth)
