@@ -24,8 +24,14 @@ columns do the same from `overall.pose.ci95` (`endo3r.evaluation.pose`): RPE ove
 frame-weighted mean of the sequences' RMSEs), the snippet ATE over all snippets pooled; the whole-trajectory ATE has
 none (one Sim(3) fit over every frame), so `--ate full` prints it alone. CSV: `ate_mm_ci95`, `rpe_rot_deg_ci95`,
 `rpe_trans_mm_ci95`, `pose_ci95_n` (frame pairs the RPE intervals are over), `snippet_ci95_n` (snippets the
-snippet ATE's is over), last. Summaries written before the intervals
-existed, and intervals undefined (< 2 frames), print the mean alone / an empty cell.
+snippet ATE's is over), last. Summaries written before the intervals existed, and intervals undefined (< 2 frames),
+print the mean alone / an empty cell.
+
+Failed sequences: a row whose run could not score some sequences (broken raw data, a non-finite camera estimate, an
+input crop that does not fit) is marked †, and the notes table lists them (CSV: `failed_sequences`). A sequence whose
+GT camera never moves (the summary's `pose_gt_failed`) is the data's failure, alike for every method: its depth is
+scored and its poses cannot be, so it is listed there as "(GT camera never moves)" without a † (CSV: the
+`gt_still_sequences` column, after all the others).
 
 Which numbers: depth = `overall.depth[<protocol>]` (frame-weighted over sequences); pose = `overall.pose`
 (frame-weighted; `--ate full` the Sim(3)-aligned whole-trajectory ATE RMSE, `--ate snippet` the 5-frame snippet ATE
@@ -148,8 +154,11 @@ class ReportRow:
     device: str | None = None
     """Device the run used (its GPU's name when recorded)."""
     failed: list[str] = field(default_factory=list)
-    """Sequences the run could not score (broken raw data, non-finite predicted poses, a GT camera that never moves,
-    or an input crop of the protocol that does not fit their frames): numbers cover the rest."""
+    """Sequences the run could not score (broken raw data, non-finite predicted poses, or an input crop of the
+    protocol that does not fit their frames): numbers cover the rest."""
+    gt_still: list[str] = field(default_factory=list)
+    """Sequences whose GT camera never moves ('pose_gt_failed'): their depth is scored, their poses cannot score
+    any estimate. The data's failure, alike for every method on the dataset, so not one that makes a row daggered."""
     checkpoint_step: int | None = None
     """The training step of the checkpoint evaluated (`checkpoint.global_step` of the summary: a Lightning file's;
     None when it records none)."""
@@ -394,10 +403,10 @@ def summary_row(
         {
             *(summary.get("failed") or {}),
             *(summary.get("pose_failed") or {}),
-            *(summary.get("pose_gt_failed") or {}),
             *lost,
         }
     )
+    row.gt_still = sorted(summary.get("pose_gt_failed") or {})
     if row.failed:
         logger.warning("%s: %d sequence(s) failed and are not in its numbers: %s", path, len(row.failed), row.failed)
     return row
@@ -587,9 +596,14 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
         ]
     if any(r.failed for r in rows):
         lines += [
-            "† some sequences of that run failed (broken raw data, no finite camera estimate, or a GT camera that never"
-            " moves); its numbers cover"
-            " the others only.",
+            "† some sequences of that run failed (broken raw data, a non-finite camera estimate, or an input crop that"
+            " does not fit); its numbers cover the others only.",
+            "",
+        ]
+    if any(r.gt_still for r in rows):
+        lines += [
+            "(GT camera never moves): that sequence's ground-truth camera centre never moves, so its poses cannot"
+            " score any estimate (of any method); its depth is scored. Listed under failed sequences, not daggered.",
             "",
         ]
     lines += [
@@ -602,10 +616,15 @@ def markdown_report(rows: list[ReportRow], protocol: str = "released", ate: str 
         coverage = "-" if r.depth_coverage is None else f"{100 * r.depth_coverage:.1f}%"
         lines.append(
             f"| {_escape(r.dataset)} | {_escape(r.label)} | {r.depth_frames or '-'} | {coverage} | "
-            f"{r.pose_frames or '-'} | {_escape(', '.join(r.failed)) or '-'} | {fps_note} | {r.device or '-'} | "
+            f"{r.pose_frames or '-'} | {_escape(_failed_cell(r)) or '-'} | {fps_note} | {r.device or '-'} | "
             f"{_escape(str(r.summary))} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _failed_cell(row: ReportRow) -> str:
+    """The notes table's failed sequences: the run's own failures, then those whose GT camera never moves."""
+    return ", ".join([*row.failed, *(f"{sid} (GT camera never moves)" for sid in row.gt_still)])
 
 
 CSV_FIELDS = (
@@ -626,8 +645,9 @@ CSV_FIELDS = (
     *(f"{c.csv_name}_ci95" for c in POSE_COLUMNS),
     "pose_ci95_n",
     "snippet_ci95_n",
+    "gt_still_sequences",
 )
-"""CSV header, in column order (the t-interval half-widths last, so the older columns keep their places)."""
+"""CSV header, in column order (columns added later go last, so the older columns keep their places)."""
 
 
 def _sample_count(entry: dict | None) -> int | None:
@@ -663,6 +683,7 @@ def csv_report(rows: list[ReportRow]) -> str:
                 *("" if h is None else repr(float(h)) for h in pose_halves),
                 "" if r.pose_interval_n is None else r.pose_interval_n,
                 "" if r.snippet_interval_n is None else r.snippet_interval_n,
+                " ".join(r.gt_still),
             ]
         )
     return buf.getvalue()

@@ -73,4 +73,5 @@ def test_the_cli_says_each_kind_on_its_own_line(stereomis, tmp_path, monkeypatch
     assert len(still) == 1 and "P2: " in still[0] and "never moves" in still[0] and "P1" not in still[0]
     assert "poses in 2" in printed  # both have GT poses, whichever side failed
     (row,) = collect_rows([out])  # the report reads the summary with its new field
-    assert "P1" in row.failed and "P2" in row.failed and row.values["ate"] is None  # both daggered
+    # P1 (the method lost its cameras) makes the row daggered, P2 (the data's still GT camera) is listed apart
+    assert row.failed == ["P1"] and row.gt_still == ["P2"] and row.values["ate"] is None

@@ -159,6 +159,22 @@ def test_a_failed_run_is_marked_and_explained(tmp_path):
     assert record["failed_sequences"] == "s2 s3"
 
 
+def test_a_gt_camera_that_never_moves_is_listed_not_daggered(tmp_path):
+    """A sequence under 'pose_gt_failed' (the data's failure, every method gets it; its depth is scored) gave its
+    row a † and the footnote "its numbers cover the others only"."""
+    summary = _summary(pose_gt_failed={"s2": "the ground-truth camera centre never moves"})
+    text = main([str(_write(tmp_path, summary))])
+    assert _depth_table(text)[0][1] == "m" and "†" not in text
+    assert "| s2 (GT camera never moves) |" in text and "(GT camera never moves): that sequence's" in text
+    (row,) = collect_rows([tmp_path])
+    assert row.failed == [] and row.gt_still == ["s2"]
+    record = next(csv.DictReader(io.StringIO(csv_report([row]))))
+    assert record["failed_sequences"] == "" and record["gt_still_sequences"] == "s2"
+    # with a failure of the method's own beside it: the † and the list of both
+    text = main([str(_write(tmp_path, {**summary, "failed": {"s3": "truncated file"}}))])
+    assert _depth_table(text)[0][1] == "m †" and "| s3, s2 (GT camera never moves) |" in text
+
+
 def test_labels_with_a_pipe_stay_in_their_cell(tmp_path):
     text = main([str(_write(tmp_path, _summary(label="ours | v2")))])
     row = next(line for line in text.splitlines() if line.startswith("| scared | ours"))
