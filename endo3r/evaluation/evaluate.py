@@ -1111,10 +1111,14 @@ def checkpoint_progress(report: LoadReport | None) -> dict | None:
     return {k: v for k, v in found.items() if v is not None} or None
 
 
+EVAL_FOLDER = Path("outputs/eval")
+"""Where `default_out` puts evaluations (relative to the working folder): a folder of evaluations alone."""
+
+
 def default_out(cfg: EvalConfig) -> Path:
     """`outputs/eval/<dataset>_<label>` (`label`, else the checkpoint's run or file name): evaluations of other
     weights land in folders of their own, side by side for `report outputs/eval/*`."""
-    return Path("outputs/eval") / folder_name(f"{cfg.dataset}_{cfg.label or checkpoint_label(cfg.ckpt)}")
+    return EVAL_FOLDER / folder_name(f"{cfg.dataset}_{cfg.label or checkpoint_label(cfg.ckpt)}")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -1314,12 +1318,13 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
 
 def _with_runs_beside(out: Path) -> list[str]:
     """`report`'s arguments for `out` and the evaluations beside it: out='s parent folder (report reads every
-    summary.json below it; `outputs/eval` for the default out=), unless that is the working folder or above it, whose
-    search would go through the whole checkout: then `out` and a placeholder for the other out= folders."""
-    parent, here = out.absolute().parent.resolve(), Path.cwd().resolve()
-    if parent == here or parent in here.parents:
-        return [str(out), "<other_out>"]
-    return [str(out.parent)]
+    summary.json below it) where that is `EVAL_FOLDER` or inside it, a folder of evaluations; any other parent
+    (`/data` for out=/data/ev_scared, the checkout, a home folder) may hold far more than evaluations, whose search
+    could take long: then `out` and a placeholder for the other out= folders."""
+    parent, evals = out.absolute().parent.resolve(), (Path.cwd() / EVAL_FOLDER).resolve()
+    if parent == evals or evals in parent.parents:
+        return [str(out.parent)]
+    return [str(out), "<other_out>"]
 
 
 def cli(argv: list[str] | None = None) -> int:

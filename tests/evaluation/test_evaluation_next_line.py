@@ -11,13 +11,15 @@ from endo3r.evaluation import evaluate
 from endo3r.evaluation.evaluate import _with_runs_beside
 
 
-def test_the_runs_beside_are_out_s_parent_unless_that_is_the_working_folder_or_above(tmp_path, monkeypatch):
+def test_the_runs_beside_are_out_s_parent_only_inside_the_eval_folder(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert _with_runs_beside(Path("outputs/eval/hamlyn_w")) == ["outputs/eval"]  # the default out='s
-    assert _with_runs_beside(tmp_path / "abl" / "0") == [str(tmp_path / "abl")]
-    # report would search the whole working folder (caches, runs) for summaries: out and a placeholder instead
-    for out in (Path("ev"), Path("../ev"), tmp_path.parent / "ev"):
+    assert _with_runs_beside(tmp_path / "outputs" / "eval" / "abl" / "0") == [str(tmp_path / "outputs/eval/abl")]
+    # report would search all of the parent (a data disk: out=/data/ev_scared suggested `report /data`; the working
+    # folder's caches and runs) for summaries: out and a placeholder instead
+    for out in (Path("ev"), Path("../ev"), tmp_path.parent / "ev", tmp_path / "abl" / "0", Path("/data/ev_scared")):
         assert _with_runs_beside(out) == [str(out), "<other_out>"], out
+    assert _with_runs_beside(Path("outputs/ev")) == ["outputs/ev", "<other_out>"]  # beside the eval folder, not in
 
 
 def test_the_next_line_names_the_out_folder_and_a_hamlyn_run_has_no_pose_table(tmp_path, capsys):
@@ -32,6 +34,6 @@ def test_the_next_line_names_the_out_folder_and_a_hamlyn_run_has_no_pose_table(t
     # the command's form (make / endo3r / python -m) is next_command's; the folders it ends with are this run's
     one, several = nxt.split("`")[1::2]
     ends = (f" {out}", f"={out}")  # `python -m ... report <out>` or `make report ARGS=<out>` (a clone's own .venv)
-    assert one.endswith(ends) and several.endswith((f" {tmp_path / 'evals'}", f"={tmp_path / 'evals'}")), nxt
-    assert "report" in several and "outputs/eval" not in nxt
+    assert one.endswith(ends) and "report" in several and "outputs/eval" not in nxt
+    assert f"{out} '<other_out>'" in several or f"{out} <other_out>" in several, nxt  # not all of tmp_path/evals
     assert "### Pose" not in printed and "Pose: not scored, no sequence has ground-truth poses" in printed
