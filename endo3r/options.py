@@ -20,6 +20,7 @@ import sys
 import textwrap
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
@@ -198,8 +199,9 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
 
 def check_network_options(opts: ReconstructorOptions, prog: str) -> None:
     """ValueError for network options that cannot load anything (ckpt= and random_init=true, neither of them, a seed
-    out of range, an unusable device): `load_network` checks them first, and a command with slow checks of its own
-    (the evaluation's data) calls this before them, so none of these waits for those."""
+    out of range, an unusable device, a ckpt= folder), FileNotFoundError for a ckpt= file that is not there (both in
+    `read_checkpoint`'s words): `load_network` checks them first, and a command with slow checks of its own (the
+    evaluation's data) calls this before them, so none of these waits for those."""
     if opts.ckpt is not None and opts.random_init:  # one of them would be ignored without a word
         raise ValueError(
             f"{prog}: ckpt={opts.ckpt} and random_init=true: pass one (random_init=true runs random weights, not the "
@@ -210,6 +212,13 @@ def check_network_options(opts: ReconstructorOptions, prog: str) -> None:
     if opts.random_init:
         check_seed(opts.seed, prog)
     check_device(opts.device)
+    if opts.ckpt is not None:
+        from endo3r.model.checkpoint import read_checkpoint
+
+        # read_checkpoint refuses a missing file (or a folder) before it reads a byte: asked only then, it says so
+        # in its own words (with where the public weights are) and never loads anything here
+        if not Path(opts.ckpt).expanduser().is_file():
+            read_checkpoint(opts.ckpt)
 
 
 def check_seed(seed: int, prog: str) -> None:

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +69,21 @@ def test_cli_tiny_random_model_writes_finite_json(raw_root, tmp_path):
 def test_cli_bad_options(raw_root):
     with pytest.raises(ValueError, match="no .*datasets"):
         main(["dataset=nope", "random_init=true", "model=tiny"])
-    # frame_source=raw: the raw clip is what is scored (and the data is checked before the missing ckpt is)
-    with pytest.raises(ValueError, match="ckpt"):
-        main([f"root={raw_root}", "dataset=synthetic", "frame_source=raw", "model=tiny"])
+    # neither ckpt= nor random_init=true: said first (check_network_options), before the data is looked up
+    with pytest.raises(ValueError, match=r"ckpt=<file> is required"):
+        main([f"root={raw_root / 'missing'}", "dataset=synthetic", "model=tiny"])
     with pytest.raises(ValueError, match="protocl"):
         main(["dataset=synthetic", "protocl=released"])
+
+
+def test_a_missing_ckpt_file_is_named_before_the_data_lookup(raw_root, tmp_path):
+    """ckpt= was first opened at the load, after the evaluation's data lookup: a misspelt path was reported as the
+    data's problem (here a missing root) or only after the data's checks."""
+    ckpt = tmp_path / "runs" / "lastt.ckpt"
+    with pytest.raises(FileNotFoundError, match=rf"checkpoint file {re.escape(str(ckpt))} not found\. Public"):
+        main([f"root={raw_root / 'missing'}", "dataset=synthetic", "model=tiny", f"ckpt={ckpt}"])
+    with pytest.raises(ValueError, match="is a folder, expected a checkpoint file"):
+        main([f"root={raw_root / 'missing'}", "dataset=synthetic", "model=tiny", f"ckpt={tmp_path}"])
 
 
 class _Oracle:
