@@ -54,7 +54,16 @@ import numpy as np
 
 from endo3r.cli import run_guarded
 from endo3r.data._common import _SIGNATURES, check_K
-from endo3r.export.staging import OUTPUT_ERRNOS, check_file_target, check_folder_target, output_error, path_kind
+from endo3r.export.staging import (
+    OUTPUT_ERRNOS,
+    Kind,
+    check_file_target,
+    check_folder_target,
+    describe,
+    output_error,
+    path_kind,
+    what_is_at,
+)
 from pipeline.progress import progress_bar
 from pipeline.stop import Terminated
 from pipeline.store import first_few
@@ -148,10 +157,10 @@ def _require(path: Path, what: str) -> Path:
     """`path` if it is a regular file; a folder or a FIFO there would read as a bare OS error, or hang the read."""
     if path.is_file():
         return path
-    kind = path_kind(path)
-    if kind == "nothing":
+    found = what_is_at(path)
+    if found.kind is Kind.NOTHING and not found.is_link:
         raise FileNotFoundError(f"{path}: missing {what}; is {path.parent} a finished reconstruction folder?")
-    raise ValueError(f"{path}: is {kind}, expected the file {what}")
+    raise ValueError(f"{path}: is {describe(found)}, expected the file {what}")
 
 
 def read_meta(meta_path: Path) -> dict:
@@ -238,8 +247,8 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
     names = [f"{i:06d}.png" for i in indices]
     missing = [n for n in names if not (images_dir / n).is_file()]
     if missing:
-        kind = path_kind(images_dir / missing[0])
-        there = "" if kind == "nothing" else f", which is {kind}"
+        found = what_is_at(images_dir / missing[0])
+        there = "" if found.kind is Kind.NOTHING and not found.is_link else f", which is {describe(found)}"
         raise FileNotFoundError(
             f"{images_dir}: missing {len(missing)} of {len(names)} frames (e.g. {missing[0]}{there})"
         )
@@ -434,23 +443,29 @@ def export_colmap(folder: ReconstructionFolder, text: bool = False, keep_failed_
 
 
 def link_images(root: Path) -> None:
-    """Make `<root>/colmap/images` a relative link to `<root>/images`, unless it already leads there (or is a real
-    folder: the user's own copy of the frames).
+    """Make `<root>/colmap/images` a relative link to `<root>/images`, unless something the user made is there: a
+    real folder (their own copy of the frames) or a link to another existing folder (frames kept elsewhere, e.g.
+    at full resolution) is kept as it is.
 
-    A link that leads elsewhere (a stale one, or one whose target is gone) is replaced. The link is relative from
-    where colmap/ really is: through a `colmap` that links to a folder outside `root`, `../images` would name the
-    images beside that folder.
+    A link to nothing (a stale one, or one that leads back to itself) is replaced, and so is one to the run's own
+    images under another spelling (an absolute path, which breaks when the folder moves). The link is relative
+    from where colmap/ really is: through a `colmap` that links to a folder outside `root`, `../images` would name
+    the images beside that folder.
     """
     link = root / "colmap" / "images"
     images = root / "images"
-    if link.is_dir() and not link.is_symlink():
-        return
-    if link.is_symlink():
-        if link.exists() and os.path.samefile(link, images):
-            return
-        logger.info("%s: replacing the link to %s (not %s)", link, os.readlink(link), images)
-        link.unlink()
     target = os.path.relpath(os.path.realpath(root) + os.sep + "images", os.path.realpath(link.parent))
+    found = what_is_at(link)
+    if found.kind is Kind.FOLDER:
+        if not found.is_link or found.link == target:
+            return
+        if not os.path.samefile(link, images):
+            logger.info("%s: keeping the link to %s (COLMAP reads the frames there, not %s)", link, found.link, images)
+            return
+        link.unlink()  # the run's own frames, spelt so that a moved folder would lose them
+    elif found.is_link:  # checked up front: only a link to nothing gets here
+        logger.info("%s: replacing the link to %s (%s)", link, found.link, describe(found))
+        link.unlink()
     try:
         os.symlink(target, link, target_is_directory=True)
     except OSError as err:  # e.g. a file system without links: the model itself is complete
@@ -508,10 +523,12 @@ def check_export_targets(folder: ReconstructionFolder, formats: Iterable[str]) -
         check_folder_target(root / "colmap" / "sparse", model)
         check_folder_target(root / "colmap" / "sparse" / "0", model, link_ok=False)
         images = root / "colmap" / "images"
-        if not (os.path.islink(images) or path_kind(images) in ("nothing", "a folder")):  # a link is remade
+        found = what_is_at(images)
+        # a folder (or a link to one) is kept; a link to nothing, or a loop, is remade
+        if not (found.kind in (Kind.NOTHING, Kind.FOLDER) or (found.is_link and found.kind is Kind.LOOP)):
             raise ValueError(
-                f"{images}: is {path_kind(images)}; the colmap export links it to ../images (the frames of the "
-                "COLMAP project): move it away or remove it"
+                f"{images}: is {describe(found)}; the colmap export links it to ../images (the frames of the "
+                "COLMAP project), or keeps a folder or a link to one there: move it away or remove it"
             )
         if masks:
             check_folder_target(root / COLMAP_MASKS, "COLMAP's field-of-view masks")

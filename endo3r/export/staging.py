@@ -19,6 +19,8 @@ folder or one above it (the swap would rename the process's own folder aside).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import enum
 import errno
 import logging
 import os
@@ -43,15 +45,19 @@ __all__ = [
     "CONTAINER",
     "OUTPUT_ERRNOS",
     "RUN",
+    "Kind",
+    "PathKind",
     "StagedFolder",
     "check_file_target",
     "check_folder_target",
     "check_not_cwd",
+    "describe",
     "is_output_error",
     "output_error",
     "path_kind",
     "restated_output_error",
     "staging_prefix",
+    "what_is_at",
 ]
 
 RUN = "run"
@@ -127,30 +133,73 @@ def check_not_cwd(final: str | Path, what: str = "out=") -> None:
         )
 
 
-_KINDS = (
-    (stat.S_ISDIR, "a folder"),
-    (stat.S_ISREG, "a file"),
-    (stat.S_ISFIFO, "a FIFO (named pipe)"),
-    (stat.S_ISSOCK, "a socket"),
-    (stat.S_ISCHR, "a character device"),
-    (stat.S_ISBLK, "a block device"),
+class Kind(enum.Enum):
+    """What a path leads to (through a link, when it is one); its words for a message are `describe`'s."""
+
+    NOTHING = "nothing"
+    FOLDER = "a folder"
+    FILE = "a file"
+    FIFO = "a FIFO (named pipe)"
+    SOCKET = "a socket"
+    CHAR_DEVICE = "a character device"
+    BLOCK_DEVICE = "a block device"
+    OTHER = "neither a file nor a folder"
+    LOOP = "a loop"  # a link that leads back to itself
+
+
+@dataclasses.dataclass(frozen=True)
+class PathKind:
+    """What is at a path: `kind`, what it leads to, and `link`, the link's own text when the path is a link (None
+    otherwise). A link to nothing is kind NOTHING with a `link`."""
+
+    kind: Kind
+    link: str | None = None
+
+    @property
+    def is_link(self) -> bool:
+        return self.link is not None
+
+
+_MODES = (
+    (stat.S_ISDIR, Kind.FOLDER),
+    (stat.S_ISREG, Kind.FILE),
+    (stat.S_ISFIFO, Kind.FIFO),
+    (stat.S_ISSOCK, Kind.SOCKET),
+    (stat.S_ISCHR, Kind.CHAR_DEVICE),
+    (stat.S_ISBLK, Kind.BLOCK_DEVICE),
 )
 
 
-def path_kind(path: str | Path) -> str:
-    """What is at `path`, in words for a message: "nothing", "a folder", "a file", "a FIFO (named pipe)", ...; a link
-    is named with what it points at ("a link to a folder (../x)", "a link to ../x, which does not exist")."""
+def what_is_at(path: str | Path) -> PathKind:
+    """What is at `path`, followed through a link; decisions are made on this, never on `describe`'s words (a link's
+    text is the user's and could read as anything)."""
     link = os.readlink(path) if os.path.islink(path) else None
     try:
         mode = os.stat(path).st_mode
     except (FileNotFoundError, NotADirectoryError):
-        return "nothing" if link is None else f"a link to {link}, which does not exist"
+        return PathKind(Kind.NOTHING, link)
     except OSError as err:
         if err.errno == errno.ELOOP:
-            return f"a link to {link}, which leads back to itself (a loop)"
+            return PathKind(Kind.LOOP, link)
         raise
-    what = next((word for test, word in _KINDS if test(mode)), "neither a file nor a folder")
-    return what if link is None else f"a link to {what} ({link})"
+    return PathKind(next((kind for test, kind in _MODES if test(mode)), Kind.OTHER), link)
+
+
+def describe(found: PathKind) -> str:
+    """`found` in words for a message: "nothing", "a folder", "a FIFO (named pipe)", ...; a link is named with what
+    it points at ("a link to a folder (../x)", "a link to ../x, which does not exist")."""
+    if found.link is None:
+        return found.kind.value
+    if found.kind is Kind.NOTHING:
+        return f"a link to {found.link}, which does not exist"
+    if found.kind is Kind.LOOP:
+        return f"a link to {found.link}, which leads back to itself (a loop)"
+    return f"a link to {found.kind.value} ({found.link})"
+
+
+def path_kind(path: str | Path) -> str:
+    """What is at `path`, in words for a message (`describe` of `what_is_at`)."""
+    return describe(what_is_at(path))
 
 
 def check_folder_target(path: str | Path, what: str, link_ok: bool = True) -> None:
@@ -163,23 +212,25 @@ def check_folder_target(path: str | Path, what: str, link_ok: bool = True) -> No
         link_ok: whether a link to a folder will do (written through); False where the folder is replaced whole by
             a rename, which would replace the link rather than write where it points.
     """
-    kind = path_kind(path)
-    if kind == "nothing" or kind == "a folder" or (link_ok and kind.startswith("a link to a folder")):
+    found = what_is_at(path)
+    if found.kind is Kind.FOLDER and (link_ok or not found.is_link):
+        return
+    if found == PathKind(Kind.NOTHING):  # a link to nothing is not: the folder would be made where it points
         return
     expected = "a folder or nothing" if link_ok else "a folder (not a link) or nothing"
-    raise ValueError(f"{path}: is {kind}; expected {expected} there, for {what}: move it away or remove it")
+    raise ValueError(f"{path}: is {describe(found)}; expected {expected} there, for {what}: move it away or remove it")
 
 
 def check_file_target(path: str | Path, what: str) -> None:
     """ValueError unless `path` is a regular file (a link to one too) or nothing, before a command replaces it with
     `what` through a temporary and a rename: the rename would replace a FIFO, a device (/dev/null) or a socket by a
     plain file, and cannot replace a folder."""
-    kind = path_kind(path)
-    if kind in ("nothing", "a file") or kind.startswith("a link to a file") or kind.endswith("which does not exist"):
-        return  # a dangling link is only a name: the rename replaces the link, nothing it pointed at
+    found = what_is_at(path)
+    if found.kind in (Kind.NOTHING, Kind.FILE):  # a dangling link is only a name: the rename replaces the link
+        return
     raise ValueError(
-        f"{path}: is {kind}; expected a regular file or nothing there, for {what} (written beside it, then renamed "
-        "into its place)"
+        f"{path}: is {describe(found)}; expected a regular file or nothing there, for {what} (written beside it, then "
+        "renamed into its place)"
     )
 
 

@@ -19,6 +19,7 @@ from _gt_folder import gt_results, write_folder
 import endo3r.export.scene as scene
 from endo3r.export.colmap import write_colmap
 from endo3r.export.scene import export_scene
+from endo3r.export.staging import Kind, PathKind, check_file_target, check_folder_target, describe, what_is_at
 
 
 def _refused(folder, formats, *words):
@@ -127,3 +128,53 @@ def test_write_colmap_names_a_file_above_the_model(tmp_path):
     K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
     with pytest.raises(ValueError, match=rf"{tmp_path / 'colmap'}: is a file; expected a folder"):
         write_colmap(tmp_path / "colmap" / "sparse" / "0", K, (48, 64), np.eye(4)[None], ["000000.png"])
+
+
+def test_a_link_to_nothing_whose_text_reads_like_a_folder_is_still_refused(folder):
+    # the decision used to be made on the message's words: "a link to a folder, which was moved, which does not
+    # exist" starts with "a link to a folder", so the export went on and failed at mkdir colmap/sparse (ENOENT)
+    os.symlink("a folder, which was moved", folder / "colmap")
+    _refused(folder, ["colmap"], "is a link to a folder, which was moved, which does not exist")
+    assert os.readlink(folder / "colmap") == "a folder, which was moved"
+
+
+def test_what_is_at_names_the_kind_and_the_links_text_apart(tmp_path):
+    (tmp_path / "d").mkdir()
+    os.symlink("d", tmp_path / "to_d")
+    os.symlink("a file", tmp_path / "to_nothing")
+    os.symlink("loop", tmp_path / "loop")
+    assert what_is_at(tmp_path / "d") == PathKind(Kind.FOLDER)
+    assert what_is_at(tmp_path / "to_d") == PathKind(Kind.FOLDER, "d")
+    assert what_is_at(tmp_path / "to_nothing") == PathKind(Kind.NOTHING, "a file")
+    assert what_is_at(tmp_path / "loop") == PathKind(Kind.LOOP, "loop")
+    assert what_is_at(tmp_path / "none") == PathKind(Kind.NOTHING)
+    assert describe(what_is_at(tmp_path / "to_d")) == "a link to a folder (d)"
+    assert describe(what_is_at(tmp_path / "to_nothing")) == "a link to a file, which does not exist"
+    check_file_target(tmp_path / "to_nothing", "x")  # a dangling link is only a name for the rename to replace
+    with pytest.raises(ValueError, match="is a link to a folder \\(d\\); expected a regular file"):
+        check_file_target(tmp_path / "to_d", "x")
+    with pytest.raises(ValueError, match="which leads back to itself"):
+        check_folder_target(tmp_path / "loop", "x")
+
+
+def test_a_users_link_at_colmap_images_to_another_existing_folder_is_kept(folder, tmp_path):
+    full_res = tmp_path / "full_res_frames"
+    full_res.mkdir()
+    (folder / "colmap").mkdir()
+    os.symlink(full_res, folder / "colmap" / "images")
+    sparse = export_scene(folder, ["colmap"])["colmap"]
+    assert pycolmap.Reconstruction(str(sparse)).num_images() == 3
+    assert os.readlink(folder / "colmap" / "images") == str(full_res)
+
+
+def test_an_absolute_link_to_the_runs_own_images_is_made_relative(folder):
+    (folder / "colmap").mkdir()
+    os.symlink(folder / "images", folder / "colmap" / "images")  # breaks when the folder is moved
+    export_scene(folder, ["colmap"])
+    assert os.readlink(folder / "colmap" / "images") == os.path.join("..", "images")
+
+
+def test_a_link_to_a_file_at_colmap_images_is_refused(folder):
+    (folder / "colmap").mkdir()
+    os.symlink(os.path.join("..", "meta.json"), folder / "colmap" / "images")
+    _refused(folder, ["colmap"], "colmap/images: is a link to a file (../meta.json)", "links it to ../images")
