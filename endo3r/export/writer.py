@@ -163,11 +163,17 @@ def _replace_bytes(path: Path, data: bytes, fsync: bool = False) -> None:
     file would cost a live stream its frame rate); the files that finish a folder sync.
     """
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        if fsync:
-            f.flush()
-            os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+    except OSError as err:
+        if err.filename is not None:
+            raise
+        # a failed write names no file (ENOSPC from write(2) or close(2)): the message would name none
+        raise type(err)(err.errno, err.strerror, str(tmp)) from err
     os.replace(tmp, path)
 
 
@@ -790,7 +796,8 @@ class ResultWriter:
     def keep_written(self, err: OSError) -> OSError:
         """Give the run up after `add` failed to write `out` (`err`: a full disk, a quota, a read-only file system)
         but keep the frames written before it: a live session's cannot be had again, and finishing the run
-        (points.ply, meta.json) needs the space the disk has not. The frame `err` cut short is removed, K.txt is
+        (points.ply, meta.json) needs the space the disk has not. The frame `err` cut short is removed, the
+        preview of the frames before it becomes preview.mp4 if its video was finished (removed if not), K.txt is
         written if it fits (the depth maps need it to become points), and the staging folder is renamed
         `.<name>.unfinished-<tag>` beside `out` (`kept`; no run removes that name): an incomplete run, without
         points.ply or meta.json, that `view` and `export` do not read. `out` is as it was. Without a frame written
@@ -803,7 +810,7 @@ class ResultWriter:
         if self._written is None:
             self.abort()
             return err
-        self._release()
+        has_preview = self._keep_preview()
         with contextlib.suppress(OSError):  # a read-only disk keeps the half frame too: the whole ones still count
             self._drop_half_frame()
         k_text = io.StringIO()
@@ -820,7 +827,8 @@ class ResultWriter:
             where = "left in its staging folder beside it"
         else:
             where = f"kept in {self.kept}"
-        files = "depth/, " + ("images/, " if self.images else "") + "trajectory.txt" + (" and K.txt" if has_k else "")
+        files = ["depth/"] + ["images/"] * self.images + ["trajectory.txt"] + ["preview.mp4"] * has_preview
+        files = ", ".join(files) + (" and K.txt" if has_k else "")
         first, last = self._written
         frames = f"the frame written before it ({first}) is" if first == last else (
             f"the {self.frames} frames written before it ({first}-{last}) are"
@@ -829,6 +837,30 @@ class ResultWriter:
             err, self.out, f"{err}; {self.out} is as it was, and {frames} {where}, unfinished ({files}; no points.ply "
             "or meta.json)",
         )  # fmt: skip
+
+    def _keep_preview(self) -> bool:
+        """Release the writers (`_release`) and keep the preview of the frames so far as preview.mp4 if the video
+        writer finished it: a full disk cuts the mp4 short (its index, written last, missing), which no player opens.
+        Returns whether preview.mp4 is kept; an unfinished one is removed."""
+        had_video = self._video is not None
+        try:
+            self._release()
+            finished = had_video
+        except cv2.error:  # the trajectory file is closed before the video, so only the video is left open
+            self._video, finished = None, False
+        partial = self.folder / _PREVIEW_PARTIAL
+        if finished:
+            capture = cv2.VideoCapture(str(partial))
+            finished = capture.isOpened() and capture.read()[0]
+            capture.release()
+        try:
+            if finished:
+                os.replace(partial, self.folder / "preview.mp4")
+                return True
+            partial.unlink(missing_ok=True)
+        except OSError:  # a read-only disk: a hidden partial is what no command reads
+            pass
+        return False
 
     def _drop_half_frame(self) -> None:
         """Remove the files of a frame whose `add` was cut short (by an interruption or a failed write) and any part
