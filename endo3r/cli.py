@@ -16,8 +16,8 @@ Each command is the module a `python -m ...` / `make` target runs, with the same
     endo3r checkpoint last.ckpt mine.pth                 python -m endo3r.export.checkpoint
 
 Commands are imported only when run, so `endo3r --help` costs no torch import. A command whose `main` takes a
-`prog` keyword (the argparse ones: export, view, report) is given `endo3r <command>`, so its usage and error lines
-name it as the user typed it; `python -m` leaves the default, `python -m <module>`.
+`prog` keyword (`takes_prog`) is given `endo3r <command>`, so its usage, help and error lines name it as the user
+typed it; `python -m` leaves the module's default (`python -m <module>`, or the module's name for check).
 """
 
 from __future__ import annotations
@@ -62,7 +62,8 @@ def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> st
 
     Messages name their command themselves (`endo3r.demo: unknown key ...`), so they stay clear when the function
     that raised them is called from Python; printed after `<prog>: error:`, that leading name would say the command
-    twice. It is dropped there, only where the message starts with exactly `<own_prog>: `.
+    twice. It is dropped there, only where the message starts with exactly `<own_prog>: ` or `<prog>: ` (the name
+    a command given `prog=` starts its option errors with: `endo3r check: unknown key ...`).
 
     Args:
         prog: the command as the user typed it (`endo3r demo`, `endo3r.reconstruct`).
@@ -78,9 +79,9 @@ def error_line(prog: str, err: BaseException, own_prog: str | None = None) -> st
 def _unnamed_message(err: BaseException, prog: str, own_prog: str | None) -> str:
     """`err`'s message without the command's own leading name (`error_line`), for a line that starts with `prog`."""
     message = str(err)
-    lead = f"{own_prog or prog}: "
-    if message.startswith(lead) and len(message) > len(lead):
-        message = message[len(lead) :]
+    for lead in dict.fromkeys((f"{own_prog or prog}: ", f"{prog}: ")):
+        if message.startswith(lead) and len(message) > len(lead):
+            return message[len(lead) :]
     return message
 
 

@@ -277,9 +277,10 @@ def dry_run_reasons(cfg: PrepareConfig, result: PrepareResult, forced: bool = Fa
     return out
 
 
-def _parser(command: str) -> argparse.ArgumentParser:
+def _parser(command: str, prog: str | None = None) -> argparse.ArgumentParser:
     # no abbreviations (`--onl`): the resume line rewrites `--only` / `--from` by their full names
-    p = argparse.ArgumentParser(prog=f"python -m pipeline {command}", description=COMMANDS[command], allow_abbrev=False)
+    prog = prog or f"python -m pipeline {command}"
+    p = argparse.ArgumentParser(prog=prog, description=COMMANDS[command], allow_abbrev=False)
     p.add_argument("overrides", nargs="*", help="config overrides key=value, e.g. mix=synthetic workers=2")
     p.add_argument("--configs-dir", default="configs", help="folder holding prepare.yaml (default: configs)")
     p.add_argument(
@@ -338,20 +339,21 @@ COMMANDS = {
 USAGE = "usage: python -m pipeline {prepare,status,gc} [key=value ...] [flags]   (-h after a command for its flags)"
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 something failed, 2 bad config or arguments, 130 / 143
-    interrupted by Ctrl-C / SIGTERM)."""
+    interrupted by Ctrl-C / SIGTERM). `prog` is the command as its usage and error lines name it (a front end's
+    `endo3r prepare`); None: `python -m pipeline <command>`."""
     if threading.current_thread() is not threading.main_thread():  # signal handlers live in the main thread only
-        return _main(argv)
+        return _main(argv, prog)
     stop.reset()
     previous = signal.signal(signal.SIGTERM, stop.on_sigterm)
     try:
-        return _main(argv)
+        return _main(argv, prog)
     finally:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _main(argv: list[str] | None) -> int:
+def _main(argv: list[str] | None, prog: str | None = None) -> int:
     enable_faulthandler()  # a unit segfaulting in this process (workers: 1) then at least shows where it was
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
@@ -360,7 +362,7 @@ def _main(argv: list[str] | None) -> int:
             print(f"unknown command {argv[0]!r}{hint}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
-    args = _parser(argv[0]).parse_intermixed_args(argv[1:])
+    args = _parser(argv[0], prog).parse_intermixed_args(argv[1:])
     args.command = argv[0]
     if args.strict_code:  # last, so the flag wins over a strict_code=false given beside it
         args.overrides = [*args.overrides, "strict_code=true"]

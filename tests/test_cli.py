@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from endo3r.cli import COMMANDS, main
+from endo3r.cli import COMMANDS, main, takes_prog
 
 
 def test_every_command_names_a_module_with_a_main():
@@ -56,7 +56,9 @@ def test_key_value_commands_print_their_options_on_help(command, field, capsys):
         main([command, "--help"])
     assert exit_.value.code == 0
     out = capsys.readouterr().out
-    assert out.startswith(f"usage: {module} key=value ...") and field in out
+    # named as typed where the command takes prog= (check), else by its module
+    name = f"endo3r {command}" if takes_prog(importlib.import_module(module).main) else module
+    assert out.startswith(f"usage: {name} key=value ...") and field in out
 
 
 def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):

@@ -749,15 +749,16 @@ def plan_problem(configs_dir: Path, mix: str, overrides: list[str], names: list[
     return None
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "endo3r.data.check") -> int:
     """CLI entry: key=value options (see `CheckOptions`) and `make prepare-data`'s overrides (`split_arguments`);
-    prints the table; returns 0 if all ok, else 1."""
+    prints the table; returns 0 if all ok, else 1. `prog` is the command as its --help and option errors name it
+    (`endo3r check` from the front end)."""
     from endo3r.options import parse_options
     from pipeline.config import compose
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     check_argv, overrides, flag, run_flags = split_arguments(list(argv or []))
-    opts = parse_options(CheckOptions, check_argv, "endo3r.data.check")
+    opts = parse_options(CheckOptions, check_argv, prog)
     configs_dir = Path(opts.configs_dir) if opts.configs_dir else paths.configs_dir()
     if flag is not None:
         if opts.dataset is not None or opts.datasets:

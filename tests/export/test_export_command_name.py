@@ -1,6 +1,6 @@
-"""The argparse commands (export, view, report) name themselves as the user typed them: `endo3r export ...` used to
-print `usage: python -m endo3r.export.scene` and `python -m endo3r.export.scene: error: ...`, a command the user
-never ran; `python -m <module>` (what `make export` runs) keeps that name."""
+"""export and view name themselves as the user typed them in their error lines: `endo3r export ...` used to print
+`python -m endo3r.export.scene: error: ...`, a command the user never ran; `python -m <module>` (what `make export`
+runs) keeps that name. Their usage lines are checked with every command's in tests/test_command_names.py."""
 
 from __future__ import annotations
 
@@ -14,26 +14,7 @@ from endo3r import cli
 MODULE_PROGS = {
     "export": (scene.main, "python -m endo3r.export.scene"),
     "view": (view.main, "python -m endo3r.export.view"),
-    "report": (report.main, "python -m endo3r.evaluation.report"),
 }
-
-
-@pytest.mark.parametrize("command", sorted(MODULE_PROGS))
-def test_a_usage_error_names_the_command_in_both_spellings(command, capsys):
-    module_main, module_prog = MODULE_PROGS[command]
-    with pytest.raises(SystemExit) as caught:
-        cli.main([command, "x", "--no-such-flag"])
-    assert caught.value.code == 2
-    err = capsys.readouterr().err
-    assert err.startswith(f"usage: endo3r {command} ") and "python -m" not in err
-    assert err.splitlines()[-1] == f"endo3r {command}: error: unrecognized arguments: --no-such-flag"
-
-    with pytest.raises(SystemExit) as caught:
-        module_main(["x", "--no-such-flag"])
-    assert caught.value.code == 2
-    err = capsys.readouterr().err
-    assert err.startswith(f"usage: {module_prog} ")
-    assert err.splitlines()[-1] == f"{module_prog}: error: unrecognized arguments: --no-such-flag"
 
 
 @pytest.mark.parametrize("command", ["export", "view"])
