@@ -19,8 +19,10 @@ Which frames are scored (`frame_source`):
 
 Every sequence's left frames go through `endo3r.reconstruct.Reconstructor` (resized to the model input) and the
 predicted `T_wc` is compared with the GT `T_wc`. The camera's K is estimated from the predicted pointmaps, as the paper
-evaluates (no calibration): the principal point sits at the image centre, so a dataset whose K has it elsewhere (a
-rectified rig's often does) scores below what its calibration would allow, by design (`intrinsics=` is refused here).
+evaluates (no calibration): the principal point sits at the image centre of the network's convention
+(`ModelConfig.principal_point`, from its checkpoint: ((W-1)/2, (H-1)/2) for this project's networks, (W/2, H/2) for
+the public ones), so a dataset whose K has it elsewhere (a rectified rig's often does) scores below what its
+calibration would allow, by design (`intrinsics=` is refused here).
 The GT depth goes where each protocol scores: for protocols on the prediction's grid it is cropped and resized (nearest
 by pixel centres, `DEPTH_NEAREST`) the way the predictor fits its input (`Predictor.input_fit`: the Reconstructor's
 centre crop, or a resize of the whole frame); for protocols at the GT's resolution (`per_frame_median`,

@@ -6,7 +6,9 @@ The output holds `{'model': state_dict, 'model_config': {...}}` (and `'metric': 
 the public parameter names (the Lightning wrapper's `net.` prefix stripped), which `torch.load(weights_only=True)`
 reads and every consumer of the released `endo3r.pth` accepts (they read `ckpt['model']` only), and the `ModelConfig`
 the checkpoint was trained with, so `reconstruct ckpt=mine.pth` builds that network instead of guessing among configs
-of the same shapes (tiny and tiny160). A source that records no config gets `--model <name>`'s, or none, with a warning.
+of the same shapes (tiny and tiny160), and recovers its cameras about the principal point it was trained with
+(`ModelConfig.principal_point`). A source that records no config gets `--model <name>`'s (with the "half_size"
+principal point of the files that record none), or none, with a warning.
 `metric: True` records that training supervised the metric scale (the training config's `loss.options.metric_scale`
 with a non-zero L_conf weight), so `reconstruct` can label its outputs mm (`CheckpointFile.metric`, read with the
 weights by `endo3r.options.load_network`); any other file gets no
@@ -37,7 +39,8 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None, 
         ckpt: a `make train` last.ckpt, or any file `endo3r.model.checkpoint.read_checkpoint` reads.
         out: destination file (written atomically).
         model: a model config name under configs/model/ or a YAML path, recorded instead of the one `ckpt` holds
-            (needed for files that hold none); None = `ckpt`'s own.
+            (needed for files that hold none); None = `ckpt`'s own. Its `principal_point` is `ckpt`'s
+            (`CheckpointFile.principal_point`: "half_size" for a file that records none), never the YAML's.
         trust: allow a full (non weights-only) unpickle of `ckpt` if it needs it (only for files you trust).
 
     Returns:
@@ -56,7 +59,8 @@ def export_weights(ckpt: str | Path, out: str | Path, model: str | None = None, 
     check_finite(source)  # a shared file of NaN weights would pass for a working network
     sd = source.state_dict
     if model is not None:
-        config = load_model_config(model).to_dict()
+        # `model` names the structure; the principal-point convention stays the weights' (`principal_point`)
+        config = {**load_model_config(model).to_dict(), "principal_point": source.principal_point}
         _check_fits(sd, config, ckpt, model)
     else:
         config = source.model_config

@@ -2,8 +2,9 @@
 
 Conventions (the project's): OpenCV axes (x right, y down, z forward), millimetres, `T_wc` maps camera to world
 coordinates and `T_cw` is its inverse. Pixel centres sit at integer coordinates: pixel (row v, column u) is at
-(u, v), so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5]. This matches OpenCV's `projectPoints` and the
-DUSt3R family, whose principal point default is (W/2, H/2).
+(u, v), so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5] and its centre is ((W - 1)/2, (H - 1)/2). This
+matches OpenCV's `projectPoints`. The DUSt3R family puts an uncalibrated principal point at (W/2, H/2) instead,
+half a pixel off that centre: `PRINCIPAL_POINTS` names both conventions.
 
 All functions are differentiable torch code and broadcast over leading dimensions.
 """
@@ -13,6 +14,10 @@ from __future__ import annotations
 import torch
 
 __all__ = [
+    "HALF_SIZE",
+    "PIXEL_CENTRE",
+    "PRINCIPAL_POINTS",
+    "principal_point_xy",
     "pixel_grid",
     "apply_K",
     "project",
@@ -23,6 +28,28 @@ __all__ = [
     "project_world",
     "rescale_K",
 ]
+
+
+PIXEL_CENTRE = "pixel_centre"
+"""Principal point ((W - 1)/2, (H - 1)/2): the exact image centre with pixel centres at integers, this project's
+convention (synthetic generator, rectification, `fit_image`, the training GT)."""
+HALF_SIZE = "half_size"
+"""Principal point (W/2, H/2): DUSt3R's `estimate_focal_knowing_depth` and the released Spann3R / Endo3R code."""
+PRINCIPAL_POINTS = (PIXEL_CENTRE, HALF_SIZE)
+"""Where the principal point of a camera estimated from a pointmap sits (`ModelConfig.principal_point`)."""
+
+
+def principal_point_xy(convention: str, H: int, W: int) -> tuple[float, float]:
+    """(cx, cy) in pixels of an H x W image under `convention` (one of `PRINCIPAL_POINTS`).
+
+    Raises:
+        ValueError: an unknown convention, naming the valid ones.
+    """
+    if convention == PIXEL_CENTRE:
+        return (W - 1) / 2.0, (H - 1) / 2.0
+    if convention == HALF_SIZE:
+        return W / 2.0, H / 2.0
+    raise ValueError(f"principal_point={convention!r}: expected one of {list(PRINCIPAL_POINTS)}")
 
 
 def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -40,10 +40,10 @@ def estimate_focal(
     Args:
         pts3d_cam: (B, H, W, 3) points in each image's own camera frame (mm). Pixels with z <= 0 or non-finite
             values are ignored.
-        pp: principal point (cx, cy) in pixels, a pair or a (B, 2) tensor; default (W/2, H/2), DUSt3R's and the released
-            Endo3R's choice, kept so a checkpoint's cameras come out as its authors' code gives them: with this
-            project's pixel centres at integers the true centre is ((W-1)/2, (H-1)/2), half a pixel away
-            (a small tilt of every estimated camera, well under a degree at the working resolution).
+        pp: principal point (cx, cy) in pixels, a pair or a (B, 2) tensor; default (W/2, H/2), DUSt3R's and the
+            released Endo3R's choice. The project's callers pass the one of the network's convention
+            (`ModelConfig.principal_point`, `endo3r.geometry.camera.principal_point_xy`): with this project's pixel
+            centres at integers the exact centre is ((W-1)/2, (H-1)/2), half a pixel away.
         conf: optional (B, H, W) non-negative per-pixel weights (e.g. head confidence); 0 drops a pixel.
         n_iters: IRLS iterations after the L2 initialisation.
         min_focal: lower clip, as a multiple of `focal_base(H, W)`.

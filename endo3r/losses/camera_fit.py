@@ -4,7 +4,8 @@ The inference path (`endo3r.model.cameras`) uses pycolmap/OpenCV PnP, which cuts
 cameras that are functions of the predicted pointmaps, so here:
 
 - `estimate_K`: focal by Weiszfeld (`endo3r.geometry.estimate_focal`, plain differentiable torch) on frame 0's
-  pointmap, which *is* a camera-frame pointmap because the world is frame 0; principal point at (W/2, H/2).
+  pointmap, which *is* a camera-frame pointmap because the world is frame 0; principal point of the network's
+  convention (`ModelConfig.principal_point`, the same as at inference: `endo3r.model.cameras`).
 - `fit_T_cw` (`endo3r.geometry.pose_gn`, shared with streaming inference): world-to-camera transform by
   unrolled, robustly weighted Gauss-Newton on the reprojection error (why not DLT: see that module).
 """
@@ -17,6 +18,7 @@ from dataclasses import dataclass
 import torch
 
 from endo3r.geometry import estimate_focal, focal_base
+from endo3r.geometry.camera import HALF_SIZE, principal_point_xy
 from endo3r.geometry.pose_gn import fit_T_cw
 
 logger = logging.getLogger(__name__)
@@ -51,25 +53,29 @@ class CameraFit:
         )
 
 
-def estimate_K(pts3d_frame0: torch.Tensor, min_focal: float = 0.1, max_focal: float = 10.0) -> torch.Tensor:
+def estimate_K(
+    pts3d_frame0: torch.Tensor, min_focal: float = 0.1, max_focal: float = 10.0, principal_point: str = HALF_SIZE
+) -> torch.Tensor:
     """Intrinsics from frame 0's predicted pointmap, differentiable in the pointmap.
 
     Args:
         pts3d_frame0: (B, H, W, 3) frame 0's pointmap (its own camera frame = the world).
         min_focal: lower focal clip as a multiple of `focal_base(H, W)` (keeps a bad prediction finite).
         max_focal: upper focal clip, same unit.
+        principal_point: a `endo3r.geometry.camera.PRINCIPAL_POINTS` name (`ModelConfig.principal_point`).
 
     Returns:
-        (B, 3, 3) K with fx = fy = the Weiszfeld focal, principal point (W/2, H/2), dtype of the input.
+        (B, 3, 3) K with fx = fy = the Weiszfeld focal about that principal point, dtype of the input.
     """
     if pts3d_frame0.ndim != 4 or pts3d_frame0.shape[-1] != 3:
         raise ValueError(f"pts3d_frame0 must have shape (B, H, W, 3), got {tuple(pts3d_frame0.shape)}")
     B, H, W, _ = pts3d_frame0.shape
-    f = estimate_focal(pts3d_frame0, min_focal=min_focal, max_focal=max_focal)
+    pp = principal_point_xy(principal_point, H, W)
+    f = estimate_focal(pts3d_frame0, pp=pp, min_focal=min_focal, max_focal=max_focal)
     # a pointmap entirely behind the camera (untrained network): a 60-degree FOV keeps the loss finite. Unconditional,
     # as `if bad.any()` would cost a device synchronisation per call (twice per training step)
     f = torch.where(torch.isfinite(f), f, torch.full_like(f, focal_base(H, W)))
     zeros, ones = torch.zeros_like(f), torch.ones_like(f)
-    cx, cy = torch.full_like(f, W / 2.0), torch.full_like(f, H / 2.0)
+    cx, cy = torch.full_like(f, pp[0]), torch.full_like(f, pp[1])
     rows = [torch.stack([f, zeros, cx], -1), torch.stack([zeros, f, cy], -1), torch.stack([zeros, zeros, ones], -1)]
     return torch.stack(rows, dim=-2)

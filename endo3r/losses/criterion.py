@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from endo3r.geometry.camera import PIXEL_CENTRE, principal_point_xy
 from endo3r.losses.camera_fit import CameraFit
 from endo3r.losses.masking import graph_zero, sample_mask
 from endo3r.losses.terms import conf_loss, depth_loss, flow_loss, gt_pointmaps
@@ -39,7 +40,8 @@ class LossOptions:
     """L_conf: for samples with sup.metric, normalise the prediction by the GT factor (supervise scale)."""
     calibrated_K: bool = True
     """L_Dflow and L_dep: use batch['K'] where it is a valid calibration (all-zero K = none: the pointmap estimate
-    then), since the estimate's fixed principal point (W/2, H/2) makes even the exact pointmaps of an off-centre
+    then), since the estimate's fixed principal point (`Criterion`'s `principal_point`) makes even the exact
+    pointmaps of an off-centre
     camera cost (0.64 px of L_Dflow at GT against 0.045 px with the calibration, tests/losses/test_losses_learn.py),
     so L_Dflow would pull against L_conf's GT geometry."""
     flow_camera: CameraFit = field(default_factory=CameraFit)
@@ -114,10 +116,15 @@ class Criterion:
     Args:
         weights: {"flow": l1, "depth": l2, "conf": l3}; missing keys take `DEFAULT_WEIGHTS`, a weight of 0 or
             None skips the term (not computed, absent from the details).
+        principal_point: the convention of the cameras L_Dflow and L_dep estimate from the pointmap, the trained
+            network's `ModelConfig.principal_point` (its default, "pixel_centre", for a network this project
+            trains), so that inference recovers K as training did.
         **options: fields of `LossOptions`.
     """
 
-    def __init__(self, weights: dict[str, float | None] | None = None, **options) -> None:
+    def __init__(
+        self, weights: dict[str, float | None] | None = None, principal_point: str = PIXEL_CENTRE, **options
+    ) -> None:
         weights = dict(weights or {})
         unknown = sorted(set(weights) - set(TERMS))
         if unknown:
@@ -137,6 +144,8 @@ class Criterion:
         for name in ("flow_camera", "depth_camera"):
             options[name] = _camera_fit(name, options.get(name))
         self.options = LossOptions(**options)
+        principal_point_xy(principal_point, 1, 1)  # an unknown name fails here, not at the first training step
+        self.principal_point = principal_point
 
     @property
     def alpha(self) -> float:
@@ -228,6 +237,7 @@ class Criterion:
                     m,
                     camera=o.flow_camera,
                     K=K,
+                    principal_point=self.principal_point,
                 )
             elif term == "depth":
                 value, d = depth_loss(
@@ -239,6 +249,7 @@ class Criterion:
                     scales=o.depth_scales,
                     camera=o.depth_camera,
                     K=K,
+                    principal_point=self.principal_point,
                 )
             else:  # a name added to TERMS without a branch must not fall through to another term's loss
                 raise ValueError(

@@ -17,7 +17,8 @@ every step are supervised when the criterion passes the target branch's predicti
   (also leaving out pixels where X_i(u), or a point of X_j with a non-zero bilinear weight at u + O(u), is not
   finite: non-finite points stand in as 0 and must not be blended into a sample).
   K is the sample's calibration where the batch has one (`K`), else it comes from frame 0's pointmap (Weiszfeld,
-  principal point at (W/2, H/2)). The estimate's fixed principal point is a model of the camera, not the truth:
+  principal point of the network's convention, `principal_point`: ((W-1)/2, (H-1)/2) for this project's networks,
+  (W/2, H/2) for the public ones). The estimate's fixed principal point is a model of the camera, not the truth:
   rectified cameras have theirs some pixels away from the centre, and then even the exact pointmaps cost a large share
   of the flow itself (measured in tests/losses/test_losses_learn.py), so a known K is always preferred.
   The paper does not say how the camera T_{j,1} is estimated, and the choice decides whether the loss supervises
@@ -46,8 +47,8 @@ every step are supervised when the criterion passes the target branch's predicti
   - Pixels that move on their own (instruments, deforming tissue: S carries the motion, the robust fit ignores
     them for the camera) cost nothing when frame j's points lie on camera j's rays, which is the point of the
     dynamics-aware decomposition (and, as above, whatever their depth along those rays).
-  With K estimated from the pointmap (principal point at the centre) the fitted camera is not the true one, so even
-  a push along the true rays costs a little. Residuals are in pixels at the training
+  With K estimated from the pointmap (principal point fixed by the convention) the fitted camera is not the true
+  one, so even a push along the true rays costs a little. Residuals are in pixels at the training
   resolution, L1 = |du| + |dv|. The chain of cameras starts at T_{0,1} = identity (the world is frame 0), and
   each fit starts from the previous one.
 
@@ -89,6 +90,7 @@ import torch.nn.functional as F
 
 from endo3r.geometry import depth_from_pointmap, depth_to_pts3d_cam, fit_scale_shift, invert_T, pixel_grid, project
 from endo3r.geometry import transform_points as _transform
+from endo3r.geometry.camera import HALF_SIZE
 from endo3r.losses.camera_fit import CameraFit, estimate_K
 from endo3r.losses.masking import graph_zero, masked_mean
 
@@ -124,10 +126,11 @@ def _z_floor(pts: torch.Tensor) -> torch.Tensor:
     return (1e-4 * scale).reshape((-1,) + (1,) * (pts.ndim - 2))
 
 
-def _intrinsics(pts_frame0: torch.Tensor, K: torch.Tensor | None) -> torch.Tensor:
+def _intrinsics(pts_frame0: torch.Tensor, K: torch.Tensor | None, principal_point: str) -> torch.Tensor:
     """Per-sample K (b, 3, 3): the given calibration where it is one (finite, positive focals, K[2, 2] = 1; the
-    training contract fills a missing K with zeros), else `estimate_K` of frame 0's pointmap (b, H, W, 3)."""
-    K_est = estimate_K(pts_frame0)
+    training contract fills a missing K with zeros), else `estimate_K` of frame 0's pointmap (b, H, W, 3) about
+    the `principal_point` convention."""
+    K_est = estimate_K(pts_frame0, principal_point=principal_point)
     if K is None:
         return K_est
     if K.shape != K_est.shape:
@@ -281,6 +284,7 @@ def flow_loss(
     sup: torch.Tensor,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
+    principal_point: str = HALF_SIZE,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_Dflow: L1 between the induced flow (pose-induced motion + scene flow) and the pseudo-GT flow.
 
@@ -296,6 +300,7 @@ def flow_loss(
         camera: how each frame's camera is fitted to the pointmap (default `CameraFit()`).
         K: optional (B, 3, 3) calibration at (H, W) (batch['K']); samples without a valid one (e.g. all zeros)
             use the pointmap estimate.
+        principal_point: the estimate's convention (`ModelConfig.principal_point`; `Criterion` passes its own).
 
     Returns:
         loss () in pixels and details {"flow", "flow/n", "flow/rigid" (L1 of the pose-induced flow alone, a
@@ -315,7 +320,7 @@ def flow_loss(
     p_all = torch.where(finite[..., None], p_all, torch.zeros_like(p_all))
     if K is not None:
         _check_shape("K", K, (B, 3, 3))
-    K = _intrinsics(p_all[:, 0], None if K is None else K[idx])
+    K = _intrinsics(p_all[:, 0], None if K is None else K[idx], principal_point)
     u = pixel_grid(H, W, device=pts.device, dtype=pts.dtype).expand(b, H, W, 2)
     z_floor = _z_floor(p_all[:, 0])
     T_prev = None
@@ -399,20 +404,26 @@ def gradient_matching(residual: torch.Tensor, mask: torch.Tensor, scales: int = 
     return total
 
 
-def predicted_depth(pts: torch.Tensor, camera: CameraFit | None = None, K: torch.Tensor | None = None) -> torch.Tensor:
+def predicted_depth(
+    pts: torch.Tensor,
+    camera: CameraFit | None = None,
+    K: torch.Tensor | None = None,
+    principal_point: str = HALF_SIZE,
+) -> torch.Tensor:
     """z-depth of each frame's pointmap in its own estimated camera, differentiable.
 
     Args:
         pts: (B, T, H, W, 3) predicted pointmaps in frame-0 coordinates (finite).
         camera: how each frame's camera (t > 0) is fitted (default `CameraFit()`).
         K: optional (B, 3, 3) calibration at (H, W); samples without a valid one use the pointmap estimate.
+        principal_point: the estimate's convention (`ModelConfig.principal_point`).
 
     Returns:
         (B, T, H, W) depth; frame 0 is z of its pointmap.
     """
     camera = camera if camera is not None else CameraFit()
     B, T, H, W = _check_pts(pts)
-    K = _intrinsics(pts[:, 0], K)
+    K = _intrinsics(pts[:, 0], K, principal_point)
     k = camera.stride
     uv = pixel_grid(H, W, device=pts.device, dtype=pts.dtype)[::k, ::k].reshape(1, -1, 2)
     uv = uv.expand(B, uv.shape[1], 2)
@@ -435,6 +446,7 @@ def depth_loss(
     scales: int = 4,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
+    principal_point: str = HALF_SIZE,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_dep: scale-and-shift-aligned inverse-depth MSE plus multi-scale gradient matching.
 
@@ -451,6 +463,7 @@ def depth_loss(
         scales: gradient-matching scales.
         camera: how each frame's camera (t > 0) is fitted (default `CameraFit()`).
         K: optional (B, 3, 3) calibration at (H, W) (batch['K']); samples without a valid one use the estimate.
+        principal_point: the estimate's convention (`ModelConfig.principal_point`; `Criterion` passes its own).
 
     Returns:
         loss () and details {"depth", "depth/n", "depth/mse", "depth/grad"}.
@@ -467,7 +480,7 @@ def depth_loss(
     p, lab = pts[idx], label[idx].to(pts.dtype)
     finite = torch.isfinite(p).all(-1)
     p = torch.where(finite[..., None], p, torch.zeros_like(p))
-    z = predicted_depth(p, camera, None if K is None else K[idx])
+    z = predicted_depth(p, camera, None if K is None else K[idx], principal_point)
     v = label_valid[idx].bool() & torch.isfinite(lab) & finite & (z > _z_floor(p))
     inv = 1.0 / torch.where(v, z, torch.ones_like(z))
     lab = torch.where(v, lab, torch.zeros_like(lab))

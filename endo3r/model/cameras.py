@@ -2,12 +2,17 @@
 
 The focal comes from frame 0 alone; PnP runs per frame.
 
-The principal point is (W/2, H/2), as the released code (and DUSt3R's `estimate_focal_knowing_depth`) puts it, not
-the exact centre ((W - 1)/2, (H - 1)/2) of this project's integer-pixel-centre convention. Kept on purpose: DUSt3R's
-training crops are centred on the principal point rounded to a pixel, which leaves it near W/2, so the public
-weights' pointmaps are centred there; for a network trained on this project's centre crops it costs half a pixel
-of principal point (a 0.7 px reprojection offset at worst), the same in training (`losses.camera_fit`) and at
-inference.
+The principal point follows the network's convention, `ModelConfig.principal_point` (the checkpoint's record,
+`CheckpointFile.principal_point`), the same as its training camera fit (`losses.camera_fit`):
+
+- "half_size", (W/2, H/2), as the released code (and DUSt3R's `estimate_focal_knowing_depth`) puts it: the public
+  DUSt3R / MonST3R / Spann3R / Endo3R weights and any file that records no convention. DUSt3R's training crops are
+  centred on the principal point rounded to a pixel, which leaves it near W/2, so their pointmaps are centred there.
+- "pixel_centre", ((W - 1)/2, (H - 1)/2), the exact centre of this project's integer-pixel-centre convention (the
+  synthetic generator, rectification, `fit_image`, the training GT): networks this project trains. For the shipped
+  demo weights (trained on L_conf alone, which fits no camera) moving the principal point there improved depth
+  AbsRel by 0.001-0.002 on every clip tried, without retraining; half a pixel of principal point is up to a 0.7 px
+  reprojection offset.
 """
 
 from __future__ import annotations
@@ -18,30 +23,36 @@ import numpy as np
 import torch
 
 from endo3r.geometry import depth_from_pointmap, estimate_focal, focal_base, solve_pnp_pointmap
+from endo3r.geometry.camera import HALF_SIZE, principal_point_xy
 from endo3r.geometry.pose_gn import fit_T_cw
 
 logger = logging.getLogger(__name__)
 
 
-def intrinsics_from_pointmap(pts3d_cam: torch.Tensor, conf: torch.Tensor | None = None) -> torch.Tensor:
-    """K with the Weiszfeld focal (fx = fy) and the principal point at the image centre (W/2, H/2).
+def intrinsics_from_pointmap(
+    pts3d_cam: torch.Tensor, conf: torch.Tensor | None = None, principal_point: str = HALF_SIZE
+) -> torch.Tensor:
+    """K with the Weiszfeld focal (fx = fy) about the principal point of the network's convention.
 
     Args:
         pts3d_cam: (B, H, W, 3) pointmap in the frame's own camera (frame 0's global pointmap).
         conf: optional (B, H, W) weights.
+        principal_point: a `endo3r.geometry.camera.PRINCIPAL_POINTS` name (`ModelConfig.principal_point`); the
+            default is that of a network recording none (the public checkpoints').
 
     Returns:
         (B, 3, 3) float64 intrinsics at (H, W).
     """
     b, h, w, _ = pts3d_cam.shape
-    f = estimate_focal(pts3d_cam.detach().double(), pp=None, conf=None if conf is None else conf.detach().double())
+    cx, cy = principal_point_xy(principal_point, h, w)
+    f = estimate_focal(pts3d_cam.detach().double(), pp=(cx, cy), conf=None if conf is None else conf.detach().double())
     bad = ~torch.isfinite(f) | (f <= 0)
     if bad.any():  # e.g. an untrained network's pointmap behind the camera; a 60-degree FOV keeps things running
         logger.warning("focal estimation failed for %d of %d pointmaps; using the 60-degree default", int(bad.sum()), b)
         f = torch.where(bad, torch.full_like(f, focal_base(h, w)), f)
     K = torch.zeros(b, 3, 3, dtype=torch.float64, device=pts3d_cam.device)
     K[:, 0, 0], K[:, 1, 1] = f, f
-    K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = w / 2.0, h / 2.0, 1.0
+    K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = cx, cy, 1.0
     return K
 
 

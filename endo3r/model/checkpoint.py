@@ -11,6 +11,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from endo3r.geometry.camera import HALF_SIZE, PRINCIPAL_POINTS
+
 logger = logging.getLogger(__name__)
 
 SOURCES = (
@@ -45,6 +47,13 @@ class CheckpointFile:
     epoch: int | None = None
     """The training epoch the file was saved in (its `epoch`); None when it records none."""
 
+    @property
+    def principal_point(self) -> str:
+        """The principal-point convention the weights were trained with (`ModelConfig.principal_point`): the one
+        their recorded config names; "half_size" (W/2, H/2) for a file that records no config (the public
+        checkpoints, trained so) and for a config recorded before the setting existed (`_recorded_config`)."""
+        return self.model_config["principal_point"] if self.model_config is not None else HALF_SIZE
+
 
 @dataclass
 class LoadReport:
@@ -72,6 +81,9 @@ class LoadReport:
     """The file's `CheckpointFile.global_step`."""
     epoch: int | None = None
     """The file's `CheckpointFile.epoch`."""
+    principal_point: str | None = None
+    """The file's `CheckpointFile.principal_point`, now the model's `cfg.principal_point` (None: the model has no
+    `ModelConfig`)."""
 
     def summary(self) -> str:
         return (
@@ -180,7 +192,11 @@ def _recorded_config(ckpt: dict) -> dict | None:
     if not isinstance(cfg, dict):
         hp = ckpt.get("hyper_parameters")
         cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
-    return dict(cfg) if isinstance(cfg, dict) else None
+    if not isinstance(cfg, dict):
+        return None
+    # Recorded before `ModelConfig.principal_point` existed, when every camera was estimated about (W/2, H/2): the
+    # field's default (a new training's convention) would misplace those weights' cameras by half a pixel.
+    return {"principal_point": HALF_SIZE, **cfg}
 
 
 def _recorded_metric(ckpt: dict) -> bool | None:
@@ -346,6 +362,31 @@ def _adapt_prefix(
     return dict(sd), {}, [], layout
 
 
+def _model_config(model: nn.Module):
+    from endo3r.model.config import ModelConfig
+
+    cfg = getattr(model, "cfg", None)
+    return cfg if isinstance(cfg, ModelConfig) else None
+
+
+def _adopt_principal_point(model: nn.Module, ckpt: CheckpointFile) -> None:
+    # The convention is the weights': a network built from configs/model/ (the public files, which record no
+    # config) or with model=<name> over a recorded file must still recover K as it was trained to.
+    cfg = _model_config(model)
+    if cfg is None or cfg.principal_point == ckpt.principal_point:
+        return
+    if ckpt.principal_point not in PRINCIPAL_POINTS:
+        raise ValueError(
+            f"{ckpt.path}: its model config records principal_point={ckpt.principal_point!r}; expected one of "
+            f"{list(PRINCIPAL_POINTS)}"
+        )
+    logger.info(
+        "%s: principal_point=%s, as its weights were trained (the model config had %s)",
+        ckpt.path, ckpt.principal_point, cfg.principal_point,
+    )  # fmt: skip
+    cfg.principal_point = ckpt.principal_point
+
+
 def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: bool = False) -> LoadReport:
     """Load whatever matches from a checkpoint file into `model` (an `Endo3R` or a bare `DUSt3R`).
 
@@ -353,6 +394,8 @@ def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: 
     Spann3R builds its value encoder's patch embedding) and, for CroCo-style files without `dec_blocks2`, the
     second decoder from the first. Keys with a different shape are skipped and reported. The report names file
     keys as the file has them: each is loaded (listed under its model name), shape-mismatched or unexpected.
+    The model's `cfg.principal_point` becomes the file's (`CheckpointFile.principal_point`): the weights come with
+    the convention they were trained with, so a public file runs at (W/2, H/2) whatever config built the network.
 
     Args:
         model: the module to fill (in place).
@@ -364,10 +407,13 @@ def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: 
     """
     ckpt = _as_checkpoint(path, trust)
     path = ckpt.path
+    _adopt_principal_point(model, ckpt)
     own = model.state_dict()
     # a copy under model names: the renames and copies below leave `ckpt` as read
     sd, origin, left_out, layout = _adapt_prefix(ckpt.state_dict, set(own))
     report = LoadReport(path=path, layout=layout, args=ckpt.args, global_step=ckpt.global_step, epoch=ckpt.epoch)
+    if _model_config(model) is not None:
+        report.principal_point = ckpt.principal_point
     pre = BACKBONE_PREFIX if any(k.startswith(BACKBONE_PREFIX) for k in own) else ""
     copies: dict[str, str] = {}  # model key -> the model-named key whose file tensor it takes
     if layout == "dust3r":

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from endo3r.geometry.camera import PIXEL_CENTRE, PRINCIPAL_POINTS
 from endo3r.paths import configs_dir
 
 
@@ -58,6 +59,11 @@ class ModelConfig:
     """Dropout on the memory attention weights in training."""
     head: DPTConfig = field(default_factory=DPTConfig)
     """DPT head settings."""
+    principal_point: str = PIXEL_CENTRE
+    """Principal point of the cameras estimated from the network's pointmaps, in training (`losses.camera_fit`) and
+    at inference (`model.cameras`): "pixel_centre" ((W-1)/2, (H-1)/2) or "half_size" (W/2, H/2, the public
+    DUSt3R-family weights'). It belongs to the weights: a checkpoint brings its own (`CheckpointFile.principal_point`),
+    so this default is what a new training gets."""
 
     def __post_init__(self) -> None:
         if isinstance(self.head, dict):
@@ -77,6 +83,10 @@ class ModelConfig:
                 raise ValueError(f"model.{key}_embed_dim / {key}_num_heads must be a multiple of 4 (2D RoPE)")
         if self.enc_embed_dim % self.value_num_heads:
             raise ValueError("model.enc_embed_dim must be divisible by model.value_num_heads")
+        if self.principal_point not in PRINCIPAL_POINTS:
+            raise ValueError(
+                f"model.principal_point={self.principal_point!r}: expected one of {list(PRINCIPAL_POINTS)}"
+            )
         if len(self.head.hooks) != 4 or len(self.head.layer_dims) != 4:
             raise ValueError("model.head.hooks and model.head.layer_dims need 4 entries")
         if max(self.head.hooks) > self.dec_depth or min(self.head.hooks) < 0:

@@ -37,4 +37,5 @@ def test_a_dpt_alias_absent_from_the_file_is_not_a_missing_parameter(tmp_path):
     # layer1_rn and layer_rn.0 are one tensor under two names: a file holding either fills it
     src = _released(tmp_path, drop=lambda k: ".layer1_rn." in k)
     out = export_weights(src, tmp_path / "ok.pth", model="tiny")
-    assert torch.load(out, weights_only=True)["model_config"] == load_model_config("tiny").to_dict()
+    want = {**load_model_config("tiny").to_dict(), "principal_point": "half_size"}  # a config-less file's
+    assert torch.load(out, weights_only=True)["model_config"] == want

@@ -138,7 +138,8 @@ def test_a_config_less_checkpoint_gets_the_config_its_shapes_fit(tmp_path):
     # tiny160 is tiny at another image size: the same shapes fit both, and the first (tiny) is the one taken
     assert match_model_configs(shipped) == ["tiny", "tiny160"]
     model = load_model(ReconstructorOptions(ckpt=shipped), "test")
-    assert model.cfg == load_model_config("tiny")
+    # the structure is tiny's; the principal point that of the public files, which record none
+    assert model.cfg == load_model_config("tiny", ["principal_point=half_size"])
     # an explicit config the weights do not fit is an error naming the one that fits, not silently random layers
     narrow = tmp_path / "tiny_narrow.yaml"
     tiny_yaml = Path(__file__).resolve().parents[2] / "configs" / "model" / "tiny.yaml"
@@ -203,7 +204,9 @@ def test_export_of_a_file_without_config_records_the_named_one_or_refuses_a_misf
     plain = export_weights(src, tmp_path / "plain.pth")
     assert set(torch.load(plain, weights_only=True)) == {"model"}
     named = export_weights(src, tmp_path / "named.pth", model="tiny160")
-    assert read_checkpoint(named).model_config == load_model_config("tiny160").to_dict()
+    # the structure is the named one; the principal point stays that of a file recording none
+    want = {**load_model_config("tiny160").to_dict(), "principal_point": "half_size"}
+    assert read_checkpoint(named).model_config == want
     assert export_main([str(src), str(tmp_path / "bad.pth"), "--model", "full"]) == 2
     err = capsys.readouterr().err
     assert "do not fit model=full" in err and "mask_token: file (1, 1, 48), model (1, 1, 768)" in err

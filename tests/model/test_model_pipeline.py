@@ -61,7 +61,7 @@ def _reference_loop(model: Endo3R, policy, frames) -> list[dict]:
 
     def cameras(index, pts3d, frame):
         nonlocal K
-        K = intrinsics_from_pointmap(pts3d.float()) if K is None else K
+        K = intrinsics_from_pointmap(pts3d.float(), principal_point=model.cfg.principal_point) if K is None else K
         T_wc = pose_from_pointmap(pts3d.float(), K)
         if frame is not None and frame.index == index:
             frame.T_wc, frame.K = T_wc.to(pts3d.dtype), K.to(pts3d.dtype)
