@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import pickle
 from dataclasses import dataclass, field
@@ -160,11 +161,21 @@ def _load_mapped(path: Path, weights_only: bool):
             return torch.load(path, map_location="cpu", weights_only=weights_only)
     # empty, truncated or not a torch file at all (IndexError: a legacy pickle cut after its first byte; OSError
     # EINVAL: torch's zip reader on a zip cut past its first 4 KiB, so nearly any cut-short checkpoint)
-    except (EOFError, RuntimeError, KeyError, IndexError, OSError) as err:
-        raise ValueError(
-            f"{path}: not a readable checkpoint ({type(err).__name__}: {err}); expected a file written by torch.save "
-            "(a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt): re-download or re-export it"
-        ) from err
+    except OSError as err:
+        # denied access, a failing disk, no memory for the map: the file may be fine, so the error says what
+        # happened to the read instead of blaming the file's content
+        if err.errno not in (errno.EINVAL, None):
+            raise type(err)(err.errno, f"{path}: cannot read the checkpoint file ({err.strerror})") from err
+        raise _unreadable(path, err) from err
+    except (EOFError, RuntimeError, KeyError, IndexError) as err:
+        raise _unreadable(path, err) from err
+
+
+def _unreadable(path: Path, err: Exception) -> ValueError:
+    return ValueError(
+        f"{path}: not a readable checkpoint ({type(err).__name__}: {err}); expected a file written by torch.save "
+        "(a DUSt3R / MonST3R / Spann3R / Endo3R .pth, or a training .ckpt): re-download or re-export it"
+    )
 
 
 def metric_from_hparams(hparams: dict) -> bool | None:
