@@ -435,6 +435,7 @@ def run_ablation(
         "bench": "memory_ablation",
         "weights": cfg.ckpt,
         "model": model_name,
+        "principal_point": model.cfg.principal_point,  # the weights' own (their checkpoint's record)
         "seeds": list(seeds),
         "frames": frames,
         "size_hw": list(size_hw),
