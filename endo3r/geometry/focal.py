@@ -60,12 +60,16 @@ def estimate_focal(
     B, H, W, _ = pts3d_cam.shape
     dtype, device = pts3d_cam.dtype, pts3d_cam.device
     if pp is None:
-        pp_t = torch.tensor([W / 2.0, H / 2.0], dtype=dtype, device=device).expand(B, 2)
+        pp = (W / 2.0, H / 2.0)
+    # numbers are built on `device` by torch.tensor, as the default always was: torch.as_tensor of a tuple reached
+    # the fake device of tests/model/test_device_placement.py as a data-less tensor
+    if isinstance(pp, torch.Tensor):
+        pp_t = pp.to(dtype=dtype, device=device)
     else:
-        pp_t = torch.as_tensor(pp, dtype=dtype, device=device)
-        pp_t = pp_t.expand(B, 2) if pp_t.ndim == 1 else pp_t
-        if pp_t.shape != (B, 2):
-            raise ValueError(f"pp must be (cx, cy) or (B, 2), got shape {tuple(pp_t.shape)}")
+        pp_t = torch.tensor(pp, dtype=dtype, device=device)
+    pp_t = pp_t.expand(B, 2) if pp_t.ndim == 1 else pp_t
+    if pp_t.shape != (B, 2):
+        raise ValueError(f"pp must be (cx, cy) or (B, 2), got shape {tuple(pp_t.shape)}")
     if conf is not None and conf.shape != (B, H, W):
         raise ValueError(f"conf must have shape {(B, H, W)}, got {tuple(conf.shape)}")
 
