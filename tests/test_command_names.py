@@ -60,10 +60,10 @@ def test_a_usage_error_names_the_command_in_both_spellings(command, capsys):
     assert python_m == 2 and f"endo3r {command}" not in err, err
 
 
-def test_only_checkpoint_of_the_argparse_commands_does_not_take_prog_yet():
-    # endo3r/export/checkpoint.py is to gain main(argv, prog=...) as the others have; this set then becomes empty
+def test_every_argparse_command_takes_prog():
+    # a new argparse command without main(argv, prog=...) would say `python -m <module>` under `endo3r <command>`
     missing = {n for n, (m, _, _) in cli.COMMANDS.items() if _uses_argparse(m) and not _main_takes_prog(m)}
-    assert missing == {"checkpoint"}
+    assert missing == set()
 
 
 def test_configs_names_itself_in_its_error_line(tmp_path, capsys):

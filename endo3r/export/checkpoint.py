@@ -147,10 +147,10 @@ def _check_fits(sd: dict[str, torch.Tensor], config: dict, ckpt: str | Path, nam
         )
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m endo3r.export.checkpoint") -> int:
     """CLI entry; returns the exit status."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    p = argparse.ArgumentParser(prog="python -m endo3r.export.checkpoint", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("ckpt", help="training checkpoint (runs/<mix>/<exp>/checkpoints/last.ckpt) or any loadable file")
     p.add_argument("out", help="output .pth")
     p.add_argument(
