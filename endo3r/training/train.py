@@ -537,8 +537,8 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
 
     Args:
         run_dir: the run folder.
-        announce: log the choice and the files skipped (`run` does; the command line's look ahead with
-            `finished_step` does not, so a launch says it once).
+        announce: log the choice and the files skipped, on global rank 0 only (`run` does; the command line's
+            look ahead with `finished_step` does not, so a launch says it once).
 
     Returns:
         (path, global_step), or None when the folder holds no checkpoint (a fresh run).
@@ -546,7 +546,11 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
     Raises:
         ValueError: there are checkpoints but none can be read (starting over would silently drop the run).
     """
+    from lightning.pytorch.utilities import rank_zero_only
+
     run_dir = Path(run_dir)
+    # every DDP rank picks the checkpoint itself; global rank 0 alone says which and what it skipped
+    announce = announce and rank_zero_only.rank == 0
     found, broken = _resume_candidates(run_dir, announce)
     if not found:
         if broken:

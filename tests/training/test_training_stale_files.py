@@ -97,3 +97,19 @@ def test_a_cut_short_hpc_checkpoint_is_skipped_with_a_line_naming_it_and_the_one
     with caplog.at_level(logging.INFO, logger="endo3r.training.train"):
         assert resume_checkpoint(run_dir, announce=False) == (last, 4)  # the look ahead says nothing
     assert caplog.records == []
+
+
+def test_the_cut_short_hpc_line_and_the_choice_are_logged_on_global_rank_0_only(tmp_path, caplog, monkeypatch):
+    from lightning.pytorch.utilities import rank_zero_only
+
+    run_dir = tmp_path / "run"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    last.write_bytes(_checkpoint_bytes(4))
+    (run_dir / "hpc_ckpt_1.ckpt").write_bytes(_checkpoint_bytes(6)[:300])
+    for rank, lines in [(1, 0), (0, 2)]:  # every DDP rank picks the file; one says so
+        monkeypatch.setattr(rank_zero_only, "rank", rank)
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="endo3r.training.train"):
+            assert resume_checkpoint(run_dir) == (last, 4)
+        assert len(caplog.records) == lines, (rank, [r.getMessage() for r in caplog.records])
