@@ -100,10 +100,27 @@ def checkpoint_nonfinite(checkpoint: dict) -> list[str]:
     return nonfinite_tensors(tensors)
 
 
-def live_state(trainer: L.Trainer, pl_module: L.LightningModule) -> dict:
+def weights_among(bad: list[str]) -> bool:
+    """Whether `checkpoint_nonfinite` names `bad` include a weight (not only optimiser state)."""
+    return any(not name.startswith("optimizer_states[") for name in bad)
+
+
+def nonfinite_resume_message(path, step: int | None, bad: list[str]) -> str:
+    """The head of every refusal to resume `path` (saved at `step`, None when not known) for the non-finite
+    tensors `bad` (`checkpoint_nonfinite` names): `train.resume_refusal`'s, and the module's at fit start."""
+    parts = "weights" if weights_among(bad) else "optimiser state (its weights are finite)"
+    at = f" (step {step})" if step is not None else ""
+    return (
+        f"cannot resume {path}{at}: {len(bad)} tensor(s) of its {parts} hold NaN or inf (e.g. {', '.join(bad[:3])}), "
+        "so the resumed run would fail or freeze those weights at every rerun: training had diverged by that step."
+    )
+
+
+def live_state(trainer: L.Trainer, pl_module: L.LightningModule, weights_only: bool = False) -> dict:
     """What a save would write of the weights and optimiser states, as `checkpoint_nonfinite` takes it: references
-    to the training tensors (no copy)."""
-    return {"state_dict": pl_module.state_dict(), "optimizer_states": [o.state_dict() for o in trainer.optimizers]}
+    to the training tensors (no copy). `weights_only`: the weights alone, what a `save_weights_only` file holds."""
+    optimizers = [] if weights_only else [o.state_dict() for o in trainer.optimizers]
+    return {"state_dict": pl_module.state_dict(), "optimizer_states": optimizers}
 
 
 class RunCheckpoint(ModelCheckpoint):
@@ -118,15 +135,20 @@ class RunCheckpoint(ModelCheckpoint):
     The folder must be local (a rename), and a checkpoint a single file (not a sharded strategy's folder). When a
     fit starts, rank 0 removes the `*.ckpt.partial` files a killed save left in the folder (`sweep_partials`).
 
-    Every save first checks the weights and the optimiser state (`checkpoint_nonfinite`): a non-finite tensor
-    stops the run with a FloatingPointError and nothing is written, so the newest checkpoint on disk, which a rerun
-    resumes from, stays one that can train (a NaN AdamW moment beside finite weights would make every rerun fail at
-    its first step; an inf one freezes its weights without a word).
+    Every save first checks what the file will hold (`checkpoint_nonfinite`): the weights, and the optimiser state
+    unless `save_weights_only`. A non-finite tensor stops the run with a FloatingPointError and nothing is written,
+    so the newest checkpoint on disk, which a rerun resumes from, stays one that can train (a NaN AdamW moment beside
+    finite weights would make every rerun fail at its first step; an inf one freezes its weights without a word).
+    Once a save is refused the exception's save is skipped too: the refusal is agreed across ranks, and a rank whose
+    own state is finite must not start a save's collective the others never join.
 
     Lightning writes last.ckpt at the end of training only when the launch saved nothing before, so a run whose
     `max_steps` is not a multiple of `every_n_train_steps` kept the last periodic step: the final steps were lost
     and a rerun trained them again. Checkpoints keep ModelCheckpoint's state key, so runs saved before resume alike.
     """
+
+    _refused_step: int | None = None
+    """The step whose save `_save_checkpoint` refused (every rank sets it together), None before any refusal."""
 
     @property
     def state_key(self) -> str:
@@ -151,9 +173,17 @@ class RunCheckpoint(ModelCheckpoint):
     def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
         # The checkpoint saved on an exception becomes last.ckpt, the file a rerun resumes from: with non-finite
         # weights or optimiser state the rerun would fail again, and the newest good checkpoint is the one before.
-        # Checked here, on this rank alone: `_save_checkpoint`'s check agrees across ranks, which an exception
-        # raised on one rank only cannot.
-        bad = checkpoint_nonfinite(live_state(trainer, pl_module))
+        # A refused save is this exception (or led to it) on every rank: a rank whose own state is finite (the bad
+        # one was another's) would otherwise start `_save_checkpoint`'s collective alone and hang. Else checked on
+        # this rank alone: `_save_checkpoint`'s check agrees across ranks, which an exception raised on one rank
+        # only cannot.
+        if self._refused_step == trainer.global_step:
+            log.error(
+                "no checkpoint saved on %s: the save of step %d was refused for NaN or inf (see the error); %s",
+                type(exception).__name__, trainer.global_step, self._rerun_note(trainer),
+            )  # fmt: skip
+            return
+        bad = checkpoint_nonfinite(live_state(trainer, pl_module, self.save_weights_only))
         if bad:
             log.error(
                 "no checkpoint saved on %s: %d tensor(s) of the weights and optimiser state are NaN or inf (e.g. "
@@ -198,9 +228,10 @@ class RunCheckpoint(ModelCheckpoint):
 
     def _save_checkpoint(self, trainer: L.Trainer, filepath: str) -> None:
         # Every save of the base class (periodic, top-k, last) and of this class comes through here.
-        bad = checkpoint_nonfinite(live_state(trainer, trainer.lightning_module))
+        bad = checkpoint_nonfinite(live_state(trainer, trainer.lightning_module, self.save_weights_only))
         # every rank saves (rank 0 writes): all must stop, or the others would wait in the write's barrier
         if not trainer.strategy.reduce_boolean_decision(not bad, all=True):
+            self._refused_step = trainer.global_step
             what = f"{len(bad)} tensor(s), e.g. {bad[:3]}" if bad else "on another rank"
             raise FloatingPointError(
                 f"not saving step {trainer.global_step} to {filepath}: the weights or optimiser state hold NaN or inf "

@@ -20,6 +20,7 @@ from torch import nn
 from endo3r.model.checkpoint import nonfinite_tensors
 from endo3r.model.config import ModelConfig
 from endo3r.model.endo3r import Endo3R
+from endo3r.training.callbacks import nonfinite_resume_message
 
 log = logging.getLogger(__name__)
 
@@ -288,13 +289,14 @@ class Endo3RLitModule(L.LightningModule):
         # the init file is read for a fresh run only; in-place loading keeps the optimiser's parameter references.
         if not self.trainer.ckpt_path and not self._init_loaded:
             self.load_init()
-        bad = nonfinite_tensors(self.net.state_dict())
+        # `train.run` refuses a poisoned checkpoint before any write (`check_resume_finite`, the optimiser state
+        # too); this is for fits that do not go through it (`trainer.fit(module, ckpt_path=...)`), with its wording.
+        # A fresh run's weights are checked by `load_init`, and a random initialisation is finite.
+        bad = nonfinite_tensors(self.state_dict()) if self.trainer.ckpt_path else []
         if bad:
-            # e.g. a last.ckpt written before these checks existed: training on would only save more of it
-            source = self.trainer.ckpt_path or self.init_ckpt or "the random initialisation"
-            raise FloatingPointError(
-                f"{source}: {len(bad)} weight tensor(s) are non-finite, e.g. {bad[:3]}; resume from an earlier "
-                "checkpoint (move this one out of the run folder) or start over"
+            raise ValueError(
+                f"{nonfinite_resume_message(self.trainer.ckpt_path, None, bad)} Move it out of the run folder; "
+                "`python -m endo3r.training.train` then names the checkpoint a rerun takes"
             )
 
     def forward(self, rgb: torch.Tensor) -> dict:

@@ -11,14 +11,15 @@ The run folder `run_dir` (default `runs/<mix>/<exp>`) is fixed, so rerunning the
 newest checkpoint in it (`resume_checkpoint`: the highest global step among `checkpoints/*.ckpt` and SLURM's
 `hpc_ckpt_*.ckpt`; a cut-short one is skipped with a warning). No checkpoint is written with NaN / inf weights or
 optimiser state (the run stops instead), and a resume refuses one found there (`check_resume_finite`: the message
-names the files to move away and the checkpoint a rerun then takes). SIGTERM (a time limit, scancel, a requeue)
-stops the run at the end of the current batch with a checkpoint of that step (last.ckpt, with no extra copy:
-`callbacks.RunCheckpoint`) and exit status 143; Ctrl-C also saves the step reached (last.ckpt) and exits 130.
-With webdataset's resampled shards a resumed run is statistically, not bit-for-bit, the same as an uninterrupted
-one: the rest of an interrupted epoch draws new clips, and from the next epoch on it trains on the uninterrupted
-run's clips (`Endo3RDataModule.stream_position`). A resume keeps the AdamW moments but takes the optimiser values
-(`optim.lr`, `min_lr`, `warmup_steps`, `weight_decay`, `betas`, `trainer.max_steps`) from the current config: the
-learning rate is the new schedule's at the restored step.
+names the files to move away and the checkpoint a rerun then takes), and a run already at `max_steps` whose newest
+checkpoint holds NaN / inf weights is an error, not "nothing to do" (`finished_step`). SIGTERM (a time limit,
+scancel, a requeue) stops the run at the end of the current batch with a checkpoint of that step (last.ckpt, with no
+extra copy: `callbacks.RunCheckpoint`) and exit status 143; Ctrl-C also saves the step reached (last.ckpt) and exits
+130. With webdataset's resampled shards a resumed run is statistically, not bit-for-bit, the same as an
+uninterrupted one: the rest of an interrupted epoch draws new clips, and from the next epoch on it trains on the
+uninterrupted run's clips (`Endo3RDataModule.stream_position`). A resume keeps the AdamW moments but takes the
+optimiser values (`optim.lr`, `min_lr`, `warmup_steps`, `weight_decay`, `betas`, `trainer.max_steps`) from the
+current config: the learning rate is the new schedule's at the restored step.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from endo3r import paths
-from endo3r.training.callbacks import RunCheckpoint
+from endo3r.training.callbacks import RunCheckpoint, nonfinite_resume_message, weights_among
 from endo3r.training.data import DataConfig
 from endo3r.training.module import LossConfig, OptimConfig
 
@@ -570,22 +571,35 @@ def resume_checkpoint(run_dir: Path | str, announce: bool = True) -> tuple[Path,
 
 
 def _nonfinite_in_file(path: Path) -> list[str]:
-    """`checkpoint_nonfinite` of a checkpoint file (memory-mapped: every tensor is read once, none kept)."""
-    import torch
+    """`checkpoint_nonfinite` of a checkpoint file (memory-mapped where torch can: every tensor is read once, none
+    kept).
 
+    Read with the loader `checkpoint_step` reads through (`read_checkpoint`'s: the `argparse.Namespace` of older
+    files allowed, a legacy non-zip file read whole), so a file `resume_checkpoint` picks is never refused here as
+    unreadable; `read_checkpoint` itself keeps only the weights, and the optimiser state is checked too.
+    """
+    from endo3r.model.checkpoint import _torch_load
     from endo3r.training.callbacks import checkpoint_nonfinite
 
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as e:  # noqa: BLE001 - torch raises many kinds for a damaged file; each is this one answer
-        raise ValueError(f"{path}: cannot read it as a Lightning checkpoint ({type(e).__name__}: {e})") from e
+    ckpt = _torch_load(Path(path), trust=False)
     if not isinstance(ckpt, dict):
         raise ValueError(f"{path}: expected a Lightning checkpoint (a dict), got {type(ckpt).__name__}")
     return checkpoint_nonfinite(ckpt)
 
 
 def check_resume_finite(run_dir: Path | str, resume_from: Path, step: int) -> None:
-    """Refuse to resume a checkpoint whose weights or optimiser state hold NaN or inf.
+    """Refuse to resume a checkpoint whose weights or optimiser state hold NaN or inf (see `resume_refusal`).
+
+    Raises:
+        ValueError: `resume_refusal`'s message.
+    """
+    refusal = resume_refusal(run_dir, resume_from, step)
+    if refusal is not None:
+        raise ValueError(refusal[0])
+
+
+def resume_refusal(run_dir: Path | str, resume_from: Path, step: int) -> tuple[str, bool] | None:
+    """Why a checkpoint whose weights or optimiser state hold NaN or inf cannot be resumed, or None when it can.
 
     Lightning restores such a file without a word: NaN moments turn the weights NaN at the first step (every rerun
     then fails the same way), an inf second moment freezes its weights. The file is left where it is: it may be
@@ -595,13 +609,17 @@ def check_resume_finite(run_dir: Path | str, resume_from: Path, step: int) -> No
     Only the chosen file is read in full (the cost of a second read of it); the others only when it is refused, to
     name the one a rerun would take once the bad ones are moved.
 
+    Returns:
+        None, or (message, whether the weights are among the bad tensors): the message names the file, the first
+        bad tensors, which files to move away and what a rerun then resumes from (or that none is left), and how
+        to keep the weights where they are finite.
+
     Raises:
-        ValueError: naming the file, the first bad tensors, which files to move away and what a rerun then resumes
-            from (or that none is left), and how to keep the weights.
+        ValueError: a file cannot be read.
     """
     bad = _nonfinite_in_file(resume_from)
     if not bad:
-        return
+        return None
     run_dir = Path(run_dir)
     found, _ = _resume_candidates(run_dir, announce=False)
     poisoned, fallback = [resume_from], None
@@ -613,8 +631,7 @@ def check_resume_finite(run_dir: Path | str, resume_from: Path, step: int) -> No
         else:
             fallback = (path, s)
             break
-    in_weights = any(not name.startswith("optimizer_states[") for name in bad)
-    parts = "weights" if in_weights else "optimiser state (its weights are finite)"
+    in_weights = weights_among(bad)
     then = (
         f"a rerun then resumes from {fallback[0]} (step {fallback[1]})"
         if fallback
@@ -629,27 +646,41 @@ def check_resume_finite(run_dir: Path | str, resume_from: Path, step: int) -> No
             f" To keep these weights with fresh AdamW moments instead, export them (`{export}`) and train a new "
             "run_dir= with init_ckpt=weights.pth."
         )
-    raise ValueError(
-        f"cannot resume {resume_from} (step {step}): {len(bad)} tensor(s) of its {parts} hold NaN or inf (e.g. "
-        f"{', '.join(bad[:3])}), so the resumed run would fail or freeze those weights at every rerun: training "
-        f"had diverged by that step. Move (or delete) {', '.join(str(p) for p in poisoned)} out of {run_dir}; "
-        f"{then}.{keep}"
+    message = (
+        f"{nonfinite_resume_message(resume_from, step, bad)} Move (or delete) {', '.join(str(p) for p in poisoned)} "
+        f"out of {run_dir}; {then}.{keep}"
     )
+    return message, in_weights
 
 
 def finished_step(cfg: TrainConfig) -> int | None:
     """The step `cfg.run_dir`'s newest checkpoint (see `resume_checkpoint`) reached, when it is at `max_steps`.
 
+    A finished run's checkpoint is what eval, reconstruct and export take, so it is checked as a resume would be
+    (`resume_refusal`, one read of the file): NaN / inf weights are an error, since the run has nothing usable to
+    show; finite weights beside a NaN / inf optimiser state are the run's result all the same, with a warning
+    that raising max_steps cannot resume them.
+
     Returns:
         That step, or None when there is something to train (no checkpoint, or one below max_steps).
 
     Raises:
-        ValueError: checkpoints exist but none is readable (see `resume_checkpoint`).
+        ValueError: checkpoints exist but none is readable (see `resume_checkpoint`), or the newest holds NaN / inf
+            weights (naming the files to move away; a rerun then trains from the newest clean checkpoint).
     """
     chosen = resume_checkpoint(cfg.run_dir, announce=False)
-    if chosen is None:
+    if chosen is None or chosen[1] < cfg.trainer.max_steps:
         return None
-    return chosen[1] if chosen[1] >= cfg.trainer.max_steps else None
+    refusal = resume_refusal(cfg.run_dir, *chosen)
+    if refusal is not None:
+        message, in_weights = refusal
+        if in_weights:
+            raise ValueError(
+                f"{cfg.run_dir}: the run reached step {chosen[1]} >= max_steps {cfg.trainer.max_steps}, but its "
+                f"checkpoint is not usable (eval, reconstruct or export of it would give NaN): {message}"
+            )
+        log.warning("the run's weights are finite (eval, reconstruct and export can use them), but %s", message)
+    return chosen[1]
 
 
 def _shows_bar(t: TrainerConfig) -> bool:
@@ -834,6 +865,20 @@ def enabled_terms(cfg: TrainConfig) -> dict[str, float]:
     return {t: float(criterion.weights[t]) for t in criterion.active_terms()}
 
 
+def run_checkpoint(run_dir: Path, every_n_train_steps: int) -> RunCheckpoint:
+    """The run's checkpoint callback: run_dir/checkpoints, last.ckpt, a file every `every_n_train_steps` steps and
+    one on an exception."""
+    return RunCheckpoint(
+        dirpath=str(run_dir / paths.RUN_CHECKPOINTS),
+        save_last=True,
+        every_n_train_steps=every_n_train_steps,
+        save_on_exception=True,
+        # A run folder moved or copied elsewhere restores no last_model_path (the dirpath differs), so with the
+        # counter Lightning would write last-v1.ckpt beside the stale last.ckpt; one name per step is all we need
+        enable_version_counter=False,
+    )
+
+
 def _trainer(cfg: TrainConfig, run_dir: Path, validate: bool, callbacks: list | None):
     """The Lightning Trainer of the run and its checkpoint callback (`RunCheckpoint` under run_dir/checkpoints)."""
     import lightning as L
@@ -842,15 +887,7 @@ def _trainer(cfg: TrainConfig, run_dir: Path, validate: bool, callbacks: list | 
     from endo3r.training.callbacks import EpochSeed, ProgressLog
 
     t = cfg.trainer
-    ckpt = RunCheckpoint(
-        dirpath=str(run_dir / paths.RUN_CHECKPOINTS),
-        save_last=True,
-        every_n_train_steps=t.checkpoint_every_n_steps,
-        save_on_exception=True,
-        # A run folder moved or copied elsewhere restores no last_model_path (the dirpath differs), so with the
-        # counter Lightning would write last-v1.ckpt beside the stale last.ckpt; one name per step is all we need
-        enable_version_counter=False,
-    )
+    ckpt = run_checkpoint(run_dir, t.checkpoint_every_n_steps)
     trainer = L.Trainer(
         default_root_dir=str(run_dir),
         max_steps=t.max_steps,
