@@ -51,6 +51,14 @@ class LossConfig:
     """Further keyword options of the criterion's terms."""
 
 
+def build_criterion(loss: LossConfig, principal_point: str):
+    """The `Criterion` of a `loss:` section, estimating its cameras with `principal_point`, the convention of the
+    network being trained (`ModelConfig.principal_point`): the weights learn the cameras their losses fit."""
+    from endo3r.losses import Criterion
+
+    return Criterion(weights=dict(loss.weights), principal_point=principal_point, **loss.options)
+
+
 def lr_factor(step: int, warmup_steps: int, total_steps: int, lr: float, min_lr: float) -> float:
     """Multiplier of `lr` at optimiser step `step`: linear warmup, then half-cycle cosine down to `min_lr`."""
     if warmup_steps > 0 and step < warmup_steps:
@@ -247,9 +255,7 @@ class Endo3RLitModule(L.LightningModule):
                 f"warmup_steps={o.warmup_steps}, weight_decay={o.weight_decay})"
             )
         if criterion is None:
-            from endo3r.losses import Criterion
-
-            criterion = Criterion(weights=dict(self.loss_cfg.weights), **self.loss_cfg.options)
+            criterion = build_criterion(self.loss_cfg, self.net.cfg.principal_point)
         self.criterion = criterion
         self.init_ckpt = init_ckpt
         self._init_loaded = False  # `endo3r.training.train.run` loads it before the fit (to refuse a misfit early)
@@ -266,8 +272,17 @@ class Endo3RLitModule(L.LightningModule):
         if self.init_ckpt:
             from endo3r.model.checkpoint import load_checkpoint
 
+            trained_with = self.net.cfg.principal_point
             report = load_checkpoint(self.net, self.init_ckpt)
             check_init_report(report)
+            if self.net.cfg.principal_point != trained_with:
+                # load_checkpoint gave the network the file's convention (as inference must); this run trains it
+                # under its own config's, which its criterion fits and its checkpoints record
+                log.info(
+                    "init_ckpt %s: its weights were trained with principal_point=%s; this run trains them with %s "
+                    "(its model config)", self.init_ckpt, self.net.cfg.principal_point, trained_with,
+                )  # fmt: skip
+                self.net.cfg.principal_point = trained_with
             if report.unexpected:
                 log.warning(
                     "init_ckpt %s: %d keys the network does not have were ignored, e.g. %s",

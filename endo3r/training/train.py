@@ -41,7 +41,7 @@ from omegaconf.errors import OmegaConfBaseException
 from endo3r import paths
 from endo3r.training.callbacks import RunCheckpoint, nonfinite_resume_message, weights_among
 from endo3r.training.data import DataConfig
-from endo3r.training.module import LossConfig, OptimConfig
+from endo3r.training.module import LossConfig, OptimConfig, build_criterion
 
 log = logging.getLogger(__name__)
 
@@ -853,10 +853,11 @@ def _check_launch(cfg: TrainConfig, model_cfg: dict, resuming: bool, check_crite
 
 
 def _criterion(cfg: TrainConfig):
-    """The `Criterion` the config's `loss:` section builds (as the LightningModule builds it)."""
-    from endo3r.losses import Criterion
+    """The `Criterion` the config's `loss:` section builds, for the checks of its terms (which terms a convention
+    of principal point does not change: the LightningModule builds the one that trains, `build_criterion`)."""
+    from endo3r.geometry.camera import PIXEL_CENTRE
 
-    return Criterion(weights=dict(cfg.loss.weights), **cfg.loss.options)
+    return build_criterion(cfg.loss, PIXEL_CENTRE)
 
 
 def enabled_terms(cfg: TrainConfig) -> dict[str, float]:
