@@ -94,7 +94,10 @@ class LoadReport:
         )
 
 
-def _torch_load(path: Path, trust: bool):
+def load_torch_file(path: Path, trust: bool):
+    """The whole object a checkpoint file holds (`read_checkpoint` keeps only what a network needs; the resume check
+    also reads the optimiser state), read as every project reader reads it: memory-mapped, weights-only unless
+    `trust`, DUSt3R's argparse.Namespace allowed."""
     # Memory-mapped: the tensors stay in the file's pages until copied into a model, so the full 2 GB checkpoint
     # is never duplicated in RAM, and the second and third look at one file (config, shapes, weights) cost only
     # the unpickling. Files from before torch's zip format cannot be mapped and are read whole.
@@ -254,7 +257,7 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> CheckpointFile:
         except ImportError as err:
             raise ValueError(f"{path}: reading .safetensors needs the 'safetensors' package") from err
         return CheckpointFile(str(path), load_file(str(path)))
-    top = _torch_load(path, trust)
+    top = load_torch_file(path, trust)
     sd, args, config, metric, step, epoch = top, None, None, None, None, None
     if isinstance(top, dict):
         config, metric = _recorded_config(top), _recorded_metric(top)

@@ -578,10 +578,10 @@ def _nonfinite_in_file(path: Path) -> list[str]:
     files allowed, a legacy non-zip file read whole), so a file `resume_checkpoint` picks is never refused here as
     unreadable; `read_checkpoint` itself keeps only the weights, and the optimiser state is checked too.
     """
-    from endo3r.model.checkpoint import _torch_load
+    from endo3r.model.checkpoint import load_torch_file
     from endo3r.training.callbacks import checkpoint_nonfinite
 
-    ckpt = _torch_load(Path(path), trust=False)
+    ckpt = load_torch_file(Path(path), trust=False)
     if not isinstance(ckpt, dict):
         raise ValueError(f"{path}: expected a Lightning checkpoint (a dict), got {type(ckpt).__name__}")
     return checkpoint_nonfinite(ckpt)
