@@ -172,14 +172,16 @@ def _write_summary(cfg: DemoConfig, clip, results: list, rec, folder: Path) -> t
     return summary, True
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """Run the demo; returns the summary it writes to `<out>/summary.json`."""
+def main(argv: list[str] | None = None, prog: str = "endo3r.demo") -> dict:
+    """Run the demo; returns the summary it writes to `<out>/summary.json`. `prog` is the command as its --help,
+    option and checkpoint errors name it (`endo3r demo` from the front end); its own checks name the module, a name
+    the front end drops from their printed line (`endo3r.cli.error_line`)."""
     import torch
 
     from endo3r.data.synthetic import REALISM_FIELDS, SyntheticConfig, generate
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    given = parse_options(DemoConfig, list(argv or []), "endo3r.demo")
+    given = parse_options(DemoConfig, list(argv or []), prog)
     cfg = resolve_weights(resolve_out(given))
     if given.out is None and cfg.out != DEFAULT_OUT:
         weights = "random weights" if cfg.random_init else f"ckpt={cfg.ckpt}"
@@ -192,14 +194,14 @@ def main(argv: list[str] | None = None) -> dict:
     bad = sorted(set(cfg.realism) - set(REALISM_FIELDS))
     if bad:
         raise ValueError(f"endo3r.demo: unknown realism key(s) {bad}; valid: {list(REALISM_FIELDS)}")
-    check_seed(cfg.seed, "endo3r.demo")  # here, before the model loads: the scene takes the same seed
+    check_seed(cfg.seed, prog)  # here, before the model loads: the scene takes the same seed
     try:  # checked here, before the model loads: the clip is rendered after it
         scene = SyntheticConfig(num_frames=cfg.frames, seed=cfg.seed, rig="rectified", **cfg.realism)
     except ValueError as err:
         raise ValueError(f"endo3r.demo: {err} (the clip's options: seed=, frames=, realism.<key>=)") from err
     torch.manual_seed(cfg.seed)
     # the model and the memory policy first: a bad option fails before the clip is rendered
-    loaded = load_network(cfg, "endo3r.demo")  # the checkpoint's one read: the weights and their `metric` record
+    loaded = load_network(cfg, prog)  # the checkpoint's one read: the weights and their `metric` record
     rec = build_reconstructor(loaded.model, cfg)
     clip = generate(scene, progress=True)
     results = rec.run(list(clip.left))

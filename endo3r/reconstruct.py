@@ -937,8 +937,10 @@ def _check_input_outside_out(input: str, out: str) -> None:
     )
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """CLI entry: key=value options (see `ReconstructConfig`); returns the folder's meta dict.
+def main(argv: list[str] | None = None, prog: str = "endo3r.reconstruct") -> dict:
+    """CLI entry: key=value options (see `ReconstructConfig`); returns the folder's meta dict. `prog` is the command
+    as its --help, option and checkpoint errors name it (`endo3r reconstruct` from the front end); its own checks
+    name the module, a name the front end drops from their printed line (`endo3r.cli.error_line`).
 
     Ctrl-C or SIGTERM after the first frame finishes the folder with the frames so far (meta.json `interrupted`),
     then raises `Stopped` (a KeyboardInterrupt) whose message says where they are; `cli` exits 130 / 143 with it.
@@ -946,12 +948,12 @@ def main(argv: list[str] | None = None) -> dict:
     (`ResultWriter.keep_written`) and raises the OSError with where they are; `cli` exits 1 with it.
     """
     with stop.sigterm_as_ctrl_c():
-        return _main(argv)
+        return _main(argv, prog)
 
 
-def _main(argv: list[str] | None) -> dict:
+def _main(argv: list[str] | None, prog: str) -> dict:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = parse_options(ReconstructConfig, list(argv or []), "endo3r.reconstruct")
+    cfg = parse_options(ReconstructConfig, list(argv or []), prog)
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():  # before the video runs, not at its first result
         raise ValueError(f"endo3r.reconstruct: out={cfg.out}: is a file, expected a folder (new or a previous run's)")
     check_not_cwd(cfg.out)  # now, not at the first result (the writer's staging refuses it too)
@@ -978,7 +980,7 @@ def _main(argv: list[str] | None) -> dict:
         error = source.open_error(cfg.max_frames)
         if error is not None:
             raise error
-        loaded = load_network(cfg, "endo3r.reconstruct")  # the checkpoint's one read
+        loaded = load_network(cfg, prog)  # the checkpoint's one read
         rec = build_reconstructor(loaded.model, cfg)
     except BaseException:
         source.close()

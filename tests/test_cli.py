@@ -51,14 +51,11 @@ def test_runs_as_a_module_without_importing_torch():
 )
 def test_key_value_commands_print_their_options_on_help(command, field, capsys):
     # the promise of `endo3r --help`: each command's own help, exit status 0, no traceback
-    module = COMMANDS[command][0]
     with pytest.raises(SystemExit) as exit_:
         main([command, "--help"])
     assert exit_.value.code == 0
     out = capsys.readouterr().out
-    # named as typed where the command takes prog= (check), else by its module
-    name = f"endo3r {command}" if takes_prog(importlib.import_module(module).main) else module
-    assert out.startswith(f"usage: {name} key=value ...") and field in out
+    assert out.startswith(f"usage: endo3r {command} key=value ...") and field in out  # named as typed
 
 
 def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
@@ -70,7 +67,9 @@ def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
 def test_train_answers_help_with_its_nested_options(capsys):
     assert main(["train", "--help"]) == 0  # train composes its own configs, so it answers without SystemExit
     out = capsys.readouterr().out
-    assert out.startswith("usage: endo3r.training.train key=value ...")
+    # by its module until train's main takes prog= (tests/test_command_names.py NOT_YET), then as typed
+    name = "endo3r train" if takes_prog(importlib.import_module(COMMANDS["train"][0]).main) else "endo3r.training.train"
+    assert out.startswith(f"usage: {name} key=value ...")
     # the values that command line would train with (default.yaml, then the exp's file), not the bare dataclass's
     assert "  data.reverse_prob: float = 0.5" in out and "  trainer.max_steps: int = 100000" in out
     assert main(["train", "exp=demo", "--help"]) == 0
@@ -109,13 +108,13 @@ def test_pipeline_commands_read_the_projects_configs_from_any_folder(tmp_path, m
 @pytest.mark.parametrize(
     ("argv", "line"),
     [
-        (["demo", "foo"], "endo3r demo: error: override 'foo' must look like key=value (see endo3r.demo --help)"),
+        (["demo", "foo"], "endo3r demo: error: override 'foo' must look like key=value (see endo3r demo --help)"),
         (["reconstruct", "bad=1"], "endo3r reconstruct: error: unknown key 'bad'; valid keys: ['ckpt', "),
-        (["eval", "x"], "endo3r eval: error: override 'x' must look like key=value (see endo3r.evaluation.evaluate"),
+        (["eval", "x"], "endo3r eval: error: override 'x' must look like key=value (see endo3r eval --help)"),
     ],
 )
 def test_key_value_errors_name_the_command_once(argv, line, capsys):
-    # the message names its module (`endo3r.demo: ...`) for library callers; the printed line says it once
+    # the message names the command (`endo3r demo: ...`) for library callers; the printed line says it once
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith(line) and "\n" not in err

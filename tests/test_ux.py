@@ -262,4 +262,4 @@ def test_a_misspelt_training_key_names_the_closest(capsys):
 def test_a_missing_required_option_is_one_line(capsys):
     assert main(["reconstruct", "ckpt=x.pth"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.endswith("missing required option input=... (see endo3r.reconstruct --help)") and "\n" not in err
+    assert err.endswith("missing required option input=... (see endo3r reconstruct --help)") and "\n" not in err

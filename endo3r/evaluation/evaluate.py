@@ -1123,23 +1123,25 @@ def default_out(cfg: EvalConfig) -> Path:
     return EVAL_FOLDER / folder_name(f"{cfg.dataset}_{cfg.label or checkpoint_label(cfg.ckpt)}")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`.
+def main(argv: list[str] | None = None, prog: str = "endo3r.evaluation.evaluate") -> dict:
+    """CLI entry: key=value options (see `EvalConfig`); returns the report written to `<out>/summary.json`. `prog`
+    is the command as its --help, option and checkpoint errors name it (`endo3r eval` from the front end); its own
+    checks name the module, a name the front end drops from their printed line (`endo3r.cli.error_line`).
 
     SIGTERM ends it as Ctrl-C does (`pipeline.stop.sigterm_as_ctrl_c`): the staging folder is removed, out= is left
     as it was, and `cli` exits 143."""
     with stop.sigterm_as_ctrl_c():
-        return _main(argv)
+        return _main(argv, prog)
 
 
-def _main(argv: list[str] | None) -> dict:
+def _main(argv: list[str] | None, prog: str) -> dict:
     import torch
 
     from endo3r.options import load_network
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = parse_options(EvalConfig, list(argv or []), "endo3r.evaluation.evaluate")
-    _check_options(cfg)
+    cfg = parse_options(EvalConfig, list(argv or []), prog)
+    _check_options(cfg, prog)
     # Everything below up to the load reads only configs and folders: a misspelt dataset, a missing raw folder or
     # prepared cache, an out= that cannot be written is said before a checkpoint of up to 2 GB is read, not after.
     cfg, from_run, dataset_cfg = _run_defaults(cfg)
@@ -1155,7 +1157,7 @@ def _main(argv: list[str] | None) -> dict:
     # live evaluation writing there) is refused before the model loads and the sequences run, not after all of them
     staged = StagedFolder(out)
     try:
-        loaded = load_network(cfg, "endo3r.evaluation.evaluate")
+        loaded = load_network(cfg, prog)
         report, size_hw = _score(cfg, loaded.model, seqs, dataset_cfg)
         evaluated["prediction_size_hw"] = list(size_hw)
         report["evaluated_frames"] = evaluated
@@ -1205,12 +1207,13 @@ def _score(cfg: EvalConfig, model, seqs: list[Sequence], dataset_cfg: DictConfig
     return report, predictor.size_hw
 
 
-def _check_options(cfg: EvalConfig) -> None:
+def _check_options(cfg: EvalConfig, prog: str) -> None:
     """Refuse option mistakes before the model loads: each would otherwise fail only at the first sequence, or
-    after the scoring (losing it), with a message naming neither the option nor the sequence."""
+    after the scoring (losing it), with a message naming neither the option nor the sequence. `prog` names the
+    command in the network options' errors, as `load_network` names it."""
     from endo3r.reconstruct import check_max_frames
 
-    check_network_options(cfg, "endo3r.evaluation.evaluate")  # instant: before the data's checks, as at the load
+    check_network_options(cfg, prog)  # instant: before the data's checks, as at the load
     try:
         resolve_protocols(cfg.protocol, cfg.protocol_params)
         check_max_frames(cfg.max_frames)
