@@ -17,7 +17,9 @@ Each command is the module a `python -m ...` / `make` target runs, with the same
 
 Commands are imported only when run, so `endo3r --help` costs no torch import. A command whose `main` takes a
 `prog` keyword (`takes_prog`) is given `endo3r <command>`, so its usage, help and error lines name it as the user
-typed it; `python -m` leaves the module's default (`python -m <module>`, or the module's name for check).
+typed it; `python -m` leaves the module's default (`python -m <module>` for argparse, the module's name for the
+key=value commands). A key=value command's own checks still start their messages with its module's name, for callers
+from Python; `error_line` drops that name from the printed line, so `endo3r demo` never says `endo3r.demo`.
 """
 
 from __future__ import annotations
