@@ -257,7 +257,7 @@ def test_raft_weights_that_are_not_a_torch_file_are_one_line(bad_checkpoints, tm
 
 
 def test_checkpoint_export_refuses_a_folder_out_and_another_network(bad_checkpoints, tmp_path, capsys):
-    prefix = "python -m endo3r.export.checkpoint: error:"
+    prefix = "endo3r checkpoint: error:"  # the command as typed
     out_dir = tmp_path / "exports"
     out_dir.mkdir()
     assert main(["checkpoint", str(DEMO_WEIGHTS), str(out_dir)]) == 2  # before: a torch RuntimeError traceback

@@ -169,7 +169,7 @@ def test_eval_protocol_error_lists_all(capsys):
 
 def test_checkpoint_output_below_a_file_is_one_line(a_file, capsys):
     assert main(["checkpoint", str(DEMO_WEIGHTS), str(a_file / "mine.pth")]) == 2
-    line = _one_error_line(capsys.readouterr().err, "python -m endo3r.export.checkpoint: error:")
+    line = _one_error_line(capsys.readouterr().err, "endo3r checkpoint: error:")  # as typed
     assert str(a_file) in line
 
 
