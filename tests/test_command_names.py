@@ -1,7 +1,6 @@
 """Every command names itself as typed (`endo3r <command>`) in its usage, help hint and error lines: `endo3r prepare`
 used to print `usage: python -m pipeline prepare`, `endo3r check` "(see endo3r.data.check --help)" and `endo3r demo`
-`usage: endo3r.demo key=value ...`, commands the user never ran; `python -m <module>` keeps the module's own name.
-Train is the one command left (`NOT_YET`)."""
+`usage: endo3r.demo key=value ...`, commands the user never ran; `python -m <module>` keeps the module's own name."""
 
 from __future__ import annotations
 
@@ -15,7 +14,7 @@ import pytest
 from endo3r import cli, paths
 from endo3r.options import run_cli
 
-NOT_YET = {"train": "train's main takes no prog= yet: `usage: endo3r.training.train`, error lines `error: ...`"}
+NOT_YET: dict[str, str] = {}
 """Commands whose `main` is still to take `prog=` -> why their tests below fail (strict xfail: they must then pass)."""
 
 
@@ -118,11 +117,11 @@ def test_a_message_naming_its_command_shows_the_name_once_as_typed(command, argv
     assert not (tmp_path / "out").exists()
 
 
-def test_every_command_but_train_takes_prog():
+def test_every_command_takes_prog():
     # a new command without main(argv, prog=...) would say `python -m <module>` (argparse) or its module's name
-    # (key=value) under `endo3r <command>`; train is to gain it (NOT_YET), and this set then becomes empty
+    # (key=value) under `endo3r <command>`
     missing = {n for n, (m, _, _) in cli.COMMANDS.items() if not _main_takes_prog(m)}
-    assert missing == set(NOT_YET)
+    assert missing == set(NOT_YET) == set()
 
 
 def test_configs_names_itself_in_its_error_line(tmp_path, capsys):

@@ -975,9 +975,10 @@ def _print_run(trainer, run_dir: Path, ckpt) -> None:
         )
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "endo3r.training.train") -> int:
     """Command-line entry point; returns the exit status (0 done, 2 a bad config or input, 130 / 143 stopped by
-    Ctrl-C / SIGTERM after saving the step reached)."""
+    Ctrl-C / SIGTERM after saving the step reached). `prog` is the name its lines show (`endo3r train` under the
+    `endo3r` dispatcher)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help") for a in argv):
@@ -990,7 +991,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception:  # noqa: BLE001 - a bad override must not hide the help; show the schema's defaults
             values = None
         values_note = "  (values: configs/train/default.yaml, then configs/train/<exp>.yaml, then key=value)"
-        print_help(options_help(TrainConfig, "endo3r.training.train", values) + "\n" + values_note)
+        print_help(options_help(TrainConfig, prog, values) + "\n" + values_note)
         return 0
     try:
         cfg = compose(argv)
@@ -1016,7 +1017,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return INTERRUPTED_STATUS
     except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:
         from lightning.fabric.utilities.exceptions import MisconfigurationException
@@ -1024,7 +1025,7 @@ def main(argv: list[str] | None = None) -> int:
         if not isinstance(e, MisconfigurationException):
             raise
         # a setting check_trainer does not know (Lightning's messages name the Trainer argument, i.e. trainer.<key>)
-        print(f"error: Lightning refused the trainer settings (trainer.* keys): {e}", file=sys.stderr)
+        print(f"{prog}: error: Lightning refused the trainer settings (trainer.* keys): {e}", file=sys.stderr)
         return 2
     return 0
 

@@ -76,7 +76,10 @@ def test_the_command_line_refuses_devices_0_in_one_line(tmp_path, capsys):
     args = ["model=tiny", "trainer.accelerator=cpu", "trainer.devices=0", f"run_dir={tmp_path / 'run'}"]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: config key trainer.devices: 0 is not a valid value") and err.count("\n") == 1
+    assert (
+        err.startswith("endo3r.training.train: error: config key trainer.devices: 0 is not a valid value")
+        and err.count("\n") == 1
+    )
     assert not (tmp_path / "run").exists()
 
 
@@ -89,7 +92,9 @@ def test_a_lightning_misconfiguration_the_check_misses_is_one_line(tmp_path, cap
     monkeypatch.setattr(train, "run", refused)
     assert main(["model=tiny", f"run_dir={tmp_path / 'run'}"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: Lightning refused the trainer settings (trainer.* keys): You requested gpu: [7]")
+    assert err.startswith(
+        "endo3r.training.train: error: Lightning refused the trainer settings (trainer.* keys): You requested gpu: [7]"
+    )
 
 
 class _Trainer:

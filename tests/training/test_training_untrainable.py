@@ -83,7 +83,9 @@ def test_a_mix_no_enabled_term_can_train_exits_2_naming_it_before_writing_the_ru
     )
     assert main(overrides) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: no dataset of the mix can be trained by the enabled loss terms")
+    assert err.startswith(
+        "endo3r.training.train: error: no dataset of the mix can be trained by the enabled loss terms"
+    )
     assert "dataset synthetic_b (mix weight 1, 100% of the clips drawn) trains nothing" in err
     assert "leave it out" not in err  # the mix holds nothing else
     assert not run_dir.exists()
