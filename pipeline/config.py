@@ -3,7 +3,8 @@
 Files (all optional except prepare.yaml, the mix and each dataset of the mix)::
 
     configs/prepare.yaml          registry, cache_root, mix, workers, progress, strict_code
-    configs/mixes/<mix>.yaml      datasets: [{name, weight}], params: {stage: {...}} (other keys: training's)
+    configs/mixes/<mix>.yaml      datasets: [{name, weight}], params: {stage: {...}} (no other keys: training
+                                  reads the mix through `compose` too)
     configs/datasets/<id>.yaml    name, source (opaque, for make_source), stages, params: {stage: {...}}, exclude
     configs/stages/<stage>.yaml   params: (validated by the spec's Params), runtime: (by its Runtime)
 
@@ -22,6 +23,7 @@ from __future__ import annotations
 import contextvars
 import dataclasses
 import difflib
+import math
 import os
 import re
 import types
@@ -510,17 +512,56 @@ def _as_mapping(value: Any, where: str) -> dict[str, Any]:
     return dict(value)
 
 
+_MIX_KEYS = ("datasets", "params")
+"""The keys of a mix file; nothing else reads one (training, `endo3r.data.check` and evaluation go through `compose`
+or read `datasets[i].name` alone), so any other key is a misspelling."""
+_MIX_ENTRY_KEYS = ("name", "weight")
+"""The keys of one `datasets:` entry of a mix file."""
+
+
+def _unknown_key(data: Mapping[str, Any], valid: tuple[str, ...], where: str) -> None:
+    """Refuse a key of `data` not in `valid`, in `check_keys`'s words."""
+    for k in data:
+        if k not in valid:
+            raise ValueError(f"{where}: unknown key {k!r}{did_you_mean(k, valid)}; valid keys: {sorted(valid)}")
+
+
+def _mix_weight(value: Any, where: str) -> float:
+    """A mix entry's weight as a float. A numeric string passes (an `${oc.env:...}` value is one); a negative weight
+    is refused, not read as 0 the way training would skip it, and so is a boolean (YAML's `yes`)."""
+    try:
+        weight = float(value) if not isinstance(value, bool) else None
+    except (TypeError, ValueError):
+        weight = None
+    if weight is None or not math.isfinite(weight) or weight < 0:
+        raise ValueError(
+            f"{where}: expected a finite number >= 0 (0 leaves the dataset out of training), got {value!r}"
+        )
+    return weight
+
+
 def _read_mix(configs_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict[str, Any]]:
+    """(name, weight) of each dataset of configs/mixes/<mix>.yaml, in order, and its `params` mapping.
+
+    Raises:
+        ValueError: naming the file and the key: no such mix (listing the known ones), a key other than `_MIX_KEYS`
+            at the top or `_MIX_ENTRY_KEYS` in an entry (with the closest valid one), an empty `datasets` list, an
+            entry without a string name, a weight that is not a finite number >= 0 (default 1.0), a dataset listed
+            twice.
+    """
     path = configs_dir / "mixes" / f"{mix}.yaml"
     data = _load_yaml(path, f"config key 'mix={mix}'", configs_dir / "mixes")
+    _unknown_key(data, _MIX_KEYS, str(path))
     entries = data.get("datasets")
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: 'datasets' must be a non-empty list of {{name, weight}}")
     out = []
     for i, e in enumerate(entries):
+        if isinstance(e, Mapping):
+            _unknown_key(e, _MIX_ENTRY_KEYS, f"{path}: datasets[{i}]")
         if not isinstance(e, Mapping) or not isinstance(e.get("name"), str):
             raise ValueError(f"{path}: datasets[{i}] must be a mapping with a string 'name', got {e!r}")
-        out.append((e["name"], float(e.get("weight", 1.0))))
+        out.append((e["name"], _mix_weight(e.get("weight", 1.0), f"{path}: datasets[{i}].weight ({e['name']})")))
     names = [n for n, _ in out]
     if len(set(names)) != len(names):
         raise ValueError(f"{path}: a dataset is listed twice in {names}")

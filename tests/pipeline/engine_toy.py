@@ -169,7 +169,7 @@ def write_configs(
     (cfg_dir / "prepare.yaml").write_text(
         f"registry: {registry}\ncache_root: {cache}\nmix: toy\nworkers: 1\nprogress: false\n"
     )
-    (cfg_dir / "mixes" / "toy.yaml").write_text("datasets:\n  - {name: alpha, weight: 1.0}\nepochs: 3\n")
+    (cfg_dir / "mixes" / "toy.yaml").write_text("datasets:\n  - {name: alpha, weight: 1.0}\n")
     (cfg_dir / "datasets" / "alpha.yaml").write_text(
         f"name: alpha\nsource: {{root: {raw}}}\nstages: [{', '.join(stages)}]\n"
     )

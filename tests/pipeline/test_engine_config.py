@@ -38,9 +38,7 @@ def test_param_precedence_stage_dataset_mix_cli(cfg_dir, tmp_path):
         f"name: alpha\nsource: {{root: {tmp_path / 'raw'}}}\nstages: [count]\nparams: {{count: {{scale: 3}}}}\n"
     )
     assert _scale(cfg_dir) == 3
-    (cfg_dir / "mixes" / "toy.yaml").write_text(
-        "datasets: [{name: alpha, weight: 2}]\nparams: {count: {scale: 4}}\nclip_len: 8\n"
-    )
+    (cfg_dir / "mixes" / "toy.yaml").write_text("datasets: [{name: alpha, weight: 2}]\nparams: {count: {scale: 4}}\n")
     assert _scale(cfg_dir) == 4
     assert _scale(cfg_dir, "stages.count.params.scale=5") == 5
     assert compose(cfg_dir, []).datasets["alpha"].params["count"].tag == "a"  # untouched fields keep defaults

@@ -43,7 +43,7 @@ def _add_dataset(toy: Toy, tmp_path: Path, name: str) -> None:
         f"name: {name}\nsource: {{root: {raw}}}\nstages: [count, double]\n"
     )
     (toy.cfg_dir / "mixes" / "toy.yaml").write_text(
-        f"datasets:\n  - {{name: alpha, weight: 1.0}}\n  - {{name: {name}, weight: 1.0}}\nepochs: 3\n"
+        f"datasets:\n  - {{name: alpha, weight: 1.0}}\n  - {{name: {name}, weight: 1.0}}\n"
     )
 
 

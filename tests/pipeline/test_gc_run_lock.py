@@ -177,7 +177,7 @@ def test_every_datasets_run_locks_are_released_when_prepare_returns(tmp_path):
     datasets = toy.cfg_dir / "datasets"
     (datasets / "beta.yaml").write_text((datasets / "alpha.yaml").read_text().replace("alpha", "beta"))
     (toy.cfg_dir / "mixes" / "toy.yaml").write_text(
-        "datasets:\n  - {name: alpha, weight: 0.5}\n  - {name: beta, weight: 0.5}\nepochs: 3\n"
+        "datasets:\n  - {name: alpha, weight: 0.5}\n  - {name: beta, weight: 0.5}\n"
     )
     toy.run()
     assert toy.run(force=True).ok
