@@ -5,6 +5,16 @@ predictions aligned across overlapping windows by least-squares scale and shift 
 `video_depth_anything` (its checkpoint by path, when its package is installed); `stereo` (the stereo depth of the
 sequence as the label); `none` (no pseudo-label: the dataset gets no depth-loss supervision).
 
+The paper takes its L_dep labels from Video Depth Anything (§2.3, "off-the-shelf video depth model"). It is not the
+default because it has no PyPI package and its requirements pin an old stack (torch 2.1.1, numpy 1.24, xformers);
+Depth Anything V2 through transformers, window-aligned, stands in. To follow the paper, clone
+github.com/DepthAnything/Video-Depth-Anything onto PYTHONPATH and set, in configs/stages/video_depth.yaml,
+`backend: video_depth_anything` and `video_depth_anything.weights:` a relative checkpoint
+(`video_depth_anything_{vits,vitb,vitl}.pth`; the metric ones are refused). That layer sits below the dataset yamls,
+so the GT datasets keep their `backend: none` and training composes the same keys; the command-line form
+`stages.video_depth.params.backend=video_depth_anything stages.video_depth.params.video_depth_anything.weights=<pth>`
+overrides every dataset of the mix (SCARED's `none` included) and training needs it in `data.prepare_overrides`.
+
 Every backend gives affine-invariant *inverse* depth (larger = nearer); the loss aligns it by scale and shift.
 Every backend's `valid` is also restricted to rectify's `valid_area` (the field of view: a network predicts
 something in the black surround of a scope's image circle too, and it must not be a label), and the median below
