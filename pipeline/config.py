@@ -28,7 +28,7 @@ import os
 import re
 import types
 import typing
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -371,9 +371,8 @@ def _check_layer(
     """`check_keys` for the part of a layer at dotted key `path` ("" for its top), whose schema is `schema`."""
     valid = _dataclass_fields(schema)
     for k, v in data.items():
-        if k not in valid:
-            at = f"{where}.{path}" if path else where
-            raise ValueError(f"{at}: unknown key {k!r}{did_you_mean(k, valid)}; valid keys: {sorted(valid)}")
+        if k not in valid:  # in the loop: the first bad key met is reported, whatever is wrong with it
+            raise _unknown_key_error(k, valid, f"{where}.{path}" if path else where)
         key, sub = f"{path}.{k}" if path else str(k), valid[k]
         _check_container(key, str(k), v, sub, where, key_value_lists, yaml_files)
         if isinstance(sub, type) and dataclasses.is_dataclass(sub) and isinstance(v, Mapping):
@@ -519,11 +518,17 @@ _MIX_ENTRY_KEYS = ("name", "weight")
 """The keys of one `datasets:` entry of a mix file."""
 
 
-def _unknown_key(data: Mapping[str, Any], valid: tuple[str, ...], where: str) -> None:
-    """Refuse a key of `data` not in `valid`, in `check_keys`'s words."""
+def _unknown_key_error(key: str, valid: Collection[str], where: str) -> ValueError:
+    """The error for `key`, not in `valid`, naming `where`, the closest valid key and all of them: the one wording of
+    an unknown key (config layers, the command line's top level, mix files)."""
+    return ValueError(f"{where}: unknown key {key!r}{did_you_mean(key, valid)}; valid keys: {sorted(valid)}")
+
+
+def _unknown_key(data: Mapping[str, Any], valid: Collection[str], where: str) -> None:
+    """Refuse the first key of `data` not in `valid` (`_unknown_key_error`)."""
     for k in data:
         if k not in valid:
-            raise ValueError(f"{where}: unknown key {k!r}{did_you_mean(k, valid)}; valid keys: {sorted(valid)}")
+            raise _unknown_key_error(k, valid, where)
 
 
 def _mix_weight(value: Any, where: str) -> float:
@@ -603,9 +608,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, wher
     cli_stages = _as_mapping(cli.pop("stages", None), f"{where}: stages")
     cli_datasets = _as_mapping(cli.pop("datasets", None), f"{where}: datasets")
     top_valid = sorted([f.name for f in dataclasses.fields(PrepareFile)] + ["stages", "datasets"])
-    for k in cli:
-        if k not in top_valid:
-            raise ValueError(f"{where}: unknown key {k!r}{did_you_mean(k, top_valid)}; valid keys: {top_valid}")
+    _unknown_key(cli, top_valid, where)
     prepare_path = configs_dir / "prepare.yaml"
     prep: PrepareFile = build_typed(
         PrepareFile, [(str(prepare_path), _load_yaml(prepare_path, "configs")), (where, cli)]
