@@ -6,7 +6,7 @@ import argparse
 import errno
 import logging
 import pickle
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -398,7 +398,24 @@ def _adopt_principal_point(model: nn.Module, ckpt: CheckpointFile) -> None:
         "%s: principal_point=%s, as its weights were trained (the model config had %s)",
         ckpt.path, ckpt.principal_point, cfg.principal_point,
     )  # fmt: skip
-    cfg.principal_point = ckpt.principal_point
+    set_principal_point(model, ckpt.principal_point)
+
+
+def set_principal_point(model: nn.Module, convention: str) -> None:
+    """Give `model` (and each submodule sharing its `ModelConfig`: an `Endo3R`'s `dust3r`) a copy of its config
+    with `principal_point=convention`. A copy: the caller's config object may build other networks, whose
+    convention is their own weights' business.
+
+    Raises:
+        ValueError: `convention` is not a `PRINCIPAL_POINTS` name; the model has no `ModelConfig`.
+    """
+    cfg = _model_config(model)
+    if cfg is None:
+        raise ValueError(f"{type(model).__name__} has no ModelConfig (.cfg) to set principal_point on")
+    new = replace(cfg, principal_point=convention)  # __post_init__ validates the name
+    for m in model.modules():
+        if getattr(m, "cfg", None) is cfg:
+            m.cfg = new
 
 
 def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: bool = False) -> LoadReport:
@@ -408,8 +425,9 @@ def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: 
     Spann3R builds its value encoder's patch embedding) and, for CroCo-style files without `dec_blocks2`, the
     second decoder from the first. Keys with a different shape are skipped and reported. The report names file
     keys as the file has them: each is loaded (listed under its model name), shape-mismatched or unexpected.
-    The model's `cfg.principal_point` becomes the file's (`CheckpointFile.principal_point`): the weights come with
-    the convention they were trained with, so a public file runs at (W/2, H/2) whatever config built the network.
+    The model gets a copy of its config with the file's `principal_point` (`CheckpointFile.principal_point`,
+    `set_principal_point`; the caller's config object is left alone): the weights come with the convention they
+    were trained with, so a public file runs at (W/2, H/2) whatever config built the network.
 
     Args:
         model: the module to fill (in place).

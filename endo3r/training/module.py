@@ -270,7 +270,7 @@ class Endo3RLitModule(L.LightningModule):
                 the network has that the file lacks, beyond the memory modules a DUSt3R / MonST3R file has none of.
         """
         if self.init_ckpt:
-            from endo3r.model.checkpoint import load_checkpoint
+            from endo3r.model.checkpoint import load_checkpoint, set_principal_point
 
             trained_with = self.net.cfg.principal_point
             report = load_checkpoint(self.net, self.init_ckpt)
@@ -282,7 +282,7 @@ class Endo3RLitModule(L.LightningModule):
                     "init_ckpt %s: its weights were trained with principal_point=%s; this run trains them with %s "
                     "(its model config)", self.init_ckpt, self.net.cfg.principal_point, trained_with,
                 )  # fmt: skip
-                self.net.cfg.principal_point = trained_with
+                set_principal_point(self.net, trained_with)
             if report.unexpected:
                 log.warning(
                     "init_ckpt %s: %d keys the network does not have were ignored, e.g. %s",

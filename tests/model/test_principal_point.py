@@ -103,3 +103,13 @@ def test_new_trainings_get_pixel_centre():
         assert load_model_config(name).principal_point == "pixel_centre"
     with pytest.raises(ValueError, match=r"model.principal_point='W/2'"):
         load_model_config("tiny", ["principal_point=W/2"])
+
+
+def test_loading_a_checkpoint_leaves_the_callers_config_and_other_networks_alone(tmp_path):
+    from endo3r.model.checkpoint import load_checkpoint
+
+    cfg = ModelConfig.tiny()
+    a, b = Endo3R(cfg), Endo3R(cfg)
+    report = load_checkpoint(a, _save(tmp_path / "public.pth", None))
+    assert report.principal_point == a.cfg.principal_point == a.dust3r.cfg.principal_point == "half_size"
+    assert cfg.principal_point == b.cfg.principal_point == b.dust3r.cfg.principal_point == "pixel_centre"
