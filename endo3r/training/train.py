@@ -396,6 +396,37 @@ def check_resume_fits(resume_from: Path, module: Any, cfg: TrainConfig, model_cf
     )
 
 
+def resumed_principal_point(resume_from: Path, cfg: TrainConfig, model_cfg: dict) -> dict:
+    """`model_cfg` with the principal-point convention of the checkpoint a run resumes from
+    (`CheckpointFile.principal_point`: "half_size" for one recorded before the setting existed).
+
+    The weights were trained to be read with that convention, so the model YAML's value (its default may have
+    changed since the run started) gives way to it, with a log line. An explicit
+    `model_overrides=[principal_point=...]` that names another is a model change, which a resume refuses, as
+    `check_resume_fits` refuses another structure: the run's earlier steps fitted their cameras the other way.
+
+    Raises:
+        ValueError: the override differs from the checkpoint's convention (naming both and the ways out).
+    """
+    from endo3r.model.checkpoint import read_checkpoint
+    from pipeline.config import parse_overrides
+
+    kept = read_checkpoint(resume_from).principal_point
+    asked = parse_overrides(list(cfg.model_overrides), "config key model_overrides", resolve=False)
+    if "principal_point" in asked and asked["principal_point"] != kept:
+        raise ValueError(
+            f"cannot resume {resume_from} with model_overrides=[principal_point={asked['principal_point']}]: the run "
+            f"was trained with principal_point={kept}, and a resume cannot change the model; drop the override to "
+            "resume it, or pass a new run_dir= to train with the other convention from the start"
+        )
+    if model_cfg["principal_point"] != kept:
+        log.info(
+            "resuming %s: principal_point=%s, as the run was trained (model=%s has %s)",
+            resume_from, kept, cfg.model, model_cfg["principal_point"],
+        )  # fmt: skip
+    return {**model_cfg, "principal_point": kept}
+
+
 def _plain(d: Any) -> Any:
     """Lists for tuples, so a config read back from a checkpoint compares equal to the one built now."""
     if isinstance(d, dict):
@@ -789,11 +820,12 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     chosen = resume_checkpoint(run_dir)
     resume_from = chosen[0] if chosen is not None else None
     resuming = resume_from is not None
-    resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
 
     _check_launch(cfg, model_cfg, resuming, criterion is None)
     if chosen is not None:  # before the data setup and any write to the run folder
         check_resume_finite(run_dir, *chosen)
+        model_cfg = resumed_principal_point(resume_from, cfg, model_cfg)
+    resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
     L.seed_everything(cfg.seed, workers=True)
     configs_dir = paths.resolve_configs_dir(cfg.configs_dir)
     dm = Endo3RDataModule(cfg.mix, cfg.cache_root, cfg.data, configs_dir)
