@@ -47,7 +47,7 @@ from endo3r.frames import (
     open_frames,
     source_fps,
 )
-from endo3r.geometry.camera import HALF_SIZE
+from endo3r.geometry.camera import UNRECORDED_PRINCIPAL_POINT
 from endo3r.model.cameras import (
     check_pnp_options,
     depth_from_global,
@@ -122,8 +122,9 @@ class FrameResult:
     K: np.ndarray
     """(3, 3) float64 intrinsics at the model resolution (H, W), pixel centres at integers: the given `intrinsics`
     carried through the crop and resize, else the Weiszfeld focal of frame 0 (fx = fy) with the principal point of
-    the network's convention (`ModelConfig.principal_point`: ((W-1)/2, (H-1)/2) for this project's networks, (W/2,
-    H/2) for the public checkpoints'). The same for every frame of a stream."""
+    the network's convention (`ModelConfig.principal_point`, read when K is estimated: ((W-1)/2, (H-1)/2) for this
+    project's networks, (W/2, H/2) for the public checkpoints' and for a network whose config names none,
+    `UNRECORDED_PRINCIPAL_POINT`). The same for every frame of a stream."""
     T_wc: np.ndarray
     """(4, 4) float64 camera-to-world of this frame: x_world = T_wc @ [x_cam, 1], world = frame 0's camera as the
     network predicted it (frame 0's own T_wc is estimated by PnP too, so it is near, not exactly, the identity)."""
@@ -459,8 +460,6 @@ class Reconstructor:
             self.policy.set_flow_fn(flow)
         self.pnp = check_pnp_options(pnp)
         self.size_hw = tuple(model.cfg.img_size)
-        # a network whose config names no convention (a stand-in) is read as a checkpoint recording none is
-        self.principal_point = getattr(model.cfg, "principal_point", HALF_SIZE)
         self.amp_dtype = amp_dtype
         self.timings: dict[str, float] = {}
         self.fov = bool(fov)
@@ -535,7 +534,10 @@ class Reconstructor:
         if K is None and self._K_given is not None:
             K = torch.from_numpy(self._K_given)[None].to(fit.device)
         elif K is None:  # focal from frame 0's pointmap, which is in frame 0's own camera
-            K = intrinsics_from_pointmap(fit.float(), principal_point=self.principal_point)
+            # read now, not when the Reconstructor was built: a checkpoint loaded since (`load_checkpoint`) brings
+            # its own convention in a new `cfg`
+            convention = getattr(self.model.cfg, "principal_point", UNRECORDED_PRINCIPAL_POINT)
+            K = intrinsics_from_pointmap(fit.float(), principal_point=convention)
         pose_ok = True
         try:
             # Streams move smoothly: the previous camera is the Gauss-Newton backend's start (RANSAC ignores it).

@@ -16,6 +16,7 @@ import torch
 __all__ = [
     "HALF_SIZE",
     "PIXEL_CENTRE",
+    "UNRECORDED_PRINCIPAL_POINT",
     "PRINCIPAL_POINTS",
     "principal_point_xy",
     "pixel_grid",
@@ -37,6 +38,10 @@ HALF_SIZE = "half_size"
 """Principal point (W/2, H/2): DUSt3R's `estimate_focal_knowing_depth` and the released Spann3R / Endo3R code."""
 PRINCIPAL_POINTS = (PIXEL_CENTRE, HALF_SIZE)
 """Where the principal point of a camera estimated from a pointmap sits (`ModelConfig.principal_point`)."""
+UNRECORDED_PRINCIPAL_POINT = HALF_SIZE
+"""The one fallback: the convention of a network whose config names none (a checkpoint that records no config,
+as the public ones; a config recorded before `ModelConfig.principal_point` existed; a stand-in network without
+the field). Every such network was trained, or is read, about (W/2, H/2); a `ModelConfig` always names its own."""
 
 
 def principal_point_xy(convention: str, H: int, W: int) -> tuple[float, float]:

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from endo3r.geometry.camera import HALF_SIZE, PRINCIPAL_POINTS
+from endo3r.geometry.camera import PRINCIPAL_POINTS, UNRECORDED_PRINCIPAL_POINT
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class CheckpointFile:
         """The principal-point convention the weights were trained with (`ModelConfig.principal_point`): the one
         their recorded config names; "half_size" (W/2, H/2) for a file that records no config (the public
         checkpoints, trained so) and for a config recorded before the setting existed (`_recorded_config`)."""
-        return self.model_config["principal_point"] if self.model_config is not None else HALF_SIZE
+        return self.model_config["principal_point"] if self.model_config is not None else UNRECORDED_PRINCIPAL_POINT
 
 
 @dataclass
@@ -210,7 +210,7 @@ def _recorded_config(ckpt: dict) -> dict | None:
         return None
     # Recorded before `ModelConfig.principal_point` existed, when every camera was estimated about (W/2, H/2): the
     # field's default (a new training's convention) would misplace those weights' cameras by half a pixel.
-    return {"principal_point": HALF_SIZE, **cfg}
+    return {"principal_point": UNRECORDED_PRINCIPAL_POINT, **cfg}
 
 
 def _recorded_metric(ckpt: dict) -> bool | None:

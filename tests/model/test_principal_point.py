@@ -113,3 +113,17 @@ def test_loading_a_checkpoint_leaves_the_callers_config_and_other_networks_alone
     report = load_checkpoint(a, _save(tmp_path / "public.pth", None))
     assert report.principal_point == a.cfg.principal_point == a.dust3r.cfg.principal_point == "half_size"
     assert cfg.principal_point == b.cfg.principal_point == b.dust3r.cfg.principal_point == "pixel_centre"
+
+
+def test_the_reconstructor_reads_the_convention_of_a_checkpoint_loaded_after_it_was_built(tmp_path):
+    from endo3r.model.checkpoint import load_checkpoint
+    from endo3r.options import ReconstructorOptions, build_reconstructor
+
+    net = Endo3R(ModelConfig.tiny())
+    rec = build_reconstructor(net, ReconstructorOptions(ckpt="x", flow=None, fov=False))
+    load_checkpoint(net, _save(tmp_path / "public.pth", None))  # a new cfg: half_size
+    try:
+        K = rec.run([np.full((64, 80, 3), 90 + 10 * i, np.uint8) for i in range(3)])[0].K
+    finally:
+        rec.close()
+    np.testing.assert_array_equal(K[:2, 2], [40.0, 32.0])
