@@ -174,6 +174,7 @@ def _affine_inverse_abs_rel(label: torch.Tensor, label_valid: torch.Tensor, dept
 def label_diagnostics(cfg, weights: dict[str, str], batches: int = 2) -> dict:
     """On the first validation batches of the GT-free shards: the GT-free terms at the GT pointmaps and at each
     network's prediction (is GT their minimum?), valid-pixel counts, and the pseudo-depth label's own best AbsRel."""
+    from endo3r.geometry.camera import PIXEL_CENTRE
     from endo3r.losses.terms import depth_loss, flow_loss, gt_pointmaps
     from endo3r.model.checkpoint import load_checkpoint
     from endo3r.model.config import load_model_config
@@ -196,9 +197,15 @@ def label_diagnostics(cfg, weights: dict[str, str], batches: int = 2) -> dict:
         sup = torch.ones(batch["rgb"].shape[0], dtype=torch.bool)
         gt, _ = gt_pointmaps(batch["depth"], batch["depth_valid"], batch["K"], batch["T_wc"])
         preds = {"gt": gt, **{n: net(batch["rgb"])["pts3d_world"] for n, net in nets.items()}}
+        # a sample without a valid K estimates one: about the network's own convention, the GT about the shards'
+        # (this project's pixel coordinates, as a network it trains)
+        conventions = {"gt": PIXEL_CENTRE, **{n: net.cfg.principal_point for n, net in nets.items()}}
         for name, pts in preds.items():
-            _, fd = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, K=batch["K"])
-            _, dd = depth_loss(pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], sup, K=batch["K"])
+            pp = conventions[name]
+            _, fd = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, K=batch["K"], principal_point=pp)
+            _, dd = depth_loss(
+                pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], sup, K=batch["K"], principal_point=pp
+            )
             rows[name].append({k: float(v) for k, v in {**fd, **dd}.items()})  # details are 0-dim tensors
         for b in range(batch["rgb"].shape[0]):
             for t in range(batch["rgb"].shape[1]):

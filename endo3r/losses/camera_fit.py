@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 
 from endo3r.geometry import estimate_focal, focal_base
-from endo3r.geometry.camera import HALF_SIZE, principal_point_xy
+from endo3r.geometry.camera import principal_point_xy
 from endo3r.geometry.pose_gn import fit_T_cw
 
 logger = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ class CameraFit:
 
 
 def estimate_K(
-    pts3d_frame0: torch.Tensor, min_focal: float = 0.1, max_focal: float = 10.0, principal_point: str = HALF_SIZE
+    pts3d_frame0: torch.Tensor, min_focal: float = 0.1, max_focal: float = 10.0, *, principal_point: str
 ) -> torch.Tensor:
     """Intrinsics from frame 0's predicted pointmap, differentiable in the pointmap.
 
@@ -62,7 +62,8 @@ def estimate_K(
         pts3d_frame0: (B, H, W, 3) frame 0's pointmap (its own camera frame = the world).
         min_focal: lower focal clip as a multiple of `focal_base(H, W)` (keeps a bad prediction finite).
         max_focal: upper focal clip, same unit.
-        principal_point: a `endo3r.geometry.camera.PRINCIPAL_POINTS` name (`ModelConfig.principal_point`).
+        principal_point: a `endo3r.geometry.camera.PRINCIPAL_POINTS` name, the trained network's
+            `ModelConfig.principal_point` (required: the convention is the weights', never a default here).
 
     Returns:
         (B, 3, 3) K with fx = fy = the Weiszfeld focal about that principal point, dtype of the input.

@@ -90,7 +90,6 @@ import torch.nn.functional as F
 
 from endo3r.geometry import depth_from_pointmap, depth_to_pts3d_cam, fit_scale_shift, invert_T, pixel_grid, project
 from endo3r.geometry import transform_points as _transform
-from endo3r.geometry.camera import HALF_SIZE
 from endo3r.losses.camera_fit import CameraFit, estimate_K
 from endo3r.losses.masking import graph_zero, masked_mean
 
@@ -284,7 +283,8 @@ def flow_loss(
     sup: torch.Tensor,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
-    principal_point: str = HALF_SIZE,
+    *,
+    principal_point: str,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_Dflow: L1 between the induced flow (pose-induced motion + scene flow) and the pseudo-GT flow.
 
@@ -408,7 +408,8 @@ def predicted_depth(
     pts: torch.Tensor,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
-    principal_point: str = HALF_SIZE,
+    *,
+    principal_point: str,
 ) -> torch.Tensor:
     """z-depth of each frame's pointmap in its own estimated camera, differentiable.
 
@@ -446,7 +447,8 @@ def depth_loss(
     scales: int = 4,
     camera: CameraFit | None = None,
     K: torch.Tensor | None = None,
-    principal_point: str = HALF_SIZE,
+    *,
+    principal_point: str,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_dep: scale-and-shift-aligned inverse-depth MSE plus multi-scale gradient matching.
 
@@ -480,7 +482,7 @@ def depth_loss(
     p, lab = pts[idx], label[idx].to(pts.dtype)
     finite = torch.isfinite(p).all(-1)
     p = torch.where(finite[..., None], p, torch.zeros_like(p))
-    z = predicted_depth(p, camera, None if K is None else K[idx], principal_point)
+    z = predicted_depth(p, camera, None if K is None else K[idx], principal_point=principal_point)
     v = label_valid[idx].bool() & torch.isfinite(lab) & finite & (z > _z_floor(p))
     inv = 1.0 / torch.where(v, z, torch.ones_like(z))
     lab = torch.where(v, lab, torch.zeros_like(lab))

@@ -23,22 +23,22 @@ import numpy as np
 import torch
 
 from endo3r.geometry import depth_from_pointmap, estimate_focal, focal_base, solve_pnp_pointmap
-from endo3r.geometry.camera import HALF_SIZE, principal_point_xy
+from endo3r.geometry.camera import principal_point_xy
 from endo3r.geometry.pose_gn import fit_T_cw
 
 logger = logging.getLogger(__name__)
 
 
 def intrinsics_from_pointmap(
-    pts3d_cam: torch.Tensor, conf: torch.Tensor | None = None, principal_point: str = HALF_SIZE
+    pts3d_cam: torch.Tensor, conf: torch.Tensor | None = None, *, principal_point: str
 ) -> torch.Tensor:
     """K with the Weiszfeld focal (fx = fy) about the principal point of the network's convention.
 
     Args:
         pts3d_cam: (B, H, W, 3) pointmap in the frame's own camera (frame 0's global pointmap).
         conf: optional (B, H, W) weights.
-        principal_point: a `endo3r.geometry.camera.PRINCIPAL_POINTS` name (`ModelConfig.principal_point`); the
-            default is that of a network recording none (the public checkpoints').
+        principal_point: a `endo3r.geometry.camera.PRINCIPAL_POINTS` name, the network's
+            `ModelConfig.principal_point` (required: the convention is the weights', never a default here).
 
     Returns:
         (B, 3, 3) float64 intrinsics at (H, W).

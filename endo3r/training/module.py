@@ -56,6 +56,12 @@ def build_criterion(loss: LossConfig, principal_point: str):
     network being trained (`ModelConfig.principal_point`): the weights learn the cameras their losses fit."""
     from endo3r.losses import Criterion
 
+    if "principal_point" in loss.options:  # one place for it: the network's config, which its checkpoints record
+        raise ValueError(
+            f"config key loss.options.principal_point={loss.options['principal_point']!r}: the convention belongs "
+            "to the network (model.principal_point); set it with model_overrides=[principal_point=<pixel_centre|"
+            "half_size>] and drop it from loss.options"
+        )
     return Criterion(weights=dict(loss.weights), principal_point=principal_point, **loss.options)
 
 

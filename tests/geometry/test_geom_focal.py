@@ -5,7 +5,7 @@ import logging
 import pytest
 import torch
 
-from endo3r.geometry.camera import depth_to_pts3d_cam
+from endo3r.geometry.camera import HALF_SIZE, depth_to_pts3d_cam
 from endo3r.geometry.focal import estimate_focal, focal_base
 from endo3r.losses.camera_fit import estimate_K
 
@@ -81,7 +81,7 @@ def test_off_the_cpu_nothing_is_read_back_to_the_host():
     pts = torch.zeros(2, 6, 8, 3, device="meta")
     est = estimate_focal(pts, conf=torch.ones(2, 6, 8, device="meta"))
     assert est.shape == (2,) and est.device.type == "meta"
-    K = estimate_K(pts)  # the losses' caller, with its 60-degree fallback for a NaN focal
+    K = estimate_K(pts, principal_point=HALF_SIZE)  # the losses' caller, with its 60-degree fallback for a NaN focal
     assert K.shape == (2, 3, 3) and K.device.type == "meta"
 
 
@@ -89,7 +89,7 @@ def test_the_losses_fall_back_to_the_60_degree_focal_for_an_empty_pointmap():
     H, W = 48, 64
     pts, _ = _pointmap(60.0, H=H, W=W, B=2)
     pts[1, ..., 2] = -1.0
-    K = estimate_K(pts)
+    K = estimate_K(pts, principal_point=HALF_SIZE)
     torch.testing.assert_close(K[:, 0, 0], torch.tensor([60.0, focal_base(H, W)], dtype=torch.float64))
     torch.testing.assert_close(K[:, 1, 1], K[:, 0, 0])
     torch.testing.assert_close(K[:, :2, 2], torch.tensor([[W / 2, H / 2]] * 2, dtype=torch.float64))

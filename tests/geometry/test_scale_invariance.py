@@ -11,6 +11,7 @@ import torch
 from _geom_scene import rigid
 
 from endo3r.geometry.align import fit_scale_shift
+from endo3r.geometry.camera import HALF_SIZE
 from endo3r.geometry.pose_gn import fit_T_cw
 from endo3r.losses.terms import depth_loss, flow_loss
 
@@ -136,7 +137,7 @@ def test_depth_loss_does_not_depend_on_the_prediction_unit():
     label = 1.0 / scene["depth"]
     label = label / label.median() + 0.05 * torch.randn(label.shape, generator=g, dtype=torch.float64)
     valid, sup = scene["depth"] > 0, torch.ones(1, dtype=torch.bool)
-    losses = [float(depth_loss(pts * k, label, valid, sup, K=scene["K"])[0]) for k in UNITS]
+    losses = [float(depth_loss(pts * k, label, valid, sup, K=scene["K"], principal_point=HALF_SIZE)[0]) for k in UNITS]
     assert losses[1] > 1e-3  # an imperfect prediction: a real loss to compare
     np.testing.assert_allclose(losses, losses[1], rtol=1e-6)
 
@@ -146,6 +147,9 @@ def test_flow_loss_does_not_depend_on_the_prediction_unit():
     scene = _scene()
     pts, sup = _noisy_prediction(scene), torch.ones(1, dtype=torch.bool)
     for K_in in (scene["K"], None):  # calibrated, and K estimated from the pointmap
-        losses = [float(flow_loss(pts * k, scene["flow"], scene["flow_valid"], sup, K=K_in)[0]) for k in UNITS]
+        losses = [
+            float(flow_loss(pts * k, scene["flow"], scene["flow_valid"], sup, K=K_in, principal_point=HALF_SIZE)[0])
+            for k in UNITS
+        ]
         assert losses[1] > 1e-3
         np.testing.assert_allclose(losses, losses[1], rtol=1e-6)

@@ -12,8 +12,12 @@ import math
 import numpy as np
 import torch
 
+from endo3r.geometry.camera import HALF_SIZE
+
 H, W = 24, 32
 FOCAL = 30.0
+PRINCIPAL_POINT = HALF_SIZE
+"""The convention of these scenes' camera (`K_matrix`: (W/2, H/2)), the one their estimated K must use."""
 
 
 def K_matrix() -> np.ndarray:

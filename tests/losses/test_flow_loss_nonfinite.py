@@ -4,7 +4,7 @@ whose target's footprint (the corners with non-zero weight) holds the point must
 import numpy as np
 import pytest
 import torch
-from _loss_scene import default_cameras, make_scene
+from _loss_scene import PRINCIPAL_POINT, default_cameras, make_scene
 
 from endo3r.losses import flow_loss
 
@@ -36,10 +36,12 @@ def test_a_non_finite_point_drops_exactly_the_pixels_that_sample_it(clip, coord,
     bad = pts.clone()
     bad[0, 1, BAD[0], BAD[1], coord] = value
     bad.requires_grad_(True)
-    loss, d = flow_loss(bad, s["flow"], s["flow_valid"], SUP, K=s["K"])
+    loss, d = flow_loss(bad, s["flow"], s["flow_valid"], SUP, K=s["K"], principal_point=PRINCIPAL_POINT)
     # ground truth: the finite clip with those pixels' flow marked invalid (nothing else reads X_j at the point)
     ref_pts = pts.clone().requires_grad_(True)
-    ref, d_ref = flow_loss(ref_pts, s["flow"], s["flow_valid"] & ~touching, SUP, K=s["K"])
+    ref, d_ref = flow_loss(
+        ref_pts, s["flow"], s["flow_valid"] & ~touching, SUP, K=s["K"], principal_point=PRINCIPAL_POINT
+    )
     assert int(d["flow/n"]) == int(d_ref["flow/n"])
     assert loss.item() == pytest.approx(ref.item(), rel=1e-12, abs=0)
     (grad,) = torch.autograd.grad(loss, bad)

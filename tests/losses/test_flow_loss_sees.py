@@ -4,7 +4,7 @@ single pixel's flow error are invisible; frame j off the rays and frame i's scal
 
 import pytest
 import torch
-from _loss_scene import FOCAL, default_cameras, make_scene
+from _loss_scene import FOCAL, PRINCIPAL_POINT, default_cameras, make_scene
 
 from endo3r.losses import flow_loss
 
@@ -19,7 +19,9 @@ def clip():
 
 
 def _loss(s: dict, pts: torch.Tensor, flow: torch.Tensor | None = None) -> float:
-    return flow_loss(pts, s["flow"] if flow is None else flow, s["flow_valid"], SUP, K=s["K"])[0].item()
+    return flow_loss(
+        pts, s["flow"] if flow is None else flow, s["flow_valid"], SUP, K=s["K"], principal_point=PRINCIPAL_POINT
+    )[0].item()
 
 
 def test_frame_j_deeper_along_its_own_rays_costs_nothing(clip):

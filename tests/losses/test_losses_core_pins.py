@@ -4,7 +4,7 @@ normalisation and the scale-shift fit use the valid pixels only, and gradient ma
 import math
 
 import torch
-from _loss_scene import default_cameras, make_scene
+from _loss_scene import PRINCIPAL_POINT, default_cameras, make_scene
 
 from endo3r.losses import conf_loss, depth_loss, gradient_matching
 
@@ -36,7 +36,7 @@ def test_depth_loss_fits_scale_and_shift_on_the_valid_pixels_only():
     half = label.shape[-1] // 2
     valid[..., half:] = False
     label[..., half:] = 123.0
-    loss, det = depth_loss(s["pts"], label, valid, SUP, K=s["K"])
+    loss, det = depth_loss(s["pts"], label, valid, SUP, K=s["K"], principal_point=PRINCIPAL_POINT)
     assert int(det["depth/n"]) == int(valid.sum())
     assert float(loss) < 1e-12
 

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from _loss_scene import H, W, default_cameras, make_scene
+from _loss_scene import PRINCIPAL_POINT, H, W, default_cameras, make_scene
 
 from endo3r.losses import DEFAULT_WEIGHTS, CameraFit, Criterion, conf_loss, depth_loss, flow_loss, gt_pointmaps
 
@@ -48,8 +48,9 @@ def terms_by_hand(pred: dict, batch: dict, sup: dict):
     pts, conf = pred["pts3d_world"], pred["conf"]
     gt, valid = gt_pointmaps(batch["depth"], batch["depth_valid"], batch["K"], batch["T_wc"])
     c = conf_loss(pts, conf, gt, valid, torch.tensor(sup["conf"]))
-    f = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], torch.tensor(sup["flow"]), K=batch["K"])
-    d = depth_loss(pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], torch.tensor(sup["depth"]), K=batch["K"])
+    cam = {"K": batch["K"], "principal_point": PRINCIPAL_POINT}
+    f = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], torch.tensor(sup["flow"]), **cam)
+    d = depth_loss(pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], torch.tensor(sup["depth"]), **cam)
     return c, f, d, valid
 
 
@@ -119,13 +120,29 @@ def test_camera_fit_options_reach_each_term_from_a_config_mapping(scene):
     assert crit.options.flow_camera == CameraFit(iters=1, plain_iters=1) and crit.options.depth_camera.stride == 4
     _, d = crit(pred, batch)
     pts, sup = pred["pts3d_world"], torch.tensor([True])
-    lf, _ = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, camera=CameraFit(**few), K=batch["K"])
+    lf, _ = flow_loss(
+        pts,
+        batch["flow_fwd"],
+        batch["flow_valid"],
+        sup,
+        camera=CameraFit(**few),
+        K=batch["K"],
+        principal_point=PRINCIPAL_POINT,
+    )
     ld, _ = depth_loss(
-        pts, batch["depth_pseudo"], batch["depth_pseudo_valid"], sup, camera=CameraFit(stride=4), K=batch["K"]
+        pts,
+        batch["depth_pseudo"],
+        batch["depth_pseudo_valid"],
+        sup,
+        camera=CameraFit(stride=4),
+        K=batch["K"],
+        principal_point=PRINCIPAL_POINT,
     )
     assert d["flow"] == pytest.approx(lf.item(), rel=1e-6) and d["depth"] == pytest.approx(ld.item(), rel=1e-6)
     # one Gauss-Newton step from the identity is not the converged camera: the option really changed the fit
-    default, _ = flow_loss(pts, batch["flow_fwd"], batch["flow_valid"], sup, K=batch["K"])
+    default, _ = flow_loss(
+        pts, batch["flow_fwd"], batch["flow_valid"], sup, K=batch["K"], principal_point=PRINCIPAL_POINT
+    )
     assert lf.item() != pytest.approx(default.item(), rel=1e-4)
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['iter'\] in loss option 'flow_camera'; valid keys"):
         Criterion(flow_camera={"iter": 3})

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from _loss_scene import default_cameras, make_scene
+from _loss_scene import PRINCIPAL_POINT, default_cameras, make_scene
 
 from endo3r.losses import depth_loss, gradient_matching, predicted_depth
 
@@ -17,7 +17,7 @@ def scene():
 
 def test_predicted_depth_is_each_cameras_z(scene):
     """Estimated K (frame 0) and per-frame PnP of the exact global pointmaps give back the GT depth."""
-    z = predicted_depth(scene["pts"])
+    z = predicted_depth(scene["pts"], principal_point=PRINCIPAL_POINT)
     assert torch.allclose(z, scene["depth"], rtol=1e-8)
 
 
@@ -26,7 +26,7 @@ def test_affine_inverse_depth_label_is_zero(scene):
     label = 0.37 / s["depth"] + 0.05  # affine in inverse depth, arbitrary scale and shift
     valid = torch.ones_like(label, dtype=torch.bool)
     pts = (2.0 * s["pts"]).float().requires_grad_(True)  # the prediction's own scale must not matter
-    loss, d = depth_loss(pts, label.float(), valid, SUP)
+    loss, d = depth_loss(pts, label.float(), valid, SUP, principal_point=PRINCIPAL_POINT)
     assert d["depth/n"] == valid.numel()
     assert loss.item() < 1e-8
     loss.backward()
@@ -37,7 +37,7 @@ def test_non_affine_label_costs(scene):
     s = scene
     label = (1.0 / s["depth"]) ** 2 * 1e4  # a convex, not affine, function of inverse depth
     valid = torch.ones_like(label, dtype=torch.bool)
-    loss, d = depth_loss(s["pts"].float(), label.float(), valid, SUP)
+    loss, d = depth_loss(s["pts"].float(), label.float(), valid, SUP, principal_point=PRINCIPAL_POINT)
     assert (
         d["depth/mse"] > 0
         and d["depth/grad"] > 0
@@ -75,10 +75,12 @@ def test_masking(scene):
     pts = torch.cat([s["pts"], 1.1 * s["pts"]]).float().requires_grad_(True)
     label = torch.rand(2, *s["depth"].shape[1:])
     valid = torch.ones_like(label, dtype=torch.bool)
-    loss, d = depth_loss(pts, label, valid, torch.tensor([False, True]))
+    loss, d = depth_loss(pts, label, valid, torch.tensor([False, True]), principal_point=PRINCIPAL_POINT)
     loss.backward()
     assert d["depth/n"] == valid[1].numel() and (pts.grad[0] == 0).all() and pts.grad[1].abs().sum() > 0
-    loss, d = depth_loss(pts, label, torch.zeros_like(valid), torch.tensor([True, True]))
+    loss, d = depth_loss(
+        pts, label, torch.zeros_like(valid), torch.tensor([True, True]), principal_point=PRINCIPAL_POINT
+    )
     assert loss.item() == 0.0 and d["depth/n"] == 0
 
 
@@ -86,5 +88,7 @@ def test_label_units_do_not_matter_for_zero(scene):
     """Inverse depth in any unit (here 1/m) is still affine in the prediction's inverse depth."""
     s = scene
     label = torch.as_tensor(np.asarray(1000.0 / s["depth"].numpy()))
-    loss, _ = depth_loss(s["pts"], label, torch.ones_like(label, dtype=torch.bool), SUP)
+    loss, _ = depth_loss(
+        s["pts"], label, torch.ones_like(label, dtype=torch.bool), SUP, principal_point=PRINCIPAL_POINT
+    )
     assert loss.item() < 1e-12

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 from _host_reads import count_located_reads
-from _loss_scene import H, W, default_cameras, make_scene
+from _loss_scene import PRINCIPAL_POINT, H, W, default_cameras, make_scene
 from test_losses_criterion import _batch, _pred, terms_by_hand
 
 from endo3r.losses import Criterion, depth_loss, flow_loss
@@ -57,7 +57,7 @@ def test_an_unsupervised_term_reads_nothing_and_details_zeros(scene, reads):
         (flow_loss, (scene["flow"].float().expand(2, -1, -1, -1, -1), scene["flow_valid"].expand(2, -1, -1, -1))),
         (depth_loss, (scene["depth"].float().expand(2, -1, -1, -1), torch.ones(2, 3, H, W, dtype=torch.bool))),
     ):
-        loss, d = fn(pred["pts3d_world"], *args, torch.tensor(off))
+        loss, d = fn(pred["pts3d_world"], *args, torch.tensor(off), principal_point=PRINCIPAL_POINT)
         assert all(torch.is_tensor(v) and v.shape == () for v in d.values())
         assert all(torch.equal(v, torch.zeros((), dtype=v.dtype)) for v in d.values())
     assert reads == []

@@ -14,10 +14,15 @@ import torch
 
 from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.geometry import invert_T, transform_points, umeyama_sim3
+from endo3r.geometry.camera import HALF_SIZE
 from endo3r.losses import depth_loss, flow_loss, gt_pointmaps
 
 H, W, T = 48, 64, 3
 SUP = torch.ones(1, dtype=torch.bool)
+
+# the estimate about (W/2, H/2), as these tests were written: the generator's principal point is some px off it,
+# which test_exact_pointmaps_cost_almost_nothing_with_the_calibration shows the clip's K avoids
+PRINCIPAL_POINT = HALF_SIZE
 
 
 def _clip(**kw) -> dict:
@@ -47,7 +52,14 @@ def clip() -> dict:
 
 
 def _flow(s: dict, pts: torch.Tensor, valid: torch.Tensor | None = None, calibrated: bool = True):
-    return flow_loss(pts, s["flow"], s["flow_valid"] if valid is None else valid, SUP, K=s["K"] if calibrated else None)
+    return flow_loss(
+        pts,
+        s["flow"],
+        s["flow_valid"] if valid is None else valid,
+        SUP,
+        K=s["K"] if calibrated else None,
+        principal_point=PRINCIPAL_POINT,
+    )
 
 
 def _along_rays(s: dict, pts: torch.Tensor, t: int, gain: float) -> torch.Tensor:
@@ -159,7 +171,9 @@ def test_depth_descent_recovers_the_depth_shape(clip):
     start = _along_rays(s, _along_rays(s, s["pts"], 1, 0.15), 2, -0.1)
 
     def loss(p, grad_weight=1.0):
-        return depth_loss(p, label, s["valid"], SUP, K=s["K"], grad_weight=grad_weight)[0]
+        return depth_loss(
+            p, label, s["valid"], SUP, K=s["K"], grad_weight=grad_weight, principal_point=PRINCIPAL_POINT
+        )[0]
 
     assert loss(s["pts"]).item() < 1e-8 and loss(start).item() > 1e-2
     out = _descend(lambda p: loss(p, 0.0), start, lr=1e4, steps=20)
@@ -172,7 +186,14 @@ def test_calibration_is_used_per_sample(clip):
     """An all-zero K (the contract's 'no calibration') falls back to the estimate; a real K is used."""
     s = clip
     est = _flow(s, s["pts"], calibrated=False)[0].item()
-    zero = flow_loss(s["pts"], s["flow"], s["flow_valid"], SUP, K=torch.zeros(1, 3, 3, dtype=torch.float64))[0]
+    zero = flow_loss(
+        s["pts"],
+        s["flow"],
+        s["flow_valid"],
+        SUP,
+        K=torch.zeros(1, 3, 3, dtype=torch.float64),
+        principal_point=PRINCIPAL_POINT,
+    )[0]
     assert zero.item() == pytest.approx(est, rel=1e-9)
     with pytest.raises(ValueError, match="K"):
-        flow_loss(s["pts"], s["flow"], s["flow_valid"], SUP, K=s["K"][0])
+        flow_loss(s["pts"], s["flow"], s["flow_valid"], SUP, K=s["K"][0], principal_point=PRINCIPAL_POINT)

@@ -11,6 +11,7 @@ from endo3r.data._common import rotation_to_quat as rotation_to_quaternion
 from endo3r.export.ply import read_ply, write_ply
 from endo3r.export.writer import save_results
 from endo3r.frames import fit_image
+from endo3r.geometry.camera import HALF_SIZE
 from endo3r.model import Endo3R, ModelConfig, build_policy
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.reconstruct import Reconstructor
@@ -73,7 +74,7 @@ def _gt_scene(h=64, w=80, f=70.0):
 
 def test_cameras_recovered_from_ground_truth_pointmap():
     K, T_wc, pts_cam, pts_world, z = _gt_scene()
-    K_est = intrinsics_from_pointmap(torch.from_numpy(pts_cam)[None])
+    K_est = intrinsics_from_pointmap(torch.from_numpy(pts_cam)[None], principal_point=HALF_SIZE)
     assert abs(K_est[0, 0, 0].item() / K[0, 0] - 1) < 5e-3
     torch.testing.assert_close(K_est[0, :2, 2], torch.tensor([40.0, 32.0], dtype=torch.float64))
     T_est = pose_from_pointmap(torch.from_numpy(pts_world)[None], torch.from_numpy(K)[None])

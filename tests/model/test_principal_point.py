@@ -127,3 +127,16 @@ def test_the_reconstructor_reads_the_convention_of_a_checkpoint_loaded_after_it_
     finally:
         rec.close()
     np.testing.assert_array_equal(K[:2, 2], [40.0, 32.0])
+
+
+def test_every_camera_helper_takes_the_convention_from_its_caller():
+    # one default (ModelConfig's) for the concept: a helper's own would silently disagree with the network's
+    import inspect
+
+    from endo3r.losses import depth_loss, flow_loss, predicted_depth
+
+    for helper in (intrinsics_from_pointmap, estimate_K, flow_loss, predicted_depth, depth_loss):
+        p = inspect.signature(helper).parameters["principal_point"]
+        assert p.kind is p.KEYWORD_ONLY and p.default is p.empty, helper.__name__
+    with pytest.raises(TypeError, match="principal_point"):
+        estimate_K(_pointmap((W - 1) / 2, (H - 1) / 2))

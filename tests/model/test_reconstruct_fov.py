@@ -15,6 +15,7 @@ from _gt_model import GroundTruthModel as _GroundTruthModel
 from endo3r.backends.fov import detect_fov
 from endo3r.data.synthetic import SyntheticConfig, generate
 from endo3r.export.writer import save_results
+from endo3r.geometry.camera import UNRECORDED_PRINCIPAL_POINT
 from endo3r.model import Endo3R, ModelConfig
 from endo3r.model.cameras import depth_from_global, intrinsics_from_pointmap, pose_from_pointmap
 from endo3r.model.memory import AppendAllMemory
@@ -106,7 +107,7 @@ def test_each_frame_carries_its_own_mask_and_pipeline_matches(scene):
 def _today(scene, frames) -> list[dict]:
     """The camera recovery without a field of view, written out from its parts (every pixel counts)."""
     pts = torch.from_numpy(scene.pts)
-    K = intrinsics_from_pointmap(pts[:1])
+    K = intrinsics_from_pointmap(pts[:1], principal_point=UNRECORDED_PRINCIPAL_POINT)
     out = []
     for i in range(len(frames)):
         T_wc = pose_from_pointmap(pts[i : i + 1], K)

@@ -3,6 +3,7 @@ when its init_ckpt was trained with another: the criterion fits, and the checkpo
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from endo3r.geometry.camera import HALF_SIZE, PIXEL_CENTRE
@@ -27,3 +28,12 @@ def test_a_public_layout_init_ckpt_does_not_change_the_runs_convention(tmp_path)
     assert all(torch.equal(v, public.state_dict()[k]) for k, v in module.net.state_dict().items())
     assert module.net.cfg.principal_point == PIXEL_CENTRE == module.criterion.principal_point
     assert module.hparams["model_cfg"]["principal_point"] == PIXEL_CENTRE
+
+
+def test_loss_options_principal_point_is_refused_naming_the_model_key():
+    from endo3r.training.module import LossConfig, build_criterion
+
+    with pytest.raises(
+        ValueError, match=r"loss\.options\.principal_point='half_size'.*model_overrides=\[principal_poi"
+    ):
+        build_criterion(LossConfig(options={"principal_point": "half_size"}), PIXEL_CENTRE)
