@@ -20,6 +20,14 @@ sys.path.insert(0, str(RESULTS.parents[1]))
 from endo3r.provenance import provenance  # noqa: E402
 
 
+def repo_relative(path: str | Path) -> str:
+    """`path` as a record names it: relative to the repository when it lies inside it (an absolute path names one
+    clone, and the record is read in others), else absolute."""
+    p = Path(path).expanduser().resolve()
+    root = RESULTS.parents[1]
+    return str(p.relative_to(root)) if p.is_relative_to(root) else str(p)
+
+
 def environment(device: str = "cpu") -> dict:
     """What produced a measurement (`endo3r.provenance.provenance`)."""
     return provenance(device)

@@ -58,7 +58,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from _results import write_result  # noqa: E402
+from _results import repo_relative, write_result  # noqa: E402
 
 from endo3r.backends.rectify import DEPTH_NEAREST, crop_intrinsics, crop_resize  # noqa: E402
 from endo3r.data.synthetic import SyntheticConfig, generate  # noqa: E402
@@ -433,7 +433,7 @@ def run_ablation(
             out_variants[name]["paired_vs_endo3r"] = _paired(per[name], per["endo3r"])
     return {
         "bench": "memory_ablation",
-        "weights": cfg.ckpt,
+        "weights": repo_relative(cfg.ckpt),
         "model": model_name,
         "principal_point": model.cfg.principal_point,  # the weights' own (their checkpoint's record)
         "seeds": list(seeds),

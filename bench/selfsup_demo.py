@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 import torch
-from _results import environment  # noqa: E402  (bench/ is on sys.path when a script runs)
+from _results import environment, repo_relative  # noqa: E402  (bench/ is on sys.path when a script runs)
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -133,7 +133,7 @@ def train(exp: str, run_name: str, steps: int, extra: list[str]) -> dict:
         wall_file.write_text(json.dumps(time.perf_counter() - t0))
     wall = json.loads(wall_file.read_text()) if wall_file.is_file() else None
     return {
-        "weights": str(weights.relative_to(REPO)),
+        "weights": repo_relative(weights),
         "wall_s": wall,
         "overrides": extra,
         "logs": _last_metrics(run_dir),
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> dict:
         "runs": {},
     }
     results["runs"]["shipped"] = {
-        "weights": str(shipped.relative_to(REPO)),
+        "weights": repo_relative(shipped),
         **score(shipped, args.eval_seeds, args.eval_frames),
     }
     for name in args.variants.split(","):
