@@ -378,6 +378,7 @@ def test_memory_ablation_160_numbers_match_bench_results():
         r"the check fires: it removes ([\d.]+)% of the checked tokens, (\d+)% of them instrument against a (\d+)% base "
         r"rate"
     )
+    (per_clip_share,) = _claim(r"the JSON's\s+`removed_instrument_share`, ([\d.]+), is the mean of the per-clip shares")
     rec = _bench("memory_ablation_160")
     assert rec["size_hw"] == [128, 160]
     sd = rec["sampson_diagnostic"].values()
@@ -400,6 +401,7 @@ def test_memory_ablation_160_numbers_match_bench_results():
     _check(
         [(demo_abs_rel, demo["depth_median_scaled"]["abs_rel"]),
          (removed_pct, 100 * removed), (instr_pct, 100 * instrument), (base_pct, 100 * base),
+         (per_clip_share, v["endo3r"]["mean"]["attribution.removed_instrument_share"]),
          *_range([d["dis_estimated"]["instrument"]["median_px"] for d in sd], dis_lo, dis_hi),
          *_range([d["gt_gt"]["instrument"]["median_px"] for d in sd], gt_lo, gt_hi),
          (with_check, v["endo3r"]["mean"]["depth_all.abs_rel"]),

@@ -32,8 +32,10 @@ __all__ = [
 
 
 PIXEL_CENTRE = "pixel_centre"
-"""Principal point ((W - 1)/2, (H - 1)/2): the exact image centre with pixel centres at integers, this project's
-convention (synthetic generator, rectification, `fit_image`, the training GT)."""
+"""Principal point ((W - 1)/2, (H - 1)/2): the exact image centre with pixel centres at integers, the pixel-coordinate
+convention this project's cameras share (synthetic generator, rectification, `fit_image`, the training GT). Those
+cameras are not centred on it (the generator draws cx = (w - 1)/2 + U(-2, 2) px; rectification's comes from
+cv2.stereoRectify); in their coordinates W/2 is half a pixel right of the centre."""
 HALF_SIZE = "half_size"
 """Principal point (W/2, H/2): DUSt3R's `estimate_focal_knowing_depth` and the released Spann3R / Endo3R code."""
 PRINCIPAL_POINTS = (PIXEL_CENTRE, HALF_SIZE)

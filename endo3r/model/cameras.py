@@ -5,14 +5,19 @@ The focal comes from frame 0 alone; PnP runs per frame.
 The principal point follows the network's convention, `ModelConfig.principal_point` (the checkpoint's record,
 `CheckpointFile.principal_point`), the same as its training camera fit (`losses.camera_fit`):
 
-- "half_size", (W/2, H/2), as the released code (and DUSt3R's `estimate_focal_knowing_depth`) puts it: the public
-  DUSt3R / MonST3R / Spann3R / Endo3R weights and any file that records no convention. DUSt3R's training crops are
-  centred on the principal point rounded to a pixel, which leaves it near W/2, so their pointmaps are centred there.
-- "pixel_centre", ((W - 1)/2, (H - 1)/2), the exact centre of this project's integer-pixel-centre convention (the
-  synthetic generator, rectification, `fit_image`, the training GT): networks this project trains. For the shipped
-  demo weights (trained on L_conf alone, which fits no camera) moving the principal point there improved depth
-  AbsRel by 0.001-0.002 on every clip tried, without retraining; half a pixel of principal point is up to a 0.7 px
-  reprojection offset.
+- "half_size", (W/2, H/2), as the authors' inference code (the released Spann3R / Endo3R code, DUSt3R's
+  `estimate_focal_knowing_depth`) puts it: the public DUSt3R / MonST3R / Spann3R / Endo3R weights and any file that
+  records no convention. It is their inference code's choice, not their training geometry: DUSt3R's rescale applies
+  a COLMAP-convention crop matrix, which moves cx to W'/2 - 0.5 (1 - s) for an image rescaled by s, between W'/2 and
+  (W' - 1)/2 for a downscale and nearer (W' - 1)/2 below s = 1/2.
+- "pixel_centre", ((W - 1)/2, (H - 1)/2), the exact image centre in this project's pixel coordinates (pixel centres
+  at integers, shared by the synthetic generator, rectification, `fit_image` and the training GT, whose principal
+  points lie near it, not on it): networks this project trains. Half a pixel of principal point is up to a 0.7 px
+  reprojection offset; on depth its effect is small and mixed. The demo weights (both trained on L_conf alone,
+  which fits no camera) run at pixel_centre instead of half_size: the shipped 80x64 ones changed depth AbsRel by
+  -0.0014, -0.0007, -0.0014 and -0.0017 on four clips; with the demo160 ones (160x128) 6 of 12 clips got worse,
+  the seeds 104-111 mean stayed at 0.0523 and ATE went from 0.312 to 0.331 mm. The convention is chosen to match
+  the cameras the training fits, not for a measured gain.
 """
 
 from __future__ import annotations
