@@ -19,7 +19,8 @@ extra copy: `callbacks.RunCheckpoint`) and exit status 143; Ctrl-C also saves th
 uninterrupted one: the rest of an interrupted epoch draws new clips, and from the next epoch on it trains on the
 uninterrupted run's clips (`Endo3RDataModule.stream_position`). A resume keeps the AdamW moments but takes the
 optimiser values (`optim.lr`, `min_lr`, `warmup_steps`, `weight_decay`, `betas`, `trainer.max_steps`) from the
-current config: the learning rate is the new schedule's at the restored step.
+current config: the learning rate is the new schedule's at the restored step. The network's principal-point
+convention is the checkpoint's, whatever the model YAML says now (`resumed_principal_point`).
 """
 
 from __future__ import annotations
