@@ -149,11 +149,12 @@ class Kind(enum.Enum):
 
 @dataclasses.dataclass(frozen=True)
 class PathKind:
-    """What is at a path: `kind`, what it leads to, and `link`, the link's own text when the path is a link (None
-    otherwise). A link to nothing is kind NOTHING with a `link`."""
+    """What is at a path. A link to nothing is kind NOTHING with a `link`."""
 
     kind: Kind
+    """What the path leads to (through any links)."""
     link: str | None = None
+    """The link's own text when the path is a link, else None."""
 
     @property
     def is_link(self) -> bool:
