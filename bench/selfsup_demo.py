@@ -282,6 +282,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     if args.partial_steps > 0:
         # The demo recipe itself (L_conf on GT, seeds 0..11), cut short: its cosine schedule ends at partial_steps.
+        # Its shards are prepared here (rendered on the first run, cached after): a fresh clone has none.
+        prepare_shards(compose(["mix=synthetic", "exp=demo"]))
         base = train("demo", f"selfsup_partial_base_{args.partial_steps}", args.partial_steps, [])
         results["runs"]["partial"] = {
             "steps": args.partial_steps,
