@@ -33,7 +33,13 @@ help: ## list every target with one line each
 # The stamp holds a checksum of the packaging files: a newer mtime with the same content (a checkout, a touch) only
 # refreshes the stamp, so the editable install reruns only when the dependencies or packages really changed.
 ifdef STAMP
+# A VENV_PYTHON on the command line is checked against $(VENV) at every run, not only when the stamp is out of date.
+ifeq ($(origin VENV_PYTHON),command line)
+$(STAMP): FORCE
+endif
 $(STAMP): pyproject.toml setup.py
+	@if [ "$(origin VENV_PYTHON)" = "command line" ] && ! command -v $(VENV_PYTHON) >/dev/null; then \
+	  echo "VENV_PYTHON=$(VENV_PYTHON): no such interpreter on PATH (e.g. VENV_PYTHON=python3.11)" >&2; exit 2; fi
 	@if [ -x $(PY) ] && [ "$(origin VENV_PYTHON)" = "command line" ]; then \
 	  v() { "$$1" -c 'import sys; print("%d.%d" % sys.version_info[:2])'; }; \
 	  if [ "$$(v $(PY))" != "$$(v $(VENV_PYTHON))" ]; then \
@@ -44,6 +50,9 @@ $(STAMP): pyproject.toml setup.py
 	  echo "installing the project into $(VENV) (editable, dev extras)"; \
 	  $(PY) -m pip install -q --upgrade pip && $(PY) -m pip install -q -e ".[dev]" && echo "$$sum" > $@; fi
 endif
+
+.PHONY: FORCE
+FORCE:
 
 install: $(STAMP) ## create the venv (.venv, or VENV=dir) and install the project with its dev extras (torch 2.14.1 + torchvision 0.29.1); with PY= it does nothing
 	@$(if $(STAMP),:,echo "PY=$(PY) is an environment you manage: make installs nothing; there run $(PY) -m pip install -e '.[dev]'")

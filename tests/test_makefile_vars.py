@@ -44,3 +44,22 @@ def test_a_venv_of_another_python_version_is_refused_naming_it(tmp_path):
     assert done.returncode != 0
     want = f"{venv} runs Python 3.99, not VENV_PYTHON={sys.executable}'s {sys.version_info[0]}.{sys.version_info[1]}"
     assert want in done.stderr and f"rm -rf {venv}" in done.stderr
+
+
+def test_venv_python_is_checked_with_an_up_to_date_stamp_and_must_exist(tmp_path):
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    (venv / "bin" / "python").write_text("#!/bin/sh\necho 3.99\n")
+    (venv / "bin" / "python").chmod(0o755)
+    stamp = venv / ".installed"
+    stamp.write_text(
+        subprocess.run(
+            "cat pyproject.toml setup.py | cksum", shell=True, cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout
+    )  # up to date: the rule used to be skipped
+    run = ["make", "install", f"VENV={venv}"]
+    done = subprocess.run([*run, f"VENV_PYTHON={sys.executable}"], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode != 0 and "runs Python 3.99" in done.stderr
+    done = subprocess.run([*run, "VENV_PYTHON=no-such-python9"], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode != 0 and "VENV_PYTHON=no-such-python9: no such interpreter on PATH" in done.stderr
+    assert subprocess.run(run, cwd=ROOT, capture_output=True, text=True).returncode == 0  # no VENV_PYTHON: not checked
