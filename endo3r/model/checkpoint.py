@@ -243,14 +243,21 @@ def read_checkpoint(path: str | Path, trust: bool = False) -> CheckpointFile:
         The `CheckpointFile`.
 
     Raises:
-        FileNotFoundError: the file does not exist (the message says where the public files come from).
-        ValueError: unreadable content.
+        FileNotFoundError: nothing is at `path` (the message says where the public files come from).
+        ValueError: `path` is a folder, a FIFO, a device or a socket rather than a file; unreadable content.
     """
     path = Path(path).expanduser()  # `init_ckpt=~/x.pth`, `ckpt=~/x.pth`: no shell expands the `~` of a key=value
     if path.is_dir():
         raise ValueError(f"checkpoint {path}: is a folder, expected a checkpoint file (.pth, .ckpt, .safetensors)")
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file {path} not found. Public weights: {SOURCES}")
+        # imported only here: the happy path of every loader needs none of the pipeline package it brings along
+        from endo3r.export.staging import Kind, describe, what_is_at
+
+        found = what_is_at(path)
+        if found.kind is Kind.NOTHING:  # a dangling link too: nothing to read there either way
+            raise FileNotFoundError(f"checkpoint file {path} not found. Public weights: {SOURCES}")
+        # a FIFO would block torch.load until someone writes to it, /dev/null reads as an empty (corrupt) file
+        raise ValueError(f"checkpoint {path}: is {describe(found)}, expected a checkpoint file")
     if is_safetensors(path):
         try:
             from safetensors.torch import load_file
