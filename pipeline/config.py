@@ -512,8 +512,8 @@ def _as_mapping(value: Any, where: str) -> dict[str, Any]:
 
 
 _MIX_KEYS = ("datasets", "params")
-"""The keys of a mix file; nothing else reads one (training, `endo3r.data.check` and evaluation go through `compose`
-or read `datasets[i].name` alone), so any other key is a misspelling."""
+"""The keys of a mix file; nothing else reads one (training goes through `compose`, `endo3r.data.check` and the
+evaluation through `read_mix`), so any other key is a misspelling."""
 _MIX_ENTRY_KEYS = ("name", "weight")
 """The keys of one `datasets:` entry of a mix file."""
 
@@ -545,7 +545,7 @@ def _mix_weight(value: Any, where: str) -> float:
     return weight
 
 
-def _read_mix(configs_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict[str, Any]]:
+def read_mix(configs_dir: Path, mix: str) -> tuple[list[tuple[str, float]], dict[str, Any]]:
     """(name, weight) of each dataset of configs/mixes/<mix>.yaml, in order, and its `params` mapping.
 
     Raises:
@@ -617,7 +617,7 @@ def _compose(configs_dir: Path, overrides: list[str] | None, registry: Any, wher
     if prep.workers < 1:
         raise ValueError(f"config key 'workers' must be >= 1, got {prep.workers}")
 
-    mix_entries, mix_params = _read_mix(configs_dir, prep.mix)
+    mix_entries, mix_params = read_mix(configs_dir, prep.mix)
     mix_path = configs_dir / "mixes" / f"{prep.mix}.yaml"
     for s in mix_params:
         if s not in reg.STAGES:

@@ -43,7 +43,7 @@ from endo3r.cli import configs_arguments, error_line, mix_line, prepare_line
 from endo3r.cli import next_command as project_command
 from endo3r.data._common import check_K
 from endo3r.data.schema import BrokenSequence, DataError, Frame, Sequence
-from pipeline.config import did_you_mean
+from pipeline.config import did_you_mean, read_mix
 from pipeline.progress import progress_bar
 
 logger = logging.getLogger(__name__)
@@ -308,19 +308,14 @@ def _mixes_hint(datasets: list[str], configs_dir: Path) -> str:
 
 
 def mix_datasets(mix: str, configs_dir: Path) -> list[str]:
-    """Dataset ids listed by configs/mixes/<mix>.yaml.
+    """Dataset ids listed by configs/mixes/<mix>.yaml, in order.
 
     Raises:
-        ValueError: no such mix (listing the known ones) or a mix without a `datasets` list.
+        ValueError: whatever `read_mix` refuses (no such mix, a misspelt key, a bad entry or weight), in its words:
+            the check reads the mix as the prepare it precedes does, so it cannot pass a mix that prepare refuses.
     """
-    path = Path(configs_dir) / "mixes" / f"{mix}.yaml"
-    if not path.is_file():
-        known = sorted(p.stem for p in path.parent.glob("*.yaml"))
-        raise ValueError(f"config key mix={mix!r}: no {path}{did_you_mean(mix, known)}; known mixes: {known}")
-    entries = OmegaConf.to_container(OmegaConf.load(path)).get("datasets")
-    if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e for e in entries):
-        raise ValueError(f"{path}: expected 'datasets' to be a list of {{name, weight}}")
-    return [e["name"] for e in entries]
+    entries, _ = read_mix(Path(configs_dir), mix)
+    return [name for name, _ in entries]
 
 
 @dataclass

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from omegaconf import OmegaConf
 
 from endo3r.backends.h5io import FramesH5
 from endo3r.data.schema import DataError, Frame, Sequence
+from pipeline.config import read_mix
 
 logger = logging.getLogger(__name__)
 
@@ -45,15 +45,14 @@ def mixes_listing(dataset: str, configs_dir: Path) -> list[str]:
     """Names of the mixes (configs/mixes/*.yaml) whose `datasets` list `dataset`, sorted.
 
     Raises:
-        ValueError: a mix file that does not parse (naming it).
+        ValueError: a mix file `read_mix` refuses (naming it and what is wrong): the prepare it would send the user
+            to would refuse it too.
     """
+    configs_dir = Path(configs_dir)
     names = []
-    for path in sorted((Path(configs_dir) / "mixes").glob("*.yaml")):
-        try:
-            entries = OmegaConf.to_container(OmegaConf.load(path)).get("datasets") or []
-        except Exception as err:
-            raise ValueError(f"{path}: cannot read the mix ({err})") from err
-        if any(isinstance(e, dict) and e.get("name") == dataset for e in entries):
+    for path in sorted((configs_dir / "mixes").glob("*.yaml")):
+        entries, _ = read_mix(configs_dir, path.stem)
+        if any(name == dataset for name, _ in entries):
             names.append(path.stem)
     return names
 

@@ -303,7 +303,9 @@ def test_a_dataset_outside_the_mix_names_the_mix_that_prepares_it():
     with pytest.raises(ValueError, match=r"does not list \['scared'\].*mix=hybrid") as raised:
         main(["mix=synthetic", "dataset=scared"])
     assert f"mix=hybrid ({mix_line('check', 'hybrid')})" in str(raised.value)  # the form the user can run here
-    with pytest.raises(ValueError, match=r"no .*hybird\.yaml \(did you mean 'hybrid'\?\); known mixes"):
+    with pytest.raises(
+        ValueError, match=r"mix=hybird'.*hybird\.yaml does not exist \(did you mean 'hybrid'\?\); available: \["
+    ):
         main(["mix=hybird"])
 
 

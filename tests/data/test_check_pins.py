@@ -190,7 +190,9 @@ def test_a_nan_timestamp_is_named(clip):
 def test_a_mix_listing_bare_names_is_refused(tmp_path):
     (tmp_path / "mixes").mkdir()
     (tmp_path / "mixes" / "m.yaml").write_text("datasets: [scared, hamlyn]\n")
-    with pytest.raises(ValueError, match=r"m\.yaml: expected 'datasets' to be a list of \{name, weight\}"):
+    with pytest.raises(
+        ValueError, match=r"m\.yaml: datasets\[0\] must be a mapping with a string 'name', got 'scared'"
+    ):
         mix_datasets("m", tmp_path)
 
 
