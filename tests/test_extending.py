@@ -16,6 +16,7 @@ import torch
 
 import endo3r.model
 from endo3r.data import open_dataset
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.losses import Criterion, criterion
 from endo3r.model import build_policy
 from pipeline.config import compose
@@ -109,7 +110,7 @@ def test_unimported_policy_module_is_named(tmp_path, monkeypatch):
 
 def test_unknown_loss_weight_says_where_terms_are_registered():
     with pytest.raises(ValueError, match=r"unknown loss weight\(s\) \['smooth'\]") as err:
-        Criterion(weights={"smooth": 0.1})
+        Criterion(weights={"smooth": 0.1}, principal_point=PIXEL_CENTRE)
     msg = str(err.value)
     assert "TERMS" in msg and "DEFAULT_WEIGHTS" in msg and "endo3r/losses/criterion.py" in msg
 
@@ -118,7 +119,7 @@ def test_term_without_a_branch_fails_instead_of_running_another(monkeypatch):
     # A term added to TERMS and DEFAULT_WEIGHTS but not to Criterion._total once silently computed L_dep.
     monkeypatch.setattr(criterion, "TERMS", (*criterion.TERMS, "smooth"))
     monkeypatch.setitem(criterion.DEFAULT_WEIGHTS, "smooth", 0.0)
-    crit = Criterion(weights={"flow": 0, "depth": 0, "conf": 0, "smooth": 1.0})
+    crit = Criterion(weights={"flow": 0, "depth": 0, "conf": 0, "smooth": 1.0}, principal_point=PIXEL_CENTRE)
     assert crit.active_terms() == ["smooth"]
     B, T, H, W = 1, 2, 8, 8
     pred = {"pts3d_world": torch.rand(B, T, H, W, 3) + 1.0, "conf": torch.full((B, T, H, W), 2.0)}

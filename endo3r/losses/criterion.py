@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from endo3r.geometry.camera import PIXEL_CENTRE, principal_point_xy
+from endo3r.geometry.camera import principal_point_xy
 from endo3r.losses.camera_fit import CameraFit
 from endo3r.losses.masking import graph_zero, sample_mask
 from endo3r.losses.terms import conf_loss, depth_loss, flow_loss, gt_pointmaps
@@ -117,14 +117,13 @@ class Criterion:
         weights: {"flow": l1, "depth": l2, "conf": l3}; missing keys take `DEFAULT_WEIGHTS`, a weight of 0 or
             None skips the term (not computed, absent from the details).
         principal_point: the convention of the cameras L_Dflow and L_dep estimate from the pointmap, the trained
-            network's `ModelConfig.principal_point` (its default, "pixel_centre", for a network this project
-            trains), so that inference recovers K as training did.
+            network's `ModelConfig.principal_point`, so that inference recovers K as training did. Required, with no
+            default: a default here would be a second source beside the network's config, silently training a
+            "half_size" network's losses about another centre (training passes it through `build_criterion`).
         **options: fields of `LossOptions`.
     """
 
-    def __init__(
-        self, weights: dict[str, float | None] | None = None, principal_point: str = PIXEL_CENTRE, **options
-    ) -> None:
+    def __init__(self, weights: dict[str, float | None] | None = None, *, principal_point: str, **options) -> None:
         weights = dict(weights or {})
         unknown = sorted(set(weights) - set(TERMS))
         if unknown:

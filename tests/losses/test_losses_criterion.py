@@ -7,6 +7,7 @@ import pytest
 import torch
 from _loss_scene import PRINCIPAL_POINT, H, W, default_cameras, make_scene
 
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.losses import DEFAULT_WEIGHTS, CameraFit, Criterion, conf_loss, depth_loss, flow_loss, gt_pointmaps
 
 
@@ -57,7 +58,7 @@ def terms_by_hand(pred: dict, batch: dict, sup: dict):
 def test_all_masked_batch_is_exact_zero_with_finite_grads(scene):
     pred = _pred(scene, 2)
     off = {"conf": [False, False], "flow": [False, False], "depth": [False, False], "metric": [False, False]}
-    loss, d = Criterion()(pred, _batch(scene, 2, off))
+    loss, d = Criterion(principal_point=PIXEL_CENTRE)(pred, _batch(scene, 2, off))
     assert loss.item() == 0.0 and d["loss"] == 0.0
     assert all(d[f"{t}/n"] == 0 and d[t] == 0.0 for t in ("conf", "flow", "depth"))
     loss.backward()
@@ -75,7 +76,7 @@ def test_total_is_the_weighted_sum_of_masked_terms(scene):
     }
     batch = _batch(scene, 3, sup)
     w = {"flow": 0.3, "depth": 2.0, "conf": 0.5}
-    loss, d = Criterion(w)(pred, batch)
+    loss, d = Criterion(w, principal_point=PIXEL_CENTRE)(pred, batch)
     pts, conf = pred["pts3d_world"], pred["conf"]
     (lc, _), (lf, _), (ld, _), valid = terms_by_hand(pred, batch, sup)
     assert loss.item() == pytest.approx(0.3 * lf.item() + 2.0 * ld.item() + 0.5 * lc.item(), rel=1e-5)
@@ -93,7 +94,7 @@ def test_zero_or_none_weight_skips_the_term(scene):
     batch = _batch(scene, 1, {"conf": [True], "flow": [True], "depth": [True], "metric": [False]})
     # labels of a skipped term are never read
     del batch["flow_fwd"], batch["depth_pseudo"]
-    loss, d = Criterion({"flow": 0, "depth": None})(pred, batch)
+    loss, d = Criterion({"flow": 0, "depth": None}, principal_point=PIXEL_CENTRE)(pred, batch)
     assert "flow" not in d and "flow/n" not in d and "depth" not in d
     assert d["conf/n"] > 0 and loss.item() == pytest.approx(DEFAULT_WEIGHTS["conf"] * float(d["conf"]), rel=1e-6)
 
@@ -101,22 +102,22 @@ def test_zero_or_none_weight_skips_the_term(scene):
 def test_bad_configuration_and_batch_are_clear_errors(scene):
     # the messages name the training config keys the criterion is built from
     with pytest.raises(ValueError, match=r"unknown loss weight\(s\) \['flw'\] \(config key loss.weights\)"):
-        Criterion({"flw": 1.0})
+        Criterion({"flw": 1.0}, principal_point=PIXEL_CENTRE)
     with pytest.raises(ValueError, match=r"\['alfa'\] \(config key loss.options\); valid options"):
-        Criterion(alfa=0.2)
+        Criterion(alfa=0.2, principal_point=PIXEL_CENTRE)
     with pytest.raises(ValueError, match=r"loss.weights.conf must be a non-negative"):
-        Criterion({"conf": -1.0})
+        Criterion({"conf": -1.0}, principal_point=PIXEL_CENTRE)
     batch = _batch(scene, 1, {"conf": [True], "flow": [True], "depth": [True], "metric": [False]})
     del batch["flow_valid"]
     with pytest.raises(ValueError, match="flow_valid"):
-        Criterion()(_pred(scene, 1), batch)
+        Criterion(principal_point=PIXEL_CENTRE)(_pred(scene, 1), batch)
 
 
 def test_camera_fit_options_reach_each_term_from_a_config_mapping(scene):
     pred = _pred(scene, 1)
     batch = _batch(scene, 1, {"conf": [False], "flow": [True], "depth": [True], "metric": [False]})
     few = {"iters": 1, "plain_iters": 1}
-    crit = Criterion(flow_camera=few, depth_camera={"stride": 4})
+    crit = Criterion(flow_camera=few, depth_camera={"stride": 4}, principal_point=PIXEL_CENTRE)
     assert crit.options.flow_camera == CameraFit(iters=1, plain_iters=1) and crit.options.depth_camera.stride == 4
     _, d = crit(pred, batch)
     pts, sup = pred["pts3d_world"], torch.tensor([True])
@@ -145,13 +146,13 @@ def test_camera_fit_options_reach_each_term_from_a_config_mapping(scene):
     )
     assert lf.item() != pytest.approx(default.item(), rel=1e-4)
     with pytest.raises(ValueError, match=r"unknown key\(s\) \['iter'\] in loss option 'flow_camera'; valid keys"):
-        Criterion(flow_camera={"iter": 3})
+        Criterion(flow_camera={"iter": 3}, principal_point=PIXEL_CENTRE)
     with pytest.raises(ValueError, match="plain_iters <= iters"):
-        Criterion(depth_camera={"iters": 2, "plain_iters": 3})
+        Criterion(depth_camera={"iters": 2, "plain_iters": 3}, principal_point=PIXEL_CENTRE)
 
 
 def test_alpha_is_settable():
-    c = Criterion(alpha=0.4)
+    c = Criterion(alpha=0.4, principal_point=PIXEL_CENTRE)
     assert c.alpha == 0.4
     c.alpha = 0.2
     assert c.options.alpha == 0.2
@@ -182,7 +183,7 @@ def test_tiny_model_end_to_end_backward():
         },
     }
     out = model(torch.rand(B, T, 3, h, w) * 2 - 1)
-    loss, d = Criterion()(out, batch)
+    loss, d = Criterion(principal_point=PIXEL_CENTRE)(out, batch)
     assert torch.isfinite(loss) and all(np.isfinite(v) for v in d.values())
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
@@ -199,7 +200,7 @@ def test_mixed_precision_autocast_does_not_reach_the_loss_terms(scene):
     pred = {"pts3d_world": torch.cat([scene["pts"]] * 2).float(), "conf": torch.full((2, 3, H, W), 1.5)}
     sup = {"conf": [True, True], "flow": [True, True], "depth": [True, True], "metric": [False, False]}
     batch = _batch(scene, 2, sup)
-    crit = Criterion()
+    crit = Criterion(principal_point=PIXEL_CENTRE)
     ref, d_ref = crit(pred, batch)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         amp, d_amp = crit(pred, batch)
@@ -229,13 +230,13 @@ def test_conf_supervises_the_target_branch_of_every_step(scene):
     sup = {"conf": [True], "flow": [False], "depth": [False], "metric": [False]}
     batch = _batch(scene, 1, sup)
     weights = {"flow": 0, "depth": 0}
-    loss, d = Criterion(weights)(pred, batch)
+    loss, d = Criterion(weights, principal_point=PIXEL_CENTRE)(pred, batch)
     assert d["conf/n"] == (T + 1) * H * W
     z_gt = gt.norm(dim=-1).mean()  # pred == GT: both factors equal
     assert loss.item() == pytest.approx(2.0 * math.sqrt(3) / z_gt.item() / (T + 1), rel=1e-4)
     loss.backward()
     assert nxt.grad.abs().sum() > 0
-    off, d_off = Criterion(weights, conf_both_branches=False)(pred, batch)
+    off, d_off = Criterion(weights, conf_both_branches=False, principal_point=PIXEL_CENTRE)(pred, batch)
     assert d_off["conf/n"] == T * H * W and abs(off.item()) < 1e-6
 
 
@@ -250,7 +251,7 @@ def test_conf_supervision_without_a_calibration_names_the_clip(scene):
         {"dataset": "b", "sequence": "s1", "frames": [5, 6, 7]},
     ]
     with pytest.raises(ValueError, match=r"\('b', 's1', 5\).*K"):
-        Criterion()(_pred(scene, 2), batch)
+        Criterion(principal_point=PIXEL_CENTRE)(_pred(scene, 2), batch)
     batch["sup"]["conf"] = torch.tensor([True, False])  # the uncalibrated clip unsupervised: fine
-    loss, _ = Criterion()(_pred(scene, 2), batch)
+    loss, _ = Criterion(principal_point=PIXEL_CENTRE)(_pred(scene, 2), batch)
     assert torch.isfinite(loss)

@@ -8,6 +8,7 @@ from _host_reads import count_located_reads
 from _loss_scene import PRINCIPAL_POINT, H, W, default_cameras, make_scene
 from test_losses_criterion import _batch, _pred, terms_by_hand
 
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.losses import Criterion, depth_loss, flow_loss
 
 
@@ -27,7 +28,7 @@ def test_details_are_detached_scalar_tensors_equal_to_the_terms(scene, reads):
     sup = {"conf": [True, True], "flow": [True, False], "depth": [False, True], "metric": [False, False]}
     batch = _batch(scene, 2, sup)
     reads.clear()
-    loss, d = Criterion({"flow": 0.3, "depth": 2.0, "conf": 0.5})(pred, batch)
+    loss, d = Criterion({"flow": 0.3, "depth": 2.0, "conf": 0.5}, principal_point=PIXEL_CENTRE)(pred, batch)
     # no detail was read; what the loss files read is the calibration check (B flags, to name uncalibrated clips)
     # (the focal estimate's NaN fallbacks in geometry/focal.py and losses/camera_fit.py are no details)
     assert [r for r in reads if r[1] in ("losses/criterion.py", "losses/terms.py")] == [

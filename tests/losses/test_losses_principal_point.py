@@ -35,3 +35,12 @@ def test_l_dflow_and_l_dep_estimate_K_about_the_criterions_principal_point(scene
     assert got["pixel_centre"] > 10 * got["half_size"], got
     with pytest.raises(ValueError, match=r"principal_point='W/2'"):
         Criterion(principal_point="W/2")
+
+
+def test_the_criterion_has_no_convention_of_its_own():
+    # one source, the network's ModelConfig (through build_criterion): a default here once trained a half_size
+    # network's losses about the pixel centre whenever a caller forgot to pass it
+    with pytest.raises(TypeError, match=r"required keyword-only argument: 'principal_point'"):
+        Criterion({"conf": 1.0})
+    with pytest.raises(TypeError, match=r"positional arguments but 3 were given"):  # keyword only: named at the call
+        Criterion({"conf": 1.0}, "half_size")

@@ -29,6 +29,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_map
 
 from endo3r.geometry import estimate_focal, fit_scale_shift, sampson_distance, umeyama_sim3
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.geometry.pose_gn import fit_T_cw
 from endo3r.losses import Criterion
 from endo3r.model import Endo3R, ModelConfig, build_policy
@@ -330,7 +331,7 @@ def test_criterion_and_lightning_loss_on_the_fake_device_match_the_cpu():
         torch.manual_seed(1)
         pred = lit_dev.net(batch["rgb"].to(DEV))
         before = len(mode.host_reads)
-        loss_host_batch, _ = Criterion()(pred, batch)
+        loss_host_batch, _ = Criterion(principal_point=PIXEL_CENTRE)(pred, batch)
         criterion_reads = len(mode.host_reads) - before
         value_host_batch = float(loss_host_batch.detach())
     assert details.keys() == ref_details.keys()

@@ -9,6 +9,7 @@ import lightning as L
 import pytest
 from _train_shards import tiny_overrides
 
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.losses import Criterion
 from endo3r.training.module import lr_factor
 from endo3r.training.train import compose, run
@@ -60,5 +61,5 @@ def test_a_stopped_run_resumes_the_schedule_not_restarts_it(shards, tmp_path, ca
 def test_null_loss_weight_skips_the_term():
     cfg = compose(["loss.weights.flow=null"])
     assert cfg.loss.weights["flow"] is None
-    crit = Criterion(cfg.loss.weights, **cfg.loss.options)
+    crit = Criterion(cfg.loss.weights, **cfg.loss.options, principal_point=PIXEL_CENTRE)
     assert "flow" not in crit.active_terms() and "depth" in crit.active_terms()

@@ -19,6 +19,7 @@ import torch
 import yaml
 from _train_shards import REPO
 
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.training.data import (
     DataConfig,
     Endo3RDataModule,
@@ -250,7 +251,7 @@ def _perfect(batch: dict) -> dict:
 def test_conf_loss_of_a_reversed_gt_prediction_is_as_low_as_forward(packed):
     from endo3r.losses import Criterion
 
-    crit = Criterion({"conf": 1.0, "flow": 0.0, "depth": 0.0})
+    crit = Criterion({"conf": 1.0, "flow": 0.0, "depth": 0.0}, principal_point=PIXEL_CENTRE)
     fwd = _batch(packed.fwd[0])
     rev = _batch(reverse_sample(packed.fwd[0]))
     pred_fwd = _perfect(fwd)
@@ -286,7 +287,7 @@ def _flow_losses(crit, sample: dict) -> tuple[float, float, float, int]:
 def test_flow_loss_of_reversed_gt_geometry_is_as_low_as_forward(packed):
     from endo3r.losses import Criterion
 
-    crit = Criterion({"conf": 0.0, "flow": 1.0, "depth": 0.0})
+    crit = Criterion({"conf": 0.0, "flow": 1.0, "depth": 0.0}, principal_point=PIXEL_CENTRE)
     # exact GT flow: both directions reach the analytic floor (0 px up to the bilinear sampling of the pointmaps)
     fwd, rev, bad, n = _flow_losses(crit, _with_gt_flow(packed.fwd[0]))
     assert n > 0.5 * (CLIP - 1) * H * W

@@ -13,6 +13,7 @@ import torch
 from _train_shards import first_clips, tiny_overrides
 from test_training_data import _tiny_shard
 
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.model.config import load_model_config
 from endo3r.training.data import DataConfig, Endo3RDataModule, PackSource, clip_id, val_pipeline
 from endo3r.training.module import Endo3RLitModule, nonfinite_tensors
@@ -84,7 +85,7 @@ def test_a_nan_gradient_stops_the_run_before_the_step_and_no_checkpoint_is_poiso
     loss 0 and last.ckpt held NaN tensors."""
     from endo3r.losses import Criterion
 
-    real = Criterion(weights={"flow": 0.0, "depth": 0.0, "conf": 1.0})
+    real = Criterion(weights={"flow": 0.0, "depth": 0.0, "conf": 1.0}, principal_point=PIXEL_CENTRE)
     calls = {"n": 0}
 
     def criterion(pred, batch):

@@ -19,6 +19,7 @@ from _train_shards import first_clips
 from omegaconf import OmegaConf
 
 from endo3r.demo import demo_weights_path
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.losses import Criterion
 from endo3r.model.config import load_model_config
 from endo3r.training.module import Endo3RLitModule, frame0_depth_metrics, lr_factor, param_groups
@@ -33,7 +34,7 @@ def _quality(module: Endo3RLitModule, batch: dict) -> tuple[float, float]:
     module.eval()
     pred = module.net(batch["rgb"])
     abs_rel = float(np.mean([m["abs_rel"] for m in frame0_depth_metrics(pred, batch)]))
-    _, d = Criterion({"flow": 0.0, "depth": 0.0, "conf": 1.0})(pred, batch)
+    _, d = Criterion({"flow": 0.0, "depth": 0.0, "conf": 1.0}, principal_point=PIXEL_CENTRE)(pred, batch)
     module.train()
     return abs_rel, float(d["conf/regr"])
 

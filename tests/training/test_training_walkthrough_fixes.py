@@ -11,6 +11,7 @@ import pytest
 import torch
 from _train_shards import tiny_overrides
 
+from endo3r.geometry.camera import PIXEL_CENTRE
 from endo3r.losses import Criterion
 from endo3r.model.checkpoint import read_checkpoint
 from endo3r.model.config import load_model_config
@@ -120,9 +121,10 @@ def test_all_loss_weights_zero_is_refused_before_anything_is_written(shards, tmp
 
 def test_loss_weights_null_or_missing_count_as_criterion_reads_them():
     with pytest.raises(ValueError, match="every loss term is off"):
-        check_loss_weights(Criterion(weights={"flow": None, "depth": 0.0, "conf": None}))
-    check_loss_weights(Criterion(weights={"flow": 0.0, "depth": 0.0}))  # conf missing: its default weight 1.0
-    check_loss_weights(Criterion(weights={"flow": 0.1, "depth": 0.0, "conf": 0.0}))
+        check_loss_weights(Criterion(weights={"flow": None, "depth": 0.0, "conf": None}, principal_point=PIXEL_CENTRE))
+    # conf missing: its default weight 1.0
+    check_loss_weights(Criterion(weights={"flow": 0.0, "depth": 0.0}, principal_point=PIXEL_CENTRE))
+    check_loss_weights(Criterion(weights={"flow": 0.1, "depth": 0.0, "conf": 0.0}, principal_point=PIXEL_CENTRE))
 
 
 # 5. the accelerator before the data ------------------------------------------------------------------------------
