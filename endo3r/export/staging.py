@@ -223,10 +223,23 @@ def check_folder_target(path: str | Path, what: str, link_ok: bool = True) -> No
 
 
 def check_file_target(path: str | Path, what: str) -> None:
-    """ValueError unless `path` is a regular file (a link to one too) or nothing, before a command replaces it with
-    `what` through a temporary and a rename: the rename would replace a FIFO, a device (/dev/null) or a socket by a
-    plain file, and cannot replace a folder."""
+    """ValueError unless `path` is a regular file or nothing, before a command replaces it with `what` through a
+    temporary and a rename: the rename would replace a FIFO, a device (/dev/null) or a socket by a plain file, and
+    cannot replace a folder.
+
+    A link to a file is refused too, naming where it leads: the rename replaces the link itself by a plain file and
+    leaves the file it points at as it was, so the user's link is gone and the file they meant holds the old
+    content. Writing through it (renaming onto the resolved target) is not done: every writer of such a file would
+    have to resolve it the same way, and the target may be in a folder the temporary cannot go to; naming the
+    target is the user's one-word fix. A link to nothing is still taken: it is only a name, nothing is left stale.
+    """
     found = what_is_at(path)
+    if found.kind is Kind.FILE and found.is_link:
+        target = os.path.realpath(path)
+        raise ValueError(
+            f"{path}: is {describe(found)}; {what} is written beside it and renamed into its place, which would "
+            f"replace the link by a plain file and leave {target} as it was: name {target} itself, or remove the link"
+        )
     if found.kind in (Kind.NOTHING, Kind.FILE):  # a dangling link is only a name: the rename replaces the link
         return
     raise ValueError(
