@@ -199,9 +199,9 @@ def load_network(opts: ReconstructorOptions, prog: str) -> LoadedModel:
 
 def check_network_options(opts: ReconstructorOptions, prog: str) -> None:
     """ValueError for network options that cannot load anything (ckpt= and random_init=true, neither of them, a seed
-    out of range, an unusable device, a ckpt= that is a folder, FIFO or device), FileNotFoundError for a ckpt= file that is not there (both in
-    `read_checkpoint`'s words): `load_network` checks them first, and a command with slow checks of its own (the
-    evaluation's data) calls this before them, so none of these waits for those."""
+    out of range, an unusable device, a ckpt= that is a folder, FIFO or device), FileNotFoundError for a ckpt= file
+    that is not there (both in `read_checkpoint`'s words): `load_network` checks them first, and a command with slow
+    checks of its own (the evaluation's data) calls this before them, so none of these waits for those."""
     if opts.ckpt is not None and opts.random_init:  # one of them would be ignored without a word
         raise ValueError(
             f"{prog}: ckpt={opts.ckpt} and random_init=true: pass one (random_init=true runs random weights, not the "
