@@ -407,18 +407,28 @@ def resumed_principal_point(resume_from: Path, cfg: TrainConfig, model_cfg: dict
     `check_resume_fits` refuses another structure: the run's earlier steps fitted their cameras the other way.
 
     Raises:
-        ValueError: the override differs from the checkpoint's convention (naming both and the ways out).
+        ValueError: the checkpoint records a convention that is not a `PRINCIPAL_POINTS` name (naming the file); the
+            override differs from the checkpoint's convention (naming both and the ways out).
     """
+    from endo3r.geometry.camera import PRINCIPAL_POINTS
     from endo3r.model.checkpoint import read_checkpoint
     from pipeline.config import parse_overrides
 
     kept = read_checkpoint(resume_from).principal_point
-    asked = parse_overrides(list(cfg.model_overrides), "config key model_overrides", resolve=False)
-    if "principal_point" in asked and asked["principal_point"] != kept:
+    # the check `endo3r.model.checkpoint` makes when it loads such a file: here, before it reaches the network
+    if kept not in PRINCIPAL_POINTS:
         raise ValueError(
-            f"cannot resume {resume_from} with model_overrides=[principal_point={asked['principal_point']}]: the run "
-            f"was trained with principal_point={kept}, and a resume cannot change the model; drop the override to "
-            "resume it, or pass a new run_dir= to train with the other convention from the start"
+            f"{resume_from}: its model config records principal_point={kept!r}; expected one of "
+            f"{list(PRINCIPAL_POINTS)}"
+        )
+    # the raw parse only tells whether the key was given: its value may be an interpolation (${oc.env:PP}), which
+    # load_model_config resolved into model_cfg
+    given = parse_overrides(list(cfg.model_overrides), "config key model_overrides", resolve=False)
+    if "principal_point" in given and model_cfg["principal_point"] != kept:
+        raise ValueError(
+            f"cannot resume {resume_from} with model_overrides=[principal_point={model_cfg['principal_point']}]: the "
+            f"run was trained with principal_point={kept}, and a resume cannot change the model; drop the override "
+            "to resume it, or pass a new run_dir= to train with the other convention from the start"
         )
     if model_cfg["principal_point"] != kept:
         log.info(
@@ -460,7 +470,9 @@ def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
     """Write `run_dir/config.yaml`; when resuming, log (once, as a warning) how it differs from the previous one.
 
     Call it only once the launch is known to train (every check of `run` passed: data found, the resumed or
-    init checkpoint fits the network): the file describes the run that happened.
+    init checkpoint fits the network): the file describes the run that happened. A previous config written before
+    `ModelConfig.principal_point` existed is compared as recording `UNRECORDED_PRINCIPAL_POINT`, the convention that
+    run trained with and its resume keeps (`resumed_principal_point`).
 
     Returns:
         The difference lines (empty for a fresh run or an identical config).
@@ -471,6 +483,13 @@ def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
     diff: list[str] = []
     if resuming and path.is_file():
         previous = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+        recorded = previous.get("model_config") if isinstance(previous, dict) else None
+        if isinstance(recorded, dict) and "principal_point" not in recorded:
+            from endo3r.geometry.camera import UNRECORDED_PRINCIPAL_POINT
+
+            # written before the field existed, by a run that trained with this convention (which a resume keeps):
+            # the key's absence is no change of the model
+            recorded["principal_point"] = UNRECORDED_PRINCIPAL_POINT
         diff = config_diff(previous, resolved)
         if diff:
             log.warning("resuming %s with a config that differs from %s:\n  %s", run_dir, path, "\n  ".join(diff))

@@ -52,3 +52,58 @@ def test_a_resume_keeps_the_checkpoints_convention_and_refuses_an_override_chang
     same = _Seen()
     run(_cfg(shards, run_dir, 3, "model_overrides=[principal_point=half_size]"), callbacks=[same])
     assert same.seen == ("half_size", "half_size")
+
+
+def _checkpoint_recording(tmp_path, principal_point: str):
+    """A file as read_checkpoint sees a Lightning checkpoint trained with `principal_point` (no weights needed)."""
+    path = tmp_path / "last.ckpt"
+    model_cfg = {"principal_point": principal_point}
+    torch.save({"state_dict": {}, "hyper_parameters": {"model_cfg": model_cfg}, "global_step": 1}, path)
+    return path
+
+
+def test_an_override_given_by_interpolation_is_compared_resolved(tmp_path, monkeypatch):
+    # the raw text `${oc.env:PP}` differs from every convention; its value is what the network is built with
+    from endo3r.model.config import load_model_config
+    from endo3r.training.train import resumed_principal_point
+
+    path = _checkpoint_recording(tmp_path, "half_size")
+    cfg = compose(["model=tiny", r"model_overrides=['principal_point=\${oc.env:PP}']"])
+    assert list(cfg.model_overrides) == ["principal_point=${oc.env:PP}"]  # reaches the model config unresolved
+    monkeypatch.setenv("PP", "half_size")
+    model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
+    assert resumed_principal_point(path, cfg, model_cfg)["principal_point"] == "half_size"
+    monkeypatch.setenv("PP", "pixel_centre")
+    model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
+    with pytest.raises(ValueError, match=r"model_overrides=\[principal_point=pixel_centre\]: the run was trained "):
+        resumed_principal_point(path, cfg, model_cfg)
+
+
+def test_a_recorded_convention_of_no_known_name_is_refused_naming_the_checkpoint(tmp_path):
+    from endo3r.model.config import load_model_config
+    from endo3r.training.train import resumed_principal_point
+
+    path = _checkpoint_recording(tmp_path, "centre")
+    cfg = compose(["model=tiny"])
+    model_cfg = load_model_config(cfg.model, []).to_dict()
+    with pytest.raises(ValueError) as e:
+        resumed_principal_point(path, cfg, model_cfg)
+    assert str(e.value) == (
+        f"{path}: its model config records principal_point='centre'; expected one of ['pixel_centre', 'half_size']"
+    )
+
+
+def test_the_first_resume_of_a_config_recorded_before_the_field_shows_no_principal_point_change(tmp_path):
+    # such a run trained with "half_size" (UNRECORDED_PRINCIPAL_POINT), which a resume keeps: no change to report
+    import yaml
+
+    from endo3r.training.train import save_config
+
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({"seed": 1, "model_config": {"enc_depth": 2}}))
+    same = {"seed": 1, "model_config": {"enc_depth": 2, "principal_point": "half_size"}}
+    assert save_config(tmp_path, same, resuming=True) == []
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump({"seed": 1, "model_config": {"enc_depth": 2}}))
+    other = {"seed": 1, "model_config": {"enc_depth": 2, "principal_point": "pixel_centre"}}
+    assert save_config(tmp_path, other, resuming=True) == [
+        "model_config.principal_point: 'half_size' -> 'pixel_centre'"
+    ]
