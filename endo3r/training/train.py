@@ -79,8 +79,8 @@ class TrainerConfig:
     checkpoint_every_n_steps: int = 1000
     """Optimiser steps between checkpoints (last.ckpt is also written when training ends)."""
     enable_progress_bar: bool = True
-    """Show Lightning's progress bar in a terminal (never in a log, where its redraws would be noise: the step lines
-    of `ProgressLog` are there)."""
+    """Show Lightning's progress bar when stdout, where it draws, is a terminal (never into a log, where its redraws
+    would be noise: the step lines of `ProgressLog` are there)."""
 
 
 @dataclass
@@ -735,12 +735,13 @@ def finished_step(cfg: TrainConfig) -> int | None:
 
 
 def _shows_bar(t: TrainerConfig) -> bool:
-    """Whether the run draws a progress bar: asked for and stderr is a terminal. In a log (a SLURM job's, a pipe)
-    Lightning's tqdm bar writes a carriage-return redraw per step, as the prepare's bars did before
-    `pipeline.progress`; `ProgressLog` writes the progress there as lines instead."""
-    from pipeline.progress import stderr_is_tty
+    """Whether the run draws a progress bar: asked for and stdout is a terminal (Lightning's bars write there: its
+    tqdm bar to sys.stdout, its rich bar through a console on stdout). In a log (a SLURM job's, a pipe) the tqdm bar
+    writes a carriage-return redraw per step, as the prepare's bars did before `pipeline.progress`; `ProgressLog`
+    writes the progress there as lines instead."""
+    from pipeline.progress import stream_is_tty
 
-    return t.enable_progress_bar and stderr_is_tty()
+    return t.enable_progress_bar and stream_is_tty(sys.stdout)
 
 
 def _progress_bar(t: TrainerConfig) -> list:

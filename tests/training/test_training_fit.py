@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import math
+import sys
 
 import pytest
 import torch
@@ -23,6 +25,13 @@ from endo3r.training.train import (
 from tests._hints import clone_folder
 
 TRAIN_CONFIGS = configs_dir() / "train"
+
+
+class _Terminal(io.StringIO):
+    """A stream that says it is a terminal."""
+
+    def isatty(self) -> bool:
+        return True
 
 
 def test_compose_layers_and_interpolation():
@@ -232,11 +241,10 @@ def test_rerun_past_max_steps_says_so_and_exits_0(shards, tmp_path, capsys):
 def test_progress_bar_describes_the_step_bound_not_a_negative_epoch(monkeypatch):
     import lightning as L
 
-    import pipeline.progress
     from endo3r.training.train import TrainerConfig, _progress_bar
 
     pytest.importorskip("rich")
-    monkeypatch.setattr(pipeline.progress, "stderr_is_tty", lambda: True)  # a terminal: the bar is drawn
+    monkeypatch.setattr(sys, "stdout", _Terminal())  # the bar is drawn
     (bar,) = _progress_bar(TrainerConfig(max_steps=20))
     trainer = L.Trainer(max_steps=20, max_epochs=-1, callbacks=[bar], logger=False, accelerator="cpu", devices=1)
     assert trainer.progress_bar_callback is bar and trainer.max_epochs == -1
@@ -247,13 +255,15 @@ def test_progress_bar_describes_the_step_bound_not_a_negative_epoch(monkeypatch)
 
 
 def test_no_progress_bar_is_drawn_into_a_log(monkeypatch):
-    # Lightning's tqdm bar (without rich) wrote a carriage-return redraw per step into a SLURM job's log
-    import pipeline.progress
+    # Lightning's tqdm bar (without rich) wrote a carriage-return redraw per step into a SLURM job's log; its bars
+    # write to stdout, so a terminal on stderr alone (`... > train.log`) draws none
     from endo3r.training.train import TrainerConfig, _progress_bar, _shows_bar
 
-    monkeypatch.setattr(pipeline.progress, "stderr_is_tty", lambda: False)
+    monkeypatch.setattr(sys, "stdout", io.StringIO())
+    monkeypatch.setattr(sys, "stderr", _Terminal())
     assert not _shows_bar(TrainerConfig()) and _progress_bar(TrainerConfig()) == []
-    monkeypatch.setattr(pipeline.progress, "stderr_is_tty", lambda: True)
+    monkeypatch.setattr(sys, "stdout", _Terminal())
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
     assert _shows_bar(TrainerConfig()) and not _shows_bar(TrainerConfig(enable_progress_bar=False))
 
 
