@@ -216,11 +216,17 @@ class RunCheckpoint(ModelCheckpoint):
 
     def _rerun_note(self, trainer: L.Trainer) -> str:
         """Which checkpoint a rerun resumes from, for the messages of a save refused: the newest this launch
-        wrote, else the one it resumed from (both passed the finiteness check)."""
+        wrote (`_save_checkpoint` checked it), else the one it resumed from (checked by `train.run` and by
+        `Endo3RLitModule.on_fit_start`), unless that check refused it (the module's `refused_resume`)."""
         if self._last_checkpoint_saved:  # the base class's bookkeeping, set by `_save_checkpoint` only
             return (
                 f"a rerun resumes from {self._last_checkpoint_saved} (step {self._last_global_step_saved}), the "
                 "newest checkpoint saved before"
+            )
+        if trainer.ckpt_path and getattr(trainer.lightning_module, "refused_resume", None) == trainer.ckpt_path:
+            return (
+                f"{trainer.ckpt_path}, the checkpoint this launch resumed from, was refused for NaN or inf "
+                "(see the error): a rerun takes it again unless it is moved out of the run folder"
             )
         if trainer.ckpt_path:
             return f"a rerun resumes from {trainer.ckpt_path}, the checkpoint this launch resumed from"

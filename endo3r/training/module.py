@@ -236,6 +236,10 @@ class Endo3RLitModule(L.LightningModule):
         val_names: dataset id of each validation dataloader index (default: asked from the datamodule).
     """
 
+    refused_resume: str | None = None
+    """The checkpoint `on_fit_start` refused to resume (non-finite weights), None otherwise: `RunCheckpoint`'s
+    messages then do not offer it as the file a rerun resumes from."""
+
     def __init__(
         self,
         model_cfg: dict,
@@ -315,9 +319,12 @@ class Endo3RLitModule(L.LightningModule):
         # A fresh run's weights are checked by `load_init`, and a random initialisation is finite.
         bad = nonfinite_tensors(self.state_dict()) if self.trainer.ckpt_path else []
         if bad:
+            from endo3r.cli import next_command
+
+            self.refused_resume = self.trainer.ckpt_path
             raise ValueError(
                 f"{nonfinite_resume_message(self.trainer.ckpt_path, None, bad)} Move it out of the run folder; "
-                "`python -m endo3r.training.train` then names the checkpoint a rerun takes"
+                f"`{next_command('train')}` with the run's arguments then names the checkpoint a rerun takes"
             )
 
     def forward(self, rgb: torch.Tensor) -> dict:

@@ -25,7 +25,8 @@ import torch
 from _train_shards import tiny_overrides
 from torch.utils.data import DataLoader
 
-from endo3r.training.callbacks import PARTIAL_SUFFIX, checkpoint_nonfinite
+from endo3r.cli import next_command
+from endo3r.training.callbacks import PARTIAL_SUFFIX, RunCheckpoint, checkpoint_nonfinite
 from endo3r.training.train import check_resume_finite, compose, main, resume_checkpoint, run, run_checkpoint
 
 QUIET = ["trainer.val_check_interval=100", "loss.weights={flow: 0.0, depth: 0.0, conf: 1.0}"]
@@ -298,3 +299,26 @@ def test_a_fit_outside_run_refuses_nan_weights_at_fit_start_with_the_resume_word
         f"cannot resume {tmp_path / 'last.ckpt'}: 1 tensor(s) of its weights hold NaN or inf (e.g. "
         "net.dust3r.patch_embed.proj.weight)"
     )
+    assert f"`{next_command('train')}` with the run's arguments then names the checkpoint" in str(e.value)
+
+
+def test_the_exception_save_after_a_refused_resume_does_not_offer_that_checkpoint(tmp_path, caplog):
+    # Lightning calls the callbacks' on_exception for the refusal of on_fit_start: the checkpoint it names must not
+    # be the one just refused
+    from types import SimpleNamespace
+
+    from endo3r.model.config import load_model_config
+    from endo3r.training.module import Endo3RLitModule
+
+    module = Endo3RLitModule(load_model_config("tiny").to_dict(), {}, {})
+    module.net.dust3r.patch_embed.proj.weight.data.view(-1)[0] = float("nan")
+    poisoned = str(tmp_path / "last.ckpt")
+    trainer = SimpleNamespace(ckpt_path=poisoned, lightning_module=module, global_step=4, optimizers=[])
+    module._trainer = trainer
+    with pytest.raises(ValueError) as e:
+        module.on_fit_start()
+    with caplog.at_level("ERROR", logger="endo3r.training.callbacks"):
+        RunCheckpoint(dirpath=str(tmp_path)).on_exception(trainer, module, e.value)
+    assert "no checkpoint saved on ValueError: 1 tensor(s)" in caplog.text
+    assert f"a rerun resumes from {poisoned}" not in caplog.text
+    assert f"{poisoned}, the checkpoint this launch resumed from, was refused for NaN or inf" in caplog.text
