@@ -52,8 +52,20 @@ class CheckpointFile:
     def principal_point(self) -> str:
         """The principal-point convention the weights were trained with (`ModelConfig.principal_point`): the one
         their recorded config names; "half_size" (W/2, H/2) for a file that records no config (the public
-        checkpoints, trained so) and for a config recorded before the setting existed (`_recorded_config`)."""
-        return self.model_config["principal_point"] if self.model_config is not None else UNRECORDED_PRINCIPAL_POINT
+        checkpoints, trained so) and for a config recorded before the setting existed (`_recorded_config`).
+
+        Raises:
+            ValueError: the recorded config names no known convention (naming the file).
+        """
+        if self.model_config is None:
+            return UNRECORDED_PRINCIPAL_POINT
+        value = self.model_config["principal_point"]
+        if value not in PRINCIPAL_POINTS:
+            raise ValueError(
+                f"{self.path}: its model config records principal_point={value!r}; expected one of "
+                f"{list(PRINCIPAL_POINTS)}"
+            )
+        return value
 
 
 @dataclass
@@ -394,13 +406,8 @@ def _adopt_principal_point(model: nn.Module, ckpt: CheckpointFile) -> None:
     # The convention is the weights': a network built from configs/model/ (the public files, which record no
     # config) or with model=<name> over a recorded file must still recover K as it was trained to.
     cfg = _model_config(model)
-    if cfg is None or cfg.principal_point == ckpt.principal_point:
+    if cfg is None or cfg.principal_point == ckpt.principal_point:  # the property refuses an unknown name
         return
-    if ckpt.principal_point not in PRINCIPAL_POINTS:
-        raise ValueError(
-            f"{ckpt.path}: its model config records principal_point={ckpt.principal_point!r}; expected one of "
-            f"{list(PRINCIPAL_POINTS)}"
-        )
     logger.info(
         "%s: principal_point=%s, as its weights were trained (the model config had %s)",
         ckpt.path, ckpt.principal_point, cfg.principal_point,

@@ -410,17 +410,10 @@ def resumed_principal_point(resume_from: Path, cfg: TrainConfig, model_cfg: dict
         ValueError: the checkpoint records a convention that is not a `PRINCIPAL_POINTS` name (naming the file); the
             override differs from the checkpoint's convention (naming both and the ways out).
     """
-    from endo3r.geometry.camera import PRINCIPAL_POINTS
     from endo3r.model.checkpoint import read_checkpoint
     from pipeline.config import parse_overrides
 
-    kept = read_checkpoint(resume_from).principal_point
-    # the check `endo3r.model.checkpoint` makes when it loads such a file: here, before it reaches the network
-    if kept not in PRINCIPAL_POINTS:
-        raise ValueError(
-            f"{resume_from}: its model config records principal_point={kept!r}; expected one of "
-            f"{list(PRINCIPAL_POINTS)}"
-        )
+    kept = read_checkpoint(resume_from).principal_point  # refuses a recorded name of no convention, naming the file
     # the raw parse only tells whether the key was given: its value may be an interpolation (${oc.env:PP}), which
     # load_model_config resolved into model_cfg
     given = parse_overrides(list(cfg.model_overrides), "config key model_overrides", resolve=False)
