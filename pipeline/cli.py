@@ -362,6 +362,7 @@ def _main(argv: list[str] | None, prog: str | None = None) -> int:
             print(f"unknown command {argv[0]!r}{hint}", file=sys.stderr)
         print(USAGE, file=sys.stderr)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
+    prog = prog or f"python -m pipeline {argv[0]}"  # one name for the usage and the error lines
     args = _parser(argv[0], prog).parse_intermixed_args(argv[1:])
     args.command = argv[0]
     if args.strict_code:  # last, so the flag wins over a strict_code=false given beside it
@@ -402,12 +403,12 @@ def _main(argv: list[str] | None, prog: str | None = None) -> int:
         result = prepare(cfg, opts)
         reasons = dry_run_reasons(cfg, result, forced=args.force or bool(args.from_)) if args.dry_run else []
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a cache (or configs) folder of another user or read-only: one line, as `endo3r`
         if e.errno not in NOT_WRITABLE:
             raise
-        print(f"error: {permission_line(e)}", file=sys.stderr)
+        print(f"{prog}: error: {permission_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # Ctrl-C is how a user stops a command, not a bug: one line, no traceback
         how = "terminated (SIGTERM)" if isinstance(e, stop.Terminated) else "interrupted"

@@ -98,7 +98,7 @@ def test_key_value_type_errors_are_one_line(argv, needle, capsys):
 )
 def test_prepare_config_type_errors_are_one_line(argv, needle, capsys):
     assert main(argv) == 2
-    assert needle in _one_error_line(capsys.readouterr().err, "error: command line:")  # the engine's own prefix
+    assert needle in _one_error_line(capsys.readouterr().err, "endo3r status: error: command line:")
 
 
 def test_train_config_type_errors_are_one_line():

@@ -277,10 +277,10 @@ def toy_cfg(tmp_path):
 @pytest.mark.parametrize(
     "flags, message",
     [
-        (["--workers", "0"], "error: --workers must be >= 1, got 0"),
-        (["--shard", "5/2"], "error: --shard '5/2': expected 0 <= I < N"),
-        (["--from", "count,double"], "error: --from 'count,double': takes one stage"),
-        (["--only", ","], "error: --only: empty stage list"),
+        (["--workers", "0"], "python -m pipeline prepare: error: --workers must be >= 1, got 0"),
+        (["--shard", "5/2"], "python -m pipeline prepare: error: --shard '5/2': expected 0 <= I < N"),
+        (["--from", "count,double"], "python -m pipeline prepare: error: --from 'count,double': takes one stage"),
+        (["--only", ","], "python -m pipeline prepare: error: --only: empty stage list"),
     ],
 )
 def test_bad_prepare_flags_give_one_line_and_exit_2(toy_cfg, capsys, flags, message):

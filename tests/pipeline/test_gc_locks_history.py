@@ -200,7 +200,7 @@ def test_read_only_cache_with_work_fails_in_one_line(tmp_path, monkeypatch, caps
     _read_only(monkeypatch, toy.cache, code)
     assert main(["prepare", *cli]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"error: {said} {toy.cache}")
+    assert len(err) == 1 and err[0].startswith(f"python -m pipeline prepare: error: {said} {toy.cache}")
     assert "cache_root=" in err[0] and "Traceback" not in err[0]
 
 

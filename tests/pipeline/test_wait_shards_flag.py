@@ -15,5 +15,6 @@ def test_a_negative_or_nan_wait_is_refused_naming_the_flag(tmp_path, capsys, val
     cfg = engine_toy.write_configs(tmp_path / "cfg", raw, tmp_path / "cache")
     assert cli.main(["prepare", "--configs-dir", str(cfg), "--shard", "0/2", "--wait-shards", value]) == 2
     err = capsys.readouterr().err
-    assert err == f"error: --wait-shards must be a number of seconds >= 0 (0: do not wait), got {float(value)}\n"
+    wanted = f"--wait-shards must be a number of seconds >= 0 (0: do not wait), got {float(value)}"
+    assert err == f"python -m pipeline prepare: error: {wanted}\n"
     assert not (tmp_path / "cache" / "alpha").exists()
