@@ -16,7 +16,8 @@ Each command is the module a `python -m ...` / `make` target runs, with the same
     endo3r checkpoint last.ckpt mine.pth                 python -m endo3r.export.checkpoint
 
 Commands are imported only when run, so `endo3r --help` costs no torch import. A command whose `main` takes a
-`prog` keyword (`takes_prog`) is given `endo3r <command>`, so its usage, help and error lines name it as the user
+`prog` keyword (`takes_prog`) is given `endo3r <command>` (`python -m endo3r.cli <command>` when the dispatcher runs
+so, the form the hints print without the script on PATH), so its usage, help and error lines name it as the user
 typed it; `python -m` leaves the module's default (`python -m <module>` for argparse, the module's name for the
 key=value commands). A key=value command's own checks still start their messages with its module's name, for callers
 from Python; `error_line` drops that name from the printed line, so `endo3r demo` never says `endo3r.demo`.
@@ -358,10 +359,16 @@ def takes_prog(entry: Callable[..., Any]) -> bool:
         return False
 
 
-def usage() -> str:
-    """The help text: every command with its line."""
+FRONT_END = "endo3r"
+"""The front end as the `endo3r` script runs it; `python -m endo3r.cli` names itself `MODULE_FRONT_END`."""
+MODULE_FRONT_END = "python -m endo3r.cli"
+"""The front end as the hints spell it where the script is not on PATH (`_plain_form`, `PYTHON_MODULES`)."""
+
+
+def usage(front_end: str = FRONT_END) -> str:
+    """The help text: every command with its line, `front_end` (`FRONT_END`, `MODULE_FRONT_END`) as typed."""
     width = max(map(len, COMMANDS))
-    lines = ["usage: endo3r <command> [arguments]  (the command's own help: endo3r <command> --help)", ""]
+    lines = [f"usage: {front_end} <command> [arguments]  (the command's own help: {front_end} <command> --help)", ""]
     lines += [f"  {name:<{width}}  {line}" for name, (_, _, line) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -375,21 +382,28 @@ def print_help(text: str) -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Dispatch to the command's `main`; returns the exit status (2 for a usage or input error)."""
+def main(argv: list[str] | None = None, front_end: str = FRONT_END) -> int:
+    """Dispatch to the command's `main`; returns the exit status (2 for a usage or input error).
+
+    `front_end` is how the user ran this dispatcher: `endo3r` (the script), or `python -m endo3r.cli`
+    (`MODULE_FRONT_END`, what the hints say without the script on PATH); a command then names itself
+    `<front_end> <command>` in its usage, help and error lines."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
-        print_help(usage())
+        print_help(usage(front_end))
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         from pipeline.config import did_you_mean  # here: `endo3r --help` needs no omegaconf
 
-        print(f"endo3r: unknown command {name!r}{did_you_mean(name, COMMANDS)}\n\n{usage()}", file=sys.stderr)
+        print(
+            f"{front_end}: unknown command {name!r}{did_you_mean(name, COMMANDS)}\n\n{usage(front_end)}",
+            file=sys.stderr,
+        )
         return 2
     module, lead, _ = COMMANDS[name]
     entry = importlib.import_module(module).main
-    prog = f"endo3r {name}"
+    prog = f"{front_end} {name}"
     if takes_prog(entry):  # its argparse usage and own lines would otherwise say `python -m <module>`
         entry = functools.partial(entry, prog=prog)
     if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
@@ -409,4 +423,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(front_end=MODULE_FRONT_END))
