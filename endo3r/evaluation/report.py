@@ -59,6 +59,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from endo3r.cli import next_command
 from endo3r.evaluation.labels import checkpoint_label
 
 logger = logging.getLogger(__name__)
@@ -200,7 +201,7 @@ def find_summaries(run_dir: str | Path) -> list[Path]:
     if not found:
         raise FileNotFoundError(
             f"{run_dir}: no summary.json in this folder or below it (expected the out= folder of "
-            "`python -m endo3r.evaluation.evaluate`)"
+            f"`{next_command('eval')}`)"
         )
     return found
 

@@ -52,7 +52,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.cli import run_guarded
+from endo3r.cli import next_command, run_guarded
 from endo3r.data._common import _SIGNATURES, check_K
 from endo3r.export.staging import (
     OUTPUT_ERRNOS,
@@ -81,7 +81,11 @@ COLMAP_MASKS = Path("colmap") / "masks"
 """Folder (under the reconstruction folder) of COLMAP's per-image masks (`--ImageReader.mask_path`)."""
 _MASK_FILE = re.compile(r"^\d{6,}\.png(\.png)?(\.tmp)?$")  # the mask names the exports write, nothing else
 
-RERUN_HINT = "rerun `python -m endo3r.reconstruct ... images=true` (folders written before images/ existed lack it)"
+
+def _rerun_hint() -> str:
+    """How to get the input frames into a reconstruction folder, with the command as the user can run it here."""
+    rerun = next_command("reconstruct", "...", "images=true")
+    return f"rerun `{rerun}` (folders written before images/ existed lack it)"
 
 
 @dataclass
@@ -226,9 +230,9 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
     if os.path.lexists(images_dir) and not images_dir.is_dir():
         raise ValueError(f"{images_dir}: is {path_kind(images_dir)}, expected the folder of the input frames")
     if not images_dir.is_dir() or not meta.get("images"):
-        raise FileNotFoundError(f"{images_dir}: missing the input frames (images/{{index:06d}}.png); {RERUN_HINT}")
+        raise FileNotFoundError(f"{images_dir}: missing the input frames (images/{{index:06d}}.png); {_rerun_hint()}")
     if "fps" not in meta or "image_size_hw" not in meta:
-        raise ValueError(f"{meta_path}: expected keys fps and image_size_hw; {RERUN_HINT}")
+        raise ValueError(f"{meta_path}: expected keys fps and image_size_hw; {_rerun_hint()}")
     try:
         fps = float(meta["fps"])
     except (TypeError, ValueError):

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from endo3r.cli import next_command
 from endo3r.model.checkpoint import nonfinite_tensors
 from endo3r.model.config import ModelConfig
 from endo3r.model.endo3r import Endo3R
@@ -319,8 +320,6 @@ class Endo3RLitModule(L.LightningModule):
         # A fresh run's weights are checked by `load_init`, and a random initialisation is finite.
         bad = nonfinite_tensors(self.state_dict()) if self.trainer.ckpt_path else []
         if bad:
-            from endo3r.cli import next_command
-
             self.refused_resume = self.trainer.ckpt_path
             raise ValueError(
                 f"{nonfinite_resume_message(self.trainer.ckpt_path, None, bad)} Move it out of the run folder; "
