@@ -1289,8 +1289,7 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
     from endo3r.cli import next_command
 
     print(
-        f"next: the paper's tables with `{next_command('report', str(out))}` "
-        f"(several runs: `{next_command('report', *_with_runs_beside(out))}`)"
+        f"next: the paper's tables with `{next_command('report', str(out))}` (several runs: {_with_runs_beside(out)})"
     )
     if report["failed"]:
         print(
@@ -1321,15 +1320,18 @@ def _print_outcome(report: dict, n_seqs: int, source: str, out: Path, path: Path
         )
 
 
-def _with_runs_beside(out: Path) -> list[str]:
-    """`report`'s arguments for `out` and the evaluations beside it: out='s parent folder (report reads every
-    summary.json below it) where that is `EVAL_FOLDER` or inside it, a folder of evaluations; any other parent
+def _with_runs_beside(out: Path) -> str:
+    """The `next:` line's `report` of `out` and the evaluations beside it: of out='s parent folder (report reads
+    every summary.json below it) where that is `EVAL_FOLDER` or inside it, a folder of evaluations; any other parent
     (`/data` for out=/data/ev_scared, the checkout, a home folder) may hold far more than evaluations, whose search
-    could take long: then `out` and a placeholder for the other out= folders."""
+    could take long: then of `out`, with the other runs' folders asked for in words outside the command (a
+    `<other_out>` placeholder in it would be an input redirection once pasted into a shell)."""
+    from endo3r.cli import next_command
+
     parent, evals = out.absolute().parent.resolve(), (Path.cwd() / EVAL_FOLDER).resolve()
     if parent == evals or evals in parent.parents:
-        return [str(out.parent)]
-    return [str(out), "<other_out>"]
+        return f"`{next_command('report', str(out.parent))}`"
+    return f"`{next_command('report', str(out))}` with your other runs' out= folders added after {out}"
 
 
 def cli(argv: list[str] | None = None) -> int:
