@@ -1,21 +1,23 @@
 """Every command names itself as typed (`endo3r <command>`) in its usage, help hint and error lines: `endo3r prepare`
 used to print `usage: python -m pipeline prepare`, `endo3r check` "(see endo3r.data.check --help)" and `endo3r demo`
-`usage: endo3r.demo key=value ...`, commands the user never ran; `python -m <module>` keeps the module's own name."""
+`usage: endo3r.demo key=value ...`, commands the user never ran; `python -m <module>` keeps the module's own name,
+and `python -m endo3r.cli <command>` (the hints' form without the script on PATH) says that, not `endo3r <command>`."""
 
 from __future__ import annotations
 
 import ast
 import importlib
 import importlib.util
+import runpy
+import sys
+import warnings
 from pathlib import Path
 
 import pytest
 
 from endo3r import cli, paths
 from endo3r.options import run_cli
-
-NOT_YET: dict[str, str] = {}
-"""Commands whose `main` is still to take `prog=` -> why their tests below fail (strict xfail: they must then pass)."""
+from pipeline import cli as engine
 
 
 def _source(module: str) -> ast.Module:
@@ -35,14 +37,6 @@ def _uses_argparse(module: str) -> bool:
     )
 
 
-def _cases(commands):
-    """`commands` as pytest params, those of `NOT_YET` marked as failing until their `main` takes `prog=`."""
-    return [
-        pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=NOT_YET[c])) if c in NOT_YET else c
-        for c in sorted(commands)
-    ]
-
-
 KEY_VALUE_COMMANDS = {name for name, (module, _, _) in cli.COMMANDS.items() if not _uses_argparse(module)}
 
 
@@ -57,7 +51,7 @@ def _status(call) -> int:
         return stop.code
 
 
-@pytest.mark.parametrize("command", _cases(cli.COMMANDS))
+@pytest.mark.parametrize("command", sorted(cli.COMMANDS))
 def test_a_usage_error_names_the_command_in_both_spellings(command, capsys):
     module, lead, _ = cli.COMMANDS[command]
     entry = importlib.import_module(module).main
@@ -78,7 +72,7 @@ def test_a_usage_error_names_the_command_in_both_spellings(command, capsys):
     assert f"endo3r {command}" not in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("command", _cases(KEY_VALUE_COMMANDS))
+@pytest.mark.parametrize("command", sorted(KEY_VALUE_COMMANDS))
 def test_a_misspelt_key_names_the_command_in_both_spellings(command, capsys):
     module, lead, _ = cli.COMMANDS[command]
     assert cli.main([command, "nosuchkey=1"]) == 2
@@ -121,7 +115,7 @@ def test_every_command_takes_prog():
     # a new command without main(argv, prog=...) would say `python -m <module>` (argparse) or its module's name
     # (key=value) under `endo3r <command>`
     missing = {n for n, (m, _, _) in cli.COMMANDS.items() if not _main_takes_prog(m)}
-    assert missing == set(NOT_YET) == set()
+    assert missing == set()
 
 
 def test_configs_names_itself_in_its_error_line(tmp_path, capsys):
@@ -131,3 +125,58 @@ def test_configs_names_itself_in_its_error_line(tmp_path, capsys):
     assert status == 2
     assert capsys.readouterr().err.startswith("endo3r configs: error: ")
     assert paths.main is importlib.import_module(cli.COMMANDS["configs"][0]).main
+
+
+def _last_error_line(capsys) -> str:
+    return capsys.readouterr().err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("command", sorted(engine.COMMANDS))
+def test_the_engine_commands_name_themselves_in_their_own_errors(command, capsys):
+    # the engine's own checks (a mix that does not exist) printed a bare `error: ...` under either spelling
+    message = "error: config key 'mix=nope': "
+    assert cli.main([command, "mix=nope"]) == 2
+    line = _last_error_line(capsys)
+    assert line.startswith(f"endo3r {command}: {message}") and line.count("error:") == 1, line
+    assert engine.main([command, "--configs-dir", str(paths.configs_dir()), "mix=nope"]) == 2
+    assert _last_error_line(capsys).startswith(f"python -m pipeline {command}: {message}")
+
+
+def _run_module_cli(argv: list[str], monkeypatch) -> int:
+    """`python -m endo3r.cli <argv>`, in this process: the module run as `__main__`, as the interpreter does."""
+    monkeypatch.setattr(sys, "argv", [cli.__file__, *argv])
+    with warnings.catch_warnings(), pytest.raises(SystemExit) as stop:
+        warnings.simplefilter("ignore", RuntimeWarning)  # runpy: endo3r.cli is imported already, as by the tests
+        runpy.run_module("endo3r.cli", run_name="__main__", alter_sys=True)
+    return stop.value.code
+
+
+def test_python_m_endo3r_cli_names_each_command_so(monkeypatch, capsys):
+    # it said `usage: endo3r prepare` and `endo3r prepare: error:`, a command that need not be on PATH
+    assert _run_module_cli(["prepare", "--bogus"], monkeypatch) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: python -m endo3r.cli prepare ") and " endo3r prepare" not in err, err
+    assert err.splitlines()[-1].startswith("python -m endo3r.cli prepare: error: unrecognized arguments: --bogus")
+    assert _run_module_cli(["prepare", "mix=nope"], monkeypatch) == 2
+    assert _last_error_line(capsys).startswith("python -m endo3r.cli prepare: error: config key 'mix=nope': ")
+    assert _run_module_cli(["demo", "nosuchkey=1"], monkeypatch) == 2
+    assert _last_error_line(capsys).startswith("python -m endo3r.cli demo: error: unknown key 'nosuchkey'")
+    assert _run_module_cli(["prepair"], monkeypatch) == 2
+    assert capsys.readouterr().err.startswith("python -m endo3r.cli: unknown command 'prepair'")
+
+
+@pytest.mark.parametrize("script_on_path", [True, False])
+def test_a_message_naming_another_command_spells_it_as_runnable_here(script_on_path, tmp_path, monkeypatch, capsys):
+    # report's "expected the out= folder of" said `python -m endo3r.evaluation.evaluate` whatever the user runs
+    monkeypatch.chdir(tmp_path)  # no Makefile: the hint is not a make target
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    if script_on_path:
+        (bin_dir / "endo3r").write_text("#!/bin/sh\n")
+        (bin_dir / "endo3r").chmod(0o755)
+    monkeypatch.setenv("PATH", str(bin_dir))  # not this venv's bin/, which holds an endo3r script
+    (tmp_path / "runs").mkdir()
+    assert cli.main(["report", "runs"]) == 2
+    line = _last_error_line(capsys)
+    eval_hint = "endo3r eval" if script_on_path else f"{cli._python()} -m endo3r.evaluation.evaluate"
+    assert line.endswith(f"(expected the out= folder of `{eval_hint}`)"), line
