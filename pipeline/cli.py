@@ -7,9 +7,7 @@ import errno
 import logging
 import os
 import shlex
-import signal
 import sys
-import threading
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -343,14 +341,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Entry point; returns the exit status (0 ok, 1 something failed, 2 bad config or arguments, 130 / 143
     interrupted by Ctrl-C / SIGTERM). `prog` is the command as its usage and error lines name it (a front end's
     `endo3r prepare`); None: `python -m pipeline <command>`."""
-    if threading.current_thread() is not threading.main_thread():  # signal handlers live in the main thread only
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # a prepare's units may import pycolmap (Endomapper's COLMAP models, rectify's undistortion), whose import would
+    # replace this handler: it is imported first there; status and gc never import it
+    with stop.sigterm_as_ctrl_c(import_pycolmap=argv[:1] == ["prepare"]):
         return _main(argv, prog)
-    stop.reset()
-    previous = signal.signal(signal.SIGTERM, stop.on_sigterm)
-    try:
-        return _main(argv, prog)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _main(argv: list[str] | None, prog: str | None = None) -> int:

@@ -38,16 +38,17 @@ def reset() -> None:
 
 
 @contextlib.contextmanager
-def sigterm_as_ctrl_c() -> Iterator[None]:
+def sigterm_as_ctrl_c(import_pycolmap: bool = True) -> Iterator[None]:
     """SIGTERM (kill, a scheduler's stop) ends a command as Ctrl-C does while inside: `on_sigterm`, in the main
     thread, so its cleanup (a staging folder removed or kept) runs and it exits 143. Shared by the commands that run
-    the model (`endo3r.reconstruct`, `endo3r.evaluation.evaluate`).
+    the model (`endo3r.reconstruct`, `endo3r.evaluation.evaluate`) and `pipeline prepare`.
 
     pycolmap is imported first: on import it installs its own handler, which dumps a C++ stack and kills the
     process, leaving the staging folder behind; imported later (the camera fit imports it lazily) it would replace
-    this one."""
-    with contextlib.suppress(ImportError):
-        import pycolmap  # noqa: F401
+    this one. `import_pycolmap=False` skips that (~0.15 s) for a command that never imports it."""
+    if import_pycolmap:
+        with contextlib.suppress(ImportError):
+            import pycolmap  # noqa: F401
 
     if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread only
         yield
