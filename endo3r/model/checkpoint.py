@@ -432,7 +432,9 @@ def set_principal_point(model: nn.Module, convention: str) -> None:
             m.cfg = new
 
 
-def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: bool = False) -> LoadReport:
+def load_checkpoint(
+    model: nn.Module, path: str | Path | CheckpointFile, trust: bool = False, adopt_principal_point: bool = True
+) -> LoadReport:
     """Load whatever matches from a checkpoint file into `model` (an `Endo3R` or a bare `DUSt3R`).
 
     A DUSt3R/MonST3R file goes under `dust3r.`; it also initialises `pos_patch_embed` from `patch_embed` (as
@@ -441,19 +443,22 @@ def load_checkpoint(model: nn.Module, path: str | Path | CheckpointFile, trust: 
     keys as the file has them: each is loaded (listed under its model name), shape-mismatched or unexpected.
     The model gets a copy of its config with the file's `principal_point` (`CheckpointFile.principal_point`,
     `set_principal_point`; the caller's config object is left alone): the weights come with the convention they
-    were trained with, so a public file runs at (W/2, H/2) whatever config built the network.
+    were trained with, so a public file runs at (W/2, H/2) whatever config built the network. Training from the
+    file (`adopt_principal_point=False`) keeps the model's own convention, which its criterion fits.
 
     Args:
         model: the module to fill (in place).
         path: checkpoint file, or one already read (`read_checkpoint`: not read again).
         trust: allow a full (non weights-only) unpickle if the file needs it.
+        adopt_principal_point: give the model the file's `principal_point` (False: leave its config alone).
 
     Returns:
         The `LoadReport`.
     """
     ckpt = _as_checkpoint(path, trust)
     path = ckpt.path
-    _adopt_principal_point(model, ckpt)
+    if adopt_principal_point:
+        _adopt_principal_point(model, ckpt)
     own = model.state_dict()
     # a copy under model names: the renames and copies below leave `ckpt` as read
     sd, origin, left_out, layout = _adapt_prefix(ckpt.state_dict, set(own))

@@ -281,19 +281,18 @@ class Endo3RLitModule(L.LightningModule):
                 the network has that the file lacks, beyond the memory modules a DUSt3R / MonST3R file has none of.
         """
         if self.init_ckpt:
-            from endo3r.model.checkpoint import load_checkpoint, set_principal_point
+            from endo3r.model.checkpoint import load_checkpoint, read_checkpoint
 
-            trained_with = self.net.cfg.principal_point
-            report = load_checkpoint(self.net, self.init_ckpt)
+            ckpt = read_checkpoint(self.init_ckpt)
+            # not the file's convention (as inference takes): this run trains under its own config's, which its
+            # criterion fits and its checkpoints record
+            report = load_checkpoint(self.net, ckpt, adopt_principal_point=False)
             check_init_report(report)
-            if self.net.cfg.principal_point != trained_with:
-                # load_checkpoint gave the network the file's convention (as inference must); this run trains it
-                # under its own config's, which its criterion fits and its checkpoints record
+            if ckpt.principal_point != self.net.cfg.principal_point:
                 log.info(
                     "init_ckpt %s: its weights were trained with principal_point=%s; this run trains them with %s "
-                    "(its model config)", self.init_ckpt, self.net.cfg.principal_point, trained_with,
+                    "(its model config)", self.init_ckpt, ckpt.principal_point, self.net.cfg.principal_point,
                 )  # fmt: skip
-                set_principal_point(self.net, trained_with)
             if report.unexpected:
                 log.warning(
                     "init_ckpt %s: %d keys the network does not have were ignored, e.g. %s",
