@@ -40,6 +40,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from endo3r import paths
+from endo3r.model.checkpoint import CheckpointFile, read_checkpoint
 from endo3r.training.callbacks import RunCheckpoint, nonfinite_resume_message, weights_among
 from endo3r.training.data import DataConfig
 from endo3r.training.module import LossConfig, OptimConfig, build_criterion
@@ -354,7 +355,7 @@ def check_loss_weights(criterion) -> None:
         )
 
 
-def check_resume_fits(resume_from: Path, module: Any, cfg: TrainConfig, model_cfg: dict) -> None:
+def check_resume_fits(resumed: CheckpointFile, module: Any, cfg: TrainConfig, model_cfg: dict) -> None:
     """Refuse a resume whose checkpoint's weights do not fit the network the current config builds.
 
     Lightning's restore would fail on it with a bare "Missing key(s) in state_dict" RuntimeError; a model config
@@ -362,26 +363,23 @@ def check_resume_fits(resume_from: Path, module: Any, cfg: TrainConfig, model_cf
     warning.
 
     Args:
-        resume_from: the checkpoint the run resumes from.
+        resumed: the checkpoint the run resumes from, as `read_checkpoint` read it (memory-mapped: only its names
+            and shapes are looked at here; Lightning's restore reads the weights).
         module: the freshly built LightningModule (its network is `module.net`).
         cfg: the composed config (its `model` / `model_overrides` are quoted).
         model_cfg: the model config this launch built.
 
     Raises:
-        ValueError: naming the checkpoint, the model config keys that differ and the ways out; an unreadable file.
+        ValueError: naming the checkpoint, the model config keys that differ and the ways out.
     """
-    from endo3r.model.checkpoint import read_checkpoint
-
-    # memory-mapped: only the names and shapes are looked at here; Lightning's restore reads the weights
-    ckpt = read_checkpoint(resume_from)
-    saved = ckpt.state_dict  # the LightningModule's `net.` prefix removed
+    saved = resumed.state_dict  # the LightningModule's `net.` prefix removed
     own = module.net.state_dict()
     missing = [k for k in own if k not in saved]
     unexpected = [k for k in saved if k not in own]
     reshaped = [k for k in own if k in saved and tuple(saved[k].shape) != tuple(own[k].shape)]
     if not (missing or unexpected or reshaped):
         return
-    old_cfg = ckpt.model_config
+    old_cfg = resumed.model_config
     if old_cfg is not None:
         diff = config_diff(_plain(old_cfg), _plain(model_cfg))
         what = f"model config {'; '.join(diff)} (checkpoint -> this launch)" if diff else "the same model config"
@@ -390,16 +388,16 @@ def check_resume_fits(resume_from: Path, module: Any, cfg: TrainConfig, model_cf
     counts = f"{len(missing)} missing, {len(unexpected)} unexpected, {len(reshaped)} of another shape"
     example = (missing or unexpected or reshaped)[:3]
     raise ValueError(
-        f"cannot resume {resume_from} with model={cfg.model} model_overrides={list(cfg.model_overrides)}: the run was "
+        f"cannot resume {resumed.path} with model={cfg.model} model_overrides={list(cfg.model_overrides)}: the run was "
         f"trained with another network ({what}); its weights do not fit ({counts}, e.g. {example}). A resume cannot "
         "change the model: drop the override (use the run's model= and model_overrides=) to resume it, or pass a new "
         "run_dir= to train this model from the start"
     )
 
 
-def resumed_principal_point(resume_from: Path, cfg: TrainConfig, model_cfg: dict) -> dict:
-    """`model_cfg` with the principal-point convention of the checkpoint a run resumes from
-    (`CheckpointFile.principal_point`: "half_size" for one recorded before the setting existed).
+def resumed_principal_point(resumed: CheckpointFile, cfg: TrainConfig, model_cfg: dict) -> dict:
+    """`model_cfg` with the principal-point convention of the checkpoint a run resumes from (`resumed`, as
+    `read_checkpoint` read it; its `principal_point`: "half_size" for one recorded before the setting existed).
 
     The weights were trained to be read with that convention, so the model YAML's value (its default may have
     changed since the run started) gives way to it, with a log line. An explicit
@@ -410,23 +408,22 @@ def resumed_principal_point(resume_from: Path, cfg: TrainConfig, model_cfg: dict
         ValueError: the checkpoint records a convention that is not a `PRINCIPAL_POINTS` name (naming the file); the
             override differs from the checkpoint's convention (naming both and the ways out).
     """
-    from endo3r.model.checkpoint import read_checkpoint
     from pipeline.config import parse_overrides
 
-    kept = read_checkpoint(resume_from).principal_point  # refuses a recorded name of no convention, naming the file
+    kept = resumed.principal_point  # refuses a recorded name of no convention, naming the file
     # the raw parse only tells whether the key was given: its value may be an interpolation (${oc.env:PP}), which
     # load_model_config resolved into model_cfg
     given = parse_overrides(list(cfg.model_overrides), "config key model_overrides", resolve=False)
     if "principal_point" in given and model_cfg["principal_point"] != kept:
         raise ValueError(
-            f"cannot resume {resume_from} with model_overrides=[principal_point={model_cfg['principal_point']}]: the "
+            f"cannot resume {resumed.path} with model_overrides=[principal_point={model_cfg['principal_point']}]: the "
             f"run was trained with principal_point={kept}, and a resume cannot change the model; drop the override "
             "to resume it, or pass a new run_dir= to train with the other convention from the start"
         )
     if model_cfg["principal_point"] != kept:
         log.info(
             "resuming %s: principal_point=%s, as the run was trained (model=%s has %s)",
-            resume_from, kept, cfg.model, model_cfg["principal_point"],
+            resumed.path, kept, cfg.model, model_cfg["principal_point"],
         )  # fmt: skip
     return {**model_cfg, "principal_point": kept}
 
@@ -511,8 +508,6 @@ def checkpoint_step(path: Path) -> int:
     Raises:
         ValueError: the file cannot be read as a checkpoint or has no integer `global_step`.
     """
-    from endo3r.model.checkpoint import read_checkpoint
-
     try:
         # memory-mapped: the weights and optimiser state (GBs for ViT-L) are not read, only the pickled structure
         step = read_checkpoint(path).global_step
@@ -838,7 +833,8 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
     _check_launch(cfg, model_cfg, resuming, criterion is None)
     if chosen is not None:  # before the data setup and any write to the run folder
         check_resume_finite(run_dir, *chosen)
-        model_cfg = resumed_principal_point(resume_from, cfg, model_cfg)
+        resumed = read_checkpoint(resume_from)  # once, for the convention here and the fit of its weights below
+        model_cfg = resumed_principal_point(resumed, cfg, model_cfg)
     resolved = {**dataclasses.asdict(cfg), "model_config": model_cfg}
     L.seed_everything(cfg.seed, workers=True)
     configs_dir = paths.resolve_configs_dir(cfg.configs_dir)
@@ -856,7 +852,7 @@ def run(cfg: TrainConfig, criterion: Callable | None = None, callbacks: list | N
         val_names=dm.val_names,
     )
     if resuming:
-        check_resume_fits(resume_from, module, cfg, model_cfg)
+        check_resume_fits(resumed, module, cfg, model_cfg)
     else:
         module.load_init()  # here rather than at fit start: a file of another model size is refused before any write
     trainer, ckpt = _trainer(cfg, run_dir, bool(dm.val_names), callbacks)

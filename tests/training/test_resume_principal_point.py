@@ -64,6 +64,7 @@ def _checkpoint_recording(tmp_path, principal_point: str):
 
 def test_an_override_given_by_interpolation_is_compared_resolved(tmp_path, monkeypatch):
     # the raw text `${oc.env:PP}` differs from every convention; its value is what the network is built with
+    from endo3r.model.checkpoint import read_checkpoint
     from endo3r.model.config import load_model_config
     from endo3r.training.train import resumed_principal_point
 
@@ -72,14 +73,16 @@ def test_an_override_given_by_interpolation_is_compared_resolved(tmp_path, monke
     assert list(cfg.model_overrides) == ["principal_point=${oc.env:PP}"]  # reaches the model config unresolved
     monkeypatch.setenv("PP", "half_size")
     model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
-    assert resumed_principal_point(path, cfg, model_cfg)["principal_point"] == "half_size"
+    resumed = read_checkpoint(path)
+    assert resumed_principal_point(resumed, cfg, model_cfg)["principal_point"] == "half_size"
     monkeypatch.setenv("PP", "pixel_centre")
     model_cfg = load_model_config(cfg.model, list(cfg.model_overrides)).to_dict()
     with pytest.raises(ValueError, match=r"model_overrides=\[principal_point=pixel_centre\]: the run was trained "):
-        resumed_principal_point(path, cfg, model_cfg)
+        resumed_principal_point(resumed, cfg, model_cfg)
 
 
 def test_a_recorded_convention_of_no_known_name_is_refused_naming_the_checkpoint(tmp_path):
+    from endo3r.model.checkpoint import read_checkpoint
     from endo3r.model.config import load_model_config
     from endo3r.training.train import resumed_principal_point
 
@@ -87,7 +90,7 @@ def test_a_recorded_convention_of_no_known_name_is_refused_naming_the_checkpoint
     cfg = compose(["model=tiny"])
     model_cfg = load_model_config(cfg.model, []).to_dict()
     with pytest.raises(ValueError) as e:
-        resumed_principal_point(path, cfg, model_cfg)
+        resumed_principal_point(read_checkpoint(path), cfg, model_cfg)
     assert str(e.value) == (
         f"{path}: its model config records principal_point='centre'; expected one of ['pixel_centre', 'half_size']"
     )
