@@ -94,9 +94,6 @@ class LoadReport:
     """The file's `CheckpointFile.global_step`."""
     epoch: int | None = None
     """The file's `CheckpointFile.epoch`."""
-    principal_point: str | None = None
-    """The file's `CheckpointFile.principal_point`, now the model's `cfg.principal_point` (None: the model has no
-    `ModelConfig`)."""
 
     def summary(self) -> str:
         return (
@@ -463,8 +460,6 @@ def load_checkpoint(
     # a copy under model names: the renames and copies below leave `ckpt` as read
     sd, origin, left_out, layout = _adapt_prefix(ckpt.state_dict, set(own))
     report = LoadReport(path=path, layout=layout, args=ckpt.args, global_step=ckpt.global_step, epoch=ckpt.epoch)
-    if _model_config(model) is not None:
-        report.principal_point = ckpt.principal_point
     pre = BACKBONE_PREFIX if any(k.startswith(BACKBONE_PREFIX) for k in own) else ""
     copies: dict[str, str] = {}  # model key -> the model-named key whose file tensor it takes
     if layout == "dust3r":

@@ -110,8 +110,8 @@ def test_loading_a_checkpoint_leaves_the_callers_config_and_other_networks_alone
 
     cfg = ModelConfig.tiny()
     a, b = Endo3R(cfg), Endo3R(cfg)
-    report = load_checkpoint(a, _save(tmp_path / "public.pth", None))
-    assert report.principal_point == a.cfg.principal_point == a.dust3r.cfg.principal_point == "half_size"
+    load_checkpoint(a, _save(tmp_path / "public.pth", None))
+    assert a.cfg.principal_point == a.dust3r.cfg.principal_point == "half_size"
     assert cfg.principal_point == b.cfg.principal_point == b.dust3r.cfg.principal_point == "pixel_centre"
 
 
