@@ -16,8 +16,10 @@ The principal point follows the network's convention, `ModelConfig.principal_poi
   reprojection offset; on depth its effect is small and mixed. The demo weights (both trained on L_conf alone,
   which fits no camera) run at pixel_centre instead of half_size: the shipped 80x64 ones changed depth AbsRel by
   -0.0014, -0.0007, -0.0014 and -0.0017 on four clips; with the demo160 ones (160x128) 6 of 12 clips got worse,
-  the seeds 104-111 mean stayed at 0.0523 and ATE went from 0.312 to 0.331 mm. The convention is chosen to match
-  the cameras the training fits, not for a measured gain.
+  the seeds 104-111 mean AbsRel stayed at 0.0523 and their mean ATE went from 2.048 to 2.030 mm
+  (bench/results/memory_ablation_160_seeds104-111.json), while the 24-frame demo clip's ATE went from 0.312 to
+  0.331 mm (bench/results/demo160_demo_summary.json). The convention is chosen to match the cameras the training
+  fits, not for a measured gain.
 """
 
 from __future__ import annotations
