@@ -215,11 +215,16 @@ def _recorded_config(ckpt: dict) -> dict | None:
     if not isinstance(cfg, dict):
         hp = ckpt.get("hyper_parameters")
         cfg = hp.get("model_cfg") if isinstance(hp, dict) else None
-    if not isinstance(cfg, dict):
-        return None
-    # Recorded before `ModelConfig.principal_point` existed, when every camera was estimated about (W/2, H/2): the
-    # field's default (a new training's convention) would misplace those weights' cameras by half a pixel.
-    return {"principal_point": UNRECORDED_PRINCIPAL_POINT, **cfg}
+    return fill_principal_point(cfg) if isinstance(cfg, dict) else None
+
+
+def fill_principal_point(model_config: dict) -> dict:
+    """`model_config` (a recorded `ModelConfig` dict: a checkpoint's, a run's config.yaml) with
+    `principal_point=UNRECORDED_PRINCIPAL_POINT` where it names none: recorded before the field existed, when every
+    camera was estimated about (W/2, H/2). The field's default (a new training's convention) would misplace those
+    weights' cameras by half a pixel, and a resume would read the key's absence as a model change. A new dict; a
+    recorded convention is kept."""
+    return {"principal_point": UNRECORDED_PRINCIPAL_POINT, **model_config}
 
 
 def _recorded_metric(ckpt: dict) -> bool | None:

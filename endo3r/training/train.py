@@ -40,7 +40,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from endo3r import paths
-from endo3r.model.checkpoint import CheckpointFile, read_checkpoint
+from endo3r.model.checkpoint import CheckpointFile, fill_principal_point, read_checkpoint
 from endo3r.training.callbacks import RunCheckpoint, nonfinite_resume_message, weights_among
 from endo3r.training.data import DataConfig
 from endo3r.training.module import LossConfig, OptimConfig, build_criterion
@@ -461,8 +461,8 @@ def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
 
     Call it only once the launch is known to train (every check of `run` passed: data found, the resumed or
     init checkpoint fits the network): the file describes the run that happened. A previous config written before
-    `ModelConfig.principal_point` existed is compared as recording `UNRECORDED_PRINCIPAL_POINT`, the convention that
-    run trained with and its resume keeps (`resumed_principal_point`).
+    `ModelConfig.principal_point` existed is compared as recording `UNRECORDED_PRINCIPAL_POINT`
+    (`fill_principal_point`), the convention that run trained with and its resume keeps (`resumed_principal_point`).
 
     Returns:
         The difference lines (empty for a fresh run or an identical config).
@@ -474,12 +474,9 @@ def save_config(run_dir: Path, resolved: dict, resuming: bool) -> list[str]:
     if resuming and path.is_file():
         previous = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
         recorded = previous.get("model_config") if isinstance(previous, dict) else None
-        if isinstance(recorded, dict) and "principal_point" not in recorded:
-            from endo3r.geometry.camera import UNRECORDED_PRINCIPAL_POINT
-
-            # written before the field existed, by a run that trained with this convention (which a resume keeps):
-            # the key's absence is no change of the model
-            recorded["principal_point"] = UNRECORDED_PRINCIPAL_POINT
+        if isinstance(recorded, dict):
+            # one written before the field existed: the key's absence is no change of the model
+            previous["model_config"] = fill_principal_point(recorded)
         diff = config_diff(previous, resolved)
         if diff:
             log.warning("resuming %s with a config that differs from %s:\n  %s", run_dir, path, "\n  ".join(diff))
