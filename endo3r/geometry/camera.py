@@ -18,6 +18,7 @@ __all__ = [
     "PIXEL_CENTRE",
     "UNRECORDED_PRINCIPAL_POINT",
     "PRINCIPAL_POINTS",
+    "check_principal_point",
     "principal_point_xy",
     "pixel_grid",
     "apply_K",
@@ -46,17 +47,30 @@ as the public ones; a config recorded before `ModelConfig.principal_point` exist
 the field). Every such network was trained, or is read, about (W/2, H/2); a `ModelConfig` always names its own."""
 
 
+def check_principal_point(value, where: str) -> str:
+    """`value`, refused unless it names one of `PRINCIPAL_POINTS`.
+
+    Args:
+        value: the convention given.
+        where: what gave it, as the message starts: a config key ("model.principal_point"), or a file and its key.
+
+    Raises:
+        ValueError: "<where>=<value!r>: expected one of [...]".
+    """
+    if value not in PRINCIPAL_POINTS:
+        raise ValueError(f"{where}={value!r}: expected one of {list(PRINCIPAL_POINTS)}")
+    return value
+
+
 def principal_point_xy(convention: str, H: int, W: int) -> tuple[float, float]:
     """(cx, cy) in pixels of an H x W image under `convention` (one of `PRINCIPAL_POINTS`).
 
     Raises:
         ValueError: an unknown convention, naming the valid ones.
     """
-    if convention == PIXEL_CENTRE:
+    if check_principal_point(convention, "principal_point") == PIXEL_CENTRE:
         return (W - 1) / 2.0, (H - 1) / 2.0
-    if convention == HALF_SIZE:
-        return W / 2.0, H / 2.0
-    raise ValueError(f"principal_point={convention!r}: expected one of {list(PRINCIPAL_POINTS)}")
+    return W / 2.0, H / 2.0
 
 
 def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from endo3r.geometry.camera import principal_point_xy
+from endo3r.geometry.camera import check_principal_point
 from endo3r.losses.camera_fit import CameraFit
 from endo3r.losses.masking import graph_zero, sample_mask
 from endo3r.losses.terms import conf_loss, depth_loss, flow_loss, gt_pointmaps
@@ -143,8 +143,8 @@ class Criterion:
         for name in ("flow_camera", "depth_camera"):
             options[name] = _camera_fit(name, options.get(name))
         self.options = LossOptions(**options)
-        principal_point_xy(principal_point, 1, 1)  # an unknown name fails here, not at the first training step
-        self.principal_point = principal_point
+        # an unknown name fails here, not at the first training step
+        self.principal_point = check_principal_point(principal_point, "principal_point")
 
     @property
     def alpha(self) -> float:

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from endo3r.geometry.camera import PRINCIPAL_POINTS, UNRECORDED_PRINCIPAL_POINT
+from endo3r.geometry.camera import UNRECORDED_PRINCIPAL_POINT, check_principal_point
 
 logger = logging.getLogger(__name__)
 
@@ -59,13 +59,9 @@ class CheckpointFile:
         """
         if self.model_config is None:
             return UNRECORDED_PRINCIPAL_POINT
-        value = self.model_config["principal_point"]
-        if value not in PRINCIPAL_POINTS:
-            raise ValueError(
-                f"{self.path}: its model config records principal_point={value!r}; expected one of "
-                f"{list(PRINCIPAL_POINTS)}"
-            )
-        return value
+        return check_principal_point(
+            self.model_config["principal_point"], f"{self.path}: its model config records principal_point"
+        )
 
 
 @dataclass

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from endo3r.geometry.camera import PIXEL_CENTRE, PRINCIPAL_POINTS
+from endo3r.geometry.camera import PIXEL_CENTRE, check_principal_point
 from endo3r.paths import configs_dir
 
 
@@ -83,10 +83,7 @@ class ModelConfig:
                 raise ValueError(f"model.{key}_embed_dim / {key}_num_heads must be a multiple of 4 (2D RoPE)")
         if self.enc_embed_dim % self.value_num_heads:
             raise ValueError("model.enc_embed_dim must be divisible by model.value_num_heads")
-        if self.principal_point not in PRINCIPAL_POINTS:
-            raise ValueError(
-                f"model.principal_point={self.principal_point!r}: expected one of {list(PRINCIPAL_POINTS)}"
-            )
+        check_principal_point(self.principal_point, "model.principal_point")
         if len(self.head.hooks) != 4 or len(self.head.layer_dims) != 4:
             raise ValueError("model.head.hooks and model.head.layer_dims need 4 entries")
         if max(self.head.hooks) > self.dec_depth or min(self.head.hooks) < 0:

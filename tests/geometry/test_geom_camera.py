@@ -2,12 +2,17 @@
 
 import math
 
+import pytest
 import torch
 
 from endo3r.geometry.camera import (
+    HALF_SIZE,
+    PIXEL_CENTRE,
+    check_principal_point,
     depth_to_pts3d_cam,
     invert_T,
     pixel_grid,
+    principal_point_xy,
     project,
     project_world,
     rescale_K,
@@ -84,3 +89,16 @@ def test_rescale_K_keeps_pixel_rays():
     u_src = project(p, K)
     u_dst = project(p, K2)
     assert torch.allclose(u_dst, (u_src + 0.5) / 2 - 0.5)
+
+
+def test_principal_point_conventions_and_the_one_check_of_their_name():
+    assert principal_point_xy(PIXEL_CENTRE, 4, 6) == (2.5, 1.5)
+    assert principal_point_xy(HALF_SIZE, 4, 6) == (3.0, 2.0)
+    assert check_principal_point(HALF_SIZE, "model.principal_point") == HALF_SIZE
+    with pytest.raises(ValueError) as err:
+        check_principal_point("W/2", "a.pth: its model config records principal_point")
+    assert str(err.value) == (
+        "a.pth: its model config records principal_point='W/2': expected one of ['pixel_centre', 'half_size']"
+    )
+    with pytest.raises(ValueError, match=r"^principal_point='centre': expected one of"):
+        principal_point_xy("centre", 4, 6)

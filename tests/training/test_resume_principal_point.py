@@ -92,7 +92,7 @@ def test_a_recorded_convention_of_no_known_name_is_refused_naming_the_checkpoint
     with pytest.raises(ValueError) as e:
         resumed_principal_point(read_checkpoint(path), cfg, model_cfg)
     assert str(e.value) == (
-        f"{path}: its model config records principal_point='centre'; expected one of ['pixel_centre', 'half_size']"
+        f"{path}: its model config records principal_point='centre': expected one of ['pixel_centre', 'half_size']"
     )
 
 
