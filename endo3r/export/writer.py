@@ -478,6 +478,11 @@ def _check_previous_layout(out: Path) -> None:
             raise ValueError(f"{out / name}: is a folder; the reconstruction writes a file of that name into out=")
 
 
+class _RefusedClose(ValueError):
+    """`ResultWriter.close()` refusing the call itself (no frame written, `extra` clashing): the one ValueError
+    that gives the run up, unlike one raised while finishing it (e.g. by `write_ply`)."""
+
+
 class ResultWriter:
     """Writes a reconstruction frame by frame, so memory does not grow with the video.
 
@@ -755,8 +760,9 @@ class ResultWriter:
         was and the frames are not removed: the staging folder is kept, renamed `.<name>.unfinished-<tag>` beside
         `out` (`kept` holds its path, which is logged), since every frame has run by now and a live session cannot
         be recorded again. With meta.json written (only the swap failed) it is a finished run, to be moved into place
-        by hand. An OSError is raised again with that path in its message. A refused call (ValueError: no frame was
-        written, `extra` names a writer's entry) gives the run up as `abort` does.
+        by hand. An OSError is raised again with that path in its message; any other error (a ValueError of a closing
+        file included) is raised again as it was. Only a refused call (ValueError: no frame was written, `extra` names
+        a writer's entry) gives the run up as `abort` does.
 
         Args:
             interrupted: the stream was stopped early (e.g. Ctrl-C on a live source); the frames written so far
@@ -768,7 +774,7 @@ class ResultWriter:
         try:
             meta = self._finish(interrupted, extra or {})
             self._staging.commit(self._classify)
-        except ValueError:  # a refused call (no frame written, `extra` clashing): nothing of a run to keep
+        except _RefusedClose:  # no frame written, or `extra` clashing: nothing of a run to keep
             self.abort()
             raise
         except BaseException as err:
@@ -894,7 +900,7 @@ class ResultWriter:
         if had_video:
             os.replace(self.folder / _PREVIEW_PARTIAL, self.folder / "preview.mp4")
         if self.frames == 0:
-            raise ValueError(f"{self.out}: no frame was written")
+            raise _RefusedClose(f"{self.out}: no frame was written")
         k_text = io.StringIO()
         np.savetxt(k_text, self.K)
         _replace_bytes(self.folder / "K.txt", k_text.getvalue().encode(), fsync=True)
@@ -966,7 +972,7 @@ class ResultWriter:
             meta["interrupted"] = True
         clash = sorted(set(extra) & set(meta))
         if clash:
-            raise ValueError(f"ResultWriter.close(extra=...): {clash} are the writer's own meta.json entries")
+            raise _RefusedClose(f"ResultWriter.close(extra=...): {clash} are the writer's own meta.json entries")
         meta.update(extra)
         _replace_bytes(self.folder / "meta.json", json.dumps(meta, indent=2).encode(), fsync=True)
         return meta

@@ -99,3 +99,28 @@ def test_a_stop_after_the_swap_leaves_the_run_in_place_not_kept_aside(clip, tmp_
     assert writer.folder == out and writer.kept is None
     assert json.loads((out / "meta.json").read_text())["frames"] == len(clip)
     assert not [s for s in _siblings(out) if ".unfinished-" in s]
+
+
+def test_a_value_error_while_finishing_an_interrupted_run_keeps_its_frames(clip, tmp_path, monkeypatch):
+    """Only close()'s own refusals give the run up: a ValueError from a closing file (write_ply refusing its
+    arrays) leaves an interrupted live run's frames beside out=, as any other failure of close() does."""
+    out = tmp_path / "out"
+    writer = _written(clip, out)
+
+    def refusing(*args, **kwargs):
+        raise ValueError("write_ply: xyz and rgb differ in length")
+
+    monkeypatch.setattr(writer_module, "write_ply", refusing)
+    with pytest.raises(ValueError, match="write_ply"):
+        writer.close(interrupted=True)
+    (kept,) = _siblings(out)
+    assert kept.startswith(".out.unfinished-") and writer.kept == tmp_path / kept and not out.exists()
+    assert len((tmp_path / kept / "trajectory.txt").read_text().splitlines()) == len(clip)
+
+
+def test_extra_naming_a_writer_entry_gives_the_run_up(clip, tmp_path):
+    out = tmp_path / "out"
+    writer = _written(clip, out)
+    with pytest.raises(ValueError, match=r"\['frames'\] are the writer's own"):
+        writer.close(extra={"frames": 1})
+    assert _siblings(out) == [] and not out.exists() and writer.kept is None
