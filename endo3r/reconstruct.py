@@ -14,7 +14,6 @@ import contextlib
 import dataclasses
 import itertools
 import logging
-import math
 import sys
 import time
 import weakref
@@ -33,7 +32,7 @@ from endo3r.backends.rectify import crop_intrinsics
 from endo3r.cli import Stopped
 from endo3r.data._common import check_K, pinhole_K
 from endo3r.export.staging import CARRY, RUN, check_not_cwd, is_output_error
-from endo3r.export.writer import ResultWriter, classify_entry, output_names, save_results
+from endo3r.export.writer import ResultWriter, check_point_options, classify_entry, output_names, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
     STREAM_PREFIXES,
@@ -884,33 +883,6 @@ class ReconstructConfig(ReconstructorOptions):
     """Formats to export the finished folder to (endo3r.export.scene): colmap, nerfstudio; [] = none."""
 
 
-def _check_point_options(cfg: ReconstructConfig) -> None:
-    """ValueError naming the option as typed for a points.ply option out of its range (conf_thresh, ply_*)."""
-    prog = "endo3r.reconstruct"
-    if not (math.isfinite(cfg.conf_thresh) and cfg.conf_thresh >= 0):
-        raise ValueError(
-            f"{prog}: conf_thresh={cfg.conf_thresh}: expected a number >= 0 (the model's confidence is >= 1, so a "
-            "value below 1 keeps every finite point; the default 1.5 drops the least confident)"
-        )
-    if cfg.ply_voxel is not None and not (math.isfinite(cfg.ply_voxel) and cfg.ply_voxel > 0):
-        raise ValueError(
-            f"{prog}: ply_voxel={cfg.ply_voxel}: expected a positive voxel size (model units, e.g. mm for a metric "
-            "model) or null (every confident point, no fusion)"
-        )
-    if cfg.ply_min_views < 1:
-        raise ValueError(f"{prog}: ply_min_views={cfg.ply_min_views}: expected >= 1 (frames a voxel was seen in)")
-    if not 0 <= cfg.ply_min_neighbors <= 26:
-        raise ValueError(
-            f"{prog}: ply_min_neighbors={cfg.ply_min_neighbors}: expected 0..26 (occupied voxels among a voxel's 26 "
-            "neighbours; 0 = off)"
-        )
-    for key, value, off in (("ply_min_views", cfg.ply_min_views, 1), ("ply_min_neighbors", cfg.ply_min_neighbors, 0)):
-        if cfg.ply_voxel is None and value != off:
-            raise ValueError(
-                f"{prog}: {key}={value} filters voxels: it needs ply_voxel=<size> (null keeps every point)"
-            )
-
-
 def _check_input_outside_out(input: str, out: str) -> None:
     """ValueError when the input is out= itself or lies where a run writes: in a hidden folder beside its files (a
     staging folder), or on an entry `classify_entry` calls the run's (images/000001.png, preview.mp4) or a folder
@@ -973,7 +945,11 @@ def _main(argv: list[str] | None, prog: str) -> dict:
             raise ValueError(f"endo3r.reconstruct: export={cfg.export} needs the frames: set images=true")
     if cfg.fps is not None and not cfg.fps > 0:
         raise ValueError(f"endo3r.reconstruct: fps={cfg.fps}: expected a positive frame rate (or null: the video's)")
-    _check_point_options(cfg)  # the writer and the Reconstructor check them too, but only once the model has loaded
+    # the writer checks them too, but only once the model has loaded
+    check_point_options(
+        cfg.conf_thresh, cfg.ply_voxel, cfg.ply_min_views, cfg.ply_min_neighbors, prog="endo3r.reconstruct",
+        names={"voxel": "ply_voxel", "min_views": "ply_min_views", "min_neighbors": "ply_min_neighbors"},
+    )  # fmt: skip
     _fov_params(cfg.fov_params)
     # one open for the frames, the progress bar's count and the fps; before the model, so a missing file, an absent
     # camera or an unreadable video is reported without waiting for a checkpoint to load

@@ -35,6 +35,9 @@ def test_an_option_out_of_range_is_named_before_the_model_loads(tmp_path, option
     assert list(tmp_path.iterdir()) == []
 
 
-def test_the_writer_refuses_a_nan_threshold(tmp_path):
-    with pytest.raises(ValueError, match="conf_thresh must be a finite number, got nan"):
-        ResultWriter(tmp_path / "out", conf_thresh=math.nan, preview=False)
+@pytest.mark.parametrize(("value", "shown"), [(math.nan, "nan"), (-0.5, "-0.5")])
+def test_the_writer_refuses_the_thresholds_reconstruct_refuses(tmp_path, value, shown):
+    """One range for reconstruct and for a caller of the writer (the demo, save_results): >= 0 and finite."""
+    with pytest.raises(ValueError, match=rf"^ResultWriter: conf_thresh={shown}: expected a number >= 0"):
+        ResultWriter(tmp_path / "out", conf_thresh=value, preview=False)
+    assert list(tmp_path.iterdir()) == []

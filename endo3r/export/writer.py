@@ -14,6 +14,7 @@ import functools
 import io
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -292,6 +293,46 @@ def neighbor_counts(keys: np.ndarray) -> np.ndarray:
     return counts
 
 
+def check_point_options(
+    conf_thresh: float | None,
+    voxel: float | None,
+    min_views: int,
+    min_neighbors: int,
+    *,
+    prog: str,
+    names: dict[str, str] | None = None,
+) -> None:
+    """ValueError for a points.ply option out of its range, as "<prog>: <name>=<value>: expected ...", where `names`
+    maps conf_thresh, voxel, min_views and min_neighbors to what the caller calls them (reconstruct's ply_voxel).
+    `voxel` None is no fusion, which the voxel filters need; `conf_thresh` None is a caller without one
+    (`VoxelFusion`). The one place these ranges live: reconstruct checks them before its model loads, the writer
+    and the fusion again for their own callers."""
+    name = {key: key for key in ("conf_thresh", "voxel", "min_views", "min_neighbors")} | (names or {})
+    if conf_thresh is not None and not (math.isfinite(conf_thresh) and conf_thresh >= 0):
+        # NaN would keep no point and make meta.json invalid JSON
+        raise ValueError(
+            f"{prog}: {name['conf_thresh']}={conf_thresh}: expected a number >= 0 (the model's confidence is >= 1, "
+            "so a value below 1 keeps every finite point; the default 1.5 drops the least confident)"
+        )
+    if voxel is not None and not (math.isfinite(voxel) and voxel > 0):
+        raise ValueError(
+            f"{prog}: {name['voxel']}={voxel}: expected a positive voxel size (model units, e.g. mm for a metric "
+            "model) or null (every confident point, no fusion)"
+        )
+    if min_views < 1:
+        raise ValueError(f"{prog}: {name['min_views']}={min_views}: expected >= 1 (frames a voxel was seen in)")
+    if not 0 <= min_neighbors <= 26:
+        raise ValueError(
+            f"{prog}: {name['min_neighbors']}={min_neighbors}: expected 0..26 (occupied voxels among a voxel's 26 "
+            "neighbours; 0 = off)"
+        )
+    for key, value, off in (("min_views", min_views, 1), ("min_neighbors", min_neighbors, 0)):
+        if voxel is None and value != off:
+            raise ValueError(
+                f"{prog}: {name[key]}={value} filters voxels: it needs {name['voxel']}=<size> (null keeps every point)"
+            )
+
+
 class VoxelFusion:
     """One point per occupied voxel: the weighted mean of the points (and colours) that fell into it.
 
@@ -324,14 +365,11 @@ class VoxelFusion:
         min_merge: int = 1 << 16,
         min_neighbors: int = 0,
     ):
-        if not (np.isfinite(voxel) and voxel > 0):
-            raise ValueError(f"VoxelFusion: voxel must be a positive size, got {voxel!r}")
+        if voxel is None:  # check_point_options takes None for no fusion, which a fusion cannot be
+            raise ValueError("VoxelFusion: voxel=None: expected a positive voxel size")
+        check_point_options(None, voxel, int(min_views), int(min_neighbors), prog="VoxelFusion")
         if int(max_voxels) < 1:
             raise ValueError(f"VoxelFusion: max_voxels must be >= 1, got {max_voxels!r}")
-        if int(min_views) < 1:
-            raise ValueError(f"VoxelFusion: min_views must be >= 1, got {min_views!r}")
-        if not 0 <= int(min_neighbors) <= 26:
-            raise ValueError(f"VoxelFusion: min_neighbors must be in 0..26 (of 26 neighbours), got {min_neighbors!r}")
         self.min_neighbors = int(min_neighbors)
         self.dropped_isolated = 0  # voxels the last `result()` left out for too few neighbours
         self.voxel = float(voxel)
@@ -539,14 +577,7 @@ class ResultWriter:
         metric: bool = False,
         own: tuple[str, ...] = (),
     ):
-        if voxel is None and min_views != 1:
-            raise ValueError(f"ResultWriter: min_views={min_views} needs a voxel size (voxel=None keeps every point)")
-        if voxel is None and min_neighbors != 0:
-            raise ValueError(
-                f"ResultWriter: min_neighbors={min_neighbors} needs a voxel size (voxel=None keeps every point)"
-            )
-        if not np.isfinite(conf_thresh):  # NaN keeps no point and makes meta.json invalid JSON
-            raise ValueError(f"ResultWriter: conf_thresh must be a finite number, got {conf_thresh}")
+        check_point_options(conf_thresh, voxel, min_views, min_neighbors, prog="ResultWriter")
         if not (np.isfinite(fps) and fps > 0):
             raise ValueError(f"ResultWriter: fps must be a positive frame rate (trajectory t = index / fps), got {fps}")
         self.fusion = None if voxel is None else VoxelFusion(voxel, max_points, min_views, min_neighbors=min_neighbors)

@@ -145,7 +145,7 @@ def test_a_confident_point_pulls_its_voxel_and_min_views_drops_one_frame_voxels(
     xyz, _ = read_ply(tmp_path / "b" / "points.ply")
     assert meta["ply_voxels_below_min_views"] == 1 and meta["ply_min_views"] == 2
     np.testing.assert_allclose(xyz, [[w_mean] * 3], rtol=1e-6)
-    with pytest.raises(ValueError, match="min_views=2 needs a voxel"):
+    with pytest.raises(ValueError, match="min_views=2 filters voxels: it needs voxel=<size>"):
         ResultWriter(tmp_path / "c", min_views=2)
 
 
@@ -193,7 +193,7 @@ def test_voxel_grid_drops_points_beyond_its_range_and_rejects_bad_sizes(caplog):
     kept, _, _ = fusion.result()
     np.testing.assert_allclose(kept, xyz[1:], atol=1e-6)
     for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="voxel must be a positive size"):
+        with pytest.raises(ValueError, match="expected a positive voxel size"):
             VoxelFusion(bad)
 
 
@@ -362,7 +362,7 @@ def test_radius_filter_is_off_by_default_and_composes_with_min_views(tmp_path):
     assert db == dv > 0 and both.dropped_isolated == len(xyz_v) - len(expect) > 0
     assert both.result()[0].shape == xyz_b.shape  # result() can be asked again: the filter changes no state
     for bad in (-1, 27):
-        with pytest.raises(ValueError, match="min_neighbors must be in 0..26"):
+        with pytest.raises(ValueError, match="min_neighbors=-?[0-9]+: expected 0..26"):
             VoxelFusion(1.0, min_neighbors=bad)
-    with pytest.raises(ValueError, match="min_neighbors=3 needs a voxel"):
+    with pytest.raises(ValueError, match="min_neighbors=3 filters voxels: it needs voxel=<size>"):
         ResultWriter(tmp_path, min_neighbors=3)

@@ -185,7 +185,7 @@ def test_the_npy_depth_is_float32_whatever_the_results_dtype(clip, tmp_path):
 def test_voxel_fusion_refuses_a_grid_of_no_voxels_or_a_view_count_below_one():
     with pytest.raises(ValueError, match="max_voxels must be >= 1"):
         VoxelFusion(1.0, max_voxels=0)
-    with pytest.raises(ValueError, match="min_views must be >= 1"):
+    with pytest.raises(ValueError, match="min_views=0: expected >= 1"):
         VoxelFusion(1.0, min_views=0)
 
 
