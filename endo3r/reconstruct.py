@@ -31,7 +31,7 @@ from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
 from endo3r.cli import Stopped
 from endo3r.data._common import check_K, pinhole_K
-from endo3r.export.staging import CARRY, RUN, check_not_cwd, is_output_error
+from endo3r.export.staging import CARRY, RUN, check_not_cwd
 from endo3r.export.writer import ResultWriter, check_point_options, classify_entry, output_names, save_results
 from endo3r.frames import (
     IMAGE_SUFFIXES,
@@ -919,7 +919,7 @@ def main(argv: list[str] | None = None, prog: str = "endo3r.reconstruct") -> dic
     Ctrl-C or SIGTERM after the first frame finishes the folder with the frames so far (meta.json `interrupted`),
     then raises `Stopped` (a KeyboardInterrupt) whose message says where they are; `cli` exits 130 / 143 with it.
     A full disk (or a read-only one) at a frame keeps the frames before it, unfinished, beside out=
-    (`ResultWriter.keep_written`) and raises the OSError with where they are; `cli` exits 1 with it.
+    (`ResultWriter.give_up`) and raises the OSError with where they are; `cli` exits 1 with it.
     """
     with stop.sigterm_as_ctrl_c():
         return _main(argv, prog)
@@ -991,12 +991,9 @@ def _main(argv: list[str] | None, prog: str) -> dict:
     except BaseException as err:
         if writer is None:
             raise
-        if isinstance(err, OSError) and is_output_error(err):
-            # a full disk (or a read-only one) at a frame: finishing needs the space it has not, and a live source's
-            # frames cannot be had again, so those written are kept (unfinished, beside out=) rather than removed
-            raise writer.keep_written(err) from err
-        writer.abort()  # now, so its log line comes before the error; out= keeps the previous run
-        raise
+        # a full disk at a frame keeps the frames written (unfinished, beside out=), else out= keeps the previous
+        # run; give_up sets the cause of the error it restates (`from err` would make `err` its own cause)
+        raise writer.give_up(err)  # noqa: B904
     finally:
         source.close()
         rec.close()

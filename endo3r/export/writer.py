@@ -875,6 +875,19 @@ class ResultWriter:
             "or meta.json)",
         )  # fmt: skip
 
+    def give_up(self, err: BaseException) -> BaseException:
+        """Give the run up after `err` stopped it at a frame; returns what the caller raises (`raise
+        writer.give_up(err)`). A failed write of `out` (`is_output_error`: a full disk, a read-only one) keeps the
+        frames written before it (`keep_written`; its error is returned, caused by `err`), since a live session's
+        frames cannot be had again; any other error removes the run as `abort` does, `err` returned as it is."""
+        if not (isinstance(err, OSError) and is_output_error(err)):
+            self.abort()  # now, so that its log line comes before the error; `out` keeps what it held
+            return err
+        restated = self.keep_written(err)
+        if restated is not err:
+            restated.__cause__ = err  # as `raise ... from err` would: the OS's own words stay in the traceback
+        return restated
+
     def _keep_preview(self) -> bool:
         """Release the writers (`_release`) and keep the preview of the frames so far as preview.mp4 if the video
         writer finished it: a full disk cuts the mp4 short (its index, written last, missing), which no player opens.
@@ -1029,8 +1042,8 @@ def save_results(
     `finish(folder)`, when given, runs after the last frame with the writer's staging folder, to write the caller's
     own files (named in `own`, as `ResultWriter` takes it) into the run: they are swapped in with it, and if
     `finish` fails the run is given up, `out` keeping what it held. A failed write of `out` at a frame (a full disk)
-    keeps the frames before it, unfinished, beside `out` (`ResultWriter.keep_written`); any other error at a frame
-    gives the run up too."""
+    keeps the frames before it, unfinished, beside `out`; any other error at a frame gives the run up too
+    (`ResultWriter.give_up`)."""
     writer = ResultWriter(
         out,
         conf_thresh=conf_thresh,
@@ -1045,10 +1058,8 @@ def save_results(
         for r in results:
             writer.add(r)
     except BaseException as err:
-        if isinstance(err, OSError) and is_output_error(err):  # a full disk at a frame: the frames so far are kept
-            raise writer.keep_written(err) from err
-        writer.abort()  # `out` keeps what it held
-        raise
+        # a full disk at a frame keeps the frames so far, else `out` keeps what it held; give_up sets the cause
+        raise writer.give_up(err)  # noqa: B904
     try:
         if finish is not None:
             finish(writer.folder)

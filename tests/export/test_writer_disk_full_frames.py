@@ -156,3 +156,24 @@ def test_a_real_write_error_naming_no_file_still_names_the_frame_and_its_file(cl
     assert "the 2 frames written before it (0-1) are kept" in str(err) and "preview.mp4 and K.txt;" in str(err)
     assert sorted(os.listdir(kept / "depth")) == [f"{i:06d}.{e}" for i in range(2) for e in ("npy", "png")]
     assert _video_frames(kept / "preview.mp4") == 2
+
+
+def test_give_up_keeps_the_frames_only_for_a_failed_write_of_out(clip, tmp_path):
+    """The one policy of save_results and reconstruct at a frame: a full disk keeps the frames (its restated error
+    caused by the OS's), any other error removes the staging folder and comes back as it was."""
+    full, other = tmp_path / "full", tmp_path / "other"
+    writers = {}
+    for out in (full, other):
+        writers[out] = ResultWriter(out, preview=False, fps=25.0)
+        writers[out].add(clip[0])
+    os.symlink("/dev/full", writers[full].folder / "depth" / "000001.npy.tmp")  # frame 1's write: ENOSPC
+    with pytest.raises(OSError) as caught:
+        writers[full].add(clip[1])
+    cause = caught.value
+    restated = writers[full].give_up(cause)
+    assert restated is not cause and restated.__cause__ is cause and restated.errno == errno.ENOSPC
+    assert (_kept(full) / "depth" / "000000.npy").is_file() and not (_kept(full) / "depth" / "000001.npy").exists()
+    assert str(restated).startswith(f"{full}: ") and str(_kept(full)) in str(restated)
+    stop = KeyboardInterrupt()
+    assert writers[other].give_up(stop) is stop and stop.__cause__ is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == [_kept(full).name]  # other's staging folder is gone
