@@ -29,7 +29,7 @@ import torch
 
 from endo3r.backends.fov import FovEstimator, FovParams
 from endo3r.backends.rectify import crop_intrinsics
-from endo3r.cli import Stopped
+from endo3r.cli import Stopped, next_command
 from endo3r.data._common import check_K, pinhole_K
 from endo3r.export.staging import CARRY, RUN, check_not_cwd
 from endo3r.export.writer import ResultWriter, check_point_options, classify_entry, output_names, save_results
@@ -1032,7 +1032,7 @@ def _main(argv: list[str] | None, prog: str) -> dict:
         try:
             written = export_scene(cfg.out, cfg.export)
         except KeyboardInterrupt as err:
-            what = f"{cfg.out}/ holds the finished reconstruction; export it with `{_next_command('export', cfg.out)}`"
+            what = f"{cfg.out}/ holds the finished reconstruction; export it with `{next_command('export', cfg.out)}`"
             raise _stopped(err, f"interrupted while exporting: {what}") from err
         for fmt, path in written.items():
             print(f"exported {fmt}: {path}")
@@ -1041,19 +1041,13 @@ def _main(argv: list[str] | None, prog: str) -> dict:
         meta = {**meta, "exported": {fmt: str(path) for fmt, path in written.items()}}
     elif stop_signal is None:
         print(
-            f"next: look at it in 3D with `{_next_command('view', cfg.out)}`, or export it with "
-            f"`{_next_command('export', cfg.out)}`"
+            f"next: look at it in 3D with `{next_command('view', cfg.out)}`, or export it with "
+            f"`{next_command('export', cfg.out)}`"
         )
     if stop_signal is not None:  # the folder is written: now the status a stopped command has (make stops here)
         what = f'the {meta["frames"]} frames so far are in {cfg.out}/ (meta.json "interrupted": true)'
         raise _stopped(stop_signal, f"interrupted after frame {last}: {what}") from stop_signal
     return meta
-
-
-def _next_command(command: str, out: str) -> str:
-    from endo3r.cli import next_command
-
-    return next_command(command, str(out))
 
 
 def _stopped(err: KeyboardInterrupt, what: str) -> Stopped:

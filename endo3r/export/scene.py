@@ -52,7 +52,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from endo3r.cli import next_command, run_guarded
+from endo3r.cli import Stopped, display_path, next_command, run_guarded
 from endo3r.data._common import _SIGNATURES, check_K
 from endo3r.export.staging import (
     OUTPUT_ERRNOS,
@@ -293,8 +293,6 @@ def load_reconstruction_folder(root: str | Path, frame_files: bool = True) -> Re
 def _enclosing_reconstruction(root: Path) -> str | None:
     """The nearest folder above `root` that holds a finished reconstruction (meta.json and trajectory.txt), as a
     message shows it (relative to the working folder when inside it), or None."""
-    from endo3r.cli import display_path
-
     for above in Path(os.path.abspath(root)).parents:
         if (above / "meta.json").is_file() and (above / "trajectory.txt").is_file():
             return display_path(above) if above != Path.cwd() else "."
@@ -591,7 +589,6 @@ def main(argv: list[str] | None = None, prog: str = "python -m endo3r.export.sce
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    from endo3r.cli import Stopped
 
     written: dict[str, Path] = {}
 
