@@ -89,7 +89,7 @@ class TrainConfig:
     """Schema of configs/train/*.yaml."""
 
     mix: str = "synthetic"
-    """configs/mixes/<mix>.yaml: datasets, weights, clip length."""
+    """configs/mixes/<mix>.yaml: its datasets, their weights and stage params (pack.clip_len, ...)."""
     model: str = "full"
     """configs/model/<model>.yaml: the network structure."""
     exp: str = "default"
