@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from endo3r.cli import COMMANDS, main, takes_prog
+from endo3r.cli import COMMANDS, main
 
 
 def test_every_command_names_a_module_with_a_main():
@@ -67,9 +67,7 @@ def test_a_misspelt_key_is_one_line_naming_the_closest(capsys):
 def test_train_answers_help_with_its_nested_options(capsys):
     assert main(["train", "--help"]) == 0  # train composes its own configs, so it answers without SystemExit
     out = capsys.readouterr().out
-    # by its module until train's main takes prog= (tests/test_command_names.py NOT_YET), then as typed
-    name = "endo3r train" if takes_prog(importlib.import_module(COMMANDS["train"][0]).main) else "endo3r.training.train"
-    assert out.startswith(f"usage: {name} key=value ...")
+    assert out.startswith("usage: endo3r train key=value ...")  # named as typed, not by its module
     # the values that command line would train with (default.yaml, then the exp's file), not the bare dataclass's
     assert "  data.reverse_prob: float = 0.5" in out and "  trainer.max_steps: int = 100000" in out
     assert main(["train", "exp=demo", "--help"]) == 0
