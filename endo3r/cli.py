@@ -15,11 +15,11 @@ Each command is the module a `python -m ...` / `make` target runs, with the same
     endo3r synthetic --out DIR --layout scared           python -m endo3r.data.synthetic
     endo3r checkpoint last.ckpt mine.pth                 python -m endo3r.export.checkpoint
 
-Commands are imported only when run, so `endo3r --help` costs no torch import. A command whose `main` takes a
-`prog` keyword (`takes_prog`) is given `endo3r <command>` (`python -m endo3r.cli <command>` when the dispatcher runs
-so, the form the hints print without the script on PATH), so its usage, help and error lines name it as the user
-typed it; `python -m` leaves the module's default (`python -m <module>` for argparse, the module's name for the
-key=value commands). A key=value command's own checks still start their messages with its module's name, for callers
+Commands are imported only when run, so `endo3r --help` costs no torch import. Every command's `main` takes a
+`prog` keyword and is given `endo3r <command>` (`python -m endo3r.cli <command>` when the dispatcher runs so, the
+form the hints print without the script on PATH), so its usage, help and error lines name it as the user typed it;
+`python -m` leaves the module's default (`python -m <module>` for argparse, the module's name for the key=value
+commands). A key=value command's own checks still start their messages with its module's name, for callers
 from Python; `error_line` drops that name from the printed line, so `endo3r demo` never says `endo3r.demo`.
 """
 
@@ -349,16 +349,6 @@ def prepare_line(
     return mix_line("prepare", mix, args, cwd, configs_dir)
 
 
-def takes_prog(entry: Callable[..., Any]) -> bool:
-    """Whether a command's `main` takes the name to show for itself as `prog=` (`main` passes `endo3r <command>`)."""
-    import inspect  # here: `endo3r --help` dispatches nothing
-
-    try:
-        return "prog" in inspect.signature(entry).parameters
-    except (TypeError, ValueError):  # a builtin or C callable: no signature to read, so no such keyword
-        return False
-
-
 FRONT_END = "endo3r"
 """The front end as the `endo3r` script runs it; `python -m endo3r.cli` names itself `MODULE_FRONT_END`."""
 MODULE_FRONT_END = "python -m endo3r.cli"
@@ -402,10 +392,9 @@ def main(argv: list[str] | None = None, front_end: str = FRONT_END) -> int:
         )
         return 2
     module, lead, _ = COMMANDS[name]
-    entry = importlib.import_module(module).main
     prog = f"{front_end} {name}"
-    if takes_prog(entry):  # its argparse usage and own lines would otherwise say `python -m <module>`
-        entry = functools.partial(entry, prog=prog)
+    # its argparse usage and own lines would otherwise say `python -m <module>` (or the module's name)
+    entry = functools.partial(importlib.import_module(module).main, prog=prog)
     if module == "pipeline.cli" and not any(a == "--configs-dir" or a.startswith("--configs-dir=") for a in rest):
         # the engine knows nothing of this project and reads ./configs by default; `endo3r prepare` means the
         # project's configs wherever it runs from (a clone's configs/, a wheel's copy, or ENDO3R_CONFIGS, whose

@@ -55,7 +55,6 @@ def _status(call) -> int:
 def test_a_usage_error_names_the_command_in_both_spellings(command, capsys):
     module, lead, _ = cli.COMMANDS[command]
     entry = importlib.import_module(module).main
-    assert cli.takes_prog(entry)  # what the dispatcher reads agrees with the source read above
     assert _status(lambda: cli.main([command, "--no-such-flag"])) == 2
     err = capsys.readouterr().err
     assert err.splitlines()[-1].startswith(f"endo3r {command}: error: ")
@@ -112,8 +111,8 @@ def test_a_message_naming_its_command_shows_the_name_once_as_typed(command, argv
 
 
 def test_every_command_takes_prog():
-    # a new command without main(argv, prog=...) would say `python -m <module>` (argparse) or its module's name
-    # (key=value) under `endo3r <command>`
+    # the dispatcher gives every main prog=: a new command without main(argv, prog=...) would stop with a TypeError
+    # under `endo3r <command>` (read from the source: train and checkpoint import torch)
     missing = {n for n, (m, _, _) in cli.COMMANDS.items() if not _main_takes_prog(m)}
     assert missing == set()
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import pytest
 
-import endo3r.evaluation.report as report
 import endo3r.export.scene as scene
 import endo3r.export.view as view
 from endo3r import cli
@@ -42,8 +41,3 @@ def test_an_interrupted_export_names_the_command_as_typed(tmp_path, monkeypatch,
         cli.main(["export", str(tmp_path)])
     assert caught.value.code == 130
     assert capsys.readouterr().err == "endo3r export: interrupted; rerun the same command to export again\n"
-
-
-def test_only_a_main_with_a_prog_keyword_is_given_one():
-    assert cli.takes_prog(scene.main) and cli.takes_prog(report.main) and cli.takes_prog(view.main)
-    assert not cli.takes_prog(lambda argv: 0) and not cli.takes_prog(print)
