@@ -31,7 +31,12 @@ from endo3r.data.schema import DataError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["InputCrop", "CropRule", "INPUT_CROPS", "CROP_SETS", "sequence_number", "input_crop_for"]
+__all__ = ["CropDoesNotFit", "InputCrop", "CropRule", "INPUT_CROPS", "CROP_SETS", "sequence_number", "input_crop_for"]
+
+
+class CropDoesNotFit(DataError):
+    """A frame that an input crop does not fit (`InputCrop.apply`): a failure of the protocols with that crop alone,
+    not of the sequence (the evaluation still scores its other protocols)."""
 
 
 @dataclass(frozen=True)
@@ -70,16 +75,16 @@ class InputCrop:
             (cropped image, cropped depth or None), views of the inputs.
 
         Raises:
-            DataError: the frame is too small for the boxes (or not the height they need).
+            CropDoesNotFit: the frame is too small for the boxes (or not the height they need).
         """
         h, w = image.shape[:2]
         if self.exact_height is not None and h != self.exact_height:
-            raise DataError(
+            raise CropDoesNotFit(
                 f"{where}: image is {h}x{w} (HxW); this crop needs {self.exact_height}-row frames (its image box "
                 f"stops at row {self.image_rows[1]} while the depth keeps every row)"
             )
         if h < self.image_rows[1] or w < self.image_cols[1]:
-            raise DataError(
+            raise CropDoesNotFit(
                 f"{where}: image is {h}x{w} (HxW), smaller than the crop's rows {self.image_rows} / "
                 f"columns {self.image_cols}"
             )
@@ -88,7 +93,7 @@ class InputCrop:
             dh, dw = depth.shape[:2]
             rows = self.depth_rows if self.depth_rows is not None else (0, dh)
             if dh < rows[1] or dw < self.depth_cols[1]:
-                raise DataError(
+                raise CropDoesNotFit(
                     f"{where}: depth is {dh}x{dw} (HxW), smaller than the crop's rows {rows} / columns "
                     f"{self.depth_cols}"
                 )

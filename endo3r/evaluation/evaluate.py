@@ -63,7 +63,7 @@ from omegaconf import DictConfig, OmegaConf
 from endo3r import paths
 from endo3r.backends.rectify import DEPTH_NEAREST, crop_resize
 from endo3r.data.schema import DataError, Sequence
-from endo3r.evaluation.crops import InputCrop, input_crop_for
+from endo3r.evaluation.crops import CropDoesNotFit, InputCrop, input_crop_for
 from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.pose import POSE_METRICS, StillGroundTruth, pool_pose_intervals, pose_errors
@@ -194,11 +194,6 @@ class SequenceEval:
     protocols are scored, and the overall numbers of these leave the sequence out."""
 
 
-class _CropDoesNotFit(DataError):
-    """A frame that a protocol's input crop does not fit (`InputCrop.apply`): that protocol's failure alone. Any
-    other DataError of a cropped run (a frame without an image, too few frames to reconstruct) is the sequence's."""
-
-
 @dataclass
 class _PendingFrame:
     """GT of one frame fed to the predictor, waiting for its prediction."""
@@ -231,10 +226,7 @@ def _stream(
             raise DataError(f"{where} has no image")
         image, depth = frame.image, frame.depth_gt
         if crop is not None:
-            try:
-                image, depth = crop.apply(image, depth, where)
-            except DataError as err:
-                raise _CropDoesNotFit(str(err)) from err
+            image, depth = crop.apply(image, depth, where)
         sink.setdefault("input_hw", list(image.shape[:2]))
         small = full = None
         if depth is not None:
@@ -439,7 +431,7 @@ def evaluate_sequence_prediction(
             logger.info("sequence %s: predicting on frames cropped to %s", seq.id, crop.describe())
         try:
             runs[crop] = _run_predictor(seq, predictor, groups[crop], crop, max_frames)
-        except _CropDoesNotFit as err:
+        except CropDoesNotFit as err:  # another DataError of a cropped run (a frame with no image) fails the sequence
             names = [p.name for p in groups[crop]]
             why = f"protocol(s) {names} not scored: the {groups[crop][0].input_crop} input crop does not fit ({err})"
             # frames that do not fit one protocol's crop (e.g. a resized copy of the release) cost that protocol only

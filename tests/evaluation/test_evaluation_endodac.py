@@ -13,7 +13,7 @@ from endo3r.data import open_dataset
 from endo3r.data.layouts import write_layout
 from endo3r.data.schema import DataError
 from endo3r.data.synthetic import SyntheticConfig, generate, save_npz
-from endo3r.evaluation.crops import INPUT_CROPS, input_crop_for, sequence_number
+from endo3r.evaluation.crops import INPUT_CROPS, CropDoesNotFit, input_crop_for, sequence_number
 from endo3r.evaluation.evaluate import FramePrediction, SequencePrediction, evaluate_sequences, open_eval_dataset
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.protocols import FrameAccumulator, evaluate_sequence, get_protocol, gt_window
@@ -135,9 +135,9 @@ def test_crop_facts_and_their_errors():
         input_crop_for("endodac", "hamlyn", "rectified")
     with pytest.raises(ValueError, match="input_crop"):
         input_crop_for("endodak", "hamlyn", "rectified14")
-    with pytest.raises(DataError, match="288-row"):
+    with pytest.raises(CropDoesNotFit, match="288-row"):  # what evaluate reads as this crop's failure alone
         hamlyn.apply(np.zeros((300, 600, 3), np.uint8), None, "x.jpg")
-    with pytest.raises(DataError, match="smaller"):
+    with pytest.raises(CropDoesNotFit, match="smaller"):
         hamlyn.apply(np.zeros((288, 500, 3), np.uint8), None, "x.jpg")
     # C3VD: image box (200, 180, 1150, 900) and depth [180:900, 200:1150] of the raw 1350x1080 frames
     rows, cols = np.mgrid[0:1080, 0:1350]
