@@ -1,10 +1,12 @@
 """`make demo` end to end on short held-out clips: every output the README promises is written, the summary's
 numbers are finite, and the shipped tiny checkpoint beats random weights against the generator's ground truth.
 
-Thresholds of the checkpoint test, measured on the 8-frame clip of seed 100 (the training seeds are 0..11): the
-shipped weights give AbsRel 0.036 / delta1 0.988 after median scaling, random weights 0.92 / 0.25 (24 frames:
-0.042 / 0.979 against 0.74 / 0.34; seed 101: 0.041 against 1.23). The bounds leave the trained model a 3x margin
-and sit far from anything random weights reach, so a broken checkpoint, loader, model or camera path fails them.
+Thresholds of the checkpoint test, measured on the 8-frame clip of seed 100 (the training seeds are 0..11) with
+OMP_NUM_THREADS=1: the shipped weights give AbsRel 0.034 / delta1 0.988 after median scaling (24 frames: 0.040 /
+0.980; seed 101: 0.038 / 0.989), the same with 2 threads. Random weights' numbers depend on the torch thread count:
+AbsRel 0.51 / delta1 0.34 with 1 thread, 0.69 / 0.26 with 2 (24 frames: 0.48 with 1, 0.51 with 2; seed 101: 1.03
+with either). The bounds leave the trained model a 3x margin and sit far from anything random weights reach, so a
+broken checkpoint, loader, model or camera path fails them.
 """
 
 import json
@@ -16,11 +18,12 @@ import pytest
 from endo3r.demo import demo_weights_path, main
 
 CKPT_ABS_REL_MAX = 0.10
-"""AbsRel (median-scaled) the shipped weights must stay under on the held-out clip (measured 0.036)."""
+"""AbsRel (median-scaled) the shipped weights must stay under on the held-out clip (measured 0.034)."""
 CKPT_DELTA1_MIN = 0.90
 """delta < 1.25 the shipped weights must reach on the held-out clip (measured 0.988)."""
 MARGIN = 0.25
-"""The shipped weights' AbsRel must be below this fraction of random weights' AbsRel (measured 0.039)."""
+"""The shipped weights' AbsRel must be below this fraction of random weights' AbsRel (measured 0.067 with 1
+thread, 0.050 with 2)."""
 
 
 def test_demo_writes_every_output(tmp_path):
