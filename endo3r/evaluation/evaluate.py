@@ -68,10 +68,10 @@ from endo3r.evaluation.labels import checkpoint_label, folder_name, run_folder
 from endo3r.evaluation.metrics import DEPTH_METRICS
 from endo3r.evaluation.pose import POSE_METRICS, StillGroundTruth, pool_pose_intervals, pose_errors
 from endo3r.evaluation.protocols import (
-    PREDICTION_FITS,
     DepthProtocol,
     FrameAccumulator,
     SequenceDepthResult,
+    check_fit,
     combine_sequences,
     evaluate_sequence,
     get_protocol,
@@ -287,8 +287,7 @@ def _run_predictor(
     """Feed one sequence (cropped by `crop`) to the predictor and score `protos` on it."""
     size_hw = tuple(predictor.size_hw)
     fit = getattr(predictor, "input_fit", "centre_crop")
-    if fit not in PREDICTION_FITS:
-        raise ValueError(f"the predictor's input_fit: expected one of {PREDICTION_FITS}, got {fit!r}")
+    check_fit(fit, "the predictor's input_fit")
     on_pred = [p for p in protos if p.score_at == "prediction"]
     accs = {p.name: FrameAccumulator(p, fit) for p in protos if p not in on_pred}
     sink: dict = {"pending": deque()}

@@ -68,6 +68,7 @@ __all__ = [
     "FrameAccumulator",
     "gt_window",
     "prediction_at_gt",
+    "check_fit",
 ]
 
 ALIGNMENTS = ("sequence_median", "frame_median", "sequence_scale_shift_disparity", "none")
@@ -76,6 +77,13 @@ PER_FRAME_ALIGNMENTS = ("frame_median", "none")
 PREDICTION_FITS = ("centre_crop", "resize")
 """How a predictor mapped its input frame to its output grid: crop the centre to its aspect then resize
 (`endo3r.backends.rectify.crop_resize`, the Reconstructor), or resize the whole frame (EndoDAC's loader)."""
+
+
+def check_fit(fit: str, what: str) -> None:
+    """Refuse a fit outside `PREDICTION_FITS` with a ValueError naming `what` gave it (e.g. the predictor's
+    input_fit): an unknown fit would otherwise score the GT against the wrong window of the frame."""
+    if fit not in PREDICTION_FITS:
+        raise ValueError(f"{what}: expected one of {PREDICTION_FITS}, got {fit!r}")
 
 
 @dataclass(frozen=True)
@@ -299,8 +307,7 @@ def gt_window(gt_hw: tuple[int, int], pred_hw: tuple[int, int], fit: str = "cent
     Raises:
         ValueError: unknown fit.
     """
-    if fit not in PREDICTION_FITS:
-        raise ValueError(f"prediction fit: expected one of {PREDICTION_FITS}, got {fit!r}")
+    check_fit(fit, "gt_window: fit")
     h, w = gt_hw
     th, tw = pred_hw
     if fit == "resize" or h * tw == w * th:
@@ -359,8 +366,7 @@ class FrameAccumulator:
         self.proto = get_protocol(protocol) if isinstance(protocol, str) else protocol
         if self.proto.score_at != "gt":
             raise ValueError(f"FrameAccumulator: protocol {self.proto.name} has score_at={self.proto.score_at!r}")
-        if fit not in PREDICTION_FITS:
-            raise ValueError(f"prediction fit: expected one of {PREDICTION_FITS}, got {fit!r}")
+        check_fit(fit, f"FrameAccumulator({self.proto.name}): fit")
         self.fit = fit
         self._added = 0
         self._gt_frames = self._gt_pixels = self._scored_pixels = 0

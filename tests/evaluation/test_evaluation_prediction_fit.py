@@ -14,6 +14,7 @@ import pytest
 from endo3r.backends.rectify import DEPTH_NEAREST
 from endo3r.data.schema import Frame, Sequence
 from endo3r.evaluation.evaluate import SequencePrediction, evaluate_sequences
+from endo3r.evaluation.protocols import FrameAccumulator, gt_window
 
 H, W = 6, 12
 """The frames: twice as wide as the prediction's square grid."""
@@ -61,3 +62,13 @@ def test_an_unknown_input_fit_is_named():
 
     with pytest.raises(ValueError, match=r"input_fit: expected one of \('centre_crop', 'resize'\), got 'squeeze'"):
         evaluate_sequences([_Ramp()], _Squeezing(), "released", dataset="synthetic")
+
+
+def test_gt_window_and_frame_accumulator_name_an_unknown_fit():
+    # one check for every caller: each names itself and lists the fits it knows
+    expected = r": fit: expected one of \('centre_crop', 'resize'\), got 'squeeze'"
+    with pytest.raises(ValueError, match=r"^gt_window" + expected):
+        gt_window((6, 12), (6, 6), "squeeze")
+    with pytest.raises(ValueError, match=r"^FrameAccumulator\(per_frame_median\)" + expected):
+        FrameAccumulator("per_frame_median", "squeeze")
+    assert gt_window((6, 12), (6, 6), "resize") == (0, 6, 0, 12)
