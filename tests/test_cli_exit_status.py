@@ -29,7 +29,7 @@ RAISES = {
 def fake_command(monkeypatch):
     module = types.ModuleType("endo3r.fake")  # the name its messages start with, as a real command's
 
-    def main(argv):
+    def main(argv, prog="endo3r.fake"):  # `endo3r <command>` passes its name, as to every real main
         raise RAISES[argv[0]][0]
 
     module.main = main
@@ -59,7 +59,7 @@ def test_both_forms_give_the_same_status_and_lines(fake_command, case, capsys):
 def test_an_other_os_error_is_not_hidden(fake_command, monkeypatch):
     other = OSError(errno.EIO, "input/output error")
 
-    def main(argv):
+    def main(argv, prog="endo3r.fake"):
         raise other
 
     monkeypatch.setattr(sys.modules["endo3r.fake"], "main", main)

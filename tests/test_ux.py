@@ -141,7 +141,7 @@ def test_ctrl_c_in_prepare_says_how_to_resume(tmp_path, monkeypatch, capsys):
 
 
 def test_ctrl_c_in_any_command_is_one_line_and_status_130(monkeypatch, capsys):
-    def interrupted(argv):
+    def interrupted(argv, prog):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(endo3r.paths, "main", interrupted)
